@@ -1,0 +1,32 @@
+# Set-up and everyday commands. `make run` and `make test` work on a fresh machine.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: install run test lint reproduce bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+lint: install
+	$(PY) -m ruff check .
+
+test: install lint
+	$(PY) -m pytest -n 2 --dist loadfile
+
+# The paper protocol: 5 environments x 4 algorithms x 100 sessions x 120 episodes.
+reproduce: install
+	$(VENV)/bin/legibility simulate --env all --algorithm all --sessions 100 --episodes 120 \
+		--seed 0 --out results --figures results/figures
+
+bench: install
+	$(PY) benchmarks/simulate.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,144 @@
+"""The paper's experiment protocol: configs, tidy per-session results, summaries."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+
+import numpy as np
+import pandas as pd
+
+from legibility.batched import SessionSpec, train_sessions
+from legibility.environment import Environment, get_preset
+from legibility.observers import ALGORITHMS, make_observer
+from legibility.parameters import LearningParameters
+from legibility.stats import compare_to_baseline
+
+#: Columns of the per-session results DataFrame.
+SESSION_COLUMNS = (
+    "env", "algorithm", "session", "seed", "legibility", "reached", "trajectory",
+    "trajectory_length", "steps_trained", "final_episode_length",
+)  # fmt: skip
+
+#: Columns of the per-(env, algorithm) summary DataFrame.
+SUMMARY_COLUMNS = (
+    "env", "algorithm", "sessions", "successes", "success_rate", "mean_legibility", "sem",
+    "median_legibility", "u_statistic", "p_value_vs_q_l", "p_holm_vs_q_l", "rank_biserial",
+)  # fmt: skip
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExperimentConfig(LearningParameters):
+    """One cell of the paper's protocol: an algorithm trained in an environment.
+
+    Everything is reproducible from this config: session ``i`` is run ``i`` of
+    ``seed`` (DESIGN section 3, "Randomness").
+    """
+
+    env: str | Environment = "env1"
+    """A preset name or an :class:`Environment`."""
+    algorithm: str = "Q-OBS-P"
+    """One of Q-L, Q-OBS-D, Q-OBS-P, Q-OBS-L."""
+    sessions: int = 100
+    """Independent learning sessions (runs)."""
+    episodes: int = 120
+    """Training episodes per session."""
+    seed: int = 0
+    """Root seed of every random number in the experiment."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm: unknown {self.algorithm!r}; choose from {', '.join(ALGORITHMS)}")
+        if self.sessions < 1:
+            raise ValueError("sessions: must be at least 1")
+        if self.episodes < 1:
+            raise ValueError("episodes: must be at least 1")
+
+    @property
+    def environment(self) -> Environment:
+        return get_preset(self.env) if isinstance(self.env, str) else self.env
+
+    @property
+    def learning_parameters(self) -> LearningParameters:
+        names = [f.name for f in fields(LearningParameters)]
+        return LearningParameters(**{name: getattr(self, name) for name in names})
+
+
+def run_experiments(
+    configs: Sequence[ExperimentConfig],
+    *,
+    progress: Callable[[int], None] | None = None,
+) -> pd.DataFrame:
+    """Train all sessions of all configs in one batch; one row per session."""
+    specs: list[SessionSpec] = []
+    labels: list[tuple[str, str, int, int]] = []
+    for config in configs:
+        env, params = config.environment, config.learning_parameters
+        observer = make_observer(config.algorithm, sigma=config.sigma)
+        for session in range(config.sessions):
+            specs.append(SessionSpec(env, observer, config.seed, session, config.episodes, params))
+            labels.append((env.name, config.algorithm, session, config.seed))
+    result = train_sessions(specs, progress=progress)
+    rows = []
+    for i, (env_name, algorithm, session, seed) in enumerate(labels):
+        env = specs[i].env
+        path = [list(env.cell(c)) for c in result.greedy[i]]
+        rows.append(
+            (env_name, algorithm, session, seed, float(result.legibility[i]), bool(result.reached[i]),
+             path, len(path) - 1, int(result.steps_trained[i]), int(result.episode_lengths[i][-1]))
+        )  # fmt: skip
+    return pd.DataFrame(rows, columns=list(SESSION_COLUMNS))
+
+
+def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
+    """Per (env, algorithm): success rate, mean and SEM of legibility over the
+    successful sessions, and the Mann-Whitney U test against ``baseline``.
+    """
+    out = []
+    for env_name, frame in sessions.groupby("env", sort=False):
+        samples = {
+            alg: g.loc[g["reached"], "legibility"].to_numpy()
+            for alg, g in frame.groupby("algorithm", sort=False)
+        }
+        tests = compare_to_baseline(samples, baseline=baseline)
+        for alg, g in frame.groupby("algorithm", sort=False):
+            x = samples[alg]
+            test = tests.loc[alg] if alg in tests.index else None
+            out.append(
+                {
+                    "env": env_name,
+                    "algorithm": alg,
+                    "sessions": len(g),
+                    "successes": len(x),
+                    "success_rate": len(x) / len(g),
+                    "mean_legibility": float(np.mean(x)) if len(x) else float("nan"),
+                    "sem": float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan"),
+                    "median_legibility": float(np.median(x)) if len(x) else float("nan"),
+                    "u_statistic": float(test["u_statistic"]) if test is not None else float("nan"),
+                    "p_value_vs_q_l": float(test["p_value"]) if test is not None else float("nan"),
+                    "p_holm_vs_q_l": float(test["p_holm"]) if test is not None else float("nan"),
+                    "rank_biserial": float(test["rank_biserial"]) if test is not None else float("nan"),
+                }
+            )
+    return pd.DataFrame(out, columns=list(SUMMARY_COLUMNS))
+
+
+def paper_protocol(
+    envs: Sequence[str | Environment] | None = None,
+    algorithms: Sequence[str] = ALGORITHMS,
+    *,
+    sessions: int = 100,
+    episodes: int = 120,
+    seed: int = 0,
+    **parameters: float,
+) -> list[ExperimentConfig]:
+    """The configs of the paper's experiments (every env x every algorithm)."""
+    envs = list(envs) if envs is not None else ["env1", "env2", "env3", "env4", "env5"]
+    return [
+        ExperimentConfig(
+            env=env, algorithm=alg, sessions=sessions, episodes=episodes, seed=seed, **parameters
+        )
+        for env in envs
+        for alg in algorithms
+    ]

@@ -1,0 +1,76 @@
+"""Goal inference and legibility (the paper's eq. 3-8; DESIGN section 3).
+
+With a fixed start s0 the goal posterior of a prefix that is now at q depends
+on q only (the prefix's own cost cancels), so it is one table per environment:
+
+    P(g | xi_{s0->q}) = exp(d(s0,g) - d(q,g)) P(g) / sum_h exp(d(s0,h) - d(q,h)) P(h)
+
+Legibility of s_0..s_T weights P(g* | xi_{s0->s_t}) by f(t) = T - t.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from legibility.environment import Cell, Environment
+
+
+def goal_probability_table(env: Environment) -> np.ndarray:
+    """``table[q, g]`` = P(g | a prefix from the start that is now at cell q).
+
+    Rows of cells that cannot be reached (walls) are NaN.
+    """
+    d = env.goal_distances.astype(float)
+    d0 = d[env.start_index]
+    logits = (d0[None, :] - d) + np.log(env.prior_weights)[None, :]
+    unreachable = (env.goal_distances < 0).any(axis=1)
+    logits[unreachable] = 0.0
+    # Subtracting the row maximum changes nothing mathematically and keeps
+    # exp() finite on large grids.
+    logits -= logits.max(axis=1, keepdims=True)
+    weights = np.exp(logits)
+    table = weights / weights.sum(axis=1, keepdims=True)
+    table[unreachable] = np.nan
+    return table
+
+
+def path_indices(env: Environment, path: Sequence[Cell]) -> np.ndarray:
+    return np.fromiter((env.index(c) for c in path), dtype=np.int64, count=len(path))
+
+
+def goal_probabilities(env: Environment, path: Sequence[Cell]) -> np.ndarray:
+    """P(g | xi_{s0->s_t}) for every point t of the path (rows) and goal g (columns)."""
+    return goal_probability_table(env)[path_indices(env, path)]
+
+
+def legibility_of_probabilities(p_target: np.ndarray) -> float:
+    """lambda of a trajectory given P(g* | prefix) at each of its T+1 points."""
+    p_target = np.asarray(p_target, dtype=float)
+    horizon = len(p_target) - 1
+    if horizon <= 0:
+        return 1.0
+    weights = horizon - np.arange(horizon + 1, dtype=float)
+    return float(np.dot(p_target, weights) / weights.sum())
+
+
+def legibility(env: Environment, path: Sequence[Cell]) -> float:
+    """The legibility lambda of a trajectory (a list of cells from the start)."""
+    return legibility_of_probabilities(goal_probabilities(env, path)[:, env.target])
+
+
+def prefix_legibilities(p_target: np.ndarray) -> np.ndarray:
+    """Legibility of every prefix s_0..s_K (K = 0..T) in O(T), from running sums.
+
+    With S0 = sum_k P_k and S1 = sum_k k P_k, the numerator sum_k P_k (K-k)
+    is K S0 - S1 and the denominator is K (K+1) / 2. Q-OBS-L uses exactly
+    this recurrence step by step (see ``legibility.observers``).
+    """
+    p = np.asarray(p_target, dtype=float)
+    k = np.arange(len(p), dtype=float)
+    s0 = np.cumsum(p)
+    s1 = np.cumsum(k * p)
+    out = np.ones(len(p))
+    out[1:] = (k[1:] * s0[1:] - s1[1:]) / (k[1:] * (k[1:] + 1) / 2)
+    return out

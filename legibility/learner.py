@@ -1,0 +1,313 @@
+"""The step-by-step Q-learner the study server drives, and greedy evaluation.
+
+One learner is one *run*: a Q-table trained over a number of episodes. The
+server drives it one step at a time and may wait hours for a person between
+``propose()`` (which snippet needs feedback) and ``feedback(o_hat)`` (apply
+the shaped Q-update and move on). Its whole state serialises to JSON and
+restores exactly; its random numbers are a pure function of
+(seed, run, episode, step), so a restored learner continues as if nothing
+happened, and it agrees bit for bit with the batched fast path
+(``legibility.batched``).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from legibility.environment import N_ACTIONS, Cell, Environment
+from legibility.gym_env import step_reward
+from legibility.inference import legibility_of_probabilities
+from legibility.observers import CellTables, Observer, Prefixes
+from legibility.parameters import LearningParameters
+from legibility.randomness import explore_and_action, initial_q_table, step_bits, stream_key
+
+STATE_VERSION = 1
+
+
+@lru_cache(maxsize=256)
+def cell_tables(env: Environment) -> CellTables:
+    """The per-cell tables of one environment (cached: environments are immutable)."""
+    return CellTables([env])
+
+
+@dataclass(frozen=True)
+class Snippet:
+    """The prefix s_0..s_K of the current episode that ends in the proposed cell s'."""
+
+    episode: int
+    steps: int
+    """K, the number of steps (the prefix has K + 1 points)."""
+    action: int
+    """The action that leads from s_{K-1} to s'."""
+    cells: tuple[Cell, ...]
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    reward: float
+    """The environment's reward r (without shaping)."""
+    o_hat: float
+    terminated: bool
+    truncated: bool
+    episode: int
+    """The episode the step belonged to."""
+
+
+# numpy's reductions along a short last axis are slow; four columns are not.
+def row_max(values: np.ndarray) -> np.ndarray:
+    """Maximum of each row of an ``[n, 4]`` array (exact, like ``max(axis=1)``)."""
+    c = values.T
+    return np.maximum(np.maximum(c[0], c[1]), np.maximum(c[2], c[3]))
+
+
+def first_argmax(values: np.ndarray) -> np.ndarray:
+    """Index of the first maximal entry of each row of an ``[n, 4]`` array (like ``argmax``)."""
+    c = values.T
+    best = row_max(values)
+    return np.where(c[0] == best, 0, np.where(c[1] == best, 1, np.where(c[2] == best, 2, 3)))
+
+
+def greedy_rollouts(
+    tables: CellTables,
+    q: np.ndarray,
+    env_index: np.ndarray,
+    start: np.ndarray,
+    target: np.ndarray,
+    max_len: np.ndarray,
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Greedy (epsilon = 0) rollouts of a batch of Q-tables ``q[b, s, a]``.
+
+    Each starts at ``start[b]`` and stops at ``target[b]`` or after
+    ``max_len[b]`` steps. Returns the local cell indices of each trajectory
+    and whether it reached the target.
+    """
+    n = len(start)
+    offsets = tables.offsets[env_index]
+    longest = int(max_len.max()) if n else 0
+    path = np.empty((longest + 1, n), dtype=np.int64)
+    path[0] = start
+    length = np.zeros(n, dtype=np.int64)
+    pos = start.copy()
+    moving = pos != target
+    rows = np.arange(n)
+    for t in range(1, longest + 1):
+        moving &= t <= max_len
+        if not moving.any():
+            path = path[:t]
+            break
+        action = first_argmax(q[rows, pos])
+        pos = np.where(moving, tables.transitions[offsets + pos, action], pos)
+        length += moving
+        path[t] = pos
+        moving &= pos != target
+    reached = path[length, rows] == target
+    return [path[: length[b] + 1, b] for b in range(n)], reached
+
+
+def rollout_legibility(tables: CellTables, env_index: int, cells: np.ndarray) -> float:
+    """lambda of a trajectory of local cell indices in environment ``env_index``."""
+    return legibility_of_probabilities(tables.p_target[tables.offsets[env_index] + cells])
+
+
+class StepLearner:
+    """One run of one-step epsilon-greedy Q-learning with a shaped reward."""
+
+    def __init__(
+        self,
+        env: Environment,
+        *,
+        seed: int,
+        run: int,
+        episodes: int,
+        params: LearningParameters | None = None,
+    ) -> None:
+        if episodes < 1:
+            raise ValueError("episodes: must be at least 1")
+        self.env = env
+        self.seed = int(seed)
+        self.run = int(run)
+        self.episodes = int(episodes)
+        self.params = params or LearningParameters()
+        self.q = initial_q_table(
+            self.seed, self.run, env.n_cells, N_ACTIONS, self.params.q_init_low, self.params.q_init_high
+        )
+        self.episode = 0
+        self.steps_trained = 0
+        self._key = stream_key(self.seed, self.run)
+        self._start_episode()
+
+    # ----------------------------------------------------------------- state
+    def _start_episode(self) -> None:
+        start = self.env.start_index
+        self.trajectory: list[int] = [start]
+        self._visited = {start}
+        self._p_sum = float(self._tables.p_target[start])
+        self._kp_sum = 0.0
+        self._pending: tuple[int, int] | None = None
+
+    @property
+    def _tables(self) -> CellTables:
+        return cell_tables(self.env)
+
+    @property
+    def step(self) -> int:
+        """Steps taken so far in the current episode."""
+        return len(self.trajectory) - 1
+
+    @property
+    def position(self) -> int:
+        return self.trajectory[-1]
+
+    @property
+    def done(self) -> bool:
+        return self.episode >= self.episodes
+
+    # -------------------------------------------------------------- stepping
+    def propose(self) -> Snippet | None:
+        """The next transition, as the snippet that needs feedback; None when done.
+
+        Idempotent: calling it again before ``feedback`` returns the same snippet.
+        """
+        if self.done:
+            return None
+        if self._pending is None:
+            bits = step_bits(self._key, self.episode, self.step)
+            explore, random_action = explore_and_action(bits, self.params.epsilon)
+            action = int(random_action) if explore else int(np.argmax(self.q[self.position]))
+            self._pending = (action, int(self.env.transitions[self.position, action]))
+        action, nxt = self._pending
+        cells = tuple(self.env.cell(c) for c in (*self.trajectory, nxt))
+        return Snippet(episode=self.episode, steps=self.step + 1, action=action, cells=cells)
+
+    def model_feedback(self, observer: Observer) -> float:
+        """What a simulated observer says of the pending snippet."""
+        if self.propose() is None:
+            raise RuntimeError("the learner has finished all its episodes")
+        assert self._pending is not None
+        nxt = self._pending[1]
+        p = self._tables.p_target[nxt]
+        k = self.step + 1
+        prefixes = Prefixes(
+            tables=self._tables,
+            cell=np.array([nxt]),
+            steps=np.array([k]),
+            p_sum=np.array([self._p_sum + p]),
+            kp_sum=np.array([self._kp_sum + k * p]),
+        )
+        return float(observer.feedback(prefixes)[0])
+
+    def feedback(self, o_hat: float) -> StepOutcome:
+        """Apply the shaped Q-update for the pending step and advance."""
+        if self.propose() is None:
+            raise RuntimeError("the learner has finished all its episodes")
+        assert self._pending is not None
+        action, nxt = self._pending
+        params, pos = self.params, self.position
+        terminated = nxt == self.env.target_index
+        reward = step_reward(terminated=terminated, revisit=nxt in self._visited, params=params)
+        shaped = reward + params.beta * float(o_hat)
+        target = shaped if terminated else shaped + params.gamma * float(self.q[nxt].max())
+        old = float(self.q[pos, action])
+        self.q[pos, action] = old + params.alpha * (target - old)
+        k = self.step + 1
+        p = float(self._tables.p_target[nxt])
+        self._p_sum += p
+        self._kp_sum += k * p
+        self.trajectory.append(nxt)
+        self._visited.add(nxt)
+        self._pending = None
+        self.steps_trained += 1
+        episode = self.episode
+        truncated = not terminated and k >= params.max_steps
+        if terminated or truncated:
+            self.episode += 1
+            self._start_episode()
+        return StepOutcome(
+            reward=reward, o_hat=float(o_hat), terminated=terminated, truncated=truncated, episode=episode
+        )
+
+    def train(self, observer: Observer) -> None:
+        """Run to the end with a simulated observer."""
+        while not self.done:
+            self.feedback(self.model_feedback(observer))
+
+    # ------------------------------------------------------------ evaluation
+    def _greedy(self) -> tuple[np.ndarray, bool]:
+        paths, reached = greedy_rollouts(
+            self._tables,
+            self.q[None],
+            np.array([0]),
+            np.array([self.env.start_index]),
+            np.array([self.env.target_index]),
+            np.array([self.env.n_cells]),
+        )
+        return paths[0], bool(reached[0])
+
+    def greedy_rollout(self) -> tuple[list[Cell], bool]:
+        """The greedy trajectory from the start (at most rows x cols steps)."""
+        cells, reached = self._greedy()
+        return [self.env.cell(c) for c in cells], reached
+
+    def greedy_legibility(self) -> float | None:
+        """lambda of the greedy trajectory, or None when it does not reach the target."""
+        cells, reached = self._greedy()
+        return rollout_legibility(self._tables, 0, cells) if reached else None
+
+    # --------------------------------------------------------- serialisation
+    def to_state(self) -> dict[str, Any]:
+        """The complete state as JSON-compatible data (the Q-table bit-exact)."""
+        return {
+            "version": STATE_VERSION,
+            "env": self.env.to_dict(),
+            "seed": self.seed,
+            "run": self.run,
+            "episodes": self.episodes,
+            "params": self.params.to_dict(),
+            "q": base64.b64encode(self.q.astype("<f8").tobytes()).decode("ascii"),
+            "episode": self.episode,
+            "steps_trained": self.steps_trained,
+            "trajectory": self.trajectory,
+            "pending": list(self._pending) if self._pending else None,
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_state(), separators=(",", ":"))
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> StepLearner:
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(f"unsupported learner state version {state.get('version')!r}")
+        env = Environment.from_dict(state["env"])
+        learner = cls(
+            env,
+            seed=state["seed"],
+            run=state["run"],
+            episodes=state["episodes"],
+            params=LearningParameters.from_dict(state["params"]),
+        )
+        q = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8").astype(np.float64)
+        learner.q = q.reshape(env.n_cells, N_ACTIONS).copy()
+        learner.episode = int(state["episode"])
+        learner.steps_trained = int(state["steps_trained"])
+        learner._start_episode()
+        # Replaying the visited cells re-derives the running sums with the
+        # same additions in the same order, hence the same bits.
+        for k, cell in enumerate(state["trajectory"][1:], start=1):
+            p = float(learner._tables.p_target[cell])
+            learner._p_sum += p
+            learner._kp_sum += k * p
+            learner.trajectory.append(int(cell))
+            learner._visited.add(int(cell))
+        pending = state.get("pending")
+        learner._pending = (int(pending[0]), int(pending[1])) if pending else None
+        return learner
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> StepLearner:
+        return cls.from_state(json.loads(text))

@@ -1,0 +1,138 @@
+"""The paper's simulated observers behind one vectorised interface.
+
+An observer gives O-hat for the transition into s', judging the prefix
+s_0..s_K that ends in s' (K >= 1). Observers see a batch of such prefixes at
+once (:class:`Prefixes`); the step-by-step learner passes a batch of one, so
+both learners evaluate the very same expressions on the very same
+precomputed tables and agree bit for bit.
+
+The human observer of the study server is not a model: its O-hat arrives
+from participants' guesses and enters the learner through the same place
+(``StepLearner.feedback``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from legibility.environment import Environment
+from legibility.inference import goal_probability_table
+
+
+class CellTables:
+    """Per-cell tables of one or more environments stacked end to end.
+
+    Cell ``c`` of environment ``e`` has global index ``offsets[e] + c``; one
+    batch of learners can then mix environments.
+    """
+
+    def __init__(self, envs: Sequence[Environment]) -> None:
+        self.envs = list(envs)
+        sizes = [env.n_cells for env in self.envs]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        self.n_cells = int(sum(sizes))
+        #: P(g* | prefix now at the cell), per global cell.
+        self.p_target = np.concatenate([goal_probability_table(env)[:, env.target] for env in self.envs])
+        #: next cell (local index) per global cell and action.
+        self.transitions = np.concatenate([env.transitions for env in self.envs])
+        self._distance_feedback: dict[float, np.ndarray] = {}
+
+    def distance_feedback(self, sigma: float) -> np.ndarray:
+        """exp(-sigma d(s', g*)) / sum_g exp(-sigma d(s', g)) per global cell (Q-OBS-D)."""
+        if sigma not in self._distance_feedback:
+            parts = []
+            for env in self.envs:
+                d = env.goal_distances.astype(float)
+                w = np.exp(-sigma * np.where(d < 0, np.inf, d))
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    parts.append(w[:, env.target] / w.sum(axis=1))
+            self._distance_feedback[sigma] = np.concatenate(parts)
+        return self._distance_feedback[sigma]
+
+
+@dataclass(frozen=True)
+class Prefixes:
+    """A batch of prefixes s_0..s_K, each ending in the cell just entered."""
+
+    tables: CellTables
+    cell: np.ndarray
+    """Global cell index of s' (the last point of each prefix)."""
+    steps: np.ndarray
+    """K, the number of steps of each prefix (>= 1)."""
+    p_sum: np.ndarray
+    """sum_{k=0..K} P(g* | xi_{s0->s_k}), s' included."""
+    kp_sum: np.ndarray
+    """sum_{k=0..K} k P(g* | xi_{s0->s_k}), s' included."""
+
+
+class Observer:
+    """A simulated observer: ``feedback(prefixes)`` returns O-hat per prefix."""
+
+    name: str = "observer"
+
+    def feedback(self, prefixes: Prefixes) -> np.ndarray:
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class NoObserver(Observer):
+    """Q-L: plain Q-learning, O-hat = 0."""
+
+    name = "Q-L"
+
+    def feedback(self, prefixes: Prefixes) -> np.ndarray:
+        return np.zeros(len(prefixes.cell))
+
+
+@dataclass(frozen=True, repr=True)
+class DistanceObserver(Observer):
+    """Q-OBS-D: a softmax over goals of -sigma times the distance from s'."""
+
+    sigma: float = 0.3
+    name = "Q-OBS-D"
+
+    def feedback(self, prefixes: Prefixes) -> np.ndarray:
+        return prefixes.tables.distance_feedback(self.sigma)[prefixes.cell]
+
+
+class ProbabilityObserver(Observer):
+    """Q-OBS-P: the goal-inference probability P(g* | xi_{s0->s'})."""
+
+    name = "Q-OBS-P"
+
+    def feedback(self, prefixes: Prefixes) -> np.ndarray:
+        return prefixes.tables.p_target[prefixes.cell]
+
+
+class LegibilityObserver(Observer):
+    """Q-OBS-L: the legibility of the prefix, O(1) from running sums.
+
+    sum_{k=0..K} P_k (K - k) = K * sum P_k - sum k P_k over K (K + 1) / 2.
+    """
+
+    name = "Q-OBS-L"
+
+    def feedback(self, prefixes: Prefixes) -> np.ndarray:
+        k = prefixes.steps.astype(np.float64)
+        return (k * prefixes.p_sum - prefixes.kp_sum) / (k * (k + 1.0) / 2.0)
+
+
+ALGORITHMS: tuple[str, ...] = ("Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L")
+
+
+def make_observer(name: str, *, sigma: float = 0.3) -> Observer:
+    """The simulated observer of one of the paper's algorithms."""
+    if name == "Q-L":
+        return NoObserver()
+    if name == "Q-OBS-D":
+        return DistanceObserver(sigma=sigma)
+    if name == "Q-OBS-P":
+        return ProbabilityObserver()
+    if name == "Q-OBS-L":
+        return LegibilityObserver()
+    raise ValueError(f"algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)}")

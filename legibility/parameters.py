@@ -1,0 +1,64 @@
+"""Learning parameters with the paper's defaults (DESIGN section 3)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+
+@dataclass(frozen=True, kw_only=True)
+class LearningParameters:
+    """Everything that defines how one learner learns, besides its observer."""
+
+    alpha: float = 0.9
+    """Q-learning step size."""
+    gamma: float = 0.9
+    """Discount factor."""
+    epsilon: float = 0.1
+    """Probability of a uniformly random action (out of all four) in training."""
+    beta1: float = 0.1
+    """First factor of the shaping weight; the paper sets it to -r_p."""
+    beta2: float = 2.0
+    """Second factor of the shaping weight: beta = beta1 * beta2."""
+    sigma: float = 0.3
+    """Distance scale of the Q-OBS-D observer."""
+    reward_goal: float = 0.0
+    """r_g: reward for entering the target goal (the episode terminates)."""
+    reward_step: float = -0.1
+    """r_p: reward for entering a cell not yet visited in this episode."""
+    reward_revisit: float = -0.2
+    """r_p2: reward for entering an already visited cell (the start and staying in place count)."""
+    q_init_low: float = 0.0
+    """Lower bound of the uniform initial Q-values."""
+    q_init_high: float = 2.0
+    """Upper bound (exclusive) of the uniform initial Q-values."""
+    max_steps: int = 1000
+    """An episode is truncated after this many steps (no bootstrap cut on truncation)."""
+
+    @property
+    def beta(self) -> float:
+        return self.beta1 * self.beta2
+
+    def __post_init__(self) -> None:
+        checks = {
+            "alpha": 0 < self.alpha <= 1,
+            "gamma": 0 <= self.gamma <= 1,
+            "epsilon": 0 <= self.epsilon <= 1,
+            "sigma": self.sigma >= 0,
+            "q_init_high": self.q_init_high > self.q_init_low,
+            "max_steps": isinstance(self.max_steps, int) and self.max_steps >= 1,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"{name}: invalid value {getattr(self, name)!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LearningParameters:
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"{unknown[0]}: unknown learning parameter")
+        return cls(**data)

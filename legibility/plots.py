@@ -1,0 +1,123 @@
+"""The paper's figures: learned trajectories on the grid (Figs. 3, 7) and
+mean legibility per algorithm with SEM and significance marks (Figs. 4, 6)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # figures are files; never open a window
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+
+from legibility.environment import Cell, Environment
+
+TARGET_COLOUR = "#1f77b4"
+ALTERNATIVE_COLOUR = "#ff7f0e"
+
+
+def significance_mark(p: float) -> str:
+    if not np.isfinite(p):
+        return ""
+    return "***" if p < 0.001 else "**" if p < 0.01 else "*" if p < 0.05 else "n.s."
+
+
+def draw_grid(ax: Axes, env: Environment) -> None:
+    """The grid, walls, the start 'S', the target (circle) and alternatives (squares)."""
+    ax.set_xlim(-0.5, env.cols - 0.5)
+    ax.set_ylim(env.rows - 0.5, -0.5)
+    ax.set_xticks(np.arange(-0.5, env.cols, 1), minor=True)
+    ax.set_yticks(np.arange(-0.5, env.rows, 1), minor=True)
+    ax.grid(which="minor", color="#cccccc", linewidth=0.6)
+    ax.tick_params(which="both", bottom=False, left=False, labelbottom=False, labelleft=False)
+    ax.set_aspect("equal")
+    for r, c in env.walls:
+        ax.add_patch(plt.Rectangle((c - 0.5, r - 0.5), 1, 1, color="#444444"))
+    for i, (r, c) in enumerate(env.goals):
+        if i == env.target:
+            ax.add_patch(plt.Circle((c, r), 0.35, color=TARGET_COLOUR, zorder=3))
+        else:
+            ax.add_patch(plt.Rectangle((c - 0.35, r - 0.35), 0.7, 0.7, color=ALTERNATIVE_COLOUR, zorder=3))
+    ax.text(env.start[1], env.start[0], "S", ha="center", va="center", fontsize=11, weight="bold", zorder=4)
+
+
+def draw_trajectories(
+    ax: Axes, env: Environment, paths: Sequence[Sequence[Cell]], labels: Sequence[str]
+) -> None:
+    draw_grid(ax, env)
+    colours = plt.cm.viridis(np.linspace(0, 0.9, max(len(paths), 1)))
+    for i, (path, label) in enumerate(zip(paths, labels, strict=True)):
+        shift = (i - (len(paths) - 1) / 2) * 0.08  # keep overlapping paths apart
+        rows = [r + shift for r, _ in path]
+        cols = [c + shift for _, c in path]
+        ax.plot(cols, rows, color=colours[i], linewidth=1.6, label=label, zorder=2)
+    if paths:
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=3, frameon=False)
+
+
+def trajectory_figure(env: Environment, sessions: pd.DataFrame, *, count: int = 5) -> plt.Figure:
+    """Five best and five worst learned trajectories per algorithm (successful sessions)."""
+    algorithms = list(dict.fromkeys(sessions["algorithm"]))
+    fig, axes = plt.subplots(2, len(algorithms), figsize=(2.6 * len(algorithms), 6.0), squeeze=False)
+    for j, alg in enumerate(algorithms):
+        ok = sessions[(sessions["algorithm"] == alg) & sessions["reached"]]
+        ranked = ok.sort_values("legibility", ascending=False, kind="stable")
+        for i, (title, part) in enumerate(
+            (("best", ranked.head(count)), ("worst", ranked.tail(count)[::-1]))
+        ):
+            ax = axes[i, j]
+            draw_trajectories(
+                ax,
+                env,
+                [[tuple(c) for c in path] for path in part["trajectory"]],
+                [f"λ={v:.3f}" for v in part["legibility"]],
+            )
+            ax.set_title(f"{alg}: {title} {len(part)}", fontsize=9)
+    fig.suptitle(f"{env.name}: learned trajectories", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def legibility_bar_figure(summary: pd.DataFrame) -> plt.Figure:
+    """Mean legibility per algorithm and environment, SEM error bars, Mann-Whitney marks vs Q-L."""
+    envs = list(dict.fromkeys(summary["env"]))
+    fig, axes = plt.subplots(1, len(envs), figsize=(3.2 * len(envs), 3.4), squeeze=False)
+    for ax, env_name in zip(axes[0], envs, strict=True):
+        part = summary[summary["env"] == env_name]
+        x = np.arange(len(part))
+        means = part["mean_legibility"].to_numpy()
+        sems = np.nan_to_num(part["sem"].to_numpy())
+        ax.bar(x, means, yerr=sems, capsize=3, color="#8fb3d9", edgecolor="#34495e")
+        for xi, m, s, p in zip(x, means, sems, part["p_value_vs_q_l"], strict=True):
+            mark = significance_mark(float(p))
+            if mark and np.isfinite(m):
+                ax.text(xi, m + s + 0.01, mark, ha="center", va="bottom", fontsize=8)
+        ax.set_xticks(x, part["algorithm"], rotation=30, fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_title(env_name, fontsize=10)
+    axes[0, 0].set_ylabel("mean legibility λ (± SEM)")
+    fig.tight_layout()
+    return fig
+
+
+def write_paper_figures(
+    directory: str | Path, envs: Sequence[Environment], sessions: pd.DataFrame, summary: pd.DataFrame
+) -> list[Path]:
+    """Write every figure as PNG into ``directory``; returns the written paths."""
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for env in envs:
+        fig = trajectory_figure(env, sessions[sessions["env"] == env.name])
+        written.append(out / f"trajectories_{env.name}.png")
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
+    fig = legibility_bar_figure(summary)
+    written.append(out / "legibility.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+    return written

@@ -1,0 +1,58 @@
+"""Counter-based random numbers: every draw is a pure function of (seed, run, episode, step).
+
+DESIGN section 3 asks that the batched fast path and the step-by-step learner
+consume identical random numbers, and that a learner restored from storage
+continue exactly. A counter-based generator gives both for free: the bits for
+a step are ``mix64(key(seed, run) + counter(episode, step) * GOLDEN)``, the
+SplitMix64 output at that counter, so nothing but (episode, step) has to be
+saved, and thousands of sessions draw in one vectorised numpy expression.
+
+The per-run key and the initial Q-table come from ``numpy.random.SeedSequence``
+with ``spawn_key=(run, purpose)``, so runs are independent streams.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S32, _S11 = (np.uint64(s) for s in (30, 27, 31, 32, 11))
+_Q_INIT, _STEPS = 0, 1  # purposes within one run's SeedSequence
+_TWO_POW_MINUS_53 = 2.0**-53
+
+
+def run_seed_sequence(seed: int, run: int, purpose: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence(entropy=seed, spawn_key=(run, purpose))
+
+
+def stream_key(seed: int, run: int) -> np.uint64:
+    """The 64-bit key of one run's step stream."""
+    return run_seed_sequence(seed, run, _STEPS).generate_state(1, np.uint64)[0]
+
+
+def initial_q_table(seed: int, run: int, n_cells: int, n_actions: int, low: float, high: float) -> np.ndarray:
+    """The run's Q-table at the start: i.i.d. uniform on [low, high)."""
+    rng = np.random.default_rng(run_seed_sequence(seed, run, _Q_INIT))
+    return rng.uniform(low, high, size=(n_cells, n_actions))
+
+
+def step_bits(key: np.ndarray, episode: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """64 random bits for each (key, episode, step); arrays broadcast, dtype uint64."""
+    counter = (np.asarray(episode, dtype=np.uint64) << _S32) | np.asarray(step, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        z = np.asarray(key, dtype=np.uint64) + counter * _GOLDEN
+        z = (z ^ (z >> _S30)) * _M1
+        z = (z ^ (z >> _S27)) * _M2
+    return z ^ (z >> _S31)
+
+
+def explore_and_action(bits: np.ndarray, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
+    """Split a step's bits into (explore?, uniformly random action of the four).
+
+    The top 53 bits give a uniform double u in [0, 1) (explore iff u < epsilon);
+    the lowest two bits give the random action.
+    """
+    u = (bits >> _S11).astype(np.float64) * _TWO_POW_MINUS_53
+    return u < epsilon, (bits & np.uint64(3)).astype(np.int64)

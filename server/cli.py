@@ -1,0 +1,254 @@
+"""The ``legibility`` command line (DESIGN section 6)."""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
+from legibility.observers import ALGORITHMS
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if hasattr(value, "item"):  # numpy scalars
+        return _json_safe(value.item())
+    return value
+
+
+def print_json(data: Any) -> None:
+    print(json.dumps(_json_safe(data), indent=2))
+
+
+def load_environment(name: str | None, file: str | None) -> Environment:
+    try:
+        if file is not None:
+            return Environment.from_file(file)
+        assert name is not None
+        return get_preset(name)
+    except InvalidEnvironment as exc:
+        raise CliError(f"{file or 'env'}: {exc}") from None
+
+
+# ---------------------------------------------------------------- envs
+def cmd_envs(args: argparse.Namespace) -> None:
+    if args.json:
+        print_json({"environments": [env.to_dict() for env in PRESETS.values()]})
+        return
+    for env in PRESETS.values():
+        alternatives = ", ".join(str(list(g)) for i, g in enumerate(env.goals) if i != env.target)
+        print(
+            f"{env.name}  {env.rows}x{env.cols}  start {list(env.start)}  "
+            f"target {list(env.goals[env.target])}  alternatives {alternatives}"
+        )
+
+
+# ---------------------------------------------------------------- score
+def cmd_score(args: argparse.Namespace) -> None:
+    from legibility.inference import goal_probabilities, legibility_of_probabilities
+
+    env = load_environment(args.env, args.env_file)
+    try:
+        raw = json.loads(args.path)
+    except json.JSONDecodeError as exc:
+        raise CliError(f"--path: not valid JSON ({exc.msg})") from None
+    try:
+        path = env.validate_path(raw)
+    except IllegalPath as exc:
+        raise CliError(f"--path: {exc}") from None
+    probabilities = goal_probabilities(env, path)
+    target_probability = probabilities[:, env.target]
+    result = {
+        "env": env.name,
+        "legibility": legibility_of_probabilities(target_probability),
+        "target_probability": target_probability.tolist(),
+        "goal_probabilities": probabilities.tolist(),
+        "length": len(path) - 1,
+        "path": [list(c) for c in path],
+    }
+    if args.json:
+        print_json(result)
+        return
+    print(f"{env.name}: legibility {result['legibility']:.4f} over {result['length']} steps")
+    print(" t  cell     P(g*|prefix)")
+    for t, (cell, p) in enumerate(zip(path, target_probability, strict=True)):
+        print(f"{t:2d}  {list(cell)!s:8} {p:.4f}")
+
+
+# ------------------------------------------------------------- simulate
+SWEEPABLE = ("alpha", "gamma", "epsilon", "beta1", "beta2", "sigma")
+
+
+def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Environment], list[str]]:
+    from legibility.experiment import ExperimentConfig
+
+    envs: list[Environment] = []
+    for name in args.env or []:
+        if name == "all":
+            envs.extend(PRESETS.values())
+        else:
+            envs.append(load_environment(name, None))
+    envs.extend(load_environment(None, f) for f in args.env_file or [])
+    if not envs:
+        raise CliError("give --env NAME|all or --env-file FILE")
+    names = [e.name for e in envs]
+    if len(set(names)) != len(names):
+        raise CliError(f"--env: an environment name appears twice ({', '.join(names)})")
+    algorithms: list[str] = []
+    for name in args.algorithm:
+        if name == "all":
+            algorithms.extend(ALGORITHMS)
+        elif name in ALGORITHMS:
+            algorithms.append(name)
+        else:
+            raise CliError(f"--algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)} or all")
+    algorithms = list(dict.fromkeys(algorithms))
+    swept = {name: values for name in SWEEPABLE if (values := getattr(args, name)) is not None}
+    grid = [dict(zip(swept, combo, strict=True)) for combo in itertools.product(*swept.values())]
+    configs = []
+    try:
+        for params in grid:
+            for env in envs:
+                for alg in algorithms:
+                    configs.append(
+                        ExperimentConfig(
+                            env=env,
+                            algorithm=alg,
+                            sessions=args.sessions,
+                            episodes=args.episodes,
+                            seed=args.seed,
+                            max_steps=args.max_steps,
+                            **params,
+                        )
+                    )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    return configs, envs, list(swept)
+
+
+def cmd_simulate(args: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from legibility.experiment import run_experiments, summarize
+
+    if args.sessions < 1 or args.episodes < 1:
+        raise CliError("--sessions and --episodes must be at least 1")
+    configs, envs, swept = _experiment_configs(args)
+    total = sum(c.sessions for c in configs)
+    bar = None
+    if not args.json and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"{total} sessions", unit=" steps", unit_scale=True, file=sys.stderr)
+    sessions = run_experiments(configs, progress=bar.update if bar else None)
+    if bar:
+        bar.close()
+    # One summary (and one family of Mann-Whitney tests) per parameter setting.
+    for name in swept:
+        sessions[name] = [getattr(c, name) for c in configs for _ in range(c.sessions)]
+    if swept:
+        parts = []
+        for values, frame in sessions.groupby(swept, sort=False):
+            summary = summarize(frame)
+            for name, value in zip(swept, values if isinstance(values, tuple) else (values,), strict=True):
+                summary[name] = value
+            parts.append(summary)
+        summary = pd.concat(parts, ignore_index=True)
+    else:
+        summary = summarize(sessions)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        summary.to_csv(out / "summary.csv", index=False)
+        (out / "summary.json").write_text(
+            json.dumps(_json_safe({"results": summary.to_dict("records")}), indent=2)
+        )
+        sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(
+            out / "sessions.csv", index=False
+        )
+    if args.figures:
+        from legibility.plots import write_paper_figures
+
+        write_paper_figures(args.figures, envs, sessions, summary)
+    if args.json:
+        print_json({"results": summary.to_dict("records")})
+        return
+    columns = [
+        "env",
+        "algorithm",
+        *swept,
+        "sessions",
+        "successes",
+        "mean_legibility",
+        "sem",
+        "p_value_vs_q_l",
+    ]
+    print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+
+
+# ---------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="legibility", description="Legible trajectories with simulated and human observers."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("envs", help="list the preset environments")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_envs)
+
+    p = sub.add_parser("score", help="legibility and P(g*|prefix) of a path")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env", help="a preset name")
+    where.add_argument("--env-file", help="a JSON environment file")
+    p.add_argument("--path", required=True, help="JSON list of cells [row, col] from the start")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_score)
+
+    p = sub.add_parser("simulate", help="the paper protocol with simulated observers")
+    p.add_argument("--env", nargs="+", help="preset names, or all")
+    p.add_argument("--env-file", nargs="+", help="JSON environment files")
+    p.add_argument("--algorithm", nargs="+", default=["all"], help=f"{', '.join(ALGORITHMS)} or all")
+    p.add_argument("--sessions", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=1000, help="truncate an episode after this many steps")
+    for name in SWEEPABLE:
+        p.add_argument(f"--{name}", type=float, nargs="+", help=f"{name} (several values sweep)")
+    p.add_argument("--out", help="write summary.csv, summary.json and sessions.csv here")
+    p.add_argument("--figures", help="write the paper's figures (PNG) here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except CliError as exc:
+        print(f"legibility {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        return 0
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

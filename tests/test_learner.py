@@ -1,0 +1,164 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from legibility.batched import SessionSpec, train_sessions
+from legibility.environment import PRESETS, Environment
+from legibility.learner import StepLearner
+from legibility.observers import ALGORITHMS, make_observer
+from legibility.parameters import LearningParameters
+
+WALLED = Environment.from_dict(
+    {
+        "name": "walled",
+        "rows": 5,
+        "cols": 6,
+        "start": [4, 0],
+        "goals": [[0, 5], [0, 0], [2, 3]],
+        "walls": [[2, 1], [2, 2], [3, 4]],
+        "prior": [1, 2, 1],
+    }
+)
+
+
+def step_learner_run(spec: SessionSpec) -> tuple[StepLearner, list[list[int]]]:
+    learner = StepLearner(spec.env, seed=spec.seed, run=spec.run, episodes=spec.episodes, params=spec.params)
+    trajectories: list[list[int]] = []
+    while not learner.done:
+        episode = learner.episode
+        current = list(learner.trajectory)
+        snippet = learner.propose()
+        assert snippet is not None and snippet.episode == episode
+        learner.feedback(learner.model_feedback(spec.observer))
+        current.append(spec.env.index(snippet.cells[-1]))
+        if learner.episode != episode:
+            trajectories.append(current)
+    return learner, trajectories
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_batched_and_step_learners_agree_bit_for_bit(algorithm):
+    specs = [
+        SessionSpec(PRESETS["env2"], make_observer(algorithm), seed=7, run=run, episodes=15)
+        for run in range(3)
+    ] + [
+        # a custom grid with walls and a prior, short episodes so truncation happens
+        SessionSpec(WALLED, make_observer(algorithm), seed=11, run=run, episodes=12,
+                    params=LearningParameters(max_steps=25))
+        for run in range(3)
+    ]  # fmt: skip
+    result = train_sessions(specs, record=True)
+    assert result.trajectories is not None
+    truncated = 0
+    for i, spec in enumerate(specs):
+        learner, trajectories = step_learner_run(spec)
+        assert np.array_equal(learner.q, result.q[i]), f"Q-tables differ for session {i}"
+        assert len(trajectories) == spec.episodes
+        for a, b in zip(trajectories, result.trajectories[i], strict=True):
+            assert a == b.tolist()
+        assert [len(t) - 1 for t in trajectories] == result.episode_lengths[i].tolist()
+        assert learner.steps_trained == result.steps_trained[i]
+        path, reached = learner.greedy_rollout()
+        assert [spec.env.index(c) for c in path] == result.greedy[i].tolist()
+        assert reached == result.reached[i]
+        truncated += sum(len(t) - 1 == spec.params.max_steps for t in trajectories)
+    assert truncated > 0, "the test should exercise truncation"
+
+
+def test_mixed_batch_equals_separate_batches():
+    specs = [
+        SessionSpec(env, make_observer(alg), seed=3, run=run, episodes=10)
+        for env in (PRESETS["env1"], WALLED)
+        for alg in ALGORITHMS
+        for run in range(2)
+    ]
+    together = train_sessions(specs)
+    for i, spec in enumerate(specs):
+        alone = train_sessions([spec])
+        assert np.array_equal(alone.q[0], together.q[i])
+
+
+def test_restore_mid_episode_in_a_fresh_process_continues_identically(tmp_path):
+    observer = make_observer("Q-OBS-L")
+    reference = StepLearner(PRESETS["env1"], seed=5, run=2, episodes=8)
+    reference.train(observer)
+
+    learner = StepLearner(PRESETS["env1"], seed=5, run=2, episodes=8)
+    for _ in range(137):
+        learner.feedback(learner.model_feedback(observer))
+    assert learner.step > 0, "the checkpoint should fall mid-episode"
+    learner.propose()  # a snippet is pending at the checkpoint
+    state_file = tmp_path / "state.json"
+    state_file.write_text(learner.to_json())
+    script = (
+        "import json, sys, hashlib\n"
+        "from legibility.learner import StepLearner\n"
+        "from legibility.observers import make_observer\n"
+        "l = StepLearner.from_json(open(sys.argv[1]).read())\n"
+        "l.train(make_observer('Q-OBS-L'))\n"
+        "out = {'q': l.q.tobytes().hex(), 'steps': l.steps_trained, 'greedy': l.greedy_rollout()[0]}\n"
+        "print(json.dumps(out))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script, str(state_file)], capture_output=True, text=True, check=True
+    )
+    restored = json.loads(proc.stdout)
+    assert restored["q"] == reference.q.tobytes().hex()
+    assert restored["steps"] == reference.steps_trained
+    assert [tuple(c) for c in restored["greedy"]] == reference.greedy_rollout()[0]
+
+
+def test_state_round_trip_keeps_every_field():
+    learner = StepLearner(WALLED, seed=1, run=0, episodes=3, params=LearningParameters(alpha=0.5))
+    for _ in range(10):
+        learner.feedback(0.25)
+    snippet = learner.propose()
+    copy = StepLearner.from_json(learner.to_json())
+    assert copy.propose() == snippet
+    assert np.array_equal(copy.q, learner.q)
+    assert (copy.episode, copy.step, copy.trajectory, copy.params) == (
+        learner.episode, learner.step, learner.trajectory, learner.params,
+    )  # fmt: skip
+    assert copy.feedback(0.5) == learner.feedback(0.5)
+
+
+def test_propose_is_idempotent_and_snippet_is_the_prefix():
+    learner = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1)
+    first = learner.propose()
+    assert first == learner.propose()
+    assert first.cells[0] == (8, 4) and first.steps == 1 and len(first.cells) == 2
+    learner.feedback(0.0)
+    second = learner.propose()
+    assert second.cells[:2] == first.cells and second.steps == 2
+
+
+def test_shaped_update_by_hand():
+    params = LearningParameters()
+    learner = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1, params=params)
+    snippet = learner.propose()
+    s, s_next = learner.position, PRESETS["env1"].index(snippet.cells[-1])
+    q_before = learner.q.copy()
+    outcome = learner.feedback(0.7)
+    expected_reward = -0.2 if s_next == s else -0.1
+    assert outcome.reward == expected_reward
+    target = expected_reward + 0.2 * 0.7 + 0.9 * q_before[s_next].max()
+    assert learner.q[s, snippet.action] == pytest.approx(
+        q_before[s, snippet.action] + 0.9 * (target - q_before[s, snippet.action])
+    )
+
+
+def test_finished_learner_refuses_feedback():
+    learner = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1)
+    learner.train(make_observer("Q-L"))
+    assert learner.done and learner.propose() is None
+    with pytest.raises(RuntimeError):
+        learner.feedback(0.0)
+
+
+@pytest.mark.parametrize("bad", [{"alpha": 0}, {"epsilon": 2}, {"max_steps": 0}, {"q_init_high": -1}])
+def test_invalid_parameters_are_refused(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        LearningParameters(**bad)
