@@ -21,7 +21,13 @@ from legibility.environment import N_ACTIONS, Environment
 from legibility.learner import first_argmax, greedy_rollouts, rollout_legibility, row_max
 from legibility.observers import CellTables, Observer, Prefixes
 from legibility.parameters import LearningParameters
-from legibility.randomness import explore_and_action, initial_q_table, step_bits, stream_key
+from legibility.randomness import (
+    explore_and_action,
+    explore_threshold,
+    initial_q_table,
+    step_bits,
+    stream_key,
+)
 
 
 @dataclass(frozen=True)
@@ -133,7 +139,7 @@ def train_sessions(
         key=np.array([stream_key(s.seed, s.run) for s in sorted_specs], dtype=np.uint64),
         alpha=_param_array(sorted_specs, "alpha"),
         gamma=_param_array(sorted_specs, "gamma"),
-        epsilon=_param_array(sorted_specs, "epsilon"),
+        explore_at=explore_threshold(_param_array(sorted_specs, "epsilon")),
         beta=np.array([s.params.beta for s in sorted_specs]),
         r_goal=_param_array(sorted_specs, "reward_goal"),
         r_step=_param_array(sorted_specs, "reward_step"),
@@ -146,7 +152,6 @@ def train_sessions(
         visited=np.zeros((n, width), dtype=bool),
         p_sum=np.zeros(n),
         kp_sum=np.zeros(n),
-        steps_trained=np.zeros(n, dtype=np.int64),
     )
     for b, s in enumerate(sorted_specs):
         p = s.params
@@ -159,7 +164,6 @@ def train_sessions(
 
     # ---- outputs, in sorted order
     q_out = np.zeros_like(st.q)
-    steps_out = np.zeros(n, dtype=np.int64)
     lengths_out = np.zeros((n, int(st.episodes.max(initial=0))), dtype=np.int64)
     trajectories: list[list[list[int]]] | None = [[[int(start[b])]] for b in range(n)] if record else None
 
@@ -173,17 +177,18 @@ def train_sessions(
 
     slices = group_slices()
     o_hat = np.empty(n)
+    base = np.arange(0)
     alive = n  # sessions still training; finished ones idle until the next compaction
     pending_progress = 0
     while alive:
         active = len(st.sid)
-        # Flat row indices into q (viewed as [sessions * width, 4]) and visited.
-        base = np.arange(active) * width
+        if len(base) != active:  # flat row offsets into q ([sessions * width, 4]) and visited
+            base = np.arange(active) * width
         q = st.q.reshape(-1, N_ACTIONS)
         q_flat = st.q.reshape(-1)
         visited = st.visited.reshape(-1)
         bits = step_bits(st.key, st.episode, st.step)
-        explore, random_action = explore_and_action(bits, st.epsilon)
+        explore, random_action = explore_and_action(bits, st.explore_at)
         here = base + st.pos
         action = np.where(explore, random_action, first_argmax(np.take(q, here, axis=0)))
         nxt = tables.transitions[st.offset + st.pos, action]
@@ -211,7 +216,6 @@ def train_sessions(
                 trajectories[st.sid[b]][-1].append(int(nxt[b]))
         st.pos = nxt
         st.step = k
-        st.steps_trained += 1
         pending_progress += alive
 
         ended = np.flatnonzero(terminated | (k >= st.max_steps))
@@ -220,7 +224,6 @@ def train_sessions(
             finished = ended[st.episode[ended] == st.episodes[ended]]
             if len(finished):
                 q_out[st.sid[finished]] = st.q[finished]
-                steps_out[st.sid[finished]] = st.steps_trained[finished]
                 alive -= len(finished)
                 # Compacting copies every array: do it only when a quarter idles.
                 if alive == 0 or active - alive >= active // 4:
@@ -251,7 +254,7 @@ def train_sessions(
     return BatchResult(
         q=[q_out[inverse[i], : specs[i].env.n_cells].copy() for i in range(n)],
         episode_lengths=[lengths_out[inverse[i], : specs[i].episodes].copy() for i in range(n)],
-        steps_trained=steps_out[inverse],
+        steps_trained=lengths_out.sum(axis=1)[inverse],
         greedy=[greedy[inverse[i]] for i in range(n)],
         reached=reached[inverse],
         legibility=leg[inverse],

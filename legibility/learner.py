@@ -25,7 +25,13 @@ from legibility.gym_env import step_reward
 from legibility.inference import legibility_of_probabilities
 from legibility.observers import CellTables, Observer, Prefixes
 from legibility.parameters import LearningParameters
-from legibility.randomness import explore_and_action, initial_q_table, step_bits, stream_key
+from legibility.randomness import (
+    explore_and_action,
+    explore_threshold,
+    initial_q_table,
+    step_bits,
+    stream_key,
+)
 
 STATE_VERSION = 1
 
@@ -67,10 +73,15 @@ def row_max(values: np.ndarray) -> np.ndarray:
 
 
 def first_argmax(values: np.ndarray) -> np.ndarray:
-    """Index of the first maximal entry of each row of an ``[n, 4]`` array (like ``argmax``)."""
+    """Index of the first maximal entry of each row of an ``[n, 4]`` array (like ``argmax``).
+
+    A knock-out between the pairs (0, 1) and (2, 3); strict comparisons keep
+    the lower index on ties.
+    """
     c = values.T
-    best = row_max(values)
-    return np.where(c[0] == best, 0, np.where(c[1] == best, 1, np.where(c[2] == best, 2, 3)))
+    low = np.where(c[1] > c[0], 1, 0)
+    high = np.where(c[3] > c[2], 3, 2)
+    return np.where(np.maximum(c[2], c[3]) > np.maximum(c[0], c[1]), high, low)
 
 
 def greedy_rollouts(
@@ -178,7 +189,7 @@ class StepLearner:
             return None
         if self._pending is None:
             bits = step_bits(self._key, self.episode, self.step)
-            explore, random_action = explore_and_action(bits, self.params.epsilon)
+            explore, random_action = explore_and_action(bits, explore_threshold(self.params.epsilon))
             action = int(random_action) if explore else int(np.argmax(self.q[self.position]))
             self._pending = (action, int(self.env.transitions[self.position, action]))
         action, nxt = self._pending

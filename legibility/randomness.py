@@ -20,7 +20,6 @@ _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _S30, _S27, _S31, _S32, _S11 = (np.uint64(s) for s in (30, 27, 31, 32, 11))
 _Q_INIT, _STEPS = 0, 1  # purposes within one run's SeedSequence
-_TWO_POW_MINUS_53 = 2.0**-53
 
 
 def run_seed_sequence(seed: int, run: int, purpose: int) -> np.random.SeedSequence:
@@ -48,11 +47,16 @@ def step_bits(key: np.ndarray, episode: np.ndarray, step: np.ndarray) -> np.ndar
     return z ^ (z >> _S31)
 
 
-def explore_and_action(bits: np.ndarray, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
+def explore_threshold(epsilon: float | np.ndarray) -> np.ndarray:
+    """The integer form of epsilon for :func:`explore_and_action`."""
+    return np.ceil(np.asarray(epsilon, dtype=np.float64) * 2.0**53).astype(np.uint64)
+
+
+def explore_and_action(bits: np.ndarray, threshold: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Split a step's bits into (explore?, uniformly random action of the four).
 
-    The top 53 bits give a uniform double u in [0, 1) (explore iff u < epsilon);
-    the lowest two bits give the random action.
+    The top 53 bits m give a uniform double u = m 2^-53 in [0, 1); explore iff
+    u < epsilon, i.e. m < ceil(epsilon 2^53) (``explore_threshold``), exactly.
+    The lowest two bits give the random action.
     """
-    u = (bits >> _S11).astype(np.float64) * _TWO_POW_MINUS_53
-    return u < epsilon, (bits & np.uint64(3)).astype(np.int64)
+    return (bits >> _S11) < threshold, (bits & np.uint64(3)).astype(np.int64)

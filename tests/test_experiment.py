@@ -68,3 +68,17 @@ def test_observer_algorithms_beat_q_learning_in_env1():
     ok = sessions[sessions["reached"] & (sessions["algorithm"] == "Q-L")]["legibility"]
     assert summary.loc["Q-L", "mean_legibility"] == pytest.approx(ok.mean())
     assert summary.loc["Q-L", "successes"] == len(ok)
+
+
+@pytest.mark.parametrize("case", range(6))
+def test_mann_whitney_matches_scipy_with_ties_and_small_samples(case):
+    rng = np.random.default_rng(case)
+    sizes = [(30, 40), (100, 100), (5, 6), (9, 3), (50, 20), (7, 7)][case]
+    x = rng.normal(0.3, 1, sizes[0])
+    y = rng.normal(0, 1, sizes[1])
+    if case % 2:  # ties, as learned trajectories often share a legibility
+        x, y = np.round(x, 1), np.round(y, 1)
+    ours = mann_whitney(x, y)
+    ref = stats.mannwhitneyu(x, y, alternative="two-sided")
+    assert ours.u_statistic == ref.statistic
+    assert ours.p_value == pytest.approx(ref.pvalue, rel=1e-10, abs=1e-14)
