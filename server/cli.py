@@ -171,6 +171,11 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         summary = pd.concat(parts, ignore_index=True)
     else:
         summary = summarize(sessions)
+    if args.db:
+        from server.simulated import store_simulation
+
+        slugs = store_simulation(args.db, configs=configs, sessions=sessions, prefix=args.db_prefix)
+        summary.attrs["studies"] = slugs
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -186,7 +191,12 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 
         write_paper_figures(args.figures, envs, sessions, summary)
     if args.json:
-        print_json({"results": summary.to_dict("records")})
+        print_json(
+            {
+                "results": summary.to_dict("records"),
+                **({"studies": summary.attrs["studies"]} if args.db else {}),
+            }
+        )
         return
     columns = [
         "env",
@@ -230,10 +240,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000, help="truncate an episode after this many steps")
     for name in SWEEPABLE:
         p.add_argument(f"--{name}", type=float, nargs="+", help=f"{name} (several values sweep)")
+    p.add_argument("--db", help="also store runs and results in this database (SQLAlchemy URL)")
+    p.add_argument("--db-prefix", help="slug prefix of the stored studies (default: simulation-<time>)")
     p.add_argument("--out", help="write summary.csv, summary.json and sessions.csv here")
     p.add_argument("--figures", help="write the paper's figures (PNG) here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
+
+    from server.commands import register_server_commands
+
+    register_server_commands(sub)
     return parser
 
 

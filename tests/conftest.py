@@ -28,3 +28,68 @@ def run_cli(*args: str, check: bool = True, env: dict[str, str] | None = None, t
 @pytest.fixture
 def cli():
     return run_cli
+
+
+# ----------------------------------------------------------------- databases
+ADMIN_TOKEN = "test-admin-token-0123456789"
+POSTGRES_URL = os.environ.get("LEGIBILITY_TEST_POSTGRES_URL")
+
+
+def _fresh_postgres_database() -> tuple[str, object]:
+    import uuid
+
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    assert POSTGRES_URL
+    name = f"t_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+
+    def drop() -> None:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+    return make_url(POSTGRES_URL).set(database=name).render_as_string(hide_password=False), drop
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request, tmp_path):
+    """A fresh, migrated database per test: SQLite always, PostgreSQL when configured.
+
+    In CI (CI=true) a missing PostgreSQL is an error, never a skip.
+    """
+    from server.migrate import upgrade
+
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path / 'study.sqlite'}"
+        upgrade(url)
+        yield url
+        return
+    if not POSTGRES_URL:
+        if os.environ.get("CI"):
+            pytest.fail("CI must run the database tests on PostgreSQL: set LEGIBILITY_TEST_POSTGRES_URL")
+        pytest.skip("no PostgreSQL configured (LEGIBILITY_TEST_POSTGRES_URL)")
+    url, drop = _fresh_postgres_database()
+    upgrade(url)
+    yield url
+    drop()
+
+
+@pytest.fixture
+def app_client(database_url):
+    """The app on a fresh database, in-process; the background worker is driven by hand."""
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    settings = Settings(database_url=database_url, admin_token=ADMIN_TOKEN, background_worker=False)
+    with TestClient(create_app(settings)) as client:
+        client.headers["X-Test"] = "1"
+        yield client
+
+
+ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}

@@ -1,0 +1,241 @@
+"""Simulated participants that use the public HTTP API exactly as the web page does.
+
+Each bot is a Boltzmann-rational observer of a known model, so analyses have
+ground truth: with ``model="Q-OBS-P"`` it picks goal g with probability
+proportional to exp(rationality * (d(s0, g) - d(q, g))) (the DESIGN's goal
+inference, rationality 1 being the model itself); with ``model="Q-OBS-D"``
+proportional to exp(-rationality * d(q, g)). With probability ``lapse`` it
+picks uniformly instead. Response times are log-normal. In stop-when-you-know
+tasks it stops at the first point where its belief in one goal reaches
+``stop_confidence``.
+
+A bot keeps every answer until the server acknowledges it and resends it
+with the same ``response_id`` after any network error, so a server that is
+killed and restarted loses nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import random
+import uuid
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import httpx
+
+from legibility.environment import Environment
+
+
+@dataclass(frozen=True, kw_only=True)
+class BotConfig:
+    url: str
+    """Base URL of the server, e.g. http://127.0.0.1:8000."""
+    study: str
+    """Study slug."""
+    participants: int = 10
+    """How many bots join."""
+    model: str = "Q-OBS-P"
+    """Observer model the bots follow: Q-OBS-P (goal inference) or Q-OBS-D (distance)."""
+    rationality: float = 1.0
+    """Inverse temperature of the Boltzmann choice."""
+    lapse: float = 0.05
+    """Probability of a uniformly random guess."""
+    rt_median_ms: float = 1500.0
+    """Median response time reported (log-normal)."""
+    rt_sigma: float = 0.5
+    """Log-normal sigma of the response time."""
+    time_scale: float = 0.0
+    """Real seconds slept per reported second (0: answer at once)."""
+    stop_confidence: float = 0.8
+    """Stop-when-you-know: stop once a goal reaches this belief."""
+    seed: int = 0
+    """Bot i draws from random.Random((seed, i))."""
+    patience: float = 120.0
+    """Seconds a bot keeps retrying while the server is unreachable."""
+    max_tasks: int = 100_000
+    """Safety bound on the tasks one bot does."""
+    confidence: bool = True
+    """Report a confidence (1-7) derived from the belief."""
+
+
+@dataclass
+class BotResult:
+    participant_id: str | None = None
+    status: str = "started"
+    answered: int = 0
+    acknowledged: list[str] = field(default_factory=list)
+    completion_code: str | None = None
+    receipt: str | None = None
+    errors: list[str] = field(default_factory=list)
+
+
+def goal_beliefs(
+    task: dict[str, Any], *, model: str, rationality: float, upto: int | None = None
+) -> list[float]:
+    """The bot's belief over the displayed goals after the prefix (``upto`` points)."""
+    grid = task["grid"]
+    goals = [tuple(g["cell"]) for g in task["goals"]]
+    env = Environment(
+        name="task",
+        rows=grid["rows"],
+        cols=grid["cols"],
+        start=tuple(grid["start"]),
+        goals=tuple(goals),
+        walls=frozenset(tuple(w) for w in grid["walls"]),
+    )
+    cells = task["cells"] if upto is None else task["cells"][:upto]
+    here = env.index(tuple(cells[-1]))
+    d = env.goal_distances
+    if model == "Q-OBS-D":
+        logits = [-rationality * float(d[here, g]) for g in range(len(goals))]
+    elif model == "Q-OBS-P":
+        start = env.start_index
+        logits = [rationality * float(d[start, g] - d[here, g]) for g in range(len(goals))]
+    else:
+        raise ValueError(f"model: unknown {model!r}; use Q-OBS-P or Q-OBS-D")
+    top = max(logits)
+    weights = [math.exp(v - top) for v in logits]
+    total = sum(weights)
+    return [w / total for w in weights]
+
+
+def choose(task: dict[str, Any], config: BotConfig, rng: random.Random) -> dict[str, Any]:
+    """The bot's answer to one task (goal position, confidence, paradata)."""
+    stop_step = None
+    upto = None
+    if task["mode"] == "stop":
+        for k in range(2, len(task["cells"]) + 1):
+            belief = goal_beliefs(task, model=config.model, rationality=config.rationality, upto=k)
+            if max(belief) >= config.stop_confidence:
+                upto = k
+                break
+        upto = upto or len(task["cells"])
+        stop_step = upto - 1
+    belief = goal_beliefs(task, model=config.model, rationality=config.rationality, upto=upto)
+    if rng.random() < config.lapse:
+        goal = rng.randrange(len(belief))
+    else:
+        goal = rng.choices(range(len(belief)), weights=belief)[0]
+    rt = math.exp(math.log(config.rt_median_ms) + config.rt_sigma * rng.gauss(0, 1))
+    answer: dict[str, Any] = {"goal": goal, "response_time_ms": round(rt, 1), "focus_lost": False}
+    if task.get("ask_confidence") and config.confidence:
+        answer["confidence"] = max(1, min(7, 1 + round(6 * belief[goal])))
+    if stop_step is not None:
+        answer["stop_step"] = stop_step
+        answer["stop_time_ms"] = round(rt, 1)
+    return answer
+
+
+class _Unreachable(Exception):
+    pass
+
+
+async def _call(
+    client: httpx.AsyncClient, method: str, path: str, *, patience: float, **kwargs: Any
+) -> httpx.Response:
+    """One request, retried on connection errors and 5xx for up to ``patience`` seconds."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + patience
+    delay = 0.1
+    while True:
+        try:
+            response = await client.request(method, path, **kwargs)
+            if response.status_code < 500:
+                return response
+        except httpx.TransportError:
+            pass
+        if loop.time() > deadline:
+            raise _Unreachable(f"{method} {path}: the server did not answer for {patience:.0f} s")
+        await asyncio.sleep(delay)
+        delay = min(delay * 2, 2.0)
+
+
+async def run_bot(index: int, config: BotConfig, client: httpx.AsyncClient) -> BotResult:
+    rng = random.Random(f"{config.seed}:{index}")
+    result = BotResult()
+    external = f"bot-{config.seed}-{index}-{uuid.UUID(int=rng.getrandbits(128)).hex[:8]}"
+    try:
+        joined = await _call(
+            client, "POST", f"/api/v1/studies/{config.study}/participants",
+            json={"consent": True, "PROLIFIC_PID": external, "STUDY_ID": config.study, "SESSION_ID": f"s{index}"},
+            patience=config.patience,
+        )  # fmt: skip
+        if joined.status_code != 200:
+            result.status = "refused"
+            result.errors.append(joined.text)
+            return result
+        body = joined.json()
+        result.participant_id = body["participant_id"]
+        headers = {"Authorization": f"Bearer {body['token']}"}
+        for _ in range(config.max_tasks):
+            got = await _call(
+                client, "GET", "/api/v1/participant/task", headers=headers, patience=config.patience
+            )
+            if got.status_code == 401:  # the token was rotated by a resume: join again
+                rejoined = await _call(
+                    client, "POST", f"/api/v1/studies/{config.study}/participants",
+                    json={"consent": True, "PROLIFIC_PID": external}, patience=config.patience,
+                )  # fmt: skip
+                headers = {"Authorization": f"Bearer {rejoined.json()['token']}"}
+                continue
+            state = got.json()
+            if state["status"] == "wait":
+                await asyncio.sleep(min(float(state.get("retry_after", 1.0)), 2.0) * (0.5 + rng.random()))
+                continue
+            if state["status"] == "questionnaire":
+                answers = {q["id"]: (q.get("options") or ["4"])[0] if q["kind"] != "text" else "bot"
+                           for q in state["questions"]}  # fmt: skip
+                await _call(client, "POST", "/api/v1/participant/questionnaire", headers=headers,
+                            json={"answers": answers}, patience=config.patience)  # fmt: skip
+                continue
+            if state["status"] in ("done", "withdrawn"):
+                result.status = state["status"]
+                result.completion_code = state.get("completion_code")
+                result.receipt = state.get("receipt")
+                return result
+            task = state["task"]
+            answer = choose(task, config, rng)
+            if config.time_scale > 0:
+                await asyncio.sleep(answer["response_time_ms"] / 1000 * config.time_scale)
+            response_id = uuid.UUID(int=rng.getrandbits(128)).hex
+            sent = await _call(
+                client, "POST", "/api/v1/participant/responses", headers=headers,
+                json={"response_id": response_id, "task_id": task["id"], **answer}, patience=config.patience,
+            )  # fmt: skip
+            if sent.status_code == 200:
+                result.answered += 1
+                result.acknowledged.append(response_id)
+            elif sent.status_code not in (409, 410):  # a lapsed lease: just ask for the next task
+                result.errors.append(f"{sent.status_code} {sent.text}")
+        result.status = "max_tasks"
+    except _Unreachable as exc:
+        result.status = "unreachable"
+        result.errors.append(str(exc))
+    return result
+
+
+async def run_bots_async(config: BotConfig) -> list[BotResult]:
+    limits = httpx.Limits(
+        max_connections=max(10, config.participants), max_keepalive_connections=config.participants
+    )
+    async with httpx.AsyncClient(base_url=config.url, timeout=30.0, limits=limits) as client:
+        return list(await asyncio.gather(*(run_bot(i, config, client) for i in range(config.participants))))
+
+
+def run_bots(config: BotConfig) -> list[BotResult]:
+    return asyncio.run(run_bots_async(config))
+
+
+def summary(results: list[BotResult]) -> dict[str, Any]:
+    statuses: dict[str, int] = {}
+    for r in results:
+        statuses[r.status] = statuses.get(r.status, 0) + 1
+    return {
+        "participants": len(results),
+        "statuses": statuses,
+        "answered": sum(r.answered for r in results),
+        "errors": sum(len(r.errors) for r in results),
+        "bots": [asdict(r) for r in results],
+    }

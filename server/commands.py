@@ -1,0 +1,174 @@
+"""The server's commands: ``serve``, ``bots``, ``export`` (DESIGN section 6)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import sys
+from pathlib import Path
+from typing import Any
+
+from server.settings import DEFAULT_DATABASE_URL
+
+
+def _database_url(args: argparse.Namespace) -> str:
+    return args.db or os.environ.get("LEGIBILITY_DATABASE_URL") or DEFAULT_DATABASE_URL
+
+
+def _admin_token(url: str) -> str:
+    """The configured admin token, or one generated once and kept beside the SQLite file."""
+    token = os.environ.get("LEGIBILITY_ADMIN_TOKEN")
+    if token:
+        return token
+    from sqlalchemy.engine import make_url
+
+    parsed = make_url(url)
+    folder = (
+        Path(parsed.database).parent
+        if parsed.get_backend_name() == "sqlite" and parsed.database
+        else Path("data")
+    )
+    path = folder / "admin_token"
+    if path.exists():
+        return path.read_text().strip()
+    folder.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(24)
+    path.write_text(token + "\n")
+    path.chmod(0o600)
+    return token
+
+
+def cmd_serve(args: argparse.Namespace) -> None:
+    import uvicorn
+
+    from server.cli import CliError
+    from server.db import Database
+    from server.migrate import upgrade
+
+    url = _database_url(args)
+    try:
+        upgrade(url)
+    except Exception as exc:  # a wrong URL or an unreachable server: say so in one line
+        raise CliError(
+            f"--db: cannot migrate {url}: {exc.__class__.__name__}: {exc}".splitlines()[0]
+        ) from None
+    token = _admin_token(url)
+    os.environ["LEGIBILITY_DATABASE_URL"] = url
+    os.environ["LEGIBILITY_ADMIN_TOKEN"] = token
+    public = f"http://{args.host}:{args.port}"
+    os.environ.setdefault("LEGIBILITY_PUBLIC_URL", public)
+    if args.demo:
+        from server.demo import ensure_demo_studies
+
+        db = Database(url)
+        slugs = ensure_demo_studies(db)
+        db.dispose()
+        print("Demo studies:", flush=True)
+        for slug in slugs:
+            print(f"  participant link: {public}/s/{slug}?PROLIFIC_PID=demo-participant", flush=True)
+    print(f"Database:    {url}", flush=True)
+    print(f"Admin token: {token}", flush=True)
+    print(f"Dashboard:   {public}/admin    API docs: {public}/docs", flush=True)
+    uvicorn.run(
+        "server.app:create_app",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        log_level=args.log_level,
+        access_log=False,
+    )
+
+
+def cmd_bots(args: argparse.Namespace) -> None:
+    from server.bots import BotConfig, run_bots, summary
+
+    config = BotConfig(
+        url=args.url.rstrip("/"), study=args.study, participants=args.participants, model=args.model,
+        rationality=args.rationality, lapse=args.lapse, rt_median_ms=args.rt_median_ms, rt_sigma=args.rt_sigma,
+        time_scale=args.time_scale, seed=args.seed, patience=args.patience,
+    )  # fmt: skip
+    result = summary(run_bots(config))
+    if args.record:
+        Path(args.record).write_text(json.dumps(result, indent=2))
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "bots"}, indent=2))
+    else:
+        print(
+            f"{result['participants']} bots: {result['statuses']}, {result['answered']} answers, {result['errors']} errors"
+        )
+    if result["statuses"].get("unreachable"):
+        sys.exit(1)
+
+
+def cmd_export(args: argparse.Namespace) -> None:
+    from server.cli import CliError
+    from server.db import Database
+    from server.errors import ApiError
+    from server.export import export_tables, payments_table
+
+    db = Database(_database_url(args))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with db.transaction() as session:
+            tables = export_tables(session, slug=args.study, include_pilot=args.include_pilot)
+            if args.payments:
+                tables["payments"] = payments_table(
+                    session, slug=args.study, include_pilot=args.include_pilot
+                )
+    except ApiError as exc:
+        raise CliError(f"--study: {exc.message}") from None
+    finally:
+        db.dispose()
+    written = []
+    for name, frame in tables.items():
+        path = out / f"{name}.{args.format}"
+        if args.format == "csv":
+            frame.to_csv(path, index=False)
+        elif args.format == "parquet":
+            frame.to_parquet(path, index=False)
+        else:
+            path.write_text(frame.to_json(orient="records", indent=2))
+        written.append(str(path))
+    print(json.dumps({"study": args.study, "files": written}, indent=2))
+
+
+def register_server_commands(sub: Any) -> None:
+    p = sub.add_parser("serve", help="migrate the database to head and serve the study server")
+    p.add_argument(
+        "--db", help=f"SQLAlchemy URL (default: $LEGIBILITY_DATABASE_URL or {DEFAULT_DATABASE_URL})"
+    )
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes")
+    p.add_argument("--demo", action="store_true", help="create the demo studies if missing")
+    p.add_argument("--log-level", default="warning")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("bots", help="simulated participants against a running server, over HTTP")
+    p.add_argument("--url", required=True)
+    p.add_argument("--study", required=True)
+    p.add_argument("--participants", type=int, default=10)
+    p.add_argument("--model", choices=["Q-OBS-P", "Q-OBS-D"], default="Q-OBS-P")
+    p.add_argument("--rationality", type=float, default=1.0)
+    p.add_argument("--lapse", type=float, default=0.05)
+    p.add_argument("--rt-median-ms", type=float, default=1500.0)
+    p.add_argument("--rt-sigma", type=float, default=0.5)
+    p.add_argument("--time-scale", type=float, default=0.0, help="real seconds per reported second")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--patience", type=float, default=120.0, help="seconds to retry an unreachable server")
+    p.add_argument("--record", help="write every bot's acknowledged response ids here (JSON)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bots)
+
+    p = sub.add_parser("export", help="write a study's tidy tables")
+    p.add_argument("--db", help="SQLAlchemy URL")
+    p.add_argument("--study", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--format", choices=["csv", "parquet", "json"], default="csv")
+    p.add_argument("--include-pilot", action="store_true")
+    p.add_argument("--payments", action="store_true", help="also write payments (platform ids)")
+    p.set_defaults(func=cmd_export)

@@ -1,0 +1,82 @@
+"""Engine and sessions: SQLite (WAL, IMMEDIATE transactions) or PostgreSQL.
+
+Every write transaction on SQLite starts with ``BEGIN IMMEDIATE``, so two
+processes (several uvicorn workers) never interleave a read-modify-write;
+on PostgreSQL the learning loop takes row locks (``SELECT ... FOR UPDATE``).
+Within one process a lock additionally queues SQLite writers, so that they
+wait on each other in order instead of in SQLite's sleeping busy handler;
+correctness never depends on it.
+
+A transaction begins and ends inside one function call (``with
+db.transaction()`` in the route), never across a FastAPI dependency with
+``yield``: those run their enter and exit code in separate worker threads,
+and a transaction that needs a second thread to commit can deadlock a busy
+thread pool.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+
+def is_sqlite(engine: Engine) -> bool:
+    return engine.dialect.name == "sqlite"
+
+
+def make_engine(url: str, **kwargs: Any) -> Engine:
+    """An engine for ``url``; for SQLite, creates the folder and sets the pragmas."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite":
+        return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20, **kwargs)
+    if parsed.database and parsed.database != ":memory:":
+        Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
+    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30}, **kwargs)
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection: Any, _record: Any) -> None:
+        dbapi_connection.isolation_level = None  # we issue BEGIN ourselves, below
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute("PRAGMA synchronous=NORMAL")
+        cursor.execute("PRAGMA busy_timeout=30000")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(connection: Any) -> None:
+        connection.exec_driver_sql("BEGIN IMMEDIATE")
+
+    return engine
+
+
+class Database:
+    """An engine and its session factory, with one transaction per unit of work."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.engine = make_engine(url)
+        self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._writer = threading.Lock() if is_sqlite(self.engine) else None
+
+    @contextmanager
+    def transaction(self) -> Iterator[Session]:
+        """A session in one transaction: committed on success, rolled back on error."""
+        if self._writer is not None:
+            self._writer.acquire()
+        try:
+            with self.sessions.begin() as session:
+                yield session
+        finally:
+            if self._writer is not None:
+                self._writer.release()
+
+    def dispose(self) -> None:
+        self.engine.dispose()

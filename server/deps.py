@@ -1,0 +1,41 @@
+"""FastAPI dependencies: the database, bearer tokens, the admin check."""
+
+from __future__ import annotations
+
+import secrets
+from typing import Annotated
+
+from fastapi import Depends, Header, Request
+
+from server.db import Database
+from server.errors import ApiError
+from server.settings import Settings
+
+
+def get_db(request: Request) -> Database:
+    return request.app.state.db
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str | None:
+    if not authorization:
+        return None
+    scheme, _, token = authorization.partition(" ")
+    return token.strip() if scheme.lower() == "bearer" and token.strip() else None
+
+
+def require_admin(
+    settings: Annotated[Settings, Depends(get_settings)],
+    token: Annotated[str | None, Depends(bearer_token)],
+) -> None:
+    expected = settings.admin_token
+    if not expected or not token or not secrets.compare_digest(token.encode(), expected.encode()):
+        raise ApiError(401, "unauthorized", "the admin token is missing or wrong")
+
+
+DatabaseDep = Annotated[Database, Depends(get_db)]
+TokenDep = Annotated[str | None, Depends(bearer_token)]
+AdminDep = Annotated[None, Depends(require_admin)]

@@ -1,0 +1,193 @@
+"""Tidy exports of a study: CSV tables in a zip, or the same tables as JSON.
+
+Participants appear only by their random ``public_id``; recruitment-platform
+ids are in the separate payments table. Pilot participants are left out
+unless asked for.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from typing import Any
+
+import pandas as pd
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from server.models import (
+    Condition,
+    Episode,
+    Feedback,
+    Identity,
+    Participant,
+    QuestionnaireAnswer,
+    Refusal,
+    Response,
+    Run,
+    Snippet,
+    Study,
+)
+from server.studies import get_study
+
+#: The tables of an export and their columns (fixed, documented in the README).
+TABLES: dict[str, list[str]] = {
+    "conditions": ["condition", "observer", "runs"],
+    "runs": [
+        "run", "condition", "observer", "index", "seed", "status", "episode", "step", "steps_trained",
+        "final_legibility", "final_reached", "final_trajectory", "withdrawn_updates",
+    ],
+    "episodes": [
+        "run", "condition", "episode", "length", "terminated", "trajectory", "greedy_reached",
+        "greedy_legibility", "greedy_trajectory",
+    ],
+    "snippets": [
+        "snippet", "kind", "mode", "label", "position", "run", "condition", "episode", "prefix_steps",
+        "cells", "target_goal", "guesses", "target_guesses", "status", "o_hat", "reused_from",
+        "created_at", "resolved_at",
+    ],
+    "participants": [
+        "participant", "status", "pilot", "consented_at", "completed_at", "practice_done", "tasks_done",
+        "attention_done", "attention_failed", "questionnaire_done",
+    ],
+    "responses": [
+        "response_id", "participant", "pilot", "snippet", "kind", "mode", "run", "condition", "episode",
+        "prefix_steps", "goal", "shown_index", "target_goal", "correct", "counted", "confidence",
+        "response_time_ms", "stop_step", "stop_time_ms", "client_shown_at", "client_answered_at",
+        "focus_lost", "created_at",
+    ],
+    "feedback": [
+        "run", "condition", "seq", "episode", "step", "o_hat", "source", "snippet", "guesses",
+        "withdrawn_guesses",
+    ],
+    "questionnaire": ["participant", "question_id", "answer"],
+    "refusals": ["at"],
+}  # fmt: skip
+PAYMENT_COLUMNS = [
+    "participant", "external_id", "external_study", "external_session", "status", "pilot", "receipt",
+    "completed_at",
+]  # fmt: skip
+
+
+def _iso(value: Any) -> Any:
+    return value.isoformat() if hasattr(value, "isoformat") else value
+
+
+def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -> dict[str, pd.DataFrame]:
+    study = get_study(session, slug)
+    conditions = {c.id: c for c in session.scalars(select(Condition).where(Condition.study_id == study.id))}
+    runs = {r.id: r for r in session.scalars(select(Run).where(Run.study_id == study.id).order_by(Run.id))}
+    participants = {
+        p.id: p
+        for p in session.scalars(
+            select(Participant).where(Participant.study_id == study.id).order_by(Participant.id)
+        )
+        if include_pilot or not p.pilot
+    }
+
+    def cond_of(run_id: int | None) -> str | None:
+        return conditions[runs[run_id].condition_id].name if run_id in runs else None
+
+    feedback = session.scalars(
+        select(Feedback).join(Run, Run.id == Feedback.run_id).where(Run.study_id == study.id).order_by(Feedback.run_id, Feedback.seq)
+    ).all()  # fmt: skip
+    withdrawn: dict[int, int] = {}
+    for f in feedback:
+        withdrawn[f.run_id] = withdrawn.get(f.run_id, 0) + (f.withdrawn_guesses > 0)
+    snippets = {
+        s.id: s
+        for s in session.scalars(select(Snippet).where(Snippet.study_id == study.id).order_by(Snippet.id))
+    }
+    rows: dict[str, list[list[Any]]] = {name: [] for name in TABLES}
+    for c in conditions.values():
+        rows["conditions"].append([c.name, c.observer, c.runs])
+    for r in runs.values():
+        rows["runs"].append(
+            [r.id, cond_of(r.id), conditions[r.condition_id].observer, r.index, r.seed, r.status, r.episode,
+             r.step, r.steps_trained, r.final_legibility, r.final_reached, json.dumps(r.final_trajectory),
+             withdrawn.get(r.id, 0)]
+        )  # fmt: skip
+    for e in session.scalars(
+        select(Episode).join(Run, Run.id == Episode.run_id).where(Run.study_id == study.id).order_by(Episode.run_id, Episode.episode)
+    ):  # fmt: skip
+        rows["episodes"].append(
+            [e.run_id, cond_of(e.run_id), e.episode, e.length, e.terminated, json.dumps(e.trajectory),
+             e.greedy_reached, e.greedy_legibility, json.dumps(e.greedy_trajectory)]
+        )  # fmt: skip
+    for s in snippets.values():
+        rows["snippets"].append(
+            [s.id, s.kind, s.mode, s.label, s.position, s.run_id, cond_of(s.run_id), s.episode, len(s.cells) - 1,
+             json.dumps(s.cells), s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat,
+             s.reused_from_id, _iso(s.created_at), _iso(s.resolved_at)]
+        )  # fmt: skip
+    for p in participants.values():
+        rows["participants"].append(
+            [p.public_id, p.status, p.pilot, _iso(p.consented_at), _iso(p.completed_at), p.practice_done,
+             p.tasks_done, p.attention_done, p.attention_failed, p.questionnaire_done]
+        )  # fmt: skip
+    for resp in session.scalars(
+        select(Response).where(Response.participant_id.in_(list(participants))).order_by(Response.id)
+    ):
+        s = snippets[resp.snippet_id]
+        p = participants[resp.participant_id]
+        rows["responses"].append(
+            [resp.response_id, p.public_id, p.pilot, s.id, resp.kind, s.mode, s.run_id, cond_of(s.run_id),
+             s.episode, len(s.cells) - 1, resp.goal, resp.shown_index, s.target_goal, resp.correct, resp.counted,
+             resp.confidence, resp.response_time_ms, resp.stop_step, resp.stop_time_ms, resp.client_shown_at,
+             resp.client_answered_at, resp.focus_lost, _iso(resp.created_at)]
+        )  # fmt: skip
+    for f in feedback:
+        rows["feedback"].append(
+            [f.run_id, cond_of(f.run_id), f.seq, f.episode, f.step, f.o_hat, f.source, f.snippet_id, f.guesses,
+             f.withdrawn_guesses]
+        )  # fmt: skip
+    for a in session.scalars(
+        select(QuestionnaireAnswer).where(QuestionnaireAnswer.participant_id.in_(list(participants)))
+    ):
+        rows["questionnaire"].append([participants[a.participant_id].public_id, a.question_id, a.answer])
+    for refusal in session.scalars(select(Refusal).where(Refusal.study_id == study.id)):
+        rows["refusals"].append([_iso(refusal.at)])
+    return {name: pd.DataFrame(rows[name], columns=columns) for name, columns in TABLES.items()}
+
+
+def payments_table(session: Session, *, slug: str, include_pilot: bool = False) -> pd.DataFrame:
+    """Who to pay: platform ids with each participant's status and completion receipt."""
+    study = get_study(session, slug)
+    rows = session.execute(
+        select(Participant, Identity)
+        .outerjoin(Identity, Identity.participant_id == Participant.id)
+        .where(Participant.study_id == study.id)
+        .order_by(Participant.id)
+    ).all()
+    return pd.DataFrame(
+        [
+            [p.public_id, i.external_id if i else None, i.external_study if i else None,
+             i.external_session if i else None, p.status, p.pilot, p.receipt, _iso(p.completed_at)]
+            for p, i in rows
+            if include_pilot or not p.pilot
+        ],
+        columns=PAYMENT_COLUMNS,
+    )  # fmt: skip
+
+
+def export_zip(session: Session, *, slug: str, include_pilot: bool = False) -> bytes:
+    study = get_study(session, slug)
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr(
+            "study.json",
+            json.dumps({"slug": study.slug, "kind": study.kind, "config": study.config}, indent=2),
+        )
+        for name, frame in export_tables(session, slug=slug, include_pilot=include_pilot).items():
+            archive.writestr(f"{name}.csv", frame.to_csv(index=False))
+    return buffer.getvalue()
+
+
+def export_json(session: Session, *, slug: str, include_pilot: bool = False) -> dict[str, Any]:
+    study: Study = get_study(session, slug)
+    tables = export_tables(session, slug=slug, include_pilot=include_pilot)
+    return {
+        "study": {"slug": study.slug, "kind": study.kind, "config": study.config},
+        **{name: json.loads(frame.to_json(orient="records")) for name, frame in tables.items()},
+    }

@@ -1,0 +1,310 @@
+"""The event-driven learning loop.
+
+A run is a :class:`~legibility.learner.StepLearner` stored as JSON. A human
+run waits at one step until that step's snippet is resolved; resolving it
+applies the Q-update, lets the fallback observer answer the steps people do
+not judge, and publishes the next snippet, all in the caller's transaction.
+Simulated runs advance the same way with their model observer, a bounded
+number of steps per transaction, from the background worker.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import insert, select
+from sqlalchemy.orm import Session
+
+from legibility.environment import Environment
+from legibility.learner import Snippet as LearnerSnippet
+from legibility.learner import StepLearner
+from legibility.observers import make_observer
+from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
+from server.schemas import HumanFeedbackPolicy, LearningStudyConfig
+
+#: Steps a simulated run advances per transaction (keeps transactions short).
+SIMULATED_STEPS_PER_TRANSACTION = 5_000
+
+
+def prefix_key(env: Environment, cells: list[Any]) -> str:
+    """Identifies a prefix in an environment, for reusing earlier guesses."""
+    text = json.dumps([env.to_dict(), [list(c) for c in cells]], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) -> None:
+    """The conditions and runs of a new learning study; human runs publish their first snippet.
+
+    Run ``i`` of every condition uses random stream ``(seed, i)``, so conditions
+    are compared on common random numbers (same initial Q-tables).
+    """
+    env = config.env()
+    params = config.parameters.to_parameters()
+    now = utcnow()
+    for condition_config in config.conditions:
+        condition = Condition(
+            study_id=study.id,
+            name=condition_config.name or condition_config.observer,
+            observer=condition_config.observer,
+            runs=condition_config.runs,
+        )
+        session.add(condition)
+        session.flush()
+        for index in range(condition_config.runs):
+            learner = StepLearner(env, seed=config.seed, run=index, episodes=config.episodes, params=params)
+            human = condition.observer == "human"
+            run = Run(
+                study_id=study.id,
+                condition_id=condition.id,
+                index=index,
+                seed=config.seed,
+                status="waiting" if human else "running",
+                state=learner.to_json(),
+            )
+            session.add(run)
+            session.flush()
+            if human:
+                advance(session, run=run, learner=learner, observer="human", config=config, now=now)
+
+
+def _observer_of(session: Session, run: Run) -> str:
+    return session.scalar(select(Condition.observer).where(Condition.id == run.condition_id)) or "human"
+
+
+def advance(
+    session: Session,
+    *,
+    run: Run,
+    learner: StepLearner,
+    observer: str,
+    config: LearningStudyConfig,
+    now: datetime,
+    max_steps: int | None = None,
+) -> None:
+    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done."""
+    policy = config.human_feedback
+    fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
+    model = None if observer == "human" else make_observer(observer, sigma=config.parameters.sigma)
+    feedback_rows: list[dict[str, Any]] = []
+    taken = 0
+    while not learner.done and (max_steps is None or taken < max_steps):
+        snippet = learner.propose()
+        assert snippet is not None
+        if model is None and policy.judges(snippet.episode, snippet.steps):
+            key = prefix_key(learner.env, list(snippet.cells))
+            earlier = (
+                _reusable(session, study_id=run.study_id, key=key)
+                if policy.reuse_identical_prefixes
+                else None
+            )
+            if earlier is None:
+                _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
+                break
+            _apply(
+                session,
+                run,
+                learner,
+                earlier.o_hat or 0.0,
+                "participant",
+                earlier.id,
+                earlier.guesses,
+                feedback_rows,
+            )
+        elif model is None:
+            o_hat = learner.model_feedback(fallback)
+            _apply(session, run, learner, o_hat, f"model:{fallback.name}", None, 0, feedback_rows)
+        else:
+            _apply(
+                session,
+                run,
+                learner,
+                learner.model_feedback(model),
+                f"model:{model.name}",
+                None,
+                0,
+                feedback_rows,
+            )
+        taken += 1
+    if feedback_rows:
+        session.execute(insert(Feedback), feedback_rows)
+    if learner.done:
+        run.status = "done"
+        run.waiting_snippet_id = None
+        cells, reached = learner.greedy_rollout()
+        run.final_trajectory = [list(c) for c in cells]
+        run.final_reached = reached
+        run.final_legibility = learner.greedy_legibility()
+    run.state = learner.to_json()
+    run.episode, run.step, run.steps_trained = learner.episode, learner.step, learner.steps_trained
+    run.updated_at = now
+
+
+def _reusable(session: Session, *, study_id: int, key: str) -> Snippet | None:
+    return session.scalars(
+        select(Snippet)
+        .where(
+            Snippet.study_id == study_id,
+            Snippet.kind == "learning",
+            Snippet.prefix_key == key,
+            Snippet.status == "resolved",
+        )
+        .order_by(Snippet.id)
+        .limit(1)
+    ).first()
+
+
+def _publish(
+    session: Session,
+    *,
+    run: Run,
+    snippet: LearnerSnippet,
+    env: Environment,
+    key: str,
+    policy: HumanFeedbackPolicy,
+    now: datetime,
+) -> None:
+    row = Snippet(
+        study_id=run.study_id,
+        run_id=run.id,
+        kind="learning",
+        episode=snippet.episode,
+        step=snippet.steps,
+        cells=[list(c) for c in snippet.cells],
+        prefix_key=key,
+        target_goal=env.target,
+        guesses_needed=policy.guesses_per_snippet,
+        created_at=now,
+        deadline_at=now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None,
+    )
+    session.add(row)
+    session.flush()
+    run.status = "waiting"
+    run.waiting_snippet_id = row.id
+
+
+def _apply(
+    session: Session,
+    run: Run,
+    learner: StepLearner,
+    o_hat: float,
+    source: str,
+    snippet_id: int | None,
+    guesses: int,
+    feedback_rows: list[dict[str, Any]],
+) -> None:
+    """One Q-update, its feedback row, and the episode record when the episode ends."""
+    snippet = learner.propose()
+    assert snippet is not None
+    seq = learner.steps_trained
+    outcome = learner.feedback(o_hat)
+    feedback_rows.append(
+        {
+            "run_id": run.id,
+            "seq": seq,
+            "episode": snippet.episode,
+            "step": snippet.steps,
+            "o_hat": float(o_hat),
+            "source": source,
+            "snippet_id": snippet_id,
+            "guesses": guesses,
+        }
+    )
+    if outcome.terminated or outcome.truncated:
+        greedy, reached = learner.greedy_rollout()
+        session.add(
+            Episode(
+                run_id=run.id,
+                episode=outcome.episode,
+                trajectory=[list(c) for c in snippet.cells],
+                length=snippet.steps,
+                terminated=outcome.terminated,
+                greedy_trajectory=[list(c) for c in greedy],
+                greedy_reached=reached,
+                greedy_legibility=learner.greedy_legibility(),
+            )
+        )
+
+
+def load_learning_config(study: Study) -> LearningStudyConfig:
+    return LearningStudyConfig.model_validate(study.config)
+
+
+def lock_run(session: Session, run_id: int) -> Run | None:
+    """The run row, locked for this transaction (PostgreSQL; SQLite holds the write lock already)."""
+    return session.scalars(
+        select(Run).where(Run.id == run_id).with_for_update().execution_options(populate_existing=True)
+    ).first()
+
+
+def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> None:
+    """Resolve a snippet: its O-hat is the share of guesses that named the target
+    (a snippet without guesses falls back); a learning snippet's run then advances."""
+    if snippet.status != "open":
+        return
+    snippet.resolved_at = now
+    if snippet.guesses > 0:
+        snippet.status = "resolved"
+        snippet.o_hat = snippet.target_guesses / snippet.guesses
+    else:
+        snippet.status = "fallback"
+    if snippet.kind != "learning" or snippet.run_id is None:
+        return
+    run = lock_run(session, snippet.run_id)
+    if run is None or run.waiting_snippet_id != snippet.id:
+        return
+    study = session.get(Study, run.study_id)
+    assert study is not None
+    config = load_learning_config(study)
+    learner = StepLearner.from_json(run.state)
+    if snippet.status == "resolved":
+        assert snippet.o_hat is not None
+        o_hat, source, guesses = snippet.o_hat, "participant", snippet.guesses
+    else:
+        fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
+        o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
+    rows: list[dict[str, Any]] = []
+    _apply(session, run, learner, o_hat, source, snippet.id, guesses, rows)
+    session.execute(insert(Feedback), rows)
+    run.waiting_snippet_id = None
+    advance(session, run=run, learner=learner, observer="human", config=config, now=now)
+
+
+def advance_simulated_run(session: Session, *, run_id: int, now: datetime) -> bool:
+    """Advance one simulated run by a bounded number of steps; False if nothing was to do."""
+    run = lock_run(session, run_id)
+    if run is None or run.status != "running":
+        return False
+    study = session.get(Study, run.study_id)
+    if study is None or study.status != "active":
+        return False
+    learner = StepLearner.from_json(run.state)
+    advance(
+        session,
+        run=run,
+        learner=learner,
+        observer=_observer_of(session, run),
+        config=load_learning_config(study),
+        now=now,
+        max_steps=SIMULATED_STEPS_PER_TRANSACTION,
+    )
+    return True
+
+
+def replay_feedback(state: dict[str, Any], o_hats: list[float]) -> StepLearner:
+    """A fresh learner for the run that ``state`` describes, fed the stored O-hats in order.
+
+    Analysis and tests use it to check a run against its stored feedback.
+    """
+    learner = StepLearner(
+        Environment.from_dict(state["env"]),
+        seed=state["seed"],
+        run=state["run"],
+        episodes=state["episodes"],
+        params=StepLearner.from_state(state).params,
+    )
+    for o_hat in o_hats:
+        learner.feedback(o_hat)
+    return learner

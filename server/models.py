@@ -1,0 +1,279 @@
+"""The study database (SQLAlchemy 2, typed columns, named constraints).
+
+Identities (recruitment-platform ids) live in their own table, referenced
+from nothing but a participant row; everything else refers to participants
+by a random ``public_id``. No IP address or user agent is stored anywhere.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any, ClassVar
+
+from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, Text, UniqueConstraint
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_N_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+    type_annotation_map: ClassVar[dict[Any, Any]] = {
+        dict[str, Any]: JSON,
+        list[Any]: JSON,
+        datetime: DateTime(timezone=True),
+    }
+
+
+class Study(Base):
+    __tablename__ = "studies"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    slug: Mapped[str] = mapped_column(String(64), unique=True)
+    kind: Mapped[str] = mapped_column(String(16))  # learning | judgement | simulation
+    config: Mapped[dict[str, Any]]
+    status: Mapped[str] = mapped_column(String(16), default="active")  # active | paused
+    pilot: Mapped[bool] = mapped_column(default=False)
+    exclusive_group: Mapped[str | None] = mapped_column(String(64), index=True)
+    completion_code: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    conditions: Mapped[list[Condition]] = relationship(back_populates="study", order_by="Condition.id")
+
+
+class Condition(Base):
+    __tablename__ = "conditions"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(64))
+    observer: Mapped[str] = mapped_column(String(16))  # human | Q-L | Q-OBS-D | Q-OBS-P | Q-OBS-L
+    runs: Mapped[int]
+
+    study: Mapped[Study] = relationship(back_populates="conditions")
+    __table_args__ = (UniqueConstraint("study_id", "name"),)
+
+
+class Run(Base):
+    """One learner: its complete serialised state, advanced one transaction at a time."""
+
+    __tablename__ = "runs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    condition_id: Mapped[int] = mapped_column(ForeignKey("conditions.id", ondelete="CASCADE"), index=True)
+    index: Mapped[int]
+    """The run number within the study: its random stream (seed, run)."""
+    seed: Mapped[int]
+    status: Mapped[str] = mapped_column(String(16), index=True)  # waiting | running | done
+    state: Mapped[str] = mapped_column(Text)
+    """``StepLearner.to_json()``."""
+    episode: Mapped[int] = mapped_column(default=0)
+    step: Mapped[int] = mapped_column(default=0)
+    steps_trained: Mapped[int] = mapped_column(default=0)
+    waiting_snippet_id: Mapped[int | None]
+    """The snippet this run waits for (no foreign key: snippets refer to runs already)."""
+    final_legibility: Mapped[float | None]
+    final_reached: Mapped[bool | None]
+    final_trajectory: Mapped[list[Any] | None]
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    __table_args__ = (UniqueConstraint("condition_id", "index"),)
+
+
+class Episode(Base):
+    """A finished training episode and the greedy rollout after it."""
+
+    __tablename__ = "episodes"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    episode: Mapped[int]
+    trajectory: Mapped[list[Any]]
+    length: Mapped[int]
+    terminated: Mapped[bool]
+    greedy_trajectory: Mapped[list[Any]]
+    greedy_reached: Mapped[bool]
+    greedy_legibility: Mapped[float | None]
+    finished_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    __table_args__ = (UniqueConstraint("run_id", "episode"),)
+
+
+class Snippet(Base):
+    """Something participants judge: a prefix of a learner's episode, a fixed
+    trajectory (judgement studies), an attention check or a practice item."""
+
+    __tablename__ = "snippets"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(16))  # learning | judgement | attention | practice
+    mode: Mapped[str] = mapped_column(String(8), default="prefix")  # prefix | stop
+    label: Mapped[str | None] = mapped_column(String(128))
+    position: Mapped[int] = mapped_column(default=0)
+    """Order of practice and attention items; the trajectory index in judgement studies."""
+    episode: Mapped[int | None]
+    step: Mapped[int | None]
+    cells: Mapped[list[Any]]
+    prefix_key: Mapped[str] = mapped_column(String(64), index=True)
+    target_goal: Mapped[int]
+    """Index in the environment's goals of the right answer (never sent to participants)."""
+    guesses_needed: Mapped[int] = mapped_column(default=1)
+    guesses: Mapped[int] = mapped_column(default=0)
+    target_guesses: Mapped[int] = mapped_column(default=0)
+    status: Mapped[str] = mapped_column(String(16), default="open")  # open | resolved | fallback
+    o_hat: Mapped[float | None]
+    reused_from_id: Mapped[int | None] = mapped_column(ForeignKey("snippets.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    deadline_at: Mapped[datetime | None]
+    resolved_at: Mapped[datetime | None]
+
+    __table_args__ = (Index("ix_snippets_open", "study_id", "kind", "status", "created_at"),)
+
+
+class Participant(Base):
+    __tablename__ = "participants"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    public_id: Mapped[str] = mapped_column(String(32), unique=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    status: Mapped[str] = mapped_column(String(16), default="active")
+    """active | completed | excluded | withdrawn."""
+    pilot: Mapped[bool] = mapped_column(default=False)
+    goal_order: Mapped[list[Any]]
+    """Displayed goal i is the environment's goal ``goal_order[i]``."""
+    palette: Mapped[list[Any]]
+    receipt: Mapped[str] = mapped_column(String(32), unique=True)
+    consented_at: Mapped[datetime] = mapped_column(default=utcnow)
+    completed_at: Mapped[datetime | None]
+    practice_done: Mapped[int] = mapped_column(default=0)
+    tasks_done: Mapped[int] = mapped_column(default=0)
+    attention_done: Mapped[int] = mapped_column(default=0)
+    attention_failed: Mapped[int] = mapped_column(default=0)
+    questionnaire_done: Mapped[bool] = mapped_column(default=False)
+
+
+class Identity(Base):
+    """Recruitment-platform ids of a participant; only the payments export reads them."""
+
+    __tablename__ = "identities"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), unique=True
+    )
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    exclusive_group: Mapped[str | None] = mapped_column(String(64))
+    external_id: Mapped[str] = mapped_column(String(128))
+    """PROLIFIC_PID, or the platform's participant id."""
+    external_study: Mapped[str | None] = mapped_column(String(128))
+    external_session: Mapped[str | None] = mapped_column(String(128))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    __table_args__ = (
+        UniqueConstraint("study_id", "external_id"),
+        Index("ix_identities_group_external", "exclusive_group", "external_id"),
+    )
+
+
+class Refusal(Base):
+    """A declined consent: nothing but the fact and the time."""
+
+    __tablename__ = "refusals"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Assignment(Base):
+    """A snippet handed to one participant: a lease until ``expires_at``."""
+
+    __tablename__ = "assignments"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    public_id: Mapped[str] = mapped_column(String(32), unique=True)
+    snippet_id: Mapped[int] = mapped_column(ForeignKey("snippets.id", ondelete="CASCADE"))
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    status: Mapped[str] = mapped_column(String(16), default="leased")  # leased | answered
+    issued_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime]
+
+    __table_args__ = (
+        UniqueConstraint("snippet_id", "participant_id"),
+        Index("ix_assignments_snippet_status", "snippet_id", "status"),
+    )
+
+
+class Response(Base):
+    __tablename__ = "responses"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    response_id: Mapped[str] = mapped_column(String(64), unique=True)
+    """Made by the client; resending it is harmless."""
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    snippet_id: Mapped[int] = mapped_column(ForeignKey("snippets.id", ondelete="CASCADE"), index=True)
+    assignment_id: Mapped[int] = mapped_column(ForeignKey("assignments.id", ondelete="CASCADE"), unique=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    goal: Mapped[int]
+    """Index in the environment's goals of the chosen goal."""
+    shown_index: Mapped[int]
+    """Position of the chosen goal on the participant's screen."""
+    correct: Mapped[bool]
+    counted: Mapped[bool]
+    """Whether the guess reached a learner (false for excluded participants, practice, attention)."""
+    confidence: Mapped[int | None]
+    response_time_ms: Mapped[float | None]
+    stop_step: Mapped[int | None]
+    stop_time_ms: Mapped[float | None]
+    client_shown_at: Mapped[str | None] = mapped_column(String(40))
+    client_answered_at: Mapped[str | None] = mapped_column(String(40))
+    focus_lost: Mapped[bool] = mapped_column(default=False)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Feedback(Base):
+    """The O-hat applied at one step of one run, and where it came from."""
+
+    __tablename__ = "feedback"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    seq: Mapped[int]
+    """0-based index of the update in the run (replay order)."""
+    episode: Mapped[int]
+    step: Mapped[int]
+    """K of the judged prefix (1-based step within the episode)."""
+    o_hat: Mapped[float]
+    source: Mapped[str] = mapped_column(String(32))
+    """``participant`` or ``model:<observer>``."""
+    snippet_id: Mapped[int | None] = mapped_column(ForeignKey("snippets.id", ondelete="SET NULL"))
+    guesses: Mapped[int] = mapped_column(default=0)
+    withdrawn_guesses: Mapped[int] = mapped_column(default=0)
+    """Guesses behind this update whose participant later withdrew."""
+
+    __table_args__ = (UniqueConstraint("run_id", "seq"),)
+
+
+class QuestionnaireAnswer(Base):
+    __tablename__ = "questionnaire_answers"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    question_id: Mapped[str] = mapped_column(String(64))
+    answer: Mapped[str] = mapped_column(Text)
+
+    __table_args__ = (UniqueConstraint("participant_id", "question_id"),)

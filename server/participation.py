@@ -1,0 +1,535 @@
+"""What participants do: join, get the next task, answer it, fill in the
+questionnaire, withdraw. Plain functions on a session; the routers are thin.
+
+Goals are shown in an order (and with colours) shuffled per participant, and
+a participant names a goal by its position on their screen: nothing they are
+sent tells which goal is the target.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+from sqlalchemy import and_, exists, func, select, update
+from sqlalchemy.orm import Session
+
+from legibility.environment import Environment
+from server.errors import ApiError, not_found
+from server.learning import resolve_snippet
+from server.models import (
+    Assignment,
+    Feedback,
+    Identity,
+    Participant,
+    QuestionnaireAnswer,
+    Refusal,
+    Response,
+    Run,
+    Snippet,
+    Study,
+)
+from server.schemas import (
+    JoinRequest,
+    JudgementStudyConfig,
+    LearningStudyConfig,
+    QuestionnaireRequest,
+    ResponseRequest,
+    StudyBase,
+)
+from server.studies import study_config
+
+#: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.
+PALETTE = ["#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"]
+WAIT_SECONDS = 2.0
+_rng = secrets.SystemRandom()
+
+
+def hash_token(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def _aware(moment: datetime) -> datetime:
+    # SQLite returns naive datetimes; every stored time is UTC.
+    return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
+
+
+# ------------------------------------------------------------------------ join
+def join(session: Session, *, slug: str, request: JoinRequest, now: datetime) -> dict[str, Any]:
+    study = session.scalars(select(Study).where(Study.slug == slug)).first()
+    if study is None:
+        raise not_found(f"study {slug!r}")
+    if not request.consent:
+        session.add(Refusal(study_id=study.id, at=now))
+        return {"status": "declined"}
+    if study.status != "active":
+        raise ApiError(409, "study_paused", "the study is paused; please try again later")
+    external = request.PROLIFIC_PID
+    if external:
+        identity = session.scalars(
+            select(Identity).where(Identity.study_id == study.id, Identity.external_id == external)
+        ).first()
+        if identity is not None:
+            participant = session.get(Participant, identity.participant_id)
+            assert participant is not None
+            if participant.status == "withdrawn":
+                raise ApiError(409, "withdrawn", "this participation was withdrawn")
+            token = secrets.token_urlsafe(32)
+            participant.token_hash = hash_token(token)
+            return _joined(participant, token, resumed=True)
+        if study.exclusive_group:
+            taken = session.scalar(
+                select(exists().where(
+                    Identity.exclusive_group == study.exclusive_group,
+                    Identity.external_id == external,
+                ))
+            )  # fmt: skip
+            if taken:
+                raise ApiError(409, "already_participated", "you already took part in a related study")
+    config = study_config(study)
+    count = session.scalar(
+        select(func.count()).select_from(Participant).where(Participant.study_id == study.id)
+    )
+    if (count or 0) >= config.participant_quota:
+        raise ApiError(409, "study_full", "the study has all the participants it needs")
+    env = config.env()
+    order = list(range(env.n_goals))
+    _rng.shuffle(order)
+    palette = PALETTE[: max(env.n_goals, 1)] if env.n_goals <= len(PALETTE) else PALETTE * env.n_goals
+    palette = palette[: env.n_goals]
+    _rng.shuffle(palette)
+    token = secrets.token_urlsafe(32)
+    participant = Participant(
+        public_id=secrets.token_hex(8),
+        study_id=study.id,
+        token_hash=hash_token(token),
+        pilot=study.pilot,
+        goal_order=order,
+        palette=palette,
+        receipt=secrets.token_hex(5).upper(),
+        consented_at=now,
+    )
+    session.add(participant)
+    session.flush()
+    if external:
+        session.add(
+            Identity(
+                participant_id=participant.id,
+                study_id=study.id,
+                exclusive_group=study.exclusive_group,
+                external_id=external,
+                external_study=request.STUDY_ID,
+                external_session=request.SESSION_ID,
+                created_at=now,
+            )
+        )
+    return _joined(participant, token, resumed=False)
+
+
+def _joined(participant: Participant, token: str, *, resumed: bool) -> dict[str, Any]:
+    return {
+        "status": "joined",
+        "participant_id": participant.public_id,
+        "token": token,
+        "resumed": resumed,
+    }
+
+
+def authenticate(session: Session, token: str | None) -> Participant:
+    if not token:
+        raise ApiError(401, "unauthorized", "a participant token is required (Authorization: Bearer ...)")
+    participant = session.scalars(
+        select(Participant).where(Participant.token_hash == hash_token(token))
+    ).first()
+    if participant is None:
+        raise ApiError(401, "unauthorized", "unknown participant token")
+    return participant
+
+
+# ------------------------------------------------------------------------ tasks
+def _lease_query_active(now: datetime) -> Any:
+    return and_(Assignment.status == "leased", Assignment.expires_at > now)
+
+
+def next_task(session: Session, *, participant: Participant, now: datetime) -> dict[str, Any]:
+    """The participant's next thing to do: a task, a wait, the questionnaire, or done."""
+    study = session.get(Study, participant.study_id)
+    assert study is not None
+    config = study_config(study)
+    if participant.status == "withdrawn":
+        return {"status": "withdrawn"}
+    if participant.status == "completed":
+        return _done(study, participant, config)
+    if study.status != "active":
+        return {"status": "wait", "retry_after": 10.0, "reason": "the study is paused"}
+
+    current = session.scalars(
+        select(Assignment)
+        .where(Assignment.participant_id == participant.id, _lease_query_active(now))
+        .order_by(Assignment.id)
+        .limit(1)
+    ).first()
+    if current is not None:
+        snippet = session.get(Snippet, current.snippet_id)
+        assert snippet is not None
+        return _task_payload(snippet, current, participant, config)
+
+    if participant.practice_done < len(config.practice):
+        return _known_answer_task(session, "practice", participant.practice_done, participant, config, now)
+    checks = config.attention_checks
+    if checks and participant.tasks_done >= (participant.attention_done + 1) * checks.every:
+        position = participant.attention_done % len(checks.items)
+        if participant.tasks_done < config.tasks_per_participant:
+            return _known_answer_task(session, "attention", position, participant, config, now)
+    if participant.tasks_done >= config.tasks_per_participant:
+        return _finish(session, study, participant, config, now)
+
+    snippet = (
+        _next_learning_snippet(session, study, participant, now)
+        if isinstance(config, LearningStudyConfig)
+        else _next_judgement_snippet(session, study, participant, now)
+    )
+    if snippet is None:
+        if isinstance(config, JudgementStudyConfig) or _learning_over(session, study):
+            return _finish(session, study, participant, config, now)
+        return {"status": "wait", "retry_after": WAIT_SECONDS, "reason": "no snippet is ready yet"}
+    return _task_payload(snippet, _lease(session, snippet, participant, config, now), participant, config)
+
+
+def _lease(
+    session: Session, snippet: Snippet, participant: Participant, config: StudyBase, now: datetime
+) -> Assignment:
+    lease_seconds = config.human_feedback.lease_seconds if isinstance(config, LearningStudyConfig) else 300.0
+    assignment = Assignment(
+        public_id=secrets.token_urlsafe(12),
+        snippet_id=snippet.id,
+        participant_id=participant.id,
+        issued_at=now,
+        expires_at=now + timedelta(seconds=lease_seconds),
+    )
+    session.add(assignment)
+    session.flush()
+    return assignment
+
+
+def _known_answer_task(
+    session: Session, kind: str, position: int, participant: Participant, config: StudyBase, now: datetime
+) -> dict[str, Any]:
+    snippet = session.scalars(
+        select(Snippet).where(
+            Snippet.study_id == participant.study_id, Snippet.kind == kind, Snippet.position == position
+        )
+    ).one()
+    assignment = session.scalars(
+        select(Assignment).where(
+            Assignment.snippet_id == snippet.id, Assignment.participant_id == participant.id
+        )
+    ).first()
+    if assignment is None:
+        assignment = _lease(session, snippet, participant, config, now)
+    else:  # a lapsed lease on a known-answer item is simply renewed
+        assignment.expires_at = now + timedelta(seconds=300)
+        assignment.status = "leased"
+    return _task_payload(snippet, assignment, participant, config)
+
+
+def _not_seen_by(participant: Participant) -> Any:
+    return ~exists().where(Assignment.snippet_id == Snippet.id, Assignment.participant_id == participant.id)
+
+
+def _active_leases(now: datetime) -> Any:
+    return (
+        select(func.count())
+        .select_from(Assignment)
+        .where(Assignment.snippet_id == Snippet.id, _lease_query_active(now))
+        .scalar_subquery()
+    )
+
+
+def _next_learning_snippet(
+    session: Session, study: Study, participant: Participant, now: datetime
+) -> Snippet | None:
+    """The oldest open snippet this participant has not seen that still needs guesses."""
+    query = (
+        select(Snippet)
+        .where(
+            Snippet.study_id == study.id,
+            Snippet.kind == "learning",
+            Snippet.status == "open",
+            _not_seen_by(participant),
+            Snippet.guesses + _active_leases(now) < Snippet.guesses_needed,
+        )
+        .order_by(Snippet.created_at, Snippet.id)
+        .limit(1)
+        .with_for_update(skip_locked=True)
+    )
+    return session.scalars(query).first()
+
+
+def _next_judgement_snippet(
+    session: Session, study: Study, participant: Participant, now: datetime
+) -> Snippet | None:
+    """A trajectory this participant has not seen yet (at any length), least-answered first."""
+    seen_positions = (
+        select(Snippet.position)
+        .join(Assignment, Assignment.snippet_id == Snippet.id)
+        .where(Assignment.participant_id == participant.id, Snippet.kind == "judgement")
+    )
+    query = (
+        select(Snippet)
+        .where(
+            Snippet.study_id == study.id,
+            Snippet.kind == "judgement",
+            Snippet.position.not_in(seen_positions),
+        )
+        .order_by(Snippet.guesses + _active_leases(now), func.random())
+        .limit(1)
+    )
+    return session.scalars(query).first()
+
+
+def _learning_over(session: Session, study: Study) -> bool:
+    """No human run is waiting for a person any more."""
+    waiting = session.scalar(
+        select(func.count())
+        .select_from(Run)
+        .where(Run.study_id == study.id, Run.waiting_snippet_id.is_not(None))
+    )
+    return not waiting
+
+
+def _task_payload(
+    snippet: Snippet, assignment: Assignment, participant: Participant, config: StudyBase
+) -> dict[str, Any]:
+    env = config.env()
+    cells = [list(c) for c in snippet.cells]
+    if snippet.mode == "stop" and cells and tuple(cells[-1]) in env.goals:
+        cells = cells[:-1]  # the last cell would name the goal outright
+    goals = [
+        {"index": i, "cell": list(env.goals[goal]), "colour": participant.palette[i]}
+        for i, goal in enumerate(participant.goal_order)
+    ]
+    return {
+        "status": "task",
+        "task": {
+            "id": assignment.public_id,
+            "kind": snippet.kind,
+            "mode": snippet.mode,
+            "grid": _grid(env),
+            "goals": goals,
+            "cells": cells,
+            "ask_confidence": config.ask_confidence,
+            "expires_at": _aware(assignment.expires_at).isoformat(),
+        },
+        "progress": _progress(participant, config),
+    }
+
+
+def _grid(env: Environment) -> dict[str, Any]:
+    return {
+        "rows": env.rows,
+        "cols": env.cols,
+        "walls": [list(w) for w in sorted(env.walls)],
+        "start": list(env.start),
+    }
+
+
+def _progress(participant: Participant, config: StudyBase) -> dict[str, int]:
+    return {
+        "done": participant.tasks_done,
+        "total": config.tasks_per_participant,
+        "practice_done": participant.practice_done,
+        "practice_total": len(config.practice),
+    }
+
+
+def _finish(
+    session: Session, study: Study, participant: Participant, config: StudyBase, now: datetime
+) -> dict[str, Any]:
+    if config.questionnaire and not participant.questionnaire_done:
+        return {
+            "status": "questionnaire",
+            "questions": [q.model_dump() for q in config.questionnaire],
+            "progress": _progress(participant, config),
+        }
+    # Every response of this participant is stored by now: each was committed
+    # before it was acknowledged, and the tasks count only stored ones.
+    if participant.status in ("active", "excluded"):
+        participant.completed_at = now
+        if participant.status == "active":
+            participant.status = "completed"
+    return _done(study, participant, config)
+
+
+def _done(study: Study, participant: Participant, config: StudyBase) -> dict[str, Any]:
+    redirect = None
+    if config.completion_url:
+        redirect = config.completion_url.replace("{code}", study.completion_code)
+    return {
+        "status": "done",
+        "completion_code": study.completion_code,
+        "receipt": participant.receipt,
+        "redirect_url": redirect,
+        "progress": _progress(participant, config),
+    }
+
+
+# -------------------------------------------------------------------- responses
+def submit_response(
+    session: Session, *, participant: Participant, body: ResponseRequest, now: datetime
+) -> dict[str, Any]:
+    """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing."""
+    existing = session.scalars(select(Response).where(Response.response_id == body.response_id)).first()
+    if existing is not None:
+        same_task = session.scalar(
+            select(Assignment.public_id).where(Assignment.id == existing.assignment_id)
+        )
+        if existing.participant_id != participant.id or same_task != body.task_id:
+            raise ApiError(409, "response_id_taken", "response_id was already used for another answer")
+        return _ack(session, existing, participant, duplicate=True)
+    if participant.status == "withdrawn":
+        raise ApiError(409, "withdrawn", "this participation was withdrawn")
+    assignment = session.scalars(select(Assignment).where(Assignment.public_id == body.task_id)).first()
+    if assignment is None:
+        raise ApiError(404, "unknown_task", f"task {body.task_id!r} not found")
+    if assignment.participant_id != participant.id:
+        raise ApiError(403, "not_your_task", "this task was given to another participant")
+    if assignment.status == "answered":
+        raise ApiError(409, "already_answered", "this task was already answered")
+    if _aware(assignment.expires_at) <= now:
+        raise ApiError(410, "task_expired", "the time for this task ran out; ask for the next task")
+    if not 0 <= body.goal < len(participant.goal_order):
+        raise ApiError(
+            422,
+            "invalid_request",
+            f"goal: {body.goal} is not one of the {len(participant.goal_order)} goals shown",
+        )
+    snippet = session.get(Snippet, assignment.snippet_id)
+    assert snippet is not None
+    goal = participant.goal_order[body.goal]
+    correct = goal == snippet.target_goal
+    counted = (
+        snippet.kind in ("learning", "judgement") and participant.status in ("active", "completed")
+        and snippet.status == "open"
+    )  # fmt: skip
+    response = Response(
+        response_id=body.response_id,
+        participant_id=participant.id,
+        snippet_id=snippet.id,
+        assignment_id=assignment.id,
+        kind=snippet.kind,
+        goal=goal,
+        shown_index=body.goal,
+        correct=correct,
+        counted=counted,
+        confidence=body.confidence,
+        response_time_ms=body.response_time_ms,
+        stop_step=body.stop_step,
+        stop_time_ms=body.stop_time_ms,
+        client_shown_at=body.client_shown_at,
+        client_answered_at=body.client_answered_at,
+        focus_lost=body.focus_lost,
+        created_at=now,
+    )
+    session.add(response)
+    assignment.status = "answered"
+    config = study_config(session.get(Study, participant.study_id))  # type: ignore[arg-type]
+    if snippet.kind == "practice":
+        participant.practice_done += 1
+    elif snippet.kind == "attention":
+        participant.attention_done += 1
+        if not correct:
+            participant.attention_failed += 1
+            checks = config.attention_checks
+            if (
+                checks
+                and participant.attention_failed >= checks.max_failures
+                and participant.status == "active"
+            ):
+                participant.status = "excluded"
+    else:
+        participant.tasks_done += 1
+        if counted:
+            # Atomic increments: safe however many workers answer the same snippet.
+            session.execute(
+                update(Snippet)
+                .where(Snippet.id == snippet.id)
+                .values(guesses=Snippet.guesses + 1, target_guesses=Snippet.target_guesses + int(correct))
+            )
+            session.refresh(snippet)
+            if snippet.kind == "learning" and snippet.guesses >= snippet.guesses_needed:
+                resolve_snippet(session, snippet=snippet, now=now)
+    session.flush()
+    return _ack(session, response, participant, duplicate=False)
+
+
+def _ack(
+    session: Session, response: Response, participant: Participant, *, duplicate: bool
+) -> dict[str, Any]:
+    ack: dict[str, Any] = {"status": "stored", "response_id": response.response_id, "duplicate": duplicate}
+    if response.kind == "practice":
+        # Practice answers come with feedback: where the right goal is on this screen.
+        snippet = session.get(Snippet, response.snippet_id)
+        assert snippet is not None
+        ack["correct"] = response.correct
+        ack["answer"] = participant.goal_order.index(snippet.target_goal)
+    return ack
+
+
+# ---------------------------------------------------------------- questionnaire
+def answer_questionnaire(
+    session: Session, *, participant: Participant, body: QuestionnaireRequest
+) -> dict[str, Any]:
+    config = study_config(session.get(Study, participant.study_id))  # type: ignore[arg-type]
+    questions = {q.id: q for q in config.questionnaire}
+    for qid in body.answers:
+        if qid not in questions:
+            raise ApiError(422, "invalid_request", f"answers.{qid}: no such question")
+    for qid, question in questions.items():
+        answer = body.answers.get(qid, "").strip()
+        if question.required and not answer:
+            raise ApiError(422, "invalid_request", f"answers.{qid}: an answer is required")
+        if answer and question.kind == "choice" and question.options and answer not in question.options:
+            raise ApiError(422, "invalid_request", f"answers.{qid}: choose one of {question.options}")
+        if answer and question.kind == "likert" and answer not in {str(i) for i in range(1, 8)}:
+            raise ApiError(422, "invalid_request", f"answers.{qid}: answer 1 to 7")
+    session.execute(
+        QuestionnaireAnswer.__table__.delete().where(QuestionnaireAnswer.participant_id == participant.id)
+    )
+    for qid, answer in body.answers.items():
+        session.add(
+            QuestionnaireAnswer(participant_id=participant.id, question_id=qid, answer=answer.strip())
+        )
+    participant.questionnaire_done = True
+    return {"status": "stored"}
+
+
+# ------------------------------------------------------------------- withdrawal
+def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
+    """Delete the participant's answers; flag every update that used them."""
+    if participant.status == "withdrawn":
+        return {"status": "withdrawn", "deleted_responses": 0}
+    responses = session.scalars(select(Response).where(Response.participant_id == participant.id)).all()
+    for response in responses:
+        if response.counted and response.kind == "learning":
+            session.execute(
+                update(Feedback)
+                .where(Feedback.snippet_id == response.snippet_id, Feedback.source == "participant")
+                .values(withdrawn_guesses=Feedback.withdrawn_guesses + 1)
+            )
+        if response.counted and response.kind == "judgement":
+            session.execute(
+                update(Snippet)
+                .where(Snippet.id == response.snippet_id)
+                .values(
+                    guesses=Snippet.guesses - 1, target_guesses=Snippet.target_guesses - int(response.correct)
+                )
+            )
+        session.delete(response)
+    session.execute(
+        QuestionnaireAnswer.__table__.delete().where(QuestionnaireAnswer.participant_id == participant.id)
+    )
+    participant.status = "withdrawn"
+    return {"status": "withdrawn", "deleted_responses": len(responses)}

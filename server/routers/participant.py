@@ -1,0 +1,80 @@
+"""Participant routes (DESIGN section 7). Thin: each is one transaction around a service."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+
+from server.deps import DatabaseDep, TokenDep
+from server.models import utcnow
+from server.participation import (
+    answer_questionnaire,
+    authenticate,
+    join,
+    next_task,
+    submit_response,
+    withdraw,
+)
+from server.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
+from server.studies import get_study, study_config
+
+router = APIRouter(prefix="/api/v1", tags=["participant"])
+
+
+@router.get("/studies/{slug}")
+def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
+    """What a participant sees before joining: title, consent and instructions."""
+    with db.transaction() as session:
+        study = get_study(session, slug)
+        config = study_config(study)
+        return {
+            "slug": study.slug,
+            "kind": study.kind,
+            "title": config.title,
+            "status": study.status,
+            "consent_text": config.consent_text,
+            "instructions_text": config.instructions_text,
+            "tasks_per_participant": config.tasks_per_participant,
+            "practice": len(config.practice),
+            "ask_confidence": config.ask_confidence,
+            "mode": getattr(config, "mode", "prefix"),
+        }
+
+
+@router.post("/studies/{slug}/participants")
+def join_study(slug: str, body: JoinRequest, db: DatabaseDep) -> dict[str, Any]:
+    """Join (after consent). The same PROLIFIC_PID again resumes; it never duplicates."""
+    with db.transaction() as session:
+        return join(session, slug=slug, request=body, now=utcnow())
+
+
+@router.get("/participant/task")
+def get_task(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+    """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
+    with db.transaction() as session:
+        participant = authenticate(session, token)
+        return next_task(session, participant=participant, now=utcnow())
+
+
+@router.post("/participant/responses")
+def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+    """A guess for a task. Resending the same ``response_id`` is harmless."""
+    with db.transaction() as session:
+        participant = authenticate(session, token)
+        return submit_response(session, participant=participant, body=body, now=utcnow())
+
+
+@router.post("/participant/questionnaire")
+def post_questionnaire(body: QuestionnaireRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+    with db.transaction() as session:
+        participant = authenticate(session, token)
+        return answer_questionnaire(session, participant=participant, body=body)
+
+
+@router.post("/participant/withdraw")
+def post_withdraw(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+    """Withdraw: every answer is deleted; learning that used them is flagged."""
+    with db.transaction() as session:
+        participant = authenticate(session, token)
+        return withdraw(session, participant=participant)

@@ -1,0 +1,236 @@
+"""Study configurations and API bodies (pydantic; served in the OpenAPI docs)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from legibility.environment import PRESETS, Environment, InvalidEnvironment
+from legibility.parameters import LearningParameters
+
+ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
+ObserverName = Literal["human", "Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
+CellList = list[Annotated[list[int], Field(min_length=2, max_length=2)]]
+Slug = Annotated[str, Field(pattern=r"^[a-z0-9][a-z0-9-]{0,62}$")]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class LearningParametersModel(Strict):
+    """DESIGN section 3 defaults."""
+
+    alpha: float = Field(0.9, gt=0, le=1)
+    gamma: float = Field(0.9, ge=0, le=1)
+    epsilon: float = Field(0.1, ge=0, le=1)
+    beta1: float = 0.1
+    beta2: float = 2.0
+    sigma: float = Field(0.3, ge=0)
+    reward_goal: float = 0.0
+    reward_step: float = -0.1
+    reward_revisit: float = -0.2
+    q_init_low: float = 0.0
+    q_init_high: float = 2.0
+    max_steps: int = Field(1000, ge=1, le=100_000)
+
+    def to_parameters(self) -> LearningParameters:
+        return LearningParameters(**self.model_dump())
+
+
+class ConditionConfig(Strict):
+    name: str | None = Field(None, max_length=64, description="Defaults to the observer's name.")
+    observer: ObserverName
+    runs: int = Field(1, ge=1, le=500)
+
+
+class HumanFeedbackPolicy(Strict):
+    """Which steps of a human condition people judge; the rest use the fallback observer."""
+
+    judged_episodes: Literal["all"] | list[Annotated[int, Field(ge=0)]] = "all"
+    every_steps: int = Field(1, ge=1, description="People judge steps K = 1, 1 + n, 1 + 2n, ...")
+    reuse_identical_prefixes: bool = Field(
+        True, description="An identical prefix judged before (same environment) reuses its O-hat."
+    )
+    guesses_per_snippet: int = Field(1, ge=1, le=100)
+    deadline_seconds: float | None = Field(
+        None, gt=0, description="After this, a snippet resolves with the guesses it has, or falls back."
+    )
+    fallback_observer: ModelObserverName = "Q-OBS-P"
+    lease_seconds: float = Field(120, gt=0, le=86_400, description="How long a participant holds a task.")
+
+    def judges(self, episode: int, steps: int) -> bool:
+        """Whether step K = ``steps`` of ``episode`` goes to people."""
+        if self.judged_episodes != "all" and episode not in self.judged_episodes:
+            return False
+        return (steps - 1) % self.every_steps == 0
+
+
+class KnownAnswerItem(Strict):
+    """A practice or attention-check snippet whose right answer is known."""
+
+    path: CellList = Field(min_length=2)
+    goal: int = Field(ge=0, description="Index (in the environment's goals) of the right answer.")
+
+
+class AttentionChecks(Strict):
+    items: list[KnownAnswerItem] = Field(min_length=1)
+    every: int = Field(5, ge=1, description="One check after every this many tasks.")
+    max_failures: int = Field(2, ge=1, description="Failing this many excludes the participant.")
+
+
+class Question(Strict):
+    id: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    text: str
+    kind: Literal["text", "likert", "choice"] = "text"
+    options: list[str] | None = None
+    required: bool = True
+
+
+class StudyBase(Strict):
+    slug: Slug
+    title: str = "Where is the agent going?"
+    environment: str | dict[str, Any] = Field(
+        "env1", description="A preset name (env1..env5) or a custom environment object."
+    )
+    participant_quota: int = Field(100, ge=1, le=100_000)
+    tasks_per_participant: int = Field(20, ge=1, le=10_000)
+    consent_text: str = "I agree to take part in this study and that my anonymous answers are stored."
+    instructions_text: str = (
+        "An agent moves on a grid towards one of the marked goals. Watch it and click the goal "
+        "you think it is heading to."
+    )
+    completion_url: str | None = Field(
+        None, description="Where participants go when done, e.g. Prolific's URL with the code."
+    )
+    completion_code: str | None = Field(None, max_length=64)
+    ask_confidence: bool = False
+    pilot: bool = False
+    exclusive_group: str | None = Field(
+        None, max_length=64, description="Studies sharing a group are exclusive: one participation."
+    )
+    practice: list[KnownAnswerItem] = []
+    attention_checks: AttentionChecks | None = None
+    questionnaire: list[Question] = []
+
+    @field_validator("environment")
+    @classmethod
+    def _environment(cls, value: str | dict[str, Any]) -> str | dict[str, Any]:
+        if isinstance(value, str):
+            if value not in PRESETS:
+                raise ValueError(f"unknown preset {value!r}; presets are {', '.join(PRESETS)}")
+        else:
+            try:
+                Environment.from_dict(value)
+            except InvalidEnvironment as exc:
+                raise ValueError(str(exc)) from None
+        return value
+
+    def env(self) -> Environment:
+        if isinstance(self.environment, str):
+            return PRESETS[self.environment]
+        return Environment.from_dict(self.environment)
+
+    @model_validator(mode="after")
+    def _known_answers(self) -> StudyBase:
+        env = self.env()
+        items = [("practice", i, item) for i, item in enumerate(self.practice)]
+        if self.attention_checks:
+            items += [("attention_checks.items", i, it) for i, it in enumerate(self.attention_checks.items)]
+        for name, i, item in items:
+            if item.goal >= env.n_goals:
+                raise ValueError(f"{name}[{i}].goal: no goal {item.goal} in the environment")
+            try:
+                env.validate_path(item.path)
+            except ValueError as exc:
+                raise ValueError(f"{name}[{i}].{exc}") from None
+        return self
+
+
+class LearningStudyConfig(StudyBase):
+    kind: Literal["learning"] = "learning"
+    conditions: list[ConditionConfig] = Field(min_length=1)
+    episodes: int = Field(120, ge=1, le=10_000)
+    seed: int = Field(0, ge=0)
+    parameters: LearningParametersModel = LearningParametersModel()
+    human_feedback: HumanFeedbackPolicy = HumanFeedbackPolicy()
+
+    @model_validator(mode="after")
+    def _unique_condition_names(self) -> LearningStudyConfig:
+        names = [c.name or c.observer for c in self.conditions]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                raise ValueError(f"conditions[{i}].name: duplicate condition name {name!r}")
+        return self
+
+
+class TrajectoryItem(Strict):
+    label: str | None = Field(None, max_length=128)
+    path: CellList = Field(min_length=2)
+
+
+class FromLearningStudy(Strict):
+    """Take the final greedy trajectories of a learning study's finished runs."""
+
+    study: Slug
+    best: int = Field(2, ge=0, description="The most legible runs per condition.")
+    worst: int = Field(2, ge=0, description="The least legible runs per condition.")
+
+
+class JudgementStudyConfig(StudyBase):
+    kind: Literal["judgement"] = "judgement"
+    trajectories: list[TrajectoryItem] = []
+    from_study: FromLearningStudy | None = None
+    mode: Literal["prefix", "stop"] = Field(
+        "prefix", description="prefix: show prefixes of chosen lengths; stop: play whole, stop when sure."
+    )
+    prefix_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(
+        [0.25, 0.5, 0.75], description="Prefix lengths as fractions of each trajectory (prefix mode)."
+    )
+
+    @model_validator(mode="after")
+    def _some_trajectories(self) -> JudgementStudyConfig:
+        if not self.trajectories and self.from_study is None:
+            raise ValueError("trajectories: give trajectories, or from_study, or both")
+        env = self.env()
+        for i, item in enumerate(self.trajectories):
+            try:
+                env.validate_path(item.path)
+            except ValueError as exc:
+                raise ValueError(f"trajectories[{i}].{exc}") from None
+        return self
+
+
+StudyConfig = Annotated[LearningStudyConfig | JudgementStudyConfig, Field(discriminator="kind")]
+
+
+# ------------------------------------------------------------------ API bodies
+class JoinRequest(BaseModel):
+    model_config = ConfigDict(extra="allow", populate_by_name=True)
+
+    consent: bool = Field(description="False records a refusal and nothing else.")
+    PROLIFIC_PID: str | None = Field(None, max_length=128)
+    STUDY_ID: str | None = Field(None, max_length=128)
+    SESSION_ID: str | None = Field(None, max_length=128)
+
+
+class ResponseRequest(Strict):
+    response_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    task_id: str = Field(min_length=1, max_length=64)
+    goal: int = Field(description="Position of the chosen goal in the task's goal list.")
+    confidence: int | None = Field(None, ge=1, le=7)
+    response_time_ms: float | None = Field(None, ge=0)
+    stop_step: int | None = Field(None, ge=0)
+    stop_time_ms: float | None = Field(None, ge=0)
+    client_shown_at: str | None = Field(None, max_length=40)
+    client_answered_at: str | None = Field(None, max_length=40)
+    focus_lost: bool = False
+
+
+class QuestionnaireRequest(Strict):
+    answers: dict[str, str]
+
+
+def condition_name(condition: ConditionConfig) -> str:
+    return condition.name or condition.observer

@@ -1,0 +1,30 @@
+"""Server settings, read from the environment with the prefix ``LEGIBILITY_``."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_DATABASE_URL = "sqlite:///./data/legibility.sqlite"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="LEGIBILITY_", extra="ignore")
+
+    database_url: str = DEFAULT_DATABASE_URL
+    """Any SQLAlchemy URL; SQLite (the default) or PostgreSQL (postgresql+psycopg://...)."""
+    admin_token: str = Field(default="", repr=False)
+    """Bearer token of the experimenter; admin routes refuse every request while it is empty."""
+    worker_interval: float = 0.5
+    """Seconds between background passes (simulated runs, snippet deadlines)."""
+    background_worker: bool = True
+    """Run simulated conditions and deadlines in the background of this process."""
+    public_url: str = "http://127.0.0.1:8000"
+    """Base URL printed in participant links."""
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

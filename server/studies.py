@@ -1,0 +1,301 @@
+"""What experimenters do: create, list, pause and resume studies, and watch progress."""
+
+from __future__ import annotations
+
+import secrets
+from datetime import datetime, timedelta
+from typing import Any
+
+from pydantic import TypeAdapter
+from sqlalchemy import case, func, select
+from sqlalchemy.orm import Session
+
+from server.errors import ApiError, not_found
+from server.models import (
+    Condition,
+    Episode,
+    Feedback,
+    Participant,
+    Refusal,
+    Response,
+    Run,
+    Snippet,
+    Study,
+)
+from server.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase, StudyConfig
+
+_config_adapter: TypeAdapter[LearningStudyConfig | JudgementStudyConfig] = TypeAdapter(StudyConfig)
+
+
+def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
+    return _config_adapter.validate_python(study.config)
+
+
+def get_study(session: Session, slug: str) -> Study:
+    study = session.scalars(select(Study).where(Study.slug == slug)).first()
+    if study is None:
+        raise not_found(f"study {slug!r}")
+    return study
+
+
+def create_study(
+    session: Session, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
+) -> Study:
+    from server.learning import create_runs, prefix_key
+
+    if session.scalar(select(func.count()).select_from(Study).where(Study.slug == config.slug)):
+        raise ApiError(409, "slug_taken", f"slug: a study {config.slug!r} exists already")
+    judgement_paths: list[tuple[str, list[list[int]]]] = []
+    if isinstance(config, JudgementStudyConfig):
+        judgement_paths = [(t.label or f"trajectory {i}", t.path) for i, t in enumerate(config.trajectories)]
+        if config.from_study is not None:
+            judgement_paths += _paths_from_learning_study(session, config)
+    study = Study(
+        slug=config.slug,
+        kind=config.kind,
+        config=config.model_dump(mode="json"),
+        pilot=config.pilot,
+        exclusive_group=config.exclusive_group,
+        completion_code=config.completion_code or secrets.token_hex(4).upper(),
+        created_at=now,
+    )
+    session.add(study)
+    session.flush()
+    env = config.env()
+    for kind, items in (("practice", config.practice), ("attention", _attention_items(config))):
+        for position, item in enumerate(items):
+            cells = [list(c) for c in item.path]
+            session.add(
+                Snippet(
+                    study_id=study.id, kind=kind, position=position, cells=cells,
+                    prefix_key=prefix_key(env, cells), target_goal=item.goal, guesses_needed=0,
+                    created_at=now,
+                )
+            )  # fmt: skip
+    if isinstance(config, LearningStudyConfig):
+        create_runs(session, study=study, config=config)
+    else:
+        for position, (label, path) in enumerate(judgement_paths):
+            lengths = (
+                [len(path) - 1]
+                if config.mode == "stop"
+                else sorted({max(1, round(f * (len(path) - 1))) for f in config.prefix_fractions})
+            )
+            for length in lengths:
+                cells = [list(c) for c in path[: length + 1]]
+                session.add(
+                    Snippet(
+                        study_id=study.id, kind="judgement", mode=config.mode, label=label,
+                        position=position, step=length, cells=cells, prefix_key=prefix_key(env, cells),
+                        target_goal=env.target, guesses_needed=0, created_at=now,
+                    )
+                )  # fmt: skip
+    session.flush()
+    return study
+
+
+def _attention_items(config: StudyBase) -> list[Any]:
+    return config.attention_checks.items if config.attention_checks else []
+
+
+def _paths_from_learning_study(
+    session: Session, config: JudgementStudyConfig
+) -> list[tuple[str, list[list[int]]]]:
+    source = config.from_study
+    assert source is not None
+    study = session.scalars(select(Study).where(Study.slug == source.study)).first()
+    if study is None or study.kind not in ("learning", "simulation"):
+        raise ApiError(422, "invalid_request", f"from_study.study: no learning study {source.study!r}")
+    if study_config(study).env() != config.env():
+        raise ApiError(422, "invalid_request", "from_study.study: it uses another environment")
+    out: list[tuple[str, list[list[int]]]] = []
+    for condition in study.conditions:
+        runs = session.scalars(
+            select(Run)
+            .where(Run.condition_id == condition.id, Run.status == "done", Run.final_reached.is_(True))
+            .order_by(Run.final_legibility.desc(), Run.index)
+        ).all()
+        picked = list(runs[: source.best]) + [
+            r for r in runs[::-1][: source.worst] if r not in runs[: source.best]
+        ]
+        for run in picked:
+            assert run.final_trajectory is not None
+            out.append((f"{study.slug}/{condition.name}/run {run.index}", run.final_trajectory))
+    if not out:
+        raise ApiError(422, "invalid_request", f"from_study.study: {source.study!r} has no finished runs yet")
+    return out
+
+
+def set_status(session: Session, *, slug: str, status: str) -> dict[str, Any]:
+    study = get_study(session, slug)
+    study.status = status
+    return {"slug": study.slug, "status": study.status}
+
+
+def list_studies(session: Session) -> list[dict[str, Any]]:
+    counts = dict(
+        session.execute(select(Participant.study_id, func.count()).group_by(Participant.study_id))
+        .tuples()
+        .all()
+    )
+    return [
+        {
+            "slug": s.slug,
+            "kind": s.kind,
+            "title": s.config.get("title"),
+            "status": s.status,
+            "pilot": s.pilot,
+            "participants": counts.get(s.id, 0),
+            "created_at": s.created_at.isoformat(),
+        }
+        for s in session.scalars(select(Study).order_by(Study.id)).all()
+    ]
+
+
+def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
+    """Live progress: participants, snippets, per-run learning state and curves."""
+    study = get_study(session, slug)
+    by_status = dict(
+        session.execute(
+            select(Participant.status, func.count()).where(Participant.study_id == study.id).group_by(Participant.status)
+        ).tuples().all()
+    )  # fmt: skip
+    snippets = dict(
+        session.execute(
+            select(Snippet.status, func.count())
+            .where(Snippet.study_id == study.id, Snippet.kind.in_(("learning", "judgement")))
+            .group_by(Snippet.status)
+        ).tuples().all()
+    )  # fmt: skip
+    responses_q = (
+        select(func.count()).select_from(Response).join(Participant).where(Participant.study_id == study.id)
+    )
+    recent = session.scalar(responses_q.where(Response.created_at >= now - timedelta(minutes=5))) or 0
+    out: dict[str, Any] = {
+        "slug": study.slug,
+        "kind": study.kind,
+        "status": study.status,
+        "pilot": study.pilot,
+        "completion_code": study.completion_code,
+        "participants": by_status,
+        "refusals": session.scalar(
+            select(func.count()).select_from(Refusal).where(Refusal.study_id == study.id)
+        ),
+        "snippets": snippets,
+        "responses": session.scalar(responses_q) or 0,
+        "answers_per_minute": recent / 5.0,
+        "recent_answers": _recent_answers(session, study),
+    }
+    if study.kind in ("learning", "simulation"):
+        out["runs"], out["conditions"] = _runs_progress(session, study)
+    return out
+
+
+def _recent_answers(session: Session, study: Study, limit: int = 10) -> list[dict[str, Any]]:
+    rows = session.execute(
+        select(Response.created_at, Participant.public_id, Response.kind, Response.correct, Snippet.step)
+        .join(Participant, Participant.id == Response.participant_id)
+        .join(Snippet, Snippet.id == Response.snippet_id)
+        .where(Participant.study_id == study.id)
+        .order_by(Response.id.desc())
+        .limit(limit)
+    ).all()
+    return [
+        {"at": at.isoformat(), "participant": pid, "kind": kind, "correct": correct, "prefix_steps": step}
+        for at, pid, kind, correct, step in rows
+    ]
+
+
+def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    conditions = {c.id: c for c in study.conditions}
+    sources = {
+        (run_id, human): (n, withdrawn)
+        for run_id, human, n, withdrawn in session.execute(
+            select(
+                Feedback.run_id,
+                Feedback.source == "participant",
+                func.count(),
+                func.sum(case((Feedback.withdrawn_guesses > 0, 1), else_=0)),
+            )
+            .join(Run, Run.id == Feedback.run_id)
+            .where(Run.study_id == study.id)
+            .group_by(Feedback.run_id, Feedback.source == "participant")
+        ).all()
+    }
+    curves: dict[int, list[float | None]] = {}
+    for run_id, legibility in session.execute(
+        select(Episode.run_id, Episode.greedy_legibility)
+        .join(Run, Run.id == Episode.run_id)
+        .where(Run.study_id == study.id)
+        .order_by(Episode.run_id, Episode.episode)
+    ).all():
+        curves.setdefault(run_id, []).append(legibility)
+    runs = []
+    totals: dict[int, list[int]] = {}
+    for run in session.scalars(
+        select(Run).where(Run.study_id == study.id).order_by(Run.condition_id, Run.index)
+    ):
+        human, human_withdrawn = sources.get((run.id, True), (0, 0))
+        model, _ = sources.get((run.id, False), (0, 0))
+        condition = conditions[run.condition_id]
+        runs.append(
+            {
+                "run": run.id,
+                "condition": condition.name,
+                "observer": condition.observer,
+                "index": run.index,
+                "status": run.status,
+                "episode": run.episode,
+                "step": run.step,
+                "steps_trained": run.steps_trained,
+                "human_feedback": human,
+                "model_feedback": model,
+                "withdrawn_updates": int(human_withdrawn or 0),
+                "learning_curve": curves.get(run.id, []),
+                "final_legibility": run.final_legibility,
+                "final_reached": run.final_reached,
+            }
+        )
+        t = totals.setdefault(run.condition_id, [0, 0])
+        t[0] += human
+        t[1] += model
+    summary = []
+    for cid, condition in conditions.items():
+        human, model = totals.get(cid, [0, 0])
+        summary.append(
+            {
+                "condition": condition.name,
+                "observer": condition.observer,
+                "runs": condition.runs,
+                "fallback_share": (model / (human + model))
+                if condition.observer == "human" and human + model
+                else None,
+            }
+        )
+    return runs, summary
+
+
+def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
+    """One run with its current greedy trajectory (for the dashboard)."""
+    from legibility.learner import StepLearner
+
+    study = get_study(session, slug)
+    run = session.get(Run, run_id)
+    if run is None or run.study_id != study.id:
+        raise not_found(f"run {run_id}")
+    learner = StepLearner.from_json(run.state)
+    cells, reached = learner.greedy_rollout()
+    condition = session.get(Condition, run.condition_id)
+    return {
+        "run": run.id,
+        "condition": condition.name if condition else None,
+        "index": run.index,
+        "status": run.status,
+        "episode": run.episode,
+        "step": run.step,
+        "environment": learner.env.to_dict(),
+        "greedy_trajectory": [list(c) for c in cells],
+        "greedy_reached": reached,
+        "greedy_legibility": learner.greedy_legibility(),
+        "current_trajectory": [list(learner.env.cell(c)) for c in learner.trajectory],
+    }
