@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import base64
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
 
@@ -51,7 +51,14 @@ class Snippet:
     """K, the number of steps (the prefix has K + 1 points)."""
     action: int
     """The action that leads from s_{K-1} to s'."""
-    cells: tuple[Cell, ...]
+    indices: tuple[int, ...]
+    """Cell indices of s_0..s_K."""
+    env: Environment = field(repr=False, compare=False)
+
+    @property
+    def cells(self) -> tuple[Cell, ...]:
+        """The prefix as (row, col) cells (built on demand: model observers never need it)."""
+        return tuple(self.env.cell(c) for c in self.indices)
 
 
 @dataclass(frozen=True)
@@ -160,7 +167,7 @@ class StepLearner:
         self._visited = {start}
         self._p_sum = float(self._tables.p_target[start])
         self._kp_sum = 0.0
-        self._pending: tuple[int, int] | None = None
+        self._pending: Snippet | None = None
 
     @property
     def _tables(self) -> CellTables:
@@ -191,17 +198,22 @@ class StepLearner:
             bits = step_bits(self._key, self.episode, self.step)
             explore, random_action = explore_and_action(bits, explore_threshold(self.params.epsilon))
             action = int(random_action) if explore else int(np.argmax(self.q[self.position]))
-            self._pending = (action, int(self.env.transitions[self.position, action]))
-        action, nxt = self._pending
-        cells = tuple(self.env.cell(c) for c in (*self.trajectory, nxt))
-        return Snippet(episode=self.episode, steps=self.step + 1, action=action, cells=cells)
+            nxt = int(self.env.transitions[self.position, action])
+            self._pending = Snippet(
+                episode=self.episode,
+                steps=self.step + 1,
+                action=action,
+                indices=(*self.trajectory, nxt),
+                env=self.env,
+            )
+        return self._pending
 
     def model_feedback(self, observer: Observer) -> float:
         """What a simulated observer says of the pending snippet."""
         if self.propose() is None:
             raise RuntimeError("the learner has finished all its episodes")
         assert self._pending is not None
-        nxt = self._pending[1]
+        nxt = self._pending.indices[-1]
         p = self._tables.p_target[nxt]
         k = self.step + 1
         prefixes = Prefixes(
@@ -218,7 +230,7 @@ class StepLearner:
         if self.propose() is None:
             raise RuntimeError("the learner has finished all its episodes")
         assert self._pending is not None
-        action, nxt = self._pending
+        action, nxt = self._pending.action, self._pending.indices[-1]
         params, pos = self.params, self.position
         terminated = nxt == self.env.target_index
         reward = step_reward(terminated=terminated, revisit=nxt in self._visited, params=params)
@@ -284,7 +296,7 @@ class StepLearner:
             "episode": self.episode,
             "steps_trained": self.steps_trained,
             "trajectory": self.trajectory,
-            "pending": list(self._pending) if self._pending else None,
+            "pending": [self._pending.action, self._pending.indices[-1]] if self._pending else None,
         }
 
     def to_json(self) -> str:
@@ -316,7 +328,14 @@ class StepLearner:
             learner.trajectory.append(int(cell))
             learner._visited.add(int(cell))
         pending = state.get("pending")
-        learner._pending = (int(pending[0]), int(pending[1])) if pending else None
+        if pending:
+            learner._pending = Snippet(
+                episode=learner.episode,
+                steps=learner.step + 1,
+                action=int(pending[0]),
+                indices=(*learner.trajectory, int(pending[1])),
+                env=env,
+            )
         return learner
 
     @classmethod

@@ -179,10 +179,14 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
     if participant.practice_done < len(config.practice):
         return _known_answer_task(session, "practice", participant.practice_done, participant, config, now)
     checks = config.attention_checks
-    if checks and participant.tasks_done >= (participant.attention_done + 1) * checks.every:
-        position = participant.attention_done % len(checks.items)
-        if participant.tasks_done < config.tasks_per_participant:
-            return _known_answer_task(session, "attention", position, participant, config, now)
+    # Each check is shown once, after every ``every`` tasks, while items last.
+    if (
+        checks
+        and participant.attention_done < len(checks.items)
+        and participant.tasks_done >= (participant.attention_done + 1) * checks.every
+        and participant.tasks_done < config.tasks_per_participant
+    ):
+        return _known_answer_task(session, "attention", participant.attention_done, participant, config, now)
     if participant.tasks_done >= config.tasks_per_participant:
         return _finish(session, study, participant, config, now)
 

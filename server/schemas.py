@@ -75,6 +75,8 @@ class KnownAnswerItem(Strict):
 
 
 class AttentionChecks(Strict):
+    """Known-answer snippets interleaved with the tasks; each is shown once per participant."""
+
     items: list[KnownAnswerItem] = Field(min_length=1)
     every: int = Field(5, ge=1, description="One check after every this many tasks.")
     max_failures: int = Field(2, ge=1, description="Failing this many excludes the participant.")

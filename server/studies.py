@@ -134,9 +134,7 @@ def set_status(session: Session, *, slug: str, status: str) -> dict[str, Any]:
 
 def list_studies(session: Session) -> list[dict[str, Any]]:
     counts = dict(
-        session.execute(select(Participant.study_id, func.count()).group_by(Participant.study_id))
-        .tuples()
-        .all()
+        session.execute(select(Participant.study_id, func.count()).group_by(Participant.study_id)).all()
     )
     return [
         {
@@ -158,14 +156,14 @@ def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
     by_status = dict(
         session.execute(
             select(Participant.status, func.count()).where(Participant.study_id == study.id).group_by(Participant.status)
-        ).tuples().all()
+        ).all()
     )  # fmt: skip
     snippets = dict(
         session.execute(
             select(Snippet.status, func.count())
             .where(Snippet.study_id == study.id, Snippet.kind.in_(("learning", "judgement")))
             .group_by(Snippet.status)
-        ).tuples().all()
+        ).all()
     )  # fmt: skip
     responses_q = (
         select(func.count()).select_from(Response).join(Participant).where(Participant.study_id == study.id)
@@ -208,20 +206,21 @@ def _recent_answers(session: Session, study: Study, limit: int = 10) -> list[dic
 
 def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     conditions = {c.id: c for c in study.conditions}
-    sources = {
-        (run_id, human): (n, withdrawn)
-        for run_id, human, n, withdrawn in session.execute(
-            select(
-                Feedback.run_id,
-                Feedback.source == "participant",
-                func.count(),
-                func.sum(case((Feedback.withdrawn_guesses > 0, 1), else_=0)),
-            )
-            .join(Run, Run.id == Feedback.run_id)
-            .where(Run.study_id == study.id)
-            .group_by(Feedback.run_id, Feedback.source == "participant")
-        ).all()
-    }
+    sources: dict[tuple[int, bool], tuple[int, int]] = {}
+    for run_id, source, n, withdrawn in session.execute(
+        select(
+            Feedback.run_id,
+            Feedback.source,
+            func.count(),
+            func.sum(case((Feedback.withdrawn_guesses > 0, 1), else_=0)),
+        )
+        .join(Run, Run.id == Feedback.run_id)
+        .where(Run.study_id == study.id)
+        .group_by(Feedback.run_id, Feedback.source)
+    ).all():
+        key = (run_id, source == "participant")
+        before = sources.get(key, (0, 0))
+        sources[key] = (before[0] + n, before[1] + int(withdrawn or 0))
     curves: dict[int, list[float | None]] = {}
     for run_id, legibility in session.execute(
         select(Episode.run_id, Episode.greedy_legibility)
