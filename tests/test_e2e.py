@@ -1,0 +1,184 @@
+"""End to end: `legibility serve` (uvicorn) in a subprocess, `legibility bots` over
+real HTTP, then the database checked against an offline replay of the learner."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from server.db import Database
+from server.learning import replay_feedback
+from server.models import Feedback, Response, Run
+from tests.conftest import ADMIN, ADMIN_TOKEN, ROOT
+
+STUDY = {
+    "kind": "learning",
+    "slug": "e2e",
+    "environment": "env1",
+    "episodes": 3,
+    "seed": 3,
+    "conditions": [{"observer": "human", "runs": 2}, {"observer": "Q-OBS-P", "runs": 1}],
+    "human_feedback": {"judged_episodes": "all", "every_steps": 4, "lease_seconds": 5},
+    "tasks_per_participant": 10_000,
+}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    def __init__(self, url: str, port: int, workers: int = 1) -> None:
+        self.url, self.port, self.workers = url, port, workers
+        self.base = f"http://127.0.0.1:{port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        env = {**os.environ, "LEGIBILITY_ADMIN_TOKEN": ADMIN_TOKEN, "LEGIBILITY_WORKER_INTERVAL": "0.05"}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "server.cli", "serve", "--db", self.url, "--port", str(self.port),
+             "--workers", str(self.workers)],
+            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+        )  # fmt: skip
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{self.base}/api/v1/health", timeout=1).status_code == 200:
+                    return
+            except httpx.TransportError:
+                time.sleep(0.1)
+            if self.proc.poll() is not None:
+                raise AssertionError(f"the server exited: {self.proc.stderr.read().decode()}")
+        raise AssertionError("the server did not come up")
+
+    def kill(self) -> None:
+        """SIGKILL the whole server (every uvicorn process): no shutdown code runs."""
+        assert self.proc is not None
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+def start_bots(base: str, record: Path, participants: int = 4) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "server.cli", "bots", "--url", base, "--study", "e2e", "--participants",
+         str(participants), "--record", str(record), "--patience", "60", "--json"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def wait_done(server: Server, timeout: float = 240) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        progress = httpx.get(f"{server.base}/api/v1/admin/studies/e2e", headers=ADMIN, timeout=10).json()
+        if all(r["status"] == "done" for r in progress["runs"]):
+            return progress
+        time.sleep(0.2)
+    raise AssertionError("the study did not finish")
+
+
+def check_database(url: str, acknowledged: list[str]) -> None:
+    """Every run equals its offline replay; every acknowledged answer is stored exactly once."""
+    db = Database(url)
+    with db.transaction() as session:
+        runs = session.scalars(select(Run)).all()
+        assert len(runs) == 3 and all(r.status == "done" for r in runs)
+        for run in runs:
+            o_hats = session.scalars(
+                select(Feedback.o_hat).where(Feedback.run_id == run.id).order_by(Feedback.seq)
+            ).all()
+            state = json.loads(run.state)
+            replayed = replay_feedback(state, list(o_hats))
+            assert len(o_hats) == run.steps_trained == replayed.steps_trained
+            assert np.array_equal(
+                replayed.q.ravel(), np.frombuffer(base64.b64decode(state["q"]), dtype="<f8")
+            )
+            assert replayed.done
+        human = session.scalar(
+            select(func.count()).select_from(Feedback).where(Feedback.source == "participant")
+        )
+        assert human > 0
+        stored = session.scalars(select(Response.response_id)).all()
+    db.dispose()
+    assert len(stored) == len(set(stored))
+    missing = set(acknowledged) - set(stored)
+    assert not missing, f"{len(missing)} acknowledged responses were lost"
+
+
+@pytest.fixture
+def server(tmp_path):
+    url = f"sqlite:///{tmp_path / 'e2e.sqlite'}"
+    servers: list[Server] = []
+
+    def make(workers: int = 1) -> Server:
+        s = Server(url, free_port(), workers)
+        servers.append(s)
+        s.start()
+        response = httpx.post(f"{s.base}/api/v1/admin/studies", json=STUDY, headers=ADMIN, timeout=30)
+        assert response.status_code == 201, response.text
+        return s
+
+    yield make
+    for s in servers:
+        s.stop()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_bots_train_a_human_condition_to_completion(server, tmp_path, workers):
+    srv = server(workers)
+    record = tmp_path / "bots.json"
+    bots = start_bots(srv.base, record)
+    out, err = bots.communicate(timeout=300)
+    assert bots.returncode == 0, err
+    result = json.loads(record.read_text())
+    assert result["statuses"] == {"done": 4} and result["errors"] == 0
+    wait_done(srv)
+    acknowledged = [rid for bot in result["bots"] for rid in bot["acknowledged"]]
+    assert len(acknowledged) == result["answered"] > 0
+    check_database(srv.url, acknowledged)
+
+
+def test_sigkill_mid_study_loses_nothing_and_applies_nothing_twice(server, tmp_path):
+    srv = server()
+    record = tmp_path / "bots.json"
+    bots = start_bots(srv.base, record)
+    db = Database(srv.url)
+    deadline = time.monotonic() + 60
+    at_kill = 0
+    while time.monotonic() < deadline and at_kill < 40:  # let the study get going
+        with db.transaction() as session:
+            at_kill = session.scalar(select(func.count()).select_from(Response))
+        time.sleep(0.05)
+    srv.kill()
+    with db.transaction() as session:
+        assert session.scalar(select(func.count()).select_from(Run).where(Run.status != "done")) > 0
+    db.dispose()
+    time.sleep(1.0)
+    srv.start()  # same database, same port: the bots retry and carry on
+    out, err = bots.communicate(timeout=300)
+    assert bots.returncode == 0, err
+    wait_done(srv)
+    result = json.loads(record.read_text())
+    assert result["statuses"] == {"done": 4} and result["answered"] > at_kill
+    check_database(srv.url, [rid for bot in result["bots"] for rid in bot["acknowledged"]])
