@@ -149,7 +149,7 @@ def test_bots_train_a_human_condition_to_completion(server, tmp_path, workers):
     srv = server(workers)
     record = tmp_path / "bots.json"
     bots = start_bots(srv.base, record)
-    out, err = bots.communicate(timeout=300)
+    _, err = bots.communicate(timeout=300)
     assert bots.returncode == 0, err
     result = json.loads(record.read_text())
     assert result["statuses"] == {"done": 4} and result["errors"] == 0
@@ -176,7 +176,7 @@ def test_sigkill_mid_study_loses_nothing_and_applies_nothing_twice(server, tmp_p
     db.dispose()
     time.sleep(1.0)
     srv.start()  # same database, same port: the bots retry and carry on
-    out, err = bots.communicate(timeout=300)
+    _, err = bots.communicate(timeout=300)
     assert bots.returncode == 0, err
     wait_done(srv)
     result = json.loads(record.read_text())
