@@ -6,6 +6,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install run test lint reproduce bench clean
 
+# Install, migrate ./data/legibility.sqlite, create the demo studies (once), serve on 127.0.0.1:8000.
+run: install
+	$(VENV)/bin/legibility serve --demo --host 127.0.0.1 --port 8000
+
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
@@ -27,6 +31,7 @@ reproduce: install
 
 bench: install
 	$(PY) benchmarks/simulate.py
+	$(PY) benchmarks/load.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

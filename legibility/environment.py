@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from collections import deque
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -281,6 +281,21 @@ class Environment:
                 raise IllegalPath(i, f"{list(cells[-1])} -> {list(cell)} is not a legal move")
             cells.append(cell)
         return cells
+
+
+@lru_cache(maxsize=128)
+def _environment_from_json(text: str) -> Environment:
+    return Environment.from_dict(json.loads(text))
+
+
+def cached_environment(data: dict[str, Any]) -> Environment:
+    """``Environment.from_dict`` for data seen before, without validating it again.
+
+    Environments are immutable, and their tables (distances, transitions) are
+    computed once per instance: a server restoring learners step after step
+    reuses one instance.
+    """
+    return _environment_from_json(json.dumps(data, sort_keys=True))
 
 
 def _preset(name: str, target: Cell, alternatives: list[Cell]) -> Environment:

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from legibility.environment import N_ACTIONS, Cell, Environment
+from legibility.environment import N_ACTIONS, Cell, Environment, cached_environment
 from legibility.gym_env import step_reward
 from legibility.inference import legibility_of_probabilities
 from legibility.observers import CellTables, Observer, Prefixes
@@ -144,7 +144,9 @@ class StepLearner:
         run: int,
         episodes: int,
         params: LearningParameters | None = None,
+        q: np.ndarray | None = None,
     ) -> None:
+        """A learner at the start of its first episode; ``q`` replaces the initial Q-table."""
         if episodes < 1:
             raise ValueError("episodes: must be at least 1")
         self.env = env
@@ -152,9 +154,11 @@ class StepLearner:
         self.run = int(run)
         self.episodes = int(episodes)
         self.params = params or LearningParameters()
-        self.q = initial_q_table(
-            self.seed, self.run, env.n_cells, N_ACTIONS, self.params.q_init_low, self.params.q_init_high
-        )
+        if q is None:
+            q = initial_q_table(
+                self.seed, self.run, env.n_cells, N_ACTIONS, self.params.q_init_low, self.params.q_init_high
+            )
+        self.q = q
         self.episode = 0
         self.steps_trained = 0
         self._key = stream_key(self.seed, self.run)
@@ -306,16 +310,16 @@ class StepLearner:
     def from_state(cls, state: dict[str, Any]) -> StepLearner:
         if state.get("version") != STATE_VERSION:
             raise ValueError(f"unsupported learner state version {state.get('version')!r}")
-        env = Environment.from_dict(state["env"])
+        env = cached_environment(state["env"])
+        q = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8").astype(np.float64)
         learner = cls(
             env,
             seed=state["seed"],
             run=state["run"],
             episodes=state["episodes"],
             params=LearningParameters.from_dict(state["params"]),
+            q=q.reshape(env.n_cells, N_ACTIONS).copy(),
         )
-        q = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8").astype(np.float64)
-        learner.q = q.reshape(env.n_cells, N_ACTIONS).copy()
         learner.episode = int(state["episode"])
         learner.steps_trained = int(state["steps_trained"])
         learner._start_episode()

@@ -24,6 +24,7 @@ from legibility.learner import StepLearner
 from legibility.observers import make_observer
 from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
 from server.schemas import HumanFeedbackPolicy, LearningStudyConfig
+from server.studies import study_config
 
 #: Steps a simulated run advances per transaction (keeps transactions short).
 SIMULATED_STEPS_PER_TRANSACTION = 5_000
@@ -229,7 +230,9 @@ def _apply(
 
 
 def load_learning_config(study: Study) -> LearningStudyConfig:
-    return LearningStudyConfig.model_validate(study.config)
+    config = study_config(study)
+    assert isinstance(config, LearningStudyConfig)
+    return config
 
 
 def lock_run(session: Session, run_id: int) -> Run | None:

@@ -457,12 +457,14 @@ def submit_response(
         participant.tasks_done += 1
         if counted:
             # Atomic increments: safe however many workers answer the same snippet.
-            session.execute(
+            guesses, target_guesses = session.execute(
                 update(Snippet)
                 .where(Snippet.id == snippet.id)
                 .values(guesses=Snippet.guesses + 1, target_guesses=Snippet.target_guesses + int(correct))
-            )
-            session.refresh(snippet)
+                .returning(Snippet.guesses, Snippet.target_guesses)
+                .execution_options(synchronize_session=False)
+            ).one()
+            snippet.guesses, snippet.target_guesses = guesses, target_guesses
             if snippet.kind == "learning" and snippet.guesses >= snippet.guesses_needed:
                 resolve_snippet(session, snippet=snippet, now=now)
     session.flush()

@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from legibility.environment import PRESETS, Environment, InvalidEnvironment
+from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
 from legibility.parameters import LearningParameters
 
 ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
@@ -132,7 +132,7 @@ class StudyBase(Strict):
     def env(self) -> Environment:
         if isinstance(self.environment, str):
             return PRESETS[self.environment]
-        return Environment.from_dict(self.environment)
+        return cached_environment(self.environment)
 
     @model_validator(mode="after")
     def _known_answers(self) -> StudyBase:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import secrets
 from datetime import datetime, timedelta
+from functools import lru_cache
 from typing import Any
 
 from pydantic import TypeAdapter
@@ -28,7 +30,13 @@ _config_adapter: TypeAdapter[LearningStudyConfig | JudgementStudyConfig] = TypeA
 
 
 def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
-    return _config_adapter.validate_python(study.config)
+    """The validated config of a study (configs never change once a study exists)."""
+    return _parse_config(json.dumps(study.config, sort_keys=True))
+
+
+@lru_cache(maxsize=256)
+def _parse_config(text: str) -> LearningStudyConfig | JudgementStudyConfig:
+    return _config_adapter.validate_json(text)
 
 
 def get_study(session: Session, slug: str) -> Study:
