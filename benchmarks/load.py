@@ -43,7 +43,12 @@ def free_port() -> int:
 
 
 async def participant(
-    index: int, base: str, client: aiohttp.ClientSession, stop_at: float, args: argparse.Namespace, stats: dict
+    index: int,
+    base: str,
+    client: aiohttp.ClientSession,
+    stop_at: float,
+    args: argparse.Namespace,
+    stats: dict,
 ) -> None:
     rng = random.Random(index)
     async with client.post(f"{base}/api/v1/studies/load/participants",
@@ -94,10 +99,14 @@ async def drive(base: str, args: argparse.Namespace) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--bots", type=int, default=200)
     parser.add_argument("--seconds", type=float, default=60)
-    parser.add_argument("--think-median-ms", type=float, default=1500, help="decision time after the animation")
+    parser.add_argument(
+        "--think-median-ms", type=float, default=1500, help="decision time after the animation"
+    )
     parser.add_argument("--workers", type=int, default=1, help="uvicorn worker processes")
     parser.add_argument("--step-ms", type=float, default=250, help="animation time per snippet step")
     args = parser.parse_args()
@@ -124,7 +133,12 @@ def main() -> None:
             "human_feedback": {"judged_episodes": "all", "lease_seconds": 60},
             "tasks_per_participant": 10_000, "participant_quota": args.bots,
         }  # fmt: skip
-        created = httpx.post(f"{base}/api/v1/admin/studies", json=study, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=120)
+        created = httpx.post(
+            f"{base}/api/v1/admin/studies",
+            json=study,
+            headers={"Authorization": f"Bearer {TOKEN}"},
+            timeout=120,
+        )
         assert created.status_code == 201, created.text
         t0 = time.perf_counter()
         stats = asyncio.run(drive(base, args))
@@ -140,12 +154,18 @@ def main() -> None:
         stored = [row[0] for row in conn.execute(text("SELECT response_id FROM responses"))]
     lost = set(stats["acknowledged"]) - set(stored)
     latency = np.array(stats["latency"]) * 1000
-    print(f"bots {args.bots}, {elapsed:.1f} s, {args.step_ms:.0f} ms/step animation + {args.think_median_ms:.0f} ms median decision, {args.workers} uvicorn worker(s), SQLite")
-    print(f"responses acknowledged {len(stats['acknowledged'])}  ({len(stats['acknowledged']) / elapsed:.1f} / s)")
+    print(
+        f"bots {args.bots}, {elapsed:.1f} s, {args.step_ms:.0f} ms/step animation + {args.think_median_ms:.0f} ms median decision, {args.workers} uvicorn worker(s), SQLite"
+    )
+    print(
+        f"responses acknowledged {len(stats['acknowledged'])}  ({len(stats['acknowledged']) / elapsed:.1f} / s)"
+    )
     if len(latency):
         p50, p95, p99 = np.percentile(latency, [50, 95, 99])
         print(f"submit latency ms  p50 {p50:.1f}  p95 {p95:.1f}  p99 {p99:.1f}  max {latency.max():.1f}")
-    print(f"errors {len(stats['errors'])}  lost responses {len(lost)}  duplicates {len(stored) - len(set(stored))}")
+    print(
+        f"errors {len(stats['errors'])}  lost responses {len(lost)}  duplicates {len(stored) - len(set(stored))}"
+    )
     for error in stats["errors"][:5]:
         print("  ", error)
 

@@ -61,6 +61,8 @@ def join(session: Session, *, slug: str, request: JoinRequest, now: datetime) ->
     study = session.scalars(select(Study).where(Study.slug == slug)).first()
     if study is None:
         raise not_found(f"study {slug!r}")
+    if study.kind == "simulation":
+        raise ApiError(409, "not_open", "this study holds simulated results and takes no participants")
     if not request.consent:
         session.add(Refusal(study_id=study.id, at=now))
         return {"status": "declined"}

@@ -290,9 +290,17 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
     run = session.get(Run, run_id)
     if run is None or run.study_id != study.id:
         raise not_found(f"run {run_id}")
+    condition = session.get(Condition, run.condition_id)
+    if study.kind == "simulation":  # stored results only: no learner state to restore
+        return {
+            "run": run.id, "condition": condition.name if condition else None, "index": run.index,
+            "status": run.status, "episode": run.episode, "step": run.step,
+            "environment": study_config(study).env().to_dict(), "greedy_trajectory": run.final_trajectory,
+            "greedy_reached": run.final_reached, "greedy_legibility": run.final_legibility,
+            "current_trajectory": [],
+        }  # fmt: skip
     learner = StepLearner.from_json(run.state)
     cells, reached = learner.greedy_rollout()
-    condition = session.get(Condition, run.condition_id)
     return {
         "run": run.id,
         "condition": condition.name if condition else None,

@@ -5,9 +5,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,7 +18,8 @@ from sqlalchemy import func, select
 from server.db import Database
 from server.learning import replay_feedback
 from server.models import Feedback, Response, Run
-from tests.conftest import ADMIN, ADMIN_TOKEN, ROOT
+from tests.conftest import ADMIN, ROOT
+from tests.servers import Server, free_port
 
 STUDY = {
     "kind": "learning",
@@ -33,51 +31,6 @@ STUDY = {
     "human_feedback": {"judged_episodes": "all", "every_steps": 4, "lease_seconds": 5},
     "tasks_per_participant": 10_000,
 }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    def __init__(self, url: str, port: int, workers: int = 1) -> None:
-        self.url, self.port, self.workers = url, port, workers
-        self.base = f"http://127.0.0.1:{port}"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        env = {**os.environ, "LEGIBILITY_ADMIN_TOKEN": ADMIN_TOKEN, "LEGIBILITY_WORKER_INTERVAL": "0.05"}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "serve", "--db", self.url, "--port", str(self.port),
-             "--workers", str(self.workers)],
-            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
-        )  # fmt: skip
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{self.base}/api/v1/health", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                time.sleep(0.1)
-            if self.proc.poll() is not None:
-                raise AssertionError(f"the server exited: {self.proc.stderr.read().decode()}")
-        raise AssertionError("the server did not come up")
-
-    def kill(self) -> None:
-        """SIGKILL the whole server (every uvicorn process): no shutdown code runs."""
-        assert self.proc is not None
-        os.killpg(self.proc.pid, signal.SIGKILL)
-        self.proc.wait()
-
-    def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.kill()
 
 
 def start_bots(base: str, record: Path, participants: int = 4) -> subprocess.Popen:
