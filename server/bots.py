@@ -4,7 +4,8 @@ Each bot is a Boltzmann-rational observer of a known model, so analyses have
 ground truth: with ``model="Q-OBS-P"`` it picks goal g with probability
 proportional to exp(rationality * (d(s0, g) - d(q, g))) (the DESIGN's goal
 inference, rationality 1 being the model itself); with ``model="Q-OBS-D"``
-proportional to exp(-rationality * d(q, g)). With probability ``lapse`` it
+proportional to exp(-rationality * sigma * d(q, g)) with sigma = 0.3 (so rationality 1
+is each model itself). With probability ``lapse`` it
 picks uniformly instead. Response times are log-normal. In stop-when-you-know
 tasks it stops at the first point where its belief in one goal reaches
 ``stop_confidence``.
@@ -89,7 +90,7 @@ def goal_beliefs(
     here = env.index(tuple(cells[-1]))
     d = env.goal_distances
     if model == "Q-OBS-D":
-        logits = [-rationality * float(d[here, g]) for g in range(len(goals))]
+        logits = [-rationality * 0.3 * float(d[here, g]) for g in range(len(goals))]
     elif model == "Q-OBS-P":
         start = env.start_index
         logits = [rationality * float(d[start, g] - d[here, g]) for g in range(len(goals))]

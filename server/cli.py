@@ -13,10 +13,7 @@ from typing import Any
 
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
 from legibility.observers import ALGORITHMS
-
-
-class CliError(Exception):
-    """A user error: printed as one line, exit status 2."""
+from server.errors import CliError
 
 
 def _json_safe(value: Any) -> Any:

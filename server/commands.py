@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from server.errors import CliError
 from server.settings import DEFAULT_DATABASE_URL
 
 
@@ -43,7 +44,6 @@ def _admin_token(url: str) -> str:
 def cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
-    from server.cli import CliError
     from server.db import Database
     from server.migrate import upgrade
 
@@ -104,7 +104,6 @@ def cmd_bots(args: argparse.Namespace) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> None:
-    from server.cli import CliError
     from server.db import Database
     from server.errors import ApiError
     from server.export import export_tables, payments_table
@@ -134,6 +133,18 @@ def cmd_export(args: argparse.Namespace) -> None:
             path.write_text(frame.to_json(orient="records", indent=2))
         written.append(str(path))
     print(json.dumps({"study": args.study, "files": written}, indent=2))
+
+
+def cmd_analyze(args: argparse.Namespace) -> None:
+    from analysis.report import analyze, study_slugs
+
+    url = _database_url(args)
+    known = study_slugs(url)
+    missing = [s for s in args.study or [] if s not in known]
+    if missing:
+        raise CliError(f"--study: no study {missing[0]!r} in {url}")
+    analyze(url, args.out, args.study or None)
+    print(json.dumps({"report": str(Path(args.out) / "report.md"), "studies": args.study or known}, indent=2))
 
 
 def register_server_commands(sub: Any) -> None:
@@ -172,3 +183,9 @@ def register_server_commands(sub: Any) -> None:
     p.add_argument("--include-pilot", action="store_true")
     p.add_argument("--payments", action="store_true", help="also write payments (platform ids)")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("analyze", help="human vs model observers: a Markdown report with figures")
+    p.add_argument("--db", help="SQLAlchemy URL")
+    p.add_argument("--out", required=True)
+    p.add_argument("--study", nargs="+", help="study slugs (default: all)")
+    p.set_defaults(func=cmd_analyze)

@@ -10,6 +10,10 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 
+class CliError(Exception):
+    """A user error on the command line: printed as one line, exit status 2."""
+
+
 class ApiError(Exception):
     """A refused request; raising it rolls the transaction back."""
 

@@ -44,7 +44,7 @@ TABLES: dict[str, list[str]] = {
     ],
     "snippets": [
         "snippet", "kind", "mode", "label", "position", "run", "condition", "episode", "prefix_steps",
-        "cells", "target_goal", "guesses", "target_guesses", "status", "o_hat", "reused_from",
+        "cells", "trajectory", "target_goal", "guesses", "target_guesses", "status", "o_hat", "reused_from",
         "created_at", "resolved_at",
     ],
     "participants": [
@@ -118,7 +118,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
     for s in snippets.values():
         rows["snippets"].append(
             [s.id, s.kind, s.mode, s.label, s.position, s.run_id, cond_of(s.run_id), s.episode, len(s.cells) - 1,
-             json.dumps(s.cells), s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat,
+             json.dumps(s.cells), json.dumps(s.trajectory) if s.trajectory else None, s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat,
              s.reused_from_id, _iso(s.created_at), _iso(s.resolved_at)]
         )  # fmt: skip
     for p in participants.values():

@@ -127,6 +127,8 @@ class Snippet(Base):
     episode: Mapped[int | None]
     step: Mapped[int | None]
     cells: Mapped[list[Any]]
+    trajectory: Mapped[list[Any] | None]
+    """Judgement snippets: the whole trajectory this is a prefix of."""
     prefix_key: Mapped[str] = mapped_column(String(64), index=True)
     target_goal: Mapped[int]
     """Index in the environment's goals of the right answer (never sent to participants)."""

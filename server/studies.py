@@ -94,7 +94,8 @@ def create_study(
                 session.add(
                     Snippet(
                         study_id=study.id, kind="judgement", mode=config.mode, label=label,
-                        position=position, step=length, cells=cells, prefix_key=prefix_key(env, cells),
+                        position=position, step=length, cells=cells, trajectory=[list(c) for c in path],
+                        prefix_key=prefix_key(env, cells),
                         target_goal=env.target, guesses_needed=0, created_at=now,
                     )
                 )  # fmt: skip

@@ -1,0 +1,164 @@
+"""Analysis against data with known ground truth: bots that follow a known
+observer model at a known rationality, over real HTTP."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import nbformat
+import numpy as np
+import pytest
+from nbclient import NotebookClient
+from scipy import stats
+
+from analysis.data import GUESS_COLUMNS, TRAJECTORY_COLUMNS, load_study
+from analysis.judgement import spearman, trajectory_legibility
+from analysis.models import compare_models
+from analysis.outcomes import learning_outcomes
+from tests.analysis_data import make_database
+from tests.conftest import ROOT
+
+RATIONALITY = 2.0
+
+
+@pytest.fixture(scope="module")
+def p_database(tmp_path_factory):
+    return make_database(tmp_path_factory.mktemp("p"), model="Q-OBS-P", rationality=RATIONALITY)
+
+
+@pytest.fixture(scope="module")
+def d_database(tmp_path_factory):
+    return make_database(tmp_path_factory.mktemp("d"), model="Q-OBS-D", rationality=RATIONALITY, bots=30)
+
+
+def test_tidy_tables_have_the_documented_columns(p_database):
+    data = load_study(p_database, "judge")
+    assert list(data.guesses.columns[: len(GUESS_COLUMNS)]) == list(GUESS_COLUMNS)
+    assert len(data.guesses) == 60 * 24
+    assert data.guesses["prefix_length"].between(1, data.guesses["trajectory_length"].max()).all()
+    p = data.guesses["p_target_Q-OBS-P"]
+    assert ((p > 0) & (p < 1)).all()
+    learning = load_study(p_database, "learn")
+    assert list(learning.trajectories.columns) == list(TRAJECTORY_COLUMNS)
+    human = learning.trajectories[learning.trajectories["observer"] == "human"]
+    assert (human["human_share"] > 0).all()
+
+
+def test_q_obs_p_bots_recover_their_rationality_and_model(p_database):
+    models = compare_models(load_study(p_database, "judge").guesses).set_index("model")
+    p = models.loc["Q-OBS-P"]
+    assert p["rank"] == 1
+    assert p["rationality_low"] <= RATIONALITY <= p["rationality_high"]
+    assert p["rationality_high"] - p["rationality_low"] < 3  # an informative interval
+    assert p["lapse"] < 0.1  # the bots lapse 2 % of the time
+
+
+def test_q_obs_d_bots_make_q_obs_d_rank_first(d_database):
+    models = compare_models(load_study(d_database, "judge").guesses).set_index("model")
+    assert models.loc["Q-OBS-D", "rank"] == 1
+    assert (
+        models.loc["Q-OBS-D", "rationality_low"] <= RATIONALITY <= models.loc["Q-OBS-D", "rationality_high"]
+    )
+
+
+def test_statistics_agree_with_scipy_on_the_same_arrays(p_database):
+    learning = load_study(p_database, "learn")
+    outcomes = learning_outcomes(learning.trajectories).set_index("condition")
+    t = learning.trajectories
+    base = t[(t["condition"] == "Q-L") & t["reached"]]["legibility"].to_numpy()
+    for condition in ("human", "Q-OBS-P"):
+        x = t[(t["condition"] == condition) & t["reached"]]["legibility"].to_numpy()
+        if len(x) and len(base):
+            ref = stats.mannwhitneyu(x, base, alternative="two-sided")
+            assert outcomes.loc[condition, "u_statistic"] == ref.statistic
+            assert outcomes.loc[condition, "p_value"] == pytest.approx(ref.pvalue, rel=1e-10)
+    legib = trajectory_legibility(load_study(p_database, "judge"))
+    rho = spearman(legib["human_legibility"].to_numpy(), legib["model_legibility"].to_numpy())
+    ref = stats.spearmanr(legib["human_legibility"], legib["model_legibility"])
+    assert rho.rho == pytest.approx(ref.statistic) and rho.p_value == pytest.approx(ref.pvalue)
+    assert rho.ci[0] <= rho.rho <= rho.ci[1]
+    assert rho.rho > 0.5  # bots read trajectories the way the model does
+
+
+def _table(report: str, heading: str) -> list[dict[str, str]]:
+    lines = report.split(heading, 1)[1].splitlines()
+    rows = [line for line in lines if line.startswith("|")]
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    block = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        block.append([c.strip() for c in line.strip("|").split("|")])
+    assert rows
+    header, body = block[0], block[2:]
+    return [dict(zip(header, row, strict=True)) for row in body]
+
+
+def test_report_numbers_equal_the_functions(p_database, tmp_path):
+    out = tmp_path / "report"
+    proc = subprocess.run(
+        [sys.executable, "-m", "server.cli", "analyze", "--db", p_database, "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["studies"] == ["judge", "learn"]
+    report = (out / "report.md").read_text()
+    for figure in (
+        "judge-calibration.png",
+        "judge-human-vs-model.png",
+        "learn-legibility.png",
+        "learn-learning-curves.png",
+    ):
+        assert (out / figure).read_bytes()[:4] == b"\x89PNG"
+        assert f"({figure})" in report
+    models = compare_models(load_study(p_database, "judge").guesses)
+    table = _table(report.split("## judge")[1], "### Human guesses against the model observers")
+    for row, (_, expected) in zip(table, models.iterrows(), strict=True):
+        assert row["model"] == expected["model"]
+        for column in (
+            "rationality",
+            "rationality_low",
+            "rationality_high",
+            "log_likelihood",
+            "aic",
+            "brier",
+        ):
+            assert float(row[column]) == pytest.approx(expected[column], rel=1e-5)
+    outcomes = learning_outcomes(load_study(p_database, "learn").trajectories)
+    table = _table(report.split("## learn")[1], "### Learning outcomes")
+    for row, (_, expected) in zip(table, outcomes.iterrows(), strict=True):
+        assert row["condition"] == expected["condition"] and int(row["successes"]) == expected["successes"]
+        if np.isfinite(expected["mean_legibility"]):
+            assert float(row["mean_legibility"]) == pytest.approx(expected["mean_legibility"], rel=1e-5)
+    unknown = subprocess.run([sys.executable, "-m", "server.cli", "analyze", "--db", p_database, "--out", str(out),
+                              "--study", "nope"], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
+    assert unknown.returncode == 2 and "nope" in unknown.stderr
+
+
+@pytest.mark.parametrize("name", ["paper_reproduction", "human_vs_model"])
+def test_notebooks_run_top_to_bottom(p_database, name, monkeypatch):
+    path = ROOT / "analysis" / "notebooks" / f"{name}.ipynb"
+    notebook = nbformat.read(path, as_version=4)
+    assert all(not cell.get("outputs") for cell in notebook.cells if cell.cell_type == "code"), (
+        "commit without outputs"
+    )
+    monkeypatch.setenv("LEGIBILITY_ANALYSIS_DB", p_database)
+    monkeypatch.setenv("LEGIBILITY_ANALYSIS_JUDGEMENT", "judge")
+    monkeypatch.setenv("LEGIBILITY_ANALYSIS_LEARNING", "learn")
+    monkeypatch.setenv("LEGIBILITY_NOTEBOOK_SESSIONS", "20")
+    monkeypatch.setenv("PYTHONPATH", str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    started = time.monotonic()
+    NotebookClient(
+        notebook, timeout=120, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}
+    ).execute()
+    assert time.monotonic() - started < 60
+    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    if name == "paper_reproduction":
+        assert any("0.388" in str(o.get("data", {}).get("text/plain", "")) for o in outputs)
+    else:
+        assert any("Q-OBS-P" in str(o.get("data", {}).get("text/plain", "")) for o in outputs)
