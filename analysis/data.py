@@ -119,36 +119,58 @@ def _guesses(
 ) -> pd.DataFrame:
     responses = tables["responses"]
     snippets = tables["snippets"].set_index("snippet")
-    rows = []
-    features: dict[str, list[np.ndarray]] = {m: [] for m in MODELS}
-    for r in responses.itertuples(index=False):
-        s = snippets.loc[r.snippet]
-        cells = json.loads(s["cells"])
-        shown = cells
-        if r.mode == "stop" and not pd.isna(r.stop_step):
-            shown = cells[: int(r.stop_step) + 1]
+    cells_of = {sid: json.loads(c) for sid, c in snippets["cells"].items()}
+    stop = responses["stop_step"].where(responses["mode"] == "stop")
+    shown_length = [
+        len(cells_of[sid]) - 1 if pd.isna(k) else int(k)
+        for sid, k in zip(responses["snippet"], stop, strict=True)
+    ]
+    # What each model says depends only on the prefix shown: compute it once per prefix.
+    utilities: dict[str, dict[tuple[int, int], np.ndarray]] = {m: {} for m in MODELS}
+    for key in set(zip(responses["snippet"], shown_length, strict=True)):
+        shown = cells_of[key[0]][: key[1] + 1]
         for model in MODELS:
-            features[model].append(goal_utilities(env, shown, model))
-        target = int(r.target_goal)
-        rows.append(
-            {
-                "participant": r.participant, "snippet": int(r.snippet), "label": s["label"],
-                "run": None if pd.isna(r.run) else int(r.run), "condition": r.condition, "kind": r.kind,
-                "mode": r.mode, "prefix_length": len(shown) - 1,
-                "trajectory_length": len(paths.get(s["label"], cells)) - 1,
-                "chosen_goal": int(r.goal), "target_goal": target, "correct": bool(r.correct),
-                "confidence": r.confidence, "response_time_ms": r.response_time_ms,
-                "practice": r.kind == "practice", "attention": r.kind == "attention", "counted": bool(r.counted),
-                "stop_step": r.stop_step, "n_goals": env.n_goals,
-                "p_target_Q-OBS-P": softmax(features["Q-OBS-P"][-1])[target],
-                "p_target_Q-OBS-D": softmax(features["Q-OBS-D"][-1])[target],
-                "legibility_Q-OBS-L": features["Q-OBS-L"][-1][target],
-            }
-        )  # fmt: skip
-    frame = pd.DataFrame(rows, columns=list(GUESS_COLUMNS))
+            utilities[model][key] = goal_utilities(env, shown, model)
+    keys = list(zip(responses["snippet"], shown_length, strict=True))
+    labels = responses["snippet"].map(snippets["label"])
+    target = responses["target_goal"].to_numpy(dtype=int)
+    frame = pd.DataFrame(
+        {
+            "participant": responses["participant"],
+            "snippet": responses["snippet"].astype(int),
+            "label": labels,
+            "run": responses["run"],
+            "condition": responses["condition"],
+            "kind": responses["kind"],
+            "mode": responses["mode"],
+            "prefix_length": shown_length,
+            "trajectory_length": [
+                len(paths.get(label, cells_of[sid])) - 1
+                for label, sid in zip(labels, responses["snippet"], strict=True)
+            ],
+            "chosen_goal": responses["goal"].astype(int),
+            "target_goal": target,
+            "correct": responses["correct"].astype(bool),
+            "confidence": responses["confidence"],
+            "response_time_ms": responses["response_time_ms"],
+            "practice": responses["kind"] == "practice",
+            "attention": responses["kind"] == "attention",
+            "counted": responses["counted"].astype(bool),
+            "stop_step": responses["stop_step"],
+            "n_goals": env.n_goals,
+        }
+    )
     for model in MODELS:
-        frame[f"features_{model}"] = features[model] if rows else []
-    return frame
+        frame[f"features_{model}"] = [utilities[model][k] for k in keys]
+    rows = np.arange(len(frame))
+    if len(frame):
+        frame["p_target_Q-OBS-P"] = softmax(np.stack(frame["features_Q-OBS-P"].to_numpy()))[rows, target]
+        frame["p_target_Q-OBS-D"] = softmax(np.stack(frame["features_Q-OBS-D"].to_numpy()))[rows, target]
+        frame["legibility_Q-OBS-L"] = np.stack(frame["features_Q-OBS-L"].to_numpy())[rows, target]
+    else:
+        for column in ("p_target_Q-OBS-P", "p_target_Q-OBS-D", "legibility_Q-OBS-L"):
+            frame[column] = pd.Series(dtype=float)
+    return frame[[*GUESS_COLUMNS, *(f"features_{m}" for m in MODELS)]]
 
 
 def _trajectories(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:

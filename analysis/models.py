@@ -49,36 +49,60 @@ def _arrays(guesses: pd.DataFrame, model: str) -> tuple[np.ndarray, np.ndarray]:
     return utilities, guesses["chosen_goal"].to_numpy(dtype=int)
 
 
-def log_likelihood(
-    utilities: np.ndarray, chosen: np.ndarray, rationality: float, lapse: float = 0.0
-) -> float:
+def _distinct(utilities: np.ndarray, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Identical (prefix, choice) pairs collapsed into counts: many people judge the
+    same snippets, so the likelihood has far fewer distinct terms than guesses."""
+    rows, counts = np.unique(np.column_stack([utilities, chosen]), axis=0, return_counts=True)
+    return rows[:, :-1], rows[:, -1].astype(int), counts.astype(float)
+
+
+def chosen_probability(utilities: np.ndarray, chosen: np.ndarray, rationality: float) -> np.ndarray:
+    """softmax(rationality * u) of the chosen goal, per guess."""
     z = rationality * utilities
     z = z - z.max(axis=1, keepdims=True)
-    p = np.exp(z)
-    p /= p.sum(axis=1, keepdims=True)
-    p = (1 - lapse) * p + lapse / utilities.shape[1]
-    return float(np.log(p[np.arange(len(chosen)), chosen]).sum())
+    e = np.exp(z)
+    return e[np.arange(len(chosen)), chosen] / e.sum(axis=1)
 
 
-def _best_lapse(utilities: np.ndarray, chosen: np.ndarray, rationality: float) -> tuple[float, float]:
+def log_likelihood(
+    utilities: np.ndarray,
+    chosen: np.ndarray,
+    rationality: float,
+    lapse: float = 0.0,
+    counts: np.ndarray | None = None,
+) -> float:
+    p = chosen_probability(utilities, chosen, rationality)
+    terms = np.log((1 - lapse) * p + lapse / utilities.shape[1])
+    return float(terms.sum() if counts is None else np.dot(counts, terms))
+
+
+def _best_lapse(
+    utilities: np.ndarray, chosen: np.ndarray, rationality: float, counts: np.ndarray
+) -> tuple[float, float]:
+    """The lapse that maximises the likelihood at this rationality, and that likelihood."""
+    p = chosen_probability(utilities, chosen, rationality)
+    uniform = 1.0 / utilities.shape[1]
+
+    def ll(lapse: float) -> float:
+        return float(np.dot(counts, np.log((1 - lapse) * p + lapse * uniform)))
+
     res = optimize.minimize_scalar(
-        lambda e: -log_likelihood(utilities, chosen, rationality, e), bounds=(0.0, 0.5), method="bounded",
-        options={"xatol": 1e-6},
-    )  # fmt: skip
-    # the boundary itself can be the optimum (no lapses at all)
-    at_zero = log_likelihood(utilities, chosen, rationality, 0.0)
+        lambda e: -ll(e), bounds=(0.0, 0.5), method="bounded", options={"xatol": 1e-6}
+    )
+    at_zero = ll(0.0)  # the boundary itself can be the optimum (no lapses at all)
     return (0.0, at_zero) if at_zero >= -res.fun else (float(res.x), float(-res.fun))
 
 
 def fit_model(guesses: pd.DataFrame, model: str) -> ModelFit:
     """Maximum-likelihood rationality and lapse of ``model`` for these guesses."""
-    utilities, chosen = _arrays(guesses, model)
-    if len(chosen) == 0:
+    all_utilities, all_chosen = _arrays(guesses, model)
+    if len(all_chosen) == 0:
         nan = float("nan")
         return ModelFit(model, 0, nan, (nan, nan), nan, nan, nan, nan)
+    utilities, chosen, counts = _distinct(all_utilities, all_chosen)
 
     def profile(beta: float) -> float:
-        return _best_lapse(utilities, chosen, beta)[1]
+        return _best_lapse(utilities, chosen, beta, counts)[1]
 
     grid = np.concatenate([[0.0], np.geomspace(0.02, MAX_RATIONALITY, 40)])
     values = [profile(b) for b in grid]
@@ -88,7 +112,7 @@ def fit_model(guesses: pd.DataFrame, model: str) -> ModelFit:
         lambda b: -profile(b), bounds=(lo, hi), method="bounded", options={"xatol": 1e-5}
     )
     beta = float(res.x) if -res.fun >= values[i] else float(grid[i])
-    lapse, best = _best_lapse(utilities, chosen, beta)
+    lapse, best = _best_lapse(utilities, chosen, beta, counts)
     # 95 % profile interval: 2 (LL_max - LL(beta)) <= chi2_1(0.95) = 3.841
     threshold = best - 3.841458820694124 / 2
 
@@ -103,12 +127,12 @@ def fit_model(guesses: pd.DataFrame, model: str) -> ModelFit:
     )  # fmt: skip
     return ModelFit(
         model=model,
-        n=len(chosen),
+        n=len(all_chosen),
         rationality=beta,
         rationality_ci=(low, high),
         lapse=lapse,
         log_likelihood=best,
-        log_likelihood_raw=log_likelihood(utilities, chosen, 1.0, 0.0),
+        log_likelihood_raw=log_likelihood(utilities, chosen, 1.0, 0.0, counts),
         aic=2 * 2 - 2 * best,
     )
 

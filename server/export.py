@@ -89,8 +89,9 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
     def cond_of(run_id: int | None) -> str | None:
         return conditions[runs[run_id].condition_id].name if run_id in runs else None
 
-    feedback = session.scalars(
-        select(Feedback).join(Run, Run.id == Feedback.run_id).where(Run.study_id == study.id).order_by(Feedback.run_id, Feedback.seq)
+    table = Feedback.__table__
+    feedback = session.execute(
+        select(table).join(Run, Run.id == table.c.run_id).where(Run.study_id == study.id).order_by(table.c.run_id, table.c.seq)
     ).all()  # fmt: skip
     withdrawn: dict[int, int] = {}
     for f in feedback:
@@ -126,8 +127,10 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
             [p.public_id, p.status, p.pilot, _iso(p.consented_at), _iso(p.completed_at), p.practice_done,
              p.tasks_done, p.attention_done, p.attention_failed, p.questionnaire_done]
         )  # fmt: skip
-    for resp in session.scalars(
-        select(Response).where(Response.participant_id.in_(list(participants))).order_by(Response.id)
+    # Plain rows, not ORM objects: a large study has hundreds of thousands of responses.
+    responses = Response.__table__
+    for resp in session.execute(
+        select(responses).where(responses.c.participant_id.in_(list(participants))).order_by(responses.c.id)
     ):
         s = snippets[resp.snippet_id]
         p = participants[resp.participant_id]
