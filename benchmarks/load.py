@@ -36,6 +36,22 @@ ROOT = Path(__file__).resolve().parents[1]
 TOKEN = "load-benchmark-admin-token"
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process and its children (uvicorn workers), from /proc."""
+    total = 0.0
+    tick = os.sysconf("SC_CLK_TCK")
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(entry.name) == pid or int(fields[1]) == pid:
+            total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -57,6 +73,7 @@ async def participant(
     loop = asyncio.get_running_loop()
     while loop.time() < stop_at:
         try:
+            stats["requests"] += 1
             async with client.get(f"{base}/api/v1/participant/task", headers=headers) as got:
                 if got.status != 200:
                     stats["errors"].append(f"task {got.status}")
@@ -73,6 +90,7 @@ async def participant(
             await asyncio.sleep(think)
             response_id = uuid.uuid4().hex
             t0 = time.perf_counter()
+            stats["requests"] += 1
             async with client.post(
                 f"{base}/api/v1/participant/responses",
                 json={"response_id": response_id, "task_id": state["task"]["id"], **answer},
@@ -89,7 +107,7 @@ async def participant(
 
 
 async def drive(base: str, args: argparse.Namespace) -> dict:
-    stats: dict = {"latency": [], "acknowledged": [], "errors": []}
+    stats: dict = {"latency": [], "acknowledged": [], "errors": [], "requests": 0}
     # aiohttp: httpx's connection pool costs the client more CPU than the server uses.
     connector = aiohttp.TCPConnector(limit=args.bots + 10)
     async with aiohttp.ClientSession(connector=connector, timeout=aiohttp.ClientTimeout(total=30)) as client:
@@ -141,8 +159,10 @@ def main() -> None:
         )
         assert created.status_code == 201, created.text
         t0 = time.perf_counter()
+        cpu0 = _cpu_seconds(server.pid)
         stats = asyncio.run(drive(base, args))
         elapsed = time.perf_counter() - t0
+        server_cpu = _cpu_seconds(server.pid) - cpu0
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)
@@ -163,6 +183,10 @@ def main() -> None:
     if len(latency):
         p50, p95, p99 = np.percentile(latency, [50, 95, 99])
         print(f"submit latency ms  p50 {p50:.1f}  p95 {p95:.1f}  p99 {p99:.1f}  max {latency.max():.1f}")
+    per_request = 1000 * server_cpu / max(stats["requests"], 1)
+    print(
+        f"requests {stats['requests']} ({stats['requests'] / elapsed:.1f} / s), server CPU {per_request:.1f} ms each"
+    )
     print(
         f"errors {len(stats['errors'])}  lost responses {len(lost)}  duplicates {len(stored) - len(set(stored))}"
     )

@@ -79,6 +79,8 @@ def cmd_serve(args: argparse.Namespace) -> None:
         workers=args.workers,
         log_level=args.log_level,
         access_log=False,
+        # Participants think for seconds between requests: keep their connections open.
+        timeout_keep_alive=75,
     )
 
 

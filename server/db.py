@@ -7,24 +7,28 @@ Within one process a lock additionally queues SQLite writers, so that they
 wait on each other in order instead of in SQLite's sleeping busy handler;
 correctness never depends on it.
 
-A transaction begins and ends inside one function call (``with
-db.transaction()`` in the route), never across a FastAPI dependency with
-``yield``: those run their enter and exit code in separate worker threads,
-and a transaction that needs a second thread to commit can deadlock a busy
-thread pool.
+A transaction begins and ends inside one function call (``db.run(work)``
+in the route), never across a FastAPI dependency with ``yield``: those run
+their enter and exit code in separate worker threads, and a transaction that
+needs a second thread to commit can deadlock a busy thread pool.
 """
 
 from __future__ import annotations
 
+import asyncio
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+import anyio.to_thread
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
+
+T = TypeVar("T")
 
 
 def is_sqlite(engine: Engine) -> bool:
@@ -65,6 +69,9 @@ class Database:
         self.engine = make_engine(url)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._writer = threading.Lock() if is_sqlite(self.engine) else None
+        self._executor = (
+            ThreadPoolExecutor(1, thread_name_prefix="sqlite") if is_sqlite(self.engine) else None
+        )
 
     @contextmanager
     def transaction(self) -> Iterator[Session]:
@@ -78,5 +85,22 @@ class Database:
             if self._writer is not None:
                 self._writer.release()
 
+    async def run(self, work: Callable[[Session], T]) -> T:
+        """Run ``work(session)`` in one transaction off the event loop and return its result.
+
+        On SQLite every unit of work of this process runs on one thread, in
+        arrival order: writers cannot run in parallel anyway, and a queue costs
+        less than dozens of threads contending for the lock (and the GIL).
+        """
+        if self._executor is None:
+            return await anyio.to_thread.run_sync(self._run, work)
+        return await asyncio.get_running_loop().run_in_executor(self._executor, self._run, work)
+
+    def _run(self, work: Callable[[Session], T]) -> T:
+        with self.transaction() as session:
+            return work(session)
+
     def dispose(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
         self.engine.dispose()

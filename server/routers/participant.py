@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter
+from sqlalchemy.orm import Session
 
 from server.deps import DatabaseDep, TokenDep
 from server.models import utcnow
@@ -50,19 +51,23 @@ def join_study(slug: str, body: JoinRequest, db: DatabaseDep) -> dict[str, Any]:
 
 
 @router.get("/participant/task")
-def get_task(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+async def get_task(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
-    with db.transaction() as session:
-        participant = authenticate(session, token)
-        return next_task(session, participant=participant, now=utcnow())
+
+    def work(session: Session) -> dict[str, Any]:
+        return next_task(session, participant=authenticate(session, token), now=utcnow())
+
+    return await db.run(work)
 
 
 @router.post("/participant/responses")
-def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     """A guess for a task. Resending the same ``response_id`` is harmless."""
-    with db.transaction() as session:
-        participant = authenticate(session, token)
-        return submit_response(session, participant=participant, body=body, now=utcnow())
+
+    def work(session: Session) -> dict[str, Any]:
+        return submit_response(session, participant=authenticate(session, token), body=body, now=utcnow())
+
+    return await db.run(work)
 
 
 @router.post("/participant/questionnaire")
