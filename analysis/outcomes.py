@@ -11,7 +11,7 @@ from legibility.stats import compare_to_baseline
 #: Columns of :func:`learning_outcomes`.
 OUTCOME_COLUMNS = (
     "condition", "observer", "runs", "successes", "success_rate", "mean_legibility", "sem",
-    "human_share", "baseline", "u_statistic", "p_value", "p_holm", "rank_biserial",
+    "human_share", "fallback_share", "baseline", "u_statistic", "p_value", "p_holm", "rank_biserial",
 )  # fmt: skip
 
 
@@ -42,7 +42,10 @@ def learning_outcomes(trajectories: pd.DataFrame, *, baseline: str | None = None
                 "condition": c, "observer": part["observer"].iloc[0], "runs": len(part), "successes": len(x),
                 "success_rate": len(x) / len(part), "mean_legibility": float(np.mean(x)) if len(x) else np.nan,
                 "sem": float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else np.nan,
-                "human_share": float(part["human_share"].mean()), "baseline": baseline,
+                "human_share": float(part["human_share"].mean()),
+                # of a human condition's updates, the share a model gave instead of people
+                "fallback_share": float(1 - part["human_share"].mean()) if part["observer"].iloc[0] == "human" else np.nan,
+                "baseline": baseline,
                 "u_statistic": t["u_statistic"] if t is not None else np.nan,
                 "p_value": t["p_value"] if t is not None else np.nan,
                 "p_holm": t["p_holm"] if t is not None else np.nan,

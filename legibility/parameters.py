@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, ClassVar
 
 
 @dataclass(frozen=True, kw_only=True)
 class LearningParameters:
     """Everything that defines how one learner learns, besides its observer."""
+
+    # Read by pydantic when a study config embeds these parameters: unknown keys are errors.
+    __pydantic_config__: ClassVar[dict[str, Any]] = {"extra": "forbid"}
 
     alpha: float = 0.9
     """Q-learning step size."""

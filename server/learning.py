@@ -43,7 +43,7 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
     are compared on common random numbers (same initial Q-tables).
     """
     env = config.env()
-    params = config.parameters.to_parameters()
+    params = config.parameters
     now = utcnow()
     for condition_config in config.conditions:
         condition = Condition(

@@ -19,26 +19,6 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class LearningParametersModel(Strict):
-    """DESIGN section 3 defaults."""
-
-    alpha: float = Field(0.9, gt=0, le=1)
-    gamma: float = Field(0.9, ge=0, le=1)
-    epsilon: float = Field(0.1, ge=0, le=1)
-    beta1: float = 0.1
-    beta2: float = 2.0
-    sigma: float = Field(0.3, ge=0)
-    reward_goal: float = 0.0
-    reward_step: float = -0.1
-    reward_revisit: float = -0.2
-    q_init_low: float = 0.0
-    q_init_high: float = 2.0
-    max_steps: int = Field(1000, ge=1, le=100_000)
-
-    def to_parameters(self) -> LearningParameters:
-        return LearningParameters(**self.model_dump())
-
-
 class ConditionConfig(Strict):
     name: str | None = Field(None, max_length=64, description="Defaults to the observer's name.")
     observer: ObserverName
@@ -155,7 +135,9 @@ class LearningStudyConfig(StudyBase):
     conditions: list[ConditionConfig] = Field(min_length=1)
     episodes: int = Field(120, ge=1, le=10_000)
     seed: int = Field(0, ge=0)
-    parameters: LearningParametersModel = LearningParametersModel()
+    parameters: LearningParameters = Field(
+        default_factory=LearningParameters, description="DESIGN section 3 defaults."
+    )
     human_feedback: HumanFeedbackPolicy = HumanFeedbackPolicy()
 
     @model_validator(mode="after")

@@ -17,7 +17,7 @@ from legibility.experiment import ExperimentConfig
 from server.db import Database
 from server.migrate import upgrade
 from server.models import Condition, Run, Study, utcnow
-from server.schemas import LearningParametersModel, LearningStudyConfig
+from server.schemas import LearningStudyConfig
 
 
 def store_simulation(
@@ -36,7 +36,6 @@ def store_simulation(
         for env_name, env_configs in by_env.items():
             slug = f"{prefix}-{env_name}".lower()[:63]
             first = env_configs[0]
-            params = LearningParametersModel(**first.learning_parameters.to_dict())
             env = first.environment
             study_config = LearningStudyConfig(
                 slug=slug,
@@ -45,7 +44,7 @@ def store_simulation(
                 conditions=[{"observer": c.algorithm, "runs": c.sessions} for c in env_configs],
                 episodes=first.episodes,
                 seed=first.seed,
-                parameters=params,
+                parameters=first.learning_parameters,
             )
             with db.transaction() as session:
                 study = Study(

@@ -9,6 +9,16 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: A 3x3 grid whose wall makes the shortest path to goal 0 longer than the Manhattan distance.
+WALLED = {
+    "name": "walled",
+    "rows": 3,
+    "cols": 3,
+    "start": [2, 0],
+    "goals": [[0, 0], [2, 2]],
+    "walls": [[1, 0]],
+}
+
 
 def run_cli(*args: str, check: bool = True, env: dict[str, str] | None = None, timeout: float = 300):
     """Run the ``legibility`` command the way a user does: a separate process."""

@@ -22,7 +22,7 @@ from analysis.outcomes import learning_outcomes
 from tests.analysis_data import make_database
 from tests.conftest import ROOT
 
-RATIONALITY = 2.0
+RATIONALITY = 1.0  # the observer model itself; higher values leave the upper bound loose
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,7 @@ def test_q_obs_p_bots_recover_their_rationality_and_model(p_database):
     p = models.loc["Q-OBS-P"]
     assert p["rank"] == 1
     assert p["rationality_low"] <= RATIONALITY <= p["rationality_high"]
-    assert p["rationality_high"] - p["rationality_low"] < 3  # an informative interval
+    assert p["rationality_high"] - p["rationality_low"] < 1  # an informative interval
     assert p["lapse"] < 0.1  # the bots lapse 2 % of the time
 
 

@@ -299,3 +299,33 @@ def test_experimenter_creates_a_study_watches_progress_and_downloads_the_export(
     archive = zipfile.ZipFile(io.BytesIO(path.read_bytes()))
     assert "responses.csv" in archive.namelist()
     assert archive.read("responses.csv").decode().count("\n") > 5
+
+
+def test_stop_when_you_know_double_clicks_and_a_phone_screen(server, browser):
+    path = [[8, 4], [7, 4], [7, 5], [7, 6], [6, 6], [5, 6], [4, 6], [3, 6], [2, 6], [2, 7]]
+    create(server, {"kind": "judgement", "slug": "stop-web", "mode": "stop", "trajectories": [{"path": path}], "ask_confidence": True,
+                    "tasks_per_participant": 1})  # fmt: skip
+    context = browser.new_context(viewport={"width": 390, "height": 844}, device_scale_factor=2, is_mobile=True,
+                                  has_touch=True)  # fmt: skip
+    page = context.new_page()
+    before = {r.response_id for r in stored_responses(server)}
+    page.goto(f"{server.base}/s/stop-web?PROLIFIC_PID=phone-1")
+    page.get_by_role("button", name="I agree").click()
+    page.get_by_role("button", name="Start").click()
+    page.wait_for_selector("#task:not([hidden])")
+    assert page.locator("#stop").is_visible() and page.locator("#replay").is_hidden()
+    time.sleep(0.8)  # let a few steps play, then stop with the space bar
+    page.keyboard.press(" ")
+    page.wait_for_selector("#choices button:not([disabled])")
+    shown = page.evaluate("document.querySelector('#grid .trail').getAttribute('points').split(' ').length")
+    assert 2 <= shown < len(path)
+    no_overflow = page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
+    assert no_overflow, "the page must not scroll sideways on a phone"
+    shot(page, "08-phone-stop")
+    page.locator("#choices button").first.dblclick()  # a double click answers once
+    page.locator("#confidence-buttons button").nth(3).dblclick()
+    page.wait_for_selector("#done:not([hidden])")
+    new = [r for r in stored_responses(server) if r.response_id not in before]
+    assert len(new) == 1
+    assert new[0].stop_step == shown - 1 and new[0].stop_time_ms > 0
+    context.close()

@@ -6,15 +6,7 @@ from gymnasium.utils.env_checker import check_env
 
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment
 from legibility.gym_env import GridEnv
-
-WALLED = {
-    "name": "walled",
-    "rows": 3,
-    "cols": 3,
-    "start": [2, 0],
-    "goals": [[0, 0], [2, 2]],
-    "walls": [[1, 0]],
-}
+from tests.conftest import WALLED
 
 
 def test_presets_match_design():

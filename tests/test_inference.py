@@ -12,15 +12,8 @@ from legibility.inference import (
     prefix_legibilities,
 )
 from legibility.observers import CellTables, Prefixes, make_observer
+from tests.conftest import WALLED
 
-WALLED = {
-    "name": "walled",
-    "rows": 3,
-    "cols": 3,
-    "start": [2, 0],
-    "goals": [[0, 0], [2, 2]],
-    "walls": [[1, 0]],
-}
 E = math.e
 
 
