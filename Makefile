@@ -32,6 +32,7 @@ reproduce: install
 bench: install
 	$(PY) benchmarks/simulate.py
 	$(PY) benchmarks/load.py
+	$(PY) benchmarks/analysis.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
