@@ -271,7 +271,7 @@ def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> Non
     rows: list[dict[str, Any]] = []
     _apply(session, run, learner, o_hat, source, snippet.id, guesses, rows)
     session.execute(insert(Feedback), rows)
-    run.waiting_snippet_id = None
+    # advance() points waiting_snippet_id at the next snippet (or clears it when done)
     advance(session, run=run, learner=learner, observer="human", config=config, now=now)
 
 

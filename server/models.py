@@ -167,6 +167,9 @@ class Participant(Base):
     attention_failed: Mapped[int] = mapped_column(default=0)
     questionnaire_done: Mapped[bool] = mapped_column(default=False)
 
+    # Every request of a participant needs their study: load it in the same query.
+    study: Mapped[Study] = relationship(lazy="joined", innerjoin=True)
+
 
 class Identity(Base):
     """Recruitment-platform ids of a participant; only the payments export reads them."""
@@ -213,6 +216,8 @@ class Assignment(Base):
     status: Mapped[str] = mapped_column(String(16), default="leased")  # leased | answered
     issued_at: Mapped[datetime] = mapped_column(default=utcnow)
     expires_at: Mapped[datetime]
+
+    snippet: Mapped[Snippet] = relationship(lazy="joined", innerjoin=True)
 
     __table_args__ = (
         UniqueConstraint("snippet_id", "participant_id"),

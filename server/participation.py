@@ -15,6 +15,7 @@ from typing import Any
 
 from sqlalchemy import and_, exists, func, select, update
 from sqlalchemy.orm import Session
+from sqlalchemy.orm.attributes import set_committed_value
 
 from legibility.environment import Environment
 from server.errors import ApiError, not_found
@@ -466,7 +467,9 @@ def submit_response(
                 .returning(Snippet.guesses, Snippet.target_guesses)
                 .execution_options(synchronize_session=False)
             ).one()
-            snippet.guesses, snippet.target_guesses = guesses, target_guesses
+            # the row holds these already: record them without marking the object dirty
+            set_committed_value(snippet, "guesses", guesses)
+            set_committed_value(snippet, "target_guesses", target_guesses)
             if snippet.kind == "learning" and snippet.guesses >= snippet.guesses_needed:
                 resolve_snippet(session, snippet=snippet, now=now)
     session.flush()
