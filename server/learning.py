@@ -22,6 +22,7 @@ from legibility.environment import Environment
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.learner import StepLearner
 from legibility.observers import make_observer
+from legibility.parameters import LearningParameters
 from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
 from server.schemas import HumanFeedbackPolicy, LearningStudyConfig
 from server.studies import study_config
@@ -306,7 +307,7 @@ def replay_feedback(state: dict[str, Any], o_hats: list[float]) -> StepLearner:
         seed=state["seed"],
         run=state["run"],
         episodes=state["episodes"],
-        params=StepLearner.from_state(state).params,
+        params=LearningParameters.from_dict(state["params"]),
     )
     for o_hat in o_hats:
         learner.feedback(o_hat)
