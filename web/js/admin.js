@@ -216,7 +216,7 @@ function renderCurves(runs) {
     svg.appendChild(line);
     const span = document.createElement("span");
     span.style.color = colour;
-    span.textContent = `■ ${condition}`;
+    span.textContent = points.length ? `■ ${condition}` : `■ ${condition} (no greedy rollout reaches the target yet)`;
     legend.appendChild(span);
   }
 }
