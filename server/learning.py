@@ -15,7 +15,7 @@ import json
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import insert, select
+from sqlalchemy import bindparam, insert, select
 from sqlalchemy.orm import Session
 
 from legibility.environment import Environment
@@ -144,18 +144,28 @@ def advance(
     run.updated_at = now
 
 
+_REUSABLE = (
+    select(Snippet)
+    .where(
+        Snippet.study_id == bindparam("study_id"),
+        Snippet.kind == "learning",
+        Snippet.prefix_key == bindparam("key"),
+        Snippet.status == "resolved",
+    )
+    .order_by(Snippet.id)
+    .limit(1)
+)
+_LOCK_RUN = (
+    select(Run)
+    .where(Run.id == bindparam("run_id"))
+    .with_for_update()
+    .execution_options(populate_existing=True)
+)
+
+
 def _reusable(session: Session, *, study_id: int, key: str) -> Snippet | None:
-    return session.scalars(
-        select(Snippet)
-        .where(
-            Snippet.study_id == study_id,
-            Snippet.kind == "learning",
-            Snippet.prefix_key == key,
-            Snippet.status == "resolved",
-        )
-        .order_by(Snippet.id)
-        .limit(1)
-    ).first()
+    """An earlier snippet of this study with the same prefix that people resolved."""
+    return session.scalars(_REUSABLE, {"study_id": study_id, "key": key}).first()
 
 
 def _publish(
@@ -238,9 +248,7 @@ def load_learning_config(study: Study) -> LearningStudyConfig:
 
 def lock_run(session: Session, run_id: int) -> Run | None:
     """The run row, locked for this transaction (PostgreSQL; SQLite holds the write lock already)."""
-    return session.scalars(
-        select(Run).where(Run.id == run_id).with_for_update().execution_options(populate_existing=True)
-    ).first()
+    return session.scalars(_LOCK_RUN, {"run_id": run_id}).first()
 
 
 def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> None:

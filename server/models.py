@@ -41,7 +41,7 @@ class Study(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     slug: Mapped[str] = mapped_column(String(64), unique=True)
     kind: Mapped[str] = mapped_column(String(16))  # learning | judgement | simulation
-    config: Mapped[dict[str, Any]]
+    config: Mapped[dict[str, Any]] = mapped_column(deferred=True)  # parsed once per process: see study_config
     status: Mapped[str] = mapped_column(String(16), default="active")  # active | paused
     pilot: Mapped[bool] = mapped_column(default=False)
     exclusive_group: Mapped[str | None] = mapped_column(String(64), index=True)

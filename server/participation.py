@@ -13,7 +13,7 @@ import secrets
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, exists, func, select, update
+from sqlalchemy import and_, bindparam, exists, func, select, update
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
@@ -55,6 +55,47 @@ def hash_token(token: str) -> str:
 def _aware(moment: datetime) -> datetime:
     # SQLite returns naive datetimes; every stored time is UTC.
     return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
+
+
+# Statements every request runs, built once (constructing and keying them per call
+# costs more than executing them).
+_BY_TOKEN = select(Participant).where(Participant.token_hash == bindparam("token_hash"))
+_CURRENT_LEASE = (
+    select(Assignment)
+    .where(
+        Assignment.participant_id == bindparam("participant_id"),
+        Assignment.status == "leased",
+        Assignment.expires_at > bindparam("now"),
+    )
+    .order_by(Assignment.id)
+    .limit(1)
+)
+_RESPONSE_BY_ID = select(Response).where(Response.response_id == bindparam("response_id"))
+_ASSIGNMENT_BY_PUBLIC_ID = select(Assignment).where(Assignment.public_id == bindparam("public_id"))
+_NEXT_LEARNING_SNIPPET = (
+    select(Snippet)
+    .where(
+        Snippet.study_id == bindparam("study_id"),
+        Snippet.kind == "learning",
+        Snippet.status == "open",
+        ~exists().where(
+            Assignment.snippet_id == Snippet.id, Assignment.participant_id == bindparam("participant_id")
+        ),
+        Snippet.guesses
+        + select(func.count())
+        .select_from(Assignment)
+        .where(
+            Assignment.snippet_id == Snippet.id,
+            Assignment.status == "leased",
+            Assignment.expires_at > bindparam("now"),
+        )
+        .scalar_subquery()
+        < Snippet.guesses_needed,
+    )
+    .order_by(Snippet.created_at, Snippet.id)
+    .limit(1)
+    .with_for_update(skip_locked=True)
+)
 
 
 # ------------------------------------------------------------------------ join
@@ -143,9 +184,7 @@ def _joined(participant: Participant, token: str, *, resumed: bool) -> dict[str,
 def authenticate(session: Session, token: str | None) -> Participant:
     if not token:
         raise ApiError(401, "unauthorized", "a participant token is required (Authorization: Bearer ...)")
-    participant = session.scalars(
-        select(Participant).where(Participant.token_hash == hash_token(token))
-    ).first()
+    participant = session.scalars(_BY_TOKEN, {"token_hash": hash_token(token)}).first()
     if participant is None:
         raise ApiError(401, "unauthorized", "unknown participant token")
     return participant
@@ -168,12 +207,7 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
     if study.status != "active":
         return {"status": "wait", "retry_after": 10.0, "reason": "the study is paused"}
 
-    current = session.scalars(
-        select(Assignment)
-        .where(Assignment.participant_id == participant.id, _lease_query_active(now))
-        .order_by(Assignment.id)
-        .limit(1)
-    ).first()
+    current = session.scalars(_CURRENT_LEASE, {"participant_id": participant.id, "now": now}).first()
     if current is not None:
         snippet = session.get(Snippet, current.snippet_id)
         assert snippet is not None
@@ -259,20 +293,8 @@ def _next_learning_snippet(
     session: Session, study: Study, participant: Participant, now: datetime
 ) -> Snippet | None:
     """The oldest open snippet this participant has not seen that still needs guesses."""
-    query = (
-        select(Snippet)
-        .where(
-            Snippet.study_id == study.id,
-            Snippet.kind == "learning",
-            Snippet.status == "open",
-            _not_seen_by(participant),
-            Snippet.guesses + _active_leases(now) < Snippet.guesses_needed,
-        )
-        .order_by(Snippet.created_at, Snippet.id)
-        .limit(1)
-        .with_for_update(skip_locked=True)
-    )
-    return session.scalars(query).first()
+    params = {"study_id": study.id, "participant_id": participant.id, "now": now}
+    return session.scalars(_NEXT_LEARNING_SNIPPET, params).first()
 
 
 def _next_judgement_snippet(
@@ -388,7 +410,7 @@ def submit_response(
     session: Session, *, participant: Participant, body: ResponseRequest, now: datetime
 ) -> dict[str, Any]:
     """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing."""
-    existing = session.scalars(select(Response).where(Response.response_id == body.response_id)).first()
+    existing = session.scalars(_RESPONSE_BY_ID, {"response_id": body.response_id}).first()
     if existing is not None:
         same_task = session.scalar(
             select(Assignment.public_id).where(Assignment.id == existing.assignment_id)
@@ -398,7 +420,7 @@ def submit_response(
         return _ack(session, existing, participant, duplicate=True)
     if participant.status == "withdrawn":
         raise ApiError(409, "withdrawn", "this participation was withdrawn")
-    assignment = session.scalars(select(Assignment).where(Assignment.public_id == body.task_id)).first()
+    assignment = session.scalars(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id}).first()
     if assignment is None:
         raise ApiError(404, "unknown_task", f"task {body.task_id!r} not found")
     if assignment.participant_id != participant.id:

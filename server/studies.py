@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import secrets
 from datetime import datetime, timedelta
-from functools import lru_cache
 from typing import Any
 
 from pydantic import TypeAdapter
@@ -29,14 +27,22 @@ from server.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase,
 _config_adapter: TypeAdapter[LearningStudyConfig | JudgementStudyConfig] = TypeAdapter(StudyConfig)
 
 
+_configs: dict[tuple[Any, ...], LearningStudyConfig | JudgementStudyConfig] = {}
+
+
 def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
-    """The validated config of a study (configs never change once a study exists)."""
-    return _parse_config(json.dumps(study.config, sort_keys=True))
+    """The validated config of a study.
 
-
-@lru_cache(maxsize=256)
-def _parse_config(text: str) -> LearningStudyConfig | JudgementStudyConfig:
-    return _config_adapter.validate_json(text)
+    Configs never change once a study exists, so each is parsed once per process;
+    the config column is deferred and only read on a miss.
+    """
+    key = (study.id, study.slug, study.created_at)
+    config = _configs.get(key)
+    if config is None:
+        if len(_configs) > 1024:
+            _configs.clear()
+        config = _configs[key] = _config_adapter.validate_python(study.config)
+    return config
 
 
 def get_study(session: Session, slug: str) -> Study:

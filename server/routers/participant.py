@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter
+from fastapi.responses import ORJSONResponse
 from sqlalchemy.orm import Session
 
 from server.deps import DatabaseDep, TokenDep
@@ -50,24 +51,26 @@ def join_study(slug: str, body: JoinRequest, db: DatabaseDep) -> dict[str, Any]:
         return join(session, slug=slug, request=body, now=utcnow())
 
 
-@router.get("/participant/task")
-async def get_task(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+# The two routes every participant calls in a loop answer with orjson directly:
+# their payloads are plain JSON already, and skipping re-validation saves CPU.
+@router.get("/participant/task", response_class=ORJSONResponse)
+async def get_task(db: DatabaseDep, token: TokenDep) -> ORJSONResponse:
     """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
 
     def work(session: Session) -> dict[str, Any]:
         return next_task(session, participant=authenticate(session, token), now=utcnow())
 
-    return await db.run(work)
+    return ORJSONResponse(await db.run(work))
 
 
-@router.post("/participant/responses")
-async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+@router.post("/participant/responses", response_class=ORJSONResponse)
+async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> ORJSONResponse:
     """A guess for a task. Resending the same ``response_id`` is harmless."""
 
     def work(session: Session) -> dict[str, Any]:
         return submit_response(session, participant=authenticate(session, token), body=body, now=utcnow())
 
-    return await db.run(work)
+    return ORJSONResponse(await db.run(work))
 
 
 @router.post("/participant/questionnaire")
