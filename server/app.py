@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -61,6 +62,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # Requests allocate many short-lived ORM objects: move what start-up built
+        # out of the collector's way and collect the young generation less often.
+        gc.freeze()
+        gc.set_threshold(20_000, 20, 50)
         app.state.db = Database(settings.database_url)
         worker = (
             BackgroundWorker(app.state.db, settings.worker_interval) if settings.background_worker else None

@@ -52,6 +52,9 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.execute("PRAGMA busy_timeout=30000")
         cursor.execute("PRAGMA foreign_keys=ON")
+        # Checkpoints (with their fsync) happen in the background worker, not in a
+        # request; the high automatic threshold is only a safety net.
+        cursor.execute("PRAGMA wal_autocheckpoint=20000")
         cursor.close()
 
     @event.listens_for(engine, "begin")
@@ -99,6 +102,14 @@ class Database:
     def _run(self, work: Callable[[Session], T]) -> T:
         with self.transaction() as session:
             return work(session)
+
+    def checkpoint(self) -> None:
+        """Copy the SQLite write-ahead log into the database without blocking anyone."""
+        if is_sqlite(self.engine):
+            # On the driver connection itself: a checkpoint cannot run inside the
+            # BEGIN IMMEDIATE that SQLAlchemy would open first.
+            with self.engine.connect() as connection:
+                connection.connection.driver_connection.execute("PRAGMA wal_checkpoint(PASSIVE)")
 
     def dispose(self) -> None:
         if self._executor is not None:

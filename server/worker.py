@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 from sqlalchemy import select
 
@@ -80,10 +81,16 @@ class BackgroundWorker:
         self._stop.set()
         self._thread.join(timeout=10)
 
+    CHECKPOINT_SECONDS = 5.0
+
     def _loop(self) -> None:
+        last_checkpoint = time.monotonic()
         while not self._stop.is_set():
             try:
                 busy = run_once(self.db)
+                if time.monotonic() - last_checkpoint > self.CHECKPOINT_SECONDS:
+                    self.db.checkpoint()
+                    last_checkpoint = time.monotonic()
             except Exception:  # keep serving; the next pass retries
                 log.exception("background pass failed")
                 busy = 0

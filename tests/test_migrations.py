@@ -1,6 +1,6 @@
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import inspect
+from sqlalchemy import inspect, text
 
 from server.db import make_engine
 from server.migrate import downgrade, upgrade
@@ -32,3 +32,18 @@ def test_sqlite_connections_use_wal_and_foreign_keys(tmp_path):
                    ("journal_mode", "synchronous", "busy_timeout", "foreign_keys")}  # fmt: skip
     assert pragmas == {"journal_mode": "wal", "synchronous": 1, "busy_timeout": 30000, "foreign_keys": 1}
     engine.dispose()
+
+
+def test_sqlite_checkpoint_runs_outside_a_transaction(tmp_path):
+    from server.db import Database
+
+    url = f"sqlite:///{tmp_path / 'c.sqlite'}"
+    upgrade(url)
+    db = Database(url)
+    with db.transaction() as session:
+        session.execute(text("CREATE TABLE t (x INTEGER)"))
+        session.execute(text("INSERT INTO t VALUES (1)"))
+    db.checkpoint()  # would raise "database table is locked" inside BEGIN IMMEDIATE
+    with db.transaction() as session:  # and the data is all there
+        assert session.execute(text("SELECT count(*) FROM t")).scalar() == 1
+    db.dispose()
