@@ -22,7 +22,8 @@ from analysis.outcomes import learning_outcomes
 from tests.analysis_data import make_database
 from tests.conftest import ROOT
 
-RATIONALITY = 1.0  # the observer model itself; higher values leave the upper bound loose
+RATIONALITY = 1.0  # Q-OBS-P bots: the observer model itself; higher values leave the upper bound loose
+D_RATIONALITY = 3.0  # Q-OBS-D's utilities (-0.3 d) are flat at 1: sharper bots tell the models apart
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +33,7 @@ def p_database(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def d_database(tmp_path_factory):
-    return make_database(tmp_path_factory.mktemp("d"), model="Q-OBS-D", rationality=RATIONALITY, bots=30)
+    return make_database(tmp_path_factory.mktemp("d"), model="Q-OBS-D", rationality=D_RATIONALITY, bots=30)
 
 
 def test_tidy_tables_have_the_documented_columns(p_database):
@@ -61,7 +62,7 @@ def test_q_obs_d_bots_make_q_obs_d_rank_first(d_database):
     models = compare_models(load_study(d_database, "judge").guesses).set_index("model")
     assert models.loc["Q-OBS-D", "rank"] == 1
     assert (
-        models.loc["Q-OBS-D", "rationality_low"] <= RATIONALITY <= models.loc["Q-OBS-D", "rationality_high"]
+        models.loc["Q-OBS-D", "rationality_low"] <= D_RATIONALITY <= models.loc["Q-OBS-D", "rationality_high"]
     )
 
 
