@@ -6,7 +6,9 @@ Starts `legibility serve` (one uvicorn worker, a fresh SQLite file), creates a
 learning study whose human condition has one run per bot, and lets the bots
 fetch tasks and answer them for the given time. Like a person, a bot first
 watches the snippet play (``--step-ms`` per step, as the web page animates
-it) and then takes a log-normal decision time (median ``--think-median-ms``). Prints responses per second,
+it) and then takes a log-normal decision time (median ``--think-median-ms``).
+The bots arrive spread over ``--ramp-up`` seconds (0: all at once), then all
+200 work together for ``--seconds``. Prints responses per second,
 the latency of the submit endpoint (p50/p95/p99), errors, and checks that
 every acknowledged response is in the database exactly once.
 """
@@ -67,6 +69,8 @@ async def participant(
     stats: dict,
 ) -> None:
     rng = random.Random(index)
+    # Participants arrive spread over the ramp-up, not all in the same instant.
+    await asyncio.sleep(args.ramp_up * index / max(args.bots, 1))
     async with client.post(f"{base}/api/v1/studies/load/participants",
                            json={"consent": True, "PROLIFIC_PID": f"load-{index}"}) as joined:  # fmt: skip
         headers = {"Authorization": f"Bearer {(await joined.json())['token']}"}
@@ -98,6 +102,7 @@ async def participant(
             ) as sent:
                 body = await sent.read()
             stats["latency"].append(time.perf_counter() - t0)
+            stats["sent_at"].append(t0)
             if sent.status == 200:
                 stats["acknowledged"].append(response_id)
             elif sent.status != 410:  # a lapsed lease is not an error
@@ -107,11 +112,11 @@ async def participant(
 
 
 async def drive(base: str, args: argparse.Namespace) -> dict:
-    stats: dict = {"latency": [], "acknowledged": [], "errors": [], "requests": 0}
+    stats: dict = {"latency": [], "sent_at": [], "acknowledged": [], "errors": [], "requests": 0}
     # aiohttp: httpx's connection pool costs the client more CPU than the server uses.
     connector = aiohttp.TCPConnector(limit=args.bots + 10)
     async with aiohttp.ClientSession(connector=connector, timeout=aiohttp.ClientTimeout(total=30)) as client:
-        stop_at = asyncio.get_running_loop().time() + args.seconds
+        stop_at = asyncio.get_running_loop().time() + args.ramp_up + args.seconds
         await asyncio.gather(*(participant(i, base, client, stop_at, args, stats) for i in range(args.bots)))
     return stats
 
@@ -126,6 +131,7 @@ def main() -> None:
         "--think-median-ms", type=float, default=1500, help="decision time after the animation"
     )
     parser.add_argument("--workers", type=int, default=1, help="uvicorn worker processes")
+    parser.add_argument("--ramp-up", type=float, default=10.0, help="seconds over which the bots arrive")
     parser.add_argument("--step-ms", type=float, default=250, help="animation time per snippet step")
     args = parser.parse_args()
 
@@ -175,7 +181,7 @@ def main() -> None:
     lost = set(stats["acknowledged"]) - set(stored)
     latency = np.array(stats["latency"]) * 1000
     print(
-        f"bots {args.bots}, {elapsed:.1f} s, {args.step_ms:.0f} ms/step animation + {args.think_median_ms:.0f} ms median decision, {args.workers} uvicorn worker(s), SQLite"
+        f"bots {args.bots} arriving over {args.ramp_up:.0f} s, {elapsed:.1f} s, {args.step_ms:.0f} ms/step animation + {args.think_median_ms:.0f} ms median decision, {args.workers} uvicorn worker(s), SQLite"
     )
     print(
         f"responses acknowledged {len(stats['acknowledged'])}  ({len(stats['acknowledged']) / elapsed:.1f} / s)"
@@ -183,6 +189,13 @@ def main() -> None:
     if len(latency):
         p50, p95, p99 = np.percentile(latency, [50, 95, 99])
         print(f"submit latency ms  p50 {p50:.1f}  p95 {p95:.1f}  p99 {p99:.1f}  max {latency.max():.1f}")
+        sent = np.array(stats["sent_at"]) - min(stats["sent_at"])
+        windows = [
+            f"{int(w)}-{int(w) + 10}s: {np.percentile(latency[(sent >= w) & (sent < w + 10)], 99):.0f}"
+            for w in range(0, int(sent.max()) + 1, 10)
+            if ((sent >= w) & (sent < w + 10)).sum() > 10
+        ]
+        print("submit p99 per 10 s window (ms):", ", ".join(windows))
     per_request = 1000 * server_cpu / max(stats["requests"], 1)
     print(
         f"requests {stats['requests']} ({stats['requests'] / elapsed:.1f} / s), server CPU {per_request:.1f} ms each"
