@@ -6,6 +6,7 @@ from __future__ import annotations
 import random
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -75,7 +76,7 @@ def make_database(
             runs = httpx.get(f"{server.base}/api/v1/admin/studies/learn", headers=ADMIN).json()["runs"]
             if all(r["status"] == "done" for r in runs if r["observer"] != "human"):
                 break
-            __import__("time").sleep(0.1)
+            time.sleep(0.1)
     finally:
         server.stop()
     return url

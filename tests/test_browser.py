@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import subprocess
 import sys
 import time
@@ -26,7 +27,7 @@ SHOTS = ROOT / "test-output" / "screenshots"
 TARGET = [2, 7]
 
 pytestmark = pytest.mark.skipif(
-    not Path(CHROMIUM).exists() and not __import__("os").environ.get("CI"),
+    not Path(CHROMIUM).exists() and not os.environ.get("CI"),
     reason="Debian's chromium is not installed (.ci/run installs it)",
 )
 
