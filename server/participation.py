@@ -57,16 +57,31 @@ def _aware(moment: datetime) -> datetime:
     return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
 
 
+def _lease_active(now: Any) -> Any:
+    """An assignment still leased at ``now`` (a value or a bind parameter)."""
+    return and_(Assignment.status == "leased", Assignment.expires_at > now)
+
+
+def _not_seen_by(participant_id: Any) -> Any:
+    return ~exists().where(Assignment.snippet_id == Snippet.id, Assignment.participant_id == participant_id)
+
+
+def _active_leases(now: Any) -> Any:
+    """Per snippet: how many leases on it are still running."""
+    return (
+        select(func.count())
+        .select_from(Assignment)
+        .where(Assignment.snippet_id == Snippet.id, _lease_active(now))
+        .scalar_subquery()
+    )
+
+
 # Statements every request runs, built once (constructing and keying them per call
 # costs more than executing them).
 _BY_TOKEN = select(Participant).where(Participant.token_hash == bindparam("token_hash"))
 _CURRENT_LEASE = (
     select(Assignment)
-    .where(
-        Assignment.participant_id == bindparam("participant_id"),
-        Assignment.status == "leased",
-        Assignment.expires_at > bindparam("now"),
-    )
+    .where(Assignment.participant_id == bindparam("participant_id"), _lease_active(bindparam("now")))
     .order_by(Assignment.id)
     .limit(1)
 )
@@ -78,19 +93,8 @@ _NEXT_LEARNING_SNIPPET = (
         Snippet.study_id == bindparam("study_id"),
         Snippet.kind == "learning",
         Snippet.status == "open",
-        ~exists().where(
-            Assignment.snippet_id == Snippet.id, Assignment.participant_id == bindparam("participant_id")
-        ),
-        Snippet.guesses
-        + select(func.count())
-        .select_from(Assignment)
-        .where(
-            Assignment.snippet_id == Snippet.id,
-            Assignment.status == "leased",
-            Assignment.expires_at > bindparam("now"),
-        )
-        .scalar_subquery()
-        < Snippet.guesses_needed,
+        _not_seen_by(bindparam("participant_id")),
+        Snippet.guesses + _active_leases(bindparam("now")) < Snippet.guesses_needed,
     )
     .order_by(Snippet.created_at, Snippet.id)
     .limit(1)
@@ -191,10 +195,6 @@ def authenticate(session: Session, token: str | None) -> Participant:
 
 
 # ------------------------------------------------------------------------ tasks
-def _lease_query_active(now: datetime) -> Any:
-    return and_(Assignment.status == "leased", Assignment.expires_at > now)
-
-
 def next_task(session: Session, *, participant: Participant, now: datetime) -> dict[str, Any]:
     """The participant's next thing to do: a task, a wait, the questionnaire, or done."""
     study = session.get(Study, participant.study_id)
@@ -274,19 +274,6 @@ def _known_answer_task(
         assignment.expires_at = now + timedelta(seconds=300)
         assignment.status = "leased"
     return _task_payload(snippet, assignment, participant, config)
-
-
-def _not_seen_by(participant: Participant) -> Any:
-    return ~exists().where(Assignment.snippet_id == Snippet.id, Assignment.participant_id == participant.id)
-
-
-def _active_leases(now: datetime) -> Any:
-    return (
-        select(func.count())
-        .select_from(Assignment)
-        .where(Assignment.snippet_id == Snippet.id, _lease_query_active(now))
-        .scalar_subquery()
-    )
 
 
 def _next_learning_snippet(
@@ -444,7 +431,6 @@ def submit_response(
         and snippet.status == "open"
     )  # fmt: skip
     response = Response(
-        response_id=body.response_id,
         participant_id=participant.id,
         snippet_id=snippet.id,
         assignment_id=assignment.id,
@@ -453,14 +439,9 @@ def submit_response(
         shown_index=body.goal,
         correct=correct,
         counted=counted,
-        confidence=body.confidence,
-        response_time_ms=body.response_time_ms,
-        stop_step=body.stop_step,
-        stop_time_ms=body.stop_time_ms,
-        client_shown_at=body.client_shown_at,
-        client_answered_at=body.client_answered_at,
-        focus_lost=body.focus_lost,
         created_at=now,
+        # response_id, confidence, response time, stop point and paradata as sent
+        **body.model_dump(exclude={"task_id", "goal"}),
     )
     session.add(response)
     assignment.status = "answered"
