@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy import optimize
+from scipy import optimize, stats
 
 from analysis.data import MODELS
 
@@ -36,7 +36,7 @@ class ModelFit:
     n: int
     rationality: float
     rationality_ci: tuple[float, float]
-    """95 % profile-likelihood interval."""
+    """Profile-likelihood interval at the requested level (95 % by default)."""
     lapse: float
     log_likelihood: float
     log_likelihood_raw: float
@@ -93,8 +93,9 @@ def _best_lapse(
     return (0.0, at_zero) if at_zero >= -res.fun else (float(res.x), float(-res.fun))
 
 
-def fit_model(guesses: pd.DataFrame, model: str) -> ModelFit:
-    """Maximum-likelihood rationality and lapse of ``model`` for these guesses."""
+def fit_model(guesses: pd.DataFrame, model: str, *, level: float = 0.95) -> ModelFit:
+    """Maximum-likelihood rationality and lapse of ``model`` for these guesses,
+    with the profile-likelihood interval of the rationality at ``level``."""
     all_utilities, all_chosen = _arrays(guesses, model)
     if len(all_chosen) == 0:
         nan = float("nan")
@@ -113,8 +114,8 @@ def fit_model(guesses: pd.DataFrame, model: str) -> ModelFit:
     )
     beta = float(res.x) if -res.fun >= values[i] else float(grid[i])
     lapse, best = _best_lapse(utilities, chosen, beta, counts)
-    # 95 % profile interval: 2 (LL_max - LL(beta)) <= chi2_1(0.95) = 3.841
-    threshold = best - 3.841458820694124 / 2
+    # profile interval: 2 (LL_max - LL(beta)) <= chi2_1(level), 3.841 at 95 %
+    threshold = best - stats.chi2.ppf(level, 1) / 2
 
     def crossing(a: float, b: float) -> float:
         if profile(a) >= threshold:
@@ -168,10 +169,12 @@ def judged(guesses: pd.DataFrame) -> pd.DataFrame:
     return guesses[~guesses["practice"] & ~guesses["attention"]]
 
 
-def compare_models(guesses: pd.DataFrame, models: Sequence[str] = MODELS) -> pd.DataFrame:
+def compare_models(
+    guesses: pd.DataFrame, models: Sequence[str] = MODELS, *, level: float = 0.95
+) -> pd.DataFrame:
     """One row per model, ranked by AIC (all models have the same two parameters)."""
     data = judged(guesses)
-    fits = [fit_model(data, m) for m in models]
+    fits = [fit_model(data, m, level=level) for m in models]
     frame = pd.DataFrame(
         {
             "model": [f.model for f in fits],

@@ -49,17 +49,28 @@ def test_tidy_tables_have_the_documented_columns(p_database):
     assert (human["human_share"] > 0).all()
 
 
+# A 95 % interval misses the truth one time in twenty by design: the tests check
+# the 99.9 % interval, so they fail only when the fit is really off.
+LEVEL = 0.999
+
+
 def test_q_obs_p_bots_recover_their_rationality_and_model(p_database):
-    models = compare_models(load_study(p_database, "judge").guesses).set_index("model")
+    models = compare_models(load_study(p_database, "judge").guesses, level=LEVEL).set_index("model")
     p = models.loc["Q-OBS-P"]
     assert p["rank"] == 1
     assert p["rationality_low"] <= RATIONALITY <= p["rationality_high"]
     assert p["rationality_high"] - p["rationality_low"] < 1  # an informative interval
+    assert (
+        compare_models(load_study(p_database, "judge").guesses)
+        .set_index("model")
+        .loc["Q-OBS-P", "rationality_low"]
+        > p["rationality_low"]
+    )
     assert p["lapse"] < 0.1  # the bots lapse 2 % of the time
 
 
 def test_q_obs_d_bots_make_q_obs_d_rank_first(d_database):
-    models = compare_models(load_study(d_database, "judge").guesses).set_index("model")
+    models = compare_models(load_study(d_database, "judge").guesses, level=LEVEL).set_index("model")
     assert models.loc["Q-OBS-D", "rank"] == 1
     assert (
         models.loc["Q-OBS-D", "rationality_low"] <= D_RATIONALITY <= models.loc["Q-OBS-D", "rationality_high"]
