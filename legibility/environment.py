@@ -22,7 +22,6 @@ Cell = tuple[int, int]
 
 #: (d_row, d_col) of actions 0 up, 1 down, 2 left, 3 right.
 ACTION_DELTAS: tuple[Cell, ...] = ((-1, 0), (1, 0), (0, -1), (0, 1))
-ACTION_NAMES: tuple[str, ...] = ("up", "down", "left", "right")
 N_ACTIONS = 4
 
 

@@ -62,6 +62,16 @@ class Snippet:
 
 
 @dataclass(frozen=True)
+class GreedyRollout:
+    """The greedy (epsilon = 0) evaluation of a learner."""
+
+    cells: list[Cell]
+    reached: bool
+    legibility: float | None
+    """lambda of the trajectory; None when it does not reach the target."""
+
+
+@dataclass(frozen=True)
 class StepOutcome:
     reward: float
     """The environment's reward r (without shaping)."""
@@ -265,7 +275,8 @@ class StepLearner:
             self.feedback(self.model_feedback(observer))
 
     # ------------------------------------------------------------ evaluation
-    def _greedy(self) -> tuple[np.ndarray, bool]:
+    def greedy(self) -> GreedyRollout:
+        """The greedy trajectory from the start (at most rows x cols steps) and its legibility."""
         paths, reached = greedy_rollouts(
             self._tables,
             self.q[None],
@@ -274,17 +285,17 @@ class StepLearner:
             np.array([self.env.target_index]),
             np.array([self.env.n_cells]),
         )
-        return paths[0], bool(reached[0])
+        ok = bool(reached[0])
+        return GreedyRollout(
+            cells=[self.env.cell(c) for c in paths[0]],
+            reached=ok,
+            legibility=rollout_legibility(self._tables, 0, paths[0]) if ok else None,
+        )
 
     def greedy_rollout(self) -> tuple[list[Cell], bool]:
-        """The greedy trajectory from the start (at most rows x cols steps)."""
-        cells, reached = self._greedy()
-        return [self.env.cell(c) for c in cells], reached
-
-    def greedy_legibility(self) -> float | None:
-        """lambda of the greedy trajectory, or None when it does not reach the target."""
-        cells, reached = self._greedy()
-        return rollout_legibility(self._tables, 0, cells) if reached else None
+        """The greedy trajectory and whether it reaches the target."""
+        rollout = self.greedy()
+        return rollout.cells, rollout.reached
 
     # --------------------------------------------------------- serialisation
     def to_state(self) -> dict[str, Any]:

@@ -24,7 +24,7 @@ from legibility.learner import StepLearner
 from legibility.observers import make_observer
 from legibility.parameters import LearningParameters
 from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
-from server.schemas import HumanFeedbackPolicy, LearningStudyConfig
+from server.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 from server.studies import study_config
 
 #: Steps a simulated run advances per transaction (keeps transactions short).
@@ -49,7 +49,7 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
     for condition_config in config.conditions:
         condition = Condition(
             study_id=study.id,
-            name=condition_config.name or condition_config.observer,
+            name=condition_name(condition_config),
             observer=condition_config.observer,
             runs=condition_config.runs,
         )
@@ -135,10 +135,10 @@ def advance(
     if learner.done:
         run.status = "done"
         run.waiting_snippet_id = None
-        cells, reached = learner.greedy_rollout()
-        run.final_trajectory = [list(c) for c in cells]
-        run.final_reached = reached
-        run.final_legibility = learner.greedy_legibility()
+        rollout = learner.greedy()
+        run.final_trajectory = [list(c) for c in rollout.cells]
+        run.final_reached = rollout.reached
+        run.final_legibility = rollout.legibility
     run.state = learner.to_json()
     run.episode, run.step, run.steps_trained = learner.episode, learner.step, learner.steps_trained
     run.updated_at = now
@@ -225,7 +225,7 @@ def _apply(
         }
     )
     if outcome.terminated or outcome.truncated:
-        greedy, reached = learner.greedy_rollout()
+        rollout = learner.greedy()
         session.add(
             Episode(
                 run_id=run.id,
@@ -233,9 +233,9 @@ def _apply(
                 trajectory=[list(c) for c in snippet.cells],
                 length=snippet.steps,
                 terminated=outcome.terminated,
-                greedy_trajectory=[list(c) for c in greedy],
-                greedy_reached=reached,
-                greedy_legibility=learner.greedy_legibility(),
+                greedy_trajectory=[list(c) for c in rollout.cells],
+                greedy_reached=rollout.reached,
+                greedy_legibility=rollout.legibility,
             )
         )
 

@@ -142,7 +142,7 @@ class LearningStudyConfig(StudyBase):
 
     @model_validator(mode="after")
     def _unique_condition_names(self) -> LearningStudyConfig:
-        names = [c.name or c.observer for c in self.conditions]
+        names = [condition_name(c) for c in self.conditions]
         for i, name in enumerate(names):
             if name in names[:i]:
                 raise ValueError(f"conditions[{i}].name: duplicate condition name {name!r}")
@@ -217,4 +217,5 @@ class QuestionnaireRequest(Strict):
 
 
 def condition_name(condition: ConditionConfig) -> str:
+    """A condition's name: the one given, else its observer's."""
     return condition.name or condition.observer

@@ -307,7 +307,7 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
             "current_trajectory": [],
         }  # fmt: skip
     learner = StepLearner.from_json(run.state)
-    cells, reached = learner.greedy_rollout()
+    rollout = learner.greedy()
     return {
         "run": run.id,
         "condition": condition.name if condition else None,
@@ -316,8 +316,8 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
         "episode": run.episode,
         "step": run.step,
         "environment": learner.env.to_dict(),
-        "greedy_trajectory": [list(c) for c in cells],
-        "greedy_reached": reached,
-        "greedy_legibility": learner.greedy_legibility(),
+        "greedy_trajectory": [list(c) for c in rollout.cells],
+        "greedy_reached": rollout.reached,
+        "greedy_legibility": rollout.legibility,
         "current_trajectory": [list(learner.env.cell(c)) for c in learner.trajectory],
     }
