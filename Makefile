@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 run: install
 	$(VENV)/bin/legibility serve --demo --host 127.0.0.1 --port 8000
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py legibility/_kernel.c
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'

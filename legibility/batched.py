@@ -1,25 +1,36 @@
-"""The batched fast path: thousands of learning sessions trained in lockstep.
+"""The batched fast path: thousands of learning sessions trained at once.
 
 Every session is the same learner as :class:`legibility.learner.StepLearner`
 (same random numbers, same expressions, same tables), so the two agree bit
-for bit; here each numpy operation advances all active sessions by one step.
-Sessions are independent: when one finishes an episode it starts the next
-at once, so the loop runs for as many iterations as the longest session has
-steps, not for the sum of the longest episodes. Sessions are kept sorted by
-observer, so each observer sees one contiguous slice per iteration, and
-finished sessions are compacted away.
+for bit. Two engines train a batch:
+
+* ``compiled``: the C loop of ``legibility._kernel`` (built at install when a
+  C compiler is there) runs one session after another with the GIL
+  released, chunks of the batch on as many threads as there are cores;
+* ``numpy``: the portable lockstep loop, where each numpy operation advances
+  all active sessions by one step. Sessions are independent: when one
+  finishes an episode it starts the next at once, so the loop runs for as
+  many iterations as the longest session has steps. Sessions are kept sorted
+  by observer, so each observer sees one contiguous slice per iteration, and
+  finished sessions are compacted away.
+
+``auto`` takes the compiled loop when it is built and every observer is one
+it knows (O-hat from a per-cell table, or the prefix's legibility).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
 from legibility.environment import N_ACTIONS, Environment
 from legibility.learner import first_argmax, greedy_rollouts, rollout_legibility, row_max
-from legibility.observers import CellTables, Observer, Prefixes
+from legibility.observers import CellTables, LegibilityObserver, Observer, Prefixes
 from legibility.parameters import LearningParameters
 from legibility.randomness import (
     explore_and_action,
@@ -28,6 +39,22 @@ from legibility.randomness import (
     step_bits,
     stream_key,
 )
+
+try:
+    from legibility import _kernel
+except ImportError:  # built without a C compiler: the numpy engine does the work
+    _kernel = None
+
+Engine = Literal["auto", "compiled", "numpy"]
+
+#: Sessions per call of the compiled loop: small enough to balance the threads
+#: and report progress often, large enough that a call's overhead is nothing.
+_CHUNK = 16
+
+
+def compiled_available() -> bool:
+    """Whether the compiled step loop was built."""
+    return _kernel is not None
 
 
 @dataclass(frozen=True)
@@ -58,6 +85,58 @@ class BatchResult:
     """lambda of the greedy trajectory; NaN where it does not reach the target."""
     trajectories: list[list[np.ndarray]] | None = None
     """Training trajectory of every episode (only with ``record=True``)."""
+
+
+class _Batch:
+    """The sessions of a batch as arrays, in the order of the specs."""
+
+    def __init__(self, specs: Sequence[SessionSpec]) -> None:
+        self.specs = list(specs)
+        self.envs: list[Environment] = list(dict.fromkeys(spec.env for spec in specs))
+        self.tables = CellTables(self.envs)
+        self.width = max(env.n_cells for env in self.envs) if self.envs else 1
+        env_of = {env: e for e, env in enumerate(self.envs)}
+        self.env_index = np.array([env_of[s.env] for s in specs], dtype=np.int64)
+        self.offset = self.tables.offsets[self.env_index] if specs else np.zeros(0, dtype=np.int64)
+        self.start = np.array([s.env.start_index for s in specs], dtype=np.int64)
+        self.target = np.array([s.env.target_index for s in specs], dtype=np.int64)
+        self.n_cells = np.array([s.env.n_cells for s in specs], dtype=np.int64)
+        self.episodes = np.array([s.episodes for s in specs], dtype=np.int64)
+        self.key = np.array([stream_key(s.seed, s.run) for s in specs], dtype=np.uint64)
+
+    def param(self, name: str, dtype: type = np.float64) -> np.ndarray:
+        return np.array([getattr(s.params, name) for s in self.specs], dtype=dtype)
+
+    def initial_q(self) -> np.ndarray:
+        q = np.zeros((len(self.specs), self.width, N_ACTIONS))
+        for b, s in enumerate(self.specs):
+            p = s.params
+            q[b, : s.env.n_cells] = initial_q_table(
+                s.seed, s.run, s.env.n_cells, N_ACTIONS, p.q_init_low, p.q_init_high
+            )
+        return q
+
+    def max_episodes(self) -> int:
+        return int(self.episodes.max(initial=0))
+
+    def compiled_layout(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per session (observer kind, table row) and the stacked O-hat tables, or None
+        when an observer is not one the compiled loop knows."""
+        tables: list[np.ndarray] = [self.tables.zeros]
+        kinds = np.zeros((len(self.specs), 2), dtype=np.int64)
+        row_of: dict[int, int] = {id(self.tables.zeros): 0}
+        for b, spec in enumerate(self.specs):
+            if isinstance(spec.observer, LegibilityObserver):
+                kinds[b, 0] = 1
+                continue
+            table = spec.observer.cell_table(self.tables)
+            if table is None:
+                return None
+            if id(table) not in row_of:
+                row_of[id(table)] = len(tables)
+                tables.append(table)
+            kinds[b, 1] = row_of[id(table)]
+        return kinds, np.ascontiguousarray(np.stack(tables))
 
 
 class _Sessions:
@@ -92,28 +171,127 @@ def _end_episodes(
             trajectories[st.sid[b]].append([int(st.start[b])])
 
 
-def _param_array(specs: Sequence[SessionSpec], name: str, dtype: type = np.float64) -> np.ndarray:
-    return np.array([getattr(s.params, name) for s in specs], dtype=dtype)
-
-
 def train_sessions(
     specs: Sequence[SessionSpec],
     *,
     record: bool = False,
     progress: Callable[[int], None] | None = None,
+    engine: Engine = "auto",
 ) -> BatchResult:
     """Train every session to its last episode, then evaluate it greedily.
 
-    ``progress`` is called with the number of agent steps done since its last call.
+    ``progress`` is called with the number of agent steps done since its last
+    call. ``engine`` picks the step loop (module docstring); both give the
+    same bits.
     """
-    n = len(specs)
-    envs: list[Environment] = []
-    for spec in specs:
-        if spec.env not in envs:
-            envs.append(spec.env)
-    tables = CellTables(envs)
-    width = max(env.n_cells for env in envs) if envs else 1
+    batch = _Batch(specs)
+    layout = batch.compiled_layout() if _kernel is not None and engine != "numpy" else None
+    if engine == "compiled" and layout is None:
+        raise ValueError(
+            "engine: the compiled step loop is not built"
+            if _kernel is None
+            else "engine: an observer is neither a per-cell table nor the prefix legibility"
+        )
+    if layout is not None:
+        q_out, lengths_out, trajectories = _train_compiled(batch, layout, record=record, progress=progress)
+    else:
+        q_out, lengths_out, trajectories = _train_numpy(batch, record=record, progress=progress)
 
+    greedy, reached = greedy_rollouts(
+        batch.tables, q_out, batch.env_index, batch.start, batch.target, batch.n_cells
+    )
+    legibility = np.array(
+        [
+            rollout_legibility(batch.tables, int(batch.env_index[b]), greedy[b]) if reached[b] else np.nan
+            for b in range(len(specs))
+        ]
+    )
+    return BatchResult(
+        q=[q_out[b, : spec.env.n_cells].copy() for b, spec in enumerate(specs)],
+        episode_lengths=[lengths_out[b, : spec.episodes].copy() for b, spec in enumerate(specs)],
+        steps_trained=lengths_out.sum(axis=1),
+        greedy=greedy,
+        reached=reached,
+        legibility=legibility,
+        trajectories=trajectories,
+    )
+
+
+Trained = tuple[np.ndarray, np.ndarray, list[list[np.ndarray]] | None]
+"""Final Q-tables ``[n, width, 4]``, episode lengths ``[n, max episodes]`` and the
+recorded trajectories, in the order of the specs."""
+
+
+def _threads() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _train_compiled(
+    batch: _Batch,
+    layout: tuple[np.ndarray, np.ndarray],
+    *,
+    record: bool,
+    progress: Callable[[int], None] | None,
+) -> Trained:
+    assert _kernel is not None
+    kernel = _kernel
+    kinds, feedback_tables = layout
+    n, width, max_episodes = len(batch.specs), batch.width, batch.max_episodes()
+    # The I_*, F_* and U_* columns of _kernel.c, in their order.
+    ints = np.zeros((n, 9), dtype=np.int64)
+    ints[:, :5] = np.column_stack(
+        [batch.offset, batch.start, batch.target, batch.episodes, batch.param("max_steps", np.int64)]
+    )
+    ints[:, 5:7] = kinds
+    floats = np.zeros((n, 6))
+    for column, name in enumerate(("alpha", "gamma", "beta", "reward_goal", "reward_step", "reward_revisit")):
+        floats[:, column] = batch.param(name)
+    uints = np.zeros((n, 2), dtype=np.uint64)
+    uints[:, 0], uints[:, 1] = batch.key, explore_threshold(batch.param("epsilon"))
+    shared = (
+        np.ascontiguousarray(batch.tables.transitions),
+        np.ascontiguousarray(batch.tables.p_target),
+        feedback_tables,
+    )
+    chunks = [slice(lo, min(lo + _CHUNK, n)) for lo in range(0, n, _CHUNK)]
+
+    def run(q: np.ndarray, lengths: np.ndarray, trajectory: np.ndarray, report: bool) -> None:
+        def train_chunk(sl: slice) -> int:
+            return kernel.train(
+                ints[sl], floats[sl], uints[sl], *shared, q[sl], lengths[sl], trajectory, width, max_episodes
+            )
+
+        threads = min(len(chunks), _threads())
+        with ThreadPoolExecutor(max_workers=max(threads, 1)) as pool:
+            for steps in pool.map(train_chunk, chunks):  # in order; each chunk as soon as it is done
+                if report and progress is not None:
+                    progress(steps)
+
+    q = batch.initial_q()
+    lengths = np.zeros((n, max_episodes), dtype=np.int64)
+    no_trajectory = np.zeros(0, dtype=np.int64)
+    if not record:
+        run(q, lengths, no_trajectory, report=True)
+        return q, lengths, None
+    # Recording: a first pass finds how long every trajectory is, a second one
+    # (the same bits again) writes them into one buffer of exactly that size.
+    run(q.copy(), lengths, no_trajectory, report=False)
+    points = lengths + 1  # each episode's points, its start included
+    points[np.arange(max_episodes)[None, :] >= batch.episodes[:, None]] = 0
+    ends = np.cumsum(points.sum(axis=1))
+    ints[:, 7], ints[:, 8] = ends - points.sum(axis=1), ends
+    buffer = np.zeros(int(ends[-1]) if n else 0, dtype=np.int64)
+    run(q, lengths, buffer, report=True)
+    trajectories = []
+    for b in range(n):
+        split = np.cumsum(points[b, : batch.episodes[b]])[:-1]
+        trajectories.append(np.split(buffer[ints[b, 7] : ints[b, 8]], split))
+    return q, lengths, trajectories
+
+
+def _train_numpy(batch: _Batch, *, record: bool, progress: Callable[[int], None] | None) -> Trained:
+    specs, tables, width = batch.specs, batch.tables, batch.width
+    n = len(specs)
     # Sort by observer so that each observer reads one contiguous slice.
     group_keys: list[tuple[str, str]] = []
     observers: list[Observer] = []
@@ -124,28 +302,26 @@ def train_sessions(
             observers.append(spec.observer)
     group_of = np.array([group_keys.index((type(s.observer).__name__, repr(s.observer))) for s in specs])
     order = np.argsort(group_of, kind="stable")
-    sorted_specs = [specs[i] for i in order]
 
-    # ---- per-session state, in sorted order
-    env_index = np.array([envs.index(s.env) for s in sorted_specs], dtype=np.int64)
-    start = np.array([s.env.start_index for s in sorted_specs], dtype=np.int64)
+    # ---- per-session state, in sorted order; sid is the position in the specs
+    start = batch.start[order]
     st = _Sessions(
-        sid=np.arange(n),  # position in sorted order
+        sid=order,
         group=group_of[order],
-        offset=tables.offsets[env_index],
+        offset=batch.offset[order],
         start=start,
-        target=np.array([s.env.target_index for s in sorted_specs], dtype=np.int64),
-        episodes=np.array([s.episodes for s in sorted_specs], dtype=np.int64),
-        key=np.array([stream_key(s.seed, s.run) for s in sorted_specs], dtype=np.uint64),
-        alpha=_param_array(sorted_specs, "alpha"),
-        gamma=_param_array(sorted_specs, "gamma"),
-        explore_at=explore_threshold(_param_array(sorted_specs, "epsilon")),
-        beta=np.array([s.params.beta for s in sorted_specs]),
-        r_goal=_param_array(sorted_specs, "reward_goal"),
-        r_step=_param_array(sorted_specs, "reward_step"),
-        r_revisit=_param_array(sorted_specs, "reward_revisit"),
-        max_steps=_param_array(sorted_specs, "max_steps", np.int64),
-        q=np.zeros((n, width, N_ACTIONS)),
+        target=batch.target[order],
+        episodes=batch.episodes[order],
+        key=batch.key[order],
+        alpha=batch.param("alpha")[order],
+        gamma=batch.param("gamma")[order],
+        explore_at=explore_threshold(batch.param("epsilon"))[order],
+        beta=batch.param("beta")[order],
+        r_goal=batch.param("reward_goal")[order],
+        r_step=batch.param("reward_step")[order],
+        r_revisit=batch.param("reward_revisit")[order],
+        max_steps=batch.param("max_steps", np.int64)[order],
+        q=batch.initial_q()[order],
         pos=start.copy(),
         step=np.zeros(n, dtype=np.int64),
         episode=np.zeros(n, dtype=np.int64),
@@ -153,19 +329,16 @@ def train_sessions(
         p_sum=np.zeros(n),
         kp_sum=np.zeros(n),
     )
-    for b, s in enumerate(sorted_specs):
-        p = s.params
-        st.q[b, : s.env.n_cells] = initial_q_table(
-            s.seed, s.run, s.env.n_cells, N_ACTIONS, p.q_init_low, p.q_init_high
-        )
     st.p_start = tables.p_target[st.offset + start]
     st.p_sum[:] = st.p_start
     st.visited[np.arange(n), start] = True
 
-    # ---- outputs, in sorted order
+    # ---- outputs, in the order of the specs
     q_out = np.zeros_like(st.q)
-    lengths_out = np.zeros((n, int(st.episodes.max(initial=0))), dtype=np.int64)
-    trajectories: list[list[list[int]]] | None = [[[int(start[b])]] for b in range(n)] if record else None
+    lengths_out = np.zeros((n, batch.max_episodes()), dtype=np.int64)
+    trajectories: list[list[list[int]]] | None = (
+        [[[int(batch.start[b])]] for b in range(n)] if record else None
+    )
 
     def group_slices() -> list[tuple[Observer, slice]]:
         bounds = np.searchsorted(st.group, np.arange(len(observers) + 1))
@@ -234,33 +407,7 @@ def train_sessions(
             pending_progress = 0
     if progress is not None and pending_progress:
         progress(pending_progress)
-
-    # ---- greedy evaluation of every session
-    greedy, reached = greedy_rollouts(
-        tables,
-        q_out,
-        env_index,
-        start,
-        np.array([s.env.target_index for s in sorted_specs], dtype=np.int64),
-        np.array([s.env.n_cells for s in sorted_specs], dtype=np.int64),
+    recorded = (
+        [[np.array(t) for t in session] for session in trajectories] if trajectories is not None else None
     )
-    leg = np.array(
-        [rollout_legibility(tables, int(env_index[b]), greedy[b]) if reached[b] else np.nan for b in range(n)]
-    )
-
-    # ---- back to the order of the specs
-    inverse = np.empty(n, dtype=np.int64)
-    inverse[order] = np.arange(n)
-    return BatchResult(
-        q=[q_out[inverse[i], : specs[i].env.n_cells].copy() for i in range(n)],
-        episode_lengths=[lengths_out[inverse[i], : specs[i].episodes].copy() for i in range(n)],
-        steps_trained=lengths_out.sum(axis=1)[inverse],
-        greedy=[greedy[inverse[i]] for i in range(n)],
-        reached=reached[inverse],
-        legibility=leg[inverse],
-        trajectories=(
-            [[np.array(t) for t in trajectories[inverse[i]]] for i in range(n)]
-            if trajectories is not None
-            else None
-        ),
-    )
+    return q_out, lengths_out, recorded

@@ -38,6 +38,8 @@ class CellTables:
         self.p_target = np.concatenate([goal_probability_table(env)[:, env.target] for env in self.envs])
         #: next cell (local index) per global cell and action.
         self.transitions = np.concatenate([env.transitions for env in self.envs])
+        #: O-hat of an observer that says nothing (Q-L), per global cell.
+        self.zeros = np.zeros(self.n_cells)
         self._distance_feedback: dict[float, np.ndarray] = {}
 
     def distance_feedback(self, sigma: float) -> np.ndarray:
@@ -69,12 +71,23 @@ class Prefixes:
 
 
 class Observer:
-    """A simulated observer: ``feedback(prefixes)`` returns O-hat per prefix."""
+    """A simulated observer: ``feedback(prefixes)`` returns O-hat per prefix.
+
+    An observer whose O-hat depends on the cell just entered alone says so
+    with ``cell_table``; the compiled fast path then reads that table.
+    """
 
     name: str = "observer"
 
     def feedback(self, prefixes: Prefixes) -> np.ndarray:
-        raise NotImplementedError
+        table = self.cell_table(prefixes.tables)
+        if table is None:
+            raise NotImplementedError(f"{type(self).__name__} must define feedback() or cell_table()")
+        return table[prefixes.cell]
+
+    def cell_table(self, tables: CellTables) -> np.ndarray | None:
+        """O-hat per global cell s' when it is a function of s' alone; None otherwise."""
+        return None
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -85,8 +98,8 @@ class NoObserver(Observer):
 
     name = "Q-L"
 
-    def feedback(self, prefixes: Prefixes) -> np.ndarray:
-        return np.zeros(len(prefixes.cell))
+    def cell_table(self, tables: CellTables) -> np.ndarray:
+        return tables.zeros
 
 
 @dataclass(frozen=True, repr=True)
@@ -96,8 +109,8 @@ class DistanceObserver(Observer):
     sigma: float = 0.3
     name = "Q-OBS-D"
 
-    def feedback(self, prefixes: Prefixes) -> np.ndarray:
-        return prefixes.tables.distance_feedback(self.sigma)[prefixes.cell]
+    def cell_table(self, tables: CellTables) -> np.ndarray:
+        return tables.distance_feedback(self.sigma)
 
 
 class ProbabilityObserver(Observer):
@@ -105,14 +118,15 @@ class ProbabilityObserver(Observer):
 
     name = "Q-OBS-P"
 
-    def feedback(self, prefixes: Prefixes) -> np.ndarray:
-        return prefixes.tables.p_target[prefixes.cell]
+    def cell_table(self, tables: CellTables) -> np.ndarray:
+        return tables.p_target
 
 
 class LegibilityObserver(Observer):
     """Q-OBS-L: the legibility of the prefix, O(1) from running sums.
 
     sum_{k=0..K} P_k (K - k) = K * sum P_k - sum k P_k over K (K + 1) / 2.
+    The compiled fast path evaluates this same expression.
     """
 
     name = "Q-OBS-L"

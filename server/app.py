@@ -6,14 +6,17 @@ import gc
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
-from fastapi import FastAPI
-from fastapi.responses import FileResponse, Response
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.db import Database
-from server.errors import install_error_handlers
+from server.errors import ApiError
 from server.routers import admin, participant
 from server.settings import Settings, get_settings
 from server.worker import BackgroundWorker
@@ -55,6 +58,52 @@ class SecurityHeaders:
             await send(message)
 
         await self.app(scope, receive, send_with_headers)
+
+
+def _field(loc: tuple[Any, ...]) -> str:
+    parts = [str(p) for p in loc if p not in ("body", "query", "path")]
+    # pydantic puts the union member's tag (e.g. "learning") in the location
+    parts = [p for p in parts if p not in ("learning", "judgement")]
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
+    return out or "body"
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Every refusal as JSON ``{"error": ..., "message": ...}`` (422s also list the fields)."""
+
+    @app.exception_handler(ApiError)
+    async def _api_error(_request: Request, exc: ApiError) -> JSONResponse:
+        return JSONResponse(
+            status_code=exc.status, content={"error": exc.error, "message": exc.message, **exc.extra}
+        )
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = []
+        for err in exc.errors():
+            msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+            errors.append({"field": _field(tuple(err.get("loc", ()))), "message": msg})
+        first = errors[0] if errors else {"field": "body", "message": "invalid"}
+        # model-level checks already name their field in the message
+        message = first["message"] if first["field"] == "body" else f"{first['field']}: {first['message']}"
+        return JSONResponse(
+            status_code=422,
+            content={
+                "error": "invalid_request",
+                "message": message,
+                "errors": errors,
+            },
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return JSONResponse(
+            status_code=exc.status_code,
+            content={"error": "http_error", "message": str(exc.detail)},
+            headers=getattr(exc, "headers", None),
+        )
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -10,8 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from server import DEFAULT_DATABASE_URL
 from server.errors import CliError
-from server.settings import DEFAULT_DATABASE_URL
 
 
 def _database_url(args: argparse.Namespace) -> str:

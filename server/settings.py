@@ -7,7 +7,7 @@ from functools import lru_cache
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-DEFAULT_DATABASE_URL = "sqlite:///./data/legibility.sqlite"
+from server import DEFAULT_DATABASE_URL
 
 
 class Settings(BaseSettings):

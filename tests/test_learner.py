@@ -1,14 +1,15 @@
 import json
+import os
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from legibility.batched import SessionSpec, train_sessions
+from legibility.batched import SessionSpec, compiled_available, train_sessions
 from legibility.environment import PRESETS, Environment
 from legibility.learner import StepLearner
-from legibility.observers import ALGORITHMS, make_observer
+from legibility.observers import ALGORITHMS, Observer, Prefixes, make_observer
 from legibility.parameters import LearningParameters
 
 WALLED = Environment.from_dict(
@@ -39,8 +40,22 @@ def step_learner_run(spec: SessionSpec) -> tuple[StepLearner, list[list[int]]]:
     return learner, trajectories
 
 
+ENGINES = [
+    "numpy",
+    pytest.param("compiled", marks=pytest.mark.skipif(not compiled_available(), reason="not built")),
+]
+
+
+def test_the_compiled_step_loop_is_built():
+    """``make test`` builds it (gcc is on every machine here); elsewhere it is optional."""
+    if not compiled_available() and not os.environ.get("CI"):
+        pytest.skip("legibility._kernel was not built (no C compiler?); the numpy engine is used")
+    assert compiled_available()
+
+
+@pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
-def test_batched_and_step_learners_agree_bit_for_bit(algorithm):
+def test_batched_and_step_learners_agree_bit_for_bit(algorithm, engine):
     specs = [
         SessionSpec(PRESETS["env2"], make_observer(algorithm), seed=7, run=run, episodes=15)
         for run in range(3)
@@ -50,7 +65,7 @@ def test_batched_and_step_learners_agree_bit_for_bit(algorithm):
                     params=LearningParameters(max_steps=25))
         for run in range(3)
     ]  # fmt: skip
-    result = train_sessions(specs, record=True)
+    result = train_sessions(specs, record=True, engine=engine)
     assert result.trajectories is not None
     truncated = 0
     for i, spec in enumerate(specs):
@@ -68,17 +83,60 @@ def test_batched_and_step_learners_agree_bit_for_bit(algorithm):
     assert truncated > 0, "the test should exercise truncation"
 
 
-def test_mixed_batch_equals_separate_batches():
+@pytest.mark.parametrize("engine", ENGINES)
+def test_mixed_batch_equals_separate_batches(engine):
     specs = [
         SessionSpec(env, make_observer(alg), seed=3, run=run, episodes=10)
         for env in (PRESETS["env1"], WALLED)
         for alg in ALGORITHMS
         for run in range(2)
     ]
-    together = train_sessions(specs)
+    together = train_sessions(specs, engine=engine)
     for i, spec in enumerate(specs):
-        alone = train_sessions([spec])
+        alone = train_sessions([spec], engine=engine)
         assert np.array_equal(alone.q[0], together.q[i])
+        assert np.array_equal(alone.episode_lengths[0], together.episode_lengths[i])
+
+
+@pytest.mark.skipif(not compiled_available(), reason="not built")
+def test_engines_agree_on_a_large_batch_with_every_observer_and_progress_counts_every_step():
+    """Many chunks on several threads, four environments, other parameters: the same bits."""
+    specs = [
+        SessionSpec(env, make_observer(alg, sigma=0.5), seed=9, run=run, episodes=20,
+                    params=LearningParameters(epsilon=0.2, gamma=0.8, beta2=3.0, sigma=0.5, max_steps=400))
+        for env in (PRESETS["env1"], PRESETS["env3"], PRESETS["env5"], WALLED)
+        for alg in ALGORITHMS
+        for run in range(10)
+    ]  # fmt: skip
+    steps: list[int] = []
+    compiled = train_sessions(specs, engine="compiled", progress=steps.append)
+    portable = train_sessions(specs, engine="numpy")
+    for i in range(len(specs)):
+        assert np.array_equal(compiled.q[i], portable.q[i]), f"session {i}"
+        assert np.array_equal(compiled.episode_lengths[i], portable.episode_lengths[i])
+        assert np.array_equal(compiled.greedy[i], portable.greedy[i])
+    assert np.array_equal(compiled.legibility, portable.legibility, equal_nan=True)
+    assert sum(steps) == compiled.steps_trained.sum() == portable.steps_trained.sum()
+    assert len(steps) > 1, "progress should arrive chunk by chunk"
+
+
+class HalfwayObserver(Observer):
+    """A custom observer that depends on the number of steps: not one the compiled loop knows."""
+
+    name = "halfway"
+
+    def feedback(self, prefixes: Prefixes) -> np.ndarray:
+        return np.where(prefixes.steps < 5, 1.0, 0.0)
+
+
+def test_a_custom_observer_trains_on_the_numpy_engine_like_the_step_learner():
+    spec = SessionSpec(PRESETS["env1"], HalfwayObserver(), seed=2, run=0, episodes=6)
+    result = train_sessions([spec])  # auto: falls back to numpy
+    learner, _ = step_learner_run(spec)
+    assert np.array_equal(learner.q, result.q[0])
+    if compiled_available():
+        with pytest.raises(ValueError, match="engine: an observer"):
+            train_sessions([spec], engine="compiled")
 
 
 def test_restore_mid_episode_in_a_fresh_process_continues_identically(tmp_path):

@@ -1,0 +1,223 @@
+/* The compiled step loop of the batched fast path (legibility.batched).
+ *
+ * It trains each session of a batch to its last episode with the very same
+ * expressions, in the same order, as the step-by-step learner
+ * (legibility.learner.StepLearner) and the portable numpy path, so all three
+ * agree bit for bit: every draw is SplitMix64 of (key, episode, step), every
+ * observer value comes from the same precomputed tables or the same running
+ * sums, and the build turns off floating-point contraction (no fused
+ * multiply-add) so that each product and sum is rounded as numpy rounds it.
+ *
+ * Sessions are independent, so the loop runs one session at a time (its
+ * Q-table stays in cache) and releases the GIL: Python runs chunks of a batch
+ * on several threads. The arrays are checked and laid out by the Python
+ * wrapper (legibility.batched._train_compiled); this file only checks sizes.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#define N_ACTIONS 4
+
+/* Columns of the per-session int64 array. */
+enum {
+    I_OFFSET, I_START, I_TARGET, I_EPISODES, I_MAX_STEPS, I_OBSERVER, I_TABLE,
+    I_TRAJECTORY, I_TRAJECTORY_END, /* this session's slice of the trajectory buffer (record mode) */
+    N_INT
+};
+/* Columns of the per-session float64 array. */
+enum { F_ALPHA, F_GAMMA, F_BETA, F_R_GOAL, F_R_STEP, F_R_REVISIT, N_FLOAT };
+/* Columns of the per-session uint64 array. */
+enum { U_KEY, U_EXPLORE_AT, N_UINT };
+/* Observer kinds: O-hat read from a per-cell table, or the prefix's legibility. */
+enum { OBSERVER_CELL_TABLE = 0, OBSERVER_LEGIBILITY = 1 };
+
+static inline uint64_t step_bits(uint64_t key, int64_t episode, int64_t step) {
+    uint64_t z = key + ((((uint64_t)episode) << 32) | (uint64_t)step) * 0x9E3779B97F4A7C15ULL;
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
+    return z ^ (z >> 31);
+}
+
+static inline double max2(double a, double b) { return b > a ? b : a; }
+
+/* The first maximal action, as legibility.learner.first_argmax. */
+static inline int first_argmax(const double *row) {
+    int low = row[1] > row[0] ? 1 : 0;
+    int high = row[3] > row[2] ? 3 : 2;
+    return max2(row[2], row[3]) > max2(row[0], row[1]) ? high : low;
+}
+
+typedef struct {
+    const int64_t *transitions; /* [cells, 4], local next cell */
+    const double *p_target;     /* [cells] */
+    const double *tables;       /* [tables, cells] */
+    Py_ssize_t n_cells;
+} Tables;
+
+/* Train one session; returns its number of agent steps, or -1 when its trajectory slice is too short. */
+static int64_t train_session(const Tables *t, const int64_t *iv, const double *fv, const uint64_t *uv,
+                             double *q, int64_t *lengths, int64_t *trajectory, const int64_t *trajectory_end,
+                             int64_t *stamp) {
+    const int64_t offset = iv[I_OFFSET], start = iv[I_START], target = iv[I_TARGET];
+    const int64_t episodes = iv[I_EPISODES], max_steps = iv[I_MAX_STEPS];
+    const int legibility_observer = iv[I_OBSERVER] == OBSERVER_LEGIBILITY;
+    const double *cell_table = t->tables + iv[I_TABLE] * t->n_cells + offset;
+    const int64_t *transitions = t->transitions + offset * N_ACTIONS;
+    const double *p_target = t->p_target + offset;
+    const double alpha = fv[F_ALPHA], gamma = fv[F_GAMMA], beta = fv[F_BETA];
+    const double r_goal = fv[F_R_GOAL], r_step = fv[F_R_STEP], r_revisit = fv[F_R_REVISIT];
+    const uint64_t key = uv[U_KEY], explore_at = uv[U_EXPLORE_AT];
+    int64_t total = 0;
+
+    for (int64_t episode = 0; episode < episodes; episode++) {
+        /* stamp[c] == episode + 1 marks c as visited in this episode: no clearing between episodes. */
+        const int64_t mark = episode + 1;
+        int64_t pos = start, step = 0;
+        double p_sum = p_target[start], kp_sum = 0.0;
+        stamp[start] = mark;
+        if (trajectory) {
+            if (trajectory == trajectory_end) return -1;
+            *trajectory++ = start;
+        }
+        for (;;) {
+            const uint64_t bits = step_bits(key, episode, step);
+            double *here = q + pos * N_ACTIONS;
+            const int action = (bits >> 11) < explore_at ? (int)(bits & 3) : first_argmax(here);
+            const int64_t nxt = transitions[pos * N_ACTIONS + action];
+            const int terminated = nxt == target;
+            const double reward = terminated ? r_goal : (stamp[nxt] == mark ? r_revisit : r_step);
+            const int64_t k = step + 1;
+            const double p = p_target[nxt];
+            p_sum += p;
+            kp_sum += (double)k * p;
+            double o_hat;
+            if (legibility_observer) {
+                const double kf = (double)k;
+                o_hat = (kf * p_sum - kp_sum) / (kf * (kf + 1.0) / 2.0);
+            } else {
+                o_hat = cell_table[nxt];
+            }
+            const double shaped = reward + beta * o_hat;
+            const double *there = q + nxt * N_ACTIONS;
+            const double next_max = max2(max2(there[0], there[1]), max2(there[2], there[3]));
+            const double target_value = terminated ? shaped : shaped + gamma * next_max;
+            const double old = here[action];
+            here[action] = old + alpha * (target_value - old);
+            stamp[nxt] = mark;
+            if (trajectory) {
+                if (trajectory == trajectory_end) return -1;
+                *trajectory++ = nxt;
+            }
+            pos = nxt;
+            step = k;
+            if (terminated || k >= max_steps) break;
+        }
+        lengths[episode] = step;
+        total += step;
+    }
+    return total;
+}
+
+static int check_size(const Py_buffer *buffer, Py_ssize_t items, Py_ssize_t item_size, const char *name) {
+    if (buffer->len != items * item_size) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd", name, buffer->len, items * item_size);
+        return 0;
+    }
+    return 1;
+}
+
+PyDoc_STRVAR(train_doc,
+             "train(ints, floats, uints, transitions, p_target, tables, q, lengths, trajectories, "
+             "width, max_episodes) -> agent steps\n\n"
+             "Train every session of the batch in place (see legibility.batched._train_compiled).");
+
+static PyObject *train(PyObject *self, PyObject *args) {
+    Py_buffer ints, floats, uints, transitions, p_target, tables, q, lengths, trajectories;
+    Py_ssize_t width, max_episodes;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*w*w*w*nn", &ints, &floats, &uints, &transitions, &p_target,
+                          &tables, &q, &lengths, &trajectories, &width, &max_episodes))
+        return NULL;
+    PyObject *result = NULL;
+    int64_t *stamp = NULL;
+    const Py_ssize_t n = ints.len / (Py_ssize_t)(N_INT * sizeof(int64_t));
+    const Py_ssize_t n_cells = p_target.len / (Py_ssize_t)sizeof(double);
+    const int record = trajectories.len > 0;
+    if (!check_size(&ints, n * N_INT, sizeof(int64_t), "ints") ||
+        !check_size(&floats, n * N_FLOAT, sizeof(double), "floats") ||
+        !check_size(&uints, n * N_UINT, sizeof(uint64_t), "uints") ||
+        !check_size(&transitions, n_cells * N_ACTIONS, sizeof(int64_t), "transitions") ||
+        !check_size(&q, n * width * N_ACTIONS, sizeof(double), "q") ||
+        !check_size(&lengths, n * max_episodes, sizeof(int64_t), "lengths") || n_cells == 0 ||
+        tables.len % (n_cells * (Py_ssize_t)sizeof(double)) != 0)
+        goto done;
+    const Py_ssize_t n_tables = tables.len / (n_cells * (Py_ssize_t)sizeof(double));
+    const int64_t *iv = ints.buf;
+    for (Py_ssize_t b = 0; b < n; b++) {
+        const int64_t *row = iv + b * N_INT;
+        if (row[I_OFFSET] < 0 || row[I_START] < 0 || row[I_START] >= width || row[I_TARGET] < 0 ||
+            row[I_TARGET] >= width || row[I_OFFSET] + row[I_START] >= n_cells ||
+            row[I_OFFSET] + row[I_TARGET] >= n_cells || row[I_EPISODES] < 0 || row[I_EPISODES] > max_episodes ||
+            row[I_MAX_STEPS] < 1 || row[I_TABLE] < 0 || row[I_TABLE] >= n_tables ||
+            (record && (row[I_TRAJECTORY] < 0 || row[I_TRAJECTORY] > row[I_TRAJECTORY_END] ||
+                        row[I_TRAJECTORY_END] > trajectories.len / (Py_ssize_t)sizeof(int64_t)))) {
+            PyErr_Format(PyExc_ValueError, "session %zd: inconsistent layout", b);
+            goto done;
+        }
+    }
+    stamp = calloc(width > 0 ? (size_t)width : 1, sizeof(int64_t));
+    if (!stamp) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    const Tables t = {transitions.buf, p_target.buf, tables.buf, n_cells};
+    int64_t total = 0, steps = 0;
+    Py_ssize_t b = 0;
+    Py_BEGIN_ALLOW_THREADS;
+    for (; b < n; b++) {
+        const int64_t *row = iv + b * N_INT;
+        int64_t *buffer = trajectories.buf;
+        for (Py_ssize_t c = 0; c < width; c++) stamp[c] = 0;
+        steps = train_session(&t, row, (const double *)floats.buf + b * N_FLOAT,
+                              (const uint64_t *)uints.buf + b * N_UINT, (double *)q.buf + b * width * N_ACTIONS,
+                              (int64_t *)lengths.buf + b * max_episodes,
+                              record ? buffer + row[I_TRAJECTORY] : NULL,
+                              record ? buffer + row[I_TRAJECTORY_END] : NULL, stamp);
+        if (steps < 0) break;
+        total += steps;
+    }
+    Py_END_ALLOW_THREADS;
+    if (steps < 0)
+        PyErr_Format(PyExc_ValueError, "session %zd: trajectory slice too short", b);
+    else
+        result = PyLong_FromLongLong(total);
+done:
+    free(stamp);
+    PyBuffer_Release(&ints);
+    PyBuffer_Release(&floats);
+    PyBuffer_Release(&uints);
+    PyBuffer_Release(&transitions);
+    PyBuffer_Release(&p_target);
+    PyBuffer_Release(&tables);
+    PyBuffer_Release(&q);
+    PyBuffer_Release(&lengths);
+    PyBuffer_Release(&trajectories);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"train", train, METH_VARARGS, train_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT,
+    .m_name = "legibility._kernel",
+    .m_doc = "The compiled step loop of the batched fast path.",
+    .m_size = -1,
+    .m_methods = methods,
+};
+
+PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&module); }
