@@ -26,6 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from legibility.batched import compiled_available  # noqa: E402
 from legibility.environment import PRESETS  # noqa: E402
 from legibility.experiment import paper_protocol, run_experiments, summarize  # noqa: E402
 from legibility.observers import ALGORITHMS  # noqa: E402
@@ -119,9 +120,9 @@ def run_naive(sessions_per_cell: int) -> tuple[float, int, dict]:
 
 
 # ------------------------------------------------------------------ fast
-def run_fast_in_process() -> tuple[float, int]:
+def run_fast_in_process(engine: str = "auto") -> tuple[float, int]:
     t0 = time.perf_counter()
-    sessions = run_experiments(paper_protocol(sessions=SESSIONS, episodes=EPISODES, seed=0))
+    sessions = run_experiments(paper_protocol(sessions=SESSIONS, episodes=EPISODES, seed=0), engine=engine)
     summarize(sessions)
     return time.perf_counter() - t0, int(sessions["steps_trained"].sum())
 
@@ -158,6 +159,7 @@ def main() -> None:
         in_process.append(run_fast_in_process())
     fast_process = min(process_times)
     fast_in, fast_steps = min(in_process)
+    portable_in, _ = run_fast_in_process(engine="numpy")
 
     naive_time, naive_steps, _ = run_naive(args.naive_sessions)
     naive_per_step = naive_time / naive_steps
@@ -169,6 +171,9 @@ def main() -> None:
     print(
         f"fast path, in process           {fast_in:>10.2f} s   ({fast_steps / fast_in / 1e6:.1f} M steps/s)"
     )
+    print(
+        f"fast path, numpy engine, in proc{portable_in:>10.2f} s   (compiled loop built: {compiled_available()})"
+    )
     print(f"fast path peak memory (process) {peak_mb:>10.0f} MB")
     print(
         f"naive: {args.naive_sessions} sessions/cell, {naive_steps:,d} steps in {naive_time:.1f} s "
@@ -177,6 +182,7 @@ def main() -> None:
     print(f"naive, scaled to {SESSIONS} sessions     {naive_full:>10.1f} s")
     print(f"speed-up, whole process         {naive_full / fast_process:>10.0f} x")
     print(f"speed-up, in process            {naive_full / fast_in:>10.0f} x")
+    print(f"speed-up, numpy engine, in proc {naive_full / portable_in:>10.0f} x")
 
 
 if __name__ == "__main__":

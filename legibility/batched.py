@@ -109,10 +109,14 @@ class _Batch:
 
     def initial_q(self) -> np.ndarray:
         q = np.zeros((len(self.specs), self.width, N_ACTIONS))
+        drawn: dict[tuple[int, int, int, float, float], int] = {}  # same draw -> copy the first row
         for b, s in enumerate(self.specs):
-            p = s.params
-            q[b, : s.env.n_cells] = initial_q_table(
-                s.seed, s.run, s.env.n_cells, N_ACTIONS, p.q_init_low, p.q_init_high
+            p, n_cells = s.params, s.env.n_cells
+            same = drawn.setdefault((s.seed, s.run, n_cells, p.q_init_low, p.q_init_high), b)
+            q[b, :n_cells] = (
+                q[same, :n_cells]
+                if same != b
+                else initial_q_table(s.seed, s.run, n_cells, N_ACTIONS, p.q_init_low, p.q_init_high)
             )
         return q
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import pandas as pd
 
-from legibility.batched import SessionSpec, train_sessions
+from legibility.batched import Engine, SessionSpec, train_sessions
 from legibility.environment import Environment, get_preset
 from legibility.observers import ALGORITHMS, make_observer
 from legibility.parameters import LearningParameters
@@ -69,8 +69,13 @@ def run_experiments(
     configs: Sequence[ExperimentConfig],
     *,
     progress: Callable[[int], None] | None = None,
+    engine: Engine = "auto",
 ) -> pd.DataFrame:
-    """Train all sessions of all configs in one batch; one row per session."""
+    """Train all sessions of all configs in one batch; one row per session.
+
+    ``engine`` picks the step loop of :func:`legibility.batched.train_sessions`
+    (the results are the same bits either way).
+    """
     specs: list[SessionSpec] = []
     labels: list[tuple[str, str, int, int]] = []
     for config in configs:
@@ -79,11 +84,11 @@ def run_experiments(
         for session in range(config.sessions):
             specs.append(SessionSpec(env, observer, config.seed, session, config.episodes, params))
             labels.append((env.name, config.algorithm, session, config.seed))
-    result = train_sessions(specs, progress=progress)
+    result = train_sessions(specs, progress=progress, engine=engine)
     rows = []
     for i, (env_name, algorithm, session, seed) in enumerate(labels):
         env = specs[i].env
-        path = [list(env.cell(c)) for c in result.greedy[i]]
+        path = np.column_stack(np.divmod(result.greedy[i], env.cols)).tolist()  # [row, col] per point
         rows.append(
             (env_name, algorithm, session, seed, float(result.legibility[i]), bool(result.reached[i]),
              path, len(path) - 1, int(result.steps_trained[i]), int(result.episode_lengths[i][-1]))

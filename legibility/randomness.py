@@ -13,6 +13,8 @@ with ``spawn_key=(run, purpose)``, so runs are independent streams.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -26,6 +28,8 @@ def run_seed_sequence(seed: int, run: int, purpose: int) -> np.random.SeedSequen
     return np.random.SeedSequence(entropy=seed, spawn_key=(run, purpose))
 
 
+# Run i of every condition of a protocol shares (seed, i): derive each key once.
+@lru_cache(maxsize=4096)
 def stream_key(seed: int, run: int) -> np.uint64:
     """The 64-bit key of one run's step stream."""
     return run_seed_sequence(seed, run, _STEPS).generate_state(1, np.uint64)[0]
