@@ -9,7 +9,7 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
 from legibility.observers import ALGORITHMS
@@ -152,7 +152,10 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         from tqdm import tqdm
 
         bar = tqdm(desc=f"{total} sessions", unit=" steps", unit_scale=True, file=sys.stderr)
-    sessions = run_experiments(configs, progress=bar.update if bar else None)
+    try:
+        sessions = run_experiments(configs, progress=bar.update if bar else None, engine=args.engine)
+    except ValueError as exc:  # --engine compiled where the extension is not built
+        raise CliError(str(exc)) from None
     if bar:
         bar.close()
     # One summary (and one family of Mann-Whitney tests) per parameter setting.
@@ -209,8 +212,15 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 
 
 # ---------------------------------------------------------------- parser
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (``--help`` still shows the usage)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="legibility", description="Legible trajectories with simulated and human observers."
     )
     sub = parser.add_subparsers(dest="command", required=True)
@@ -237,6 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000, help="truncate an episode after this many steps")
     for name in SWEEPABLE:
         p.add_argument(f"--{name}", type=float, nargs="+", help=f"{name} (several values sweep)")
+    p.add_argument(
+        "--engine",
+        choices=["auto", "compiled", "numpy"],
+        default="auto",
+        help="step loop of the batched learner: compiled C, portable numpy, or auto (same results)",
+    )
     p.add_argument("--db", help="also store runs and results in this database (SQLAlchemy URL)")
     p.add_argument("--db-prefix", help="slug prefix of the stored studies (default: simulation-<time>)")
     p.add_argument("--out", help="write summary.csv, summary.json and sessions.csv here")

@@ -45,6 +45,7 @@ def test_score_with_env_file(cli, tmp_path):
         (["simulate", "--env", "env1", "--sessions", "0"], "--sessions"),
         (["simulate", "--env", "env1", "--alpha", "3"], "alpha"),
         (["simulate"], "--env"),
+        (["simulate", "--env", "env1", "--engine", "gpu"], "--engine"),
     ],
 )
 def test_bad_arguments_exit_nonzero_with_one_line(cli, args, message):
@@ -79,21 +80,11 @@ def test_simulate_json_contract_and_figures(cli, tmp_path):
     for name in ("trajectories_env1.png", "trajectories_env5.png", "legibility.png"):
         assert (tmp_path / "fig" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "out" / "summary.csv").read_text().startswith("env,algorithm,sessions")
+    # The same seed again, on the portable engine: the same results to the last digit.
     again = json.loads(
-        cli(
-            "simulate",
-            "--env",
-            "env1",
-            "env5",
-            "--sessions",
-            "8",
-            "--episodes",
-            "40",
-            "--seed",
-            "3",
-            "--json",
-        ).stdout
-    )
+        cli("simulate", "--env", "env1", "env5", "--sessions", "8", "--episodes", "40", "--seed", "3",
+            "--engine", "numpy", "--json").stdout
+    )  # fmt: skip
     assert again["results"] == results
 
 
