@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
+import orjson
 from fastapi import APIRouter
-from fastapi.responses import ORJSONResponse
+from fastapi.responses import Response
 from sqlalchemy.orm import Session
 
 from server.deps import DatabaseDep, TokenDep
@@ -51,26 +52,35 @@ def join_study(slug: str, body: JoinRequest, db: DatabaseDep) -> dict[str, Any]:
         return join(session, slug=slug, request=body, now=utcnow())
 
 
+class JSONBytes(Response):
+    """A JSON body serialised by orjson, with no validation pass (FastAPI's JSONBytes is deprecated)."""
+
+    media_type = "application/json"
+
+    def render(self, content: Any) -> bytes:
+        return orjson.dumps(content)
+
+
 # The two routes every participant calls in a loop answer with orjson directly:
 # their payloads are plain JSON already, and skipping re-validation saves CPU.
-@router.get("/participant/task", response_class=ORJSONResponse)
-async def get_task(db: DatabaseDep, token: TokenDep) -> ORJSONResponse:
+@router.get("/participant/task", response_class=JSONBytes)
+async def get_task(db: DatabaseDep, token: TokenDep) -> JSONBytes:
     """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
 
     def work(session: Session) -> dict[str, Any]:
         return next_task(session, participant=authenticate(session, token), now=utcnow())
 
-    return ORJSONResponse(await db.run(work))
+    return JSONBytes(await db.run(work))
 
 
-@router.post("/participant/responses", response_class=ORJSONResponse)
-async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> ORJSONResponse:
+@router.post("/participant/responses", response_class=JSONBytes)
+async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> JSONBytes:
     """A guess for a task. Resending the same ``response_id`` is harmless."""
 
     def work(session: Session) -> dict[str, Any]:
         return submit_response(session, participant=authenticate(session, token), body=body, now=utcnow())
 
-    return ORJSONResponse(await db.run(work))
+    return JSONBytes(await db.run(work))
 
 
 @router.post("/participant/questionnaire")
