@@ -20,17 +20,27 @@
 
 #define N_ACTIONS 4
 
-/* Columns of the per-session int64 array. */
-enum {
-    I_OFFSET, I_START, I_TARGET, I_EPISODES, I_MAX_STEPS, I_OBSERVER, I_TABLE,
-    I_TRAJECTORY, I_TRAJECTORY_END, /* this session's slice of the trajectory buffer (record mode) */
-    N_INT
-};
-/* Columns of the per-session float64 array. */
-enum { F_ALPHA, F_GAMMA, F_BETA, F_R_GOAL, F_R_STEP, F_R_REVISIT, N_FLOAT };
-/* Columns of the per-session uint64 array. */
-enum { U_KEY, U_EXPLORE_AT, N_UINT };
-/* Observer kinds: O-hat read from a per-cell table, or the prefix's legibility. */
+/* The columns of the per-session arrays, each list written once: the enums
+ * index them here, and the module exports their names (INT_COLUMNS, ...) so
+ * that the Python wrapper fills them by name. */
+#define INT_COLUMNS(X)                                                                              \
+    X(I_OFFSET, "offset") X(I_START, "start") X(I_TARGET, "target") X(I_EPISODES, "episodes")     \
+    X(I_MAX_STEPS, "max_steps") X(I_OBSERVER, "observer") X(I_TABLE, "table")                      \
+    X(I_TRAJECTORY, "trajectory") X(I_TRAJECTORY_END, "trajectory_end")
+#define FLOAT_COLUMNS(X)                                                                            \
+    X(F_ALPHA, "alpha") X(F_GAMMA, "gamma") X(F_BETA, "beta") X(F_R_GOAL, "reward_goal")            \
+    X(F_R_STEP, "reward_step") X(F_R_REVISIT, "reward_revisit")
+#define UINT_COLUMNS(X) X(U_KEY, "key") X(U_EXPLORE_AT, "explore_at")
+#define AS_ENUM(name, text) name,
+#define AS_NAME(name, text) text,
+enum { INT_COLUMNS(AS_ENUM) N_INT };
+enum { FLOAT_COLUMNS(AS_ENUM) N_FLOAT };
+enum { UINT_COLUMNS(AS_ENUM) N_UINT };
+static const char *const int_names[] = {INT_COLUMNS(AS_NAME)};
+static const char *const float_names[] = {FLOAT_COLUMNS(AS_NAME)};
+static const char *const uint_names[] = {UINT_COLUMNS(AS_NAME)};
+
+/* Observer kinds (the "observer" column): O-hat read from a per-cell table, or the prefix's legibility. */
 enum { OBSERVER_CELL_TABLE = 0, OBSERVER_LEGIBILITY = 1 };
 
 static inline uint64_t step_bits(uint64_t key, int64_t episode, int64_t step) {
@@ -220,4 +230,34 @@ static struct PyModuleDef module = {
     .m_methods = methods,
 };
 
-PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&module); }
+static int add_names(PyObject *m, const char *attribute, const char *const *names, Py_ssize_t n) {
+    PyObject *tuple = PyTuple_New(n);
+    if (!tuple) return -1;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *name = PyUnicode_FromString(names[i]);
+        if (!name) {
+            Py_DECREF(tuple);
+            return -1;
+        }
+        PyTuple_SET_ITEM(tuple, i, name);
+    }
+    if (PyModule_AddObject(m, attribute, tuple) < 0) {
+        Py_DECREF(tuple);
+        return -1;
+    }
+    return 0;
+}
+
+PyMODINIT_FUNC PyInit__kernel(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (!m) return NULL;
+    if (add_names(m, "INT_COLUMNS", int_names, N_INT) < 0 ||
+        add_names(m, "FLOAT_COLUMNS", float_names, N_FLOAT) < 0 ||
+        add_names(m, "UINT_COLUMNS", uint_names, N_UINT) < 0 ||
+        PyModule_AddIntConstant(m, "OBSERVER_CELL_TABLE", OBSERVER_CELL_TABLE) < 0 ||
+        PyModule_AddIntConstant(m, "OBSERVER_LEGIBILITY", OBSERVER_LEGIBILITY) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

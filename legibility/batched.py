@@ -88,16 +88,16 @@ class BatchResult:
 
 
 class _Batch:
-    """The sessions of a batch as arrays, in the order of the specs."""
+    """The sessions of a (non-empty) batch as arrays, in the order of the specs."""
 
     def __init__(self, specs: Sequence[SessionSpec]) -> None:
         self.specs = list(specs)
         self.envs: list[Environment] = list(dict.fromkeys(spec.env for spec in specs))
         self.tables = CellTables(self.envs)
-        self.width = max(env.n_cells for env in self.envs) if self.envs else 1
+        self.width = max(env.n_cells for env in self.envs)
         env_of = {env: e for e, env in enumerate(self.envs)}
         self.env_index = np.array([env_of[s.env] for s in specs], dtype=np.int64)
-        self.offset = self.tables.offsets[self.env_index] if specs else np.zeros(0, dtype=np.int64)
+        self.offset = self.tables.offsets[self.env_index]
         self.start = np.array([s.env.start_index for s in specs], dtype=np.int64)
         self.target = np.array([s.env.target_index for s in specs], dtype=np.int64)
         self.n_cells = np.array([s.env.n_cells for s in specs], dtype=np.int64)
@@ -123,24 +123,29 @@ class _Batch:
     def max_episodes(self) -> int:
         return int(self.episodes.max(initial=0))
 
-    def compiled_layout(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """Per session (observer kind, table row) and the stacked O-hat tables, or None
-        when an observer is not one the compiled loop knows."""
+    def compiled_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Per session the observer kind and the row of its O-hat table, and the
+        stacked tables; None when an observer is not one the compiled loop knows."""
+        assert _kernel is not None
         tables: list[np.ndarray] = [self.tables.zeros]
-        kinds = np.zeros((len(self.specs), 2), dtype=np.int64)
+        kind = np.full(len(self.specs), _kernel.OBSERVER_CELL_TABLE, dtype=np.int64)
+        row = np.zeros(len(self.specs), dtype=np.int64)
         row_of: dict[int, int] = {id(self.tables.zeros): 0}
         for b, spec in enumerate(self.specs):
             if isinstance(spec.observer, LegibilityObserver):
-                kinds[b, 0] = 1
+                kind[b] = _kernel.OBSERVER_LEGIBILITY
                 continue
             table = spec.observer.cell_table(self.tables)
             if table is None:
                 return None
-            if id(table) not in row_of:
-                row_of[id(table)] = len(tables)
+            if np.shape(table) != (self.tables.n_cells,):
+                raise ValueError(
+                    f"{spec.observer!r}.cell_table: shape {np.shape(table)}, expected ({self.tables.n_cells},)"
+                )
+            row[b] = row_of.setdefault(id(table), len(tables))
+            if row[b] == len(tables):
                 tables.append(table)
-            kinds[b, 1] = row_of[id(table)]
-        return kinds, np.ascontiguousarray(np.stack(tables))
+        return kind, row, np.ascontiguousarray(np.stack(tables))
 
 
 class _Sessions:
@@ -188,6 +193,11 @@ def train_sessions(
     call. ``engine`` picks the step loop (module docstring); both give the
     same bits.
     """
+    if not specs:
+        return BatchResult(
+            q=[], episode_lengths=[], steps_trained=np.zeros(0, dtype=np.int64), greedy=[],
+            reached=np.zeros(0, dtype=bool), legibility=np.zeros(0), trajectories=[] if record else None,
+        )  # fmt: skip
     batch = _Batch(specs)
     layout = batch.compiled_layout() if _kernel is not None and engine != "numpy" else None
     if engine == "compiled" and layout is None:
@@ -232,26 +242,29 @@ def _threads() -> int:
 
 def _train_compiled(
     batch: _Batch,
-    layout: tuple[np.ndarray, np.ndarray],
+    layout: tuple[np.ndarray, np.ndarray, np.ndarray],
     *,
     record: bool,
     progress: Callable[[int], None] | None,
 ) -> Trained:
     assert _kernel is not None
     kernel = _kernel
-    kinds, feedback_tables = layout
+    kind, table_row, feedback_tables = layout
     n, width, max_episodes = len(batch.specs), batch.width, batch.max_episodes()
-    # The I_*, F_* and U_* columns of _kernel.c, in their order.
-    ints = np.zeros((n, 9), dtype=np.int64)
-    ints[:, :5] = np.column_stack(
-        [batch.offset, batch.start, batch.target, batch.episodes, batch.param("max_steps", np.int64)]
-    )
-    ints[:, 5:7] = kinds
-    floats = np.zeros((n, 6))
-    for column, name in enumerate(("alpha", "gamma", "beta", "reward_goal", "reward_step", "reward_revisit")):
-        floats[:, column] = batch.param(name)
-    uints = np.zeros((n, 2), dtype=np.uint64)
-    uints[:, 0], uints[:, 1] = batch.key, explore_threshold(batch.param("epsilon"))
+    columns: dict[str, np.ndarray] = {
+        "offset": batch.offset, "start": batch.start, "target": batch.target, "episodes": batch.episodes,
+        "max_steps": batch.param("max_steps", np.int64), "observer": kind, "table": table_row,
+        "trajectory": np.zeros(n, dtype=np.int64), "trajectory_end": np.zeros(n, dtype=np.int64),
+        "key": batch.key, "explore_at": explore_threshold(batch.param("epsilon")),
+        **{name: batch.param(name) for name in kernel.FLOAT_COLUMNS},
+    }  # fmt: skip
+
+    def table(names: tuple[str, ...], dtype: type) -> np.ndarray:
+        """One row per session, the kernel's columns in its order."""
+        return np.ascontiguousarray(np.column_stack([columns[name] for name in names]), dtype=dtype)
+
+    ints, floats = table(kernel.INT_COLUMNS, np.int64), table(kernel.FLOAT_COLUMNS, np.float64)
+    uints = table(kernel.UINT_COLUMNS, np.uint64)
     shared = (
         np.ascontiguousarray(batch.tables.transitions),
         np.ascontiguousarray(batch.tables.p_target),
@@ -283,13 +296,14 @@ def _train_compiled(
     points = lengths + 1  # each episode's points, its start included
     points[np.arange(max_episodes)[None, :] >= batch.episodes[:, None]] = 0
     ends = np.cumsum(points.sum(axis=1))
-    ints[:, 7], ints[:, 8] = ends - points.sum(axis=1), ends
-    buffer = np.zeros(int(ends[-1]) if n else 0, dtype=np.int64)
+    first, last = kernel.INT_COLUMNS.index("trajectory"), kernel.INT_COLUMNS.index("trajectory_end")
+    ints[:, first], ints[:, last] = ends - points.sum(axis=1), ends
+    buffer = np.zeros(int(ends[-1]), dtype=np.int64)
     run(q, lengths, buffer, report=True)
     trajectories = []
     for b in range(n):
         split = np.cumsum(points[b, : batch.episodes[b]])[:-1]
-        trajectories.append(np.split(buffer[ints[b, 7] : ints[b, 8]], split))
+        trajectories.append(np.split(buffer[ints[b, first] : ints[b, last]], split))
     return q, lengths, trajectories
 
 

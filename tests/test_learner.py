@@ -120,6 +120,28 @@ def test_engines_agree_on_a_large_batch_with_every_observer_and_progress_counts_
     assert len(steps) > 1, "progress should arrive chunk by chunk"
 
 
+@pytest.mark.parametrize("engine", ENGINES)
+def test_an_empty_batch_gives_an_empty_result(engine):
+    result = train_sessions([], record=True, engine=engine)
+    assert result.q == [] and result.trajectories == [] and len(result.legibility) == 0
+
+
+class ShortTableObserver(Observer):
+    """A custom per-cell observer whose table is of the wrong size."""
+
+    def cell_table(self, tables):
+        return np.zeros(3)
+
+
+@pytest.mark.skipif(not compiled_available(), reason="not built")
+def test_a_custom_cell_table_of_the_wrong_size_is_refused_by_name():
+    spec = SessionSpec(PRESETS["env1"], ShortTableObserver(), seed=0, run=0, episodes=1)
+    with pytest.raises(
+        ValueError, match=r"ShortTableObserver\(\)\.cell_table: shape \(3,\), expected \(81,\)"
+    ):
+        train_sessions([spec])
+
+
 class HalfwayObserver(Observer):
     """A custom observer that depends on the number of steps: not one the compiled loop knows."""
 
