@@ -242,3 +242,35 @@ def test_finished_learner_refuses_feedback():
 def test_invalid_parameters_are_refused(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         LearningParameters(**bad)
+
+
+@pytest.mark.skipif(not compiled_available(), reason="not built")
+def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_them():
+    from legibility import _kernel
+
+    env = PRESETS["env1"]
+    n_int, n_float = len(_kernel.INT_COLUMNS), len(_kernel.FLOAT_COLUMNS)
+    ints = np.zeros((1, n_int), dtype=np.int64)
+    column = {name: i for i, name in enumerate(_kernel.INT_COLUMNS)}
+    ints[0, column["start"]], ints[0, column["target"]] = env.start_index, env.target_index
+    ints[0, column["episodes"]], ints[0, column["max_steps"]] = 2, 50
+    floats = np.full((1, n_float), 0.5)
+    uints = np.zeros((1, len(_kernel.UINT_COLUMNS)), dtype=np.uint64)
+    shared = (np.ascontiguousarray(env.transitions), np.full(env.n_cells, 0.5), np.zeros((1, env.n_cells)))
+    q, lengths = np.zeros((1, env.n_cells, 4)), np.zeros((1, 2), dtype=np.int64)
+    no_trajectory = np.zeros(0, dtype=np.int64)
+    assert _kernel.train(ints, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2) > 0
+
+    with pytest.raises(ValueError, match="q: "):
+        _kernel.train(ints, floats, uints, *shared, q[:, :10], lengths, no_trajectory, env.n_cells, 2)
+    bad = ints.copy()
+    bad[0, column["table"]] = 5  # there is one table
+    with pytest.raises(ValueError, match="session 0: inconsistent layout"):
+        _kernel.train(bad, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2)
+    # A trajectory slice of 3 points cannot hold two episodes: refused, nothing written past it.
+    short = ints.copy()
+    short[0, column["trajectory"]], short[0, column["trajectory_end"]] = 0, 3
+    buffer = np.full(8, -1, dtype=np.int64)
+    with pytest.raises(ValueError, match="trajectory slice too short"):
+        _kernel.train(short, floats, uints, *shared, q, lengths, buffer[:3], env.n_cells, 2)
+    assert (buffer[3:] == -1).all()
