@@ -185,10 +185,10 @@ static PyObject *train(PyObject *self, PyObject *args) {
     const Tables t = {transitions.buf, p_target.buf, tables.buf, n_cells};
     int64_t total = 0, steps = 0;
     Py_ssize_t b = 0;
+    int64_t *const buffer = trajectories.buf;
     Py_BEGIN_ALLOW_THREADS;
     for (; b < n; b++) {
         const int64_t *row = iv + b * N_INT;
-        int64_t *buffer = trajectories.buf;
         for (Py_ssize_t c = 0; c < width; c++) stamp[c] = 0;
         steps = train_session(&t, row, (const double *)floats.buf + b * N_FLOAT,
                               (const uint64_t *)uints.buf + b * N_UINT, (double *)q.buf + b * width * N_ACTIONS,

@@ -127,6 +127,7 @@ class _Batch:
         """Per session the observer kind and the row of its O-hat table, and the
         stacked tables; None when an observer is not one the compiled loop knows."""
         assert _kernel is not None
+        # Row 0 is Q-L's zeros, so that every session (Q-OBS-L too) names a valid row.
         tables: list[np.ndarray] = [self.tables.zeros]
         kind = np.full(len(self.specs), _kernel.OBSERVER_CELL_TABLE, dtype=np.int64)
         row = np.zeros(len(self.specs), dtype=np.int64)
@@ -295,9 +296,10 @@ def _train_compiled(
     run(q.copy(), lengths, no_trajectory, report=False)
     points = lengths + 1  # each episode's points, its start included
     points[np.arange(max_episodes)[None, :] >= batch.episodes[:, None]] = 0
-    ends = np.cumsum(points.sum(axis=1))
+    sizes = points.sum(axis=1)
+    ends = np.cumsum(sizes)
     first, last = kernel.INT_COLUMNS.index("trajectory"), kernel.INT_COLUMNS.index("trajectory_end")
-    ints[:, first], ints[:, last] = ends - points.sum(axis=1), ends
+    ints[:, first], ints[:, last] = ends - sizes, ends
     buffer = np.zeros(int(ends[-1]), dtype=np.int64)
     run(q, lengths, buffer, report=True)
     trajectories = []
