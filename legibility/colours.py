@@ -1,0 +1,38 @@
+"""One colour per condition, the same in every figure, study and dashboard.
+
+Okabe-Ito colours (readable with the common colour-vision deficiencies). A
+condition is coloured by its observer, so "Q-OBS-P" is the same blue in the
+paper figures, the analysis report and the experimenter dashboard. Names not
+listed here take the remaining colours in a fixed order.
+"""
+
+from __future__ import annotations
+
+#: The observer (or condition) name -> its colour, everywhere.
+CONDITION_COLOURS: dict[str, str] = {
+    "Q-L": "#000000",
+    "Q-OBS-D": "#56B4E9",
+    "Q-OBS-P": "#0072B2",
+    "Q-OBS-L": "#009E73",
+    "human": "#D55E00",
+    "learned": "#CC79A7",
+}
+
+#: Colours for names not in CONDITION_COLOURS, in order of first use.
+OTHER_COLOURS: tuple[str, ...] = ("#E69F00", "#F0E442", "#999999", "#882255", "#44AA99", "#117733")
+
+
+def condition_colour(name: str, *, others: list[str] | None = None) -> str:
+    """The colour of a condition (by its observer's name).
+
+    ``others`` is the caller's list of unlisted names seen so far; an unlisted
+    name is appended to it and coloured by its position there, so one figure
+    never gives two unlisted conditions the same colour.
+    """
+    if name in CONDITION_COLOURS:
+        return CONDITION_COLOURS[name]
+    if others is None:
+        return OTHER_COLOURS[0]
+    if name not in others:
+        others.append(name)
+    return OTHER_COLOURS[others.index(name) % len(OTHER_COLOURS)]
