@@ -1,0 +1,305 @@
+"""Models of how people infer the goal, fitted to their guesses.
+
+A learned observer (DESIGN section 5, "learned" strategy) trains the learners
+against a model of the participants' goal inference instead of asking them at
+every agent step. A model gives P(g | prefix) for every goal; the learners'
+O-hat is its P(g* | prefix). Both families here are Markov in the cell the
+prefix has reached (as DESIGN's inference is), so a fitted model is one table
+per environment and the compiled step loop trains against it unchanged.
+
+Families
+- ``boltzmann``: DESIGN's inference with a fitted rationality and lapse,
+  P(g) = (1 - lapse) softmax_g(rationality (d(s0,g) - d(q,g)) + log P(g)) + lapse / G.
+  Rationality 1 and lapse 0 is Q-OBS-P's observer itself.
+- ``logit``: a multinomial logit over goals on features of the prefix's cell
+  (:data:`LOGIT_FEATURES`), fitted by L2-penalised maximum likelihood. It can
+  represent people who read the agent otherwise, e.g. "the goal nearest the
+  agent" (a large weight on straight-line proximity).
+
+The family is chosen by held-out log-likelihood (K-fold, fixed folds).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy import optimize, special
+
+from legibility.environment import Environment
+from legibility.observers import CellTables, Observer
+
+Family = Literal["boltzmann", "logit"]
+FAMILIES: tuple[Family, ...] = ("boltzmann", "logit")
+
+#: Per (cell q, goal g) features of the logit family.
+LOGIT_FEATURES: tuple[str, ...] = (
+    "progress",  # d(s0, g) - d(q, g): path-length progress towards g (DESIGN's utility)
+    "proximity",  # -|q - g|: minus the straight-line distance from the agent to g
+    "straight_progress",  # |s0 - g| - |q - g|: straight-line progress towards g
+    "heading",  # cos of the angle between s0 -> q and s0 -> g (0 at the start)
+)
+MAX_RATIONALITY = 50.0
+MAX_LAPSE = 0.5
+#: L2 penalty of the logit weights (per guess it vanishes as data grow).
+LOGIT_PENALTY = 1.0
+
+
+# ------------------------------------------------------------------ guesses
+@dataclass(frozen=True)
+class Guesses:
+    """Participants' guesses: the cell each judged prefix had reached and the goal named.
+
+    ``cell`` is a local cell index of ``env``; ``chosen`` an index into
+    ``env.goals`` (the target is ``env.target``).
+    """
+
+    cell: np.ndarray
+    chosen: np.ndarray
+
+    @classmethod
+    def of(cls, cells: Sequence[int], chosen: Sequence[int]) -> Guesses:
+        return cls(np.asarray(cells, dtype=np.int64), np.asarray(chosen, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return len(self.cell)
+
+    def take(self, rows: np.ndarray) -> Guesses:
+        return Guesses(self.cell[rows], self.chosen[rows])
+
+    def counts(self, n_cells: int, n_goals: int) -> np.ndarray:
+        """``counts[q, g]``: guesses naming goal g for a prefix at cell q."""
+        out = np.zeros((n_cells, n_goals))
+        np.add.at(out, (self.cell, self.chosen), 1.0)
+        return out
+
+
+# ----------------------------------------------------------------- features
+def goal_features(env: Environment) -> np.ndarray:
+    """``features[q, g, k]`` for the logit family (:data:`LOGIT_FEATURES`)."""
+    cells = np.array([env.cell(i) for i in range(env.n_cells)], dtype=float)
+    goals = np.array(env.goals, dtype=float)
+    start = np.array(env.start, dtype=float)
+    d = env.goal_distances.astype(float)
+    progress = d[env.start_index][None, :] - d
+    straight = np.linalg.norm(cells[:, None, :] - goals[None, :, :], axis=2)
+    straight0 = np.linalg.norm(goals - start[None, :], axis=1)
+    moved = cells - start[None, :]
+    towards = goals - start[None, :]
+    norms = np.linalg.norm(moved, axis=1)[:, None] * np.linalg.norm(towards, axis=1)[None, :]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        heading = np.where(norms > 0, (moved @ towards.T) / norms, 0.0)
+    features = np.stack([progress, -straight, straight0[None, :] - straight, heading], axis=2)
+    features[env.goal_distances.min(axis=1) < 0] = 0.0  # walls: never judged
+    return features
+
+
+def _design_utilities(env: Environment) -> tuple[np.ndarray, np.ndarray]:
+    d = env.goal_distances.astype(float)
+    progress = d[env.start_index][None, :] - d
+    progress[env.goal_distances.min(axis=1) < 0] = 0.0
+    return progress, np.log(env.prior_weights)
+
+
+def boltzmann_table(env: Environment, rationality: float, lapse: float) -> np.ndarray:
+    """P(g | prefix at q) of DESIGN's inference with a rationality and a lapse, ``[n_cells, G]``."""
+    progress, log_prior = _design_utilities(env)
+    p = special.softmax(rationality * progress + log_prior[None, :], axis=1)
+    return (1.0 - lapse) * p + lapse / env.n_goals
+
+
+def logit_table(env: Environment, weights: np.ndarray) -> np.ndarray:
+    """P(g | prefix at q) of the logit family with these feature weights, ``[n_cells, G]``."""
+    return special.softmax(goal_features(env) @ np.asarray(weights, dtype=float), axis=1)
+
+
+# --------------------------------------------------------------------- fits
+@dataclass(frozen=True)
+class FittedModel:
+    """One fitted model of the participants' goal inference."""
+
+    family: Family
+    parameters: dict[str, float]
+    intervals: dict[str, tuple[float, float]]
+    """95 % intervals: profile likelihood (boltzmann rationality), Wald (logit weights)."""
+    log_likelihood: float
+    n: int
+    """Guesses it was fitted to."""
+    table: np.ndarray = field(repr=False, compare=False)
+    """P(g | prefix at q), ``[n_cells, G]``."""
+
+    def target_table(self, env: Environment) -> np.ndarray:
+        """O-hat per cell: the model's P(g* | prefix at q)."""
+        return self.table[:, env.target]
+
+
+def log_likelihood_of(table: np.ndarray, guesses: Guesses) -> float:
+    return float(np.log(table[guesses.cell, guesses.chosen]).sum())
+
+
+def fit_boltzmann(env: Environment, guesses: Guesses) -> FittedModel:
+    """Maximum-likelihood rationality and lapse (bounded), with the rationality's
+    95 % profile-likelihood interval."""
+    counts = guesses.counts(env.n_cells, env.n_goals)
+    seen = counts.sum(axis=1) > 0
+    counts = counts[seen]
+    progress, log_prior = _design_utilities(env)
+    progress = progress[seen]
+
+    def nll_at(rationality: float, lapse: float) -> float:
+        p = (1 - lapse) * special.softmax(rationality * progress + log_prior, axis=1) + lapse / env.n_goals
+        return -float((counts * np.log(p)).sum())
+
+    def best_lapse(rationality: float) -> tuple[float, float]:
+        res = optimize.minimize_scalar(
+            lambda e: nll_at(rationality, e), bounds=(0.0, MAX_LAPSE), method="bounded",
+            options={"xatol": 1e-7},
+        )  # fmt: skip
+        zero = nll_at(rationality, 0.0)
+        return (0.0, zero) if zero <= res.fun else (float(res.x), float(res.fun))
+
+    grid = np.concatenate([[0.0], np.geomspace(0.02, MAX_RATIONALITY, 36)])
+    profile = np.array([best_lapse(b)[1] for b in grid])
+    i = int(np.argmin(profile))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    res = optimize.minimize_scalar(
+        lambda b: best_lapse(b)[1], bounds=(lo, hi), method="bounded", options={"xatol": 1e-7}
+    )
+    rationality = float(res.x) if res.fun <= profile[i] else float(grid[i])
+    lapse, nll = best_lapse(rationality)
+    threshold = nll + 0.5 * 3.841458820694124  # chi2(1) 95 %
+
+    def crossing(a: float, b: float) -> float:
+        if (best_lapse(a)[1] - threshold) * (best_lapse(b)[1] - threshold) > 0:
+            return float("nan")  # the interval runs into the bound
+        return float(optimize.brentq(lambda x: best_lapse(x)[1] - threshold, a, b, xtol=1e-6))
+
+    low = 0.0 if best_lapse(0.0)[1] <= threshold else crossing(0.0, rationality)
+    high = crossing(rationality, MAX_RATIONALITY)
+    table = boltzmann_table(env, rationality, lapse)
+    return FittedModel(
+        "boltzmann", {"rationality": rationality, "lapse": lapse}, {"rationality": (low, high)},
+        -nll, len(guesses), table,
+    )  # fmt: skip
+
+
+def fit_logit(env: Environment, guesses: Guesses, *, penalty: float = LOGIT_PENALTY) -> FittedModel:
+    """L2-penalised maximum-likelihood weights of the logit family, with Wald intervals."""
+    counts = guesses.counts(env.n_cells, env.n_goals)
+    seen = counts.sum(axis=1) > 0
+    counts, features = counts[seen], goal_features(env)[seen]
+    total = counts.sum(axis=1)
+
+    def objective(w: np.ndarray) -> tuple[float, np.ndarray]:
+        logits = features @ w
+        log_p = logits - special.logsumexp(logits, axis=1, keepdims=True)
+        p = np.exp(log_p)
+        nll = -float((counts * log_p).sum()) + 0.5 * penalty * float(w @ w)
+        # d/dw: sum_q sum_g (n_q p_qg - n_qg) x_qgk
+        grad = np.einsum("qg,qgk->k", total[:, None] * p - counts, features) + penalty * w
+        return nll, grad
+
+    res = optimize.minimize(objective, np.zeros(len(LOGIT_FEATURES)), jac=True, method="L-BFGS-B")
+    w = res.x
+    logits = features @ w
+    p = special.softmax(logits, axis=1)
+    # Hessian of the penalised NLL: sum_q n_q (X' diag(p) X - X' p p' X) + penalty I
+    mean_x = np.einsum("qg,qgk->qk", p, features)
+    second = np.einsum("qg,qgk,qgl->qkl", p, features, features) - np.einsum("qk,ql->qkl", mean_x, mean_x)
+    hessian = np.einsum("q,qkl->kl", total, second) + penalty * np.eye(len(w))
+    se = np.sqrt(np.diag(np.linalg.pinv(hessian)))
+    table = logit_table(env, w)
+    return FittedModel(
+        "logit",
+        {name: float(v) for name, v in zip(LOGIT_FEATURES, w, strict=True)},
+        {name: (float(v - 1.96 * s), float(v + 1.96 * s)) for name, v, s in zip(LOGIT_FEATURES, w, se, strict=True)},
+        log_likelihood_of(table, guesses),
+        len(guesses),
+        table,
+    )  # fmt: skip
+
+
+def fit(env: Environment, guesses: Guesses, family: Family) -> FittedModel:
+    if family == "boltzmann":
+        return fit_boltzmann(env, guesses)
+    if family == "logit":
+        return fit_logit(env, guesses)
+    raise ValueError(f"family: unknown {family!r}; choose from {', '.join(FAMILIES)}")
+
+
+# ---------------------------------------------------------------- selection
+@dataclass(frozen=True)
+class Selection:
+    """The family chosen by held-out log-likelihood, refitted on all guesses."""
+
+    model: FittedModel
+    held_out: dict[str, float]
+    """Per family: mean held-out log-likelihood per guess (K-fold)."""
+
+
+def held_out_log_likelihood(
+    env: Environment, guesses: Guesses, family: Family, *, folds: int = 5, seed: int = 0
+) -> float:
+    """Mean log-likelihood per guess of held-out guesses (K-fold, folds fixed by ``seed``)."""
+    n = len(guesses)
+    order = np.random.default_rng(np.random.SeedSequence(seed)).permutation(n)
+    total = 0.0
+    for k in range(min(folds, n)):
+        test = order[k::folds]
+        train = np.setdiff1d(order, test)
+        model = fit(env, guesses.take(train), family)
+        total += log_likelihood_of(model.table, guesses.take(test))
+    return total / n
+
+
+def select_model(
+    env: Environment,
+    guesses: Guesses,
+    *,
+    families: Sequence[Family] = FAMILIES,
+    folds: int = 5,
+    seed: int = 0,
+) -> Selection:
+    """Fit every family, keep the one with the best held-out log-likelihood.
+
+    With fewer guesses than folds the simplest family (boltzmann) is kept.
+    """
+    if len(guesses) < 2 * folds:
+        return Selection(fit(env, guesses, families[0]), {})
+    scores = {f: held_out_log_likelihood(env, guesses, f, folds=folds, seed=seed) for f in families}
+    best = max(families, key=lambda f: scores[f])  # ties: the first (simplest) family
+    return Selection(fit(env, guesses, best), scores)
+
+
+def bootstrap_target_tables(
+    env: Environment, guesses: Guesses, family: Family, *, replicates: int = 16, seed: int = 0
+) -> np.ndarray:
+    """P(g* | prefix at q) of the family refitted on bootstrap resamples, ``[replicates, n_cells]``.
+
+    Their spread per cell is the model's uncertainty there (used to choose queries).
+    """
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    n = len(guesses)
+    return np.stack(
+        [fit(env, guesses.take(rng.integers(0, n, n)), family).target_table(env) for _ in range(replicates)]
+    )
+
+
+# ------------------------------------------------------------ the observer
+class ModelObserver(Observer):
+    """The learned observer: O-hat = a fitted model's P(g* | prefix at s'), one environment."""
+
+    name = "learned"
+
+    def __init__(self, env: Environment, target_table: np.ndarray) -> None:
+        self.env = env
+        self.target_table = np.asarray(target_table, dtype=np.float64)
+        if self.target_table.shape != (env.n_cells,):
+            raise ValueError(f"target_table: shape {self.target_table.shape}, expected ({env.n_cells},)")
+
+    def cell_table(self, tables: CellTables) -> np.ndarray:
+        if tables.envs != [self.env]:
+            raise ValueError("a learned observer judges the one environment it was fitted in")
+        return self.target_table

@@ -1,0 +1,268 @@
+"""Planning a learning study offline: a simulated population answers the queries.
+
+The learned strategy, in rounds until the guess budget is spent:
+train every run of the condition against the current model (the fallback
+observer before any guess) with the batched engine; collect candidate
+prefixes from the runs' greedy rollouts and last training episodes; score
+each by the model's uncertainty there (spread of a bootstrap ensemble) times
+how much it matters to the learners (how many runs pass through it); ask the
+best ones, each to several people; refit and select the model. The runs are
+finally trained against the model fitted on all the guesses.
+
+Each run is retrained from its initial Q-table in every round, so a run's
+result is a pure function of (seed, run, model): replaying the stored model
+versions reproduces every run bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from legibility.batched import SessionSpec, train_sessions
+from legibility.environment import Environment
+from legibility.human_model import (
+    FittedModel,
+    Guesses,
+    ModelObserver,
+    boltzmann_table,
+    bootstrap_target_tables,
+    select_model,
+)
+from legibility.inference import legibility_of_probabilities
+from legibility.observers import Observer, make_observer
+from legibility.parameters import LearningParameters
+
+PopulationKind = Literal["design", "nearest", "mixture"]
+
+
+# --------------------------------------------------------------- population
+@dataclass(frozen=True, kw_only=True)
+class Population:
+    """Simulated participants: how they read the agent's goal from a prefix."""
+
+    kind: PopulationKind = "design"
+    """design: DESIGN's inference with a rationality and lapse; nearest: the goal
+    nearest the agent in straight-line distance (ties at random); mixture: a share
+    of nearest-goal people among design ones."""
+    rationality: float = 1.0
+    """Rationality of the design readers."""
+    lapse: float = 0.0
+    """Probability that a design reader guesses uniformly at random."""
+    nearest_share: float = 0.5
+    """Share of nearest-goal readers in a mixture."""
+
+    def table(self, env: Environment) -> np.ndarray:
+        """P(a participant names g | a prefix at q), ``[n_cells, G]``."""
+        design = boltzmann_table(env, self.rationality, self.lapse)
+        if self.kind == "design":
+            return design
+        nearest = nearest_goal_table(env)
+        if self.kind == "nearest":
+            return nearest
+        return self.nearest_share * nearest + (1 - self.nearest_share) * design
+
+
+def nearest_goal_table(env: Environment) -> np.ndarray:
+    """P(g | prefix at q) of a reader who names the goal nearest the agent (straight line)."""
+    cells = np.array([env.cell(i) for i in range(env.n_cells)], dtype=float)
+    goals = np.array(env.goals, dtype=float)
+    distance = np.linalg.norm(cells[:, None, :] - goals[None, :, :], axis=2)
+    nearest = np.isclose(distance, distance.min(axis=1, keepdims=True))
+    return nearest / nearest.sum(axis=1, keepdims=True)
+
+
+def path_legibility(table: np.ndarray, target: int, path: np.ndarray) -> float:
+    """lambda of a trajectory (local cell indices) read by a population with this table."""
+    return legibility_of_probabilities(table[path, target])
+
+
+# ------------------------------------------------------------------ queries
+@dataclass(frozen=True)
+class Query:
+    """A prefix a learner actually took, to be shown to ``guesses`` people."""
+
+    prefix: tuple[int, ...]
+    """Local cell indices s_0..s_K."""
+    score: float
+    guesses: int
+
+    @property
+    def cell(self) -> int:
+        return self.prefix[-1]
+
+
+def readable_prefixes(
+    env: Environment, trajectories: Sequence[np.ndarray], *, max_snippet_cells: int
+) -> dict[int, tuple[int, ...]]:
+    """Per end cell, the shortest prefix of these trajectories that ends there and can be shown:
+    at most ``max_snippet_cells`` cells, the agent has moved, it does not end on a goal."""
+    goals = {env.index(g) for g in env.goals}
+    best: dict[int, tuple[int, ...]] = {}
+    for trajectory in trajectories:
+        path = [int(c) for c in trajectory[:max_snippet_cells]]
+        for k in range(1, len(path)):
+            end = path[k]
+            if end in goals or end == path[0]:
+                continue
+            if end not in best or k + 1 < len(best[end]):
+                best[end] = tuple(path[: k + 1])
+    return best
+
+
+def choose_queries(
+    *,
+    candidates: dict[int, tuple[int, ...]],
+    uncertainty: np.ndarray,
+    importance: np.ndarray,
+    budget: int,
+    per_query: int,
+) -> list[Query]:
+    """The candidates with the highest uncertainty x importance, ``per_query`` guesses each,
+    within ``budget`` guesses (the last query may get fewer)."""
+    scored = sorted(
+        ((float(uncertainty[c] * importance[c]), c) for c in candidates), key=lambda sc: (-sc[0], sc[1])
+    )
+    out: list[Query] = []
+    left = budget
+    for score, cell in scored:
+        if left <= 0 or score <= 0:
+            break
+        n = min(per_query, left)
+        out.append(Query(candidates[cell], score, n))
+        left -= n
+    return out
+
+
+# ----------------------------------------------------------------- strategy
+@dataclass(frozen=True, kw_only=True)
+class LearnedStrategy:
+    """How a learned condition spends its guesses."""
+
+    guess_budget: int = 1000
+    """Guesses the condition may use in total."""
+    round_guesses: int = 100
+    """Guesses asked per round before the model is refitted."""
+    guesses_per_query: int = 4
+    """People asked about each chosen prefix."""
+    max_snippet_cells: int = 20
+    """Longest prefix shown (cells); longer ones are not asked."""
+    fallback_observer: str = "Q-OBS-P"
+    """O-hat before any guess."""
+    replicates: int = 16
+    """Bootstrap refits that measure the model's uncertainty."""
+
+
+@dataclass
+class RoundRecord:
+    guesses_spent: int
+    family: str
+    parameters: dict[str, float]
+    success_rate: float
+    mean_legibility: float
+    """Mean lambda over successful runs, read by the population."""
+
+
+@dataclass
+class LearnedPlan:
+    rounds: list[RoundRecord] = field(default_factory=list)
+    models: list[FittedModel] = field(default_factory=list)
+    guesses: Guesses = field(default_factory=lambda: Guesses.of([], []))
+    final_legibility: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Per run: lambda under the population (NaN where the run fails)."""
+    final_reached: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+
+def train_condition(
+    env: Environment,
+    observer: Observer,
+    *,
+    runs: int,
+    episodes: int,
+    seed: int,
+    params: LearningParameters,
+    record: bool = False,
+):  # -> BatchResult
+    specs = [SessionSpec(env, observer, seed, run, episodes, params) for run in range(runs)]
+    return train_sessions(specs, record=record)
+
+
+def _importance(env: Environment, trajectories: Sequence[np.ndarray]) -> np.ndarray:
+    """How many of these trajectories pass through each cell."""
+    out = np.zeros(env.n_cells)
+    for t in trajectories:
+        out[np.unique(t)] += 1.0
+    return out
+
+
+def plan_learned(
+    env: Environment,
+    population: Population,
+    strategy: LearnedStrategy,
+    *,
+    runs: int = 100,
+    episodes: int = 120,
+    seed: int = 0,
+    params: LearningParameters | None = None,
+) -> LearnedPlan:
+    """Run the learned strategy against a simulated population (module docstring)."""
+    params = params or LearningParameters()
+    truth = population.table(env)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x9E55]))
+    observer: Observer = make_observer(strategy.fallback_observer, sigma=params.sigma)
+    plan = LearnedPlan()
+    cells: list[int] = []
+    chosen: list[int] = []
+    model: FittedModel | None = None
+    while True:
+        result = train_condition(
+            env, observer, runs=runs, episodes=episodes, seed=seed, params=params, record=True
+        )
+        lam = np.array(
+            [
+                path_legibility(truth, env.target, g) if r else np.nan
+                for g, r in zip(result.greedy, result.reached, strict=True)
+            ]
+        )
+        plan.rounds.append(
+            RoundRecord(
+                len(cells), model.family if model else strategy.fallback_observer,
+                dict(model.parameters) if model else {}, float(result.reached.mean()),
+                float(np.nanmean(lam)) if result.reached.any() else float("nan"),
+            )
+        )  # fmt: skip
+        left = strategy.guess_budget - len(cells)
+        if left <= 0:
+            break
+        recent = [t[-1] for t in result.trajectories or []]
+        trajectories = [*result.greedy, *recent]
+        candidates = readable_prefixes(env, trajectories, max_snippet_cells=strategy.max_snippet_cells)
+        if model is None:
+            uncertainty = np.ones(env.n_cells)
+        else:
+            spread = bootstrap_target_tables(
+                env, Guesses.of(cells, chosen), model.family, replicates=strategy.replicates,
+                seed=seed + len(cells),
+            )  # fmt: skip
+            uncertainty = spread.std(axis=0)
+        queries = choose_queries(
+            candidates=candidates, uncertainty=uncertainty, importance=_importance(env, trajectories),
+            budget=min(strategy.round_guesses, left), per_query=strategy.guesses_per_query,
+        )  # fmt: skip
+        if not queries:
+            break
+        for query in queries:
+            for _ in range(query.guesses):
+                cells.append(query.cell)
+                chosen.append(int(rng.choice(env.n_goals, p=truth[query.cell])))
+        selection = select_model(env, Guesses.of(cells, chosen), seed=seed)
+        model = selection.model
+        plan.models.append(model)
+        observer = ModelObserver(env, model.target_table(env))
+    plan.guesses = Guesses.of(cells, chosen)
+    plan.final_legibility = lam
+    plan.final_reached = result.reached
+    return plan
