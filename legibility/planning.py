@@ -33,6 +33,7 @@ from legibility.human_model import (
     select_model,
 )
 from legibility.inference import legibility_of_probabilities
+from legibility.learner import StepLearner
 from legibility.observers import Observer, make_observer
 from legibility.parameters import LearningParameters
 
@@ -221,17 +222,11 @@ def plan_learned(
         result = train_condition(
             env, observer, runs=runs, episodes=episodes, seed=seed, params=params, record=True
         )
-        lam = np.array(
-            [
-                path_legibility(truth, env.target, g) if r else np.nan
-                for g, r in zip(result.greedy, result.reached, strict=True)
-            ]
-        )
+        success, mean_lam = _summary(truth, env.target, result.greedy, result.reached)
         plan.rounds.append(
             RoundRecord(
                 len(cells), model.family if model else strategy.fallback_observer,
-                dict(model.parameters) if model else {}, float(result.reached.mean()),
-                float(np.nanmean(lam)) if result.reached.any() else float("nan"),
+                dict(model.parameters) if model else {}, success, mean_lam,
             )
         )  # fmt: skip
         left = strategy.guess_budget - len(cells)
@@ -263,6 +258,132 @@ def plan_learned(
         plan.models.append(model)
         observer = ModelObserver(env, model.target_table(env))
     plan.guesses = Guesses.of(cells, chosen)
-    plan.final_legibility = lam
+    plan.final_legibility = np.array(
+        [
+            path_legibility(truth, env.target, g) if r else np.nan
+            for g, r in zip(result.greedy, result.reached, strict=True)
+        ]
+    )
     plan.final_reached = result.reached
     return plan
+
+
+# --------------------------------------------------------------- every step
+@dataclass
+class CurvePoint:
+    guesses: int
+    success_rate: float
+    mean_legibility: float
+    """Mean lambda over successful runs, read by the population (NaN if none succeeds)."""
+
+
+def _summary(
+    truth: np.ndarray, target: int, paths: Sequence[np.ndarray], reached: np.ndarray
+) -> tuple[float, float]:
+    lam = [path_legibility(truth, target, p) for p, r in zip(paths, reached, strict=True) if r]
+    return float(np.mean(reached)), float(np.mean(lam)) if lam else float("nan")
+
+
+def plan_every_step(
+    env: Environment,
+    population: Population,
+    *,
+    budgets: Sequence[int],
+    runs: int = 100,
+    episodes: int = 120,
+    seed: int = 0,
+    fallback_observer: str = "Q-OBS-P",
+    params: LearningParameters | None = None,
+) -> list[CurvePoint]:
+    """The paper's per-step strategy on a budget: each run's first ``budget // runs``
+    steps are judged by one simulated person (O-hat 1 if they name the target, else 0),
+    the rest by the fallback observer. One point per budget.
+    """
+    params = params or LearningParameters()
+    truth = population.table(env)
+    fallback = make_observer(fallback_observer, sigma=params.sigma)
+    points = []
+    for budget in budgets:
+        per_run = budget // runs
+        paths, reached, spent = [], [], 0
+        for run in range(runs):
+            rng = np.random.default_rng(np.random.SeedSequence([seed, run, 0x57E9]))
+            learner = StepLearner(env, seed=seed, run=run, episodes=episodes, params=params)
+            while not learner.done and learner.steps_trained < per_run:
+                snippet = learner.propose()
+                assert snippet is not None
+                guess = int(rng.choice(env.n_goals, p=truth[snippet.indices[-1]]))
+                learner.feedback(1.0 if guess == env.target else 0.0)
+                spent += 1
+            learner.train(fallback)
+            rollout = learner.greedy()
+            paths.append(np.array([env.index(c) for c in rollout.cells]))
+            reached.append(rollout.reached)
+        success, lam = _summary(truth, env.target, paths, np.array(reached))
+        points.append(CurvePoint(spent, success, lam))
+    return points
+
+
+# ------------------------------------------------------------------- a plan
+@dataclass
+class StrategyCurve:
+    strategy: str
+    curve: list[CurvePoint]
+    guesses_to_target: int | None
+    """Fewest guesses on the curve whose mean lambda reaches the target (None: never)."""
+    participants_to_target: int | None
+
+
+@dataclass
+class StudyPlan:
+    env: str
+    population: Population
+    runs: int
+    episodes: int
+    target_legibility: float
+    baseline: CurvePoint
+    """The fallback observer alone (no guesses)."""
+    strategies: list[StrategyCurve]
+
+
+def _to_target(
+    curve: Sequence[CurvePoint], target: float, per_participant: int
+) -> tuple[int | None, int | None]:
+    for point in sorted(curve, key=lambda p: p.guesses):
+        if np.isfinite(point.mean_legibility) and point.mean_legibility >= target:
+            return point.guesses, -(-point.guesses // per_participant)
+    return None, None
+
+
+def plan_study(
+    env: Environment,
+    population: Population,
+    *,
+    strategy: LearnedStrategy,
+    every_step_budgets: Sequence[int] = (1000, 10000),
+    runs: int = 100,
+    episodes: int = 120,
+    seed: int = 0,
+    target_legibility: float | None = None,
+    tasks_per_participant: int = 20,
+    params: LearningParameters | None = None,
+) -> StudyPlan:
+    """Legibility reached against guesses spent, per strategy, and what reaching a target costs.
+
+    The default target is the fallback observer's own mean lambda (read by the
+    population): "as legible as the model-trained runs".
+    """
+    params = params or LearningParameters()
+    learned = plan_learned(env, population, strategy, runs=runs, episodes=episodes, seed=seed, params=params)
+    learned_curve = [CurvePoint(r.guesses_spent, r.success_rate, r.mean_legibility) for r in learned.rounds]
+    baseline = learned_curve[0]  # round 0: the fallback observer, no guesses yet
+    every = plan_every_step(
+        env, population, budgets=every_step_budgets, runs=runs, episodes=episodes, seed=seed,
+        fallback_observer=strategy.fallback_observer, params=params,
+    )  # fmt: skip
+    target = baseline.mean_legibility if target_legibility is None else target_legibility
+    curves = []
+    for name, curve in (("learned", learned_curve), ("every-step", [baseline, *every])):
+        guesses, people = _to_target(curve[1:], target, tasks_per_participant)
+        curves.append(StrategyCurve(name, curve, guesses, people))
+    return StudyPlan(env.name, population, runs, episodes, target, baseline, curves)

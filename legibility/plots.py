@@ -14,7 +14,9 @@ import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
 
+from legibility.colours import condition_colour
 from legibility.environment import Cell, Environment
+from legibility.planning import StudyPlan
 
 TARGET_COLOUR = "#1f77b4"
 ALTERNATIVE_COLOUR = "#ff7f0e"
@@ -121,3 +123,27 @@ def write_paper_figures(
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
     return written
+
+
+def plan_figure(plan: StudyPlan) -> plt.Figure:
+    """Legibility (read by the simulated population) and success rate against guesses spent,
+    per strategy, with the fallback observer alone as a reference line."""
+    fig, (ax_lam, ax_ok) = plt.subplots(1, 2, figsize=(9.0, 3.6))
+    for curve in plan.strategies:
+        guesses = [max(p.guesses, 1) for p in curve.curve]
+        colour = condition_colour("learned" if curve.strategy == "learned" else "human")
+        style = dict(color=colour, marker="o", markersize=3.5, label=curve.strategy)
+        ax_lam.plot(guesses, [p.mean_legibility for p in curve.curve], **style)
+        ax_ok.plot(guesses, [100 * p.success_rate for p in curve.curve], **style)
+    reference = dict(color=condition_colour("Q-OBS-P"), linestyle="--", linewidth=1)
+    ax_lam.axhline(plan.baseline.mean_legibility, label="fallback observer alone", **reference)
+    ax_ok.axhline(100 * plan.baseline.success_rate, label="fallback observer alone", **reference)
+    for ax in (ax_lam, ax_ok):
+        ax.set_xscale("log")
+        ax.set_xlabel("guesses spent (log scale; 0 drawn at 1)")
+    ax_lam.set_ylabel("mean λ of successful runs\n(read by the simulated population)")
+    ax_ok.set_ylabel(f"runs reaching the target (%, n = {plan.runs})")
+    ax_lam.legend(fontsize=8, frameon=False)
+    fig.suptitle(f"{plan.env}: {plan.runs} runs x {plan.episodes} episodes", fontsize=10)
+    fig.tight_layout()
+    return fig

@@ -211,6 +211,74 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
 
+# ---------------------------------------------------------------- plan
+def _plan_json(plan: Any) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    return {
+        "env": plan.env,
+        "population": asdict(plan.population),
+        "runs": plan.runs,
+        "episodes": plan.episodes,
+        "target_legibility": plan.target_legibility,
+        "baseline": asdict(plan.baseline),
+        "strategies": [asdict(s) for s in plan.strategies],
+    }
+
+
+def cmd_plan(args: argparse.Namespace) -> None:
+    from legibility.parameters import LearningParameters
+    from legibility.planning import LearnedStrategy, Population, plan_study
+
+    env = load_environment(args.env, args.env_file)
+    try:
+        population = Population(
+            kind=args.population, rationality=args.rationality, lapse=args.lapse, nearest_share=args.nearest_share
+        )
+        strategy = LearnedStrategy(
+            guess_budget=args.budget, round_guesses=args.round_guesses, guesses_per_query=args.guesses_per_query,
+            max_snippet_cells=args.max_snippet_cells, fallback_observer=args.fallback,
+        )  # fmt: skip
+        checks = {
+            "--runs": args.runs >= 1, "--episodes": args.episodes >= 1, "--budget": args.budget >= 1,
+            "--round-guesses": args.round_guesses >= 1, "--guesses-per-query": args.guesses_per_query >= 1,
+            "--max-snippet-cells": args.max_snippet_cells >= 2, "--lapse": 0 <= args.lapse <= 1,
+            "--rationality": args.rationality >= 0, "--nearest-share": 0 <= args.nearest_share <= 1,
+            "--tasks-per-participant": args.tasks_per_participant >= 1,
+            "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets),
+        }  # fmt: skip
+        for flag, ok in checks.items():
+            if not ok:
+                raise CliError(f"{flag}: out of range")
+        plan = plan_study(
+            env, population, strategy=strategy, every_step_budgets=args.every_step_budgets, runs=args.runs,
+            episodes=args.episodes, seed=args.seed, target_legibility=args.target,
+            tasks_per_participant=args.tasks_per_participant, params=LearningParameters(),
+        )  # fmt: skip
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if args.figure:
+        from legibility.plots import plan_figure, plt
+
+        fig = plan_figure(plan)
+        Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.figure, dpi=110)
+        plt.close(fig)
+    if args.json:
+        print_json(_plan_json(plan))
+        return
+    print(f"{plan.env}: {plan.runs} runs x {plan.episodes} episodes; target mean λ {plan.target_legibility:.3f}")
+    for curve in plan.strategies:
+        reach = (
+            f"target at {curve.guesses_to_target} guesses ({curve.participants_to_target} participants)"
+            if curve.guesses_to_target is not None
+            else "target not reached"
+        )
+        print(f"  {curve.strategy}: {reach}")
+        for point in curve.curve:
+            print(f"    {point.guesses:>8} guesses  success {point.success_rate:.2f}  mean λ {point.mean_legibility:.3f}")
+
+
 # ---------------------------------------------------------------- parser
 class _Parser(argparse.ArgumentParser):
     """Usage errors as one line (``--help`` still shows the usage)."""
@@ -259,6 +327,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--figures", help="write the paper's figures (PNG) here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("plan", help="a learning study design against a simulated population, offline")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env", help="a preset name")
+    where.add_argument("--env-file", help="a JSON environment file")
+    p.add_argument("--population", choices=["design", "nearest", "mixture"], default="design",
+                   help="how the simulated people read the agent")  # fmt: skip
+    p.add_argument("--rationality", type=float, default=1.0, help="rationality of design readers")
+    p.add_argument("--lapse", type=float, default=0.0, help="lapse rate of design readers")
+    p.add_argument("--nearest-share", type=float, default=0.5, help="share of nearest-goal readers in a mixture")
+    p.add_argument("--runs", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--budget", type=int, default=1000, help="guess budget of the learned strategy")
+    p.add_argument("--round-guesses", type=int, default=100, help="guesses per round before a refit")
+    p.add_argument("--guesses-per-query", type=int, default=4, help="people asked about each chosen prefix")
+    p.add_argument("--max-snippet-cells", type=int, default=20)
+    p.add_argument("--fallback", choices=list(ALGORITHMS), default="Q-OBS-P", help="observer before any guess")
+    p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
+                   help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
+    p.add_argument("--target", type=float, help="mean λ to reach (default: the fallback observer's)")
+    p.add_argument("--tasks-per-participant", type=int, default=20)
+    p.add_argument("--figure", help="draw the curves into this image file (PNG, SVG or PDF)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_plan)
 
     from server.commands import register_server_commands
 
