@@ -26,7 +26,7 @@
 #define INT_COLUMNS(X)                                                                              \
     X(I_OFFSET, "offset") X(I_START, "start") X(I_TARGET, "target") X(I_EPISODES, "episodes")     \
     X(I_MAX_STEPS, "max_steps") X(I_OBSERVER, "observer") X(I_TABLE, "table")                      \
-    X(I_TRAJECTORY, "trajectory") X(I_TRAJECTORY_END, "trajectory_end")
+    X(I_TRAJECTORY, "trajectory") X(I_TRAJECTORY_END, "trajectory_end") X(I_SHAPING, "shaping")
 #define FLOAT_COLUMNS(X)                                                                            \
     X(F_ALPHA, "alpha") X(F_GAMMA, "gamma") X(F_BETA, "beta") X(F_R_GOAL, "reward_goal")            \
     X(F_R_STEP, "reward_step") X(F_R_REVISIT, "reward_revisit")
@@ -42,6 +42,8 @@ static const char *const uint_names[] = {UINT_COLUMNS(AS_NAME)};
 
 /* Observer kinds (the "observer" column): O-hat read from a per-cell table, or the prefix's legibility. */
 enum { OBSERVER_CELL_TABLE = 0, OBSERVER_LEGIBILITY = 1 };
+/* Shaped rewards (the "shaping" column), in the order of legibility.parameters.SHAPINGS. */
+enum { SHAPING_PAPER = 0, SHAPING_COST = 1, SHAPING_POTENTIAL = 2 };
 
 static inline uint64_t step_bits(uint64_t key, int64_t episode, int64_t step) {
     uint64_t z = key + ((((uint64_t)episode) << 32) | (uint64_t)step) * 0x9E3779B97F4A7C15ULL;
@@ -73,6 +75,7 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
     const int64_t offset = iv[I_OFFSET], start = iv[I_START], target = iv[I_TARGET];
     const int64_t episodes = iv[I_EPISODES], max_steps = iv[I_MAX_STEPS];
     const int legibility_observer = iv[I_OBSERVER] == OBSERVER_LEGIBILITY;
+    const int64_t shaping = iv[I_SHAPING];
     const double *cell_table = t->tables + iv[I_TABLE] * t->n_cells + offset;
     const int64_t *transitions = t->transitions + offset * N_ACTIONS;
     const double *p_target = t->p_target + offset;
@@ -109,7 +112,16 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
             } else {
                 o_hat = cell_table[nxt];
             }
-            const double shaped = reward + beta * o_hat;
+            /* legibility.learner.shaped_reward, expression for expression */
+            double shaped;
+            if (shaping == SHAPING_PAPER) {
+                shaped = reward + beta * o_hat;
+            } else if (shaping == SHAPING_COST) {
+                shaped = reward - beta * (1.0 - o_hat);
+            } else { /* potential: Phi(s) = beta * table[s], Phi(target) = 0 */
+                const double phi_next = terminated ? 0.0 : beta * o_hat;
+                shaped = reward + (gamma * phi_next - beta * cell_table[pos]);
+            }
             const double *there = q + nxt * N_ACTIONS;
             const double next_max = max2(max2(there[0], there[1]), max2(there[2], there[3]));
             const double target_value = terminated ? shaped : shaped + gamma * next_max;
@@ -170,7 +182,9 @@ static PyObject *train(PyObject *self, PyObject *args) {
         if (row[I_OFFSET] < 0 || row[I_START] < 0 || row[I_START] >= width || row[I_TARGET] < 0 ||
             row[I_TARGET] >= width || row[I_OFFSET] + row[I_START] >= n_cells ||
             row[I_OFFSET] + row[I_TARGET] >= n_cells || row[I_EPISODES] < 0 || row[I_EPISODES] > max_episodes ||
-            row[I_MAX_STEPS] < 1 || row[I_TABLE] < 0 || row[I_TABLE] >= n_tables ||
+            row[I_MAX_STEPS] < 1 || row[I_TABLE] < 0 || row[I_TABLE] >= n_tables || row[I_SHAPING] < 0 ||
+            row[I_SHAPING] > SHAPING_POTENTIAL ||
+            (row[I_SHAPING] == SHAPING_POTENTIAL && row[I_OBSERVER] == OBSERVER_LEGIBILITY) ||
             (record && (row[I_TRAJECTORY] < 0 || row[I_TRAJECTORY] > row[I_TRAJECTORY_END] ||
                         row[I_TRAJECTORY_END] > trajectories.len / (Py_ssize_t)sizeof(int64_t)))) {
             PyErr_Format(PyExc_ValueError, "session %zd: inconsistent layout", b);
@@ -255,7 +269,10 @@ PyMODINIT_FUNC PyInit__kernel(void) {
         add_names(m, "FLOAT_COLUMNS", float_names, N_FLOAT) < 0 ||
         add_names(m, "UINT_COLUMNS", uint_names, N_UINT) < 0 ||
         PyModule_AddIntConstant(m, "OBSERVER_CELL_TABLE", OBSERVER_CELL_TABLE) < 0 ||
-        PyModule_AddIntConstant(m, "OBSERVER_LEGIBILITY", OBSERVER_LEGIBILITY) < 0) {
+        PyModule_AddIntConstant(m, "OBSERVER_LEGIBILITY", OBSERVER_LEGIBILITY) < 0 ||
+        PyModule_AddIntConstant(m, "SHAPING_PAPER", SHAPING_PAPER) < 0 ||
+        PyModule_AddIntConstant(m, "SHAPING_COST", SHAPING_COST) < 0 ||
+        PyModule_AddIntConstant(m, "SHAPING_POTENTIAL", SHAPING_POTENTIAL) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -29,9 +29,16 @@ from typing import Literal
 import numpy as np
 
 from legibility.environment import N_ACTIONS, Environment
-from legibility.learner import first_argmax, greedy_rollouts, rollout_legibility, row_max
+from legibility.learner import (
+    first_argmax,
+    greedy_rollouts,
+    rollout_legibility,
+    row_max,
+    shaped_reward,
+    state_value_table,
+)
 from legibility.observers import CellTables, LegibilityObserver, Observer, Prefixes
-from legibility.parameters import LearningParameters
+from legibility.parameters import SHAPINGS, LearningParameters
 from legibility.randomness import (
     explore_and_action,
     explore_threshold,
@@ -103,6 +110,11 @@ class _Batch:
         self.n_cells = np.array([s.env.n_cells for s in specs], dtype=np.int64)
         self.episodes = np.array([s.episodes for s in specs], dtype=np.int64)
         self.key = np.array([stream_key(s.seed, s.run) for s in specs], dtype=np.uint64)
+        #: index of each session's shaping in SHAPINGS (the compiled loop's codes too)
+        self.shaping = np.array([SHAPINGS.index(s.params.shaping) for s in specs], dtype=np.int64)
+        for s in specs:
+            if s.params.shaping == "potential":
+                state_value_table(s.observer, self.tables)  # refuses a prefix-based observer
 
     def param(self, name: str, dtype: type = np.float64) -> np.ndarray:
         return np.array([getattr(s.params, name) for s in self.specs], dtype=dtype)
@@ -256,7 +268,7 @@ def _train_compiled(
         "offset": batch.offset, "start": batch.start, "target": batch.target, "episodes": batch.episodes,
         "max_steps": batch.param("max_steps", np.int64), "observer": kind, "table": table_row,
         "trajectory": np.zeros(n, dtype=np.int64), "trajectory_end": np.zeros(n, dtype=np.int64),
-        "key": batch.key, "explore_at": explore_threshold(batch.param("epsilon")),
+        "shaping": batch.shaping, "key": batch.key, "explore_at": explore_threshold(batch.param("epsilon")),
         **{name: batch.param(name) for name in kernel.FLOAT_COLUMNS},
     }  # fmt: skip
 
@@ -309,6 +321,38 @@ def _train_compiled(
     return q, lengths, trajectories
 
 
+def _mixed_shaping(
+    st: _Sessions,
+    shapings: list[tuple[int, str]],
+    state_tables: list[np.ndarray | None],
+    slices: list[tuple[Observer, slice]],
+    reward: np.ndarray,
+    o_hat: np.ndarray,
+    o_here: np.ndarray,
+    terminated: np.ndarray,
+) -> np.ndarray:
+    """Each session's shaped reward when the batch mixes forms or uses potential shaping."""
+    active = len(st.sid)
+    for _, sl in slices:  # each slice is one observer's group (group_slices)
+        table = state_tables[int(st.group[sl.start])]
+        if table is not None:
+            o_here[sl] = table[st.offset[sl] + st.pos[sl]]
+    shaped = np.empty(active)
+    for code, name in shapings:
+        chosen = st.shaping == code
+        value = shaped_reward(
+            name,
+            reward,
+            o_hat,
+            beta=st.beta,
+            gamma=st.gamma,
+            o_hat_here=o_here[:active],
+            terminated=terminated,
+        )
+        shaped = np.where(chosen, value, shaped)
+    return shaped
+
+
 def _train_numpy(batch: _Batch, *, record: bool, progress: Callable[[int], None] | None) -> Trained:
     specs, tables, width = batch.specs, batch.tables, batch.width
     n = len(specs)
@@ -337,6 +381,7 @@ def _train_numpy(batch: _Batch, *, record: bool, progress: Callable[[int], None]
         gamma=batch.param("gamma")[order],
         explore_at=explore_threshold(batch.param("epsilon"))[order],
         beta=batch.param("beta")[order],
+        shaping=batch.shaping[order],
         r_goal=batch.param("reward_goal")[order],
         r_step=batch.param("reward_step")[order],
         r_revisit=batch.param("reward_revisit")[order],
@@ -370,6 +415,14 @@ def _train_numpy(batch: _Batch, *, record: bool, progress: Callable[[int], None]
 
     slices = group_slices()
     o_hat = np.empty(n)
+    # Potential shaping reads each observer's value of the cell a step leaves.
+    potential = SHAPINGS.index("potential")
+    shapings = [(code, name) for code, name in enumerate(SHAPINGS) if (batch.shaping == code).any()]
+    state_tables = [
+        state_value_table(obs, tables) if (st.shaping[st.group == g] == potential).any() else None
+        for g, obs in enumerate(observers)
+    ]
+    o_here = np.zeros(n)
     base = np.arange(0)
     alive = n  # sessions still training; finished ones idle until the next compaction
     pending_progress = 0
@@ -397,7 +450,11 @@ def _train_numpy(batch: _Batch, *, record: bool, progress: Callable[[int], None]
                 Prefixes(tables=tables, cell=st.offset[sl] + nxt[sl], steps=k[sl],
                          p_sum=st.p_sum[sl], kp_sum=st.kp_sum[sl])
             )  # fmt: skip
-        shaped = reward + st.beta * o_hat[:active]
+        if len(shapings) == 1 and shapings[0][1] != "potential":  # one form: one expression
+            shaped = shaped_reward(shapings[0][1], reward, o_hat[:active], beta=st.beta, gamma=st.gamma)
+        else:
+            shaped = _mixed_shaping(st, shapings, state_tables, slices, reward, o_hat[:active], o_here,
+                                    terminated)  # fmt: skip
         next_max = row_max(np.take(q, there, axis=0))
         target_value = np.where(terminated, shaped, shaped + st.gamma * next_max)
         flat = here * N_ACTIONS + action

@@ -24,7 +24,7 @@ from legibility.environment import N_ACTIONS, Cell, Environment, cached_environm
 from legibility.gym_env import step_reward
 from legibility.inference import legibility_of_probabilities
 from legibility.observers import CellTables, Observer, Prefixes
-from legibility.parameters import LearningParameters
+from legibility.parameters import SHAPINGS, LearningParameters
 from legibility.randomness import (
     explore_and_action,
     explore_threshold,
@@ -99,6 +99,50 @@ def first_argmax(values: np.ndarray) -> np.ndarray:
     low = np.where(c[1] > c[0], 1, 0)
     high = np.where(c[3] > c[2], 3, 2)
     return np.where(np.maximum(c[2], c[3]) > np.maximum(c[0], c[1]), high, low)
+
+
+def shaped_reward(
+    shaping: str,
+    reward: Any,
+    o_hat: Any,
+    *,
+    beta: Any,
+    gamma: Any,
+    o_hat_here: Any = 0.0,
+    terminated: Any = False,
+) -> Any:
+    """The shaped reward r' of entering s' (``LearningParameters.shaping``), for
+    Python floats or numpy arrays alike: the step learner and the numpy engine
+    evaluate this very expression, and the compiled loop the same one in C.
+
+    ``o_hat`` is O-hat of the step into s'; ``o_hat_here`` the observer's value of
+    the cell s the step leaves (read only by ``"potential"``, as is ``terminated``:
+    Phi of the terminal target is 0).
+    """
+    if shaping == "paper":
+        return reward + beta * o_hat
+    if shaping == "cost":
+        return reward - beta * (1.0 - o_hat)
+    if shaping == "potential":
+        phi_next = np.where(terminated, 0.0, beta * o_hat)
+        return reward + (gamma * phi_next - beta * o_hat_here)
+    raise ValueError(f"shaping: unknown {shaping!r}; choose from {', '.join(SHAPINGS)}")
+
+
+def state_value_table(observer: Observer, tables: CellTables) -> np.ndarray:
+    """O-hat of each cell on its own, Phi / beta of potential shaping.
+
+    Only an observer whose O-hat is a function of the cell just entered has one
+    (its ``cell_table``; Q-OBS-P's P(g* | prefix) depends on the prefix's last
+    cell alone); Q-OBS-L's depends on the whole prefix, so it is refused.
+    """
+    table = observer.cell_table(tables)
+    if table is None:
+        raise ValueError(
+            f"shaping: 'potential' needs an observer whose O-hat is a function of the cell; "
+            f"{observer.name}'s depends on the whole prefix"
+        )
+    return table
 
 
 def greedy_rollouts(
@@ -239,8 +283,16 @@ class StepLearner:
         )
         return float(observer.feedback(prefixes)[0])
 
-    def feedback(self, o_hat: float) -> StepOutcome:
-        """Apply the shaped Q-update for the pending step and advance."""
+    def state_feedback(self, observer: Observer) -> float:
+        """What a state-based observer says of the cell the learner is in (potential shaping's Phi / beta)."""
+        return float(state_value_table(observer, self._tables)[self.position])
+
+    def feedback(self, o_hat: float, *, o_hat_here: float | None = None) -> StepOutcome:
+        """Apply the shaped Q-update for the pending step and advance.
+
+        Potential shaping also needs ``o_hat_here``, the observer's value of the
+        cell the step leaves (``state_feedback``).
+        """
         if self.propose() is None:
             raise RuntimeError("the learner has finished all its episodes")
         assert self._pending is not None
@@ -248,7 +300,14 @@ class StepLearner:
         params, pos = self.params, self.position
         terminated = nxt == self.env.target_index
         reward = step_reward(terminated=terminated, revisit=nxt in self._visited, params=params)
-        shaped = reward + params.beta * float(o_hat)
+        if params.shaping == "potential" and o_hat_here is None:
+            raise ValueError("o_hat_here: potential shaping needs the observer's value of the current cell")
+        shaped = float(
+            shaped_reward(
+                params.shaping, reward, float(o_hat), beta=params.beta, gamma=params.gamma,
+                o_hat_here=0.0 if o_hat_here is None else float(o_hat_here), terminated=terminated,
+            )
+        )  # fmt: skip
         target = shaped if terminated else shaped + params.gamma * float(self.q[nxt].max())
         old = float(self.q[pos, action])
         self.q[pos, action] = old + params.alpha * (target - old)
@@ -271,8 +330,10 @@ class StepLearner:
 
     def train(self, observer: Observer) -> None:
         """Run to the end with a simulated observer."""
+        potential = self.params.shaping == "potential"
         while not self.done:
-            self.feedback(self.model_feedback(observer))
+            here = self.state_feedback(observer) if potential else None
+            self.feedback(self.model_feedback(observer), o_hat_here=here)
 
     # ------------------------------------------------------------ evaluation
     def greedy(self) -> GreedyRollout:

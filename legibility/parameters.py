@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
+
+#: The shaped rewards (DESIGN section 6, ``simulate --shaping``); see ``LearningParameters.shaping``.
+Shaping = Literal["paper", "cost", "potential"]
+SHAPINGS: tuple[str, ...] = ("paper", "cost", "potential")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -37,6 +41,20 @@ class LearningParameters:
     """Upper bound (exclusive) of the uniform initial Q-values."""
     max_steps: int = 1000
     """An episode is truncated after this many steps (no bootstrap cut on truncation)."""
+    shaping: Shaping = "paper"
+    """How O-hat shapes the reward r of entering s' (beta = beta1 * beta2):
+
+    * ``"paper"``: r + beta O-hat (DESIGN section 3). Every step near the target
+      is rewarding, so a learner can gain by circling there instead of arriving.
+    * ``"cost"``: r - beta (1 - O-hat). No step is ever rewarding (no positive
+      cycle); a step costs more the less it tells the observer.
+    * ``"potential"``: r + gamma Phi(s') - Phi(s) (Ng et al. 1999) with
+      Phi(s) = beta O-hat(s), the observer's value of the cell s alone, and
+      Phi = 0 on entering the target (terminal), as Ng et al. do, so that the
+      shaping telescopes to -Phi(start) on every episode that arrives and leaves
+      the optimal policy unchanged. Needs an observer whose O-hat is a function
+      of the cell (Q-L, Q-OBS-D, Q-OBS-P); Q-OBS-L's depends on the whole prefix.
+    """
 
     @property
     def beta(self) -> float:
@@ -50,10 +68,12 @@ class LearningParameters:
             "sigma": self.sigma >= 0,
             "q_init_high": self.q_init_high > self.q_init_low,
             "max_steps": isinstance(self.max_steps, int) and self.max_steps >= 1,
+            "shaping": self.shaping in SHAPINGS,
         }
         for name, ok in checks.items():
             if not ok:
-                raise ValueError(f"{name}: invalid value {getattr(self, name)!r}")
+                hint = f"; choose from {', '.join(SHAPINGS)}" if name == "shaping" else ""
+                raise ValueError(f"{name}: invalid value {getattr(self, name)!r}{hint}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -8,9 +8,9 @@ import pytest
 
 from legibility.batched import SessionSpec, compiled_available, train_sessions
 from legibility.environment import PRESETS, Environment
-from legibility.learner import StepLearner
+from legibility.learner import StepLearner, cell_tables
 from legibility.observers import ALGORITHMS, Observer, Prefixes, make_observer
-from legibility.parameters import LearningParameters
+from legibility.parameters import SHAPINGS, LearningParameters
 
 WALLED = Environment.from_dict(
     {
@@ -33,7 +33,8 @@ def step_learner_run(spec: SessionSpec) -> tuple[StepLearner, list[list[int]]]:
         current = list(learner.trajectory)
         snippet = learner.propose()
         assert snippet is not None and snippet.episode == episode
-        learner.feedback(learner.model_feedback(spec.observer))
+        here = learner.state_feedback(spec.observer) if spec.params.shaping == "potential" else None
+        learner.feedback(learner.model_feedback(spec.observer), o_hat_here=here)
         current.append(spec.env.index(snippet.cells[-1]))
         if learner.episode != episode:
             trajectories.append(current)
@@ -53,16 +54,26 @@ def test_the_compiled_step_loop_is_built():
     assert compiled_available()
 
 
+#: Every algorithm with every shaped reward it takes (Q-OBS-L's O-hat is not a function of the cell).
+ALGORITHM_SHAPINGS = [
+    (algorithm, shaping)
+    for shaping in SHAPINGS
+    for algorithm in ALGORITHMS
+    if not (shaping == "potential" and algorithm == "Q-OBS-L")
+]
+
+
 @pytest.mark.parametrize("engine", ENGINES)
-@pytest.mark.parametrize("algorithm", ALGORITHMS)
-def test_batched_and_step_learners_agree_bit_for_bit(algorithm, engine):
+@pytest.mark.parametrize(("algorithm", "shaping"), ALGORITHM_SHAPINGS)
+def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine):
     specs = [
-        SessionSpec(PRESETS["env2"], make_observer(algorithm), seed=7, run=run, episodes=15)
+        SessionSpec(PRESETS["env2"], make_observer(algorithm), seed=7, run=run, episodes=15,
+                    params=LearningParameters(shaping=shaping))
         for run in range(3)
     ] + [
         # a custom grid with walls and a prior, short episodes so truncation happens
         SessionSpec(WALLED, make_observer(algorithm), seed=11, run=run, episodes=12,
-                    params=LearningParameters(max_steps=25))
+                    params=LearningParameters(max_steps=25, shaping=shaping))
         for run in range(3)
     ]  # fmt: skip
     result = train_sessions(specs, record=True, engine=engine)
@@ -103,7 +114,8 @@ def test_engines_agree_on_a_large_batch_with_every_observer_and_progress_counts_
     """Many chunks on several threads, four environments, other parameters: the same bits."""
     specs = [
         SessionSpec(env, make_observer(alg, sigma=0.5), seed=9, run=run, episodes=20,
-                    params=LearningParameters(epsilon=0.2, gamma=0.8, beta2=3.0, sigma=0.5, max_steps=400))
+                    params=LearningParameters(epsilon=0.2, gamma=0.8, beta2=3.0, sigma=0.5, max_steps=400,
+                                              shaping=SHAPINGS[run % 3] if alg != "Q-OBS-L" else SHAPINGS[run % 2]))
         for env in (PRESETS["env1"], PRESETS["env3"], PRESETS["env5"], WALLED)
         for alg in ALGORITHMS
         for run in range(10)
@@ -228,6 +240,69 @@ def test_shaped_update_by_hand():
     assert learner.q[s, snippet.action] == pytest.approx(
         q_before[s, snippet.action] + 0.9 * (target - q_before[s, snippet.action])
     )
+
+
+@pytest.mark.parametrize("shaping", ["cost", "potential"])
+def test_cost_and_potential_shaped_updates_by_hand(shaping):
+    env = PRESETS["env1"]
+    observer = make_observer("Q-OBS-P")
+    p_target = cell_tables(env).p_target
+    learner = StepLearner(env, seed=0, run=0, episodes=1, params=LearningParameters(shaping=shaping))
+    for _ in range(3):  # a few steps in, so that the cell left is not the start
+        learner.feedback(learner.model_feedback(observer), o_hat_here=learner.state_feedback(observer))
+    s = learner.position
+    snippet = learner.propose()
+    s_next = env.index(snippet.cells[-1])
+    q_before = learner.q.copy()
+    o_hat = learner.model_feedback(observer)
+    assert o_hat == p_target[s_next] and learner.state_feedback(observer) == p_target[s]
+    outcome = learner.feedback(o_hat, o_hat_here=p_target[s])
+    if shaping == "cost":
+        shaped = outcome.reward - 0.2 * (1 - o_hat)
+    else:  # r + gamma Phi(s') - Phi(s), Phi = 0.2 P(g* | cell)
+        shaped = outcome.reward + 0.9 * 0.2 * p_target[s_next] - 0.2 * p_target[s]
+    target = shaped + 0.9 * q_before[s_next].max()
+    assert learner.q[s, snippet.action] == pytest.approx(
+        q_before[s, snippet.action] + 0.9 * (target - q_before[s, snippet.action]), abs=1e-15
+    )
+
+
+def test_potential_shaping_takes_phi_of_the_terminal_target_as_zero():
+    env = Environment.from_dict(
+        {"name": "line", "rows": 1, "cols": 3, "start": [0, 0], "goals": [[0, 1], [0, 2]]}
+    )
+    observer = make_observer("Q-OBS-P")
+    learner = StepLearner(env, seed=0, run=0, episodes=1, params=LearningParameters(shaping="potential"))
+    while True:  # stay-in-place steps until the step into the target
+        snippet = learner.propose()
+        s, q_before = learner.position, learner.q.copy()
+        here = learner.state_feedback(observer)
+        outcome = learner.feedback(learner.model_feedback(observer), o_hat_here=here)
+        if outcome.terminated:
+            break
+    assert snippet.cells[-1] == (0, 1)
+    # Phi(target) = 0: r_g + 0 - Phi(s), no bootstrap
+    expected = q_before[s, snippet.action] + 0.9 * ((0.0 - 0.2 * here) - q_before[s, snippet.action])
+    assert here > 0 and learner.q[s, snippet.action] == pytest.approx(expected, abs=1e-15)
+
+
+def test_potential_shaping_is_refused_for_the_prefix_legibility_observer():
+    learner = StepLearner(
+        PRESETS["env1"], seed=0, run=0, episodes=1, params=LearningParameters(shaping="potential")
+    )
+    with pytest.raises(ValueError, match="Q-OBS-L's depends on the whole prefix"):
+        learner.train(make_observer("Q-OBS-L"))
+    with pytest.raises(ValueError, match="o_hat_here"):
+        learner.feedback(0.5)
+    spec = SessionSpec(PRESETS["env1"], make_observer("Q-OBS-L"), seed=0, run=0, episodes=1,
+                       params=LearningParameters(shaping="potential"))  # fmt: skip
+    for engine in [e if isinstance(e, str) else e.values[0] for e in ENGINES]:
+        with pytest.raises(ValueError, match="shaping: 'potential' needs an observer"):
+            train_sessions([spec], engine=engine)
+    with pytest.raises(
+        ValueError, match="shaping: invalid value 'bonus'; choose from paper, cost, potential"
+    ):
+        LearningParameters(shaping="bonus")
 
 
 def test_finished_learner_refuses_feedback():
