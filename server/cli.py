@@ -87,6 +87,25 @@ def cmd_score(args: argparse.Namespace) -> None:
         print(f"{t:2d}  {list(cell)!s:8} {p:.4f}")
 
 
+# ------------------------------------------------------------- frontier
+def cmd_frontier(args: argparse.Namespace) -> None:
+    from legibility.frontier import frontier
+
+    if args.extra < 0:
+        raise CliError("--extra: must be at least 0")
+    env = load_environment(args.env, args.env_file)
+    points = frontier(env, extra=args.extra)
+    if args.json:
+        print_json({"env": env.name, "frontier": [p.to_dict() for p in points]})
+        return
+    print(f"{env.name}: the most legible path of each length (first reaching the target at its end)")
+    print(" T  legibility  path")
+    for p in points:
+        value = f"{p.legibility:.4f}" if p.legibility is not None else "   –  "
+        path = " ".join(str(list(c)) for c in p.path) if p.path is not None else "no such path"
+        print(f"{p.length:2d}  {value}      {path}")
+
+
 # ------------------------------------------------------------- simulate
 SWEEPABLE = ("alpha", "gamma", "epsilon", "beta1", "beta2", "sigma")
 
@@ -236,6 +255,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--path", required=True, help="JSON list of cells [row, col] from the start")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_score)
+
+    p = sub.add_parser("frontier", help="the most legible path of each length (exact)")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env", help="a preset name")
+    where.add_argument("--env-file", help="a JSON environment file")
+    p.add_argument("--extra", type=int, default=6, help="lengths from the shortest to the shortest + K")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_frontier)
 
     p = sub.add_parser("simulate", help="the paper protocol with simulated observers")
     p.add_argument("--env", nargs="+", help="preset names, or all")

@@ -1,0 +1,98 @@
+"""The legibility frontier: the most legible path of each length, exactly.
+
+Under DESIGN's goal inference (and Q-OBS-D's) P(g* | prefix) depends only on
+the prefix's last cell, so the legibility of s_0..s_T,
+
+    lambda = sum_t P(g* | s_t) (T - t) / sum_t (T - t),
+
+is a sum of per-cell terms whose weight depends on the step alone. For each
+length T the best path is then a dynamic programme over (cell, step): the
+best weighted sum of a prefix that is at cell c after t steps is the best of
+its predecessors' plus P(g* | c) (T - t). Paths are legal moves (a blocked
+move stays in place, as in the environment) that reach the target first at
+step T: the target is never left once entered.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from legibility.environment import Cell, Environment
+from legibility.inference import goal_probability_table, legibility
+
+
+@dataclass(frozen=True)
+class FrontierPoint:
+    """The most legible path of one length (None when no path has that length)."""
+
+    length: int
+    legibility: float | None
+    path: tuple[Cell, ...] | None
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "length": self.length,
+            "legibility": self.legibility,
+            "path": [list(c) for c in self.path] if self.path is not None else None,
+        }
+
+
+def shortest_length(env: Environment) -> int:
+    """d(start, target): the number of steps of a shortest path to the target."""
+    return int(env.goal_distances[env.start_index, env.target])
+
+
+@lru_cache(maxsize=4096)
+def best_path(env: Environment, length: int) -> FrontierPoint:
+    """The highest-lambda legal path of exactly ``length`` steps that first reaches the target at its end.
+
+    Among equally legible paths it returns the one whose predecessors come
+    first in cell order (deterministic). ``legibility`` is recomputed from the
+    path with :func:`legibility.inference.legibility`, so it is the very number
+    ``legibility score`` prints for it.
+    """
+    if length < shortest_length(env):
+        return FrontierPoint(length, None, None)
+    n, target = env.n_cells, env.target_index
+    p = np.nan_to_num(goal_probability_table(env)[:, env.target], nan=0.0)
+    transitions = env.transitions
+    sources = np.repeat(np.arange(n), transitions.shape[1])
+    destinations = transitions.ravel()
+    score = np.full(n, -np.inf)
+    score[env.start_index] = p[env.start_index] * length
+    predecessors = np.full((length + 1, n), -1, dtype=np.int64)
+    for t in range(1, length + 1):
+        score[target] = -np.inf  # the target ends a path: nothing continues from it
+        best = np.full(n, -np.inf)
+        np.maximum.at(best, destinations, score[sources])
+        # the first source (in cell order) that attains each destination's best
+        hit = np.flatnonzero(np.isfinite(score[sources]) & (score[sources] == best[destinations]))
+        cells, first = np.unique(destinations[hit], return_index=True)
+        predecessors[t, cells] = sources[hit[first]]
+        score = best + p * (length - t)
+        if t < length:
+            score[target] = -np.inf
+    if not np.isfinite(score[target]):
+        return FrontierPoint(length, None, None)
+    indices = [target]
+    for t in range(length, 0, -1):
+        indices.append(int(predecessors[t, indices[-1]]))
+    path = tuple(env.cell(c) for c in reversed(indices))
+    return FrontierPoint(length, legibility(env, list(path)), path)
+
+
+def frontier(env: Environment, *, extra: int = 6) -> list[FrontierPoint]:
+    """The best path of every length from the shortest to the shortest + ``extra``."""
+    if extra < 0:
+        raise ValueError("extra: must be at least 0")
+    shortest = shortest_length(env)
+    return [best_path(env, length) for length in range(shortest, shortest + extra + 1)]
+
+
+def frontier_legibility(env: Environment, length: int) -> float:
+    """The frontier's lambda at ``length`` steps; NaN when no path has that length."""
+    value = best_path(env, int(length)).legibility
+    return float("nan") if value is None else value
