@@ -10,6 +10,7 @@ import pandas as pd
 
 from legibility.batched import Engine, SessionSpec, train_sessions
 from legibility.environment import Environment, get_preset
+from legibility.frontier import frontier_legibility, shortest_length
 from legibility.observers import ALGORITHMS, make_observer
 from legibility.parameters import LearningParameters
 from legibility.stats import compare_to_baseline
@@ -17,13 +18,15 @@ from legibility.stats import compare_to_baseline
 #: Columns of the per-session results DataFrame.
 SESSION_COLUMNS = (
     "env", "algorithm", "session", "seed", "legibility", "reached", "trajectory",
-    "trajectory_length", "steps_trained", "final_episode_length",
+    "trajectory_length", "steps_trained", "final_episode_length", "shaping", "shortest_length",
+    "frontier_legibility", "frontier_gap",
 )  # fmt: skip
 
 #: Columns of the per-(env, algorithm) summary DataFrame.
 SUMMARY_COLUMNS = (
     "env", "algorithm", "sessions", "successes", "success_rate", "mean_legibility", "sem",
     "median_legibility", "u_statistic", "p_value_vs_q_l", "p_holm_vs_q_l", "rank_biserial",
+    "mean_length", "shortest_share", "mean_frontier_gap",
 )  # fmt: skip
 
 
@@ -32,7 +35,9 @@ class ExperimentConfig(LearningParameters):
     """One cell of the paper's protocol: an algorithm trained in an environment.
 
     Everything is reproducible from this config: session ``i`` is run ``i`` of
-    ``seed`` (DESIGN section 3, "Randomness").
+    ``seed`` (DESIGN section 3, "Randomness"). The learning parameters are the
+    inherited fields, ``shaping`` among them (``"paper"``, the default, ``"cost"``
+    or ``"potential"``; see :class:`LearningParameters`).
     """
 
     env: str | Environment = "env1"
@@ -54,6 +59,11 @@ class ExperimentConfig(LearningParameters):
             raise ValueError("sessions: must be at least 1")
         if self.episodes < 1:
             raise ValueError("episodes: must be at least 1")
+        if self.shaping == "potential" and self.algorithm == "Q-OBS-L":
+            raise ValueError(
+                "shaping: 'potential' needs an observer whose O-hat is a function of the cell; "
+                "Q-OBS-L's depends on the whole prefix"
+            )
 
     @property
     def environment(self) -> Environment:
@@ -89,9 +99,13 @@ def run_experiments(
     for i, (env_name, algorithm, session, seed) in enumerate(labels):
         env = specs[i].env
         path = np.column_stack(np.divmod(result.greedy[i], env.cols)).tolist()  # [row, col] per point
+        value, reached = float(result.legibility[i]), bool(result.reached[i])
+        # where the learned trajectory stands: the best lambda of any path of its own length
+        best = frontier_legibility(env, len(path) - 1) if reached else float("nan")
         rows.append(
-            (env_name, algorithm, session, seed, float(result.legibility[i]), bool(result.reached[i]),
-             path, len(path) - 1, int(result.steps_trained[i]), int(result.episode_lengths[i][-1]))
+            (env_name, algorithm, session, seed, value, reached, path, len(path) - 1,
+             int(result.steps_trained[i]), int(result.episode_lengths[i][-1]), specs[i].params.shaping,
+             shortest_length(env), best, best - value)
         )  # fmt: skip
     return pd.DataFrame(rows, columns=list(SESSION_COLUMNS))
 
@@ -99,6 +113,11 @@ def run_experiments(
 def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
     """Per (env, algorithm): success rate, mean and SEM of legibility over the
     successful sessions, and the Mann-Whitney U test against ``baseline``.
+
+    Over the successful sessions too: the mean length of the learned
+    trajectory, the share at the shortest length, and the mean gap to the
+    frontier at each trajectory's own length (``legibility.frontier``). One
+    call is one family of tests: summarise each shaping form on its own.
     """
     out = []
     for env_name, frame in sessions.groupby("env", sort=False):
@@ -109,6 +128,7 @@ def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
         tests = compare_to_baseline(samples, baseline=baseline)
         for alg, g in frame.groupby("algorithm", sort=False):
             x = samples[alg]
+            ok = g[g["reached"]]
             test = tests.loc[alg] if alg in tests.index else None
             out.append(
                 {
@@ -124,9 +144,16 @@ def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
                     "p_value_vs_q_l": float(test["p_value"]) if test is not None else float("nan"),
                     "p_holm_vs_q_l": float(test["p_holm"]) if test is not None else float("nan"),
                     "rank_biserial": float(test["rank_biserial"]) if test is not None else float("nan"),
+                    "mean_length": _mean(ok["trajectory_length"]),
+                    "shortest_share": _mean(ok["trajectory_length"] == ok["shortest_length"]),
+                    "mean_frontier_gap": _mean(ok["frontier_gap"]),
                 }
             )
     return pd.DataFrame(out, columns=list(SUMMARY_COLUMNS))
+
+
+def _mean(values: pd.Series) -> float:
+    return float(values.mean()) if len(values) else float("nan")
 
 
 def paper_protocol(

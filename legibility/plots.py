@@ -121,3 +121,61 @@ def write_paper_figures(
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
     return written
+
+
+def frontier_figure(env: Environment, sessions: pd.DataFrame) -> plt.Figure:
+    """The legibility frontier (the best lambda of any path of each length, ``legibility.frontier``)
+    with each algorithm's learned trajectories as points: length against lambda.
+
+    One panel per shaping form in ``sessions``; a point's area grows with the
+    number of sessions that learned a trajectory of that length and lambda, and
+    the algorithms are set slightly apart along the length axis.
+    """
+    from legibility.colours import condition_colour
+    from legibility.frontier import best_path, shortest_length
+
+    ok = sessions[sessions["reached"]]
+    shapings = list(dict.fromkeys(sessions["shaping"])) if "shaping" in sessions else ["paper"]
+    shortest = shortest_length(env)
+    longest = max(shortest + 6, int(ok["trajectory_length"].max()) if len(ok) else shortest)
+    lengths = np.arange(shortest, longest + 1)
+    values = [best_path(env, int(t)).legibility for t in lengths]
+    curve = np.array([np.nan if v is None else v for v in values])
+    algorithms = list(dict.fromkeys(sessions["algorithm"]))
+    fig, axes = plt.subplots(1, len(shapings), figsize=(5.0 * len(shapings), 3.8), squeeze=False)
+    others: list[str] = []
+    for ax, shaping in zip(axes[0], shapings, strict=True):
+        part = ok[ok["shaping"] == shaping] if "shaping" in ok else ok
+        ax.plot(lengths, curve, color="#777777", linewidth=1.4, marker=".", label="frontier", zorder=1)
+        for i, alg in enumerate(algorithms):
+            mine = part[part["algorithm"] == alg]
+            counts = mine.groupby(["trajectory_length", mine["legibility"].round(6)]).size()
+            if counts.empty:
+                continue
+            x = counts.index.get_level_values(0).to_numpy() + (i - (len(algorithms) - 1) / 2) * 0.12
+            y = counts.index.get_level_values(1).to_numpy()
+            ax.scatter(x, y, s=14 * np.sqrt(counts.to_numpy()), color=condition_colour(alg, others=others),
+                       alpha=0.75, edgecolors="white", linewidths=0.4, label=alg, zorder=2)  # fmt: skip
+        ax.set_xlabel("length of the learned trajectory (steps)")
+        ax.set_title(f"{env.name}, shaping {shaping}", fontsize=10)
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("legibility λ")
+    axes[0, -1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return fig
+
+
+def write_frontier_figures(
+    directory: str | Path, envs: Sequence[Environment], sessions: pd.DataFrame
+) -> list[Path]:
+    """``frontier_<env>.png`` for every environment; returns the written paths."""
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for env in envs:
+        fig = frontier_figure(env, sessions[sessions["env"] == env.name])
+        written.append(out / f"frontier_{env.name}.png")
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
+    return written

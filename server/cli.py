@@ -13,6 +13,7 @@ from typing import Any, NoReturn
 
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
 from legibility.observers import ALGORITHMS
+from legibility.parameters import SHAPINGS
 from server.errors import CliError
 
 
@@ -134,7 +135,11 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
         else:
             raise CliError(f"--algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)} or all")
     algorithms = list(dict.fromkeys(algorithms))
-    swept = {name: values for name in SWEEPABLE if (values := getattr(args, name)) is not None}
+    swept: dict[str, list[Any]] = {
+        name: values for name in SWEEPABLE if (values := getattr(args, name)) is not None
+    }
+    if args.shaping is not None:
+        swept = {"shaping": list(dict.fromkeys(args.shaping)), **swept}
     grid = [dict(zip(swept, combo, strict=True)) for combo in itertools.product(*swept.values())]
     configs = []
     try:
@@ -206,9 +211,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
             out / "sessions.csv", index=False
         )
     if args.figures:
-        from legibility.plots import write_paper_figures
-
-        write_paper_figures(args.figures, envs, sessions, summary)
+        _write_figures(Path(args.figures), envs, sessions, summary, swept)
     if args.json:
         print_json(
             {
@@ -226,8 +229,29 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         "mean_legibility",
         "sem",
         "p_value_vs_q_l",
+        "mean_length",
+        "shortest_share",
+        "mean_frontier_gap",
     ]
     print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+
+
+def _write_figures(out: Path, envs: list[Environment], sessions: Any, summary: Any, swept: list[str]) -> None:
+    """The paper's figures (per parameter setting, in its own directory when there are several)
+    and the frontier figure of every environment (one panel per shaping form)."""
+    from legibility.plots import write_frontier_figures, write_paper_figures
+
+    if swept:
+        for values, frame in sessions.groupby(swept, sort=False):
+            values = values if isinstance(values, tuple) else (values,)
+            setting = dict(zip(swept, values, strict=True))
+            part = summary
+            for name, value in setting.items():
+                part = part[part[name] == value]
+            write_paper_figures(out / "_".join(f"{k}-{v}" for k, v in setting.items()), envs, frame, part)
+    else:
+        write_paper_figures(out, envs, sessions, summary)
+    write_frontier_figures(out, envs, sessions)
 
 
 # ---------------------------------------------------------------- parser
@@ -274,6 +298,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000, help="truncate an episode after this many steps")
     for name in SWEEPABLE:
         p.add_argument(f"--{name}", type=float, nargs="+", help=f"{name} (several values sweep)")
+    p.add_argument(
+        "--shaping",
+        nargs="+",
+        choices=SHAPINGS,
+        help="shaped reward: paper r + beta*O-hat (default), cost r - beta*(1 - O-hat), potential "
+        "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) (several values: one summary per form)",
+    )
     p.add_argument(
         "--engine",
         choices=["auto", "compiled", "numpy"],
