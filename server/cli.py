@@ -13,6 +13,7 @@ from typing import Any, NoReturn
 
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
 from legibility.observers import ALGORITHMS
+from legibility.parameters import SHAPINGS
 from server.errors import CliError
 
 
@@ -87,6 +88,25 @@ def cmd_score(args: argparse.Namespace) -> None:
         print(f"{t:2d}  {list(cell)!s:8} {p:.4f}")
 
 
+# ------------------------------------------------------------- frontier
+def cmd_frontier(args: argparse.Namespace) -> None:
+    from legibility.frontier import frontier
+
+    if args.extra < 0:
+        raise CliError("--extra: must be at least 0")
+    env = load_environment(args.env, args.env_file)
+    points = frontier(env, extra=args.extra)
+    if args.json:
+        print_json({"env": env.name, "frontier": [p.to_dict() for p in points]})
+        return
+    print(f"{env.name}: the most legible path of each length (first reaching the target at its end)")
+    print(" T  legibility  path")
+    for p in points:
+        value = f"{p.legibility:.4f}" if p.legibility is not None else "   –  "
+        path = " ".join(str(list(c)) for c in p.path) if p.path is not None else "no such path"
+        print(f"{p.length:2d}  {value}      {path}")
+
+
 # ------------------------------------------------------------- simulate
 SWEEPABLE = ("alpha", "gamma", "epsilon", "beta1", "beta2", "sigma")
 
@@ -115,7 +135,11 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
         else:
             raise CliError(f"--algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)} or all")
     algorithms = list(dict.fromkeys(algorithms))
-    swept = {name: values for name in SWEEPABLE if (values := getattr(args, name)) is not None}
+    swept: dict[str, list[Any]] = {
+        name: values for name in SWEEPABLE if (values := getattr(args, name)) is not None
+    }
+    if args.shaping is not None:
+        swept = {"shaping": list(dict.fromkeys(args.shaping)), **swept}
     grid = [dict(zip(swept, combo, strict=True)) for combo in itertools.product(*swept.values())]
     configs = []
     try:
@@ -187,9 +211,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
             out / "sessions.csv", index=False
         )
     if args.figures:
-        from legibility.plots import write_paper_figures
-
-        write_paper_figures(args.figures, envs, sessions, summary)
+        _write_figures(Path(args.figures), envs, sessions, summary, swept)
     if args.json:
         print_json(
             {
@@ -207,6 +229,9 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         "mean_legibility",
         "sem",
         "p_value_vs_q_l",
+        "mean_length",
+        "shortest_share",
+        "mean_frontier_gap",
     ]
     print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
@@ -279,6 +304,24 @@ def cmd_plan(args: argparse.Namespace) -> None:
             print(f"    {point.guesses:>8} guesses  success {point.success_rate:.2f}  mean λ {point.mean_legibility:.3f}")
 
 
+def _write_figures(out: Path, envs: list[Environment], sessions: Any, summary: Any, swept: list[str]) -> None:
+    """The paper's figures (per parameter setting, in its own directory when there are several)
+    and the frontier figure of every environment (one panel per shaping form)."""
+    from legibility.plots import write_frontier_figures, write_paper_figures
+
+    if swept:
+        for values, frame in sessions.groupby(swept, sort=False):
+            values = values if isinstance(values, tuple) else (values,)
+            setting = dict(zip(swept, values, strict=True))
+            part = summary
+            for name, value in setting.items():
+                part = part[part[name] == value]
+            write_paper_figures(out / "_".join(f"{k}-{v}" for k, v in setting.items()), envs, frame, part)
+    else:
+        write_paper_figures(out, envs, sessions, summary)
+    write_frontier_figures(out, envs, sessions)
+
+
 # ---------------------------------------------------------------- parser
 class _Parser(argparse.ArgumentParser):
     """Usage errors as one line (``--help`` still shows the usage)."""
@@ -305,6 +348,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_score)
 
+    p = sub.add_parser("frontier", help="the most legible path of each length (exact)")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env", help="a preset name")
+    where.add_argument("--env-file", help="a JSON environment file")
+    p.add_argument("--extra", type=int, default=6, help="lengths from the shortest to the shortest + K")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_frontier)
+
     p = sub.add_parser("simulate", help="the paper protocol with simulated observers")
     p.add_argument("--env", nargs="+", help="preset names, or all")
     p.add_argument("--env-file", nargs="+", help="JSON environment files")
@@ -315,6 +366,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000, help="truncate an episode after this many steps")
     for name in SWEEPABLE:
         p.add_argument(f"--{name}", type=float, nargs="+", help=f"{name} (several values sweep)")
+    p.add_argument(
+        "--shaping",
+        nargs="+",
+        choices=SHAPINGS,
+        help="shaped reward: paper r + beta*O-hat (default), cost r - beta*(1 - O-hat), potential "
+        "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) (several values: one summary per form)",
+    )
     p.add_argument(
         "--engine",
         choices=["auto", "compiled", "numpy"],
