@@ -303,3 +303,22 @@ class ModelObserver(Observer):
         if tables.envs != [self.env]:
             raise ValueError("a learned observer judges the one environment it was fitted in")
         return self.target_table
+
+
+def query_uncertainty(env: Environment, guesses: Guesses, ensemble: np.ndarray | None) -> np.ndarray:
+    """How unsure we are of P(g* | prefix at q), per cell: the standard deviation of
+
+    * the bootstrap ensemble's P(g* | q) (``ensemble``, ``[replicates, n_cells]``;
+      None before any model), the model's own uncertainty, plus
+    * the variance of the share of people naming the target at q under a
+      uniform prior (Laplace: (k + 1) / (n + 2) after k of n), the data's.
+
+    The second term never reaches zero, so a model that is sure of itself (a
+    fit at a bound) still has its busiest cells checked against people.
+    """
+    counts = guesses.counts(env.n_cells, env.n_goals)
+    n = counts.sum(axis=1)
+    share = (counts[:, env.target] + 1.0) / (n + 2.0)
+    data_variance = share * (1.0 - share) / (n + 3.0)  # Beta(k + 1, n - k + 1) variance
+    model_variance = np.zeros(env.n_cells) if ensemble is None else ensemble.var(axis=0)
+    return np.sqrt(model_variance + data_variance)

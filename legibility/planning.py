@@ -30,6 +30,7 @@ from legibility.human_model import (
     ModelObserver,
     boltzmann_table,
     bootstrap_target_tables,
+    query_uncertainty,
     select_model,
 )
 from legibility.inference import legibility_of_probabilities
@@ -235,14 +236,15 @@ def plan_learned(
         recent = [t[-1] for t in result.trajectories or []]
         trajectories = [*result.greedy, *recent]
         candidates = readable_prefixes(env, trajectories, max_snippet_cells=strategy.max_snippet_cells)
-        if model is None:
-            uncertainty = np.ones(env.n_cells)
-        else:
-            spread = bootstrap_target_tables(
-                env, Guesses.of(cells, chosen), model.family, replicates=strategy.replicates,
-                seed=seed + len(cells),
-            )  # fmt: skip
-            uncertainty = spread.std(axis=0)
+        so_far = Guesses.of(cells, chosen)
+        ensemble = (
+            None
+            if model is None
+            else bootstrap_target_tables(
+                env, so_far, model.family, replicates=strategy.replicates, seed=seed + len(cells)
+            )
+        )
+        uncertainty = query_uncertainty(env, so_far, ensemble)
         queries = choose_queries(
             candidates=candidates, uncertainty=uncertainty, importance=_importance(env, trajectories),
             budget=min(strategy.round_guesses, left), per_query=strategy.guesses_per_query,

@@ -159,3 +159,20 @@ def test_learned_strategy_adapts_to_nearest_goal_readers_and_replays():
     lam = np.array([path_legibility(truth, DISAGREE.target, g) if r else np.nan
                     for g, r in zip(again.greedy, again.reached, strict=True)])  # fmt: skip
     np.testing.assert_array_equal(lam, plan.final_legibility)
+
+
+def test_query_uncertainty_adds_the_model_and_the_data():
+    from legibility.human_model import query_uncertainty
+
+    env = get_preset("env1")
+    none = query_uncertainty(env, Guesses.of([], []), None)
+    np.testing.assert_allclose(none, np.sqrt(0.25 / 3))  # Beta(1, 1): variance 1/12
+    c = env.index((7, 4))
+    four = Guesses.of([c] * 4, [env.target] * 4)
+    got = query_uncertainty(env, four, None)
+    assert got[c] == pytest.approx(np.sqrt((5 / 6) * (1 / 6) / 7))  # Beta(5, 1)
+    ensemble = np.zeros((3, env.n_cells))
+    ensemble[:, c] = [0.2, 0.5, 0.8]
+    with_model = query_uncertainty(env, four, ensemble)
+    assert with_model[c] == pytest.approx(np.sqrt(np.var([0.2, 0.5, 0.8]) + (5 / 6) * (1 / 6) / 7))
+    assert with_model[env.start_index] == pytest.approx(none[0])
