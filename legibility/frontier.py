@@ -15,6 +15,7 @@ step T: the target is never left once entered.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -96,3 +97,22 @@ def frontier_legibility(env: Environment, length: int) -> float:
     """The frontier's lambda at ``length`` steps; NaN when no path has that length."""
     value = best_path(env, int(length)).legibility
     return float("nan") if value is None else value
+
+
+def standing(env: Environment, path: Sequence[Cell]) -> dict[str, float | int | None]:
+    """Where a learned trajectory stands: its length, lambda, the frontier at that length and the gap.
+
+    A trajectory that does not end at the target has no lambda and no gap.
+    """
+    cells = [tuple(c) for c in path]
+    length = len(cells) - 1
+    if not cells or cells[-1] != env.goals[env.target]:
+        return {"length": length, "legibility": None, "frontier_legibility": None, "frontier_gap": None}
+    value = legibility(env, cells)
+    best = best_path(env, length).legibility
+    return {
+        "length": length,
+        "legibility": value,
+        "frontier_legibility": best,
+        "frontier_gap": None if best is None else best - value,
+    }

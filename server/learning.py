@@ -44,9 +44,9 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
     are compared on common random numbers (same initial Q-tables).
     """
     env = config.env()
-    params = config.parameters
     now = utcnow()
     for condition_config in config.conditions:
+        params = config.condition_parameters(condition_config)
         condition = Condition(
             study_id=study.id,
             name=condition_name(condition_config),
@@ -128,6 +128,7 @@ def advance(
                 None,
                 0,
                 feedback_rows,
+                o_hat_here=learner.state_feedback(model) if learner.params.shaping == "potential" else None,
             )
         taken += 1
     if feedback_rows:
@@ -206,12 +207,17 @@ def _apply(
     snippet_id: int | None,
     guesses: int,
     feedback_rows: list[dict[str, Any]],
+    *,
+    o_hat_here: float | None = None,
 ) -> None:
-    """One Q-update, its feedback row, and the episode record when the episode ends."""
+    """One Q-update, its feedback row, and the episode record when the episode ends.
+
+    ``o_hat_here`` is the model observer's value of the cell the step leaves (potential shaping).
+    """
     snippet = learner.propose()
     assert snippet is not None
     seq = learner.steps_trained
-    outcome = learner.feedback(o_hat)
+    outcome = learner.feedback(o_hat, o_hat_here=o_hat_here)
     feedback_rows.append(
         {
             "run_id": run.id,

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
-from legibility.parameters import LearningParameters
+from legibility.parameters import LearningParameters, Shaping
 
 ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
 ObserverName = Literal["human", "Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
@@ -23,6 +24,12 @@ class ConditionConfig(Strict):
     name: str | None = Field(None, max_length=64, description="Defaults to the observer's name.")
     observer: ObserverName
     runs: int = Field(1, ge=1, le=500)
+    shaping: Shaping | None = Field(
+        None,
+        description="The shaped reward of this condition's learners: paper r + beta*O-hat, cost "
+        "r - beta*(1 - O-hat), or potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) "
+        "(model observers whose O-hat is a function of the cell only). Defaults to parameters.shaping.",
+    )
 
 
 class HumanFeedbackPolicy(Strict):
@@ -147,6 +154,28 @@ class LearningStudyConfig(StudyBase):
             if name in names[:i]:
                 raise ValueError(f"conditions[{i}].name: duplicate condition name {name!r}")
         return self
+
+    @model_validator(mode="after")
+    def _potential_needs_a_state_observer(self) -> LearningStudyConfig:
+        for i, condition in enumerate(self.conditions):
+            if self.condition_parameters(condition).shaping == "potential" and condition.observer in (
+                "Q-OBS-L",
+                "human",
+            ):
+                why = (
+                    "depends on the whole prefix" if condition.observer == "Q-OBS-L" else "comes from people"
+                )
+                raise ValueError(
+                    f"conditions[{i}].shaping: 'potential' needs an observer whose O-hat is a function "
+                    f"of the cell; {condition.observer}'s {why}"
+                )
+        return self
+
+    def condition_parameters(self, condition: ConditionConfig) -> LearningParameters:
+        """The learning parameters of one condition's learners (its own shaping, if it sets one)."""
+        if condition.shaping is None or condition.shaping == self.parameters.shaping:
+            return self.parameters
+        return dataclasses.replace(self.parameters, shaping=condition.shaping)
 
 
 class TrajectoryItem(Strict):

@@ -37,11 +37,17 @@ def store_simulation(
             slug = f"{prefix}-{env_name}".lower()[:63]
             first = env_configs[0]
             env = first.environment
+            # several shaping forms (simulate --shaping paper cost): one condition per algorithm and form
+            several = len({c.shaping for c in env_configs}) > 1
+            names = [_condition_name(c, several=several) for c in env_configs]
             study_config = LearningStudyConfig(
                 slug=slug,
                 title=f"Simulated observers, {env_name}",
                 environment=env.name if isinstance(first.env, str) else env.to_dict(),
-                conditions=[{"observer": c.algorithm, "runs": c.sessions} for c in env_configs],
+                conditions=[
+                    {"name": name, "observer": c.algorithm, "runs": c.sessions, "shaping": c.shaping}
+                    for name, c in zip(names, env_configs, strict=True)
+                ],
                 episodes=first.episodes,
                 seed=first.seed,
                 parameters=first.learning_parameters,
@@ -53,24 +59,28 @@ def store_simulation(
                 )  # fmt: skip
                 session.add(study)
                 session.flush()
-                for config in env_configs:
-                    _store_condition(session, study, config, sessions, now)
+                for name, config in zip(names, env_configs, strict=True):
+                    _store_condition(session, study, config, sessions, now, name=name)
             slugs.append(slug)
     finally:
         db.dispose()
     return slugs
 
 
+def _condition_name(config: ExperimentConfig, *, several: bool) -> str:
+    return f"{config.algorithm} {config.shaping}" if several else config.algorithm
+
+
 def _store_condition(
-    session, study: Study, config: ExperimentConfig, sessions: pd.DataFrame, now: datetime
+    session, study: Study, config: ExperimentConfig, sessions: pd.DataFrame, now: datetime, *, name: str
 ) -> None:  # type: ignore[no-untyped-def]
-    condition = Condition(
-        study_id=study.id, name=config.algorithm, observer=config.algorithm, runs=config.sessions
-    )
+    condition = Condition(study_id=study.id, name=name, observer=config.algorithm, runs=config.sessions)
     session.add(condition)
     session.flush()
     rows = sessions[
-        (sessions["env"] == config.environment.name) & (sessions["algorithm"] == config.algorithm)
+        (sessions["env"] == config.environment.name)
+        & (sessions["algorithm"] == config.algorithm)
+        & (sessions["shaping"] == config.shaping)
     ]
     for row in rows.itertuples():
         state = {"simulated": True, "seed": config.seed, "run": row.session, "episodes": config.episodes}

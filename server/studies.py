@@ -221,6 +221,7 @@ def _recent_answers(session: Session, study: Study, limit: int = 10) -> list[dic
 
 def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     conditions = {c.id: c for c in study.conditions}
+    env = study_config(study).env()
     sources: dict[tuple[int, bool], tuple[int, int]] = {}
     for run_id, source, n, withdrawn in session.execute(
         select(
@@ -268,6 +269,8 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
                 "learning_curve": curves.get(run.id, []),
                 "final_legibility": run.final_legibility,
                 "final_reached": run.final_reached,
+                # where the learned trajectory stands against the frontier (legibility.frontier)
+                **_final_standing(env, run.final_trajectory),
             }
         )
         t = totals.setdefault(run.condition_id, [0, 0])
@@ -287,6 +290,15 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
             }
         )
     return runs, summary
+
+
+def _final_standing(env: Any, trajectory: list[list[int]] | None) -> dict[str, Any]:
+    from legibility.frontier import standing
+
+    if not trajectory:
+        return {"final_length": None, "final_frontier_gap": None}
+    stand = standing(env, trajectory)
+    return {"final_length": stand["length"], "final_frontier_gap": stand["frontier_gap"]}
 
 
 def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
