@@ -2,6 +2,7 @@
 per-step pure-Python implementation, side by side in one run.
 
     python benchmarks/simulate.py [--naive-sessions 4] [--repeat 3]
+    python benchmarks/simulate.py --baseline DIR [--repeat 5] [--shaping cost]
 
 The full protocol is 5 environments x 4 algorithms x 100 sessions x 120
 episodes, greedy evaluation and Mann-Whitney statistics included. The naive
@@ -9,6 +10,12 @@ implementation (written below the way a researcher would first write it:
 Python lists, ``random``, ``math.exp``, Q-OBS-L re-scoring the whole prefix
 at every step) runs ``--naive-sessions`` sessions per cell and is scaled to
 100 sessions by its measured time per agent step.
+
+``--baseline DIR`` instead compares this checkout with another one (e.g. the
+previous commit, unpacked with ``git archive`` and its C loop built) side by
+side: the two alternate, ``--repeat`` times each, and the best of each is
+kept, for the whole ``simulate --json`` process and in process.
+``--shaping`` picks this checkout's form (the baseline runs its own default).
 """
 
 from __future__ import annotations
@@ -16,11 +23,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import random
 import resource
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -127,19 +136,62 @@ def run_fast_in_process(engine: str = "auto") -> tuple[float, int]:
     return time.perf_counter() - t0, int(sessions["steps_trained"].sum())
 
 
-def run_fast_process() -> tuple[float, float]:
+def run_fast_process(root: Path = ROOT, extra: Sequence[str] = ()) -> tuple[float, float]:
     """Wall time and peak RSS (MB) of a whole ``legibility simulate --json`` process."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "server.cli", "simulate", "--env", "all", "--algorithm", "all",
-         "--sessions", str(SESSIONS), "--episodes", str(EPISODES), "--seed", "0", "--json"],
-        cwd=ROOT, capture_output=True, text=True, check=True,
+         "--sessions", str(SESSIONS), "--episodes", str(EPISODES), "--seed", "0", "--json", *extra],
+        cwd=root, capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(root)},
     )  # fmt: skip
     elapsed = time.perf_counter() - t0
     json.loads(proc.stdout)
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return elapsed, max(peak, before) / 1024
+
+
+_IN_PROCESS = """
+import sys, time
+from legibility.experiment import paper_protocol, run_experiments, summarize
+kwargs = {"shaping": sys.argv[1]} if len(sys.argv) > 1 else {}
+best = float("inf")
+for _ in range(3):
+    t0 = time.perf_counter()
+    summarize(run_experiments(paper_protocol(sessions=100, episodes=120, seed=0, **kwargs)))
+    best = min(best, time.perf_counter() - t0)
+print(best)
+"""
+
+
+def run_in_process_at(root: Path, extra: Sequence[str] = ()) -> float:
+    """Best of 3 in-process protocols (training, evaluation, summary) of the checkout at ``root``."""
+    proc = subprocess.run(
+        [sys.executable, "-c", _IN_PROCESS, *extra], cwd=root, capture_output=True, text=True, check=True,
+        env={**os.environ, "PYTHONPATH": str(root)},
+    )  # fmt: skip
+    return float(proc.stdout)
+
+
+def compare_with(baseline: Path, repeat: int, shaping: str | None) -> None:
+    """This checkout against ``baseline``, alternating, best of ``repeat`` each."""
+    mine = ["--shaping", shaping] if shaping else []
+    times: dict[str, list[float]] = {
+        "baseline process": [],
+        "this process": [],
+        "baseline in": [],
+        "this in": [],
+    }
+    for _ in range(repeat):
+        times["baseline process"].append(run_fast_process(baseline)[0])
+        times["this process"].append(run_fast_process(ROOT, mine)[0])
+        times["baseline in"].append(run_in_process_at(baseline))
+        times["this in"].append(run_in_process_at(ROOT, [shaping] if shaping else []))
+    for name, values in times.items():
+        print(f"{name:18s} best {min(values):.3f} s   all {' '.join(f'{v:.3f}' for v in values)}")
+    for kind in ("process", "in"):
+        ratio = min(times[f"this {kind}"]) / min(times[f"baseline {kind}"])
+        print(f"this / baseline, {'whole process' if kind == 'process' else 'in process'}: {ratio:.3f}")
 
 
 def main() -> None:
@@ -148,7 +200,14 @@ def main() -> None:
     )
     parser.add_argument("--naive-sessions", type=int, default=4, help="naive sessions per cell")
     parser.add_argument("--repeat", type=int, default=3, help="fast-path repetitions (best is kept)")
+    parser.add_argument("--baseline", type=Path, help="compare with the checkout in this directory")
+    parser.add_argument(
+        "--shaping", help="this checkout's shaping form with --baseline (default: its default)"
+    )
     args = parser.parse_args()
+    if args.baseline is not None:
+        compare_with(args.baseline.resolve(), args.repeat, args.shaping)
+        return
 
     process_times, in_process = [], []
     peak_mb = 0.0

@@ -46,41 +46,50 @@ def shortest_length(env: Environment) -> int:
     return int(env.goal_distances[env.start_index, env.target])
 
 
+@lru_cache(maxsize=256)
+def _predecessors(env: Environment) -> np.ndarray:
+    """``[cells, k]``: the cells one move leads from into each cell, padded with ``n_cells``
+    (an extra entry of score -inf), so that one gather and one max do a whole DP step."""
+    n = env.n_cells
+    lists: list[list[int]] = [[] for _ in range(n)]
+    for source in range(n):
+        for destination in env.transitions[source]:
+            lists[int(destination)].append(source)
+    width = max(len(x) for x in lists)
+    table = np.full((n, width), n, dtype=np.int64)
+    for cell, sources in enumerate(lists):
+        table[cell, : len(sources)] = sources
+    return table
+
+
 @lru_cache(maxsize=4096)
 def best_path(env: Environment, length: int) -> FrontierPoint:
     """The highest-lambda legal path of exactly ``length`` steps that first reaches the target at its end.
 
     Among equally legible paths it returns the one whose predecessors come
-    first in cell order (deterministic). ``legibility`` is recomputed from the
-    path with :func:`legibility.inference.legibility`, so it is the very number
-    ``legibility score`` prints for it.
+    first in the move order (deterministic). ``legibility`` is recomputed from
+    the path with :func:`legibility.inference.legibility`, so it is the very
+    number ``legibility score`` prints for it.
     """
     if length < shortest_length(env):
         return FrontierPoint(length, None, None)
     n, target = env.n_cells, env.target_index
     p = np.nan_to_num(goal_probability_table(env)[:, env.target], nan=0.0)
-    transitions = env.transitions
-    sources = np.repeat(np.arange(n), transitions.shape[1])
-    destinations = transitions.ravel()
-    score = np.full(n, -np.inf)
-    score[env.start_index] = p[env.start_index] * length
-    predecessors = np.full((length + 1, n), -1, dtype=np.int64)
+    predecessors = _predecessors(env)
+    # scores[t, c]: the best sum_k P(g* | s_k) (T - k) of a prefix at cell c after t steps
+    scores = np.full((length + 1, n + 1), -np.inf)
+    scores[0, env.start_index] = p[env.start_index] * length
     for t in range(1, length + 1):
-        score[target] = -np.inf  # the target ends a path: nothing continues from it
-        best = np.full(n, -np.inf)
-        np.maximum.at(best, destinations, score[sources])
-        # the first source (in cell order) that attains each destination's best
-        hit = np.flatnonzero(np.isfinite(score[sources]) & (score[sources] == best[destinations]))
-        cells, first = np.unique(destinations[hit], return_index=True)
-        predecessors[t, cells] = sources[hit[first]]
-        score = best + p * (length - t)
-        if t < length:
-            score[target] = -np.inf
-    if not np.isfinite(score[target]):
+        scores[t - 1, target] = -np.inf  # the target ends a path: nothing continues from it
+        scores[t, :n] = scores[t - 1, predecessors].max(axis=1) + p * (length - t)
+    if not np.isfinite(scores[length, target]):
         return FrontierPoint(length, None, None)
+    # Walk back: a predecessor whose score is the best one (the max is one of them, exactly).
     indices = [target]
     for t in range(length, 0, -1):
-        indices.append(int(predecessors[t, indices[-1]]))
+        candidates = predecessors[indices[-1]]
+        best = scores[t - 1, candidates]
+        indices.append(int(candidates[int(np.argmax(best))]))
     path = tuple(env.cell(c) for c in reversed(indices))
     return FrontierPoint(length, legibility(env, list(path)), path)
 
