@@ -24,10 +24,12 @@ lint: install
 test: install lint
 	$(PY) -m pytest -n 2 --dist loadfile
 
-# The paper protocol: 5 environments x 4 algorithms x 100 sessions x 120 episodes.
+# The paper protocol: 5 environments x 4 algorithms x 100 sessions x 120 episodes, with the
+# paper's shaped reward and the cost form side by side (Mann-Whitney against Q-L within each form).
 reproduce: install
+	rm -rf results/figures
 	$(VENV)/bin/legibility simulate --env all --algorithm all --sessions 100 --episodes 120 \
-		--seed 0 --out results --figures results/figures
+		--seed 0 --shaping paper cost --out results --figures results/figures
 
 bench: install
 	$(PY) benchmarks/simulate.py
