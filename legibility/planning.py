@@ -22,7 +22,7 @@ from typing import Literal
 
 import numpy as np
 
-from legibility.batched import SessionSpec, train_sessions
+from legibility.batched import BatchResult, SessionSpec, train_sessions
 from legibility.environment import Environment
 from legibility.human_model import (
     FittedModel,
@@ -34,7 +34,7 @@ from legibility.human_model import (
     select_model,
 )
 from legibility.inference import legibility_of_probabilities
-from legibility.learner import StepLearner
+from legibility.learner import StepLearner, cell_tables
 from legibility.observers import Observer, make_observer
 from legibility.parameters import LearningParameters
 
@@ -187,9 +187,63 @@ def train_condition(
     seed: int,
     params: LearningParameters,
     record: bool = False,
-):  # -> BatchResult
+) -> BatchResult:
+    """Runs 0..runs-1 of one condition, each from its initial Q-table (batched engine)."""
     specs = [SessionSpec(env, observer, seed, run, episodes, params) for run in range(runs)]
     return train_sessions(specs, record=record)
+
+
+@dataclass(frozen=True)
+class VersionFit:
+    """What a model version trains the runs on."""
+
+    model: FittedModel | None
+    """None: no guesses yet, the fallback observer."""
+    held_out: dict[str, float]
+    target_table: np.ndarray
+    """O-hat per cell."""
+
+
+def fit_version(
+    env: Environment, guesses: Guesses, *, fallback_observer: str, sigma: float, seed: int
+) -> VersionFit:
+    """The model of the guesses so far (family chosen by held-out likelihood), or the fallback
+    observer's per-cell O-hat before any guess."""
+    if len(guesses) == 0:
+        table = make_observer(fallback_observer, sigma=sigma).cell_table(cell_tables(env))
+        if table is None:
+            raise ValueError(f"fallback_observer: {fallback_observer}'s O-hat is not a function of the cell")
+        return VersionFit(None, {}, np.asarray(table, dtype=np.float64))
+    selection = select_model(env, guesses, seed=seed)
+    return VersionFit(selection.model, selection.held_out, selection.model.target_table(env))
+
+
+def next_queries(
+    env: Environment,
+    trained: BatchResult,
+    guesses: Guesses,
+    fit: VersionFit,
+    *,
+    strategy: LearnedStrategy,
+    budget: int,
+    seed: int,
+) -> list[Query]:
+    """The next round's queries: readable prefixes of the runs' greedy rollouts and last training
+    episodes (``trained`` with ``record=True``), by uncertainty x how many of them pass there."""
+    trajectories = [*trained.greedy, *[t[-1] for t in trained.trajectories or []]]
+    candidates = readable_prefixes(env, trajectories, max_snippet_cells=strategy.max_snippet_cells)
+    ensemble = (
+        None
+        if fit.model is None
+        else bootstrap_target_tables(
+            env, guesses, fit.model.family, replicates=strategy.replicates, seed=seed + len(guesses)
+        )
+    )
+    return choose_queries(
+        candidates=candidates, uncertainty=query_uncertainty(env, guesses, ensemble),
+        importance=_importance(env, trajectories), budget=min(strategy.round_guesses, budget),
+        per_query=strategy.guesses_per_query,
+    )  # fmt: skip
 
 
 def _importance(env: Environment, trajectories: Sequence[np.ndarray]) -> np.ndarray:
@@ -214,52 +268,37 @@ def plan_learned(
     params = params or LearningParameters()
     truth = population.table(env)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x9E55]))
-    observer: Observer = make_observer(strategy.fallback_observer, sigma=params.sigma)
     plan = LearnedPlan()
-    cells: list[int] = []
-    chosen: list[int] = []
-    model: FittedModel | None = None
+    guesses = Guesses.of([], [])
     while True:
-        result = train_condition(
-            env, observer, runs=runs, episodes=episodes, seed=seed, params=params, record=True
+        fit = fit_version(
+            env, guesses, fallback_observer=strategy.fallback_observer, sigma=params.sigma, seed=seed
         )
+        if fit.model is not None:
+            plan.models.append(fit.model)
+        result = train_condition(
+            env, ModelObserver(env, fit.target_table), runs=runs, episodes=episodes, seed=seed, params=params,
+            record=True,
+        )  # fmt: skip
         success, mean_lam = _summary(truth, env.target, result.greedy, result.reached)
         plan.rounds.append(
             RoundRecord(
-                len(cells), model.family if model else strategy.fallback_observer,
-                dict(model.parameters) if model else {}, success, mean_lam,
+                len(guesses), fit.model.family if fit.model else strategy.fallback_observer,
+                dict(fit.model.parameters) if fit.model else {}, success, mean_lam,
             )
         )  # fmt: skip
-        left = strategy.guess_budget - len(cells)
-        if left <= 0:
-            break
-        recent = [t[-1] for t in result.trajectories or []]
-        trajectories = [*result.greedy, *recent]
-        candidates = readable_prefixes(env, trajectories, max_snippet_cells=strategy.max_snippet_cells)
-        so_far = Guesses.of(cells, chosen)
-        ensemble = (
-            None
-            if model is None
-            else bootstrap_target_tables(
-                env, so_far, model.family, replicates=strategy.replicates, seed=seed + len(cells)
-            )
+        left = strategy.guess_budget - len(guesses)
+        queries = (
+            next_queries(env, result, guesses, fit, strategy=strategy, budget=left, seed=seed)
+            if left > 0
+            else []
         )
-        uncertainty = query_uncertainty(env, so_far, ensemble)
-        queries = choose_queries(
-            candidates=candidates, uncertainty=uncertainty, importance=_importance(env, trajectories),
-            budget=min(strategy.round_guesses, left), per_query=strategy.guesses_per_query,
-        )  # fmt: skip
         if not queries:
             break
-        for query in queries:
-            for _ in range(query.guesses):
-                cells.append(query.cell)
-                chosen.append(int(rng.choice(env.n_goals, p=truth[query.cell])))
-        selection = select_model(env, Guesses.of(cells, chosen), seed=seed)
-        model = selection.model
-        plan.models.append(model)
-        observer = ModelObserver(env, model.target_table(env))
-    plan.guesses = Guesses.of(cells, chosen)
+        cells = [q.cell for q in queries for _ in range(q.guesses)]
+        chosen = [int(rng.choice(env.n_goals, p=truth[c])) for c in cells]
+        guesses = Guesses.of([*guesses.cell, *cells], [*guesses.chosen, *chosen])
+    plan.guesses = guesses
     plan.final_legibility = np.array(
         [
             path_legibility(truth, env.target, g) if r else np.nan

@@ -21,6 +21,7 @@ from server.models import (
     Episode,
     Feedback,
     Identity,
+    ModelVersion,
     Participant,
     QuestionnaireAnswer,
     Refusal,
@@ -45,7 +46,7 @@ TABLES: dict[str, list[str]] = {
     "snippets": [
         "snippet", "kind", "mode", "label", "position", "run", "condition", "episode", "prefix_steps",
         "cells", "trajectory", "target_goal", "guesses", "target_guesses", "status", "o_hat", "reused_from",
-        "created_at", "resolved_at",
+        "created_at", "resolved_at", "query_score", "chosen_by_version",
     ],
     "participants": [
         "participant", "status", "pilot", "consented_at", "completed_at", "practice_done", "tasks_done",
@@ -60,6 +61,11 @@ TABLES: dict[str, list[str]] = {
     "feedback": [
         "run", "condition", "seq", "episode", "step", "o_hat", "source", "snippet", "guesses",
         "withdrawn_guesses",
+    ],
+    "model_versions": [
+        "condition", "version", "family", "parameters", "intervals", "held_out", "log_likelihood", "n_guesses",
+        "withdrawn_guesses", "success_rate", "mean_legibility", "mean_model_legibility", "guesses",
+        "target_table", "created_at",
     ],
     "questionnaire": ["participant", "question_id", "answer"],
     "refusals": ["at"],
@@ -88,6 +94,10 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
 
     def cond_of(run_id: int | None) -> str | None:
         return conditions[runs[run_id].condition_id].name if run_id in runs else None
+
+    def snippet_condition(s: Snippet) -> str | None:
+        # a learned condition's queries belong to the condition, not to one run
+        return conditions[s.condition_id].name if s.condition_id in conditions else cond_of(s.run_id)
 
     table = Feedback.__table__
     feedback = session.execute(
@@ -118,9 +128,9 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         )  # fmt: skip
     for s in snippets.values():
         rows["snippets"].append(
-            [s.id, s.kind, s.mode, s.label, s.position, s.run_id, cond_of(s.run_id), s.episode, len(s.cells) - 1,
+            [s.id, s.kind, s.mode, s.label, s.position, s.run_id, snippet_condition(s), s.episode, len(s.cells) - 1,
              json.dumps(s.cells), json.dumps(s.trajectory) if s.trajectory else None, s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat,
-             s.reused_from_id, _iso(s.created_at), _iso(s.resolved_at)]
+             s.reused_from_id, _iso(s.created_at), _iso(s.resolved_at), s.query_score, s.chosen_by_version_id]
         )  # fmt: skip
     for p in participants.values():
         rows["participants"].append(
@@ -135,7 +145,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         s = snippets[resp.snippet_id]
         p = participants[resp.participant_id]
         rows["responses"].append(
-            [resp.response_id, p.public_id, p.pilot, s.id, resp.kind, s.mode, s.run_id, cond_of(s.run_id),
+            [resp.response_id, p.public_id, p.pilot, s.id, resp.kind, s.mode, s.run_id, snippet_condition(s),
              s.episode, len(s.cells) - 1, resp.goal, resp.shown_index, s.target_goal, resp.correct, resp.counted,
              resp.confidence, resp.response_time_ms, resp.stop_step, resp.stop_time_ms, resp.client_shown_at,
              resp.client_answered_at, resp.focus_lost, _iso(resp.created_at)]
@@ -144,6 +154,15 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         rows["feedback"].append(
             [f.run_id, cond_of(f.run_id), f.seq, f.episode, f.step, f.o_hat, f.source, f.snippet_id, f.guesses,
              f.withdrawn_guesses]
+        )  # fmt: skip
+    for v in session.scalars(
+        select(ModelVersion).where(ModelVersion.condition_id.in_(list(conditions))).order_by(ModelVersion.id)
+    ):
+        rows["model_versions"].append(
+            [conditions[v.condition_id].name, v.version, v.family, json.dumps(v.parameters), json.dumps(v.intervals),
+             json.dumps(v.held_out), v.log_likelihood, v.n_guesses, v.withdrawn_guesses, v.success_rate,
+             v.mean_legibility, v.mean_model_legibility, json.dumps(v.guesses), json.dumps(v.target_table),
+             _iso(v.created_at)]
         )  # fmt: skip
     for a in session.scalars(
         select(QuestionnaireAnswer).where(QuestionnaireAnswer.participant_id.in_(list(participants)))

@@ -55,20 +55,22 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
         )
         session.add(condition)
         session.flush()
+        human = condition.observer == "human"
+        # learned runs are trained in rounds by the background worker (server.learned)
+        learned = human and config.condition_policy(condition_config).strategy == "learned"
         for index in range(condition_config.runs):
             learner = StepLearner(env, seed=config.seed, run=index, episodes=config.episodes, params=params)
-            human = condition.observer == "human"
             run = Run(
                 study_id=study.id,
                 condition_id=condition.id,
                 index=index,
                 seed=config.seed,
-                status="waiting" if human else "running",
+                status="learning" if learned else "waiting" if human else "running",
                 state=learner.to_json(),
             )
             session.add(run)
             session.flush()
-            if human:
+            if human and not learned:
                 advance(session, run=run, learner=learner, observer="human", config=config, now=now)
 
 

@@ -137,6 +137,14 @@ class Snippet(Base):
     target_guesses: Mapped[int] = mapped_column(default=0)
     status: Mapped[str] = mapped_column(String(16), default="open")  # open | resolved | fallback
     o_hat: Mapped[float | None]
+    condition_id: Mapped[int | None] = mapped_column(ForeignKey("conditions.id", ondelete="CASCADE"))
+    """Learned strategy: the condition whose model this query informs (``run_id`` is then NULL)."""
+    query_score: Mapped[float | None]
+    """Learned strategy: uncertainty x importance when the query was chosen."""
+    chosen_by_version_id: Mapped[int | None] = mapped_column(
+        ForeignKey("model_versions.id", ondelete="SET NULL")
+    )
+    """Learned strategy: the model version whose uncertainty chose it (NULL: the first round)."""
     reused_from_id: Mapped[int | None] = mapped_column(ForeignKey("snippets.id", ondelete="SET NULL"))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     deadline_at: Mapped[datetime | None]
@@ -284,3 +292,42 @@ class QuestionnaireAnswer(Base):
     answer: Mapped[str] = mapped_column(Text)
 
     __table_args__ = (UniqueConstraint("participant_id", "question_id"),)
+
+
+class ModelVersion(Base):
+    """A model of a learned condition's participants, fitted to their guesses so far.
+
+    ``guesses`` holds exactly what it was fitted to, so a replay refits it and
+    retrains every run of the condition bit for bit.
+    """
+
+    __tablename__ = "model_versions"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    condition_id: Mapped[int] = mapped_column(ForeignKey("conditions.id", ondelete="CASCADE"), index=True)
+    version: Mapped[int]
+    """0: the fallback observer (no guesses yet); then 1, 2, ... one per refit."""
+    family: Mapped[str] = mapped_column(String(16))
+    """``boltzmann`` | ``logit`` | ``fallback:<observer>``."""
+    parameters: Mapped[dict[str, Any]]
+    intervals: Mapped[dict[str, Any]]
+    held_out: Mapped[dict[str, Any]]
+    """Mean held-out log-likelihood per guess of every family (the selection)."""
+    log_likelihood: Mapped[float | None]
+    n_guesses: Mapped[int]
+    guesses: Mapped[list[Any]]
+    """[[cell index, goal index], ...] in the order they were used."""
+    response_ids: Mapped[list[Any]]
+    """The responses those guesses are (to flag the version if a participant withdraws)."""
+    withdrawn_guesses: Mapped[int] = mapped_column(default=0)
+    """Guesses it was fitted to whose participant later withdrew."""
+    target_table: Mapped[list[Any]]
+    """O-hat per cell (the model's P(g* | prefix at the cell)): what the runs were trained on."""
+    success_rate: Mapped[float | None]
+    mean_legibility: Mapped[float | None]
+    """Mean lambda (DESIGN's inference) over the runs trained on it that reach the target."""
+    mean_model_legibility: Mapped[float | None]
+    """The same, read by this model (how legible to the people it describes)."""
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    __table_args__ = (UniqueConstraint("condition_id", "version"),)

@@ -13,7 +13,7 @@ import secrets
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, bindparam, exists, func, select, update
+from sqlalchemy import and_, bindparam, exists, func, or_, select, update
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
@@ -307,11 +307,11 @@ def _next_judgement_snippet(
 
 
 def _learning_over(session: Session, study: Study) -> bool:
-    """No human run is waiting for a person any more."""
+    """No human run is waiting for a person any more, and no learned condition is still learning."""
     waiting = session.scalar(
         select(func.count())
         .select_from(Run)
-        .where(Run.study_id == study.id, Run.waiting_snippet_id.is_not(None))
+        .where(Run.study_id == study.id, or_(Run.waiting_snippet_id.is_not(None), Run.status == "learning"))
     )
     return not waiting
 

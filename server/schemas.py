@@ -14,6 +14,7 @@ ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
 ObserverName = Literal["human", "Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
 CellList = list[Annotated[list[int], Field(min_length=2, max_length=2)]]
 Slug = Annotated[str, Field(pattern=r"^[a-z0-9][a-z0-9-]{0,62}$")]
+Strategy = Literal["every-step", "learned"]
 
 
 class Strict(BaseModel):
@@ -29,6 +30,10 @@ class ConditionConfig(Strict):
         description="The shaped reward of this condition's learners: paper r + beta*O-hat, cost "
         "r - beta*(1 - O-hat), or potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) "
         "(model observers whose O-hat is a function of the cell only). Defaults to parameters.shaping.",
+    )
+    strategy: Strategy | None = Field(None, description="Human conditions: overrides human_feedback.strategy.")
+    guess_budget: int | None = Field(
+        None, ge=1, le=100_000, description="Human conditions: overrides human_feedback.guess_budget."
     )
 
 
@@ -46,9 +51,23 @@ class HumanFeedbackPolicy(Strict):
     )
     fallback_observer: ModelObserverName = "Q-OBS-P"
     lease_seconds: float = Field(120, gt=0, le=86_400, description="How long a participant holds a task.")
+    strategy: Strategy = Field(
+        "every-step",
+        description="every-step: a person judges each judged agent step (the paper's model); learned: "
+        "the runs train against a model of the participants fitted to their guesses, and people are "
+        "asked only where the model is unsure and it matters (needs guess_budget).",
+    )
+    guess_budget: int | None = Field(
+        None, ge=1, le=100_000, description="learned: the guesses a human condition may use in total."
+    )
+    round_guesses: int = Field(100, ge=1, le=10_000, description="learned: guesses per round before a refit.")
+    guesses_per_query: int = Field(4, ge=1, le=100, description="learned: people asked about each prefix.")
+    max_snippet_cells: int = Field(
+        20, ge=2, le=1_000, description="The longest prefix people are shown (cells); longer ones are not asked."
+    )
 
     def judges(self, episode: int, steps: int) -> bool:
-        """Whether step K = ``steps`` of ``episode`` goes to people."""
+        """Whether step K = ``steps`` of ``episode`` goes to people (every-step strategy)."""
         if self.judged_episodes != "all" and episode not in self.judged_episodes:
             return False
         return (steps - 1) % self.every_steps == 0
@@ -170,6 +189,31 @@ class LearningStudyConfig(StudyBase):
                     f"of the cell; {condition.observer}'s {why}"
                 )
         return self
+
+    @model_validator(mode="after")
+    def _strategies_of_human_conditions(self) -> LearningStudyConfig:
+        for i, condition in enumerate(self.conditions):
+            if condition.observer != "human" and (condition.strategy or condition.guess_budget):
+                field = "strategy" if condition.strategy else "guess_budget"
+                raise ValueError(f"conditions[{i}].{field}: only human conditions take people's guesses")
+            policy = self.condition_policy(condition)
+            if condition.observer != "human" or policy.strategy != "learned":
+                continue
+            if policy.guess_budget is None:
+                raise ValueError(f"conditions[{i}].guess_budget: the learned strategy needs a guess budget")
+            if policy.fallback_observer == "Q-OBS-L":
+                raise ValueError(
+                    "human_feedback.fallback_observer: the learned strategy trains on per-cell O-hat "
+                    "tables; Q-OBS-L's depends on the whole prefix (choose Q-OBS-P, Q-OBS-D or Q-L)"
+                )
+        return self
+
+    def condition_policy(self, condition: ConditionConfig) -> HumanFeedbackPolicy:
+        """How one condition's learners get people's feedback (its own strategy and budget, if set)."""
+        changes = {
+            name: getattr(condition, name) for name in ("strategy", "guess_budget") if getattr(condition, name)
+        }
+        return self.human_feedback.model_copy(update=changes) if changes else self.human_feedback
 
     def condition_parameters(self, condition: ConditionConfig) -> LearningParameters:
         """The learning parameters of one condition's learners (its own shaping, if it sets one)."""

@@ -276,7 +276,10 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
         t = totals.setdefault(run.condition_id, [0, 0])
         t[0] += human
         t[1] += model
+    from server.learned import learned_progress
+
     summary = []
+    config = study_config(study)
     for cid, condition in conditions.items():
         human, model = totals.get(cid, [0, 0])
         summary.append(
@@ -287,6 +290,11 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
                 "fallback_share": (model / (human + model))
                 if condition.observer == "human" and human + model
                 else None,
+                **(
+                    learned_progress(session, condition=condition, config=config)
+                    if isinstance(config, LearningStudyConfig) and condition.observer == "human"
+                    else {}
+                ),
             }
         )
     return runs, summary

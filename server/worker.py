@@ -1,4 +1,4 @@
-"""Background work: simulated runs and snippet deadlines.
+"""Background work: simulated runs, learned rounds and snippet deadlines.
 
 Every unit of work is its own short transaction and re-reads what it needs
 under a lock, so several server processes can run this side by side, and a
@@ -14,6 +14,7 @@ import time
 from sqlalchemy import select
 
 from server.db import Database
+from server.learned import run_learned_rounds
 from server.learning import advance_simulated_run, resolve_snippet
 from server.models import Run, Snippet, Study, utcnow
 
@@ -62,7 +63,7 @@ def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
 
 
 def run_once(db: Database) -> int:
-    return expire_deadlines(db) + advance_simulated_runs(db)
+    return expire_deadlines(db) + run_learned_rounds(db) + advance_simulated_runs(db)
 
 
 class BackgroundWorker:

@@ -1,0 +1,342 @@
+"""The learned strategy of a human condition, in rounds (``human_feedback.strategy: "learned"``).
+
+A round: fit a model of the condition's participants to every guess they gave
+so far (practice, attention checks, excluded participants' later guesses and
+withdrawn answers left out), store it as a new model version, retrain every
+run of the condition from its initial Q-table against it with the batched
+engine, and publish the next queries: prefixes the runs actually take, where
+the model is unsure and many runs pass, each to ``guesses_per_query`` people,
+until the condition's ``guess_budget`` is spent. Version 0 is the fallback
+observer (no guesses yet). The runs never wait for a person: they always hold
+the result of the latest version.
+
+The expensive part (fitting, bootstrap, training) runs outside any
+transaction; the results are written in one short transaction that first
+checks that no other process wrote this version already (several workers are
+safe, and a process killed mid-round leaves the previous version in force).
+A version stores the guesses it was fitted to, so :func:`replay_condition`
+refits it and retrains every run bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any
+
+import numpy as np
+from sqlalchemy import case, func, select
+from sqlalchemy.orm import Session
+
+from legibility.batched import BatchResult
+from legibility.environment import Environment
+from legibility.human_model import (
+    FittedModel,
+    Guesses,
+    ModelObserver,
+)
+from legibility.learner import StepLearner
+from legibility.parameters import LearningParameters
+from legibility.planning import (
+    LearnedStrategy,
+    Query,
+    VersionFit,
+    fit_version,
+    next_queries,
+    path_legibility,
+    train_condition,
+)
+from server.db import Database
+from server.learning import prefix_key
+from server.models import Condition, ModelVersion, Response, Run, Snippet, Study, utcnow
+from server.schemas import ConditionConfig, HumanFeedbackPolicy, LearningStudyConfig, condition_name
+from server.studies import study_config
+
+
+@dataclass(frozen=True)
+class LearnedCondition:
+    """What a round needs to know of a learned condition."""
+
+    condition_id: int
+    study_id: int
+    env: Environment
+    config: LearningStudyConfig
+    policy: HumanFeedbackPolicy
+    params: LearningParameters
+    runs: int
+
+
+def learned_conditions(session: Session) -> list[LearnedCondition]:
+    """The learned human conditions of every active learning study."""
+    out = []
+    rows = session.execute(
+        select(Condition, Study).join(Study, Study.id == Condition.study_id).where(
+            Study.kind == "learning", Study.status == "active", Condition.observer == "human"
+        )
+    ).all()  # fmt: skip
+    for condition, study in rows:
+        config = study_config(study)
+        assert isinstance(config, LearningStudyConfig)
+        spec = _condition_config(config, condition.name)
+        policy = config.condition_policy(spec)
+        if policy.strategy == "learned":
+            out.append(
+                LearnedCondition(condition.id, study.id, config.env(), config, policy,
+                                 config.condition_parameters(spec), condition.runs)
+            )  # fmt: skip
+    return out
+
+
+def _condition_config(config: LearningStudyConfig, name: str) -> ConditionConfig:
+    return next(c for c in config.conditions if condition_name(c) == name)
+
+
+# ------------------------------------------------------------------ guesses
+def condition_guesses(session: Session, condition: LearnedCondition) -> tuple[Guesses, list[int]]:
+    """Every counted guess on the condition's queries, in the order they were stored, and their
+    response ids (practice and attention items are never queries; excluded participants' later
+    guesses are not counted; withdrawn answers are deleted)."""
+    rows = session.execute(
+        select(Snippet.cells, Response.goal, Response.id)
+        .join(Response, Response.snippet_id == Snippet.id)
+        .where(Snippet.condition_id == condition.condition_id, Response.counted.is_(True))
+        .order_by(Response.id)
+    ).all()
+    env = condition.env
+    guesses = Guesses.of([env.index(tuple(cells[-1])) for cells, _, _ in rows], [goal for _, goal, _ in rows])
+    return guesses, [rid for _, _, rid in rows]
+
+
+def _budget_spent(session: Session, condition_id: int) -> tuple[int, int]:
+    """(guesses the condition has spent or holds open, open queries).
+
+    An open query holds all the guesses it asks for; a closed one (answered, or
+    past its deadline) only those it got, so expired guesses return to the budget.
+    """
+    held = case(
+        (Snippet.status == "open", Snippet.guesses_needed),
+        (Snippet.guesses < Snippet.guesses_needed, Snippet.guesses),
+        else_=Snippet.guesses_needed,
+    )
+    spent, open_queries = session.execute(
+        select(func.coalesce(func.sum(held), 0), func.count().filter(Snippet.status == "open")).where(
+            Snippet.condition_id == condition_id
+        )
+    ).one()
+    return int(spent), int(open_queries)
+
+
+def learned_progress(session: Session, *, condition: Condition, config: LearningStudyConfig) -> dict[str, Any]:
+    """The strategy of a human condition and, when learned, its budget and model versions."""
+    policy = config.condition_policy(_condition_config(config, condition.name))
+    if policy.strategy != "learned":
+        return {"strategy": policy.strategy}
+    spent, open_queries = _budget_spent(session, condition.id)
+    versions = session.scalars(
+        select(ModelVersion).where(ModelVersion.condition_id == condition.id).order_by(ModelVersion.version)
+    ).all()
+    return {
+        "strategy": "learned",
+        "guess_budget": policy.guess_budget,
+        "guesses_spent": spent,
+        "open_queries": open_queries,
+        "model_versions": [
+            {
+                "version": v.version, "family": v.family, "parameters": v.parameters, "intervals": v.intervals,
+                "held_out": v.held_out, "log_likelihood": v.log_likelihood, "n_guesses": v.n_guesses,
+                "withdrawn_guesses": v.withdrawn_guesses, "success_rate": v.success_rate,
+                "mean_legibility": v.mean_legibility, "mean_model_legibility": v.mean_model_legibility,
+            }
+            for v in versions
+        ],
+    }  # fmt: skip
+
+
+# ------------------------------------------------------------------- rounds
+def strategy_of(condition: LearnedCondition) -> LearnedStrategy:
+    policy = condition.policy
+    return LearnedStrategy(
+        guess_budget=policy.guess_budget or 0, round_guesses=policy.round_guesses,
+        guesses_per_query=policy.guesses_per_query, max_snippet_cells=policy.max_snippet_cells,
+        fallback_observer=policy.fallback_observer,
+    )  # fmt: skip
+
+
+@dataclass
+class RoundResult:
+    version: int
+    guesses: Guesses
+    fit: VersionFit
+    trained: BatchResult
+
+
+def fit_and_train(condition: LearnedCondition, guesses: Guesses, version: int) -> RoundResult:
+    """A model version (the fallback before any guess) and every run trained against it."""
+    env, config = condition.env, condition.config
+    fit = fit_version(
+        env, guesses, fallback_observer=condition.policy.fallback_observer, sigma=condition.params.sigma,
+        seed=config.seed,
+    )  # fmt: skip
+    trained = train_condition(
+        env, ModelObserver(env, fit.target_table), runs=condition.runs, episodes=config.episodes,
+        seed=config.seed, params=condition.params, record=True,
+    )  # fmt: skip
+    return RoundResult(version, guesses, fit, trained)
+
+
+def advance_condition(db: Database, condition: LearnedCondition) -> bool:
+    """One round of one learned condition once its queries are answered; False if nothing to do."""
+    budget = condition.policy.guess_budget or 0
+    with db.transaction() as session:
+        latest = session.scalars(
+            select(ModelVersion)
+            .where(ModelVersion.condition_id == condition.condition_id)
+            .order_by(ModelVersion.version.desc())
+            .limit(1)
+        ).first()
+        spent, open_queries = _budget_spent(session, condition.condition_id)
+        if open_queries:
+            return False  # the round is still being answered
+        guesses, response_ids = condition_guesses(session, condition)
+        if latest is not None and latest.n_guesses == len(guesses):
+            asked = session.scalar(select(func.count()).where(Snippet.chosen_by_version_id == latest.id))
+            if spent >= budget or not asked:
+                return _finish(session, condition.condition_id)
+            # its queries expired unanswered: ask again, from a model fitted to the same guesses
+        version = 0 if latest is None else latest.version + 1
+    result = fit_and_train(condition, guesses, version)  # outside any transaction: no lock held
+    queries = (
+        next_queries(
+            condition.env,
+            result.trained,
+            guesses,
+            result.fit,
+            strategy=strategy_of(condition),
+            budget=budget - spent,
+            seed=condition.config.seed,
+        )
+        if budget > spent
+        else []
+    )
+    with db.transaction() as session:
+        taken = session.scalar(
+            select(func.count()).where(
+                ModelVersion.condition_id == condition.condition_id, ModelVersion.version >= version
+            )
+        )
+        if taken:
+            return False  # another process wrote this round meanwhile
+        _store_round(session, condition, result, queries, response_ids=response_ids, now=utcnow())
+    return True
+
+
+def _finish(session: Session, condition_id: int) -> bool:
+    """The budget is spent and the last model fitted to every guess: the runs are done."""
+    runs = session.scalars(select(Run).where(Run.condition_id == condition_id, Run.status != "done")).all()
+    for run in runs:
+        run.status = "done"
+    return bool(runs)
+
+
+def _store_round(
+    session: Session,
+    condition: LearnedCondition,
+    result: RoundResult,
+    queries: list[Query],
+    *,
+    response_ids: list[int],
+    now: datetime,
+) -> None:
+    env, trained, model = condition.env, result.trained, result.fit.model
+    model_table = model.table if model is not None else None
+    successes = np.asarray(trained.reached, dtype=bool)
+    lam = [float(x) for x, ok in zip(trained.legibility, successes, strict=True) if ok]
+    model_lam = (
+        [
+            path_legibility(model_table, env.target, g)
+            for g, ok in zip(trained.greedy, successes, strict=True)
+            if ok
+        ]
+        if model_table is not None
+        else lam
+    )
+    row = ModelVersion(
+        condition_id=condition.condition_id,
+        version=result.version,
+        family=model.family if model else f"fallback:{condition.policy.fallback_observer}",
+        parameters=dict(model.parameters) if model else {},
+        intervals={k: list(v) for k, v in model.intervals.items()} if model else {},
+        held_out=result.fit.held_out,
+        log_likelihood=model.log_likelihood if model else None,
+        n_guesses=len(result.guesses),
+        guesses=np.column_stack([result.guesses.cell, result.guesses.chosen]).tolist(),
+        response_ids=response_ids,
+        target_table=[float(v) for v in result.fit.target_table],
+        success_rate=float(successes.mean()),
+        mean_legibility=float(np.mean(lam)) if lam else None,
+        mean_model_legibility=float(np.mean(model_lam)) if model_lam else None,
+        created_at=now,
+    )
+    session.add(row)
+    session.flush()
+    runs = session.scalars(
+        select(Run).where(Run.condition_id == condition.condition_id).order_by(Run.index).with_for_update()
+    ).all()
+    for run, q, steps, greedy, reached, legibility in zip(
+        runs,
+        trained.q,
+        trained.steps_trained,
+        trained.greedy,
+        trained.reached,
+        trained.legibility,
+        strict=True,
+    ):
+        learner = StepLearner(env, seed=condition.config.seed, run=run.index, episodes=condition.config.episodes,
+                              params=condition.params, q=q.copy())  # fmt: skip
+        learner.episode, learner.steps_trained = condition.config.episodes, int(steps)
+        run.state = learner.to_json()
+        run.status = "learning"
+        run.episode, run.step, run.steps_trained = condition.config.episodes, 0, int(steps)
+        run.final_trajectory = [list(env.cell(int(c))) for c in greedy]
+        run.final_reached = bool(reached)
+        run.final_legibility = float(legibility) if reached and math.isfinite(legibility) else None
+        run.updated_at = now
+    deadline = condition.policy.deadline_seconds
+    for query in queries:
+        cells = [list(env.cell(c)) for c in query.prefix]
+        session.add(
+            Snippet(
+                study_id=condition.study_id, run_id=None, condition_id=condition.condition_id, kind="learning",
+                episode=None, step=len(cells) - 1, cells=cells, prefix_key=prefix_key(env, cells),
+                target_goal=env.target, guesses_needed=query.guesses, query_score=query.score,
+                chosen_by_version_id=row.id, created_at=now,
+                deadline_at=now + timedelta(seconds=deadline) if deadline else None,
+            )
+        )  # fmt: skip
+
+
+def run_learned_rounds(db: Database) -> int:
+    """One round of every learned condition that is ready for one (the background worker)."""
+    with db.transaction() as session:
+        conditions = learned_conditions(session)
+    return sum(advance_condition(db, condition) for condition in conditions)
+
+
+# ------------------------------------------------------------------- replay
+def replay_condition(
+    *, env: Environment, config: LearningStudyConfig, condition: ConditionConfig, version: dict[str, Any]
+) -> tuple[FittedModel | None, BatchResult]:
+    """Refit a stored model version from its stored guesses and retrain the condition's runs.
+
+    Returns the refitted model (None for version 0) and the trained runs; a
+    test compares them with what the server stored.
+    """
+    policy = config.condition_policy(condition)
+    learned = LearnedCondition(
+        0, 0, env, config, policy, config.condition_parameters(condition), condition.runs
+    )
+    pairs = version["guesses"]
+    guesses = Guesses.of([c for c, _ in pairs], [g for _, g in pairs])
+    result = fit_and_train(learned, guesses, version["version"])
+    return result.fit.model, result.trained

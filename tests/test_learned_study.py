@@ -1,0 +1,141 @@
+"""A learned-strategy condition over HTTP: rounds of queries, model versions, exact replay."""
+
+from __future__ import annotations
+
+import base64
+import json
+
+import numpy as np
+from sqlalchemy import select
+
+from legibility.environment import get_preset
+from legibility.human_model import boltzmann_table
+from server.learned import replay_condition
+from server.models import ModelVersion, Run, Snippet
+from server.schemas import LearningStudyConfig
+from server.worker import run_once
+from tests.conftest import ADMIN
+from tests.helpers import Participant, create
+
+ENV = get_preset("env1")
+#: The simulated people: DESIGN's inference with rationality 1.5 and lapse 0.05.
+PEOPLE = boltzmann_table(ENV, 1.5, 0.05)
+
+
+def learned_config(**human_feedback) -> dict:
+    return {
+        "kind": "learning", "slug": "learned", "environment": "env1", "episodes": 40, "seed": 3,
+        "parameters": {"shaping": "cost"},
+        "conditions": [
+            {"observer": "human", "runs": 5, "strategy": "learned", "guess_budget": 24},
+            {"observer": "Q-OBS-P", "runs": 5},
+        ],
+        "human_feedback": {"round_guesses": 12, "guesses_per_query": 3, "max_snippet_cells": 12, **human_feedback},
+        "tasks_per_participant": 30,
+    }  # fmt: skip
+
+
+def db_of(client):
+    return client.app.state.db
+
+
+def answer_like_people(participant: Participant, task: dict, rng: np.random.Generator):
+    """Choose a goal as the simulated population would, from the cell the snippet reached."""
+    cell = ENV.index(tuple(task["task"]["cells"][-1]))
+    goal = int(rng.choice(ENV.n_goals, p=PEOPLE[cell]))
+    shown = participant.shown_index_of(task, list(ENV.goals[goal]))
+    response = participant.answer(task, goal=shown)
+    assert response.status_code == 200, response.text
+
+
+def drive(client, *, participants: int, seed: int = 0) -> int:
+    """Participants answer whatever they are given, the worker runs between answers; returns answers."""
+    rng = np.random.default_rng(seed)
+    people = [Participant(client, "learned") for _ in range(participants)]
+    answers = 0
+    for _ in range(200):
+        run_once(db_of(client))
+        busy = False
+        for p in people:
+            task = p.task()
+            if task["status"] == "task":
+                answer_like_people(p, task, rng)
+                answers += 1
+                busy = True
+        if not busy and all(p.task()["status"] == "done" for p in people):
+            return answers
+    raise AssertionError("the study did not finish")
+
+
+def test_a_learned_condition_spends_its_budget_in_rounds_and_replays_exactly(app_client):
+    create(app_client, learned_config())
+    # before the first round the participants wait (never longer than the retry hint)
+    early = Participant(app_client, "learned").task()
+    assert early["status"] == "wait" and early["retry_after"] <= 2
+    answers = drive(app_client, participants=4)
+    assert answers == 24  # the budget exactly, nothing more asked
+    with db_of(app_client).transaction() as session:
+        versions = session.scalars(select(ModelVersion).order_by(ModelVersion.version)).all()
+        queries = session.scalars(select(Snippet).where(Snippet.condition_id.is_not(None))).all()
+        runs = session.scalars(select(Run).where(Run.condition_id == versions[0].condition_id).order_by(Run.index)).all()
+        rows = [
+            {c.name: getattr(v, c.name) for c in ModelVersion.__table__.columns} for v in versions
+        ]
+        states = [json.loads(r.state) for r in runs]
+        statuses = {r.status for r in runs}
+        query_rows = [(q.cells, q.guesses, q.guesses_needed, q.query_score, q.chosen_by_version_id, q.run_id)
+                      for q in queries]  # fmt: skip
+    # version 0 is the fallback; every later one refits on all guesses so far; the last on all 24
+    assert rows[0]["family"] == "fallback:Q-OBS-P" and rows[0]["n_guesses"] == 0
+    assert [r["n_guesses"] for r in rows] == [0, 12, 24]
+    assert rows[-1]["family"] in ("boltzmann", "logit") and rows[-1]["held_out"]
+    assert statuses == {"done"}
+    # the queries: prefixes a learner took, short, moving, never ending on a goal, 3 people each
+    assert sum(g for _, g, _, _, _, _ in query_rows) == 24
+    for cells, guesses, needed, score, chosen_by, run_id in query_rows:
+        assert run_id is None and chosen_by is not None and score > 0
+        assert guesses == needed <= 3
+        assert 2 <= len(cells) <= 12 and tuple(cells[-1]) not in ENV.goals
+        assert cells[0] == list(ENV.start) and cells[-1] != cells[0] and cells[-1] != cells[-2]
+        for a, b in zip(cells, cells[1:], strict=False):
+            assert ENV.is_legal_step(tuple(a), tuple(b))
+    # replay: refit every version from its stored guesses; the last retrains every run bit for bit
+    config = LearningStudyConfig.model_validate(learned_config())
+    condition = config.conditions[0]
+    for row in rows:
+        model, trained = replay_condition(env=ENV, config=config, condition=condition, version=row)
+        if model is not None:
+            assert model.parameters == row["parameters"]
+            assert model.target_table(ENV).tolist() == row["target_table"]
+    for state, q in zip(states, trained.q, strict=True):
+        stored = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8")
+        assert np.array_equal(stored, q.ravel())
+
+
+def test_progress_and_export_show_the_model_versions(app_client):
+    create(app_client, learned_config())
+    drive(app_client, participants=3, seed=1)
+    progress = app_client.get("/api/v1/admin/studies/learned", headers=ADMIN).json()
+    learned = next(c for c in progress["conditions"] if c["observer"] == "human")
+    assert learned["strategy"] == "learned"
+    assert learned["guess_budget"] == 24 and learned["guesses_spent"] == 24
+    assert [v["n_guesses"] for v in learned["model_versions"]] == [0, 12, 24]
+    exported = app_client.get("/api/v1/admin/studies/learned/export?format=json", headers=ADMIN).json()
+    versions = exported["model_versions"]
+    assert [v["version"] for v in versions] == [0, 1, 2]
+    scored = [s for s in exported["snippets"] if s["query_score"] is not None]
+    assert scored and len(scored) == len([s for s in exported["snippets"] if s["condition"] == "human"])
+
+
+def test_learned_config_is_checked(app_client):
+    bad = learned_config()
+    bad["conditions"][0].pop("guess_budget")
+    response = app_client.post("/api/v1/admin/studies", json=bad, headers=ADMIN)
+    assert response.status_code == 422 and "guess_budget" in response.text
+    bad = learned_config(fallback_observer="Q-OBS-L")
+    response = app_client.post("/api/v1/admin/studies", json=bad, headers=ADMIN)
+    assert response.status_code == 422 and "Q-OBS-L" in response.text
+    bad = learned_config()
+    bad["conditions"][1]["strategy"] = "learned"
+    response = app_client.post("/api/v1/admin/studies", json=bad, headers=ADMIN)
+    assert response.status_code == 422 and "conditions[1].strategy" in response.text
