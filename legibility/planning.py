@@ -97,21 +97,32 @@ class Query:
         return self.prefix[-1]
 
 
+def is_readable_prefix(env: Environment, prefix: Sequence[int], *, max_snippet_cells: int) -> bool:
+    """Whether people can be shown this prefix (local cell indices s_0..s_K), in either strategy:
+    at most ``max_snippet_cells`` cells, its last step moves the agent to a cell other than the
+    start (a snippet that ends in place shows nothing new), and it does not end on a goal (that
+    would give the answer away)."""
+    if not 2 <= len(prefix) <= max_snippet_cells:
+        return False
+    end = prefix[-1]
+    return end != prefix[-2] and end != prefix[0] and env.cell(end) not in env.goals
+
+
 def readable_prefixes(
     env: Environment, trajectories: Sequence[np.ndarray], *, max_snippet_cells: int
 ) -> dict[int, tuple[int, ...]]:
-    """Per end cell, the shortest prefix of these trajectories that ends there and can be shown:
-    at most ``max_snippet_cells`` cells, the agent has moved, it does not end on a goal."""
-    goals = {env.index(g) for g in env.goals}
+    """Per end cell, the shortest readable prefix (:func:`is_readable_prefix`) of these
+    trajectories that ends there."""
     best: dict[int, tuple[int, ...]] = {}
     for trajectory in trajectories:
-        path = [int(c) for c in trajectory[:max_snippet_cells]]
+        path = tuple(int(c) for c in trajectory[:max_snippet_cells])
         for k in range(1, len(path)):
+            prefix = path[: k + 1]
             end = path[k]
-            if end in goals or end == path[0]:
-                continue
-            if end not in best or k + 1 < len(best[end]):
-                best[end] = tuple(path[: k + 1])
+            if (end not in best or k + 1 < len(best[end])) and is_readable_prefix(
+                env, prefix, max_snippet_cells=max_snippet_cells
+            ):
+                best[end] = prefix
     return best
 
 
