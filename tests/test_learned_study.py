@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import itertools
 import json
 
 import numpy as np
@@ -97,7 +98,7 @@ def test_a_learned_condition_spends_its_budget_in_rounds_and_replays_exactly(app
         assert guesses == needed <= 3
         assert 2 <= len(cells) <= 12 and tuple(cells[-1]) not in ENV.goals
         assert cells[0] == list(ENV.start) and cells[-1] != cells[0] and cells[-1] != cells[-2]
-        for a, b in zip(cells, cells[1:], strict=False):
+        for a, b in itertools.pairwise(cells):
             assert ENV.is_legal_step(tuple(a), tuple(b))
     # replay: refit every version from its stored guesses; the last retrains every run bit for bit
     config = LearningStudyConfig.model_validate(learned_config())
