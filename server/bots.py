@@ -70,6 +70,8 @@ class BotResult:
     completion_code: str | None = None
     receipt: str | None = None
     errors: list[str] = field(default_factory=list)
+    longest_wait_s: float = 0.0
+    """The longest time between a "wait" answer and the next task (before the last task)."""
 
 
 def goal_beliefs(
@@ -170,6 +172,8 @@ async def run_bot(index: int, config: BotConfig, client: httpx.AsyncClient) -> B
         body = joined.json()
         result.participant_id = body["participant_id"]
         headers = {"Authorization": f"Bearer {body['token']}"}
+        loop = asyncio.get_running_loop()
+        waiting_since: float | None = None
         for _ in range(config.max_tasks):
             got = await _call(
                 client, "GET", "/api/v1/participant/task", headers=headers, patience=config.patience
@@ -182,7 +186,11 @@ async def run_bot(index: int, config: BotConfig, client: httpx.AsyncClient) -> B
                 headers = {"Authorization": f"Bearer {rejoined.json()['token']}"}
                 continue
             state = got.json()
+            if state["status"] == "task" and waiting_since is not None:
+                result.longest_wait_s = max(result.longest_wait_s, loop.time() - waiting_since)
+            waiting_since = waiting_since if state["status"] == "wait" else None
             if state["status"] == "wait":
+                waiting_since = loop.time() if waiting_since is None else waiting_since
                 await asyncio.sleep(min(float(state.get("retry_after", 1.0)), 2.0) * (0.5 + rng.random()))
                 continue
             if state["status"] == "questionnaire":
