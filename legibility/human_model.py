@@ -21,6 +21,7 @@ The family is chosen by held-out log-likelihood (K-fold, fixed folds).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -77,8 +78,10 @@ class Guesses:
 
 
 # ----------------------------------------------------------------- features
+@functools.lru_cache(maxsize=64)
 def goal_features(env: Environment) -> np.ndarray:
-    """``features[q, g, k]`` for the logit family (:data:`LOGIT_FEATURES`)."""
+    """``features[q, g, k]`` for the logit family (:data:`LOGIT_FEATURES`); cached per environment
+    (environments are immutable), so do not modify the array."""
     cells = np.array([env.cell(i) for i in range(env.n_cells)], dtype=float)
     goals = np.array(env.goals, dtype=float)
     start = np.array(env.start, dtype=float)
@@ -148,17 +151,35 @@ def fit_boltzmann(env: Environment, guesses: Guesses) -> FittedModel:
     progress, log_prior = _design_utilities(env)
     progress = progress[seen]
 
-    def nll_at(rationality: float, lapse: float) -> float:
-        p = (1 - lapse) * special.softmax(rationality * progress + log_prior, axis=1) + lapse / env.n_goals
-        return -float((counts * np.log(p)).sum())
+    n = counts[counts > 0]
 
     def best_lapse(rationality: float) -> tuple[float, float]:
-        res = optimize.minimize_scalar(
-            lambda e: nll_at(rationality, e), bounds=(0.0, MAX_LAPSE), method="bounded",
-            options={"xatol": 1e-7},
-        )  # fmt: skip
-        zero = nll_at(rationality, 0.0)
-        return (0.0, zero) if zero <= res.fun else (float(res.x), float(res.fun))
+        """The lapse that maximises the likelihood at this rationality, and the NLL there.
+
+        The log-likelihood sum n log(a + lapse b), a = p, b = 1/G - p, is concave in
+        the lapse: its maximum on [0, MAX_LAPSE] is a bound or the root of the
+        (decreasing) derivative, found by safeguarded Newton steps.
+        """
+        a = special.softmax(rationality * progress + log_prior, axis=1)[counts > 0]
+        b = 1.0 / env.n_goals - a
+
+        def slope(e: float) -> float:
+            return float(np.dot(n, b / (a + e * b)))
+
+        if slope(0.0) <= 0:
+            lapse = 0.0
+        elif slope(MAX_LAPSE) >= 0:
+            lapse = MAX_LAPSE
+        else:
+            low, high, lapse = 0.0, MAX_LAPSE, 0.05
+            for _ in range(60):
+                d = slope(lapse)
+                low, high = (lapse, high) if d > 0 else (low, lapse)
+                step = lapse + d / float(np.dot(n, (b / (a + lapse * b)) ** 2))
+                lapse = step if low < step < high else 0.5 * (low + high)
+                if high - low < 1e-12 or abs(d) < 1e-12:
+                    break
+        return lapse, -float(np.dot(n, np.log(a + lapse * b)))
 
     grid = np.concatenate([[0.0], np.geomspace(0.02, MAX_RATIONALITY, 36)])
     profile = np.array([best_lapse(b)[1] for b in grid])
@@ -186,30 +207,35 @@ def fit_boltzmann(env: Environment, guesses: Guesses) -> FittedModel:
 
 
 def fit_logit(env: Environment, guesses: Guesses, *, penalty: float = LOGIT_PENALTY) -> FittedModel:
-    """L2-penalised maximum-likelihood weights of the logit family, with Wald intervals."""
+    """L2-penalised maximum-likelihood weights of the logit family (Newton trust region on the
+    exact Hessian: the objective is convex), with Wald intervals."""
     counts = guesses.counts(env.n_cells, env.n_goals)
     seen = counts.sum(axis=1) > 0
     counts, features = counts[seen], goal_features(env)[seen]
     total = counts.sum(axis=1)
 
+    def probabilities(w: np.ndarray) -> np.ndarray:
+        return special.softmax(features @ w, axis=1)
+
     def objective(w: np.ndarray) -> tuple[float, np.ndarray]:
         logits = features @ w
         log_p = logits - special.logsumexp(logits, axis=1, keepdims=True)
-        p = np.exp(log_p)
         nll = -float((counts * log_p).sum()) + 0.5 * penalty * float(w @ w)
         # d/dw: sum_q sum_g (n_q p_qg - n_qg) x_qgk
-        grad = np.einsum("qg,qgk->k", total[:, None] * p - counts, features) + penalty * w
+        grad = np.einsum("qg,qgk->k", total[:, None] * np.exp(log_p) - counts, features) + penalty * w
         return nll, grad
 
-    res = optimize.minimize(objective, np.zeros(len(LOGIT_FEATURES)), jac=True, method="L-BFGS-B")
-    w = res.x
-    logits = features @ w
-    p = special.softmax(logits, axis=1)
-    # Hessian of the penalised NLL: sum_q n_q (X' diag(p) X - X' p p' X) + penalty I
-    mean_x = np.einsum("qg,qgk->qk", p, features)
-    second = np.einsum("qg,qgk,qgl->qkl", p, features, features) - np.einsum("qk,ql->qkl", mean_x, mean_x)
-    hessian = np.einsum("q,qkl->kl", total, second) + penalty * np.eye(len(w))
-    se = np.sqrt(np.diag(np.linalg.pinv(hessian)))
+    def hessian(w: np.ndarray) -> np.ndarray:
+        # sum_q n_q (X' diag(p) X - X' p p' X) + penalty I
+        p = probabilities(w)
+        mean_x = np.einsum("qg,qgk->qk", p, features)
+        second = np.einsum("qg,qgk,qgl->qkl", p, features, features) - np.einsum("qk,ql->qkl", mean_x, mean_x)
+        return np.einsum("q,qkl->kl", total, second) + penalty * np.eye(len(w))
+
+    w = optimize.minimize(
+        objective, np.zeros(len(LOGIT_FEATURES)), jac=True, hess=hessian, method="trust-exact"
+    ).x
+    se = np.sqrt(np.diag(np.linalg.pinv(hessian(w))))
     table = logit_table(env, w)
     return FittedModel(
         "logit",

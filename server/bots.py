@@ -72,6 +72,8 @@ class BotResult:
     errors: list[str] = field(default_factory=list)
     longest_wait_s: float = 0.0
     """The longest time between a "wait" answer and the next task (before the last task)."""
+    longest_wait_streak: int = 0
+    """The most "wait" answers in a row before a task."""
 
 
 def goal_beliefs(
@@ -174,6 +176,7 @@ async def run_bot(index: int, config: BotConfig, client: httpx.AsyncClient) -> B
         headers = {"Authorization": f"Bearer {body['token']}"}
         loop = asyncio.get_running_loop()
         waiting_since: float | None = None
+        streak = 0
         for _ in range(config.max_tasks):
             got = await _call(
                 client, "GET", "/api/v1/participant/task", headers=headers, patience=config.patience
@@ -188,7 +191,9 @@ async def run_bot(index: int, config: BotConfig, client: httpx.AsyncClient) -> B
             state = got.json()
             if state["status"] == "task" and waiting_since is not None:
                 result.longest_wait_s = max(result.longest_wait_s, loop.time() - waiting_since)
+                result.longest_wait_streak = max(result.longest_wait_streak, streak)
             waiting_since = waiting_since if state["status"] == "wait" else None
+            streak = streak + 1 if state["status"] == "wait" else 0
             if state["status"] == "wait":
                 waiting_since = loop.time() if waiting_since is None else waiting_since
                 await asyncio.sleep(min(float(state.get("retry_after", 1.0)), 2.0) * (0.5 + rng.random()))

@@ -108,8 +108,17 @@ def condition_guesses(session: Session, condition: LearnedCondition) -> tuple[Gu
     return guesses, [rid for _, _, rid in rows]
 
 
-def _budget_spent(session: Session, condition_id: int) -> tuple[int, int]:
-    """(guesses the condition has spent or holds open, open queries).
+@dataclass(frozen=True)
+class Budget:
+    spent: int
+    """Guesses received on closed queries plus those open queries still hold."""
+    open_queries: int
+    open_guesses: int
+    """Guesses the open queries still wait for."""
+
+
+def condition_budget(session: Session, condition_id: int) -> Budget:
+    """Where a learned condition stands with its guesses.
 
     An open query holds all the guesses it asks for; a closed one (answered, or
     past its deadline) only those it got, so expired guesses return to the budget.
@@ -119,12 +128,15 @@ def _budget_spent(session: Session, condition_id: int) -> tuple[int, int]:
         (Snippet.guesses < Snippet.guesses_needed, Snippet.guesses),
         else_=Snippet.guesses_needed,
     )
-    spent, open_queries = session.execute(
-        select(func.coalesce(func.sum(held), 0), func.count().filter(Snippet.status == "open")).where(
-            Snippet.condition_id == condition_id
-        )
+    is_open = Snippet.status == "open"
+    spent, open_queries, open_guesses = session.execute(
+        select(
+            func.coalesce(func.sum(held), 0),
+            func.count().filter(is_open),
+            func.coalesce(func.sum(Snippet.guesses_needed - Snippet.guesses).filter(is_open), 0),
+        ).where(Snippet.condition_id == condition_id)
     ).one()
-    return int(spent), int(open_queries)
+    return Budget(int(spent), int(open_queries), int(open_guesses))
 
 
 def learned_progress(session: Session, *, condition: Condition, config: LearningStudyConfig) -> dict[str, Any]:
@@ -132,15 +144,15 @@ def learned_progress(session: Session, *, condition: Condition, config: Learning
     policy = config.condition_policy(_condition_config(config, condition.name))
     if policy.strategy != "learned":
         return {"strategy": policy.strategy}
-    spent, open_queries = _budget_spent(session, condition.id)
+    budget = condition_budget(session, condition.id)
     versions = session.scalars(
         select(ModelVersion).where(ModelVersion.condition_id == condition.id).order_by(ModelVersion.version)
     ).all()
     return {
         "strategy": "learned",
         "guess_budget": policy.guess_budget,
-        "guesses_spent": spent,
-        "open_queries": open_queries,
+        "guesses_spent": budget.spent,
+        "open_queries": budget.open_queries,
         "model_versions": [
             {
                 "version": v.version, "family": v.family, "parameters": v.parameters, "intervals": v.intervals,
@@ -185,9 +197,22 @@ def fit_and_train(condition: LearnedCondition, guesses: Guesses, version: int) -
     return RoundResult(version, guesses, fit, trained)
 
 
+def refit_due(*, latest: ModelVersion | None, budget: Budget, new_guesses: int, refit_every: int) -> bool:
+    """Whether a learned condition needs a new model version now.
+
+    Versions overlap rounds: a refit comes once half a round of new guesses is in
+    (``refit_every``) while the older queries are still being answered, so there is
+    always something to ask and nobody waits for a round to close; and once every
+    query is closed with guesses not yet in a model (the last refit).
+    """
+    if latest is None:
+        return True  # version 0: the fallback observer
+    return new_guesses >= refit_every or (budget.open_guesses == 0 and new_guesses > 0)
+
+
 def advance_condition(db: Database, condition: LearnedCondition) -> bool:
-    """One round of one learned condition once its queries are answered; False if nothing to do."""
-    budget = condition.policy.guess_budget or 0
+    """A new model version of one learned condition when one is due; False if nothing to do."""
+    limit = condition.policy.guess_budget or 0
     with db.transaction() as session:
         latest = session.scalars(
             select(ModelVersion)
@@ -195,30 +220,31 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
             .order_by(ModelVersion.version.desc())
             .limit(1)
         ).first()
-        spent, open_queries = _budget_spent(session, condition.condition_id)
-        if open_queries:
-            return False  # the round is still being answered
+        budget = condition_budget(session, condition.condition_id)
         guesses, response_ids = condition_guesses(session, condition)
-        if latest is not None and latest.n_guesses == len(guesses):
+        new = len(guesses) - (latest.n_guesses if latest else 0)
+        refit_every = max(1, condition.policy.round_guesses // 2)
+        if not refit_due(latest=latest, budget=budget, new_guesses=new, refit_every=refit_every):
+            if latest is None or budget.open_queries:
+                return False
             asked = session.scalar(select(func.count()).where(Snippet.chosen_by_version_id == latest.id))
-            if spent >= budget or not asked:
+            if budget.spent >= limit or not asked:
                 return _finish(session, condition.condition_id)
-            # its queries expired unanswered: ask again, from a model fitted to the same guesses
+            # its queries all expired unanswered: ask again, from a model of the same guesses
         version = 0 if latest is None else latest.version + 1
+        asking = {tuple(cells[-1]) for cells in session.scalars(
+            select(Snippet.cells).where(Snippet.condition_id == condition.condition_id, Snippet.status == "open")
+        )}  # fmt: skip
     result = fit_and_train(condition, guesses, version)  # outside any transaction: no lock held
-    queries = (
-        next_queries(
-            condition.env,
-            result.trained,
-            guesses,
-            result.fit,
-            strategy=strategy_of(condition),
-            budget=budget - spent,
-            seed=condition.config.seed,
-        )
-        if budget > spent
-        else []
-    )
+    # top the open queries up to one round's worth, within the budget
+    top_up = min(condition.policy.round_guesses - budget.open_guesses, limit - budget.spent)
+    chosen = (
+        next_queries(condition.env, result.trained, guesses, result.fit, strategy=strategy_of(condition),
+                     budget=condition.policy.round_guesses, seed=condition.config.seed)
+        if top_up > 0 else []
+    )  # fmt: skip
+    fresh = [q for q in chosen if condition.env.cell(q.cell) not in asking]  # not already being asked
+    queries = _within(fresh, top_up)
     with db.transaction() as session:
         taken = session.scalar(
             select(func.count()).where(
@@ -226,9 +252,31 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
             )
         )
         if taken:
-            return False  # another process wrote this round meanwhile
+            return False  # another process wrote this version meanwhile
         _store_round(session, condition, result, queries, response_ids=response_ids, now=utcnow())
     return True
+
+
+def _json_numbers(value: Any) -> Any:
+    """Non-finite floats as None: JSON (and PostgreSQL's json type) has no NaN."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_numbers(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_json_numbers(v) for v in value]
+    return value
+
+
+def _within(queries: list[Query], budget: int) -> list[Query]:
+    """The queries in order, as many guesses as ``budget`` allows (the last one may ask fewer people)."""
+    out = []
+    for q in queries:
+        if budget <= 0:
+            break
+        out.append(Query(q.prefix, q.score, min(q.guesses, budget)))
+        budget -= out[-1].guesses
+    return out
 
 
 def _finish(session: Session, condition_id: int) -> bool:
@@ -265,14 +313,15 @@ def _store_round(
         condition_id=condition.condition_id,
         version=result.version,
         family=model.family if model else f"fallback:{condition.policy.fallback_observer}",
-        parameters=dict(model.parameters) if model else {},
-        intervals={k: list(v) for k, v in model.intervals.items()} if model else {},
-        held_out=result.fit.held_out,
+        parameters=_json_numbers(dict(model.parameters) if model else {}),
+        # an interval end that runs into the search bound is None: unbounded that way
+        intervals=_json_numbers({k: list(v) for k, v in model.intervals.items()} if model else {}),
+        held_out=_json_numbers(result.fit.held_out),
         log_likelihood=model.log_likelihood if model else None,
         n_guesses=len(result.guesses),
         guesses=np.column_stack([result.guesses.cell, result.guesses.chosen]).tolist(),
         response_ids=response_ids,
-        target_table=[float(v) for v in result.fit.target_table],
+        target_table=_json_numbers([float(v) for v in result.fit.target_table]),  # walls: None
         success_rate=float(successes.mean()),
         mean_legibility=float(np.mean(lam)) if lam else None,
         mean_model_legibility=float(np.mean(model_lam)) if model_lam else None,

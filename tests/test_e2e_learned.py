@@ -107,8 +107,9 @@ def test_bots_drive_a_learned_condition_to_its_budget_with_two_workers(server, t
     assert result["answered"] == BUDGET
     # between rounds people wait, but never long: a refit and retrain take well under a second
     longest = max(b["longest_wait_s"] for b in result["bots"])
-    print(f"longest wait between tasks: {longest:.2f} s")
-    assert longest < 10
+    streak = max(b["longest_wait_streak"] for b in result["bots"])
+    print(f"longest wait between tasks: {longest:.2f} s, {streak} wait answers in a row")
+    assert longest < 8 and streak <= 3
     wait_done(srv)
     check(srv.url, [rid for bot in result["bots"] for rid in bot["acknowledged"]])
 

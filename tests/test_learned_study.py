@@ -88,7 +88,11 @@ def test_a_learned_condition_spends_its_budget_in_rounds_and_replays_exactly(app
                       for q in queries]  # fmt: skip
     # version 0 is the fallback; every later one refits on all guesses so far; the last on all 24
     assert rows[0]["family"] == "fallback:Q-OBS-P" and rows[0]["n_guesses"] == 0
-    assert [r["n_guesses"] for r in rows] == [0, 12, 24]
+    counts = [r["n_guesses"] for r in rows]
+    # a refit once half a round (6) of new guesses is in, the last one on all 24
+    assert counts[0] == 0 and counts[-1] == 24 and len(counts) >= 3
+    assert all(d >= 6 for d in np.diff(counts[:-1]))
+    assert counts == sorted(set(counts))
     assert rows[-1]["family"] in ("boltzmann", "logit") and rows[-1]["held_out"]
     assert statuses == {"done"}
     # the queries: prefixes a learner took, short, moving, never ending on a goal, 3 people each
@@ -107,7 +111,8 @@ def test_a_learned_condition_spends_its_budget_in_rounds_and_replays_exactly(app
         model, trained = replay_condition(env=ENV, config=config, condition=condition, version=row)
         if model is not None:
             assert model.parameters == row["parameters"]
-            assert model.target_table(ENV).tolist() == row["target_table"]
+            table = model.target_table(ENV)
+            assert [None if np.isnan(v) else v for v in table.tolist()] == row["target_table"]
     for state, q in zip(states, trained.q, strict=True):
         stored = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8")
         assert np.array_equal(stored, q.ravel())
@@ -120,10 +125,11 @@ def test_progress_and_export_show_the_model_versions(app_client):
     learned = next(c for c in progress["conditions"] if c["observer"] == "human")
     assert learned["strategy"] == "learned"
     assert learned["guess_budget"] == 24 and learned["guesses_spent"] == 24
-    assert [v["n_guesses"] for v in learned["model_versions"]] == [0, 12, 24]
+    counts = [v["n_guesses"] for v in learned["model_versions"]]
+    assert counts[0] == 0 and counts[-1] == 24 and counts == sorted(set(counts))
     exported = app_client.get("/api/v1/admin/studies/learned/export?format=json", headers=ADMIN).json()
     versions = exported["model_versions"]
-    assert [v["version"] for v in versions] == [0, 1, 2]
+    assert [v["version"] for v in versions] == list(range(len(counts)))
     scored = [s for s in exported["snippets"] if s["query_score"] is not None]
     assert scored and len(scored) == len([s for s in exported["snippets"] if s["condition"] == "human"])
 
