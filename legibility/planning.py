@@ -265,6 +265,31 @@ def _importance(env: Environment, trajectories: Sequence[np.ndarray]) -> np.ndar
     return out
 
 
+def refit_every(strategy: LearnedStrategy) -> int:
+    """New guesses between two model versions: half a round, so that versions overlap rounds
+    and the open queries never run out while the next version is fitted."""
+    return max(1, strategy.round_guesses // 2)
+
+
+def top_up(
+    open_queries: Sequence[Query], chosen: Sequence[Query], *, strategy: LearnedStrategy, left: int
+) -> list[Query]:
+    """The newly chosen queries to publish: the open ones topped up to one round's worth of
+    guesses, within the ``left`` of the budget, never a second query for a prefix end already
+    being asked (the last one may ask fewer people)."""
+    asking = {q.cell for q in open_queries}
+    room = min(strategy.round_guesses - sum(q.guesses for q in open_queries), left)
+    out = []
+    for q in chosen:
+        if room <= 0:
+            break
+        if q.cell in asking:
+            continue
+        out.append(Query(q.prefix, q.score, min(q.guesses, room)))
+        room -= out[-1].guesses
+    return out
+
+
 def plan_learned(
     env: Environment,
     population: Population,
@@ -275,12 +300,16 @@ def plan_learned(
     seed: int = 0,
     params: LearningParameters | None = None,
 ) -> LearnedPlan:
-    """Run the learned strategy against a simulated population (module docstring)."""
+    """Run the learned strategy against a simulated population, as the study server runs it:
+    people answer the open queries in the order they were published, a new model version
+    comes every :func:`refit_every` guesses (and once all are in), each version tops the open
+    queries up (:func:`top_up`)."""
     params = params or LearningParameters()
     truth = population.table(env)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x9E55]))
     plan = LearnedPlan()
     guesses = Guesses.of([], [])
+    open_queries: list[Query] = []
     while True:
         fit = fit_version(
             env, guesses, fallback_observer=strategy.fallback_observer, sigma=params.sigma, seed=seed
@@ -298,17 +327,25 @@ def plan_learned(
                 dict(fit.model.parameters) if fit.model else {}, success, mean_lam,
             )
         )  # fmt: skip
-        left = strategy.guess_budget - len(guesses)
-        queries = (
-            next_queries(env, result, guesses, fit, strategy=strategy, budget=left, seed=seed)
-            if left > 0
-            else []
-        )
-        if not queries:
+        left = strategy.guess_budget - len(guesses) - sum(q.guesses for q in open_queries)
+        if left > 0:
+            chosen = next_queries(
+                env, result, guesses, fit, strategy=strategy, budget=strategy.round_guesses, seed=seed
+            )
+            open_queries += top_up(open_queries, chosen, strategy=strategy, left=left)
+        if not open_queries:
             break
-        cells = [q.cell for q in queries for _ in range(q.guesses)]
-        chosen = [int(rng.choice(env.n_goals, p=truth[c])) for c in cells]
-        guesses = Guesses.of([*guesses.cell, *cells], [*guesses.chosen, *chosen])
+        # people answer the next refit_every guesses of the open queries, oldest first
+        cells: list[int] = []
+        while open_queries and len(cells) < refit_every(strategy):
+            q = open_queries[0]
+            take = min(q.guesses, refit_every(strategy) - len(cells))
+            cells += [q.cell] * take
+            open_queries[0] = Query(q.prefix, q.score, q.guesses - take)
+            if open_queries[0].guesses == 0:
+                open_queries.pop(0)
+        chosen_goals = [int(rng.choice(env.n_goals, p=truth[c])) for c in cells]
+        guesses = Guesses.of([*guesses.cell, *cells], [*guesses.chosen, *chosen_goals])
     plan.guesses = guesses
     plan.final_legibility = np.array(
         [

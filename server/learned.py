@@ -45,6 +45,8 @@ from legibility.planning import (
     fit_version,
     next_queries,
     path_legibility,
+    refit_every,
+    top_up,
     train_condition,
 )
 from server.db import Database
@@ -197,22 +199,20 @@ def fit_and_train(condition: LearnedCondition, guesses: Guesses, version: int) -
     return RoundResult(version, guesses, fit, trained)
 
 
-def refit_due(*, latest: ModelVersion | None, budget: Budget, new_guesses: int, refit_every: int) -> bool:
-    """Whether a learned condition needs a new model version now.
-
-    Versions overlap rounds: a refit comes once half a round of new guesses is in
-    (``refit_every``) while the older queries are still being answered, so there is
-    always something to ask and nobody waits for a round to close; and once every
-    query is closed with guesses not yet in a model (the last refit).
-    """
+def refit_due(*, latest: ModelVersion | None, budget: Budget, new_guesses: int, every: int) -> bool:
+    """Whether a learned condition needs a new model version now: version 0 (the fallback),
+    every ``every`` new guesses (``legibility.planning.refit_every``: versions overlap rounds,
+    so there is always something to ask and nobody waits for a round to close), and once every
+    open guess is in (the last refit)."""
     if latest is None:
-        return True  # version 0: the fallback observer
-    return new_guesses >= refit_every or (budget.open_guesses == 0 and new_guesses > 0)
+        return True
+    return new_guesses >= every or (budget.open_guesses == 0 and new_guesses > 0)
 
 
 def advance_condition(db: Database, condition: LearnedCondition) -> bool:
     """A new model version of one learned condition when one is due; False if nothing to do."""
     limit = condition.policy.guess_budget or 0
+    strategy = strategy_of(condition)
     with db.transaction() as session:
         latest = session.scalars(
             select(ModelVersion)
@@ -223,8 +223,7 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
         budget = condition_budget(session, condition.condition_id)
         guesses, response_ids = condition_guesses(session, condition)
         new = len(guesses) - (latest.n_guesses if latest else 0)
-        refit_every = max(1, condition.policy.round_guesses // 2)
-        if not refit_due(latest=latest, budget=budget, new_guesses=new, refit_every=refit_every):
+        if not refit_due(latest=latest, budget=budget, new_guesses=new, every=refit_every(strategy)):
             if latest is None or budget.open_queries:
                 return False
             asked = session.scalar(select(func.count()).where(Snippet.chosen_by_version_id == latest.id))
@@ -232,19 +231,22 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
                 return _finish(session, condition.condition_id)
             # its queries all expired unanswered: ask again, from a model of the same guesses
         version = 0 if latest is None else latest.version + 1
-        asking = {tuple(cells[-1]) for cells in session.scalars(
-            select(Snippet.cells).where(Snippet.condition_id == condition.condition_id, Snippet.status == "open")
-        )}  # fmt: skip
+        open_queries = [
+            Query(tuple(condition.env.index(tuple(c)) for c in cells), 0.0, needed - got)
+            for cells, needed, got in session.execute(
+                select(Snippet.cells, Snippet.guesses_needed, Snippet.guesses).where(
+                    Snippet.condition_id == condition.condition_id, Snippet.status == "open"
+                )
+            )
+        ]
     result = fit_and_train(condition, guesses, version)  # outside any transaction: no lock held
-    # top the open queries up to one round's worth, within the budget
-    top_up = min(condition.policy.round_guesses - budget.open_guesses, limit - budget.spent)
+    left = limit - budget.spent
     chosen = (
-        next_queries(condition.env, result.trained, guesses, result.fit, strategy=strategy_of(condition),
-                     budget=condition.policy.round_guesses, seed=condition.config.seed)
-        if top_up > 0 else []
+        next_queries(condition.env, result.trained, guesses, result.fit, strategy=strategy,
+                     budget=strategy.round_guesses, seed=condition.config.seed)
+        if left > 0 else []
     )  # fmt: skip
-    fresh = [q for q in chosen if condition.env.cell(q.cell) not in asking]  # not already being asked
-    queries = _within(fresh, top_up)
+    queries = top_up(open_queries, chosen, strategy=strategy, left=left)
     with db.transaction() as session:
         taken = session.scalar(
             select(func.count()).where(
@@ -266,17 +268,6 @@ def _json_numbers(value: Any) -> Any:
     if isinstance(value, list):
         return [_json_numbers(v) for v in value]
     return value
-
-
-def _within(queries: list[Query], budget: int) -> list[Query]:
-    """The queries in order, as many guesses as ``budget`` allows (the last one may ask fewer people)."""
-    out = []
-    for q in queries:
-        if budget <= 0:
-            break
-        out.append(Query(q.prefix, q.score, min(q.guesses, budget)))
-        budget -= out[-1].guesses
-    return out
 
 
 def _finish(session: Session, condition_id: int) -> bool:

@@ -19,7 +19,7 @@ def test_plan_json_curves_and_figure(tmp_path):
     by_name = {s["strategy"]: s for s in plan["strategies"]}
     assert set(by_name) == {"learned", "every-step"}
     learned = [p["guesses"] for p in by_name["learned"]["curve"]]
-    assert learned == [0, 60, 120]  # one point per round, the budget spent exactly
+    assert learned == [0, 30, 60, 90, 120]  # a version every half round, the budget spent exactly
     every = [p["guesses"] for p in by_name["every-step"]["curve"]]
     assert every == [0, 60]  # 60 guesses over 6 runs: the first 10 steps of each
     assert by_name["learned"]["curve"][0] == plan["baseline"]
