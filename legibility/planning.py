@@ -39,6 +39,8 @@ from legibility.observers import Observer, make_observer
 from legibility.parameters import LearningParameters
 
 PopulationKind = Literal["design", "nearest", "mixture"]
+#: How much less legible than the fallback observer's runs still counts as "as legible".
+NON_INFERIORITY_MARGIN = 0.02
 
 
 # --------------------------------------------------------------- population
@@ -460,7 +462,8 @@ def plan_study(
     """Legibility reached against guesses spent, per strategy, and what reaching a target costs.
 
     The default target is the fallback observer's own mean lambda (read by the
-    population): "as legible as the model-trained runs".
+    population) less :data:`NON_INFERIORITY_MARGIN`: "as legible as the
+    model-trained runs", within the margin of the budget check.
     """
     params = params or LearningParameters()
     learned = plan_learned(env, population, strategy, runs=runs, episodes=episodes, seed=seed, params=params)
@@ -470,7 +473,9 @@ def plan_study(
         env, population, budgets=every_step_budgets, runs=runs, episodes=episodes, seed=seed,
         fallback_observer=strategy.fallback_observer, params=params,
     )  # fmt: skip
-    target = baseline.mean_legibility if target_legibility is None else target_legibility
+    target = (
+        baseline.mean_legibility - NON_INFERIORITY_MARGIN if target_legibility is None else target_legibility
+    )
     curves = []
     for name, curve in (("learned", learned_curve), ("every-step", [baseline, *every])):
         guesses, people = _to_target(curve[1:], target, tasks_per_participant)

@@ -278,7 +278,7 @@ def cmd_plan(args: argparse.Namespace) -> None:
         plan = plan_study(
             env, population, strategy=strategy, every_step_budgets=args.every_step_budgets, runs=args.runs,
             episodes=args.episodes, seed=args.seed, target_legibility=args.target,
-            tasks_per_participant=args.tasks_per_participant, params=LearningParameters(),
+            tasks_per_participant=args.tasks_per_participant, params=LearningParameters(shaping=args.shaping),
         )  # fmt: skip
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -405,7 +405,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fallback", choices=list(ALGORITHMS), default="Q-OBS-P", help="observer before any guess")
     p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
                    help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
-    p.add_argument("--target", type=float, help="mean λ to reach (default: the fallback observer's)")
+    p.add_argument("--target", type=float, help="mean λ to reach (default: the fallback observer's, less 0.02)")
+    p.add_argument("--shaping", choices=["paper", "cost"], default="paper",
+                   help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
     p.add_argument("--tasks-per-participant", type=int, default=20)
     p.add_argument("--figure", help="draw the curves into this image file (PNG, SVG or PDF)")
     p.add_argument("--json", action="store_true")
