@@ -37,7 +37,7 @@ TABLES: dict[str, list[str]] = {
     "conditions": ["condition", "observer", "runs"],
     "runs": [
         "run", "condition", "observer", "index", "seed", "status", "episode", "step", "steps_trained",
-        "final_legibility", "final_reached", "final_trajectory", "withdrawn_updates",
+        "final_legibility", "final_reached", "final_trajectory", "withdrawn_updates", "model_version",
     ],
     "episodes": [
         "run", "condition", "episode", "length", "terminated", "trajectory", "greedy_reached",
@@ -110,6 +110,11 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         s.id: s
         for s in session.scalars(select(Snippet).where(Snippet.study_id == study.id).order_by(Snippet.id))
     }
+    versions = dict(
+        session.execute(
+            select(ModelVersion.id, ModelVersion.version).where(ModelVersion.condition_id.in_(list(conditions)))
+        ).all()
+    )
     rows: dict[str, list[list[Any]]] = {name: [] for name in TABLES}
     for c in conditions.values():
         rows["conditions"].append([c.name, c.observer, c.runs])
@@ -117,7 +122,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         rows["runs"].append(
             [r.id, cond_of(r.id), conditions[r.condition_id].observer, r.index, r.seed, r.status, r.episode,
              r.step, r.steps_trained, r.final_legibility, r.final_reached, json.dumps(r.final_trajectory),
-             withdrawn.get(r.id, 0)]
+             withdrawn.get(r.id, 0), versions.get(r.model_version_id)]
         )  # fmt: skip
     for e in session.scalars(
         select(Episode).join(Run, Run.id == Episode.run_id).where(Run.study_id == study.id).order_by(Episode.run_id, Episode.episode)
@@ -130,7 +135,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         rows["snippets"].append(
             [s.id, s.kind, s.mode, s.label, s.position, s.run_id, snippet_condition(s), s.episode, len(s.cells) - 1,
              json.dumps(s.cells), json.dumps(s.trajectory) if s.trajectory else None, s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat,
-             s.reused_from_id, _iso(s.created_at), _iso(s.resolved_at), s.query_score, s.chosen_by_version_id]
+             s.reused_from_id, _iso(s.created_at), _iso(s.resolved_at), s.query_score, versions.get(s.chosen_by_version_id)]
         )  # fmt: skip
     for p in participants.values():
         rows["participants"].append(

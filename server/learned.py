@@ -337,6 +337,7 @@ def _store_round(
         learner.episode, learner.steps_trained = condition.config.episodes, int(steps)
         run.state = learner.to_json()
         run.status = "learning"
+        run.model_version_id = row.id
         run.episode, run.step, run.steps_trained = condition.config.episodes, 0, int(steps)
         run.final_trajectory = [list(env.cell(int(c))) for c in greedy]
         run.final_reached = bool(reached)

@@ -86,6 +86,9 @@ class Run(Base):
     final_legibility: Mapped[float | None]
     final_reached: Mapped[bool | None]
     final_trajectory: Mapped[list[Any] | None]
+    model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id", ondelete="SET NULL"))
+    """Learned strategy: the model version this run was last trained on, from its initial Q-table
+    (its Q-updates are not stored one by one: the version and (seed, run) determine them all)."""
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     __table_args__ = (UniqueConstraint("condition_id", "index"),)

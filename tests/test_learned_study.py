@@ -130,7 +130,12 @@ def test_progress_and_export_show_the_model_versions(app_client):
     exported = app_client.get("/api/v1/admin/studies/learned/export?format=json", headers=ADMIN).json()
     versions = exported["model_versions"]
     assert [v["version"] for v in versions] == list(range(len(counts)))
+    # every learned run names the version it was trained on: the last, fitted on all guesses
+    human_runs = [r for r in exported["runs"] if r["observer"] == "human"]
+    assert {r["model_version"] for r in human_runs} == {len(counts) - 1}
+    assert {r["model_version"] for r in exported["runs"] if r["observer"] != "human"} == {None}
     scored = [s for s in exported["snippets"] if s["query_score"] is not None]
+    assert {s["chosen_by_version"] for s in scored} <= set(range(len(counts) - 1))
     assert scored and len(scored) == len([s for s in exported["snippets"] if s["condition"] == "human"])
 
 

@@ -45,6 +45,12 @@ def upgrade() -> None:
     )
     with op.batch_alter_table("model_versions", schema=None) as batch_op:
         batch_op.create_index(batch_op.f("ix_model_versions_condition_id"), ["condition_id"], unique=False)
+    with op.batch_alter_table("runs", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("model_version_id", sa.Integer(), nullable=True))
+        batch_op.create_foreign_key(
+            batch_op.f("fk_runs_model_version_id_model_versions"), "model_versions", ["model_version_id"], ["id"],
+            ondelete="SET NULL",
+        )
     with op.batch_alter_table("snippets", schema=None) as batch_op:
         batch_op.add_column(sa.Column("condition_id", sa.Integer(), nullable=True))
         batch_op.add_column(sa.Column("query_score", sa.Double(), nullable=True))
@@ -66,6 +72,9 @@ def downgrade() -> None:
         batch_op.drop_column("chosen_by_version_id")
         batch_op.drop_column("query_score")
         batch_op.drop_column("condition_id")
+    with op.batch_alter_table("runs", schema=None) as batch_op:
+        batch_op.drop_constraint(batch_op.f("fk_runs_model_version_id_model_versions"), type_="foreignkey")
+        batch_op.drop_column("model_version_id")
     with op.batch_alter_table("model_versions", schema=None) as batch_op:
         batch_op.drop_index(batch_op.f("ix_model_versions_condition_id"))
     op.drop_table("model_versions")
