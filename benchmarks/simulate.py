@@ -155,43 +155,49 @@ _IN_PROCESS = """
 import sys, time
 from legibility.experiment import paper_protocol, run_experiments, summarize
 kwargs = {"shaping": sys.argv[1]} if len(sys.argv) > 1 else {}
-best = float("inf")
+best, best_cpu = float("inf"), float("inf")
 for _ in range(3):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     summarize(run_experiments(paper_protocol(sessions=100, episodes=120, seed=0, **kwargs)))
-    best = min(best, time.perf_counter() - t0)
-print(best)
+    best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
+print(best, best_cpu)
 """
 
 
-def run_in_process_at(root: Path, extra: Sequence[str] = ()) -> float:
-    """Best of 3 in-process protocols (training, evaluation, summary) of the checkout at ``root``."""
+def run_in_process_at(root: Path, extra: Sequence[str] = ()) -> tuple[float, float]:
+    """Best of 3 in-process protocols (training, evaluation, summary) of the checkout at ``root``:
+    wall time and CPU time (all threads; steadier than wall time on a shared machine)."""
     proc = subprocess.run(
         [sys.executable, "-c", _IN_PROCESS, *extra], cwd=root, capture_output=True, text=True, check=True,
         env={**os.environ, "PYTHONPATH": str(root)},
     )  # fmt: skip
-    return float(proc.stdout)
+    wall, cpu = proc.stdout.split()
+    return float(wall), float(cpu)
+
+
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def compare_with(baseline: Path, repeat: int, shaping: str | None) -> None:
     """This checkout against ``baseline``, alternating, best of ``repeat`` each."""
     mine = ["--shaping", shaping] if shaping else []
-    times: dict[str, list[float]] = {
-        "baseline process": [],
-        "this process": [],
-        "baseline in": [],
-        "this in": [],
-    }
+    kinds = ("process wall", "process cpu", "in-process wall", "in-process cpu")
+    times: dict[str, list[float]] = {f"{who} {kind}": [] for kind in kinds for who in ("baseline", "this")}
     for _ in range(repeat):
-        times["baseline process"].append(run_fast_process(baseline)[0])
-        times["this process"].append(run_fast_process(ROOT, mine)[0])
-        times["baseline in"].append(run_in_process_at(baseline))
-        times["this in"].append(run_in_process_at(ROOT, [shaping] if shaping else []))
+        for who, root, extra in (("baseline", baseline, []), ("this", ROOT, mine)):
+            cpu0 = _children_cpu()
+            times[f"{who} process wall"].append(run_fast_process(root, extra)[0])
+            times[f"{who} process cpu"].append(_children_cpu() - cpu0)
+            wall, cpu = run_in_process_at(root, [shaping] if shaping and who == "this" else [])
+            times[f"{who} in-process wall"].append(wall)
+            times[f"{who} in-process cpu"].append(cpu)
     for name, values in times.items():
-        print(f"{name:18s} best {min(values):.3f} s   all {' '.join(f'{v:.3f}' for v in values)}")
-    for kind in ("process", "in"):
+        print(f"{name:27s} best {min(values):.3f} s   all {' '.join(f'{v:.3f}' for v in values)}")
+    for kind in kinds:
         ratio = min(times[f"this {kind}"]) / min(times[f"baseline {kind}"])
-        print(f"this / baseline, {'whole process' if kind == 'process' else 'in process'}: {ratio:.3f}")
+        print(f"this / baseline, {kind}: {ratio:.3f}")
 
 
 def main() -> None:

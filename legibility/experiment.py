@@ -120,6 +120,19 @@ def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
     call is one family of tests: summarise each shaping form on its own.
     """
     out = []
+    ok_all = sessions[sessions["reached"]]
+    # where the successful trajectories stand, for every (env, algorithm) in one groupby
+    standing = (
+        ok_all.assign(at_shortest=ok_all["trajectory_length"] == ok_all["shortest_length"])
+        .groupby(["env", "algorithm"], sort=False)
+        .agg(
+            mean_length=("trajectory_length", "mean"),
+            shortest_share=("at_shortest", "mean"),
+            mean_frontier_gap=("frontier_gap", "mean"),
+        )
+        .to_dict("index")
+    )
+    no_standing = dict.fromkeys(("mean_length", "shortest_share", "mean_frontier_gap"), float("nan"))
     for env_name, frame in sessions.groupby("env", sort=False):
         samples = {
             alg: g.loc[g["reached"], "legibility"].to_numpy()
@@ -128,7 +141,6 @@ def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
         tests = compare_to_baseline(samples, baseline=baseline)
         for alg, g in frame.groupby("algorithm", sort=False):
             x = samples[alg]
-            ok = g[g["reached"]]
             test = tests.loc[alg] if alg in tests.index else None
             out.append(
                 {
@@ -144,16 +156,10 @@ def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
                     "p_value_vs_q_l": float(test["p_value"]) if test is not None else float("nan"),
                     "p_holm_vs_q_l": float(test["p_holm"]) if test is not None else float("nan"),
                     "rank_biserial": float(test["rank_biserial"]) if test is not None else float("nan"),
-                    "mean_length": _mean(ok["trajectory_length"]),
-                    "shortest_share": _mean(ok["trajectory_length"] == ok["shortest_length"]),
-                    "mean_frontier_gap": _mean(ok["frontier_gap"]),
+                    **{k: float(v) for k, v in standing.get((env_name, alg), no_standing).items()},
                 }
             )
     return pd.DataFrame(out, columns=list(SUMMARY_COLUMNS))
-
-
-def _mean(values: pd.Series) -> float:
-    return float(values.mean()) if len(values) else float("nan")
 
 
 def paper_protocol(
