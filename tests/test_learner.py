@@ -203,6 +203,27 @@ def test_restore_mid_episode_in_a_fresh_process_continues_identically(tmp_path):
     assert [tuple(c) for c in restored["greedy"]] == reference.greedy_rollout()[0]
 
 
+@pytest.mark.parametrize("shaping", ["cost", "potential"])
+def test_a_restored_learner_keeps_its_shaping_and_continues_identically(shaping):
+    observer, params = make_observer("Q-OBS-D"), LearningParameters(shaping=shaping)
+    reference = StepLearner(WALLED, seed=4, run=1, episodes=6, params=params)
+    reference.train(observer)
+    learner = StepLearner(WALLED, seed=4, run=1, episodes=6, params=params)
+    for _ in range(57):
+        learner.feedback(learner.model_feedback(observer), o_hat_here=learner.state_feedback(observer))
+    restored = StepLearner.from_json(learner.to_json())
+    assert restored.params.shaping == shaping and restored.step > 0
+    restored.train(observer)
+    assert np.array_equal(restored.q, reference.q)
+    assert not np.array_equal(reference.q, _trained(WALLED, observer, LearningParameters()).q)
+
+
+def _trained(env, observer, params):
+    learner = StepLearner(env, seed=4, run=1, episodes=6, params=params)
+    learner.train(observer)
+    return learner
+
+
 def test_state_round_trip_keeps_every_field():
     learner = StepLearner(WALLED, seed=1, run=0, episodes=3, params=LearningParameters(alpha=0.5))
     for _ in range(10):
