@@ -363,6 +363,12 @@ def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_t
     bad[0, column["table"]] = 5  # there is one table
     with pytest.raises(ValueError, match="session 0: inconsistent layout"):
         _kernel.train(bad, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2)
+    for shaping, observer in ((3, _kernel.OBSERVER_CELL_TABLE), (-1, _kernel.OBSERVER_CELL_TABLE),
+                              (_kernel.SHAPING_POTENTIAL, _kernel.OBSERVER_LEGIBILITY)):  # fmt: skip
+        bad = ints.copy()
+        bad[0, column["shaping"]], bad[0, column["observer"]] = shaping, observer
+        with pytest.raises(ValueError, match="session 0: inconsistent layout"):
+            _kernel.train(bad, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2)
     # A trajectory slice of 3 points cannot hold two episodes: refused, nothing written past it.
     short = ints.copy()
     short[0, column["trajectory"]], short[0, column["trajectory_end"]] = 0, 3
