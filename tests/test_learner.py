@@ -376,3 +376,11 @@ def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_t
     with pytest.raises(ValueError, match="trajectory slice too short"):
         _kernel.train(short, floats, uints, *shared, q, lengths, buffer[:3], env.n_cells, 2)
     assert (buffer[3:] == -1).all()
+
+
+@pytest.mark.skipif(not compiled_available(), reason="not built")
+def test_the_compiled_loop_numbers_the_shaping_forms_as_legibility_parameters_does():
+    from legibility import _kernel
+
+    codes = [_kernel.SHAPING_PAPER, _kernel.SHAPING_COST, _kernel.SHAPING_POTENTIAL]
+    assert codes == [SHAPINGS.index(name) for name in ("paper", "cost", "potential")]
