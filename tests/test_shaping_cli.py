@@ -99,3 +99,23 @@ def test_simulate_db_keeps_each_form_as_its_own_condition(cli, tmp_path):
         names = session.scalars(select(Condition.name).order_by(Condition.id)).all()
     db.dispose()
     assert names == ["Q-OBS-P paper", "Q-OBS-P cost"]
+
+
+def test_the_cost_form_reaches_the_target_by_near_frontier_paths_in_the_paper_protocol():
+    """Issue 15's targets, 100 sessions x 120 episodes, seed 0, with the cost form."""
+    from legibility.experiment import paper_protocol, run_experiments, summarize
+    from legibility.frontier import best_path
+
+    observers = ["Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
+    sessions = run_experiments(paper_protocol(algorithms=["Q-L", *observers], shaping="cost"))
+    summary = summarize(sessions).set_index(["env", "algorithm"])
+    for env in ("env1", "env2", "env3", "env5"):
+        for alg in observers:
+            assert summary.loc[(env, alg), "success_rate"] >= 0.97, (env, alg)
+    for env in ("env1", "env2", "env3"):
+        best = best_path(PRESETS[env], shortest_length(PRESETS[env])).legibility
+        for alg in observers:
+            assert best - summary.loc[(env, alg), "mean_legibility"] < 0.03, (env, alg)
+    ok = sessions[(sessions["env"] == "env5") & (sessions["algorithm"] == "Q-OBS-P") & sessions["reached"]]
+    straight = [[r, 4] for r in range(8, 0, -1)]
+    assert sum(path == straight for path in ok["trajectory"]) >= 0.95 * len(ok)
