@@ -169,9 +169,10 @@ def paper_protocol(
     sessions: int = 100,
     episodes: int = 120,
     seed: int = 0,
-    **parameters: float,
+    **parameters: float | str,
 ) -> list[ExperimentConfig]:
-    """The configs of the paper's experiments (every env x every algorithm)."""
+    """The configs of the paper's experiments (every env x every algorithm); ``parameters`` are
+    learning parameters, ``shaping="cost"`` among them."""
     envs = list(envs) if envs is not None else ["env1", "env2", "env3", "env4", "env5"]
     return [
         ExperimentConfig(
