@@ -3,12 +3,15 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# `make run PORT=8101 HOST=0.0.0.0` serves elsewhere.
+PORT ?= 8000
+HOST ?= 127.0.0.1
 
 .PHONY: install run test lint reproduce bench clean
 
-# Install, migrate ./data/legibility.sqlite, create the demo studies (once), serve on 127.0.0.1:8000.
+# Install, migrate ./data/legibility.sqlite, create the demo studies (once), serve on $(HOST):$(PORT).
 run: install
-	$(VENV)/bin/legibility serve --demo --host 127.0.0.1 --port 8000
+	$(VENV)/bin/legibility serve --demo --host $(HOST) --port $(PORT)
 
 $(STAMP): pyproject.toml setup.py legibility/_kernel.c
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)

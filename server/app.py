@@ -43,7 +43,7 @@ class SecurityHeaders:
             return
         path: str = scope["path"]
         extra: list[tuple[bytes, bytes]] = []
-        if path.startswith(("/s/", "/admin", "/static/")):
+        if path == "/" or path.startswith(("/s/", "/admin", "/static/")):
             extra = [
                 (b"content-security-policy", CONTENT_SECURITY_POLICY.encode()),
                 (b"x-content-type-options", b"nosniff"),
@@ -149,6 +149,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.get("/s/{slug}", include_in_schema=False)
     def participant_page(slug: str) -> FileResponse:
         return FileResponse(WEB / "participant.html")
+
+    @app.get("/", include_in_schema=False)
+    def landing_page() -> FileResponse:
+        return FileResponse(WEB / "index.html")
 
     @app.get("/admin", include_in_schema=False)
     def admin_page() -> FileResponse:

@@ -41,12 +41,35 @@ def _admin_token(url: str) -> str:
     return token
 
 
+def _check_port_free(host: str, port: int) -> None:
+    """Refuse a port another server listens on before printing anything (uvicorn would
+    only fail after the links and the token were shown)."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as exc:
+        raise CliError(f"--host: cannot use {host!r}: {exc.strerror or exc}") from None
+    family, _, _, _, address = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        # as uvicorn does: a port left in TIME_WAIT is free, one with a listener is not
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            raise CliError(
+                f"--port: {host}:{port} is already in use ({exc.strerror}); choose another port, "
+                f"e.g. `make run PORT={port + 1}` or `legibility serve --port {port + 1}`"
+            ) from None
+
+
 def cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
     from server.db import Database
     from server.migrate import upgrade
 
+    _check_port_free(args.host, args.port)
     url = _database_url(args)
     try:
         upgrade(url)

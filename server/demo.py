@@ -44,6 +44,7 @@ DEMO_LEARNING = {
         {"id": "difficulty", "text": "How hard was it to tell? (1 easy - 7 hard)", "kind": "likert"},
     ],
     "completion_url": "https://app.prolific.com/submissions/complete?cc={code}",
+    "no_consent_url": "https://app.prolific.com/submissions/complete?cc=NOCONSENT",
 }  # fmt: skip
 
 DEMO_JUDGEMENT = {
@@ -60,6 +61,8 @@ DEMO_JUDGEMENT = {
     ],
     "tasks_per_participant": 3,
     "ask_confidence": True,
+    "completion_url": "https://app.prolific.com/submissions/complete?cc={code}",
+    "no_consent_url": "https://app.prolific.com/submissions/complete?cc=NOCONSENT",
 }  # fmt: skip
 
 

@@ -352,12 +352,25 @@ def _grid(env: Environment) -> dict[str, Any]:
     }
 
 
+def _attention_total(config: StudyBase) -> int:
+    """How many attention checks a participant who does every task sees: check k comes
+    after (k + 1) * every tasks, and only while tasks remain (see next_task)."""
+    checks = config.attention_checks
+    if not checks:
+        return 0
+    return min(len(checks.items), (config.tasks_per_participant - 1) // checks.every)
+
+
 def _progress(participant: Participant, config: StudyBase) -> dict[str, int]:
+    # screens_*: every screen the participant answers (practice, attention checks, tasks),
+    # which is what the page's progress bar counts.
     return {
         "done": participant.tasks_done,
         "total": config.tasks_per_participant,
         "practice_done": participant.practice_done,
         "practice_total": len(config.practice),
+        "screens_done": participant.practice_done + participant.attention_done + participant.tasks_done,
+        "screens_total": len(config.practice) + _attention_total(config) + config.tasks_per_participant,
     }
 
 

@@ -87,6 +87,15 @@ class StudyBase(Strict):
         None, description="Where participants go when done, e.g. Prolific's URL with the code."
     )
     completion_code: str | None = Field(None, max_length=64)
+    no_consent_url: str | None = Field(
+        None,
+        max_length=2048,
+        description="Where participants who decline consent go (e.g. Prolific's completion URL with a "
+        "NOCONSENT code); without it they are told they can close the page.",
+    )
+    animation_step_ms: int = Field(
+        250, ge=30, le=5000, description="Milliseconds per agent step in snippets."
+    )
     ask_confidence: bool = False
     pilot: bool = False
     exclusive_group: str | None = Field(
@@ -95,6 +104,15 @@ class StudyBase(Strict):
     practice: list[KnownAnswerItem] = []
     attention_checks: AttentionChecks | None = None
     questionnaire: list[Question] = []
+
+    @field_validator("no_consent_url")
+    @classmethod
+    def _no_consent_url(cls, value: str | None) -> str | None:
+        if value is not None and not value.startswith(("https://", "http://")):
+            raise ValueError(
+                "give an http(s) URL, e.g. https://app.prolific.com/submissions/complete?cc=NOCONSENT"
+            )
+        return value
 
     @field_validator("environment")
     @classmethod

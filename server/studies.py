@@ -10,6 +10,7 @@ from pydantic import TypeAdapter
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
 
+from legibility.colours import CONDITION_COLOURS, condition_colour
 from server.errors import ApiError, not_found
 from server.models import (
     Condition,
@@ -147,10 +148,45 @@ def set_status(session: Session, *, slug: str, status: str) -> dict[str, Any]:
     return {"slug": study.slug, "status": study.status}
 
 
+def participant_counts(session: Session, study_ids: list[int]) -> dict[int, dict[str, Any]]:
+    """The one definition of a study's participant counts, for the list and the study page.
+
+    ``joined``: everyone who consented and got a token, whatever became of them (the sum of
+    ``by_status``: active, completed, excluded, withdrawn). ``declined``: consent refusals,
+    which store nothing else and are not participants.
+    """
+    out: dict[int, dict[str, Any]] = {i: {"joined": 0, "declined": 0, "by_status": {}} for i in study_ids}
+    for study_id, status, n in session.execute(
+        select(Participant.study_id, Participant.status, func.count())
+        .where(Participant.study_id.in_(study_ids))
+        .group_by(Participant.study_id, Participant.status)
+    ).all():
+        out[study_id]["by_status"][status] = n
+        out[study_id]["joined"] += n
+    for study_id, n in session.execute(
+        select(Refusal.study_id, func.count())
+        .where(Refusal.study_id.in_(study_ids))
+        .group_by(Refusal.study_id)
+    ).all():
+        out[study_id]["declined"] = n
+    return out
+
+
+def condition_colours(conditions: list[Condition]) -> dict[int, str]:
+    """Each condition's colour (legibility.colours): by its name when that is a known
+    observer's, else by its observer when no other condition shares it, else by name."""
+    observers = [c.observer for c in conditions]
+    others: list[str] = []
+    colours = {}
+    for c in conditions:
+        key = c.name if c.name in CONDITION_COLOURS or observers.count(c.observer) > 1 else c.observer
+        colours[c.id] = condition_colour(key, others=others)
+    return colours
+
+
 def list_studies(session: Session) -> list[dict[str, Any]]:
-    counts = dict(
-        session.execute(select(Participant.study_id, func.count()).group_by(Participant.study_id)).all()
-    )
+    studies = session.scalars(select(Study).order_by(Study.id)).all()
+    counts = participant_counts(session, [s.id for s in studies])
     return [
         {
             "slug": s.slug,
@@ -158,21 +194,18 @@ def list_studies(session: Session) -> list[dict[str, Any]]:
             "title": s.config.get("title"),
             "status": s.status,
             "pilot": s.pilot,
-            "participants": counts.get(s.id, 0),
+            "participants": counts[s.id]["joined"],
+            "declined": counts[s.id]["declined"],
             "created_at": s.created_at.isoformat(),
         }
-        for s in session.scalars(select(Study).order_by(Study.id)).all()
+        for s in studies
     ]
 
 
 def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
     """Live progress: participants, snippets, per-run learning state and curves."""
     study = get_study(session, slug)
-    by_status = dict(
-        session.execute(
-            select(Participant.status, func.count()).where(Participant.study_id == study.id).group_by(Participant.status)
-        ).all()
-    )  # fmt: skip
+    counts = participant_counts(session, [study.id])[study.id]
     snippets = dict(
         session.execute(
             select(Snippet.status, func.count())
@@ -190,10 +223,9 @@ def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
         "status": study.status,
         "pilot": study.pilot,
         "completion_code": study.completion_code,
-        "participants": by_status,
-        "refusals": session.scalar(
-            select(func.count()).select_from(Refusal).where(Refusal.study_id == study.id)
-        ),
+        "participants": counts["by_status"],
+        "joined": counts["joined"],
+        "refusals": counts["declined"],
         "snippets": snippets,
         "responses": session.scalar(responses_q) or 0,
         "answers_per_minute": recent / 5.0,
@@ -244,6 +276,7 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
         .order_by(Episode.run_id, Episode.episode)
     ).all():
         curves.setdefault(run_id, []).append(legibility)
+    colours = condition_colours(list(conditions.values()))
     runs = []
     totals: dict[int, list[int]] = {}
     for run in session.scalars(
@@ -257,6 +290,7 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
                 "run": run.id,
                 "condition": condition.name,
                 "observer": condition.observer,
+                "colour": colours[run.condition_id],
                 "index": run.index,
                 "status": run.status,
                 "episode": run.episode,
@@ -280,6 +314,10 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
             {
                 "condition": condition.name,
                 "observer": condition.observer,
+                "colour": colours[cid],
+                "learning_curve": mean_curve(
+                    [r["learning_curve"] for r in runs if r["condition"] == condition.name]
+                ),
                 "runs": condition.runs,
                 "fallback_share": (model / (human + model))
                 if condition.observer == "human" and human + model
@@ -287,6 +325,19 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
             }
         )
     return runs, summary
+
+
+def mean_curve(curves: list[list[float | None]]) -> list[dict[str, Any]]:
+    """Per episode: the mean greedy legibility over the runs whose greedy rollout reached
+    the target after that episode, and how many they are (n); episodes with n = 0 are left out."""
+    out = []
+    for episode in range(max((len(c) for c in curves), default=0)):
+        values = [c[episode] for c in curves if episode < len(c) and c[episode] is not None]
+        if values:
+            out.append(
+                {"episode": episode, "mean": sum(values) / len(values), "n": len(values), "runs": len(curves)}
+            )
+    return out
 
 
 def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:

@@ -103,3 +103,45 @@ def app_client(database_url):
 
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+
+
+# ------------------------------------------------------------ what was not tested
+#: How to run what a skip left out (by a word of its reason).
+HOW_TO_RUN = {
+    "chromium": "apt-get install chromium, then make test",
+    "PostgreSQL": 'eval "$(scripts/postgres.sh)" && make test',
+}
+
+
+def _skips(terminalreporter: pytest.TerminalReporter) -> dict[str, int]:
+    reasons: dict[str, int] = {}
+    for report in terminalreporter.stats.get("skipped", []):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        reason = reason.removeprefix("Skipped: ")
+        reasons[reason] = reasons.get(reason, 0) + 1
+    return reasons
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, exitstatus: int, config: pytest.Config) -> None:
+    """End with a plain account of what was skipped and the one command that runs it."""
+    reasons = _skips(terminalreporter)
+    if not reasons:
+        return
+    write = terminalreporter.write_line
+    write(f"NOT TESTED: {sum(reasons.values())} tests were skipped:", red=True, bold=True)
+    for reason, n in sorted(reasons.items(), key=lambda item: -item[1]):
+        how = next((cmd for word, cmd in HOW_TO_RUN.items() if word in reason), None)
+        write(f"  {n} x {reason}" + (f"  -> to run them: {how}" if how else ""), red=True)
+    write("Everything, as CI does (installs chromium, starts PostgreSQL): sudo .ci/run", red=True)
+    if os.environ.get("CI"):
+        write("CI runs every test: a skip fails the run.", red=True, bold=True)
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    # .ci/run never skips: in CI a skipped test fails the session (xdist workers excepted,
+    # the controller sees every report).
+    if not os.environ.get("CI") or hasattr(session.config, "workerinput"):
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None and _skips(reporter) and session.exitstatus == 0:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

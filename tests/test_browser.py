@@ -5,56 +5,37 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import subprocess
 import sys
 import time
 import zipfile
-from pathlib import Path
 
-import httpx
 import pytest
-from sqlalchemy import select
 
-from server.db import Database
-from server.models import Response
-from tests.conftest import ADMIN, ADMIN_TOKEN, ROOT
-from tests.servers import Server, free_port
-
-playwright = pytest.importorskip("playwright.sync_api")
-CHROMIUM = "/usr/bin/chromium"
-SHOTS = ROOT / "test-output" / "screenshots"
-TARGET = [2, 7]
-
-pytestmark = pytest.mark.skipif(
-    not Path(CHROMIUM).exists() and not os.environ.get("CI"),
-    reason="Debian's chromium is not installed (.ci/run installs it)",
+from tests.browser_support import (
+    PHONE,
+    PageErrors,
+    answer_task,
+    create,
+    launch,
+    needs_chromium,
+    new_page,
+    playwright,
+    shot,
+    start_server,
+    storage,
+    stored_responses,
+    study_config,
+    wait_until,
 )
+from tests.conftest import ADMIN_TOKEN, ROOT
 
-
-def study_config(slug: str, port: int, **overrides) -> dict:
-    config = {
-        "kind": "learning",
-        "slug": slug,
-        "environment": "env1",
-        "episodes": 2,
-        "conditions": [{"observer": "human", "runs": 3}],
-        "human_feedback": {"judged_episodes": [0, 1]},
-        "tasks_per_participant": 3,
-        "ask_confidence": True,
-        "practice": [{"path": [[8, 4], [8, 5], [8, 6], [7, 6], [6, 6], [6, 7]], "goal": 0}],
-        "questionnaire": [{"id": "strategy", "text": "How did you decide?", "kind": "text"}],
-        "completion_url": f"http://127.0.0.1:{port}/api/v1/health?cc={{code}}",
-    }
-    config.update(overrides)
-    return config
+pytestmark = needs_chromium
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("browser")
-    srv = Server(f"sqlite:///{folder / 'browser.sqlite'}", free_port())
-    srv.start()
+    srv = start_server(tmp_path_factory, "browser")
     yield srv
     srv.stop()
 
@@ -62,88 +43,23 @@ def server(tmp_path_factory):
 @pytest.fixture(scope="module")
 def browser():
     with playwright.sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            headless=True,
-            args=[
-                "--no-sandbox",
-                "--disable-background-networking",
-                "--disable-gpu",
-                "--disable-component-update",
-            ],
-        )
+        browser = launch(p)
         yield browser
         browser.close()
 
 
 @pytest.fixture
-def page(browser):
-    context = browser.new_context(viewport={"width": 1100, "height": 900}, accept_downloads=True)
-    page = context.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda exc: errors.append(str(exc)))
-    # Refusals the tests provoke on purpose (a wrong token, an invalid config, going offline) are expected.
-    expected = ("Failed to fetch", "ERR_INTERNET_DISCONNECTED", "status of 401", "status of 422")
-    page.on("console", lambda msg: errors.append(msg.text)
-            if msg.type == "error" and not any(e in msg.text for e in expected) else None)  # fmt: skip
+def errors():
+    collected = PageErrors()
+    yield collected
+    assert not collected.errors, f"the page reported errors: {collected.errors}"
+
+
+@pytest.fixture
+def page(browser, errors):
+    page = new_page(browser, errors)
     yield page
-    context.close()
-    assert not errors, f"the page reported errors: {errors}"
-
-
-def wait_until(page, expression: str, timeout: float = 30.0) -> None:
-    """Poll a JavaScript expression. (Playwright's wait_for_function evaluates strings
-    inside the page, which the page's Content-Security-Policy rightly forbids.)"""
-    deadline = time.monotonic() + timeout
-    while not page.evaluate(expression):
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {expression}")
-        time.sleep(0.05)
-
-
-def shot(page, name: str) -> None:
-    SHOTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
-
-
-def create(server: Server, config: dict) -> dict:
-    response = httpx.post(f"{server.base}/api/v1/admin/studies", json=config, headers=ADMIN, timeout=30)
-    assert response.status_code == 201, response.text
-    return response.json()
-
-
-def visible_section(page) -> str:
-    return page.locator("main > section:not([hidden])").first.get_attribute("id")
-
-
-def answer_task(page, *, right: bool = True, keyboard: bool = False, confidence: int = 5) -> str:
-    """Answer the task on screen; returns its kind. Waits for the animation to end."""
-    page.wait_for_selector("#task:not([hidden])")
-    kind = page.locator("#task-kind").inner_text()
-    page.wait_for_selector("#choices button:not([disabled])", timeout=30_000)
-    goals = page.locator("#grid .goal")
-    cells = []
-    for i in range(goals.count()):
-        circle = goals.nth(i).locator("circle")
-        cells.append([float(circle.get_attribute("cy")) - 0.5, float(circle.get_attribute("cx")) - 0.5])
-    target = next(i for i, c in enumerate(cells) if c == [float(TARGET[0]), float(TARGET[1])])
-    choice = target if right else 1 - target
-    if keyboard:
-        page.keyboard.press(str(choice + 1))
-        page.wait_for_selector("#confidence:not([hidden])")
-        page.keyboard.press(str(confidence))
-    else:
-        page.locator("#choices button").nth(choice).click()
-        page.locator("#confidence-buttons button").nth(confidence - 1).click()
-    return kind
-
-
-def stored_responses(server: Server) -> list[Response]:
-    db = Database(server.url)
-    with db.transaction() as session:
-        rows = session.scalars(select(Response).order_by(Response.id)).all()
-    db.dispose()
-    return rows
+    page.context.close()
 
 
 def test_participant_from_link_to_completion_with_a_reload(server, page):
@@ -164,7 +80,7 @@ def test_participant_from_link_to_completion_with_a_reload(server, page):
     shot(page, "03-practice-feedback")
 
     answer_task(page)
-    wait_until(page, "JSON.parse(localStorage.getItem('legibility:web:outbox') || '[]').length === 0")
+    wait_until(page, "JSON.parse(localStorage.getItem('legibility:v2:web:pid=web-1:outbox') || '[]').length === 0")
     shot(page, "04-task")
     page.reload()  # resumes where it was: no consent again
     page.wait_for_selector("#task:not([hidden]), #wait:not([hidden])")
@@ -202,7 +118,7 @@ def test_answers_survive_a_dropped_network_and_a_reload(server, page):
     page.context.set_offline(True)
     answer_task(page)  # cannot reach the server: it waits in the outbox
     wait_until(page, "document.getElementById('status').textContent.includes('Connection lost')")
-    pending = page.evaluate("JSON.parse(localStorage.getItem('legibility:offline:outbox'))")
+    pending = storage(page, "offline", "offline-1", "outbox")
     assert len(pending) == 1
     shot(page, "07-offline")
     assert len(stored_responses(server)) == len(before) + 1
@@ -210,7 +126,7 @@ def test_answers_survive_a_dropped_network_and_a_reload(server, page):
     page.reload()  # the page starts by resending the outbox, with the same response_id
     answer_task(page)
     page.wait_for_selector("#done:not([hidden])")
-    assert page.evaluate("localStorage.getItem('legibility:offline:outbox')") == "[]"
+    assert storage(page, "offline", "offline-1", "outbox") == []
     assert page.locator("#completion-code").inner_text() == created["completion_code"]
     ids = [r.response_id for r in stored_responses(server) if r.response_id not in before]
     assert len(ids) == 3 and len(set(ids)) == 3  # every answer once: none lost, none doubled
@@ -291,7 +207,7 @@ def test_experimenter_creates_a_study_watches_progress_and_downloads_the_export(
     page.locator("#runs-body button").first.click()
     wait_until(page, "document.getElementById('run-caption').textContent.includes('greedy trajectory')")
     assert page.locator("#run-grid polyline").get_attribute("points")
-    assert page.locator("#curves polyline").count() == 2
+    assert page.locator("#curves .series").count() == 2
     shot(page, "12-admin-progress")
     with page.expect_download() as info:
         page.get_by_role("button", name="Download export (zip)").click()
@@ -302,13 +218,12 @@ def test_experimenter_creates_a_study_watches_progress_and_downloads_the_export(
     assert archive.read("responses.csv").decode().count("\n") > 5
 
 
-def test_stop_when_you_know_double_clicks_and_a_phone_screen(server, browser):
+def test_stop_when_you_know_double_clicks_and_a_phone_screen(server, browser, errors):
     path = [[8, 4], [7, 4], [7, 5], [7, 6], [6, 6], [5, 6], [4, 6], [3, 6], [2, 6], [2, 7]]
     create(server, {"kind": "judgement", "slug": "stop-web", "mode": "stop", "trajectories": [{"path": path}], "ask_confidence": True,
                     "tasks_per_participant": 1})  # fmt: skip
-    context = browser.new_context(viewport={"width": 390, "height": 844}, device_scale_factor=2, is_mobile=True,
-                                  has_touch=True)  # fmt: skip
-    page = context.new_page()
+    page = new_page(browser, errors, **PHONE)
+    context = page.context
     before = {r.response_id for r in stored_responses(server)}
     page.goto(f"{server.base}/s/stop-web?PROLIFIC_PID=phone-1")
     page.get_by_role("button", name="I agree").click()

@@ -42,6 +42,8 @@ def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
             "practice": len(config.practice),
             "ask_confidence": config.ask_confidence,
             "mode": getattr(config, "mode", "prefix"),
+            "no_consent_url": config.no_consent_url,
+            "animation_step_ms": config.animation_step_ms,
         }
 
 

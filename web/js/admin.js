@@ -3,7 +3,9 @@ import { ApiError, request } from "./api.js";
 import { drawPath } from "./grid.js";
 
 const $ = (id) => document.getElementById(id);
-const COLOURS = ["#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#999999"];
+const SVG = "http://www.w3.org/2000/svg";
+const runFigure = $("run-figure");
+let selectedRun = null;
 let token = sessionStorage.getItem("legibility:admin");
 let current = null;
 let refresh = null;
@@ -30,6 +32,14 @@ function show(...ids) {
 }
 
 function cell(text) { const td = document.createElement("td"); td.textContent = text; return td; }
+
+/** Give each cell its column's name (shown beside the value when a phone stacks the table). */
+function labelCells(tbody) {
+  const names = [...tbody.closest("table").querySelectorAll("thead th")].map((th) => th.textContent);
+  for (const tr of tbody.querySelectorAll("tr:not(.run-detail)")) {
+    [...tr.children].forEach((td, i) => td.setAttribute("data-label", names[i] || ""));
+  }
+}
 function button(text, onclick, cls = "secondary") {
   const b = document.createElement("button");
   b.type = "button"; b.className = cls; b.textContent = text; b.onclick = onclick;
@@ -78,7 +88,8 @@ async function listStudies() {
     link.href = `#${s.slug}`; link.textContent = s.title ? `${s.title} (${s.slug})` : s.slug;
     link.onclick = (e) => { e.preventDefault(); openStudy(s.slug); };
     name.appendChild(link);
-    tr.append(name, cell(s.kind), cell(s.pilot ? `${s.status} (pilot)` : s.status), cell(String(s.participants)));
+    tr.append(name, cell(s.kind), cell(s.pilot ? `${s.status} (pilot)` : s.status), cell(String(s.participants)),
+      cell(String(s.declined ?? 0)));
     const actions = document.createElement("td");
     actions.append(
       button(s.status === "paused" ? "Resume" : "Pause", async () => {
@@ -89,6 +100,7 @@ async function listStudies() {
     tr.appendChild(actions);
     body.appendChild(tr);
   }
+  labelCells(body);
   if (!$("config").value) $("config").value = JSON.stringify(TEMPLATES.learning, null, 2);
 }
 
@@ -119,6 +131,8 @@ $("create-button").onclick = async () => {
 // ---------------------------------------------------------------- one study
 async function openStudy(slug) {
   current = slug;
+  selectedRun = null;
+  runFigure.hidden = true;
   show("study");
   $("study-heading").textContent = slug;
   await renderProgress();
@@ -149,9 +163,11 @@ async function renderProgress() {
   $("study-heading").textContent = `${p.slug} (${p.kind}, ${p.status}${p.pilot ? ", pilot" : ""})`;
   const dl = $("participants");
   dl.replaceChildren();
-  const statuses = { ...p.participants, declined: p.refusals };
-  for (const [status, n] of Object.entries(statuses)) {
-    const dt = document.createElement("dt"); dt.textContent = status;
+  const rows = [["Joined (consented)", p.joined], ...Object.entries(p.participants).map(([status, n]) => [`  ${status}`, n]),
+    ["Declined consent", p.refusals]];
+  for (const [label, n] of rows) {
+    const dt = document.createElement("dt"); dt.textContent = label.trim();
+    if (label.startsWith(" ")) dt.className = "sub";
     const dd = document.createElement("dd"); dd.textContent = String(n);
     dl.append(dt, dd);
   }
@@ -159,7 +175,7 @@ async function renderProgress() {
   $("responses").textContent = String(p.responses);
   $("snippets").textContent = Object.entries(p.snippets).map(([k, v]) => `${v} ${k}`).join(", ") || "none";
   renderRuns(p.runs || []);
-  renderCurves(p.runs || []);
+  renderCurves(p.conditions || []);
   const cb = $("conditions-body");
   cb.replaceChildren();
   for (const c of p.conditions || []) {
@@ -167,6 +183,7 @@ async function renderProgress() {
     tr.append(cell(`${c.condition} (${c.observer})`), cell(String(c.runs)), cell(c.fallback_share === null ? "–" : `${(100 * c.fallback_share).toFixed(0)} %`));
     cb.appendChild(tr);
   }
+  labelCells(cb);
   const rb = $("recent-body");
   rb.replaceChildren();
   for (const r of p.recent_answers) {
@@ -174,6 +191,7 @@ async function renderProgress() {
     tr.append(cell(new Date(r.at.endsWith("Z") || r.at.includes("+") ? r.at : `${r.at}Z`).toLocaleTimeString()), cell(r.participant), cell(r.kind), cell(r.prefix_steps ?? "–"), cell(r.correct ? "yes" : "no"));
     rb.appendChild(tr);
   }
+  labelCells(rb);
 }
 
 function renderRuns(runs) {
@@ -181,42 +199,90 @@ function renderRuns(runs) {
   body.replaceChildren();
   for (const r of runs) {
     const tr = document.createElement("tr");
+    tr.dataset.run = r.run;
     tr.append(cell(String(r.run)), cell(`${r.condition} #${r.index}`), cell(r.status), cell(String(r.episode)), cell(String(r.step)),
       cell(`${r.human_feedback} / ${r.model_feedback}`), cell(String(r.withdrawn_updates)));
     const td = document.createElement("td");
-    td.appendChild(button("Show", () => showRun(r.run)));
+    const show = button("Show", () => showRun(r.run));
+    show.setAttribute("aria-label", `Show run ${r.run}`);
+    td.appendChild(show);
     tr.appendChild(td);
     body.appendChild(tr);
   }
+  labelCells(body);
+  placeRunFigure();
 }
 
-function renderCurves(runs) {
+/** The trajectory goes in a row right under its run's row: where the user clicked. */
+function placeRunFigure() {
+  const row = selectedRun === null ? null : $("runs-body").querySelector(`tr[data-run="${selectedRun}"]`);
+  if (!row) return;
+  const detail = document.createElement("tr");
+  detail.className = "run-detail";
+  const td = document.createElement("td");
+  td.colSpan = row.children.length;
+  td.appendChild(runFigure);
+  detail.appendChild(td);
+  row.after(detail);
+}
+
+const el = (name, attrs, parent, text) => {
+  const node = document.createElementNS(SVG, name);
+  for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, String(v));
+  if (text !== undefined) node.textContent = text;
+  parent.appendChild(node);
+  return node;
+};
+
+/**
+ * Learning curves: mean greedy λ per episode (upper panel, 0 to 1) and n, the runs that
+ * mean is over (lower panel), one colour per condition as the server gives it.
+ */
+function renderCurves(conditions) {
   const svg = $("curves");
   svg.replaceChildren();
-  const byCondition = new Map();
-  for (const r of runs) {
-    if (!byCondition.has(r.condition)) byCondition.set(r.condition, []);
-    byCondition.get(r.condition).push(r.learning_curve);
-  }
-  const longest = Math.max(1, ...runs.map((r) => r.learning_curve.length));
   const legend = $("curve-legend");
   legend.replaceChildren();
-  let i = 0;
-  for (const [condition, curves] of byCondition) {
-    const colour = COLOURS[i++ % COLOURS.length];
-    const points = [];
-    for (let e = 0; e < longest; e++) {
-      const values = curves.map((c) => c[e]).filter((v) => v !== null && v !== undefined);
-      if (values.length) points.push([e / Math.max(1, longest - 1), 1 - values.reduce((a, b) => a + b, 0) / values.length]);
+  const W = 600, left = 56, right = 12, top = 10, mainH = 200, gap = 42, nH = 50;
+  const episodes = Math.max(1, ...conditions.flatMap((c) => (c.learning_curve || []).map((pt) => pt.episode + 1)));
+  const maxN = Math.max(1, ...conditions.map((c) => c.runs));
+  const x = (e) => left + (episodes === 1 ? 0.5 : e / (episodes - 1)) * (W - left - right);
+  const y = (v) => top + (1 - v) * mainH;
+  const nTop = top + mainH + gap;
+  const yn = (n) => nTop + (1 - n / maxN) * nH;
+  const axes = el("g", { class: "axes" }, svg);
+  for (const v of [0, 0.25, 0.5, 0.75, 1]) {
+    el("line", { x1: left, x2: W - right, y1: y(v), y2: y(v), class: "gridline" }, axes);
+    el("text", { x: left - 6, y: y(v) + 4, "text-anchor": "end" }, axes, v.toFixed(2));
+  }
+  for (const n of [0, maxN]) el("text", { x: left - 6, y: yn(n) + 4, "text-anchor": "end" }, axes, String(n));
+  el("line", { x1: left, x2: W - right, y1: yn(0), y2: yn(0), class: "axis" }, axes);
+  el("line", { x1: left, x2: W - right, y1: y(0), y2: y(0), class: "axis" }, axes);
+  el("line", { x1: left, x2: left, y1: top, y2: y(0), class: "axis" }, axes);
+  el("line", { x1: left, x2: left, y1: nTop, y2: yn(0), class: "axis" }, axes);
+  const step = Math.max(1, Math.ceil(episodes / 8));
+  for (let e = 0; e < episodes; e += step) el("text", { x: x(e), y: yn(0) + 16, "text-anchor": "middle" }, axes, String(e));
+  el("text", { x: (left + W - right) / 2, y: yn(0) + 34, "text-anchor": "middle", class: "axis-label" }, axes, "episode");
+  el("text", { x: 14, y: top + mainH / 2, transform: `rotate(-90 14 ${top + mainH / 2})`, "text-anchor": "middle", class: "axis-label" },
+    axes, "mean greedy λ");
+  el("text", { x: 14, y: nTop + nH / 2, transform: `rotate(-90 14 ${nTop + nH / 2})`, "text-anchor": "middle", class: "axis-label" },
+    axes, "n");
+  for (const c of conditions) {
+    const pts = c.learning_curve || [];
+    const g = el("g", { class: "series", "data-condition": c.condition }, svg);
+    el("polyline", { points: pts.map((pt) => `${x(pt.episode)},${y(pt.mean)}`).join(" "), stroke: c.colour, class: "curve-line" }, g);
+    el("polyline", { points: pts.map((pt) => `${x(pt.episode)},${yn(pt.n)}`).join(" "), stroke: c.colour, class: "curve-line n-line" }, g);
+    for (const pt of pts) {
+      const dot = el("circle", { cx: x(pt.episode), cy: y(pt.mean), r: 3, fill: c.colour, class: "curve-point" }, g);
+      el("title", {}, dot, `${c.condition}, episode ${pt.episode}: mean λ ${pt.mean.toFixed(3)}, n = ${pt.n} of ${pt.runs} runs`);
     }
-    const line = document.createElementNS("http://www.w3.org/2000/svg", "polyline");
-    line.setAttribute("points", points.map(([x, y]) => `${x},${y}`).join(" "));
-    line.setAttribute("class", "curve-line");
-    line.setAttribute("stroke", colour);
-    svg.appendChild(line);
     const span = document.createElement("span");
-    span.style.color = colour;
-    span.textContent = points.length ? `■ ${condition}` : `■ ${condition} (no greedy rollout reaches the target yet)`;
+    const swatch = document.createElement("span");
+    swatch.className = "swatch";
+    swatch.style.setProperty("--goal-colour", c.colour);
+    const last = pts[pts.length - 1];
+    span.append(swatch, last ? `${c.condition}: λ ${last.mean.toFixed(2)} at episode ${last.episode}, n = ${last.n} of ${last.runs}`
+      : `${c.condition}: no greedy rollout reaches the target yet`);
     legend.appendChild(span);
   }
 }
@@ -224,11 +290,18 @@ function renderCurves(runs) {
 async function showRun(runId) {
   const run = await signedIn(() => api("GET", `/studies/${current}/runs/${runId}`));
   if (!run) return;
+  selectedRun = runId;
   const env = run.environment;
-  const goals = env.goals.map((cell, i) => ({ index: i, cell, colour: i === env.target ? "#1f77b4" : "#ff7f0e" }));
+  const goals = env.goals.map((cell, i) => ({ index: i, cell, colour: i === env.target ? "#0072B2" : "#E69F00" }));
   drawPath($("run-grid"), { rows: env.rows, cols: env.cols, walls: env.walls, start: env.start }, goals, run.greedy_trajectory);
   const leg = run.greedy_legibility === null ? "does not reach the target" : `legibility ${run.greedy_legibility.toFixed(3)}`;
-  $("run-caption").textContent = `Run ${run.run} (${run.condition} #${run.index}), episode ${run.episode}: greedy trajectory, ${leg}. The target is blue.`;
+  $("run-caption").textContent = `Run ${run.run} (${run.condition} #${run.index}), episode ${run.episode}: greedy trajectory, ${leg}. `
+    + `The target is goal ${env.target + 1} (blue), the others are orange.`;
+  runFigure.hidden = false;
+  document.querySelector(".run-detail")?.remove();
+  placeRunFigure();
+  runFigure.scrollIntoView({ block: "nearest" });
+  $("run-caption").focus({ preventScroll: true });
 }
 
 if (token) listStudies(); else show("login");

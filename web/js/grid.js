@@ -8,6 +8,16 @@ function el(name, attrs = {}, parent = null) {
   return node;
 }
 
+/** Black or white, whichever reads better on `hex` (WCAG relative luminance). */
+export function inkOn(hex) {
+  const channel = (i) => {
+    const v = parseInt(hex.slice(1 + 2 * i, 3 + 2 * i), 16) / 255;
+    return v <= 0.03928 ? v / 12.92 : ((v + 0.055) / 1.055) ** 2.4;
+  };
+  const lum = 0.2126 * channel(0) + 0.7152 * channel(1) + 0.0722 * channel(2);
+  return (lum + 0.05) / 0.05 >= 1.05 / (lum + 0.05) ? "#000" : "#fff";
+}
+
 /**
  * Draw a grid into `svg`. `goals` are {index, cell, colour}; every goal is drawn
  * alike (a disc), so nothing tells which one is the target.
@@ -22,17 +32,13 @@ export function drawGrid(svg, { rows, cols, walls = [], start }, goals, { onGoal
   for (let c = 0; c <= cols; c++) el("line", { x1: c, y1: 0, x2: c, y2: rows, class: "grid-line" }, svg);
   for (const [r, c] of walls) el("rect", { x: c, y: r, width: 1, height: 1, class: "wall" }, svg);
   const centre = ([r, c]) => [c + 0.5, r + 0.5];
-  if (start) {
-    const [x, y] = centre(start);
-    const label = el("text", { x, y: y + 0.18, class: "start-label", "text-anchor": "middle" }, svg);
-    label.textContent = "S";
-  }
+  if (start) el("rect", { x: start[1], y: start[0], width: 1, height: 1, class: "start-cell" }, svg);
   const goalNodes = goals.map((goal, i) => {
     const [x, y] = centre(goal.cell);
     const group = el("g", { class: "goal", tabindex: onGoal ? 0 : -1, role: onGoal ? "button" : "img",
       "aria-label": `Goal ${i + 1}`, "data-goal": goal.index }, svg);
     el("circle", { cx: x, cy: y, r: 0.38, fill: goal.colour, class: "goal-disc" }, group);
-    const number = el("text", { x, y: y + 0.15, class: "goal-number", "text-anchor": "middle" }, group);
+    const number = el("text", { x, y: y + 0.15, class: "goal-number", "text-anchor": "middle", fill: inkOn(goal.colour) }, group);
     number.textContent = String(i + 1);
     if (onGoal) {
       group.addEventListener("click", () => onGoal(goal.index));
@@ -42,8 +48,15 @@ export function drawGrid(svg, { rows, cols, walls = [], start }, goals, { onGoal
     }
     return group;
   });
+  // The agent is a black diamond with a dark grey trail: goals are coloured discs, and
+  // none of their colours is black or dark grey, so the agent never looks like a goal.
   const trail = el("polyline", { class: "trail", points: "" }, svg);
-  const agent = el("circle", { r: 0.22, class: "agent", cx: -5, cy: -5 }, svg);
+  const agent = el("polygon", { class: "agent", points: "0,-0.3 0.3,0 0,0.3 -0.3,0", transform: "translate(-5 -5)" }, svg);
+  if (start) {
+    // The S label sits in the start cell's corner, above the trail and the agent.
+    const label = el("text", { x: start[1] + 0.06, y: start[0] + 0.3, class: "start-label" }, svg);
+    label.textContent = "S";
+  }
   return { goalNodes, trail, agent, centre };
 }
 
@@ -52,8 +65,7 @@ export function showPrefix(drawing, cells, k) {
   const points = cells.slice(0, k + 1).map(drawing.centre);
   drawing.trail.setAttribute("points", points.map(([x, y]) => `${x},${y}`).join(" "));
   const [x, y] = points[points.length - 1];
-  drawing.agent.setAttribute("cx", x);
-  drawing.agent.setAttribute("cy", y);
+  drawing.agent.setAttribute("transform", `translate(${x} ${y})`);
 }
 
 /**

@@ -1,20 +1,18 @@
 // The participant's page: consent, instructions, practice, tasks, questionnaire, completion.
 // It uses only the public API; answers go through a durable outbox.
-import { ApiError, Outbox, newResponseId, request, sleep } from "./api.js";
+import { ApiError, Outbox, ParticipantStore, newResponseId, request, sleep } from "./api.js";
 import { animate, drawGrid, showPrefix } from "./grid.js";
 
-const STEP_MS = 250;
 const $ = (id) => document.getElementById(id);
 const slug = decodeURIComponent(location.pathname.split("/").filter(Boolean).pop());
 const params = new URLSearchParams(location.search);
-const store = {
-  get token() { return localStorage.getItem(`legibility:${slug}:token`); },
-  set token(value) { localStorage.setItem(`legibility:${slug}:token`, value); },
-  get started() { return localStorage.getItem(`legibility:${slug}:started`) === "1"; },
-  set started(value) { localStorage.setItem(`legibility:${slug}:started`, value ? "1" : "0"); },
-};
-const outbox = new Outbox(`legibility:${slug}:outbox`);
+const IDS = ["PROLIFIC_PID", "STUDY_ID", "SESSION_ID"];
+// One participation per study and external id: another PROLIFIC_PID in the URL is another person.
+const store = new ParticipantStore(slug, params.get("PROLIFIC_PID"));
+const outbox = new Outbox(store);
 let study = null;
+let stepMs = 250;
+let redirectTimer = null;
 
 function show(id) {
   for (const section of document.querySelectorAll("main > section")) section.hidden = section.id !== id;
@@ -26,12 +24,16 @@ function setStatus(text) { $("status").textContent = text; }
 
 function setProgress(progress) {
   if (!progress) return;
+  // Every screen counts: practice rounds, attention checks and tasks.
+  const done = progress.screens_done ?? progress.done;
+  const total = progress.screens_total ?? progress.total;
   const bar = document.querySelector(".progress");
-  const pct = progress.total ? Math.round((100 * progress.done) / progress.total) : 0;
+  const pct = total ? Math.round((100 * done) / total) : 0;
   bar.hidden = false;
   bar.setAttribute("aria-valuenow", String(pct));
-  bar.setAttribute("aria-valuetext", `${progress.done} of ${progress.total} done`);
+  bar.setAttribute("aria-valuetext", `${done} of ${total} done`);
   bar.querySelector(".progress-bar").style.width = `${pct}%`;
+  $("progress-text").textContent = `${done} of ${total} done`;
 }
 
 function fail(error) {
@@ -39,47 +41,111 @@ function fail(error) {
   show("error");
 }
 
+function redirectSoon(url, noteId, linkId) {
+  $(noteId).hidden = false;
+  $(linkId).href = url;
+  clearTimeout(redirectTimer);
+  redirectTimer = setTimeout(() => { location.href = url; }, 5000);
+}
+
 // ------------------------------------------------------------ consent, join
 async function begin() {
   study = await request("GET", `/api/v1/studies/${encodeURIComponent(slug)}`);
   document.title = study.title;
   $("title").textContent = study.title;
-  if (store.token) { $("withdraw").hidden = false; return store.started ? loop() : instructions(); }
+  stepMs = study.animation_step_ms || stepMs;
+  if (store.get("declined") === "1") return declined();
+  if (store.token) { $("withdraw").hidden = false; return store.get("started") === "1" ? loop() : instructions(); }
   $("consent-text").textContent = study.consent_text;
   show("consent");
   $("agree").onclick = () => join(true);
   $("decline").onclick = () => join(false);
 }
 
+function joinBody(consent) {
+  // A re-join sends the ids of the first join (its SESSION_ID proves it is the same attempt).
+  const ids = store.getJSON("ids", null) || Object.fromEntries(IDS.filter((k) => params.get(k)).map((k) => [k, params.get(k)]));
+  return { consent, ...ids };
+}
+
 async function join(consent) {
-  const body = { consent };
-  for (const key of ["PROLIFIC_PID", "STUDY_ID", "SESSION_ID"]) if (params.get(key)) body[key] = params.get(key);
+  const body = joinBody(consent);
   try {
     const joined = await request("POST", `/api/v1/studies/${encodeURIComponent(slug)}/participants`, { body });
-    if (joined.status === "declined") { show("declined"); return; }
+    if (joined.status === "declined") { store.set("declined", "1"); declined(); return; }
+    store.setJSON("ids", Object.fromEntries(IDS.filter((k) => body[k]).map((k) => [k, body[k]])));
     store.token = joined.token;
     $("withdraw").hidden = false;
     instructions();
   } catch (error) { fail(error); }
 }
 
+function declined() {
+  show("declined");
+  if (study.no_consent_url) redirectSoon(study.no_consent_url, "declined-redirect-note", "declined-redirect-link");
+  $("reconsider").onclick = () => {
+    clearTimeout(redirectTimer);
+    store.set("declined", null);
+    $("declined-redirect-note").hidden = true;
+    begin().catch(fail);
+  };
+}
+
+/** After a 401: join again with the same ids; resolves with the new token. */
+async function reauth() {
+  if (!store.getJSON("ids", null) || !store.getJSON("ids", {}).PROLIFIC_PID) {
+    throw new ApiError(401, { error: "unauthorized", message: "This session has ended. If you withdrew, nothing more is needed." });
+  }
+  const joined = await request("POST", `/api/v1/studies/${encodeURIComponent(slug)}/participants`, { body: joinBody(true) });
+  store.token = joined.token;
+  return joined.token;
+}
+const auth = { token: () => store.token, reauth };
+
+/** A call with the participant's token; after a 401, join again once and repeat it. */
+async function authed(call) {
+  try { return await call(store.token); } catch (error) {
+    if (!(error instanceof ApiError) || error.status !== 401) throw error;
+    return call(await reauth());
+  }
+}
+
 function instructions() {
   $("instructions-text").textContent = study.instructions_text;
+  const stopMode = study.mode === "stop";
+  $("how-to-answer").textContent = stopMode
+    ? "Each time, an agent starts at S and keeps moving. Press Stop (or the space bar) as soon as you think you know "
+      + "which goal it is heading to; then click that goal, or press its number key."
+    : "Each time, an agent starts at S and moves a few steps. Click the goal you think it is heading to, "
+      + "or press its number key. Replay shows the steps again.";
+  if (study.ask_confidence) $("how-to-answer").textContent += " Then say how sure you are, from 1 (guessing) to 7 (certain).";
   $("practice-note").textContent = study.practice ? `You start with ${study.practice} practice round(s) that show the right answer.` : "";
   show("instructions");
-  $("start").onclick = () => { store.started = true; loop(); };
+  $("start").onclick = () => { store.set("started", "1"); loop(); };
 }
 
 // ------------------------------------------------------------------ main loop
+function refusedForGood(error) {
+  if (error instanceof ApiError && error.body && error.body.error === "withdrawn") { show("withdrawn"); $("withdraw").hidden = true; return true; }
+  fail(error);
+  return true;
+}
+
 async function loop() {
   let waitMs = 1000;
   for (;;) {
-    await sendAnswers();
+    try { await sendAnswers(); } catch (error) { refusedForGood(error); return; }
     let state;
     try {
       state = await request("GET", "/api/v1/participant/task", { token: store.token });
     } catch (error) {
-      if (error instanceof ApiError && error.status === 401) { localStorage.clear(); location.reload(); return; }
+      if (error instanceof ApiError && error.status === 401) {
+        try { await reauth(); continue; } catch (again) {
+          if (!(again instanceof ApiError) || again.status >= 500) { await sleep(waitMs); continue; }
+          refusedForGood(again);
+          return;
+        }
+      }
       setStatus("Connection lost; trying again…");
       await sleep(waitMs);
       waitMs = Math.min(waitMs * 2, 10000);
@@ -105,12 +171,19 @@ async function loop() {
   }
 }
 
+const flushHandlers = {
+  onRetry: () => setStatus("Connection lost. Your answers are kept and will be sent when it is back."),
+  onAck: () => setStatus(outbox.size ? "Sending your answers…" : ""),
+  onDrop: (_item, error) => {
+    const code = error.body && error.body.error;
+    setStatus(code === "already_answered" ? "That snippet was already answered (on another device?); here is the next one."
+      : code === "task_expired" ? "The time for that snippet ran out; here is the next one." : "");
+  },
+};
+
 async function sendAnswers() {
   if (outbox.size === 0) return;
-  await outbox.flush(store.token, {
-    onRetry: () => setStatus("Connection lost. Your answers are kept and will be sent when it is back."),
-    onAck: () => setStatus(outbox.size ? "Sending your answers…" : ""),
-  });
+  await outbox.flush(auth, flushHandlers);
 }
 
 // ----------------------------------------------------------------------- task
@@ -141,7 +214,7 @@ function runTask(task) {
       for (const button of $("choices").querySelectorAll("button")) button.setAttribute("aria-pressed", String(Number(button.dataset.goal) === goalIndex));
       if (task.ask_confidence) {
         $("confidence").hidden = false;
-        $("confidence-buttons").querySelector("button").focus();
+        $("confidence-buttons").querySelector("button").focus({ preventScroll: true });
       } else submit(null);
     };
     const drawing = drawGrid($("grid"), task.grid, task.goals, { onGoal: choose });
@@ -152,8 +225,11 @@ function runTask(task) {
       button.type = "button";
       button.dataset.goal = goal.index;
       button.className = "goal-button";
-      button.style.setProperty("--goal-colour", goal.colour);
-      button.textContent = `Goal ${i + 1}`;
+      // a disc of the goal's colour beside its number, as on the grid (text stays dark on white)
+      const swatch = document.createElement("span");
+      swatch.className = "swatch";
+      swatch.style.setProperty("--goal-colour", goal.colour);
+      button.append(swatch, `Goal ${i + 1}`);
       button.setAttribute("aria-label", `Goal ${i + 1}`);
       button.onclick = () => choose(goal.index);
       choiceBar.appendChild(button);
@@ -175,15 +251,20 @@ function runTask(task) {
     const play = () => {
       started = performance.now();
       setChoicesEnabled(stopMode ? stopStep !== null : false);
-      controller = animate(drawing, task.cells, STEP_MS);
+      // After a stop, a replay shows the steps up to the stop again.
+      const cells = stopStep === null ? task.cells : task.cells.slice(0, stopStep + 1);
+      controller = animate(drawing, cells, stepMs);
       controller.done.then((k) => {
         if (animationEnd === null) animationEnd = performance.now();
-        if (stopMode && stopStep === null) { stopStep = k; stopTimeMs = performance.now() - started; $("stop").hidden = true; }
-        setChoicesEnabled(true);
-        if (!answered) choiceBar.querySelector("button").focus();
+        if (stopMode && stopStep === null) {
+          stopStep = k; stopTimeMs = performance.now() - started;
+          $("stop").hidden = true; $("replay").hidden = false;
+        }
+        setChoicesEnabled(!answered);
+        if (!answered && chosen === null) choiceBar.querySelector("button").focus({ preventScroll: true });
       });
     };
-    $("replay").onclick = () => { if (!stopMode || stopStep === null) { controller && controller.stop(); play(); } else showPrefix(drawing, task.cells, stopStep); };
+    $("replay").onclick = () => { if (controller) controller.stop(); play(); };
     $("replay").hidden = stopMode;
     $("stop").hidden = !stopMode;
     $("stop").onclick = () => { if (controller && stopStep === null) controller.stop(); };
@@ -219,15 +300,16 @@ function runTask(task) {
       if (stopMode) { item.stop_step = stopStep; item.stop_time_ms = Math.round(stopTimeMs); }
       outbox.add(item);
       if (task.kind === "practice") {
-        await outbox.flush(store.token, {
+        const feedback = {
+          ...flushHandlers,
           onAck: (_item, ack) => {
             if (!ack) return;
             const right = task.goals.findIndex((g) => g.index === ack.answer) + 1;
             $("feedback").textContent = ack.correct ? "Correct!" : `Not quite: the agent was heading to goal ${right}.`;
             drawing.goalNodes[right - 1].classList.add("highlight");
           },
-          onRetry: () => setStatus("Connection lost. Your answer is kept and will be sent when it is back."),
-        });
+        };
+        try { await outbox.flush(auth, feedback); } catch { /* the main loop reports it */ }
         await sleep(1500);
       }
       resolve();
@@ -276,7 +358,7 @@ function questionnaire(questions) {
       for (const q of questions) answers[q.id] = form.elements[q.id].value;
       button.disabled = true;
       try {
-        await request("POST", "/api/v1/participant/questionnaire", { token: store.token, body: { answers } });
+        await authed((token) => request("POST", "/api/v1/participant/questionnaire", { token, body: { answers } }));
         resolve();
       } catch (error) {
         $("questionnaire-error").textContent = error.message;
@@ -292,17 +374,14 @@ function finish(state) {
   $("withdraw").hidden = true;
   $("completion-code").textContent = state.completion_code;
   $("receipt").textContent = state.receipt;
-  if (state.redirect_url) {
-    $("redirect-note").hidden = false;
-    $("redirect-link").href = state.redirect_url;
-    setTimeout(() => { location.href = state.redirect_url; }, 5000);
-  }
+  $("no-redirect-note").hidden = Boolean(state.redirect_url);
+  if (state.redirect_url) redirectSoon(state.redirect_url, "redirect-note", "redirect-link");
 }
 
 $("withdraw").onclick = async () => {
   if (!confirm("Withdraw from the study? Your answers will be deleted.")) return;
   try {
-    await request("POST", "/api/v1/participant/withdraw", { token: store.token });
+    await authed((token) => request("POST", "/api/v1/participant/withdraw", { token }));
     show("withdrawn");
     $("withdraw").hidden = true;
   } catch (error) { fail(error); }

@@ -1,0 +1,187 @@
+"""Shared pieces of the browser tests: Debian's chromium (headless, driven by
+Playwright) against a real `legibility serve` on loopback, one server per test
+module; screenshots of every screen and axe-core on every page."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from sqlalchemy import select
+
+from server.db import Database
+from server.models import Response
+from tests.conftest import ADMIN, ROOT
+from tests.servers import Server, free_port
+
+playwright = pytest.importorskip("playwright.sync_api")
+CHROMIUM = "/usr/bin/chromium"
+SHOTS = ROOT / "test-output" / "screenshots"
+TARGET = [2, 7]
+DESKTOP = {"width": 1280, "height": 800}
+PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2, "is_mobile": True, "has_touch": True}
+
+#: Every browser test module carries this mark (in CI a missing chromium fails instead).
+needs_chromium = pytest.mark.skipif(
+    not Path(CHROMIUM).exists() and not os.environ.get("CI"),
+    reason="Debian's chromium is not installed, so the browser tests did not run",
+)
+
+#: Refusals the tests provoke on purpose (a wrong token, an invalid config, going offline,
+#: a status injected into one request) are logged by chromium as console errors.
+EXPECTED_CONSOLE = ("Failed to fetch", "ERR_INTERNET_DISCONNECTED", "the server responded with a status of")
+
+
+def study_config(slug: str, port: int, **overrides) -> dict:
+    config = {
+        "kind": "learning",
+        "slug": slug,
+        "environment": "env1",
+        "episodes": 2,
+        "conditions": [{"observer": "human", "runs": 3}],
+        "human_feedback": {"judged_episodes": [0, 1]},
+        "tasks_per_participant": 3,
+        "ask_confidence": True,
+        "practice": [{"path": [[8, 4], [8, 5], [8, 6], [7, 6], [6, 6], [6, 7]], "goal": 0}],
+        "questionnaire": [{"id": "strategy", "text": "How did you decide?", "kind": "text"}],
+        "completion_url": f"http://127.0.0.1:{port}/api/v1/health?cc={{code}}",
+    }
+    config.update(overrides)
+    return config
+
+
+def start_server(tmp_path_factory, name: str):
+    folder = tmp_path_factory.mktemp(name)
+    srv = Server(f"sqlite:///{folder / 'browser.sqlite'}", free_port())
+    srv.start()
+    return srv
+
+
+def launch(p):
+    return p.chromium.launch(
+        executable_path=CHROMIUM,
+        headless=True,
+        args=["--no-sandbox", "--disable-background-networking", "--disable-gpu", "--disable-component-update"],
+    )
+
+
+class PageErrors:
+    """Collects uncaught page errors and unexpected console errors of a page."""
+
+    def __init__(self) -> None:
+        self.errors: list[str] = []
+
+    def watch(self, page) -> None:
+        page.on("pageerror", lambda exc: self.errors.append(str(exc)))
+        page.on("console", lambda msg: self.errors.append(msg.text)
+                if msg.type == "error" and not any(e in msg.text for e in EXPECTED_CONSOLE) else None)  # fmt: skip
+
+
+def new_page(browser, errors: PageErrors, **context_options):
+    options = {"viewport": DESKTOP, "accept_downloads": True, **context_options}
+    context = browser.new_context(**options)
+    page = context.new_page()
+    errors.watch(page)
+    return page
+
+
+def wait_until(page, expression: str, timeout: float = 30.0) -> None:
+    """Poll a JavaScript expression. (Playwright's wait_for_function evaluates strings
+    inside the page, which the page's Content-Security-Policy rightly forbids.)"""
+    deadline = time.monotonic() + timeout
+    while not page.evaluate(expression):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {expression}")
+        time.sleep(0.05)
+
+
+_AXE = None
+
+
+def axe_violations(page) -> list[str]:
+    """axe-core's serious and critical violations on the page as it is now."""
+    global _AXE
+    if _AXE is None:
+        from axe_playwright_python.sync_playwright import Axe  # ships axe.min.js: nothing is downloaded
+
+        _AXE = Axe()
+    results = _AXE.run(page).response
+    return [
+        f"{v['id']} ({v['impact']}): {v['help']} at {[n['target'] for n in v['nodes']][:3]}"
+        for v in results["violations"]
+        if v["impact"] in ("serious", "critical")
+    ]
+
+
+def shot(page, name: str, *, axe: bool = True) -> None:
+    """A screenshot for a person to look at, and axe-core on the same screen."""
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
+    if axe:
+        violations = axe_violations(page)
+        assert not violations, f"{name}: accessibility violations: {violations}"
+
+
+def create(server: Server, config: dict) -> dict:
+    response = httpx.post(f"{server.base}/api/v1/admin/studies", json=config, headers=ADMIN, timeout=30)
+    assert response.status_code == 201, response.text
+    return response.json()
+
+
+def stored_responses(server: Server) -> list[Response]:
+    db = Database(server.url)
+    with db.transaction() as session:
+        rows = list(session.scalars(select(Response).order_by(Response.id)))
+        session.expunge_all()
+    db.dispose()
+    return rows
+
+
+def visible_section(page) -> str:
+    return page.locator("main > section:not([hidden])").first.get_attribute("id")
+
+
+def storage(page, slug: str, pid: str | None, name: str):
+    """One value of a participation's localStorage (parsed JSON when it is JSON)."""
+    key = f"legibility:v2:{slug}:{'pid=' + pid if pid else 'anonymous'}:{name}"
+    return page.evaluate(f"(() => {{ const v = localStorage.getItem({key!r}); try {{ return JSON.parse(v); }} catch {{ return v; }} }})()")
+
+
+def goal_cells(page) -> list[list[float]]:
+    goals = page.locator("#grid .goal")
+    cells = []
+    for i in range(goals.count()):
+        circle = goals.nth(i).locator("circle")
+        cells.append([float(circle.get_attribute("cy")) - 0.5, float(circle.get_attribute("cx")) - 0.5])
+    return cells
+
+
+def answer_task(page, *, right: bool = True, keyboard: bool = False, confidence: int | None = 5, before=None) -> str:
+    """Answer the task on screen; returns its kind. Waits for the animation to end."""
+    page.wait_for_selector("#task:not([hidden])")
+    kind = page.locator("#task-kind").inner_text()
+    page.wait_for_selector("#choices button:not([disabled])", timeout=30_000)
+    cells = goal_cells(page)
+    target = next(i for i, c in enumerate(cells) if c == [float(TARGET[0]), float(TARGET[1])])
+    choice = target if right else 1 - target
+    if before:
+        before()
+    if keyboard:
+        page.keyboard.press(str(choice + 1))
+        if confidence is not None:
+            page.wait_for_selector("#confidence:not([hidden])")
+            page.keyboard.press(str(confidence))
+    else:
+        page.locator("#choices button").nth(choice).click()
+        if confidence is not None:
+            page.locator("#confidence-buttons button").nth(confidence - 1).click()
+    return kind
+
+
+def join_and_start(page, url: str) -> None:
+    page.goto(url)
+    page.get_by_role("button", name="I agree").click()
+    page.get_by_role("button", name="Start").click()
