@@ -76,7 +76,12 @@ async function join(consent) {
     store.setJSON("ids", Object.fromEntries(IDS.filter((k) => body[k]).map((k) => [k, body[k]])));
     store.token = joined.token;
     $("withdraw").hidden = false;
-    instructions();
+    if (joined.resumed) {
+      // The same participation on another device (or after clearing this one): carry on.
+      store.set("started", "1");
+      $("notice").textContent = "Welcome back: you continue where you left off.";
+      loop();
+    } else instructions();
   } catch (error) { fail(error); }
 }
 
@@ -176,8 +181,9 @@ const flushHandlers = {
   onAck: () => setStatus(outbox.size ? "Sending your answers…" : ""),
   onDrop: (_item, error) => {
     const code = error.body && error.body.error;
-    setStatus(code === "already_answered" ? "That snippet was already answered (on another device?); here is the next one."
-      : code === "task_expired" ? "The time for that snippet ran out; here is the next one." : "");
+    $("notice").textContent = code === "already_answered" ? "That snippet was already answered (on another device?); here is the next one."
+      : code === "task_expired" ? "The time for that snippet ran out; here is the next one."
+        : "The server could not take that answer; here is the next snippet.";
   },
 };
 
@@ -282,6 +288,7 @@ function runTask(task) {
     const submit = async (confidence) => {
       if (answered || chosen === null) return;
       answered = true;
+      $("notice").textContent = "";
       setChoicesEnabled(false);
       for (const button of confidenceBar.querySelectorAll("button")) button.disabled = true;
       document.removeEventListener("keydown", onKey);
