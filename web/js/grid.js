@@ -25,7 +25,7 @@ export function inkOn(hex) {
  */
 export function drawGrid(svg, { rows, cols, walls = [], start }, goals, { onGoal = null } = {}) {
   svg.replaceChildren();
-  svg.setAttribute("viewBox", `0 0 ${cols} ${rows}`);
+  svg.setAttribute("viewBox", `-0.03 -0.03 ${cols + 0.06} ${rows + 0.06}`);  // room for the outer lines
   svg.setAttribute("preserveAspectRatio", "xMidYMid meet");
   el("rect", { x: 0, y: 0, width: cols, height: rows, class: "grid-bg" }, svg);
   for (let r = 0; r <= rows; r++) el("line", { x1: 0, y1: r, x2: cols, y2: r, class: "grid-line" }, svg);
