@@ -116,10 +116,10 @@ def axe_violations(page) -> list[str]:
     ]
 
 
-def shot(page, name: str, *, axe: bool = True) -> None:
+def shot(page, name: str, *, axe: bool = True, full_page: bool = True) -> None:
     """A screenshot for a person to look at, and axe-core on the same screen."""
     SHOTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
+    page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=full_page)
     if axe:
         violations = axe_violations(page)
         assert not violations, f"{name}: accessibility violations: {violations}"
