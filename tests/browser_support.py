@@ -22,7 +22,12 @@ CHROMIUM = "/usr/bin/chromium"
 SHOTS = ROOT / "test-output" / "screenshots"
 TARGET = [2, 7]
 DESKTOP = {"width": 1280, "height": 800}
-PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2, "is_mobile": True, "has_touch": True}
+PHONE = {
+    "viewport": {"width": 390, "height": 844},
+    "device_scale_factor": 2,
+    "is_mobile": True,
+    "has_touch": True,
+}
 
 #: Every browser test module carries this mark (in CI a missing chromium fails instead).
 needs_chromium = pytest.mark.skipif(
@@ -64,7 +69,12 @@ def launch(p):
     return p.chromium.launch(
         executable_path=CHROMIUM,
         headless=True,
-        args=["--no-sandbox", "--disable-background-networking", "--disable-gpu", "--disable-component-update"],
+        args=[
+            "--no-sandbox",
+            "--disable-background-networking",
+            "--disable-gpu",
+            "--disable-component-update",
+        ],
     )
 
 
@@ -147,7 +157,9 @@ def visible_section(page) -> str:
 def storage(page, slug: str, pid: str | None, name: str):
     """One value of a participation's localStorage (parsed JSON when it is JSON)."""
     key = f"legibility:v2:{slug}:{'pid=' + pid if pid else 'anonymous'}:{name}"
-    return page.evaluate(f"(() => {{ const v = localStorage.getItem({key!r}); try {{ return JSON.parse(v); }} catch {{ return v; }} }})()")
+    return page.evaluate(
+        f"(() => {{ const v = localStorage.getItem({key!r}); try {{ return JSON.parse(v); }} catch {{ return v; }} }})()"
+    )
 
 
 def goal_cells(page) -> list[list[float]]:
@@ -159,7 +171,9 @@ def goal_cells(page) -> list[list[float]]:
     return cells
 
 
-def answer_task(page, *, right: bool = True, keyboard: bool = False, confidence: int | None = 5, before=None) -> str:
+def answer_task(
+    page, *, right: bool = True, keyboard: bool = False, confidence: int | None = 5, before=None
+) -> str:
     """Answer the task on screen; returns its kind. Waits for the animation to end."""
     page.wait_for_selector("#task:not([hidden])")
     kind = page.locator("#task-kind").inner_text()

@@ -122,7 +122,9 @@ def _skips(terminalreporter: pytest.TerminalReporter) -> dict[str, int]:
     return reasons
 
 
-def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, exitstatus: int, config: pytest.Config) -> None:
+def pytest_terminal_summary(
+    terminalreporter: pytest.TerminalReporter, exitstatus: int, config: pytest.Config
+) -> None:
     """End with a plain account of what was skipped and the one command that runs it."""
     reasons = _skips(terminalreporter)
     if not reasons:

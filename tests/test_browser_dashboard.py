@@ -27,7 +27,11 @@ from tests.browser_support import (
 from tests.conftest import ADMIN, ADMIN_TOKEN
 
 pytestmark = needs_chromium
-CONDITIONS = [{"observer": "human", "runs": 2}, {"observer": "Q-OBS-P", "runs": 20}, {"observer": "Q-L", "runs": 20}]
+CONDITIONS = [
+    {"observer": "human", "runs": 2},
+    {"observer": "Q-OBS-P", "runs": 20},
+    {"observer": "Q-L", "runs": 20},
+]
 
 
 @pytest.fixture(scope="module")
@@ -35,11 +39,17 @@ def server(tmp_path_factory):
     srv = start_server(tmp_path_factory, "dashboard")
     create(srv, study_config("many-runs", srv.port, episodes=60, conditions=CONDITIONS))
     join = f"{srv.base}/api/v1/studies/many-runs/participants"
-    for body in ({"consent": True, "PROLIFIC_PID": "p1"}, {"consent": True, "PROLIFIC_PID": "p2"}, {"consent": False}):
+    for body in (
+        {"consent": True, "PROLIFIC_PID": "p1"},
+        {"consent": True, "PROLIFIC_PID": "p2"},
+        {"consent": False},
+    ):
         assert httpx.post(join, json=body, timeout=30).status_code == 200
     # the simulated conditions train in the background: wait until they are done
     for _ in range(600):
-        runs = httpx.get(f"{srv.base}/api/v1/admin/studies/many-runs", headers=ADMIN, timeout=30).json()["runs"]
+        runs = httpx.get(f"{srv.base}/api/v1/admin/studies/many-runs", headers=ADMIN, timeout=30).json()[
+            "runs"
+        ]
         if all(r["status"] == "done" for r in runs if r["observer"] != "human"):
             break
         time.sleep(0.1)
@@ -89,7 +99,9 @@ def test_one_labelled_definition_of_each_participant_count(server, browser, erro
     open_study(page, "many-runs")
     counts = dict(zip(page.locator("#participants dt").all_inner_texts(),
                       page.locator("#participants dd").all_inner_texts(), strict=True))  # fmt: skip
-    assert counts["Joined (consented)"] == "2" and counts["Declined consent"] == "1" and counts["active"] == "2"
+    assert (
+        counts["Joined (consented)"] == "2" and counts["Declined consent"] == "1" and counts["active"] == "2"
+    )
     assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth"), "sideways scrolling"
     shot(page, f"41-study-{viewport}")
     page.context.close()
@@ -118,7 +130,9 @@ def test_the_learning_curves_have_axes_n_and_the_conditions_colours(server, brow
     for point, title in zip(qobsp["learning_curve"], titles, strict=True):
         assert f"episode {point['episode']}: mean λ {point['mean']:.3f}, n = {point['n']} of 20 runs" in title
     # one line width whatever the slope: strokes do not scale with the drawing
-    widths = page.evaluate("[...document.querySelectorAll('#curves .curve-line')].map((l) => getComputedStyle(l).vectorEffect)")
+    widths = page.evaluate(
+        "[...document.querySelectorAll('#curves .curve-line')].map((l) => getComputedStyle(l).vectorEffect)"
+    )
     assert set(widths) == {"non-scaling-stroke"}
     legend = page.locator("#curve-legend").inner_text()
     assert "Q-OBS-P" in legend and "n = " in legend
@@ -143,9 +157,13 @@ def test_a_runs_trajectory_is_drawn_under_its_row(server, browser, errors, viewp
                             last: [...document.querySelectorAll('#runs-body tr[data-run]')].pop().dataset.run }; }"""
     )
     assert where["after"] == where["last"], "the figure sits right under the clicked run"
-    assert where["top"] >= 0 and where["top"] < where["height"], "the figure is on screen where the user clicked"
+    assert where["top"] >= 0 and where["top"] < where["height"], (
+        "the figure is on screen where the user clicked"
+    )
     assert page.locator("#run-grid polyline").get_attribute("points")
-    wait_until(page, "document.querySelector('#runs-body tr.run-detail') !== null")  # survives the 3 s refresh
+    wait_until(
+        page, "document.querySelector('#runs-body tr.run-detail') !== null"
+    )  # survives the 3 s refresh
     page.wait_for_timeout(3500)
     assert page.locator("#runs-body tr.run-detail #run-figure").count() == 1
     assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth"), "sideways scrolling"

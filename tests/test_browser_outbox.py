@@ -92,7 +92,7 @@ def test_an_answer_is_kept_and_resent_with_the_same_id(server, browser, errors, 
     pid = f"kept-{status}"
     join_and_start(page, f"{server.base}/s/codes?PROLIFIC_PID={pid}&SESSION_ID=s-{status}")
     answer_task(page, confidence=None)  # one answer through, so the page is past its first join
-    wait_until(page, f"document.querySelector('#progress-text').textContent.startsWith('1 of')")
+    wait_until(page, "document.querySelector('#progress-text').textContent.startsWith('1 of')")
     refusal = OneRefusal(page, status)
     joins_before = refusal.joins
     answer_task(page, confidence=None)
@@ -157,7 +157,10 @@ def test_a_second_device_does_not_cut_off_the_first(server, browser, errors):
     assert [r.response_id for r in stored_responses(server) if r.response_id == queued[0]["response_id"]]
     # both devices keep working on the one participation; nobody is sent back to consent
     answer_task(two, confidence=None)
-    wait_until(two, "['2 of', '3 of'].some((p) => document.querySelector('#progress-text').textContent.startsWith(p))")
+    wait_until(
+        two,
+        "['2 of', '3 of'].some((p) => document.querySelector('#progress-text').textContent.startsWith(p))",
+    )
     answer_task(one, confidence=None)
     for page in (one, two):
         assert page.locator("#consent").is_hidden()

@@ -139,7 +139,9 @@ def test_progress_counts_practice_and_attention_screens(server, browser, errors)
         page.wait_for_selector("#task:not([hidden])")
         seen.append(page.locator("#progress-text").inner_text())
         answer_task(page)
-        wait_until(page, f"!document.querySelector('#progress-text').textContent.startsWith('{len(seen) - 1} of')")
+        wait_until(
+            page, f"!document.querySelector('#progress-text').textContent.startsWith('{len(seen) - 1} of')"
+        )
     page.wait_for_selector("#done:not([hidden])")
     assert seen == [f"{i} of 5 done" for i in range(5)]
     assert page.locator("#progress-text").inner_text() == "5 of 5 done"
@@ -183,7 +185,10 @@ def test_replay_and_the_studys_animation_speed(server, browser, errors):
     points = page.evaluate("document.querySelector('#grid .trail').getAttribute('points').split(' ').length")
     assert points < steps + 1
     page.wait_for_selector("#choices button:not([disabled])")
-    assert page.evaluate("document.querySelector('#grid .trail').getAttribute('points').split(' ').length") == steps + 1
+    assert (
+        page.evaluate("document.querySelector('#grid .trail').getAttribute('points').split(' ').length")
+        == steps + 1
+    )
     page.context.close()
 
 
@@ -244,18 +249,27 @@ def test_the_demos_end_with_a_code_a_receipt_and_a_redirect(server, browser, err
     ensure_demo_studies(db)
     db.dispose()
     page = new_page(browser, errors, **VIEWPORTS[viewport])
-    page.route("https://app.prolific.com/**", lambda route: route.fulfill(body="Prolific", content_type="text/plain"))
+    page.route(
+        "https://app.prolific.com/**", lambda route: route.fulfill(body="Prolific", content_type="text/plain")
+    )
     join_and_start(page, f"{server.base}/s/demo-judgement?PROLIFIC_PID=demo-{viewport}")
     for _ in range(3):
         page.wait_for_selector("#choices button:not([disabled])", timeout=30_000)
         page.locator("#choices button").first.click()
         page.locator("#confidence-buttons button").nth(3).click()
-        wait_until(page, "document.querySelector('#task').hidden || document.querySelector('#choices button[disabled]')")
+        wait_until(
+            page,
+            "document.querySelector('#task').hidden || document.querySelector('#choices button[disabled]')",
+        )
     page.wait_for_selector("#done:not([hidden])")
     text = page.locator("#done").inner_text()
     assert "paste it into the completion-code box" in text
     assert "Keep it" in text and "send it to the researcher" in text
-    assert page.locator("#redirect-link").get_attribute("href").startswith("https://app.prolific.com/submissions/complete?cc=")
+    assert (
+        page.locator("#redirect-link")
+        .get_attribute("href")
+        .startswith("https://app.prolific.com/submissions/complete?cc=")
+    )
     shot(page, f"34-done-{viewport}")
     page.wait_for_url("https://app.prolific.com/**", timeout=15_000)
     page.context.close()
