@@ -24,7 +24,12 @@ install: $(STAMP)
 lint: install
 	$(PY) -m ruff check .
 
+# Installs what it can (the Python packages; Debian's chromium when run as root), runs
+# everything, and ends with a plain list of what it skipped and the command that runs it.
 test: install lint
+	@command -v chromium >/dev/null 2>&1 || [ "$$(id -u)" != 0 ] || ! command -v apt-get >/dev/null 2>&1 || \
+		{ echo "installing chromium from Debian for the browser tests..."; apt-get update -qq && \
+		  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 	$(PY) -m pytest -n 2 --dist loadfile
 
 # The paper protocol: 5 environments x 4 algorithms x 100 sessions x 120 episodes.
