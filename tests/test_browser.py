@@ -178,6 +178,7 @@ def test_experimenter_creates_a_study_watches_progress_and_downloads_the_export(
     page.get_by_label("Admin token").fill("wrong")
     page.get_by_role("button", name="Sign in").click()
     wait_until(page, "document.getElementById('login-error').textContent.length > 0")
+    shot(page, "09-admin-login")
     page.get_by_label("Admin token").fill(ADMIN_TOKEN)
     page.get_by_role("button", name="Sign in").click()
     page.wait_for_selector("#studies:not([hidden])")

@@ -95,13 +95,14 @@ def test_the_whole_answer_area_is_on_the_first_screen(server, browser, errors, v
     page.context.close()
 
 
-def test_the_agent_looks_like_no_goal_and_leaves_the_start_label_readable(server, browser, errors):
+@pytest.mark.parametrize("viewport", VIEWPORTS)
+def test_the_agent_looks_like_no_goal_and_leaves_the_start_label_readable(server, browser, errors, viewport):
     # this path passes through every side of the start cell's neighbourhood
-    create(server, {"kind": "judgement", "slug": "agent-look", "mode": "prefix", "prefix_fractions": [1.0],
+    create(server, {"kind": "judgement", "slug": f"agent-look-{viewport}", "mode": "prefix", "prefix_fractions": [1.0],
                     "trajectories": [{"path": [[8, 4], [7, 4], [7, 3], [8, 3], [8, 4], [8, 5], [7, 5], [6, 5], [5, 5]]}],
                     "tasks_per_participant": 1, "animation_step_ms": 30})  # fmt: skip
-    page = new_page(browser, errors)
-    join_and_start(page, f"{server.base}/s/agent-look?PROLIFIC_PID=look")
+    page = new_page(browser, errors, **VIEWPORTS[viewport])
+    join_and_start(page, f"{server.base}/s/agent-look-{viewport}?PROLIFIC_PID=look")
     page.wait_for_selector("#choices button:not([disabled])")
     look = page.evaluate(
         """() => {
@@ -124,16 +125,17 @@ def test_the_agent_looks_like_no_goal_and_leaves_the_start_label_readable(server
     assert look["agentShape"] == "polygon" and set(look["goalShapes"]) == {"circle"}
     assert look["agentFill"] not in look["goalFills"] and look["trailStroke"] not in look["goalFills"]
     assert look["covered"] == 0 and look["labelOnTop"], look
-    shot(page, "31-agent-and-start-label")
+    shot(page, f"31-agent-and-start-label-{viewport}")
     page.context.close()
 
 
-def test_progress_counts_practice_and_attention_screens(server, browser, errors):
-    create(server, study_config("progress", server.port, tasks_per_participant=3, questionnaire=[], animation_step_ms=30,
+@pytest.mark.parametrize("viewport", VIEWPORTS)
+def test_progress_counts_practice_and_attention_screens(server, browser, errors, viewport):
+    create(server, study_config(f"progress-{viewport}", server.port, tasks_per_participant=3, questionnaire=[], animation_step_ms=30,
                                 attention_checks={"items": [{"path": [[8, 4], [7, 4], [7, 3], [6, 3]], "goal": 1}],
                                                   "every": 2, "max_failures": 2}))  # fmt: skip
-    page = new_page(browser, errors)
-    join_and_start(page, f"{server.base}/s/progress?PROLIFIC_PID=prog")
+    page = new_page(browser, errors, **VIEWPORTS[viewport])
+    join_and_start(page, f"{server.base}/s/progress-{viewport}?PROLIFIC_PID=prog")
     seen = []
     for _ in range(5):  # 1 practice + 3 tasks + 1 attention check = 5 screens
         page.wait_for_selector("#task:not([hidden])")
@@ -149,16 +151,17 @@ def test_progress_counts_practice_and_attention_screens(server, browser, errors)
     page.context.close()
 
 
-def test_instructions_of_a_stop_study_name_the_stop_button_and_the_space_bar(server, browser, errors):
-    create(server, {"kind": "judgement", "slug": "stop-words", "mode": "stop", "trajectories": [{"path": STOP_PATH}],
+@pytest.mark.parametrize("viewport", VIEWPORTS)
+def test_instructions_of_a_stop_study_name_the_stop_button_and_the_space_bar(server, browser, errors, viewport):
+    create(server, {"kind": "judgement", "slug": f"stop-words-{viewport}", "mode": "stop", "trajectories": [{"path": STOP_PATH}],
                     "tasks_per_participant": 1})  # fmt: skip
-    page = new_page(browser, errors)
-    page.goto(f"{server.base}/s/stop-words?PROLIFIC_PID=words")
+    page = new_page(browser, errors, **VIEWPORTS[viewport])
+    page.goto(f"{server.base}/s/stop-words-{viewport}?PROLIFIC_PID=words")
     page.get_by_role("button", name="I agree").click()
     page.wait_for_selector("#instructions:not([hidden])")
     text = page.locator("#instructions").inner_text()
     assert "Stop" in text and "space bar" in text
-    shot(page, "32-stop-instructions")
+    shot(page, f"32-stop-instructions-{viewport}")
     page.context.close()
 
 
@@ -212,21 +215,22 @@ def test_a_stopped_snippet_can_be_replayed_up_to_the_stop(server, browser, error
     page.context.close()
 
 
-def test_declining_returns_to_the_platform_and_survives_a_reload(server, browser, errors):
+@pytest.mark.parametrize("viewport", VIEWPORTS)
+def test_declining_returns_to_the_platform_and_survives_a_reload(server, browser, errors, viewport):
     url = f"http://127.0.0.1:{server.port}/api/v1/health?cc=NOCONSENT"
-    create(server, study_config("decline", server.port, no_consent_url=url))
-    page = new_page(browser, errors)
-    page.goto(f"{server.base}/s/decline?PROLIFIC_PID=no-thanks")
+    create(server, study_config(f"decline-{viewport}", server.port, no_consent_url=url))
+    page = new_page(browser, errors, **VIEWPORTS[viewport])
+    page.goto(f"{server.base}/s/decline-{viewport}?PROLIFIC_PID=no-thanks")
     page.get_by_role("button", name="I do not agree").click()
     page.wait_for_selector("#declined:not([hidden])")
     assert page.locator("#declined-redirect-link").get_attribute("href") == url
-    shot(page, "33-declined")
+    shot(page, f"33-declined-{viewport}")
     page.reload()  # still declined: no consent form again
     page.wait_for_selector("#declined:not([hidden])")
     assert page.locator("#consent").is_hidden()
     page.wait_for_url("**/api/v1/health?cc=NOCONSENT", timeout=15_000)
     # a mistaken click can be undone
-    page.goto(f"{server.base}/s/decline?PROLIFIC_PID=no-thanks")
+    page.goto(f"{server.base}/s/decline-{viewport}?PROLIFIC_PID=no-thanks")
     page.get_by_role("button", name="I changed my mind").click()
     page.wait_for_selector("#consent:not([hidden])")
     page.context.close()
