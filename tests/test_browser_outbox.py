@@ -212,3 +212,22 @@ def test_without_an_external_id_a_lost_token_keeps_the_answer_and_says_so(server
     assert len(storage(page, "codes", None, "outbox")) == 1  # kept, not silently dropped
     assert refusal.joins == 0  # nothing to prove who it is: no anonymous re-join
     page.context.close()
+
+
+def test_a_real_410_from_the_server_drops_the_answer_and_the_page_goes_on(server, browser, errors):
+    """Not injected: the lease runs out while the participant thinks, the server refuses
+    the late answer (410 task_expired), and the participant gets the next snippet."""
+    create(server, study_config("expiry", server.port, tasks_per_participant=2, episodes=30,
+                                conditions=[{"observer": "human", "runs": 4}],
+                                human_feedback={"judged_episodes": [0, 1], "lease_seconds": 1.5}, **FAST))  # fmt: skip
+    page = new_page(browser, errors)
+    join_and_start(page, f"{server.base}/s/expiry?PROLIFIC_PID=slow-thinker")
+    page.wait_for_selector("#choices button:not([disabled])")
+    page.wait_for_timeout(2000)
+    answer_task(page, confidence=None)
+    wait_until(page, "document.getElementById('notice').textContent.includes('ran out')")
+    refused = storage(page, "expiry", "slow-thinker", "refused")
+    assert [(r["status"], r["error"]) for r in refused] == [(410, "task_expired")]
+    answer_task(page, confidence=None)
+    wait_until(page, "document.querySelector('#progress-text').textContent.startsWith('1 of')")
+    page.context.close()

@@ -80,6 +80,7 @@ export class Outbox {
    */
   async flush(auth, { onAck = () => {}, onRetry = () => {}, onDrop = () => {} } = {}) {
     let delay = 500;
+    let reauths = 0;
     while (this.size > 0) {
       const item = this.items()[0];
       try {
@@ -87,6 +88,7 @@ export class Outbox {
         this.remove(item);
         onAck(item, ack);
         delay = 500;
+        reauths = 0;
         continue;
       } catch (error) {
         const outcome = outcomeOf(error);
@@ -98,6 +100,8 @@ export class Outbox {
           continue;
         }
         if (outcome === "reauth") {
+          // Two devices on a server that rotates tokens take turns: back off after the first re-join.
+          if (reauths++ > 0) { await sleep(delay); delay = Math.min(delay * 2, 8000); }
           try { await auth.reauth(); continue; } catch (again) {
             if (outcomeOf(again) !== "retry") throw again;
             error = again;
