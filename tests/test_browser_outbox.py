@@ -231,3 +231,24 @@ def test_a_real_410_from_the_server_drops_the_answer_and_the_page_goes_on(server
     answer_task(page, confidence=None)
     wait_until(page, "document.querySelector('#progress-text').textContent.startsWith('1 of')")
     page.context.close()
+
+
+def test_answers_queued_by_the_older_page_are_sent_after_an_upgrade(server, browser, errors):
+    """The page before this one kept one outbox per study (legibility:<study>:outbox)."""
+    import httpx
+
+    joined = httpx.post(f"{server.base}/api/v1/studies/codes/participants",
+                        json={"consent": True, "PROLIFIC_PID": "legacy"}, timeout=30).json()  # fmt: skip
+    auth = {"Authorization": f"Bearer {joined['token']}"}
+    task = httpx.get(f"{server.base}/api/v1/participant/task", headers=auth, timeout=30).json()["task"]
+    item = {"response_id": "legacy0000000001", "task_id": task["id"], "goal": 0}
+    page = new_page(browser, errors)
+    page.goto(f"{server.base}/api/v1/health")
+    page.evaluate(f"""() => {{ localStorage.setItem('legibility:codes:token', {joined["token"]!r});
+                              localStorage.setItem('legibility:codes:outbox', {json.dumps([item])!r}); }}""")
+    page.goto(f"{server.base}/s/codes?PROLIFIC_PID=someone-else")
+    page.wait_for_selector("#consent:not([hidden])")  # the old token is not taken over
+    wait_until(page, "localStorage.getItem('legibility:codes:outbox') === null")
+    assert [r.response_id for r in stored_responses(server) if r.response_id == item["response_id"]]
+    assert page.evaluate("localStorage.getItem('legibility:codes:token')") is None
+    page.context.close()

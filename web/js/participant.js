@@ -48,6 +48,22 @@ function redirectSoon(url, noteId, linkId) {
   redirectTimer = setTimeout(() => { location.href = url; }, 5000);
 }
 
+/**
+ * Answers an older version of this page queued under `legibility:<study>:` (storage per
+ * study only): they are sent once, with the token they were queued under, and then only
+ * those keys are removed. A refusal that re-sending could fix leaves them in place.
+ */
+async function flushLegacyOutbox() {
+  const legacy = Object.create(ParticipantStore.prototype);
+  legacy.prefix = `legibility:${slug}:`;
+  const old = new Outbox(legacy);
+  const token = legacy.token;
+  if (old.size === 0 || !token) return;
+  const ended = async () => { throw new ApiError(401, { error: "unauthorized", message: "old token" }); };
+  await old.flush({ token: () => token, reauth: ended });
+  for (const name of ["token", "outbox", "started"]) legacy.set(name, null);
+}
+
 // ------------------------------------------------------------ consent, join
 async function begin() {
   study = await request("GET", `/api/v1/studies/${encodeURIComponent(slug)}`);
@@ -87,12 +103,14 @@ async function join(consent) {
 
 function declined() {
   show("declined");
+  $("declined-close").hidden = Boolean(study.no_consent_url);
   if (study.no_consent_url) redirectSoon(study.no_consent_url, "declined-redirect-note", "declined-redirect-link");
   $("reconsider").onclick = () => {
     clearTimeout(redirectTimer);
     store.set("declined", null);
     $("declined-redirect-note").hidden = true;
-    begin().catch(fail);
+    flushLegacyOutbox().catch(() => {});
+begin().catch(fail);
   };
 }
 
@@ -394,4 +412,5 @@ $("withdraw").onclick = async () => {
   } catch (error) { fail(error); }
 };
 
+flushLegacyOutbox().catch(() => {});
 begin().catch(fail);
