@@ -152,7 +152,9 @@ def test_progress_counts_practice_and_attention_screens(server, browser, errors,
 
 
 @pytest.mark.parametrize("viewport", VIEWPORTS)
-def test_instructions_of_a_stop_study_name_the_stop_button_and_the_space_bar(server, browser, errors, viewport):
+def test_instructions_of_a_stop_study_name_the_stop_button_and_the_space_bar(
+    server, browser, errors, viewport
+):
     create(server, {"kind": "judgement", "slug": f"stop-words-{viewport}", "mode": "stop", "trajectories": [{"path": STOP_PATH}],
                     "tasks_per_participant": 1})  # fmt: skip
     page = new_page(browser, errors, **VIEWPORTS[viewport])
@@ -304,3 +306,43 @@ def test_every_other_screen_passes_axe(server, browser, errors):
     shot(first, "38-landing")
     first.context.close()
     second.context.close()
+
+
+def _luminance(colour: str) -> float:
+    rgb = colour.strip()
+    if rgb.startswith("rgb"):
+        values = [int(v) / 255 for v in rgb[rgb.index("(") + 1 : -1].split(",")[:3]]
+    else:
+        values = [int(rgb[i : i + 2], 16) / 255 for i in (1, 3, 5)]
+    lin = [v / 12.92 if v <= 0.03928 else ((v + 0.055) / 1.055) ** 2.4 for v in values]
+    return 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2]
+
+
+def _contrast(a: str, b: str) -> float:
+    la, lb = sorted((_luminance(a), _luminance(b)), reverse=True)
+    return (la + 0.05) / (lb + 0.05)
+
+
+def test_every_goal_colour_keeps_its_number_readable_and_none_is_the_agents(server, browser, errors):
+    from server.participation import PALETTE
+
+    goals = [[0, 0], [0, 2], [0, 4], [0, 6], [0, 8], [2, 0], [2, 8], [4, 0]]
+    assert len(goals) == len(PALETTE)  # every colour of the palette is on screen
+    env = {"name": "eight", "rows": 9, "cols": 9, "start": [8, 4], "goals": goals}
+    create(server, {"kind": "judgement", "slug": "palette", "environment": env, "prefix_fractions": [1.0],
+                    "trajectories": [{"path": [[8, 4], [7, 4], [6, 4]]}], "tasks_per_participant": 1,
+                    "animation_step_ms": 30})  # fmt: skip
+    page = new_page(browser, errors)
+    join_and_start(page, f"{server.base}/s/palette?PROLIFIC_PID=colours")
+    page.wait_for_selector("#choices button:not([disabled])")
+    pairs = page.evaluate(
+        """() => [...document.querySelectorAll('#grid .goal')].map((g) => [
+              getComputedStyle(g.querySelector('circle')).fill, getComputedStyle(g.querySelector('text')).fill])"""
+    )
+    agent = page.evaluate("getComputedStyle(document.querySelector('#grid .agent')).fill")
+    assert len(pairs) == len(PALETTE)
+    for disc, number in pairs:
+        assert _contrast(disc, number) >= 4.5, (disc, number)  # WCAG AA for the goal's number
+        assert _contrast(disc, agent) >= 3, (disc, agent)  # the agent stands apart from every goal
+    shot(page, "39-every-goal-colour")
+    page.context.close()
