@@ -50,7 +50,8 @@ def study_config(slug: str, port: int, **overrides) -> dict:
         "human_feedback": {"judged_episodes": [0, 1]},
         "tasks_per_participant": 3,
         "ask_confidence": True,
-        "practice": [{"path": [[8, 4], [8, 5], [8, 6], [7, 6], [6, 6], [6, 7]], "goal": 0}],
+        # heading for the alternative goal: a practice round never shows where the learning target is
+        "practice": [{"path": [[8, 4], [8, 3], [8, 2], [7, 2], [6, 2], [6, 1]], "goal": 1}],
         "questionnaire": [{"id": "strategy", "text": "How did you decide?", "kind": "text"}],
         "completion_url": f"http://127.0.0.1:{port}/api/v1/health?cc={{code}}",
     }

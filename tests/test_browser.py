@@ -74,7 +74,8 @@ def test_participant_from_link_to_completion_with_a_reload(server, page):
     shot(page, "02-instructions")
     page.get_by_role("button", name="Start").click()
 
-    assert "Practice" in answer_task(page, right=False, keyboard=True)
+    # the practice round heads for the other goal: naming the learning target is wrong here
+    assert "Practice" in answer_task(page, right=True, keyboard=True)
     wait_until(page, "document.getElementById('feedback').textContent.length > 0")
     assert "Not quite" in page.locator("#feedback").inner_text()
     shot(page, "03-practice-feedback")
