@@ -17,6 +17,8 @@ const TEMPLATES = {
     human_feedback: { judged_episodes: [0, 1, 2, 10, 20, 29], every_steps: 2, guesses_per_snippet: 1, deadline_seconds: 600, fallback_observer: "Q-OBS-P" },
     tasks_per_participant: 20, ask_confidence: true,
     completion_url: "https://app.prolific.com/submissions/complete?cc={code}",
+    no_consent_url: "https://app.prolific.com/submissions/complete?cc=NOCONSENT",
+    animation_step_ms: 250,
   },
   judgement: {
     kind: "judgement", slug: "my-judgement-study", environment: "env1", mode: "prefix", prefix_fractions: [0.25, 0.5, 0.75],
