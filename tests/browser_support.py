@@ -35,9 +35,9 @@ needs_chromium = pytest.mark.skipif(
     reason="Debian's chromium is not installed, so the browser tests did not run",
 )
 
-#: Refusals the tests provoke on purpose (a wrong token, an invalid config, going offline,
-#: a status injected into one request) are logged by chromium as console errors.
-EXPECTED_CONSOLE = ("Failed to fetch", "ERR_INTERNET_DISCONNECTED", "the server responded with a status of")
+#: Refusals the tests provoke on purpose (a wrong token, an invalid config, going offline)
+#: are logged by chromium as console errors; anything else on the console fails the test.
+EXPECTED_CONSOLE = ("Failed to fetch", "ERR_INTERNET_DISCONNECTED", "status of 401", "status of 422")
 
 
 def study_config(slug: str, port: int, **overrides) -> dict:
@@ -82,13 +82,14 @@ def launch(p):
 class PageErrors:
     """Collects uncaught page errors and unexpected console errors of a page."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, also_expected: tuple[str, ...] = ()) -> None:
         self.errors: list[str] = []
+        self.expected = EXPECTED_CONSOLE + also_expected
 
     def watch(self, page) -> None:
         page.on("pageerror", lambda exc: self.errors.append(str(exc)))
         page.on("console", lambda msg: self.errors.append(msg.text)
-                if msg.type == "error" and not any(e in msg.text for e in EXPECTED_CONSOLE) else None)  # fmt: skip
+                if msg.type == "error" and not any(e in msg.text for e in self.expected) else None)  # fmt: skip
 
 
 def new_page(browser, errors: PageErrors, **context_options):

@@ -50,7 +50,8 @@ def browser():
 
 @pytest.fixture
 def errors():
-    collected = PageErrors()
+    # the statuses these tests inject (and the real 410 of an expired lease) are logged by chromium
+    collected = PageErrors(also_expected=("the server responded with a status of",))
     yield collected
     assert not collected.errors, f"the page reported errors: {collected.errors}"
 

@@ -30,6 +30,11 @@ from tests.browser_support import (
 pytestmark = needs_chromium
 
 VIEWPORTS = {"desktop": {"viewport": DESKTOP}, "phone": PHONE}
+#: Common screens beyond the two every test uses: a 1366x768 laptop and a small 360x640 phone.
+MORE_SCREENS = {
+    "laptop-1366": {"viewport": {"width": 1366, "height": 768}},
+    "small-phone": {**PHONE, "viewport": {"width": 360, "height": 640}},
+}
 STOP_PATH = [[8, 4], [7, 4], [7, 5], [7, 6], [6, 6], [5, 6], [4, 6], [3, 6], [2, 6], [2, 7]]
 
 
@@ -50,7 +55,7 @@ def browser():
 
 @pytest.fixture
 def errors():
-    collected = PageErrors()
+    collected = PageErrors(also_expected=("status of 404",))  # the page of a study that does not exist
     yield collected
     assert not collected.errors, f"the page reported errors: {collected.errors}"
 
@@ -70,7 +75,7 @@ def answer_area_fits(page) -> dict:
     )
 
 
-@pytest.mark.parametrize("viewport", VIEWPORTS)
+@pytest.mark.parametrize("viewport", [*VIEWPORTS, *MORE_SCREENS])
 @pytest.mark.parametrize("mode", ["prefix", "stop"])
 def test_the_whole_answer_area_is_on_the_first_screen(server, browser, errors, viewport, mode):
     slug = f"fit-{mode}-{viewport}"
@@ -79,7 +84,7 @@ def test_the_whole_answer_area_is_on_the_first_screen(server, browser, errors, v
                         "ask_confidence": True, "tasks_per_participant": 1, "animation_step_ms": 60})  # fmt: skip
     else:
         create(server, study_config(slug, server.port, practice=[], animation_step_ms=40))
-    page = new_page(browser, errors, **VIEWPORTS[viewport])
+    page = new_page(browser, errors, **{**VIEWPORTS, **MORE_SCREENS}[viewport])
     join_and_start(page, f"{server.base}/s/{slug}?PROLIFIC_PID=fit")
     page.wait_for_selector("#task:not([hidden])")
     if mode == "stop":
