@@ -125,6 +125,14 @@ def test_the_learning_curves_have_axes_n_and_the_conditions_colours(server, brow
     }  # the colours of legibility.colours, the same as the figures'
     progress = httpx.get(f"{server.base}/api/v1/admin/studies/many-runs", headers=ADMIN, timeout=30).json()
     qobsp = next(c for c in progress["conditions"] if c["condition"] == "Q-OBS-P")
+    # each point is the mean over the runs whose greedy rollout reached the target, n of them
+    curves = [r["learning_curve"] for r in progress["runs"] if r["condition"] == "Q-OBS-P"]
+    for point in qobsp["learning_curve"]:
+        values = [c[point["episode"]] for c in curves if c[point["episode"]] is not None]
+        assert point["n"] == len(values) and point["mean"] == pytest.approx(sum(values) / len(values))
+    assert {e for e in range(len(curves[0])) if any(c[e] is not None for c in curves)} == {
+        p["episode"] for p in qobsp["learning_curve"]
+    }
     titles = next(s["titles"] for s in series if s["condition"] == "Q-OBS-P")
     assert len(titles) == len(qobsp["learning_curve"]) > 0
     for point, title in zip(qobsp["learning_curve"], titles, strict=True):
