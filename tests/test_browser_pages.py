@@ -301,6 +301,8 @@ def test_every_other_screen_passes_axe(server, browser, errors):
     second.get_by_role("button", name="Withdraw from the study").click()
     second.wait_for_selector("#withdrawn:not([hidden])")
     shot(second, "36-withdrawn-phone")
+    second.reload()  # still withdrawn, whatever the server says to the old token now
+    second.wait_for_selector("#withdrawn:not([hidden])")
     second.goto(f"{server.base}/s/no-such-study")
     second.wait_for_selector("#error:not([hidden])")
     assert "not found" in second.locator("#error-text").inner_text()

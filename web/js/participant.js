@@ -71,6 +71,7 @@ async function begin() {
   $("title").textContent = study.title;
   stepMs = study.animation_step_ms || stepMs;
   if (store.get("declined") === "1") return declined();
+  if (store.get("withdrawn") === "1") { show("withdrawn"); return; }
   if (store.token) { $("withdraw").hidden = false; return store.get("started") === "1" ? loop() : instructions(); }
   $("consent-text").textContent = study.consent_text;
   show("consent");
@@ -147,9 +148,15 @@ function instructions() {
   $("start").onclick = () => { store.set("started", "1"); loop(); };
 }
 
+function withdrawn() {
+  store.set("withdrawn", "1");
+  $("withdraw").hidden = true;
+  show("withdrawn");
+}
+
 // ------------------------------------------------------------------ main loop
 function refusedForGood(error) {
-  if (error instanceof ApiError && error.body && error.body.error === "withdrawn") { show("withdrawn"); $("withdraw").hidden = true; return true; }
+  if (error instanceof ApiError && error.body && error.body.error === "withdrawn") { withdrawn(); return true; }
   fail(error);
   return true;
 }
@@ -188,7 +195,7 @@ async function loop() {
     } else if (state.status === "done") {
       return finish(state);
     } else if (state.status === "withdrawn") {
-      show("withdrawn");
+      withdrawn();
       return;
     }
   }
@@ -407,8 +414,7 @@ $("withdraw").onclick = async () => {
   if (!confirm("Withdraw from the study? Your answers will be deleted.")) return;
   try {
     await authed((token) => request("POST", "/api/v1/participant/withdraw", { token }));
-    show("withdrawn");
-    $("withdraw").hidden = true;
+    withdrawn();
   } catch (error) { fail(error); }
 };
 
