@@ -94,6 +94,7 @@ def test_an_answer_is_kept_and_resent_with_the_same_id(server, browser, errors, 
     join_and_start(page, f"{server.base}/s/codes?PROLIFIC_PID={pid}&SESSION_ID=s-{status}")
     answer_task(page, confidence=None)  # one answer through, so the page is past its first join
     wait_until(page, "document.querySelector('#progress-text').textContent.startsWith('1 of')")
+    page.evaluate("localStorage.setItem('another-site-key', 'kept')")
     refusal = OneRefusal(page, status)
     joins_before = refusal.joins
     answer_task(page, confidence=None)
@@ -106,6 +107,7 @@ def test_an_answer_is_kept_and_resent_with_the_same_id(server, browser, errors, 
     if status == 401:
         assert refusal.joins == joins_before + 1, "a 401 re-joins once with the same ids"
     assert not storage(page, "codes", pid, "refused")
+    assert page.evaluate("localStorage.getItem('another-site-key')") == "kept"  # never cleared wholesale
     page.context.close()
 
 
