@@ -3,12 +3,15 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# `make run PORT=8101 HOST=0.0.0.0` serves elsewhere.
+PORT ?= 8000
+HOST ?= 127.0.0.1
 
 .PHONY: install run test lint reproduce bench clean
 
-# Install, migrate ./data/legibility.sqlite, create the demo studies (once), serve on 127.0.0.1:8000.
+# Install, migrate ./data/legibility.sqlite, create the demo studies (once), serve on $(HOST):$(PORT).
 run: install
-	$(VENV)/bin/legibility serve --demo --host 127.0.0.1 --port 8000
+	$(VENV)/bin/legibility serve --demo --host $(HOST) --port $(PORT)
 
 $(STAMP): pyproject.toml setup.py legibility/_kernel.c
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,7 +24,12 @@ install: $(STAMP)
 lint: install
 	$(PY) -m ruff check .
 
+# Installs what it can (the Python packages; Debian's chromium when run as root), runs
+# everything, and ends with a plain list of what it skipped and the command that runs it.
 test: install lint
+	@command -v chromium >/dev/null 2>&1 || [ "$$(id -u)" != 0 ] || ! command -v apt-get >/dev/null 2>&1 || \
+		{ echo "installing chromium from Debian for the browser tests..."; apt-get update -qq && \
+		  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 	$(PY) -m pytest -n 2 --dist loadfile
 
 # The paper protocol: 5 environments x 4 algorithms x 100 sessions x 120 episodes, with the
