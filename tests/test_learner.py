@@ -203,6 +203,27 @@ def test_restore_mid_episode_in_a_fresh_process_continues_identically(tmp_path):
     assert [tuple(c) for c in restored["greedy"]] == reference.greedy_rollout()[0]
 
 
+@pytest.mark.parametrize("shaping", ["cost", "potential"])
+def test_a_restored_learner_keeps_its_shaping_and_continues_identically(shaping):
+    observer, params = make_observer("Q-OBS-D"), LearningParameters(shaping=shaping)
+    reference = StepLearner(WALLED, seed=4, run=1, episodes=6, params=params)
+    reference.train(observer)
+    learner = StepLearner(WALLED, seed=4, run=1, episodes=6, params=params)
+    for _ in range(57):
+        learner.feedback(learner.model_feedback(observer), o_hat_here=learner.state_feedback(observer))
+    restored = StepLearner.from_json(learner.to_json())
+    assert restored.params.shaping == shaping and restored.step > 0
+    restored.train(observer)
+    assert np.array_equal(restored.q, reference.q)
+    assert not np.array_equal(reference.q, _trained(WALLED, observer, LearningParameters()).q)
+
+
+def _trained(env, observer, params):
+    learner = StepLearner(env, seed=4, run=1, episodes=6, params=params)
+    learner.train(observer)
+    return learner
+
+
 def test_state_round_trip_keeps_every_field():
     learner = StepLearner(WALLED, seed=1, run=0, episodes=3, params=LearningParameters(alpha=0.5))
     for _ in range(10):
@@ -342,6 +363,12 @@ def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_t
     bad[0, column["table"]] = 5  # there is one table
     with pytest.raises(ValueError, match="session 0: inconsistent layout"):
         _kernel.train(bad, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2)
+    for shaping, observer in ((3, _kernel.OBSERVER_CELL_TABLE), (-1, _kernel.OBSERVER_CELL_TABLE),
+                              (_kernel.SHAPING_POTENTIAL, _kernel.OBSERVER_LEGIBILITY)):  # fmt: skip
+        bad = ints.copy()
+        bad[0, column["shaping"]], bad[0, column["observer"]] = shaping, observer
+        with pytest.raises(ValueError, match="session 0: inconsistent layout"):
+            _kernel.train(bad, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2)
     # A trajectory slice of 3 points cannot hold two episodes: refused, nothing written past it.
     short = ints.copy()
     short[0, column["trajectory"]], short[0, column["trajectory_end"]] = 0, 3
@@ -349,3 +376,11 @@ def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_t
     with pytest.raises(ValueError, match="trajectory slice too short"):
         _kernel.train(short, floats, uints, *shared, q, lengths, buffer[:3], env.n_cells, 2)
     assert (buffer[3:] == -1).all()
+
+
+@pytest.mark.skipif(not compiled_available(), reason="not built")
+def test_the_compiled_loop_numbers_the_shaping_forms_as_legibility_parameters_does():
+    from legibility import _kernel
+
+    codes = [_kernel.SHAPING_PAPER, _kernel.SHAPING_COST, _kernel.SHAPING_POTENTIAL]
+    assert codes == [SHAPINGS.index(name) for name in ("paper", "cost", "potential")]
