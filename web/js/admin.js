@@ -177,7 +177,7 @@ async function renderProgress() {
   $("responses").textContent = String(p.responses);
   $("snippets").textContent = Object.entries(p.snippets).map(([k, v]) => `${v} ${k}`).join(", ") || "none";
   renderRuns(p.runs || []);
-  renderCurves(p.conditions || []);
+  renderCurves((p.conditions || []).filter((c) => c.strategy !== "learned"));
   const cb = $("conditions-body");
   cb.replaceChildren();
   for (const c of p.conditions || []) {
@@ -186,6 +186,7 @@ async function renderProgress() {
     cb.appendChild(tr);
   }
   labelCells(cb);
+  renderLearned((p.conditions || []).filter((c) => c.strategy === "learned"));
   const rb = $("recent-body");
   rb.replaceChildren();
   for (const r of p.recent_answers) {
@@ -287,6 +288,82 @@ function renderCurves(conditions) {
       : `${c.condition}: no greedy rollout reaches the target yet`);
     legend.appendChild(span);
   }
+}
+
+const fmt = (v, digits = 3) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
+
+/** A fitted parameter with its 95 % interval; an open end (the search bound) reads "unbounded". */
+function withInterval(value, interval) {
+  if (!interval) return fmt(value);
+  const [lo, hi] = interval;
+  return `${fmt(value)} [${lo === null ? "unbounded" : fmt(lo)}, ${hi === null ? "unbounded" : fmt(hi)}]`;
+}
+
+/** Per learned condition: guesses spent of the budget and every model version with its fit. */
+function renderLearned(conditions) {
+  $("learned").hidden = conditions.length === 0;
+  const body = $("learned-body");
+  body.replaceChildren();
+  for (const c of conditions) {
+    const p = document.createElement("p");
+    p.className = "learned-summary";
+    p.textContent = `${c.condition}: ${c.guesses_spent} of ${c.guess_budget} guesses spent or asked, `
+      + `${c.open_queries} queries open, ${c.model_versions.length} model versions.`;
+    const table = document.createElement("table");
+    table.className = "responsive learned-versions";
+    const head = document.createElement("thead");
+    const hr = document.createElement("tr");
+    for (const h of ["Version", "Guesses", "Model", "Parameters (95 % interval)", "Held-out log-lik. / guess",
+      "Runs reaching target", "Mean λ (DESIGN)", "Mean λ (people's model)"]) {
+      const th = document.createElement("th"); th.scope = "col"; th.textContent = h; hr.appendChild(th);
+    }
+    head.appendChild(hr);
+    const tb = document.createElement("tbody");
+    for (const v of c.model_versions) {
+      const tr = document.createElement("tr");
+      const params = Object.entries(v.parameters).map(([k, x]) => `${k} ${withInterval(x, v.intervals[k])}`).join("; ");
+      const held = Object.entries(v.held_out).map(([k, x]) => `${k} ${fmt(x)}`).join(", ");
+      tr.append(cell(String(v.version)), cell(String(v.n_guesses)), cell(v.family), cell(params || "–"), cell(held || "–"),
+        cell(v.success_rate === null ? "–" : `${(100 * v.success_rate).toFixed(0)} %`), cell(fmt(v.mean_legibility)),
+        cell(fmt(v.mean_model_legibility)));
+      tb.appendChild(tr);
+    }
+    table.append(head, tb);
+    labelCells(tb);
+    body.append(p, versionChart(c), table);
+  }
+}
+
+/** Mean λ of the condition's runs against the guesses each version was fitted to (0 to the budget). */
+function versionChart(c) {
+  const W = 600, H = 220, left = 56, right = 12, top = 10, bottom = 46;
+  const svg = document.createElementNS(SVG, "svg");
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
+  svg.setAttribute("class", "curve learned-chart");
+  svg.setAttribute("role", "img");
+  svg.setAttribute("aria-label", `${c.condition}: mean λ of its runs against guesses spent`);
+  const x = (g) => left + (g / Math.max(1, c.guess_budget)) * (W - left - right);
+  const y = (v) => top + (1 - v) * (H - top - bottom);
+  const axes = el("g", { class: "axes" }, svg);
+  for (const v of [0, 0.5, 1]) {
+    el("line", { x1: left, x2: W - right, y1: y(v), y2: y(v), class: "gridline" }, axes);
+    el("text", { x: left - 6, y: y(v) + 4, "text-anchor": "end" }, axes, v.toFixed(2));
+  }
+  el("line", { x1: left, x2: W - right, y1: y(0), y2: y(0), class: "axis" }, axes);
+  el("line", { x1: left, x2: left, y1: top, y2: y(0), class: "axis" }, axes);
+  for (const g of [0, Math.round(c.guess_budget / 2), c.guess_budget]) el("text", { x: x(g), y: y(0) + 16, "text-anchor": "middle" }, axes, String(g));
+  el("text", { x: (left + W - right) / 2, y: H - 8, "text-anchor": "middle", class: "axis-label" }, axes, "guesses the model was fitted to");
+  el("text", { x: 14, y: (top + y(0)) / 2, transform: `rotate(-90 14 ${(top + y(0)) / 2})`, "text-anchor": "middle", class: "axis-label" }, axes, "mean λ");
+  for (const [key, cls, label] of [["mean_legibility", "", "DESIGN's inference"], ["mean_model_legibility", "dashed", "people's model"]]) {
+    const pts = c.model_versions.filter((v) => v[key] !== null);
+    const g = el("g", { class: `series ${cls}`, "data-series": key }, svg);
+    el("polyline", { points: pts.map((v) => `${x(v.n_guesses)},${y(v[key])}`).join(" "), stroke: c.colour, class: `curve-line ${cls}` }, g);
+    for (const v of pts) {
+      const dot = el("circle", { cx: x(v.n_guesses), cy: y(v[key]), r: 3, fill: c.colour }, g);
+      el("title", {}, dot, `version ${v.version}, ${v.n_guesses} guesses: mean λ ${v[key].toFixed(3)} (${label})`);
+    }
+  }
+  return svg;
 }
 
 async function showRun(runId) {
