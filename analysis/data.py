@@ -9,26 +9,31 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from sqlalchemy import select
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError
 
 from legibility.environment import Environment
-from legibility.inference import goal_probability_table
+from legibility.inference import softmax
+from legibility.observers import GOAL_MODELS, goal_utilities
+from legibility.parameters import LearningParameters
 from server.db import Database
 from server.export import export_tables
 from server.models import Study
 from server.studies import study_config
 
 #: Model observers whose goal distributions are joined to every guess.
-MODELS = ("Q-OBS-P", "Q-OBS-D", "Q-OBS-L")
+MODELS = GOAL_MODELS
 
 #: One row per guess.
 GUESS_COLUMNS = (
     "participant", "snippet", "label", "run", "condition", "kind", "mode", "prefix_length", "trajectory_length",
     "chosen_goal", "target_goal", "correct", "confidence", "response_time_ms", "practice", "attention", "counted",
-    "stop_step", "n_goals", "p_target_Q-OBS-P", "p_target_Q-OBS-D", "legibility_Q-OBS-L",
+    "stop_step", "n_goals", "p_target_Q-OBS-P", "p_target_Q-OBS-D", "legibility_Q-OBS-L", "excluded", "prefix",
 )  # fmt: skip
 #: One row per learned trajectory (the final greedy rollout of a run).
 TRAJECTORY_COLUMNS = (
@@ -42,8 +47,12 @@ class StudyData:
     slug: str
     kind: str
     env: Environment
+    sigma: float
+    """The study's Q-OBS-D sigma (its learning parameters; the DESIGN's 0.3 if it has none)."""
     guesses: pd.DataFrame
-    """GUESS_COLUMNS, plus ``features_<model>``: per goal, the model's utility u_g."""
+    """GUESS_COLUMNS, plus ``features_<model>``: per goal, the model's utility u_g
+    (:func:`legibility.observers.goal_utilities`). ``excluded``: the participant
+    was excluded by the attention checks; ``prefix``: the cells shown, as JSON."""
     trajectories: pd.DataFrame
     episodes: pd.DataFrame
     """The exported episodes table (greedy legibility after each episode)."""
@@ -51,43 +60,33 @@ class StudyData:
     """Judgement studies: the whole trajectory behind each label."""
 
 
-def goal_utilities(env: Environment, cells: list[list[int]], model: str) -> np.ndarray:
-    """Per goal, the utility u_g whose softmax (inverse temperature 1) is the model's P(g | prefix).
-
-    Q-OBS-P: d(s0, g) - d(q, g) + log P(g) (the DESIGN's goal inference);
-    Q-OBS-D: -sigma d(q, g) with the DESIGN's sigma = 0.3 (rationality 1 is the observer itself);
-    Q-OBS-L: the prefix legibility computed with g as the target.
-    """
-    d = env.goal_distances.astype(float)
-    here = env.index(tuple(cells[-1]))
-    if model == "Q-OBS-P":
-        return d[env.start_index] - d[here] + np.log(env.prior_weights)
-    if model == "Q-OBS-D":
-        return -0.3 * d[here]
-    if model == "Q-OBS-L":
-        table = goal_probability_table(env)
-        p = table[[env.index(tuple(c)) for c in cells]]  # [K+1, G]
-        k = len(cells) - 1
-        if k == 0:
-            return np.ones(env.n_goals)
-        weights = k - np.arange(k + 1, dtype=float)
-        return (weights[:, None] * p).sum(axis=0) / weights.sum()
-    raise ValueError(f"model: unknown {model!r}")
+class MissingDatabase(ValueError):
+    """The URL names no database: a SQLite file that does not exist (nothing is created)."""
 
 
-def softmax(u: np.ndarray, rationality: float = 1.0) -> np.ndarray:
-    z = rationality * np.asarray(u, dtype=float)
-    z = z - z.max(axis=-1, keepdims=True)
-    e = np.exp(z)
-    return e / e.sum(axis=-1, keepdims=True)
+def require_database(url: str) -> None:
+    """Refuse a URL that is not one, or a SQLite file that does not exist, before
+    anything opens it (opening a SQLite URL creates the file)."""
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        raise MissingDatabase(
+            f"{url!r} is not a database URL (e.g. sqlite:///data/legibility.sqlite)"
+        ) from None
+    sqlite_file = parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:")
+    if sqlite_file and not Path(str(parsed.database)).is_file():
+        raise MissingDatabase(f"no database at {parsed.database} (from {url})")
 
 
 def load_study(url: str, slug: str) -> StudyData:
+    require_database(url)
     db = Database(url)
     try:
         with db.transaction() as session:
             study = session.scalars(select(Study).where(Study.slug == slug)).one()
-            env = study_config(study).env()
+            config = study_config(study)
+            env = config.env()
+            sigma = getattr(config, "parameters", LearningParameters()).sigma
             kind = study.kind
             tables = export_tables(session, slug=slug, include_pilot=False)
     finally:
@@ -97,7 +96,8 @@ def load_study(url: str, slug: str) -> StudyData:
         slug=slug,
         kind=kind,
         env=env,
-        guesses=_guesses(env, tables, paths),
+        sigma=sigma,
+        guesses=_guesses(env, tables, paths, sigma=sigma),
         trajectories=_trajectories(tables),
         episodes=tables["episodes"],
         paths=paths,
@@ -115,7 +115,7 @@ def _paths(snippets: pd.DataFrame) -> dict[str, list[list[int]]]:
 
 
 def _guesses(
-    env: Environment, tables: dict[str, pd.DataFrame], paths: dict[str, list[list[int]]]
+    env: Environment, tables: dict[str, pd.DataFrame], paths: dict[str, list[list[int]]], *, sigma: float
 ) -> pd.DataFrame:
     responses = tables["responses"]
     snippets = tables["snippets"].set_index("snippet")
@@ -130,10 +130,11 @@ def _guesses(
     for key in set(zip(responses["snippet"], shown_length, strict=True)):
         shown = cells_of[key[0]][: key[1] + 1]
         for model in MODELS:
-            utilities[model][key] = goal_utilities(env, shown, model)
+            utilities[model][key] = goal_utilities(env, shown, model, sigma=sigma)
     keys = list(zip(responses["snippet"], shown_length, strict=True))
     labels = responses["snippet"].map(snippets["label"])
     target = responses["target_goal"].to_numpy(dtype=int)
+    status = tables["participants"].set_index("participant")["status"]
     frame = pd.DataFrame(
         {
             "participant": responses["participant"],
@@ -158,6 +159,8 @@ def _guesses(
             "counted": responses["counted"].astype(bool),
             "stop_step": responses["stop_step"],
             "n_goals": env.n_goals,
+            "excluded": responses["participant"].map(status).eq("excluded").to_numpy(),
+            "prefix": [json.dumps(cells_of[sid][: k + 1]) for sid, k in keys],
         }
     )
     for model in MODELS:

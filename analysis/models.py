@@ -1,12 +1,18 @@
 """Human guesses against the model observers: fitted rationality, likelihood,
-accuracy, Brier score, calibration, and which model explains people best.
+accuracy, Brier score, calibration, absolute fit, and which model explains people best.
 
 Each model is a Boltzmann choice over the goals shown, with a lapse:
 
     P(g) = (1 - lapse) softmax(rationality * u_g) + lapse / G
 
-where u_g are the model's utilities (``analysis.data.goal_utilities``), so
+where u_g are the model's utilities (``legibility.observers.goal_utilities``), so
 rationality 1 and lapse 0 is the observer of the paper itself.
+
+Every number says what it can bear: a profile interval that runs into the
+search bound is "unbounded", a likelihood that is flat over a range of
+rationalities is "not identified", two models that are reparametrisations of
+each other on the data at hand are "tied", and every model gets an absolute
+goodness of fit (deviance against the saturated per-prefix model).
 """
 
 from __future__ import annotations
@@ -19,15 +25,26 @@ import pandas as pd
 from scipy import optimize, stats
 
 from analysis.data import MODELS
+from legibility.inference import softmax
 
 #: Columns of :func:`compare_models`.
 COMPARISON_COLUMNS = (
     "model", "n", "rationality", "rationality_low", "rationality_high", "lapse", "log_likelihood",
-    "log_likelihood_raw", "aic", "delta_aic", "akaike_weight", "accuracy", "brier", "rank",
+    "log_likelihood_raw", "aic", "delta_aic", "akaike_weight", "accuracy", "brier", "rank", "tied_with",
+    "identified", "deviance", "gof_df", "gof_p", "gof_groups", "gof_pooled", "note",
 )  # fmt: skip
 #: Columns of :func:`calibration`.
-CALIBRATION_COLUMNS = ("model", "bin_low", "bin_high", "mean_model_p", "human_share", "n")
+CALIBRATION_COLUMNS = (
+    "model", "bin_low", "bin_high", "mean_model_p", "human_share", "human_low", "human_high", "n",
+)  # fmt: skip
+#: Columns of :func:`residuals`.
+RESIDUAL_COLUMNS = ("model", "group", "n", "observed_share", "predicted_share", "residual")
+#: The rationality is searched on [0, MAX_RATIONALITY].
 MAX_RATIONALITY = 50.0
+#: Log-likelihoods closer than this are the same (a likelihood ratio of 1.000001).
+FLAT_TOLERANCE = 1e-6
+#: The goodness-of-fit test pools prefixes with fewer guesses than this.
+MIN_GROUP = 5
 
 
 @dataclass(frozen=True)
@@ -36,12 +53,38 @@ class ModelFit:
     n: int
     rationality: float
     rationality_ci: tuple[float, float]
-    """Profile-likelihood interval at the requested level (95 % by default)."""
+    """Profile-likelihood interval at the requested level (95 % by default); the upper
+    end is ``inf`` when the profile stays above the threshold up to MAX_RATIONALITY."""
     lapse: float
     log_likelihood: float
     log_likelihood_raw: float
     """Log-likelihood of the model itself (rationality 1, no lapse)."""
     aic: float
+    low_at_bound: bool = False
+    """The interval reaches rationality 0, the lower end of the search."""
+    flat: tuple[float, float] | None = None
+    """The rationalities whose profile log-likelihood is within FLAT_TOLERANCE of the
+    maximum, when that range is wide: the estimate is not unique (not identified)."""
+
+    @property
+    def high_unbounded(self) -> bool:
+        return bool(np.isinf(self.rationality_ci[1]))
+
+    @property
+    def note(self) -> str:
+        notes = []
+        if self.flat is not None:
+            notes.append(
+                f"not identified: the log-likelihood is flat (within {FLAT_TOLERANCE:g}) for rationality "
+                f"{self.flat[0]:.4g} to {self.flat[1]:.4g}"
+            )
+        if self.rationality >= MAX_RATIONALITY * (1 - 1e-6):
+            notes.append(f"rationality at the search cap {MAX_RATIONALITY:g}")
+        if self.high_unbounded:
+            notes.append("interval unbounded above")
+        if self.low_at_bound:
+            notes.append("interval reaches 0 (the lower search bound)")
+        return "; ".join(notes)
 
 
 def _arrays(guesses: pd.DataFrame, model: str) -> tuple[np.ndarray, np.ndarray]:
@@ -56,12 +99,14 @@ def _distinct(utilities: np.ndarray, chosen: np.ndarray) -> tuple[np.ndarray, np
     return rows[:, :-1], rows[:, -1].astype(int), counts.astype(float)
 
 
+def choice_probabilities(utilities: np.ndarray, rationality: float = 1.0, lapse: float = 0.0) -> np.ndarray:
+    """(1 - lapse) softmax(rationality * u) + lapse / G, per row of utilities."""
+    return (1 - lapse) * softmax(utilities, rationality) + lapse / utilities.shape[-1]
+
+
 def chosen_probability(utilities: np.ndarray, chosen: np.ndarray, rationality: float) -> np.ndarray:
     """softmax(rationality * u) of the chosen goal, per guess."""
-    z = rationality * utilities
-    z = z - z.max(axis=1, keepdims=True)
-    e = np.exp(z)
-    return e[np.arange(len(chosen)), chosen] / e.sum(axis=1)
+    return softmax(utilities, rationality)[np.arange(len(chosen)), chosen]
 
 
 def log_likelihood(
@@ -106,7 +151,7 @@ def fit_model(guesses: pd.DataFrame, model: str, *, level: float = 0.95) -> Mode
         return _best_lapse(utilities, chosen, beta, counts)[1]
 
     grid = np.concatenate([[0.0], np.geomspace(0.02, MAX_RATIONALITY, 40)])
-    values = [profile(b) for b in grid]
+    values = np.array([profile(b) for b in grid])
     i = int(np.argmax(values))
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
     res = optimize.minimize_scalar(
@@ -118,14 +163,15 @@ def fit_model(guesses: pd.DataFrame, model: str, *, level: float = 0.95) -> Mode
     threshold = best - stats.chi2.ppf(level, 1) / 2
 
     def crossing(a: float, b: float) -> float:
-        if profile(a) >= threshold:
-            return a
         return float(optimize.brentq(lambda x: profile(x) - threshold, a, b, xtol=1e-5))
 
-    low = crossing(0.0, beta) if beta > 0 else 0.0
-    high = MAX_RATIONALITY if profile(MAX_RATIONALITY) >= threshold else float(
-        optimize.brentq(lambda x: profile(x) - threshold, beta, MAX_RATIONALITY, xtol=1e-5)
-    )  # fmt: skip
+    low_at_bound = beta <= 0 or profile(0.0) >= threshold
+    low = 0.0 if low_at_bound else crossing(0.0, beta)
+    high = np.inf if profile(MAX_RATIONALITY) >= threshold else crossing(beta, MAX_RATIONALITY)
+    # Flat: grid points far from the estimate (the grid's steps are 22 %) as likely as it.
+    same = grid[values >= best - FLAT_TOLERANCE]
+    span = (min(same.min(initial=beta), beta), max(same.max(initial=beta), beta))
+    flat = span if span[1] > 1.25 * span[0] + 1e-9 else None
     return ModelFit(
         model=model,
         n=len(all_chosen),
@@ -135,23 +181,28 @@ def fit_model(guesses: pd.DataFrame, model: str, *, level: float = 0.95) -> Mode
         log_likelihood=best,
         log_likelihood_raw=log_likelihood(utilities, chosen, 1.0, 0.0, counts),
         aic=2 * 2 - 2 * best,
+        low_at_bound=bool(low_at_bound),
+        flat=flat,
     )
 
 
 def predicted(guesses: pd.DataFrame, model: str, rationality: float = 1.0, lapse: float = 0.0) -> np.ndarray:
     """The model's P(g) for every guess (rows) and goal (columns)."""
     utilities, _ = _arrays(guesses, model)
-    z = rationality * utilities
-    p = np.exp(z - z.max(axis=1, keepdims=True))
-    p /= p.sum(axis=1, keepdims=True)
-    return (1 - lapse) * p + lapse / utilities.shape[1]
+    return choice_probabilities(utilities, rationality, lapse)
 
 
 def accuracy(guesses: pd.DataFrame, model: str) -> float:
-    """Share of guesses naming the model's most probable goal."""
+    """Share of guesses naming the model's most probable goal; when k goals tie for
+    the most probable, a guess naming one of them counts 1/k."""
     if not len(guesses):
         return float("nan")
-    return float((predicted(guesses, model).argmax(axis=1) == guesses["chosen_goal"].to_numpy()).mean())
+    utilities, chosen = _arrays(guesses, model)
+    top = utilities.max(axis=1, keepdims=True)
+    # exact ties in exact arithmetic can differ in the last bits (sums of floats)
+    best = utilities >= top - 1e-12 * np.maximum(1.0, np.abs(top))
+    credit = best[np.arange(len(chosen)), chosen] / best.sum(axis=1)
+    return float(credit.mean())
 
 
 def brier(guesses: pd.DataFrame, model: str, rationality: float = 1.0, lapse: float = 0.0) -> float:
@@ -164,17 +215,161 @@ def brier(guesses: pd.DataFrame, model: str, rationality: float = 1.0, lapse: fl
     return float(((p - onehot) ** 2).sum(axis=1).mean())
 
 
-def judged(guesses: pd.DataFrame) -> pd.DataFrame:
-    """The guesses that are about the agent's goal (not practice, not attention checks)."""
-    return guesses[~guesses["practice"] & ~guesses["attention"]]
+def judged(guesses: pd.DataFrame, *, include_excluded: bool = False) -> pd.DataFrame:
+    """The guesses that are about the agent's goal (not practice, not attention checks),
+    without those of participants the attention checks excluded unless asked."""
+    keep = ~guesses["practice"] & ~guesses["attention"]
+    if not include_excluded:
+        keep &= ~guesses["excluded"]
+    return guesses[keep]
+
+
+def excluded_count(guesses: pd.DataFrame) -> tuple[int, int]:
+    """Guesses about the goal from participants the attention checks excluded, and those participants."""
+    part = guesses[~guesses["practice"] & ~guesses["attention"] & guesses["excluded"]]
+    return len(part), int(part["participant"].nunique())
+
+
+# ------------------------------------------------------------ absolute fit
+@dataclass(frozen=True)
+class GoodnessOfFit:
+    """Deviance of a fitted model against the saturated model (one free choice
+    distribution per prefix shown), G^2 = 2 sum O log(O / E).
+
+    Asymptotically chi^2 with ``df`` = groups x (G - 1) - 2 (rationality and lapse)
+    when the expected counts are not small. Prefixes with fewer than MIN_GROUP
+    guesses are pooled, in order of the model's P(g*), into groups of at least
+    MIN_GROUP (as Hosmer and Lemeshow do). Guesses are treated as independent
+    given the prefix: a participant's own consistency is not modelled.
+    """
+
+    deviance: float
+    df: int
+    p_value: float
+    groups: int
+    pooled_prefixes: int
+    """How many prefixes went into pooled groups."""
+    table: pd.DataFrame
+    """Per group: ``group``, ``n``, ``target`` (the target goal; one per study),
+    observed counts ``o_<g>`` and expected counts ``e_<g>`` per goal."""
+
+
+def _groups(guesses: pd.DataFrame, p_target: np.ndarray) -> np.ndarray:
+    """A group label per guess: its prefix, or a pool of sparse prefixes."""
+    sizes = guesses.groupby("prefix")["prefix"].transform("size").to_numpy()
+    labels = guesses["prefix"].to_numpy(dtype=object).copy()
+    sparse = sizes < MIN_GROUP
+    if sparse.any():
+        prefixes = pd.DataFrame({"prefix": labels[sparse], "p": p_target[sparse]})
+        order = prefixes.groupby("prefix")["p"].agg(["first", "size"]).sort_values("first", kind="stable")
+        pool, filled, name = {}, 0, 0
+        for prefix, size in zip(order.index, order["size"], strict=True):
+            pool[prefix] = f"pool {name}"
+            filled += size
+            if filled >= MIN_GROUP:
+                name, filled = name + 1, 0
+        if filled and name > 0:  # a short last pool joins the one before it
+            for prefix, label in pool.items():
+                if label == f"pool {name}":
+                    pool[prefix] = f"pool {name - 1}"
+        labels[sparse] = [pool[p] for p in labels[sparse]]
+    return labels
+
+
+def goodness_of_fit(guesses: pd.DataFrame, model: str, rationality: float, lapse: float) -> GoodnessOfFit:
+    """The absolute fit of ``model`` at (``rationality``, ``lapse``) to these guesses."""
+    p = predicted(guesses, model, rationality, lapse)
+    n_goals = p.shape[1]
+    target = guesses["target_goal"].to_numpy(dtype=int)
+    labels = _groups(guesses, p[np.arange(len(p)), target])
+    observed = np.zeros_like(p)
+    observed[np.arange(len(p)), guesses["chosen_goal"].to_numpy(dtype=int)] = 1.0
+    columns = {f"o_{g}": observed[:, g] for g in range(n_goals)} | {f"e_{g}": p[:, g] for g in range(n_goals)}
+    table = (
+        pd.DataFrame({"group": labels, "n": 1, "target": target, **columns})
+        .groupby("group", sort=False)
+        .agg({"n": "sum", "target": "first", **{c: "sum" for c in columns}})
+        .reset_index()
+    )
+    o = table[[f"o_{g}" for g in range(n_goals)]].to_numpy()
+    e = table[[f"e_{g}" for g in range(n_goals)]].to_numpy()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(o > 0, o * np.log(o / e), 0.0)
+    deviance = float(2 * terms.sum())
+    df = len(table) * (n_goals - 1) - 2
+    p_value = float(stats.chi2.sf(deviance, df)) if df > 0 else float("nan")
+    pooled = int(
+        guesses.loc[pd.Series(labels, index=guesses.index).str.startswith("pool "), "prefix"].nunique()
+    )
+    return GoodnessOfFit(deviance, df, p_value, len(table), pooled, table)
+
+
+def residuals(guesses: pd.DataFrame, fits: pd.DataFrame) -> pd.DataFrame:
+    """Per model (a row of :func:`compare_models`: ``model``, ``rationality``, ``lapse``)
+    and goodness-of-fit group: the share of people naming the target, the fitted
+    model's expected share, and the Pearson residual of that count."""
+    frames = []
+    for fit in fits.itertuples(index=False):
+        if not fit.n:
+            continue
+        table = goodness_of_fit(guesses, fit.model, fit.rationality, fit.lapse).table
+        rows, target = np.arange(len(table)), table["target"].to_numpy(dtype=int)
+        o = table[[c for c in table if c.startswith("o_")]].to_numpy()[rows, target]
+        e = table[[c for c in table if c.startswith("e_")]].to_numpy()[rows, target]
+        n = table["n"].to_numpy(dtype=float)
+        variance = e * (1 - e / n)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            residual = np.where(variance > 0, (o - e) / np.sqrt(variance), 0.0)
+        frames.append(pd.DataFrame({
+            "model": fit.model, "group": table["group"], "n": table["n"], "observed_share": o / n,
+            "predicted_share": e / n, "residual": residual,
+        }))  # fmt: skip
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(RESIDUAL_COLUMNS))
+
+
+# ------------------------------------------------------------ comparison
+def reparametrisations(guesses: pd.DataFrame, models: Sequence[str]) -> dict[str, list[str]]:
+    """Per model, the other models that are the same model on these guesses.
+
+    Two models' choice probabilities depend on the utilities only through
+    rationality * (u_g - mean_h u_h) per prefix; when those centred utilities of
+    one model are a positive multiple c of the other's on every guess, the models
+    give the same likelihood at rationalities beta and beta / c: they are tied.
+    """
+    centred = {}
+    for m in models:
+        u, _ = _arrays(guesses, m)
+        centred[m] = u - u.mean(axis=1, keepdims=True)
+    tied: dict[str, list[str]] = {m: [] for m in models}
+    for i, a in enumerate(models):
+        for b in models[i + 1 :]:
+            x, y = centred[a].ravel(), centred[b].ravel()
+            scale = max(np.abs(x).max(initial=0.0), np.abs(y).max(initial=0.0))
+            if scale == 0:
+                same = True  # both say nothing about the goals
+            else:
+                c = float(np.dot(x, y) / np.dot(y, y)) if np.dot(y, y) > 0 else 0.0
+                same = c > 0 and np.abs(x - c * y).max() <= 1e-9 * scale
+            if same:
+                tied[a].append(b)
+                tied[b].append(a)
+    return tied
 
 
 def compare_models(
-    guesses: pd.DataFrame, models: Sequence[str] = MODELS, *, level: float = 0.95
+    guesses: pd.DataFrame,
+    models: Sequence[str] = MODELS,
+    *,
+    level: float = 0.95,
+    include_excluded: bool = False,
 ) -> pd.DataFrame:
-    """One row per model, ranked by AIC (all models have the same two parameters)."""
-    data = judged(guesses)
+    """One row per model, ranked by AIC (all models have the same two parameters);
+    models that are reparametrisations of each other share a rank (``tied_with``)."""
+    data = judged(guesses, include_excluded=include_excluded)
     fits = [fit_model(data, m, level=level) for m in models]
+    fit_tests = [goodness_of_fit(data, f.model, f.rationality, f.lapse) if f.n else None for f in fits]
+    tied = reparametrisations(data, list(models)) if len(data) else {m: [] for m in models}
+    nan = float("nan")
     frame = pd.DataFrame(
         {
             "model": [f.model for f in fits],
@@ -188,20 +383,40 @@ def compare_models(
             "aic": [f.aic for f in fits],
             "accuracy": [accuracy(data, m) for m in models],
             "brier": [brier(data, f.model, f.rationality, f.lapse) for f in fits],
+            "tied_with": [", ".join(tied[m]) for m in models],
+            "identified": [f.flat is None for f in fits],
+            "deviance": [g.deviance if g else nan for g in fit_tests],
+            "gof_df": [g.df if g else 0 for g in fit_tests],
+            "gof_p": [g.p_value if g else nan for g in fit_tests],
+            "gof_groups": [g.groups if g else 0 for g in fit_tests],
+            "gof_pooled": [g.pooled_prefixes if g else 0 for g in fit_tests],
+            "note": [f.note for f in fits],
         }
     )
     frame["delta_aic"] = frame["aic"] - frame["aic"].min()
     weights = np.exp(-frame["delta_aic"] / 2)
     frame["akaike_weight"] = weights / weights.sum()
-    frame["rank"] = frame["aic"].rank(method="min").astype(int)
-    return frame.sort_values("rank", kind="stable")[list(COMPARISON_COLUMNS)].reset_index(drop=True)
+    # tied models are one model: each ranks as the best of its group
+    group_aic = frame["aic"].copy()
+    for i, m in enumerate(models):
+        for other in tied[m]:
+            group_aic[i] = min(group_aic[i], frame.loc[list(models).index(other), "aic"])
+    frame["rank"] = group_aic.rank(method="min").astype(int)
+    return frame.sort_values(["rank", "aic"], kind="stable")[list(COMPARISON_COLUMNS)].reset_index(drop=True)
 
 
 def calibration(
-    guesses: pd.DataFrame, models: Sequence[str] = ("Q-OBS-P", "Q-OBS-D"), bins: int = 10
+    guesses: pd.DataFrame,
+    models: Sequence[str] = ("Q-OBS-P", "Q-OBS-D"),
+    bins: int = 10,
+    *,
+    level: float = 0.95,
+    include_excluded: bool = False,
 ) -> pd.DataFrame:
-    """The model's P(g*) (the observer itself) against the share of people choosing g*."""
-    data = judged(guesses)
+    """The model's P(g*) (the observer itself) against the share of people choosing g*,
+    with the bin's count and a Clopper-Pearson interval of that share at ``level``
+    (guesses taken as independent)."""
+    data = judged(guesses, include_excluded=include_excluded)
     edges = np.linspace(0, 1, bins + 1)
     rows = []
     for model in models:
@@ -211,14 +426,7 @@ def calibration(
         for b in range(bins):
             mask = index == b
             if mask.any():
-                rows.append(
-                    (
-                        model,
-                        edges[b],
-                        edges[b + 1],
-                        float(p[mask].mean()),
-                        float(correct[mask].mean()),
-                        int(mask.sum()),
-                    )
-                )
+                k, n = int(correct[mask].sum()), int(mask.sum())
+                ci = stats.binomtest(k, n).proportion_ci(confidence_level=level, method="exact")
+                rows.append((model, edges[b], edges[b + 1], float(p[mask].mean()), k / n, ci.low, ci.high, n))
     return pd.DataFrame(rows, columns=list(CALIBRATION_COLUMNS))

@@ -1,12 +1,16 @@
 """Learning outcomes: trajectories learned with human feedback against each
-simulated observer and Q-L (Mann-Whitney U, rank-biserial, Holm)."""
+simulated observer and Q-L (Mann-Whitney U, rank-biserial, Holm).
+
+The per-condition summary is the simulation's own (``legibility.experiment.summarize``):
+a study's runs are sessions of its conditions, so both report the same numbers.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
 
-from legibility.stats import compare_to_baseline
+from legibility.experiment import summarize
 
 #: Columns of :func:`learning_outcomes`.
 OUTCOME_COLUMNS = (
@@ -25,31 +29,42 @@ def learning_outcomes(trajectories: pd.DataFrame, *, baseline: str | None = None
     if baseline is None:
         q_l = trajectories.loc[trajectories["observer"] == "Q-L", "condition"]
         baseline = str(q_l.iloc[0]) if len(q_l) else conditions[0]
-    samples = {
-        c: trajectories.loc[
-            (trajectories["condition"] == c) & trajectories["reached"], "legibility"
-        ].to_numpy(dtype=float)
-        for c in conditions
-    }
-    tests = compare_to_baseline(samples, baseline=baseline)
-    rows = []
-    for c in conditions:
-        part = trajectories[trajectories["condition"] == c]
-        x = samples[c]
-        t = tests.loc[c] if c in tests.index else None
-        rows.append(
-            {
-                "condition": c, "observer": part["observer"].iloc[0], "runs": len(part), "successes": len(x),
-                "success_rate": len(x) / len(part), "mean_legibility": float(np.mean(x)) if len(x) else np.nan,
-                "sem": float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else np.nan,
-                "human_share": float(part["human_share"].mean()),
-                # of a human condition's updates, the share a model gave instead of people
-                "fallback_share": float(1 - part["human_share"].mean()) if part["observer"].iloc[0] == "human" else np.nan,
-                "baseline": baseline,
-                "u_statistic": t["u_statistic"] if t is not None else np.nan,
-                "p_value": t["p_value"] if t is not None else np.nan,
-                "p_holm": t["p_holm"] if t is not None else np.nan,
-                "rank_biserial": t["rank_biserial"] if t is not None else np.nan,
-            }
-        )  # fmt: skip
-    return pd.DataFrame(rows, columns=list(OUTCOME_COLUMNS))
+    paths = trajectories["trajectory"]
+    sessions = pd.DataFrame(
+        {
+            "env": "study",
+            "algorithm": trajectories["condition"],
+            "session": trajectories["run"],
+            "seed": np.nan,
+            "legibility": trajectories["legibility"].astype(float),
+            "reached": trajectories["reached"].astype(bool),
+            "trajectory": paths,
+            "trajectory_length": [len(p) - 1 if isinstance(p, list) else np.nan for p in paths],
+            "steps_trained": trajectories["steps_trained"],
+            "final_episode_length": np.nan,
+        }
+    )
+    summary = summarize(sessions, baseline=baseline).set_index("algorithm")
+    by_condition = trajectories.groupby("condition", sort=False)
+    observer = by_condition["observer"].first()
+    human_share = by_condition["human_share"].mean()
+    out = pd.DataFrame(
+        {
+            "condition": conditions,
+            "observer": observer.reindex(conditions).to_numpy(),
+            "runs": summary.loc[conditions, "sessions"].to_numpy(),
+            "successes": summary.loc[conditions, "successes"].to_numpy(),
+            "success_rate": summary.loc[conditions, "success_rate"].to_numpy(),
+            "mean_legibility": summary.loc[conditions, "mean_legibility"].to_numpy(),
+            "sem": summary.loc[conditions, "sem"].to_numpy(),
+            "human_share": human_share.reindex(conditions).to_numpy(),
+            "baseline": baseline,
+            "u_statistic": summary.loc[conditions, "u_statistic"].to_numpy(),
+            "p_value": summary.loc[conditions, "p_value_vs_q_l"].to_numpy(),
+            "p_holm": summary.loc[conditions, "p_holm_vs_q_l"].to_numpy(),
+            "rank_biserial": summary.loc[conditions, "rank_biserial"].to_numpy(),
+        }
+    )
+    # of a human condition's updates, the share a model gave instead of people
+    out["fallback_share"] = np.where(out["observer"] == "human", 1 - out["human_share"], np.nan)
+    return out[list(OUTCOME_COLUMNS)]

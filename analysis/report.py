@@ -1,25 +1,55 @@
-"""``legibility analyze``: a Markdown report with tables and PNG figures for every study."""
+"""``legibility analyze``: a Markdown report with tables and figures (PNG and SVG) for every study."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
 import matplotlib
 
-matplotlib.use("Agg")
+if "ipykernel" not in sys.modules:
+    matplotlib.use("Agg")  # the CLI writes files; notebooks keep their inline backend
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from sqlalchemy import select
+from sqlalchemy.exc import OperationalError, ProgrammingError
 
-from analysis.data import StudyData, load_study
+from analysis.data import MissingDatabase, StudyData, load_study, require_database
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
-from analysis.models import calibration, compare_models, judged
+from analysis.models import (
+    FLAT_TOLERANCE,
+    MAX_RATIONALITY,
+    MIN_GROUP,
+    calibration,
+    compare_models,
+    excluded_count,
+    judged,
+    residuals,
+)
 from analysis.outcomes import learning_outcomes
-from legibility.plots import legibility_bar_figure
+from legibility.colours import condition_colour
+from legibility.plots import legibility_bar_figure, save_figure
 from server.db import Database
 from server.models import Study
+
+__all__ = ["MissingDatabase", "analyze", "analyze_study", "markdown_table", "study_slugs"]
+
+MODEL_NOTE = (
+    "Boltzmann choice with a lapse per model, P(g) = (1 - lapse) softmax(rationality u_g) + lapse / G, "
+    "fitted by maximum likelihood; rationality searched on [0, {cap:g}] with a 95 % profile-likelihood "
+    'interval ("unbounded above" when the profile stays above the threshold up to the cap; '
+    "a note when it reaches 0). Ranked by AIC; models whose centred utilities are positive multiples "
+    "of each other on these guesses are the same model (`tied_with`, one rank). `identified` is False "
+    "when the log-likelihood is flat (within {tol:g}) over a wide range of rationalities: the estimate "
+    "is then one of many. Absolute fit: `deviance` G^2 = 2 sum O log(O/E) against the saturated model "
+    "(a free choice distribution per prefix shown), `gof_df` = groups x (G - 1) - 2, `gof_p` from "
+    "chi^2(df); prefixes with fewer than {pool} guesses are pooled in order of the model's P(g*) "
+    "(`gof_pooled` prefixes, `gof_groups` groups). The test assumes guesses independent given the "
+    "prefix and expected counts that are not small; a small `gof_p` says the model does not describe "
+    "people, whatever its rank. Accuracy counts 1/k when k goals tie for the model's most probable."
+)
 
 
 def markdown_table(frame: pd.DataFrame) -> str:
@@ -27,6 +57,8 @@ def markdown_table(frame: pd.DataFrame) -> str:
 
     def fmt(value: Any) -> str:
         if isinstance(value, float | np.floating):
+            if value == np.inf:
+                return "unbounded above"
             return "–" if not np.isfinite(value) else f"{value:.6g}"
         return str(value)
 
@@ -36,41 +68,58 @@ def markdown_table(frame: pd.DataFrame) -> str:
 
 
 def study_slugs(url: str) -> list[str]:
+    require_database(url)
     db = Database(url)
     try:
         with db.transaction() as session:
             return list(session.scalars(select(Study.slug).order_by(Study.id)))
+    except (OperationalError, ProgrammingError) as exc:  # e.g. no studies table
+        raise MissingDatabase(f"{url} is not a study database ({exc.orig})") from None
     finally:
         db.dispose()
 
 
-def analyze_study(data: StudyData, out: Path) -> tuple[list[str], dict[str, Any]]:
+def _figure(lines: list[str], figure: plt.Figure, out: Path, name: str, caption: str) -> None:
+    save_figure(figure, out / f"{name}.png")
+    plt.close(figure)
+    lines += [f"![{caption}]({name}.png)", "", f"(vector: [{name}.svg]({name}.svg))", ""]
+
+
+def _model_section(data: StudyData, out: Path, *, include_excluded: bool) -> tuple[list[str], dict[str, Any]]:
+    guesses = judged(data.guesses, include_excluded=include_excluded)
+    models = compare_models(data.guesses, include_excluded=include_excluded)
+    lines = ["### Human guesses against the model observers", "",
+             MODEL_NOTE.format(cap=MAX_RATIONALITY, tol=FLAT_TOLERANCE, pool=MIN_GROUP), "",
+             markdown_table(models), ""]  # fmt: skip
+    res = residuals(guesses, models)
+    _figure(lines, _residual_figure(res, models), out, f"{data.slug}-residuals", "per-prefix residuals")
+    cal = calibration(data.guesses, include_excluded=include_excluded)
+    lines += ["### Calibration", "", "Per bin of the model's P(g*): the share of people naming g* with its "
+              "95 % Clopper-Pearson interval (guesses taken as independent) and the bin's count n.", ""]  # fmt: skip
+    _figure(lines, _calibration_figure(cal), out, f"{data.slug}-calibration", "calibration")
+    lines += [markdown_table(cal), ""]
+    return lines, {"models": models, "residuals": res, "calibration": cal}
+
+
+def analyze_study(
+    data: StudyData, out: Path, *, include_excluded: bool = False
+) -> tuple[list[str], dict[str, Any]]:
     """The report section of one study and the numbers behind it."""
     lines = [f"## {data.slug} ({data.kind})", ""]
     numbers: dict[str, Any] = {}
-    guesses = judged(data.guesses)
-    lines.append(f"{len(data.guesses)} answers from {data.guesses['participant'].nunique()} participants "
-                 f"({len(guesses)} about the goal; practice and attention checks aside).")  # fmt: skip
+    guesses = judged(data.guesses, include_excluded=include_excluded)
+    excluded, excluded_people = excluded_count(data.guesses)
+    numbers["excluded"] = excluded
+    treatment = "included (--include-excluded)" if include_excluded else "left out"
+    lines.append(f"{len(data.guesses)} answers from {data.guesses['participant'].nunique()} participants; "
+                 f"{len(guesses)} about the goal analysed (practice and attention checks aside). "
+                 f"{excluded} answers about the goal from {excluded_people} participants excluded by the "
+                 f"attention checks are {treatment}.")  # fmt: skip
     lines.append("")
     if len(guesses):
-        models = compare_models(data.guesses)
-        numbers["models"] = models
-        lines += ["### Human guesses against the model observers", "",
-                  "Boltzmann choice with a lapse per model, fitted by maximum likelihood (95 % profile "
-                  "interval of the rationality); ranked by AIC.", "", markdown_table(models), ""]  # fmt: skip
-        cal = calibration(data.guesses)
-        numbers["calibration"] = cal
-        figure = _calibration_figure(cal)
-        figure.savefig(out / f"{data.slug}-calibration.png", dpi=110)
-        plt.close(figure)
-        lines += [
-            "### Calibration",
-            "",
-            f"![calibration]({data.slug}-calibration.png)",
-            "",
-            markdown_table(cal),
-            "",
-        ]
+        section, found = _model_section(data, out, include_excluded=include_excluded)
+        lines += section
+        numbers |= found
     if data.kind == "judgement" and len(guesses):
         legib = trajectory_legibility(data)
         numbers["trajectory_legibility"] = legib
@@ -80,11 +129,13 @@ def analyze_study(data: StudyData, out: Path) -> tuple[list[str], dict[str, Any]
             lines += ["### Human legibility of each trajectory", "", markdown_table(legib), "",
                       f"Spearman rho (human vs model lambda) = {rho.rho:.6g}, p = {rho.p_value:.6g}, "
                       f"bootstrap 95 % CI [{rho.ci[0]:.6g}, {rho.ci[1]:.6g}], n = {rho.n}", ""]  # fmt: skip
-            curves = human_curves(data)
-            figure = _curves_figure(curves)
-            figure.savefig(out / f"{data.slug}-human-vs-model.png", dpi=110)
-            plt.close(figure)
-            lines += [f"![human vs model]({data.slug}-human-vs-model.png)", ""]
+            _figure(
+                lines,
+                _curves_figure(human_curves(data)),
+                out,
+                f"{data.slug}-human-vs-model",
+                "human vs model",
+            )
         stops = stop_summary(data)
         if len(stops):
             numbers["stop"] = stops
@@ -92,46 +143,89 @@ def analyze_study(data: StudyData, out: Path) -> tuple[list[str], dict[str, Any]
     if data.kind in ("learning", "simulation") and len(data.trajectories):
         outcomes = learning_outcomes(data.trajectories)
         numbers["outcomes"] = outcomes
-        lines += ["### Learning outcomes", "", "Final greedy trajectories; Mann-Whitney U against "
-                  f"{outcomes['baseline'].iloc[0]}, Holm-adjusted.", "", markdown_table(outcomes), ""]  # fmt: skip
-        bars = outcomes.rename(columns={"condition": "algorithm", "p_value": "p_value_vs_q_l"}).assign(
-            env=data.slug
+        lines += ["### Learning outcomes", "", "Final greedy trajectories; legibility over the runs that reach "
+                  f"the target; two-sided Mann-Whitney U against {outcomes['baseline'].iloc[0]}, Holm-adjusted "
+                  "(the figure's marks are from `p_holm`).", "", markdown_table(outcomes), ""]  # fmt: skip
+        bars = outcomes.rename(
+            columns={"condition": "algorithm", "p_value": "p_value_vs_q_l", "p_holm": "p_holm_vs_q_l",
+                     "runs": "sessions"}
+        ).assign(env=data.slug)  # fmt: skip
+        baseline = str(outcomes["baseline"].iloc[0])
+        _figure(
+            lines,
+            legibility_bar_figure(bars, baseline=baseline),
+            out,
+            f"{data.slug}-legibility",
+            "legibility",
         )
-        figure = legibility_bar_figure(bars)
-        figure.savefig(out / f"{data.slug}-legibility.png", dpi=110)
-        plt.close(figure)
-        lines += [f"![legibility]({data.slug}-legibility.png)", ""]
         if len(data.episodes):
-            figure = _learning_curves(data)
-            figure.savefig(out / f"{data.slug}-learning-curves.png", dpi=110)
-            plt.close(figure)
-            lines += [f"![learning curves]({data.slug}-learning-curves.png)", ""]
+            _figure(
+                lines, learning_curves_figure(data), out, f"{data.slug}-learning-curves", "learning curves"
+            )
     return lines, numbers
 
 
-def analyze(url: str, out: str | Path, slugs: list[str] | None = None) -> dict[str, dict[str, Any]]:
+def analyze(
+    url: str, out: str | Path, slugs: list[str] | None = None, *, include_excluded: bool = False
+) -> dict[str, dict[str, Any]]:
     """Write ``report.md`` and the figures for the given studies (default: all) into ``out``."""
+    known = study_slugs(url)  # refuses a missing database before anything is written
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     lines = ["# Legibility study report", ""]
     numbers = {}
-    for slug in slugs or study_slugs(url):
-        section, numbers[slug] = analyze_study(load_study(url, slug), folder)
+    for slug in slugs or known:
+        section, numbers[slug] = analyze_study(
+            load_study(url, slug), folder, include_excluded=include_excluded
+        )
         lines += section
     (folder / "report.md").write_text("\n".join(lines) + "\n")
     return numbers
 
 
+def _model_colour(model: str) -> str:
+    return condition_colour(model)
+
+
+def _residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> plt.Figure:
+    """Per model: each prefix's (or pool's) Pearson residual of the target count against
+    the fitted P(g*); within +-2 is what a fitting model shows about 95 % of the time."""
+    names = list(models["model"])
+    fig, axes = plt.subplots(1, len(names), figsize=(3.4 * len(names), 3.2), squeeze=False, sharey=True)
+    for ax, row in zip(axes[0], models.itertuples(index=False), strict=True):
+        part = res[res["model"] == row.model]
+        ax.axhspan(-2, 2, color="#eeeeee", zorder=0)
+        ax.axhline(0, color="#888888", linewidth=0.8)
+        ax.scatter(part["predicted_share"], part["residual"], s=8 + 2 * np.sqrt(part["n"]),
+                   color=_model_colour(row.model), alpha=0.8, edgecolor="none")  # fmt: skip
+        ax.set_xlim(0, 1)
+        ax.set_xlabel("fitted P(g*) of the prefix", fontsize=8)
+        ax.set_title(
+            f"{row.model}: G² = {row.deviance:.1f}, df = {row.gof_df}, p = {row.gof_p:.2g}", fontsize=8
+        )
+    axes[0, 0].set_ylabel("Pearson residual of the g* count")
+    fig.text(0.5, 0.0, "One point per prefix (or pool of sparse prefixes), area by its number of guesses; "
+             "grey band: ±2.", ha="center", va="bottom", fontsize=7)  # fmt: skip
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    return fig
+
+
 def _calibration_figure(cal: pd.DataFrame) -> plt.Figure:
-    fig, ax = plt.subplots(figsize=(4.2, 4))
-    ax.plot([0, 1], [0, 1], color="#999999", linestyle="--", linewidth=1)
-    for model, part in cal.groupby("model"):
-        ax.plot(part["mean_model_p"], part["human_share"], marker="o", label=model)
-    ax.set_xlabel("model P(g* | prefix)")
+    fig, ax = plt.subplots(figsize=(4.6, 4.4))
+    ax.plot([0, 1], [0, 1], color="#999999", linestyle="--", linewidth=1, label="perfect calibration")
+    for model, part in cal.groupby("model", sort=False):
+        colour = _model_colour(str(model))
+        y = part["human_share"].to_numpy()
+        err = np.vstack([y - part["human_low"].to_numpy(), part["human_high"].to_numpy() - y])
+        ax.errorbar(part["mean_model_p"], y, yerr=err, marker="o", markersize=4, capsize=2, color=colour,
+                    label=f"{model} (95 % CI)")  # fmt: skip
+        for x, yy, n in zip(part["mean_model_p"], y, part["n"], strict=True):
+            ax.annotate(f"{n}", (x, yy), textcoords="offset points", xytext=(4, -9), fontsize=6, color=colour)
+    ax.set_xlabel("model P(g* | prefix), bin mean")
     ax.set_ylabel("share of people choosing g*")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper left", title="numbers: guesses per bin", title_fontsize=7)
     fig.tight_layout()
     return fig
 
@@ -140,30 +234,60 @@ def _curves_figure(curves: pd.DataFrame) -> plt.Figure:
     labels = list(dict.fromkeys(curves["label"]))
     cols = min(4, len(labels))
     rows = int(np.ceil(len(labels) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.6 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.6 * rows + 0.6), squeeze=False, sharey=True)
     for ax, label in zip(axes.flat, labels, strict=False):
         part = curves[curves["label"] == label].sort_values("prefix_length")
-        ax.plot(part["prefix_length"], part["human_p_target"], marker="o", label="people")
-        ax.plot(part["prefix_length"], part["model_p_target"], marker="s", label="Q-OBS-P model")
+        ax.plot(part["prefix_length"], part["human_p_target"], marker="o", color=condition_colour("human"),
+                label="people (share naming g*)")  # fmt: skip
+        ax.plot(part["prefix_length"], part["model_p_target"], marker="s", color=condition_colour("Q-OBS-P"),
+                label="Q-OBS-P model P(g*)")  # fmt: skip
         ax.set_ylim(0, 1)
         ax.set_title(str(label)[:40], fontsize=8)
         ax.set_xlabel("prefix steps", fontsize=8)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("P(g* | prefix)", fontsize=8)
     for ax in list(axes.flat)[len(labels) :]:
         ax.axis("off")
-    axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.6 / (2.6 * rows + 0.6), 1, 1))
     return fig
 
 
-def _learning_curves(data: StudyData) -> plt.Figure:
-    episodes = data.episodes
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for condition, part in episodes.groupby("condition", sort=False):
-        curve = part.groupby("episode")["greedy_legibility"].mean()
-        ax.plot(curve.index, curve.to_numpy(), label=str(condition))
-    ax.set_xlabel("episode")
-    ax.set_ylabel("greedy legibility (reaching runs)")
-    ax.set_ylim(0, 1)
-    ax.legend(fontsize=8)
+def learning_curves(episodes: pd.DataFrame) -> pd.DataFrame:
+    """Per condition and episode: runs, runs whose greedy rollout reaches the target,
+    and the mean and SEM of those runs' greedy legibility."""
+    frame = episodes.assign(reached=episodes["greedy_reached"].fillna(False).astype(bool))
+    legib = frame["greedy_legibility"].astype(float).where(frame["reached"])
+    grouped = frame.assign(legibility=legib).groupby(["condition", "episode"], sort=False)
+    out = grouped.agg(runs=("run", "size"), reaching=("reached", "sum"), mean_legibility=("legibility", "mean"),
+                      sd=("legibility", "std")).reset_index()  # fmt: skip
+    out["sem"] = out["sd"] / np.sqrt(out["reaching"].where(out["reaching"] > 1))
+    return out.drop(columns="sd")
+
+
+def learning_curves_figure(data: StudyData) -> plt.Figure:
+    curves = learning_curves(data.episodes)
+    observers = data.trajectories.groupby("condition")["observer"].first()
+    fig, axes = plt.subplots(
+        3, 1, figsize=(6.4, 7.2), sharex=True, gridspec_kw={"height_ratios": [2, 1.2, 1]}
+    )
+    others: list[str] = []
+    for condition, part in curves.groupby("condition", sort=False):
+        colour = condition_colour(str(observers.get(condition, condition)), others=others)
+        x = part["episode"].to_numpy()
+        mean, sem = part["mean_legibility"].to_numpy(), part["sem"].to_numpy()
+        axes[0].plot(x, mean, color=colour, label=str(condition), marker="." if len(x) < 30 else None)
+        axes[0].fill_between(x, mean - np.nan_to_num(sem), mean + np.nan_to_num(sem), color=colour, alpha=0.2)
+        axes[1].plot(x, part["reaching"] / part["runs"], color=colour)
+        axes[2].step(x, part["reaching"], where="mid", color=colour)
+        axes[2].step(x, part["runs"], where="mid", color=colour, linestyle=":", linewidth=0.8)
+    axes[0].set_ylabel("greedy legibility λ\n(runs reaching g*, ± SEM)")
+    axes[0].set_ylim(0, 1)
+    axes[0].legend(fontsize=8, ncol=3, loc="lower right")
+    axes[1].set_ylabel("share of runs\nreaching g*")
+    axes[1].set_ylim(0, 1.05)
+    axes[2].set_ylabel("n runs\n(reaching: solid,\nall: dotted)", fontsize=8)
+    axes[2].set_xlabel("episode")
     fig.tight_layout()
     return fig

@@ -26,9 +26,11 @@ sys.path.insert(0, str(ROOT))
 
 from sqlalchemy import insert, select  # noqa: E402
 
-from analysis.data import goal_utilities, load_study, softmax  # noqa: E402
+from analysis.data import load_study  # noqa: E402
 from analysis.models import calibration, compare_models  # noqa: E402
 from analysis.report import analyze  # noqa: E402
+from legibility.inference import softmax  # noqa: E402
+from legibility.observers import goal_utilities  # noqa: E402
 from server.db import Database  # noqa: E402
 from server.migrate import upgrade  # noqa: E402
 from server.models import Assignment, Participant, Response, Snippet, utcnow  # noqa: E402

@@ -17,6 +17,19 @@ import numpy as np
 from legibility.environment import Cell, Environment
 
 
+def softmax(logits: np.ndarray, rationality: float = 1.0) -> np.ndarray:
+    """softmax(rationality * logits) over the last axis: the one Boltzmann choice of
+    the project (goal inference, the analysis' observer models, the bots).
+
+    Subtracting the maximum changes nothing mathematically and keeps exp() finite;
+    a logit of -inf gets probability 0.
+    """
+    z = rationality * np.asarray(logits, dtype=float)
+    z = z - z.max(axis=-1, keepdims=True)
+    weights = np.exp(z)
+    return weights / weights.sum(axis=-1, keepdims=True)
+
+
 def goal_probability_table(env: Environment) -> np.ndarray:
     """``table[q, g]`` = P(g | a prefix from the start that is now at cell q).
 
@@ -27,11 +40,7 @@ def goal_probability_table(env: Environment) -> np.ndarray:
     logits = (d0[None, :] - d) + np.log(env.prior_weights)[None, :]
     unreachable = (env.goal_distances < 0).any(axis=1)
     logits[unreachable] = 0.0
-    # Subtracting the row maximum changes nothing mathematically and keeps
-    # exp() finite on large grids.
-    logits -= logits.max(axis=1, keepdims=True)
-    weights = np.exp(logits)
-    table = weights / weights.sum(axis=1, keepdims=True)
+    table = softmax(logits)
     table[unreachable] = np.nan
     return table
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from legibility.environment import Environment
-from legibility.inference import goal_probability_table
+from legibility.environment import Cell, Environment
+from legibility.inference import goal_probability_table, legibility_of_probabilities, path_indices, softmax
 
 
 class CellTables:
@@ -48,9 +48,8 @@ class CellTables:
             parts = []
             for env in self.envs:
                 d = env.goal_distances.astype(float)
-                w = np.exp(-sigma * np.where(d < 0, np.inf, d))
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    parts.append(w[:, env.target] / w.sum(axis=1))
+                with np.errstate(invalid="ignore"):  # walls: every distance is -1, the row is NaN
+                    parts.append(softmax(-sigma * np.where(d < 0, np.inf, d))[:, env.target])
             self._distance_feedback[sigma] = np.concatenate(parts)
         return self._distance_feedback[sigma]
 
@@ -150,3 +149,28 @@ def make_observer(name: str, *, sigma: float = 0.3) -> Observer:
     if name == "Q-OBS-L":
         return LegibilityObserver()
     raise ValueError(f"algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)}")
+
+
+#: The observers whose belief over all goals has a closed form: what the analysis
+#: fits to people's guesses and what the simulated participants follow.
+GOAL_MODELS: tuple[str, ...] = ("Q-OBS-P", "Q-OBS-D", "Q-OBS-L")
+
+
+def goal_utilities(env: Environment, path: Sequence[Cell], model: str, *, sigma: float = 0.3) -> np.ndarray:
+    """Per goal, the utility u_g of an observer that has seen the prefix ``path``.
+
+    ``softmax(u)`` (rationality 1) is the observer's belief over the goals:
+    Q-OBS-P: d(s0, g) - d(q, g) + log P(g), so the softmax is the goal inference;
+    Q-OBS-D: -sigma d(q, g), the distance observer with the study's sigma;
+    Q-OBS-L: the prefix's legibility computed with g as the target (1 for the start alone).
+    """
+    here = env.index(tuple(path[-1]))
+    d = env.goal_distances.astype(float)
+    if model == "Q-OBS-P":
+        return d[env.start_index] - d[here] + np.log(env.prior_weights)
+    if model == "Q-OBS-D":
+        return -sigma * d[here]
+    if model == "Q-OBS-L":
+        p = goal_probability_table(env)[path_indices(env, [tuple(c) for c in path])]  # [K+1, G]
+        return np.array([legibility_of_probabilities(p[:, g]) for g in range(env.n_goals)])
+    raise ValueError(f"model: unknown {model!r}; choose from {', '.join(GOAL_MODELS)}")

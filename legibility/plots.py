@@ -1,123 +1,196 @@
 """The paper's figures: learned trajectories on the grid (Figs. 3, 7) and
-mean legibility per algorithm with SEM and significance marks (Figs. 4, 6)."""
+mean legibility per algorithm with SEM and significance marks (Figs. 4, 6).
+
+Every figure is written as PNG and as SVG (:func:`save_figure`); conditions
+take their colour from :mod:`legibility.colours`, the same in every figure.
+"""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
 
-matplotlib.use("Agg")  # figures are files; never open a window
+if "ipykernel" not in sys.modules:
+    matplotlib.use("Agg")  # scripts write files and never open a window; notebooks keep their inline backend
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
+from matplotlib.lines import Line2D
 
+from legibility.colours import condition_colour
 from legibility.environment import Cell, Environment
 
-TARGET_COLOUR = "#1f77b4"
-ALTERNATIVE_COLOUR = "#ff7f0e"
+#: Goals and walls are drawn in greys so that no condition's colour means a goal.
+GOAL_COLOUR = "#222222"
+WALL_COLOUR = "#9a9a9a"
+#: The formats every figure is written in: a raster and a vector file.
+FIGURE_FORMATS = ("png", "svg")
+#: Line styles that tell the paths of one panel apart (they share the condition's colour).
+PATH_STYLES = ("-", "--", ":", "-.", (0, (5, 1, 1, 1)), (0, (1, 1)), (0, (3, 1, 1, 1, 1, 1)))
+SIGNIFICANCE_NOTE = (
+    "* p < 0.05, ** p < 0.01, *** p < 0.001, n.s. not significant: two-sided Mann-Whitney U "
+    "against {baseline}, Holm-adjusted within each panel. n = successful sessions / sessions."
+)
 
 
 def significance_mark(p: float) -> str:
+    """The mark of an (already adjusted) p-value."""
     if not np.isfinite(p):
         return ""
     return "***" if p < 0.001 else "**" if p < 0.01 else "*" if p < 0.05 else "n.s."
 
 
+def save_figure(fig: plt.Figure, path: str | Path, *, dpi: int = 150) -> list[Path]:
+    """Write ``fig`` as ``path`` with each suffix of FIGURE_FORMATS; returns the files."""
+    base = Path(path).with_suffix("")
+    written = []
+    for fmt in FIGURE_FORMATS:
+        written.append(base.with_suffix(f".{fmt}"))
+        fig.savefig(written[-1], dpi=dpi, bbox_inches="tight")
+    return written
+
+
+def goal_key() -> list[Line2D]:
+    """Legend handles for what the grid shows: target, alternative goals, start, walls."""
+    return [
+        Line2D([], [], marker="*", color=GOAL_COLOUR, linestyle="", markersize=11, label="target goal"),
+        Line2D(
+            [],
+            [],
+            marker="s",
+            markerfacecolor="white",
+            markeredgecolor=GOAL_COLOUR,
+            linestyle="",
+            markersize=8,
+            label="alternative goal",
+        ),
+        Line2D([], [], marker="$S$", color=GOAL_COLOUR, linestyle="", markersize=8, label="start"),
+        Line2D([], [], marker="s", color=WALL_COLOUR, linestyle="", markersize=8, label="wall"),
+    ]
+
+
 def draw_grid(ax: Axes, env: Environment) -> None:
-    """The grid, walls, the start 'S', the target (circle) and alternatives (squares)."""
+    """The grid, walls, the start 'S', the target (star) and alternatives (hollow squares)."""
     ax.set_xlim(-0.5, env.cols - 0.5)
     ax.set_ylim(env.rows - 0.5, -0.5)
     ax.set_xticks(np.arange(-0.5, env.cols, 1), minor=True)
     ax.set_yticks(np.arange(-0.5, env.rows, 1), minor=True)
-    ax.grid(which="minor", color="#cccccc", linewidth=0.6)
+    ax.grid(which="minor", color="#dddddd", linewidth=0.6)
     ax.tick_params(which="both", bottom=False, left=False, labelbottom=False, labelleft=False)
     ax.set_aspect("equal")
     for r, c in env.walls:
-        ax.add_patch(plt.Rectangle((c - 0.5, r - 0.5), 1, 1, color="#444444"))
+        ax.add_patch(plt.Rectangle((c - 0.5, r - 0.5), 1, 1, color=WALL_COLOUR))
     for i, (r, c) in enumerate(env.goals):
         if i == env.target:
-            ax.add_patch(plt.Circle((c, r), 0.35, color=TARGET_COLOUR, zorder=3))
+            ax.plot([c], [r], marker="*", markersize=15, color=GOAL_COLOUR, zorder=3)
         else:
-            ax.add_patch(plt.Rectangle((c - 0.35, r - 0.35), 0.7, 0.7, color=ALTERNATIVE_COLOUR, zorder=3))
+            ax.add_patch(plt.Rectangle((c - 0.32, r - 0.32), 0.64, 0.64, facecolor="white",
+                                       edgecolor=GOAL_COLOUR, linewidth=1.6, zorder=3))  # fmt: skip
     ax.text(env.start[1], env.start[0], "S", ha="center", va="center", fontsize=11, weight="bold", zorder=4)
 
 
 def draw_trajectories(
-    ax: Axes, env: Environment, paths: Sequence[Sequence[Cell]], labels: Sequence[str]
+    ax: Axes,
+    env: Environment,
+    paths: Sequence[Sequence[Cell]],
+    labels: Sequence[str],
+    *,
+    colour: str = "#000000",
 ) -> None:
+    """Paths in one colour (the condition's), told apart by line style and labelled."""
     draw_grid(ax, env)
-    colours = plt.cm.viridis(np.linspace(0, 0.9, max(len(paths), 1)))
     for i, (path, label) in enumerate(zip(paths, labels, strict=True)):
         shift = (i - (len(paths) - 1) / 2) * 0.08  # keep overlapping paths apart
         rows = [r + shift for r, _ in path]
         cols = [c + shift for _, c in path]
-        ax.plot(cols, rows, color=colours[i], linewidth=1.6, label=label, zorder=2)
+        style = PATH_STYLES[i % len(PATH_STYLES)]
+        ax.plot(cols, rows, color=colour, linestyle=style, linewidth=1.6, label=label, zorder=2)
     if paths:
-        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=3, frameon=False)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, frameon=False,
+                  handlelength=2.2, columnspacing=1.0)  # fmt: skip
 
 
 def trajectory_figure(env: Environment, sessions: pd.DataFrame, *, count: int = 5) -> plt.Figure:
     """Five best and five worst learned trajectories per algorithm (successful sessions)."""
     algorithms = list(dict.fromkeys(sessions["algorithm"]))
-    fig, axes = plt.subplots(2, len(algorithms), figsize=(2.6 * len(algorithms), 6.0), squeeze=False)
+    fig, axes = plt.subplots(2, len(algorithms), figsize=(2.8 * len(algorithms), 7.0), squeeze=False)
+    others: list[str] = []
     for j, alg in enumerate(algorithms):
         ok = sessions[(sessions["algorithm"] == alg) & sessions["reached"]]
         ranked = ok.sort_values("legibility", ascending=False, kind="stable")
         for i, (title, part) in enumerate(
-            (("best", ranked.head(count)), ("worst", ranked.tail(count)[::-1]))
+            (("most legible", ranked.head(count)), ("least legible", ranked.tail(count)[::-1]))
         ):
             ax = axes[i, j]
             draw_trajectories(
                 ax,
                 env,
                 [[tuple(c) for c in path] for path in part["trajectory"]],
-                [f"λ={v:.3f}" for v in part["legibility"]],
+                [f"λ = {v:.3f}" for v in part["legibility"]],
+                colour=condition_colour(str(alg), others=others),
             )
             ax.set_title(f"{alg}: {title} {len(part)}", fontsize=9)
-    fig.suptitle(f"{env.name}: learned trajectories", fontsize=11)
-    fig.tight_layout()
+    fig.suptitle(f"{env.name}: learned greedy trajectories (successful sessions)", fontsize=11)
+    fig.legend(handles=goal_key(), loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     return fig
 
 
-def legibility_bar_figure(summary: pd.DataFrame) -> plt.Figure:
-    """Mean legibility per algorithm and environment, SEM error bars, Mann-Whitney marks vs Q-L."""
+def legibility_bar_figure(summary: pd.DataFrame, *, baseline: str = "Q-L") -> plt.Figure:
+    """Mean legibility per algorithm and environment, SEM error bars, n per bar, and
+    marks from the Holm-adjusted Mann-Whitney p-values against ``baseline``.
+
+    ``summary`` has ``env``, ``algorithm``, ``mean_legibility``, ``sem``,
+    ``p_holm_vs_q_l``, ``successes`` and ``sessions`` (and optionally ``observer``,
+    which picks the colour).
+    """
     envs = list(dict.fromkeys(summary["env"]))
-    fig, axes = plt.subplots(1, len(envs), figsize=(3.2 * len(envs), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(envs), figsize=(3.3 * len(envs), 3.8), squeeze=False)
+    others: list[str] = []
     for ax, env_name in zip(axes[0], envs, strict=True):
         part = summary[summary["env"] == env_name]
         x = np.arange(len(part))
-        means = part["mean_legibility"].to_numpy()
-        sems = np.nan_to_num(part["sem"].to_numpy())
-        ax.bar(x, means, yerr=sems, capsize=3, color="#8fb3d9", edgecolor="#34495e")
-        for xi, m, s, p in zip(x, means, sems, part["p_value_vs_q_l"], strict=True):
+        means = part["mean_legibility"].to_numpy(dtype=float)
+        sems = np.nan_to_num(part["sem"].to_numpy(dtype=float))
+        names = part["observer"] if "observer" in part else part["algorithm"]
+        colours = [condition_colour(str(n), others=others) for n in names]
+        ax.bar(
+            x, np.nan_to_num(means), yerr=sems, capsize=3, color=colours, edgecolor="#333333", linewidth=0.6
+        )
+        for xi, m, s, p, k, n in zip(
+            x, means, sems, part["p_holm_vs_q_l"], part["successes"], part["sessions"], strict=True
+        ):
             mark = significance_mark(float(p))
             if mark and np.isfinite(m):
-                ax.text(xi, m + s + 0.01, mark, ha="center", va="bottom", fontsize=8)
+                ax.text(xi, m + s + 0.015, mark, ha="center", va="bottom", fontsize=8)
+            ax.text(xi, 0.015, f"n={k}/{n}", ha="center", va="bottom", fontsize=6.5, rotation=90,
+                    color="white" if np.isfinite(m) and m > 0.25 else "#333333")  # fmt: skip
         ax.set_xticks(x, part["algorithm"], rotation=30, fontsize=8)
-        ax.set_ylim(0, 1.05)
-        ax.set_title(env_name, fontsize=10)
+        ax.set_ylim(0, 1.1)
+        ax.set_title(str(env_name), fontsize=10)
     axes[0, 0].set_ylabel("mean legibility λ (± SEM)")
-    fig.tight_layout()
+    fig.text(0.5, 0.0, SIGNIFICANCE_NOTE.format(baseline=baseline), ha="center", va="bottom", fontsize=7,
+             wrap=True)  # fmt: skip
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     return fig
 
 
 def write_paper_figures(
     directory: str | Path, envs: Sequence[Environment], sessions: pd.DataFrame, summary: pd.DataFrame
 ) -> list[Path]:
-    """Write every figure as PNG into ``directory``; returns the written paths."""
+    """Write every figure as PNG and SVG into ``directory``; returns the written paths."""
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for env in envs:
         fig = trajectory_figure(env, sessions[sessions["env"] == env.name])
-        written.append(out / f"trajectories_{env.name}.png")
-        fig.savefig(written[-1], dpi=110)
+        written += save_figure(fig, out / f"trajectories_{env.name}")
         plt.close(fig)
     fig = legibility_bar_figure(summary)
-    written.append(out / "legibility.png")
-    fig.savefig(written[-1], dpi=110)
+    written += save_figure(fig, out / "legibility")
     plt.close(fig)
     return written

@@ -1,12 +1,14 @@
 """Simulated participants that use the public HTTP API exactly as the web page does.
 
 Each bot is a Boltzmann-rational observer of a known model, so analyses have
-ground truth: with ``model="Q-OBS-P"`` it picks goal g with probability
-proportional to exp(rationality * (d(s0, g) - d(q, g))) (the DESIGN's goal
-inference, rationality 1 being the model itself); with ``model="Q-OBS-D"``
-proportional to exp(-rationality * sigma * d(q, g)) with sigma = 0.3 (so rationality 1
-is each model itself). With probability ``lapse`` it
-picks uniformly instead. Response times are log-normal. In stop-when-you-know
+ground truth: it picks goal g with probability softmax(rationality * u_g), with
+the core's utilities (``legibility.observers.goal_utilities``): with
+``model="Q-OBS-P"`` u_g = d(s0, g) - d(q, g) (the DESIGN's goal inference,
+rationality 1 being the model itself); with ``model="Q-OBS-D"``
+u_g = -sigma d(q, g). ``model="nearest"`` follows no model of the analysis:
+it names the goal nearest to the agent as the crow flies (walls ignored),
+ties split evenly - a heuristic population for testing the absolute fit.
+With probability ``lapse`` a bot picks uniformly instead. Response times are log-normal. In stop-when-you-know
 tasks it stops at the first point where its belief in one goal reaches
 ``stop_confidence``.
 
@@ -25,8 +27,14 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import httpx
+import numpy as np
 
 from legibility.environment import Environment
+from legibility.inference import softmax
+from legibility.observers import goal_utilities
+
+#: The populations a bot can follow.
+BOT_MODELS = ("Q-OBS-P", "Q-OBS-D", "nearest")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -38,9 +46,12 @@ class BotConfig:
     participants: int = 10
     """How many bots join."""
     model: str = "Q-OBS-P"
-    """Observer model the bots follow: Q-OBS-P (goal inference) or Q-OBS-D (distance)."""
+    """Observer model the bots follow: Q-OBS-P (goal inference), Q-OBS-D (distance)
+    or nearest (a heuristic that no model of the analysis is)."""
     rationality: float = 1.0
     """Inverse temperature of the Boltzmann choice."""
+    sigma: float = 0.3
+    """Q-OBS-D's sigma."""
     lapse: float = 0.05
     """Probability of a uniformly random guess."""
     rt_median_ms: float = 1500.0
@@ -73,11 +84,19 @@ class BotResult:
 
 
 def goal_beliefs(
-    task: dict[str, Any], *, model: str, rationality: float, upto: int | None = None
+    task: dict[str, Any], *, model: str, rationality: float, upto: int | None = None, sigma: float = 0.3
 ) -> list[float]:
     """The bot's belief over the displayed goals after the prefix (``upto`` points)."""
     grid = task["grid"]
     goals = [tuple(g["cell"]) for g in task["goals"]]
+    cells = task["cells"] if upto is None else task["cells"][:upto]
+    if model == "nearest":
+        here = np.array(cells[-1], dtype=float)
+        distance = np.array([np.hypot(*(np.array(g) - here)) for g in goals])
+        nearest = np.isclose(distance, distance.min(), rtol=1e-12, atol=0)
+        return (nearest / nearest.sum()).tolist()
+    if model not in ("Q-OBS-P", "Q-OBS-D"):
+        raise ValueError(f"model: unknown {model!r}; use one of {', '.join(BOT_MODELS)}")
     env = Environment(
         name="task",
         rows=grid["rows"],
@@ -86,20 +105,7 @@ def goal_beliefs(
         goals=tuple(goals),
         walls=frozenset(tuple(w) for w in grid["walls"]),
     )
-    cells = task["cells"] if upto is None else task["cells"][:upto]
-    here = env.index(tuple(cells[-1]))
-    d = env.goal_distances
-    if model == "Q-OBS-D":
-        logits = [-rationality * 0.3 * float(d[here, g]) for g in range(len(goals))]
-    elif model == "Q-OBS-P":
-        start = env.start_index
-        logits = [rationality * float(d[start, g] - d[here, g]) for g in range(len(goals))]
-    else:
-        raise ValueError(f"model: unknown {model!r}; use Q-OBS-P or Q-OBS-D")
-    top = max(logits)
-    weights = [math.exp(v - top) for v in logits]
-    total = sum(weights)
-    return [w / total for w in weights]
+    return softmax(goal_utilities(env, cells, model, sigma=sigma), rationality).tolist()
 
 
 def choose(task: dict[str, Any], config: BotConfig, rng: random.Random) -> dict[str, Any]:
@@ -108,13 +114,17 @@ def choose(task: dict[str, Any], config: BotConfig, rng: random.Random) -> dict[
     upto = None
     if task["mode"] == "stop":
         for k in range(2, len(task["cells"]) + 1):
-            belief = goal_beliefs(task, model=config.model, rationality=config.rationality, upto=k)
+            belief = goal_beliefs(
+                task, model=config.model, rationality=config.rationality, upto=k, sigma=config.sigma
+            )
             if max(belief) >= config.stop_confidence:
                 upto = k
                 break
         upto = upto or len(task["cells"])
         stop_step = upto - 1
-    belief = goal_beliefs(task, model=config.model, rationality=config.rationality, upto=upto)
+    belief = goal_beliefs(
+        task, model=config.model, rationality=config.rationality, upto=upto, sigma=config.sigma
+    )
     if rng.random() < config.lapse:
         goal = rng.randrange(len(belief))
     else:

@@ -90,7 +90,7 @@ def cmd_bots(args: argparse.Namespace) -> None:
     config = BotConfig(
         url=args.url.rstrip("/"), study=args.study, participants=args.participants, model=args.model,
         rationality=args.rationality, lapse=args.lapse, rt_median_ms=args.rt_median_ms, rt_sigma=args.rt_sigma,
-        time_scale=args.time_scale, seed=args.seed, patience=args.patience,
+        time_scale=args.time_scale, seed=args.seed, patience=args.patience, sigma=args.sigma,
     )  # fmt: skip
     result = summary(run_bots(config))
     if args.record:
@@ -138,14 +138,17 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 
 def cmd_analyze(args: argparse.Namespace) -> None:
-    from analysis.report import analyze, study_slugs
+    from analysis.report import MissingDatabase, analyze, study_slugs
 
     url = _database_url(args)
-    known = study_slugs(url)
+    try:
+        known = study_slugs(url)
+    except MissingDatabase as exc:
+        raise CliError(f"--db: {exc}") from None
     missing = [s for s in args.study or [] if s not in known]
     if missing:
         raise CliError(f"--study: no study {missing[0]!r} in {url}")
-    analyze(url, args.out, args.study or None)
+    analyze(url, args.out, args.study or None, include_excluded=args.include_excluded)
     print(json.dumps({"report": str(Path(args.out) / "report.md"), "studies": args.study or known}, indent=2))
 
 
@@ -165,7 +168,11 @@ def register_server_commands(sub: Any) -> None:
     p.add_argument("--url", required=True)
     p.add_argument("--study", required=True)
     p.add_argument("--participants", type=int, default=10)
-    p.add_argument("--model", choices=["Q-OBS-P", "Q-OBS-D"], default="Q-OBS-P")
+    p.add_argument(
+        "--model", choices=["Q-OBS-P", "Q-OBS-D", "nearest"], default="Q-OBS-P",
+        help="the observer the bots follow; nearest: the goal nearest as the crow flies (no model's)",
+    )  # fmt: skip
+    p.add_argument("--sigma", type=float, default=0.3, help="Q-OBS-D's sigma")
     p.add_argument("--rationality", type=float, default=1.0)
     p.add_argument("--lapse", type=float, default=0.05)
     p.add_argument("--rt-median-ms", type=float, default=1500.0)
@@ -190,4 +197,8 @@ def register_server_commands(sub: Any) -> None:
     p.add_argument("--db", help="SQLAlchemy URL")
     p.add_argument("--out", required=True)
     p.add_argument("--study", nargs="+", help="study slugs (default: all)")
+    p.add_argument(
+        "--include-excluded", action="store_true",
+        help="also analyse the answers of participants the attention checks excluded",
+    )  # fmt: skip
     p.set_defaults(func=cmd_analyze)

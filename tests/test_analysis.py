@@ -139,7 +139,8 @@ def test_report_numbers_equal_the_functions(p_database, tmp_path):
             "aic",
             "brier",
         ):
-            assert float(row[column]) == pytest.approx(expected[column], rel=1e-5)
+            value = np.inf if row[column] == "unbounded above" else float(row[column])
+            assert value == pytest.approx(expected[column], rel=1e-5)
     outcomes = learning_outcomes(load_study(p_database, "learn").trajectories)
     table = _table(report.split("## learn")[1], "### Learning outcomes")
     for row, (_, expected) in zip(table, outcomes.iterrows(), strict=True):
