@@ -77,6 +77,7 @@ class ModelFit:
             notes.append(
                 f"not identified: the log-likelihood is flat (within {FLAT_TOLERANCE:g}) for rationality "
                 f"{self.flat[0]:.4g} to {self.flat[1]:.4g}"
+                + (" and beyond" if self.flat[1] >= MAX_RATIONALITY * (1 - 1e-9) else "")
             )
         if self.rationality >= MAX_RATIONALITY * (1 - 1e-6):
             notes.append(f"rationality at the search cap {MAX_RATIONALITY:g}")
@@ -168,10 +169,13 @@ def fit_model(guesses: pd.DataFrame, model: str, *, level: float = 0.95) -> Mode
     low_at_bound = beta <= 0 or profile(0.0) >= threshold
     low = 0.0 if low_at_bound else crossing(0.0, beta)
     high = np.inf if profile(MAX_RATIONALITY) >= threshold else crossing(beta, MAX_RATIONALITY)
-    # Flat: grid points far from the estimate (the grid's steps are 22 %) as likely as it.
-    same = grid[values >= best - FLAT_TOLERANCE]
-    span = (min(same.min(initial=beta), beta), max(same.max(initial=beta), beta))
-    flat = span if span[1] > 1.25 * span[0] + 1e-9 else None
+    # Flat: rationalities 20 % and more away from the estimate (the grid's steps are 22 %)
+    # as likely as it, to FLAT_TOLERANCE.
+    near = np.array([beta / 1.2, min(beta * 1.2, MAX_RATIONALITY)])
+    candidates = np.concatenate([grid, near])
+    same = candidates[np.concatenate([values, [profile(b) for b in near]]) >= best - FLAT_TOLERANCE]
+    span = (float(min(same.min(initial=beta), beta)), float(max(same.max(initial=beta), beta)))
+    flat = span if span[1] >= 1.2 * span[0] * (1 - 1e-9) and span[1] > span[0] else None
     return ModelFit(
         model=model,
         n=len(all_chosen),
