@@ -31,7 +31,7 @@ from legibility.inference import softmax
 COMPARISON_COLUMNS = (
     "model", "n", "rationality", "rationality_low", "rationality_high", "lapse", "log_likelihood",
     "log_likelihood_raw", "aic", "delta_aic", "akaike_weight", "accuracy", "brier", "rank", "tied_with",
-    "identified", "deviance", "gof_df", "gof_p", "gof_groups", "gof_pooled", "note",
+    "identified", "deviance", "gof_df", "gof_p", "gof_p_bootstrap", "gof_groups", "gof_pooled", "note",
 )  # fmt: skip
 #: Columns of :func:`calibration`.
 CALIBRATION_COLUMNS = (
@@ -45,6 +45,8 @@ MAX_RATIONALITY = 50.0
 FLAT_TOLERANCE = 1e-6
 #: The goodness-of-fit test pools prefixes with fewer guesses than this.
 MIN_GROUP = 5
+#: Data sets drawn for the parametric bootstrap p-value of the deviance.
+BOOTSTRAP = 999
 
 
 @dataclass(frozen=True)
@@ -243,13 +245,21 @@ class GoodnessOfFit:
     Asymptotically chi^2 with ``df`` = groups x (G - 1) - 2 (rationality and lapse)
     when the expected counts are not small. Prefixes with fewer than MIN_GROUP
     guesses are pooled, in order of the model's P(g*), into groups of at least
-    MIN_GROUP (as Hosmer and Lemeshow do). Guesses are treated as independent
-    given the prefix: a participant's own consistency is not modelled.
+    MIN_GROUP (as Hosmer and Lemeshow do). With many small expected counts the
+    chi^2 reference is rough (G^2 then tends to fall below df), so a parametric
+    bootstrap p-value is given too. Guesses are treated as independent given the
+    prefix: a participant's own consistency is not modelled.
     """
 
     deviance: float
     df: int
     p_value: float
+    """From chi^2(df)."""
+    p_bootstrap: float
+    """Parametric bootstrap: the share of BOOTSTRAP data sets drawn from the fitted
+    model (same prefixes, same numbers of guesses) whose deviance is at least this
+    one, (1 + k) / (1 + BOOTSTRAP). It needs no large expected counts; not refitting
+    each draw makes it slightly conservative."""
     groups: int
     pooled_prefixes: int
     """How many prefixes went into pooled groups."""
@@ -280,7 +290,9 @@ def _groups(guesses: pd.DataFrame, p_target: np.ndarray) -> np.ndarray:
     return labels
 
 
-def goodness_of_fit(guesses: pd.DataFrame, model: str, rationality: float, lapse: float) -> GoodnessOfFit:
+def goodness_of_fit(
+    guesses: pd.DataFrame, model: str, rationality: float, lapse: float, *, seed: int = 0
+) -> GoodnessOfFit:
     """The absolute fit of ``model`` at (``rationality``, ``lapse``) to these guesses."""
     p = predicted(guesses, model, rationality, lapse)
     n_goals = p.shape[1]
@@ -297,15 +309,39 @@ def goodness_of_fit(guesses: pd.DataFrame, model: str, rationality: float, lapse
     )
     o = table[[f"o_{g}" for g in range(n_goals)]].to_numpy()
     e = table[[f"e_{g}" for g in range(n_goals)]].to_numpy()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        terms = np.where(o > 0, o * np.log(o / e), 0.0)
-    deviance = float(2 * terms.sum())
+    deviance = float(_deviance(o, e).item())
     df = len(table) * (n_goals - 1) - 2
     p_value = float(stats.chi2.sf(deviance, df)) if df > 0 else float("nan")
+    group_of = pd.Index(table["group"]).get_indexer(labels)
+    simulated = _bootstrap_deviances(p, group_of, e, seed=seed)
+    p_bootstrap = float((1 + np.sum(simulated >= deviance - 1e-9)) / (1 + len(simulated)))
     pooled = int(
         guesses.loc[pd.Series(labels, index=guesses.index).str.startswith("pool "), "prefix"].nunique()
     )
-    return GoodnessOfFit(deviance, df, p_value, len(table), pooled, table)
+    return GoodnessOfFit(deviance, df, p_value, p_bootstrap, len(table), pooled, table)
+
+
+def _deviance(o: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """2 sum O log(O / E) over the last two axes (0 log 0 = 0)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(o > 0, o * np.log(o / e), 0.0)
+    return 2 * terms.sum(axis=(-2, -1))
+
+
+def _bootstrap_deviances(p: np.ndarray, group_of: np.ndarray, e: np.ndarray, *, seed: int) -> np.ndarray:
+    """Deviances of BOOTSTRAP data sets: one choice per guess drawn from its P(g)."""
+    rng = np.random.default_rng(seed)
+    cumulative = np.cumsum(p, axis=1)
+    out = np.empty(BOOTSTRAP)
+    for start in range(0, BOOTSTRAP, 100):  # in chunks, to bound memory on large studies
+        draws = rng.random((min(100, BOOTSTRAP - start), len(p), 1))
+        choice = np.minimum((draws > cumulative[None]).sum(axis=2), p.shape[1] - 1)
+        counts = np.zeros((len(draws), len(e) * p.shape[1]))
+        flat = group_of[None, :] * p.shape[1] + choice
+        for b in range(len(draws)):
+            counts[b] = np.bincount(flat[b], minlength=counts.shape[1])
+        out[start : start + len(draws)] = _deviance(counts.reshape(len(draws), len(e), p.shape[1]), e[None])
+    return out
 
 
 def residuals(guesses: pd.DataFrame, fits: pd.DataFrame) -> pd.DataFrame:
@@ -392,6 +428,7 @@ def compare_models(
             "deviance": [g.deviance if g else nan for g in fit_tests],
             "gof_df": [g.df if g else 0 for g in fit_tests],
             "gof_p": [g.p_value if g else nan for g in fit_tests],
+            "gof_p_bootstrap": [g.p_bootstrap if g else nan for g in fit_tests],
             "gof_groups": [g.groups if g else 0 for g in fit_tests],
             "gof_pooled": [g.pooled_prefixes if g else 0 for g in fit_tests],
             "note": [f.note for f in fits],

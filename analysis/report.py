@@ -19,6 +19,7 @@ from sqlalchemy.exc import OperationalError, ProgrammingError
 from analysis.data import MissingDatabase, StudyData, load_study, require_database
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
+    BOOTSTRAP,
     FLAT_TOLERANCE,
     MAX_RATIONALITY,
     MIN_GROUP,
@@ -34,7 +35,10 @@ from legibility.plots import legibility_bar_figure, save_figure
 from server.db import Database
 from server.models import Study
 
-__all__ = ["MissingDatabase", "analyze", "analyze_study", "markdown_table", "study_slugs"]
+__all__ = [
+    "MissingDatabase", "analyze", "analyze_study", "calibration_figure", "curves_figure", "learning_curves",
+    "learning_curves_figure", "markdown_table", "residual_figure", "study_slugs",
+]  # fmt: skip
 
 MODEL_NOTE = (
     "Boltzmann choice with a lapse per model, P(g) = (1 - lapse) softmax(rationality u_g) + lapse / G, "
@@ -45,10 +49,12 @@ MODEL_NOTE = (
     "when the log-likelihood is flat (within {tol:g}) over a wide range of rationalities: the estimate "
     "is then one of many. Absolute fit: `deviance` G^2 = 2 sum O log(O/E) against the saturated model "
     "(a free choice distribution per prefix shown), `gof_df` = groups x (G - 1) - 2, `gof_p` from "
-    "chi^2(df); prefixes with fewer than {pool} guesses are pooled in order of the model's P(g*) "
-    "(`gof_pooled` prefixes, `gof_groups` groups). The test assumes guesses independent given the "
-    "prefix and expected counts that are not small; a small `gof_p` says the model does not describe "
-    "people, whatever its rank. Accuracy counts 1/k when k goals tie for the model's most probable."
+    "chi^2(df), which needs expected counts that are not small; prefixes with fewer than {pool} guesses "
+    "are pooled in order of the model's P(g*) (`gof_pooled` prefixes, `gof_groups` groups). "
+    "`gof_p_bootstrap` is a parametric bootstrap p-value ({boot} data sets drawn from the fitted model "
+    "at the same prefixes, not refitted: slightly conservative) that does not need large counts. Both "
+    "assume guesses independent given the prefix (a participant's own consistency is not modelled). "
+    "A small p says the model does not describe these people, whatever its rank. Accuracy counts 1/k when k goals tie for the model's most probable."
 )
 
 
@@ -89,14 +95,14 @@ def _model_section(data: StudyData, out: Path, *, include_excluded: bool) -> tup
     guesses = judged(data.guesses, include_excluded=include_excluded)
     models = compare_models(data.guesses, include_excluded=include_excluded)
     lines = ["### Human guesses against the model observers", "",
-             MODEL_NOTE.format(cap=MAX_RATIONALITY, tol=FLAT_TOLERANCE, pool=MIN_GROUP), "",
+             MODEL_NOTE.format(cap=MAX_RATIONALITY, tol=FLAT_TOLERANCE, pool=MIN_GROUP, boot=BOOTSTRAP), "",
              markdown_table(models), ""]  # fmt: skip
     res = residuals(guesses, models)
-    _figure(lines, _residual_figure(res, models), out, f"{data.slug}-residuals", "per-prefix residuals")
+    _figure(lines, residual_figure(res, models), out, f"{data.slug}-residuals", "per-prefix residuals")
     cal = calibration(data.guesses, include_excluded=include_excluded)
     lines += ["### Calibration", "", "Per bin of the model's P(g*): the share of people naming g* with its "
               "95 % Clopper-Pearson interval (guesses taken as independent) and the bin's count n.", ""]  # fmt: skip
-    _figure(lines, _calibration_figure(cal), out, f"{data.slug}-calibration", "calibration")
+    _figure(lines, calibration_figure(cal), out, f"{data.slug}-calibration", "calibration")
     lines += [markdown_table(cal), ""]
     return lines, {"models": models, "residuals": res, "calibration": cal}
 
@@ -131,7 +137,7 @@ def analyze_study(
                       f"bootstrap 95 % CI [{rho.ci[0]:.6g}, {rho.ci[1]:.6g}], n = {rho.n}", ""]  # fmt: skip
             _figure(
                 lines,
-                _curves_figure(human_curves(data)),
+                curves_figure(human_curves(data)),
                 out,
                 f"{data.slug}-human-vs-model",
                 "human vs model",
@@ -187,7 +193,7 @@ def _model_colour(model: str) -> str:
     return condition_colour(model)
 
 
-def _residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> plt.Figure:
+def residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> plt.Figure:
     """Per model: each prefix's (or pool's) Pearson residual of the target count against
     the fitted P(g*); within +-2 is what a fitting model shows about 95 % of the time."""
     names = list(models["model"])
@@ -200,9 +206,9 @@ def _residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> plt.Figure:
                    color=_model_colour(row.model), alpha=0.8, edgecolor="none")  # fmt: skip
         ax.set_xlim(0, 1)
         ax.set_xlabel("fitted P(g*) of the prefix", fontsize=8)
-        ax.set_title(
-            f"{row.model}: G² = {row.deviance:.1f}, df = {row.gof_df}, p = {row.gof_p:.2g}", fontsize=8
-        )
+        title = f"{row.model}: G² = {row.deviance:.1f}, df = {row.gof_df},\n"
+        title += f"p = {row.gof_p:.2g} (χ²), {row.gof_p_bootstrap:.2g} (bootstrap)"
+        ax.set_title(title, fontsize=8)
     axes[0, 0].set_ylabel("Pearson residual of the g* count")
     fig.text(0.5, 0.0, "One point per prefix (or pool of sparse prefixes), area by its number of guesses; "
              "grey band: ±2.", ha="center", va="bottom", fontsize=7)  # fmt: skip
@@ -210,7 +216,7 @@ def _residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def _calibration_figure(cal: pd.DataFrame) -> plt.Figure:
+def calibration_figure(cal: pd.DataFrame) -> plt.Figure:
     fig, ax = plt.subplots(figsize=(4.6, 4.4))
     ax.plot([0, 1], [0, 1], color="#999999", linestyle="--", linewidth=1, label="perfect calibration")
     for model, part in cal.groupby("model", sort=False):
@@ -230,7 +236,7 @@ def _calibration_figure(cal: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def _curves_figure(curves: pd.DataFrame) -> plt.Figure:
+def curves_figure(curves: pd.DataFrame) -> plt.Figure:
     labels = list(dict.fromkeys(curves["label"]))
     cols = min(4, len(labels))
     rows = int(np.ceil(len(labels) / cols))

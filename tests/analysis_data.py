@@ -43,7 +43,7 @@ def varied_paths(count: int, seed: int = 0) -> list[list[list[int]]]:
 
 
 def make_database(
-    folder: Path, *, model: str, rationality: float, bots: int = 60, trajectories: int = 24
+    folder: Path, *, model: str, rationality: float, bots: int = 60, trajectories: int = 24, learning: bool = True
 ) -> str:
     url = f"sqlite:///{folder / f'analysis-{model}.sqlite'}"
     server = Server(url, free_port())
@@ -55,16 +55,16 @@ def make_database(
             "trajectories": [{"label": f"t{i:02d}", "path": p} for i, p in enumerate(varied_paths(trajectories))],
             "tasks_per_participant": trajectories, "participant_quota": 1000,
         }  # fmt: skip
-        learning = {
+        learning_study = {
             "kind": "learning", "slug": "learn", "environment": "env1", "episodes": 4, "seed": 0,
             "conditions": [{"observer": "human", "runs": 3}, {"observer": "Q-OBS-P", "runs": 6}, {"observer": "Q-L", "runs": 6}],
             "human_feedback": {"judged_episodes": [0, 3], "every_steps": 5}, "tasks_per_participant": 20,
             "participant_quota": 1000,
         }  # fmt: skip
-        for config in (judgement, learning):
+        for config in (judgement, learning_study) if learning else (judgement,):
             r = httpx.post(f"{server.base}/api/v1/admin/studies", json=config, headers=ADMIN, timeout=60)
             assert r.status_code == 201, r.text
-        for slug, n in (("judge", bots), ("learn", 4)):
+        for slug, n in (("judge", bots), ("learn", 4)) if learning else (("judge", bots),):
             subprocess.run(
                 [sys.executable, "-m", "server.cli", "bots", "--url", server.base, "--study", slug,
                  "--participants", str(n), "--model", model, "--rationality", str(rationality), "--lapse", "0.02",
@@ -72,7 +72,7 @@ def make_database(
                 cwd=ROOT, check=True, capture_output=True, timeout=600,
             )  # fmt: skip
         # the simulated conditions finish in the background
-        for _ in range(600):
+        for _ in range(600 if learning else 0):
             runs = httpx.get(f"{server.base}/api/v1/admin/studies/learn", headers=ADMIN).json()["runs"]
             if all(r["status"] == "done" for r in runs if r["observer"] != "human"):
                 break

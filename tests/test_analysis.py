@@ -36,6 +36,12 @@ def d_database(tmp_path_factory):
     return make_database(tmp_path_factory.mktemp("d"), model="Q-OBS-D", rationality=D_RATIONALITY, bots=30)
 
 
+@pytest.fixture(scope="module")
+def nearest_database(tmp_path_factory):
+    """Bots that name the goal nearest as the crow flies: a population no model describes."""
+    return make_database(tmp_path_factory.mktemp("n"), model="nearest", rationality=1.0, bots=30, learning=False)
+
+
 def test_tidy_tables_have_the_documented_columns(p_database):
     data = load_study(p_database, "judge")
     assert list(data.guesses.columns[: len(GUESS_COLUMNS)]) == list(GUESS_COLUMNS)
@@ -67,6 +73,9 @@ def test_q_obs_p_bots_recover_their_rationality_and_model(p_database):
         > p["rationality_low"]
     )
     assert p["lapse"] < 0.1  # the bots lapse 2 % of the time
+    # the absolute fit does not reject the true model
+    assert p["gof_p"] > 0.01 and p["gof_p_bootstrap"] > 0.01
+    assert p["gof_df"] == p["gof_groups"] * (3 - 1) - 2 and p["identified"] and p["tied_with"] == ""
 
 
 def test_q_obs_d_bots_make_q_obs_d_rank_first(d_database):
@@ -75,6 +84,55 @@ def test_q_obs_d_bots_make_q_obs_d_rank_first(d_database):
     assert (
         models.loc["Q-OBS-D", "rationality_low"] <= D_RATIONALITY <= models.loc["Q-OBS-D", "rationality_high"]
     )
+    assert models.loc["Q-OBS-D", "gof_p"] > 0.01 and models.loc["Q-OBS-D", "gof_p_bootstrap"] > 0.01
+    assert models.loc["Q-OBS-L", "gof_p_bootstrap"] < 0.01
+
+
+def test_a_population_that_follows_no_model_is_flagged_by_the_absolute_fit(nearest_database):
+    models = compare_models(load_study(nearest_database, "judge").guesses).set_index("model")
+    # some model still ranks first, but none describes these people
+    assert models["rank"].min() == 1
+    assert (models["gof_p"] < 1e-3).all() and (models["gof_p_bootstrap"] < 1e-2).all()
+    assert (models["deviance"] > 1.3 * models["gof_df"]).all()
+
+
+def test_participants_excluded_by_attention_checks_are_left_out(p_database, tmp_path):
+    import shutil
+    import sqlite3
+
+    path = tmp_path / "excluded.sqlite"
+    shutil.copy(p_database.removeprefix("sqlite:///"), path)
+    url = f"sqlite:///{path}"
+    with sqlite3.connect(path) as con:
+        study = con.execute("select id from studies where slug = 'judge'").fetchone()[0]
+        ids = [r[0] for r in con.execute("select id from participants where study_id = ? order by id limit 3", (study,))]
+        con.execute(f"update participants set status = 'excluded' where id in ({','.join('?' * len(ids))})", ids)
+    guesses = load_study(url, "judge").guesses
+    assert guesses["excluded"].sum() == 3 * 24
+    assert compare_models(guesses)["n"].eq(60 * 24 - 3 * 24).all()
+    assert compare_models(guesses, include_excluded=True)["n"].eq(60 * 24).all()
+    out = tmp_path / "report"
+    for flag, n in (([], 60 * 24 - 3 * 24), (["--include-excluded"], 60 * 24)):
+        proc = subprocess.run([sys.executable, "-m", "server.cli", "analyze", "--db", url, "--out", str(out),
+                               "--study", "judge", *flag], cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        report = (out / "report.md").read_text()
+        assert "72 answers about the goal from 3 participants excluded by the attention checks" in report
+        assert int(_table(report, "### Human guesses against the model observers")[0]["n"]) == n
+
+
+def test_analyze_refuses_a_missing_database_and_creates_nothing(tmp_path):
+    missing = tmp_path / "typo" / "legibility.sqlite"
+    proc = subprocess.run([sys.executable, "-m", "server.cli", "analyze", "--db", f"sqlite:///{missing}",
+                           "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "no database at" in proc.stderr and str(missing) in proc.stderr
+    assert not missing.exists() and not missing.parent.exists() and not (tmp_path / "out").exists()
+    empty = tmp_path / "empty.sqlite"
+    empty.write_bytes(b"")
+    proc = subprocess.run([sys.executable, "-m", "server.cli", "analyze", "--db", f"sqlite:///{empty}",
+                           "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "not a study database" in proc.stderr
 
 
 def test_statistics_agree_with_scipy_on_the_same_arrays(p_database):
@@ -121,11 +179,13 @@ def test_report_numbers_equal_the_functions(p_database, tmp_path):
     report = (out / "report.md").read_text()
     for figure in (
         "judge-calibration.png",
+        "judge-residuals.png",
         "judge-human-vs-model.png",
         "learn-legibility.png",
         "learn-learning-curves.png",
     ):
         assert (out / figure).read_bytes()[:4] == b"\x89PNG"
+        assert b"<svg" in (out / figure.replace(".png", ".svg")).read_bytes()[:2000]
         assert f"({figure})" in report
     models = compare_models(load_study(p_database, "judge").guesses)
     table = _table(report.split("## judge")[1], "### Human guesses against the model observers")
@@ -138,6 +198,9 @@ def test_report_numbers_equal_the_functions(p_database, tmp_path):
             "log_likelihood",
             "aic",
             "brier",
+            "deviance",
+            "gof_p",
+            "gof_p_bootstrap",
         ):
             value = np.inf if row[column] == "unbounded above" else float(row[column])
             assert value == pytest.approx(expected[column], rel=1e-5)
@@ -171,7 +234,23 @@ def test_notebooks_run_top_to_bottom(p_database, name, monkeypatch):
     assert time.monotonic() - started < 60
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
+    images = [o for o in outputs if "image/png" in o.get("data", {})]
+    assert len(images) >= (2 if name == "paper_reproduction" else 4)  # every figure is shown
     if name == "paper_reproduction":
         assert any("0.388" in str(o.get("data", {}).get("text/plain", "")) for o in outputs)
     else:
         assert any("Q-OBS-P" in str(o.get("data", {}).get("text/plain", "")) for o in outputs)
+
+
+def test_the_notebook_without_a_database_says_so_and_creates_nothing(tmp_path, monkeypatch):
+    from nbclient.exceptions import CellExecutionError
+
+    notebook = nbformat.read(ROOT / "analysis" / "notebooks" / "human_vs_model.ipynb", as_version=4)
+    missing = tmp_path / "data" / "legibility.sqlite"
+    monkeypatch.setenv("LEGIBILITY_ANALYSIS_DB", f"sqlite:///{missing}")
+    monkeypatch.setenv("PYTHONPATH", str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    with pytest.raises(CellExecutionError) as error:
+        NotebookClient(notebook, timeout=120, kernel_name="python3",
+                       resources={"metadata": {"path": str(tmp_path)}}).execute()  # fmt: skip
+    assert "MissingDatabase" in str(error.value) and "no database at" in str(error.value)
+    assert not missing.parent.exists()
