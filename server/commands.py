@@ -106,6 +106,7 @@ def cmd_bots(args: argparse.Namespace) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> None:
+    from server.codebook import codebook_table
     from server.db import Database
     from server.errors import ApiError
     from server.export import export_tables, payments_table
@@ -124,6 +125,7 @@ def cmd_export(args: argparse.Namespace) -> None:
         raise CliError(f"--study: {exc.message}") from None
     finally:
         db.dispose()
+    tables["codebook"] = codebook_table(payments=args.payments)  # what every column means
     written = []
     for name, frame in tables.items():
         path = out / f"{name}.{args.format}"

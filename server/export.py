@@ -2,7 +2,8 @@
 
 Participants appear only by their random ``public_id``; recruitment-platform
 ids are in the separate payments table. Pilot participants are left out
-unless asked for.
+unless asked for. Every export carries ``codebook.csv`` (``server.codebook``),
+the definition the tables are built from.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from server.codebook import CODEBOOK, PAYMENTS, codebook_table
 from server.models import (
     Condition,
     Episode,
@@ -31,43 +33,11 @@ from server.models import (
 )
 from server.studies import get_study
 
-#: The tables of an export and their columns (fixed, documented in the README).
-TABLES: dict[str, list[str]] = {
-    "conditions": ["condition", "observer", "runs"],
-    "runs": [
-        "run", "condition", "observer", "index", "seed", "status", "episode", "step", "steps_trained",
-        "final_legibility", "final_reached", "final_trajectory", "withdrawn_updates",
-    ],
-    "episodes": [
-        "run", "condition", "episode", "length", "terminated", "trajectory", "greedy_reached",
-        "greedy_legibility", "greedy_trajectory",
-    ],
-    "snippets": [
-        "snippet", "kind", "mode", "label", "position", "run", "condition", "episode", "prefix_steps",
-        "cells", "trajectory", "target_goal", "guesses", "target_guesses", "status", "o_hat", "reused_from",
-        "created_at", "resolved_at",
-    ],
-    "participants": [
-        "participant", "status", "pilot", "consented_at", "completed_at", "practice_done", "tasks_done",
-        "attention_done", "attention_failed", "questionnaire_done",
-    ],
-    "responses": [
-        "response_id", "participant", "pilot", "snippet", "kind", "mode", "run", "condition", "episode",
-        "prefix_steps", "goal", "shown_index", "target_goal", "correct", "counted", "confidence",
-        "response_time_ms", "stop_step", "stop_time_ms", "client_shown_at", "client_answered_at",
-        "focus_lost", "created_at",
-    ],
-    "feedback": [
-        "run", "condition", "seq", "episode", "step", "o_hat", "source", "snippet", "guesses",
-        "withdrawn_guesses",
-    ],
-    "questionnaire": ["participant", "question_id", "answer"],
-    "refusals": ["at"],
-}  # fmt: skip
-PAYMENT_COLUMNS = [
-    "participant", "external_id", "external_study", "external_session", "status", "pilot", "receipt",
-    "completed_at",
-]  # fmt: skip
+#: The tables of an export and their columns, from the codebook (one definition).
+TABLES: dict[str, list[str]] = {name: [c.name for c in columns] for name, columns in CODEBOOK.items()}
+PAYMENT_COLUMNS = [c.name for c in PAYMENTS]
+#: Practice and attention snippets are known-answer items: they never resolve.
+KNOWN_ANSWER = ("practice", "attention")
 
 
 def _iso(value: Any) -> Any:
@@ -151,7 +121,26 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         rows["questionnaire"].append([participants[a.participant_id].public_id, a.question_id, a.answer])
     for refusal in session.scalars(select(Refusal).where(Refusal.study_id == study.id)):
         rows["refusals"].append([_iso(refusal.at)])
+    _known_answer_counts(rows)
     return {name: pd.DataFrame(rows[name], columns=columns) for name, columns in TABLES.items()}
+
+
+def _known_answer_counts(rows: dict[str, list[list[Any]]]) -> None:
+    """Practice and attention snippets never count guesses (they train nothing): give
+    them the answers they got, the right ones among them, and status known_answer."""
+    snippet, kind, guesses, target, status = (
+        TABLES["snippets"].index(c) for c in ("snippet", "kind", "guesses", "target_guesses", "status")
+    )
+    r_snippet, r_correct = (TABLES["responses"].index(c) for c in ("snippet", "correct"))
+    answers: dict[int, list[int]] = {}
+    for response in rows["responses"]:
+        counts = answers.setdefault(response[r_snippet], [0, 0])
+        counts[0] += 1
+        counts[1] += bool(response[r_correct])
+    for row in rows["snippets"]:
+        if row[kind] in KNOWN_ANSWER:
+            row[guesses], row[target] = answers.get(row[snippet], [0, 0])
+            row[status] = "known_answer"
 
 
 def payments_table(session: Session, *, slug: str, include_pilot: bool = False) -> pd.DataFrame:
@@ -184,6 +173,7 @@ def export_zip(session: Session, *, slug: str, include_pilot: bool = False) -> b
         )
         for name, frame in export_tables(session, slug=slug, include_pilot=include_pilot).items():
             archive.writestr(f"{name}.csv", frame.to_csv(index=False))
+        archive.writestr("codebook.csv", codebook_table().to_csv(index=False))
     return buffer.getvalue()
 
 
@@ -193,4 +183,5 @@ def export_json(session: Session, *, slug: str, include_pilot: bool = False) -> 
     return {
         "study": {"slug": study.slug, "kind": study.kind, "config": study.config},
         **{name: json.loads(frame.to_json(orient="records")) for name, frame in tables.items()},
+        "codebook": json.loads(codebook_table().to_json(orient="records")),
     }

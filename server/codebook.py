@@ -1,0 +1,170 @@
+"""The data dictionary of an export: every table's columns, in order, with type,
+unit and meaning. ``server.export`` builds its tables from these definitions and
+ships them as ``codebook.csv``, so the two cannot disagree.
+
+Conventions used throughout: a cell is ``[row, col]``, row 0 at the top, col 0 at
+the left; a goal index is 0-based into the study environment's ``goals`` (in
+``study.json``; the target is ``target``, index 0 for the presets); times are ISO
+8601 in UTC; JSON columns hold JSON text.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pandas as pd
+
+
+@dataclass(frozen=True)
+class Column:
+    name: str
+    type: str
+    """integer, number, boolean, string, datetime (ISO 8601, UTC) or json (JSON text)."""
+    description: str
+    unit: str = ""
+
+
+#: A goal index, as the codebook says it everywhere.
+_GOAL = "0-based index into the environment's goals (study.json), not the position on the screen"
+_CELLS = "JSON list of cells [row, col] (row 0 at the top, col 0 at the left) from the start"
+
+CODEBOOK: dict[str, tuple[Column, ...]] = {
+    "conditions": (
+        Column("condition", "string", "Condition name (unique in the study; defaults to its observer)"),
+        Column("observer", "string", "Who gives O-hat: human, Q-L, Q-OBS-D, Q-OBS-P or Q-OBS-L"),
+        Column("runs", "integer", "Learning runs in the condition", "runs"),
+    ),
+    "runs": (
+        Column("run", "integer", "Run id (key; referenced by episodes, snippets, responses, feedback)"),
+        Column("condition", "string", "The run's condition"),
+        Column("observer", "string", "The condition's observer"),
+        Column("index", "integer", "Run number in the study: its random stream is (seed, index)"),
+        Column("seed", "integer", "Root seed of the study's random numbers"),
+        Column("status", "string", "waiting (for a snippet's guesses), running or done"),
+        Column("episode", "integer", "Current episode, 0-based", "episodes"),
+        Column("step", "integer", "Current step within the episode, 0-based", "steps"),
+        Column("steps_trained", "integer", "Q-updates applied so far", "steps"),
+        Column("final_legibility", "number", "Legibility lambda of the final greedy rollout; empty if it "
+               "does not reach the target or the run is not done", "0-1"),
+        Column("final_reached", "boolean", "The final greedy rollout reaches the target (empty until done)"),
+        Column("final_trajectory", "json", f"The final greedy rollout: {_CELLS}"),
+        Column("withdrawn_updates", "integer", "Updates that used guesses of participants who later withdrew"),
+    ),
+    "episodes": (
+        Column("run", "integer", "Run id"),
+        Column("condition", "string", "The run's condition"),
+        Column("episode", "integer", "Episode number, 0-based", "episodes"),
+        Column("length", "integer", "Steps taken in the episode", "steps"),
+        Column("terminated", "boolean", "The episode ended on the target (false: truncated at max_steps)"),
+        Column("trajectory", "json", f"The training episode: {_CELLS}"),
+        Column("greedy_reached", "boolean", "The greedy rollout after this episode reaches the target"),
+        Column("greedy_legibility", "number", "Lambda of that greedy rollout; empty if it does not reach "
+               "the target (averages over this column are over reaching runs only)", "0-1"),
+        Column("greedy_trajectory", "json", f"The greedy rollout after this episode: {_CELLS}"),
+    ),
+    "snippets": (
+        Column("snippet", "integer", "Snippet id (key; referenced by responses and feedback)"),
+        Column("kind", "string", "learning (a prefix of a run's episode), judgement (a prefix of a fixed "
+               "trajectory), practice or attention (known-answer items: not data about the agent)"),
+        Column("mode", "string", "prefix (the prefix is shown) or stop (played until the participant stops it)"),
+        Column("label", "string", "Judgement: the trajectory's label; practice/attention: the item's label"),
+        Column("position", "integer", "Order of a practice or attention item; judgement: the trajectory index"),
+        Column("run", "integer", "Run id of a learning snippet (empty otherwise)"),
+        Column("condition", "string", "Condition of a learning snippet (empty otherwise)"),
+        Column("episode", "integer", "Episode of a learning snippet, 0-based", "episodes"),
+        Column("prefix_steps", "integer", "K: steps shown (cells - 1)", "steps"),
+        Column("cells", "json", f"The cells shown: {_CELLS}"),
+        Column("trajectory", "json", f"Judgement: the whole trajectory this is a prefix of: {_CELLS}"),
+        Column("target_goal", "integer", f"The right answer: {_GOAL}"),
+        Column("guesses", "integer", "Counted guesses (learning, judgement); practice and attention rows: "
+               "every answer given", "answers"),
+        Column("target_guesses", "integer", "Of those, the ones naming the target", "answers"),
+        Column("status", "string", "open, resolved (enough guesses), fallback (deadline passed: a model "
+               "answered); practice and attention rows: known_answer (they never resolve)"),
+        Column("o_hat", "number", "O-hat given to the learner: share of guesses naming the target (or the "
+               "fallback model's value); empty until resolved and for other kinds", "0-1"),
+        Column("reused_from", "integer", "Snippet whose guesses were reused for this identical prefix"),
+        Column("created_at", "datetime", "When the snippet was published"),
+        Column("resolved_at", "datetime", "When it was resolved or fell back"),
+    ),
+    "participants": (
+        Column("participant", "string", "Random public id (platform ids only in payments)"),
+        Column("status", "string", "active, completed, excluded (failed max_failures attention checks; its "
+               "later answers are not counted) or withdrawn (answers deleted)"),
+        Column("pilot", "boolean", "A pilot participant (left out of exports unless asked for)"),
+        Column("consented_at", "datetime", "Consent time"),
+        Column("completed_at", "datetime", "Completion time"),
+        Column("practice_done", "integer", "Practice items answered", "items"),
+        Column("tasks_done", "integer", "Learning or judgement tasks answered", "tasks"),
+        Column("attention_done", "integer", "Attention checks answered", "items"),
+        Column("attention_failed", "integer", "Attention checks answered wrongly", "items"),
+        Column("questionnaire_done", "boolean", "The questionnaire was submitted"),
+    ),
+    "responses": (
+        Column("response_id", "string", "Client-made id of the answer (resending it is harmless)"),
+        Column("participant", "string", "Public id of the participant"),
+        Column("pilot", "boolean", "The participant is a pilot"),
+        Column("snippet", "integer", "Snippet id answered"),
+        Column("kind", "string", "The snippet's kind: learning, judgement, practice or attention"),
+        Column("mode", "string", "prefix or stop"),
+        Column("run", "integer", "Run id of a learning snippet"),
+        Column("condition", "string", "Condition of a learning snippet"),
+        Column("episode", "integer", "Episode of a learning snippet, 0-based", "episodes"),
+        Column("prefix_steps", "integer", "K of the snippet (stop mode: of the whole trajectory played)", "steps"),
+        Column("goal", "integer", f"The goal chosen: {_GOAL}"),
+        Column("shown_index", "integer", "Position of the chosen goal on this participant's screen (goal "
+               "order and colours are shuffled per participant), 0-based"),
+        Column("target_goal", "integer", f"The right answer: {_GOAL}"),
+        Column("correct", "boolean", "goal == target_goal"),
+        Column("counted", "boolean", "The guess counted towards its snippet (a learning or judgement snippet "
+               "still open, the participant active or completed); false for practice and attention"),
+        Column("confidence", "integer", "Confidence if asked", "1-7 Likert"),
+        Column("response_time_ms", "number", "Time from the snippet shown to the answer (client clock)", "ms"),
+        Column("stop_step", "integer", "Stop mode: the step at which the participant stopped the playback", "steps"),
+        Column("stop_time_ms", "number", "Stop mode: time to the stop", "ms"),
+        Column("client_shown_at", "string", "Client timestamp when shown, as sent"),
+        Column("client_answered_at", "string", "Client timestamp when answered, as sent"),
+        Column("focus_lost", "boolean", "The page lost focus during the task"),
+        Column("created_at", "datetime", "Server time the answer was stored"),
+    ),
+    "feedback": (
+        Column("run", "integer", "Run id"),
+        Column("condition", "string", "The run's condition"),
+        Column("seq", "integer", "0-based index of the update in the run (replay order)"),
+        Column("episode", "integer", "Episode, 0-based", "episodes"),
+        Column("step", "integer", "K of the judged prefix (1-based step within the episode)", "steps"),
+        Column("o_hat", "number", "O-hat applied at this update (reward r + beta O-hat)", "0-1"),
+        Column("source", "string", "participant (people's guesses) or model:<observer> (a fallback model)"),
+        Column("snippet", "integer", "Snippet whose guesses gave O-hat (empty for model feedback)"),
+        Column("guesses", "integer", "Guesses behind this O-hat", "answers"),
+        Column("withdrawn_guesses", "integer", "Of those, guesses of participants who later withdrew", "answers"),
+    ),
+    "questionnaire": (
+        Column("participant", "string", "Public id of the participant"),
+        Column("question_id", "string", "The question's id in the study config"),
+        Column("answer", "string", "The answer as given (Likert: 1-7 as text)"),
+    ),
+    "refusals": (Column("at", "datetime", "When a visitor declined consent (nothing else is kept)"),),
+}  # fmt: skip
+
+#: The payments table (only with ``--payments``: it holds platform ids).
+PAYMENTS: tuple[Column, ...] = (
+    Column("participant", "string", "Public id of the participant"),
+    Column("external_id", "string", "Platform participant id (PROLIFIC_PID)"),
+    Column("external_study", "string", "Platform study id (STUDY_ID)"),
+    Column("external_session", "string", "Platform session id (SESSION_ID)"),
+    Column("status", "string", "The participant's status"),
+    Column("pilot", "boolean", "A pilot participant"),
+    Column("receipt", "string", "Completion receipt shown to the participant"),
+    Column("completed_at", "datetime", "Completion time"),
+)
+
+#: Columns of codebook.csv.
+CODEBOOK_COLUMNS = ("table", "column", "type", "unit", "description")
+
+
+def codebook_table(*, payments: bool = False) -> pd.DataFrame:
+    """The data dictionary as a table: one row per column of every exported table."""
+    tables = dict(CODEBOOK) | ({"payments": PAYMENTS} if payments else {})
+    rows = [(t, c.name, c.type, c.unit, c.description) for t, columns in tables.items() for c in columns]
+    return pd.DataFrame(rows, columns=list(CODEBOOK_COLUMNS))
