@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
+from matplotlib.colors import to_rgb
 from matplotlib.lines import Line2D
 
 from legibility.colours import condition_colour
@@ -117,7 +118,9 @@ def draw_trajectories(
 def trajectory_figure(env: Environment, sessions: pd.DataFrame, *, count: int = 5) -> plt.Figure:
     """Five best and five worst learned trajectories per algorithm (successful sessions)."""
     algorithms = list(dict.fromkeys(sessions["algorithm"]))
-    fig, axes = plt.subplots(2, len(algorithms), figsize=(2.8 * len(algorithms), 7.0), squeeze=False)
+    fig, axes = plt.subplots(
+        2, len(algorithms), figsize=(2.8 * len(algorithms), 7.8), squeeze=False, layout="constrained"
+    )
     others: list[str] = []
     for j, alg in enumerate(algorithms):
         ok = sessions[(sessions["algorithm"] == alg) & sessions["reached"]]
@@ -135,9 +138,14 @@ def trajectory_figure(env: Environment, sessions: pd.DataFrame, *, count: int = 
             )
             ax.set_title(f"{alg}: {title} {len(part)}", fontsize=9)
     fig.suptitle(f"{env.name}: learned greedy trajectories (successful sessions)", fontsize=11)
-    fig.legend(handles=goal_key(), loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.legend(handles=goal_key(), loc="outside lower center", ncol=4, fontsize=8, frameon=False)
     return fig
+
+
+def _luminance(colour: str) -> float:
+    """Relative luminance (sRGB weights): whether white or black text reads on it."""
+    r, g, b = to_rgb(colour)
+    return 0.2126 * r + 0.7152 * g + 0.0722 * b
 
 
 def legibility_bar_figure(summary: pd.DataFrame, *, baseline: str = "Q-L") -> plt.Figure:
@@ -167,8 +175,9 @@ def legibility_bar_figure(summary: pd.DataFrame, *, baseline: str = "Q-L") -> pl
             mark = significance_mark(float(p))
             if mark and np.isfinite(m):
                 ax.text(xi, m + s + 0.015, mark, ha="center", va="bottom", fontsize=8)
+            dark = np.isfinite(m) and m > 0.25 and _luminance(colours[xi]) < 0.45
             ax.text(xi, 0.015, f"n={k}/{n}", ha="center", va="bottom", fontsize=6.5, rotation=90,
-                    color="white" if np.isfinite(m) and m > 0.25 else "#333333")  # fmt: skip
+                    color="white" if dark else "#222222")  # fmt: skip
         ax.set_xticks(x, part["algorithm"], rotation=30, fontsize=8)
         ax.set_ylim(0, 1.1)
         ax.set_title(str(env_name), fontsize=10)
