@@ -19,10 +19,13 @@ OUTCOME_COLUMNS = (
 )  # fmt: skip
 
 
-def learning_outcomes(trajectories: pd.DataFrame, *, baseline: str | None = None) -> pd.DataFrame:
+def learning_outcomes(
+    trajectories: pd.DataFrame, *, baseline: str | None = None, env: str = "study"
+) -> pd.DataFrame:
     """Per condition: success rate, legibility of successful runs, feedback share from
     people, and the Mann-Whitney test against ``baseline`` (default: the Q-L
-    condition if there is one, else the first condition)."""
+    condition if there is one, else the first condition). ``env`` names the
+    study's environment for the summary (e.g. the preset the runs learned in)."""
     if trajectories.empty:
         return pd.DataFrame(columns=list(OUTCOME_COLUMNS))
     conditions = list(dict.fromkeys(trajectories["condition"]))
@@ -32,7 +35,7 @@ def learning_outcomes(trajectories: pd.DataFrame, *, baseline: str | None = None
     paths = trajectories["trajectory"]
     sessions = pd.DataFrame(
         {
-            "env": "study",
+            "env": env,
             "algorithm": trajectories["condition"],
             "session": trajectories["run"],
             "seed": np.nan,

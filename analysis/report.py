@@ -147,7 +147,7 @@ def analyze_study(
             numbers["stop"] = stops
             lines += ["### Stop when you know", "", markdown_table(stops), ""]
     if data.kind in ("learning", "simulation") and len(data.trajectories):
-        outcomes = learning_outcomes(data.trajectories)
+        outcomes = learning_outcomes(data.trajectories, env=data.env.name)
         numbers["outcomes"] = outcomes
         lines += ["### Learning outcomes", "", "Final greedy trajectories; legibility over the runs that reach "
                   f"the target; two-sided Mann-Whitney U against {outcomes['baseline'].iloc[0]}, Holm-adjusted "

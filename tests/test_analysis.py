@@ -39,7 +39,7 @@ def d_database(tmp_path_factory):
 @pytest.fixture(scope="module")
 def nearest_database(tmp_path_factory):
     """Bots that name the goal nearest as the crow flies: a population no model describes."""
-    return make_database(tmp_path_factory.mktemp("n"), model="nearest", rationality=1.0, bots=30, learning=False)
+    return make_database(tmp_path_factory.mktemp("n"), model="nearest", rationality=1.0, bots=60, learning=False)
 
 
 def test_tidy_tables_have_the_documented_columns(p_database):

@@ -173,3 +173,31 @@ def test_calibration_bins_have_counts_and_clopper_pearson_intervals():
     ci = stats.binomtest(2, 8).proportion_ci(confidence_level=0.95, method="exact")
     assert cal.loc[0, "human_low"] == pytest.approx(ci.low) and cal.loc[0, "human_high"] == pytest.approx(ci.high)
     assert cal["mean_model_p"].tolist() == pytest.approx([0.5, 0.9])
+
+
+def test_analysis_and_bots_use_the_core_model_with_the_studys_sigma(app_client, database_url):
+    from analysis.data import load_study
+    from server.bots import goal_beliefs
+    from tests.helpers import Participant, create, learning_config
+
+    create(app_client, learning_config(parameters={"sigma": 0.5}, conditions=[{"observer": "human", "runs": 1}]))
+    p = Participant(app_client, "study")
+    task = p.task()
+    assert p.answer(task, goal=0).status_code == 200
+    data = load_study(database_url, "study")
+    assert data.sigma == 0.5
+    row = data.guesses.iloc[0]
+    env, cells = data.env, task["task"]["cells"]
+    d = env.goal_distances[env.index(tuple(cells[-1]))].astype(float)
+    np.testing.assert_array_equal(row["features_Q-OBS-D"], -0.5 * d)  # not the DESIGN's default 0.3
+    np.testing.assert_array_equal(row["features_Q-OBS-P"], goal_utilities(env, cells, "Q-OBS-P"))
+    assert row["p_target_Q-OBS-D"] == pytest.approx(np.exp(-0.5 * d[0]) / np.exp(-0.5 * d).sum(), rel=1e-12)
+    # the bots' belief is the same softmax of the same utilities, over the goals as displayed
+    shown = [env.goals.index(tuple(g["cell"])) for g in task["task"]["goals"]]
+    belief = goal_beliefs(task["task"], model="Q-OBS-D", rationality=2.0, sigma=0.5)
+    np.testing.assert_allclose(belief, softmax(-0.5 * d[shown], 2.0), rtol=1e-12)
+    # nearest: the goal nearest as the crow flies takes all the belief (ties split)
+    here = np.array(cells[-1], dtype=float)
+    crow = [np.hypot(*(np.array(g["cell"]) - here)) for g in task["task"]["goals"]]
+    nearest = goal_beliefs(task["task"], model="nearest", rationality=1.0)
+    assert nearest[int(np.argmin(crow))] == pytest.approx(1.0 / sum(np.isclose(crow, min(crow))))
