@@ -312,8 +312,11 @@ def goodness_of_fit(
     deviance = float(_deviance(o, e).item())
     df = len(table) * (n_goals - 1) - 2
     p_value = float(stats.chi2.sf(deviance, df)) if df > 0 else float("nan")
-    group_of = pd.Index(table["group"]).get_indexer(labels)
-    simulated = _bootstrap_deviances(p, group_of, e, seed=seed)
+    # one row per prefix: its P(g) (the same for all its guesses), guesses and group
+    first = ~guesses["prefix"].duplicated().to_numpy()
+    sizes = guesses.groupby("prefix", sort=False)["prefix"].size().to_numpy()
+    group_of = pd.Index(table["group"]).get_indexer(labels[first])
+    simulated = _bootstrap_deviances(p[first], sizes, group_of, e, seed=seed)
     p_bootstrap = float((1 + np.sum(simulated >= deviance - 1e-9)) / (1 + len(simulated)))
     pooled = int(
         guesses.loc[pd.Series(labels, index=guesses.index).str.startswith("pool "), "prefix"].nunique()
@@ -328,19 +331,19 @@ def _deviance(o: np.ndarray, e: np.ndarray) -> np.ndarray:
     return 2 * terms.sum(axis=(-2, -1))
 
 
-def _bootstrap_deviances(p: np.ndarray, group_of: np.ndarray, e: np.ndarray, *, seed: int) -> np.ndarray:
-    """Deviances of BOOTSTRAP data sets: one choice per guess drawn from its P(g)."""
+def _bootstrap_deviances(
+    p: np.ndarray, sizes: np.ndarray, group_of: np.ndarray, e: np.ndarray, *, seed: int
+) -> np.ndarray:
+    """Deviances of BOOTSTRAP data sets: each prefix's counts drawn from
+    Multinomial(its guesses, its P(g)), then summed into the test's groups."""
     rng = np.random.default_rng(seed)
-    cumulative = np.cumsum(p, axis=1)
+    indicator = np.zeros((len(e), len(p)))
+    indicator[group_of, np.arange(len(p))] = 1.0
     out = np.empty(BOOTSTRAP)
     for start in range(0, BOOTSTRAP, 100):  # in chunks, to bound memory on large studies
-        draws = rng.random((min(100, BOOTSTRAP - start), len(p), 1))
-        choice = np.minimum((draws > cumulative[None]).sum(axis=2), p.shape[1] - 1)
-        counts = np.zeros((len(draws), len(e) * p.shape[1]))
-        flat = group_of[None, :] * p.shape[1] + choice
-        for b in range(len(draws)):
-            counts[b] = np.bincount(flat[b], minlength=counts.shape[1])
-        out[start : start + len(draws)] = _deviance(counts.reshape(len(draws), len(e), p.shape[1]), e[None])
+        b = min(100, BOOTSTRAP - start)
+        counts = rng.multinomial(sizes, p / p.sum(axis=1, keepdims=True), size=(b, len(p)))  # [b, P, G]
+        out[start : start + b] = _deviance(np.einsum("kp,bpg->bkg", indicator, counts), e[None])
     return out
 
 

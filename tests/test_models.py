@@ -201,3 +201,13 @@ def test_analysis_and_bots_use_the_core_model_with_the_studys_sigma(app_client, 
     crow = [np.hypot(*(np.array(g["cell"]) - here)) for g in task["task"]["goals"]]
     nearest = goal_beliefs(task["task"], model="nearest", rationality=1.0)
     assert nearest[int(np.argmin(crow))] == pytest.approx(1.0 / sum(np.isclose(crow, min(crow))))
+
+
+def test_the_bootstrap_p_matches_the_exact_distribution_of_the_deviance():
+    # one prefix, P = (1/2, 1/2), 10 guesses, 8 name goal 0: G^2 = 2 [8 ln(8/5) + 2 ln(2/5)];
+    # exactly, P(G^2 >= that) = P(X <= 2 or X >= 8) for X ~ Bin(10, 1/2) = 2 (1 + 10 + 45) / 1024
+    frame = guesses([[0.0, 0.0]] * 10, [0] * 8 + [1] * 2)
+    gof = goodness_of_fit(frame, "M", 1.0, 0.0)
+    assert gof.deviance == pytest.approx(2 * (8 * np.log(8 / 5) + 2 * np.log(2 / 5)))
+    assert gof.df < 1 and np.isnan(gof.p_value)  # no chi^2 reference with one prefix and two parameters
+    assert gof.p_bootstrap == pytest.approx(2 * 56 / 1024, abs=0.03)
