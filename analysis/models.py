@@ -437,6 +437,11 @@ def compare_models(
             "note": [f.note for f in fits],
         }
     )
+    rejected = frame["gof_p_bootstrap"] < 0.05
+    frame.loc[rejected, "note"] = [
+        "; ".join(filter(None, ["absolute fit rejected (bootstrap p < 0.05): the model does not describe "
+                                "these guesses", n])) for n in frame.loc[rejected, "note"]
+    ]  # fmt: skip
     frame["delta_aic"] = frame["aic"] - frame["aic"].min()
     weights = np.exp(-frame["delta_aic"] / 2)
     frame["akaike_weight"] = weights / weights.sum()

@@ -237,10 +237,13 @@ def calibration_figure(cal: pd.DataFrame) -> plt.Figure:
 
 
 def curves_figure(curves: pd.DataFrame) -> plt.Figure:
+    """Per trajectory: the share of people naming g* and the Q-OBS-P model's P(g*) at
+    each prefix length asked."""
     labels = list(dict.fromkeys(curves["label"]))
     cols = min(4, len(labels))
     rows = int(np.ceil(len(labels) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.6 * rows + 0.6), squeeze=False, sharey=True)
+    height = 2.4 * rows + 0.7
+    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, height), squeeze=False)
     for ax, label in zip(axes.flat, labels, strict=False):
         part = curves[curves["label"] == label].sort_values("prefix_length")
         ax.plot(part["prefix_length"], part["human_p_target"], marker="o", color=condition_colour("human"),
@@ -250,13 +253,16 @@ def curves_figure(curves: pd.DataFrame) -> plt.Figure:
         ax.set_ylim(0, 1)
         ax.set_title(str(label)[:40], fontsize=8)
         ax.set_xlabel("prefix steps", fontsize=8)
+        ax.tick_params(labelsize=7)
     for ax in axes[:, 0]:
         ax.set_ylabel("P(g* | prefix)", fontsize=8)
     for ax in list(axes.flat)[len(labels) :]:
         ax.axis("off")
     handles, names = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, names, loc="lower center", ncol=2, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.6 / (2.6 * rows + 0.6), 1, 1))
+    # fixed margins: tight or constrained layout costs seconds per panel on large studies
+    fig.subplots_adjust(left=0.08, right=0.98, top=1 - 0.35 / height, bottom=0.75 / height, hspace=0.55,
+                        wspace=0.3)  # fmt: skip
     return fig
 
 

@@ -51,13 +51,13 @@ def save_figure(fig: plt.Figure, path: str | Path, *, dpi: int = 150) -> list[Pa
     written = []
     for fmt in FIGURE_FORMATS:
         written.append(base.with_suffix(f".{fmt}"))
-        fig.savefig(written[-1], dpi=dpi, bbox_inches="tight")
+        fig.savefig(written[-1], dpi=dpi)  # layouts are fixed by each figure: no costly "tight" bbox
     return written
 
 
-def goal_key() -> list[Line2D]:
-    """Legend handles for what the grid shows: target, alternative goals, start, walls."""
-    return [
+def goal_key(*, walls: bool = True) -> list[Line2D]:
+    """Legend handles for what the grid shows: target, alternative goals, start (and walls)."""
+    handles = [
         Line2D([], [], marker="*", color=GOAL_COLOUR, linestyle="", markersize=11, label="target goal"),
         Line2D(
             [],
@@ -72,6 +72,7 @@ def goal_key() -> list[Line2D]:
         Line2D([], [], marker="$S$", color=GOAL_COLOUR, linestyle="", markersize=8, label="start"),
         Line2D([], [], marker="s", color=WALL_COLOUR, linestyle="", markersize=8, label="wall"),
     ]
+    return handles if walls else handles[:-1]
 
 
 def draw_grid(ax: Axes, env: Environment) -> None:
@@ -138,7 +139,7 @@ def trajectory_figure(env: Environment, sessions: pd.DataFrame, *, count: int = 
             )
             ax.set_title(f"{alg}: {title} {len(part)}", fontsize=9)
     fig.suptitle(f"{env.name}: learned greedy trajectories (successful sessions)", fontsize=11)
-    fig.legend(handles=goal_key(), loc="outside lower center", ncol=4, fontsize=8, frameon=False)
+    fig.legend(handles=goal_key(walls=bool(env.walls)), loc="outside lower center", ncol=4, fontsize=8, frameon=False)
     return fig
 
 

@@ -76,6 +76,7 @@ def test_q_obs_p_bots_recover_their_rationality_and_model(p_database):
     # the absolute fit does not reject the true model
     assert p["gof_p"] > 0.01 and p["gof_p_bootstrap"] > 0.01
     assert p["gof_df"] == p["gof_groups"] * (3 - 1) - 2 and p["identified"] and p["tied_with"] == ""
+    assert "absolute fit rejected" not in p["note"]
 
 
 def test_q_obs_d_bots_make_q_obs_d_rank_first(d_database):
@@ -94,6 +95,7 @@ def test_a_population_that_follows_no_model_is_flagged_by_the_absolute_fit(neare
     assert models["rank"].min() == 1
     assert (models["gof_p"] < 1e-3).all() and (models["gof_p_bootstrap"] < 1e-2).all()
     assert (models["deviance"] > 1.3 * models["gof_df"]).all()
+    assert models["note"].str.startswith("absolute fit rejected").all()
 
 
 def test_participants_excluded_by_attention_checks_are_left_out(p_database, tmp_path):

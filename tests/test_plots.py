@@ -54,7 +54,7 @@ def test_trajectory_figure_has_a_key_and_the_condition_colour():
     )  # fmt: skip
     fig = trajectory_figure(env, sessions)
     key = [t.get_text() for legend in fig.legends for t in legend.get_texts()]
-    assert key == ["target goal", "alternative goal", "start", "wall"]
+    assert key == ["target goal", "alternative goal", "start"]  # env1 has no walls: no wall in the key
     lines = [line for line in fig.axes[0].get_lines() if line.get_label().startswith("λ")]
     assert lines and mcolors.to_hex(lines[0].get_color()) == condition_colour("Q-OBS-P").lower()
     plt.close(fig)
