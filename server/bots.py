@@ -8,9 +8,9 @@ rationality 1 being the model itself); with ``model="Q-OBS-D"``
 u_g = -sigma d(q, g). ``model="nearest"`` follows no model of the analysis:
 it names the goal nearest to the agent as the crow flies (walls ignored),
 ties split evenly - a heuristic population for testing the absolute fit.
-With probability ``lapse`` a bot picks uniformly instead. Response times are log-normal. In stop-when-you-know
-tasks it stops at the first point where its belief in one goal reaches
-``stop_confidence``.
+With probability ``lapse`` a bot picks uniformly instead. Response times are
+log-normal. In stop-when-you-know tasks it stops at the first point where its
+belief in one goal reaches ``stop_confidence``.
 
 A bot keeps every answer until the server acknowledges it and resends it
 with the same ``response_id`` after any network error, so a server that is
