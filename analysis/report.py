@@ -30,7 +30,7 @@ from analysis.models import (
     residuals,
 )
 from analysis.outcomes import learning_outcomes
-from legibility.colours import condition_colour
+from legibility.colours import condition_colour, condition_colours
 from legibility.plots import legibility_bar_figure, save_figure
 from server.db import Database
 from server.models import Study
@@ -280,13 +280,14 @@ def learning_curves(episodes: pd.DataFrame) -> pd.DataFrame:
 
 def learning_curves_figure(data: StudyData) -> plt.Figure:
     curves = learning_curves(data.episodes)
-    observers = data.trajectories.groupby("condition")["observer"].first()
+    observers = data.trajectories.groupby("condition", sort=False)["observer"].first()
+    colours = condition_colours([(str(c), str(o)) for c, o in observers.items()])
     fig, axes = plt.subplots(
         3, 1, figsize=(6.4, 7.2), sharex=True, gridspec_kw={"height_ratios": [2, 1.2, 1]}
     )
     others: list[str] = []
     for condition, part in curves.groupby("condition", sort=False):
-        colour = condition_colour(str(observers.get(condition, condition)), others=others)
+        colour = colours.get(str(condition)) or condition_colour(str(condition), others=others)
         x = part["episode"].to_numpy()
         mean, sem = part["mean_legibility"].to_numpy(), part["sem"].to_numpy()
         axes[0].plot(x, mean, color=colour, label=str(condition), marker="." if len(x) < 30 else None)

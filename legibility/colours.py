@@ -8,6 +8,8 @@ listed here take the remaining colours in a fixed order.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 #: The observer (or condition) name -> its colour, everywhere.
 CONDITION_COLOURS: dict[str, str] = {
     "Q-L": "#000000",
@@ -36,3 +38,21 @@ def condition_colour(name: str, *, others: list[str] | None = None) -> str:
     if name not in others:
         others.append(name)
     return OTHER_COLOURS[others.index(name) % len(OTHER_COLOURS)]
+
+
+def condition_colours(conditions: Sequence[tuple[str, str]]) -> dict[str, str]:
+    """The colours of a study's conditions, given as (name, observer) pairs in study order.
+
+    A condition is coloured by its name when that is a listed one, else by its
+    observer when no other condition of the study shares that observer, else by
+    its name (two Q-OBS-P conditions with other shapings get two colours). The
+    dashboard and the analysis figures both use this, so a condition has the
+    same colour in both.
+    """
+    observers = [observer for _, observer in conditions]
+    others: list[str] = []
+    out = {}
+    for name, observer in conditions:
+        key = name if name in CONDITION_COLOURS or observers.count(observer) > 1 else observer
+        out[name] = condition_colour(key, others=others)
+    return out

@@ -10,7 +10,7 @@ from pydantic import TypeAdapter
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
 
-from legibility.colours import CONDITION_COLOURS, condition_colour
+from legibility.colours import condition_colours as legibility_condition_colours
 from server.errors import ApiError, not_found
 from server.models import (
     Condition,
@@ -173,15 +173,9 @@ def participant_counts(session: Session, study_ids: list[int]) -> dict[int, dict
 
 
 def condition_colours(conditions: list[Condition]) -> dict[int, str]:
-    """Each condition's colour (legibility.colours): by its name when that is a known
-    observer's, else by its observer when no other condition shares it, else by name."""
-    observers = [c.observer for c in conditions]
-    others: list[str] = []
-    colours = {}
-    for c in conditions:
-        key = c.name if c.name in CONDITION_COLOURS or observers.count(c.observer) > 1 else c.observer
-        colours[c.id] = condition_colour(key, others=others)
-    return colours
+    """Each condition's colour, by ``legibility.colours.condition_colours``'s rule."""
+    by_name = legibility_condition_colours([(c.name, c.observer) for c in conditions])
+    return {c.id: by_name[c.name] for c in conditions}
 
 
 def list_studies(session: Session) -> list[dict[str, Any]]:
