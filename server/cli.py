@@ -283,11 +283,11 @@ def cmd_plan(args: argparse.Namespace) -> None:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     if args.figure:
-        from legibility.plots import plan_figure, plt
+        from legibility.plots import plan_figure, plt, save_figure
 
         fig = plan_figure(plan)
         Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(args.figure, dpi=110)
+        save_figure(fig, args.figure)
         plt.close(fig)
     if args.json:
         print_json(_plan_json(plan))
@@ -409,7 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shaping", choices=["paper", "cost"], default="paper",
                    help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
     p.add_argument("--tasks-per-participant", type=int, default=20)
-    p.add_argument("--figure", help="draw the curves into this image file (PNG, SVG or PDF)")
+    p.add_argument("--figure", help="draw the curves here, as PNG and SVG (the suffix is replaced)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_plan)
 

@@ -29,6 +29,7 @@ def test_plan_json_curves_and_figure(tmp_path):
         if s["guesses_to_target"] is not None:
             assert s["participants_to_target"] == -(-s["guesses_to_target"] // 20)
     assert figure.stat().st_size > 10_000 and figure.read_bytes()[:4] == b"\x89PNG"
+    assert b"<svg" in figure.with_suffix(".svg").read_bytes()[:400]
 
 
 def test_plan_text_output_names_the_target():
