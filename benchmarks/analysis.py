@@ -59,7 +59,7 @@ def build(url: str, participants: int, guesses: int, seed: int = 0) -> None:
         session.execute(
             insert(Participant),
             [
-                {"public_id": secrets.token_hex(8), "study_id": study.id, "token_hash": secrets.token_hex(32),
+                {"public_id": secrets.token_hex(8), "study_id": study.id,
                  "goal_order": list(range(env.n_goals)), "palette": ["#000"] * env.n_goals,
                  "receipt": secrets.token_hex(6), "consented_at": now, "status": "completed", "pilot": False,
                  "practice_done": 0, "tasks_done": guesses, "attention_done": 0, "attention_failed": 0,

@@ -8,12 +8,15 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
+import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy.exc import IntegrityError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from swagger_ui_bundle import swagger_ui_path
 
 from server.db import Database
 from server.errors import ApiError
@@ -30,9 +33,37 @@ CONTENT_SECURITY_POLICY = (
 )
 
 
+#: The API documentation: Swagger UI from the swagger-ui-bundle package; it sets inline styles.
+DOCS_CONTENT_SECURITY_POLICY = (
+    "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
+    "connect-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
+)
+#: API answers are data, never a document to render.
+API_CONTENT_SECURITY_POLICY = "default-src 'none'; frame-ancestors 'none'"
+
+
+def _security_headers(path: str) -> list[tuple[bytes, bytes]]:
+    if path.startswith(("/s/", "/admin", "/static/")) or path == "/":
+        policy = CONTENT_SECURITY_POLICY
+    elif path.startswith("/docs"):
+        policy = DOCS_CONTENT_SECURITY_POLICY
+    elif path.startswith("/api/") or path == "/openapi.json":
+        policy = API_CONTENT_SECURITY_POLICY
+    else:
+        return []
+    headers = [
+        (b"content-security-policy", policy.encode()),
+        (b"x-content-type-options", b"nosniff"),
+        (b"referrer-policy", b"no-referrer"),
+    ]
+    if path.startswith("/api/"):
+        headers.append((b"cache-control", b"no-store"))
+    return headers
+
+
 class SecurityHeaders:
-    """Content-Security-Policy on the pages, no caching of API answers (a plain ASGI
-    middleware: Starlette's BaseHTTPMiddleware costs more per request)."""
+    """Content-Security-Policy and nosniff on pages, docs and API answers; no caching of
+    API answers (a plain ASGI middleware: Starlette's BaseHTTPMiddleware costs more per request)."""
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -41,16 +72,7 @@ class SecurityHeaders:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        path: str = scope["path"]
-        extra: list[tuple[bytes, bytes]] = []
-        if path.startswith(("/s/", "/admin", "/static/")):
-            extra = [
-                (b"content-security-policy", CONTENT_SECURITY_POLICY.encode()),
-                (b"x-content-type-options", b"nosniff"),
-                (b"referrer-policy", b"no-referrer"),
-            ]
-        elif path.startswith("/api/"):
-            extra = [(b"cache-control", b"no-store")]
+        extra = _security_headers(scope["path"])
 
         async def send_with_headers(message: Message) -> None:
             if message["type"] == "http.response.start" and extra:
@@ -58,6 +80,79 @@ class SecurityHeaders:
             await send(message)
 
         await self.app(scope, receive, send_with_headers)
+
+
+#: Largest request body per route family (bytes); anything longer is refused with 413
+#: before it is parsed. Documented in the README.
+BODY_LIMITS: tuple[tuple[str, int], ...] = (
+    ("/api/v1/admin/", 4 * 1024 * 1024),  # study configs with their trajectories
+    ("/api/v1/participant/questionnaire", 512 * 1024),
+    ("/api/v1/", 16 * 1024),  # joins, answers, withdrawals: a few hundred bytes each
+)
+DEFAULT_BODY_LIMIT = 16 * 1024
+
+
+def body_limit(path: str) -> int:
+    return next((limit for prefix, limit in BODY_LIMITS if path.startswith(prefix)), DEFAULT_BODY_LIMIT)
+
+
+class BodyTooLarge(StarletteHTTPException):
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"the request body is larger than this route accepts ({limit} bytes)")
+
+
+class BodyLimit:
+    """Refuses a request body over its route family's limit with 413, before parsing it:
+    a declared Content-Length is checked first, and streamed bytes are counted."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = body_limit(scope["path"])
+        declared = dict(scope.get("headers", [])).get(b"content-length")
+        if declared is not None and (not declared.isdigit() or int(declared) > limit):
+            await _too_large(limit, scope, send)
+            return
+        received = 0
+        started = False
+
+        async def counting_receive() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > limit:
+                    raise BodyTooLarge(limit)
+            return message
+
+        async def watching_send(message: Message) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, counting_receive, watching_send)
+        except BodyTooLarge:
+            if started:
+                raise
+            await _too_large(limit, scope, send)
+
+
+async def _too_large(limit: int, scope: Scope, send: Send) -> None:
+    body = orjson.dumps(
+        {"error": "body_too_large", "message": f"the request body is larger than this route accepts ({limit} bytes)"}
+    )
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    await send({"type": "http.response.start", "status": 413, "headers": headers + _security_headers(scope["path"])})
+    await send({"type": "http.response.body", "body": body})
+
+
+#: The ``error`` of a refusal Starlette raises itself (no route, wrong method, ...).
+HTTP_ERRORS = {404: "not_found", 405: "method_not_allowed", 413: "body_too_large"}
 
 
 def _field(loc: tuple[Any, ...]) -> str:
@@ -84,7 +179,11 @@ def install_error_handlers(app: FastAPI) -> None:
         errors = []
         for err in exc.errors():
             msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
-            errors.append({"field": _field(tuple(err.get("loc", ()))), "message": msg})
+            field = _field(tuple(err.get("loc", ())))
+            if field != "body" and msg.startswith(field):
+                # the check named the exact place already (e.g. "practice[0].path[1]: ...")
+                field, _, msg = msg.partition(": ")
+            errors.append({"field": field, "message": msg})
         first = errors[0] if errors else {"field": "body", "message": "invalid"}
         # model-level checks already name their field in the message
         message = first["message"] if first["field"] == "body" else f"{first['field']}: {first['message']}"
@@ -101,8 +200,28 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _http(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
         return JSONResponse(
             status_code=exc.status_code,
-            content={"error": "http_error", "message": str(exc.detail)},
+            content={"error": HTTP_ERRORS.get(exc.status_code, "http_error"), "message": str(exc.detail)},
             headers=getattr(exc, "headers", None),
+        )
+
+    @app.exception_handler(IntegrityError)
+    async def _conflict(_request: Request, _exc: IntegrityError) -> JSONResponse:
+        # Two requests raced for one unique row (e.g. two devices asking at once); the
+        # loser changed nothing, and repeating the request gives the settled answer.
+        return JSONResponse(
+            status_code=409,
+            content={"error": "conflict", "message": "a simultaneous request changed this; please retry"},
+        )
+
+    @app.exception_handler(OperationalError)
+    async def _busy(_request: Request, exc: OperationalError) -> JSONResponse:
+        text = str(exc.orig).lower()
+        if "lock" not in text and "deadlock" not in text and "busy" not in text:
+            raise exc
+        return JSONResponse(
+            status_code=503,
+            content={"error": "busy", "message": "the server is busy; please retry shortly"},
+            headers={"Retry-After": "1"},
         )
 
 
@@ -133,6 +252,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="Participants' goal guesses train learners live; simulated observers substitute for them.",
         version="0.1.0",
         lifespan=lifespan,
+        docs_url=None,  # served below from local files: no CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     install_error_handlers(app)
@@ -145,6 +266,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     # ------------------------------------------------------------- web pages
     app.mount("/static", StaticFiles(directory=WEB), name="static")
+    install_docs(app)
 
     @app.get("/s/{slug}", include_in_schema=False)
     def participant_page(slug: str) -> FileResponse:
@@ -159,4 +281,43 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return Response(status_code=204)
 
     app.add_middleware(SecurityHeaders)
+    app.add_middleware(BodyLimit)  # outermost: nothing reads a body it refuses
     return app
+
+
+DOCS_PAGE = """<!doctype html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<title>Legibility study server - API</title>
+<link rel="stylesheet" href="/docs/assets/swagger-ui.css">
+</head>
+<body>
+<div id="swagger-ui"></div>
+<script src="/docs/assets/swagger-ui-bundle.js"></script>
+<script src="/docs/init.js"></script>
+</body>
+</html>
+"""
+DOCS_INIT = """window.ui = SwaggerUIBundle({
+  url: "/openapi.json",
+  dom_id: "#swagger-ui",
+  deepLinking: true,
+  presets: [SwaggerUIBundle.presets.apis],
+  layout: "BaseLayout",
+});
+"""
+
+
+def install_docs(app: FastAPI) -> None:
+    """/docs: Swagger UI from the swagger-ui-bundle package, so it works offline and
+    under a CSP without inline scripts."""
+    app.mount("/docs/assets", StaticFiles(directory=str(swagger_ui_path)), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        return HTMLResponse(DOCS_PAGE)
+
+    @app.get("/docs/init.js", include_in_schema=False)
+    def docs_init() -> Response:
+        return Response(DOCS_INIT, media_type="text/javascript")

@@ -174,10 +174,11 @@ async def run_bot(index: int, config: BotConfig, client: httpx.AsyncClient) -> B
             got = await _call(
                 client, "GET", "/api/v1/participant/task", headers=headers, patience=config.patience
             )
-            if got.status_code == 401:  # the token was rotated by a resume: join again
+            if got.status_code == 401:  # the token is not known: resume this attempt by its SESSION_ID
                 rejoined = await _call(
                     client, "POST", f"/api/v1/studies/{config.study}/participants",
-                    json={"consent": True, "PROLIFIC_PID": external}, patience=config.patience,
+                    json={"consent": True, "PROLIFIC_PID": external, "STUDY_ID": config.study,
+                          "SESSION_ID": f"s{index}"}, patience=config.patience,
                 )  # fmt: skip
                 headers = {"Authorization": f"Bearer {rejoined.json()['token']}"}
                 continue

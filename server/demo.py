@@ -32,7 +32,8 @@ DEMO_LEARNING = {
     },
     "tasks_per_participant": 15,
     "ask_confidence": True,
-    "practice": [{"path": [[8, 4], [7, 4], [7, 5], [6, 5], [6, 6], [5, 6], [4, 6], [3, 6], [3, 7]], "goal": 0}],
+    # practice never names the target: its answer would give every learning task away
+    "practice": [{"path": [[8, 4], [8, 3], [7, 3], [7, 2], [6, 2], [5, 2], [4, 2], [3, 2], [3, 1]], "goal": 1}],
     "attention_checks": {
         "items": [{"path": [[8, 4], [7, 4], [6, 4], [6, 3], [5, 3], [4, 3], [4, 2], [3, 2], [3, 1]], "goal": 1}],
         "every": 6,

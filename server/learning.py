@@ -72,6 +72,12 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
                 advance(session, run=run, learner=learner, observer="human", config=config, now=now)
 
 
+def _ends_on_goal(env: Environment, snippet: LearnerSnippet) -> bool:
+    """A prefix that ends on a goal gives the answer away: people are not asked about it
+    (the fallback observer answers, and the feedback row names it as the source)."""
+    return tuple(env.cell(snippet.indices[-1])) in env.goals
+
+
 def _observer_of(session: Session, run: Run) -> str:
     return session.scalar(select(Condition.observer).where(Condition.id == run.condition_id)) or "human"
 
@@ -95,7 +101,9 @@ def advance(
     while not learner.done and (max_steps is None or taken < max_steps):
         snippet = learner.propose()
         assert snippet is not None
-        if model is None and policy.judges(snippet.episode, snippet.steps):
+        if model is None and policy.judges(snippet.episode, snippet.steps) and not _ends_on_goal(
+            learner.env, snippet
+        ):
             key = prefix_key(learner.env, list(snippet.cells))
             earlier = (
                 _reusable(session, study_id=run.study_id, key=key)
@@ -151,6 +159,8 @@ _REUSABLE = (
         Snippet.kind == "learning",
         Snippet.prefix_key == bindparam("key"),
         Snippet.status == "resolved",
+        # a withdrawn participant's guesses train nothing new: the prefix is judged afresh
+        Snippet.withdrawn_guesses == 0,
     )
     .order_by(Snippet.id)
     .limit(1)

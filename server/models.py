@@ -136,6 +136,8 @@ class Snippet(Base):
     guesses: Mapped[int] = mapped_column(default=0)
     target_guesses: Mapped[int] = mapped_column(default=0)
     status: Mapped[str] = mapped_column(String(16), default="open")  # open | resolved | fallback
+    withdrawn_guesses: Mapped[int] = mapped_column(default=0, server_default="0")
+    """Guesses behind ``o_hat`` whose participant withdrew: such a prefix is never reused."""
     o_hat: Mapped[float | None]
     reused_from_id: Mapped[int | None] = mapped_column(ForeignKey("snippets.id", ondelete="SET NULL"))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -151,7 +153,6 @@ class Participant(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     public_id: Mapped[str] = mapped_column(String(32), unique=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
-    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     status: Mapped[str] = mapped_column(String(16), default="active")
     """active | completed | excluded | withdrawn."""
     pilot: Mapped[bool] = mapped_column(default=False)
@@ -169,6 +170,20 @@ class Participant(Base):
 
     # Every request of a participant needs their study: load it in the same query.
     study: Mapped[Study] = relationship(lazy="joined", innerjoin=True)
+
+
+class ParticipantToken(Base):
+    """A bearer token of a participation (only its hash). Every join and resume adds
+    one, and none is revoked by a later one: each device keeps its own."""
+
+    __tablename__ = "participant_tokens"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class Identity(Base):

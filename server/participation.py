@@ -13,18 +13,20 @@ import secrets
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, bindparam, exists, func, select, update
+from sqlalchemy import and_, bindparam, exists, func, or_, select, update
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
 from legibility.environment import Environment
-from server.errors import ApiError, not_found
+from server.db import advisory_lock
+from server.errors import ApiError
 from server.learning import resolve_snippet
 from server.models import (
     Assignment,
     Feedback,
     Identity,
     Participant,
+    ParticipantToken,
     QuestionnaireAnswer,
     Refusal,
     Response,
@@ -40,7 +42,7 @@ from server.schemas import (
     ResponseRequest,
     StudyBase,
 )
-from server.studies import study_config
+from server.studies import get_study, study_config
 
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.
 PALETTE = ["#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"]
@@ -78,7 +80,11 @@ def _active_leases(now: Any) -> Any:
 
 # Statements every request runs, built once (constructing and keying them per call
 # costs more than executing them).
-_BY_TOKEN = select(Participant).where(Participant.token_hash == bindparam("token_hash"))
+_BY_TOKEN = (
+    select(Participant)
+    .join(ParticipantToken, ParticipantToken.participant_id == Participant.id)
+    .where(ParticipantToken.token_hash == bindparam("token_hash"))
+)
 _CURRENT_LEASE = (
     select(Assignment)
     .where(Assignment.participant_id == bindparam("participant_id"), _lease_active(bindparam("now")))
@@ -87,6 +93,12 @@ _CURRENT_LEASE = (
 )
 _RESPONSE_BY_ID = select(Response).where(Response.response_id == bindparam("response_id"))
 _ASSIGNMENT_BY_PUBLIC_ID = select(Assignment).where(Assignment.public_id == bindparam("public_id"))
+_LOCK_SNIPPET = (
+    select(Snippet)
+    .where(Snippet.id == bindparam("snippet_id"))
+    .with_for_update()
+    .execution_options(populate_existing=True)
+)
 _NEXT_LEARNING_SNIPPET = (
     select(Snippet)
     .where(
@@ -103,10 +115,16 @@ _NEXT_LEARNING_SNIPPET = (
 
 
 # ------------------------------------------------------------------------ join
-def join(session: Session, *, slug: str, request: JoinRequest, now: datetime) -> dict[str, Any]:
-    study = session.scalars(select(Study).where(Study.slug == slug)).first()
-    if study is None:
-        raise not_found(f"study {slug!r}")
+def join(
+    session: Session, *, slug: str, request: JoinRequest, token: str | None, now: datetime
+) -> dict[str, Any]:
+    """Join a study, or resume the participation this attempt proves is its own.
+
+    Joins of one study are serialised (and, in an exclusive group, joins of one
+    external id across the group), so the quota and the one-participation rules
+    hold however many server processes take joins at once.
+    """
+    study = get_study(session, slug)
     if study.kind == "simulation":
         raise ApiError(409, "not_open", "this study holds simulated results and takes no participants")
     if not request.consent:
@@ -114,19 +132,22 @@ def join(session: Session, *, slug: str, request: JoinRequest, now: datetime) ->
         return {"status": "declined"}
     if study.status != "active":
         raise ApiError(409, "study_paused", "the study is paused; please try again later")
+    config = study_config(study)
     external = request.PROLIFIC_PID
+    if external is None and config.external_id_required:
+        raise ApiError(
+            422, "external_id_required", "PROLIFIC_PID: this study takes part through its recruitment platform"
+        )
+    # Fixed lock order (group and id first, then the study): no two joins deadlock.
+    if external and study.exclusive_group:
+        advisory_lock(session, f"join-group:{study.exclusive_group}:{external}")
+    advisory_lock(session, f"join-study:{study.id}")
     if external:
         identity = session.scalars(
             select(Identity).where(Identity.study_id == study.id, Identity.external_id == external)
         ).first()
         if identity is not None:
-            participant = session.get(Participant, identity.participant_id)
-            assert participant is not None
-            if participant.status == "withdrawn":
-                raise ApiError(409, "withdrawn", "this participation was withdrawn")
-            token = secrets.token_urlsafe(32)
-            participant.token_hash = hash_token(token)
-            return _joined(participant, token, resumed=True)
+            return _resume(session, identity, request=request, token=token, now=now)
         if study.exclusive_group:
             taken = session.scalar(
                 select(exists().where(
@@ -136,11 +157,7 @@ def join(session: Session, *, slug: str, request: JoinRequest, now: datetime) ->
             )  # fmt: skip
             if taken:
                 raise ApiError(409, "already_participated", "you already took part in a related study")
-    config = study_config(study)
-    count = session.scalar(
-        select(func.count()).select_from(Participant).where(Participant.study_id == study.id)
-    )
-    if (count or 0) >= config.participant_quota:
+    if _slots_held(session, study, config, now) >= config.participant_quota:
         raise ApiError(409, "study_full", "the study has all the participants it needs")
     env = config.env()
     order = list(range(env.n_goals))
@@ -148,11 +165,9 @@ def join(session: Session, *, slug: str, request: JoinRequest, now: datetime) ->
     palette = PALETTE[: max(env.n_goals, 1)] if env.n_goals <= len(PALETTE) else PALETTE * env.n_goals
     palette = palette[: env.n_goals]
     _rng.shuffle(palette)
-    token = secrets.token_urlsafe(32)
     participant = Participant(
         public_id=secrets.token_hex(8),
         study_id=study.id,
-        token_hash=hash_token(token),
         pilot=study.pilot,
         goal_order=order,
         palette=palette,
@@ -173,7 +188,63 @@ def join(session: Session, *, slug: str, request: JoinRequest, now: datetime) ->
                 created_at=now,
             )
         )
-    return _joined(participant, token, resumed=False)
+    return _joined(participant, _new_token(session, participant, now), resumed=False)
+
+
+def _resume(
+    session: Session, identity: Identity, *, request: JoinRequest, token: str | None, now: datetime
+) -> dict[str, Any]:
+    """The same attempt again (its SESSION_ID, or a token it holds): a new token, the old ones kept.
+
+    The external id alone proves nothing: it travels in URLs.
+    """
+    participant = session.get(Participant, identity.participant_id)
+    assert participant is not None
+    same_session = identity.external_session is not None and identity.external_session == request.SESSION_ID
+    holds_token = token is not None and session.scalar(
+        select(exists().where(
+            ParticipantToken.participant_id == participant.id,
+            ParticipantToken.token_hash == hash_token(token),
+        ))
+    )  # fmt: skip
+    if not (same_session or holds_token):
+        raise ApiError(
+            409,
+            "attempt_mismatch",
+            "this id already takes part in the study from another attempt; continue on the device "
+            "where you started, or open the study's link from your recruitment platform there",
+        )
+    if participant.status == "withdrawn":
+        raise ApiError(409, "withdrawn", "this participation was withdrawn")
+    return _joined(participant, _new_token(session, participant, now), resumed=True)
+
+
+def _new_token(session: Session, participant: Participant, now: datetime) -> str:
+    token = secrets.token_urlsafe(32)
+    session.add(ParticipantToken(participant_id=participant.id, token_hash=hash_token(token), created_at=now))
+    return token
+
+
+def quota_lease_seconds(config: StudyBase) -> float:
+    """How long a joined participant holds a slot without answering anything."""
+    return config.human_feedback.lease_seconds if isinstance(config, LearningStudyConfig) else 300.0
+
+
+def _slots_held(session: Session, study: Study, config: StudyBase, now: datetime) -> int:
+    """Participants who hold a quota slot: completed, or active and working (they answered
+    something, or joined less than one task lease ago). Withdrawn and excluded
+    participants, and joins that never answered within the lease, free theirs."""
+    cutoff = now - timedelta(seconds=quota_lease_seconds(config))
+    answered = (Participant.tasks_done + Participant.practice_done + Participant.attention_done) > 0
+    working = and_(Participant.status == "active", or_(answered, Participant.consented_at > cutoff))
+    return (
+        session.scalar(
+            select(func.count())
+            .select_from(Participant)
+            .where(Participant.study_id == study.id, or_(Participant.status == "completed", working))
+        )
+        or 0
+    )
 
 
 def _joined(participant: Participant, token: str, *, resumed: bool) -> dict[str, Any]:
@@ -242,7 +313,7 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
 def _lease(
     session: Session, snippet: Snippet, participant: Participant, config: StudyBase, now: datetime
 ) -> Assignment:
-    lease_seconds = config.human_feedback.lease_seconds if isinstance(config, LearningStudyConfig) else 300.0
+    lease_seconds = quota_lease_seconds(config)
     assignment = Assignment(
         public_id=secrets.token_urlsafe(12),
         snippet_id=snippet.id,
@@ -271,7 +342,7 @@ def _known_answer_task(
     if assignment is None:
         assignment = _lease(session, snippet, participant, config, now)
     else:  # a lapsed lease on a known-answer item is simply renewed
-        assignment.expires_at = now + timedelta(seconds=300)
+        assignment.expires_at = now + timedelta(seconds=quota_lease_seconds(config))
         assignment.status = "leased"
     return _task_payload(snippet, assignment, participant, config)
 
@@ -320,8 +391,11 @@ def _task_payload(
     snippet: Snippet, assignment: Assignment, participant: Participant, config: StudyBase
 ) -> dict[str, Any]:
     env = config.env()
+    # An attention check looks like any other task: same kind, mode and lease.
+    kind = "practice" if snippet.kind == "practice" else config.kind
+    mode = snippet.mode if snippet.kind in ("learning", "judgement") else getattr(config, "mode", "prefix")
     cells = [list(c) for c in snippet.cells]
-    if snippet.mode == "stop" and cells and tuple(cells[-1]) in env.goals:
+    if mode == "stop" and cells and tuple(cells[-1]) in env.goals:
         cells = cells[:-1]  # the last cell would name the goal outright
     goals = [
         {"index": i, "cell": list(env.goals[goal]), "colour": participant.palette[i]}
@@ -331,8 +405,8 @@ def _task_payload(
         "status": "task",
         "task": {
             "id": assignment.public_id,
-            "kind": snippet.kind,
-            "mode": snippet.mode,
+            "kind": kind,
+            "mode": mode,
             "grid": _grid(env),
             "goals": goals,
             "cells": cells,
@@ -352,10 +426,19 @@ def _grid(env: Environment) -> dict[str, Any]:
     }
 
 
+def attention_checks_shown(config: StudyBase) -> int:
+    """How many attention checks a participant who does every task sees (see next_task)."""
+    checks = config.attention_checks
+    if not checks:
+        return 0
+    return min(len(checks.items), (config.tasks_per_participant - 1) // checks.every)
+
+
 def _progress(participant: Participant, config: StudyBase) -> dict[str, int]:
+    # Attention checks count as tasks here, so the progress bar does not single them out.
     return {
-        "done": participant.tasks_done,
-        "total": config.tasks_per_participant,
+        "done": participant.tasks_done + participant.attention_done,
+        "total": config.tasks_per_participant + attention_checks_shown(config),
         "practice_done": participant.practice_done,
         "practice_total": len(config.practice),
     }
@@ -422,13 +505,16 @@ def submit_response(
             "invalid_request",
             f"goal: {body.goal} is not one of the {len(participant.goal_order)} goals shown",
         )
-    snippet = session.get(Snippet, assignment.snippet_id)
-    assert snippet is not None
+    # Locked before its guesses are counted: concurrent answers to one snippet queue
+    # here, so it never collects more guesses than it needs, and once resolved (its
+    # O-hat applied) it is never changed again.
+    snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": assignment.snippet_id}).one()
     goal = participant.goal_order[body.goal]
     correct = goal == snippet.target_goal
     counted = (
         snippet.kind in ("learning", "judgement") and participant.status in ("active", "completed")
         and snippet.status == "open"
+        and (snippet.kind == "judgement" or snippet.guesses < snippet.guesses_needed)
     )  # fmt: skip
     response = Response(
         participant_id=participant.id,
@@ -522,17 +608,32 @@ def answer_questionnaire(
 
 # ------------------------------------------------------------------- withdrawal
 def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
-    """Delete the participant's answers; flag every update that used them."""
+    """Delete the participant's answers; flag every update that used them.
+
+    A guess on a learning snippet still open is taken back (no learner used it;
+    the snippet waits for another guess). On a resolved snippet, the feedback
+    rows that applied it, in its own run and in every run that reused the
+    prefix, are flagged, and the prefix is never reused again.
+    """
     if participant.status == "withdrawn":
         return {"status": "withdrawn", "deleted_responses": 0}
-    responses = session.scalars(select(Response).where(Response.participant_id == participant.id)).all()
+    responses = session.scalars(
+        select(Response).where(Response.participant_id == participant.id).order_by(Response.snippet_id)
+    ).all()
     for response in responses:
         if response.counted and response.kind == "learning":
-            session.execute(
-                update(Feedback)
-                .where(Feedback.snippet_id == response.snippet_id, Feedback.source == "participant")
-                .values(withdrawn_guesses=Feedback.withdrawn_guesses + 1)
-            )
+            # in snippet order, like every other lock taker: concurrent answers queue, never deadlock
+            snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": response.snippet_id}).one()
+            if snippet.status == "open":
+                snippet.guesses -= 1
+                snippet.target_guesses -= int(response.correct)
+            else:
+                snippet.withdrawn_guesses += 1
+                session.execute(
+                    update(Feedback)
+                    .where(Feedback.snippet_id == response.snippet_id, Feedback.source == "participant")
+                    .values(withdrawn_guesses=Feedback.withdrawn_guesses + 1)
+                )
         if response.counted and response.kind == "judgement":
             session.execute(
                 update(Snippet)

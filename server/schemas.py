@@ -2,40 +2,89 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
+from urllib.parse import urlsplit
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
 from legibility.parameters import LearningParameters
 
 ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
 ObserverName = Literal["human", "Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
+#: Longest trajectory a config may give (cells); an episode is at most 10,000 steps anyway.
+MAX_PATH_CELLS = 2_000
 CellList = list[Annotated[list[int], Field(min_length=2, max_length=2)]]
-Slug = Annotated[str, Field(pattern=r"^[a-z0-9][a-z0-9-]{0,62}$")]
+SLUG_PATTERN = r"^[a-z0-9][a-z0-9-]{0,62}$"
+Slug = Annotated[str, Field(pattern=SLUG_PATTERN)]
+#: Largest integer a database column holds on every backend (PostgreSQL's INTEGER).
+MAX_INT32 = 2**31 - 1
+#: Study size limits (documented in the README): what one server can train and store.
+MAX_RUNS = 400
+MAX_RUN_EPISODES = 100_000
+MAX_EPISODE_STEPS = 10_000
+PROLIFIC_HOSTS = ("prolific.com", "prolific.co", "prolific.ac")
 
 
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+def _check_text(value: Any, where: str = "") -> None:
+    """Strings the databases cannot store (NUL; lone surrogates are not UTF-8) are refused."""
+    if isinstance(value, str):
+        if "\x00" in value:
+            raise ValueError(f"{where}contains a NUL character")
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            raise ValueError(f"{where}is not valid Unicode (a lone surrogate)") from None
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            _check_text(key, where)
+            _check_text(item, where)
+    elif isinstance(value, list | tuple):
+        for item in value:
+            _check_text(item, where)
+
+
+class Checked(BaseModel):
+    """Strict types (no "yes" for true, no "0" for 0), finite floats, storable strings."""
+
+    model_config = ConfigDict(strict=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _storable_text(cls, value: Any) -> Any:
+        _check_text(value)
+        return value
+
+
+class Strict(Checked):
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
 class ConditionConfig(Strict):
     name: str | None = Field(None, max_length=64, description="Defaults to the observer's name.")
     observer: ObserverName
-    runs: int = Field(1, ge=1, le=500)
+    runs: int = Field(1, ge=1, le=MAX_RUNS)
 
 
 class HumanFeedbackPolicy(Strict):
     """Which steps of a human condition people judge; the rest use the fallback observer."""
 
-    judged_episodes: Literal["all"] | list[Annotated[int, Field(ge=0)]] = "all"
-    every_steps: int = Field(1, ge=1, description="People judge steps K = 1, 1 + n, 1 + 2n, ...")
+    judged_episodes: Literal["all"] | list[Annotated[int, Field(ge=0, le=MAX_RUN_EPISODES)]] = Field(
+        "all", max_length=10_000
+    )
+    every_steps: int = Field(
+        1, ge=1, le=MAX_EPISODE_STEPS, description="People judge steps K = 1, 1 + n, 1 + 2n, ..."
+    )
     reuse_identical_prefixes: bool = Field(
         True, description="An identical prefix judged before (same environment) reuses its O-hat."
     )
     guesses_per_snippet: int = Field(1, ge=1, le=100)
     deadline_seconds: float | None = Field(
-        None, gt=0, description="After this, a snippet resolves with the guesses it has, or falls back."
+        None,
+        gt=0,
+        le=30 * 86_400,
+        description="After this (at most 30 days), a snippet resolves with the guesses it has, or falls back.",
     )
     fallback_observer: ModelObserverName = "Q-OBS-P"
     lease_seconds: float = Field(120, gt=0, le=86_400, description="How long a participant holds a task.")
@@ -50,51 +99,60 @@ class HumanFeedbackPolicy(Strict):
 class KnownAnswerItem(Strict):
     """A practice or attention-check snippet whose right answer is known."""
 
-    path: CellList = Field(min_length=2)
-    goal: int = Field(ge=0, description="Index (in the environment's goals) of the right answer.")
+    path: CellList = Field(min_length=2, max_length=MAX_PATH_CELLS)
+    goal: int = Field(ge=0, le=MAX_INT32, description="Index (in the environment's goals) of the right answer.")
 
 
 class AttentionChecks(Strict):
     """Known-answer snippets interleaved with the tasks; each is shown once per participant."""
 
-    items: list[KnownAnswerItem] = Field(min_length=1)
-    every: int = Field(5, ge=1, description="One check after every this many tasks.")
-    max_failures: int = Field(2, ge=1, description="Failing this many excludes the participant.")
+    items: list[KnownAnswerItem] = Field(min_length=1, max_length=100)
+    every: int = Field(5, ge=1, le=10_000, description="One check after every this many tasks.")
+    max_failures: int = Field(2, ge=1, le=100, description="Failing this many excludes the participant.")
 
 
 class Question(Strict):
     id: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    text: str
+    text: str = Field(max_length=2_000)
     kind: Literal["text", "likert", "choice"] = "text"
-    options: list[str] | None = None
+    options: list[Annotated[str, Field(max_length=200)]] | None = Field(None, max_length=50)
     required: bool = True
 
 
 class StudyBase(Strict):
     slug: Slug
-    title: str = "Where is the agent going?"
+    title: str = Field("Where is the agent going?", max_length=200)
     environment: str | dict[str, Any] = Field(
         "env1", description="A preset name (env1..env5) or a custom environment object."
     )
     participant_quota: int = Field(100, ge=1, le=100_000)
     tasks_per_participant: int = Field(20, ge=1, le=10_000)
-    consent_text: str = "I agree to take part in this study and that my anonymous answers are stored."
-    instructions_text: str = (
+    consent_text: str = Field(
+        "I agree to take part in this study and that my anonymous answers are stored.", max_length=20_000
+    )
+    instructions_text: str = Field(
         "An agent moves on a grid towards one of the marked goals. Watch it and click the goal "
-        "you think it is heading to."
+        "you think it is heading to.",
+        max_length=20_000,
     )
     completion_url: str | None = Field(
-        None, description="Where participants go when done, e.g. Prolific's URL with the code."
+        None,
+        max_length=2_000,
+        description="Where participants go when done: an http(s) URL; Prolific's must carry {code}.",
     )
-    completion_code: str | None = Field(None, max_length=64)
+    require_external_id: bool | None = Field(
+        None,
+        description="Joins must carry a PROLIFIC_PID. Default: on when completion_url is Prolific's.",
+    )
+    completion_code: str | None = Field(None, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
     ask_confidence: bool = False
     pilot: bool = False
     exclusive_group: str | None = Field(
         None, max_length=64, description="Studies sharing a group are exclusive: one participation."
     )
-    practice: list[KnownAnswerItem] = []
+    practice: list[KnownAnswerItem] = Field([], max_length=50)
     attention_checks: AttentionChecks | None = None
-    questionnaire: list[Question] = []
+    questionnaire: list[Question] = Field([], max_length=100)
 
     @field_validator("environment")
     @classmethod
@@ -114,31 +172,114 @@ class StudyBase(Strict):
             return PRESETS[self.environment]
         return cached_environment(self.environment)
 
-    @model_validator(mode="after")
-    def _known_answers(self) -> StudyBase:
-        env = self.env()
-        items = [("practice", i, item) for i, item in enumerate(self.practice)]
-        if self.attention_checks:
-            items += [("attention_checks.items", i, it) for i, it in enumerate(self.attention_checks.items)]
-        for name, i, item in items:
-            if item.goal >= env.n_goals:
-                raise ValueError(f"{name}[{i}].goal: no goal {item.goal} in the environment")
-            try:
-                env.validate_path(item.path)
-            except ValueError as exc:
-                raise ValueError(f"{name}[{i}].{exc}") from None
-        return self
+    @property
+    def external_id_required(self) -> bool:
+        if self.require_external_id is not None:
+            return self.require_external_id
+        return self.completion_url is not None and _is_prolific(self.completion_url)
+
+    @field_validator("completion_url")
+    @classmethod
+    def _completion_url(cls, value: str | None) -> str | None:
+        if value is None:
+            return value
+        parts = urlsplit(value)
+        if parts.scheme not in ("http", "https") or not parts.hostname or any(c.isspace() for c in value):
+            raise ValueError("expected an http(s) URL such as https://app.prolific.com/submissions/complete?cc={code}")
+        if _is_prolific(value) and "{code}" not in value:
+            raise ValueError("a Prolific completion URL needs the {code} placeholder (e.g. ?cc={code})")
+        return value
+
+    # Environment-dependent checks are field validators (not model ones), so their
+    # errors come with the other fields' errors, each naming its field.
+    @field_validator("practice")
+    @classmethod
+    def _practice(cls, items: list[KnownAnswerItem], info: ValidationInfo) -> list[KnownAnswerItem]:
+        env = _env_of(info)
+        if env is not None:
+            _check_known_answers(env, "practice", items)
+            for i, item in enumerate(items):
+                # every task of a study has the environment's target as its answer: a
+                # practice round answered with it would give every task away
+                if item.goal == env.target:
+                    raise ValueError(
+                        f"practice[{i}].goal: the target goal would be revealed (practice answers are shown); "
+                        "use another goal"
+                    )
+        return items
+
+    @field_validator("attention_checks")
+    @classmethod
+    def _attention(cls, checks: AttentionChecks | None, info: ValidationInfo) -> AttentionChecks | None:
+        env = _env_of(info)
+        if env is not None and checks is not None:
+            _check_known_answers(env, "attention_checks.items", checks.items)
+        return checks
+
+
+def _is_prolific(url: str) -> bool:
+    host = (urlsplit(url).hostname or "").lower()
+    return any(host == h or host.endswith("." + h) for h in PROLIFIC_HOSTS)
+
+
+def _env_of(info: ValidationInfo) -> Environment | None:
+    """The environment validated before this field (None when it was invalid)."""
+    value = info.data.get("environment")
+    if value is None:
+        return None
+    return PRESETS[value] if isinstance(value, str) else cached_environment(value)
+
+
+def _check_known_answers(env: Environment, name: str, items: list[KnownAnswerItem]) -> None:
+    for i, item in enumerate(items):
+        if item.goal >= env.n_goals:
+            raise ValueError(f"{name}[{i}].goal: no goal {item.goal} in the environment")
+        try:
+            env.validate_path(item.path)
+        except ValueError as exc:
+            raise ValueError(f"{name}[{i}].{exc}") from None
 
 
 class LearningStudyConfig(StudyBase):
     kind: Literal["learning"] = "learning"
-    conditions: list[ConditionConfig] = Field(min_length=1)
+    conditions: list[ConditionConfig] = Field(min_length=1, max_length=20)
     episodes: int = Field(120, ge=1, le=10_000)
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_INT32)
     parameters: LearningParameters = Field(
         default_factory=LearningParameters, description="DESIGN section 3 defaults."
     )
     human_feedback: HumanFeedbackPolicy = HumanFeedbackPolicy()
+
+    @field_validator("parameters", mode="before")
+    @classmethod
+    def _parameters(cls, value: Any) -> Any:
+        # a dataclass: strict mode would want an instance, JSON gives an object
+        if isinstance(value, dict):
+            for name, number in value.items():
+                if isinstance(number, bool) or not isinstance(number, int | float):
+                    raise ValueError(f"{name}: expected a number, got {number!r}")
+                if not math.isfinite(number) or abs(number) > 1e6:
+                    raise ValueError(f"{name}: expected a finite number of magnitude at most 1e6")
+            if not 1 <= value.get("max_steps", 1) <= MAX_EPISODE_STEPS:
+                raise ValueError(f"max_steps: expected 1 to {MAX_EPISODE_STEPS}")
+            try:
+                return LearningParameters.from_dict(value)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(str(exc)) from None
+        return value
+
+    @field_validator("human_feedback")
+    @classmethod
+    def _judged_within_episodes(cls, policy: HumanFeedbackPolicy, info: ValidationInfo) -> HumanFeedbackPolicy:
+        episodes = info.data.get("episodes")
+        if episodes is not None and policy.judged_episodes != "all":
+            for i, episode in enumerate(policy.judged_episodes):
+                if episode >= episodes:
+                    raise ValueError(
+                        f"human_feedback.judged_episodes[{i}]: episode {episode} does not exist "
+                        f"(episodes are 0 to {episodes - 1})"
+                    )
+        return policy
 
     @model_validator(mode="after")
     def _unique_condition_names(self) -> LearningStudyConfig:
@@ -146,43 +287,59 @@ class LearningStudyConfig(StudyBase):
         for i, name in enumerate(names):
             if name in names[:i]:
                 raise ValueError(f"conditions[{i}].name: duplicate condition name {name!r}")
+        runs = sum(c.runs for c in self.conditions)
+        if runs > MAX_RUNS:
+            raise ValueError(f"conditions: {runs} runs in all; a study has at most {MAX_RUNS}")
+        if runs * self.episodes > MAX_RUN_EPISODES:
+            raise ValueError(
+                f"episodes: {runs} runs x {self.episodes} episodes = {runs * self.episodes}; "
+                f"a study trains at most {MAX_RUN_EPISODES} episodes in all"
+            )
         return self
 
 
 class TrajectoryItem(Strict):
     label: str | None = Field(None, max_length=128)
-    path: CellList = Field(min_length=2)
+    path: CellList = Field(min_length=2, max_length=MAX_PATH_CELLS)
 
 
 class FromLearningStudy(Strict):
     """Take the final greedy trajectories of a learning study's finished runs."""
 
     study: Slug
-    best: int = Field(2, ge=0, description="The most legible runs per condition.")
-    worst: int = Field(2, ge=0, description="The least legible runs per condition.")
+    best: int = Field(2, ge=0, le=MAX_RUNS, description="The most legible runs per condition.")
+    worst: int = Field(2, ge=0, le=MAX_RUNS, description="The least legible runs per condition.")
 
 
 class JudgementStudyConfig(StudyBase):
     kind: Literal["judgement"] = "judgement"
-    trajectories: list[TrajectoryItem] = []
+    trajectories: list[TrajectoryItem] = Field([], max_length=500)
     from_study: FromLearningStudy | None = None
     mode: Literal["prefix", "stop"] = Field(
         "prefix", description="prefix: show prefixes of chosen lengths; stop: play whole, stop when sure."
     )
     prefix_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(
-        [0.25, 0.5, 0.75], description="Prefix lengths as fractions of each trajectory (prefix mode)."
+        [0.25, 0.5, 0.75],
+        min_length=1,
+        max_length=20,
+        description="Prefix lengths as fractions of each trajectory (prefix mode).",
     )
+
+    @field_validator("trajectories")
+    @classmethod
+    def _trajectories(cls, items: list[TrajectoryItem], info: ValidationInfo) -> list[TrajectoryItem]:
+        env = _env_of(info)
+        for i, item in enumerate(items if env is not None else []):
+            try:
+                env.validate_path(item.path)  # type: ignore[union-attr]
+            except ValueError as exc:
+                raise ValueError(f"trajectories[{i}].{exc}") from None
+        return items
 
     @model_validator(mode="after")
     def _some_trajectories(self) -> JudgementStudyConfig:
         if not self.trajectories and self.from_study is None:
             raise ValueError("trajectories: give trajectories, or from_study, or both")
-        env = self.env()
-        for i, item in enumerate(self.trajectories):
-            try:
-                env.validate_path(item.path)
-            except ValueError as exc:
-                raise ValueError(f"trajectories[{i}].{exc}") from None
         return self
 
 
@@ -190,30 +347,40 @@ StudyConfig = Annotated[LearningStudyConfig | JudgementStudyConfig, Field(discri
 
 
 # ------------------------------------------------------------------ API bodies
-class JoinRequest(BaseModel):
-    model_config = ConfigDict(extra="allow", populate_by_name=True)
+ExternalId = Annotated[str, Field(min_length=1, max_length=128)]
+#: A day: longer times are a broken clock, not a slow participant.
+MAX_MILLISECONDS = 86_400_000.0
+
+
+class JoinRequest(Checked):
+    # Other URL parameters a platform adds are ignored (and stored nowhere).
+    model_config = ConfigDict(extra="ignore", strict=True, allow_inf_nan=False)
 
     consent: bool = Field(description="False records a refusal and nothing else.")
-    PROLIFIC_PID: str | None = Field(None, max_length=128)
-    STUDY_ID: str | None = Field(None, max_length=128)
-    SESSION_ID: str | None = Field(None, max_length=128)
+    PROLIFIC_PID: ExternalId | None = None
+    STUDY_ID: ExternalId | None = None
+    SESSION_ID: ExternalId | None = Field(
+        None, description="Resuming a participation needs the first join's SESSION_ID or a token of it."
+    )
 
 
 class ResponseRequest(Strict):
     response_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
     task_id: str = Field(min_length=1, max_length=64)
-    goal: int = Field(description="Position of the chosen goal in the task's goal list.")
+    goal: int = Field(ge=0, le=1_000, description="Position of the chosen goal in the task's goal list.")
     confidence: int | None = Field(None, ge=1, le=7)
-    response_time_ms: float | None = Field(None, ge=0)
-    stop_step: int | None = Field(None, ge=0)
-    stop_time_ms: float | None = Field(None, ge=0)
+    response_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
+    stop_step: int | None = Field(None, ge=0, le=MAX_EPISODE_STEPS)
+    stop_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
     client_shown_at: str | None = Field(None, max_length=40)
     client_answered_at: str | None = Field(None, max_length=40)
     focus_lost: bool = False
 
 
 class QuestionnaireRequest(Strict):
-    answers: dict[str, str]
+    answers: dict[Annotated[str, Field(max_length=64)], Annotated[str, Field(max_length=5_000)]] = Field(
+        max_length=100
+    )
 
 
 def condition_name(condition: ConditionConfig) -> str:

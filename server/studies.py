@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import secrets
 from datetime import datetime, timedelta
 from typing import Any
@@ -22,7 +23,9 @@ from server.models import (
     Snippet,
     Study,
 )
-from server.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase, StudyConfig
+from server.schemas import SLUG_PATTERN, JudgementStudyConfig, LearningStudyConfig, StudyBase, StudyConfig
+
+SLUG = re.compile(SLUG_PATTERN)
 
 _config_adapter: TypeAdapter[LearningStudyConfig | JudgementStudyConfig] = TypeAdapter(StudyConfig)
 
@@ -46,6 +49,8 @@ def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
 
 
 def get_study(session: Session, slug: str) -> Study:
+    if not SLUG.fullmatch(slug):  # no study has such a slug (and NUL cannot reach PostgreSQL)
+        raise not_found(f"study {slug[:80]!r}")
     study = session.scalars(select(Study).where(Study.slug == slug)).first()
     if study is None:
         raise not_found(f"study {slug!r}")

@@ -33,12 +33,13 @@ def create(client, config: dict[str, Any]) -> dict[str, Any]:
 
 
 class Participant:
-    def __init__(self, client, slug: str, pid: str | None = None) -> None:
+    def __init__(self, client, slug: str, pid: str | None = None, session_id: str | None = None) -> None:
         self.client = client
         self.pid = pid or f"pid-{next(_ids)}"
-        response = client.post(
-            f"/api/v1/studies/{slug}/participants", json={"consent": True, "PROLIFIC_PID": self.pid}
-        )
+        body = {"consent": True, "PROLIFIC_PID": self.pid}
+        if session_id:
+            body["SESSION_ID"] = session_id
+        response = client.post(f"/api/v1/studies/{slug}/participants", json=body)
         assert response.status_code == 200, response.text
         self.joined = response.json()
         self.headers = {"Authorization": f"Bearer {self.joined['token']}"}

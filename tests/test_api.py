@@ -23,6 +23,15 @@ def db_of(client):
     return client.app.state.db
 
 
+def stored_kind(client, task) -> str:
+    """What the server knows a task is (participants are not told)."""
+    with db_of(client).transaction() as session:
+        return session.scalar(
+            select(Snippet.kind).join(Assignment, Assignment.snippet_id == Snippet.id)
+            .where(Assignment.public_id == task["task"]["id"])
+        )  # fmt: skip
+
+
 # ------------------------------------------------------------------ studies
 def test_admin_routes_refuse_missing_or_wrong_token(app_client):
     assert app_client.get("/api/v1/admin/studies").status_code == 401
@@ -65,15 +74,19 @@ def test_duplicate_slug_is_refused(app_client):
 
 
 # --------------------------------------------------------------------- join
-def test_join_resumes_on_the_same_external_id_and_never_duplicates(app_client):
+def test_join_resumes_the_same_attempt_and_never_duplicates(app_client):
     create(app_client, learning_config())
-    first = Participant(app_client, "study", pid="P1")
-    again = Participant(app_client, "study", pid="P1")
+    first = Participant(app_client, "study", pid="P1", session_id="S1")
+    again = Participant(app_client, "study", pid="P1", session_id="S1")  # same attempt, second device
     assert again.joined["resumed"] and again.joined["participant_id"] == first.joined["participant_id"]
     with db_of(app_client).transaction() as session:
         assert len(session.scalars(select(Identity)).all()) == 1
-    assert app_client.get("/api/v1/participant/task", headers=first.headers).status_code == 401  # rotated
-    assert again.task()["status"] == "task"
+    # both devices keep working: the earlier token is not revoked
+    assert first.task()["status"] == "task" and again.task()["status"] == "task"
+    by_token = app_client.post(
+        "/api/v1/studies/study/participants", json={"consent": True, "PROLIFIC_PID": "P1"}, headers=first.headers
+    )
+    assert by_token.status_code == 200 and by_token.json()["resumed"] is True
 
 
 def test_declined_consent_stores_only_the_refusal(app_client):
@@ -273,8 +286,8 @@ def test_attention_checks_exclude_and_excluded_guesses_do_not_reach_learners(app
     kinds = []
     for _ in range(6):
         task = p.task()
-        kinds.append(task["task"]["kind"])
-        if task["task"]["kind"] == "attention":
+        kinds.append(stored_kind(app_client, task))
+        if kinds[-1] == "attention":
             wrong = 1 - p.shown_index_of(task, [2, 7])
             assert p.answer(task, goal=wrong).status_code == 200
         else:
@@ -291,7 +304,7 @@ def test_attention_checks_exclude_and_excluded_guesses_do_not_reach_learners(app
 
 def test_practice_comes_first_with_feedback_and_never_reaches_learners(app_client):
     practice = [
-        {"path": [[8, 4], [8, 5], [8, 6], [7, 6]], "goal": 0},
+        {"path": [[8, 4], [8, 3], [8, 2], [7, 2]], "goal": 1},
         {"path": [[8, 4], [8, 3], [7, 3]], "goal": 1},
     ]
     create(app_client, learning_config(practice=practice))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Query
+from fastapi import APIRouter, Body, Path, Query
 from fastapi.responses import Response as HttpResponse
 from sqlalchemy import select
 
@@ -13,7 +13,7 @@ from server.errors import not_found
 from server.export import export_json, export_zip, payments_table
 from server.models import Participant, utcnow
 from server.participation import withdraw
-from server.schemas import StudyConfig
+from server.schemas import MAX_INT32, StudyConfig
 from server.studies import create_study, get_study, list_studies, progress, run_detail, set_status
 
 router = APIRouter(prefix="/api/v1/admin", tags=["experimenter"])
@@ -64,7 +64,7 @@ def resume(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
 
 
 @router.get("/studies/{slug}/runs/{run_id}")
-def get_run(slug: str, run_id: int, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+def get_run(slug: str, run_id: Annotated[int, Path(ge=1, le=MAX_INT32)], db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """A run with its current greedy trajectory."""
     with db.transaction() as session:
         return run_detail(session, slug=slug, run_id=run_id)

@@ -46,10 +46,12 @@ def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
 
 
 @router.post("/studies/{slug}/participants")
-def join_study(slug: str, body: JoinRequest, db: DatabaseDep) -> dict[str, Any]:
-    """Join (after consent). The same PROLIFIC_PID again resumes; it never duplicates."""
+def join_study(slug: str, body: JoinRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+    """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
+    for the same attempt: the first join's SESSION_ID, or a token of that participation
+    in the Authorization header (409 attempt_mismatch otherwise)."""
     with db.transaction() as session:
-        return join(session, slug=slug, request=body, now=utcnow())
+        return join(session, slug=slug, request=body, token=token, now=utcnow())
 
 
 class JSONBytes(Response):
