@@ -108,7 +108,7 @@ def cmd_bots(args: argparse.Namespace) -> None:
 def cmd_export(args: argparse.Namespace) -> None:
     from server.db import Database
     from server.errors import ApiError
-    from server.export import export_tables, payments_table
+    from server.export import export_tables, payments_table, to_csv
 
     db = Database(_database_url(args))
     out = Path(args.out)
@@ -128,7 +128,7 @@ def cmd_export(args: argparse.Namespace) -> None:
     for name, frame in tables.items():
         path = out / f"{name}.{args.format}"
         if args.format == "csv":
-            frame.to_csv(path, index=False)
+            path.write_text(to_csv(frame))  # spreadsheet formulas neutralised
         elif args.format == "parquet":
             frame.to_parquet(path, index=False)
         else:

@@ -174,6 +174,27 @@ def payments_table(session: Session, *, slug: str, include_pilot: bool = False) 
     )  # fmt: skip
 
 
+#: A cell starting with one of these is a formula to a spreadsheet (CSV injection).
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def neutralise_formula(value: Any) -> Any:
+    """A text cell a spreadsheet would run as a formula gets a leading apostrophe
+    (the usual rule); numbers, and everything else, are written as they are."""
+    if isinstance(value, str) and value.startswith(FORMULA_STARTS):
+        return "'" + value
+    return value
+
+
+def to_csv(frame: pd.DataFrame) -> str:
+    """Every CSV the server writes goes through here: formulas neutralised."""
+    text_columns = [c for c in frame.columns if not pd.api.types.is_numeric_dtype(frame[c])]
+    safe = frame.copy()
+    for column in text_columns:
+        safe[column] = safe[column].map(neutralise_formula)
+    return safe.to_csv(index=False)
+
+
 def export_zip(session: Session, *, slug: str, include_pilot: bool = False) -> bytes:
     study = get_study(session, slug)
     buffer = io.BytesIO()
@@ -183,7 +204,7 @@ def export_zip(session: Session, *, slug: str, include_pilot: bool = False) -> b
             json.dumps({"slug": study.slug, "kind": study.kind, "config": study.config}, indent=2),
         )
         for name, frame in export_tables(session, slug=slug, include_pilot=include_pilot).items():
-            archive.writestr(f"{name}.csv", frame.to_csv(index=False))
+            archive.writestr(f"{name}.csv", to_csv(frame))
     return buffer.getvalue()
 
 

@@ -10,7 +10,7 @@ from sqlalchemy import select
 
 from server.deps import AdminDep, DatabaseDep
 from server.errors import not_found
-from server.export import export_json, export_zip, payments_table
+from server.export import export_json, export_zip, payments_table, to_csv
 from server.models import Participant, utcnow
 from server.participation import withdraw
 from server.schemas import MAX_INT32, StudyConfig
@@ -94,7 +94,7 @@ def get_export(
 def get_payments(slug: str, db: DatabaseDep, _: AdminDep, include_pilot: bool = False) -> HttpResponse:
     """Platform ids, status and completion receipt per participant (CSV), to approve payments."""
     with db.transaction() as session:
-        csv = payments_table(session, slug=slug, include_pilot=include_pilot).to_csv(index=False)
+        csv = to_csv(payments_table(session, slug=slug, include_pilot=include_pilot))
     return HttpResponse(
         csv,
         media_type="text/csv",
