@@ -352,7 +352,24 @@ def _next_learning_snippet(
 ) -> Snippet | None:
     """The oldest open snippet this participant has not seen that still needs guesses."""
     params = {"study_id": study.id, "participant_id": participant.id, "now": now}
-    return session.scalars(_NEXT_LEARNING_SNIPPET, params).first()
+    snippet = session.scalars(_NEXT_LEARNING_SNIPPET, params).first()
+    skipped: list[int] = []
+    # On PostgreSQL the row lock can be granted after a concurrent lease committed, while
+    # the statement still counted leases as they were before it: count again, afresh.
+    while snippet is not None and not _still_needs_guesses(session, snippet.id, now):
+        skipped.append(snippet.id)
+        if len(skipped) >= 5:
+            return None  # busy: the participant is told to wait and ask again
+        snippet = session.scalars(_NEXT_LEARNING_SNIPPET.where(Snippet.id.not_in(skipped)), params).first()
+    return snippet
+
+
+def _still_needs_guesses(session: Session, snippet_id: int, now: datetime) -> bool:
+    return bool(
+        session.scalar(
+            select(Snippet.guesses + _active_leases(now) < Snippet.guesses_needed).where(Snippet.id == snippet_id)
+        )
+    )
 
 
 def _next_judgement_snippet(
