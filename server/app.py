@@ -20,6 +20,7 @@ from swagger_ui_bundle import swagger_ui_path
 
 from server.db import Database
 from server.errors import ApiError
+from server.responses import Health, errors
 from server.routers import admin, participant
 from server.settings import Settings, get_settings
 from server.worker import BackgroundWorker
@@ -260,7 +261,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(participant.router)
     app.include_router(admin.router)
 
-    @app.get("/api/v1/health", tags=["meta"])
+    @app.get("/api/v1/health", tags=["meta"], response_model=Health, responses=errors())
     def health() -> dict[str, str]:
         return {"status": "ok"}
 

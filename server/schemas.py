@@ -240,7 +240,16 @@ def _check_known_answers(env: Environment, name: str, items: list[KnownAnswerIte
             raise ValueError(f"{name}[{i}].{exc}") from None
 
 
+def _kind_is_required(schema: dict[str, Any]) -> None:
+    # The union is told apart by ``kind``: a body must carry it (the default serves Python callers).
+    schema.setdefault("required", [])
+    if "kind" not in schema["required"]:
+        schema["required"].insert(0, "kind")
+
+
 class LearningStudyConfig(StudyBase):
+    model_config = ConfigDict(json_schema_extra=_kind_is_required)
+
     kind: Literal["learning"] = "learning"
     conditions: list[ConditionConfig] = Field(min_length=1, max_length=20)
     episodes: int = Field(120, ge=1, le=10_000)
@@ -287,15 +296,19 @@ class LearningStudyConfig(StudyBase):
         for i, name in enumerate(names):
             if name in names[:i]:
                 raise ValueError(f"conditions[{i}].name: duplicate condition name {name!r}")
+        return self
+
+    def size_problem(self) -> str | None:
+        """Why the server would refuse to train this study (too big for one server), if it would."""
         runs = sum(c.runs for c in self.conditions)
         if runs > MAX_RUNS:
-            raise ValueError(f"conditions: {runs} runs in all; a study has at most {MAX_RUNS}")
+            return f"conditions: {runs} runs in all; a study trains at most {MAX_RUNS}"
         if runs * self.episodes > MAX_RUN_EPISODES:
-            raise ValueError(
+            return (
                 f"episodes: {runs} runs x {self.episodes} episodes = {runs * self.episodes}; "
                 f"a study trains at most {MAX_RUN_EPISODES} episodes in all"
             )
-        return self
+        return None
 
 
 class TrajectoryItem(Strict):
@@ -312,6 +325,8 @@ class FromLearningStudy(Strict):
 
 
 class JudgementStudyConfig(StudyBase):
+    model_config = ConfigDict(json_schema_extra=_kind_is_required)
+
     kind: Literal["judgement"] = "judgement"
     trajectories: list[TrajectoryItem] = Field([], max_length=500)
     from_study: FromLearningStudy | None = None

@@ -62,6 +62,10 @@ def create_study(
 ) -> Study:
     from server.learning import create_runs, prefix_key
 
+    # Limits on what the server trains (stored simulation results are not trained here).
+    problem = config.size_problem() if isinstance(config, LearningStudyConfig) else None
+    if problem:
+        raise ApiError(422, "invalid_request", problem)
     if session.scalar(select(func.count()).select_from(Study).where(Study.slug == config.slug)):
         raise ApiError(409, "slug_taken", f"slug: a study {config.slug!r} exists already")
     judgement_paths: list[tuple[str, list[list[int]]]] = []

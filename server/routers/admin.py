@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Path, Query
+from fastapi.responses import JSONResponse
 from fastapi.responses import Response as HttpResponse
 from sqlalchemy import select
 
@@ -13,13 +14,22 @@ from server.errors import not_found
 from server.export import export_json, export_zip, payments_table, to_csv
 from server.models import Participant, utcnow
 from server.participation import withdraw
+from server.responses import CSV, ZIP, Created, StudyStatus, StudySummary, Withdrawn, errors
 from server.schemas import MAX_INT32, StudyConfig
 from server.studies import create_study, get_study, list_studies, progress, run_detail, set_status
 
 router = APIRouter(prefix="/api/v1/admin", tags=["experimenter"])
 
 
-@router.post("/studies", status_code=201)
+class ZipResponse(HttpResponse):
+    media_type = "application/zip"
+
+
+class CsvResponse(HttpResponse):
+    media_type = "text/csv"
+
+
+@router.post("/studies", status_code=201, response_model=Created, responses=errors(400, 401, 409))
 def post_study(config: Annotated[StudyConfig, Body()], db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """Create a study from its JSON config (learning or judgement)."""
     with db.transaction() as session:
@@ -32,56 +42,65 @@ def post_study(config: Annotated[StudyConfig, Body()], db: DatabaseDep, _: Admin
         }
 
 
-@router.get("/studies")
+@router.get("/studies", response_model=list[StudySummary], responses=errors(401))
 def get_studies(db: DatabaseDep, _: AdminDep) -> list[dict[str, Any]]:
     with db.transaction() as session:
         return list_studies(session)
 
 
-@router.get("/studies/{slug}")
+@router.get("/studies/{slug}", responses=errors(401, 404))
 def get_progress(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """Live progress: participants by status, snippets, each run's episode, step and curve."""
     with db.transaction() as session:
         return progress(session, slug=slug, now=utcnow())
 
 
-@router.get("/studies/{slug}/config")
+@router.get("/studies/{slug}/config", responses=errors(401, 404))
 def get_config(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
         return get_study(session, slug).config
 
 
-@router.post("/studies/{slug}/pause")
+@router.post("/studies/{slug}/pause", response_model=StudyStatus, responses=errors(401, 404))
 def pause(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
         return set_status(session, slug=slug, status="paused")
 
 
-@router.post("/studies/{slug}/resume")
+@router.post("/studies/{slug}/resume", response_model=StudyStatus, responses=errors(401, 404))
 def resume(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
         return set_status(session, slug=slug, status="active")
 
 
-@router.get("/studies/{slug}/runs/{run_id}")
+@router.get("/studies/{slug}/runs/{run_id}", responses=errors(401, 404))
 def get_run(slug: str, run_id: Annotated[int, Path(ge=1, le=MAX_INT32)], db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """A run with its current greedy trajectory."""
     with db.transaction() as session:
         return run_detail(session, slug=slug, run_id=run_id)
 
 
-@router.get("/studies/{slug}/export", response_model=None)
+@router.get(
+    "/studies/{slug}/export",
+    response_model=None,
+    response_class=ZipResponse,
+    responses={
+        200: {"description": "The CSV tables in a zip, or (format=json) the same tables as JSON.",
+              "content": {**ZIP, "application/json": {"schema": {"type": "object"}}}},
+        **errors(401, 404, json_route=False),
+    },
+)
 def get_export(
     slug: str,
     db: DatabaseDep,
     _: AdminDep,
     format: Annotated[str, Query(pattern="^(zip|json)$")] = "zip",
     include_pilot: bool = False,
-) -> HttpResponse | dict[str, Any]:
+) -> HttpResponse:
     """Everything as tidy CSV files in a zip (default) or as JSON. Identities are not in it."""
     with db.transaction() as session:
         if format == "json":
-            return export_json(session, slug=slug, include_pilot=include_pilot)
+            return JSONResponse(export_json(session, slug=slug, include_pilot=include_pilot))
         data = export_zip(session, slug=slug, include_pilot=include_pilot)
     return HttpResponse(
         data,
@@ -90,7 +109,14 @@ def get_export(
     )
 
 
-@router.get("/studies/{slug}/payments")
+@router.get(
+    "/studies/{slug}/payments",
+    response_class=CsvResponse,
+    responses={
+        200: {"description": "One row per participant.", "content": CSV},
+        **errors(401, 404, json_route=False),
+    },
+)
 def get_payments(slug: str, db: DatabaseDep, _: AdminDep, include_pilot: bool = False) -> HttpResponse:
     """Platform ids, status and completion receipt per participant (CSV), to approve payments."""
     with db.transaction() as session:
@@ -102,7 +128,9 @@ def get_payments(slug: str, db: DatabaseDep, _: AdminDep, include_pilot: bool = 
     )
 
 
-@router.post("/studies/{slug}/participants/{participant_id}/withdraw")
+@router.post(
+    "/studies/{slug}/participants/{participant_id}/withdraw", response_model=Withdrawn, responses=errors(401, 404)
+)
 def withdraw_participant(slug: str, participant_id: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """Withdraw a participant on their request."""
     with db.transaction() as session:

@@ -6,7 +6,7 @@ from typing import Any
 
 import orjson
 from fastapi import APIRouter
-from fastapi.responses import Response
+from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
 from server.deps import DatabaseDep, TokenDep
@@ -19,13 +19,14 @@ from server.participation import (
     submit_response,
     withdraw,
 )
+from server.responses import Ack, JoinAnswer, NextTask, PublicStudy, Stored, Withdrawn, errors
 from server.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
 from server.studies import get_study, study_config
 
 router = APIRouter(prefix="/api/v1", tags=["participant"])
 
 
-@router.get("/studies/{slug}")
+@router.get("/studies/{slug}", response_model=PublicStudy, responses=errors(404))
 def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
     """What a participant sees before joining: title, consent and instructions."""
     with db.transaction() as session:
@@ -45,7 +46,7 @@ def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
         }
 
 
-@router.post("/studies/{slug}/participants")
+@router.post("/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409))
 def join_study(slug: str, body: JoinRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
     for the same attempt: the first join's SESSION_ID, or a token of that participation
@@ -54,10 +55,9 @@ def join_study(slug: str, body: JoinRequest, db: DatabaseDep, token: TokenDep) -
         return join(session, slug=slug, request=body, token=token, now=utcnow())
 
 
-class JSONBytes(Response):
-    """A JSON body serialised by orjson, with no validation pass (FastAPI's JSONBytes is deprecated)."""
-
-    media_type = "application/json"
+class JSONBytes(JSONResponse):
+    """A JSON body serialised by orjson, with no validation pass (FastAPI's JSONBytes is deprecated).
+    A JSONResponse, so that the OpenAPI document shows the route's response model."""
 
     def render(self, content: Any) -> bytes:
         return orjson.dumps(content)
@@ -65,7 +65,7 @@ class JSONBytes(Response):
 
 # The two routes every participant calls in a loop answer with orjson directly:
 # their payloads are plain JSON already, and skipping re-validation saves CPU.
-@router.get("/participant/task", response_class=JSONBytes)
+@router.get("/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401))
 async def get_task(db: DatabaseDep, token: TokenDep) -> JSONBytes:
     """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
 
@@ -75,7 +75,12 @@ async def get_task(db: DatabaseDep, token: TokenDep) -> JSONBytes:
     return JSONBytes(await db.run(work))
 
 
-@router.post("/participant/responses", response_class=JSONBytes)
+@router.post(
+    "/participant/responses",
+    response_class=JSONBytes,
+    response_model=Ack,
+    responses=errors(400, 401, 403, 404, 409, 410),
+)
 async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> JSONBytes:
     """A guess for a task. Resending the same ``response_id`` is harmless."""
 
@@ -85,14 +90,14 @@ async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep)
     return JSONBytes(await db.run(work))
 
 
-@router.post("/participant/questionnaire")
+@router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401))
 def post_questionnaire(body: QuestionnaireRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     with db.transaction() as session:
         participant = authenticate(session, token)
         return answer_questionnaire(session, participant=participant, body=body)
 
 
-@router.post("/participant/withdraw")
+@router.post("/participant/withdraw", response_model=Withdrawn, responses=errors(401))
 def post_withdraw(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     """Withdraw: every answer is deleted; learning that used them is flagged."""
     with db.transaction() as session:
