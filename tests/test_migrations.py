@@ -47,3 +47,41 @@ def test_sqlite_checkpoint_runs_outside_a_transaction(tmp_path):
     with db.transaction() as session:  # and the data is all there
         assert session.execute(text("SELECT count(*) FROM t")).scalar() == 1
     db.dispose()
+
+
+def test_tokens_handed_out_before_0003_keep_working(database_url):
+    """0003 moves each participant's token into participant_tokens (and back on downgrade)."""
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.participation import hash_token
+    from server.settings import Settings
+
+    downgrade(database_url, "0002")
+    engine = make_engine(database_url)
+    with engine.begin() as conn:
+        conn.execute(text(
+            "INSERT INTO studies (id, slug, kind, config, status, pilot, completion_code, created_at) "
+            "VALUES (1, 'old', 'judgement', :config, 'active', false, 'C', CURRENT_TIMESTAMP)"),
+            {"config": '{"kind": "judgement", "slug": "old", "trajectories": [{"path": [[8, 4], [7, 4]]}]}'})
+        conn.execute(text(
+            "INSERT INTO participants (id, public_id, study_id, token_hash, status, pilot, goal_order, palette, "
+            "receipt, consented_at, practice_done, tasks_done, attention_done, attention_failed, "
+            "questionnaire_done) VALUES (1, 'p1', 1, :hash, 'active', false, '[0, 1]', '[\"#000\", \"#fff\"]', "
+            "'R1', CURRENT_TIMESTAMP, 0, 0, 0, 0, false)"), {"hash": hash_token("old-token")})
+        conn.execute(text(
+            "INSERT INTO identities (participant_id, study_id, external_id, created_at) "
+            "VALUES (1, 1, 'PID', CURRENT_TIMESTAMP)"))  # fmt: skip
+    engine.dispose()
+    upgrade(database_url)
+    settings = Settings(database_url=database_url, admin_token="t" * 20, background_worker=False)
+    with TestClient(create_app(settings)) as client:
+        state = client.get("/api/v1/participant/task", headers={"Authorization": "Bearer old-token"})
+        assert state.status_code == 200, state.text
+    downgrade(database_url, "0002")
+    engine = make_engine(database_url)
+    with engine.connect() as conn:
+        assert conn.execute(text("SELECT token_hash FROM participants")).scalar_one() == hash_token("old-token")
+        # rebuilding the participants table (SQLite) deleted nothing that refers to it
+        assert conn.execute(text("SELECT external_id FROM identities")).scalar_one() == "PID"
+    engine.dispose()
