@@ -42,7 +42,8 @@ def study_config(slug: str, port: int, **overrides) -> dict:
         "human_feedback": {"judged_episodes": [0, 1]},
         "tasks_per_participant": 3,
         "ask_confidence": True,
-        "practice": [{"path": [[8, 4], [8, 5], [8, 6], [7, 6], [6, 6], [6, 7]], "goal": 0}],
+        # practice never names the target (the server refuses it: the answer would give tasks away)
+        "practice": [{"path": [[8, 4], [8, 3], [8, 2], [7, 2], [6, 2], [6, 1]], "goal": 1}],
         "questionnaire": [{"id": "strategy", "text": "How did you decide?", "kind": "text"}],
         "completion_url": f"http://127.0.0.1:{port}/api/v1/health?cc={{code}}",
     }
@@ -158,7 +159,7 @@ def test_participant_from_link_to_completion_with_a_reload(server, page):
     shot(page, "02-instructions")
     page.get_by_role("button", name="Start").click()
 
-    assert "Practice" in answer_task(page, right=False, keyboard=True)
+    assert "Practice" in answer_task(page, right=True, keyboard=True)  # the target: wrong for this practice
     wait_until(page, "document.getElementById('feedback').textContent.length > 0")
     assert "Not quite" in page.locator("#feedback").inner_text()
     shot(page, "03-practice-feedback")

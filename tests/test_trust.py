@@ -471,3 +471,42 @@ def test_identities_and_tokens_are_stored_one_per_join(app_client):
     with db_of(app_client).transaction() as session:
         assert session.scalar(select(func.count()).select_from(Identity)) == 1
         assert session.scalar(select(func.count()).select_from(ParticipantToken)) == 2
+
+
+def test_docs_render_offline_in_chromium(tmp_path):
+    """/docs in a real browser that may reach nothing but the server: Swagger UI renders."""
+    from pathlib import Path
+
+    playwright = pytest.importorskip("playwright.sync_api")
+    if not Path("/usr/bin/chromium").exists():
+        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+    from tests.servers import Server, free_port
+
+    server = Server(f"sqlite:///{tmp_path / 'docs.sqlite'}", free_port())
+    server.start()
+    try:
+        with playwright.sync_playwright() as p:
+            browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True,
+                                        args=["--no-sandbox", "--disable-background-networking", "--disable-gpu"])  # fmt: skip
+            page = browser.new_page()
+            outside: list[str] = []
+            problems: list[str] = []
+
+            def route(r):
+                if r.request.url.startswith(server.base):
+                    r.continue_()
+                else:  # offline: nothing beyond the server
+                    outside.append(r.request.url)
+                    r.abort()
+
+            page.route("**/*", route)
+            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+            page.goto(f"{server.base}/docs")
+            page.wait_for_selector(".swagger-ui .info .title", timeout=30_000)
+            assert "Legibility study server" in page.locator(".swagger-ui .info .title").inner_text()
+            page.wait_for_selector(".opblock-tag", timeout=30_000)
+            assert page.locator(".opblock").count() >= 14
+            browser.close()
+    finally:
+        server.stop()
+    assert outside == [] and problems == [], (outside, problems)
