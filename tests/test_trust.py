@@ -510,3 +510,9 @@ def test_docs_render_offline_in_chromium(tmp_path):
     finally:
         server.stop()
     assert outside == [] and problems == [], (outside, problems)
+
+
+def test_an_unstorable_participant_id_is_refused(app_client):
+    create(app_client, learning_config())
+    response = app_client.post("/api/v1/admin/studies/study/participants/a%00b/withdraw", headers=ADMIN)
+    assert response.status_code == 422

@@ -131,7 +131,12 @@ def get_payments(slug: str, db: DatabaseDep, _: AdminDep, include_pilot: bool = 
 @router.post(
     "/studies/{slug}/participants/{participant_id}/withdraw", response_model=Withdrawn, responses=errors(401, 404)
 )
-def withdraw_participant(slug: str, participant_id: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+def withdraw_participant(
+    slug: str,
+    participant_id: Annotated[str, Path(max_length=32, pattern=r"^[A-Za-z0-9_-]+$")],
+    db: DatabaseDep,
+    _: AdminDep,
+) -> dict[str, Any]:
     """Withdraw a participant on their request."""
     with db.transaction() as session:
         study = get_study(session, slug)
