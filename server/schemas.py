@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
@@ -271,6 +272,8 @@ class LearningStudyConfig(StudyBase):
                     raise ValueError(f"{name}: expected a finite number of magnitude at most 1e6")
             if not 1 <= value.get("max_steps", 1) <= MAX_EPISODE_STEPS:
                 raise ValueError(f"max_steps: expected 1 to {MAX_EPISODE_STEPS}")
+            floats = {f.name for f in fields(LearningParameters) if f.type in ("float", float)}
+            value = {k: float(v) if k in floats else v for k, v in value.items()}  # 2 means 2.0
             try:
                 return LearningParameters.from_dict(value)
             except (TypeError, ValueError) as exc:

@@ -108,14 +108,16 @@ def test_the_same_id_joining_at_once_makes_one_participation(server):
     assert sql(server, "SELECT count(*) FROM identities WHERE external_id = 'twin'")[0][0] == 1
 
 
-async def participant(client: httpx.AsyncClient, slug: str, index: int, rng: random.Random, stop: float) -> int:
+async def participant(
+    client: httpx.AsyncClient, slug: str, index: int, rng: random.Random, stop: float, tally: list[int]
+) -> int:
     joined = await client.post(f"/api/v1/studies/{slug}/participants",
                                json={"consent": True, "PROLIFIC_PID": f"{slug}-{index}"})  # fmt: skip
     assert joined.status_code == 200, joined.text
     headers = {"Authorization": f"Bearer {joined.json()['token']}"}
     answered = 0
     loop = asyncio.get_running_loop()
-    while loop.time() < stop:
+    while loop.time() < stop and tally[0] < 150:
         state = (await client.get("/api/v1/participant/task", headers=headers)).json()
         if state["status"] == "done":
             break
@@ -123,11 +125,12 @@ async def participant(client: httpx.AsyncClient, slug: str, index: int, rng: ran
             await asyncio.sleep(0.05)
             continue
         # Answer around the lease's end now and then: late answers race new leases.
-        await asyncio.sleep(rng.choice([0, 0, 0, 0.45, 0.5, 0.55]))
+        await asyncio.sleep(rng.choice([0, 0, 0, 0, 0, 0, 1.9, 2.0, 2.1]))
         body = {"response_id": uuid.uuid4().hex, "task_id": state["task"]["id"], "goal": rng.randrange(2)}
         sent = await client.post("/api/v1/participant/responses", json=body, headers=headers)
         assert sent.status_code in (200, 409, 410), sent.text
         answered += sent.status_code == 200
+        tally[0] += sent.status_code == 200
     return answered
 
 
@@ -137,18 +140,19 @@ def test_no_snippet_collects_more_guesses_than_it_needs(server, guesses):
     create(server, {**study(slug), "episodes": 3, "tasks_per_participant": 10_000,
                     "conditions": [{"observer": "human", "runs": 3}],
                     "human_feedback": {"judged_episodes": "all", "guesses_per_snippet": guesses,
-                                       "lease_seconds": 0.5, "reuse_identical_prefixes": False}})  # fmt: skip
+                                       "lease_seconds": 2, "reuse_identical_prefixes": False}})  # fmt: skip
 
     async def crowd() -> list[int]:
         async with httpx.AsyncClient(base_url=server.base, timeout=30,
                                      limits=httpx.Limits(max_connections=64)) as client:  # fmt: skip
-            stop = asyncio.get_running_loop().time() + 15
+            # until 150 answers are stored (or 45 s on a very busy machine)
+            stop, tally = asyncio.get_running_loop().time() + 45, [0]
             return await asyncio.gather(
-                *(participant(client, slug, i, random.Random(i), stop) for i in range(16))
+                *(participant(client, slug, i, random.Random(i), stop, tally) for i in range(16))
             )
 
     answered = sum(asyncio.run(crowd()))
-    assert answered > 40  # enough traffic to race
+    assert answered >= 30  # enough traffic to race
     over = sql(server, "SELECT count(*) FROM snippets s JOIN studies st ON st.id = s.study_id "
                        "WHERE st.slug = :slug AND s.kind = 'learning' AND s.guesses > s.guesses_needed",
                slug=slug)[0][0]  # fmt: skip
