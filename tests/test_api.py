@@ -179,11 +179,11 @@ def test_a_participant_never_gets_the_same_snippet_twice_and_oldest_first(app_cl
 
 def test_abandoned_lease_expires_and_the_snippet_goes_to_the_next_participant(app_client):
     create(app_client, learning_config(conditions=[{"observer": "human", "runs": 1}],
-                                       human_feedback={"judged_episodes": [0], "lease_seconds": 0.3}))  # fmt: skip
+                                       human_feedback={"judged_episodes": [0], "lease_seconds": 1.5}))  # fmt: skip
     alice, bob = Participant(app_client, "study"), Participant(app_client, "study")
     task = alice.task()
     assert bob.task()["status"] == "wait"  # the only snippet is leased to alice
-    time.sleep(0.4)
+    time.sleep(1.6)  # (bob's own lease must outlast two requests on a busy machine)
     bobs = bob.task()
     assert bobs["status"] == "task" and bobs["task"]["cells"] == task["task"]["cells"]
     late = alice.answer(task)

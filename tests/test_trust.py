@@ -121,14 +121,13 @@ def test_a_prolific_study_requires_the_external_id_by_default(app_client):
 
 def test_quota_slots_are_held_only_by_participants_who_work(app_client):
     create(app_client, learning_config(participant_quota=2, conditions=[{"observer": "human", "runs": 2}],
-                                       human_feedback={"judged_episodes": [0], "lease_seconds": 0.5}))  # fmt: skip
+                                       human_feedback={"judged_episodes": [0], "lease_seconds": 2}))  # fmt: skip
     worker = Person(app_client, "study")
     assert worker.answer(worker.task()).status_code == 200  # answered: holds a slot for good
-    for _ in range(1):
-        assert app_client.post(JOIN, json={"consent": True}).status_code == 200  # idle, within the lease
+    assert app_client.post(JOIN, json={"consent": True}).status_code == 200  # idle, within the lease
     full = app_client.post(JOIN, json={"consent": True})
     assert full.status_code == 409 and full.json()["error"] == "study_full"
-    time.sleep(0.6)  # the idle join answered nothing within the lease: its slot is free
+    time.sleep(2.1)  # the idle join answered nothing within the lease: its slot is free
     assert app_client.post(JOIN, json={"consent": True}).status_code == 200
     assert app_client.post(JOIN, json={"consent": True}).json()["error"] == "study_full"
     # a withdrawn participant frees theirs at once
