@@ -173,7 +173,10 @@ def test_a_run_that_would_reuse_a_withdrawn_guess_asks_people_again(app_client):
         used = session.scalars(
             select(Feedback).where(Feedback.snippet_id.in_(answered), Feedback.source == "participant")
         ).all()
-        assert used and len(used) >= len(answered)  # own runs, and reuse by others already
+        runs_of = dict(session.execute(select(Snippet.id, Snippet.run_id).where(Snippet.id.in_(answered))).all())
+        reused = [f for f in used if f.run_id != runs_of[f.snippet_id]]
+        assert reused, "another run reused one of W's prefixes"
+        keys = set(session.scalars(select(Snippet.prefix_key).where(Snippet.id.in_(answered))))
     progress_before = app_client.get("/api/v1/admin/studies/study", headers=ADMIN).json()
     assert sum(r["withdrawn_updates"] for r in progress_before["runs"]) == 0
     app_client.post("/api/v1/participant/withdraw", headers=w.headers)
@@ -192,6 +195,11 @@ def test_a_run_that_would_reuse_a_withdrawn_guess_asks_people_again(app_client):
         ).all()
         assert len(later) == len(used)  # no new update used a withdrawn guess
         assert all(f.withdrawn_guesses == 1 for f in later)
+        # W's prefixes came up again and were put to people afresh
+        again = session.scalars(
+            select(Snippet).where(Snippet.prefix_key.in_(keys), Snippet.id.not_in(answered))
+        ).all()
+        assert again and all(s.withdrawn_guesses == 0 for s in again)
         assert all(s.withdrawn_guesses == 1 for s in session.scalars(select(Snippet).where(Snippet.id.in_(answered))))
 
 
