@@ -334,6 +334,9 @@ def _known_answer_task(
             Snippet.study_id == participant.study_id, Snippet.kind == kind, Snippet.position == position
         )
     ).one()
+    # Two devices of one participant asking at once: the second waits for the first's
+    # lease here and then renews it, instead of inserting a duplicate.
+    session.execute(select(Participant.id).where(Participant.id == participant.id).with_for_update())
     assignment = session.scalars(
         select(Assignment).where(
             Assignment.snippet_id == snippet.id, Assignment.participant_id == participant.id

@@ -219,3 +219,21 @@ def test_answers_beyond_the_needed_guesses_never_count_nor_overwrite(server):
         assert (guesses, counted) == (needed, needed)
         assert o_hat == target / guesses
         assert sql(server, "SELECT o_hat FROM feedback WHERE snippet_id = :id", id=snippet_id) == [(o_hat,)]
+
+
+def test_devices_of_one_participant_asking_at_once_share_one_lease(server):
+    create(server, {**study("devices"), "practice": [{"path": [[8, 4], [8, 3]], "goal": 1}]})
+    body = {"consent": True, "PROLIFIC_PID": "two-phones", "SESSION_ID": "s-phones"}
+    joined = asyncio.run(burst(server, [("/api/v1/studies/devices/participants", body)] * 8))
+    tokens = [r.json()["token"] for r in joined]
+
+    async def ask() -> list[httpx.Response]:
+        async with httpx.AsyncClient(base_url=server.base, timeout=30,
+                                     limits=httpx.Limits(max_connections=len(tokens))) as client:  # fmt: skip
+            return await asyncio.gather(*(
+                client.get("/api/v1/participant/task", headers={"Authorization": f"Bearer {t}"}) for t in tokens
+            ))  # fmt: skip
+
+    answers = asyncio.run(ask())
+    assert [a.status_code for a in answers] == [200] * len(tokens), [a.text for a in answers]
+    assert len({a.json()["task"]["id"] for a in answers}) == 1  # the practice item, leased once
