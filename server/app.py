@@ -273,6 +273,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def participant_page(slug: str) -> FileResponse:
         return FileResponse(WEB / "participant.html")
 
+    @app.get("/", include_in_schema=False)
+    def landing_page() -> FileResponse:
+        return FileResponse(WEB / "index.html")
+
     @app.get("/admin", include_in_schema=False)
     def admin_page() -> FileResponse:
         return FileResponse(WEB / "admin.html")

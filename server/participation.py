@@ -446,8 +446,9 @@ def _grid(env: Environment) -> dict[str, Any]:
     }
 
 
-def attention_checks_shown(config: StudyBase) -> int:
-    """How many attention checks a participant who does every task sees (see next_task)."""
+def _attention_total(config: StudyBase) -> int:
+    """How many attention checks a participant who does every task sees: check k comes
+    after (k + 1) * every tasks, and only while tasks remain (see next_task)."""
     checks = config.attention_checks
     if not checks:
         return 0
@@ -455,12 +456,16 @@ def attention_checks_shown(config: StudyBase) -> int:
 
 
 def _progress(participant: Participant, config: StudyBase) -> dict[str, int]:
-    # Attention checks count as tasks here, so the progress bar does not single them out.
+    # done/total count attention checks as tasks, so no number singles them out;
+    # screens_*: every screen the participant answers (practice, attention checks, tasks),
+    # which is what the page's progress bar counts.
     return {
         "done": participant.tasks_done + participant.attention_done,
-        "total": config.tasks_per_participant + attention_checks_shown(config),
+        "total": config.tasks_per_participant + _attention_total(config),
         "practice_done": participant.practice_done,
         "practice_total": len(config.practice),
+        "screens_done": participant.practice_done + participant.attention_done + participant.tasks_done,
+        "screens_total": len(config.practice) + _attention_total(config) + config.tasks_per_participant,
     }
 
 

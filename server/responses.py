@@ -5,17 +5,22 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from server.schemas import Question
 
 
-class FieldError(BaseModel):
+class Answer(BaseModel):
+    # A field a route adds before its model does is passed on, never silently dropped.
+    model_config = ConfigDict(extra="allow")
+
+
+class FieldError(Answer):
     field: str
     message: str
 
 
-class ErrorBody(BaseModel):
+class ErrorBody(Answer):
     """Every refusal: a machine-readable ``error`` and a message naming the problem."""
 
     error: str
@@ -53,11 +58,11 @@ def errors(*codes: int, json_route: bool = True) -> dict[int | str, dict[str, An
     }
 
 
-class Health(BaseModel):
+class Health(Answer):
     status: Literal["ok"]
 
 
-class PublicStudy(BaseModel):
+class PublicStudy(Answer):
     slug: str
     kind: str
     title: str
@@ -68,43 +73,47 @@ class PublicStudy(BaseModel):
     practice: int
     ask_confidence: bool
     mode: str
+    no_consent_url: str | None = None
+    animation_step_ms: int = 250
 
 
-class Joined(BaseModel):
+class Joined(Answer):
     status: Literal["joined"]
     participant_id: str
     token: str
     resumed: bool
 
 
-class Declined(BaseModel):
+class Declined(Answer):
     status: Literal["declined"]
 
 
 JoinAnswer = Annotated[Joined | Declined, Field(discriminator="status")]
 
 
-class Progress(BaseModel):
+class Progress(Answer):
     done: int
     total: int
     practice_done: int
     practice_total: int
+    screens_done: int = Field(description="Every screen answered: practice, checks and tasks.")
+    screens_total: int
 
 
-class Grid(BaseModel):
+class Grid(Answer):
     rows: int
     cols: int
     walls: list[list[int]]
     start: list[int]
 
 
-class ShownGoal(BaseModel):
+class ShownGoal(Answer):
     index: int = Field(description="What to send back as ``goal``.")
     cell: list[int]
     colour: str
 
 
-class Task(BaseModel):
+class Task(Answer):
     id: str
     kind: str = Field(description="``practice`` (answer shown after), else the study's kind.")
     mode: Literal["prefix", "stop"]
@@ -115,25 +124,25 @@ class Task(BaseModel):
     expires_at: str
 
 
-class TaskState(BaseModel):
+class TaskState(Answer):
     status: Literal["task"]
     task: Task
     progress: Progress
 
 
-class WaitState(BaseModel):
+class WaitState(Answer):
     status: Literal["wait"]
     retry_after: float
     reason: str
 
 
-class QuestionnaireState(BaseModel):
+class QuestionnaireState(Answer):
     status: Literal["questionnaire"]
     questions: list[Question]
     progress: Progress
 
 
-class DoneState(BaseModel):
+class DoneState(Answer):
     status: Literal["done"]
     completion_code: str
     receipt: str
@@ -141,7 +150,7 @@ class DoneState(BaseModel):
     progress: Progress
 
 
-class WithdrawnState(BaseModel):
+class WithdrawnState(Answer):
     status: Literal["withdrawn"]
 
 
@@ -150,7 +159,7 @@ NextTask = Annotated[
 ]
 
 
-class Ack(BaseModel):
+class Ack(Answer):
     status: Literal["stored"]
     response_id: str
     duplicate: bool
@@ -158,33 +167,34 @@ class Ack(BaseModel):
     answer: int | None = Field(None, description="Practice only: the right goal's index on this screen.")
 
 
-class Stored(BaseModel):
+class Stored(Answer):
     status: Literal["stored"]
 
 
-class Withdrawn(BaseModel):
+class Withdrawn(Answer):
     status: Literal["withdrawn"]
     deleted_responses: int
 
 
-class Created(BaseModel):
+class Created(Answer):
     slug: str
     kind: str
     status: str
     completion_code: str
 
 
-class StudySummary(BaseModel):
+class StudySummary(Answer):
     slug: str
     kind: str
     title: str | None
     status: str
     pilot: bool
     participants: int
+    declined: int = 0
     created_at: str
 
 
-class StudyStatus(BaseModel):
+class StudyStatus(Answer):
     slug: str
     status: str
 

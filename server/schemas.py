@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import fields
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
-from legibility.parameters import LearningParameters
+from legibility.parameters import LearningParameters, Shaping
 
 ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
 ObserverName = Literal["human", "Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
@@ -66,6 +66,12 @@ class ConditionConfig(Strict):
     name: str | None = Field(None, max_length=64, description="Defaults to the observer's name.")
     observer: ObserverName
     runs: int = Field(1, ge=1, le=MAX_RUNS)
+    shaping: Shaping | None = Field(
+        None,
+        description="The shaped reward of this condition's learners: paper r + beta*O-hat, cost "
+        "r - beta*(1 - O-hat), or potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) "
+        "(model observers whose O-hat is a function of the cell only). Defaults to parameters.shaping.",
+    )
 
 
 class HumanFeedbackPolicy(Strict):
@@ -146,6 +152,15 @@ class StudyBase(Strict):
         description="Joins must carry a PROLIFIC_PID. Default: on when completion_url is Prolific's.",
     )
     completion_code: str | None = Field(None, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    no_consent_url: str | None = Field(
+        None,
+        max_length=2048,
+        description="Where participants who decline consent go (e.g. Prolific's completion URL with a "
+        "NOCONSENT code); without it they are told they can close the page.",
+    )
+    animation_step_ms: int = Field(
+        250, ge=30, le=5000, description="Milliseconds per agent step in snippets."
+    )
     ask_confidence: bool = False
     pilot: bool = False
     exclusive_group: str | None = Field(
@@ -154,6 +169,15 @@ class StudyBase(Strict):
     practice: list[KnownAnswerItem] = Field([], max_length=50)
     attention_checks: AttentionChecks | None = None
     questionnaire: list[Question] = Field([], max_length=100)
+
+    @field_validator("no_consent_url")
+    @classmethod
+    def _no_consent_url(cls, value: str | None) -> str | None:
+        if value is not None and not _is_http_url(value):
+            raise ValueError(
+                "give an http(s) URL, e.g. https://app.prolific.com/submissions/complete?cc=NOCONSENT"
+            )
+        return value
 
     @field_validator("environment")
     @classmethod
@@ -184,8 +208,7 @@ class StudyBase(Strict):
     def _completion_url(cls, value: str | None) -> str | None:
         if value is None:
             return value
-        parts = urlsplit(value)
-        if parts.scheme not in ("http", "https") or not parts.hostname or any(c.isspace() for c in value):
+        if not _is_http_url(value):
             raise ValueError("expected an http(s) URL such as https://app.prolific.com/submissions/complete?cc={code}")
         if _is_prolific(value) and "{code}" not in value:
             raise ValueError("a Prolific completion URL needs the {code} placeholder (e.g. ?cc={code})")
@@ -216,6 +239,11 @@ class StudyBase(Strict):
         if env is not None and checks is not None:
             _check_known_answers(env, "attention_checks.items", checks.items)
         return checks
+
+
+def _is_http_url(value: str) -> bool:
+    parts = urlsplit(value)
+    return parts.scheme in ("http", "https") and bool(parts.hostname) and not any(c.isspace() for c in value)
 
 
 def _is_prolific(url: str) -> bool:
@@ -265,15 +293,19 @@ class LearningStudyConfig(StudyBase):
     def _parameters(cls, value: Any) -> Any:
         # a dataclass: strict mode would want an instance, JSON gives an object
         if isinstance(value, dict):
+            types = {f.name: f.type for f in dataclasses.fields(LearningParameters)}
+            numbers = {name for name, kind in types.items() if kind in ("float", "int", float, int)}
             for name, number in value.items():
+                if name not in numbers:
+                    continue  # e.g. shaping: LearningParameters checks it
                 if isinstance(number, bool) or not isinstance(number, int | float):
                     raise ValueError(f"{name}: expected a number, got {number!r}")
                 if not math.isfinite(number) or abs(number) > 1e6:
                     raise ValueError(f"{name}: expected a finite number of magnitude at most 1e6")
             if not 1 <= value.get("max_steps", 1) <= MAX_EPISODE_STEPS:
                 raise ValueError(f"max_steps: expected 1 to {MAX_EPISODE_STEPS}")
-            floats = {f.name for f in fields(LearningParameters) if f.type in ("float", float)}
-            value = {k: float(v) if k in floats else v for k, v in value.items()}  # 2 means 2.0
+            # 2 means 2.0, as pydantic's coercion made it
+            value = {k: float(v) if types.get(k) in ("float", float) else v for k, v in value.items()}
             try:
                 return LearningParameters.from_dict(value)
             except (TypeError, ValueError) as exc:
@@ -312,6 +344,28 @@ class LearningStudyConfig(StudyBase):
                 f"a study trains at most {MAX_RUN_EPISODES} episodes in all"
             )
         return None
+
+    @model_validator(mode="after")
+    def _potential_needs_a_state_observer(self) -> LearningStudyConfig:
+        for i, condition in enumerate(self.conditions):
+            if self.condition_parameters(condition).shaping == "potential" and condition.observer in (
+                "Q-OBS-L",
+                "human",
+            ):
+                why = (
+                    "depends on the whole prefix" if condition.observer == "Q-OBS-L" else "comes from people"
+                )
+                raise ValueError(
+                    f"conditions[{i}].shaping: 'potential' needs an observer whose O-hat is a function "
+                    f"of the cell; {condition.observer}'s {why}"
+                )
+        return self
+
+    def condition_parameters(self, condition: ConditionConfig) -> LearningParameters:
+        """The learning parameters of one condition's learners (its own shaping, if it sets one)."""
+        if condition.shaping is None or condition.shaping == self.parameters.shaping:
+            return self.parameters
+        return dataclasses.replace(self.parameters, shaping=condition.shaping)
 
 
 class TrajectoryItem(Strict):
