@@ -235,7 +235,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # out of the collector's way and collect the young generation less often.
         gc.freeze()
         gc.set_threshold(20_000, 20, 50)
-        app.state.db = Database(settings.database_url)
+        app.state.db = Database(settings.database_url, lock_timeout_ms=settings.lock_timeout_ms)
         worker = (
             BackgroundWorker(app.state.db, settings.worker_interval) if settings.background_worker else None
         )

@@ -46,12 +46,13 @@ def advisory_lock(session: Session, key: str) -> None:
         session.execute(text("SELECT pg_advisory_xact_lock(hashtextextended(:key, 0))"), {"key": key})
 
 
-def make_engine(url: str, **kwargs: Any) -> Engine:
+def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> Engine:
     """An engine for ``url``; for SQLite, creates the folder and sets the pragmas."""
     parsed = make_url(url)
     if parsed.get_backend_name() != "sqlite":
-        # A lock wait never hangs a request: past 15 s the statement fails (answered 503).
-        connect_args = {"options": "-c lock_timeout=15000"} if parsed.get_backend_name() == "postgresql" else {}
+        # A lock wait never hangs a request: past the timeout the statement fails (answered 503).
+        postgres = parsed.get_backend_name() == "postgresql"
+        connect_args = {"options": f"-c lock_timeout={int(lock_timeout_ms)}"} if postgres else {}
         return create_engine(
             url, pool_pre_ping=True, pool_size=10, max_overflow=20, connect_args=connect_args, **kwargs
         )
@@ -82,9 +83,9 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 class Database:
     """An engine and its session factory, with one transaction per unit of work."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, *, lock_timeout_ms: int = 15_000) -> None:
         self.url = url
-        self.engine = make_engine(url)
+        self.engine = make_engine(url, lock_timeout_ms=lock_timeout_ms)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._writer = threading.Lock() if is_sqlite(self.engine) else None
         self._executor = (

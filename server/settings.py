@@ -23,6 +23,8 @@ class Settings(BaseSettings):
     """Run simulated conditions and deadlines in the background of this process."""
     public_url: str = "http://127.0.0.1:8000"
     """Base URL printed in participant links."""
+    lock_timeout_ms: int = 15_000
+    """PostgreSQL: a request waiting longer for a lock gives up with 503 busy (never hangs)."""
 
 
 @lru_cache

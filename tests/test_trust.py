@@ -523,3 +523,34 @@ def test_an_unstorable_participant_id_is_refused(app_client):
     create(app_client, learning_config())
     response = app_client.post("/api/v1/admin/studies/study/participants/a%00b/withdraw", headers=ADMIN)
     assert response.status_code == 422
+
+
+def test_a_join_waiting_too_long_for_a_lock_is_answered_busy_not_hung(database_url):
+    """PostgreSQL: joins of a study queue on an advisory lock; one that waits past the lock
+    timeout gets 503 with Retry-After and changes nothing."""
+    if not database_url.startswith("postgresql"):
+        return  # SQLite serialises writers with its own lock (busy_timeout)
+    from fastapi.testclient import TestClient
+    from sqlalchemy import create_engine
+
+    from server.app import create_app
+    from server.settings import Settings
+    from tests.conftest import ADMIN_TOKEN
+
+    settings = Settings(database_url=database_url, admin_token=ADMIN_TOKEN, background_worker=False,
+                        lock_timeout_ms=300)  # fmt: skip
+    with TestClient(create_app(settings)) as client:
+        create(client, learning_config())
+        holder = create_engine(database_url)
+        with holder.connect() as conn:
+            study_id = conn.execute(text("SELECT id FROM studies WHERE slug = 'study'")).scalar_one()
+            conn.execute(text("SELECT pg_advisory_lock(hashtextextended(:k, 0))"), {"k": f"join-study:{study_id}"})
+            started = time.monotonic()
+            busy = client.post(JOIN, json={"consent": True, "PROLIFIC_PID": "waiting"})
+            assert busy.status_code == 503 and busy.json()["error"] == "busy", busy.text
+            assert busy.headers["retry-after"] == "1" and time.monotonic() - started < 5
+            conn.execute(text("SELECT pg_advisory_unlock(hashtextextended(:k, 0))"), {"k": f"join-study:{study_id}"})
+            conn.commit()
+        holder.dispose()
+        assert row_counts(client)["participants"] == 0
+        assert client.post(JOIN, json={"consent": True, "PROLIFIC_PID": "waiting"}).status_code == 200
