@@ -554,3 +554,23 @@ def test_a_join_waiting_too_long_for_a_lock_is_answered_busy_not_hung(database_u
         holder.dispose()
         assert row_counts(client)["participants"] == 0
         assert client.post(JOIN, json={"consent": True, "PROLIFIC_PID": "waiting"}).status_code == 200
+
+
+def test_the_export_command_neutralises_formulas_too(tmp_path, cli):
+    """`legibility export --format csv --payments`, the CLI's CSVs, as a user runs it."""
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.migrate import upgrade
+    from server.settings import Settings
+    from tests.conftest import ADMIN_TOKEN
+
+    url = f"sqlite:///{tmp_path / 'cli.sqlite'}"
+    upgrade(url)
+    settings = Settings(database_url=url, admin_token=ADMIN_TOKEN, background_worker=False)
+    with TestClient(create_app(settings)) as client:
+        create(client, learning_config())
+        Person(client, "study", pid="@SUM(A1:A9)")
+    cli("export", "--study", "study", "--out", str(tmp_path / "out"), "--db", url, "--payments")
+    rows = list(csv.DictReader((tmp_path / "out" / "payments.csv").open()))
+    assert rows[0]["external_id"] == "'@SUM(A1:A9)"
