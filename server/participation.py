@@ -533,7 +533,9 @@ def submit_response(
     # Locked before its guesses are counted: concurrent answers to one snippet queue
     # here, so it never collects more guesses than it needs, and once resolved (its
     # O-hat applied) it is never changed again.
-    snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": assignment.snippet_id}).one()
+    snippet = assignment.snippet  # loaded with the assignment; its kind never changes
+    if snippet.kind == "learning":  # (known-answer rows are shared by everyone: never locked)
+        snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": assignment.snippet_id}).one()
     goal = participant.goal_order[body.goal]
     correct = goal == snippet.target_goal
     counted = (
