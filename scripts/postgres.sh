@@ -14,5 +14,5 @@ if [ -f "$DIR/postmaster.pid" ]; then as_postgres "$BIN/pg_ctl -D $DIR -m immedi
 rm -rf "$DIR" && mkdir -p "$DIR"
 [ "$(id -u)" = 0 ] && chown postgres "$DIR"
 as_postgres "$BIN/initdb -D $DIR -A trust -U postgres" >/dev/null
-as_postgres "$BIN/pg_ctl -D $DIR -l $DIR/server.log -w -o \"-p $PORT -k $DIR -c listen_addresses=127.0.0.1 -c fsync=off\" start" >&2
+as_postgres "$BIN/pg_ctl -D $DIR -l $DIR/server.log -w -o \"-p $PORT -k $DIR -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=200\" start" >&2
 echo "export LEGIBILITY_TEST_POSTGRES_URL=postgresql+psycopg://postgres@127.0.0.1:$PORT/postgres"
