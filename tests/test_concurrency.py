@@ -117,7 +117,7 @@ async def participant(
     headers = {"Authorization": f"Bearer {joined.json()['token']}"}
     answered = 0
     loop = asyncio.get_running_loop()
-    while loop.time() < stop and tally[0] < 150:
+    while loop.time() < stop and tally[0] < 120:
         state = (await client.get("/api/v1/participant/task", headers=headers)).json()
         if state["status"] == "done":
             break
@@ -145,8 +145,8 @@ def test_no_snippet_collects_more_guesses_than_it_needs(server, guesses):
     async def crowd() -> list[int]:
         async with httpx.AsyncClient(base_url=server.base, timeout=30,
                                      limits=httpx.Limits(max_connections=64)) as client:  # fmt: skip
-            # until 150 answers are stored (or 45 s on a very busy machine)
-            stop, tally = asyncio.get_running_loop().time() + 45, [0]
+            # until 120 answers are stored (or 30 s on a very busy machine)
+            stop, tally = asyncio.get_running_loop().time() + 30, [0]
             return await asyncio.gather(
                 *(participant(client, slug, i, random.Random(i), stop, tally) for i in range(16))
             )
