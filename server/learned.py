@@ -364,6 +364,33 @@ def run_learned_rounds(db: Database) -> int:
     return sum(advance_condition(db, condition) for condition in conditions)
 
 
+def flag_withdrawn_guesses(session: Session, *, response_ids: list[int]) -> int:
+    """Count, in every model version fitted to them, guesses whose participant withdraws.
+
+    The version keeps the anonymous (cell, goal) pairs it was fitted to, so that it still
+    replays; later versions are fitted without them (their responses are deleted).
+    Returns the versions flagged.
+    """
+    if not response_ids:
+        return 0
+    conditions = session.scalars(
+        select(Snippet.condition_id)
+        .join(Response, Response.snippet_id == Snippet.id)
+        .where(Response.id.in_(response_ids), Snippet.condition_id.is_not(None))
+        .distinct()
+    ).all()
+    if not conditions:
+        return 0
+    withdrawn = set(response_ids)
+    flagged = 0
+    for version in session.scalars(select(ModelVersion).where(ModelVersion.condition_id.in_(conditions))):
+        hits = sum(1 for rid in version.response_ids if rid in withdrawn)
+        if hits:
+            version.withdrawn_guesses += hits
+            flagged += 1
+    return flagged
+
+
 # ------------------------------------------------------------------- replay
 def replay_condition(
     *, env: Environment, config: LearningStudyConfig, condition: ConditionConfig, version: dict[str, Any]

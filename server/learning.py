@@ -23,6 +23,7 @@ from legibility.learner import Snippet as LearnerSnippet
 from legibility.learner import StepLearner
 from legibility.observers import make_observer
 from legibility.parameters import LearningParameters
+from legibility.planning import is_readable_prefix
 from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
 from server.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 from server.studies import study_config
@@ -97,7 +98,13 @@ def advance(
     while not learner.done and (max_steps is None or taken < max_steps):
         snippet = learner.propose()
         assert snippet is not None
-        if model is None and policy.judges(snippet.episode, snippet.steps):
+        # people see only readable prefixes (short, moving, not ending on a goal, which would give
+        # the answer away); the fallback observer answers the others and the feedback row says so
+        if (
+            model is None
+            and policy.judges(snippet.episode, snippet.steps)
+            and is_readable_prefix(learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells)
+        ):
             key = prefix_key(learner.env, list(snippet.cells))
             earlier = (
                 _reusable(session, study_id=run.study_id, key=key)
@@ -154,6 +161,8 @@ _REUSABLE = (
         Snippet.kind == "learning",
         Snippet.prefix_key == bindparam("key"),
         Snippet.status == "resolved",
+        # a withdrawn participant's guesses train nothing new: the prefix is judged afresh
+        Snippet.withdrawn_guesses == 0,
     )
     .order_by(Snippet.id)
     .limit(1)
