@@ -101,28 +101,30 @@ class Query:
 
 def is_readable_prefix(env: Environment, prefix: Sequence[int], *, max_snippet_cells: int) -> bool:
     """Whether people can be shown this prefix (local cell indices s_0..s_K), in either strategy:
-    at most ``max_snippet_cells`` cells, its last step moves the agent to a cell other than the
-    start (a snippet that ends in place shows nothing new), and it does not end on a goal (that
-    would give the answer away)."""
+    at most ``max_snippet_cells`` cells, the agent has left the start (a snippet that never
+    moves shows nothing), and it does not end on a goal (that would give the answer away)."""
     if not 2 <= len(prefix) <= max_snippet_cells:
         return False
-    end = prefix[-1]
-    return end != prefix[-2] and end != prefix[0] and env.cell(end) not in env.goals
+    start = prefix[0]
+    return any(c != start for c in prefix) and env.cell(prefix[-1]) not in env.goals
 
 
 def readable_prefixes(
     env: Environment, trajectories: Sequence[np.ndarray], *, max_snippet_cells: int
 ) -> dict[int, tuple[int, ...]]:
     """Per end cell, the shortest readable prefix (:func:`is_readable_prefix`) of these
-    trajectories that ends there."""
+    trajectories that ends there, the start excepted: the models judge the reached cell, and
+    at the start every model says the prior."""
     best: dict[int, tuple[int, ...]] = {}
     for trajectory in trajectories:
         path = tuple(int(c) for c in trajectory[:max_snippet_cells])
         for k in range(1, len(path)):
             prefix = path[: k + 1]
             end = path[k]
-            if (end not in best or k + 1 < len(best[end])) and is_readable_prefix(
-                env, prefix, max_snippet_cells=max_snippet_cells
+            if (
+                end != path[0]
+                and (end not in best or k + 1 < len(best[end]))
+                and is_readable_prefix(env, prefix, max_snippet_cells=max_snippet_cells)
             ):
                 best[end] = prefix
     return best

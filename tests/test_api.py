@@ -118,6 +118,9 @@ def test_quota_exclusive_studies_and_pause(app_client):
 
 
 # -------------------------------------------------------------------- tasks
+ENV1_GOALS = {(2, 7), (2, 1)}
+
+
 def test_tasks_reveal_no_target_and_goal_order_is_shuffled(app_client):
     create(
         app_client, learning_config(conditions=[{"observer": "human", "runs": 12}], tasks_per_participant=1)
@@ -130,7 +133,9 @@ def test_tasks_reveal_no_target_and_goal_order_is_shuffled(app_client):
         goals = task["task"]["goals"]
         assert sorted(g["index"] for g in goals) == [0, 1]
         orders.add(tuple(tuple(g["cell"]) for g in goals))
-        assert task["task"]["cells"][0] == [8, 4] and len(task["task"]["cells"]) == 2
+        cells = task["task"]["cells"]
+        # the run's first readable step: the agent has left the start, and it is not on a goal
+        assert cells[0] == [8, 4] and any(c != [8, 4] for c in cells) and tuple(cells[-1]) not in ENV1_GOALS
     assert len(orders) == 2  # both orders occur among 12 participants (fails with probability 2^-11)
 
 
@@ -246,9 +251,9 @@ def test_guesses_train_the_learners_and_replay_exactly(app_client):
 
 
 def test_identical_prefixes_reuse_earlier_guesses(app_client):
-    # Every episode's first step from the start is one of four prefixes: the
-    # second episode's first steps must find them judged already.
-    create(app_client, learning_config(conditions=[{"observer": "human", "runs": 4}], episodes=2,
+    # Every episode's first step from the start is one of three readable prefixes: the
+    # later episodes' first steps must find them judged already.
+    create(app_client, learning_config(conditions=[{"observer": "human", "runs": 4}], episodes=3,
                                        tasks_per_participant=500,
                                        human_feedback={"judged_episodes": "all", "every_steps": 10}))  # fmt: skip
     _drive(app_client, "study", participants=2, answer_target=False)
@@ -442,3 +447,23 @@ def test_stop_mode_hides_the_goal_cell_and_records_the_stop(app_client):
     with db_of(app_client).transaction() as session:
         response = session.scalars(select(Response)).one()
         assert response.correct and (response.stop_step, response.stop_time_ms) == (4, 2100.0)
+
+
+def test_every_step_snippets_are_readable_and_the_rest_fall_back(app_client):
+    # judged at every step, but people see only short prefixes where the agent has left the
+    # start and that do not end on a goal; the fallback observer answers the other steps
+    create(app_client, learning_config(conditions=[{"observer": "human", "runs": 3}], episodes=2,
+                                       tasks_per_participant=500,
+                                       human_feedback={"judged_episodes": "all", "max_snippet_cells": 6}))  # fmt: skip
+    _drive(app_client, "study", participants=2)
+    with db_of(app_client).transaction() as session:
+        shown = session.scalars(select(Snippet).where(Snippet.kind == "learning")).all()
+        feedback = session.scalars(select(Feedback).order_by(Feedback.run_id, Feedback.seq)).all()
+    assert shown
+    for s in shown:
+        assert 2 <= len(s.cells) <= 6 and any(c != [8, 4] for c in s.cells) and tuple(s.cells[-1]) not in ENV1_GOALS
+    people = [f for f in feedback if f.source == "participant"]
+    assert people and all(f.step <= 5 for f in people)
+    model = [f for f in feedback if f.source == "model:Q-OBS-P"]
+    assert any(f.step > 5 for f in model)  # the long prefixes fell back
+    _replay_matches(app_client)

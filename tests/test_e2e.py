@@ -28,7 +28,8 @@ STUDY = {
     "episodes": 3,
     "seed": 3,
     "conditions": [{"observer": "human", "runs": 2}, {"observer": "Q-OBS-P", "runs": 1}],
-    "human_feedback": {"judged_episodes": "all", "every_steps": 4, "lease_seconds": 5},
+    # long snippets too: this study is about durability, and it needs many answers to kill it mid-way
+    "human_feedback": {"judged_episodes": "all", "every_steps": 4, "lease_seconds": 5, "max_snippet_cells": 1000},
     "tasks_per_participant": 10_000,
 }
 

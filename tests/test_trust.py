@@ -157,9 +157,9 @@ def test_a_guess_withdrawn_before_its_snippet_resolved_trains_nothing(app_client
 
 
 def test_a_run_that_would_reuse_a_withdrawn_guess_asks_people_again(app_client):
-    # Both human runs start from the same cell: with reuse on, the second run's first
-    # prefix is often the first run's. Runs 0 and 1 of seed 1 take the same first step.
-    create(app_client, learning_config(conditions=[{"observer": "human", "runs": 6}], episodes=2,
+    # Every run starts from the same cell: with reuse on, a run's first readable prefix is
+    # often another's (runs 0 and 2 of seed 1 both step up first), in later episodes too.
+    create(app_client, learning_config(conditions=[{"observer": "human", "runs": 12}], episodes=4,
                                        tasks_per_participant=100,
                                        human_feedback={"judged_episodes": "all", "every_steps": 50}))  # fmt: skip
     w = Person(app_client, "study")

@@ -1,7 +1,7 @@
 """learned strategy: model versions, and queries that belong to a condition
 
 Revision ID: 0004
-Revises: 0002
+Revises: 0003
 Create Date: 2026-12-15 00:10:00
 """
 
@@ -11,7 +11,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0004"
-down_revision: str | None = "0002"
+down_revision: str | None = "0003"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
