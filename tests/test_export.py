@@ -17,7 +17,8 @@ from server.export import PAYMENT_COLUMNS, TABLES
 from tests.conftest import ADMIN, ROOT
 from tests.helpers import Participant, create, learning_config
 
-PRACTICE = [{"path": [[8, 4], [8, 5], [8, 6], [7, 6]], "goal": 0}, {"path": [[8, 4], [8, 3], [7, 3]], "goal": 1}]
+# practice never names the target (the server refuses it: its shown answer would give the tasks away)
+PRACTICE = [{"path": [[8, 4], [8, 3], [8, 2], [7, 2]], "goal": 1}, {"path": [[8, 4], [8, 3], [7, 3]], "goal": 1}]
 ATTENTION = {"items": [{"path": [[8, 4], [7, 4], [7, 5], [6, 5], [6, 6], [5, 6]], "goal": 0}], "every": 1,
              "max_failures": 2}  # fmt: skip
 
@@ -28,8 +29,7 @@ def _study_with_known_answers(client) -> None:
         p = Participant(client, "study")
         for _ in range(4):  # two practice items, a learning task, the attention check
             task = p.task()
-            right = p.shown_index_of(task, [[2, 7], [2, 1]][task["task"].get("kind") == "practice" and
-                                                           task["task"]["cells"] == PRACTICE[1]["path"]])  # fmt: skip
+            right = p.shown_index_of(task, [[2, 7], [2, 1]][task["task"].get("kind") == "practice"])
             assert p.answer(task, goal=(1 - right) if wrong else right).status_code == 200
 
 
