@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import anyio.to_thread
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -35,11 +35,27 @@ def is_sqlite(engine: Engine) -> bool:
     return engine.dialect.name == "sqlite"
 
 
-def make_engine(url: str, **kwargs: Any) -> Engine:
+def advisory_lock(session: Session, key: str) -> None:
+    """Serialise the transactions that take the same ``key`` until they end (PostgreSQL).
+
+    On SQLite every write transaction holds the database lock already (BEGIN IMMEDIATE).
+    Callers that take several keys take them in one fixed order, so none deadlocks.
+    """
+    bind = session.get_bind()
+    if bind.dialect.name == "postgresql":
+        session.execute(text("SELECT pg_advisory_xact_lock(hashtextextended(:key, 0))"), {"key": key})
+
+
+def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> Engine:
     """An engine for ``url``; for SQLite, creates the folder and sets the pragmas."""
     parsed = make_url(url)
     if parsed.get_backend_name() != "sqlite":
-        return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20, **kwargs)
+        # A lock wait never hangs a request: past the timeout the statement fails (answered 503).
+        postgres = parsed.get_backend_name() == "postgresql"
+        connect_args = {"options": f"-c lock_timeout={int(lock_timeout_ms)}"} if postgres else {}
+        return create_engine(
+            url, pool_pre_ping=True, pool_size=10, max_overflow=20, connect_args=connect_args, **kwargs
+        )
     if parsed.database and parsed.database != ":memory:":
         Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
     engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30}, **kwargs)
@@ -67,9 +83,9 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 class Database:
     """An engine and its session factory, with one transaction per unit of work."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, *, lock_timeout_ms: int = 15_000) -> None:
         self.url = url
-        self.engine = make_engine(url)
+        self.engine = make_engine(url, lock_timeout_ms=lock_timeout_ms)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._writer = threading.Lock() if is_sqlite(self.engine) else None
         self._executor = (

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import secrets
 from datetime import datetime, timedelta
 from typing import Any
@@ -23,7 +24,9 @@ from server.models import (
     Snippet,
     Study,
 )
-from server.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase, StudyConfig
+from server.schemas import SLUG_PATTERN, JudgementStudyConfig, LearningStudyConfig, StudyBase, StudyConfig
+
+SLUG = re.compile(SLUG_PATTERN)
 
 _config_adapter: TypeAdapter[LearningStudyConfig | JudgementStudyConfig] = TypeAdapter(StudyConfig)
 
@@ -47,6 +50,8 @@ def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
 
 
 def get_study(session: Session, slug: str) -> Study:
+    if not SLUG.fullmatch(slug):  # no study has such a slug (and NUL cannot reach PostgreSQL)
+        raise not_found(f"study {slug[:80]!r}")
     study = session.scalars(select(Study).where(Study.slug == slug)).first()
     if study is None:
         raise not_found(f"study {slug!r}")
@@ -58,6 +63,10 @@ def create_study(
 ) -> Study:
     from server.learning import create_runs, prefix_key
 
+    # Limits on what the server trains (stored simulation results are not trained here).
+    problem = config.size_problem() if isinstance(config, LearningStudyConfig) else None
+    if problem:
+        raise ApiError(422, "invalid_request", problem)
     if session.scalar(select(func.count()).select_from(Study).where(Study.slug == config.slug)):
         raise ApiError(409, "slug_taken", f"slug: a study {config.slug!r} exists already")
     judgement_paths: list[tuple[str, list[list[int]]]] = []
