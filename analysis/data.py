@@ -9,19 +9,16 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from sqlalchemy import select
-from sqlalchemy.engine import make_url
-from sqlalchemy.exc import ArgumentError
 
 from legibility.environment import Environment
 from legibility.inference import softmax
 from legibility.observers import GOAL_MODELS, goal_utilities
 from legibility.parameters import LearningParameters
-from server.db import Database
+from server.db import Database, require_database
 from server.export import export_tables
 from server.models import Study
 from server.studies import study_config
@@ -58,24 +55,6 @@ class StudyData:
     """The exported episodes table (greedy legibility after each episode)."""
     paths: dict[str, list[list[int]]]
     """Judgement studies: the whole trajectory behind each label."""
-
-
-class MissingDatabase(ValueError):
-    """The URL names no database: a SQLite file that does not exist (nothing is created)."""
-
-
-def require_database(url: str) -> None:
-    """Refuse a URL that is not one, or a SQLite file that does not exist, before
-    anything opens it (opening a SQLite URL creates the file)."""
-    try:
-        parsed = make_url(url)
-    except ArgumentError:
-        raise MissingDatabase(
-            f"{url!r} is not a database URL (e.g. sqlite:///data/legibility.sqlite)"
-        ) from None
-    sqlite_file = parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:")
-    if sqlite_file and not Path(str(parsed.database)).is_file():
-        raise MissingDatabase(f"no database at {parsed.database} (from {url})")
 
 
 def load_study(url: str, slug: str) -> StudyData:

@@ -10,22 +10,24 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from legibility.experiment import summarize
+from legibility.environment import Environment
+from legibility.experiment import summarize, trajectory_standing
 
 #: Columns of :func:`learning_outcomes`.
 OUTCOME_COLUMNS = (
     "condition", "observer", "runs", "successes", "success_rate", "mean_legibility", "sem",
     "human_share", "fallback_share", "baseline", "u_statistic", "p_value", "p_holm", "rank_biserial",
+    "mean_length", "shortest_share", "mean_frontier_gap",
 )  # fmt: skip
 
 
 def learning_outcomes(
-    trajectories: pd.DataFrame, *, baseline: str | None = None, env: str = "study"
+    trajectories: pd.DataFrame, *, baseline: str | None = None, env: Environment | None = None
 ) -> pd.DataFrame:
     """Per condition: success rate, legibility of successful runs, feedback share from
     people, and the Mann-Whitney test against ``baseline`` (default: the Q-L
-    condition if there is one, else the first condition). ``env`` names the
-    study's environment for the summary (e.g. the preset the runs learned in)."""
+    condition if there is one, else the first condition). With the study's ``env``
+    the summary also says where the trajectories stand against the frontier."""
     if trajectories.empty:
         return pd.DataFrame(columns=list(OUTCOME_COLUMNS))
     conditions = list(dict.fromkeys(trajectories["condition"]))
@@ -33,18 +35,31 @@ def learning_outcomes(
         q_l = trajectories.loc[trajectories["observer"] == "Q-L", "condition"]
         baseline = str(q_l.iloc[0]) if len(q_l) else conditions[0]
     paths = trajectories["trajectory"]
+    lengths = [len(p) - 1 if isinstance(p, list) else np.nan for p in paths]
+    standing = (
+        [
+            trajectory_standing(env, length=int(n), reached=bool(r), legibility=float(v))
+            if isinstance(p, list) else (np.nan, np.nan, np.nan)
+            for p, n, r, v in zip(paths, lengths, trajectories["reached"], trajectories["legibility"], strict=True)
+        ]
+        if env is not None
+        else [(np.nan, np.nan, np.nan)] * len(paths)
+    )  # fmt: skip
     sessions = pd.DataFrame(
         {
-            "env": env,
+            "env": env.name if env is not None else "study",
             "algorithm": trajectories["condition"],
             "session": trajectories["run"],
             "seed": np.nan,
             "legibility": trajectories["legibility"].astype(float),
             "reached": trajectories["reached"].astype(bool),
             "trajectory": paths,
-            "trajectory_length": [len(p) - 1 if isinstance(p, list) else np.nan for p in paths],
+            "trajectory_length": lengths,
             "steps_trained": trajectories["steps_trained"],
             "final_episode_length": np.nan,
+            "shortest_length": [s[0] for s in standing],
+            "frontier_legibility": [s[1] for s in standing],
+            "frontier_gap": [s[2] for s in standing],
         }
     )
     summary = summarize(sessions, baseline=baseline).set_index("algorithm")
@@ -66,8 +81,10 @@ def learning_outcomes(
             "p_value": summary.loc[conditions, "p_value_vs_q_l"].to_numpy(),
             "p_holm": summary.loc[conditions, "p_holm_vs_q_l"].to_numpy(),
             "rank_biserial": summary.loc[conditions, "rank_biserial"].to_numpy(),
+            **{name: summary.loc[conditions, name].to_numpy()
+               for name in ("mean_length", "shortest_share", "mean_frontier_gap")},
         }
-    )
+    )  # fmt: skip
     # of a human condition's updates, the share a model gave instead of people
     out["fallback_share"] = np.where(out["observer"] == "human", 1 - out["human_share"], np.nan)
     return out[list(OUTCOME_COLUMNS)]

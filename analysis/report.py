@@ -16,7 +16,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 
-from analysis.data import MissingDatabase, StudyData, load_study, require_database
+from analysis.data import StudyData, load_study
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
     BOOTSTRAP,
@@ -32,7 +32,7 @@ from analysis.models import (
 from analysis.outcomes import learning_outcomes
 from legibility.colours import condition_colour, condition_colours
 from legibility.plots import legibility_bar_figure, save_figure
-from server.db import Database
+from server.db import Database, MissingDatabase, require_database
 from server.models import Study
 
 __all__ = [
@@ -147,7 +147,7 @@ def analyze_study(
             numbers["stop"] = stops
             lines += ["### Stop when you know", "", markdown_table(stops), ""]
     if data.kind in ("learning", "simulation") and len(data.trajectories):
-        outcomes = learning_outcomes(data.trajectories, env=data.env.name)
+        outcomes = learning_outcomes(data.trajectories, env=data.env)
         numbers["outcomes"] = outcomes
         lines += ["### Learning outcomes", "", "Final greedy trajectories; legibility over the runs that reach "
                   f"the target; two-sided Mann-Whitney U against {outcomes['baseline'].iloc[0]}, Holm-adjusted "

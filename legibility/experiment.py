@@ -100,14 +100,21 @@ def run_experiments(
         env = specs[i].env
         path = np.column_stack(np.divmod(result.greedy[i], env.cols)).tolist()  # [row, col] per point
         value, reached = float(result.legibility[i]), bool(result.reached[i])
-        # where the learned trajectory stands: the best lambda of any path of its own length
-        best = frontier_legibility(env, len(path) - 1) if reached else float("nan")
         rows.append(
             (env_name, algorithm, session, seed, value, reached, path, len(path) - 1,
              int(result.steps_trained[i]), int(result.episode_lengths[i][-1]), specs[i].params.shaping,
-             shortest_length(env), best, best - value)
+             *trajectory_standing(env, length=len(path) - 1, reached=reached, legibility=value))
         )  # fmt: skip
     return pd.DataFrame(rows, columns=list(SESSION_COLUMNS))
+
+
+def trajectory_standing(
+    env: Environment, *, length: int, reached: bool, legibility: float
+) -> tuple[int, float, float]:
+    """Where a learned trajectory stands: (shortest length, the best lambda of any path of
+    its own length, the gap to it); NaN for a trajectory that does not reach the target."""
+    best = frontier_legibility(env, length) if reached else float("nan")
+    return shortest_length(env), best, best - legibility
 
 
 def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
@@ -121,6 +128,8 @@ def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
     """
     out = []
     ok_all = sessions[sessions["reached"]]
+    if "shortest_length" not in ok_all:  # sessions without their standing (legibility.frontier)
+        ok_all = ok_all.assign(shortest_length=np.nan, frontier_gap=np.nan)
     # where the successful trajectories stand, for every (env, algorithm) in one groupby
     standing = (
         ok_all.assign(at_shortest=ok_all["trajectory_length"] == ok_all["shortest_length"])

@@ -129,14 +129,19 @@ def cmd_bots(args: argparse.Namespace) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> None:
+    from sqlalchemy.exc import OperationalError, ProgrammingError
+
     from server.codebook import codebook_table
-    from server.db import Database
+    from server.db import Database, MissingDatabase, require_database
     from server.errors import ApiError
     from server.export import export_tables, payments_table, to_csv
 
-    db = Database(_database_url(args))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    url = _database_url(args)
+    try:
+        require_database(url)  # a mistyped SQLite path: one line, and no file created
+    except MissingDatabase as exc:
+        raise CliError(f"--db: {exc}") from None
+    db = Database(url)
     try:
         with db.transaction() as session:
             tables = export_tables(session, slug=args.study, include_pilot=args.include_pilot)
@@ -146,8 +151,12 @@ def cmd_export(args: argparse.Namespace) -> None:
                 )
     except ApiError as exc:
         raise CliError(f"--study: {exc.message}") from None
+    except (OperationalError, ProgrammingError) as exc:
+        raise CliError(f"--db: {url} is not a study database ({exc.orig})") from None
     finally:
         db.dispose()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     tables["codebook"] = codebook_table(payments=args.payments)  # what every column means
     written = []
     for name, frame in tables.items():

@@ -26,6 +26,7 @@ from typing import Any, TypeVar
 import anyio.to_thread
 from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError
 from sqlalchemy.orm import Session, sessionmaker
 
 T = TypeVar("T")
@@ -131,3 +132,21 @@ class Database:
         if self._executor is not None:
             self._executor.shutdown(wait=True)
         self.engine.dispose()
+
+
+class MissingDatabase(ValueError):
+    """The URL names no database: a SQLite file that does not exist (nothing is created)."""
+
+
+def require_database(url: str) -> None:
+    """Refuse a URL that is not one, or a SQLite file that does not exist, before
+    anything opens it (opening a SQLite URL creates the file)."""
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        raise MissingDatabase(
+            f"{url!r} is not a database URL (e.g. sqlite:///data/legibility.sqlite)"
+        ) from None
+    sqlite_file = parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:")
+    if sqlite_file and not Path(str(parsed.database)).is_file():
+        raise MissingDatabase(f"no database at {parsed.database} (from {url})")

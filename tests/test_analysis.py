@@ -137,6 +137,23 @@ def test_analyze_refuses_a_missing_database_and_creates_nothing(tmp_path):
     assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "not a study database" in proc.stderr
 
 
+@pytest.mark.parametrize("command", ["analyze", "export"])
+def test_a_mistyped_database_is_one_line_and_creates_nothing(tmp_path, command):
+    missing = tmp_path / "typo" / "legibility.sqlite"
+    extra = ["--study", "s"] if command == "export" else []
+    for url, message in [(f"sqlite:///{missing}", "no database at"), ("not a url", "is not a database URL")]:
+        proc = subprocess.run([sys.executable, "-m", "server.cli", command, "--db", url, *extra,
+                               "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
+        assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and message in proc.stderr
+    assert not missing.parent.exists() and not (tmp_path / "out").exists()
+    empty = tmp_path / "empty.sqlite"
+    empty.write_bytes(b"")
+    proc = subprocess.run([sys.executable, "-m", "server.cli", command, "--db", f"sqlite:///{empty}", *extra,
+                           "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "not a study database" in proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
 def test_statistics_agree_with_scipy_on_the_same_arrays(p_database):
     learning = load_study(p_database, "learn")
     outcomes = learning_outcomes(learning.trajectories).set_index("condition")

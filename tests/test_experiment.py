@@ -82,3 +82,36 @@ def test_mann_whitney_matches_scipy_with_ties_and_small_samples(case):
     ref = stats.mannwhitneyu(x, y, alternative="two-sided")
     assert ours.u_statistic == ref.statistic
     assert ours.p_value == pytest.approx(ref.pvalue, rel=1e-10, abs=1e-14)
+
+
+def test_study_outcomes_say_where_each_condition_stands_against_the_frontier():
+    import pandas as pd
+
+    from analysis.outcomes import learning_outcomes
+    from legibility.environment import get_preset
+    from legibility.frontier import best_path, shortest_length
+    from legibility.inference import legibility as path_legibility
+
+    env = get_preset("env1")
+    best = best_path(env, shortest_length(env))
+    detour = [[8, 4], [8, 5], [8, 4], *[list(c) for c in best.path[1:]]]  # two steps longer
+    rows = [
+        ("A", "Q-OBS-P", 0, best.path, True), ("A", "Q-OBS-P", 1, detour, True),
+        ("B", "Q-L", 2, [[8, 4], [7, 4]], False),
+    ]  # fmt: skip
+    trajectories = pd.DataFrame(
+        [
+            {"condition": c, "observer": o, "run": r, "trajectory": [list(x) for x in p], "reached": ok,
+             "legibility": path_legibility(env, [tuple(x) for x in p]) if ok else float("nan"),
+             "steps_trained": 10, "human_share": 0.0}
+            for c, o, r, p, ok in rows
+        ]
+    )  # fmt: skip
+    out = learning_outcomes(trajectories, env=env).set_index("condition")
+    gap_detour = best_path(env, len(detour) - 1).legibility - path_legibility(env, [tuple(x) for x in detour])
+    assert out.loc["A", "mean_length"] == (2 * shortest_length(env) + 2) / 2
+    assert out.loc["A", "shortest_share"] == 0.5
+    assert out.loc["A", "mean_frontier_gap"] == pytest.approx(gap_detour / 2, abs=1e-12)
+    assert np.isnan(out.loc["B", "mean_length"])  # nobody reached the target
+    # without the environment the standing is unknown, not made up
+    assert learning_outcomes(trajectories)["mean_frontier_gap"].isna().all()
