@@ -252,13 +252,12 @@ def frontier_figure(env: Environment, sessions: pd.DataFrame) -> plt.Figure:
 def write_frontier_figures(
     directory: str | Path, envs: Sequence[Environment], sessions: pd.DataFrame
 ) -> list[Path]:
-    """``frontier_<env>.png`` for every environment; returns the written paths."""
+    """``frontier_<env>`` (PNG and SVG) for every environment; returns the written paths."""
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for env in envs:
         fig = frontier_figure(env, sessions[sessions["env"] == env.name])
-        written.append(out / f"frontier_{env.name}.png")
-        fig.savefig(written[-1], dpi=110)
+        written += save_figure(fig, out / f"frontier_{env.name}")
         plt.close(fig)
     return written

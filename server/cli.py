@@ -39,8 +39,8 @@ def load_environment(name: str | None, file: str | None) -> Environment:
             return Environment.from_file(file)
         assert name is not None
         return get_preset(name)
-    except InvalidEnvironment as exc:
-        raise CliError(f"{file or 'env'}: {exc}") from None
+    except InvalidEnvironment as exc:  # the message names its field already ("env: ..." for a preset)
+        raise CliError(f"{file}: {exc}" if file is not None else str(exc)) from None
 
 
 # ---------------------------------------------------------------- envs
@@ -89,11 +89,15 @@ def cmd_score(args: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------- frontier
+#: Lengths past the shortest that `frontier` computes at most (its work grows with the square).
+MAX_FRONTIER_EXTRA = 200
+
+
 def cmd_frontier(args: argparse.Namespace) -> None:
     from legibility.frontier import frontier
 
-    if args.extra < 0:
-        raise CliError("--extra: must be at least 0")
+    if not 0 <= args.extra <= MAX_FRONTIER_EXTRA:
+        raise CliError(f"--extra: must be between 0 and {MAX_FRONTIER_EXTRA} (lengths past the shortest)")
     env = load_environment(args.env, args.env_file)
     points = frontier(env, extra=args.extra)
     if args.json:

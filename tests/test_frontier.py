@@ -89,7 +89,8 @@ def test_frontier_cli_json_contract(cli, tmp_path):
     ("args", "message"),
     [
         (["frontier", "--env", "env1", "--extra", "-1"], "--extra"),
-        (["frontier", "--env", "nope"], "unknown environment"),
+        (["frontier", "--env", "env1", "--extra", "100000"], "--extra: must be between 0 and 200"),
+        (["frontier", "--env", "nope"], "error: env: unknown environment 'nope'"),
         (["frontier"], "--env"),
     ],
 )
