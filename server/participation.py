@@ -282,7 +282,7 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
     if current is not None:
         snippet = session.get(Snippet, current.snippet_id)
         assert snippet is not None
-        return _task_payload(snippet, current, participant, config)
+        return _task_payload(snippet, current, participant, config, tasks=_tasks_total(session, study, config))
 
     if participant.practice_done < len(config.practice):
         return _known_answer_task(session, "practice", participant.practice_done, participant, config, now)
@@ -307,7 +307,8 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
         if isinstance(config, JudgementStudyConfig) or _learning_over(session, study):
             return _finish(session, study, participant, config, now)
         return {"status": "wait", "retry_after": WAIT_SECONDS, "reason": "no snippet is ready yet"}
-    return _task_payload(snippet, _lease(session, snippet, participant, config, now), participant, config)
+    lease = _lease(session, snippet, participant, config, now)
+    return _task_payload(snippet, lease, participant, config, tasks=_tasks_total(session, study, config))
 
 
 def _lease(
@@ -347,7 +348,9 @@ def _known_answer_task(
     else:  # a lapsed lease on a known-answer item is simply renewed
         assignment.expires_at = now + timedelta(seconds=quota_lease_seconds(config))
         assignment.status = "leased"
-    return _task_payload(snippet, assignment, participant, config)
+    study = session.get(Study, participant.study_id)
+    assert study is not None
+    return _task_payload(snippet, assignment, participant, config, tasks=_tasks_total(session, study, config))
 
 
 def _next_learning_snippet(
@@ -408,7 +411,7 @@ def _learning_over(session: Session, study: Study) -> bool:
 
 
 def _task_payload(
-    snippet: Snippet, assignment: Assignment, participant: Participant, config: StudyBase
+    snippet: Snippet, assignment: Assignment, participant: Participant, config: StudyBase, *, tasks: int
 ) -> dict[str, Any]:
     env = config.env()
     # An attention check looks like any other task: same kind, mode and lease.
@@ -433,7 +436,7 @@ def _task_payload(
             "ask_confidence": config.ask_confidence,
             "expires_at": _aware(assignment.expires_at).isoformat(),
         },
-        "progress": _progress(participant, config),
+        "progress": _progress(participant, config, tasks=tasks),
     }
 
 
@@ -446,26 +449,50 @@ def _grid(env: Environment) -> dict[str, Any]:
     }
 
 
-def _attention_total(config: StudyBase) -> int:
-    """How many attention checks a participant who does every task sees: check k comes
+def _attention_total(config: StudyBase, tasks: int) -> int:
+    """How many attention checks a participant who does ``tasks`` tasks sees: check k comes
     after (k + 1) * every tasks, and only while tasks remain (see next_task)."""
     checks = config.attention_checks
     if not checks:
         return 0
-    return min(len(checks.items), (config.tasks_per_participant - 1) // checks.every)
+    return min(len(checks.items), max(tasks - 1, 0) // checks.every)
 
 
-def _progress(participant: Participant, config: StudyBase) -> dict[str, int]:
+#: Judgement snippets per study: made when the study is created, never changed after.
+_JUDGEMENT_TASKS: dict[int, int] = {}
+
+
+def _tasks_total(session: Session, study: Study, config: StudyBase) -> int:
+    """The tasks this participant will be given: ``tasks_per_participant``, or in a judgement
+    study the trajectories there are if fewer (a person judges one prefix of each)."""
+    if not isinstance(config, JudgementStudyConfig):
+        return config.tasks_per_participant
+    if study.id not in _JUDGEMENT_TASKS:
+        _JUDGEMENT_TASKS[study.id] = session.scalar(
+            select(func.count(func.distinct(Snippet.position))).where(
+                Snippet.study_id == study.id, Snippet.kind == "judgement"
+            )
+        ) or 0
+    return min(config.tasks_per_participant, _JUDGEMENT_TASKS[study.id])
+
+
+def _progress(
+    participant: Participant, config: StudyBase, *, tasks: int | None = None, finished: bool = False
+) -> dict[str, int]:
     # done/total count attention checks as tasks, so no number singles them out;
     # screens_*: every screen the participant answers (practice, attention checks, tasks),
-    # which is what the page's progress bar counts.
+    # which is what the page's progress bar counts. Once the tasks are over (a learning
+    # study can end early), the totals are what was shown.
+    tasks = config.tasks_per_participant if tasks is None else tasks
+    done = participant.tasks_done + participant.attention_done
+    total = done if finished else tasks + _attention_total(config, tasks)
     return {
-        "done": participant.tasks_done + participant.attention_done,
-        "total": config.tasks_per_participant + _attention_total(config),
+        "done": done,
+        "total": total,
         "practice_done": participant.practice_done,
         "practice_total": len(config.practice),
-        "screens_done": participant.practice_done + participant.attention_done + participant.tasks_done,
-        "screens_total": len(config.practice) + _attention_total(config) + config.tasks_per_participant,
+        "screens_done": participant.practice_done + done,
+        "screens_total": len(config.practice) + total,
     }
 
 
@@ -476,7 +503,7 @@ def _finish(
         return {
             "status": "questionnaire",
             "questions": [q.model_dump() for q in config.questionnaire],
-            "progress": _progress(participant, config),
+            "progress": _progress(participant, config, finished=True),
         }
     # Every response of this participant is stored by now: each was committed
     # before it was acknowledged, and the tasks count only stored ones.
@@ -496,7 +523,7 @@ def _done(study: Study, participant: Participant, config: StudyBase) -> dict[str
         "completion_code": study.completion_code,
         "receipt": participant.receipt,
         "redirect_url": redirect,
-        "progress": _progress(participant, config),
+        "progress": _progress(participant, config, finished=True),
     }
 
 

@@ -442,3 +442,20 @@ def test_stop_mode_hides_the_goal_cell_and_records_the_stop(app_client):
     with db_of(app_client).transaction() as session:
         response = session.scalars(select(Response)).one()
         assert response.correct and (response.stop_step, response.stop_time_ms) == (4, 2100.0)
+
+
+def test_progress_counts_the_screens_a_participant_is_actually_shown(app_client):
+    # one trajectory (a person judges one prefix of it), though tasks_per_participant says 6:
+    # the totals say 1 task and 1 practice screen
+    path = [[8, 4], [7, 4], [6, 4], [5, 4], [4, 4], [3, 4], [2, 4], [2, 5], [2, 6], [2, 7]]
+    create(app_client, {"kind": "judgement", "slug": "few", "environment": "env1", "tasks_per_participant": 6,
+                        "trajectories": [{"path": path}], "prefix_fractions": [0.25, 0.5],
+                        "practice": [{"path": [[8, 4], [8, 3], [8, 2], [7, 2]], "goal": 1}]})  # fmt: skip
+    person = Participant(app_client, "few")
+    seen = []
+    while (task := person.task())["status"] == "task":
+        seen.append((task["progress"]["screens_done"], task["progress"]["screens_total"]))
+        assert person.answer(task, goal=0).status_code == 200
+    assert seen == [(0, 2), (1, 2)]
+    assert task["status"] in ("done", "questionnaire")
+    assert (task["progress"]["screens_done"], task["progress"]["screens_total"]) == (2, 2)
