@@ -49,6 +49,8 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("final_reached", "boolean", "The final greedy rollout reaches the target (empty until done)"),
         Column("final_trajectory", "json", f"The final greedy rollout: {_CELLS}"),
         Column("withdrawn_updates", "integer", "Updates that used guesses of participants who later withdrew"),
+        Column("model_version", "integer", "Learned strategy: the model version (model_versions.version) the "
+               "run was last trained on, from its initial Q-table; empty for other runs"),
     ),
     "episodes": (
         Column("run", "integer", "Run id"),
@@ -86,6 +88,10 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("reused_from", "integer", "Snippet whose guesses were reused for this identical prefix"),
         Column("created_at", "datetime", "When the snippet was published"),
         Column("resolved_at", "datetime", "When it was resolved or fell back"),
+        Column("query_score", "number", "Learned strategy: the query's score when chosen (the model's "
+               "uncertainty at the prefix's cell times the runs passing through it); empty otherwise"),
+        Column("chosen_by_version", "integer", "Learned strategy: the model version whose uncertainty chose "
+               "this query (its run is empty: a query belongs to the condition)"),
     ),
     "participants": (
         Column("participant", "string", "Random public id (platform ids only in payments)"),
@@ -138,6 +144,27 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("snippet", "integer", "Snippet whose guesses gave O-hat (empty for model feedback)"),
         Column("guesses", "integer", "Guesses behind this O-hat", "answers"),
         Column("withdrawn_guesses", "integer", "Of those, guesses of participants who later withdrew", "answers"),
+    ),
+    "model_versions": (
+        Column("condition", "string", "The learned condition"),
+        Column("version", "integer", "0: the fallback observer (no guesses yet); then one per refit"),
+        Column("family", "string", "boltzmann (DESIGN's inference with rationality and lapse), logit (a "
+               "multinomial logit on the prefix's cell) or fallback:<observer>"),
+        Column("parameters", "json", "The fitted parameters by name"),
+        Column("intervals", "json", "95 % intervals by name (boltzmann rationality: profile likelihood; logit: "
+               "Wald); null at an end that runs into the search bound (unbounded)"),
+        Column("held_out", "json", "Per family: mean 5-fold held-out log-likelihood per guess (the selection)"),
+        Column("log_likelihood", "number", "Log-likelihood of the guesses it was fitted to"),
+        Column("n_guesses", "integer", "Guesses it was fitted to (every counted guess so far)", "answers"),
+        Column("withdrawn_guesses", "integer", "Of those, guesses of participants who later withdrew", "answers"),
+        Column("success_rate", "number", "Share of the condition's runs, trained on it, that reach the target",
+               "0-1"),
+        Column("mean_legibility", "number", "Mean lambda (DESIGN's inference) of those that reach it", "0-1"),
+        Column("mean_model_legibility", "number", "Mean lambda of those runs as read by this model", "0-1"),
+        Column("guesses", "json", "The guesses it was fitted to, in order: [[cell index, goal index], ...] "
+               "(cell index = row * cols + col; goal index as elsewhere)"),
+        Column("target_table", "json", "O-hat per cell index that the runs were trained on (null: walls)"),
+        Column("created_at", "datetime", "When the version was stored"),
     ),
     "questionnaire": (
         Column("participant", "string", "Public id of the participant"),

@@ -23,6 +23,7 @@ from server.models import (
     Episode,
     Feedback,
     Identity,
+    ModelVersion,
     Participant,
     QuestionnaireAnswer,
     Refusal,
@@ -59,6 +60,10 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
     def cond_of(run_id: int | None) -> str | None:
         return conditions[runs[run_id].condition_id].name if run_id in runs else None
 
+    def snippet_condition(s: Snippet) -> str | None:
+        # a learned condition's queries belong to the condition, not to one run
+        return conditions[s.condition_id].name if s.condition_id in conditions else cond_of(s.run_id)
+
     table = Feedback.__table__
     feedback = session.execute(
         select(table).join(Run, Run.id == table.c.run_id).where(Run.study_id == study.id).order_by(table.c.run_id, table.c.seq)
@@ -70,6 +75,11 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         s.id: s
         for s in session.scalars(select(Snippet).where(Snippet.study_id == study.id).order_by(Snippet.id))
     }
+    versions = dict(
+        session.execute(
+            select(ModelVersion.id, ModelVersion.version).where(ModelVersion.condition_id.in_(list(conditions)))
+        ).all()
+    )
     rows: dict[str, list[list[Any]]] = {name: [] for name in TABLES}
     for c in conditions.values():
         rows["conditions"].append([c.name, c.observer, c.runs])
@@ -77,7 +87,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         rows["runs"].append(
             [r.id, cond_of(r.id), conditions[r.condition_id].observer, r.index, r.seed, r.status, r.episode,
              r.step, r.steps_trained, r.final_legibility, r.final_reached, json.dumps(r.final_trajectory),
-             withdrawn.get(r.id, 0)]
+             withdrawn.get(r.id, 0), versions.get(r.model_version_id)]
         )  # fmt: skip
     for e in session.scalars(
         select(Episode).join(Run, Run.id == Episode.run_id).where(Run.study_id == study.id).order_by(Episode.run_id, Episode.episode)
@@ -88,9 +98,9 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         )  # fmt: skip
     for s in snippets.values():
         rows["snippets"].append(
-            [s.id, s.kind, s.mode, s.label, s.position, s.run_id, cond_of(s.run_id), s.episode, len(s.cells) - 1,
+            [s.id, s.kind, s.mode, s.label, s.position, s.run_id, snippet_condition(s), s.episode, len(s.cells) - 1,
              json.dumps(s.cells), json.dumps(s.trajectory) if s.trajectory else None, s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat,
-             s.reused_from_id, _iso(s.created_at), _iso(s.resolved_at)]
+             s.reused_from_id, _iso(s.created_at), _iso(s.resolved_at), s.query_score, versions.get(s.chosen_by_version_id)]
         )  # fmt: skip
     for p in participants.values():
         rows["participants"].append(
@@ -105,7 +115,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         s = snippets[resp.snippet_id]
         p = participants[resp.participant_id]
         rows["responses"].append(
-            [resp.response_id, p.public_id, p.pilot, s.id, resp.kind, s.mode, s.run_id, cond_of(s.run_id),
+            [resp.response_id, p.public_id, p.pilot, s.id, resp.kind, s.mode, s.run_id, snippet_condition(s),
              s.episode, len(s.cells) - 1, resp.goal, resp.shown_index, s.target_goal, resp.correct, resp.counted,
              resp.confidence, resp.response_time_ms, resp.stop_step, resp.stop_time_ms, resp.client_shown_at,
              resp.client_answered_at, resp.focus_lost, _iso(resp.created_at)]
@@ -114,6 +124,15 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         rows["feedback"].append(
             [f.run_id, cond_of(f.run_id), f.seq, f.episode, f.step, f.o_hat, f.source, f.snippet_id, f.guesses,
              f.withdrawn_guesses]
+        )  # fmt: skip
+    for v in session.scalars(
+        select(ModelVersion).where(ModelVersion.condition_id.in_(list(conditions))).order_by(ModelVersion.id)
+    ):
+        rows["model_versions"].append(
+            [conditions[v.condition_id].name, v.version, v.family, json.dumps(v.parameters), json.dumps(v.intervals),
+             json.dumps(v.held_out), v.log_likelihood, v.n_guesses, v.withdrawn_guesses, v.success_rate,
+             v.mean_legibility, v.mean_model_legibility, json.dumps(v.guesses), json.dumps(v.target_table),
+             _iso(v.created_at)]
         )  # fmt: skip
     for a in session.scalars(
         select(QuestionnaireAnswer).where(QuestionnaireAnswer.participant_id.in_(list(participants)))

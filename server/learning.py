@@ -23,6 +23,7 @@ from legibility.learner import Snippet as LearnerSnippet
 from legibility.learner import StepLearner
 from legibility.observers import make_observer
 from legibility.parameters import LearningParameters
+from legibility.planning import is_readable_prefix
 from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
 from server.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 from server.studies import study_config
@@ -55,27 +56,23 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
         )
         session.add(condition)
         session.flush()
+        human = condition.observer == "human"
+        # learned runs are trained in rounds by the background worker (server.learned)
+        learned = human and config.condition_policy(condition_config).strategy == "learned"
         for index in range(condition_config.runs):
             learner = StepLearner(env, seed=config.seed, run=index, episodes=config.episodes, params=params)
-            human = condition.observer == "human"
             run = Run(
                 study_id=study.id,
                 condition_id=condition.id,
                 index=index,
                 seed=config.seed,
-                status="waiting" if human else "running",
+                status="learning" if learned else "waiting" if human else "running",
                 state=learner.to_json(),
             )
             session.add(run)
             session.flush()
-            if human:
+            if human and not learned:
                 advance(session, run=run, learner=learner, observer="human", config=config, now=now)
-
-
-def _ends_on_goal(env: Environment, snippet: LearnerSnippet) -> bool:
-    """A prefix that ends on a goal gives the answer away: people are not asked about it
-    (the fallback observer answers, and the feedback row names it as the source)."""
-    return tuple(env.cell(snippet.indices[-1])) in env.goals
 
 
 def _observer_of(session: Session, run: Run) -> str:
@@ -101,8 +98,12 @@ def advance(
     while not learner.done and (max_steps is None or taken < max_steps):
         snippet = learner.propose()
         assert snippet is not None
-        if model is None and policy.judges(snippet.episode, snippet.steps) and not _ends_on_goal(
-            learner.env, snippet
+        # people see only readable prefixes (short, moving, not ending on a goal, which would give
+        # the answer away); the fallback observer answers the others and the feedback row says so
+        if (
+            model is None
+            and policy.judges(snippet.episode, snippet.steps)
+            and is_readable_prefix(learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells)
         ):
             key = prefix_key(learner.env, list(snippet.cells))
             earlier = (

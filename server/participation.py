@@ -20,6 +20,7 @@ from sqlalchemy.orm.attributes import set_committed_value
 from legibility.environment import Environment
 from server.db import advisory_lock
 from server.errors import ApiError
+from server.learned import flag_withdrawn_guesses
 from server.learning import resolve_snippet
 from server.models import (
     Assignment,
@@ -401,11 +402,11 @@ def _next_judgement_snippet(
 
 
 def _learning_over(session: Session, study: Study) -> bool:
-    """No human run is waiting for a person any more."""
+    """No human run is waiting for a person any more, and no learned condition is still learning."""
     waiting = session.scalar(
         select(func.count())
         .select_from(Run)
-        .where(Run.study_id == study.id, Run.waiting_snippet_id.is_not(None))
+        .where(Run.study_id == study.id, or_(Run.waiting_snippet_id.is_not(None), Run.status == "learning"))
     )
     return not waiting
 
@@ -667,13 +668,17 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
     A guess on a learning snippet still open is taken back (no learner used it;
     the snippet waits for another guess). On a resolved snippet, the feedback
     rows that applied it, in its own run and in every run that reused the
-    prefix, are flagged, and the prefix is never reused again.
+    prefix, are flagged, and the prefix is never reused again. In a learned
+    condition every model version fitted to the guess is flagged, and the next
+    version leaves it out.
     """
     if participant.status == "withdrawn":
         return {"status": "withdrawn", "deleted_responses": 0}
     responses = session.scalars(
         select(Response).where(Response.participant_id == participant.id).order_by(Response.snippet_id)
     ).all()
+    # learned conditions: the model versions fitted to these guesses are flagged (before the rows go)
+    flag_withdrawn_guesses(session, response_ids=[r.id for r in responses if r.counted and r.kind == "learning"])
     for response in responses:
         if response.counted and response.kind == "learning":
             # in snippet order, like every other lock taker: concurrent answers queue, never deadlock
