@@ -17,10 +17,8 @@ from tests.browser_support import (
     PageErrors,
     answer_task,
     create,
-    launch,
     needs_chromium,
     new_page,
-    playwright,
     shot,
     start_server,
     storage,
@@ -38,14 +36,6 @@ def server(tmp_path_factory):
     srv = start_server(tmp_path_factory, "browser")
     yield srv
     srv.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with playwright.sync_playwright() as p:
-        browser = launch(p)
-        yield browser
-        browser.close()
 
 
 @pytest.fixture

@@ -15,10 +15,8 @@ from tests.browser_support import (
     PHONE,
     PageErrors,
     create,
-    launch,
     needs_chromium,
     new_page,
-    playwright,
     shot,
     start_server,
     study_config,
@@ -55,14 +53,6 @@ def server(tmp_path_factory):
         time.sleep(0.1)
     yield srv
     srv.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with playwright.sync_playwright() as p:
-        browser = launch(p)
-        yield browser
-        browser.close()
 
 
 @pytest.fixture

@@ -14,10 +14,8 @@ from tests.browser_support import (
     answer_task,
     create,
     join_and_start,
-    launch,
     needs_chromium,
     new_page,
-    playwright,
     shot,
     start_server,
     storage,
@@ -38,14 +36,6 @@ def server(tmp_path_factory):
                              conditions=[{"observer": "human", "runs": 30}], **FAST))  # fmt: skip
     yield srv
     srv.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with playwright.sync_playwright() as p:
-        browser = launch(p)
-        yield browser
-        browser.close()
 
 
 @pytest.fixture

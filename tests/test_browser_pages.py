@@ -17,10 +17,8 @@ from tests.browser_support import (
     answer_task,
     create,
     join_and_start,
-    launch,
     needs_chromium,
     new_page,
-    playwright,
     shot,
     start_server,
     study_config,
@@ -43,14 +41,6 @@ def server(tmp_path_factory):
     srv = start_server(tmp_path_factory, "pages")
     yield srv
     srv.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with playwright.sync_playwright() as p:
-        browser = launch(p)
-        yield browser
-        browser.close()
 
 
 @pytest.fixture
