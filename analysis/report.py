@@ -42,7 +42,8 @@ __all__ = [
 
 MODEL_NOTE = (
     "Boltzmann choice with a lapse per model, P(g) = (1 - lapse) softmax(rationality u_g) + lapse / G, "
-    "fitted by maximum likelihood; rationality searched on [0, {cap:g}] with a 95 % profile-likelihood "
+    "fitted by maximum likelihood (`log_likelihood`; `log_likelihood_raw` is the model as the paper uses it, "
+    "rationality 1 and no lapse); rationality searched on [0, {cap:g}] with a 95 % profile-likelihood "
     'interval ("unbounded above" when the profile stays above the threshold up to the cap; '
     "a note when it reaches 0). Ranked by AIC; models whose centred utilities are positive multiples "
     "of each other on these guesses are the same model (`tied_with`, one rank). `identified` is False "

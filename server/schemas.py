@@ -374,9 +374,10 @@ class LearningStudyConfig(StudyBase):
                 why = (
                     "depends on the whole prefix" if condition.observer == "Q-OBS-L" else "comes from people"
                 )
+                field = f"conditions[{i}].shaping" if condition.shaping else "parameters.shaping"
                 raise ValueError(
-                    f"conditions[{i}].shaping: 'potential' needs an observer whose O-hat is a function "
-                    f"of the cell; {condition.observer}'s {why}"
+                    f"{field}: 'potential' needs an observer whose O-hat is a function "
+                    f"of the cell; conditions[{i}] ({condition.observer})'s {why}"
                 )
         return self
 

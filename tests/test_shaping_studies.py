@@ -62,7 +62,10 @@ def test_each_condition_learns_with_its_own_shaping_bit_for_bit(app_client):
     [
         ([{"observer": "Q-OBS-L", "shaping": "potential"}], {}, "conditions[0].shaping: 'potential' needs"),
         ([{"observer": "Q-L"}, {"observer": "human", "shaping": "potential"}], {}, "conditions[1].shaping"),
-        ([{"observer": "Q-OBS-L"}], {"shaping": "potential"}, "Q-OBS-L's depends on the whole prefix"),
+        # set for the whole study: the field named is the one the user set
+        ([{"observer": "Q-OBS-L"}], {"shaping": "potential"},
+         "parameters.shaping: 'potential' needs an observer whose O-hat is a function of the cell; "
+         "conditions[0] (Q-OBS-L)'s depends on the whole prefix"),
         ([{"observer": "Q-OBS-P", "shaping": "bonus"}], {}, "conditions[0].shaping: Input should be"),
     ],
 )
