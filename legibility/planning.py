@@ -480,6 +480,6 @@ def plan_study(
     )
     curves = []
     for name, curve in (("learned", learned_curve), ("every-step", [baseline, *every])):
-        guesses, people = _to_target(curve[1:], target, tasks_per_participant)
+        guesses, people = _to_target(curve, target, tasks_per_participant)  # 0: the fallback suffices
         curves.append(StrategyCurve(name, curve, guesses, people))
     return StudyPlan(env.name, population, runs, episodes, target, baseline, curves)

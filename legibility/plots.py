@@ -218,9 +218,14 @@ def plan_figure(plan: StudyPlan) -> plt.Figure:
         ax_lam.plot(guesses, [p.mean_legibility for p in curve.curve], **style)
         ax_ok.plot(guesses, [100 * p.success_rate for p in curve.curve], **style)
     reference = dict(color=condition_colour("Q-OBS-P"), linestyle="--", linewidth=1)
-    ax_lam.axhline(plan.baseline.mean_legibility, label="fallback observer alone", **reference)
+    if np.isfinite(plan.baseline.mean_legibility):
+        ax_lam.axhline(plan.baseline.mean_legibility, label="fallback observer alone", **reference)
     ax_ok.axhline(100 * plan.baseline.success_rate, label="fallback observer alone", **reference)
+    if not any(np.isfinite(p.mean_legibility) for c in plan.strategies for p in c.curve):
+        ax_lam.text(0.5, 0.5, "no run reaches the target", transform=ax_lam.transAxes, ha="center")
+    most = max([p.guesses for c in plan.strategies for p in c.curve] + [1])
     for ax in (ax_lam, ax_ok):
+        ax.set_xlim(0.8, most * 1.5)  # fixed before the log scale: a panel without data has no limits
         ax.set_xscale("log")
         ax.set_xlabel("guesses spent (log scale; 0 drawn at 1)")
     ax_lam.set_ylabel("mean λ of successful runs\n(read by the simulated population)")

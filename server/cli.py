@@ -256,6 +256,7 @@ def _plan_json(plan: Any) -> dict[str, Any]:
 
 
 def cmd_plan(args: argparse.Namespace) -> None:
+    from legibility.human_model import MAX_RATIONALITY
     from legibility.parameters import LearningParameters
     from legibility.planning import LearnedStrategy, Population, plan_study
 
@@ -272,7 +273,9 @@ def cmd_plan(args: argparse.Namespace) -> None:
             "--runs": args.runs >= 1, "--episodes": args.episodes >= 1, "--budget": args.budget >= 1,
             "--round-guesses": args.round_guesses >= 1, "--guesses-per-query": args.guesses_per_query >= 1,
             "--max-snippet-cells": args.max_snippet_cells >= 2, "--lapse": 0 <= args.lapse <= 1,
-            "--rationality": args.rationality >= 0, "--nearest-share": 0 <= args.nearest_share <= 1,
+            "--rationality": 0 <= args.rationality <= MAX_RATIONALITY,
+            "--nearest-share": 0 <= args.nearest_share <= 1,
+            "--target": args.target is None or 0 <= args.target <= 1,
             "--tasks-per-participant": args.tasks_per_participant >= 1,
             "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets),
         }  # fmt: skip

@@ -44,9 +44,20 @@ def test_plan_refuses_bad_input_in_one_line():
         (("--budget", "0"), "--budget: out of range"),
         (("--lapse", "1.5"), "--lapse: out of range"),
         (("--runs", "0"), "--runs: out of range"),
+        (("--target", "2"), "--target: out of range"),  # λ is at most 1
+        (("--rationality", "inf"), "--rationality: out of range"),
     ]:
         proc = run_cli("plan", "--env", "env1", *args, check=False)
         assert proc.returncode == 2
         assert proc.stderr.strip().splitlines() == [f"legibility plan: error: {expected}"]
     proc = run_cli("plan", "--env", "env9", check=False)
     assert proc.returncode == 2 and "env9" in proc.stderr
+
+
+def test_plan_figure_when_no_run_reaches_the_target(tmp_path):
+    figure = tmp_path / "none.png"
+    proc = run_cli("plan", "--env", "env1", "--runs", "2", "--episodes", "3", "--budget", "20",
+                   "--every-step-budgets", "4", "--figure", str(figure), "--json")  # fmt: skip
+    plan = json.loads(proc.stdout)
+    assert plan["baseline"]["success_rate"] == 0 and plan["baseline"]["mean_legibility"] is None
+    assert figure.read_bytes()[:4] == b"\x89PNG" and figure.with_suffix(".svg").exists()
