@@ -223,14 +223,17 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
         budget = condition_budget(session, condition.condition_id)
         guesses, response_ids = condition_guesses(session, condition)
         new = len(guesses) - (latest.n_guesses if latest else 0)
-        if not refit_due(latest=latest, budget=budget, new_guesses=new, every=refit_every(strategy)):
+        reask = not refit_due(latest=latest, budget=budget, new_guesses=new, every=refit_every(strategy))
+        if reask:
             if latest is None or budget.open_queries:
                 return False
             asked = session.scalar(select(func.count()).where(Snippet.chosen_by_version_id == latest.id))
             if budget.spent >= limit or not asked:
                 return _finish(session, condition.condition_id)
-            # its queries all expired unanswered: ask again, from a model of the same guesses
-        version = 0 if latest is None else latest.version + 1
+            # its queries all expired with no new guess: ask again under the same version (no
+            # new version without new guesses)
+        version = latest.version if reask and latest is not None else 0 if latest is None else latest.version + 1
+        latest_id = latest.id if latest is not None else None
         open_queries = [
             Query(tuple(condition.env.index(tuple(c)) for c in cells), 0.0, needed - got)
             for cells, needed, got in session.execute(
@@ -248,6 +251,11 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
     )  # fmt: skip
     queries = top_up(open_queries, chosen, strategy=strategy, left=left)
     with db.transaction() as session:
+        if reask:
+            if condition_budget(session, condition.condition_id).open_queries:
+                return False  # another process asked again meanwhile
+            _store_queries(session, condition, queries, chosen_by=latest_id, now=utcnow())
+            return bool(queries)
         taken = session.scalar(
             select(func.count()).where(
                 ModelVersion.condition_id == condition.condition_id, ModelVersion.version >= version
@@ -268,6 +276,25 @@ def _json_numbers(value: Any) -> Any:
     if isinstance(value, list):
         return [_json_numbers(v) for v in value]
     return value
+
+
+def _store_queries(
+    session: Session, condition: LearnedCondition, queries: list[Query], *, chosen_by: int | None, now: datetime
+) -> None:
+    """Publish queries as learning snippets of the condition (``run_id`` NULL), each for its people."""
+    env = condition.env
+    deadline = condition.policy.deadline_seconds
+    for query in queries:
+        cells = [list(env.cell(c)) for c in query.prefix]
+        session.add(
+            Snippet(
+                study_id=condition.study_id, run_id=None, condition_id=condition.condition_id, kind="learning",
+                episode=None, step=len(cells) - 1, cells=cells, prefix_key=prefix_key(env, cells),
+                target_goal=env.target, guesses_needed=query.guesses, query_score=query.score,
+                chosen_by_version_id=chosen_by, created_at=now,
+                deadline_at=now + timedelta(seconds=deadline) if deadline else None,
+            )
+        )  # fmt: skip
 
 
 def _finish(session: Session, condition_id: int) -> bool:
@@ -343,18 +370,7 @@ def _store_round(
         run.final_reached = bool(reached)
         run.final_legibility = float(legibility) if reached and math.isfinite(legibility) else None
         run.updated_at = now
-    deadline = condition.policy.deadline_seconds
-    for query in queries:
-        cells = [list(env.cell(c)) for c in query.prefix]
-        session.add(
-            Snippet(
-                study_id=condition.study_id, run_id=None, condition_id=condition.condition_id, kind="learning",
-                episode=None, step=len(cells) - 1, cells=cells, prefix_key=prefix_key(env, cells),
-                target_goal=env.target, guesses_needed=query.guesses, query_score=query.score,
-                chosen_by_version_id=row.id, created_at=now,
-                deadline_at=now + timedelta(seconds=deadline) if deadline else None,
-            )
-        )  # fmt: skip
+    _store_queries(session, condition, queries, chosen_by=row.id, now=now)
 
 
 def run_learned_rounds(db: Database) -> int:

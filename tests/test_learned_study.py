@@ -151,3 +151,25 @@ def test_learned_config_is_checked(app_client):
     bad["conditions"][1]["strategy"] = "learned"
     response = app_client.post("/api/v1/admin/studies", json=bad, headers=ADMIN)
     assert response.status_code == 422 and "conditions[1].strategy" in response.text
+
+
+def test_queries_that_expire_unanswered_are_asked_again_under_the_same_version(app_client):
+    import time
+
+    from server.worker import expire_deadlines
+
+    create(app_client, learned_config(deadline_seconds=0.2))
+    db = db_of(app_client)
+    run_once(db)
+    for _ in range(3):  # nobody answers: each time the queries fall back and are asked again
+        time.sleep(0.3)
+        assert expire_deadlines(db) > 0
+        run_once(db)
+    with db.transaction() as session:
+        versions = session.scalars(select(ModelVersion)).all()
+        queries = session.scalars(select(Snippet).where(Snippet.condition_id.is_not(None))).all()
+    assert len(versions) == 1  # no new model version without new guesses
+    assert {q.chosen_by_version_id for q in queries} == {versions[0].id}
+    assert sum(q.status == "open" for q in queries) > 0 and sum(q.status == "fallback" for q in queries) > 0
+    # and the study goes on once people come
+    assert drive(app_client, participants=4) == 24
