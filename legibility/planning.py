@@ -39,6 +39,9 @@ from legibility.observers import Observer, make_observer
 from legibility.parameters import LearningParameters
 
 PopulationKind = Literal["design", "nearest", "mixture"]
+#: Guesses before the first fit: a model of fewer replaces the fallback observer with noise (one
+#: guess fits rationality 0, the same O-hat everywhere).
+MIN_GUESSES_TO_FIT = 20
 #: How much less legible than the fallback observer's runs still counts as "as legible".
 NON_INFERIORITY_MARGIN = 0.02
 
@@ -223,8 +226,8 @@ def fit_version(
     env: Environment, guesses: Guesses, *, fallback_observer: str, sigma: float, seed: int
 ) -> VersionFit:
     """The model of the guesses so far (family chosen by held-out likelihood), or the fallback
-    observer's per-cell O-hat before any guess."""
-    if len(guesses) == 0:
+    observer's per-cell O-hat while there are fewer than :data:`MIN_GUESSES_TO_FIT`."""
+    if len(guesses) < MIN_GUESSES_TO_FIT:
         table = make_observer(fallback_observer, sigma=sigma).cell_table(cell_tables(env))
         if table is None:
             raise ValueError(f"fallback_observer: {fallback_observer}'s O-hat is not a function of the cell")

@@ -388,6 +388,8 @@ class LearningStudyConfig(StudyBase):
                 field = "strategy" if condition.strategy else "guess_budget"
                 raise ValueError(f"conditions[{i}].{field}: only human conditions take people's guesses")
             policy = self.condition_policy(condition)
+            if condition.observer == "human" and condition.guess_budget and policy.strategy != "learned":
+                raise ValueError(f"conditions[{i}].guess_budget: only the learned strategy uses a guess budget")
             if condition.observer != "human" or policy.strategy != "learned":
                 continue
             if policy.guess_budget is None:

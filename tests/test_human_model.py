@@ -176,3 +176,16 @@ def test_query_uncertainty_adds_the_model_and_the_data():
     with_model = query_uncertainty(env, four, ensemble)
     assert with_model[c] == pytest.approx(np.sqrt(np.var([0.2, 0.5, 0.8]) + (5 / 6) * (1 / 6) / 7))
     assert with_model[env.start_index] == pytest.approx(none[0])
+
+
+def test_the_fallback_stays_until_enough_guesses_are_in():
+    from legibility.planning import MIN_GUESSES_TO_FIT, fit_version
+
+    env = get_preset("env1")
+    guesses = sample_guesses(env, boltzmann_table(env, 1.5, 0.05), MIN_GUESSES_TO_FIT, seed=4)
+    few = fit_version(env, guesses.take(np.arange(MIN_GUESSES_TO_FIT - 1)), fallback_observer="Q-OBS-P",
+                      sigma=0.3, seed=0)  # fmt: skip
+    assert few.model is None
+    np.testing.assert_array_equal(few.target_table, goal_probability_table(env)[:, env.target])
+    enough = fit_version(env, guesses, fallback_observer="Q-OBS-P", sigma=0.3, seed=0)
+    assert enough.model is not None and enough.model.n == MIN_GUESSES_TO_FIT

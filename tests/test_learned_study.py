@@ -11,6 +11,7 @@ from sqlalchemy import select
 
 from legibility.environment import get_preset
 from legibility.human_model import boltzmann_table
+from legibility.planning import MIN_GUESSES_TO_FIT
 from server.learned import replay_condition
 from server.models import ModelVersion, Run, Snippet
 from server.schemas import LearningStudyConfig
@@ -86,8 +87,10 @@ def test_a_learned_condition_spends_its_budget_in_rounds_and_replays_exactly(app
         statuses = {r.status for r in runs}
         query_rows = [(q.cells, q.guesses, q.guesses_needed, q.query_score, q.chosen_by_version_id, q.run_id)
                       for q in queries]  # fmt: skip
-    # version 0 is the fallback; every later one refits on all guesses so far; the last on all 24
+    # version 0 is the fallback; every later one refits on all guesses so far (the fallback
+    # again below MIN_GUESSES_TO_FIT); the last on all 24
     assert rows[0]["family"] == "fallback:Q-OBS-P" and rows[0]["n_guesses"] == 0
+    assert all(r["family"].startswith("fallback") == (r["n_guesses"] < MIN_GUESSES_TO_FIT) for r in rows)
     counts = [r["n_guesses"] for r in rows]
     # a refit once half a round (6) of new guesses is in, the last one on all 24
     assert counts[0] == 0 and counts[-1] == 24 and len(counts) >= 3
@@ -147,6 +150,10 @@ def test_learned_config_is_checked(app_client):
     bad = learned_config(fallback_observer="Q-OBS-L")
     response = app_client.post("/api/v1/admin/studies", json=bad, headers=ADMIN)
     assert response.status_code == 422 and "Q-OBS-L" in response.text
+    bad = learned_config()
+    bad["conditions"][0]["strategy"] = "every-step"  # a budget the condition would never use
+    response = app_client.post("/api/v1/admin/studies", json=bad, headers=ADMIN)
+    assert response.status_code == 422 and "conditions[0].guess_budget: only the learned" in response.text
     bad = learned_config()
     bad["conditions"][1]["strategy"] = "learned"
     response = app_client.post("/api/v1/admin/studies", json=bad, headers=ADMIN)
