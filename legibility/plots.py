@@ -8,7 +8,7 @@ take their colour from :mod:`legibility.colours`, the same in every figure.
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -195,12 +195,7 @@ def write_paper_figures(
 ) -> list[Path]:
     """Write every figure as PNG and SVG into ``directory``; returns the written paths."""
     out = Path(directory)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for env in envs:
-        fig = trajectory_figure(env, sessions[sessions["env"] == env.name])
-        written += save_figure(fig, out / f"trajectories_{env.name}")
-        plt.close(fig)
+    written = _write_per_environment(out, envs, sessions, trajectory_figure, "trajectories")
     fig = legibility_bar_figure(summary)
     written += save_figure(fig, out / "legibility")
     plt.close(fig)
@@ -283,11 +278,21 @@ def write_frontier_figures(
     directory: str | Path, envs: Sequence[Environment], sessions: pd.DataFrame
 ) -> list[Path]:
     """``frontier_<env>`` (PNG and SVG) for every environment; returns the written paths."""
-    out = Path(directory)
+    return _write_per_environment(Path(directory), envs, sessions, frontier_figure, "frontier")
+
+
+def _write_per_environment(
+    out: Path,
+    envs: Sequence[Environment],
+    sessions: pd.DataFrame,
+    figure: Callable[[Environment, pd.DataFrame], plt.Figure],
+    prefix: str,
+) -> list[Path]:
+    """``<prefix>_<env>`` (PNG and SVG) drawn by ``figure`` from each environment's sessions."""
     out.mkdir(parents=True, exist_ok=True)
-    written = []
+    written: list[Path] = []
     for env in envs:
-        fig = frontier_figure(env, sessions[sessions["env"] == env.name])
-        written += save_figure(fig, out / f"frontier_{env.name}")
+        fig = figure(env, sessions[sessions["env"] == env.name])
+        written += save_figure(fig, out / f"{prefix}_{env.name}")
         plt.close(fig)
     return written

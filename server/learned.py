@@ -110,6 +110,19 @@ def condition_guesses(session: Session, condition: LearnedCondition) -> tuple[Gu
     return guesses, [rid for _, _, rid in rows]
 
 
+def _counted_guesses(session: Session, condition_id: int) -> int:
+    """How many guesses :func:`condition_guesses` would return (the same rows, counted)."""
+    return int(
+        session.scalar(
+            select(func.count())
+            .select_from(Snippet)
+            .join(Response, Response.snippet_id == Snippet.id)
+            .where(Snippet.condition_id == condition_id, Response.counted.is_(True))
+        )
+        or 0
+    )
+
+
 @dataclass(frozen=True)
 class Budget:
     spent: int
@@ -199,7 +212,7 @@ def fit_and_train(condition: LearnedCondition, guesses: Guesses, version: int) -
     return RoundResult(version, guesses, fit, trained)
 
 
-def refit_due(*, latest: ModelVersion | None, budget: Budget, new_guesses: int, every: int) -> bool:
+def refit_due(*, latest: Any | None, budget: Budget, new_guesses: int, every: int) -> bool:
     """Whether a learned condition needs a new model version now: version 0 (the fallback),
     every ``every`` new guesses (``legibility.planning.refit_every``: versions overlap rounds,
     so there is always something to ask and nobody waits for a round to close), and once every
@@ -214,15 +227,16 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
     limit = condition.policy.guess_budget or 0
     strategy = strategy_of(condition)
     with db.transaction() as session:
-        latest = session.scalars(
-            select(ModelVersion)
+        # only the columns the decision needs: a version's guesses and table are large
+        latest = session.execute(
+            select(ModelVersion.id, ModelVersion.version, ModelVersion.n_guesses)
             .where(ModelVersion.condition_id == condition.condition_id)
             .order_by(ModelVersion.version.desc())
             .limit(1)
         ).first()
         budget = condition_budget(session, condition.condition_id)
-        guesses, response_ids = condition_guesses(session, condition)
-        new = len(guesses) - (latest.n_guesses if latest else 0)
+        # the worker asks every pass: count the new guesses before reading any of them
+        new = _counted_guesses(session, condition.condition_id) - (latest.n_guesses if latest else 0)
         reask = not refit_due(latest=latest, budget=budget, new_guesses=new, every=refit_every(strategy))
         if reask:
             if latest is None or budget.open_queries:
@@ -234,6 +248,7 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
             # new version without new guesses)
         version = latest.version if reask and latest is not None else 0 if latest is None else latest.version + 1
         latest_id = latest.id if latest is not None else None
+        guesses, response_ids = condition_guesses(session, condition)
         open_queries = [
             Query(tuple(condition.env.index(tuple(c)) for c in cells), 0.0, needed - got)
             for cells, needed, got in session.execute(
