@@ -21,7 +21,7 @@ from legibility.parameters import LearningParameters
 from server.db import Database, require_database
 from server.export import export_tables
 from server.models import Study
-from server.studies import study_config
+from server.schemas import study_config
 
 #: Model observers whose goal distributions are joined to every guess.
 MODELS = GOAL_MODELS

@@ -133,6 +133,33 @@ def readable_prefixes(
     return best
 
 
+def rank_queries(
+    *,
+    candidates: dict[int, tuple[int, ...]],
+    uncertainty: np.ndarray,
+    importance: np.ndarray,
+    per_query: int,
+) -> list[Query]:
+    """Every candidate worth asking (score uncertainty x importance above 0), best first,
+    ``per_query`` guesses each."""
+    scored = sorted(
+        ((float(uncertainty[c] * importance[c]), c) for c in candidates), key=lambda sc: (-sc[0], sc[1])
+    )
+    return [Query(candidates[cell], score, per_query) for score, cell in scored if score > 0]
+
+
+def within_budget(ranked: Sequence[Query], budget: int) -> list[Query]:
+    """The best of ``ranked`` that ``budget`` guesses pay for (the last may get fewer)."""
+    out: list[Query] = []
+    left = budget
+    for query in ranked:
+        if left <= 0:
+            break
+        out.append(Query(query.prefix, query.score, min(query.guesses, left)))
+        left -= out[-1].guesses
+    return out
+
+
 def choose_queries(
     *,
     candidates: dict[int, tuple[int, ...]],
@@ -143,18 +170,10 @@ def choose_queries(
 ) -> list[Query]:
     """The candidates with the highest uncertainty x importance, ``per_query`` guesses each,
     within ``budget`` guesses (the last query may get fewer)."""
-    scored = sorted(
-        ((float(uncertainty[c] * importance[c]), c) for c in candidates), key=lambda sc: (-sc[0], sc[1])
+    ranked = rank_queries(
+        candidates=candidates, uncertainty=uncertainty, importance=importance, per_query=per_query
     )
-    out: list[Query] = []
-    left = budget
-    for score, cell in scored:
-        if left <= 0 or score <= 0:
-            break
-        n = min(per_query, left)
-        out.append(Query(candidates[cell], score, n))
-        left -= n
-    return out
+    return within_budget(ranked, budget)
 
 
 # ----------------------------------------------------------------- strategy
@@ -236,6 +255,33 @@ def fit_version(
     return VersionFit(selection.model, selection.held_out, selection.model.target_table(env))
 
 
+def candidate_queries(
+    env: Environment,
+    trained: BatchResult,
+    guesses: Guesses,
+    fit: VersionFit,
+    *,
+    strategy: LearnedStrategy,
+    seed: int,
+) -> list[Query]:
+    """Every prefix worth asking, best first: readable prefixes of the runs' greedy rollouts
+    and last training episodes (``trained`` with ``record=True``), by uncertainty x how many
+    of them pass there."""
+    trajectories = [*trained.greedy, *[t[-1] for t in trained.trajectories or []]]
+    candidates = readable_prefixes(env, trajectories, max_snippet_cells=strategy.max_snippet_cells)
+    ensemble = (
+        None
+        if fit.model is None
+        else bootstrap_target_tables(
+            env, guesses, fit.model.family, replicates=strategy.replicates, seed=seed + len(guesses)
+        )
+    )
+    return rank_queries(
+        candidates=candidates, uncertainty=query_uncertainty(env, guesses, ensemble),
+        importance=_importance(env, trajectories), per_query=strategy.guesses_per_query,
+    )  # fmt: skip
+
+
 def next_queries(
     env: Environment,
     trained: BatchResult,
@@ -246,22 +292,9 @@ def next_queries(
     budget: int,
     seed: int,
 ) -> list[Query]:
-    """The next round's queries: readable prefixes of the runs' greedy rollouts and last training
-    episodes (``trained`` with ``record=True``), by uncertainty x how many of them pass there."""
-    trajectories = [*trained.greedy, *[t[-1] for t in trained.trajectories or []]]
-    candidates = readable_prefixes(env, trajectories, max_snippet_cells=strategy.max_snippet_cells)
-    ensemble = (
-        None
-        if fit.model is None
-        else bootstrap_target_tables(
-            env, guesses, fit.model.family, replicates=strategy.replicates, seed=seed + len(guesses)
-        )
-    )
-    return choose_queries(
-        candidates=candidates, uncertainty=query_uncertainty(env, guesses, ensemble),
-        importance=_importance(env, trajectories), budget=min(strategy.round_guesses, budget),
-        per_query=strategy.guesses_per_query,
-    )  # fmt: skip
+    """The next round's queries: the best :func:`candidate_queries` within a round and ``budget``."""
+    ranked = candidate_queries(env, trained, guesses, fit, strategy=strategy, seed=seed)
+    return within_budget(ranked, min(strategy.round_guesses, budget))
 
 
 def _importance(env: Environment, trajectories: Sequence[np.ndarray]) -> np.ndarray:

@@ -48,7 +48,8 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
                "does not reach the target or the run is not done", "0-1"),
         Column("final_reached", "boolean", "The final greedy rollout reaches the target (empty until done)"),
         Column("final_trajectory", "json", f"The final greedy rollout: {_CELLS}"),
-        Column("withdrawn_updates", "integer", "Updates that used guesses of participants who later withdrew"),
+        Column("withdrawn_updates", "integer", "Updates that used guesses of participants who later withdrew (a learned run: the "
+               "guesses of withdrawn participants in the model version it was trained on)"),
         Column("model_version", "integer", "Learned strategy: the model version (model_versions.version) the "
                "run was last trained on, from its initial Q-table; empty for other runs"),
     ),

@@ -18,6 +18,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server.codebook import CODEBOOK, PAYMENTS, codebook_table
+from server.learning import withdrawn_updates
 from server.models import (
     Condition,
     Episode,
@@ -68,9 +69,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
     feedback = session.execute(
         select(table).join(Run, Run.id == table.c.run_id).where(Run.study_id == study.id).order_by(table.c.run_id, table.c.seq)
     ).all()  # fmt: skip
-    withdrawn: dict[int, int] = {}
-    for f in feedback:
-        withdrawn[f.run_id] = withdrawn.get(f.run_id, 0) + (f.withdrawn_guesses > 0)
+    withdrawn = withdrawn_updates(session, study_id=study.id)
     snippets = {
         s.id: s
         for s in session.scalars(select(Snippet).where(Snippet.study_id == study.id).order_by(Snippet.id))

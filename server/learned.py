@@ -42,18 +42,34 @@ from legibility.planning import (
     LearnedStrategy,
     Query,
     VersionFit,
+    candidate_queries,
     fit_version,
-    next_queries,
     path_legibility,
     refit_every,
     top_up,
     train_condition,
+    within_budget,
 )
 from server.db import Database
-from server.learning import prefix_key
-from server.models import Condition, ModelVersion, Response, Run, Snippet, Study, utcnow
-from server.schemas import ConditionConfig, HumanFeedbackPolicy, LearningStudyConfig, condition_name
-from server.studies import study_config
+from server.learning import active_leases, prefix_key, resolve_snippet
+from server.models import (
+    Assignment,
+    Condition,
+    ModelVersion,
+    Participant,
+    Response,
+    Run,
+    Snippet,
+    Study,
+    utcnow,
+)
+from server.schemas import (
+    ConditionConfig,
+    HumanFeedbackPolicy,
+    LearningStudyConfig,
+    condition_name,
+    study_config,
+)
 
 
 @dataclass(frozen=True)
@@ -71,23 +87,26 @@ class LearnedCondition:
 
 def learned_conditions(session: Session) -> list[LearnedCondition]:
     """The learned human conditions of every active learning study."""
-    out = []
     rows = session.execute(
         select(Condition, Study).join(Study, Study.id == Condition.study_id).where(
             Study.kind == "learning", Study.status == "active", Condition.observer == "human"
         )
     ).all()  # fmt: skip
-    for condition, study in rows:
-        config = study_config(study)
-        assert isinstance(config, LearningStudyConfig)
-        spec = _condition_config(config, condition.name)
-        policy = config.condition_policy(spec)
-        if policy.strategy == "learned":
-            out.append(
-                LearnedCondition(condition.id, study.id, config.env(), config, policy,
-                                 config.condition_parameters(spec), condition.runs)
-            )  # fmt: skip
-    return out
+    found = (_learned_condition(condition, study) for condition, study in rows)
+    return [c for c in found if c is not None]
+
+
+def _learned_condition(condition: Condition, study: Study) -> LearnedCondition | None:
+    """What a round needs of this condition, or None if it does not follow the learned strategy."""
+    config = study_config(study)
+    if not isinstance(config, LearningStudyConfig) or condition.observer != "human":
+        return None
+    spec = _condition_config(config, condition.name)
+    policy = config.condition_policy(spec)
+    if policy.strategy != "learned":
+        return None
+    return LearnedCondition(condition.id, study.id, config.env(), config, policy,
+                            config.condition_parameters(spec), condition.runs)  # fmt: skip
 
 
 def _condition_config(config: LearningStudyConfig, name: str) -> ConditionConfig:
@@ -167,6 +186,10 @@ def learned_progress(session: Session, *, condition: Condition, config: Learning
         "strategy": "learned",
         "guess_budget": policy.guess_budget,
         "guesses_spent": budget.spent,
+        # spent = received + awaited (+ guesses of withdrawn participants on closed queries,
+        # which the budget does not give back: those people were paid for)
+        "guesses_received": _counted_guesses(session, condition.id),
+        "guesses_awaited": budget.open_guesses,
         "open_queries": budget.open_queries,
         "model_versions": [
             {
@@ -259,13 +282,14 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
         ]
     result = fit_and_train(condition, guesses, version)  # outside any transaction: no lock held
     left = limit - budget.spent
-    chosen = (
-        next_queries(condition.env, result.trained, guesses, result.fit, strategy=strategy,
-                     budget=strategy.round_guesses, seed=condition.config.seed)
-        if left > 0 else []
-    )  # fmt: skip
+    ranked = candidate_queries(
+        condition.env, result.trained, guesses, result.fit, strategy=strategy, seed=condition.config.seed
+    )
+    chosen = within_budget(ranked, min(strategy.round_guesses, left)) if left > 0 else []
     queries = top_up(open_queries, chosen, strategy=strategy, left=left)
     with db.transaction() as session:
+        # participants with nothing to answer may have been given queries meanwhile (offer_query)
+        queries = within_budget(queries, limit - condition_budget(session, condition.condition_id).spent)
         if reask:
             if condition_budget(session, condition.condition_id).open_queries:
                 return False  # another process asked again meanwhile
@@ -278,7 +302,7 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
         )
         if taken:
             return False  # another process wrote this version meanwhile
-        _store_round(session, condition, result, queries, response_ids=response_ids, now=utcnow())
+        _store_round(session, condition, result, queries, ranked=ranked, response_ids=response_ids, now=utcnow())
     return True
 
 
@@ -312,6 +336,106 @@ def _store_queries(
         )  # fmt: skip
 
 
+# ------------------------------------------ a participant with nothing to answer
+@dataclass(frozen=True)
+class Offer:
+    """What the learned conditions of a study have for one participant right now."""
+
+    snippet: Snippet | None
+    """A query for them (published for them when none of the open ones was theirs to answer)."""
+    more_later: bool
+    """Whether waiting may bring them one (False: nothing is left that they could answer)."""
+
+
+def offer_query(session: Session, *, study: Study, participant: Participant, now: datetime) -> Offer:
+    """A query for a participant to whom no open snippet of the study is left.
+
+    An open query waits for people who have not seen it, so a study with fewer people
+    present than ``guesses_per_query`` would make them wait. Instead they are asked the
+    best prefix of the latest model version that they have not seen, for one guess: from
+    the budget's unreserved guesses, or, with the budget all reserved, one guess given up
+    by an open query they have answered already (the budget is never exceeded).
+    """
+    more_later = False
+    conditions = session.scalars(
+        select(Condition).where(Condition.study_id == study.id, Condition.observer == "human").order_by(Condition.id)
+    ).all()
+    for condition in conditions:
+        learned = _learned_condition(condition, study)
+        if learned is None or not _still_learning(session, condition.id):
+            continue
+        snippet, waits = _offer_of_condition(session, learned, participant_id=participant.id, now=now)
+        if snippet is not None:
+            return Offer(snippet, more_later=True)
+        more_later = more_later or waits
+    return Offer(None, more_later=more_later)
+
+
+def _still_learning(session: Session, condition_id: int) -> bool:
+    return bool(session.scalar(select(func.count()).where(Run.condition_id == condition_id, Run.status != "done")))
+
+
+def _offer_of_condition(
+    session: Session, condition: LearnedCondition, *, participant_id: int, now: datetime
+) -> tuple[Snippet | None, bool]:
+    """One condition's query for the participant (or None), and whether waiting may bring one."""
+    # offers of one condition queue here (PostgreSQL; SQLite holds the write lock already)
+    session.execute(select(Condition.id).where(Condition.id == condition.condition_id).with_for_update())
+    latest = session.execute(
+        select(ModelVersion.id, ModelVersion.candidates)
+        .where(ModelVersion.condition_id == condition.condition_id)
+        .order_by(ModelVersion.version.desc())
+        .limit(1)
+    ).first()
+    if latest is None:
+        return None, True  # version 0 comes with the worker's next pass
+    env = condition.env
+    seen = {
+        env.index(tuple(cells[-1]))
+        for cells in session.scalars(
+            select(Snippet.cells)
+            .join(Assignment, Assignment.snippet_id == Snippet.id)
+            .where(Snippet.condition_id == condition.condition_id, Assignment.participant_id == participant_id)
+        )
+    }
+    open_rows = session.execute(
+        select(Snippet.id, Snippet.cells, Snippet.guesses_needed - Snippet.guesses - active_leases(now))
+        .where(Snippet.condition_id == condition.condition_id, Snippet.status == "open")
+        .order_by(Snippet.id)
+    ).all()
+    asking = {env.index(tuple(cells[-1])) for _, cells, _ in open_rows}
+    query = next(
+        (Query(tuple(prefix), float(score), 1) for score, prefix in latest.candidates or []
+         if prefix[-1] not in seen and prefix[-1] not in asking),
+        None,
+    )  # fmt: skip
+    unseen_open = any(env.index(tuple(cells[-1])) not in seen for _, cells, _ in open_rows)
+    if query is None:
+        return None, unseen_open  # a lease on a query they have not seen may lapse
+    if condition_budget(session, condition.condition_id).spent >= (condition.policy.guess_budget or 0):
+        donors = [(free, sid) for sid, cells, free in open_rows if free > 0 and env.index(tuple(cells[-1])) in seen]
+        if not donors:
+            return None, unseen_open
+        _give_up_one_guess(session, snippet_id=max(donors)[1], now=now)
+    _store_queries(session, condition, [query], chosen_by=latest.id, now=now)
+    session.flush()
+    snippet = session.scalars(
+        select(Snippet).where(Snippet.condition_id == condition.condition_id).order_by(Snippet.id.desc()).limit(1)
+    ).one()
+    return snippet, True
+
+
+def _give_up_one_guess(session: Session, *, snippet_id: int, now: datetime) -> None:
+    """An open query asks one person fewer (it resolves if that was the last one it waited for)."""
+    snippet = session.scalars(
+        select(Snippet).where(Snippet.id == snippet_id).with_for_update().execution_options(populate_existing=True)
+    ).one()
+    snippet.guesses_needed -= 1
+    leased = session.scalar(select(active_leases(now)).where(Snippet.id == snippet_id))
+    if snippet.guesses >= snippet.guesses_needed and not leased:
+        resolve_snippet(session, snippet=snippet, now=now)
+
+
 def _finish(session: Session, condition_id: int) -> bool:
     """The budget is spent and the last model fitted to every guess: the runs are done."""
     runs = session.scalars(select(Run).where(Run.condition_id == condition_id, Run.status != "done")).all()
@@ -326,6 +450,7 @@ def _store_round(
     result: RoundResult,
     queries: list[Query],
     *,
+    ranked: list[Query],
     response_ids: list[int],
     now: datetime,
 ) -> None:
@@ -355,6 +480,7 @@ def _store_round(
         guesses=np.column_stack([result.guesses.cell, result.guesses.chosen]).tolist(),
         response_ids=response_ids,
         target_table=_json_numbers([float(v) for v in result.fit.target_table]),  # walls: None
+        candidates=[[q.score, list(q.prefix)] for q in ranked],
         success_rate=float(successes.mean()),
         mean_legibility=float(np.mean(lam)) if lam else None,
         mean_model_legibility=float(np.mean(model_lam)) if model_lam else None,

@@ -15,7 +15,7 @@ import json
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import bindparam, insert, select
+from sqlalchemy import and_, bindparam, exists, func, insert, select
 from sqlalchemy.orm import Session
 
 from legibility.environment import Environment
@@ -24,9 +24,8 @@ from legibility.learner import StepLearner
 from legibility.observers import make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
-from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
-from server.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
-from server.studies import study_config
+from server.models import Assignment, Condition, Episode, Feedback, ModelVersion, Run, Snippet, Study, utcnow
+from server.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name, study_config
 
 #: Steps a simulated run advances per transaction (keeps transactions short).
 SIMULATED_STEPS_PER_TRANSACTION = 5_000
@@ -255,6 +254,51 @@ def _apply(
                 greedy_legibility=rollout.legibility,
             )
         )
+
+
+def withdrawn_updates(session: Session, *, study_id: int) -> dict[int, int]:
+    """Per run: updates that used guesses of participants who later withdrew. An every-step
+    run counts its feedback rows; a learned run, trained as a whole against one model version,
+    counts that version's withdrawn guesses."""
+    out: dict[int, int] = dict(
+        session.execute(
+            select(Feedback.run_id, func.count())
+            .join(Run, Run.id == Feedback.run_id)
+            .where(Run.study_id == study_id, Feedback.withdrawn_guesses > 0)
+            .group_by(Feedback.run_id)
+        )
+        .tuples()
+        .all()
+    )
+    for run_id, withdrawn in session.execute(
+        select(Run.id, ModelVersion.withdrawn_guesses)
+        .join(ModelVersion, ModelVersion.id == Run.model_version_id)
+        .where(Run.study_id == study_id, ModelVersion.withdrawn_guesses > 0)
+    ).tuples():
+        out[run_id] = out.get(run_id, 0) + withdrawn
+    return out
+
+
+# ------------------------------------------------------------------ leases
+def lease_active(now: Any) -> Any:
+    """An assignment still leased at ``now`` (a value or a bind parameter)."""
+    return and_(Assignment.status == "leased", Assignment.expires_at > now)
+
+
+def not_seen_by(participant_id: Any) -> Any:
+    """A snippet this participant was never given."""
+    return ~exists().where(Assignment.snippet_id == Snippet.id, Assignment.participant_id == participant_id)
+
+
+def active_leases(now: Any) -> Any:
+    """Per snippet: how many leases on it are still running."""
+    return (
+        select(func.count())
+        .select_from(Assignment)
+        .where(Assignment.snippet_id == Snippet.id, lease_active(now))
+        .scalar_subquery()
+    )
+
 
 
 def load_learning_config(study: Study) -> LearningStudyConfig:

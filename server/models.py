@@ -341,6 +341,10 @@ class ModelVersion(Base):
     """Guesses it was fitted to whose participant later withdrew."""
     target_table: Mapped[list[Any]]
     """O-hat per cell (the model's P(g* | prefix at the cell)): what the runs were trained on."""
+    candidates: Mapped[list[Any] | None]
+    """[[score, [cell index, ...]], ...]: every prefix worth asking under this version, best
+    first; a participant with nothing left to answer is asked the best one they have not seen.
+    None for versions stored before this column existed."""
     success_rate: Mapped[float | None]
     mean_legibility: Mapped[float | None]
     """Mean lambda (DESIGN's inference) over the runs trained on it that reach the target."""

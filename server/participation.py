@@ -20,7 +20,10 @@ from sqlalchemy.orm.attributes import set_committed_value
 from legibility.environment import Environment
 from server.db import advisory_lock
 from server.errors import ApiError
-from server.learned import flag_withdrawn_guesses
+from server.learned import flag_withdrawn_guesses, offer_query
+from server.learning import active_leases as _active_leases
+from server.learning import lease_active as _lease_active
+from server.learning import not_seen_by as _not_seen_by
 from server.learning import resolve_snippet
 from server.models import (
     Assignment,
@@ -42,8 +45,9 @@ from server.schemas import (
     QuestionnaireRequest,
     ResponseRequest,
     StudyBase,
+    study_config,
 )
-from server.studies import get_study, study_config
+from server.studies import get_study
 
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.
 PALETTE = ["#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"]
@@ -58,25 +62,6 @@ def hash_token(token: str) -> str:
 def _aware(moment: datetime) -> datetime:
     # SQLite returns naive datetimes; every stored time is UTC.
     return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
-
-
-def _lease_active(now: Any) -> Any:
-    """An assignment still leased at ``now`` (a value or a bind parameter)."""
-    return and_(Assignment.status == "leased", Assignment.expires_at > now)
-
-
-def _not_seen_by(participant_id: Any) -> Any:
-    return ~exists().where(Assignment.snippet_id == Snippet.id, Assignment.participant_id == participant_id)
-
-
-def _active_leases(now: Any) -> Any:
-    """Per snippet: how many leases on it are still running."""
-    return (
-        select(func.count())
-        .select_from(Assignment)
-        .where(Assignment.snippet_id == Snippet.id, _lease_active(now))
-        .scalar_subquery()
-    )
 
 
 # Statements every request runs, built once (constructing and keying them per call
@@ -304,8 +289,12 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
         if isinstance(config, LearningStudyConfig)
         else _next_judgement_snippet(session, study, participant, now)
     )
+    more_later = False
+    if snippet is None and isinstance(config, LearningStudyConfig):
+        offer = offer_query(session, study=study, participant=participant, now=now)
+        snippet, more_later = offer.snippet, offer.more_later
     if snippet is None:
-        if isinstance(config, JudgementStudyConfig) or _learning_over(session, study):
+        if isinstance(config, JudgementStudyConfig) or not (more_later or _run_waits_for_people(session, study)):
             return _finish(session, study, participant, config, now)
         return {"status": "wait", "retry_after": WAIT_SECONDS, "reason": "no snippet is ready yet"}
     lease = _lease(session, snippet, participant, config, now)
@@ -401,14 +390,13 @@ def _next_judgement_snippet(
     return session.scalars(query).first()
 
 
-def _learning_over(session: Session, study: Study) -> bool:
-    """No human run is waiting for a person any more, and no learned condition is still learning."""
+def _run_waits_for_people(session: Session, study: Study) -> bool:
+    """Whether a run of the every-step strategy is waiting for people's guesses (a learned
+    condition's runs never wait: see ``server.learned.offer_query``)."""
     waiting = session.scalar(
-        select(func.count())
-        .select_from(Run)
-        .where(Run.study_id == study.id, or_(Run.waiting_snippet_id.is_not(None), Run.status == "learning"))
+        select(func.count()).select_from(Run).where(Run.study_id == study.id, Run.waiting_snippet_id.is_not(None))
     )
-    return not waiting
+    return bool(waiting)
 
 
 def _task_payload(

@@ -4,13 +4,24 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 from urllib.parse import urlsplit
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
 from legibility.parameters import LearningParameters, Shaping
+
+if TYPE_CHECKING:
+    from server.models import Study
 
 ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
 ObserverName = Literal["human", "Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
@@ -367,12 +378,16 @@ class LearningStudyConfig(StudyBase):
     @model_validator(mode="after")
     def _potential_needs_a_state_observer(self) -> LearningStudyConfig:
         for i, condition in enumerate(self.conditions):
-            if self.condition_parameters(condition).shaping == "potential" and condition.observer in (
-                "Q-OBS-L",
-                "human",
+            # a learned condition's O-hat is its model's, a function of the cell; people's
+            # per-step guesses are not
+            per_step_people = condition.observer == "human" and self.condition_policy(condition).strategy != "learned"
+            if self.condition_parameters(condition).shaping == "potential" and (
+                condition.observer == "Q-OBS-L" or per_step_people
             ):
                 why = (
-                    "depends on the whole prefix" if condition.observer == "Q-OBS-L" else "comes from people"
+                    "depends on the whole prefix"
+                    if condition.observer == "Q-OBS-L"
+                    else "comes from people step by step (the learned strategy's model is a function of the cell)"
                 )
                 field = f"conditions[{i}].shaping" if condition.shaping else "parameters.shaping"
                 raise ValueError(
@@ -463,6 +478,26 @@ class JudgementStudyConfig(StudyBase):
 
 
 StudyConfig = Annotated[LearningStudyConfig | JudgementStudyConfig, Field(discriminator="kind")]
+
+_config_adapter: TypeAdapter[LearningStudyConfig | JudgementStudyConfig] = TypeAdapter(StudyConfig)
+
+
+_configs: dict[tuple[Any, ...], LearningStudyConfig | JudgementStudyConfig] = {}
+
+
+def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
+    """The validated config of a study.
+
+    Configs never change once a study exists, so each is parsed once per process;
+    the config column is deferred and only read on a miss.
+    """
+    key = (study.id, study.slug, study.created_at)
+    config = _configs.get(key)
+    if config is None:
+        if len(_configs) > 1024:
+            _configs.clear()
+        config = _configs[key] = _config_adapter.validate_python(study.config)
+    return config
 
 
 # ------------------------------------------------------------------ API bodies

@@ -7,12 +7,13 @@ import secrets
 from datetime import datetime, timedelta
 from typing import Any
 
-from pydantic import TypeAdapter
-from sqlalchemy import case, func, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from legibility.colours import condition_colours as legibility_condition_colours
 from server.errors import ApiError, not_found
+from server.learned import learned_progress
+from server.learning import withdrawn_updates
 from server.models import (
     Condition,
     Episode,
@@ -24,29 +25,10 @@ from server.models import (
     Snippet,
     Study,
 )
-from server.schemas import SLUG_PATTERN, JudgementStudyConfig, LearningStudyConfig, StudyBase, StudyConfig
+from server.schemas import SLUG_PATTERN, JudgementStudyConfig, LearningStudyConfig, StudyBase, study_config
 
 SLUG = re.compile(SLUG_PATTERN)
 
-_config_adapter: TypeAdapter[LearningStudyConfig | JudgementStudyConfig] = TypeAdapter(StudyConfig)
-
-
-_configs: dict[tuple[Any, ...], LearningStudyConfig | JudgementStudyConfig] = {}
-
-
-def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
-    """The validated config of a study.
-
-    Configs never change once a study exists, so each is parsed once per process;
-    the config column is deferred and only read on a miss.
-    """
-    key = (study.id, study.slug, study.created_at)
-    config = _configs.get(key)
-    if config is None:
-        if len(_configs) > 1024:
-            _configs.clear()
-        config = _configs[key] = _config_adapter.validate_python(study.config)
-    return config
 
 
 def get_study(session: Session, slug: str) -> Study:
@@ -257,21 +239,16 @@ def _recent_answers(session: Session, study: Study, limit: int = 10) -> list[dic
 def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     conditions = {c.id: c for c in study.conditions}
     env = study_config(study).env()
-    sources: dict[tuple[int, bool], tuple[int, int]] = {}
-    for run_id, source, n, withdrawn in session.execute(
-        select(
-            Feedback.run_id,
-            Feedback.source,
-            func.count(),
-            func.sum(case((Feedback.withdrawn_guesses > 0, 1), else_=0)),
-        )
+    sources: dict[tuple[int, bool], int] = {}
+    for run_id, source, n in session.execute(
+        select(Feedback.run_id, Feedback.source, func.count())
         .join(Run, Run.id == Feedback.run_id)
         .where(Run.study_id == study.id)
         .group_by(Feedback.run_id, Feedback.source)
     ).all():
         key = (run_id, source == "participant")
-        before = sources.get(key, (0, 0))
-        sources[key] = (before[0] + n, before[1] + int(withdrawn or 0))
+        sources[key] = sources.get(key, 0) + n
+    withdrawn = withdrawn_updates(session, study_id=study.id)
     curves: dict[int, list[float | None]] = {}
     for run_id, legibility in session.execute(
         select(Episode.run_id, Episode.greedy_legibility)
@@ -286,8 +263,8 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
     for run in session.scalars(
         select(Run).where(Run.study_id == study.id).order_by(Run.condition_id, Run.index)
     ):
-        human, human_withdrawn = sources.get((run.id, True), (0, 0))
-        model, _ = sources.get((run.id, False), (0, 0))
+        human = sources.get((run.id, True), 0)
+        model = sources.get((run.id, False), 0)
         condition = conditions[run.condition_id]
         runs.append(
             {
@@ -302,7 +279,7 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
                 "steps_trained": run.steps_trained,
                 "human_feedback": human,
                 "model_feedback": model,
-                "withdrawn_updates": int(human_withdrawn or 0),
+                "withdrawn_updates": withdrawn.get(run.id, 0),
                 "learning_curve": curves.get(run.id, []),
                 "final_legibility": run.final_legibility,
                 "final_reached": run.final_reached,
@@ -313,8 +290,6 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
         t = totals.setdefault(run.condition_id, [0, 0])
         t[0] += human
         t[1] += model
-    from server.learned import learned_progress
-
     summary = []
     config = study_config(study)
     for cid, condition in conditions.items():

@@ -66,6 +66,7 @@ def test_the_dashboard_shows_the_budget_and_every_model_version(server, browser,
     learned = next(c for c in progress["conditions"] if c.get("strategy") == "learned")
     summary = page.locator(".learned-summary").inner_text()
     assert "24 of 24 guesses" in summary and f"{len(learned['model_versions'])} model versions" in summary
+    assert "(24 received, 0 awaited)" in summary
     rows = page.locator(".learned-versions tbody tr")
     assert rows.count() == len(learned["model_versions"]) >= 3
     first = rows.first.locator("td").all_inner_texts()

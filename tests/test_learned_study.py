@@ -7,13 +7,14 @@ import itertools
 import json
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from legibility.environment import get_preset
 from legibility.human_model import boltzmann_table
 from legibility.planning import MIN_GUESSES_TO_FIT
 from server.learned import replay_condition
-from server.models import ModelVersion, Run, Snippet
+from server.models import Assignment, ModelVersion, Response, Run, Snippet
+from server.models import Participant as ParticipantRow
 from server.schemas import LearningStudyConfig
 from server.worker import run_once
 from tests.conftest import ADMIN
@@ -50,21 +51,33 @@ def answer_like_people(participant: Participant, task: dict, rng: np.random.Gene
     assert response.status_code == 200, response.text
 
 
-def drive(client, *, participants: int, seed: int = 0) -> int:
-    """Participants answer whatever they are given, the worker runs between answers; returns answers."""
+def drive(
+    client, *, participants: int | list[Participant], seed: int = 0, max_wait_streak: int | None = None
+) -> int:
+    """Participants (these, or this many new ones) answer whatever they are given, the worker runs
+    between answers; returns answers. With ``max_wait_streak``, nobody waits more times in a row."""
     rng = np.random.default_rng(seed)
-    people = [Participant(client, "learned") for _ in range(participants)]
+    people = participants if isinstance(participants, list) else [
+        Participant(client, "learned") for _ in range(participants)
+    ]  # fmt: skip
+    participants = len(people)
+    streaks = [0] * participants
     answers = 0
     for _ in range(200):
         run_once(db_of(client))
         busy = False
-        for p in people:
+        for i, p in enumerate(people):
             task = p.task()
+            streaks[i] = streaks[i] + 1 if task["status"] == "wait" else 0
+            assert max_wait_streak is None or streaks[i] <= max_wait_streak, f"participant {i} waits"
             if task["status"] == "task":
                 answer_like_people(p, task, rng)
                 answers += 1
                 busy = True
         if not busy and all(p.task()["status"] == "done" for p in people):
+            # nothing is left for anyone to answer; the worker fits the last version
+            while run_once(db_of(client)):
+                pass
             return answers
     raise AssertionError("the study did not finish")
 
@@ -180,3 +193,87 @@ def test_queries_that_expire_unanswered_are_asked_again_under_the_same_version(a
     assert sum(q.status == "open" for q in queries) > 0 and sum(q.status == "fallback" for q in queries) > 0
     # and the study goes on once people come
     assert drive(app_client, participants=4) == 24
+
+
+def test_fewer_people_than_a_query_asks_for_never_wait(app_client):
+    """3 people and 10 guesses per query: each query would wait for people who never come.
+    Someone with nothing left to answer is asked the best prefix they have not seen, for one
+    guess, paid by an open query they answered already: nobody waits twice in a row, and the
+    budget is spent exactly, every query then holding the guesses it asked for."""
+    create(app_client, learned_config(guesses_per_query=10, round_guesses=20))
+    assert drive(app_client, participants=3, max_wait_streak=1) == 24
+    with db_of(app_client).transaction() as session:
+        queries = session.scalars(select(Snippet).where(Snippet.condition_id.is_not(None))).all()
+        statuses = set(session.scalars(select(Run.status).where(Run.condition_id == queries[0].condition_id)))
+        answered = [
+            {tuple(c[-1]) for c, in session.execute(
+                select(Snippet.cells).join(Assignment, Assignment.snippet_id == Snippet.id)
+                .where(Assignment.participant_id == pid, Snippet.condition_id.is_not(None)))}
+            for pid in session.scalars(select(ParticipantRow.id))
+        ]  # fmt: skip
+        per_person = [
+            session.scalar(select(func.count()).select_from(Assignment).join(Snippet).where(
+                Assignment.participant_id == pid, Snippet.condition_id.is_not(None)))
+            for pid in session.scalars(select(ParticipantRow.id))
+        ]  # fmt: skip
+    assert sum(q.guesses for q in queries) == 24 and statuses == {"done"}
+    assert all(q.guesses == q.guesses_needed for q in queries)
+    assert any(q.guesses_needed == 1 for q in queries)  # asked of one person who had nothing else
+    assert all(q.guesses_needed < 10 for q in queries if q.guesses_needed != 1)  # gave guesses up
+    # nobody is asked twice about the same prefix end
+    assert [len(a) for a in answered] == per_person
+
+
+def test_a_withdrawal_flags_every_version_and_learned_run_fitted_to_its_guesses(app_client):
+    create(app_client, learned_config())
+    people = [Participant(app_client, "learned") for _ in range(4)]
+    assert drive(app_client, participants=people, seed=4) == 24
+    leaver = people[0]
+    with db_of(app_client).transaction() as session:
+        theirs = set(session.scalars(
+            select(Response.id).join(ParticipantRow, ParticipantRow.id == Response.participant_id)
+            .where(ParticipantRow.public_id == leaver.joined["participant_id"], Response.counted.is_(True))))
+        fitted = {v.version: len(theirs & set(v.response_ids)) for v in session.scalars(select(ModelVersion))}
+    assert theirs and max(fitted.values()) > 0
+    assert app_client.post("/api/v1/participant/withdraw", headers=leaver.headers).status_code == 200
+    progress = app_client.get("/api/v1/admin/studies/learned", headers=ADMIN).json()
+    learned = next(c for c in progress["conditions"] if c["observer"] == "human")
+    # every version keeps its anonymous guesses (it still replays) and counts the withdrawn ones
+    assert {v["version"]: v["withdrawn_guesses"] for v in learned["model_versions"]} == fitted
+    # the runs were trained on the last version: each shows its withdrawn guesses
+    last = max(fitted)
+    human_runs = [r for r in progress["runs"] if r["observer"] == "human"]
+    assert {r["withdrawn_updates"] for r in human_runs} == {fitted[last]}
+    assert {r["withdrawn_updates"] for r in progress["runs"] if r["observer"] != "human"} == {0}
+    exported = app_client.get("/api/v1/admin/studies/learned/export?format=json", headers=ADMIN).json()
+    assert {r["withdrawn_updates"] for r in exported["runs"] if r["observer"] == "human"} == {fitted[last]}
+    # a closed query keeps the withdrawn guess in its count: the budget does not give it back
+    assert learned["guesses_spent"] == 24 and learned["guesses_received"] == 24 - fitted[last]
+
+
+def test_potential_shaping_trains_learned_runs_on_the_model_and_replays(app_client):
+    """Potential shaping needs O-hat as a function of the cell: the learned model is one, people's
+    per-step guesses are not (refused by name)."""
+    per_step = learned_config()
+    per_step["parameters"] = {"shaping": "potential"}
+    per_step["conditions"][0] = {"observer": "human", "runs": 2}
+    refused = app_client.post("/api/v1/admin/studies", json=per_step, headers=ADMIN)
+    assert refused.status_code == 422 and "parameters.shaping: 'potential'" in refused.text
+    assert "step by step" in refused.text
+    config = learned_config()
+    config["parameters"] = {"shaping": "potential"}
+    create(app_client, config)
+    assert drive(app_client, participants=3, seed=5) == 24
+    with db_of(app_client).transaction() as session:
+        last = session.scalars(select(ModelVersion).order_by(ModelVersion.version.desc()).limit(1)).one()
+        row = {c.name: getattr(last, c.name) for c in ModelVersion.__table__.columns}
+        runs = session.scalars(select(Run).where(Run.condition_id == last.condition_id).order_by(Run.index)).all()
+        states = [json.loads(r.state) for r in runs]
+    parsed = LearningStudyConfig.model_validate(config)
+    _, trained = replay_condition(env=ENV, config=parsed, condition=parsed.conditions[0], version=row)
+    for state, q in zip(states, trained.q, strict=True):
+        assert np.array_equal(np.frombuffer(base64.b64decode(state["q"]), dtype="<f8"), q.ravel())
+    # and the shaping is really potential: the same version under the cost form trains other tables
+    cost = LearningStudyConfig.model_validate(learned_config())
+    _, other = replay_condition(env=ENV, config=cost, condition=cost.conditions[0], version=row)
+    assert not np.array_equal(other.q, trained.q)

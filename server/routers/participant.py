@@ -20,8 +20,8 @@ from server.participation import (
     withdraw,
 )
 from server.responses import Ack, JoinAnswer, NextTask, PublicStudy, Stored, Withdrawn, errors
-from server.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
-from server.studies import get_study, study_config
+from server.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest, study_config
+from server.studies import get_study
 
 router = APIRouter(prefix="/api/v1", tags=["participant"])
 

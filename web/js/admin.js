@@ -307,7 +307,8 @@ function renderLearned(conditions) {
   for (const c of conditions) {
     const p = document.createElement("p");
     p.className = "learned-summary";
-    p.textContent = `${c.condition}: ${c.guesses_spent} of ${c.guess_budget} guesses spent or asked, `
+    p.textContent = `${c.condition}: ${c.guesses_spent} of ${c.guess_budget} guesses spent or asked `
+      + `(${c.guesses_received} received, ${c.guesses_awaited} awaited), `
       + `${c.open_queries} queries open, ${c.model_versions.length} model versions.`;
     const table = document.createElement("table");
     table.className = "responsive learned-versions";
