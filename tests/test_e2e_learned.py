@@ -34,7 +34,7 @@ STUDY = {
 }  # fmt: skip
 
 
-def start_bots(base: str, record: Path, participants: int = 6) -> subprocess.Popen:
+def start_bots(base: str, record: Path, participants: int = 6) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [sys.executable, "-m", "server.cli", "bots", "--url", base, "--study", STUDY["slug"], "--participants",
          str(participants), "--record", str(record), "--patience", "60", "--rationality", "1.5", "--lapse",
@@ -47,11 +47,11 @@ def start_bots(base: str, record: Path, participants: int = 6) -> subprocess.Pop
 def server(tmp_path):
     servers: list[Server] = []
 
-    def make(workers: int = 1) -> Server:
+    def make(workers: int = 1, study: dict | None = None) -> Server:
         s = Server(f"sqlite:///{tmp_path / 'learned.sqlite'}", free_port(), workers)
         servers.append(s)
         s.start()
-        response = httpx.post(f"{s.base}/api/v1/admin/studies", json=STUDY, headers=ADMIN, timeout=30)
+        response = httpx.post(f"{s.base}/api/v1/admin/studies", json=study or STUDY, headers=ADMIN, timeout=30)
         assert response.status_code == 201, response.text
         return s
 
@@ -134,4 +134,19 @@ def test_sigkill_mid_learned_study_loses_nothing(server, tmp_path):
     wait_done(srv)
     result = json.loads(record.read_text())
     assert result["statuses"] == {"done": 6} and result["answered"] > at_kill
+    check(srv.url, [rid for bot in result["bots"] for rid in bot["acknowledged"]])
+
+
+def test_two_bots_finish_a_condition_that_asks_four_people_per_query(server, tmp_path):
+    """Fewer people than a query asks for: they are given other prefixes instead of waiting."""
+    srv = server(1, {**STUDY, "human_feedback": {**STUDY["human_feedback"], "guesses_per_query": 4}})
+    record = tmp_path / "bots.json"
+    bots = start_bots(srv.base, record, participants=2)
+    _, err = bots.communicate(timeout=300)
+    assert bots.returncode == 0, err
+    result = json.loads(record.read_text())
+    assert result["statuses"] == {"done": 2} and result["errors"] == 0 and result["answered"] == BUDGET
+    streak = max(b["longest_wait_streak"] for b in result["bots"])
+    assert streak <= 3, f"{streak} wait answers in a row"
+    wait_done(srv)
     check(srv.url, [rid for bot in result["bots"] for rid in bot["acknowledged"]])
