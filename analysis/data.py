@@ -19,9 +19,9 @@ from legibility.inference import softmax
 from legibility.observers import GOAL_MODELS, goal_utilities
 from legibility.parameters import LearningParameters
 from server.db import Database, require_database
-from server.export import export_tables
+from server.export.service import export_tables
 from server.models import Study
-from server.studies import study_config
+from server.studies.service import study_config
 
 #: Model observers whose goal distributions are joined to every guess.
 MODELS = GOAL_MODELS

@@ -141,7 +141,7 @@ def main() -> None:
     base = f"http://127.0.0.1:{port}"
     env = {**os.environ, "LEGIBILITY_ADMIN_TOKEN": TOKEN}
     server = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "serve", "--db", url, "--port", str(port), "--workers", str(args.workers)],
+        [sys.executable, "-m", "cli.main", "serve", "--db", url, "--port", str(port), "--workers", str(args.workers)],
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, start_new_session=True,
     )  # fmt: skip
     try:

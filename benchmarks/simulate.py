@@ -141,7 +141,7 @@ def run_fast_process(root: Path = ROOT, extra: Sequence[str] = ()) -> tuple[floa
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
     proc = subprocess.run(
-        [sys.executable, "-m", "server.cli", "simulate", "--env", "all", "--algorithm", "all",
+        [sys.executable, "-m", "cli.main", "simulate", "--env", "all", "--algorithm", "all",
          "--sessions", str(SESSIONS), "--episodes", str(EPISODES), "--seed", "0", "--json", *extra],
         cwd=root, capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(root)},
     )  # fmt: skip

@@ -20,12 +20,13 @@ from swagger_ui_bundle import swagger_ui_path
 
 from server.db import Database
 from server.errors import ApiError
+from server.participants import router as participant
 from server.responses import Health, errors
-from server.routers import admin, participant
+from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
-from server.worker import BackgroundWorker
+from server.studies import router as admin
 
-WEB = Path(__file__).resolve().parents[1] / "web"
+WEB = Path(__file__).resolve().parent / "web"
 
 #: The pages load only their own files: no CDN, no inline script.
 CONTENT_SECURITY_POLICY = (

@@ -66,7 +66,7 @@ def make_database(
             assert r.status_code == 201, r.text
         for slug, n in (("judge", bots), ("learn", 4)) if learning else (("judge", bots),):
             subprocess.run(
-                [sys.executable, "-m", "server.cli", "bots", "--url", server.base, "--study", slug,
+                [sys.executable, "-m", "cli.main", "bots", "--url", server.base, "--study", slug,
                  "--participants", str(n), "--model", model, "--rationality", str(rationality), "--lapse", "0.02",
                  "--seed", "7"],
                 cwd=ROOT, check=True, capture_output=True, timeout=600,

@@ -23,7 +23,7 @@ WALLED = {
 def run_cli(*args: str, check: bool = True, env: dict[str, str] | None = None, timeout: float = 300):
     """Run the ``legibility`` command the way a user does: a separate process."""
     proc = subprocess.run(
-        [sys.executable, "-m", "server.cli", *args],
+        [sys.executable, "-m", "cli.main", *args],
         capture_output=True,
         text=True,
         cwd=ROOT,

@@ -29,7 +29,7 @@ class Server:
     def start(self) -> None:
         env = {**os.environ, "LEGIBILITY_ADMIN_TOKEN": ADMIN_TOKEN, "LEGIBILITY_WORKER_INTERVAL": "0.05"}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "serve", "--db", self.url, "--port", str(self.port),
+            [sys.executable, "-m", "cli.main", "serve", "--db", self.url, "--port", str(self.port),
              "--workers", str(self.workers)],
             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
         )  # fmt: skip

@@ -115,7 +115,7 @@ def test_participants_excluded_by_attention_checks_are_left_out(p_database, tmp_
     assert compare_models(guesses, include_excluded=True)["n"].eq(60 * 24).all()
     out = tmp_path / "report"
     for flag, n in (([], 60 * 24 - 3 * 24), (["--include-excluded"], 60 * 24)):
-        proc = subprocess.run([sys.executable, "-m", "server.cli", "analyze", "--db", url, "--out", str(out),
+        proc = subprocess.run([sys.executable, "-m", "cli.main", "analyze", "--db", url, "--out", str(out),
                                "--study", "judge", *flag], cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
         assert proc.returncode == 0, proc.stderr
         report = (out / "report.md").read_text()
@@ -125,14 +125,14 @@ def test_participants_excluded_by_attention_checks_are_left_out(p_database, tmp_
 
 def test_analyze_refuses_a_missing_database_and_creates_nothing(tmp_path):
     missing = tmp_path / "typo" / "legibility.sqlite"
-    proc = subprocess.run([sys.executable, "-m", "server.cli", "analyze", "--db", f"sqlite:///{missing}",
+    proc = subprocess.run([sys.executable, "-m", "cli.main", "analyze", "--db", f"sqlite:///{missing}",
                            "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "no database at" in proc.stderr and str(missing) in proc.stderr
     assert not missing.exists() and not missing.parent.exists() and not (tmp_path / "out").exists()
     empty = tmp_path / "empty.sqlite"
     empty.write_bytes(b"")
-    proc = subprocess.run([sys.executable, "-m", "server.cli", "analyze", "--db", f"sqlite:///{empty}",
+    proc = subprocess.run([sys.executable, "-m", "cli.main", "analyze", "--db", f"sqlite:///{empty}",
                            "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
     assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "not a study database" in proc.stderr
 
@@ -142,13 +142,13 @@ def test_a_mistyped_database_is_one_line_and_creates_nothing(tmp_path, command):
     missing = tmp_path / "typo" / "legibility.sqlite"
     extra = ["--study", "s"] if command == "export" else []
     for url, message in [(f"sqlite:///{missing}", "no database at"), ("not a url", "is not a database URL")]:
-        proc = subprocess.run([sys.executable, "-m", "server.cli", command, "--db", url, *extra,
+        proc = subprocess.run([sys.executable, "-m", "cli.main", command, "--db", url, *extra,
                                "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
         assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and message in proc.stderr
     assert not missing.parent.exists() and not (tmp_path / "out").exists()
     empty = tmp_path / "empty.sqlite"
     empty.write_bytes(b"")
-    proc = subprocess.run([sys.executable, "-m", "server.cli", command, "--db", f"sqlite:///{empty}", *extra,
+    proc = subprocess.run([sys.executable, "-m", "cli.main", command, "--db", f"sqlite:///{empty}", *extra,
                            "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
     assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "not a study database" in proc.stderr
     assert not (tmp_path / "out").exists()
@@ -190,7 +190,7 @@ def _table(report: str, heading: str) -> list[dict[str, str]]:
 def test_report_numbers_equal_the_functions(p_database, tmp_path):
     out = tmp_path / "report"
     proc = subprocess.run(
-        [sys.executable, "-m", "server.cli", "analyze", "--db", p_database, "--out", str(out)],
+        [sys.executable, "-m", "cli.main", "analyze", "--db", p_database, "--out", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -229,7 +229,7 @@ def test_report_numbers_equal_the_functions(p_database, tmp_path):
         assert row["condition"] == expected["condition"] and int(row["successes"]) == expected["successes"]
         if np.isfinite(expected["mean_legibility"]):
             assert float(row["mean_legibility"]) == pytest.approx(expected["mean_legibility"], rel=1e-5)
-    unknown = subprocess.run([sys.executable, "-m", "server.cli", "analyze", "--db", p_database, "--out", str(out),
+    unknown = subprocess.run([sys.executable, "-m", "cli.main", "analyze", "--db", p_database, "--out", str(out),
                               "--study", "nope"], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
     assert unknown.returncode == 2 and "nope" in unknown.stderr
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from sqlalchemy import select, text
 
-from server.learning import replay_feedback
 from server.models import Assignment, Feedback, Identity, Refusal, Response, Run, Snippet
-from server.worker import expire_deadlines, run_once
+from server.runs.service import replay_feedback
+from server.runs.worker import expire_deadlines, run_once
 from tests.conftest import ADMIN
 from tests.helpers import Participant, create, learning_config
 

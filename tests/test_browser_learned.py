@@ -39,7 +39,7 @@ def server(tmp_path_factory):
     srv = start_server(tmp_path_factory, "learned-dash")
     create(srv, STUDY)
     bots = subprocess.run(
-        [sys.executable, "-m", "server.cli", "bots", "--url", srv.base, "--study", "learned-dash",
+        [sys.executable, "-m", "cli.main", "bots", "--url", srv.base, "--study", "learned-dash",
          "--participants", "4", "--json"],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip

@@ -9,7 +9,7 @@ import time
 import pytest
 
 from server.db import Database
-from server.demo import ensure_demo_studies
+from server.studies.demo import ensure_demo_studies
 from tests.browser_support import (
     DESKTOP,
     PHONE,
@@ -321,7 +321,7 @@ def _contrast(a: str, b: str) -> float:
 
 
 def test_every_goal_colour_keeps_its_number_readable_and_none_is_the_agents(server, browser, errors):
-    from server.participation import PALETTE
+    from server.participants.service import PALETTE
 
     goals = [[0, 0], [0, 2], [0, 4], [0, 6], [0, 8], [2, 0], [2, 8], [4, 0]]
     assert len(goals) == len(PALETTE)  # every colour of the palette is on screen

@@ -16,8 +16,8 @@ import pytest
 from sqlalchemy import func, select
 
 from server.db import Database
-from server.learning import replay_feedback
 from server.models import Feedback, Response, Run
+from server.runs.service import replay_feedback
 from tests.conftest import ADMIN, ROOT
 from tests.servers import Server, free_port
 
@@ -36,7 +36,7 @@ STUDY = {
 
 def start_bots(base: str, record: Path, participants: int = 4) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "bots", "--url", base, "--study", "e2e", "--participants",
+        [sys.executable, "-m", "cli.main", "bots", "--url", base, "--study", "e2e", "--participants",
          str(participants), "--record", str(record), "--patience", "60", "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip

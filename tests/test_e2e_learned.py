@@ -17,8 +17,8 @@ import pytest
 from sqlalchemy import func, select
 
 from server.db import Database
-from server.learned import replay_condition
 from server.models import ModelVersion, Response, Run, Snippet
+from server.runs.learned import replay_condition
 from server.schemas import LearningStudyConfig
 from tests.conftest import ADMIN, ROOT
 from tests.servers import Server, free_port
@@ -36,7 +36,7 @@ STUDY = {
 
 def start_bots(base: str, record: Path, participants: int = 6) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "bots", "--url", base, "--study", STUDY["slug"], "--participants",
+        [sys.executable, "-m", "cli.main", "bots", "--url", base, "--study", STUDY["slug"], "--participants",
          str(participants), "--record", str(record), "--patience", "60", "--rationality", "1.5", "--lapse",
          "0.05", "--json"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -12,8 +12,8 @@ import zipfile
 
 import pandas as pd
 
-from server.codebook import CODEBOOK, CODEBOOK_COLUMNS, PAYMENTS
-from server.export import PAYMENT_COLUMNS, TABLES
+from server.export.codebook import CODEBOOK, CODEBOOK_COLUMNS, PAYMENTS
+from server.export.service import PAYMENT_COLUMNS, TABLES
 from tests.conftest import ADMIN, ROOT
 from tests.helpers import Participant, create, learning_config
 
@@ -82,7 +82,7 @@ def test_cli_export_writes_the_codebook(tmp_path):
     finally:
         server.stop()
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "server.cli", "export", "--db", url, "--study", "study", "--out",
+    proc = subprocess.run([sys.executable, "-m", "cli.main", "export", "--db", url, "--study", "study", "--out",
                            str(out), "--payments"], cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert str(out / "codebook.csv") in json.loads(proc.stdout)["files"]

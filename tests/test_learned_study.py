@@ -12,10 +12,10 @@ from sqlalchemy import select
 from legibility.environment import get_preset
 from legibility.human_model import boltzmann_table
 from legibility.planning import MIN_GUESSES_TO_FIT
-from server.learned import replay_condition
 from server.models import ModelVersion, Run, Snippet
+from server.runs.learned import replay_condition
+from server.runs.worker import run_once
 from server.schemas import LearningStudyConfig
-from server.worker import run_once
 from tests.conftest import ADMIN
 from tests.helpers import Participant, create
 
@@ -163,7 +163,7 @@ def test_learned_config_is_checked(app_client):
 def test_queries_that_expire_unanswered_are_asked_again_under_the_same_version(app_client):
     import time
 
-    from server.worker import expire_deadlines
+    from server.runs.worker import expire_deadlines
 
     create(app_client, learned_config(deadline_seconds=0.2))
     db = db_of(app_client)

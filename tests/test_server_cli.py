@@ -51,8 +51,8 @@ def test_simulate_stores_runs_in_the_study_schema(tmp_path):
 
 def test_export_writes_every_table_and_payments_separately(tmp_path):
     url = f"sqlite:///{tmp_path / 'study.sqlite'}"
-    from server.demo import ensure_demo_studies
     from server.migrate import upgrade
+    from server.studies.demo import ensure_demo_studies
 
     upgrade(url)
     db = Database(url)
@@ -72,7 +72,7 @@ def _serve_once(url: str, home) -> str:
     port = free_port()
     env = {**os.environ, "LEGIBILITY_ADMIN_TOKEN": ADMIN_TOKEN}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "serve", "--db", url, "--port", str(port), "--demo"],
+        [sys.executable, "-m", "cli.main", "serve", "--db", url, "--port", str(port), "--demo"],
         cwd=home, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )  # fmt: skip
     try:

@@ -13,7 +13,7 @@ from legibility.learner import StepLearner
 from legibility.observers import make_observer
 from legibility.parameters import LearningParameters
 from server.models import Condition, Run
-from server.worker import run_once
+from server.runs.worker import run_once
 from tests.conftest import ADMIN
 from tests.helpers import create, learning_config
 

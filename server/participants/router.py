@@ -9,9 +9,9 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
-from server.deps import DatabaseDep, TokenDep
+from server.dependencies import DatabaseDep, TokenDep
 from server.models import utcnow
-from server.participation import (
+from server.participants.service import (
     answer_questionnaire,
     authenticate,
     join,
@@ -21,7 +21,7 @@ from server.participation import (
 )
 from server.responses import Ack, JoinAnswer, NextTask, PublicStudy, Stored, Withdrawn, errors
 from server.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
-from server.studies import get_study, study_config
+from server.studies.service import get_study, study_config
 
 router = APIRouter(prefix="/api/v1", tags=["participant"])
 

@@ -20,8 +20,6 @@ from sqlalchemy.orm.attributes import set_committed_value
 from legibility.environment import Environment
 from server.db import advisory_lock
 from server.errors import ApiError
-from server.learned import flag_withdrawn_guesses
-from server.learning import resolve_snippet
 from server.models import (
     Assignment,
     Feedback,
@@ -35,6 +33,8 @@ from server.models import (
     Snippet,
     Study,
 )
+from server.runs.learned import flag_withdrawn_guesses
+from server.runs.service import resolve_snippet
 from server.schemas import (
     JoinRequest,
     JudgementStudyConfig,
@@ -43,7 +43,7 @@ from server.schemas import (
     ResponseRequest,
     StudyBase,
 )
-from server.studies import get_study, study_config
+from server.studies.service import get_study, study_config
 
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.
 PALETTE = ["#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"]

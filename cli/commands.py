@@ -83,7 +83,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     public = f"http://{args.host}:{args.port}"
     os.environ.setdefault("LEGIBILITY_PUBLIC_URL", public)
     if args.demo:
-        from server.demo import ensure_demo_studies
+        from server.studies.demo import ensure_demo_studies
 
         db = Database(url)
         slugs = ensure_demo_studies(db)
@@ -108,7 +108,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
 
 
 def cmd_bots(args: argparse.Namespace) -> None:
-    from server.bots import BotConfig, run_bots, summary
+    from cli.bots import BotConfig, run_bots, summary
 
     config = BotConfig(
         url=args.url.rstrip("/"), study=args.study, participants=args.participants, model=args.model,
@@ -131,10 +131,10 @@ def cmd_bots(args: argparse.Namespace) -> None:
 def cmd_export(args: argparse.Namespace) -> None:
     from sqlalchemy.exc import OperationalError, ProgrammingError
 
-    from server.codebook import codebook_table
     from server.db import Database, MissingDatabase, require_database
     from server.errors import ApiError
-    from server.export import export_tables, payments_table, to_csv
+    from server.export.codebook import codebook_table
+    from server.export.service import export_tables, payments_table, to_csv
 
     url = _database_url(args)
     try:

@@ -7,7 +7,7 @@ from sqlalchemy import select
 from server.db import Database
 from server.models import Study, utcnow
 from server.schemas import JudgementStudyConfig, LearningStudyConfig
-from server.studies import create_study
+from server.studies.service import create_study
 
 DEMO_LEARNING = {
     "kind": "learning",

@@ -200,7 +200,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     else:
         summary = summarize(sessions)
     if args.db:
-        from server.simulated import store_simulation
+        from server.runs.simulated import store_simulation
 
         slugs = store_simulation(args.db, configs=configs, sessions=sessions, prefix=args.db_prefix)
         summary.attrs["studies"] = slugs
@@ -420,7 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_plan)
 
-    from server.commands import register_server_commands
+    from cli.commands import register_server_commands
 
     register_server_commands(sub)
     return parser

@@ -2,7 +2,7 @@
 
 Participants appear only by their random ``public_id``; recruitment-platform
 ids are in the separate payments table. Pilot participants are left out
-unless asked for. Every export carries ``codebook.csv`` (``server.codebook``),
+unless asked for. Every export carries ``codebook.csv`` (``server.export.codebook``),
 the definition the tables are built from.
 """
 
@@ -17,7 +17,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from server.codebook import CODEBOOK, PAYMENTS, codebook_table
+from server.export.codebook import CODEBOOK, PAYMENTS, codebook_table
 from server.models import (
     Condition,
     Episode,
@@ -32,7 +32,7 @@ from server.models import (
     Snippet,
     Study,
 )
-from server.studies import get_study
+from server.studies.service import get_study
 
 #: The tables of an export and their columns, from the codebook (one definition).
 TABLES: dict[str, list[str]] = {name: [c.name for c in columns] for name, columns in CODEBOOK.items()}

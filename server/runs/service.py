@@ -26,7 +26,7 @@ from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
 from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
 from server.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
-from server.studies import study_config
+from server.studies.service import study_config
 
 #: Steps a simulated run advances per transaction (keeps transactions short).
 SIMULATED_STEPS_PER_TRANSACTION = 5_000
@@ -57,7 +57,7 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
         session.add(condition)
         session.flush()
         human = condition.observer == "human"
-        # learned runs are trained in rounds by the background worker (server.learned)
+        # learned runs are trained in rounds by the background worker (server.runs.learned)
         learned = human and config.condition_policy(condition_config).strategy == "learned"
         for index in range(condition_config.runs):
             learner = StepLearner(env, seed=config.seed, run=index, episodes=config.episodes, params=params)

@@ -61,7 +61,7 @@ def get_study(session: Session, slug: str) -> Study:
 def create_study(
     session: Session, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
 ) -> Study:
-    from server.learning import create_runs, prefix_key
+    from server.runs.service import create_runs, prefix_key
 
     # Limits on what the server trains (stored simulation results are not trained here).
     problem = config.size_problem() if isinstance(config, LearningStudyConfig) else None
@@ -313,7 +313,7 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
         t = totals.setdefault(run.condition_id, [0, 0])
         t[0] += human
         t[1] += model
-    from server.learned import learned_progress
+    from server.runs.learned import learned_progress
 
     summary = []
     config = study_config(study)

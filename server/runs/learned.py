@@ -50,10 +50,10 @@ from legibility.planning import (
     train_condition,
 )
 from server.db import Database
-from server.learning import prefix_key
 from server.models import Condition, ModelVersion, Response, Run, Snippet, Study, utcnow
+from server.runs.service import prefix_key
 from server.schemas import ConditionConfig, HumanFeedbackPolicy, LearningStudyConfig, condition_name
-from server.studies import study_config
+from server.studies.service import study_config
 
 
 @dataclass(frozen=True)

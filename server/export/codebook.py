@@ -1,5 +1,5 @@
 """The data dictionary of an export: every table's columns, in order, with type,
-unit and meaning. ``server.export`` builds its tables from these definitions and
+unit and meaning. ``server.export.service`` builds its tables from these definitions and
 ships them as ``codebook.csv``, so the two cannot disagree.
 
 Conventions used throughout: a cell is ``[row, col]``, row 0 at the top, col 0 at

@@ -9,14 +9,14 @@ from fastapi.responses import JSONResponse
 from fastapi.responses import Response as HttpResponse
 from sqlalchemy import select
 
-from server.deps import AdminDep, DatabaseDep
+from server.dependencies import AdminDep, DatabaseDep
 from server.errors import not_found
-from server.export import export_json, export_zip, payments_table, to_csv
+from server.export.service import export_json, export_zip, payments_table, to_csv
 from server.models import Participant, utcnow
-from server.participation import withdraw
+from server.participants.service import withdraw
 from server.responses import CSV, ZIP, Created, StudyStatus, StudySummary, Withdrawn, errors
 from server.schemas import MAX_INT32, StudyConfig
-from server.studies import create_study, get_study, list_studies, progress, run_detail, set_status
+from server.studies.service import create_study, get_study, list_studies, progress, run_detail, set_status
 
 router = APIRouter(prefix="/api/v1/admin", tags=["experimenter"])
 

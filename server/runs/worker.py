@@ -14,9 +14,9 @@ import time
 from sqlalchemy import select
 
 from server.db import Database
-from server.learned import run_learned_rounds
-from server.learning import advance_simulated_run, resolve_snippet
 from server.models import Run, Snippet, Study, utcnow
+from server.runs.learned import run_learned_rounds
+from server.runs.service import advance_simulated_run, resolve_snippet
 
 log = logging.getLogger("legibility.worker")
 

@@ -1,0 +1,1 @@
+"""The `legibility` command: the one place that imports legibility, server and analysis."""

@@ -1,0 +1,1 @@
+"""Export: the study's tables, their codebook and the payments list."""

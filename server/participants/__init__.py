@@ -1,0 +1,1 @@
+"""Participants: joining, the next task, answers, questionnaires, withdrawal."""

@@ -1,0 +1,1 @@
+"""Studies: creating, configuring and watching a study (the experimenter's side)."""
