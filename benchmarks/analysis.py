@@ -29,6 +29,7 @@ from sqlalchemy import insert, select  # noqa: E402
 from analysis.data import load_study  # noqa: E402
 from analysis.models import calibration, compare_models  # noqa: E402
 from analysis.report import analyze  # noqa: E402
+from analysis.synthetic import varied_paths  # noqa: E402
 from legibility.inference import softmax  # noqa: E402
 from legibility.observers import goal_utilities  # noqa: E402
 from server.db import Database  # noqa: E402
@@ -36,7 +37,6 @@ from server.migrate import upgrade  # noqa: E402
 from server.models import Assignment, Participant, Response, Snippet, utcnow  # noqa: E402
 from server.schemas import JudgementStudyConfig  # noqa: E402
 from server.studies.service import create_study  # noqa: E402
-from tests.analysis_data import varied_paths  # noqa: E402
 
 
 def build(url: str, participants: int, guesses: int, seed: int = 0) -> None:

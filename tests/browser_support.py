@@ -14,7 +14,7 @@ from sqlalchemy import select
 
 from server.db import Database
 from server.models import Response
-from tests.conftest import ADMIN, ROOT
+from tests.factories import ADMIN, ROOT
 from tests.servers import Server, free_port
 
 playwright = pytest.importorskip("playwright.sync_api")

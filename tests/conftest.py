@@ -1,68 +1,15 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-#: A 3x3 grid whose wall makes the shortest path to goal 0 longer than the Manhattan distance.
-WALLED = {
-    "name": "walled",
-    "rows": 3,
-    "cols": 3,
-    "start": [2, 0],
-    "goals": [[0, 0], [2, 2]],
-    "walls": [[1, 0]],
-}
-
-
-def run_cli(*args: str, check: bool = True, env: dict[str, str] | None = None, timeout: float = 300):
-    """Run the ``legibility`` command the way a user does: a separate process."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "cli.main", *args],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env={**os.environ, **(env or {})},
-        timeout=timeout,
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"legibility {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
-    return proc
+from tests.factories import ADMIN_TOKEN, POSTGRES_URL, fresh_postgres_database, run_cli
 
 
 @pytest.fixture
 def cli():
     return run_cli
-
-
-# ----------------------------------------------------------------- databases
-ADMIN_TOKEN = "test-admin-token-0123456789"
-POSTGRES_URL = os.environ.get("LEGIBILITY_TEST_POSTGRES_URL")
-
-
-def _fresh_postgres_database() -> tuple[str, object]:
-    import uuid
-
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
-
-    assert POSTGRES_URL
-    name = f"t_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-
-    def drop() -> None:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
-
-    return make_url(POSTGRES_URL).set(database=name).render_as_string(hide_password=False), drop
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -82,7 +29,7 @@ def database_url(request, tmp_path):
         if os.environ.get("CI"):
             pytest.fail("CI must run the database tests on PostgreSQL: set LEGIBILITY_TEST_POSTGRES_URL")
         pytest.skip("no PostgreSQL configured (LEGIBILITY_TEST_POSTGRES_URL)")
-    url, drop = _fresh_postgres_database()
+    url, drop = fresh_postgres_database()
     upgrade(url)
     yield url
     drop()
@@ -100,9 +47,6 @@ def app_client(database_url):
     with TestClient(create_app(settings)) as client:
         client.headers["X-Test"] = "1"
         yield client
-
-
-ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 
 
 # ------------------------------------------------------------ what was not tested

@@ -11,7 +11,7 @@ import time
 
 import httpx
 
-from tests.conftest import ADMIN_TOKEN, ROOT
+from tests.factories import ADMIN_TOKEN, ROOT
 
 
 def free_port() -> int:

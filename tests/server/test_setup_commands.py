@@ -9,7 +9,7 @@ import socket
 import subprocess
 import sys
 
-from tests.conftest import ROOT, run_cli
+from tests.factories import ROOT, run_cli
 
 
 def _listening(port: int) -> socket.socket:

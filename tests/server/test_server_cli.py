@@ -15,7 +15,7 @@ from sqlalchemy import func, select
 
 from server.db import Database
 from server.models import Run, Study
-from tests.conftest import ADMIN_TOKEN, ROOT, run_cli
+from tests.factories import ADMIN_TOKEN, ROOT, run_cli
 from tests.servers import free_port
 
 

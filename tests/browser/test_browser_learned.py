@@ -21,7 +21,7 @@ from tests.browser_support import (
     start_server,
     wait_until,
 )
-from tests.conftest import ADMIN, ADMIN_TOKEN, ROOT
+from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
 
 pytestmark = needs_chromium
 STUDY = {

@@ -19,8 +19,7 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from tests.conftest import ADMIN
-from tests.helpers import learning_config
+from tests.factories import ADMIN, learning_config
 from tests.servers import Server, free_port
 
 #: Examples per operation, per generation mode and per credential: ~15 operations x 2 x 3.

@@ -14,8 +14,7 @@ from legibility.observers import make_observer
 from legibility.parameters import LearningParameters
 from server.models import Condition, Run
 from server.runs.worker import run_once
-from tests.conftest import ADMIN
-from tests.helpers import create, learning_config
+from tests.factories import ADMIN, create, learning_config
 
 CONDITIONS = [
     {"observer": "Q-OBS-P", "runs": 2},

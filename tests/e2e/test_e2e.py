@@ -18,7 +18,7 @@ from sqlalchemy import func, select
 from server.db import Database
 from server.models import Feedback, Response, Run
 from server.runs.service import replay_feedback
-from tests.conftest import ADMIN, ROOT
+from tests.factories import ADMIN, ROOT
 from tests.servers import Server, free_port
 
 STUDY = {

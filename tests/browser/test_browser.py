@@ -26,7 +26,7 @@ from tests.browser_support import (
     study_config,
     wait_until,
 )
-from tests.conftest import ADMIN_TOKEN, ROOT
+from tests.factories import ADMIN_TOKEN, ROOT
 
 pytestmark = needs_chromium
 

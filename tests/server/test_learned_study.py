@@ -16,8 +16,7 @@ from server.models import ModelVersion, Run, Snippet
 from server.runs.learned import replay_condition
 from server.runs.worker import run_once
 from server.schemas import LearningStudyConfig
-from tests.conftest import ADMIN
-from tests.helpers import Participant, create
+from tests.factories import ADMIN, Participant, create
 
 ENV = get_preset("env1")
 #: The simulated people: DESIGN's inference with rationality 1.5 and lapse 0.05.

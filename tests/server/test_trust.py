@@ -14,9 +14,8 @@ import pytest
 from sqlalchemy import func, select, text
 
 from server.models import Feedback, Identity, Participant, ParticipantToken, Response, Snippet
-from tests.conftest import ADMIN
-from tests.helpers import Participant as Person
-from tests.helpers import create, learning_config
+from tests.factories import ADMIN, create, learning_config
+from tests.factories import Participant as Person
 
 JOIN = "/api/v1/studies/study/participants"
 
@@ -535,7 +534,7 @@ def test_a_join_waiting_too_long_for_a_lock_is_answered_busy_not_hung(database_u
 
     from server.app import create_app
     from server.settings import Settings
-    from tests.conftest import ADMIN_TOKEN
+    from tests.factories import ADMIN_TOKEN
 
     settings = Settings(database_url=database_url, admin_token=ADMIN_TOKEN, background_worker=False,
                         lock_timeout_ms=300)  # fmt: skip
@@ -563,7 +562,7 @@ def test_the_export_command_neutralises_formulas_too(tmp_path, cli):
     from server.app import create_app
     from server.migrate import upgrade
     from server.settings import Settings
-    from tests.conftest import ADMIN_TOKEN
+    from tests.factories import ADMIN_TOKEN
 
     url = f"sqlite:///{tmp_path / 'cli.sqlite'}"
     upgrade(url)

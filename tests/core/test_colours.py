@@ -13,8 +13,7 @@ def test_conditions_take_their_observers_colour_unless_two_share_it():
 
 
 def test_the_dashboard_uses_the_same_rule(app_client):
-    from tests.conftest import ADMIN
-    from tests.helpers import create, learning_config
+    from tests.factories import ADMIN, create, learning_config
 
     conditions = [{"observer": "human", "runs": 1}, {"observer": "Q-OBS-P", "runs": 1, "name": "P cost",
                   "shaping": "cost"}, {"observer": "Q-OBS-P", "runs": 1, "name": "P paper"}]  # fmt: skip

@@ -178,7 +178,7 @@ def test_calibration_bins_have_counts_and_clopper_pearson_intervals():
 def test_analysis_and_bots_use_the_core_model_with_the_studys_sigma(app_client, database_url):
     from analysis.data import load_study
     from cli.bots import goal_beliefs
-    from tests.helpers import Participant, create, learning_config
+    from tests.factories import Participant, create, learning_config
 
     create(app_client, learning_config(parameters={"sigma": 0.5}, conditions=[{"observer": "human", "runs": 1}]))
     p = Participant(app_client, "study")

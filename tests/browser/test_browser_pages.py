@@ -236,7 +236,7 @@ def test_declining_returns_to_the_platform_and_survives_a_reload(server, browser
 def test_a_no_consent_url_must_be_a_web_address(server):
     import httpx
 
-    from tests.conftest import ADMIN
+    from tests.factories import ADMIN
 
     config = study_config("bad-no-consent", server.port, no_consent_url="javascript:alert(1)")
     response = httpx.post(f"{server.base}/api/v1/admin/studies", json=config, headers=ADMIN, timeout=30)

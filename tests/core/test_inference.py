@@ -12,7 +12,7 @@ from legibility.inference import (
     prefix_legibilities,
 )
 from legibility.observers import CellTables, Prefixes, make_observer
-from tests.conftest import WALLED
+from tests.factories import WALLED
 
 E = math.e
 

@@ -20,7 +20,7 @@ from server.db import Database
 from server.models import ModelVersion, Response, Run, Snippet
 from server.runs.learned import replay_condition
 from server.schemas import LearningStudyConfig
-from tests.conftest import ADMIN, ROOT
+from tests.factories import ADMIN, ROOT
 from tests.servers import Server, free_port
 
 BUDGET = 60

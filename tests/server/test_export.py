@@ -14,8 +14,7 @@ import pandas as pd
 
 from server.export.codebook import CODEBOOK, CODEBOOK_COLUMNS, PAYMENTS
 from server.export.service import PAYMENT_COLUMNS, TABLES
-from tests.conftest import ADMIN, ROOT
-from tests.helpers import Participant, create, learning_config
+from tests.factories import ADMIN, ROOT, Participant, create, learning_config
 
 # practice never names the target (the server refuses it: its shown answer would give the tasks away)
 PRACTICE = [{"path": [[8, 4], [8, 3], [8, 2], [7, 2]], "goal": 1}, {"path": [[8, 4], [8, 3], [7, 3]], "goal": 1}]

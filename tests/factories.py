@@ -1,12 +1,69 @@
-"""Small helpers for the API tests: a participant that talks HTTP like the web page."""
+"""Shared test helpers (imported by tests, never from conftest): paths, the admin token, the CLI
+as a user runs it, fresh databases, study configs and a participant that talks HTTP like the web page."""
 
 from __future__ import annotations
 
 import itertools
+import os
+import subprocess
+import sys
 import uuid
+from pathlib import Path
 from typing import Any
 
-from tests.conftest import ADMIN
+ROOT = Path(__file__).resolve().parents[1]
+
+#: A 3x3 grid whose wall makes the shortest path to goal 0 longer than the Manhattan distance.
+WALLED = {
+    "name": "walled",
+    "rows": 3,
+    "cols": 3,
+    "start": [2, 0],
+    "goals": [[0, 0], [2, 2]],
+    "walls": [[1, 0]],
+}
+
+
+def run_cli(*args: str, check: bool = True, env: dict[str, str] | None = None, timeout: float = 300):
+    """Run the ``legibility`` command the way a user does: a separate process."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "cli.main", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
+        timeout=timeout,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"legibility {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
+    return proc
+
+
+ADMIN_TOKEN = "test-admin-token-0123456789"
+POSTGRES_URL = os.environ.get("LEGIBILITY_TEST_POSTGRES_URL")
+
+
+def fresh_postgres_database() -> tuple[str, object]:
+    """A new, empty database on the configured PostgreSQL server, and the function that drops it."""
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    assert POSTGRES_URL
+    name = f"t_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+
+    def drop() -> None:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+    return make_url(POSTGRES_URL).set(database=name).render_as_string(hide_password=False), drop
+
+
+ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+
 
 _ids = itertools.count()
 

@@ -6,7 +6,7 @@ from gymnasium.utils.env_checker import check_env
 
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment
 from legibility.gym_env import GridEnv
-from tests.conftest import WALLED
+from tests.factories import WALLED
 
 
 def test_presets_match_design():

@@ -15,8 +15,7 @@ from sqlalchemy import select, text
 from server.models import Assignment, Feedback, Identity, Refusal, Response, Run, Snippet
 from server.runs.service import replay_feedback
 from server.runs.worker import expire_deadlines, run_once
-from tests.conftest import ADMIN
-from tests.helpers import Participant, create, learning_config
+from tests.factories import ADMIN, Participant, create, learning_config
 
 
 def db_of(client):

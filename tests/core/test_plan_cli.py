@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from tests.conftest import run_cli
+from tests.factories import run_cli
 
 
 def test_plan_json_curves_and_figure(tmp_path):

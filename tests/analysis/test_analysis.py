@@ -20,7 +20,7 @@ from analysis.judgement import spearman, trajectory_legibility
 from analysis.models import compare_models
 from analysis.outcomes import learning_outcomes
 from tests.analysis_data import make_database
-from tests.conftest import ROOT
+from tests.factories import ROOT
 
 RATIONALITY = 1.0  # Q-OBS-P bots: the observer model itself; higher values leave the upper bound loose
 D_RATIONALITY = 3.0  # Q-OBS-D's utilities (-0.3 d) are flat at 1: sharper bots tell the models apart

@@ -13,7 +13,7 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
-from tests.conftest import ADMIN, POSTGRES_URL, _fresh_postgres_database
+from tests.factories import ADMIN, POSTGRES_URL, fresh_postgres_database
 from tests.servers import Server, free_port
 
 WORKERS = 4
@@ -25,7 +25,7 @@ def server():
         if os.environ.get("CI"):
             pytest.fail("CI must run the concurrency suite on PostgreSQL: set LEGIBILITY_TEST_POSTGRES_URL")
         pytest.skip("no PostgreSQL configured (LEGIBILITY_TEST_POSTGRES_URL)")
-    url, drop = _fresh_postgres_database()
+    url, drop = fresh_postgres_database()
     srv = Server(url, free_port(), workers=WORKERS)
     srv.start()
     srv.engine = create_engine(url)

@@ -22,7 +22,7 @@ from tests.browser_support import (
     study_config,
     wait_until,
 )
-from tests.conftest import ADMIN, ADMIN_TOKEN
+from tests.factories import ADMIN, ADMIN_TOKEN
 
 pytestmark = needs_chromium
 CONDITIONS = [
