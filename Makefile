@@ -21,8 +21,10 @@ $(STAMP): pyproject.toml setup.py legibility/_kernel.c
 
 install: $(STAMP)
 
+# ruff, and the import contracts in pyproject.toml ([tool.importlinter]: one-way layers).
 lint: install
 	$(PY) -m ruff check .
+	$(VENV)/bin/lint-imports --no-cache
 
 # Installs what it can (the Python packages; Debian's chromium when run as root), runs
 # everything, and ends with a plain list of what it skipped and the command that runs it.

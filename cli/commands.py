@@ -1,4 +1,8 @@
-"""The server's commands: ``serve``, ``bots``, ``export`` (DESIGN section 6)."""
+"""The server's commands: ``serve``, ``bots``, ``export`` (DESIGN section 6).
+
+Each command imports what it needs inside its function: `legibility --help` and the
+core commands start without loading uvicorn, SQLAlchemy or pandas.
+"""
 
 from __future__ import annotations
 
@@ -12,15 +16,18 @@ from typing import Any
 
 from server import DEFAULT_DATABASE_URL
 from server.errors import CliError
+from server.settings import Settings
 
 
 def _database_url(args: argparse.Namespace) -> str:
-    return args.db or os.environ.get("LEGIBILITY_DATABASE_URL") or DEFAULT_DATABASE_URL
+    # Settings() rather than the cached get_settings(): `serve` rewrites the environment
+    # below for the app, which uvicorn may build in this very process.
+    return str(args.db or Settings().database_url)
 
 
 def _admin_token(url: str) -> str:
     """The configured admin token, or one generated once and kept beside the SQLite file."""
-    token = os.environ.get("LEGIBILITY_ADMIN_TOKEN")
+    token = Settings().admin_token
     if token:
         return token
     from sqlalchemy.engine import make_url
@@ -78,6 +85,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
             f"--db: cannot migrate {url}: {exc.__class__.__name__}: {exc}".splitlines()[0]
         ) from None
     token = _admin_token(url)
+    # The app reads its Settings from the environment (in each uvicorn worker process too).
     os.environ["LEGIBILITY_DATABASE_URL"] = url
     os.environ["LEGIBILITY_ADMIN_TOKEN"] = token
     public = f"http://{args.host}:{args.port}"

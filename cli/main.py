@@ -1,4 +1,9 @@
-"""The ``legibility`` command line (DESIGN section 6)."""
+"""The ``legibility`` command line (DESIGN section 6).
+
+The one place that imports legibility, server and analysis. Commands import their
+heavier modules inside the function so that `legibility --help` and `legibility score`
+start fast; none of those imports dodges a cycle.
+"""
 
 from __future__ import annotations
 

@@ -16,7 +16,8 @@ def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
-def get_settings(request: Request) -> Settings:
+def app_settings(request: Request) -> Settings:
+    """The settings this app was created with (``server.settings.get_settings`` reads the environment)."""
     return request.app.state.settings
 
 
@@ -28,7 +29,7 @@ def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str |
 
 
 def require_admin(
-    settings: Annotated[Settings, Depends(get_settings)],
+    settings: Annotated[Settings, Depends(app_settings)],
     token: Annotated[str | None, Depends(bearer_token)],
 ) -> None:
     expected = settings.admin_token
