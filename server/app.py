@@ -18,10 +18,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from swagger_ui_bundle import swagger_ui_path
 
+from server.api import Health, errors
 from server.db import Database
 from server.errors import ApiError
 from server.participants import router as participant
-from server.responses import Health, errors
 from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
 from server.studies import router as admin

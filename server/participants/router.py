@@ -9,8 +9,20 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
+from server.api import errors
 from server.dependencies import DatabaseDep, TokenDep
 from server.models import utcnow
+from server.participants.schemas import (
+    Ack,
+    JoinAnswer,
+    JoinRequest,
+    NextTask,
+    PublicStudy,
+    QuestionnaireRequest,
+    ResponseRequest,
+    Stored,
+    Withdrawn,
+)
 from server.participants.service import (
     answer_questionnaire,
     authenticate,
@@ -19,8 +31,6 @@ from server.participants.service import (
     submit_response,
     withdraw,
 )
-from server.responses import Ack, JoinAnswer, NextTask, PublicStudy, Stored, Withdrawn, errors
-from server.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
 from server.studies.service import get_study, study_config
 
 router = APIRouter(prefix="/api/v1", tags=["participant"])

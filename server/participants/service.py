@@ -33,16 +33,10 @@ from server.models import (
     Snippet,
     Study,
 )
+from server.participants.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
 from server.runs.learned import flag_withdrawn_guesses
 from server.runs.service import resolve_snippet
-from server.schemas import (
-    JoinRequest,
-    JudgementStudyConfig,
-    LearningStudyConfig,
-    QuestionnaireRequest,
-    ResponseRequest,
-    StudyBase,
-)
+from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase
 from server.studies.service import get_study, study_config
 
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.

@@ -52,7 +52,7 @@ from legibility.planning import (
 from server.db import Database
 from server.models import Condition, ModelVersion, Response, Run, Snippet, Study, utcnow
 from server.runs.service import prefix_key
-from server.schemas import ConditionConfig, HumanFeedbackPolicy, LearningStudyConfig, condition_name
+from server.studies.schemas import ConditionConfig, HumanFeedbackPolicy, LearningStudyConfig, condition_name
 from server.studies.service import study_config
 
 

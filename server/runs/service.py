@@ -25,7 +25,7 @@ from legibility.observers import make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
 from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
-from server.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
+from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 from server.studies.service import study_config
 
 #: Steps a simulated run advances per transaction (keeps transactions short).

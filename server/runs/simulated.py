@@ -17,7 +17,7 @@ from legibility.experiment import ExperimentConfig
 from server.db import Database
 from server.migrate import upgrade
 from server.models import Condition, Run, Study, utcnow
-from server.schemas import LearningStudyConfig
+from server.studies.schemas import LearningStudyConfig
 
 
 def store_simulation(

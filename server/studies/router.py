@@ -9,13 +9,15 @@ from fastapi.responses import JSONResponse
 from fastapi.responses import Response as HttpResponse
 from sqlalchemy import select
 
+from server.api import errors
 from server.dependencies import AdminDep, DatabaseDep
 from server.errors import not_found
+from server.export.schemas import CSV, ZIP
 from server.export.service import export_json, export_zip, payments_table, to_csv
 from server.models import Participant, utcnow
+from server.participants.schemas import Withdrawn
 from server.participants.service import withdraw
-from server.responses import CSV, ZIP, Created, StudyStatus, StudySummary, Withdrawn, errors
-from server.schemas import MAX_INT32, StudyConfig
+from server.studies.schemas import MAX_INT32, Created, StudyConfig, StudyStatus, StudySummary
 from server.studies.service import create_study, get_study, list_studies, progress, run_detail, set_status
 
 router = APIRouter(prefix="/api/v1/admin", tags=["experimenter"])

@@ -24,7 +24,13 @@ from server.models import (
     Snippet,
     Study,
 )
-from server.schemas import SLUG_PATTERN, JudgementStudyConfig, LearningStudyConfig, StudyBase, StudyConfig
+from server.studies.schemas import (
+    SLUG_PATTERN,
+    JudgementStudyConfig,
+    LearningStudyConfig,
+    StudyBase,
+    StudyConfig,
+)
 
 SLUG = re.compile(SLUG_PATTERN)
 

@@ -15,7 +15,7 @@ from legibility.planning import MIN_GUESSES_TO_FIT
 from server.models import ModelVersion, Run, Snippet
 from server.runs.learned import replay_condition
 from server.runs.worker import run_once
-from server.schemas import LearningStudyConfig
+from server.studies.schemas import LearningStudyConfig
 from tests.factories import ADMIN, Participant, create
 
 ENV = get_preset("env1")

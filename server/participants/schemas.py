@@ -1,67 +1,53 @@
-"""What the API answers, as pydantic models: the OpenAPI document at /openapi.json
-declares every answer and every refusal a route can give (checked by schemathesis)."""
+"""Participants: what a participant sends (join, answer, questionnaire) and what the API answers
+them, as pydantic models (the OpenAPI document declares every answer; checked by schemathesis)."""
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
-from server.schemas import Question
+from server.api import Answer, Checked, Strict
+from server.studies.schemas import MAX_EPISODE_STEPS, Question
 
-
-class Answer(BaseModel):
-    # A field a route adds before its model does is passed on, never silently dropped.
-    model_config = ConfigDict(extra="allow")
-
-
-class FieldError(Answer):
-    field: str
-    message: str
+# ------------------------------------------------------------------ requests
+ExternalId = Annotated[str, Field(min_length=1, max_length=128)]
+#: A day: longer times are a broken clock, not a slow participant.
+MAX_MILLISECONDS = 86_400_000.0
 
 
-class ErrorBody(Answer):
-    """Every refusal: a machine-readable ``error`` and a message naming the problem."""
+class JoinRequest(Checked):
+    # Other URL parameters a platform adds are ignored (and stored nowhere).
+    model_config = ConfigDict(extra="ignore", strict=True, allow_inf_nan=False)
 
-    error: str
-    message: str
-    errors: list[FieldError] | None = Field(None, description="422: every invalid field.")
-
-
-_ERROR_TEXT = {
-    400: "Malformed request",
-    401: "No valid token",
-    403: "Not yours",
-    404: "Not found",
-    409: "Conflicts with the current state",
-    410: "Gone (the task's lease ran out)",
-    413: "Body too large for this route",
-    422: "Invalid request",
-    503: "Busy: retry shortly (Retry-After)",
-}
+    consent: bool = Field(description="False records a refusal and nothing else.")
+    PROLIFIC_PID: ExternalId | None = None
+    STUDY_ID: ExternalId | None = None
+    SESSION_ID: ExternalId | None = Field(
+        None, description="Resuming a participation needs the first join's SESSION_ID or a token of it."
+    )
 
 
-def errors(*codes: int, json_route: bool = True) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` for these refusals (413 and 503 can answer any request).
-
-    Routes that answer a file (``json_route=False``) name the JSON media type of their
-    refusals explicitly: FastAPI would document them in the file's media type.
-    """
-    if json_route:
-        return {
-            code: {"model": ErrorBody, "description": _ERROR_TEXT[code]}
-            for code in sorted({*codes, 413, 422, 503})
-        }
-    content = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
-    return {
-        code: {"description": _ERROR_TEXT[code], "content": content} for code in sorted({*codes, 413, 422, 503})
-    }
+class ResponseRequest(Strict):
+    response_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    task_id: str = Field(min_length=1, max_length=64)
+    goal: int = Field(ge=0, le=1_000, description="Position of the chosen goal in the task's goal list.")
+    confidence: int | None = Field(None, ge=1, le=7)
+    response_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
+    stop_step: int | None = Field(None, ge=0, le=MAX_EPISODE_STEPS)
+    stop_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
+    client_shown_at: str | None = Field(None, max_length=40)
+    client_answered_at: str | None = Field(None, max_length=40)
+    focus_lost: bool = False
 
 
-class Health(Answer):
-    status: Literal["ok"]
+class QuestionnaireRequest(Strict):
+    answers: dict[Annotated[str, Field(max_length=64)], Annotated[str, Field(max_length=5_000)]] = Field(
+        max_length=100
+    )
 
 
+# ------------------------------------------------------------------ answers
 class PublicStudy(Answer):
     slug: str
     kind: str
@@ -174,30 +160,3 @@ class Stored(Answer):
 class Withdrawn(Answer):
     status: Literal["withdrawn"]
     deleted_responses: int
-
-
-class Created(Answer):
-    slug: str
-    kind: str
-    status: str
-    completion_code: str
-
-
-class StudySummary(Answer):
-    slug: str
-    kind: str
-    title: str | None
-    status: str
-    pilot: bool
-    participants: int
-    declined: int = 0
-    created_at: str
-
-
-class StudyStatus(Answer):
-    slug: str
-    status: str
-
-
-ZIP = {"application/zip": {"schema": {"type": "string", "format": "binary"}}}
-CSV = {"text/csv": {"schema": {"type": "string"}}}

@@ -1,4 +1,5 @@
-"""Study configurations and API bodies (pydantic; served in the OpenAPI docs)."""
+"""Studies: the study configurations (pydantic; served in the OpenAPI docs) and the answers
+of the experimenter's study routes."""
 
 from __future__ import annotations
 
@@ -7,10 +8,11 @@ import math
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
 from legibility.parameters import LearningParameters, Shaping
+from server.api import Answer, Strict
 
 ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
 ObserverName = Literal["human", "Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
@@ -29,40 +31,6 @@ PROLIFIC_HOSTS = ("prolific.com", "prolific.co", "prolific.ac")
 Strategy = Literal["every-step", "learned"]
 
 
-def _check_text(value: Any, where: str = "") -> None:
-    """Strings the databases cannot store (NUL; lone surrogates are not UTF-8) are refused."""
-    if isinstance(value, str):
-        if "\x00" in value:
-            raise ValueError(f"{where}contains a NUL character")
-        try:
-            value.encode("utf-8")
-        except UnicodeEncodeError:
-            raise ValueError(f"{where}is not valid Unicode (a lone surrogate)") from None
-    elif isinstance(value, dict):
-        for key, item in value.items():
-            _check_text(key, where)
-            _check_text(item, where)
-    elif isinstance(value, list | tuple):
-        for item in value:
-            _check_text(item, where)
-
-
-class Checked(BaseModel):
-    """Strict types (no "yes" for true, no "0" for 0), finite floats, storable strings."""
-
-    model_config = ConfigDict(strict=True, allow_inf_nan=False)
-
-    @field_validator("*", mode="after")
-    @classmethod
-    def _storable_text(cls, value: Any) -> Any:
-        _check_text(value)
-        return value
-
-
-class Strict(Checked):
-    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
-
-
 class ConditionConfig(Strict):
     name: str | None = Field(None, max_length=64, description="Defaults to the observer's name.")
     observer: ObserverName
@@ -73,7 +41,9 @@ class ConditionConfig(Strict):
         "r - beta*(1 - O-hat), or potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) "
         "(model observers whose O-hat is a function of the cell only). Defaults to parameters.shaping.",
     )
-    strategy: Strategy | None = Field(None, description="Human conditions: overrides human_feedback.strategy.")
+    strategy: Strategy | None = Field(
+        None, description="Human conditions: overrides human_feedback.strategy."
+    )
     guess_budget: int | None = Field(
         None, ge=1, le=100_000, description="Human conditions: overrides human_feedback.guess_budget."
     )
@@ -112,7 +82,10 @@ class HumanFeedbackPolicy(Strict):
     round_guesses: int = Field(100, ge=1, le=10_000, description="learned: guesses per round before a refit.")
     guesses_per_query: int = Field(4, ge=1, le=100, description="learned: people asked about each prefix.")
     max_snippet_cells: int = Field(
-        20, ge=2, le=1_000, description="The longest prefix people are shown (cells); longer ones are not asked."
+        20,
+        ge=2,
+        le=1_000,
+        description="The longest prefix people are shown (cells); longer ones are not asked.",
     )
 
     def judges(self, episode: int, steps: int) -> bool:
@@ -126,7 +99,9 @@ class KnownAnswerItem(Strict):
     """A practice or attention-check snippet whose right answer is known."""
 
     path: CellList = Field(min_length=2, max_length=MAX_PATH_CELLS)
-    goal: int = Field(ge=0, le=MAX_INT32, description="Index (in the environment's goals) of the right answer.")
+    goal: int = Field(
+        ge=0, le=MAX_INT32, description="Index (in the environment's goals) of the right answer."
+    )
 
 
 class AttentionChecks(Strict):
@@ -228,7 +203,9 @@ class StudyBase(Strict):
         if value is None:
             return value
         if not _is_http_url(value):
-            raise ValueError("expected an http(s) URL such as https://app.prolific.com/submissions/complete?cc={code}")
+            raise ValueError(
+                "expected an http(s) URL such as https://app.prolific.com/submissions/complete?cc={code}"
+            )
         if _is_prolific(value) and "{code}" not in value:
             raise ValueError("a Prolific completion URL needs the {code} placeholder (e.g. ?cc={code})")
         return value
@@ -333,7 +310,9 @@ class LearningStudyConfig(StudyBase):
 
     @field_validator("human_feedback")
     @classmethod
-    def _judged_within_episodes(cls, policy: HumanFeedbackPolicy, info: ValidationInfo) -> HumanFeedbackPolicy:
+    def _judged_within_episodes(
+        cls, policy: HumanFeedbackPolicy, info: ValidationInfo
+    ) -> HumanFeedbackPolicy:
         episodes = info.data.get("episodes")
         if episodes is not None and policy.judged_episodes != "all":
             for i, episode in enumerate(policy.judged_episodes):
@@ -389,7 +368,9 @@ class LearningStudyConfig(StudyBase):
                 raise ValueError(f"conditions[{i}].{field}: only human conditions take people's guesses")
             policy = self.condition_policy(condition)
             if condition.observer == "human" and condition.guess_budget and policy.strategy != "learned":
-                raise ValueError(f"conditions[{i}].guess_budget: only the learned strategy uses a guess budget")
+                raise ValueError(
+                    f"conditions[{i}].guess_budget: only the learned strategy uses a guess budget"
+                )
             if condition.observer != "human" or policy.strategy != "learned":
                 continue
             if policy.guess_budget is None:
@@ -404,7 +385,9 @@ class LearningStudyConfig(StudyBase):
     def condition_policy(self, condition: ConditionConfig) -> HumanFeedbackPolicy:
         """How one condition's learners get people's feedback (its own strategy and budget, if set)."""
         changes = {
-            name: getattr(condition, name) for name in ("strategy", "guess_budget") if getattr(condition, name)
+            name: getattr(condition, name)
+            for name in ("strategy", "guess_budget")
+            if getattr(condition, name)
         }
         return self.human_feedback.model_copy(update=changes) if changes else self.human_feedback
 
@@ -465,43 +448,30 @@ class JudgementStudyConfig(StudyBase):
 StudyConfig = Annotated[LearningStudyConfig | JudgementStudyConfig, Field(discriminator="kind")]
 
 
-# ------------------------------------------------------------------ API bodies
-ExternalId = Annotated[str, Field(min_length=1, max_length=128)]
-#: A day: longer times are a broken clock, not a slow participant.
-MAX_MILLISECONDS = 86_400_000.0
-
-
-class JoinRequest(Checked):
-    # Other URL parameters a platform adds are ignored (and stored nowhere).
-    model_config = ConfigDict(extra="ignore", strict=True, allow_inf_nan=False)
-
-    consent: bool = Field(description="False records a refusal and nothing else.")
-    PROLIFIC_PID: ExternalId | None = None
-    STUDY_ID: ExternalId | None = None
-    SESSION_ID: ExternalId | None = Field(
-        None, description="Resuming a participation needs the first join's SESSION_ID or a token of it."
-    )
-
-
-class ResponseRequest(Strict):
-    response_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
-    task_id: str = Field(min_length=1, max_length=64)
-    goal: int = Field(ge=0, le=1_000, description="Position of the chosen goal in the task's goal list.")
-    confidence: int | None = Field(None, ge=1, le=7)
-    response_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
-    stop_step: int | None = Field(None, ge=0, le=MAX_EPISODE_STEPS)
-    stop_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
-    client_shown_at: str | None = Field(None, max_length=40)
-    client_answered_at: str | None = Field(None, max_length=40)
-    focus_lost: bool = False
-
-
-class QuestionnaireRequest(Strict):
-    answers: dict[Annotated[str, Field(max_length=64)], Annotated[str, Field(max_length=5_000)]] = Field(
-        max_length=100
-    )
-
-
 def condition_name(condition: ConditionConfig) -> str:
     """A condition's name: the one given, else its observer's."""
     return condition.name or condition.observer
+
+
+# ------------------------------------------------------------------ answers
+class Created(Answer):
+    slug: str
+    kind: str
+    status: str
+    completion_code: str
+
+
+class StudySummary(Answer):
+    slug: str
+    kind: str
+    title: str | None
+    status: str
+    pilot: bool
+    participants: int
+    declined: int = 0
+    created_at: str
+
+
+class StudyStatus(Answer):
+    slug: str
+    status: str
