@@ -17,7 +17,16 @@ from server.export.service import export_json, export_zip, payments_table, to_cs
 from server.models import Participant, utcnow
 from server.participants.schemas import Withdrawn
 from server.participants.service import withdraw
-from server.studies.schemas import MAX_INT32, Created, StudyConfig, StudyStatus, StudySummary
+from server.runs.schemas import RunDetail
+from server.studies.schemas import (
+    MAX_INT32,
+    Created,
+    StoredStudyConfig,
+    StudyConfig,
+    StudyProgress,
+    StudyStatus,
+    StudySummary,
+)
 from server.studies.service import create_study, get_study, list_studies, progress, run_detail, set_status
 
 router = APIRouter(prefix="/api/v1/admin", tags=["experimenter"])
@@ -50,14 +59,20 @@ def get_studies(db: DatabaseDep, _: AdminDep) -> list[dict[str, Any]]:
         return list_studies(session)
 
 
-@router.get("/studies/{slug}", responses=errors(401, 404))
+# Unset fields stay out: a judgement study's progress has no "runs" key (not a null one).
+@router.get(
+    "/studies/{slug}",
+    response_model=StudyProgress,
+    response_model_exclude_unset=True,
+    responses=errors(401, 404),
+)
 def get_progress(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """Live progress: participants by status, snippets, each run's episode, step and curve."""
     with db.transaction() as session:
         return progress(session, slug=slug, now=utcnow())
 
 
-@router.get("/studies/{slug}/config", responses=errors(401, 404))
+@router.get("/studies/{slug}/config", response_model=StoredStudyConfig, responses=errors(401, 404))
 def get_config(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
         return get_study(session, slug).config
@@ -75,8 +90,10 @@ def resume(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
         return set_status(session, slug=slug, status="active")
 
 
-@router.get("/studies/{slug}/runs/{run_id}", responses=errors(401, 404))
-def get_run(slug: str, run_id: Annotated[int, Path(ge=1, le=MAX_INT32)], db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+@router.get("/studies/{slug}/runs/{run_id}", response_model=RunDetail, responses=errors(401, 404))
+def get_run(
+    slug: str, run_id: Annotated[int, Path(ge=1, le=MAX_INT32)], db: DatabaseDep, _: AdminDep
+) -> dict[str, Any]:
     """A run with its current greedy trajectory."""
     with db.transaction() as session:
         return run_detail(session, slug=slug, run_id=run_id)
@@ -87,8 +104,10 @@ def get_run(slug: str, run_id: Annotated[int, Path(ge=1, le=MAX_INT32)], db: Dat
     response_model=None,
     response_class=ZipResponse,
     responses={
-        200: {"description": "The CSV tables in a zip, or (format=json) the same tables as JSON.",
-              "content": {**ZIP, "application/json": {"schema": {"type": "object"}}}},
+        200: {
+            "description": "The CSV tables in a zip, or (format=json) the same tables as JSON.",
+            "content": {**ZIP, "application/json": {"schema": {"type": "object"}}},
+        },
         **errors(401, 404, json_route=False),
     },
 )
@@ -131,7 +150,9 @@ def get_payments(slug: str, db: DatabaseDep, _: AdminDep, include_pilot: bool = 
 
 
 @router.post(
-    "/studies/{slug}/participants/{participant_id}/withdraw", response_model=Withdrawn, responses=errors(401, 404)
+    "/studies/{slug}/participants/{participant_id}/withdraw",
+    response_model=Withdrawn,
+    responses=errors(401, 404),
 )
 def withdraw_participant(
     slug: str,

@@ -475,3 +475,37 @@ class StudySummary(Answer):
 class StudyStatus(Answer):
     slug: str
     status: str
+
+
+class RecentAnswer(Answer):
+    at: str
+    participant: str
+    kind: str
+    correct: bool | None
+    prefix_steps: int | None
+
+
+class StudyProgress(Answer):
+    """The dashboard's live view; ``runs`` and ``conditions`` only for studies that train runs."""
+
+    slug: str
+    kind: str
+    status: str
+    pilot: bool
+    completion_code: str
+    participants: dict[str, int] = Field(description="Participants by status (active, completed, ...).")
+    joined: int
+    refusals: int = Field(description="Consent refusals.")
+    snippets: dict[str, int] = Field(description="Snippets by status.")
+    responses: int
+    answers_per_minute: float = Field(description="Over the last five minutes.")
+    recent_answers: list[RecentAnswer]
+    runs: list[dict[str, Any]] | None = None
+    conditions: list[dict[str, Any]] | None = None
+
+
+class StoredStudyConfig(Answer):
+    """The study's configuration as stored: the validated config with every default filled in."""
+
+    slug: str
+    kind: str

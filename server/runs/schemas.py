@@ -1,0 +1,23 @@
+"""Runs: what the API answers about one learner (the dashboard's run view)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from server.api import Answer
+
+
+class RunDetail(Answer):
+    """A run with its current greedy trajectory (stored results only for simulation studies)."""
+
+    run: int
+    condition: str | None
+    index: int
+    status: str
+    episode: int
+    step: int
+    environment: dict[str, Any]
+    greedy_trajectory: list[list[int]] | None
+    greedy_reached: bool | None
+    greedy_legibility: float | None
+    current_trajectory: list[list[int]]
