@@ -16,7 +16,7 @@ def varied_paths(count: int, seed: int = 0) -> list[list[list[int]]]:
     env = PRESETS["env2"]
     rng = random.Random(seed)
     target = env.goals[env.target]
-    paths = []
+    paths: list[list[list[int]]] = []
     while len(paths) < count:
         cell, path = env.start, [list(env.start)]
         detour = rng.choice([(0, -1), (0, 1), (-1, 0), None])

@@ -13,12 +13,14 @@ from server.settings import Settings
 
 
 def get_db(request: Request) -> Database:
-    return request.app.state.db
+    db: Database = request.app.state.db
+    return db
 
 
 def app_settings(request: Request) -> Settings:
     """The settings this app was created with (``server.settings.get_settings`` reads the environment)."""
-    return request.app.state.settings
+    settings: Settings = request.app.state.settings
+    return settings
 
 
 def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str | None:

@@ -1,6 +1,9 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -8,12 +11,12 @@ from tests.factories import ADMIN_TOKEN, POSTGRES_URL, fresh_postgres_database, 
 
 
 @pytest.fixture
-def cli():
+def cli() -> Callable[..., Any]:
     return run_cli
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
-def database_url(request, tmp_path):
+def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
     """A fresh, migrated database per test: SQLite always, PostgreSQL when configured.
 
     In CI (CI=true) a missing PostgreSQL is an error, never a skip.
@@ -36,7 +39,7 @@ def database_url(request, tmp_path):
 
 
 @pytest.fixture
-def app_client(database_url):
+def app_client(database_url: str) -> Iterator[Any]:
     """The app on a fresh database, in-process; the background worker is driven by hand."""
     from fastapi.testclient import TestClient
 
@@ -94,11 +97,11 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
 
 
 @pytest.fixture(scope="module")
-def browser():
+def browser() -> Iterator[Any]:
     """Debian chromium, headless (``tests.browser_support.launch``), one per test module."""
     from tests.browser_support import launch, playwright
 
     with playwright.sync_playwright() as p:
-        chromium = launch(p)
+        chromium = launch(p)  # type: ignore[no-untyped-call]
         yield chromium
         chromium.close()

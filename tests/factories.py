@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,9 @@ WALLED = {
 }
 
 
-def run_cli(*args: str, check: bool = True, env: dict[str, str] | None = None, timeout: float = 300):
+def run_cli(
+    *args: str, check: bool = True, env: dict[str, str] | None = None, timeout: float = 300
+) -> subprocess.CompletedProcess[str]:
     """Run the ``legibility`` command the way a user does: a separate process."""
     proc = subprocess.run(
         [sys.executable, "-m", "cli.main", *args],
@@ -43,7 +46,7 @@ ADMIN_TOKEN = "test-admin-token-0123456789"
 POSTGRES_URL = os.environ.get("LEGIBILITY_TEST_POSTGRES_URL")
 
 
-def fresh_postgres_database() -> tuple[str, object]:
+def fresh_postgres_database() -> tuple[str, Callable[[], None]]:
     """A new, empty database on the configured PostgreSQL server, and the function that drops it."""
     from sqlalchemy import create_engine, text
     from sqlalchemy.engine import make_url
@@ -83,14 +86,15 @@ def learning_config(slug: str = "study", **overrides: Any) -> dict[str, Any]:
     return config
 
 
-def create(client, config: dict[str, Any]) -> dict[str, Any]:
+def create(client: Any, config: dict[str, Any]) -> dict[str, Any]:
     response = client.post("/api/v1/admin/studies", json=config, headers=ADMIN)
     assert response.status_code == 201, response.text
-    return response.json()
+    created: dict[str, Any] = response.json()
+    return created
 
 
 class Participant:
-    def __init__(self, client, slug: str, pid: str | None = None, session_id: str | None = None) -> None:
+    def __init__(self, client: Any, slug: str, pid: str | None = None, session_id: str | None = None) -> None:
         self.client = client
         self.pid = pid or f"pid-{next(_ids)}"
         body = {"consent": True, "PROLIFIC_PID": self.pid}
@@ -104,9 +108,12 @@ class Participant:
     def task(self) -> dict[str, Any]:
         response = self.client.get("/api/v1/participant/task", headers=self.headers)
         assert response.status_code == 200, response.text
-        return response.json()
+        task: dict[str, Any] = response.json()
+        return task
 
-    def answer(self, task: dict[str, Any], goal: int = 0, response_id: str | None = None, **extra: Any):
+    def answer(
+        self, task: dict[str, Any], goal: int = 0, response_id: str | None = None, **extra: Any
+    ) -> Any:
         body = {
             "response_id": response_id or uuid.uuid4().hex,
             "task_id": task["task"]["id"],
@@ -115,10 +122,11 @@ class Participant:
         }
         return self.client.post("/api/v1/participant/responses", json=body, headers=self.headers)
 
-    def answer_target(self, task: dict[str, Any]):
+    def answer_target(self, task: dict[str, Any]) -> Any:
         """Name the right goal (tests know it; participants do not)."""
         return self.answer(task, goal=self.shown_index_of(task, [2, 7]))
 
     @staticmethod
     def shown_index_of(task: dict[str, Any], cell: list[int]) -> int:
-        return next(g["index"] for g in task["task"]["goals"] if g["cell"] == cell)
+        index: int = next(g["index"] for g in task["task"]["goals"] if g["cell"] == cell)
+        return index

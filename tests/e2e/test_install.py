@@ -24,11 +24,21 @@ from tests.factories import ADMIN_TOKEN, ROOT
 from tests.servers import free_port
 
 #: What a source checkout has that an installed copy must not need.
-NOT_SHIPPED = (".git", ".venv", "results", "data", "build", "*.egg-info", "__pycache__", ".*_cache", "test-output")
+NOT_SHIPPED = (
+    ".git",
+    ".venv",
+    "results",
+    "data",
+    "build",
+    "*.egg-info",
+    "__pycache__",
+    ".*_cache",
+    "test-output",
+)
 
 
 @pytest.fixture(scope="module")
-def installed(tmp_path_factory) -> Path:
+def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A fresh venv with the project installed from a copy of the source tree; returns its bin/."""
     base = tmp_path_factory.mktemp("install")
     source = base / "source"
@@ -49,10 +59,11 @@ def installed(tmp_path_factory) -> Path:
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     shutil.rmtree(source)  # nothing may be read from the source tree from now on
-    return venv / "bin"
+    bin_dir: Path = venv / "bin"
+    return bin_dir
 
 
-def test_the_installed_package_is_a_copy_not_the_source_tree(installed, tmp_path):
+def test_the_installed_package_is_a_copy_not_the_source_tree(installed: Path, tmp_path: Path) -> None:
     where = subprocess.run(
         [str(installed / "python"), "-c",
          "import cli, server, analysis, legibility, server.migrate as m; "
@@ -89,7 +100,9 @@ def _wait_up(proc: subprocess.Popen[str], base: str) -> None:
     raise AssertionError("legibility serve did not come up")
 
 
-def test_legibility_serve_demo_from_another_directory_migrates_and_serves_the_pages(installed, tmp_path):
+def test_legibility_serve_demo_from_another_directory_migrates_and_serves_the_pages(
+    installed: Path, tmp_path: Path
+) -> None:
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     proc = _serve(installed, tmp_path, port)
@@ -106,7 +119,9 @@ def test_legibility_serve_demo_from_another_directory_migrates_and_serves_the_pa
         study = httpx.get(f"{base}/api/v1/studies/demo-judgement", timeout=10)
         assert study.status_code == 200, study.text
         admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
-        slugs = {s["slug"] for s in httpx.get(f"{base}/api/v1/admin/studies", headers=admin, timeout=10).json()}
+        slugs = {
+            s["slug"] for s in httpx.get(f"{base}/api/v1/admin/studies", headers=admin, timeout=10).json()
+        }
         assert {"demo-learning", "demo-judgement"} <= slugs
     finally:
         os.killpg(proc.pid, 15)
