@@ -1,0 +1,448 @@
+"""The ``legibility`` command line (DESIGN section 6).
+
+The one place that imports legibility, server and analysis. Commands import their
+heavier modules inside the function so that `legibility --help` and `legibility score`
+start fast; none of those imports dodges a cycle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
+from legibility.observers import ALGORITHMS
+from legibility.parameters import SHAPINGS
+from server.errors import CliError
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if hasattr(value, "item"):  # numpy scalars
+        return _json_safe(value.item())
+    return value
+
+
+def print_json(data: Any) -> None:
+    print(json.dumps(_json_safe(data), indent=2))
+
+
+def load_environment(name: str | None, file: str | None) -> Environment:
+    try:
+        if file is not None:
+            return Environment.from_file(file)
+        assert name is not None
+        return get_preset(name)
+    except InvalidEnvironment as exc:  # the message names its field already ("env: ..." for a preset)
+        raise CliError(f"{file}: {exc}" if file is not None else str(exc)) from None
+
+
+# ---------------------------------------------------------------- envs
+def cmd_envs(args: argparse.Namespace) -> None:
+    if args.json:
+        print_json({"environments": [env.to_dict() for env in PRESETS.values()]})
+        return
+    for env in PRESETS.values():
+        alternatives = ", ".join(str(list(g)) for i, g in enumerate(env.goals) if i != env.target)
+        print(
+            f"{env.name}  {env.rows}x{env.cols}  start {list(env.start)}  "
+            f"target {list(env.goals[env.target])}  alternatives {alternatives}"
+        )
+
+
+# ---------------------------------------------------------------- score
+def cmd_score(args: argparse.Namespace) -> None:
+    from legibility.inference import goal_probabilities, legibility_of_probabilities
+
+    env = load_environment(args.env, args.env_file)
+    try:
+        raw = json.loads(args.path)
+    except json.JSONDecodeError as exc:
+        raise CliError(f"--path: not valid JSON ({exc.msg})") from None
+    try:
+        path = env.validate_path(raw)
+    except IllegalPath as exc:
+        raise CliError(f"--path: {exc}") from None
+    probabilities = goal_probabilities(env, path)
+    target_probability = probabilities[:, env.target]
+    result = {
+        "env": env.name,
+        "legibility": legibility_of_probabilities(target_probability),
+        "target_probability": target_probability.tolist(),
+        "goal_probabilities": probabilities.tolist(),
+        "length": len(path) - 1,
+        "path": [list(c) for c in path],
+    }
+    if args.json:
+        print_json(result)
+        return
+    print(f"{env.name}: legibility {result['legibility']:.4f} over {result['length']} steps")
+    print(" t  cell     P(g*|prefix)")
+    for t, (cell, p) in enumerate(zip(path, target_probability, strict=True)):
+        print(f"{t:2d}  {list(cell)!s:8} {p:.4f}")
+
+
+# ------------------------------------------------------------- frontier
+#: Lengths past the shortest that `frontier` computes at most (its work grows with the square).
+MAX_FRONTIER_EXTRA = 200
+
+
+def cmd_frontier(args: argparse.Namespace) -> None:
+    from legibility.frontier import frontier
+
+    if not 0 <= args.extra <= MAX_FRONTIER_EXTRA:
+        raise CliError(f"--extra: must be between 0 and {MAX_FRONTIER_EXTRA} (lengths past the shortest)")
+    env = load_environment(args.env, args.env_file)
+    points = frontier(env, extra=args.extra)
+    if args.json:
+        print_json({"env": env.name, "frontier": [p.to_dict() for p in points]})
+        return
+    print(f"{env.name}: the most legible path of each length (first reaching the target at its end)")
+    print(" T  legibility  path")
+    for p in points:
+        value = f"{p.legibility:.4f}" if p.legibility is not None else "   –  "
+        path = " ".join(str(list(c)) for c in p.path) if p.path is not None else "no such path"
+        print(f"{p.length:2d}  {value}      {path}")
+
+
+# ------------------------------------------------------------- simulate
+SWEEPABLE = ("alpha", "gamma", "epsilon", "beta1", "beta2", "sigma")
+
+
+def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Environment], list[str]]:
+    from legibility.experiment import ExperimentConfig
+
+    envs: list[Environment] = []
+    for name in args.env or []:
+        if name == "all":
+            envs.extend(PRESETS.values())
+        else:
+            envs.append(load_environment(name, None))
+    envs.extend(load_environment(None, f) for f in args.env_file or [])
+    if not envs:
+        raise CliError("give --env NAME|all or --env-file FILE")
+    names = [e.name for e in envs]
+    if len(set(names)) != len(names):
+        raise CliError(f"--env: an environment name appears twice ({', '.join(names)})")
+    algorithms: list[str] = []
+    for name in args.algorithm:
+        if name == "all":
+            algorithms.extend(ALGORITHMS)
+        elif name in ALGORITHMS:
+            algorithms.append(name)
+        else:
+            raise CliError(f"--algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)} or all")
+    algorithms = list(dict.fromkeys(algorithms))
+    swept: dict[str, list[Any]] = {
+        name: values for name in SWEEPABLE if (values := getattr(args, name)) is not None
+    }
+    if args.shaping is not None:
+        swept = {"shaping": list(dict.fromkeys(args.shaping)), **swept}
+    grid = [dict(zip(swept, combo, strict=True)) for combo in itertools.product(*swept.values())]
+    configs = []
+    try:
+        for params in grid:
+            for env in envs:
+                for alg in algorithms:
+                    configs.append(
+                        ExperimentConfig(
+                            env=env,
+                            algorithm=alg,
+                            sessions=args.sessions,
+                            episodes=args.episodes,
+                            seed=args.seed,
+                            max_steps=args.max_steps,
+                            **params,
+                        )
+                    )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    return configs, envs, list(swept)
+
+
+def cmd_simulate(args: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from legibility.experiment import run_experiments, summarize
+
+    if args.sessions < 1 or args.episodes < 1:
+        raise CliError("--sessions and --episodes must be at least 1")
+    configs, envs, swept = _experiment_configs(args)
+    total = sum(c.sessions for c in configs)
+    bar = None
+    if not args.json and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"{total} sessions", unit=" steps", unit_scale=True, file=sys.stderr)
+    try:
+        sessions = run_experiments(configs, progress=bar.update if bar else None, engine=args.engine)
+    except ValueError as exc:  # --engine compiled where the extension is not built
+        raise CliError(str(exc)) from None
+    if bar:
+        bar.close()
+    # One summary (and one family of Mann-Whitney tests) per parameter setting.
+    for name in swept:
+        sessions[name] = [getattr(c, name) for c in configs for _ in range(c.sessions)]
+    if swept:
+        parts = []
+        for values, frame in sessions.groupby(swept, sort=False):
+            summary = summarize(frame)
+            for name, value in zip(swept, values if isinstance(values, tuple) else (values,), strict=True):
+                summary[name] = value
+            parts.append(summary)
+        summary = pd.concat(parts, ignore_index=True)
+    else:
+        summary = summarize(sessions)
+    if args.db:
+        from server.runs.simulated import store_simulation
+
+        slugs = store_simulation(args.db, configs=configs, sessions=sessions, prefix=args.db_prefix)
+        summary.attrs["studies"] = slugs
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        summary.to_csv(out / "summary.csv", index=False)
+        (out / "summary.json").write_text(
+            json.dumps(_json_safe({"results": summary.to_dict("records")}), indent=2)
+        )
+        sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(
+            out / "sessions.csv", index=False
+        )
+    if args.figures:
+        _write_figures(Path(args.figures), envs, sessions, summary, swept)
+    if args.json:
+        print_json(
+            {
+                "results": summary.to_dict("records"),
+                **({"studies": summary.attrs["studies"]} if args.db else {}),
+            }
+        )
+        return
+    columns = [
+        "env",
+        "algorithm",
+        *swept,
+        "sessions",
+        "successes",
+        "mean_legibility",
+        "sem",
+        "p_value_vs_q_l",
+        "mean_length",
+        "shortest_share",
+        "mean_frontier_gap",
+    ]
+    print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+
+
+# ---------------------------------------------------------------- plan
+def _plan_json(plan: Any) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    return {
+        "env": plan.env,
+        "population": asdict(plan.population),
+        "runs": plan.runs,
+        "episodes": plan.episodes,
+        "target_legibility": plan.target_legibility,
+        "baseline": asdict(plan.baseline),
+        "strategies": [asdict(s) for s in plan.strategies],
+    }
+
+
+def cmd_plan(args: argparse.Namespace) -> None:
+    from legibility.human_model import MAX_RATIONALITY
+    from legibility.parameters import LearningParameters
+    from legibility.planning import LearnedStrategy, Population, plan_study
+
+    env = load_environment(args.env, args.env_file)
+    try:
+        population = Population(
+            kind=args.population, rationality=args.rationality, lapse=args.lapse, nearest_share=args.nearest_share
+        )
+        strategy = LearnedStrategy(
+            guess_budget=args.budget, round_guesses=args.round_guesses, guesses_per_query=args.guesses_per_query,
+            max_snippet_cells=args.max_snippet_cells, fallback_observer=args.fallback,
+        )  # fmt: skip
+        checks = {
+            "--runs": args.runs >= 1, "--episodes": args.episodes >= 1, "--budget": args.budget >= 1,
+            "--round-guesses": args.round_guesses >= 1, "--guesses-per-query": args.guesses_per_query >= 1,
+            "--max-snippet-cells": args.max_snippet_cells >= 2, "--lapse": 0 <= args.lapse <= 1,
+            "--rationality": 0 <= args.rationality <= MAX_RATIONALITY,
+            "--nearest-share": 0 <= args.nearest_share <= 1,
+            "--target": args.target is None or 0 <= args.target <= 1,
+            "--tasks-per-participant": args.tasks_per_participant >= 1,
+            "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets),
+        }  # fmt: skip
+        for flag, ok in checks.items():
+            if not ok:
+                raise CliError(f"{flag}: out of range")
+        plan = plan_study(
+            env, population, strategy=strategy, every_step_budgets=args.every_step_budgets, runs=args.runs,
+            episodes=args.episodes, seed=args.seed, target_legibility=args.target,
+            tasks_per_participant=args.tasks_per_participant, params=LearningParameters(shaping=args.shaping),
+        )  # fmt: skip
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if args.figure:
+        from legibility.plots import plan_figure, plt, save_figure
+
+        fig = plan_figure(plan)
+        Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
+        save_figure(fig, args.figure)
+        plt.close(fig)
+    if args.json:
+        print_json(_plan_json(plan))
+        return
+    print(f"{plan.env}: {plan.runs} runs x {plan.episodes} episodes; target mean λ {plan.target_legibility:.3f}")
+    for curve in plan.strategies:
+        reach = (
+            f"target at {curve.guesses_to_target} guesses ({curve.participants_to_target} participants)"
+            if curve.guesses_to_target is not None
+            else "target not reached"
+        )
+        print(f"  {curve.strategy}: {reach}")
+        for point in curve.curve:
+            print(f"    {point.guesses:>8} guesses  success {point.success_rate:.2f}  mean λ {point.mean_legibility:.3f}")
+
+
+def _write_figures(out: Path, envs: list[Environment], sessions: Any, summary: Any, swept: list[str]) -> None:
+    """The paper's figures (per parameter setting, in its own directory when there are several)
+    and the frontier figure of every environment (one panel per shaping form)."""
+    from legibility.plots import write_frontier_figures, write_paper_figures
+
+    if swept:
+        for values, frame in sessions.groupby(swept, sort=False):
+            values = values if isinstance(values, tuple) else (values,)
+            setting = dict(zip(swept, values, strict=True))
+            part = summary
+            for name, value in setting.items():
+                part = part[part[name] == value]
+            write_paper_figures(out / "_".join(f"{k}-{v}" for k, v in setting.items()), envs, frame, part)
+    else:
+        write_paper_figures(out, envs, sessions, summary)
+    write_frontier_figures(out, envs, sessions)
+
+
+# ---------------------------------------------------------------- parser
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (``--help`` still shows the usage)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="legibility", description="Legible trajectories with simulated and human observers."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("envs", help="list the preset environments")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_envs)
+
+    p = sub.add_parser("score", help="legibility and P(g*|prefix) of a path")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env", help="a preset name")
+    where.add_argument("--env-file", help="a JSON environment file")
+    p.add_argument("--path", required=True, help="JSON list of cells [row, col] from the start")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_score)
+
+    p = sub.add_parser("frontier", help="the most legible path of each length (exact)")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env", help="a preset name")
+    where.add_argument("--env-file", help="a JSON environment file")
+    p.add_argument("--extra", type=int, default=6, help="lengths from the shortest to the shortest + K")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_frontier)
+
+    p = sub.add_parser("simulate", help="the paper protocol with simulated observers")
+    p.add_argument("--env", nargs="+", help="preset names, or all")
+    p.add_argument("--env-file", nargs="+", help="JSON environment files")
+    p.add_argument("--algorithm", nargs="+", default=["all"], help=f"{', '.join(ALGORITHMS)} or all")
+    p.add_argument("--sessions", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=1000, help="truncate an episode after this many steps")
+    for name in SWEEPABLE:
+        p.add_argument(f"--{name}", type=float, nargs="+", help=f"{name} (several values sweep)")
+    p.add_argument(
+        "--shaping",
+        nargs="+",
+        choices=SHAPINGS,
+        help="shaped reward: paper r + beta*O-hat (default), cost r - beta*(1 - O-hat), potential "
+        "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) (several values: one summary per form)",
+    )
+    p.add_argument(
+        "--engine",
+        choices=["auto", "compiled", "numpy"],
+        default="auto",
+        help="step loop of the batched learner: compiled C, portable numpy, or auto (same results)",
+    )
+    p.add_argument("--db", help="also store runs and results in this database (SQLAlchemy URL)")
+    p.add_argument("--db-prefix", help="slug prefix of the stored studies (default: simulation-<time>)")
+    p.add_argument("--out", help="write summary.csv, summary.json and sessions.csv here")
+    p.add_argument("--figures", help="write the paper's figures (PNG) here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("plan", help="a learning study design against a simulated population, offline")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env", help="a preset name")
+    where.add_argument("--env-file", help="a JSON environment file")
+    p.add_argument("--population", choices=["design", "nearest", "mixture"], default="design",
+                   help="how the simulated people read the agent")  # fmt: skip
+    p.add_argument("--rationality", type=float, default=1.0, help="rationality of design readers")
+    p.add_argument("--lapse", type=float, default=0.0, help="lapse rate of design readers")
+    p.add_argument("--nearest-share", type=float, default=0.5, help="share of nearest-goal readers in a mixture")
+    p.add_argument("--runs", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--budget", type=int, default=1000, help="guess budget of the learned strategy")
+    p.add_argument("--round-guesses", type=int, default=100, help="guesses per round before a refit")
+    p.add_argument("--guesses-per-query", type=int, default=4, help="people asked about each chosen prefix")
+    p.add_argument("--max-snippet-cells", type=int, default=20)
+    p.add_argument("--fallback", choices=list(ALGORITHMS), default="Q-OBS-P", help="observer before any guess")
+    p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
+                   help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
+    p.add_argument("--target", type=float, help="mean λ to reach (default: the fallback observer's, less 0.02)")
+    p.add_argument("--shaping", choices=["paper", "cost"], default="paper",
+                   help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
+    p.add_argument("--tasks-per-participant", type=int, default=20)
+    p.add_argument("--figure", help="draw the curves here, as PNG and SVG (the suffix is replaced)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_plan)
+
+    from cli.commands import register_server_commands
+
+    register_server_commands(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except CliError as exc:
+        print(f"legibility {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        return 0
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

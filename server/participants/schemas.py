@@ -1,0 +1,162 @@
+"""Participants: what a participant sends (join, answer, questionnaire) and what the API answers
+them, as pydantic models (the OpenAPI document declares every answer; checked by schemathesis)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import ConfigDict, Field
+
+from server.api import Answer, Checked, Strict
+from server.studies.schemas import MAX_EPISODE_STEPS, Question
+
+# ------------------------------------------------------------------ requests
+ExternalId = Annotated[str, Field(min_length=1, max_length=128)]
+#: A day: longer times are a broken clock, not a slow participant.
+MAX_MILLISECONDS = 86_400_000.0
+
+
+class JoinRequest(Checked):
+    # Other URL parameters a platform adds are ignored (and stored nowhere).
+    model_config = ConfigDict(extra="ignore", strict=True, allow_inf_nan=False)
+
+    consent: bool = Field(description="False records a refusal and nothing else.")
+    PROLIFIC_PID: ExternalId | None = None
+    STUDY_ID: ExternalId | None = None
+    SESSION_ID: ExternalId | None = Field(
+        None, description="Resuming a participation needs the first join's SESSION_ID or a token of it."
+    )
+
+
+class ResponseRequest(Strict):
+    response_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    task_id: str = Field(min_length=1, max_length=64)
+    goal: int = Field(ge=0, le=1_000, description="Position of the chosen goal in the task's goal list.")
+    confidence: int | None = Field(None, ge=1, le=7)
+    response_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
+    stop_step: int | None = Field(None, ge=0, le=MAX_EPISODE_STEPS)
+    stop_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
+    client_shown_at: str | None = Field(None, max_length=40)
+    client_answered_at: str | None = Field(None, max_length=40)
+    focus_lost: bool = False
+
+
+class QuestionnaireRequest(Strict):
+    answers: dict[Annotated[str, Field(max_length=64)], Annotated[str, Field(max_length=5_000)]] = Field(
+        max_length=100
+    )
+
+
+# ------------------------------------------------------------------ answers
+class PublicStudy(Answer):
+    slug: str
+    kind: str
+    title: str
+    status: str
+    consent_text: str
+    instructions_text: str
+    tasks_per_participant: int
+    practice: int
+    ask_confidence: bool
+    mode: str
+    no_consent_url: str | None = None
+    animation_step_ms: int = 250
+
+
+class Joined(Answer):
+    status: Literal["joined"]
+    participant_id: str
+    token: str
+    resumed: bool
+
+
+class Declined(Answer):
+    status: Literal["declined"]
+
+
+JoinAnswer = Annotated[Joined | Declined, Field(discriminator="status")]
+
+
+class Progress(Answer):
+    done: int
+    total: int
+    practice_done: int
+    practice_total: int
+    screens_done: int = Field(description="Every screen answered: practice, checks and tasks.")
+    screens_total: int
+
+
+class Grid(Answer):
+    rows: int
+    cols: int
+    walls: list[list[int]]
+    start: list[int]
+
+
+class ShownGoal(Answer):
+    index: int = Field(description="What to send back as ``goal``.")
+    cell: list[int]
+    colour: str
+
+
+class Task(Answer):
+    id: str
+    kind: str = Field(description="``practice`` (answer shown after), else the study's kind.")
+    mode: Literal["prefix", "stop"]
+    grid: Grid
+    goals: list[ShownGoal]
+    cells: list[list[int]]
+    ask_confidence: bool
+    expires_at: str
+
+
+class TaskState(Answer):
+    status: Literal["task"]
+    task: Task
+    progress: Progress
+
+
+class WaitState(Answer):
+    status: Literal["wait"]
+    retry_after: float
+    reason: str
+
+
+class QuestionnaireState(Answer):
+    status: Literal["questionnaire"]
+    questions: list[Question]
+    progress: Progress
+
+
+class DoneState(Answer):
+    status: Literal["done"]
+    completion_code: str
+    receipt: str
+    redirect_url: str | None
+    progress: Progress
+
+
+class WithdrawnState(Answer):
+    status: Literal["withdrawn"]
+
+
+NextTask = Annotated[
+    TaskState | WaitState | QuestionnaireState | DoneState | WithdrawnState, Field(discriminator="status")
+]
+
+
+class Ack(Answer):
+    status: Literal["stored"]
+    response_id: str
+    duplicate: bool
+    correct: bool | None = Field(None, description="Practice only.")
+    answer: int | None = Field(None, description="Practice only: the right goal's index on this screen.")
+
+
+class Stored(Answer):
+    status: Literal["stored"]
+
+
+class Withdrawn(Answer):
+    status: Literal["withdrawn"]
+    deleted_responses: int

@@ -1,0 +1,383 @@
+"""The event-driven learning loop.
+
+A run is a :class:`~legibility.learner.StepLearner` stored as JSON. A human
+run waits at one step until that step's snippet is resolved; resolving it
+applies the Q-update, lets the fallback observer answer the steps people do
+not judge, and publishes the next snippet, all in the caller's transaction.
+Simulated runs advance the same way with their model observer, a bounded
+number of steps per transaction, from the background worker.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import and_, bindparam, exists, func, insert, select
+from sqlalchemy.orm import Session
+
+from legibility.environment import Environment
+from legibility.learner import Snippet as LearnerSnippet
+from legibility.learner import StepLearner
+from legibility.observers import make_observer
+from legibility.parameters import LearningParameters
+from legibility.planning import is_readable_prefix
+from server.models import Assignment, Condition, Episode, Feedback, ModelVersion, Run, Snippet, Study, utcnow
+from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name, study_config
+
+#: Steps a simulated run advances per transaction (keeps transactions short).
+SIMULATED_STEPS_PER_TRANSACTION = 5_000
+
+
+def prefix_key(env: Environment, cells: list[Any]) -> str:
+    """Identifies a prefix in an environment, for reusing earlier guesses."""
+    text = json.dumps([env.to_dict(), [list(c) for c in cells]], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) -> None:
+    """The conditions and runs of a new learning study; human runs publish their first snippet.
+
+    Run ``i`` of every condition uses random stream ``(seed, i)``, so conditions
+    are compared on common random numbers (same initial Q-tables).
+    """
+    env = config.env()
+    now = utcnow()
+    for condition_config in config.conditions:
+        params = config.condition_parameters(condition_config)
+        condition = Condition(
+            study_id=study.id,
+            name=condition_name(condition_config),
+            observer=condition_config.observer,
+            runs=condition_config.runs,
+        )
+        session.add(condition)
+        session.flush()
+        human = condition.observer == "human"
+        # learned runs are trained in rounds by the background worker (server.runs.learned)
+        learned = human and config.condition_policy(condition_config).strategy == "learned"
+        for index in range(condition_config.runs):
+            learner = StepLearner(env, seed=config.seed, run=index, episodes=config.episodes, params=params)
+            run = Run(
+                study_id=study.id,
+                condition_id=condition.id,
+                index=index,
+                seed=config.seed,
+                status="learning" if learned else "waiting" if human else "running",
+                state=learner.to_json(),
+            )
+            session.add(run)
+            session.flush()
+            if human and not learned:
+                advance(session, run=run, learner=learner, observer="human", config=config, now=now)
+
+
+def _observer_of(session: Session, run: Run) -> str:
+    return session.scalar(select(Condition.observer).where(Condition.id == run.condition_id)) or "human"
+
+
+def advance(
+    session: Session,
+    *,
+    run: Run,
+    learner: StepLearner,
+    observer: str,
+    config: LearningStudyConfig,
+    now: datetime,
+    max_steps: int | None = None,
+) -> None:
+    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done."""
+    policy = config.human_feedback
+    fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
+    model = None if observer == "human" else make_observer(observer, sigma=config.parameters.sigma)
+    feedback_rows: list[dict[str, Any]] = []
+    taken = 0
+    while not learner.done and (max_steps is None or taken < max_steps):
+        snippet = learner.propose()
+        assert snippet is not None
+        # people see only readable prefixes (short, moving, not ending on a goal, which would give
+        # the answer away); the fallback observer answers the others and the feedback row says so
+        if (
+            model is None
+            and policy.judges(snippet.episode, snippet.steps)
+            and is_readable_prefix(learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells)
+        ):
+            key = prefix_key(learner.env, list(snippet.cells))
+            earlier = (
+                _reusable(session, study_id=run.study_id, key=key)
+                if policy.reuse_identical_prefixes
+                else None
+            )
+            if earlier is None:
+                _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
+                break
+            _apply(
+                session,
+                run,
+                learner,
+                earlier.o_hat or 0.0,
+                "participant",
+                earlier.id,
+                earlier.guesses,
+                feedback_rows,
+            )
+        elif model is None:
+            o_hat = learner.model_feedback(fallback)
+            _apply(session, run, learner, o_hat, f"model:{fallback.name}", None, 0, feedback_rows)
+        else:
+            _apply(
+                session,
+                run,
+                learner,
+                learner.model_feedback(model),
+                f"model:{model.name}",
+                None,
+                0,
+                feedback_rows,
+                o_hat_here=learner.state_feedback(model) if learner.params.shaping == "potential" else None,
+            )
+        taken += 1
+    if feedback_rows:
+        session.execute(insert(Feedback), feedback_rows)
+    if learner.done:
+        run.status = "done"
+        run.waiting_snippet_id = None
+        rollout = learner.greedy()
+        run.final_trajectory = [list(c) for c in rollout.cells]
+        run.final_reached = rollout.reached
+        run.final_legibility = rollout.legibility
+    run.state = learner.to_json()
+    run.episode, run.step, run.steps_trained = learner.episode, learner.step, learner.steps_trained
+    run.updated_at = now
+
+
+_REUSABLE = (
+    select(Snippet)
+    .where(
+        Snippet.study_id == bindparam("study_id"),
+        Snippet.kind == "learning",
+        Snippet.prefix_key == bindparam("key"),
+        Snippet.status == "resolved",
+        # a withdrawn participant's guesses train nothing new: the prefix is judged afresh
+        Snippet.withdrawn_guesses == 0,
+    )
+    .order_by(Snippet.id)
+    .limit(1)
+)
+_LOCK_RUN = (
+    select(Run)
+    .where(Run.id == bindparam("run_id"))
+    .with_for_update()
+    .execution_options(populate_existing=True)
+)
+
+
+def _reusable(session: Session, *, study_id: int, key: str) -> Snippet | None:
+    """An earlier snippet of this study with the same prefix that people resolved."""
+    return session.scalars(_REUSABLE, {"study_id": study_id, "key": key}).first()
+
+
+def _publish(
+    session: Session,
+    *,
+    run: Run,
+    snippet: LearnerSnippet,
+    env: Environment,
+    key: str,
+    policy: HumanFeedbackPolicy,
+    now: datetime,
+) -> None:
+    row = Snippet(
+        study_id=run.study_id,
+        run_id=run.id,
+        kind="learning",
+        episode=snippet.episode,
+        step=snippet.steps,
+        cells=[list(c) for c in snippet.cells],
+        prefix_key=key,
+        target_goal=env.target,
+        guesses_needed=policy.guesses_per_snippet,
+        created_at=now,
+        deadline_at=now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None,
+    )
+    session.add(row)
+    session.flush()
+    run.status = "waiting"
+    run.waiting_snippet_id = row.id
+
+
+def _apply(
+    session: Session,
+    run: Run,
+    learner: StepLearner,
+    o_hat: float,
+    source: str,
+    snippet_id: int | None,
+    guesses: int,
+    feedback_rows: list[dict[str, Any]],
+    *,
+    o_hat_here: float | None = None,
+) -> None:
+    """One Q-update, its feedback row, and the episode record when the episode ends.
+
+    ``o_hat_here`` is the model observer's value of the cell the step leaves (potential shaping).
+    """
+    snippet = learner.propose()
+    assert snippet is not None
+    seq = learner.steps_trained
+    outcome = learner.feedback(o_hat, o_hat_here=o_hat_here)
+    feedback_rows.append(
+        {
+            "run_id": run.id,
+            "seq": seq,
+            "episode": snippet.episode,
+            "step": snippet.steps,
+            "o_hat": float(o_hat),
+            "source": source,
+            "snippet_id": snippet_id,
+            "guesses": guesses,
+        }
+    )
+    if outcome.terminated or outcome.truncated:
+        rollout = learner.greedy()
+        session.add(
+            Episode(
+                run_id=run.id,
+                episode=outcome.episode,
+                trajectory=[list(c) for c in snippet.cells],
+                length=snippet.steps,
+                terminated=outcome.terminated,
+                greedy_trajectory=[list(c) for c in rollout.cells],
+                greedy_reached=rollout.reached,
+                greedy_legibility=rollout.legibility,
+            )
+        )
+
+
+def withdrawn_updates(session: Session, *, study_id: int) -> dict[int, int]:
+    """Per run: updates that used guesses of participants who later withdrew. An every-step
+    run counts its feedback rows; a learned run, trained as a whole against one model version,
+    counts that version's withdrawn guesses."""
+    out: dict[int, int] = dict(
+        session.execute(
+            select(Feedback.run_id, func.count())
+            .join(Run, Run.id == Feedback.run_id)
+            .where(Run.study_id == study_id, Feedback.withdrawn_guesses > 0)
+            .group_by(Feedback.run_id)
+        )
+        .tuples()
+        .all()
+    )
+    for run_id, withdrawn in session.execute(
+        select(Run.id, ModelVersion.withdrawn_guesses)
+        .join(ModelVersion, ModelVersion.id == Run.model_version_id)
+        .where(Run.study_id == study_id, ModelVersion.withdrawn_guesses > 0)
+    ).tuples():
+        out[run_id] = out.get(run_id, 0) + withdrawn
+    return out
+
+
+# ------------------------------------------------------------------ leases
+def lease_active(now: Any) -> Any:
+    """An assignment still leased at ``now`` (a value or a bind parameter)."""
+    return and_(Assignment.status == "leased", Assignment.expires_at > now)
+
+
+def not_seen_by(participant_id: Any) -> Any:
+    """A snippet this participant was never given."""
+    return ~exists().where(Assignment.snippet_id == Snippet.id, Assignment.participant_id == participant_id)
+
+
+def active_leases(now: Any) -> Any:
+    """Per snippet: how many leases on it are still running."""
+    return (
+        select(func.count())
+        .select_from(Assignment)
+        .where(Assignment.snippet_id == Snippet.id, lease_active(now))
+        .scalar_subquery()
+    )
+
+
+
+def load_learning_config(study: Study) -> LearningStudyConfig:
+    config = study_config(study)
+    assert isinstance(config, LearningStudyConfig)
+    return config
+
+
+def lock_run(session: Session, run_id: int) -> Run | None:
+    """The run row, locked for this transaction (PostgreSQL; SQLite holds the write lock already)."""
+    return session.scalars(_LOCK_RUN, {"run_id": run_id}).first()
+
+
+def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> None:
+    """Resolve a snippet: its O-hat is the share of guesses that named the target
+    (a snippet without guesses falls back); a learning snippet's run then advances."""
+    if snippet.status != "open":
+        return
+    snippet.resolved_at = now
+    if snippet.guesses > 0:
+        snippet.status = "resolved"
+        snippet.o_hat = snippet.target_guesses / snippet.guesses
+    else:
+        snippet.status = "fallback"
+    if snippet.kind != "learning" or snippet.run_id is None:
+        return
+    run = lock_run(session, snippet.run_id)
+    if run is None or run.waiting_snippet_id != snippet.id:
+        return
+    study = session.get(Study, run.study_id)
+    assert study is not None
+    config = load_learning_config(study)
+    learner = StepLearner.from_json(run.state)
+    if snippet.status == "resolved":
+        assert snippet.o_hat is not None
+        o_hat, source, guesses = snippet.o_hat, "participant", snippet.guesses
+    else:
+        fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
+        o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
+    rows: list[dict[str, Any]] = []
+    _apply(session, run, learner, o_hat, source, snippet.id, guesses, rows)
+    session.execute(insert(Feedback), rows)
+    # advance() points waiting_snippet_id at the next snippet (or clears it when done)
+    advance(session, run=run, learner=learner, observer="human", config=config, now=now)
+
+
+def advance_simulated_run(session: Session, *, run_id: int, now: datetime) -> bool:
+    """Advance one simulated run by a bounded number of steps; False if nothing was to do."""
+    run = lock_run(session, run_id)
+    if run is None or run.status != "running":
+        return False
+    study = session.get(Study, run.study_id)
+    if study is None or study.status != "active":
+        return False
+    learner = StepLearner.from_json(run.state)
+    advance(
+        session,
+        run=run,
+        learner=learner,
+        observer=_observer_of(session, run),
+        config=load_learning_config(study),
+        now=now,
+        max_steps=SIMULATED_STEPS_PER_TRANSACTION,
+    )
+    return True
+
+
+def replay_feedback(state: dict[str, Any], o_hats: list[float]) -> StepLearner:
+    """A fresh learner for the run that ``state`` describes, fed the stored O-hats in order.
+
+    Analysis and tests use it to check a run against its stored feedback.
+    """
+    learner = StepLearner(
+        Environment.from_dict(state["env"]),
+        seed=state["seed"],
+        run=state["run"],
+        episodes=state["episodes"],
+        params=LearningParameters.from_dict(state["params"]),
+    )
+    for o_hat in o_hats:
+        learner.feedback(o_hat)
+    return learner

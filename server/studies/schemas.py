@@ -1,0 +1,538 @@
+"""Studies: the study configurations (pydantic; served in the OpenAPI docs) and the answers
+of the experimenter's study routes."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+from urllib.parse import urlsplit
+
+from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_validator, model_validator
+
+from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
+from legibility.parameters import LearningParameters, Shaping
+from server.api import Answer, Strict
+
+if TYPE_CHECKING:
+    from server.models import Study
+
+ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
+ObserverName = Literal["human", "Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
+#: Longest trajectory a config may give (cells); an episode is at most 10,000 steps anyway.
+MAX_PATH_CELLS = 2_000
+CellList = list[Annotated[list[int], Field(min_length=2, max_length=2)]]
+SLUG_PATTERN = r"^[a-z0-9][a-z0-9-]{0,62}$"
+Slug = Annotated[str, Field(pattern=SLUG_PATTERN)]
+#: Largest integer a database column holds on every backend (PostgreSQL's INTEGER).
+MAX_INT32 = 2**31 - 1
+#: Study size limits (documented in the README): what one server can train and store.
+MAX_RUNS = 400
+MAX_RUN_EPISODES = 100_000
+MAX_EPISODE_STEPS = 10_000
+PROLIFIC_HOSTS = ("prolific.com", "prolific.co", "prolific.ac")
+Strategy = Literal["every-step", "learned"]
+
+
+class ConditionConfig(Strict):
+    name: str | None = Field(None, max_length=64, description="Defaults to the observer's name.")
+    observer: ObserverName
+    runs: int = Field(1, ge=1, le=MAX_RUNS)
+    shaping: Shaping | None = Field(
+        None,
+        description="The shaped reward of this condition's learners: paper r + beta*O-hat, cost "
+        "r - beta*(1 - O-hat), or potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) "
+        "(model observers whose O-hat is a function of the cell only). Defaults to parameters.shaping.",
+    )
+    strategy: Strategy | None = Field(
+        None, description="Human conditions: overrides human_feedback.strategy."
+    )
+    guess_budget: int | None = Field(
+        None, ge=1, le=100_000, description="Human conditions: overrides human_feedback.guess_budget."
+    )
+
+
+class HumanFeedbackPolicy(Strict):
+    """Which steps of a human condition people judge; the rest use the fallback observer."""
+
+    judged_episodes: Literal["all"] | list[Annotated[int, Field(ge=0, le=MAX_RUN_EPISODES)]] = Field(
+        "all", max_length=10_000
+    )
+    every_steps: int = Field(
+        1, ge=1, le=MAX_EPISODE_STEPS, description="People judge steps K = 1, 1 + n, 1 + 2n, ..."
+    )
+    reuse_identical_prefixes: bool = Field(
+        True, description="An identical prefix judged before (same environment) reuses its O-hat."
+    )
+    guesses_per_snippet: int = Field(1, ge=1, le=100)
+    deadline_seconds: float | None = Field(
+        None,
+        gt=0,
+        le=30 * 86_400,
+        description="After this (at most 30 days), a snippet resolves with the guesses it has, or falls back.",
+    )
+    fallback_observer: ModelObserverName = "Q-OBS-P"
+    lease_seconds: float = Field(120, gt=0, le=86_400, description="How long a participant holds a task.")
+    strategy: Strategy = Field(
+        "every-step",
+        description="every-step: a person judges each judged agent step (the paper's model); learned: "
+        "the runs train against a model of the participants fitted to their guesses, and people are "
+        "asked only where the model is unsure and it matters (needs guess_budget).",
+    )
+    guess_budget: int | None = Field(
+        None, ge=1, le=100_000, description="learned: the guesses a human condition may use in total."
+    )
+    round_guesses: int = Field(100, ge=1, le=10_000, description="learned: guesses per round before a refit.")
+    guesses_per_query: int = Field(4, ge=1, le=100, description="learned: people asked about each prefix.")
+    max_snippet_cells: int = Field(
+        20,
+        ge=2,
+        le=1_000,
+        description="The longest prefix people are shown (cells); longer ones are not asked.",
+    )
+
+    def judges(self, episode: int, steps: int) -> bool:
+        """Whether step K = ``steps`` of ``episode`` goes to people (every-step strategy)."""
+        if self.judged_episodes != "all" and episode not in self.judged_episodes:
+            return False
+        return (steps - 1) % self.every_steps == 0
+
+
+class KnownAnswerItem(Strict):
+    """A practice or attention-check snippet whose right answer is known."""
+
+    path: CellList = Field(min_length=2, max_length=MAX_PATH_CELLS)
+    goal: int = Field(
+        ge=0, le=MAX_INT32, description="Index (in the environment's goals) of the right answer."
+    )
+
+
+class AttentionChecks(Strict):
+    """Known-answer snippets interleaved with the tasks; each is shown once per participant."""
+
+    items: list[KnownAnswerItem] = Field(min_length=1, max_length=100)
+    every: int = Field(5, ge=1, le=10_000, description="One check after every this many tasks.")
+    max_failures: int = Field(2, ge=1, le=100, description="Failing this many excludes the participant.")
+
+
+class Question(Strict):
+    id: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    text: str = Field(max_length=2_000)
+    kind: Literal["text", "likert", "choice"] = "text"
+    options: list[Annotated[str, Field(max_length=200)]] | None = Field(None, max_length=50)
+    required: bool = True
+
+
+class StudyBase(Strict):
+    slug: Slug
+    title: str = Field("Where is the agent going?", max_length=200)
+    environment: str | dict[str, Any] = Field(
+        "env1", description="A preset name (env1..env5) or a custom environment object."
+    )
+    participant_quota: int = Field(100, ge=1, le=100_000)
+    tasks_per_participant: int = Field(20, ge=1, le=10_000)
+    consent_text: str = Field(
+        "I agree to take part in this study and that my anonymous answers are stored.", max_length=20_000
+    )
+    instructions_text: str = Field(
+        "An agent moves on a grid towards one of the marked goals. Watch it and click the goal "
+        "you think it is heading to.",
+        max_length=20_000,
+    )
+    completion_url: str | None = Field(
+        None,
+        max_length=2_000,
+        description="Where participants go when done: an http(s) URL; Prolific's must carry {code}.",
+    )
+    require_external_id: bool | None = Field(
+        None,
+        description="Joins must carry a PROLIFIC_PID. Default: on when completion_url is Prolific's.",
+    )
+    completion_code: str | None = Field(None, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    no_consent_url: str | None = Field(
+        None,
+        max_length=2048,
+        description="Where participants who decline consent go (e.g. Prolific's completion URL with a "
+        "NOCONSENT code); without it they are told they can close the page.",
+    )
+    animation_step_ms: int = Field(
+        250, ge=30, le=5000, description="Milliseconds per agent step in snippets."
+    )
+    ask_confidence: bool = False
+    pilot: bool = False
+    exclusive_group: str | None = Field(
+        None, max_length=64, description="Studies sharing a group are exclusive: one participation."
+    )
+    practice: list[KnownAnswerItem] = Field([], max_length=50)
+    attention_checks: AttentionChecks | None = None
+    questionnaire: list[Question] = Field([], max_length=100)
+
+    @field_validator("no_consent_url")
+    @classmethod
+    def _no_consent_url(cls, value: str | None) -> str | None:
+        if value is not None and not _is_http_url(value):
+            raise ValueError(
+                "give an http(s) URL, e.g. https://app.prolific.com/submissions/complete?cc=NOCONSENT"
+            )
+        return value
+
+    @field_validator("environment")
+    @classmethod
+    def _environment(cls, value: str | dict[str, Any]) -> str | dict[str, Any]:
+        if isinstance(value, str):
+            if value not in PRESETS:
+                raise ValueError(f"unknown preset {value!r}; presets are {', '.join(PRESETS)}")
+        else:
+            try:
+                Environment.from_dict(value)
+            except InvalidEnvironment as exc:
+                raise ValueError(str(exc)) from None
+        return value
+
+    def env(self) -> Environment:
+        if isinstance(self.environment, str):
+            return PRESETS[self.environment]
+        return cached_environment(self.environment)
+
+    @property
+    def external_id_required(self) -> bool:
+        if self.require_external_id is not None:
+            return self.require_external_id
+        return self.completion_url is not None and _is_prolific(self.completion_url)
+
+    @field_validator("completion_url")
+    @classmethod
+    def _completion_url(cls, value: str | None) -> str | None:
+        if value is None:
+            return value
+        if not _is_http_url(value):
+            raise ValueError(
+                "expected an http(s) URL such as https://app.prolific.com/submissions/complete?cc={code}"
+            )
+        if _is_prolific(value) and "{code}" not in value:
+            raise ValueError("a Prolific completion URL needs the {code} placeholder (e.g. ?cc={code})")
+        return value
+
+    # Environment-dependent checks are field validators (not model ones), so their
+    # errors come with the other fields' errors, each naming its field.
+    @field_validator("practice")
+    @classmethod
+    def _practice(cls, items: list[KnownAnswerItem], info: ValidationInfo) -> list[KnownAnswerItem]:
+        env = _env_of(info)
+        if env is not None:
+            _check_known_answers(env, "practice", items)
+            for i, item in enumerate(items):
+                # every task of a study has the environment's target as its answer: a
+                # practice round answered with it would give every task away
+                if item.goal == env.target:
+                    raise ValueError(
+                        f"practice[{i}].goal: the target goal would be revealed (practice answers are shown); "
+                        "use another goal"
+                    )
+        return items
+
+    @field_validator("attention_checks")
+    @classmethod
+    def _attention(cls, checks: AttentionChecks | None, info: ValidationInfo) -> AttentionChecks | None:
+        env = _env_of(info)
+        if env is not None and checks is not None:
+            _check_known_answers(env, "attention_checks.items", checks.items)
+        return checks
+
+
+def _is_http_url(value: str) -> bool:
+    parts = urlsplit(value)
+    return parts.scheme in ("http", "https") and bool(parts.hostname) and not any(c.isspace() for c in value)
+
+
+def _is_prolific(url: str) -> bool:
+    host = (urlsplit(url).hostname or "").lower()
+    return any(host == h or host.endswith("." + h) for h in PROLIFIC_HOSTS)
+
+
+def _env_of(info: ValidationInfo) -> Environment | None:
+    """The environment validated before this field (None when it was invalid)."""
+    value = info.data.get("environment")
+    if value is None:
+        return None
+    return PRESETS[value] if isinstance(value, str) else cached_environment(value)
+
+
+def _check_known_answers(env: Environment, name: str, items: list[KnownAnswerItem]) -> None:
+    for i, item in enumerate(items):
+        if item.goal >= env.n_goals:
+            raise ValueError(f"{name}[{i}].goal: no goal {item.goal} in the environment")
+        try:
+            env.validate_path(item.path)
+        except ValueError as exc:
+            raise ValueError(f"{name}[{i}].{exc}") from None
+
+
+def _kind_is_required(schema: dict[str, Any]) -> None:
+    # The union is told apart by ``kind``: a body must carry it (the default serves Python callers).
+    schema.setdefault("required", [])
+    if "kind" not in schema["required"]:
+        schema["required"].insert(0, "kind")
+
+
+class LearningStudyConfig(StudyBase):
+    model_config = ConfigDict(json_schema_extra=_kind_is_required)
+
+    kind: Literal["learning"] = "learning"
+    conditions: list[ConditionConfig] = Field(min_length=1, max_length=20)
+    episodes: int = Field(120, ge=1, le=10_000)
+    seed: int = Field(0, ge=0, le=MAX_INT32)
+    parameters: LearningParameters = Field(
+        default_factory=LearningParameters, description="DESIGN section 3 defaults."
+    )
+    human_feedback: HumanFeedbackPolicy = HumanFeedbackPolicy()
+
+    @field_validator("parameters", mode="before")
+    @classmethod
+    def _parameters(cls, value: Any) -> Any:
+        # a dataclass: strict mode would want an instance, JSON gives an object
+        if isinstance(value, dict):
+            types = {f.name: f.type for f in dataclasses.fields(LearningParameters)}
+            numbers = {name for name, kind in types.items() if kind in ("float", "int", float, int)}
+            for name, number in value.items():
+                if name not in numbers:
+                    continue  # e.g. shaping: LearningParameters checks it
+                if isinstance(number, bool) or not isinstance(number, int | float):
+                    raise ValueError(f"{name}: expected a number, got {number!r}")
+                if not math.isfinite(number) or abs(number) > 1e6:
+                    raise ValueError(f"{name}: expected a finite number of magnitude at most 1e6")
+            if not 1 <= value.get("max_steps", 1) <= MAX_EPISODE_STEPS:
+                raise ValueError(f"max_steps: expected 1 to {MAX_EPISODE_STEPS}")
+            # 2 means 2.0, as pydantic's coercion made it
+            value = {k: float(v) if types.get(k) in ("float", float) else v for k, v in value.items()}
+            try:
+                return LearningParameters.from_dict(value)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(str(exc)) from None
+        return value
+
+    @field_validator("human_feedback")
+    @classmethod
+    def _judged_within_episodes(
+        cls, policy: HumanFeedbackPolicy, info: ValidationInfo
+    ) -> HumanFeedbackPolicy:
+        episodes = info.data.get("episodes")
+        if episodes is not None and policy.judged_episodes != "all":
+            for i, episode in enumerate(policy.judged_episodes):
+                if episode >= episodes:
+                    raise ValueError(
+                        f"human_feedback.judged_episodes[{i}]: episode {episode} does not exist "
+                        f"(episodes are 0 to {episodes - 1})"
+                    )
+        return policy
+
+    @model_validator(mode="after")
+    def _unique_condition_names(self) -> LearningStudyConfig:
+        names = [condition_name(c) for c in self.conditions]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                raise ValueError(f"conditions[{i}].name: duplicate condition name {name!r}")
+        return self
+
+    def size_problem(self) -> str | None:
+        """Why the server would refuse to train this study (too big for one server), if it would."""
+        runs = sum(c.runs for c in self.conditions)
+        if runs > MAX_RUNS:
+            return f"conditions: {runs} runs in all; a study trains at most {MAX_RUNS}"
+        if runs * self.episodes > MAX_RUN_EPISODES:
+            return (
+                f"episodes: {runs} runs x {self.episodes} episodes = {runs * self.episodes}; "
+                f"a study trains at most {MAX_RUN_EPISODES} episodes in all"
+            )
+        return None
+
+    @model_validator(mode="after")
+    def _potential_needs_a_state_observer(self) -> LearningStudyConfig:
+        for i, condition in enumerate(self.conditions):
+            # a learned condition's O-hat is its model's, a function of the cell; people's
+            # per-step guesses are not
+            per_step_people = condition.observer == "human" and self.condition_policy(condition).strategy != "learned"
+            if self.condition_parameters(condition).shaping == "potential" and (
+                condition.observer == "Q-OBS-L" or per_step_people
+            ):
+                why = (
+                    "depends on the whole prefix"
+                    if condition.observer == "Q-OBS-L"
+                    else "comes from people step by step (the learned strategy's model is a function of the cell)"
+                )
+                field = f"conditions[{i}].shaping" if condition.shaping else "parameters.shaping"
+                raise ValueError(
+                    f"{field}: 'potential' needs an observer whose O-hat is a function "
+                    f"of the cell; conditions[{i}] ({condition.observer})'s {why}"
+                )
+        return self
+
+    @model_validator(mode="after")
+    def _strategies_of_human_conditions(self) -> LearningStudyConfig:
+        for i, condition in enumerate(self.conditions):
+            if condition.observer != "human" and (condition.strategy or condition.guess_budget):
+                field = "strategy" if condition.strategy else "guess_budget"
+                raise ValueError(f"conditions[{i}].{field}: only human conditions take people's guesses")
+            policy = self.condition_policy(condition)
+            if condition.observer == "human" and condition.guess_budget and policy.strategy != "learned":
+                raise ValueError(
+                    f"conditions[{i}].guess_budget: only the learned strategy uses a guess budget"
+                )
+            if condition.observer != "human" or policy.strategy != "learned":
+                continue
+            if policy.guess_budget is None:
+                raise ValueError(f"conditions[{i}].guess_budget: the learned strategy needs a guess budget")
+            if policy.fallback_observer == "Q-OBS-L":
+                raise ValueError(
+                    "human_feedback.fallback_observer: the learned strategy trains on per-cell O-hat "
+                    "tables; Q-OBS-L's depends on the whole prefix (choose Q-OBS-P, Q-OBS-D or Q-L)"
+                )
+        return self
+
+    def condition_policy(self, condition: ConditionConfig) -> HumanFeedbackPolicy:
+        """How one condition's learners get people's feedback (its own strategy and budget, if set)."""
+        changes = {
+            name: getattr(condition, name)
+            for name in ("strategy", "guess_budget")
+            if getattr(condition, name)
+        }
+        return self.human_feedback.model_copy(update=changes) if changes else self.human_feedback
+
+    def condition_parameters(self, condition: ConditionConfig) -> LearningParameters:
+        """The learning parameters of one condition's learners (its own shaping, if it sets one)."""
+        if condition.shaping is None or condition.shaping == self.parameters.shaping:
+            return self.parameters
+        return dataclasses.replace(self.parameters, shaping=condition.shaping)
+
+
+class TrajectoryItem(Strict):
+    label: str | None = Field(None, max_length=128)
+    path: CellList = Field(min_length=2, max_length=MAX_PATH_CELLS)
+
+
+class FromLearningStudy(Strict):
+    """Take the final greedy trajectories of a learning study's finished runs."""
+
+    study: Slug
+    best: int = Field(2, ge=0, le=MAX_RUNS, description="The most legible runs per condition.")
+    worst: int = Field(2, ge=0, le=MAX_RUNS, description="The least legible runs per condition.")
+
+
+class JudgementStudyConfig(StudyBase):
+    model_config = ConfigDict(json_schema_extra=_kind_is_required)
+
+    kind: Literal["judgement"] = "judgement"
+    trajectories: list[TrajectoryItem] = Field([], max_length=500)
+    from_study: FromLearningStudy | None = None
+    mode: Literal["prefix", "stop"] = Field(
+        "prefix", description="prefix: show prefixes of chosen lengths; stop: play whole, stop when sure."
+    )
+    prefix_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(
+        [0.25, 0.5, 0.75],
+        min_length=1,
+        max_length=20,
+        description="Prefix lengths as fractions of each trajectory (prefix mode).",
+    )
+
+    @field_validator("trajectories")
+    @classmethod
+    def _trajectories(cls, items: list[TrajectoryItem], info: ValidationInfo) -> list[TrajectoryItem]:
+        env = _env_of(info)
+        for i, item in enumerate(items if env is not None else []):
+            try:
+                env.validate_path(item.path)  # type: ignore[union-attr]
+            except ValueError as exc:
+                raise ValueError(f"trajectories[{i}].{exc}") from None
+        return items
+
+    @model_validator(mode="after")
+    def _some_trajectories(self) -> JudgementStudyConfig:
+        if not self.trajectories and self.from_study is None:
+            raise ValueError("trajectories: give trajectories, or from_study, or both")
+        return self
+
+
+StudyConfig = Annotated[LearningStudyConfig | JudgementStudyConfig, Field(discriminator="kind")]
+
+_config_adapter: TypeAdapter[LearningStudyConfig | JudgementStudyConfig] = TypeAdapter(StudyConfig)
+
+
+_configs: dict[tuple[Any, ...], LearningStudyConfig | JudgementStudyConfig] = {}
+
+
+def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
+    """The validated config of a study.
+
+    Configs never change once a study exists, so each is parsed once per process;
+    the config column is deferred and only read on a miss.
+    """
+    key = (study.id, study.slug, study.created_at)
+    config = _configs.get(key)
+    if config is None:
+        if len(_configs) > 1024:
+            _configs.clear()
+        config = _configs[key] = _config_adapter.validate_python(study.config)
+    return config
+
+
+def condition_name(condition: ConditionConfig) -> str:
+    """A condition's name: the one given, else its observer's."""
+    return condition.name or condition.observer
+
+
+# ------------------------------------------------------------------ answers
+class Created(Answer):
+    slug: str
+    kind: str
+    status: str
+    completion_code: str
+
+
+class StudySummary(Answer):
+    slug: str
+    kind: str
+    title: str | None
+    status: str
+    pilot: bool
+    participants: int
+    declined: int = 0
+    created_at: str
+
+
+class StudyStatus(Answer):
+    slug: str
+    status: str
+
+
+class RecentAnswer(Answer):
+    at: str
+    participant: str
+    kind: str
+    correct: bool | None
+    prefix_steps: int | None
+
+
+class StudyProgress(Answer):
+    """The dashboard's live view; ``runs`` and ``conditions`` only for studies that train runs."""
+
+    slug: str
+    kind: str
+    status: str
+    pilot: bool
+    completion_code: str
+    participants: dict[str, int] = Field(description="Participants by status (active, completed, ...).")
+    joined: int
+    refusals: int = Field(description="Consent refusals.")
+    snippets: dict[str, int] = Field(description="Snippets by status.")
+    responses: int
+    answers_per_minute: float = Field(description="Over the last five minutes.")
+    recent_answers: list[RecentAnswer]
+    runs: list[dict[str, Any]] | None = None
+    conditions: list[dict[str, Any]] | None = None
+
+
+class StoredStudyConfig(Answer):
+    """The study's configuration as stored: the validated config with every default filled in."""
+
+    slug: str
+    kind: str
