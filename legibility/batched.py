@@ -29,15 +29,8 @@ from typing import Literal
 import numpy as np
 
 from legibility.environment import N_ACTIONS, Environment
-from legibility.learner import (
-    first_argmax,
-    greedy_rollouts,
-    rollout_legibility,
-    row_max,
-    shaped_reward,
-    state_value_table,
-)
-from legibility.observers import CellTables, LegibilityObserver, Observer, Prefixes
+from legibility.learner import greedy_rollouts, rollout_legibility, state_value_table
+from legibility.observers import CellTables, LegibilityObserver, Observer, Prefixes, running_sums
 from legibility.parameters import SHAPINGS, LearningParameters
 from legibility.randomness import (
     explore_and_action,
@@ -46,6 +39,7 @@ from legibility.randomness import (
     step_bits,
     stream_key,
 )
+from legibility.rule import first_argmax, q_update, shaped_reward, step_reward
 
 try:
     from legibility import _kernel
@@ -431,7 +425,6 @@ def _train_numpy(batch: _Batch, *, record: bool, progress: Callable[[int], None]
         if len(base) != active:  # flat row offsets into q ([sessions * width, 4]) and visited
             base = np.arange(active) * width
         q = st.q.reshape(-1, N_ACTIONS)
-        q_flat = st.q.reshape(-1)
         visited = st.visited.reshape(-1)
         bits = step_bits(st.key, st.episode, st.step)
         explore, random_action = explore_and_action(bits, st.explore_at)
@@ -440,11 +433,10 @@ def _train_numpy(batch: _Batch, *, record: bool, progress: Callable[[int], None]
         nxt = tables.transitions[st.offset + st.pos, action]
         there = base + nxt
         terminated = nxt == st.target
-        reward = np.where(terminated, st.r_goal, np.where(visited[there], st.r_revisit, st.r_step))
+        reward = step_reward(terminated, visited[there], r_goal=st.r_goal, r_step=st.r_step,
+                             r_revisit=st.r_revisit)  # fmt: skip
         k = st.step + 1
-        p = tables.p_target[st.offset + nxt]
-        st.p_sum += p
-        st.kp_sum += k * p
+        st.p_sum, st.kp_sum = running_sums(st.p_sum, st.kp_sum, steps=k, p=tables.p_target[st.offset + nxt])
         for observer, sl in slices:
             o_hat[sl] = observer.feedback(
                 Prefixes(tables=tables, cell=st.offset[sl] + nxt[sl], steps=k[sl],
@@ -455,11 +447,8 @@ def _train_numpy(batch: _Batch, *, record: bool, progress: Callable[[int], None]
         else:
             shaped = _mixed_shaping(st, shapings, state_tables, slices, reward, o_hat[:active], o_here,
                                     terminated)  # fmt: skip
-        next_max = row_max(np.take(q, there, axis=0))
-        target_value = np.where(terminated, shaped, shaped + st.gamma * next_max)
-        flat = here * N_ACTIONS + action
-        old = np.take(q_flat, flat)
-        q_flat[flat] = old + st.alpha * (target_value - old)
+        q_update(q, here, actions=action, next_rows=there, shaped=shaped, terminated=terminated,
+                 alpha=st.alpha, gamma=st.gamma)  # fmt: skip
         visited[there] = True
         if trajectories is not None:
             for b in np.flatnonzero(st.episode < st.episodes):

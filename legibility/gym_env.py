@@ -13,13 +13,7 @@ import numpy as np
 
 from legibility.environment import N_ACTIONS, Environment, get_preset
 from legibility.parameters import LearningParameters
-
-
-def step_reward(*, terminated: bool, revisit: bool, params: LearningParameters) -> float:
-    """r_g on the target, r_p2 on an already visited cell, r_p otherwise."""
-    if terminated:
-        return params.reward_goal
-    return params.reward_revisit if revisit else params.reward_step
+from legibility.rule import step_reward
 
 
 class GridEnv(gym.Env[np.int64, np.int64]):
@@ -71,7 +65,11 @@ class GridEnv(gym.Env[np.int64, np.int64]):
             raise ValueError(f"action: expected 0..3, got {action!r}")
         nxt = int(self.grid.transitions[self._position, int(action)])
         terminated = nxt == self.grid.target_index
-        reward = step_reward(terminated=terminated, revisit=nxt in self._visited, params=self.params)
+        p = self.params
+        reward = float(
+            step_reward(terminated, nxt in self._visited, r_goal=p.reward_goal, r_step=p.reward_step,
+                        r_revisit=p.reward_revisit)
+        )  # fmt: skip
         self._position = nxt
         self._visited.add(nxt)
         self._steps += 1

@@ -69,17 +69,14 @@ def legibility(env: Environment, path: Sequence[Cell]) -> float:
     return legibility_of_probabilities(goal_probabilities(env, path)[:, env.target])
 
 
-def prefix_legibilities(p_target: np.ndarray) -> np.ndarray:
-    """Legibility of every prefix s_0..s_K (K = 0..T) in O(T), from running sums.
+def prefix_legibility(steps: np.ndarray, *, p_sum: np.ndarray, kp_sum: np.ndarray) -> np.ndarray:
+    """Legibility of prefixes s_0..s_K (K = ``steps`` >= 1) in O(1) from running sums.
 
-    With S0 = sum_k P_k and S1 = sum_k k P_k, the numerator sum_k P_k (K-k)
-    is K S0 - S1 and the denominator is K (K+1) / 2. Q-OBS-L uses exactly
-    this recurrence step by step (see ``legibility.observers``).
+    With S0 = sum_k P_k and S1 = sum_k k P_k (``p_sum``, ``kp_sum``), the
+    numerator sum_k P_k (K - k) is K S0 - S1 and the denominator is K (K + 1) / 2.
+    Q-OBS-L's O-hat (``legibility.observers.LegibilityObserver``); the compiled
+    loop repeats this expression and the bit-for-bit tests hold it to this one.
     """
-    p = np.asarray(p_target, dtype=float)
-    k = np.arange(len(p), dtype=float)
-    s0 = np.cumsum(p)
-    s1 = np.cumsum(k * p)
-    out = np.ones(len(p))
-    out[1:] = (k[1:] * s0[1:] - s1[1:]) / (k[1:] * (k[1:] + 1) / 2)
-    return out
+    k = np.asarray(steps).astype(np.float64)
+    result: np.ndarray = (k * p_sum - kp_sum) / (k * (k + 1.0) / 2.0)
+    return result

@@ -7,7 +7,7 @@ the shaped Q-update and move on). Its whole state serialises to JSON and
 restores exactly; its random numbers are a pure function of
 (seed, run, episode, step), so a restored learner continues as if nothing
 happened, and it agrees bit for bit with the batched fast path
-(``legibility.batched``).
+(``legibility.engines``).
 """
 
 from __future__ import annotations
@@ -21,10 +21,9 @@ from typing import Any
 import numpy as np
 
 from legibility.environment import N_ACTIONS, Cell, Environment, cached_environment
-from legibility.gym_env import step_reward
 from legibility.inference import legibility_of_probabilities
-from legibility.observers import CellTables, Observer, Prefixes
-from legibility.parameters import SHAPINGS, LearningParameters
+from legibility.observers import CellTables, Observer, Prefixes, running_sums
+from legibility.parameters import LearningParameters
 from legibility.randomness import (
     explore_and_action,
     explore_threshold,
@@ -32,6 +31,7 @@ from legibility.randomness import (
     step_bits,
     stream_key,
 )
+from legibility.rule import first_argmax, q_update, shaped_reward, step_reward
 
 STATE_VERSION = 1
 
@@ -80,53 +80,6 @@ class StepOutcome:
     truncated: bool
     episode: int
     """The episode the step belonged to."""
-
-
-# numpy's reductions along a short last axis are slow; four columns are not.
-def row_max(values: np.ndarray) -> np.ndarray:
-    """Maximum of each row of an ``[n, 4]`` array (exact, like ``max(axis=1)``)."""
-    c = values.T
-    return np.maximum(np.maximum(c[0], c[1]), np.maximum(c[2], c[3]))
-
-
-def first_argmax(values: np.ndarray) -> np.ndarray:
-    """Index of the first maximal entry of each row of an ``[n, 4]`` array (like ``argmax``).
-
-    A knock-out between the pairs (0, 1) and (2, 3); strict comparisons keep
-    the lower index on ties.
-    """
-    c = values.T
-    low = np.where(c[1] > c[0], 1, 0)
-    high = np.where(c[3] > c[2], 3, 2)
-    return np.where(np.maximum(c[2], c[3]) > np.maximum(c[0], c[1]), high, low)
-
-
-def shaped_reward(
-    shaping: str,
-    reward: Any,
-    o_hat: Any,
-    *,
-    beta: Any,
-    gamma: Any,
-    o_hat_here: Any = 0.0,
-    terminated: Any = False,
-) -> Any:
-    """The shaped reward r' of entering s' (``LearningParameters.shaping``), for
-    Python floats or numpy arrays alike: the step learner and the numpy engine
-    evaluate this very expression, and the compiled loop the same one in C.
-
-    ``o_hat`` is O-hat of the step into s'; ``o_hat_here`` the observer's value of
-    the cell s the step leaves (read only by ``"potential"``, as is ``terminated``:
-    Phi of the terminal target is 0).
-    """
-    if shaping == "paper":
-        return reward + beta * o_hat
-    if shaping == "cost":
-        return reward - beta * (1.0 - o_hat)
-    if shaping == "potential":
-        phi_next = np.where(terminated, 0.0, beta * o_hat)
-        return reward + (gamma * phi_next - beta * o_hat_here)
-    raise ValueError(f"shaping: unknown {shaping!r}; choose from {', '.join(SHAPINGS)}")
 
 
 def state_value_table(observer: Observer, tables: CellTables) -> np.ndarray:
@@ -272,14 +225,14 @@ class StepLearner:
             raise RuntimeError("the learner has finished all its episodes")
         assert self._pending is not None
         nxt = self._pending.indices[-1]
-        p = self._tables.p_target[nxt]
         k = self.step + 1
+        p_sum, kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._tables.p_target[nxt])
         prefixes = Prefixes(
             tables=self._tables,
             cell=np.array([nxt]),
             steps=np.array([k]),
-            p_sum=np.array([self._p_sum + p]),
-            kp_sum=np.array([self._kp_sum + k * p]),
+            p_sum=np.array([p_sum]),
+            kp_sum=np.array([kp_sum]),
         )
         return float(observer.feedback(prefixes)[0])
 
@@ -299,22 +252,25 @@ class StepLearner:
         action, nxt = self._pending.action, self._pending.indices[-1]
         params, pos = self.params, self.position
         terminated = nxt == self.env.target_index
-        reward = step_reward(terminated=terminated, revisit=nxt in self._visited, params=params)
         if params.shaping == "potential" and o_hat_here is None:
             raise ValueError("o_hat_here: potential shaping needs the observer's value of the current cell")
+        reward = float(
+            step_reward(terminated, nxt in self._visited, r_goal=params.reward_goal,
+                        r_step=params.reward_step, r_revisit=params.reward_revisit)
+        )  # fmt: skip
         shaped = float(
             shaped_reward(
                 params.shaping, reward, float(o_hat), beta=params.beta, gamma=params.gamma,
                 o_hat_here=0.0 if o_hat_here is None else float(o_hat_here), terminated=terminated,
             )
         )  # fmt: skip
-        target = shaped if terminated else shaped + params.gamma * float(self.q[nxt].max())
-        old = float(self.q[pos, action])
-        self.q[pos, action] = old + params.alpha * (target - old)
+        # The step learner is a batch of one of the same rule as the lockstep engine.
+        q_update(self.q, np.array([pos]), actions=np.array([action]), next_rows=np.array([nxt]),
+                 shaped=shaped, terminated=terminated, alpha=params.alpha, gamma=params.gamma)  # fmt: skip
         k = self.step + 1
-        p = float(self._tables.p_target[nxt])
-        self._p_sum += p
-        self._kp_sum += k * p
+        self._p_sum, self._kp_sum = running_sums(
+            self._p_sum, self._kp_sum, steps=k, p=float(self._tables.p_target[nxt])
+        )
         self.trajectory.append(nxt)
         self._visited.add(nxt)
         self._pending = None
@@ -398,9 +354,9 @@ class StepLearner:
         # Replaying the visited cells re-derives the running sums with the
         # same additions in the same order, hence the same bits.
         for k, cell in enumerate(state["trajectory"][1:], start=1):
-            p = float(learner._tables.p_target[cell])
-            learner._p_sum += p
-            learner._kp_sum += k * p
+            learner._p_sum, learner._kp_sum = running_sums(
+                learner._p_sum, learner._kp_sum, steps=k, p=float(learner._tables.p_target[cell])
+            )
             learner.trajectory.append(int(cell))
             learner._visited.add(int(cell))
         pending = state.get("pending")

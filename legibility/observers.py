@@ -15,11 +15,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from legibility.environment import Cell, Environment
-from legibility.inference import goal_probability_table, legibility_of_probabilities, path_indices, softmax
+from legibility.inference import (
+    goal_probability_table,
+    legibility_of_probabilities,
+    path_indices,
+    prefix_legibility,
+    softmax,
+)
 
 
 class CellTables:
@@ -52,6 +59,16 @@ class CellTables:
                     parts.append(softmax(-sigma * np.where(d < 0, np.inf, d))[:, env.target])
             self._distance_feedback[sigma] = np.concatenate(parts)
         return self._distance_feedback[sigma]
+
+
+def running_sums(p_sum: Any, kp_sum: Any, *, steps: Any, p: Any) -> tuple[Any, Any]:
+    """The running sums of :class:`Prefixes` one step on, into a cell where
+    P(g* | prefix) = ``p`` at step K = ``steps``: (S0 + p, S1 + K p).
+
+    Every learner advances its sums with this (the compiled loop with the same
+    two additions, held to it by the bit-for-bit tests).
+    """
+    return p_sum + p, kp_sum + steps * p
 
 
 @dataclass(frozen=True)
@@ -131,8 +148,7 @@ class LegibilityObserver(Observer):
     name = "Q-OBS-L"
 
     def feedback(self, prefixes: Prefixes) -> np.ndarray:
-        k = prefixes.steps.astype(np.float64)
-        return (k * prefixes.p_sum - prefixes.kp_sum) / (k * (k + 1.0) / 2.0)
+        return prefix_legibility(prefixes.steps, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
 
 
 ALGORITHMS: tuple[str, ...] = ("Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L")

@@ -9,9 +9,9 @@ from legibility.inference import (
     goal_probability_table,
     legibility,
     legibility_of_probabilities,
-    prefix_legibilities,
+    prefix_legibility,
 )
-from legibility.observers import CellTables, Prefixes, make_observer
+from legibility.observers import CellTables, Prefixes, make_observer, running_sums
 from tests.conftest import WALLED
 
 E = math.e
@@ -56,11 +56,14 @@ def test_env5_straight_path_scores_0_388():
     assert legibility(env5, [(r, 4) for r in range(8, 0, -1)]) == pytest.approx(0.388, abs=5e-4)
 
 
-def test_prefix_legibilities_equal_direct_computation():
+def test_prefix_legibility_from_running_sums_equals_direct_computation():
     rng = np.random.default_rng(0)
     p = rng.uniform(size=40)
-    direct = [legibility_of_probabilities(p[: k + 1]) for k in range(len(p))]
-    np.testing.assert_allclose(prefix_legibilities(p), direct, rtol=1e-12)
+    p_sum, kp_sum = p[0], 0.0
+    for k in range(1, len(p)):
+        p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=p[k])
+        fast = prefix_legibility(np.array([k]), p_sum=np.array([p_sum]), kp_sum=np.array([kp_sum]))
+        assert fast[0] == pytest.approx(legibility_of_probabilities(p[: k + 1]), rel=1e-12)
 
 
 def _prefixes(env, path):
