@@ -13,7 +13,7 @@ HOST ?= 127.0.0.1
 run: install
 	$(VENV)/bin/legibility serve --demo --host $(HOST) --port $(PORT)
 
-$(STAMP): pyproject.toml setup.py legibility/_kernel.c
+$(STAMP): pyproject.toml setup.py legibility/engines/_kernel.c
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'

@@ -1,6 +1,6 @@
-"""Builds the optional compiled step loop (``legibility._kernel``); everything else is in pyproject.toml.
+"""Builds the optional compiled step loop (``legibility.engines._kernel``); everything else is in pyproject.toml.
 
-Without a C compiler the build skips the extension and ``legibility.batched``
+Without a C compiler the build skips the extension and ``legibility.engines``
 uses its portable numpy path (same results, bit for bit, a few times slower).
 """
 
@@ -19,6 +19,6 @@ class BuildExt(build_ext):
 
 
 setup(
-    ext_modules=[Extension("legibility._kernel", ["legibility/_kernel.c"], optional=True)],
+    ext_modules=[Extension("legibility.engines._kernel", ["legibility/engines/_kernel.c"], optional=True)],
     cmdclass={"build_ext": BuildExt},
 )

@@ -35,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from legibility.batched import compiled_available  # noqa: E402
+from legibility.engines import compiled_available  # noqa: E402
 from legibility.environment import PRESETS  # noqa: E402
 from legibility.experiment import paper_protocol, run_experiments, summarize  # noqa: E402
 from legibility.observers import ALGORITHMS  # noqa: E402

@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import pandas as pd
 
-from legibility.batched import Engine, SessionSpec, train_sessions
+from legibility.engines import Engine, SessionSpec, train_sessions
 from legibility.environment import Environment, get_preset
 from legibility.frontier import frontier_legibility, shortest_length
 from legibility.observers import ALGORITHMS, make_observer
@@ -83,7 +83,7 @@ def run_experiments(
 ) -> pd.DataFrame:
     """Train all sessions of all configs in one batch; one row per session.
 
-    ``engine`` picks the step loop of :func:`legibility.batched.train_sessions`
+    ``engine`` picks the step loop of :func:`legibility.engines.train_sessions`
     (the results are the same bits either way).
     """
     specs: list[SessionSpec] = []

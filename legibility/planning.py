@@ -22,7 +22,7 @@ from typing import Literal
 
 import numpy as np
 
-from legibility.batched import BatchResult, SessionSpec, train_sessions
+from legibility.engines import BatchResult, SessionSpec, train_sessions
 from legibility.environment import Environment
 from legibility.human_model import (
     FittedModel,

@@ -29,7 +29,7 @@ import numpy as np
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
 
-from legibility.batched import BatchResult
+from legibility.engines import BatchResult
 from legibility.environment import Environment
 from legibility.human_model import (
     FittedModel,

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from legibility.batched import SessionSpec, compiled_available, train_sessions
+from legibility.engines import SessionSpec, compiled_available, train_sessions
 from legibility.environment import PRESETS, Environment
 from legibility.learner import StepLearner, cell_tables
 from legibility.observers import ALGORITHMS, Observer, Prefixes, make_observer
@@ -50,7 +50,7 @@ ENGINES = [
 def test_the_compiled_step_loop_is_built():
     """``make test`` builds it (gcc is on every machine here); elsewhere it is optional."""
     if not compiled_available() and not os.environ.get("CI"):
-        pytest.skip("legibility._kernel was not built (no C compiler?); the numpy engine is used")
+        pytest.skip("legibility.engines._kernel was not built (no C compiler?); the numpy engine is used")
     assert compiled_available()
 
 
@@ -342,7 +342,7 @@ def test_invalid_parameters_are_refused(bad):
 
 @pytest.mark.skipif(not compiled_available(), reason="not built")
 def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_them():
-    from legibility import _kernel
+    from legibility.engines import _kernel
 
     env = PRESETS["env1"]
     n_int, n_float = len(_kernel.INT_COLUMNS), len(_kernel.FLOAT_COLUMNS)
@@ -380,7 +380,7 @@ def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_t
 
 @pytest.mark.skipif(not compiled_available(), reason="not built")
 def test_the_compiled_loop_numbers_the_shaping_forms_as_legibility_parameters_does():
-    from legibility import _kernel
+    from legibility.engines import _kernel
 
     codes = [_kernel.SHAPING_PAPER, _kernel.SHAPING_COST, _kernel.SHAPING_POTENTIAL]
     assert codes == [SHAPINGS.index(name) for name in ("paper", "cost", "potential")]

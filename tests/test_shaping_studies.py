@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from legibility.batched import SessionSpec, train_sessions
+from legibility.engines import SessionSpec, train_sessions
 from legibility.environment import PRESETS
 from legibility.frontier import standing
 from legibility.learner import StepLearner

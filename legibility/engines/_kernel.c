@@ -1,4 +1,4 @@
-/* The compiled step loop of the batched fast path (legibility.batched).
+/* The compiled step loop of the batched fast path (legibility.engines.compiled).
  *
  * It trains each session of a batch to its last episode with the very same
  * expressions, in the same order, as the step-by-step learner
@@ -11,7 +11,7 @@
  * Sessions are independent, so the loop runs one session at a time (its
  * Q-table stays in cache) and releases the GIL: Python runs chunks of a batch
  * on several threads. The arrays are checked and laid out by the Python
- * wrapper (legibility.batched._train_compiled); this file only checks sizes.
+ * wrapper (legibility.engines.compiled.train_compiled); this file only checks sizes.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -153,7 +153,7 @@ static int check_size(const Py_buffer *buffer, Py_ssize_t items, Py_ssize_t item
 PyDoc_STRVAR(train_doc,
              "train(ints, floats, uints, transitions, p_target, tables, q, lengths, trajectories, "
              "width, max_episodes) -> agent steps\n\n"
-             "Train every session of the batch in place (see legibility.batched._train_compiled).");
+             "Train every session of the batch in place (see legibility.engines.compiled.train_compiled).");
 
 static PyObject *train(PyObject *self, PyObject *args) {
     Py_buffer ints, floats, uints, transitions, p_target, tables, q, lengths, trajectories;
@@ -238,7 +238,7 @@ static PyMethodDef methods[] = {
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT,
-    .m_name = "legibility._kernel",
+    .m_name = "legibility.engines._kernel",
     .m_doc = "The compiled step loop of the batched fast path.",
     .m_size = -1,
     .m_methods = methods,

@@ -1,0 +1,91 @@
+"""The sessions of a batch: what the engines of :func:`legibility.engines.train_sessions` read and return."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from legibility.environment import N_ACTIONS, Environment
+from legibility.learner import state_value_table
+from legibility.observers import CellTables, Observer
+from legibility.parameters import SHAPINGS, LearningParameters
+from legibility.randomness import initial_q_table, stream_key
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    """One learning session: a run of one observer's learner in one environment."""
+
+    env: Environment
+    observer: Observer
+    seed: int
+    run: int
+    episodes: int
+    params: LearningParameters = field(default_factory=LearningParameters)
+
+
+@dataclass
+class BatchResult:
+    """Per session, in the order of the specs."""
+
+    q: list[np.ndarray]
+    """Final Q-table, ``[n_cells, 4]``."""
+    episode_lengths: list[np.ndarray]
+    """Steps of each training episode."""
+    steps_trained: np.ndarray
+    greedy: list[np.ndarray]
+    """Greedy evaluation trajectory (local cell indices, start included)."""
+    reached: np.ndarray
+    legibility: np.ndarray
+    """lambda of the greedy trajectory; NaN where it does not reach the target."""
+    trajectories: list[list[np.ndarray]] | None = None
+    """Training trajectory of every episode (only with ``record=True``)."""
+
+
+class Batch:
+    """The sessions of a (non-empty) batch as arrays, in the order of the specs."""
+
+    def __init__(self, specs: Sequence[SessionSpec]) -> None:
+        self.specs = list(specs)
+        self.envs: list[Environment] = list(dict.fromkeys(spec.env for spec in specs))
+        self.tables = CellTables(self.envs)
+        self.width = max(env.n_cells for env in self.envs)
+        env_of = {env: e for e, env in enumerate(self.envs)}
+        self.env_index = np.array([env_of[s.env] for s in specs], dtype=np.int64)
+        self.offset = self.tables.offsets[self.env_index]
+        self.start = np.array([s.env.start_index for s in specs], dtype=np.int64)
+        self.target = np.array([s.env.target_index for s in specs], dtype=np.int64)
+        self.n_cells = np.array([s.env.n_cells for s in specs], dtype=np.int64)
+        self.episodes = np.array([s.episodes for s in specs], dtype=np.int64)
+        self.key = np.array([stream_key(s.seed, s.run) for s in specs], dtype=np.uint64)
+        #: index of each session's shaping in SHAPINGS (the compiled loop's codes too)
+        self.shaping = np.array([SHAPINGS.index(s.params.shaping) for s in specs], dtype=np.int64)
+        for s in specs:
+            if s.params.shaping == "potential":
+                state_value_table(s.observer, self.tables)  # refuses a prefix-based observer
+
+    def param(self, name: str, dtype: type = np.float64) -> np.ndarray:
+        return np.array([getattr(s.params, name) for s in self.specs], dtype=dtype)
+
+    def initial_q(self) -> np.ndarray:
+        q = np.zeros((len(self.specs), self.width, N_ACTIONS))
+        drawn: dict[tuple[int, int, int, float, float], int] = {}  # same draw -> copy the first row
+        for b, s in enumerate(self.specs):
+            p, n_cells = s.params, s.env.n_cells
+            same = drawn.setdefault((s.seed, s.run, n_cells, p.q_init_low, p.q_init_high), b)
+            q[b, :n_cells] = (
+                q[same, :n_cells]
+                if same != b
+                else initial_q_table(s.seed, s.run, n_cells, N_ACTIONS, p.q_init_low, p.q_init_high)
+            )
+        return q
+
+    def max_episodes(self) -> int:
+        return int(self.episodes.max(initial=0))
+
+
+Trained = tuple[np.ndarray, np.ndarray, list[list[np.ndarray]] | None]
+"""Final Q-tables ``[n, width, 4]``, episode lengths ``[n, max episodes]`` and the
+recorded trajectories, in the order of the specs."""
