@@ -17,6 +17,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 
 from analysis.data import StudyData, load_study
+from analysis.figures import legibility_bar_figure, save_figure
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
     BOOTSTRAP,
@@ -31,7 +32,6 @@ from analysis.models import (
 )
 from analysis.outcomes import learning_outcomes
 from legibility.colours import condition_colour, condition_colours
-from legibility.plots import legibility_bar_figure, save_figure
 from server.db import Database, MissingDatabase, require_database
 from server.models import Study
 

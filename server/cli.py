@@ -290,7 +290,7 @@ def cmd_plan(args: argparse.Namespace) -> None:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     if args.figure:
-        from legibility.plots import plan_figure, plt, save_figure
+        from analysis.figures import plan_figure, plt, save_figure
 
         fig = plan_figure(plan)
         Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
@@ -314,7 +314,7 @@ def cmd_plan(args: argparse.Namespace) -> None:
 def _write_figures(out: Path, envs: list[Environment], sessions: Any, summary: Any, swept: list[str]) -> None:
     """The paper's figures (per parameter setting, in its own directory when there are several)
     and the frontier figure of every environment (one panel per shaping form)."""
-    from legibility.plots import write_frontier_figures, write_paper_figures
+    from analysis.figures import write_frontier_figures, write_paper_figures
 
     if swept:
         for values, frame in sessions.groupby(swept, sort=False):

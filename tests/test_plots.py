@@ -7,9 +7,9 @@ import matplotlib.colors as mcolors
 import matplotlib.pyplot as plt
 import pandas as pd
 
+from analysis.figures import legibility_bar_figure, trajectory_figure, write_paper_figures
 from legibility.colours import condition_colour
 from legibility.environment import PRESETS
-from legibility.plots import legibility_bar_figure, trajectory_figure, write_paper_figures
 
 
 def _summary() -> pd.DataFrame:
