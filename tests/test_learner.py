@@ -379,6 +379,44 @@ def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_t
 
 
 @pytest.mark.skipif(not compiled_available(), reason="not built")
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"p_target": np.zeros(0)}, "p_target: no cells"),
+        ({"tables": np.zeros(7)}, r"tables: 56 bytes, not a positive multiple of n_cells \(81\)"),
+        ({"tables": np.zeros(0)}, "tables: 0 bytes"),
+        ({"width": 0}, "width: 0"),
+        ({"max_episodes": -1}, "max_episodes: -1"),
+        ({"transitions": np.zeros((80, 4), dtype=np.int64)}, "transitions: "),
+    ],
+)
+def test_the_compiled_loop_names_every_inconsistent_table_with_a_value_error(change, message):
+    """Never NULL without an exception (a SystemError): a ValueError naming the argument."""
+    from legibility.engines import _kernel
+
+    env = PRESETS["env1"]
+    assert env.n_cells == 81
+    column = {name: i for i, name in enumerate(_kernel.INT_COLUMNS)}
+    ints = np.zeros((1, len(_kernel.INT_COLUMNS)), dtype=np.int64)
+    ints[0, column["start"]], ints[0, column["target"]] = env.start_index, env.target_index
+    ints[0, column["episodes"]], ints[0, column["max_steps"]] = 1, 50
+    args = {
+        "transitions": np.ascontiguousarray(env.transitions), "p_target": np.full(env.n_cells, 0.5),
+        "tables": np.zeros((1, env.n_cells)), "width": env.n_cells, "max_episodes": 1,
+    }  # fmt: skip
+    args.update(change)
+    q, lengths = np.zeros((1, env.n_cells, 4)), np.zeros((1, 1), dtype=np.int64)
+    before = q.copy()
+    with pytest.raises(ValueError, match=message):
+        _kernel.train(
+            ints, np.full((1, len(_kernel.FLOAT_COLUMNS)), 0.5), np.zeros((1, len(_kernel.UINT_COLUMNS)), np.uint64),
+            args["transitions"], args["p_target"], args["tables"], q, lengths, np.zeros(0, dtype=np.int64),
+            args["width"], args["max_episodes"],
+        )  # fmt: skip
+    assert (q == before).all() and (lengths == 0).all()
+
+
+@pytest.mark.skipif(not compiled_available(), reason="not built")
 def test_the_compiled_loop_numbers_the_shaping_forms_as_legibility_parameters_does():
     from legibility.engines import _kernel
 

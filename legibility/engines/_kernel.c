@@ -1,17 +1,22 @@
 /* The compiled step loop of the batched fast path (legibility.engines.compiled).
  *
- * It trains each session of a batch to its last episode with the very same
- * expressions, in the same order, as the step-by-step learner
- * (legibility.learner.StepLearner) and the portable numpy path, so all three
- * agree bit for bit: every draw is SplitMix64 of (key, episode, step), every
- * observer value comes from the same precomputed tables or the same running
- * sums, and the build turns off floating-point contraction (no fused
- * multiply-add) so that each product and sum is rounded as numpy rounds it.
+ * C cannot call Python, so this file does not call legibility.rule: it trains
+ * each session of a batch to its last episode with the rule's very
+ * expressions, in the same order - rule.step_reward, rule.shaped_reward,
+ * rule.q_update, observers.running_sums and inference.prefix_legibility
+ * (Q-OBS-L) - as the step-by-step learner (legibility.learner.StepLearner) and
+ * the numpy lockstep engine (legibility.engines.lockstep), so all three agree
+ * bit for bit (tests/test_learner.py::test_batched_and_step_learners_agree_bit_for_bit).
+ * Every draw is SplitMix64 of (key, episode, step), as legibility.randomness.step_bits;
+ * the build turns off floating-point contraction (no fused multiply-add) so
+ * that each product and sum is rounded as numpy rounds it.
  *
  * Sessions are independent, so the loop runs one session at a time (its
  * Q-table stays in cache) and releases the GIL: Python runs chunks of a batch
- * on several threads. The arrays are checked and laid out by the Python
- * wrapper (legibility.engines.compiled.train_compiled); this file only checks sizes.
+ * on several threads. The arrays are laid out by the Python wrapper
+ * (legibility.engines.compiled.train_compiled); this file checks every size and
+ * index again and refuses an inconsistent layout with a ValueError naming it
+ * (never a NULL without an exception, never a read or write out of bounds).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -54,7 +59,7 @@ static inline uint64_t step_bits(uint64_t key, int64_t episode, int64_t step) {
 
 static inline double max2(double a, double b) { return b > a ? b : a; }
 
-/* The first maximal action, as legibility.learner.first_argmax. */
+/* The first maximal action, as legibility.rule.first_argmax. */
 static inline int first_argmax(const double *row) {
     int low = row[1] > row[0] ? 1 : 0;
     int high = row[3] > row[2] ? 3 : 2;
@@ -100,19 +105,21 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
             const int action = (bits >> 11) < explore_at ? (int)(bits & 3) : first_argmax(here);
             const int64_t nxt = transitions[pos * N_ACTIONS + action];
             const int terminated = nxt == target;
+            /* legibility.rule.step_reward */
             const double reward = terminated ? r_goal : (stamp[nxt] == mark ? r_revisit : r_step);
             const int64_t k = step + 1;
             const double p = p_target[nxt];
-            p_sum += p;
+            p_sum += p; /* legibility.observers.running_sums */
             kp_sum += (double)k * p;
             double o_hat;
             if (legibility_observer) {
+                /* legibility.inference.prefix_legibility */
                 const double kf = (double)k;
                 o_hat = (kf * p_sum - kp_sum) / (kf * (kf + 1.0) / 2.0);
             } else {
                 o_hat = cell_table[nxt];
             }
-            /* legibility.learner.shaped_reward, expression for expression */
+            /* legibility.rule.shaped_reward, expression for expression */
             double shaped;
             if (shaping == SHAPING_PAPER) {
                 shaped = reward + beta * o_hat;
@@ -122,6 +129,7 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
                 const double phi_next = terminated ? 0.0 : beta * o_hat;
                 shaped = reward + (gamma * phi_next - beta * cell_table[pos]);
             }
+            /* legibility.rule.q_update */
             const double *there = q + nxt * N_ACTIONS;
             const double next_max = max2(max2(there[0], there[1]), max2(there[2], there[3]));
             const double target_value = terminated ? shaped : shaped + gamma * next_max;
@@ -167,13 +175,27 @@ static PyObject *train(PyObject *self, PyObject *args) {
     const Py_ssize_t n = ints.len / (Py_ssize_t)(N_INT * sizeof(int64_t));
     const Py_ssize_t n_cells = p_target.len / (Py_ssize_t)sizeof(double);
     const int record = trajectories.len > 0;
+    /* Every early exit below sets an exception: returning NULL without one is a SystemError. */
+    if (width < 1 || max_episodes < 0) {
+        PyErr_Format(PyExc_ValueError, "width: %zd and max_episodes: %zd, expected width >= 1 and max_episodes >= 0",
+                     width, max_episodes);
+        goto done;
+    }
+    if (n_cells == 0) {
+        PyErr_SetString(PyExc_ValueError, "p_target: no cells");
+        goto done;
+    }
+    if (tables.len == 0 || tables.len % (n_cells * (Py_ssize_t)sizeof(double)) != 0) {
+        PyErr_Format(PyExc_ValueError, "tables: %zd bytes, not a positive multiple of n_cells (%zd) doubles",
+                     tables.len, n_cells);
+        goto done;
+    }
     if (!check_size(&ints, n * N_INT, sizeof(int64_t), "ints") ||
         !check_size(&floats, n * N_FLOAT, sizeof(double), "floats") ||
         !check_size(&uints, n * N_UINT, sizeof(uint64_t), "uints") ||
         !check_size(&transitions, n_cells * N_ACTIONS, sizeof(int64_t), "transitions") ||
         !check_size(&q, n * width * N_ACTIONS, sizeof(double), "q") ||
-        !check_size(&lengths, n * max_episodes, sizeof(int64_t), "lengths") || n_cells == 0 ||
-        tables.len % (n_cells * (Py_ssize_t)sizeof(double)) != 0)
+        !check_size(&lengths, n * max_episodes, sizeof(int64_t), "lengths"))
         goto done;
     const Py_ssize_t n_tables = tables.len / (n_cells * (Py_ssize_t)sizeof(double));
     const int64_t *iv = ints.buf;
@@ -191,7 +213,7 @@ static PyObject *train(PyObject *self, PyObject *args) {
             goto done;
         }
     }
-    stamp = calloc(width > 0 ? (size_t)width : 1, sizeof(int64_t));
+    stamp = calloc((size_t)width, sizeof(int64_t));
     if (!stamp) {
         PyErr_NoMemory();
         goto done;
