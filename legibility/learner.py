@@ -260,7 +260,7 @@ class StepLearner:
         )  # fmt: skip
         shaped = float(
             shaped_reward(
-                params.shaping, reward, float(o_hat), beta=params.beta, gamma=params.gamma,
+                params.shaping, reward, o_hat=float(o_hat), beta=params.beta, gamma=params.gamma,
                 o_hat_here=0.0 if o_hat_here is None else float(o_hat_here), terminated=terminated,
             )
         )  # fmt: skip
@@ -308,11 +308,6 @@ class StepLearner:
             reached=ok,
             legibility=rollout_legibility(self._tables, 0, paths[0]) if ok else None,
         )
-
-    def greedy_rollout(self) -> tuple[list[Cell], bool]:
-        """The greedy trajectory and whether it reaches the target."""
-        rollout = self.greedy()
-        return rollout.cells, rollout.reached
 
     # --------------------------------------------------------- serialisation
     def to_state(self) -> dict[str, Any]:

@@ -26,8 +26,8 @@ def step_reward(terminated: Any, revisit: Any, *, r_goal: Any, r_step: Any, r_re
 def shaped_reward(
     shaping: str,
     reward: Any,
-    o_hat: Any,
     *,
+    o_hat: Any,
     beta: Any,
     gamma: Any,
     o_hat_here: Any = 0.0,

@@ -66,6 +66,9 @@ ALGORITHM_SHAPINGS = [
 @pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize(("algorithm", "shaping"), ALGORITHM_SHAPINGS)
 def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine):
+    """The compiled loop (_kernel.c) cannot call Python: this holds it, and the numpy engine, to
+    legibility.rule (step_reward, shaped_reward, q_update, first_argmax), observers.running_sums
+    and inference.prefix_legibility, through the step learner that calls them on a batch of one."""
     specs = [
         SessionSpec(PRESETS["env2"], make_observer(algorithm), seed=7, run=run, episodes=15,
                     params=LearningParameters(shaping=shaping))
@@ -87,9 +90,9 @@ def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine)
             assert a == b.tolist()
         assert [len(t) - 1 for t in trajectories] == result.episode_lengths[i].tolist()
         assert learner.steps_trained == result.steps_trained[i]
-        path, reached = learner.greedy_rollout()
-        assert [spec.env.index(c) for c in path] == result.greedy[i].tolist()
-        assert reached == result.reached[i]
+        rollout = learner.greedy()
+        assert [spec.env.index(c) for c in rollout.cells] == result.greedy[i].tolist()
+        assert rollout.reached == result.reached[i]
         truncated += sum(len(t) - 1 == spec.params.max_steps for t in trajectories)
     assert truncated > 0, "the test should exercise truncation"
 
@@ -191,7 +194,7 @@ def test_restore_mid_episode_in_a_fresh_process_continues_identically(tmp_path):
         "from legibility.observers import make_observer\n"
         "l = StepLearner.from_json(open(sys.argv[1]).read())\n"
         "l.train(make_observer('Q-OBS-L'))\n"
-        "out = {'q': l.q.tobytes().hex(), 'steps': l.steps_trained, 'greedy': l.greedy_rollout()[0]}\n"
+        "out = {'q': l.q.tobytes().hex(), 'steps': l.steps_trained, 'greedy': l.greedy().cells}\n"
         "print(json.dumps(out))\n"
     )
     proc = subprocess.run(
@@ -200,7 +203,7 @@ def test_restore_mid_episode_in_a_fresh_process_continues_identically(tmp_path):
     restored = json.loads(proc.stdout)
     assert restored["q"] == reference.q.tobytes().hex()
     assert restored["steps"] == reference.steps_trained
-    assert [tuple(c) for c in restored["greedy"]] == reference.greedy_rollout()[0]
+    assert [tuple(c) for c in restored["greedy"]] == reference.greedy().cells
 
 
 @pytest.mark.parametrize("shaping", ["cost", "potential"])

@@ -11,34 +11,172 @@ are compacted away.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, fields
 
 import numpy as np
 
 from legibility.engines.batch import Batch, Trained
 from legibility.environment import N_ACTIONS
 from legibility.learner import state_value_table
-from legibility.observers import Observer, Prefixes, running_sums
+from legibility.observers import CellTables, Observer, Prefixes, running_sums
 from legibility.parameters import SHAPINGS
 from legibility.randomness import explore_and_action, explore_threshold, step_bits
 from legibility.rule import first_argmax, q_update, shaped_reward, step_reward
 
 
+@dataclass
 class _Sessions:
-    """Per-session state arrays, one entry per active session; ``compact`` drops the finished."""
+    """Per-session state, one entry per active session in observer order; ``compact`` drops the finished."""
 
-    def __init__(self, **arrays: np.ndarray) -> None:
-        self.__dict__.update(arrays)
+    sid: np.ndarray
+    """Position of the session in the specs."""
+    group: np.ndarray
+    """Index of the session's observer in ``_Observers.observers``."""
+    offset: np.ndarray
+    start: np.ndarray
+    target: np.ndarray
+    episodes: np.ndarray
+    key: np.ndarray
+    alpha: np.ndarray
+    gamma: np.ndarray
+    explore_at: np.ndarray
+    beta: np.ndarray
+    shaping: np.ndarray
+    r_goal: np.ndarray
+    r_step: np.ndarray
+    r_revisit: np.ndarray
+    max_steps: np.ndarray
+    q: np.ndarray
+    """``[sessions, width, 4]``."""
+    p_start: np.ndarray
+    """P(g* | s_0), where every episode's running sum starts."""
+    pos: np.ndarray
+    step: np.ndarray
+    episode: np.ndarray
+    visited: np.ndarray
+    """``[sessions, width]``: cells visited in the current episode."""
+    p_sum: np.ndarray
+    kp_sum: np.ndarray
 
     def compact(self, keep: np.ndarray) -> None:
-        for name, values in list(vars(self).items()):
-            setattr(self, name, values[keep])
+        for f in fields(self):
+            setattr(self, f.name, getattr(self, f.name)[keep])
+
+
+@dataclass(frozen=True)
+class _Observers:
+    """The batch's distinct observers; sessions are sorted by observer so each reads one slice."""
+
+    observers: list[Observer]
+    group_of: np.ndarray
+    """Per spec, the index of its observer."""
+
+    @classmethod
+    def of(cls, batch: Batch) -> _Observers:
+        keys: list[tuple[str, str]] = []
+        observers: list[Observer] = []
+        for spec in batch.specs:
+            key = (type(spec.observer).__name__, repr(spec.observer))
+            if key not in keys:
+                keys.append(key)
+                observers.append(spec.observer)
+        group_of = np.array([keys.index((type(s.observer).__name__, repr(s.observer))) for s in batch.specs])
+        return cls(observers, group_of)
+
+    def slices(self, st: _Sessions) -> list[tuple[Observer, slice]]:
+        bounds = np.searchsorted(st.group, np.arange(len(self.observers) + 1))
+        return [
+            (self.observers[g], slice(bounds[g], bounds[g + 1]))
+            for g in range(len(self.observers))
+            if bounds[g + 1] > bounds[g]
+        ]
+
+
+def _sessions(batch: Batch, order: np.ndarray, group_of: np.ndarray) -> _Sessions:
+    """Every session at the start of its first episode, in ``order``."""
+    n, start = len(order), batch.start[order]
+    p_start = batch.tables.p_target[batch.offset[order] + start]
+    visited = np.zeros((n, batch.width), dtype=bool)
+    visited[np.arange(n), start] = True
+    return _Sessions(
+        sid=order, group=group_of[order], offset=batch.offset[order], start=start,
+        target=batch.target[order], episodes=batch.episodes[order], key=batch.key[order],
+        alpha=batch.param("alpha")[order], gamma=batch.param("gamma")[order],
+        explore_at=explore_threshold(batch.param("epsilon"))[order], beta=batch.param("beta")[order],
+        shaping=batch.shaping[order], r_goal=batch.param("reward_goal")[order],
+        r_step=batch.param("reward_step")[order], r_revisit=batch.param("reward_revisit")[order],
+        max_steps=batch.param("max_steps", np.int64)[order], q=batch.initial_q()[order], p_start=p_start,
+        pos=start.copy(), step=np.zeros(n, dtype=np.int64), episode=np.zeros(n, dtype=np.int64),
+        visited=visited, p_sum=p_start.copy(), kp_sum=np.zeros(n),
+    )  # fmt: skip
+
+
+class _Shaper:
+    """Each session's shaped reward (``legibility.rule.shaped_reward``) in its own form."""
+
+    def __init__(self, batch: Batch, observers: _Observers, st: _Sessions) -> None:
+        potential = SHAPINGS.index("potential")
+        self.forms = [(code, name) for code, name in enumerate(SHAPINGS) if (batch.shaping == code).any()]
+        # Potential shaping reads each observer's value of the cell a step leaves.
+        self.state_tables = [
+            state_value_table(obs, batch.tables) if (st.shaping[st.group == g] == potential).any() else None
+            for g, obs in enumerate(observers.observers)
+        ]
+        self.o_here = np.zeros(len(st.sid))
+
+    def shaped(
+        self, st: _Sessions, slices: list[tuple[Observer, slice]], *, reward: np.ndarray, o_hat: np.ndarray,
+        terminated: np.ndarray,
+    ) -> np.ndarray:  # fmt: skip
+        if len(self.forms) == 1 and self.forms[0][1] != "potential":  # one form: one expression
+            return shaped_reward(self.forms[0][1], reward, o_hat=o_hat, beta=st.beta, gamma=st.gamma)
+        active = len(st.sid)
+        for _, sl in slices:  # each slice is one observer's group
+            table = self.state_tables[int(st.group[sl.start])]
+            if table is not None:
+                self.o_here[sl] = table[st.offset[sl] + st.pos[sl]]
+        shaped = np.empty(active)
+        for code, name in self.forms:
+            value = shaped_reward(
+                name, reward, o_hat=o_hat, beta=st.beta, gamma=st.gamma, o_hat_here=self.o_here[:active],
+                terminated=terminated,
+            )  # fmt: skip
+            shaped = np.where(st.shaping == code, value, shaped)
+        return shaped
+
+
+def _step(
+    st: _Sessions, tables: CellTables, *, slices: list[tuple[Observer, slice]], shaper: _Shaper,
+    o_hat: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Advance every active session by one step of the rule; returns s' and whether it is the target."""
+    active, width = len(st.sid), st.visited.shape[1]
+    base = np.arange(active) * width  # flat row offsets into q ([sessions * width, 4]) and visited
+    q, visited = st.q.reshape(-1, N_ACTIONS), st.visited.reshape(-1)
+    explore, random_action = explore_and_action(step_bits(st.key, st.episode, st.step), st.explore_at)
+    here = base + st.pos
+    action = np.where(explore, random_action, first_argmax(np.take(q, here, axis=0)))
+    nxt = tables.transitions[st.offset + st.pos, action]
+    there = base + nxt
+    terminated = nxt == st.target
+    reward = step_reward(terminated, visited[there], r_goal=st.r_goal, r_step=st.r_step, r_revisit=st.r_revisit)
+    k = st.step + 1
+    st.p_sum, st.kp_sum = running_sums(st.p_sum, st.kp_sum, steps=k, p=tables.p_target[st.offset + nxt])
+    for observer, sl in slices:
+        o_hat[sl] = observer.feedback(
+            Prefixes(tables=tables, cell=st.offset[sl] + nxt[sl], steps=k[sl],
+                     p_sum=st.p_sum[sl], kp_sum=st.kp_sum[sl])
+        )  # fmt: skip
+    shaped = shaper.shaped(st, slices, reward=reward, o_hat=o_hat[:active], terminated=terminated)
+    q_update(q, here, actions=action, next_rows=there, shaped=shaped, terminated=terminated,
+             alpha=st.alpha, gamma=st.gamma)  # fmt: skip
+    visited[there] = True
+    st.pos, st.step = nxt, k
+    return nxt, terminated
 
 
 def _end_episodes(
-    st: _Sessions,
-    ended: np.ndarray,
-    lengths_out: np.ndarray,
-    trajectories: list[list[list[int]]] | None,
+    st: _Sessions, ended: np.ndarray, *, lengths_out: np.ndarray, trajectories: list[list[list[int]]] | None
 ) -> None:
     """Record the length of each ended episode and reset those sessions to the start."""
     live = ended[st.episode[ended] < st.episodes[ended]]
@@ -55,151 +193,27 @@ def _end_episodes(
             trajectories[st.sid[b]].append([int(st.start[b])])
 
 
-def _mixed_shaping(
-    st: _Sessions,
-    shapings: list[tuple[int, str]],
-    state_tables: list[np.ndarray | None],
-    slices: list[tuple[Observer, slice]],
-    reward: np.ndarray,
-    o_hat: np.ndarray,
-    o_here: np.ndarray,
-    terminated: np.ndarray,
-) -> np.ndarray:
-    """Each session's shaped reward when the batch mixes forms or uses potential shaping."""
-    active = len(st.sid)
-    for _, sl in slices:  # each slice is one observer's group (group_slices)
-        table = state_tables[int(st.group[sl.start])]
-        if table is not None:
-            o_here[sl] = table[st.offset[sl] + st.pos[sl]]
-    shaped = np.empty(active)
-    for code, name in shapings:
-        chosen = st.shaping == code
-        value = shaped_reward(
-            name,
-            reward,
-            o_hat,
-            beta=st.beta,
-            gamma=st.gamma,
-            o_hat_here=o_here[:active],
-            terminated=terminated,
-        )
-        shaped = np.where(chosen, value, shaped)
-    return shaped
-
-
 def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None] | None) -> Trained:
-    specs, tables, width = batch.specs, batch.tables, batch.width
-    n = len(specs)
-    # Sort by observer so that each observer reads one contiguous slice.
-    group_keys: list[tuple[str, str]] = []
-    observers: list[Observer] = []
-    for spec in specs:
-        key = (type(spec.observer).__name__, repr(spec.observer))
-        if key not in group_keys:
-            group_keys.append(key)
-            observers.append(spec.observer)
-    group_of = np.array([group_keys.index((type(s.observer).__name__, repr(s.observer))) for s in specs])
-    order = np.argsort(group_of, kind="stable")
-
-    # ---- per-session state, in sorted order; sid is the position in the specs
-    start = batch.start[order]
-    st = _Sessions(
-        sid=order,
-        group=group_of[order],
-        offset=batch.offset[order],
-        start=start,
-        target=batch.target[order],
-        episodes=batch.episodes[order],
-        key=batch.key[order],
-        alpha=batch.param("alpha")[order],
-        gamma=batch.param("gamma")[order],
-        explore_at=explore_threshold(batch.param("epsilon"))[order],
-        beta=batch.param("beta")[order],
-        shaping=batch.shaping[order],
-        r_goal=batch.param("reward_goal")[order],
-        r_step=batch.param("reward_step")[order],
-        r_revisit=batch.param("reward_revisit")[order],
-        max_steps=batch.param("max_steps", np.int64)[order],
-        q=batch.initial_q()[order],
-        pos=start.copy(),
-        step=np.zeros(n, dtype=np.int64),
-        episode=np.zeros(n, dtype=np.int64),
-        visited=np.zeros((n, width), dtype=bool),
-        p_sum=np.zeros(n),
-        kp_sum=np.zeros(n),
-    )
-    st.p_start = tables.p_target[st.offset + start]
-    st.p_sum[:] = st.p_start
-    st.visited[np.arange(n), start] = True
-
-    # ---- outputs, in the order of the specs
-    q_out = np.zeros_like(st.q)
+    """Train every session of the batch to its last episode, all of them in lockstep."""
+    n = len(batch.specs)
+    observers = _Observers.of(batch)
+    st = _sessions(batch, np.argsort(observers.group_of, kind="stable"), observers.group_of)
+    shaper = _Shaper(batch, observers, st)
+    q_out = np.zeros_like(st.q)  # outputs in the order of the specs
     lengths_out = np.zeros((n, batch.max_episodes()), dtype=np.int64)
-    trajectories: list[list[list[int]]] | None = (
-        [[[int(batch.start[b])]] for b in range(n)] if record else None
-    )
-
-    def group_slices() -> list[tuple[Observer, slice]]:
-        bounds = np.searchsorted(st.group, np.arange(len(observers) + 1))
-        return [
-            (observers[g], slice(bounds[g], bounds[g + 1]))
-            for g in range(len(observers))
-            if bounds[g + 1] > bounds[g]
-        ]
-
-    slices = group_slices()
-    o_hat = np.empty(n)
-    # Potential shaping reads each observer's value of the cell a step leaves.
-    potential = SHAPINGS.index("potential")
-    shapings = [(code, name) for code, name in enumerate(SHAPINGS) if (batch.shaping == code).any()]
-    state_tables = [
-        state_value_table(obs, tables) if (st.shaping[st.group == g] == potential).any() else None
-        for g, obs in enumerate(observers)
-    ]
-    o_here = np.zeros(n)
-    base = np.arange(0)
-    alive = n  # sessions still training; finished ones idle until the next compaction
-    pending_progress = 0
+    trajectories = [[[int(batch.start[b])]] for b in range(n)] if record else None
+    slices, o_hat = observers.slices(st), np.empty(n)
+    alive, pending_progress = n, 0  # sessions still training; finished ones idle until the next compaction
     while alive:
         active = len(st.sid)
-        if len(base) != active:  # flat row offsets into q ([sessions * width, 4]) and visited
-            base = np.arange(active) * width
-        q = st.q.reshape(-1, N_ACTIONS)
-        visited = st.visited.reshape(-1)
-        bits = step_bits(st.key, st.episode, st.step)
-        explore, random_action = explore_and_action(bits, st.explore_at)
-        here = base + st.pos
-        action = np.where(explore, random_action, first_argmax(np.take(q, here, axis=0)))
-        nxt = tables.transitions[st.offset + st.pos, action]
-        there = base + nxt
-        terminated = nxt == st.target
-        reward = step_reward(terminated, visited[there], r_goal=st.r_goal, r_step=st.r_step,
-                             r_revisit=st.r_revisit)  # fmt: skip
-        k = st.step + 1
-        st.p_sum, st.kp_sum = running_sums(st.p_sum, st.kp_sum, steps=k, p=tables.p_target[st.offset + nxt])
-        for observer, sl in slices:
-            o_hat[sl] = observer.feedback(
-                Prefixes(tables=tables, cell=st.offset[sl] + nxt[sl], steps=k[sl],
-                         p_sum=st.p_sum[sl], kp_sum=st.kp_sum[sl])
-            )  # fmt: skip
-        if len(shapings) == 1 and shapings[0][1] != "potential":  # one form: one expression
-            shaped = shaped_reward(shapings[0][1], reward, o_hat[:active], beta=st.beta, gamma=st.gamma)
-        else:
-            shaped = _mixed_shaping(st, shapings, state_tables, slices, reward, o_hat[:active], o_here,
-                                    terminated)  # fmt: skip
-        q_update(q, here, actions=action, next_rows=there, shaped=shaped, terminated=terminated,
-                 alpha=st.alpha, gamma=st.gamma)  # fmt: skip
-        visited[there] = True
+        nxt, terminated = _step(st, batch.tables, slices=slices, shaper=shaper, o_hat=o_hat)
         if trajectories is not None:
             for b in np.flatnonzero(st.episode < st.episodes):
                 trajectories[st.sid[b]][-1].append(int(nxt[b]))
-        st.pos = nxt
-        st.step = k
         pending_progress += alive
-
-        ended = np.flatnonzero(terminated | (k >= st.max_steps))
+        ended = np.flatnonzero(terminated | (st.step >= st.max_steps))
         if len(ended):
-            _end_episodes(st, ended, lengths_out, trajectories)
+            _end_episodes(st, ended, lengths_out=lengths_out, trajectories=trajectories)
             finished = ended[st.episode[ended] == st.episodes[ended]]
             if len(finished):
                 q_out[st.sid[finished]] = st.q[finished]
@@ -207,13 +221,9 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
                 # Compacting copies every array: do it only when a quarter idles.
                 if alive == 0 or active - alive >= active // 4:
                     st.compact(st.episode < st.episodes)
-                    slices = group_slices()
-        if progress is not None and pending_progress >= 100_000:
+                    slices = observers.slices(st)
+        if progress is not None and (pending_progress >= 100_000 or (not alive and pending_progress)):
             progress(pending_progress)
             pending_progress = 0
-    if progress is not None and pending_progress:
-        progress(pending_progress)
-    recorded = (
-        [[np.array(t) for t in session] for session in trajectories] if trajectories is not None else None
-    )
+    recorded = [[np.array(t) for t in session] for session in trajectories] if trajectories is not None else None
     return q_out, lengths_out, recorded
