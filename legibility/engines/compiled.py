@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -30,12 +31,16 @@ except ImportError:  # built without a C compiler: the numpy engine does the wor
 _CHUNK = 16
 
 
+Layout = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""Per session the observer kind and the row of its O-hat table, and the stacked tables."""
+
+
 def compiled_available() -> bool:
     """Whether the compiled step loop was built."""
     return _kernel is not None
 
 
-def compiled_layout(batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def compiled_layout(batch: Batch) -> Layout | None:
     """Per session the observer kind and the row of its O-hat table, and the
     stacked tables; None when an observer is not one the compiled loop knows."""
     assert _kernel is not None
@@ -65,69 +70,85 @@ def _threads() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def train_compiled(
-    batch: Batch,
-    layout: tuple[np.ndarray, np.ndarray, np.ndarray],
-    *,
-    record: bool,
+@dataclass(frozen=True)
+class _Arguments:
+    """The kernel's per-session tables (one row per session, its columns in its order) and shared tables."""
+
+    ints: np.ndarray
+    floats: np.ndarray
+    uints: np.ndarray
+    shared: tuple[np.ndarray, np.ndarray, np.ndarray]
+    """transitions, p_target and the O-hat tables."""
+
+    @classmethod
+    def of(cls, batch: Batch, layout: Layout) -> _Arguments:
+        assert _kernel is not None
+        kind, table_row, feedback_tables = layout
+        n = len(batch.specs)
+        columns: dict[str, np.ndarray] = {
+            "offset": batch.offset, "start": batch.start, "target": batch.target, "episodes": batch.episodes,
+            "max_steps": batch.param("max_steps", np.int64), "observer": kind, "table": table_row,
+            "trajectory": np.zeros(n, dtype=np.int64), "trajectory_end": np.zeros(n, dtype=np.int64),
+            "shaping": batch.shaping, "key": batch.key, "explore_at": explore_threshold(batch.param("epsilon")),
+            **{name: batch.param(name) for name in _kernel.FLOAT_COLUMNS},
+        }  # fmt: skip
+
+        def table(names: tuple[str, ...], dtype: type) -> np.ndarray:
+            return np.ascontiguousarray(np.column_stack([columns[name] for name in names]), dtype=dtype)
+
+        shared = (np.ascontiguousarray(batch.tables.transitions), np.ascontiguousarray(batch.tables.p_target),
+                  feedback_tables)  # fmt: skip
+        return cls(table(_kernel.INT_COLUMNS, np.int64), table(_kernel.FLOAT_COLUMNS, np.float64),
+                   table(_kernel.UINT_COLUMNS, np.uint64), shared)  # fmt: skip
+
+
+def _run(
+    batch: Batch, arguments: _Arguments, *, q: np.ndarray, lengths: np.ndarray, trajectory: np.ndarray,
     progress: Callable[[int], None] | None,
-) -> Trained:
+) -> None:  # fmt: skip
+    """Train every session in place, chunks of ``_CHUNK`` sessions on as many threads as there are cores."""
     assert _kernel is not None
-    kernel = _kernel
-    kind, table_row, feedback_tables = layout
+    kernel, a = _kernel, arguments
     n, width, max_episodes = len(batch.specs), batch.width, batch.max_episodes()
-    columns: dict[str, np.ndarray] = {
-        "offset": batch.offset, "start": batch.start, "target": batch.target, "episodes": batch.episodes,
-        "max_steps": batch.param("max_steps", np.int64), "observer": kind, "table": table_row,
-        "trajectory": np.zeros(n, dtype=np.int64), "trajectory_end": np.zeros(n, dtype=np.int64),
-        "shaping": batch.shaping, "key": batch.key, "explore_at": explore_threshold(batch.param("epsilon")),
-        **{name: batch.param(name) for name in kernel.FLOAT_COLUMNS},
-    }  # fmt: skip
-
-    def table(names: tuple[str, ...], dtype: type) -> np.ndarray:
-        """One row per session, the kernel's columns in its order."""
-        return np.ascontiguousarray(np.column_stack([columns[name] for name in names]), dtype=dtype)
-
-    ints, floats = table(kernel.INT_COLUMNS, np.int64), table(kernel.FLOAT_COLUMNS, np.float64)
-    uints = table(kernel.UINT_COLUMNS, np.uint64)
-    shared = (
-        np.ascontiguousarray(batch.tables.transitions),
-        np.ascontiguousarray(batch.tables.p_target),
-        feedback_tables,
-    )
     chunks = [slice(lo, min(lo + _CHUNK, n)) for lo in range(0, n, _CHUNK)]
 
-    def run(q: np.ndarray, lengths: np.ndarray, trajectory: np.ndarray, report: bool) -> None:
-        def train_chunk(sl: slice) -> int:
-            return kernel.train(
-                ints[sl], floats[sl], uints[sl], *shared, q[sl], lengths[sl], trajectory, width, max_episodes
-            )
+    def train_chunk(sl: slice) -> int:
+        steps: int = kernel.train(a.ints[sl], a.floats[sl], a.uints[sl], *a.shared, q[sl], lengths[sl],
+                                  trajectory, width, max_episodes)  # fmt: skip
+        return steps
 
-        threads = min(len(chunks), _threads())
-        with ThreadPoolExecutor(max_workers=max(threads, 1)) as pool:
-            for steps in pool.map(train_chunk, chunks):  # in order; each chunk as soon as it is done
-                if report and progress is not None:
-                    progress(steps)
+    with ThreadPoolExecutor(max_workers=max(min(len(chunks), _threads()), 1)) as pool:
+        for steps in pool.map(train_chunk, chunks):  # in order; each chunk as soon as it is done
+            if progress is not None:
+                progress(steps)
 
+
+def train_compiled(
+    batch: Batch, layout: Layout, *, record: bool, progress: Callable[[int], None] | None
+) -> Trained:
+    """Train every session of the batch to its last episode in the C loop."""
+    assert _kernel is not None
+    arguments = _Arguments.of(batch, layout)
+    n, max_episodes = len(batch.specs), batch.max_episodes()
     q = batch.initial_q()
     lengths = np.zeros((n, max_episodes), dtype=np.int64)
     no_trajectory = np.zeros(0, dtype=np.int64)
     if not record:
-        run(q, lengths, no_trajectory, report=True)
+        _run(batch, arguments, q=q, lengths=lengths, trajectory=no_trajectory, progress=progress)
         return q, lengths, None
     # Recording: a first pass finds how long every trajectory is, a second one
     # (the same bits again) writes them into one buffer of exactly that size.
-    run(q.copy(), lengths, no_trajectory, report=False)
+    _run(batch, arguments, q=q.copy(), lengths=lengths, trajectory=no_trajectory, progress=None)
     points = lengths + 1  # each episode's points, its start included
     points[np.arange(max_episodes)[None, :] >= batch.episodes[:, None]] = 0
     sizes = points.sum(axis=1)
     ends = np.cumsum(sizes)
-    first, last = kernel.INT_COLUMNS.index("trajectory"), kernel.INT_COLUMNS.index("trajectory_end")
-    ints[:, first], ints[:, last] = ends - sizes, ends
+    first, last = _kernel.INT_COLUMNS.index("trajectory"), _kernel.INT_COLUMNS.index("trajectory_end")
+    arguments.ints[:, first], arguments.ints[:, last] = ends - sizes, ends
     buffer = np.zeros(int(ends[-1]), dtype=np.int64)
-    run(q, lengths, buffer, report=True)
+    _run(batch, arguments, q=q, lengths=lengths, trajectory=buffer, progress=progress)
     trajectories = []
     for b in range(n):
         split = np.cumsum(points[b, : batch.episodes[b]])[:-1]
-        trajectories.append(np.split(buffer[ints[b, first] : ints[b, last]], split))
+        trajectories.append(np.split(buffer[arguments.ints[b, first] : arguments.ints[b, last]], split))
     return q, lengths, trajectories

@@ -92,7 +92,7 @@ class _Observers:
         ]
 
 
-def _sessions(batch: Batch, order: np.ndarray, group_of: np.ndarray) -> _Sessions:
+def _sessions(batch: Batch, order: np.ndarray, *, group_of: np.ndarray) -> _Sessions:
     """Every session at the start of its first episode, in ``order``."""
     n, start = len(order), batch.start[order]
     p_start = batch.tables.p_target[batch.offset[order] + start]
@@ -114,7 +114,7 @@ def _sessions(batch: Batch, order: np.ndarray, group_of: np.ndarray) -> _Session
 class _Shaper:
     """Each session's shaped reward (``legibility.rule.shaped_reward``) in its own form."""
 
-    def __init__(self, batch: Batch, observers: _Observers, st: _Sessions) -> None:
+    def __init__(self, batch: Batch, observers: _Observers, *, st: _Sessions) -> None:
         potential = SHAPINGS.index("potential")
         self.forms = [(code, name) for code, name in enumerate(SHAPINGS) if (batch.shaping == code).any()]
         # Potential shaping reads each observer's value of the cell a step leaves.
@@ -197,8 +197,8 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
     """Train every session of the batch to its last episode, all of them in lockstep."""
     n = len(batch.specs)
     observers = _Observers.of(batch)
-    st = _sessions(batch, np.argsort(observers.group_of, kind="stable"), observers.group_of)
-    shaper = _Shaper(batch, observers, st)
+    st = _sessions(batch, np.argsort(observers.group_of, kind="stable"), group_of=observers.group_of)
+    shaper = _Shaper(batch, observers, st=st)
     q_out = np.zeros_like(st.q)  # outputs in the order of the specs
     lengths_out = np.zeros((n, batch.max_episodes()), dtype=np.int64)
     trajectories = [[[int(batch.start[b])]] for b in range(n)] if record else None
