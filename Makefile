@@ -23,6 +23,7 @@ install: $(STAMP)
 
 lint: install
 	$(PY) -m ruff check .
+	$(PY) -m mypy
 
 # Installs what it can (the Python packages; Debian's chromium when run as root), runs
 # everything, and ends with a plain list of what it skipped and the command that runs it.

@@ -20,7 +20,9 @@ import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
 from matplotlib.colors import to_rgb
+from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+from matplotlib.patches import Rectangle
 
 from legibility.colours import condition_colour
 from legibility.environment import Cell, Environment
@@ -46,7 +48,7 @@ def significance_mark(p: float) -> str:
     return "***" if p < 0.001 else "**" if p < 0.01 else "*" if p < 0.05 else "n.s."
 
 
-def save_figure(fig: plt.Figure, path: str | Path, *, dpi: int = 150) -> list[Path]:
+def save_figure(fig: Figure, path: str | Path, *, dpi: int = 150) -> list[Path]:
     """Write ``fig`` as ``path`` with each suffix of FIGURE_FORMATS; returns the files."""
     base = Path(path).with_suffix("")
     written = []
@@ -86,12 +88,12 @@ def draw_grid(ax: Axes, env: Environment) -> None:
     ax.tick_params(which="both", bottom=False, left=False, labelbottom=False, labelleft=False)
     ax.set_aspect("equal")
     for r, c in env.walls:
-        ax.add_patch(plt.Rectangle((c - 0.5, r - 0.5), 1, 1, color=WALL_COLOUR))
+        ax.add_patch(Rectangle((c - 0.5, r - 0.5), 1, 1, color=WALL_COLOUR))
     for i, (r, c) in enumerate(env.goals):
         if i == env.target:
             ax.plot([c], [r], marker="*", markersize=15, color=GOAL_COLOUR, zorder=3)
         else:
-            ax.add_patch(plt.Rectangle((c - 0.32, r - 0.32), 0.64, 0.64, facecolor="white",
+            ax.add_patch(Rectangle((c - 0.32, r - 0.32), 0.64, 0.64, facecolor="white",
                                        edgecolor=GOAL_COLOUR, linewidth=1.6, zorder=3))  # fmt: skip
     ax.text(env.start[1], env.start[0], "S", ha="center", va="center", fontsize=11, weight="bold", zorder=4)
 
@@ -117,7 +119,7 @@ def draw_trajectories(
                   handlelength=2.2, columnspacing=1.0)  # fmt: skip
 
 
-def trajectory_figure(env: Environment, sessions: pd.DataFrame, *, count: int = 5) -> plt.Figure:
+def trajectory_figure(env: Environment, sessions: pd.DataFrame, *, count: int = 5) -> Figure:
     """Five best and five worst learned trajectories per algorithm (successful sessions)."""
     algorithms = list(dict.fromkeys(sessions["algorithm"]))
     fig, axes = plt.subplots(
@@ -150,7 +152,7 @@ def _luminance(colour: str) -> float:
     return 0.2126 * r + 0.7152 * g + 0.0722 * b
 
 
-def legibility_bar_figure(summary: pd.DataFrame, *, baseline: str = "Q-L") -> plt.Figure:
+def legibility_bar_figure(summary: pd.DataFrame, *, baseline: str = "Q-L") -> Figure:
     """Mean legibility per algorithm and environment, SEM error bars, n per bar, and
     marks from the Holm-adjusted Mann-Whitney p-values against ``baseline``.
 
@@ -202,7 +204,7 @@ def write_paper_figures(
     return written
 
 
-def plan_figure(plan: StudyPlan) -> plt.Figure:
+def plan_figure(plan: StudyPlan) -> Figure:
     """Legibility (read by the simulated population) and success rate against guesses spent,
     per strategy, with the fallback observer alone as a reference line."""
     fig, (ax_lam, ax_ok) = plt.subplots(1, 2, figsize=(9.0, 3.6))
@@ -231,7 +233,7 @@ def plan_figure(plan: StudyPlan) -> plt.Figure:
     return fig
 
 
-def frontier_figure(env: Environment, sessions: pd.DataFrame) -> plt.Figure:
+def frontier_figure(env: Environment, sessions: pd.DataFrame) -> Figure:
     """The legibility frontier (the best lambda of any path of each length, ``legibility.frontier``)
     with each algorithm's learned trajectories as points: length against lambda.
 
@@ -285,7 +287,7 @@ def _write_per_environment(
     out: Path,
     envs: Sequence[Environment],
     sessions: pd.DataFrame,
-    figure: Callable[[Environment, pd.DataFrame], plt.Figure],
+    figure: Callable[[Environment, pd.DataFrame], Figure],
     prefix: str,
 ) -> list[Path]:
     """``<prefix>_<env>`` (PNG and SVG) drawn by ``figure`` from each environment's sessions."""

@@ -252,7 +252,7 @@ class Environment:
     def prior_weights(self) -> np.ndarray:
         """P(g), normalised; uniform unless the environment gives a prior."""
         weights = np.ones(self.n_goals) if self.prior is None else np.asarray(self.prior, dtype=float)
-        weights = weights / weights.sum()
+        weights = np.asarray(weights / weights.sum())
         weights.setflags(write=False)
         return weights
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -178,7 +179,7 @@ def paper_protocol(
     sessions: int = 100,
     episodes: int = 120,
     seed: int = 0,
-    **parameters: float | str,
+    **parameters: Any,
 ) -> list[ExperimentConfig]:
     """The configs of the paper's experiments (every env x every algorithm); ``parameters`` are
     learning parameters, ``shaping="cost"`` among them."""

@@ -113,7 +113,7 @@ def standing(env: Environment, path: Sequence[Cell]) -> dict[str, float | int | 
 
     A trajectory that does not end at the target has no lambda and no gap.
     """
-    cells = [tuple(c) for c in path]
+    cells = [(r, c) for r, c in path]
     length = len(cells) - 1
     if not cells or cells[-1] != env.goals[env.target]:
         return {"length": length, "legibility": None, "frontier_legibility": None, "frontier_gap": None}

@@ -6,7 +6,7 @@ is the standard interface for anyone who wants to plug in another agent.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -24,7 +24,8 @@ class GridEnv(gym.Env[np.int64, np.int64]):
     the goal posterior P(g | prefix) of the trajectory so far.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["ansi"], "render_fps": 4}
+    # gymnasium declares metadata an instance attribute (a ClassVar would not override it)
+    metadata: dict[str, Any] = {"render_modes": ["ansi"], "render_fps": 4}  # noqa: RUF012
 
     def __init__(
         self,

@@ -110,12 +110,14 @@ def boltzmann_table(env: Environment, rationality: float, lapse: float) -> np.nd
     """P(g | prefix at q) of DESIGN's inference with a rationality and a lapse, ``[n_cells, G]``."""
     progress, log_prior = _design_utilities(env)
     p = special.softmax(rationality * progress + log_prior[None, :], axis=1)
-    return (1.0 - lapse) * p + lapse / env.n_goals
+    result: np.ndarray = (1.0 - lapse) * p + lapse / env.n_goals
+    return result
 
 
 def logit_table(env: Environment, weights: np.ndarray) -> np.ndarray:
     """P(g | prefix at q) of the logit family with these feature weights, ``[n_cells, G]``."""
-    return special.softmax(goal_features(env) @ np.asarray(weights, dtype=float), axis=1)
+    result: np.ndarray = special.softmax(goal_features(env) @ np.asarray(weights, dtype=float), axis=1)
+    return result
 
 
 # --------------------------------------------------------------------- fits
@@ -215,7 +217,8 @@ def fit_logit(env: Environment, guesses: Guesses, *, penalty: float = LOGIT_PENA
     total = counts.sum(axis=1)
 
     def probabilities(w: np.ndarray) -> np.ndarray:
-        return special.softmax(features @ w, axis=1)
+        result: np.ndarray = special.softmax(features @ w, axis=1)
+        return result
 
     def objective(w: np.ndarray) -> tuple[float, np.ndarray]:
         logits = features @ w
@@ -230,7 +233,8 @@ def fit_logit(env: Environment, guesses: Guesses, *, penalty: float = LOGIT_PENA
         p = probabilities(w)
         mean_x = np.einsum("qg,qgk->qk", p, features)
         second = np.einsum("qg,qgk,qgl->qkl", p, features, features) - np.einsum("qk,ql->qkl", mean_x, mean_x)
-        return np.einsum("q,qkl->kl", total, second) + penalty * np.eye(len(w))
+        result: np.ndarray = np.einsum("q,qkl->kl", total, second) + penalty * np.eye(len(w))
+        return result
 
     w = optimize.minimize(
         objective, np.zeros(len(LOGIT_FEATURES)), jac=True, hess=hessian, method="trust-exact"
@@ -294,7 +298,7 @@ def select_model(
     """
     if len(guesses) < 2 * folds:
         return Selection(fit(env, guesses, families[0]), {})
-    scores = {f: held_out_log_likelihood(env, guesses, f, folds=folds, seed=seed) for f in families}
+    scores: dict[str, float] = {f: held_out_log_likelihood(env, guesses, f, folds=folds, seed=seed) for f in families}
     best = max(families, key=lambda f: scores[f])  # ties: the first (simplest) family
     return Selection(fit(env, guesses, best), scores)
 
@@ -347,4 +351,5 @@ def query_uncertainty(env: Environment, guesses: Guesses, ensemble: np.ndarray |
     share = (counts[:, env.target] + 1.0) / (n + 2.0)
     data_variance = share * (1.0 - share) / (n + 3.0)  # Beta(k + 1, n - k + 1) variance
     model_variance = np.zeros(env.n_cells) if ensemble is None else ensemble.var(axis=0)
-    return np.sqrt(model_variance + data_variance)
+    result: np.ndarray = np.sqrt(model_variance + data_variance)
+    return result

@@ -27,7 +27,8 @@ def softmax(logits: np.ndarray, rationality: float = 1.0) -> np.ndarray:
     z = rationality * np.asarray(logits, dtype=float)
     z = z - z.max(axis=-1, keepdims=True)
     weights = np.exp(z)
-    return weights / weights.sum(axis=-1, keepdims=True)
+    result: np.ndarray = weights / weights.sum(axis=-1, keepdims=True)
+    return result
 
 
 def goal_probability_table(env: Environment) -> np.ndarray:
@@ -51,7 +52,8 @@ def path_indices(env: Environment, path: Sequence[Cell]) -> np.ndarray:
 
 def goal_probabilities(env: Environment, path: Sequence[Cell]) -> np.ndarray:
     """P(g | xi_{s0->s_t}) for every point t of the path (rows) and goal g (columns)."""
-    return goal_probability_table(env)[path_indices(env, path)]
+    result: np.ndarray = goal_probability_table(env)[path_indices(env, path)]
+    return result
 
 
 def legibility_of_probabilities(p_target: np.ndarray) -> float:

@@ -99,7 +99,8 @@ class Observer:
         table = self.cell_table(prefixes.tables)
         if table is None:
             raise NotImplementedError(f"{type(self).__name__} must define feedback() or cell_table()")
-        return table[prefixes.cell]
+        result: np.ndarray = table[prefixes.cell]
+        return result
 
     def cell_table(self, tables: CellTables) -> np.ndarray | None:
         """O-hat per global cell s' when it is a function of s' alone; None otherwise."""
@@ -180,13 +181,17 @@ def goal_utilities(env: Environment, path: Sequence[Cell], model: str, *, sigma:
     Q-OBS-D: -sigma d(q, g), the distance observer with the study's sigma;
     Q-OBS-L: the prefix's legibility computed with g as the target (1 for the start alone).
     """
-    here = env.index(tuple(path[-1]))
+    row, col = path[-1]
+    here = env.index((row, col))
     d = env.goal_distances.astype(float)
+    utilities: np.ndarray
     if model == "Q-OBS-P":
-        return d[env.start_index] - d[here] + np.log(env.prior_weights)
+        utilities = d[env.start_index] - d[here] + np.log(env.prior_weights)
+        return utilities
     if model == "Q-OBS-D":
-        return -sigma * d[here]
+        utilities = -sigma * d[here]
+        return utilities
     if model == "Q-OBS-L":
-        p = goal_probability_table(env)[path_indices(env, [tuple(c) for c in path])]  # [K+1, G]
+        p = goal_probability_table(env)[path_indices(env, [(r, c) for r, c in path])]  # [K+1, G]
         return np.array([legibility_of_probabilities(p[:, g]) for g in range(env.n_goals)])
     raise ValueError(f"model: unknown {model!r}; choose from {', '.join(GOAL_MODELS)}")

@@ -79,7 +79,8 @@ def nearest_goal_table(env: Environment) -> np.ndarray:
     goals = np.array(env.goals, dtype=float)
     distance = np.linalg.norm(cells[:, None, :] - goals[None, :, :], axis=2)
     nearest = np.isclose(distance, distance.min(axis=1, keepdims=True))
-    return nearest / nearest.sum(axis=1, keepdims=True)
+    result: np.ndarray = nearest / nearest.sum(axis=1, keepdims=True)
+    return result
 
 
 def path_legibility(table: np.ndarray, target: int, path: np.ndarray) -> float:

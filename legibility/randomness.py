@@ -16,6 +16,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
+import numpy.typing as npt
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -32,7 +33,8 @@ def run_seed_sequence(seed: int, run: int, purpose: int) -> np.random.SeedSequen
 @lru_cache(maxsize=4096)
 def stream_key(seed: int, run: int) -> np.uint64:
     """The 64-bit key of one run's step stream."""
-    return run_seed_sequence(seed, run, _STEPS).generate_state(1, np.uint64)[0]
+    result: np.uint64 = run_seed_sequence(seed, run, _STEPS).generate_state(1, np.uint64)[0]
+    return result
 
 
 def initial_q_table(seed: int, run: int, n_cells: int, n_actions: int, low: float, high: float) -> np.ndarray:
@@ -41,14 +43,15 @@ def initial_q_table(seed: int, run: int, n_cells: int, n_actions: int, low: floa
     return rng.uniform(low, high, size=(n_cells, n_actions))
 
 
-def step_bits(key: np.ndarray, episode: np.ndarray, step: np.ndarray) -> np.ndarray:
+def step_bits(key: npt.ArrayLike, episode: npt.ArrayLike, step: npt.ArrayLike) -> np.ndarray:
     """64 random bits for each (key, episode, step); arrays broadcast, dtype uint64."""
     counter = (np.asarray(episode, dtype=np.uint64) << _S32) | np.asarray(step, dtype=np.uint64)
     with np.errstate(over="ignore"):
         z = np.asarray(key, dtype=np.uint64) + counter * _GOLDEN
         z = (z ^ (z >> _S30)) * _M1
         z = (z ^ (z >> _S27)) * _M2
-    return z ^ (z >> _S31)
+    bits: np.ndarray = z ^ (z >> _S31)
+    return bits
 
 
 def explore_threshold(epsilon: float | np.ndarray) -> np.ndarray:

@@ -55,7 +55,8 @@ def row_max(values: np.ndarray) -> np.ndarray:
     numpy's reductions along a short last axis are slow; four columns are not.
     """
     c = values.T
-    return np.maximum(np.maximum(c[0], c[1]), np.maximum(c[2], c[3]))
+    result: np.ndarray = np.maximum(np.maximum(c[0], c[1]), np.maximum(c[2], c[3]))
+    return result
 
 
 def first_argmax(values: np.ndarray) -> np.ndarray:

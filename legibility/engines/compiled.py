@@ -10,10 +10,12 @@ C file checks their sizes again.
 
 from __future__ import annotations
 
+import importlib
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +24,7 @@ from legibility.observers import LegibilityObserver
 from legibility.randomness import explore_threshold
 
 try:
-    from legibility.engines import _kernel
+    _kernel: Any = importlib.import_module("legibility.engines._kernel")
 except ImportError:  # built without a C compiler: the numpy engine does the work
     _kernel = None
 

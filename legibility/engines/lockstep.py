@@ -129,7 +129,8 @@ class _Shaper:
         terminated: np.ndarray,
     ) -> np.ndarray:  # fmt: skip
         if len(self.forms) == 1 and self.forms[0][1] != "potential":  # one form: one expression
-            return shaped_reward(self.forms[0][1], reward, o_hat=o_hat, beta=st.beta, gamma=st.gamma)
+            result: np.ndarray = shaped_reward(self.forms[0][1], reward, o_hat=o_hat, beta=st.beta, gamma=st.gamma)
+            return result
         active = len(st.sid)
         for _, sl in slices:  # each slice is one observer's group
             table = self.state_tables[int(st.group[sl.start])]
