@@ -208,7 +208,8 @@ class StepLearner:
         if self._pending is None:
             bits = step_bits(self._key, self.episode, self.step)
             explore, random_action = explore_and_action(bits, explore_threshold(self.params.epsilon))
-            action = int(random_action) if explore else int(np.argmax(self.q[self.position]))
+            greedy = int(first_argmax(self.q[self.position][None, :])[0])  # the rule's tie-break
+            action = int(random_action) if explore else greedy
             nxt = int(self.env.transitions[self.position, action])
             self._pending = Snippet(
                 episode=self.episode,
