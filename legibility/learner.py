@@ -101,6 +101,7 @@ def state_value_table(observer: Observer, tables: CellTables) -> np.ndarray:
 def greedy_rollouts(
     tables: CellTables,
     q: np.ndarray,
+    *,
     env_index: np.ndarray,
     start: np.ndarray,
     target: np.ndarray,
@@ -135,7 +136,7 @@ def greedy_rollouts(
     return [path[: length[b] + 1, b] for b in range(n)], reached
 
 
-def rollout_legibility(tables: CellTables, env_index: int, cells: np.ndarray) -> float:
+def rollout_legibility(tables: CellTables, env_index: int, *, cells: np.ndarray) -> float:
     """lambda of a trajectory of local cell indices in environment ``env_index``."""
     return legibility_of_probabilities(tables.p_target[tables.offsets[env_index] + cells])
 
@@ -298,16 +299,16 @@ class StepLearner:
         paths, reached = greedy_rollouts(
             self._tables,
             self.q[None],
-            np.array([0]),
-            np.array([self.env.start_index]),
-            np.array([self.env.target_index]),
-            np.array([self.env.n_cells]),
+            env_index=np.array([0]),
+            start=np.array([self.env.start_index]),
+            target=np.array([self.env.target_index]),
+            max_len=np.array([self.env.n_cells]),
         )
         ok = bool(reached[0])
         return GreedyRollout(
             cells=[self.env.cell(c) for c in paths[0]],
             reached=ok,
-            legibility=rollout_legibility(self._tables, 0, paths[0]) if ok else None,
+            legibility=rollout_legibility(self._tables, 0, cells=paths[0]) if ok else None,
         )
 
     # --------------------------------------------------------- serialisation

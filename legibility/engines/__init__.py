@@ -64,11 +64,12 @@ def train_sessions(
         q_out, lengths_out, trajectories = train_lockstep(batch, record=record, progress=progress)
 
     greedy, reached = greedy_rollouts(
-        batch.tables, q_out, batch.env_index, batch.start, batch.target, batch.n_cells
-    )
+        batch.tables, q_out, env_index=batch.env_index, start=batch.start, target=batch.target,
+        max_len=batch.n_cells,
+    )  # fmt: skip
     legibility = np.array(
         [
-            rollout_legibility(batch.tables, int(batch.env_index[b]), greedy[b]) if reached[b] else np.nan
+            rollout_legibility(batch.tables, int(batch.env_index[b]), cells=greedy[b]) if reached[b] else np.nan
             for b in range(len(specs))
         ]
     )
