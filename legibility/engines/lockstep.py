@@ -148,11 +148,13 @@ class _Shaper:
 
 def _step(
     st: _Sessions, tables: CellTables, *, slices: list[tuple[Observer, slice]], shaper: _Shaper,
-    o_hat: np.ndarray,
+    o_hat: np.ndarray, base: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Advance every active session by one step of the rule; returns s' and whether it is the target."""
-    active, width = len(st.sid), st.visited.shape[1]
-    base = np.arange(active) * width  # flat row offsets into q ([sessions * width, 4]) and visited
+    """Advance every active session by one step of the rule; returns s' and whether it is the target.
+
+    ``base`` is each session's flat row offset into q (``[sessions * width, 4]``) and visited.
+    """
+    active = len(st.sid)
     q, visited = st.q.reshape(-1, N_ACTIONS), st.visited.reshape(-1)
     explore, random_action = explore_and_action(step_bits(st.key, st.episode, st.step), st.explore_at)
     here = base + st.pos
@@ -205,9 +207,12 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
     trajectories = [[[int(batch.start[b])]] for b in range(n)] if record else None
     slices, o_hat = observers.slices(st), np.empty(n)
     alive, pending_progress = n, 0  # sessions still training; finished ones idle until the next compaction
+    base = np.arange(n) * batch.width
     while alive:
         active = len(st.sid)
-        nxt, terminated = _step(st, batch.tables, slices=slices, shaper=shaper, o_hat=o_hat)
+        if len(base) != active:  # after a compaction
+            base = np.arange(active) * batch.width
+        nxt, terminated = _step(st, batch.tables, slices=slices, shaper=shaper, o_hat=o_hat, base=base)
         if trajectories is not None:
             for b in np.flatnonzero(st.episode < st.episodes):
                 trajectories[st.sid[b]][-1].append(int(nxt[b]))
