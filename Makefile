@@ -13,7 +13,7 @@ HOST ?= 127.0.0.1
 run: install
 	$(VENV)/bin/legibility serve --demo --host $(HOST) --port $(PORT)
 
-$(STAMP): pyproject.toml setup.py legibility/_kernel.c
+$(STAMP): pyproject.toml setup.py legibility/engines/_kernel.c
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
@@ -25,6 +25,7 @@ install: $(STAMP)
 lint: install
 	$(PY) -m ruff check .
 	$(VENV)/bin/lint-imports --no-cache
+	$(PY) -m mypy
 
 # Installs what it can (the Python packages; Debian's chromium when run as root), runs
 # everything, and ends with a plain list of what it skipped and the command that runs it.

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from legibility.batched import Engine, SessionSpec, train_sessions
+from legibility.engines import Engine, SessionSpec, train_sessions
 from legibility.environment import Environment, get_preset
 from legibility.frontier import frontier_legibility, shortest_length
 from legibility.observers import ALGORITHMS, make_observer
@@ -83,7 +84,7 @@ def run_experiments(
 ) -> pd.DataFrame:
     """Train all sessions of all configs in one batch; one row per session.
 
-    ``engine`` picks the step loop of :func:`legibility.batched.train_sessions`
+    ``engine`` picks the step loop of :func:`legibility.engines.train_sessions`
     (the results are the same bits either way).
     """
     specs: list[SessionSpec] = []
@@ -178,7 +179,7 @@ def paper_protocol(
     sessions: int = 100,
     episodes: int = 120,
     seed: int = 0,
-    **parameters: float | str,
+    **parameters: Any,
 ) -> list[ExperimentConfig]:
     """The configs of the paper's experiments (every env x every algorithm); ``parameters`` are
     learning parameters, ``shaping="cost"`` among them."""

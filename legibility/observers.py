@@ -15,11 +15,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from legibility.environment import Cell, Environment
-from legibility.inference import goal_probability_table, legibility_of_probabilities, path_indices, softmax
+from legibility.inference import (
+    goal_probability_table,
+    legibility_of_probabilities,
+    path_indices,
+    prefix_legibility,
+    softmax,
+)
 
 
 class CellTables:
@@ -54,6 +61,16 @@ class CellTables:
         return self._distance_feedback[sigma]
 
 
+def running_sums(p_sum: Any, kp_sum: Any, *, steps: Any, p: Any) -> tuple[Any, Any]:
+    """The running sums of :class:`Prefixes` one step on, into a cell where
+    P(g* | prefix) = ``p`` at step K = ``steps``: (S0 + p, S1 + K p).
+
+    Every learner advances its sums with this (the compiled loop with the same
+    two additions, held to it by the bit-for-bit tests).
+    """
+    return p_sum + p, kp_sum + steps * p
+
+
 @dataclass(frozen=True)
 class Prefixes:
     """A batch of prefixes s_0..s_K, each ending in the cell just entered."""
@@ -82,7 +99,8 @@ class Observer:
         table = self.cell_table(prefixes.tables)
         if table is None:
             raise NotImplementedError(f"{type(self).__name__} must define feedback() or cell_table()")
-        return table[prefixes.cell]
+        result: np.ndarray = table[prefixes.cell]
+        return result
 
     def cell_table(self, tables: CellTables) -> np.ndarray | None:
         """O-hat per global cell s' when it is a function of s' alone; None otherwise."""
@@ -131,8 +149,7 @@ class LegibilityObserver(Observer):
     name = "Q-OBS-L"
 
     def feedback(self, prefixes: Prefixes) -> np.ndarray:
-        k = prefixes.steps.astype(np.float64)
-        return (k * prefixes.p_sum - prefixes.kp_sum) / (k * (k + 1.0) / 2.0)
+        return prefix_legibility(prefixes.steps, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
 
 
 ALGORITHMS: tuple[str, ...] = ("Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L")
@@ -164,13 +181,17 @@ def goal_utilities(env: Environment, path: Sequence[Cell], model: str, *, sigma:
     Q-OBS-D: -sigma d(q, g), the distance observer with the study's sigma;
     Q-OBS-L: the prefix's legibility computed with g as the target (1 for the start alone).
     """
-    here = env.index(tuple(path[-1]))
+    row, col = path[-1]
+    here = env.index((row, col))
     d = env.goal_distances.astype(float)
+    utilities: np.ndarray
     if model == "Q-OBS-P":
-        return d[env.start_index] - d[here] + np.log(env.prior_weights)
+        utilities = d[env.start_index] - d[here] + np.log(env.prior_weights)
+        return utilities
     if model == "Q-OBS-D":
-        return -sigma * d[here]
+        utilities = -sigma * d[here]
+        return utilities
     if model == "Q-OBS-L":
-        p = goal_probability_table(env)[path_indices(env, [tuple(c) for c in path])]  # [K+1, G]
+        p = goal_probability_table(env)[path_indices(env, [(r, c) for r, c in path])]  # [K+1, G]
         return np.array([legibility_of_probabilities(p[:, g]) for g in range(env.n_goals)])
     raise ValueError(f"model: unknown {model!r}; choose from {', '.join(GOAL_MODELS)}")

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from legibility.batched import SessionSpec, compiled_available, train_sessions
+from legibility.engines import SessionSpec, compiled_available, train_sessions
 from legibility.environment import PRESETS, Environment
 from legibility.learner import StepLearner, cell_tables
 from legibility.observers import ALGORITHMS, Observer, Prefixes, make_observer
@@ -50,7 +50,7 @@ ENGINES = [
 def test_the_compiled_step_loop_is_built():
     """``make test`` builds it (gcc is on every machine here); elsewhere it is optional."""
     if not compiled_available() and not os.environ.get("CI"):
-        pytest.skip("legibility._kernel was not built (no C compiler?); the numpy engine is used")
+        pytest.skip("legibility.engines._kernel was not built (no C compiler?); the numpy engine is used")
     assert compiled_available()
 
 
@@ -66,6 +66,9 @@ ALGORITHM_SHAPINGS = [
 @pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize(("algorithm", "shaping"), ALGORITHM_SHAPINGS)
 def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine):
+    """The compiled loop (_kernel.c) cannot call Python: this holds it, and the numpy engine, to
+    legibility.rule (step_reward, shaped_reward, q_update, first_argmax), observers.running_sums
+    and inference.prefix_legibility, through the step learner that calls them on a batch of one."""
     specs = [
         SessionSpec(PRESETS["env2"], make_observer(algorithm), seed=7, run=run, episodes=15,
                     params=LearningParameters(shaping=shaping))
@@ -87,9 +90,9 @@ def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine)
             assert a == b.tolist()
         assert [len(t) - 1 for t in trajectories] == result.episode_lengths[i].tolist()
         assert learner.steps_trained == result.steps_trained[i]
-        path, reached = learner.greedy_rollout()
-        assert [spec.env.index(c) for c in path] == result.greedy[i].tolist()
-        assert reached == result.reached[i]
+        rollout = learner.greedy()
+        assert [spec.env.index(c) for c in rollout.cells] == result.greedy[i].tolist()
+        assert rollout.reached == result.reached[i]
         truncated += sum(len(t) - 1 == spec.params.max_steps for t in trajectories)
     assert truncated > 0, "the test should exercise truncation"
 
@@ -191,7 +194,7 @@ def test_restore_mid_episode_in_a_fresh_process_continues_identically(tmp_path):
         "from legibility.observers import make_observer\n"
         "l = StepLearner.from_json(open(sys.argv[1]).read())\n"
         "l.train(make_observer('Q-OBS-L'))\n"
-        "out = {'q': l.q.tobytes().hex(), 'steps': l.steps_trained, 'greedy': l.greedy_rollout()[0]}\n"
+        "out = {'q': l.q.tobytes().hex(), 'steps': l.steps_trained, 'greedy': l.greedy().cells}\n"
         "print(json.dumps(out))\n"
     )
     proc = subprocess.run(
@@ -200,7 +203,7 @@ def test_restore_mid_episode_in_a_fresh_process_continues_identically(tmp_path):
     restored = json.loads(proc.stdout)
     assert restored["q"] == reference.q.tobytes().hex()
     assert restored["steps"] == reference.steps_trained
-    assert [tuple(c) for c in restored["greedy"]] == reference.greedy_rollout()[0]
+    assert [tuple(c) for c in restored["greedy"]] == reference.greedy().cells
 
 
 @pytest.mark.parametrize("shaping", ["cost", "potential"])
@@ -342,7 +345,7 @@ def test_invalid_parameters_are_refused(bad):
 
 @pytest.mark.skipif(not compiled_available(), reason="not built")
 def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_them():
-    from legibility import _kernel
+    from legibility.engines import _kernel
 
     env = PRESETS["env1"]
     n_int, n_float = len(_kernel.INT_COLUMNS), len(_kernel.FLOAT_COLUMNS)
@@ -379,8 +382,46 @@ def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_t
 
 
 @pytest.mark.skipif(not compiled_available(), reason="not built")
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"p_target": np.zeros(0)}, "p_target: no cells"),
+        ({"tables": np.zeros(7)}, r"tables: 56 bytes, not a positive multiple of n_cells \(81\)"),
+        ({"tables": np.zeros(0)}, "tables: 0 bytes"),
+        ({"width": 0}, "width: 0"),
+        ({"max_episodes": -1}, "max_episodes: -1"),
+        ({"transitions": np.zeros((80, 4), dtype=np.int64)}, "transitions: "),
+    ],
+)
+def test_the_compiled_loop_names_every_inconsistent_table_with_a_value_error(change, message):
+    """Never NULL without an exception (a SystemError): a ValueError naming the argument."""
+    from legibility.engines import _kernel
+
+    env = PRESETS["env1"]
+    assert env.n_cells == 81
+    column = {name: i for i, name in enumerate(_kernel.INT_COLUMNS)}
+    ints = np.zeros((1, len(_kernel.INT_COLUMNS)), dtype=np.int64)
+    ints[0, column["start"]], ints[0, column["target"]] = env.start_index, env.target_index
+    ints[0, column["episodes"]], ints[0, column["max_steps"]] = 1, 50
+    args = {
+        "transitions": np.ascontiguousarray(env.transitions), "p_target": np.full(env.n_cells, 0.5),
+        "tables": np.zeros((1, env.n_cells)), "width": env.n_cells, "max_episodes": 1,
+    }  # fmt: skip
+    args.update(change)
+    q, lengths = np.zeros((1, env.n_cells, 4)), np.zeros((1, 1), dtype=np.int64)
+    before = q.copy()
+    with pytest.raises(ValueError, match=message):
+        _kernel.train(
+            ints, np.full((1, len(_kernel.FLOAT_COLUMNS)), 0.5), np.zeros((1, len(_kernel.UINT_COLUMNS)), np.uint64),
+            args["transitions"], args["p_target"], args["tables"], q, lengths, np.zeros(0, dtype=np.int64),
+            args["width"], args["max_episodes"],
+        )  # fmt: skip
+    assert (q == before).all() and (lengths == 0).all()
+
+
+@pytest.mark.skipif(not compiled_available(), reason="not built")
 def test_the_compiled_loop_numbers_the_shaping_forms_as_legibility_parameters_does():
-    from legibility import _kernel
+    from legibility.engines import _kernel
 
     codes = [_kernel.SHAPING_PAPER, _kernel.SHAPING_COST, _kernel.SHAPING_POTENTIAL]
     assert codes == [SHAPINGS.index(name) for name in ("paper", "cost", "potential")]
