@@ -266,15 +266,13 @@ def withdrawn_updates(session: Session, *, study_id: int) -> dict[int, int]:
             .join(Run, Run.id == Feedback.run_id)
             .where(Run.study_id == study_id, Feedback.withdrawn_guesses > 0)
             .group_by(Feedback.run_id)
-        )
-        .tuples()
-        .all()
+        ).all()
     )
     for run_id, withdrawn in session.execute(
         select(Run.id, ModelVersion.withdrawn_guesses)
         .join(ModelVersion, ModelVersion.id == Run.model_version_id)
         .where(Run.study_id == study_id, ModelVersion.withdrawn_guesses > 0)
-    ).tuples():
+    ).all():
         out[run_id] = out.get(run_id, 0) + withdrawn
     return out
 

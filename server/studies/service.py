@@ -24,7 +24,7 @@ from server.models import (
     Study,
 )
 from server.runs.learned import learned_progress
-from server.runs.service import withdrawn_updates
+from server.runs.service import create_runs, prefix_key, withdrawn_updates
 from server.studies.schemas import (
     SLUG_PATTERN,
     JudgementStudyConfig,
@@ -49,8 +49,6 @@ def get_study(session: Session, slug: str) -> Study:
 def create_study(
     session: Session, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
 ) -> Study:
-    from server.runs.service import create_runs, prefix_key
-
     # Limits on what the server trains (stored simulation results are not trained here).
     problem = config.size_problem() if isinstance(config, LearningStudyConfig) else None
     if problem:
