@@ -150,7 +150,6 @@ class Snippet(Base):
         ForeignKey("model_versions.id", ondelete="SET NULL")
     )
     """Learned strategy: the model version whose uncertainty chose it (NULL: the first round)."""
-    reused_from_id: Mapped[int | None] = mapped_column(ForeignKey("snippets.id", ondelete="SET NULL"))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     deadline_at: Mapped[datetime | None]
     resolved_at: Mapped[datetime | None]

@@ -86,7 +86,8 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
                "answered); practice and attention rows: known_answer (they never resolve)"),
         Column("o_hat", "number", "O-hat given to the learner: share of guesses naming the target (or the "
                "fallback model's value); empty until resolved and for other kinds", "0-1"),
-        Column("reused_from", "integer", "Snippet whose guesses were reused for this identical prefix"),
+        Column("reused_from", "integer", "Always empty (kept so the columns stay the same): a reused prefix "
+               "is the same snippet, and its feedback rows name every run that applied it"),
         Column("created_at", "datetime", "When the snippet was published"),
         Column("resolved_at", "datetime", "When it was resolved or fell back"),
         Column("query_score", "number", "Learned strategy: the query's score when chosen (the model's "

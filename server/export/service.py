@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+from dataclasses import dataclass
 from typing import Any
 
 import pandas as pd
@@ -46,101 +47,160 @@ def _iso(value: Any) -> Any:
     return value.isoformat() if hasattr(value, "isoformat") else value
 
 
-def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -> dict[str, pd.DataFrame]:
-    study = get_study(session, slug)
-    conditions = {c.id: c for c in session.scalars(select(Condition).where(Condition.study_id == study.id))}
-    runs = {r.id: r for r in session.scalars(select(Run).where(Run.study_id == study.id).order_by(Run.id))}
-    participants = {
-        p.id: p
-        for p in session.scalars(
-            select(Participant).where(Participant.study_id == study.id).order_by(Participant.id)
-        )
-        if include_pilot or not p.pilot
-    }
+@dataclass(frozen=True)
+class _Records:
+    """A study's rows every table refers to, read once: conditions, runs, participants (pilots
+    only when asked for), snippets, and the model version number of each version id."""
 
-    def cond_of(run_id: int | None) -> str | None:
-        return conditions[runs[run_id].condition_id].name if run_id in runs else None
+    study: Study
+    conditions: dict[int, Condition]
+    runs: dict[int, Run]
+    participants: dict[int, Participant]
+    snippets: dict[int, Snippet]
+    versions: dict[int, int]
 
-    def snippet_condition(s: Snippet) -> str | None:
+    def run_condition(self, run_id: int | None) -> str | None:
+        return self.conditions[self.runs[run_id].condition_id].name if run_id in self.runs else None
+
+    def snippet_condition(self, snippet: Snippet) -> str | None:
         # a learned condition's queries belong to the condition, not to one run
-        return conditions[s.condition_id].name if s.condition_id in conditions else cond_of(s.run_id)
+        if snippet.condition_id in self.conditions:
+            return self.conditions[snippet.condition_id].name
+        return self.run_condition(snippet.run_id)
 
-    table = Feedback.__table__
-    feedback = session.execute(
-        select(table).join(Run, Run.id == table.c.run_id).where(Run.study_id == study.id).order_by(table.c.run_id, table.c.seq)
-    ).all()  # fmt: skip
-    withdrawn = withdrawn_updates(session, study_id=study.id)
-    snippets = {
-        s.id: s
-        for s in session.scalars(select(Snippet).where(Snippet.study_id == study.id).order_by(Snippet.id))
-    }
-    versions = dict(
-        session.execute(
-            select(ModelVersion.id, ModelVersion.version).where(ModelVersion.condition_id.in_(list(conditions)))
-        ).all()
+
+def _records(session: Session, study: Study, *, include_pilot: bool) -> _Records:
+    conditions = {c.id: c for c in session.scalars(select(Condition).where(Condition.study_id == study.id))}
+    runs = session.scalars(select(Run).where(Run.study_id == study.id).order_by(Run.id))
+    participants = session.scalars(
+        select(Participant).where(Participant.study_id == study.id).order_by(Participant.id)
     )
-    rows: dict[str, list[list[Any]]] = {name: [] for name in TABLES}
-    for c in conditions.values():
-        rows["conditions"].append([c.name, c.observer, c.runs])
-    for r in runs.values():
-        rows["runs"].append(
-            [r.id, cond_of(r.id), conditions[r.condition_id].observer, r.index, r.seed, r.status, r.episode,
-             r.step, r.steps_trained, r.final_legibility, r.final_reached, json.dumps(r.final_trajectory),
-             withdrawn.get(r.id, 0), versions.get(r.model_version_id)]
-        )  # fmt: skip
-    for e in session.scalars(
-        select(Episode).join(Run, Run.id == Episode.run_id).where(Run.study_id == study.id).order_by(Episode.run_id, Episode.episode)
-    ):  # fmt: skip
-        rows["episodes"].append(
-            [e.run_id, cond_of(e.run_id), e.episode, e.length, e.terminated, json.dumps(e.trajectory),
-             e.greedy_reached, e.greedy_legibility, json.dumps(e.greedy_trajectory)]
-        )  # fmt: skip
-    for s in snippets.values():
-        rows["snippets"].append(
-            [s.id, s.kind, s.mode, s.label, s.position, s.run_id, snippet_condition(s), s.episode, len(s.cells) - 1,
-             json.dumps(s.cells), json.dumps(s.trajectory) if s.trajectory else None, s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat,
-             s.reused_from_id, _iso(s.created_at), _iso(s.resolved_at), s.query_score, versions.get(s.chosen_by_version_id)]
-        )  # fmt: skip
-    for p in participants.values():
-        rows["participants"].append(
-            [p.public_id, p.status, p.pilot, _iso(p.consented_at), _iso(p.completed_at), p.practice_done,
-             p.tasks_done, p.attention_done, p.attention_failed, p.questionnaire_done]
-        )  # fmt: skip
-    # Plain rows, not ORM objects: a large study has hundreds of thousands of responses.
-    responses = Response.__table__
-    for resp in session.execute(
-        select(responses).where(responses.c.participant_id.in_(list(participants))).order_by(responses.c.id)
-    ):
-        s = snippets[resp.snippet_id]
-        p = participants[resp.participant_id]
-        rows["responses"].append(
-            [resp.response_id, p.public_id, p.pilot, s.id, resp.kind, s.mode, s.run_id, snippet_condition(s),
-             s.episode, len(s.cells) - 1, resp.goal, resp.shown_index, s.target_goal, resp.correct, resp.counted,
-             resp.confidence, resp.response_time_ms, resp.stop_step, resp.stop_time_ms, resp.client_shown_at,
-             resp.client_answered_at, resp.focus_lost, _iso(resp.created_at)]
-        )  # fmt: skip
-    for f in feedback:
-        rows["feedback"].append(
-            [f.run_id, cond_of(f.run_id), f.seq, f.episode, f.step, f.o_hat, f.source, f.snippet_id, f.guesses,
-             f.withdrawn_guesses]
-        )  # fmt: skip
-    for v in session.scalars(
-        select(ModelVersion).where(ModelVersion.condition_id.in_(list(conditions))).order_by(ModelVersion.id)
-    ):
-        rows["model_versions"].append(
-            [conditions[v.condition_id].name, v.version, v.family, json.dumps(v.parameters), json.dumps(v.intervals),
-             json.dumps(v.held_out), v.log_likelihood, v.n_guesses, v.withdrawn_guesses, v.success_rate,
-             v.mean_legibility, v.mean_model_legibility, json.dumps(v.guesses), json.dumps(v.target_table),
-             _iso(v.created_at)]
-        )  # fmt: skip
-    for a in session.scalars(
-        select(QuestionnaireAnswer).where(QuestionnaireAnswer.participant_id.in_(list(participants)))
-    ):
-        rows["questionnaire"].append([participants[a.participant_id].public_id, a.question_id, a.answer])
-    for refusal in session.scalars(select(Refusal).where(Refusal.study_id == study.id)):
-        rows["refusals"].append([_iso(refusal.at)])
+    snippets = session.scalars(select(Snippet).where(Snippet.study_id == study.id).order_by(Snippet.id))
+    versions = session.execute(
+        select(ModelVersion.id, ModelVersion.version).where(ModelVersion.condition_id.in_(list(conditions)))
+    )
+    return _Records(
+        study=study,
+        conditions=conditions,
+        runs={r.id: r for r in runs},
+        participants={p.id: p for p in participants if include_pilot or not p.pilot},
+        snippets={s.id: s for s in snippets},
+        versions={version_id: version for version_id, version in versions.all()},
+    )
+
+
+def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -> dict[str, pd.DataFrame]:
+    """Every table of the codebook, one row per record, in the codebook's column order."""
+    records = _records(session, get_study(session, slug), include_pilot=include_pilot)
+    rows: dict[str, list[list[Any]]] = {
+        "conditions": [[c.name, c.observer, c.runs] for c in records.conditions.values()],
+        "runs": _run_rows(session, records),
+        "episodes": _episode_rows(session, records),
+        "snippets": [_snippet_row(s, records) for s in records.snippets.values()],
+        "participants": [_participant_row(p) for p in records.participants.values()],
+        "responses": _response_rows(session, records),
+        "feedback": _feedback_rows(session, records),
+        "model_versions": _model_version_rows(session, records),
+        "questionnaire": _questionnaire_rows(session, records),
+        "refusals": [
+            [_iso(r.at)] for r in session.scalars(select(Refusal).where(Refusal.study_id == records.study.id))
+        ],
+    }
     _known_answer_counts(rows)
     return {name: pd.DataFrame(rows[name], columns=columns) for name, columns in TABLES.items()}
+
+
+def _run_rows(session: Session, records: _Records) -> list[list[Any]]:
+    withdrawn = withdrawn_updates(session, study_id=records.study.id)
+    return [
+        [r.id, records.run_condition(r.id), records.conditions[r.condition_id].observer, r.index, r.seed,
+         r.status, r.episode, r.step, r.steps_trained, r.final_legibility, r.final_reached,
+         json.dumps(r.final_trajectory), withdrawn.get(r.id, 0), records.versions.get(r.model_version_id)]
+        for r in records.runs.values()
+    ]  # fmt: skip
+
+
+def _episode_rows(session: Session, records: _Records) -> list[list[Any]]:
+    episodes = session.scalars(
+        select(Episode).join(Run, Run.id == Episode.run_id).where(Run.study_id == records.study.id)
+        .order_by(Episode.run_id, Episode.episode)
+    )  # fmt: skip
+    return [
+        [e.run_id, records.run_condition(e.run_id), e.episode, e.length, e.terminated, json.dumps(e.trajectory),
+         e.greedy_reached, e.greedy_legibility, json.dumps(e.greedy_trajectory)]
+        for e in episodes
+    ]  # fmt: skip
+
+
+def _snippet_row(s: Snippet, records: _Records) -> list[Any]:
+    # reused_from stays an (always empty) column: the export's columns do not change.
+    # A reused prefix is the same snippet; its feedback rows name every run that applied it.
+    return [
+        s.id, s.kind, s.mode, s.label, s.position, s.run_id, records.snippet_condition(s), s.episode,
+        len(s.cells) - 1, json.dumps(s.cells), json.dumps(s.trajectory) if s.trajectory else None,
+        s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat, None, _iso(s.created_at),
+        _iso(s.resolved_at), s.query_score, records.versions.get(s.chosen_by_version_id),
+    ]  # fmt: skip
+
+
+def _participant_row(p: Participant) -> list[Any]:
+    return [
+        p.public_id, p.status, p.pilot, _iso(p.consented_at), _iso(p.completed_at), p.practice_done,
+        p.tasks_done, p.attention_done, p.attention_failed, p.questionnaire_done,
+    ]  # fmt: skip
+
+
+def _response_rows(session: Session, records: _Records) -> list[list[Any]]:
+    # Plain rows, not ORM objects: a large study has hundreds of thousands of responses.
+    table = Response.__table__
+    rows: list[list[Any]] = []
+    for resp in session.execute(
+        select(table).where(table.c.participant_id.in_(list(records.participants))).order_by(table.c.id)
+    ):
+        s = records.snippets[resp.snippet_id]
+        p = records.participants[resp.participant_id]
+        rows.append(
+            [resp.response_id, p.public_id, p.pilot, s.id, resp.kind, s.mode, s.run_id,
+             records.snippet_condition(s), s.episode, len(s.cells) - 1, resp.goal, resp.shown_index,
+             s.target_goal, resp.correct, resp.counted, resp.confidence, resp.response_time_ms, resp.stop_step,
+             resp.stop_time_ms, resp.client_shown_at, resp.client_answered_at, resp.focus_lost,
+             _iso(resp.created_at)]
+        )  # fmt: skip
+    return rows
+
+
+def _feedback_rows(session: Session, records: _Records) -> list[list[Any]]:
+    table = Feedback.__table__
+    feedback = session.execute(
+        select(table).join(Run, Run.id == table.c.run_id).where(Run.study_id == records.study.id)
+        .order_by(table.c.run_id, table.c.seq)
+    )  # fmt: skip
+    return [
+        [f.run_id, records.run_condition(f.run_id), f.seq, f.episode, f.step, f.o_hat, f.source, f.snippet_id,
+         f.guesses, f.withdrawn_guesses]
+        for f in feedback
+    ]  # fmt: skip
+
+
+def _model_version_rows(session: Session, records: _Records) -> list[list[Any]]:
+    versions = session.scalars(
+        select(ModelVersion).where(ModelVersion.condition_id.in_(list(records.conditions)))
+        .order_by(ModelVersion.id)
+    )  # fmt: skip
+    return [
+        [records.conditions[v.condition_id].name, v.version, v.family, json.dumps(v.parameters),
+         json.dumps(v.intervals), json.dumps(v.held_out), v.log_likelihood, v.n_guesses, v.withdrawn_guesses,
+         v.success_rate, v.mean_legibility, v.mean_model_legibility, json.dumps(v.guesses),
+         json.dumps(v.target_table), _iso(v.created_at)]
+        for v in versions
+    ]  # fmt: skip
+
+
+def _questionnaire_rows(session: Session, records: _Records) -> list[list[Any]]:
+    answers = session.scalars(
+        select(QuestionnaireAnswer).where(QuestionnaireAnswer.participant_id.in_(list(records.participants)))
+    )
+    return [[records.participants[a.participant_id].public_id, a.question_id, a.answer] for a in answers]
 
 
 def _known_answer_counts(rows: dict[str, list[list[Any]]]) -> None:
