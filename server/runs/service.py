@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -21,7 +22,7 @@ from sqlalchemy.orm import Session
 from legibility.environment import Environment
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.learner import StepLearner
-from legibility.observers import make_observer
+from legibility.observers import Observer, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
 from server.models import Assignment, Condition, Episode, Feedback, ModelVersion, Run, Snippet, Study, utcnow
@@ -78,6 +79,19 @@ def _observer_of(session: Session, run: Run) -> str:
     return session.scalar(select(Condition.observer).where(Condition.id == run.condition_id)) or "human"
 
 
+@dataclass(frozen=True)
+class ObserverAnswer:
+    """An observer's answer to one step's prefix: the O-hat the Q-update uses and where it came
+    from (``participant``, or ``model:<name>``; a person's answer names its snippet and guesses).
+    ``o_hat_here`` is a model observer's value of the cell the step leaves (potential shaping)."""
+
+    o_hat: float
+    source: str
+    snippet_id: int | None = None
+    guesses: int = 0
+    o_hat_here: float | None = None
+
+
 def advance(
     session: Session,
     *,
@@ -89,58 +103,71 @@ def advance(
     max_steps: int | None = None,
 ) -> None:
     """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done."""
-    policy = config.human_feedback
-    fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
+    fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
     model = None if observer == "human" else make_observer(observer, sigma=config.parameters.sigma)
     feedback_rows: list[dict[str, Any]] = []
     taken = 0
     while not learner.done and (max_steps is None or taken < max_steps):
-        snippet = learner.propose()
-        assert snippet is not None
-        # people see only readable prefixes (short, moving, not ending on a goal, which would give
-        # the answer away); the fallback observer answers the others and the feedback row says so
-        if (
-            model is None
-            and policy.judges(snippet.episode, snippet.steps)
-            and is_readable_prefix(learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells)
-        ):
-            key = prefix_key(learner.env, list(snippet.cells))
-            earlier = (
-                _reusable(session, study_id=run.study_id, key=key)
-                if policy.reuse_identical_prefixes
-                else None
-            )
-            if earlier is None:
-                _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
-                break
-            _apply(
-                session,
-                run,
-                learner,
-                earlier.o_hat or 0.0,
-                "participant",
-                earlier.id,
-                earlier.guesses,
-                feedback_rows,
-            )
-        elif model is None:
-            o_hat = learner.model_feedback(fallback)
-            _apply(session, run, learner, o_hat, f"model:{fallback.name}", None, 0, feedback_rows)
-        else:
-            _apply(
-                session,
-                run,
-                learner,
-                learner.model_feedback(model),
-                f"model:{model.name}",
-                None,
-                0,
-                feedback_rows,
-                o_hat_here=learner.state_feedback(model) if learner.params.shaping == "potential" else None,
-            )
+        answer = _observe(
+            session, run, learner=learner, policy=config.human_feedback, fallback=fallback, model=model, now=now
+        )
+        if answer is None:  # a snippet is published: the run waits for people
+            break
+        _apply(session, run, learner=learner, answer=answer, feedback_rows=feedback_rows)
         taken += 1
     if feedback_rows:
         session.execute(insert(Feedback), feedback_rows)
+    _store_learner(run, learner=learner, now=now)
+
+
+def _observe(
+    session: Session,
+    run: Run,
+    *,
+    learner: StepLearner,
+    policy: HumanFeedbackPolicy,
+    fallback: Observer,
+    model: Observer | None,
+    now: datetime,
+) -> ObserverAnswer | None:
+    """Who answers the pending step: the run's model observer, people (None: they are asked),
+    or the fallback observer for the steps people do not judge."""
+    snippet = learner.propose()
+    assert snippet is not None
+    if model is not None:
+        o_hat = learner.model_feedback(model)
+        here = learner.state_feedback(model) if learner.params.shaping == "potential" else None
+        return ObserverAnswer(o_hat, f"model:{model.name}", o_hat_here=here)
+    # people see only readable prefixes (short, moving, not ending on a goal, which would give
+    # the answer away); the fallback observer answers the others and the feedback row says so
+    if policy.judges(snippet.episode, snippet.steps) and is_readable_prefix(
+        learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells
+    ):
+        return _ask_people(session, run, learner=learner, snippet=snippet, policy=policy, now=now)
+    return ObserverAnswer(learner.model_feedback(fallback), f"model:{fallback.name}")
+
+
+def _ask_people(
+    session: Session,
+    run: Run,
+    *,
+    learner: StepLearner,
+    snippet: LearnerSnippet,
+    policy: HumanFeedbackPolicy,
+    now: datetime,
+) -> ObserverAnswer | None:
+    """People's answer to an identical prefix they resolved before, or None once a new
+    snippet is published for them."""
+    key = prefix_key(learner.env, list(snippet.cells))
+    earlier = _reusable(session, study_id=run.study_id, key=key) if policy.reuse_identical_prefixes else None
+    if earlier is None:
+        _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
+        return None
+    return ObserverAnswer(earlier.o_hat or 0.0, "participant", snippet_id=earlier.id, guesses=earlier.guesses)
+
+
+def _store_learner(run: Run, *, learner: StepLearner, now: datetime) -> None:
+    """The learner back into its run row; a finished run keeps its final greedy trajectory."""
     if learner.done:
         run.status = "done"
         run.waiting_snippet_id = None
@@ -211,33 +238,26 @@ def _publish(
 def _apply(
     session: Session,
     run: Run,
-    learner: StepLearner,
-    o_hat: float,
-    source: str,
-    snippet_id: int | None,
-    guesses: int,
-    feedback_rows: list[dict[str, Any]],
     *,
-    o_hat_here: float | None = None,
+    learner: StepLearner,
+    answer: ObserverAnswer,
+    feedback_rows: list[dict[str, Any]],
 ) -> None:
-    """One Q-update, its feedback row, and the episode record when the episode ends.
-
-    ``o_hat_here`` is the model observer's value of the cell the step leaves (potential shaping).
-    """
+    """One Q-update, its feedback row, and the episode record when the episode ends."""
     snippet = learner.propose()
     assert snippet is not None
     seq = learner.steps_trained
-    outcome = learner.feedback(o_hat, o_hat_here=o_hat_here)
+    outcome = learner.feedback(answer.o_hat, o_hat_here=answer.o_hat_here)
     feedback_rows.append(
         {
             "run_id": run.id,
             "seq": seq,
             "episode": snippet.episode,
             "step": snippet.steps,
-            "o_hat": float(o_hat),
-            "source": source,
-            "snippet_id": snippet_id,
-            "guesses": guesses,
+            "o_hat": float(answer.o_hat),
+            "source": answer.source,
+            "snippet_id": answer.snippet_id,
+            "guesses": answer.guesses,
         }
     )
     if outcome.terminated or outcome.truncated:
@@ -332,12 +352,12 @@ def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> Non
     learner = StepLearner.from_json(run.state)
     if snippet.status == "resolved":
         assert snippet.o_hat is not None
-        o_hat, source, guesses = snippet.o_hat, "participant", snippet.guesses
+        answer = ObserverAnswer(snippet.o_hat, "participant", snippet_id=snippet.id, guesses=snippet.guesses)
     else:
         fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
-        o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
+        answer = ObserverAnswer(learner.model_feedback(fallback), f"model:{fallback.name}", snippet_id=snippet.id)
     rows: list[dict[str, Any]] = []
-    _apply(session, run, learner, o_hat, source, snippet.id, guesses, rows)
+    _apply(session, run, learner=learner, answer=answer, feedback_rows=rows)
     session.execute(insert(Feedback), rows)
     # advance() points waiting_snippet_id at the next snippet (or clears it when done)
     advance(session, run=run, learner=learner, observer="human", config=config, now=now)
