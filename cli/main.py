@@ -171,56 +171,29 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
     return configs, envs, list(swept)
 
 
+#: The columns `legibility simulate` prints (the swept parameters follow the algorithm).
+_PRINTED = ("sessions", "successes", "mean_legibility", "sem", "p_value_vs_q_l", "mean_length",
+            "shortest_share", "mean_frontier_gap")  # fmt: skip
+
+
 def cmd_simulate(args: argparse.Namespace) -> None:
-    import pandas as pd
-
-    from legibility.experiment import run_experiments, summarize
-
     if args.sessions < 1 or args.episodes < 1:
         raise CliError("--sessions and --episodes must be at least 1")
     configs, envs, swept = _experiment_configs(args)
-    total = sum(c.sessions for c in configs)
-    bar = None
-    if not args.json and sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(desc=f"{total} sessions", unit=" steps", unit_scale=True, file=sys.stderr)
-    try:
-        sessions = run_experiments(configs, progress=bar.update if bar else None, engine=args.engine)
-    except ValueError as exc:  # --engine compiled where the extension is not built
-        raise CliError(str(exc)) from None
-    if bar:
-        bar.close()
+    sessions = _run_sessions(configs, engine=args.engine, show_progress=not args.json and sys.stderr.isatty())
     # One summary (and one family of Mann-Whitney tests) per parameter setting.
     for name in swept:
         sessions[name] = [getattr(c, name) for c in configs for _ in range(c.sessions)]
-    if swept:
-        parts = []
-        for values, frame in sessions.groupby(swept, sort=False):
-            summary = summarize(frame)
-            for name, value in zip(swept, values if isinstance(values, tuple) else (values,), strict=True):
-                summary[name] = value
-            parts.append(summary)
-        summary = pd.concat(parts, ignore_index=True)
-    else:
-        summary = summarize(sessions)
+    summary = _summarize_settings(sessions, swept)
     if args.db:
         from server.runs.simulated import store_simulation
 
         slugs = store_simulation(args.db, configs=configs, sessions=sessions, prefix=args.db_prefix)
         summary.attrs["studies"] = slugs
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        summary.to_csv(out / "summary.csv", index=False)
-        (out / "summary.json").write_text(
-            json.dumps(_json_safe({"results": summary.to_dict("records")}), indent=2)
-        )
-        sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(
-            out / "sessions.csv", index=False
-        )
+        _write_results(Path(args.out), summary=summary, sessions=sessions)
     if args.figures:
-        _write_figures(Path(args.figures), envs, sessions, summary, swept)
+        _write_figures(Path(args.figures), envs, sessions=sessions, summary=summary, swept=swept)
     if args.json:
         print_json(
             {
@@ -229,20 +202,51 @@ def cmd_simulate(args: argparse.Namespace) -> None:
             }
         )
         return
-    columns = [
-        "env",
-        "algorithm",
-        *swept,
-        "sessions",
-        "successes",
-        "mean_legibility",
-        "sem",
-        "p_value_vs_q_l",
-        "mean_length",
-        "shortest_share",
-        "mean_frontier_gap",
-    ]
+    columns = ["env", "algorithm", *swept, *_PRINTED]
     print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+
+
+def _run_sessions(configs: list[Any], *, engine: str, show_progress: bool) -> Any:
+    """Every session of every configuration (a progress bar on a terminal)."""
+    from legibility.experiment import run_experiments
+
+    bar = None
+    if show_progress:
+        from tqdm import tqdm
+
+        total = sum(c.sessions for c in configs)
+        bar = tqdm(desc=f"{total} sessions", unit=" steps", unit_scale=True, file=sys.stderr)
+    try:
+        sessions = run_experiments(configs, progress=bar.update if bar else None, engine=engine)
+    except ValueError as exc:  # --engine compiled where the extension is not built
+        raise CliError(str(exc)) from None
+    if bar:
+        bar.close()
+    return sessions
+
+
+def _summarize_settings(sessions: Any, swept: list[str]) -> Any:
+    """One summary per setting of the swept parameters, each tagged with its values."""
+    import pandas as pd
+
+    from legibility.experiment import summarize
+
+    if not swept:
+        return summarize(sessions)
+    parts = []
+    for values, frame in sessions.groupby(swept, sort=False):
+        summary = summarize(frame)
+        for name, value in zip(swept, values if isinstance(values, tuple) else (values,), strict=True):
+            summary[name] = value
+        parts.append(summary)
+    return pd.concat(parts, ignore_index=True)
+
+
+def _write_results(out: Path, *, summary: Any, sessions: Any) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    summary.to_csv(out / "summary.csv", index=False)
+    (out / "summary.json").write_text(json.dumps(_json_safe({"results": summary.to_dict("records")}), indent=2))
+    sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(out / "sessions.csv", index=False)
 
 
 # ---------------------------------------------------------------- plan
@@ -316,7 +320,9 @@ def cmd_plan(args: argparse.Namespace) -> None:
             print(f"    {point.guesses:>8} guesses  success {point.success_rate:.2f}  mean λ {point.mean_legibility:.3f}")
 
 
-def _write_figures(out: Path, envs: list[Environment], sessions: Any, summary: Any, swept: list[str]) -> None:
+def _write_figures(
+    out: Path, envs: list[Environment], *, sessions: Any, summary: Any, swept: list[str]
+) -> None:
     """The paper's figures (per parameter setting, in its own directory when there are several)
     and the frontier figure of every environment (one panel per shaping form)."""
     from analysis.figures import write_frontier_figures, write_paper_figures
@@ -347,27 +353,41 @@ def build_parser() -> argparse.ArgumentParser:
         prog="legibility", description="Legible trajectories with simulated and human observers."
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_environment_commands(sub)
+    _add_simulate(sub)
+    _add_plan(sub)
+    from cli.commands import register_server_commands
 
+    register_server_commands(sub)
+    return parser
+
+
+def _add_environment_choice(p: argparse.ArgumentParser) -> None:
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env", help="a preset name")
+    where.add_argument("--env-file", help="a JSON environment file")
+
+
+def _add_environment_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """envs, score and frontier: an environment, a path's legibility, the most legible paths."""
     p = sub.add_parser("envs", help="list the preset environments")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_envs)
 
     p = sub.add_parser("score", help="legibility and P(g*|prefix) of a path")
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--env", help="a preset name")
-    where.add_argument("--env-file", help="a JSON environment file")
+    _add_environment_choice(p)
     p.add_argument("--path", required=True, help="JSON list of cells [row, col] from the start")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_score)
 
     p = sub.add_parser("frontier", help="the most legible path of each length (exact)")
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--env", help="a preset name")
-    where.add_argument("--env-file", help="a JSON environment file")
+    _add_environment_choice(p)
     p.add_argument("--extra", type=int, default=6, help="lengths from the shortest to the shortest + K")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_frontier)
 
+
+def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("simulate", help="the paper protocol with simulated observers")
     p.add_argument("--env", nargs="+", help="preset names, or all")
     p.add_argument("--env-file", nargs="+", help="JSON environment files")
@@ -398,10 +418,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
+
+def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("plan", help="a learning study design against a simulated population, offline")
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--env", help="a preset name")
-    where.add_argument("--env-file", help="a JSON environment file")
+    _add_environment_choice(p)
     p.add_argument("--population", choices=["design", "nearest", "mixture"], default="design",
                    help="how the simulated people read the agent")  # fmt: skip
     p.add_argument("--rationality", type=float, default=1.0, help="rationality of design readers")
@@ -424,11 +444,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--figure", help="draw the curves here, as PNG and SVG (the suffix is replaced)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_plan)
-
-    from cli.commands import register_server_commands
-
-    register_server_commands(sub)
-    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:

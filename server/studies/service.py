@@ -11,6 +11,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from legibility.colours import condition_colours as legibility_condition_colours
+from legibility.frontier import standing
 from server.errors import ApiError, not_found
 from server.models import (
     Condition,
@@ -49,17 +50,10 @@ def get_study(session: Session, slug: str) -> Study:
 def create_study(
     session: Session, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
 ) -> Study:
-    # Limits on what the server trains (stored simulation results are not trained here).
-    problem = config.size_problem() if isinstance(config, LearningStudyConfig) else None
-    if problem:
-        raise ApiError(422, "invalid_request", problem)
-    if session.scalar(select(func.count()).select_from(Study).where(Study.slug == config.slug)):
-        raise ApiError(409, "slug_taken", f"slug: a study {config.slug!r} exists already")
-    judgement_paths: list[tuple[str, list[list[int]]]] = []
-    if isinstance(config, JudgementStudyConfig):
-        judgement_paths = [(t.label or f"trajectory {i}", t.path) for i, t in enumerate(config.trajectories)]
-        if config.from_study is not None:
-            judgement_paths += _paths_from_learning_study(session, config)
+    _refuse_unservable(session, config)
+    # a judgement study's trajectories are read first: one from an unknown study is refused
+    # before anything is written
+    judgement_paths = _judgement_paths(session, config) if isinstance(config, JudgementStudyConfig) else []
     study = Study(
         slug=config.slug,
         kind=config.kind,
@@ -71,6 +65,36 @@ def create_study(
     )
     session.add(study)
     session.flush()
+    _add_known_answer_snippets(session, study, config=config, now=now)
+    if isinstance(config, LearningStudyConfig):
+        create_runs(session, study=study, config=config)
+    else:
+        _add_judgement_snippets(session, study, config=config, paths=judgement_paths, now=now)
+    session.flush()
+    return study
+
+
+def _refuse_unservable(session: Session, config: LearningStudyConfig | JudgementStudyConfig) -> None:
+    # Limits on what the server trains (stored simulation results are not trained here).
+    problem = config.size_problem() if isinstance(config, LearningStudyConfig) else None
+    if problem:
+        raise ApiError(422, "invalid_request", problem)
+    if session.scalar(select(func.count()).select_from(Study).where(Study.slug == config.slug)):
+        raise ApiError(409, "slug_taken", f"slug: a study {config.slug!r} exists already")
+
+
+def _judgement_paths(session: Session, config: JudgementStudyConfig) -> list[tuple[str, list[list[int]]]]:
+    """The labelled trajectories people judge: the config's, then a learning study's final ones."""
+    paths = [(t.label or f"trajectory {i}", t.path) for i, t in enumerate(config.trajectories)]
+    if config.from_study is not None:
+        paths += _paths_from_learning_study(session, config)
+    return paths
+
+
+def _add_known_answer_snippets(
+    session: Session, study: Study, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
+) -> None:
+    """Practice and attention items: snippets whose answer is known, never resolved."""
     env = config.env()
     for kind, items in (("practice", config.practice), ("attention", _attention_items(config))):
         for position, item in enumerate(items):
@@ -82,27 +106,34 @@ def create_study(
                     created_at=now,
                 )
             )  # fmt: skip
-    if isinstance(config, LearningStudyConfig):
-        create_runs(session, study=study, config=config)
-    else:
-        for position, (label, path) in enumerate(judgement_paths):
-            lengths = (
-                [len(path) - 1]
-                if config.mode == "stop"
-                else sorted({max(1, round(f * (len(path) - 1))) for f in config.prefix_fractions})
-            )
-            for length in lengths:
-                cells = [list(c) for c in path[: length + 1]]
-                session.add(
-                    Snippet(
-                        study_id=study.id, kind="judgement", mode=config.mode, label=label,
-                        position=position, step=length, cells=cells, trajectory=[list(c) for c in path],
-                        prefix_key=prefix_key(env, cells),
-                        target_goal=env.target, guesses_needed=0, created_at=now,
-                    )
-                )  # fmt: skip
-    session.flush()
-    return study
+
+
+def _add_judgement_snippets(
+    session: Session,
+    study: Study,
+    *,
+    config: JudgementStudyConfig,
+    paths: list[tuple[str, list[list[int]]]],
+    now: datetime,
+) -> None:
+    """Each trajectory's prefixes (its prefix fractions; the whole path in stop mode)."""
+    env = config.env()
+    for position, (label, path) in enumerate(paths):
+        lengths = (
+            [len(path) - 1]
+            if config.mode == "stop"
+            else sorted({max(1, round(f * (len(path) - 1))) for f in config.prefix_fractions})
+        )
+        for length in lengths:
+            cells = [list(c) for c in path[: length + 1]]
+            session.add(
+                Snippet(
+                    study_id=study.id, kind="judgement", mode=config.mode, label=label,
+                    position=position, step=length, cells=cells, trajectory=[list(c) for c in path],
+                    prefix_key=prefix_key(env, cells),
+                    target_goal=env.target, guesses_needed=0, created_at=now,
+                )
+            )  # fmt: skip
 
 
 def _attention_items(config: StudyBase) -> list[Any]:
@@ -241,8 +272,47 @@ def _recent_answers(session: Session, study: Study, limit: int = 10) -> list[dic
 
 
 def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Each run's state and learning curve, and each condition's mean curve and feedback split."""
     conditions = {c.id: c for c in study.conditions}
-    env = study_config(study).env()
+    colours = condition_colours(list(conditions.values()))
+    sources = _feedback_sources(session, study)
+    withdrawn = withdrawn_updates(session, study_id=study.id)
+    curves = _learning_curves(session, study)
+    config = study_config(study)
+    env = config.env()
+    runs = []
+    totals: dict[int, list[int]] = {}
+    for run in session.scalars(
+        select(Run).where(Run.study_id == study.id).order_by(Run.condition_id, Run.index)
+    ):
+        human, model = sources.get((run.id, True), 0), sources.get((run.id, False), 0)
+        condition = conditions[run.condition_id]
+        runs.append(
+            {
+                "run": run.id, "condition": condition.name, "observer": condition.observer,
+                "colour": colours[run.condition_id], "index": run.index, "status": run.status,
+                "episode": run.episode, "step": run.step, "steps_trained": run.steps_trained,
+                "human_feedback": human, "model_feedback": model, "withdrawn_updates": withdrawn.get(run.id, 0),
+                "learning_curve": curves.get(run.id, []), "final_legibility": run.final_legibility,
+                "final_reached": run.final_reached,
+                # where the learned trajectory stands against the frontier (legibility.frontier)
+                **_final_standing(env, run.final_trajectory),
+            }
+        )  # fmt: skip
+        total = totals.setdefault(run.condition_id, [0, 0])
+        total[0] += human
+        total[1] += model
+    summary = [
+        _condition_summary(
+            session, condition, config=config, colour=colours[cid], runs=runs, feedback=totals.get(cid, [0, 0])
+        )
+        for cid, condition in conditions.items()
+    ]
+    return runs, summary
+
+
+def _feedback_sources(session: Session, study: Study) -> dict[tuple[int, bool], int]:
+    """Feedback rows per (run, given by people?)."""
     sources: dict[tuple[int, bool], int] = {}
     for run_id, source, n in session.execute(
         select(Feedback.run_id, Feedback.source, func.count())
@@ -252,7 +322,11 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
     ).all():
         key = (run_id, source == "participant")
         sources[key] = sources.get(key, 0) + n
-    withdrawn = withdrawn_updates(session, study_id=study.id)
+    return sources
+
+
+def _learning_curves(session: Session, study: Study) -> dict[int, list[float | None]]:
+    """Per run: the greedy trajectory's legibility after each episode."""
     curves: dict[int, list[float | None]] = {}
     for run_id, legibility in session.execute(
         select(Episode.run_id, Episode.greedy_legibility)
@@ -261,68 +335,34 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
         .order_by(Episode.run_id, Episode.episode)
     ).all():
         curves.setdefault(run_id, []).append(legibility)
-    colours = condition_colours(list(conditions.values()))
-    runs = []
-    totals: dict[int, list[int]] = {}
-    for run in session.scalars(
-        select(Run).where(Run.study_id == study.id).order_by(Run.condition_id, Run.index)
-    ):
-        human = sources.get((run.id, True), 0)
-        model = sources.get((run.id, False), 0)
-        condition = conditions[run.condition_id]
-        runs.append(
-            {
-                "run": run.id,
-                "condition": condition.name,
-                "observer": condition.observer,
-                "colour": colours[run.condition_id],
-                "index": run.index,
-                "status": run.status,
-                "episode": run.episode,
-                "step": run.step,
-                "steps_trained": run.steps_trained,
-                "human_feedback": human,
-                "model_feedback": model,
-                "withdrawn_updates": withdrawn.get(run.id, 0),
-                "learning_curve": curves.get(run.id, []),
-                "final_legibility": run.final_legibility,
-                "final_reached": run.final_reached,
-                # where the learned trajectory stands against the frontier (legibility.frontier)
-                **_final_standing(env, run.final_trajectory),
-            }
-        )
-        t = totals.setdefault(run.condition_id, [0, 0])
-        t[0] += human
-        t[1] += model
-    summary = []
-    config = study_config(study)
-    for cid, condition in conditions.items():
-        human, model = totals.get(cid, [0, 0])
-        summary.append(
-            {
-                "condition": condition.name,
-                "observer": condition.observer,
-                "colour": colours[cid],
-                "learning_curve": mean_curve(
-                    [r["learning_curve"] for r in runs if r["condition"] == condition.name]
-                ),
-                "runs": condition.runs,
-                "fallback_share": (model / (human + model))
-                if condition.observer == "human" and human + model
-                else None,
-                **(
-                    learned_progress(session, condition=condition, config=config)
-                    if isinstance(config, LearningStudyConfig) and condition.observer == "human"
-                    else {}
-                ),
-            }
-        )
-    return runs, summary
+    return curves
+
+
+def _condition_summary(
+    session: Session,
+    condition: Condition,
+    *,
+    config: LearningStudyConfig | JudgementStudyConfig,
+    colour: str,
+    runs: list[dict[str, Any]],
+    feedback: list[int],
+) -> dict[str, Any]:
+    """A condition's mean learning curve over its runs, and the share of the model's answers
+    in a human condition's feedback (``feedback``: people's and the fallback's counts)."""
+    human, model = feedback
+    learned = isinstance(config, LearningStudyConfig) and condition.observer == "human"
+    return {
+        "condition": condition.name,
+        "observer": condition.observer,
+        "colour": colour,
+        "learning_curve": mean_curve([r["learning_curve"] for r in runs if r["condition"] == condition.name]),
+        "runs": condition.runs,
+        "fallback_share": (model / (human + model)) if condition.observer == "human" and human + model else None,
+        **(learned_progress(session, condition=condition, config=config) if learned else {}),
+    }
 
 
 def _final_standing(env: Any, trajectory: list[list[int]] | None) -> dict[str, Any]:
-    from legibility.frontier import standing
-
     if not trajectory:
         return {"final_length": None, "final_frontier_gap": None}
     stand = standing(env, trajectory)
