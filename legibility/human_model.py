@@ -144,26 +144,28 @@ def log_likelihood_of(table: np.ndarray, guesses: Guesses) -> float:
     return float(np.log(table[guesses.cell, guesses.chosen]).sum())
 
 
-def fit_boltzmann(env: Environment, guesses: Guesses) -> FittedModel:
-    """Maximum-likelihood rationality and lapse (bounded), with the rationality's
-    95 % profile-likelihood interval."""
-    counts = guesses.counts(env.n_cells, env.n_goals)
-    seen = counts.sum(axis=1) > 0
-    counts = counts[seen]
-    progress, log_prior = _design_utilities(env)
-    progress = progress[seen]
+@dataclass(frozen=True)
+class _LapseProfile:
+    """The Boltzmann family's negative log-likelihood profiled over the lapse: for a rationality,
+    the best lapse and the NLL there. ``progress`` and ``log_prior`` are the design utilities of
+    the cells guessed at; ``answered`` marks the (cell, goal) pairs with guesses, ``n`` their counts."""
 
-    n = counts[counts > 0]
+    progress: np.ndarray
+    log_prior: np.ndarray
+    answered: np.ndarray
+    n: np.ndarray
+    n_goals: int
 
-    def best_lapse(rationality: float) -> tuple[float, float]:
+    def __call__(self, rationality: float) -> tuple[float, float]:
         """The lapse that maximises the likelihood at this rationality, and the NLL there.
 
         The log-likelihood sum n log(a + lapse b), a = p, b = 1/G - p, is concave in
         the lapse: its maximum on [0, MAX_LAPSE] is a bound or the root of the
         (decreasing) derivative, found by safeguarded Newton steps.
         """
-        a = special.softmax(rationality * progress + log_prior, axis=1)[counts > 0]
-        b = 1.0 / env.n_goals - a
+        a = special.softmax(rationality * self.progress + self.log_prior, axis=1)[self.answered]
+        b = 1.0 / self.n_goals - a
+        n = self.n
 
         def slope(e: float) -> float:
             return float(np.dot(n, b / (a + e * b)))
@@ -183,6 +185,15 @@ def fit_boltzmann(env: Environment, guesses: Guesses) -> FittedModel:
                     break
         return lapse, -float(np.dot(n, np.log(a + lapse * b)))
 
+
+def fit_boltzmann(env: Environment, guesses: Guesses) -> FittedModel:
+    """Maximum-likelihood rationality and lapse (bounded), with the rationality's
+    95 % profile-likelihood interval."""
+    counts = guesses.counts(env.n_cells, env.n_goals)
+    seen = counts.sum(axis=1) > 0
+    counts = counts[seen]
+    progress, log_prior = _design_utilities(env)
+    best_lapse = _LapseProfile(progress[seen], log_prior, counts > 0, counts[counts > 0], env.n_goals)
     grid = np.concatenate([[0.0], np.geomspace(0.02, MAX_RATIONALITY, 36)])
     profile = np.array([best_lapse(b)[1] for b in grid])
     i = int(np.argmin(profile))
@@ -192,6 +203,16 @@ def fit_boltzmann(env: Environment, guesses: Guesses) -> FittedModel:
     )
     rationality = float(res.x) if res.fun <= profile[i] else float(grid[i])
     lapse, nll = best_lapse(rationality)
+    low, high = _profile_interval(best_lapse, rationality=rationality, nll=nll)
+    table = boltzmann_table(env, rationality, lapse)
+    return FittedModel(
+        "boltzmann", {"rationality": rationality, "lapse": lapse}, {"rationality": (low, high)},
+        -nll, len(guesses), table,
+    )  # fmt: skip
+
+
+def _profile_interval(best_lapse: _LapseProfile, *, rationality: float, nll: float) -> tuple[float, float]:
+    """The rationality's 95 % profile-likelihood interval (NaN where it runs into the bound)."""
     threshold = nll + 0.5 * 3.841458820694124  # chi2(1) 95 %
 
     def crossing(a: float, b: float) -> float:
@@ -201,11 +222,7 @@ def fit_boltzmann(env: Environment, guesses: Guesses) -> FittedModel:
 
     low = 0.0 if best_lapse(0.0)[1] <= threshold else crossing(0.0, rationality)
     high = crossing(rationality, MAX_RATIONALITY)
-    table = boltzmann_table(env, rationality, lapse)
-    return FittedModel(
-        "boltzmann", {"rationality": rationality, "lapse": lapse}, {"rationality": (low, high)},
-        -nll, len(guesses), table,
-    )  # fmt: skip
+    return low, high
 
 
 def fit_logit(env: Environment, guesses: Guesses, *, penalty: float = LOGIT_PENALTY) -> FittedModel:

@@ -164,7 +164,11 @@ class StepLearner:
         self.params = params or LearningParameters()
         if q is None:
             q = initial_q_table(
-                self.seed, self.run, env.n_cells, N_ACTIONS, self.params.q_init_low, self.params.q_init_high
+                self.seed,
+                self.run,
+                shape=(env.n_cells, N_ACTIONS),
+                low=self.params.q_init_low,
+                high=self.params.q_init_high,
             )
         self.q = q
         self.episode = 0

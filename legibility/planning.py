@@ -361,13 +361,7 @@ def plan_learned(
             env, ModelObserver(env, fit.target_table), runs=runs, episodes=episodes, seed=seed, params=params,
             record=True,
         )  # fmt: skip
-        success, mean_lam = _summary(truth, env.target, result.greedy, result.reached)
-        plan.rounds.append(
-            RoundRecord(
-                len(guesses), fit.model.family if fit.model else strategy.fallback_observer,
-                dict(fit.model.parameters) if fit.model else {}, success, mean_lam,
-            )
-        )  # fmt: skip
+        plan.rounds.append(_round_record(fit, result, truth=truth, env=env, strategy=strategy, guesses=guesses))
         left = strategy.guess_budget - len(guesses) - sum(q.guesses for q in open_queries)
         if left > 0:
             chosen = next_queries(
@@ -376,15 +370,7 @@ def plan_learned(
             open_queries += top_up(open_queries, chosen, strategy=strategy, left=left)
         if not open_queries:
             break
-        # people answer the next refit_every guesses of the open queries, oldest first
-        cells: list[int] = []
-        while open_queries and len(cells) < refit_every(strategy):
-            q = open_queries[0]
-            take = min(q.guesses, refit_every(strategy) - len(cells))
-            cells += [q.cell] * take
-            open_queries[0] = Query(q.prefix, q.score, q.guesses - take)
-            if open_queries[0].guesses == 0:
-                open_queries.pop(0)
+        cells = _answered_next(open_queries, refit_every(strategy))
         chosen_goals = [int(rng.choice(env.n_goals, p=truth[c])) for c in cells]
         guesses = Guesses.of([*guesses.cell, *cells], [*guesses.chosen, *chosen_goals])
     plan.guesses = guesses
@@ -396,6 +382,37 @@ def plan_learned(
     )
     plan.final_reached = result.reached
     return plan
+
+
+def _round_record(
+    fit: VersionFit,
+    result: BatchResult,
+    *,
+    truth: np.ndarray,
+    env: Environment,
+    strategy: LearnedStrategy,
+    guesses: Guesses,
+) -> RoundRecord:
+    """One round of the plan: the model version and how its runs do as the population reads them."""
+    success, mean_lam = _summary(truth, env.target, result.greedy, result.reached)
+    return RoundRecord(
+        len(guesses), fit.model.family if fit.model else strategy.fallback_observer,
+        dict(fit.model.parameters) if fit.model else {}, success, mean_lam,
+    )  # fmt: skip
+
+
+def _answered_next(open_queries: list[Query], guesses: int) -> list[int]:
+    """The cells of the next ``guesses`` answers: people answer the open queries oldest first
+    (``open_queries`` keeps what is still to answer)."""
+    cells: list[int] = []
+    while open_queries and len(cells) < guesses:
+        q = open_queries[0]
+        take = min(q.guesses, guesses - len(cells))
+        cells += [q.cell] * take
+        open_queries[0] = Query(q.prefix, q.score, q.guesses - take)
+        if open_queries[0].guesses == 0:
+            open_queries.pop(0)
+    return cells
 
 
 # --------------------------------------------------------------- every step

@@ -25,7 +25,7 @@ _S30, _S27, _S31, _S32, _S11 = (np.uint64(s) for s in (30, 27, 31, 32, 11))
 _Q_INIT, _STEPS = 0, 1  # purposes within one run's SeedSequence
 
 
-def run_seed_sequence(seed: int, run: int, purpose: int) -> np.random.SeedSequence:
+def run_seed_sequence(seed: int, run: int, *, purpose: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(entropy=seed, spawn_key=(run, purpose))
 
 
@@ -33,14 +33,14 @@ def run_seed_sequence(seed: int, run: int, purpose: int) -> np.random.SeedSequen
 @lru_cache(maxsize=4096)
 def stream_key(seed: int, run: int) -> np.uint64:
     """The 64-bit key of one run's step stream."""
-    result: np.uint64 = run_seed_sequence(seed, run, _STEPS).generate_state(1, np.uint64)[0]
+    result: np.uint64 = run_seed_sequence(seed, run, purpose=_STEPS).generate_state(1, np.uint64)[0]
     return result
 
 
-def initial_q_table(seed: int, run: int, n_cells: int, n_actions: int, low: float, high: float) -> np.ndarray:
-    """The run's Q-table at the start: i.i.d. uniform on [low, high)."""
-    rng = np.random.default_rng(run_seed_sequence(seed, run, _Q_INIT))
-    return rng.uniform(low, high, size=(n_cells, n_actions))
+def initial_q_table(seed: int, run: int, *, shape: tuple[int, int], low: float, high: float) -> np.ndarray:
+    """The run's Q-table at the start (``shape``: cells x actions): i.i.d. uniform on [low, high)."""
+    rng = np.random.default_rng(run_seed_sequence(seed, run, purpose=_Q_INIT))
+    return rng.uniform(low, high, size=shape)
 
 
 def step_bits(key: npt.ArrayLike, episode: npt.ArrayLike, step: npt.ArrayLike) -> np.ndarray:

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import gc
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from pathlib import Path
 from typing import Any
 
@@ -167,68 +167,74 @@ def _field(loc: tuple[Any, ...]) -> str:
     return out or "body"
 
 
+async def _api_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ApiError)
+    return JSONResponse(status_code=exc.status, content={"error": exc.error, "message": exc.message, **exc.extra})
+
+
+def _field_errors(exc: RequestValidationError) -> list[dict[str, str]]:
+    """Each invalid field by its place in the body (``practice[0].path``) and what is wrong."""
+    errors = []
+    for err in exc.errors():
+        msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        field = _field(tuple(err.get("loc", ())))
+        if field != "body" and msg.startswith(field):
+            # the check named the exact place already (e.g. "practice[0].path[1]: ...")
+            field, _, msg = msg.partition(": ")
+        errors.append({"field": field, "message": msg})
+    return errors
+
+
+async def _validation(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    errors = _field_errors(exc)
+    first = errors[0] if errors else {"field": "body", "message": "invalid"}
+    # model-level checks already name their field in the message
+    message = first["message"] if first["field"] == "body" else f"{first['field']}: {first['message']}"
+    return JSONResponse(status_code=422, content={"error": "invalid_request", "message": message, "errors": errors})
+
+
+async def _http(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    return JSONResponse(
+        status_code=exc.status_code,
+        content={"error": HTTP_ERRORS.get(exc.status_code, "http_error"), "message": str(exc.detail)},
+        headers=getattr(exc, "headers", None),
+    )
+
+
+async def _conflict(_request: Request, _exc: Exception) -> JSONResponse:
+    # Two requests raced for one unique row (e.g. two devices asking at once); the
+    # loser changed nothing, and repeating the request gives the settled answer.
+    return JSONResponse(
+        status_code=409,
+        content={"error": "conflict", "message": "a simultaneous request changed this; please retry"},
+    )
+
+
+async def _busy(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, OperationalError)
+    text = str(exc.orig).lower()
+    if "lock" not in text and "deadlock" not in text and "busy" not in text:
+        raise exc
+    return JSONResponse(
+        status_code=503,
+        content={"error": "busy", "message": "the server is busy; please retry shortly"},
+        headers={"Retry-After": "1"},
+    )
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Every refusal as JSON ``{"error": ..., "message": ...}`` (422s also list the fields)."""
-
-    @app.exception_handler(ApiError)
-    async def _api_error(_request: Request, exc: ApiError) -> JSONResponse:
-        return JSONResponse(
-            status_code=exc.status, content={"error": exc.error, "message": exc.message, **exc.extra}
-        )
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = []
-        for err in exc.errors():
-            msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
-            field = _field(tuple(err.get("loc", ())))
-            if field != "body" and msg.startswith(field):
-                # the check named the exact place already (e.g. "practice[0].path[1]: ...")
-                field, _, msg = msg.partition(": ")
-            errors.append({"field": field, "message": msg})
-        first = errors[0] if errors else {"field": "body", "message": "invalid"}
-        # model-level checks already name their field in the message
-        message = first["message"] if first["field"] == "body" else f"{first['field']}: {first['message']}"
-        return JSONResponse(
-            status_code=422,
-            content={
-                "error": "invalid_request",
-                "message": message,
-                "errors": errors,
-            },
-        )
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return JSONResponse(
-            status_code=exc.status_code,
-            content={"error": HTTP_ERRORS.get(exc.status_code, "http_error"), "message": str(exc.detail)},
-            headers=getattr(exc, "headers", None),
-        )
-
-    @app.exception_handler(IntegrityError)
-    async def _conflict(_request: Request, _exc: IntegrityError) -> JSONResponse:
-        # Two requests raced for one unique row (e.g. two devices asking at once); the
-        # loser changed nothing, and repeating the request gives the settled answer.
-        return JSONResponse(
-            status_code=409,
-            content={"error": "conflict", "message": "a simultaneous request changed this; please retry"},
-        )
-
-    @app.exception_handler(OperationalError)
-    async def _busy(_request: Request, exc: OperationalError) -> JSONResponse:
-        text = str(exc.orig).lower()
-        if "lock" not in text and "deadlock" not in text and "busy" not in text:
-            raise exc
-        return JSONResponse(
-            status_code=503,
-            content={"error": "busy", "message": "the server is busy; please retry shortly"},
-            headers={"Retry-After": "1"},
-        )
+    app.add_exception_handler(ApiError, _api_error)
+    app.add_exception_handler(RequestValidationError, _validation)
+    app.add_exception_handler(StarletteHTTPException, _http)
+    app.add_exception_handler(IntegrityError, _conflict)
+    app.add_exception_handler(OperationalError, _busy)
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    settings = settings or get_settings()
+def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """The database (and the background worker, if set) for as long as the app serves."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -249,11 +255,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 worker.stop()
             app.state.db.dispose()
 
+    return lifespan
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
     app = FastAPI(
         title="Legibility study server",
         description="Participants' goal guesses train learners live; simulated observers substitute for them.",
         version="0.1.0",
-        lifespan=lifespan,
+        lifespan=_lifespan(settings),
         docs_url=None,  # served below from local files: no CDN
         redoc_url=None,
     )
@@ -266,9 +277,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def health() -> dict[str, str]:
         return {"status": "ok"}
 
-    # ------------------------------------------------------------- web pages
-    app.mount("/static", StaticFiles(directory=WEB), name="static")
+    install_pages(app)
     install_docs(app)
+    app.add_middleware(SecurityHeaders)
+    app.add_middleware(BodyLimit)  # outermost: nothing reads a body it refuses
+    return app
+
+
+def install_pages(app: FastAPI) -> None:
+    """The participant, landing and dashboard pages and their static files."""
+    app.mount("/static", StaticFiles(directory=WEB), name="static")
 
     @app.get("/s/{slug}", include_in_schema=False)
     def participant_page(slug: str) -> FileResponse:
@@ -285,10 +303,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.get("/favicon.ico", include_in_schema=False)
     def favicon() -> Response:
         return Response(status_code=204)
-
-    app.add_middleware(SecurityHeaders)
-    app.add_middleware(BodyLimit)  # outermost: nothing reads a body it refuses
-    return app
 
 
 DOCS_PAGE = """<!doctype html>

@@ -78,7 +78,7 @@ class Batch:
             q[b, :n_cells] = (
                 q[same, :n_cells]
                 if same != b
-                else initial_q_table(s.seed, s.run, n_cells, N_ACTIONS, p.q_init_low, p.q_init_high)
+                else initial_q_table(s.seed, s.run, shape=(n_cells, N_ACTIONS), low=p.q_init_low, high=p.q_init_high)
             )
         return q
 

@@ -21,6 +21,7 @@ refits it and retrains every run bit for bit.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
@@ -221,7 +222,7 @@ class RoundResult:
     trained: BatchResult
 
 
-def fit_and_train(condition: LearnedCondition, guesses: Guesses, version: int) -> RoundResult:
+def fit_and_train(condition: LearnedCondition, guesses: Guesses, *, version: int) -> RoundResult:
     """A model version (the fallback before any guess) and every run trained against it."""
     env, config = condition.env, condition.config
     fit = fit_version(
@@ -245,65 +246,104 @@ def refit_due(*, latest: Any | None, budget: Budget, new_guesses: int, every: in
     return new_guesses >= every or (budget.open_guesses == 0 and new_guesses > 0)
 
 
+@dataclass(frozen=True)
+class _RoundPlan:
+    """What the next round of a learned condition works from: the version it writes (or, to
+    ask again, the latest one's number), the guesses it is fitted to, and the queries still open."""
+
+    version: int
+    reask: bool
+    latest_id: int | None
+    guesses: Guesses
+    response_ids: list[int]
+    open_queries: list[Query]
+    spent: int
+
+
 def advance_condition(db: Database, condition: LearnedCondition) -> bool:
     """A new model version of one learned condition when one is due; False if nothing to do."""
     limit = condition.policy.guess_budget or 0
     strategy = strategy_of(condition)
     with db.transaction() as session:
-        # only the columns the decision needs: a version's guesses and table are large
-        latest = session.execute(
-            select(ModelVersion.id, ModelVersion.version, ModelVersion.n_guesses)
-            .where(ModelVersion.condition_id == condition.condition_id)
-            .order_by(ModelVersion.version.desc())
-            .limit(1)
-        ).first()
-        budget = condition_budget(session, condition.condition_id)
-        # the worker asks every pass: count the new guesses before reading any of them
-        new = _counted_guesses(session, condition.condition_id) - (latest.n_guesses if latest else 0)
-        reask = not refit_due(latest=latest, budget=budget, new_guesses=new, every=refit_every(strategy))
-        if reask:
-            if latest is None or budget.open_queries:
-                return False
-            asked = session.scalar(select(func.count()).where(Snippet.chosen_by_version_id == latest.id))
-            if budget.spent >= limit or not asked:
-                return _finish(session, condition.condition_id)
-            # its queries all expired with no new guess: ask again under the same version (no
-            # new version without new guesses)
-        version = latest.version if reask and latest is not None else 0 if latest is None else latest.version + 1
-        latest_id = latest.id if latest is not None else None
-        guesses, response_ids = condition_guesses(session, condition)
-        open_queries = [
-            Query(tuple(condition.env.index(tuple(c)) for c in cells), 0.0, needed - got)
-            for cells, needed, got in session.execute(
-                select(Snippet.cells, Snippet.guesses_needed, Snippet.guesses).where(
-                    Snippet.condition_id == condition.condition_id, Snippet.status == "open"
-                )
-            )
-        ]
-    result = fit_and_train(condition, guesses, version)  # outside any transaction: no lock held
-    left = limit - budget.spent
+        plan = _plan_round(session, condition, strategy=strategy, limit=limit)
+    if isinstance(plan, bool):
+        return plan
+    result = fit_and_train(condition, plan.guesses, version=plan.version)  # outside any transaction: no lock held
+    left = limit - plan.spent
     ranked = candidate_queries(
-        condition.env, result.trained, guesses, result.fit, strategy=strategy, seed=condition.config.seed
+        condition.env, result.trained, plan.guesses, result.fit, strategy=strategy, seed=condition.config.seed
     )
     chosen = within_budget(ranked, min(strategy.round_guesses, left)) if left > 0 else []
-    queries = top_up(open_queries, chosen, strategy=strategy, left=left)
+    queries = top_up(plan.open_queries, chosen, strategy=strategy, left=left)
     with db.transaction() as session:
         # participants with nothing to answer may have been given queries meanwhile (offer_query)
         queries = within_budget(queries, limit - condition_budget(session, condition.condition_id).spent)
-        if reask:
+        if plan.reask:
             if condition_budget(session, condition.condition_id).open_queries:
                 return False  # another process asked again meanwhile
-            _store_queries(session, condition, queries, chosen_by=latest_id, now=utcnow())
+            _store_queries(session, condition, queries, chosen_by=plan.latest_id, now=utcnow())
             return bool(queries)
         taken = session.scalar(
             select(func.count()).where(
-                ModelVersion.condition_id == condition.condition_id, ModelVersion.version >= version
+                ModelVersion.condition_id == condition.condition_id, ModelVersion.version >= plan.version
             )
         )
         if taken:
             return False  # another process wrote this version meanwhile
-        _store_round(session, condition, result, queries, ranked=ranked, response_ids=response_ids, now=utcnow())
+        _store_round(
+            session, condition, result=result, queries=queries, ranked=ranked, response_ids=plan.response_ids,
+            now=utcnow(),
+        )  # fmt: skip
     return True
+
+
+def _plan_round(
+    session: Session, condition: LearnedCondition, *, strategy: LearnedStrategy, limit: int
+) -> _RoundPlan | bool:
+    """The next round's plan, or whether anything changed without one (False: nothing due;
+    the budget spent: the runs are finished)."""
+    # only the columns the decision needs: a version's guesses and table are large
+    latest = session.execute(
+        select(ModelVersion.id, ModelVersion.version, ModelVersion.n_guesses)
+        .where(ModelVersion.condition_id == condition.condition_id)
+        .order_by(ModelVersion.version.desc())
+        .limit(1)
+    ).first()
+    budget = condition_budget(session, condition.condition_id)
+    # the worker asks every pass: count the new guesses before reading any of them
+    new = _counted_guesses(session, condition.condition_id) - (latest.n_guesses if latest else 0)
+    reask = not refit_due(latest=latest, budget=budget, new_guesses=new, every=refit_every(strategy))
+    if reask:
+        if latest is None or budget.open_queries:
+            return False
+        asked = session.scalar(select(func.count()).where(Snippet.chosen_by_version_id == latest.id))
+        if budget.spent >= limit or not asked:
+            return _finish(session, condition.condition_id)
+        # its queries all expired with no new guess: ask again under the same version (no
+        # new version without new guesses)
+    version = latest.version if reask and latest is not None else 0 if latest is None else latest.version + 1
+    guesses, response_ids = condition_guesses(session, condition)
+    return _RoundPlan(
+        version=version,
+        reask=reask,
+        latest_id=latest.id if latest is not None else None,
+        guesses=guesses,
+        response_ids=response_ids,
+        open_queries=_open_queries(session, condition),
+        spent=budget.spent,
+    )
+
+
+def _open_queries(session: Session, condition: LearnedCondition) -> list[Query]:
+    """The condition's queries still open, each with the guesses it still needs."""
+    return [
+        Query(tuple(condition.env.index(tuple(c)) for c in cells), 0.0, needed - got)
+        for cells, needed, got in session.execute(
+            select(Snippet.cells, Snippet.guesses_needed, Snippet.guesses).where(
+                Snippet.condition_id == condition.condition_id, Snippet.status == "open"
+            )
+        )
+    ]
 
 
 def _json_numbers(value: Any) -> Any:
@@ -447,27 +487,39 @@ def _finish(session: Session, condition_id: int) -> bool:
 def _store_round(
     session: Session,
     condition: LearnedCondition,
+    *,
     result: RoundResult,
     queries: list[Query],
-    *,
     ranked: list[Query],
     response_ids: list[int],
     now: datetime,
 ) -> None:
+    """A round's model version, every run trained against it, and the queries it asks."""
+    row = _model_version(condition, result=result, ranked=ranked, response_ids=response_ids, now=now)
+    session.add(row)
+    session.flush()
+    runs = session.scalars(
+        select(Run).where(Run.condition_id == condition.condition_id).order_by(Run.index).with_for_update()
+    ).all()
+    _store_trained_runs(condition, runs, trained=result.trained, version_id=row.id, now=now)
+    _store_queries(session, condition, queries, chosen_by=row.id, now=now)
+
+
+def _model_version(
+    condition: LearnedCondition, *, result: RoundResult, ranked: list[Query], response_ids: list[int], now: datetime
+) -> ModelVersion:
+    """The version row: the fit, the guesses it saw, and how its runs did (their mean λ as the
+    study's people read, and as the fitted model reads)."""
     env, trained, model = condition.env, result.trained, result.fit.model
     model_table = model.table if model is not None else None
     successes = np.asarray(trained.reached, dtype=bool)
     lam = [float(x) for x, ok in zip(trained.legibility, successes, strict=True) if ok]
     model_lam = (
-        [
-            path_legibility(model_table, env.target, g)
-            for g, ok in zip(trained.greedy, successes, strict=True)
-            if ok
-        ]
+        [path_legibility(model_table, env.target, g) for g, ok in zip(trained.greedy, successes, strict=True) if ok]
         if model_table is not None
         else lam
     )
-    row = ModelVersion(
+    return ModelVersion(
         condition_id=condition.condition_id,
         version=result.version,
         family=model.family if model else f"fallback:{condition.policy.fallback_observer}",
@@ -486,32 +538,27 @@ def _store_round(
         mean_model_legibility=float(np.mean(model_lam)) if model_lam else None,
         created_at=now,
     )
-    session.add(row)
-    session.flush()
-    runs = session.scalars(
-        select(Run).where(Run.condition_id == condition.condition_id).order_by(Run.index).with_for_update()
-    ).all()
+
+
+def _store_trained_runs(
+    condition: LearnedCondition, runs: Sequence[Run], *, trained: BatchResult, version_id: int, now: datetime
+) -> None:
+    """Each run's Q-table, steps and greedy trajectory after training against the version."""
+    env, config = condition.env, condition.config
     for run, q, steps, greedy, reached, legibility in zip(
-        runs,
-        trained.q,
-        trained.steps_trained,
-        trained.greedy,
-        trained.reached,
-        trained.legibility,
-        strict=True,
+        runs, trained.q, trained.steps_trained, trained.greedy, trained.reached, trained.legibility, strict=True
     ):
-        learner = StepLearner(env, seed=condition.config.seed, run=run.index, episodes=condition.config.episodes,
+        learner = StepLearner(env, seed=config.seed, run=run.index, episodes=config.episodes,
                               params=condition.params, q=q.copy())  # fmt: skip
-        learner.episode, learner.steps_trained = condition.config.episodes, int(steps)
+        learner.episode, learner.steps_trained = config.episodes, int(steps)
         run.state = learner.to_json()
         run.status = "learning"
-        run.model_version_id = row.id
-        run.episode, run.step, run.steps_trained = condition.config.episodes, 0, int(steps)
+        run.model_version_id = version_id
+        run.episode, run.step, run.steps_trained = config.episodes, 0, int(steps)
         run.final_trajectory = [list(env.cell(int(c))) for c in greedy]
         run.final_reached = bool(reached)
         run.final_legibility = float(legibility) if reached and math.isfinite(legibility) else None
         run.updated_at = now
-    _store_queries(session, condition, queries, chosen_by=row.id, now=now)
 
 
 def run_learned_rounds(db: Database) -> int:
@@ -563,5 +610,5 @@ def replay_condition(
     )
     pairs = version["guesses"]
     guesses = Guesses.of([c for c, _ in pairs], [g for _, g in pairs])
-    result = fit_and_train(learned, guesses, version["version"])
+    result = fit_and_train(learned, guesses, version=version["version"])
     return result.fit.model, result.trained
