@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -104,13 +105,8 @@ def _guesses(
         len(cells_of[sid]) - 1 if pd.isna(k) else int(k)
         for sid, k in zip(responses["snippet"], stop, strict=True)
     ]
-    # What each model says depends only on the prefix shown: compute it once per prefix.
-    utilities: dict[str, dict[tuple[int, int], np.ndarray]] = {m: {} for m in MODELS}
-    for key in set(zip(responses["snippet"], shown_length, strict=True)):
-        shown = cells_of[key[0]][: key[1] + 1]
-        for model in MODELS:
-            utilities[model][key] = goal_utilities(env, shown, model, sigma=sigma)
     keys = list(zip(responses["snippet"], shown_length, strict=True))
+    utilities = _prefix_utilities(env, cells_of=cells_of, keys=keys, sigma=sigma)
     labels = responses["snippet"].map(snippets["label"])
     target = responses["target_goal"].to_numpy(dtype=int)
     status = tables["participants"].set_index("participant")["status"]
@@ -144,6 +140,25 @@ def _guesses(
     )
     for model in MODELS:
         frame[f"features_{model}"] = [utilities[model][k] for k in keys]
+    _add_model_readings(frame, target=target)
+    return frame[[*GUESS_COLUMNS, *(f"features_{m}" for m in MODELS)]]
+
+
+def _prefix_utilities(
+    env: Environment, *, cells_of: dict[Any, list[list[int]]], keys: list[tuple[Any, int]], sigma: float
+) -> dict[str, dict[tuple[Any, int], np.ndarray]]:
+    """Each model's goal utilities of each (snippet, length shown) prefix. What a model says
+    depends only on the prefix shown: computed once per prefix."""
+    utilities: dict[str, dict[tuple[Any, int], np.ndarray]] = {m: {} for m in MODELS}
+    for key in set(keys):
+        shown = cells_of[key[0]][: key[1] + 1]
+        for model in MODELS:
+            utilities[model][key] = goal_utilities(env, shown, model, sigma=sigma)
+    return utilities
+
+
+def _add_model_readings(frame: pd.DataFrame, *, target: np.ndarray) -> None:
+    """P(g*) of the two probabilistic observers and Q-OBS-L's legibility, per guess."""
     rows = np.arange(len(frame))
     if len(frame):
         frame["p_target_Q-OBS-P"] = softmax(np.stack(frame["features_Q-OBS-P"].to_numpy()))[rows, target]
@@ -152,7 +167,6 @@ def _guesses(
     else:
         for column in ("p_target_Q-OBS-P", "p_target_Q-OBS-D", "legibility_Q-OBS-L"):
             frame[column] = pd.Series(dtype=float)
-    return frame[[*GUESS_COLUMNS, *(f"features_{m}" for m in MODELS)]]
 
 
 def _trajectories(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:

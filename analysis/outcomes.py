@@ -21,19 +21,10 @@ OUTCOME_COLUMNS = (
 )  # fmt: skip
 
 
-def learning_outcomes(
-    trajectories: pd.DataFrame, *, baseline: str | None = None, env: Environment | None = None
-) -> pd.DataFrame:
-    """Per condition: success rate, legibility of successful runs, feedback share from
-    people, and the Mann-Whitney test against ``baseline`` (default: the Q-L
-    condition if there is one, else the first condition). With the study's ``env``
-    the summary also says where the trajectories stand against the frontier."""
-    if trajectories.empty:
-        return pd.DataFrame(columns=list(OUTCOME_COLUMNS))
-    conditions = list(dict.fromkeys(trajectories["condition"]))
-    if baseline is None:
-        q_l = trajectories.loc[trajectories["observer"] == "Q-L", "condition"]
-        baseline = str(q_l.iloc[0]) if len(q_l) else conditions[0]
+def _as_sessions(trajectories: pd.DataFrame, *, env: Environment | None) -> pd.DataFrame:
+    """The final trajectories as the core's sessions table (``legibility.experiment``), one
+    session per run, so that one ``summarize`` tests every condition; with ``env``, each
+    trajectory's standing against the frontier."""
     paths = trajectories["trajectory"]
     lengths = [len(p) - 1 if isinstance(p, list) else np.nan for p in paths]
     standing = (
@@ -45,7 +36,7 @@ def learning_outcomes(
         if env is not None
         else [(np.nan, np.nan, np.nan)] * len(paths)
     )  # fmt: skip
-    sessions = pd.DataFrame(
+    return pd.DataFrame(
         {
             "env": env.name if env is not None else "study",
             "algorithm": trajectories["condition"],
@@ -62,6 +53,22 @@ def learning_outcomes(
             "frontier_gap": [s[2] for s in standing],
         }
     )
+
+
+def learning_outcomes(
+    trajectories: pd.DataFrame, *, baseline: str | None = None, env: Environment | None = None
+) -> pd.DataFrame:
+    """Per condition: success rate, legibility of successful runs, feedback share from
+    people, and the Mann-Whitney test against ``baseline`` (default: the Q-L
+    condition if there is one, else the first condition). With the study's ``env``
+    the summary also says where the trajectories stand against the frontier."""
+    if trajectories.empty:
+        return pd.DataFrame(columns=list(OUTCOME_COLUMNS))
+    conditions = list(dict.fromkeys(trajectories["condition"]))
+    if baseline is None:
+        q_l = trajectories.loc[trajectories["observer"] == "Q-L", "condition"]
+        baseline = str(q_l.iloc[0]) if len(q_l) else conditions[0]
+    sessions = _as_sessions(trajectories, env=env)
     summary = summarize(sessions, baseline=baseline).set_index("algorithm")
     by_condition = trajectories.groupby("condition", sort=False)
     observer = by_condition["observer"].first()

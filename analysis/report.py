@@ -86,7 +86,7 @@ def study_slugs(url: str) -> list[str]:
         db.dispose()
 
 
-def _figure(lines: list[str], figure: plt.Figure, out: Path, name: str, caption: str) -> None:
+def _figure(lines: list[str], figure: plt.Figure, *, out: Path, name: str, caption: str) -> None:
     save_figure(figure, out / f"{name}.png")
     plt.close(figure)
     lines += [f"![{caption}]({name}.png)", "", f"(vector: [{name}.svg]({name}.svg))", ""]
@@ -99,11 +99,11 @@ def _model_section(data: StudyData, out: Path, *, include_excluded: bool) -> tup
              MODEL_NOTE.format(cap=MAX_RATIONALITY, tol=FLAT_TOLERANCE, pool=MIN_GROUP, boot=BOOTSTRAP), "",
              markdown_table(models), ""]  # fmt: skip
     res = residuals(guesses, models)
-    _figure(lines, residual_figure(res, models), out, f"{data.slug}-residuals", "per-prefix residuals")
+    _figure(lines, residual_figure(res, models), out=out, name=f"{data.slug}-residuals", caption="per-prefix residuals")
     cal = calibration(data.guesses, include_excluded=include_excluded)
     lines += ["### Calibration", "", "Per bin of the model's P(g*): the share of people naming g* with its "
               "95 % Clopper-Pearson interval (guesses taken as independent) and the bin's count n.", ""]  # fmt: skip
-    _figure(lines, calibration_figure(cal), out, f"{data.slug}-calibration", "calibration")
+    _figure(lines, calibration_figure(cal), out=out, name=f"{data.slug}-calibration", caption="calibration")
     lines += [markdown_table(cal), ""]
     return lines, {"models": models, "residuals": res, "calibration": cal}
 
@@ -128,48 +128,54 @@ def analyze_study(
         lines += section
         numbers |= found
     if data.kind == "judgement" and len(guesses):
-        legib = trajectory_legibility(data)
-        numbers["trajectory_legibility"] = legib
-        if len(legib):
-            rho = spearman(legib["human_legibility"].to_numpy(), legib["model_legibility"].to_numpy())
-            numbers["spearman"] = rho
-            lines += ["### Human legibility of each trajectory", "", markdown_table(legib), "",
-                      f"Spearman rho (human vs model lambda) = {rho.rho:.6g}, p = {rho.p_value:.6g}, "
-                      f"bootstrap 95 % CI [{rho.ci[0]:.6g}, {rho.ci[1]:.6g}], n = {rho.n}", ""]  # fmt: skip
-            _figure(
-                lines,
-                curves_figure(human_curves(data)),
-                out,
-                f"{data.slug}-human-vs-model",
-                "human vs model",
-            )
-        stops = stop_summary(data)
-        if len(stops):
-            numbers["stop"] = stops
-            lines += ["### Stop when you know", "", markdown_table(stops), ""]
+        section, found = _judgement_section(data, out)
+        lines += section
+        numbers |= found
     if data.kind in ("learning", "simulation") and len(data.trajectories):
-        outcomes = learning_outcomes(data.trajectories, env=data.env)
-        numbers["outcomes"] = outcomes
-        lines += ["### Learning outcomes", "", "Final greedy trajectories; legibility over the runs that reach "
-                  f"the target; two-sided Mann-Whitney U against {outcomes['baseline'].iloc[0]}, Holm-adjusted "
-                  "(the figure's marks are from `p_holm`).", "", markdown_table(outcomes), ""]  # fmt: skip
-        bars = outcomes.rename(
-            columns={"condition": "algorithm", "p_value": "p_value_vs_q_l", "p_holm": "p_holm_vs_q_l",
-                     "runs": "sessions"}
-        ).assign(env=data.slug)  # fmt: skip
-        baseline = str(outcomes["baseline"].iloc[0])
-        _figure(
-            lines,
-            legibility_bar_figure(bars, baseline=baseline),
-            out,
-            f"{data.slug}-legibility",
-            "legibility",
-        )
-        if len(data.episodes):
-            _figure(
-                lines, learning_curves_figure(data), out, f"{data.slug}-learning-curves", "learning curves"
-            )
+        section, found = _learning_section(data, out)
+        lines += section
+        numbers |= found
     return lines, numbers
+
+
+def _judgement_section(data: StudyData, out: Path) -> tuple[list[str], dict[str, Any]]:
+    """Each trajectory's legibility as people read it, against the model's, and the stops."""
+    lines: list[str] = []
+    numbers: dict[str, Any] = {}
+    legib = trajectory_legibility(data)
+    numbers["trajectory_legibility"] = legib
+    if len(legib):
+        rho = spearman(legib["human_legibility"].to_numpy(), legib["model_legibility"].to_numpy())
+        numbers["spearman"] = rho
+        lines += ["### Human legibility of each trajectory", "", markdown_table(legib), "",
+                  f"Spearman rho (human vs model lambda) = {rho.rho:.6g}, p = {rho.p_value:.6g}, "
+                  f"bootstrap 95 % CI [{rho.ci[0]:.6g}, {rho.ci[1]:.6g}], n = {rho.n}", ""]  # fmt: skip
+        _figure(lines, curves_figure(human_curves(data)), out=out, name=f"{data.slug}-human-vs-model",
+                caption="human vs model")  # fmt: skip
+    stops = stop_summary(data)
+    if len(stops):
+        numbers["stop"] = stops
+        lines += ["### Stop when you know", "", markdown_table(stops), ""]
+    return lines, numbers
+
+
+def _learning_section(data: StudyData, out: Path) -> tuple[list[str], dict[str, Any]]:
+    """The conditions' final trajectories against the baseline, and their learning curves."""
+    outcomes = learning_outcomes(data.trajectories, env=data.env)
+    lines = ["### Learning outcomes", "", "Final greedy trajectories; legibility over the runs that reach "
+             f"the target; two-sided Mann-Whitney U against {outcomes['baseline'].iloc[0]}, Holm-adjusted "
+             "(the figure's marks are from `p_holm`).", "", markdown_table(outcomes), ""]  # fmt: skip
+    bars = outcomes.rename(
+        columns={"condition": "algorithm", "p_value": "p_value_vs_q_l", "p_holm": "p_holm_vs_q_l",
+                 "runs": "sessions"}
+    ).assign(env=data.slug)  # fmt: skip
+    baseline = str(outcomes["baseline"].iloc[0])
+    _figure(lines, legibility_bar_figure(bars, baseline=baseline), out=out, name=f"{data.slug}-legibility",
+            caption="legibility")  # fmt: skip
+    if len(data.episodes):
+        _figure(lines, learning_curves_figure(data), out=out, name=f"{data.slug}-learning-curves",
+                caption="learning curves")  # fmt: skip
+    return lines, {"outcomes": outcomes}
 
 
 def analyze(

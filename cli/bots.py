@@ -112,7 +112,7 @@ def goal_beliefs(
     return softmax(goal_utilities(env, cells, model, sigma=sigma), rationality).tolist()
 
 
-def choose(task: dict[str, Any], config: BotConfig, rng: random.Random) -> dict[str, Any]:
+def choose(task: dict[str, Any], config: BotConfig, *, rng: random.Random) -> dict[str, Any]:
     """The bot's answer to one task (goal position, confidence, paradata)."""
     stop_step = None
     upto = None
@@ -167,78 +167,106 @@ async def _call(
         delay = min(delay * 2, 2.0)
 
 
-async def run_bot(index: int, config: BotConfig, client: httpx.AsyncClient) -> BotResult:
+async def run_bot(index: int, config: BotConfig, *, client: httpx.AsyncClient) -> BotResult:
     rng = random.Random(f"{config.seed}:{index}")
-    result = BotResult()
     external = f"bot-{config.seed}-{index}-{uuid.UUID(int=rng.getrandbits(128)).hex[:8]}"
+    bot = _Bot(index=index, config=config, client=client, rng=rng, external=external)
     try:
-        joined = await _call(
-            client, "POST", f"/api/v1/studies/{config.study}/participants",
-            json={"consent": True, "PROLIFIC_PID": external, "STUDY_ID": config.study, "SESSION_ID": f"s{index}"},
-            patience=config.patience,
+        await bot.take_part()
+    except _Unreachable as exc:
+        bot.result.status = "unreachable"
+        bot.result.errors.append(str(exc))
+    return bot.result
+
+
+@dataclass(kw_only=True)
+class _Bot:
+    """One simulated participant's attempt: its platform id, its token, how long it waited."""
+
+    index: int
+    config: BotConfig
+    client: httpx.AsyncClient
+    rng: random.Random
+    external: str
+    result: BotResult = field(default_factory=BotResult)
+    headers: dict[str, str] = field(default_factory=dict)
+    waiting_since: float | None = None
+    streak: int = 0
+
+    async def join(self) -> httpx.Response:
+        """Join, or (the same SESSION_ID) resume this attempt."""
+        study = self.config.study
+        return await _call(
+            self.client, "POST", f"/api/v1/studies/{study}/participants",
+            json={"consent": True, "PROLIFIC_PID": self.external, "STUDY_ID": study, "SESSION_ID": f"s{self.index}"},
+            patience=self.config.patience,
         )  # fmt: skip
+
+    async def take_part(self) -> None:
+        """Join, then answer what the server gives until done (or ``max_tasks`` turns)."""
+        joined = await self.join()
         if joined.status_code != 200:
-            result.status = "refused"
-            result.errors.append(joined.text)
-            return result
+            self.result.status = "refused"
+            self.result.errors.append(joined.text)
+            return
         body = joined.json()
-        result.participant_id = body["participant_id"]
-        headers = {"Authorization": f"Bearer {body['token']}"}
-        loop = asyncio.get_running_loop()
-        waiting_since: float | None = None
-        streak = 0
-        for _ in range(config.max_tasks):
+        self.result.participant_id = body["participant_id"]
+        self.headers = {"Authorization": f"Bearer {body['token']}"}
+        for _ in range(self.config.max_tasks):
             got = await _call(
-                client, "GET", "/api/v1/participant/task", headers=headers, patience=config.patience
+                self.client, "GET", "/api/v1/participant/task", headers=self.headers, patience=self.config.patience
             )
             if got.status_code == 401:  # the token is not known: resume this attempt by its SESSION_ID
-                rejoined = await _call(
-                    client, "POST", f"/api/v1/studies/{config.study}/participants",
-                    json={"consent": True, "PROLIFIC_PID": external, "STUDY_ID": config.study,
-                          "SESSION_ID": f"s{index}"}, patience=config.patience,
-                )  # fmt: skip
-                headers = {"Authorization": f"Bearer {rejoined.json()['token']}"}
+                rejoined = await self.join()
+                self.headers = {"Authorization": f"Bearer {rejoined.json()['token']}"}
                 continue
             state = got.json()
-            if state["status"] == "task" and waiting_since is not None:
-                result.longest_wait_s = max(result.longest_wait_s, loop.time() - waiting_since)
-                result.longest_wait_streak = max(result.longest_wait_streak, streak)
-            waiting_since = waiting_since if state["status"] == "wait" else None
-            streak = streak + 1 if state["status"] == "wait" else 0
+            self._time_the_wait(state["status"])
             if state["status"] == "wait":
-                waiting_since = loop.time() if waiting_since is None else waiting_since
-                await asyncio.sleep(min(float(state.get("retry_after", 1.0)), 2.0) * (0.5 + rng.random()))
-                continue
-            if state["status"] == "questionnaire":
-                answers = {q["id"]: (q.get("options") or ["4"])[0] if q["kind"] != "text" else "bot"
-                           for q in state["questions"]}  # fmt: skip
-                await _call(client, "POST", "/api/v1/participant/questionnaire", headers=headers,
-                            json={"answers": answers}, patience=config.patience)  # fmt: skip
-                continue
-            if state["status"] in ("done", "withdrawn"):
-                result.status = state["status"]
-                result.completion_code = state.get("completion_code")
-                result.receipt = state.get("receipt")
-                return result
-            task = state["task"]
-            answer = choose(task, config, rng)
-            if config.time_scale > 0:
-                await asyncio.sleep(answer["response_time_ms"] / 1000 * config.time_scale)
-            response_id = uuid.UUID(int=rng.getrandbits(128)).hex
-            sent = await _call(
-                client, "POST", "/api/v1/participant/responses", headers=headers,
-                json={"response_id": response_id, "task_id": task["id"], **answer}, patience=config.patience,
-            )  # fmt: skip
-            if sent.status_code == 200:
-                result.answered += 1
-                result.acknowledged.append(response_id)
-            elif sent.status_code not in (409, 410):  # a lapsed lease: just ask for the next task
-                result.errors.append(f"{sent.status_code} {sent.text}")
-        result.status = "max_tasks"
-    except _Unreachable as exc:
-        result.status = "unreachable"
-        result.errors.append(str(exc))
-    return result
+                await asyncio.sleep(min(float(state.get("retry_after", 1.0)), 2.0) * (0.5 + self.rng.random()))
+            elif state["status"] == "questionnaire":
+                await self._answer_questionnaire(state["questions"])
+            elif state["status"] in ("done", "withdrawn"):
+                self.result.status = state["status"]
+                self.result.completion_code = state.get("completion_code")
+                self.result.receipt = state.get("receipt")
+                return
+            else:
+                await self._answer(state["task"])
+        self.result.status = "max_tasks"
+
+    def _time_the_wait(self, status: str) -> None:
+        """The longest wait for a task, in seconds and in "wait" answers in a row."""
+        now = asyncio.get_running_loop().time()
+        if status == "task" and self.waiting_since is not None:
+            self.result.longest_wait_s = max(self.result.longest_wait_s, now - self.waiting_since)
+            self.result.longest_wait_streak = max(self.result.longest_wait_streak, self.streak)
+        self.streak = self.streak + 1 if status == "wait" else 0
+        if status != "wait":
+            self.waiting_since = None
+        elif self.waiting_since is None:
+            self.waiting_since = now
+
+    async def _answer_questionnaire(self, questions: list[dict[str, Any]]) -> None:
+        answers = {q["id"]: (q.get("options") or ["4"])[0] if q["kind"] != "text" else "bot" for q in questions}
+        await _call(self.client, "POST", "/api/v1/participant/questionnaire", headers=self.headers,
+                    json={"answers": answers}, patience=self.config.patience)  # fmt: skip
+
+    async def _answer(self, task: dict[str, Any]) -> None:
+        """A guess as the bot's model would make it, resent until the server acknowledges it."""
+        answer = choose(task, self.config, rng=self.rng)
+        if self.config.time_scale > 0:
+            await asyncio.sleep(answer["response_time_ms"] / 1000 * self.config.time_scale)
+        response_id = uuid.UUID(int=self.rng.getrandbits(128)).hex
+        sent = await _call(
+            self.client, "POST", "/api/v1/participant/responses", headers=self.headers,
+            json={"response_id": response_id, "task_id": task["id"], **answer}, patience=self.config.patience,
+        )  # fmt: skip
+        if sent.status_code == 200:
+            self.result.answered += 1
+            self.result.acknowledged.append(response_id)
+        elif sent.status_code not in (409, 410):  # a lapsed lease: just ask for the next task
+            self.result.errors.append(f"{sent.status_code} {sent.text}")
 
 
 async def run_bots_async(config: BotConfig) -> list[BotResult]:
@@ -246,7 +274,7 @@ async def run_bots_async(config: BotConfig) -> list[BotResult]:
         max_connections=max(10, config.participants), max_keepalive_connections=config.participants
     )
     async with httpx.AsyncClient(base_url=config.url, timeout=30.0, limits=limits) as client:
-        return list(await asyncio.gather(*(run_bot(i, config, client) for i in range(config.participants))))
+        return list(await asyncio.gather(*(run_bot(i, config, client=client) for i in range(config.participants))))
 
 
 def run_bots(config: BotConfig) -> list[BotResult]:
