@@ -31,8 +31,7 @@ from server.participants.service import (
     submit_response,
     withdraw,
 )
-from server.studies.schemas import study_config
-from server.studies.service import get_study
+from server.studies.service import public_view
 
 router = APIRouter(prefix="/api/v1", tags=["participant"])
 
@@ -41,26 +40,11 @@ router = APIRouter(prefix="/api/v1", tags=["participant"])
 def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
     """What a participant sees before joining: title, consent and instructions."""
     with db.transaction() as session:
-        study = get_study(session, slug)
-        config = study_config(study)
-        return {
-            "slug": study.slug,
-            "kind": study.kind,
-            "title": config.title,
-            "status": study.status,
-            "consent_text": config.consent_text,
-            "instructions_text": config.instructions_text,
-            "tasks_per_participant": config.tasks_per_participant,
-            "practice": len(config.practice),
-            "ask_confidence": config.ask_confidence,
-            "mode": getattr(config, "mode", "prefix"),
-            "no_consent_url": config.no_consent_url,
-            "animation_step_ms": config.animation_step_ms,
-        }
+        return public_view(session, slug)
 
 
 @router.post("/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409))
-def join_study(slug: str, body: JoinRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+def join_study(slug: str, body: JoinRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
     for the same attempt: the first join's SESSION_ID, or a token of that participation
     in the Authorization header (409 attempt_mismatch otherwise)."""
@@ -94,7 +78,7 @@ async def get_task(db: DatabaseDep, token: TokenDep) -> JSONBytes:
     response_model=Ack,
     responses=errors(400, 401, 403, 404, 409, 410),
 )
-async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> JSONBytes:
+async def post_response(body: ResponseRequest, *, db: DatabaseDep, token: TokenDep) -> JSONBytes:
     """A guess for a task. Resending the same ``response_id`` is harmless."""
 
     def work(session: Session) -> dict[str, Any]:
@@ -104,7 +88,7 @@ async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep)
 
 
 @router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401))
-def post_questionnaire(body: QuestionnaireRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+def post_questionnaire(body: QuestionnaireRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     with db.transaction() as session:
         participant = authenticate(session, token)
         return answer_questionnaire(session, participant=participant, body=body)

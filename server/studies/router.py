@@ -7,14 +7,12 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Path, Query
 from fastapi.responses import JSONResponse
 from fastapi.responses import Response as HttpResponse
-from sqlalchemy import select
 
 from server.api import errors
 from server.dependencies import AdminDep, DatabaseDep
-from server.errors import not_found
 from server.export.schemas import CSV, ZIP
 from server.export.service import export_json, export_zip, payments_table, to_csv
-from server.models import Participant, utcnow
+from server.models import utcnow
 from server.participants.schemas import Withdrawn
 from server.participants.service import withdraw
 from server.runs.schemas import RunDetail
@@ -27,7 +25,15 @@ from server.studies.schemas import (
     StudyStatus,
     StudySummary,
 )
-from server.studies.service import create_study, get_study, list_studies, progress, run_detail, set_status
+from server.studies.service import (
+    create_study,
+    get_study,
+    list_studies,
+    participant_of,
+    progress,
+    run_detail,
+    set_status,
+)
 
 router = APIRouter(prefix="/api/v1/admin", tags=["experimenter"])
 
@@ -41,7 +47,7 @@ class CsvResponse(HttpResponse):
 
 
 @router.post("/studies", status_code=201, response_model=Created, responses=errors(400, 401, 409))
-def post_study(config: Annotated[StudyConfig, Body()], db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+def post_study(config: Annotated[StudyConfig, Body()], *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """Create a study from its JSON config (learning or judgement)."""
     with db.transaction() as session:
         study = create_study(session, config=config, now=utcnow())
@@ -66,33 +72,33 @@ def get_studies(db: DatabaseDep, _: AdminDep) -> list[dict[str, Any]]:
     response_model_exclude_unset=True,
     responses=errors(401, 404),
 )
-def get_progress(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+def get_progress(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """Live progress: participants by status, snippets, each run's episode, step and curve."""
     with db.transaction() as session:
         return progress(session, slug=slug, now=utcnow())
 
 
 @router.get("/studies/{slug}/config", response_model=StoredStudyConfig, responses=errors(401, 404))
-def get_config(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+def get_config(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
         return get_study(session, slug).config
 
 
 @router.post("/studies/{slug}/pause", response_model=StudyStatus, responses=errors(401, 404))
-def pause(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+def pause(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
         return set_status(session, slug=slug, status="paused")
 
 
 @router.post("/studies/{slug}/resume", response_model=StudyStatus, responses=errors(401, 404))
-def resume(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+def resume(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
         return set_status(session, slug=slug, status="active")
 
 
 @router.get("/studies/{slug}/runs/{run_id}", response_model=RunDetail, responses=errors(401, 404))
 def get_run(
-    slug: str, run_id: Annotated[int, Path(ge=1, le=MAX_INT32)], db: DatabaseDep, _: AdminDep
+    slug: str, *, run_id: Annotated[int, Path(ge=1, le=MAX_INT32)], db: DatabaseDep, _: AdminDep
 ) -> dict[str, Any]:
     """A run with its current greedy trajectory."""
     with db.transaction() as session:
@@ -113,6 +119,7 @@ def get_run(
 )
 def get_export(
     slug: str,
+    *,
     db: DatabaseDep,
     _: AdminDep,
     format: Annotated[str, Query(pattern="^(zip|json)$")] = "zip",
@@ -138,7 +145,7 @@ def get_export(
         **errors(401, 404, json_route=False),
     },
 )
-def get_payments(slug: str, db: DatabaseDep, _: AdminDep, include_pilot: bool = False) -> HttpResponse:
+def get_payments(slug: str, *, db: DatabaseDep, _: AdminDep, include_pilot: bool = False) -> HttpResponse:
     """Platform ids, status and completion receipt per participant (CSV), to approve payments."""
     with db.transaction() as session:
         csv = to_csv(payments_table(session, slug=slug, include_pilot=include_pilot))
@@ -156,18 +163,12 @@ def get_payments(slug: str, db: DatabaseDep, _: AdminDep, include_pilot: bool = 
 )
 def withdraw_participant(
     slug: str,
+    *,
     participant_id: Annotated[str, Path(max_length=32, pattern=r"^[A-Za-z0-9_-]+$")],
     db: DatabaseDep,
     _: AdminDep,
 ) -> dict[str, Any]:
     """Withdraw a participant on their request."""
     with db.transaction() as session:
-        study = get_study(session, slug)
-        participant = session.scalars(
-            select(Participant).where(
-                Participant.study_id == study.id, Participant.public_id == participant_id
-            )
-        ).first()
-        if participant is None:
-            raise not_found(f"participant {participant_id!r}")
+        participant = participant_of(session, slug=slug, public_id=participant_id)
         return withdraw(session, participant=participant)

@@ -47,6 +47,37 @@ def get_study(session: Session, slug: str) -> Study:
     return study
 
 
+def participant_of(session: Session, *, slug: str, public_id: str) -> Participant:
+    """A participant of the study by their public id (404 if the study has none such)."""
+    study = get_study(session, slug)
+    participant = session.scalars(
+        select(Participant).where(Participant.study_id == study.id, Participant.public_id == public_id)
+    ).first()
+    if participant is None:
+        raise not_found(f"participant {public_id!r}")
+    return participant
+
+
+def public_view(session: Session, slug: str) -> dict[str, Any]:
+    """What a participant sees before joining: title, consent and instructions."""
+    study = get_study(session, slug)
+    config = study_config(study)
+    return {
+        "slug": study.slug,
+        "kind": study.kind,
+        "title": config.title,
+        "status": study.status,
+        "consent_text": config.consent_text,
+        "instructions_text": config.instructions_text,
+        "tasks_per_participant": config.tasks_per_participant,
+        "practice": len(config.practice),
+        "ask_confidence": config.ask_confidence,
+        "mode": getattr(config, "mode", "prefix"),
+        "no_consent_url": config.no_consent_url,
+        "animation_step_ms": config.animation_step_ms,
+    }
+
+
 def create_study(
     session: Session, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
 ) -> Study:

@@ -85,3 +85,39 @@ def test_no_server_errors_and_no_answer_contradicts_the_schema(live, credential)
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
             failures += fuzz(operation, mode, base=live.base, headers=headers, credential=credential)
     assert not failures, "\n\n".join(failures[:10])
+
+
+def _documented(tmp_path) -> dict:
+    from server.app import create_app
+    from server.settings import Settings
+
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'never-opened.sqlite'}", background_worker=False)
+    return create_app(settings).openapi()
+
+
+def test_every_route_documents_its_answer_and_its_refusals(tmp_path):
+    """Each operation names its success body (a response model or a declared file type) and
+    every refusal its handler can give, each with the one error body; the generated check above
+    only finds what the document claims."""
+    document = _documented(tmp_path)
+    error_body = {"$ref": "#/components/schemas/ErrorBody"}
+    problems = []
+    for path, operations in document["paths"].items():
+        for method, operation in operations.items():
+            name, responses = f"{method.upper()} {path}", operation["responses"]
+            success = [code for code in responses if code.startswith("2")]
+            contents = [responses[code].get("content", {}) for code in success]
+            if not success or not all(c and all(m.get("schema") for m in c.values()) for c in contents):
+                problems.append(f"{name}: no documented body for {success}")
+            expected = {"413", "422", "503"}
+            expected |= {"401"} if "/admin/" in path or path.startswith("/api/v1/participant/") else set()
+            expected |= {"404"} if "{" in path else set()
+            missing = expected - set(responses)
+            if missing:
+                problems.append(f"{name}: refusals {sorted(missing)} undocumented")
+            for code, answer in responses.items():
+                if code.startswith("4") or code.startswith("5"):
+                    if answer.get("content", {}).get("application/json", {}).get("schema") != error_body:
+                        problems.append(f"{name}: {code} is not documented as an ErrorBody")
+    assert not problems, "\n".join(problems)
+    assert len(document["paths"]) >= 12
