@@ -281,7 +281,7 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
         if plan.reask:
             if condition_budget(session, condition.condition_id).open_queries:
                 return False  # another process asked again meanwhile
-            _store_queries(session, condition, queries, chosen_by=plan.latest_id, now=utcnow())
+            _store_queries(session, condition, queries=queries, chosen_by=plan.latest_id, now=utcnow())
             return bool(queries)
         taken = session.scalar(
             select(func.count()).where(
@@ -358,7 +358,7 @@ def _json_numbers(value: Any) -> Any:
 
 
 def _store_queries(
-    session: Session, condition: LearnedCondition, queries: list[Query], *, chosen_by: int | None, now: datetime
+    session: Session, condition: LearnedCondition, *, queries: list[Query], chosen_by: int | None, now: datetime
 ) -> None:
     """Publish queries as learning snippets of the condition (``run_id`` NULL), each for its people."""
     env = condition.env
@@ -457,7 +457,7 @@ def _offer_of_condition(
         if not donors:
             return None, unseen_open
         _give_up_one_guess(session, snippet_id=max(donors)[1], now=now)
-    _store_queries(session, condition, [query], chosen_by=latest.id, now=now)
+    _store_queries(session, condition, queries=[query], chosen_by=latest.id, now=now)
     session.flush()
     snippet = session.scalars(
         select(Snippet).where(Snippet.condition_id == condition.condition_id).order_by(Snippet.id.desc()).limit(1)
@@ -502,7 +502,7 @@ def _store_round(
         select(Run).where(Run.condition_id == condition.condition_id).order_by(Run.index).with_for_update()
     ).all()
     _store_trained_runs(condition, runs, trained=result.trained, version_id=row.id, now=now)
-    _store_queries(session, condition, queries, chosen_by=row.id, now=now)
+    _store_queries(session, condition, queries=queries, chosen_by=row.id, now=now)
 
 
 def _model_version(

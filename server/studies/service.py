@@ -287,7 +287,7 @@ def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
     return out
 
 
-def _recent_answers(session: Session, study: Study, limit: int = 10) -> list[dict[str, Any]]:
+def _recent_answers(session: Session, study: Study, *, limit: int = 10) -> list[dict[str, Any]]:
     rows = session.execute(
         select(Response.created_at, Participant.public_id, Response.kind, Response.correct, Snippet.step)
         .join(Participant, Participant.id == Response.participant_id)
