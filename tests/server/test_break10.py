@@ -1,0 +1,99 @@
+"""break10 (review of issue 10) over real HTTP: a learned-strategy study driven by simulated
+participants against `legibility serve`. Each test states what issue 10 / the README promise
+and fails on the branch as reviewed."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import threading
+import uuid
+from collections import Counter
+
+import httpx
+import pytest
+
+from tests.factories import ADMIN
+from tests.servers import Server, free_port
+
+STUDY = {
+    "kind": "learning", "slug": "b10", "environment": "env2", "episodes": 40, "seed": 3,
+    "tasks_per_participant": 30, "parameters": {"shaping": "cost"},
+    "conditions": [{"name": "L", "observer": "human", "runs": 20, "strategy": "learned", "guess_budget": 100},
+                   {"observer": "Q-OBS-P", "runs": 3}],
+    "human_feedback": {"round_guesses": 10, "guesses_per_query": 2, "max_snippet_cells": 8},
+}  # fmt: skip
+
+
+def _design_reader(task: dict, rng: random.Random) -> int:
+    """DESIGN's inference, rationality 1.5, lapse 0.05 (env2 has no walls: Manhattan distances)."""
+    goals, cells = task["goals"], task["cells"]
+    d = lambda a, b: abs(a[0] - b[0]) + abs(a[1] - b[1])  # noqa: E731
+    if rng.random() < 0.05:
+        return int(rng.choice(goals)["index"])
+    weights = [math.exp(1.5 * (d(cells[0], g["cell"]) - d(cells[-1], g["cell"]))) for g in goals]
+    return int(rng.choices(goals, weights=weights)[0]["index"])
+
+
+def _participant(base: str, index: int, seen: dict[str, list[list[list[int]]]]) -> None:
+    rng = random.Random(index)
+    with httpx.Client(base_url=base, timeout=30) as client:
+        pid = f"b10-{index}"
+        joined = client.post(
+            f"/api/v1/studies/{STUDY['slug']}/participants", json={"consent": True, "PROLIFIC_PID": pid}
+        )
+        headers = {"Authorization": f"Bearer {joined.json()['token']}"}
+        mine: list[list[list[int]]] = []
+        for _ in range(200):
+            state = client.get("/api/v1/participant/task", headers=headers).json()
+            if state["status"] == "wait":
+                threading.Event().wait(min(state["retry_after"], 2.0))
+                continue
+            if state["status"] != "task":
+                break
+            mine.append(state["task"]["cells"])
+            threading.Event().wait(0.2)
+            body = {
+                "response_id": uuid.uuid4().hex,
+                "task_id": state["task"]["id"],
+                "goal": _design_reader(state["task"], rng),
+            }
+            client.post("/api/v1/participant/responses", json=body, headers=headers)
+        seen[pid] = mine
+
+
+@pytest.fixture
+def server(tmp_path):
+    s = Server(f"sqlite:///{tmp_path / 'b10.sqlite'}", free_port())
+    s.start()
+    yield s
+    s.stop()
+
+
+def test_nobody_is_shown_the_same_learned_snippet_twice(server: Server) -> None:
+    """README: "nobody is asked twice about the same cell ... nobody is shown the same snippet
+    twice". Found: 12 people, guesses_per_query 2, round_guesses 10: several were shown the same
+    prefix twice (4-5 repeats per run of this study). ``_NEXT_LEARNING_SNIPPET`` excludes only
+    snippet *rows* the participant was given (``runs.service.not_seen_by``); a later model
+    version republishes a prefix it ranks high as a new row, and the participant who answered
+    the old row is asked again. (``offer_query`` does filter by cell; the open-query path not.)"""
+    created = httpx.post(f"{server.base}/api/v1/admin/studies", json=STUDY, headers=ADMIN, timeout=30)
+    assert created.status_code == 201, created.text
+    seen: dict[str, list[list[list[int]]]] = {}
+    threads = [threading.Thread(target=_participant, args=(server.base, i, seen)) for i in range(12)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sum(len(v) for v in seen.values()) >= 100  # the budget was spent
+    repeats = {
+        pid: [json.loads(k) for k, n in Counter(json.dumps(c) for c in cells).items() if n > 1]
+        for pid, cells in seen.items()
+    }
+    assert not any(repeats.values()), repeats
+    repeated_cells = {
+        pid: [k for k, n in Counter(tuple(c[-1]) for c in cells).items() if n > 1]
+        for pid, cells in seen.items()
+    }
+    assert not any(repeated_cells.values()), repeated_cells
