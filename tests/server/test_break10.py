@@ -97,3 +97,40 @@ def test_nobody_is_shown_the_same_learned_snippet_twice(server: Server) -> None:
         for pid, cells in seen.items()
     }
     assert not any(repeated_cells.values()), repeated_cells
+
+
+def test_export_integer_columns_are_integers_as_the_codebook_says(server: Server) -> None:
+    """The codebook types ``snippets.chosen_by_version``, ``snippets.run``, ``snippets.episode``,
+    ``runs.model_version``, ``feedback.snippet``, ``responses.run`` and ``responses.episode`` as
+    integer. Found: a column with any null (a learned query has no run or episode; an every-step
+    snippet no version) goes through pandas as float, so the export says ``9.0`` / ``54.0``
+    (CSV and JSON alike): a version number 9.0 does not join ``model_versions.version`` 9 in R's
+    or pandas' typed reads of the CSV without a cast, and contradicts the codebook."""
+    study = {**STUDY, "slug": STUDY["slug"], "conditions": [*STUDY["conditions"], {"name": "E", "observer": "human", "runs": 1, "strategy": "every-step"}],
+             "human_feedback": {**STUDY["human_feedback"], "judged_episodes": [0]}}  # fmt: skip
+    created = httpx.post(f"{server.base}/api/v1/admin/studies", json=study, headers=ADMIN, timeout=30)
+    assert created.status_code == 201, created.text
+    seen: dict[str, list[list[list[int]]]] = {}
+    threads = [threading.Thread(target=_participant, args=(server.base, i, seen)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    export = httpx.get(
+        f"{server.base}/api/v1/admin/studies/{study['slug']}/export?format=json", headers=ADMIN, timeout=60
+    ).json()
+    types = {(row["table"], row["column"]): row["type"] for row in export["codebook"]}
+    versions = {row["version"] for row in export["model_versions"]}
+    chosen = {row["chosen_by_version"] for row in export["snippets"]} - {None}
+    assert chosen and chosen <= versions
+    floats = sorted(
+        {
+            (table, column)
+            for table, rows in export.items()
+            if isinstance(rows, list) and table != "codebook"
+            for row in rows
+            for column, value in row.items()
+            if types.get((table, column)) == "integer" and isinstance(value, float)
+        }
+    )
+    assert not floats, floats
