@@ -134,3 +134,20 @@ def test_export_integer_columns_are_integers_as_the_codebook_says(server: Server
         }
     )
     assert not floats, floats
+
+
+def test_cross_field_errors_name_the_field_in_errors_too(server: Server) -> None:
+    """A learned condition without a budget is refused with 422 and the message names
+    ``conditions[0].guess_budget``, but ``errors[0].field`` says ``body`` (model validators),
+    while field-level refusals (e.g. ``guess_budget: 0``) put the field there. The dashboard or
+    a script that highlights ``errors[].field`` cannot point at the offending field."""
+    config = {
+        **STUDY,
+        "slug": "b10-bad",
+        "conditions": [{"observer": "human", "runs": 2, "strategy": "learned"}],
+    }
+    refused = httpx.post(f"{server.base}/api/v1/admin/studies", json=config, headers=ADMIN, timeout=30)
+    assert refused.status_code == 422
+    body = refused.json()
+    assert "conditions[0].guess_budget" in body["message"]
+    assert body["errors"][0]["field"] == "conditions[0].guess_budget", body
