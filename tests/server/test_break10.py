@@ -14,7 +14,7 @@ from collections import Counter
 import httpx
 import pytest
 
-from tests.factories import ADMIN
+from tests.factories import ADMIN, create
 from tests.servers import Server, free_port
 
 STUDY = {
@@ -151,3 +151,49 @@ def test_cross_field_errors_name_the_field_in_errors_too(server: Server) -> None
     body = refused.json()
     assert "conditions[0].guess_budget" in body["message"]
     assert body["errors"][0]["field"] == "conditions[0].guess_budget", body
+
+
+def test_a_query_that_gives_up_a_guess_while_it_is_leased_still_resolves(app_client) -> None:
+    """Seen over real HTTP (PostgreSQL, ``--workers 2``, 10 ``legibility bots``, env2, 50 runs,
+    budget 200, guesses_per_query 3): the study never finished. One query stayed ``open`` with
+    guesses 2 = guesses_needed 2 and three answered assignments; its third answer was stored
+    with ``counted`` false; ``advance_condition`` waits for open queries forever, so the 50 runs
+    stayed "learning" and 5 participants were told to wait indefinitely.
+
+    The interleaving: ``offer_query`` reads the open queries without a lock (``free`` = needed -
+    guesses - leases = 1), another participant then leases that query's last guess, and
+    ``_give_up_one_guess`` takes the guess away anyway (it checks the lease only to decide
+    whether to resolve). The leased answer then finds guesses == needed, is not counted, and
+    nothing ever resolves the query. Here the interleaving is replayed step by step: the give-up
+    that the racing offer makes is called where the race makes it."""
+    from sqlalchemy import select
+
+    from server.models import Response, Run, Snippet, utcnow
+    from server.runs.learned import _give_up_one_guess
+    from server.runs.worker import run_once
+    from tests.factories import Participant as P
+
+    config = {**STUDY, "slug": "b10-race", "environment": "env1", "episodes": 20,
+              "conditions": [{"observer": "human", "runs": 3, "strategy": "learned", "guess_budget": 3}],
+              "human_feedback": {"round_guesses": 3, "guesses_per_query": 3}}  # fmt: skip
+    create(app_client, config)
+    db = app_client.app.state.db
+    run_once(db)  # version 0 and its query for 3 people
+    people = [P(app_client, "b10-race") for _ in range(3)]
+    tasks = [p.task() for p in people]
+    assert len({t["task"]["cells"].__repr__() for t in tasks}) == 1  # the one query, leased thrice
+    for p, t in zip(people[:2], tasks[:2], strict=True):
+        assert p.answer(t).status_code == 200
+    with db.transaction() as session:
+        snippet_id = session.scalars(select(Snippet.id).where(Snippet.status == "open")).one()
+        _give_up_one_guess(session, snippet_id=snippet_id, now=utcnow())  # the racing offer's give-up
+    assert people[2].answer(tasks[2]).status_code == 200  # acknowledged
+    for _ in range(5):
+        run_once(db)
+    with db.transaction() as session:
+        snippet = session.get(Snippet, snippet_id)
+        counted = session.scalars(select(Response.counted).where(Response.snippet_id == snippet_id)).all()
+        runs = session.scalars(select(Run.status)).all()
+    assert snippet.status == "resolved", (snippet.status, snippet.guesses, snippet.guesses_needed)
+    assert set(runs) == {"done"}
+    assert sum(counted) == snippet.guesses_needed
