@@ -83,3 +83,26 @@ def test_logit_features_are_identifiable_in_env1() -> None:
     moves = [i for i in range(env.n_cells) if env.goal_distances[i].min() >= 0]
     contrasts = (features[moves, 1:, :] - features[moves, :1, :]).reshape(-1, features.shape[2])
     assert np.linalg.matrix_rank(contrasts) == features.shape[2]
+
+
+def _every_step_curve(max_cells: int) -> list[dict]:
+    from tests.factories import run_cli
+
+    proc = run_cli("plan", "--env", "env1", "--runs", "3", "--episodes", "5", "--budget", "20",
+                   "--every-step-budgets", "300", "--max-snippet-cells", str(max_cells), "--json")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    import json
+
+    plan = json.loads(proc.stdout)
+    return next(s["curve"] for s in plan["strategies"] if s["strategy"] == "every-step")
+
+
+def test_plan_every_step_strategy_asks_only_readable_snippets() -> None:
+    """Issue 10 item 5: snippets shown are at most ``max_snippet_cells`` cells, show the agent
+    moving and never end on a goal, "in both strategies" (the server's every-step loop applies
+    ``is_readable_prefix``). ``legibility plan``'s every-step curve does not: its planner
+    (``planning.plan_every_step``) charges one guess for each of a run's first budget/runs steps
+    whatever the prefix, so ``--max-snippet-cells 2`` and ``20`` give the same curve (999 and
+    4,741 guesses in the runs above), and the every-step curve the researcher compares against
+    counts guesses about 100-cell prefixes, standing still, and prefixes on a goal."""
+    assert _every_step_curve(2) != _every_step_curve(20)
