@@ -437,7 +437,7 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--fallback", choices=list(ALGORITHMS), default="Q-OBS-P", help="observer before any guess")
     p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
                    help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
-    p.add_argument("--target", type=float, help="mean λ to reach (default: the fallback observer's, less 0.02)")
+    p.add_argument("--target", type=float, help="mean λ to reach (default: the best the learned strategy reaches on its budget, less 0.02)")
     p.add_argument("--shaping", choices=["paper", "cost"], default="paper",
                    help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
     p.add_argument("--tasks-per-participant", type=int, default=20)

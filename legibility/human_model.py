@@ -22,7 +22,8 @@ The family is chosen by held-out log-likelihood (K-fold, fixed folds).
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -114,6 +115,23 @@ def boltzmann_table(env: Environment, rationality: float, lapse: float) -> np.nd
     return result
 
 
+@functools.cache
+def identifiable_features(env: Environment) -> tuple[int, ...]:
+    """The :data:`LOGIT_FEATURES` (indices, in order) whose weights this environment can tell
+    apart. A logit sees only differences between goals, so a feature whose goal contrasts are
+    a combination of earlier ones' is the same regressor (in env1 both goals are equally far
+    from the start, so straight-line progress is proximity plus a constant): it is left out,
+    its weight 0, instead of splitting one weight between two names."""
+    features = goal_features(env)
+    reachable = [q for q in range(env.n_cells) if (env.goal_distances[q] >= 0).all()]
+    contrasts = (features[reachable, 1:, :] - features[reachable, :1, :]).reshape(-1, features.shape[2])
+    kept: list[int] = []
+    for k in range(features.shape[2]):
+        if np.linalg.matrix_rank(contrasts[:, [*kept, k]]) > len(kept):
+            kept.append(k)
+    return tuple(kept)
+
+
 def logit_table(env: Environment, weights: np.ndarray) -> np.ndarray:
     """P(g | prefix at q) of the logit family with these feature weights, ``[n_cells, G]``."""
     result: np.ndarray = special.softmax(goal_features(env) @ np.asarray(weights, dtype=float), axis=1)
@@ -156,73 +174,98 @@ class _LapseProfile:
     n: np.ndarray
     n_goals: int
 
+    def nll(self, rationality: float, lapse: float) -> float:
+        """The negative log-likelihood at this rationality and lapse."""
+        a = special.softmax(rationality * self.progress + self.log_prior, axis=1)[self.answered]
+        return -float(np.dot(self.n, np.log(a + lapse * (1.0 / self.n_goals - a))))
+
     def __call__(self, rationality: float) -> tuple[float, float]:
         """The lapse that maximises the likelihood at this rationality, and the NLL there.
 
         The log-likelihood sum n log(a + lapse b), a = p, b = 1/G - p, is concave in
         the lapse: its maximum on [0, MAX_LAPSE] is a bound or the root of the
-        (decreasing) derivative, found by safeguarded Newton steps.
+        (decreasing) derivative, found by Brent's method on the bracket. (Newton steps
+        from inside stall where a cell's p is tiny: the curvature there is huge.)
         """
         a = special.softmax(rationality * self.progress + self.log_prior, axis=1)[self.answered]
         b = 1.0 / self.n_goals - a
         n = self.n
 
         def slope(e: float) -> float:
-            return float(np.dot(n, b / (a + e * b)))
+            with np.errstate(divide="ignore"):
+                return float(np.dot(n, b / (a + e * b)))
 
-        if slope(0.0) <= 0:
-            lapse = 0.0
+        # a cell where p underflows to 0 makes the slope at 0 infinite: bracket from just above
+        low = 0.0 if math.isfinite(slope(0.0)) else 1e-15
+        if slope(low) <= 0:
+            lapse = low
         elif slope(MAX_LAPSE) >= 0:
             lapse = MAX_LAPSE
         else:
-            low, high, lapse = 0.0, MAX_LAPSE, 0.05
-            for _ in range(60):
-                d = slope(lapse)
-                low, high = (lapse, high) if d > 0 else (low, lapse)
-                step = lapse + d / float(np.dot(n, (b / (a + lapse * b)) ** 2))
-                lapse = step if low < step < high else 0.5 * (low + high)
-                if high - low < 1e-12 or abs(d) < 1e-12:
-                    break
+            lapse = float(optimize.brentq(slope, low, MAX_LAPSE, xtol=1e-14, rtol=1e-12, maxiter=200))
         return lapse, -float(np.dot(n, np.log(a + lapse * b)))
 
 
-def fit_boltzmann(env: Environment, guesses: Guesses) -> FittedModel:
-    """Maximum-likelihood rationality and lapse (bounded), with the rationality's
-    95 % profile-likelihood interval."""
+#: The rationalities the profile is first evaluated at (then refined between neighbours).
+_RATIONALITY_GRID = np.concatenate([[0.0], np.geomspace(0.02, MAX_RATIONALITY, 36)])
+#: chi2(1) 95 % quantile: a profile-likelihood interval is where 2 (NLL - min) stays below it.
+_CHI2_1_95 = 3.841458820694124
+
+
+def _minimise_over_rationality(nll: Callable[[float], float]) -> tuple[float, float]:
+    """The rationality minimising ``nll`` (a grid, then bounded Brent between the best point's
+    neighbours), and the minimum."""
+    grid = _RATIONALITY_GRID
+    values = np.array([nll(b) for b in grid])
+    i = int(np.argmin(values))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    res = optimize.minimize_scalar(nll, bounds=(lo, hi), method="bounded", options={"xatol": 1e-7})
+    return (float(res.x), float(res.fun)) if res.fun <= values[i] else (float(grid[i]), float(values[i]))
+
+
+def fit_boltzmann(env: Environment, guesses: Guesses, *, intervals: bool = True) -> FittedModel:
+    """Maximum-likelihood rationality and lapse (bounded), each with its 95 % profile-likelihood
+    interval (the other parameter maximised out; none with ``intervals=False``)."""
     counts = guesses.counts(env.n_cells, env.n_goals)
     seen = counts.sum(axis=1) > 0
     counts = counts[seen]
     progress, log_prior = _design_utilities(env)
     best_lapse = _LapseProfile(progress[seen], log_prior, counts > 0, counts[counts > 0], env.n_goals)
-    grid = np.concatenate([[0.0], np.geomspace(0.02, MAX_RATIONALITY, 36)])
-    profile = np.array([best_lapse(b)[1] for b in grid])
-    i = int(np.argmin(profile))
-    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
-    res = optimize.minimize_scalar(
-        lambda b: best_lapse(b)[1], bounds=(lo, hi), method="bounded", options={"xatol": 1e-7}
-    )
-    rationality = float(res.x) if res.fun <= profile[i] else float(grid[i])
+    rationality, _ = _minimise_over_rationality(lambda b: best_lapse(b)[1])
     lapse, nll = best_lapse(rationality)
-    low, high = _profile_interval(best_lapse, rationality=rationality, nll=nll)
+    if not intervals:
+        table = boltzmann_table(env, rationality, lapse)
+        return FittedModel("boltzmann", {"rationality": rationality, "lapse": lapse}, {}, -nll, len(guesses), table)
+    bounds = {
+        "rationality": _profile_interval(
+            lambda b: best_lapse(b)[1], estimate=rationality, nll=nll, bounds=(0.0, MAX_RATIONALITY)
+        ),
+        "lapse": _profile_interval(
+            lambda e: _minimise_over_rationality(lambda b: best_lapse.nll(b, e))[1],
+            estimate=lapse, nll=nll, bounds=(0.0, MAX_LAPSE),
+        ),
+    }  # fmt: skip
     table = boltzmann_table(env, rationality, lapse)
-    return FittedModel(
-        "boltzmann", {"rationality": rationality, "lapse": lapse}, {"rationality": (low, high)},
-        -nll, len(guesses), table,
-    )  # fmt: skip
+    return FittedModel("boltzmann", {"rationality": rationality, "lapse": lapse}, bounds, -nll, len(guesses), table)
 
 
-def _profile_interval(best_lapse: _LapseProfile, *, rationality: float, nll: float) -> tuple[float, float]:
-    """The rationality's 95 % profile-likelihood interval (NaN where it runs into the bound)."""
-    threshold = nll + 0.5 * 3.841458820694124  # chi2(1) 95 %
+def _profile_interval(
+    profile: Callable[[float], float], *, estimate: float, nll: float, bounds: tuple[float, float]
+) -> tuple[float, float]:
+    """A parameter's 95 % profile-likelihood interval: where ``profile`` (the NLL with the other
+    parameter maximised out) stays within chi2(1)/2 of the minimum ``nll``. The lower bound of
+    the parameter is a real one (an interval may start there); NaN where the interval runs into
+    the upper search bound."""
+    threshold = nll + 0.5 * _CHI2_1_95
 
     def crossing(a: float, b: float) -> float:
-        if (best_lapse(a)[1] - threshold) * (best_lapse(b)[1] - threshold) > 0:
+        if (profile(a) - threshold) * (profile(b) - threshold) > 0:
             return float("nan")  # the interval runs into the bound
-        return float(optimize.brentq(lambda x: best_lapse(x)[1] - threshold, a, b, xtol=1e-6))
+        return float(optimize.brentq(lambda x: profile(x) - threshold, a, b, xtol=1e-6))
 
-    low = 0.0 if best_lapse(0.0)[1] <= threshold else crossing(0.0, rationality)
-    high = crossing(rationality, MAX_RATIONALITY)
-    return low, high
+    low_bound, high_bound = bounds
+    low = low_bound if profile(low_bound) <= threshold else crossing(low_bound, estimate)
+    return low, crossing(estimate, high_bound)
 
 
 def fit_logit(env: Environment, guesses: Guesses, *, penalty: float = LOGIT_PENALTY) -> FittedModel:
@@ -230,7 +273,8 @@ def fit_logit(env: Environment, guesses: Guesses, *, penalty: float = LOGIT_PENA
     exact Hessian: the objective is convex), with Wald intervals."""
     counts = guesses.counts(env.n_cells, env.n_goals)
     seen = counts.sum(axis=1) > 0
-    counts, features = counts[seen], goal_features(env)[seen]
+    kept = list(identifiable_features(env))
+    counts, features = counts[seen], goal_features(env)[seen][:, :, kept]
     total = counts.sum(axis=1)
 
     def probabilities(w: np.ndarray) -> np.ndarray:
@@ -253,24 +297,27 @@ def fit_logit(env: Environment, guesses: Guesses, *, penalty: float = LOGIT_PENA
         result: np.ndarray = np.einsum("q,qkl->kl", total, second) + penalty * np.eye(len(w))
         return result
 
-    w = optimize.minimize(
-        objective, np.zeros(len(LOGIT_FEATURES)), jac=True, hess=hessian, method="trust-exact"
-    ).x
+    w = optimize.minimize(objective, np.zeros(len(kept)), jac=True, hess=hessian, method="trust-exact").x
     se = np.sqrt(np.diag(np.linalg.pinv(hessian(w))))
-    table = logit_table(env, w)
+    weights = np.zeros(len(LOGIT_FEATURES))
+    weights[kept] = w
+    table = logit_table(env, weights)
+    names = [LOGIT_FEATURES[k] for k in kept]
     return FittedModel(
         "logit",
-        {name: float(v) for name, v in zip(LOGIT_FEATURES, w, strict=True)},
-        {name: (float(v - 1.96 * s), float(v + 1.96 * s)) for name, v, s in zip(LOGIT_FEATURES, w, se, strict=True)},
+        {name: float(v) for name, v in zip(names, w, strict=True)},
+        {name: (float(v - 1.96 * s), float(v + 1.96 * s)) for name, v, s in zip(names, w, se, strict=True)},
         log_likelihood_of(table, guesses),
         len(guesses),
         table,
     )  # fmt: skip
 
 
-def fit(env: Environment, guesses: Guesses, family: Family) -> FittedModel:
+def fit(env: Environment, guesses: Guesses, family: Family, *, intervals: bool = True) -> FittedModel:
+    """The family's fit; ``intervals=False`` leaves the Boltzmann profile intervals out (the
+    bootstrap needs only the tables)."""
     if family == "boltzmann":
-        return fit_boltzmann(env, guesses)
+        return fit_boltzmann(env, guesses, intervals=intervals)
     if family == "logit":
         return fit_logit(env, guesses)
     raise ValueError(f"family: unknown {family!r}; choose from {', '.join(FAMILIES)}")
@@ -296,7 +343,7 @@ def held_out_log_likelihood(
     for k in range(min(folds, n)):
         test = order[k::folds]
         train = np.setdiff1d(order, test)
-        model = fit(env, guesses.take(train), family)
+        model = fit(env, guesses.take(train), family, intervals=False)
         total += log_likelihood_of(model.table, guesses.take(test))
     return total / n
 
@@ -330,7 +377,10 @@ def bootstrap_target_tables(
     rng = np.random.default_rng(np.random.SeedSequence(seed))
     n = len(guesses)
     return np.stack(
-        [fit(env, guesses.take(rng.integers(0, n, n)), family).target_table(env) for _ in range(replicates)]
+        [
+            fit(env, guesses.take(rng.integers(0, n, n)), family, intervals=False).target_table(env)
+            for _ in range(replicates)
+        ]
     )
 
 

@@ -441,10 +441,13 @@ def plan_every_step(
     seed: int = 0,
     fallback_observer: str = "Q-OBS-P",
     params: LearningParameters | None = None,
+    max_snippet_cells: int = 20,
 ) -> list[CurvePoint]:
-    """The paper's per-step strategy on a budget: each run's first ``budget // runs``
-    steps are judged by one simulated person (O-hat 1 if they name the target, else 0),
-    the rest by the fallback observer. One point per budget.
+    """The paper's per-step strategy on a budget, as the server runs it: each run's steps are
+    judged by one simulated person each (O-hat 1 if they name the target, else 0) while the
+    run's ``budget // runs`` guesses last, but only where the prefix is readable
+    (:func:`is_readable_prefix`); the fallback observer answers the other steps, and all the
+    steps after the guesses run out. One point per budget.
     """
     params = params or LearningParameters()
     truth = population.table(env)
@@ -456,12 +459,17 @@ def plan_every_step(
         for run in range(runs):
             rng = np.random.default_rng(np.random.SeedSequence([seed, run, 0x57E9]))
             learner = StepLearner(env, seed=seed, run=run, episodes=episodes, params=params)
-            while not learner.done and learner.steps_trained < per_run:
+            asked = 0
+            while not learner.done and asked < per_run:
                 snippet = learner.propose()
                 assert snippet is not None
+                if not is_readable_prefix(env, snippet.indices, max_snippet_cells=max_snippet_cells):
+                    learner.feedback(learner.model_feedback(fallback))
+                    continue
                 guess = int(rng.choice(env.n_goals, p=truth[snippet.indices[-1]]))
                 learner.feedback(1.0 if guess == env.target else 0.0)
-                spent += 1
+                asked += 1
+            spent += asked
             learner.train(fallback)
             rollout = learner.greedy()
             paths.append(np.array([env.index(c) for c in rollout.cells]))
@@ -517,9 +525,10 @@ def plan_study(
 ) -> StudyPlan:
     """Legibility reached against guesses spent, per strategy, and what reaching a target costs.
 
-    The default target is the fallback observer's own mean lambda (read by the
-    population) less :data:`NON_INFERIORITY_MARGIN`: "as legible as the
-    model-trained runs", within the margin of the budget check.
+    The default target is the best mean lambda (read by the population) the learned
+    strategy reaches on its budget, less :data:`NON_INFERIORITY_MARGIN`: the guesses that
+    get within the budget check's margin of what the whole budget buys. (The fallback's own
+    lambda would be met at 0 guesses by construction.)
     """
     params = params or LearningParameters()
     learned = plan_learned(env, population, strategy, runs=runs, episodes=episodes, seed=seed, params=params)
@@ -527,11 +536,11 @@ def plan_study(
     baseline = learned_curve[0]  # round 0: the fallback observer, no guesses yet
     every = plan_every_step(
         env, population, budgets=every_step_budgets, runs=runs, episodes=episodes, seed=seed,
-        fallback_observer=strategy.fallback_observer, params=params,
+        fallback_observer=strategy.fallback_observer, params=params, max_snippet_cells=strategy.max_snippet_cells,
     )  # fmt: skip
-    target = (
-        baseline.mean_legibility - NON_INFERIORITY_MARGIN if target_legibility is None else target_legibility
-    )
+    reached = [p.mean_legibility for p in learned_curve if np.isfinite(p.mean_legibility)]
+    best = max(reached) if reached else baseline.mean_legibility
+    target = best - NON_INFERIORITY_MARGIN if target_legibility is None else target_legibility
     curves = []
     for name, curve in (("learned", learned_curve), ("every-step", [baseline, *every])):
         guesses, people = _to_target(curve, target, tasks_per_participant)  # 0: the fallback suffices

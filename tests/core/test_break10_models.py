@@ -11,15 +11,18 @@ import numpy as np
 import pytest
 from scipy import special
 
-from legibility.environment import get_preset
+from legibility.environment import Environment, get_preset
 from legibility.human_model import (
     MAX_LAPSE,
     MAX_RATIONALITY,
     Guesses,
+    LOGIT_FEATURES,
     _design_utilities,
     boltzmann_table,
     fit_boltzmann,
+    fit_logit,
     goal_features,
+    identifiable_features,
 )
 
 CHI2_95 = 0.5 * 3.841458820694124
@@ -37,9 +40,9 @@ def _profile_nll(env, guesses: Guesses, rationality: float) -> float:
     return float(nll.min())
 
 
-def _design_readers(seed: int, n: int = 300) -> tuple[object, Guesses]:
-    """n guesses of DESIGN readers (rationality 1.5, lapse 0.05) at random non-goal cells of env2."""
-    env = get_preset("env2")
+def _design_readers(seed: int, n: int = 300, env_name: str = "env2") -> tuple[Environment, Guesses]:
+    """n guesses of DESIGN readers (rationality 1.5, lapse 0.05) at random non-goal cells."""
+    env = get_preset(env_name)
     cells = [i for i in range(env.n_cells) if env.cell(i) not in env.goals and i != env.start_index]
     table = boltzmann_table(env, 1.5, 0.05)
     rng = np.random.default_rng(seed)
@@ -72,17 +75,26 @@ def test_boltzmann_interval_ends_are_where_the_profile_likelihood_crosses(seed: 
             )
 
 
-def test_logit_features_are_identifiable_in_env1() -> None:
+def test_the_logit_fits_only_the_weights_an_environment_can_tell_apart() -> None:
     """A multinomial logit only sees differences between goals. In env1 the two goals are
     equally far (straight line) from the start, so ``straight_progress`` = ``proximity`` +
-    a constant common to both goals: the two columns are the same regressor. The fit then
-    reports two weights equal to 1e-14 (e.g. -0.2671164249965866 and -0.2671164249965934 in a
-    study run over HTTP) with two wide Wald intervals, for what is one parameter."""
+    a constant common to both goals: the same regressor. The fit leaves it out (weight 0)
+    instead of reporting two equal weights with two wide intervals for one parameter; the
+    weights it keeps are identifiable (their contrasts have full rank)."""
     env = get_preset("env1")
-    features = goal_features(env)
+    kept = identifiable_features(env)
+    features = goal_features(env)[:, :, list(kept)]
     moves = [i for i in range(env.n_cells) if env.goal_distances[i].min() >= 0]
-    contrasts = (features[moves, 1:, :] - features[moves, :1, :]).reshape(-1, features.shape[2])
-    assert np.linalg.matrix_rank(contrasts) == features.shape[2]
+    contrasts = (features[moves, 1:, :] - features[moves, :1, :]).reshape(-1, len(kept))
+    assert np.linalg.matrix_rank(contrasts) == len(kept) == len(LOGIT_FEATURES) - 1
+    assert "straight_progress" not in [LOGIT_FEATURES[k] for k in kept]
+    _, guesses = _design_readers(0, env_name="env1")
+    model = fit_logit(env, guesses)
+    assert list(model.parameters) == [LOGIT_FEATURES[k] for k in kept] == list(model.intervals)
+    for low, high in model.intervals.values():
+        assert high - low < 5  # identified: no flat direction left
+    # every goal of env2 is at its own distance from the start: all four weights are kept
+    assert identifiable_features(get_preset("env2")) == tuple(range(len(LOGIT_FEATURES)))
 
 
 def _every_step_curve(max_cells: int) -> list[dict]:
@@ -106,3 +118,27 @@ def test_plan_every_step_strategy_asks_only_readable_snippets() -> None:
     4,741 guesses in the runs above), and the every-step curve the researcher compares against
     counts guesses about 100-cell prefixes, standing still, and prefixes on a goal."""
     assert _every_step_curve(2) != _every_step_curve(20)
+
+
+def test_the_lapse_has_its_profile_interval_too() -> None:
+    """Issue 10 item 7 shows every parameter with its interval: the lapse's 95 % profile
+    interval (rationality maximised out) ends where the profile crosses, and covers the true
+    0.05 about 95 % of the time."""
+    covered = 0
+    for seed in range(20):
+        env, guesses = _design_readers(seed)
+        model = fit_boltzmann(env, guesses)
+        low, high = model.intervals["lapse"]
+        assert 0.0 <= low <= model.parameters["lapse"] <= high <= MAX_LAPSE
+        covered += low <= 0.05 <= high
+        if seed < 3 and low > 0:
+            counts = guesses.counts(env.n_cells, env.n_goals)
+            progress, log_prior = _design_utilities(env)
+            p = special.softmax(
+                np.linspace(0, MAX_RATIONALITY, 20001)[:, None, None] * progress[None] + log_prior[None, None, :], axis=2
+            )
+            table = (1 - low) * p + low / env.n_goals
+            with np.errstate(divide="ignore"):
+                profile = float((-(counts[None] * np.log(table)).sum(axis=(1, 2))).min())
+            assert profile + model.log_likelihood == pytest.approx(CHI2_95, abs=0.1)
+    assert covered >= 17, covered

@@ -66,11 +66,20 @@ def test_boltzmann_fit_recovers_known_parameters(rationality, lapse):
 
 
 def test_logit_gradient_and_recovery():
-    env = get_preset("env1")
     weights = np.array([0.8, 1.2, -0.3, 0.5])
+    env = get_preset("env2")  # every goal at its own straight-line distance: all four identified
     guesses = sample_guesses(env, logit_table(env, weights), 4000, seed=3)
     model = fit_logit(env, guesses, penalty=1e-6)
     for name, true in zip(("progress", "proximity", "straight_progress", "heading"), weights, strict=True):
+        low, high = model.intervals[name]
+        assert low < true < high, name
+    # env1: straight-line progress is proximity plus a constant, so only their sum is identified
+    # and the fit reports it under proximity
+    env = get_preset("env1")
+    guesses = sample_guesses(env, logit_table(env, weights), 4000, seed=3)
+    model = fit_logit(env, guesses, penalty=1e-6)
+    assert "straight_progress" not in model.parameters
+    for name, true in (("progress", 0.8), ("proximity", 1.2 - 0.3), ("heading", 0.5)):
         low, high = model.intervals[name]
         assert low < true < high, name
 
