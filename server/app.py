@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import re
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from pathlib import Path
@@ -172,15 +173,21 @@ async def _api_error(_request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(status_code=exc.status, content={"error": exc.error, "message": exc.message, **exc.extra})
 
 
+#: A check's message that starts with the place it is about: ``conditions[0].guess_budget: ...``.
+_NAMED_FIELD = re.compile(r"^([A-Za-z_]\w*(?:\[\d+\])*(?:\.[A-Za-z_]\w*(?:\[\d+\])*)*): ")
+
+
 def _field_errors(exc: RequestValidationError) -> list[dict[str, str]]:
     """Each invalid field by its place in the body (``practice[0].path``) and what is wrong."""
     errors = []
     for err in exc.errors():
         msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
         field = _field(tuple(err.get("loc", ())))
-        if field != "body" and msg.startswith(field):
-            # the check named the exact place already (e.g. "practice[0].path[1]: ...")
-            field, _, msg = msg.partition(": ")
+        named = _NAMED_FIELD.match(msg)
+        if named and (field == "body" or msg.startswith(field)):
+            # the check named the exact place already (e.g. "practice[0].path[1]: ..."); a
+            # model-level check (location "body") names it only there
+            field, msg = named.group(1), msg[named.end() :]
         errors.append({"field": field, "message": msg})
     return errors
 

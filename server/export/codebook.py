@@ -153,7 +153,7 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("family", "string", "boltzmann (DESIGN's inference with rationality and lapse), logit (a "
                "multinomial logit on the prefix's cell) or fallback:<observer>"),
         Column("parameters", "json", "The fitted parameters by name"),
-        Column("intervals", "json", "95 % intervals by name (boltzmann rationality: profile likelihood; logit: "
+        Column("intervals", "json", "95 % intervals by name (boltzmann rationality and lapse: profile likelihood; logit: "
                "Wald); null at an end that runs into the search bound (unbounded)"),
         Column("held_out", "json", "Per family: mean 5-fold held-out log-likelihood per guess (the selection)"),
         Column("log_likelihood", "number", "Log-likelihood of the guesses it was fitted to"),

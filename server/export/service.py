@@ -107,7 +107,16 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         ],
     }
     _known_answer_counts(rows)
-    return {name: pd.DataFrame(rows[name], columns=columns) for name, columns in TABLES.items()}
+    return {name: _typed(name, pd.DataFrame(rows[name], columns=columns)) for name, columns in TABLES.items()}
+
+
+def _typed(table: str, frame: pd.DataFrame) -> pd.DataFrame:
+    """The codebook's integer columns as nullable integers: a column with an empty cell (a
+    learned query has no run) would otherwise be float, and ``9.0`` joins no version 9."""
+    for column in CODEBOOK[table]:
+        if column.type == "integer":
+            frame[column.name] = frame[column.name].astype("Int64")
+    return frame
 
 
 def _run_rows(session: Session, records: _Records) -> list[list[Any]]:

@@ -454,9 +454,9 @@ def _offer_of_condition(
         return None, unseen_open  # a lease on a query they have not seen may lapse
     if condition_budget(session, condition.condition_id).spent >= (condition.policy.guess_budget or 0):
         donors = [(free, sid) for sid, cells, free in open_rows if free > 0 and env.index(tuple(cells[-1])) in seen]
-        if not donors:
+        # the freest first; each is checked again under its row lock (a lease may have come since)
+        if not any(_give_up_one_guess(session, snippet_id=sid, now=now) for _, sid in sorted(donors, reverse=True)):
             return None, unseen_open
-        _give_up_one_guess(session, snippet_id=max(donors)[1], now=now)
     _store_queries(session, condition, queries=[query], chosen_by=latest.id, now=now)
     session.flush()
     snippet = session.scalars(
@@ -465,15 +465,20 @@ def _offer_of_condition(
     return snippet, True
 
 
-def _give_up_one_guess(session: Session, *, snippet_id: int, now: datetime) -> None:
-    """An open query asks one person fewer (it resolves if that was the last one it waited for)."""
+def _give_up_one_guess(session: Session, *, snippet_id: int, now: datetime) -> bool:
+    """An open query asks one person fewer, if it still waits for one nobody holds a lease for
+    (checked under the row lock, which leasing and answering take too); it resolves if that
+    was the last one it waited for. False if it had no such guess left to give."""
     snippet = session.scalars(
         select(Snippet).where(Snippet.id == snippet_id).with_for_update().execution_options(populate_existing=True)
     ).one()
+    leased = int(session.scalar(select(active_leases(now)).where(Snippet.id == snippet_id)) or 0)
+    if snippet.status != "open" or snippet.guesses + leased >= snippet.guesses_needed:
+        return False
     snippet.guesses_needed -= 1
-    leased = session.scalar(select(active_leases(now)).where(Snippet.id == snippet_id))
     if snippet.guesses >= snippet.guesses_needed and not leased:
         resolve_snippet(session, snippet=snippet, now=now)
+    return True
 
 
 def _finish(session: Session, condition_id: int) -> bool:
