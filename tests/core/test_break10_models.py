@@ -13,10 +13,10 @@ from scipy import special
 
 from legibility.environment import Environment, get_preset
 from legibility.human_model import (
+    LOGIT_FEATURES,
     MAX_LAPSE,
     MAX_RATIONALITY,
     Guesses,
-    LOGIT_FEATURES,
     _design_utilities,
     boltzmann_table,
     fit_boltzmann,
