@@ -116,8 +116,8 @@ def test_every_route_documents_its_answer_and_its_refusals(tmp_path):
             if missing:
                 problems.append(f"{name}: refusals {sorted(missing)} undocumented")
             for code, answer in responses.items():
-                if code.startswith("4") or code.startswith("5"):
-                    if answer.get("content", {}).get("application/json", {}).get("schema") != error_body:
-                        problems.append(f"{name}: {code} is not documented as an ErrorBody")
+                schema = answer.get("content", {}).get("application/json", {}).get("schema")
+                if code[0] in "45" and schema != error_body:
+                    problems.append(f"{name}: {code} is not documented as an ErrorBody")
     assert not problems, "\n".join(problems)
     assert len(document["paths"]) >= 12

@@ -218,136 +218,165 @@ async function sendAnswers() {
 }
 
 // ----------------------------------------------------------------------- task
+const TASK_KINDS = { practice: "Practice round: you will see the right answer.", attention: "", learning: "", judgement: "" };
+
+// One snippet on screen: the agent's steps play, the participant names a goal (in stop mode
+// after stopping), perhaps a confidence, and the answer goes to the outbox. `t` is its state.
 function runTask(task) {
   return new Promise((resolve) => {
     show("task");
-    const kinds = { practice: "Practice round: you will see the right answer.", attention: "", learning: "", judgement: "" };
-    $("task-kind").textContent = kinds[task.kind] || "";
+    $("task-kind").textContent = TASK_KINDS[task.kind] || "";
     $("feedback").textContent = "";
     $("confidence").hidden = true;
-    const stopMode = task.mode === "stop";
-    const shownAt = new Date().toISOString();
-    let focusLost = false;
-    const onBlur = () => { focusLost = true; };
-    window.addEventListener("blur", onBlur);
-    document.addEventListener("visibilitychange", onBlur);
-    let chosen = null;
-    let animationEnd = null;
-    let stopStep = null;
-    let stopTimeMs = null;
-    let started = performance.now();
-    let controller = null;
-    let answered = false;
-
-    const choose = (goalIndex) => {
-      if (answered || chosen !== null || (stopMode && stopStep === null) || animationEnd === null) return;
-      chosen = goalIndex;
-      for (const button of $("choices").querySelectorAll("button")) button.setAttribute("aria-pressed", String(Number(button.dataset.goal) === goalIndex));
-      if (task.ask_confidence) {
-        $("confidence").hidden = false;
-        $("confidence-buttons").querySelector("button").focus({ preventScroll: true });
-      } else submit(null);
+    const t = {
+      task, resolve, stopMode: task.mode === "stop", shownAt: new Date().toISOString(), focus: watchFocus(),
+      chosen: null, animationEnd: null, stopStep: null, stopTimeMs: null, started: performance.now(),
+      controller: null, answered: false,
     };
-    const drawing = drawGrid($("grid"), task.grid, task.goals, { onGoal: choose });
-    const choiceBar = $("choices");
-    choiceBar.replaceChildren();
-    task.goals.forEach((goal, i) => {
-      const button = document.createElement("button");
-      button.type = "button";
-      button.dataset.goal = goal.index;
-      button.className = "goal-button";
-      // a disc of the goal's colour beside its number, as on the grid (text stays dark on white)
-      const swatch = document.createElement("span");
-      swatch.className = "swatch";
-      swatch.style.setProperty("--goal-colour", goal.colour);
-      button.append(swatch, `Goal ${i + 1}`);
-      button.setAttribute("aria-label", `Goal ${i + 1}`);
-      button.onclick = () => choose(goal.index);
-      choiceBar.appendChild(button);
-    });
-    const confidenceBar = $("confidence-buttons");
-    confidenceBar.replaceChildren();
-    for (let c = 1; c <= 7; c++) {
-      const button = document.createElement("button");
-      button.type = "button";
-      button.textContent = String(c);
-      button.setAttribute("aria-label", `Confidence ${c} of 7`);
-      button.onclick = () => submit(c);
-      confidenceBar.appendChild(button);
-    }
-    const setChoicesEnabled = (enabled) => {
-      for (const button of choiceBar.querySelectorAll("button")) button.disabled = !enabled;
-    };
-
-    const play = () => {
-      started = performance.now();
-      setChoicesEnabled(stopMode ? stopStep !== null : false);
-      // After a stop, a replay shows the steps up to the stop again.
-      const cells = stopStep === null ? task.cells : task.cells.slice(0, stopStep + 1);
-      controller = animate(drawing, cells, stepMs);
-      controller.done.then((k) => {
-        if (animationEnd === null) animationEnd = performance.now();
-        if (stopMode && stopStep === null) {
-          stopStep = k; stopTimeMs = performance.now() - started;
-          $("stop").hidden = true; $("replay").hidden = false;
-        }
-        setChoicesEnabled(!answered);
-        if (!answered && chosen === null) choiceBar.querySelector("button").focus({ preventScroll: true });
-      });
-    };
-    $("replay").onclick = () => { if (controller) controller.stop(); play(); };
-    $("replay").hidden = stopMode;
-    $("stop").hidden = !stopMode;
-    $("stop").onclick = () => { if (controller && stopStep === null) controller.stop(); };
-
-    const onKey = (event) => {
-      if (answered) return;
-      if (stopMode && event.key === " " && stopStep === null) { event.preventDefault(); controller.stop(); return; }
-      const n = Number(event.key);
-      if (!Number.isInteger(n) || n < 1) return;
-      if (chosen !== null && task.ask_confidence && n <= 7) { submit(n); return; }
-      if (chosen === null && n <= task.goals.length) choose(task.goals[n - 1].index);
-    };
-    document.addEventListener("keydown", onKey);
-
-    const submit = async (confidence) => {
-      if (answered || chosen === null) return;
-      answered = true;
-      $("notice").textContent = "";
-      setChoicesEnabled(false);
-      for (const button of confidenceBar.querySelectorAll("button")) button.disabled = true;
-      document.removeEventListener("keydown", onKey);
-      window.removeEventListener("blur", onBlur);
-      document.removeEventListener("visibilitychange", onBlur);
-      const item = {
-        response_id: newResponseId(),
-        task_id: task.id,
-        goal: chosen,
-        response_time_ms: Math.round(performance.now() - animationEnd),
-        client_shown_at: shownAt,
-        client_answered_at: new Date().toISOString(),
-        focus_lost: focusLost,
-      };
-      if (confidence !== null) item.confidence = confidence;
-      if (stopMode) { item.stop_step = stopStep; item.stop_time_ms = Math.round(stopTimeMs); }
-      outbox.add(item);
-      if (task.kind === "practice") {
-        const feedback = {
-          ...flushHandlers,
-          onAck: (_item, ack) => {
-            if (!ack) return;
-            const right = task.goals.findIndex((g) => g.index === ack.answer) + 1;
-            $("feedback").textContent = ack.correct ? "Correct!" : `Not quite: the agent was heading to goal ${right}.`;
-            drawing.goalNodes[right - 1].classList.add("highlight");
-          },
-        };
-        try { await outbox.flush(auth, feedback); } catch { /* the main loop reports it */ }
-        await sleep(1500);
-      }
-      resolve();
-    };
-    play();
+    t.choose = (goalIndex) => chooseGoal(t, goalIndex);
+    t.submit = (confidence) => submitAnswer(t, confidence);
+    t.drawing = drawGrid($("grid"), task.grid, task.goals, { onGoal: t.choose });
+    t.choiceBar = goalButtons(task.goals, t.choose);
+    t.confidenceBar = confidenceButtons(t.submit);
+    $("replay").onclick = () => { if (t.controller) t.controller.stop(); play(t); };
+    $("replay").hidden = t.stopMode;
+    $("stop").hidden = !t.stopMode;
+    $("stop").onclick = () => { if (t.controller && t.stopStep === null) t.controller.stop(); };
+    t.onKey = (event) => taskKey(t, event);
+    document.addEventListener("keydown", t.onKey);
+    play(t);
   });
+}
+
+// Whether the page lost focus while the snippet was shown (paradata).
+function watchFocus() {
+  const focus = { lost: false };
+  const onBlur = () => { focus.lost = true; };
+  window.addEventListener("blur", onBlur);
+  document.addEventListener("visibilitychange", onBlur);
+  focus.stop = () => {
+    window.removeEventListener("blur", onBlur);
+    document.removeEventListener("visibilitychange", onBlur);
+  };
+  return focus;
+}
+
+function goalButtons(goals, choose) {
+  const choiceBar = $("choices");
+  choiceBar.replaceChildren();
+  goals.forEach((goal, i) => {
+    const button = document.createElement("button");
+    button.type = "button";
+    button.dataset.goal = goal.index;
+    button.className = "goal-button";
+    // a disc of the goal's colour beside its number, as on the grid (text stays dark on white)
+    const swatch = document.createElement("span");
+    swatch.className = "swatch";
+    swatch.style.setProperty("--goal-colour", goal.colour);
+    button.append(swatch, `Goal ${i + 1}`);
+    button.setAttribute("aria-label", `Goal ${i + 1}`);
+    button.onclick = () => choose(goal.index);
+    choiceBar.appendChild(button);
+  });
+  return choiceBar;
+}
+
+function confidenceButtons(submit) {
+  const confidenceBar = $("confidence-buttons");
+  confidenceBar.replaceChildren();
+  for (let c = 1; c <= 7; c++) {
+    const button = document.createElement("button");
+    button.type = "button";
+    button.textContent = String(c);
+    button.setAttribute("aria-label", `Confidence ${c} of 7`);
+    button.onclick = () => submit(c);
+    confidenceBar.appendChild(button);
+  }
+  return confidenceBar;
+}
+
+function setChoicesEnabled(t, enabled) {
+  for (const button of t.choiceBar.querySelectorAll("button")) button.disabled = !enabled;
+}
+
+// Play the agent's steps (after a stop, a replay shows the steps up to the stop again).
+function play(t) {
+  t.started = performance.now();
+  setChoicesEnabled(t, t.stopMode ? t.stopStep !== null : false);
+  const cells = t.stopStep === null ? t.task.cells : t.task.cells.slice(0, t.stopStep + 1);
+  t.controller = animate(t.drawing, cells, stepMs);
+  t.controller.done.then((k) => {
+    if (t.animationEnd === null) t.animationEnd = performance.now();
+    if (t.stopMode && t.stopStep === null) {
+      t.stopStep = k; t.stopTimeMs = performance.now() - t.started;
+      $("stop").hidden = true; $("replay").hidden = false;
+    }
+    setChoicesEnabled(t, !t.answered);
+    if (!t.answered && t.chosen === null) t.choiceBar.querySelector("button").focus({ preventScroll: true });
+  });
+}
+
+function chooseGoal(t, goalIndex) {
+  if (t.answered || t.chosen !== null || (t.stopMode && t.stopStep === null) || t.animationEnd === null) return;
+  t.chosen = goalIndex;
+  for (const button of t.choiceBar.querySelectorAll("button")) button.setAttribute("aria-pressed", String(Number(button.dataset.goal) === goalIndex));
+  if (t.task.ask_confidence) {
+    $("confidence").hidden = false;
+    t.confidenceBar.querySelector("button").focus({ preventScroll: true });
+  } else t.submit(null);
+}
+
+// Keys: space stops (stop mode); a digit names a goal, then (if asked) the confidence.
+function taskKey(t, event) {
+  if (t.answered) return;
+  if (t.stopMode && event.key === " " && t.stopStep === null) { event.preventDefault(); t.controller.stop(); return; }
+  const n = Number(event.key);
+  if (!Number.isInteger(n) || n < 1) return;
+  if (t.chosen !== null && t.task.ask_confidence && n <= 7) { t.submit(n); return; }
+  if (t.chosen === null && n <= t.task.goals.length) t.choose(t.task.goals[n - 1].index);
+}
+
+async function submitAnswer(t, confidence) {
+  if (t.answered || t.chosen === null) return;
+  t.answered = true;
+  $("notice").textContent = "";
+  setChoicesEnabled(t, false);
+  for (const button of t.confidenceBar.querySelectorAll("button")) button.disabled = true;
+  document.removeEventListener("keydown", t.onKey);
+  t.focus.stop();
+  outbox.add(answerItem(t, confidence));
+  if (t.task.kind === "practice") await practiceFeedback(t.task, t.drawing);
+  t.resolve();
+}
+
+function answerItem(t, confidence) {
+  const item = {
+    response_id: newResponseId(),
+    task_id: t.task.id,
+    goal: t.chosen,
+    response_time_ms: Math.round(performance.now() - t.animationEnd),
+    client_shown_at: t.shownAt,
+    client_answered_at: new Date().toISOString(),
+    focus_lost: t.focus.lost,
+  };
+  if (confidence !== null) item.confidence = confidence;
+  if (t.stopMode) { item.stop_step = t.stopStep; item.stop_time_ms = Math.round(t.stopTimeMs); }
+  return item;
+}
+
+// A practice answer is sent at once, and the right goal shown for a moment.
+async function practiceFeedback(task, drawing) {
+  const feedback = {
+    ...flushHandlers,
+    onAck: (_item, ack) => {
+      if (!ack) return;
+      const right = task.goals.findIndex((g) => g.index === ack.answer) + 1;
+      $("feedback").textContent = ack.correct ? "Correct!" : `Not quite: the agent was heading to goal ${right}.`;
+      drawing.goalNodes[right - 1].classList.add("highlight");
+    },
+  };
+  try { await outbox.flush(auth, feedback); } catch { /* the main loop reports it */ }
+  await sleep(1500);
 }
 
 // -------------------------------------------------------------- questionnaire
