@@ -161,22 +161,6 @@ def within_budget(ranked: Sequence[Query], budget: int) -> list[Query]:
     return out
 
 
-def choose_queries(
-    *,
-    candidates: dict[int, tuple[int, ...]],
-    uncertainty: np.ndarray,
-    importance: np.ndarray,
-    budget: int,
-    per_query: int,
-) -> list[Query]:
-    """The candidates with the highest uncertainty x importance, ``per_query`` guesses each,
-    within ``budget`` guesses (the last query may get fewer)."""
-    ranked = rank_queries(
-        candidates=candidates, uncertainty=uncertainty, importance=importance, per_query=per_query
-    )
-    return within_budget(ranked, budget)
-
-
 # ----------------------------------------------------------------- strategy
 @dataclass(frozen=True, kw_only=True)
 class LearnedStrategy:

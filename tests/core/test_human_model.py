@@ -22,12 +22,13 @@ from legibility.parameters import LearningParameters
 from legibility.planning import (
     LearnedStrategy,
     Population,
-    choose_queries,
     nearest_goal_table,
     path_legibility,
     plan_learned,
+    rank_queries,
     readable_prefixes,
     train_condition,
+    within_budget,
 )
 
 #: Where DESIGN's inference and a nearest-goal reader disagree (the learned-observer issue).
@@ -119,8 +120,8 @@ def test_queries_ranked_by_uncertainty_times_importance_within_budget():
     candidates = {1: (0, 1), 2: (0, 2), 3: (0, 3), 4: (0, 4)}
     uncertainty = np.array([0.0, 0.1, 0.4, 0.2, 0.3])
     importance = np.array([0.0, 10.0, 1.0, 5.0, 0.0])
-    queries = choose_queries(candidates=candidates, uncertainty=uncertainty, importance=importance,
-                             budget=7, per_query=3)  # fmt: skip
+    ranked = rank_queries(candidates=candidates, uncertainty=uncertainty, importance=importance, per_query=3)
+    queries = within_budget(ranked, 7)
     assert [q.cell for q in queries] == [1, 3, 2]  # scores 1.0, 1.0 (tie: lower cell first), 0.4
     assert [q.guesses for q in queries] == [3, 3, 1]
     assert 4 not in [q.cell for q in queries]  # no importance, never asked
