@@ -128,11 +128,32 @@ def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
     call is one family of tests: summarise each shaping form on its own.
     """
     out = []
-    ok_all = sessions[sessions["reached"]]
+    standing = _standing(sessions[sessions["reached"]])
+    no_standing = dict.fromkeys(("mean_length", "shortest_share", "mean_frontier_gap"), float("nan"))
+    for env_name, frame in sessions.groupby("env", sort=False):
+        samples = {
+            alg: g.loc[g["reached"], "legibility"].to_numpy()
+            for alg, g in frame.groupby("algorithm", sort=False)
+        }
+        tests = compare_to_baseline(samples, baseline=baseline)
+        for alg, g in frame.groupby("algorithm", sort=False):
+            test = tests.loc[alg] if alg in tests.index else None
+            out.append(
+                {
+                    "env": env_name,
+                    "algorithm": alg,
+                    **_legibility_row(samples[alg], sessions=len(g), test=test),
+                    **{k: float(v) for k, v in standing.get((env_name, alg), no_standing).items()},
+                }
+            )
+    return pd.DataFrame(out, columns=list(SUMMARY_COLUMNS))
+
+
+def _standing(ok_all: pd.DataFrame) -> dict[Any, dict[str, float]]:
+    """Where the successful trajectories stand, for every (env, algorithm) in one groupby."""
     if "shortest_length" not in ok_all:  # sessions without their standing (legibility.frontier)
         ok_all = ok_all.assign(shortest_length=np.nan, frontier_gap=np.nan)
-    # where the successful trajectories stand, for every (env, algorithm) in one groupby
-    standing = (
+    standing: dict[Any, dict[str, float]] = (
         ok_all.assign(at_shortest=ok_all["trajectory_length"] == ok_all["shortest_length"])
         .groupby(["env", "algorithm"], sort=False)
         .agg(
@@ -142,34 +163,24 @@ def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
         )
         .to_dict("index")
     )
-    no_standing = dict.fromkeys(("mean_length", "shortest_share", "mean_frontier_gap"), float("nan"))
-    for env_name, frame in sessions.groupby("env", sort=False):
-        samples = {
-            alg: g.loc[g["reached"], "legibility"].to_numpy()
-            for alg, g in frame.groupby("algorithm", sort=False)
-        }
-        tests = compare_to_baseline(samples, baseline=baseline)
-        for alg, g in frame.groupby("algorithm", sort=False):
-            x = samples[alg]
-            test = tests.loc[alg] if alg in tests.index else None
-            out.append(
-                {
-                    "env": env_name,
-                    "algorithm": alg,
-                    "sessions": len(g),
-                    "successes": len(x),
-                    "success_rate": len(x) / len(g),
-                    "mean_legibility": float(np.mean(x)) if len(x) else float("nan"),
-                    "sem": float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan"),
-                    "median_legibility": float(np.median(x)) if len(x) else float("nan"),
-                    "u_statistic": float(test["u_statistic"]) if test is not None else float("nan"),
-                    "p_value_vs_q_l": float(test["p_value"]) if test is not None else float("nan"),
-                    "p_holm_vs_q_l": float(test["p_holm"]) if test is not None else float("nan"),
-                    "rank_biserial": float(test["rank_biserial"]) if test is not None else float("nan"),
-                    **{k: float(v) for k, v in standing.get((env_name, alg), no_standing).items()},
-                }
-            )
-    return pd.DataFrame(out, columns=list(SUMMARY_COLUMNS))
+    return standing
+
+
+def _legibility_row(x: np.ndarray, *, sessions: int, test: Any) -> dict[str, Any]:
+    """Success, legibility over the successful sessions ``x``, and the test against the baseline."""
+    nan = float("nan")
+    return {
+        "sessions": sessions,
+        "successes": len(x),
+        "success_rate": len(x) / sessions,
+        "mean_legibility": float(np.mean(x)) if len(x) else nan,
+        "sem": float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else nan,
+        "median_legibility": float(np.median(x)) if len(x) else nan,
+        "u_statistic": float(test["u_statistic"]) if test is not None else nan,
+        "p_value_vs_q_l": float(test["p_value"]) if test is not None else nan,
+        "p_holm_vs_q_l": float(test["p_holm"]) if test is not None else nan,
+        "rank_biserial": float(test["rank_biserial"]) if test is not None else nan,
+    }
 
 
 def paper_protocol(
