@@ -437,6 +437,13 @@ def compare_models(
             "note": [f.note for f in fits],
         }
     )
+    _rank_by_aic(frame, models=list(models), tied=tied)
+    return frame.sort_values(["rank", "aic"], kind="stable")[list(COMPARISON_COLUMNS)].reset_index(drop=True)
+
+
+def _rank_by_aic(frame: pd.DataFrame, *, models: list[str], tied: dict[str, list[str]]) -> None:
+    """Akaike weights and ranks (tied models rank as the best of their group); a model whose
+    absolute fit is rejected says so in its note."""
     rejected = frame["gof_p_bootstrap"] < 0.05
     frame.loc[rejected, "note"] = [
         "; ".join(filter(None, ["absolute fit rejected (bootstrap p < 0.05): the model does not describe "
@@ -449,9 +456,8 @@ def compare_models(
     group_aic = frame["aic"].copy()
     for i, m in enumerate(models):
         for other in tied[m]:
-            group_aic[i] = min(group_aic[i], frame.loc[list(models).index(other), "aic"])
+            group_aic[i] = min(group_aic[i], frame.loc[models.index(other), "aic"])
     frame["rank"] = group_aic.rank(method="min").astype(int)
-    return frame.sort_values(["rank", "aic"], kind="stable")[list(COMPARISON_COLUMNS)].reset_index(drop=True)
 
 
 def calibration(

@@ -264,8 +264,25 @@ def _plan_json(plan: Any) -> dict[str, Any]:
     }
 
 
-def cmd_plan(args: argparse.Namespace) -> None:
+def _check_plan_arguments(args: argparse.Namespace) -> None:
     from legibility.human_model import MAX_RATIONALITY
+
+    checks = {
+        "--runs": args.runs >= 1, "--episodes": args.episodes >= 1, "--budget": args.budget >= 1,
+        "--round-guesses": args.round_guesses >= 1, "--guesses-per-query": args.guesses_per_query >= 1,
+        "--max-snippet-cells": args.max_snippet_cells >= 2, "--lapse": 0 <= args.lapse <= 1,
+        "--rationality": 0 <= args.rationality <= MAX_RATIONALITY,
+        "--nearest-share": 0 <= args.nearest_share <= 1,
+        "--target": args.target is None or 0 <= args.target <= 1,
+        "--tasks-per-participant": args.tasks_per_participant >= 1,
+        "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets),
+    }  # fmt: skip
+    for flag, ok in checks.items():
+        if not ok:
+            raise CliError(f"{flag}: out of range")
+
+
+def cmd_plan(args: argparse.Namespace) -> None:
     from legibility.parameters import LearningParameters
     from legibility.planning import LearnedStrategy, Population, plan_study
 
@@ -278,19 +295,7 @@ def cmd_plan(args: argparse.Namespace) -> None:
             guess_budget=args.budget, round_guesses=args.round_guesses, guesses_per_query=args.guesses_per_query,
             max_snippet_cells=args.max_snippet_cells, fallback_observer=args.fallback,
         )  # fmt: skip
-        checks = {
-            "--runs": args.runs >= 1, "--episodes": args.episodes >= 1, "--budget": args.budget >= 1,
-            "--round-guesses": args.round_guesses >= 1, "--guesses-per-query": args.guesses_per_query >= 1,
-            "--max-snippet-cells": args.max_snippet_cells >= 2, "--lapse": 0 <= args.lapse <= 1,
-            "--rationality": 0 <= args.rationality <= MAX_RATIONALITY,
-            "--nearest-share": 0 <= args.nearest_share <= 1,
-            "--target": args.target is None or 0 <= args.target <= 1,
-            "--tasks-per-participant": args.tasks_per_participant >= 1,
-            "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets),
-        }  # fmt: skip
-        for flag, ok in checks.items():
-            if not ok:
-                raise CliError(f"{flag}: out of range")
+        _check_plan_arguments(args)
         plan = plan_study(
             env, population, strategy=strategy, every_step_budgets=args.every_step_budgets, runs=args.runs,
             episodes=args.episodes, seed=args.seed, target_legibility=args.target,
