@@ -133,6 +133,9 @@ class Snippet(Base):
     trajectory: Mapped[list[Any] | None]
     """Judgement snippets: the whole trajectory this is a prefix of."""
     prefix_key: Mapped[str] = mapped_column(String(64), index=True)
+    query_cell: Mapped[int | None]
+    """A learned query: the (local index of the) cell its prefix ends on, the cell it asks
+    about; nobody is asked twice about one cell of a condition."""
     target_goal: Mapped[int]
     """Index in the environment's goals of the right answer (never sent to participants)."""
     guesses_needed: Mapped[int] = mapped_column(default=1)

@@ -368,7 +368,7 @@ def _store_queries(
         session.add(
             Snippet(
                 study_id=condition.study_id, run_id=None, condition_id=condition.condition_id, kind="learning",
-                episode=None, step=len(cells) - 1, cells=cells, prefix_key=prefix_key(env, cells),
+                episode=None, step=len(cells) - 1, cells=cells, prefix_key=prefix_key(env, cells), query_cell=query.cell,
                 target_goal=env.target, guesses_needed=query.guesses, query_score=query.score,
                 chosen_by_version_id=chosen_by, created_at=now,
                 deadline_at=now + timedelta(seconds=deadline) if deadline else None,
