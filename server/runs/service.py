@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, bindparam, exists, func, insert, select
-from sqlalchemy.orm import Session
+from sqlalchemy import and_, bindparam, exists, func, insert, or_, select
+from sqlalchemy.orm import Session, aliased
 
 from legibility.environment import Environment
 from legibility.learner import Snippet as LearnerSnippet
@@ -304,8 +304,17 @@ def lease_active(now: Any) -> Any:
 
 
 def not_seen_by(participant_id: Any) -> Any:
-    """A snippet this participant was never given."""
-    return ~exists().where(Assignment.snippet_id == Snippet.id, Assignment.participant_id == participant_id)
+    """A snippet this participant was never given, nor (a learned query) another query of its
+    condition about the same cell: a later model version may ask about a cell again, of others."""
+    asked = aliased(Snippet)
+    same_cell = exists().where(
+        Assignment.participant_id == participant_id,
+        Assignment.snippet_id == asked.id,
+        asked.condition_id == Snippet.condition_id,
+        asked.query_cell == Snippet.query_cell,
+    )
+    given = exists().where(Assignment.snippet_id == Snippet.id, Assignment.participant_id == participant_id)
+    return and_(~given, or_(Snippet.query_cell.is_(None), ~same_cell))
 
 
 def active_leases(now: Any) -> Any:
