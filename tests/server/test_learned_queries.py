@@ -1,6 +1,7 @@
-"""break10 (review of issue 10) over real HTTP: a learned-strategy study driven by simulated
-participants against `legibility serve`. Each test states what issue 10 / the README promise
-and fails on the branch as reviewed."""
+"""A learned-strategy study driven by simulated participants against `legibility serve`, as a
+reviewer checks it: nobody asked twice about a cell, a query that gives up a guess still
+resolves, integer export columns, field names in refusals. (Written by an independent review of
+issue 10; each failed before its fix.)"""
 
 from __future__ import annotations
 

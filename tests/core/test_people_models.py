@@ -1,7 +1,7 @@
-"""break10 (review of issue 10): problems found in the fitted models of people's goal inference.
-
-Each test here fails on the branch as reviewed; it states the behaviour issue 10 asks for.
-"""
+"""The models of people's goal inference, as a reviewer checks them: profile intervals that
+end where the profile crosses (and cover), identifiable logit weights, and the planner's
+every-step strategy under the snippet rules. (Written by an independent review of issue 10;
+each failed before its fix.)"""
 
 from __future__ import annotations
 
