@@ -61,7 +61,7 @@ def load_study(url: str, slug: str) -> StudyData:
     require_database(url)
     db = Database(url)
     try:
-        with db.transaction() as session:
+        with db.read() as session:
             study = session.scalars(select(Study).where(Study.slug == slug)).one()
             config = study_config(study)
             env = config.env()

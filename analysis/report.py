@@ -78,7 +78,7 @@ def study_slugs(url: str) -> list[str]:
     require_database(url)
     db = Database(url)
     try:
-        with db.transaction() as session:
+        with db.read() as session:
             return list(session.scalars(select(Study.slug).order_by(Study.id)))
     except (OperationalError, ProgrammingError) as exc:  # e.g. no studies table
         raise MissingDatabase(f"{url} is not a study database ({exc.orig})") from None

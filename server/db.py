@@ -7,6 +7,12 @@ Within one process a lock additionally queues SQLite writers, so that they
 wait on each other in order instead of in SQLite's sleeping busy handler;
 correctness never depends on it.
 
+Read-only work (exports, the dashboard's polling, analysis) uses
+``Database.read()``: on SQLite a deferred ``BEGIN`` that reads one WAL
+snapshot and takes neither lock, on PostgreSQL a ``READ ONLY`` transaction;
+it is always rolled back, so it can never write. A long read therefore never
+holds up a participant's answer.
+
 A transaction begins and ends inside one function call (``db.run(work)``
 in the route), never across a FastAPI dependency with ``yield``: those run
 their enter and exit code in separate worker threads, and a transaction that
@@ -30,6 +36,9 @@ from sqlalchemy.exc import ArgumentError
 from sqlalchemy.orm import Session, sessionmaker
 
 T = TypeVar("T")
+
+#: Execution option of the engine behind ``Database.read()`` sessions.
+READ_ONLY = "legibility_read_only"
 
 
 def is_sqlite(engine: Engine) -> bool:
@@ -76,7 +85,9 @@ def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> En
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
+        # A reader's deferred BEGIN reads a snapshot and never takes the write lock.
+        reader = connection.get_execution_options().get(READ_ONLY, False)
+        connection.exec_driver_sql("BEGIN" if reader else "BEGIN IMMEDIATE")
 
     return engine
 
@@ -88,6 +99,9 @@ class Database:
         self.url = url
         self.engine = make_engine(url, lock_timeout_ms=lock_timeout_ms)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._readers = sessionmaker(
+            self.engine.execution_options(**{READ_ONLY: True}), expire_on_commit=False, autoflush=False
+        )
         self._writer = threading.Lock() if is_sqlite(self.engine) else None
         self._executor = (
             ThreadPoolExecutor(1, thread_name_prefix="sqlite") if is_sqlite(self.engine) else None
@@ -104,6 +118,17 @@ class Database:
         finally:
             if self._writer is not None:
                 self._writer.release()
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        """A session for reading only: no write lock, never committed (module docstring)."""
+        with self._readers() as session:
+            if not is_sqlite(self.engine):
+                session.execute(text("SET TRANSACTION READ ONLY"))
+            try:
+                yield session
+            finally:
+                session.rollback()
 
     async def run(self, work: Callable[[Session], T]) -> T:
         """Run ``work(session)`` in one transaction off the event loop and return its result.

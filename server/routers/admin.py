@@ -44,20 +44,20 @@ def post_study(config: Annotated[StudyConfig, Body()], db: DatabaseDep, _: Admin
 
 @router.get("/studies", response_model=list[StudySummary], responses=errors(401))
 def get_studies(db: DatabaseDep, _: AdminDep) -> list[dict[str, Any]]:
-    with db.transaction() as session:
+    with db.read() as session:
         return list_studies(session)
 
 
 @router.get("/studies/{slug}", responses=errors(401, 404))
 def get_progress(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """Live progress: participants by status, snippets, each run's episode, step and curve."""
-    with db.transaction() as session:
+    with db.read() as session:
         return progress(session, slug=slug, now=utcnow())
 
 
 @router.get("/studies/{slug}/config", responses=errors(401, 404))
 def get_config(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
-    with db.transaction() as session:
+    with db.read() as session:
         return get_study(session, slug).config
 
 
@@ -76,7 +76,7 @@ def resume(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
 @router.get("/studies/{slug}/runs/{run_id}", responses=errors(401, 404))
 def get_run(slug: str, run_id: Annotated[int, Path(ge=1, le=MAX_INT32)], db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """A run with its current greedy trajectory."""
-    with db.transaction() as session:
+    with db.read() as session:
         return run_detail(session, slug=slug, run_id=run_id)
 
 
@@ -98,7 +98,7 @@ def get_export(
     include_pilot: bool = False,
 ) -> HttpResponse:
     """Everything as tidy CSV files in a zip (default) or as JSON. Identities are not in it."""
-    with db.transaction() as session:
+    with db.read() as session:
         if format == "json":
             return JSONResponse(export_json(session, slug=slug, include_pilot=include_pilot))
         data = export_zip(session, slug=slug, include_pilot=include_pilot)
@@ -119,7 +119,7 @@ def get_export(
 )
 def get_payments(slug: str, db: DatabaseDep, _: AdminDep, include_pilot: bool = False) -> HttpResponse:
     """Platform ids, status and completion receipt per participant (CSV), to approve payments."""
-    with db.transaction() as session:
+    with db.read() as session:
         csv = to_csv(payments_table(session, slug=slug, include_pilot=include_pilot))
     return HttpResponse(
         csv,

@@ -29,7 +29,7 @@ router = APIRouter(prefix="/api/v1", tags=["participant"])
 @router.get("/studies/{slug}", response_model=PublicStudy, responses=errors(404))
 def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
     """What a participant sees before joining: title, consent and instructions."""
-    with db.transaction() as session:
+    with db.read() as session:
         study = get_study(session, slug)
         config = study_config(study)
         return {
