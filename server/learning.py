@@ -4,14 +4,17 @@ A run is a :class:`~legibility.learner.StepLearner` stored as JSON. A human
 run waits at one step until that step's snippet is resolved; resolving it
 applies the Q-update, lets the fallback observer answer the steps people do
 not judge, and publishes the next snippet, all in the caller's transaction.
-Simulated runs advance the same way with their model observer, a bounded
-number of steps per transaction, from the background worker.
+Simulated runs are trained with their model observer outside any
+transaction (in the background worker's own process, see server.worker), a
+bounded number of steps at a time, each chunk stored in one short
+transaction onto exactly the state it started from.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -21,15 +24,15 @@ from sqlalchemy.orm import Session
 from legibility.environment import Environment
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.learner import StepLearner
-from legibility.observers import make_observer
+from legibility.observers import Observer, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
 from server.models import Condition, Episode, Feedback, Run, Snippet, Study, utcnow
 from server.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 from server.studies import study_config
 
-#: Steps a simulated run advances per transaction (keeps transactions short).
-SIMULATED_STEPS_PER_TRANSACTION = 5_000
+#: Steps of a simulated run computed at a time and stored in one (short) transaction.
+SIMULATED_STEPS_PER_TRANSACTION = 2_000
 
 
 def prefix_key(env: Environment, cells: list[Any]) -> str:
@@ -75,10 +78,6 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
                 advance(session, run=run, learner=learner, observer="human", config=config, now=now)
 
 
-def _observer_of(session: Session, run: Run) -> str:
-    return session.scalar(select(Condition.observer).where(Condition.id == run.condition_id)) or "human"
-
-
 def advance(
     session: Session,
     *,
@@ -90,20 +89,30 @@ def advance(
     max_steps: int | None = None,
 ) -> None:
     """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done."""
+    rows = StepRows()
+    if observer == "human":
+        _advance_human(session, run=run, learner=learner, config=config, now=now, rows=rows)
+    else:
+        model = make_observer(observer, sigma=config.parameters.sigma)
+        train_with_model(run.id, learner, model, max_steps=max_steps, rows=rows)
+    rows.insert(session)
+    _record_progress(run, learner, now=now)
+
+
+def _advance_human(
+    session: Session, *, run: Run, learner: StepLearner, config: LearningStudyConfig, now: datetime, rows: StepRows
+) -> None:
+    """Steps the fallback observer answers (or earlier guesses on the same prefix), up to
+    the next snippet people judge, which is published."""
     policy = config.human_feedback
     fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
-    model = None if observer == "human" else make_observer(observer, sigma=config.parameters.sigma)
-    feedback_rows: list[dict[str, Any]] = []
-    taken = 0
-    while not learner.done and (max_steps is None or taken < max_steps):
+    while not learner.done:
         snippet = learner.propose()
         assert snippet is not None
         # people see only readable prefixes (short, moving, not ending on a goal, which would give
         # the answer away); the fallback observer answers the others and the feedback row says so
-        if (
-            model is None
-            and policy.judges(snippet.episode, snippet.steps)
-            and is_readable_prefix(learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells)
+        if policy.judges(snippet.episode, snippet.steps) and is_readable_prefix(
+            learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells
         ):
             key = prefix_key(learner.env, list(snippet.cells))
             earlier = (
@@ -113,35 +122,27 @@ def advance(
             )
             if earlier is None:
                 _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
-                break
-            _apply(
-                session,
-                run,
-                learner,
-                earlier.o_hat or 0.0,
-                "participant",
-                earlier.id,
-                earlier.guesses,
-                feedback_rows,
-            )
-        elif model is None:
-            o_hat = learner.model_feedback(fallback)
-            _apply(session, run, learner, o_hat, f"model:{fallback.name}", None, 0, feedback_rows)
+                return
+            _apply(run.id, learner, earlier.o_hat or 0.0, "participant", earlier.id, earlier.guesses, rows)
         else:
-            _apply(
-                session,
-                run,
-                learner,
-                learner.model_feedback(model),
-                f"model:{model.name}",
-                None,
-                0,
-                feedback_rows,
-                o_hat_here=learner.state_feedback(model) if learner.params.shaping == "potential" else None,
-            )
+            o_hat = learner.model_feedback(fallback)
+            _apply(run.id, learner, o_hat, f"model:{fallback.name}", None, 0, rows)
+
+
+def train_with_model(
+    run_id: int, learner: StepLearner, model: Observer, *, max_steps: int | None, rows: StepRows
+) -> None:
+    """A simulated run's steps: pure computation, no database (it runs outside any transaction)."""
+    potential = learner.params.shaping == "potential"
+    taken = 0
+    while not learner.done and (max_steps is None or taken < max_steps):
+        here = learner.state_feedback(model) if potential else None
+        _apply(run_id, learner, learner.model_feedback(model), f"model:{model.name}", None, 0, rows,
+               o_hat_here=here)  # fmt: skip
         taken += 1
-    if feedback_rows:
-        session.execute(insert(Feedback), feedback_rows)
+
+
+def _record_progress(run: Run, learner: StepLearner, *, now: datetime) -> None:
     if learner.done:
         run.status = "done"
         run.waiting_snippet_id = None
@@ -152,6 +153,20 @@ def advance(
     run.state = learner.to_json()
     run.episode, run.step, run.steps_trained = learner.episode, learner.step, learner.steps_trained
     run.updated_at = now
+
+
+@dataclass
+class StepRows:
+    """The feedback rows and finished episodes of some steps, inserted in one go."""
+
+    feedback: list[dict[str, Any]] = field(default_factory=list)
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+
+    def insert(self, session: Session) -> None:
+        if self.feedback:
+            session.execute(insert(Feedback), self.feedback)
+        if self.episodes:
+            session.execute(insert(Episode), self.episodes)
 
 
 _REUSABLE = (
@@ -210,14 +225,13 @@ def _publish(
 
 
 def _apply(
-    session: Session,
-    run: Run,
+    run_id: int,
     learner: StepLearner,
     o_hat: float,
     source: str,
     snippet_id: int | None,
     guesses: int,
-    feedback_rows: list[dict[str, Any]],
+    rows: StepRows,
     *,
     o_hat_here: float | None = None,
 ) -> None:
@@ -229,9 +243,9 @@ def _apply(
     assert snippet is not None
     seq = learner.steps_trained
     outcome = learner.feedback(o_hat, o_hat_here=o_hat_here)
-    feedback_rows.append(
+    rows.feedback.append(
         {
-            "run_id": run.id,
+            "run_id": run_id,
             "seq": seq,
             "episode": snippet.episode,
             "step": snippet.steps,
@@ -243,17 +257,18 @@ def _apply(
     )
     if outcome.terminated or outcome.truncated:
         rollout = learner.greedy()
-        session.add(
-            Episode(
-                run_id=run.id,
-                episode=outcome.episode,
-                trajectory=[list(c) for c in snippet.cells],
-                length=snippet.steps,
-                terminated=outcome.terminated,
-                greedy_trajectory=[list(c) for c in rollout.cells],
-                greedy_reached=rollout.reached,
-                greedy_legibility=rollout.legibility,
-            )
+        rows.episodes.append(
+            {
+                "run_id": run_id,
+                "episode": outcome.episode,
+                "trajectory": [list(c) for c in snippet.cells],
+                "length": snippet.steps,
+                "terminated": outcome.terminated,
+                "greedy_trajectory": [list(c) for c in rollout.cells],
+                "greedy_reached": rollout.reached,
+                "greedy_legibility": rollout.legibility,
+                "finished_at": utcnow(),
+            }
         )
 
 
@@ -294,31 +309,78 @@ def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> Non
     else:
         fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
         o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
-    rows: list[dict[str, Any]] = []
-    _apply(session, run, learner, o_hat, source, snippet.id, guesses, rows)
-    session.execute(insert(Feedback), rows)
+    rows = StepRows()
+    _apply(run.id, learner, o_hat, source, snippet.id, guesses, rows)
+    rows.insert(session)
     # advance() points waiting_snippet_id at the next snippet (or clears it when done)
     advance(session, run=run, learner=learner, observer="human", config=config, now=now)
 
 
-def advance_simulated_run(session: Session, *, run_id: int, now: datetime) -> bool:
-    """Advance one simulated run by a bounded number of steps; False if nothing was to do."""
-    run = lock_run(session, run_id)
-    if run is None or run.status != "running":
+@dataclass(frozen=True)
+class SimulatedChunk:
+    """Steps of a simulated run computed outside any transaction, and what they start from."""
+
+    run_id: int
+    steps_before: int
+    """``steps_trained`` of the run when it was read: the chunk is stored only onto that."""
+    state: str
+    episode: int
+    step: int
+    steps_trained: int
+    done: bool
+    rows: StepRows
+    final: dict[str, Any] | None = None
+
+
+def read_simulated_run(session: Session, *, run_id: int) -> tuple[str, str, dict[str, Any], int] | None:
+    """What training a simulated run needs (state, observer, study config, steps so far); None if
+    it is not running or its study is not active."""
+    found = session.execute(
+        select(Run.state, Condition.observer, Study.config, Run.steps_trained)
+        .join(Condition, Condition.id == Run.condition_id)
+        .join(Study, Study.id == Run.study_id)
+        .where(Run.id == run_id, Run.status == "running", Study.status == "active")
+    ).first()
+    return None if found is None else (found[0], found[1], found[2], found[3])
+
+
+def train_simulated_chunk(
+    run_id: int, state: str, observer: str, config: dict[str, Any], *, steps_before: int, max_steps: int
+) -> SimulatedChunk:
+    """Up to ``max_steps`` steps of a simulated run, from its stored state; no database."""
+    parsed = LearningStudyConfig.model_validate(config)
+    learner = StepLearner.from_json(state)
+    rows = StepRows()
+    model = make_observer(observer, sigma=parsed.parameters.sigma)
+    train_with_model(run_id, learner, model, max_steps=max_steps, rows=rows)
+    final = None
+    if learner.done:
+        rollout = learner.greedy()
+        final = {"final_trajectory": [list(c) for c in rollout.cells], "final_reached": rollout.reached,
+                 "final_legibility": rollout.legibility}  # fmt: skip
+    return SimulatedChunk(
+        run_id=run_id, steps_before=steps_before, state=learner.to_json(), episode=learner.episode,
+        step=learner.step, steps_trained=learner.steps_trained, done=learner.done, rows=rows, final=final,
+    )  # fmt: skip
+
+
+def store_simulated_chunk(session: Session, chunk: SimulatedChunk, *, now: datetime) -> bool:
+    """Store a computed chunk, in a short transaction; False (nothing written) if the run moved
+    on meanwhile (another process stored the same steps) or its study was paused."""
+    run = lock_run(session, chunk.run_id)
+    if run is None or run.status != "running" or run.steps_trained != chunk.steps_before:
         return False
-    study = session.get(Study, run.study_id)
-    if study is None or study.status != "active":
+    if session.scalar(select(Study.status).where(Study.id == run.study_id)) != "active":
         return False
-    learner = StepLearner.from_json(run.state)
-    advance(
-        session,
-        run=run,
-        learner=learner,
-        observer=_observer_of(session, run),
-        config=load_learning_config(study),
-        now=now,
-        max_steps=SIMULATED_STEPS_PER_TRANSACTION,
-    )
+    chunk.rows.insert(session)
+    run.state, run.updated_at = chunk.state, now
+    run.episode, run.step, run.steps_trained = chunk.episode, chunk.step, chunk.steps_trained
+    if chunk.done:
+        assert chunk.final is not None
+        run.status, run.waiting_snippet_id = "done", None
+        run.final_trajectory = chunk.final["final_trajectory"]
+        run.final_reached = chunk.final["final_reached"]
+        run.final_legibility = chunk.final["final_legibility"]
     return True
 
 

@@ -3,19 +3,36 @@
 Every unit of work is its own short transaction and re-reads what it needs
 under a lock, so several server processes can run this side by side, and a
 process killed at any moment leaves nothing half done.
+
+Simulated conditions never compete with participants: each chunk of a run is
+read in a read-only transaction, trained with no transaction open, and
+stored in one short write transaction onto exactly the state it was read at
+(a chunk another process stored first is dropped). The background worker of
+a server does the training in a separate, low-priority process, so it holds
+neither the database's write lock nor the server's interpreter lock.
 """
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import os
 import threading
 import time
+from concurrent.futures import Future, ProcessPoolExecutor
 
 from sqlalchemy import select
 
-from server.db import Database
+from server.db import Database, is_sqlite
 from server.learned import run_learned_rounds
-from server.learning import advance_simulated_run, resolve_snippet
+from server.learning import (
+    SIMULATED_STEPS_PER_TRANSACTION,
+    SimulatedChunk,
+    read_simulated_run,
+    resolve_snippet,
+    store_simulated_chunk,
+    train_simulated_chunk,
+)
 from server.models import Run, Snippet, Study, utcnow
 
 log = logging.getLogger("legibility.worker")
@@ -24,7 +41,7 @@ log = logging.getLogger("legibility.worker")
 def expire_deadlines(db: Database, *, limit: int = 100) -> int:
     """Resolve open snippets whose deadline passed (with their guesses, or the fallback)."""
     now = utcnow()
-    with db.transaction() as session:
+    with db.read() as session:
         due = session.scalars(
             select(Snippet.id)
             .join(Study, Study.id == Snippet.study_id)
@@ -45,9 +62,24 @@ def expire_deadlines(db: Database, *, limit: int = 100) -> int:
     return done
 
 
+def train_simulated_run(db: Database, run_id: int, *, max_steps: int = SIMULATED_STEPS_PER_TRANSACTION) -> bool:
+    """One chunk of a simulated run: read, trained outside any transaction, stored; False if
+    nothing was to do (or another process stored the same chunk first)."""
+    with db.read() as session:
+        found = read_simulated_run(session, run_id=run_id)
+    if found is None:
+        return False
+    state, observer, config, steps = found
+    chunk: SimulatedChunk = train_simulated_chunk(
+        run_id, state, observer, config, steps_before=steps, max_steps=max_steps
+    )
+    with db.transaction() as session:
+        return store_simulated_chunk(session, chunk, now=utcnow())
+
+
 def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
     """Advance up to ``limit`` simulated runs by one bounded chunk each."""
-    with db.transaction() as session:
+    with db.read() as session:
         ids = session.scalars(
             select(Run.id)
             .join(Study, Study.id == Run.study_id)
@@ -55,45 +87,88 @@ def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
             .order_by(Run.updated_at, Run.id)
             .limit(limit)
         ).all()
-    advanced = 0
-    for run_id in ids:
-        with db.transaction() as session:
-            advanced += advance_simulated_run(session, run_id=run_id, now=utcnow())
-    return advanced
+    return sum(train_simulated_run(db, run_id) for run_id in ids)
 
 
 def run_once(db: Database) -> int:
     return expire_deadlines(db) + run_learned_rounds(db) + advance_simulated_runs(db)
 
 
-class BackgroundWorker:
-    """A daemon thread calling :func:`run_once` until stopped."""
+# ------------------------------------------------------------ the training process
+_trainer_db: Database | None = None
 
-    def __init__(self, db: Database, interval: float) -> None:
+
+def _start_trainer(url: str) -> None:
+    """Initialiser of the training process: lowest CPU priority, its own engine."""
+    global _trainer_db
+    os.nice(19)  # participants' requests first whenever the cores are busy
+    _trainer_db = Database(url)
+
+
+def _train_in_trainer() -> int:
+    assert _trainer_db is not None
+    return advance_simulated_runs(_trainer_db)
+
+
+def can_train_elsewhere(db: Database) -> bool:
+    """A separate process can open the same database (not an in-memory SQLite one)."""
+    database = db.engine.url.database
+    return not is_sqlite(db.engine) or database not in (None, "", ":memory:")
+
+
+class BackgroundWorker:
+    """A daemon thread calling the background passes until stopped; simulated runs are
+    trained by a separate process (``trainer=True``) while the thread goes on."""
+
+    CHECKPOINT_SECONDS = 5.0
+
+    def __init__(self, db: Database, interval: float, *, trainer: bool = True) -> None:
         self.db = db
         self.interval = interval
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="legibility-worker", daemon=True)
+        self._trainer: ProcessPoolExecutor | None = None
+        if trainer and can_train_elsewhere(db):
+            self._trainer = ProcessPoolExecutor(
+                1, mp_context=multiprocessing.get_context("forkserver"),
+                initializer=_start_trainer, initargs=(db.url,),
+            )  # fmt: skip
+        self._training: Future[int] | None = None
 
     def start(self) -> None:
         self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         self._thread.join(timeout=10)
+        if self._trainer is not None:
+            self._trainer.shutdown(wait=False, cancel_futures=True)
 
-    CHECKPOINT_SECONDS = 5.0
+    def _simulate(self) -> int:
+        """Collect the training process's last pass and start the next; in-process without one."""
+        if self._trainer is None:
+            return advance_simulated_runs(self.db)
+        if self._training is not None and not self._training.done():
+            return 0
+        advanced = self._training.result() if self._training is not None else 0
+        self._training = self._trainer.submit(_train_in_trainer)
+        self._training.add_done_callback(lambda _: self._wake.set())
+        return advanced
 
     def _loop(self) -> None:
         last_checkpoint = time.monotonic()
         while not self._stop.is_set():
             try:
-                busy = run_once(self.db)
+                busy = expire_deadlines(self.db) + run_learned_rounds(self.db) + self._simulate()
                 if time.monotonic() - last_checkpoint > self.CHECKPOINT_SECONDS:
                     self.db.checkpoint()
                     last_checkpoint = time.monotonic()
             except Exception:  # keep serving; the next pass retries
                 log.exception("background pass failed")
+                self._training = None
                 busy = 0
             if not busy:
-                self._stop.wait(self.interval)
+                self._wake.wait(self.interval)
+                self._wake.clear()

@@ -1,0 +1,133 @@
+"""Simulated conditions are trained outside any transaction and stored in short ones (issue 13)."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+from sqlalchemy import select
+
+from legibility.batched import SessionSpec, train_sessions
+from legibility.environment import PRESETS
+from legibility.observers import make_observer
+from server.db import Database
+from server.learning import read_simulated_run, replay_feedback, store_simulated_chunk, train_simulated_chunk
+from server.models import Feedback, Run, Study, utcnow
+from server.worker import run_once
+from tests.conftest import ADMIN
+from tests.helpers import Participant, create, learning_config
+from tests.servers import Server, free_port
+
+
+def _simulated(slug: str = "sim", *, runs: int = 2, episodes: int = 4) -> dict:
+    return learning_config(slug, episodes=episodes, conditions=[{"observer": "Q-OBS-P", "runs": runs}])
+
+
+def _chunk_from(db: Database, run_id: int, max_steps: int):
+    with db.read() as session:
+        state, observer, config, steps = read_simulated_run(session, run_id=run_id)
+    return train_simulated_chunk(run_id, state, observer, config, steps_before=steps, max_steps=max_steps)
+
+
+def _check_bit_exact(db: Database, *, seed: int, episodes: int, slug: str = "sim") -> int:
+    """Every run of the study equals the batched engine's session and the replay of its feedback."""
+    with db.read() as session:
+        runs = session.scalars(select(Run).join(Study).where(Study.slug == slug).order_by(Run.id)).all()
+        for run in runs:
+            assert run.status == "done"
+            o_hats = session.scalars(select(Feedback.o_hat).where(Feedback.run_id == run.id)
+                                     .order_by(Feedback.seq)).all()  # fmt: skip
+            seqs = session.scalars(select(Feedback.seq).where(Feedback.run_id == run.id)).all()
+            assert sorted(seqs) == list(range(run.steps_trained))
+            state = json.loads(run.state)
+            q = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8").reshape(-1, 4)
+            assert np.array_equal(replay_feedback(state, list(o_hats)).q, q)
+            spec = SessionSpec(PRESETS["env1"], make_observer("Q-OBS-P"), seed=seed, run=run.index,
+                               episodes=episodes)  # fmt: skip
+            assert np.array_equal(train_sessions([spec]).q[0], q)
+        return len(runs)
+
+
+def test_a_chunk_stored_first_by_another_process_is_dropped(app_client):
+    create(app_client, _simulated(runs=1))
+    db = app_client.app.state.db
+    with db.read() as session:
+        run_id = session.scalar(select(Run.id))
+    first, second = _chunk_from(db, run_id, 50), _chunk_from(db, run_id, 50)  # the same snapshot, twice
+    with db.transaction() as session:
+        assert store_simulated_chunk(session, first, now=utcnow())
+    with db.transaction() as session:
+        assert not store_simulated_chunk(session, second, now=utcnow())
+    with db.read() as session:
+        assert session.scalar(select(Run.steps_trained).where(Run.id == run_id)) == 50
+    while run_once(db):
+        pass
+    assert _check_bit_exact(db, seed=1, episodes=4) == 1
+
+
+def test_a_chunk_of_a_paused_study_is_not_stored(app_client):
+    create(app_client, _simulated(runs=1))
+    db = app_client.app.state.db
+    with db.read() as session:
+        run_id = session.scalar(select(Run.id))
+    chunk = _chunk_from(db, run_id, 20)
+    assert app_client.post("/api/v1/admin/studies/sim/pause", headers=ADMIN).status_code == 200
+    with db.transaction() as session:
+        assert not store_simulated_chunk(session, chunk, now=utcnow())
+    assert app_client.post("/api/v1/admin/studies/sim/resume", headers=ADMIN).status_code == 200
+    while run_once(db):
+        pass
+    assert _check_bit_exact(db, seed=1, episodes=4) == 1
+
+
+def _niced_children(pid: int) -> list[int]:
+    """Processes descended from ``pid`` running at nice 19 (the training process)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == os.getpgid(pid) and int(fields[16]) == 19:
+            found.append(int(entry.name))
+    return found
+
+
+def test_the_server_trains_simulated_runs_in_a_low_priority_process(tmp_path):
+    url = f"sqlite:///{tmp_path / 'sim.sqlite'}"
+    server = Server(url, free_port())
+    server.start()
+    try:
+        created = httpx.post(f"{server.base}/api/v1/admin/studies", headers=ADMIN, timeout=60,
+                             json=_simulated(runs=4, episodes=400))  # fmt: skip
+        assert created.status_code == 201, created.text
+        people = httpx.post(f"{server.base}/api/v1/admin/studies", headers=ADMIN, timeout=60,
+                            json=learning_config("people", conditions=[{"observer": "human", "runs": 1}]))  # fmt: skip
+        assert people.status_code == 201
+        with httpx.Client(base_url=server.base, timeout=30) as client:
+            p = Participant(client, "people")
+            assert p.answer(p.task()).status_code == 200  # answered while the runs train
+            trainers: list[int] = []
+            deadline = time.monotonic() + 240
+            while time.monotonic() < deadline:
+                assert server.proc is not None
+                trainers = trainers or _niced_children(server.proc.pid)
+                runs = client.get("/api/v1/admin/studies/sim", headers=ADMIN).json()["runs"]
+                if all(r["status"] == "done" for r in runs):
+                    break
+                time.sleep(0.2)
+        assert trainers, "no low-priority training process was seen"
+    finally:
+        server.stop()
+    db = Database(url)
+    try:
+        assert _check_bit_exact(db, seed=1, episodes=400) == 4
+    finally:
+        db.dispose()
