@@ -163,14 +163,21 @@ class StepRows:
     episodes: list[dict[str, Any]] = field(default_factory=list)
 
     def insert(self, session: Session) -> None:
+        # Core inserts on the session's connection: the ORM's bulk path costs more than the rows
+        connection = session.connection()
         if self.feedback:
-            session.execute(insert(Feedback), self.feedback)
+            connection.execute(_INSERT_FEEDBACK, self.feedback)
         if self.episodes:
-            session.execute(insert(Episode), self.episodes)
+            connection.execute(_INSERT_EPISODE, self.episodes)
+
+
+_INSERT_FEEDBACK = insert(Feedback.__table__)
+_INSERT_EPISODE = insert(Episode.__table__)
+_INSERT_SNIPPET = insert(Snippet.__table__).returning(Snippet.__table__.c.id)
 
 
 _REUSABLE = (
-    select(Snippet)
+    select(Snippet.id, Snippet.o_hat, Snippet.guesses)
     .where(
         Snippet.study_id == bindparam("study_id"),
         Snippet.kind == "learning",
@@ -190,9 +197,9 @@ _LOCK_RUN = (
 )
 
 
-def _reusable(session: Session, *, study_id: int, key: str) -> Snippet | None:
-    """An earlier snippet of this study with the same prefix that people resolved."""
-    return session.scalars(_REUSABLE, {"study_id": study_id, "key": key}).first()
+def _reusable(session: Session, *, study_id: int, key: str) -> Any:
+    """An earlier snippet of this study with the same prefix that people resolved (id, o_hat, guesses)."""
+    return session.connection().execute(_REUSABLE, {"study_id": study_id, "key": key}).first()
 
 
 def _publish(
@@ -205,23 +212,15 @@ def _publish(
     policy: HumanFeedbackPolicy,
     now: datetime,
 ) -> None:
-    row = Snippet(
-        study_id=run.study_id,
-        run_id=run.id,
-        kind="learning",
-        episode=snippet.episode,
-        step=snippet.steps,
-        cells=[list(c) for c in snippet.cells],
-        prefix_key=key,
-        target_goal=env.target,
-        guesses_needed=policy.guesses_per_snippet,
-        created_at=now,
-        deadline_at=now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None,
-    )
-    session.add(row)
-    session.flush()
+    snippet_id = session.connection().execute(_INSERT_SNIPPET, {
+        "study_id": run.study_id, "run_id": run.id, "kind": "learning", "mode": "prefix", "position": 0,
+        "episode": snippet.episode, "step": snippet.steps, "cells": [list(c) for c in snippet.cells],
+        "prefix_key": key, "target_goal": env.target, "guesses_needed": policy.guesses_per_snippet,
+        "guesses": 0, "target_guesses": 0, "status": "open", "withdrawn_guesses": 0, "created_at": now,
+        "deadline_at": now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None,
+    }).scalar_one()  # fmt: skip
     run.status = "waiting"
-    run.waiting_snippet_id = row.id
+    run.waiting_snippet_id = snippet_id
 
 
 def _apply(

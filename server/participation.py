@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import hashlib
 import secrets
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, bindparam, exists, func, or_, select, update
+from sqlalchemy import and_, bindparam, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
@@ -92,8 +93,6 @@ _CURRENT_LEASE = (
     .order_by(Assignment.id)
     .limit(1)
 )
-_RESPONSE_BY_ID = select(Response).where(Response.response_id == bindparam("response_id"))
-_ASSIGNMENT_BY_PUBLIC_ID = select(Assignment).where(Assignment.public_id == bindparam("public_id"))
 _LOCK_SNIPPET = (
     select(Snippet)
     .where(Snippet.id == bindparam("snippet_id"))
@@ -312,20 +311,28 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
     return _task_payload(snippet, lease, participant, config, tasks=_tasks_total(session, study, config))
 
 
+@dataclass(frozen=True)
+class Lease:
+    """A new assignment, as the task payload needs it (inserted without an ORM object)."""
+
+    public_id: str
+    expires_at: datetime
+
+
+_INSERT_ASSIGNMENT = insert(Assignment.__table__)
+
+
 def _lease(
     session: Session, snippet: Snippet, participant: Participant, config: StudyBase, now: datetime
-) -> Assignment:
-    lease_seconds = quota_lease_seconds(config)
-    assignment = Assignment(
-        public_id=secrets.token_urlsafe(12),
-        snippet_id=snippet.id,
-        participant_id=participant.id,
-        issued_at=now,
-        expires_at=now + timedelta(seconds=lease_seconds),
+) -> Lease:
+    lease = Lease(
+        public_id=secrets.token_urlsafe(12), expires_at=now + timedelta(seconds=quota_lease_seconds(config))
     )
-    session.add(assignment)
-    session.flush()
-    return assignment
+    session.connection().execute(_INSERT_ASSIGNMENT, {
+        "public_id": lease.public_id, "snippet_id": snippet.id, "participant_id": participant.id,
+        "status": "leased", "issued_at": now, "expires_at": lease.expires_at,
+    })  # fmt: skip
+    return lease
 
 
 def _known_answer_task(
@@ -339,7 +346,7 @@ def _known_answer_task(
     # Two devices of one participant asking at once: the second waits for the first's
     # lease here and then renews it, instead of inserting a duplicate.
     session.execute(select(Participant.id).where(Participant.id == participant.id).with_for_update())
-    assignment = session.scalars(
+    assignment: Assignment | Lease | None = session.scalars(
         select(Assignment).where(
             Assignment.snippet_id == snippet.id, Assignment.participant_id == participant.id
         )
@@ -360,6 +367,8 @@ def _next_learning_snippet(
     """The oldest open snippet this participant has not seen that still needs guesses."""
     params = {"study_id": study.id, "participant_id": participant.id, "now": now}
     snippet = session.scalars(_NEXT_LEARNING_SNIPPET, params).first()
+    if snippet is None or session.get_bind().dialect.name == "sqlite":
+        return snippet  # SQLite: the write lock was held since BEGIN, no lease can have slipped in
     skipped: list[int] = []
     # On PostgreSQL the row lock can be granted after a concurrent lease committed, while
     # the statement still counted leases as they were before it: count again, afresh.
@@ -412,7 +421,7 @@ def _learning_over(session: Session, study: Study) -> bool:
 
 
 def _task_payload(
-    snippet: Snippet, assignment: Assignment, participant: Participant, config: StudyBase, *, tasks: int
+    snippet: Snippet, assignment: Assignment | Lease, participant: Participant, config: StudyBase, *, tasks: int
 ) -> dict[str, Any]:
     env = config.env()
     # An attention check looks like any other task: same kind, mode and lease.
@@ -529,21 +538,87 @@ def _done(study: Study, participant: Participant, config: StudyBase) -> dict[str
 
 
 # -------------------------------------------------------------------- responses
+_RESPONSE_BY_ID = (
+    select(Response.id, Response.participant_id, Response.kind, Response.correct, Response.snippet_id,
+           Response.response_id, Assignment.public_id.label("task_id"))
+    .join(Assignment, Assignment.id == Response.assignment_id)
+    .where(Response.response_id == bindparam("response_id"))
+)  # fmt: skip
+_ASSIGNMENT_BY_PUBLIC_ID = (
+    select(Assignment.id, Assignment.participant_id, Assignment.status, Assignment.expires_at,
+           Assignment.snippet_id, Snippet.kind, Snippet.target_goal, Snippet.status.label("snippet_status"))
+    .join(Snippet, Snippet.id == Assignment.snippet_id)
+    .where(Assignment.public_id == bindparam("public_id"))
+)  # fmt: skip
+_INSERT_RESPONSE = insert(Response.__table__)
+_ANSWERED = update(Assignment.__table__).where(Assignment.__table__.c.id == bindparam("assignment_id"))
+_COUNT_GUESS = (
+    update(Snippet.__table__)
+    .where(Snippet.__table__.c.id == bindparam("snippet_id"))
+    .values(guesses=Snippet.__table__.c.guesses + 1,
+            target_guesses=Snippet.__table__.c.target_guesses + bindparam("hit"))
+    .returning(Snippet.__table__.c.guesses, Snippet.__table__.c.target_guesses)
+)  # fmt: skip
+
+
 def submit_response(
     session: Session, *, participant: Participant, body: ResponseRequest, now: datetime
 ) -> dict[str, Any]:
-    """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing."""
-    existing = session.scalars(_RESPONSE_BY_ID, {"response_id": body.response_id}).first()
+    """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing.
+
+    The hot path: Core statements on the session's connection (no ORM unit of work),
+    except the learning snippet, which is locked and resolved as an object.
+    """
+    connection = session.connection()
+    existing = connection.execute(_RESPONSE_BY_ID, {"response_id": body.response_id}).first()
     if existing is not None:
-        same_task = session.scalar(
-            select(Assignment.public_id).where(Assignment.id == existing.assignment_id)
-        )
-        if existing.participant_id != participant.id or same_task != body.task_id:
+        if existing.participant_id != participant.id or existing.task_id != body.task_id:
             raise ApiError(409, "response_id_taken", "response_id was already used for another answer")
         return _ack(session, existing, participant, duplicate=True)
     if participant.status == "withdrawn":
         raise ApiError(409, "withdrawn", "this participation was withdrawn")
-    assignment = session.scalars(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id}).first()
+    assignment = connection.execute(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id}).first()
+    _check_assignment(assignment, participant=participant, body=body, now=now)
+    goal = participant.goal_order[body.goal]
+    correct = goal == assignment.target_goal
+    counted = assignment.kind in ("learning", "judgement") and participant.status in ("active", "completed")
+    snippet = None
+    if assignment.kind == "learning":  # (known-answer rows are shared by everyone: never locked)
+        # Locked before its guesses are counted: concurrent answers to one snippet queue
+        # here, so it never collects more guesses than it needs, and once resolved (its
+        # O-hat applied) it is never changed again.
+        snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": assignment.snippet_id}).one()
+        counted = counted and snippet.status == "open" and snippet.guesses < snippet.guesses_needed
+    else:
+        counted = counted and assignment.snippet_status == "open"
+    response = {
+        "participant_id": participant.id, "snippet_id": assignment.snippet_id, "assignment_id": assignment.id,
+        "kind": assignment.kind, "goal": goal, "shown_index": body.goal, "correct": correct,
+        "counted": counted, "created_at": now, "focus_lost": False,
+        # response_id, confidence, response time, stop point and paradata as sent
+        **body.model_dump(exclude={"task_id", "goal"}),
+    }  # fmt: skip
+    connection.execute(_INSERT_RESPONSE, response)
+    connection.execute(_ANSWERED, {"assignment_id": assignment.id, "status": "answered"})
+    _count_answer(session, participant, kind=assignment.kind, correct=correct)
+    if counted:
+        # Atomic increments: safe however many workers answer the same snippet.
+        guesses, target_guesses = connection.execute(
+            _COUNT_GUESS, {"snippet_id": assignment.snippet_id, "hit": int(correct)}
+        ).one()
+        if snippet is not None:
+            # the row holds these already: record them without marking the object dirty
+            set_committed_value(snippet, "guesses", guesses)
+            set_committed_value(snippet, "target_guesses", target_guesses)
+            if guesses >= snippet.guesses_needed:
+                resolve_snippet(session, snippet=snippet, now=now)
+    stored = {"response_id": body.response_id, "kind": assignment.kind, "correct": correct,
+              "snippet_id": assignment.snippet_id}  # fmt: skip
+    return _ack(session, stored, participant, duplicate=False)
+
+
+def _check_assignment(assignment: Any, *, participant: Participant, body: ResponseRequest, now: datetime) -> None:
+    """Refuse an answer to a task that is not this participant's to answer now (writes nothing)."""
     if assignment is None:
         raise ApiError(404, "unknown_task", f"task {body.task_id!r} not found")
     if assignment.participant_id != participant.id:
@@ -558,78 +633,32 @@ def submit_response(
             "invalid_request",
             f"goal: {body.goal} is not one of the {len(participant.goal_order)} goals shown",
         )
-    # Locked before its guesses are counted: concurrent answers to one snippet queue
-    # here, so it never collects more guesses than it needs, and once resolved (its
-    # O-hat applied) it is never changed again.
-    snippet = assignment.snippet  # loaded with the assignment; its kind never changes
-    if snippet.kind == "learning":  # (known-answer rows are shared by everyone: never locked)
-        snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": assignment.snippet_id}).one()
-    goal = participant.goal_order[body.goal]
-    correct = goal == snippet.target_goal
-    counted = (
-        snippet.kind in ("learning", "judgement") and participant.status in ("active", "completed")
-        and snippet.status == "open"
-        and (snippet.kind == "judgement" or snippet.guesses < snippet.guesses_needed)
-    )  # fmt: skip
-    response = Response(
-        participant_id=participant.id,
-        snippet_id=snippet.id,
-        assignment_id=assignment.id,
-        kind=snippet.kind,
-        goal=goal,
-        shown_index=body.goal,
-        correct=correct,
-        counted=counted,
-        created_at=now,
-        # response_id, confidence, response time, stop point and paradata as sent
-        **body.model_dump(exclude={"task_id", "goal"}),
-    )
-    session.add(response)
-    assignment.status = "answered"
-    config = study_config(session.get(Study, participant.study_id))  # type: ignore[arg-type]
-    if snippet.kind == "practice":
+
+
+def _count_answer(session: Session, participant: Participant, *, kind: str, correct: bool) -> None:
+    """The participant's counters (one UPDATE, written with the rest at commit)."""
+    if kind == "practice":
         participant.practice_done += 1
-    elif snippet.kind == "attention":
+    elif kind == "attention":
         participant.attention_done += 1
         if not correct:
             participant.attention_failed += 1
-            checks = config.attention_checks
-            if (
-                checks
-                and participant.attention_failed >= checks.max_failures
-                and participant.status == "active"
-            ):
+            checks = study_config(session.get(Study, participant.study_id)).attention_checks  # type: ignore[arg-type]
+            if checks and participant.attention_failed >= checks.max_failures and participant.status == "active":
                 participant.status = "excluded"
     else:
         participant.tasks_done += 1
-        if counted:
-            # Atomic increments: safe however many workers answer the same snippet.
-            guesses, target_guesses = session.execute(
-                update(Snippet)
-                .where(Snippet.id == snippet.id)
-                .values(guesses=Snippet.guesses + 1, target_guesses=Snippet.target_guesses + int(correct))
-                .returning(Snippet.guesses, Snippet.target_guesses)
-                .execution_options(synchronize_session=False)
-            ).one()
-            # the row holds these already: record them without marking the object dirty
-            set_committed_value(snippet, "guesses", guesses)
-            set_committed_value(snippet, "target_guesses", target_guesses)
-            if snippet.kind == "learning" and snippet.guesses >= snippet.guesses_needed:
-                resolve_snippet(session, snippet=snippet, now=now)
-    session.flush()
-    return _ack(session, response, participant, duplicate=False)
 
 
-def _ack(
-    session: Session, response: Response, participant: Participant, *, duplicate: bool
-) -> dict[str, Any]:
-    ack: dict[str, Any] = {"status": "stored", "response_id": response.response_id, "duplicate": duplicate}
-    if response.kind == "practice":
+def _ack(session: Session, response: Any, participant: Participant, *, duplicate: bool) -> dict[str, Any]:
+    """The acknowledgement of a stored answer (a row or a mapping of one)."""
+    get = response.get if isinstance(response, dict) else response._mapping.get
+    ack: dict[str, Any] = {"status": "stored", "response_id": get("response_id"), "duplicate": duplicate}
+    if get("kind") == "practice":
         # Practice answers come with feedback: where the right goal is on this screen.
-        snippet = session.get(Snippet, response.snippet_id)
-        assert snippet is not None
-        ack["correct"] = response.correct
-        ack["answer"] = participant.goal_order.index(snippet.target_goal)
+        target = session.scalar(select(Snippet.target_goal).where(Snippet.id == get("snippet_id")))
+        ack["correct"] = get("correct")
+        ack["answer"] = participant.goal_order.index(target)
     return ack
 
 
