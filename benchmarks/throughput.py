@@ -165,7 +165,7 @@ def project_server(url: str, workers: int) -> Server:
     port = free_port()
     command = [sys.executable, "-m", "server.cli", "serve", "--db", url, "--port", str(port),
                "--workers", str(workers)]  # fmt: skip
-    return Server(command, {"LEGIBILITY_ADMIN_TOKEN": TOKEN, "LEGIBILITY_WORKER_INTERVAL": "0.2"}, port)
+    return Server(command, {"LEGIBILITY_ADMIN_TOKEN": TOKEN}, port)
 
 
 def bare_server(url: str, workers: int) -> Server:
@@ -369,7 +369,7 @@ def _start_profile(server: Server, folder: Path, seconds: float) -> subprocess.P
     # the uvicorn process itself (one worker): every thread, the SQLite executor included
     return subprocess.Popen(
         [spy, "record", "--pid", str(server.proc.pid), "--duration", str(int(seconds)), "--rate", "200",
-         "--format", "raw", "--output", str(folder / "profile.txt"), "--nonblocking"],
+         "--format", "raw", "--output", str(folder / "profile.txt"), "--nonblocking", "--gil"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
 

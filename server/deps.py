@@ -12,22 +12,24 @@ from server.errors import ApiError
 from server.settings import Settings
 
 
-def get_db(request: Request) -> Database:
+# Dependencies are ``async def``: FastAPI runs a plain ``def`` dependency in its thread
+# pool, and two thread hops per request cost the participant loop more than its queries.
+async def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str | None:
+async def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str | None:
     if not authorization:
         return None
     scheme, _, token = authorization.partition(" ")
     return token.strip() if scheme.lower() == "bearer" and token.strip() else None
 
 
-def require_admin(
+async def require_admin(
     settings: Annotated[Settings, Depends(get_settings)],
     token: Annotated[str | None, Depends(bearer_token)],
 ) -> None:
