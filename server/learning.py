@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, bindparam, exists, func, insert, select
+from sqlalchemy import and_, bindparam, exists, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from legibility.environment import Environment
@@ -77,32 +77,48 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
                 advance(session, run=run, learner=learner, observer="human", config=config, now=now)
 
 
+@dataclass(frozen=True)
+class RunRef:
+    """What advancing a run needs of its row (read with a Core statement, not as an object)."""
+
+    id: int
+    study_id: int
+
+
 def advance(
     session: Session,
     *,
-    run: Run,
+    run: Run | RunRef,
     learner: StepLearner,
     observer: str,
     config: LearningStudyConfig,
     now: datetime,
     max_steps: int | None = None,
 ) -> None:
-    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done."""
+    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done.
+
+    The run row is written with one Core UPDATE (any ``Run`` object passed is not refreshed).
+    """
     rows = StepRows()
+    waiting: int | None = None
     if observer == "human":
-        _advance_human(session, run=run, learner=learner, config=config, now=now, rows=rows)
+        waiting = _advance_human(session, run=run, learner=learner, config=config, now=now, rows=rows)
     else:
         model = make_observer(observer, sigma=config.parameters.sigma)
         train_with_model(run.id, learner, model, max_steps=max_steps, rows=rows)
     rows.insert(session)
-    _record_progress(run, learner, now=now)
+    values = _progress_values(learner, now=now)
+    if waiting is not None:
+        values.update(status="waiting", waiting_snippet_id=waiting)
+    session.connection().execute(_UPDATE_RUN.values(**values), {"run_id": run.id})
 
 
 def _advance_human(
-    session: Session, *, run: Run, learner: StepLearner, config: LearningStudyConfig, now: datetime, rows: StepRows
-) -> None:
+    session: Session, *, run: Run | RunRef, learner: StepLearner, config: LearningStudyConfig, now: datetime,
+    rows: StepRows,
+) -> int | None:  # fmt: skip
     """Steps the fallback observer answers (or earlier guesses on the same prefix), up to
-    the next snippet people judge, which is published."""
+    the next snippet people judge, which is published: its id (None once the run is done)."""
     policy = config.human_feedback
     fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
     while not learner.done:
@@ -120,12 +136,12 @@ def _advance_human(
                 else None
             )
             if earlier is None:
-                _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
-                return
+                return _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
             _apply(run.id, learner, earlier.o_hat or 0.0, "participant", earlier.id, earlier.guesses, rows)
         else:
             o_hat = learner.model_feedback(fallback)
             _apply(run.id, learner, o_hat, f"model:{fallback.name}", None, 0, rows)
+    return None
 
 
 def train_with_model(
@@ -141,17 +157,22 @@ def train_with_model(
         taken += 1
 
 
-def _record_progress(run: Run, learner: StepLearner, *, now: datetime) -> None:
+_UPDATE_RUN = update(Run.__table__).where(Run.__table__.c.id == bindparam("run_id"))
+
+
+def _progress_values(learner: StepLearner, *, now: datetime) -> dict[str, Any]:
+    """The run row's columns after these steps (and its final greedy rollout once done)."""
+    values: dict[str, Any] = {
+        "state": learner.to_json(), "episode": learner.episode, "step": learner.step,
+        "steps_trained": learner.steps_trained, "updated_at": now,
+    }  # fmt: skip
     if learner.done:
-        run.status = "done"
-        run.waiting_snippet_id = None
         rollout = learner.greedy()
-        run.final_trajectory = [list(c) for c in rollout.cells]
-        run.final_reached = rollout.reached
-        run.final_legibility = rollout.legibility
-    run.state = learner.to_json()
-    run.episode, run.step, run.steps_trained = learner.episode, learner.step, learner.steps_trained
-    run.updated_at = now
+        values.update(
+            status="done", waiting_snippet_id=None, final_trajectory=[list(c) for c in rollout.cells],
+            final_reached=rollout.reached, final_legibility=rollout.legibility,
+        )  # fmt: skip
+    return values
 
 
 @dataclass
@@ -196,6 +217,11 @@ _LOCK_RUN = (
 )
 
 
+_LOCK_WAITING_RUN = (
+    select(Run.id, Run.study_id, Run.waiting_snippet_id, Run.state).where(Run.id == bindparam("run_id")).with_for_update()
+)
+
+
 def _reusable(session: Session, *, study_id: int, key: str) -> Any:
     """An earlier snippet of this study with the same prefix that people resolved (id, o_hat, guesses)."""
     return session.connection().execute(_REUSABLE, {"study_id": study_id, "key": key}).first()
@@ -204,22 +230,21 @@ def _reusable(session: Session, *, study_id: int, key: str) -> Any:
 def _publish(
     session: Session,
     *,
-    run: Run,
+    run: Run | RunRef,
     snippet: LearnerSnippet,
     env: Environment,
     key: str,
     policy: HumanFeedbackPolicy,
     now: datetime,
-) -> None:
-    snippet_id = session.connection().execute(_INSERT_SNIPPET, {
+) -> int:
+    """Publish the snippet people judge next; its id."""
+    return int(session.connection().execute(_INSERT_SNIPPET, {
         "study_id": run.study_id, "run_id": run.id, "kind": "learning", "mode": "prefix", "position": 0,
         "episode": snippet.episode, "step": snippet.steps, "cells": [list(c) for c in snippet.cells],
         "prefix_key": key, "target_goal": env.target, "guesses_needed": policy.guesses_per_snippet,
         "guesses": 0, "target_guesses": 0, "status": "open", "withdrawn_guesses": 0, "created_at": now,
         "deadline_at": now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None,
-    }).scalar_one()  # fmt: skip
-    run.status = "waiting"
-    run.waiting_snippet_id = snippet_id
+    }).scalar_one())  # fmt: skip
 
 
 def _apply(
@@ -339,13 +364,14 @@ def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> Non
         snippet.status = "fallback"
     if snippet.kind != "learning" or snippet.run_id is None:
         return
-    run = lock_run(session, snippet.run_id)
-    if run is None or run.waiting_snippet_id != snippet.id:
+    locked = session.connection().execute(_LOCK_WAITING_RUN, {"run_id": snippet.run_id}).first()
+    if locked is None or locked.waiting_snippet_id != snippet.id:
         return
+    run = RunRef(id=locked.id, study_id=locked.study_id)
     study = session.get(Study, run.study_id)
     assert study is not None
     config = load_learning_config(study)
-    learner = StepLearner.from_json(run.state)
+    learner = StepLearner.from_json(locked.state)
     if snippet.status == "resolved":
         assert snippet.o_hat is not None
         o_hat, source, guesses = snippet.o_hat, "participant", snippet.guesses

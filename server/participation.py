@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, bindparam, exists, func, insert, or_, select, update
+from sqlalchemy import and_, bindparam, case, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
@@ -623,19 +623,29 @@ def _check_assignment(assignment: Any, *, participant: Participant, body: Respon
         )
 
 
+_PARTICIPANTS = Participant.__table__
+
+
 def _count_answer(session: Session, participant: Participant, *, kind: str, correct: bool) -> None:
-    """The participant's counters (one UPDATE, written with the rest at commit)."""
+    """The participant's counters: one atomic Core UPDATE (two devices answering at once both count)."""
+    c = _PARTICIPANTS.c
+    values: dict[str, Any] = {"tasks_done": c.tasks_done + 1}
     if kind == "practice":
-        participant.practice_done += 1
+        values = {"practice_done": c.practice_done + 1}
     elif kind == "attention":
-        participant.attention_done += 1
-        if not correct:
-            participant.attention_failed += 1
-            checks = study_config(session.get(Study, participant.study_id)).attention_checks  # type: ignore[arg-type]
-            if checks and participant.attention_failed >= checks.max_failures and participant.status == "active":
-                participant.status = "excluded"
-    else:
-        participant.tasks_done += 1
+        values = {"attention_done": c.attention_done + 1, "attention_failed": c.attention_failed + int(not correct)}
+        checks = study_config(session.get(Study, participant.study_id)).attention_checks  # type: ignore[arg-type]
+        if not correct and checks and participant.status == "active":
+            # excluded once the failures reach the limit (counted in the same statement)
+            values["status"] = case(
+                (c.attention_failed + 1 >= checks.max_failures, "excluded"), else_=c.status
+            )
+    row = session.connection().execute(
+        update(_PARTICIPANTS).where(c.id == participant.id).values(**values)
+        .returning(c.tasks_done, c.practice_done, c.attention_done, c.attention_failed, c.status)
+    ).one()  # fmt: skip
+    for name, value in row._mapping.items():
+        set_committed_value(participant, name, value)
 
 
 def _ack(session: Session, response: Any, participant: Participant, *, duplicate: bool) -> dict[str, Any]:
