@@ -27,10 +27,10 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import anyio.to_thread
-from sqlalchemy import Engine, create_engine, event, text
+from sqlalchemy import Engine, Table, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 from sqlalchemy.orm import Session, sessionmaker
@@ -39,6 +39,11 @@ T = TypeVar("T")
 
 #: Execution option of the engine behind ``Database.read()`` sessions.
 READ_ONLY = "legibility_read_only"
+
+
+def table_of(model: type[Any]) -> Table:
+    """A mapped class's table, for Core statements (the hot paths skip the ORM's unit of work)."""
+    return cast(Table, model.__table__)
 
 
 def is_sqlite(engine: Engine) -> bool:

@@ -15,11 +15,13 @@ from server.settings import Settings
 # Dependencies are ``async def``: FastAPI runs a plain ``def`` dependency in its thread
 # pool, and two thread hops per request cost the participant loop more than its queries.
 async def get_db(request: Request) -> Database:
-    return request.app.state.db
+    db: Database = request.app.state.db
+    return db
 
 
 async def get_settings(request: Request) -> Settings:
-    return request.app.state.settings
+    settings: Settings = request.app.state.settings
+    return settings
 
 
 async def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str | None:

@@ -27,6 +27,7 @@ from legibility.learner import StepLearner
 from legibility.observers import Observer, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
+from server.db import table_of
 from server.models import Assignment, Condition, Episode, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name, study_config
 
@@ -157,7 +158,7 @@ def train_with_model(
         taken += 1
 
 
-_UPDATE_RUN = update(Run.__table__).where(Run.__table__.c.id == bindparam("run_id"))
+_UPDATE_RUN = update(table_of(Run)).where(table_of(Run).c.id == bindparam("run_id"))
 
 
 def _progress_values(learner: StepLearner, *, now: datetime) -> dict[str, Any]:
@@ -191,9 +192,9 @@ class StepRows:
             connection.execute(_INSERT_EPISODE, self.episodes)
 
 
-_INSERT_FEEDBACK = insert(Feedback.__table__)
-_INSERT_EPISODE = insert(Episode.__table__)
-_INSERT_SNIPPET = insert(Snippet.__table__).returning(Snippet.__table__.c.id)
+_INSERT_FEEDBACK = insert(table_of(Feedback))
+_INSERT_EPISODE = insert(table_of(Episode))
+_INSERT_SNIPPET = insert(table_of(Snippet)).returning(table_of(Snippet).c.id)
 
 
 _REUSABLE = (

@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
 from legibility.environment import Environment
-from server.db import advisory_lock
+from server.db import advisory_lock, table_of
 from server.errors import ApiError
 from server.learned import flag_withdrawn_guesses, offer_query
 from server.learning import active_leases as _active_leases
@@ -308,7 +308,7 @@ class Lease:
     expires_at: datetime
 
 
-_INSERT_ASSIGNMENT = insert(Assignment.__table__)
+_INSERT_ASSIGNMENT = insert(table_of(Assignment))
 
 
 def _lease(
@@ -335,16 +335,18 @@ def _known_answer_task(
     # Two devices of one participant asking at once: the second waits for the first's
     # lease here and then renews it, instead of inserting a duplicate.
     session.execute(select(Participant.id).where(Participant.id == participant.id).with_for_update())
-    assignment: Assignment | Lease | None = session.scalars(
+    earlier = session.scalars(
         select(Assignment).where(
             Assignment.snippet_id == snippet.id, Assignment.participant_id == participant.id
         )
     ).first()
-    if assignment is None:
+    assignment: Assignment | Lease
+    if earlier is None:
         assignment = _lease(session, snippet, participant, config, now)
     else:  # a lapsed lease on a known-answer item is simply renewed
-        assignment.expires_at = now + timedelta(seconds=quota_lease_seconds(config))
-        assignment.status = "leased"
+        earlier.expires_at = now + timedelta(seconds=quota_lease_seconds(config))
+        earlier.status = "leased"
+        assignment = earlier
     study = session.get(Study, participant.study_id)
     assert study is not None
     return _task_payload(snippet, assignment, participant, config, tasks=_tasks_total(session, study, config))
@@ -538,14 +540,14 @@ _ASSIGNMENT_BY_PUBLIC_ID = (
     .join(Snippet, Snippet.id == Assignment.snippet_id)
     .where(Assignment.public_id == bindparam("public_id"))
 )  # fmt: skip
-_INSERT_RESPONSE = insert(Response.__table__)
-_ANSWERED = update(Assignment.__table__).where(Assignment.__table__.c.id == bindparam("assignment_id"))
+_INSERT_RESPONSE = insert(table_of(Response))
+_ANSWERED = update(table_of(Assignment)).where(table_of(Assignment).c.id == bindparam("assignment_id"))
 _COUNT_GUESS = (
-    update(Snippet.__table__)
-    .where(Snippet.__table__.c.id == bindparam("snippet_id"))
-    .values(guesses=Snippet.__table__.c.guesses + 1,
-            target_guesses=Snippet.__table__.c.target_guesses + bindparam("hit"))
-    .returning(Snippet.__table__.c.guesses, Snippet.__table__.c.target_guesses)
+    update(table_of(Snippet))
+    .where(table_of(Snippet).c.id == bindparam("snippet_id"))
+    .values(guesses=table_of(Snippet).c.guesses + 1,
+            target_guesses=table_of(Snippet).c.target_guesses + bindparam("hit"))
+    .returning(table_of(Snippet).c.guesses, table_of(Snippet).c.target_guesses)
 )  # fmt: skip
 
 
@@ -565,8 +567,10 @@ def submit_response(
         return _ack(session, existing, participant, duplicate=True)
     if participant.status == "withdrawn":
         raise ApiError(409, "withdrawn", "this participation was withdrawn")
-    assignment = connection.execute(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id}).first()
-    _check_assignment(assignment, participant=participant, body=body, now=now)
+    assignment = _check_assignment(
+        connection.execute(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id}).first(),
+        participant=participant, body=body, now=now,
+    )
     goal = participant.goal_order[body.goal]
     correct = goal == assignment.target_goal
     counted = assignment.kind in ("learning", "judgement") and participant.status in ("active", "completed")
@@ -605,8 +609,9 @@ def submit_response(
     return _ack(session, stored, participant, duplicate=False)
 
 
-def _check_assignment(assignment: Any, *, participant: Participant, body: ResponseRequest, now: datetime) -> None:
-    """Refuse an answer to a task that is not this participant's to answer now (writes nothing)."""
+def _check_assignment(assignment: Any, *, participant: Participant, body: ResponseRequest, now: datetime) -> Any:
+    """The task's row; refuses an answer to a task that is not this participant's to answer
+    now (writes nothing)."""
     if assignment is None:
         raise ApiError(404, "unknown_task", f"task {body.task_id!r} not found")
     if assignment.participant_id != participant.id:
@@ -623,7 +628,7 @@ def _check_assignment(assignment: Any, *, participant: Participant, body: Respon
         )
 
 
-_PARTICIPANTS = Participant.__table__
+_PARTICIPANTS = table_of(Participant)
 
 
 def _count_answer(session: Session, participant: Participant, *, kind: str, correct: bool) -> None:
@@ -678,7 +683,7 @@ def answer_questionnaire(
         if answer and question.kind == "likert" and answer not in {str(i) for i in range(1, 8)}:
             raise ApiError(422, "invalid_request", f"answers.{qid}: answer 1 to 7")
     session.execute(
-        QuestionnaireAnswer.__table__.delete().where(QuestionnaireAnswer.participant_id == participant.id)
+        table_of(QuestionnaireAnswer).delete().where(QuestionnaireAnswer.participant_id == participant.id)
     )
     for qid, answer in body.answers.items():
         session.add(
@@ -730,7 +735,7 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
             )
         session.delete(response)
     session.execute(
-        QuestionnaireAnswer.__table__.delete().where(QuestionnaireAnswer.participant_id == participant.id)
+        table_of(QuestionnaireAnswer).delete().where(QuestionnaireAnswer.participant_id == participant.id)
     )
     participant.status = "withdrawn"
     return {"status": "withdrawn", "deleted_responses": len(responses)}
