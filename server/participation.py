@@ -626,6 +626,7 @@ def _check_assignment(assignment: Any, *, participant: Participant, body: Respon
             "invalid_request",
             f"goal: {body.goal} is not one of the {len(participant.goal_order)} goals shown",
         )
+    return assignment
 
 
 _PARTICIPANTS = table_of(Participant)
