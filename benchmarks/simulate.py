@@ -35,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from legibility.batched import compiled_available  # noqa: E402
+from legibility.engines import compiled_available  # noqa: E402
 from legibility.environment import PRESETS  # noqa: E402
 from legibility.experiment import paper_protocol, run_experiments, summarize  # noqa: E402
 from legibility.observers import ALGORITHMS  # noqa: E402
@@ -141,7 +141,7 @@ def run_fast_process(root: Path = ROOT, extra: Sequence[str] = ()) -> tuple[floa
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
     proc = subprocess.run(
-        [sys.executable, "-m", "server.cli", "simulate", "--env", "all", "--algorithm", "all",
+        [sys.executable, "-m", "cli.main", "simulate", "--env", "all", "--algorithm", "all",
          "--sessions", str(SESSIONS), "--episodes", str(EPISODES), "--seed", "0", "--json", *extra],
         cwd=root, capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(root)},
     )  # fmt: skip

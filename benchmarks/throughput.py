@@ -163,7 +163,7 @@ class Server:
 
 def project_server(url: str, workers: int) -> Server:
     port = free_port()
-    command = [sys.executable, "-m", "server.cli", "serve", "--db", url, "--port", str(port),
+    command = [sys.executable, "-m", "cli.main", "serve", "--db", url, "--port", str(port),
                "--workers", str(workers)]  # fmt: skip
     return Server(command, {"LEGIBILITY_ADMIN_TOKEN": TOKEN}, port)
 

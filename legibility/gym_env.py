@@ -6,20 +6,14 @@ is the standard interface for anyone who wants to plug in another agent.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from legibility.environment import N_ACTIONS, Environment, get_preset
 from legibility.parameters import LearningParameters
-
-
-def step_reward(*, terminated: bool, revisit: bool, params: LearningParameters) -> float:
-    """r_g on the target, r_p2 on an already visited cell, r_p otherwise."""
-    if terminated:
-        return params.reward_goal
-    return params.reward_revisit if revisit else params.reward_step
+from legibility.rule import step_reward
 
 
 class GridEnv(gym.Env[np.int64, np.int64]):
@@ -30,7 +24,8 @@ class GridEnv(gym.Env[np.int64, np.int64]):
     the goal posterior P(g | prefix) of the trajectory so far.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["ansi"], "render_fps": 4}
+    # gymnasium declares metadata an instance attribute (a ClassVar would not override it)
+    metadata: dict[str, Any] = {"render_modes": ["ansi"], "render_fps": 4}  # noqa: RUF012
 
     def __init__(
         self,
@@ -71,7 +66,11 @@ class GridEnv(gym.Env[np.int64, np.int64]):
             raise ValueError(f"action: expected 0..3, got {action!r}")
         nxt = int(self.grid.transitions[self._position, int(action)])
         terminated = nxt == self.grid.target_index
-        reward = step_reward(terminated=terminated, revisit=nxt in self._visited, params=self.params)
+        p = self.params
+        reward = float(
+            step_reward(terminated, nxt in self._visited, r_goal=p.reward_goal, r_step=p.reward_step,
+                        r_revisit=p.reward_revisit)
+        )  # fmt: skip
         self._position = nxt
         self._visited.add(nxt)
         self._steps += 1

@@ -1,72 +1,22 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-#: A 3x3 grid whose wall makes the shortest path to goal 0 longer than the Manhattan distance.
-WALLED = {
-    "name": "walled",
-    "rows": 3,
-    "cols": 3,
-    "start": [2, 0],
-    "goals": [[0, 0], [2, 2]],
-    "walls": [[1, 0]],
-}
-
-
-def run_cli(*args: str, check: bool = True, env: dict[str, str] | None = None, timeout: float = 300):
-    """Run the ``legibility`` command the way a user does: a separate process."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "server.cli", *args],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env={**os.environ, **(env or {})},
-        timeout=timeout,
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"legibility {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
-    return proc
+from tests.factories import ADMIN_TOKEN, POSTGRES_URL, fresh_postgres_database, run_cli
 
 
 @pytest.fixture
-def cli():
+def cli() -> Callable[..., Any]:
     return run_cli
 
 
-# ----------------------------------------------------------------- databases
-ADMIN_TOKEN = "test-admin-token-0123456789"
-POSTGRES_URL = os.environ.get("LEGIBILITY_TEST_POSTGRES_URL")
-
-
-def _fresh_postgres_database() -> tuple[str, object]:
-    import uuid
-
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
-
-    assert POSTGRES_URL
-    name = f"t_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-
-    def drop() -> None:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
-
-    return make_url(POSTGRES_URL).set(database=name).render_as_string(hide_password=False), drop
-
-
 @pytest.fixture(params=["sqlite", "postgresql"])
-def database_url(request, tmp_path):
+def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
     """A fresh, migrated database per test: SQLite always, PostgreSQL when configured.
 
     In CI (CI=true) a missing PostgreSQL is an error, never a skip.
@@ -82,14 +32,14 @@ def database_url(request, tmp_path):
         if os.environ.get("CI"):
             pytest.fail("CI must run the database tests on PostgreSQL: set LEGIBILITY_TEST_POSTGRES_URL")
         pytest.skip("no PostgreSQL configured (LEGIBILITY_TEST_POSTGRES_URL)")
-    url, drop = _fresh_postgres_database()
+    url, drop = fresh_postgres_database()
     upgrade(url)
     yield url
     drop()
 
 
 @pytest.fixture
-def app_client(database_url):
+def app_client(database_url: str) -> Iterator[Any]:
     """The app on a fresh database, in-process; the background worker is driven by hand."""
     from fastapi.testclient import TestClient
 
@@ -100,9 +50,6 @@ def app_client(database_url):
     with TestClient(create_app(settings)) as client:
         client.headers["X-Test"] = "1"
         yield client
-
-
-ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 
 
 # ------------------------------------------------------------ what was not tested
@@ -150,11 +97,11 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
 
 
 @pytest.fixture(scope="module")
-def browser():
+def browser() -> Iterator[Any]:
     """Debian chromium, headless (``tests.browser_support.launch``), one per test module."""
     from tests.browser_support import launch, playwright
 
     with playwright.sync_playwright() as p:
-        chromium = launch(p)
+        chromium = launch(p)  # type: ignore[no-untyped-call]
         yield chromium
         chromium.close()

@@ -1,0 +1,118 @@
+"""Participant routes (DESIGN section 7). Thin: each is one transaction around a service."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import orjson
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+from sqlalchemy.orm import Session
+
+from server.api import errors
+from server.dependencies import DatabaseDep, TokenDep
+from server.models import utcnow
+from server.participants.schemas import (
+    Ack,
+    JoinAnswer,
+    JoinRequest,
+    NextTask,
+    PublicStudy,
+    QuestionnaireRequest,
+    ResponseRequest,
+    Stored,
+    Withdrawn,
+)
+from server.participants.service import (
+    answer_questionnaire,
+    authenticate,
+    join,
+    next_task,
+    submit_response,
+    withdraw,
+)
+from server.studies.schemas import study_config
+from server.studies.service import get_study
+
+router = APIRouter(prefix="/api/v1", tags=["participant"])
+
+
+@router.get("/studies/{slug}", response_model=PublicStudy, responses=errors(404))
+def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
+    """What a participant sees before joining: title, consent and instructions."""
+    with db.read() as session:
+        study = get_study(session, slug)
+        config = study_config(study)
+        return {
+            "slug": study.slug,
+            "kind": study.kind,
+            "title": config.title,
+            "status": study.status,
+            "consent_text": config.consent_text,
+            "instructions_text": config.instructions_text,
+            "tasks_per_participant": config.tasks_per_participant,
+            "practice": len(config.practice),
+            "ask_confidence": config.ask_confidence,
+            "mode": getattr(config, "mode", "prefix"),
+            "no_consent_url": config.no_consent_url,
+            "animation_step_ms": config.animation_step_ms,
+        }
+
+
+@router.post("/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409))
+def join_study(slug: str, body: JoinRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+    """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
+    for the same attempt: the first join's SESSION_ID, or a token of that participation
+    in the Authorization header (409 attempt_mismatch otherwise)."""
+    with db.transaction() as session:
+        return join(session, slug=slug, request=body, token=token, now=utcnow())
+
+
+class JSONBytes(JSONResponse):
+    """A JSON body serialised by orjson, with no validation pass (FastAPI's JSONBytes is deprecated).
+    A JSONResponse, so that the OpenAPI document shows the route's response model."""
+
+    def render(self, content: Any) -> bytes:
+        return orjson.dumps(content)
+
+
+# The two routes every participant calls in a loop answer with orjson directly:
+# their payloads are plain JSON already, and skipping re-validation saves CPU.
+@router.get("/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401))
+async def get_task(db: DatabaseDep, token: TokenDep) -> JSONBytes:
+    """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
+
+    def work(session: Session) -> dict[str, Any]:
+        return next_task(session, participant=authenticate(session, token), now=utcnow())
+
+    return JSONBytes(await db.run(work))
+
+
+@router.post(
+    "/participant/responses",
+    response_class=JSONBytes,
+    response_model=Ack,
+    responses=errors(400, 401, 403, 404, 409, 410),
+)
+async def post_response(body: ResponseRequest, db: DatabaseDep, token: TokenDep) -> JSONBytes:
+    """A guess for a task. Resending the same ``response_id`` is harmless."""
+
+    def work(session: Session) -> dict[str, Any]:
+        return submit_response(session, participant=authenticate(session, token), body=body, now=utcnow())
+
+    return JSONBytes(await db.run(work))
+
+
+@router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401))
+def post_questionnaire(body: QuestionnaireRequest, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+    with db.transaction() as session:
+        participant = authenticate(session, token)
+        return answer_questionnaire(session, participant=participant, body=body)
+
+
+@router.post("/participant/withdraw", response_model=Withdrawn, responses=errors(401))
+def post_withdraw(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+    """Withdraw: every answer is deleted; learning that used them is flagged."""
+    with db.transaction() as session:
+        participant = authenticate(session, token)
+        return withdraw(session, participant=participant)

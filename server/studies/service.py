@@ -1,0 +1,376 @@
+"""What experimenters do: create, list, pause and resume studies, and watch progress."""
+
+from __future__ import annotations
+
+import re
+import secrets
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from legibility.colours import condition_colours as legibility_condition_colours
+from server.errors import ApiError, not_found
+from server.models import (
+    Condition,
+    Episode,
+    Feedback,
+    Participant,
+    Refusal,
+    Response,
+    Run,
+    Snippet,
+    Study,
+)
+from server.runs.learned import learned_progress
+from server.runs.service import create_runs, prefix_key, withdrawn_updates
+from server.studies.schemas import (
+    SLUG_PATTERN,
+    JudgementStudyConfig,
+    LearningStudyConfig,
+    StudyBase,
+    study_config,
+)
+
+SLUG = re.compile(SLUG_PATTERN)
+
+
+
+def get_study(session: Session, slug: str) -> Study:
+    if not SLUG.fullmatch(slug):  # no study has such a slug (and NUL cannot reach PostgreSQL)
+        raise not_found(f"study {slug[:80]!r}")
+    study = session.scalars(select(Study).where(Study.slug == slug)).first()
+    if study is None:
+        raise not_found(f"study {slug!r}")
+    return study
+
+
+def create_study(
+    session: Session, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
+) -> Study:
+    # Limits on what the server trains (stored simulation results are not trained here).
+    problem = config.size_problem() if isinstance(config, LearningStudyConfig) else None
+    if problem:
+        raise ApiError(422, "invalid_request", problem)
+    if session.scalar(select(func.count()).select_from(Study).where(Study.slug == config.slug)):
+        raise ApiError(409, "slug_taken", f"slug: a study {config.slug!r} exists already")
+    judgement_paths: list[tuple[str, list[list[int]]]] = []
+    if isinstance(config, JudgementStudyConfig):
+        judgement_paths = [(t.label or f"trajectory {i}", t.path) for i, t in enumerate(config.trajectories)]
+        if config.from_study is not None:
+            judgement_paths += _paths_from_learning_study(session, config)
+    study = Study(
+        slug=config.slug,
+        kind=config.kind,
+        config=config.model_dump(mode="json"),
+        pilot=config.pilot,
+        exclusive_group=config.exclusive_group,
+        completion_code=config.completion_code or secrets.token_hex(4).upper(),
+        created_at=now,
+    )
+    session.add(study)
+    session.flush()
+    env = config.env()
+    for kind, items in (("practice", config.practice), ("attention", _attention_items(config))):
+        for position, item in enumerate(items):
+            cells = [list(c) for c in item.path]
+            session.add(
+                Snippet(
+                    study_id=study.id, kind=kind, position=position, cells=cells,
+                    prefix_key=prefix_key(env, cells), target_goal=item.goal, guesses_needed=0,
+                    created_at=now,
+                )
+            )  # fmt: skip
+    if isinstance(config, LearningStudyConfig):
+        create_runs(session, study=study, config=config)
+    else:
+        for position, (label, path) in enumerate(judgement_paths):
+            lengths = (
+                [len(path) - 1]
+                if config.mode == "stop"
+                else sorted({max(1, round(f * (len(path) - 1))) for f in config.prefix_fractions})
+            )
+            for length in lengths:
+                cells = [list(c) for c in path[: length + 1]]
+                session.add(
+                    Snippet(
+                        study_id=study.id, kind="judgement", mode=config.mode, label=label,
+                        position=position, step=length, cells=cells, trajectory=[list(c) for c in path],
+                        prefix_key=prefix_key(env, cells),
+                        target_goal=env.target, guesses_needed=0, created_at=now,
+                    )
+                )  # fmt: skip
+    session.flush()
+    return study
+
+
+def _attention_items(config: StudyBase) -> list[Any]:
+    return config.attention_checks.items if config.attention_checks else []
+
+
+def _paths_from_learning_study(
+    session: Session, config: JudgementStudyConfig
+) -> list[tuple[str, list[list[int]]]]:
+    source = config.from_study
+    assert source is not None
+    study = session.scalars(select(Study).where(Study.slug == source.study)).first()
+    if study is None or study.kind not in ("learning", "simulation"):
+        raise ApiError(422, "invalid_request", f"from_study.study: no learning study {source.study!r}")
+    if study_config(study).env() != config.env():
+        raise ApiError(422, "invalid_request", "from_study.study: it uses another environment")
+    out: list[tuple[str, list[list[int]]]] = []
+    for condition in study.conditions:
+        runs = session.scalars(
+            select(Run)
+            .where(Run.condition_id == condition.id, Run.status == "done", Run.final_reached.is_(True))
+            .order_by(Run.final_legibility.desc(), Run.index)
+        ).all()
+        picked = list(runs[: source.best]) + [
+            r for r in runs[::-1][: source.worst] if r not in runs[: source.best]
+        ]
+        for run in picked:
+            assert run.final_trajectory is not None
+            out.append((f"{study.slug}/{condition.name}/run {run.index}", run.final_trajectory))
+    if not out:
+        raise ApiError(422, "invalid_request", f"from_study.study: {source.study!r} has no finished runs yet")
+    return out
+
+
+def set_status(session: Session, *, slug: str, status: str) -> dict[str, Any]:
+    study = get_study(session, slug)
+    study.status = status
+    return {"slug": study.slug, "status": study.status}
+
+
+def participant_counts(session: Session, study_ids: list[int]) -> dict[int, dict[str, Any]]:
+    """The one definition of a study's participant counts, for the list and the study page.
+
+    ``joined``: everyone who consented and got a token, whatever became of them (the sum of
+    ``by_status``: active, completed, excluded, withdrawn). ``declined``: consent refusals,
+    which store nothing else and are not participants.
+    """
+    out: dict[int, dict[str, Any]] = {i: {"joined": 0, "declined": 0, "by_status": {}} for i in study_ids}
+    for study_id, status, n in session.execute(
+        select(Participant.study_id, Participant.status, func.count())
+        .where(Participant.study_id.in_(study_ids))
+        .group_by(Participant.study_id, Participant.status)
+    ).all():
+        out[study_id]["by_status"][status] = n
+        out[study_id]["joined"] += n
+    for study_id, n in session.execute(
+        select(Refusal.study_id, func.count())
+        .where(Refusal.study_id.in_(study_ids))
+        .group_by(Refusal.study_id)
+    ).all():
+        out[study_id]["declined"] = n
+    return out
+
+
+def condition_colours(conditions: list[Condition]) -> dict[int, str]:
+    """Each condition's colour, by ``legibility.colours.condition_colours``'s rule."""
+    by_name = legibility_condition_colours([(c.name, c.observer) for c in conditions])
+    return {c.id: by_name[c.name] for c in conditions}
+
+
+def list_studies(session: Session) -> list[dict[str, Any]]:
+    studies = session.scalars(select(Study).order_by(Study.id)).all()
+    counts = participant_counts(session, [s.id for s in studies])
+    return [
+        {
+            "slug": s.slug,
+            "kind": s.kind,
+            "title": s.config.get("title"),
+            "status": s.status,
+            "pilot": s.pilot,
+            "participants": counts[s.id]["joined"],
+            "declined": counts[s.id]["declined"],
+            "created_at": s.created_at.isoformat(),
+        }
+        for s in studies
+    ]
+
+
+def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
+    """Live progress: participants, snippets, per-run learning state and curves."""
+    study = get_study(session, slug)
+    counts = participant_counts(session, [study.id])[study.id]
+    snippets = dict(
+        session.execute(
+            select(Snippet.status, func.count())
+            .where(Snippet.study_id == study.id, Snippet.kind.in_(("learning", "judgement")))
+            .group_by(Snippet.status)
+        ).all()
+    )  # fmt: skip
+    responses_q = (
+        select(func.count()).select_from(Response).join(Participant).where(Participant.study_id == study.id)
+    )
+    recent = session.scalar(responses_q.where(Response.created_at >= now - timedelta(minutes=5))) or 0
+    out: dict[str, Any] = {
+        "slug": study.slug,
+        "kind": study.kind,
+        "status": study.status,
+        "pilot": study.pilot,
+        "completion_code": study.completion_code,
+        "participants": counts["by_status"],
+        "joined": counts["joined"],
+        "refusals": counts["declined"],
+        "snippets": snippets,
+        "responses": session.scalar(responses_q) or 0,
+        "answers_per_minute": recent / 5.0,
+        "recent_answers": _recent_answers(session, study),
+    }
+    if study.kind in ("learning", "simulation"):
+        out["runs"], out["conditions"] = _runs_progress(session, study)
+    return out
+
+
+def _recent_answers(session: Session, study: Study, limit: int = 10) -> list[dict[str, Any]]:
+    rows = session.execute(
+        select(Response.created_at, Participant.public_id, Response.kind, Response.correct, Snippet.step)
+        .join(Participant, Participant.id == Response.participant_id)
+        .join(Snippet, Snippet.id == Response.snippet_id)
+        .where(Participant.study_id == study.id)
+        .order_by(Response.id.desc())
+        .limit(limit)
+    ).all()
+    return [
+        {"at": at.isoformat(), "participant": pid, "kind": kind, "correct": correct, "prefix_steps": step}
+        for at, pid, kind, correct, step in rows
+    ]
+
+
+def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    conditions = {c.id: c for c in study.conditions}
+    env = study_config(study).env()
+    sources: dict[tuple[int, bool], int] = {}
+    for run_id, source, n in session.execute(
+        select(Feedback.run_id, Feedback.source, func.count())
+        .join(Run, Run.id == Feedback.run_id)
+        .where(Run.study_id == study.id)
+        .group_by(Feedback.run_id, Feedback.source)
+    ).all():
+        key = (run_id, source == "participant")
+        sources[key] = sources.get(key, 0) + n
+    withdrawn = withdrawn_updates(session, study_id=study.id)
+    curves: dict[int, list[float | None]] = {}
+    for run_id, legibility in session.execute(
+        select(Episode.run_id, Episode.greedy_legibility)
+        .join(Run, Run.id == Episode.run_id)
+        .where(Run.study_id == study.id)
+        .order_by(Episode.run_id, Episode.episode)
+    ).all():
+        curves.setdefault(run_id, []).append(legibility)
+    colours = condition_colours(list(conditions.values()))
+    runs = []
+    totals: dict[int, list[int]] = {}
+    for run in session.scalars(
+        select(Run).where(Run.study_id == study.id).order_by(Run.condition_id, Run.index)
+    ):
+        human = sources.get((run.id, True), 0)
+        model = sources.get((run.id, False), 0)
+        condition = conditions[run.condition_id]
+        runs.append(
+            {
+                "run": run.id,
+                "condition": condition.name,
+                "observer": condition.observer,
+                "colour": colours[run.condition_id],
+                "index": run.index,
+                "status": run.status,
+                "episode": run.episode,
+                "step": run.step,
+                "steps_trained": run.steps_trained,
+                "human_feedback": human,
+                "model_feedback": model,
+                "withdrawn_updates": withdrawn.get(run.id, 0),
+                "learning_curve": curves.get(run.id, []),
+                "final_legibility": run.final_legibility,
+                "final_reached": run.final_reached,
+                # where the learned trajectory stands against the frontier (legibility.frontier)
+                **_final_standing(env, run.final_trajectory),
+            }
+        )
+        t = totals.setdefault(run.condition_id, [0, 0])
+        t[0] += human
+        t[1] += model
+    summary = []
+    config = study_config(study)
+    for cid, condition in conditions.items():
+        human, model = totals.get(cid, [0, 0])
+        summary.append(
+            {
+                "condition": condition.name,
+                "observer": condition.observer,
+                "colour": colours[cid],
+                "learning_curve": mean_curve(
+                    [r["learning_curve"] for r in runs if r["condition"] == condition.name]
+                ),
+                "runs": condition.runs,
+                "fallback_share": (model / (human + model))
+                if condition.observer == "human" and human + model
+                else None,
+                **(
+                    learned_progress(session, condition=condition, config=config)
+                    if isinstance(config, LearningStudyConfig) and condition.observer == "human"
+                    else {}
+                ),
+            }
+        )
+    return runs, summary
+
+
+def _final_standing(env: Any, trajectory: list[list[int]] | None) -> dict[str, Any]:
+    from legibility.frontier import standing
+
+    if not trajectory:
+        return {"final_length": None, "final_frontier_gap": None}
+    stand = standing(env, trajectory)
+    return {"final_length": stand["length"], "final_frontier_gap": stand["frontier_gap"]}
+
+
+def mean_curve(curves: list[list[float | None]]) -> list[dict[str, Any]]:
+    """Per episode: the mean greedy legibility over the runs whose greedy rollout reached
+    the target after that episode, and how many they are (n); episodes with n = 0 are left out."""
+    out = []
+    for episode in range(max((len(c) for c in curves), default=0)):
+        values = [c[episode] for c in curves if episode < len(c) and c[episode] is not None]
+        if values:
+            out.append(
+                {"episode": episode, "mean": sum(values) / len(values), "n": len(values), "runs": len(curves)}
+            )
+    return out
+
+
+def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
+    """One run with its current greedy trajectory (for the dashboard)."""
+    from legibility.learner import StepLearner
+
+    study = get_study(session, slug)
+    run = session.get(Run, run_id)
+    if run is None or run.study_id != study.id:
+        raise not_found(f"run {run_id}")
+    condition = session.get(Condition, run.condition_id)
+    if study.kind == "simulation":  # stored results only: no learner state to restore
+        return {
+            "run": run.id, "condition": condition.name if condition else None, "index": run.index,
+            "status": run.status, "episode": run.episode, "step": run.step,
+            "environment": study_config(study).env().to_dict(), "greedy_trajectory": run.final_trajectory,
+            "greedy_reached": run.final_reached, "greedy_legibility": run.final_legibility,
+            "current_trajectory": [],
+        }  # fmt: skip
+    learner = StepLearner.from_json(run.state)
+    rollout = learner.greedy()
+    return {
+        "run": run.id,
+        "condition": condition.name if condition else None,
+        "index": run.index,
+        "status": run.status,
+        "episode": run.episode,
+        "step": run.step,
+        "environment": learner.env.to_dict(),
+        "greedy_trajectory": [list(c) for c in rollout.cells],
+        "greedy_reached": rollout.reached,
+        "greedy_legibility": rollout.legibility,
+        "current_trajectory": [list(learner.env.cell(c)) for c in learner.trajectory],
+    }
