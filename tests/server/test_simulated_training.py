@@ -10,7 +10,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from legibility.batched import SessionSpec, train_sessions
+from legibility.engines import SessionSpec, train_sessions
 from sqlalchemy import select
 
 from legibility.environment import PRESETS
