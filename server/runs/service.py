@@ -32,7 +32,7 @@ from server.models import Assignment, Condition, Episode, Feedback, ModelVersion
 from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name, study_config
 
 #: Steps of a simulated run computed at a time and stored in one (short) transaction.
-SIMULATED_STEPS_PER_TRANSACTION = 2_000
+SIMULATED_STEPS_PER_TRANSACTION = 1_000
 
 
 def prefix_key(env: Environment, cells: list[Any]) -> str:

@@ -9,7 +9,10 @@ read in a read-only transaction, trained with no transaction open, and
 stored in one short write transaction onto exactly the state it was read at
 (a chunk another process stored first is dropped). The background worker of
 a server does the training in a separate, low-priority process, so it holds
-neither the database's write lock nor the server's interpreter lock.
+neither the database's write lock nor the server's interpreter lock; its
+worker thread stores the chunks, at the server's own priority (a nice-19
+process holding the write lock would keep participants waiting whenever the
+scheduler runs others).
 """
 
 from __future__ import annotations
@@ -62,23 +65,9 @@ def expire_deadlines(db: Database, *, limit: int = 100) -> int:
     return done
 
 
-def train_simulated_run(db: Database, run_id: int, *, max_steps: int = SIMULATED_STEPS_PER_TRANSACTION) -> bool:
-    """One chunk of a simulated run: read, trained outside any transaction, stored; False if
-    nothing was to do (or another process stored the same chunk first)."""
-    with db.read() as session:
-        found = read_simulated_run(session, run_id=run_id)
-    if found is None:
-        return False
-    state, observer, config, steps = found
-    chunk: SimulatedChunk = train_simulated_chunk(
-        run_id, state, observer, config, steps_before=steps, max_steps=max_steps
-    )
-    with db.transaction() as session:
-        return store_simulated_chunk(session, chunk, now=utcnow())
-
-
-def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
-    """Advance up to ``limit`` simulated runs by one bounded chunk each."""
+def train_simulated_chunks(db: Database, *, limit: int = 8) -> list[SimulatedChunk]:
+    """One chunk of each of up to ``limit`` running simulated runs: read in read-only
+    transactions and trained with none open. Nothing is written."""
     with db.read() as session:
         ids = session.scalars(
             select(Run.id)
@@ -87,7 +76,31 @@ def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
             .order_by(Run.updated_at, Run.id)
             .limit(limit)
         ).all()
-    return sum(train_simulated_run(db, run_id) for run_id in ids)
+    chunks = []
+    for run_id in ids:
+        with db.read() as session:
+            found = read_simulated_run(session, run_id=run_id)
+        if found is not None:
+            state, observer, config, steps = found
+            chunks.append(train_simulated_chunk(
+                run_id, state, observer, config, steps_before=steps, max_steps=SIMULATED_STEPS_PER_TRANSACTION
+            ))  # fmt: skip
+    return chunks
+
+
+def store_simulated_chunks(db: Database, chunks: list[SimulatedChunk]) -> int:
+    """Each chunk in its own short write transaction; how many were stored (a chunk another
+    process stored first, or of a study paused meanwhile, is dropped)."""
+    stored = 0
+    for chunk in chunks:
+        with db.transaction() as session:
+            stored += store_simulated_chunk(session, chunk, now=utcnow())
+    return stored
+
+
+def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
+    """Advance up to ``limit`` simulated runs by one bounded chunk each (in this process)."""
+    return store_simulated_chunks(db, train_simulated_chunks(db, limit=limit))
 
 
 def run_once(db: Database) -> int:
@@ -99,15 +112,17 @@ _trainer_db: Database | None = None
 
 
 def _start_trainer(url: str) -> None:
-    """Initialiser of the training process: lowest CPU priority, its own engine."""
+    """Initialiser of the training process: lowest CPU priority, its own engine (for reading:
+    the server's worker thread stores the chunks, so that a low-priority process never holds
+    the write lock while the scheduler runs others)."""
     global _trainer_db
     os.nice(19)  # participants' requests first whenever the cores are busy
     _trainer_db = Database(url)
 
 
-def _train_in_trainer() -> int:
+def _train_in_trainer() -> list[SimulatedChunk]:
     assert _trainer_db is not None
-    return advance_simulated_runs(_trainer_db)
+    return train_simulated_chunks(_trainer_db)
 
 
 def can_train_elsewhere(db: Database) -> bool:
@@ -134,7 +149,7 @@ class BackgroundWorker:
                 1, mp_context=multiprocessing.get_context("forkserver"),
                 initializer=_start_trainer, initargs=(db.url,),
             )  # fmt: skip
-        self._training: Future[int] | None = None
+        self._training: Future[list[SimulatedChunk]] | None = None
 
     def start(self) -> None:
         self._thread.start()
@@ -152,7 +167,8 @@ class BackgroundWorker:
             return advance_simulated_runs(self.db)
         if self._training is not None and not self._training.done():
             return 0
-        advanced = self._training.result() if self._training is not None else 0
+        chunks = self._training.result() if self._training is not None else []
+        advanced = store_simulated_chunks(self.db, chunks)
         self._training = self._trainer.submit(_train_in_trainer)
         self._training.add_done_callback(lambda _: self._wake.set())
         return advanced
