@@ -23,6 +23,7 @@ import os
 import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 from sqlalchemy import select
 
@@ -143,13 +144,14 @@ class BackgroundWorker:
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="legibility-worker", daemon=True)
-        self._trainer: ProcessPoolExecutor | None = None
-        if trainer and can_train_elsewhere(db):
-            self._trainer = ProcessPoolExecutor(
-                1, mp_context=multiprocessing.get_context("forkserver"),
-                initializer=_start_trainer, initargs=(db.url,),
-            )  # fmt: skip
+        self._trainer = self._new_trainer() if trainer and can_train_elsewhere(db) else None
         self._training: Future[list[SimulatedChunk]] | None = None
+
+    def _new_trainer(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
+            1, mp_context=multiprocessing.get_context("forkserver"),
+            initializer=_start_trainer, initargs=(self.db.url,),
+        )  # fmt: skip
 
     def start(self) -> None:
         self._thread.start()
@@ -167,9 +169,17 @@ class BackgroundWorker:
             return advance_simulated_runs(self.db)
         if self._training is not None and not self._training.done():
             return 0
-        chunks = self._training.result() if self._training is not None else []
-        advanced = store_simulated_chunks(self.db, chunks)
-        self._training = self._trainer.submit(_train_in_trainer)
+        try:
+            chunks = self._training.result() if self._training is not None else []
+            advanced = store_simulated_chunks(self.db, chunks)
+            self._training = self._trainer.submit(_train_in_trainer)
+        except BrokenProcessPool:  # the training process died (killed, out of memory): a new one
+            self._training = None
+            if not self._stop.is_set():
+                log.warning("the training process ended abruptly; starting a new one")
+                self._trainer.shutdown(wait=False, cancel_futures=True)
+                self._trainer = self._new_trainer()
+            return 0
         self._training.add_done_callback(lambda _: self._wake.set())
         return advanced
 

@@ -5,14 +5,15 @@ from __future__ import annotations
 import base64
 import json
 import os
+import signal
 import time
 from pathlib import Path
 
 import httpx
 import numpy as np
-from legibility.engines import SessionSpec, train_sessions
 from sqlalchemy import select
 
+from legibility.engines import SessionSpec, train_sessions
 from legibility.environment import PRESETS
 from legibility.observers import make_observer
 from server.db import Database
@@ -104,7 +105,7 @@ def _niced_children(pid: int) -> list[int]:
     return found
 
 
-def test_the_server_trains_simulated_runs_in_a_low_priority_process(tmp_path):
+def test_the_server_trains_simulated_runs_in_a_low_priority_process_that_can_die(tmp_path):
     url = f"sqlite:///{tmp_path / 'sim.sqlite'}"
     server = Server(url, free_port())
     server.start()
@@ -122,7 +123,8 @@ def test_the_server_trains_simulated_runs_in_a_low_priority_process(tmp_path):
             deadline = time.monotonic() + 240
             while time.monotonic() < deadline:
                 assert server.proc is not None
-                trainers = trainers or _niced_children(server.proc.pid)
+                if not trainers and (trainers := _niced_children(server.proc.pid)):
+                    os.kill(trainers[0], signal.SIGKILL)  # a training process killed mid-way: another one carries on
                 runs = client.get("/api/v1/admin/studies/sim", headers=ADMIN).json()["runs"]
                 if all(r["status"] == "done" for r in runs):
                     break
