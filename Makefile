@@ -48,6 +48,7 @@ reproduce: install
 bench: install
 	$(PY) benchmarks/simulate.py
 	$(PY) benchmarks/load.py
+	$(PY) benchmarks/throughput.py
 	$(PY) benchmarks/analysis.py
 
 clean:
