@@ -12,25 +12,27 @@ from server.errors import ApiError
 from server.settings import Settings
 
 
-def get_db(request: Request) -> Database:
+# Dependencies are ``async def``: FastAPI runs a plain ``def`` dependency in its thread
+# pool, and two thread hops per request cost the participant loop more than its queries.
+async def get_db(request: Request) -> Database:
     db: Database = request.app.state.db
     return db
 
 
-def app_settings(request: Request) -> Settings:
+async def app_settings(request: Request) -> Settings:
     """The settings this app was created with (``server.settings.get_settings`` reads the environment)."""
     settings: Settings = request.app.state.settings
     return settings
 
 
-def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str | None:
+async def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str | None:
     if not authorization:
         return None
     scheme, _, token = authorization.partition(" ")
     return token.strip() if scheme.lower() == "bearer" and token.strip() else None
 
 
-def require_admin(
+async def require_admin(
     settings: Annotated[Settings, Depends(app_settings)],
     token: Annotated[str | None, Depends(bearer_token)],
 ) -> None:

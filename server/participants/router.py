@@ -39,7 +39,7 @@ router = APIRouter(prefix="/api/v1", tags=["participant"])
 @router.get("/studies/{slug}", response_model=PublicStudy, responses=errors(404))
 def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
     """What a participant sees before joining: title, consent and instructions."""
-    with db.transaction() as session:
+    with db.read() as session:
         return public_view(session, slug)
 
 

@@ -4,19 +4,21 @@ A run is a :class:`~legibility.learner.StepLearner` stored as JSON. A human
 run waits at one step until that step's snippet is resolved; resolving it
 applies the Q-update, lets the fallback observer answer the steps people do
 not judge, and publishes the next snippet, all in the caller's transaction.
-Simulated runs advance the same way with their model observer, a bounded
-number of steps per transaction, from the background worker.
+Simulated runs are trained with their model observer outside any
+transaction (in the background worker's own process, see server.runs.worker), a
+bounded number of steps at a time, each chunk stored in one short
+transaction onto exactly the state it started from.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, bindparam, exists, func, insert, or_, select
+from sqlalchemy import and_, bindparam, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session, aliased
 
 from legibility.environment import Environment
@@ -25,11 +27,12 @@ from legibility.learner import StepLearner
 from legibility.observers import Observer, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
+from server.db import table_of
 from server.models import Assignment, Condition, Episode, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name, study_config
 
-#: Steps a simulated run advances per transaction (keeps transactions short).
-SIMULATED_STEPS_PER_TRANSACTION = 5_000
+#: Steps of a simulated run computed at a time and stored in one (short) transaction.
+SIMULATED_STEPS_PER_TRANSACTION = 1_000
 
 
 def prefix_key(env: Environment, cells: list[Any]) -> str:
@@ -75,8 +78,12 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
                 advance(session, run=run, learner=learner, observer="human", config=config, now=now)
 
 
-def _observer_of(session: Session, run: Run) -> str:
-    return session.scalar(select(Condition.observer).where(Condition.id == run.condition_id)) or "human"
+@dataclass(frozen=True)
+class RunRef:
+    """What advancing a run needs of its row (read with a Core statement, not as an object)."""
+
+    id: int
+    study_id: int
 
 
 @dataclass(frozen=True)
@@ -95,93 +102,117 @@ class ObserverAnswer:
 def advance(
     session: Session,
     *,
-    run: Run,
+    run: Run | RunRef,
     learner: StepLearner,
     observer: str,
     config: LearningStudyConfig,
     now: datetime,
     max_steps: int | None = None,
 ) -> None:
-    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done."""
-    fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
-    model = None if observer == "human" else make_observer(observer, sigma=config.parameters.sigma)
-    feedback_rows: list[dict[str, Any]] = []
+    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done.
+
+    The run row is written with one Core UPDATE (any ``Run`` object passed is not refreshed).
+    """
+    rows = StepRows()
+    waiting: int | None = None
+    if observer == "human":
+        waiting = _advance_human(session, run=run, learner=learner, config=config, now=now, rows=rows)
+    else:
+        model = make_observer(observer, sigma=config.parameters.sigma)
+        train_with_model(run.id, learner, model=model, max_steps=max_steps, rows=rows)
+    rows.insert(session)
+    values = _progress_values(learner, now=now)
+    if waiting is not None:
+        values.update(status="waiting", waiting_snippet_id=waiting)
+    session.connection().execute(_UPDATE_RUN.values(**values), {"run_id": run.id})
+
+
+def _advance_human(
+    session: Session, *, run: Run | RunRef, learner: StepLearner, config: LearningStudyConfig, now: datetime,
+    rows: StepRows,
+) -> int | None:  # fmt: skip
+    """Steps the fallback observer answers (or earlier guesses on the same prefix), up to
+    the next snippet people judge, which is published: its id (None once the run is done)."""
+    policy = config.human_feedback
+    fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
+    while not learner.done:
+        snippet = learner.propose()
+        assert snippet is not None
+        # people see only readable prefixes (short, moving, not ending on a goal, which would give
+        # the answer away); the fallback observer answers the others and the feedback row says so
+        if policy.judges(snippet.episode, snippet.steps) and is_readable_prefix(
+            learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells
+        ):
+            key = prefix_key(learner.env, list(snippet.cells))
+            earlier = (
+                _reusable(session, study_id=run.study_id, key=key)
+                if policy.reuse_identical_prefixes
+                else None
+            )
+            if earlier is None:
+                return _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
+            answer = ObserverAnswer(earlier.o_hat or 0.0, "participant", snippet_id=earlier.id, guesses=earlier.guesses)
+            _apply(run.id, learner, answer=answer, rows=rows)
+        else:
+            o_hat = learner.model_feedback(fallback)
+            _apply(run.id, learner, answer=ObserverAnswer(o_hat, f"model:{fallback.name}"), rows=rows)
+    return None
+
+
+def train_with_model(
+    run_id: int, learner: StepLearner, *, model: Observer, max_steps: int | None, rows: StepRows
+) -> None:
+    """A simulated run's steps: pure computation, no database (it runs outside any transaction)."""
+    potential = learner.params.shaping == "potential"
     taken = 0
     while not learner.done and (max_steps is None or taken < max_steps):
-        answer = _observe(
-            session, run, learner=learner, policy=config.human_feedback, fallback=fallback, model=model, now=now
-        )
-        if answer is None:  # a snippet is published: the run waits for people
-            break
-        _apply(session, run, learner=learner, answer=answer, feedback_rows=feedback_rows)
+        here = learner.state_feedback(model) if potential else None
+        answer = ObserverAnswer(learner.model_feedback(model), f"model:{model.name}", o_hat_here=here)
+        _apply(run_id, learner, answer=answer, rows=rows)
         taken += 1
-    if feedback_rows:
-        session.execute(insert(Feedback), feedback_rows)
-    _store_learner(run, learner=learner, now=now)
 
 
-def _observe(
-    session: Session,
-    run: Run,
-    *,
-    learner: StepLearner,
-    policy: HumanFeedbackPolicy,
-    fallback: Observer,
-    model: Observer | None,
-    now: datetime,
-) -> ObserverAnswer | None:
-    """Who answers the pending step: the run's model observer, people (None: they are asked),
-    or the fallback observer for the steps people do not judge."""
-    snippet = learner.propose()
-    assert snippet is not None
-    if model is not None:
-        o_hat = learner.model_feedback(model)
-        here = learner.state_feedback(model) if learner.params.shaping == "potential" else None
-        return ObserverAnswer(o_hat, f"model:{model.name}", o_hat_here=here)
-    # people see only readable prefixes (short, moving, not ending on a goal, which would give
-    # the answer away); the fallback observer answers the others and the feedback row says so
-    if policy.judges(snippet.episode, snippet.steps) and is_readable_prefix(
-        learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells
-    ):
-        return _ask_people(session, run, learner=learner, snippet=snippet, policy=policy, now=now)
-    return ObserverAnswer(learner.model_feedback(fallback), f"model:{fallback.name}")
+_UPDATE_RUN = update(table_of(Run)).where(table_of(Run).c.id == bindparam("run_id"))
 
 
-def _ask_people(
-    session: Session,
-    run: Run,
-    *,
-    learner: StepLearner,
-    snippet: LearnerSnippet,
-    policy: HumanFeedbackPolicy,
-    now: datetime,
-) -> ObserverAnswer | None:
-    """People's answer to an identical prefix they resolved before, or None once a new
-    snippet is published for them."""
-    key = prefix_key(learner.env, list(snippet.cells))
-    earlier = _reusable(session, study_id=run.study_id, key=key) if policy.reuse_identical_prefixes else None
-    if earlier is None:
-        _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
-        return None
-    return ObserverAnswer(earlier.o_hat or 0.0, "participant", snippet_id=earlier.id, guesses=earlier.guesses)
-
-
-def _store_learner(run: Run, *, learner: StepLearner, now: datetime) -> None:
-    """The learner back into its run row; a finished run keeps its final greedy trajectory."""
+def _progress_values(learner: StepLearner, *, now: datetime) -> dict[str, Any]:
+    """The run row's columns after these steps (and its final greedy rollout once done)."""
+    values: dict[str, Any] = {
+        "state": learner.to_json(), "episode": learner.episode, "step": learner.step,
+        "steps_trained": learner.steps_trained, "updated_at": now,
+    }  # fmt: skip
     if learner.done:
-        run.status = "done"
-        run.waiting_snippet_id = None
         rollout = learner.greedy()
-        run.final_trajectory = [list(c) for c in rollout.cells]
-        run.final_reached = rollout.reached
-        run.final_legibility = rollout.legibility
-    run.state = learner.to_json()
-    run.episode, run.step, run.steps_trained = learner.episode, learner.step, learner.steps_trained
-    run.updated_at = now
+        values.update(
+            status="done", waiting_snippet_id=None, final_trajectory=[list(c) for c in rollout.cells],
+            final_reached=rollout.reached, final_legibility=rollout.legibility,
+        )  # fmt: skip
+    return values
+
+
+@dataclass
+class StepRows:
+    """The feedback rows and finished episodes of some steps, inserted in one go."""
+
+    feedback: list[dict[str, Any]] = field(default_factory=list)
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+
+    def insert(self, session: Session) -> None:
+        # Core inserts on the session's connection: the ORM's bulk path costs more than the rows
+        connection = session.connection()
+        if self.feedback:
+            connection.execute(_INSERT_FEEDBACK, self.feedback)
+        if self.episodes:
+            connection.execute(_INSERT_EPISODE, self.episodes)
+
+
+_INSERT_FEEDBACK = insert(table_of(Feedback))
+_INSERT_EPISODE = insert(table_of(Episode))
+_INSERT_SNIPPET = insert(table_of(Snippet)).returning(table_of(Snippet).c.id)
 
 
 _REUSABLE = (
-    select(Snippet)
+    select(Snippet.id, Snippet.o_hat, Snippet.guesses)
     .where(
         Snippet.study_id == bindparam("study_id"),
         Snippet.kind == "learning",
@@ -201,56 +232,45 @@ _LOCK_RUN = (
 )
 
 
-def _reusable(session: Session, *, study_id: int, key: str) -> Snippet | None:
-    """An earlier snippet of this study with the same prefix that people resolved."""
-    return session.scalars(_REUSABLE, {"study_id": study_id, "key": key}).first()
+_LOCK_WAITING_RUN = (
+    select(Run.id, Run.study_id, Run.waiting_snippet_id, Run.state).where(Run.id == bindparam("run_id")).with_for_update()
+)
+
+
+def _reusable(session: Session, *, study_id: int, key: str) -> Any:
+    """An earlier snippet of this study with the same prefix that people resolved (id, o_hat, guesses)."""
+    return session.connection().execute(_REUSABLE, {"study_id": study_id, "key": key}).first()
 
 
 def _publish(
     session: Session,
     *,
-    run: Run,
+    run: Run | RunRef,
     snippet: LearnerSnippet,
     env: Environment,
     key: str,
     policy: HumanFeedbackPolicy,
     now: datetime,
-) -> None:
-    row = Snippet(
-        study_id=run.study_id,
-        run_id=run.id,
-        kind="learning",
-        episode=snippet.episode,
-        step=snippet.steps,
-        cells=[list(c) for c in snippet.cells],
-        prefix_key=key,
-        target_goal=env.target,
-        guesses_needed=policy.guesses_per_snippet,
-        created_at=now,
-        deadline_at=now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None,
-    )
-    session.add(row)
-    session.flush()
-    run.status = "waiting"
-    run.waiting_snippet_id = row.id
+) -> int:
+    """Publish the snippet people judge next; its id."""
+    return int(session.connection().execute(_INSERT_SNIPPET, {
+        "study_id": run.study_id, "run_id": run.id, "kind": "learning", "mode": "prefix", "position": 0,
+        "episode": snippet.episode, "step": snippet.steps, "cells": [list(c) for c in snippet.cells],
+        "prefix_key": key, "target_goal": env.target, "guesses_needed": policy.guesses_per_snippet,
+        "guesses": 0, "target_guesses": 0, "status": "open", "withdrawn_guesses": 0, "created_at": now,
+        "deadline_at": now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None,
+    }).scalar_one())  # fmt: skip
 
 
-def _apply(
-    session: Session,
-    run: Run,
-    *,
-    learner: StepLearner,
-    answer: ObserverAnswer,
-    feedback_rows: list[dict[str, Any]],
-) -> None:
+def _apply(run_id: int, learner: StepLearner, *, answer: ObserverAnswer, rows: StepRows) -> None:
     """One Q-update, its feedback row, and the episode record when the episode ends."""
     snippet = learner.propose()
     assert snippet is not None
     seq = learner.steps_trained
     outcome = learner.feedback(answer.o_hat, o_hat_here=answer.o_hat_here)
-    feedback_rows.append(
+    rows.feedback.append(
         {
-            "run_id": run.id,
+            "run_id": run_id,
             "seq": seq,
             "episode": snippet.episode,
             "step": snippet.steps,
@@ -262,17 +282,18 @@ def _apply(
     )
     if outcome.terminated or outcome.truncated:
         rollout = learner.greedy()
-        session.add(
-            Episode(
-                run_id=run.id,
-                episode=outcome.episode,
-                trajectory=[list(c) for c in snippet.cells],
-                length=snippet.steps,
-                terminated=outcome.terminated,
-                greedy_trajectory=[list(c) for c in rollout.cells],
-                greedy_reached=rollout.reached,
-                greedy_legibility=rollout.legibility,
-            )
+        rows.episodes.append(
+            {
+                "run_id": run_id,
+                "episode": outcome.episode,
+                "trajectory": [list(c) for c in snippet.cells],
+                "length": snippet.steps,
+                "terminated": outcome.terminated,
+                "greedy_trajectory": [list(c) for c in rollout.cells],
+                "greedy_reached": rollout.reached,
+                "greedy_legibility": rollout.legibility,
+                "finished_at": utcnow(),
+            }
         )
 
 
@@ -352,44 +373,92 @@ def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> Non
         snippet.status = "fallback"
     if snippet.kind != "learning" or snippet.run_id is None:
         return
-    run = lock_run(session, snippet.run_id)
-    if run is None or run.waiting_snippet_id != snippet.id:
+    locked = session.connection().execute(_LOCK_WAITING_RUN, {"run_id": snippet.run_id}).first()
+    if locked is None or locked.waiting_snippet_id != snippet.id:
         return
+    run = RunRef(id=locked.id, study_id=locked.study_id)
     study = session.get(Study, run.study_id)
     assert study is not None
     config = load_learning_config(study)
-    learner = StepLearner.from_json(run.state)
+    learner = StepLearner.from_json(locked.state)
     if snippet.status == "resolved":
         assert snippet.o_hat is not None
-        answer = ObserverAnswer(snippet.o_hat, "participant", snippet_id=snippet.id, guesses=snippet.guesses)
+        o_hat, source, guesses = snippet.o_hat, "participant", snippet.guesses
     else:
         fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
-        answer = ObserverAnswer(learner.model_feedback(fallback), f"model:{fallback.name}", snippet_id=snippet.id)
-    rows: list[dict[str, Any]] = []
-    _apply(session, run, learner=learner, answer=answer, feedback_rows=rows)
-    session.execute(insert(Feedback), rows)
+        o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
+    rows = StepRows()
+    _apply(run.id, learner, answer=ObserverAnswer(o_hat, source, snippet_id=snippet.id, guesses=guesses), rows=rows)
+    rows.insert(session)
     # advance() points waiting_snippet_id at the next snippet (or clears it when done)
     advance(session, run=run, learner=learner, observer="human", config=config, now=now)
 
 
-def advance_simulated_run(session: Session, *, run_id: int, now: datetime) -> bool:
-    """Advance one simulated run by a bounded number of steps; False if nothing was to do."""
-    run = lock_run(session, run_id)
-    if run is None or run.status != "running":
+@dataclass(frozen=True)
+class SimulatedChunk:
+    """Steps of a simulated run computed outside any transaction, and what they start from."""
+
+    run_id: int
+    steps_before: int
+    """``steps_trained`` of the run when it was read: the chunk is stored only onto that."""
+    state: str
+    episode: int
+    step: int
+    steps_trained: int
+    done: bool
+    rows: StepRows
+    final: dict[str, Any] | None = None
+
+
+def read_simulated_run(session: Session, *, run_id: int) -> tuple[str, str, dict[str, Any], int] | None:
+    """What training a simulated run needs (state, observer, study config, steps so far); None if
+    it is not running or its study is not active."""
+    found = session.execute(
+        select(Run.state, Condition.observer, Study.config, Run.steps_trained)
+        .join(Condition, Condition.id == Run.condition_id)
+        .join(Study, Study.id == Run.study_id)
+        .where(Run.id == run_id, Run.status == "running", Study.status == "active")
+    ).first()
+    return None if found is None else (found[0], found[1], found[2], found[3])
+
+
+def train_simulated_chunk(
+    run_id: int, state: str, *, observer: str, config: dict[str, Any], steps_before: int, max_steps: int
+) -> SimulatedChunk:
+    """Up to ``max_steps`` steps of a simulated run, from its stored state; no database."""
+    parsed = LearningStudyConfig.model_validate(config)
+    learner = StepLearner.from_json(state)
+    rows = StepRows()
+    model = make_observer(observer, sigma=parsed.parameters.sigma)
+    train_with_model(run_id, learner, model=model, max_steps=max_steps, rows=rows)
+    final = None
+    if learner.done:
+        rollout = learner.greedy()
+        final = {"final_trajectory": [list(c) for c in rollout.cells], "final_reached": rollout.reached,
+                 "final_legibility": rollout.legibility}  # fmt: skip
+    return SimulatedChunk(
+        run_id=run_id, steps_before=steps_before, state=learner.to_json(), episode=learner.episode,
+        step=learner.step, steps_trained=learner.steps_trained, done=learner.done, rows=rows, final=final,
+    )  # fmt: skip
+
+
+def store_simulated_chunk(session: Session, chunk: SimulatedChunk, *, now: datetime) -> bool:
+    """Store a computed chunk, in a short transaction; False (nothing written) if the run moved
+    on meanwhile (another process stored the same steps) or its study was paused."""
+    run = lock_run(session, chunk.run_id)
+    if run is None or run.status != "running" or run.steps_trained != chunk.steps_before:
         return False
-    study = session.get(Study, run.study_id)
-    if study is None or study.status != "active":
+    if session.scalar(select(Study.status).where(Study.id == run.study_id)) != "active":
         return False
-    learner = StepLearner.from_json(run.state)
-    advance(
-        session,
-        run=run,
-        learner=learner,
-        observer=_observer_of(session, run),
-        config=load_learning_config(study),
-        now=now,
-        max_steps=SIMULATED_STEPS_PER_TRANSACTION,
-    )
+    chunk.rows.insert(session)
+    run.state, run.updated_at = chunk.state, now
+    run.episode, run.step, run.steps_trained = chunk.episode, chunk.step, chunk.steps_trained
+    if chunk.done:
+        assert chunk.final is not None
+        run.status, run.waiting_snippet_id = "done", None
+        run.final_trajectory = chunk.final["final_trajectory"]
+        run.final_reached = chunk.final["final_reached"]
+        run.final_legibility = chunk.final["final_legibility"]
     return True
 
 

@@ -3,20 +3,41 @@
 Every unit of work is its own short transaction and re-reads what it needs
 under a lock, so several server processes can run this side by side, and a
 process killed at any moment leaves nothing half done.
+
+Simulated conditions never compete with participants: each chunk of a run is
+read in a read-only transaction, trained with no transaction open, and
+stored in one short write transaction onto exactly the state it was read at
+(a chunk another process stored first is dropped). The background worker of
+a server does the training in a separate, low-priority process, so it holds
+neither the database's write lock nor the server's interpreter lock; its
+worker thread stores the chunks, at the server's own priority (a nice-19
+process holding the write lock would keep participants waiting whenever the
+scheduler runs others).
 """
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import os
 import threading
 import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 from sqlalchemy import select
 
-from server.db import Database
+from server.db import Database, is_sqlite
 from server.models import Run, Snippet, Study, utcnow
 from server.runs.learned import run_learned_rounds
-from server.runs.service import advance_simulated_run, resolve_snippet
+from server.runs.service import (
+    SIMULATED_STEPS_PER_TRANSACTION,
+    SimulatedChunk,
+    read_simulated_run,
+    resolve_snippet,
+    store_simulated_chunk,
+    train_simulated_chunk,
+)
 
 log = logging.getLogger("legibility.worker")
 
@@ -24,7 +45,7 @@ log = logging.getLogger("legibility.worker")
 def expire_deadlines(db: Database, *, limit: int = 100) -> int:
     """Resolve open snippets whose deadline passed (with their guesses, or the fallback)."""
     now = utcnow()
-    with db.transaction() as session:
+    with db.read() as session:
         due = session.scalars(
             select(Snippet.id)
             .join(Study, Study.id == Snippet.study_id)
@@ -45,9 +66,10 @@ def expire_deadlines(db: Database, *, limit: int = 100) -> int:
     return done
 
 
-def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
-    """Advance up to ``limit`` simulated runs by one bounded chunk each."""
-    with db.transaction() as session:
+def train_simulated_chunks(db: Database, *, limit: int = 8) -> list[SimulatedChunk]:
+    """One chunk of each of up to ``limit`` running simulated runs: read in read-only
+    transactions and trained with none open. Nothing is written."""
+    with db.read() as session:
         ids = session.scalars(
             select(Run.id)
             .join(Study, Study.id == Run.study_id)
@@ -55,45 +77,125 @@ def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
             .order_by(Run.updated_at, Run.id)
             .limit(limit)
         ).all()
-    advanced = 0
+    chunks = []
     for run_id in ids:
+        with db.read() as session:
+            found = read_simulated_run(session, run_id=run_id)
+        if found is not None:
+            state, observer, config, steps = found
+            chunks.append(train_simulated_chunk(
+                run_id, state, observer=observer, config=config, steps_before=steps,
+                max_steps=SIMULATED_STEPS_PER_TRANSACTION,
+            ))  # fmt: skip
+    return chunks
+
+
+def store_simulated_chunks(db: Database, chunks: list[SimulatedChunk]) -> int:
+    """Each chunk in its own short write transaction; how many were stored (a chunk another
+    process stored first, or of a study paused meanwhile, is dropped)."""
+    stored = 0
+    for chunk in chunks:
         with db.transaction() as session:
-            advanced += advance_simulated_run(session, run_id=run_id, now=utcnow())
-    return advanced
+            stored += store_simulated_chunk(session, chunk, now=utcnow())
+    return stored
+
+
+def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
+    """Advance up to ``limit`` simulated runs by one bounded chunk each (in this process)."""
+    return store_simulated_chunks(db, train_simulated_chunks(db, limit=limit))
 
 
 def run_once(db: Database) -> int:
     return expire_deadlines(db) + run_learned_rounds(db) + advance_simulated_runs(db)
 
 
-class BackgroundWorker:
-    """A daemon thread calling :func:`run_once` until stopped."""
+# ------------------------------------------------------------ the training process
+_trainer_db: Database | None = None
 
-    def __init__(self, db: Database, interval: float) -> None:
+
+def _start_trainer(url: str) -> None:
+    """Initialiser of the training process: lowest CPU priority, its own engine (for reading:
+    the server's worker thread stores the chunks, so that a low-priority process never holds
+    the write lock while the scheduler runs others)."""
+    global _trainer_db
+    os.nice(19)  # participants' requests first whenever the cores are busy
+    _trainer_db = Database(url)
+
+
+def _train_in_trainer() -> list[SimulatedChunk]:
+    assert _trainer_db is not None
+    return train_simulated_chunks(_trainer_db)
+
+
+def can_train_elsewhere(db: Database) -> bool:
+    """A separate process can open the same database (not an in-memory SQLite one)."""
+    database = db.engine.url.database
+    return not is_sqlite(db.engine) or database not in (None, "", ":memory:")
+
+
+class BackgroundWorker:
+    """A daemon thread calling the background passes until stopped; simulated runs are
+    trained by a separate process (``trainer=True``) while the thread goes on."""
+
+    CHECKPOINT_SECONDS = 5.0
+
+    def __init__(self, db: Database, interval: float, *, trainer: bool = True) -> None:
         self.db = db
         self.interval = interval
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="legibility-worker", daemon=True)
+        self._trainer = self._new_trainer() if trainer and can_train_elsewhere(db) else None
+        self._training: Future[list[SimulatedChunk]] | None = None
+
+    def _new_trainer(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
+            1, mp_context=multiprocessing.get_context("forkserver"),
+            initializer=_start_trainer, initargs=(self.db.url,),
+        )  # fmt: skip
 
     def start(self) -> None:
         self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         self._thread.join(timeout=10)
+        if self._trainer is not None:
+            self._trainer.shutdown(wait=False, cancel_futures=True)
 
-    CHECKPOINT_SECONDS = 5.0
+    def _simulate(self) -> int:
+        """Collect the training process's last pass and start the next; in-process without one."""
+        if self._trainer is None:
+            return advance_simulated_runs(self.db)
+        if self._training is not None and not self._training.done():
+            return 0
+        try:
+            chunks = self._training.result() if self._training is not None else []
+            advanced = store_simulated_chunks(self.db, chunks)
+            self._training = self._trainer.submit(_train_in_trainer)
+        except BrokenProcessPool:  # the training process died (killed, out of memory): a new one
+            self._training = None
+            if not self._stop.is_set():
+                log.warning("the training process ended abruptly; starting a new one")
+                self._trainer.shutdown(wait=False, cancel_futures=True)
+                self._trainer = self._new_trainer()
+            return 0
+        self._training.add_done_callback(lambda _: self._wake.set())
+        return advanced
 
     def _loop(self) -> None:
         last_checkpoint = time.monotonic()
         while not self._stop.is_set():
             try:
-                busy = run_once(self.db)
+                busy = expire_deadlines(self.db) + run_learned_rounds(self.db) + self._simulate()
                 if time.monotonic() - last_checkpoint > self.CHECKPOINT_SECONDS:
                     self.db.checkpoint()
                     last_checkpoint = time.monotonic()
             except Exception:  # keep serving; the next pass retries
                 log.exception("background pass failed")
+                self._training = None
                 busy = 0
             if not busy:
-                self._stop.wait(self.interval)
+                self._wake.wait(self.interval)
+                self._wake.clear()
