@@ -41,7 +41,7 @@ def human_curves(data: StudyData) -> pd.DataFrame:
     guesses = guesses[(guesses["kind"] == "judgement") & (guesses["mode"] == "prefix")]
     rows = []
     for (label, length), part in guesses.groupby(["label", "prefix_length"]):
-        path = [tuple(c) for c in data.paths[label]]
+        path = [(row, col) for row, col in data.paths[label]]
         model = goal_probabilities(data.env, path[: int(length) + 1])[-1, data.env.target]
         rows.append(
             (label, len(path) - 1, int(length), len(part), float(part["correct"].mean()), float(model))
@@ -55,7 +55,7 @@ def trajectory_legibility(data: StudyData) -> pd.DataFrame:
     rows = []
     prior = float(data.env.prior_weights[data.env.target])
     for label, part in curves.groupby("label"):
-        path = [tuple(c) for c in data.paths[label]]
+        path = [(row, col) for row, col in data.paths[label]]
         big_t = len(path) - 1
         t = np.concatenate([[0], part["prefix_length"].to_numpy()])
         weights = big_t - t

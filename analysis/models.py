@@ -104,12 +104,14 @@ def _distinct(utilities: np.ndarray, chosen: np.ndarray) -> tuple[np.ndarray, np
 
 def choice_probabilities(utilities: np.ndarray, rationality: float = 1.0, lapse: float = 0.0) -> np.ndarray:
     """(1 - lapse) softmax(rationality * u) + lapse / G, per row of utilities."""
-    return (1 - lapse) * softmax(utilities, rationality) + lapse / utilities.shape[-1]
+    mixed: np.ndarray = (1 - lapse) * softmax(utilities, rationality) + lapse / utilities.shape[-1]
+    return mixed
 
 
 def chosen_probability(utilities: np.ndarray, chosen: np.ndarray, rationality: float) -> np.ndarray:
     """softmax(rationality * u) of the chosen goal, per guess."""
-    return softmax(utilities, rationality)[np.arange(len(chosen)), chosen]
+    picked: np.ndarray = softmax(utilities, rationality)[np.arange(len(chosen)), chosen]
+    return picked
 
 
 def log_likelihood(
@@ -271,7 +273,7 @@ class GoodnessOfFit:
 def _groups(guesses: pd.DataFrame, p_target: np.ndarray) -> np.ndarray:
     """A group label per guess: its prefix, or a pool of sparse prefixes."""
     sizes = guesses.groupby("prefix")["prefix"].transform("size").to_numpy()
-    labels = guesses["prefix"].to_numpy(dtype=object).copy()
+    labels: np.ndarray = guesses["prefix"].to_numpy(dtype=object).copy()
     sparse = sizes < MIN_GROUP
     if sparse.any():
         prefixes = pd.DataFrame({"prefix": labels[sparse], "p": p_target[sparse]})
@@ -328,7 +330,8 @@ def _deviance(o: np.ndarray, e: np.ndarray) -> np.ndarray:
     """2 sum O log(O / E) over the last two axes (0 log 0 = 0)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         terms = np.where(o > 0, o * np.log(o / e), 0.0)
-    return 2 * terms.sum(axis=(-2, -1))
+    statistic: np.ndarray = 2 * terms.sum(axis=(-2, -1))
+    return statistic
 
 
 def _bootstrap_deviances(

@@ -13,6 +13,7 @@ if "ipykernel" not in sys.modules:
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+from matplotlib.figure import Figure
 from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 
@@ -86,7 +87,7 @@ def study_slugs(url: str) -> list[str]:
         db.dispose()
 
 
-def _figure(lines: list[str], figure: plt.Figure, out: Path, name: str, caption: str) -> None:
+def _figure(lines: list[str], figure: Figure, out: Path, name: str, caption: str) -> None:
     save_figure(figure, out / f"{name}.png")
     plt.close(figure)
     lines += [f"![{caption}]({name}.png)", "", f"(vector: [{name}.svg]({name}.svg))", ""]
@@ -194,7 +195,7 @@ def _model_colour(model: str) -> str:
     return condition_colour(model)
 
 
-def residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> plt.Figure:
+def residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> Figure:
     """Per model: each prefix's (or pool's) Pearson residual of the target count against
     the fitted P(g*); within +-2 is what a fitting model shows about 95 % of the time."""
     names = list(models["model"])
@@ -217,7 +218,7 @@ def residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def calibration_figure(cal: pd.DataFrame) -> plt.Figure:
+def calibration_figure(cal: pd.DataFrame) -> Figure:
     fig, ax = plt.subplots(figsize=(4.6, 4.4))
     ax.plot([0, 1], [0, 1], color="#999999", linestyle="--", linewidth=1, label="perfect calibration")
     for model, part in cal.groupby("model", sort=False):
@@ -237,7 +238,7 @@ def calibration_figure(cal: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def curves_figure(curves: pd.DataFrame) -> plt.Figure:
+def curves_figure(curves: pd.DataFrame) -> Figure:
     """Per trajectory: the share of people naming g* and the Q-OBS-P model's P(g*) at
     each prefix length asked."""
     labels = list(dict.fromkeys(curves["label"]))
@@ -279,7 +280,7 @@ def learning_curves(episodes: pd.DataFrame) -> pd.DataFrame:
     return out.drop(columns="sd")
 
 
-def learning_curves_figure(data: StudyData) -> plt.Figure:
+def learning_curves_figure(data: StudyData) -> Figure:
     curves = learning_curves(data.episodes)
     observers = data.trajectories.groupby("condition", sort=False)["observer"].first()
     colours = condition_colours([(str(c), str(o)) for c, o in observers.items()])

@@ -98,7 +98,8 @@ def goal_beliefs(
         here = np.array(cells[-1], dtype=float)
         distance = np.array([np.hypot(*(np.array(g) - here)) for g in goals])
         nearest = np.isclose(distance, distance.min(), rtol=1e-12, atol=0)
-        return (nearest / nearest.sum()).tolist()
+        shares: list[float] = (nearest / nearest.sum()).tolist()
+        return shares
     if model not in ("Q-OBS-P", "Q-OBS-D"):
         raise ValueError(f"model: unknown {model!r}; use one of {', '.join(BOT_MODELS)}")
     env = Environment(
@@ -109,7 +110,8 @@ def goal_beliefs(
         goals=tuple(goals),
         walls=frozenset(tuple(w) for w in grid["walls"]),
     )
-    return softmax(goal_utilities(env, cells, model, sigma=sigma), rationality).tolist()
+    probabilities: list[float] = softmax(goal_utilities(env, cells, model, sigma=sigma), rationality).tolist()
+    return probabilities
 
 
 def choose(task: dict[str, Any], config: BotConfig, rng: random.Random) -> dict[str, Any]:

@@ -295,7 +295,9 @@ def cmd_plan(args: argparse.Namespace) -> None:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     if args.figure:
-        from analysis.figures import plan_figure, plt, save_figure
+        import matplotlib.pyplot as plt
+
+        from analysis.figures import plan_figure, save_figure
 
         fig = plan_figure(plan)
         Path(args.figure).parent.mkdir(parents=True, exist_ok=True)

@@ -74,7 +74,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         s.id: s
         for s in session.scalars(select(Snippet).where(Snippet.study_id == study.id).order_by(Snippet.id))
     }
-    versions = dict(
+    versions: dict[int | None, int] = dict(
         session.execute(
             select(ModelVersion.id, ModelVersion.version).where(ModelVersion.condition_id.in_(list(conditions)))
         ).all()
@@ -199,7 +199,8 @@ def to_csv(frame: pd.DataFrame) -> str:
     safe = frame.copy()
     for column in text_columns:
         safe[column] = safe[column].map(neutralise_formula)
-    return safe.to_csv(index=False)
+    text: str = safe.to_csv(index=False)
+    return text
 
 
 def export_zip(session: Session, *, slug: str, include_pilot: bool = False) -> bytes:

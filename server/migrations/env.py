@@ -9,8 +9,11 @@ from server.models import Base
 from server.settings import get_settings
 
 config = context.config
-url = context.get_x_argument(as_dictionary=True).get("url") or config.attributes.get("url")
-url = url or get_settings().database_url
+url: str = (
+    context.get_x_argument(as_dictionary=True).get("url")
+    or config.attributes.get("url")
+    or get_settings().database_url
+)
 
 
 def run_migrations_online() -> None:

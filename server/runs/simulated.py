@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from datetime import datetime
 
 import pandas as pd
+from sqlalchemy.orm import Session
 
 from legibility.experiment import ExperimentConfig
 from server.db import Database
@@ -72,8 +73,8 @@ def _condition_name(config: ExperimentConfig, *, several: bool) -> str:
 
 
 def _store_condition(
-    session, study: Study, config: ExperimentConfig, sessions: pd.DataFrame, now: datetime, *, name: str
-) -> None:  # type: ignore[no-untyped-def]
+    session: Session, study: Study, config: ExperimentConfig, sessions: pd.DataFrame, now: datetime, *, name: str
+) -> None:
     condition = Condition(study_id=study.id, name=name, observer=config.algorithm, runs=config.sessions)
     session.add(condition)
     session.flush()

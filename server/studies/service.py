@@ -325,7 +325,7 @@ def _final_standing(env: Any, trajectory: list[list[int]] | None) -> dict[str, A
 
     if not trajectory:
         return {"final_length": None, "final_frontier_gap": None}
-    stand = standing(env, trajectory)
+    stand = standing(env, [(row, col) for row, col in trajectory])
     return {"final_length": stand["length"], "final_frontier_gap": stand["frontier_gap"]}
 
 
@@ -334,7 +334,7 @@ def mean_curve(curves: list[list[float | None]]) -> list[dict[str, Any]]:
     the target after that episode, and how many they are (n); episodes with n = 0 are left out."""
     out = []
     for episode in range(max((len(c) for c in curves), default=0)):
-        values = [c[episode] for c in curves if episode < len(c) and c[episode] is not None]
+        values = [v for c in curves if episode < len(c) and (v := c[episode]) is not None]
         if values:
             out.append(
                 {"episode": episode, "mean": sum(values) / len(values), "n": len(values), "runs": len(curves)}
