@@ -70,6 +70,14 @@ def _check_port_free(host: str, port: int) -> None:
             ) from None
 
 
+def _serve_settings(args: argparse.Namespace, *, url: str) -> Settings:
+    """The environment's settings with the flags of `serve` in them; a public URL the
+    operator set (LEGIBILITY_PUBLIC_URL) wins over the address served on."""
+    base = Settings()
+    public = base.public_url if "public_url" in base.model_fields_set else f"http://{args.host}:{args.port}"
+    return base.model_copy(update={"database_url": url, "admin_token": _admin_token(url), "public_url": public})
+
+
 def cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
@@ -84,12 +92,10 @@ def cmd_serve(args: argparse.Namespace) -> None:
         raise CliError(
             f"--db: cannot migrate {url}: {exc.__class__.__name__}: {exc}".splitlines()[0]
         ) from None
-    token = _admin_token(url)
+    settings = _serve_settings(args, url=url)
+    public = settings.public_url
     # The app reads its Settings from the environment (in each uvicorn worker process too).
-    os.environ["LEGIBILITY_DATABASE_URL"] = url
-    os.environ["LEGIBILITY_ADMIN_TOKEN"] = token
-    public = f"http://{args.host}:{args.port}"
-    os.environ.setdefault("LEGIBILITY_PUBLIC_URL", public)
+    os.environ.update(settings.to_environment())
     if args.demo:
         from server.studies.demo import ensure_demo_studies
 
@@ -100,7 +106,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
         for slug in slugs:
             print(f"  participant link: {public}/s/{slug}?PROLIFIC_PID=demo-participant", flush=True)
     print(f"Database:    {url}", flush=True)
-    print(f"Admin token: {token}", flush=True)
+    print(f"Admin token: {settings.admin_token}", flush=True)
     print(f"Dashboard:   {public}/admin    API docs: {public}/docs", flush=True)
     uvicorn.run(
         "server.app:create_app",

@@ -27,6 +27,14 @@ class Settings(BaseSettings):
     """PostgreSQL: a request waiting longer for a lock gives up with 503 busy (never hangs)."""
 
 
+    def to_environment(self) -> dict[str, str]:
+        """These settings as the ``LEGIBILITY_`` variables that read back into them: how
+        ``legibility serve`` hands its flags to the app uvicorn builds in each worker process."""
+        prefix = self.model_config.get("env_prefix", "")
+        return {f"{prefix}{name}".upper(): str(value) for name, value in self.model_dump().items()}
+
+
 @lru_cache
 def get_settings() -> Settings:
+    """The settings of this process, read once from the environment (``LEGIBILITY_*``)."""
     return Settings()
