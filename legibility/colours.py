@@ -10,13 +10,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from legibility.observers import ObserverName
+
 #: The observer (or condition) name -> its colour, everywhere.
 CONDITION_COLOURS: dict[str, str] = {
-    "Q-L": "#000000",
-    "Q-OBS-D": "#56B4E9",
-    "Q-OBS-P": "#0072B2",
-    "Q-OBS-L": "#009E73",
-    "human": "#D55E00",
+    ObserverName.Q_L: "#000000",
+    ObserverName.Q_OBS_D: "#56B4E9",
+    ObserverName.Q_OBS_P: "#0072B2",
+    ObserverName.Q_OBS_L: "#009E73",
+    ObserverName.HUMAN: "#D55E00",
     "learned": "#CC79A7",
 }
 

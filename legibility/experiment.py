@@ -12,8 +12,8 @@ import pandas as pd
 from legibility.engines import Engine, SessionSpec, train_sessions
 from legibility.environment import Environment, get_preset
 from legibility.frontier import frontier_legibility, shortest_length
-from legibility.observers import ALGORITHMS, make_observer
-from legibility.parameters import LearningParameters
+from legibility.observers import ALGORITHMS, ObserverName, make_observer
+from legibility.parameters import LearningParameters, Shaping
 from legibility.stats import compare_to_baseline
 
 #: Columns of the per-session results DataFrame.
@@ -43,7 +43,7 @@ class ExperimentConfig(LearningParameters):
 
     env: str | Environment = "env1"
     """A preset name or an :class:`Environment`."""
-    algorithm: str = "Q-OBS-P"
+    algorithm: str = ObserverName.Q_OBS_P
     """One of Q-L, Q-OBS-D, Q-OBS-P, Q-OBS-L."""
     sessions: int = 100
     """Independent learning sessions (runs)."""
@@ -60,7 +60,7 @@ class ExperimentConfig(LearningParameters):
             raise ValueError("sessions: must be at least 1")
         if self.episodes < 1:
             raise ValueError("episodes: must be at least 1")
-        if self.shaping == "potential" and self.algorithm == "Q-OBS-L":
+        if self.shaping == Shaping.POTENTIAL and self.algorithm == ObserverName.Q_OBS_L:
             raise ValueError(
                 "shaping: 'potential' needs an observer whose O-hat is a function of the cell; "
                 "Q-OBS-L's depends on the whole prefix"
@@ -118,7 +118,7 @@ def trajectory_standing(
     return shortest_length(env), best, best - legibility
 
 
-def summarize(sessions: pd.DataFrame, *, baseline: str = "Q-L") -> pd.DataFrame:
+def summarize(sessions: pd.DataFrame, *, baseline: str = ObserverName.Q_L) -> pd.DataFrame:
     """Per (env, algorithm): success rate, mean and SEM of legibility over the
     successful sessions, and the Mann-Whitney U test against ``baseline``.
 

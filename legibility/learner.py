@@ -23,7 +23,7 @@ import numpy as np
 from legibility.environment import N_ACTIONS, Cell, Environment, cached_environment
 from legibility.inference import legibility_of_probabilities
 from legibility.observers import CellTables, Observer, Prefixes, running_sums
-from legibility.parameters import LearningParameters
+from legibility.parameters import LearningParameters, Shaping
 from legibility.randomness import (
     explore_and_action,
     explore_threshold,
@@ -254,7 +254,7 @@ class StepLearner:
         action, nxt = self._pending.action, self._pending.indices[-1]
         params, pos = self.params, self.position
         terminated = nxt == self.env.target_index
-        if params.shaping == "potential" and o_hat_here is None:
+        if params.shaping == Shaping.POTENTIAL and o_hat_here is None:
             raise ValueError("o_hat_here: potential shaping needs the observer's value of the current cell")
         reward = float(
             step_reward(terminated, nxt in self._visited, r_goal=params.reward_goal,
@@ -288,7 +288,7 @@ class StepLearner:
 
     def train(self, observer: Observer) -> None:
         """Run to the end with a simulated observer."""
-        potential = self.params.shaping == "potential"
+        potential = self.params.shaping == Shaping.POTENTIAL
         while not self.done:
             here = self.state_feedback(observer) if potential else None
             self.feedback(self.model_feedback(observer), o_hat_here=here)

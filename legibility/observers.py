@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -86,6 +87,17 @@ class Prefixes:
     """sum_{k=0..K} k P(g* | xi_{s0->s_k}), s' included."""
 
 
+class ObserverName(StrEnum):
+    """Who infers the goal: a person (the study server's human condition) or one of the
+    paper's four model observers. The values are the names of the paper, the API and the export."""
+
+    HUMAN = "human"
+    Q_L = "Q-L"
+    Q_OBS_D = "Q-OBS-D"
+    Q_OBS_P = "Q-OBS-P"
+    Q_OBS_L = "Q-OBS-L"
+
+
 class Observer:
     """A simulated observer: ``feedback(prefixes)`` returns O-hat per prefix.
 
@@ -113,7 +125,7 @@ class Observer:
 class NoObserver(Observer):
     """Q-L: plain Q-learning, O-hat = 0."""
 
-    name = "Q-L"
+    name = ObserverName.Q_L
 
     def cell_table(self, tables: CellTables) -> np.ndarray:
         return tables.zeros
@@ -124,7 +136,7 @@ class DistanceObserver(Observer):
     """Q-OBS-D: a softmax over goals of -sigma times the distance from s'."""
 
     sigma: float = 0.3
-    name = "Q-OBS-D"
+    name = ObserverName.Q_OBS_D
 
     def cell_table(self, tables: CellTables) -> np.ndarray:
         return tables.distance_feedback(self.sigma)
@@ -133,7 +145,7 @@ class DistanceObserver(Observer):
 class ProbabilityObserver(Observer):
     """Q-OBS-P: the goal-inference probability P(g* | xi_{s0->s'})."""
 
-    name = "Q-OBS-P"
+    name = ObserverName.Q_OBS_P
 
     def cell_table(self, tables: CellTables) -> np.ndarray:
         return tables.p_target
@@ -146,31 +158,34 @@ class LegibilityObserver(Observer):
     The compiled fast path evaluates this same expression.
     """
 
-    name = "Q-OBS-L"
+    name = ObserverName.Q_OBS_L
 
     def feedback(self, prefixes: Prefixes) -> np.ndarray:
         return prefix_legibility(prefixes.steps, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
 
 
-ALGORITHMS: tuple[str, ...] = ("Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L")
+#: The paper's algorithms: Q-learning with each model observer (the order of its figures).
+ALGORITHMS: tuple[ObserverName, ...] = (
+    ObserverName.Q_L, ObserverName.Q_OBS_D, ObserverName.Q_OBS_P, ObserverName.Q_OBS_L
+)
 
 
 def make_observer(name: str, *, sigma: float = 0.3) -> Observer:
     """The simulated observer of one of the paper's algorithms."""
-    if name == "Q-L":
+    if name == ObserverName.Q_L:
         return NoObserver()
-    if name == "Q-OBS-D":
+    if name == ObserverName.Q_OBS_D:
         return DistanceObserver(sigma=sigma)
-    if name == "Q-OBS-P":
+    if name == ObserverName.Q_OBS_P:
         return ProbabilityObserver()
-    if name == "Q-OBS-L":
+    if name == ObserverName.Q_OBS_L:
         return LegibilityObserver()
     raise ValueError(f"algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)}")
 
 
 #: The observers whose belief over all goals has a closed form: what the analysis
 #: fits to people's guesses and what the simulated participants follow.
-GOAL_MODELS: tuple[str, ...] = ("Q-OBS-P", "Q-OBS-D", "Q-OBS-L")
+GOAL_MODELS: tuple[ObserverName, ...] = (ObserverName.Q_OBS_P, ObserverName.Q_OBS_D, ObserverName.Q_OBS_L)
 
 
 def goal_utilities(env: Environment, path: Sequence[Cell], model: str, *, sigma: float = 0.3) -> np.ndarray:
@@ -185,13 +200,13 @@ def goal_utilities(env: Environment, path: Sequence[Cell], model: str, *, sigma:
     here = env.index((row, col))
     d = env.goal_distances.astype(float)
     utilities: np.ndarray
-    if model == "Q-OBS-P":
+    if model == ObserverName.Q_OBS_P:
         utilities = d[env.start_index] - d[here] + np.log(env.prior_weights)
         return utilities
-    if model == "Q-OBS-D":
+    if model == ObserverName.Q_OBS_D:
         utilities = -sigma * d[here]
         return utilities
-    if model == "Q-OBS-L":
+    if model == ObserverName.Q_OBS_L:
         p = goal_probability_table(env)[path_indices(env, [(r, c) for r, c in path])]  # [K+1, G]
         return np.array([legibility_of_probabilities(p[:, g]) for g in range(env.n_goals)])
     raise ValueError(f"model: unknown {model!r}; choose from {', '.join(GOAL_MODELS)}")

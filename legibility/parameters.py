@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import Any, ClassVar, Literal
+from enum import StrEnum
+from typing import Any, ClassVar
 
-#: The shaped rewards (DESIGN section 6, ``simulate --shaping``); see ``LearningParameters.shaping``.
-Shaping = Literal["paper", "cost", "potential"]
-SHAPINGS: tuple[str, ...] = ("paper", "cost", "potential")
+
+class Shaping(StrEnum):
+    """The shaped rewards (DESIGN section 6, ``simulate --shaping``); see ``LearningParameters.shaping``."""
+
+    PAPER = "paper"
+    COST = "cost"
+    POTENTIAL = "potential"
+
+
+#: In this order: the compiled loop's shaping codes are the indices here.
+SHAPINGS: tuple[Shaping, ...] = tuple(Shaping)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -41,7 +50,7 @@ class LearningParameters:
     """Upper bound (exclusive) of the uniform initial Q-values."""
     max_steps: int = 1000
     """An episode is truncated after this many steps (no bootstrap cut on truncation)."""
-    shaping: Shaping = "paper"
+    shaping: Shaping = Shaping.PAPER
     """How O-hat shapes the reward r of entering s' (beta = beta1 * beta2):
 
     * ``"paper"``: r + beta O-hat (DESIGN section 3). Every step near the target
@@ -61,6 +70,8 @@ class LearningParameters:
         return self.beta1 * self.beta2
 
     def __post_init__(self) -> None:
+        if self.shaping in SHAPINGS:  # a name given as a plain string (JSON, a flag) becomes the member
+            object.__setattr__(self, "shaping", Shaping(self.shaping))
         checks = {
             "alpha": 0 < self.alpha <= 1,
             "gamma": 0 <= self.gamma <= 1,

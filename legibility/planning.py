@@ -35,7 +35,7 @@ from legibility.human_model import (
 )
 from legibility.inference import legibility_of_probabilities
 from legibility.learner import StepLearner, cell_tables
-from legibility.observers import Observer, make_observer
+from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 
 PopulationKind = Literal["design", "nearest", "mixture"]
@@ -190,7 +190,7 @@ class LearnedStrategy:
     """People asked about each chosen prefix."""
     max_snippet_cells: int = 20
     """Longest prefix shown (cells); longer ones are not asked."""
-    fallback_observer: str = "Q-OBS-P"
+    fallback_observer: str = ObserverName.Q_OBS_P
     """O-hat before any guess."""
     replicates: int = 16
     """Bootstrap refits that measure the model's uncertainty."""
@@ -422,7 +422,7 @@ def plan_every_step(
     runs: int = 100,
     episodes: int = 120,
     seed: int = 0,
-    fallback_observer: str = "Q-OBS-P",
+    fallback_observer: str = ObserverName.Q_OBS_P,
     params: LearningParameters | None = None,
 ) -> list[CurvePoint]:
     """The paper's per-step strategy on a budget: each run's first ``budget // runs``

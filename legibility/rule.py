@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from legibility.environment import N_ACTIONS
-from legibility.parameters import SHAPINGS
+from legibility.parameters import SHAPINGS, Shaping
 
 
 def step_reward(terminated: Any, revisit: Any, *, r_goal: Any, r_step: Any, r_revisit: Any) -> Any:
@@ -39,11 +39,11 @@ def shaped_reward(
     the cell s the step leaves (read only by ``"potential"``, as is ``terminated``:
     Phi of the terminal target is 0).
     """
-    if shaping == "paper":
+    if shaping == Shaping.PAPER:
         return reward + beta * o_hat
-    if shaping == "cost":
+    if shaping == Shaping.COST:
         return reward - beta * (1.0 - o_hat)
-    if shaping == "potential":
+    if shaping == Shaping.POTENTIAL:
         phi_next = np.where(terminated, 0.0, beta * o_hat)
         return reward + (gamma * phi_next - beta * o_hat_here)
     raise ValueError(f"shaping: unknown {shaping!r}; choose from {', '.join(SHAPINGS)}")

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from legibility.observers import ObserverName
+
 #: Columns of :func:`compare_to_baseline`.
 COMPARISON_COLUMNS = ("n", "n_baseline", "u_statistic", "p_value", "rank_biserial", "p_holm")
 
@@ -52,7 +54,7 @@ def holm(p_values: np.ndarray) -> np.ndarray:
     return out
 
 
-def compare_to_baseline(samples: Mapping[str, np.ndarray], *, baseline: str = "Q-L") -> pd.DataFrame:
+def compare_to_baseline(samples: Mapping[str, np.ndarray], *, baseline: str = ObserverName.Q_L) -> pd.DataFrame:
     """Each sample against ``samples[baseline]``; Holm across the comparisons.
 
     Returns one row per compared algorithm (index) with :data:`COMPARISON_COLUMNS`;

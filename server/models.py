@@ -8,10 +8,24 @@ by a random ``public_id``. No IP address or user agent is stored anywhere.
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Any, ClassVar
+from enum import StrEnum
+from typing import Any, ClassVar, TypeVar
 
-from sqlalchemy import JSON, DateTime, ForeignKey, Index, MetaData, String, Text, UniqueConstraint
+from sqlalchemy import JSON, DateTime, Dialect, ForeignKey, Index, MetaData, String, Text, UniqueConstraint
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.types import TypeDecorator
+
+from legibility.observers import ObserverName
+from server.enums import (
+    AssignmentStatus,
+    ParticipantStatus,
+    RunStatus,
+    SnippetKind,
+    SnippetMode,
+    SnippetStatus,
+    StudyKind,
+    StudyState,
+)
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_N_label)s",
@@ -24,6 +38,28 @@ NAMING_CONVENTION = {
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
+
+
+E = TypeVar("E", bound=StrEnum)
+
+
+class Named(TypeDecorator[E]):
+    """A ``StrEnum`` in a VARCHAR column: its value is stored (the schema is the migrations'
+    plain strings, no database enum type), a member comes back, and a value outside the
+    enum is refused before it reaches the database."""
+
+    impl = String
+    cache_ok = True
+
+    def __init__(self, enum: type[E], length: int) -> None:
+        super().__init__(length)
+        self.enum = enum
+
+    def process_bind_param(self, value: E | str | None, dialect: Dialect) -> str | None:
+        return None if value is None else self.enum(value).value
+
+    def process_result_value(self, value: str | None, dialect: Dialect) -> E | None:
+        return None if value is None else self.enum(value)
 
 
 class Base(DeclarativeBase):
@@ -40,9 +76,9 @@ class Study(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     slug: Mapped[str] = mapped_column(String(64), unique=True)
-    kind: Mapped[str] = mapped_column(String(16))  # learning | judgement | simulation
+    kind: Mapped[StudyKind] = mapped_column(Named(StudyKind, 16))
     config: Mapped[dict[str, Any]] = mapped_column(deferred=True)  # parsed once per process: see study_config
-    status: Mapped[str] = mapped_column(String(16), default="active")  # active | paused
+    status: Mapped[StudyState] = mapped_column(Named(StudyState, 16), default=StudyState.ACTIVE)
     pilot: Mapped[bool] = mapped_column(default=False)
     exclusive_group: Mapped[str | None] = mapped_column(String(64), index=True)
     completion_code: Mapped[str] = mapped_column(String(64))
@@ -57,7 +93,7 @@ class Condition(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
     name: Mapped[str] = mapped_column(String(64))
-    observer: Mapped[str] = mapped_column(String(16))  # human | Q-L | Q-OBS-D | Q-OBS-P | Q-OBS-L
+    observer: Mapped[ObserverName] = mapped_column(Named(ObserverName, 16))
     runs: Mapped[int]
 
     study: Mapped[Study] = relationship(back_populates="conditions")
@@ -75,7 +111,7 @@ class Run(Base):
     index: Mapped[int]
     """The run number within the study: its random stream (seed, run)."""
     seed: Mapped[int]
-    status: Mapped[str] = mapped_column(String(16), index=True)  # waiting | running | done
+    status: Mapped[RunStatus] = mapped_column(Named(RunStatus, 16), index=True)
     state: Mapped[str] = mapped_column(Text)
     """``StepLearner.to_json()``."""
     episode: Mapped[int] = mapped_column(default=0)
@@ -122,8 +158,8 @@ class Snippet(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
     run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
-    kind: Mapped[str] = mapped_column(String(16))  # learning | judgement | attention | practice
-    mode: Mapped[str] = mapped_column(String(8), default="prefix")  # prefix | stop
+    kind: Mapped[SnippetKind] = mapped_column(Named(SnippetKind, 16))
+    mode: Mapped[SnippetMode] = mapped_column(Named(SnippetMode, 8), default=SnippetMode.PREFIX)
     label: Mapped[str | None] = mapped_column(String(128))
     position: Mapped[int] = mapped_column(default=0)
     """Order of practice and attention items; the trajectory index in judgement studies."""
@@ -138,7 +174,7 @@ class Snippet(Base):
     guesses_needed: Mapped[int] = mapped_column(default=1)
     guesses: Mapped[int] = mapped_column(default=0)
     target_guesses: Mapped[int] = mapped_column(default=0)
-    status: Mapped[str] = mapped_column(String(16), default="open")  # open | resolved | fallback
+    status: Mapped[SnippetStatus] = mapped_column(Named(SnippetStatus, 16), default=SnippetStatus.OPEN)
     withdrawn_guesses: Mapped[int] = mapped_column(default=0, server_default="0")
     """Guesses behind ``o_hat`` whose participant withdrew: such a prefix is never reused."""
     o_hat: Mapped[float | None]
@@ -164,8 +200,9 @@ class Participant(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     public_id: Mapped[str] = mapped_column(String(32), unique=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
-    status: Mapped[str] = mapped_column(String(16), default="active")
-    """active | completed | excluded | withdrawn."""
+    status: Mapped[ParticipantStatus] = mapped_column(
+        Named(ParticipantStatus, 16), default=ParticipantStatus.ACTIVE
+    )
     pilot: Mapped[bool] = mapped_column(default=False)
     goal_order: Mapped[list[Any]]
     """Displayed goal i is the environment's goal ``goal_order[i]``."""
@@ -239,7 +276,7 @@ class Assignment(Base):
     public_id: Mapped[str] = mapped_column(String(32), unique=True)
     snippet_id: Mapped[int] = mapped_column(ForeignKey("snippets.id", ondelete="CASCADE"))
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
-    status: Mapped[str] = mapped_column(String(16), default="leased")  # leased | answered
+    status: Mapped[AssignmentStatus] = mapped_column(Named(AssignmentStatus, 16), default=AssignmentStatus.LEASED)
     issued_at: Mapped[datetime] = mapped_column(default=utcnow)
     expires_at: Mapped[datetime]
 
@@ -260,7 +297,7 @@ class Response(Base):
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
     snippet_id: Mapped[int] = mapped_column(ForeignKey("snippets.id", ondelete="CASCADE"), index=True)
     assignment_id: Mapped[int] = mapped_column(ForeignKey("assignments.id", ondelete="CASCADE"), unique=True)
-    kind: Mapped[str] = mapped_column(String(16))
+    kind: Mapped[SnippetKind] = mapped_column(Named(SnippetKind, 16))
     goal: Mapped[int]
     """Index in the environment's goals of the chosen goal."""
     shown_index: Mapped[int]

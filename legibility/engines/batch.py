@@ -10,7 +10,7 @@ import numpy as np
 from legibility.environment import N_ACTIONS, Environment
 from legibility.learner import state_value_table
 from legibility.observers import CellTables, Observer
-from legibility.parameters import SHAPINGS, LearningParameters
+from legibility.parameters import SHAPINGS, LearningParameters, Shaping
 from legibility.randomness import initial_q_table, stream_key
 
 
@@ -63,7 +63,7 @@ class Batch:
         #: index of each session's shaping in SHAPINGS (the compiled loop's codes too)
         self.shaping = np.array([SHAPINGS.index(s.params.shaping) for s in specs], dtype=np.int64)
         for s in specs:
-            if s.params.shaping == "potential":
+            if s.params.shaping == Shaping.POTENTIAL:
                 state_value_table(s.observer, self.tables)  # refuses a prefix-based observer
 
     def param(self, name: str, dtype: type = np.float64) -> np.ndarray:

@@ -19,7 +19,7 @@ from legibility.engines.batch import Batch, Trained
 from legibility.environment import N_ACTIONS
 from legibility.learner import state_value_table
 from legibility.observers import CellTables, Observer, Prefixes, running_sums
-from legibility.parameters import SHAPINGS
+from legibility.parameters import SHAPINGS, Shaping
 from legibility.randomness import explore_and_action, explore_threshold, step_bits
 from legibility.rule import first_argmax, q_update, shaped_reward, step_reward
 
@@ -115,7 +115,7 @@ class _Shaper:
     """Each session's shaped reward (``legibility.rule.shaped_reward``) in its own form."""
 
     def __init__(self, batch: Batch, observers: _Observers, *, st: _Sessions) -> None:
-        potential = SHAPINGS.index("potential")
+        potential = SHAPINGS.index(Shaping.POTENTIAL)
         self.forms = [(code, name) for code, name in enumerate(SHAPINGS) if (batch.shaping == code).any()]
         # Potential shaping reads each observer's value of the cell a step leaves.
         self.state_tables = [

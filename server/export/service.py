@@ -17,6 +17,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from server.enums import SnippetKind
 from server.export.codebook import CODEBOOK, PAYMENTS, codebook_table
 from server.models import (
     Condition,
@@ -39,7 +40,7 @@ from server.studies.service import get_study
 TABLES: dict[str, list[str]] = {name: [c.name for c in columns] for name, columns in CODEBOOK.items()}
 PAYMENT_COLUMNS = [c.name for c in PAYMENTS]
 #: Practice and attention snippets are known-answer items: they never resolve.
-KNOWN_ANSWER = ("practice", "attention")
+KNOWN_ANSWER = (SnippetKind.PRACTICE, SnippetKind.ATTENTION)
 
 
 def _iso(value: Any) -> Any:

@@ -37,6 +37,7 @@ from legibility.human_model import (
     ModelObserver,
 )
 from legibility.learner import StepLearner
+from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters
 from legibility.planning import (
     LearnedStrategy,
@@ -51,6 +52,7 @@ from legibility.planning import (
     within_budget,
 )
 from server.db import Database
+from server.enums import RunStatus, SnippetKind, SnippetStatus, Strategy, StudyKind, StudyState
 from server.models import (
     Assignment,
     Condition,
@@ -89,7 +91,7 @@ def learned_conditions(session: Session) -> list[LearnedCondition]:
     """The learned human conditions of every active learning study."""
     rows = session.execute(
         select(Condition, Study).join(Study, Study.id == Condition.study_id).where(
-            Study.kind == "learning", Study.status == "active", Condition.observer == "human"
+            Study.kind == StudyKind.LEARNING, Study.status == StudyState.ACTIVE, Condition.observer == ObserverName.HUMAN
         )
     ).all()  # fmt: skip
     found = (_learned_condition(condition, study) for condition, study in rows)
@@ -99,11 +101,11 @@ def learned_conditions(session: Session) -> list[LearnedCondition]:
 def _learned_condition(condition: Condition, study: Study) -> LearnedCondition | None:
     """What a round needs of this condition, or None if it does not follow the learned strategy."""
     config = study_config(study)
-    if not isinstance(config, LearningStudyConfig) or condition.observer != "human":
+    if not isinstance(config, LearningStudyConfig) or condition.observer != ObserverName.HUMAN:
         return None
     spec = _condition_config(config, condition.name)
     policy = config.condition_policy(spec)
-    if policy.strategy != "learned":
+    if policy.strategy != Strategy.LEARNED:
         return None
     return LearnedCondition(condition.id, study.id, config.env(), config, policy,
                             config.condition_parameters(spec), condition.runs)  # fmt: skip
@@ -158,11 +160,11 @@ def condition_budget(session: Session, condition_id: int) -> Budget:
     past its deadline) only those it got, so expired guesses return to the budget.
     """
     held = case(
-        (Snippet.status == "open", Snippet.guesses_needed),
+        (Snippet.status == SnippetStatus.OPEN, Snippet.guesses_needed),
         (Snippet.guesses < Snippet.guesses_needed, Snippet.guesses),
         else_=Snippet.guesses_needed,
     )
-    is_open = Snippet.status == "open"
+    is_open = Snippet.status == SnippetStatus.OPEN
     spent, open_queries, open_guesses = session.execute(
         select(
             func.coalesce(func.sum(held), 0),
@@ -176,14 +178,14 @@ def condition_budget(session: Session, condition_id: int) -> Budget:
 def learned_progress(session: Session, *, condition: Condition, config: LearningStudyConfig) -> dict[str, Any]:
     """The strategy of a human condition and, when learned, its budget and model versions."""
     policy = config.condition_policy(_condition_config(config, condition.name))
-    if policy.strategy != "learned":
+    if policy.strategy != Strategy.LEARNED:
         return {"strategy": policy.strategy}
     budget = condition_budget(session, condition.id)
     versions = session.scalars(
         select(ModelVersion).where(ModelVersion.condition_id == condition.id).order_by(ModelVersion.version)
     ).all()
     return {
-        "strategy": "learned",
+        "strategy": Strategy.LEARNED,
         "guess_budget": policy.guess_budget,
         "guesses_spent": budget.spent,
         # spent = received + awaited (+ guesses of withdrawn participants on closed queries,
@@ -276,7 +278,7 @@ def advance_condition(db: Database, condition: LearnedCondition) -> bool:
             Query(tuple(condition.env.index(tuple(c)) for c in cells), 0.0, needed - got)
             for cells, needed, got in session.execute(
                 select(Snippet.cells, Snippet.guesses_needed, Snippet.guesses).where(
-                    Snippet.condition_id == condition.condition_id, Snippet.status == "open"
+                    Snippet.condition_id == condition.condition_id, Snippet.status == SnippetStatus.OPEN
                 )
             )
         ]
@@ -327,7 +329,7 @@ def _store_queries(
         cells = [list(env.cell(c)) for c in query.prefix]
         session.add(
             Snippet(
-                study_id=condition.study_id, run_id=None, condition_id=condition.condition_id, kind="learning",
+                study_id=condition.study_id, run_id=None, condition_id=condition.condition_id, kind=SnippetKind.LEARNING,
                 episode=None, step=len(cells) - 1, cells=cells, prefix_key=prefix_key(env, cells),
                 target_goal=env.target, guesses_needed=query.guesses, query_score=query.score,
                 chosen_by_version_id=chosen_by, created_at=now,
@@ -358,7 +360,7 @@ def offer_query(session: Session, *, study: Study, participant: Participant, now
     """
     more_later = False
     conditions = session.scalars(
-        select(Condition).where(Condition.study_id == study.id, Condition.observer == "human").order_by(Condition.id)
+        select(Condition).where(Condition.study_id == study.id, Condition.observer == ObserverName.HUMAN).order_by(Condition.id)
     ).all()
     for condition in conditions:
         learned = _learned_condition(condition, study)
@@ -372,7 +374,7 @@ def offer_query(session: Session, *, study: Study, participant: Participant, now
 
 
 def _still_learning(session: Session, condition_id: int) -> bool:
-    return bool(session.scalar(select(func.count()).where(Run.condition_id == condition_id, Run.status != "done")))
+    return bool(session.scalar(select(func.count()).where(Run.condition_id == condition_id, Run.status != RunStatus.DONE)))
 
 
 def _offer_of_condition(
@@ -400,7 +402,7 @@ def _offer_of_condition(
     }
     open_rows = session.execute(
         select(Snippet.id, Snippet.cells, Snippet.guesses_needed - Snippet.guesses - active_leases(now))
-        .where(Snippet.condition_id == condition.condition_id, Snippet.status == "open")
+        .where(Snippet.condition_id == condition.condition_id, Snippet.status == SnippetStatus.OPEN)
         .order_by(Snippet.id)
     ).all()
     asking = {env.index(tuple(cells[-1])) for _, cells, _ in open_rows}
@@ -438,9 +440,9 @@ def _give_up_one_guess(session: Session, *, snippet_id: int, now: datetime) -> N
 
 def _finish(session: Session, condition_id: int) -> bool:
     """The budget is spent and the last model fitted to every guess: the runs are done."""
-    runs = session.scalars(select(Run).where(Run.condition_id == condition_id, Run.status != "done")).all()
+    runs = session.scalars(select(Run).where(Run.condition_id == condition_id, Run.status != RunStatus.DONE)).all()
     for run in runs:
-        run.status = "done"
+        run.status = RunStatus.DONE
     return bool(runs)
 
 
@@ -504,7 +506,7 @@ def _store_round(
                               params=condition.params, q=q.copy())  # fmt: skip
         learner.episode, learner.steps_trained = condition.config.episodes, int(steps)
         run.state = learner.to_json()
-        run.status = "learning"
+        run.status = RunStatus.LEARNING
         run.model_version_id = row.id
         run.episode, run.step, run.steps_trained = condition.config.episodes, 0, int(steps)
         run.final_trajectory = [list(env.cell(int(c))) for c in greedy]

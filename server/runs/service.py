@@ -21,9 +21,10 @@ from sqlalchemy.orm import Session
 from legibility.environment import Environment
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.learner import StepLearner
-from legibility.observers import make_observer
-from legibility.parameters import LearningParameters
+from legibility.observers import ObserverName, make_observer
+from legibility.parameters import LearningParameters, Shaping
 from legibility.planning import is_readable_prefix
+from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, Strategy, StudyState
 from server.models import Assignment, Condition, Episode, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name, study_config
 
@@ -55,9 +56,9 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
         )
         session.add(condition)
         session.flush()
-        human = condition.observer == "human"
+        human = condition.observer == ObserverName.HUMAN
         # learned runs are trained in rounds by the background worker (server.runs.learned)
-        learned = human and config.condition_policy(condition_config).strategy == "learned"
+        learned = human and config.condition_policy(condition_config).strategy == Strategy.LEARNED
         for index in range(condition_config.runs):
             learner = StepLearner(env, seed=config.seed, run=index, episodes=config.episodes, params=params)
             run = Run(
@@ -65,17 +66,17 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
                 condition_id=condition.id,
                 index=index,
                 seed=config.seed,
-                status="learning" if learned else "waiting" if human else "running",
+                status=RunStatus.LEARNING if learned else RunStatus.WAITING if human else RunStatus.RUNNING,
                 state=learner.to_json(),
             )
             session.add(run)
             session.flush()
             if human and not learned:
-                advance(session, run=run, learner=learner, observer="human", config=config, now=now)
+                advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now)
 
 
 def _observer_of(session: Session, run: Run) -> str:
-    return session.scalar(select(Condition.observer).where(Condition.id == run.condition_id)) or "human"
+    return session.scalar(select(Condition.observer).where(Condition.id == run.condition_id)) or ObserverName.HUMAN
 
 
 def advance(
@@ -91,7 +92,7 @@ def advance(
     """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done."""
     policy = config.human_feedback
     fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
-    model = None if observer == "human" else make_observer(observer, sigma=config.parameters.sigma)
+    model = None if observer == ObserverName.HUMAN else make_observer(observer, sigma=config.parameters.sigma)
     feedback_rows: list[dict[str, Any]] = []
     taken = 0
     while not learner.done and (max_steps is None or taken < max_steps):
@@ -136,13 +137,13 @@ def advance(
                 None,
                 0,
                 feedback_rows,
-                o_hat_here=learner.state_feedback(model) if learner.params.shaping == "potential" else None,
+                o_hat_here=learner.state_feedback(model) if learner.params.shaping == Shaping.POTENTIAL else None,
             )
         taken += 1
     if feedback_rows:
         session.execute(insert(Feedback), feedback_rows)
     if learner.done:
-        run.status = "done"
+        run.status = RunStatus.DONE
         run.waiting_snippet_id = None
         rollout = learner.greedy()
         run.final_trajectory = [list(c) for c in rollout.cells]
@@ -157,9 +158,9 @@ _REUSABLE = (
     select(Snippet)
     .where(
         Snippet.study_id == bindparam("study_id"),
-        Snippet.kind == "learning",
+        Snippet.kind == SnippetKind.LEARNING,
         Snippet.prefix_key == bindparam("key"),
-        Snippet.status == "resolved",
+        Snippet.status == SnippetStatus.RESOLVED,
         # a withdrawn participant's guesses train nothing new: the prefix is judged afresh
         Snippet.withdrawn_guesses == 0,
     )
@@ -192,7 +193,7 @@ def _publish(
     row = Snippet(
         study_id=run.study_id,
         run_id=run.id,
-        kind="learning",
+        kind=SnippetKind.LEARNING,
         episode=snippet.episode,
         step=snippet.steps,
         cells=[list(c) for c in snippet.cells],
@@ -204,7 +205,7 @@ def _publish(
     )
     session.add(row)
     session.flush()
-    run.status = "waiting"
+    run.status = RunStatus.WAITING
     run.waiting_snippet_id = row.id
 
 
@@ -280,7 +281,7 @@ def withdrawn_updates(session: Session, *, study_id: int) -> dict[int, int]:
 # ------------------------------------------------------------------ leases
 def lease_active(now: Any) -> Any:
     """An assignment still leased at ``now`` (a value or a bind parameter)."""
-    return and_(Assignment.status == "leased", Assignment.expires_at > now)
+    return and_(Assignment.status == AssignmentStatus.LEASED, Assignment.expires_at > now)
 
 
 def not_seen_by(participant_id: Any) -> Any:
@@ -313,15 +314,15 @@ def lock_run(session: Session, run_id: int) -> Run | None:
 def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> None:
     """Resolve a snippet: its O-hat is the share of guesses that named the target
     (a snippet without guesses falls back); a learning snippet's run then advances."""
-    if snippet.status != "open":
+    if snippet.status != SnippetStatus.OPEN:
         return
     snippet.resolved_at = now
     if snippet.guesses > 0:
-        snippet.status = "resolved"
+        snippet.status = SnippetStatus.RESOLVED
         snippet.o_hat = snippet.target_guesses / snippet.guesses
     else:
-        snippet.status = "fallback"
-    if snippet.kind != "learning" or snippet.run_id is None:
+        snippet.status = SnippetStatus.FALLBACK
+    if snippet.kind != SnippetKind.LEARNING or snippet.run_id is None:
         return
     run = lock_run(session, snippet.run_id)
     if run is None or run.waiting_snippet_id != snippet.id:
@@ -330,7 +331,7 @@ def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> Non
     assert study is not None
     config = load_learning_config(study)
     learner = StepLearner.from_json(run.state)
-    if snippet.status == "resolved":
+    if snippet.status == SnippetStatus.RESOLVED:
         assert snippet.o_hat is not None
         o_hat, source, guesses = snippet.o_hat, "participant", snippet.guesses
     else:
@@ -340,16 +341,16 @@ def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> Non
     _apply(session, run, learner, o_hat, source, snippet.id, guesses, rows)
     session.execute(insert(Feedback), rows)
     # advance() points waiting_snippet_id at the next snippet (or clears it when done)
-    advance(session, run=run, learner=learner, observer="human", config=config, now=now)
+    advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now)
 
 
 def advance_simulated_run(session: Session, *, run_id: int, now: datetime) -> bool:
     """Advance one simulated run by a bounded number of steps; False if nothing was to do."""
     run = lock_run(session, run_id)
-    if run is None or run.status != "running":
+    if run is None or run.status != RunStatus.RUNNING:
         return False
     study = session.get(Study, run.study_id)
-    if study is None or study.status != "active":
+    if study is None or study.status != StudyState.ACTIVE:
         return False
     learner = StepLearner.from_json(run.state)
     advance(

@@ -11,6 +11,7 @@ from sqlalchemy import select
 
 from server.api import errors
 from server.dependencies import AdminDep, DatabaseDep
+from server.enums import StudyState
 from server.errors import not_found
 from server.export.schemas import CSV, ZIP
 from server.export.service import export_json, export_zip, payments_table, to_csv
@@ -81,13 +82,13 @@ def get_config(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
 @router.post("/studies/{slug}/pause", response_model=StudyStatus, responses=errors(401, 404))
 def pause(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
-        return set_status(session, slug=slug, status="paused")
+        return set_status(session, slug=slug, status=StudyState.PAUSED)
 
 
 @router.post("/studies/{slug}/resume", response_model=StudyStatus, responses=errors(401, 404))
 def resume(slug: str, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
-        return set_status(session, slug=slug, status="active")
+        return set_status(session, slug=slug, status=StudyState.ACTIVE)
 
 
 @router.get("/studies/{slug}/runs/{run_id}", response_model=RunDetail, responses=errors(401, 404))

@@ -11,14 +11,20 @@ from urllib.parse import urlsplit
 from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_validator, model_validator
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
+from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters, Shaping
 from server.api import Answer, Strict
+from server.enums import SnippetKind, SnippetMode, Strategy, StudyKind, StudyState
 
 if TYPE_CHECKING:
     from server.models import Study
 
-ModelObserverName = Literal["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
-ObserverName = Literal["human", "Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L"]
+# The names as plain strings in a config (JSON and the stored dicts alike); strict mode
+# alone would want the enum member itself from Python input. Anything else is refused.
+ConditionObserver = Annotated[ObserverName, Field(strict=False)]
+ModelObserver = Literal[ObserverName.Q_L, ObserverName.Q_OBS_D, ObserverName.Q_OBS_P, ObserverName.Q_OBS_L]
+ShapingName = Annotated[Shaping, Field(strict=False)]
+StrategyName = Annotated[Strategy, Field(strict=False)]
 #: Longest trajectory a config may give (cells); an episode is at most 10,000 steps anyway.
 MAX_PATH_CELLS = 2_000
 CellList = list[Annotated[list[int], Field(min_length=2, max_length=2)]]
@@ -31,20 +37,19 @@ MAX_RUNS = 400
 MAX_RUN_EPISODES = 100_000
 MAX_EPISODE_STEPS = 10_000
 PROLIFIC_HOSTS = ("prolific.com", "prolific.co", "prolific.ac")
-Strategy = Literal["every-step", "learned"]
 
 
 class ConditionConfig(Strict):
     name: str | None = Field(None, max_length=64, description="Defaults to the observer's name.")
-    observer: ObserverName
+    observer: ConditionObserver
     runs: int = Field(1, ge=1, le=MAX_RUNS)
-    shaping: Shaping | None = Field(
+    shaping: ShapingName | None = Field(
         None,
         description="The shaped reward of this condition's learners: paper r + beta*O-hat, cost "
         "r - beta*(1 - O-hat), or potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) "
         "(model observers whose O-hat is a function of the cell only). Defaults to parameters.shaping.",
     )
-    strategy: Strategy | None = Field(
+    strategy: StrategyName | None = Field(
         None, description="Human conditions: overrides human_feedback.strategy."
     )
     guess_budget: int | None = Field(
@@ -71,10 +76,10 @@ class HumanFeedbackPolicy(Strict):
         le=30 * 86_400,
         description="After this (at most 30 days), a snippet resolves with the guesses it has, or falls back.",
     )
-    fallback_observer: ModelObserverName = "Q-OBS-P"
+    fallback_observer: ModelObserver = ObserverName.Q_OBS_P
     lease_seconds: float = Field(120, gt=0, le=86_400, description="How long a participant holds a task.")
-    strategy: Strategy = Field(
-        "every-step",
+    strategy: StrategyName = Field(
+        Strategy.EVERY_STEP,
         description="every-step: a person judges each judged agent step (the paper's model); learned: "
         "the runs train against a model of the participants fitted to their guesses, and people are "
         "asked only where the model is unsure and it matters (needs guess_budget).",
@@ -278,7 +283,7 @@ def _kind_is_required(schema: dict[str, Any]) -> None:
 class LearningStudyConfig(StudyBase):
     model_config = ConfigDict(json_schema_extra=_kind_is_required)
 
-    kind: Literal["learning"] = "learning"
+    kind: Literal[StudyKind.LEARNING] = StudyKind.LEARNING
     conditions: list[ConditionConfig] = Field(min_length=1, max_length=20)
     episodes: int = Field(120, ge=1, le=10_000)
     seed: int = Field(0, ge=0, le=MAX_INT32)
@@ -351,13 +356,13 @@ class LearningStudyConfig(StudyBase):
         for i, condition in enumerate(self.conditions):
             # a learned condition's O-hat is its model's, a function of the cell; people's
             # per-step guesses are not
-            per_step_people = condition.observer == "human" and self.condition_policy(condition).strategy != "learned"
-            if self.condition_parameters(condition).shaping == "potential" and (
-                condition.observer == "Q-OBS-L" or per_step_people
+            per_step_people = condition.observer == ObserverName.HUMAN and self.condition_policy(condition).strategy != Strategy.LEARNED
+            if self.condition_parameters(condition).shaping == Shaping.POTENTIAL and (
+                condition.observer == ObserverName.Q_OBS_L or per_step_people
             ):
                 why = (
                     "depends on the whole prefix"
-                    if condition.observer == "Q-OBS-L"
+                    if condition.observer == ObserverName.Q_OBS_L
                     else "comes from people step by step (the learned strategy's model is a function of the cell)"
                 )
                 field = f"conditions[{i}].shaping" if condition.shaping else "parameters.shaping"
@@ -370,19 +375,19 @@ class LearningStudyConfig(StudyBase):
     @model_validator(mode="after")
     def _strategies_of_human_conditions(self) -> LearningStudyConfig:
         for i, condition in enumerate(self.conditions):
-            if condition.observer != "human" and (condition.strategy or condition.guess_budget):
+            if condition.observer != ObserverName.HUMAN and (condition.strategy or condition.guess_budget):
                 field = "strategy" if condition.strategy else "guess_budget"
                 raise ValueError(f"conditions[{i}].{field}: only human conditions take people's guesses")
             policy = self.condition_policy(condition)
-            if condition.observer == "human" and condition.guess_budget and policy.strategy != "learned":
+            if condition.observer == ObserverName.HUMAN and condition.guess_budget and policy.strategy != Strategy.LEARNED:
                 raise ValueError(
                     f"conditions[{i}].guess_budget: only the learned strategy uses a guess budget"
                 )
-            if condition.observer != "human" or policy.strategy != "learned":
+            if condition.observer != ObserverName.HUMAN or policy.strategy != Strategy.LEARNED:
                 continue
             if policy.guess_budget is None:
                 raise ValueError(f"conditions[{i}].guess_budget: the learned strategy needs a guess budget")
-            if policy.fallback_observer == "Q-OBS-L":
+            if policy.fallback_observer == ObserverName.Q_OBS_L:
                 raise ValueError(
                     "human_feedback.fallback_observer: the learned strategy trains on per-cell O-hat "
                     "tables; Q-OBS-L's depends on the whole prefix (choose Q-OBS-P, Q-OBS-D or Q-L)"
@@ -421,11 +426,11 @@ class FromLearningStudy(Strict):
 class JudgementStudyConfig(StudyBase):
     model_config = ConfigDict(json_schema_extra=_kind_is_required)
 
-    kind: Literal["judgement"] = "judgement"
+    kind: Literal[StudyKind.JUDGEMENT] = StudyKind.JUDGEMENT
     trajectories: list[TrajectoryItem] = Field([], max_length=500)
     from_study: FromLearningStudy | None = None
-    mode: Literal["prefix", "stop"] = Field(
-        "prefix", description="prefix: show prefixes of chosen lengths; stop: play whole, stop when sure."
+    mode: Annotated[SnippetMode, Field(strict=False)] = Field(
+        SnippetMode.PREFIX, description="prefix: show prefixes of chosen lengths; stop: play whole, stop when sure."
     )
     prefix_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(
         [0.25, 0.5, 0.75],
@@ -483,16 +488,16 @@ def condition_name(condition: ConditionConfig) -> str:
 # ------------------------------------------------------------------ answers
 class Created(Answer):
     slug: str
-    kind: str
-    status: str
+    kind: StudyKind
+    status: StudyState
     completion_code: str
 
 
 class StudySummary(Answer):
     slug: str
-    kind: str
+    kind: StudyKind
     title: str | None
-    status: str
+    status: StudyState
     pilot: bool
     participants: int
     declined: int = 0
@@ -501,13 +506,13 @@ class StudySummary(Answer):
 
 class StudyStatus(Answer):
     slug: str
-    status: str
+    status: StudyState
 
 
 class RecentAnswer(Answer):
     at: str
     participant: str
-    kind: str
+    kind: SnippetKind
     correct: bool | None
     prefix_steps: int | None
 
@@ -516,8 +521,8 @@ class StudyProgress(Answer):
     """The dashboard's live view; ``runs`` and ``conditions`` only for studies that train runs."""
 
     slug: str
-    kind: str
-    status: str
+    kind: StudyKind
+    status: StudyState
     pilot: bool
     completion_code: str
     participants: dict[str, int] = Field(description="Participants by status (active, completed, ...).")
@@ -535,4 +540,4 @@ class StoredStudyConfig(Answer):
     """The study's configuration as stored: the validated config with every default filled in."""
 
     slug: str
-    kind: str
+    kind: StudyKind

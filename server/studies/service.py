@@ -11,6 +11,8 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from legibility.colours import condition_colours as legibility_condition_colours
+from legibility.observers import ObserverName
+from server.enums import JUDGED_KINDS, RunStatus, SnippetKind, SnippetMode, StudyKind, StudyState
 from server.errors import ApiError, not_found
 from server.models import (
     Condition,
@@ -72,7 +74,7 @@ def create_study(
     session.add(study)
     session.flush()
     env = config.env()
-    for kind, items in (("practice", config.practice), ("attention", _attention_items(config))):
+    for kind, items in ((SnippetKind.PRACTICE, config.practice), (SnippetKind.ATTENTION, _attention_items(config))):
         for position, item in enumerate(items):
             cells = [list(c) for c in item.path]
             session.add(
@@ -88,14 +90,14 @@ def create_study(
         for position, (label, path) in enumerate(judgement_paths):
             lengths = (
                 [len(path) - 1]
-                if config.mode == "stop"
+                if config.mode == SnippetMode.STOP
                 else sorted({max(1, round(f * (len(path) - 1))) for f in config.prefix_fractions})
             )
             for length in lengths:
                 cells = [list(c) for c in path[: length + 1]]
                 session.add(
                     Snippet(
-                        study_id=study.id, kind="judgement", mode=config.mode, label=label,
+                        study_id=study.id, kind=SnippetKind.JUDGEMENT, mode=config.mode, label=label,
                         position=position, step=length, cells=cells, trajectory=[list(c) for c in path],
                         prefix_key=prefix_key(env, cells),
                         target_goal=env.target, guesses_needed=0, created_at=now,
@@ -115,7 +117,7 @@ def _paths_from_learning_study(
     source = config.from_study
     assert source is not None
     study = session.scalars(select(Study).where(Study.slug == source.study)).first()
-    if study is None or study.kind not in ("learning", "simulation"):
+    if study is None or study.kind not in (StudyKind.LEARNING, StudyKind.SIMULATION):
         raise ApiError(422, "invalid_request", f"from_study.study: no learning study {source.study!r}")
     if study_config(study).env() != config.env():
         raise ApiError(422, "invalid_request", "from_study.study: it uses another environment")
@@ -123,7 +125,7 @@ def _paths_from_learning_study(
     for condition in study.conditions:
         runs = session.scalars(
             select(Run)
-            .where(Run.condition_id == condition.id, Run.status == "done", Run.final_reached.is_(True))
+            .where(Run.condition_id == condition.id, Run.status == RunStatus.DONE, Run.final_reached.is_(True))
             .order_by(Run.final_legibility.desc(), Run.index)
         ).all()
         picked = list(runs[: source.best]) + [
@@ -137,7 +139,7 @@ def _paths_from_learning_study(
     return out
 
 
-def set_status(session: Session, *, slug: str, status: str) -> dict[str, Any]:
+def set_status(session: Session, *, slug: str, status: StudyState) -> dict[str, Any]:
     study = get_study(session, slug)
     study.status = status
     return {"slug": study.slug, "status": study.status}
@@ -198,7 +200,7 @@ def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
     snippets = dict(
         session.execute(
             select(Snippet.status, func.count())
-            .where(Snippet.study_id == study.id, Snippet.kind.in_(("learning", "judgement")))
+            .where(Snippet.study_id == study.id, Snippet.kind.in_(JUDGED_KINDS))
             .group_by(Snippet.status)
         ).all()
     )  # fmt: skip
@@ -220,7 +222,7 @@ def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
         "answers_per_minute": recent / 5.0,
         "recent_answers": _recent_answers(session, study),
     }
-    if study.kind in ("learning", "simulation"):
+    if study.kind in (StudyKind.LEARNING, StudyKind.SIMULATION):
         out["runs"], out["conditions"] = _runs_progress(session, study)
     return out
 
@@ -308,11 +310,11 @@ def _runs_progress(session: Session, study: Study) -> tuple[list[dict[str, Any]]
                 ),
                 "runs": condition.runs,
                 "fallback_share": (model / (human + model))
-                if condition.observer == "human" and human + model
+                if condition.observer == ObserverName.HUMAN and human + model
                 else None,
                 **(
                     learned_progress(session, condition=condition, config=config)
-                    if isinstance(config, LearningStudyConfig) and condition.observer == "human"
+                    if isinstance(config, LearningStudyConfig) and condition.observer == ObserverName.HUMAN
                     else {}
                 ),
             }
@@ -351,7 +353,7 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
     if run is None or run.study_id != study.id:
         raise not_found(f"run {run_id}")
     condition = session.get(Condition, run.condition_id)
-    if study.kind == "simulation":  # stored results only: no learner state to restore
+    if study.kind == StudyKind.SIMULATION:  # stored results only: no learner state to restore
         return {
             "run": run.id, "condition": condition.name if condition else None, "index": run.index,
             "status": run.status, "episode": run.episode, "step": run.step,
