@@ -21,6 +21,7 @@ from swagger_ui_bundle import swagger_ui_path
 from server.api import Health, errors
 from server.db import Database
 from server.errors import ApiError
+from server.limits import BODY_LIMITS, BUSY_RETRY_SECONDS, DEFAULT_BODY_LIMIT
 from server.participants import router as participant
 from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
@@ -82,16 +83,6 @@ class SecurityHeaders:
             await send(message)
 
         await self.app(scope, receive, send_with_headers)
-
-
-#: Largest request body per route family (bytes); anything longer is refused with 413
-#: before it is parsed. Documented in the README.
-BODY_LIMITS: tuple[tuple[str, int], ...] = (
-    ("/api/v1/admin/", 4 * 1024 * 1024),  # study configs with their trajectories
-    ("/api/v1/participant/questionnaire", 512 * 1024),
-    ("/api/v1/", 16 * 1024),  # joins, answers, withdrawals: a few hundred bytes each
-)
-DEFAULT_BODY_LIMIT = 16 * 1024
 
 
 def body_limit(path: str) -> int:
@@ -223,7 +214,7 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse(
             status_code=503,
             content={"error": "busy", "message": "the server is busy; please retry shortly"},
-            headers={"Retry-After": "1"},
+            headers={"Retry-After": str(BUSY_RETRY_SECONDS)},
         )
 
 

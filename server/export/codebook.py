@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import pandas as pd
 
+from server.limits import CONFIDENCE_MAX, CONFIDENCE_MIN
+
 
 @dataclass(frozen=True)
 class Column:
@@ -125,7 +127,7 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("correct", "boolean", "goal == target_goal"),
         Column("counted", "boolean", "The guess counted towards its snippet (a learning or judgement snippet "
                "still open, the participant active or completed); false for practice and attention"),
-        Column("confidence", "integer", "Confidence if asked", "1-7 Likert"),
+        Column("confidence", "integer", "Confidence if asked", f"{CONFIDENCE_MIN}-{CONFIDENCE_MAX} Likert"),
         Column("response_time_ms", "number", "Time from the snippet shown to the answer (client clock)", "ms"),
         Column("stop_step", "integer", "Stop mode: the step at which the participant stopped the playback", "steps"),
         Column("stop_time_ms", "number", "Stop mode: time to the stop", "ms"),

@@ -8,7 +8,8 @@ from typing import Annotated, Literal
 from pydantic import ConfigDict, Field
 
 from server.api import Answer, Checked, Strict
-from server.studies.schemas import MAX_EPISODE_STEPS, Question
+from server.limits import CONFIDENCE_MAX, CONFIDENCE_MIN, MAX_EPISODE_STEPS
+from server.studies.schemas import Question
 
 # ------------------------------------------------------------------ requests
 ExternalId = Annotated[str, Field(min_length=1, max_length=128)]
@@ -32,7 +33,7 @@ class ResponseRequest(Strict):
     response_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
     task_id: str = Field(min_length=1, max_length=64)
     goal: int = Field(ge=0, le=1_000, description="Position of the chosen goal in the task's goal list.")
-    confidence: int | None = Field(None, ge=1, le=7)
+    confidence: int | None = Field(None, ge=CONFIDENCE_MIN, le=CONFIDENCE_MAX)
     response_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
     stop_step: int | None = Field(None, ge=0, le=MAX_EPISODE_STEPS)
     stop_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)

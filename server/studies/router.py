@@ -15,12 +15,12 @@ from server.enums import StudyState
 from server.errors import not_found
 from server.export.schemas import CSV, ZIP
 from server.export.service import export_json, export_zip, payments_table, to_csv
+from server.limits import MAX_INT32
 from server.models import Participant, utcnow
 from server.participants.schemas import Withdrawn
 from server.participants.service import withdraw
 from server.runs.schemas import RunDetail
 from server.studies.schemas import (
-    MAX_INT32,
     Created,
     StoredStudyConfig,
     StudyConfig,

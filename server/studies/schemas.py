@@ -15,6 +15,7 @@ from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters, Shaping
 from server.api import Answer, Strict
 from server.enums import SnippetKind, SnippetMode, Strategy, StudyKind, StudyState
+from server.limits import MAX_EPISODE_STEPS, MAX_INT32, MAX_PATH_CELLS, MAX_RUN_EPISODES, MAX_RUNS
 
 if TYPE_CHECKING:
     from server.models import Study
@@ -25,17 +26,9 @@ ConditionObserver = Annotated[ObserverName, Field(strict=False)]
 ModelObserver = Literal[ObserverName.Q_L, ObserverName.Q_OBS_D, ObserverName.Q_OBS_P, ObserverName.Q_OBS_L]
 ShapingName = Annotated[Shaping, Field(strict=False)]
 StrategyName = Annotated[Strategy, Field(strict=False)]
-#: Longest trajectory a config may give (cells); an episode is at most 10,000 steps anyway.
-MAX_PATH_CELLS = 2_000
 CellList = list[Annotated[list[int], Field(min_length=2, max_length=2)]]
 SLUG_PATTERN = r"^[a-z0-9][a-z0-9-]{0,62}$"
 Slug = Annotated[str, Field(pattern=SLUG_PATTERN)]
-#: Largest integer a database column holds on every backend (PostgreSQL's INTEGER).
-MAX_INT32 = 2**31 - 1
-#: Study size limits (documented in the README): what one server can train and store.
-MAX_RUNS = 400
-MAX_RUN_EPISODES = 100_000
-MAX_EPISODE_STEPS = 10_000
 PROLIFIC_HOSTS = ("prolific.com", "prolific.co", "prolific.ac")
 
 

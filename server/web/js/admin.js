@@ -1,5 +1,6 @@
 // The experimenter's dashboard. It uses only the public admin API.
 import { ApiError, request } from "./api.js";
+import { Strategy, StudyState } from "./constants.js";
 import { drawPath } from "./grid.js";
 
 const $ = (id) => document.getElementById(id);
@@ -94,8 +95,8 @@ async function listStudies() {
       cell(String(s.declined ?? 0)));
     const actions = document.createElement("td");
     actions.append(
-      button(s.status === "paused" ? "Resume" : "Pause", async () => {
-        await signedIn(() => api("POST", `/studies/${s.slug}/${s.status === "paused" ? "resume" : "pause"}`));
+      button(s.status === StudyState.PAUSED ? "Resume" : "Pause", async () => {
+        await signedIn(() => api("POST", `/studies/${s.slug}/${s.status === StudyState.PAUSED ? "resume" : "pause"}`));
         listStudies();
       }),
     );
@@ -177,7 +178,7 @@ async function renderProgress() {
   $("responses").textContent = String(p.responses);
   $("snippets").textContent = Object.entries(p.snippets).map(([k, v]) => `${v} ${k}`).join(", ") || "none";
   renderRuns(p.runs || []);
-  renderCurves((p.conditions || []).filter((c) => c.strategy !== "learned"));
+  renderCurves((p.conditions || []).filter((c) => c.strategy !== Strategy.LEARNED));
   const cb = $("conditions-body");
   cb.replaceChildren();
   for (const c of p.conditions || []) {
@@ -186,7 +187,7 @@ async function renderProgress() {
     cb.appendChild(tr);
   }
   labelCells(cb);
-  renderLearned((p.conditions || []).filter((c) => c.strategy === "learned"));
+  renderLearned((p.conditions || []).filter((c) => c.strategy === Strategy.LEARNED));
   const rb = $("recent-body");
   rb.replaceChildren();
   for (const r of p.recent_answers) {

@@ -1,6 +1,7 @@
 // The participant's page: consent, instructions, practice, tasks, questionnaire, completion.
 // It uses only the public API; answers go through a durable outbox.
 import { ApiError, Outbox, ParticipantStore, newResponseId, request, sleep } from "./api.js";
+import { CONFIDENCE_MAX, CONFIDENCE_MIN, SnippetKind, SnippetMode } from "./constants.js";
 import { animate, drawGrid, showPrefix } from "./grid.js";
 
 const $ = (id) => document.getElementById(id);
@@ -136,13 +137,13 @@ async function authed(call) {
 
 function instructions() {
   $("instructions-text").textContent = study.instructions_text;
-  const stopMode = study.mode === "stop";
+  const stopMode = study.mode === SnippetMode.STOP;
   $("how-to-answer").textContent = stopMode
     ? "Each time, an agent starts at S and keeps moving. Press Stop (or the space bar) as soon as you think you know "
       + "which goal it is heading to; then click that goal, or press its number key."
     : "Each time, an agent starts at S and moves a few steps. Click the goal you think it is heading to, "
       + "or press its number key. Replay shows the steps again.";
-  if (study.ask_confidence) $("how-to-answer").textContent += " Then say how sure you are, from 1 (guessing) to 7 (certain).";
+  if (study.ask_confidence) $("how-to-answer").textContent += ` Then say how sure you are, from ${CONFIDENCE_MIN} (guessing) to ${CONFIDENCE_MAX} (certain).`;
   $("practice-note").textContent = study.practice ? `You start with ${study.practice} practice round(s) that show the right answer.` : "";
   show("instructions");
   $("start").onclick = () => { store.set("started", "1"); loop(); };
@@ -225,7 +226,7 @@ function runTask(task) {
     $("task-kind").textContent = kinds[task.kind] || "";
     $("feedback").textContent = "";
     $("confidence").hidden = true;
-    const stopMode = task.mode === "stop";
+    const stopMode = task.mode === SnippetMode.STOP;
     const shownAt = new Date().toISOString();
     let focusLost = false;
     const onBlur = () => { focusLost = true; };
@@ -267,11 +268,11 @@ function runTask(task) {
     });
     const confidenceBar = $("confidence-buttons");
     confidenceBar.replaceChildren();
-    for (let c = 1; c <= 7; c++) {
+    for (let c = CONFIDENCE_MIN; c <= CONFIDENCE_MAX; c++) {
       const button = document.createElement("button");
       button.type = "button";
       button.textContent = String(c);
-      button.setAttribute("aria-label", `Confidence ${c} of 7`);
+      button.setAttribute("aria-label", `Confidence ${c} of ${CONFIDENCE_MAX}`);
       button.onclick = () => submit(c);
       confidenceBar.appendChild(button);
     }
@@ -305,7 +306,7 @@ function runTask(task) {
       if (stopMode && event.key === " " && stopStep === null) { event.preventDefault(); controller.stop(); return; }
       const n = Number(event.key);
       if (!Number.isInteger(n) || n < 1) return;
-      if (chosen !== null && task.ask_confidence && n <= 7) { submit(n); return; }
+      if (chosen !== null && task.ask_confidence && n >= CONFIDENCE_MIN && n <= CONFIDENCE_MAX) { submit(n); return; }
       if (chosen === null && n <= task.goals.length) choose(task.goals[n - 1].index);
     };
     document.addEventListener("keydown", onKey);
@@ -331,7 +332,7 @@ function runTask(task) {
       if (confidence !== null) item.confidence = confidence;
       if (stopMode) { item.stop_step = stopStep; item.stop_time_ms = Math.round(stopTimeMs); }
       outbox.add(item);
-      if (task.kind === "practice") {
+      if (task.kind === SnippetKind.PRACTICE) {
         const feedback = {
           ...flushHandlers,
           onAck: (_item, ack) => {
