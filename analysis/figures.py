@@ -26,7 +26,8 @@ from matplotlib.patches import Rectangle
 
 from legibility.colours import condition_colour
 from legibility.environment import Cell, Environment
-from legibility.planning import StudyPlan
+from legibility.observers import ObserverName
+from legibility.planning import Strategy, StudyPlan
 
 #: Goals and walls are drawn in greys so that no condition's colour means a goal.
 GOAL_COLOUR = "#222222"
@@ -152,7 +153,7 @@ def _luminance(colour: str) -> float:
     return 0.2126 * r + 0.7152 * g + 0.0722 * b
 
 
-def legibility_bar_figure(summary: pd.DataFrame, *, baseline: str = "Q-L") -> Figure:
+def legibility_bar_figure(summary: pd.DataFrame, *, baseline: str = ObserverName.Q_L) -> Figure:
     """Mean legibility per algorithm and environment, SEM error bars, n per bar, and
     marks from the Holm-adjusted Mann-Whitney p-values against ``baseline``.
 
@@ -210,11 +211,11 @@ def plan_figure(plan: StudyPlan) -> Figure:
     fig, (ax_lam, ax_ok) = plt.subplots(1, 2, figsize=(9.0, 3.6))
     for curve in plan.strategies:
         guesses = [max(p.guesses, 1) for p in curve.curve]
-        colour = condition_colour("learned" if curve.strategy == "learned" else "human")
+        colour = condition_colour(Strategy.LEARNED if curve.strategy == Strategy.LEARNED else ObserverName.HUMAN)
         style = dict(color=colour, marker="o", markersize=3.5, label=curve.strategy)
         ax_lam.plot(guesses, [p.mean_legibility for p in curve.curve], **style)
         ax_ok.plot(guesses, [100 * p.success_rate for p in curve.curve], **style)
-    reference = dict(color=condition_colour("Q-OBS-P"), linestyle="--", linewidth=1)
+    reference = dict(color=condition_colour(ObserverName.Q_OBS_P), linestyle="--", linewidth=1)
     if np.isfinite(plan.baseline.mean_legibility):
         ax_lam.axhline(plan.baseline.mean_legibility, label="fallback observer alone", **reference)
     ax_ok.axhline(100 * plan.baseline.success_rate, label="fallback observer alone", **reference)

@@ -26,6 +26,7 @@ from scipy import optimize, stats
 
 from analysis.data import MODELS
 from legibility.inference import softmax
+from legibility.observers import ObserverName
 
 #: Columns of :func:`compare_models`.
 COMPARISON_COLUMNS = (
@@ -459,7 +460,7 @@ def compare_models(
 
 def calibration(
     guesses: pd.DataFrame,
-    models: Sequence[str] = ("Q-OBS-P", "Q-OBS-D"),
+    models: Sequence[str] = (ObserverName.Q_OBS_P, ObserverName.Q_OBS_D),
     bins: int = 10,
     *,
     level: float = 0.95,

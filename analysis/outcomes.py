@@ -12,6 +12,7 @@ import pandas as pd
 
 from legibility.environment import Environment
 from legibility.experiment import summarize, trajectory_standing
+from legibility.observers import ObserverName
 
 #: Columns of :func:`learning_outcomes`.
 OUTCOME_COLUMNS = (
@@ -32,7 +33,7 @@ def learning_outcomes(
         return pd.DataFrame(columns=list(OUTCOME_COLUMNS))
     conditions = list(dict.fromkeys(trajectories["condition"]))
     if baseline is None:
-        q_l = trajectories.loc[trajectories["observer"] == "Q-L", "condition"]
+        q_l = trajectories.loc[trajectories["observer"] == ObserverName.Q_L, "condition"]
         baseline = str(q_l.iloc[0]) if len(q_l) else conditions[0]
     paths = trajectories["trajectory"]
     lengths = [len(p) - 1 if isinstance(p, list) else np.nan for p in paths]
@@ -86,5 +87,5 @@ def learning_outcomes(
         }
     )  # fmt: skip
     # of a human condition's updates, the share a model gave instead of people
-    out["fallback_share"] = np.where(out["observer"] == "human", 1 - out["human_share"], np.nan)
+    out["fallback_share"] = np.where(out["observer"] == ObserverName.HUMAN, 1 - out["human_share"], np.nan)
     return out[list(OUTCOME_COLUMNS)]

@@ -33,7 +33,9 @@ from analysis.models import (
 )
 from analysis.outcomes import learning_outcomes
 from legibility.colours import condition_colour, condition_colours
+from legibility.observers import ObserverName
 from server.db import Database, MissingDatabase, require_database
+from server.enums import StudyKind
 from server.models import Study
 
 __all__ = [
@@ -128,7 +130,7 @@ def analyze_study(
         section, found = _model_section(data, out, include_excluded=include_excluded)
         lines += section
         numbers |= found
-    if data.kind == "judgement" and len(guesses):
+    if data.kind == StudyKind.JUDGEMENT and len(guesses):
         legib = trajectory_legibility(data)
         numbers["trajectory_legibility"] = legib
         if len(legib):
@@ -148,7 +150,7 @@ def analyze_study(
         if len(stops):
             numbers["stop"] = stops
             lines += ["### Stop when you know", "", markdown_table(stops), ""]
-    if data.kind in ("learning", "simulation") and len(data.trajectories):
+    if data.kind in (StudyKind.LEARNING, StudyKind.SIMULATION) and len(data.trajectories):
         outcomes = learning_outcomes(data.trajectories, env=data.env)
         numbers["outcomes"] = outcomes
         lines += ["### Learning outcomes", "", "Final greedy trajectories; legibility over the runs that reach "
@@ -248,9 +250,9 @@ def curves_figure(curves: pd.DataFrame) -> Figure:
     fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, height), squeeze=False)
     for ax, label in zip(axes.flat, labels, strict=False):
         part = curves[curves["label"] == label].sort_values("prefix_length")
-        ax.plot(part["prefix_length"], part["human_p_target"], marker="o", color=condition_colour("human"),
+        ax.plot(part["prefix_length"], part["human_p_target"], marker="o", color=condition_colour(ObserverName.HUMAN),
                 label="people (share naming g*)")  # fmt: skip
-        ax.plot(part["prefix_length"], part["model_p_target"], marker="s", color=condition_colour("Q-OBS-P"),
+        ax.plot(part["prefix_length"], part["model_p_target"], marker="s", color=condition_colour(ObserverName.Q_OBS_P),
                 label="Q-OBS-P model P(g*)")  # fmt: skip
         ax.set_ylim(0, 1)
         ax.set_title(str(label)[:40], fontsize=8)

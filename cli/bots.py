@@ -31,10 +31,11 @@ import numpy as np
 
 from legibility.environment import Environment
 from legibility.inference import softmax
-from legibility.observers import goal_utilities
+from legibility.observers import ObserverName, goal_utilities
+from server.enums import SnippetMode
 
 #: The populations a bot can follow.
-BOT_MODELS = ("Q-OBS-P", "Q-OBS-D", "nearest")
+BOT_MODELS: tuple[str, ...] = (ObserverName.Q_OBS_P, ObserverName.Q_OBS_D, "nearest")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,7 +46,7 @@ class BotConfig:
     """Study slug."""
     participants: int = 10
     """How many bots join."""
-    model: str = "Q-OBS-P"
+    model: str = ObserverName.Q_OBS_P
     """Observer model the bots follow: Q-OBS-P (goal inference), Q-OBS-D (distance)
     or nearest (a heuristic that no model of the analysis is)."""
     rationality: float = 1.0
@@ -100,7 +101,7 @@ def goal_beliefs(
         nearest = np.isclose(distance, distance.min(), rtol=1e-12, atol=0)
         shares: list[float] = (nearest / nearest.sum()).tolist()
         return shares
-    if model not in ("Q-OBS-P", "Q-OBS-D"):
+    if model not in (ObserverName.Q_OBS_P, ObserverName.Q_OBS_D):
         raise ValueError(f"model: unknown {model!r}; use one of {', '.join(BOT_MODELS)}")
     env = Environment(
         name="task",
@@ -118,7 +119,7 @@ def choose(task: dict[str, Any], config: BotConfig, rng: random.Random) -> dict[
     """The bot's answer to one task (goal position, confidence, paradata)."""
     stop_step = None
     upto = None
-    if task["mode"] == "stop":
+    if task["mode"] == SnippetMode.STOP:
         for k in range(2, len(task["cells"]) + 1):
             belief = goal_beliefs(
                 task, model=config.model, rationality=config.rationality, upto=k, sigma=config.sigma

@@ -17,8 +17,8 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
-from legibility.observers import ALGORITHMS
-from legibility.parameters import SHAPINGS
+from legibility.observers import ALGORITHMS, ObserverName
+from legibility.parameters import SHAPINGS, Shaping
 from server.errors import CliError
 
 
@@ -416,11 +416,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--round-guesses", type=int, default=100, help="guesses per round before a refit")
     p.add_argument("--guesses-per-query", type=int, default=4, help="people asked about each chosen prefix")
     p.add_argument("--max-snippet-cells", type=int, default=20)
-    p.add_argument("--fallback", choices=list(ALGORITHMS), default="Q-OBS-P", help="observer before any guess")
+    p.add_argument("--fallback", choices=list(ALGORITHMS), default=ObserverName.Q_OBS_P, help="observer before any guess")
     p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
                    help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
     p.add_argument("--target", type=float, help="mean λ to reach (default: the fallback observer's, less 0.02)")
-    p.add_argument("--shaping", choices=["paper", "cost"], default="paper",
+    p.add_argument("--shaping", choices=[Shaping.PAPER, Shaping.COST], default=Shaping.PAPER,
                    help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
     p.add_argument("--tasks-per-participant", type=int, default=20)
     p.add_argument("--figure", help="draw the curves here, as PNG and SVG (the suffix is replaced)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from legibility.observers import ObserverName
+from legibility.planning import Strategy
 
 #: The observer (or condition) name -> its colour, everywhere.
 CONDITION_COLOURS: dict[str, str] = {
@@ -19,7 +20,7 @@ CONDITION_COLOURS: dict[str, str] = {
     ObserverName.Q_OBS_P: "#0072B2",
     ObserverName.Q_OBS_L: "#009E73",
     ObserverName.HUMAN: "#D55E00",
-    "learned": "#CC79A7",
+    Strategy.LEARNED: "#CC79A7",
 }
 
 #: Colours for names not in CONDITION_COLOURS, in order of first use.

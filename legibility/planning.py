@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Literal
 
 import numpy as np
@@ -39,6 +40,16 @@ from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 
 PopulationKind = Literal["design", "nearest", "mixture"]
+
+
+class Strategy(StrEnum):
+    """Which steps of a human condition people judge (``human_feedback.strategy``)."""
+
+    EVERY_STEP = "every-step"
+    """A person judges each judged agent step (the paper's model)."""
+    LEARNED = "learned"
+    """The runs train against a model of the participants, who are asked only where it is unsure."""
+
 #: Guesses before the first fit: a model of fewer replaces the fallback observer with noise (one
 #: guess fits rationality 0, the same O-hat everywhere).
 MIN_GUESSES_TO_FIT = 20
@@ -457,7 +468,7 @@ def plan_every_step(
 # ------------------------------------------------------------------- a plan
 @dataclass
 class StrategyCurve:
-    strategy: str
+    strategy: Strategy
     curve: list[CurvePoint]
     guesses_to_target: int | None
     """Fewest guesses on the curve whose mean lambda reaches the target (None: never)."""
@@ -516,7 +527,7 @@ def plan_study(
         baseline.mean_legibility - NON_INFERIORITY_MARGIN if target_legibility is None else target_legibility
     )
     curves = []
-    for name, curve in (("learned", learned_curve), ("every-step", [baseline, *every])):
+    for name, curve in ((Strategy.LEARNED, learned_curve), (Strategy.EVERY_STEP, [baseline, *every])):
         guesses, people = _to_target(curve, target, tasks_per_participant)  # 0: the fallback suffices
         curves.append(StrategyCurve(name, curve, guesses, people))
     return StudyPlan(env.name, population, runs, episodes, target, baseline, curves)

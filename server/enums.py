@@ -9,6 +9,13 @@ from __future__ import annotations
 
 from enum import StrEnum
 
+from legibility.planning import Strategy
+
+__all__ = [
+    "JUDGED_KINDS", "AssignmentStatus", "ParticipantStatus", "RunStatus", "SnippetKind", "SnippetMode",
+    "SnippetStatus", "Strategy", "StudyKind", "StudyState",
+]  # Strategy: the science's (legibility.planning), re-exported beside the service's
+
 
 class StudyKind(StrEnum):
     LEARNING = "learning"
@@ -73,10 +80,3 @@ class ParticipantStatus(StrEnum):
 class AssignmentStatus(StrEnum):
     LEASED = "leased"
     ANSWERED = "answered"
-
-
-class Strategy(StrEnum):
-    """Which steps of a human condition people judge."""
-
-    EVERY_STEP = "every-step"
-    LEARNED = "learned"

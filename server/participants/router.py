@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from server.api import errors
 from server.dependencies import DatabaseDep, TokenDep
+from server.enums import SnippetMode
 from server.models import utcnow
 from server.participants.schemas import (
     Ack,
@@ -53,7 +54,7 @@ def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
             "tasks_per_participant": config.tasks_per_participant,
             "practice": len(config.practice),
             "ask_confidence": config.ask_confidence,
-            "mode": getattr(config, "mode", "prefix"),
+            "mode": getattr(config, "mode", SnippetMode.PREFIX),
             "no_consent_url": config.no_consent_url,
             "animation_step_ms": config.animation_step_ms,
         }

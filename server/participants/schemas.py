@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 from pydantic import ConfigDict, Field
 
 from server.api import Answer, Checked, Strict
+from server.enums import SnippetKind, SnippetMode, StudyKind, StudyState
 from server.limits import CONFIDENCE_MAX, CONFIDENCE_MIN, MAX_EPISODE_STEPS
 from server.studies.schemas import Question
 
@@ -51,15 +52,15 @@ class QuestionnaireRequest(Strict):
 # ------------------------------------------------------------------ answers
 class PublicStudy(Answer):
     slug: str
-    kind: str
+    kind: StudyKind
     title: str
-    status: str
+    status: StudyState
     consent_text: str
     instructions_text: str
     tasks_per_participant: int
     practice: int
     ask_confidence: bool
-    mode: str
+    mode: SnippetMode
     no_consent_url: str | None = None
     animation_step_ms: int = 250
 
@@ -102,8 +103,8 @@ class ShownGoal(Answer):
 
 class Task(Answer):
     id: str
-    kind: str = Field(description="``practice`` (answer shown after), else the study's kind.")
-    mode: Literal["prefix", "stop"]
+    kind: SnippetKind = Field(description="``practice`` (answer shown after), else the study's kind.")
+    mode: SnippetMode
     grid: Grid
     goals: list[ShownGoal]
     cells: list[list[int]]

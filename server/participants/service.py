@@ -20,6 +20,7 @@ from sqlalchemy.orm.attributes import set_committed_value
 from legibility.environment import Environment
 from server.db import advisory_lock
 from server.errors import ApiError
+from server.limits import NOT_READY_RETRY_SECONDS as WAIT_SECONDS
 from server.models import (
     Assignment,
     Feedback,
@@ -44,7 +45,6 @@ from server.studies.service import get_study
 
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.
 PALETTE = ["#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"]
-WAIT_SECONDS = 2.0
 _rng = secrets.SystemRandom()
 
 

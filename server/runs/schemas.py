@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from server.api import Answer
+from server.enums import RunStatus
 
 
 class RunDetail(Answer):
@@ -13,7 +14,7 @@ class RunDetail(Answer):
     run: int
     condition: str | None
     index: int
-    status: str
+    status: RunStatus
     episode: int
     step: int
     environment: dict[str, Any]
