@@ -54,12 +54,29 @@ class Named(TypeDecorator[E]):
     def __init__(self, enum: type[E], length: int) -> None:
         super().__init__(length)
         self.enum = enum
+        # dict lookups per row: ``enum(value)`` and ``member.value`` cost microseconds each on
+        # Python 3.11; a member finds its entry too (a StrEnum hashes and compares as its value)
+        self._members: dict[str, E] = {member.value: member for member in enum}
+        self._values: dict[str, str] = {member.value: str(member.value) for member in enum}
+
+    def _refuse(self, value: object) -> ValueError:
+        return ValueError(f"{value!r} is not a valid {self.enum.__name__}")
 
     def process_bind_param(self, value: E | str | None, dialect: Dialect) -> str | None:
-        return None if value is None else self.enum(value).value
+        if value is None:
+            return None
+        try:
+            return self._values[value]  # the plain string, not the member
+        except KeyError:
+            raise self._refuse(value) from None
 
     def process_result_value(self, value: str | None, dialect: Dialect) -> E | None:
-        return None if value is None else self.enum(value)
+        if value is None:
+            return None
+        try:
+            return self._members[value]
+        except KeyError:
+            raise self._refuse(value) from None
 
 
 class Base(DeclarativeBase):
