@@ -1,8 +1,7 @@
 """The study service's names: each status and kind one ``StrEnum``, used by the models, the
 schemas and the code. The values are the strings the database, the API and the export have
-always held; the science's names (observers, shaped rewards) live in ``legibility``.
-
-``GET /api/constants`` serves them to the pages (``web/js/constants.js``).
+always held; the science's names (observers, shaped rewards, strategies) live in
+``legibility``. The pages import them from ``web/js/constants.js`` (``server/constants_js.py``).
 """
 
 from __future__ import annotations
