@@ -12,7 +12,8 @@ import itertools
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -344,6 +345,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def _values(names: Iterable[StrEnum]) -> list[str]:
+    # argparse names a wrong choice by the choices' repr: plain strings, not <Shaping.PAPER: 'paper'>
+    return [str(name.value) for name in names]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="legibility", description="Legible trajectories with simulated and human observers."
@@ -383,7 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--shaping",
         nargs="+",
-        choices=SHAPINGS,
+        choices=_values(SHAPINGS),
         help="shaped reward: paper r + beta*O-hat (default), cost r - beta*(1 - O-hat), potential "
         "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) (several values: one summary per form)",
     )
@@ -416,11 +422,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--round-guesses", type=int, default=100, help="guesses per round before a refit")
     p.add_argument("--guesses-per-query", type=int, default=4, help="people asked about each chosen prefix")
     p.add_argument("--max-snippet-cells", type=int, default=20)
-    p.add_argument("--fallback", choices=list(ALGORITHMS), default=ObserverName.Q_OBS_P, help="observer before any guess")
+    p.add_argument("--fallback", choices=_values(ALGORITHMS), default=ObserverName.Q_OBS_P.value, help="observer before any guess")
     p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
                    help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
     p.add_argument("--target", type=float, help="mean λ to reach (default: the fallback observer's, less 0.02)")
-    p.add_argument("--shaping", choices=[Shaping.PAPER, Shaping.COST], default=Shaping.PAPER,
+    p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=Shaping.PAPER.value,
                    help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
     p.add_argument("--tasks-per-participant", type=int, default=20)
     p.add_argument("--figure", help="draw the curves here, as PNG and SVG (the suffix is replaced)")

@@ -21,7 +21,7 @@ from server.enums import RunStatus, SnippetKind, StudyKind, StudyState
 from server.limits import CONFIDENCE_MAX, CONFIDENCE_MIN
 from server.models import Condition, Run, Study
 from server.settings import Settings
-from tests.factories import ADMIN_TOKEN, ROOT, Participant, create, learning_config
+from tests.factories import ADMIN_TOKEN, ROOT, Participant, create, learning_config, run_cli
 from tests.servers import free_port
 
 
@@ -137,3 +137,12 @@ def test_serve_prints_the_operators_public_url_and_hands_its_flags_to_the_app(tm
     finally:
         os.killpg(proc.pid, 15)
         proc.wait(timeout=30)
+
+
+def test_the_command_line_names_the_choices_as_plain_strings():
+    wrong = run_cli("simulate", "--shaping", "bogus", check=False, timeout=60)
+    assert wrong.returncode == 2
+    assert "(choose from 'paper', 'cost', 'potential')" in wrong.stderr
+    assert "Shaping." not in wrong.stderr
+    wrong = run_cli("plan", "--fallback", "Q-OBS-X", check=False, timeout=60)
+    assert "(choose from 'Q-L', 'Q-OBS-D', 'Q-OBS-P', 'Q-OBS-L')" in wrong.stderr
