@@ -17,6 +17,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, NoReturn
 
+from legibility.engines import Engine
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
 from legibility.observers import ALGORITHMS, ObserverName
 from legibility.parameters import SHAPINGS, Shaping
@@ -172,56 +173,29 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
     return configs, envs, list(swept)
 
 
+#: The columns `legibility simulate` prints (the swept parameters follow the algorithm).
+_PRINTED = ("sessions", "successes", "mean_legibility", "sem", "p_value_vs_q_l", "mean_length",
+            "shortest_share", "mean_frontier_gap")  # fmt: skip
+
+
 def cmd_simulate(args: argparse.Namespace) -> None:
-    import pandas as pd
-
-    from legibility.experiment import run_experiments, summarize
-
     if args.sessions < 1 or args.episodes < 1:
         raise CliError("--sessions and --episodes must be at least 1")
     configs, envs, swept = _experiment_configs(args)
-    total = sum(c.sessions for c in configs)
-    bar = None
-    if not args.json and sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(desc=f"{total} sessions", unit=" steps", unit_scale=True, file=sys.stderr)
-    try:
-        sessions = run_experiments(configs, progress=bar.update if bar else None, engine=args.engine)
-    except ValueError as exc:  # --engine compiled where the extension is not built
-        raise CliError(str(exc)) from None
-    if bar:
-        bar.close()
+    sessions = _run_sessions(configs, engine=args.engine, show_progress=not args.json and sys.stderr.isatty())
     # One summary (and one family of Mann-Whitney tests) per parameter setting.
     for name in swept:
         sessions[name] = [getattr(c, name) for c in configs for _ in range(c.sessions)]
-    if swept:
-        parts = []
-        for values, frame in sessions.groupby(swept, sort=False):
-            summary = summarize(frame)
-            for name, value in zip(swept, values if isinstance(values, tuple) else (values,), strict=True):
-                summary[name] = value
-            parts.append(summary)
-        summary = pd.concat(parts, ignore_index=True)
-    else:
-        summary = summarize(sessions)
+    summary = _summarize_settings(sessions, swept)
     if args.db:
         from server.runs.simulated import store_simulation
 
         slugs = store_simulation(args.db, configs=configs, sessions=sessions, prefix=args.db_prefix)
         summary.attrs["studies"] = slugs
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        summary.to_csv(out / "summary.csv", index=False)
-        (out / "summary.json").write_text(
-            json.dumps(_json_safe({"results": summary.to_dict("records")}), indent=2)
-        )
-        sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(
-            out / "sessions.csv", index=False
-        )
+        _write_results(Path(args.out), summary=summary, sessions=sessions)
     if args.figures:
-        _write_figures(Path(args.figures), envs, sessions, summary, swept)
+        _write_figures(Path(args.figures), envs, sessions=sessions, summary=summary, swept=swept)
     if args.json:
         print_json(
             {
@@ -230,20 +204,51 @@ def cmd_simulate(args: argparse.Namespace) -> None:
             }
         )
         return
-    columns = [
-        "env",
-        "algorithm",
-        *swept,
-        "sessions",
-        "successes",
-        "mean_legibility",
-        "sem",
-        "p_value_vs_q_l",
-        "mean_length",
-        "shortest_share",
-        "mean_frontier_gap",
-    ]
+    columns = ["env", "algorithm", *swept, *_PRINTED]
     print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+
+
+def _run_sessions(configs: list[Any], *, engine: Engine, show_progress: bool) -> Any:
+    """Every session of every configuration (a progress bar on a terminal)."""
+    from legibility.experiment import run_experiments
+
+    bar = None
+    if show_progress:
+        from tqdm import tqdm
+
+        total = sum(c.sessions for c in configs)
+        bar = tqdm(desc=f"{total} sessions", unit=" steps", unit_scale=True, file=sys.stderr)
+    try:
+        sessions = run_experiments(configs, progress=bar.update if bar else None, engine=engine)
+    except ValueError as exc:  # --engine compiled where the extension is not built
+        raise CliError(str(exc)) from None
+    if bar:
+        bar.close()
+    return sessions
+
+
+def _summarize_settings(sessions: Any, swept: list[str]) -> Any:
+    """One summary per setting of the swept parameters, each tagged with its values."""
+    import pandas as pd
+
+    from legibility.experiment import summarize
+
+    if not swept:
+        return summarize(sessions)
+    parts = []
+    for values, frame in sessions.groupby(swept, sort=False):
+        summary = summarize(frame)
+        for name, value in zip(swept, values if isinstance(values, tuple) else (values,), strict=True):
+            summary[name] = value
+        parts.append(summary)
+    return pd.concat(parts, ignore_index=True)
+
+
+def _write_results(out: Path, *, summary: Any, sessions: Any) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    summary.to_csv(out / "summary.csv", index=False)
+    (out / "summary.json").write_text(json.dumps(_json_safe({"results": summary.to_dict("records")}), indent=2))
+    sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(out / "sessions.csv", index=False)
 
 
 # ---------------------------------------------------------------- plan
@@ -261,8 +266,25 @@ def _plan_json(plan: Any) -> dict[str, Any]:
     }
 
 
-def cmd_plan(args: argparse.Namespace) -> None:
+def _check_plan_arguments(args: argparse.Namespace) -> None:
     from legibility.human_model import MAX_RATIONALITY
+
+    checks = {
+        "--runs": args.runs >= 1, "--episodes": args.episodes >= 1, "--budget": args.budget >= 1,
+        "--round-guesses": args.round_guesses >= 1, "--guesses-per-query": args.guesses_per_query >= 1,
+        "--max-snippet-cells": args.max_snippet_cells >= 2, "--lapse": 0 <= args.lapse <= 1,
+        "--rationality": 0 <= args.rationality <= MAX_RATIONALITY,
+        "--nearest-share": 0 <= args.nearest_share <= 1,
+        "--target": args.target is None or 0 <= args.target <= 1,
+        "--tasks-per-participant": args.tasks_per_participant >= 1,
+        "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets),
+    }  # fmt: skip
+    for flag, ok in checks.items():
+        if not ok:
+            raise CliError(f"{flag}: out of range")
+
+
+def cmd_plan(args: argparse.Namespace) -> None:
     from legibility.parameters import LearningParameters
     from legibility.planning import LearnedStrategy, Population, plan_study
 
@@ -275,19 +297,7 @@ def cmd_plan(args: argparse.Namespace) -> None:
             guess_budget=args.budget, round_guesses=args.round_guesses, guesses_per_query=args.guesses_per_query,
             max_snippet_cells=args.max_snippet_cells, fallback_observer=args.fallback,
         )  # fmt: skip
-        checks = {
-            "--runs": args.runs >= 1, "--episodes": args.episodes >= 1, "--budget": args.budget >= 1,
-            "--round-guesses": args.round_guesses >= 1, "--guesses-per-query": args.guesses_per_query >= 1,
-            "--max-snippet-cells": args.max_snippet_cells >= 2, "--lapse": 0 <= args.lapse <= 1,
-            "--rationality": 0 <= args.rationality <= MAX_RATIONALITY,
-            "--nearest-share": 0 <= args.nearest_share <= 1,
-            "--target": args.target is None or 0 <= args.target <= 1,
-            "--tasks-per-participant": args.tasks_per_participant >= 1,
-            "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets),
-        }  # fmt: skip
-        for flag, ok in checks.items():
-            if not ok:
-                raise CliError(f"{flag}: out of range")
+        _check_plan_arguments(args)
         plan = plan_study(
             env, population, strategy=strategy, every_step_budgets=args.every_step_budgets, runs=args.runs,
             episodes=args.episodes, seed=args.seed, target_legibility=args.target,
@@ -319,7 +329,9 @@ def cmd_plan(args: argparse.Namespace) -> None:
             print(f"    {point.guesses:>8} guesses  success {point.success_rate:.2f}  mean λ {point.mean_legibility:.3f}")
 
 
-def _write_figures(out: Path, envs: list[Environment], sessions: Any, summary: Any, swept: list[str]) -> None:
+def _write_figures(
+    out: Path, envs: list[Environment], *, sessions: Any, summary: Any, swept: list[str]
+) -> None:
     """The paper's figures (per parameter setting, in its own directory when there are several)
     and the frontier figure of every environment (one panel per shaping form)."""
     from analysis.figures import write_frontier_figures, write_paper_figures
@@ -355,27 +367,41 @@ def build_parser() -> argparse.ArgumentParser:
         prog="legibility", description="Legible trajectories with simulated and human observers."
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_environment_commands(sub)
+    _add_simulate(sub)
+    _add_plan(sub)
+    from cli.commands import register_server_commands
 
+    register_server_commands(sub)
+    return parser
+
+
+def _add_environment_choice(p: argparse.ArgumentParser) -> None:
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env", help="a preset name")
+    where.add_argument("--env-file", help="a JSON environment file")
+
+
+def _add_environment_commands(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """envs, score and frontier: an environment, a path's legibility, the most legible paths."""
     p = sub.add_parser("envs", help="list the preset environments")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_envs)
 
     p = sub.add_parser("score", help="legibility and P(g*|prefix) of a path")
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--env", help="a preset name")
-    where.add_argument("--env-file", help="a JSON environment file")
+    _add_environment_choice(p)
     p.add_argument("--path", required=True, help="JSON list of cells [row, col] from the start")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_score)
 
     p = sub.add_parser("frontier", help="the most legible path of each length (exact)")
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--env", help="a preset name")
-    where.add_argument("--env-file", help="a JSON environment file")
+    _add_environment_choice(p)
     p.add_argument("--extra", type=int, default=6, help="lengths from the shortest to the shortest + K")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_frontier)
 
+
+def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
     p = sub.add_parser("simulate", help="the paper protocol with simulated observers")
     p.add_argument("--env", nargs="+", help="preset names, or all")
     p.add_argument("--env-file", nargs="+", help="JSON environment files")
@@ -406,10 +432,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
+
+def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:
     p = sub.add_parser("plan", help="a learning study design against a simulated population, offline")
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--env", help="a preset name")
-    where.add_argument("--env-file", help="a JSON environment file")
+    _add_environment_choice(p)
     p.add_argument("--population", choices=["design", "nearest", "mixture"], default="design",
                    help="how the simulated people read the agent")  # fmt: skip
     p.add_argument("--rationality", type=float, default=1.0, help="rationality of design readers")
@@ -425,18 +451,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fallback", choices=_values(ALGORITHMS), default=ObserverName.Q_OBS_P.value, help="observer before any guess")
     p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
                    help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
-    p.add_argument("--target", type=float, help="mean λ to reach (default: the fallback observer's, less 0.02)")
+    p.add_argument("--target", type=float, help="mean λ to reach (default: the best the learned strategy reaches on its budget, less 0.02)")
     p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=Shaping.PAPER.value,
                    help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
     p.add_argument("--tasks-per-participant", type=int, default=20)
     p.add_argument("--figure", help="draw the curves here, as PNG and SVG (the suffix is replaced)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_plan)
-
-    from cli.commands import register_server_commands
-
-    register_server_commands(sub)
-    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:

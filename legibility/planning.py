@@ -172,22 +172,6 @@ def within_budget(ranked: Sequence[Query], budget: int) -> list[Query]:
     return out
 
 
-def choose_queries(
-    *,
-    candidates: dict[int, tuple[int, ...]],
-    uncertainty: np.ndarray,
-    importance: np.ndarray,
-    budget: int,
-    per_query: int,
-) -> list[Query]:
-    """The candidates with the highest uncertainty x importance, ``per_query`` guesses each,
-    within ``budget`` guesses (the last query may get fewer)."""
-    ranked = rank_queries(
-        candidates=candidates, uncertainty=uncertainty, importance=importance, per_query=per_query
-    )
-    return within_budget(ranked, budget)
-
-
 # ----------------------------------------------------------------- strategy
 @dataclass(frozen=True, kw_only=True)
 class LearnedStrategy:
@@ -372,13 +356,7 @@ def plan_learned(
             env, ModelObserver(env, fit.target_table), runs=runs, episodes=episodes, seed=seed, params=params,
             record=True,
         )  # fmt: skip
-        success, mean_lam = _summary(truth, env.target, result.greedy, result.reached)
-        plan.rounds.append(
-            RoundRecord(
-                len(guesses), fit.model.family if fit.model else strategy.fallback_observer,
-                dict(fit.model.parameters) if fit.model else {}, success, mean_lam,
-            )
-        )  # fmt: skip
+        plan.rounds.append(_round_record(fit, result, truth=truth, env=env, strategy=strategy, guesses=guesses))
         left = strategy.guess_budget - len(guesses) - sum(q.guesses for q in open_queries)
         if left > 0:
             chosen = next_queries(
@@ -387,15 +365,7 @@ def plan_learned(
             open_queries += top_up(open_queries, chosen, strategy=strategy, left=left)
         if not open_queries:
             break
-        # people answer the next refit_every guesses of the open queries, oldest first
-        cells: list[int] = []
-        while open_queries and len(cells) < refit_every(strategy):
-            q = open_queries[0]
-            take = min(q.guesses, refit_every(strategy) - len(cells))
-            cells += [q.cell] * take
-            open_queries[0] = Query(q.prefix, q.score, q.guesses - take)
-            if open_queries[0].guesses == 0:
-                open_queries.pop(0)
+        cells = _answered_next(open_queries, refit_every(strategy))
         chosen_goals = [int(rng.choice(env.n_goals, p=truth[c])) for c in cells]
         guesses = Guesses.of([*guesses.cell, *cells], [*guesses.chosen, *chosen_goals])
     plan.guesses = guesses
@@ -407,6 +377,37 @@ def plan_learned(
     )
     plan.final_reached = result.reached
     return plan
+
+
+def _round_record(
+    fit: VersionFit,
+    result: BatchResult,
+    *,
+    truth: np.ndarray,
+    env: Environment,
+    strategy: LearnedStrategy,
+    guesses: Guesses,
+) -> RoundRecord:
+    """One round of the plan: the model version and how its runs do as the population reads them."""
+    success, mean_lam = _summary(truth, env.target, result.greedy, result.reached)
+    return RoundRecord(
+        len(guesses), fit.model.family if fit.model else strategy.fallback_observer,
+        dict(fit.model.parameters) if fit.model else {}, success, mean_lam,
+    )  # fmt: skip
+
+
+def _answered_next(open_queries: list[Query], guesses: int) -> list[int]:
+    """The cells of the next ``guesses`` answers: people answer the open queries oldest first
+    (``open_queries`` keeps what is still to answer)."""
+    cells: list[int] = []
+    while open_queries and len(cells) < guesses:
+        q = open_queries[0]
+        take = min(q.guesses, guesses - len(cells))
+        cells += [q.cell] * take
+        open_queries[0] = Query(q.prefix, q.score, q.guesses - take)
+        if open_queries[0].guesses == 0:
+            open_queries.pop(0)
+    return cells
 
 
 # --------------------------------------------------------------- every step
@@ -435,10 +436,13 @@ def plan_every_step(
     seed: int = 0,
     fallback_observer: str = ObserverName.Q_OBS_P,
     params: LearningParameters | None = None,
+    max_snippet_cells: int = 20,
 ) -> list[CurvePoint]:
-    """The paper's per-step strategy on a budget: each run's first ``budget // runs``
-    steps are judged by one simulated person (O-hat 1 if they name the target, else 0),
-    the rest by the fallback observer. One point per budget.
+    """The paper's per-step strategy on a budget, as the server runs it: each run's steps are
+    judged by one simulated person each (O-hat 1 if they name the target, else 0) while the
+    run's ``budget // runs`` guesses last, but only where the prefix is readable
+    (:func:`is_readable_prefix`); the fallback observer answers the other steps, and all the
+    steps after the guesses run out. One point per budget.
     """
     params = params or LearningParameters()
     truth = population.table(env)
@@ -450,12 +454,17 @@ def plan_every_step(
         for run in range(runs):
             rng = np.random.default_rng(np.random.SeedSequence([seed, run, 0x57E9]))
             learner = StepLearner(env, seed=seed, run=run, episodes=episodes, params=params)
-            while not learner.done and learner.steps_trained < per_run:
+            asked = 0
+            while not learner.done and asked < per_run:
                 snippet = learner.propose()
                 assert snippet is not None
+                if not is_readable_prefix(env, snippet.indices, max_snippet_cells=max_snippet_cells):
+                    learner.feedback(learner.model_feedback(fallback))
+                    continue
                 guess = int(rng.choice(env.n_goals, p=truth[snippet.indices[-1]]))
                 learner.feedback(1.0 if guess == env.target else 0.0)
-                spent += 1
+                asked += 1
+            spent += asked
             learner.train(fallback)
             rollout = learner.greedy()
             paths.append(np.array([env.index(c) for c in rollout.cells]))
@@ -511,9 +520,10 @@ def plan_study(
 ) -> StudyPlan:
     """Legibility reached against guesses spent, per strategy, and what reaching a target costs.
 
-    The default target is the fallback observer's own mean lambda (read by the
-    population) less :data:`NON_INFERIORITY_MARGIN`: "as legible as the
-    model-trained runs", within the margin of the budget check.
+    The default target is the best mean lambda (read by the population) the learned
+    strategy reaches on its budget, less :data:`NON_INFERIORITY_MARGIN`: the guesses that
+    get within the budget check's margin of what the whole budget buys. (The fallback's own
+    lambda would be met at 0 guesses by construction.)
     """
     params = params or LearningParameters()
     learned = plan_learned(env, population, strategy, runs=runs, episodes=episodes, seed=seed, params=params)
@@ -521,11 +531,11 @@ def plan_study(
     baseline = learned_curve[0]  # round 0: the fallback observer, no guesses yet
     every = plan_every_step(
         env, population, budgets=every_step_budgets, runs=runs, episodes=episodes, seed=seed,
-        fallback_observer=strategy.fallback_observer, params=params,
+        fallback_observer=strategy.fallback_observer, params=params, max_snippet_cells=strategy.max_snippet_cells,
     )  # fmt: skip
-    target = (
-        baseline.mean_legibility - NON_INFERIORITY_MARGIN if target_legibility is None else target_legibility
-    )
+    reached = [p.mean_legibility for p in learned_curve if np.isfinite(p.mean_legibility)]
+    best = max(reached) if reached else baseline.mean_legibility
+    target = best - NON_INFERIORITY_MARGIN if target_legibility is None else target_legibility
     curves = []
     for name, curve in ((Strategy.LEARNED, learned_curve), (Strategy.EVERY_STEP, [baseline, *every])):
         guesses, people = _to_target(curve, target, tasks_per_participant)  # 0: the fallback suffices

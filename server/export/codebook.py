@@ -88,7 +88,8 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
                "answered); practice and attention rows: known_answer (they never resolve)"),
         Column("o_hat", "number", "O-hat given to the learner: share of guesses naming the target (or the "
                "fallback model's value); empty until resolved and for other kinds", "0-1"),
-        Column("reused_from", "integer", "Snippet whose guesses were reused for this identical prefix"),
+        Column("reused_from", "integer", "Always empty (kept so the columns stay the same): a reused prefix "
+               "is the same snippet, and its feedback rows name every run that applied it"),
         Column("created_at", "datetime", "When the snippet was published"),
         Column("resolved_at", "datetime", "When it was resolved or fell back"),
         Column("query_score", "number", "Learned strategy: the query's score when chosen (the model's "
@@ -154,7 +155,7 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("family", "string", "boltzmann (DESIGN's inference with rationality and lapse), logit (a "
                "multinomial logit on the prefix's cell) or fallback:<observer>"),
         Column("parameters", "json", "The fitted parameters by name"),
-        Column("intervals", "json", "95 % intervals by name (boltzmann rationality: profile likelihood; logit: "
+        Column("intervals", "json", "95 % intervals by name (boltzmann rationality and lapse: profile likelihood; logit: "
                "Wald); null at an end that runs into the search bound (unbounded)"),
         Column("held_out", "json", "Per family: mean 5-fold held-out log-likelihood per guess (the selection)"),
         Column("log_likelihood", "number", "Log-likelihood of the guesses it was fitted to"),
