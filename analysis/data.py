@@ -151,7 +151,7 @@ def _prefix_utilities(
     depends only on the prefix shown: computed once per prefix."""
     utilities: dict[str, dict[tuple[Any, int], np.ndarray]] = {m: {} for m in MODELS}
     for key in set(keys):
-        shown = cells_of[key[0]][: key[1] + 1]
+        shown = [(row, col) for row, col in cells_of[key[0]][: key[1] + 1]]
         for model in MODELS:
             utilities[model][key] = goal_utilities(env, shown, model, sigma=sigma)
     return utilities

@@ -13,6 +13,7 @@ if "ipykernel" not in sys.modules:
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+from matplotlib.figure import Figure
 from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 
@@ -32,6 +33,7 @@ from analysis.models import (
 )
 from analysis.outcomes import learning_outcomes
 from legibility.colours import condition_colour, condition_colours
+from legibility.observers import ObserverName
 from server.db import Database, MissingDatabase, require_database
 from server.models import Study
 
@@ -86,7 +88,7 @@ def study_slugs(url: str) -> list[str]:
         db.dispose()
 
 
-def _figure(lines: list[str], figure: plt.Figure, *, out: Path, name: str, caption: str) -> None:
+def _figure(lines: list[str], figure: Figure, *, out: Path, name: str, caption: str) -> None:
     save_figure(figure, out / f"{name}.png")
     plt.close(figure)
     lines += [f"![{caption}]({name}.png)", "", f"(vector: [{name}.svg]({name}.svg))", ""]
@@ -200,7 +202,7 @@ def _model_colour(model: str) -> str:
     return condition_colour(model)
 
 
-def residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> plt.Figure:
+def residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> Figure:
     """Per model: each prefix's (or pool's) Pearson residual of the target count against
     the fitted P(g*); within +-2 is what a fitting model shows about 95 % of the time."""
     names = list(models["model"])
@@ -223,7 +225,7 @@ def residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def calibration_figure(cal: pd.DataFrame) -> plt.Figure:
+def calibration_figure(cal: pd.DataFrame) -> Figure:
     fig, ax = plt.subplots(figsize=(4.6, 4.4))
     ax.plot([0, 1], [0, 1], color="#999999", linestyle="--", linewidth=1, label="perfect calibration")
     for model, part in cal.groupby("model", sort=False):
@@ -243,7 +245,7 @@ def calibration_figure(cal: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def curves_figure(curves: pd.DataFrame) -> plt.Figure:
+def curves_figure(curves: pd.DataFrame) -> Figure:
     """Per trajectory: the share of people naming g* and the Q-OBS-P model's P(g*) at
     each prefix length asked."""
     labels = list(dict.fromkeys(curves["label"]))
@@ -253,7 +255,7 @@ def curves_figure(curves: pd.DataFrame) -> plt.Figure:
     fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, height), squeeze=False)
     for ax, label in zip(axes.flat, labels, strict=False):
         part = curves[curves["label"] == label].sort_values("prefix_length")
-        ax.plot(part["prefix_length"], part["human_p_target"], marker="o", color=condition_colour("human"),
+        ax.plot(part["prefix_length"], part["human_p_target"], marker="o", color=condition_colour(ObserverName.HUMAN),
                 label="people (share naming g*)")  # fmt: skip
         ax.plot(part["prefix_length"], part["model_p_target"], marker="s", color=condition_colour("Q-OBS-P"),
                 label="Q-OBS-P model P(g*)")  # fmt: skip
@@ -285,7 +287,7 @@ def learning_curves(episodes: pd.DataFrame) -> pd.DataFrame:
     return out.drop(columns="sd")
 
 
-def learning_curves_figure(data: StudyData) -> plt.Figure:
+def learning_curves_figure(data: StudyData) -> Figure:
     curves = learning_curves(data.episodes)
     observers = data.trajectories.groupby("condition", sort=False)["observer"].first()
     colours = condition_colours([(str(c), str(o)) for c, o in observers.items()])

@@ -12,13 +12,15 @@ import itertools
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, NoReturn
 
+from legibility.engines import Engine
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
-from legibility.observers import ALGORITHMS
-from legibility.parameters import SHAPINGS
+from legibility.observers import ALGORITHMS, ObserverName
+from legibility.parameters import SHAPINGS, Shaping
 from server.errors import CliError
 
 
@@ -206,7 +208,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
 
-def _run_sessions(configs: list[Any], *, engine: str, show_progress: bool) -> Any:
+def _run_sessions(configs: list[Any], *, engine: Engine, show_progress: bool) -> Any:
     """Every session of every configuration (a progress bar on a terminal)."""
     from legibility.experiment import run_experiments
 
@@ -304,7 +306,9 @@ def cmd_plan(args: argparse.Namespace) -> None:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     if args.figure:
-        from analysis.figures import plan_figure, plt, save_figure
+        import matplotlib.pyplot as plt
+
+        from analysis.figures import plan_figure, save_figure
 
         fig = plan_figure(plan)
         Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
@@ -353,6 +357,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def _values(names: Iterable[StrEnum]) -> list[str]:
+    # argparse names a wrong choice by the choices' repr: plain strings, not <Shaping.PAPER: 'paper'>
+    return [str(name.value) for name in names]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="legibility", description="Legible trajectories with simulated and human observers."
@@ -373,7 +382,7 @@ def _add_environment_choice(p: argparse.ArgumentParser) -> None:
     where.add_argument("--env-file", help="a JSON environment file")
 
 
-def _add_environment_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _add_environment_commands(sub: argparse._SubParsersAction[_Parser]) -> None:
     """envs, score and frontier: an environment, a path's legibility, the most legible paths."""
     p = sub.add_parser("envs", help="list the preset environments")
     p.add_argument("--json", action="store_true")
@@ -392,7 +401,7 @@ def _add_environment_commands(sub: argparse._SubParsersAction[argparse.ArgumentP
     p.set_defaults(func=cmd_frontier)
 
 
-def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
     p = sub.add_parser("simulate", help="the paper protocol with simulated observers")
     p.add_argument("--env", nargs="+", help="preset names, or all")
     p.add_argument("--env-file", nargs="+", help="JSON environment files")
@@ -406,7 +415,7 @@ def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument(
         "--shaping",
         nargs="+",
-        choices=SHAPINGS,
+        choices=_values(SHAPINGS),
         help="shaped reward: paper r + beta*O-hat (default), cost r - beta*(1 - O-hat), potential "
         "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) (several values: one summary per form)",
     )
@@ -424,7 +433,7 @@ def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.set_defaults(func=cmd_simulate)
 
 
-def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:
     p = sub.add_parser("plan", help="a learning study design against a simulated population, offline")
     _add_environment_choice(p)
     p.add_argument("--population", choices=["design", "nearest", "mixture"], default="design",
@@ -439,11 +448,11 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--round-guesses", type=int, default=100, help="guesses per round before a refit")
     p.add_argument("--guesses-per-query", type=int, default=4, help="people asked about each chosen prefix")
     p.add_argument("--max-snippet-cells", type=int, default=20)
-    p.add_argument("--fallback", choices=list(ALGORITHMS), default="Q-OBS-P", help="observer before any guess")
+    p.add_argument("--fallback", choices=_values(ALGORITHMS), default=ObserverName.Q_OBS_P.value, help="observer before any guess")
     p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
                    help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
     p.add_argument("--target", type=float, help="mean λ to reach (default: the best the learned strategy reaches on its budget, less 0.02)")
-    p.add_argument("--shaping", choices=["paper", "cost"], default="paper",
+    p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=Shaping.PAPER.value,
                    help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
     p.add_argument("--tasks-per-participant", type=int, default=20)
     p.add_argument("--figure", help="draw the curves here, as PNG and SVG (the suffix is replaced)")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Literal
 
 import numpy as np
@@ -35,10 +36,20 @@ from legibility.human_model import (
 )
 from legibility.inference import legibility_of_probabilities
 from legibility.learner import StepLearner, cell_tables
-from legibility.observers import Observer, make_observer
+from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 
 PopulationKind = Literal["design", "nearest", "mixture"]
+
+
+class Strategy(StrEnum):
+    """Which steps of a human condition people judge (``human_feedback.strategy``)."""
+
+    EVERY_STEP = "every-step"
+    """A person judges each judged agent step (the paper's model)."""
+    LEARNED = "learned"
+    """The runs train against a model of the participants, who are asked only where it is unsure."""
+
 #: Guesses before the first fit: a model of fewer replaces the fallback observer with noise (one
 #: guess fits rationality 0, the same O-hat everywhere).
 MIN_GUESSES_TO_FIT = 20
@@ -174,7 +185,7 @@ class LearnedStrategy:
     """People asked about each chosen prefix."""
     max_snippet_cells: int = 20
     """Longest prefix shown (cells); longer ones are not asked."""
-    fallback_observer: str = "Q-OBS-P"
+    fallback_observer: str = ObserverName.Q_OBS_P
     """O-hat before any guess."""
     replicates: int = 16
     """Bootstrap refits that measure the model's uncertainty."""
@@ -423,7 +434,7 @@ def plan_every_step(
     runs: int = 100,
     episodes: int = 120,
     seed: int = 0,
-    fallback_observer: str = "Q-OBS-P",
+    fallback_observer: str = ObserverName.Q_OBS_P,
     params: LearningParameters | None = None,
     max_snippet_cells: int = 20,
 ) -> list[CurvePoint]:
@@ -466,7 +477,7 @@ def plan_every_step(
 # ------------------------------------------------------------------- a plan
 @dataclass
 class StrategyCurve:
-    strategy: str
+    strategy: Strategy
     curve: list[CurvePoint]
     guesses_to_target: int | None
     """Fewest guesses on the curve whose mean lambda reaches the target (None: never)."""
@@ -526,7 +537,7 @@ def plan_study(
     best = max(reached) if reached else baseline.mean_legibility
     target = best - NON_INFERIORITY_MARGIN if target_legibility is None else target_legibility
     curves = []
-    for name, curve in (("learned", learned_curve), ("every-step", [baseline, *every])):
+    for name, curve in ((Strategy.LEARNED, learned_curve), (Strategy.EVERY_STEP, [baseline, *every])):
         guesses, people = _to_target(curve, target, tasks_per_participant)  # 0: the fallback suffices
         curves.append(StrategyCurve(name, curve, guesses, people))
     return StudyPlan(env.name, population, runs, episodes, target, baseline, curves)

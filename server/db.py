@@ -156,7 +156,9 @@ class Database:
             # On the driver connection itself: a checkpoint cannot run inside the
             # BEGIN IMMEDIATE that SQLAlchemy would open first.
             with self.engine.connect() as connection:
-                connection.connection.driver_connection.execute("PRAGMA wal_checkpoint(PASSIVE)")
+                driver = connection.connection.driver_connection
+                assert driver is not None  # an open pooled connection always has one
+                driver.execute("PRAGMA wal_checkpoint(PASSIVE)")
 
     def dispose(self) -> None:
         if self._executor is not None:

@@ -18,6 +18,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from server.enums import SnippetKind
 from server.export.codebook import CODEBOOK, PAYMENTS, codebook_table
 from server.models import (
     Condition,
@@ -40,7 +41,7 @@ from server.studies.service import get_study
 TABLES: dict[str, list[str]] = {name: [c.name for c in columns] for name, columns in CODEBOOK.items()}
 PAYMENT_COLUMNS = [c.name for c in PAYMENTS]
 #: Practice and attention snippets are known-answer items: they never resolve.
-KNOWN_ANSWER = ("practice", "attention")
+KNOWN_ANSWER = (SnippetKind.PRACTICE, SnippetKind.ATTENTION)
 
 
 def _iso(value: Any) -> Any:
@@ -57,7 +58,7 @@ class _Records:
     runs: dict[int, Run]
     participants: dict[int, Participant]
     snippets: dict[int, Snippet]
-    versions: dict[int, int]
+    versions: dict[int | None, int]
 
     def run_condition(self, run_id: int | None) -> str | None:
         return self.conditions[self.runs[run_id].condition_id].name if run_id in self.runs else None
@@ -268,7 +269,8 @@ def to_csv(frame: pd.DataFrame) -> str:
     safe = frame.copy()
     for column in text_columns:
         safe[column] = safe[column].map(neutralise_formula)
-    return safe.to_csv(index=False)
+    text: str = safe.to_csv(index=False)
+    return text
 
 
 def export_zip(session: Session, *, slug: str, include_pilot: bool = False) -> bytes:

@@ -8,7 +8,9 @@ from typing import Annotated, Literal
 from pydantic import ConfigDict, Field
 
 from server.api import Answer, Checked, Strict
-from server.studies.schemas import MAX_EPISODE_STEPS, Question
+from server.enums import SnippetKind, SnippetMode, StudyKind, StudyState
+from server.limits import CONFIDENCE_MAX, CONFIDENCE_MIN, MAX_EPISODE_STEPS
+from server.studies.schemas import Question
 
 # ------------------------------------------------------------------ requests
 ExternalId = Annotated[str, Field(min_length=1, max_length=128)]
@@ -32,7 +34,7 @@ class ResponseRequest(Strict):
     response_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
     task_id: str = Field(min_length=1, max_length=64)
     goal: int = Field(ge=0, le=1_000, description="Position of the chosen goal in the task's goal list.")
-    confidence: int | None = Field(None, ge=1, le=7)
+    confidence: int | None = Field(None, ge=CONFIDENCE_MIN, le=CONFIDENCE_MAX)
     response_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
     stop_step: int | None = Field(None, ge=0, le=MAX_EPISODE_STEPS)
     stop_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
@@ -50,15 +52,15 @@ class QuestionnaireRequest(Strict):
 # ------------------------------------------------------------------ answers
 class PublicStudy(Answer):
     slug: str
-    kind: str
+    kind: StudyKind
     title: str
-    status: str
+    status: StudyState
     consent_text: str
     instructions_text: str
     tasks_per_participant: int
     practice: int
     ask_confidence: bool
-    mode: str
+    mode: SnippetMode
     no_consent_url: str | None = None
     animation_step_ms: int = 250
 
@@ -101,8 +103,8 @@ class ShownGoal(Answer):
 
 class Task(Answer):
     id: str
-    kind: str = Field(description="``practice`` (answer shown after), else the study's kind.")
-    mode: Literal["prefix", "stop"]
+    kind: SnippetKind = Field(description="``practice`` (answer shown after), else the study's kind.")
+    mode: SnippetMode
     grid: Grid
     goals: list[ShownGoal]
     cells: list[list[int]]

@@ -20,7 +20,9 @@ from sqlalchemy.orm.attributes import set_committed_value
 
 from legibility.environment import Environment
 from server.db import advisory_lock, table_of
+from server.enums import AssignmentStatus, ParticipantStatus, StudyKind
 from server.errors import ApiError
+from server.limits import NOT_READY_RETRY_SECONDS as WAIT_SECONDS
 from server.models import (
     Assignment,
     Feedback,
@@ -45,7 +47,6 @@ from server.studies.service import get_study
 
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.
 PALETTE = ["#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"]
-WAIT_SECONDS = 2.0
 _rng = secrets.SystemRandom()
 
 
@@ -338,7 +339,7 @@ def _known_answer_task(
         assignment = _lease(session, snippet, participant, config, now)
     else:  # a lapsed lease on a known-answer item is simply renewed
         earlier.expires_at = now + timedelta(seconds=quota_lease_seconds(config))
-        earlier.status = "leased"
+        earlier.status = AssignmentStatus.LEASED
         assignment = earlier
     study = session.get(Study, participant.study_id)
     assert study is not None
@@ -408,7 +409,8 @@ def _task_payload(
 ) -> dict[str, Any]:
     env = config.env()
     # An attention check looks like any other task: same kind, mode and lease.
-    kind = "practice" if snippet.kind == "practice" else config.kind
+    study_kind = StudyKind.LEARNING if isinstance(config, LearningStudyConfig) else StudyKind.JUDGEMENT
+    kind = "practice" if snippet.kind == "practice" else study_kind
     mode = snippet.mode if snippet.kind in ("learning", "judgement") else getattr(config, "mode", "prefix")
     cells = [list(c) for c in snippet.cells]
     if mode == "stop" and cells and tuple(cells[-1]) in env.goals:
@@ -502,8 +504,8 @@ def _finish(
     # before it was acknowledged, and the tasks count only stored ones.
     if participant.status in ("active", "excluded"):
         participant.completed_at = now
-        if participant.status == "active":
-            participant.status = "completed"
+        if participant.status == ParticipantStatus.ACTIVE:
+            participant.status = ParticipantStatus.COMPLETED
     return _done(study, participant, config)
 
 
@@ -731,5 +733,5 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
     session.execute(
         table_of(QuestionnaireAnswer).delete().where(QuestionnaireAnswer.participant_id == participant.id)
     )
-    participant.status = "withdrawn"
+    participant.status = ParticipantStatus.WITHDRAWN
     return {"status": "withdrawn", "deleted_responses": len(responses)}

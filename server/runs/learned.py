@@ -38,6 +38,7 @@ from legibility.human_model import (
     ModelObserver,
 )
 from legibility.learner import StepLearner
+from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters
 from legibility.planning import (
     LearnedStrategy,
@@ -52,6 +53,7 @@ from legibility.planning import (
     within_budget,
 )
 from server.db import Database
+from server.enums import RunStatus, SnippetStatus, Strategy, StudyKind, StudyState
 from server.models import (
     Assignment,
     Condition,
@@ -90,7 +92,7 @@ def learned_conditions(session: Session) -> list[LearnedCondition]:
     """The learned human conditions of every active learning study."""
     rows = session.execute(
         select(Condition, Study).join(Study, Study.id == Condition.study_id).where(
-            Study.kind == "learning", Study.status == "active", Condition.observer == "human"
+            Study.kind == StudyKind.LEARNING, Study.status == StudyState.ACTIVE, Condition.observer == ObserverName.HUMAN
         )
     ).all()  # fmt: skip
     found = (_learned_condition(condition, study) for condition, study in rows)
@@ -100,11 +102,11 @@ def learned_conditions(session: Session) -> list[LearnedCondition]:
 def _learned_condition(condition: Condition, study: Study) -> LearnedCondition | None:
     """What a round needs of this condition, or None if it does not follow the learned strategy."""
     config = study_config(study)
-    if not isinstance(config, LearningStudyConfig) or condition.observer != "human":
+    if not isinstance(config, LearningStudyConfig) or condition.observer != ObserverName.HUMAN:
         return None
     spec = _condition_config(config, condition.name)
     policy = config.condition_policy(spec)
-    if policy.strategy != "learned":
+    if policy.strategy != Strategy.LEARNED:
         return None
     return LearnedCondition(condition.id, study.id, config.env(), config, policy,
                             config.condition_parameters(spec), condition.runs)  # fmt: skip
@@ -159,11 +161,11 @@ def condition_budget(session: Session, condition_id: int) -> Budget:
     past its deadline) only those it got, so expired guesses return to the budget.
     """
     held = case(
-        (Snippet.status == "open", Snippet.guesses_needed),
+        (Snippet.status == SnippetStatus.OPEN, Snippet.guesses_needed),
         (Snippet.guesses < Snippet.guesses_needed, Snippet.guesses),
         else_=Snippet.guesses_needed,
     )
-    is_open = Snippet.status == "open"
+    is_open = Snippet.status == SnippetStatus.OPEN
     spent, open_queries, open_guesses = session.execute(
         select(
             func.coalesce(func.sum(held), 0),
@@ -177,7 +179,7 @@ def condition_budget(session: Session, condition_id: int) -> Budget:
 def learned_progress(session: Session, *, condition: Condition, config: LearningStudyConfig) -> dict[str, Any]:
     """The strategy of a human condition and, when learned, its budget and model versions."""
     policy = config.condition_policy(_condition_config(config, condition.name))
-    if policy.strategy != "learned":
+    if policy.strategy != Strategy.LEARNED:
         return {"strategy": policy.strategy}
     budget = condition_budget(session, condition.id)
     versions = session.scalars(
@@ -340,7 +342,7 @@ def _open_queries(session: Session, condition: LearnedCondition) -> list[Query]:
         Query(tuple(condition.env.index(tuple(c)) for c in cells), 0.0, needed - got)
         for cells, needed, got in session.execute(
             select(Snippet.cells, Snippet.guesses_needed, Snippet.guesses).where(
-                Snippet.condition_id == condition.condition_id, Snippet.status == "open"
+                Snippet.condition_id == condition.condition_id, Snippet.status == SnippetStatus.OPEN
             )
         )
     ]
@@ -398,7 +400,7 @@ def offer_query(session: Session, *, study: Study, participant: Participant, now
     """
     more_later = False
     conditions = session.scalars(
-        select(Condition).where(Condition.study_id == study.id, Condition.observer == "human").order_by(Condition.id)
+        select(Condition).where(Condition.study_id == study.id, Condition.observer == ObserverName.HUMAN).order_by(Condition.id)
     ).all()
     for condition in conditions:
         learned = _learned_condition(condition, study)
@@ -412,7 +414,7 @@ def offer_query(session: Session, *, study: Study, participant: Participant, now
 
 
 def _still_learning(session: Session, condition_id: int) -> bool:
-    return bool(session.scalar(select(func.count()).where(Run.condition_id == condition_id, Run.status != "done")))
+    return bool(session.scalar(select(func.count()).where(Run.condition_id == condition_id, Run.status != RunStatus.DONE)))
 
 
 def _offer_of_condition(
@@ -440,7 +442,7 @@ def _offer_of_condition(
     }
     open_rows = session.execute(
         select(Snippet.id, Snippet.cells, Snippet.guesses_needed - Snippet.guesses - active_leases(now))
-        .where(Snippet.condition_id == condition.condition_id, Snippet.status == "open")
+        .where(Snippet.condition_id == condition.condition_id, Snippet.status == SnippetStatus.OPEN)
         .order_by(Snippet.id)
     ).all()
     asking = {env.index(tuple(cells[-1])) for _, cells, _ in open_rows}
@@ -473,7 +475,7 @@ def _give_up_one_guess(session: Session, *, snippet_id: int, now: datetime) -> b
         select(Snippet).where(Snippet.id == snippet_id).with_for_update().execution_options(populate_existing=True)
     ).one()
     leased = int(session.scalar(select(active_leases(now)).where(Snippet.id == snippet_id)) or 0)
-    if snippet.status != "open" or snippet.guesses + leased >= snippet.guesses_needed:
+    if snippet.status != SnippetStatus.OPEN or snippet.guesses + leased >= snippet.guesses_needed:
         return False
     snippet.guesses_needed -= 1
     if snippet.guesses >= snippet.guesses_needed and not leased:
@@ -483,9 +485,9 @@ def _give_up_one_guess(session: Session, *, snippet_id: int, now: datetime) -> b
 
 def _finish(session: Session, condition_id: int) -> bool:
     """The budget is spent and the last model fitted to every guess: the runs are done."""
-    runs = session.scalars(select(Run).where(Run.condition_id == condition_id, Run.status != "done")).all()
+    runs = session.scalars(select(Run).where(Run.condition_id == condition_id, Run.status != RunStatus.DONE)).all()
     for run in runs:
-        run.status = "done"
+        run.status = RunStatus.DONE
     return bool(runs)
 
 
@@ -557,7 +559,7 @@ def _store_trained_runs(
                               params=condition.params, q=q.copy())  # fmt: skip
         learner.episode, learner.steps_trained = config.episodes, int(steps)
         run.state = learner.to_json()
-        run.status = "learning"
+        run.status = RunStatus.LEARNING
         run.model_version_id = version_id
         run.episode, run.step, run.steps_trained = config.episodes, 0, int(steps)
         run.final_trajectory = [list(env.cell(int(c))) for c in greedy]

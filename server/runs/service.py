@@ -24,10 +24,11 @@ from sqlalchemy.orm import Session, aliased
 from legibility.environment import Environment
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.learner import StepLearner
-from legibility.observers import Observer, make_observer
+from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
 from server.db import table_of
+from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus
 from server.models import Assignment, Condition, Episode, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name, study_config
 
@@ -59,7 +60,7 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
         )
         session.add(condition)
         session.flush()
-        human = condition.observer == "human"
+        human = condition.observer == ObserverName.HUMAN
         # learned runs are trained in rounds by the background worker (server.runs.learned)
         learned = human and config.condition_policy(condition_config).strategy == "learned"
         for index in range(condition_config.runs):
@@ -75,7 +76,7 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
             session.add(run)
             session.flush()
             if human and not learned:
-                advance(session, run=run, learner=learner, observer="human", config=config, now=now)
+                advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now)
 
 
 @dataclass(frozen=True)
@@ -215,9 +216,9 @@ _REUSABLE = (
     select(Snippet.id, Snippet.o_hat, Snippet.guesses)
     .where(
         Snippet.study_id == bindparam("study_id"),
-        Snippet.kind == "learning",
+        Snippet.kind == SnippetKind.LEARNING,
         Snippet.prefix_key == bindparam("key"),
-        Snippet.status == "resolved",
+        Snippet.status == SnippetStatus.RESOLVED,
         # a withdrawn participant's guesses train nothing new: the prefix is judged afresh
         Snippet.withdrawn_guesses == 0,
     )
@@ -321,7 +322,7 @@ def withdrawn_updates(session: Session, *, study_id: int) -> dict[int, int]:
 # ------------------------------------------------------------------ leases
 def lease_active(now: Any) -> Any:
     """An assignment still leased at ``now`` (a value or a bind parameter)."""
-    return and_(Assignment.status == "leased", Assignment.expires_at > now)
+    return and_(Assignment.status == AssignmentStatus.LEASED, Assignment.expires_at > now)
 
 
 def not_seen_by(participant_id: Any) -> Any:
@@ -363,15 +364,15 @@ def lock_run(session: Session, run_id: int) -> Run | None:
 def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> None:
     """Resolve a snippet: its O-hat is the share of guesses that named the target
     (a snippet without guesses falls back); a learning snippet's run then advances."""
-    if snippet.status != "open":
+    if snippet.status != SnippetStatus.OPEN:
         return
     snippet.resolved_at = now
     if snippet.guesses > 0:
-        snippet.status = "resolved"
+        snippet.status = SnippetStatus.RESOLVED
         snippet.o_hat = snippet.target_guesses / snippet.guesses
     else:
-        snippet.status = "fallback"
-    if snippet.kind != "learning" or snippet.run_id is None:
+        snippet.status = SnippetStatus.FALLBACK
+    if snippet.kind != SnippetKind.LEARNING or snippet.run_id is None:
         return
     locked = session.connection().execute(_LOCK_WAITING_RUN, {"run_id": snippet.run_id}).first()
     if locked is None or locked.waiting_snippet_id != snippet.id:
@@ -391,7 +392,7 @@ def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> Non
     _apply(run.id, learner, answer=ObserverAnswer(o_hat, source, snippet_id=snippet.id, guesses=guesses), rows=rows)
     rows.insert(session)
     # advance() points waiting_snippet_id at the next snippet (or clears it when done)
-    advance(session, run=run, learner=learner, observer="human", config=config, now=now)
+    advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now)
 
 
 @dataclass(frozen=True)
@@ -455,7 +456,7 @@ def store_simulated_chunk(session: Session, chunk: SimulatedChunk, *, now: datet
     run.episode, run.step, run.steps_trained = chunk.episode, chunk.step, chunk.steps_trained
     if chunk.done:
         assert chunk.final is not None
-        run.status, run.waiting_snippet_id = "done", None
+        run.status, run.waiting_snippet_id = RunStatus.DONE, None
         run.final_trajectory = chunk.final["final_trajectory"]
         run.final_reached = chunk.final["final_reached"]
         run.final_legibility = chunk.final["final_legibility"]

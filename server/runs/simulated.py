@@ -12,12 +12,14 @@ from collections.abc import Sequence
 from datetime import datetime
 
 import pandas as pd
+from sqlalchemy.orm import Session
 
 from legibility.experiment import ExperimentConfig
+from legibility.observers import ObserverName
 from server.db import Database
 from server.migrate import upgrade
 from server.models import Condition, Run, Study, utcnow
-from server.studies.schemas import LearningStudyConfig
+from server.studies.schemas import ConditionConfig, LearningStudyConfig
 
 
 def store_simulation(
@@ -45,7 +47,7 @@ def store_simulation(
                 title=f"Simulated observers, {env_name}",
                 environment=env.name if isinstance(first.env, str) else env.to_dict(),
                 conditions=[
-                    {"name": name, "observer": c.algorithm, "runs": c.sessions, "shaping": c.shaping}
+                    ConditionConfig(name=name, observer=ObserverName(c.algorithm), runs=c.sessions, shaping=c.shaping)
                     for name, c in zip(names, env_configs, strict=True)
                 ],
                 episodes=first.episodes,
@@ -72,8 +74,8 @@ def _condition_name(config: ExperimentConfig, *, several: bool) -> str:
 
 
 def _store_condition(
-    session, study: Study, config: ExperimentConfig, sessions: pd.DataFrame, now: datetime, *, name: str
-) -> None:  # type: ignore[no-untyped-def]
+    session: Session, study: Study, config: ExperimentConfig, sessions: pd.DataFrame, now: datetime, *, name: str
+) -> None:
     condition = Condition(study_id=study.id, name=name, observer=config.algorithm, runs=config.sessions)
     session.add(condition)
     session.flush()

@@ -10,14 +10,15 @@ from fastapi.responses import Response as HttpResponse
 
 from server.api import errors
 from server.dependencies import AdminDep, DatabaseDep
+from server.enums import StudyState
 from server.export.schemas import CSV, ZIP
 from server.export.service import export_json, export_zip, payments_table, to_csv
+from server.limits import MAX_INT32
 from server.models import utcnow
 from server.participants.schemas import Withdrawn
 from server.participants.service import withdraw
 from server.runs.schemas import RunDetail
 from server.studies.schemas import (
-    MAX_INT32,
     Created,
     StoredStudyConfig,
     StudyConfig,
@@ -87,13 +88,13 @@ def get_config(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
 @router.post("/studies/{slug}/pause", response_model=StudyStatus, responses=errors(401, 404))
 def pause(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
-        return set_status(session, slug=slug, status="paused")
+        return set_status(session, slug=slug, status=StudyState.PAUSED)
 
 
 @router.post("/studies/{slug}/resume", response_model=StudyStatus, responses=errors(401, 404))
 def resume(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     with db.transaction() as session:
-        return set_status(session, slug=slug, status="active")
+        return set_status(session, slug=slug, status=StudyState.ACTIVE)
 
 
 @router.get("/studies/{slug}/runs/{run_id}", response_model=RunDetail, responses=errors(401, 404))

@@ -12,6 +12,8 @@ from sqlalchemy.orm import Session
 
 from legibility.colours import condition_colours as legibility_condition_colours
 from legibility.frontier import standing
+from legibility.observers import ObserverName
+from server.enums import RunStatus, SnippetKind, StudyKind, StudyState
 from server.errors import ApiError, not_found
 from server.models import (
     Condition,
@@ -177,7 +179,7 @@ def _paths_from_learning_study(
     source = config.from_study
     assert source is not None
     study = session.scalars(select(Study).where(Study.slug == source.study)).first()
-    if study is None or study.kind not in ("learning", "simulation"):
+    if study is None or study.kind not in (StudyKind.LEARNING, StudyKind.SIMULATION):
         raise ApiError(422, "invalid_request", f"from_study.study: no learning study {source.study!r}")
     if study_config(study).env() != config.env():
         raise ApiError(422, "invalid_request", "from_study.study: it uses another environment")
@@ -185,7 +187,7 @@ def _paths_from_learning_study(
     for condition in study.conditions:
         runs = session.scalars(
             select(Run)
-            .where(Run.condition_id == condition.id, Run.status == "done", Run.final_reached.is_(True))
+            .where(Run.condition_id == condition.id, Run.status == RunStatus.DONE, Run.final_reached.is_(True))
             .order_by(Run.final_legibility.desc(), Run.index)
         ).all()
         picked = list(runs[: source.best]) + [
@@ -199,7 +201,7 @@ def _paths_from_learning_study(
     return out
 
 
-def set_status(session: Session, *, slug: str, status: str) -> dict[str, Any]:
+def set_status(session: Session, *, slug: str, status: StudyState) -> dict[str, Any]:
     study = get_study(session, slug)
     study.status = status
     return {"slug": study.slug, "status": study.status}
@@ -260,7 +262,7 @@ def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
     snippets = dict(
         session.execute(
             select(Snippet.status, func.count())
-            .where(Snippet.study_id == study.id, Snippet.kind.in_(("learning", "judgement")))
+            .where(Snippet.study_id == study.id, Snippet.kind.in_((SnippetKind.LEARNING, SnippetKind.JUDGEMENT)))
             .group_by(Snippet.status)
         ).all()
     )  # fmt: skip
@@ -282,7 +284,7 @@ def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
         "answers_per_minute": recent / 5.0,
         "recent_answers": _recent_answers(session, study),
     }
-    if study.kind in ("learning", "simulation"):
+    if study.kind in (StudyKind.LEARNING, StudyKind.SIMULATION):
         out["runs"], out["conditions"] = _runs_progress(session, study)
     return out
 
@@ -381,22 +383,22 @@ def _condition_summary(
     """A condition's mean learning curve over its runs, and the share of the model's answers
     in a human condition's feedback (``feedback``: people's and the fallback's counts)."""
     human, model = feedback
-    learned = isinstance(config, LearningStudyConfig) and condition.observer == "human"
+    learned = isinstance(config, LearningStudyConfig) and condition.observer == ObserverName.HUMAN
     return {
         "condition": condition.name,
         "observer": condition.observer,
         "colour": colour,
         "learning_curve": mean_curve([r["learning_curve"] for r in runs if r["condition"] == condition.name]),
         "runs": condition.runs,
-        "fallback_share": (model / (human + model)) if condition.observer == "human" and human + model else None,
-        **(learned_progress(session, condition=condition, config=config) if learned else {}),
+        "fallback_share": (model / (human + model)) if condition.observer == ObserverName.HUMAN and human + model else None,
+        **(learned_progress(session, condition=condition, config=config) if learned and isinstance(config, LearningStudyConfig) else {}),
     }
 
 
 def _final_standing(env: Any, trajectory: list[list[int]] | None) -> dict[str, Any]:
     if not trajectory:
         return {"final_length": None, "final_frontier_gap": None}
-    stand = standing(env, trajectory)
+    stand = standing(env, [(row, col) for row, col in trajectory])
     return {"final_length": stand["length"], "final_frontier_gap": stand["frontier_gap"]}
 
 
@@ -405,7 +407,7 @@ def mean_curve(curves: list[list[float | None]]) -> list[dict[str, Any]]:
     the target after that episode, and how many they are (n); episodes with n = 0 are left out."""
     out = []
     for episode in range(max((len(c) for c in curves), default=0)):
-        values = [c[episode] for c in curves if episode < len(c) and c[episode] is not None]
+        values = [v for c in curves if episode < len(c) and (v := c[episode]) is not None]
         if values:
             out.append(
                 {"episode": episode, "mean": sum(values) / len(values), "n": len(values), "runs": len(curves)}
@@ -422,7 +424,7 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
     if run is None or run.study_id != study.id:
         raise not_found(f"run {run_id}")
     condition = session.get(Condition, run.condition_id)
-    if study.kind == "simulation":  # stored results only: no learner state to restore
+    if study.kind == StudyKind.SIMULATION:  # stored results only: no learner state to restore
         return {
             "run": run.id, "condition": condition.name if condition else None, "index": run.index,
             "status": run.status, "episode": run.episode, "step": run.step,

@@ -1,6 +1,7 @@
 // The participant's page: consent, instructions, practice, tasks, questionnaire, completion.
 // It uses only the public API; answers go through a durable outbox.
 import { ApiError, Outbox, ParticipantStore, newResponseId, request, sleep } from "./api.js";
+import { CONFIDENCE_MAX, CONFIDENCE_MIN, SnippetKind, SnippetMode } from "./constants.js";
 import { animate, drawGrid, showPrefix } from "./grid.js";
 
 const $ = (id) => document.getElementById(id);
@@ -136,13 +137,13 @@ async function authed(call) {
 
 function instructions() {
   $("instructions-text").textContent = study.instructions_text;
-  const stopMode = study.mode === "stop";
+  const stopMode = study.mode === SnippetMode.STOP;
   $("how-to-answer").textContent = stopMode
     ? "Each time, an agent starts at S and keeps moving. Press Stop (or the space bar) as soon as you think you know "
       + "which goal it is heading to; then click that goal, or press its number key."
     : "Each time, an agent starts at S and moves a few steps. Click the goal you think it is heading to, "
       + "or press its number key. Replay shows the steps again.";
-  if (study.ask_confidence) $("how-to-answer").textContent += " Then say how sure you are, from 1 (guessing) to 7 (certain).";
+  if (study.ask_confidence) $("how-to-answer").textContent += ` Then say how sure you are, from ${CONFIDENCE_MIN} (guessing) to ${CONFIDENCE_MAX} (certain).`;
   $("practice-note").textContent = study.practice ? `You start with ${study.practice} practice round(s) that show the right answer.` : "";
   show("instructions");
   $("start").onclick = () => { store.set("started", "1"); loop(); };
@@ -229,7 +230,7 @@ function runTask(task) {
     $("feedback").textContent = "";
     $("confidence").hidden = true;
     const t = {
-      task, resolve, stopMode: task.mode === "stop", shownAt: new Date().toISOString(), focus: watchFocus(),
+      task, resolve, stopMode: task.mode === SnippetMode.STOP, shownAt: new Date().toISOString(), focus: watchFocus(),
       chosen: null, animationEnd: null, stopStep: null, stopTimeMs: null, started: performance.now(),
       controller: null, answered: false,
     };
@@ -284,11 +285,11 @@ function goalButtons(goals, choose) {
 function confidenceButtons(submit) {
   const confidenceBar = $("confidence-buttons");
   confidenceBar.replaceChildren();
-  for (let c = 1; c <= 7; c++) {
+  for (let c = CONFIDENCE_MIN; c <= CONFIDENCE_MAX; c++) {
     const button = document.createElement("button");
     button.type = "button";
     button.textContent = String(c);
-    button.setAttribute("aria-label", `Confidence ${c} of 7`);
+    button.setAttribute("aria-label", `Confidence ${c} of ${CONFIDENCE_MAX}`);
     button.onclick = () => submit(c);
     confidenceBar.appendChild(button);
   }
@@ -332,7 +333,7 @@ function taskKey(t, event) {
   if (t.stopMode && event.key === " " && t.stopStep === null) { event.preventDefault(); t.controller.stop(); return; }
   const n = Number(event.key);
   if (!Number.isInteger(n) || n < 1) return;
-  if (t.chosen !== null && t.task.ask_confidence && n <= 7) { t.submit(n); return; }
+  if (t.chosen !== null && t.task.ask_confidence && n >= CONFIDENCE_MIN && n <= CONFIDENCE_MAX) { t.submit(n); return; }
   if (t.chosen === null && n <= t.task.goals.length) t.choose(t.task.goals[n - 1].index);
 }
 
@@ -345,7 +346,7 @@ async function submitAnswer(t, confidence) {
   document.removeEventListener("keydown", t.onKey);
   t.focus.stop();
   outbox.add(answerItem(t, confidence));
-  if (t.task.kind === "practice") await practiceFeedback(t.task, t.drawing);
+  if (t.task.kind === SnippetKind.PRACTICE) await practiceFeedback(t.task, t.drawing);
   t.resolve();
 }
 
