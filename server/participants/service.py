@@ -20,8 +20,16 @@ from sqlalchemy.orm.attributes import set_committed_value
 
 from legibility.environment import Environment
 from server.db import advisory_lock, table_of
-from server.enums import AssignmentStatus, ParticipantStatus, StudyKind
+from server.enums import (
+    AssignmentStatus,
+    ParticipantStatus,
+    SnippetKind,
+    SnippetStatus,
+    StudyKind,
+    StudyState,
+)
 from server.errors import ApiError
+from server.limits import JUDGEMENT_LEASE_SECONDS, PAUSED_RETRY_SECONDS
 from server.limits import NOT_READY_RETRY_SECONDS as WAIT_SECONDS
 from server.models import (
     Assignment,
@@ -82,8 +90,8 @@ _NEXT_LEARNING_SNIPPET = (
     select(Snippet)
     .where(
         Snippet.study_id == bindparam("study_id"),
-        Snippet.kind == "learning",
-        Snippet.status == "open",
+        Snippet.kind == SnippetKind.LEARNING,
+        Snippet.status == SnippetStatus.OPEN,
         _not_seen_by(bindparam("participant_id")),
         Snippet.guesses + _active_leases(bindparam("now")) < Snippet.guesses_needed,
     )
@@ -104,12 +112,12 @@ def join(
     hold however many server processes take joins at once.
     """
     study = get_study(session, slug)
-    if study.kind == "simulation":
+    if study.kind == StudyKind.SIMULATION:
         raise ApiError(409, "not_open", "this study holds simulated results and takes no participants")
     if not request.consent:
         session.add(Refusal(study_id=study.id, at=now))
         return {"status": "declined"}
-    if study.status != "active":
+    if study.status != StudyState.ACTIVE:
         raise ApiError(409, "study_paused", "the study is paused; please try again later")
     config = study_config(study)
     external = request.PROLIFIC_PID
@@ -193,7 +201,7 @@ def _resume(
             "this id already takes part in the study from another attempt; continue on the device "
             "where you started, or open the study's link from your recruitment platform there",
         )
-    if participant.status == "withdrawn":
+    if participant.status == ParticipantStatus.WITHDRAWN:
         raise ApiError(409, "withdrawn", "this participation was withdrawn")
     return _joined(participant, _new_token(session, participant, now), resumed=True)
 
@@ -206,7 +214,7 @@ def _new_token(session: Session, participant: Participant, now: datetime) -> str
 
 def quota_lease_seconds(config: StudyBase) -> float:
     """How long a joined participant holds a slot without answering anything."""
-    return config.human_feedback.lease_seconds if isinstance(config, LearningStudyConfig) else 300.0
+    return config.human_feedback.lease_seconds if isinstance(config, LearningStudyConfig) else JUDGEMENT_LEASE_SECONDS
 
 
 def _slots_held(session: Session, study: Study, config: StudyBase, now: datetime) -> int:
@@ -215,12 +223,12 @@ def _slots_held(session: Session, study: Study, config: StudyBase, now: datetime
     participants, and joins that never answered within the lease, free theirs."""
     cutoff = now - timedelta(seconds=quota_lease_seconds(config))
     answered = (Participant.tasks_done + Participant.practice_done + Participant.attention_done) > 0
-    working = and_(Participant.status == "active", or_(answered, Participant.consented_at > cutoff))
+    working = and_(Participant.status == ParticipantStatus.ACTIVE, or_(answered, Participant.consented_at > cutoff))
     return (
         session.scalar(
             select(func.count())
             .select_from(Participant)
-            .where(Participant.study_id == study.id, or_(Participant.status == "completed", working))
+            .where(Participant.study_id == study.id, or_(Participant.status == ParticipantStatus.COMPLETED, working))
         )
         or 0
     )
@@ -250,12 +258,12 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
     study = session.get(Study, participant.study_id)
     assert study is not None
     config = study_config(study)
-    if participant.status == "withdrawn":
+    if participant.status == ParticipantStatus.WITHDRAWN:
         return {"status": "withdrawn"}
-    if participant.status == "completed":
+    if participant.status == ParticipantStatus.COMPLETED:
         return _done(study, participant, config)
-    if study.status != "active":
-        return {"status": "wait", "retry_after": 10.0, "reason": "the study is paused"}
+    if study.status != StudyState.ACTIVE:
+        return {"status": "wait", "retry_after": PAUSED_RETRY_SECONDS, "reason": "the study is paused"}
 
     current = session.scalars(_CURRENT_LEASE, {"participant_id": participant.id, "now": now}).first()
     if current is not None:
@@ -380,13 +388,13 @@ def _next_judgement_snippet(
     seen_positions = (
         select(Snippet.position)
         .join(Assignment, Assignment.snippet_id == Snippet.id)
-        .where(Assignment.participant_id == participant.id, Snippet.kind == "judgement")
+        .where(Assignment.participant_id == participant.id, Snippet.kind == SnippetKind.JUDGEMENT)
     )
     query = (
         select(Snippet)
         .where(
             Snippet.study_id == study.id,
-            Snippet.kind == "judgement",
+            Snippet.kind == SnippetKind.JUDGEMENT,
             Snippet.position.not_in(seen_positions),
         )
         .order_by(Snippet.guesses + _active_leases(now), func.random())
@@ -410,8 +418,8 @@ def _task_payload(
     env = config.env()
     # An attention check looks like any other task: same kind, mode and lease.
     study_kind = StudyKind.LEARNING if isinstance(config, LearningStudyConfig) else StudyKind.JUDGEMENT
-    kind = "practice" if snippet.kind == "practice" else study_kind
-    mode = snippet.mode if snippet.kind in ("learning", "judgement") else getattr(config, "mode", "prefix")
+    kind = "practice" if snippet.kind == SnippetKind.PRACTICE else study_kind
+    mode = snippet.mode if snippet.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT) else getattr(config, "mode", "prefix")
     cells = [list(c) for c in snippet.cells]
     if mode == "stop" and cells and tuple(cells[-1]) in env.goals:
         cells = cells[:-1]  # the last cell would name the goal outright
@@ -465,7 +473,7 @@ def _tasks_total(session: Session, study: Study, config: StudyBase) -> int:
     if study.id not in _JUDGEMENT_TASKS:
         _JUDGEMENT_TASKS[study.id] = session.scalar(
             select(func.count(func.distinct(Snippet.position))).where(
-                Snippet.study_id == study.id, Snippet.kind == "judgement"
+                Snippet.study_id == study.id, Snippet.kind == SnippetKind.JUDGEMENT
             )
         ) or 0
     return min(config.tasks_per_participant, _JUDGEMENT_TASKS[study.id])
@@ -502,7 +510,7 @@ def _finish(
         }
     # Every response of this participant is stored by now: each was committed
     # before it was acknowledged, and the tasks count only stored ones.
-    if participant.status in ("active", "excluded"):
+    if participant.status in (ParticipantStatus.ACTIVE, ParticipantStatus.EXCLUDED):
         participant.completed_at = now
         if participant.status == ParticipantStatus.ACTIVE:
             participant.status = ParticipantStatus.COMPLETED
@@ -560,7 +568,7 @@ def submit_response(
         if existing.participant_id != participant.id or existing.task_id != body.task_id:
             raise ApiError(409, "response_id_taken", "response_id was already used for another answer")
         return _ack(session, existing, participant, duplicate=True)
-    if participant.status == "withdrawn":
+    if participant.status == ParticipantStatus.WITHDRAWN:
         raise ApiError(409, "withdrawn", "this participation was withdrawn")
     assignment = _check_assignment(
         connection.execute(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id}).first(),
@@ -568,14 +576,14 @@ def submit_response(
     )
     goal = participant.goal_order[body.goal]
     correct = goal == assignment.target_goal
-    counted = assignment.kind in ("learning", "judgement") and participant.status in ("active", "completed")
+    counted = assignment.kind in ("learning", "judgement") and participant.status in (ParticipantStatus.ACTIVE, ParticipantStatus.COMPLETED)
     snippet = None
     if assignment.kind == "learning":  # (known-answer rows are shared by everyone: never locked)
         # Locked before its guesses are counted: concurrent answers to one snippet queue
         # here, so it never collects more guesses than it needs, and once resolved (its
         # O-hat applied) it is never changed again.
         snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": assignment.snippet_id}).one()
-        counted = counted and snippet.status == "open" and snippet.guesses < snippet.guesses_needed
+        counted = counted and snippet.status == SnippetStatus.OPEN and snippet.guesses < snippet.guesses_needed
     else:
         counted = counted and assignment.snippet_status == "open"
     response = {
@@ -611,7 +619,7 @@ def _check_assignment(assignment: Any, *, participant: Participant, body: Respon
         raise ApiError(404, "unknown_task", f"task {body.task_id!r} not found")
     if assignment.participant_id != participant.id:
         raise ApiError(403, "not_your_task", "this task was given to another participant")
-    if assignment.status == "answered":
+    if assignment.status == AssignmentStatus.ANSWERED:
         raise ApiError(409, "already_answered", "this task was already answered")
     if _aware(assignment.expires_at) <= now:
         raise ApiError(410, "task_expired", "the time for this task ran out; ask for the next task")
@@ -636,7 +644,7 @@ def _count_answer(session: Session, participant: Participant, *, kind: str, corr
     elif kind == "attention":
         values = {"attention_done": c.attention_done + 1, "attention_failed": c.attention_failed + int(not correct)}
         checks = study_config(session.get(Study, participant.study_id)).attention_checks  # type: ignore[arg-type]
-        if not correct and checks and participant.status == "active":
+        if not correct and checks and participant.status == ParticipantStatus.ACTIVE:
             # excluded once the failures reach the limit (counted in the same statement)
             values["status"] = case(
                 (c.attention_failed + 1 >= checks.max_failures, "excluded"), else_=c.status
@@ -700,7 +708,7 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
     condition every model version fitted to the guess is flagged, and the next
     version leaves it out.
     """
-    if participant.status == "withdrawn":
+    if participant.status == ParticipantStatus.WITHDRAWN:
         return {"status": "withdrawn", "deleted_responses": 0}
     responses = session.scalars(
         select(Response).where(Response.participant_id == participant.id).order_by(Response.snippet_id)
@@ -711,7 +719,7 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
         if response.counted and response.kind == "learning":
             # in snippet order, like every other lock taker: concurrent answers queue, never deadlock
             snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": response.snippet_id}).one()
-            if snippet.status == "open":
+            if snippet.status == SnippetStatus.OPEN:
                 snippet.guesses -= 1
                 snippet.target_guesses -= int(response.correct)
             else:

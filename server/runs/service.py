@@ -28,7 +28,7 @@ from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
 from server.db import table_of
-from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus
+from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Episode, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name, study_config
 
@@ -382,7 +382,7 @@ def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> Non
     assert study is not None
     config = load_learning_config(study)
     learner = StepLearner.from_json(locked.state)
-    if snippet.status == "resolved":
+    if snippet.status == SnippetStatus.RESOLVED:
         assert snippet.o_hat is not None
         o_hat, source, guesses = snippet.o_hat, "participant", snippet.guesses
     else:
@@ -418,7 +418,7 @@ def read_simulated_run(session: Session, *, run_id: int) -> tuple[str, str, dict
         select(Run.state, Condition.observer, Study.config, Run.steps_trained)
         .join(Condition, Condition.id == Run.condition_id)
         .join(Study, Study.id == Run.study_id)
-        .where(Run.id == run_id, Run.status == "running", Study.status == "active")
+        .where(Run.id == run_id, Run.status == RunStatus.RUNNING, Study.status == StudyState.ACTIVE)
     ).first()
     return None if found is None else (found[0], found[1], found[2], found[3])
 
@@ -447,7 +447,7 @@ def store_simulated_chunk(session: Session, chunk: SimulatedChunk, *, now: datet
     """Store a computed chunk, in a short transaction; False (nothing written) if the run moved
     on meanwhile (another process stored the same steps) or its study was paused."""
     run = lock_run(session, chunk.run_id)
-    if run is None or run.status != "running" or run.steps_trained != chunk.steps_before:
+    if run is None or run.status != RunStatus.RUNNING or run.steps_trained != chunk.steps_before:
         return False
     if session.scalar(select(Study.status).where(Study.id == run.study_id)) != "active":
         return False

@@ -28,6 +28,7 @@ from concurrent.futures.process import BrokenProcessPool
 from sqlalchemy import select
 
 from server.db import Database, is_sqlite
+from server.enums import RunStatus, SnippetStatus, StudyState
 from server.models import Run, Snippet, Study, utcnow
 from server.runs.learned import run_learned_rounds
 from server.runs.service import (
@@ -49,8 +50,8 @@ def expire_deadlines(db: Database, *, limit: int = 100) -> int:
         due = session.scalars(
             select(Snippet.id)
             .join(Study, Study.id == Snippet.study_id)
-            .where(Snippet.status == "open", Snippet.deadline_at.is_not(None), Snippet.deadline_at <= now,
-                   Study.status == "active")
+            .where(Snippet.status == SnippetStatus.OPEN, Snippet.deadline_at.is_not(None), Snippet.deadline_at <= now,
+                   Study.status == StudyState.ACTIVE)
             .order_by(Snippet.deadline_at)
             .limit(limit)
         ).all()  # fmt: skip
@@ -60,7 +61,7 @@ def expire_deadlines(db: Database, *, limit: int = 100) -> int:
             snippet = session.scalars(
                 select(Snippet).where(Snippet.id == snippet_id).with_for_update()
             ).first()
-            if snippet is not None and snippet.status == "open":
+            if snippet is not None and snippet.status == SnippetStatus.OPEN:
                 resolve_snippet(session, snippet=snippet, now=utcnow())
                 done += 1
     return done
@@ -73,7 +74,7 @@ def train_simulated_chunks(db: Database, *, limit: int = 8) -> list[SimulatedChu
         ids = session.scalars(
             select(Run.id)
             .join(Study, Study.id == Run.study_id)
-            .where(Run.status == "running", Study.status == "active")
+            .where(Run.status == RunStatus.RUNNING, Study.status == StudyState.ACTIVE)
             .order_by(Run.updated_at, Run.id)
             .limit(limit)
         ).all()
