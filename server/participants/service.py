@@ -135,47 +135,46 @@ def join(
         ).first()
         if identity is not None:
             return _resume(session, identity, request=request, token=token, now=now)
-        if study.exclusive_group:
-            taken = session.scalar(
-                select(exists().where(
-                    Identity.exclusive_group == study.exclusive_group,
-                    Identity.external_id == external,
-                ))
-            )  # fmt: skip
-            if taken:
-                raise ApiError(409, "already_participated", "you already took part in a related study")
-    if _slots_held(session, study, config, now) >= config.participant_quota:
+        _refuse_a_second_study_of_the_group(session, study, external=external)
+    if _slots_held(session, study, config=config, now=now) >= config.participant_quota:
         raise ApiError(409, "study_full", "the study has all the participants it needs")
-    env = config.env()
+    participant = _new_participant(session, study, env=config.env(), now=now)
+    if external:
+        session.add(
+            Identity(
+                participant_id=participant.id, study_id=study.id, exclusive_group=study.exclusive_group,
+                external_id=external, external_study=request.STUDY_ID, external_session=request.SESSION_ID,
+                created_at=now,
+            )
+        )  # fmt: skip
+    return _joined(participant, _new_token(session, participant, now=now), resumed=False)
+
+
+def _refuse_a_second_study_of_the_group(session: Session, study: Study, *, external: str) -> None:
+    """A person takes part in one study of an exclusive group at most."""
+    if not study.exclusive_group:
+        return
+    taken = session.scalar(
+        select(exists().where(Identity.exclusive_group == study.exclusive_group, Identity.external_id == external))
+    )
+    if taken:
+        raise ApiError(409, "already_participated", "you already took part in a related study")
+
+
+def _new_participant(session: Session, study: Study, *, env: Environment, now: datetime) -> Participant:
+    """A participation with its own shuffled goal order and colours, and a payment receipt."""
     order = list(range(env.n_goals))
     _rng.shuffle(order)
     palette = PALETTE[: max(env.n_goals, 1)] if env.n_goals <= len(PALETTE) else PALETTE * env.n_goals
     palette = palette[: env.n_goals]
     _rng.shuffle(palette)
     participant = Participant(
-        public_id=secrets.token_hex(8),
-        study_id=study.id,
-        pilot=study.pilot,
-        goal_order=order,
-        palette=palette,
-        receipt=secrets.token_hex(5).upper(),
-        consented_at=now,
-    )
+        public_id=secrets.token_hex(8), study_id=study.id, pilot=study.pilot, goal_order=order, palette=palette,
+        receipt=secrets.token_hex(5).upper(), consented_at=now,
+    )  # fmt: skip
     session.add(participant)
     session.flush()
-    if external:
-        session.add(
-            Identity(
-                participant_id=participant.id,
-                study_id=study.id,
-                exclusive_group=study.exclusive_group,
-                external_id=external,
-                external_study=request.STUDY_ID,
-                external_session=request.SESSION_ID,
-                created_at=now,
-            )
-        )
-    return _joined(participant, _new_token(session, participant, now), resumed=False)
+    return participant
 
 
 def _resume(
@@ -203,10 +202,10 @@ def _resume(
         )
     if participant.status == ParticipantStatus.WITHDRAWN:
         raise ApiError(409, "withdrawn", "this participation was withdrawn")
-    return _joined(participant, _new_token(session, participant, now), resumed=True)
+    return _joined(participant, _new_token(session, participant, now=now), resumed=True)
 
 
-def _new_token(session: Session, participant: Participant, now: datetime) -> str:
+def _new_token(session: Session, participant: Participant, *, now: datetime) -> str:
     token = secrets.token_urlsafe(32)
     session.add(ParticipantToken(participant_id=participant.id, token_hash=hash_token(token), created_at=now))
     return token
@@ -217,7 +216,7 @@ def quota_lease_seconds(config: StudyBase) -> float:
     return config.human_feedback.lease_seconds if isinstance(config, LearningStudyConfig) else JUDGEMENT_LEASE_SECONDS
 
 
-def _slots_held(session: Session, study: Study, config: StudyBase, now: datetime) -> int:
+def _slots_held(session: Session, study: Study, *, config: StudyBase, now: datetime) -> int:
     """Participants who hold a quota slot: completed, or active and working (they answered
     something, or joined less than one task lease ago). Withdrawn and excluded
     participants, and joins that never answered within the lease, free theirs."""
@@ -261,7 +260,7 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
     if participant.status == ParticipantStatus.WITHDRAWN:
         return {"status": "withdrawn"}
     if participant.status == ParticipantStatus.COMPLETED:
-        return _done(study, participant, config)
+        return _done(study, participant, config=config)
     if study.status != StudyState.ACTIVE:
         return {"status": "wait", "retry_after": PAUSED_RETRY_SECONDS, "reason": "the study is paused"}
 
@@ -269,10 +268,10 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
     if current is not None:
         snippet = session.get(Snippet, current.snippet_id)
         assert snippet is not None
-        return _task_payload(snippet, current, participant, config, tasks=_tasks_total(session, study, config))
+        return _task_payload(snippet, current, participant=participant, config=config, tasks=_tasks_total(session, study, config=config))
 
     if participant.practice_done < len(config.practice):
-        return _known_answer_task(session, "practice", participant.practice_done, participant, config, now)
+        return _known_answer_task(session, "practice", position=participant.practice_done, participant=participant, config=config, now=now)
     checks = config.attention_checks
     # Each check is shown once, after every ``every`` tasks, while items last.
     if (
@@ -281,14 +280,14 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
         and participant.tasks_done >= (participant.attention_done + 1) * checks.every
         and participant.tasks_done < config.tasks_per_participant
     ):
-        return _known_answer_task(session, "attention", participant.attention_done, participant, config, now)
+        return _known_answer_task(session, "attention", position=participant.attention_done, participant=participant, config=config, now=now)
     if participant.tasks_done >= config.tasks_per_participant:
-        return _finish(session, study, participant, config, now)
+        return _finish(session, study, participant=participant, config=config, now=now)
 
     snippet = (
-        _next_learning_snippet(session, study, participant, now)
+        _next_learning_snippet(session, study, participant=participant, now=now)
         if isinstance(config, LearningStudyConfig)
-        else _next_judgement_snippet(session, study, participant, now)
+        else _next_judgement_snippet(session, study, participant=participant, now=now)
     )
     more_later = False
     if snippet is None and isinstance(config, LearningStudyConfig):
@@ -296,10 +295,10 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
         snippet, more_later = offer.snippet, offer.more_later
     if snippet is None:
         if isinstance(config, JudgementStudyConfig) or not (more_later or _run_waits_for_people(session, study)):
-            return _finish(session, study, participant, config, now)
+            return _finish(session, study, participant=participant, config=config, now=now)
         return {"status": "wait", "retry_after": WAIT_SECONDS, "reason": "no snippet is ready yet"}
-    lease = _lease(session, snippet, participant, config, now)
-    return _task_payload(snippet, lease, participant, config, tasks=_tasks_total(session, study, config))
+    lease = _lease(session, snippet, participant=participant, config=config, now=now)
+    return _task_payload(snippet, lease, participant=participant, config=config, tasks=_tasks_total(session, study, config=config))
 
 
 @dataclass(frozen=True)
@@ -314,7 +313,7 @@ _INSERT_ASSIGNMENT = insert(table_of(Assignment))
 
 
 def _lease(
-    session: Session, snippet: Snippet, participant: Participant, config: StudyBase, now: datetime
+    session: Session, snippet: Snippet, *, participant: Participant, config: StudyBase, now: datetime
 ) -> Lease:
     lease = Lease(
         public_id=secrets.token_urlsafe(12), expires_at=now + timedelta(seconds=quota_lease_seconds(config))
@@ -327,7 +326,7 @@ def _lease(
 
 
 def _known_answer_task(
-    session: Session, kind: str, position: int, participant: Participant, config: StudyBase, now: datetime
+    session: Session, kind: str, *, position: int, participant: Participant, config: StudyBase, now: datetime
 ) -> dict[str, Any]:
     snippet = session.scalars(
         select(Snippet).where(
@@ -344,18 +343,18 @@ def _known_answer_task(
     ).first()
     assignment: Assignment | Lease
     if earlier is None:
-        assignment = _lease(session, snippet, participant, config, now)
+        assignment = _lease(session, snippet, participant=participant, config=config, now=now)
     else:  # a lapsed lease on a known-answer item is simply renewed
         earlier.expires_at = now + timedelta(seconds=quota_lease_seconds(config))
         earlier.status = AssignmentStatus.LEASED
         assignment = earlier
     study = session.get(Study, participant.study_id)
     assert study is not None
-    return _task_payload(snippet, assignment, participant, config, tasks=_tasks_total(session, study, config))
+    return _task_payload(snippet, assignment, participant=participant, config=config, tasks=_tasks_total(session, study, config=config))
 
 
 def _next_learning_snippet(
-    session: Session, study: Study, participant: Participant, now: datetime
+    session: Session, study: Study, *, participant: Participant, now: datetime
 ) -> Snippet | None:
     """The oldest open snippet this participant has not seen that still needs guesses."""
     params = {"study_id": study.id, "participant_id": participant.id, "now": now}
@@ -365,7 +364,7 @@ def _next_learning_snippet(
     skipped: list[int] = []
     # On PostgreSQL the row lock can be granted after a concurrent lease committed, while
     # the statement still counted leases as they were before it: count again, afresh.
-    while snippet is not None and not _still_needs_guesses(session, snippet.id, now):
+    while snippet is not None and not _still_needs_guesses(session, snippet.id, now=now):
         skipped.append(snippet.id)
         if len(skipped) >= 5:
             return None  # busy: the participant is told to wait and ask again
@@ -373,7 +372,7 @@ def _next_learning_snippet(
     return snippet
 
 
-def _still_needs_guesses(session: Session, snippet_id: int, now: datetime) -> bool:
+def _still_needs_guesses(session: Session, snippet_id: int, *, now: datetime) -> bool:
     return bool(
         session.scalar(
             select(Snippet.guesses + _active_leases(now) < Snippet.guesses_needed).where(Snippet.id == snippet_id)
@@ -382,7 +381,7 @@ def _still_needs_guesses(session: Session, snippet_id: int, now: datetime) -> bo
 
 
 def _next_judgement_snippet(
-    session: Session, study: Study, participant: Participant, now: datetime
+    session: Session, study: Study, *, participant: Participant, now: datetime
 ) -> Snippet | None:
     """A trajectory this participant has not seen yet (at any length), least-answered first."""
     seen_positions = (
@@ -413,7 +412,7 @@ def _run_waits_for_people(session: Session, study: Study) -> bool:
 
 
 def _task_payload(
-    snippet: Snippet, assignment: Assignment | Lease, participant: Participant, config: StudyBase, *, tasks: int
+    snippet: Snippet, assignment: Assignment | Lease, *, participant: Participant, config: StudyBase, tasks: int
 ) -> dict[str, Any]:
     env = config.env()
     # An attention check looks like any other task: same kind, mode and lease.
@@ -465,7 +464,7 @@ def _attention_total(config: StudyBase, tasks: int) -> int:
 _JUDGEMENT_TASKS: dict[int, int] = {}
 
 
-def _tasks_total(session: Session, study: Study, config: StudyBase) -> int:
+def _tasks_total(session: Session, study: Study, *, config: StudyBase) -> int:
     """The tasks this participant will be given: ``tasks_per_participant``, or in a judgement
     study the trajectories there are if fewer (a person judges one prefix of each)."""
     if not isinstance(config, JudgementStudyConfig):
@@ -500,7 +499,7 @@ def _progress(
 
 
 def _finish(
-    session: Session, study: Study, participant: Participant, config: StudyBase, now: datetime
+    session: Session, study: Study, *, participant: Participant, config: StudyBase, now: datetime
 ) -> dict[str, Any]:
     if config.questionnaire and not participant.questionnaire_done:
         return {
@@ -514,10 +513,10 @@ def _finish(
         participant.completed_at = now
         if participant.status == ParticipantStatus.ACTIVE:
             participant.status = ParticipantStatus.COMPLETED
-    return _done(study, participant, config)
+    return _done(study, participant, config=config)
 
 
-def _done(study: Study, participant: Participant, config: StudyBase) -> dict[str, Any]:
+def _done(study: Study, participant: Participant, *, config: StudyBase) -> dict[str, Any]:
     redirect = None
     if config.completion_url:
         redirect = config.completion_url.replace("{code}", study.completion_code)
@@ -567,7 +566,7 @@ def submit_response(
     if existing is not None:
         if existing.participant_id != participant.id or existing.task_id != body.task_id:
             raise ApiError(409, "response_id_taken", "response_id was already used for another answer")
-        return _ack(session, existing, participant, duplicate=True)
+        return _ack(session, existing, participant=participant, duplicate=True)
     if participant.status == ParticipantStatus.WITHDRAWN:
         raise ApiError(409, "withdrawn", "this participation was withdrawn")
     assignment = _check_assignment(
@@ -576,16 +575,7 @@ def submit_response(
     )
     goal = participant.goal_order[body.goal]
     correct = goal == assignment.target_goal
-    counted = assignment.kind in ("learning", "judgement") and participant.status in (ParticipantStatus.ACTIVE, ParticipantStatus.COMPLETED)
-    snippet = None
-    if assignment.kind == "learning":  # (known-answer rows are shared by everyone: never locked)
-        # Locked before its guesses are counted: concurrent answers to one snippet queue
-        # here, so it never collects more guesses than it needs, and once resolved (its
-        # O-hat applied) it is never changed again.
-        snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": assignment.snippet_id}).one()
-        counted = counted and snippet.status == SnippetStatus.OPEN and snippet.guesses < snippet.guesses_needed
-    else:
-        counted = counted and assignment.snippet_status == "open"
+    counted, snippet = _counts_as_a_guess(session, assignment, participant=participant)
     response = {
         "participant_id": participant.id, "snippet_id": assignment.snippet_id, "assignment_id": assignment.id,
         "kind": assignment.kind, "goal": goal, "shown_index": body.goal, "correct": correct,
@@ -597,19 +587,41 @@ def submit_response(
     connection.execute(_ANSWERED, {"assignment_id": assignment.id, "status": "answered"})
     _count_answer(session, participant, kind=assignment.kind, correct=correct)
     if counted:
-        # Atomic increments: safe however many workers answer the same snippet.
-        guesses, target_guesses = connection.execute(
-            _COUNT_GUESS, {"snippet_id": assignment.snippet_id, "hit": int(correct)}
-        ).one()
-        if snippet is not None:
-            # the row holds these already: record them without marking the object dirty
-            set_committed_value(snippet, "guesses", guesses)
-            set_committed_value(snippet, "target_guesses", target_guesses)
-            if guesses >= snippet.guesses_needed:
-                resolve_snippet(session, snippet=snippet, now=now)
+        _add_guess(session, assignment.snippet_id, snippet=snippet, correct=correct, now=now)
     stored = {"response_id": body.response_id, "kind": assignment.kind, "correct": correct,
               "snippet_id": assignment.snippet_id}  # fmt: skip
-    return _ack(session, stored, participant, duplicate=False)
+    return _ack(session, stored, participant=participant, duplicate=False)
+
+
+def _counts_as_a_guess(session: Session, assignment: Any, *, participant: Participant) -> tuple[bool, Snippet | None]:
+    """Whether this answer counts as a guess, and (a learning task) its snippet, locked.
+
+    Locked before its guesses are counted: concurrent answers to one snippet queue here, so it
+    never collects more guesses than it needs, and once resolved (its O-hat applied) it is never
+    changed again. Known-answer rows are shared by everyone: never locked.
+    """
+    counted = assignment.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT) and participant.status in (
+        ParticipantStatus.ACTIVE,
+        ParticipantStatus.COMPLETED,
+    )
+    if assignment.kind != SnippetKind.LEARNING:
+        return counted and assignment.snippet_status == SnippetStatus.OPEN, None
+    snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": assignment.snippet_id}).one()
+    return counted and snippet.status == SnippetStatus.OPEN and snippet.guesses < snippet.guesses_needed, snippet
+
+
+def _add_guess(session: Session, snippet_id: int, *, snippet: Snippet | None, correct: bool, now: datetime) -> None:
+    """One more guess on the snippet (atomic increments: safe however many workers answer it);
+    a learning snippet that has all its guesses resolves."""
+    guesses, target_guesses = (
+        session.connection().execute(_COUNT_GUESS, {"snippet_id": snippet_id, "hit": int(correct)}).one()
+    )
+    if snippet is not None:
+        # the row holds these already: record them without marking the object dirty
+        set_committed_value(snippet, "guesses", guesses)
+        set_committed_value(snippet, "target_guesses", target_guesses)
+        if guesses >= snippet.guesses_needed:
+            resolve_snippet(session, snippet=snippet, now=now)
 
 
 def _check_assignment(assignment: Any, *, participant: Participant, body: ResponseRequest, now: datetime) -> Any:
@@ -657,7 +669,7 @@ def _count_answer(session: Session, participant: Participant, *, kind: str, corr
         set_committed_value(participant, name, value)
 
 
-def _ack(session: Session, response: Any, participant: Participant, *, duplicate: bool) -> dict[str, Any]:
+def _ack(session: Session, response: Any, *, participant: Participant, duplicate: bool) -> dict[str, Any]:
     """The acknowledgement of a stored answer (a row or a mapping of one)."""
     get = response.get if isinstance(response, dict) else response._mapping.get
     ack: dict[str, Any] = {"status": "stored", "response_id": get("response_id"), "duplicate": duplicate}

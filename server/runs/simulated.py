@@ -62,7 +62,7 @@ def store_simulation(
                 session.add(study)
                 session.flush()
                 for name, config in zip(names, env_configs, strict=True):
-                    _store_condition(session, study, config, sessions, now, name=name)
+                    _store_condition(session, study, config=config, sessions=sessions, now=now, name=name)
             slugs.append(slug)
     finally:
         db.dispose()
@@ -74,7 +74,7 @@ def _condition_name(config: ExperimentConfig, *, several: bool) -> str:
 
 
 def _store_condition(
-    session: Session, study: Study, config: ExperimentConfig, sessions: pd.DataFrame, now: datetime, *, name: str
+    session: Session, study: Study, *, config: ExperimentConfig, sessions: pd.DataFrame, now: datetime, name: str
 ) -> None:
     condition = Condition(study_id=study.id, name=name, observer=config.algorithm, runs=config.sessions)
     session.add(condition)

@@ -218,7 +218,7 @@ class StudyBase(Strict):
     def _practice(cls, items: list[KnownAnswerItem], info: ValidationInfo) -> list[KnownAnswerItem]:
         env = _env_of(info)
         if env is not None:
-            _check_known_answers(env, "practice", items)
+            _check_known_answers(env, "practice", items=items)
             for i, item in enumerate(items):
                 # every task of a study has the environment's target as its answer: a
                 # practice round answered with it would give every task away
@@ -234,7 +234,7 @@ class StudyBase(Strict):
     def _attention(cls, checks: AttentionChecks | None, info: ValidationInfo) -> AttentionChecks | None:
         env = _env_of(info)
         if env is not None and checks is not None:
-            _check_known_answers(env, "attention_checks.items", checks.items)
+            _check_known_answers(env, "attention_checks.items", items=checks.items)
         return checks
 
 
@@ -256,7 +256,7 @@ def _env_of(info: ValidationInfo) -> Environment | None:
     return PRESETS[value] if isinstance(value, str) else cached_environment(value)
 
 
-def _check_known_answers(env: Environment, name: str, items: list[KnownAnswerItem]) -> None:
+def _check_known_answers(env: Environment, name: str, *, items: list[KnownAnswerItem]) -> None:
     for i, item in enumerate(items):
         if item.goal >= env.n_goals:
             raise ValueError(f"{name}[{i}].goal: no goal {item.goal} in the environment")

@@ -13,12 +13,8 @@ PACKAGES = ("legibility", "server", "analysis", "cli")
 SKIPPED = ("server/migrations/",)
 MAX_LINES = 60
 
-#: Functions allowed over MAX_LINES, with the most lines each may have.
-LONG = {
-    # tput13 (issue 13) owns the participant hot path and shortens these itself
-    "server/participants/service.py::join": 74,
-    "server/participants/service.py::submit_response": 89,
-}
+#: Functions allowed over MAX_LINES, with the most lines each may have (none left).
+LONG: dict[str, int] = {}
 
 #: Positional parameters past two that a protocol or a convention fixes.
 POSITIONAL_BY_PROTOCOL = {
@@ -31,24 +27,7 @@ POSITIONAL_BY_PROTOCOL = {
 #: The packages whose every function follows the keyword rule (legibility/ and analysis/ still
 #: have formula-like signatures, e.g. boltzmann_table(env, rationality, lapse): their wave).
 KEYWORD_RULE = ("server", "cli")
-POSITIONAL_LEFT = {
-    # tput13's files (issue 13): their private helpers, shortened in that wave
-    "server/participants/service.py::_new_token",
-    "server/participants/service.py::_slots_held",
-    "server/participants/service.py::_lease",
-    "server/participants/service.py::_known_answer_task",
-    "server/participants/service.py::_next_learning_snippet",
-    "server/participants/service.py::_still_needs_guesses",
-    "server/participants/service.py::_next_judgement_snippet",
-    "server/participants/service.py::_task_payload",
-    "server/participants/service.py::_tasks_total",
-    "server/participants/service.py::_finish",
-    "server/participants/service.py::_done",
-    "server/participants/service.py::_ack",
-    "server/runs/simulated.py::_store_condition",
-    # types12's file this wave (the config checks)
-    "server/studies/schemas.py::_check_known_answers",
-}
+POSITIONAL_LEFT: set[str] = set()
 
 
 def _functions() -> list[tuple[str, ast.FunctionDef | ast.AsyncFunctionDef]]:
@@ -93,6 +72,10 @@ def test_parameters_past_the_first_two_are_keyword_only():
 def test_the_exceptions_are_real():
     """An exception that no longer applies is struck off, so the lists only shrink."""
     functions = dict(_functions())
-    stale = [name for name in LONG if name in functions and LONG[name] <= MAX_LINES]
-    stale += [name for name in POSITIONAL_BY_PROTOCOL | POSITIONAL_LEFT if name not in functions]
+    lines = {name: (node.end_lineno or node.lineno) - node.lineno + 1 for name, node in functions.items()}
+    stale = [name for name in LONG if lines.get(name, 0) <= MAX_LINES]
+    stale += [
+        name for name in POSITIONAL_BY_PROTOCOL | POSITIONAL_LEFT
+        if name not in functions or len(_positional(functions[name])) <= 2
+    ]  # fmt: skip
     assert not stale, "no longer needed: " + ", ".join(stale)
