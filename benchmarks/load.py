@@ -32,26 +32,15 @@ from pathlib import Path
 import aiohttp
 import httpx
 import numpy as np
+from throughput import (
+    cpu_seconds,  # the same /proc reading as the throughput benchmark (benchmarks/ on sys.path)
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
 TOKEN = "load-benchmark-admin-token"
 
 
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process and its children (uvicorn workers), from /proc."""
-    total = 0.0
-    tick = os.sysconf("SC_CLK_TCK")
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(entry.name) == pid or int(fields[1]) == pid:
-            total += (int(fields[11]) + int(fields[12])) / tick
-    return total
 
 
 def free_port() -> int:
@@ -165,10 +154,10 @@ def main() -> None:
         )
         assert created.status_code == 201, created.text
         t0 = time.perf_counter()
-        cpu0 = _cpu_seconds(server.pid)
+        cpu0 = cpu_seconds(server.pid)
         stats = asyncio.run(drive(base, args))
         elapsed = time.perf_counter() - t0
-        server_cpu = _cpu_seconds(server.pid) - cpu0
+        server_cpu = cpu_seconds(server.pid) - cpu0
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)
