@@ -174,10 +174,15 @@ class _LapseProfile:
     n: np.ndarray
     n_goals: int
 
+    def _reading(self, rationality: float) -> tuple[np.ndarray, np.ndarray]:
+        """P = a + lapse * b of the answered (cell, goal) pairs: a = p, b = 1/G - p."""
+        a = special.softmax(rationality * self.progress + self.log_prior, axis=1)[self.answered]
+        return a, 1.0 / self.n_goals - a
+
     def nll(self, rationality: float, lapse: float) -> float:
         """The negative log-likelihood at this rationality and lapse."""
-        a = special.softmax(rationality * self.progress + self.log_prior, axis=1)[self.answered]
-        return -float(np.dot(self.n, np.log(a + lapse * (1.0 / self.n_goals - a))))
+        a, b = self._reading(rationality)
+        return -float(np.dot(self.n, np.log(a + lapse * b)))
 
     def __call__(self, rationality: float) -> tuple[float, float]:
         """The lapse that maximises the likelihood at this rationality, and the NLL there.
@@ -187,8 +192,7 @@ class _LapseProfile:
         (decreasing) derivative, found by Brent's method on the bracket. (Newton steps
         from inside stall where a cell's p is tiny: the curvature there is huge.)
         """
-        a = special.softmax(rationality * self.progress + self.log_prior, axis=1)[self.answered]
-        b = 1.0 / self.n_goals - a
+        a, b = self._reading(rationality)
         n = self.n
 
         def slope(e: float) -> float:
@@ -233,9 +237,6 @@ def fit_boltzmann(env: Environment, guesses: Guesses, *, intervals: bool = True)
     best_lapse = _LapseProfile(progress[seen], log_prior, counts > 0, counts[counts > 0], env.n_goals)
     rationality, _ = _minimise_over_rationality(lambda b: best_lapse(b)[1])
     lapse, nll = best_lapse(rationality)
-    if not intervals:
-        table = boltzmann_table(env, rationality, lapse)
-        return FittedModel("boltzmann", {"rationality": rationality, "lapse": lapse}, {}, -nll, len(guesses), table)
     bounds = {
         "rationality": _profile_interval(
             lambda b: best_lapse(b)[1], estimate=rationality, nll=nll, bounds=(0.0, MAX_RATIONALITY)
@@ -244,7 +245,7 @@ def fit_boltzmann(env: Environment, guesses: Guesses, *, intervals: bool = True)
             lambda e: _minimise_over_rationality(lambda b: best_lapse.nll(b, e))[1],
             estimate=lapse, nll=nll, bounds=(0.0, MAX_LAPSE),
         ),
-    }  # fmt: skip
+    } if intervals else {}  # fmt: skip
     table = boltzmann_table(env, rationality, lapse)
     return FittedModel("boltzmann", {"rationality": rationality, "lapse": lapse}, bounds, -nll, len(guesses), table)
 

@@ -46,10 +46,7 @@ from server.models import (
 )
 from server.participants.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
 from server.runs.learned import flag_withdrawn_guesses, offer_query
-from server.runs.service import active_leases as _active_leases
-from server.runs.service import lease_active as _lease_active
-from server.runs.service import not_seen_by as _not_seen_by
-from server.runs.service import resolve_snippet
+from server.runs.service import active_leases, lease_active, not_seen_by, resolve_snippet
 from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase, study_config
 from server.studies.service import get_study
 
@@ -76,7 +73,7 @@ _BY_TOKEN = (
 )
 _CURRENT_LEASE = (
     select(Assignment)
-    .where(Assignment.participant_id == bindparam("participant_id"), _lease_active(bindparam("now")))
+    .where(Assignment.participant_id == bindparam("participant_id"), lease_active(bindparam("now")))
     .order_by(Assignment.id)
     .limit(1)
 )
@@ -92,8 +89,8 @@ _NEXT_LEARNING_SNIPPET = (
         Snippet.study_id == bindparam("study_id"),
         Snippet.kind == SnippetKind.LEARNING,
         Snippet.status == SnippetStatus.OPEN,
-        _not_seen_by(bindparam("participant_id")),
-        Snippet.guesses + _active_leases(bindparam("now")) < Snippet.guesses_needed,
+        not_seen_by(bindparam("participant_id")),
+        Snippet.guesses + active_leases(bindparam("now")) < Snippet.guesses_needed,
     )
     .order_by(Snippet.created_at, Snippet.id)
     .limit(1)
@@ -375,7 +372,7 @@ def _next_learning_snippet(
 def _still_needs_guesses(session: Session, snippet_id: int, *, now: datetime) -> bool:
     return bool(
         session.scalar(
-            select(Snippet.guesses + _active_leases(now) < Snippet.guesses_needed).where(Snippet.id == snippet_id)
+            select(Snippet.guesses + active_leases(now) < Snippet.guesses_needed).where(Snippet.id == snippet_id)
         )
     )
 
@@ -396,7 +393,7 @@ def _next_judgement_snippet(
             Snippet.kind == SnippetKind.JUDGEMENT,
             Snippet.position.not_in(seen_positions),
         )
-        .order_by(Snippet.guesses + _active_leases(now), func.random())
+        .order_by(Snippet.guesses + active_leases(now), func.random())
         .limit(1)
     )
     return session.scalars(query).first()

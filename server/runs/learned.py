@@ -361,13 +361,14 @@ def _json_numbers(value: Any) -> Any:
 
 def _store_queries(
     session: Session, condition: LearnedCondition, *, queries: list[Query], chosen_by: int | None, now: datetime
-) -> None:
+) -> list[Snippet]:
     """Publish queries as learning snippets of the condition (``run_id`` NULL), each for its people."""
     env = condition.env
     deadline = condition.policy.deadline_seconds
+    published = []
     for query in queries:
         cells = [list(env.cell(c)) for c in query.prefix]
-        session.add(
+        published.append(
             Snippet(
                 study_id=condition.study_id, run_id=None, condition_id=condition.condition_id, kind="learning",
                 episode=None, step=len(cells) - 1, cells=cells, prefix_key=prefix_key(env, cells), query_cell=query.cell,
@@ -376,6 +377,8 @@ def _store_queries(
                 deadline_at=now + timedelta(seconds=deadline) if deadline else None,
             )
         )  # fmt: skip
+    session.add_all(published)
+    return published
 
 
 # ------------------------------------------ a participant with nothing to answer
@@ -459,11 +462,8 @@ def _offer_of_condition(
         # the freest first; each is checked again under its row lock (a lease may have come since)
         if not any(_give_up_one_guess(session, snippet_id=sid, now=now) for _, sid in sorted(donors, reverse=True)):
             return None, unseen_open
-    _store_queries(session, condition, queries=[query], chosen_by=latest.id, now=now)
+    (snippet,) = _store_queries(session, condition, queries=[query], chosen_by=latest.id, now=now)
     session.flush()
-    snippet = session.scalars(
-        select(Snippet).where(Snippet.condition_id == condition.condition_id).order_by(Snippet.id.desc()).limit(1)
-    ).one()
     return snippet, True
 
 
