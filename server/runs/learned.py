@@ -570,7 +570,7 @@ def _store_trained_runs(
 
 def run_learned_rounds(db: Database) -> int:
     """One round of every learned condition that is ready for one (the background worker)."""
-    with db.transaction() as session:
+    with db.read() as session:
         conditions = learned_conditions(session)
     return sum(advance_condition(db, condition) for condition in conditions)
 

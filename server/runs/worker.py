@@ -182,8 +182,14 @@ class BackgroundWorker:
                 self._trainer.shutdown(wait=False, cancel_futures=True)
                 self._trainer = self._new_trainer()
             return 0
-        self._training.add_done_callback(lambda _: self._wake.set())
+        self._training.add_done_callback(self._wake_if_trained)
         return advanced
+
+    def _wake_if_trained(self, training: Future[list[SimulatedChunk]]) -> None:
+        # Only a pass that trained something (or failed) is worth an early next pass: waking
+        # after every empty pass would poll the training process in a tight loop.
+        if training.cancelled() or training.exception() is not None or training.result():
+            self._wake.set()
 
     def _loop(self) -> None:
         last_checkpoint = time.monotonic()
