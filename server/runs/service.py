@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
-from typing import Any
+from functools import lru_cache
+from typing import Any, Protocol
 
-from sqlalchemy import and_, bindparam, exists, func, insert, or_, select, update
+from sqlalchemy import and_, bindparam, exists, func, or_, select
 from sqlalchemy.orm import Session, aliased
 
 from legibility.environment import Environment
@@ -27,19 +29,31 @@ from legibility.learner import StepLearner
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
-from server.db import table_of
+from server.driver import Driver, Sql, placeholders
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
-from server.models import Assignment, Condition, Episode, Feedback, ModelVersion, Run, Snippet, Study, utcnow
-from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name, study_config
+from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
+from server.studies.schemas import (
+    HumanFeedbackPolicy,
+    JudgementStudyConfig,
+    LearningStudyConfig,
+    cached_config,
+    condition_name,
+)
 
 #: Steps of a simulated run computed at a time and stored in one (short) transaction.
 SIMULATED_STEPS_PER_TRANSACTION = 1_000
 
 
-def prefix_key(env: Environment, cells: list[Any]) -> str:
-    """Identifies a prefix in an environment, for reusing earlier guesses."""
-    text = json.dumps([env.to_dict(), [list(c) for c in cells]], sort_keys=True, separators=(",", ":"))
+def prefix_key(env: Environment, cells: Sequence[Sequence[int]]) -> str:
+    """Identifies a prefix in an environment, for reusing earlier guesses: the SHA-256 of
+    ``[env, cells]`` as sorted, compact JSON (the environment's part is written once)."""
+    text = f"[{_environment_json(env)},{json.dumps([list(c) for c in cells], separators=(',', ':'))}]"
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+@lru_cache(maxsize=256)
+def _environment_json(env: Environment) -> str:
+    return json.dumps(env.to_dict(), sort_keys=True, separators=(",", ":"))
 
 
 def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) -> None:
@@ -112,24 +126,22 @@ def advance(
 ) -> None:
     """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done.
 
-    The run row is written with one Core UPDATE (any ``Run`` object passed is not refreshed).
+    The run row is written with one UPDATE (any ``Run`` object passed is not refreshed).
     """
     rows = StepRows()
     waiting: int | None = None
+    driver = Driver.of(session)
     if observer == "human":
-        waiting = _advance_human(session, run=run, learner=learner, config=config, now=now, rows=rows)
+        waiting = _advance_human(driver, run=run, learner=learner, config=config, now=now, rows=rows)
     else:
         model = make_observer(observer, sigma=config.parameters.sigma)
         train_with_model(run.id, learner, model=model, max_steps=max_steps, rows=rows)
-    rows.insert(session)
-    values = _progress_values(learner, now=now)
-    if waiting is not None:
-        values.update(status="waiting", waiting_snippet_id=waiting)
-    session.connection().execute(_UPDATE_RUN.values(**values), {"run_id": run.id})
+    rows.insert(driver)
+    store_progress(driver, run_id=run.id, learner=learner, waiting=waiting, now=now)
 
 
 def _advance_human(
-    session: Session, *, run: Run | RunRef, learner: StepLearner, config: LearningStudyConfig, now: datetime,
+    driver: Driver, *, run: Run | RunRef, learner: StepLearner, config: LearningStudyConfig, now: datetime,
     rows: StepRows,
 ) -> int | None:  # fmt: skip
     """Steps the fallback observer answers (or earlier guesses on the same prefix), up to
@@ -146,13 +158,14 @@ def _advance_human(
         ):
             key = prefix_key(learner.env, list(snippet.cells))
             earlier = (
-                _reusable(session, study_id=run.study_id, key=key)
+                driver.one(_REUSABLE, {"study_id": run.study_id, "key": key})
                 if policy.reuse_identical_prefixes
                 else None
             )
             if earlier is None:
-                return _publish(session, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
-            answer = ObserverAnswer(earlier.o_hat or 0.0, "participant", snippet_id=earlier.id, guesses=earlier.guesses)
+                return _publish(driver, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
+            earlier_id, earlier_o_hat, earlier_guesses = earlier
+            answer = ObserverAnswer(earlier_o_hat or 0.0, "participant", snippet_id=earlier_id, guesses=earlier_guesses)
             _apply(run.id, learner, answer=answer, rows=rows)
         else:
             o_hat = learner.model_feedback(fallback)
@@ -173,22 +186,44 @@ def train_with_model(
         taken += 1
 
 
-_UPDATE_RUN = update(table_of(Run)).where(table_of(Run).c.id == bindparam("run_id"))
+_RUN_STEPS = "state = :state, episode = :episode, step = :step, steps_trained = :steps_trained, updated_at = :now"
+_RUN_PROGRESS = Sql(f"UPDATE runs SET {_RUN_STEPS} WHERE id = :run_id")
+_RUN_WAITING = Sql(
+    f"UPDATE runs SET {_RUN_STEPS}, status = 'waiting', waiting_snippet_id = :waiting WHERE id = :run_id"
+)
+_RUN_DONE = Sql(f"""
+    UPDATE runs SET {_RUN_STEPS}, status = 'done', waiting_snippet_id = NULL, final_trajectory = :final_trajectory,
+        final_reached = :final_reached, final_legibility = :final_legibility
+    WHERE id = :run_id""")  # fmt: skip
 
 
-def _progress_values(learner: StepLearner, *, now: datetime) -> dict[str, Any]:
-    """The run row's columns after these steps (and its final greedy rollout once done)."""
+def store_progress(driver: Driver, *, run_id: int, learner: StepLearner, waiting: int | None, now: datetime) -> None:
+    """The run row after these steps: the learner's state, the snippet it waits for, or (done)
+    its final greedy rollout."""
     values: dict[str, Any] = {
-        "state": learner.to_json(), "episode": learner.episode, "step": learner.step,
-        "steps_trained": learner.steps_trained, "updated_at": now,
+        "run_id": run_id, "state": learner.to_json(), "episode": learner.episode, "step": learner.step,
+        "steps_trained": learner.steps_trained, "now": driver.time(now), "waiting": waiting,
     }  # fmt: skip
-    if learner.done:
-        rollout = learner.greedy()
-        values.update(
-            status="done", waiting_snippet_id=None, final_trajectory=[list(c) for c in rollout.cells],
-            final_reached=rollout.reached, final_legibility=rollout.legibility,
-        )  # fmt: skip
-    return values
+    if not learner.done:
+        driver.run(_RUN_PROGRESS if waiting is None else _RUN_WAITING, values)
+        return
+    rollout = learner.greedy()
+    driver.run(_RUN_DONE, {
+        **values, "final_trajectory": driver.json([list(c) for c in rollout.cells]),
+        "final_reached": rollout.reached, "final_legibility": rollout.legibility,
+    })  # fmt: skip
+
+
+_FEEDBACK_COLUMNS = ("run_id", "seq", "episode", "step", "o_hat", "source", "snippet_id", "guesses")
+_INSERT_FEEDBACK = Sql(
+    f"INSERT INTO feedback ({', '.join(_FEEDBACK_COLUMNS)}, withdrawn_guesses) "
+    f"VALUES ({placeholders(_FEEDBACK_COLUMNS)}, 0)"
+)
+_EPISODE_COLUMNS = (
+    "run_id", "episode", "trajectory", "length", "terminated", "greedy_trajectory", "greedy_reached",
+    "greedy_legibility", "finished_at",
+)  # fmt: skip
+_INSERT_EPISODE = Sql(f"INSERT INTO episodes ({', '.join(_EPISODE_COLUMNS)}) VALUES ({placeholders(_EPISODE_COLUMNS)})")
 
 
 @dataclass
@@ -198,33 +233,32 @@ class StepRows:
     feedback: list[dict[str, Any]] = field(default_factory=list)
     episodes: list[dict[str, Any]] = field(default_factory=list)
 
-    def insert(self, session: Session) -> None:
-        # Core inserts on the session's connection: the ORM's bulk path costs more than the rows
-        connection = session.connection()
-        if self.feedback:
-            connection.execute(_INSERT_FEEDBACK, self.feedback)
-        if self.episodes:
-            connection.execute(_INSERT_EPISODE, self.episodes)
+    def insert(self, driver: Driver) -> None:
+        driver.many(_INSERT_FEEDBACK, self.feedback)
+        driver.many(_INSERT_EPISODE, [
+            {**row, "trajectory": driver.json(row["trajectory"]), "greedy_trajectory": driver.json(row["greedy_trajectory"]),
+             "finished_at": driver.time(row["finished_at"])}
+            for row in self.episodes
+        ])  # fmt: skip
 
 
-_INSERT_FEEDBACK = insert(table_of(Feedback))
-_INSERT_EPISODE = insert(table_of(Episode))
-_INSERT_SNIPPET = insert(table_of(Snippet)).returning(table_of(Snippet).c.id)
+_SNIPPET_COLUMNS = (
+    "study_id", "run_id", "episode", "step", "cells", "prefix_key", "target_goal", "guesses_needed",
+    "created_at", "deadline_at",
+)  # fmt: skip
+_INSERT_SNIPPET = Sql(f"""
+    INSERT INTO snippets ({', '.join(_SNIPPET_COLUMNS)}, kind, mode, position, guesses, target_guesses, status,
+        withdrawn_guesses)
+    VALUES ({placeholders(_SNIPPET_COLUMNS)}, 'learning', 'prefix', 0, 0, 0, 'open', 0)
+    RETURNING id""")  # fmt: skip
 
-
-_REUSABLE = (
-    select(Snippet.id, Snippet.o_hat, Snippet.guesses)
-    .where(
-        Snippet.study_id == bindparam("study_id"),
-        Snippet.kind == SnippetKind.LEARNING,
-        Snippet.prefix_key == bindparam("key"),
-        Snippet.status == SnippetStatus.RESOLVED,
-        # a withdrawn participant's guesses train nothing new: the prefix is judged afresh
-        Snippet.withdrawn_guesses == 0,
-    )
-    .order_by(Snippet.id)
-    .limit(1)
-)
+#: An earlier snippet of the study with the same prefix that people resolved. A withdrawn
+#: participant's guesses train nothing new: such a prefix is judged afresh.
+_REUSABLE = Sql("""
+    SELECT id, o_hat, guesses FROM snippets
+    WHERE study_id = :study_id AND kind = 'learning' AND prefix_key = :key AND status = 'resolved'
+        AND withdrawn_guesses = 0
+    ORDER BY id LIMIT 1""")  # fmt: skip
 _LOCK_RUN = (
     select(Run)
     .where(Run.id == bindparam("run_id"))
@@ -233,18 +267,13 @@ _LOCK_RUN = (
 )
 
 
-_LOCK_WAITING_RUN = (
-    select(Run.id, Run.study_id, Run.waiting_snippet_id, Run.state).where(Run.id == bindparam("run_id")).with_for_update()
+_LOCK_WAITING_RUN = Sql(
+    "SELECT study_id, waiting_snippet_id, state FROM runs WHERE id = :run_id", locks="FOR UPDATE"
 )
 
 
-def _reusable(session: Session, *, study_id: int, key: str) -> Any:
-    """An earlier snippet of this study with the same prefix that people resolved (id, o_hat, guesses)."""
-    return session.connection().execute(_REUSABLE, {"study_id": study_id, "key": key}).first()
-
-
 def _publish(
-    session: Session,
+    driver: Driver,
     *,
     run: Run | RunRef,
     snippet: LearnerSnippet,
@@ -254,13 +283,14 @@ def _publish(
     now: datetime,
 ) -> int:
     """Publish the snippet people judge next; its id."""
-    return int(session.connection().execute(_INSERT_SNIPPET, {
-        "study_id": run.study_id, "run_id": run.id, "kind": "learning", "mode": "prefix", "position": 0,
-        "episode": snippet.episode, "step": snippet.steps, "cells": [list(c) for c in snippet.cells],
-        "prefix_key": key, "target_goal": env.target, "guesses_needed": policy.guesses_per_snippet,
-        "guesses": 0, "target_guesses": 0, "status": "open", "withdrawn_guesses": 0, "created_at": now,
-        "deadline_at": now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None,
-    }).scalar_one())  # fmt: skip
+    deadline = now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None
+    row = driver.one(_INSERT_SNIPPET, {
+        "study_id": run.study_id, "run_id": run.id, "episode": snippet.episode, "step": snippet.steps,
+        "cells": driver.json([list(c) for c in snippet.cells]), "prefix_key": key, "target_goal": env.target,
+        "guesses_needed": policy.guesses_per_snippet, "created_at": driver.time(now), "deadline_at": driver.time(deadline),
+    })  # fmt: skip
+    assert row is not None
+    return int(row[0])
 
 
 def _apply(run_id: int, learner: StepLearner, *, answer: ObserverAnswer, rows: StepRows) -> None:
@@ -350,49 +380,90 @@ def active_leases(now: Any) -> Any:
 
 
 
-def load_learning_config(study: Study) -> LearningStudyConfig:
-    config = study_config(study)
-    assert isinstance(config, LearningStudyConfig)
-    return config
-
-
 def lock_run(session: Session, run_id: int) -> Run | None:
     """The run row, locked for this transaction (PostgreSQL; SQLite holds the write lock already)."""
     return session.scalars(_LOCK_RUN, {"run_id": run_id}).first()
 
 
-def resolve_snippet(session: Session, *, snippet: Snippet, now: datetime) -> None:
-    """Resolve a snippet: its O-hat is the share of guesses that named the target
-    (a snippet without guesses falls back); a learning snippet's run then advances."""
+class Tally(Protocol):
+    """What resolving a snippet reads of it (a ``Snippet`` row object has it all)."""
+
+    @property
+    def id(self) -> int: ...
+    @property
+    def kind(self) -> str: ...
+    @property
+    def run_id(self) -> int | None: ...
+    @property
+    def status(self) -> str: ...
+    @property
+    def guesses(self) -> int: ...
+    @property
+    def target_guesses(self) -> int: ...
+
+
+_RESOLVE = Sql("UPDATE snippets SET status = :status, o_hat = :o_hat, resolved_at = :now WHERE id = :snippet_id")
+
+
+def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
+    """Resolve an open snippet: its O-hat is the share of guesses that named the target
+    (a snippet without guesses falls back); a learning snippet's run then advances.
+
+    The row is written with one UPDATE (a ``Snippet`` object passed is not refreshed).
+    """
     if snippet.status != SnippetStatus.OPEN:
         return
-    snippet.resolved_at = now
-    if snippet.guesses > 0:
-        snippet.status = SnippetStatus.RESOLVED
-        snippet.o_hat = snippet.target_guesses / snippet.guesses
-    else:
-        snippet.status = SnippetStatus.FALLBACK
+    driver = Driver.of(session)
+    resolved = snippet.guesses > 0
+    o_hat = snippet.target_guesses / snippet.guesses if resolved else None
+    driver.run(_RESOLVE, {
+        "status": SnippetStatus.RESOLVED.value if resolved else SnippetStatus.FALLBACK.value,
+        "o_hat": o_hat, "now": driver.time(now), "snippet_id": snippet.id,
+    })  # fmt: skip
     if snippet.kind != SnippetKind.LEARNING or snippet.run_id is None:
         return
-    locked = session.connection().execute(_LOCK_WAITING_RUN, {"run_id": snippet.run_id}).first()
-    if locked is None or locked.waiting_snippet_id != snippet.id:
+    locked = driver.one(_LOCK_WAITING_RUN, {"run_id": snippet.run_id})
+    if locked is None or locked[1] != snippet.id:
         return
-    run = RunRef(id=locked.id, study_id=locked.study_id)
-    study = session.get(Study, run.study_id)
-    assert study is not None
-    config = load_learning_config(study)
-    learner = StepLearner.from_json(locked.state)
-    if snippet.status == SnippetStatus.RESOLVED:
-        assert snippet.o_hat is not None
-        o_hat, source, guesses = snippet.o_hat, "participant", snippet.guesses
+    run = RunRef(id=snippet.run_id, study_id=locked[0])
+    config = learning_config_of(session, run.study_id)
+    learner = StepLearner.from_json(locked[2])
+    if o_hat is not None:
+        source, guesses = "participant", snippet.guesses
     else:
         fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
         o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
     rows = StepRows()
     _apply(run.id, learner, answer=ObserverAnswer(o_hat, source, snippet_id=snippet.id, guesses=guesses), rows=rows)
-    rows.insert(session)
+    rows.insert(driver)
     # advance() points waiting_snippet_id at the next snippet (or clears it when done)
     advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now)
+
+
+_STUDY_KEY = Sql("SELECT slug, created_at FROM studies WHERE id = :study_id")
+_STUDY_CONFIG = Sql("SELECT config FROM studies WHERE id = :study_id")
+
+
+def config_of(session: Session, study_id: int) -> LearningStudyConfig | JudgementStudyConfig:
+    """A study's config by its id (read and parsed once per process: ``cached_config``)."""
+    driver = Driver.of(session)
+    row = driver.one(_STUDY_KEY, {"study_id": study_id})
+    if row is None:
+        raise LookupError(f"no study {study_id}")
+
+    def load() -> dict[str, Any]:
+        found = driver.one(_STUDY_CONFIG, {"study_id": study_id})
+        assert found is not None
+        loaded: dict[str, Any] = driver.read_json(found[0])
+        return loaded
+
+    return cached_config(study_id=study_id, slug=row[0], created_at=driver.read_time(row[1]), load=load)
+
+
+def learning_config_of(session: Session, study_id: int) -> LearningStudyConfig:
+    config = config_of(session, study_id)
+    assert isinstance(config, LearningStudyConfig)
+    return config
 
 
 @dataclass(frozen=True)
@@ -451,7 +522,7 @@ def store_simulated_chunk(session: Session, chunk: SimulatedChunk, *, now: datet
         return False
     if session.scalar(select(Study.status).where(Study.id == run.study_id)) != "active":
         return False
-    chunk.rows.insert(session)
+    chunk.rows.insert(Driver.of(session))
     run.state, run.updated_at = chunk.state, now
     run.episode, run.step, run.steps_trained = chunk.episode, chunk.step, chunk.steps_trained
     if chunk.done:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
+from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 from urllib.parse import urlsplit
 
@@ -459,17 +461,25 @@ _configs: dict[tuple[Any, ...], LearningStudyConfig | JudgementStudyConfig] = {}
 
 
 def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
-    """The validated config of a study.
+    """The validated config of a study (the config column is deferred: read on a miss only)."""
+    return cached_config(study_id=study.id, slug=study.slug, created_at=study.created_at, load=lambda: study.config)
 
-    Configs never change once a study exists, so each is parsed once per process;
-    the config column is deferred and only read on a miss.
+
+def cached_config(
+    *, study_id: int, slug: str, created_at: datetime, load: Callable[[], dict[str, Any]]
+) -> LearningStudyConfig | JudgementStudyConfig:
+    """A study's validated config, from ``load()`` on a miss.
+
+    Configs never change once a study exists, so each is parsed once per process. The key
+    has the study's slug and creation time too: a process may open several databases
+    (tests), whose studies share ids.
     """
-    key = (study.id, study.slug, study.created_at)
+    key = (study_id, slug, created_at if created_at.tzinfo else created_at.replace(tzinfo=UTC))
     config = _configs.get(key)
     if config is None:
         if len(_configs) > 1024:
             _configs.clear()
-        config = _configs[key] = _config_adapter.validate_python(study.config)
+        config = _configs[key] = _config_adapter.validate_python(load())
     return config
 
 

@@ -1,0 +1,100 @@
+"""The participant loop's statements, on the database driver's own connection.
+
+SQLAlchemy Core spends ~25 us of Python on a statement before the driver sees it,
+the driver alone ~5 us, and an answer runs about twenty. So the loop's statements
+are written by hand, once: ``:name`` parameters (psycopg gets ``%(name)s``), row
+locks only where PostgreSQL needs them (SQLite holds the database lock from
+``BEGIN IMMEDIATE``). They run on the connection of the caller's session, inside its
+transaction. Values are bound as SQLAlchemy stores them, so the ORM, the export and
+the analysis read these rows unchanged: datetimes as UTC text on SQLite, JSON as
+text, enums as their values.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+_NAMED = re.compile(r"(?<![:\w]):([A-Za-z_]\w*)")
+
+Params = Mapping[str, Any]
+
+
+class Sql:
+    """One hand-written statement, in SQLite's and psycopg's parameter styles.
+
+    ``locks`` is appended on PostgreSQL only (``FOR UPDATE`` and the like).
+    """
+
+    __slots__ = ("postgres", "sqlite")
+
+    def __init__(self, text: str, *, locks: str = "") -> None:
+        if "%" in text:
+            raise ValueError("Sql: write no '%' (psycopg reads it as a placeholder)")
+        self.sqlite = " ".join(text.split())
+        self.postgres = _NAMED.sub(r"%(\1)s", self.sqlite) + (f" {locks}" if locks else "")
+
+
+@dataclass(frozen=True)
+class Driver:
+    """The DBAPI connection under a session, and how to bind values for it."""
+
+    connection: Any
+    postgres: bool
+
+    @classmethod
+    def of(cls, session: Session) -> Driver:
+        connection = session.connection()
+        return cls(connection.connection.driver_connection, connection.dialect.name == "postgresql")
+
+    def _text(self, sql: Sql) -> str:
+        return sql.postgres if self.postgres else sql.sqlite
+
+    def one(self, sql: Sql, params: Params) -> tuple[Any, ...] | None:
+        row: tuple[Any, ...] | None = self.connection.execute(self._text(sql), params).fetchone()
+        return row
+
+    def all(self, sql: Sql, params: Params) -> list[tuple[Any, ...]]:
+        rows: list[tuple[Any, ...]] = self.connection.execute(self._text(sql), params).fetchall()
+        return rows
+
+    def run(self, sql: Sql, params: Params) -> None:
+        self.connection.execute(self._text(sql), params)
+
+    def many(self, sql: Sql, rows: Sequence[Params]) -> None:
+        if rows:
+            self.connection.cursor().executemany(self._text(sql), rows)
+
+    # -------------------------------------------------------------- values
+    def time(self, moment: datetime | None) -> Any:
+        """A datetime as the column stores it (SQLite: naive UTC text, like SQLAlchemy's)."""
+        if moment is None or self.postgres:
+            return moment
+        return moment.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S.%f")
+
+    @staticmethod
+    def read_time(value: Any) -> datetime:
+        """A stored datetime, timezone-aware (SQLite gives text without a zone: UTC)."""
+        moment = datetime.fromisoformat(value) if isinstance(value, str) else value
+        assert isinstance(moment, datetime)
+        return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
+
+    @staticmethod
+    def json(value: Any) -> str:
+        return json.dumps(value)
+
+    @staticmethod
+    def read_json(value: Any) -> Any:
+        """A JSON column's value (psycopg parses it already, sqlite3 gives the text)."""
+        return json.loads(value) if isinstance(value, str | bytes) else value
+
+
+def placeholders(names: Iterable[str]) -> str:
+    """``:a, :b`` for an INSERT's VALUES list."""
+    return ", ".join(f":{name}" for name in names)
