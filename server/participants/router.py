@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from server.api import errors
 from server.dependencies import DatabaseDep, TokenDep
-from server.models import utcnow
+from server.models import Participant, utcnow
 from server.participants.schemas import (
     Ack,
     JoinAnswer,
@@ -90,7 +90,8 @@ async def post_response(body: ResponseRequest, *, db: DatabaseDep, token: TokenD
 @router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401))
 def post_questionnaire(body: QuestionnaireRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     with db.transaction() as session:
-        participant = authenticate(session, token)
+        participant = session.get(Participant, authenticate(session, token).id)
+        assert participant is not None
         return answer_questionnaire(session, participant=participant, body=body)
 
 
@@ -98,5 +99,6 @@ def post_questionnaire(body: QuestionnaireRequest, *, db: DatabaseDep, token: To
 def post_withdraw(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     """Withdraw: every answer is deleted; learning that used them is flagged."""
     with db.transaction() as session:
-        participant = authenticate(session, token)
+        participant = session.get(Participant, authenticate(session, token).id)
+        assert participant is not None
         return withdraw(session, participant=participant)

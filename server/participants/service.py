@@ -12,14 +12,15 @@ import hashlib
 import secrets
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
+from functools import lru_cache
 from typing import Any
 
-from sqlalchemy import and_, bindparam, case, exists, func, insert, or_, select, update
+from sqlalchemy import and_, bindparam, exists, func, or_, select, update
 from sqlalchemy.orm import Session
-from sqlalchemy.orm.attributes import set_committed_value
 
 from legibility.environment import Environment
 from server.db import advisory_lock, table_of
+from server.driver import Driver, Sql, placeholders
 from server.enums import (
     AssignmentStatus,
     ParticipantStatus,
@@ -40,13 +41,13 @@ from server.models import (
     QuestionnaireAnswer,
     Refusal,
     Response,
-    Run,
     Snippet,
     Study,
 )
 from server.participants.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
 from server.runs.learned import flag_withdrawn_guesses, offer_query
-from server.runs.service import active_leases, lease_active, not_seen_by, resolve_snippet
+from server.runs.service import SnippetTally, resolve_snippet
+from server.studies.configs import config_of_study
 from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase, study_config
 from server.studies.service import get_study
 
@@ -64,37 +65,55 @@ def _aware(moment: datetime) -> datetime:
     return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
 
 
-# Statements every request runs, built once (constructing and keying them per call
-# costs more than executing them).
-_BY_TOKEN = (
-    select(Participant)
-    .join(ParticipantToken, ParticipantToken.participant_id == Participant.id)
-    .where(ParticipantToken.token_hash == bindparam("token_hash"))
+# The participant loop's statements (server.driver: by hand, on the driver connection).
+_LEASED = "a.status = 'leased' AND a.expires_at > :now"
+_ACTIVE_LEASES = f"(SELECT count(*) FROM assignments a WHERE a.snippet_id = s.id AND {_LEASED})"
+_BY_TOKEN = Sql("""
+    SELECT p.id, p.study_id, p.status, p.goal_order, p.palette, p.receipt, p.practice_done, p.tasks_done,
+        p.attention_done, p.questionnaire_done, s.status, s.completion_code, s.slug, s.created_at
+    FROM participant_tokens t JOIN participants p ON p.id = t.participant_id JOIN studies s ON s.id = p.study_id
+    WHERE t.token_hash = :token_hash""")  # fmt: skip
+_CURRENT_LEASE = Sql(f"""
+    SELECT a.public_id, a.expires_at, s.kind, s.mode, s.cells FROM assignments a JOIN snippets s ON s.id = a.snippet_id
+    WHERE a.participant_id = :participant_id AND {_LEASED} ORDER BY a.id LIMIT 1""")  # fmt: skip
+#: The oldest open learning snippet this participant was never given (nor, a learned query,
+#: another query of its condition about the same cell: ``server.runs.service.not_seen_by``)
+#: that still needs guesses beyond its running leases.
+_OPEN_FOR = f"""
+    SELECT s.id, s.kind, s.mode, s.cells FROM snippets s
+    WHERE s.study_id = :study_id AND s.kind = 'learning' AND s.status = 'open'
+        AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.snippet_id = s.id AND a.participant_id = :participant_id)
+        AND (s.query_cell IS NULL OR NOT EXISTS (
+            SELECT 1 FROM assignments a JOIN snippets q ON q.id = a.snippet_id
+            WHERE a.participant_id = :participant_id AND q.condition_id = s.condition_id AND q.query_cell = s.query_cell))
+        AND s.guesses + {_ACTIVE_LEASES} < s.guesses_needed"""  # fmt: skip
+_NEXT_LEARNING_SNIPPET = Sql(f"{_OPEN_FOR} ORDER BY s.created_at, s.id LIMIT 1", locks="FOR UPDATE SKIP LOCKED")
+_NEXT_LEARNING_SNIPPET_SKIPPING = Sql(
+    f"{_OPEN_FOR} AND NOT (s.id = ANY(:skipped)) ORDER BY s.created_at, s.id LIMIT 1", locks="FOR UPDATE SKIP LOCKED"
+)  # PostgreSQL only (see _next_learning_snippet)
+_STILL_NEEDS_GUESSES = Sql(f"SELECT s.guesses + {_ACTIVE_LEASES} < s.guesses_needed FROM snippets s WHERE s.id = :snippet_id")
+#: A trajectory this participant has not seen yet (at any length), least-answered first.
+_NEXT_JUDGEMENT_SNIPPET = Sql(f"""
+    SELECT s.id, s.kind, s.mode, s.cells FROM snippets s
+    WHERE s.study_id = :study_id AND s.kind = 'judgement' AND s.position NOT IN (
+        SELECT q.position FROM snippets q JOIN assignments a ON a.snippet_id = q.id
+        WHERE a.participant_id = :participant_id AND q.kind = 'judgement')
+    ORDER BY s.guesses + {_ACTIVE_LEASES}, random() LIMIT 1""")  # fmt: skip
+_A_RUN_WAITS = Sql("SELECT 1 FROM runs WHERE study_id = :study_id AND waiting_snippet_id IS NOT NULL LIMIT 1")
+_JUDGEMENT_TRAJECTORIES = Sql(
+    "SELECT count(DISTINCT position) FROM snippets WHERE study_id = :study_id AND kind = 'judgement'"
 )
-_CURRENT_LEASE = (
-    select(Assignment)
-    .where(Assignment.participant_id == bindparam("participant_id"), lease_active(bindparam("now")))
-    .order_by(Assignment.id)
-    .limit(1)
-)
+_INSERT_ASSIGNMENT = Sql("""
+    INSERT INTO assignments (public_id, snippet_id, participant_id, status, issued_at, expires_at)
+    VALUES (:public_id, :snippet_id, :participant_id, 'leased', :now, :expires_at)""")  # fmt: skip
+_FINISH = Sql("""
+    UPDATE participants SET completed_at = :now, status = CASE WHEN status = 'active' THEN 'completed' ELSE status END
+    WHERE id = :participant_id AND status IN ('active', 'excluded')""")  # fmt: skip
 _LOCK_SNIPPET = (
     select(Snippet)
     .where(Snippet.id == bindparam("snippet_id"))
     .with_for_update()
     .execution_options(populate_existing=True)
-)
-_NEXT_LEARNING_SNIPPET = (
-    select(Snippet)
-    .where(
-        Snippet.study_id == bindparam("study_id"),
-        Snippet.kind == SnippetKind.LEARNING,
-        Snippet.status == SnippetStatus.OPEN,
-        not_seen_by(bindparam("participant_id")),
-        Snippet.guesses + active_leases(bindparam("now")) < Snippet.guesses_needed,
-    )
-    .order_by(Snippet.created_at, Snippet.id)
-    .limit(1)
-    .with_for_update(skip_locked=True)
 )
 
 
@@ -239,36 +258,86 @@ def _joined(participant: Participant, token: str, *, resumed: bool) -> dict[str,
     }
 
 
-def authenticate(session: Session, token: str | None) -> Participant:
+@dataclass(frozen=True)
+class Participation:
+    """An authenticated participant and what their requests need of their study (one statement)."""
+
+    id: int
+    study_id: int
+    status: ParticipantStatus
+    goal_order: list[int]
+    """Displayed goal i is the environment's goal ``goal_order[i]``."""
+    palette: list[str]
+    receipt: str
+    practice_done: int
+    tasks_done: int
+    attention_done: int
+    questionnaire_done: bool
+    study_status: StudyState
+    slug: str
+    completion_code: str
+    config: LearningStudyConfig | JudgementStudyConfig
+
+
+def authenticate(session: Session, token: str | None) -> Participation:
     if not token:
         raise ApiError(401, "unauthorized", "a participant token is required (Authorization: Bearer ...)")
-    participant = session.scalars(_BY_TOKEN, {"token_hash": hash_token(token)}).first()
-    if participant is None:
+    driver = Driver.of(session)
+    row = driver.one(_BY_TOKEN, {"token_hash": hash_token(token)})
+    if row is None:
         raise ApiError(401, "unauthorized", "unknown participant token")
-    return participant
+    (pid, study_id, status, goal_order, palette, receipt, practice, tasks, attention, questionnaire,
+     study_status, completion_code, slug, created_at) = row  # fmt: skip
+    config = config_of_study(driver, study_id=study_id, slug=slug, created_at=created_at)
+    return Participation(
+        id=pid, study_id=study_id, status=ParticipantStatus(status), goal_order=driver.read_json(goal_order),
+        palette=driver.read_json(palette), receipt=receipt, practice_done=practice, tasks_done=tasks,
+        attention_done=attention, questionnaire_done=bool(questionnaire), study_status=StudyState(study_status),
+        slug=slug, completion_code=completion_code, config=config,
+    )  # fmt: skip
 
 
 # ------------------------------------------------------------------------ tasks
-def next_task(session: Session, *, participant: Participant, now: datetime) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Shown:
+    """A snippet as a task shows it."""
+
+    id: int
+    kind: str
+    mode: str
+    cells: list[Any]
+
+
+def next_task(session: Session, *, participant: Participation, now: datetime) -> dict[str, Any]:
     """The participant's next thing to do: a task, a wait, the questionnaire, or done."""
-    study = session.get(Study, participant.study_id)
-    assert study is not None
-    config = study_config(study)
+    config = participant.config
     if participant.status == ParticipantStatus.WITHDRAWN:
         return {"status": "withdrawn"}
     if participant.status == ParticipantStatus.COMPLETED:
-        return _done(study, participant, config=config)
-    if study.status != StudyState.ACTIVE:
+        return _done(participant)
+    if participant.study_status != StudyState.ACTIVE:
         return {"status": "wait", "retry_after": PAUSED_RETRY_SECONDS, "reason": "the study is paused"}
-
-    current = session.scalars(_CURRENT_LEASE, {"participant_id": participant.id, "now": now}).first()
+    driver = Driver.of(session)
+    current = driver.one(_CURRENT_LEASE, {"participant_id": participant.id, "now": driver.time(now)})
     if current is not None:
-        snippet = session.get(Snippet, current.snippet_id)
-        assert snippet is not None
-        return _task_payload(snippet, current, participant=participant, config=config, tasks=_tasks_total(session, study, config=config))
+        task_id, expires_at, kind, mode, cells = current
+        shown = Shown(0, kind, mode, driver.read_json(cells))
+        return _task_payload(shown, task_id=task_id, expires_at=driver.read_time(expires_at),
+                             participant=participant, tasks=_tasks_total(driver, participant))  # fmt: skip
+    known = _known_answer_due(participant)
+    if known is not None:
+        kind, position = known
+        return _known_answer_task(session, kind, position=position, participant=participant, now=now)
+    if participant.tasks_done >= config.tasks_per_participant:
+        return _finish(driver, participant=participant, now=now)
+    return _new_task(session, driver, participant=participant, now=now)
 
+
+def _known_answer_due(participant: Participation) -> tuple[str, int] | None:
+    """The practice item, or attention check, the participant is to see now, if any."""
+    config = participant.config
     if participant.practice_done < len(config.practice):
-        return _known_answer_task(session, "practice", position=participant.practice_done, participant=participant, config=config, now=now)
+        return "practice", participant.practice_done
     checks = config.attention_checks
     # Each check is shown once, after every ``every`` tasks, while items last.
     if (
@@ -277,53 +346,48 @@ def next_task(session: Session, *, participant: Participant, now: datetime) -> d
         and participant.tasks_done >= (participant.attention_done + 1) * checks.every
         and participant.tasks_done < config.tasks_per_participant
     ):
-        return _known_answer_task(session, "attention", position=participant.attention_done, participant=participant, config=config, now=now)
-    if participant.tasks_done >= config.tasks_per_participant:
-        return _finish(session, study, participant=participant, config=config, now=now)
+        return "attention", participant.attention_done
+    return None
 
+
+def _new_task(session: Session, driver: Driver, *, participant: Participation, now: datetime) -> dict[str, Any]:
+    """A snippet nobody holds enough leases on, leased to this participant; or a wait, or the end."""
+    config = participant.config
+    learning = isinstance(config, LearningStudyConfig)
     snippet = (
-        _next_learning_snippet(session, study, participant=participant, now=now)
-        if isinstance(config, LearningStudyConfig)
-        else _next_judgement_snippet(session, study, participant=participant, now=now)
+        _next_learning_snippet(driver, participant=participant, now=now)
+        if learning
+        else _next_judgement_snippet(driver, participant=participant, now=now)
     )
     more_later = False
-    if snippet is None and isinstance(config, LearningStudyConfig):
-        offer = offer_query(session, study=study, participant=participant, now=now)
-        snippet, more_later = offer.snippet, offer.more_later
+    if snippet is None and learning:
+        offer = offer_query(session, study_id=participant.study_id, participant_id=participant.id, now=now)
+        if offer.snippet is not None:
+            snippet = Shown(offer.snippet.id, offer.snippet.kind, offer.snippet.mode, offer.snippet.cells)
+        more_later = offer.more_later
     if snippet is None:
-        if isinstance(config, JudgementStudyConfig) or not (more_later or _run_waits_for_people(session, study)):
-            return _finish(session, study, participant=participant, config=config, now=now)
+        waits = learning and (more_later or driver.one(_A_RUN_WAITS, {"study_id": participant.study_id}) is not None)
+        if not waits:
+            return _finish(driver, participant=participant, now=now)
         return {"status": "wait", "retry_after": WAIT_SECONDS, "reason": "no snippet is ready yet"}
-    lease = _lease(session, snippet, participant=participant, config=config, now=now)
-    return _task_payload(snippet, lease, participant=participant, config=config, tasks=_tasks_total(session, study, config=config))
+    task_id, expires_at = _lease(driver, snippet.id, participant=participant, now=now)
+    return _task_payload(snippet, task_id=task_id, expires_at=expires_at, participant=participant,
+                         tasks=_tasks_total(driver, participant))  # fmt: skip
 
 
-@dataclass(frozen=True)
-class Lease:
-    """A new assignment, as the task payload needs it (inserted without an ORM object)."""
-
-    public_id: str
-    expires_at: datetime
-
-
-_INSERT_ASSIGNMENT = insert(table_of(Assignment))
-
-
-def _lease(
-    session: Session, snippet: Snippet, *, participant: Participant, config: StudyBase, now: datetime
-) -> Lease:
-    lease = Lease(
-        public_id=secrets.token_urlsafe(12), expires_at=now + timedelta(seconds=quota_lease_seconds(config))
-    )
-    session.connection().execute(_INSERT_ASSIGNMENT, {
-        "public_id": lease.public_id, "snippet_id": snippet.id, "participant_id": participant.id,
-        "status": "leased", "issued_at": now, "expires_at": lease.expires_at,
+def _lease(driver: Driver, snippet_id: int, *, participant: Participation, now: datetime) -> tuple[str, datetime]:
+    """A new assignment of the snippet to the participant: its public id and expiry."""
+    task_id = secrets.token_urlsafe(12)
+    expires_at = now + timedelta(seconds=quota_lease_seconds(participant.config))
+    driver.run(_INSERT_ASSIGNMENT, {
+        "public_id": task_id, "snippet_id": snippet_id, "participant_id": participant.id,
+        "now": driver.time(now), "expires_at": driver.time(expires_at),
     })  # fmt: skip
-    return lease
+    return task_id, expires_at
 
 
 def _known_answer_task(
-    session: Session, kind: str, *, position: int, participant: Participant, config: StudyBase, now: datetime
+    session: Session, kind: str, *, position: int, participant: Participation, now: datetime
 ) -> dict[str, Any]:
     snippet = session.scalars(
         select(Snippet).where(
@@ -338,79 +402,52 @@ def _known_answer_task(
             Assignment.snippet_id == snippet.id, Assignment.participant_id == participant.id
         )
     ).first()
-    assignment: Assignment | Lease
+    driver = Driver.of(session)
     if earlier is None:
-        assignment = _lease(session, snippet, participant=participant, config=config, now=now)
+        task_id, expires_at = _lease(driver, snippet.id, participant=participant, now=now)
     else:  # a lapsed lease on a known-answer item is simply renewed
-        earlier.expires_at = now + timedelta(seconds=quota_lease_seconds(config))
+        earlier.expires_at = expires_at = now + timedelta(seconds=quota_lease_seconds(participant.config))
         earlier.status = AssignmentStatus.LEASED
-        assignment = earlier
-    study = session.get(Study, participant.study_id)
-    assert study is not None
-    return _task_payload(snippet, assignment, participant=participant, config=config, tasks=_tasks_total(session, study, config=config))
+        task_id = earlier.public_id
+    shown = Shown(snippet.id, snippet.kind, snippet.mode, snippet.cells)
+    return _task_payload(shown, task_id=task_id, expires_at=expires_at, participant=participant,
+                         tasks=_tasks_total(driver, participant))  # fmt: skip
 
 
-def _next_learning_snippet(
-    session: Session, study: Study, *, participant: Participant, now: datetime
-) -> Snippet | None:
+def _next_learning_snippet(driver: Driver, *, participant: Participation, now: datetime) -> Shown | None:
     """The oldest open snippet this participant has not seen that still needs guesses."""
-    params = {"study_id": study.id, "participant_id": participant.id, "now": now}
-    snippet = session.scalars(_NEXT_LEARNING_SNIPPET, params).first()
-    if snippet is None or session.get_bind().dialect.name == "sqlite":
-        return snippet  # SQLite: the write lock was held since BEGIN, no lease can have slipped in
+    params: dict[str, Any] = {"study_id": participant.study_id, "participant_id": participant.id, "now": driver.time(now)}
+    row = driver.one(_NEXT_LEARNING_SNIPPET, params)
+    if row is None or not driver.postgres:
+        return None if row is None else _shown(driver, row)  # SQLite: the write lock was held since BEGIN
     skipped: list[int] = []
     # On PostgreSQL the row lock can be granted after a concurrent lease committed, while
     # the statement still counted leases as they were before it: count again, afresh.
-    while snippet is not None and not _still_needs_guesses(session, snippet.id, now=now):
-        skipped.append(snippet.id)
+    while row is not None and not driver.one(_STILL_NEEDS_GUESSES, {"snippet_id": row[0], "now": params["now"]})[0]:  # type: ignore[index]
+        skipped.append(row[0])
         if len(skipped) >= 5:
             return None  # busy: the participant is told to wait and ask again
-        snippet = session.scalars(_NEXT_LEARNING_SNIPPET.where(Snippet.id.not_in(skipped)), params).first()
-    return snippet
+        row = driver.one(_NEXT_LEARNING_SNIPPET_SKIPPING, {**params, "skipped": skipped})
+    return None if row is None else _shown(driver, row)
 
 
-def _still_needs_guesses(session: Session, snippet_id: int, *, now: datetime) -> bool:
-    return bool(
-        session.scalar(
-            select(Snippet.guesses + active_leases(now) < Snippet.guesses_needed).where(Snippet.id == snippet_id)
-        )
+def _next_judgement_snippet(driver: Driver, *, participant: Participation, now: datetime) -> Shown | None:
+    row = driver.one(
+        _NEXT_JUDGEMENT_SNIPPET,
+        {"study_id": participant.study_id, "participant_id": participant.id, "now": driver.time(now)},
     )
+    return None if row is None else _shown(driver, row)
 
 
-def _next_judgement_snippet(
-    session: Session, study: Study, *, participant: Participant, now: datetime
-) -> Snippet | None:
-    """A trajectory this participant has not seen yet (at any length), least-answered first."""
-    seen_positions = (
-        select(Snippet.position)
-        .join(Assignment, Assignment.snippet_id == Snippet.id)
-        .where(Assignment.participant_id == participant.id, Snippet.kind == SnippetKind.JUDGEMENT)
-    )
-    query = (
-        select(Snippet)
-        .where(
-            Snippet.study_id == study.id,
-            Snippet.kind == SnippetKind.JUDGEMENT,
-            Snippet.position.not_in(seen_positions),
-        )
-        .order_by(Snippet.guesses + active_leases(now), func.random())
-        .limit(1)
-    )
-    return session.scalars(query).first()
-
-
-def _run_waits_for_people(session: Session, study: Study) -> bool:
-    """Whether a run of the every-step strategy is waiting for people's guesses (a learned
-    condition's runs never wait: see ``server.learned.offer_query``)."""
-    waiting = session.scalar(
-        select(func.count()).select_from(Run).where(Run.study_id == study.id, Run.waiting_snippet_id.is_not(None))
-    )
-    return bool(waiting)
+def _shown(driver: Driver, row: tuple[Any, ...]) -> Shown:
+    snippet_id, kind, mode, cells = row
+    return Shown(snippet_id, kind, mode, driver.read_json(cells))
 
 
 def _task_payload(
-    snippet: Snippet, assignment: Assignment | Lease, *, participant: Participant, config: StudyBase, tasks: int
+    snippet: Shown, *, task_id: str, expires_at: datetime, participant: Participation, tasks: int
 ) -> dict[str, Any]:
+    config = participant.config
     env = config.env()
     # An attention check looks like any other task: same kind, mode and lease.
     study_kind = StudyKind.LEARNING if isinstance(config, LearningStudyConfig) else StudyKind.JUDGEMENT
@@ -426,20 +463,22 @@ def _task_payload(
     return {
         "status": "task",
         "task": {
-            "id": assignment.public_id,
+            "id": task_id,
             "kind": kind,
             "mode": mode,
             "grid": _grid(env),
             "goals": goals,
             "cells": cells,
             "ask_confidence": config.ask_confidence,
-            "expires_at": _aware(assignment.expires_at).isoformat(),
+            "expires_at": _aware(expires_at).isoformat(),
         },
-        "progress": _progress(participant, config, tasks=tasks),
+        "progress": _progress(participant, tasks=tasks),
     }
 
 
+@lru_cache(maxsize=256)
 def _grid(env: Environment) -> dict[str, Any]:
+    """The grid a task shows (cached per environment: only ever serialised, never changed)."""
     return {
         "rows": env.rows,
         "cols": env.cols,
@@ -458,30 +497,28 @@ def _attention_total(config: StudyBase, tasks: int) -> int:
 
 
 #: Judgement snippets per study: made when the study is created, never changed after.
-_JUDGEMENT_TASKS: dict[int, int] = {}
+_JUDGEMENT_TASKS: dict[tuple[int, str], int] = {}
 
 
-def _tasks_total(session: Session, study: Study, *, config: StudyBase) -> int:
+def _tasks_total(driver: Driver, participant: Participation) -> int:
     """The tasks this participant will be given: ``tasks_per_participant``, or in a judgement
     study the trajectories there are if fewer (a person judges one prefix of each)."""
+    config = participant.config
     if not isinstance(config, JudgementStudyConfig):
         return config.tasks_per_participant
-    if study.id not in _JUDGEMENT_TASKS:
-        _JUDGEMENT_TASKS[study.id] = session.scalar(
-            select(func.count(func.distinct(Snippet.position))).where(
-                Snippet.study_id == study.id, Snippet.kind == SnippetKind.JUDGEMENT
-            )
-        ) or 0
-    return min(config.tasks_per_participant, _JUDGEMENT_TASKS[study.id])
+    key = (participant.study_id, participant.slug)
+    if key not in _JUDGEMENT_TASKS:
+        row = driver.one(_JUDGEMENT_TRAJECTORIES, {"study_id": participant.study_id})
+        _JUDGEMENT_TASKS[key] = int(row[0]) if row else 0
+    return min(config.tasks_per_participant, _JUDGEMENT_TASKS[key])
 
 
-def _progress(
-    participant: Participant, config: StudyBase, *, tasks: int | None = None, finished: bool = False
-) -> dict[str, int]:
+def _progress(participant: Participation, *, tasks: int | None = None, finished: bool = False) -> dict[str, int]:
     # done/total count attention checks as tasks, so no number singles them out;
     # screens_*: every screen the participant answers (practice, attention checks, tasks),
     # which is what the page's progress bar counts. Once the tasks are over (a learning
     # study can end early), the totals are what was shown.
+    config = participant.config
     tasks = config.tasks_per_participant if tasks is None else tasks
     done = participant.tasks_done + participant.attention_done
     total = done if finished else tasks + _attention_total(config, tasks)
@@ -495,142 +532,162 @@ def _progress(
     }
 
 
-def _finish(
-    session: Session, study: Study, *, participant: Participant, config: StudyBase, now: datetime
-) -> dict[str, Any]:
+def _finish(driver: Driver, *, participant: Participation, now: datetime) -> dict[str, Any]:
+    config = participant.config
     if config.questionnaire and not participant.questionnaire_done:
         return {
             "status": "questionnaire",
             "questions": [q.model_dump() for q in config.questionnaire],
-            "progress": _progress(participant, config, finished=True),
+            "progress": _progress(participant, finished=True),
         }
     # Every response of this participant is stored by now: each was committed
     # before it was acknowledged, and the tasks count only stored ones.
-    if participant.status in (ParticipantStatus.ACTIVE, ParticipantStatus.EXCLUDED):
-        participant.completed_at = now
-        if participant.status == ParticipantStatus.ACTIVE:
-            participant.status = ParticipantStatus.COMPLETED
-    return _done(study, participant, config=config)
+    driver.run(_FINISH, {"now": driver.time(now), "participant_id": participant.id})
+    return _done(participant)
 
 
-def _done(study: Study, participant: Participant, *, config: StudyBase) -> dict[str, Any]:
+def _done(participant: Participation) -> dict[str, Any]:
+    config = participant.config
     redirect = None
     if config.completion_url:
-        redirect = config.completion_url.replace("{code}", study.completion_code)
+        redirect = config.completion_url.replace("{code}", participant.completion_code)
     return {
         "status": "done",
-        "completion_code": study.completion_code,
+        "completion_code": participant.completion_code,
         "receipt": participant.receipt,
         "redirect_url": redirect,
-        "progress": _progress(participant, config, finished=True),
+        "progress": _progress(participant, finished=True),
     }
 
 
 # -------------------------------------------------------------------- responses
-_RESPONSE_BY_ID = (
-    select(Response.id, Response.participant_id, Response.kind, Response.correct, Response.snippet_id,
-           Response.response_id, Assignment.public_id.label("task_id"))
-    .join(Assignment, Assignment.id == Response.assignment_id)
-    .where(Response.response_id == bindparam("response_id"))
+_RESPONSE_BY_ID = Sql("""
+    SELECT r.participant_id, r.kind, r.correct, r.snippet_id, a.public_id
+    FROM responses r JOIN assignments a ON a.id = r.assignment_id WHERE r.response_id = :response_id""")  # fmt: skip
+_ASSIGNMENT_BY_PUBLIC_ID = Sql("""
+    SELECT a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, s.kind, s.target_goal, s.status
+    FROM assignments a JOIN snippets s ON s.id = a.snippet_id WHERE a.public_id = :public_id""")  # fmt: skip
+_LOCK_GUESSES = Sql("SELECT status, guesses, guesses_needed FROM snippets WHERE id = :snippet_id", locks="FOR UPDATE")
+_RESPONSE_COLUMNS = (
+    "response_id", "participant_id", "snippet_id", "assignment_id", "kind", "goal", "shown_index", "correct",
+    "counted", "confidence", "response_time_ms", "stop_step", "stop_time_ms", "client_shown_at",
+    "client_answered_at", "focus_lost", "created_at",
 )  # fmt: skip
-_ASSIGNMENT_BY_PUBLIC_ID = (
-    select(Assignment.id, Assignment.participant_id, Assignment.status, Assignment.expires_at,
-           Assignment.snippet_id, Snippet.kind, Snippet.target_goal, Snippet.status.label("snippet_status"))
-    .join(Snippet, Snippet.id == Assignment.snippet_id)
-    .where(Assignment.public_id == bindparam("public_id"))
-)  # fmt: skip
-_INSERT_RESPONSE = insert(table_of(Response))
-_ANSWERED = update(table_of(Assignment)).where(table_of(Assignment).c.id == bindparam("assignment_id"))
-_COUNT_GUESS = (
-    update(table_of(Snippet))
-    .where(table_of(Snippet).c.id == bindparam("snippet_id"))
-    .values(guesses=table_of(Snippet).c.guesses + 1,
-            target_guesses=table_of(Snippet).c.target_guesses + bindparam("hit"))
-    .returning(table_of(Snippet).c.guesses, table_of(Snippet).c.target_guesses)
-)  # fmt: skip
+_INSERT_RESPONSE = Sql(f"INSERT INTO responses ({', '.join(_RESPONSE_COLUMNS)}) VALUES ({placeholders(_RESPONSE_COLUMNS)})")
+_ANSWERED = Sql("UPDATE assignments SET status = 'answered' WHERE id = :assignment_id")
+_COUNT_GUESS = Sql("""
+    UPDATE snippets SET guesses = guesses + 1, target_guesses = target_guesses + :hit WHERE id = :snippet_id
+    RETURNING guesses, target_guesses, guesses_needed, kind, run_id, status""")  # fmt: skip
+_COUNT_TASK = Sql("UPDATE participants SET tasks_done = tasks_done + 1 WHERE id = :participant_id")
+_COUNT_PRACTICE = Sql("UPDATE participants SET practice_done = practice_done + 1 WHERE id = :participant_id")
+_COUNT_ATTENTION = Sql("""
+    UPDATE participants SET attention_done = attention_done + 1, attention_failed = attention_failed + :failed,
+        status = CASE WHEN :failed = 1 AND status = 'active' AND attention_failed + 1 >= :max_failures
+                      THEN 'excluded' ELSE status END
+    WHERE id = :participant_id""")  # fmt: skip
+_TARGET = Sql("SELECT target_goal FROM snippets WHERE id = :snippet_id")
+
+
+@dataclass(frozen=True)
+class TaskRow:
+    """The assignment an answer is for, and what counting it needs of its snippet."""
+
+    id: int
+    participant_id: int
+    status: str
+    expires_at: datetime
+    snippet_id: int
+    kind: str
+    target_goal: int
+    snippet_status: str
 
 
 def submit_response(
-    session: Session, *, participant: Participant, body: ResponseRequest, now: datetime
+    session: Session, *, participant: Participation, body: ResponseRequest, now: datetime
 ) -> dict[str, Any]:
-    """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing.
-
-    The hot path: Core statements on the session's connection (no ORM unit of work),
-    except the learning snippet, which is locked and resolved as an object.
-    """
-    connection = session.connection()
-    existing = connection.execute(_RESPONSE_BY_ID, {"response_id": body.response_id}).first()
+    """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing."""
+    driver = Driver.of(session)
+    existing = driver.one(_RESPONSE_BY_ID, {"response_id": body.response_id})
     if existing is not None:
-        if existing.participant_id != participant.id or existing.task_id != body.task_id:
+        owner, kind, correct, snippet_id, task_id = existing
+        if owner != participant.id or task_id != body.task_id:
             raise ApiError(409, "response_id_taken", "response_id was already used for another answer")
-        return _ack(session, existing, participant=participant, duplicate=True)
+        stored = {"response_id": body.response_id, "kind": kind, "correct": bool(correct), "snippet_id": snippet_id}
+        return _ack(driver, stored, participant=participant, duplicate=True)
     if participant.status == ParticipantStatus.WITHDRAWN:
         raise ApiError(409, "withdrawn", "this participation was withdrawn")
-    assignment = _check_assignment(
-        connection.execute(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id}).first(),
-        participant=participant, body=body, now=now,
-    )
+    row = driver.one(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id})
+    task = _check_assignment(_task_row(driver, row), participant=participant, body=body, now=now)
     goal = participant.goal_order[body.goal]
-    correct = goal == assignment.target_goal
-    counted, snippet = _counts_as_a_guess(session, assignment, participant=participant)
-    response = {
-        "participant_id": participant.id, "snippet_id": assignment.snippet_id, "assignment_id": assignment.id,
-        "kind": assignment.kind, "goal": goal, "shown_index": body.goal, "correct": correct,
-        "counted": counted, "created_at": now, "focus_lost": False,
-        # response_id, confidence, response time, stop point and paradata as sent
-        **body.model_dump(exclude={"task_id", "goal"}),
-    }  # fmt: skip
-    connection.execute(_INSERT_RESPONSE, response)
-    connection.execute(_ANSWERED, {"assignment_id": assignment.id, "status": "answered"})
-    _count_answer(session, participant, kind=assignment.kind, correct=correct)
+    correct = goal == task.target_goal
+    counted = _counts_as_a_guess(driver, task, participant=participant)
+    driver.run(_INSERT_RESPONSE, {
+        "response_id": body.response_id, "participant_id": participant.id, "snippet_id": task.snippet_id,
+        "assignment_id": task.id, "kind": task.kind, "goal": goal, "shown_index": body.goal, "correct": correct,
+        "counted": counted, "confidence": body.confidence, "response_time_ms": body.response_time_ms,
+        "stop_step": body.stop_step, "stop_time_ms": body.stop_time_ms, "client_shown_at": body.client_shown_at,
+        "client_answered_at": body.client_answered_at, "focus_lost": body.focus_lost, "created_at": driver.time(now),
+    })  # fmt: skip
+    driver.run(_ANSWERED, {"assignment_id": task.id})
+    _count_answer(driver, participant, kind=task.kind, correct=correct)
     if counted:
-        _add_guess(session, assignment.snippet_id, snippet=snippet, correct=correct, now=now)
-    stored = {"response_id": body.response_id, "kind": assignment.kind, "correct": correct,
-              "snippet_id": assignment.snippet_id}  # fmt: skip
-    return _ack(session, stored, participant=participant, duplicate=False)
+        _add_guess(session, driver, task.snippet_id, correct=correct, now=now)
+    stored = {"response_id": body.response_id, "kind": task.kind, "correct": correct, "snippet_id": task.snippet_id}
+    return _ack(driver, stored, participant=participant, duplicate=False)
 
 
-def _counts_as_a_guess(session: Session, assignment: Any, *, participant: Participant) -> tuple[bool, Snippet | None]:
-    """Whether this answer counts as a guess, and (a learning task) its snippet, locked.
+def _task_row(driver: Driver, row: tuple[Any, ...] | None) -> TaskRow | None:
+    if row is None:
+        return None
+    assignment_id, owner, status, expires_at, snippet_id, kind, target_goal, snippet_status = row
+    return TaskRow(id=assignment_id, participant_id=owner, status=status, expires_at=driver.read_time(expires_at),
+                   snippet_id=snippet_id, kind=kind, target_goal=target_goal, snippet_status=snippet_status)  # fmt: skip
 
-    Locked before its guesses are counted: concurrent answers to one snippet queue here, so it
-    never collects more guesses than it needs, and once resolved (its O-hat applied) it is never
-    changed again. Known-answer rows are shared by everyone: never locked.
+
+def _counts_as_a_guess(driver: Driver, task: TaskRow, *, participant: Participation) -> bool:
+    """Whether this answer counts as a guess.
+
+    A learning snippet is locked before its guesses are counted: concurrent answers to one
+    snippet queue here, so it never collects more guesses than it needs, and once resolved
+    (its O-hat applied) it is never changed again. Known-answer rows are shared by everyone:
+    never locked.
     """
-    counted = assignment.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT) and participant.status in (
+    counted = task.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT) and participant.status in (
         ParticipantStatus.ACTIVE,
         ParticipantStatus.COMPLETED,
     )
-    if assignment.kind != SnippetKind.LEARNING:
-        return counted and assignment.snippet_status == SnippetStatus.OPEN, None
-    snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": assignment.snippet_id}).one()
-    return counted and snippet.status == SnippetStatus.OPEN and snippet.guesses < snippet.guesses_needed, snippet
+    if task.kind != SnippetKind.LEARNING:
+        return counted and task.snippet_status == SnippetStatus.OPEN
+    locked = driver.one(_LOCK_GUESSES, {"snippet_id": task.snippet_id})
+    assert locked is not None  # the assignment refers to it
+    status, guesses, guesses_needed = locked
+    return counted and status == SnippetStatus.OPEN and guesses < guesses_needed
 
 
-def _add_guess(session: Session, snippet_id: int, *, snippet: Snippet | None, correct: bool, now: datetime) -> None:
+def _add_guess(session: Session, driver: Driver, snippet_id: int, *, correct: bool, now: datetime) -> None:
     """One more guess on the snippet (atomic increments: safe however many workers answer it);
     a learning snippet that has all its guesses resolves."""
-    guesses, target_guesses = (
-        session.connection().execute(_COUNT_GUESS, {"snippet_id": snippet_id, "hit": int(correct)}).one()
-    )
-    if snippet is not None:
-        # the row holds these already: record them without marking the object dirty
-        set_committed_value(snippet, "guesses", guesses)
-        set_committed_value(snippet, "target_guesses", target_guesses)
-        if guesses >= snippet.guesses_needed:
-            resolve_snippet(session, snippet=snippet, now=now)
+    row = driver.one(_COUNT_GUESS, {"snippet_id": snippet_id, "hit": int(correct)})
+    assert row is not None
+    guesses, target_guesses, guesses_needed, kind, run_id, status = row
+    if kind == SnippetKind.LEARNING and guesses >= guesses_needed:
+        tally = SnippetTally(id=snippet_id, kind=kind, run_id=run_id, status=status, guesses=guesses,
+                             target_guesses=target_guesses)  # fmt: skip
+        resolve_snippet(session, snippet=tally, now=now)
 
 
-def _check_assignment(assignment: Any, *, participant: Participant, body: ResponseRequest, now: datetime) -> Any:
+def _check_assignment(
+    task: TaskRow | None, *, participant: Participation, body: ResponseRequest, now: datetime
+) -> TaskRow:
     """The task's row; refuses an answer to a task that is not this participant's to answer
     now (writes nothing)."""
-    if assignment is None:
+    if task is None:
         raise ApiError(404, "unknown_task", f"task {body.task_id!r} not found")
-    if assignment.participant_id != participant.id:
+    if task.participant_id != participant.id:
         raise ApiError(403, "not_your_task", "this task was given to another participant")
-    if assignment.status == AssignmentStatus.ANSWERED:
+    if task.status == AssignmentStatus.ANSWERED:
         raise ApiError(409, "already_answered", "this task was already answered")
-    if _aware(assignment.expires_at) <= now:
+    if task.expires_at <= now:
         raise ApiError(410, "task_expired", "the time for this task ran out; ask for the next task")
     if not 0 <= body.goal < len(participant.goal_order):
         raise ApiError(
@@ -638,43 +695,32 @@ def _check_assignment(assignment: Any, *, participant: Participant, body: Respon
             "invalid_request",
             f"goal: {body.goal} is not one of the {len(participant.goal_order)} goals shown",
         )
-    return assignment
+    return task
 
 
-_PARTICIPANTS = table_of(Participant)
+def _count_answer(driver: Driver, participant: Participation, *, kind: str, correct: bool) -> None:
+    """The participant's counters: one atomic UPDATE (two devices answering at once both count);
+    an attention check failed once too often excludes them, in the same statement."""
+    params: dict[str, Any] = {"participant_id": participant.id}
+    if kind == SnippetKind.PRACTICE:
+        driver.run(_COUNT_PRACTICE, params)
+    elif kind == SnippetKind.ATTENTION:
+        checks = participant.config.attention_checks
+        max_failures = checks.max_failures if checks else 0
+        driver.run(_COUNT_ATTENTION, {**params, "failed": int(not correct), "max_failures": max_failures})
+    else:
+        driver.run(_COUNT_TASK, params)
 
 
-def _count_answer(session: Session, participant: Participant, *, kind: str, correct: bool) -> None:
-    """The participant's counters: one atomic Core UPDATE (two devices answering at once both count)."""
-    c = _PARTICIPANTS.c
-    values: dict[str, Any] = {"tasks_done": c.tasks_done + 1}
-    if kind == "practice":
-        values = {"practice_done": c.practice_done + 1}
-    elif kind == "attention":
-        values = {"attention_done": c.attention_done + 1, "attention_failed": c.attention_failed + int(not correct)}
-        checks = study_config(session.get(Study, participant.study_id)).attention_checks  # type: ignore[arg-type]
-        if not correct and checks and participant.status == ParticipantStatus.ACTIVE:
-            # excluded once the failures reach the limit (counted in the same statement)
-            values["status"] = case(
-                (c.attention_failed + 1 >= checks.max_failures, "excluded"), else_=c.status
-            )
-    row = session.connection().execute(
-        update(_PARTICIPANTS).where(c.id == participant.id).values(**values)
-        .returning(c.tasks_done, c.practice_done, c.attention_done, c.attention_failed, c.status)
-    ).one()  # fmt: skip
-    for name, value in row._mapping.items():
-        set_committed_value(participant, name, value)
-
-
-def _ack(session: Session, response: Any, *, participant: Participant, duplicate: bool) -> dict[str, Any]:
-    """The acknowledgement of a stored answer (a row or a mapping of one)."""
-    get = response.get if isinstance(response, dict) else response._mapping.get
-    ack: dict[str, Any] = {"status": "stored", "response_id": get("response_id"), "duplicate": duplicate}
-    if get("kind") == "practice":
+def _ack(driver: Driver, response: dict[str, Any], *, participant: Participation, duplicate: bool) -> dict[str, Any]:
+    """The acknowledgement of a stored answer."""
+    ack: dict[str, Any] = {"status": "stored", "response_id": response["response_id"], "duplicate": duplicate}
+    if response["kind"] == SnippetKind.PRACTICE:
         # Practice answers come with feedback: where the right goal is on this screen.
-        target = session.scalar(select(Snippet.target_goal).where(Snippet.id == get("snippet_id")))
-        ack["correct"] = get("correct")
-        ack["answer"] = participant.goal_order.index(target)
+        row = driver.one(_TARGET, {"snippet_id": response["snippet_id"]})
+        assert row is not None
+        ack["correct"] = response["correct"]
+        ack["answer"] = participant.goal_order.index(row[0])
     return ack
 
 

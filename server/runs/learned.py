@@ -58,7 +58,6 @@ from server.models import (
     Assignment,
     Condition,
     ModelVersion,
-    Participant,
     Response,
     Run,
     Snippet,
@@ -392,7 +391,7 @@ class Offer:
     """Whether waiting may bring them one (False: nothing is left that they could answer)."""
 
 
-def offer_query(session: Session, *, study: Study, participant: Participant, now: datetime) -> Offer:
+def offer_query(session: Session, *, study_id: int, participant_id: int, now: datetime) -> Offer:
     """A query for a participant to whom no open snippet of the study is left.
 
     An open query waits for people who have not seen it, so a study with fewer people
@@ -402,6 +401,8 @@ def offer_query(session: Session, *, study: Study, participant: Participant, now
     by an open query they have answered already (the budget is never exceeded).
     """
     more_later = False
+    study = session.get(Study, study_id)
+    assert study is not None
     conditions = session.scalars(
         select(Condition).where(Condition.study_id == study.id, Condition.observer == ObserverName.HUMAN).order_by(Condition.id)
     ).all()
@@ -409,7 +410,7 @@ def offer_query(session: Session, *, study: Study, participant: Participant, now
         learned = _learned_condition(condition, study)
         if learned is None or not _still_learning(session, condition.id):
             continue
-        snippet, waits = _offer_of_condition(session, learned, participant_id=participant.id, now=now)
+        snippet, waits = _offer_of_condition(session, learned, participant_id=participant_id, now=now)
         if snippet is not None:
             return Offer(snippet, more_later=True)
         more_later = more_later or waits

@@ -32,13 +32,8 @@ from legibility.planning import is_readable_prefix
 from server.driver import Driver, Sql, placeholders
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
-from server.studies.schemas import (
-    HumanFeedbackPolicy,
-    JudgementStudyConfig,
-    LearningStudyConfig,
-    cached_config,
-    condition_name,
-)
+from server.studies.configs import learning_config_of
+from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 
 #: Steps of a simulated run computed at a time and stored in one (short) transaction.
 SIMULATED_STEPS_PER_TRANSACTION = 1_000
@@ -402,6 +397,18 @@ class Tally(Protocol):
     def target_guesses(self) -> int: ...
 
 
+@dataclass(frozen=True)
+class SnippetTally:
+    """A snippet's tally as the statement that counted its last guess returned it."""
+
+    id: int
+    kind: str
+    run_id: int | None
+    status: str
+    guesses: int
+    target_guesses: int
+
+
 _RESOLVE = Sql("UPDATE snippets SET status = :status, o_hat = :o_hat, resolved_at = :now WHERE id = :snippet_id")
 
 
@@ -438,32 +445,6 @@ def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
     rows.insert(driver)
     # advance() points waiting_snippet_id at the next snippet (or clears it when done)
     advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now)
-
-
-_STUDY_KEY = Sql("SELECT slug, created_at FROM studies WHERE id = :study_id")
-_STUDY_CONFIG = Sql("SELECT config FROM studies WHERE id = :study_id")
-
-
-def config_of(session: Session, study_id: int) -> LearningStudyConfig | JudgementStudyConfig:
-    """A study's config by its id (read and parsed once per process: ``cached_config``)."""
-    driver = Driver.of(session)
-    row = driver.one(_STUDY_KEY, {"study_id": study_id})
-    if row is None:
-        raise LookupError(f"no study {study_id}")
-
-    def load() -> dict[str, Any]:
-        found = driver.one(_STUDY_CONFIG, {"study_id": study_id})
-        assert found is not None
-        loaded: dict[str, Any] = driver.read_json(found[0])
-        return loaded
-
-    return cached_config(study_id=study_id, slug=row[0], created_at=driver.read_time(row[1]), load=load)
-
-
-def learning_config_of(session: Session, study_id: int) -> LearningStudyConfig:
-    config = config_of(session, study_id)
-    assert isinstance(config, LearningStudyConfig)
-    return config
 
 
 @dataclass(frozen=True)
