@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any, TypeVar, cast
 
 import anyio.to_thread
-from sqlalchemy import Engine, Table, create_engine, event, text
+from sqlalchemy import Connection, Engine, Table, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 from sqlalchemy.orm import Session, sessionmaker
@@ -92,7 +92,8 @@ def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> En
     def _on_begin(connection: Any) -> None:
         # A reader's deferred BEGIN reads a snapshot and never takes the write lock.
         reader = connection.get_execution_options().get(READ_ONLY, False)
-        connection.exec_driver_sql("BEGIN" if reader else "BEGIN IMMEDIATE")
+        # on the driver's connection: SQLAlchemy's statement path costs more than the BEGIN
+        connection.connection.driver_connection.execute("BEGIN" if reader else "BEGIN IMMEDIATE")
 
     return engine
 
@@ -111,6 +112,7 @@ class Database:
         self._executor = (
             ThreadPoolExecutor(1, thread_name_prefix="sqlite") if is_sqlite(self.engine) else None
         )
+        self._loop_connection: Connection | None = None
 
     @contextmanager
     def transaction(self) -> Iterator[Session]:
@@ -136,15 +138,49 @@ class Database:
                 session.rollback()
 
     async def run(self, work: Callable[[Session], T]) -> T:
-        """Run ``work(session)`` in one transaction off the event loop and return its result.
+        """Run ``work(session)`` in one transaction and return its result.
 
-        On SQLite every unit of work of this process runs on one thread, in
-        arrival order: writers cannot run in parallel anyway, and a queue costs
-        less than dozens of threads contending for the lock (and the GIL).
+        PostgreSQL: in a worker thread (its statements wait on the network). SQLite: writers
+        cannot run in parallel, and a participant's unit of work takes well under a
+        millisecond, so it runs right here on the event loop when this process's write
+        lock is free: handing it to a thread and back costs more than the work, most of
+        it in the two threads contending for the interpreter lock. When another thread
+        of this process holds the lock (the background worker storing a chunk), the work
+        queues on the one SQLite thread instead, in arrival order, and the loop goes on
+        serving. (Another process's write lock is waited for by SQLite's busy handler
+        either way; several workers on SQLite hold it for a unit of work at a time.)
         """
         if self._executor is None:
             return await anyio.to_thread.run_sync(self._run, work)
+        assert self._writer is not None
+        if self._writer.acquire(blocking=False):
+            try:
+                with self._loop_transaction() as session:
+                    return work(session)
+            finally:
+                self._writer.release()
         return await asyncio.get_running_loop().run_in_executor(self._executor, self._run, work)
+
+    @contextmanager
+    def _loop_transaction(self) -> Iterator[Session]:
+        """One transaction on the event loop's own connection (SQLite, write lock held): a
+        session per unit of work that joins the connection's transaction (it flushes into it
+        and never commits it; the connection commits), without a pool checkout per request."""
+        if self._loop_connection is None:
+            self._loop_connection = self.engine.connect()
+        connection = self._loop_connection
+        try:
+            with connection.begin():
+                session = Session(bind=connection, expire_on_commit=False, join_transaction_mode="rollback_only")
+                try:
+                    yield session
+                    session.flush()
+                finally:
+                    session.close()
+        except BaseException:
+            if connection.invalidated or connection.closed:  # a broken connection: a new one next time
+                self._loop_connection = None
+            raise
 
     def _run(self, work: Callable[[Session], T]) -> T:
         with self.transaction() as session:
@@ -163,6 +199,9 @@ class Database:
     def dispose(self) -> None:
         if self._executor is not None:
             self._executor.shutdown(wait=True)
+        if self._loop_connection is not None:
+            self._loop_connection.close()
+            self._loop_connection = None
         self.engine.dispose()
 
 
