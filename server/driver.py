@@ -76,7 +76,7 @@ class Driver:
         """A datetime as the column stores it (SQLite: naive UTC text, like SQLAlchemy's)."""
         if moment is None or self.postgres:
             return moment
-        return moment.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S.%f")
+        return moment.astimezone(UTC).replace(tzinfo=None).isoformat(" ", "microseconds")
 
     @staticmethod
     def read_time(value: Any) -> datetime:

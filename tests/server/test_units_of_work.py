@@ -1,0 +1,175 @@
+"""Where a participant's unit of work runs (issue 13), and the driver statements' values.
+
+On SQLite ``Database.run`` runs the work on the event loop itself while this
+process's write lock is free, and queues it on the SQLite thread while another
+thread holds it, so the loop keeps serving; either way it is one transaction.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select, text
+from sqlalchemy.orm import Session
+
+from server.db import Database
+from server.driver import Driver, Sql
+from server.migrate import upgrade
+from server.models import Refusal, Study
+
+
+@pytest.fixture
+def sqlite_db(tmp_path: Path):
+    url = f"sqlite:///{tmp_path / 'study.sqlite'}"
+    upgrade(url)
+    db = Database(url)
+    with db.transaction() as session:
+        session.add(Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC)))
+    yield db
+    db.dispose()
+
+
+def _add_refusal(session: Session) -> int:
+    session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+    session.flush()
+    return threading.get_ident()
+
+
+def _refusals(db: Database) -> int:
+    with db.read() as session:
+        return session.scalar(select(func.count()).select_from(Refusal)) or 0
+
+
+def test_a_unit_of_work_runs_on_the_event_loop_while_the_write_lock_is_free(sqlite_db):
+    async def main() -> tuple[int, int]:
+        return threading.get_ident(), await sqlite_db.run(_add_refusal)
+
+    loop_thread, work_thread = asyncio.run(main())
+    assert work_thread == loop_thread
+    assert _refusals(sqlite_db) == 1  # committed
+
+
+def test_while_another_thread_writes_the_work_queues_and_the_loop_keeps_serving(sqlite_db):
+    holding, release = threading.Event(), threading.Event()
+
+    def background_writer() -> None:  # the background worker storing a long chunk
+        with sqlite_db.transaction() as session:
+            session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+            holding.set()
+            release.wait(10)
+
+    writer = threading.Thread(target=background_writer)
+    writer.start()
+    assert holding.wait(10)
+
+    async def main() -> tuple[int, int, int]:
+        ticks = 0
+
+        async def ticker() -> None:
+            nonlocal ticks
+            while True:
+                ticks += 1
+                await asyncio.sleep(0.01)
+
+        ticking = asyncio.create_task(ticker())
+        running = asyncio.create_task(sqlite_db.run(_add_refusal))
+        await asyncio.sleep(0.3)
+        assert not running.done()  # waits for the other writer...
+        ticks_while_waiting = ticks
+        loop.call_later(0.05, release.set)
+        work_thread = await running
+        ticking.cancel()
+        return ticks_while_waiting, work_thread, threading.get_ident()
+
+    loop = asyncio.new_event_loop()
+    try:
+        ticks_while_waiting, work_thread, loop_thread = loop.run_until_complete(main())
+    finally:
+        loop.close()
+        release.set()
+        writer.join(10)
+    assert ticks_while_waiting >= 10  # ...while the loop went on serving
+    assert work_thread != loop_thread
+    assert _refusals(sqlite_db) == 2  # both transactions committed, one after the other
+
+
+def test_a_refused_unit_of_work_on_the_loop_writes_nothing_and_the_next_one_commits(sqlite_db):
+    def refused(session: Session) -> None:
+        session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+        session.flush()
+        Driver.of(session).run(Sql("INSERT INTO refusals (study_id, at) VALUES (1, :at)"), {"at": "2026-01-01 00:00:00.000000"})
+        raise ValueError("refused")
+
+    async def main() -> None:
+        with pytest.raises(ValueError, match="refused"):
+            await sqlite_db.run(refused)
+        await sqlite_db.run(_add_refusal)
+
+    asyncio.run(main())
+    assert _refusals(sqlite_db) == 1
+
+
+def test_driver_values_read_back_through_the_orm(database_url):
+    """What the participant loop writes by hand, the ORM (export, analysis) reads as its own."""
+    db = Database(database_url)
+    moment = datetime(2026, 12, 15, 6, 1, 2, 7, tzinfo=UTC)
+    try:
+        with db.transaction() as session:
+            driver = Driver.of(session)
+            driver.run(
+                Sql("INSERT INTO studies (slug, kind, config, status, pilot, completion_code, created_at) "
+                    "VALUES (:slug, 'learning', :config, 'active', :pilot, 'C', :at)"),
+                {"slug": "hand", "config": driver.json({"a": [1, 2]}), "pilot": False, "at": driver.time(moment)},
+            )  # fmt: skip
+            row = driver.one(Sql("SELECT created_at, config FROM studies WHERE slug = :slug"), {"slug": "hand"})
+            assert row is not None
+            assert driver.read_time(row[0]) == moment
+            assert driver.read_json(row[1]) == {"a": [1, 2]}
+        with db.read() as session:
+            study = session.scalars(select(Study).where(Study.slug == "hand")).one()
+            stored = study.created_at if study.created_at.tzinfo else study.created_at.replace(tzinfo=UTC)
+            assert (stored, study.config, study.pilot) == (moment, {"a": [1, 2]}, False)
+            assert session.execute(text("SELECT count(*) FROM studies")).scalar() == 1
+    finally:
+        db.dispose()
+
+
+def test_a_statement_with_a_percent_sign_is_refused_when_written():
+    with pytest.raises(ValueError, match="'%'"):
+        Sql("SELECT 1 WHERE 'a' LIKE 'a%'")
+    assert Sql("SELECT :a, :b_c FROM t WHERE x = :a").postgres == "SELECT %(a)s, %(b_c)s FROM t WHERE x = %(a)s"
+    assert Sql("SELECT 1", locks="FOR UPDATE").postgres == "SELECT 1 FOR UPDATE"
+    assert Sql("SELECT 1", locks="FOR UPDATE").sqlite == "SELECT 1"
+
+
+def test_the_background_worker_does_not_poll_an_idle_training_process(tmp_path: Path):
+    """An empty training pass waits for the next interval: it once woke the next pass at once."""
+    from server.runs import worker as worker_module
+
+    url = f"sqlite:///{tmp_path / 'idle.sqlite'}"
+    upgrade(url)
+    db = Database(url)
+    passes = 0
+    original = worker_module.expire_deadlines
+
+    def counting(db_: Database, *, limit: int = 100) -> int:
+        nonlocal passes
+        passes += 1
+        return original(db_, limit=limit)
+
+    worker_module.expire_deadlines = counting  # type: ignore[assignment]
+    background = worker_module.BackgroundWorker(db, interval=0.2)
+    try:
+        background.start()
+        time.sleep(3.0)
+    finally:
+        background.stop()
+        worker_module.expire_deadlines = original  # type: ignore[assignment]
+        db.dispose()
+    # one pass per interval (plus the training process's start-up): ~15 in 3 s, never hundreds
+    assert 5 <= passes <= 25, passes
