@@ -29,7 +29,9 @@ def sqlite_db(tmp_path: Path):
     upgrade(url)
     db = Database(url)
     with db.transaction() as session:
-        session.add(Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC)))
+        session.add(
+            Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC))
+        )
     yield db
     db.dispose()
 
@@ -102,7 +104,9 @@ def test_a_refused_unit_of_work_on_the_loop_writes_nothing_and_the_next_one_comm
     def refused(session: Session) -> None:
         session.add(Refusal(study_id=1, at=datetime.now(UTC)))
         session.flush()
-        Driver.of(session).run(Sql("INSERT INTO refusals (study_id, at) VALUES (1, :at)"), {"at": "2026-01-01 00:00:00.000000"})
+        Driver.of(session).run(
+            Sql("INSERT INTO refusals (study_id, at) VALUES (1, :at)"), {"at": "2026-01-01 00:00:00.000000"}
+        )
         raise ValueError("refused")
 
     async def main() -> None:
@@ -126,7 +130,9 @@ def test_driver_values_read_back_through_the_orm(database_url):
                     "VALUES (:slug, 'learning', :config, 'active', :pilot, 'C', :at)"),
                 {"slug": "hand", "config": driver.json({"a": [1, 2]}), "pilot": False, "at": driver.time(moment)},
             )  # fmt: skip
-            row = driver.one(Sql("SELECT created_at, config FROM studies WHERE slug = :slug"), {"slug": "hand"})
+            row = driver.one(
+                Sql("SELECT created_at, config FROM studies WHERE slug = :slug"), {"slug": "hand"}
+            )
             assert row is not None
             assert driver.read_time(row[0]) == moment
             assert driver.read_json(row[1]) == {"a": [1, 2]}
@@ -142,7 +148,9 @@ def test_driver_values_read_back_through_the_orm(database_url):
 def test_a_statement_with_a_percent_sign_is_refused_when_written():
     with pytest.raises(ValueError, match="'%'"):
         Sql("SELECT 1 WHERE 'a' LIKE 'a%'")
-    assert Sql("SELECT :a, :b_c FROM t WHERE x = :a").postgres == "SELECT %(a)s, %(b_c)s FROM t WHERE x = %(a)s"
+    assert (
+        Sql("SELECT :a, :b_c FROM t WHERE x = :a").postgres == "SELECT %(a)s, %(b_c)s FROM t WHERE x = %(a)s"
+    )
     assert Sql("SELECT 1", locks="FOR UPDATE").postgres == "SELECT 1 FOR UPDATE"
     assert Sql("SELECT 1", locks="FOR UPDATE").sqlite == "SELECT 1"
 
