@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import secrets
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request
 
@@ -14,9 +14,14 @@ from server.settings import Settings
 
 # Dependencies are ``async def``: FastAPI runs a plain ``def`` dependency in its thread
 # pool, and two thread hops per request cost the participant loop more than its queries.
-async def get_db(request: Request) -> Database:
+def database(request: Request) -> Database:
+    """The app's database."""
     db: Database = request.app.state.db
     return db
+
+
+async def get_db(request: Request) -> Database:
+    return database(request)
 
 
 async def app_settings(request: Request) -> Settings:
@@ -25,11 +30,29 @@ async def app_settings(request: Request) -> Settings:
     return settings
 
 
-async def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str | None:
+def bearer(authorization: str | None) -> str | None:
+    """The token of an ``Authorization: Bearer <token>`` header (None if there is none)."""
     if not authorization:
         return None
     scheme, _, token = authorization.partition(" ")
     return token.strip() if scheme.lower() == "bearer" and token.strip() else None
+
+
+async def bearer_token(authorization: Annotated[str | None, Header()] = None) -> str | None:
+    return bearer(authorization)
+
+
+#: The ``authorization`` header as ``TokenDep`` documents it, for a route that reads it from
+#: its ``Request`` (the participant loop: resolving two dependencies costs FastAPI ~10 % of
+#: an answer there).
+AUTHORIZATION_HEADER: dict[str, Any] = {
+    "parameters": [
+        {
+            "name": "authorization", "in": "header", "required": False,
+            "schema": {"anyOf": [{"type": "string"}, {"type": "null"}], "title": "Authorization"},
+        }
+    ]
+}  # fmt: skip
 
 
 async def require_admin(

@@ -5,12 +5,12 @@ from __future__ import annotations
 from typing import Any
 
 import orjson
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
 from server.api import errors
-from server.dependencies import DatabaseDep, TokenDep
+from server.dependencies import AUTHORIZATION_HEADER, DatabaseDep, TokenDep, bearer, database
 from server.models import Participant, utcnow
 from server.participants.schemas import (
     Ack,
@@ -60,16 +60,21 @@ class JSONBytes(JSONResponse):
         return orjson.dumps(content)
 
 
-# The two routes every participant calls in a loop answer with orjson directly:
-# their payloads are plain JSON already, and skipping re-validation saves CPU.
-@router.get("/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401))
-async def get_task(db: DatabaseDep, token: TokenDep) -> JSONBytes:
+# The two routes every participant calls in a loop answer with orjson directly (their
+# payloads are plain JSON already: no re-validation), and read the database and the token
+# from the request itself instead of through dependencies (see AUTHORIZATION_HEADER).
+@router.get(
+    "/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401),
+    openapi_extra=AUTHORIZATION_HEADER,
+)  # fmt: skip
+async def get_task(request: Request) -> JSONBytes:
     """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
+    token = bearer(request.headers.get("authorization"))
 
     def work(session: Session) -> dict[str, Any]:
         return next_task(session, participant=authenticate(session, token), now=utcnow())
 
-    return JSONBytes(await db.run(work))
+    return JSONBytes(await database(request).run(work))
 
 
 @router.post(
@@ -77,14 +82,16 @@ async def get_task(db: DatabaseDep, token: TokenDep) -> JSONBytes:
     response_class=JSONBytes,
     response_model=Ack,
     responses=errors(400, 401, 403, 404, 409, 410),
+    openapi_extra=AUTHORIZATION_HEADER,
 )
-async def post_response(body: ResponseRequest, *, db: DatabaseDep, token: TokenDep) -> JSONBytes:
+async def post_response(body: ResponseRequest, request: Request) -> JSONBytes:
     """A guess for a task. Resending the same ``response_id`` is harmless."""
+    token = bearer(request.headers.get("authorization"))
 
     def work(session: Session) -> dict[str, Any]:
         return submit_response(session, participant=authenticate(session, token), body=body, now=utcnow())
 
-    return JSONBytes(await db.run(work))
+    return JSONBytes(await database(request).run(work))
 
 
 @router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401))

@@ -631,7 +631,7 @@ def submit_response(
     driver.run(_ANSWERED, {"assignment_id": task.id})
     _count_answer(driver, participant, kind=task.kind, correct=correct)
     if counted:
-        _add_guess(session, driver, task.snippet_id, correct=correct, now=now)
+        _add_guess(session, task.snippet_id, correct=correct, now=now)
     stored = {"response_id": body.response_id, "kind": task.kind, "correct": correct, "snippet_id": task.snippet_id}
     return _ack(driver, stored, participant=participant, duplicate=False)
 
@@ -664,10 +664,10 @@ def _counts_as_a_guess(driver: Driver, task: TaskRow, *, participant: Participat
     return counted and status == SnippetStatus.OPEN and guesses < guesses_needed
 
 
-def _add_guess(session: Session, driver: Driver, snippet_id: int, *, correct: bool, now: datetime) -> None:
+def _add_guess(session: Session, snippet_id: int, *, correct: bool, now: datetime) -> None:
     """One more guess on the snippet (atomic increments: safe however many workers answer it);
     a learning snippet that has all its guesses resolves."""
-    row = driver.one(_COUNT_GUESS, {"snippet_id": snippet_id, "hit": int(correct)})
+    row = Driver.of(session).one(_COUNT_GUESS, {"snippet_id": snippet_id, "hit": int(correct)})
     assert row is not None
     guesses, target_guesses, guesses_needed, kind, run_id, status = row
     if kind == SnippetKind.LEARNING and guesses >= guesses_needed:
