@@ -29,7 +29,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar, cast
 
-import anyio.to_thread
 from sqlalchemy import Connection, Engine, Table, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
@@ -140,30 +139,32 @@ class Database:
     async def run(self, work: Callable[[Session], T]) -> T:
         """Run ``work(session)`` in one transaction and return its result.
 
-        PostgreSQL: in a worker thread (its statements wait on the network). SQLite: writers
-        cannot run in parallel, and a participant's unit of work takes well under a
-        millisecond, so it runs right here on the event loop when this process's write
-        lock is free: handing it to a thread and back costs more than the work, most of
-        it in the two threads contending for the interpreter lock. When another thread
-        of this process holds the lock (the background worker storing a chunk), the work
-        queues on the one SQLite thread instead, in arrival order, and the loop goes on
-        serving. (Another process's write lock is waited for by SQLite's busy handler
-        either way; several workers on SQLite hold it for a unit of work at a time.)
+        A participant's unit of work takes well under a millisecond of Python, so it runs
+        right here on the event loop, on the loop's own connection: handing it to a
+        thread and back cost more than the work, most of it in threads contending for
+        the interpreter lock. SQLite: when this process's write lock is free; while
+        another thread of this process holds it (the background worker storing a chunk)
+        the work queues on the one SQLite thread instead, in arrival order, and the loop
+        goes on serving. PostgreSQL: always, each worker process one transaction at a
+        time (several workers are the concurrency); a row lock is waited for at most
+        ``lock_timeout`` (then 503 busy). Another process's SQLite write lock is waited
+        for by SQLite's busy handler either way.
         """
-        if self._executor is None:
-            return await anyio.to_thread.run_sync(self._run, work)
-        assert self._writer is not None
+        if self._writer is None:
+            with self._loop_transaction() as session:
+                return work(session)
         if self._writer.acquire(blocking=False):
             try:
                 with self._loop_transaction() as session:
                     return work(session)
             finally:
                 self._writer.release()
+        assert self._executor is not None
         return await asyncio.get_running_loop().run_in_executor(self._executor, self._run, work)
 
     @contextmanager
     def _loop_transaction(self) -> Iterator[Session]:
-        """One transaction on the event loop's own connection (SQLite, write lock held): a
+        """One transaction on the event loop's own connection (SQLite: write lock held): a
         session per unit of work that joins the connection's transaction (it flushes into it
         and never commits it; the connection commits), without a pool checkout per request."""
         if self._loop_connection is None:

@@ -47,13 +47,23 @@ def _refusals(db: Database) -> int:
         return session.scalar(select(func.count()).select_from(Refusal)) or 0
 
 
-def test_a_unit_of_work_runs_on_the_event_loop_while_the_write_lock_is_free(sqlite_db):
-    async def main() -> tuple[int, int]:
-        return threading.get_ident(), await sqlite_db.run(_add_refusal)
+def test_a_unit_of_work_runs_on_the_event_loop_while_the_write_lock_is_free(database_url):
+    db = Database(database_url)
+    try:
+        with db.transaction() as session:
+            session.add(
+                Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC))
+            )
 
-    loop_thread, work_thread = asyncio.run(main())
-    assert work_thread == loop_thread
-    assert _refusals(sqlite_db) == 1  # committed
+        async def main() -> tuple[int, int, int]:
+            first = await db.run(_add_refusal)
+            return threading.get_ident(), first, await db.run(_add_refusal)
+
+        loop_thread, *work_threads = asyncio.run(main())
+        assert work_threads == [loop_thread, loop_thread]
+        assert _refusals(db) == 2  # committed, one after the other on the loop's connection
+    finally:
+        db.dispose()
 
 
 def test_while_another_thread_writes_the_work_queues_and_the_loop_keeps_serving(sqlite_db):
