@@ -8,30 +8,56 @@ restores exactly; its random numbers are a pure function of
 (seed, run, episode, step), so a restored learner continues as if nothing
 happened, and it agrees bit for bit with the batched fast path
 (``legibility.engines``).
+
+A single learner takes one step at a time, where numpy's per-call cost would
+be nearly all of the work, so it runs on Python scalars: the ``*_one`` twins
+of ``legibility.rule``, ``legibility.randomness`` and
+``observers.prefix_legibility_one``, Python lists of the environment's tables,
+and a flat memoryview of its (numpy) Q-table. ``advance_with_model`` takes a
+stretch of model-answered steps in one call (what the server's fallback
+observer does between two snippets people judge).
 """
 
 from __future__ import annotations
 
 import base64
+import binascii
 import json
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any
+from itertools import cycle, islice
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from legibility.environment import N_ACTIONS, Cell, Environment, cached_environment
 from legibility.inference import legibility_of_probabilities
-from legibility.observers import CellTables, Observer, Prefixes, running_sums
+from legibility.observers import (
+    CellTables,
+    LegibilityObserver,
+    Observer,
+    Prefixes,
+    prefix_legibility_one,
+    running_sums,
+)
 from legibility.parameters import LearningParameters, Shaping
 from legibility.randomness import (
-    explore_and_action,
+    explore_and_action_one,
     explore_threshold,
     initial_q_table,
-    step_bits,
+    step_bits_one,
     stream_key,
 )
-from legibility.rule import first_argmax, q_update, shaped_reward, step_reward
+from legibility.rule import (
+    FloatTable,
+    first_argmax,
+    first_argmax_one,
+    q_update_one,
+    shaped_reward_one,
+    step_reward_one,
+)
 
 STATE_VERSION = 1
 
@@ -80,6 +106,32 @@ class StepOutcome:
     truncated: bool
     episode: int
     """The episode the step belonged to."""
+
+
+class EpisodeEnd(NamedTuple):
+    """How an episode ended, on the record of its last step (what the server's episode row stores)."""
+
+    terminated: bool
+    """It entered the target."""
+    truncated: bool
+    """It reached ``max_steps`` without entering the target."""
+    trajectory: tuple[int, ...]
+    """The episode's cells s_0..s_T, local indices (``env.cell`` gives (row, col))."""
+    greedy: GreedyRollout
+    """The greedy rollout of the Q-table right after the episode's last update."""
+
+
+class StepRecord(NamedTuple):
+    """One model-answered step of :meth:`StepLearner.advance_with_model` (a server feedback row)."""
+
+    seq: int
+    """``steps_trained`` before the step."""
+    episode: int
+    step: int
+    """K: the step's prefix s_0..s_K ends in the cell it entered."""
+    o_hat: float
+    end: EpisodeEnd | None
+    """Set on an episode's last step, None otherwise."""
 
 
 def state_value_table(observer: Observer, tables: CellTables) -> np.ndarray:
@@ -141,6 +193,78 @@ def rollout_legibility(tables: CellTables, env_index: int, *, cells: np.ndarray)
     return legibility_of_probabilities(tables.p_target[tables.offsets[env_index] + cells])
 
 
+# ------------------------------------------------------------- scalar tables
+class _EnvModel:
+    """One environment's tables as Python lists, for a learner that steps on scalars."""
+
+    __slots__ = ("_lists", "cells", "env", "n_cells", "p_target", "start", "tables", "target", "transitions")
+
+    def __init__(self, env: Environment) -> None:
+        self.env = env
+        self.tables = cell_tables(env)
+        self.transitions: list[int] = env.transitions.reshape(-1).tolist()
+        self.p_target: list[float] = self.tables.p_target.tolist()
+        self.cells: tuple[Cell, ...] = tuple(env.cell(c) for c in range(env.n_cells))
+        self.start, self.target, self.n_cells = env.start_index, env.target_index, env.n_cells
+        self._lists: dict[int, tuple[np.ndarray, list[float]]] = {}
+
+    def as_list(self, table: np.ndarray) -> list[float]:
+        """A per-cell table as a list (remembered by identity: the tables live in ``CellTables``)."""
+        found = self._lists.get(id(table))
+        if found is None or found[0] is not table:
+            if len(self._lists) > 16:  # an observer that builds a new table on every call
+                self._lists.clear()
+            found = (table, np.asarray(table, dtype=np.float64).tolist())
+            self._lists[id(table)] = found
+        return found[1]
+
+
+@lru_cache(maxsize=256)
+def _env_model(env: Environment) -> _EnvModel:
+    return _EnvModel(env)
+
+
+class _Rule:
+    """One learner's parameters as Python scalars (``LearningParameters`` is immutable)."""
+
+    __slots__ = ("alpha", "beta", "explore_at", "gamma", "max_steps", "potential", "r_goal", "r_revisit",
+                 "r_step", "shaping")  # fmt: skip
+
+    def __init__(self, params: LearningParameters) -> None:
+        self.alpha, self.gamma, self.beta = float(params.alpha), float(params.gamma), float(params.beta)
+        self.r_goal, self.r_step = float(params.reward_goal), float(params.reward_step)
+        self.r_revisit, self.max_steps = float(params.reward_revisit), params.max_steps
+        self.shaping: str = params.shaping
+        self.potential = params.shaping == Shaping.POTENTIAL
+        self.explore_at = int(explore_threshold(params.epsilon))
+
+
+@lru_cache(maxsize=256)
+def _rule_of(params: LearningParameters) -> _Rule:
+    return _Rule(params)
+
+
+class _Source(NamedTuple):
+    """Where a model observer's O-hat comes from on the scalar path."""
+
+    table: list[float] | None
+    """O-hat per local cell s'; None for the prefix legibility (Q-OBS-L)."""
+
+
+def _scalar_source(observer: Observer, model: _EnvModel) -> _Source | None:
+    """The observer's O-hat as a list or the prefix legibility; None when only its own
+    ``feedback(prefixes)`` can say it (a custom observer: the numpy path asks it)."""
+    feedback = type(observer).feedback
+    if isinstance(observer, LegibilityObserver) and feedback is LegibilityObserver.feedback:
+        return _Source(None)
+    if feedback is not Observer.feedback:
+        return None
+    table = observer.cell_table(model.tables)
+    if table is None or np.shape(table) != (model.n_cells,):
+        return None
+    return _Source(model.as_list(table))
+
+
 class StepLearner:
     """One run of one-step epsilon-greedy Q-learning with a shaped reward."""
 
@@ -154,7 +278,8 @@ class StepLearner:
         params: LearningParameters | None = None,
         q: np.ndarray | None = None,
     ) -> None:
-        """A learner at the start of its first episode; ``q`` replaces the initial Q-table."""
+        """A learner at the start of its first episode; ``q`` replaces the initial Q-table
+        (kept as it is when it is C-contiguous float64 of shape (cells, 4), else copied so)."""
         if episodes < 1:
             raise ValueError("episodes: must be at least 1")
         self.env = env
@@ -173,21 +298,55 @@ class StepLearner:
         self.q = q
         self.episode = 0
         self.steps_trained = 0
-        self._key = stream_key(self.seed, self.run)
+        self._key = int(stream_key(self.seed, self.run))
+        self._head: tuple[Any, ...] | None = None  # the state's JSON head, and what it was made of
         self._start_episode()
+
+    # ------------------------------------------------------------ attributes
+    @property
+    def env(self) -> Environment:
+        return self._model.env
+
+    @env.setter
+    def env(self, env: Environment) -> None:
+        self._model = _env_model(env)
+
+    @property
+    def params(self) -> LearningParameters:
+        return self._params
+
+    @params.setter
+    def params(self, params: LearningParameters) -> None:
+        self._params, self._rule = params, _rule_of(params)
+
+    @property
+    def q(self) -> np.ndarray:
+        """The Q-table ``[cells, 4]``; the scalar steps read and write it through a flat memoryview."""
+        return self._q
+
+    @q.setter
+    def q(self, q: np.ndarray) -> None:
+        table = np.ascontiguousarray(q, dtype=np.float64)
+        if table.shape != (self._model.n_cells, N_ACTIONS):
+            raise ValueError(f"q: shape {table.shape}, expected ({self._model.n_cells}, {N_ACTIONS})")
+        self._q, self._qv = table, table.data.cast("B").cast("d")
 
     # ----------------------------------------------------------------- state
     def _start_episode(self) -> None:
-        start = self.env.start_index
+        start = self._model.start
         self.trajectory: list[int] = [start]
         self._visited = {start}
-        self._p_sum = float(self._tables.p_target[start])
+        self._p_sum = self._model.p_target[start]
         self._kp_sum = 0.0
+        self._clear_pending()
+
+    def _clear_pending(self) -> None:
+        self._action = self._next = -1  # the proposed step, -1 when none is
         self._pending: Snippet | None = None
 
     @property
     def _tables(self) -> CellTables:
-        return cell_tables(self.env)
+        return self._model.tables
 
     @property
     def step(self) -> int:
@@ -203,48 +362,57 @@ class StepLearner:
         return self.episode >= self.episodes
 
     # -------------------------------------------------------------- stepping
+    def _choose(self) -> int:
+        """Draw the next transition (the rule's tie-break when greedy); the cell it leads to."""
+        pos = self.trajectory[-1]
+        bits = step_bits_one(self._key, self.episode, step=len(self.trajectory) - 1)
+        explore, random_action = explore_and_action_one(bits, self._rule.explore_at)
+        action = random_action if explore else first_argmax_one(self._qv, pos)
+        self._action, self._next = action, self._model.transitions[pos * N_ACTIONS + action]
+        return self._next
+
     def propose(self) -> Snippet | None:
         """The next transition, as the snippet that needs feedback; None when done.
 
         Idempotent: calling it again before ``feedback`` returns the same snippet.
         """
-        if self.done:
+        if self.episode >= self.episodes:
             return None
         if self._pending is None:
-            bits = step_bits(self._key, self.episode, self.step)
-            explore, random_action = explore_and_action(bits, explore_threshold(self.params.epsilon))
-            greedy = int(first_argmax(self.q[self.position][None, :])[0])  # the rule's tie-break
-            action = int(random_action) if explore else greedy
-            nxt = int(self.env.transitions[self.position, action])
+            nxt = self._next if self._next >= 0 else self._choose()
             self._pending = Snippet(
-                episode=self.episode,
-                steps=self.step + 1,
-                action=action,
-                indices=(*self.trajectory, nxt),
-                env=self.env,
-            )
+                episode=self.episode, steps=len(self.trajectory), action=self._action,
+                indices=(*self.trajectory, nxt), env=self._model.env,
+            )  # fmt: skip
         return self._pending
+
+    def _o_hat(self, source: _Source, nxt: int) -> float:
+        """O-hat of the pending step into ``nxt`` from a scalar source."""
+        if source.table is not None:
+            return source.table[nxt]
+        k = len(self.trajectory)
+        p_sum, kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._model.p_target[nxt])
+        return prefix_legibility_one(k, p_sum=p_sum, kp_sum=kp_sum)
 
     def model_feedback(self, observer: Observer) -> float:
         """What a simulated observer says of the pending snippet."""
-        if self.propose() is None:
+        if self.episode >= self.episodes:
             raise RuntimeError("the learner has finished all its episodes")
-        assert self._pending is not None
-        nxt = self._pending.indices[-1]
-        k = self.step + 1
-        p_sum, kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._tables.p_target[nxt])
+        nxt = self._next if self._next >= 0 else self._choose()
+        source = _scalar_source(observer, self._model)
+        if source is not None:
+            return self._o_hat(source, nxt)
+        k = len(self.trajectory)
+        p_sum, kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._model.p_target[nxt])
         prefixes = Prefixes(
-            tables=self._tables,
-            cell=np.array([nxt]),
-            steps=np.array([k]),
-            p_sum=np.array([p_sum]),
-            kp_sum=np.array([kp_sum]),
-        )
+            tables=self._model.tables, cell=np.array([nxt]), steps=np.array([k]),
+            p_sum=np.array([p_sum]), kp_sum=np.array([kp_sum]),
+        )  # fmt: skip
         return float(observer.feedback(prefixes)[0])
 
     def state_feedback(self, observer: Observer) -> float:
         """What a state-based observer says of the cell the learner is in (potential shaping's Phi / beta)."""
-        return float(state_value_table(observer, self._tables)[self.position])
+        return float(state_value_table(observer, self._model.tables)[self.trajectory[-1]])
 
     def feedback(self, o_hat: float, *, o_hat_here: float | None = None) -> StepOutcome:
         """Apply the shaped Q-update for the pending step and advance.
@@ -252,67 +420,103 @@ class StepLearner:
         Potential shaping also needs ``o_hat_here``, the observer's value of the
         cell the step leaves (``state_feedback``).
         """
-        if self.propose() is None:
+        if self.episode >= self.episodes:
             raise RuntimeError("the learner has finished all its episodes")
-        assert self._pending is not None
-        action, nxt = self._pending.action, self._pending.indices[-1]
-        params, pos = self.params, self.position
-        terminated = nxt == self.env.target_index
-        if params.shaping == Shaping.POTENTIAL and o_hat_here is None:
+        if self._rule.potential and o_hat_here is None:
             raise ValueError("o_hat_here: potential shaping needs the observer's value of the current cell")
-        reward = float(
-            step_reward(terminated, nxt in self._visited, r_goal=params.reward_goal,
-                        r_step=params.reward_step, r_revisit=params.reward_revisit)
-        )  # fmt: skip
-        shaped = float(
-            shaped_reward(
-                params.shaping, reward, o_hat=float(o_hat), beta=params.beta, gamma=params.gamma,
-                o_hat_here=0.0 if o_hat_here is None else float(o_hat_here), terminated=terminated,
-            )
-        )  # fmt: skip
-        # The step learner is a batch of one of the same rule as the lockstep engine.
-        q_update(self.q, np.array([pos]), actions=np.array([action]), next_rows=np.array([nxt]),
-                 shaped=shaped, terminated=terminated, alpha=params.alpha, gamma=params.gamma)  # fmt: skip
-        k = self.step + 1
-        self._p_sum, self._kp_sum = running_sums(
-            self._p_sum, self._kp_sum, steps=k, p=float(self._tables.p_target[nxt])
+        o_hat = float(o_hat)
+        reward, terminated, truncated, episode = self._update(
+            o_hat, 0.0 if o_hat_here is None else float(o_hat_here)
         )
-        self.trajectory.append(nxt)
+        return StepOutcome(reward=reward, o_hat=o_hat, terminated=terminated, truncated=truncated, episode=episode)
+
+    def _update(self, o_hat: float, o_hat_here: float) -> tuple[float, bool, bool, int]:
+        """The shaped Q-update of the pending step (drawn now if it is not yet), and the move:
+        (reward, terminated, truncated, the step's episode)."""
+        nxt = self._next if self._next >= 0 else self._choose()
+        rule, trajectory = self._rule, self.trajectory
+        pos, k = trajectory[-1], len(trajectory)
+        terminated = nxt == self._model.target
+        reward = step_reward_one(terminated, nxt in self._visited, r_goal=rule.r_goal, r_step=rule.r_step,
+                                 r_revisit=rule.r_revisit)  # fmt: skip
+        shaped = shaped_reward_one(rule.shaping, reward, o_hat=o_hat, beta=rule.beta, gamma=rule.gamma,
+                                   o_hat_here=o_hat_here, terminated=terminated)  # fmt: skip
+        q_update_one(self._qv, pos, action=self._action, next_row=nxt, shaped=shaped, terminated=terminated,
+                     alpha=rule.alpha, gamma=rule.gamma)  # fmt: skip
+        self._p_sum, self._kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._model.p_target[nxt])
+        trajectory.append(nxt)
         self._visited.add(nxt)
+        self._action = self._next = -1
         self._pending = None
         self.steps_trained += 1
         episode = self.episode
-        truncated = not terminated and k >= params.max_steps
+        truncated = not terminated and k >= rule.max_steps
         if terminated or truncated:
             self.episode += 1
             self._start_episode()
-        return StepOutcome(
-            reward=reward, o_hat=float(o_hat), terminated=terminated, truncated=truncated, episode=episode
-        )
+        return reward, terminated, truncated, episode
 
     def train(self, observer: Observer) -> None:
         """Run to the end with a simulated observer."""
-        potential = self.params.shaping == Shaping.POTENTIAL
-        while not self.done:
-            here = self.state_feedback(observer) if potential else None
-            self.feedback(self.model_feedback(observer), o_hat_here=here)
+        self._advance(observer, stop=None, max_steps=None, records=None)
+
+    def advance_with_model(
+        self,
+        observer: Observer,
+        *,
+        stop: Callable[[Snippet], bool] | None = None,
+        max_steps: int | None = None,
+    ) -> list[StepRecord]:
+        """Steps a model observer answers, until ``stop(snippet)`` is true of the proposed step
+        (it stays pending, for people), the learner is done, or ``max_steps`` steps are taken.
+
+        The same bits as ``propose``, ``model_feedback`` (and ``state_feedback`` under potential
+        shaping) and ``feedback`` step after step; one record per step taken, and on an
+        episode's last step how it ended, its trajectory and the greedy rollout right after.
+        """
+        records: list[StepRecord] = []
+        self._advance(observer, stop=stop, max_steps=max_steps, records=records)
+        return records
+
+    def _advance(
+        self, observer: Observer, *, stop: Callable[[Snippet], bool] | None, max_steps: int | None,
+        records: list[StepRecord] | None,
+    ) -> None:  # fmt: skip
+        # potential shaping refuses Q-OBS-L here, before any step, as state_feedback does
+        here = self._model.as_list(state_value_table(observer, self._model.tables)) if self._rule.potential else None
+        source = _scalar_source(observer, self._model)
+        taken = 0
+        while self.episode < self.episodes and (max_steps is None or taken < max_steps):
+            nxt = self._next if self._next >= 0 else self._choose()
+            if stop is not None:
+                snippet = self.propose()
+                assert snippet is not None  # not done
+                if stop(snippet):
+                    return
+            o_hat = self._o_hat(source, nxt) if source is not None else self.model_feedback(observer)
+            trajectory, seq = self.trajectory, self.steps_trained
+            _, terminated, truncated, episode = self._update(o_hat, 0.0 if here is None else here[trajectory[-1]])
+            taken += 1
+            if records is not None:
+                end = None
+                if terminated or truncated:
+                    end = EpisodeEnd(terminated, truncated, tuple(trajectory), self.greedy())
+                records.append(StepRecord(seq, episode, len(trajectory) - 1, o_hat, end))
 
     # ------------------------------------------------------------ evaluation
     def greedy(self) -> GreedyRollout:
-        """The greedy trajectory from the start (at most rows x cols steps) and its legibility."""
-        paths, reached = greedy_rollouts(
-            self._tables,
-            self.q[None],
-            env_index=np.array([0]),
-            start=np.array([self.env.start_index]),
-            target=np.array([self.env.target_index]),
-            max_len=np.array([self.env.n_cells]),
-        )
-        ok = bool(reached[0])
+        """The greedy trajectory from the start (at most rows x cols steps) and its legibility.
+
+        The same path as ``greedy_rollouts`` of a batch of one: the greedy policy is a function
+        of the cell, so once a cell comes back the rest of the path repeats that cycle.
+        """
+        model = self._model
+        path = _greedy_path(self._qv, model)
+        reached = path[-1] == model.target
         return GreedyRollout(
-            cells=[self.env.cell(c) for c in paths[0]],
-            reached=ok,
-            legibility=rollout_legibility(self._tables, 0, cells=paths[0]) if ok else None,
+            cells=[model.cells[c] for c in path],
+            reached=reached,
+            legibility=rollout_legibility(model.tables, 0, cells=np.array(path)) if reached else None,
         )
 
     # --------------------------------------------------------- serialisation
@@ -325,52 +529,147 @@ class StepLearner:
             "run": self.run,
             "episodes": self.episodes,
             "params": self.params.to_dict(),
-            "q": base64.b64encode(self.q.astype("<f8").tobytes()).decode("ascii"),
+            "q": _encode_q(self._q),
             "episode": self.episode,
             "steps_trained": self.steps_trained,
-            "trajectory": self.trajectory,
-            "pending": [self._pending.action, self._pending.indices[-1]] if self._pending else None,
+            "trajectory": list(self.trajectory),
+            "pending": [self._action, self._next] if self._next >= 0 else None,
         }
 
     def to_json(self) -> str:
-        return json.dumps(self.to_state(), separators=(",", ":"))
+        """``json.dumps(to_state(), separators=(",", ":"))``, character for character, from a
+        cached head (version, env, seed, run, episodes, params: fixed for a run)."""
+        pending = f"[{self._action},{self._next}]" if self._next >= 0 else "null"
+        return (
+            f'{self._state_head()},"q":"{_encode_q(self._q)}","episode":{self.episode},'
+            f'"steps_trained":{self.steps_trained},"trajectory":[{",".join(map(str, self.trajectory))}],'
+            f'"pending":{pending}}}'
+        )
+
+    def _state_head(self) -> str:
+        made_of = (self.env, self.params, self.seed, self.run, self.episodes)
+        head = self._head
+        if head is None or any(a is not b for a, b in zip(head[1:], made_of, strict=True)):
+            head = (_canonical_head(*made_of), *made_of)
+            self._head = head
+        text: str = head[0]
+        return text
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> StepLearner:
         if state.get("version") != STATE_VERSION:
             raise ValueError(f"unsupported learner state version {state.get('version')!r}")
         env = cached_environment(state["env"])
-        q = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8").astype(np.float64)
         learner = cls(
             env,
             seed=state["seed"],
             run=state["run"],
             episodes=state["episodes"],
             params=LearningParameters.from_dict(state["params"]),
-            q=q.reshape(env.n_cells, N_ACTIONS).copy(),
+            q=_decode_q(state["q"], env=env),
         )
-        learner.episode = int(state["episode"])
-        learner.steps_trained = int(state["steps_trained"])
-        learner._start_episode()
-        # Replaying the visited cells re-derives the running sums with the
-        # same additions in the same order, hence the same bits.
-        for k, cell in enumerate(state["trajectory"][1:], start=1):
-            learner._p_sum, learner._kp_sum = running_sums(
-                learner._p_sum, learner._kp_sum, steps=k, p=float(learner._tables.p_target[cell])
-            )
-            learner.trajectory.append(int(cell))
-            learner._visited.add(int(cell))
+        learner._resume(state)
+        return learner
+
+    def _resume(self, state: dict[str, Any]) -> None:
+        """Continue mid-run: the episode counters, the current episode's cells and the pending step."""
+        self.episode = int(state["episode"])
+        self.steps_trained = int(state["steps_trained"])
+        model = self._model
+        # The first cell is always the start; the others are replayed, re-deriving the running
+        # sums with the same additions in the same order (observers.running_sums), hence the same bits.
+        trajectory = [model.start, *(int(c) for c in state["trajectory"][1:])]
+        p_target, p_sum, kp_sum = model.p_target, model.p_target[model.start], 0.0
+        for k in range(1, len(trajectory)):
+            p = p_target[trajectory[k]]
+            p_sum, kp_sum = p_sum + p, kp_sum + k * p
+        self.trajectory, self._visited, self._p_sum, self._kp_sum = trajectory, set(trajectory), p_sum, kp_sum
+        self._clear_pending()
         pending = state.get("pending")
         if pending:
-            learner._pending = Snippet(
-                episode=learner.episode,
-                steps=learner.step + 1,
-                action=int(pending[0]),
-                indices=(*learner.trajectory, int(pending[1])),
-                env=env,
-            )
-        return learner
+            self._action, self._next = int(pending[0]), int(pending[1])
 
     @classmethod
     def from_json(cls, text: str | bytes) -> StepLearner:
-        return cls.from_state(json.loads(text))
+        """``from_state(json.loads(text))``; a state whose head (everything before the Q-table)
+        was read before skips parsing and validating that head again."""
+        if isinstance(text, bytes | bytearray):
+            try:
+                text = text.decode("utf-8")
+            except UnicodeDecodeError:
+                return cls.from_state(json.loads(text))
+        cut = text.find(',"q":"')
+        known = _HEADS.get(text[:cut]) if cut > 0 else None
+        if known is not None:
+            tail = json.loads("{" + text[cut + 1 :])
+            if tail.keys() <= _TAIL_KEYS:
+                env, params, seed, run, episodes = known[1:]
+                learner = cls(env, seed=seed, run=run, episodes=episodes, params=params,
+                              q=_decode_q(tail["q"], env=env))  # fmt: skip
+                learner._resume(tail)
+                learner._head = known if known[0] is not None else None
+                return learner
+        state = json.loads(text)
+        learner = cls.from_state(state)
+        if cut > 0:
+            _remember_head(text[:cut], state=state, learner=learner)
+        return learner
+
+
+def _greedy_path(q: FloatTable, model: _EnvModel) -> list[int]:
+    """Local cells of the greedy rollout from the start: to the target or ``n_cells`` steps."""
+    transitions, target, limit = model.transitions, model.target, model.n_cells
+    pos = model.start
+    path, seen = [pos], {pos: 0}
+    while pos != target and len(path) <= limit:
+        pos = transitions[pos * N_ACTIONS + first_argmax_one(q, pos)]
+        if pos in seen:  # never the target: the path goes round this cycle to the last step
+            path.extend(islice(cycle(path[seen[pos] :]), limit + 1 - len(path)))
+            break
+        seen[pos] = len(path)
+        path.append(pos)
+    return path
+
+
+def _encode_q(q: np.ndarray) -> str:
+    return base64.b64encode(q.astype("<f8").tobytes()).decode("ascii")
+
+
+def _decode_q(text: str, *, env: Environment) -> np.ndarray:
+    q = np.frombuffer(binascii.a2b_base64(text), dtype="<f8").astype(np.float64)
+    return q.reshape(env.n_cells, N_ACTIONS)
+
+
+@lru_cache(maxsize=1024)
+def _canonical_head(env: Environment, params: LearningParameters, seed: int, run: int, episodes: int) -> str:
+    """The JSON of a state up to (not including) its ``,"q":`` - to_state's first six keys."""
+    head = {"version": STATE_VERSION, "env": env.to_dict(), "seed": seed, "run": run, "episodes": episodes,
+            "params": params.to_dict()}  # fmt: skip
+    return json.dumps(head, separators=(",", ":"))[:-1]
+
+
+#: The keys after the head, as to_state writes them ("pending" may be missing in older states).
+_TAIL_KEYS = frozenset({"q", "episode", "steps_trained", "trajectory", "pending"})
+#: The state heads read so far: the text before ``,"q":"`` -> (the canonical head if the text is
+#: it, else None; env, params, seed, run, episodes). A server restores the same runs step after step.
+_HEADS: dict[str, tuple[Any, ...]] = {}
+_HEADS_MAX = 4096
+_HEADS_LOCK = threading.Lock()
+
+
+def _remember_head(text: str, *, state: dict[str, Any], learner: StepLearner) -> None:
+    """Remember a head that ``from_state`` read, if the text before ``,"q":"`` is exactly those
+    six keys (then it is the head of any state that starts with it, whatever follows)."""
+    try:
+        head = json.loads(text + "}")
+    except ValueError:
+        return
+    six = ("version", "env", "seed", "run", "episodes", "params")
+    if not isinstance(head, dict) or list(head) != list(six) or any(head[k] != state[k] for k in six):
+        return
+    made_of = (learner.env, learner.params, learner.seed, learner.run, learner.episodes)
+    canonical = _canonical_head(*made_of)
+    with _HEADS_LOCK:
+        if len(_HEADS) >= _HEADS_MAX:
+            _HEADS.pop(next(iter(_HEADS)))
+        _HEADS[text] = (canonical if text == canonical else None, *made_of)

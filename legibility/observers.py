@@ -164,6 +164,13 @@ class LegibilityObserver(Observer):
         return prefix_legibility(prefixes.steps, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
 
 
+def prefix_legibility_one(steps: int, *, p_sum: float, kp_sum: float) -> float:
+    """``inference.prefix_legibility`` of one prefix, on Python floats (the single learner's
+    Q-OBS-L; ``tests/core/test_rule.py`` holds it to the array form bit for bit)."""
+    k = float(steps)
+    return (k * p_sum - kp_sum) / (k * (k + 1.0) / 2.0)
+
+
 #: The paper's algorithms: Q-learning with each model observer (the order of its figures).
 ALGORITHMS: tuple[ObserverName, ...] = (
     ObserverName.Q_L, ObserverName.Q_OBS_D, ObserverName.Q_OBS_P, ObserverName.Q_OBS_L

@@ -5,7 +5,9 @@ consume identical random numbers, and that a learner restored from storage
 continue exactly. A counter-based generator gives both for free: the bits for
 a step are ``mix64(key(seed, run) + counter(episode, step) * GOLDEN)``, the
 SplitMix64 output at that counter, so nothing but (episode, step) has to be
-saved, and thousands of sessions draw in one vectorised numpy expression.
+saved, and thousands of sessions draw in one vectorised numpy expression
+(a single learner draws with the Python-int twins ``*_one``, held to them bit
+for bit by ``tests/core/test_rule.py``).
 
 The per-run key and the initial Q-table come from ``numpy.random.SeedSequence``
 with ``spawn_key=(run, purpose)``, so runs are independent streams.
@@ -54,6 +56,17 @@ def step_bits(key: npt.ArrayLike, episode: npt.ArrayLike, step: npt.ArrayLike) -
     return bits
 
 
+_MASK = (1 << 64) - 1
+
+
+def step_bits_one(key: int, episode: int, *, step: int) -> int:
+    """:func:`step_bits` of one (key, episode, step), on Python ints (arithmetic modulo 2^64)."""
+    z = (key + (((episode << 32) | step) & _MASK) * 0x9E3779B97F4A7C15) & _MASK
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK
+    return z ^ (z >> 31)
+
+
 def explore_threshold(epsilon: float | np.ndarray) -> np.ndarray:
     """The integer form of epsilon for :func:`explore_and_action`."""
     return np.ceil(np.asarray(epsilon, dtype=np.float64) * 2.0**53).astype(np.uint64)
@@ -67,3 +80,8 @@ def explore_and_action(bits: np.ndarray, threshold: np.ndarray) -> tuple[np.ndar
     The lowest two bits give the random action.
     """
     return (bits >> _S11) < threshold, (bits & np.uint64(3)).astype(np.int64)
+
+
+def explore_and_action_one(bits: int, threshold: int) -> tuple[bool, int]:
+    """:func:`explore_and_action` of one step's bits (Python ints; ``threshold`` as an int)."""
+    return (bits >> 11) < threshold, bits & 3

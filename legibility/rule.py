@@ -1,16 +1,19 @@
 """The learning rule, one definition for every learner (DESIGN section 3).
 
-The step learner (:class:`legibility.learner.StepLearner`, a batch of one)
-and the numpy lockstep engine (``legibility.engines.lockstep``) evaluate these
-very expressions, on Python floats or numpy arrays alike, so they agree bit
-for bit. The compiled loop (``legibility/engines/_kernel.c``) cannot call
-Python: it repeats them expression for expression, and
-``tests/test_learner.py`` holds it to these functions bit for bit.
+The numpy lockstep engine (``legibility.engines.lockstep``) evaluates the
+array forms below. A single learner (:class:`legibility.learner.StepLearner`)
+takes one step at a time, where numpy's per-call cost is most of the work, so
+each array form has a twin on Python floats right below it (``*_one``): the
+same expressions in the same order, IEEE double either way, and
+``tests/core/test_rule.py`` holds each twin to its array form bit for bit (NaN
+and signed zeros included). The compiled loop (``legibility/engines/_kernel.c``)
+cannot call Python: it repeats them expression for expression, and
+``tests/core/test_learner.py`` holds it to these functions bit for bit.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -18,9 +21,22 @@ from legibility.environment import N_ACTIONS
 from legibility.parameters import SHAPINGS, Shaping
 
 
+class FloatTable(Protocol):
+    """A flat table of floats read and written by index: a list, or a memoryview of a Q-table."""
+
+    def __getitem__(self, index: int, /) -> float: ...
+
+    def __setitem__(self, index: int, value: float, /) -> None: ...
+
+
 def step_reward(terminated: Any, revisit: Any, *, r_goal: Any, r_step: Any, r_revisit: Any) -> Any:
     """The environment's reward r: r_g on the target, r_p2 on an already visited cell, r_p otherwise."""
     return np.where(terminated, r_goal, np.where(revisit, r_revisit, r_step))
+
+
+def step_reward_one(terminated: bool, revisit: bool, *, r_goal: float, r_step: float, r_revisit: float) -> float:
+    """:func:`step_reward` of one step, on Python floats."""
+    return r_goal if terminated else (r_revisit if revisit else r_step)
 
 
 def shaped_reward(
@@ -49,6 +65,33 @@ def shaped_reward(
     raise ValueError(f"shaping: unknown {shaping!r}; choose from {', '.join(SHAPINGS)}")
 
 
+def shaped_reward_one(
+    shaping: str,
+    reward: float,
+    *,
+    o_hat: float,
+    beta: float,
+    gamma: float,
+    o_hat_here: float = 0.0,
+    terminated: bool = False,
+) -> float:
+    """:func:`shaped_reward` of one step, on Python floats."""
+    if shaping == Shaping.PAPER:
+        return reward + beta * o_hat
+    if shaping == Shaping.COST:
+        return reward - beta * (1.0 - o_hat)
+    if shaping == Shaping.POTENTIAL:
+        phi_next = 0.0 if terminated else beta * o_hat
+        return reward + (gamma * phi_next - beta * o_hat_here)
+    raise ValueError(f"shaping: unknown {shaping!r}; choose from {', '.join(SHAPINGS)}")
+
+
+def maximum_one(a: float, b: float) -> float:
+    """``np.maximum`` of two floats: NaN if either is NaN, else the larger, ``b`` on a tie
+    (so ``maximum_one(0.0, -0.0)`` is -0.0, as numpy gives)."""
+    return a if a > b or a != a else b
+
+
 def row_max(values: np.ndarray) -> np.ndarray:
     """Maximum of each row of an ``[n, 4]`` array (exact, like ``max(axis=1)``).
 
@@ -69,6 +112,16 @@ def first_argmax(values: np.ndarray) -> np.ndarray:
     low = np.where(c[1] > c[0], 1, 0)
     high = np.where(c[3] > c[2], 3, 2)
     return np.where(np.maximum(c[2], c[3]) > np.maximum(c[0], c[1]), high, low)
+
+
+def first_argmax_one(q: FloatTable, row: int) -> int:
+    """:func:`first_argmax` of row ``row`` of a flat ``[rows * 4]`` table (e.g. a memoryview of Q)."""
+    base = row * N_ACTIONS
+    c0, c1, c2, c3 = q[base], q[base + 1], q[base + 2], q[base + 3]
+    low = 1 if c1 > c0 else 0
+    high = 3 if c3 > c2 else 2
+    # maximum_one(c2, c3) > maximum_one(c0, c1), written out: a call costs more than the step
+    return high if (c2 if c2 > c3 or c2 != c2 else c3) > (c0 if c0 > c1 or c0 != c0 else c1) else low
 
 
 def q_update(
@@ -96,3 +149,27 @@ def q_update(
     flat = rows * N_ACTIONS + actions
     old = np.take(flat_q, flat)
     flat_q[flat] = old + alpha * (target - old)
+
+
+def q_update_one(
+    q: FloatTable,
+    row: int,
+    *,
+    action: int,
+    next_row: int,
+    shaped: float,
+    terminated: bool,
+    alpha: float,
+    gamma: float,
+) -> None:
+    """:func:`q_update` of one step, in place on a flat ``[rows * 4]`` table (a memoryview of Q)."""
+    base = next_row * N_ACTIONS
+    c0, c1, c2, c3 = q[base], q[base + 1], q[base + 2], q[base + 3]
+    # maximum_one(maximum_one(c0, c1), maximum_one(c2, c3)) (row_max), written out
+    low = c0 if c0 > c1 or c0 != c0 else c1
+    high = c2 if c2 > c3 or c2 != c2 else c3
+    next_max = low if low > high or low != low else high
+    target = shaped if terminated else shaped + gamma * next_max
+    flat = row * N_ACTIONS + action
+    old = q[flat]
+    q[flat] = old + alpha * (target - old)
