@@ -1,0 +1,384 @@
+"""The single learner on Python scalars against main's step-by-step learner (``main_learner``,
+main 7bec31c's legibility/learner.py verbatim): the same snippets, O-hats, outcomes, Q-table bits,
+greedy rollouts and state text, over whole runs, through JSON round trips at random points, and
+through ``advance_with_model`` driven the way the server's participant loop drives a run."""
+
+from __future__ import annotations
+
+import json
+import struct
+from collections.abc import Callable
+from typing import Any
+
+import main_learner
+import numpy as np
+import pytest
+
+from legibility.environment import PRESETS, Environment
+from legibility.learner import EpisodeEnd, Snippet, StepLearner, StepRecord
+from legibility.observers import ALGORITHMS, Observer, Prefixes, ProbabilityObserver, make_observer
+from legibility.parameters import SHAPINGS, LearningParameters
+from legibility.planning import is_readable_prefix
+
+WALLED = Environment.from_dict(
+    {
+        "name": "walled",
+        "rows": 5,
+        "cols": 6,
+        "start": [4, 0],
+        "goals": [[0, 5], [0, 0], [2, 3]],
+        "walls": [[2, 1], [2, 2], [3, 4]],
+        "prior": [1, 2, 1],
+    }
+)
+ENVS = {"env1": PRESETS["env1"], "env2": PRESETS["env2"], "env3": PRESETS["env3"], "walled": WALLED}
+#: Every algorithm with every shaped reward it takes (Q-OBS-L's O-hat is not a function of the cell).
+ALGORITHM_SHAPINGS = [
+    (algorithm, shaping)
+    for shaping in SHAPINGS
+    for algorithm in ALGORITHMS
+    if not (shaping == "potential" and algorithm == "Q-OBS-L")
+]
+Learner = StepLearner | main_learner.StepLearner
+
+
+def bits(x: float | None) -> bytes | None:
+    return None if x is None else struct.pack("<d", x)
+
+
+def rollout(learner: Learner) -> tuple[Any, ...]:
+    g = learner.greedy()
+    return g.cells, g.reached, bits(g.legibility)
+
+
+def snippet_of(learner: Learner) -> tuple[Any, ...]:
+    s = learner.propose()
+    assert s is not None
+    return s.episode, s.steps, s.action, s.indices, s.cells
+
+
+def counters(learner: Learner) -> tuple[Any, ...]:
+    return (learner.episode, learner.step, learner.steps_trained, learner.position, list(learner.trajectory),
+            learner.done, learner.q.tobytes())  # fmt: skip
+
+
+def params_for(env_name: str, shaping: str) -> LearningParameters:
+    # short episodes on the walled grid, so that truncation happens too
+    return LearningParameters(shaping=shaping, max_steps=25 if env_name == "walled" else 1000)
+
+
+def same_state(fast: StepLearner, oracle: main_learner.StepLearner) -> None:
+    assert fast.to_json() == oracle.to_json()
+    assert fast.to_state() == oracle.to_state()
+    assert counters(fast) == counters(oracle)
+
+
+def round_trip(
+    fast: StepLearner, oracle: main_learner.StepLearner, rng: np.random.Generator
+) -> tuple[StepLearner, main_learner.StepLearner]:
+    """Restore one or both from the other's text (main's text read by the new code, and back)."""
+    same_state(fast, oracle)
+    way = int(rng.integers(3))
+    if way == 0:
+        return StepLearner.from_json(fast.to_json()), oracle
+    if way == 1:
+        return StepLearner.from_json(oracle.to_json().encode()), oracle
+    return fast, main_learner.StepLearner.from_json(fast.to_json())
+
+
+def one_step(fast: StepLearner, oracle: main_learner.StepLearner, observer: Observer, rng: np.random.Generator) -> None:
+    """propose (or not: feedback draws the step itself), model_feedback, feedback, on both."""
+    if rng.random() < 0.8:
+        assert snippet_of(fast) == snippet_of(oracle)
+    o_hat = fast.model_feedback(observer)
+    assert bits(o_hat) == bits(oracle.model_feedback(observer))
+    here = None
+    if fast.params.shaping == "potential":
+        here = fast.state_feedback(observer)
+        assert bits(here) == bits(oracle.state_feedback(observer))
+    a, b = fast.feedback(o_hat, o_hat_here=here), oracle.feedback(o_hat, o_hat_here=here)
+    assert (a.reward, a.o_hat, a.terminated, a.truncated, a.episode) == (
+        b.reward, b.o_hat, b.terminated, b.truncated, b.episode)  # fmt: skip
+    if a.terminated or a.truncated:
+        assert rollout(fast) == rollout(oracle)
+
+
+@pytest.mark.parametrize("env_name", list(ENVS))
+@pytest.mark.parametrize(("algorithm", "shaping"), ALGORITHM_SHAPINGS)
+def test_whole_runs_step_by_step_equal_mains_learner_through_random_round_trips(env_name, algorithm, shaping):
+    env, observer = ENVS[env_name], make_observer(algorithm)
+    params = params_for(env_name, shaping)
+    rng = np.random.default_rng(abs(hash((env_name, algorithm, shaping))) % 2**32)
+    fast = StepLearner(env, seed=3, run=2, episodes=10, params=params)
+    oracle = main_learner.StepLearner(env, seed=3, run=2, episodes=10, params=params)
+    trips = 0
+    while not oracle.done:
+        one_step(fast, oracle, observer, rng)
+        if rng.random() < 0.05:
+            fast, oracle = round_trip(fast, oracle, rng)
+            trips += 1
+    assert trips > 3 and fast.done and fast.propose() is None
+    same_state(fast, oracle)
+    assert rollout(fast) == rollout(oracle)
+
+
+def test_a_pending_step_survives_the_round_trip_both_ways():
+    fast = StepLearner(PRESETS["env1"], seed=0, run=4, episodes=3)
+    oracle = main_learner.StepLearner(PRESETS["env1"], seed=0, run=4, episodes=3)
+    observer = make_observer("Q-OBS-L")
+    for _ in range(30):
+        fast.feedback(fast.model_feedback(observer))
+        oracle.feedback(oracle.model_feedback(observer))
+    assert snippet_of(fast) == snippet_of(oracle)  # now pending on both
+    text = oracle.to_json()
+    assert json.loads(text)["pending"] is not None and fast.to_json() == text
+    restored = StepLearner.from_json(text)
+    assert restored.propose() == fast.propose() and restored.to_json() == text
+    assert bits(restored.model_feedback(observer)) == bits(oracle.model_feedback(observer))
+
+
+# ------------------------------------------------------------ the server's loops
+def person(snippet: Snippet) -> float:
+    """A deterministic stand-in for people's answer to a snippet."""
+    return (sum(snippet.indices) * 7919 + snippet.steps) % 11 / 10.0
+
+
+def end_of(learner: Learner, terminated: bool, truncated: bool, trajectory: tuple[int, ...]) -> tuple[Any, ...]:
+    return terminated, truncated, trajectory, rollout(learner)
+
+
+def record_row(record: StepRecord) -> tuple[Any, ...]:
+    end = record.end
+    end_row = None if end is None else (end.terminated, end.truncated, end.trajectory,
+                                        (end.greedy.cells, end.greedy.reached, bits(end.greedy.legibility)))  # fmt: skip
+    return record.seq, record.episode, record.step, bits(record.o_hat), "model", end_row
+
+
+def oracle_step(oracle: main_learner.StepLearner, o_hat: float, source: str, here: float | None = None) -> tuple:
+    """What the server's _apply records of one step of main's learner."""
+    snippet = oracle.propose()
+    assert snippet is not None
+    seq = oracle.steps_trained
+    outcome = oracle.feedback(o_hat, o_hat_here=here)
+    end = None
+    if outcome.terminated or outcome.truncated:
+        end = end_of(oracle, outcome.terminated, outcome.truncated, snippet.indices)
+    return seq, snippet.episode, snippet.steps, bits(o_hat), source, end
+
+
+def oracle_human_run(oracle: main_learner.StepLearner, fallback: Observer, stop: Callable[[Any], bool]) -> list:
+    """main's learner driven as server/runs/service.py's _advance_human and resolve_snippet do."""
+    rows = []
+    while not oracle.done:
+        snippet = oracle.propose()
+        assert snippet is not None
+        if stop(snippet):
+            rows.append(oracle_step(oracle, person(snippet), "person"))
+        else:
+            rows.append(oracle_step(oracle, oracle.model_feedback(fallback), "model"))
+    return rows
+
+
+def fast_human_run(fast: StepLearner, fallback: Observer, stop: Callable[[Snippet], bool]) -> tuple[list, int]:
+    """The same run through advance_with_model; the state goes through JSON at every wait."""
+    rows: list = []
+    waits = 0
+    while True:
+        rows.extend(record_row(r) for r in fast.advance_with_model(fallback, stop=stop))
+        if fast.done:
+            return rows, waits
+        snippet = fast.propose()
+        assert snippet is not None and stop(snippet)
+        waits += 1
+        fast = StepLearner.from_json(fast.to_json())  # the run is stored while people judge
+        assert fast.propose() == snippet
+        seq = fast.steps_trained
+        outcome = fast.feedback(person(snippet))
+        end = end_of(fast, outcome.terminated, outcome.truncated, snippet.indices) if (
+            outcome.terminated or outcome.truncated) else None  # fmt: skip
+        rows.append((seq, snippet.episode, snippet.steps, bits(person(snippet)), "person", end))
+
+
+@pytest.mark.parametrize("env_name", ["env1", "walled"])
+@pytest.mark.parametrize(("fallback", "shaping"), [("Q-OBS-P", "paper"), ("Q-OBS-D", "cost"), ("Q-OBS-L", "paper"),
+                                                   ("Q-L", "cost")])  # fmt: skip
+@pytest.mark.parametrize(("every", "cells"), [(1, 20), (3, 6)])
+def test_advance_with_model_records_what_the_servers_participant_loop_records(env_name, fallback, shaping, every,
+                                                                              cells):  # fmt: skip
+    env, observer = ENVS[env_name], make_observer(fallback)
+    params = params_for(env_name, shaping)
+
+    def stop(snippet: Any) -> bool:  # the every-step policy's judges() and a readable prefix
+        return (snippet.steps - 1) % every == 0 and is_readable_prefix(env, snippet.indices, max_snippet_cells=cells)
+
+    oracle = main_learner.StepLearner(env, seed=8, run=1, episodes=12, params=params)
+    fast = StepLearner(env, seed=8, run=1, episodes=12, params=params)
+    expected = oracle_human_run(oracle, observer, stop)
+    rows, waits = fast_human_run(fast, observer, stop)
+    assert waits > 10 and sum(r[4] == "model" for r in rows) > 20
+    assert sum(r[5] is not None for r in rows) == 12
+    assert rows == expected
+
+
+@pytest.mark.parametrize(("algorithm", "shaping"), ALGORITHM_SHAPINGS)
+def test_advance_with_model_in_chunks_is_the_simulated_run_of_train_with_model(algorithm, shaping):
+    """server/runs/service.py train_with_model: up to max_steps model steps, stored, restored, again."""
+    env, observer = WALLED, make_observer(algorithm)
+    params = params_for("walled", shaping)
+    oracle = main_learner.StepLearner(env, seed=2, run=5, episodes=15, params=params)
+    potential = shaping == "potential"
+    expected = []
+    while not oracle.done:
+        here = oracle.state_feedback(observer) if potential else None
+        expected.append(oracle_step(oracle, oracle.model_feedback(observer), "model", here))
+    fast, rows, chunks = StepLearner(env, seed=2, run=5, episodes=15, params=params), [], 0
+    while not fast.done:
+        records = fast.advance_with_model(observer, max_steps=37)
+        assert len(records) == 37 or fast.done
+        rows.extend(record_row(r) for r in records)
+        fast, chunks = StepLearner.from_json(fast.to_json()), chunks + 1
+    assert chunks > 3 and rows == expected
+    assert fast.to_json() == oracle.to_json() and fast.advance_with_model(observer) == []
+
+
+def test_advance_with_model_stops_before_a_step_and_leaves_it_pending():
+    fast = StepLearner(PRESETS["env2"], seed=1, run=0, episodes=2)
+    observer = make_observer("Q-OBS-P")
+    seen: list[Snippet] = []
+
+    def stop(snippet: Snippet) -> bool:
+        seen.append(snippet)
+        return snippet.steps == 4
+
+    records = fast.advance_with_model(observer, stop=stop)
+    assert [r.step for r in records] == [1, 2, 3] and [r.seq for r in records] == [0, 1, 2]
+    assert all(isinstance(r, StepRecord) and r.end is None for r in records)
+    assert fast.steps_trained == 3 and fast.propose() == seen[-1] and seen[-1].steps == 4
+    assert fast.advance_with_model(observer, stop=stop) == []  # still the same pending step
+    assert fast.advance_with_model(observer, max_steps=0) == []
+    records = fast.advance_with_model(observer)
+    ends = [r.end for r in records if r.end is not None]
+    assert fast.done and len(ends) == 2 and all(isinstance(e, EpisodeEnd) for e in ends)
+    assert ends[-1].greedy == fast.greedy() and ends[0].trajectory[0] == PRESETS["env2"].start_index
+
+
+def test_advance_with_model_refuses_potential_shaping_with_the_prefix_legibility_before_any_step():
+    fast = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1, params=LearningParameters(shaping="potential"))
+    with pytest.raises(ValueError, match="Q-OBS-L's depends on the whole prefix"):
+        fast.advance_with_model(make_observer("Q-OBS-L"))
+    assert fast.steps_trained == 0
+
+
+# -------------------------------------------------------- other observers, Q-tables
+class HalfStepObserver(Observer):
+    """A custom observer with its own feedback(prefixes): the numpy path answers for it."""
+
+    name = "half-step"
+
+    def feedback(self, prefixes: Prefixes) -> np.ndarray:
+        result: np.ndarray = prefixes.p_sum / (prefixes.steps + 1.0) * 0.5
+        return result
+
+
+class DampedProbability(ProbabilityObserver):
+    """A subclass that overrides feedback: its cell table must not be read instead."""
+
+    def feedback(self, prefixes: Prefixes) -> np.ndarray:
+        result: np.ndarray = prefixes.tables.p_target[prefixes.cell] ** 2
+        return result
+
+
+class OwnTable(Observer):
+    """A cell-table observer of its own (a fresh table on every call)."""
+
+    name = "own-table"
+
+    def cell_table(self, tables: Any) -> np.ndarray:
+        return np.linspace(0.0, 1.0, tables.n_cells)
+
+
+@pytest.mark.parametrize("observer", [HalfStepObserver(), DampedProbability(), OwnTable()])
+def test_custom_observers_give_mains_bits_through_every_path(observer):
+    rng = np.random.default_rng(1)
+    fast = StepLearner(WALLED, seed=6, run=0, episodes=6, params=params_for("walled", "paper"))
+    oracle = main_learner.StepLearner(WALLED, seed=6, run=0, episodes=6, params=params_for("walled", "paper"))
+    for _ in range(40):
+        one_step(fast, oracle, observer, rng)
+    fast.advance_with_model(observer)
+    oracle.train(observer)
+    same_state(fast, oracle)
+
+
+@pytest.mark.parametrize("env", [*PRESETS.values(), WALLED], ids=lambda e: e.name)
+def test_greedy_rollouts_equal_mains_on_random_and_tied_q_tables(env):
+    """Cycles (the path then repeats to n_cells steps), ties (first action), walls, the target."""
+    rng = np.random.default_rng(len(env.name))
+    trained = StepLearner(env, seed=0, run=0, episodes=60)
+    trained.train(make_observer("Q-OBS-P"))
+    oracle = main_learner.StepLearner(env, seed=0, run=0, episodes=1)
+    oracle.q = trained.q.copy()
+    assert rollout(trained) == rollout(oracle) and trained.greedy().reached
+    fast, outcomes = StepLearner(env, seed=0, run=0, episodes=1), []
+    for trial in range(200):
+        if trial % 4 == 0:  # ties everywhere
+            q = rng.integers(0, 3, size=(env.n_cells, 4)).astype(float)
+        else:  # the trained table, more or less disturbed
+            q = trained.q + rng.normal(scale=[0.003, 0.03, 0.3][trial % 4 - 1], size=trained.q.shape)
+        fast.q, oracle.q = q.copy(), q.copy()
+        assert rollout(fast) == rollout(oracle)
+        outcomes.append(fast.greedy().reached)
+    assert 20 < sum(outcomes) < 180
+
+
+def test_the_q_table_is_the_numpy_array_the_steps_write():
+    learner = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1)
+    table = learner.q
+    learner.feedback(0.5)
+    assert learner.q is table and not np.array_equal(table, StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1).q)
+    given = np.zeros((81, 4))
+    assert StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1, q=given).q is given  # kept, not copied
+    as_float32 = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1, q=given.astype(np.float32))
+    assert as_float32.q.dtype == np.float64
+    with pytest.raises(ValueError, match=r"q: shape \(80, 4\), expected \(81, 4\)"):
+        learner.q = np.zeros((80, 4))
+
+
+# --------------------------------------------------------------- the state text
+def test_states_written_otherwise_are_read_as_main_reads_them():
+    """Any JSON of the format: other spacing and key order, no "pending", bytes; and a text whose
+    head was read before but repeats a key later (the last one counts, as in json.loads)."""
+    oracle = main_learner.StepLearner(WALLED, seed=9, run=3, episodes=4, params=params_for("walled", "cost"))
+    for _ in range(33):
+        oracle.feedback(oracle.model_feedback(make_observer("Q-OBS-D")))
+    state = oracle.to_state()
+    state.pop("pending")
+    texts = [json.dumps(state, indent=2), json.dumps(dict(reversed(state.items()))), json.dumps(state).encode()]
+    canonical = oracle.to_json()
+    StepLearner.from_json(canonical)  # its head is now known
+    texts.append(canonical[:-1] + ',"seed":10}')
+    texts.append(canonical[:-1] + ',"episode":2}')
+    for text in texts:
+        fast, expected = StepLearner.from_json(text), main_learner.StepLearner.from_json(text)
+        same_state(fast, expected)
+        assert (fast.seed, fast.run, fast.episodes, fast.env, fast.params) == (
+            expected.seed, expected.run, expected.episodes, expected.env, expected.params)  # fmt: skip
+    assert StepLearner.from_json(texts[3]).seed == 10
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [('"version":1', '"version":2'), ('"q":"', '"q":"AAAAAAAAAAA='), ('"q":"', '"q":"AAAA'),
+     ('"episodes":2', '"episodes":0'), ('"trajectory":[76', '"trajectory":[76,9999'), ('"alpha":0.9', '"alpha":0')],
+)  # fmt: skip
+def test_a_bad_state_is_refused_as_main_refuses_it(old, new):
+    oracle = main_learner.StepLearner(PRESETS["env1"], seed=0, run=0, episodes=2)
+    text = oracle.to_json()
+    StepLearner.from_json(text)  # its head is known: the fast path must refuse it too
+    bad = text.replace(old, new)
+    assert bad != text
+    with pytest.raises(Exception) as expected:
+        main_learner.StepLearner.from_json(bad)
+    with pytest.raises(type(expected.value)) as got:
+        StepLearner.from_json(bad)
+    # the same words, but for a cell past the grid: numpy's IndexError there, a list's here
+    assert str(got.value) == str(expected.value) or isinstance(got.value, IndexError)
