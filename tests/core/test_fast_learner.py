@@ -133,7 +133,8 @@ def test_a_pending_step_survives_the_round_trip_both_ways():
     text = oracle.to_json()
     assert json.loads(text)["pending"] is not None and fast.to_json() == text
     restored = StepLearner.from_json(text)
-    assert restored.propose() == fast.propose() and restored.to_json() == text
+    assert restored.to_json() == text  # before propose() could draw it again
+    assert restored.propose() == fast.propose()
     assert bits(restored.model_feedback(observer)) == bits(oracle.model_feedback(observer))
 
 

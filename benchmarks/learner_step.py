@@ -1,0 +1,182 @@
+"""The single learner's share of a participant's answer, main's learner against this one, side by side.
+
+    python benchmarks/learner_step.py [--repeat 7]
+
+"Before" is main 7bec31c's legibility/learner.py, kept verbatim as the test oracle
+(tests/core/main_learner.py); "after" is legibility.learner. Both run the same steps of the
+throughput benchmark's study (env1, 120 episodes, every step of every episode judged,
+max_snippet_cells 20, fallback Q-OBS-P): every figure is the best of ``--repeat`` runs, in
+microseconds of one thread's time.
+
+* a fallback step: propose + model_feedback + feedback, per observer (the public API);
+* a model stretch as the server records it: main's loop of _apply (propose, model_feedback,
+  feedback, a row, greedy() at an episode's end) against advance_with_model;
+* from_json + to_json of a run waiting for people (mid-episode, at most 20 cells), and of a
+  simulated run stored 300 steps into its first episode;
+* greedy() of a trained learner (it reaches the target) and of a fresh one (it cycles);
+* one answer: restore the waiting run, apply the person's O-hat, let the fallback observer
+  answer up to the next snippet people judge, store the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "core"))
+
+import main_learner  # noqa: E402  (main's learner, the "before")
+
+from legibility.environment import PRESETS  # noqa: E402
+from legibility.learner import StepLearner  # noqa: E402
+from legibility.observers import Observer, make_observer  # noqa: E402
+from legibility.planning import is_readable_prefix  # noqa: E402
+
+ENV = PRESETS["env1"]
+EPISODES = 120
+MAX_SNIPPET_CELLS = 20
+
+
+def best(fn: Callable[[], Any], *, number: int, repeat: int) -> float:
+    """Microseconds per call of ``fn``, the best of ``repeat`` runs of ``number`` calls (thread CPU time)."""
+    times = []
+    for _ in range(repeat):
+        start = time.thread_time_ns()
+        for _ in range(number):
+            fn()
+        times.append((time.thread_time_ns() - start) / number / 1000)
+    return min(times)
+
+
+def judged(snippet: Any) -> bool:
+    """The study's stop: every step judged (every_steps 1) when people can read the prefix."""
+    return is_readable_prefix(ENV, snippet.indices, max_snippet_cells=MAX_SNIPPET_CELLS)
+
+
+def trained(cls: type, *, steps: int) -> Any:
+    learner = cls(ENV, seed=1, run=0, episodes=10**6)
+    observer = make_observer("Q-OBS-P")
+    for _ in range(steps):
+        learner.feedback(learner.model_feedback(observer))
+    return learner
+
+
+def main_apply(learner: Any, o_hat: float, rows: list[dict[str, Any]]) -> None:
+    """server/runs/service.py _apply on main's learner: the step, its row, greedy() at an episode's end."""
+    snippet = learner.propose()
+    seq = learner.steps_trained
+    outcome = learner.feedback(o_hat)
+    rows.append({"seq": seq, "episode": snippet.episode, "step": snippet.steps, "o_hat": o_hat})
+    if outcome.terminated or outcome.truncated:
+        rows.append({"greedy": learner.greedy()})
+
+
+def main_advance(learner: Any, fallback: Observer, *, max_steps: int | None = None) -> list[dict[str, Any]]:
+    """_advance_human's loop on main's learner (max_steps: a stretch without people)."""
+    rows: list[dict[str, Any]] = []
+    while not learner.done and (max_steps is None or len(rows) < max_steps):
+        snippet = learner.propose()
+        if max_steps is None and judged(snippet):
+            break
+        main_apply(learner, learner.model_feedback(fallback), rows)
+    return rows
+
+
+def waiting_state(cls: type, *, trained_steps: int) -> str:
+    """A run of the study waiting for people, after about ``trained_steps`` steps."""
+    learner = trained(cls, steps=trained_steps)
+    fallback = make_observer("Q-OBS-P")
+    if cls is StepLearner:
+        learner.advance_with_model(fallback, stop=judged)
+    else:
+        main_advance(learner, fallback)
+    text: str = learner.to_json()
+    return text
+
+
+def one_answer_before(text: str) -> str:
+    learner = main_learner.StepLearner.from_json(text)
+    rows: list[dict[str, Any]] = []
+    main_apply(learner, 1.0, rows)
+    main_advance(learner, make_observer("Q-OBS-P"))
+    out: str = learner.to_json()
+    return out
+
+
+def one_answer_after(text: str) -> str:
+    learner = StepLearner.from_json(text)
+    learner.feedback(1.0)
+    learner.advance_with_model(make_observer("Q-OBS-P"), stop=judged)
+    return learner.to_json()
+
+
+def fallback_step(learner: Any, observer: Observer) -> Callable[[], None]:
+    def step() -> None:
+        learner.propose()
+        learner.feedback(learner.model_feedback(observer))
+
+    return step
+
+
+def measure(repeat: int) -> list[tuple[str, float, float]]:
+    lines = []
+    for name in ("Q-OBS-P", "Q-OBS-D", "Q-OBS-L"):
+        observer = make_observer(name)
+        before, after = trained(main_learner.StepLearner, steps=3000), trained(StepLearner, steps=3000)
+        lines.append((f"fallback step, {name}", best(fallback_step(before, observer), number=2000, repeat=repeat),
+                      best(fallback_step(after, observer), number=2000, repeat=repeat)))  # fmt: skip
+    fallback = make_observer("Q-OBS-P")
+    before, after = trained(main_learner.StepLearner, steps=3000), trained(StepLearner, steps=3000)
+    lines.append(("model stretch as recorded, per step",
+                  best(lambda: main_advance(before, fallback, max_steps=500), number=4, repeat=repeat) / 500,
+                  best(lambda: after.advance_with_model(fallback, max_steps=500), number=4, repeat=repeat) / 500))  # fmt: skip
+    for label, steps in (("waiting mid-training", 30_000), ("simulated, first episode", 300)):
+        texts = [waiting_state(cls, trained_steps=steps) if steps > 300 else trained(cls, steps=steps).to_json()
+                 for cls in (main_learner.StepLearner, StepLearner)]  # fmt: skip
+        assert texts[0] == texts[1]
+        text = texts[0]
+        cells = len(StepLearner.from_json(text).trajectory)
+        lines.append((f"from_json + to_json, {label} ({cells} cells)",
+                      best(lambda text=text: main_learner.StepLearner.from_json(text).to_json(), number=500, repeat=repeat),
+                      best(lambda text=text: StepLearner.from_json(text).to_json(), number=500, repeat=repeat)))  # fmt: skip
+    for label, cls_steps in (("trained (reaches)", 30_000), ("fresh (cycles)", 0)):
+        before, after = trained(main_learner.StepLearner, steps=cls_steps), trained(StepLearner, steps=cls_steps)
+        assert before.greedy().cells == after.greedy().cells
+        lines.append((f"greedy(), {label}, {len(after.greedy().cells)} cells",
+                      best(before.greedy, number=300, repeat=repeat), best(after.greedy, number=300, repeat=repeat)))  # fmt: skip
+    text = waiting_state(StepLearner, trained_steps=30_000)
+    assert one_answer_before(text) == one_answer_after(text)
+    lines.append(("one answer: restore, person's step, fallback steps, store",
+                  best(lambda: one_answer_before(text), number=100, repeat=repeat),
+                  best(lambda: one_answer_after(text), number=100, repeat=repeat)))  # fmt: skip
+    return lines
+
+
+def fallback_steps_per_answer() -> float:
+    """How many fallback steps one answer takes in this study, on average over 300 answers."""
+    learner, fallback, steps = trained(StepLearner, steps=30_000), make_observer("Q-OBS-P"), 0
+    learner.advance_with_model(fallback, stop=judged)
+    for _ in range(300):
+        learner.feedback(1.0)
+        steps += len(learner.advance_with_model(fallback, stop=judged))
+    return steps / 300
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=7)
+    args = parser.parse_args()
+    print(f"env1, {EPISODES} episodes, max_snippet_cells {MAX_SNIPPET_CELLS}, fallback Q-OBS-P; "
+          f"{fallback_steps_per_answer():.1f} fallback steps per answer on average")  # fmt: skip
+    print(f"{'measure':<62} {'main (us)':>10} {'this (us)':>10} {'speed-up':>9}")
+    for label, before, after in measure(args.repeat):
+        print(f"{label:<62} {before:>10.2f} {after:>10.2f} {before / after:>8.1f}x")
+
+
+if __name__ == "__main__":
+    main()
