@@ -20,15 +20,15 @@ observer does between two snippets people judge).
 
 from __future__ import annotations
 
-import base64
 import binascii
 import json
+import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from itertools import cycle, islice
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -36,9 +36,12 @@ from legibility.environment import N_ACTIONS, Cell, Environment, cached_environm
 from legibility.inference import legibility_of_probabilities
 from legibility.observers import (
     CellTables,
+    DistanceObserver,
     LegibilityObserver,
+    NoObserver,
     Observer,
     Prefixes,
+    ProbabilityObserver,
     prefix_legibility_one,
     running_sums,
 )
@@ -60,6 +63,8 @@ from legibility.rule import (
 )
 
 STATE_VERSION = 1
+_T = TypeVar("_T")
+_LITTLE_ENDIAN = sys.byteorder == "little"
 
 
 @lru_cache(maxsize=256)
@@ -132,6 +137,18 @@ class StepRecord(NamedTuple):
     o_hat: float
     end: EpisodeEnd | None
     """Set on an episode's last step, None otherwise."""
+
+
+_new_tuple = tuple.__new__
+
+
+def _frozen(cls: type[_T], **fields: Any) -> _T:
+    """``cls(**fields)`` for a frozen dataclass without defaults or ``__post_init__``, filled in one
+    go: its generated ``__init__`` sets each field through ``object.__setattr__``, which costs
+    more than a whole scalar step. The tests build the same objects through ``__init__``."""
+    made = object.__new__(cls)
+    made.__dict__.update(fields)
+    return made
 
 
 def state_value_table(observer: Observer, tables: CellTables) -> np.ndarray:
@@ -251,6 +268,11 @@ class _Source(NamedTuple):
     """O-hat per local cell s'; None for the prefix legibility (Q-OBS-L)."""
 
 
+#: The paper's observers: immutable, their tables fixed per environment, so a learner may keep
+#: the source it found for one of them (any other observer is asked again at every step).
+_FIXED_OBSERVERS = (NoObserver, DistanceObserver, ProbabilityObserver, LegibilityObserver)
+
+
 def _scalar_source(observer: Observer, model: _EnvModel) -> _Source | None:
     """The observer's O-hat as a list or the prefix legibility; None when only its own
     ``feedback(prefixes)`` can say it (a custom observer: the numpy path asks it)."""
@@ -300,6 +322,7 @@ class StepLearner:
         self.steps_trained = 0
         self._key = int(stream_key(self.seed, self.run))
         self._head: tuple[Any, ...] | None = None  # the state's JSON head, and what it was made of
+        self._known_source: tuple[Observer, _Source | None] | None = None
         self._start_episode()
 
     # ------------------------------------------------------------ attributes
@@ -310,6 +333,7 @@ class StepLearner:
     @env.setter
     def env(self, env: Environment) -> None:
         self._model = _env_model(env)
+        self._known_source = None  # its table is the old environment's
 
     @property
     def params(self) -> LearningParameters:
@@ -380,10 +404,8 @@ class StepLearner:
             return None
         if self._pending is None:
             nxt = self._next if self._next >= 0 else self._choose()
-            self._pending = Snippet(
-                episode=self.episode, steps=len(self.trajectory), action=self._action,
-                indices=(*self.trajectory, nxt), env=self._model.env,
-            )  # fmt: skip
+            self._pending = _frozen(Snippet, episode=self.episode, steps=len(self.trajectory), action=self._action,
+                                    indices=(*self.trajectory, nxt), env=self._model.env)  # fmt: skip
         return self._pending
 
     def _o_hat(self, source: _Source, nxt: int) -> float:
@@ -399,7 +421,7 @@ class StepLearner:
         if self.episode >= self.episodes:
             raise RuntimeError("the learner has finished all its episodes")
         nxt = self._next if self._next >= 0 else self._choose()
-        source = _scalar_source(observer, self._model)
+        source = self._source_of(observer)
         if source is not None:
             return self._o_hat(source, nxt)
         k = len(self.trajectory)
@@ -409,6 +431,16 @@ class StepLearner:
             p_sum=np.array([p_sum]), kp_sum=np.array([kp_sum]),
         )  # fmt: skip
         return float(observer.feedback(prefixes)[0])
+
+    def _source_of(self, observer: Observer) -> _Source | None:
+        """``_scalar_source``, kept for the last of the paper's observers asked."""
+        known = self._known_source
+        if known is not None and known[0] is observer:
+            return known[1]
+        source = _scalar_source(observer, self._model)
+        if type(observer) in _FIXED_OBSERVERS:
+            self._known_source = (observer, source)
+        return source
 
     def state_feedback(self, observer: Observer) -> float:
         """What a state-based observer says of the cell the learner is in (potential shaping's Phi / beta)."""
@@ -428,7 +460,8 @@ class StepLearner:
         reward, terminated, truncated, episode = self._update(
             o_hat, 0.0 if o_hat_here is None else float(o_hat_here)
         )
-        return StepOutcome(reward=reward, o_hat=o_hat, terminated=terminated, truncated=truncated, episode=episode)
+        return _frozen(StepOutcome, reward=reward, o_hat=o_hat, terminated=terminated, truncated=truncated,
+                       episode=episode)  # fmt: skip
 
     def _update(self, o_hat: float, o_hat_here: float) -> tuple[float, bool, bool, int]:
         """The shaped Q-update of the pending step (drawn now if it is not yet), and the move:
@@ -484,7 +517,8 @@ class StepLearner:
     ) -> None:  # fmt: skip
         # potential shaping refuses Q-OBS-L here, before any step, as state_feedback does
         here = self._model.as_list(state_value_table(observer, self._model.tables)) if self._rule.potential else None
-        source = _scalar_source(observer, self._model)
+        source = self._source_of(observer)
+        table = None if source is None else source.table
         taken = 0
         while self.episode < self.episodes and (max_steps is None or taken < max_steps):
             nxt = self._next if self._next >= 0 else self._choose()
@@ -493,7 +527,10 @@ class StepLearner:
                 assert snippet is not None  # not done
                 if stop(snippet):
                     return
-            o_hat = self._o_hat(source, nxt) if source is not None else self.model_feedback(observer)
+            if table is not None:
+                o_hat = table[nxt]
+            else:
+                o_hat = self._o_hat(source, nxt) if source is not None else self.model_feedback(observer)
             trajectory, seq = self.trajectory, self.steps_trained
             _, terminated, truncated, episode = self._update(o_hat, 0.0 if here is None else here[trajectory[-1]])
             taken += 1
@@ -501,7 +538,8 @@ class StepLearner:
                 end = None
                 if terminated or truncated:
                     end = EpisodeEnd(terminated, truncated, tuple(trajectory), self.greedy())
-                records.append(StepRecord(seq, episode, len(trajectory) - 1, o_hat, end))
+                # tuple.__new__ is StepRecord(...) without its Python-level __new__
+                records.append(_new_tuple(StepRecord, (seq, episode, len(trajectory) - 1, o_hat, end)))
 
     # ------------------------------------------------------------ evaluation
     def greedy(self) -> GreedyRollout:
@@ -601,18 +639,36 @@ class StepLearner:
         cut = text.find(',"q":"')
         known = _HEADS.get(text[:cut]) if cut > 0 else None
         if known is not None:
-            tail = json.loads("{" + text[cut + 1 :])
-            if tail.keys() <= _TAIL_KEYS:
-                env, params, seed, run, episodes = known[1:]
-                learner = cls(env, seed=seed, run=run, episodes=episodes, params=params,
-                              q=_decode_q(tail["q"], env=env))  # fmt: skip
-                learner._resume(tail)
-                learner._head = known if known[0] is not None else None
+            learner = cls._from_known(known, text, q_at=cut + 6)
+            if learner is not None:
                 return learner
         state = json.loads(text)
         learner = cls.from_state(state)
         if cut > 0:
             _remember_head(text[:cut], state=state, learner=learner)
+        return learner
+
+    @classmethod
+    def _from_known(cls, known: _Head, text: str, *, q_at: int) -> StepLearner | None:
+        """A state whose head is ``known``, from the Q-table at ``q_at`` on; None unless the rest
+        is the plain form to_json writes (then ``from_state`` reads it, whatever it is)."""
+        end = text.find('"', q_at)
+        q_text, rest = text[q_at:end], text[end + 1 :]
+        if end < 0 or "\\" in q_text or not rest.startswith(',"'):
+            return None
+        tail = json.loads("{" + rest[1:])
+        if not tail.keys() <= _TAIL_KEYS - {"q"}:  # a key again: json.loads keeps the last one
+            return None
+        # __init__ without looking up again what the head already names
+        learner = cls.__new__(cls)
+        learner._model, learner._params, learner._rule = known.model, known.params, known.rule
+        learner.seed, learner.run, learner.episodes, learner._key = known.seed, known.run, known.episodes, known.key
+        learner.q = _decode_q(q_text, env=known.model.env)
+        learner.episode = learner.steps_trained = 0
+        learner._head = None if known.canonical is None else (
+            known.canonical, known.model.env, known.params, known.seed, known.run, known.episodes)  # fmt: skip
+        learner._known_source = None
+        learner._resume(tail)
         return learner
 
 
@@ -632,11 +688,14 @@ def _greedy_path(q: FloatTable, model: _EnvModel) -> list[int]:
 
 
 def _encode_q(q: np.ndarray) -> str:
-    return base64.b64encode(q.astype("<f8").tobytes()).decode("ascii")
+    """The Q-table's little-endian doubles in base64 (``q`` is C-contiguous float64)."""
+    data = q.tobytes() if _LITTLE_ENDIAN else q.astype("<f8").tobytes()
+    return binascii.b2a_base64(data, newline=False).decode("ascii")
 
 
 def _decode_q(text: str, *, env: Environment) -> np.ndarray:
-    q = np.frombuffer(binascii.a2b_base64(text), dtype="<f8").astype(np.float64)
+    """A writable ``[cells, 4]`` float64 table from ``_encode_q``'s text."""
+    q = np.frombuffer(bytearray(binascii.a2b_base64(text)), dtype="<f8")  # a bytearray: writable
     return q.reshape(env.n_cells, N_ACTIONS)
 
 
@@ -650,9 +709,23 @@ def _canonical_head(env: Environment, params: LearningParameters, seed: int, run
 
 #: The keys after the head, as to_state writes them ("pending" may be missing in older states).
 _TAIL_KEYS = frozenset({"q", "episode", "steps_trained", "trajectory", "pending"})
-#: The state heads read so far: the text before ``,"q":"`` -> (the canonical head if the text is
-#: it, else None; env, params, seed, run, episodes). A server restores the same runs step after step.
-_HEADS: dict[str, tuple[Any, ...]] = {}
+class _Head(NamedTuple):
+    """What a state's head says, ready for a learner."""
+
+    canonical: str | None
+    """The head's text when it is the one to_json writes, else None."""
+    model: _EnvModel
+    params: LearningParameters
+    rule: _Rule
+    seed: int
+    run: int
+    episodes: int
+    key: int
+
+
+#: The state heads read so far: the text before ``,"q":"`` -> what it says. A server restores
+#: the same runs answer after answer.
+_HEADS: dict[str, _Head] = {}
 _HEADS_MAX = 4096
 _HEADS_LOCK = threading.Lock()
 
@@ -667,9 +740,10 @@ def _remember_head(text: str, *, state: dict[str, Any], learner: StepLearner) ->
     six = ("version", "env", "seed", "run", "episodes", "params")
     if not isinstance(head, dict) or list(head) != list(six) or any(head[k] != state[k] for k in six):
         return
-    made_of = (learner.env, learner.params, learner.seed, learner.run, learner.episodes)
-    canonical = _canonical_head(*made_of)
+    canonical = _canonical_head(learner.env, learner.params, learner.seed, learner.run, learner.episodes)
+    known = _Head(canonical if text == canonical else None, learner._model, learner.params, learner._rule,
+                  learner.seed, learner.run, learner.episodes, learner._key)  # fmt: skip
     with _HEADS_LOCK:
         if len(_HEADS) >= _HEADS_MAX:
             _HEADS.pop(next(iter(_HEADS)))
-        _HEADS[text] = (canonical if text == canonical else None, *made_of)
+        _HEADS[text] = known

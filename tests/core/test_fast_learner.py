@@ -383,3 +383,40 @@ def test_a_bad_state_is_refused_as_main_refuses_it(old, new):
         StepLearner.from_json(bad)
     # the same words, but for a cell past the grid: numpy's IndexError there, a list's here
     assert str(got.value) == str(expected.value) or isinstance(got.value, IndexError)
+
+
+def test_a_state_with_escapes_in_its_q_text_or_the_q_table_last_is_read_as_main_reads_it():
+    oracle = main_learner.StepLearner(PRESETS["env3"], seed=1, run=1, episodes=3)
+    for _ in range(20):
+        oracle.feedback(oracle.model_feedback(make_observer("Q-OBS-P")))
+    text = oracle.to_json()
+    StepLearner.from_json(text)
+    q = json.loads(text)["q"]
+    assert "/" in q
+    escaped = text.replace(q, q.replace("/", "\\/"))  # JSON's optional escape of "/"
+    q_last = text.replace(f',"q":"{q}"', "")[:-1] + f',"q":"{q}"}}'
+    for variant in (escaped, q_last):
+        assert variant != text
+        same_state(StepLearner.from_json(variant), main_learner.StepLearner.from_json(variant))
+
+
+def test_a_restored_learner_is_made_of_what_a_constructed_one_is():
+    """from_json's fast path skips __init__: it must set every attribute __init__ sets."""
+    learner = StepLearner(PRESETS["env1"], seed=2, run=0, episodes=2)
+    text = learner.to_json()
+    StepLearner.from_json(text)
+    restored = StepLearner.from_json(text)
+    assert sorted(vars(restored)) == sorted(vars(learner))
+    assert restored.env is learner.env and restored.params == learner.params
+
+
+def test_the_snippets_and_outcomes_the_learner_builds_are_those_init_builds():
+    learner = StepLearner(PRESETS["env1"], seed=2, run=0, episodes=2)
+    snippet = learner.propose()
+    assert snippet is not None
+    built = Snippet(episode=snippet.episode, steps=snippet.steps, action=snippet.action,
+                    indices=snippet.indices, env=snippet.env)  # fmt: skip
+    assert snippet == built and hash(snippet) == hash(built) and repr(snippet) == repr(built)
+    assert vars(snippet) == vars(built)
+    outcome = learner.feedback(0.25)
+    assert repr(outcome) == repr(type(outcome)(**vars(outcome))) and outcome.o_hat == 0.25
