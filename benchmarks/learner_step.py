@@ -15,7 +15,9 @@ microseconds of one thread's time.
   simulated run stored 300 steps into its first episode;
 * greedy() of a trained learner (it reaches the target) and of a fresh one (it cycles);
 * one answer: restore the waiting run, apply the person's O-hat, let the fallback observer
-  answer up to the next snippet people judge, store the run.
+  answer up to the next snippet people judge, store the run; once mid-training, and on
+  average over every answer of a whole 120-episode run (its early episodes are long, and
+  every step past the 20th cell is the fallback observer's).
 """
 
 from __future__ import annotations
@@ -99,20 +101,20 @@ def waiting_state(cls: type, *, trained_steps: int) -> str:
     return text
 
 
-def one_answer_before(text: str) -> str:
+def one_answer_before(text: str) -> tuple[str, bool]:
     learner = main_learner.StepLearner.from_json(text)
     rows: list[dict[str, Any]] = []
     main_apply(learner, 1.0, rows)
     main_advance(learner, make_observer("Q-OBS-P"))
     out: str = learner.to_json()
-    return out
+    return out, learner.done
 
 
-def one_answer_after(text: str) -> str:
+def one_answer_after(text: str) -> tuple[str, bool]:
     learner = StepLearner.from_json(text)
     learner.feedback(1.0)
     learner.advance_with_model(make_observer("Q-OBS-P"), stop=judged)
-    return learner.to_json()
+    return learner.to_json(), learner.done
 
 
 def fallback_step(learner: Any, observer: Observer) -> Callable[[], None]:
@@ -135,9 +137,9 @@ def measure(repeat: int) -> list[tuple[str, float, float]]:
     lines.append(("model stretch as recorded, per step",
                   best(lambda: main_advance(before, fallback, max_steps=500), number=4, repeat=repeat) / 500,
                   best(lambda: after.advance_with_model(fallback, max_steps=500), number=4, repeat=repeat) / 500))  # fmt: skip
-    for label, steps in (("waiting mid-training", 30_000), ("simulated, first episode", 300)):
-        texts = [waiting_state(cls, trained_steps=steps) if steps > 300 else trained(cls, steps=steps).to_json()
-                 for cls in (main_learner.StepLearner, StepLearner)]  # fmt: skip
+    for label, make in (("waiting for people, mid-training", lambda cls: waiting_state(cls, trained_steps=30_000)),
+                        ("a simulated run stored early, mid-episode", long_episode)):
+        texts = [make(cls) for cls in (main_learner.StepLearner, StepLearner)]
         assert texts[0] == texts[1]
         text = texts[0]
         cells = len(StepLearner.from_json(text).trajectory)
@@ -151,31 +153,54 @@ def measure(repeat: int) -> list[tuple[str, float, float]]:
                       best(before.greedy, number=300, repeat=repeat), best(after.greedy, number=300, repeat=repeat)))  # fmt: skip
     text = waiting_state(StepLearner, trained_steps=30_000)
     assert one_answer_before(text) == one_answer_after(text)
-    lines.append(("one answer: restore, person's step, fallback steps, store",
+    lines.append(("one answer mid-training: restore, person's step, fallback steps, store",
                   best(lambda: one_answer_before(text), number=100, repeat=repeat),
                   best(lambda: one_answer_after(text), number=100, repeat=repeat)))  # fmt: skip
     return lines
 
 
-def fallback_steps_per_answer() -> float:
-    """How many fallback steps one answer takes in this study, on average over 300 answers."""
-    learner, fallback, steps = trained(StepLearner, steps=30_000), make_observer("Q-OBS-P"), 0
-    learner.advance_with_model(fallback, stop=judged)
-    for _ in range(300):
-        learner.feedback(1.0)
-        steps += len(learner.advance_with_model(fallback, stop=judged))
-    return steps / 300
+def long_episode(cls: type, *, cells: int = 200) -> str:
+    """A simulated run stored early on, ``cells`` cells into an episode (a fresh table wanders)."""
+    learner, observer = cls(ENV, seed=1, run=3, episodes=10**6), make_observer("Q-OBS-P")
+    while len(learner.trajectory) < cells:
+        learner.feedback(learner.model_feedback(observer))
+    text: str = learner.to_json()
+    return text
+
+
+def whole_run(answer: Callable[[str], tuple[str, bool]]) -> tuple[int, str]:
+    """A run of the study from its first snippet to its end, one answer at a time: the answers."""
+    learner = StepLearner(ENV, seed=1, run=0, episodes=EPISODES)
+    learner.advance_with_model(make_observer("Q-OBS-P"), stop=judged)
+    text, answers, done = learner.to_json(), 0, False
+    while not done:
+        (text, done), answers = answer(text), answers + 1
+    return answers, text
+
+
+def run_figures() -> tuple[str, float, float, float]:
+    """Per answer over a whole 120-episode run: fallback steps, and the learner's time before/after."""
+    start = time.thread_time_ns()
+    answers, last = whole_run(one_answer_before)
+    before = (time.thread_time_ns() - start) / answers / 1000
+    start = time.thread_time_ns()
+    answers_after, last_after = whole_run(one_answer_after)
+    after = (time.thread_time_ns() - start) / answers / 1000
+    assert (answers, last) == (answers_after, last_after)
+    steps = StepLearner.from_json(last).steps_trained
+    label = f"per answer over a whole run ({answers} answers, {(steps - answers) / answers:.1f} fallback steps each)"
+    return label, before, after, (steps - answers) / answers
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=7)
     args = parser.parse_args()
-    print(f"env1, {EPISODES} episodes, max_snippet_cells {MAX_SNIPPET_CELLS}, fallback Q-OBS-P; "
-          f"{fallback_steps_per_answer():.1f} fallback steps per answer on average")  # fmt: skip
-    print(f"{'measure':<62} {'main (us)':>10} {'this (us)':>10} {'speed-up':>9}")
-    for label, before, after in measure(args.repeat):
-        print(f"{label:<62} {before:>10.2f} {after:>10.2f} {before / after:>8.1f}x")
+    print(f"env1, {EPISODES} episodes, every step judged, max_snippet_cells {MAX_SNIPPET_CELLS}, fallback Q-OBS-P")
+    print(f"{'measure':<78} {'main (us)':>10} {'this (us)':>10} {'speed-up':>9}")
+    run_label, run_before, run_after, _ = run_figures()
+    for label, before, after in [*measure(args.repeat), (run_label, run_before, run_after)]:
+        print(f"{label:<78} {before:>10.2f} {after:>10.2f} {before / after:>8.1f}x")
 
 
 if __name__ == "__main__":

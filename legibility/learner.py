@@ -616,7 +616,7 @@ class StepLearner:
         model = self._model
         # The first cell is always the start; the others are replayed, re-deriving the running
         # sums with the same additions in the same order (observers.running_sums), hence the same bits.
-        trajectory = [model.start, *(int(c) for c in state["trajectory"][1:])]
+        trajectory = [model.start, *map(int, state["trajectory"][1:])]
         p_target, p_sum, kp_sum = model.p_target, model.p_target[model.start], 0.0
         for k in range(1, len(trajectory)):
             p = p_target[trajectory[k]]
