@@ -328,11 +328,12 @@ class StepLearner:
     # ------------------------------------------------------------ attributes
     @property
     def env(self) -> Environment:
-        return self._model.env
+        return self._env
 
     @env.setter
     def env(self, env: Environment) -> None:
-        self._model = _env_model(env)
+        # the tables of an equal environment serve (environments are immutable)
+        self._env, self._model = env, _env_model(env)
         self._known_source = None  # its table is the old environment's
 
     @property
@@ -405,7 +406,7 @@ class StepLearner:
         if self._pending is None:
             nxt = self._next if self._next >= 0 else self._choose()
             self._pending = _frozen(Snippet, episode=self.episode, steps=len(self.trajectory), action=self._action,
-                                    indices=(*self.trajectory, nxt), env=self._model.env)  # fmt: skip
+                                    indices=(*self.trajectory, nxt), env=self._env)  # fmt: skip
         return self._pending
 
     def _o_hat(self, source: _Source, nxt: int) -> float:
@@ -585,9 +586,11 @@ class StepLearner:
         )
 
     def _state_head(self) -> str:
-        made_of = (self.env, self.params, self.seed, self.run, self.episodes)
+        """The JSON of the state's first six keys, kept while they stay what it was made of."""
         head = self._head
-        if head is None or any(a is not b for a, b in zip(head[1:], made_of, strict=True)):
+        if head is None or not (head[1] is self._env and head[2] is self._params
+                                and head[3:] == (self.seed, self.run, self.episodes)):  # fmt: skip
+            made_of = (self._env, self._params, self.seed, self.run, self.episodes)
             head = (_canonical_head(*made_of), *made_of)
             self._head = head
         text: str = head[0]
@@ -661,12 +664,12 @@ class StepLearner:
             return None
         # __init__ without looking up again what the head already names
         learner = cls.__new__(cls)
-        learner._model, learner._params, learner._rule = known.model, known.params, known.rule
+        learner._env, learner._model, learner._params, learner._rule = known.env, known.model, known.params, known.rule
         learner.seed, learner.run, learner.episodes, learner._key = known.seed, known.run, known.episodes, known.key
-        learner.q = _decode_q(q_text, env=known.model.env)
+        learner.q = _decode_q(q_text, env=known.env)
         learner.episode = learner.steps_trained = 0
         learner._head = None if known.canonical is None else (
-            known.canonical, known.model.env, known.params, known.seed, known.run, known.episodes)  # fmt: skip
+            known.canonical, known.env, known.params, known.seed, known.run, known.episodes)  # fmt: skip
         learner._known_source = None
         learner._resume(tail)
         return learner
@@ -714,6 +717,7 @@ class _Head(NamedTuple):
 
     canonical: str | None
     """The head's text when it is the one to_json writes, else None."""
+    env: Environment
     model: _EnvModel
     params: LearningParameters
     rule: _Rule
@@ -741,7 +745,7 @@ def _remember_head(text: str, *, state: dict[str, Any], learner: StepLearner) ->
     if not isinstance(head, dict) or list(head) != list(six) or any(head[k] != state[k] for k in six):
         return
     canonical = _canonical_head(learner.env, learner.params, learner.seed, learner.run, learner.episodes)
-    known = _Head(canonical if text == canonical else None, learner._model, learner.params, learner._rule,
+    known = _Head(canonical if text == canonical else None, learner.env, learner._model, learner.params, learner._rule,
                   learner.seed, learner.run, learner.episodes, learner._key)  # fmt: skip
     with _HEADS_LOCK:
         if len(_HEADS) >= _HEADS_MAX:

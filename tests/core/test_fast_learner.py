@@ -14,7 +14,7 @@ import main_learner
 import numpy as np
 import pytest
 
-from legibility.environment import PRESETS, Environment
+from legibility.environment import PRESETS, Environment, cached_environment
 from legibility.learner import EpisodeEnd, Snippet, StepLearner, StepRecord
 from legibility.observers import ALGORITHMS, Observer, Prefixes, ProbabilityObserver, make_observer
 from legibility.parameters import SHAPINGS, LearningParameters
@@ -407,7 +407,8 @@ def test_a_restored_learner_is_made_of_what_a_constructed_one_is():
     StepLearner.from_json(text)
     restored = StepLearner.from_json(text)
     assert sorted(vars(restored)) == sorted(vars(learner))
-    assert restored.env is learner.env and restored.params == learner.params
+    # as main's from_state: the environment instance cached_environment keeps for that JSON
+    assert restored.env is cached_environment(learner.env.to_dict()) and restored.params == learner.params
 
 
 def test_the_snippets_and_outcomes_the_learner_builds_are_those_init_builds():
@@ -420,3 +421,17 @@ def test_the_snippets_and_outcomes_the_learner_builds_are_those_init_builds():
     assert vars(snippet) == vars(built)
     outcome = learner.feedback(0.25)
     assert repr(outcome) == repr(type(outcome)(**vars(outcome))) and outcome.o_hat == 0.25
+
+
+def test_a_learner_keeps_the_environment_and_parameters_it_was_given():
+    first = Environment.from_dict(WALLED.to_dict())
+    second = Environment.from_dict(WALLED.to_dict())
+    assert first == second and first is not second
+    StepLearner(first, seed=0, run=0, episodes=1)
+    params = LearningParameters(alpha=0.5)
+    learner = StepLearner(second, seed=0, run=0, episodes=1, params=params)
+    assert learner.env is second and learner.params is params and learner.propose().env is second
+    learner.params = LearningParameters(alpha=0.25)  # the step after follows the new rule
+    oracle = main_learner.StepLearner(second, seed=0, run=0, episodes=1, params=LearningParameters(alpha=0.25))
+    one_step(learner, oracle, make_observer("Q-OBS-P"), np.random.default_rng(0))
+    same_state(learner, oracle)
