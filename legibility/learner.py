@@ -620,11 +620,8 @@ class StepLearner:
         # The first cell is always the start; the others are replayed, re-deriving the running
         # sums with the same additions in the same order (observers.running_sums), hence the same bits.
         trajectory = [model.start, *map(int, state["trajectory"][1:])]
-        p_target, p_sum, kp_sum = model.p_target, model.p_target[model.start], 0.0
-        for k in range(1, len(trajectory)):
-            p = p_target[trajectory[k]]
-            p_sum, kp_sum = p_sum + p, kp_sum + k * p
-        self.trajectory, self._visited, self._p_sum, self._kp_sum = trajectory, set(trajectory), p_sum, kp_sum
+        self._p_sum, self._kp_sum = _replay_sums(trajectory, model)
+        self.trajectory, self._visited = trajectory, set(trajectory)
         self._clear_pending()
         pending = state.get("pending")
         if pending:
@@ -673,6 +670,25 @@ class StepLearner:
         learner._known_source = None
         learner._resume(tail)
         return learner
+
+
+#: Longer prefixes replay their running sums in numpy (add.accumulate adds in order, as the loop).
+_NUMPY_REPLAY = 48
+
+
+def _replay_sums(cells: list[int], model: _EnvModel) -> tuple[float, float]:
+    """The running sums (S0, S1) of the prefix ``cells`` (s_0 the start): ``observers.running_sums``
+    step after step, the same additions in the same order, hence the same bits."""
+    if len(cells) > _NUMPY_REPLAY:
+        p = model.tables.p_target[cells]
+        # k p_k for k = 0..K: 0 p_0 is +0.0 (p_0 is finite), and 0.0 + x is the loop's first addition
+        kp = np.arange(len(cells), dtype=np.float64) * p
+        return float(np.add.accumulate(p)[-1]), float(np.add.accumulate(kp)[-1])
+    p_target = model.p_target
+    p_sum, kp_sum = p_target[cells[0]], 0.0
+    for k in range(1, len(cells)):
+        p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=p_target[cells[k]])
+    return p_sum, kp_sum
 
 
 def _greedy_path(q: FloatTable, model: _EnvModel) -> list[int]:

@@ -435,3 +435,18 @@ def test_a_learner_keeps_the_environment_and_parameters_it_was_given():
     oracle = main_learner.StepLearner(second, seed=0, run=0, episodes=1, params=LearningParameters(alpha=0.25))
     one_step(learner, oracle, make_observer("Q-OBS-P"), np.random.default_rng(0))
     same_state(learner, oracle)
+
+
+def test_restoring_at_every_step_of_a_long_episode_gives_q_obs_l_its_bits():
+    """The running sums are replayed on restore: in a loop for short prefixes, with numpy's
+    add.accumulate past 48 cells; Q-OBS-L's O-hat reads them."""
+    observer = make_observer("Q-OBS-L")
+    oracle = main_learner.StepLearner(PRESETS["env1"], seed=0, run=7, episodes=1)
+    longest = 0
+    while not oracle.done and oracle.step < 160:
+        restored = StepLearner.from_json(oracle.to_json())
+        assert bits(restored.model_feedback(observer)) == bits(oracle.model_feedback(observer)), oracle.step
+        assert (bits(restored._p_sum), bits(restored._kp_sum)) == (bits(oracle._p_sum), bits(oracle._kp_sum))
+        longest = max(longest, oracle.step)
+        oracle.feedback(oracle.model_feedback(observer))
+    assert longest > 100
