@@ -16,8 +16,9 @@ microseconds of one thread's time.
 * greedy() of a trained learner (it reaches the target) and of a fresh one (it cycles);
 * one answer: restore the waiting run, apply the person's O-hat, let the fallback observer
   answer up to the next snippet people judge, store the run; once mid-training, and on
-  average over every answer of a whole 120-episode run (its early episodes are long, and
-  every step past the 20th cell is the fallback observer's).
+  average over a run's first 100 answers (its early episodes are long, and every step past
+  the 20th cell is the fallback observer's: what throughput.py's 15 s see) and over a whole
+  120-episode run.
 """
 
 from __future__ import annotations
@@ -168,28 +169,29 @@ def long_episode(cls: type, *, cells: int = 200) -> str:
     return text
 
 
-def whole_run(answer: Callable[[str], tuple[str, bool]]) -> tuple[int, str]:
-    """A run of the study from its first snippet to its end, one answer at a time: the answers."""
+def whole_run(answer: Callable[[str], tuple[str, bool]], *, limit: int | None) -> tuple[int, str]:
+    """A run of the study from its first snippet, one answer at a time, to its end or ``limit``
+    answers: how many, and the last state."""
     learner = StepLearner(ENV, seed=1, run=0, episodes=EPISODES)
     learner.advance_with_model(make_observer("Q-OBS-P"), stop=judged)
     text, answers, done = learner.to_json(), 0, False
-    while not done:
+    while not done and (limit is None or answers < limit):
         (text, done), answers = answer(text), answers + 1
     return answers, text
 
 
-def run_figures() -> tuple[str, float, float, float]:
-    """Per answer over a whole 120-episode run: fallback steps, and the learner's time before/after."""
-    start = time.thread_time_ns()
-    answers, last = whole_run(one_answer_before)
-    before = (time.thread_time_ns() - start) / answers / 1000
-    start = time.thread_time_ns()
-    answers_after, last_after = whole_run(one_answer_after)
-    after = (time.thread_time_ns() - start) / answers / 1000
-    assert (answers, last) == (answers_after, last_after)
-    steps = StepLearner.from_json(last).steps_trained
-    label = f"per answer over a whole run ({answers} answers, {(steps - answers) / answers:.1f} fallback steps each)"
-    return label, before, after, (steps - answers) / answers
+def run_figures(*, limit: int | None) -> tuple[str, float, float]:
+    """Per answer of a run (its first ``limit`` answers): the learner's time before and after."""
+    times, results = [], []
+    for answer in (one_answer_before, one_answer_after):
+        start = time.thread_time_ns()
+        results.append(whole_run(answer, limit=limit))
+        times.append((time.thread_time_ns() - start) / results[-1][0] / 1000)
+    assert results[0] == results[1]
+    answers, last = results[0]
+    fallback = (StepLearner.from_json(last).steps_trained - answers) / answers
+    what = "a whole run" if limit is None else f"a run's first {limit}"
+    return f"per answer, {what} ({answers} answers, {fallback:.1f} fallback steps each)", times[0], times[1]
 
 
 def main() -> None:
@@ -198,8 +200,8 @@ def main() -> None:
     args = parser.parse_args()
     print(f"env1, {EPISODES} episodes, every step judged, max_snippet_cells {MAX_SNIPPET_CELLS}, fallback Q-OBS-P")
     print(f"{'measure':<78} {'main (us)':>10} {'this (us)':>10} {'speed-up':>9}")
-    run_label, run_before, run_after, _ = run_figures()
-    for label, before, after in [*measure(args.repeat), (run_label, run_before, run_after)]:
+    runs = [run_figures(limit=100), run_figures(limit=None)]
+    for label, before, after in [*measure(args.repeat), *runs]:
         print(f"{label:<78} {before:>10.2f} {after:>10.2f} {before / after:>8.1f}x")
 
 
