@@ -352,6 +352,8 @@ class StepLearner:
     @q.setter
     def q(self, q: np.ndarray) -> None:
         table = np.ascontiguousarray(q, dtype=np.float64)
+        if not table.flags.writeable:  # e.g. np.frombuffer of bytes: the steps write into it
+            table = table.copy()
         if table.shape != (self._model.n_cells, N_ACTIONS):
             raise ValueError(f"q: shape {table.shape}, expected ({self._model.n_cells}, {N_ACTIONS})")
         self._q, self._qv = table, table.data.cast("B").cast("d")
@@ -516,10 +518,13 @@ class StepLearner:
         self, observer: Observer, *, stop: Callable[[Snippet], bool] | None, max_steps: int | None,
         records: list[StepRecord] | None,
     ) -> None:  # fmt: skip
-        # potential shaping refuses Q-OBS-L here, before any step, as state_feedback does
-        here = self._model.as_list(state_value_table(observer, self._model.tables)) if self._rule.potential else None
-        source = self._source_of(observer)
-        table = None if source is None else source.table
+        here = source = table = None
+        if type(observer) in _FIXED_OBSERVERS:  # another observer is asked at every step, as it was
+            # potential shaping refuses Q-OBS-L here, before any step, as state_feedback does
+            if self._rule.potential:
+                here = self._model.as_list(state_value_table(observer, self._model.tables))
+            source = self._source_of(observer)
+            table = None if source is None else source.table
         taken = 0
         while self.episode < self.episodes and (max_steps is None or taken < max_steps):
             nxt = self._next if self._next >= 0 else self._choose()
@@ -528,12 +533,17 @@ class StepLearner:
                 assert snippet is not None  # not done
                 if stop(snippet):
                     return
+            trajectory, seq = self.trajectory, self.steps_trained
+            # the cell's value first, then the step's: the order train_with_model asks them in
+            if here is not None:
+                o_hat_here = here[trajectory[-1]]
+            else:
+                o_hat_here = self.state_feedback(observer) if self._rule.potential else 0.0
             if table is not None:
                 o_hat = table[nxt]
             else:
                 o_hat = self._o_hat(source, nxt) if source is not None else self.model_feedback(observer)
-            trajectory, seq = self.trajectory, self.steps_trained
-            _, terminated, truncated, episode = self._update(o_hat, 0.0 if here is None else here[trajectory[-1]])
+            _, terminated, truncated, episode = self._update(o_hat, o_hat_here)
             taken += 1
             if records is not None:
                 end = None

@@ -450,3 +450,29 @@ def test_restoring_at_every_step_of_a_long_episode_gives_q_obs_l_its_bits():
         longest = max(longest, oracle.step)
         oracle.feedback(oracle.model_feedback(observer))
     assert longest > 100
+
+
+class Drifting(Observer):
+    """A custom observer whose table changes at every call: asked at every step, cell value first."""
+
+    name = "drifting"
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def cell_table(self, tables: Any) -> np.ndarray:
+        self.calls += 1
+        return np.linspace(0.0, 1.0, tables.n_cells) * (self.calls % 7) / 7
+
+
+@pytest.mark.parametrize("shaping", SHAPINGS)
+def test_a_custom_observer_is_asked_at_every_step_in_the_order_train_with_model_asks(shaping):
+    params = params_for("walled", shaping)
+    oracle = main_learner.StepLearner(WALLED, seed=3, run=1, episodes=5, params=params)
+    observer, expected = Drifting(), []
+    while not oracle.done:
+        here = oracle.state_feedback(observer) if shaping == "potential" else None
+        expected.append(oracle_step(oracle, oracle.model_feedback(observer), "model", here))
+    fast, observer = StepLearner(WALLED, seed=3, run=1, episodes=5, params=params), Drifting()
+    rows = [record_row(r) for r in fast.advance_with_model(observer)]
+    assert rows == expected and fast.to_json() == oracle.to_json()
