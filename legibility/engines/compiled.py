@@ -3,7 +3,7 @@
 The C loop cannot call Python, so it does not call ``legibility.rule``: it
 repeats each expression of the rule (step reward, shaped target, Q-update,
 Q-OBS-L's running sums and formula) in the same order, and
-``tests/test_learner.py::test_batched_and_step_learners_agree_bit_for_bit``
+``tests/core/test_learner.py::test_batched_and_step_learners_agree_bit_for_bit``
 holds it to them bit for bit. The arrays are laid out and checked here; the
 C file checks their sizes again.
 """
