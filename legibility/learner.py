@@ -509,6 +509,14 @@ class StepLearner:
         The same bits as ``propose``, ``model_feedback`` (and ``state_feedback`` under potential
         shaping) and ``feedback`` step after step; one record per step taken, and on an
         episode's last step how it ended, its trajectory and the greedy rollout right after.
+        The paper's observers are read from their per-cell tables (or Q-OBS-L's running sums);
+        any other observer is asked at every step, as those calls would ask it. A human run::
+
+            records = learner.advance_with_model(fallback, stop=lambda s: policy.judges(s.episode, s.steps)
+                                                 and is_readable_prefix(env, s.indices, max_snippet_cells=n))
+            snippet = learner.propose()  # None once done, else the step people judge next
+
+        and a simulated chunk: ``learner.advance_with_model(model, max_steps=chunk)``.
         """
         records: list[StepRecord] = []
         self._advance(observer, stop=stop, max_steps=max_steps, records=records)
