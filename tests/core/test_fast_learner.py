@@ -476,3 +476,20 @@ def test_a_custom_observer_is_asked_at_every_step_in_the_order_train_with_model_
     fast, observer = StepLearner(WALLED, seed=3, run=1, episodes=5, params=params), Drifting()
     rows = [record_row(r) for r in fast.advance_with_model(observer)]
     assert rows == expected and fast.to_json() == oracle.to_json()
+
+
+@pytest.mark.parametrize("shaping", SHAPINGS)
+@np.errstate(all="ignore")  # main's numpy warns of the NaNs
+def test_nan_and_infinite_answers_leave_the_same_q_table_text_as_main(shaping):
+    """Nothing stops a caller feeding NaN or inf: the tables then hold NaNs, with main's bits."""
+    params = LearningParameters(shaping=shaping)
+    fast = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=2, params=params)
+    oracle = main_learner.StepLearner(PRESETS["env1"], seed=0, run=0, episodes=2, params=params)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        o_hat = float("nan") if rng.random() < 0.05 else float(rng.random())
+        here = float("inf") if rng.random() < 0.02 else 0.5
+        fast.feedback(o_hat, o_hat_here=here)
+        oracle.feedback(o_hat, o_hat_here=here)
+    assert np.isnan(fast.q).sum() > 10
+    assert fast.to_json() == oracle.to_json() and rollout(fast) == rollout(oracle)
