@@ -24,8 +24,8 @@ from sqlalchemy import and_, bindparam, exists, func, or_, select
 from sqlalchemy.orm import Session, aliased
 
 from legibility.environment import Environment
+from legibility.learner import GreedyRollout, StepLearner, StepRecord
 from legibility.learner import Snippet as LearnerSnippet
-from legibility.learner import StepLearner
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_prefix
@@ -85,7 +85,9 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
             session.add(run)
             session.flush()
             if human and not learned:
-                advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now)
+                advance(
+                    session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now
+                )
 
 
 @dataclass(frozen=True)
@@ -143,45 +145,55 @@ def _advance_human(
     the next snippet people judge, which is published: its id (None once the run is done)."""
     policy = config.human_feedback
     fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
-    while not learner.done:
-        snippet = learner.propose()
-        assert snippet is not None
+    env = learner.env
+
+    def judged(snippet: LearnerSnippet) -> bool:
         # people see only readable prefixes (short, moving, not ending on a goal, which would give
         # the answer away); the fallback observer answers the others and the feedback row says so
-        if policy.judges(snippet.episode, snippet.steps) and is_readable_prefix(
-            learner.env, snippet.indices, max_snippet_cells=policy.max_snippet_cells
-        ):
-            key = prefix_key(learner.env, list(snippet.cells))
-            earlier = (
-                driver.one(_REUSABLE, {"study_id": run.study_id, "key": key})
-                if policy.reuse_identical_prefixes
-                else None
-            )
-            if earlier is None:
-                return _publish(driver, run=run, snippet=snippet, env=learner.env, key=key, policy=policy, now=now)
-            earlier_id, earlier_o_hat, earlier_guesses = earlier
-            answer = ObserverAnswer(earlier_o_hat or 0.0, "participant", snippet_id=earlier_id, guesses=earlier_guesses)
-            _apply(run.id, learner, answer=answer, rows=rows)
-        else:
-            o_hat = learner.model_feedback(fallback)
-            _apply(run.id, learner, answer=ObserverAnswer(o_hat, f"model:{fallback.name}"), rows=rows)
-    return None
+        return policy.judges(snippet.episode, snippet.steps) and is_readable_prefix(
+            env, snippet.indices, max_snippet_cells=policy.max_snippet_cells
+        )
+
+    while True:
+        rows.add(
+            run.id,
+            learner.advance_with_model(fallback, stop=judged),
+            source=f"model:{fallback.name}",
+            env=env,
+        )
+        snippet = learner.propose()
+        if snippet is None:
+            return None
+        key = prefix_key(env, list(snippet.cells))
+        earlier = (
+            driver.one(_REUSABLE, {"study_id": run.study_id, "key": key})
+            if policy.reuse_identical_prefixes
+            else None
+        )
+        if earlier is None:
+            return _publish(driver, run=run, snippet=snippet, env=env, key=key, policy=policy, now=now)
+        earlier_id, earlier_o_hat, earlier_guesses = earlier
+        answer = ObserverAnswer(
+            earlier_o_hat or 0.0, "participant", snippet_id=earlier_id, guesses=earlier_guesses
+        )
+        _apply(run.id, learner, answer=answer, rows=rows)
 
 
 def train_with_model(
     run_id: int, learner: StepLearner, *, model: Observer, max_steps: int | None, rows: StepRows
 ) -> None:
     """A simulated run's steps: pure computation, no database (it runs outside any transaction)."""
-    potential = learner.params.shaping == "potential"
-    taken = 0
-    while not learner.done and (max_steps is None or taken < max_steps):
-        here = learner.state_feedback(model) if potential else None
-        answer = ObserverAnswer(learner.model_feedback(model), f"model:{model.name}", o_hat_here=here)
-        _apply(run_id, learner, answer=answer, rows=rows)
-        taken += 1
+    rows.add(
+        run_id,
+        learner.advance_with_model(model, max_steps=max_steps),
+        source=f"model:{model.name}",
+        env=learner.env,
+    )
 
 
-_RUN_STEPS = "state = :state, episode = :episode, step = :step, steps_trained = :steps_trained, updated_at = :now"
+_RUN_STEPS = (
+    "state = :state, episode = :episode, step = :step, steps_trained = :steps_trained, updated_at = :now"
+)
 _RUN_PROGRESS = Sql(f"UPDATE runs SET {_RUN_STEPS} WHERE id = :run_id")
 _RUN_WAITING = Sql(
     f"UPDATE runs SET {_RUN_STEPS}, status = 'waiting', waiting_snippet_id = :waiting WHERE id = :run_id"
@@ -192,7 +204,9 @@ _RUN_DONE = Sql(f"""
     WHERE id = :run_id""")  # fmt: skip
 
 
-def store_progress(driver: Driver, *, run_id: int, learner: StepLearner, waiting: int | None, now: datetime) -> None:
+def store_progress(
+    driver: Driver, *, run_id: int, learner: StepLearner, waiting: int | None, now: datetime
+) -> None:
     """The run row after these steps: the learner's state, the snippet it waits for, or (done)
     its final greedy rollout."""
     values: dict[str, Any] = {
@@ -218,7 +232,9 @@ _EPISODE_COLUMNS = (
     "run_id", "episode", "trajectory", "length", "terminated", "greedy_trajectory", "greedy_reached",
     "greedy_legibility", "finished_at",
 )  # fmt: skip
-_INSERT_EPISODE = Sql(f"INSERT INTO episodes ({', '.join(_EPISODE_COLUMNS)}) VALUES ({placeholders(_EPISODE_COLUMNS)})")
+_INSERT_EPISODE = Sql(
+    f"INSERT INTO episodes ({', '.join(_EPISODE_COLUMNS)}) VALUES ({placeholders(_EPISODE_COLUMNS)})"
+)
 
 
 @dataclass
@@ -227,6 +243,35 @@ class StepRows:
 
     feedback: list[dict[str, Any]] = field(default_factory=list)
     episodes: list[dict[str, Any]] = field(default_factory=list)
+
+    def add(self, run_id: int, records: list[StepRecord], *, source: str, env: Environment) -> None:
+        """The rows of steps a model observer answered (``StepLearner.advance_with_model``)."""
+        for record in records:
+            self.feedback.append({
+                "run_id": run_id, "seq": record.seq, "episode": record.episode, "step": record.step,
+                "o_hat": record.o_hat, "source": source, "snippet_id": None, "guesses": 0,
+            })  # fmt: skip
+            if record.end is not None:
+                self.episode(
+                    run_id, episode=record.episode, cells=[env.cell(c) for c in record.end.trajectory],
+                    terminated=record.end.terminated, greedy=record.end.greedy,
+                )  # fmt: skip
+
+    def episode(
+        self,
+        run_id: int,
+        *,
+        episode: int,
+        cells: Sequence[Sequence[int]],
+        terminated: bool,
+        greedy: GreedyRollout,
+    ) -> None:
+        """A finished training episode and the greedy rollout right after it."""
+        self.episodes.append({
+            "run_id": run_id, "episode": episode, "trajectory": [list(c) for c in cells], "length": len(cells) - 1,
+            "terminated": terminated, "greedy_trajectory": [list(c) for c in greedy.cells],
+            "greedy_reached": greedy.reached, "greedy_legibility": greedy.legibility, "finished_at": utcnow(),
+        })  # fmt: skip
 
     def insert(self, driver: Driver) -> None:
         driver.many(_INSERT_FEEDBACK, self.feedback)
@@ -294,33 +339,13 @@ def _apply(run_id: int, learner: StepLearner, *, answer: ObserverAnswer, rows: S
     assert snippet is not None
     seq = learner.steps_trained
     outcome = learner.feedback(answer.o_hat, o_hat_here=answer.o_hat_here)
-    rows.feedback.append(
-        {
-            "run_id": run_id,
-            "seq": seq,
-            "episode": snippet.episode,
-            "step": snippet.steps,
-            "o_hat": float(answer.o_hat),
-            "source": answer.source,
-            "snippet_id": answer.snippet_id,
-            "guesses": answer.guesses,
-        }
-    )
+    rows.feedback.append({
+        "run_id": run_id, "seq": seq, "episode": snippet.episode, "step": snippet.steps, "o_hat": float(answer.o_hat),
+        "source": answer.source, "snippet_id": answer.snippet_id, "guesses": answer.guesses,
+    })  # fmt: skip
     if outcome.terminated or outcome.truncated:
-        rollout = learner.greedy()
-        rows.episodes.append(
-            {
-                "run_id": run_id,
-                "episode": outcome.episode,
-                "trajectory": [list(c) for c in snippet.cells],
-                "length": snippet.steps,
-                "terminated": outcome.terminated,
-                "greedy_trajectory": [list(c) for c in rollout.cells],
-                "greedy_reached": rollout.reached,
-                "greedy_legibility": rollout.legibility,
-                "finished_at": utcnow(),
-            }
-        )
+        rows.episode(run_id, episode=outcome.episode, cells=snippet.cells, terminated=outcome.terminated,
+                     greedy=learner.greedy())  # fmt: skip
 
 
 def withdrawn_updates(session: Session, *, study_id: int) -> dict[int, int]:
@@ -374,7 +399,6 @@ def active_leases(now: Any) -> Any:
     )
 
 
-
 def lock_run(session: Session, run_id: int) -> Run | None:
     """The run row, locked for this transaction (PostgreSQL; SQLite holds the write lock already)."""
     return session.scalars(_LOCK_RUN, {"run_id": run_id}).first()
@@ -409,7 +433,9 @@ class SnippetTally:
     target_guesses: int
 
 
-_RESOLVE = Sql("UPDATE snippets SET status = :status, o_hat = :o_hat, resolved_at = :now WHERE id = :snippet_id")
+_RESOLVE = Sql(
+    "UPDATE snippets SET status = :status, o_hat = :o_hat, resolved_at = :now WHERE id = :snippet_id"
+)
 
 
 def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
@@ -441,7 +467,12 @@ def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
         fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
         o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
     rows = StepRows()
-    _apply(run.id, learner, answer=ObserverAnswer(o_hat, source, snippet_id=snippet.id, guesses=guesses), rows=rows)
+    _apply(
+        run.id,
+        learner,
+        answer=ObserverAnswer(o_hat, source, snippet_id=snippet.id, guesses=guesses),
+        rows=rows,
+    )
     rows.insert(driver)
     # advance() points waiting_snippet_id at the next snippet (or clears it when done)
     advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now)
