@@ -25,7 +25,8 @@ import asyncio
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar, cast
 
@@ -33,6 +34,8 @@ from sqlalchemy import Connection, Engine, Table, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 from sqlalchemy.orm import Session, sessionmaker
+
+from server.errors import ApiError
 
 T = TypeVar("T")
 
@@ -112,6 +115,7 @@ class Database:
             ThreadPoolExecutor(1, thread_name_prefix="sqlite") if is_sqlite(self.engine) else None
         )
         self._loop_connection: Connection | None = None
+        self._queued: list[_Unit] = []
 
     @contextmanager
     def transaction(self) -> Iterator[Session]:
@@ -137,55 +141,71 @@ class Database:
                 session.rollback()
 
     async def run(self, work: Callable[[Session], T]) -> T:
-        """Run ``work(session)`` in one transaction and return its result.
+        """Run ``work(session)`` in a transaction, committed before this returns its result.
 
-        A participant's unit of work takes well under a millisecond of Python, so it runs
-        right here on the event loop, on the loop's own connection: handing it to a
-        thread and back cost more than the work, most of it in threads contending for
-        the interpreter lock. SQLite: when this process's write lock is free; while
-        another thread of this process holds it (the background worker storing a chunk)
-        the work queues on the one SQLite thread instead, in arrival order, and the loop
-        goes on serving. PostgreSQL: always, each worker process one transaction at a
-        time (several workers are the concurrency); a row lock is waited for at most
-        ``lock_timeout`` (then 503 busy). Another process's SQLite write lock is waited
-        for by SQLite's busy handler either way.
+        The participant loop's path (the routes' ``await db.run(work)``). Units of work
+        queued in the same turn of the event loop commit together (group commit): each in
+        its own savepoint, so one that raises is undone alone and the others are stored;
+        every caller hears back only once the commit is done, so nothing is acknowledged
+        before it is stored. A unit takes well under a millisecond of Python, so the group
+        runs right here on the event loop, on the loop's own connection: handing it to a
+        thread and back cost more than the work, most of it in threads contending for the
+        interpreter lock.
+
+        SQLite: while another thread of this process holds the write lock (the background
+        worker storing a chunk), the group goes to the one SQLite thread instead and the
+        loop goes on serving; another process's lock is waited for by SQLite's busy
+        handler. PostgreSQL: each worker process commits one group at a time (several
+        workers are the concurrency); a row lock waits at most ``lock_timeout`` (503 busy).
         """
-        if self._writer is None:
-            with self._loop_transaction() as session:
-                return work(session)
-        if self._writer.acquire(blocking=False):
-            try:
-                with self._loop_transaction() as session:
-                    return work(session)
-            finally:
-                self._writer.release()
-        assert self._executor is not None
-        return await asyncio.get_running_loop().run_in_executor(self._executor, self._run, work)
+        loop = asyncio.get_running_loop()
+        unit = _Unit(work, loop.create_future())
+        self._queued.append(unit)
+        if len(self._queued) == 1:
+            loop.call_soon(self._commit_queued, loop)
+        return cast(T, await unit.outcome)
 
-    @contextmanager
-    def _loop_transaction(self) -> Iterator[Session]:
-        """One transaction on the event loop's own connection (SQLite: write lock held): a
-        session per unit of work that joins the connection's transaction (it flushes into it
-        and never commits it; the connection commits), without a pool checkout per request."""
+    def _commit_queued(self, loop: asyncio.AbstractEventLoop) -> None:
+        units, self._queued = self._queued, []
+        try:
+            if self._writer is not None and not self._writer.acquire(blocking=False):
+                assert self._executor is not None
+                self._executor.submit(self._commit_elsewhere, units, loop)
+                return
+            try:
+                outcomes = _commit_group(units, self._connection_of_the_loop())
+            finally:
+                if self._writer is not None:
+                    self._writer.release()
+        except BaseException as exc:  # nothing of the group is stored: every caller hears why
+            outcomes = [_Failed(exc)] * len(units)
+        if any(isinstance(o, _Failed) and not isinstance(o.error, ApiError) for o in outcomes):
+            self._discard_the_loop_connection()  # whatever failed, the next group starts afresh
+        _settle(units, outcomes)
+
+    def _commit_elsewhere(self, units: list[_Unit], loop: asyncio.AbstractEventLoop) -> None:
+        """The SQLite thread's turn: the group, once the write lock is this thread's."""
+        try:
+            with self.engine.connect() as connection:
+                assert self._writer is not None
+                with self._writer:
+                    outcomes = _commit_group(units, connection)
+        except BaseException as exc:
+            outcomes = [_Failed(exc)] * len(units)
+        loop.call_soon_threadsafe(_settle, units, outcomes)
+
+    def _connection_of_the_loop(self) -> Connection:
         if self._loop_connection is None:
             self._loop_connection = self.engine.connect()
-        connection = self._loop_connection
-        try:
-            with connection.begin():
-                session = Session(bind=connection, expire_on_commit=False, join_transaction_mode="rollback_only")
-                try:
-                    yield session
-                    session.flush()
-                finally:
-                    session.close()
-        except BaseException:
-            if connection.invalidated or connection.closed:  # a broken connection: a new one next time
-                self._loop_connection = None
-            raise
+        return self._loop_connection
 
-    def _run(self, work: Callable[[Session], T]) -> T:
-        with self.transaction() as session:
-            return work(session)
+    def _discard_the_loop_connection(self) -> None:
+        """After a failed transaction: back to the pool (which rolls back whatever is left
+        open), and a fresh connection for the next group."""
+        connection, self._loop_connection = self._loop_connection, None
+        if connection is not None:
+            with suppress(Exception):
+                connection.close()
 
     def checkpoint(self) -> None:
         """Copy the SQLite write-ahead log into the database without blocking anyone."""
@@ -204,6 +224,98 @@ class Database:
             self._loop_connection.close()
             self._loop_connection = None
         self.engine.dispose()
+
+
+@dataclass(frozen=True)
+class _Unit:
+    """A queued unit of work and the future its caller awaits."""
+
+    work: Callable[[Session], Any]
+    outcome: asyncio.Future[Any]
+
+
+@dataclass(frozen=True)
+class _Failed:
+    error: BaseException
+
+
+class _Regroup(Exception):
+    """A unit of a group failed in a way that may have undone the group's transaction: the
+    group was rolled back, and its units run again one at a time."""
+
+
+def _commit_group(units: list[_Unit], connection: Connection) -> list[Any]:
+    """Every unit's result, or ``_Failed`` with what it raised (a refused unit writes nothing).
+
+    The units commit together, each in its own savepoint: an ``ApiError`` (a refusal) rolls
+    back to its savepoint, and the others are stored. Any other error may have undone the
+    transaction (the ORM rolls back after a failed flush), so the group is rolled back and
+    every unit runs again alone. Raises when a transaction itself fails: then nothing of the
+    group is acknowledged.
+    """
+    if len(units) > 1:
+        try:
+            return _commit_together(units, connection)
+        except _Regroup:
+            pass
+    return [_commit_alone(unit.work, connection) for unit in units]
+
+
+def _commit_together(units: list[_Unit], connection: Connection) -> list[Any]:
+    outcomes: list[Any] = []
+    with connection.begin() as transaction:
+        driver = connection.connection.driver_connection
+        assert driver is not None
+        for unit in units:
+            # savepoints on the driver: SQLAlchemy's cost more than the unit's own statements
+            driver.execute("SAVEPOINT unit")
+            session = _joining_session(connection)
+            try:
+                outcomes.append(unit.work(session))
+                session.flush()
+            except ApiError as exc:
+                outcomes.append(_Failed(exc))
+            except Exception as exc:
+                raise _Regroup from exc
+            finally:
+                session.close()
+            if not transaction.is_active:
+                raise _Regroup
+            if isinstance(outcomes[-1], _Failed):
+                driver.execute("ROLLBACK TO unit")
+            driver.execute("RELEASE unit")
+    return outcomes
+
+
+def _commit_alone(work: Callable[[Session], Any], connection: Connection) -> Any:
+    """One unit in its own transaction: its result (committed), or ``_Failed`` (nothing stored)."""
+    try:
+        with connection.begin():
+            session = _joining_session(connection)
+            try:
+                result = work(session)
+                session.flush()
+            finally:
+                session.close()
+    except Exception as exc:
+        return _Failed(exc)
+    return result
+
+
+def _joining_session(connection: Connection) -> Session:
+    """A session in the connection's transaction: it flushes into it, never commits it."""
+    return Session(bind=connection, expire_on_commit=False, join_transaction_mode="rollback_only")
+
+
+def _settle(units: list[_Unit], outcomes: list[Any]) -> None:
+    """Tell each caller (on the event loop, after the commit)."""
+    for unit, outcome in zip(units, outcomes, strict=True):
+        if unit.outcome.done():  # its request was cancelled meanwhile
+            continue
+        if isinstance(outcome, _Failed):
+            unit.outcome.set_exception(outcome.error)
+        else:
+            unit.outcome.set_result(outcome)
 
 
 class MissingDatabase(ValueError):

@@ -10,15 +10,17 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
-from sqlalchemy import func, select, text
+from sqlalchemy import event, func, select, text
 from sqlalchemy.orm import Session
 
 from server.db import Database
 from server.driver import Driver, Sql
+from server.errors import ApiError
 from server.migrate import upgrade
 from server.models import Refusal, Study
 
@@ -191,3 +193,90 @@ def test_the_background_worker_does_not_poll_an_idle_training_process(tmp_path: 
         db.dispose()
     # one pass per interval (plus the training process's start-up): ~15 in 3 s, never hundreds
     assert 5 <= passes <= 25, passes
+
+
+def _count_commits(db: Database) -> list[int]:
+    commits: list[int] = []
+    event.listen(db.engine, "commit", lambda _connection: commits.append(1))
+    return commits
+
+
+def _group_of_five(db: Database, *, failing: Exception) -> tuple[list[object], list[int], int]:
+    """Five units queued in one turn of the loop, the third raising ``failing`` after it wrote:
+    their outcomes, the commits counted when the callers heard back, and the rows stored."""
+    with db.transaction() as session:
+        session.add(
+            Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC))
+        )
+    commits = _count_commits(db)
+
+    def unit(fail: bool) -> Callable[[Session], int]:
+        def work(session: Session) -> int:
+            session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+            session.flush()
+            Driver.of(session).run(Sql("UPDATE studies SET pilot = :pilot"), {"pilot": fail})
+            if fail:
+                raise failing
+            return len(commits)
+
+        return work
+
+    async def main() -> tuple[list[object], int]:
+        outcomes = await asyncio.gather(
+            *(db.run(unit(fail=i == 2)) for i in range(5)), return_exceptions=True
+        )
+        return outcomes, len(commits)
+
+    outcomes, told_after = asyncio.run(main())
+    with db.read() as session:
+        pilot = session.scalars(select(Study.pilot)).one()
+    assert pilot is False  # the failing unit's hand-written statement was undone too
+    return outcomes, [told_after, len(commits)], _refusals(db)
+
+
+def test_units_queued_in_one_turn_of_the_loop_commit_together(database_url):
+    """Group commit: five answers arriving together cost one COMMIT, each caller hears back only
+    after it, and one refused in the group (an ApiError) is undone alone."""
+    db = Database(database_url)
+    try:
+        outcomes, commits, stored = _group_of_five(db, failing=ApiError(409, "already_answered", "no"))
+    finally:
+        db.dispose()
+    assert [type(o).__name__ for o in outcomes] == ["int", "int", "ApiError", "int", "int"]
+    assert outcomes[0] == 0  # the work ran before the commit...
+    assert commits == [1, 1]  # ...and the five were one COMMIT, done before anyone heard back
+    assert stored == 4
+
+
+def test_a_unit_failing_otherwise_has_the_group_run_again_one_at_a_time(database_url):
+    """An error the ORM may have answered by rolling back (a failed flush, a lost race): the group
+    is undone and each unit commits alone; the failing one stores nothing."""
+    db = Database(database_url)
+    try:
+        outcomes, commits, stored = _group_of_five(db, failing=RuntimeError("lost a race"))
+    finally:
+        db.dispose()
+    assert [type(o).__name__ for o in outcomes] == ["int", "int", "RuntimeError", "int", "int"]
+    assert commits == [4, 4]  # the four that succeed, one commit each
+    assert stored == 4
+
+
+def test_a_failed_commit_acknowledges_none_of_its_group(sqlite_db):
+    def failing_commit(_connection: object) -> None:
+        raise RuntimeError("disk full")
+
+    event.listen(sqlite_db.engine, "commit", failing_commit)
+
+    async def main() -> list[object]:
+        return await asyncio.gather(*(sqlite_db.run(_add_refusal) for _ in range(3)), return_exceptions=True)
+
+    outcomes = asyncio.run(main())
+    event.remove(sqlite_db.engine, "commit", failing_commit)
+    assert all(isinstance(o, RuntimeError) for o in outcomes)
+    assert _refusals(sqlite_db) == 0
+
+    async def again() -> int:
+        return await sqlite_db.run(_add_refusal)
+
+    asyncio.run(again())  # the loop's connection still serves
+    assert _refusals(sqlite_db) == 1
