@@ -304,6 +304,7 @@ class Assignment(Base):
     __table_args__ = (
         UniqueConstraint("snippet_id", "participant_id"),
         Index("ix_assignments_snippet_status", "snippet_id", "status"),
+        Index("ix_assignments_participant_status", "participant_id", "status"),
     )
 
 

@@ -36,22 +36,6 @@ from server.studies.service import public_view
 router = APIRouter(prefix="/api/v1", tags=["participant"])
 
 
-@router.get("/studies/{slug}", response_model=PublicStudy, responses=errors(404))
-def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
-    """What a participant sees before joining: title, consent and instructions."""
-    with db.read() as session:
-        return public_view(session, slug)
-
-
-@router.post("/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409))
-def join_study(slug: str, body: JoinRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
-    """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
-    for the same attempt: the first join's SESSION_ID, or a token of that participation
-    in the Authorization header (409 attempt_mismatch otherwise)."""
-    with db.transaction() as session:
-        return join(session, slug=slug, request=body, token=token, now=utcnow())
-
-
 class JSONBytes(JSONResponse):
     """A JSON body serialised by orjson, with no validation pass (FastAPI's JSONBytes is deprecated).
     A JSONResponse, so that the OpenAPI document shows the route's response model."""
@@ -60,9 +44,10 @@ class JSONBytes(JSONResponse):
         return orjson.dumps(content)
 
 
-# The two routes every participant calls in a loop answer with orjson directly (their
-# payloads are plain JSON already: no re-validation), and read the database and the token
-# from the request itself instead of through dependencies (see AUTHORIZATION_HEADER).
+# The two routes every participant calls in a loop come first (routes are matched in
+# order), answer with orjson directly (their payloads are plain JSON already: no
+# re-validation), and read the database and the token from the request itself instead of
+# through dependencies (see AUTHORIZATION_HEADER).
 @router.get(
     "/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401),
     openapi_extra=AUTHORIZATION_HEADER,
@@ -92,6 +77,22 @@ async def post_response(body: ResponseRequest, request: Request) -> JSONBytes:
         return submit_response(session, participant=authenticate(session, token), body=body, now=utcnow())
 
     return JSONBytes(await database(request).run(work))
+
+
+@router.get("/studies/{slug}", response_model=PublicStudy, responses=errors(404))
+def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
+    """What a participant sees before joining: title, consent and instructions."""
+    with db.read() as session:
+        return public_view(session, slug)
+
+
+@router.post("/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409))
+def join_study(slug: str, body: JoinRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+    """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
+    for the same attempt: the first join's SESSION_ID, or a token of that participation
+    in the Authorization header (409 attempt_mismatch otherwise)."""
+    with db.transaction() as session:
+        return join(session, slug=slug, request=body, token=token, now=utcnow())
 
 
 @router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401))

@@ -120,12 +120,14 @@ def advance(
     config: LearningStudyConfig,
     now: datetime,
     max_steps: int | None = None,
+    rows: StepRows | None = None,
 ) -> None:
     """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done.
 
-    The run row is written with one UPDATE (any ``Run`` object passed is not refreshed).
+    ``rows`` (the steps taken just before, not yet stored) are inserted with these. The run
+    row is written with one UPDATE (any ``Run`` object passed is not refreshed).
     """
-    rows = StepRows()
+    rows = rows or StepRows()
     waiting: int | None = None
     driver = Driver.of(session)
     if observer == "human":
@@ -473,9 +475,8 @@ def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
         answer=ObserverAnswer(o_hat, source, snippet_id=snippet.id, guesses=guesses),
         rows=rows,
     )
-    rows.insert(driver)
-    # advance() points waiting_snippet_id at the next snippet (or clears it when done)
-    advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now)
+    # advance() stores the rows and points waiting_snippet_id at the next snippet (or clears it)
+    advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now, rows=rows)
 
 
 @dataclass(frozen=True)
