@@ -35,6 +35,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 from sqlalchemy.orm import Session, sessionmaker
 
+from server.driver import DRIVER, Driver
 from server.errors import ApiError
 
 T = TypeVar("T")
@@ -303,8 +304,12 @@ def _commit_alone(work: Callable[[Session], Any], connection: Connection) -> Any
 
 
 def _joining_session(connection: Connection) -> Session:
-    """A session in the connection's transaction: it flushes into it, never commits it."""
-    return Session(bind=connection, expire_on_commit=False, join_transaction_mode="rollback_only")
+    """A session in the connection's transaction: it flushes into it, never commits it; it
+    carries the connection's driver (``Driver.of``)."""
+    return Session(
+        bind=connection, expire_on_commit=False, join_transaction_mode="rollback_only",
+        info={DRIVER: Driver.of_connection(connection)},
+    )  # fmt: skip
 
 
 def _settle(units: list[_Unit], outcomes: list[Any]) -> None:

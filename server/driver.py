@@ -19,7 +19,11 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
+from sqlalchemy import Connection
 from sqlalchemy.orm import Session
+
+#: ``Session.info`` key of the driver a session was given (``Driver.of``).
+DRIVER = "legibility_driver"
 
 _NAMED = re.compile(r"(?<![:\w]):([A-Za-z_]\w*)")
 
@@ -50,7 +54,17 @@ class Driver:
 
     @classmethod
     def of(cls, session: Session) -> Driver:
+        """The driver under the session's connection (one the session was given, if any:
+        ``Database.run`` hands each unit of work its driver this way, so that a unit that
+        never uses the ORM never starts the session's own bookkeeping)."""
+        given: Driver | None = session.info.get(DRIVER)
+        if given is not None:
+            return given
         connection = session.connection()
+        return cls.of_connection(connection)
+
+    @classmethod
+    def of_connection(cls, connection: Connection) -> Driver:
         return cls(connection.connection.driver_connection, connection.dialect.name == "postgresql")
 
     def _text(self, sql: Sql) -> str:
