@@ -20,7 +20,7 @@ from datetime import datetime, timedelta
 from functools import lru_cache
 from typing import Any, Protocol
 
-from sqlalchemy import and_, bindparam, exists, func, or_, select
+from sqlalchemy import and_, exists, func, or_, select
 from sqlalchemy.orm import Session, aliased
 
 from legibility.environment import Environment
@@ -35,8 +35,9 @@ from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Sn
 from server.studies.configs import learning_config_of
 from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 
-#: Steps of a simulated run computed at a time and stored in one (short) transaction.
-SIMULATED_STEPS_PER_TRANSACTION = 1_000
+#: Steps of a simulated run computed at a time and stored in one transaction: short enough
+#: that participants waiting on the write lock meanwhile do not notice (a few milliseconds).
+SIMULATED_STEPS_PER_TRANSACTION = 250
 
 
 def prefix_key(env: Environment, cells: Sequence[Sequence[int]]) -> str:
@@ -301,14 +302,6 @@ _REUSABLE = Sql("""
     WHERE study_id = :study_id AND kind = 'learning' AND prefix_key = :key AND status = 'resolved'
         AND withdrawn_guesses = 0
     ORDER BY id LIMIT 1""")  # fmt: skip
-_LOCK_RUN = (
-    select(Run)
-    .where(Run.id == bindparam("run_id"))
-    .with_for_update()
-    .execution_options(populate_existing=True)
-)
-
-
 _LOCK_WAITING_RUN = Sql(
     "SELECT study_id, waiting_snippet_id, state FROM runs WHERE id = :run_id", locks="FOR UPDATE"
 )
@@ -399,11 +392,6 @@ def active_leases(now: Any) -> Any:
         .where(Assignment.snippet_id == Snippet.id, lease_active(now))
         .scalar_subquery()
     )
-
-
-def lock_run(session: Session, run_id: int) -> Run | None:
-    """The run row, locked for this transaction (PostgreSQL; SQLite holds the write lock already)."""
-    return session.scalars(_LOCK_RUN, {"run_id": run_id}).first()
 
 
 class Tally(Protocol):
@@ -527,23 +515,39 @@ def train_simulated_chunk(
     )  # fmt: skip
 
 
+_LOCK_SIMULATED_RUN = Sql(
+    "SELECT r.status, r.steps_trained, s.status FROM runs r JOIN studies s ON s.id = r.study_id WHERE r.id = :run_id",
+    locks="FOR UPDATE OF r",
+)
+
+
 def store_simulated_chunk(session: Session, chunk: SimulatedChunk, *, now: datetime) -> bool:
     """Store a computed chunk, in a short transaction; False (nothing written) if the run moved
     on meanwhile (another process stored the same steps) or its study was paused."""
-    run = lock_run(session, chunk.run_id)
-    if run is None or run.status != RunStatus.RUNNING or run.steps_trained != chunk.steps_before:
+    driver = Driver.of(session)
+    found = driver.one(_LOCK_SIMULATED_RUN, {"run_id": chunk.run_id})
+    if found is None:
         return False
-    if session.scalar(select(Study.status).where(Study.id == run.study_id)) != "active":
+    status, steps_trained, study_status = found
+    if (
+        status != RunStatus.RUNNING
+        or steps_trained != chunk.steps_before
+        or study_status != StudyState.ACTIVE
+    ):
         return False
-    chunk.rows.insert(Driver.of(session))
-    run.state, run.updated_at = chunk.state, now
-    run.episode, run.step, run.steps_trained = chunk.episode, chunk.step, chunk.steps_trained
-    if chunk.done:
-        assert chunk.final is not None
-        run.status, run.waiting_snippet_id = RunStatus.DONE, None
-        run.final_trajectory = chunk.final["final_trajectory"]
-        run.final_reached = chunk.final["final_reached"]
-        run.final_legibility = chunk.final["final_legibility"]
+    chunk.rows.insert(driver)
+    values = {
+        "run_id": chunk.run_id, "state": chunk.state, "episode": chunk.episode, "step": chunk.step,
+        "steps_trained": chunk.steps_trained, "now": driver.time(now),
+    }  # fmt: skip
+    if not chunk.done:
+        driver.run(_RUN_PROGRESS, values)
+        return True
+    assert chunk.final is not None
+    driver.run(_RUN_DONE, {
+        **values, "final_trajectory": driver.json(chunk.final["final_trajectory"]),
+        "final_reached": chunk.final["final_reached"], "final_legibility": chunk.final["final_legibility"],
+    })  # fmt: skip
     return True
 
 
