@@ -22,6 +22,7 @@ needs a second thread to commit can deadlock a busy thread pool.
 from __future__ import annotations
 
 import asyncio
+import os
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -29,6 +30,11 @@ from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar, cast
+
+try:
+    import fcntl
+except ImportError:  # not on Windows: processes wait in SQLite's busy handler there
+    fcntl = None  # type: ignore[assignment]
 
 from sqlalchemy import Connection, Engine, Table, create_engine, event, text
 from sqlalchemy.engine import make_url
@@ -101,6 +107,51 @@ def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> En
     return engine
 
 
+class WriterLock:
+    """SQLite's write lock as the processes of a server queue for it: a lock of this process,
+    then an exclusive ``flock`` on a file beside the database that every server process of it
+    takes. A process waiting for another's write is woken the moment it is released: SQLite's
+    own busy handler sleeps 1, 2, 5 ... 100 ms between tries, which made the p99 of two
+    workers a quarter of a second. (Others writing the file, the CLI or a migration, are
+    still waited for by the busy handler.)"""
+
+    def __init__(self, database: str | None) -> None:
+        self._thread = threading.Lock()
+        self._file: int | None = None
+        if fcntl is not None and database and database != ":memory:":
+            self._file = os.open(f"{database}-writer", os.O_RDWR | os.O_CREAT, 0o644)
+
+    def acquire(self, *, blocking: bool = True) -> bool:
+        """False (not blocking) if another thread of this process holds it; another process's
+        hold is waited out either way, in the kernel."""
+        if not self._thread.acquire(blocking=blocking):
+            return False
+        if self._file is not None:
+            try:
+                fcntl.flock(self._file, fcntl.LOCK_EX)
+            except BaseException:
+                self._thread.release()
+                raise
+        return True
+
+    def release(self) -> None:
+        if self._file is not None:
+            fcntl.flock(self._file, fcntl.LOCK_UN)
+        self._thread.release()
+
+    def __enter__(self) -> WriterLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.release()
+
+    def close(self) -> None:
+        if self._file is not None:
+            os.close(self._file)
+            self._file = None
+
+
 class Database:
     """An engine and its session factory, with one transaction per unit of work."""
 
@@ -111,7 +162,7 @@ class Database:
         self._readers = sessionmaker(
             self.engine.execution_options(**{READ_ONLY: True}), expire_on_commit=False, autoflush=False
         )
-        self._writer = threading.Lock() if is_sqlite(self.engine) else None
+        self._writer = WriterLock(self.engine.url.database) if is_sqlite(self.engine) else None
         self._executor = (
             ThreadPoolExecutor(1, thread_name_prefix="sqlite") if is_sqlite(self.engine) else None
         )
@@ -225,6 +276,8 @@ class Database:
             self._loop_connection.close()
             self._loop_connection = None
         self.engine.dispose()
+        if self._writer is not None:
+            self._writer.close()
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,8 @@ thread holds it, so the loop keeps serving; either way it is one transaction.
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -18,11 +20,12 @@ import pytest
 from sqlalchemy import event, func, select, text
 from sqlalchemy.orm import Session
 
-from server.db import Database
+from server.db import Database, WriterLock
 from server.driver import Driver, Sql
 from server.errors import ApiError
 from server.migrate import upgrade
 from server.models import Refusal, Study
+from tests.factories import ROOT
 
 
 @pytest.fixture
@@ -280,3 +283,52 @@ def test_a_failed_commit_acknowledges_none_of_its_group(sqlite_db):
 
     asyncio.run(again())  # the loop's connection still serves
     assert _refusals(sqlite_db) == 1
+
+
+def test_server_processes_queue_for_the_sqlite_write_lock_and_wake_at_its_release(tmp_path: Path):
+    """Another process's write is waited out in the kernel: the waiter goes on right after the
+    release (SQLite's busy handler would sleep up to 100 ms between its tries)."""
+    database = str(tmp_path / "study.sqlite")
+    holder = subprocess.Popen(
+        [sys.executable, "-c", (
+            "import sys, time; from server.db import WriterLock; lock = WriterLock(sys.argv[1]); lock.acquire(); "
+            "print('held', flush=True); time.sleep(0.5); print(repr(time.time()), flush=True); lock.release()"
+        ), database],
+        stdout=subprocess.PIPE, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+    lock = WriterLock(database)
+    try:
+        t0 = time.monotonic()
+        assert lock.acquire(blocking=False)  # this process's threads are free: it waits for the other one
+        got_it = time.time()
+        waited = time.monotonic() - t0
+        lock.release()
+    finally:
+        lock.close()
+    released = float(holder.stdout.readline())
+    holder.wait(10)
+    assert waited >= 0.3
+    assert got_it - released < 0.05
+
+
+def test_another_thread_holding_the_write_lock_is_not_waited_for_when_asked_not_to(tmp_path: Path):
+    lock = WriterLock(str(tmp_path / "study.sqlite"))
+    try:
+        holding, release = threading.Event(), threading.Event()
+
+        def hold() -> None:
+            with lock:
+                holding.set()
+                release.wait(10)
+
+        thread = threading.Thread(target=hold)
+        thread.start()
+        assert holding.wait(10)
+        assert lock.acquire(blocking=False) is False
+        release.set()
+        thread.join(10)
+        assert lock.acquire(blocking=False) is True
+        lock.release()
+    finally:
+        lock.close()
