@@ -68,6 +68,18 @@ def fresh_postgres_database() -> tuple[str, Callable[[], None]]:
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 
 
+#: A 5x6 grid with three goals, an uneven prior and walls across the straight lines (learner tests).
+WALLED_GRID: dict[str, Any] = {
+    "name": "walled",
+    "rows": 5,
+    "cols": 6,
+    "start": [4, 0],
+    "goals": [[0, 5], [0, 0], [2, 3]],
+    "walls": [[2, 1], [2, 2], [3, 4]],
+    "prior": [1, 2, 1],
+}
+
+
 _ids = itertools.count()
 
 

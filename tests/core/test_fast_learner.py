@@ -19,18 +19,9 @@ from legibility.learner import EpisodeEnd, Snippet, StepLearner, StepRecord
 from legibility.observers import ALGORITHMS, Observer, Prefixes, ProbabilityObserver, make_observer
 from legibility.parameters import SHAPINGS, LearningParameters
 from legibility.planning import is_readable_prefix
+from tests.factories import WALLED_GRID
 
-WALLED = Environment.from_dict(
-    {
-        "name": "walled",
-        "rows": 5,
-        "cols": 6,
-        "start": [4, 0],
-        "goals": [[0, 5], [0, 0], [2, 3]],
-        "walls": [[2, 1], [2, 2], [3, 4]],
-        "prior": [1, 2, 1],
-    }
-)
+WALLED = Environment.from_dict(WALLED_GRID)
 ENVS = {"env1": PRESETS["env1"], "env2": PRESETS["env2"], "env3": PRESETS["env3"], "walled": WALLED}
 #: Every algorithm with every shaped reward it takes (Q-OBS-L's O-hat is not a function of the cell).
 ALGORITHM_SHAPINGS = [
@@ -86,7 +77,9 @@ def round_trip(
     return fast, main_learner.StepLearner.from_json(fast.to_json())
 
 
-def one_step(fast: StepLearner, oracle: main_learner.StepLearner, observer: Observer, rng: np.random.Generator) -> None:
+def one_step(
+    fast: StepLearner, oracle: main_learner.StepLearner, observer: Observer, rng: np.random.Generator
+) -> None:
     """propose (or not: feedback draws the step itself), model_feedback, feedback, on both."""
     if rng.random() < 0.8:
         assert snippet_of(fast) == snippet_of(oracle)
@@ -144,7 +137,9 @@ def person(snippet: Snippet) -> float:
     return (sum(snippet.indices) * 7919 + snippet.steps) % 11 / 10.0
 
 
-def end_of(learner: Learner, terminated: bool, truncated: bool, trajectory: tuple[int, ...]) -> tuple[Any, ...]:
+def end_of(
+    learner: Learner, terminated: bool, truncated: bool, trajectory: tuple[int, ...]
+) -> tuple[Any, ...]:
     return terminated, truncated, trajectory, rollout(learner)
 
 
@@ -155,7 +150,9 @@ def record_row(record: StepRecord) -> tuple[Any, ...]:
     return record.seq, record.episode, record.step, bits(record.o_hat), "model", end_row
 
 
-def oracle_step(oracle: main_learner.StepLearner, o_hat: float, source: str, here: float | None = None) -> tuple:
+def oracle_step(
+    oracle: main_learner.StepLearner, o_hat: float, source: str, here: float | None = None
+) -> tuple:
     """What the server's _apply records of one step of main's learner."""
     snippet = oracle.propose()
     assert snippet is not None
@@ -167,7 +164,9 @@ def oracle_step(oracle: main_learner.StepLearner, o_hat: float, source: str, her
     return seq, snippet.episode, snippet.steps, bits(o_hat), source, end
 
 
-def oracle_human_run(oracle: main_learner.StepLearner, fallback: Observer, stop: Callable[[Any], bool]) -> list:
+def oracle_human_run(
+    oracle: main_learner.StepLearner, fallback: Observer, stop: Callable[[Any], bool]
+) -> list:
     """main's learner driven as server/runs/service.py's _advance_human and resolve_snippet do."""
     rows = []
     while not oracle.done:
@@ -180,7 +179,9 @@ def oracle_human_run(oracle: main_learner.StepLearner, fallback: Observer, stop:
     return rows
 
 
-def fast_human_run(fast: StepLearner, fallback: Observer, stop: Callable[[Snippet], bool]) -> tuple[list, int]:
+def fast_human_run(
+    fast: StepLearner, fallback: Observer, stop: Callable[[Snippet], bool]
+) -> tuple[list, int]:
     """The same run through advance_with_model; the state goes through JSON at every wait."""
     rows: list = []
     waits = 0
@@ -210,7 +211,9 @@ def test_advance_with_model_records_what_the_servers_participant_loop_records(en
     params = params_for(env_name, shaping)
 
     def stop(snippet: Any) -> bool:  # the every-step policy's judges() and a readable prefix
-        return (snippet.steps - 1) % every == 0 and is_readable_prefix(env, snippet.indices, max_snippet_cells=cells)
+        return (snippet.steps - 1) % every == 0 and is_readable_prefix(
+            env, snippet.indices, max_snippet_cells=cells
+        )
 
     oracle = main_learner.StepLearner(env, seed=8, run=1, episodes=12, params=params)
     fast = StepLearner(env, seed=8, run=1, episodes=12, params=params)
@@ -264,7 +267,9 @@ def test_advance_with_model_stops_before_a_step_and_leaves_it_pending():
 
 
 def test_advance_with_model_refuses_potential_shaping_with_the_prefix_legibility_before_any_step():
-    fast = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1, params=LearningParameters(shaping="potential"))
+    fast = StepLearner(
+        PRESETS["env1"], seed=0, run=0, episodes=1, params=LearningParameters(shaping="potential")
+    )
     with pytest.raises(ValueError, match="Q-OBS-L's depends on the whole prefix"):
         fast.advance_with_model(make_observer("Q-OBS-L"))
     assert fast.steps_trained == 0
@@ -335,7 +340,9 @@ def test_the_q_table_is_the_numpy_array_the_steps_write():
     learner = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1)
     table = learner.q
     learner.feedback(0.5)
-    assert learner.q is table and not np.array_equal(table, StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1).q)
+    assert learner.q is table and not np.array_equal(
+        table, StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1).q
+    )
     given = np.zeros((81, 4))
     assert StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1, q=given).q is given  # kept, not copied
     as_float32 = StepLearner(PRESETS["env1"], seed=0, run=0, episodes=1, q=given.astype(np.float32))
@@ -353,7 +360,11 @@ def test_states_written_otherwise_are_read_as_main_reads_them():
         oracle.feedback(oracle.model_feedback(make_observer("Q-OBS-D")))
     state = oracle.to_state()
     state.pop("pending")
-    texts = [json.dumps(state, indent=2), json.dumps(dict(reversed(state.items()))), json.dumps(state).encode()]
+    texts = [
+        json.dumps(state, indent=2),
+        json.dumps(dict(reversed(state.items()))),
+        json.dumps(state).encode(),
+    ]
     canonical = oracle.to_json()
     StepLearner.from_json(canonical)  # its head is now known
     texts.append(canonical[:-1] + ',"seed":10}')
@@ -432,7 +443,9 @@ def test_a_learner_keeps_the_environment_and_parameters_it_was_given():
     learner = StepLearner(second, seed=0, run=0, episodes=1, params=params)
     assert learner.env is second and learner.params is params and learner.propose().env is second
     learner.params = LearningParameters(alpha=0.25)  # the step after follows the new rule
-    oracle = main_learner.StepLearner(second, seed=0, run=0, episodes=1, params=LearningParameters(alpha=0.25))
+    oracle = main_learner.StepLearner(
+        second, seed=0, run=0, episodes=1, params=LearningParameters(alpha=0.25)
+    )
     one_step(learner, oracle, make_observer("Q-OBS-P"), np.random.default_rng(0))
     same_state(learner, oracle)
 

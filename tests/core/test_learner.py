@@ -11,18 +11,9 @@ from legibility.environment import PRESETS, Environment
 from legibility.learner import StepLearner, cell_tables
 from legibility.observers import ALGORITHMS, Observer, Prefixes, make_observer
 from legibility.parameters import SHAPINGS, LearningParameters
+from tests.factories import WALLED_GRID
 
-WALLED = Environment.from_dict(
-    {
-        "name": "walled",
-        "rows": 5,
-        "cols": 6,
-        "start": [4, 0],
-        "goals": [[0, 5], [0, 0], [2, 3]],
-        "walls": [[2, 1], [2, 2], [3, 4]],
-        "prior": [1, 2, 1],
-    }
-)
+WALLED = Environment.from_dict(WALLED_GRID)
 
 
 def step_learner_run(spec: SessionSpec) -> tuple[StepLearner, list[list[int]]]:
