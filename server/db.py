@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import select
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -247,6 +248,8 @@ class Database:
         loop.call_soon_threadsafe(_settle, units, outcomes)
 
     def _connection_of_the_loop(self) -> Connection:
+        if self._loop_connection is not None and self._writer is None and _dropped(self._loop_connection):
+            self._discard_the_loop_connection()
         if self._loop_connection is None:
             self._loop_connection = self.engine.connect()
         return self._loop_connection
@@ -278,6 +281,21 @@ class Database:
         self.engine.dispose()
         if self._writer is not None:
             self._writer.close()
+
+
+def _dropped(connection: Connection) -> bool:
+    """Whether PostgreSQL dropped this idle connection (a restart, a failover, an idle timeout,
+    ``pg_terminate_backend``): it is closed, or its socket has something to read while no
+    statement is running, which is the server's goodbye. Checked before each group, at the
+    cost of one non-blocking ``select`` instead of a round trip."""
+    driver = connection.connection.driver_connection
+    if driver is None or getattr(driver, "closed", False):
+        return True
+    try:
+        readable, _, _ = select.select([driver.fileno()], [], [], 0)
+    except (OSError, ValueError):
+        return True
+    return bool(readable)
 
 
 @dataclass(frozen=True)

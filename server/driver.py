@@ -14,16 +14,21 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 from sqlalchemy import Connection
+from sqlalchemy.exc import DBAPIError, StatementError
 from sqlalchemy.orm import Session
 
 #: ``Session.info`` key of the driver a session was given (``Driver.of``).
 DRIVER = "legibility_driver"
+
+#: The drivers whose errors ``Driver`` turns into SQLAlchemy's (by their module).
+_DRIVERS = {"sqlite3", "psycopg"}
 
 _NAMED = re.compile(r"(?<![:\w]):([A-Za-z_]\w*)")
 
@@ -71,19 +76,35 @@ class Driver:
         return sql.postgres if self.postgres else sql.sqlite
 
     def one(self, sql: Sql, params: Params) -> tuple[Any, ...] | None:
-        row: tuple[Any, ...] | None = self.connection.execute(self._text(sql), params).fetchone()
+        with self._errors(sql, params):
+            row: tuple[Any, ...] | None = self.connection.execute(self._text(sql), params).fetchone()
         return row
 
     def all(self, sql: Sql, params: Params) -> list[tuple[Any, ...]]:
-        rows: list[tuple[Any, ...]] = self.connection.execute(self._text(sql), params).fetchall()
+        with self._errors(sql, params):
+            rows: list[tuple[Any, ...]] = self.connection.execute(self._text(sql), params).fetchall()
         return rows
 
     def run(self, sql: Sql, params: Params) -> None:
-        self.connection.execute(self._text(sql), params)
+        with self._errors(sql, params):
+            self.connection.execute(self._text(sql), params)
 
     def many(self, sql: Sql, rows: Sequence[Params]) -> None:
         if rows:
-            self.connection.cursor().executemany(self._text(sql), rows)
+            with self._errors(sql, rows):
+                self.connection.cursor().executemany(self._text(sql), rows)
+
+    @contextmanager
+    def _errors(self, sql: Sql, params: Any) -> Iterator[None]:
+        """The driver's errors as SQLAlchemy raises them (``IntegrityError``, ``OperationalError``
+        ...), so that the app answers them as it does the ORM's: a lost race 409, a lock wait
+        past its timeout 503 busy."""
+        try:
+            yield
+        except Exception as exc:
+            if isinstance(exc, StatementError) or type(exc).__module__.split(".")[0] not in _DRIVERS:
+                raise
+            raise DBAPIError.instance(self._text(sql), params, exc, Exception) from exc
 
     # -------------------------------------------------------------- values
     def time(self, moment: datetime | None) -> Any:

@@ -8,6 +8,7 @@ sent tells which goal is the target.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import secrets
 from dataclasses import dataclass
@@ -87,11 +88,16 @@ _OPEN_FOR = f"""
             SELECT 1 FROM assignments a JOIN snippets q ON q.id = a.snippet_id
             WHERE a.participant_id = :participant_id AND q.condition_id = s.condition_id AND q.query_cell = s.query_cell))
         AND s.guesses + {_ACTIVE_LEASES} < s.guesses_needed"""  # fmt: skip
-_NEXT_LEARNING_SNIPPET = Sql(f"{_OPEN_FOR} ORDER BY s.created_at, s.id LIMIT 1", locks="FOR UPDATE SKIP LOCKED")
+_NEXT_LEARNING_SNIPPET = Sql(
+    f"{_OPEN_FOR} ORDER BY s.created_at, s.id LIMIT 1", locks="FOR UPDATE SKIP LOCKED"
+)
 _NEXT_LEARNING_SNIPPET_SKIPPING = Sql(
-    f"{_OPEN_FOR} AND NOT (s.id = ANY(:skipped)) ORDER BY s.created_at, s.id LIMIT 1", locks="FOR UPDATE SKIP LOCKED"
+    f"{_OPEN_FOR} AND NOT (s.id = ANY(:skipped)) ORDER BY s.created_at, s.id LIMIT 1",
+    locks="FOR UPDATE SKIP LOCKED",
 )  # PostgreSQL only (see _next_learning_snippet)
-_STILL_NEEDS_GUESSES = Sql(f"SELECT s.guesses + {_ACTIVE_LEASES} < s.guesses_needed FROM snippets s WHERE s.id = :snippet_id")
+_STILL_NEEDS_GUESSES = Sql(
+    f"SELECT s.guesses + {_ACTIVE_LEASES} < s.guesses_needed FROM snippets s WHERE s.id = :snippet_id"
+)
 #: A trajectory this participant has not seen yet (at any length), least-answered first.
 _NEXT_JUDGEMENT_SNIPPET = Sql(f"""
     SELECT s.id, s.kind, s.mode, s.cells FROM snippets s
@@ -139,7 +145,9 @@ def join(
     external = request.PROLIFIC_PID
     if external is None and config.external_id_required:
         raise ApiError(
-            422, "external_id_required", "PROLIFIC_PID: this study takes part through its recruitment platform"
+            422,
+            "external_id_required",
+            "PROLIFIC_PID: this study takes part through its recruitment platform",
         )
     # Fixed lock order (group and id first, then the study): no two joins deadlock.
     if external and study.exclusive_group:
@@ -171,7 +179,11 @@ def _refuse_a_second_study_of_the_group(session: Session, study: Study, *, exter
     if not study.exclusive_group:
         return
     taken = session.scalar(
-        select(exists().where(Identity.exclusive_group == study.exclusive_group, Identity.external_id == external))
+        select(
+            exists().where(
+                Identity.exclusive_group == study.exclusive_group, Identity.external_id == external
+            )
+        )
     )
     if taken:
         raise ApiError(409, "already_participated", "you already took part in a related study")
@@ -229,7 +241,11 @@ def _new_token(session: Session, participant: Participant, *, now: datetime) -> 
 
 def quota_lease_seconds(config: StudyBase) -> float:
     """How long a joined participant holds a slot without answering anything."""
-    return config.human_feedback.lease_seconds if isinstance(config, LearningStudyConfig) else JUDGEMENT_LEASE_SECONDS
+    return (
+        config.human_feedback.lease_seconds
+        if isinstance(config, LearningStudyConfig)
+        else JUDGEMENT_LEASE_SECONDS
+    )
 
 
 def _slots_held(session: Session, study: Study, *, config: StudyBase, now: datetime) -> int:
@@ -238,12 +254,17 @@ def _slots_held(session: Session, study: Study, *, config: StudyBase, now: datet
     participants, and joins that never answered within the lease, free theirs."""
     cutoff = now - timedelta(seconds=quota_lease_seconds(config))
     answered = (Participant.tasks_done + Participant.practice_done + Participant.attention_done) > 0
-    working = and_(Participant.status == ParticipantStatus.ACTIVE, or_(answered, Participant.consented_at > cutoff))
+    working = and_(
+        Participant.status == ParticipantStatus.ACTIVE, or_(answered, Participant.consented_at > cutoff)
+    )
     return (
         session.scalar(
             select(func.count())
             .select_from(Participant)
-            .where(Participant.study_id == study.id, or_(Participant.status == ParticipantStatus.COMPLETED, working))
+            .where(
+                Participant.study_id == study.id,
+                or_(Participant.status == ParticipantStatus.COMPLETED, working),
+            )
         )
         or 0
     )
@@ -275,6 +296,8 @@ class Participation:
     questionnaire_done: bool
     study_status: StudyState
     slug: str
+    created_at: datetime
+    """The study's creation time (with its id and slug: which study of which database)."""
     completion_code: str
     config: LearningStudyConfig | JudgementStudyConfig
 
@@ -288,12 +311,13 @@ def authenticate(session: Session, token: str | None) -> Participation:
         raise ApiError(401, "unauthorized", "unknown participant token")
     (pid, study_id, status, goal_order, palette, receipt, practice, tasks, attention, questionnaire,
      study_status, completion_code, slug, created_at) = row  # fmt: skip
+    created_at = driver.read_time(created_at)
     config = config_of_study(driver, study_id=study_id, slug=slug, created_at=created_at)
     return Participation(
         id=pid, study_id=study_id, status=ParticipantStatus(status), goal_order=driver.read_json(goal_order),
         palette=driver.read_json(palette), receipt=receipt, practice_done=practice, tasks_done=tasks,
         attention_done=attention, questionnaire_done=bool(questionnaire), study_status=StudyState(study_status),
-        slug=slug, completion_code=completion_code, config=config,
+        slug=slug, created_at=created_at, completion_code=completion_code, config=config,
     )  # fmt: skip
 
 
@@ -350,7 +374,9 @@ def _known_answer_due(participant: Participation) -> tuple[str, int] | None:
     return None
 
 
-def _new_task(session: Session, driver: Driver, *, participant: Participation, now: datetime) -> dict[str, Any]:
+def _new_task(
+    session: Session, driver: Driver, *, participant: Participation, now: datetime
+) -> dict[str, Any]:
     """A snippet nobody holds enough leases on, leased to this participant; or a wait, or the end."""
     config = participant.config
     learning = isinstance(config, LearningStudyConfig)
@@ -366,7 +392,9 @@ def _new_task(session: Session, driver: Driver, *, participant: Participation, n
             snippet = Shown(offer.snippet.id, offer.snippet.kind, offer.snippet.mode, offer.snippet.cells)
         more_later = offer.more_later
     if snippet is None:
-        waits = learning and (more_later or driver.one(_A_RUN_WAITS, {"study_id": participant.study_id}) is not None)
+        waits = learning and (
+            more_later or driver.one(_A_RUN_WAITS, {"study_id": participant.study_id}) is not None
+        )
         if not waits:
             return _finish(driver, participant=participant, now=now)
         return {"status": "wait", "retry_after": WAIT_SECONDS, "reason": "no snippet is ready yet"}
@@ -375,7 +403,9 @@ def _new_task(session: Session, driver: Driver, *, participant: Participation, n
                          tasks=_tasks_total(driver, participant))  # fmt: skip
 
 
-def _lease(driver: Driver, snippet_id: int, *, participant: Participation, now: datetime) -> tuple[str, datetime]:
+def _lease(
+    driver: Driver, snippet_id: int, *, participant: Participation, now: datetime
+) -> tuple[str, datetime]:
     """A new assignment of the snippet to the participant: its public id and expiry."""
     task_id = secrets.token_urlsafe(12)
     expires_at = now + timedelta(seconds=quota_lease_seconds(participant.config))
@@ -416,19 +446,28 @@ def _known_answer_task(
 
 def _next_learning_snippet(driver: Driver, *, participant: Participation, now: datetime) -> Shown | None:
     """The oldest open snippet this participant has not seen that still needs guesses."""
-    params: dict[str, Any] = {"study_id": participant.study_id, "participant_id": participant.id, "now": driver.time(now)}
+    params: dict[str, Any] = {
+        "study_id": participant.study_id,
+        "participant_id": participant.id,
+        "now": driver.time(now),
+    }
     row = driver.one(_NEXT_LEARNING_SNIPPET, params)
     if row is None or not driver.postgres:
         return None if row is None else _shown(driver, row)  # SQLite: the write lock was held since BEGIN
     skipped: list[int] = []
     # On PostgreSQL the row lock can be granted after a concurrent lease committed, while
     # the statement still counted leases as they were before it: count again, afresh.
-    while row is not None and not driver.one(_STILL_NEEDS_GUESSES, {"snippet_id": row[0], "now": params["now"]})[0]:  # type: ignore[index]
+    while row is not None and not _still_needs_guesses(driver, row[0], now=params["now"]):
         skipped.append(row[0])
         if len(skipped) >= 5:
             return None  # busy: the participant is told to wait and ask again
         row = driver.one(_NEXT_LEARNING_SNIPPET_SKIPPING, {**params, "skipped": skipped})
     return None if row is None else _shown(driver, row)
+
+
+def _still_needs_guesses(driver: Driver, snippet_id: int, *, now: Any) -> bool:
+    found = driver.one(_STILL_NEEDS_GUESSES, {"snippet_id": snippet_id, "now": now})
+    return bool(found and found[0])
 
 
 def _next_judgement_snippet(driver: Driver, *, participant: Participation, now: datetime) -> Shown | None:
@@ -452,7 +491,11 @@ def _task_payload(
     # An attention check looks like any other task: same kind, mode and lease.
     study_kind = StudyKind.LEARNING if isinstance(config, LearningStudyConfig) else StudyKind.JUDGEMENT
     kind = "practice" if snippet.kind == SnippetKind.PRACTICE else study_kind
-    mode = snippet.mode if snippet.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT) else getattr(config, "mode", "prefix")
+    mode = (
+        snippet.mode
+        if snippet.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT)
+        else getattr(config, "mode", "prefix")
+    )
     cells = [list(c) for c in snippet.cells]
     if mode == "stop" and cells and tuple(cells[-1]) in env.goals:
         cells = cells[:-1]  # the last cell would name the goal outright
@@ -497,7 +540,7 @@ def _attention_total(config: StudyBase, tasks: int) -> int:
 
 
 #: Judgement snippets per study: made when the study is created, never changed after.
-_JUDGEMENT_TASKS: dict[tuple[int, str], int] = {}
+_JUDGEMENT_TASKS: dict[tuple[int, str, datetime], int] = {}
 
 
 def _tasks_total(driver: Driver, participant: Participation) -> int:
@@ -506,14 +549,16 @@ def _tasks_total(driver: Driver, participant: Participation) -> int:
     config = participant.config
     if not isinstance(config, JudgementStudyConfig):
         return config.tasks_per_participant
-    key = (participant.study_id, participant.slug)
+    key = (participant.study_id, participant.slug, participant.created_at)
     if key not in _JUDGEMENT_TASKS:
         row = driver.one(_JUDGEMENT_TRAJECTORIES, {"study_id": participant.study_id})
         _JUDGEMENT_TASKS[key] = int(row[0]) if row else 0
     return min(config.tasks_per_participant, _JUDGEMENT_TASKS[key])
 
 
-def _progress(participant: Participation, *, tasks: int | None = None, finished: bool = False) -> dict[str, int]:
+def _progress(
+    participant: Participation, *, tasks: int | None = None, finished: bool = False
+) -> dict[str, int]:
     # done/total count attention checks as tasks, so no number singles them out;
     # screens_*: every screen the participant answers (practice, attention checks, tasks),
     # which is what the page's progress bar counts. Once the tasks are over (a learning
@@ -567,13 +612,17 @@ _RESPONSE_BY_ID = Sql("""
 _ASSIGNMENT_BY_PUBLIC_ID = Sql("""
     SELECT a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, s.kind, s.target_goal, s.status
     FROM assignments a JOIN snippets s ON s.id = a.snippet_id WHERE a.public_id = :public_id""")  # fmt: skip
-_LOCK_GUESSES = Sql("SELECT status, guesses, guesses_needed FROM snippets WHERE id = :snippet_id", locks="FOR UPDATE")
+_LOCK_GUESSES = Sql(
+    "SELECT status, guesses, guesses_needed FROM snippets WHERE id = :snippet_id", locks="FOR UPDATE"
+)
 _RESPONSE_COLUMNS = (
     "response_id", "participant_id", "snippet_id", "assignment_id", "kind", "goal", "shown_index", "correct",
     "counted", "confidence", "response_time_ms", "stop_step", "stop_time_ms", "client_shown_at",
     "client_answered_at", "focus_lost", "created_at",
 )  # fmt: skip
-_INSERT_RESPONSE = Sql(f"INSERT INTO responses ({', '.join(_RESPONSE_COLUMNS)}) VALUES ({placeholders(_RESPONSE_COLUMNS)})")
+_INSERT_RESPONSE = Sql(
+    f"INSERT INTO responses ({', '.join(_RESPONSE_COLUMNS)}) VALUES ({placeholders(_RESPONSE_COLUMNS)})"
+)
 _ANSWERED = Sql("UPDATE assignments SET status = 'answered' WHERE id = :assignment_id")
 _COUNT_GUESS = Sql("""
     UPDATE snippets SET guesses = guesses + 1, target_guesses = target_guesses + :hit WHERE id = :snippet_id
@@ -586,6 +635,7 @@ _COUNT_ATTENTION = Sql("""
                       THEN 'excluded' ELSE status END
     WHERE id = :participant_id""")  # fmt: skip
 _TARGET = Sql("SELECT target_goal FROM snippets WHERE id = :snippet_id")
+_LOCK_PARTICIPANT = Sql("SELECT status FROM participants WHERE id = :participant_id", locks="FOR UPDATE")
 
 
 @dataclass(frozen=True)
@@ -605,14 +655,29 @@ class TaskRow:
 def submit_response(
     session: Session, *, participant: Participation, body: ResponseRequest, now: datetime
 ) -> dict[str, Any]:
-    """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing."""
+    """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing.
+
+    On PostgreSQL the participant's row is locked first: their answers and their withdrawal
+    take their turns (SQLite's write lock does so already), so a second device's answer to
+    the same task, or the same answer sent twice at once, sees the first one stored, and an
+    answer never lands after the withdrawal that should have deleted it.
+    """
     driver = Driver.of(session)
+    if driver.postgres:
+        locked = driver.one(_LOCK_PARTICIPANT, {"participant_id": participant.id})
+        assert locked is not None  # participations are never deleted
+        participant = dataclasses.replace(participant, status=ParticipantStatus(locked[0]))
     existing = driver.one(_RESPONSE_BY_ID, {"response_id": body.response_id})
     if existing is not None:
         owner, kind, correct, snippet_id, task_id = existing
         if owner != participant.id or task_id != body.task_id:
             raise ApiError(409, "response_id_taken", "response_id was already used for another answer")
-        stored = {"response_id": body.response_id, "kind": kind, "correct": bool(correct), "snippet_id": snippet_id}
+        stored = {
+            "response_id": body.response_id,
+            "kind": kind,
+            "correct": bool(correct),
+            "snippet_id": snippet_id,
+        }
         return _ack(driver, stored, participant=participant, duplicate=True)
     if participant.status == ParticipantStatus.WITHDRAWN:
         raise ApiError(409, "withdrawn", "this participation was withdrawn")
@@ -632,7 +697,12 @@ def submit_response(
     _count_answer(driver, participant, kind=task.kind, correct=correct)
     if counted:
         _add_guess(session, task.snippet_id, correct=correct, now=now)
-    stored = {"response_id": body.response_id, "kind": task.kind, "correct": correct, "snippet_id": task.snippet_id}
+    stored = {
+        "response_id": body.response_id,
+        "kind": task.kind,
+        "correct": correct,
+        "snippet_id": task.snippet_id,
+    }
     return _ack(driver, stored, participant=participant, duplicate=False)
 
 
@@ -712,7 +782,9 @@ def _count_answer(driver: Driver, participant: Participation, *, kind: str, corr
         driver.run(_COUNT_TASK, params)
 
 
-def _ack(driver: Driver, response: dict[str, Any], *, participant: Participation, duplicate: bool) -> dict[str, Any]:
+def _ack(
+    driver: Driver, response: dict[str, Any], *, participant: Participation, duplicate: bool
+) -> dict[str, Any]:
     """The acknowledgement of a stored answer."""
     ack: dict[str, Any] = {"status": "stored", "response_id": response["response_id"], "duplicate": duplicate}
     if response["kind"] == SnippetKind.PRACTICE:
@@ -763,13 +835,20 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
     condition every model version fitted to the guess is flagged, and the next
     version leaves it out.
     """
+    # the row locked and read afresh: an answer of theirs in flight is stored or refused first
+    session.scalars(
+        select(Participant).where(Participant.id == participant.id).with_for_update()
+        .execution_options(populate_existing=True)
+    ).one()  # fmt: skip
     if participant.status == ParticipantStatus.WITHDRAWN:
         return {"status": "withdrawn", "deleted_responses": 0}
     responses = session.scalars(
         select(Response).where(Response.participant_id == participant.id).order_by(Response.snippet_id)
     ).all()
     # learned conditions: the model versions fitted to these guesses are flagged (before the rows go)
-    flag_withdrawn_guesses(session, response_ids=[r.id for r in responses if r.counted and r.kind == "learning"])
+    flag_withdrawn_guesses(
+        session, response_ids=[r.id for r in responses if r.counted and r.kind == "learning"]
+    )
     for response in responses:
         if response.counted and response.kind == "learning":
             # in snippet order, like every other lock taker: concurrent answers queue, never deadlock

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -26,7 +27,8 @@ def config_of_study(
         loaded: dict[str, Any] = driver.read_json(found[0])
         return loaded
 
-    return cached_config(study_id=study_id, slug=slug, created_at=driver.read_time(created_at), load=load)
+    moment = created_at if isinstance(created_at, datetime) else driver.read_time(created_at)
+    return cached_config(study_id=study_id, slug=slug, created_at=moment, load=load)
 
 
 def config_of(session: Session, study_id: int) -> LearningStudyConfig | JudgementStudyConfig:
