@@ -114,13 +114,23 @@ def run_once(db: Database) -> int:
 _trainer_db: Database | None = None
 
 
-def _start_trainer(url: str) -> None:
+def _start_trainer(url: str, server: int) -> None:
     """Initialiser of the training process: lowest CPU priority, its own engine (for reading:
     the server's worker thread stores the chunks, so that a low-priority process never holds
     the write lock while the scheduler runs others)."""
     global _trainer_db
     os.nice(19)  # participants' requests first whenever the cores are busy
     _trainer_db = Database(url)
+    # the server's pid as it gave it: one gone before this process got here is gone for good
+    threading.Thread(target=_end_with, args=(server,), name="legibility-trainer-watch", daemon=True).start()
+
+
+def _end_with(server: int) -> None:
+    """End the training process once its server is gone (killed, say): nothing else would, and
+    an orphan waits on its task queue forever."""
+    while os.getppid() == server:
+        time.sleep(1.0)
+    os._exit(0)
 
 
 def _train_in_trainer() -> list[SimulatedChunk]:
@@ -151,8 +161,10 @@ class BackgroundWorker:
 
     def _new_trainer(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(
-            1, mp_context=multiprocessing.get_context("forkserver"),
-            initializer=_start_trainer, initargs=(self.db.url,),
+            # spawn: a fresh interpreter (forking a threaded server is unsafe), and no forkserver
+            # left behind to outlive the server
+            1, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_start_trainer, initargs=(self.db.url, os.getpid()),
         )  # fmt: skip
 
     def start(self) -> None:
