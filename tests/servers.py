@@ -8,8 +8,12 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
 import httpx
+import pytest
 
 from tests.factories import ADMIN_TOKEN, ROOT
 
@@ -57,3 +61,39 @@ class Server:
                 self.proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
                 self.kill()
+
+
+@contextmanager
+def postgres_server(*, workers: int, suite: str, env: dict[str, str] | None = None) -> Iterator[Server]:
+    """A started `legibility serve` with ``workers`` on a fresh PostgreSQL database, and an
+    ``engine`` on it for the test's own reads (``sql``); dropped after. ``suite`` names what
+    needs it in the skip (or, in CI, the failure) when no PostgreSQL is configured."""
+    from sqlalchemy import create_engine
+
+    from tests.factories import POSTGRES_URL, fresh_postgres_database
+
+    if not POSTGRES_URL:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI must run {suite} on PostgreSQL: set LEGIBILITY_TEST_POSTGRES_URL")
+        pytest.skip("no PostgreSQL configured (LEGIBILITY_TEST_POSTGRES_URL)")
+    url, drop = fresh_postgres_database()
+    srv = Server(url, free_port(), workers=workers)
+    with pytest.MonkeyPatch.context() as patch:
+        for name, value in (env or {}).items():
+            patch.setenv(name, value)
+        srv.start()
+    srv.engine = create_engine(url)  # type: ignore[attr-defined]
+    try:
+        yield srv
+    finally:
+        srv.engine.dispose()  # type: ignore[attr-defined]
+        srv.stop()
+        drop()
+
+
+def sql(server: Server, query: str, **params: Any) -> list[Any]:
+    """Rows of ``query`` on the server's database, read beside it."""
+    from sqlalchemy import text
+
+    with server.engine.connect() as conn:  # type: ignore[attr-defined]
+        return list(conn.execute(text(query), params).all())

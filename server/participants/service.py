@@ -77,9 +77,9 @@ _BY_TOKEN = Sql("""
 _CURRENT_LEASE = Sql(f"""
     SELECT a.public_id, a.expires_at, s.kind, s.mode, s.cells FROM assignments a JOIN snippets s ON s.id = a.snippet_id
     WHERE a.participant_id = :participant_id AND {_LEASED} ORDER BY a.id LIMIT 1""")  # fmt: skip
-#: The oldest open learning snippet this participant was never given (nor, a learned query,
-#: another query of its condition about the same cell: ``server.runs.service.not_seen_by``)
-#: that still needs guesses beyond its running leases.
+#: The oldest open learning snippet this participant was never given, nor (a learned query)
+#: another query of its condition about the same cell (a later model version may ask about a
+#: cell again, of others), that still needs guesses beyond its running leases.
 _OPEN_FOR = f"""
     SELECT s.id, s.kind, s.mode, s.cells FROM snippets s
     WHERE s.study_id = :study_id AND s.kind = 'learning' AND s.status = 'open'

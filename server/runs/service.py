@@ -20,8 +20,8 @@ from datetime import datetime, timedelta
 from functools import lru_cache
 from typing import Any, Protocol
 
-from sqlalchemy import and_, exists, func, or_, select
-from sqlalchemy.orm import Session, aliased
+from sqlalchemy import and_, func, select
+from sqlalchemy.orm import Session
 
 from legibility.environment import Environment
 from legibility.learner import GreedyRollout, StepLearner, StepRecord
@@ -102,14 +102,12 @@ class RunRef:
 @dataclass(frozen=True)
 class ObserverAnswer:
     """An observer's answer to one step's prefix: the O-hat the Q-update uses and where it came
-    from (``participant``, or ``model:<name>``; a person's answer names its snippet and guesses).
-    ``o_hat_here`` is a model observer's value of the cell the step leaves (potential shaping)."""
+    from (``participant``, or ``model:<name>``; a person's answer names its snippet and guesses)."""
 
     o_hat: float
     source: str
     snippet_id: int | None = None
     guesses: int = 0
-    o_hat_here: float | None = None
 
 
 def advance(
@@ -212,17 +210,28 @@ def store_progress(
 ) -> None:
     """The run row after these steps: the learner's state, the snippet it waits for, or (done)
     its final greedy rollout."""
+    _write_run(
+        driver, run_id=run_id, state=learner.to_json(), episode=learner.episode, step=learner.step,
+        steps_trained=learner.steps_trained, waiting=waiting, final=learner.greedy() if learner.done else None, now=now,
+    )  # fmt: skip
+
+
+def _write_run(
+    driver: Driver, *, run_id: int, state: str, episode: int, step: int, steps_trained: int, waiting: int | None,
+    final: GreedyRollout | None, now: datetime,
+) -> None:  # fmt: skip
+    """The one UPDATE of a run row: its learner's state and progress, and the snippet it waits
+    for, or (``final``: done) its final greedy rollout."""
     values: dict[str, Any] = {
-        "run_id": run_id, "state": learner.to_json(), "episode": learner.episode, "step": learner.step,
-        "steps_trained": learner.steps_trained, "now": driver.time(now), "waiting": waiting,
+        "run_id": run_id, "state": state, "episode": episode, "step": step, "steps_trained": steps_trained,
+        "now": driver.time(now), "waiting": waiting,
     }  # fmt: skip
-    if not learner.done:
+    if final is None:
         driver.run(_RUN_PROGRESS if waiting is None else _RUN_WAITING, values)
         return
-    rollout = learner.greedy()
     driver.run(_RUN_DONE, {
-        **values, "final_trajectory": driver.json([list(c) for c in rollout.cells]),
-        "final_reached": rollout.reached, "final_legibility": rollout.legibility,
+        **values, "final_trajectory": driver.json([list(c) for c in final.cells]),
+        "final_reached": final.reached, "final_legibility": final.legibility,
     })  # fmt: skip
 
 
@@ -250,15 +259,23 @@ class StepRows:
     def add(self, run_id: int, records: list[StepRecord], *, source: str, env: Environment) -> None:
         """The rows of steps a model observer answered (``StepLearner.advance_with_model``)."""
         for record in records:
-            self.feedback.append({
-                "run_id": run_id, "seq": record.seq, "episode": record.episode, "step": record.step,
-                "o_hat": record.o_hat, "source": source, "snippet_id": None, "guesses": 0,
-            })  # fmt: skip
+            self.step(run_id, seq=record.seq, episode=record.episode, step=record.step, o_hat=record.o_hat,
+                      source=source)  # fmt: skip
             if record.end is not None:
                 self.episode(
                     run_id, episode=record.episode, cells=[env.cell(c) for c in record.end.trajectory],
                     terminated=record.end.terminated, greedy=record.end.greedy,
                 )  # fmt: skip
+
+    def step(
+        self, run_id: int, *, seq: int, episode: int, step: int, o_hat: float, source: str,
+        snippet_id: int | None = None, guesses: int = 0,
+    ) -> None:  # fmt: skip
+        """The feedback row of one Q-update: the O-hat applied and where it came from."""
+        self.feedback.append({
+            "run_id": run_id, "seq": seq, "episode": episode, "step": step, "o_hat": float(o_hat), "source": source,
+            "snippet_id": snippet_id, "guesses": guesses,
+        })  # fmt: skip
 
     def episode(
         self,
@@ -333,11 +350,9 @@ def _apply(run_id: int, learner: StepLearner, *, answer: ObserverAnswer, rows: S
     snippet = learner.propose()
     assert snippet is not None
     seq = learner.steps_trained
-    outcome = learner.feedback(answer.o_hat, o_hat_here=answer.o_hat_here)
-    rows.feedback.append({
-        "run_id": run_id, "seq": seq, "episode": snippet.episode, "step": snippet.steps, "o_hat": float(answer.o_hat),
-        "source": answer.source, "snippet_id": answer.snippet_id, "guesses": answer.guesses,
-    })  # fmt: skip
+    outcome = learner.feedback(answer.o_hat)
+    rows.step(run_id, seq=seq, episode=snippet.episode, step=snippet.steps, o_hat=answer.o_hat, source=answer.source,
+              snippet_id=answer.snippet_id, guesses=answer.guesses)  # fmt: skip
     if outcome.terminated or outcome.truncated:
         rows.episode(run_id, episode=outcome.episode, cells=snippet.cells, terminated=outcome.terminated,
                      greedy=learner.greedy())  # fmt: skip
@@ -368,20 +383,6 @@ def withdrawn_updates(session: Session, *, study_id: int) -> dict[int, int]:
 def lease_active(now: Any) -> Any:
     """An assignment still leased at ``now`` (a value or a bind parameter)."""
     return and_(Assignment.status == AssignmentStatus.LEASED, Assignment.expires_at > now)
-
-
-def not_seen_by(participant_id: Any) -> Any:
-    """A snippet this participant was never given, nor (a learned query) another query of its
-    condition about the same cell: a later model version may ask about a cell again, of others."""
-    asked = aliased(Snippet)
-    same_cell = exists().where(
-        Assignment.participant_id == participant_id,
-        Assignment.snippet_id == asked.id,
-        asked.condition_id == Snippet.condition_id,
-        asked.query_cell == Snippet.query_cell,
-    )
-    given = exists().where(Assignment.snippet_id == Snippet.id, Assignment.participant_id == participant_id)
-    return and_(~given, or_(Snippet.query_cell.is_(None), ~same_cell))
 
 
 def active_leases(now: Any) -> Any:
@@ -478,9 +479,9 @@ class SimulatedChunk:
     episode: int
     step: int
     steps_trained: int
-    done: bool
     rows: StepRows
-    final: dict[str, Any] | None = None
+    final: GreedyRollout | None = None
+    """The greedy rollout once the run is done (None while it is not)."""
 
 
 def read_simulated_run(session: Session, *, run_id: int) -> tuple[str, str, dict[str, Any], int] | None:
@@ -504,14 +505,10 @@ def train_simulated_chunk(
     rows = StepRows()
     model = make_observer(observer, sigma=parsed.parameters.sigma)
     train_with_model(run_id, learner, model=model, max_steps=max_steps, rows=rows)
-    final = None
-    if learner.done:
-        rollout = learner.greedy()
-        final = {"final_trajectory": [list(c) for c in rollout.cells], "final_reached": rollout.reached,
-                 "final_legibility": rollout.legibility}  # fmt: skip
     return SimulatedChunk(
         run_id=run_id, steps_before=steps_before, state=learner.to_json(), episode=learner.episode,
-        step=learner.step, steps_trained=learner.steps_trained, done=learner.done, rows=rows, final=final,
+        step=learner.step, steps_trained=learner.steps_trained, rows=rows,
+        final=learner.greedy() if learner.done else None,
     )  # fmt: skip
 
 
@@ -536,18 +533,10 @@ def store_simulated_chunk(session: Session, chunk: SimulatedChunk, *, now: datet
     ):
         return False
     chunk.rows.insert(driver)
-    values = {
-        "run_id": chunk.run_id, "state": chunk.state, "episode": chunk.episode, "step": chunk.step,
-        "steps_trained": chunk.steps_trained, "now": driver.time(now),
-    }  # fmt: skip
-    if not chunk.done:
-        driver.run(_RUN_PROGRESS, values)
-        return True
-    assert chunk.final is not None
-    driver.run(_RUN_DONE, {
-        **values, "final_trajectory": driver.json(chunk.final["final_trajectory"]),
-        "final_reached": chunk.final["final_reached"], "final_legibility": chunk.final["final_legibility"],
-    })  # fmt: skip
+    _write_run(
+        driver, run_id=chunk.run_id, state=chunk.state, episode=chunk.episode, step=chunk.step,
+        steps_trained=chunk.steps_trained, waiting=None, final=chunk.final, now=now,
+    )  # fmt: skip
     return True
 
 

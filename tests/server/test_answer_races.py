@@ -4,38 +4,22 @@ opens by itself. In CI a missing PostgreSQL is a failure, not a skip."""
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 import uuid
 
 import httpx
 import pytest
-from sqlalchemy import create_engine, text
+from sqlalchemy import text
 
-from tests.factories import ADMIN, POSTGRES_URL, fresh_postgres_database
-from tests.servers import Server, free_port
+from tests.factories import ADMIN
+from tests.servers import postgres_server, sql
 
 
 @pytest.fixture(scope="module")
 def server():
-    if not POSTGRES_URL:
-        if os.environ.get("CI"):
-            pytest.fail("CI must run the race tests on PostgreSQL: set LEGIBILITY_TEST_POSTGRES_URL")
-        pytest.skip("no PostgreSQL configured (LEGIBILITY_TEST_POSTGRES_URL)")
-    url, drop = fresh_postgres_database()
-    srv = Server(url, free_port(), workers=2)
-    srv.start()
-    srv.engine = create_engine(url)
-    yield srv
-    srv.engine.dispose()
-    srv.stop()
-    drop()
-
-
-def sql(server, query: str, **params):
-    with server.engine.connect() as conn:
-        return conn.execute(text(query), params).all()
+    with postgres_server(workers=2, suite="the race tests") as srv:
+        yield srv
 
 
 def create(server, slug: str, *, guesses: int = 2, **extra) -> None:
@@ -157,20 +141,10 @@ def test_one_answer_sent_twice_at_once_is_acknowledged_twice(server):
 @pytest.fixture(scope="module")
 def quick_timeout_server():
     """One worker whose lock waits give up after 3 s (LEGIBILITY_LOCK_TIMEOUT_MS)."""
-    if not POSTGRES_URL:
-        if os.environ.get("CI"):
-            pytest.fail("CI must run the race tests on PostgreSQL: set LEGIBILITY_TEST_POSTGRES_URL")
-        pytest.skip("no PostgreSQL configured (LEGIBILITY_TEST_POSTGRES_URL)")
-    url, drop = fresh_postgres_database()
-    srv = Server(url, free_port(), workers=1)
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("LEGIBILITY_LOCK_TIMEOUT_MS", "3000")
-        srv.start()
-    srv.engine = create_engine(url)
-    yield srv
-    srv.engine.dispose()
-    srv.stop()
-    drop()
+    with postgres_server(
+        workers=1, suite="the race tests", env={"LEGIBILITY_LOCK_TIMEOUT_MS": "3000"}
+    ) as srv:
+        yield srv
 
 
 def test_an_answer_whose_snippet_stays_locked_is_answered_503_busy(quick_timeout_server):

@@ -5,39 +5,23 @@ many simultaneous clients. In CI a missing PostgreSQL is a failure, not a skip."
 from __future__ import annotations
 
 import asyncio
-import os
 import random
 import uuid
 
 import httpx
 import pytest
-from sqlalchemy import create_engine, text
+from sqlalchemy import text
 
-from tests.factories import ADMIN, POSTGRES_URL, fresh_postgres_database
-from tests.servers import Server, free_port
+from tests.factories import ADMIN
+from tests.servers import postgres_server, sql
 
 WORKERS = 4
 
 
 @pytest.fixture(scope="module")
 def server():
-    if not POSTGRES_URL:
-        if os.environ.get("CI"):
-            pytest.fail("CI must run the concurrency suite on PostgreSQL: set LEGIBILITY_TEST_POSTGRES_URL")
-        pytest.skip("no PostgreSQL configured (LEGIBILITY_TEST_POSTGRES_URL)")
-    url, drop = fresh_postgres_database()
-    srv = Server(url, free_port(), workers=WORKERS)
-    srv.start()
-    srv.engine = create_engine(url)
-    yield srv
-    srv.engine.dispose()
-    srv.stop()
-    drop()
-
-
-def sql(server, query: str, **params):
-    with server.engine.connect() as conn:
-        return conn.execute(text(query), params).all()
+    with postgres_server(workers=WORKERS, suite="the concurrency suite") as srv:
+        yield srv
 
 
 def create(server, config: dict) -> None:

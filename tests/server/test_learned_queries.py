@@ -76,7 +76,7 @@ def test_nobody_is_shown_the_same_learned_snippet_twice(server: Server) -> None:
     """README: "nobody is asked twice about the same cell ... nobody is shown the same snippet
     twice". Found: 12 people, guesses_per_query 2, round_guesses 10: several were shown the same
     prefix twice (4-5 repeats per run of this study). ``_NEXT_LEARNING_SNIPPET`` excludes only
-    snippet *rows* the participant was given (``runs.service.not_seen_by``); a later model
+    snippet *rows* the participant was given (the open-snippet statement); a later model
     version republishes a prefix it ranks high as a new row, and the participant who answered
     the old row is asked again. (``offer_query`` does filter by cell; the open-query path not.)"""
     created = httpx.post(f"{server.base}/api/v1/admin/studies", json=STUDY, headers=ADMIN, timeout=30)
