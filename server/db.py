@@ -335,27 +335,37 @@ def _commit_group(units: list[_Unit], connection: Connection) -> list[Any]:
 
 def _commit_together(units: list[_Unit], connection: Connection) -> list[Any]:
     outcomes: list[Any] = []
-    with connection.begin() as transaction:
-        driver = connection.connection.driver_connection
-        assert driver is not None
-        for unit in units:
-            # savepoints on the driver: SQLAlchemy's cost more than the unit's own statements
-            driver.execute("SAVEPOINT unit")
-            session = _joining_session(connection)
-            try:
-                outcomes.append(unit.work(session))
-                session.flush()
-            except ApiError as exc:
-                outcomes.append(_Failed(exc))
-            except Exception as exc:
-                raise _Regroup from exc
-            finally:
-                session.close()
-            if not transaction.is_active:
-                raise _Regroup
-            if isinstance(outcomes[-1], _Failed):
-                driver.execute("ROLLBACK TO unit")
-            driver.execute("RELEASE unit")
+    session: Session | None = None
+    try:
+        with connection.begin() as transaction:
+            driver = connection.connection.driver_connection
+            assert driver is not None
+            for unit in units:
+                # savepoints on the driver: SQLAlchemy's cost more than the unit's own statements
+                driver.execute("SAVEPOINT unit")
+                # A unit on the driver alone leaves its session untouched, and the next unit
+                # gets it too: making and closing a session cost as much as a unit's statements.
+                if session is None:
+                    session = _joining_session(connection)
+                try:
+                    outcomes.append(unit.work(session))
+                    session.flush()
+                except ApiError as exc:
+                    outcomes.append(_Failed(exc))
+                except Exception as exc:
+                    raise _Regroup from exc
+                finally:
+                    if _used(session):
+                        session.close()
+                        session = None
+                if not transaction.is_active:
+                    raise _Regroup
+                if isinstance(outcomes[-1], _Failed):
+                    driver.execute("ROLLBACK TO unit")
+                driver.execute("RELEASE unit")
+    finally:
+        if session is not None:
+            session.close()
     return outcomes
 
 
@@ -372,6 +382,14 @@ def _commit_alone(work: Callable[[Session], Any], connection: Connection) -> Any
     except Exception as exc:
         return _Failed(exc)
     return result
+
+
+def _used(session: Session) -> bool:
+    """Whether a unit of work used the session's ORM side (began its transaction, or holds
+    an object): only an untouched session may be handed to the next unit."""
+    return (
+        session.in_transaction() or bool(session.identity_map) or bool(session.new) or bool(session.deleted)
+    )
 
 
 def _joining_session(connection: Connection) -> Session:

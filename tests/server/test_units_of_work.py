@@ -264,6 +264,56 @@ def test_a_unit_failing_otherwise_has_the_group_run_again_one_at_a_time(database
     assert stored == 4
 
 
+def test_a_unit_never_sees_another_units_orm_objects_in_a_group(database_url):
+    """Units of one group that stay on the driver share one session; a unit that used the ORM
+    (or was refused after using it) leaves nothing in the session the next unit gets."""
+    db = Database(database_url)
+    sessions: list[Session] = []
+    seen: list[int] = []
+
+    def driver_only(session: Session) -> int:
+        sessions.append(session)
+        seen.append(len(session.identity_map) + len(session.new))
+        row = Driver.of(session).one(Sql("SELECT count(*) FROM refusals"), {})
+        assert row is not None
+        return int(row[0])
+
+    def orm_then_refused(session: Session) -> int:
+        sessions.append(session)
+        session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+        session.flush()
+        raise ApiError(409, "refused", "after an ORM write")
+
+    def orm(session: Session) -> int:
+        sessions.append(session)
+        seen.append(len(session.identity_map) + len(session.new))
+        session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+        session.flush()
+        return 1
+
+    works = [driver_only, driver_only, orm_then_refused, driver_only, orm, driver_only]
+    try:
+        with db.transaction() as session:
+            session.add(
+                Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC))
+            )
+
+        async def main() -> list[object]:
+            return await asyncio.gather(*(db.run(work) for work in works), return_exceptions=True)
+
+        outcomes = asyncio.run(main())
+        stored = _refusals(db)
+    finally:
+        db.dispose()
+    assert [type(o).__name__ for o in outcomes] == ["int", "int", "ApiError", "int", "int", "int"]
+    assert seen == [0, 0, 0, 0, 0]  # nobody saw an object of another unit
+    assert sessions[0] is sessions[1] is sessions[2]  # untouched sessions were passed on
+    assert sessions[3] is not sessions[2]  # ...a used one never
+    assert sessions[5] is not sessions[4]
+    assert outcomes[3] == 0 and outcomes[5] == 1  # the refused unit's row was undone, orm's stored
+    assert stored == 1
+
+
 def test_a_failed_commit_acknowledges_none_of_its_group(sqlite_db):
     def failing_commit(_connection: object) -> None:
         raise RuntimeError("disk full")
