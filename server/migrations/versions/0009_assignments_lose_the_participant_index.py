@@ -1,0 +1,24 @@
+"""assignments lose their participant index: (participant_id, status) covers every lookup by participant
+
+Revision ID: 0009
+Revises: 0008
+Create Date: 2026-12-15 08:40:00
+"""
+
+from collections.abc import Sequence
+
+from alembic import op
+
+revision: str = "0009"
+down_revision: str | None = "0008"
+branch_labels: str | Sequence[str] | None = None
+depends_on: str | Sequence[str] | None = None
+
+
+def upgrade() -> None:
+    # every task handed out wrote one more index entry than its lookups need
+    op.drop_index("ix_assignments_participant_id", table_name="assignments")
+
+
+def downgrade() -> None:
+    op.create_index("ix_assignments_participant_id", "assignments", ["participant_id"])
