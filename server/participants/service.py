@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import secrets
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
@@ -286,9 +287,9 @@ class Participation:
     id: int
     study_id: int
     status: ParticipantStatus
-    goal_order: list[int]
+    goal_order: tuple[int, ...]
     """Displayed goal i is the environment's goal ``goal_order[i]``."""
-    palette: list[str]
+    palette: tuple[str, ...]
     receipt: str
     practice_done: int
     tasks_done: int
@@ -311,14 +312,43 @@ def authenticate(session: Session, token: str | None) -> Participation:
         raise ApiError(401, "unauthorized", "unknown participant token")
     (pid, study_id, status, goal_order, palette, receipt, practice, tasks, attention, questionnaire,
      study_status, completion_code, slug, created_at) = row  # fmt: skip
-    created_at = driver.read_time(created_at)
-    config = config_of_study(driver, study_id=study_id, slug=slug, created_at=created_at)
+    created_at, config = _study_of(driver, study_id=study_id, slug=slug, stored_created_at=created_at)
     return Participation(
-        id=pid, study_id=study_id, status=ParticipantStatus(status), goal_order=driver.read_json(goal_order),
-        palette=driver.read_json(palette), receipt=receipt, practice_done=practice, tasks_done=tasks,
+        id=pid, study_id=study_id, status=ParticipantStatus(status), goal_order=_stored_list(goal_order),
+        palette=_stored_list(palette), receipt=receipt, practice_done=practice, tasks_done=tasks,
         attention_done=attention, questionnaire_done=bool(questionnaire), study_status=StudyState(study_status),
         slug=slug, created_at=created_at, completion_code=completion_code, config=config,
     )  # fmt: skip
+
+
+#: Per study (id, slug and creation time as stored): its creation time and config. Both
+#: are fixed once a study exists; every request of the participant loop needs them.
+_STUDIES: dict[tuple[int, str, Any], tuple[datetime, LearningStudyConfig | JudgementStudyConfig]] = {}
+
+
+def _study_of(
+    driver: Driver, *, study_id: int, slug: str, stored_created_at: Any
+) -> tuple[datetime, LearningStudyConfig | JudgementStudyConfig]:
+    key = (study_id, slug, stored_created_at)
+    found = _STUDIES.get(key)
+    if found is None:
+        if len(_STUDIES) > 1024:
+            _STUDIES.clear()
+        created_at = driver.read_time(stored_created_at)
+        config = config_of_study(driver, study_id=study_id, slug=slug, created_at=created_at)
+        found = _STUDIES[key] = (created_at, config)
+    return found
+
+
+def _stored_list(value: Any) -> tuple[Any, ...]:
+    """A participant's goal order or palette as stored (JSON text on SQLite, parsed on PostgreSQL)."""
+    return _parsed_list(value) if isinstance(value, str) else tuple(value)
+
+
+@lru_cache(maxsize=4096)
+def _parsed_list(text: str) -> tuple[Any, ...]:
+    # a study has a few distinct goal orders and palettes, asked for at every request
+    return tuple(json.loads(text))
 
 
 # ------------------------------------------------------------------------ tasks
