@@ -304,7 +304,8 @@ class Assignment(Base):
 
     __table_args__ = (
         UniqueConstraint("snippet_id", "participant_id"),
-        Index("ix_assignments_snippet_status", "snippet_id", "status"),
+        # a snippet's running leases are counted from the index alone (the next task's choice)
+        Index("ix_assignments_snippet_lease", "snippet_id", "status", "expires_at"),
         Index("ix_assignments_participant_status", "participant_id", "status"),
     )
 

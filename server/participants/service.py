@@ -78,17 +78,19 @@ _BY_TOKEN = Sql("""
 _CURRENT_LEASE = Sql(f"""
     SELECT a.public_id, a.expires_at, s.kind, s.mode, s.cells FROM assignments a JOIN snippets s ON s.id = a.snippet_id
     WHERE a.participant_id = :participant_id AND {_LEASED} ORDER BY a.id LIMIT 1""")  # fmt: skip
-#: The oldest open learning snippet this participant was never given, nor (a learned query)
-#: another query of its condition about the same cell (a later model version may ask about a
-#: cell again, of others), that still needs guesses beyond its running leases.
+#: The oldest open learning snippet that still needs guesses beyond its running leases, which
+#: this participant was never given, nor (a learned query) another query of its condition
+#: about the same cell (a later model version may ask about a cell again, of others). The
+#: lease count comes first: SQLite checks the terms as written, and under load the oldest
+#: open snippets are the ones leased to others (counted from ix_assignments_snippet_lease).
 _OPEN_FOR = f"""
     SELECT s.id, s.kind, s.mode, s.cells FROM snippets s
     WHERE s.study_id = :study_id AND s.kind = 'learning' AND s.status = 'open'
+        AND s.guesses + {_ACTIVE_LEASES} < s.guesses_needed
         AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.snippet_id = s.id AND a.participant_id = :participant_id)
         AND (s.query_cell IS NULL OR NOT EXISTS (
             SELECT 1 FROM assignments a JOIN snippets q ON q.id = a.snippet_id
-            WHERE a.participant_id = :participant_id AND q.condition_id = s.condition_id AND q.query_cell = s.query_cell))
-        AND s.guesses + {_ACTIVE_LEASES} < s.guesses_needed"""  # fmt: skip
+            WHERE a.participant_id = :participant_id AND q.condition_id = s.condition_id AND q.query_cell = s.query_cell))"""  # fmt: skip
 _NEXT_LEARNING_SNIPPET = Sql(
     f"{_OPEN_FOR} ORDER BY s.created_at, s.id LIMIT 1", locks="FOR UPDATE SKIP LOCKED"
 )

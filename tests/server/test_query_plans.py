@@ -1,0 +1,29 @@
+"""The participant loop's statements find their rows by index (SQLite's plans, on the migrated
+schema): a full scan there grows with the study, and a table read per lease counted grows with
+the load (issue 13)."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+from server.migrate import upgrade
+from server.participants import service
+
+
+def _plan(path: Path, statement: str) -> list[str]:
+    params = {"study_id": 1, "participant_id": 1, "now": "2026-01-01 00:00:00.000000", "token_hash": "x"}
+    with sqlite3.connect(path) as connection:
+        rows = connection.execute(f"EXPLAIN QUERY PLAN {statement}", params).fetchall()
+    return [row[3] for row in rows]
+
+
+def test_the_participant_loops_lookups_use_indexes_and_count_leases_from_one(tmp_path: Path):
+    path = tmp_path / "study.sqlite"
+    upgrade(f"sqlite:///{path}")
+    choose = _plan(path, service._NEXT_LEARNING_SNIPPET.sqlite)
+    assert not [step for step in choose if step.startswith("SCAN")], choose
+    assert any("COVERING INDEX ix_assignments_snippet_lease" in step for step in choose), choose
+    current = _plan(path, service._CURRENT_LEASE.sqlite)
+    assert any("ix_assignments_participant_status" in step for step in current), current
+    assert not [step for step in _plan(path, service._BY_TOKEN.sqlite) if step.startswith("SCAN")]
