@@ -642,7 +642,8 @@ _RESPONSE_BY_ID = Sql("""
     SELECT r.participant_id, r.kind, r.correct, r.snippet_id, a.public_id
     FROM responses r JOIN assignments a ON a.id = r.assignment_id WHERE r.response_id = :response_id""")  # fmt: skip
 _ASSIGNMENT_BY_PUBLIC_ID = Sql("""
-    SELECT a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, s.kind, s.target_goal, s.status
+    SELECT a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, s.kind, s.target_goal, s.status,
+        s.guesses, s.guesses_needed
     FROM assignments a JOIN snippets s ON s.id = a.snippet_id WHERE a.public_id = :public_id""")  # fmt: skip
 _LOCK_GUESSES = Sql(
     "SELECT status, guesses, guesses_needed FROM snippets WHERE id = :snippet_id", locks="FOR UPDATE"
@@ -682,6 +683,8 @@ class TaskRow:
     kind: str
     target_goal: int
     snippet_status: str
+    guesses: int
+    guesses_needed: int
 
 
 def submit_response(
@@ -741,9 +744,10 @@ def submit_response(
 def _task_row(driver: Driver, row: tuple[Any, ...] | None) -> TaskRow | None:
     if row is None:
         return None
-    assignment_id, owner, status, expires_at, snippet_id, kind, target_goal, snippet_status = row
+    assignment_id, owner, status, expires_at, snippet_id, kind, target_goal, snippet_status, guesses, needed = row
     return TaskRow(id=assignment_id, participant_id=owner, status=status, expires_at=driver.read_time(expires_at),
-                   snippet_id=snippet_id, kind=kind, target_goal=target_goal, snippet_status=snippet_status)  # fmt: skip
+                   snippet_id=snippet_id, kind=kind, target_goal=target_goal, snippet_status=snippet_status,
+                   guesses=guesses, guesses_needed=needed)  # fmt: skip
 
 
 def _counts_as_a_guess(driver: Driver, task: TaskRow, *, participant: Participation) -> bool:
@@ -760,9 +764,11 @@ def _counts_as_a_guess(driver: Driver, task: TaskRow, *, participant: Participat
     )
     if task.kind != SnippetKind.LEARNING:
         return counted and task.snippet_status == SnippetStatus.OPEN
-    locked = driver.one(_LOCK_GUESSES, {"snippet_id": task.snippet_id})
-    assert locked is not None  # the assignment refers to it
-    status, guesses, guesses_needed = locked
+    status, guesses, guesses_needed = task.snippet_status, task.guesses, task.guesses_needed
+    if driver.postgres:  # SQLite: the task's row was read under the write lock held since BEGIN
+        locked = driver.one(_LOCK_GUESSES, {"snippet_id": task.snippet_id})
+        assert locked is not None  # the assignment refers to it
+        status, guesses, guesses_needed = locked
     return counted and status == SnippetStatus.OPEN and guesses < guesses_needed
 
 
