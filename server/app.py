@@ -16,58 +16,32 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import IntegrityError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.middleware.errors import ServerErrorMiddleware
+from starlette.middleware.exceptions import ExceptionMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from swagger_ui_bundle import swagger_ui_path
 
 from server.api import Health, errors
 from server.db import Database
+from server.edge import body_limit, declared_fits, security_headers, too_large_message
 from server.errors import ApiError
-from server.limits import BODY_LIMITS, BUSY_RETRY_SECONDS, DEFAULT_BODY_LIMIT
+from server.limits import BUSY_RETRY_SECONDS
 from server.participants import router as participant
+from server.participants.loop import REFUSAL, ParticipantLoop
 from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
 from server.studies import router as admin
 
 WEB = Path(__file__).resolve().parent / "web"
 
-#: The pages load only their own files: no CDN, no inline script.
-CONTENT_SECURITY_POLICY = (
-    "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
-    "connect-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
-)
 
+class Edge:
+    """The body limit of every request and the security headers of every answer, in one
+    plain ASGI layer: one pair of wrappers per request, not a pair per concern (and not
+    Starlette's BaseHTTPMiddleware, which costs more still).
 
-#: The API documentation: Swagger UI from the swagger-ui-bundle package; it sets inline styles.
-DOCS_CONTENT_SECURITY_POLICY = (
-    "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
-    "connect-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
-)
-#: API answers are data, never a document to render.
-API_CONTENT_SECURITY_POLICY = "default-src 'none'; frame-ancestors 'none'"
-
-
-def _security_headers(path: str) -> list[tuple[bytes, bytes]]:
-    if path.startswith(("/s/", "/admin", "/static/")) or path == "/":
-        policy = CONTENT_SECURITY_POLICY
-    elif path.startswith("/docs"):
-        policy = DOCS_CONTENT_SECURITY_POLICY
-    elif path.startswith("/api/") or path == "/openapi.json":
-        policy = API_CONTENT_SECURITY_POLICY
-    else:
-        return []
-    headers = [
-        (b"content-security-policy", policy.encode()),
-        (b"x-content-type-options", b"nosniff"),
-        (b"referrer-policy", b"no-referrer"),
-    ]
-    if path.startswith("/api/"):
-        headers.append((b"cache-control", b"no-store"))
-    return headers
-
-
-class SecurityHeaders:
-    """Content-Security-Policy and nosniff on pages, docs and API answers; no caching of
-    API answers (a plain ASGI middleware: Starlette's BaseHTTPMiddleware costs more per request)."""
+    A body over its route family's limit is refused with 413 before it is parsed: a
+    declared Content-Length is checked first, and streamed bytes are counted."""
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -76,45 +50,16 @@ class SecurityHeaders:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        extra = _security_headers(scope["path"])
-
-        async def send_with_headers(message: Message) -> None:
-            if message["type"] == "http.response.start" and extra:
-                message = {**message, "headers": [*message.get("headers", []), *extra]}
-            await send(message)
-
-        await self.app(scope, receive, send_with_headers)
-
-
-def body_limit(path: str) -> int:
-    return next((limit for prefix, limit in BODY_LIMITS if path.startswith(prefix)), DEFAULT_BODY_LIMIT)
-
-
-class BodyTooLarge(StarletteHTTPException):
-    def __init__(self, limit: int) -> None:
-        super().__init__(413, f"the request body is larger than this route accepts ({limit} bytes)")
-
-
-class BodyLimit:
-    """Refuses a request body over its route family's limit with 413, before parsing it:
-    a declared Content-Length is checked first, and streamed bytes are counted."""
-
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        limit = body_limit(scope["path"])
-        declared = dict(scope.get("headers", [])).get(b"content-length")
-        if declared is not None and (not declared.isdigit() or int(declared) > limit):
+        path = scope["path"]
+        limit = body_limit(path)
+        if not declared_fits(dict(scope.get("headers", [])).get(b"content-length"), limit):
             await _too_large(limit, scope, send)
             return
+        extra = security_headers(path)
         received = 0
         started = False
 
-        async def counting_receive() -> Message:
+        async def edge_receive() -> Message:
             nonlocal received
             message = await receive()
             if message["type"] == "http.request":
@@ -123,25 +68,31 @@ class BodyLimit:
                     raise BodyTooLarge(limit)
             return message
 
-        async def watching_send(message: Message) -> None:
+        async def edge_send(message: Message) -> None:
             nonlocal started
-            started = started or message["type"] == "http.response.start"
+            if message["type"] == "http.response.start":
+                started = True
+                if extra:
+                    message = {**message, "headers": [*message.get("headers", []), *extra]}
             await send(message)
 
         try:
-            await self.app(scope, counting_receive, watching_send)
+            await self.app(scope, edge_receive, edge_send)
         except BodyTooLarge:
             if started:
                 raise
             await _too_large(limit, scope, send)
 
 
+class BodyTooLarge(StarletteHTTPException):
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, too_large_message(limit))
+
+
 async def _too_large(limit: int, scope: Scope, send: Send) -> None:
-    body = orjson.dumps(
-        {"error": "body_too_large", "message": f"the request body is larger than this route accepts ({limit} bytes)"}
-    )
+    body = orjson.dumps({"error": "body_too_large", "message": too_large_message(limit)})
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    await send({"type": "http.response.start", "status": 413, "headers": headers + _security_headers(scope["path"])})
+    await send({"type": "http.response.start", "status": 413, "headers": [*headers, *security_headers(scope["path"])]})
     await send({"type": "http.response.body", "body": body})
 
 
@@ -256,9 +207,59 @@ def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextMan
     return lifespan
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+class StudyApp(FastAPI):
+    """The FastAPI app, with the participant loop's two routes answered in front of it
+    (``server.participants.loop``) once ``serve_participant_loop`` is called."""
+
+    participant_loop: ParticipantLoop | None = None
+
+    def serve_participant_loop(self) -> None:
+        self.participant_loop = ParticipantLoop(
+            self, fallback=super().__call__, refusals=lambda: refusal_stack(self)
+        )
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        loop = self.participant_loop
+        if loop is not None and scope["type"] == "http":
+            route = loop.route(scope)
+            if route is not None:
+                await route(scope, receive=receive, send=send)
+                return
+        await super().__call__(scope, receive, send)
+
+    def build_middleware_stack(self) -> ASGIApp:
+        # the loop answers with the Edge middleware's headers and limits: no other middleware
+        kinds: list[object] = [m.cls for m in self.user_middleware]
+        assert self.participant_loop is None or kinds == [Edge]
+        return super().build_middleware_stack()
+
+
+class _RaiseRefusal:
+    """The innermost app of ``refusal_stack``: raises what the unit of work raised."""
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        raise scope[REFUSAL]
+
+
+def refusal_stack(app: FastAPI) -> ASGIApp:
+    """What the app's own stack does with an exception its route raises, for the participant
+    loop: the exception handlers (ExceptionMiddleware: ``install_error_handlers``) inside the
+    app's middlewares (``Edge``: the security headers) inside ServerErrorMiddleware (a 500,
+    and the exception raised on for the server's log), split as ``FastAPI.build_middleware_stack``
+    splits them. Without FastAPI's telemetry and body-limit layers, which add nothing here."""
+    handlers = {key: value for key, value in app.exception_handlers.items() if key not in (500, Exception)}
+    errors = [value for key, value in app.exception_handlers.items() if key in (500, Exception)]
+    stack: ASGIApp = ExceptionMiddleware(_RaiseRefusal(), handlers=handlers, debug=app.debug)
+    for middleware in reversed(app.user_middleware):
+        stack = middleware.cls(stack, *middleware.args, **middleware.kwargs)
+    return ServerErrorMiddleware(stack, handler=errors[-1] if errors else None, debug=app.debug)
+
+
+def create_app(settings: Settings | None = None, *, participant_loop: bool = True) -> FastAPI:
+    """The study server. ``participant_loop=False`` leaves the participant loop's two routes
+    to FastAPI too (the same answers, at ~80 µs more a request: the parity tests compare)."""
     settings = settings or get_settings()
-    app = FastAPI(
+    app = StudyApp(
         title="Legibility study server",
         description="Participants' goal guesses train learners live; simulated observers substitute for them.",
         version="0.1.0",
@@ -277,8 +278,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     install_pages(app)
     install_docs(app)
-    app.add_middleware(SecurityHeaders)
-    app.add_middleware(BodyLimit)  # outermost: nothing reads a body it refuses
+    app.add_middleware(Edge)
+    if participant_loop:
+        app.serve_participant_loop()
     return app
 
 
