@@ -306,3 +306,80 @@ def test_the_openapi_document_is_the_same_with_and_without_the_loop(snapshot, tm
     assert answer["requestBody"]["content"]["application/json"]["schema"]["$ref"].endswith("/ResponseRequest")
     assert any(p["name"] == "authorization" for p in answer["parameters"])
     assert operations[TASK]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
+
+
+# ------------------------------------------------------------------ ASGI messages as a server sends them
+def scope_of(method: str, path: str, headers: list[tuple[bytes, bytes]], **extra: Any) -> dict[str, Any]:
+    return {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method,
+            "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+            "headers": headers, "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80), **extra}  # fmt: skip
+
+
+async def drive(app: Any, scope: dict[str, Any], messages: list[dict[str, Any]]) -> list[Any]:
+    """What the app sends for these received messages (then a disconnect), and what it raised."""
+    pending = list(messages)
+    sent: list[Any] = []
+
+    async def receive() -> dict[str, Any]:
+        return pending.pop(0) if pending else {"type": "http.disconnect"}
+
+    async def send(message: dict[str, Any]) -> None:
+        body = message.get("body")
+        sent.append({**message, "body": shape(json.loads(body))} if body else message)
+
+    try:
+        await app(scope, receive, send)
+    except Exception as exc:
+        sent.append(f"raised {type(exc).__name__}")
+    return sent
+
+
+def part(body: bytes, *, more: bool) -> dict[str, Any]:
+    return {"type": "http.request", "body": body, "more_body": more}
+
+
+def raw_cases(token: str, task_id: str) -> dict[str, tuple[dict[str, Any], list[dict[str, Any]]]]:
+    answer = json.dumps({"response_id": "streamed-01", "task_id": task_id, "goal": 0}).encode()
+    headers = [(b"authorization", f"Bearer {token}".encode()), (b"content-type", b"application/json")]
+    big = b"{" + b" " * 10_000
+    return {
+        "a valid answer in three messages": (
+            scope_of("POST", RESPONSES, headers),
+            [part(answer[:5], more=True), part(answer[5:9], more=True), part(answer[9:], more=False)],
+        ),
+        "streamed over the limit in the second message": (
+            scope_of("POST", RESPONSES, headers),
+            [part(big, more=True), part(big, more=True), part(b"}", more=False)],
+        ),
+        "a disconnect in the middle of the body": (
+            scope_of("POST", RESPONSES, headers),
+            [part(answer[:5], more=True), {"type": "http.disconnect"}],
+        ),
+        "a message without a body": (scope_of("POST", RESPONSES, headers), [{"type": "http.request"}]),
+        "a root path": (scope_of("GET", TASK, headers[:1], root_path="/api"), []),
+        "under a root path": (scope_of("GET", f"/study{TASK}", headers[:1], root_path="/study"), []),
+        "a websocket": (
+            {**scope_of("GET", TASK, headers[:1]), "type": "websocket"},
+            [{"type": "websocket.connect"}],
+        ),
+    }
+
+
+def test_the_loop_reads_a_body_as_the_app_does_message_by_message(snapshot, tmp_path):
+    path, token = snapshot
+    sent: dict[bool, dict[str, list[Any]]] = {}
+    for loop in (True, False):
+        with client_on(copy_of(path, tmp_path / f"loop-{loop}.sqlite"), participant_loop=loop) as client:
+            task_id = client.get(TASK, headers={"authorization": f"Bearer {token}"}).json()["task"]["id"]
+            cases = raw_cases(token, task_id)
+            sent[loop] = {
+                name: client.portal.call(drive, client.app, scope, messages)  # type: ignore[union-attr]
+                for name, (scope, messages) in cases.items()
+            }
+    for name in sent[True]:
+        assert sent[True][name] == sent[False][name], name
+    fast = sent[True]
+    assert fast["a valid answer in three messages"][0]["status"] == 200
+    assert fast["a valid answer in three messages"][1]["body"]["duplicate"] is False
+    assert fast["streamed over the limit in the second message"][0]["status"] == 413
+    assert fast["a root path"][0]["status"] == 404
