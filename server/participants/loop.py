@@ -64,7 +64,10 @@ class ParticipantLoop:
         self.fallback = fallback
         self._build_refusals = refusals
         self._refusals: ASGIApp | None = None
-        self.routes: dict[tuple[str, str], Route] = {("GET", TASK_PATH): self.task, ("POST", RESPONSES_PATH): self.respond}
+        self.routes: dict[tuple[str, str], Route] = {
+            ("GET", TASK_PATH): self.task,
+            ("POST", RESPONSES_PATH): self.respond,
+        }
         # the Edge middleware's values for these two paths, computed once
         self._task_headers = security_headers(TASK_PATH)
         self._task_limit = body_limit(TASK_PATH)

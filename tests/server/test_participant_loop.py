@@ -38,7 +38,9 @@ def snapshot(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     config = learning_config(conditions=[{"observer": "human", "runs": 1}], tasks_per_participant=50)
     with client_on(path, participant_loop=True) as client:
         create(client, config)
-        joined = client.post("/api/v1/studies/study/participants", json={"consent": True, "PROLIFIC_PID": "p1"})
+        joined = client.post(
+            "/api/v1/studies/study/participants", json={"consent": True, "PROLIFIC_PID": "p1"}
+        )
         token: str = joined.json()["token"]
     return path, token
 
@@ -93,7 +95,11 @@ def body(ctx: Context, **fields: Any) -> dict[str, Any]:
 def post(content: bytes | Callable[[Context], bytes], *, content_type: str | None = "application/json",
          token: bool = True, **headers: str) -> Request:  # fmt: skip
     def request(ctx: Context) -> dict[str, Any]:
-        sent = {**(auth(ctx) if token else {}), **({"content-type": content_type} if content_type else {}), **headers}
+        sent = {
+            **(auth(ctx) if token else {}),
+            **({"content-type": content_type} if content_type else {}),
+            **headers,
+        }
         return {"method": "POST", "url": RESPONSES, "headers": sent,
                 "content": content(ctx) if callable(content) else content}  # fmt: skip
 
@@ -134,17 +140,34 @@ CATALOGUE: list[tuple[str, Request]] = [
     ("GET task", get()),
     ("GET task again: the same lease", get()),
     ("GET with a query string", get(f"{TASK}?x=1")),
-    ("GET lowercase scheme, spaces", lambda ctx: {"method": "GET", "url": TASK,
-                                                  "headers": {"authorization": f"bearer   {ctx['token']} "}}),
+    (
+        "GET lowercase scheme, spaces",
+        lambda ctx: {"method": "GET", "url": TASK, "headers": {"authorization": f"bearer   {ctx['token']} "}},
+    ),
     ("GET no token", lambda ctx: {"method": "GET", "url": TASK}),
-    ("GET unknown token", lambda ctx: {"method": "GET", "url": TASK, "headers": {"authorization": "Bearer nope"}}),
-    ("GET Basic scheme", lambda ctx: {"method": "GET", "url": TASK, "headers": {"authorization": "Basic eDp5"}}),
+    (
+        "GET unknown token",
+        lambda ctx: {"method": "GET", "url": TASK, "headers": {"authorization": "Bearer nope"}},
+    ),
+    (
+        "GET Basic scheme",
+        lambda ctx: {"method": "GET", "url": TASK, "headers": {"authorization": "Basic eDp5"}},
+    ),
     ("GET empty Bearer", lambda ctx: {"method": "GET", "url": TASK, "headers": {"authorization": "Bearer "}}),
-    ("GET two Authorization headers: the first counts", lambda ctx: {
-        "method": "GET", "url": TASK, "headers": [("authorization", "Bearer nope"), *auth(ctx).items()]}),
+    (
+        "GET two Authorization headers: the first counts",
+        lambda ctx: {
+            "method": "GET",
+            "url": TASK,
+            "headers": [("authorization", "Bearer nope"), *auth(ctx).items()],
+        },
+    ),
     ("GET with a small body", lambda ctx: {**get()(ctx), "content": b"hello"}),
     ("GET declaring a body over the limit", lambda ctx: {**get()(ctx), "content": b"x" * OVER}),
-    ("GET declaring a non-numeric length", lambda ctx: {**get(**{"content-length": "12x"})(ctx), "content": b"x"}),
+    (
+        "GET declaring a non-numeric length",
+        lambda ctx: {**get(**{"content-length": "12x"})(ctx), "content": b"x"},
+    ),
     ("GET trailing slash", get(f"{TASK}/")),
     ("HEAD task", get(method="HEAD")),
     ("POST to task", get(method="POST")),
@@ -184,8 +207,14 @@ CATALOGUE: list[tuple[str, Request]] = [
     ("POST a string", post(b'"x"')),
     ("POST null", post(b"null")),
     ("POST NaN", post(lambda ctx: valid(ctx).replace(b'"goal": 0', b'"goal": 0, "response_time_ms": NaN'))),
-    ("POST 1e400", post(lambda ctx: valid(ctx).replace(b'"goal": 0', b'"goal": 0, "response_time_ms": 1e400'))),
-    ("POST a raw tab in a string", post(lambda ctx: valid(ctx, client_shown_at="a\tb").replace(b"\\t", b"\t"))),
+    (
+        "POST 1e400",
+        post(lambda ctx: valid(ctx).replace(b'"goal": 0', b'"goal": 0, "response_time_ms": 1e400')),
+    ),
+    (
+        "POST a raw tab in a string",
+        post(lambda ctx: valid(ctx, client_shown_at="a\tb").replace(b"\\t", b"\t")),
+    ),
     ("POST invalid UTF-8", post(lambda ctx: valid(ctx, client_shown_at="a").replace(b'"a"', b'"\xff"'))),
     ("POST a lone surrogate", post(lambda ctx: valid(ctx, client_shown_at="\ud800"))),
     ("POST a NUL", post(lambda ctx: valid(ctx, client_shown_at="\x00"))),
@@ -212,7 +241,11 @@ def run_catalogue(client: TestClient, token: str) -> dict[str, dict[str, Any]]:
         sent = request(ctx)
         response = client.request(**sent)
         answers[name] = answer_of(response)
-        if sent["method"] == "GET" and response.status_code == 200 and response.json().get("status") == "task":
+        if (
+            sent["method"] == "GET"
+            and response.status_code == 200
+            and response.json().get("status") == "task"
+        ):
             ctx["task_id"] = response.json()["task"]["id"]
     return answers
 
@@ -230,7 +263,9 @@ def test_the_loop_answers_every_request_as_the_fastapi_routes_do(snapshot, tmp_p
     assert fast["GET task"]["body"]["status"] == "task"
     assert fast["POST a valid answer"]["body"]["duplicate"] is False
     assert fast["POST it again: a duplicate"]["body"]["duplicate"] is True
-    assert all(fast[f"GET the next task{n}"]["body"]["status"] == "task" for n in ("", ", 2", ", 3", ", 4", ", 5"))
+    assert all(
+        fast[f"GET the next task{n}"]["body"]["status"] == "task" for n in ("", ", 2", ", 3", ", 4", ", 5")
+    )
     for name in ("POST charset=utf-8", "POST with a UTF-8 BOM (FastAPI reads it)", "POST in UTF-16 (FastAPI reads it)",
                  "POST in chunks without a length"):  # fmt: skip
         assert fast[name]["status"] == 200 and fast[name]["body"]["duplicate"] is False, name
@@ -238,12 +273,23 @@ def test_the_loop_answers_every_request_as_the_fastapi_routes_do(snapshot, tmp_p
     assert statuses["GET no token"] == statuses["POST unknown token"] == 401
     assert statuses["POST to an unknown task"] == 404
     assert "999 is not one of the 2 goals shown" in fast["POST goal not on the screen"]["body"]["message"]
-    assert statuses["POST declaring a body over the limit"] == statuses["POST streaming a body over the limit"] == 413
+    assert (
+        statuses["POST declaring a body over the limit"]
+        == statuses["POST streaming a body over the limit"]
+        == 413
+    )
     assert statuses["GET declaring a body over the limit"] == 413
     assert statuses["HEAD task"] == statuses["GET responses"] == 405
     assert statuses["GET trailing slash"] == 307
     assert statuses["POST after withdrawal"] == 409
-    for name in ("POST invalid JSON", "POST empty body", "POST {}", "POST a lone surrogate", "POST NaN", "POST text/plain"):
+    for name in (
+        "POST invalid JSON",
+        "POST empty body",
+        "POST {}",
+        "POST a lone surrogate",
+        "POST NaN",
+        "POST text/plain",
+    ):
         assert statuses[name] == 422 and fast[name]["body"]["error"] == "invalid_request", name
     assert fast["POST invalid UTF-8"]["status"] == 400
     api_headers = dict(fast["POST a valid answer"]["headers"])
@@ -287,7 +333,9 @@ def test_an_error_of_the_unit_of_work_is_answered_as_the_route_answers_it(snapsh
 def test_a_bug_reaches_the_server_as_an_exception(snapshot, tmp_path, loop):
     """Besides the 500, the exception goes on to the server (uvicorn logs it)."""
     path, token = snapshot
-    settings = Settings(database_url=f"sqlite:///{copy_of(path, tmp_path / 'db.sqlite')}", background_worker=False)
+    settings = Settings(
+        database_url=f"sqlite:///{copy_of(path, tmp_path / 'db.sqlite')}", background_worker=False
+    )
     with TestClient(create_app(settings, participant_loop=loop)) as client:
         client.app.state.db.run = failing(RuntimeError("boom"))
         with pytest.raises(RuntimeError, match="boom"):

@@ -17,7 +17,7 @@ from tests.servers import Server, free_port
 
 TASK = "/api/v1/participant/task"
 RESPONSES = "/api/v1/participant/responses"
-TRACER = '''
+TRACER = """
 import os
 import fastapi.routing
 
@@ -33,14 +33,16 @@ async def app(self, scope, receive, send):
 
 
 fastapi.routing.APIRouter.app = app
-'''
+"""
 
 
 def test_a_real_server_answers_the_participant_loop_without_fastapi_routing(tmp_path: Path, monkeypatch):
     (tmp_path / "tracer").mkdir()
     (tmp_path / "tracer" / "sitecustomize.py").write_text(TRACER)
     log = tmp_path / "router.log"
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(tmp_path / "tracer"), os.environ.get("PYTHONPATH")])))
+    monkeypatch.setenv(
+        "PYTHONPATH", os.pathsep.join(filter(None, [str(tmp_path / "tracer"), os.environ.get("PYTHONPATH")]))
+    )
     monkeypatch.setenv("LEGIBILITY_TEST_ROUTER_LOG", str(log))
     server = Server(f"sqlite:///{tmp_path / 'study.sqlite'}", free_port())
     server.start()
