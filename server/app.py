@@ -228,9 +228,10 @@ class StudyApp(FastAPI):
         await super().__call__(scope, receive, send)
 
     def build_middleware_stack(self) -> ASGIApp:
-        # the loop answers with the Edge middleware's headers and limits: no other middleware
         kinds: list[object] = [m.cls for m in self.user_middleware]
-        assert self.participant_loop is None or kinds == [Edge]
+        if self.participant_loop is not None and kinds != [Edge]:
+            # the loop answers with the Edge middleware's headers and limits, and nothing else
+            raise RuntimeError(f"the participant loop answers as the Edge middleware alone does, not {kinds}")
         return super().build_middleware_stack()
 
 

@@ -55,7 +55,10 @@ def security_headers(path: str) -> Headers:
 
 def body_limit(path: str) -> int:
     """The largest request body (bytes) the route family of ``path`` accepts."""
-    return next((limit for prefix, limit in BODY_LIMITS if path.startswith(prefix)), DEFAULT_BODY_LIMIT)
+    for prefix, limit in BODY_LIMITS:  # a loop: half the cost of next() over a generator
+        if path.startswith(prefix):
+            return limit
+    return DEFAULT_BODY_LIMIT
 
 
 def declared_fits(declared: bytes | None, limit: int) -> bool:
