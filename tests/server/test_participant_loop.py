@@ -431,3 +431,17 @@ def test_the_loop_reads_a_body_as_the_app_does_message_by_message(snapshot, tmp_
     assert fast["a valid answer in three messages"][1]["body"]["duplicate"] is False
     assert fast["streamed over the limit in the second message"][0]["status"] == 413
     assert fast["a root path"][0]["status"] == 404
+
+
+def test_a_middleware_the_loop_does_not_apply_stops_the_app_at_start_up(tmp_path):
+    from starlette.middleware.gzip import GZipMiddleware
+
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'db.sqlite'}", background_worker=False)
+    app = create_app(settings)
+    app.add_middleware(GZipMiddleware)  # the loop's answers would not be compressed
+    with pytest.raises(RuntimeError, match="Edge middleware alone"), TestClient(app):
+        pass
+    plain = create_app(settings, participant_loop=False)
+    plain.add_middleware(GZipMiddleware)
+    with TestClient(plain) as client:
+        assert client.get("/api/v1/health").status_code == 200
