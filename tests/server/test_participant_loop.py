@@ -19,6 +19,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.exc import IntegrityError, OperationalError
 
 from server.app import create_app
+from server.edge import body_limit
 from server.migrate import upgrade
 from server.settings import Settings
 from tests.factories import ADMIN_TOKEN, create, learning_config
@@ -134,7 +135,7 @@ def chunks(content: bytes) -> list[bytes]:
     return [content[:10], content[10:20], content[20:]]
 
 
-OVER = 16 * 1024 + 1  # one byte over the participant routes' limit (server/limits.py)
+OVER = body_limit(RESPONSES) + 1  # one byte over the participant routes' limit
 
 CATALOGUE: list[tuple[str, Request]] = [
     ("GET task", get()),
