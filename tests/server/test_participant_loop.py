@@ -446,3 +446,87 @@ def test_a_middleware_the_loop_does_not_apply_stops_the_app_at_start_up(tmp_path
     plain.add_middleware(GZipMiddleware)
     with TestClient(plain) as client:
         assert client.get("/api/v1/health").status_code == 200
+
+
+# ------------------------------------------------------------------ the parser's promise
+def _json_values() -> Any:
+    from hypothesis import strategies as st
+
+    leaves = st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=6)
+    return st.recursive(leaves, lambda inner: st.lists(inner, max_size=2) | st.dictionaries(st.text(max_size=4), inner, max_size=2), max_leaves=4)  # fmt: skip
+
+
+def _bodies() -> Any:
+    """JSON texts close to an answer: each field well-typed or anything, now and then an
+    extra key, a non-finite number, a lone surrogate, raw bytes; then encoded and cut."""
+    from hypothesis import strategies as st
+
+    anything = _json_values()
+
+    def mostly(valid: Any, odd: Any = None) -> Any:
+        """``valid`` 8 times in 10, else ``odd`` or any JSON value."""
+        other = anything if odd is None else odd
+        return st.integers(0, 9).flatmap(lambda k: valid if k < 8 else other if k == 8 else anything)
+
+    required = {
+        "response_id": mostly(st.from_regex(r"[A-Za-z0-9_-]{8,64}", fullmatch=True), st.text(max_size=66)),
+        "task_id": mostly(st.text(min_size=1, max_size=64), st.text(max_size=66)),
+        # near misses a lax parser would take: 1.0, "1", true
+        "goal": mostly(
+            st.integers(0, 1000),
+            st.one_of(
+                st.integers(0, 3).map(float),
+                st.integers(0, 3).map(str),
+                st.booleans(),
+                st.integers(-2, 1002),
+                st.floats(-2, 1002),
+            ),
+        ),
+    }
+    optional = {
+        "confidence": mostly(st.integers(1, 7), st.integers(0, 8)),
+        "response_time_ms": mostly(st.floats(0, 86_400_000), st.floats() | st.integers(-1, 10**20)),
+        "client_shown_at": mostly(st.text(max_size=40), st.text(max_size=41)),
+        "focus_lost": mostly(st.booleans(), st.sampled_from([0, 1, "true", "false"])),
+        "extra": anything,
+    }
+    answer = st.fixed_dictionaries(required, optional=optional)
+    objects = st.integers(0, 9).flatmap(lambda k: answer if k else anything)
+    texts = st.builds(lambda value, ascii: json.dumps(value, ensure_ascii=ascii), objects, st.booleans())
+    encoded = texts.map(lambda text: text.encode("utf-8", "surrogatepass"))
+    cut = st.builds(
+        lambda raw, at, junk: raw[:at] + junk + raw[at:], encoded, st.integers(0, 200), st.binary(max_size=2)
+    )
+    return st.integers(0, 3).flatmap(lambda k: encoded if k else cut)
+
+
+def test_what_the_loop_parses_fastapi_parses_to_the_same_values():
+    """The loop answers a body itself only when pydantic's JSON parser accepts it
+    (``loop._parse``); FastAPI reads it with ``json.loads`` and validates the result. Every
+    body the first accepts, the second must accept with the same values, bit for bit."""
+    from hypothesis import HealthCheck, given, settings
+    from pydantic import ValidationError
+
+    from server.participants.loop import _parse
+    from server.participants.schemas import ResponseRequest
+
+    def fastapi_reads(raw: bytes) -> ResponseRequest | None:
+        try:
+            return ResponseRequest.model_validate(json.loads(raw))
+        except (ValueError, ValidationError):  # JSONDecodeError, UnicodeDecodeError
+            return None
+
+    accepted = []
+
+    @settings(max_examples=1000, derandomize=True, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(raw=_bodies())
+    def check(raw: bytes) -> None:
+        ours = _parse(raw)
+        if ours is not None:
+            theirs = fastapi_reads(raw)
+            assert theirs is not None, raw
+            assert repr(ours.model_dump()) == repr(theirs.model_dump()), raw
+            accepted.append(raw)
+
+    check()
+    assert len(accepted) > 250, len(accepted)  # the bodies reached answers the loop takes
