@@ -258,7 +258,7 @@ def refusal_stack(app: FastAPI) -> ASGIApp:
 
 def create_app(settings: Settings | None = None, *, participant_loop: bool = True) -> FastAPI:
     """The study server. ``participant_loop=False`` leaves the participant loop's two routes
-    to FastAPI too (the same answers, at ~80 µs more a request: the parity tests compare)."""
+    to FastAPI too (the same answers, at ~70 µs more a request: the parity tests compare)."""
     settings = settings or get_settings()
     app = StudyApp(
         title="Legibility study server",

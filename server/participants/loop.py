@@ -1,7 +1,7 @@
 """The participant loop's two routes, answered in front of the FastAPI app.
 
 ``GET /api/v1/participant/task`` and ``POST /api/v1/participant/responses`` are what every
-participant calls over and over. Through FastAPI they cost ~80 µs a request before and
+participant calls over and over. Through FastAPI they cost ~75 µs a request before and
 after the unit of work: routing over every route, solving the request's parameters,
 Starlette's exception layers, FastAPI's telemetry and body-limit middlewares, the app's
 ``Edge`` middleware and a response object (``benchmarks/README.md``, "The participant
