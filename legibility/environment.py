@@ -202,6 +202,11 @@ class Environment:
     def cell(self, index: int) -> Cell:
         return (int(index) // self.cols, int(index) % self.cols)
 
+    @cached_property
+    def goal_indices(self) -> frozenset[int]:
+        """Cell indices of the goals (a readable prefix never ends on one)."""
+        return frozenset(self.index(g) for g in self.goals)
+
     @property
     def start_index(self) -> int:
         return self.index(self.start)

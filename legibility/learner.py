@@ -28,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from itertools import cycle, islice
-from typing import Any, NamedTuple, TypeVar
+from typing import Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
@@ -138,6 +138,14 @@ class StepRecord(NamedTuple):
     end: EpisodeEnd | None
     """Set on an episode's last step, None otherwise."""
 
+
+class PrefixTest(Protocol):
+    """``advance_with_model``'s cheap stop test of the proposed step's prefix s_0..s_K: told the
+    episode, K (``steps``), whether any cell of the prefix is not s_0 (``moved``) and s_K
+    (``last``, a local cell index) - what a ``Snippet`` would say, without building one (and
+    its K + 1 cells) before every step."""
+
+    def __call__(self, *, episode: int, steps: int, moved: bool, last: int) -> bool: ...
 
 _new_tuple = tuple.__new__
 
@@ -365,6 +373,7 @@ class StepLearner:
         self._visited = {start}
         self._p_sum = self._model.p_target[start]
         self._kp_sum = 0.0
+        self._moved = False  # whether a cell of the trajectory is not the start (a stop test's "moved")
         self._clear_pending()
 
     def _clear_pending(self) -> None:
@@ -482,6 +491,8 @@ class StepLearner:
         self._p_sum, self._kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._model.p_target[nxt])
         trajectory.append(nxt)
         self._visited.add(nxt)
+        if nxt != self._model.start:
+            self._moved = True
         self._action = self._next = -1
         self._pending = None
         self.steps_trained += 1
@@ -501,10 +512,13 @@ class StepLearner:
         observer: Observer,
         *,
         stop: Callable[[Snippet], bool] | None = None,
+        stop_at: PrefixTest | None = None,
         max_steps: int | None = None,
     ) -> list[StepRecord]:
-        """Steps a model observer answers, until ``stop(snippet)`` is true of the proposed step
-        (it stays pending, for people), the learner is done, or ``max_steps`` steps are taken.
+        """Steps a model observer answers, until ``stop(snippet)`` or ``stop_at(episode=, steps=,
+        moved=, last=)`` is true of the proposed step (it stays pending, for people), the learner
+        is done, or ``max_steps`` steps are taken. ``stop_at`` (:data:`PrefixTest`) is told what
+        the snippet would say without building it: a stop test runs before every step.
 
         The same bits as ``propose``, ``model_feedback`` (and ``state_feedback`` under potential
         shaping) and ``feedback`` step after step; one record per step taken, and on an
@@ -512,19 +526,20 @@ class StepLearner:
         The paper's observers are read from their per-cell tables (or Q-OBS-L's running sums);
         any other observer is asked at every step, as those calls would ask it. A human run::
 
-            records = learner.advance_with_model(fallback, stop=lambda s: policy.judges(s.episode, s.steps)
-                                                 and is_readable_prefix(env, s.indices, max_snippet_cells=n))
+            records = learner.advance_with_model(fallback, stop_at=lambda *, episode, steps, moved, last:
+                policy.judges(episode, steps)
+                and is_readable_end(env, cells=steps + 1, moved=moved, last=last, max_snippet_cells=n))
             snippet = learner.propose()  # None once done, else the step people judge next
 
         and a simulated chunk: ``learner.advance_with_model(model, max_steps=chunk)``.
         """
         records: list[StepRecord] = []
-        self._advance(observer, stop=stop, max_steps=max_steps, records=records)
+        self._advance(observer, stop=stop, stop_at=stop_at, max_steps=max_steps, records=records)
         return records
 
     def _advance(
         self, observer: Observer, *, stop: Callable[[Snippet], bool] | None, max_steps: int | None,
-        records: list[StepRecord] | None,
+        records: list[StepRecord] | None, stop_at: PrefixTest | None = None,
     ) -> None:  # fmt: skip
         here = source = table = None
         if type(observer) in _FIXED_OBSERVERS:  # another observer is asked at every step, as it was
@@ -533,9 +548,13 @@ class StepLearner:
                 here = self._model.as_list(state_value_table(observer, self._model.tables))
             source = self._source_of(observer)
             table = None if source is None else source.table
-        taken = 0
+        taken, start = 0, self._model.start
         while self.episode < self.episodes and (max_steps is None or taken < max_steps):
             nxt = self._next if self._next >= 0 else self._choose()
+            if stop_at is not None and stop_at(
+                episode=self.episode, steps=len(self.trajectory), moved=self._moved or nxt != start, last=nxt
+            ):
+                return
             if stop is not None:
                 snippet = self.propose()
                 assert snippet is not None  # not done
@@ -640,6 +659,7 @@ class StepLearner:
         trajectory = [model.start, *map(int, state["trajectory"][1:])]
         self._p_sum, self._kp_sum = _replay_sums(trajectory, model)
         self.trajectory, self._visited = trajectory, set(trajectory)
+        self._moved = any(c != model.start for c in trajectory)
         self._clear_pending()
         pending = state.get("pending")
         if pending:

@@ -118,10 +118,20 @@ def is_readable_prefix(env: Environment, prefix: Sequence[int], *, max_snippet_c
     """Whether people can be shown this prefix (local cell indices s_0..s_K), in either strategy:
     at most ``max_snippet_cells`` cells, the agent has left the start (a snippet that never
     moves shows nothing), and it does not end on a goal (that would give the answer away)."""
-    if not 2 <= len(prefix) <= max_snippet_cells:
+    if not 2 <= len(prefix) <= max_snippet_cells:  # before looking at a long prefix's cells
         return False
     start = prefix[0]
-    return any(c != start for c in prefix) and env.cell(prefix[-1]) not in env.goals
+    return is_readable_end(
+        env, cells=len(prefix), moved=any(c != start for c in prefix), last=prefix[-1],
+        max_snippet_cells=max_snippet_cells,
+    )  # fmt: skip
+
+
+def is_readable_end(env: Environment, *, cells: int, moved: bool, last: int, max_snippet_cells: int) -> bool:
+    """:func:`is_readable_prefix` of a prefix told by what it reads: its number of ``cells``
+    (K + 1), whether any of them is not the start (``moved``), and its ``last`` cell's index
+    (what ``StepLearner.advance_with_model`` tells its ``stop_at`` test, cheaply)."""
+    return 2 <= cells <= max_snippet_cells and moved and last not in env.goal_indices
 
 
 def readable_prefixes(

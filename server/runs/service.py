@@ -28,7 +28,7 @@ from legibility.learner import GreedyRollout, StepLearner, StepRecord
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
-from legibility.planning import is_readable_prefix
+from legibility.planning import is_readable_end
 from server.driver import Driver, Sql, placeholders
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
@@ -148,17 +148,19 @@ def _advance_human(
     fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
     env = learner.env
 
-    def judged(snippet: LearnerSnippet) -> bool:
+    judges, limit = policy.judges, policy.max_snippet_cells
+
+    def judged(*, episode: int, steps: int, moved: bool, last: int) -> bool:
         # people see only readable prefixes (short, moving, not ending on a goal, which would give
         # the answer away); the fallback observer answers the others and the feedback row says so
-        return policy.judges(snippet.episode, snippet.steps) and is_readable_prefix(
-            env, snippet.indices, max_snippet_cells=policy.max_snippet_cells
+        return is_readable_end(env, cells=steps + 1, moved=moved, last=last, max_snippet_cells=limit) and judges(
+            episode, steps
         )
 
     while True:
         rows.add(
             run.id,
-            learner.advance_with_model(fallback, stop=judged),
+            learner.advance_with_model(fallback, stop_at=judged),
             source=f"model:{fallback.name}",
             env=env,
         )

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from legibility.environment import PRESETS, Environment, cached_environment
-from legibility.learner import EpisodeEnd, Snippet, StepLearner, StepRecord
+from legibility.learner import EpisodeEnd, PrefixTest, Snippet, StepLearner, StepRecord
 from legibility.observers import ALGORITHMS, Observer, Prefixes, ProbabilityObserver, make_observer
 from legibility.parameters import SHAPINGS, LearningParameters
-from legibility.planning import is_readable_prefix
+from legibility.planning import is_readable_end, is_readable_prefix
 from tests.factories import WALLED_GRID
 
 WALLED = Environment.from_dict(WALLED_GRID)
@@ -180,13 +180,16 @@ def oracle_human_run(
 
 
 def fast_human_run(
-    fast: StepLearner, fallback: Observer, stop: Callable[[Snippet], bool]
+    fast: StepLearner, fallback: Observer, stop: Callable[[Snippet], bool], stop_at: PrefixTest | None = None
 ) -> tuple[list, int]:
-    """The same run through advance_with_model; the state goes through JSON at every wait."""
+    """The same run through advance_with_model (told ``stop_at`` if given, else ``stop``); the
+    state goes through JSON at every wait."""
     rows: list = []
     waits = 0
     while True:
-        rows.extend(record_row(r) for r in fast.advance_with_model(fallback, stop=stop))
+        records = fast.advance_with_model(fallback, stop_at=stop_at) if stop_at else fast.advance_with_model(
+            fallback, stop=stop)  # fmt: skip
+        rows.extend(record_row(r) for r in records)
         if fast.done:
             return rows, waits
         snippet = fast.propose()
@@ -205,23 +208,66 @@ def fast_human_run(
 @pytest.mark.parametrize(("fallback", "shaping"), [("Q-OBS-P", "paper"), ("Q-OBS-D", "cost"), ("Q-OBS-L", "paper"),
                                                    ("Q-L", "cost")])  # fmt: skip
 @pytest.mark.parametrize(("every", "cells"), [(1, 20), (3, 6)])
+@pytest.mark.parametrize("form", ["snippet", "prefix"])
 def test_advance_with_model_records_what_the_servers_participant_loop_records(env_name, fallback, shaping, every,
-                                                                              cells):  # fmt: skip
+                                                                              cells, form):  # fmt: skip
+    """``stop(snippet)`` and the cheap ``stop_at`` (what the server tells) judge the steps main's
+    learner judges with the snippet it built: is_readable_prefix of its cells, every episode but
+    every third one."""
     env, observer = ENVS[env_name], make_observer(fallback)
     params = params_for(env_name, shaping)
 
     def stop(snippet: Any) -> bool:  # the every-step policy's judges() and a readable prefix
-        return (snippet.steps - 1) % every == 0 and is_readable_prefix(
+        return snippet.episode % 3 != 1 and (snippet.steps - 1) % every == 0 and is_readable_prefix(
             env, snippet.indices, max_snippet_cells=cells
+        )
+
+    def stop_at(*, episode: int, steps: int, moved: bool, last: int) -> bool:
+        return episode % 3 != 1 and (steps - 1) % every == 0 and is_readable_end(
+            env, cells=steps + 1, moved=moved, last=last, max_snippet_cells=cells
         )
 
     oracle = main_learner.StepLearner(env, seed=8, run=1, episodes=12, params=params)
     fast = StepLearner(env, seed=8, run=1, episodes=12, params=params)
     expected = oracle_human_run(oracle, observer, stop)
-    rows, waits = fast_human_run(fast, observer, stop)
+    rows, waits = fast_human_run(fast, observer, stop, stop_at if form == "prefix" else None)
     assert waits > 10 and sum(r[4] == "model" for r in rows) > 20
     assert sum(r[5] is not None for r in rows) == 12
     assert rows == expected
+
+
+@pytest.mark.parametrize("env_name", list(ENVS))
+def test_the_cheap_stop_test_is_told_what_the_snippet_of_the_step_says(env_name):
+    """Before every step of whole runs (round trips through JSON between stops): the episode,
+    K, whether the prefix left the start and its last cell are the proposed snippet's, and
+    is_readable_end of them is is_readable_prefix of its cells - for prefixes that never left
+    the start, that end on a goal, and long ones."""
+    env, observer = ENVS[env_name], make_observer("Q-OBS-P")
+    rng = np.random.default_rng(len(env_name))
+    learner = StepLearner(env, seed=4, run=0, episodes=40, params=params_for(env_name, "paper"))
+    kinds: set[tuple[bool, bool, bool]] = set()
+
+    def stop_at(*, episode: int, steps: int, moved: bool, last: int) -> bool:
+        snippet = learner.propose()
+        assert snippet is not None
+        start = snippet.indices[0]
+        assert (episode, steps, moved, last) == (
+            snippet.episode, snippet.steps, any(c != start for c in snippet.indices), snippet.indices[-1])  # fmt: skip
+        for limit in (2, 6, 20, 1000):
+            assert is_readable_end(env, cells=steps + 1, moved=moved, last=last, max_snippet_cells=limit) == (
+                is_readable_prefix(env, snippet.indices, max_snippet_cells=limit))  # fmt: skip
+        kinds.add((moved, last in env.goal_indices, steps + 1 > 20))
+        return bool(rng.random() < 0.02)
+
+    stops = 0
+    while not learner.done:
+        learner.advance_with_model(observer, stop_at=stop_at)
+        learner = StepLearner.from_json(learner.to_json())
+        stops += 1
+        if not learner.done:
+            learner.feedback(0.5)
+    assert stops > 20
+    assert {(False, False, False), (True, True, False), (True, False, False), (True, False, True)} <= kinds, kinds
 
 
 @pytest.mark.parametrize(("algorithm", "shaping"), ALGORITHM_SHAPINGS)
