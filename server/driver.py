@@ -38,16 +38,27 @@ Params = Mapping[str, Any]
 class Sql:
     """One hand-written statement, in SQLite's and psycopg's parameter styles.
 
-    ``locks`` is appended on PostgreSQL only (``FOR UPDATE`` and the like).
+    ``locks`` is appended on PostgreSQL only (``FOR UPDATE`` and the like). A ``positional``
+    statement takes its values as a tuple, in the order of its ``?`` marks (psycopg gets
+    ``%s``): what ``insert_rows`` writes, for ``Driver.many`` of many rows, where building a
+    dict per row and the drivers' reading it by name cost a third of the insert.
     """
 
     __slots__ = ("postgres", "sqlite")
 
-    def __init__(self, text: str, *, locks: str = "") -> None:
+    def __init__(self, text: str, *, locks: str = "", positional: bool = False) -> None:
         if "%" in text:
             raise ValueError("Sql: write no '%' (psycopg reads it as a placeholder)")
         self.sqlite = " ".join(text.split())
-        self.postgres = _NAMED.sub(r"%(\1)s", self.sqlite) + (f" {locks}" if locks else "")
+        if positional:
+            if _NAMED.search(self.sqlite):
+                raise ValueError("Sql: a positional statement takes '?' marks, not :name parameters")
+            self.postgres = self.sqlite.replace("?", "%s")
+        else:
+            if "?" in self.sqlite:
+                raise ValueError("Sql: '?' marks are for a positional statement (positional=True)")
+            self.postgres = _NAMED.sub(r"%(\1)s", self.sqlite)
+        self.postgres += f" {locks}" if locks else ""
 
 
 @dataclass(frozen=True)
@@ -89,7 +100,8 @@ class Driver:
         with self._errors(sql, params):
             self.connection.execute(self._text(sql), params)
 
-    def many(self, sql: Sql, rows: Sequence[Params]) -> None:
+    def many(self, sql: Sql, rows: Sequence[Params] | Sequence[tuple[Any, ...]]) -> None:
+        """``sql`` once per row: dicts for a named statement, tuples for a positional one."""
         if rows:
             with self._errors(sql, rows):
                 self.connection.cursor().executemany(self._text(sql), rows)
@@ -133,3 +145,12 @@ class Driver:
 def placeholders(names: Iterable[str]) -> str:
     """``:a, :b`` for an INSERT's VALUES list."""
     return ", ".join(f":{name}" for name in names)
+
+
+def insert_rows(table: str, columns: Sequence[str], *, fixed: Mapping[str, str] | None = None) -> Sql:
+    """A positional INSERT of ``columns`` (each row a tuple in that order), and ``fixed``
+    columns set to the same SQL literal in every row."""
+    fixed = fixed or {}
+    names = ", ".join([*columns, *fixed])
+    values = ", ".join(["?"] * len(columns) + list(fixed.values()))
+    return Sql(f"INSERT INTO {table} ({names}) VALUES ({values})", positional=True)

@@ -29,7 +29,7 @@ from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_end
-from server.driver import Driver, Sql, placeholders
+from server.driver import Driver, Sql, insert_rows, placeholders
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.studies.configs import learning_config_of
@@ -237,32 +237,31 @@ def _write_run(
     })  # fmt: skip
 
 
+#: A feedback row, as a tuple in this order (``StepRows.feedback``).
 _FEEDBACK_COLUMNS = ("run_id", "seq", "episode", "step", "o_hat", "source", "snippet_id", "guesses")
-_INSERT_FEEDBACK = Sql(
-    f"INSERT INTO feedback ({', '.join(_FEEDBACK_COLUMNS)}, withdrawn_guesses) "
-    f"VALUES ({placeholders(_FEEDBACK_COLUMNS)}, 0)"
-)
+_INSERT_FEEDBACK = insert_rows("feedback", _FEEDBACK_COLUMNS, fixed={"withdrawn_guesses": "0"})
+#: A finished episode's row, as a tuple in this order (``StepRows.episodes``; the trajectories
+#: are JSON text already, ``finished_at`` is a datetime the driver binds when they are inserted).
 _EPISODE_COLUMNS = (
     "run_id", "episode", "trajectory", "length", "terminated", "greedy_trajectory", "greedy_reached",
     "greedy_legibility", "finished_at",
 )  # fmt: skip
-_INSERT_EPISODE = Sql(
-    f"INSERT INTO episodes ({', '.join(_EPISODE_COLUMNS)}) VALUES ({placeholders(_EPISODE_COLUMNS)})"
-)
+_INSERT_EPISODE = insert_rows("episodes", _EPISODE_COLUMNS)
 
 
 @dataclass
 class StepRows:
-    """The feedback rows and finished episodes of some steps, inserted in one go."""
+    """The feedback rows and finished episodes of some steps, inserted in one go: tuples in the
+    order of ``_FEEDBACK_COLUMNS`` and ``_EPISODE_COLUMNS``, the values as SQLAlchemy binds them."""
 
-    feedback: list[dict[str, Any]] = field(default_factory=list)
-    episodes: list[dict[str, Any]] = field(default_factory=list)
+    feedback: list[tuple[Any, ...]] = field(default_factory=list)
+    episodes: list[tuple[Any, ...]] = field(default_factory=list)
 
     def add(self, run_id: int, records: list[StepRecord], *, source: str, env: Environment) -> None:
         """The rows of steps a model observer answered (``StepLearner.advance_with_model``)."""
+        # a StepRecord is the tuple (seq, episode, step, o_hat, end); its o_hat is a Python float
+        self.feedback += [(run_id, seq, episode, step, o_hat, source, None, 0) for seq, episode, step, o_hat, _ in records]
         for record in records:
-            self.step(run_id, seq=record.seq, episode=record.episode, step=record.step, o_hat=record.o_hat,
-                      source=source)  # fmt: skip
             if record.end is not None:
                 self.episode(
                     run_id, episode=record.episode, cells=[env.cell(c) for c in record.end.trajectory],
@@ -274,10 +273,7 @@ class StepRows:
         snippet_id: int | None = None, guesses: int = 0,
     ) -> None:  # fmt: skip
         """The feedback row of one Q-update: the O-hat applied and where it came from."""
-        self.feedback.append({
-            "run_id": run_id, "seq": seq, "episode": episode, "step": step, "o_hat": float(o_hat), "source": source,
-            "snippet_id": snippet_id, "guesses": guesses,
-        })  # fmt: skip
+        self.feedback.append((run_id, seq, episode, step, float(o_hat), source, snippet_id, guesses))
 
     def episode(
         self,
@@ -289,19 +285,15 @@ class StepRows:
         greedy: GreedyRollout,
     ) -> None:
         """A finished training episode and the greedy rollout right after it."""
-        self.episodes.append({
-            "run_id": run_id, "episode": episode, "trajectory": [list(c) for c in cells], "length": len(cells) - 1,
-            "terminated": terminated, "greedy_trajectory": [list(c) for c in greedy.cells],
-            "greedy_reached": greedy.reached, "greedy_legibility": greedy.legibility, "finished_at": utcnow(),
-        })  # fmt: skip
+        self.episodes.append((
+            run_id, episode, Driver.json([list(c) for c in cells]), len(cells) - 1, terminated,
+            Driver.json([list(c) for c in greedy.cells]), greedy.reached, greedy.legibility, utcnow(),
+        ))  # fmt: skip
 
     def insert(self, driver: Driver) -> None:
         driver.many(_INSERT_FEEDBACK, self.feedback)
-        driver.many(_INSERT_EPISODE, [
-            {**row, "trajectory": driver.json(row["trajectory"]), "greedy_trajectory": driver.json(row["greedy_trajectory"]),
-             "finished_at": driver.time(row["finished_at"])}
-            for row in self.episodes
-        ])  # fmt: skip
+        if self.episodes:
+            driver.many(_INSERT_EPISODE, [(*row[:-1], driver.time(row[-1])) for row in self.episodes])
 
 
 _SNIPPET_COLUMNS = (

@@ -1,0 +1,100 @@
+"""The feedback and episode rows the learning loop inserts as positional tuples (server.runs.service
+StepRows, server.driver insert_rows) are stored exactly as the ORM stores the same values: the
+same text, numbers and types in every column, on SQLite and on PostgreSQL."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+import pytest
+from sqlalchemy import select, text
+
+from legibility.learner import GreedyRollout
+from server.db import Database
+from server.driver import Driver, Sql, insert_rows
+from server.models import Episode, Feedback, Run, utcnow
+from server.runs.service import StepRows
+from server.studies.schemas import LearningStudyConfig
+from server.studies.service import create_study
+from tests.factories import learning_config
+
+MOMENT = datetime(2026, 12, 15, 6, 1, 2, 7, tzinfo=UTC)
+CELLS = [(8, 4), (7, 4), (7, 5)]
+GREEDY = [
+    GreedyRollout(cells=[(8, 4), (7, 4), (6, 4)], reached=True, legibility=0.1 + 0.2),
+    GreedyRollout(cells=[(8, 4), (8, 4)], reached=False, legibility=None),
+]
+#: (seq, episode, step, o_hat, source, snippet_id, guesses): floats that print long, an int-valued
+#: O-hat, no snippet and a snippet.
+FEEDBACK = [
+    (0, 0, 1, 0.1 + 0.2, "model:Q-OBS-P", None, 0),
+    (1, 0, 2, 1.0, "participant", "snippet", 3),
+    (2, 0, 3, 0.0, "model:Q-OBS-P", None, 0),
+    (3, 1, 1, 2.0 / 3.0, "participant", "snippet", 1),
+]
+
+
+def _columns(model: type[Any]) -> list[str]:
+    return [c.name for c in model.__table__.columns if c.name not in ("id", "run_id")]  # type: ignore[attr-defined]
+
+
+def _stored(session: Any, *, table: str, run_id: int, columns: list[str], postgres: bool) -> list[tuple[Any, ...]]:
+    """Each row's columns as the database holds them: on SQLite the value and its storage class,
+    on PostgreSQL its text form."""
+    shown = ", ".join(f"{c}::text" if postgres else f"{c}, typeof({c})" for c in columns)
+    order = "seq" if table == "feedback" else "episode"
+    query = text(f"SELECT {shown} FROM {table} WHERE run_id = :run_id ORDER BY {order}")
+    return [tuple(row) for row in session.execute(query, {"run_id": run_id}).all()]
+
+
+def test_step_rows_are_stored_as_the_orm_stores_the_same_values(database_url):
+    db = Database(database_url)
+    try:
+        with db.transaction() as session:
+            create_study(session, config=LearningStudyConfig.model_validate(learning_config()), now=utcnow())
+        with db.transaction() as session:
+            # the simulated runs: nothing trained them yet (the human ones published a snippet)
+            by_hand, by_orm = session.scalars(select(Run.id).where(Run.status == "running").order_by(Run.id)).all()
+            snippet_id = session.execute(text("SELECT min(id) FROM snippets")).scalar_one()
+            rows = StepRows()
+            for seq, episode, step, o_hat, source, snippet, guesses in FEEDBACK:
+                rows.step(by_hand, seq=seq, episode=episode, step=step, o_hat=o_hat, source=source,
+                          snippet_id=snippet_id if snippet else None, guesses=guesses)  # fmt: skip
+                session.add(Feedback(run_id=by_orm, seq=seq, episode=episode, step=step, o_hat=o_hat, source=source,
+                                     snippet_id=snippet_id if snippet else None, guesses=guesses))  # fmt: skip
+            for episode, greedy in enumerate(GREEDY):
+                rows.episode(by_hand, episode=episode, cells=CELLS, terminated=episode == 0, greedy=greedy)
+                session.add(Episode(
+                    run_id=by_orm, episode=episode, trajectory=[list(c) for c in CELLS], length=len(CELLS) - 1,
+                    terminated=episode == 0, greedy_trajectory=[list(c) for c in greedy.cells],
+                    greedy_reached=greedy.reached, greedy_legibility=greedy.legibility, finished_at=MOMENT,
+                ))  # fmt: skip
+            # the moment the rows were made is the one thing that differs: the same for both
+            rows.episodes = [(*row[:-1], MOMENT) for row in rows.episodes]
+            rows.insert(Driver.of(session))
+            session.flush()
+        postgres = db.engine.dialect.name == "postgresql"
+        with db.read() as session:
+            for table, model in (("feedback", Feedback), ("episodes", Episode)):
+                columns = _columns(model)
+                hand = _stored(session, table=table, run_id=by_hand, columns=columns, postgres=postgres)
+                orm = _stored(session, table=table, run_id=by_orm, columns=columns, postgres=postgres)
+                assert len(hand) == len(FEEDBACK if table == "feedback" else GREEDY)
+                assert hand == orm
+            episodes = session.scalars(select(Episode).where(Episode.run_id == by_hand).order_by(Episode.episode))
+            first = next(iter(episodes))
+            finished = first.finished_at if first.finished_at.tzinfo else first.finished_at.replace(tzinfo=UTC)
+            assert (first.trajectory, first.greedy_legibility, finished) == ([list(c) for c in CELLS], 0.1 + 0.2, MOMENT)
+    finally:
+        db.dispose()
+
+
+def test_a_positional_statement_takes_question_marks_only():
+    insert = insert_rows("feedback", ("run_id", "seq"), fixed={"withdrawn_guesses": "0"})
+    assert insert.sqlite == "INSERT INTO feedback (run_id, seq, withdrawn_guesses) VALUES (?, ?, 0)"
+    assert insert.postgres == "INSERT INTO feedback (run_id, seq, withdrawn_guesses) VALUES (%s, %s, 0)"
+    with pytest.raises(ValueError, match="not :name parameters"):
+        Sql("INSERT INTO t (a) VALUES (:a)", positional=True)
+    with pytest.raises(ValueError, match="positional=True"):
+        Sql("INSERT INTO t (a) VALUES (?)")
