@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from functools import lru_cache
@@ -32,6 +32,7 @@ from legibility.planning import is_readable_end
 from server.driver import Driver, Sql, insert_rows, placeholders
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
+from server.runs.learners import LEARNERS, database_of
 from server.studies.configs import learning_config_of
 from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 
@@ -86,9 +87,10 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
             session.add(run)
             session.flush()
             if human and not learned:
-                advance(
+                state = advance(
                     session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now
                 )
+                _keep(session, run_id=run.id, state=state, learner=learner)
 
 
 @dataclass(frozen=True)
@@ -120,8 +122,9 @@ def advance(
     now: datetime,
     max_steps: int | None = None,
     rows: StepRows | None = None,
-) -> None:
-    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done.
+) -> str:
+    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done; the
+    state text stored.
 
     ``rows`` (the steps taken just before, not yet stored) are inserted with these. The run
     row is written with one UPDATE (any ``Run`` object passed is not refreshed).
@@ -135,7 +138,7 @@ def advance(
         model = make_observer(observer, sigma=config.parameters.sigma)
         train_with_model(run.id, learner, model=model, max_steps=max_steps, rows=rows)
     rows.insert(driver)
-    store_progress(driver, run_id=run.id, learner=learner, waiting=waiting, now=now)
+    return store_progress(driver, run_id=run.id, learner=learner, waiting=waiting, now=now)
 
 
 def _advance_human(
@@ -209,13 +212,15 @@ _RUN_DONE = Sql(f"""
 
 def store_progress(
     driver: Driver, *, run_id: int, learner: StepLearner, waiting: int | None, now: datetime
-) -> None:
+) -> str:
     """The run row after these steps: the learner's state, the snippet it waits for, or (done)
-    its final greedy rollout."""
+    its final greedy rollout; the state text stored."""
+    state = learner.to_json()
     _write_run(
-        driver, run_id=run_id, state=learner.to_json(), episode=learner.episode, step=learner.step,
+        driver, run_id=run_id, state=state, episode=learner.episode, step=learner.step,
         steps_trained=learner.steps_trained, waiting=waiting, final=learner.greedy() if learner.done else None, now=now,
     )  # fmt: skip
+    return state
 
 
 def _write_run(
@@ -445,7 +450,8 @@ def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
         return
     run = RunRef(id=snippet.run_id, study_id=locked[0])
     config = learning_config_of(session, run.study_id)
-    learner = StepLearner.from_json(locked[2])
+    database = database_of(session)
+    learner = LEARNERS.take(database, run.id, state=locked[2])
     if o_hat is not None:
         source, guesses = "participant", snippet.guesses
     else:
@@ -459,7 +465,17 @@ def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
         rows=rows,
     )
     # advance() stores the rows and points waiting_snippet_id at the next snippet (or clears it)
-    advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now, rows=rows)
+    state = advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now, rows=rows)
+    _keep(session, run_id=run.id, state=state, learner=learner, database=database)
+
+
+def _keep(
+    session: Session, *, run_id: int, state: str, learner: StepLearner, database: Hashable | None = None
+) -> None:
+    """Keep a human run's learner for its next answer (server.runs.learners: used only while the
+    row holds exactly ``state``, so a rollback of this unit leaves nothing wrong behind)."""
+    if not learner.done:
+        LEARNERS.keep(database or database_of(session), run_id, state=state, learner=learner)
 
 
 @dataclass(frozen=True)
