@@ -44,13 +44,38 @@ SIMULATED_STEPS_PER_TRANSACTION = 250
 def prefix_key(env: Environment, cells: Sequence[Sequence[int]]) -> str:
     """Identifies a prefix in an environment, for reusing earlier guesses: the SHA-256 of
     ``[env, cells]`` as sorted, compact JSON (the environment's part is written once)."""
-    text = f"[{_environment_json(env)},{json.dumps([list(c) for c in cells], separators=(',', ':'))}]"
-    return hashlib.sha256(text.encode()).hexdigest()
+    return _prefix_hash(env, ",".join([f"[{int(row)},{int(col)}]" for row, col in cells]))
+
+
+def prefix_key_of_indices(env: Environment, indices: Sequence[int]) -> str:
+    """``prefix_key`` of the cells at these local indices (a learner's snippet), from each
+    cell's JSON written once per environment."""
+    compact = _cell_json(env)[0]
+    return _prefix_hash(env, ",".join([compact[i] for i in indices]))
+
+
+def cells_json(env: Environment, indices: Sequence[int]) -> str:
+    """``json.dumps`` of the cells at these local indices as ``[row, col]`` lists, as the ORM
+    writes a JSON column (a snippet's ``cells``), from each cell's JSON written once."""
+    spaced = _cell_json(env)[1]
+    return f"[{', '.join([spaced[i] for i in indices])}]"
+
+
+def _prefix_hash(env: Environment, cells: str) -> str:
+    """The key of the compact JSON of a prefix's cells, ``[r,c],[r,c],...``."""
+    return hashlib.sha256(f"[{_environment_json(env)},[{cells}]]".encode()).hexdigest()
 
 
 @lru_cache(maxsize=256)
 def _environment_json(env: Environment) -> str:
     return json.dumps(env.to_dict(), sort_keys=True, separators=(",", ":"))
+
+
+@lru_cache(maxsize=256)
+def _cell_json(env: Environment) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Each cell's JSON by local index: compact (``prefix_key``) and as ``json.dumps`` writes it."""
+    cells = [env.cell(index) for index in range(env.n_cells)]
+    return tuple(f"[{r},{c}]" for r, c in cells), tuple(json.dumps([r, c]) for r, c in cells)
 
 
 def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) -> None:
@@ -170,7 +195,7 @@ def _advance_human(
         snippet = learner.propose()
         if snippet is None:
             return None
-        key = prefix_key(env, list(snippet.cells))
+        key = prefix_key_of_indices(env, snippet.indices)
         earlier = (
             driver.one(_REUSABLE, {"study_id": run.study_id, "key": key})
             if policy.reuse_identical_prefixes
@@ -337,7 +362,7 @@ def _publish(
     deadline = now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None
     row = driver.one(_INSERT_SNIPPET, {
         "study_id": run.study_id, "run_id": run.id, "episode": snippet.episode, "step": snippet.steps,
-        "cells": driver.json([list(c) for c in snippet.cells]), "prefix_key": key, "target_goal": env.target,
+        "cells": cells_json(env, snippet.indices), "prefix_key": key, "target_goal": env.target,
         "guesses_needed": policy.guesses_per_snippet, "created_at": driver.time(now), "deadline_at": driver.time(deadline),
     })  # fmt: skip
     assert row is not None

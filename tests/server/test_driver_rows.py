@@ -1,23 +1,29 @@
-"""The feedback and episode rows the learning loop inserts as positional tuples (server.runs.service
-StepRows, server.driver insert_rows) are stored exactly as the ORM stores the same values: the
-same text, numbers and types in every column, on SQLite and on PostgreSQL."""
+"""What the learning loop writes by hand is what the ORM and the definitions write: the feedback
+and episode rows it inserts as positional tuples (server.runs.service StepRows, server.driver
+insert_rows) are stored exactly as the ORM stores the same values (the same text, numbers and
+types in every column, on SQLite and on PostgreSQL), and a snippet's prefix key and cells
+written from its indices are those of its cells."""
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
+import hashlib
+import json
+from datetime import UTC, datetime, timedelta, timezone
 from typing import Any
 
+import numpy as np
 import pytest
 from sqlalchemy import select, text
 
+from legibility.environment import PRESETS, Environment
 from legibility.learner import GreedyRollout
 from server.db import Database
 from server.driver import Driver, Sql, insert_rows
 from server.models import Episode, Feedback, Run, utcnow
-from server.runs.service import StepRows
+from server.runs.service import StepRows, cells_json, prefix_key, prefix_key_of_indices
 from server.studies.schemas import LearningStudyConfig
 from server.studies.service import create_study
-from tests.factories import learning_config
+from tests.factories import WALLED_GRID, learning_config
 
 MOMENT = datetime(2026, 12, 15, 6, 1, 2, 7, tzinfo=UTC)
 CELLS = [(8, 4), (7, 4), (7, 5)]
@@ -98,3 +104,37 @@ def test_a_positional_statement_takes_question_marks_only():
         Sql("INSERT INTO t (a) VALUES (:a)", positional=True)
     with pytest.raises(ValueError, match="positional=True"):
         Sql("INSERT INTO t (a) VALUES (?)")
+
+
+def _key_as_written_before(env: Environment, cells: list[tuple[int, int]]) -> str:
+    """The prefix key's definition, spelt out: SHA-256 of [env, cells] as sorted, compact JSON."""
+    text = json.dumps([env.to_dict(), [list(c) for c in cells]], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@pytest.mark.parametrize("env", [PRESETS["env1"], PRESETS["env5"], Environment.from_dict(WALLED_GRID)],
+                         ids=lambda e: e.name)  # fmt: skip
+def test_a_snippets_key_and_cells_are_written_from_its_indices_as_from_its_cells(env):
+    """Earlier guesses are found again by key: the key of a learner's indices is the key of the
+    same cells (the judgement and learned studies' way), and both are the definition's."""
+    rng = np.random.default_rng(env.n_cells)
+    for length in [1, 2, 3, 20, 200]:
+        indices = tuple(int(i) for i in rng.integers(env.n_cells, size=length))
+        cells = [env.cell(i) for i in indices]
+        assert prefix_key_of_indices(env, indices) == prefix_key(env, cells) == _key_as_written_before(env, cells)
+        assert cells_json(env, indices) == json.dumps([list(c) for c in cells])
+    assert prefix_key(env, [env.start]) != prefix_key(PRESETS["env2"], [env.start])
+
+
+def test_a_moment_bound_again_is_the_same_text_and_a_new_one_its_own():
+    """Driver.time keeps the last moment's SQLite text: a unit binds its ``now`` several times."""
+    driver = Driver(connection=None, postgres=False)
+    plus_two = timezone(timedelta(hours=2))
+    moments = [MOMENT, MOMENT, MOMENT.astimezone(plus_two), MOMENT + timedelta(microseconds=1), MOMENT,
+               datetime(2026, 12, 15, 8, 1, 2, 7, tzinfo=plus_two)]  # fmt: skip
+    texts = [driver.time(m) for m in moments]
+    assert texts == [
+        "2026-12-15 06:01:02.000007", "2026-12-15 06:01:02.000007", "2026-12-15 06:01:02.000007",
+        "2026-12-15 06:01:02.000008", "2026-12-15 06:01:02.000007", "2026-12-15 06:01:02.000007",
+    ]  # fmt: skip
+    assert driver.time(None) is None and Driver(connection=None, postgres=True).time(MOMENT) is MOMENT
