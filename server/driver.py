@@ -123,7 +123,13 @@ class Driver:
         """A datetime as the column stores it (SQLite: naive UTC text, like SQLAlchemy's)."""
         if moment is None or self.postgres:
             return moment
-        return moment.astimezone(UTC).replace(tzinfo=None).isoformat(" ", "microseconds")
+        # a unit of work binds its one ``now`` several times: the last one's text is kept
+        last = _last_time
+        if last[0] is moment:
+            return last[1]
+        text = moment.astimezone(UTC).replace(tzinfo=None).isoformat(" ", "microseconds")
+        _remember_time(moment, text)
+        return text
 
     @staticmethod
     def read_time(value: Any) -> datetime:
@@ -140,6 +146,16 @@ class Driver:
     def read_json(value: Any) -> Any:
         """A JSON column's value (psycopg parses it already, sqlite3 gives the text)."""
         return json.loads(value) if isinstance(value, str | bytes) else value
+
+
+#: The last datetime ``Driver.time`` wrote as SQLite text, and the text (the tuple holds the
+#: datetime, so ``is`` can never mistake a new one at the same address for it).
+_last_time: tuple[datetime | None, str] = (None, "")
+
+
+def _remember_time(moment: datetime, text: str) -> None:
+    global _last_time
+    _last_time = (moment, text)  # one assignment: threads see the old pair or the new one
 
 
 def placeholders(names: Iterable[str]) -> str:
