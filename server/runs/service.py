@@ -78,6 +78,14 @@ def _cell_json(env: Environment) -> tuple[tuple[str, ...], tuple[str, ...]]:
     return tuple(f"[{r},{c}]" for r, c in cells), tuple(json.dumps([r, c]) for r, c in cells)
 
 
+@lru_cache(maxsize=64)
+def model_observer(name: str, *, sigma: float) -> Observer:
+    """``make_observer``, one instance per name and sigma: the paper's observers hold nothing
+    that changes, and a learner kept between answers (server.runs.learners) keeps the O-hat
+    source it found for an instance instead of looking it up again."""
+    return make_observer(name, sigma=sigma)
+
+
 def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) -> None:
     """The conditions and runs of a new learning study; human runs publish their first snippet.
 
@@ -160,7 +168,7 @@ def advance(
     if observer == "human":
         waiting = _advance_human(driver, run=run, learner=learner, config=config, now=now, rows=rows)
     else:
-        model = make_observer(observer, sigma=config.parameters.sigma)
+        model = model_observer(observer, sigma=config.parameters.sigma)
         train_with_model(run.id, learner, model=model, max_steps=max_steps, rows=rows)
     rows.insert(driver)
     return store_progress(driver, run_id=run.id, learner=learner, waiting=waiting, now=now)
@@ -173,7 +181,7 @@ def _advance_human(
     """Steps the fallback observer answers (or earlier guesses on the same prefix), up to
     the next snippet people judge, which is published: its id (None once the run is done)."""
     policy = config.human_feedback
-    fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
+    fallback = model_observer(policy.fallback_observer, sigma=config.parameters.sigma)
     env = learner.env
 
     judges, limit = policy.judges, policy.max_snippet_cells
@@ -292,11 +300,10 @@ class StepRows:
         # a StepRecord is the tuple (seq, episode, step, o_hat, end); its o_hat is a Python float
         self.feedback += [(run_id, seq, episode, step, o_hat, source, None, 0) for seq, episode, step, o_hat, _ in records]
         for record in records:
-            if record.end is not None:
-                self.episode(
-                    run_id, episode=record.episode, cells=[env.cell(c) for c in record.end.trajectory],
-                    terminated=record.end.terminated, greedy=record.end.greedy,
-                )  # fmt: skip
+            end = record.end
+            if end is not None:
+                self._episode(run_id, episode=record.episode, trajectory=cells_json(env, end.trajectory),
+                              length=len(end.trajectory) - 1, terminated=end.terminated, greedy=end.greedy)  # fmt: skip
 
     def step(
         self, run_id: int, *, seq: int, episode: int, step: int, o_hat: float, source: str,
@@ -315,9 +322,15 @@ class StepRows:
         greedy: GreedyRollout,
     ) -> None:
         """A finished training episode and the greedy rollout right after it."""
+        self._episode(run_id, episode=episode, trajectory=Driver.json([list(c) for c in cells]), length=len(cells) - 1,
+                      terminated=terminated, greedy=greedy)  # fmt: skip
+
+    def _episode(
+        self, run_id: int, *, episode: int, trajectory: str, length: int, terminated: bool, greedy: GreedyRollout
+    ) -> None:
         self.episodes.append((
-            run_id, episode, Driver.json([list(c) for c in cells]), len(cells) - 1, terminated,
-            Driver.json([list(c) for c in greedy.cells]), greedy.reached, greedy.legibility, utcnow(),
+            run_id, episode, trajectory, length, terminated, Driver.json([list(c) for c in greedy.cells]),
+            greedy.reached, greedy.legibility, utcnow(),
         ))  # fmt: skip
 
     def insert(self, driver: Driver) -> None:
@@ -480,7 +493,7 @@ def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
     if o_hat is not None:
         source, guesses = "participant", snippet.guesses
     else:
-        fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
+        fallback = model_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
         o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
     rows = StepRows()
     _apply(

@@ -16,7 +16,9 @@ import pytest
 from sqlalchemy import select, text
 
 from legibility.environment import PRESETS, Environment
-from legibility.learner import GreedyRollout
+from legibility.learner import GreedyRollout, StepLearner
+from legibility.observers import make_observer
+from legibility.parameters import LearningParameters
 from server.db import Database
 from server.driver import Driver, Sql, insert_rows
 from server.models import Episode, Feedback, Run, utcnow
@@ -138,3 +140,23 @@ def test_a_moment_bound_again_is_the_same_text_and_a_new_one_its_own():
         "2026-12-15 06:01:02.000008", "2026-12-15 06:01:02.000007", "2026-12-15 06:01:02.000007",
     ]  # fmt: skip
     assert driver.time(None) is None and Driver(connection=None, postgres=True).time(MOMENT) is MOMENT
+
+
+def test_the_rows_of_model_answered_steps_are_those_of_their_values():
+    """StepRows.add builds a run's rows straight from the learner's records: the same tuples as
+    one row at a time from the records' values (the episode's cells as (row, col))."""
+    env = Environment.from_dict(WALLED_GRID)
+    learner = StepLearner(env, seed=3, run=1, episodes=4, params=LearningParameters(max_steps=25))
+    records = learner.advance_with_model(make_observer("Q-OBS-L"))
+    fast, slow = StepRows(), StepRows()
+    fast.add(7, records, source="model:Q-OBS-L", env=env)
+    for record in records:
+        slow.step(7, seq=record.seq, episode=record.episode, step=record.step, o_hat=record.o_hat,
+                  source="model:Q-OBS-L")  # fmt: skip
+        if record.end is not None:
+            slow.episode(7, episode=record.episode, cells=[env.cell(c) for c in record.end.trajectory],
+                         terminated=record.end.terminated, greedy=record.end.greedy)  # fmt: skip
+    assert len(fast.episodes) == 4 and len(fast.feedback) == len(records) > 40
+    assert fast.feedback == slow.feedback
+    assert [row[:-1] for row in fast.episodes] == [row[:-1] for row in slow.episodes]
+    assert all(type(v) in (int, float, str, bool, type(None)) for row in fast.feedback for v in row)
