@@ -106,6 +106,15 @@ class Driver:
             with self._errors(sql, rows):
                 self.connection.cursor().executemany(self._text(sql), rows)
 
+    def insert(self, insert: InsertRows, rows: Sequence[tuple[Any, ...]]) -> None:
+        """``insert`` of these rows (tuples in its columns' order), ``insert.batch`` rows a statement."""
+        batch = insert.batch
+        for start in range(0, len(rows), batch):
+            part = rows[start : start + batch]
+            sql = insert.statement(len(part))
+            with self._errors(sql, part):
+                self.connection.execute(self._text(sql), [value for row in part for value in row])
+
     @contextmanager
     def _errors(self, sql: Sql, params: Any) -> Iterator[None]:
         """The driver's errors as SQLAlchemy raises them (``IntegrityError``, ``OperationalError``
@@ -163,10 +172,33 @@ def placeholders(names: Iterable[str]) -> str:
     return ", ".join(f":{name}" for name in names)
 
 
-def insert_rows(table: str, columns: Sequence[str], *, fixed: Mapping[str, str] | None = None) -> Sql:
-    """A positional INSERT of ``columns`` (each row a tuple in that order), and ``fixed``
-    columns set to the same SQL literal in every row."""
-    fixed = fixed or {}
-    names = ", ".join([*columns, *fixed])
-    values = ", ".join(["?"] * len(columns) + list(fixed.values()))
-    return Sql(f"INSERT INTO {table} ({names}) VALUES ({values})", positional=True)
+class InsertRows:
+    """An INSERT of many rows, each a tuple of ``columns`` in that order (``fixed`` columns are
+    set to the same SQL literal in every row), as multi-row ``VALUES`` statements of up to
+    ``batch`` rows: one statement of 20 rows costs SQLite two thirds of 20 executions of a
+    one-row statement (``executemany``). One statement text per row count up to ``batch``,
+    each made once: the drivers' statement caches keep them."""
+
+    __slots__ = ("_row", "_statements", "batch", "head")
+
+    def __init__(self, table: str, columns: Sequence[str], *, fixed: Mapping[str, str] | None = None,
+                 batch: int = 32) -> None:  # fmt: skip
+        fixed = fixed or {}
+        self.head = f"INSERT INTO {table} ({', '.join([*columns, *fixed])}) VALUES "
+        self._row = f"({', '.join(['?'] * len(columns) + list(fixed.values()))})"
+        self.batch = batch
+        self._statements: dict[int, Sql] = {}
+
+    def statement(self, rows: int) -> Sql:
+        """The positional statement of ``rows`` rows (1 to ``batch``)."""
+        found = self._statements.get(rows)
+        if found is None:
+            if not 1 <= rows <= self.batch:
+                raise ValueError(f"InsertRows: {rows} rows, expected 1 to {self.batch}")
+            found = self._statements[rows] = Sql(self.head + ", ".join([self._row] * rows), positional=True)
+        return found
+
+
+def insert_rows(table: str, columns: Sequence[str], *, fixed: Mapping[str, str] | None = None) -> InsertRows:
+    """The ``InsertRows`` of ``table`` (``Driver.insert`` runs it)."""
+    return InsertRows(table, columns, fixed=fixed)

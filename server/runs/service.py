@@ -334,9 +334,9 @@ class StepRows:
         ))  # fmt: skip
 
     def insert(self, driver: Driver) -> None:
-        driver.many(_INSERT_FEEDBACK, self.feedback)
+        driver.insert(_INSERT_FEEDBACK, self.feedback)
         if self.episodes:
-            driver.many(_INSERT_EPISODE, [(*row[:-1], driver.time(row[-1])) for row in self.episodes])
+            driver.insert(_INSERT_EPISODE, [(*row[:-1], driver.time(row[-1])) for row in self.episodes])
 
 
 _SNIPPET_COLUMNS = (

@@ -40,6 +40,8 @@ FEEDBACK = [
     (1, 0, 2, 1.0, "participant", "snippet", 3),
     (2, 0, 3, 0.0, "model:Q-OBS-P", None, 0),
     (3, 1, 1, 2.0 / 3.0, "participant", "snippet", 1),
+    # more than one statement's batch of rows (InsertRows.batch), and a remainder
+    *[(seq, 2, seq - 3, seq / 7, "model:Q-OBS-L", None, 0) for seq in range(4, 74)],
 ]
 
 
@@ -100,8 +102,12 @@ def test_step_rows_are_stored_as_the_orm_stores_the_same_values(database_url):
 
 def test_a_positional_statement_takes_question_marks_only():
     insert = insert_rows("feedback", ("run_id", "seq"), fixed={"withdrawn_guesses": "0"})
-    assert insert.sqlite == "INSERT INTO feedback (run_id, seq, withdrawn_guesses) VALUES (?, ?, 0)"
-    assert insert.postgres == "INSERT INTO feedback (run_id, seq, withdrawn_guesses) VALUES (%s, %s, 0)"
+    assert insert.statement(1).sqlite == "INSERT INTO feedback (run_id, seq, withdrawn_guesses) VALUES (?, ?, 0)"
+    assert insert.statement(2).postgres == (
+        "INSERT INTO feedback (run_id, seq, withdrawn_guesses) VALUES (%s, %s, 0), (%s, %s, 0)")  # fmt: skip
+    assert insert.statement(2) is insert.statement(2)
+    with pytest.raises(ValueError, match="33 rows, expected 1 to 32"):
+        insert.statement(33)
     with pytest.raises(ValueError, match="not :name parameters"):
         Sql("INSERT INTO t (a) VALUES (:a)", positional=True)
     with pytest.raises(ValueError, match="positional=True"):
