@@ -18,7 +18,7 @@ from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from functools import lru_cache
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 from sqlalchemy import and_, func, select
 from sqlalchemy.orm import Session
@@ -126,16 +126,14 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
                 _keep(session, run_id=run.id, state=state, learner=learner)
 
 
-@dataclass(frozen=True)
-class RunRef:
+class RunRef(NamedTuple):  # these are tuples: a frozen dataclass's __init__ costs more
     """What advancing a run needs of its row (read with a Core statement, not as an object)."""
 
     id: int
     study_id: int
 
 
-@dataclass(frozen=True)
-class ObserverAnswer:
+class ObserverAnswer(NamedTuple):
     """An observer's answer to one step's prefix: the O-hat the Q-update uses and where it came
     from (``participant``, or ``model:<name>``; a person's answer names its snippet and guesses)."""
 
@@ -449,8 +447,7 @@ class Tally(Protocol):
     def target_guesses(self) -> int: ...
 
 
-@dataclass(frozen=True)
-class SnippetTally:
+class SnippetTally(NamedTuple):
     """A snippet's tally as the statement that counted its last guess returned it."""
 
     id: int
