@@ -147,6 +147,7 @@ class PrefixTest(Protocol):
 
     def __call__(self, *, episode: int, steps: int, moved: bool, last: int) -> bool: ...
 
+
 _new_tuple = tuple.__new__
 
 

@@ -39,9 +39,9 @@ class Sql:
     """One hand-written statement, in SQLite's and psycopg's parameter styles.
 
     ``locks`` is appended on PostgreSQL only (``FOR UPDATE`` and the like). A ``positional``
-    statement takes its values as a tuple, in the order of its ``?`` marks (psycopg gets
-    ``%s``): what ``insert_rows`` writes, for ``Driver.many`` of many rows, where building a
-    dict per row and the drivers' reading it by name cost a third of the insert.
+    statement takes its values as a sequence, in the order of its ``?`` marks (psycopg gets
+    ``%s``): what ``InsertRows`` writes for many rows, where building a dict per row and the
+    drivers' reading it by name cost a third of the insert.
     """
 
     __slots__ = ("postgres", "sqlite")

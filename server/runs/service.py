@@ -326,6 +326,7 @@ class StepRows:
     def _episode(
         self, run_id: int, *, episode: int, trajectory: str, length: int, terminated: bool, greedy: GreedyRollout
     ) -> None:
+        """An episode's row, its trajectory's JSON given (``add`` writes it from the cell indices)."""
         self.episodes.append((
             run_id, episode, trajectory, length, terminated, Driver.json([list(c) for c in greedy.cells]),
             greedy.reached, greedy.legibility, utcnow(),
