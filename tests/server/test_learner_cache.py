@@ -142,14 +142,16 @@ def test_a_rolled_back_resolution_leaves_the_next_answer_training_from_the_store
 
 
 def test_two_server_processes_answering_the_same_runs_each_train_from_the_stored_state(tmp_path):
-    """One participant's answers alternate between two `legibility serve` processes on one SQLite
-    file: each process's kept learner is behind the row every other answer."""
+    """One participant's answers to a one-run study alternate between two `legibility serve`
+    processes on one SQLite file: each process's kept learner is behind the row at every answer
+    it gets (with two runs, each run could go to one process only)."""
     url = f"sqlite:///{tmp_path / 'two.sqlite'}"
     first, second = Server(url, free_port()), Server(url, free_port())
     first.start()
     try:
         second.start()
-        created = httpx.post(f"{first.base}/api/v1/admin/studies", json=STUDY, headers=ADMIN, timeout=30)
+        study = {**STUDY, "conditions": [{"observer": "human", "runs": 1}]}
+        created = httpx.post(f"{first.base}/api/v1/admin/studies", json=study, headers=ADMIN, timeout=30)
         assert created.status_code == 201, created.text
         joined = httpx.post(f"{first.base}/api/v1/studies/cache/participants", json={"consent": True}, timeout=10)
         headers = {"Authorization": f"Bearer {joined.json()['token']}"}
