@@ -41,12 +41,13 @@ class Sql:
     ``locks`` is appended on PostgreSQL only (``FOR UPDATE`` and the like). A ``positional``
     statement takes its values as a sequence, in the order of its ``?`` marks (psycopg gets
     ``%s``): what ``InsertRows`` writes for many rows, where building a dict per row and the
-    drivers' reading it by name cost a third of the insert.
+    drivers' reading it by name cost a third of the insert. A ``returning_id`` INSERT is run
+    by ``Driver.insert_id``.
     """
 
     __slots__ = ("postgres", "sqlite")
 
-    def __init__(self, text: str, *, locks: str = "", positional: bool = False) -> None:
+    def __init__(self, text: str, *, locks: str = "", positional: bool = False, returning_id: bool = False) -> None:
         if "%" in text:
             raise ValueError("Sql: write no '%' (psycopg reads it as a placeholder)")
         self.sqlite = " ".join(text.split())
@@ -59,6 +60,8 @@ class Sql:
                 raise ValueError("Sql: '?' marks are for a positional statement (positional=True)")
             self.postgres = _NAMED.sub(r"%(\1)s", self.sqlite)
         self.postgres += f" {locks}" if locks else ""
+        if returning_id:  # a one-row INSERT whose id Driver.insert_id reads
+            self.postgres += " RETURNING id"
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,15 @@ class Driver:
         if rows:
             with self._errors(sql, rows):
                 self.connection.cursor().executemany(self._text(sql), rows)
+
+    def insert_id(self, sql: Sql, params: Params) -> int:
+        """The id of the row that ``sql``, a one-row INSERT made with ``returning_id``, inserts:
+        PostgreSQL's ``RETURNING id``, SQLite's ``lastrowid`` (a RETURNING clause costs SQLite
+        4 us more a statement)."""
+        with self._errors(sql, params):
+            cursor = self.connection.execute(self._text(sql), params)
+            found = cursor.fetchone()[0] if self.postgres else cursor.lastrowid
+        return int(found)
 
     def insert(self, insert: InsertRows, rows: Sequence[tuple[Any, ...]]) -> None:
         """``insert`` of these rows (tuples in its columns' order), ``insert.batch`` rows a statement."""

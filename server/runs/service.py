@@ -345,8 +345,7 @@ _SNIPPET_COLUMNS = (
 _INSERT_SNIPPET = Sql(f"""
     INSERT INTO snippets ({', '.join(_SNIPPET_COLUMNS)}, kind, mode, position, guesses, target_guesses, status,
         withdrawn_guesses)
-    VALUES ({placeholders(_SNIPPET_COLUMNS)}, 'learning', 'prefix', 0, 0, 0, 'open', 0)
-    RETURNING id""")  # fmt: skip
+    VALUES ({placeholders(_SNIPPET_COLUMNS)}, 'learning', 'prefix', 0, 0, 0, 'open', 0)""", returning_id=True)  # fmt: skip
 
 #: An earlier snippet of the study with the same prefix that people resolved. A withdrawn
 #: participant's guesses train nothing new: such a prefix is judged afresh.
@@ -372,13 +371,11 @@ def _publish(
 ) -> int:
     """Publish the snippet people judge next; its id."""
     deadline = now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None
-    row = driver.one(_INSERT_SNIPPET, {
+    return driver.insert_id(_INSERT_SNIPPET, {
         "study_id": run.study_id, "run_id": run.id, "episode": snippet.episode, "step": snippet.steps,
         "cells": cells_json(env, snippet.indices), "prefix_key": key, "target_goal": env.target,
         "guesses_needed": policy.guesses_per_snippet, "created_at": driver.time(now), "deadline_at": driver.time(deadline),
     })  # fmt: skip
-    assert row is not None
-    return int(row[0])
 
 
 def _apply(run_id: int, learner: StepLearner, *, answer: ObserverAnswer, rows: StepRows) -> None:

@@ -22,7 +22,7 @@ from legibility.parameters import LearningParameters
 from server.db import Database
 from server.driver import Driver, Sql, insert_rows
 from server.models import Episode, Feedback, Run, utcnow
-from server.runs.service import StepRows, cells_json, prefix_key, prefix_key_of_indices
+from server.runs.service import _INSERT_SNIPPET, StepRows, cells_json, prefix_key, prefix_key_of_indices
 from server.studies.schemas import LearningStudyConfig
 from server.studies.service import create_study
 from tests.factories import WALLED_GRID, learning_config
@@ -166,3 +166,29 @@ def test_the_rows_of_model_answered_steps_are_those_of_their_values():
     assert fast.feedback == slow.feedback
     assert [row[:-1] for row in fast.episodes] == [row[:-1] for row in slow.episodes]
     assert all(type(v) in (int, float, str, bool, type(None)) for row in fast.feedback for v in row)
+
+
+def test_a_published_snippets_id_is_the_row_it_inserted(database_url):
+    """_publish reads the new snippet's id as SQLite's lastrowid (PostgreSQL: RETURNING id)."""
+    assert _INSERT_SNIPPET.postgres.endswith(") RETURNING id") and "RETURNING" not in _INSERT_SNIPPET.sqlite
+    db = Database(database_url)
+    try:
+        with db.transaction() as session:
+            create_study(session, config=LearningStudyConfig.model_validate(learning_config()), now=utcnow())
+        with db.transaction() as session:
+            driver = Driver.of(session)
+            before = session.execute(text("SELECT max(id) FROM snippets")).scalar_one()
+            made = []
+            for n in range(3):
+                key = f"{n:064d}"
+                made.append((key, driver.insert_id(_INSERT_SNIPPET, {
+                    "study_id": 1, "run_id": 1, "episode": 0, "step": n + 1, "cells": "[[8, 4], [7, 4]]",
+                    "prefix_key": key, "target_goal": 0, "guesses_needed": 1, "created_at": driver.time(MOMENT),
+                    "deadline_at": None,
+                })))  # fmt: skip
+            for key, snippet_id in made:
+                found = session.execute(text("SELECT id FROM snippets WHERE prefix_key = :k"), {"k": key}).scalar_one()
+                assert found == snippet_id > before
+            assert len({i for _, i in made}) == 3
+    finally:
+        db.dispose()
