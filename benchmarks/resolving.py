@@ -14,6 +14,7 @@ microseconds per answer unless it says otherwise:
 * the learner from its state text: ``from_json`` against the kept learner (server.runs.learners);
 * a 20-cell snippet's prefix key and cells JSON: ``json.dumps`` of its cells against each
   cell's JSON written once;
+* the next snippet's INSERT and its id: ``RETURNING id`` against SQLite's ``lastrowid``;
 * ``Driver.time`` of the unit's ``now``, converted at each call against kept (per call);
 * a kept learner told the same fallback observer instance, against a new one (per answer).
 """
@@ -47,6 +48,7 @@ from server.runs.learners import LearnerCache  # noqa: E402
 from server.runs.service import (  # noqa: E402
     _FEEDBACK_COLUMNS,
     _INSERT_FEEDBACK,
+    _INSERT_SNIPPET,
     StepRows,
     _environment_json,
     cells_json,
@@ -151,6 +153,37 @@ def rows(repeat: int) -> list[tuple[str, float, float, float]]:
     return [("20 feedback rows built and inserted (dicts / tuples executemany / multi-row)", *figures)]
 
 
+def publishing(repeat: int) -> list[tuple[str, float, float]]:
+    """The next snippet's INSERT and its id: RETURNING id against SQLite's lastrowid."""
+    folder = tempfile.mkdtemp()
+    url = f"sqlite:///{folder}/publish.sqlite"
+    upgrade(url)
+    db = Database(url)
+    with db.transaction() as session:
+        create_study(session, config=LearningStudyConfig.model_validate(STUDY), now=utcnow())
+    keys = (f"{n:064d}" for n in itertools.count())
+    returning = Sql(_INSERT_SNIPPET.sqlite + " RETURNING id")
+    try:
+        with db.transaction() as session:
+            driver = Driver.of(session)
+
+            def params() -> dict[str, Any]:
+                return {"study_id": 1, "run_id": 1, "episode": 0, "step": 3, "cells": "[[8, 4], [7, 4]]",
+                        "prefix_key": next(keys), "target_goal": 0, "guesses_needed": 1,
+                        "created_at": "2026-12-15 06:01:02.000007", "deadline_at": None}  # fmt: skip
+
+            def before() -> int:
+                row = driver.one(returning, params())
+                assert row is not None
+                return int(row[0])
+
+            figures = [best(way, number=1000, repeat=repeat)
+                       for way in (before, lambda: driver.insert_id(_INSERT_SNIPPET, params()))]  # fmt: skip
+    finally:
+        db.dispose()
+    return [("the next snippet's INSERT and its id: RETURNING id / lastrowid", *figures)]
+
+
 def parsing(repeat: int) -> list[tuple[str, float, float]]:
     learner = StepLearner(ENV, seed=1, run=0, episodes=120)
     fallback = make_observer("Q-OBS-P")
@@ -211,7 +244,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=7)
     args = parser.parse_args()
     print(f"{'measure (us)':<82} {'before':>8} {'after':>8}")
-    for line in [*stop_tests(args.repeat), *rows(args.repeat), *parsing(args.repeat), *keys(args.repeat),
+    for line in [*stop_tests(args.repeat), *rows(args.repeat), *publishing(args.repeat), *parsing(args.repeat),
+                 *keys(args.repeat),
                  *times(args.repeat), *observers(args.repeat)]:  # fmt: skip
         label, *figures = line
         print(f"{label:<82} " + " ".join(f"{f:>8.2f}" for f in figures))
