@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import struct
+import zlib
 from collections.abc import Callable
 from typing import Any
 
@@ -101,7 +102,8 @@ def one_step(
 def test_whole_runs_step_by_step_equal_mains_learner_through_random_round_trips(env_name, algorithm, shaping):
     env, observer = ENVS[env_name], make_observer(algorithm)
     params = params_for(env_name, shaping)
-    rng = np.random.default_rng(abs(hash((env_name, algorithm, shaping))) % 2**32)
+    # a seed of the case's name that is the same in every process (hash() of strings is not)
+    rng = np.random.default_rng(zlib.crc32(f"{env_name} {algorithm} {shaping}".encode()))
     fast = StepLearner(env, seed=3, run=2, episodes=10, params=params)
     oracle = main_learner.StepLearner(env, seed=3, run=2, episodes=10, params=params)
     trips = 0
