@@ -38,16 +38,30 @@ Params = Mapping[str, Any]
 class Sql:
     """One hand-written statement, in SQLite's and psycopg's parameter styles.
 
-    ``locks`` is appended on PostgreSQL only (``FOR UPDATE`` and the like).
+    ``locks`` is appended on PostgreSQL only (``FOR UPDATE`` and the like). A ``positional``
+    statement takes its values as a sequence, in the order of its ``?`` marks (psycopg gets
+    ``%s``): what ``InsertRows`` writes for many rows, where building a dict per row and the
+    drivers' reading it by name cost a third of the insert. A ``returning_id`` INSERT is run
+    by ``Driver.insert_id``.
     """
 
     __slots__ = ("postgres", "sqlite")
 
-    def __init__(self, text: str, *, locks: str = "") -> None:
+    def __init__(self, text: str, *, locks: str = "", positional: bool = False, returning_id: bool = False) -> None:
         if "%" in text:
             raise ValueError("Sql: write no '%' (psycopg reads it as a placeholder)")
         self.sqlite = " ".join(text.split())
-        self.postgres = _NAMED.sub(r"%(\1)s", self.sqlite) + (f" {locks}" if locks else "")
+        if positional:
+            if _NAMED.search(self.sqlite):
+                raise ValueError("Sql: a positional statement takes '?' marks, not :name parameters")
+            self.postgres = self.sqlite.replace("?", "%s")
+        else:
+            if "?" in self.sqlite:
+                raise ValueError("Sql: '?' marks are for a positional statement (positional=True)")
+            self.postgres = _NAMED.sub(r"%(\1)s", self.sqlite)
+        self.postgres += f" {locks}" if locks else ""
+        if returning_id:  # a one-row INSERT whose id Driver.insert_id reads
+            self.postgres += " RETURNING id"
 
 
 @dataclass(frozen=True)
@@ -89,10 +103,29 @@ class Driver:
         with self._errors(sql, params):
             self.connection.execute(self._text(sql), params)
 
-    def many(self, sql: Sql, rows: Sequence[Params]) -> None:
+    def many(self, sql: Sql, rows: Sequence[Params] | Sequence[tuple[Any, ...]]) -> None:
+        """``sql`` once per row: dicts for a named statement, tuples for a positional one."""
         if rows:
             with self._errors(sql, rows):
                 self.connection.cursor().executemany(self._text(sql), rows)
+
+    def insert_id(self, sql: Sql, params: Params) -> int:
+        """The id of the row that ``sql``, a one-row INSERT made with ``returning_id``, inserts:
+        PostgreSQL's ``RETURNING id``, SQLite's ``lastrowid`` (a RETURNING clause costs SQLite
+        4 us more a statement)."""
+        with self._errors(sql, params):
+            cursor = self.connection.execute(self._text(sql), params)
+            found = cursor.fetchone()[0] if self.postgres else cursor.lastrowid
+        return int(found)
+
+    def insert(self, insert: InsertRows, rows: Sequence[tuple[Any, ...]]) -> None:
+        """``insert`` of these rows (tuples in its columns' order), ``insert.batch`` rows a statement."""
+        batch = insert.batch
+        for start in range(0, len(rows), batch):
+            part = rows[start : start + batch]
+            sql = insert.statement(len(part))
+            with self._errors(sql, part):
+                self.connection.execute(self._text(sql), [value for row in part for value in row])
 
     @contextmanager
     def _errors(self, sql: Sql, params: Any) -> Iterator[None]:
@@ -111,7 +144,13 @@ class Driver:
         """A datetime as the column stores it (SQLite: naive UTC text, like SQLAlchemy's)."""
         if moment is None or self.postgres:
             return moment
-        return moment.astimezone(UTC).replace(tzinfo=None).isoformat(" ", "microseconds")
+        # a unit of work binds its one ``now`` several times: the last one's text is kept
+        last = _last_time
+        if last[0] is moment:
+            return last[1]
+        text = moment.astimezone(UTC).replace(tzinfo=None).isoformat(" ", "microseconds")
+        _remember_time(moment, text)
+        return text
 
     @staticmethod
     def read_time(value: Any) -> datetime:
@@ -130,6 +169,48 @@ class Driver:
         return json.loads(value) if isinstance(value, str | bytes) else value
 
 
+#: The last datetime ``Driver.time`` wrote as SQLite text, and the text (the tuple holds the
+#: datetime, so ``is`` can never mistake a new one at the same address for it).
+_last_time: tuple[datetime | None, str] = (None, "")
+
+
+def _remember_time(moment: datetime, text: str) -> None:
+    global _last_time
+    _last_time = (moment, text)  # one assignment: threads see the old pair or the new one
+
+
 def placeholders(names: Iterable[str]) -> str:
     """``:a, :b`` for an INSERT's VALUES list."""
     return ", ".join(f":{name}" for name in names)
+
+
+class InsertRows:
+    """An INSERT of many rows, each a tuple of ``columns`` in that order (``fixed`` columns are
+    set to the same SQL literal in every row), as multi-row ``VALUES`` statements of up to
+    ``batch`` rows: one statement of 20 rows costs SQLite two thirds of 20 executions of a
+    one-row statement (``executemany``). One statement text per row count up to ``batch``,
+    each made once: the drivers' statement caches keep them."""
+
+    __slots__ = ("_row", "_statements", "batch", "head")
+
+    def __init__(self, table: str, columns: Sequence[str], *, fixed: Mapping[str, str] | None = None,
+                 batch: int = 32) -> None:  # fmt: skip
+        fixed = fixed or {}
+        self.head = f"INSERT INTO {table} ({', '.join([*columns, *fixed])}) VALUES "
+        self._row = f"({', '.join(['?'] * len(columns) + list(fixed.values()))})"
+        self.batch = batch
+        self._statements: dict[int, Sql] = {}
+
+    def statement(self, rows: int) -> Sql:
+        """The positional statement of ``rows`` rows (1 to ``batch``)."""
+        found = self._statements.get(rows)
+        if found is None:
+            if not 1 <= rows <= self.batch:
+                raise ValueError(f"InsertRows: {rows} rows, expected 1 to {self.batch}")
+            found = self._statements[rows] = Sql(self.head + ", ".join([self._row] * rows), positional=True)
+        return found
+
+
+def insert_rows(table: str, columns: Sequence[str], *, fixed: Mapping[str, str] | None = None) -> InsertRows:
+    """The ``InsertRows`` of ``table`` (``Driver.insert`` runs it)."""
+    return InsertRows(table, columns, fixed=fixed)

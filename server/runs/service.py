@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from functools import lru_cache
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 from sqlalchemy import and_, func, select
 from sqlalchemy.orm import Session
@@ -28,10 +28,11 @@ from legibility.learner import GreedyRollout, StepLearner, StepRecord
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
-from legibility.planning import is_readable_prefix
-from server.driver import Driver, Sql, placeholders
+from legibility.planning import is_readable_end
+from server.driver import Driver, Sql, insert_rows, placeholders
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
+from server.runs.learners import LEARNERS, database_of
 from server.studies.configs import learning_config_of
 from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 
@@ -43,13 +44,46 @@ SIMULATED_STEPS_PER_TRANSACTION = 250
 def prefix_key(env: Environment, cells: Sequence[Sequence[int]]) -> str:
     """Identifies a prefix in an environment, for reusing earlier guesses: the SHA-256 of
     ``[env, cells]`` as sorted, compact JSON (the environment's part is written once)."""
-    text = f"[{_environment_json(env)},{json.dumps([list(c) for c in cells], separators=(',', ':'))}]"
-    return hashlib.sha256(text.encode()).hexdigest()
+    return _prefix_hash(env, ",".join([f"[{int(row)},{int(col)}]" for row, col in cells]))
+
+
+def prefix_key_of_indices(env: Environment, indices: Sequence[int]) -> str:
+    """``prefix_key`` of the cells at these local indices (a learner's snippet), from each
+    cell's JSON written once per environment."""
+    compact = _cell_json(env)[0]
+    return _prefix_hash(env, ",".join([compact[i] for i in indices]))
+
+
+def cells_json(env: Environment, indices: Sequence[int]) -> str:
+    """``json.dumps`` of the cells at these local indices as ``[row, col]`` lists, as the ORM
+    writes a JSON column (a snippet's ``cells``), from each cell's JSON written once."""
+    spaced = _cell_json(env)[1]
+    return f"[{', '.join([spaced[i] for i in indices])}]"
+
+
+def _prefix_hash(env: Environment, cells: str) -> str:
+    """The key of the compact JSON of a prefix's cells, ``[r,c],[r,c],...``."""
+    return hashlib.sha256(f"[{_environment_json(env)},[{cells}]]".encode()).hexdigest()
 
 
 @lru_cache(maxsize=256)
 def _environment_json(env: Environment) -> str:
     return json.dumps(env.to_dict(), sort_keys=True, separators=(",", ":"))
+
+
+@lru_cache(maxsize=256)
+def _cell_json(env: Environment) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Each cell's JSON by local index: compact (``prefix_key``) and as ``json.dumps`` writes it."""
+    cells = [env.cell(index) for index in range(env.n_cells)]
+    return tuple(f"[{r},{c}]" for r, c in cells), tuple(json.dumps([r, c]) for r, c in cells)
+
+
+@lru_cache(maxsize=64)
+def model_observer(name: str, *, sigma: float) -> Observer:
+    """``make_observer``, one instance per name and sigma: the paper's observers hold nothing
+    that changes, and a learner kept between answers (server.runs.learners) keeps the O-hat
+    source it found for an instance instead of looking it up again."""
+    return make_observer(name, sigma=sigma)
 
 
 def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) -> None:
@@ -86,21 +120,20 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
             session.add(run)
             session.flush()
             if human and not learned:
-                advance(
+                state = advance(
                     session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now
                 )
+                _keep(session, run_id=run.id, state=state, learner=learner)
 
 
-@dataclass(frozen=True)
-class RunRef:
+class RunRef(NamedTuple):  # these are tuples: a frozen dataclass's __init__ costs more
     """What advancing a run needs of its row (read with a Core statement, not as an object)."""
 
     id: int
     study_id: int
 
 
-@dataclass(frozen=True)
-class ObserverAnswer:
+class ObserverAnswer(NamedTuple):
     """An observer's answer to one step's prefix: the O-hat the Q-update uses and where it came
     from (``participant``, or ``model:<name>``; a person's answer names its snippet and guesses)."""
 
@@ -120,8 +153,9 @@ def advance(
     now: datetime,
     max_steps: int | None = None,
     rows: StepRows | None = None,
-) -> None:
-    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done.
+) -> str:
+    """Advance a run until it needs a person, has taken ``max_steps`` steps, or is done; the
+    state text stored.
 
     ``rows`` (the steps taken just before, not yet stored) are inserted with these. The run
     row is written with one UPDATE (any ``Run`` object passed is not refreshed).
@@ -132,10 +166,10 @@ def advance(
     if observer == "human":
         waiting = _advance_human(driver, run=run, learner=learner, config=config, now=now, rows=rows)
     else:
-        model = make_observer(observer, sigma=config.parameters.sigma)
+        model = model_observer(observer, sigma=config.parameters.sigma)
         train_with_model(run.id, learner, model=model, max_steps=max_steps, rows=rows)
     rows.insert(driver)
-    store_progress(driver, run_id=run.id, learner=learner, waiting=waiting, now=now)
+    return store_progress(driver, run_id=run.id, learner=learner, waiting=waiting, now=now)
 
 
 def _advance_human(
@@ -145,27 +179,29 @@ def _advance_human(
     """Steps the fallback observer answers (or earlier guesses on the same prefix), up to
     the next snippet people judge, which is published: its id (None once the run is done)."""
     policy = config.human_feedback
-    fallback = make_observer(policy.fallback_observer, sigma=config.parameters.sigma)
+    fallback = model_observer(policy.fallback_observer, sigma=config.parameters.sigma)
     env = learner.env
 
-    def judged(snippet: LearnerSnippet) -> bool:
+    judges, limit = policy.judges, policy.max_snippet_cells
+
+    def judged(*, episode: int, steps: int, moved: bool, last: int) -> bool:
         # people see only readable prefixes (short, moving, not ending on a goal, which would give
         # the answer away); the fallback observer answers the others and the feedback row says so
-        return policy.judges(snippet.episode, snippet.steps) and is_readable_prefix(
-            env, snippet.indices, max_snippet_cells=policy.max_snippet_cells
+        return is_readable_end(env, cells=steps + 1, moved=moved, last=last, max_snippet_cells=limit) and judges(
+            episode, steps
         )
 
     while True:
         rows.add(
             run.id,
-            learner.advance_with_model(fallback, stop=judged),
+            learner.advance_with_model(fallback, stop_at=judged),
             source=f"model:{fallback.name}",
             env=env,
         )
         snippet = learner.propose()
         if snippet is None:
             return None
-        key = prefix_key(env, list(snippet.cells))
+        key = prefix_key_of_indices(env, snippet.indices)
         earlier = (
             driver.one(_REUSABLE, {"study_id": run.study_id, "key": key})
             if policy.reuse_identical_prefixes
@@ -207,13 +243,15 @@ _RUN_DONE = Sql(f"""
 
 def store_progress(
     driver: Driver, *, run_id: int, learner: StepLearner, waiting: int | None, now: datetime
-) -> None:
+) -> str:
     """The run row after these steps: the learner's state, the snippet it waits for, or (done)
-    its final greedy rollout."""
+    its final greedy rollout; the state text stored."""
+    state = learner.to_json()
     _write_run(
-        driver, run_id=run_id, state=learner.to_json(), episode=learner.episode, step=learner.step,
+        driver, run_id=run_id, state=state, episode=learner.episode, step=learner.step,
         steps_trained=learner.steps_trained, waiting=waiting, final=learner.greedy() if learner.done else None, now=now,
     )  # fmt: skip
+    return state
 
 
 def _write_run(
@@ -235,47 +273,42 @@ def _write_run(
     })  # fmt: skip
 
 
+#: A feedback row, as a tuple in this order (``StepRows.feedback``).
 _FEEDBACK_COLUMNS = ("run_id", "seq", "episode", "step", "o_hat", "source", "snippet_id", "guesses")
-_INSERT_FEEDBACK = Sql(
-    f"INSERT INTO feedback ({', '.join(_FEEDBACK_COLUMNS)}, withdrawn_guesses) "
-    f"VALUES ({placeholders(_FEEDBACK_COLUMNS)}, 0)"
-)
+_INSERT_FEEDBACK = insert_rows("feedback", _FEEDBACK_COLUMNS, fixed={"withdrawn_guesses": "0"})
+#: A finished episode's row, as a tuple in this order (``StepRows.episodes``; the trajectories
+#: are JSON text already, ``finished_at`` is a datetime the driver binds when they are inserted).
 _EPISODE_COLUMNS = (
     "run_id", "episode", "trajectory", "length", "terminated", "greedy_trajectory", "greedy_reached",
     "greedy_legibility", "finished_at",
 )  # fmt: skip
-_INSERT_EPISODE = Sql(
-    f"INSERT INTO episodes ({', '.join(_EPISODE_COLUMNS)}) VALUES ({placeholders(_EPISODE_COLUMNS)})"
-)
+_INSERT_EPISODE = insert_rows("episodes", _EPISODE_COLUMNS)
 
 
 @dataclass
 class StepRows:
-    """The feedback rows and finished episodes of some steps, inserted in one go."""
+    """The feedback rows and finished episodes of some steps, inserted in one go: tuples in the
+    order of ``_FEEDBACK_COLUMNS`` and ``_EPISODE_COLUMNS``, the values as SQLAlchemy binds them."""
 
-    feedback: list[dict[str, Any]] = field(default_factory=list)
-    episodes: list[dict[str, Any]] = field(default_factory=list)
+    feedback: list[tuple[Any, ...]] = field(default_factory=list)
+    episodes: list[tuple[Any, ...]] = field(default_factory=list)
 
     def add(self, run_id: int, records: list[StepRecord], *, source: str, env: Environment) -> None:
         """The rows of steps a model observer answered (``StepLearner.advance_with_model``)."""
+        # a StepRecord is the tuple (seq, episode, step, o_hat, end); its o_hat is a Python float
+        self.feedback += [(run_id, seq, episode, step, o_hat, source, None, 0) for seq, episode, step, o_hat, _ in records]
         for record in records:
-            self.step(run_id, seq=record.seq, episode=record.episode, step=record.step, o_hat=record.o_hat,
-                      source=source)  # fmt: skip
-            if record.end is not None:
-                self.episode(
-                    run_id, episode=record.episode, cells=[env.cell(c) for c in record.end.trajectory],
-                    terminated=record.end.terminated, greedy=record.end.greedy,
-                )  # fmt: skip
+            end = record.end
+            if end is not None:
+                self._episode(run_id, episode=record.episode, trajectory=cells_json(env, end.trajectory),
+                              length=len(end.trajectory) - 1, terminated=end.terminated, greedy=end.greedy)  # fmt: skip
 
     def step(
         self, run_id: int, *, seq: int, episode: int, step: int, o_hat: float, source: str,
         snippet_id: int | None = None, guesses: int = 0,
     ) -> None:  # fmt: skip
         """The feedback row of one Q-update: the O-hat applied and where it came from."""
-        self.feedback.append({
-            "run_id": run_id, "seq": seq, "episode": episode, "step": step, "o_hat": float(o_hat), "source": source,
-            "snippet_id": snippet_id, "guesses": guesses,
-        })  # fmt: skip
+        self.feedback.append((run_id, seq, episode, step, float(o_hat), source, snippet_id, guesses))
 
     def episode(
         self,
@@ -287,19 +320,22 @@ class StepRows:
         greedy: GreedyRollout,
     ) -> None:
         """A finished training episode and the greedy rollout right after it."""
-        self.episodes.append({
-            "run_id": run_id, "episode": episode, "trajectory": [list(c) for c in cells], "length": len(cells) - 1,
-            "terminated": terminated, "greedy_trajectory": [list(c) for c in greedy.cells],
-            "greedy_reached": greedy.reached, "greedy_legibility": greedy.legibility, "finished_at": utcnow(),
-        })  # fmt: skip
+        self._episode(run_id, episode=episode, trajectory=Driver.json([list(c) for c in cells]), length=len(cells) - 1,
+                      terminated=terminated, greedy=greedy)  # fmt: skip
+
+    def _episode(
+        self, run_id: int, *, episode: int, trajectory: str, length: int, terminated: bool, greedy: GreedyRollout
+    ) -> None:
+        """An episode's row, its trajectory's JSON given (``add`` writes it from the cell indices)."""
+        self.episodes.append((
+            run_id, episode, trajectory, length, terminated, Driver.json([list(c) for c in greedy.cells]),
+            greedy.reached, greedy.legibility, utcnow(),
+        ))  # fmt: skip
 
     def insert(self, driver: Driver) -> None:
-        driver.many(_INSERT_FEEDBACK, self.feedback)
-        driver.many(_INSERT_EPISODE, [
-            {**row, "trajectory": driver.json(row["trajectory"]), "greedy_trajectory": driver.json(row["greedy_trajectory"]),
-             "finished_at": driver.time(row["finished_at"])}
-            for row in self.episodes
-        ])  # fmt: skip
+        driver.insert(_INSERT_FEEDBACK, self.feedback)
+        if self.episodes:
+            driver.insert(_INSERT_EPISODE, [(*row[:-1], driver.time(row[-1])) for row in self.episodes])
 
 
 _SNIPPET_COLUMNS = (
@@ -309,8 +345,7 @@ _SNIPPET_COLUMNS = (
 _INSERT_SNIPPET = Sql(f"""
     INSERT INTO snippets ({', '.join(_SNIPPET_COLUMNS)}, kind, mode, position, guesses, target_guesses, status,
         withdrawn_guesses)
-    VALUES ({placeholders(_SNIPPET_COLUMNS)}, 'learning', 'prefix', 0, 0, 0, 'open', 0)
-    RETURNING id""")  # fmt: skip
+    VALUES ({placeholders(_SNIPPET_COLUMNS)}, 'learning', 'prefix', 0, 0, 0, 'open', 0)""", returning_id=True)  # fmt: skip
 
 #: An earlier snippet of the study with the same prefix that people resolved. A withdrawn
 #: participant's guesses train nothing new: such a prefix is judged afresh.
@@ -336,13 +371,11 @@ def _publish(
 ) -> int:
     """Publish the snippet people judge next; its id."""
     deadline = now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None
-    row = driver.one(_INSERT_SNIPPET, {
+    return driver.insert_id(_INSERT_SNIPPET, {
         "study_id": run.study_id, "run_id": run.id, "episode": snippet.episode, "step": snippet.steps,
-        "cells": driver.json([list(c) for c in snippet.cells]), "prefix_key": key, "target_goal": env.target,
+        "cells": cells_json(env, snippet.indices), "prefix_key": key, "target_goal": env.target,
         "guesses_needed": policy.guesses_per_snippet, "created_at": driver.time(now), "deadline_at": driver.time(deadline),
     })  # fmt: skip
-    assert row is not None
-    return int(row[0])
 
 
 def _apply(run_id: int, learner: StepLearner, *, answer: ObserverAnswer, rows: StepRows) -> None:
@@ -412,8 +445,7 @@ class Tally(Protocol):
     def target_guesses(self) -> int: ...
 
 
-@dataclass(frozen=True)
-class SnippetTally:
+class SnippetTally(NamedTuple):
     """A snippet's tally as the statement that counted its last guess returned it."""
 
     id: int
@@ -451,11 +483,12 @@ def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
         return
     run = RunRef(id=snippet.run_id, study_id=locked[0])
     config = learning_config_of(session, run.study_id)
-    learner = StepLearner.from_json(locked[2])
+    database = database_of(session)
+    learner = LEARNERS.take(database, run.id, state=locked[2])
     if o_hat is not None:
         source, guesses = "participant", snippet.guesses
     else:
-        fallback = make_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
+        fallback = model_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
         o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
     rows = StepRows()
     _apply(
@@ -465,7 +498,17 @@ def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
         rows=rows,
     )
     # advance() stores the rows and points waiting_snippet_id at the next snippet (or clears it)
-    advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now, rows=rows)
+    state = advance(session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now, rows=rows)
+    _keep(session, run_id=run.id, state=state, learner=learner, database=database)
+
+
+def _keep(
+    session: Session, *, run_id: int, state: str, learner: StepLearner, database: Hashable | None = None
+) -> None:
+    """Keep a human run's learner for its next answer (server.runs.learners: used only while the
+    row holds exactly ``state``, so a rollback of this unit leaves nothing wrong behind)."""
+    if not learner.done:
+        LEARNERS.keep(database or database_of(session), run_id, state=state, learner=learner)
 
 
 @dataclass(frozen=True)
