@@ -36,6 +36,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from learner_step import best  # noqa: E402  (one timer for the benchmarks of a step)
+
 from legibility.environment import PRESETS  # noqa: E402
 from legibility.learner import Snippet, StepLearner  # noqa: E402
 from legibility.observers import make_observer  # noqa: E402
@@ -68,17 +70,6 @@ POLICY = LearningStudyConfig.model_validate(STUDY).human_feedback
 LIMIT = POLICY.max_snippet_cells
 
 
-def best(fn: Callable[[], Any], *, number: int, repeat: int) -> float:
-    """Microseconds per call of ``fn``, the best of ``repeat`` runs of ``number`` calls (thread CPU time)."""
-    times = []
-    for _ in range(repeat):
-        start = time.thread_time_ns()
-        for _ in range(number):
-            fn()
-        times.append((time.thread_time_ns() - start) / number / 1000)
-    return min(times)
-
-
 def judged_snippet(snippet: Snippet) -> bool:
     """The server's stop test before: the snippet's judges() and is_readable_prefix of its cells."""
     return POLICY.judges(snippet.episode, snippet.steps) and is_readable_prefix(
@@ -88,9 +79,9 @@ def judged_snippet(snippet: Snippet) -> bool:
 
 def judged_prefix(*, episode: int, steps: int, moved: bool, last: int) -> bool:
     """The server's stop test now (server.runs.service _advance_human)."""
-    return is_readable_end(ENV, cells=steps + 1, moved=moved, last=last, max_snippet_cells=LIMIT) and POLICY.judges(
-        episode, steps
-    )
+    return is_readable_end(
+        ENV, cells=steps + 1, moved=moved, last=last, max_snippet_cells=LIMIT
+    ) and POLICY.judges(episode, steps)
 
 
 def first_answers(*, cheap: bool, answers: int = 100) -> float:
@@ -123,7 +114,9 @@ def rows(repeat: int) -> list[tuple[str, float, float, float]]:
     db = Database(url)
     with db.transaction() as session:
         create_study(session, config=LearningStudyConfig.model_validate(STUDY), now=utcnow())
-    records = StepLearner(ENV, seed=1, run=3, episodes=120).advance_with_model(make_observer("Q-OBS-P"), max_steps=20)
+    records = StepLearner(ENV, seed=1, run=3, episodes=120).advance_with_model(
+        make_observer("Q-OBS-P"), max_steps=20
+    )
     seqs = itertools.count(10_000)
     named = Sql(f"INSERT INTO feedback ({', '.join(_FEEDBACK_COLUMNS)}, withdrawn_guesses) "
                 f"VALUES ({', '.join(':' + c for c in _FEEDBACK_COLUMNS)}, 0)")  # fmt: skip
@@ -146,7 +139,11 @@ def rows(repeat: int) -> list[tuple[str, float, float, float]]:
 
                 return run
 
-            ways = [as_dicts, tuples(lambda rs: driver.many(one, rs)), tuples(lambda rs: driver.insert(_INSERT_FEEDBACK, rs))]
+            ways = [
+                as_dicts,
+                tuples(lambda rs: driver.many(one, rs)),
+                tuples(lambda rs: driver.insert(_INSERT_FEEDBACK, rs)),
+            ]
             figures = [best(way, number=200, repeat=repeat) for way in ways]
     finally:
         db.dispose()
