@@ -148,7 +148,11 @@ class BackgroundWorker:
     """A daemon thread calling the background passes until stopped; simulated runs are
     trained by a separate process (``trainer=True``) while the thread goes on."""
 
-    CHECKPOINT_SECONDS = 5.0
+    #: How often the SQLite write-ahead log is copied into the database. Under a burst the
+    #: participant loop appends ~10,000 pages a second (every answer rewrites its run's
+    #: state); past ``wal_autocheckpoint`` pages the COMMIT that crosses it would copy them
+    #: itself, stalling the event loop ~70 ms. Copied twice a second here, it never gets there.
+    CHECKPOINT_SECONDS = 0.5
 
     def __init__(self, db: Database, interval: float, *, trainer: bool = True) -> None:
         self.db = db
