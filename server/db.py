@@ -39,16 +39,26 @@ except ImportError:  # not on Windows: processes wait in SQLite's busy handler t
 
 from sqlalchemy import Connection, Engine, Table, create_engine, event, text
 from sqlalchemy.engine import make_url
-from sqlalchemy.exc import ArgumentError
+from sqlalchemy.exc import ArgumentError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from server.driver import DRIVER, Driver
+from server.driver import DRIVER, Driver, Sql
 from server.errors import ApiError
 
 T = TypeVar("T")
 
 #: Execution option of the engine behind ``Database.read()`` sessions.
 READ_ONLY = "legibility_read_only"
+#: Execution option of the event loop's own SQLite connection: its BEGIN never waits.
+NO_WAIT = "legibility_no_wait"
+
+_BEGIN = Sql("BEGIN")
+_BEGIN_IMMEDIATE = Sql("BEGIN IMMEDIATE")
+
+
+class WriteLockElsewhere(Exception):
+    """SQLite's write lock is held by another program (a shell, a backup): the event loop's
+    connection does not wait for it; its units of work go to the SQLite thread, which does."""
 
 
 def table_of(model: type[Any]) -> Table:
@@ -101,9 +111,15 @@ def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> En
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
         # A reader's deferred BEGIN reads a snapshot and never takes the write lock.
-        reader = connection.get_execution_options().get(READ_ONLY, False)
-        # on the driver's connection: SQLAlchemy's statement path costs more than the BEGIN
-        connection.connection.driver_connection.execute("BEGIN" if reader else "BEGIN IMMEDIATE")
+        options = connection.get_execution_options()
+        # on the driver's connection (SQLAlchemy's statement path costs more than the BEGIN),
+        # its errors as SQLAlchemy's: "database is locked" is answered 503 busy
+        try:
+            Driver.of_connection(connection).run(_BEGIN if options.get(READ_ONLY) else _BEGIN_IMMEDIATE, {})
+        except OperationalError as exc:
+            if options.get(NO_WAIT) and "locked" in str(exc.orig):
+                raise WriteLockElsewhere from exc
+            raise
 
     return engine
 
@@ -232,9 +248,14 @@ class Database:
                     self._writer.release()
         except BaseException as exc:  # nothing of the group is stored: every caller hears why
             outcomes = [_Failed(exc)] * len(units)
-        if any(isinstance(o, _Failed) and not isinstance(o.error, ApiError) for o in outcomes):
+        if len(outcomes) < len(units) or any(
+            isinstance(o, _Failed) and not isinstance(o.error, ApiError) for o in outcomes
+        ):
             self._discard_the_loop_connection()  # whatever failed, the next group starts afresh
-        _settle(units, outcomes)
+        if len(outcomes) < len(units):  # another program holds the write lock: wait off the loop
+            assert self._executor is not None
+            self._executor.submit(self._commit_elsewhere, units[len(outcomes) :], loop)
+        _settle(units[: len(outcomes)], outcomes)
 
     def _commit_elsewhere(self, units: list[_Unit], loop: asyncio.AbstractEventLoop) -> None:
         """The SQLite thread's turn: the group, once the write lock is this thread's."""
@@ -252,14 +273,20 @@ class Database:
             self._discard_the_loop_connection()
         if self._loop_connection is None:
             self._loop_connection = self.engine.connect()
+            if self._writer is not None:  # SQLite: never sleep in the busy handler on the loop
+                self._loop_connection = self._loop_connection.execution_options(**{NO_WAIT: True})
+                driver = self._loop_connection.connection.driver_connection
+                assert driver is not None
+                driver.execute("PRAGMA busy_timeout=0")
         return self._loop_connection
 
     def _discard_the_loop_connection(self) -> None:
-        """After a failed transaction: back to the pool (which rolls back whatever is left
-        open), and a fresh connection for the next group."""
+        """After a failed transaction: closed (not back to the pool: on SQLite its busy
+        timeout is the loop's), and a fresh connection for the next group."""
         connection, self._loop_connection = self._loop_connection, None
         if connection is not None:
             with suppress(Exception):
+                connection.invalidate()
                 connection.close()
 
     def checkpoint(self) -> None:
@@ -324,13 +351,24 @@ def _commit_group(units: list[_Unit], connection: Connection) -> list[Any]:
     transaction (the ORM rolls back after a failed flush), so the group is rolled back and
     every unit runs again alone. Raises when a transaction itself fails: then nothing of the
     group is acknowledged.
+
+    Fewer outcomes than units: the event loop's connection found SQLite's write lock held by
+    another program (``WriteLockElsewhere``), and the units past them did not run.
     """
     if len(units) > 1:
         try:
             return _commit_together(units, connection)
         except _Regroup:
             pass
-    return [_commit_alone(unit.work, connection) for unit in units]
+        except WriteLockElsewhere:
+            return []
+    outcomes = []
+    for unit in units:
+        try:
+            outcomes.append(_commit_alone(unit.work, connection))
+        except WriteLockElsewhere:
+            break
+    return outcomes
 
 
 def _commit_together(units: list[_Unit], connection: Connection) -> list[Any]:
@@ -379,6 +417,8 @@ def _commit_alone(work: Callable[[Session], Any], connection: Connection) -> Any
                 session.flush()
             finally:
                 session.close()
+    except WriteLockElsewhere:
+        raise  # nothing ran: the unit goes to the SQLite thread
     except Exception as exc:
         return _Failed(exc)
     return result

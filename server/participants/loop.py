@@ -86,9 +86,10 @@ class ParticipantLoop:
             await self.fallback(scope, receive, send)
             return
         token = bearer(_text(authorization))
+        now = utcnow()  # the request's moment: a wait for the write lock is not the participant's
 
         def work(session: Session) -> dict[str, Any]:
-            return next_task(session, participant=authenticate(session, token), now=utcnow())
+            return next_task(session, participant=authenticate(session, token), now=now)
 
         await self._answer(scope, work, receive=receive, send=send, headers=self._task_headers)
 
@@ -103,9 +104,10 @@ class ParticipantLoop:
             await self.fallback(scope, _replaying(messages, receive), send)
             return
         token = bearer(_text(authorization))
+        now = utcnow()  # the request's moment: a wait for the write lock is not the participant's
 
         def work(session: Session) -> dict[str, Any]:
-            return submit_response(session, participant=authenticate(session, token), body=body, now=utcnow())
+            return submit_response(session, participant=authenticate(session, token), body=body, now=now)
 
         await self._answer(scope, work, receive=receive, send=send, headers=self._responses_headers)
 

@@ -58,9 +58,10 @@ class JSONBytes(JSONResponse):
 async def get_task(request: Request) -> JSONBytes:
     """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
     token = bearer(request.headers.get("authorization"))
+    now = utcnow()  # the request's moment: a wait for the write lock is not the participant's
 
     def work(session: Session) -> dict[str, Any]:
-        return next_task(session, participant=authenticate(session, token), now=utcnow())
+        return next_task(session, participant=authenticate(session, token), now=now)
 
     return JSONBytes(await database(request).run(work))
 
@@ -75,9 +76,10 @@ async def get_task(request: Request) -> JSONBytes:
 async def post_response(body: ResponseRequest, request: Request) -> JSONBytes:
     """A guess for a task. Resending the same ``response_id`` is harmless."""
     token = bearer(request.headers.get("authorization"))
+    now = utcnow()  # the request's moment: a wait for the write lock is not the participant's
 
     def work(session: Session) -> dict[str, Any]:
-        return submit_response(session, participant=authenticate(session, token), body=body, now=utcnow())
+        return submit_response(session, participant=authenticate(session, token), body=body, now=now)
 
     return JSONBytes(await database(request).run(work))
 
