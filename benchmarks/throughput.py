@@ -405,7 +405,7 @@ def postgres_case(workers: int, args: argparse.Namespace) -> None:
     finally:
         with psycopg.connect(admin_url, autocommit=True) as conn:
             conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
-    print_rows(f"PostgreSQL, {workers} workers, {args.clients} closed-loop clients", rows)
+    print_rows(f"PostgreSQL, {workers} worker(s), {args.clients} closed-loop clients", rows)
     r = rows["project"]
     print(
         f"per core: {r['answers_per_cpu_s']:,.0f} answers per second of server CPU "
@@ -414,42 +414,68 @@ def postgres_case(workers: int, args: argparse.Namespace) -> None:
 
 
 def background_case(args: argparse.Namespace, folder: Path) -> None:
-    rows = {}
-    for training in (False, True):
-        url = f"sqlite:///{folder / f'background-{training}.sqlite'}"
-        server = project_server(url, 1)
-        server.start("/api/v1/health")
-        try:
-            create_study(server.base, participant_study("tput", args.bg_clients))
-            tokens = join_participants(server.base, "tput", args.bg_clients)
-            started = time.perf_counter()
-            if training:
-                create_study(server.base, simulated_study("simulated"))
-            stats = asyncio.run(
-                _drive(server, tokens, clients=args.bg_clients, seconds=args.seconds, think=args.bg_think_ms / 1000)
-            )
-            note = _training_progress(server.base, started) if training else ""
-        finally:
-            server.stop()
-        row = summary(stats)
-        row["lost"] = lost_answers(url, stats.acknowledged)
-        rows["training 6 x 3,000 episodes" if training else "alone"] = row
-        print(f"  {'with' if training else 'without'} training: {stats.answers} answers, {row['lost']} lost {note}")
+    """Alone and with training, alternating for ``--bg-rounds`` rounds (a fresh database
+    each): one round's p99 of ~1,200 answers moves by a third between identical runs, so
+    the verdict is on the latencies of all rounds pooled."""
+    pooled = {False: Stats(), True: Stats()}
+    ratios = []
+    for round_ in range(args.bg_rounds):
+        p99 = {}
+        for training in (False, True):
+            url = f"sqlite:///{folder / f'background-{round_}-{training}.sqlite'}"
+            server = project_server(url, 1)
+            server.start("/api/v1/health")
+            try:
+                create_study(server.base, participant_study("tput", args.bg_clients))
+                tokens = join_participants(server.base, "tput", args.bg_clients)
+                started = time.perf_counter()
+                if training:
+                    create_study(server.base, simulated_study("simulated"))
+                stats = asyncio.run(
+                    _drive(server, tokens, clients=args.bg_clients, seconds=args.seconds, think=args.bg_think_ms / 1000)
+                )
+                note = _training_progress(server.base, started) if training else ""
+            finally:
+                server.stop()
+            lost = lost_answers(url, stats.acknowledged)
+            p99[training] = summary(stats)["submit_p99"]
+            _pool(pooled[training], stats)
+            print(f"  round {round_ + 1} {'with' if training else 'without'} training: {stats.answers} answers, "
+                  f"{lost} lost, submit p99 {p99[training]:.1f} ms {note}")  # fmt: skip
+            if lost:
+                pooled[training].errors.append(f"{lost} acknowledged answers lost")
+        ratios.append(p99[True] / p99[False])
+    rows = {"alone": summary(pooled[False]), "training 6 x 3,000 episodes": summary(pooled[True])}
     print_rows(
-        f"Background training: {args.bg_clients} participants, {args.bg_think_ms:.0f} ms think time, SQLite, 1 worker",
+        f"Background training: {args.bg_clients} participants, {args.bg_think_ms:.0f} ms think time, SQLite, "
+        f"1 worker, {args.bg_rounds} rounds pooled",
         rows,
     )
     alone, busy = rows["alone"], rows["training 6 x 3,000 episodes"]
-    print(f"submit p99 with training / without: {busy['submit_p99'] / alone['submit_p99']:.2f}")
+    print(f"submit p99 with training / without, rounds pooled: {busy['submit_p99'] / alone['submit_p99']:.2f} "
+          f"(each round: {', '.join(f'{r:.2f}' for r in ratios)})")  # fmt: skip
+
+
+def _pool(into: Stats, stats: Stats) -> None:
+    into.answers += stats.answers
+    into.requests += stats.requests
+    into.errors += stats.errors
+    into.get_ms += stats.get_ms
+    into.post_ms += stats.post_ms
+    into.cpu += stats.cpu
+    into.seconds += stats.seconds
 
 
 def _training_progress(base: str, started: float) -> str:
     """How far the simulated study got; waits for it to finish (at most 10 minutes)."""
+    checked_at_once = True
     while time.perf_counter() - started < 600:
         progress = httpx.get(f"{base}/api/v1/admin/studies/simulated", headers=ADMIN, timeout=60).json()
         done = sum(r["status"] == "done" for r in progress["runs"])
         if done == len(progress["runs"]):
-            return f"(the simulated study finished {time.perf_counter() - started:.1f} s after it was created)"
+            when = "by the end of the measurement, " if checked_at_once else ""
+            return f"(the simulated study had finished {when}{time.perf_counter() - started:.1f} s after it was created)"
+        checked_at_once = False
         time.sleep(0.5)
     return f"(the simulated study had {done} of {len(progress['runs'])} runs done after 600 s)"
 
@@ -459,10 +485,12 @@ def main() -> None:
     parser.add_argument("--clients", type=int, default=32)
     parser.add_argument("--seconds", type=float, default=15.0, help="measured seconds per server (after warm-up)")
     parser.add_argument("--cases", nargs="+", default=["sqlite1", "sqlite2", "postgres4", "background"],
-                        choices=["sqlite1", "sqlite2", "postgres4", "background"])  # fmt: skip
+                        choices=["sqlite1", "sqlite2", "postgres1", "postgres2", "postgres4", "background"],
+                        help="sqliteN / postgresN: N uvicorn workers")  # fmt: skip
     parser.add_argument("--postgres-url", default=os.environ.get("LEGIBILITY_TEST_POSTGRES_URL"))
     parser.add_argument("--bg-clients", type=int, default=10)
     parser.add_argument("--bg-think-ms", type=float, default=100.0)
+    parser.add_argument("--bg-rounds", type=int, default=3, help="background case: alone/training rounds, pooled")
     parser.add_argument("--profile", type=Path, help="py-spy profile of the one-worker SQLite project server")
     args = parser.parse_args()
     folder = Path(tempfile.mkdtemp(prefix="legibility-throughput-"))
@@ -472,8 +500,8 @@ def main() -> None:
         for case in args.cases:
             if case.startswith("sqlite"):
                 sqlite_case(int(case.removeprefix("sqlite")), args, folder)
-            elif case == "postgres4":
-                postgres_case(4, args)
+            elif case.startswith("postgres"):
+                postgres_case(int(case.removeprefix("postgres")), args)
             else:
                 background_case(args, folder)
     finally:

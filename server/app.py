@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import re
 from collections.abc import AsyncIterator, Callable
@@ -193,15 +194,17 @@ def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextMan
         gc.set_threshold(20_000, 20, 50)
         app.state.db = Database(settings.database_url, lock_timeout_ms=settings.lock_timeout_ms)
         worker = (
-            BackgroundWorker(app.state.db, settings.worker_interval) if settings.background_worker else None
+            BackgroundWorker(app.state.db, settings.worker_interval, loop=asyncio.get_running_loop())
+            if settings.background_worker
+            else None
         )
         if worker:
             worker.start()
         try:
             yield
         finally:
-            if worker:
-                worker.stop()
+            if worker:  # off the loop: the worker may be waiting for a chunk the loop stores
+                await asyncio.to_thread(worker.stop)
             app.state.db.dispose()
 
     return lifespan

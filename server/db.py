@@ -222,7 +222,7 @@ class Database:
         interpreter lock.
 
         SQLite: while another thread of this process holds the write lock (the background
-        worker storing a chunk), or another program does (a shell, a backup: the loop's
+        worker resolving an expired snippet), or another program does (a shell, a backup: the loop's
         connection never waits in SQLite's busy handler), the group goes to the one SQLite
         thread instead and the loop goes on serving; another server process's hold is
         waited out on ``WriterLock``'s file lock, woken at its release. PostgreSQL: each worker process commits one group at a time (several

@@ -9,23 +9,30 @@ read in a read-only transaction, trained with no transaction open, and
 stored in one short write transaction onto exactly the state it was read at
 (a chunk another process stored first is dropped). The background worker of
 a server does the training in a separate, low-priority process, so it holds
-neither the database's write lock nor the server's interpreter lock; its
-worker thread stores the chunks, at the server's own priority (a nice-19
-process holding the write lock would keep participants waiting whenever the
-scheduler runs others).
+neither the database's write lock nor the server's interpreter lock. The
+server stores the chunks itself (a nice-19 process holding the write lock
+would keep participants waiting whenever the scheduler runs others): each one
+a unit of work on the event loop, committed in turn with the participants'
+units, so that a participant never waits for the write lock or for the
+interpreter lock on a thread storing a chunk (~1 ms each, ~2,000 of them for
+6 runs x 3,000 episodes).
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import multiprocessing
 import os
+import signal
 import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from functools import partial
 
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from server.db import Database, is_sqlite
 from server.enums import RunStatus, SnippetStatus, StudyState
@@ -97,8 +104,12 @@ def store_simulated_chunks(db: Database, chunks: list[SimulatedChunk]) -> int:
     stored = 0
     for chunk in chunks:
         with db.transaction() as session:
-            stored += store_simulated_chunk(session, chunk, now=utcnow())
+            stored += _store_unit(session, chunk=chunk)
     return stored
+
+
+def _store_unit(session: Session, *, chunk: SimulatedChunk) -> bool:
+    return store_simulated_chunk(session, chunk, now=utcnow())
 
 
 def advance_simulated_runs(db: Database, *, limit: int = 8) -> int:
@@ -120,6 +131,10 @@ def _start_trainer(url: str, server: int) -> None:
     the write lock while the scheduler runs others)."""
     global _trainer_db
     os.nice(19)  # participants' requests first whenever the cores are busy
+    # A Ctrl-C or a service manager's SIGTERM reaches the whole process group: the server
+    # decides when its trainer ends (at its shutdown, or with it: `_end_with`).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _trainer_db = Database(url)
     # the server's pid as it gave it: one gone before this process got here is gone for good
     threading.Thread(target=_end_with, args=(server,), name="legibility-trainer-watch", daemon=True).start()
@@ -154,9 +169,14 @@ class BackgroundWorker:
     #: itself, stalling the event loop ~70 ms. Copied twice a second here, it never gets there.
     CHECKPOINT_SECONDS = 0.5
 
-    def __init__(self, db: Database, interval: float, *, trainer: bool = True) -> None:
+    def __init__(
+        self, db: Database, interval: float, *, trainer: bool = True, loop: asyncio.AbstractEventLoop | None = None
+    ) -> None:
+        """``loop``: the server's event loop, where the trained chunks are stored (module
+        docstring); without one they are stored from the worker's thread."""
         self.db = db
         self.interval = interval
+        self._serving = loop
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="legibility-worker", daemon=True)
@@ -178,6 +198,8 @@ class BackgroundWorker:
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout=10)
+        if self._thread.is_alive():
+            log.warning("the background worker did not stop within 10 s")
         if self._trainer is not None:
             self._trainer.shutdown(wait=False, cancel_futures=True)
 
@@ -189,7 +211,7 @@ class BackgroundWorker:
             return 0
         try:
             chunks = self._training.result() if self._training is not None else []
-            advanced = store_simulated_chunks(self.db, chunks)
+            advanced = self._store(chunks)
             self._training = self._trainer.submit(_train_in_trainer)
         except BrokenProcessPool:  # the training process died (killed, out of memory): a new one
             self._training = None
@@ -200,6 +222,17 @@ class BackgroundWorker:
             return 0
         self._training.add_done_callback(self._wake_if_trained)
         return advanced
+
+    def _store(self, chunks: list[SimulatedChunk]) -> int:
+        if self._serving is None:
+            return store_simulated_chunks(self.db, chunks)
+        stored = 0
+        for chunk in chunks:  # one at a time: participants' units commit between them
+            if self._stop.is_set():
+                break
+            unit = partial(_store_unit, chunk=chunk)
+            stored += asyncio.run_coroutine_threadsafe(self.db.run(unit), self._serving).result()
+        return stored
 
     def _wake_if_trained(self, training: Future[list[SimulatedChunk]]) -> None:
         # Only a pass that trained something (or failed) is worth an early next pass: waking

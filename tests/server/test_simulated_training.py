@@ -139,3 +139,52 @@ def test_the_server_trains_simulated_runs_in_a_low_priority_process_that_can_die
         assert _check_bit_exact(db, seed=1, episodes=400) == 4
     finally:
         db.dispose()
+
+
+def test_a_server_stopped_while_it_stores_chunks_exits_cleanly_and_the_next_one_finishes_the_runs(tmp_path):
+    """The chunks are stored on the event loop while the worker thread waits for each: a
+    SIGTERM mid-training lets the loop store the chunk in hand, the worker stop, and the
+    process end its lifespan by itself; the next server
+    resumes exactly where the stored chunks end."""
+    url = f"sqlite:///{tmp_path / 'sim.sqlite'}"
+    server = Server(url, free_port())
+    server.start()
+    try:
+        created = httpx.post(f"{server.base}/api/v1/admin/studies", headers=ADMIN, timeout=60,
+                             json=_simulated(runs=3, episodes=1500))  # fmt: skip
+        assert created.status_code == 201, created.text
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            runs = httpx.get(f"{server.base}/api/v1/admin/studies/sim", headers=ADMIN, timeout=30).json()["runs"]
+            if sum(r["steps_trained"] > 0 for r in runs) == len(runs):
+                break
+            time.sleep(0.05)
+        assert all(r["status"] != "done" for r in runs), "the runs finished before the server could be stopped"
+        assert server.proc is not None
+        os.killpg(server.proc.pid, signal.SIGTERM)
+        # uvicorn ends by re-raising the SIGTERM it handled: -15 is a graceful end
+        assert server.proc.wait(timeout=20) == -signal.SIGTERM
+        assert server.proc.stderr is not None
+        log = server.proc.stderr.read().decode()
+        assert "did not stop" not in log and "ended abruptly" not in log, log
+    finally:
+        server.stop()
+    with Database(url).read() as session:
+        partway = session.scalars(select(Run.steps_trained).order_by(Run.id)).all()
+    assert all(steps > 0 for steps in partway)
+    again = Server(url, free_port())
+    again.start()
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            runs = httpx.get(f"{again.base}/api/v1/admin/studies/sim", headers=ADMIN, timeout=30).json()["runs"]
+            if all(r["status"] == "done" for r in runs):
+                break
+            time.sleep(0.2)
+    finally:
+        again.stop()
+    db = Database(url)
+    try:
+        assert _check_bit_exact(db, seed=1, episodes=1500) == 3
+    finally:
+        db.dispose()
