@@ -201,7 +201,9 @@ class BackgroundWorker:
         if self._thread.is_alive():
             log.warning("the background worker did not stop within 10 s")
         if self._trainer is not None:
-            self._trainer.shutdown(wait=False, cancel_futures=True)
+            # waits for the pass in hand (a fraction of a second): the training process then
+            # ends through the pool, leaving no semaphore behind for the resource tracker
+            self._trainer.shutdown(wait=True, cancel_futures=True)
 
     def _simulate(self) -> int:
         """Collect the training process's last pass and start the next; in-process without one."""

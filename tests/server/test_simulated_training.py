@@ -166,7 +166,8 @@ def test_a_server_stopped_while_it_stores_chunks_exits_cleanly_and_the_next_one_
         assert server.proc.wait(timeout=20) == -signal.SIGTERM
         assert server.proc.stderr is not None
         log = server.proc.stderr.read().decode()
-        assert "did not stop" not in log and "ended abruptly" not in log, log
+        # nor a training process killed by the signal, nor one left for the resource tracker
+        assert "did not stop" not in log and "ended abruptly" not in log and "leaked" not in log, log
     finally:
         server.stop()
     with Database(url).read() as session:
