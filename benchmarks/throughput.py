@@ -377,7 +377,7 @@ def _start_profile(server: Server, folder: Path, seconds: float) -> subprocess.P
 def sqlite_case(workers: int, args: argparse.Namespace, folder: Path) -> None:
     rows = {}
     for attempt in ("project", "bare"):
-        db = folder / f"{attempt}-{workers}.sqlite"
+        db = folder / f"{attempt}-{workers}-{uuid.uuid4().hex[:8]}.sqlite"  # a case may be repeated
         if attempt == "project":
             profile = args.profile if (args.profile and workers == 1) else None
             rows["project"] = run_project(f"sqlite:///{db}", workers, args, profile=profile)
