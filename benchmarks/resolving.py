@@ -106,14 +106,19 @@ def stop_tests(repeat: int) -> list[tuple[str, float, float]]:
     return [("fallback steps of a run's first 100 answers: the stop test", before, after)]
 
 
-def rows(repeat: int) -> list[tuple[str, float, float, float]]:
-    """20 feedback rows as an answer early in a run has them, built and inserted three ways."""
-    folder = tempfile.mkdtemp()
-    url = f"sqlite:///{folder}/rows.sqlite"
+def _database_with_the_study(name: str) -> Database:
+    """A fresh SQLite file, migrated, holding ``STUDY``."""
+    url = f"sqlite:///{tempfile.mkdtemp()}/{name}.sqlite"
     upgrade(url)
     db = Database(url)
     with db.transaction() as session:
         create_study(session, config=LearningStudyConfig.model_validate(STUDY), now=utcnow())
+    return db
+
+
+def rows(repeat: int) -> list[tuple[str, float, float, float]]:
+    """20 feedback rows as an answer early in a run has them, built and inserted three ways."""
+    db = _database_with_the_study("rows")
     records = StepLearner(ENV, seed=1, run=3, episodes=120).advance_with_model(
         make_observer("Q-OBS-P"), max_steps=20
     )
@@ -152,12 +157,7 @@ def rows(repeat: int) -> list[tuple[str, float, float, float]]:
 
 def publishing(repeat: int) -> list[tuple[str, float, float]]:
     """The next snippet's INSERT and its id: RETURNING id against SQLite's lastrowid."""
-    folder = tempfile.mkdtemp()
-    url = f"sqlite:///{folder}/publish.sqlite"
-    upgrade(url)
-    db = Database(url)
-    with db.transaction() as session:
-        create_study(session, config=LearningStudyConfig.model_validate(STUDY), now=utcnow())
+    db = _database_with_the_study("publish")
     keys = (f"{n:064d}" for n in itertools.count())
     returning = Sql(_INSERT_SNIPPET.sqlite + " RETURNING id")
     try:

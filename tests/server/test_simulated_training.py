@@ -107,14 +107,32 @@ def _niced_children(pid: int) -> list[int]:
     return found
 
 
-def test_the_server_trains_simulated_runs_in_a_low_priority_process_that_can_die(tmp_path):
-    url = f"sqlite:///{tmp_path / 'sim.sqlite'}"
+def _bit_exact_runs_at(url: str, *, episodes: int) -> int:
+    db = Database(url)
+    try:
+        return _check_bit_exact(db, seed=1, episodes=episodes)
+    finally:
+        db.dispose()
+
+
+def _serving_a_simulated_study(url: str, *, runs: int, episodes: int) -> Server:
+    """A started `legibility serve` on ``url`` with the study "sim" created."""
     server = Server(url, free_port())
     server.start()
     try:
         created = httpx.post(f"{server.base}/api/v1/admin/studies", headers=ADMIN, timeout=60,
-                             json=_simulated(runs=4, episodes=400))  # fmt: skip
+                             json=_simulated(runs=runs, episodes=episodes))  # fmt: skip
         assert created.status_code == 201, created.text
+    except BaseException:
+        server.stop()
+        raise
+    return server
+
+
+def test_the_server_trains_simulated_runs_in_a_low_priority_process_that_can_die(tmp_path):
+    url = f"sqlite:///{tmp_path / 'sim.sqlite'}"
+    server = _serving_a_simulated_study(url, runs=4, episodes=400)
+    try:
         people = httpx.post(f"{server.base}/api/v1/admin/studies", headers=ADMIN, timeout=60,
                             json=learning_config("people", conditions=[{"observer": "human", "runs": 1}]))  # fmt: skip
         assert people.status_code == 201
@@ -134,11 +152,7 @@ def test_the_server_trains_simulated_runs_in_a_low_priority_process_that_can_die
         assert trainers, "no low-priority training process was seen"
     finally:
         server.stop()
-    db = Database(url)
-    try:
-        assert _check_bit_exact(db, seed=1, episodes=400) == 4
-    finally:
-        db.dispose()
+    assert _bit_exact_runs_at(url, episodes=400) == 4
 
 
 def test_a_server_stopped_while_it_stores_chunks_exits_cleanly_and_the_next_one_finishes_the_runs(tmp_path):
@@ -147,12 +161,8 @@ def test_a_server_stopped_while_it_stores_chunks_exits_cleanly_and_the_next_one_
     process end its lifespan by itself; the next server
     resumes exactly where the stored chunks end."""
     url = f"sqlite:///{tmp_path / 'sim.sqlite'}"
-    server = Server(url, free_port())
-    server.start()
+    server = _serving_a_simulated_study(url, runs=3, episodes=1500)
     try:
-        created = httpx.post(f"{server.base}/api/v1/admin/studies", headers=ADMIN, timeout=60,
-                             json=_simulated(runs=3, episodes=1500))  # fmt: skip
-        assert created.status_code == 201, created.text
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             runs = httpx.get(f"{server.base}/api/v1/admin/studies/sim", headers=ADMIN, timeout=30).json()["runs"]
@@ -170,8 +180,12 @@ def test_a_server_stopped_while_it_stores_chunks_exits_cleanly_and_the_next_one_
         assert "did not stop" not in log and "ended abruptly" not in log and "leaked" not in log, log
     finally:
         server.stop()
-    with Database(url).read() as session:
-        partway = session.scalars(select(Run.steps_trained).order_by(Run.id)).all()
+    db = Database(url)
+    try:
+        with db.read() as session:
+            partway = session.scalars(select(Run.steps_trained).order_by(Run.id)).all()
+    finally:
+        db.dispose()
     assert all(steps > 0 for steps in partway)
     again = Server(url, free_port())
     again.start()
@@ -184,8 +198,4 @@ def test_a_server_stopped_while_it_stores_chunks_exits_cleanly_and_the_next_one_
             time.sleep(0.2)
     finally:
         again.stop()
-    db = Database(url)
-    try:
-        assert _check_bit_exact(db, seed=1, episodes=1500) == 3
-    finally:
-        db.dispose()
+    assert _bit_exact_runs_at(url, episodes=1500) == 3
