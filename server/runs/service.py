@@ -557,13 +557,17 @@ def train_simulated_chunk(
 
 _LOCK_SIMULATED_RUN = Sql(
     "SELECT r.status, r.steps_trained, s.status FROM runs r JOIN studies s ON s.id = r.study_id WHERE r.id = :run_id",
-    locks="FOR UPDATE OF r",
+    # SKIP LOCKED: a run row locked is another server process storing the same steps (every
+    # worker's training process trains the same runs); waiting for it, on the event loop,
+    # would only end in dropping this chunk.
+    locks="FOR UPDATE OF r SKIP LOCKED",
 )
 
 
 def store_simulated_chunk(session: Session, chunk: SimulatedChunk, *, now: datetime) -> bool:
     """Store a computed chunk, in a short transaction; False (nothing written) if the run moved
-    on meanwhile (another process stored the same steps) or its study was paused."""
+    on meanwhile (another process stored the same steps), another process is storing it right
+    now, or its study was paused."""
     driver = Driver.of(session)
     found = driver.one(_LOCK_SIMULATED_RUN, {"run_id": chunk.run_id})
     if found is None:

@@ -201,9 +201,25 @@ class BackgroundWorker:
         if self._thread.is_alive():
             log.warning("the background worker did not stop within 10 s")
         if self._trainer is not None:
-            # waits for the pass in hand (a fraction of a second): the training process then
-            # ends through the pool, leaving no semaphore behind for the resource tracker
-            self._trainer.shutdown(wait=True, cancel_futures=True)
+            self._end_trainer(self._trainer)
+
+    #: How long the shutdown lets the training process finish its pass in hand. At nice 19
+    #: on busy cores a pass can take a minute, and the process ignores the signals.
+    TRAINER_GRACE_SECONDS = 2.0
+
+    def _end_trainer(self, trainer: ProcessPoolExecutor) -> None:
+        """End the training process through the pool (so it leaves no semaphore behind for
+        the resource tracker to warn about) if it finishes its pass within the grace time;
+        killed otherwise: a stored chunk is whole, and the next server trains the rest."""
+        processes = list(trainer._processes.values())  # no public handle before Python 3.14
+        trainer.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + self.TRAINER_GRACE_SECONDS
+        for process in processes:
+            process.join(timeout=max(0.0, deadline - time.monotonic()))
+            if process.is_alive():
+                process.kill()
+                process.join(timeout=5)
+        trainer.shutdown(wait=True)
 
     def _simulate(self) -> int:
         """Collect the training process's last pass and start the next; in-process without one."""

@@ -11,12 +11,14 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 from sqlalchemy import select
 
 from legibility.engines import SessionSpec, train_sessions
 from legibility.environment import PRESETS
 from legibility.observers import make_observer
 from server.db import Database
+from server.migrate import upgrade
 from server.models import Feedback, Run, Study, utcnow
 from server.runs.service import (
     read_simulated_run,
@@ -70,6 +72,29 @@ def test_a_chunk_stored_first_by_another_process_is_dropped(app_client):
         assert store_simulated_chunk(session, first, now=utcnow())
     with db.transaction() as session:
         assert not store_simulated_chunk(session, second, now=utcnow())
+    with db.read() as session:
+        assert session.scalar(select(Run.steps_trained).where(Run.id == run_id)) == 50
+    while run_once(db):
+        pass
+    assert _check_bit_exact(db, seed=1, episodes=4) == 1
+
+
+@pytest.mark.parametrize("database_url", ["postgresql"], indirect=True)  # SQLite: one writer at a time
+def test_a_chunk_another_process_is_storing_right_now_is_dropped_without_waiting(app_client):
+    """PostgreSQL: every worker's training process trains the same runs; a store that finds
+    the run's row locked by another one's store drops its chunk at once (it is stored on the
+    event loop: waiting would stall the participants)."""
+    create(app_client, _simulated(runs=1))
+    db = app_client.app.state.db
+    with db.read() as session:
+        run_id = session.scalar(select(Run.id))
+    first, second = _chunk_from(db, run_id, 50), _chunk_from(db, run_id, 50)
+    with db.transaction() as other:  # another process's store, in the middle of its transaction
+        assert store_simulated_chunk(other, first, now=utcnow())
+        started = time.monotonic()
+        with db.transaction() as session:
+            assert not store_simulated_chunk(session, second, now=utcnow())
+        assert time.monotonic() - started < 5  # far below the 15 s lock timeout it would wait
     with db.read() as session:
         assert session.scalar(select(Run.steps_trained).where(Run.id == run_id)) == 50
     while run_once(db):
@@ -199,3 +224,54 @@ def test_a_server_stopped_while_it_stores_chunks_exits_cleanly_and_the_next_one_
     finally:
         again.stop()
     assert _bit_exact_runs_at(url, episodes=1500) == 3
+
+
+def _niced_processes_of(parent: int) -> list[int]:
+    """Children of ``parent`` running at nice 19."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split() if entry.name.isdigit() else []
+        except OSError:
+            continue
+        if fields and int(fields[1]) == parent and int(fields[16]) == 19:
+            found.append(int(entry.name))
+    return found
+
+
+def test_a_training_process_that_cannot_finish_its_pass_is_killed_at_shutdown(tmp_path):
+    """At nice 19 on busy cores a pass can take a minute, and the training process ignores
+    SIGINT/SIGTERM: the shutdown gives it the grace time, then kills it (here it is stopped
+    with SIGSTOP mid-pass, the extreme of starved)."""
+    from server.runs.worker import BackgroundWorker
+    from server.studies.schemas import LearningStudyConfig
+    from server.studies.service import create_study
+
+    url = f"sqlite:///{tmp_path / 'starved.sqlite'}"
+    upgrade(url)
+    db = Database(url)
+    with db.transaction() as session:
+        create_study(session, config=LearningStudyConfig.model_validate(_simulated(runs=6, episodes=3000)),
+                     now=utcnow())  # fmt: skip
+    background = BackgroundWorker(db, interval=0.05)
+    try:
+        background.start()
+        deadline = time.monotonic() + 60
+        while not (trainers := _niced_processes_of(os.getpid())) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert trainers, "no training process started"
+        while time.monotonic() < deadline:  # a pass in hand: some chunks stored, more to come
+            with db.read() as session:
+                if session.scalars(select(Run.steps_trained)).first():
+                    break
+            time.sleep(0.05)
+        os.kill(trainers[0], signal.SIGSTOP)
+        started = time.monotonic()
+        background.stop()
+        took = time.monotonic() - started
+    finally:
+        for pid in _niced_processes_of(os.getpid()):
+            os.kill(pid, signal.SIGKILL)
+        db.dispose()
+    assert BackgroundWorker.TRAINER_GRACE_SECONDS <= took < BackgroundWorker.TRAINER_GRACE_SECONDS + 8, took
+    assert not Path(f"/proc/{trainers[0]}").exists()  # killed and reaped
