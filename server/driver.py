@@ -210,7 +210,3 @@ class InsertRows:
             found = self._statements[rows] = Sql(self.head + ", ".join([self._row] * rows), positional=True)
         return found
 
-
-def insert_rows(table: str, columns: Sequence[str], *, fixed: Mapping[str, str] | None = None) -> InsertRows:
-    """The ``InsertRows`` of ``table`` (``Driver.insert`` runs it)."""
-    return InsertRows(table, columns, fixed=fixed)

@@ -49,7 +49,7 @@ from server.models import (
 from server.participants.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
 from server.runs.learned import flag_withdrawn_guesses, offer_query
 from server.runs.service import SnippetTally, resolve_snippet
-from server.studies.configs import config_of_study
+from server.studies.configs import study_of
 from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase, study_config
 from server.studies.service import get_study
 
@@ -314,32 +314,13 @@ def authenticate(session: Session, token: str | None) -> Participation:
         raise ApiError(401, "unauthorized", "unknown participant token")
     (pid, study_id, status, goal_order, palette, receipt, practice, tasks, attention, questionnaire,
      study_status, completion_code, slug, created_at) = row  # fmt: skip
-    created_at, config = _study_of(driver, study_id=study_id, slug=slug, stored_created_at=created_at)
+    created_at, config = study_of(driver, study_id=study_id, slug=slug, created_at=created_at)
     return Participation(
         id=pid, study_id=study_id, status=ParticipantStatus(status), goal_order=_stored_list(goal_order),
         palette=_stored_list(palette), receipt=receipt, practice_done=practice, tasks_done=tasks,
         attention_done=attention, questionnaire_done=bool(questionnaire), study_status=StudyState(study_status),
         slug=slug, created_at=created_at, completion_code=completion_code, config=config,
     )  # fmt: skip
-
-
-#: Per study (id, slug and creation time as stored): its creation time and config. Both
-#: are fixed once a study exists; every request of the participant loop needs them.
-_STUDIES: dict[tuple[int, str, Any], tuple[datetime, LearningStudyConfig | JudgementStudyConfig]] = {}
-
-
-def _study_of(
-    driver: Driver, *, study_id: int, slug: str, stored_created_at: Any
-) -> tuple[datetime, LearningStudyConfig | JudgementStudyConfig]:
-    key = (study_id, slug, stored_created_at)
-    found = _STUDIES.get(key)
-    if found is None:
-        if len(_STUDIES) > 1024:
-            _STUDIES.clear()
-        created_at = driver.read_time(stored_created_at)
-        config = config_of_study(driver, study_id=study_id, slug=slug, created_at=created_at)
-        found = _STUDIES[key] = (created_at, config)
-    return found
 
 
 def _stored_list(value: Any) -> tuple[Any, ...]:

@@ -29,7 +29,7 @@ from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_end
-from server.driver import Driver, Sql, insert_rows, placeholders
+from server.driver import Driver, InsertRows, Sql, placeholders
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.runs.learners import LEARNERS, database_of
@@ -275,14 +275,14 @@ def _write_run(
 
 #: A feedback row, as a tuple in this order (``StepRows.feedback``).
 _FEEDBACK_COLUMNS = ("run_id", "seq", "episode", "step", "o_hat", "source", "snippet_id", "guesses")
-_INSERT_FEEDBACK = insert_rows("feedback", _FEEDBACK_COLUMNS, fixed={"withdrawn_guesses": "0"})
+_INSERT_FEEDBACK = InsertRows("feedback", _FEEDBACK_COLUMNS, fixed={"withdrawn_guesses": "0"})
 #: A finished episode's row, as a tuple in this order (``StepRows.episodes``; the trajectories
 #: are JSON text already, ``finished_at`` is a datetime the driver binds when they are inserted).
 _EPISODE_COLUMNS = (
     "run_id", "episode", "trajectory", "length", "terminated", "greedy_trajectory", "greedy_reached",
     "greedy_legibility", "finished_at",
 )  # fmt: skip
-_INSERT_EPISODE = insert_rows("episodes", _EPISODE_COLUMNS)
+_INSERT_EPISODE = InsertRows("episodes", _EPISODE_COLUMNS)
 
 
 @dataclass
@@ -546,7 +546,7 @@ def train_simulated_chunk(
     parsed = LearningStudyConfig.model_validate(config)
     learner = StepLearner.from_json(state)
     rows = StepRows()
-    model = make_observer(observer, sigma=parsed.parameters.sigma)
+    model = model_observer(observer, sigma=parsed.parameters.sigma)
     train_with_model(run_id, learner, model=model, max_steps=max_steps, rows=rows)
     return SimulatedChunk(
         run_id=run_id, steps_before=steps_before, state=learner.to_json(), episode=learner.episode,

@@ -20,15 +20,33 @@ def config_of_study(
 ) -> LearningStudyConfig | JudgementStudyConfig:
     """The config of the study with this id, slug and (stored) creation time: parsed once per
     process (``cached_config``), its column read on a miss only."""
+    return study_of(driver, study_id=study_id, slug=slug, created_at=created_at)[1]
 
-    def load() -> dict[str, Any]:
-        found = driver.one(_STUDY_CONFIG, {"study_id": study_id})
-        assert found is not None
-        loaded: dict[str, Any] = driver.read_json(found[0])
-        return loaded
 
-    moment = created_at if isinstance(created_at, datetime) else driver.read_time(created_at)
-    return cached_config(study_id=study_id, slug=slug, created_at=moment, load=load)
+#: Per study as its row stores it (id, slug, creation time as read): its creation time and
+#: config, both fixed once a study exists; every request of the participant loop asks.
+_STUDIES: dict[tuple[int, str, Any], tuple[datetime, LearningStudyConfig | JudgementStudyConfig]] = {}
+
+
+def study_of(
+    driver: Driver, *, study_id: int, slug: str, created_at: Any
+) -> tuple[datetime, LearningStudyConfig | JudgementStudyConfig]:
+    """The study's creation time (``created_at`` as stored, read) and config."""
+    key = (study_id, slug, created_at)
+    found = _STUDIES.get(key)
+    if found is None:
+
+        def load() -> dict[str, Any]:
+            row = driver.one(_STUDY_CONFIG, {"study_id": study_id})
+            assert row is not None
+            loaded: dict[str, Any] = driver.read_json(row[0])
+            return loaded
+
+        moment = created_at if isinstance(created_at, datetime) else driver.read_time(created_at)
+        if len(_STUDIES) > 1024:
+            _STUDIES.clear()
+        found = _STUDIES[key] = (moment, cached_config(study_id=study_id, slug=slug, created_at=moment, load=load))
+    return found
 
 
 def config_of(session: Session, study_id: int) -> LearningStudyConfig | JudgementStudyConfig:

@@ -1,6 +1,6 @@
 """What the learning loop writes by hand is what the ORM and the definitions write: the feedback
 and episode rows it inserts as positional tuples (server.runs.service StepRows, server.driver
-insert_rows) are stored exactly as the ORM stores the same values (the same text, numbers and
+InsertRows) are stored exactly as the ORM stores the same values (the same text, numbers and
 types in every column, on SQLite and on PostgreSQL), and a snippet's prefix key and cells
 written from its indices are those of its cells."""
 
@@ -20,7 +20,7 @@ from legibility.learner import GreedyRollout, StepLearner
 from legibility.observers import make_observer
 from legibility.parameters import LearningParameters
 from server.db import Database
-from server.driver import Driver, Sql, insert_rows
+from server.driver import Driver, InsertRows, Sql
 from server.models import Episode, Feedback, Run, utcnow
 from server.runs.service import _INSERT_SNIPPET, StepRows, cells_json, prefix_key, prefix_key_of_indices
 from server.studies.schemas import LearningStudyConfig
@@ -101,7 +101,7 @@ def test_step_rows_are_stored_as_the_orm_stores_the_same_values(database_url):
 
 
 def test_a_positional_statement_takes_question_marks_only():
-    insert = insert_rows("feedback", ("run_id", "seq"), fixed={"withdrawn_guesses": "0"})
+    insert = InsertRows("feedback", ("run_id", "seq"), fixed={"withdrawn_guesses": "0"})
     assert insert.statement(1).sqlite == "INSERT INTO feedback (run_id, seq, withdrawn_guesses) VALUES (?, ?, 0)"
     assert insert.statement(2).postgres == (
         "INSERT INTO feedback (run_id, seq, withdrawn_guesses) VALUES (%s, %s, 0), (%s, %s, 0)")  # fmt: skip
