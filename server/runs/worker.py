@@ -208,18 +208,22 @@ class BackgroundWorker:
     TRAINER_GRACE_SECONDS = 2.0
 
     def _end_trainer(self, trainer: ProcessPoolExecutor) -> None:
-        """End the training process through the pool (so it leaves no semaphore behind for
-        the resource tracker to warn about) if it finishes its pass within the grace time;
-        killed otherwise: a stored chunk is whole, and the next server trains the rest."""
+        """End the training process through the pool, which then leaves no semaphore behind
+        for the resource tracker to warn about; killed if it has not finished its pass within
+        the grace time (a stored chunk is whole, and the next server trains the rest)."""
         processes = list(trainer._processes.values())  # no public handle before Python 3.14
-        trainer.shutdown(wait=False, cancel_futures=True)
-        deadline = time.monotonic() + self.TRAINER_GRACE_SECONDS
-        for process in processes:
-            process.join(timeout=max(0.0, deadline - time.monotonic()))
-            if process.is_alive():
-                process.kill()
-                process.join(timeout=5)
-        trainer.shutdown(wait=True)
+
+        def kill_the_late() -> None:
+            for process in processes:
+                if process.is_alive():
+                    process.kill()
+
+        deadline = threading.Timer(self.TRAINER_GRACE_SECONDS, kill_the_late)
+        deadline.start()
+        try:  # returns once the process is gone: ended by the pool, or killed (a broken pool)
+            trainer.shutdown(wait=True, cancel_futures=True)
+        finally:
+            deadline.cancel()
 
     def _simulate(self) -> int:
         """Collect the training process's last pass and start the next; in-process without one."""

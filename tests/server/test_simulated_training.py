@@ -28,7 +28,7 @@ from server.runs.service import (
 )
 from server.runs.worker import run_once
 from tests.factories import ADMIN, Participant, create, learning_config
-from tests.servers import Server, free_port
+from tests.servers import Server, free_port, postgres_server
 
 
 def _simulated(slug: str = "sim", *, runs: int = 2, episodes: int = 4) -> dict:
@@ -275,3 +275,26 @@ def test_a_training_process_that_cannot_finish_its_pass_is_killed_at_shutdown(tm
         db.dispose()
     assert BackgroundWorker.TRAINER_GRACE_SECONDS <= took < BackgroundWorker.TRAINER_GRACE_SECONDS + 8, took
     assert not Path(f"/proc/{trainers[0]}").exists()  # killed and reaped
+
+
+def test_on_postgresql_a_server_stopped_mid_training_ends_its_training_process_cleanly():
+    """uvicorn ends by re-raising the SIGTERM it handled, so nothing is cleaned up after the
+    lifespan: the training pool must be wholly shut down by then (its manager thread joined),
+    or the resource tracker reports the pool's semaphores as leaked."""
+    with postgres_server(workers=1, suite="the training process's shutdown") as server:
+        created = httpx.post(f"{server.base}/api/v1/admin/studies", headers=ADMIN, timeout=60,
+                             json=_simulated(runs=6, episodes=3000))  # fmt: skip
+        assert created.status_code == 201, created.text
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            runs = httpx.get(f"{server.base}/api/v1/admin/studies/sim", headers=ADMIN, timeout=30).json()["runs"]
+            if all(r["steps_trained"] > 0 for r in runs):
+                break
+            time.sleep(0.05)
+        time.sleep(2.0)  # well into the training
+        assert server.proc is not None
+        os.killpg(server.proc.pid, signal.SIGTERM)
+        assert server.proc.wait(timeout=20) == -signal.SIGTERM
+        assert server.proc.stderr is not None
+        log = server.proc.stderr.read().decode()
+    assert "leaked" not in log and "ended abruptly" not in log and "did not stop" not in log, log
