@@ -140,6 +140,28 @@ def _bit_exact_runs_at(url: str, *, episodes: int) -> int:
         db.dispose()
 
 
+def _once_every_run_has_started(server: Server) -> list[dict]:
+    """The study "sim"'s runs once each has stored a chunk (at most 120 s)."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        runs = httpx.get(f"{server.base}/api/v1/admin/studies/sim", headers=ADMIN, timeout=30).json()["runs"]
+        if all(r["steps_trained"] > 0 for r in runs):
+            break
+        time.sleep(0.05)
+    return runs
+
+
+def _log_of_a_graceful_sigterm(server: Server) -> str:
+    """SIGTERM to the server's process group (as a service manager or Ctrl-C sends it); its
+    stderr once it ended by itself."""
+    assert server.proc is not None
+    os.killpg(server.proc.pid, signal.SIGTERM)
+    # uvicorn ends by re-raising the SIGTERM it handled: -15 is a graceful end
+    assert server.proc.wait(timeout=20) == -signal.SIGTERM
+    assert server.proc.stderr is not None
+    return server.proc.stderr.read().decode()
+
+
 def _serving_a_simulated_study(url: str, *, runs: int, episodes: int) -> Server:
     """A started `legibility serve` on ``url`` with the study "sim" created."""
     server = Server(url, free_port())
@@ -188,19 +210,9 @@ def test_a_server_stopped_while_it_stores_chunks_exits_cleanly_and_the_next_one_
     url = f"sqlite:///{tmp_path / 'sim.sqlite'}"
     server = _serving_a_simulated_study(url, runs=3, episodes=1500)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            runs = httpx.get(f"{server.base}/api/v1/admin/studies/sim", headers=ADMIN, timeout=30).json()["runs"]
-            if sum(r["steps_trained"] > 0 for r in runs) == len(runs):
-                break
-            time.sleep(0.05)
+        runs = _once_every_run_has_started(server)
         assert all(r["status"] != "done" for r in runs), "the runs finished before the server could be stopped"
-        assert server.proc is not None
-        os.killpg(server.proc.pid, signal.SIGTERM)
-        # uvicorn ends by re-raising the SIGTERM it handled: -15 is a graceful end
-        assert server.proc.wait(timeout=20) == -signal.SIGTERM
-        assert server.proc.stderr is not None
-        log = server.proc.stderr.read().decode()
+        log = _log_of_a_graceful_sigterm(server)
         # nor a training process killed by the signal, nor one left for the resource tracker
         assert "did not stop" not in log and "ended abruptly" not in log and "leaked" not in log, log
     finally:
@@ -285,16 +297,7 @@ def test_on_postgresql_a_server_stopped_mid_training_ends_its_training_process_c
         created = httpx.post(f"{server.base}/api/v1/admin/studies", headers=ADMIN, timeout=60,
                              json=_simulated(runs=6, episodes=3000))  # fmt: skip
         assert created.status_code == 201, created.text
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            runs = httpx.get(f"{server.base}/api/v1/admin/studies/sim", headers=ADMIN, timeout=30).json()["runs"]
-            if all(r["steps_trained"] > 0 for r in runs):
-                break
-            time.sleep(0.05)
+        _once_every_run_has_started(server)
         time.sleep(2.0)  # well into the training
-        assert server.proc is not None
-        os.killpg(server.proc.pid, signal.SIGTERM)
-        assert server.proc.wait(timeout=20) == -signal.SIGTERM
-        assert server.proc.stderr is not None
-        log = server.proc.stderr.read().decode()
+        log = _log_of_a_graceful_sigterm(server)
     assert "leaked" not in log and "ended abruptly" not in log and "did not stop" not in log, log
