@@ -10,7 +10,8 @@ microseconds per answer unless it says otherwise:
   built before every step, is_readable_prefix of its cells) against ``stop_at`` (told the
   prefix's length, whether it moved and its last cell);
 * 20 feedback rows built and inserted on a migrated SQLite file: dicts and ``executemany`` of a
-  named one-row statement, tuples and ``executemany``, tuples in multi-row statements;
+  named one-row statement, tuples and ``executemany``, tuples in multi-row statements, and a
+  model's rows without their snippet and guesses (written as literals: ``StepRows.insert``);
 * the learner from its state text: ``from_json`` against the kept learner (server.runs.learners);
 * a 20-cell snippet's prefix key and cells JSON: ``json.dumps`` of its cells against each
   cell's JSON written once;
@@ -116,8 +117,8 @@ def _database_with_the_study(name: str) -> Database:
     return db
 
 
-def rows(repeat: int) -> list[tuple[str, float, float, float]]:
-    """20 feedback rows as an answer early in a run has them, built and inserted three ways."""
+def rows(repeat: int) -> list[tuple[str, float, float, float, float]]:
+    """20 feedback rows as an answer early in a run has them, built and inserted four ways."""
     db = _database_with_the_study("rows")
     records = StepLearner(ENV, seed=1, run=3, episodes=120).advance_with_model(
         make_observer("Q-OBS-P"), max_steps=20
@@ -137,22 +138,30 @@ def rows(repeat: int) -> list[tuple[str, float, float, float]]:
                                      "guesses": 0} for r in records])  # fmt: skip
 
             def tuples(insert: Callable[[list[tuple[Any, ...]]], None]) -> Callable[[], None]:
-                def run() -> None:
+                def run() -> None:  # every value bound, a model's rows too (session 6)
                     step_rows = StepRows()
                     step_rows.add(1, records, source="model:Q-OBS-P", env=ENV)
-                    insert([(r[0], next(seqs), *r[2:]) for r in step_rows.feedback])
+                    insert([(r[0], next(seqs), *r[2:], None, 0) for r in step_rows.feedback])
 
                 return run
+
+            def model_rows() -> None:  # a model's rows without snippet and guesses, written as literals
+                step_rows = StepRows()
+                step_rows.add(1, records, source="model:Q-OBS-P", env=ENV)
+                step_rows.feedback = [(r[0], next(seqs), *r[2:]) for r in step_rows.feedback]
+                step_rows.insert(driver)
 
             ways = [
                 as_dicts,
                 tuples(lambda rs: driver.many(one, rs)),
                 tuples(lambda rs: driver.insert(_INSERT_FEEDBACK, rs)),
+                model_rows,
             ]
             figures = [best(way, number=200, repeat=repeat) for way in ways]
     finally:
         db.dispose()
-    return [("20 feedback rows built and inserted (dicts / tuples executemany / multi-row)", *figures)]
+    return [("20 feedback rows built and inserted (dicts / executemany / multi-row / model rows' literals)",
+             *figures)]  # fmt: skip
 
 
 def publishing(repeat: int) -> list[tuple[str, float, float]]:

@@ -93,7 +93,9 @@ def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> En
         )
     if parsed.database and parsed.database != ":memory:":
         Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
-    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30}, **kwargs)
+    # the statement cache holds every row count of the multi-row INSERTs (server.driver.InsertRows)
+    sqlite_args: dict[str, Any] = {"check_same_thread": False, "timeout": 30, "cached_statements": 512}
+    engine = create_engine(url, connect_args=sqlite_args, **kwargs)
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_connection: Any, _record: Any) -> None:

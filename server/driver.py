@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, NoReturn
 
 from sqlalchemy import Connection
 from sqlalchemy.exc import DBAPIError, StatementError
@@ -89,33 +88,45 @@ class Driver:
     def _text(self, sql: Sql) -> str:
         return sql.postgres if self.postgres else sql.sqlite
 
+    # Each call catches the driver's error itself (no context manager: entering and leaving one
+    # cost as much as a short statement; a try costs nothing until something raises).
     def one(self, sql: Sql, params: Params) -> tuple[Any, ...] | None:
-        with self._errors(sql, params):
+        try:
             row: tuple[Any, ...] | None = self.connection.execute(self._text(sql), params).fetchone()
+        except Exception as exc:
+            self._raise(exc, sql, params)
         return row
 
     def all(self, sql: Sql, params: Params) -> list[tuple[Any, ...]]:
-        with self._errors(sql, params):
+        try:
             rows: list[tuple[Any, ...]] = self.connection.execute(self._text(sql), params).fetchall()
+        except Exception as exc:
+            self._raise(exc, sql, params)
         return rows
 
     def run(self, sql: Sql, params: Params) -> None:
-        with self._errors(sql, params):
+        try:
             self.connection.execute(self._text(sql), params)
+        except Exception as exc:
+            self._raise(exc, sql, params)
 
     def many(self, sql: Sql, rows: Sequence[Params] | Sequence[tuple[Any, ...]]) -> None:
         """``sql`` once per row: dicts for a named statement, tuples for a positional one."""
         if rows:
-            with self._errors(sql, rows):
+            try:
                 self.connection.cursor().executemany(self._text(sql), rows)
+            except Exception as exc:
+                self._raise(exc, sql, rows)
 
     def insert_id(self, sql: Sql, params: Params) -> int:
         """The id of the row that ``sql``, a one-row INSERT made with ``returning_id``, inserts:
         PostgreSQL's ``RETURNING id``, SQLite's ``lastrowid`` (a RETURNING clause costs SQLite
         4 us more a statement)."""
-        with self._errors(sql, params):
+        try:
             cursor = self.connection.execute(self._text(sql), params)
             found = cursor.fetchone()[0] if self.postgres else cursor.lastrowid
+        except Exception as exc:
+            self._raise(exc, sql, params)
         return int(found)
 
     def insert(self, insert: InsertRows, rows: Sequence[tuple[Any, ...]]) -> None:
@@ -124,20 +135,18 @@ class Driver:
         for start in range(0, len(rows), batch):
             part = rows[start : start + batch]
             sql = insert.statement(len(part))
-            with self._errors(sql, part):
+            try:
                 self.connection.execute(self._text(sql), [value for row in part for value in row])
+            except Exception as exc:
+                self._raise(exc, sql, part)
 
-    @contextmanager
-    def _errors(self, sql: Sql, params: Any) -> Iterator[None]:
+    def _raise(self, exc: Exception, sql: Sql, params: Any) -> NoReturn:
         """The driver's errors as SQLAlchemy raises them (``IntegrityError``, ``OperationalError``
         ...), so that the app answers them as it does the ORM's: a lost race 409, a lock wait
-        past its timeout 503 busy."""
-        try:
-            yield
-        except Exception as exc:
-            if isinstance(exc, StatementError) or type(exc).__module__.split(".")[0] not in _DRIVERS:
-                raise
-            raise DBAPIError.instance(self._text(sql), params, exc, Exception) from exc
+        past its timeout 503 busy. Any other exception is raised as it is."""
+        if isinstance(exc, StatementError) or type(exc).__module__.split(".")[0] not in _DRIVERS:
+            raise exc
+        raise DBAPIError.instance(self._text(sql), params, exc, Exception) from exc
 
     # -------------------------------------------------------------- values
     def time(self, moment: datetime | None) -> Any:

@@ -8,14 +8,13 @@ sent tells which goal is the target.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import secrets
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from functools import lru_cache
-from typing import Any
+from typing import Any, NamedTuple
 
 from sqlalchemy import and_, bindparam, exists, func, or_, select, update
 from sqlalchemy.orm import Session
@@ -48,7 +47,7 @@ from server.models import (
 )
 from server.participants.schemas import JoinRequest, QuestionnaireRequest, ResponseRequest
 from server.runs.learned import flag_withdrawn_guesses, offer_query
-from server.runs.service import SnippetTally, resolve_snippet
+from server.runs.service import SnippetTally, advance_after, resolution
 from server.studies.configs import study_of
 from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase, study_config
 from server.studies.service import get_study
@@ -282,8 +281,7 @@ def _joined(participant: Participant, token: str, *, resumed: bool) -> dict[str,
     }
 
 
-@dataclass(frozen=True)
-class Participation:
+class Participation(NamedTuple):  # a tuple: a frozen dataclass's __init__ costs more, twice an answer
     """An authenticated participant and what their requests need of their study (one statement)."""
 
     id: int
@@ -624,10 +622,10 @@ _RESPONSE_BY_ID = Sql("""
     FROM responses r JOIN assignments a ON a.id = r.assignment_id WHERE r.response_id = :response_id""")  # fmt: skip
 _ASSIGNMENT_BY_PUBLIC_ID = Sql("""
     SELECT a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, s.kind, s.target_goal, s.status,
-        s.guesses, s.guesses_needed
+        s.guesses, s.guesses_needed, s.target_guesses, s.run_id
     FROM assignments a JOIN snippets s ON s.id = a.snippet_id WHERE a.public_id = :public_id""")  # fmt: skip
 _LOCK_GUESSES = Sql(
-    "SELECT status, guesses, guesses_needed FROM snippets WHERE id = :snippet_id", locks="FOR UPDATE"
+    "SELECT status, guesses, guesses_needed, target_guesses FROM snippets WHERE id = :snippet_id", locks="FOR UPDATE"
 )
 _RESPONSE_COLUMNS = (
     "response_id", "participant_id", "snippet_id", "assignment_id", "kind", "goal", "shown_index", "correct",
@@ -638,9 +636,14 @@ _INSERT_RESPONSE = Sql(
     f"INSERT INTO responses ({', '.join(_RESPONSE_COLUMNS)}) VALUES ({placeholders(_RESPONSE_COLUMNS)})"
 )
 _ANSWERED = Sql("UPDATE assignments SET status = 'answered' WHERE id = :assignment_id")
-_COUNT_GUESS = Sql("""
-    UPDATE snippets SET guesses = guesses + 1, target_guesses = target_guesses + :hit WHERE id = :snippet_id
-    RETURNING guesses, target_guesses, guesses_needed, kind, run_id, status""")  # fmt: skip
+_COUNT_GUESS = Sql(
+    "UPDATE snippets SET guesses = guesses + 1, target_guesses = target_guesses + :hit WHERE id = :snippet_id"
+)
+#: A learning snippet's last guess, counted and the snippet resolved in one statement.
+_COUNT_LAST_GUESS = Sql("""
+    UPDATE snippets SET guesses = guesses + 1, target_guesses = target_guesses + :hit, status = :status,
+        o_hat = :o_hat, resolved_at = :now
+    WHERE id = :snippet_id""")  # fmt: skip
 _COUNT_TASK = Sql("UPDATE participants SET tasks_done = tasks_done + 1 WHERE id = :participant_id")
 _COUNT_PRACTICE = Sql("UPDATE participants SET practice_done = practice_done + 1 WHERE id = :participant_id")
 _COUNT_ATTENTION = Sql("""
@@ -652,8 +655,7 @@ _TARGET = Sql("SELECT target_goal FROM snippets WHERE id = :snippet_id")
 _LOCK_PARTICIPANT = Sql("SELECT status FROM participants WHERE id = :participant_id", locks="FOR UPDATE")
 
 
-@dataclass(frozen=True)
-class TaskRow:
+class TaskRow(NamedTuple):
     """The assignment an answer is for, and what counting it needs of its snippet."""
 
     id: int
@@ -666,6 +668,8 @@ class TaskRow:
     snippet_status: str
     guesses: int
     guesses_needed: int
+    target_guesses: int
+    run_id: int | None
 
 
 def submit_response(
@@ -682,7 +686,7 @@ def submit_response(
     if driver.postgres:
         locked = driver.one(_LOCK_PARTICIPANT, {"participant_id": participant.id})
         assert locked is not None  # participations are never deleted
-        participant = dataclasses.replace(participant, status=ParticipantStatus(locked[0]))
+        participant = participant._replace(status=ParticipantStatus(locked[0]))
     existing = driver.one(_RESPONSE_BY_ID, {"response_id": body.response_id})
     if existing is not None:
         owner, kind, correct, snippet_id, task_id = existing
@@ -701,18 +705,18 @@ def submit_response(
     task = _check_assignment(_task_row(driver, row), participant=participant, body=body, now=now)
     goal = participant.goal_order[body.goal]
     correct = goal == task.target_goal
-    counted = _counts_as_a_guess(driver, task, participant=participant)
+    counted = _counted(driver, task, participant=participant)
     driver.run(_INSERT_RESPONSE, {
         "response_id": body.response_id, "participant_id": participant.id, "snippet_id": task.snippet_id,
         "assignment_id": task.id, "kind": task.kind, "goal": goal, "shown_index": body.goal, "correct": correct,
-        "counted": counted, "confidence": body.confidence, "response_time_ms": body.response_time_ms,
+        "counted": counted is not None, "confidence": body.confidence, "response_time_ms": body.response_time_ms,
         "stop_step": body.stop_step, "stop_time_ms": body.stop_time_ms, "client_shown_at": body.client_shown_at,
         "client_answered_at": body.client_answered_at, "focus_lost": body.focus_lost, "created_at": driver.time(now),
     })  # fmt: skip
     driver.run(_ANSWERED, {"assignment_id": task.id})
     _count_answer(driver, participant, kind=task.kind, correct=correct)
-    if counted:
-        _add_guess(session, task.snippet_id, correct=correct, now=now)
+    if counted is not None:
+        _add_guess(session, counted, correct=correct, participant=participant, now=now)
     stored = {
         "response_id": body.response_id,
         "kind": task.kind,
@@ -725,44 +729,61 @@ def submit_response(
 def _task_row(driver: Driver, row: tuple[Any, ...] | None) -> TaskRow | None:
     if row is None:
         return None
-    assignment_id, owner, status, expires_at, snippet_id, kind, target_goal, snippet_status, guesses, needed = row
+    (assignment_id, owner, status, expires_at, snippet_id, kind, target_goal, snippet_status, guesses, needed,
+     target_guesses, run_id) = row  # fmt: skip
     return TaskRow(id=assignment_id, participant_id=owner, status=status, expires_at=driver.read_time(expires_at),
                    snippet_id=snippet_id, kind=kind, target_goal=target_goal, snippet_status=snippet_status,
-                   guesses=guesses, guesses_needed=needed)  # fmt: skip
+                   guesses=guesses, guesses_needed=needed, target_guesses=target_guesses, run_id=run_id)  # fmt: skip
 
 
-def _counts_as_a_guess(driver: Driver, task: TaskRow, *, participant: Participation) -> bool:
-    """Whether this answer counts as a guess.
+def _counted(driver: Driver, task: TaskRow, *, participant: Participation) -> TaskRow | None:
+    """The task's row as counting this answer as a guess finds it; None if the answer does not
+    count as one.
 
     A learning snippet is locked before its guesses are counted: concurrent answers to one
     snippet queue here, so it never collects more guesses than it needs, and once resolved
-    (its O-hat applied) it is never changed again. Known-answer rows are shared by everyone:
-    never locked.
+    (its O-hat applied) it is never changed again; its tally as returned is the one this
+    guess adds to. Known-answer rows are shared by everyone: never locked.
     """
-    counted = task.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT) and participant.status in (
+    if task.kind not in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT) or participant.status not in (
         ParticipantStatus.ACTIVE,
         ParticipantStatus.COMPLETED,
-    )
-    if task.kind != SnippetKind.LEARNING:
-        return counted and task.snippet_status == SnippetStatus.OPEN
-    status, guesses, guesses_needed = task.snippet_status, task.guesses, task.guesses_needed
-    if driver.postgres:  # SQLite: the task's row was read under the write lock held since BEGIN
+    ):
+        return None
+    if task.kind == SnippetKind.LEARNING and driver.postgres:  # SQLite: read under the write lock held since BEGIN
         locked = driver.one(_LOCK_GUESSES, {"snippet_id": task.snippet_id})
         assert locked is not None  # the assignment refers to it
-        status, guesses, guesses_needed = locked
-    return counted and status == SnippetStatus.OPEN and guesses < guesses_needed
-
-
-def _add_guess(session: Session, snippet_id: int, *, correct: bool, now: datetime) -> None:
-    """One more guess on the snippet (atomic increments: safe however many workers answer it);
-    a learning snippet that has all its guesses resolves."""
-    row = Driver.of(session).one(_COUNT_GUESS, {"snippet_id": snippet_id, "hit": int(correct)})
-    assert row is not None
-    guesses, target_guesses, guesses_needed, kind, run_id, status = row
-    if kind == SnippetKind.LEARNING and guesses >= guesses_needed:
-        tally = SnippetTally(id=snippet_id, kind=kind, run_id=run_id, status=status, guesses=guesses,
+        status, guesses, needed, target_guesses = locked
+        task = task._replace(snippet_status=status, guesses=guesses, guesses_needed=needed,
                              target_guesses=target_guesses)  # fmt: skip
-        resolve_snippet(session, snippet=tally, now=now)
+    if task.snippet_status != SnippetStatus.OPEN:
+        return None
+    if task.kind == SnippetKind.LEARNING and task.guesses >= task.guesses_needed:
+        return None
+    return task
+
+
+def _add_guess(
+    session: Session, task: TaskRow, *, correct: bool, participant: Participation, now: datetime
+) -> None:
+    """One more guess on the snippet (atomic increments: safe however many workers answer it).
+    A learning snippet's last one resolves it in the same statement (its tally was read
+    locked, ``_counted``), and the run waiting for it advances."""
+    driver = Driver.of(session)
+    hit = int(correct)
+    guesses = task.guesses + 1
+    if task.kind != SnippetKind.LEARNING or guesses < task.guesses_needed:
+        driver.run(_COUNT_GUESS, {"snippet_id": task.snippet_id, "hit": hit})
+        return
+    target_guesses = task.target_guesses + hit
+    status, o_hat = resolution(guesses=guesses, target_guesses=target_guesses)
+    driver.run(_COUNT_LAST_GUESS, {"snippet_id": task.snippet_id, "hit": hit, "status": status.value, "o_hat": o_hat,
+                                   "now": driver.time(now)})  # fmt: skip
+    tally = SnippetTally(id=task.snippet_id, kind=task.kind, run_id=task.run_id, status=status, guesses=guesses,
+                         target_guesses=target_guesses)  # fmt: skip
+    config = participant.config
+    study = (participant.study_id, config) if isinstance(config, LearningStudyConfig) else None
+    advance_after(session, snippet=tally, o_hat=o_hat, now=now, study=study)
 
 
 def _check_assignment(

@@ -273,9 +273,16 @@ def _write_run(
     })  # fmt: skip
 
 
-#: A feedback row, as a tuple in this order (``StepRows.feedback``).
+#: A feedback row, as a tuple in this order (``StepRows.feedback``). A model observer's row stops
+#: after ``source``: it names no snippet and no guesses, which its statement writes as literals
+#: (two values fewer to bind a row cost a third of inserting a fallback stretch's rows).
 _FEEDBACK_COLUMNS = ("run_id", "seq", "episode", "step", "o_hat", "source", "snippet_id", "guesses")
+_MODEL_FEEDBACK_WIDTH = 6
 _INSERT_FEEDBACK = InsertRows("feedback", _FEEDBACK_COLUMNS, fixed={"withdrawn_guesses": "0"})
+_INSERT_MODEL_FEEDBACK = InsertRows(
+    "feedback", _FEEDBACK_COLUMNS[:_MODEL_FEEDBACK_WIDTH],
+    fixed={"snippet_id": "NULL", "guesses": "0", "withdrawn_guesses": "0"}, batch=64,
+)  # fmt: skip
 #: A finished episode's row, as a tuple in this order (``StepRows.episodes``; the trajectories
 #: are JSON text already, ``finished_at`` is a datetime the driver binds when they are inserted).
 _EPISODE_COLUMNS = (
@@ -288,7 +295,8 @@ _INSERT_EPISODE = InsertRows("episodes", _EPISODE_COLUMNS)
 @dataclass
 class StepRows:
     """The feedback rows and finished episodes of some steps, inserted in one go: tuples in the
-    order of ``_FEEDBACK_COLUMNS`` and ``_EPISODE_COLUMNS``, the values as SQLAlchemy binds them."""
+    order of ``_FEEDBACK_COLUMNS`` (a model observer's without its last two) and
+    ``_EPISODE_COLUMNS``, the values as SQLAlchemy binds them; the feedback rows in seq order."""
 
     feedback: list[tuple[Any, ...]] = field(default_factory=list)
     episodes: list[tuple[Any, ...]] = field(default_factory=list)
@@ -296,7 +304,7 @@ class StepRows:
     def add(self, run_id: int, records: list[StepRecord], *, source: str, env: Environment) -> None:
         """The rows of steps a model observer answered (``StepLearner.advance_with_model``)."""
         # a StepRecord is the tuple (seq, episode, step, o_hat, end); its o_hat is a Python float
-        self.feedback += [(run_id, seq, episode, step, o_hat, source, None, 0) for seq, episode, step, o_hat, _ in records]
+        self.feedback += [(run_id, seq, episode, step, o_hat, source) for seq, episode, step, o_hat, _ in records]
         for record in records:
             end = record.end
             if end is not None:
@@ -308,7 +316,10 @@ class StepRows:
         snippet_id: int | None = None, guesses: int = 0,
     ) -> None:  # fmt: skip
         """The feedback row of one Q-update: the O-hat applied and where it came from."""
-        self.feedback.append((run_id, seq, episode, step, float(o_hat), source, snippet_id, guesses))
+        if snippet_id is None and not guesses:
+            self.feedback.append((run_id, seq, episode, step, float(o_hat), source))
+        else:
+            self.feedback.append((run_id, seq, episode, step, float(o_hat), source, snippet_id, guesses))
 
     def episode(
         self,
@@ -333,7 +344,13 @@ class StepRows:
         ))  # fmt: skip
 
     def insert(self, driver: Driver) -> None:
-        driver.insert(_INSERT_FEEDBACK, self.feedback)
+        rows, start = self.feedback, 0
+        while start < len(rows):  # each stretch of rows of one width in one go, in seq order
+            width, end = len(rows[start]), start + 1
+            while end < len(rows) and len(rows[end]) == width:
+                end += 1
+            driver.insert(_INSERT_MODEL_FEEDBACK if width == _MODEL_FEEDBACK_WIDTH else _INSERT_FEEDBACK, rows[start:end])
+            start = end
         if self.episodes:
             driver.insert(_INSERT_EPISODE, [(*row[:-1], driver.time(row[-1])) for row in self.episodes])
 
@@ -461,28 +478,42 @@ _RESOLVE = Sql(
 )
 
 
+def resolution(*, guesses: int, target_guesses: int) -> tuple[SnippetStatus, float | None]:
+    """A resolved snippet's status and O-hat: the share of its guesses that named the target;
+    a snippet without guesses falls back (no O-hat: the fallback observer answers)."""
+    if guesses > 0:
+        return SnippetStatus.RESOLVED, target_guesses / guesses
+    return SnippetStatus.FALLBACK, None
+
+
 def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
-    """Resolve an open snippet: its O-hat is the share of guesses that named the target
-    (a snippet without guesses falls back); a learning snippet's run then advances.
+    """Resolve an open snippet (``resolution``); a learning snippet's run then advances.
 
     The row is written with one UPDATE (a ``Snippet`` object passed is not refreshed).
     """
     if snippet.status != SnippetStatus.OPEN:
         return
     driver = Driver.of(session)
-    resolved = snippet.guesses > 0
-    o_hat = snippet.target_guesses / snippet.guesses if resolved else None
-    driver.run(_RESOLVE, {
-        "status": SnippetStatus.RESOLVED.value if resolved else SnippetStatus.FALLBACK.value,
-        "o_hat": o_hat, "now": driver.time(now), "snippet_id": snippet.id,
-    })  # fmt: skip
+    status, o_hat = resolution(guesses=snippet.guesses, target_guesses=snippet.target_guesses)
+    driver.run(_RESOLVE, {"status": status.value, "o_hat": o_hat, "now": driver.time(now), "snippet_id": snippet.id})
+    advance_after(session, snippet=snippet, o_hat=o_hat, now=now)
+
+
+def advance_after(
+    session: Session, *, snippet: Tally, o_hat: float | None, now: datetime,
+    study: tuple[int, LearningStudyConfig] | None = None,
+) -> None:  # fmt: skip
+    """The run waiting for this snippet, just resolved with ``o_hat``, applies it and advances
+    (nothing for a snippet no run waits for). ``study``: the id and config of a study the
+    caller read already, used if the run is that study's."""
     if snippet.kind != SnippetKind.LEARNING or snippet.run_id is None:
         return
+    driver = Driver.of(session)
     locked = driver.one(_LOCK_WAITING_RUN, {"run_id": snippet.run_id})
     if locked is None or locked[1] != snippet.id:
         return
     run = RunRef(id=snippet.run_id, study_id=locked[0])
-    config = learning_config_of(session, run.study_id)
+    config = study[1] if study is not None and study[0] == run.study_id else learning_config_of(session, run.study_id)
     database = database_of(session)
     learner = LEARNERS.take(database, run.id, state=locked[2])
     if o_hat is not None:
