@@ -94,21 +94,21 @@ class Driver:
         try:
             row: tuple[Any, ...] | None = self.connection.execute(self._text(sql), params).fetchone()
         except Exception as exc:
-            self._raise(exc, sql, params)
+            self._raise(exc, sql=sql, params=params)
         return row
 
     def all(self, sql: Sql, params: Params) -> list[tuple[Any, ...]]:
         try:
             rows: list[tuple[Any, ...]] = self.connection.execute(self._text(sql), params).fetchall()
         except Exception as exc:
-            self._raise(exc, sql, params)
+            self._raise(exc, sql=sql, params=params)
         return rows
 
     def run(self, sql: Sql, params: Params) -> None:
         try:
             self.connection.execute(self._text(sql), params)
         except Exception as exc:
-            self._raise(exc, sql, params)
+            self._raise(exc, sql=sql, params=params)
 
     def many(self, sql: Sql, rows: Sequence[Params] | Sequence[tuple[Any, ...]]) -> None:
         """``sql`` once per row: dicts for a named statement, tuples for a positional one."""
@@ -116,7 +116,7 @@ class Driver:
             try:
                 self.connection.cursor().executemany(self._text(sql), rows)
             except Exception as exc:
-                self._raise(exc, sql, rows)
+                self._raise(exc, sql=sql, params=rows)
 
     def insert_id(self, sql: Sql, params: Params) -> int:
         """The id of the row that ``sql``, a one-row INSERT made with ``returning_id``, inserts:
@@ -126,7 +126,7 @@ class Driver:
             cursor = self.connection.execute(self._text(sql), params)
             found = cursor.fetchone()[0] if self.postgres else cursor.lastrowid
         except Exception as exc:
-            self._raise(exc, sql, params)
+            self._raise(exc, sql=sql, params=params)
         return int(found)
 
     def insert(self, insert: InsertRows, rows: Sequence[tuple[Any, ...]]) -> None:
@@ -138,9 +138,9 @@ class Driver:
             try:
                 self.connection.execute(self._text(sql), [value for row in part for value in row])
             except Exception as exc:
-                self._raise(exc, sql, part)
+                self._raise(exc, sql=sql, params=part)
 
-    def _raise(self, exc: Exception, sql: Sql, params: Any) -> NoReturn:
+    def _raise(self, exc: Exception, *, sql: Sql, params: Any) -> NoReturn:
         """The driver's errors as SQLAlchemy raises them (``IntegrityError``, ``OperationalError``
         ...), so that the app answers them as it does the ORM's: a lost race 409, a lock wait
         past its timeout 503 busy. Any other exception is raised as it is."""
