@@ -88,9 +88,18 @@ def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> En
         # A lock wait never hangs a request: past the timeout the statement fails (answered 503).
         postgres = parsed.get_backend_name() == "postgresql"
         connect_args = {"options": f"-c lock_timeout={int(lock_timeout_ms)}"} if postgres else {}
-        return create_engine(
+        engine = create_engine(
             url, pool_pre_ping=True, pool_size=10, max_overflow=20, connect_args=connect_args, **kwargs
         )
+        if postgres:
+
+            @event.listens_for(engine, "connect")
+            def _on_connect_postgres(dbapi_connection: Any, _record: Any) -> None:
+                # psycopg prepares a statement run five times and keeps 100: the loop's statements
+                # and every row count of the multi-row INSERTs (server.driver.InsertRows) are more
+                dbapi_connection.prepared_max = 512
+
+        return engine
     if parsed.database and parsed.database != ":memory:":
         Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
     # the statement cache holds every row count of the multi-row INSERTs (server.driver.InsertRows)

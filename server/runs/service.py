@@ -463,7 +463,7 @@ class Tally(Protocol):
 
 
 class SnippetTally(NamedTuple):
-    """A snippet's tally as the statement that counted its last guess returned it."""
+    """A snippet's tally once its last guess is counted (the tally read under its lock, and that guess)."""
 
     id: int
     kind: str
