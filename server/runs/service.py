@@ -18,6 +18,7 @@ from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from functools import lru_cache
+from itertools import groupby
 from typing import Any, NamedTuple, Protocol
 
 from sqlalchemy import and_, func, select
@@ -344,13 +345,8 @@ class StepRows:
         ))  # fmt: skip
 
     def insert(self, driver: Driver) -> None:
-        rows, start = self.feedback, 0
-        while start < len(rows):  # each stretch of rows of one width in one go, in seq order
-            width, end = len(rows[start]), start + 1
-            while end < len(rows) and len(rows[end]) == width:
-                end += 1
-            driver.insert(_INSERT_MODEL_FEEDBACK if width == _MODEL_FEEDBACK_WIDTH else _INSERT_FEEDBACK, rows[start:end])
-            start = end
+        for width, stretch in groupby(self.feedback, key=len):  # each stretch of one width, in seq order
+            driver.insert(_INSERT_MODEL_FEEDBACK if width == _MODEL_FEEDBACK_WIDTH else _INSERT_FEEDBACK, list(stretch))
         if self.episodes:
             driver.insert(_INSERT_EPISODE, [(*row[:-1], driver.time(row[-1])) for row in self.episodes])
 
