@@ -2,24 +2,64 @@
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.installed
 # `make run PORT=8101 HOST=0.0.0.0` serves elsewhere.
 PORT ?= 8000
 HOST ?= 127.0.0.1
 
-.PHONY: install run test lint reproduce bench clean
+# Everything is installed by uv, pinned by the lock files in requirements/ (`make lock` writes
+# them): run.txt what serving needs, test.txt that plus the test, lint and docs tools.
+UV_VERSION := 0.13.15
+UV := $(VENV)/.uv/bin/uv
+# uv does not read pip's configuration: this gives it the same indexes and certificates as pip
+UV_ENV := env $(shell $(PYTHON) scripts/uv_env.py)
+LOCK_RUN := requirements/run.txt
+LOCK_TEST := requirements/test.txt
+PROJECT := pyproject.toml setup.py legibility/engines/_kernel.c
 
-# Install, migrate ./data/legibility.sqlite, create the demo studies (once), serve on $(HOST):$(PORT).
-run: install
+.PHONY: install install-run run test lint lock upgrade-check docs reproduce bench clean
+
+# Install what serving needs, migrate ./data/legibility.sqlite, create the demo studies (once),
+# serve on $(HOST):$(PORT).
+run: install-run
 	$(VENV)/bin/legibility serve --demo --host $(HOST) --port $(PORT)
 
-$(STAMP): pyproject.toml setup.py legibility/engines/_kernel.c
+$(UV):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
-	touch $(STAMP)
+	$(PY) -m pip install --quiet --target $(VENV)/.uv uv==$(UV_VERSION)
 
-install: $(STAMP)
+# The project itself, editable, built with the locked setuptools (no unpinned build environment).
+define install_project
+	$(UV_ENV) $(UV) pip install --quiet --python $(PY) --no-deps --no-build-isolation -e .
+endef
+
+$(VENV)/.installed-run: $(LOCK_RUN) $(PROJECT) | $(UV)
+	$(UV_ENV) $(UV) pip install --quiet --python $(PY) -r $(LOCK_RUN)
+	$(install_project)
+	@echo "installed $(LOCK_RUN) and the project into $(VENV)"
+	touch $@
+
+# Exactly the lock: sync also removes what the lock does not name.
+$(VENV)/.installed-test: $(LOCK_TEST) $(PROJECT) | $(UV)
+	$(UV_ENV) $(UV) pip sync --quiet --python $(PY) $(LOCK_TEST)
+	$(install_project)
+	@echo "installed $(LOCK_TEST) and the project into $(VENV)"
+	touch $@ $(VENV)/.installed-run
+
+install-run: $(VENV)/.installed-run
+install: $(VENV)/.installed-test
+
+# Re-resolve the locks after a change to pyproject.toml, keeping every pin that still fits;
+# `make lock UPGRADE=1` takes the newest releases pyproject.toml allows instead.
+UV_COMPILE = $(UV_ENV) $(UV) pip compile --quiet --universal --fork-strategy fewest --python-version 3.11 \
+	--custom-compile-command 'make lock' $(if $(UPGRADE),--upgrade)
+lock: | $(UV)
+	$(UV_COMPILE) pyproject.toml requirements/build.in --extra postgres --extra test --extra docs -o $(LOCK_TEST)
+	$(UV_COMPILE) pyproject.toml requirements/build.in --extra postgres -c $(LOCK_TEST) -o $(LOCK_RUN)
+
+# The newest releases pyproject.toml allows, in a scratch environment: lint and the tests there,
+# naming every package that moved and what broke. The locks and .venv are left alone.
+upgrade-check: | $(UV)
+	UV="$(UV_ENV) $(UV)" scripts/upgrade_check.sh
 
 # ruff, and the import contracts in pyproject.toml ([tool.importlinter]: one-way layers).
 lint: install

@@ -206,13 +206,10 @@ def goal_utilities(env: Environment, path: Sequence[Cell], model: str, *, sigma:
     row, col = path[-1]
     here = env.index((row, col))
     d = env.goal_distances.astype(float)
-    utilities: np.ndarray
     if model == ObserverName.Q_OBS_P:
-        utilities = d[env.start_index] - d[here] + np.log(env.prior_weights)
-        return utilities
+        return np.asarray(d[env.start_index] - d[here] + np.log(env.prior_weights), dtype=float)
     if model == ObserverName.Q_OBS_D:
-        utilities = -sigma * d[here]
-        return utilities
+        return np.asarray(-sigma * d[here], dtype=float)
     if model == ObserverName.Q_OBS_L:
         p = goal_probability_table(env)[path_indices(env, [(r, c) for r, c in path])]  # [K+1, G]
         return np.array([legibility_of_probabilities(p[:, g]) for g in range(env.n_goals)])

@@ -81,7 +81,7 @@ class Population:
         nearest = nearest_goal_table(env)
         if self.kind == "nearest":
             return nearest
-        return self.nearest_share * nearest + (1 - self.nearest_share) * design
+        return np.asarray(self.nearest_share * nearest + (1 - self.nearest_share) * design, dtype=float)
 
 
 def nearest_goal_table(env: Environment) -> np.ndarray:
