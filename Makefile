@@ -25,22 +25,25 @@ run: install-run
 
 $(UV):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --target $(VENV)/.uv uv==$(UV_VERSION)
+	$(PY) -m pip install -qq --target $(VENV)/.uv uv==$(UV_VERSION)
 
 # The project itself, editable, built with the locked setuptools (no unpinned build environment).
 define install_project
-	$(UV_ENV) $(UV) pip install --quiet --python $(PY) --no-deps --no-build-isolation -e .
+	@echo "uv pip install -e . (the project, its compiled step loop built with the locked setuptools)"
+	@$(UV_ENV) $(UV) pip install --quiet --python $(PY) --no-deps --no-build-isolation -e .
 endef
 
 $(VENV)/.installed-run: $(LOCK_RUN) $(PROJECT) | $(UV)
-	$(UV_ENV) $(UV) pip install --quiet --python $(PY) -r $(LOCK_RUN)
+	@echo "uv pip install -r $(LOCK_RUN)"
+	@$(UV_ENV) $(UV) pip install --quiet --python $(PY) -r $(LOCK_RUN)
 	$(install_project)
 	@echo "installed $(LOCK_RUN) and the project into $(VENV)"
 	touch $@
 
 # Exactly the lock: sync also removes what the lock does not name.
 $(VENV)/.installed-test: $(LOCK_TEST) $(PROJECT) | $(UV)
-	$(UV_ENV) $(UV) pip sync --quiet --python $(PY) $(LOCK_TEST)
+	@echo "uv pip sync $(LOCK_TEST)"
+	@$(UV_ENV) $(UV) pip sync --quiet --python $(PY) $(LOCK_TEST)
 	$(install_project)
 	@echo "installed $(LOCK_TEST) and the project into $(VENV)"
 	touch $@ $(VENV)/.installed-run
