@@ -34,7 +34,7 @@ from analysis.models import (
 from analysis.outcomes import learning_outcomes
 from legibility.colours import condition_colour, condition_colours
 from legibility.observers import ObserverName
-from server.db import Database, MissingDatabase, require_database
+from server.db import Database, MissingDatabase, hide_password, require_database, shown_url
 from server.models import Study
 
 __all__ = [
@@ -83,7 +83,9 @@ def study_slugs(url: str) -> list[str]:
         with db.read() as session:
             return list(session.scalars(select(Study.slug).order_by(Study.id)))
     except (OperationalError, ProgrammingError) as exc:  # e.g. no studies table
-        raise MissingDatabase(f"{url} is not a study database ({exc.orig})") from None
+        raise MissingDatabase(
+            f"{shown_url(url)} is not a study database ({hide_password(str(exc.orig), url)})"
+        ) from None
     finally:
         db.dispose()
 

@@ -16,7 +16,7 @@ from typing import Any
 
 from server import DEFAULT_DATABASE_URL
 from server.errors import CliError
-from server.settings import Settings
+from server.settings import Settings, trusted_proxies
 
 
 def _database_url(args: argparse.Namespace) -> str:
@@ -25,11 +25,13 @@ def _database_url(args: argparse.Namespace) -> str:
     return str(args.db or Settings().database_url)
 
 
-def _admin_token(url: str) -> str:
-    """The configured admin token, or one generated once and kept beside the SQLite file."""
+def _admin_token(url: str) -> tuple[str, str]:
+    """The configured admin token, or one generated once and kept beside the SQLite file;
+    and what to print about it: the token itself only when it was just generated (a log
+    keeps what a start prints), otherwise where it is read from."""
     token = Settings().admin_token
     if token:
-        return token
+        return token, "from $LEGIBILITY_ADMIN_TOKEN"
     from sqlalchemy.engine import make_url
 
     parsed = make_url(url)
@@ -39,13 +41,16 @@ def _admin_token(url: str) -> str:
         else Path("data")
     )
     path = folder / "admin_token"
-    if path.exists():
-        return path.read_text().strip()
     folder.mkdir(parents=True, exist_ok=True)
     token = secrets.token_urlsafe(24)
-    path.write_text(token + "\n")
-    path.chmod(0o600)
-    return token
+    try:
+        # readable by its owner alone from the first byte on (no window before a chmod)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        return path.read_text().strip(), f"in {path}"
+    with os.fdopen(fd, "w") as file:
+        file.write(token + "\n")
+    return token, f"{token}  (generated; kept in {path})"
 
 
 def _check_port_free(host: str, port: int) -> None:
@@ -70,18 +75,37 @@ def _check_port_free(host: str, port: int) -> None:
             ) from None
 
 
-def _serve_settings(args: argparse.Namespace, *, url: str) -> Settings:
-    """The environment's settings with the flags of `serve` in them; a public URL the
-    operator set (LEGIBILITY_PUBLIC_URL) wins over the address served on."""
-    base = Settings()
+def _serve_settings(args: argparse.Namespace, *, url: str) -> tuple[Settings, str]:
+    """The environment's settings with the flags of `serve` in them (a public URL the
+    operator set, LEGIBILITY_PUBLIC_URL, wins over the address served on), and what to
+    print about the admin token."""
+    from pydantic import ValidationError
+
+    try:
+        base = Settings()
+        if args.trusted_proxies is not None:
+            base = base.model_copy(update={"trusted_proxies": ",".join(trusted_proxies(args.trusted_proxies))})
+    except (ValidationError, ValueError) as exc:
+        raise CliError(f"--trusted-proxies or $LEGIBILITY_TRUSTED_PROXIES: {_first_error(exc)}") from None
     public = base.public_url if "public_url" in base.model_fields_set else f"http://{args.host}:{args.port}"
-    return base.model_copy(update={"database_url": url, "admin_token": _admin_token(url), "public_url": public})
+    token, shown = _admin_token(url)
+    return base.model_copy(update={"database_url": url, "admin_token": token, "public_url": public}), shown
+
+
+def _first_error(exc: Exception) -> str:
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError):
+        return str(exc.errors()[0]["msg"]).removeprefix("Value error, ")
+    return str(exc)
 
 
 def cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
+    from uvicorn.config import LOG_LEVELS
 
-    from server.db import Database
+    from server.db import Database, hide_password, shown_url
+    from server.logs import log_config
     from server.migrate import upgrade
 
     _check_port_free(args.host, args.port)
@@ -89,10 +113,9 @@ def cmd_serve(args: argparse.Namespace) -> None:
     try:
         upgrade(url)
     except Exception as exc:  # a wrong URL or an unreachable server: say so in one line
-        raise CliError(
-            f"--db: cannot migrate {url}: {exc.__class__.__name__}: {exc}".splitlines()[0]
-        ) from None
-    settings = _serve_settings(args, url=url)
+        message = f"{exc.__class__.__name__}: {hide_password(str(exc), url)}".splitlines()[0]
+        raise CliError(f"--db: cannot migrate {shown_url(url)}: {message}") from None
+    settings, token = _serve_settings(args, url=url)
     public = settings.public_url
     # The app reads its Settings from the environment (in each uvicorn worker process too).
     os.environ.update(settings.to_environment())
@@ -105,17 +128,23 @@ def cmd_serve(args: argparse.Namespace) -> None:
         print("Demo studies:", flush=True)
         for slug in slugs:
             print(f"  participant link: {public}/s/{slug}?PROLIFIC_PID=demo-participant", flush=True)
-    print(f"Database:    {url}", flush=True)
-    print(f"Admin token: {settings.admin_token}", flush=True)
+    print(f"Database:    {shown_url(url)}", flush=True)
+    print(f"Admin token: {token}", flush=True)
     print(f"Dashboard:   {public}/admin    API docs: {public}/docs", flush=True)
+    proxies = settings.trusted_proxies
     uvicorn.run(
-        "server.app:create_app",
+        "server.app:create_served_app",
         factory=True,
         host=args.host,
         port=args.port,
         workers=args.workers,
         log_level=args.log_level,
-        access_log=False,
+        log_config=log_config(LOG_LEVELS[args.log_level], args.log_format),
+        access_log=False,  # uvicorn's would log query strings; the app's RequestLog logs each request
+        # X-Forwarded-For/-Proto from the configured proxies alone; uvicorn's own default would
+        # believe any process on 127.0.0.1, and with no proxy configured nobody is believed.
+        proxy_headers=bool(proxies),
+        forwarded_allow_ips=proxies,
         # Participants think for seconds between requests: keep their connections open.
         timeout_keep_alive=75,
     )
@@ -145,7 +174,7 @@ def cmd_bots(args: argparse.Namespace) -> None:
 def cmd_export(args: argparse.Namespace) -> None:
     from sqlalchemy.exc import OperationalError, ProgrammingError
 
-    from server.db import Database, MissingDatabase, require_database
+    from server.db import Database, MissingDatabase, hide_password, require_database, shown_url
     from server.errors import ApiError
     from server.export.codebook import codebook_table
     from server.export.service import export_tables, payments_table, to_csv
@@ -166,7 +195,9 @@ def cmd_export(args: argparse.Namespace) -> None:
     except ApiError as exc:
         raise CliError(f"--study: {exc.message}") from None
     except (OperationalError, ProgrammingError) as exc:
-        raise CliError(f"--db: {url} is not a study database ({exc.orig})") from None
+        raise CliError(
+            f"--db: {shown_url(url)} is not a study database ({hide_password(str(exc.orig), url)})"
+        ) from None
     finally:
         db.dispose()
     out = Path(args.out)
@@ -195,7 +226,9 @@ def cmd_analyze(args: argparse.Namespace) -> None:
         raise CliError(f"--db: {exc}") from None
     missing = [s for s in args.study or [] if s not in known]
     if missing:
-        raise CliError(f"--study: no study {missing[0]!r} in {url}")
+        from server.db import shown_url
+
+        raise CliError(f"--study: no study {missing[0]!r} in {shown_url(url)}")
     analyze(url, args.out, args.study or None, include_excluded=args.include_excluded)
     print(json.dumps({"report": str(Path(args.out) / "report.md"), "studies": args.study or known}, indent=2))
 
@@ -209,7 +242,16 @@ def register_server_commands(sub: Any) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes")
     p.add_argument("--demo", action="store_true", help="create the demo studies if missing")
-    p.add_argument("--log-level", default="warning")
+    p.add_argument(
+        "--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug", "trace"],
+        help="info and below: also one line per request",
+    )  # fmt: skip
+    p.add_argument("--log-format", default="text", choices=["text", "json"], help="json: one JSON object a line")
+    p.add_argument(
+        "--trusted-proxies", metavar="IPS",
+        help="comma-separated IPs/CIDRs of the reverse proxies whose X-Forwarded-For/-Proto are believed "
+        "(default: $LEGIBILITY_TRUSTED_PROXIES, else none)",
+    )  # fmt: skip
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("bots", help="simulated participants against a running server, over HTTP")

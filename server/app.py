@@ -27,6 +27,7 @@ from server.db import Database
 from server.edge import body_limit, declared_fits, security_headers, too_large_message
 from server.errors import ApiError
 from server.limits import BUSY_RETRY_SECONDS
+from server.logs import RequestLog
 from server.participants import router as participant
 from server.participants.loop import REFUSAL, ParticipantLoop
 from server.runs.worker import BackgroundWorker
@@ -286,6 +287,11 @@ def create_app(settings: Settings | None = None, *, participant_loop: bool = Tru
     if participant_loop:
         app.serve_participant_loop()
     return app
+
+
+def create_served_app() -> ASGIApp:
+    """What `legibility serve` runs in each uvicorn worker: the app, each request logged."""
+    return RequestLog(create_app())
 
 
 def install_pages(app: FastAPI) -> None:

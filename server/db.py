@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import select
 import threading
 from collections.abc import Callable, Iterator
@@ -464,6 +465,23 @@ def _settle(units: list[_Unit], outcomes: list[Any]) -> None:
             unit.outcome.set_result(outcome)
 
 
+def shown_url(url: str) -> str:
+    """``url`` as it may be printed, logged or put in an error: its password as ``***``."""
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except ArgumentError:  # not a URL SQLAlchemy reads; still hide what looks like user:password@
+        return re.sub(r"(://[^:/@]*:)[^@]*@", r"\1***@", url)
+
+
+def hide_password(text: str, url: str) -> str:
+    """``text`` (e.g. a driver's error message) with the password of ``url`` in it as ``***``."""
+    try:
+        password = make_url(url).password
+    except ArgumentError:
+        return text.replace(url, shown_url(url))
+    return text.replace(str(password), "***") if password else text
+
+
 class MissingDatabase(ValueError):
     """The URL names no database: a SQLite file that does not exist (nothing is created)."""
 
@@ -475,8 +493,8 @@ def require_database(url: str) -> None:
         parsed = make_url(url)
     except ArgumentError:
         raise MissingDatabase(
-            f"{url!r} is not a database URL (e.g. sqlite:///data/legibility.sqlite)"
+            f"{shown_url(url)!r} is not a database URL (e.g. sqlite:///data/legibility.sqlite)"
         ) from None
     sqlite_file = parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:")
     if sqlite_file and not Path(str(parsed.database)).is_file():
-        raise MissingDatabase(f"no database at {parsed.database} (from {url})")
+        raise MissingDatabase(f"no database at {parsed.database} (from {shown_url(url)})")

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import ipaddress
 from functools import lru_cache
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from server import DEFAULT_DATABASE_URL
@@ -13,7 +14,7 @@ from server import DEFAULT_DATABASE_URL
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="LEGIBILITY_", extra="ignore")
 
-    database_url: str = DEFAULT_DATABASE_URL
+    database_url: str = Field(default=DEFAULT_DATABASE_URL, repr=False)  # it may carry a password
     """Any SQLAlchemy URL; SQLite (the default) or PostgreSQL (postgresql+psycopg://...)."""
     admin_token: str = Field(default="", repr=False)
     """Bearer token of the experimenter; admin routes refuse every request while it is empty."""
@@ -25,13 +26,35 @@ class Settings(BaseSettings):
     """Base URL printed in participant links."""
     lock_timeout_ms: int = 15_000
     """PostgreSQL: a request waiting longer for a lock gives up with 503 busy (never hangs)."""
+    trusted_proxies: str = ""
+    """Comma-separated IPs or CIDRs of the reverse proxies whose X-Forwarded-For and
+    X-Forwarded-Proto are believed (e.g. ``127.0.0.1`` for a Caddy on the same machine).
+    Empty: nobody's, and the client's address is the connection's."""
 
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _ips_or_networks(cls, value: str) -> str:
+        return ",".join(trusted_proxies(value))
 
     def to_environment(self) -> dict[str, str]:
         """These settings as the ``LEGIBILITY_`` variables that read back into them: how
         ``legibility serve`` hands its flags to the app uvicorn builds in each worker process."""
         prefix = self.model_config.get("env_prefix", "")
         return {f"{prefix}{name}".upper(): str(value) for name, value in self.model_dump().items()}
+
+
+def trusted_proxies(value: str) -> list[str]:
+    """The IPs and networks of a comma-separated list, each written as Python's ``ipaddress``
+    writes it: uvicorn would take a malformed one (``10.0.0.1/8``) for a host name, silently."""
+    items = []
+    for item in (part.strip() for part in value.split(",")):
+        if not item:
+            continue
+        try:
+            items.append(str(ipaddress.ip_network(item, strict=False) if "/" in item else ipaddress.ip_address(item)))
+        except ValueError:
+            raise ValueError(f"{item!r} is not an IP address or a CIDR network") from None
+    return items
 
 
 @lru_cache

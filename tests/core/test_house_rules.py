@@ -19,6 +19,7 @@ LONG: dict[str, int] = {}
 #: Positional parameters past two that a protocol or a convention fixes.
 POSITIONAL_BY_PROTOCOL = {
     "server/app.py::__call__",  # ASGI: (scope, receive, send)
+    "server/logs.py::__call__",  # ASGI: (scope, receive, send)
     "server/app.py::_too_large",  # an ASGI answer: (limit, scope, send)
     "server/errors.py::__init__",  # ApiError(status, error, message), as an HTTP status line reads
     "cli/bots.py::_call",  # (client, method, path), as httpx's request
