@@ -67,12 +67,12 @@ lint: install
 	$(VENV)/bin/lint-imports --no-cache
 	$(PY) -m mypy
 
-# Installs what it can (the Python packages; Debian's chromium when run as root), runs
+# Installs what it can (the Python packages; Debian's chromium and caddy when run as root), runs
 # everything, and ends with a plain list of what it skipped and the command that runs it.
 test: install lint
-	@command -v chromium >/dev/null 2>&1 || [ "$$(id -u)" != 0 ] || ! command -v apt-get >/dev/null 2>&1 || \
-		{ echo "installing chromium from Debian for the browser tests..."; apt-get update -qq && \
-		  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
+	@{ command -v chromium && command -v caddy; } >/dev/null 2>&1 || [ "$$(id -u)" != 0 ] || ! command -v apt-get >/dev/null 2>&1 || \
+		{ echo "installing chromium and caddy from Debian for the browser and deployment tests..."; apt-get update -qq && \
+		  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium caddy >/dev/null; }
 	$(PY) -m pytest -n 2 --dist loadfile
 
 # The paper protocol: 5 environments x 4 algorithms x 100 sessions x 120 episodes, with the
