@@ -292,3 +292,27 @@ def test_postgres_with_a_password_never_prints_it(tmp_path):
     assert app is not None
     assert f"Database:    {url.render_as_string(hide_password=True)}" in app.output()
     assert password not in app.output() and ADMIN_TOKEN not in app.output()
+
+
+def test_the_shipped_caddyfile_proxies_the_served_port_with_automatic_https(tmp_path):
+    adapted = subprocess.run(
+        [_caddy(), "adapt", "--config", str(ROOT / "deploy" / "Caddyfile"), "--adapter", "caddyfile"],
+        capture_output=True, text=True, timeout=60, env={**os.environ, "HOME": str(tmp_path), "XDG_DATA_HOME": str(tmp_path), "XDG_CONFIG_HOME": str(tmp_path)},
+    )  # fmt: skip
+    assert adapted.returncode == 0 and "warn" not in adapted.stderr, adapted.stderr
+    (server,) = json.loads(adapted.stdout)["apps"]["http"]["servers"].values()
+    assert server["listen"] == [":443"]  # a domain: Caddy's automatic HTTPS, no `tls internal`
+    assert '"dial": "127.0.0.1:8000"' in json.dumps(server)
+    unit = (ROOT / "deploy" / "legibility.service").read_text()
+    assert "--host 127.0.0.1 --port 8000" in unit and "ExecStart=/opt/legibility/.venv/bin/legibility serve" in unit
+
+
+def test_the_environment_example_names_every_setting_once():
+    from server.settings import Settings
+
+    example = (ROOT / "deploy" / "legibility.env.example").read_text().splitlines()
+    names = [line.split("=", 1)[0] for line in example if line and not line.startswith("#")]
+    assert sorted(names) == sorted(f"LEGIBILITY_{field.upper()}" for field in Settings.model_fields)
+    for index, line in enumerate(example):  # each with its comment just above
+        if line and not line.startswith("#"):
+            assert example[index - 1].startswith("#"), line
