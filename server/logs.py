@@ -14,6 +14,7 @@ import logging
 import time
 from typing import Any
 
+import orjson
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 #: The request log's logger; INFO lines, so ``--log-level warning`` (the default) turns it off.
@@ -81,7 +82,7 @@ class JsonFormatter(logging.Formatter):
             line.update(record.args)
         if record.exc_info:
             line["exception"] = self.formatException(record.exc_info)
-        return json.dumps(line, default=str)
+        return orjson.dumps(line, default=str).decode()  # ~2 us a line less than json.dumps (benchmarks/request_log.py)
 
 
 def log_config(level: int, log_format: str) -> dict[str, Any]:
