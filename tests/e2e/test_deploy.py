@@ -183,7 +183,7 @@ def test_a_participant_over_https_through_caddy_and_what_the_log_says(tmp_path, 
         participant = httpx.HTTPTransport(verify=tls, local_address=PARTICIPANT_IP)
         with httpx.Client(base_url=base, transport=participant, timeout=30) as client:
             token, answered = _participant_visit(client, "deploy")
-            # a client's own X-Forwarded-For: Caddy does not pass it on as the client's address
+            # a client's own X-Forwarded-For: Caddy 2.6 replaces it by the connection's address
             spoofed = client.get("/api/v1/health?via=caddy", headers={"X-Forwarded-For": SPOOFED_IP})
             assert spoofed.status_code == 200
             # the app sees https behind the proxy: its redirect keeps the scheme and the host
