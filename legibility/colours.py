@@ -2,7 +2,9 @@
 
 Okabe-Ito colours (readable with the common colour-vision deficiencies). A
 condition is coloured by its observer, so "Q-OBS-P" is the same blue in the
-paper figures, the analysis report and the experimenter dashboard. Names not
+paper figures, the analysis report and the experimenter dashboard. The observers
+that are compared with each other (Q-OBS-P, Q-OBS-D, Q-OBS-L, people) take hues
+far apart: blue, orange, bluish green, vermillion (never two blues). Names not
 listed here take the remaining colours in a fixed order.
 """
 
@@ -16,7 +18,7 @@ from legibility.planning import Strategy
 #: The observer (or condition) name -> its colour, everywhere.
 CONDITION_COLOURS: dict[str, str] = {
     ObserverName.Q_L: "#000000",
-    ObserverName.Q_OBS_D: "#56B4E9",
+    ObserverName.Q_OBS_D: "#E69F00",
     ObserverName.Q_OBS_P: "#0072B2",
     ObserverName.Q_OBS_L: "#009E73",
     ObserverName.HUMAN: "#D55E00",
@@ -24,7 +26,7 @@ CONDITION_COLOURS: dict[str, str] = {
 }
 
 #: Colours for names not in CONDITION_COLOURS, in order of first use.
-OTHER_COLOURS: tuple[str, ...] = ("#E69F00", "#F0E442", "#999999", "#882255", "#44AA99", "#117733")
+OTHER_COLOURS: tuple[str, ...] = ("#56B4E9", "#F0E442", "#999999", "#882255", "#44AA99", "#117733")
 
 
 def condition_colour(name: str, *, others: list[str] | None = None) -> str:
