@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Protocol
 
 import matplotlib
 
@@ -40,6 +41,15 @@ SIGNIFICANCE_NOTE = (
     "* p < 0.05, ** p < 0.01, *** p < 0.001, n.s. not significant: two-sided Mann-Whitney U "
     "against {baseline}, Holm-adjusted within each panel. n = successful sessions / sessions."
 )
+
+
+class Progress(Protocol):
+    """What figure writing reports to, a tqdm bar (``set_postfix_str`` names the figure
+    being drawn, ``update`` counts it done)."""
+
+    def set_postfix_str(self, s: str = "", refresh: bool = True) -> None: ...
+
+    def update(self, n: float = 1) -> bool | None: ...
 
 
 def significance_mark(p: float) -> str:
@@ -194,14 +204,24 @@ def legibility_bar_figure(summary: pd.DataFrame, *, baseline: str = ObserverName
 
 
 def write_paper_figures(
-    directory: str | Path, envs: Sequence[Environment], sessions: pd.DataFrame, summary: pd.DataFrame
+    directory: str | Path,
+    envs: Sequence[Environment],
+    sessions: pd.DataFrame,
+    summary: pd.DataFrame,
+    *,
+    progress: Progress | None = None,
 ) -> list[Path]:
-    """Write every figure as PNG and SVG into ``directory``; returns the written paths."""
+    """Write every figure as PNG and SVG into ``directory``; returns the written paths.
+    Each figure (one per environment, then the bars) is reported to ``progress``."""
     out = Path(directory)
-    written = _write_per_environment(out, envs, sessions, trajectory_figure, "trajectories")
+    written = _write_per_environment(out, envs, sessions, trajectory_figure, "trajectories", progress=progress)
+    if progress is not None:
+        progress.set_postfix_str("legibility")
     fig = legibility_bar_figure(summary)
     written += save_figure(fig, out / "legibility")
     plt.close(fig)
+    if progress is not None:
+        progress.update()
     return written
 
 
@@ -278,10 +298,10 @@ def frontier_figure(env: Environment, sessions: pd.DataFrame) -> Figure:
 
 
 def write_frontier_figures(
-    directory: str | Path, envs: Sequence[Environment], sessions: pd.DataFrame
+    directory: str | Path, envs: Sequence[Environment], sessions: pd.DataFrame, *, progress: Progress | None = None
 ) -> list[Path]:
     """``frontier_<env>`` (PNG and SVG) for every environment; returns the written paths."""
-    return _write_per_environment(Path(directory), envs, sessions, frontier_figure, "frontier")
+    return _write_per_environment(Path(directory), envs, sessions, frontier_figure, "frontier", progress=progress)
 
 
 def _write_per_environment(
@@ -290,12 +310,18 @@ def _write_per_environment(
     sessions: pd.DataFrame,
     figure: Callable[[Environment, pd.DataFrame], Figure],
     prefix: str,
+    *,
+    progress: Progress | None = None,
 ) -> list[Path]:
     """``<prefix>_<env>`` (PNG and SVG) drawn by ``figure`` from each environment's sessions."""
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     for env in envs:
+        if progress is not None:
+            progress.set_postfix_str(f"{prefix}_{env.name}")
         fig = figure(env, sessions[sessions["env"] == env.name])
         written += save_figure(fig, out / f"{prefix}_{env.name}")
         plt.close(fig)
+        if progress is not None:
+            progress.update()
     return written

@@ -182,7 +182,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.sessions < 1 or args.episodes < 1:
         raise CliError("--sessions and --episodes must be at least 1")
     configs, envs, swept = _experiment_configs(args)
-    sessions = _run_sessions(configs, engine=args.engine, show_progress=not args.json and sys.stderr.isatty())
+    show_progress = not args.json and sys.stderr.isatty()  # bars on a terminal only
+    sessions = _run_sessions(configs, engine=args.engine, show_progress=show_progress)
     # One summary (and one family of Mann-Whitney tests) per parameter setting.
     for name in swept:
         sessions[name] = [getattr(c, name) for c in configs for _ in range(c.sessions)]
@@ -195,7 +196,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.out:
         _write_results(Path(args.out), summary=summary, sessions=sessions)
     if args.figures:
-        _write_figures(Path(args.figures), envs, sessions=sessions, summary=summary, swept=swept)
+        _write_figures(Path(args.figures), envs, sessions=sessions, summary=summary, swept=swept,
+                       show_progress=show_progress)  # fmt: skip
     if args.json:
         print_json(
             {
@@ -219,10 +221,11 @@ def _run_sessions(configs: list[Any], *, engine: Engine, show_progress: bool) ->
         total = sum(c.sessions for c in configs)
         bar = tqdm(desc=f"{total} sessions", unit=" steps", unit_scale=True, file=sys.stderr)
     try:
-        sessions = run_experiments(configs, progress=bar.update if bar else None, engine=engine)
+        # `is not None`: a tqdm without a total refuses bool()
+        sessions = run_experiments(configs, progress=bar.update if bar is not None else None, engine=engine)
     except ValueError as exc:  # --engine compiled where the extension is not built
         raise CliError(str(exc)) from None
-    if bar:
+    if bar is not None:
         bar.close()
     return sessions
 
@@ -330,12 +333,18 @@ def cmd_plan(args: argparse.Namespace) -> None:
 
 
 def _write_figures(
-    out: Path, envs: list[Environment], *, sessions: Any, summary: Any, swept: list[str]
+    out: Path, envs: list[Environment], *, sessions: Any, summary: Any, swept: list[str], show_progress: bool = False
 ) -> None:
     """The paper's figures (per parameter setting, in its own directory when there are several)
-    and the frontier figure of every environment (one panel per shaping form)."""
+    and the frontier figure of every environment (one panel per shaping form); a bar over
+    the figures on stderr when ``show_progress``."""
+    from tqdm import tqdm
+
     from analysis.figures import write_frontier_figures, write_paper_figures
 
+    settings = sessions.groupby(swept, sort=False).ngroups if swept else 1
+    total = settings * (len(envs) + 1) + len(envs)  # per setting: trajectories per env and the bars
+    bar = tqdm(total=total, desc="figures", unit=" figure", file=sys.stderr, disable=not show_progress)
     if swept:
         for values, frame in sessions.groupby(swept, sort=False):
             values = values if isinstance(values, tuple) else (values,)
@@ -343,10 +352,12 @@ def _write_figures(
             part = summary
             for name, value in setting.items():
                 part = part[part[name] == value]
-            write_paper_figures(out / "_".join(f"{k}-{v}" for k, v in setting.items()), envs, frame, part)
+            write_paper_figures(out / "_".join(f"{k}-{v}" for k, v in setting.items()), envs, frame, part,
+                                progress=bar)  # fmt: skip
     else:
-        write_paper_figures(out, envs, sessions, summary)
-    write_frontier_figures(out, envs, sessions)
+        write_paper_figures(out, envs, sessions, summary, progress=bar)
+    write_frontier_figures(out, envs, sessions, progress=bar)
+    bar.close()
 
 
 # ---------------------------------------------------------------- parser
