@@ -4,7 +4,8 @@ Okabe-Ito colours (readable with the common colour-vision deficiencies). A
 condition is coloured by its observer, so "Q-OBS-P" is the same blue in the
 paper figures, the analysis report and the experimenter dashboard. The observers
 that are compared with each other (Q-OBS-P, Q-OBS-D, Q-OBS-L, people) take hues
-far apart: blue, orange, bluish green, vermillion (never two blues). Names not
+far apart: blue, reddish purple, bluish green, vermillion (never two blues), and
+Q-L is black, so the four simulated observers are four hues too. Names not
 listed here take the remaining colours in a fixed order.
 """
 
@@ -18,11 +19,11 @@ from legibility.planning import Strategy
 #: The observer (or condition) name -> its colour, everywhere.
 CONDITION_COLOURS: dict[str, str] = {
     ObserverName.Q_L: "#000000",
-    ObserverName.Q_OBS_D: "#E69F00",
+    ObserverName.Q_OBS_D: "#CC79A7",
     ObserverName.Q_OBS_P: "#0072B2",
     ObserverName.Q_OBS_L: "#009E73",
     ObserverName.HUMAN: "#D55E00",
-    Strategy.LEARNED: "#CC79A7",
+    Strategy.LEARNED: "#E69F00",
 }
 
 #: Colours for names not in CONDITION_COLOURS, in order of first use.
