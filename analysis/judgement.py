@@ -15,12 +15,18 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from analysis.data import StudyData
-from analysis.models import judged
+from analysis.data import MODELS, StudyData
+from analysis.models import judged, predicted
 from legibility.inference import goal_probabilities, legibility
 
-#: Columns of :func:`human_curves`.
-CURVE_COLUMNS = ("label", "trajectory_length", "prefix_length", "n", "human_p_target", "model_p_target")
+#: Columns of :func:`human_curves`: people's share naming g* with its Wilson interval, and
+#: each model observer's own P(g*) (softmax of its utilities, rationality 1, no lapse).
+CURVE_COLUMNS = (
+    "label", "trajectory_length", "prefix_length", "n", "human_p_target", "human_low", "human_high",
+    *(f"p_target_{model}" for model in MODELS),
+)  # fmt: skip
+#: The level of the interval on people's share in :func:`human_curves`.
+CURVE_LEVEL = 0.95
 #: Columns of :func:`trajectory_legibility`.
 LEGIBILITY_COLUMNS = (
     "label",
@@ -36,16 +42,17 @@ STOP_COLUMNS = ("label", "trajectory_length", "n", "mean_stop_fraction", "accura
 
 
 def human_curves(data: StudyData) -> pd.DataFrame:
-    """Per trajectory and prefix length: the human and the model P(g*)."""
+    """Per trajectory and prefix length: the share of people naming g* with its Wilson
+    interval at CURVE_LEVEL (guesses taken as independent), and every model's P(g*)."""
     guesses = judged(data.guesses)
     guesses = guesses[(guesses["kind"] == "judgement") & (guesses["mode"] == "prefix")]
     rows = []
     for (label, length), part in guesses.groupby(["label", "prefix_length"]):
-        path = [(row, col) for row, col in data.paths[label]]
-        model = goal_probabilities(data.env, path[: int(length) + 1])[-1, data.env.target]
-        rows.append(
-            (label, len(path) - 1, int(length), len(part), float(part["correct"].mean()), float(model))
-        )
+        k, n = int(part["correct"].sum()), len(part)
+        ci = stats.binomtest(k, n).proportion_ci(confidence_level=CURVE_LEVEL, method="wilson")
+        target = part["target_goal"].to_numpy(dtype=int)
+        models = [float(predicted(part, m)[np.arange(n), target].mean()) for m in MODELS]
+        rows.append((label, len(data.paths[label]) - 1, int(length), n, k / n, ci.low, ci.high, *models))
     return pd.DataFrame(rows, columns=list(CURVE_COLUMNS))
 
 

@@ -26,7 +26,6 @@ from scipy import optimize, stats
 
 from analysis.data import MODELS
 from legibility.inference import softmax
-from legibility.observers import ObserverName
 
 #: Columns of :func:`compare_models`.
 COMPARISON_COLUMNS = (
@@ -466,20 +465,22 @@ def _rank_by_aic(frame: pd.DataFrame, *, models: list[str], tied: dict[str, list
 
 def calibration(
     guesses: pd.DataFrame,
-    models: Sequence[str] = (ObserverName.Q_OBS_P, ObserverName.Q_OBS_D),
+    models: Sequence[str] = MODELS,
     bins: int = 10,
     *,
     level: float = 0.95,
     include_excluded: bool = False,
 ) -> pd.DataFrame:
-    """The model's P(g*) (the observer itself) against the share of people choosing g*,
-    with the bin's count and a Clopper-Pearson interval of that share at ``level``
-    (guesses taken as independent)."""
+    """The model's P(g*) (the observer itself: softmax of its utilities, rationality 1,
+    no lapse) against the share of people choosing g*, with the bin's count and a
+    Clopper-Pearson interval of that share at ``level`` (guesses taken as independent).
+    Every model observer by default (Q-OBS-P, Q-OBS-D, Q-OBS-L)."""
     data = judged(guesses, include_excluded=include_excluded)
     edges = np.linspace(0, 1, bins + 1)
     rows = []
+    target = data["target_goal"].to_numpy(dtype=int)
     for model in models:
-        p = data[f"p_target_{model}"].to_numpy(dtype=float)
+        p = predicted(data, model)[np.arange(len(data)), target] if len(data) else np.zeros(0)
         correct = data["correct"].to_numpy(dtype=float)
         index = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
         for b in range(bins):
