@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -13,12 +14,17 @@ if "ipykernel" not in sys.modules:
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.text import Text
+from matplotlib.transforms import Bbox
 from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
+from tqdm import tqdm
 
 from analysis.data import StudyData, load_study
-from analysis.figures import legibility_bar_figure, save_figure
+from analysis.figures import Progress, legibility_bar_figure, save_figure
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
     BOOTSTRAP,
@@ -38,8 +44,8 @@ from server.db import Database, MissingDatabase, require_database
 from server.models import Study
 
 __all__ = [
-    "MissingDatabase", "analyze", "analyze_study", "calibration_figure", "curves_figure", "learning_curves",
-    "learning_curves_figure", "markdown_table", "residual_figure", "study_slugs",
+    "MissingDatabase", "Progress", "analyze", "analyze_study", "calibration_figure", "curves_figure",
+    "learning_curves", "learning_curves_figure", "markdown_table", "model_summary", "residual_figure", "study_slugs",
 ]  # fmt: skip
 
 MODEL_NOTE = (
@@ -57,23 +63,54 @@ MODEL_NOTE = (
     "`gof_p_bootstrap` is a parametric bootstrap p-value ({boot} data sets drawn from the fitted model "
     "at the same prefixes, not refitted: slightly conservative) that does not need large counts. Both "
     "assume guesses independent given the prefix (a participant's own consistency is not modelled). "
-    "A small p says the model does not describe these people, whatever its rank. Accuracy counts 1/k when k goals tie for the model's most probable."
+    "A small p says the model does not describe these people, whatever its rank. Accuracy counts 1/k when k goals tie for the model's most probable. "
+    "The table shows the main columns at 3 significant digits; the CSV beside it has every column named here."
 )
 
 
-def markdown_table(frame: pd.DataFrame) -> str:
-    """A Markdown table; numbers with 6 significant digits (what the tests read back)."""
+#: The columns of a study's models table in report.md; ``<slug>-models.csv`` beside it has all of them.
+MODEL_SUMMARY_COLUMNS = (
+    "model", "n", "rank", "rationality (95 % CI)", "lapse", "delta_aic", "accuracy", "gof_p_bootstrap",
+)  # fmt: skip
+#: The columns of the learning outcomes table in report.md (``<slug>-outcomes.csv`` has all of them).
+OUTCOME_SUMMARY_COLUMNS = ("condition", "runs", "successes", "mean_legibility", "sem", "p_holm", "rank_biserial")
+#: Significant digits of the numbers in report.md (the CSV files beside it keep full precision).
+DIGITS = 3
+#: A marker per observer beside its colour (legibility.colours), in the figures that compare them.
+MARKERS: dict[str, str] = {
+    ObserverName.Q_OBS_P: "s", ObserverName.Q_OBS_D: "^", ObserverName.Q_OBS_L: "D", ObserverName.HUMAN: "o",
+}  # fmt: skip
+#: Where a count label may go around its point (offset points, tried in order): the first
+#: that overlaps no other label or point and stays inside the axes is taken, else none.
+LABEL_OFFSETS = ((5, -11), (5, 4), (-5, 4), (-5, -11), (8, -4), (-8, -4), (0, 7), (0, -15))
+#: Marker area (points^2) of the residual-plot point that stands for the most guesses.
+LARGEST_AREA = 220.0
 
-    def fmt(value: Any) -> str:
-        if isinstance(value, float | np.floating):
-            if value == np.inf:
-                return "unbounded above"
-            return "–" if not np.isfinite(value) else f"{value:.6g}"
-        return str(value)
 
+def _number(value: Any, digits: int = DIGITS) -> str:
+    if isinstance(value, float | np.floating):
+        if value == np.inf:
+            return "unbounded above"
+        return "–" if not np.isfinite(value) else f"{value:.{digits}g}"
+    return str(value)
+
+
+def markdown_table(frame: pd.DataFrame, *, digits: int = DIGITS) -> str:
+    """A Markdown table; floats with ``digits`` significant digits."""
     lines = ["| " + " | ".join(map(str, frame.columns)) + " |", "|" + "---|" * len(frame.columns)]
-    lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in frame.itertuples(index=False)]
+    lines += ["| " + " | ".join(_number(v, digits) for v in row) + " |" for row in frame.itertuples(index=False)]
     return "\n".join(lines)
+
+
+def model_summary(models: pd.DataFrame) -> pd.DataFrame:
+    """The models table of report.md (:func:`analysis.models.compare_models`, MODEL_SUMMARY_COLUMNS):
+    the rationality and its profile interval in one cell."""
+    interval = [
+        f"{_number(r)} [{_number(low)}, {_number(high)}]"
+        for r, low, high in zip(models["rationality"], models["rationality_low"], models["rationality_high"],
+                                strict=True)
+    ]  # fmt: skip
+    return models.assign(**{"rationality (95 % CI)": interval})[list(MODEL_SUMMARY_COLUMNS)]
 
 
 def study_slugs(url: str) -> list[str]:
@@ -88,32 +125,56 @@ def study_slugs(url: str) -> list[str]:
         db.dispose()
 
 
-def _figure(lines: list[str], figure: Figure, *, out: Path, name: str, caption: str) -> None:
+def _table(lines: list[str], frame: pd.DataFrame, *, out: Path, name: str, shown: pd.DataFrame | None = None) -> None:
+    """``frame`` written whole as ``name``.csv, and ``shown`` (default: all of it) in the report at DIGITS."""
+    frame.to_csv(out / f"{name}.csv", index=False)
+    what = "every column" if shown is not None and len(shown.columns) < len(frame.columns) else "the table"
+    lines += [markdown_table(frame if shown is None else shown), "",
+              f"({what} at full precision: [{name}.csv]({name}.csv))", ""]  # fmt: skip
+
+
+def _figure(
+    lines: list[str], draw: Callable[[], Figure], *, out: Path, name: str, caption: str, steps: Progress
+) -> None:
+    steps.set_postfix_str(name)
+    figure = draw()
     save_figure(figure, out / f"{name}.png")
     plt.close(figure)
+    steps.update()
     lines += [f"![{caption}]({name}.png)", "", f"(vector: [{name}.svg]({name}.svg))", ""]
 
 
-def _model_section(data: StudyData, out: Path, *, include_excluded: bool) -> tuple[list[str], dict[str, Any]]:
+def _model_section(
+    data: StudyData, out: Path, *, include_excluded: bool, steps: Progress
+) -> tuple[list[str], dict[str, Any]]:
+    steps.set_postfix_str("fitting the models")
     guesses = judged(data.guesses, include_excluded=include_excluded)
     models = compare_models(data.guesses, include_excluded=include_excluded)
     lines = ["### Human guesses against the model observers", "",
-             MODEL_NOTE.format(cap=MAX_RATIONALITY, tol=FLAT_TOLERANCE, pool=MIN_GROUP, boot=BOOTSTRAP), "",
-             markdown_table(models), ""]  # fmt: skip
+             MODEL_NOTE.format(cap=MAX_RATIONALITY, tol=FLAT_TOLERANCE, pool=MIN_GROUP, boot=BOOTSTRAP), ""]  # fmt: skip
+    _table(lines, models, out=out, name=f"{data.slug}-models", shown=model_summary(models))
+    lines += [f"- **{row.model}**: {row.note}" for row in models.itertuples(index=False) if row.note]
+    lines.append("")
     res = residuals(guesses, models)
-    _figure(lines, residual_figure(res, models), out=out, name=f"{data.slug}-residuals", caption="per-prefix residuals")
+    _figure(lines, lambda: residual_figure(res, models), out=out, name=f"{data.slug}-residuals",
+            caption="per-prefix residuals", steps=steps)  # fmt: skip
     cal = calibration(data.guesses, include_excluded=include_excluded)
-    lines += ["### Calibration", "", "Per bin of the model's P(g*): the share of people naming g* with its "
-              "95 % Clopper-Pearson interval (guesses taken as independent) and the bin's count n.", ""]  # fmt: skip
-    _figure(lines, calibration_figure(cal), out=out, name=f"{data.slug}-calibration", caption="calibration")
-    lines += [markdown_table(cal), ""]
+    lines += ["### Calibration", "", "Per bin of each model observer's own P(g*) (softmax of its utilities, "
+              "rationality 1, no lapse: Q-OBS-L's then stays near 1/G): the share of people naming g* with its "
+              "95 % Clopper-Pearson interval (guesses taken as independent) and the bin's count n (a count "
+              "that would overlap another is left out of the figure; all are in the table).", ""]  # fmt: skip
+    _figure(lines, lambda: calibration_figure(cal), out=out, name=f"{data.slug}-calibration", caption="calibration",
+            steps=steps)  # fmt: skip
+    _table(lines, cal, out=out, name=f"{data.slug}-calibration")
     return lines, {"models": models, "residuals": res, "calibration": cal}
 
 
 def analyze_study(
-    data: StudyData, out: Path, *, include_excluded: bool = False
+    data: StudyData, out: Path, *, include_excluded: bool = False, progress: Progress | None = None
 ) -> tuple[list[str], dict[str, Any]]:
-    """The report section of one study and the numbers behind it."""
+    """The report section of one study and the numbers behind it; each figure drawn is
+    reported to ``progress``."""
+    steps: Progress = progress if progress is not None else tqdm(disable=True)
     lines = [f"## {data.slug} ({data.kind})", ""]
     numbers: dict[str, Any] = {}
     guesses = judged(data.guesses, include_excluded=include_excluded)
@@ -126,21 +187,21 @@ def analyze_study(
                  f"attention checks are {treatment}.")  # fmt: skip
     lines.append("")
     if len(guesses):
-        section, found = _model_section(data, out, include_excluded=include_excluded)
+        section, found = _model_section(data, out, include_excluded=include_excluded, steps=steps)
         lines += section
         numbers |= found
     if data.kind == "judgement" and len(guesses):
-        section, found = _judgement_section(data, out)
+        section, found = _judgement_section(data, out, steps=steps)
         lines += section
         numbers |= found
     if data.kind in ("learning", "simulation") and len(data.trajectories):
-        section, found = _learning_section(data, out)
+        section, found = _learning_section(data, out, steps=steps)
         lines += section
         numbers |= found
     return lines, numbers
 
 
-def _judgement_section(data: StudyData, out: Path) -> tuple[list[str], dict[str, Any]]:
+def _judgement_section(data: StudyData, out: Path, *, steps: Progress) -> tuple[list[str], dict[str, Any]]:
     """Each trajectory's legibility as people read it, against the model's, and the stops."""
     lines: list[str] = []
     numbers: dict[str, Any] = {}
@@ -149,117 +210,183 @@ def _judgement_section(data: StudyData, out: Path) -> tuple[list[str], dict[str,
     if len(legib):
         rho = spearman(legib["human_legibility"].to_numpy(), legib["model_legibility"].to_numpy())
         numbers["spearman"] = rho
-        lines += ["### Human legibility of each trajectory", "", markdown_table(legib), "",
-                  f"Spearman rho (human vs model lambda) = {rho.rho:.6g}, p = {rho.p_value:.6g}, "
-                  f"bootstrap 95 % CI [{rho.ci[0]:.6g}, {rho.ci[1]:.6g}], n = {rho.n}", ""]  # fmt: skip
-        _figure(lines, curves_figure(human_curves(data)), out=out, name=f"{data.slug}-human-vs-model",
-                caption="human vs model")  # fmt: skip
+        lines += ["### Human legibility of each trajectory", ""]
+        _table(lines, legib, out=out, name=f"{data.slug}-trajectory-legibility")
+        lines += [f"Spearman rho (human vs model lambda) = {_number(rho.rho)}, p = {_number(rho.p_value)}, "
+                  f"bootstrap 95 % CI [{_number(rho.ci[0])}, {_number(rho.ci[1])}], n = {rho.n}", "",
+                  "Per trajectory: the share of people naming g* at each prefix asked, with its 95 % Wilson "
+                  "interval, and each model observer's own P(g*) (rationality 1, no lapse).", ""]  # fmt: skip
+        curves = human_curves(data)
+        _figure(lines, lambda: curves_figure(curves), out=out, name=f"{data.slug}-human-vs-model",
+                caption="human vs model", steps=steps)  # fmt: skip
     stops = stop_summary(data)
     if len(stops):
         numbers["stop"] = stops
-        lines += ["### Stop when you know", "", markdown_table(stops), ""]
+        lines += ["### Stop when you know", ""]
+        _table(lines, stops, out=out, name=f"{data.slug}-stop")
     return lines, numbers
 
 
-def _learning_section(data: StudyData, out: Path) -> tuple[list[str], dict[str, Any]]:
+def _learning_section(data: StudyData, out: Path, *, steps: Progress) -> tuple[list[str], dict[str, Any]]:
     """The conditions' final trajectories against the baseline, and their learning curves."""
     outcomes = learning_outcomes(data.trajectories, env=data.env)
     lines = ["### Learning outcomes", "", "Final greedy trajectories; legibility over the runs that reach "
              f"the target; two-sided Mann-Whitney U against {outcomes['baseline'].iloc[0]}, Holm-adjusted "
-             "(the figure's marks are from `p_holm`).", "", markdown_table(outcomes), ""]  # fmt: skip
+             "(the figure's marks are from `p_holm`).", ""]  # fmt: skip
+    _table(lines, outcomes, out=out, name=f"{data.slug}-outcomes", shown=outcomes[list(OUTCOME_SUMMARY_COLUMNS)])
     bars = outcomes.rename(
         columns={"condition": "algorithm", "p_value": "p_value_vs_q_l", "p_holm": "p_holm_vs_q_l",
                  "runs": "sessions"}
     ).assign(env=data.slug)  # fmt: skip
     baseline = str(outcomes["baseline"].iloc[0])
-    _figure(lines, legibility_bar_figure(bars, baseline=baseline), out=out, name=f"{data.slug}-legibility",
-            caption="legibility")  # fmt: skip
+    _figure(lines, lambda: legibility_bar_figure(bars, baseline=baseline), out=out, name=f"{data.slug}-legibility",
+            caption="legibility", steps=steps)  # fmt: skip
     if len(data.episodes):
-        _figure(lines, learning_curves_figure(data), out=out, name=f"{data.slug}-learning-curves",
-                caption="learning curves")  # fmt: skip
+        _figure(lines, lambda: learning_curves_figure(data), out=out, name=f"{data.slug}-learning-curves",
+                caption="learning curves", steps=steps)  # fmt: skip
     return lines, {"outcomes": outcomes}
 
 
 def analyze(
-    url: str, out: str | Path, slugs: list[str] | None = None, *, include_excluded: bool = False
+    url: str,
+    out: str | Path,
+    slugs: list[str] | None = None,
+    *,
+    include_excluded: bool = False,
+    progress: bool = False,
 ) -> dict[str, dict[str, Any]]:
-    """Write ``report.md`` and the figures for the given studies (default: all) into ``out``."""
+    """Write ``report.md``, its tables as CSV and the figures for the given studies (default:
+    all) into ``out``; ``progress``: bars on stderr over the studies and each study's figures."""
     known = study_slugs(url)  # refuses a missing database before anything is written
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     lines = ["# Legibility study report", ""]
     numbers = {}
-    for slug in slugs or known:
-        section, numbers[slug] = analyze_study(
-            load_study(url, slug), folder, include_excluded=include_excluded
-        )
+    studies = tqdm(slugs or known, desc="studies", unit=" study", file=sys.stderr, disable=not progress)
+    for slug in studies:
+        with tqdm(desc=slug, unit=" figure", file=sys.stderr, disable=not progress, leave=False) as figures:
+            figures.set_postfix_str("loading")
+            section, numbers[slug] = analyze_study(
+                load_study(url, slug), folder, include_excluded=include_excluded, progress=figures
+            )
         lines += section
+    studies.close()
     (folder / "report.md").write_text("\n".join(lines) + "\n")
     return numbers
 
 
-def _model_colour(model: str) -> str:
-    return condition_colour(model)
+def _place_counts(ax: Axes, labels: list[tuple[float, float, str, str]]) -> list[Text]:
+    """Count labels (x, y, text, colour) beside their points, each at the first of LABEL_OFFSETS
+    where it overlaps no placed label and no point and lies inside the axes; a label with
+    no such place is left out. Draws the figure once to know where things are."""
+    fig = ax.figure
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    inside = ax.get_window_extent(renderer)
+    half = 3.5 * fig.dpi / 72  # a marker's half width in pixels
+    taken = [Bbox.from_extents(px - half, py - half, px + half, py + half)
+             for px, py in ax.transData.transform([(x, y) for x, y, _, _ in labels])]  # fmt: skip
+    placed: list[Text] = []
+    for x, y, label, colour in labels:
+        for dx, dy in LABEL_OFFSETS:
+            ha = "left" if dx > 0 else "right" if dx < 0 else "center"
+            text = ax.annotate(label, (x, y), textcoords="offset points", xytext=(dx, dy), fontsize=6.5,
+                               color=colour, ha=ha)  # fmt: skip
+            box = text.get_window_extent(renderer)
+            fits = inside.x0 <= box.x0 and box.x1 <= inside.x1 and inside.y0 <= box.y0 and box.y1 <= inside.y1
+            if fits and not any(box.overlaps(other) for other in taken):
+                taken.append(box)
+                placed.append(text)
+                break
+            text.remove()
+    return placed
 
 
 def residual_figure(res: pd.DataFrame, models: pd.DataFrame) -> Figure:
     """Per model: each prefix's (or pool's) Pearson residual of the target count against
-    the fitted P(g*); within +-2 is what a fitting model shows about 95 % of the time."""
+    the fitted P(g*); within +-2 is what a fitting model shows about 95 % of the time. A
+    point's area is proportional to its number of guesses (the key gives the scale; circles
+    everywhere, as other markers of the same size have other areas)."""
     names = list(models["model"])
-    fig, axes = plt.subplots(1, len(names), figsize=(3.4 * len(names), 3.2), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(1, len(names), figsize=(3.4 * len(names), 3.6), squeeze=False, sharey=True,
+                             layout="constrained")  # fmt: skip
+    most = float(res["n"].max()) if len(res) else 1.0
     for ax, row in zip(axes[0], models.itertuples(index=False), strict=True):
         part = res[res["model"] == row.model]
         ax.axhspan(-2, 2, color="#eeeeee", zorder=0)
         ax.axhline(0, color="#888888", linewidth=0.8)
-        ax.scatter(part["predicted_share"], part["residual"], s=8 + 2 * np.sqrt(part["n"]),
-                   color=_model_colour(row.model), alpha=0.8, edgecolor="none")  # fmt: skip
-        ax.set_xlim(0, 1)
+        ax.scatter(part["predicted_share"], part["residual"], s=LARGEST_AREA * part["n"].to_numpy(dtype=float) / most,
+                   color=condition_colour(row.model), alpha=0.6,
+                   edgecolor="white", linewidth=0.4, label=row.model)  # fmt: skip
+        ax.set_xlim(-0.02, 1.02)
         ax.set_xlabel("fitted P(g*) of the prefix", fontsize=8)
         title = f"{row.model}: G² = {row.deviance:.1f}, df = {row.gof_df},\n"
         title += f"p = {row.gof_p:.2g} (χ²), {row.gof_p_bootstrap:.2g} (bootstrap)"
         ax.set_title(title, fontsize=8)
     axes[0, 0].set_ylabel("Pearson residual of the g* count")
-    fig.text(0.5, 0.0, "One point per prefix (or pool of sparse prefixes), area by its number of guesses; "
-             "grey band: ±2.", ha="center", va="bottom", fontsize=7)  # fmt: skip
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    keys = [Line2D([], [], marker="o", linestyle="", color="#777777", alpha=0.6, label=f"{n:g} guesses",
+                   markersize=float(np.sqrt(LARGEST_AREA * n / most))) for n in _size_keys(res["n"])]  # fmt: skip
+    fig.legend(handles=keys, loc="outside lower center", ncol=max(len(keys), 1), fontsize=7, frameon=False,
+               title="One point per prefix (or pool of sparse prefixes), area by its number of guesses; "
+               "grey band: ±2", title_fontsize=7)  # fmt: skip
     return fig
 
 
+def _size_keys(n: pd.Series) -> list[float]:
+    """The guesses the residual plot's size key shows: the fewest, the most, and a round
+    number between them."""
+    if not len(n):
+        return []
+    low, high = float(n.min()), float(n.max())
+    middle = float(f"{(low + high) / 2:.1g}")
+    return sorted({low, high} | ({middle} if low < middle < high else set()))
+
+
 def calibration_figure(cal: pd.DataFrame) -> Figure:
-    fig, ax = plt.subplots(figsize=(4.6, 4.4))
+    """Per model: its P(g*) bins against the share of people naming g* with the bin's
+    interval, and the bin's count beside the point where it fits."""
+    fig, ax = plt.subplots(figsize=(4.8, 5.2), layout="constrained")
     ax.plot([0, 1], [0, 1], color="#999999", linestyle="--", linewidth=1, label="perfect calibration")
+    labels = []
     for model, part in cal.groupby("model", sort=False):
-        colour = _model_colour(str(model))
+        colour = condition_colour(str(model))
         y = part["human_share"].to_numpy()
         err = np.vstack([y - part["human_low"].to_numpy(), part["human_high"].to_numpy() - y])
-        ax.errorbar(part["mean_model_p"], y, yerr=err, marker="o", markersize=4, capsize=2, color=colour,
-                    label=f"{model} (95 % CI)")  # fmt: skip
-        for x, yy, n in zip(part["mean_model_p"], y, part["n"], strict=True):
-            ax.annotate(f"{n}", (x, yy), textcoords="offset points", xytext=(4, -9), fontsize=6, color=colour)
+        ax.errorbar(part["mean_model_p"], y, yerr=err, marker=MARKERS.get(str(model), "o"), markersize=4,
+                    capsize=2, color=colour, linewidth=1.2, label=f"{model} (95 % CI)")  # fmt: skip
+        labels += [(float(x), float(yy), str(n), colour) for x, yy, n in zip(part["mean_model_p"], y, part["n"], strict=True)]
     ax.set_xlabel("model P(g* | prefix), bin mean")
     ax.set_ylabel("share of people choosing g*")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1)
-    ax.legend(fontsize=7, loc="upper left", title="numbers: guesses per bin", title_fontsize=7)
-    fig.tight_layout()
+    ax.set_xlim(-0.02, 1.02)
+    ax.set_ylim(-0.03, 1.03)
+    fig.legend(loc="outside lower center", ncol=2, fontsize=7, frameon=False,
+               title="numbers beside the points: guesses per bin", title_fontsize=7)  # fmt: skip
+    _place_counts(ax, labels)
     return fig
 
 
 def curves_figure(curves: pd.DataFrame) -> Figure:
-    """Per trajectory: the share of people naming g* and the Q-OBS-P model's P(g*) at
-    each prefix length asked."""
+    """Per trajectory: the share of people naming g* at each prefix length asked, with
+    its interval (``human_low``, ``human_high``), and each model's P(g*) (the
+    ``p_target_<model>`` columns of :func:`analysis.judgement.human_curves`)."""
+    models = [c.removeprefix("p_target_") for c in curves.columns if c.startswith("p_target_")]
     labels = list(dict.fromkeys(curves["label"]))
     cols = min(4, len(labels))
     rows = int(np.ceil(len(labels) / cols))
-    height = 2.4 * rows + 0.7
-    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, height), squeeze=False)
+    key_rows = 1 if cols >= 3 else int(np.ceil((len(models) + 1) / 2))
+    height = 2.4 * rows + 0.5 + 0.2 * key_rows
+    fig, axes = plt.subplots(rows, cols, figsize=(max(3.0 * cols, 6.0), height), squeeze=False)
+    human = condition_colour(ObserverName.HUMAN)
     for ax, label in zip(axes.flat, labels, strict=False):
         part = curves[curves["label"] == label].sort_values("prefix_length")
-        ax.plot(part["prefix_length"], part["human_p_target"], marker="o", color=condition_colour(ObserverName.HUMAN),
-                label="people (share naming g*)")  # fmt: skip
-        ax.plot(part["prefix_length"], part["model_p_target"], marker="s", color=condition_colour("Q-OBS-P"),
-                label="Q-OBS-P model P(g*)")  # fmt: skip
-        ax.set_ylim(0, 1)
+        x, y = part["prefix_length"].to_numpy(), part["human_p_target"].to_numpy()
+        err = np.vstack([y - part["human_low"].to_numpy(), part["human_high"].to_numpy() - y])
+        ax.errorbar(x, y, yerr=err, marker=MARKERS[ObserverName.HUMAN], markersize=4, capsize=2, color=human,
+                    linewidth=1.4, label="people: share naming g* (95 % Wilson CI)", zorder=3)  # fmt: skip
+        for model in models:
+            ax.plot(x, part[f"p_target_{model}"], marker=MARKERS.get(model, "s"), markersize=3.5, linestyle="--",
+                    linewidth=1.1, color=condition_colour(model), label=f"{model}: P(g*)")  # fmt: skip
+        ax.set_ylim(-0.03, 1.03)
         ax.set_title(str(label)[:40], fontsize=8)
         ax.set_xlabel("prefix steps", fontsize=8)
         ax.tick_params(labelsize=7)
@@ -267,11 +394,12 @@ def curves_figure(curves: pd.DataFrame) -> Figure:
         ax.set_ylabel("P(g* | prefix)", fontsize=8)
     for ax in list(axes.flat)[len(labels) :]:
         ax.axis("off")
-    handles, names = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, names, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    handles, names = axes[0, 0].get_legend_handles_labels()  # people's errorbar comes last: put it first
+    handles, names = handles[-1:] + handles[:-1], names[-1:] + names[:-1]
+    fig.legend(handles, names, loc="lower center", ncol=len(names) if cols >= 3 else 2, fontsize=8, frameon=False)
     # fixed margins: tight or constrained layout costs seconds per panel on large studies
-    fig.subplots_adjust(left=0.08, right=0.98, top=1 - 0.35 / height, bottom=0.75 / height, hspace=0.55,
-                        wspace=0.3)  # fmt: skip
+    fig.subplots_adjust(left=0.08 * 4 / max(cols, 2), right=0.98, top=1 - 0.35 / height,
+                        bottom=(0.6 + 0.2 * key_rows) / height, hspace=0.55, wspace=0.3)  # fmt: skip
     return fig
 
 

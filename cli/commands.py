@@ -196,7 +196,8 @@ def cmd_analyze(args: argparse.Namespace) -> None:
     missing = [s for s in args.study or [] if s not in known]
     if missing:
         raise CliError(f"--study: no study {missing[0]!r} in {url}")
-    analyze(url, args.out, args.study or None, include_excluded=args.include_excluded)
+    # progress bars only on a terminal: stdout is the JSON below, and a piped stderr stays clean
+    analyze(url, args.out, args.study or None, include_excluded=args.include_excluded, progress=sys.stderr.isatty())
     print(json.dumps({"report": str(Path(args.out) / "report.md"), "studies": args.study or known}, indent=2))
 
 

@@ -11,14 +11,16 @@ import time
 
 import nbformat
 import numpy as np
+import pandas as pd
 import pytest
 from nbclient import NotebookClient
 from scipy import stats
 
 from analysis.data import GUESS_COLUMNS, TRAJECTORY_COLUMNS, load_study
 from analysis.judgement import spearman, trajectory_legibility
-from analysis.models import compare_models
-from analysis.outcomes import learning_outcomes
+from analysis.models import COMPARISON_COLUMNS, compare_models
+from analysis.outcomes import OUTCOME_COLUMNS, learning_outcomes
+from tests.analysis.terminal import run_on_terminal
 from tests.analysis_data import make_database
 from tests.factories import ROOT
 
@@ -194,6 +196,7 @@ def test_report_numbers_equal_the_functions(p_database, tmp_path):
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""  # stderr piped: no progress bar
     assert json.loads(proc.stdout)["studies"] == ["judge", "learn"]
     report = (out / "report.md").read_text()
     for figure in (
@@ -207,9 +210,15 @@ def test_report_numbers_equal_the_functions(p_database, tmp_path):
         assert b"<svg" in (out / figure.replace(".png", ".svg")).read_bytes()[:2000]
         assert f"({figure})" in report
     models = compare_models(load_study(p_database, "judge").guesses)
+    # report.md: a compact table at 3 significant digits; the CSV beside it: every column, every digit
     table = _table(report.split("## judge")[1], "### Human guesses against the model observers")
-    for row, (_, expected) in zip(table, models.iterrows(), strict=True):
-        assert row["model"] == expected["model"]
+    assert len(table[0]) <= 8 and "(judge-models.csv)" in report
+    full = pd.read_csv(out / "judge-models.csv", keep_default_na=False, na_values=[""])
+    assert list(full.columns) == list(COMPARISON_COLUMNS)
+    for row, csv_row, (_, expected) in zip(table, full.itertuples(index=False), models.iterrows(), strict=True):
+        assert row["model"] == csv_row.model == expected["model"]
+        assert float(row["gof_p_bootstrap"]) == pytest.approx(expected["gof_p_bootstrap"], rel=5e-3)
+        assert row["rationality (95 % CI)"].startswith(f"{expected['rationality']:.3g} [")
         for column in (
             "rationality",
             "rationality_low",
@@ -221,17 +230,31 @@ def test_report_numbers_equal_the_functions(p_database, tmp_path):
             "gof_p",
             "gof_p_bootstrap",
         ):
-            value = np.inf if row[column] == "unbounded above" else float(row[column])
-            assert value == pytest.approx(expected[column], rel=1e-5)
+            assert getattr(csv_row, column) == pytest.approx(expected[column], rel=1e-12)
     outcomes = learning_outcomes(load_study(p_database, "learn").trajectories)
     table = _table(report.split("## learn")[1], "### Learning outcomes")
-    for row, (_, expected) in zip(table, outcomes.iterrows(), strict=True):
+    assert len(table[0]) <= 8
+    full = pd.read_csv(out / "learn-outcomes.csv")
+    assert list(full.columns) == list(OUTCOME_COLUMNS)
+    for row, csv_row, (_, expected) in zip(table, full.itertuples(index=False), outcomes.iterrows(), strict=True):
         assert row["condition"] == expected["condition"] and int(row["successes"]) == expected["successes"]
         if np.isfinite(expected["mean_legibility"]):
-            assert float(row["mean_legibility"]) == pytest.approx(expected["mean_legibility"], rel=1e-5)
+            assert float(row["mean_legibility"]) == pytest.approx(expected["mean_legibility"], rel=5e-3)
+            assert csv_row.mean_legibility == pytest.approx(expected["mean_legibility"], rel=1e-12)
     unknown = subprocess.run([sys.executable, "-m", "cli.main", "analyze", "--db", p_database, "--out", str(out),
                               "--study", "nope"], cwd=ROOT, capture_output=True, text=True)  # fmt: skip
     assert unknown.returncode == 2 and "nope" in unknown.stderr
+
+
+def test_analyze_on_a_terminal_shows_bars_over_the_studies_and_figures(p_database, tmp_path):
+    code, stdout, terminal = run_on_terminal(
+        [sys.executable, "-m", "cli.main", "analyze", "--db", p_database, "--out", str(tmp_path), "--study", "judge"],
+        cwd=ROOT,
+    )  # fmt: skip
+    assert code == 0, terminal
+    assert "studies: 100%" in terminal and "1/1" in terminal
+    assert "judge-calibration" in terminal  # the figure bar names the figure it draws
+    assert "%|" not in stdout and json.loads(stdout)["studies"] == ["judge"]
 
 
 @pytest.mark.parametrize("name", ["paper_reproduction", "human_vs_model"])
