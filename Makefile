@@ -16,7 +16,7 @@ LOCK_RUN := requirements/run.txt
 LOCK_TEST := requirements/test.txt
 PROJECT := pyproject.toml setup.py legibility/engines/_kernel.c
 
-.PHONY: install install-run run test lint lock upgrade-check docs reproduce bench clean
+.PHONY: install install-run run test lint lock upgrade-check docs docs-serve reproduce bench clean
 
 # Install what serving needs, migrate ./data/legibility.sqlite, create the demo studies (once),
 # serve on $(HOST):$(PORT).
@@ -75,6 +75,15 @@ test: install lint
 		  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 	$(PY) -m pytest -n 2 --dist loadfile
 
+# The documentation site (mkdocs.yml, docs/): built strictly (a broken link or a page missing from the
+# nav fails), offline (no web fonts or external scripts), into site/; docs-serve reloads as you edit.
+DOCS_PORT ?= 8001
+docs: install
+	$(VENV)/bin/mkdocs build --strict --site-dir site
+
+docs-serve: install
+	$(VENV)/bin/mkdocs serve --dev-addr 127.0.0.1:$(DOCS_PORT)
+
 # The paper protocol: 5 environments x 4 algorithms x 100 sessions x 120 episodes, with the
 # paper's shaped reward and the cost form side by side (Mann-Whitney against Q-L within each form).
 reproduce: install
@@ -92,4 +101,4 @@ bench: install
 	$(PY) benchmarks/analysis.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache site
