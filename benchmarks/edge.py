@@ -1,16 +1,18 @@
-"""The participant loop's HTTP edge: what answering its two routes costs around the unit of work.
+"""The participant routes' HTTP edge: what answering them costs around the unit of work.
 
     python benchmarks/edge.py [--pairs 3000] [--rounds 3]
 
 One GET /api/v1/participant/task and one POST /api/v1/participant/responses (a "pair"),
 driven through the ASGI app directly (no sockets, no uvicorn), with ``Database.run``
 replaced by the answer it gave once for real: what is measured is everything but the unit
-of work. Three apps, interleaved round by round, in microseconds of process CPU per pair:
+of work. Two apps, interleaved round by round, in microseconds of process CPU per pair:
 
-* ``loop``: the app as served, the participant loop answered in front of FastAPI;
-* ``fastapi``: ``create_app(participant_loop=False)``, the same routes through FastAPI
-  (routing, parameter solving, its middlewares, the Edge middleware, response objects);
+* ``fastapi``: the app as served (routing, parameter solving, its middlewares, the Edge
+  middleware, response objects);
 * ``harness``: an ASGI app that sends a fixed answer at once (what driving costs).
+
+(Until session 8 a hand-written ASGI loop answered the two routes in front of FastAPI, at
+~8 µs a pair against FastAPI's ~140 µs; benchmarks/README.md, "Session 8", says why it went.)
 """
 
 from __future__ import annotations
@@ -67,8 +69,7 @@ def apps(folder: str) -> tuple[dict[str, Any], dict[str, str], bytes]:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import throughput
 
-    built = {name: create_app(Settings(database_url=url, admin_token="edge-benchmark", background_worker=False),
-                              participant_loop=name == "loop") for name in ("loop", "fastapi")}  # fmt: skip
+    built = {"fastapi": create_app(Settings(database_url=url, admin_token="edge-benchmark", background_worker=False))}
     from fastapi.testclient import TestClient
 
     with TestClient(built["fastapi"]) as client:  # the study and a participant, through the API
@@ -105,8 +106,8 @@ async def measure(pairs: int, rounds: int) -> None:
                 results[name].append((time.process_time() - start) / pairs * 1e6)
     for name, times in results.items():
         print(f"{name:8s} {min(times):6.1f} us per pair (best of {rounds}; all: {', '.join(f'{t:.1f}' for t in times)})")
-    loop, fastapi, bare = (min(results[n]) for n in ("loop", "fastapi", "harness"))
-    print(f"edge per pair, the harness taken off: loop {loop - bare:.1f} us, FastAPI {fastapi - bare:.1f} us")
+    fastapi, bare = (min(results[n]) for n in ("fastapi", "harness"))
+    print(f"edge per pair, the harness taken off: FastAPI {fastapi - bare:.1f} us")
 
 
 def main() -> None:

@@ -17,8 +17,6 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import IntegrityError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.middleware.errors import ServerErrorMiddleware
-from starlette.middleware.exceptions import ExceptionMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from swagger_ui_bundle import swagger_ui_path
 
@@ -28,7 +26,6 @@ from server.edge import body_limit, declared_fits, security_headers, too_large_m
 from server.errors import ApiError
 from server.limits import BUSY_RETRY_SECONDS
 from server.participants import router as participant
-from server.participants.loop import REFUSAL, ParticipantLoop
 from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
 from server.studies import router as admin
@@ -210,60 +207,10 @@ def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextMan
     return lifespan
 
 
-class StudyApp(FastAPI):
-    """The FastAPI app, with the participant loop's two routes answered in front of it
-    (``server.participants.loop``) once ``serve_participant_loop`` is called."""
-
-    participant_loop: ParticipantLoop | None = None
-
-    def serve_participant_loop(self) -> None:
-        self.participant_loop = ParticipantLoop(
-            self, fallback=super().__call__, refusals=lambda: refusal_stack(self)
-        )
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        loop = self.participant_loop
-        if loop is not None and scope["type"] == "http":
-            route = loop.route(scope)
-            if route is not None:
-                await route(scope, receive=receive, send=send)
-                return
-        await super().__call__(scope, receive, send)
-
-    def build_middleware_stack(self) -> ASGIApp:
-        kinds: list[object] = [m.cls for m in self.user_middleware]
-        if self.participant_loop is not None and kinds != [Edge]:
-            # the loop answers with the Edge middleware's headers and limits, and nothing else
-            raise RuntimeError(f"the participant loop answers as the Edge middleware alone does, not {kinds}")
-        return super().build_middleware_stack()
-
-
-class _RaiseRefusal:
-    """The innermost app of ``refusal_stack``: raises what the unit of work raised."""
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        raise scope[REFUSAL]
-
-
-def refusal_stack(app: FastAPI) -> ASGIApp:
-    """What the app's own stack does with an exception its route raises, for the participant
-    loop: the exception handlers (ExceptionMiddleware: ``install_error_handlers``) inside the
-    app's middlewares (``Edge``: the security headers) inside ServerErrorMiddleware (a 500,
-    and the exception raised on for the server's log), split as ``FastAPI.build_middleware_stack``
-    splits them. Without FastAPI's telemetry and body-limit layers, which add nothing here."""
-    handlers = {key: value for key, value in app.exception_handlers.items() if key not in (500, Exception)}
-    errors = [value for key, value in app.exception_handlers.items() if key in (500, Exception)]
-    stack: ASGIApp = ExceptionMiddleware(_RaiseRefusal(), handlers=handlers, debug=app.debug)
-    for middleware in reversed(app.user_middleware):
-        stack = middleware.cls(stack, *middleware.args, **middleware.kwargs)
-    return ServerErrorMiddleware(stack, handler=errors[-1] if errors else None, debug=app.debug)
-
-
-def create_app(settings: Settings | None = None, *, participant_loop: bool = True) -> FastAPI:
-    """The study server. ``participant_loop=False`` leaves the participant loop's two routes
-    to FastAPI too (the same answers, at ~70 µs more a request: the parity tests compare)."""
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The study server."""
     settings = settings or get_settings()
-    app = StudyApp(
+    app = FastAPI(
         title="Legibility study server",
         description="Participants' goal guesses train learners live; simulated observers substitute for them.",
         version="0.1.0",
@@ -283,8 +230,6 @@ def create_app(settings: Settings | None = None, *, participant_loop: bool = Tru
     install_pages(app)
     install_docs(app)
     app.add_middleware(Edge)
-    if participant_loop:
-        app.serve_participant_loop()
     return app
 
 

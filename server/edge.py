@@ -1,7 +1,6 @@
 """What every request meets at the HTTP edge: the largest body its route accepts and the
 security headers its answer carries. The app's ``Edge`` middleware applies both to every
-route; the participant loop (``server.participants.loop``) applies the same values to its
-two routes itself. Plain functions of the path, with no web framework imported.
+route. Plain functions of the path, with no web framework imported.
 """
 
 from __future__ import annotations

@@ -44,12 +44,9 @@ class JSONBytes(JSONResponse):
         return orjson.dumps(content)
 
 
-# The two routes every participant calls in a loop. The app answers them in front of FastAPI
-# (``server.participants.loop``: the same service calls, the same answers); declared here they
-# give the OpenAPI document, and they answer in an app without that loop and every request
-# the loop hands on (a malformed body, say). They come first (routes are matched in order),
-# answer with orjson directly (their payloads are plain JSON already: no re-validation), and
-# read the database and the token from the request itself instead of through dependencies
+# The two routes every participant calls over and over. They come first (routes are matched in
+# order), answer with orjson directly (their payloads are plain JSON already: no re-validation),
+# and read the database and the token from the request itself instead of through dependencies
 # (see AUTHORIZATION_HEADER).
 @router.get(
     "/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401),

@@ -1,4 +1,4 @@
-"""Review of the participant loop (break6): a SQLite database whose write lock another
+"""A SQLite database whose write lock another
 program holds (a `sqlite3` shell in a transaction, a backup tool) past the busy timeout.
 
 The app answers SQLAlchemy's "database is locked" with ``503 busy`` and ``Retry-After``
@@ -15,18 +15,32 @@ from __future__ import annotations
 import sqlite3
 import threading
 import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import event
+from sqlalchemy.exc import IntegrityError, OperationalError
 
 import server.db
+from server.app import create_app
 from server.migrate import upgrade
-from tests.factories import create, learning_config
-from tests.server.test_participant_loop import client_on
+from server.settings import Settings
+from tests.factories import ADMIN_TOKEN, create, learning_config
+
+
+@contextmanager
+def client_on(path: Path) -> Iterator[TestClient]:
+    settings = Settings(database_url=f"sqlite:///{path}", admin_token=ADMIN_TOKEN, background_worker=False)
+    with TestClient(create_app(settings), raise_server_exceptions=False, follow_redirects=False) as client:
+        yield client
 
 TASK = "/api/v1/participant/task"
+RESPONSES = "/api/v1/participant/responses"
 
 
 @pytest.fixture
@@ -45,11 +59,10 @@ def short_busy_timeout(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(server.db, "make_engine", with_short_timeout)
 
 
-@pytest.mark.parametrize("loop", [True, False], ids=["loop", "fastapi"])
-def test_a_write_lock_held_elsewhere_is_answered_503_busy_not_500(tmp_path: Path, short_busy_timeout, loop):
+def test_a_write_lock_held_elsewhere_is_answered_503_busy_not_500(tmp_path: Path, short_busy_timeout):
     path = tmp_path / "busy.sqlite"
     upgrade(f"sqlite:///{path}")
-    with client_on(path, participant_loop=loop) as client:
+    with client_on(path) as client:
         create(client, learning_config(conditions=[{"observer": "human", "runs": 1}]))
         token = client.post("/api/v1/studies/study/participants", json={"consent": True}).json()["token"]
         headers = {"authorization": f"Bearer {token}"}
@@ -67,8 +80,8 @@ def test_a_write_lock_held_elsewhere_is_answered_503_busy_not_500(tmp_path: Path
 
 
 def test_an_answer_sent_within_its_lease_is_not_refused_for_the_time_it_waited_for_the_lock(tmp_path: Path):
-    """The moment of an answer is read inside its unit of work (``now=utcnow()`` in the loop's
-    and the routes' ``work``), after the unit waited for the write lock: an answer that arrived
+    """The moment of an answer is read inside its unit of work (``now=utcnow()`` in the routes'
+    ``work``), after the unit waited for the write lock: an answer that arrived
     0.2 s into a 1 s lease, while another program held the lock for 1.5 s, is refused
     ``410 task_expired``, and the page's outbox drops a 410 (README, "The outbox"): the answer
     is lost though it came in time. Expected: judged by when it arrived, stored."""
@@ -78,7 +91,7 @@ def test_an_answer_sent_within_its_lease_is_not_refused_for_the_time_it_waited_f
         conditions=[{"observer": "human", "runs": 1}],
         human_feedback={"judged_episodes": [0], "lease_seconds": 1},
     )
-    with client_on(path, participant_loop=True) as client:
+    with client_on(path) as client:
         create(client, config)
         token = client.post("/api/v1/studies/study/participants", json={"consent": True}).json()["token"]
         headers = {"authorization": f"Bearer {token}"}
@@ -98,14 +111,14 @@ def test_an_answer_sent_within_its_lease_is_not_refused_for_the_time_it_waited_f
         assert answered.status_code == 200, answered.text
 
 
-def test_while_another_program_holds_the_write_lock_the_loop_keeps_serving(tmp_path: Path):
+def test_while_another_program_holds_the_write_lock_the_server_keeps_serving(tmp_path: Path):
     """The event loop's connection never sleeps in SQLite's busy handler: an answer waiting for
     a lock another program holds waits on the SQLite thread, and the server answers others
     meanwhile (here: a second participant's next task, whose lease is theirs already, and the
     health check); once the lock is released the answer is stored."""
     path = tmp_path / "held.sqlite"
     upgrade(f"sqlite:///{path}")
-    with client_on(path, participant_loop=True) as client:
+    with client_on(path) as client:
         create(client, learning_config(conditions=[{"observer": "human", "runs": 2}]))
         people = []
         for _ in range(2):
@@ -136,3 +149,39 @@ def test_while_another_program_holds_the_write_lock_the_loop_keeps_serving(tmp_p
         assert answered and answered[0].status_code == 200, answered
         again = client.post("/api/v1/participant/responses", json=body, headers=people[0]).json()
         assert again["duplicate"] is True  # stored once
+
+
+def _failing(exc: BaseException) -> Any:
+    async def run(work: Any) -> Any:
+        raise exc
+
+    return run
+
+
+UNIT_ERRORS = {
+    "conflict": (IntegrityError("INSERT", {}, Exception("UNIQUE constraint failed")), 409),
+    "busy": (OperationalError("UPDATE", {}, Exception("database is locked")), 503),
+    "a bug": (RuntimeError("boom"), 500),
+}
+
+
+@pytest.mark.parametrize("kind", UNIT_ERRORS)
+def test_an_error_of_the_unit_of_work_is_answered_by_the_apps_handlers(tmp_path: Path, kind: str):
+    """A race (409 conflict), a busy database (503 busy, Retry-After) and a bug (500) on both of
+    the participant's routes, whatever raised it inside ``Database.run``."""
+    path = tmp_path / "errors.sqlite"
+    upgrade(f"sqlite:///{path}")
+    exc, status = UNIT_ERRORS[kind]
+    with client_on(path) as client:
+        create(client, learning_config(conditions=[{"observer": "human", "runs": 1}]))
+        token = client.post("/api/v1/studies/study/participants", json={"consent": True}).json()["token"]
+        headers = {"authorization": f"Bearer {token}"}
+        task = client.get(TASK, headers=headers).json()["task"]
+        client.app.state.db.run = _failing(exc)  # type: ignore[attr-defined]
+        body = {"response_id": uuid.uuid4().hex, "task_id": task["id"], "goal": 0}
+        answers = [client.get(TASK, headers=headers), client.post(RESPONSES, json=body, headers=headers)]
+    assert [a.status_code for a in answers] == [status, status]
+    if kind != "a bug":
+        assert all(a.headers["content-type"] == "application/json" for a in answers)
+    if kind == "busy":
+        assert all(a.json()["error"] == "busy" and a.headers["retry-after"] == "1" for a in answers)
