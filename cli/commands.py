@@ -1,4 +1,4 @@
-"""The server's commands: ``serve``, ``bots``, ``export`` (DESIGN section 6).
+"""The server's commands: ``serve``, ``bots``, ``export``, ``backup``, ``restore`` (DESIGN section 6).
 
 Each command imports what it needs inside its function: `legibility --help` and the
 core commands start without loading uvicorn, SQLAlchemy or pandas.
@@ -200,6 +200,26 @@ def cmd_analyze(args: argparse.Namespace) -> None:
     print(json.dumps({"report": str(Path(args.out) / "report.md"), "studies": args.study or known}, indent=2))
 
 
+def cmd_backup(args: argparse.Namespace) -> None:
+    from server.backup import BackupError, backup
+
+    try:
+        summary = backup(url=_database_url(args), out=Path(args.out))
+    except BackupError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(summary))
+
+
+def cmd_restore(args: argparse.Namespace) -> None:
+    from server.backup import BackupError, restore
+
+    try:
+        summary = restore(url=_database_url(args), source=Path(args.source), force=args.force)
+    except BackupError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(summary))
+
+
 def register_server_commands(sub: Any) -> None:
     p = sub.add_parser("serve", help="migrate the database to head and serve the study server")
     p.add_argument(
@@ -250,3 +270,14 @@ def register_server_commands(sub: Any) -> None:
         help="also analyse the answers of participants the attention checks excluded",
     )  # fmt: skip
     p.set_defaults(func=cmd_analyze)
+
+    p = sub.add_parser("backup", help="a consistent copy of the database while the server serves")
+    p.add_argument("--db", help="SQLAlchemy URL")
+    p.add_argument("--out", required=True, help="the backup file (written whole, or not at all)")
+    p.set_defaults(func=cmd_backup)
+
+    p = sub.add_parser("restore", help="a backup into an empty database, then migrated to head")
+    p.add_argument("--db", help="SQLAlchemy URL")
+    p.add_argument("--from", dest="source", required=True, help="a file `legibility backup` wrote")
+    p.add_argument("--force", action="store_true", help="replace what the database holds")
+    p.set_defaults(func=cmd_restore)
