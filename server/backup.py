@@ -31,8 +31,6 @@ from sqlalchemy.engine import URL, Connection, make_url
 from sqlalchemy.exc import ArgumentError, SQLAlchemyError
 from sqlalchemy.pool import NullPool
 
-from server.migrate import upgrade
-
 #: The first bytes of a SQLite database file and of a ``pg_dump --format=custom`` archive.
 SQLITE_MAGIC = b"SQLite format 3\x00"
 PG_DUMP_MAGIC = b"PGDMP"
@@ -106,6 +104,8 @@ def restore(*, url: str, source: Path, force: bool = False) -> dict[str, Any]:
         _restore_sqlite(source=source, target=_sqlite_path(parsed), url=url, force=force)
     else:
         _restore_postgres(source=source, url=url, force=force)
+    from server.migrate import upgrade  # alembic: only once there is something to migrate
+
     try:
         upgrade(url)  # a backup of an older version: its schema, brought to this version's
     except Exception as exc:
