@@ -62,6 +62,8 @@ def backup(*, url: str, out: Path, pages_per_step: int = PAGES_PER_STEP) -> dict
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.parent / f".{out.name}.{os.getpid()}.partial"
     try:
+        # participants' data (their platform ids too): for the owner's eyes only, from the start
+        os.close(os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600))
         if parsed.get_backend_name() == "sqlite":
             source = _sqlite_file(parsed, url=url)
             if out.resolve() == source.resolve():
@@ -77,7 +79,8 @@ def backup(*, url: str, out: Path, pages_per_step: int = PAGES_PER_STEP) -> dict
             )
         _fsync(partial)
         os.replace(partial, out)  # atomic: the final name holds the old file or the whole new one
-        _fsync(out.parent)
+        with suppress(OSError):  # not every system can fsync a directory (Windows)
+            _fsync(out.parent)
     finally:
         with suppress(FileNotFoundError):
             partial.unlink()

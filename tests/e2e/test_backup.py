@@ -177,6 +177,7 @@ def back_up_while_answering(server: Server, backup: Path, restored_url: str) -> 
     summary = json.loads(made.stdout)
     assert summary["file"] == str(backup) and summary["bytes"] == backup.stat().st_size > 0
     assert [p.name for p in backup.parent.iterdir()] == [backup.name]  # no temporary file left
+    assert backup.stat().st_mode & 0o077 == 0  # participants' data: the owner's alone
     before = {rid for rid, at in answering.acknowledged if at < started}
     assert len(before) >= WARM_UP_ANSWERS
 
