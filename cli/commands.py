@@ -271,13 +271,17 @@ def register_server_commands(sub: Any) -> None:
     )  # fmt: skip
     p.set_defaults(func=cmd_analyze)
 
+    _register_backup_commands(sub)
+
+
+def _register_backup_commands(sub: Any) -> None:
     p = sub.add_parser("backup", help="a consistent copy of the database while the server serves")
     p.add_argument("--db", help="SQLAlchemy URL")
-    p.add_argument("--out", required=True, help="the backup file (written whole, or not at all)")
+    p.add_argument("--out", required=True, metavar="FILE", help="the backup file (written whole, or not at all)")
     p.set_defaults(func=cmd_backup)
 
     p = sub.add_parser("restore", help="a backup into an empty database, then migrated to head")
     p.add_argument("--db", help="SQLAlchemy URL")
-    p.add_argument("--from", dest="source", required=True, help="a file `legibility backup` wrote")
+    p.add_argument("--from", dest="source", required=True, metavar="FILE", help="a file `legibility backup` wrote")
     p.add_argument("--force", action="store_true", help="replace what the database holds")
     p.set_defaults(func=cmd_restore)
