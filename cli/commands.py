@@ -78,7 +78,40 @@ def _serve_settings(args: argparse.Namespace, *, url: str) -> Settings:
     return base.model_copy(update={"database_url": url, "admin_token": _admin_token(url), "public_url": public})
 
 
+#: prometheus-client's multiprocess mode: where each worker process writes its metrics.
+METRICS_DIR = "PROMETHEUS_MULTIPROC_DIR"
+
+
+def _metrics_directory() -> tuple[Path, bool]:
+    """A fresh directory for the workers' metric files, and whether it is this start's own
+    (removed at exit). An operator's PROMETHEUS_MULTIPROC_DIR is kept but emptied: values a
+    previous server left would be summed into this one's."""
+    import tempfile
+
+    configured = os.environ.get(METRICS_DIR)
+    if not configured:
+        return Path(tempfile.mkdtemp(prefix="legibility-metrics-")), True
+    folder = Path(configured)
+    folder.mkdir(parents=True, exist_ok=True)
+    for stale in folder.glob("*.db"):
+        stale.unlink()
+    return folder, False
+
+
 def cmd_serve(args: argparse.Namespace) -> None:
+    # before anything imports prometheus_client, which reads it once (server.metrics)
+    metrics, own = _metrics_directory()
+    os.environ[METRICS_DIR] = str(metrics)
+    try:
+        _serve(args)
+    finally:
+        if own:
+            import shutil
+
+            shutil.rmtree(metrics, ignore_errors=True)
+
+
+def _serve(args: argparse.Namespace) -> None:
     import uvicorn
 
     from server.db import Database

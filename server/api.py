@@ -73,7 +73,7 @@ _ERROR_TEXT = {
     410: "Gone (the task's lease ran out)",
     413: "Body too large for this route",
     422: "Invalid request",
-    503: "Busy: retry shortly (Retry-After)",
+    503: "Busy, or the database cannot be written or reached (storage_unavailable): retry after Retry-After seconds",
 }
 
 
@@ -97,3 +97,7 @@ def errors(*codes: int, json_route: bool = True) -> dict[int | str, dict[str, An
 
 class Health(Answer):
     status: Literal["ok"]
+
+
+class Ready(Answer):
+    status: Literal["ready"]

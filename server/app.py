@@ -5,9 +5,12 @@ from __future__ import annotations
 import asyncio
 import gc
 import re
+import sqlite3
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
+from functools import partial
 from pathlib import Path
+from time import perf_counter
 from typing import Any
 
 import orjson
@@ -15,22 +18,33 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.exc import DBAPIError, IntegrityError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.middleware.errors import ServerErrorMiddleware
 from starlette.middleware.exceptions import ExceptionMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from swagger_ui_bundle import swagger_ui_path
 
-from server.api import Health, errors
+try:
+    import psycopg
+except ImportError:  # PostgreSQL is an optional extra
+    psycopg = None  # type: ignore[assignment]
+
+from server.api import ErrorBody, Health, Ready, errors
 from server.db import Database
+from server.dependencies import AdminDep, DatabaseDep
 from server.edge import body_limit, declared_fits, security_headers, too_large_message
 from server.errors import ApiError
-from server.limits import BUSY_RETRY_SECONDS
+from server.limits import BUSY_RETRY_SECONDS, STORAGE_RETRY_SECONDS
+from server.metrics import CONTENT_TYPE, UNMATCHED, database_error, observe_request, render
+from server.migrate import head_revision
 from server.participants import router as participant
-from server.participants.loop import REFUSAL, ParticipantLoop
+from server.participants.loop import REFUSAL, RESPONSES_PATH, TASK_PATH, ParticipantLoop
+from server.readiness import not_ready_because
 from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
+from server.storage import database_trouble
 from server.studies import router as admin
 
 WEB = Path(__file__).resolve().parent / "web"
@@ -162,16 +176,34 @@ async def _conflict(_request: Request, _exc: Exception) -> JSONResponse:
     )
 
 
-async def _busy(_request: Request, exc: Exception) -> JSONResponse:
-    assert isinstance(exc, OperationalError)
-    text = str(exc.orig).lower()
-    if "lock" not in text and "deadlock" not in text and "busy" not in text:
+async def _database_trouble(app: FastAPI, _request: Request, exc: Exception) -> JSONResponse:
+    """A database that cannot take the work now (``server.storage``): 503 with Retry-After,
+    busy (a lock) or storage_unavailable (a full disk, an I/O error, an unreachable server;
+    logged once per episode). Any other database error is a bug: raised on (a 500)."""
+    trouble = database_trouble(exc)
+    database_error(trouble.kind if trouble else "other", source="request")
+    if trouble is None:
         raise exc
+    if trouble.kind == "busy":
+        return JSONResponse(
+            status_code=503,
+            content={"error": "busy", "message": "the server is busy; please retry shortly"},
+            headers={"Retry-After": str(BUSY_RETRY_SECONDS)},
+        )
+    db: Database = app.state.db  # not the request's: the participant loop's scope has no app
+    db.trouble.failed(trouble)
     return JSONResponse(
         status_code=503,
-        content={"error": "busy", "message": "the server is busy; please retry shortly"},
-        headers={"Retry-After": str(BUSY_RETRY_SECONDS)},
+        content={"error": "storage_unavailable", "message": "the study server cannot reach or write its database right now; please retry later"},
+        headers={"Retry-After": str(STORAGE_RETRY_SECONDS)},
     )
+
+
+#: What a database failure is raised as: SQLAlchemy's errors, and the drivers' own where the
+#: group commit runs a statement on the driver (a SAVEPOINT, ``server.db``).
+DATABASE_ERRORS: tuple[type[Exception], ...] = (DBAPIError, PoolTimeout, sqlite3.Error) + (
+    (psycopg.Error,) if psycopg is not None else ()
+)
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -180,7 +212,8 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, _validation)
     app.add_exception_handler(StarletteHTTPException, _http)
     app.add_exception_handler(IntegrityError, _conflict)
-    app.add_exception_handler(OperationalError, _busy)
+    for failure in DATABASE_ERRORS:
+        app.add_exception_handler(failure, partial(_database_trouble, app))
 
 
 def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
@@ -193,6 +226,7 @@ def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextMan
         gc.freeze()
         gc.set_threshold(20_000, 20, 50)
         app.state.db = Database(settings.database_url, lock_timeout_ms=settings.lock_timeout_ms)
+        head_revision()  # read the migration scripts now (~0.5 s), not in the first /ready poll
         worker = (
             BackgroundWorker(app.state.db, settings.worker_interval, loop=asyncio.get_running_loop())
             if settings.background_worker
@@ -222,13 +256,29 @@ class StudyApp(FastAPI):
         )
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await super().__call__(scope, receive, send)
+            return
+        # Every request's time, by route template (``server.metrics``), measured here so that
+        # the participant loop's two routes are counted as the app's are.
+        start = perf_counter()
+        status = 500  # what the client gets if nothing was sent: uvicorn's own 500
+
+        async def timed_send(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
         loop = self.participant_loop
-        if loop is not None and scope["type"] == "http":
-            route = loop.route(scope)
+        route = loop.route(scope) if loop is not None else None
+        try:
             if route is not None:
-                await route(scope, receive=receive, send=send)
-                return
-        await super().__call__(scope, receive, send)
+                await route(scope, receive=receive, send=timed_send)
+            else:
+                await super().__call__(scope, receive, timed_send)
+        finally:
+            observe_request(_template(scope), scope["method"], status, perf_counter() - start)
 
     def build_middleware_stack(self) -> ASGIApp:
         kinds: list[object] = [m.cls for m in self.user_middleware]
@@ -236,6 +286,22 @@ class StudyApp(FastAPI):
             # the loop answers with the Edge middleware's headers and limits, and nothing else
             raise RuntimeError(f"the participant loop answers as the Edge middleware alone does, not {kinds}")
         return super().build_middleware_stack()
+
+
+def _template(scope: Scope) -> str:
+    """The route template a request was answered by (``/api/v1/admin/studies/{slug}``), never
+    its raw path: the metrics' label values stay as few as the routes."""
+    route = scope.get("route")  # FastAPI's routes set it when they match
+    if route is not None:
+        return str(route.path)
+    if "endpoint" in scope:  # a mount (static files): where it is mounted
+        return str(scope.get("root_path") or UNMATCHED)
+    path = scope["path"]
+    return path if path in _LOOP_PATHS else UNMATCHED
+
+
+#: The participant loop's routes, answered before FastAPI's router sets a template.
+_LOOP_PATHS = frozenset({TASK_PATH, RESPONSES_PATH})
 
 
 class _RaiseRefusal:
@@ -278,7 +344,26 @@ def create_app(settings: Settings | None = None, *, participant_loop: bool = Tru
 
     @app.get("/api/v1/health", tags=["meta"], response_model=Health, responses=errors())
     def health() -> dict[str, str]:
+        """Liveness: the process answers (nothing else is checked)."""
         return {"status": "ok"}
+
+    not_ready = {"model": ErrorBody, "description": "Not ready (not_ready): the database is unreachable or "
+                 "its migrations are not at head; the message says which"}  # fmt: skip
+
+    @app.get("/api/v1/ready", tags=["meta"], response_model=Ready, responses={**errors(), 503: not_ready})
+    def ready(db: DatabaseDep) -> dict[str, str]:
+        """Readiness: the database answers and its migrations are at head (one query)."""
+        why = not_ready_because(db=db)
+        if why is not None:
+            raise ApiError(503, "not_ready", why)
+        return {"status": "ready"}
+
+    metrics_answer = {"description": "Prometheus text format", "content": {"text/plain": {"schema": {"type": "string"}}}}
+
+    @app.get("/metrics", tags=["meta"], response_class=Response, responses={200: metrics_answer, **errors(401)})
+    def metrics(db: DatabaseDep, _: AdminDep) -> Response:
+        """Prometheus metrics of every worker process (docs/monitoring.md), with the admin token."""
+        return Response(render(db=db), media_type=CONTENT_TYPE)
 
     install_pages(app)
     install_docs(app)

@@ -44,6 +44,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from server.driver import DRIVER, Driver, Sql
 from server.errors import ApiError
+from server.storage import Episode
 
 T = TypeVar("T")
 
@@ -196,6 +197,9 @@ class Database:
         )
         self._loop_connection: Connection | None = None
         self._queued: list[_Unit] = []
+        #: Failing writes (a full disk, an unreachable server): the app's error handlers log
+        #: the start of an episode (``server.app``), the next committed transaction its end.
+        self.trouble = Episode("requests", meanwhile="answering 503 storage_unavailable with Retry-After")
 
     @contextmanager
     def transaction(self) -> Iterator[Session]:
@@ -205,6 +209,7 @@ class Database:
         try:
             with self.sessions.begin() as session:
                 yield session
+            self.trouble.worked()
         finally:
             if self._writer is not None:
                 self._writer.release()
@@ -220,8 +225,10 @@ class Database:
             finally:
                 session.rollback()
 
-    async def run(self, work: Callable[[Session], T]) -> T:
+    async def run(self, work: Callable[[Session], T], *, committed: Callable[[T], None] | None = None) -> T:
         """Run ``work(session)`` in a transaction, committed before this returns its result.
+        ``committed(result)`` is called once that transaction is committed, even if the
+        caller is gone by then (a request cancelled meanwhile): what counts stored rows.
 
         The participant loop's path (the routes' ``await db.run(work)``). Units of work
         queued in the same turn of the event loop commit together (group commit): each in
@@ -240,7 +247,7 @@ class Database:
         workers are the concurrency); a row lock waits at most ``lock_timeout`` (503 busy).
         """
         loop = asyncio.get_running_loop()
-        unit = _Unit(work, loop.create_future())
+        unit = _Unit(work, loop.create_future(), committed)
         self._queued.append(unit)
         if len(self._queued) == 1:
             loop.call_soon(self._commit_queued, loop)
@@ -267,7 +274,7 @@ class Database:
         if len(outcomes) < len(units):  # another program holds the write lock: wait off the loop
             assert self._executor is not None
             self._executor.submit(self._commit_elsewhere, units[len(outcomes) :], loop)
-        _settle(units[: len(outcomes)], outcomes)
+        self._settle(units[: len(outcomes)], outcomes)
 
     def _commit_elsewhere(self, units: list[_Unit], loop: asyncio.AbstractEventLoop) -> None:
         """The SQLite thread's turn: the group, once the write lock is this thread's."""
@@ -278,7 +285,23 @@ class Database:
                     outcomes = _commit_group(units, connection)
         except BaseException as exc:
             outcomes = [_Failed(exc)] * len(units)
-        loop.call_soon_threadsafe(_settle, units, outcomes)
+        loop.call_soon_threadsafe(self._settle, units, outcomes)
+
+    def _settle(self, units: list[_Unit], outcomes: list[Any]) -> None:
+        """Tell each caller (on the event loop, after the commit)."""
+        stored = False
+        for unit, outcome in zip(units, outcomes, strict=True):
+            if isinstance(outcome, _Failed):
+                if not unit.outcome.done():  # else its request was cancelled meanwhile
+                    unit.outcome.set_exception(outcome.error)
+                continue
+            stored = True
+            if unit.committed is not None:
+                unit.committed(outcome)
+            if not unit.outcome.done():
+                unit.outcome.set_result(outcome)
+        if stored:
+            self.trouble.worked()
 
     def _connection_of_the_loop(self) -> Connection:
         if self._loop_connection is not None and self._writer is None and _dropped(self._loop_connection):
@@ -343,6 +366,7 @@ class _Unit:
 
     work: Callable[[Session], Any]
     outcome: asyncio.Future[Any]
+    committed: Callable[[Any], None] | None
 
 
 @dataclass(frozen=True)
@@ -451,17 +475,6 @@ def _joining_session(connection: Connection) -> Session:
         bind=connection, expire_on_commit=False, join_transaction_mode="rollback_only",
         info={DRIVER: Driver.of_connection(connection)},
     )  # fmt: skip
-
-
-def _settle(units: list[_Unit], outcomes: list[Any]) -> None:
-    """Tell each caller (on the event loop, after the commit)."""
-    for unit, outcome in zip(units, outcomes, strict=True):
-        if unit.outcome.done():  # its request was cancelled meanwhile
-            continue
-        if isinstance(outcome, _Failed):
-            unit.outcome.set_exception(outcome.error)
-        else:
-            unit.outcome.set_result(outcome)
 
 
 class MissingDatabase(ValueError):

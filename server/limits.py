@@ -36,6 +36,9 @@ JUDGEMENT_LEASE_SECONDS = 300.0
 # ------------------------------------------------------------------ retry hints (seconds)
 #: ``Retry-After`` of a 503 busy answer (a lock not granted within the lock timeout).
 BUSY_RETRY_SECONDS = 1
+#: ``Retry-After`` of a 503 storage_unavailable answer (a full disk, an unreachable database):
+#: longer than a lock wait, since someone has to free space or restart a server.
+STORAGE_RETRY_SECONDS = 5
 #: ``retry_after`` of a wait while no snippet is ready yet.
 NOT_READY_RETRY_SECONDS = 2.0
 #: ``retry_after`` of a wait while the study is paused.

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
+from alembic.script import ScriptDirectory
 
 # alembic.ini and migrations/ ship inside the package, so an installed copy finds them.
 HERE = Path(__file__).resolve().parent
@@ -24,3 +26,12 @@ def upgrade(url: str, revision: str = "head") -> None:
 
 def downgrade(url: str, revision: str = "base") -> None:
     command.downgrade(alembic_config(url), revision)
+
+
+@lru_cache(maxsize=1)
+def head_revision() -> str:
+    """The newest migration's revision, read once: the scripts ship with the package and do
+    not change while it runs (``GET /api/v1/ready`` compares the database's with it)."""
+    head = ScriptDirectory(str(HERE / "migrations")).get_current_head()
+    assert head is not None  # the package ships its migrations
+    return head

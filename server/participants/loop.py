@@ -37,6 +37,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.dependencies import bearer
 from server.edge import body_limit, declared_fits, security_headers
+from server.metrics import answer_stored
 from server.models import utcnow
 from server.participants.schemas import ResponseRequest
 from server.participants.service import authenticate, next_task, submit_response
@@ -109,7 +110,8 @@ class ParticipantLoop:
         def work(session: Session) -> dict[str, Any]:
             return submit_response(session, participant=authenticate(session, token), body=body, now=now)
 
-        await self._answer(scope, work, receive=receive, send=send, headers=self._responses_headers)
+        await self._answer(scope, work, receive=receive, send=send, headers=self._responses_headers,
+                           committed=answer_stored)  # fmt: skip
 
     async def _answer(
         self,
@@ -119,9 +121,10 @@ class ParticipantLoop:
         receive: Receive,
         send: Send,
         headers: tuple[tuple[bytes, bytes], ...],
+        committed: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         try:
-            body = orjson.dumps(await self.app.state.db.run(work))
+            body = orjson.dumps(await self.app.state.db.run(work, committed=committed))
         except Exception as exc:
             scope[REFUSAL] = exc
             await self.refusals()(scope, receive, send)

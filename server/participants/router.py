@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from server.api import errors
 from server.dependencies import AUTHORIZATION_HEADER, DatabaseDep, TokenDep, bearer, database
+from server.metrics import answer_stored
 from server.models import Participant, utcnow
 from server.participants.schemas import (
     Ack,
@@ -81,7 +82,7 @@ async def post_response(body: ResponseRequest, request: Request) -> JSONBytes:
     def work(session: Session) -> dict[str, Any]:
         return submit_response(session, participant=authenticate(session, token), body=body, now=now)
 
-    return JSONBytes(await database(request).run(work))
+    return JSONBytes(await database(request).run(work, committed=answer_stored))
 
 
 @router.get("/studies/{slug}", response_model=PublicStudy, responses=errors(404))

@@ -36,6 +36,7 @@ from sqlalchemy.orm import Session
 
 from server.db import Database, is_sqlite
 from server.enums import RunStatus, SnippetStatus, StudyState
+from server.metrics import database_error
 from server.models import Run, Snippet, Study, utcnow
 from server.runs.learned import run_learned_rounds
 from server.runs.service import (
@@ -46,6 +47,7 @@ from server.runs.service import (
     store_simulated_chunk,
     train_simulated_chunk,
 )
+from server.storage import Episode, database_trouble
 
 log = logging.getLogger("legibility.worker")
 
@@ -182,6 +184,7 @@ class BackgroundWorker:
         self._thread = threading.Thread(target=self._loop, name="legibility-worker", daemon=True)
         self._trainer = self._new_trainer() if trainer and can_train_elsewhere(db) else None
         self._training: Future[list[SimulatedChunk]] | None = None
+        self.trouble = Episode("background worker", meanwhile=f"retrying every {max(interval, self.FAILING_INTERVAL):g} s")
 
     def _new_trainer(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(
@@ -262,6 +265,10 @@ class BackgroundWorker:
         if training.cancelled() or training.exception() is not None or training.result():
             self._wake.set()
 
+    #: Seconds between passes at least while the database fails (a full disk): each pass
+    #: would only fail again, and one a second resumes soon enough once it works.
+    FAILING_INTERVAL = 1.0
+
     def _loop(self) -> None:
         last_checkpoint = time.monotonic()
         while not self._stop.is_set():
@@ -270,10 +277,16 @@ class BackgroundWorker:
                 if time.monotonic() - last_checkpoint > self.CHECKPOINT_SECONDS:
                     self.db.checkpoint()
                     last_checkpoint = time.monotonic()
-            except Exception:  # keep serving; the next pass retries
-                log.exception("background pass failed")
+                self.trouble.worked()
+            except Exception as exc:  # keep serving; the next pass retries
                 self._training = None
                 busy = 0
+                trouble = database_trouble(exc)
+                database_error(trouble.kind if trouble else "other", source="worker")
+                if trouble is None:
+                    log.exception("background pass failed")
+                else:  # a full disk, say: one line when it starts, one when it ends
+                    self.trouble.failed(trouble)
             if not busy:
-                self._wake.wait(self.interval)
+                self._wake.wait(max(self.interval, self.FAILING_INTERVAL) if self.trouble.failing else self.interval)
                 self._wake.clear()
