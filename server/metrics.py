@@ -64,13 +64,17 @@ _STATUS_CLASSES = {1: "1xx", 2: "2xx", 3: "3xx", 4: "4xx", 5: "5xx"}
 _children: dict[tuple[str, str, int], Any] = {}
 
 
+#: Methods named in the label; a client's invented one is "other" (no new series per method).
+_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+
+
 def observe_request(route: str, method: str, status: int, seconds: float) -> None:
     """One request's time. The labelled child is kept here (a plain dict read: ``labels()``
     takes a lock and builds a key every time)."""
-    key = (route, method, status)
+    key = (route, method if method in _METHODS else "other", status)
     child = _children.get(key)
     if child is None:
-        child = _children[key] = REQUEST_SECONDS.labels(route, method, _STATUS_CLASSES.get(status // 100, "other"))
+        child = _children[key] = REQUEST_SECONDS.labels(key[0], key[1], _STATUS_CLASSES.get(status // 100, "other"))
     child.observe(seconds)
 
 

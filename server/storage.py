@@ -77,9 +77,11 @@ def database_trouble(exc: BaseException) -> Trouble | None:
     if isinstance(exc, DBAPIError) and exc.connection_invalidated:
         return Trouble("storage", f"the database connection was lost: {first_line(orig)}")
     if isinstance(exc, DBAPIError | sqlite3.Error):
-        # another driver, or a code not sorted above: what the app always answered 503 busy
+        # another driver, or an error without SQLite's code: by its message
         text = str(orig).lower()
-        if "lock" in text or "busy" in text:
+        if "disk is full" in text or "disk i/o error" in text:
+            return Trouble("storage", first_line(orig))
+        if "lock" in text or "busy" in text:  # what the app always answered 503 busy
             return Trouble("busy", first_line(orig))
     return None
 

@@ -299,7 +299,7 @@ def test_the_loop_answers_every_request_as_the_fastapi_routes_do(snapshot, tmp_p
 
 # ------------------------------------------------------------------ the unit of work's errors
 def failing(exc: BaseException) -> Callable[..., Any]:
-    async def run(work: Any) -> Any:
+    async def run(work: Any, **_: Any) -> Any:
         raise exc
 
     return run
@@ -308,7 +308,8 @@ def failing(exc: BaseException) -> Callable[..., Any]:
 ERRORS = {
     "conflict": IntegrityError("INSERT", {}, Exception("UNIQUE constraint failed")),
     "busy": OperationalError("UPDATE", {}, Exception("database is locked")),
-    "another OperationalError": OperationalError("SELECT", {}, Exception("disk I/O error")),
+    "storage": OperationalError("INSERT", {}, Exception("database or disk is full")),
+    "another OperationalError": OperationalError("SELECT", {}, Exception("no such column: x")),
     "a bug": RuntimeError("boom"),
 }
 
@@ -324,10 +325,13 @@ def test_an_error_of_the_unit_of_work_is_answered_as_the_route_answers_it(snapsh
             ctx = {"token": token, "task_id": task["task"]["id"], "response_id": uuid.uuid4().hex}
             answers.append([answer_of(client.request(**request(ctx))) for request in (get(), post(valid))])
     assert answers[0] == answers[1]
-    expected = {"conflict": 409, "busy": 503, "another OperationalError": 500, "a bug": 500}[kind]
+    expected = {"conflict": 409, "busy": 503, "storage": 503, "another OperationalError": 500, "a bug": 500}[kind]
     assert [a["status"] for a in answers[0]] == [expected, expected]
     if kind == "busy":
         assert dict(answers[0][1]["headers"])["retry-after"] == "1"
+    if kind == "storage":
+        assert dict(answers[0][1]["headers"])["retry-after"] == "5"
+        assert answers[0][1]["body"]["error"] == "storage_unavailable"
 
 
 @pytest.mark.parametrize("loop", [True, False])
