@@ -5,8 +5,10 @@ from __future__ import annotations
 import asyncio
 import gc
 import re
+import sqlite3
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -15,20 +17,31 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.exc import DBAPIError, IntegrityError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from swagger_ui_bundle import swagger_ui_path
 
-from server.api import Health, errors
+try:
+    import psycopg
+except ImportError:  # PostgreSQL is an optional extra
+    psycopg = None  # type: ignore[assignment]
+
+from server.api import ErrorBody, Health, Ready, errors
 from server.db import Database
+from server.dependencies import AdminDep, DatabaseDep
 from server.edge import body_limit, declared_fits, security_headers, too_large_message
 from server.errors import ApiError
-from server.limits import BUSY_RETRY_SECONDS
+from server.limits import BUSY_RETRY_SECONDS, STORAGE_RETRY_SECONDS
 from server.logs import RequestLog
+from server.metrics import CONTENT_TYPE, database_error, render
+from server.migrate import head_revision
 from server.participants import router as participant
+from server.readiness import not_ready_because
 from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
+from server.storage import database_trouble
 from server.studies import router as admin
 
 WEB = Path(__file__).resolve().parent / "web"
@@ -160,16 +173,34 @@ async def _conflict(_request: Request, _exc: Exception) -> JSONResponse:
     )
 
 
-async def _busy(_request: Request, exc: Exception) -> JSONResponse:
-    assert isinstance(exc, OperationalError)
-    text = str(exc.orig).lower()
-    if "lock" not in text and "deadlock" not in text and "busy" not in text:
+async def _database_trouble(app: FastAPI, _request: Request, exc: Exception) -> JSONResponse:
+    """A database that cannot take the work now (``server.storage``): 503 with Retry-After,
+    busy (a lock) or storage_unavailable (a full disk, an I/O error, an unreachable server;
+    logged once per episode). Any other database error is a bug: raised on (a 500)."""
+    trouble = database_trouble(exc)
+    database_error(trouble.kind if trouble else "other", source="request")
+    if trouble is None:
         raise exc
+    if trouble.kind == "busy":
+        return JSONResponse(
+            status_code=503,
+            content={"error": "busy", "message": "the server is busy; please retry shortly"},
+            headers={"Retry-After": str(BUSY_RETRY_SECONDS)},
+        )
+    db: Database = app.state.db  # not the request's: the participant loop's scope has no app
+    db.trouble.failed(trouble)
     return JSONResponse(
         status_code=503,
-        content={"error": "busy", "message": "the server is busy; please retry shortly"},
-        headers={"Retry-After": str(BUSY_RETRY_SECONDS)},
+        content={"error": "storage_unavailable", "message": "the study server cannot reach or write its database right now; please retry later"},
+        headers={"Retry-After": str(STORAGE_RETRY_SECONDS)},
     )
+
+
+#: What a database failure is raised as: SQLAlchemy's errors, and the drivers' own where the
+#: group commit runs a statement on the driver (a SAVEPOINT, ``server.db``).
+DATABASE_ERRORS: tuple[type[Exception], ...] = (DBAPIError, PoolTimeout, sqlite3.Error) + (
+    (psycopg.Error,) if psycopg is not None else ()
+)
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -178,7 +209,8 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, _validation)
     app.add_exception_handler(StarletteHTTPException, _http)
     app.add_exception_handler(IntegrityError, _conflict)
-    app.add_exception_handler(OperationalError, _busy)
+    for failure in DATABASE_ERRORS:
+        app.add_exception_handler(failure, partial(_database_trouble, app))
 
 
 def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
@@ -191,6 +223,7 @@ def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextMan
         gc.freeze()
         gc.set_threshold(20_000, 20, 50)
         app.state.db = Database(settings.database_url, lock_timeout_ms=settings.lock_timeout_ms)
+        head_revision()  # read the migration scripts now (~0.5 s), not in the first /ready poll
         worker = (
             BackgroundWorker(app.state.db, settings.worker_interval, loop=asyncio.get_running_loop())
             if settings.background_worker
@@ -226,7 +259,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/api/v1/health", tags=["meta"], response_model=Health, responses=errors())
     def health() -> dict[str, str]:
+        """Liveness: the process answers (nothing else is checked)."""
         return {"status": "ok"}
+
+    not_ready = {"model": ErrorBody, "description": "Not ready (not_ready): the database is unreachable or "
+                 "its migrations are not at head; the message says which"}  # fmt: skip
+
+    @app.get("/api/v1/ready", tags=["meta"], response_model=Ready, responses={**errors(), 503: not_ready})
+    def ready(db: DatabaseDep) -> dict[str, str]:
+        """Readiness: the database answers and its migrations are at head (one query)."""
+        why = not_ready_because(db=db)
+        if why is not None:
+            raise ApiError(503, "not_ready", why)
+        return {"status": "ready"}
+
+    metrics_answer = {"description": "Prometheus text format", "content": {"text/plain": {"schema": {"type": "string"}}}}
+
+    @app.get("/metrics", tags=["meta"], response_class=Response, responses={200: metrics_answer, **errors(401)})
+    def metrics(db: DatabaseDep, _: AdminDep) -> Response:
+        """Prometheus metrics of every worker process (docs/monitoring.md), with the admin token."""
+        return Response(render(db=db), media_type=CONTENT_TYPE)
 
     install_pages(app)
     install_docs(app)

@@ -17,6 +17,8 @@ from typing import Any
 import orjson
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from server.metrics import UNMATCHED, observe_request
+
 #: The request log's logger; INFO lines, so ``--log-level warning`` (the default) turns it off.
 REQUEST_LOGGER = "legibility.requests"
 #: A path no route matched is the client's to choose: no more than this much of it is logged.
@@ -25,46 +27,62 @@ LOG_FORMATS = ("text", "json")
 
 
 class RequestLog:
-    """One log line per HTTP request, written when the app has finished answering it.
+    """Every HTTP request timed once, when the app has finished answering it: its duration
+    goes to the metrics' histogram by route template (``server.metrics``), and, when the
+    logger's level lets INFO through, one log line.
 
-    It wraps the whole app (the participant loop's routes are answered in front of FastAPI's
-    middleware stack) and sits inside uvicorn's proxy-headers layer, so ``scope["client"]``
-    is already the participant's address when the request came through a trusted proxy.
-    When the logger's level filters INFO out, a request costs one ``isEnabledFor`` call."""
+    It wraps the whole app and sits inside uvicorn's proxy-headers layer, so
+    ``scope["client"]`` is already the participant's address when the request came through a
+    trusted proxy."""
 
     def __init__(self, app: ASGIApp, logger: logging.Logger | None = None) -> None:
         self.app = app
         self.log = logger or logging.getLogger(REQUEST_LOGGER)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not self.log.isEnabledFor(logging.INFO):
+        if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         start = time.perf_counter()
         status = 500  # what the client gets if the app raises before answering
 
-        async def logged_send(message: Message) -> None:
+        async def timed_send(message: Message) -> None:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]
             await send(message)
 
         try:
-            await self.app(scope, receive, logged_send)
+            await self.app(scope, receive, timed_send)
         finally:
-            route = scope.get("route")  # set by the router on the scope once a route matched
-            client = scope.get("client")
-            # one dict, one logging call: the text line formats it, the JSON line is it
-            self.log.info(
-                "%(client)s %(method)s %(path)s %(status)d %(duration_ms).1fms",
-                {
-                    "method": scope["method"],
-                    "path": getattr(route, "path", None) or scope["path"][:MAX_LOGGED_PATH],
-                    "status": status,
-                    "duration_ms": round((time.perf_counter() - start) * 1000, 2),
-                    "client": client[0] if client else "-",
-                },
-            )
+            seconds = time.perf_counter() - start
+            template = route_template(scope)
+            observe_request(template or UNMATCHED, scope["method"], status, seconds)
+            if self.log.isEnabledFor(logging.INFO):
+                client = scope.get("client")
+                # one dict, one logging call: the text line formats it, the JSON line is it
+                self.log.info(
+                    "%(client)s %(method)s %(path)s %(status)d %(duration_ms).1fms",
+                    {
+                        "method": scope["method"],
+                        "path": template or scope["path"][:MAX_LOGGED_PATH],
+                        "status": status,
+                        "duration_ms": round(seconds * 1000, 2),
+                        "client": client[0] if client else "-",
+                    },
+                )
+
+
+def route_template(scope: Scope) -> str | None:
+    """The route template a request was answered by (``/api/v1/admin/studies/{slug}``), or
+    where the static files that answered it are mounted; None when nothing matched. Never the
+    raw path: the metrics' label values stay as few as the routes."""
+    route = scope.get("route")  # set by the router on the scope once a route matched
+    if route is not None:
+        return str(route.path)
+    if "endpoint" in scope:  # a mount (static files): where it is mounted
+        return str(scope.get("root_path")) or None
+    return None
 
 
 class JsonFormatter(logging.Formatter):
