@@ -288,6 +288,12 @@ def cmd_restore(args: argparse.Namespace) -> None:
 
 
 def register_server_commands(sub: Any) -> None:
+    _register_serve(sub)
+    _register_study_commands(sub)
+    _register_backup_commands(sub)
+
+
+def _register_serve(sub: Any) -> None:
     p = sub.add_parser("serve", help="migrate the database to head and serve the study server")
     p.add_argument(
         "--db", help=f"SQLAlchemy URL (default: $LEGIBILITY_DATABASE_URL or {DEFAULT_DATABASE_URL})"
@@ -308,6 +314,9 @@ def register_server_commands(sub: Any) -> None:
     )  # fmt: skip
     p.set_defaults(func=cmd_serve)
 
+
+def _register_study_commands(sub: Any) -> None:
+    """bots, export and analyze: a running study's participants, its data and its report."""
     p = sub.add_parser("bots", help="simulated participants against a running server, over HTTP")
     p.add_argument("--url", required=True)
     p.add_argument("--study", required=True)
@@ -346,8 +355,6 @@ def register_server_commands(sub: Any) -> None:
         help="also analyse the answers of participants the attention checks excluded",
     )  # fmt: skip
     p.set_defaults(func=cmd_analyze)
-
-    _register_backup_commands(sub)
 
 
 def _register_backup_commands(sub: Any) -> None:

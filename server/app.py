@@ -173,7 +173,7 @@ async def _conflict(_request: Request, _exc: Exception) -> JSONResponse:
     )
 
 
-async def _database_trouble(app: FastAPI, _request: Request, exc: Exception) -> JSONResponse:
+async def _database_trouble(_request: Request, exc: Exception, *, app: FastAPI) -> JSONResponse:
     """A database that cannot take the work now (``server.storage``): 503 with Retry-After,
     busy (a lock) or storage_unavailable (a full disk, an I/O error, an unreachable server;
     logged once per episode). Any other database error is a bug: raised on (a 500)."""
@@ -210,7 +210,7 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, _http)
     app.add_exception_handler(IntegrityError, _conflict)
     for failure in DATABASE_ERRORS:
-        app.add_exception_handler(failure, partial(_database_trouble, app))
+        app.add_exception_handler(failure, partial(_database_trouble, app=app))
 
 
 def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:

@@ -57,7 +57,7 @@ class RequestLog:
         finally:
             seconds = time.perf_counter() - start
             template = route_template(scope)
-            observe_request(template or UNMATCHED, scope["method"], status, seconds)
+            observe_request(template or UNMATCHED, method=scope["method"], status=status, seconds=seconds)
             if self.log.isEnabledFor(logging.INFO):
                 client = scope.get("client")
                 # one dict, one logging call: the text line formats it, the JSON line is it

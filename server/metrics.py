@@ -68,7 +68,7 @@ _children: dict[tuple[str, str, int], Any] = {}
 _METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
 
 
-def observe_request(route: str, method: str, status: int, seconds: float) -> None:
+def observe_request(route: str, *, method: str, status: int, seconds: float) -> None:
     """One request's time. The labelled child is kept here (a plain dict read: ``labels()``
     takes a lock and builds a key every time)."""
     key = (route, method if method in _METHODS else "other", status)
@@ -99,19 +99,19 @@ class StudyCollector(Collector):
         with self.db.read() as session:
             row = session.execute(select(*_gauge_columns(now))).one()
         (active, open_snippets, awaited, queued, oldest_update, overdue, oldest_deadline) = row
-        yield _gauge("legibility_participants_active", "Participants joined and not yet done, withdrawn or excluded.", active)
-        yield _gauge("legibility_snippets_open", "Snippets (learning and judgement) still collecting guesses.", open_snippets)
-        yield _gauge("legibility_snippets_awaited", "Open snippets a learner is waiting for before it trains on.", awaited)
+        yield _gauge("legibility_participants_active", "Participants joined and not yet done, withdrawn or excluded.", value=active)
+        yield _gauge("legibility_snippets_open", "Snippets (learning and judgement) still collecting guesses.", value=open_snippets)
+        yield _gauge("legibility_snippets_awaited", "Open snippets a learner is waiting for before it trains on.", value=awaited)
         yield _gauge("legibility_trainer_runs_queued",
-                     "Simulated runs of active studies the background trainer still has to train.", queued)  # fmt: skip
+                     "Simulated runs of active studies the background trainer still has to train.", value=queued)  # fmt: skip
         yield _gauge("legibility_trainer_lag_seconds",
                      "Seconds since the queued run stored longest ago last advanced (0: none queued).",
-                     _seconds_since(oldest_update, now))  # fmt: skip
+                     value=_seconds_since(oldest_update, now))  # fmt: skip
         yield _gauge("legibility_snippets_overdue",
-                     "Open snippets of active studies past their deadline, not yet resolved by the worker.", overdue)  # fmt: skip
+                     "Open snippets of active studies past their deadline, not yet resolved by the worker.", value=overdue)  # fmt: skip
         yield _gauge("legibility_deadline_lag_seconds",
                      "Seconds the most overdue snippet is past its deadline (0: none).",
-                     _seconds_since(oldest_deadline, now))  # fmt: skip
+                     value=_seconds_since(oldest_deadline, now))  # fmt: skip
 
 
 def _gauge_columns(now: datetime) -> list[ColumnElement[Any]]:
@@ -135,7 +135,7 @@ def _gauge_columns(now: datetime) -> list[ColumnElement[Any]]:
     ]  # fmt: skip
 
 
-def _gauge(name: str, documentation: str, value: float) -> GaugeMetricFamily:
+def _gauge(name: str, documentation: str, *, value: float) -> GaugeMetricFamily:
     return GaugeMetricFamily(name, documentation, value=float(value))
 
 

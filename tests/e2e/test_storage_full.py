@@ -181,6 +181,7 @@ def test_a_full_disk_answers_503_json_logs_once_and_loses_nothing(tmp_path):
     assert "Traceback" not in text, text[-3000:]
     # one line when the failure starts and one when it ends, never one per refusal
     for who in ("requests", "background worker"):
-        started = [line for line in log if line.startswith(f"{who}: SQLite: ")]
-        ended = [line for line in log if line.startswith(f"{who}: the database works again")]
+        # (after the log format's level prefix: "ERROR:    requests: SQLite: ...")
+        started = [line for line in log if f" {who}: SQLite: " in f" {line}"]
+        ended = [line for line in log if f" {who}: the database works again" in f" {line}"]
         assert len(started) == len(ended) == 1, text[-3000:]
