@@ -35,15 +35,17 @@ endef
 
 $(VENV)/.installed-run: $(LOCK_RUN) $(PROJECT) | $(UV)
 	@echo "uv pip install -r $(LOCK_RUN)"
-	@$(UV_ENV) $(UV) pip install --quiet --python $(PY) -r $(LOCK_RUN)
+	@$(UV_ENV) $(UV) pip install --quiet --compile-bytecode --python $(PY) -r $(LOCK_RUN)
 	$(install_project)
 	@echo "installed $(LOCK_RUN) and the project into $(VENV)"
 	touch $@
 
-# Exactly the lock: sync also removes what the lock does not name.
+# Exactly the lock: sync also removes what the lock does not name. --compile-bytecode: uv leaves
+# the .pyc files out, and where PYTHONDONTWRITEBYTECODE is set (as here) every new process would
+# compile ~2,300 modules again (~3.5 s of CPU for each `legibility` command a test starts).
 $(VENV)/.installed-test: $(LOCK_TEST) $(PROJECT) | $(UV)
 	@echo "uv pip sync $(LOCK_TEST)"
-	@$(UV_ENV) $(UV) pip sync --quiet --python $(PY) $(LOCK_TEST)
+	@$(UV_ENV) $(UV) pip sync --quiet --compile-bytecode --python $(PY) $(LOCK_TEST)
 	$(install_project)
 	@echo "installed $(LOCK_TEST) and the project into $(VENV)"
 	touch $@ $(VENV)/.installed-run
