@@ -19,9 +19,9 @@ PROJECT := pyproject.toml setup.py legibility/engines/_kernel.c
 .PHONY: install install-run run test lint lock upgrade-check docs docs-serve reproduce bench clean
 
 # Install what serving needs, migrate ./data/legibility.sqlite, create the demo studies (once),
-# serve on $(HOST):$(PORT).
+# serve on $(HOST):$(PORT), one log line per request.
 run: install-run
-	$(VENV)/bin/legibility serve --demo --host $(HOST) --port $(PORT)
+	$(VENV)/bin/legibility serve --demo --host $(HOST) --port $(PORT) --log-level info
 
 $(UV):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
