@@ -26,6 +26,10 @@ CONDITION_COLOURS: dict[str, str] = {
     Strategy.LEARNED: "#E69F00",
 }
 
+#: The goals' colours on the participant pages (shuffled per participant): a workspace has at most
+#: as many goals as there are colours here, so no two goals look alike.
+GOAL_COLOURS: tuple[str, ...] = ("#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999")
+
 #: Colours for names not in CONDITION_COLOURS, in order of first use.
 OTHER_COLOURS: tuple[str, ...] = ("#56B4E9", "#F0E442", "#999999", "#882255", "#44AA99", "#117733")
 

@@ -52,6 +52,19 @@ def _cell(value: Any, field_name: str) -> Cell:
     return (int(value[0]), int(value[1]))
 
 
+def read_json_file(path: str | Path) -> Any:
+    """The JSON of an environment (or workspace) file; a file that cannot be read or parsed is
+    refused as field ``file``."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise InvalidEnvironment("file", f"cannot read {path}: {exc.strerror}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidEnvironment("file", f"{path} is not valid JSON: {exc.msg} (line {exc.lineno})") from None
+
+
 @dataclass(frozen=True)
 class Environment:
     """A grid with a start, goals (one of them the target), walls and a goal prior."""
@@ -119,17 +132,7 @@ class Environment:
 
     @classmethod
     def from_file(cls, path: str | Path) -> Environment:
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise InvalidEnvironment("file", f"cannot read {path}: {exc.strerror}") from None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InvalidEnvironment(
-                "file", f"{path} is not valid JSON: {exc.msg} (line {exc.lineno})"
-            ) from None
-        return cls.from_dict(data)
+        return cls.from_dict(read_json_file(path))
 
     def to_dict(self) -> dict[str, Any]:
         data: dict[str, Any] = {

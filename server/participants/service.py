@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 from sqlalchemy import and_, bindparam, exists, func, or_, select, update
 from sqlalchemy.orm import Session
 
+from legibility.colours import GOAL_COLOURS
 from legibility.environment import Environment
 from server.db import advisory_lock, table_of
 from server.driver import Driver, Sql, placeholders
@@ -53,7 +54,7 @@ from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, St
 from server.studies.service import get_study
 
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.
-PALETTE = ["#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"]
+PALETTE = list(GOAL_COLOURS)
 _rng = secrets.SystemRandom()
 
 
