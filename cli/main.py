@@ -15,13 +15,16 @@ import sys
 from collections.abc import Iterable, Sequence
 from enum import StrEnum
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from legibility.engines import Engine
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
 from legibility.observers import ALGORITHMS, ObserverName
 from legibility.parameters import SHAPINGS, Shaping
 from server.errors import CliError
+
+if TYPE_CHECKING:
+    from legibility.workspace import Workspace
 
 
 def _json_safe(value: Any) -> Any:
@@ -40,14 +43,27 @@ def print_json(data: Any) -> None:
     print(json.dumps(_json_safe(data), indent=2))
 
 
-def load_environment(name: str | None, file: str | None) -> Environment:
+def load_workspace_arg(name: str | None, file: str | None) -> Workspace[Any]:
+    """The workspace of --env (a preset grid) or --env-file (a grid, or a plane by its kind)."""
+    from legibility.workspace import GridWorkspace, load_workspace_file
+
     try:
         if file is not None:
-            return Environment.from_file(file)
+            return load_workspace_file(file)
         assert name is not None
-        return get_preset(name)
+        return GridWorkspace(get_preset(name))
     except InvalidEnvironment as exc:  # the message names its field already ("env: ..." for a preset)
         raise CliError(f"{file}: {exc}" if file is not None else str(exc)) from None
+
+
+def load_environment(name: str | None, file: str | None) -> Environment:
+    """The grid of a command that works on grids only."""
+    from legibility.workspace import GridWorkspace
+
+    workspace = load_workspace_arg(name, file)
+    if not isinstance(workspace, GridWorkspace):
+        raise CliError(f"{file}: kind: a {workspace.kind}; this command works on grids (a plane: score, legible)")
+    return workspace.env
 
 
 # ---------------------------------------------------------------- envs
@@ -65,34 +81,62 @@ def cmd_envs(args: argparse.Namespace) -> None:
 
 # ---------------------------------------------------------------- score
 def cmd_score(args: argparse.Namespace) -> None:
-    from legibility.inference import goal_probabilities, legibility_of_probabilities
-
-    env = load_environment(args.env, args.env_file)
+    workspace = load_workspace_arg(args.env, args.env_file)
     try:
         raw = json.loads(args.path)
     except json.JSONDecodeError as exc:
         raise CliError(f"--path: not valid JSON ({exc.msg})") from None
     try:
-        path = env.validate_path(raw)
+        path = workspace.read_path(raw)
     except IllegalPath as exc:
         raise CliError(f"--path: {exc}") from None
-    probabilities = goal_probabilities(env, path)
-    target_probability = probabilities[:, env.target]
-    result = {
-        "env": env.name,
-        "legibility": legibility_of_probabilities(target_probability),
-        "target_probability": target_probability.tolist(),
-        "goal_probabilities": probabilities.tolist(),
-        "length": len(path) - 1,
-        "path": [list(c) for c in path],
-    }
+    result = workspace.score(path)
     if args.json:
         print_json(result)
         return
-    print(f"{env.name}: legibility {result['legibility']:.4f} over {result['length']} steps")
+    if workspace.kind == "grid":
+        _print_grid_score(result)
+    else:
+        _print_plane_score(workspace.name, path=path, result=result)
+
+
+def _print_grid_score(result: dict[str, Any]) -> None:
+    print(f"{result['env']}: legibility {result['legibility']:.4f} over {result['length']} steps")
     print(" t  cell     P(g*|prefix)")
-    for t, (cell, p) in enumerate(zip(path, target_probability, strict=True)):
-        print(f"{t:2d}  {list(cell)!s:8} {p:.4f}")
+    for t, (cell, p) in enumerate(zip(result["path"], result["target_probability"], strict=True)):
+        print(f"{t:2d}  {cell!s:8} {p:.4f}")
+
+
+def _print_plane_score(name: str, *, path: Any, result: dict[str, Any]) -> None:
+    print(f"{name}: legibility {result['legibility']:.4f} over length {result['length']:.4f}")
+    print(" i  point                P(g*|prefix)")
+    for i, (point, p) in enumerate(zip(path.points, result["target_probability"], strict=True)):
+        print(f"{i:2d}  {'[' + ', '.join(f'{v:g}' for v in point) + ']':20} {p:.4f}")
+
+
+# --------------------------------------------------------------- legible
+def cmd_legible(args: argparse.Namespace) -> None:
+    from legibility.plane import Plane
+    from legibility.plane_optimise import MAX_SLACK, MAX_WAYPOINTS, most_legible_path
+
+    if not 0 <= args.slack <= MAX_SLACK:
+        raise CliError(f"--slack: must be between 0 and {MAX_SLACK:g} (the length budget is (1 + s) x the shortest)")
+    if not 1 <= args.waypoints <= MAX_WAYPOINTS:
+        raise CliError(f"--waypoints: must be between 1 and {MAX_WAYPOINTS}")
+    workspace = load_workspace_arg(None, args.env_file)
+    if not isinstance(workspace, Plane):
+        raise CliError(
+            f"{args.env_file}: kind: legible needs a plane (on a grid, frontier gives the most legible path of each length)"
+        )
+    result = most_legible_path(workspace, slack=args.slack, waypoints=args.waypoints, seed=args.seed)
+    if args.json:
+        print_json(result.to_dict())
+        return
+    print(
+        f"{workspace.name}: legibility {result.legibility:.4f} over length {result.length:.4f} "
+        f"(shortest {result.shortest_length:.4f}, legibility {result.shortest_legibility:.4f})"
+    )
+    print("path " + " ".join("[" + ", ".join(f"{v:.4f}" for v in p) + "]" for p in result.path.points))
 
 
 # ------------------------------------------------------------- frontier
@@ -394,16 +438,25 @@ def _add_environment_choice(p: argparse.ArgumentParser) -> None:
 
 
 def _add_environment_commands(sub: argparse._SubParsersAction[_Parser]) -> None:
-    """envs, score and frontier: an environment, a path's legibility, the most legible paths."""
+    """envs, score, legible and frontier: an environment, a path's legibility, the most legible paths."""
     p = sub.add_parser("envs", help="list the preset environments")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_envs)
 
     p = sub.add_parser("score", help="legibility and P(g*|prefix) of a path")
     _add_environment_choice(p)
-    p.add_argument("--path", required=True, help="JSON list of cells [row, col] from the start")
+    p.add_argument("--path", required=True,
+                   help="JSON list from the start: cells [row, col] on a grid, points [x, y] or timed [x, y, t] on a plane")  # fmt: skip
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_score)
+
+    p = sub.add_parser("legible", help="the most legible path on a plane within a length budget")
+    p.add_argument("--env-file", required=True, help="a JSON plane file (kind: plane)")
+    p.add_argument("--slack", type=float, required=True, help="length budget: (1 + s) x the shortest")
+    p.add_argument("--waypoints", type=int, default=6, help="free interior waypoints")
+    p.add_argument("--seed", type=int, default=0, help="seed of the optimiser's restarts")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_legible)
 
     p = sub.add_parser("frontier", help="the most legible path of each length (exact)")
     _add_environment_choice(p)

@@ -18,7 +18,6 @@ import numpy as np
 
 from legibility.environment import Cell, Environment, InvalidEnvironment, read_json_file
 from legibility.inference import goal_probabilities, legibility, path_indices
-from legibility.plane import Plane
 
 PathT = TypeVar("PathT")
 
@@ -135,8 +134,15 @@ def _grid(data: dict[str, Any]) -> Workspace[Any]:
     return GridWorkspace(Environment.from_dict({k: v for k, v in data.items() if k != "kind"}))
 
 
+def _plane(data: dict[str, Any]) -> Workspace[Any]:
+    # imported here so that the grid commands do not pay for shapely and scipy's quadrature
+    from legibility.plane import Plane
+
+    return Plane.from_dict(data)
+
+
 #: The kinds of workspace, by the file's ``kind`` (a file without one is a grid).
-KINDS: dict[str, Callable[[dict[str, Any]], Workspace[Any]]] = {"grid": _grid, "plane": Plane.from_dict}
+KINDS: dict[str, Callable[[dict[str, Any]], Workspace[Any]]] = {"grid": _grid, "plane": _plane}
 
 
 def load_workspace(data: Any) -> Workspace[Any]:
