@@ -32,6 +32,7 @@ import numpy as np
 import shapely
 from scipy.integrate import quad_vec
 from scipy.sparse.csgraph import csgraph_from_dense, dijkstra
+from shapely.validation import explain_validity
 
 from legibility.colours import GOAL_COLOURS
 from legibility.environment import IllegalPath, InvalidEnvironment
@@ -223,7 +224,7 @@ class Plane:
                         f"obstacles[{i}]", f"corner {list(corner)} is {self._outside_text}"
                     )
             if not polygon.is_valid:
-                reason = shapely.validation.explain_validity(polygon)
+                reason = explain_validity(polygon)
                 raise InvalidEnvironment(f"obstacles[{i}]", f"not a simple polygon ({reason})")
         for name, point in [("start", self.start)] + [(f"goals[{i}]", g) for i, g in enumerate(self.goals)]:
             if not self._inside(point):
