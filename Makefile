@@ -64,7 +64,7 @@ lock: | $(UV)
 # The newest releases pyproject.toml allows, in a scratch environment: lint and the tests there,
 # naming every package that moved and what broke. The locks and .venv are left alone.
 upgrade-check: | $(UV)
-	UV="$(UV_ENV) $(UV)" scripts/upgrade_check.sh
+	@$(UV_ENV) UV=$(UV) scripts/upgrade_check.sh
 
 # ruff, and the import contracts in pyproject.toml ([tool.importlinter]: one-way layers).
 lint: install

@@ -45,6 +45,7 @@ nav:
       - Data protection: data-protection.md
   - Reference:
       - The method: method.md
+      - Continuous workspaces (planes): plane.md
       - Reproducing the paper: reproducing.md
       - HTTP API: http-api.md
       - Command line: cli.md

@@ -2,7 +2,7 @@
 # `make upgrade-check`: the newest releases pyproject.toml allows, in a scratch venv, with lint
 # and the tests run there. Prints every package that moved against requirements/test.txt and
 # which check broke; exits non-zero when one did. The locks and .venv are not touched.
-# UV is the uv command to use (the Makefile passes it with pip's index settings).
+# UV is the uv binary to use; the Makefile runs this with pip's index settings in the environment.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 UV=${UV:-uv}
