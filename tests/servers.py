@@ -24,14 +24,26 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+#: The rate limits of a test server, unless a test sets its own (``Server(env=...)``): tests
+#: join hundreds of participants from one address, which the defaults refuse.
+RELAXED_LIMITS = {
+    "LEGIBILITY_JOIN_RATE_PER_ADDRESS": "100000/minute",
+    "LEGIBILITY_JOIN_RATE_PER_STUDY": "100000/minute",
+    "LEGIBILITY_REFUSAL_RATE_PER_ADDRESS": "100000/minute",
+    "LEGIBILITY_REFUSAL_RATE_PER_STUDY": "100000/minute",
+}
+
+
 class Server:
-    def __init__(self, url: str, port: int, workers: int = 1) -> None:
+    def __init__(self, url: str, port: int, workers: int = 1, env: dict[str, str] | None = None) -> None:
         self.url, self.port, self.workers = url, port, workers
+        self.env = env or {}
         self.base = f"http://127.0.0.1:{port}"
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> None:
-        env = {**os.environ, "LEGIBILITY_ADMIN_TOKEN": ADMIN_TOKEN, "LEGIBILITY_WORKER_INTERVAL": "0.05"}
+        env = {**RELAXED_LIMITS, **os.environ, "LEGIBILITY_ADMIN_TOKEN": ADMIN_TOKEN,
+               "LEGIBILITY_WORKER_INTERVAL": "0.05", **self.env}  # fmt: skip
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "cli.main", "serve", "--db", self.url, "--port", str(self.port),
              "--workers", str(self.workers)],
