@@ -314,8 +314,8 @@ class Response(Base):
     __tablename__ = "responses"
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    response_id: Mapped[str] = mapped_column(String(64), unique=True)
-    """Made by the client; resending it is harmless."""
+    response_id: Mapped[str] = mapped_column(String(64))
+    """Made by the client, unique per participant; resending it is harmless."""
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
     snippet_id: Mapped[int] = mapped_column(ForeignKey("snippets.id", ondelete="CASCADE"), index=True)
     assignment_id: Mapped[int] = mapped_column(ForeignKey("assignments.id", ondelete="CASCADE"), unique=True)
@@ -335,6 +335,9 @@ class Response(Base):
     client_answered_at: Mapped[str | None] = mapped_column(String(40))
     focus_lost: Mapped[bool] = mapped_column(default=False)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    # one participant's ids: another's random id that happens to be the same is no conflict
+    __table_args__ = (UniqueConstraint("participant_id", "response_id"),)
 
 
 class Feedback(Base):

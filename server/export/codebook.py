@@ -111,7 +111,7 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("questionnaire_done", "boolean", "The questionnaire was submitted"),
     ),
     "responses": (
-        Column("response_id", "string", "Client-made id of the answer (resending it is harmless)"),
+        Column("response_id", "string", "Client-made id of the answer, unique per participant (resending it is harmless)"),
         Column("participant", "string", "Public id of the participant"),
         Column("pilot", "boolean", "The participant is a pilot"),
         Column("snippet", "integer", "Snippet id answered"),

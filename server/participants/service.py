@@ -619,7 +619,8 @@ def _done(participant: Participation) -> dict[str, Any]:
 # -------------------------------------------------------------------- responses
 _RESPONSE_BY_ID = Sql("""
     SELECT r.participant_id, r.kind, r.correct, r.snippet_id, a.public_id
-    FROM responses r JOIN assignments a ON a.id = r.assignment_id WHERE r.response_id = :response_id""")  # fmt: skip
+    FROM responses r JOIN assignments a ON a.id = r.assignment_id
+    WHERE r.participant_id = :participant_id AND r.response_id = :response_id""")  # fmt: skip
 _ASSIGNMENT_BY_PUBLIC_ID = Sql("""
     SELECT a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, s.kind, s.target_goal, s.status,
         s.guesses, s.guesses_needed, s.target_guesses, s.run_id
@@ -675,7 +676,8 @@ class TaskRow(NamedTuple):
 def submit_response(
     session: Session, *, participant: Participation, body: ResponseRequest, now: datetime
 ) -> dict[str, Any]:
-    """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing.
+    """Store a guess. Idempotent on ``response_id`` (unique per participant); a refused guess
+    writes nothing.
 
     On PostgreSQL the participant's row is locked first: their answers and their withdrawal
     take their turns (SQLite's write lock does so already), so a second device's answer to
@@ -687,11 +689,11 @@ def submit_response(
         locked = driver.one(_LOCK_PARTICIPANT, {"participant_id": participant.id})
         assert locked is not None  # participations are never deleted
         participant = participant._replace(status=ParticipantStatus(locked[0]))
-    existing = driver.one(_RESPONSE_BY_ID, {"response_id": body.response_id})
-    if existing is not None:
-        owner, kind, correct, snippet_id, task_id = existing
-        if owner != participant.id or task_id != body.task_id:
-            raise ApiError(409, "response_id_taken", "response_id was already used for another answer")
+    existing = driver.one(_RESPONSE_BY_ID, {"participant_id": participant.id, "response_id": body.response_id})
+    if existing is not None:  # a response id is the participant's own: another's is no concern here
+        _, kind, correct, snippet_id, task_id = existing
+        if task_id != body.task_id:
+            raise ApiError(409, "response_id_taken", "you used this response_id for another answer already")
         stored = {
             "response_id": body.response_id,
             "kind": kind,
