@@ -70,9 +70,10 @@ _ERROR_TEXT = {
     403: "Not yours",
     404: "Not found",
     409: "Conflicts with the current state",
-    410: "Gone (the task's lease ran out)",
+    410: "Gone: the task's lease ran out, or the participant withdrew (error withdrawn)",
     413: "Body too large for this route",
     422: "Invalid request",
+    429: "Too many joins or refusals from this address or for this study: retry after Retry-After seconds",
     503: "Busy: retry shortly (Retry-After)",
 }
 

@@ -241,7 +241,8 @@ class Participant(Base):
 
 class ParticipantToken(Base):
     """A bearer token of a participation (only its hash). Every join and resume adds
-    one, and none is revoked by a later one: each device keeps its own."""
+    one, and none is revoked by a later one: each device keeps its own. A withdrawal
+    revokes them all (the hash is kept, so that a request with one is told why it is refused)."""
 
     __tablename__ = "participant_tokens"
 
@@ -251,6 +252,8 @@ class ParticipantToken(Base):
     )
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    revoked_at: Mapped[datetime | None]
+    """When the participation was withdrawn: every request with the token is refused (410)."""
 
 
 class Identity(Base):

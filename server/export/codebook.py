@@ -99,8 +99,9 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
     ),
     "participants": (
         Column("participant", "string", "Random public id (platform ids only in payments)"),
-        Column("status", "string", "active, completed, excluded (failed max_failures attention checks; its "
-               "later answers are not counted) or withdrawn (answers deleted)"),
+        Column("status", "string", "active, completed or excluded (failed max_failures attention checks; its "
+               "later answers are not counted); a withdrawn participant is in no table (their answers are "
+               "deleted; the dashboard counts withdrawals)"),
         Column("pilot", "boolean", "A pilot participant (left out of exports unless asked for)"),
         Column("consented_at", "datetime", "Consent time"),
         Column("completed_at", "datetime", "Completion time"),

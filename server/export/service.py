@@ -18,7 +18,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from server.enums import SnippetKind
+from server.enums import ParticipantStatus, SnippetKind
 from server.export.codebook import CODEBOOK, PAYMENTS, codebook_table
 from server.models import (
     Condition,
@@ -84,7 +84,12 @@ def _records(session: Session, study: Study, *, include_pilot: bool) -> _Records
         study=study,
         conditions=conditions,
         runs={r.id: r for r in runs},
-        participants={p.id: p for p in participants if include_pilot or not p.pilot},
+        # a withdrawn participant is in no table (their answers are deleted; their number is on the dashboard)
+        participants={
+            p.id: p
+            for p in participants
+            if (include_pilot or not p.pilot) and p.status != ParticipantStatus.WITHDRAWN
+        },
         snippets={s.id: s for s in snippets},
         versions={version_id: version for version_id, version in versions.all()},
     )

@@ -52,7 +52,7 @@ class JSONBytes(JSONResponse):
 # read the database and the token from the request itself instead of through dependencies
 # (see AUTHORIZATION_HEADER).
 @router.get(
-    "/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401),
+    "/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401, 410),
     openapi_extra=AUTHORIZATION_HEADER,
 )  # fmt: skip
 async def get_task(request: Request) -> JSONBytes:
@@ -91,7 +91,7 @@ def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
         return public_view(session, slug)
 
 
-@router.post("/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409))
+@router.post("/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409, 410))
 def join_study(slug: str, body: JoinRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
     for the same attempt: the first join's SESSION_ID, or a token of that participation
@@ -100,7 +100,7 @@ def join_study(slug: str, body: JoinRequest, *, db: DatabaseDep, token: TokenDep
         return join(session, slug=slug, request=body, token=token, now=utcnow())
 
 
-@router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401))
+@router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401, 410))
 def post_questionnaire(body: QuestionnaireRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     with db.transaction() as session:
         participant = session.get(Participant, authenticate(session, token).id)
@@ -108,10 +108,11 @@ def post_questionnaire(body: QuestionnaireRequest, *, db: DatabaseDep, token: To
         return answer_questionnaire(session, participant=participant, body=body)
 
 
-@router.post("/participant/withdraw", response_model=Withdrawn, responses=errors(401))
+@router.post("/participant/withdraw", response_model=Withdrawn, responses=errors(401, 410))
 def post_withdraw(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
-    """Withdraw: every answer is deleted; learning that used them is flagged."""
+    """Withdraw: every answer is deleted, every token of the participation revoked (each later
+    request with one is answered 410 withdrawn); learning that used the answers is flagged."""
     with db.transaction() as session:
         participant = session.get(Participant, authenticate(session, token).id)
         assert participant is not None
-        return withdraw(session, participant=participant)
+        return withdraw(session, participant=participant, now=utcnow())

@@ -138,13 +138,8 @@ class DoneState(Answer):
     progress: Progress
 
 
-class WithdrawnState(Answer):
-    status: Literal["withdrawn"]
-
-
-NextTask = Annotated[
-    TaskState | WaitState | QuestionnaireState | DoneState | WithdrawnState, Field(discriminator="status")
-]
+# a withdrawn participation gets no state: every request of theirs is answered 410 withdrawn
+NextTask = Annotated[TaskState | WaitState | QuestionnaireState | DoneState, Field(discriminator="status")]
 
 
 class Ack(Answer):

@@ -55,6 +55,12 @@ from server.studies.service import get_study
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.
 PALETTE = ["#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"]
 _rng = secrets.SystemRandom()
+#: What every request of a withdrawn participation is answered (410), whichever token it carries.
+WITHDRAWN_MESSAGE = "you withdrew from this study; nothing more is recorded"
+
+
+def refuse_withdrawn() -> ApiError:
+    return ApiError(410, "withdrawn", WITHDRAWN_MESSAGE)
 
 
 def hash_token(token: str) -> str:
@@ -71,7 +77,7 @@ _LEASED = "a.status = 'leased' AND a.expires_at > :now"
 _ACTIVE_LEASES = f"(SELECT count(*) FROM assignments a WHERE a.snippet_id = s.id AND {_LEASED})"
 _BY_TOKEN = Sql("""
     SELECT p.id, p.study_id, p.status, p.goal_order, p.palette, p.receipt, p.practice_done, p.tasks_done,
-        p.attention_done, p.questionnaire_done, s.status, s.completion_code, s.slug, s.created_at
+        p.attention_done, p.questionnaire_done, s.status, s.completion_code, s.slug, s.created_at, t.revoked_at
     FROM participant_tokens t JOIN participants p ON p.id = t.participant_id JOIN studies s ON s.id = p.study_id
     WHERE t.token_hash = :token_hash""")  # fmt: skip
 _CURRENT_LEASE = Sql(f"""
@@ -231,7 +237,7 @@ def _resume(
             "where you started, or open the study's link from your recruitment platform there",
         )
     if participant.status == ParticipantStatus.WITHDRAWN:
-        raise ApiError(409, "withdrawn", "this participation was withdrawn")
+        raise refuse_withdrawn()  # the same attempt (a stranger was refused above): never resurrected
     return _joined(participant, _new_token(session, participant, now=now), resumed=True)
 
 
@@ -311,7 +317,9 @@ def authenticate(session: Session, token: str | None) -> Participation:
     if row is None:
         raise ApiError(401, "unauthorized", "unknown participant token")
     (pid, study_id, status, goal_order, palette, receipt, practice, tasks, attention, questionnaire,
-     study_status, completion_code, slug, created_at) = row  # fmt: skip
+     study_status, completion_code, slug, created_at, revoked_at) = row  # fmt: skip
+    if revoked_at is not None or status == ParticipantStatus.WITHDRAWN:
+        raise refuse_withdrawn()  # every token of a withdrawn participation, for every route
     created_at, config = study_of(driver, study_id=study_id, slug=slug, created_at=created_at)
     return Participation(
         id=pid, study_id=study_id, status=ParticipantStatus(status), goal_order=_stored_list(goal_order),
@@ -346,8 +354,6 @@ class Shown:
 def next_task(session: Session, *, participant: Participation, now: datetime) -> dict[str, Any]:
     """The participant's next thing to do: a task, a wait, the questionnaire, or done."""
     config = participant.config
-    if participant.status == ParticipantStatus.WITHDRAWN:
-        return {"status": "withdrawn"}
     if participant.status == ParticipantStatus.COMPLETED:
         return _done(participant)
     if participant.study_status != StudyState.ACTIVE:
@@ -689,6 +695,8 @@ def submit_response(
         locked = driver.one(_LOCK_PARTICIPANT, {"participant_id": participant.id})
         assert locked is not None  # participations are never deleted
         participant = participant._replace(status=ParticipantStatus(locked[0]))
+    if participant.status == ParticipantStatus.WITHDRAWN:  # withdrawn since it was authenticated
+        raise refuse_withdrawn()
     existing = driver.one(_RESPONSE_BY_ID, {"participant_id": participant.id, "response_id": body.response_id})
     if existing is not None:  # a response id is the participant's own: another's is no concern here
         _, kind, correct, snippet_id, task_id = existing
@@ -701,8 +709,6 @@ def submit_response(
             "snippet_id": snippet_id,
         }
         return _ack(driver, stored, participant=participant, duplicate=True)
-    if participant.status == ParticipantStatus.WITHDRAWN:
-        raise ApiError(409, "withdrawn", "this participation was withdrawn")
     row = driver.one(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id})
     task = _check_assignment(_task_row(driver, row), participant=participant, body=body, now=now)
     goal = participant.goal_order[body.goal]
@@ -842,6 +848,9 @@ def _ack(
 def answer_questionnaire(
     session: Session, *, participant: Participant, body: QuestionnaireRequest
 ) -> dict[str, Any]:
+    _lock(session, participant)  # a withdrawal in flight deletes these answers, or comes after
+    if participant.status == ParticipantStatus.WITHDRAWN:
+        raise refuse_withdrawn()
     config = study_config(session.get(Study, participant.study_id))  # type: ignore[arg-type]
     questions = {q.id: q for q in config.questionnaire}
     for qid in body.answers:
@@ -867,8 +876,17 @@ def answer_questionnaire(
 
 
 # ------------------------------------------------------------------- withdrawal
-def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
-    """Delete the participant's answers; flag every update that used them.
+def _lock(session: Session, participant: Participant) -> None:
+    """The participant's row locked and read afresh (PostgreSQL; SQLite holds its write lock)."""
+    session.scalars(
+        select(Participant).where(Participant.id == participant.id).with_for_update()
+        .execution_options(populate_existing=True)
+    ).one()  # fmt: skip
+
+
+def withdraw(session: Session, *, participant: Participant, now: datetime) -> dict[str, Any]:
+    """Delete the participant's answers and questionnaire; revoke every token of theirs (each
+    later request with one is answered 410 withdrawn); flag every update that used them.
 
     A guess on a learning snippet still open is taken back (no learner used it;
     the snippet waits for another guess). On a resolved snippet, the feedback
@@ -878,10 +896,7 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
     version leaves it out.
     """
     # the row locked and read afresh: an answer of theirs in flight is stored or refused first
-    session.scalars(
-        select(Participant).where(Participant.id == participant.id).with_for_update()
-        .execution_options(populate_existing=True)
-    ).one()  # fmt: skip
+    _lock(session, participant)
     if participant.status == ParticipantStatus.WITHDRAWN:
         return {"status": "withdrawn", "deleted_responses": 0}
     responses = session.scalars(
@@ -916,6 +931,11 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
         session.delete(response)
     session.execute(
         table_of(QuestionnaireAnswer).delete().where(QuestionnaireAnswer.participant_id == participant.id)
+    )
+    session.execute(
+        update(ParticipantToken)
+        .where(ParticipantToken.participant_id == participant.id, ParticipantToken.revoked_at.is_(None))
+        .values(revoked_at=now)
     )
     participant.status = ParticipantStatus.WITHDRAWN
     return {"status": "withdrawn", "deleted_responses": len(responses)}

@@ -172,4 +172,4 @@ def withdraw_participant(
     """Withdraw a participant on their request."""
     with db.transaction() as session:
         participant = participant_of(session, slug=slug, public_id=participant_id)
-        return withdraw(session, participant=participant)
+        return withdraw(session, participant=participant, now=utcnow())

@@ -400,7 +400,8 @@ def test_withdrawal_deletes_answers_and_flags_the_runs_that_used_them(app_client
     assert progress["runs"][0]["withdrawn_updates"] == 2 and progress["participants"] == {"withdrawn": 1}
     export = app_client.get("/api/v1/admin/studies/study/export?format=json", headers=ADMIN).json()
     assert export["runs"][0]["withdrawn_updates"] == 2
-    assert p.task()["status"] == "withdrawn"
+    after = app_client.get("/api/v1/participant/task", headers=p.headers)
+    assert after.status_code == 410 and after.json()["error"] == "withdrawn"
     q = Participant(app_client, "study")
     q.answer_target(q.task())
     admin = app_client.post(

@@ -136,7 +136,7 @@ def test_a_whole_journey_is_answered_and_stored_alike_with_and_without_the_loop(
     kinds = {row[3] for row in tables[True]["responses"]}
     (participant,) = tables[True]["participants"]
     assert kinds == REACHED[study][0] and participant[1] == REACHED[study][1], (kinds, participant)
-    assert answers[True][-1]["status"] == 409 and answers[True][-1]["body"]["error"] == "withdrawn"
+    assert answers[True][-1]["status"] == 410 and answers[True][-1]["body"]["error"] == "withdrawn"
 
 
 #: The kinds of answer stored and the participant's status at the end of each journey.

@@ -282,7 +282,8 @@ def test_the_loop_answers_every_request_as_the_fastapi_routes_do(snapshot, tmp_p
     assert statuses["GET declaring a body over the limit"] == 413
     assert statuses["HEAD task"] == statuses["GET responses"] == 405
     assert statuses["GET trailing slash"] == 307
-    assert statuses["POST after withdrawal"] == 409
+    assert statuses["POST after withdrawal"] == statuses["GET task after withdrawal"] == 410
+    assert fast["GET task after withdrawal"]["body"]["error"] == "withdrawn"
     for name in (
         "POST invalid JSON",
         "POST empty body",

@@ -97,9 +97,9 @@ def test_after_withdrawal_no_device_can_answer_or_resume(app_client):
     task = two.task()
     assert app_client.post("/api/v1/participant/withdraw", headers=one.headers).json()["status"] == "withdrawn"
     late = two.answer(task)
-    assert late.status_code == 409 and late.json()["error"] == "withdrawn"
+    assert late.status_code == 410 and late.json()["error"] == "withdrawn"
     again = app_client.post(JOIN, json={"consent": True, "PROLIFIC_PID": "W", "SESSION_ID": "SW"})
-    assert again.status_code == 409 and again.json()["error"] == "withdrawn"
+    assert again.status_code == 410 and again.json()["error"] == "withdrawn"
 
 
 # ---------------------------------------------------------------- 5 quota

@@ -100,7 +100,7 @@ async function join(consent) {
       $("notice").textContent = "Welcome back: you continue where you left off.";
       loop();
     } else instructions();
-  } catch (error) { fail(error); }
+  } catch (error) { refusedForGood(error); }
 }
 
 function declined() {
@@ -170,6 +170,7 @@ async function loop() {
     try {
       state = await request("GET", "/api/v1/participant/task", { token: store.token });
     } catch (error) {
+      if (error instanceof ApiError && error.body && error.body.error === "withdrawn") { withdrawn(); return; }
       if (error instanceof ApiError && error.status === 401) {
         try { await reauth(); continue; } catch (again) {
           if (!(again instanceof ApiError) || again.status >= 500) { await sleep(waitMs); continue; }
@@ -445,7 +446,7 @@ $("withdraw").onclick = async () => {
   try {
     await authed((token) => request("POST", "/api/v1/participant/withdraw", { token }));
     withdrawn();
-  } catch (error) { fail(error); }
+  } catch (error) { refusedForGood(error); }
 };
 
 flushLegacyOutbox().catch(() => {});
