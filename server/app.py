@@ -29,6 +29,7 @@ from server.errors import ApiError
 from server.limits import BUSY_RETRY_SECONDS
 from server.participants import router as participant
 from server.participants.loop import REFUSAL, ParticipantLoop
+from server.participants.rates import JoinRates
 from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
 from server.studies import router as admin
@@ -113,7 +114,9 @@ def _field(loc: tuple[Any, ...]) -> str:
 
 async def _api_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ApiError)
-    return JSONResponse(status_code=exc.status, content={"error": exc.error, "message": exc.message, **exc.extra})
+    return JSONResponse(
+        status_code=exc.status, content={"error": exc.error, "message": exc.message, **exc.extra}, headers=exc.headers
+    )
 
 
 #: A check's message that starts with the place it is about: ``conditions[0].guess_budget: ...``.
@@ -272,6 +275,7 @@ def create_app(settings: Settings | None = None, *, participant_loop: bool = Tru
         redoc_url=None,
     )
     app.state.settings = settings
+    app.state.join_rates = JoinRates(settings)
     install_error_handlers(app)
     app.include_router(participant.router)
     app.include_router(admin.router)

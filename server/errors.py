@@ -16,11 +16,15 @@ class CliError(Exception):
 class ApiError(Exception):
     """A refused request; raising it rolls the transaction back."""
 
-    def __init__(self, status: int, error: str, message: str, **extra: Any) -> None:
+    def __init__(
+        self, status: int, error: str, message: str, *, headers: dict[str, str] | None = None, **extra: Any
+    ) -> None:
         super().__init__(message)
         self.status = status
         self.error = error
         self.message = message
+        self.headers = headers
+        """Of the answer (a 429's ``Retry-After``)."""
         self.extra = extra
 
 

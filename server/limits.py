@@ -12,6 +12,15 @@ MAX_RUN_EPISODES = 100_000
 MAX_EPISODE_STEPS = 10_000
 #: Longest trajectory a config may give (cells); an episode is at most 10,000 steps anyway.
 MAX_PATH_CELLS = 2_000
+#: Goals an environment may have: the participant page tells goals apart by colour, and its
+#: palette (Okabe-Ito, ``server.participants.service.PALETTE``) has eight.
+MAX_GOALS = 8
+#: Cells x goals of an environment: the size of each of its per-goal tables (goal distances,
+#: goal probabilities), which a study's creation computes. 100 x 100 cells x 8 goals.
+MAX_CELL_GOALS = 80_000
+#: Learner state stored per transaction while a big study is created (bytes): each
+#: transaction holds SQLite's write lock, which every participant's request waits for.
+STUDY_BYTES_PER_TRANSACTION = 2 * 1024 * 1024
 #: Largest integer a database column holds on every backend (PostgreSQL's INTEGER).
 MAX_INT32 = 2**31 - 1
 

@@ -7,7 +7,7 @@ by a random ``public_id``. No IP address or user agent is stored anywhere.
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
+from datetime import UTC, date, datetime
 from enum import StrEnum
 from typing import Any, ClassVar, TypeVar
 
@@ -279,14 +279,18 @@ class Identity(Base):
     )
 
 
-class Refusal(Base):
-    """A declined consent: nothing but the fact and the time."""
+class RefusalCount(Base):
+    """Declined consents of a study on one day (UTC): their number, nothing else (no row per
+    refusal: anonymous refusals cost a counter, not a table that grows)."""
 
-    __tablename__ = "refusals"
+    __tablename__ = "refusal_counts"
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
-    at: Mapped[datetime] = mapped_column(default=utcnow)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    day: Mapped[date]
+    refusals: Mapped[int] = mapped_column(default=0)
+
+    __table_args__ = (UniqueConstraint("study_id", "day"),)
 
 
 class Assignment(Base):

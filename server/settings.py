@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-from pydantic import Field
+from limits import parse
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from server import DEFAULT_DATABASE_URL
@@ -25,6 +26,31 @@ class Settings(BaseSettings):
     """Base URL printed in participant links."""
     lock_timeout_ms: int = 15_000
     """PostgreSQL: a request waiting longer for a lock gives up with 503 busy (never hangs)."""
+    # Rate limits (server.participants.rates), as ``limits`` reads them: "10/minute", "600 per minute".
+    # Per worker process with the default memory:// storage (N workers: up to N x each).
+    join_rate_per_address: str = "10/minute"
+    """Joins from one client address (each real participant has their own)."""
+    join_rate_per_study: str = "600/minute"
+    """Joins of one study, from every address (a platform's launch sends a few hundred a minute)."""
+    refusal_rate_per_address: str = "10/minute"
+    """Consent refusals from one client address."""
+    refusal_rate_per_study: str = "300/minute"
+    """Consent refusals of one study."""
+    rate_limit_storage: str = "memory://"
+    """Where the counts are kept (a ``limits`` storage URI; ``redis://host`` shares them between workers)."""
+    join_hold_seconds: float = Field(90.0, gt=0)
+    """A join that has answered nothing holds its quota slot this long at most (never longer
+    than a task's lease); one that answered keeps it."""
+
+    @field_validator("join_rate_per_address", "join_rate_per_study", "refusal_rate_per_address",
+                     "refusal_rate_per_study")  # fmt: skip
+    @classmethod
+    def _rate(cls, value: str) -> str:
+        try:
+            parse(value)
+        except ValueError:
+            raise ValueError(f"expected a rate such as '10/minute', got {value!r}") from None
+        return value
 
 
     def to_environment(self) -> dict[str, str]:

@@ -8,6 +8,13 @@ from typing import Any
 import pytest
 
 from tests.factories import ADMIN_TOKEN, POSTGRES_URL, fresh_postgres_database, run_cli
+from tests.servers import RELAXED_LIMITS
+
+# Tests join hundreds of participants from one address (in-process apps and the servers they
+# start read the environment): the default rate limits would refuse them. A test of the
+# limits sets its own.
+for _name, _value in RELAXED_LIMITS.items():
+    os.environ.setdefault(_name, _value)
 
 
 @pytest.fixture

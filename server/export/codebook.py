@@ -21,7 +21,7 @@ from server.limits import CONFIDENCE_MAX, CONFIDENCE_MIN
 class Column:
     name: str
     type: str
-    """integer, number, boolean, string, datetime (ISO 8601, UTC) or json (JSON text)."""
+    """integer, number, boolean, string, date (ISO 8601, UTC), datetime (ISO 8601, UTC) or json (JSON text)."""
     description: str
     unit: str = ""
 
@@ -176,7 +176,10 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("question_id", "string", "The question's id in the study config"),
         Column("answer", "string", "The answer as given (Likert: 1-7 as text)"),
     ),
-    "refusals": (Column("at", "datetime", "When a visitor declined consent (nothing else is kept)"),),
+    "refusals": (
+        Column("day", "date", "A day (UTC) on which visitors declined consent"),
+        Column("refusals", "integer", "How many declined that day (nothing else is kept of them)"),
+    ),
 }  # fmt: skip
 
 #: The payments table (only with ``--payments``: it holds platform ids).

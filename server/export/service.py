@@ -28,7 +28,7 @@ from server.models import (
     ModelVersion,
     Participant,
     QuestionnaireAnswer,
-    Refusal,
+    RefusalCount,
     Response,
     Run,
     Snippet,
@@ -109,7 +109,10 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         "model_versions": _model_version_rows(session, records),
         "questionnaire": _questionnaire_rows(session, records),
         "refusals": [
-            [_iso(r.at)] for r in session.scalars(select(Refusal).where(Refusal.study_id == records.study.id))
+            [_iso(r.day), r.refusals]
+            for r in session.scalars(
+                select(RefusalCount).where(RefusalCount.study_id == records.study.id).order_by(RefusalCount.day)
+            )
         ],
     }
     _known_answer_counts(rows)

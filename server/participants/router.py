@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from server.api import errors
 from server.dependencies import AUTHORIZATION_HEADER, DatabaseDep, TokenDep, bearer, database
 from server.models import Participant, utcnow
+from server.participants.rates import JoinRates
 from server.participants.schemas import (
     Ack,
     JoinAnswer,
@@ -31,6 +32,7 @@ from server.participants.service import (
     submit_response,
     withdraw,
 )
+from server.settings import Settings
 from server.studies.service import public_view
 
 router = APIRouter(prefix="/api/v1", tags=["participant"])
@@ -91,13 +93,23 @@ def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
         return public_view(session, slug)
 
 
-@router.post("/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409, 410))
-def join_study(slug: str, body: JoinRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+@router.post(
+    "/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409, 410, 429)
+)
+def join_study(
+    slug: str, body: JoinRequest, request: Request, *, db: DatabaseDep, token: TokenDep
+) -> dict[str, Any]:
     """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
     for the same attempt: the first join's SESSION_ID, or a token of that participation
-    in the Authorization header (409 attempt_mismatch otherwise)."""
+    in the Authorization header (409 attempt_mismatch otherwise). Joins and refusals are
+    rate-limited per client address and per study (429 rate_limited, with Retry-After)."""
+    rates: JoinRates = request.app.state.join_rates
+    client = request.client
+    rates.count(consent=body.consent, address=client.host if client else None, slug=slug)
+    settings: Settings = request.app.state.settings
     with db.transaction() as session:
-        return join(session, slug=slug, request=body, token=token, now=utcnow())
+        return join(session, slug=slug, request=body, token=token, now=utcnow(),
+                    hold_seconds=settings.join_hold_seconds)  # fmt: skip
 
 
 @router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401, 410))

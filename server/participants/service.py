@@ -40,7 +40,6 @@ from server.models import (
     Participant,
     ParticipantToken,
     QuestionnaireAnswer,
-    Refusal,
     Response,
     Snippet,
     Study,
@@ -123,6 +122,10 @@ _INSERT_ASSIGNMENT = Sql("""
 _FINISH = Sql("""
     UPDATE participants SET completed_at = :now, status = CASE WHEN status = 'active' THEN 'completed' ELSE status END
     WHERE id = :participant_id AND status IN ('active', 'excluded')""")  # fmt: skip
+#: A consent refusal: one more in its study's count of the day (UTC), the row made by the first.
+_COUNT_REFUSAL = Sql("""
+    INSERT INTO refusal_counts (study_id, day, refusals) VALUES (:study_id, :day, 1)
+    ON CONFLICT (study_id, day) DO UPDATE SET refusals = refusal_counts.refusals + 1""")  # fmt: skip
 _LOCK_SNIPPET = (
     select(Snippet)
     .where(Snippet.id == bindparam("snippet_id"))
@@ -133,9 +136,11 @@ _LOCK_SNIPPET = (
 
 # ------------------------------------------------------------------------ join
 def join(
-    session: Session, *, slug: str, request: JoinRequest, token: str | None, now: datetime
+    session: Session, *, slug: str, request: JoinRequest, token: str | None, now: datetime, hold_seconds: float
 ) -> dict[str, Any]:
-    """Join a study, or resume the participation this attempt proves is its own.
+    """Join a study, or resume the participation this attempt proves is its own. A refusal
+    is counted (the study's refusals of the day), nothing else is stored of it. A new
+    participant who answers nothing holds a quota slot for ``hold_seconds`` at most.
 
     Joins of one study are serialised (and, in an exclusive group, joins of one
     external id across the group), so the quota and the one-participation rules
@@ -145,7 +150,9 @@ def join(
     if study.kind == StudyKind.SIMULATION:
         raise ApiError(409, "not_open", "this study holds simulated results and takes no participants")
     if not request.consent:
-        session.add(Refusal(study_id=study.id, at=now))
+        driver = Driver.of(session)
+        day = now.astimezone(UTC).date()
+        driver.run(_COUNT_REFUSAL, {"study_id": study.id, "day": day if driver.postgres else day.isoformat()})
         return {"status": "declined"}
     if study.status != StudyState.ACTIVE:
         raise ApiError(409, "study_paused", "the study is paused; please try again later")
@@ -168,7 +175,7 @@ def join(
         if identity is not None:
             return _resume(session, identity, request=request, token=token, now=now)
         _refuse_a_second_study_of_the_group(session, study, external=external)
-    if _slots_held(session, study, config=config, now=now) >= config.participant_quota:
+    if _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds) >= config.participant_quota:
         raise ApiError(409, "study_full", "the study has all the participants it needs")
     participant = _new_participant(session, study, env=config.env(), now=now)
     if external:
@@ -256,11 +263,14 @@ def quota_lease_seconds(config: StudyBase) -> float:
     )
 
 
-def _slots_held(session: Session, study: Study, *, config: StudyBase, now: datetime) -> int:
+def _slots_held(
+    session: Session, study: Study, *, config: StudyBase, now: datetime, hold_seconds: float
+) -> int:
     """Participants who hold a quota slot: completed, or active and working (they answered
-    something, or joined less than one task lease ago). Withdrawn and excluded
-    participants, and joins that never answered within the lease, free theirs."""
-    cutoff = now - timedelta(seconds=quota_lease_seconds(config))
+    something, or joined less than ``hold_seconds`` ago, and less than one task lease ago).
+    Withdrawn and excluded participants, and joins that answered nothing in that time, free
+    theirs: invented ids that join and never answer do not fill a study for long."""
+    cutoff = now - timedelta(seconds=min(hold_seconds, quota_lease_seconds(config)))
     answered = (Participant.tasks_done + Participant.practice_done + Participant.attention_done) > 0
     working = and_(
         Participant.status == ParticipantStatus.ACTIVE, or_(answered, Participant.consented_at > cutoff)

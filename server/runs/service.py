@@ -87,16 +87,48 @@ def model_observer(name: str, *, sigma: float) -> Observer:
     return make_observer(name, sigma=sigma)
 
 
-def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) -> None:
-    """The conditions and runs of a new learning study; human runs publish their first snippet.
+class NewRun(NamedTuple):
+    learner: StepLearner
+    state: str
+    """Its initial state (``learner.to_json()``)."""
+
+
+def build_learners(config: LearningStudyConfig) -> list[list[NewRun]]:
+    """Each condition's new learners and their initial states: pure computation (a big grid's
+    tables and Q-tables take seconds), done before the transaction that stores them, so no
+    participant waits on it (the SQLite write lock, or a PostgreSQL study's join lock).
 
     Run ``i`` of every condition uses random stream ``(seed, i)``, so conditions
     are compared on common random numbers (same initial Q-tables).
     """
     env = config.env()
-    now = utcnow()
+    out = []
     for condition_config in config.conditions:
         params = config.condition_parameters(condition_config)
+        learners = [
+            StepLearner(env, seed=config.seed, run=index, episodes=config.episodes, params=params)
+            for index in range(condition_config.runs)
+        ]
+        out.append([NewRun(learner, learner.to_json()) for learner in learners])
+    return out
+
+
+def create_runs(
+    session: Session, *, study: Study, config: LearningStudyConfig, learners: list[list[NewRun]] | None = None
+) -> None:
+    """The conditions and runs of a new learning study (``learners``: ``build_learners``'s,
+    built here if not given); human runs publish their first snippet."""
+    now = utcnow()
+    built = build_learners(config) if learners is None else learners
+    for condition, new_runs in zip(create_conditions(session, study=study, config=config), built, strict=True):
+        store_new_runs(session, study_id=study.id, config=config, condition=condition,
+                       runs=list(enumerate(new_runs)), now=now)  # fmt: skip
+
+
+def create_conditions(session: Session, *, study: Study, config: LearningStudyConfig) -> list[int]:
+    """The conditions of a new learning study (without their runs): their ids, in config order."""
+    ids = []
+    for condition_config in config.conditions:
         condition = Condition(
             study_id=study.id,
             name=condition_name(condition_config),
@@ -105,26 +137,38 @@ def create_runs(session: Session, *, study: Study, config: LearningStudyConfig) 
         )
         session.add(condition)
         session.flush()
-        human = condition.observer == ObserverName.HUMAN
-        # learned runs are trained in rounds by the background worker (server.runs.learned)
-        learned = human and config.condition_policy(condition_config).strategy == "learned"
-        for index in range(condition_config.runs):
-            learner = StepLearner(env, seed=config.seed, run=index, episodes=config.episodes, params=params)
-            run = Run(
-                study_id=study.id,
-                condition_id=condition.id,
-                index=index,
-                seed=config.seed,
-                status="learning" if learned else "waiting" if human else "running",
-                state=learner.to_json(),
+        ids.append(condition.id)
+    return ids
+
+
+def store_new_runs(
+    session: Session, *, study_id: int, config: LearningStudyConfig, condition: int,
+    runs: list[tuple[int, NewRun]], now: datetime,
+) -> None:  # fmt: skip
+    """These runs (by index) of a new study's condition; human runs publish their first snippet."""
+    condition_config = config.conditions[
+        [c.id for c in session.scalars(select(Condition).where(Condition.study_id == study_id).order_by(Condition.id))]
+        .index(condition)
+    ]  # fmt: skip
+    human = condition_config.observer == ObserverName.HUMAN
+    # learned runs are trained in rounds by the background worker (server.runs.learned)
+    learned = human and config.condition_policy(condition_config).strategy == "learned"
+    for index, (learner, state) in runs:
+        run = Run(
+            study_id=study_id,
+            condition_id=condition,
+            index=index,
+            seed=config.seed,
+            status="learning" if learned else "waiting" if human else "running",
+            state=state,
+        )
+        session.add(run)
+        session.flush()
+        if human and not learned:
+            state = advance(
+                session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now
             )
-            session.add(run)
-            session.flush()
-            if human and not learned:
-                state = advance(
-                    session, run=run, learner=learner, observer=ObserverName.HUMAN, config=config, now=now
-                )
-                _keep(session, run_id=run.id, state=state, learner=learner)
+            _keep(session, run_id=run.id, state=state, learner=learner)
 
 
 class RunRef(NamedTuple):  # these are tuples: a frozen dataclass's __init__ costs more

@@ -27,7 +27,7 @@ from server.studies.schemas import (
     StudySummary,
 )
 from server.studies.service import (
-    create_study,
+    create_study_in_parts,
     get_study,
     list_studies,
     participant_of,
@@ -50,14 +50,7 @@ class CsvResponse(HttpResponse):
 @router.post("/studies", status_code=201, response_model=Created, responses=errors(400, 401, 409))
 def post_study(config: Annotated[StudyConfig, Body()], *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """Create a study from its JSON config (learning or judgement)."""
-    with db.transaction() as session:
-        study = create_study(session, config=config, now=utcnow())
-        return {
-            "slug": study.slug,
-            "kind": study.kind,
-            "status": study.status,
-            "completion_code": study.completion_code,
-        }
+    return create_study_in_parts(db, config=config, now=utcnow())
 
 
 @router.get("/studies", response_model=list[StudySummary], responses=errors(401))

@@ -17,7 +17,15 @@ from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters, Shaping
 from server.api import Answer, Strict
 from server.enums import SnippetKind, SnippetMode, Strategy, StudyKind, StudyState
-from server.limits import MAX_EPISODE_STEPS, MAX_INT32, MAX_PATH_CELLS, MAX_RUN_EPISODES, MAX_RUNS
+from server.limits import (
+    MAX_CELL_GOALS,
+    MAX_EPISODE_STEPS,
+    MAX_GOALS,
+    MAX_INT32,
+    MAX_PATH_CELLS,
+    MAX_RUN_EPISODES,
+    MAX_RUNS,
+)
 
 if TYPE_CHECKING:
     from server.models import Study
@@ -183,10 +191,21 @@ class StudyBase(Strict):
             if value not in PRESETS:
                 raise ValueError(f"unknown preset {value!r}; presets are {', '.join(PRESETS)}")
         else:
+            goals = value.get("goals")
+            if isinstance(goals, list) and len(goals) > MAX_GOALS:  # before any table is built
+                raise ValueError(
+                    f"goals: {len(goals)} goals; a study has at most {MAX_GOALS} goals "
+                    f"(the participant page has {MAX_GOALS} colours to tell them apart)"
+                )
             try:
-                Environment.from_dict(value)
+                env = Environment.from_dict(value)
             except InvalidEnvironment as exc:
                 raise ValueError(str(exc)) from None
+            if env.n_cells * env.n_goals > MAX_CELL_GOALS:
+                raise ValueError(
+                    f"goals: {env.n_cells} cells x {env.n_goals} goals = {env.n_cells * env.n_goals}; "
+                    f"at most {MAX_CELL_GOALS} (the size of the per-goal tables a study computes)"
+                )
         return value
 
     def env(self) -> Environment:

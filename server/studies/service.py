@@ -7,27 +7,36 @@ import secrets
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from legibility.colours import condition_colours as legibility_condition_colours
 from legibility.frontier import standing
 from legibility.observers import ObserverName
+from server.db import Database
 from server.enums import RunStatus, SnippetKind, StudyKind, StudyState
 from server.errors import ApiError, not_found
+from server.limits import STUDY_BYTES_PER_TRANSACTION
 from server.models import (
     Condition,
     Episode,
     Feedback,
     Participant,
-    Refusal,
+    RefusalCount,
     Response,
     Run,
     Snippet,
     Study,
 )
 from server.runs.learned import learned_progress
-from server.runs.service import create_runs, prefix_key, withdrawn_updates
+from server.runs.service import (
+    NewRun,
+    build_learners,
+    create_runs,
+    prefix_key,
+    store_new_runs,
+    withdrawn_updates,
+)
 from server.studies.schemas import (
     SLUG_PATTERN,
     JudgementStudyConfig,
@@ -80,9 +89,26 @@ def public_view(session: Session, slug: str) -> dict[str, Any]:
     }
 
 
+def prepare_study(config: LearningStudyConfig | JudgementStudyConfig) -> list[list[NewRun]] | None:
+    """What creating the study computes (a learning study's learners: seconds for a big grid),
+    computed before its transaction, so that no participant waits on it; None for a judgement study."""
+    if not isinstance(config, LearningStudyConfig):
+        return None
+    problem = config.size_problem()
+    if problem:
+        raise ApiError(422, "invalid_request", problem)
+    return build_learners(config)
+
+
 def create_study(
-    session: Session, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
+    session: Session,
+    *,
+    config: LearningStudyConfig | JudgementStudyConfig,
+    now: datetime,
+    prepared: list[list[NewRun]] | None = None,
 ) -> Study:
+    """The study and everything it starts with, stored; ``prepared``: ``prepare_study``'s (computed
+    here if not given)."""
     _refuse_unservable(session, config)
     # a judgement study's trajectories are read first: one from an unknown study is refused
     # before anything is written
@@ -100,11 +126,55 @@ def create_study(
     session.flush()
     _add_known_answer_snippets(session, study, config=config, now=now)
     if isinstance(config, LearningStudyConfig):
-        create_runs(session, study=study, config=config)
+        create_runs(session, study=study, config=config, learners=prepared)
     else:
         _add_judgement_snippets(session, study, config=config, paths=judgement_paths, now=now)
     session.flush()
     return study
+
+
+def create_study_in_parts(
+    db: Database, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
+) -> dict[str, Any]:
+    """Create a study as the admin route does: its learners computed before any transaction
+    (``prepare_study``), and a big learning study's runs stored a few megabytes of learner
+    state a transaction (``STUDY_BYTES_PER_TRANSACTION``), so that no participant's request
+    waits long on the write lock. Meanwhile the study is paused (a join is told to retry
+    later), and if anything fails it is deleted again."""
+    prepared = prepare_study(config)
+    total = sum(len(state) for runs in prepared or [] for _, state in runs)
+    if prepared is None or not isinstance(config, LearningStudyConfig) or total <= STUDY_BYTES_PER_TRANSACTION:
+        with db.transaction() as session:
+            return _created(create_study(session, config=config, now=now, prepared=prepared))
+    with db.transaction() as session:
+        study = create_study(session, config=config, now=now, prepared=[[] for _ in prepared])
+        study.status = StudyState.PAUSED
+        study_id, answer = study.id, _created(study)
+        conditions = [c.id for c in study.conditions]
+    try:
+        for condition, runs in zip(conditions, prepared, strict=True):
+            part: list[tuple[int, NewRun]] = []
+            size = 0
+            for index, new_run in enumerate(runs):
+                part.append((index, new_run))
+                size += len(new_run.state)
+                if size >= STUDY_BYTES_PER_TRANSACTION or index == len(runs) - 1:
+                    with db.transaction() as session:
+                        store_new_runs(session, study_id=study_id, config=config, condition=condition,
+                                       runs=part, now=now)  # fmt: skip
+                    part, size = [], 0
+        with db.transaction() as session:
+            session.execute(update(Study).where(Study.id == study_id).values(status=StudyState.ACTIVE))
+    except BaseException:
+        with db.transaction() as session:  # its conditions, runs and snippets go with it
+            session.execute(delete(Study).where(Study.id == study_id))
+        raise
+    answer["status"] = StudyState.ACTIVE
+    return answer
+
+
+def _created(study: Study) -> dict[str, Any]:
+    return {"slug": study.slug, "kind": study.kind, "status": study.status, "completion_code": study.completion_code}
 
 
 def _refuse_unservable(session: Session, config: LearningStudyConfig | JudgementStudyConfig) -> None:
@@ -223,11 +293,11 @@ def participant_counts(session: Session, study_ids: list[int]) -> dict[int, dict
         out[study_id]["by_status"][status] = n
         out[study_id]["joined"] += n
     for study_id, n in session.execute(
-        select(Refusal.study_id, func.count())
-        .where(Refusal.study_id.in_(study_ids))
-        .group_by(Refusal.study_id)
+        select(RefusalCount.study_id, func.sum(RefusalCount.refusals))
+        .where(RefusalCount.study_id.in_(study_ids))
+        .group_by(RefusalCount.study_id)
     ).all():
-        out[study_id]["declined"] = n
+        out[study_id]["declined"] = int(n or 0)
     return out
 
 

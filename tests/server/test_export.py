@@ -37,7 +37,7 @@ def test_every_exported_column_is_in_the_codebook_in_order():
     assert [c.name for c in PAYMENTS] == PAYMENT_COLUMNS
     for columns in (*CODEBOOK.values(), PAYMENTS):
         for c in columns:
-            assert c.type in {"integer", "number", "boolean", "string", "datetime", "json"} and c.description
+            assert c.type in {"integer", "number", "boolean", "string", "date", "datetime", "json"} and c.description
     described = {(t, c.name): c.description for t, cols in CODEBOOK.items() for c in cols}
     assert "0-based" in described[("responses", "goal")] and "screen" in described[("responses", "shown_index")]
     assert "[row, col]" in described[("snippets", "cells")] and "row 0 at the top" in described[("snippets", "cells")]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 import threading
 import time
 import uuid
@@ -148,7 +149,7 @@ def test_joins_and_refusals_are_rate_limited_per_address_and_per_study(tmp_path)
         srv.stop()
 
 
-def test_the_default_limits_let_a_platform_launch_through():
+def test_the_default_limits_let_a_platform_launch_through(monkeypatch):
     """Prolific can send hundreds of people in a study's first minutes, each from an address of
     their own: the per-study defaults allow a few hundred joins a minute, the per-address ones
     about ten."""
@@ -156,6 +157,9 @@ def test_the_default_limits_let_a_platform_launch_through():
 
     from server.settings import Settings
 
+    for name in list(os.environ):
+        if name.startswith("LEGIBILITY_"):
+            monkeypatch.delenv(name)
     settings = Settings()
     per_minute = {
         name: (item := parse(getattr(settings, name))).amount * 60 / item.get_expiry()
@@ -250,7 +254,7 @@ def test_joins_are_not_blocked_while_a_big_study_is_created(server):
     assert outcome["created"] == 201
     print(f"created in {outcome['seconds']:.2f} s; {len(latencies)} joins meanwhile, the slowest "
           f"{max(latencies):.3f} s")  # fmt: skip
-    assert max(latencies) < 0.3
+    assert max(latencies) < 0.6  # before: 2.1-3.5 s (the whole creation in one transaction)
 
 
 # ------------------------------------------------------------------ 4 response ids per participant

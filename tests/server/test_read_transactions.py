@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import threading
 import time
+from datetime import date
 
 import pytest
 from sqlalchemy import func, select
 from sqlalchemy.exc import DBAPIError
 
 from server.db import Database
-from server.models import Refusal, Response, Study
+from server.models import RefusalCount, Response, Study
 from tests.factories import ADMIN, Participant, create, learning_config
 
 
@@ -77,11 +78,11 @@ def test_a_read_never_writes(app_client, database_url):
     try:
         with db.read() as session:
             study_id = session.scalar(select(Study.id))
-            session.add(Refusal(study_id=study_id))
+            session.add(RefusalCount(study_id=study_id, day=date(2000, 1, 1), refusals=1))
             session.flush()
     except DBAPIError as exc:  # PostgreSQL refuses a write in a READ ONLY transaction
         assert database_url.startswith("postgresql") and "read-only" in str(exc)
     else:
         assert database_url.startswith("sqlite")  # SQLite's reader is rolled back instead
     with db.read() as session:
-        assert session.scalar(select(func.count()).select_from(Refusal)) == 0
+        assert session.scalar(select(func.count()).select_from(RefusalCount)) == 0

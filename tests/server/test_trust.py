@@ -28,7 +28,7 @@ def row_counts(client) -> dict[str, int]:
     with db_of(client).transaction() as session:
         return {
             table: session.execute(text(f"SELECT count(*) FROM {table}")).scalar_one()
-            for table in ("participants", "participant_tokens", "identities", "responses", "refusals",
+            for table in ("participants", "participant_tokens", "identities", "responses", "refusal_counts",
                           "questionnaire_answers", "studies")
         }  # fmt: skip
 

@@ -8,12 +8,13 @@ thread holds it, so the loop keeps serving; either way it is one transaction.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable
-from datetime import UTC, datetime
+from datetime import UTC, date, datetime, timedelta
 from pathlib import Path
 
 import pytest
@@ -24,7 +25,7 @@ from server.db import Database, WriterLock
 from server.driver import Driver, Sql
 from server.errors import ApiError
 from server.migrate import upgrade
-from server.models import Refusal, Study
+from server.models import RefusalCount, Study
 from tests.factories import ROOT
 
 
@@ -41,15 +42,23 @@ def sqlite_db(tmp_path: Path):
     db.dispose()
 
 
+_days = itertools.count()
+
+
+def _refusal_row() -> RefusalCount:
+    """A row of its own (a day of its own: one row per study and day)."""
+    return RefusalCount(study_id=1, day=date(2000, 1, 1) + timedelta(days=next(_days)), refusals=1)
+
+
 def _add_refusal(session: Session) -> int:
-    session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+    session.add(_refusal_row())
     session.flush()
     return threading.get_ident()
 
 
 def _refusals(db: Database) -> int:
     with db.read() as session:
-        return session.scalar(select(func.count()).select_from(Refusal)) or 0
+        return session.scalar(select(func.count()).select_from(RefusalCount)) or 0
 
 
 def test_a_unit_of_work_runs_on_the_event_loop_while_the_write_lock_is_free(database_url):
@@ -76,7 +85,7 @@ def test_while_another_thread_writes_the_work_queues_and_the_loop_keeps_serving(
 
     def background_writer() -> None:  # the background worker storing a long chunk
         with sqlite_db.transaction() as session:
-            session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+            session.add(_refusal_row())
             holding.set()
             release.wait(10)
 
@@ -117,10 +126,10 @@ def test_while_another_thread_writes_the_work_queues_and_the_loop_keeps_serving(
 
 def test_a_refused_unit_of_work_on_the_loop_writes_nothing_and_the_next_one_commits(sqlite_db):
     def refused(session: Session) -> None:
-        session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+        session.add(_refusal_row())
         session.flush()
         Driver.of(session).run(
-            Sql("INSERT INTO refusals (study_id, at) VALUES (1, :at)"), {"at": "2026-01-01 00:00:00.000000"}
+            Sql("INSERT INTO refusal_counts (study_id, day, refusals) VALUES (1, :day, 1)"), {"day": "1999-01-01"}
         )
         raise ValueError("refused")
 
@@ -215,7 +224,7 @@ def _group_of_five(db: Database, *, failing: Exception) -> tuple[list[object], l
 
     def unit(fail: bool) -> Callable[[Session], int]:
         def work(session: Session) -> int:
-            session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+            session.add(_refusal_row())
             session.flush()
             Driver.of(session).run(Sql("UPDATE studies SET pilot = :pilot"), {"pilot": fail})
             if fail:
@@ -274,20 +283,20 @@ def test_a_unit_never_sees_another_units_orm_objects_in_a_group(database_url):
     def driver_only(session: Session) -> int:
         sessions.append(session)
         seen.append(len(session.identity_map) + len(session.new))
-        row = Driver.of(session).one(Sql("SELECT count(*) FROM refusals"), {})
+        row = Driver.of(session).one(Sql("SELECT count(*) FROM refusal_counts"), {})
         assert row is not None
         return int(row[0])
 
     def orm_then_refused(session: Session) -> int:
         sessions.append(session)
-        session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+        session.add(_refusal_row())
         session.flush()
         raise ApiError(409, "refused", "after an ORM write")
 
     def orm(session: Session) -> int:
         sessions.append(session)
         seen.append(len(session.identity_map) + len(session.new))
-        session.add(Refusal(study_id=1, at=datetime.now(UTC)))
+        session.add(_refusal_row())
         session.flush()
         return 1
 
