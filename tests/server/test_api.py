@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select, text
 
-from server.models import Assignment, Feedback, Identity, Refusal, Response, Run, Snippet
+from server.models import Assignment, Feedback, Identity, RefusalCount, Response, Run, Snippet
 from server.runs.service import replay_feedback
 from server.runs.worker import expire_deadlines, run_once
 from tests.factories import ADMIN, Participant, create, learning_config
@@ -95,7 +95,7 @@ def test_declined_consent_stores_only_the_refusal(app_client):
     )
     assert response.json() == {"status": "declined"}
     with db_of(app_client).transaction() as session:
-        assert len(session.scalars(select(Refusal)).all()) == 1
+        assert [(r.refusals) for r in session.scalars(select(RefusalCount))] == [1]  # a count, no row of its own
         assert session.scalars(select(Identity)).all() == []
     assert app_client.get("/api/v1/admin/studies/study", headers=ADMIN).json()["refusals"] == 1
 
