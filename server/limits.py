@@ -38,6 +38,8 @@ DEFAULT_BODY_LIMIT = 16 * 1024
 #: The confidence scale a participant answers on when a study asks (a 1-7 Likert item).
 CONFIDENCE_MIN = 1
 CONFIDENCE_MAX = 7
+#: How long a join that has answered nothing holds its quota slot at most (``Settings.join_hold_seconds``).
+DEFAULT_JOIN_HOLD_SECONDS = 90.0
 #: How long a participant of a judgement study holds a task (learning studies set
 #: ``human_feedback.lease_seconds``); a join that never answers frees its quota place after it.
 JUDGEMENT_LEASE_SECONDS = 300.0

@@ -9,6 +9,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from server import DEFAULT_DATABASE_URL
+from server.limits import DEFAULT_JOIN_HOLD_SECONDS
 
 
 class Settings(BaseSettings):
@@ -38,7 +39,7 @@ class Settings(BaseSettings):
     """Consent refusals of one study."""
     rate_limit_storage: str = "memory://"
     """Where the counts are kept (a ``limits`` storage URI; ``redis://host`` shares them between workers)."""
-    join_hold_seconds: float = Field(90.0, gt=0)
+    join_hold_seconds: float = Field(DEFAULT_JOIN_HOLD_SECONDS, gt=0)
     """A join that has answered nothing holds its quota slot this long at most (never longer
     than a task's lease); one that answered keeps it."""
 

@@ -31,7 +31,7 @@ from server.enums import (
     StudyState,
 )
 from server.errors import ApiError
-from server.limits import JUDGEMENT_LEASE_SECONDS, PAUSED_RETRY_SECONDS
+from server.limits import DEFAULT_JOIN_HOLD_SECONDS, JUDGEMENT_LEASE_SECONDS, PAUSED_RETRY_SECONDS
 from server.limits import NOT_READY_RETRY_SECONDS as WAIT_SECONDS
 from server.models import (
     Assignment,
@@ -136,7 +136,13 @@ _LOCK_SNIPPET = (
 
 # ------------------------------------------------------------------------ join
 def join(
-    session: Session, *, slug: str, request: JoinRequest, token: str | None, now: datetime, hold_seconds: float
+    session: Session,
+    *,
+    slug: str,
+    request: JoinRequest,
+    token: str | None,
+    now: datetime,
+    hold_seconds: float = DEFAULT_JOIN_HOLD_SECONDS,
 ) -> dict[str, Any]:
     """Join a study, or resume the participation this attempt proves is its own. A refusal
     is counted (the study's refusals of the day), nothing else is stored of it. A new
