@@ -39,6 +39,7 @@ from server.metrics import CONTENT_TYPE, database_error, render
 from server.migrate import head_revision
 from server.participants import router as participant
 from server.readiness import not_ready_because
+from server.participants.rates import JoinRates
 from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
 from server.storage import database_trouble
@@ -124,7 +125,9 @@ def _field(loc: tuple[Any, ...]) -> str:
 
 async def _api_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ApiError)
-    return JSONResponse(status_code=exc.status, content={"error": exc.error, "message": exc.message, **exc.extra})
+    return JSONResponse(
+        status_code=exc.status, content={"error": exc.error, "message": exc.message, **exc.extra}, headers=exc.headers
+    )
 
 
 #: A check's message that starts with the place it is about: ``conditions[0].guess_budget: ...``.
@@ -253,6 +256,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.settings = settings
+    app.state.join_rates = JoinRates(settings)
     install_error_handlers(app)
     app.include_router(participant.router)
     app.include_router(admin.router)

@@ -7,7 +7,7 @@ by a random ``public_id``. No IP address or user agent is stored anywhere.
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
+from datetime import UTC, date, datetime
 from enum import StrEnum
 from typing import Any, ClassVar, TypeVar
 
@@ -241,7 +241,8 @@ class Participant(Base):
 
 class ParticipantToken(Base):
     """A bearer token of a participation (only its hash). Every join and resume adds
-    one, and none is revoked by a later one: each device keeps its own."""
+    one, and none is revoked by a later one: each device keeps its own. A withdrawal
+    revokes them all (the hash is kept, so that a request with one is told why it is refused)."""
 
     __tablename__ = "participant_tokens"
 
@@ -251,6 +252,8 @@ class ParticipantToken(Base):
     )
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    revoked_at: Mapped[datetime | None]
+    """When the participation was withdrawn: every request with the token is refused (410)."""
 
 
 class Identity(Base):
@@ -276,14 +279,18 @@ class Identity(Base):
     )
 
 
-class Refusal(Base):
-    """A declined consent: nothing but the fact and the time."""
+class RefusalCount(Base):
+    """Declined consents of a study on one day (UTC): their number, nothing else (no row per
+    refusal: anonymous refusals cost a counter, not a table that grows)."""
 
-    __tablename__ = "refusals"
+    __tablename__ = "refusal_counts"
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
-    at: Mapped[datetime] = mapped_column(default=utcnow)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    day: Mapped[date]
+    refusals: Mapped[int] = mapped_column(default=0)
+
+    __table_args__ = (UniqueConstraint("study_id", "day"),)
 
 
 class Assignment(Base):
@@ -314,8 +321,8 @@ class Response(Base):
     __tablename__ = "responses"
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    response_id: Mapped[str] = mapped_column(String(64), unique=True)
-    """Made by the client; resending it is harmless."""
+    response_id: Mapped[str] = mapped_column(String(64))
+    """Made by the client, unique per participant; resending it is harmless."""
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
     snippet_id: Mapped[int] = mapped_column(ForeignKey("snippets.id", ondelete="CASCADE"), index=True)
     assignment_id: Mapped[int] = mapped_column(ForeignKey("assignments.id", ondelete="CASCADE"), unique=True)
@@ -335,6 +342,9 @@ class Response(Base):
     client_answered_at: Mapped[str | None] = mapped_column(String(40))
     focus_lost: Mapped[bool] = mapped_column(default=False)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    # one participant's ids: another's random id that happens to be the same is no conflict
+    __table_args__ = (UniqueConstraint("participant_id", "response_id"),)
 
 
 class Feedback(Base):

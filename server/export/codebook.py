@@ -21,7 +21,7 @@ from server.limits import CONFIDENCE_MAX, CONFIDENCE_MIN
 class Column:
     name: str
     type: str
-    """integer, number, boolean, string, datetime (ISO 8601, UTC) or json (JSON text)."""
+    """integer, number, boolean, string, date (ISO 8601, UTC), datetime (ISO 8601, UTC) or json (JSON text)."""
     description: str
     unit: str = ""
 
@@ -99,8 +99,9 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
     ),
     "participants": (
         Column("participant", "string", "Random public id (platform ids only in payments)"),
-        Column("status", "string", "active, completed, excluded (failed max_failures attention checks; its "
-               "later answers are not counted) or withdrawn (answers deleted)"),
+        Column("status", "string", "active, completed or excluded (failed max_failures attention checks; its "
+               "later answers are not counted); a withdrawn participant is in no table (their answers are "
+               "deleted; the dashboard counts withdrawals)"),
         Column("pilot", "boolean", "A pilot participant (left out of exports unless asked for)"),
         Column("consented_at", "datetime", "Consent time"),
         Column("completed_at", "datetime", "Completion time"),
@@ -111,7 +112,7 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("questionnaire_done", "boolean", "The questionnaire was submitted"),
     ),
     "responses": (
-        Column("response_id", "string", "Client-made id of the answer (resending it is harmless)"),
+        Column("response_id", "string", "Client-made id of the answer, unique per participant (resending it is harmless)"),
         Column("participant", "string", "Public id of the participant"),
         Column("pilot", "boolean", "The participant is a pilot"),
         Column("snippet", "integer", "Snippet id answered"),
@@ -175,7 +176,10 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("question_id", "string", "The question's id in the study config"),
         Column("answer", "string", "The answer as given (Likert: 1-7 as text)"),
     ),
-    "refusals": (Column("at", "datetime", "When a visitor declined consent (nothing else is kept)"),),
+    "refusals": (
+        Column("day", "date", "A day (UTC) on which visitors declined consent"),
+        Column("refusals", "integer", "How many declined that day (nothing else is kept of them)"),
+    ),
 }  # fmt: skip
 
 #: The payments table (only with ``--payments``: it holds platform ids).

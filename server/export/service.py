@@ -18,7 +18,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from server.enums import SnippetKind
+from server.enums import ParticipantStatus, SnippetKind
 from server.export.codebook import CODEBOOK, PAYMENTS, codebook_table
 from server.models import (
     Condition,
@@ -28,7 +28,7 @@ from server.models import (
     ModelVersion,
     Participant,
     QuestionnaireAnswer,
-    Refusal,
+    RefusalCount,
     Response,
     Run,
     Snippet,
@@ -84,7 +84,12 @@ def _records(session: Session, study: Study, *, include_pilot: bool) -> _Records
         study=study,
         conditions=conditions,
         runs={r.id: r for r in runs},
-        participants={p.id: p for p in participants if include_pilot or not p.pilot},
+        # a withdrawn participant is in no table (their answers are deleted; their number is on the dashboard)
+        participants={
+            p.id: p
+            for p in participants
+            if (include_pilot or not p.pilot) and p.status != ParticipantStatus.WITHDRAWN
+        },
         snippets={s.id: s for s in snippets},
         versions={version_id: version for version_id, version in versions.all()},
     )
@@ -104,7 +109,10 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         "model_versions": _model_version_rows(session, records),
         "questionnaire": _questionnaire_rows(session, records),
         "refusals": [
-            [_iso(r.at)] for r in session.scalars(select(Refusal).where(Refusal.study_id == records.study.id))
+            [_iso(r.day), r.refusals]
+            for r in session.scalars(
+                select(RefusalCount).where(RefusalCount.study_id == records.study.id).order_by(RefusalCount.day)
+            )
         ],
     }
     _known_answer_counts(rows)

@@ -13,6 +13,7 @@ from server.api import errors
 from server.dependencies import AUTHORIZATION_HEADER, DatabaseDep, TokenDep, bearer, database
 from server.metrics import answer_stored
 from server.models import Participant, utcnow
+from server.participants.rates import JoinRates
 from server.participants.schemas import (
     Ack,
     JoinAnswer,
@@ -32,6 +33,7 @@ from server.participants.service import (
     submit_response,
     withdraw,
 )
+from server.settings import Settings
 from server.studies.service import public_view
 
 router = APIRouter(prefix="/api/v1", tags=["participant"])
@@ -50,7 +52,7 @@ class JSONBytes(JSONResponse):
 # and read the database and the token from the request itself instead of through dependencies
 # (see AUTHORIZATION_HEADER).
 @router.get(
-    "/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401),
+    "/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401, 410),
     openapi_extra=AUTHORIZATION_HEADER,
 )  # fmt: skip
 async def get_task(request: Request) -> JSONBytes:
@@ -89,16 +91,26 @@ def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
         return public_view(session, slug)
 
 
-@router.post("/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409))
-def join_study(slug: str, body: JoinRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
+@router.post(
+    "/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409, 410, 429)
+)
+def join_study(
+    slug: str, body: JoinRequest, request: Request, *, db: DatabaseDep, token: TokenDep
+) -> dict[str, Any]:
     """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
     for the same attempt: the first join's SESSION_ID, or a token of that participation
-    in the Authorization header (409 attempt_mismatch otherwise)."""
+    in the Authorization header (409 attempt_mismatch otherwise). Joins and refusals are
+    rate-limited per client address and per study (429 rate_limited, with Retry-After)."""
+    rates: JoinRates = request.app.state.join_rates
+    client = request.client
+    rates.count(consent=body.consent, address=client.host if client else None, slug=slug)
+    settings: Settings = request.app.state.settings
     with db.transaction() as session:
-        return join(session, slug=slug, request=body, token=token, now=utcnow())
+        return join(session, slug=slug, request=body, token=token, now=utcnow(),
+                    hold_seconds=settings.join_hold_seconds)  # fmt: skip
 
 
-@router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401))
+@router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401, 410))
 def post_questionnaire(body: QuestionnaireRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     with db.transaction() as session:
         participant = session.get(Participant, authenticate(session, token).id)
@@ -106,10 +118,11 @@ def post_questionnaire(body: QuestionnaireRequest, *, db: DatabaseDep, token: To
         return answer_questionnaire(session, participant=participant, body=body)
 
 
-@router.post("/participant/withdraw", response_model=Withdrawn, responses=errors(401))
+@router.post("/participant/withdraw", response_model=Withdrawn, responses=errors(401, 410))
 def post_withdraw(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
-    """Withdraw: every answer is deleted; learning that used them is flagged."""
+    """Withdraw: every answer is deleted, every token of the participation revoked (each later
+    request with one is answered 410 withdrawn); learning that used the answers is flagged."""
     with db.transaction() as session:
         participant = session.get(Participant, authenticate(session, token).id)
         assert participant is not None
-        return withdraw(session, participant=participant)
+        return withdraw(session, participant=participant, now=utcnow())

@@ -32,7 +32,7 @@ from server.enums import (
     StudyState,
 )
 from server.errors import ApiError
-from server.limits import JUDGEMENT_LEASE_SECONDS, PAUSED_RETRY_SECONDS
+from server.limits import DEFAULT_JOIN_HOLD_SECONDS, JUDGEMENT_LEASE_SECONDS, PAUSED_RETRY_SECONDS
 from server.limits import NOT_READY_RETRY_SECONDS as WAIT_SECONDS
 from server.models import (
     Assignment,
@@ -41,7 +41,6 @@ from server.models import (
     Participant,
     ParticipantToken,
     QuestionnaireAnswer,
-    Refusal,
     Response,
     Snippet,
     Study,
@@ -56,6 +55,12 @@ from server.studies.service import get_study
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.
 PALETTE = list(GOAL_COLOURS)
 _rng = secrets.SystemRandom()
+#: What every request of a withdrawn participation is answered (410), whichever token it carries.
+WITHDRAWN_MESSAGE = "you withdrew from this study; nothing more is recorded"
+
+
+def refuse_withdrawn() -> ApiError:
+    return ApiError(410, "withdrawn", WITHDRAWN_MESSAGE)
 
 
 def hash_token(token: str) -> str:
@@ -72,7 +77,7 @@ _LEASED = "a.status = 'leased' AND a.expires_at > :now"
 _ACTIVE_LEASES = f"(SELECT count(*) FROM assignments a WHERE a.snippet_id = s.id AND {_LEASED})"
 _BY_TOKEN = Sql("""
     SELECT p.id, p.study_id, p.status, p.goal_order, p.palette, p.receipt, p.practice_done, p.tasks_done,
-        p.attention_done, p.questionnaire_done, s.status, s.completion_code, s.slug, s.created_at
+        p.attention_done, p.questionnaire_done, s.status, s.completion_code, s.slug, s.created_at, t.revoked_at
     FROM participant_tokens t JOIN participants p ON p.id = t.participant_id JOIN studies s ON s.id = p.study_id
     WHERE t.token_hash = :token_hash""")  # fmt: skip
 _CURRENT_LEASE = Sql(f"""
@@ -118,6 +123,10 @@ _INSERT_ASSIGNMENT = Sql("""
 _FINISH = Sql("""
     UPDATE participants SET completed_at = :now, status = CASE WHEN status = 'active' THEN 'completed' ELSE status END
     WHERE id = :participant_id AND status IN ('active', 'excluded')""")  # fmt: skip
+#: A consent refusal: one more in its study's count of the day (UTC), the row made by the first.
+_COUNT_REFUSAL = Sql("""
+    INSERT INTO refusal_counts (study_id, day, refusals) VALUES (:study_id, :day, 1)
+    ON CONFLICT (study_id, day) DO UPDATE SET refusals = refusal_counts.refusals + 1""")  # fmt: skip
 _LOCK_SNIPPET = (
     select(Snippet)
     .where(Snippet.id == bindparam("snippet_id"))
@@ -128,9 +137,17 @@ _LOCK_SNIPPET = (
 
 # ------------------------------------------------------------------------ join
 def join(
-    session: Session, *, slug: str, request: JoinRequest, token: str | None, now: datetime
+    session: Session,
+    *,
+    slug: str,
+    request: JoinRequest,
+    token: str | None,
+    now: datetime,
+    hold_seconds: float = DEFAULT_JOIN_HOLD_SECONDS,
 ) -> dict[str, Any]:
-    """Join a study, or resume the participation this attempt proves is its own.
+    """Join a study, or resume the participation this attempt proves is its own. A refusal
+    is counted (the study's refusals of the day), nothing else is stored of it. A new
+    participant who answers nothing holds a quota slot for ``hold_seconds`` at most.
 
     Joins of one study are serialised (and, in an exclusive group, joins of one
     external id across the group), so the quota and the one-participation rules
@@ -140,7 +157,9 @@ def join(
     if study.kind == StudyKind.SIMULATION:
         raise ApiError(409, "not_open", "this study holds simulated results and takes no participants")
     if not request.consent:
-        session.add(Refusal(study_id=study.id, at=now))
+        driver = Driver.of(session)
+        day = now.astimezone(UTC).date()
+        driver.run(_COUNT_REFUSAL, {"study_id": study.id, "day": day if driver.postgres else day.isoformat()})
         return {"status": "declined"}
     if study.status != StudyState.ACTIVE:
         raise ApiError(409, "study_paused", "the study is paused; please try again later")
@@ -163,7 +182,7 @@ def join(
         if identity is not None:
             return _resume(session, identity, request=request, token=token, now=now)
         _refuse_a_second_study_of_the_group(session, study, external=external)
-    if _slots_held(session, study, config=config, now=now) >= config.participant_quota:
+    if _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds) >= config.participant_quota:
         raise ApiError(409, "study_full", "the study has all the participants it needs")
     participant = _new_participant(session, study, env=config.env(), now=now)
     if external:
@@ -232,7 +251,7 @@ def _resume(
             "where you started, or open the study's link from your recruitment platform there",
         )
     if participant.status == ParticipantStatus.WITHDRAWN:
-        raise ApiError(409, "withdrawn", "this participation was withdrawn")
+        raise refuse_withdrawn()  # the same attempt (a stranger was refused above): never resurrected
     return _joined(participant, _new_token(session, participant, now=now), resumed=True)
 
 
@@ -251,11 +270,14 @@ def quota_lease_seconds(config: StudyBase) -> float:
     )
 
 
-def _slots_held(session: Session, study: Study, *, config: StudyBase, now: datetime) -> int:
+def _slots_held(
+    session: Session, study: Study, *, config: StudyBase, now: datetime, hold_seconds: float
+) -> int:
     """Participants who hold a quota slot: completed, or active and working (they answered
-    something, or joined less than one task lease ago). Withdrawn and excluded
-    participants, and joins that never answered within the lease, free theirs."""
-    cutoff = now - timedelta(seconds=quota_lease_seconds(config))
+    something, or joined less than ``hold_seconds`` ago, and less than one task lease ago).
+    Withdrawn and excluded participants, and joins that answered nothing in that time, free
+    theirs: invented ids that join and never answer do not fill a study for long."""
+    cutoff = now - timedelta(seconds=min(hold_seconds, quota_lease_seconds(config)))
     answered = (Participant.tasks_done + Participant.practice_done + Participant.attention_done) > 0
     working = and_(
         Participant.status == ParticipantStatus.ACTIVE, or_(answered, Participant.consented_at > cutoff)
@@ -312,7 +334,9 @@ def authenticate(session: Session, token: str | None) -> Participation:
     if row is None:
         raise ApiError(401, "unauthorized", "unknown participant token")
     (pid, study_id, status, goal_order, palette, receipt, practice, tasks, attention, questionnaire,
-     study_status, completion_code, slug, created_at) = row  # fmt: skip
+     study_status, completion_code, slug, created_at, revoked_at) = row  # fmt: skip
+    if revoked_at is not None or status == ParticipantStatus.WITHDRAWN:
+        raise refuse_withdrawn()  # every token of a withdrawn participation, for every route
     created_at, config = study_of(driver, study_id=study_id, slug=slug, created_at=created_at)
     return Participation(
         id=pid, study_id=study_id, status=ParticipantStatus(status), goal_order=_stored_list(goal_order),
@@ -347,8 +371,6 @@ class Shown:
 def next_task(session: Session, *, participant: Participation, now: datetime) -> dict[str, Any]:
     """The participant's next thing to do: a task, a wait, the questionnaire, or done."""
     config = participant.config
-    if participant.status == ParticipantStatus.WITHDRAWN:
-        return {"status": "withdrawn"}
     if participant.status == ParticipantStatus.COMPLETED:
         return _done(participant)
     if participant.study_status != StudyState.ACTIVE:
@@ -620,7 +642,8 @@ def _done(participant: Participation) -> dict[str, Any]:
 # -------------------------------------------------------------------- responses
 _RESPONSE_BY_ID = Sql("""
     SELECT r.participant_id, r.kind, r.correct, r.snippet_id, a.public_id
-    FROM responses r JOIN assignments a ON a.id = r.assignment_id WHERE r.response_id = :response_id""")  # fmt: skip
+    FROM responses r JOIN assignments a ON a.id = r.assignment_id
+    WHERE r.participant_id = :participant_id AND r.response_id = :response_id""")  # fmt: skip
 _ASSIGNMENT_BY_PUBLIC_ID = Sql("""
     SELECT a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, s.kind, s.target_goal, s.status,
         s.guesses, s.guesses_needed, s.target_guesses, s.run_id
@@ -676,7 +699,8 @@ class TaskRow(NamedTuple):
 def submit_response(
     session: Session, *, participant: Participation, body: ResponseRequest, now: datetime
 ) -> dict[str, Any]:
-    """Store a guess. Idempotent on ``response_id``; a refused guess writes nothing.
+    """Store a guess. Idempotent on ``response_id`` (unique per participant); a refused guess
+    writes nothing.
 
     On PostgreSQL the participant's row is locked first: their answers and their withdrawal
     take their turns (SQLite's write lock does so already), so a second device's answer to
@@ -688,11 +712,13 @@ def submit_response(
         locked = driver.one(_LOCK_PARTICIPANT, {"participant_id": participant.id})
         assert locked is not None  # participations are never deleted
         participant = participant._replace(status=ParticipantStatus(locked[0]))
-    existing = driver.one(_RESPONSE_BY_ID, {"response_id": body.response_id})
-    if existing is not None:
-        owner, kind, correct, snippet_id, task_id = existing
-        if owner != participant.id or task_id != body.task_id:
-            raise ApiError(409, "response_id_taken", "response_id was already used for another answer")
+    if participant.status == ParticipantStatus.WITHDRAWN:  # withdrawn since it was authenticated
+        raise refuse_withdrawn()
+    existing = driver.one(_RESPONSE_BY_ID, {"participant_id": participant.id, "response_id": body.response_id})
+    if existing is not None:  # a response id is the participant's own: another's is no concern here
+        _, kind, correct, snippet_id, task_id = existing
+        if task_id != body.task_id:
+            raise ApiError(409, "response_id_taken", "you used this response_id for another answer already")
         stored = {
             "response_id": body.response_id,
             "kind": kind,
@@ -700,8 +726,6 @@ def submit_response(
             "snippet_id": snippet_id,
         }
         return _ack(driver, stored, participant=participant, duplicate=True)
-    if participant.status == ParticipantStatus.WITHDRAWN:
-        raise ApiError(409, "withdrawn", "this participation was withdrawn")
     row = driver.one(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id})
     task = _check_assignment(_task_row(driver, row), participant=participant, body=body, now=now)
     goal = participant.goal_order[body.goal]
@@ -841,6 +865,9 @@ def _ack(
 def answer_questionnaire(
     session: Session, *, participant: Participant, body: QuestionnaireRequest
 ) -> dict[str, Any]:
+    _lock(session, participant)  # a withdrawal in flight deletes these answers, or comes after
+    if participant.status == ParticipantStatus.WITHDRAWN:
+        raise refuse_withdrawn()
     config = study_config(session.get(Study, participant.study_id))  # type: ignore[arg-type]
     questions = {q.id: q for q in config.questionnaire}
     for qid in body.answers:
@@ -866,8 +893,17 @@ def answer_questionnaire(
 
 
 # ------------------------------------------------------------------- withdrawal
-def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
-    """Delete the participant's answers; flag every update that used them.
+def _lock(session: Session, participant: Participant) -> None:
+    """The participant's row locked and read afresh (PostgreSQL; SQLite holds its write lock)."""
+    session.scalars(
+        select(Participant).where(Participant.id == participant.id).with_for_update()
+        .execution_options(populate_existing=True)
+    ).one()  # fmt: skip
+
+
+def withdraw(session: Session, *, participant: Participant, now: datetime) -> dict[str, Any]:
+    """Delete the participant's answers and questionnaire; revoke every token of theirs (each
+    later request with one is answered 410 withdrawn); flag every update that used them.
 
     A guess on a learning snippet still open is taken back (no learner used it;
     the snippet waits for another guess). On a resolved snippet, the feedback
@@ -877,10 +913,7 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
     version leaves it out.
     """
     # the row locked and read afresh: an answer of theirs in flight is stored or refused first
-    session.scalars(
-        select(Participant).where(Participant.id == participant.id).with_for_update()
-        .execution_options(populate_existing=True)
-    ).one()  # fmt: skip
+    _lock(session, participant)
     if participant.status == ParticipantStatus.WITHDRAWN:
         return {"status": "withdrawn", "deleted_responses": 0}
     responses = session.scalars(
@@ -915,6 +948,11 @@ def withdraw(session: Session, *, participant: Participant) -> dict[str, Any]:
         session.delete(response)
     session.execute(
         table_of(QuestionnaireAnswer).delete().where(QuestionnaireAnswer.participant_id == participant.id)
+    )
+    session.execute(
+        update(ParticipantToken)
+        .where(ParticipantToken.participant_id == participant.id, ParticipantToken.revoked_at.is_(None))
+        .values(revoked_at=now)
     )
     participant.status = ParticipantStatus.WITHDRAWN
     return {"status": "withdrawn", "deleted_responses": len(responses)}
