@@ -38,8 +38,8 @@ from server.logs import RequestLog
 from server.metrics import CONTENT_TYPE, database_error, render
 from server.migrate import head_revision
 from server.participants import router as participant
-from server.readiness import not_ready_because
 from server.participants.rates import JoinRates
+from server.readiness import not_ready_because
 from server.runs.worker import BackgroundWorker
 from server.settings import Settings, get_settings
 from server.storage import database_trouble
