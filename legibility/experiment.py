@@ -12,6 +12,7 @@ import pandas as pd
 from legibility.engines import Engine, SessionSpec, train_sessions
 from legibility.environment import Environment, get_preset
 from legibility.frontier import frontier_legibility, shortest_length
+from legibility.inference import check_known_goals
 from legibility.observers import ALGORITHMS, ObserverName, make_observer
 from legibility.parameters import LearningParameters, Shaping
 from legibility.stats import compare_to_baseline
@@ -37,8 +38,9 @@ class ExperimentConfig(LearningParameters):
 
     Everything is reproducible from this config: session ``i`` is run ``i`` of
     ``seed`` (DESIGN section 3, "Randomness"). The learning parameters are the
-    inherited fields, ``shaping`` among them (``"paper"``, the default, ``"cost"``
-    or ``"potential"``; see :class:`LearningParameters`).
+    inherited fields, ``shaping`` among them (``"paper"``, the default, ``"cost"``,
+    ``"potential"`` or ``"policy"``; see :class:`LearningParameters`), and
+    ``observer_known_goals``, the goals the simulated observer knows.
     """
 
     env: str | Environment = "env1"
@@ -65,6 +67,7 @@ class ExperimentConfig(LearningParameters):
                 "shaping: 'potential' needs an observer whose O-hat is a function of the cell; "
                 "Q-OBS-L's depends on the whole prefix"
             )
+        check_known_goals(self.environment, self.observer_known_goals, name="observer_known_goals")
 
     @property
     def environment(self) -> Environment:
@@ -91,7 +94,7 @@ def run_experiments(
     labels: list[tuple[str, str, int, int]] = []
     for config in configs:
         env, params = config.environment, config.learning_parameters
-        observer = make_observer(config.algorithm, sigma=config.sigma)
+        observer = make_observer(config.algorithm, sigma=config.sigma, known_goals=config.observer_known_goals)
         for session in range(config.sessions):
             specs.append(SessionSpec(env, observer, config.seed, session, config.episodes, params))
             labels.append((env.name, config.algorithm, session, config.seed))

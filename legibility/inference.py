@@ -46,6 +46,41 @@ def goal_probability_table(env: Environment) -> np.ndarray:
     return table
 
 
+def check_known_goals(env: Environment, known_goals: Sequence[int] | None, *, name: str = "known_goals") -> None:
+    """Refuse a set of known goals that is not indices of ``env``'s goals with the target among them."""
+    if known_goals is None:
+        return
+    for g in known_goals:
+        if not isinstance(g, int | np.integer) or isinstance(g, bool) or not 0 <= g < env.n_goals:
+            raise ValueError(f"{name}: {g!r} is not a goal index of {env.name} (0..{env.n_goals - 1})")
+    if env.target not in known_goals:
+        raise ValueError(f"{name}: must include the target, goal {env.target} of {env.name}")
+
+
+def known_environment(env: Environment, known_goals: Sequence[int] | None) -> Environment:
+    """The environment as an observer who knows only ``known_goals`` sees it: those goals alone
+    (in their order), the target among them, the prior restricted to them (``prior_weights``
+    renormalises it). ``env`` itself when every goal is known (or ``known_goals`` is None)."""
+    check_known_goals(env, known_goals)
+    if known_goals is None:
+        return env
+    known = sorted(set(int(g) for g in known_goals))
+    if len(known) == env.n_goals:
+        return env
+    return Environment(
+        name=env.name, rows=env.rows, cols=env.cols, start=env.start, goals=tuple(env.goals[g] for g in known),
+        target=known.index(env.target), walls=env.walls,
+        prior=None if env.prior is None else tuple(env.prior[g] for g in known),
+    )
+
+
+def target_probability_table(env: Environment, known_goals: Sequence[int] | None = None) -> np.ndarray:
+    """P(g* | a prefix now at cell q) per cell q, for an observer who knows ``known_goals`` only."""
+    seen = known_environment(env, known_goals)
+    result: np.ndarray = goal_probability_table(seen)[:, seen.target]
+    return result
+
+
 def path_indices(env: Environment, path: Sequence[Cell]) -> np.ndarray:
     return np.fromiter((env.index(c) for c in path), dtype=np.int64, count=len(path))
 
@@ -66,9 +101,11 @@ def legibility_of_probabilities(p_target: np.ndarray) -> float:
     return float(np.dot(p_target, weights) / weights.sum())
 
 
-def legibility(env: Environment, path: Sequence[Cell]) -> float:
-    """The legibility lambda of a trajectory (a list of cells from the start)."""
-    return legibility_of_probabilities(goal_probabilities(env, path)[:, env.target])
+def legibility(env: Environment, path: Sequence[Cell], *, known_goals: Sequence[int] | None = None) -> float:
+    """The legibility lambda of a trajectory (a list of cells from the start), to an observer
+    who knows ``known_goals`` (every goal by default)."""
+    seen = known_environment(env, known_goals)
+    return legibility_of_probabilities(goal_probabilities(seen, path)[:, seen.target])
 
 
 def prefix_legibility(steps: np.ndarray, *, p_sum: np.ndarray, kp_sum: np.ndarray) -> np.ndarray:

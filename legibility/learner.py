@@ -55,14 +55,22 @@ from legibility.randomness import (
 )
 from legibility.rule import (
     FloatTable,
+    advise_policy,
+    advise_policy_one,
+    draw_action_one,
+    epsilon_greedy_policy,
+    epsilon_greedy_policy_one,
+    feedback_is_uniform,
     first_argmax,
     first_argmax_one,
+    policy_label_one,
     q_update_one,
     shaped_reward_one,
     step_reward_one,
 )
 
 STATE_VERSION = 1
+_TWO_TO_MINUS_53 = 2.0**-53
 _T = TypeVar("_T")
 _LITTLE_ENDIAN = sys.byteorder == "little"
 
@@ -184,12 +192,14 @@ def greedy_rollouts(
     start: np.ndarray,
     target: np.ndarray,
     max_len: np.ndarray,
+    advise: AdviseTables | None = None,
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """Greedy (epsilon = 0) rollouts of a batch of Q-tables ``q[b, s, a]``.
 
     Each starts at ``start[b]`` and stops at ``target[b]`` or after
     ``max_len[b]`` steps. Returns the local cell indices of each trajectory
-    and whether it reached the target.
+    and whether it reached the target. With ``advise``, its sessions follow
+    the first most probable action of the policy they act by (:func:`acting_greedy`).
     """
     n = len(start)
     offsets = tables.offsets[env_index]
@@ -206,12 +216,50 @@ def greedy_rollouts(
             path = path[:t]
             break
         action = first_argmax(q[rows, pos])
+        if advise is not None:
+            action = acting_greedy(q[rows, pos], advise.delta[rows, pos], action=action, advise=advise)
         pos = np.where(moving, tables.transitions[offsets + pos, action], pos)
         length += moving
         path[t] = pos
         moving &= pos != target
     reached = path[length, rows] == target
     return [path[: length[b] + 1, b] for b in range(n)], reached
+
+
+@dataclass(frozen=True)
+class AdviseTables:
+    """Per session of a batch, what policy shaping acts by besides Q (Advise, ``LearningParameters.shaping``)."""
+
+    delta: np.ndarray
+    """``[sessions, width, 4]``: Delta(s, a), positive minus negative labels so far."""
+    policy: np.ndarray
+    """Whether each session is policy-shaped (the others act by Q alone)."""
+    epsilon: np.ndarray
+    consistency: np.ndarray
+
+
+def acting_greedy(q_rows: np.ndarray, delta_rows: np.ndarray, *, action: np.ndarray, advise: AdviseTables) -> np.ndarray:
+    """The evaluation action of policy-shaped sessions: the first most probable action of
+    ``advise_policy(epsilon-greedy(Q), Delta, C)``, the policy they act by, where the feedback
+    is not uniform; the greedy ``action`` elsewhere (where it is the policy's mode)."""
+    chosen = advise.policy & ~feedback_is_uniform(delta_rows)
+    if not chosen.any():
+        return action
+    rows = np.flatnonzero(chosen)
+    combined = advise_policy(epsilon_greedy_policy(q_rows[rows], advise.epsilon[rows]), delta_rows[rows],
+                             advise.consistency[rows])  # fmt: skip
+    action = action.copy()
+    action[rows] = first_argmax(combined)
+    return action
+
+
+def acting_greedy_one(q: FloatTable, delta: list[int], row: int, *, epsilon: float, consistency: float) -> int:
+    """:func:`acting_greedy` of one policy-shaped learner at cell ``row`` (``delta`` flat, as ``q``)."""
+    d = delta[row * N_ACTIONS : row * N_ACTIONS + N_ACTIONS]
+    if d[0] == d[1] == d[2] == d[3]:
+        return first_argmax_one(q, row)
+    combined = advise_policy_one(epsilon_greedy_policy_one(q, row, epsilon), d, consistency)
+    return first_argmax_one(combined, 0)
 
 
 def rollout_legibility(tables: CellTables, env_index: int, *, cells: np.ndarray) -> float:
@@ -253,10 +301,12 @@ def _env_model(env: Environment) -> _EnvModel:
 class _Rule:
     """One learner's parameters as Python scalars (``LearningParameters`` is immutable)."""
 
-    __slots__ = ("alpha", "beta", "explore_at", "gamma", "max_steps", "potential", "r_goal", "r_revisit",
-                 "r_step", "shaping")  # fmt: skip
+    __slots__ = ("alpha", "beta", "consistency", "epsilon", "explore_at", "gamma", "max_steps", "policy",
+                 "potential", "r_goal", "r_revisit", "r_step", "shaping")  # fmt: skip
 
     def __init__(self, params: LearningParameters) -> None:
+        self.policy = params.shaping == Shaping.POLICY
+        self.epsilon, self.consistency = float(params.epsilon), float(params.consistency)
         self.alpha, self.gamma, self.beta = float(params.alpha), float(params.gamma), float(params.beta)
         self.r_goal, self.r_step = float(params.reward_goal), float(params.reward_step)
         self.r_revisit, self.max_steps = float(params.reward_revisit), params.max_steps
@@ -275,6 +325,8 @@ class _Source(NamedTuple):
 
     table: list[float] | None
     """O-hat per local cell s'; None for the prefix legibility (Q-OBS-L)."""
+    belief: list[float] | None = None
+    """The prefix legibility's P(g* | prefix) per local cell (its known goals'), or None."""
 
 
 #: The paper's observers: immutable, their tables fixed per environment, so a learner may keep
@@ -287,7 +339,7 @@ def _scalar_source(observer: Observer, model: _EnvModel) -> _Source | None:
     ``feedback(prefixes)`` can say it (a custom observer: the numpy path asks it)."""
     feedback = type(observer).feedback
     if isinstance(observer, LegibilityObserver) and feedback is LegibilityObserver.feedback:
-        return _Source(None)
+        return _Source(None, model.as_list(observer.belief_table(model.tables)))
     if feedback is not Observer.feedback:
         return None
     table = observer.cell_table(model.tables)
@@ -332,6 +384,8 @@ class StepLearner:
         self._key = int(stream_key(self.seed, self.run))
         self._head: tuple[Any, ...] | None = None  # the state's JSON head, and what it was made of
         self._known_source: tuple[Observer, _Source | None] | None = None
+        self._known_sums: tuple[list[float], int, float, float] | None = None
+        self._delta: list[int] | None = [0] * (env.n_cells * N_ACTIONS) if self.params.shaping == Shaping.POLICY else None
         self._start_episode()
 
     # ------------------------------------------------------------ attributes
@@ -377,6 +431,20 @@ class StepLearner:
         self._moved = False  # whether a cell of the trajectory is not the start (a stop test's "moved")
         self._clear_pending()
 
+    def _belief_sums(self, belief: list[float]) -> tuple[float, float]:
+        """The running sums (S0, S1) of the current prefix over ``belief`` (an observer's P(g* | .)):
+        the learner's own for every goal's P; another one's from the step just taken (remembered
+        by ``_o_hat``) or replayed over the prefix, the same additions in the same order."""
+        if belief is self._model.p_target:
+            return self._p_sum, self._kp_sum
+        trajectory = self.trajectory
+        if len(trajectory) == 1:
+            return belief[trajectory[0]], 0.0
+        known = self._known_sums
+        if known is not None and known[0] is belief and known[1] == self.steps_trained:
+            return known[2], known[3]
+        return _replay_sums(trajectory, belief)
+
     def _clear_pending(self) -> None:
         self._action = self._next = -1  # the proposed step, -1 when none is
         self._pending: Snippet | None = None
@@ -403,8 +471,17 @@ class StepLearner:
         """Draw the next transition (the rule's tie-break when greedy); the cell it leads to."""
         pos = self.trajectory[-1]
         bits = step_bits_one(self._key, self.episode, step=len(self.trajectory) - 1)
-        explore, random_action = explore_and_action_one(bits, self._rule.explore_at)
-        action = random_action if explore else first_argmax_one(self._qv, pos)
+        delta = self._delta
+        if delta is not None and not (
+            delta[pos * 4] == delta[pos * 4 + 1] == delta[pos * 4 + 2] == delta[pos * 4 + 3]
+        ):  # policy shaping where labels tell the actions apart: Advise's product policy
+            rule = self._rule
+            combined = advise_policy_one(epsilon_greedy_policy_one(self._qv, pos, rule.epsilon),
+                                         delta[pos * 4 : pos * 4 + 4], rule.consistency)  # fmt: skip
+            action = draw_action_one(combined, (bits >> 11) * _TWO_TO_MINUS_53)
+        else:
+            explore, random_action = explore_and_action_one(bits, self._rule.explore_at)
+            action = random_action if explore else first_argmax_one(self._qv, pos)
         self._action, self._next = action, self._model.transitions[pos * N_ACTIONS + action]
         return self._next
 
@@ -426,8 +503,34 @@ class StepLearner:
         if source.table is not None:
             return source.table[nxt]
         k = len(self.trajectory)
-        p_sum, kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._model.p_target[nxt])
+        belief = self._model.p_target if source.belief is None else source.belief
+        p_sum, kp_sum = self._belief_sums(belief)
+        p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=belief[nxt])
+        if belief is not self._model.p_target:
+            self._known_sums = (belief, self.steps_trained + 1, p_sum, kp_sum)
         return prefix_legibility_one(k, p_sum=p_sum, kp_sum=kp_sum)
+
+    def prefix_feedback(self, observer: Observer) -> float:
+        """What a simulated observer says of the prefix s_0..s_K the learner is at (before the
+        pending step): policy shaping labels the step by comparing its O-hat with this. For the
+        start alone, the observer's ``start_feedback``."""
+        model, trajectory = self._model, self.trajectory
+        if len(trajectory) == 1:
+            return float(observer.start_feedback(model.tables, np.array([trajectory[0]]))[0])
+        source = self._source_of(observer)
+        k = len(trajectory) - 1
+        if source is not None and source.table is not None:
+            return source.table[trajectory[-1]]
+        belief = model.as_list(observer.belief_table(model.tables)) if source is None else source.belief
+        assert belief is not None
+        p_sum, kp_sum = self._belief_sums(belief)
+        if source is not None:
+            return prefix_legibility_one(k, p_sum=p_sum, kp_sum=kp_sum)
+        prefixes = Prefixes(
+            tables=model.tables, cell=np.array([trajectory[-1]]), steps=np.array([k]),
+            p_sum=np.array([p_sum]), kp_sum=np.array([kp_sum]),
+        )  # fmt: skip
+        return float(observer.feedback(prefixes)[0])
 
     def model_feedback(self, observer: Observer) -> float:
         """What a simulated observer says of the pending snippet."""
@@ -438,7 +541,11 @@ class StepLearner:
         if source is not None:
             return self._o_hat(source, nxt)
         k = len(self.trajectory)
-        p_sum, kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._model.p_target[nxt])
+        belief = self._model.as_list(observer.belief_table(self._model.tables))
+        p_sum, kp_sum = self._belief_sums(belief)
+        p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=belief[nxt])
+        if belief is not self._model.p_target:
+            self._known_sums = (belief, self.steps_trained + 1, p_sum, kp_sum)
         prefixes = Prefixes(
             tables=self._model.tables, cell=np.array([nxt]), steps=np.array([k]),
             p_sum=np.array([p_sum]), kp_sum=np.array([kp_sum]),
@@ -459,24 +566,33 @@ class StepLearner:
         """What a state-based observer says of the cell the learner is in (potential shaping's Phi / beta)."""
         return float(state_value_table(observer, self._model.tables)[self.trajectory[-1]])
 
-    def feedback(self, o_hat: float, *, o_hat_here: float | None = None) -> StepOutcome:
+    def feedback(self, o_hat: float, *, o_hat_here: float | None = None, label: int | None = None) -> StepOutcome:
         """Apply the shaped Q-update for the pending step and advance.
 
         Potential shaping also needs ``o_hat_here``, the observer's value of the
-        cell the step leaves (``state_feedback``).
+        cell the step leaves (``state_feedback``). Policy shaping needs the step's
+        label: ``label`` (+1, -1 or 0) or ``o_hat_here``, then O-hat of the prefix
+        before the step (``prefix_feedback``), and the label is whether O-hat rises.
         """
         if self.episode >= self.episodes:
             raise RuntimeError("the learner has finished all its episodes")
         if self._rule.potential and o_hat_here is None:
             raise ValueError("o_hat_here: potential shaping needs the observer's value of the current cell")
         o_hat = float(o_hat)
+        if self._rule.policy:
+            if label is None:
+                if o_hat_here is None:
+                    raise ValueError("label: policy shaping needs the step's label, or o_hat_here (prefix_feedback)")
+                label = policy_label_one(o_hat, float(o_hat_here))
+            elif label not in (-1, 0, 1):
+                raise ValueError(f"label: {label!r}, expected +1, -1 or 0")
         reward, terminated, truncated, episode = self._update(
-            o_hat, 0.0 if o_hat_here is None else float(o_hat_here)
+            o_hat, 0.0 if o_hat_here is None else float(o_hat_here), label=int(label or 0)
         )
         return _frozen(StepOutcome, reward=reward, o_hat=o_hat, terminated=terminated, truncated=truncated,
                        episode=episode)  # fmt: skip
 
-    def _update(self, o_hat: float, o_hat_here: float) -> tuple[float, bool, bool, int]:
+    def _update(self, o_hat: float, o_hat_here: float, *, label: int = 0) -> tuple[float, bool, bool, int]:
         """The shaped Q-update of the pending step (drawn now if it is not yet), and the move:
         (reward, terminated, truncated, the step's episode)."""
         nxt = self._next if self._next >= 0 else self._choose()
@@ -489,6 +605,8 @@ class StepLearner:
                                    o_hat_here=o_hat_here, terminated=terminated)  # fmt: skip
         q_update_one(self._qv, pos, action=self._action, next_row=nxt, shaped=shaped, terminated=terminated,
                      alpha=rule.alpha, gamma=rule.gamma)  # fmt: skip
+        if label and self._delta is not None:
+            self._delta[pos * N_ACTIONS + self._action] += label
         self._p_sum, self._kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._model.p_target[nxt])
         trajectory.append(nxt)
         self._visited.add(nxt)
@@ -565,13 +683,16 @@ class StepLearner:
             # the cell's value first, then the step's: the order train_with_model asks them in
             if here is not None:
                 o_hat_here = here[trajectory[-1]]
+            elif self._rule.policy:
+                o_hat_here = self.prefix_feedback(observer)
             else:
                 o_hat_here = self.state_feedback(observer) if self._rule.potential else 0.0
             if table is not None:
                 o_hat = table[nxt]
             else:
                 o_hat = self._o_hat(source, nxt) if source is not None else self.model_feedback(observer)
-            _, terminated, truncated, episode = self._update(o_hat, o_hat_here)
+            label = policy_label_one(o_hat, o_hat_here) if self._rule.policy else 0
+            _, terminated, truncated, episode = self._update(o_hat, o_hat_here, label=label)
             taken += 1
             if records is not None:
                 end = None
@@ -588,7 +709,7 @@ class StepLearner:
         of the cell, so once a cell comes back the rest of the path repeats that cycle.
         """
         model = self._model
-        path = _greedy_path(self._qv, model)
+        path = _greedy_path(self._qv, model, policy=None if self._delta is None else (self._delta, self._rule))
         reached = path[-1] == model.target
         return GreedyRollout(
             cells=[model.cells[c] for c in path],
@@ -611,6 +732,7 @@ class StepLearner:
             "steps_trained": self.steps_trained,
             "trajectory": list(self.trajectory),
             "pending": [self._action, self._next] if self._next >= 0 else None,
+            **({} if self._delta is None else {"delta": list(self._delta)}),
         }
 
     def to_json(self) -> str:
@@ -620,7 +742,8 @@ class StepLearner:
         return (
             f'{self._state_head()},"q":"{_encode_q(self._q)}","episode":{self.episode},'
             f'"steps_trained":{self.steps_trained},"trajectory":[{",".join(map(str, self.trajectory))}],'
-            f'"pending":{pending}}}'
+            f'"pending":{pending}'
+            + ("}" if self._delta is None else f',"delta":[{",".join(map(str, self._delta))}]}}')
         )
 
     def _state_head(self) -> str:
@@ -658,13 +781,22 @@ class StepLearner:
         # The first cell is always the start; the others are replayed, re-deriving the running
         # sums with the same additions in the same order (observers.running_sums), hence the same bits.
         trajectory = [model.start, *map(int, state["trajectory"][1:])]
-        self._p_sum, self._kp_sum = _replay_sums(trajectory, model)
+        self._p_sum, self._kp_sum = _replay_sums(trajectory, model.p_target)
         self.trajectory, self._visited = trajectory, set(trajectory)
         self._moved = any(c != model.start for c in trajectory)
         self._clear_pending()
         pending = state.get("pending")
         if pending:
             self._action, self._next = int(pending[0]), int(pending[1])
+        self._known_sums = None
+        if self._params.shaping == Shaping.POLICY:
+            delta = state.get("delta")
+            cells = model.n_cells * N_ACTIONS
+            self._delta = [0] * cells if delta is None else [int(d) for d in delta]
+            if len(self._delta) != cells:
+                raise ValueError(f"delta: {len(self._delta)} entries, expected {cells}")
+        else:
+            self._delta = None
 
     @classmethod
     def from_json(cls, text: str | bytes) -> StepLearner:
@@ -715,28 +847,32 @@ class StepLearner:
 _NUMPY_REPLAY = 48
 
 
-def _replay_sums(cells: list[int], model: _EnvModel) -> tuple[float, float]:
-    """The running sums (S0, S1) of the prefix ``cells`` (s_0 the start): ``observers.running_sums``
-    step after step, the same additions in the same order, hence the same bits."""
+def _replay_sums(cells: list[int], p_target: list[float]) -> tuple[float, float]:
+    """The running sums (S0, S1) of the prefix ``cells`` (s_0 the start) over ``p_target``:
+    ``observers.running_sums`` step after step, the same additions in the same order, hence the same bits."""
     if len(cells) > _NUMPY_REPLAY:
-        p = model.tables.p_target[cells]
+        p = np.array(p_target)[cells]
         # k p_k for k = 0..K: 0 p_0 is +0.0 (p_0 is finite), and 0.0 + x is the loop's first addition
         kp = np.arange(len(cells), dtype=np.float64) * p
         return float(np.add.accumulate(p)[-1]), float(np.add.accumulate(kp)[-1])
-    p_target = model.p_target
     p_sum, kp_sum = p_target[cells[0]], 0.0
     for k in range(1, len(cells)):
         p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=p_target[cells[k]])
     return p_sum, kp_sum
 
 
-def _greedy_path(q: FloatTable, model: _EnvModel) -> list[int]:
-    """Local cells of the greedy rollout from the start: to the target or ``n_cells`` steps."""
+def _greedy_path(q: FloatTable, model: _EnvModel, *, policy: tuple[list[int], _Rule] | None = None) -> list[int]:
+    """Local cells of the greedy rollout from the start: to the target or ``n_cells`` steps
+    (with ``policy``, Delta and the rule of a policy-shaped learner: :func:`acting_greedy_one`)."""
     transitions, target, limit = model.transitions, model.target, model.n_cells
     pos = model.start
     path, seen = [pos], {pos: 0}
     while pos != target and len(path) <= limit:
-        pos = transitions[pos * N_ACTIONS + first_argmax_one(q, pos)]
+        if policy is None:
+            action = first_argmax_one(q, pos)
+        else:
+            action = acting_greedy_one(q, policy[0], pos, epsilon=policy[1].epsilon, consistency=policy[1].consistency)
+        pos = transitions[pos * N_ACTIONS + action]
         if pos in seen:  # never the target: the path goes round this cycle to the last step
             path.extend(islice(cycle(path[seen[pos] :]), limit + 1 - len(path)))
             break
@@ -765,8 +901,9 @@ def _canonical_head(env: Environment, params: LearningParameters, seed: int, run
     return json.dumps(head, separators=(",", ":"))[:-1]
 
 
-#: The keys after the head, as to_state writes them ("pending" may be missing in older states).
-_TAIL_KEYS = frozenset({"q", "episode", "steps_trained", "trajectory", "pending"})
+#: The keys after the head, as to_state writes them ("pending" may be missing in older states;
+#: "delta", policy shaping's label balances, is there under policy shaping only).
+_TAIL_KEYS = frozenset({"q", "episode", "steps_trained", "trajectory", "pending", "delta"})
 class _Head(NamedTuple):
     """What a state's head says, ready for a learner."""
 

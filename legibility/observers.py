@@ -23,11 +23,16 @@ import numpy as np
 from legibility.environment import Cell, Environment
 from legibility.inference import (
     goal_probability_table,
+    known_environment,
     legibility_of_probabilities,
     path_indices,
     prefix_legibility,
     softmax,
+    target_probability_table,
 )
+
+KnownGoals = tuple[int, ...] | None
+"""The goals an observer knows (indices into each environment's goals, the target among them); None: all."""
 
 
 class CellTables:
@@ -48,18 +53,30 @@ class CellTables:
         self.transitions = np.concatenate([env.transitions for env in self.envs])
         #: O-hat of an observer that says nothing (Q-L), per global cell.
         self.zeros = np.zeros(self.n_cells)
-        self._distance_feedback: dict[float, np.ndarray] = {}
+        self._distance_feedback: dict[tuple[float, KnownGoals], np.ndarray] = {}
+        self._p_target_known: dict[KnownGoals, np.ndarray] = {None: self.p_target}
 
-    def distance_feedback(self, sigma: float) -> np.ndarray:
-        """exp(-sigma d(s', g*)) / sum_g exp(-sigma d(s', g)) per global cell (Q-OBS-D)."""
-        if sigma not in self._distance_feedback:
+    def distance_feedback(self, sigma: float, known_goals: KnownGoals = None) -> np.ndarray:
+        """exp(-sigma d(s', g*)) / sum_g exp(-sigma d(s', g)) per global cell (Q-OBS-D), the
+        sum over the goals the observer knows."""
+        key = (sigma, known_goals)
+        if key not in self._distance_feedback:
             parts = []
             for env in self.envs:
-                d = env.goal_distances.astype(float)
+                seen = known_environment(env, known_goals)
+                d = seen.goal_distances.astype(float)
                 with np.errstate(invalid="ignore"):  # walls: every distance is -1, the row is NaN
-                    parts.append(softmax(-sigma * np.where(d < 0, np.inf, d))[:, env.target])
-            self._distance_feedback[sigma] = np.concatenate(parts)
-        return self._distance_feedback[sigma]
+                    parts.append(softmax(-sigma * np.where(d < 0, np.inf, d))[:, seen.target])
+            self._distance_feedback[key] = np.concatenate(parts)
+        return self._distance_feedback[key]
+
+    def p_target_known(self, known_goals: KnownGoals) -> np.ndarray:
+        """P(g* | prefix now at the cell) per global cell, to an observer who knows ``known_goals``."""
+        if known_goals not in self._p_target_known:
+            self._p_target_known[known_goals] = np.concatenate(
+                [target_probability_table(env, known_goals) for env in self.envs]
+            )
+        return self._p_target_known[known_goals]
 
 
 def running_sums(p_sum: Any, kp_sum: Any, *, steps: Any, p: Any) -> tuple[Any, Any]:
@@ -118,8 +135,26 @@ class Observer:
         """O-hat per global cell s' when it is a function of s' alone; None otherwise."""
         return None
 
+    def belief_table(self, tables: CellTables) -> np.ndarray:
+        """The P(g* | prefix) per global cell whose running sums :class:`Prefixes` carry for this
+        observer (its known goals' one; every goal's unless it knows fewer)."""
+        return tables.p_target
+
+    def start_feedback(self, tables: CellTables, cells: np.ndarray) -> np.ndarray:
+        """O-hat of the prefix s_0 alone (no step yet) at global cells ``cells``: what policy
+        shaping compares an episode's first step with. A per-cell observer's table at s_0;
+        NaN (no label on the first step) for an observer that says nothing of a 0-step prefix."""
+        table = self.cell_table(tables)
+        if table is None:
+            return np.full(len(cells), np.nan)
+        result: np.ndarray = table[cells]
+        return result
+
     def __repr__(self) -> str:
-        return f"{type(self).__name__}()"
+        known = getattr(self, "known_goals", None)
+        sigma = getattr(self, "sigma", None)
+        fields = ([] if sigma is None else [f"sigma={sigma!r}"]) + ([] if known is None else [f"known_goals={known!r}"])
+        return f"{type(self).__name__}({', '.join(fields)})"
 
 
 class NoObserver(Observer):
@@ -131,37 +166,52 @@ class NoObserver(Observer):
         return tables.zeros
 
 
-@dataclass(frozen=True, repr=True)
+@dataclass(frozen=True, repr=False)
 class DistanceObserver(Observer):
-    """Q-OBS-D: a softmax over goals of -sigma times the distance from s'."""
+    """Q-OBS-D: a softmax over the (known) goals of -sigma times the distance from s'."""
 
     sigma: float = 0.3
+    known_goals: KnownGoals = None
     name = ObserverName.Q_OBS_D
 
     def cell_table(self, tables: CellTables) -> np.ndarray:
-        return tables.distance_feedback(self.sigma)
+        return tables.distance_feedback(self.sigma, self.known_goals)
 
 
+@dataclass(frozen=True, repr=False)
 class ProbabilityObserver(Observer):
-    """Q-OBS-P: the goal-inference probability P(g* | xi_{s0->s'})."""
+    """Q-OBS-P: the goal-inference probability P(g* | xi_{s0->s'}) over the goals it knows."""
 
+    known_goals: KnownGoals = None
     name = ObserverName.Q_OBS_P
 
     def cell_table(self, tables: CellTables) -> np.ndarray:
-        return tables.p_target
+        return tables.p_target_known(self.known_goals)
 
 
+@dataclass(frozen=True, repr=False)
 class LegibilityObserver(Observer):
     """Q-OBS-L: the legibility of the prefix, O(1) from running sums.
 
     sum_{k=0..K} P_k (K - k) = K * sum P_k - sum k P_k over K (K + 1) / 2.
-    The compiled fast path evaluates this same expression.
+    The compiled fast path evaluates this same expression. P is over the goals it
+    knows (``belief_table``: the running sums are of that P).
     """
 
+    known_goals: KnownGoals = None
     name = ObserverName.Q_OBS_L
 
     def feedback(self, prefixes: Prefixes) -> np.ndarray:
         return prefix_legibility(prefixes.steps, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
+
+    def belief_table(self, tables: CellTables) -> np.ndarray:
+        return tables.p_target_known(self.known_goals)
+
+    def start_feedback(self, tables: CellTables, cells: np.ndarray) -> np.ndarray:
+        """P(g* | s_0): the prefix legibility of one step, K S0 - S1 over K (K + 1) / 2 at K = 1,
+        is P_0 whatever the step, and a 0-step prefix continues it (so a first step is never labelled)."""
+        result: np.ndarray = self.belief_table(tables)[cells]
+        return result
 
 
 def prefix_legibility_one(steps: int, *, p_sum: float, kp_sum: float) -> float:
@@ -177,16 +227,17 @@ ALGORITHMS: tuple[ObserverName, ...] = (
 )
 
 
-def make_observer(name: str, *, sigma: float = 0.3) -> Observer:
-    """The simulated observer of one of the paper's algorithms."""
+def make_observer(name: str, *, sigma: float = 0.3, known_goals: Sequence[int] | None = None) -> Observer:
+    """The simulated observer of one of the paper's algorithms, knowing ``known_goals`` (all by default)."""
+    known = None if known_goals is None else tuple(sorted(set(int(g) for g in known_goals)))
     if name == ObserverName.Q_L:
         return NoObserver()
     if name == ObserverName.Q_OBS_D:
-        return DistanceObserver(sigma=sigma)
+        return DistanceObserver(sigma=sigma, known_goals=known)
     if name == ObserverName.Q_OBS_P:
-        return ProbabilityObserver()
+        return ProbabilityObserver(known_goals=known)
     if name == ObserverName.Q_OBS_L:
-        return LegibilityObserver()
+        return LegibilityObserver(known_goals=known)
     raise ValueError(f"algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)}")
 
 

@@ -13,6 +13,7 @@ class Shaping(StrEnum):
     PAPER = "paper"
     COST = "cost"
     POTENTIAL = "potential"
+    POLICY = "policy"
 
 
 #: In this order: the compiled loop's shaping codes are the indices here.
@@ -63,7 +64,19 @@ class LearningParameters:
       shaping telescopes to -Phi(start) on every episode that arrives and leaves
       the optimal policy unchanged. Needs an observer whose O-hat is a function
       of the cell (Q-L, Q-OBS-D, Q-OBS-P); Q-OBS-L's depends on the whole prefix.
+    * ``"policy"``: policy shaping (Griffith et al. 2013, Advise): the reward stays
+      the environment's r; each step is labelled +1 when O-hat rises along it, -1 when
+      it falls, and the action is drawn from the learner's epsilon-greedy policy times
+      the feedback policy of ``consistency`` (``legibility.rule.advise_policy``).
     """
+    consistency: float = 0.8
+    """C of policy shaping (0.5 < C < 1): the probability that a label is right. The
+    feedback policy is proportional to C^Delta(s,a) (1 - C)^(sum of the other actions' Delta).
+    0.8 from the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
+    observer_known_goals: tuple[int, ...] | None = None
+    """The goals a simulated observer knows (indices into the environment's goals, the
+    target among them): its P(g) is over those goals alone, the prior renormalised.
+    None: every goal (the paper)."""
 
     @property
     def beta(self) -> float:
@@ -72,6 +85,11 @@ class LearningParameters:
     def __post_init__(self) -> None:
         if self.shaping in SHAPINGS:  # a name given as a plain string (JSON, a flag) becomes the member
             object.__setattr__(self, "shaping", Shaping(self.shaping))
+        if self.observer_known_goals is not None:  # a JSON list becomes a sorted tuple without repeats
+            known = self.observer_known_goals
+            if not all(isinstance(g, int) and not isinstance(g, bool) and g >= 0 for g in known):
+                raise ValueError(f"observer_known_goals: invalid value {known!r}; expected goal indices")
+            object.__setattr__(self, "observer_known_goals", tuple(sorted(set(known))))
         checks = {
             "alpha": 0 < self.alpha <= 1,
             "gamma": 0 <= self.gamma <= 1,
@@ -80,6 +98,8 @@ class LearningParameters:
             "q_init_high": self.q_init_high > self.q_init_low,
             "max_steps": isinstance(self.max_steps, int) and self.max_steps >= 1,
             "shaping": self.shaping in SHAPINGS,
+            "consistency": 0.5 < self.consistency < 1,
+            "observer_known_goals": self.observer_known_goals is None or len(self.observer_known_goals) >= 1,
         }
         for name, ok in checks.items():
             if not ok:
@@ -87,7 +107,15 @@ class LearningParameters:
                 raise ValueError(f"{name}: invalid value {getattr(self, name)!r}{hint}")
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The fields; those added after the first stored studies only when set (so that a
+        stored config or learner state of the reward-shaping forms reads as it did)."""
+        data = asdict(self)
+        for name in _LATER_FIELDS:
+            if data[name] == _DEFAULTS[name]:
+                del data[name]
+        if data.get("observer_known_goals") is not None:
+            data["observer_known_goals"] = list(data["observer_known_goals"])
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> LearningParameters:
@@ -96,3 +124,8 @@ class LearningParameters:
         if unknown:
             raise ValueError(f"{unknown[0]}: unknown learning parameter")
         return cls(**data)
+
+
+#: Fields added after studies were first stored: ``to_dict`` leaves them out at their defaults.
+_LATER_FIELDS = ("consistency", "observer_known_goals")
+_DEFAULTS = {f.name: f.default for f in fields(LearningParameters)}

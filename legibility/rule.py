@@ -62,6 +62,9 @@ def shaped_reward(
     if shaping == Shaping.POTENTIAL:
         phi_next = np.where(terminated, 0.0, beta * o_hat)
         return reward + (gamma * phi_next - beta * o_hat_here)
+    if shaping == Shaping.POLICY:  # feedback shapes the action choice, never the reward
+        # + 0.0: the bits of Q-L's paper form r + beta * 0 (a -0.0 reward becomes +0.0 there too)
+        return np.asarray(reward, dtype=np.float64) + 0.0
     raise ValueError(f"shaping: unknown {shaping!r}; choose from {', '.join(SHAPINGS)}")
 
 
@@ -83,6 +86,8 @@ def shaped_reward_one(
     if shaping == Shaping.POTENTIAL:
         phi_next = 0.0 if terminated else beta * o_hat
         return reward + (gamma * phi_next - beta * o_hat_here)
+    if shaping == Shaping.POLICY:  # feedback shapes the action choice, never the reward
+        return reward + 0.0
     raise ValueError(f"shaping: unknown {shaping!r}; choose from {', '.join(SHAPINGS)}")
 
 
@@ -173,3 +178,132 @@ def q_update_one(
     flat = row * N_ACTIONS + action
     old = q[flat]
     q[flat] = old + alpha * (target - old)
+
+
+# ------------------------------------------------------------ policy shaping
+# Advise (Griffith et al. 2013): the action is drawn from the learner's own policy times the
+# feedback policy pi_F(a | s) ~ C^Delta(s,a) (1 - C)^(sum_{j != a} Delta(s,j)). Dividing every
+# action's value by the common factor C^Dmax (1 - C)^(S - Dmax) (S the row's sum, Dmax its largest
+# Delta) gives rho^(Dmax - Delta(s,a)) with rho = (1 - C) / C: the same policy once normalised, in
+# [0, 1] without overflow, and an integer power, so every learner computes it with the same
+# multiplications (exponentiation by squaring) and no libm call that could round differently.
+
+
+def policy_label(o_after: Any, o_before: Any) -> Any:
+    """The simulated observer's label of a step: +1 when O-hat rises along it, -1 when it falls, 0 on a tie."""
+    return (np.asarray(o_after > o_before, dtype=np.int64) - np.asarray(o_after < o_before, dtype=np.int64))
+
+
+def policy_label_one(o_after: float, o_before: float) -> int:
+    """:func:`policy_label` of one step."""
+    return int(o_after > o_before) - int(o_after < o_before)
+
+
+def _integer_power(base: np.ndarray, exponent: np.ndarray) -> np.ndarray:
+    """base ** exponent for integers exponent >= 0, by squaring (the order of :func:`_integer_power_one`)."""
+    result = np.ones(np.shape(exponent))
+    base = np.broadcast_to(np.asarray(base, dtype=np.float64), np.shape(exponent)).copy()
+    exponent = np.asarray(exponent, dtype=np.int64).copy()
+    while (exponent > 0).any():
+        result = np.where(exponent & 1, result * base, result)
+        base = base * base
+        exponent >>= 1
+    return result
+
+
+def _integer_power_one(base: float, exponent: int) -> float:
+    result = 1.0
+    while exponent > 0:
+        if exponent & 1:
+            result = result * base
+        base = base * base
+        exponent >>= 1
+    return result
+
+
+def epsilon_greedy_policy(q_rows: np.ndarray, epsilon: Any) -> np.ndarray:
+    """The learner's own policy per row of Q (``[n, 4]``): epsilon / 4 on every action, plus
+    1 - epsilon on the first maximal one (:func:`first_argmax`, the rule's tie-break)."""
+    greedy = first_argmax(q_rows)
+    eps = np.asarray(epsilon, dtype=np.float64).reshape(-1, 1) * np.ones((len(q_rows), 1))
+    policy = np.broadcast_to(eps * 0.25, (len(q_rows), N_ACTIONS)).copy()
+    rows = np.arange(len(q_rows))
+    policy[rows, greedy] = eps[:, 0] * 0.25 + (1.0 - eps[:, 0])
+    return policy
+
+
+def epsilon_greedy_policy_one(q: FloatTable, row: int, epsilon: float) -> list[float]:
+    """:func:`epsilon_greedy_policy` of row ``row`` of a flat ``[rows * 4]`` table."""
+    policy = [epsilon * 0.25] * N_ACTIONS
+    policy[first_argmax_one(q, row)] = epsilon * 0.25 + (1.0 - epsilon)
+    return policy
+
+
+def advise_policy(q_policy: np.ndarray, delta: np.ndarray, consistency: Any) -> np.ndarray:
+    """Advise's combination, per row: q_policy(a) pi_F(a) / sum_b q_policy(b) pi_F(b), with
+    pi_F(a) ~ C^Delta(a) (1 - C)^(sum of the other actions' Delta), C = ``consistency``.
+
+    ``q_policy`` and ``delta`` are ``[n, 4]`` (the learner's policy and the label balances of
+    n states); ``consistency`` a number or one per row. A row whose product is 0 everywhere
+    (only when the learner's policy puts all its mass where pi_F underflows) is the learner's
+    policy alone.
+    """
+    q_policy = np.asarray(q_policy, dtype=np.float64)
+    delta = np.asarray(delta, dtype=np.int64)
+    c = np.asarray(consistency, dtype=np.float64).reshape(-1, 1) * np.ones((len(delta), 1))
+    rho = (1.0 - c) / c
+    weights = q_policy * _integer_power(rho, delta.max(axis=1, keepdims=True) - delta)
+    w = weights.T
+    total = ((w[0] + w[1]) + w[2]) + w[3]
+    empty = total == 0.0
+    weights = np.where(empty[:, None], q_policy, weights)
+    w = weights.T
+    total = ((w[0] + w[1]) + w[2]) + w[3]
+    result: np.ndarray = weights / total[:, None]
+    return result
+
+
+def advise_policy_one(q_policy: list[float], delta: list[int], consistency: float) -> list[float]:
+    """:func:`advise_policy` of one state, on Python floats."""
+    rho = (1.0 - consistency) / consistency
+    top = max(delta)
+    weights = [q_policy[a] * _integer_power_one(rho, top - delta[a]) for a in range(N_ACTIONS)]
+    total = ((weights[0] + weights[1]) + weights[2]) + weights[3]
+    if total == 0.0:
+        weights = list(q_policy)
+        total = ((weights[0] + weights[1]) + weights[2]) + weights[3]
+    return [w / total for w in weights]
+
+
+def draw_action(policy: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The action of each row of ``policy`` (``[n, 4]``, normalised) that the uniform ``u`` in
+    [0, 1) selects: the first whose cumulative probability exceeds u (the last action with a
+    positive probability if rounding leaves none)."""
+    p = policy.T
+    c0 = p[0]
+    c1 = c0 + p[1]
+    c2 = c1 + p[2]
+    c3 = c2 + p[3]
+    index = (c0 <= u).astype(np.int64) + (c1 <= u) + (c2 <= u) + (c3 <= u)
+    last = N_ACTIONS - 1 - np.argmax(policy[:, ::-1] > 0.0, axis=1)
+    result: np.ndarray = np.where(index == N_ACTIONS, last, index)
+    return result
+
+
+def draw_action_one(policy: list[float], u: float) -> int:
+    """:func:`draw_action` of one state."""
+    cumulative = 0.0
+    for a in range(N_ACTIONS):
+        cumulative = cumulative + policy[a]
+        if u < cumulative:
+            return a
+    return max(a for a in range(N_ACTIONS) if policy[a] > 0.0)
+
+
+def feedback_is_uniform(delta: np.ndarray) -> np.ndarray:
+    """Whether each row's labels leave pi_F uniform (every Delta equal: no label at all, or as
+    many for every action): then the product is the learner's policy itself and the step draws
+    exactly as plain epsilon-greedy Q-learning does."""
+    d = np.asarray(delta).T
+    result: np.ndarray = (d[0] == d[1]) & (d[1] == d[2]) & (d[2] == d[3])
+    return result

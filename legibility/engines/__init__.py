@@ -12,7 +12,8 @@ agree bit for bit. Two engines train a batch:
   where each numpy operation advances all active sessions by one step.
 
 ``auto`` takes the compiled loop when it is built and every observer is one
-it knows (O-hat from a per-cell table, or the prefix's legibility).
+it knows (O-hat from a per-cell table, or the prefix's legibility of every
+goal) and no session is policy-shaped (Advise runs on the numpy engine only).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ import numpy as np
 from legibility.engines.batch import Batch, BatchResult, SessionSpec
 from legibility.engines.compiled import compiled_available, compiled_layout, train_compiled
 from legibility.engines.lockstep import train_lockstep
-from legibility.learner import greedy_rollouts, rollout_legibility
+from legibility.learner import AdviseTables, greedy_rollouts, rollout_legibility
+from legibility.parameters import SHAPINGS, Shaping
 
 __all__ = ["BatchResult", "Engine", "SessionSpec", "compiled_available", "train_sessions"]
 
@@ -53,19 +55,26 @@ def train_sessions(
     batch = Batch(specs)
     layout = compiled_layout(batch) if compiled_available() and engine != "numpy" else None
     if engine == "compiled" and layout is None:
+        if not compiled_available():
+            raise ValueError("engine: the compiled step loop is not built")
+        if batch.policy:
+            raise ValueError("engine: the compiled step loop does not run policy shaping; use numpy (or auto)")
         raise ValueError(
-            "engine: the compiled step loop is not built"
-            if not compiled_available()
-            else "engine: an observer is neither a per-cell table nor the prefix legibility"
+            "engine: an observer is neither a per-cell table nor the prefix legibility of every goal "
+            "(a Q-OBS-L that knows some goals only runs on numpy)"
         )
     if layout is not None:
-        q_out, lengths_out, trajectories = train_compiled(batch, layout, record=record, progress=progress)
+        q_out, lengths_out, trajectories, delta = train_compiled(batch, layout, record=record, progress=progress)
     else:
-        q_out, lengths_out, trajectories = train_lockstep(batch, record=record, progress=progress)
+        q_out, lengths_out, trajectories, delta = train_lockstep(batch, record=record, progress=progress)
 
+    advise = None
+    if delta is not None:
+        advise = AdviseTables(delta=delta, policy=batch.shaping == SHAPINGS.index(Shaping.POLICY),
+                              epsilon=batch.param("epsilon"), consistency=batch.param("consistency"))  # fmt: skip
     greedy, reached = greedy_rollouts(
         batch.tables, q_out, env_index=batch.env_index, start=batch.start, target=batch.target,
-        max_len=batch.n_cells,
+        max_len=batch.n_cells, advise=advise,
     )  # fmt: skip
     legibility = np.array(
         [
@@ -81,4 +90,7 @@ def train_sessions(
         reached=reached,
         legibility=legibility,
         trajectories=trajectories,
+        delta=None if advise is None else [
+            advise.delta[b, : spec.env.n_cells].copy() if advise.policy[b] else None for b, spec in enumerate(specs)
+        ],
     )

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from legibility.environment import N_ACTIONS, Environment
+from legibility.inference import check_known_goals
 from legibility.learner import state_value_table
 from legibility.observers import CellTables, Observer
 from legibility.parameters import SHAPINGS, LearningParameters, Shaping
@@ -42,6 +43,8 @@ class BatchResult:
     """lambda of the greedy trajectory; NaN where it does not reach the target."""
     trajectories: list[list[np.ndarray]] | None = None
     """Training trajectory of every episode (only with ``record=True``)."""
+    delta: list[np.ndarray | None] | None = None
+    """Policy shaping's Delta(s, a) ``[n_cells, 4]`` per session (None for the other forms)."""
 
 
 class Batch:
@@ -65,6 +68,11 @@ class Batch:
         for s in specs:
             if s.params.shaping == Shaping.POTENTIAL:
                 state_value_table(s.observer, self.tables)  # refuses a prefix-based observer
+            known = getattr(s.observer, "known_goals", None)
+            if known is not None:
+                check_known_goals(s.env, known)
+        #: whether any session is policy-shaped (Advise: the compiled loop does not run it)
+        self.policy = bool((self.shaping == SHAPINGS.index(Shaping.POLICY)).any())
 
     def param(self, name: str, dtype: type = np.float64) -> np.ndarray:
         return np.array([getattr(s.params, name) for s in self.specs], dtype=dtype)
@@ -86,6 +94,7 @@ class Batch:
         return int(self.episodes.max(initial=0))
 
 
-Trained = tuple[np.ndarray, np.ndarray, list[list[np.ndarray]] | None]
-"""Final Q-tables ``[n, width, 4]``, episode lengths ``[n, max episodes]`` and the
-recorded trajectories, in the order of the specs."""
+Trained = tuple[np.ndarray, np.ndarray, list[list[np.ndarray]] | None, np.ndarray | None]
+"""Final Q-tables ``[n, width, 4]``, episode lengths ``[n, max episodes]``, the
+recorded trajectories and policy shaping's Delta ``[n, width, 4]`` (None when no
+session is policy-shaped), in the order of the specs."""

@@ -46,6 +46,8 @@ def compiled_layout(batch: Batch) -> Layout | None:
     """Per session the observer kind and the row of its O-hat table, and the
     stacked tables; None when an observer is not one the compiled loop knows."""
     assert _kernel is not None
+    if batch.policy:  # policy shaping (Advise) runs on the numpy engine only
+        return None
     # Row 0 is Q-L's zeros, so that every session (Q-OBS-L too) names a valid row.
     tables: list[np.ndarray] = [batch.tables.zeros]
     kind = np.full(len(batch.specs), _kernel.OBSERVER_CELL_TABLE, dtype=np.int64)
@@ -53,6 +55,8 @@ def compiled_layout(batch: Batch) -> Layout | None:
     row_of: dict[int, int] = {id(batch.tables.zeros): 0}
     for b, spec in enumerate(batch.specs):
         if isinstance(spec.observer, LegibilityObserver):
+            if spec.observer.belief_table(batch.tables) is not batch.tables.p_target:
+                return None  # a Q-OBS-L that knows some goals only: its running sums are not the loop's
             kind[b] = _kernel.OBSERVER_LEGIBILITY
             continue
         table = spec.observer.cell_table(batch.tables)
@@ -137,7 +141,7 @@ def train_compiled(
     no_trajectory = np.zeros(0, dtype=np.int64)
     if not record:
         _run(batch, arguments, q=q, lengths=lengths, trajectory=no_trajectory, progress=progress)
-        return q, lengths, None
+        return q, lengths, None, None
     # Recording: a first pass finds how long every trajectory is, a second one
     # (the same bits again) writes them into one buffer of exactly that size.
     _run(batch, arguments, q=q.copy(), lengths=lengths, trajectory=no_trajectory, progress=None)
@@ -153,4 +157,4 @@ def train_compiled(
     for b in range(n):
         split = np.cumsum(points[b, : batch.episodes[b]])[:-1]
         trajectories.append(np.split(buffer[arguments.ints[b, first] : arguments.ints[b, last]], split))
-    return q, lengths, trajectories
+    return q, lengths, trajectories, None

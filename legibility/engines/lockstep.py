@@ -21,7 +21,17 @@ from legibility.learner import state_value_table
 from legibility.observers import CellTables, Observer, Prefixes, running_sums
 from legibility.parameters import SHAPINGS, Shaping
 from legibility.randomness import explore_and_action, explore_threshold, step_bits
-from legibility.rule import first_argmax, q_update, shaped_reward, step_reward
+from legibility.rule import (
+    advise_policy,
+    draw_action,
+    epsilon_greedy_policy,
+    feedback_is_uniform,
+    first_argmax,
+    policy_label,
+    q_update,
+    shaped_reward,
+    step_reward,
+)
 
 
 @dataclass
@@ -57,6 +67,18 @@ class _Sessions:
     """``[sessions, width]``: cells visited in the current episode."""
     p_sum: np.ndarray
     kp_sum: np.ndarray
+    belief: np.ndarray
+    """Offset of the session's P(g* | .) (its observer's ``belief_table``) in the stacked beliefs."""
+    policy: np.ndarray
+    """Whether the session is policy-shaped (Advise)."""
+    epsilon: np.ndarray
+    consistency: np.ndarray
+    delta: np.ndarray
+    """``[sessions, width, 4]`` Delta(s, a) of policy shaping (``[sessions, 0, 4]`` when no session is)."""
+    o_start: np.ndarray
+    """O-hat of the start alone (``Observer.start_feedback``): what an episode's first step is compared with."""
+    o_before: np.ndarray
+    """O-hat of the current prefix: what the next step's O-hat is compared with (policy shaping)."""
 
     def compact(self, keep: np.ndarray) -> None:
         for f in fields(self):
@@ -92,10 +114,32 @@ class _Observers:
         ]
 
 
-def _sessions(batch: Batch, order: np.ndarray, *, group_of: np.ndarray) -> _Sessions:
+class _Beliefs:
+    """The observers' P(g* | .) tables stacked (every goal's first), for the running sums."""
+
+    def __init__(self, batch: Batch) -> None:
+        tables = batch.tables
+        stacked: list[np.ndarray] = [tables.p_target]
+        row_of: dict[int, int] = {id(tables.p_target): 0}
+        base = np.empty(len(batch.specs), dtype=np.int64)
+        start_o = np.empty(len(batch.specs))
+        for b, spec in enumerate(batch.specs):
+            table = spec.observer.belief_table(tables)
+            row = row_of.setdefault(id(table), len(stacked))
+            if row == len(stacked):
+                stacked.append(table)
+            base[b] = row * tables.n_cells + batch.offset[b]
+            start_o[b] = spec.observer.start_feedback(tables, np.array([batch.offset[b] + batch.start[b]]))[0]
+        self.table = stacked[0] if len(stacked) == 1 else np.concatenate(stacked)
+        self.base = base
+        self.start_feedback = start_o
+
+
+def _sessions(batch: Batch, order: np.ndarray, *, group_of: np.ndarray, beliefs: _Beliefs) -> _Sessions:
     """Every session at the start of its first episode, in ``order``."""
     n, start = len(order), batch.start[order]
-    p_start = batch.tables.p_target[batch.offset[order] + start]
+    p_start = beliefs.table[beliefs.base[order] + start]
+    policy = batch.shaping[order] == SHAPINGS.index(Shaping.POLICY)
     visited = np.zeros((n, batch.width), dtype=bool)
     visited[np.arange(n), start] = True
     return _Sessions(
@@ -107,7 +151,10 @@ def _sessions(batch: Batch, order: np.ndarray, *, group_of: np.ndarray) -> _Sess
         r_step=batch.param("reward_step")[order], r_revisit=batch.param("reward_revisit")[order],
         max_steps=batch.param("max_steps", np.int64)[order], q=batch.initial_q()[order], p_start=p_start,
         pos=start.copy(), step=np.zeros(n, dtype=np.int64), episode=np.zeros(n, dtype=np.int64),
-        visited=visited, p_sum=p_start.copy(), kp_sum=np.zeros(n),
+        visited=visited, p_sum=p_start.copy(), kp_sum=np.zeros(n), belief=beliefs.base[order], policy=policy,
+        epsilon=batch.param("epsilon")[order], consistency=batch.param("consistency")[order],
+        delta=np.zeros((n, batch.width if policy.any() else 0, N_ACTIONS), dtype=np.int64),
+        o_start=beliefs.start_feedback[order], o_before=beliefs.start_feedback[order].copy(),
     )  # fmt: skip
 
 
@@ -146,9 +193,27 @@ class _Shaper:
         return shaped
 
 
+def _advise_actions(st: _Sessions, action: np.ndarray, *, bits: np.ndarray, q_rows: np.ndarray) -> np.ndarray:
+    """Policy-shaped sessions whose labels tell the actions of their cell apart draw from
+    Advise's product policy (``rule.advise_policy``) with u = the top 53 bits 2^-53; the others
+    keep the epsilon-greedy ``action`` (the product is then their own policy)."""
+    policy_rows = np.flatnonzero(st.policy)
+    rows_delta = st.delta[policy_rows, st.pos[policy_rows]]
+    varied = ~feedback_is_uniform(rows_delta)
+    if not varied.any():
+        return action
+    rows = policy_rows[varied]
+    combined = advise_policy(epsilon_greedy_policy(q_rows[rows], st.epsilon[rows]), rows_delta[varied],
+                             st.consistency[rows])  # fmt: skip
+    u = (bits[rows] >> np.uint64(11)).astype(np.float64) * 2.0**-53
+    action = action.copy()
+    action[rows] = draw_action(combined, u)
+    return action
+
+
 def _step(
     st: _Sessions, tables: CellTables, *, slices: list[tuple[Observer, slice]], shaper: _Shaper,
-    o_hat: np.ndarray, base: np.ndarray,
+    o_hat: np.ndarray, base: np.ndarray, beliefs: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Advance every active session by one step of the rule; returns s' and whether it is the target.
 
@@ -156,15 +221,19 @@ def _step(
     """
     active = len(st.sid)
     q, visited = st.q.reshape(-1, N_ACTIONS), st.visited.reshape(-1)
-    explore, random_action = explore_and_action(step_bits(st.key, st.episode, st.step), st.explore_at)
+    bits = step_bits(st.key, st.episode, st.step)
+    explore, random_action = explore_and_action(bits, st.explore_at)
     here = base + st.pos
-    action = np.where(explore, random_action, first_argmax(np.take(q, here, axis=0)))
+    q_rows = np.take(q, here, axis=0)
+    action = np.where(explore, random_action, first_argmax(q_rows))
+    if st.delta.shape[1]:  # some session is policy-shaped
+        action = _advise_actions(st, action, bits=bits, q_rows=q_rows)
     nxt = tables.transitions[st.offset + st.pos, action]
     there = base + nxt
     terminated = nxt == st.target
     reward = step_reward(terminated, visited[there], r_goal=st.r_goal, r_step=st.r_step, r_revisit=st.r_revisit)
     k = st.step + 1
-    st.p_sum, st.kp_sum = running_sums(st.p_sum, st.kp_sum, steps=k, p=tables.p_target[st.offset + nxt])
+    st.p_sum, st.kp_sum = running_sums(st.p_sum, st.kp_sum, steps=k, p=beliefs[st.belief + nxt])
     for observer, sl in slices:
         o_hat[sl] = observer.feedback(
             Prefixes(tables=tables, cell=st.offset[sl] + nxt[sl], steps=k[sl],
@@ -173,6 +242,11 @@ def _step(
     shaped = shaper.shaped(st, slices, reward=reward, o_hat=o_hat[:active], terminated=terminated)
     q_update(q, here, actions=action, next_rows=there, shaped=shaped, terminated=terminated,
              alpha=st.alpha, gamma=st.gamma)  # fmt: skip
+    if st.delta.shape[1]:  # policy shaping: the step's label, O-hat after against O-hat before
+        rows = np.flatnonzero(st.policy)
+        label = policy_label(o_hat[rows], st.o_before[rows])
+        st.delta.reshape(-1, N_ACTIONS)[rows * st.delta.shape[1] + st.pos[rows], action[rows]] += label
+        st.o_before = o_hat[:active].copy()
     visited[there] = True
     st.pos, st.step = nxt, k
     return nxt, terminated
@@ -191,6 +265,7 @@ def _end_episodes(
     st.visited[ended, st.start[ended]] = True
     st.p_sum[ended] = st.p_start[ended]
     st.kp_sum[ended] = 0.0
+    st.o_before[ended] = st.o_start[ended]
     if trajectories is not None:
         for b in ended[st.episode[ended] < st.episodes[ended]]:
             trajectories[st.sid[b]].append([int(st.start[b])])
@@ -200,9 +275,12 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
     """Train every session of the batch to its last episode, all of them in lockstep."""
     n = len(batch.specs)
     observers = _Observers.of(batch)
-    st = _sessions(batch, np.argsort(observers.group_of, kind="stable"), group_of=observers.group_of)
+    beliefs = _Beliefs(batch)
+    st = _sessions(batch, np.argsort(observers.group_of, kind="stable"), group_of=observers.group_of,
+                   beliefs=beliefs)  # fmt: skip
     shaper = _Shaper(batch, observers, st=st)
     q_out = np.zeros_like(st.q)  # outputs in the order of the specs
+    delta_out = np.zeros_like(st.delta) if st.delta.shape[1] else None
     lengths_out = np.zeros((n, batch.max_episodes()), dtype=np.int64)
     trajectories = [[[int(batch.start[b])]] for b in range(n)] if record else None
     slices, o_hat = observers.slices(st), np.empty(n)
@@ -212,7 +290,8 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
         active = len(st.sid)
         if len(base) != active:  # after a compaction
             base = np.arange(active) * batch.width
-        nxt, terminated = _step(st, batch.tables, slices=slices, shaper=shaper, o_hat=o_hat, base=base)
+        nxt, terminated = _step(st, batch.tables, slices=slices, shaper=shaper, o_hat=o_hat, base=base,
+                                beliefs=beliefs.table)  # fmt: skip
         if trajectories is not None:
             for b in np.flatnonzero(st.episode < st.episodes):
                 trajectories[st.sid[b]][-1].append(int(nxt[b]))
@@ -223,6 +302,8 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
             finished = ended[st.episode[ended] == st.episodes[ended]]
             if len(finished):
                 q_out[st.sid[finished]] = st.q[finished]
+                if delta_out is not None:
+                    delta_out[st.sid[finished]] = st.delta[finished]
                 alive -= len(finished)
                 # Compacting copies every array: do it only when a quarter idles.
                 if alive == 0 or active - alive >= active // 4:
@@ -232,4 +313,4 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
             progress(pending_progress)
             pending_progress = 0
     recorded = [[np.array(t) for t in session] for session in trajectories] if trajectories is not None else None
-    return q_out, lengths_out, recorded
+    return q_out, lengths_out, recorded, delta_out

@@ -25,9 +25,11 @@ from tests.factories import WALLED_GRID
 WALLED = Environment.from_dict(WALLED_GRID)
 ENVS = {"env1": PRESETS["env1"], "env2": PRESETS["env2"], "env3": PRESETS["env3"], "walled": WALLED}
 #: Every algorithm with every shaped reward it takes (Q-OBS-L's O-hat is not a function of the cell).
+#: main's learner knows the reward-shaping forms only (policy shaping came after it).
+REWARD_SHAPINGS = [shaping for shaping in SHAPINGS if shaping != "policy"]
 ALGORITHM_SHAPINGS = [
     (algorithm, shaping)
-    for shaping in SHAPINGS
+    for shaping in REWARD_SHAPINGS
     for algorithm in ALGORITHMS
     if not (shaping == "potential" and algorithm == "Q-OBS-L")
 ]
@@ -526,7 +528,7 @@ class Drifting(Observer):
         return np.linspace(0.0, 1.0, tables.n_cells) * (self.calls % 7) / 7
 
 
-@pytest.mark.parametrize("shaping", SHAPINGS)
+@pytest.mark.parametrize("shaping", REWARD_SHAPINGS)
 def test_a_custom_observer_is_asked_at_every_step_in_the_order_train_with_model_asks(shaping):
     params = params_for("walled", shaping)
     oracle = main_learner.StepLearner(WALLED, seed=3, run=1, episodes=5, params=params)
@@ -539,7 +541,7 @@ def test_a_custom_observer_is_asked_at_every_step_in_the_order_train_with_model_
     assert rows == expected and fast.to_json() == oracle.to_json()
 
 
-@pytest.mark.parametrize("shaping", SHAPINGS)
+@pytest.mark.parametrize("shaping", REWARD_SHAPINGS)
 @np.errstate(all="ignore")  # main's numpy warns of the NaNs
 def test_nan_and_infinite_answers_leave_the_same_q_table_text_as_main(shaping):
     """Nothing stops a caller feeding NaN or inf: the tables then hold NaNs, with main's bits."""

@@ -25,6 +25,8 @@ def step_learner_run(spec: SessionSpec) -> tuple[StepLearner, list[list[int]]]:
         snippet = learner.propose()
         assert snippet is not None and snippet.episode == episode
         here = learner.state_feedback(spec.observer) if spec.params.shaping == "potential" else None
+        if spec.params.shaping == "policy":  # the label: whether O-hat rises from the prefix before the step
+            here = learner.prefix_feedback(spec.observer)
         learner.feedback(learner.model_feedback(spec.observer), o_hat_here=here)
         current.append(spec.env.index(snippet.cells[-1]))
         if learner.episode != episode:
@@ -70,6 +72,10 @@ def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine)
                     params=LearningParameters(max_steps=25, shaping=shaping))
         for run in range(3)
     ]  # fmt: skip
+    if engine == "compiled" and shaping == "policy":  # Advise runs on the numpy engine; auto picks it
+        with pytest.raises(ValueError, match="engine: the compiled step loop does not run policy shaping"):
+            train_sessions(specs, engine=engine)
+        engine = "auto"
     result = train_sessions(specs, record=True, engine=engine)
     assert result.trajectories is not None
     truncated = 0
@@ -315,7 +321,7 @@ def test_potential_shaping_is_refused_for_the_prefix_legibility_observer():
         with pytest.raises(ValueError, match="shaping: 'potential' needs an observer"):
             train_sessions([spec], engine=engine)
     with pytest.raises(
-        ValueError, match="shaping: invalid value 'bonus'; choose from paper, cost, potential"
+        ValueError, match="shaping: invalid value 'bonus'; choose from paper, cost, potential, policy"
     ):
         LearningParameters(shaping="bonus")
 
