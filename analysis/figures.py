@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import matplotlib
 
@@ -252,6 +252,36 @@ def plan_figure(plan: StudyPlan) -> Figure:
     fig.suptitle(f"{plan.env}: {plan.runs} runs x {plan.episodes} episodes", fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def robustness_figure(report: dict[str, Any]) -> Figure:
+    """``legibility robustness``: per strategy, the mean lambda of its learned trajectories to each
+    observer who knows the target and some of the other goals (x: the known goals), with its
+    mean and worst case over those observers in the legend."""
+    observers = [",".join(map(str, known)) for known in report["observers"]]
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(observers) + 3.0), 3.8))
+    x = np.arange(len(observers))
+    for strategy in report["strategies"]:
+        name = strategy["strategy"]
+        values = [np.nan if v is None else v for v in strategy["by_observer"]]
+        algorithm, _, shaping = name.partition(" ")
+        frontier = name == "frontier"
+        colour = "0.45" if frontier else condition_colour(algorithm)
+        style = "--" if frontier else {"cost": ":", "potential": (0, (5, 1)), "policy": "-."}.get(shaping, "-")
+        mean, worst = strategy["mean"], strategy["worst"]
+        label = f"{name} (n = {strategy['trajectories']}): mean {_number(mean)}, worst {_number(worst)}"
+        ax.plot(x, values, marker="o", markersize=4, color=colour, linestyle=style, label=label)
+    ax.set_xticks(x, observers)
+    ax.set_xlabel("goals the observer knows (the target among them)")
+    ax.set_ylabel("mean λ to that observer")
+    ax.set_title(f"{report['env']}: legibility to observers who know only some goals", fontsize=10)
+    ax.legend(fontsize=7, frameon=False, loc="best")
+    fig.tight_layout()
+    return fig
+
+
+def _number(value: float | None) -> str:
+    return "–" if value is None or not np.isfinite(value) else f"{value:.3f}"
 
 
 def frontier_figure(env: Environment, sessions: pd.DataFrame) -> Figure:

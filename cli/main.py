@@ -17,6 +17,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, NoReturn
 
+import numpy as np
+
 from legibility.engines import Engine
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
 from legibility.observers import ALGORITHMS, ObserverName
@@ -63,11 +65,32 @@ def cmd_envs(args: argparse.Namespace) -> None:
         )
 
 
+def parse_known_goals(text: str | None, envs: Sequence[Environment], *, flag: str = "--known-goals") -> tuple[int, ...] | None:
+    """``--known-goals 0,2``: goal indices, the target of every environment among them."""
+    from legibility.inference import check_known_goals
+
+    if text is None:
+        return None
+    try:
+        known = tuple(int(part) for part in text.split(",") if part.strip() != "")
+    except ValueError:
+        raise CliError(f"{flag}: expected goal indices separated by commas, e.g. 0,2; got {text!r}") from None
+    if not known:
+        raise CliError(f"{flag}: expected at least one goal index (the target's)")
+    for env in envs:
+        try:
+            check_known_goals(env, known, name=flag)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+    return tuple(sorted(set(known)))
+
+
 # ---------------------------------------------------------------- score
 def cmd_score(args: argparse.Namespace) -> None:
-    from legibility.inference import goal_probabilities, legibility_of_probabilities
+    from legibility.inference import goal_probabilities, known_environment, legibility_of_probabilities
 
     env = load_environment(args.env, args.env_file)
+    known = parse_known_goals(args.known_goals, [env])
     try:
         raw = json.loads(args.path)
     except json.JSONDecodeError as exc:
@@ -76,10 +99,16 @@ def cmd_score(args: argparse.Namespace) -> None:
         path = env.validate_path(raw)
     except IllegalPath as exc:
         raise CliError(f"--path: {exc}") from None
-    probabilities = goal_probabilities(env, path)
-    target_probability = probabilities[:, env.target]
+    seen = known_environment(env, known)
+    known_probabilities = goal_probabilities(seen, path)
+    target_probability = known_probabilities[:, seen.target]
+    # one column per goal of the environment: 0 for a goal the observer does not know
+    columns = list(range(env.n_goals)) if known is None else list(known)
+    probabilities = np.zeros((len(path), env.n_goals))
+    probabilities[:, columns] = known_probabilities
     result = {
         "env": env.name,
+        **({} if known is None else {"known_goals": list(known)}),
         "legibility": legibility_of_probabilities(target_probability),
         "target_probability": target_probability.tolist(),
         "goal_probabilities": probabilities.tolist(),
@@ -119,7 +148,7 @@ def cmd_frontier(args: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------- simulate
-SWEEPABLE = ("alpha", "gamma", "epsilon", "beta1", "beta2", "sigma")
+SWEEPABLE = ("alpha", "gamma", "epsilon", "beta1", "beta2", "sigma", "consistency")
 
 
 def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Environment], list[str]]:
@@ -137,21 +166,15 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
     names = [e.name for e in envs]
     if len(set(names)) != len(names):
         raise CliError(f"--env: an environment name appears twice ({', '.join(names)})")
-    algorithms: list[str] = []
-    for name in args.algorithm:
-        if name == "all":
-            algorithms.extend(ALGORITHMS)
-        elif name in ALGORITHMS:
-            algorithms.append(name)
-        else:
-            raise CliError(f"--algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)} or all")
-    algorithms = list(dict.fromkeys(algorithms))
+    algorithms = _algorithms(args.algorithm)
     swept: dict[str, list[Any]] = {
         name: values for name in SWEEPABLE if (values := getattr(args, name)) is not None
     }
     if args.shaping is not None:
         swept = {"shaping": list(dict.fromkeys(args.shaping)), **swept}
     grid = [dict(zip(swept, combo, strict=True)) for combo in itertools.product(*swept.values())]
+    known = parse_known_goals(args.known_goals, envs)
+    extra = {} if known is None else {"observer_known_goals": known}
     configs = []
     try:
         for params in grid:
@@ -166,6 +189,7 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
                             seed=args.seed,
                             max_steps=args.max_steps,
                             **params,
+                            **extra,
                         )
                     )
     except ValueError as exc:
@@ -252,6 +276,77 @@ def _write_results(out: Path, *, summary: Any, sessions: Any) -> None:
     summary.to_csv(out / "summary.csv", index=False)
     (out / "summary.json").write_text(json.dumps(_json_safe({"results": summary.to_dict("records")}), indent=2))
     sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(out / "sessions.csv", index=False)
+
+
+# ------------------------------------------------------------ robustness
+def cmd_robustness(args: argparse.Namespace) -> None:
+    from legibility.experiment import ExperimentConfig
+    from legibility.frontier import best_path, shortest_length
+    from legibility.robustness import partial_observers, robustness
+
+    if args.sessions < 1 or args.episodes < 1:
+        raise CliError("--sessions and --episodes must be at least 1")
+    env = load_environment(args.env, args.env_file)
+    algorithms = _algorithms(args.algorithm)
+    shapings = list(dict.fromkeys(args.shaping))
+    extra = {} if args.consistency is None else {"consistency": args.consistency}
+    try:
+        configs = [
+            ExperimentConfig(env=env, algorithm=alg, sessions=args.sessions, episodes=args.episodes, seed=args.seed,
+                             shaping=shaping, **extra)  # fmt: skip
+            for shaping in shapings
+            for alg in algorithms
+        ]
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    sessions = _run_sessions(configs, engine=args.engine, show_progress=False)
+    strategies: dict[str, list[Any]] = {}
+    for config in configs:
+        name = config.algorithm if len(shapings) == 1 else f"{config.algorithm} {config.shaping}"
+        ok = sessions[(sessions["algorithm"] == config.algorithm) & (sessions["shaping"] == config.shaping)
+                      & sessions["reached"]]  # fmt: skip
+        strategies[name] = [[tuple(c) for c in path] for path in ok["trajectory"]]
+    frontier_path = best_path(env, shortest_length(env)).path
+    assert frontier_path is not None  # a valid environment's target is reachable
+    strategies["frontier"] = [list(frontier_path)]
+    observers = partial_observers(env)
+    results = robustness(env, strategies, observers)
+    report = {
+        "env": env.name,
+        "observers": [list(k) for k in observers],
+        "sessions": args.sessions,
+        "strategies": [r.to_dict() for r in results],
+    }
+    if args.figure:
+        import matplotlib.pyplot as plt
+
+        from analysis.figures import robustness_figure, save_figure
+
+        fig = robustness_figure(report)
+        Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
+        save_figure(fig, args.figure)
+        plt.close(fig)
+    if args.json:
+        print_json(report)
+        return
+    print(f"{env.name}: mean lambda to each observer (known goals), {args.sessions} sessions per strategy")
+    header = "  ".join(f"{','.join(map(str, k)):>8}" for k in observers)
+    print(f"{'strategy':<20} {'n':>4}  {header}  {'mean':>6}  {'worst':>6}")
+    for r in results:
+        cells = "  ".join(f"{v:8.3f}" for v in r.by_observer)
+        print(f"{r.strategy:<20} {r.trajectories:>4}  {cells}  {r.mean:6.3f}  {r.worst:6.3f}")
+
+
+def _algorithms(names: Sequence[str]) -> list[str]:
+    algorithms: list[str] = []
+    for name in names:
+        if name == "all":
+            algorithms.extend(ALGORITHMS)
+        elif name in ALGORITHMS:
+            algorithms.append(name)
+        else:
+            raise CliError(f"--algorithm: unknown {name!r}; choose from {', '.join(ALGORITHMS)} or all")
+    return list(dict.fromkeys(algorithms))
 
 
 # ---------------------------------------------------------------- plan
@@ -380,6 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_environment_commands(sub)
     _add_simulate(sub)
+    _add_robustness(sub)
     _add_plan(sub)
     from cli.commands import register_server_commands
 
@@ -402,6 +498,8 @@ def _add_environment_commands(sub: argparse._SubParsersAction[_Parser]) -> None:
     p = sub.add_parser("score", help="legibility and P(g*|prefix) of a path")
     _add_environment_choice(p)
     p.add_argument("--path", required=True, help="JSON list of cells [row, col] from the start")
+    p.add_argument("--known-goals", help="score for an observer who knows these goals only (indices, e.g. 0,2; "
+                   "the target among them)")  # fmt: skip
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_score)
 
@@ -428,8 +526,11 @@ def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
         nargs="+",
         choices=_values(SHAPINGS),
         help="shaped reward: paper r + beta*O-hat (default), cost r - beta*(1 - O-hat), potential "
-        "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) (several values: one summary per form)",
+        "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s), or policy (Advise: labels from O-hat "
+        "shape the action choice, --consistency C) (several values: one summary per form)",
     )
+    p.add_argument("--known-goals", help="the simulated observers know these goals only (indices, e.g. 0,2; "
+                   "the target among them)")  # fmt: skip
     p.add_argument(
         "--engine",
         choices=["auto", "compiled", "numpy"],
@@ -442,6 +543,22 @@ def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--figures", help="write the paper's figures (PNG) here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_simulate)
+
+
+def _add_robustness(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser("robustness", help="lambda of learned trajectories to observers who know only some goals")
+    _add_environment_choice(p)
+    p.add_argument("--algorithm", nargs="+", default=["all"], help=f"{', '.join(ALGORITHMS)} or all")
+    p.add_argument("--sessions", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shaping", nargs="+", choices=_values(SHAPINGS), default=[Shaping.PAPER.value],
+                   help="the learners' form (several: one strategy per algorithm and form)")  # fmt: skip
+    p.add_argument("--consistency", type=float, help="C of policy shaping")
+    p.add_argument("--engine", choices=["auto", "compiled", "numpy"], default="auto")
+    p.add_argument("--figure", help="draw it here, as PNG and SVG (the suffix is replaced)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_robustness)
 
 
 def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:

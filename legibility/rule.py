@@ -189,14 +189,21 @@ def q_update_one(
 # multiplications (exponentiation by squaring) and no libm call that could round differently.
 
 
+#: Two O-hats closer than this are a tie: Q-OBS-L's running sums round (its one-step prefix
+#: (P0 + P1) - P1 is P0 give or take an ulp), and rounding is no observer's opinion.
+LABEL_TIE = 1e-12
+
+
 def policy_label(o_after: Any, o_before: Any) -> Any:
-    """The simulated observer's label of a step: +1 when O-hat rises along it, -1 when it falls, 0 on a tie."""
-    return (np.asarray(o_after > o_before, dtype=np.int64) - np.asarray(o_after < o_before, dtype=np.int64))
+    """The simulated observer's label of a step: +1 when O-hat rises along it, -1 when it falls,
+    0 on a tie (within :data:`LABEL_TIE`, or a NaN)."""
+    rise = np.asarray(o_after > o_before + LABEL_TIE, dtype=np.int64)
+    return rise - np.asarray(o_after < o_before - LABEL_TIE, dtype=np.int64)
 
 
 def policy_label_one(o_after: float, o_before: float) -> int:
     """:func:`policy_label` of one step."""
-    return int(o_after > o_before) - int(o_after < o_before)
+    return int(o_after > o_before + LABEL_TIE) - int(o_after < o_before - LABEL_TIE)
 
 
 def _integer_power(base: np.ndarray, exponent: np.ndarray) -> np.ndarray:

@@ -1,0 +1,75 @@
+"""How legible learned trajectories stay to observers who know only some of the goals.
+
+The paper's observers know every goal; its discussion names "the robustness of the
+legibility if the observer has only partial knowledge of the goals" as open. An
+observer who knows the target and a subset of the other goals computes P(g) over
+those goals alone, the prior renormalised over them (``inference.known_environment``);
+:func:`robustness` scores trajectories under every such observer: 2^(G-1) of them.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from legibility.environment import Cell, Environment
+from legibility.inference import legibility_of_probabilities, path_indices, target_probability_table
+
+Known = tuple[int, ...]
+
+
+def partial_observers(env: Environment) -> list[Known]:
+    """Every set of known goals with the target in it: by size, then in index order (the last
+    one knows every goal)."""
+    others = [g for g in range(env.n_goals) if g != env.target]
+    sets = [
+        tuple(sorted((env.target, *chosen)))
+        for size in range(len(others) + 1)
+        for chosen in itertools.combinations(others, size)
+    ]
+    return sets
+
+
+@dataclass(frozen=True)
+class StrategyRobustness:
+    """One strategy's trajectories under every partial observer."""
+
+    strategy: str
+    trajectories: int
+    """How many trajectories (reaching the target) the means are over."""
+    by_observer: list[float]
+    """Mean lambda of the trajectories to each observer, in the order of ``partial_observers``."""
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.by_observer)) if self.by_observer else float("nan")
+
+    @property
+    def worst(self) -> float:
+        return float(np.min(self.by_observer)) if self.by_observer else float("nan")
+
+    def to_dict(self) -> dict[str, object]:
+        return {"strategy": self.strategy, "trajectories": self.trajectories, "mean": self.mean,
+                "worst": self.worst, "by_observer": list(self.by_observer)}  # fmt: skip
+
+
+def robustness(
+    env: Environment, strategies: dict[str, Sequence[Sequence[Cell]]], observers: Sequence[Known] | None = None
+) -> list[StrategyRobustness]:
+    """Per strategy (a name and its trajectories, each from the start to the target), the mean
+    lambda of its trajectories to each observer of ``observers`` (every partial observer by default).
+    A strategy without trajectories has NaN everywhere."""
+    observers = partial_observers(env) if observers is None else list(observers)
+    tables = [target_probability_table(env, known) for known in observers]
+    result = []
+    for name, paths in strategies.items():
+        indices = [path_indices(env, [(r, c) for r, c in path]) for path in paths]
+        by_observer = [
+            float(np.mean([legibility_of_probabilities(table[cells]) for cells in indices])) if indices else float("nan")
+            for table in tables
+        ]
+        result.append(StrategyRobustness(name, len(indices), by_observer))
+    return result
