@@ -1,6 +1,6 @@
 """The shaping forms side by side (paper, cost, policy), and the pilot that sets policy shaping's C.
 
-    python benchmarks/shaping_forms.py pilot [--sessions 40 --seed 5]
+    python benchmarks/shaping_forms.py pilot [--sessions 20 --seed 5]
     python benchmarks/shaping_forms.py protocol [--sessions 100 --seed 0] [--envs env1 ... env5]
     python benchmarks/shaping_forms.py protocol --sessions 40 --seed 11 --envs env4 env2
 
@@ -34,7 +34,7 @@ from legibility.frontier import best_path, shortest_length  # noqa: E402
 #: The pilot grid: 7 x 7, start at the bottom left, the target at the top right, two alternatives
 #: (one of them in the way). Not a preset: C is set here, never on env1-env5.
 PILOT = Environment(name="pilot", rows=7, cols=7, start=(6, 1), goals=((0, 5), (2, 3), (0, 0)), target=0)
-PILOT_CONSISTENCIES = (0.55, 0.6, 0.7, 0.8, 0.9, 0.95)
+PILOT_CONSISTENCIES = (0.6, 0.7, 0.8, 0.9)
 OBSERVERS = ("Q-OBS-D", "Q-OBS-P", "Q-OBS-L")
 
 
@@ -78,6 +78,7 @@ def pilot(sessions: int, seed: int) -> None:
         t = form_table([PILOT], ["policy"], sessions=sessions, seed=seed, consistency=c)
         t["consistency"] = c
         rows.append(t)
+        print(f"C = {c}: {t['seconds'].iloc[0]:.0f} s", flush=True)
     table = pd.concat(rows, ignore_index=True)
     print(markdown(table, ["consistency", "algorithm", "successes", "mean_legibility", "mean_length",
                            "shortest_share", "gap_to_best_shortest"]))  # fmt: skip
@@ -109,7 +110,7 @@ def main() -> None:
     parser.add_argument("--shaping", nargs="+", default=["paper", "cost", "policy"])
     args = parser.parse_args()
     if args.mode == "pilot":
-        pilot(args.sessions or 40, 5 if args.seed is None else args.seed)
+        pilot(args.sessions or 20, 5 if args.seed is None else args.seed)
     else:
         protocol(args.envs, args.sessions or 100, 0 if args.seed is None else args.seed, args.shaping)
 

@@ -174,7 +174,7 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
         swept = {"shaping": list(dict.fromkeys(args.shaping)), **swept}
     grid = [dict(zip(swept, combo, strict=True)) for combo in itertools.product(*swept.values())]
     known = parse_known_goals(args.known_goals, envs)
-    extra = {} if known is None else {"observer_known_goals": known}
+    extra: dict[str, Any] = {} if known is None else {"observer_known_goals": known}
     configs = []
     try:
         for params in grid:
@@ -289,11 +289,11 @@ def cmd_robustness(args: argparse.Namespace) -> None:
     env = load_environment(args.env, args.env_file)
     algorithms = _algorithms(args.algorithm)
     shapings = list(dict.fromkeys(args.shaping))
-    extra = {} if args.consistency is None else {"consistency": args.consistency}
+    extra: dict[str, Any] = {} if args.consistency is None else {"consistency": args.consistency}
     try:
         configs = [
             ExperimentConfig(env=env, algorithm=alg, sessions=args.sessions, episodes=args.episodes, seed=args.seed,
-                             shaping=shaping, **extra)  # fmt: skip
+                             shaping=shaping, **extra)
             for shaping in shapings
             for alg in algorithms
         ]

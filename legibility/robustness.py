@@ -10,7 +10,7 @@ those goals alone, the prior renormalised over them (``inference.known_environme
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,7 +57,7 @@ class StrategyRobustness:
 
 
 def robustness(
-    env: Environment, strategies: dict[str, Sequence[Sequence[Cell]]], observers: Sequence[Known] | None = None
+    env: Environment, strategies: Mapping[str, Sequence[Sequence[Cell]]], observers: Sequence[Known] | None = None
 ) -> list[StrategyRobustness]:
     """Per strategy (a name and its trajectories, each from the start to the target), the mean
     lambda of its trajectories to each observer of ``observers`` (every partial observer by default).
