@@ -69,10 +69,10 @@ class LearningParameters:
       it falls, and the action is drawn from the learner's epsilon-greedy policy times
       the feedback policy of ``consistency`` (``legibility.rule.advise_policy``).
     """
-    consistency: float = 0.8
+    consistency: float = 0.6
     """C of policy shaping (0.5 < C < 1): the probability that a label is right. The
     feedback policy is proportional to C^Delta(s,a) (1 - C)^(sum of the other actions' Delta).
-    0.8 from the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
+    0.6 from the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
     observer_known_goals: tuple[int, ...] | None = None
     """The goals a simulated observer knows (indices into the environment's goals, the
     target among them): its P(g) is over those goals alone, the prior renormalised.
