@@ -507,8 +507,11 @@ class Plane:
             a, b = points[i], points[i + 1]
             raise IllegalSegment(int(i) + 1, f"({_show(a)} -> {_show(b)}) crosses obstacle {crossed[i]}")
 
-    def score(self, path: PlanePath) -> dict[str, Any]:
-        """What `legibility score --json` prints for a path on a plane."""
+    def score(self, path: PlanePath, *, known_goals: Sequence[int] | None = None) -> dict[str, Any]:
+        """What `legibility score --json` prints for a path on a plane (an observer who knows
+        every goal: partial knowledge is built for grids only so far)."""
+        if known_goals is not None and sorted(set(known_goals)) != list(range(len(self.goals))):
+            raise ValueError("known_goals: on a plane the observer knows every goal (partial knowledge: grids only)")
         return {
             "legibility": self.legibility(path),
             "target_probability": self.goal_probabilities(path)[:, self.target].tolist(),

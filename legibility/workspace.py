@@ -17,7 +17,13 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 
 from legibility.environment import Cell, Environment, InvalidEnvironment, read_json_file
-from legibility.inference import goal_probabilities, legibility, path_indices
+from legibility.inference import (
+    goal_probabilities,
+    known_environment,
+    legibility,
+    legibility_of_probabilities,
+    path_indices,
+)
 
 PathT = TypeVar("PathT")
 
@@ -50,8 +56,9 @@ class Workspace(Protocol[PathT]):
 
     def legibility(self, path: PathT) -> float: ...
 
-    def score(self, path: PathT) -> dict[str, Any]:
-        """What `legibility score --json` prints for the path."""
+    def score(self, path: PathT, *, known_goals: Sequence[int] | None = None) -> dict[str, Any]:
+        """What `legibility score --json` prints for the path, for an observer who knows
+        ``known_goals`` only (None: every goal)."""
         ...
 
     def drawing(self) -> dict[str, Any]:
@@ -101,12 +108,19 @@ class GridWorkspace:
     def legibility(self, path: Sequence[Cell]) -> float:
         return legibility(self.env, path)
 
-    def score(self, path: Sequence[Cell]) -> dict[str, Any]:
-        probabilities = goal_probabilities(self.env, path)
-        target_probability = probabilities[:, self.env.target]
+    def score(self, path: Sequence[Cell], *, known_goals: Sequence[int] | None = None) -> dict[str, Any]:
+        env = self.env
+        seen = known_environment(env, known_goals)
+        known_probabilities = goal_probabilities(seen, path)
+        target_probability = known_probabilities[:, seen.target]
+        # one column per goal of the environment: 0 for a goal the observer does not know
+        columns = list(range(env.n_goals)) if known_goals is None else sorted(set(known_goals))
+        probabilities = np.zeros((len(path), env.n_goals))
+        probabilities[:, columns] = known_probabilities
         return {
-            "env": self.env.name,
-            "legibility": legibility(self.env, path),
+            "env": env.name,
+            **({} if known_goals is None else {"known_goals": columns}),
+            "legibility": legibility_of_probabilities(target_probability),
             "target_probability": target_probability.tolist(),
             "goal_probabilities": probabilities.tolist(),
             "length": len(path) - 1,

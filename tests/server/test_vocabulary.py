@@ -142,7 +142,7 @@ def test_serve_prints_the_operators_public_url_and_hands_its_flags_to_the_app(tm
 def test_the_command_line_names_the_choices_as_plain_strings():
     wrong = run_cli("simulate", "--shaping", "bogus", check=False, timeout=60)
     assert wrong.returncode == 2
-    assert "(choose from 'paper', 'cost', 'potential')" in wrong.stderr
+    assert "(choose from 'paper', 'cost', 'potential', 'policy')" in wrong.stderr
     assert "Shaping." not in wrong.stderr
     wrong = run_cli("plan", "--fallback", "Q-OBS-X", check=False, timeout=60)
     assert "(choose from 'Q-L', 'Q-OBS-D', 'Q-OBS-P', 'Q-OBS-L')" in wrong.stderr
