@@ -123,7 +123,7 @@ def restore(*, url: str, source: Path, force: bool = False) -> dict[str, Any]:
 
 
 def find_pg_tool(name: str) -> str:
-    """The newest ``pg_dump`` or ``pg_restore`` on PATH or under /usr/lib/postgresql/*/bin: a
+    """The newest ``pg_dump``, ``pg_restore`` or ``psql`` on PATH or under /usr/lib/postgresql/*/bin: a
     dump needs a pg_dump at least as new as the server, and Debian installs each major
     version beside the others (its /usr/bin one picks a version by rules of its own)."""
     candidates = sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"))
@@ -275,20 +275,27 @@ def _restore_postgres(*, source: Path, url: str, force: bool) -> None:
     with _connection(url) as connection:
         try:
             tables = connection.execute(text(
-                "SELECT count(*) FROM pg_catalog.pg_tables WHERE schemaname NOT IN ('pg_catalog', 'information_schema')"
-            )).scalar_one()  # fmt: skip
+                "SELECT quote_ident(schemaname) || '.' || quote_ident(tablename) FROM pg_catalog.pg_tables "
+                "WHERE schemaname NOT IN ('pg_catalog', 'information_schema')"
+            )).scalars().all()  # fmt: skip
         except SQLAlchemyError as exc:
             raise BackupError(f"--db: cannot read {display_url(url)}: {_first_line(exc)}") from None
     if tables and not force:
         raise BackupError(
-            f"--db: {display_url(url)} is not empty ({tables} tables); to replace them with the backup, add --force"
+            f"--db: {display_url(url)} is not empty ({len(tables)} tables); to replace them with the backup, add --force"
         )
-    # one transaction: a restore that fails half-way leaves the database as it was
-    options = ["--no-owner", "--single-transaction", *(["--clean", "--if-exists"] if force else [])]
-    _run_pg_tool(pg_restore, make_url(url), *options, str(source))
+    # The dump as SQL, after dropping every table the database has now (pg_restore --clean drops
+    # only the dump's own tables, and a newer database's extra tables still reference them), all
+    # in one psql transaction: a restore that fails half-way leaves the database as it was.
+    script = subprocess.run([pg_restore, "--no-owner", "--file=-", str(source)], capture_output=True)
+    if script.returncode != 0:
+        raise BackupError(f"--from: pg_restore cannot read {source}: {script.stderr.decode(errors='replace').strip()}")
+    drops = "".join(f"DROP TABLE IF EXISTS {table} CASCADE;\n" for table in tables).encode()
+    _run_pg_tool(find_pg_tool("psql"), make_url(url), "--quiet", "--single-transaction", "--set=ON_ERROR_STOP=1",
+                 "--file=-", stdin=drops + script.stdout)  # fmt: skip
 
 
-def _run_pg_tool(tool: str, parsed: URL, *args: str) -> None:
+def _run_pg_tool(tool: str, parsed: URL, *args: str, stdin: bytes | None = None) -> None:
     """Run pg_dump or pg_restore on the database of ``parsed``: its password in the environment
     (PGPASSWORD), never on a command line, where every user of the machine can read it."""
     env = dict(os.environ)
@@ -296,9 +303,10 @@ def _run_pg_tool(tool: str, parsed: URL, *args: str) -> None:
         env["PGPASSWORD"] = str(parsed.password)
     # libpq's own URI: the same host, port, user, database and query (sslmode ...), no password
     dbname = parsed.set(drivername="postgresql", password=None).render_as_string(hide_password=False)
-    done = subprocess.run([tool, f"--dbname={dbname}", *args], env=env, capture_output=True, text=True)
+    done = subprocess.run([tool, f"--dbname={dbname}", *args], env=env, capture_output=True, input=stdin)
     if done.returncode != 0:
-        message = " ".join(done.stderr.strip().splitlines()[-3:]) or f"exit status {done.returncode}"
+        errors = done.stderr.decode(errors="replace").strip().splitlines()
+        message = " ".join(errors[-3:]) or f"exit status {done.returncode}"
         raise BackupError(
             f"{Path(tool).name} failed on {parsed.render_as_string(hide_password=True)}: {message}"
         )

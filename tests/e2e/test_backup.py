@@ -230,7 +230,7 @@ import sqlite3, sys, time
 db = sqlite3.connect(sys.argv[1], isolation_level=None, timeout=30)
 while True:
     db.execute("BEGIN IMMEDIATE")
-    db.execute("INSERT INTO refusals (study_id, at) VALUES (1, '2026-01-01 00:00:00')")
+    db.execute("INSERT INTO filler (at) VALUES ('2026-01-01 00:00:00')")
     db.execute("COMMIT")
     time.sleep(0.001)
 """
@@ -243,27 +243,27 @@ def test_a_sqlite_backup_of_many_steps_ends_under_steady_writes(tmp_path):
     path = tmp_path / "big.sqlite"
     upgrade(f"sqlite:///{path}")
     with closing(sqlite3.connect(path)) as db, db:  # one transaction
-        db.execute("INSERT INTO studies (id, slug, kind, config, status, pilot, completion_code, created_at) "
-                   "VALUES (1, 's', 'learning', '{}', 'active', 0, 'c', '2026-01-01')")  # fmt: skip
+        # a table of the test's own beside the study tables: what is copied is pages, not rows
+        db.execute("CREATE TABLE filler (id INTEGER PRIMARY KEY, at TEXT NOT NULL)")
         # 40 MB of rows (SQLite stores the padding in `at` as it is given)
-        db.executemany("INSERT INTO refusals (study_id, at) VALUES (1, ?)", [("x" * 4000,)] * 10_000)
+        db.executemany("INSERT INTO filler (at) VALUES (?)", [("x" * 4000,)] * 10_000)
     assert path.stat().st_size > 8 * PAGES_PER_STEP * 4096  # more than eight steps
     writer = subprocess.Popen([sys.executable, "-c", WRITER, str(path)])
     try:
         time.sleep(0.5)
         with closing(sqlite3.connect(path)) as db:
-            before = db.execute("SELECT count(*) FROM refusals").fetchone()[0]
+            before = db.execute("SELECT count(*) FROM filler").fetchone()[0]
         out = tmp_path / "big.backup"
         made = run_cli("backup", "--db", f"sqlite:///{path}", "--out", str(out), timeout=30)
         with closing(sqlite3.connect(path)) as db:
-            after = db.execute("SELECT count(*) FROM refusals").fetchone()[0]
+            after = db.execute("SELECT count(*) FROM filler").fetchone()[0]
     finally:
         writer.kill()
         writer.wait()
     assert after > before + 10  # the writer wrote on throughout
     with closing(sqlite3.connect(out)) as copy:
         assert copy.execute("PRAGMA journal_mode").fetchone()[0] == "delete"  # one file, no -wal
-        copied = copy.execute("SELECT count(*) FROM refusals").fetchone()[0]
+        copied = copy.execute("SELECT count(*) FROM filler").fetchone()[0]
     assert before <= copied <= after
     # one pass: a copy restarted by every write takes tens of seconds here, or never ends
     assert json.loads(made.stdout)["seconds"] < 5, made.stdout
