@@ -28,6 +28,7 @@ try:
 except ImportError:  # PostgreSQL is an optional extra
     psycopg = None  # type: ignore[assignment]
 
+from server import builder
 from server.api import ErrorBody, Health, Ready, errors
 from server.db import Database
 from server.dependencies import AdminDep, DatabaseDep
@@ -260,6 +261,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.include_router(participant.router)
     app.include_router(admin.router)
+    app.include_router(builder.router)
 
     @app.get("/api/v1/health", tags=["meta"], response_model=Health, responses=errors())
     def health() -> dict[str, str]:
@@ -310,6 +312,10 @@ def install_pages(app: FastAPI) -> None:
     @app.get("/admin", include_in_schema=False)
     def admin_page() -> FileResponse:
         return FileResponse(WEB / "admin.html")
+
+    @app.get("/admin/builder", include_in_schema=False)
+    def builder_page() -> FileResponse:
+        return FileResponse(WEB / "builder.html")
 
     @app.get("/favicon.ico", include_in_schema=False)
     def favicon() -> Response:

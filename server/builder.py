@@ -1,0 +1,290 @@
+"""The study builder's routes (``/admin/builder``) and the judgement panel of the dashboard.
+
+Behind the admin token, and none of them stores anything:
+
+- ``POST /admin/builder/validate``: a study config checked exactly as ``POST /admin/studies``
+  checks it (the same pydantic model, so the same 422 body), without creating the study;
+  what creation would still refuse or what looks unintended comes back as warnings.
+- ``POST /admin/builder/score``: a path's legibility and P(g* | prefix) at each point, the
+  numbers of ``legibility score --json``.
+- ``POST /admin/builder/frontier``: the most legible path of each length, as ``legibility frontier --json``.
+- ``GET /admin/studies/{slug}/judgement``: a judgement study's guesses per trajectory and
+  prefix, people's share naming the target beside the model's P(g* | prefix).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Body
+from pydantic import Field
+from sqlalchemy import case, func, select
+
+from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment
+from legibility.frontier import frontier, shortest_length
+from legibility.inference import goal_probabilities, legibility
+from server.api import Answer, Strict, errors
+from server.dependencies import AdminDep, DatabaseDep
+from server.enums import ParticipantStatus, SnippetKind
+from server.errors import ApiError
+from server.limits import MAX_CELL_GOALS, MAX_GOALS, MAX_PATH_CELLS
+from server.models import Participant, Response, Snippet, Study
+from server.studies.schemas import (
+    CellList,
+    JudgementStudyConfig,
+    LearningStudyConfig,
+    StudyConfig,
+    study_config,
+)
+from server.studies.service import get_study, participant_counts
+
+router = APIRouter(prefix="/api/v1/admin", tags=["builder"])
+
+#: Lengths past the shortest that the frontier route computes at most (as ``legibility frontier``).
+MAX_FRONTIER_EXTRA = 200
+#: The template's places still to fill in (``[your name]``): a warning, not an error.
+_PLACEHOLDER = re.compile(r"\[[^\]\n]{1,80}\]")
+_TEXTS = ("title", "consent_text", "instructions_text")
+
+
+# ------------------------------------------------------------------ bodies and answers
+class Note(Answer):
+    field: str
+    message: str
+
+
+class Validated(Answer):
+    ok: bool
+    warnings: list[Note]
+
+
+class ScoreRequest(Strict):
+    environment: str | dict[str, Any] = Field(description="A preset name (env1..env5) or an environment object.")
+    path: CellList = Field(min_length=1, max_length=MAX_PATH_CELLS, description="Cells [row, col] from the start.")
+
+
+class Score(Answer):
+    env: str
+    legibility: float | None
+    target_probability: list[float | None]
+    goal_probabilities: list[list[float | None]]
+    length: int
+    path: list[list[int]]
+
+
+class FrontierRequest(Strict):
+    environment: str | dict[str, Any] = Field(description="A preset name (env1..env5) or an environment object.")
+    extra: int = Field(6, ge=0, le=MAX_FRONTIER_EXTRA, description="Lengths from the shortest to the shortest + extra.")
+
+
+class FrontierAnswer(Answer):
+    env: str
+    environment: dict[str, Any] = Field(description="The environment as an object (a preset's too).")
+    shortest: int
+    frontier: list[dict[str, Any]]
+
+
+class JudgementPrefix(Answer):
+    prefix_length: int
+    guesses: int
+    target_guesses: int
+    human_p_target: float | None = Field(description="People's share naming the target (None before any guess).")
+    model_p_target: float = Field(description="The model's P(g* | prefix) at the prefix's last cell.")
+    mean_stop_step: float | None = None
+
+
+class JudgementTrajectory(Answer):
+    position: int
+    label: str | None
+    length: int
+    path: list[list[int]]
+    model_legibility: float
+    human_legibility: float | None
+    model_legibility_same_points: float | None
+    prefixes: list[JudgementPrefix]
+
+
+class JudgementProgress(Answer):
+    slug: str
+    mode: str
+    target: int
+    participant_quota: int
+    joined: int
+    completed: int
+    guesses_target: int = Field(description="Guesses each prefix gets when the quota is full.")
+    excluded_guesses: int = Field(description="Guesses of participants the attention checks excluded (left out).")
+    trajectories: list[JudgementTrajectory]
+
+
+# ------------------------------------------------------------------ helpers
+def _refuse(field: str, message: str) -> ApiError:
+    """A 422 in the shape of the app's validation errors (one field)."""
+    return ApiError(422, "invalid_request", f"{field}: {message}", errors=[{"field": field, "message": message}])
+
+
+def environment_of(value: str | dict[str, Any]) -> Environment:
+    """The environment of a builder request, checked as a study config's is."""
+    if isinstance(value, str):
+        if value not in PRESETS:
+            raise _refuse("environment", f"unknown preset {value!r}; presets are {', '.join(PRESETS)}")
+        return PRESETS[value]
+    goals = value.get("goals")
+    if isinstance(goals, list) and len(goals) > MAX_GOALS:
+        raise _refuse("environment.goals", f"{len(goals)} goals; a study has at most {MAX_GOALS} goals")
+    try:
+        env = Environment.from_dict(value)
+    except InvalidEnvironment as exc:
+        raise _refuse(f"environment.{exc.field}", exc.message) from None
+    if env.n_cells * env.n_goals > MAX_CELL_GOALS:
+        raise _refuse(
+            "environment.goals",
+            f"{env.n_cells} cells x {env.n_goals} goals = {env.n_cells * env.n_goals}; at most {MAX_CELL_GOALS}",
+        )
+    return env
+
+
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def _warnings(config: LearningStudyConfig | JudgementStudyConfig, *, taken: bool) -> list[dict[str, str]]:
+    out = []
+    if taken:
+        out.append({"field": "slug", "message": f"a study {config.slug!r} exists already (only its draft can be replaced)"})
+    for name in _TEXTS:
+        found = _PLACEHOLDER.search(getattr(config, name))
+        if found:
+            out.append({"field": name, "message": f"the template's {found.group(0)} is still to be filled in"})
+    env = config.env()
+    if isinstance(config, JudgementStudyConfig):
+        goal = list(env.goals[env.target])
+        for i, item in enumerate(config.trajectories):
+            if list(item.path[-1]) != goal:
+                out.append({"field": f"trajectories[{i}].path",
+                            "message": f"ends at {list(item.path[-1])}, not at the target {goal}"})  # fmt: skip
+        if config.from_study is not None:
+            out.append({"field": "from_study", "message": "its trajectories are read (and checked) when the study is saved"})
+    if not config.completion_url:
+        out.append({"field": "completion_url", "message": "none: participants are not sent back to a platform when done"})
+    return out
+
+
+# ------------------------------------------------------------------ routes
+@router.post("/builder/validate", response_model=Validated, responses=errors(401))
+def validate(config: Annotated[StudyConfig, Body()], *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+    """Check a study config as creating it would, without storing it (a 422 names each invalid
+    field, as ``POST /admin/studies`` does); warnings name what looks unintended."""
+    problem = config.size_problem() if isinstance(config, LearningStudyConfig) else None
+    if problem:  # as creating the study refuses it
+        raise ApiError(422, "invalid_request", problem)
+    with db.read() as session:
+        taken = bool(session.scalar(select(func.count()).select_from(Study).where(Study.slug == config.slug)))
+    return {"ok": True, "warnings": _warnings(config, taken=taken)}
+
+
+@router.post("/builder/score", response_model=Score, responses=errors(401))
+def score(body: ScoreRequest, _: AdminDep) -> dict[str, Any]:
+    """A path's legibility and P(g* | prefix) at each point: ``legibility score --json``'s answer."""
+    env = environment_of(body.environment)
+    try:
+        path = env.validate_path(body.path)
+    except IllegalPath as exc:
+        field, _sep, message = str(exc).partition(": ")
+        raise _refuse(field, message) from None
+    probabilities = goal_probabilities(env, path)
+    return {
+        "env": env.name,
+        "legibility": _finite(legibility(env, path)),
+        "target_probability": [_finite(float(p)) for p in probabilities[:, env.target]],
+        "goal_probabilities": [[_finite(float(p)) for p in row] for row in probabilities],
+        "length": len(path) - 1,
+        "path": [list(c) for c in path],
+    }
+
+
+@router.post("/builder/frontier", response_model=FrontierAnswer, responses=errors(401))
+def frontier_route(body: FrontierRequest, _: AdminDep) -> dict[str, Any]:
+    """The most legible path of each length, from the shortest on: ``legibility frontier --json``'s answer."""
+    env = environment_of(body.environment)
+    points = [p.to_dict() for p in frontier(env, extra=body.extra)]
+    for p in points:
+        if isinstance(p["legibility"], float):
+            p["legibility"] = _finite(p["legibility"])
+    return {"env": env.name, "environment": env.to_dict(), "shortest": shortest_length(env), "frontier": points}
+
+
+@router.get("/studies/{slug}/judgement", response_model=JudgementProgress, responses=errors(401, 404, 409))
+def judgement_progress(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+    """A judgement study's guesses per trajectory and prefix (participants the attention checks
+    excluded are left out), people's share naming the target beside the model's P(g* | prefix),
+    and each trajectory's legibility from people's curve beside the model's."""
+    with db.read() as session:
+        study = get_study(session, slug)
+        config = study_config(study)
+        if not isinstance(config, JudgementStudyConfig):
+            raise ApiError(409, "not_judgement", f"study {slug!r} is a {study.kind} study, not a judgement study")
+        snippets = session.execute(
+            select(Snippet.id, Snippet.position, Snippet.label, Snippet.step, Snippet.trajectory)
+            .where(Snippet.study_id == study.id, Snippet.kind == SnippetKind.JUDGEMENT)
+            .order_by(Snippet.position, Snippet.step)
+        ).all()
+        excluded = Participant.status == ParticipantStatus.EXCLUDED
+        tallies: dict[tuple[int, bool], tuple[int, int, float | None]] = {}
+        for snippet_id, is_excluded, n, hits, stop in session.execute(
+            select(Response.snippet_id, excluded, func.count(), func.sum(case((Response.correct, 1), else_=0)),
+                   func.avg(Response.stop_step))
+            .join(Participant, Participant.id == Response.participant_id)
+            .where(Participant.study_id == study.id, Response.kind == SnippetKind.JUDGEMENT, Response.counted.is_(True))
+            .group_by(Response.snippet_id, excluded)
+        ).all():
+            tallies[(snippet_id, bool(is_excluded))] = (int(n), int(hits or 0), None if stop is None else float(stop))
+        counts = participant_counts(session, [study.id])[study.id]
+        slug = study.slug
+    env = config.env()
+    prior = float(env.prior_weights[env.target])
+    trajectories: dict[int, dict[str, Any]] = {}
+    for snippet_id, position, label, step, trajectory in snippets:
+        path = [(r, c) for r, c in trajectory or []]
+        item = trajectories.get(position)
+        if item is None:
+            item = trajectories[position] = {
+                "position": position, "label": label, "length": len(path) - 1, "path": [list(c) for c in path],
+                "model_legibility": legibility(env, path), "prefixes": [],
+                "_p": goal_probabilities(env, path)[:, env.target],
+            }  # fmt: skip
+        n, hits, stop = tallies.get((snippet_id, False), (0, 0, None))
+        step = int(step or 0)
+        item["prefixes"].append({
+            "prefix_length": step, "guesses": n, "target_guesses": hits,
+            "human_p_target": hits / n if n else None, "model_p_target": float(item["_p"][step]),
+            **({"mean_stop_step": stop} if config.mode == "stop" else {}),
+        })  # fmt: skip
+    for item in trajectories.values():
+        p = item.pop("_p")
+        asked = [x for x in item["prefixes"] if x["guesses"]]
+        human = model = None
+        if config.mode == "prefix" and asked:
+            # the DESIGN's lambda over the points people were asked at, P at t = 0 being the prior
+            # (analysis.judgement.trajectory_legibility computes the same from an export)
+            t = np.array([0] + [x["prefix_length"] for x in asked])
+            weights = item["length"] - t
+            human = float(np.dot([prior] + [x["human_p_target"] for x in asked], weights) / weights.sum())
+            model = float(np.dot(p[t], weights) / weights.sum())
+        item["human_legibility"], item["model_legibility_same_points"] = human, model
+    n_snippets = len(snippets)
+    tasks = min(config.tasks_per_participant, len(trajectories))
+    return {
+        "slug": slug,
+        "mode": config.mode,
+        "target": env.target,
+        "participant_quota": config.participant_quota,
+        "joined": counts["joined"],
+        "completed": counts["by_status"].get(ParticipantStatus.COMPLETED, 0),
+        "guesses_target": math.ceil(config.participant_quota * tasks / n_snippets) if n_snippets else 0,
+        "excluded_guesses": sum(v[0] for (_, ex), v in tallies.items() if ex),
+        "trajectories": list(trajectories.values()),
+    }
+
