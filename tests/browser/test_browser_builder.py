@@ -1,0 +1,163 @@
+"""The study builder (/admin/builder) in real chromium: a researcher draws a 5x5 grid with a
+wall, two goals and a trajectory, sees the legibility `legibility score` gives the same path,
+sees the API's own validation message for a goal on a wall, edits the JSON and sees the
+drawing follow, and saves; axe-core finds nothing serious on the page."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import httpx
+import pytest
+
+from tests.browser_support import SHOTS, PageErrors, needs_chromium, new_page, shot, start_server, wait_until
+from tests.factories import ADMIN, ADMIN_TOKEN, ROOT, run_cli
+
+pytestmark = needs_chromium
+DOCS_IMG = ROOT / "docs" / "img"
+TRAJECTORY = [[4, 3], [3, 3], [2, 3], [1, 3], [1, 4], [0, 4]]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    srv = start_server(tmp_path_factory, "builder")
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture
+def errors():
+    collected = PageErrors()
+    yield collected
+    assert not collected.errors, f"the page reported errors: {collected.errors}"
+
+
+def sign_in(page, server) -> None:
+    page.goto(f"{server.base}/admin/builder")
+    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
+    page.get_by_role("button", name="Sign in").click()
+    page.wait_for_selector("#grid-section:not([hidden])")
+    wait_until(page, "document.querySelectorAll('#grid .cell-hit').length > 0")
+
+
+def click_cell(page, row: int, col: int) -> None:
+    page.locator(f'#grid rect.cell-hit[data-row="{row}"][data-col="{col}"]').click()
+
+
+def settled(page) -> None:
+    """Wait until the server has checked the config as it is now (validation, scores, frontier)."""
+    page.wait_for_timeout(50)
+    before = page.evaluate("document.body.dataset.checked || '0'")
+    wait_until(page, f"(document.body.dataset.checked || '0') !== {before!r}", timeout=15)
+
+
+def config_of(page) -> dict:
+    return json.loads(page.locator("#config-json").input_value())
+
+
+def messages(page, which: str = "config-errors") -> list[str]:
+    return page.locator(f"#{which} li").all_inner_texts()
+
+
+def api_messages(server, config: dict) -> list[str]:
+    answer = httpx.post(f"{server.base}/api/v1/admin/studies", json=config, headers=ADMIN, timeout=30)
+    assert answer.status_code == 422, answer.text
+    return [f"{e['field']}: {e['message']}" if e["field"] != "body" else e["message"] for e in answer.json()["errors"]]
+
+
+def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, errors, tmp_path):
+    page = new_page(browser, errors, viewport={"width": 1280, "height": 900})
+    sign_in(page, server)
+    page.get_by_label("Slug").fill("builder-study")
+    page.get_by_label("Rows").fill("5")
+    page.get_by_label("Rows").press("Tab")
+    page.get_by_label("Columns").fill("5")
+    page.get_by_label("Columns").press("Tab")
+    page.get_by_role("button", name="Clear the grid").click()
+    # goals: the target at the top right, the other at the top left; a wall in the middle
+    click_cell(page, 0, 4)
+    click_cell(page, 0, 0)
+    page.get_by_label("makes a goal the target").check()
+    click_cell(page, 0, 4)
+    page.get_by_label("toggles a wall").check()
+    click_cell(page, 2, 2)
+    page.get_by_label("Prior weight of goal 2").fill("2")
+    page.get_by_label("Prior weight of goal 2").press("Tab")
+    page.get_by_role("button", name="Add a trajectory").click()
+    for row, col in TRAJECTORY:
+        click_cell(page, row, col)
+    page.get_by_role("button", name="Fill the texts from the template").click()
+    settled(page)
+    config = config_of(page)
+    env = config["environment"]
+    assert (env["rows"], env["cols"], env["start"], env["goals"], env["target"], env["walls"], env["prior"]) == (
+        5, 5, [4, 2], [[0, 4], [0, 0]], 0, [[2, 2]], [1, 2])
+    assert config["trajectories"][0]["path"] == [[4, 2], *TRAJECTORY]
+    # the number on the page is `legibility score`'s for the same path
+    env_file = tmp_path / "grid.json"
+    env_file.write_text(json.dumps(env))
+    scored = json.loads(run_cli("score", "--env-file", str(env_file), "--path",
+                                json.dumps(config["trajectories"][0]["path"]), "--json").stdout)  # fmt: skip
+    shown = page.locator("#items .path-item").first.locator(".legibility").inner_text()
+    assert shown.startswith(f"λ = {scored['legibility']:.4f}"), shown
+    frontier = json.loads(run_cli("frontier", "--env-file", str(env_file), "--extra", "6", "--json").stdout)
+    assert f"frontier at 6 steps: {frontier['frontier'][0]['legibility']:.4f}" in shown
+    assert page.locator("#frontier-body tr").count() == 7
+    assert messages(page) == [] and "accepts" in page.locator("#config-ok").inner_text()
+    assert any("[your name]" in w for w in messages(page, "config-warnings"))  # the template's places to fill
+    # a bad config: a wall on goal 2; the page says what the API says
+    page.get_by_label("toggles a wall").check()
+    click_cell(page, 0, 0)
+    settled(page)
+    shown_errors = messages(page)
+    assert shown_errors == api_messages(server, config_of(page))
+    assert shown_errors[0] == "environment: goals[1]: cell [0, 0] is a wall"
+    click_cell(page, 0, 0)
+    settled(page)
+    assert messages(page) == []
+    # the JSON drives the drawing too
+    edited = config_of(page)
+    edited["environment"]["walls"].append([3, 0])
+    page.locator("#config-json").fill(json.dumps(edited, indent=2))
+    wait_until(page, "document.querySelectorAll('#grid rect.wall').length === 2")
+    assert page.locator('#grid rect.wall[x="0"][y="3"]').count() == 1
+    settled(page)
+    page.locator("#grid-section").scroll_into_view_if_needed()
+    shot(page, "60-builder")
+    DOCS_IMG.mkdir(exist_ok=True)
+    page.locator("#grid-section").screenshot(path=str(SHOTS / "builder.png"))
+    shutil.copy(SHOTS / "builder.png", DOCS_IMG / "builder.png")
+    # saving: a draft where the server has drafts, else (plain POST) an active study
+    page.get_by_role("button", name="Save as a draft").click()
+    wait_until(page, "document.getElementById('saved').textContent.startsWith('Saved')")
+    stored = httpx.get(f"{server.base}/api/v1/admin/studies/builder-study", headers=ADMIN, timeout=30).json()
+    assert stored["status"] in ("draft", "active")
+    assert page.locator("#launch").is_visible() == (stored["status"] == "draft")
+    assert "/s/builder-study" in page.locator("#saved-links").inner_text()
+    got = httpx.get(f"{server.base}/api/v1/admin/studies/builder-study/config", headers=ADMIN, timeout=30).json()
+    assert got["environment"]["walls"] == [[2, 2], [3, 0]] and got["trajectories"][0]["path"][0] == [4, 2]
+    shot(page, "61-builder-saved")
+    page.context.close()
+
+
+def test_the_builder_draws_a_preset_and_a_path_by_keyboard(server, browser, errors):
+    page = new_page(browser, errors)
+    sign_in(page, server)
+    config = config_of(page)
+    config["environment"] = "env1"
+    config["trajectories"] = []
+    page.locator("#config-json").fill(json.dumps(config))
+    wait_until(page, "document.querySelectorAll('#grid .cell-hit').length === 81")
+    page.get_by_role("button", name="Add a trajectory").click()
+    grid = page.locator("#grid")
+    grid.focus()
+    # the cursor starts at the top left; walk to the start's neighbour above, [7, 4], and click it
+    for key in ["ArrowDown"] * 7 + ["ArrowRight"] * 4 + ["Enter"]:
+        page.keyboard.press(key)
+    settled(page)
+    assert config_of(page)["trajectories"][0]["path"] == [[8, 4], [7, 4]]
+    assert config_of(page)["environment"] == "env1"  # drawing a path leaves the preset a preset
+    expected = json.loads(run_cli("score", "--env", "env1", "--path", "[[8, 4], [7, 4]]", "--json").stdout)
+    assert f"λ = {expected['legibility']:.4f}" in page.locator("#items .legibility").first.inner_text()
+    page.context.close()
