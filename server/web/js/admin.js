@@ -1,6 +1,6 @@
 // The experimenter's dashboard. It uses only the public admin API.
 import { ApiError, request } from "./api.js";
-import { Strategy, StudyState } from "./constants.js";
+import { Strategy, StudyKind, StudyState } from "./constants.js";
 import { drawPath } from "./grid.js";
 
 const $ = (id) => document.getElementById(id);
@@ -10,6 +10,7 @@ let selectedRun = null;
 let token = sessionStorage.getItem("legibility:admin");
 let current = null;
 let refresh = null;
+let previewUrl = null; // the draft's preview link, once asked for
 
 const TEMPLATES = {
   learning: {
@@ -29,6 +30,8 @@ const TEMPLATES = {
 };
 
 const api = (method, path, body) => request(method, `/api/v1/admin${path}`, { token, body });
+/** A study being prepared (the draft API): it takes no participants until launched. */
+const DRAFT = "draft";
 
 function show(...ids) {
   for (const section of document.querySelectorAll("main > section")) section.hidden = !ids.includes(section.id);
@@ -94,12 +97,17 @@ async function listStudies() {
     tr.append(name, cell(s.kind), cell(s.pilot ? `${s.status} (pilot)` : s.status), cell(String(s.participants)),
       cell(String(s.declined ?? 0)));
     const actions = document.createElement("td");
-    actions.append(
-      button(s.status === StudyState.PAUSED ? "Resume" : "Pause", async () => {
-        await signedIn(() => api("POST", `/studies/${s.slug}/${s.status === StudyState.PAUSED ? "resume" : "pause"}`));
+    if (s.status === DRAFT) {
+      const edit = document.createElement("a");
+      edit.href = `/admin/builder?study=${encodeURIComponent(s.slug)}`; edit.textContent = "Edit in the builder";
+      actions.append(edit);
+    } else if (s.status === StudyState.ACTIVE || s.status === StudyState.PAUSED) {
+      const paused = s.status === StudyState.PAUSED;
+      actions.append(button(paused ? "Resume" : "Pause", async () => {
+        await signedIn(() => api("POST", `/studies/${s.slug}/${paused ? "resume" : "pause"}`));
         listStudies();
-      }),
-    );
+      }));
+    }
     tr.appendChild(actions);
     body.appendChild(tr);
   }
@@ -134,6 +142,7 @@ $("create-button").onclick = async () => {
 // ---------------------------------------------------------------- one study
 async function openStudy(slug) {
   current = slug;
+  previewUrl = null;
   selectedRun = null;
   runFigure.hidden = true;
   show("study");
@@ -146,6 +155,11 @@ async function openStudy(slug) {
 $("back").onclick = listStudies;
 $("pause").onclick = async () => { await signedIn(() => api("POST", `/studies/${current}/pause`)); renderProgress(); };
 $("resume").onclick = async () => { await signedIn(() => api("POST", `/studies/${current}/resume`)); renderProgress(); };
+$("launch").onclick = async () => { await signedIn(() => api("POST", `/studies/${current}/launch`)); renderProgress(); };
+$("preview").onclick = async () => {
+  const answer = await signedIn(() => api("POST", `/studies/${current}/preview`));
+  if (answer) { previewUrl = answer.url; renderProgress(); }
+};
 $("download").onclick = () => download(`/studies/${current}/export`, `${current}-export.zip`);
 $("download-payments").onclick = () => download(`/studies/${current}/payments`, `${current}-payments.csv`);
 
@@ -177,6 +191,23 @@ async function renderProgress() {
   $("rate").textContent = p.answers_per_minute.toFixed(1);
   $("responses").textContent = String(p.responses);
   $("snippets").textContent = Object.entries(p.snippets).map(([k, v]) => `${v} ${k}`).join(", ") || "none";
+  // each kind of study its own panels; each state its own buttons
+  const judgement = p.kind === StudyKind.JUDGEMENT;
+  for (const node of document.querySelectorAll(".learning-panel")) node.hidden = judgement;
+  for (const node of document.querySelectorAll(".judgement-panel")) node.hidden = !judgement;
+  $("snippets-line").hidden = judgement;
+  $("pause").hidden = p.status !== StudyState.ACTIVE;
+  $("resume").hidden = p.status !== StudyState.PAUSED;
+  for (const id of ["preview", "launch", "edit-draft"]) $(id).hidden = p.status !== DRAFT;
+  $("edit-draft").href = `/admin/builder?study=${encodeURIComponent(p.slug)}`;
+  renderLinks(p);
+  renderRecent(p);
+  if (judgement) {
+    renderLearned([]);
+    const j = await signedIn(() => api("GET", `/studies/${current}/judgement`));
+    if (j && j.slug === current) renderJudgement(j);
+    return;
+  }
   renderRuns(p.runs || []);
   renderCurves((p.conditions || []).filter((c) => c.strategy !== Strategy.LEARNED));
   const cb = $("conditions-body");
@@ -188,6 +219,79 @@ async function renderProgress() {
   }
   labelCells(cb);
   renderLearned((p.conditions || []).filter((c) => c.strategy === Strategy.LEARNED));
+}
+
+/** The participant link and the Prolific study URL: the server's (`links`) when it gives them. */
+function renderLinks(p) {
+  const links = p.links || {};
+  const participant = links.participant || `${location.origin}/s/${p.slug}`;
+  const prolific = links.prolific
+    || `${participant}?PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID={{%SESSION_ID%}}`;
+  const ul = $("study-links");
+  ul.replaceChildren();
+  if (previewUrl && p.status === DRAFT) {
+    const li = document.createElement("li");
+    const a = document.createElement("a");
+    a.href = previewUrl; a.target = "_blank"; a.rel = "noopener"; a.textContent = "Open the preview (nothing is recorded)";
+    li.appendChild(a);
+    ul.appendChild(li);
+  }
+  for (const [label, url] of [["Participant link", participant], ["Prolific study URL", prolific]]) {
+    const li = document.createElement("li");
+    const a = document.createElement("a");
+    a.href = url; a.textContent = url;
+    li.append(`${label}: `, a);
+    ul.appendChild(li);
+  }
+}
+
+/** A judgement study: the quota, and guesses per trajectory x prefix, people's P(g*) beside the model's. */
+function renderJudgement(j) {
+  $("quota-bar").max = j.participant_quota;
+  $("quota-bar").value = Math.min(j.joined, j.participant_quota);
+  $("quota-label").textContent = `Participants: ${j.joined} of ${j.participant_quota} joined, ${j.completed} completed`;
+  $("guesses-target").textContent = String(j.guesses_target);
+  $("excluded-guesses").textContent = String(j.excluded_guesses);
+  const tb = $("trajectories-body");
+  tb.replaceChildren();
+  const name = (t) => t.label || `trajectory ${t.position + 1}`;
+  for (const t of j.trajectories) {
+    const tr = document.createElement("tr");
+    const guesses = t.prefixes.reduce((sum, x) => sum + x.guesses, 0);
+    tr.append(cell(name(t)), cell(String(t.length)), cell(String(guesses)), cell(fmt(t.model_legibility)),
+      cell(fmt(t.human_legibility)), cell(fmt(t.model_legibility_same_points)));
+    tb.appendChild(tr);
+  }
+  labelCells(tb);
+  const pb = $("prefixes-body");
+  pb.replaceChildren();
+  for (const t of j.trajectories) {
+    for (const x of t.prefixes) {
+      const tr = document.createElement("tr");
+      tr.dataset.trajectory = String(t.position);
+      tr.dataset.prefix = String(x.prefix_length);
+      const counted = document.createElement("td");
+      const bar = document.createElement("span");
+      bar.className = "count-bar";
+      bar.setAttribute("aria-hidden", "true");
+      const fill = document.createElement("span");
+      fill.style.width = `${Math.min(100, j.guesses_target ? (100 * x.guesses) / j.guesses_target : 0)}%`;
+      bar.appendChild(fill);
+      const text = document.createElement("span");
+      text.className = "count";
+      text.textContent = `${x.guesses} of ${j.guesses_target}`;
+      counted.append(text, bar);
+      const prefix = j.mode === "stop"
+        ? `${x.prefix_length} (whole; stopped at step ${fmt(x.mean_stop_step, 1)} on average)` : `${x.prefix_length} of ${t.length}`;
+      tr.append(cell(name(t)), cell(prefix), counted,
+        cell(x.guesses ? `${fmt(x.human_p_target, 2)} (${x.target_guesses} of ${x.guesses})` : "–"), cell(fmt(x.model_p_target, 2)));
+      pb.appendChild(tr);
+    }
+  }
+  labelCells(pb);
+}
+
+function renderRecent(p) {
   const rb = $("recent-body");
   rb.replaceChildren();
   for (const r of p.recent_answers) {
