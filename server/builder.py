@@ -173,7 +173,7 @@ def _warnings(config: LearningStudyConfig | JudgementStudyConfig, *, taken: bool
 
 
 # ------------------------------------------------------------------ routes
-@router.post("/builder/validate", response_model=Validated, responses=errors(401))
+@router.post("/builder/validate", response_model=Validated, responses=errors(400, 401))
 def validate(config: Annotated[StudyConfig, Body()], *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
     """Check a study config as creating it would, without storing it (a 422 names each invalid
     field, as ``POST /admin/studies`` does); warnings name what looks unintended."""
@@ -185,7 +185,7 @@ def validate(config: Annotated[StudyConfig, Body()], *, db: DatabaseDep, _: Admi
     return {"ok": True, "warnings": _warnings(config, taken=taken)}
 
 
-@router.post("/builder/score", response_model=Score, responses=errors(401))
+@router.post("/builder/score", response_model=Score, responses=errors(400, 401))
 def score(body: ScoreRequest, _: AdminDep) -> dict[str, Any]:
     """A path's legibility and P(g* | prefix) at each point: ``legibility score --json``'s answer."""
     env = environment_of(body.environment)
@@ -205,7 +205,7 @@ def score(body: ScoreRequest, _: AdminDep) -> dict[str, Any]:
     }
 
 
-@router.post("/builder/frontier", response_model=FrontierAnswer, responses=errors(401))
+@router.post("/builder/frontier", response_model=FrontierAnswer, responses=errors(400, 401))
 def frontier_route(body: FrontierRequest, _: AdminDep) -> dict[str, Any]:
     """The most legible path of each length, from the shortest on: ``legibility frontier --json``'s answer."""
     env = environment_of(body.environment)

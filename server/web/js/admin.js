@@ -30,8 +30,8 @@ const TEMPLATES = {
 };
 
 const api = (method, path, body) => request(method, `/api/v1/admin${path}`, { token, body });
-/** A study being prepared (the draft API): it takes no participants until launched. */
-const DRAFT = "draft";
+/** A study being prepared: it takes no participants until launched (StudyState.DRAFT once the enum has it). */
+const DRAFT = StudyState.DRAFT ?? "draft";
 
 function show(...ids) {
   for (const section of document.querySelectorAll("main > section")) section.hidden = !ids.includes(section.id);

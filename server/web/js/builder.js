@@ -3,6 +3,7 @@
 // The JSON config is the one state: the drawing and the form are views of it, and editing the
 // JSON redraws them. It uses only the admin API (server/builder.py and the study routes).
 import { ApiError, request } from "./api.js";
+import { StudyState } from "./constants.js";
 import { drawGrid, showPrefix } from "./grid.js";
 
 const $ = (id) => document.getElementById(id);
@@ -10,6 +11,8 @@ const SVG = "http://www.w3.org/2000/svg";
 /** legibility.colours.GOAL_COLOURS: the participant page's goal colours. */
 const GOAL_COLOURS = ["#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#999999"];
 const MAX_GOALS = 8;
+/** A study being prepared: it takes no participants until launched (StudyState.DRAFT once the enum has it). */
+const DRAFT = StudyState.DRAFT ?? "draft";
 const LISTS = { trajectories: "Trajectory", practice: "Practice round", attention: "Attention check" };
 
 let token = sessionStorage.getItem("legibility:admin");
@@ -502,9 +505,9 @@ async function save() {
   $("saved").textContent = "";
   let answer;
   try {
-    if (saved && saved.slug === config.slug && saved.status === "draft") {
+    if (saved && saved.slug === config.slug && saved.status === DRAFT) {
       answer = await api("PUT", `/studies/${saved.slug}/config`, config);
-      answer = { slug: saved.slug, status: (answer && answer.status) || "draft" };
+      answer = { slug: saved.slug, status: (answer && answer.status) || DRAFT };
     } else {
       answer = await api("POST", "/studies?draft=true", config);
     }
@@ -517,7 +520,7 @@ async function save() {
   }
   saved = { slug: answer.slug, status: answer.status };
   history.replaceState(null, "", `/admin/builder?study=${encodeURIComponent(answer.slug)}`);
-  await showSaved(answer.status === "draft" ? `Saved ${answer.slug} as a draft.`
+  await showSaved(answer.status === DRAFT ? `Saved ${answer.slug} as a draft.`
     : `Saved ${answer.slug}; this server has no drafts yet, so it is ${answer.status} already.`);
 }
 
@@ -539,10 +542,10 @@ async function showSaved(message) {
     li.append(`${text}: `, a);
     ul.appendChild(li);
   }
-  $("preview").hidden = saved.status !== "draft";
-  $("launch").hidden = saved.status !== "draft";
-  $("save").disabled = saved.status !== "draft";
-  $("save").textContent = saved.status === "draft" ? "Save the draft" : "Saved (a running study's config stays as it is)";
+  $("preview").hidden = saved.status !== DRAFT;
+  $("launch").hidden = saved.status !== DRAFT;
+  $("save").disabled = saved.status !== DRAFT;
+  $("save").textContent = saved.status === DRAFT ? "Save the draft" : "Saved (a running study's config stays as it is)";
 }
 
 async function preview() {
