@@ -6,6 +6,7 @@ drawing follow, and saves; axe-core finds nothing serious on the page."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import httpx
@@ -16,6 +17,8 @@ from tests.factories import ADMIN, ADMIN_TOKEN, ROOT, run_cli
 
 pytestmark = needs_chromium
 DOCS_IMG = ROOT / "docs" / "img"
+#: `LEGIBILITY_DOCS_SCREENSHOTS=1 pytest ...` also writes the docs' pictures (docs/img/).
+DOCS_SHOTS = bool(os.environ.get("LEGIBILITY_DOCS_SCREENSHOTS"))
 TRAJECTORY = [[4, 3], [3, 3], [2, 3], [1, 3], [1, 4], [0, 4]]
 
 
@@ -125,9 +128,9 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
     settled(page)
     page.locator("#grid-section").scroll_into_view_if_needed()
     shot(page, "60-builder")
-    DOCS_IMG.mkdir(exist_ok=True)
     page.locator("#grid-section").screenshot(path=str(SHOTS / "builder.png"))
-    shutil.copy(SHOTS / "builder.png", DOCS_IMG / "builder.png")
+    if DOCS_SHOTS:
+        shutil.copy(SHOTS / "builder.png", DOCS_IMG / "builder.png")
     # saving: a draft where the server has drafts, else (plain POST) an active study
     page.get_by_role("button", name="Save as a draft").click()
     wait_until(page, "document.getElementById('saved').textContent.startsWith('Saved')")

@@ -6,6 +6,7 @@ study is active and Resume only while it is paused."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 
@@ -28,6 +29,8 @@ from tests.factories import ADMIN, ADMIN_TOKEN, ROOT, run_cli
 
 pytestmark = needs_chromium
 DOCS_IMG = ROOT / "docs" / "img"
+#: `LEGIBILITY_DOCS_SCREENSHOTS=1 pytest ...` also writes the docs' pictures (docs/img/).
+DOCS_SHOTS = bool(os.environ.get("LEGIBILITY_DOCS_SCREENSHOTS"))
 TRAJECTORIES = [
     {"label": "right early", "path": [[8, 4], [8, 5], [8, 6], [8, 7], [7, 7], [6, 7], [5, 7], [4, 7], [3, 7], [2, 7]]},
     {"label": "up the middle", "path": [[8, 4], [7, 4], [6, 4], [5, 4], [4, 4], [3, 4], [2, 4], [2, 5], [2, 6], [2, 7]]},
@@ -130,8 +133,8 @@ def test_a_judgement_study_shows_its_guesses_per_trajectory_and_prefix(server, b
     assert not visible(page, "#resume")
     shot(page, "62-dashboard-judgement")
     section_shot(page, "#judgement-panel", "dashboard-judgement.png")
-    DOCS_IMG.mkdir(exist_ok=True)
-    shutil.copy(SHOTS / "dashboard-judgement.png", DOCS_IMG / "dashboard-judgement.png")
+    if DOCS_SHOTS:
+        shutil.copy(SHOTS / "dashboard-judgement.png", DOCS_IMG / "dashboard-judgement.png")
     page.context.close()
 
 
@@ -150,7 +153,8 @@ def test_a_learning_study_keeps_its_panels(server, browser, errors):
     wait_until(page, "document.querySelectorAll('#curves .series').length === 3")
     shot(page, "63-dashboard-learning")
     section_shot(page, "#runs-panel", "dashboard-learning.png")
-    shutil.copy(SHOTS / "dashboard-learning.png", DOCS_IMG / "dashboard-learning.png")
+    if DOCS_SHOTS:
+        shutil.copy(SHOTS / "dashboard-learning.png", DOCS_IMG / "dashboard-learning.png")
     # back to the list, then the judgement study again: its own panels, not the learning study's
     page.get_by_role("button", name="All studies").click()
     page.locator("#studies-body a", has_text="judge-dash").click()
