@@ -40,12 +40,14 @@ nav:
   - Quick start: quickstart.md
   - Running a study:
       - A study end to end: running-a-study.md
+      - The study builder: builder.md
       - Study configuration: study-configuration.md
       - Identity, concurrency and limits: identity.md
       - Data protection: data-protection.md
   - Reference:
       - The method: method.md
       - Continuous workspaces (planes): plane.md
+      - Policy shaping and partial knowledge: policy-shaping.md
       - Reproducing the paper: reproducing.md
       - HTTP API: http-api.md
       - Command line: cli.md
