@@ -277,6 +277,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise ApiError(503, "not_ready", why)
         return {"status": "ready"}
 
+    # HEAD too, for the load balancers and uptime checks that probe with it: GET's status, no body.
+    # Routes of their own, so that each operation keeps an operationId of its own.
+    @app.head("/api/v1/health", tags=["meta"], response_class=Response, responses=errors())
+    def health_head() -> Response:
+        """Liveness, as GET answers it, without a body."""
+        return Response()
+
+    @app.head("/api/v1/ready", tags=["meta"], response_class=Response, responses={**errors(), 503: not_ready})
+    def ready_head(db: DatabaseDep) -> Response:
+        """Readiness, as GET answers it (503 not_ready), without a body."""
+        ready(db)
+        return Response()
+
     metrics_answer = {"description": "Prometheus text format", "content": {"text/plain": {"schema": {"type": "string"}}}}
 
     @app.get("/metrics", tags=["meta"], response_class=Response, responses={200: metrics_answer, **errors(401)})

@@ -107,7 +107,10 @@ def test_every_route_documents_its_answer_and_its_refusals(tmp_path):
             name, responses = f"{method.upper()} {path}", operation["responses"]
             success = [code for code in responses if code.startswith("2")]
             contents = [responses[code].get("content", {}) for code in success]
-            if not success or not all(c and all(m.get("schema") for m in c.values()) for c in contents):
+            if method == "head":  # GET's status and headers, never a body (health and ready, for probes)
+                if not success or any(contents):
+                    problems.append(f"{name}: a HEAD answer documented with a body, or none for {success}")
+            elif not success or not all(c and all(m.get("schema") for m in c.values()) for c in contents):
                 problems.append(f"{name}: no documented body for {success}")
             expected = {"413", "422", "503"}
             expected |= {"401"} if "/admin/" in path or path.startswith("/api/v1/participant/") else set()
