@@ -20,8 +20,11 @@ killed and restarted loses nothing.
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import random
+import re
+import ssl
 import uuid
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -66,7 +69,9 @@ class BotConfig:
     seed: int = 0
     """Bot i draws from random.Random((seed, i))."""
     patience: float = 120.0
-    """Seconds a bot keeps retrying while the server is unreachable."""
+    """Seconds a bot keeps retrying while the server is unreachable, and the longest it waits
+    out a rate limit (a 429's Retry-After: many bots from one address meet the per-address
+    join limit)."""
     max_tasks: int = 100_000
     """Safety bound on the tasks one bot does."""
     confidence: bool = True
@@ -150,22 +155,59 @@ class _Unreachable(Exception):
     pass
 
 
+#: Said after a certificate the bots do not trust: how to make them trust Caddy's `tls internal` CA.
+TLS_HINT = (
+    "; to trust a private CA (Caddy's `tls internal`), set SSL_CERT_FILE to its root certificate, "
+    "e.g. /var/lib/caddy/.local/share/caddy/pki/authorities/local/root.crt (docs/deployment.md)"
+)
+
+
+def _tls_error(exc: BaseException) -> ssl.SSLError | None:
+    """The TLS error under a transport error (a certificate not trusted, https to an http port):
+    a set-up mistake that no retry mends."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, ssl.SSLError):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
+def _retry_after(response: httpx.Response) -> float | None:
+    """The seconds a 429 asks to wait (``Retry-After``), if it says."""
+    try:
+        return max(0.0, float(response.headers["retry-after"])) if response.status_code == 429 else None
+    except (KeyError, ValueError):
+        return None
+
+
 async def _call(
     client: httpx.AsyncClient, method: str, path: str, *, patience: float, **kwargs: Any
 ) -> httpx.Response:
-    """One request, retried on connection errors and 5xx for up to ``patience`` seconds."""
+    """One request, retried on connection errors and 5xx for up to ``patience`` seconds, and
+    after a 429's ``Retry-After`` (a rate limit) while that wait ends within ``patience``.
+    A TLS error ends it at once: a certificate the client does not trust stays untrusted."""
     loop = asyncio.get_running_loop()
     deadline = loop.time() + patience
     delay = 0.1
+    last = "no answer"
     while True:
         try:
             response = await client.request(method, path, **kwargs)
+            wait = _retry_after(response)
+            if wait is not None and loop.time() + wait <= deadline:
+                await asyncio.sleep(wait)
+                continue
             if response.status_code < 500:
                 return response
-        except httpx.TransportError:
-            pass
+            last = f"{response.status_code} {response.text[:200]}"
+        except httpx.TransportError as exc:
+            if (tls := _tls_error(exc)) is not None:
+                hint = TLS_HINT if isinstance(tls, ssl.SSLCertVerificationError) else ""
+                raise _Unreachable(f"{method} {path}: {exc or type(exc).__name__}{hint}") from None
+            last = str(exc) or type(exc).__name__
         if loop.time() > deadline:
-            raise _Unreachable(f"{method} {path}: the server did not answer for {patience:.0f} s")
+            raise _Unreachable(f"{method} {path}: the server did not answer for {patience:.0f} s (last: {last})")
         await asyncio.sleep(delay)
         delay = min(delay * 2, 2.0)
 
@@ -286,12 +328,28 @@ def run_bots(config: BotConfig) -> list[BotResult]:
 
 def summary(results: list[BotResult]) -> dict[str, Any]:
     statuses: dict[str, int] = {}
+    refusals: dict[str, int] = {}
     for r in results:
         statuses[r.status] = statuses.get(r.status, 0) + 1
+        if r.status == "refused" and r.errors:
+            reason = _reason(r.errors[0])
+            refusals[reason] = refusals.get(reason, 0) + 1
     return {
         "participants": len(results),
         "statuses": statuses,
+        "refusals": refusals,
+        "unreachable": next((r.errors[0] for r in results if r.status == "unreachable" and r.errors), None),
         "answered": sum(r.answered for r in results),
         "errors": sum(len(r.errors) for r in results),
         "bots": [asdict(r) for r in results],
     }
+
+
+def _reason(text: str) -> str:
+    """Why a join was refused, from the API's error body (``{"error": ..., "message": ...}``)."""
+    try:
+        body = json.loads(text)
+        # a rate limit's "please retry in 37 s" differs from bot to bot: one reason for them all
+        return f"{body['error']}: {re.sub(r'; please retry in [0-9]+ s$', '', body['message'])}"
+    except (ValueError, TypeError, KeyError):
+        return text[:200]

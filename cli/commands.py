@@ -200,7 +200,10 @@ def cmd_bots(args: argparse.Namespace) -> None:
         print(
             f"{result['participants']} bots: {result['statuses']}, {result['answered']} answers, {result['errors']} errors"
         )
+    for reason, count in result["refusals"].items():
+        print(f"legibility bots: {count} refused: {reason}", file=sys.stderr)
     if result["statuses"].get("unreachable"):
+        print(f"legibility bots: unreachable: {result['unreachable']}", file=sys.stderr)  # the first bot's, once
         sys.exit(1)
 
 
@@ -332,7 +335,10 @@ def _register_study_commands(sub: Any) -> None:
     p.add_argument("--rt-sigma", type=float, default=0.5)
     p.add_argument("--time-scale", type=float, default=0.0, help="real seconds per reported second")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--patience", type=float, default=120.0, help="seconds to retry an unreachable server")
+    p.add_argument(
+        "--patience", type=float, default=120.0,
+        help="seconds to retry an unreachable server, or to wait out a rate limit's Retry-After",
+    )  # fmt: skip
     p.add_argument("--record", help="write every bot's acknowledged response ids here (JSON)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bots)
