@@ -1,6 +1,6 @@
 """The documentation site: `mkdocs build --strict` succeeds, every page of the nav is built, the
-built site loads nothing from another site (it is read offline), and the docs name no file that
-is not in the repository."""
+built site loads nothing from another site (it is read offline), the docs name no file that
+is not in the repository, and the command-line page has every subcommand and flag."""
 
 from __future__ import annotations
 
@@ -108,3 +108,29 @@ def test_the_docs_name_no_file_outside_the_repository():
         if any(name in line for name in FORBIDDEN)
     ]
     assert not found, "\n".join(found)
+
+
+def _help(*command: str) -> str:
+    done = subprocess.run([sys.executable, "-m", "cli.main", *command, "--help"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60, env={**os.environ, "COLUMNS": "80"}, check=True)  # fmt: skip
+    return done.stdout
+
+
+def test_the_command_line_page_has_every_subcommand_and_every_flag():
+    """docs/cli.md shows each `legibility <command> --help` (scripts/cli_help.py rewrites them):
+    a section for every subcommand `legibility --help` lists, naming every flag it takes and
+    every set of choices ({text,json})."""
+    listed = re.search(r"\{([a-z,-]+)\}", _help())
+    assert listed, "legibility --help lists no {command,...}"
+    page = (DOCS / "cli.md").read_text()
+    sections = {part.split("\n", 1)[0].strip(): part for part in re.split(r"(?m)^## ", page)[1:]}
+    missing = []
+    for command in listed.group(1).split(","):
+        if command not in sections:
+            missing.append(f"{command}: no '## {command}' section")
+            continue
+        text, section = _help(command), sections[command]
+        flags = set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", text)) - {"--help"}
+        missing += [f"{command}: {flag}" for flag in sorted(flags) if not re.search(rf"{flag}(?![a-z0-9-])", section)]
+        missing += [f"{command}: {choices}" for choices in sorted(set(re.findall(r"\{[^}]+\}", text))) if choices not in section]
+    assert not missing, "docs/cli.md lacks (run scripts/cli_help.py):\n" + "\n".join(missing)
