@@ -98,6 +98,12 @@ def test_the_landing_page_links_the_dashboard_and_the_api_docs(tmp_path):
         create_app(Settings(database_url=url, admin_token="x" * 24, background_worker=False))
     ) as client:
         page = client.get("/")
+        script = client.get("/static/js/index.js")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     assert 'href="/admin"' in page.text and 'href="/docs"' in page.text
+    # where the token comes from in general, not only `make run`; the demo links hidden until
+    # index.js finds the demo studies (tests/browser/test_browser_pages.py)
+    assert "LEGIBILITY_ADMIN_TOKEN" in page.text and "<script>" not in page.text
+    assert 'src="/static/js/index.js"' in page.text and script.status_code == 200
+    assert '<li id="demos" hidden>' in page.text
     assert "default-src 'self'" in page.headers["content-security-policy"]
