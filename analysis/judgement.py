@@ -17,7 +17,7 @@ from scipy import stats
 
 from analysis.data import MODELS, StudyData
 from analysis.models import judged, predicted
-from legibility.inference import goal_probabilities, legibility
+from legibility.inference import goal_probabilities, legibility, sampled_legibility
 
 #: Columns of :func:`human_curves`: people's share naming g* with its Wilson interval, and
 #: each model observer's own P(g*) (softmax of its utilities, rationality 1, no lapse).
@@ -65,12 +65,11 @@ def trajectory_legibility(data: StudyData) -> pd.DataFrame:
         path = [(row, col) for row, col in data.paths[label]]
         big_t = len(path) - 1
         t = np.concatenate([[0], part["prefix_length"].to_numpy()])
-        weights = big_t - t
         human = np.concatenate([[prior], part["human_p_target"].to_numpy()])
         model_points = goal_probabilities(data.env, path)[t, data.env.target]
         rows.append(
-            (label, big_t, len(t), int(part["n"].sum()), float(np.dot(human, weights) / weights.sum()),
-             float(np.dot(model_points, weights) / weights.sum()), legibility(data.env, path))
+            (label, big_t, len(t), int(part["n"].sum()), sampled_legibility(human, t, length=big_t),
+             sampled_legibility(model_points, t, length=big_t), legibility(data.env, path))
         )  # fmt: skip
     return pd.DataFrame(rows, columns=list(LEGIBILITY_COLUMNS))
 

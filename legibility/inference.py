@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from legibility.environment import Cell, Environment
 
@@ -99,6 +100,15 @@ def legibility_of_probabilities(p_target: np.ndarray) -> float:
         return 1.0
     weights = horizon - np.arange(horizon + 1, dtype=float)
     return float(np.dot(p_target, weights) / weights.sum())
+
+
+def sampled_legibility(p_target: ArrayLike, steps: ArrayLike, *, length: int) -> float:
+    """lambda of a trajectory of ``length`` steps known only at some points: P(g* | prefix) at
+    each of ``steps`` (the start, step 0, among them), weighted by (T - t) as in
+    ``legibility_of_probabilities``, over those points alone. How people's answers at a few
+    prefix lengths give a human lambda beside the model's at the same points."""
+    weights = length - np.asarray(steps, dtype=float)
+    return float(np.dot(np.asarray(p_target, dtype=float), weights) / weights.sum())
 
 
 def legibility(env: Environment, path: Sequence[Cell], *, known_goals: Sequence[int] | None = None) -> float:

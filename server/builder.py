@@ -16,16 +16,17 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Sequence
 from typing import Annotated, Any
 
-import numpy as np
 from fastapi import APIRouter, Body
 from pydantic import Field
 from sqlalchemy import case, func, select
+from sqlalchemy.orm import Session
 
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment
 from legibility.frontier import frontier, shortest_length
-from legibility.inference import goal_probabilities, legibility
+from legibility.inference import goal_probabilities, legibility, sampled_legibility
 from server.api import Answer, Strict, errors
 from server.dependencies import AdminDep, DatabaseDep
 from server.enums import ParticipantStatus, SnippetKind
@@ -222,29 +223,62 @@ def judgement_progress(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, 
     excluded are left out), people's share naming the target beside the model's P(g* | prefix),
     and each trajectory's legibility from people's curve beside the model's."""
     with db.read() as session:
-        study = get_study(session, slug)
-        config = study_config(study)
-        if not isinstance(config, JudgementStudyConfig):
-            raise ApiError(409, "not_judgement", f"study {slug!r} is a {study.kind} study, not a judgement study")
-        snippets = session.execute(
-            select(Snippet.id, Snippet.position, Snippet.label, Snippet.step, Snippet.trajectory)
-            .where(Snippet.study_id == study.id, Snippet.kind == SnippetKind.JUDGEMENT)
-            .order_by(Snippet.position, Snippet.step)
-        ).all()
-        excluded = Participant.status == ParticipantStatus.EXCLUDED
-        tallies: dict[tuple[int, bool], tuple[int, int, float | None]] = {}
-        for snippet_id, is_excluded, n, hits, stop in session.execute(
-            select(Response.snippet_id, excluded, func.count(), func.sum(case((Response.correct, 1), else_=0)),
-                   func.avg(Response.stop_step))
-            .join(Participant, Participant.id == Response.participant_id)
-            .where(Participant.study_id == study.id, Response.kind == SnippetKind.JUDGEMENT, Response.counted.is_(True))
-            .group_by(Response.snippet_id, excluded)
-        ).all():
-            tallies[(snippet_id, bool(is_excluded))] = (int(n), int(hits or 0), None if stop is None else float(stop))
-        counts = participant_counts(session, [study.id])[study.id]
-        slug = study.slug
+        return judgement_panel(session, slug=slug)
+
+
+#: A judgement snippet's tally: guesses, those naming the target, the mean stop step (stop mode).
+Tally = tuple[int, int, float | None]
+
+
+def judgement_panel(session: Session, *, slug: str) -> dict[str, Any]:
+    """What the judgement dashboard shows (``judgement_progress``), read in one snapshot."""
+    study = get_study(session, slug)
+    config = study_config(study)
+    if not isinstance(config, JudgementStudyConfig):
+        raise ApiError(409, "not_judgement", f"study {slug!r} is a {study.kind} study, not a judgement study")
+    snippets = session.execute(
+        select(Snippet.id, Snippet.position, Snippet.label, Snippet.step, Snippet.trajectory)
+        .where(Snippet.study_id == study.id, Snippet.kind == SnippetKind.JUDGEMENT)
+        .order_by(Snippet.position, Snippet.step)
+    ).all()
+    tallies = _judgement_tallies(session, study_id=study.id)
+    counts = participant_counts(session, [study.id])[study.id]
+    trajectories = _trajectory_rows(config, snippets=snippets, tallies=tallies)
+    tasks = min(config.tasks_per_participant, len(trajectories))
+    return {
+        "slug": study.slug,
+        "mode": config.mode,
+        "target": config.env().target,
+        "participant_quota": config.participant_quota,
+        "joined": counts["joined"],
+        "completed": counts["by_status"].get(ParticipantStatus.COMPLETED, 0),
+        "guesses_target": math.ceil(config.participant_quota * tasks / len(snippets)) if snippets else 0,
+        "excluded_guesses": sum(v[0] for (_, ex), v in tallies.items() if ex),
+        "trajectories": trajectories,
+    }
+
+
+def _judgement_tallies(session: Session, *, study_id: int) -> dict[tuple[int, bool], Tally]:
+    """Each judgement snippet's counted guesses, apart for participants the checks excluded."""
+    excluded = Participant.status == ParticipantStatus.EXCLUDED
+    rows = session.execute(
+        select(Response.snippet_id, excluded, func.count(), func.sum(case((Response.correct, 1), else_=0)),
+               func.avg(Response.stop_step))
+        .join(Participant, Participant.id == Response.participant_id)
+        .where(Participant.study_id == study_id, Response.kind == SnippetKind.JUDGEMENT, Response.counted.is_(True))
+        .group_by(Response.snippet_id, excluded)
+    ).all()  # fmt: skip
+    return {
+        (snippet_id, bool(is_excluded)): (int(n), int(hits or 0), None if stop is None else float(stop))
+        for snippet_id, is_excluded, n, hits, stop in rows
+    }
+
+
+def _trajectory_rows(
+    config: JudgementStudyConfig, *, snippets: Sequence[Any], tallies: dict[tuple[int, bool], Tally]
+) -> list[dict[str, Any]]:
+    """One row per trajectory, its prefixes' guesses beside the model's P(g* | prefix)."""
     env = config.env()
-    prior = float(env.prior_weights[env.target])
     trajectories: dict[int, dict[str, Any]] = {}
     for snippet_id, position, label, step, trajectory in snippets:
         path = [(r, c) for r, c in trajectory or []]
@@ -262,29 +296,16 @@ def judgement_progress(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, 
             "human_p_target": hits / n if n else None, "model_p_target": float(item["_p"][step]),
             **({"mean_stop_step": stop} if config.mode == "stop" else {}),
         })  # fmt: skip
+    prior = float(env.prior_weights[env.target])
     for item in trajectories.values():
         p = item.pop("_p")
         asked = [x for x in item["prefixes"] if x["guesses"]]
         human = model = None
         if config.mode == "prefix" and asked:
-            # the DESIGN's lambda over the points people were asked at, P at t = 0 being the prior
-            # (analysis.judgement.trajectory_legibility computes the same from an export)
-            t = np.array([0] + [x["prefix_length"] for x in asked])
-            weights = item["length"] - t
-            human = float(np.dot([prior] + [x["human_p_target"] for x in asked], weights) / weights.sum())
-            model = float(np.dot(p[t], weights) / weights.sum())
+            # over the points people were asked at, P at t = 0 being the prior
+            t = [0] + [x["prefix_length"] for x in asked]
+            human = sampled_legibility([prior] + [x["human_p_target"] for x in asked], t, length=item["length"])
+            model = sampled_legibility(p[t], t, length=item["length"])
         item["human_legibility"], item["model_legibility_same_points"] = human, model
-    n_snippets = len(snippets)
-    tasks = min(config.tasks_per_participant, len(trajectories))
-    return {
-        "slug": slug,
-        "mode": config.mode,
-        "target": env.target,
-        "participant_quota": config.participant_quota,
-        "joined": counts["joined"],
-        "completed": counts["by_status"].get(ParticipantStatus.COMPLETED, 0),
-        "guesses_target": math.ceil(config.participant_quota * tasks / n_snippets) if n_snippets else 0,
-        "excluded_guesses": sum(v[0] for (_, ex), v in tallies.items() if ex),
-        "trajectories": list(trajectories.values()),
-    }
+    return list(trajectories.values())
 
