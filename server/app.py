@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import difflib
 import gc
 import re
 import sqlite3
+import types
+import typing
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from functools import partial
@@ -17,6 +20,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -134,11 +138,58 @@ async def _api_error(_request: Request, exc: Exception) -> JSONResponse:
 _NAMED_FIELD = re.compile(r"^([A-Za-z_]\w*(?:\[\d+\])*(?:\.[A-Za-z_]\w*(?:\[\d+\])*)*): ")
 
 
-def _field_errors(exc: RequestValidationError) -> list[dict[str, str]]:
-    """Each invalid field by its place in the body (``practice[0].path``) and what is wrong."""
+def _body_type(request: Request | None) -> Any:
+    """The type the route's body is validated as (None when it has no single body model)."""
+    route = request.scope.get("route") if request is not None else None
+    params = getattr(getattr(route, "dependant", None), "body_params", None) or []
+    return params[0].field_info.annotation if len(params) == 1 else None
+
+
+def _step(kind: Any, part: Any) -> Any:
+    """The type found at ``part`` (a field name, a list index, a union's tag) inside ``kind``."""
+    while typing.get_origin(kind) is typing.Annotated:
+        kind = typing.get_args(kind)[0]
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin in (typing.Union, types.UnionType):
+        members = [m for m in args if isinstance(m, type) and issubclass(m, BaseModel)]
+        for member in members:  # the union member a tag names (its ``kind`` default), or one with the field
+            if "kind" in member.model_fields and member.model_fields["kind"].default == part:
+                return member
+        return next((_step(m, part) for m in members if part in m.model_fields), None)
+    if origin in (list, tuple) and isinstance(part, int) and args:
+        return args[0]
+    if origin is dict and args:
+        return args[-1]
+    if isinstance(kind, type) and issubclass(kind, BaseModel) and part in kind.model_fields:
+        return kind.model_fields[part].annotation
+    return None
+
+
+def _did_you_mean(body: Any, loc: tuple[Any, ...]) -> str:
+    """For an unknown field: "; did you mean <the closest known field there>?" (or nothing)."""
+    kind = body
+    for part in loc[1:-1] if loc and loc[0] == "body" else ():
+        kind = _step(kind, part)
+    while typing.get_origin(kind) is typing.Annotated:
+        kind = typing.get_args(kind)[0]
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):  # e.g. an optional model
+        models = [m for m in typing.get_args(kind) if isinstance(m, type) and issubclass(m, BaseModel)]
+        kind = models[0] if len(models) == 1 else None
+    if not (isinstance(kind, type) and issubclass(kind, BaseModel)) or not loc:
+        return ""
+    close = difflib.get_close_matches(str(loc[-1]), list(kind.model_fields), n=1)
+    return f"; did you mean {close[0]}?" if close else ""
+
+
+def _field_errors(exc: RequestValidationError, request: Request | None = None) -> list[dict[str, str]]:
+    """Each invalid field by its place in the body (``practice[0].path``) and what is wrong; an
+    unknown field's message names the closest known one at that place."""
     errors = []
+    body = _body_type(request)
     for err in exc.errors():
         msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        if err.get("type") == "extra_forbidden" and body is not None:
+            msg += _did_you_mean(body, tuple(err.get("loc", ())))
         field = _field(tuple(err.get("loc", ())))
         named = _NAMED_FIELD.match(msg)
         if named and (field == "body" or msg.startswith(field)):
@@ -149,9 +200,9 @@ def _field_errors(exc: RequestValidationError) -> list[dict[str, str]]:
     return errors
 
 
-async def _validation(_request: Request, exc: Exception) -> JSONResponse:
+async def _validation(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
-    errors = _field_errors(exc)
+    errors = _field_errors(exc, request)
     first = errors[0] if errors else {"field": "body", "message": "invalid"}
     # model-level checks already name their field in the message
     message = first["message"] if first["field"] == "body" else f"{first['field']}: {first['message']}"

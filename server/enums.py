@@ -28,6 +28,8 @@ class StudyKind(StrEnum):
 class StudyState(StrEnum):
     """A study's status (not "StudyStatus": that names the answer of pause and resume)."""
 
+    DRAFT = "draft"
+    """Created, not launched: its config can still change, and only preview links join it."""
     ACTIVE = "active"
     PAUSED = "paused"
 

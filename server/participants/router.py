@@ -34,6 +34,7 @@ from server.participants.service import (
     withdraw,
 )
 from server.settings import Settings
+from server.studies.drafts import is_preview
 from server.studies.service import public_view
 
 router = APIRouter(prefix="/api/v1", tags=["participant"])
@@ -92,7 +93,7 @@ def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
 
 
 @router.post(
-    "/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409, 410, 429)
+    "/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 403, 404, 409, 410, 429)
 )
 def join_study(
     slug: str, body: JoinRequest, request: Request, *, db: DatabaseDep, token: TokenDep
@@ -105,9 +106,11 @@ def join_study(
     client = request.client
     rates.count(consent=body.consent, address=client.host if client else None, slug=slug)
     settings: Settings = request.app.state.settings
+    # a preview link's participant is a pilot (403 invalid_preview for a token that is not valid)
+    pilot = is_preview(settings.admin_token, slug=slug, token=body.preview)
     with db.transaction() as session:
         return join(session, slug=slug, request=body, token=token, now=utcnow(),
-                    hold_seconds=settings.join_hold_seconds)  # fmt: skip
+                    hold_seconds=settings.join_hold_seconds, pilot=pilot)  # fmt: skip
 
 
 @router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401, 410))

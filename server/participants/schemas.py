@@ -28,6 +28,12 @@ class JoinRequest(Checked):
     SESSION_ID: ExternalId | None = Field(
         None, description="Resuming a participation needs the first join's SESSION_ID or a token of it."
     )
+    preview: str | None = Field(
+        None,
+        max_length=100,
+        description="A preview link's token (POST /admin/studies/{slug}/preview): the participant is a "
+        "pilot, and a draft takes them.",
+    )
 
 
 class ResponseRequest(Strict):
@@ -63,6 +69,9 @@ class PublicStudy(Answer):
     mode: SnippetMode
     no_consent_url: str | None = None
     animation_step_ms: int = 250
+    external_id_required: bool = Field(
+        False, description="Joins must carry a PROLIFIC_PID: the study takes part through its recruitment platform."
+    )
 
 
 class Joined(Answer):
@@ -132,6 +141,9 @@ class QuestionnaireState(Answer):
 
 class DoneState(Answer):
     status: Literal["done"]
+    outcome: Literal["completed", "screened_out"] = Field(
+        "completed", description="screened_out: excluded by the attention checks (the screen-out code and URL)."
+    )
     completion_code: str
     receipt: str
     redirect_url: str | None

@@ -144,10 +144,12 @@ def join(
     token: str | None,
     now: datetime,
     hold_seconds: float = DEFAULT_JOIN_HOLD_SECONDS,
+    pilot: bool = False,
 ) -> dict[str, Any]:
     """Join a study, or resume the participation this attempt proves is its own. A refusal
     is counted (the study's refusals of the day), nothing else is stored of it. A new
     participant who answers nothing holds a quota slot for ``hold_seconds`` at most.
+    ``pilot``: the join came through a preview link (a pilot participant; a draft takes it).
 
     Joins of one study are serialised (and, in an exclusive group, joins of one
     external id across the group), so the quota and the one-participation rules
@@ -161,7 +163,9 @@ def join(
         day = now.astimezone(UTC).date()
         driver.run(_COUNT_REFUSAL, {"study_id": study.id, "day": day if driver.postgres else day.isoformat()})
         return {"status": "declined"}
-    if study.status != StudyState.ACTIVE:
+    if study.status == StudyState.DRAFT and not pilot:
+        raise ApiError(409, "not_started", "this study has not started yet; please try again later")
+    if study.status == StudyState.PAUSED:
         raise ApiError(409, "study_paused", "the study is paused; please try again later")
     config = study_config(study)
     external = request.PROLIFIC_PID
@@ -184,7 +188,7 @@ def join(
         _refuse_a_second_study_of_the_group(session, study, external=external)
     if _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds) >= config.participant_quota:
         raise ApiError(409, "study_full", "the study has all the participants it needs")
-    participant = _new_participant(session, study, env=config.env(), now=now)
+    participant = _new_participant(session, study, env=config.env(), now=now, pilot=pilot)
     if external:
         session.add(
             Identity(
@@ -211,7 +215,9 @@ def _refuse_a_second_study_of_the_group(session: Session, study: Study, *, exter
         raise ApiError(409, "already_participated", "you already took part in a related study")
 
 
-def _new_participant(session: Session, study: Study, *, env: Environment, now: datetime) -> Participant:
+def _new_participant(
+    session: Session, study: Study, *, env: Environment, now: datetime, pilot: bool = False
+) -> Participant:
     """A participation with its own shuffled goal order and colours, and a payment receipt."""
     order = list(range(env.n_goals))
     _rng.shuffle(order)
@@ -219,7 +225,7 @@ def _new_participant(session: Session, study: Study, *, env: Environment, now: d
     palette = palette[: env.n_goals]
     _rng.shuffle(palette)
     participant = Participant(
-        public_id=secrets.token_hex(8), study_id=study.id, pilot=study.pilot, goal_order=order, palette=palette,
+        public_id=secrets.token_hex(8), study_id=study.id, pilot=study.pilot or pilot, goal_order=order, palette=palette,
         receipt=secrets.token_hex(5).upper(), consented_at=now,
     )  # fmt: skip
     session.add(participant)
@@ -373,16 +379,20 @@ def next_task(session: Session, *, participant: Participation, now: datetime) ->
     config = participant.config
     if participant.status == ParticipantStatus.COMPLETED:
         return _done(participant)
-    if participant.study_status != StudyState.ACTIVE:
-        return {"status": "wait", "retry_after": PAUSED_RETRY_SECONDS, "reason": "the study is paused"}
     driver = Driver.of(session)
+    checks = config.attention_checks
+    if participant.status == ParticipantStatus.EXCLUDED and checks and checks.end_on_exclusion:
+        driver.run(_FINISH, {"now": driver.time(now), "participant_id": participant.id})
+        return _done(participant)  # screened out at once: no more tasks, no questionnaire
+    if participant.study_status == StudyState.PAUSED:  # a draft's are preview participants
+        return {"status": "wait", "retry_after": PAUSED_RETRY_SECONDS, "reason": "the study is paused"}
     current = driver.one(_CURRENT_LEASE, {"participant_id": participant.id, "now": driver.time(now)})
     if current is not None:
         task_id, expires_at, kind, mode, cells = current
         shown = Shown(0, kind, mode, driver.read_json(cells))
         return _task_payload(shown, task_id=task_id, expires_at=driver.read_time(expires_at),
                              participant=participant, tasks=_tasks_total(driver, participant))  # fmt: skip
-    known = _known_answer_due(participant)
+    known = _known_answer_due(participant, tasks=_tasks_total(driver, participant))
     if known is not None:
         kind, position = known
         return _known_answer_task(session, kind, position=position, participant=participant, now=now)
@@ -391,8 +401,10 @@ def next_task(session: Session, *, participant: Participation, now: datetime) ->
     return _new_task(session, driver, participant=participant, now=now)
 
 
-def _known_answer_due(participant: Participation) -> tuple[str, int] | None:
-    """The practice item, or attention check, the participant is to see now, if any."""
+def _known_answer_due(participant: Participation, *, tasks: int) -> tuple[str, int] | None:
+    """The practice item, or attention check, the participant is to see now, if any; ``tasks``:
+    the tasks they will be given (``_tasks_total``): no check comes after the last one, as
+    ``_attention_total`` counts them."""
     config = participant.config
     if participant.practice_done < len(config.practice):
         return "practice", participant.practice_done
@@ -402,7 +414,7 @@ def _known_answer_due(participant: Participation) -> tuple[str, int] | None:
         checks
         and participant.attention_done < len(checks.items)
         and participant.tasks_done >= (participant.attention_done + 1) * checks.every
-        and participant.tasks_done < config.tasks_per_participant
+        and participant.tasks_done < tasks
     ):
         return "attention", participant.attention_done
     return None
@@ -626,15 +638,18 @@ def _finish(driver: Driver, *, participant: Participation, now: datetime) -> dic
 
 
 def _done(participant: Participation) -> dict[str, Any]:
+    """The end: completed, or (excluded by the attention checks) screened out, with the
+    screen-out code and URL (by default the completion code and URL)."""
     config = participant.config
-    redirect = None
-    if config.completion_url:
-        redirect = config.completion_url.replace("{code}", participant.completion_code)
+    screened_out = participant.status == ParticipantStatus.EXCLUDED
+    code = (config.screen_out_code if screened_out else None) or participant.completion_code
+    url = (config.screen_out_url if screened_out else None) or config.completion_url
     return {
         "status": "done",
-        "completion_code": participant.completion_code,
+        "outcome": "screened_out" if screened_out else "completed",
+        "completion_code": code,
         "receipt": participant.receipt,
-        "redirect_url": redirect,
+        "redirect_url": url.replace("{code}", code) if url else None,
         "progress": _progress(participant, finished=True),
     }
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Path, Query
+from fastapi import APIRouter, Body, Depends, Path, Query
 from fastapi.responses import JSONResponse
 from fastapi.responses import Response as HttpResponse
 
 from server.api import errors
-from server.dependencies import AdminDep, DatabaseDep
+from server.dependencies import AdminDep, DatabaseDep, app_settings
 from server.enums import StudyState
 from server.export.schemas import CSV, ZIP
 from server.export.service import export_json, export_zip, payments_table, to_csv
@@ -18,6 +18,16 @@ from server.models import utcnow
 from server.participants.schemas import Withdrawn
 from server.participants.service import withdraw
 from server.runs.schemas import RunDetail
+from server.settings import Settings
+from server.studies.drafts import (
+    DuplicateRequest,
+    PreviewLink,
+    duplicate,
+    launch,
+    preview_url,
+    replace_config,
+    study_links,
+)
 from server.studies.schemas import (
     Created,
     StoredStudyConfig,
@@ -37,6 +47,7 @@ from server.studies.service import (
 )
 
 router = APIRouter(prefix="/api/v1/admin", tags=["experimenter"])
+SettingsDep = Annotated[Settings, Depends(app_settings)]
 
 
 class ZipResponse(HttpResponse):
@@ -48,9 +59,45 @@ class CsvResponse(HttpResponse):
 
 
 @router.post("/studies", status_code=201, response_model=Created, responses=errors(400, 401, 409))
-def post_study(config: Annotated[StudyConfig, Body()], *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
-    """Create a study from its JSON config (learning or judgement)."""
-    return create_study_in_parts(db, config=config, now=utcnow())
+def post_study(
+    config: Annotated[StudyConfig, Body()], *, db: DatabaseDep, _: AdminDep, draft: bool = False
+) -> dict[str, Any]:
+    """Create a study from its JSON config (learning or judgement): active at once, or with
+    ``draft=true`` a draft (its config can change; only preview links join it until launched)."""
+    status = StudyState.DRAFT if draft else StudyState.ACTIVE
+    return create_study_in_parts(db, config=config, now=utcnow(), status=status)
+
+
+@router.put("/studies/{slug}/config", response_model=Created, responses=errors(400, 401, 404, 409))
+def put_config(
+    slug: str, config: Annotated[StudyConfig, Body()], *, db: DatabaseDep, _: AdminDep
+) -> dict[str, Any]:
+    """Replace a draft's config (validated as at creation; its learners and snippets built
+    again, its preview participants deleted). A launched study answers 409 launched."""
+    return replace_config(db, slug=slug, config=config, now=utcnow())
+
+
+@router.post("/studies/{slug}/duplicate", status_code=201, response_model=Created,
+             responses=errors(400, 401, 404, 409))  # fmt: skip
+def post_duplicate(
+    slug: str, *, db: DatabaseDep, _: AdminDep, body: Annotated[DuplicateRequest | None, Body()] = None
+) -> dict[str, Any]:
+    """A new draft with this study's config, under ``slug`` (default ``<slug>-v2``, ``-v3``, ...)."""
+    return duplicate(db, slug=slug, new_slug=body.slug if body else None, now=utcnow())
+
+
+@router.post("/studies/{slug}/launch", response_model=StudyStatus, responses=errors(401, 404, 409))
+def post_launch(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+    """A draft made active: it takes participants, and its config no longer changes (409 if not a draft)."""
+    return launch(db, slug=slug)
+
+
+@router.post("/studies/{slug}/preview", response_model=PreviewLink, responses=errors(401, 404))
+def post_preview(slug: str, *, db: DatabaseDep, _: AdminDep, settings: SettingsDep) -> dict[str, Any]:
+    """A link that opens the study (draft or active) as a pilot participant with a generated test id."""
+    with db.read() as session:
+        get_study(session, slug)
+    return {"url": preview_url(settings.public_url, slug=slug, secret=settings.admin_token)}
 
 
 @router.get("/studies", response_model=list[StudySummary], responses=errors(401))
@@ -66,10 +113,12 @@ def get_studies(db: DatabaseDep, _: AdminDep) -> list[dict[str, Any]]:
     response_model_exclude_unset=True,
     responses=errors(401, 404),
 )
-def get_progress(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
-    """Live progress: participants by status, snippets, each run's episode, step and curve."""
+def get_progress(slug: str, *, db: DatabaseDep, _: AdminDep, settings: SettingsDep) -> dict[str, Any]:
+    """Live progress: participants by status, snippets, each run's episode, step and curve;
+    ``links``: the participant link and the Prolific study URL."""
     with db.read() as session:
-        return progress(session, slug=slug, now=utcnow())
+        answer = progress(session, slug=slug, now=utcnow())
+    return {**answer, "links": study_links(settings.public_url, slug)}
 
 
 @router.get("/studies/{slug}/config", response_model=StoredStudyConfig, responses=errors(401, 404))

@@ -121,6 +121,9 @@ class AttentionChecks(Strict):
     items: list[KnownAnswerItem] = Field(min_length=1, max_length=100)
     every: int = Field(5, ge=1, le=10_000, description="One check after every this many tasks.")
     max_failures: int = Field(2, ge=1, le=100, description="Failing this many excludes the participant.")
+    end_on_exclusion: bool = Field(
+        False, description="An excluded participant is done at once (screened out), with no more tasks."
+    )
 
 
 class Question(Strict):
@@ -157,6 +160,18 @@ class StudyBase(Strict):
         description="Joins must carry a PROLIFIC_PID. Default: on when completion_url is Prolific's.",
     )
     completion_code: str | None = Field(None, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    screen_out_url: str | None = Field(
+        None,
+        max_length=2_000,
+        description="Where participants screened out by the attention checks go (default: completion_url); "
+        "an http(s) URL; Prolific's must carry {code}.",
+    )
+    screen_out_code: str | None = Field(
+        None,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_-]+$",
+        description="The code screened-out participants get (default: the completion code).",
+    )
     no_consent_url: str | None = Field(
         None,
         max_length=2048,
@@ -219,7 +234,7 @@ class StudyBase(Strict):
             return self.require_external_id
         return self.completion_url is not None and _is_prolific(self.completion_url)
 
-    @field_validator("completion_url")
+    @field_validator("completion_url", "screen_out_url")
     @classmethod
     def _completion_url(cls, value: str | None) -> str | None:
         if value is None:
@@ -513,6 +528,7 @@ class Created(Answer):
     kind: StudyKind
     status: StudyState
     completion_code: str
+    warnings: list[str] = Field([], description="What the study will do that the config may not mean.")
 
 
 class StudySummary(Answer):
@@ -523,6 +539,7 @@ class StudySummary(Answer):
     pilot: bool
     participants: int
     declined: int = 0
+    screened_out: int = Field(0, description="Participants excluded by the attention checks.")
     created_at: str
 
 
@@ -556,6 +573,7 @@ class StudyProgress(Answer):
     recent_answers: list[RecentAnswer]
     runs: list[dict[str, Any]] | None = None
     conditions: list[dict[str, Any]] | None = None
+    links: dict[str, str] | None = Field(None, description="participant: the study's link; prolific: with Prolific's URL parameters.")
 
 
 class StoredStudyConfig(Answer):

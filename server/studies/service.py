@@ -14,7 +14,7 @@ from legibility.colours import condition_colours as legibility_condition_colours
 from legibility.frontier import standing
 from legibility.observers import ObserverName
 from server.db import Database
-from server.enums import RunStatus, SnippetKind, StudyKind, StudyState
+from server.enums import ParticipantStatus, RunStatus, SnippetKind, StudyKind, StudyState
 from server.errors import ApiError, not_found
 from server.limits import STUDY_BYTES_PER_TRANSACTION
 from server.models import (
@@ -44,6 +44,7 @@ from server.studies.schemas import (
     StudyBase,
     study_config,
 )
+from server.studies.warnings import design_warnings
 
 SLUG = re.compile(SLUG_PATTERN)
 
@@ -86,6 +87,7 @@ def public_view(session: Session, slug: str) -> dict[str, Any]:
         "mode": getattr(config, "mode", "prefix"),
         "no_consent_url": config.no_consent_url,
         "animation_step_ms": config.animation_step_ms,
+        "external_id_required": config.external_id_required,
     }
 
 
@@ -106,9 +108,11 @@ def create_study(
     config: LearningStudyConfig | JudgementStudyConfig,
     now: datetime,
     prepared: list[list[NewRun]] | None = None,
+    status: StudyState = StudyState.ACTIVE,
+    completion_code: str | None = None,
 ) -> Study:
     """The study and everything it starts with, stored; ``prepared``: ``prepare_study``'s (computed
-    here if not given)."""
+    here if not given); ``completion_code``: the one to keep when the config gives none (else drawn)."""
     _refuse_unservable(session, config)
     # a judgement study's trajectories are read first: one from an unknown study is refused
     # before anything is written
@@ -119,7 +123,8 @@ def create_study(
         config=config.model_dump(mode="json"),
         pilot=config.pilot,
         exclusive_group=config.exclusive_group,
-        completion_code=config.completion_code or secrets.token_hex(4).upper(),
+        completion_code=config.completion_code or completion_code or secrets.token_hex(4).upper(),
+        status=status,
         created_at=now,
     )
     session.add(study)
@@ -134,18 +139,24 @@ def create_study(
 
 
 def create_study_in_parts(
-    db: Database, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
+    db: Database,
+    *,
+    config: LearningStudyConfig | JudgementStudyConfig,
+    now: datetime,
+    status: StudyState = StudyState.ACTIVE,
 ) -> dict[str, Any]:
     """Create a study as the admin route does: its learners computed before any transaction
     (``prepare_study``), and a big learning study's runs stored a few megabytes of learner
     state a transaction (``STUDY_BYTES_PER_TRANSACTION``), so that no participant's request
     waits long on the write lock. Meanwhile the study is paused (a join is told to retry
-    later), and if anything fails it is deleted again."""
+    later), and if anything fails it is deleted again. ``status``: active, or draft (``POST
+    /studies?draft=true``)."""
     prepared = prepare_study(config)
     total = sum(len(state) for runs in prepared or [] for _, state in runs)
     if prepared is None or not isinstance(config, LearningStudyConfig) or total <= STUDY_BYTES_PER_TRANSACTION:
         with db.transaction() as session:
-            return _created(create_study(session, config=config, now=now, prepared=prepared))
+            study = create_study(session, config=config, now=now, prepared=prepared, status=status)
+            return {**_created(study), "warnings": design_warnings(session, study=study, config=config)}
     with db.transaction() as session:
         study = create_study(session, config=config, now=now, prepared=[[] for _ in prepared])
         study.status = StudyState.PAUSED
@@ -164,12 +175,13 @@ def create_study_in_parts(
                                        runs=part, now=now)  # fmt: skip
                     part, size = [], 0
         with db.transaction() as session:
-            session.execute(update(Study).where(Study.id == study_id).values(status=StudyState.ACTIVE))
+            session.execute(update(Study).where(Study.id == study_id).values(status=status))
     except BaseException:
         with db.transaction() as session:  # its conditions, runs and snippets go with it
             session.execute(delete(Study).where(Study.id == study_id))
         raise
-    answer["status"] = StudyState.ACTIVE
+    answer["status"] = status
+    answer["warnings"] = design_warnings(None, study=None, config=config)
     return answer
 
 
@@ -273,6 +285,8 @@ def _paths_from_learning_study(
 
 def set_status(session: Session, *, slug: str, status: StudyState) -> dict[str, Any]:
     study = get_study(session, slug)
+    if study.status == StudyState.DRAFT:
+        raise ApiError(409, "not_launched", "the study is a draft: launch it first (POST .../launch)")
     study.status = status
     return {"slug": study.slug, "status": study.status}
 
@@ -319,6 +333,7 @@ def list_studies(session: Session) -> list[dict[str, Any]]:
             "pilot": s.pilot,
             "participants": counts[s.id]["joined"],
             "declined": counts[s.id]["declined"],
+            "screened_out": counts[s.id]["by_status"].get(ParticipantStatus.EXCLUDED, 0),
             "created_at": s.created_at.isoformat(),
         }
         for s in studies

@@ -1,0 +1,62 @@
+"""What a study will do that its config may not mean: the ``warnings`` of ``POST /studies`` (and of
+``PUT /studies/{slug}/config``). A warning refuses nothing; the numbers are those the participant
+loop (``server.participants.service``) will give."""
+
+from __future__ import annotations
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from server.enums import SnippetKind
+from server.models import Snippet, Study
+from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig
+
+
+def design_warnings(
+    session: Session | None, *, study: Study | None, config: LearningStudyConfig | JudgementStudyConfig
+) -> list[str]:
+    """The warnings of a study just stored (``session`` and ``study``: read its judgement snippets)."""
+    warnings: list[str] = []
+    tasks = config.tasks_per_participant
+    if isinstance(config, JudgementStudyConfig) and session is not None and study is not None:
+        trajectories, lengths = judgement_shape(session, study_id=study.id)
+        if trajectories < tasks:
+            warnings.append(
+                f"tasks_per_participant: each participant will get {trajectories} tasks, not {tasks}: "
+                f"{trajectories} trajectories x 1 length each (a participant sees each trajectory once"
+                + (f", at one of its {lengths} lengths)" if lengths > 1 else ")")
+            )
+            tasks = trajectories
+    warnings += attention_warnings(config, tasks=tasks)
+    return warnings
+
+
+def judgement_shape(session: Session, *, study_id: int) -> tuple[int, int]:
+    """A judgement study's trajectories, and the most lengths (prefixes) one of them has."""
+    per_position = (
+        select(Snippet.position, func.count().label("lengths"))
+        .where(Snippet.study_id == study_id, Snippet.kind == SnippetKind.JUDGEMENT)
+        .group_by(Snippet.position)
+        .subquery()
+    )
+    row = session.execute(select(func.count(), func.max(per_position.c.lengths)).select_from(per_position)).one()
+    return int(row[0] or 0), int(row[1] or 0)
+
+
+def attention_warnings(config: LearningStudyConfig | JudgementStudyConfig, *, tasks: int) -> list[str]:
+    """Checks that will never be shown (one comes after every ``every`` tasks, none after the last),
+    and a screen-out that nothing can trigger."""
+    checks = config.attention_checks
+    if checks is None:
+        if config.screen_out_url or config.screen_out_code:
+            field = "screen_out_url" if config.screen_out_url else "screen_out_code"
+            return [f"{field}: the study has no attention_checks, so nobody is screened out"]
+        return []
+    shown = min(len(checks.items), max(tasks - 1, 0) // checks.every)
+    if shown >= len(checks.items):
+        return []
+    seen = "no attention check" if shown == 0 else f"{shown} of the {len(checks.items)} attention checks"
+    return [
+        f"attention_checks: each participant will see {seen}: one comes after every {checks.every} tasks, "
+        f"none after the last of their {tasks} tasks"
+    ]
