@@ -15,6 +15,11 @@ belief in one goal reaches ``stop_confidence``.
 A bot keeps every answer until the server acknowledges it and resends it
 with the same ``response_id`` after any network error, so a server that is
 killed and restarted loses nothing.
+
+Bots are pilot participants unless ``pilot=False``: each joins through a preview link it asks
+the admin routes for (so it needs the admin token), as the researcher's own test runs do; the
+default export, the payments and the analysis leave pilots out. Nobody can mark themselves a
+pilot without that token.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import random
 import uuid
 from dataclasses import asdict, dataclass, field
 from typing import Any
+from urllib.parse import parse_qs, urlsplit
 
 import httpx
 import numpy as np
@@ -71,6 +77,10 @@ class BotConfig:
     """Safety bound on the tasks one bot does."""
     confidence: bool = True
     """Report a confidence (1-7) derived from the belief."""
+    pilot: bool = True
+    """Join as pilot participants, through a preview link (needs ``admin_token``)."""
+    admin_token: str | None = field(default=None, repr=False)
+    """The server's admin token: what asks for the preview link."""
 
 
 @dataclass
@@ -150,6 +160,10 @@ class _Unreachable(Exception):
     pass
 
 
+class _Refused(Exception):
+    pass
+
+
 async def _call(
     client: httpx.AsyncClient, method: str, path: str, *, patience: float, **kwargs: Any
 ) -> httpx.Response:
@@ -179,6 +193,9 @@ async def run_bot(index: int, config: BotConfig, *, client: httpx.AsyncClient) -
     except _Unreachable as exc:
         bot.result.status = "unreachable"
         bot.result.errors.append(str(exc))
+    except _Refused as exc:
+        bot.result.status = "refused"
+        bot.result.errors.append(str(exc))
     return bot.result
 
 
@@ -196,14 +213,30 @@ class _Bot:
     waiting_since: float | None = None
     streak: int = 0
 
+    preview: str | None = None
+    """The preview token a pilot bot joins with."""
+
     async def join(self) -> httpx.Response:
-        """Join, or (the same SESSION_ID) resume this attempt."""
+        """Join, or (the same SESSION_ID) resume this attempt; a pilot bot through a preview link."""
         study = self.config.study
+        if self.config.pilot and self.preview is None:
+            self.preview = await self._preview_token()
+        body = {"consent": True, "PROLIFIC_PID": self.external, "STUDY_ID": study, "SESSION_ID": f"s{self.index}"}
         return await _call(
             self.client, "POST", f"/api/v1/studies/{study}/participants",
-            json={"consent": True, "PROLIFIC_PID": self.external, "STUDY_ID": study, "SESSION_ID": f"s{self.index}"},
-            patience=self.config.patience,
+            json={**body, **({"preview": self.preview} if self.preview else {})}, patience=self.config.patience,
         )  # fmt: skip
+
+    async def _preview_token(self) -> str:
+        """The token of a preview link of the study (``POST /admin/studies/{slug}/preview``)."""
+        got = await _call(
+            self.client, "POST", f"/api/v1/admin/studies/{self.config.study}/preview",
+            headers={"Authorization": f"Bearer {self.config.admin_token or ''}"}, patience=self.config.patience,
+        )  # fmt: skip
+        if got.status_code != 200:
+            raise _Refused(f"a preview link (bots are pilots; --not-pilot for real ones): {got.status_code} {got.text}")
+        token: str = parse_qs(urlsplit(got.json()["url"]).query)["preview"][0]
+        return token
 
     async def take_part(self) -> None:
         """Join, then answer what the server gives until done (or ``max_tasks`` turns)."""

@@ -183,6 +183,12 @@ def _serve(args: argparse.Namespace) -> None:
     )
 
 
+def _token_file() -> str | None:
+    """The admin token `legibility serve` keeps in data/admin_token (the default SQLite's folder), if any."""
+    path = Path("data") / "admin_token"
+    return path.read_text().strip() if path.is_file() else None
+
+
 def cmd_bots(args: argparse.Namespace) -> None:
     from cli.bots import BotConfig, run_bots, summary
 
@@ -190,7 +196,13 @@ def cmd_bots(args: argparse.Namespace) -> None:
         url=args.url.rstrip("/"), study=args.study, participants=args.participants, model=args.model,
         rationality=args.rationality, lapse=args.lapse, rt_median_ms=args.rt_median_ms, rt_sigma=args.rt_sigma,
         time_scale=args.time_scale, seed=args.seed, patience=args.patience, sigma=args.sigma,
+        pilot=not args.not_pilot, admin_token=args.admin_token or Settings().admin_token or _token_file(),
     )  # fmt: skip
+    if config.pilot and not config.admin_token:
+        sys.exit(
+            "legibility bots: bots are pilot participants, which needs the admin token "
+            "(--admin-token, $LEGIBILITY_ADMIN_TOKEN or data/admin_token); --not-pilot makes them ordinary ones"
+        )
     result = summary(run_bots(config))
     if args.record:
         Path(args.record).write_text(json.dumps(result, indent=2))
@@ -335,6 +347,15 @@ def _register_study_commands(sub: Any) -> None:
     p.add_argument("--patience", type=float, default=120.0, help="seconds to retry an unreachable server")
     p.add_argument("--record", help="write every bot's acknowledged response ids here (JSON)")
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--not-pilot", action="store_true",
+        help="join as ordinary participants (by default bots are pilots: left out of exports and payments)",
+    )  # fmt: skip
+    p.add_argument(
+        "--admin-token",
+        help="the server's admin token, to ask for the preview link pilot bots join with "
+        "(default: $LEGIBILITY_ADMIN_TOKEN, else data/admin_token)",
+    )
     p.set_defaults(func=cmd_bots)
 
     p = sub.add_parser("export", help="write a study's tidy tables")

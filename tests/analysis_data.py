@@ -41,7 +41,7 @@ def make_database(
             subprocess.run(
                 [sys.executable, "-m", "cli.main", "bots", "--url", server.base, "--study", slug,
                  "--participants", str(n), "--model", model, "--rationality", str(rationality), "--lapse", "0.02",
-                 "--seed", "7"],
+                 "--seed", "7", "--not-pilot"],
                 cwd=ROOT, check=True, capture_output=True, timeout=600,
             )  # fmt: skip
         # the simulated conditions finish in the background

@@ -189,7 +189,12 @@ PAYMENTS: tuple[Column, ...] = (
     Column("external_study", "string", "Platform study id (STUDY_ID)"),
     Column("external_session", "string", "Platform session id (SESSION_ID)"),
     Column("status", "string", "The participant's status"),
-    Column("pilot", "boolean", "A pilot participant"),
+    Column(
+        "outcome", "string",
+        "completed (the completion code) or screened_out (excluded by the attention checks: the screen-out "
+        "code); empty while active or once withdrawn",
+    ),
+    Column("pilot", "boolean", "A pilot participant (a preview link, a bot, a pilot study)"),
     Column("receipt", "string", "Completion receipt shown to the participant"),
     Column("completed_at", "datetime", "Completion time"),
 )

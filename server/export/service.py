@@ -40,6 +40,8 @@ from server.studies.service import get_study
 #: The tables of an export and their columns, from the codebook (one definition).
 TABLES: dict[str, list[str]] = {name: [c.name for c in columns] for name, columns in CODEBOOK.items()}
 PAYMENT_COLUMNS = [c.name for c in PAYMENTS]
+#: How a participation ended (payments' ``outcome``): none yet while active, none when withdrawn.
+OUTCOMES = {ParticipantStatus.COMPLETED: "completed", ParticipantStatus.EXCLUDED: "screened_out"}
 #: Practice and attention snippets are known-answer items: they never resolve.
 KNOWN_ANSWER = (SnippetKind.PRACTICE, SnippetKind.ATTENTION)
 
@@ -251,7 +253,8 @@ def payments_table(session: Session, *, slug: str, include_pilot: bool = False) 
     return pd.DataFrame(
         [
             [p.public_id, i.external_id if i else None, i.external_study if i else None,
-             i.external_session if i else None, p.status, p.pilot, p.receipt, _iso(p.completed_at)]
+             i.external_session if i else None, p.status, OUTCOMES.get(p.status), p.pilot, p.receipt,
+             _iso(p.completed_at)]
             for p, i in rows
             if include_pilot or not p.pilot
         ],

@@ -190,7 +190,8 @@ def test_experimenter_creates_a_study_watches_progress_and_downloads_the_export(
     page.wait_for_selector("#study:not([hidden])")
 
     bots = subprocess.Popen(
-        [sys.executable, "-m", "cli.main", "bots", "--url", server.base, "--study", "dash", "--participants", "3"],
+        [sys.executable, "-m", "cli.main", "bots", "--url", server.base, "--study", "dash", "--participants", "3",
+         "--not-pilot"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     wait_until(page, "Number(document.getElementById('responses').textContent) > 5", timeout=60)

@@ -40,7 +40,7 @@ def server(tmp_path_factory):
     create(srv, STUDY)
     bots = subprocess.run(
         [sys.executable, "-m", "cli.main", "bots", "--url", srv.base, "--study", "learned-dash",
-         "--participants", "4", "--json"],
+         "--participants", "4", "--json", "--not-pilot"],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert bots.returncode == 0, bots.stderr

@@ -37,7 +37,7 @@ STUDY = {
 def start_bots(base: str, record: Path, participants: int = 4) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "cli.main", "bots", "--url", base, "--study", "e2e", "--participants",
-         str(participants), "--record", str(record), "--patience", "60", "--json"],
+         str(participants), "--record", str(record), "--patience", "60", "--json", "--not-pilot"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 

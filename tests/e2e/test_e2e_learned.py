@@ -38,7 +38,7 @@ def start_bots(base: str, record: Path, participants: int = 6) -> subprocess.Pop
     return subprocess.Popen(
         [sys.executable, "-m", "cli.main", "bots", "--url", base, "--study", STUDY["slug"], "--participants",
          str(participants), "--record", str(record), "--patience", "60", "--rationality", "1.5", "--lapse",
-         "0.05", "--json"],
+         "0.05", "--json", "--not-pilot"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 

@@ -7,7 +7,8 @@ import { animate, drawGrid, showPrefix } from "./grid.js";
 const $ = (id) => document.getElementById(id);
 const slug = decodeURIComponent(location.pathname.split("/").filter(Boolean).pop());
 const params = new URLSearchParams(location.search);
-const IDS = ["PROLIFIC_PID", "STUDY_ID", "SESSION_ID"];
+// `preview`: a preview link's token (the researcher's own test run, as a pilot participant).
+const IDS = ["PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "preview"];
 // One participation per study and external id: another PROLIFIC_PID in the URL is another person.
 const store = new ParticipantStore(slug, params.get("PROLIFIC_PID"));
 const outbox = new Outbox(store);
@@ -74,6 +75,8 @@ async function begin() {
   if (store.get("declined") === "1") return declined();
   if (store.get("withdrawn") === "1") { show("withdrawn"); return; }
   if (store.token) { $("withdraw").hidden = false; return store.get("started") === "1" ? loop() : instructions(); }
+  // Said before consent, not after: a join without the platform's id would be refused.
+  if (study.external_id_required && !params.get("PROLIFIC_PID")) { show("missing-id"); return; }
   $("consent-text").textContent = study.consent_text;
   show("consent");
   $("agree").onclick = () => join(true);
@@ -436,6 +439,7 @@ function finish(state) {
   show("done");
   $("withdraw").hidden = true;
   $("completion-code").textContent = state.completion_code;
+  $("screened-out-note").hidden = state.outcome !== "screened_out";
   $("receipt").textContent = state.receipt;
   $("no-redirect-note").hidden = Boolean(state.redirect_url);
   if (state.redirect_url) redirectSoon(state.redirect_url, "redirect-note", "redirect-link");
