@@ -186,7 +186,8 @@ async def _call(
 
 async def run_bot(index: int, config: BotConfig, *, client: httpx.AsyncClient) -> BotResult:
     rng = random.Random(f"{config.seed}:{index}")
-    external = f"bot-{config.seed}-{index}-{uuid.UUID(int=rng.getrandbits(128)).hex[:8]}"
+    # pilot bots have ids of their own: ordinary bots with the same seed are other people
+    external = f"{'pilot-' if config.pilot else ''}bot-{config.seed}-{index}-{uuid.UUID(int=rng.getrandbits(128)).hex[:8]}"
     bot = _Bot(index=index, config=config, client=client, rng=rng, external=external)
     try:
         await bot.take_part()

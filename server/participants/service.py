@@ -163,10 +163,7 @@ def join(
         day = now.astimezone(UTC).date()
         driver.run(_COUNT_REFUSAL, {"study_id": study.id, "day": day if driver.postgres else day.isoformat()})
         return {"status": "declined"}
-    if study.status == StudyState.DRAFT and not pilot:
-        raise ApiError(409, "not_started", "this study has not started yet; please try again later")
-    if study.status == StudyState.PAUSED:
-        raise ApiError(409, "study_paused", "the study is paused; please try again later")
+    _refuse_if_not_open(study, pilot=pilot)
     config = study_config(study)
     external = request.PROLIFIC_PID
     if external is None and config.external_id_required:
@@ -198,6 +195,14 @@ def join(
             )
         )  # fmt: skip
     return _joined(participant, _new_token(session, participant, now=now), resumed=False)
+
+
+def _refuse_if_not_open(study: Study, *, pilot: bool) -> None:
+    """A paused study takes no join; a draft only a preview link's (a pilot's)."""
+    if study.status == StudyState.DRAFT and not pilot:
+        raise ApiError(409, "not_started", "this study has not started yet; please try again later")
+    if study.status == StudyState.PAUSED:
+        raise ApiError(409, "study_paused", "the study is paused; please try again later")
 
 
 def _refuse_a_second_study_of_the_group(session: Session, study: Study, *, external: str) -> None:
