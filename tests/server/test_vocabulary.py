@@ -29,7 +29,7 @@ def test_constants_js_is_generated_from_the_enums_and_served(app_client):
     assert PATH.read_text() == javascript(), "run `python -m server.constants_js`"
     served = app_client.get("/static/js/constants.js")
     assert served.status_code == 200
-    assert 'export const StudyState = Object.freeze({ ACTIVE: "active", PAUSED: "paused" });' in served.text
+    assert 'export const StudyState = Object.freeze({ DRAFT: "draft", ACTIVE: "active", PAUSED: "paused" });' in served.text
     assert 'Q_OBS_L: "Q-OBS-L"' in served.text
     assert f"export const CONFIDENCE_MAX = {CONFIDENCE_MAX};" in served.text
     for page in ("participant.js", "admin.js"):
@@ -75,7 +75,7 @@ def test_a_value_outside_its_enum_never_reaches_the_database(app_client, databas
 def test_the_api_names_the_allowed_values_and_refuses_others(app_client):
     spec = app_client.get("/openapi.json").json()["components"]["schemas"]
     assert spec["ObserverName"]["enum"] == [o.value for o in ObserverName]
-    assert spec["StudyState"]["enum"] == ["active", "paused"]
+    assert spec["StudyState"]["enum"] == ["draft", "active", "paused"]
     refused = app_client.post(
         "/api/v1/admin/studies", json=learning_config("vocab-x", conditions=[{"observer": "Q-OBS-X", "runs": 1}]),
         headers={"Authorization": f"Bearer {ADMIN_TOKEN}"},
