@@ -14,9 +14,10 @@ from tests.factories import ADMIN, ROOT, learning_config
 from tests.servers import RELAXED_LIMITS, Server, free_port
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def limited(tmp_path_factory):
-    """A server that takes 2 joins per address in any 3 seconds."""
+    """A server that takes 2 joins per address in any 3 seconds (one per test: a moving window
+    would carry one test's joins into the next)."""
     url = f"sqlite:///{tmp_path_factory.mktemp('bots') / 'study.sqlite'}"
     server = Server(url, free_port(), env={**RELAXED_LIMITS, "LEGIBILITY_JOIN_RATE_PER_ADDRESS": "2 per 3 seconds"})
     server.start()
@@ -28,8 +29,10 @@ def limited(tmp_path_factory):
 
 
 def bots(base: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """`legibility bots` as ordinary participants: what a stranger's client meets (pilot bots
+    join through the admin's preview link)."""
     return subprocess.run(
-        [sys.executable, "-m", "cli.main", "bots", "--url", base, "--study", "bots", *args],
+        [sys.executable, "-m", "cli.main", "bots", "--url", base, "--study", "bots", "--not-pilot", *args],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
 
