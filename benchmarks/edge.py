@@ -69,7 +69,8 @@ def apps(folder: str) -> tuple[dict[str, Any], dict[str, str], bytes]:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import throughput
 
-    built = {"fastapi": create_app(Settings(database_url=url, admin_token="edge-benchmark", background_worker=False))}
+    built = {"fastapi": create_app(Settings(database_url=url, admin_token="edge-benchmark", background_worker=False,
+                                  join_rate_per_address="1000000/minute"))}
     from fastapi.testclient import TestClient
 
     with TestClient(built["fastapi"]) as client:  # the study and a participant, through the API

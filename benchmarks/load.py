@@ -128,7 +128,10 @@ def main() -> None:
     url = f"sqlite:///{folder / 'load.sqlite'}"
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "LEGIBILITY_ADMIN_TOKEN": TOKEN}
+    # every bot joins from this machine's one address: the join limits raised out of the way
+    limits = {f"LEGIBILITY_{kind}_RATE_PER_{scope}": "1000000/minute"
+              for kind in ("JOIN", "REFUSAL") for scope in ("ADDRESS", "STUDY")}  # fmt: skip
+    env = {**os.environ, "LEGIBILITY_ADMIN_TOKEN": TOKEN, **limits}
     server = subprocess.Popen(
         [sys.executable, "-m", "cli.main", "serve", "--db", url, "--port", str(port), "--workers", str(args.workers)],
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, start_new_session=True,

@@ -161,11 +161,19 @@ class Server:
             self.proc.wait(timeout=30)
 
 
+#: Every benchmark client joins from this machine's one address: the join and refusal limits,
+#: which a real recruitment spreads over one address a person, raised out of the way.
+ONE_ADDRESS_LIMITS = {
+    f"LEGIBILITY_{kind}_RATE_PER_{scope}": "1000000/minute"
+    for kind in ("JOIN", "REFUSAL") for scope in ("ADDRESS", "STUDY")
+}  # fmt: skip
+
+
 def project_server(url: str, workers: int) -> Server:
     port = free_port()
     command = [sys.executable, "-m", "cli.main", "serve", "--db", url, "--port", str(port),
                "--workers", str(workers)]  # fmt: skip
-    return Server(command, {"LEGIBILITY_ADMIN_TOKEN": TOKEN}, port)
+    return Server(command, {"LEGIBILITY_ADMIN_TOKEN": TOKEN, **ONE_ADDRESS_LIMITS}, port)
 
 
 def bare_server(url: str, workers: int) -> Server:

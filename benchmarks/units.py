@@ -51,7 +51,8 @@ def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, A
 
     url = f"sqlite:///{tempfile.mkdtemp()}/units.sqlite"
     upgrade(url)
-    app = create_app(Settings(database_url=url, admin_token="units", background_worker=False))
+    app = create_app(Settings(database_url=url, admin_token="units", background_worker=False,
+                                  join_rate_per_address="1000000/minute"))
     counting: collections.Counter[str] | None = None
 
     def trace(statement: str) -> None:
