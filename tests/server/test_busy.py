@@ -152,7 +152,7 @@ def test_while_another_program_holds_the_write_lock_the_server_keeps_serving(tmp
 
 
 def _failing(exc: BaseException) -> Any:
-    async def run(work: Any) -> Any:
+    async def run(work: Any, **_options: Any) -> Any:  # as Database.run (committed=...)
         raise exc
 
     return run
