@@ -32,6 +32,7 @@ from server.api import ErrorBody, Health, Ready, errors
 from server.db import Database
 from server.dependencies import AdminDep, DatabaseDep
 from server.edge import body_limit, declared_fits, security_headers, too_large_message
+from server.enums import StudyKind
 from server.errors import ApiError
 from server.limits import BUSY_RETRY_SECONDS, STORAGE_RETRY_SECONDS
 from server.logs import RequestLog
@@ -116,7 +117,7 @@ HTTP_ERRORS = {404: "not_found", 405: "method_not_allowed", 413: "body_too_large
 def _field(loc: tuple[Any, ...]) -> str:
     parts = [str(p) for p in loc if p not in ("body", "query", "path")]
     # pydantic puts the union member's tag (e.g. "learning") in the location
-    parts = [p for p in parts if p not in ("learning", "judgement")]
+    parts = [p for p in parts if p not in (StudyKind.LEARNING, StudyKind.JUDGEMENT)]
     out = ""
     for p in parts:
         out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)

@@ -17,6 +17,7 @@ import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from enum import StrEnum
 from typing import Any, NoReturn
 
 from sqlalchemy import Connection
@@ -186,6 +187,13 @@ _last_time: tuple[datetime | None, str] = (None, "")
 def _remember_time(moment: datetime, text: str) -> None:
     global _last_time
     _last_time = (moment, text)  # one assignment: threads see the old pair or the new one
+
+
+def sql_literal(*states: StrEnum) -> str:
+    """States as SQL string literals (``'leased'``, several comma-separated), for statement text
+    written once at import: a statement names a state by its enum, so renaming one cannot leave
+    a query comparing with a value nothing holds any more."""
+    return ", ".join("'" + state.value.replace("'", "''") + "'" for state in states)
 
 
 def placeholders(names: Iterable[str]) -> str:

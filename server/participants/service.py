@@ -22,11 +22,12 @@ from sqlalchemy.orm import Session
 from legibility.colours import GOAL_COLOURS
 from legibility.environment import Environment
 from server.db import advisory_lock, table_of
-from server.driver import Driver, Sql, placeholders
+from server.driver import Driver, Sql, placeholders, sql_literal
 from server.enums import (
     AssignmentStatus,
     ParticipantStatus,
     SnippetKind,
+    SnippetMode,
     SnippetStatus,
     StudyKind,
     StudyState,
@@ -73,7 +74,9 @@ def _aware(moment: datetime) -> datetime:
 
 
 # The participant loop's statements (server.driver: by hand, on the driver connection).
-_LEASED = "a.status = 'leased' AND a.expires_at > :now"
+_JUDGEMENT = sql_literal(SnippetKind.JUDGEMENT)
+_ACTIVE = sql_literal(ParticipantStatus.ACTIVE)
+_LEASED = f"a.status = {sql_literal(AssignmentStatus.LEASED)} AND a.expires_at > :now"
 _ACTIVE_LEASES = f"(SELECT count(*) FROM assignments a WHERE a.snippet_id = s.id AND {_LEASED})"
 _BY_TOKEN = Sql("""
     SELECT p.id, p.study_id, p.status, p.goal_order, p.palette, p.receipt, p.practice_done, p.tasks_done,
@@ -90,7 +93,8 @@ _CURRENT_LEASE = Sql(f"""
 #: open snippets are the ones leased to others (counted from ix_assignments_snippet_lease).
 _OPEN_FOR = f"""
     SELECT s.id, s.kind, s.mode, s.cells FROM snippets s
-    WHERE s.study_id = :study_id AND s.kind = 'learning' AND s.status = 'open'
+    WHERE s.study_id = :study_id AND s.kind = {sql_literal(SnippetKind.LEARNING)}
+        AND s.status = {sql_literal(SnippetStatus.OPEN)}
         AND s.guesses + {_ACTIVE_LEASES} < s.guesses_needed
         AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.snippet_id = s.id AND a.participant_id = :participant_id)
         AND (s.query_cell IS NULL OR NOT EXISTS (
@@ -109,20 +113,21 @@ _STILL_NEEDS_GUESSES = Sql(
 #: A trajectory this participant has not seen yet (at any length), least-answered first.
 _NEXT_JUDGEMENT_SNIPPET = Sql(f"""
     SELECT s.id, s.kind, s.mode, s.cells FROM snippets s
-    WHERE s.study_id = :study_id AND s.kind = 'judgement' AND s.position NOT IN (
+    WHERE s.study_id = :study_id AND s.kind = {_JUDGEMENT} AND s.position NOT IN (
         SELECT q.position FROM snippets q JOIN assignments a ON a.snippet_id = q.id
-        WHERE a.participant_id = :participant_id AND q.kind = 'judgement')
+        WHERE a.participant_id = :participant_id AND q.kind = {_JUDGEMENT})
     ORDER BY s.guesses + {_ACTIVE_LEASES}, random() LIMIT 1""")  # fmt: skip
 _A_RUN_WAITS = Sql("SELECT 1 FROM runs WHERE study_id = :study_id AND waiting_snippet_id IS NOT NULL LIMIT 1")
 _JUDGEMENT_TRAJECTORIES = Sql(
-    "SELECT count(DISTINCT position) FROM snippets WHERE study_id = :study_id AND kind = 'judgement'"
+    f"SELECT count(DISTINCT position) FROM snippets WHERE study_id = :study_id AND kind = {_JUDGEMENT}"
 )
-_INSERT_ASSIGNMENT = Sql("""
+_INSERT_ASSIGNMENT = Sql(f"""
     INSERT INTO assignments (public_id, snippet_id, participant_id, status, issued_at, expires_at)
-    VALUES (:public_id, :snippet_id, :participant_id, 'leased', :now, :expires_at)""")  # fmt: skip
-_FINISH = Sql("""
-    UPDATE participants SET completed_at = :now, status = CASE WHEN status = 'active' THEN 'completed' ELSE status END
-    WHERE id = :participant_id AND status IN ('active', 'excluded')""")  # fmt: skip
+    VALUES (:public_id, :snippet_id, :participant_id, {sql_literal(AssignmentStatus.LEASED)}, :now, :expires_at)""")  # fmt: skip
+_FINISH = Sql(f"""
+    UPDATE participants SET completed_at = :now,
+        status = CASE WHEN status = {_ACTIVE} THEN {sql_literal(ParticipantStatus.COMPLETED)} ELSE status END
+    WHERE id = :participant_id AND status IN ({sql_literal(ParticipantStatus.ACTIVE, ParticipantStatus.EXCLUDED)})""")  # fmt: skip
 #: A consent refusal: one more in its study's count of the day (UTC), the row made by the first.
 _COUNT_REFUSAL = Sql("""
     INSERT INTO refusal_counts (study_id, day, refusals) VALUES (:study_id, :day, 1)
@@ -391,11 +396,11 @@ def next_task(session: Session, *, participant: Participation, now: datetime) ->
     return _new_task(session, driver, participant=participant, now=now)
 
 
-def _known_answer_due(participant: Participation) -> tuple[str, int] | None:
+def _known_answer_due(participant: Participation) -> tuple[SnippetKind, int] | None:
     """The practice item, or attention check, the participant is to see now, if any."""
     config = participant.config
     if participant.practice_done < len(config.practice):
-        return "practice", participant.practice_done
+        return SnippetKind.PRACTICE, participant.practice_done
     checks = config.attention_checks
     # Each check is shown once, after every ``every`` tasks, while items last.
     if (
@@ -404,7 +409,7 @@ def _known_answer_due(participant: Participation) -> tuple[str, int] | None:
         and participant.tasks_done >= (participant.attention_done + 1) * checks.every
         and participant.tasks_done < config.tasks_per_participant
     ):
-        return "attention", participant.attention_done
+        return SnippetKind.ATTENTION, participant.attention_done
     return None
 
 
@@ -451,7 +456,7 @@ def _lease(
 
 
 def _known_answer_task(
-    session: Session, kind: str, *, position: int, participant: Participation, now: datetime
+    session: Session, kind: SnippetKind, *, position: int, participant: Participation, now: datetime
 ) -> dict[str, Any]:
     snippet = session.scalars(
         select(Snippet).where(
@@ -524,14 +529,14 @@ def _task_payload(
     env = config.env()
     # An attention check looks like any other task: same kind, mode and lease.
     study_kind = StudyKind.LEARNING if isinstance(config, LearningStudyConfig) else StudyKind.JUDGEMENT
-    kind = "practice" if snippet.kind == SnippetKind.PRACTICE else study_kind
+    kind = SnippetKind.PRACTICE if snippet.kind == SnippetKind.PRACTICE else study_kind
     mode = (
         snippet.mode
         if snippet.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT)
-        else getattr(config, "mode", "prefix")
+        else getattr(config, "mode", SnippetMode.PREFIX)
     )
     cells = [list(c) for c in snippet.cells]
-    if mode == "stop" and cells and tuple(cells[-1]) in env.goals:
+    if mode == SnippetMode.STOP and cells and tuple(cells[-1]) in env.goals:
         cells = cells[:-1]  # the last cell would name the goal outright
     goals = [
         {"index": i, "cell": list(env.goals[goal]), "colour": participant.palette[i]}
@@ -659,7 +664,7 @@ _RESPONSE_COLUMNS = (
 _INSERT_RESPONSE = Sql(
     f"INSERT INTO responses ({', '.join(_RESPONSE_COLUMNS)}) VALUES ({placeholders(_RESPONSE_COLUMNS)})"
 )
-_ANSWERED = Sql("UPDATE assignments SET status = 'answered' WHERE id = :assignment_id")
+_ANSWERED = Sql(f"UPDATE assignments SET status = {sql_literal(AssignmentStatus.ANSWERED)} WHERE id = :assignment_id")
 _COUNT_GUESS = Sql(
     "UPDATE snippets SET guesses = guesses + 1, target_guesses = target_guesses + :hit WHERE id = :snippet_id"
 )
@@ -670,10 +675,10 @@ _COUNT_LAST_GUESS = Sql("""
     WHERE id = :snippet_id""")  # fmt: skip
 _COUNT_TASK = Sql("UPDATE participants SET tasks_done = tasks_done + 1 WHERE id = :participant_id")
 _COUNT_PRACTICE = Sql("UPDATE participants SET practice_done = practice_done + 1 WHERE id = :participant_id")
-_COUNT_ATTENTION = Sql("""
+_COUNT_ATTENTION = Sql(f"""
     UPDATE participants SET attention_done = attention_done + 1, attention_failed = attention_failed + :failed,
-        status = CASE WHEN :failed = 1 AND status = 'active' AND attention_failed + 1 >= :max_failures
-                      THEN 'excluded' ELSE status END
+        status = CASE WHEN :failed = 1 AND status = {_ACTIVE} AND attention_failed + 1 >= :max_failures
+                      THEN {sql_literal(ParticipantStatus.EXCLUDED)} ELSE status END
     WHERE id = :participant_id""")  # fmt: skip
 _TARGET = Sql("SELECT target_goal FROM snippets WHERE id = :snippet_id")
 _LOCK_PARTICIPANT = Sql("SELECT status FROM participants WHERE id = :participant_id", locks="FOR UPDATE")
@@ -921,10 +926,10 @@ def withdraw(session: Session, *, participant: Participant, now: datetime) -> di
     ).all()
     # learned conditions: the model versions fitted to these guesses are flagged (before the rows go)
     flag_withdrawn_guesses(
-        session, response_ids=[r.id for r in responses if r.counted and r.kind == "learning"]
+        session, response_ids=[r.id for r in responses if r.counted and r.kind == SnippetKind.LEARNING]
     )
     for response in responses:
-        if response.counted and response.kind == "learning":
+        if response.counted and response.kind == SnippetKind.LEARNING:
             # in snippet order, like every other lock taker: concurrent answers queue, never deadlock
             snippet = session.scalars(_LOCK_SNIPPET, {"snippet_id": response.snippet_id}).one()
             if snippet.status == SnippetStatus.OPEN:
@@ -937,7 +942,7 @@ def withdraw(session: Session, *, participant: Participant, now: datetime) -> di
                     .where(Feedback.snippet_id == response.snippet_id, Feedback.source == "participant")
                     .values(withdrawn_guesses=Feedback.withdrawn_guesses + 1)
                 )
-        if response.counted and response.kind == "judgement":
+        if response.counted and response.kind == SnippetKind.JUDGEMENT:
             session.execute(
                 update(Snippet)
                 .where(Snippet.id == response.snippet_id)

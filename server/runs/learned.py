@@ -53,7 +53,7 @@ from legibility.planning import (
     within_budget,
 )
 from server.db import Database
-from server.enums import RunStatus, SnippetStatus, Strategy, StudyKind, StudyState
+from server.enums import RunStatus, SnippetKind, SnippetStatus, Strategy, StudyKind, StudyState
 from server.models import (
     Assignment,
     Condition,
@@ -369,7 +369,7 @@ def _store_queries(
         cells = [list(env.cell(c)) for c in query.prefix]
         published.append(
             Snippet(
-                study_id=condition.study_id, run_id=None, condition_id=condition.condition_id, kind="learning",
+                study_id=condition.study_id, run_id=None, condition_id=condition.condition_id, kind=SnippetKind.LEARNING,
                 episode=None, step=len(cells) - 1, cells=cells, prefix_key=prefix_key(env, cells), query_cell=query.cell,
                 target_goal=env.target, guesses_needed=query.guesses, query_score=query.score,
                 chosen_by_version_id=chosen_by, created_at=now,

@@ -30,8 +30,8 @@ from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_end
-from server.driver import Driver, InsertRows, Sql, placeholders
-from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
+from server.driver import Driver, InsertRows, Sql, placeholders, sql_literal
+from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetMode, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.runs.learners import LEARNERS, database_of
 from server.studies.configs import learning_config_of
@@ -159,7 +159,7 @@ def store_new_runs(
             condition_id=condition,
             index=index,
             seed=config.seed,
-            status="learning" if learned else "waiting" if human else "running",
+            status=RunStatus.LEARNING if learned else RunStatus.WAITING if human else RunStatus.RUNNING,
             state=state,
         )
         session.add(run)
@@ -278,10 +278,12 @@ _RUN_STEPS = (
 )
 _RUN_PROGRESS = Sql(f"UPDATE runs SET {_RUN_STEPS} WHERE id = :run_id")
 _RUN_WAITING = Sql(
-    f"UPDATE runs SET {_RUN_STEPS}, status = 'waiting', waiting_snippet_id = :waiting WHERE id = :run_id"
+    f"UPDATE runs SET {_RUN_STEPS}, status = {sql_literal(RunStatus.WAITING)}, waiting_snippet_id = :waiting"
+    " WHERE id = :run_id"
 )
 _RUN_DONE = Sql(f"""
-    UPDATE runs SET {_RUN_STEPS}, status = 'done', waiting_snippet_id = NULL, final_trajectory = :final_trajectory,
+    UPDATE runs SET {_RUN_STEPS}, status = {sql_literal(RunStatus.DONE)}, waiting_snippet_id = NULL,
+        final_trajectory = :final_trajectory,
         final_reached = :final_reached, final_legibility = :final_legibility
     WHERE id = :run_id""")  # fmt: skip
 
@@ -402,13 +404,15 @@ _SNIPPET_COLUMNS = (
 _INSERT_SNIPPET = Sql(f"""
     INSERT INTO snippets ({', '.join(_SNIPPET_COLUMNS)}, kind, mode, position, guesses, target_guesses, status,
         withdrawn_guesses)
-    VALUES ({placeholders(_SNIPPET_COLUMNS)}, 'learning', 'prefix', 0, 0, 0, 'open', 0)""", returning_id=True)  # fmt: skip
+    VALUES ({placeholders(_SNIPPET_COLUMNS)}, {sql_literal(SnippetKind.LEARNING, SnippetMode.PREFIX)}, 0, 0, 0,
+        {sql_literal(SnippetStatus.OPEN)}, 0)""", returning_id=True)  # fmt: skip
 
 #: An earlier snippet of the study with the same prefix that people resolved. A withdrawn
 #: participant's guesses train nothing new: such a prefix is judged afresh.
-_REUSABLE = Sql("""
+_REUSABLE = Sql(f"""
     SELECT id, o_hat, guesses FROM snippets
-    WHERE study_id = :study_id AND kind = 'learning' AND prefix_key = :key AND status = 'resolved'
+    WHERE study_id = :study_id AND kind = {sql_literal(SnippetKind.LEARNING)} AND prefix_key = :key
+        AND status = {sql_literal(SnippetStatus.RESOLVED)}
         AND withdrawn_guesses = 0
     ORDER BY id LIMIT 1""")  # fmt: skip
 _LOCK_WAITING_RUN = Sql(

@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 from legibility.experiment import ExperimentConfig
 from legibility.observers import ObserverName
 from server.db import Database
+from server.enums import RunStatus, StudyKind, StudyState
 from server.migrate import upgrade
 from server.models import Condition, Run, Study, utcnow
 from server.studies.schemas import ConditionConfig, LearningStudyConfig
@@ -56,8 +57,8 @@ def store_simulation(
             )
             with db.transaction() as session:
                 study = Study(
-                    slug=slug, kind="simulation", config=study_config.model_dump(mode="json"),
-                    status="active", completion_code="-", created_at=now,
+                    slug=slug, kind=StudyKind.SIMULATION, config=study_config.model_dump(mode="json"),
+                    status=StudyState.ACTIVE, completion_code="-", created_at=now,
                 )  # fmt: skip
                 session.add(study)
                 session.flush()
@@ -89,7 +90,7 @@ def _store_condition(
         session.add(
             Run(
                 study_id=study.id, condition_id=condition.id, index=int(row.session), seed=config.seed,
-                status="done", state=json.dumps(state), episode=config.episodes, step=0,
+                status=RunStatus.DONE, state=json.dumps(state), episode=config.episodes, step=0,
                 steps_trained=int(row.steps_trained),
                 final_legibility=float(row.legibility) if row.reached else None,
                 final_reached=bool(row.reached), final_trajectory=row.trajectory, updated_at=now,

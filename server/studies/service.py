@@ -14,7 +14,7 @@ from legibility.colours import condition_colours as legibility_condition_colours
 from legibility.frontier import standing
 from legibility.observers import ObserverName
 from server.db import Database
-from server.enums import RunStatus, SnippetKind, StudyKind, StudyState
+from server.enums import RunStatus, SnippetKind, SnippetMode, StudyKind, StudyState
 from server.errors import ApiError, not_found
 from server.limits import STUDY_BYTES_PER_TRANSACTION
 from server.models import (
@@ -83,7 +83,7 @@ def public_view(session: Session, slug: str) -> dict[str, Any]:
         "tasks_per_participant": config.tasks_per_participant,
         "practice": len(config.practice),
         "ask_confidence": config.ask_confidence,
-        "mode": getattr(config, "mode", "prefix"),
+        "mode": getattr(config, "mode", SnippetMode.PREFIX),
         "no_consent_url": config.no_consent_url,
         "animation_step_ms": config.animation_step_ms,
     }
@@ -199,7 +199,8 @@ def _add_known_answer_snippets(
 ) -> None:
     """Practice and attention items: snippets whose answer is known, never resolved."""
     env = config.env()
-    for kind, items in (("practice", config.practice), ("attention", _attention_items(config))):
+    known = ((SnippetKind.PRACTICE, config.practice), (SnippetKind.ATTENTION, _attention_items(config)))
+    for kind, items in known:
         for position, item in enumerate(items):
             cells = [list(c) for c in item.path]
             session.add(
@@ -224,14 +225,14 @@ def _add_judgement_snippets(
     for position, (label, path) in enumerate(paths):
         lengths = (
             [len(path) - 1]
-            if config.mode == "stop"
+            if config.mode == SnippetMode.STOP
             else sorted({max(1, round(f * (len(path) - 1))) for f in config.prefix_fractions})
         )
         for length in lengths:
             cells = [list(c) for c in path[: length + 1]]
             session.add(
                 Snippet(
-                    study_id=study.id, kind="judgement", mode=config.mode, label=label,
+                    study_id=study.id, kind=SnippetKind.JUDGEMENT, mode=config.mode, label=label,
                     position=position, step=length, cells=cells, trajectory=[list(c) for c in path],
                     prefix_key=prefix_key(env, cells),
                     target_goal=env.target, guesses_needed=0, created_at=now,

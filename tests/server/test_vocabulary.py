@@ -4,10 +4,13 @@ configuration comes only from Settings."""
 
 from __future__ import annotations
 
+import ast
 import os
+import re
 import subprocess
 import sys
 import time
+from enum import Enum
 
 import httpx
 import pytest
@@ -15,6 +18,7 @@ from sqlalchemy import select, text
 from sqlalchemy.exc import StatementError
 
 from legibility.observers import ObserverName
+from server import enums
 from server.constants_js import PATH, javascript
 from server.db import Database
 from server.enums import RunStatus, SnippetKind, StudyKind, StudyState
@@ -146,3 +150,87 @@ def test_the_command_line_names_the_choices_as_plain_strings():
     assert "Shaping." not in wrong.stderr
     wrong = run_cli("plan", "--fallback", "Q-OBS-X", check=False, timeout=60)
     assert "(choose from 'Q-L', 'Q-OBS-D', 'Q-OBS-P', 'Q-OBS-L')" in wrong.stderr
+
+
+# ------------------------------------------------------------ states in SQL text
+#: Where SQL text is written: the driver's statements and SQLAlchemy's text().
+_SQL_MAKERS = {"Sql", "text", "InsertRows"}
+_QUOTED = re.compile(r"'([^']*)'")
+
+
+def _state_names() -> dict[str, list[str]]:
+    """Each value of every enum the server names states with, and the members that hold it."""
+    found = [e for e in vars(enums).values() if isinstance(e, type) and issubclass(e, Enum)]
+    names: dict[str, list[str]] = {}
+    for enum in [*found, ObserverName]:
+        for member in enum:
+            names.setdefault(str(member.value), []).append(f"{enum.__name__}.{member.name}")
+    return names
+
+
+def _module_fragments(tree: ast.Module) -> dict[str, ast.expr]:
+    """The module's top-level ``NAME = ...`` (the fragments statements are built of)."""
+    found: dict[str, ast.expr] = {}
+    for node in tree.body:
+        if isinstance(node, ast.Assign | ast.AnnAssign) and node.value is not None:
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            found |= {t.id: node.value for t in targets if isinstance(t, ast.Name)}
+    return found
+
+
+def _children(node: ast.AST) -> list[ast.expr | None]:
+    if isinstance(node, ast.JoinedStr | ast.Dict):
+        return list(node.values)
+    if isinstance(node, ast.BinOp):
+        return [node.left, node.right]
+    if isinstance(node, ast.Tuple | ast.List):
+        return list(node.elts)
+    if isinstance(node, ast.FormattedValue):
+        return [node.value]
+    return []
+
+
+def _sql_pieces(node: ast.AST, fragments: dict[str, ast.expr], seen: frozenset[str] = frozenset()) -> list[str]:
+    """The literal text an SQL expression is written with: constants, the constant parts of
+    f-strings, and the module's fragments they name (a call, e.g. sql_literal(...), adds none)."""
+    if isinstance(node, ast.Constant):
+        return [node.value] if isinstance(node.value, str) else []
+    if isinstance(node, ast.Name):
+        named = fragments.get(node.id)
+        return [] if named is None or node.id in seen else _sql_pieces(named, fragments, seen | {node.id})
+    return [piece for child in _children(node) if child is not None for piece in _sql_pieces(child, fragments, seen)]
+
+
+def _called(node: ast.Call) -> str:
+    func = node.func
+    return func.id if isinstance(func, ast.Name) else func.attr if isinstance(func, ast.Attribute) else ""
+
+
+def _sql_texts() -> list[tuple[str, list[str]]]:
+    """Every Sql(...), text(...) and InsertRows(...) in server/: where, and its literal text."""
+    found = []
+    for path in sorted((ROOT / "server").rglob("*.py")):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        fragments = _module_fragments(tree)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call) and _called(node) in _SQL_MAKERS:
+                args = [*node.args, *(k.value for k in node.keywords)]
+                where = f"{path.relative_to(ROOT).as_posix()}:{node.lineno}"
+                found.append((where, [piece for arg in args for piece in _sql_pieces(arg, fragments)]))
+    return found
+
+
+def test_no_sql_text_spells_a_state_its_enum_names():
+    """A state in a statement comes from its enum (``sql_literal(AssignmentStatus.LEASED)``, or a
+    bound parameter): renaming a state can never silently break a query."""
+    states = _state_names()
+    texts = _sql_texts()
+    assert len(texts) > 40  # the scan found the statements
+    spelled = sorted({
+        f"{where}: '{literal}' ({' or '.join(states[literal])})"
+        for where, pieces in texts
+        for piece in pieces
+        for literal in _QUOTED.findall(piece)
+        if literal in states
+    })  # fmt: skip
+    assert not spelled, "name these states by their enum (server.driver.sql_literal):\n" + "\n".join(spelled)
