@@ -95,7 +95,7 @@ def public_study(slug: str, db: DatabaseDep) -> dict[str, Any]:
     "/studies/{slug}/participants", response_model=JoinAnswer, responses=errors(400, 404, 409, 410, 429)
 )
 def join_study(
-    slug: str, body: JoinRequest, request: Request, *, db: DatabaseDep, token: TokenDep
+    slug: str, body: JoinRequest, *, request: Request, db: DatabaseDep, token: TokenDep
 ) -> dict[str, Any]:
     """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
     for the same attempt: the first join's SESSION_ID, or a token of that participation
