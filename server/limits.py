@@ -13,7 +13,7 @@ MAX_EPISODE_STEPS = 10_000
 #: Longest trajectory a config may give (cells); an episode is at most 10,000 steps anyway.
 MAX_PATH_CELLS = 2_000
 #: Goals an environment may have: the participant page tells goals apart by colour, and its
-#: palette (Okabe-Ito, ``server.participants.service.PALETTE``) has eight.
+#: palette (Okabe-Ito, ``server.participants.identity.PALETTE``) has eight.
 MAX_GOALS = 8
 #: Cells x goals of an environment: the size of each of its per-goal tables (goal distances,
 #: goal probabilities), which a study's creation computes. 100 x 100 cells x 8 goals.

@@ -13,6 +13,9 @@ from server.api import errors
 from server.dependencies import AUTHORIZATION_HEADER, DatabaseDep, TokenDep, bearer, database
 from server.metrics import answer_stored
 from server.models import Participant, utcnow
+from server.participants.answers import submit_response
+from server.participants.identity import authenticate, join
+from server.participants.questionnaire import answer_questionnaire
 from server.participants.rates import JoinRates
 from server.participants.schemas import (
     Ack,
@@ -25,14 +28,8 @@ from server.participants.schemas import (
     Stored,
     Withdrawn,
 )
-from server.participants.service import (
-    answer_questionnaire,
-    authenticate,
-    join,
-    next_task,
-    submit_response,
-    withdraw,
-)
+from server.participants.tasks import next_task
+from server.participants.withdrawal import withdraw
 from server.settings import Settings
 from server.studies.service import public_view
 

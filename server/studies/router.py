@@ -16,7 +16,7 @@ from server.export.service import export_json, export_zip, payments_table, to_cs
 from server.limits import MAX_INT32
 from server.models import utcnow
 from server.participants.schemas import Withdrawn
-from server.participants.service import withdraw
+from server.participants.withdrawal import withdraw
 from server.runs.schemas import RunDetail
 from server.studies.schemas import (
     Created,

@@ -321,7 +321,7 @@ def _contrast(a: str, b: str) -> float:
 
 
 def test_every_goal_colour_keeps_its_number_readable_and_none_is_the_agents(server, browser, errors):
-    from server.participants.service import PALETTE
+    from server.participants.identity import PALETTE
 
     goals = [[0, 0], [0, 2], [0, 4], [0, 6], [0, 8], [2, 0], [2, 8], [4, 0]]
     assert len(goals) == len(PALETTE)  # every colour of the palette is on screen

@@ -22,8 +22,10 @@ from legibility.learner import StepLearner
 from server.db import Database
 from server.errors import ApiError
 from server.models import Feedback, Run, utcnow
+from server.participants.answers import submit_response
+from server.participants.identity import authenticate, join
 from server.participants.schemas import JoinRequest, ResponseRequest
-from server.participants.service import authenticate, join, next_task, submit_response
+from server.participants.tasks import next_task
 from server.runs import learners
 from server.runs.service import replay_feedback
 from server.studies.schemas import LearningStudyConfig

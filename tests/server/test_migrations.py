@@ -54,7 +54,7 @@ def test_tokens_handed_out_before_0003_keep_working(database_url):
     from fastapi.testclient import TestClient
 
     from server.app import create_app
-    from server.participants.service import hash_token
+    from server.participants.identity import hash_token
     from server.settings import Settings
 
     downgrade(database_url, "0002")

@@ -8,7 +8,7 @@ import sqlite3
 from pathlib import Path
 
 from server.migrate import upgrade
-from server.participants import service
+from server.participants import identity, tasks
 
 
 def _plan(path: Path, statement: str) -> list[str]:
@@ -21,9 +21,9 @@ def _plan(path: Path, statement: str) -> list[str]:
 def test_the_participant_loops_lookups_use_indexes_and_count_leases_from_one(tmp_path: Path):
     path = tmp_path / "study.sqlite"
     upgrade(f"sqlite:///{path}")
-    choose = _plan(path, service._NEXT_LEARNING_SNIPPET.sqlite)
+    choose = _plan(path, tasks._NEXT_LEARNING_SNIPPET.sqlite)
     assert not [step for step in choose if step.startswith("SCAN")], choose
     assert any("COVERING INDEX ix_assignments_snippet_lease" in step for step in choose), choose
-    current = _plan(path, service._CURRENT_LEASE.sqlite)
+    current = _plan(path, tasks._CURRENT_LEASE.sqlite)
     assert any("ix_assignments_participant_status" in step for step in current), current
-    assert not [step for step in _plan(path, service._BY_TOKEN.sqlite) if step.startswith("SCAN")]
+    assert not [step for step in _plan(path, identity._BY_TOKEN.sqlite) if step.startswith("SCAN")]

@@ -1,0 +1,146 @@
+"""What a task shows the participant: the grid, the goals in their order and colours, the
+snippet's cells, its kind and mode (an attention check looks like any other task), and the
+progress counts; and the last screen, with the completion code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from functools import lru_cache
+from typing import Any
+
+from legibility.environment import Environment
+from server.driver import Driver, Sql, sql_literal
+from server.enums import SnippetKind, SnippetMode, StudyKind
+from server.participants.identity import Participation
+from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase
+
+
+def _aware(moment: datetime) -> datetime:
+    # SQLite returns naive datetimes; every stored time is UTC.
+    return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
+
+
+#: A judgement study's trajectories (its snippets' positions), for the task count it shows.
+_JUDGEMENT_TRAJECTORIES = Sql(f"""
+    SELECT count(DISTINCT position) FROM snippets
+    WHERE study_id = :study_id AND kind = {sql_literal(SnippetKind.JUDGEMENT)}""")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Shown:
+    """A snippet as a task shows it."""
+
+    id: int
+    kind: str
+    mode: str
+    cells: list[Any]
+
+
+def task_payload(
+    snippet: Shown, *, task_id: str, expires_at: datetime, participant: Participation, tasks: int
+) -> dict[str, Any]:
+    config = participant.config
+    env = config.env()
+    # An attention check looks like any other task: same kind, mode and lease.
+    study_kind = StudyKind.LEARNING if isinstance(config, LearningStudyConfig) else StudyKind.JUDGEMENT
+    kind = SnippetKind.PRACTICE if snippet.kind == SnippetKind.PRACTICE else study_kind
+    mode = (
+        snippet.mode
+        if snippet.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT)
+        else getattr(config, "mode", SnippetMode.PREFIX)
+    )
+    cells = [list(c) for c in snippet.cells]
+    if mode == SnippetMode.STOP and cells and tuple(cells[-1]) in env.goals:
+        cells = cells[:-1]  # the last cell would name the goal outright
+    goals = [
+        {"index": i, "cell": list(env.goals[goal]), "colour": participant.palette[i]}
+        for i, goal in enumerate(participant.goal_order)
+    ]
+    return {
+        "status": "task",
+        "task": {
+            "id": task_id,
+            "kind": kind,
+            "mode": mode,
+            "grid": _grid(env),
+            "goals": goals,
+            "cells": cells,
+            "ask_confidence": config.ask_confidence,
+            "expires_at": _aware(expires_at).isoformat(),
+        },
+        "progress": progress(participant, tasks=tasks),
+    }
+
+
+@lru_cache(maxsize=256)
+def _grid(env: Environment) -> dict[str, Any]:
+    """The grid a task shows (cached per environment: only ever serialised, never changed)."""
+    return {
+        "rows": env.rows,
+        "cols": env.cols,
+        "walls": [list(w) for w in sorted(env.walls)],
+        "start": list(env.start),
+    }
+
+
+def _attention_total(config: StudyBase, tasks: int) -> int:
+    """How many attention checks a participant who does ``tasks`` tasks sees: check k comes
+    after (k + 1) * every tasks, and only while tasks remain (see next_task)."""
+    checks = config.attention_checks
+    if not checks:
+        return 0
+    return min(len(checks.items), max(tasks - 1, 0) // checks.every)
+
+
+#: Judgement snippets per study: made when the study is created, never changed after.
+_JUDGEMENT_TASKS: dict[tuple[int, str, datetime], int] = {}
+
+
+def tasks_total(driver: Driver, participant: Participation) -> int:
+    """The tasks this participant will be given: ``tasks_per_participant``, or in a judgement
+    study the trajectories there are if fewer (a person judges one prefix of each)."""
+    config = participant.config
+    if not isinstance(config, JudgementStudyConfig):
+        return config.tasks_per_participant
+    key = (participant.study_id, participant.slug, participant.created_at)
+    if key not in _JUDGEMENT_TASKS:
+        row = driver.one(_JUDGEMENT_TRAJECTORIES, {"study_id": participant.study_id})
+        _JUDGEMENT_TASKS[key] = int(row[0]) if row else 0
+    return min(config.tasks_per_participant, _JUDGEMENT_TASKS[key])
+
+
+def progress(
+    participant: Participation, *, tasks: int | None = None, finished: bool = False
+) -> dict[str, int]:
+    # done/total count attention checks as tasks, so no number singles them out;
+    # screens_*: every screen the participant answers (practice, attention checks, tasks),
+    # which is what the page's progress bar counts. Once the tasks are over (a learning
+    # study can end early), the totals are what was shown.
+    config = participant.config
+    tasks = config.tasks_per_participant if tasks is None else tasks
+    done = participant.tasks_done + participant.attention_done
+    total = done if finished else tasks + _attention_total(config, tasks)
+    return {
+        "done": done,
+        "total": total,
+        "practice_done": participant.practice_done,
+        "practice_total": len(config.practice),
+        "screens_done": participant.practice_done + done,
+        "screens_total": len(config.practice) + total,
+    }
+
+
+def done_answer(participant: Participation) -> dict[str, Any]:
+    config = participant.config
+    redirect = None
+    if config.completion_url:
+        redirect = config.completion_url.replace("{code}", participant.completion_code)
+    return {
+        "status": "done",
+        "completion_code": participant.completion_code,
+        "receipt": participant.receipt,
+        "redirect_url": redirect,
+        "progress": progress(participant, finished=True),
+    }
