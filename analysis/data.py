@@ -22,7 +22,7 @@ from legibility.parameters import LearningParameters
 from server.db import Database, require_database
 from server.export.service import export_tables
 from server.models import Study
-from server.studies.schemas import study_config
+from server.studies.configs_schema import study_config
 
 #: Model observers whose goal distributions are joined to every guess.
 MODELS = GOAL_MODELS

@@ -35,7 +35,7 @@ from legibility.observers import goal_utilities  # noqa: E402
 from server.db import Database  # noqa: E402
 from server.migrate import upgrade  # noqa: E402
 from server.models import Assignment, Participant, Response, Snippet, utcnow  # noqa: E402
-from server.studies.schemas import JudgementStudyConfig  # noqa: E402
+from server.studies.configs_schema import JudgementStudyConfig  # noqa: E402
 from server.studies.service import create_study  # noqa: E402
 
 

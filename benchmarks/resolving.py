@@ -58,7 +58,7 @@ from server.runs.service import (  # noqa: E402
     model_observer,
     prefix_key_of_indices,
 )
-from server.studies.schemas import LearningStudyConfig  # noqa: E402
+from server.studies.configs_schema import LearningStudyConfig  # noqa: E402
 from server.studies.service import create_study  # noqa: E402
 
 ENV = PRESETS["env1"]

@@ -16,7 +16,7 @@ from server.errors import ApiError
 from server.participants.identity import Participation, refuse_withdrawn
 from server.participants.schemas import ResponseRequest
 from server.runs.service import SnippetTally, advance_after, resolution
-from server.studies.schemas import LearningStudyConfig
+from server.studies.configs_schema import LearningStudyConfig
 
 _RESPONSE_BY_ID = Sql("""
     SELECT r.participant_id, r.kind, r.correct, r.snippet_id, a.public_id

@@ -14,7 +14,7 @@ from legibility.environment import Environment
 from server.driver import Driver, Sql, sql_literal
 from server.enums import SnippetKind, SnippetMode, StudyKind
 from server.participants.identity import Participation
-from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase
+from server.studies.configs_schema import JudgementStudyConfig, LearningStudyConfig, StudyBase
 
 
 def _aware(moment: datetime) -> datetime:

@@ -28,7 +28,7 @@ from server.limits import DEFAULT_JOIN_HOLD_SECONDS, JUDGEMENT_LEASE_SECONDS
 from server.models import Identity, Participant, ParticipantToken, Study
 from server.participants.schemas import JoinRequest
 from server.studies.configs import study_of
-from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, StudyBase, study_config
+from server.studies.configs_schema import JudgementStudyConfig, LearningStudyConfig, StudyBase, study_config
 from server.studies.service import get_study
 
 #: Colour-blind-safe palette (Okabe-Ito), shuffled per participant.

@@ -13,7 +13,7 @@ from server.models import Participant, QuestionnaireAnswer, Study
 from server.participants.identity import refuse_withdrawn
 from server.participants.schemas import QuestionnaireRequest
 from server.participants.withdrawal import lock_participant
-from server.studies.schemas import study_config
+from server.studies.configs_schema import study_config
 
 
 def answer_questionnaire(

@@ -10,7 +10,7 @@ from pydantic import ConfigDict, Field
 from server.api import Answer, Checked, Strict
 from server.enums import SnippetKind, SnippetMode, StudyKind, StudyState
 from server.limits import CONFIDENCE_MAX, CONFIDENCE_MIN, MAX_EPISODE_STEPS
-from server.studies.schemas import Question
+from server.studies.configs_schema import Question
 
 # ------------------------------------------------------------------ requests
 ExternalId = Annotated[str, Field(min_length=1, max_length=128)]

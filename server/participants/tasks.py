@@ -20,7 +20,7 @@ from server.models import Assignment, Participant, Snippet
 from server.participants.display import Shown, done_answer, progress, task_payload, tasks_total
 from server.participants.identity import Participation, quota_lease_seconds
 from server.runs.learned import offer_query
-from server.studies.schemas import LearningStudyConfig
+from server.studies.configs_schema import LearningStudyConfig
 
 # The statements of choosing and leasing (server.driver: by hand, on the driver connection).
 _JUDGEMENT = sql_literal(SnippetKind.JUDGEMENT)

@@ -65,7 +65,7 @@ from server.models import (
     utcnow,
 )
 from server.runs.service import active_leases, prefix_key, resolve_snippet
-from server.studies.schemas import (
+from server.studies.configs_schema import (
     ConditionConfig,
     HumanFeedbackPolicy,
     LearningStudyConfig,

@@ -35,7 +35,7 @@ from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetMode, 
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.runs.learners import LEARNERS, database_of
 from server.studies.configs import learning_config_of
-from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
+from server.studies.configs_schema import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 
 #: Steps of a simulated run computed at a time and stored in one transaction: short enough
 #: that participants waiting on the write lock meanwhile do not notice (a few milliseconds).

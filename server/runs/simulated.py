@@ -20,7 +20,7 @@ from server.db import Database
 from server.enums import RunStatus, StudyKind, StudyState
 from server.migrate import upgrade
 from server.models import Condition, Run, Study, utcnow
-from server.studies.schemas import ConditionConfig, LearningStudyConfig
+from server.studies.configs_schema import ConditionConfig, LearningStudyConfig
 
 
 def store_simulation(

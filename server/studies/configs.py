@@ -1,5 +1,5 @@
 """A study's validated config by its id, read through the driver (the participant loop's path;
-``server.studies.schemas.study_config`` is the same for a loaded ``Study``)."""
+``server.studies.configs_schema.study_config`` is the same for a loaded ``Study``)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from server.driver import Driver, Sql
-from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig, cached_config
+from server.studies.configs_schema import JudgementStudyConfig, LearningStudyConfig, cached_config
 
 _STUDY_KEY = Sql("SELECT slug, created_at FROM studies WHERE id = :study_id")
 _STUDY_CONFIG = Sql("SELECT config FROM studies WHERE id = :study_id")

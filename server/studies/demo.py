@@ -6,7 +6,7 @@ from sqlalchemy import select
 
 from server.db import Database
 from server.models import Study, utcnow
-from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig
+from server.studies.configs_schema import JudgementStudyConfig, LearningStudyConfig
 from server.studies.service import create_study
 
 DEMO_LEARNING = {

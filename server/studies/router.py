@@ -18,14 +18,8 @@ from server.models import utcnow
 from server.participants.schemas import Withdrawn
 from server.participants.withdrawal import withdraw
 from server.runs.schemas import RunDetail
-from server.studies.schemas import (
-    Created,
-    StoredStudyConfig,
-    StudyConfig,
-    StudyProgress,
-    StudyStatus,
-    StudySummary,
-)
+from server.studies.answers import Created, StoredStudyConfig, StudyProgress, StudyStatus, StudySummary
+from server.studies.configs_schema import StudyConfig
 from server.studies.service import (
     create_study_in_parts,
     get_study,

@@ -37,7 +37,7 @@ from server.runs.service import (
     store_new_runs,
     withdrawn_updates,
 )
-from server.studies.schemas import (
+from server.studies.configs_schema import (
     SLUG_PATTERN,
     JudgementStudyConfig,
     LearningStudyConfig,

@@ -19,7 +19,7 @@ from sqlalchemy import func, select
 from server.db import Database
 from server.models import ModelVersion, Response, Run, Snippet
 from server.runs.learned import replay_condition
-from server.studies.schemas import LearningStudyConfig
+from server.studies.configs_schema import LearningStudyConfig
 from tests.factories import ADMIN, ROOT
 from tests.servers import Server, free_port
 

@@ -1,5 +1,5 @@
 """Per-process caches of the participant hot path (issue 13's independent review): a process may open several
-databases (the test suite does; server.studies.schemas.cached_config keys its cache by slug and
+databases (the test suite does; server.studies.configs_schema.cached_config keys its cache by slug and
 creation time for this reason), whose studies share ids and slugs."""
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ from server.db import Database
 from server.driver import Driver, InsertRows, Sql
 from server.models import Episode, Feedback, Run, utcnow
 from server.runs.service import _INSERT_SNIPPET, StepRows, cells_json, prefix_key, prefix_key_of_indices
-from server.studies.schemas import LearningStudyConfig
+from server.studies.configs_schema import LearningStudyConfig
 from server.studies.service import create_study
 from tests.factories import WALLED_GRID, learning_config
 

@@ -16,7 +16,7 @@ from server.models import Assignment, ModelVersion, Response, Run, Snippet
 from server.models import Participant as ParticipantRow
 from server.runs.learned import replay_condition
 from server.runs.worker import run_once
-from server.studies.schemas import LearningStudyConfig
+from server.studies.configs_schema import LearningStudyConfig
 from tests.factories import ADMIN, Participant, create
 
 ENV = get_preset("env1")

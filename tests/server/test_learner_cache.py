@@ -28,7 +28,7 @@ from server.participants.schemas import JoinRequest, ResponseRequest
 from server.participants.tasks import next_task
 from server.runs import learners
 from server.runs.service import replay_feedback
-from server.studies.schemas import LearningStudyConfig
+from server.studies.configs_schema import LearningStudyConfig
 from server.studies.service import create_study
 from tests.factories import ADMIN
 from tests.servers import Server, free_port

@@ -256,7 +256,7 @@ def test_a_training_process_that_cannot_finish_its_pass_is_killed_at_shutdown(tm
     SIGINT/SIGTERM: the shutdown gives it the grace time, then kills it (here it is stopped
     with SIGSTOP mid-pass, the extreme of starved)."""
     from server.runs.worker import BackgroundWorker
-    from server.studies.schemas import LearningStudyConfig
+    from server.studies.configs_schema import LearningStudyConfig
     from server.studies.service import create_study
 
     url = f"sqlite:///{tmp_path / 'starved.sqlite'}"

@@ -1,5 +1,7 @@
-"""Studies: the study configurations (pydantic; served in the OpenAPI docs) and the answers
-of the experimenter's study routes."""
+"""The study configuration: the JSON an experimenter posts to create a study (pydantic; served
+in the OpenAPI docs), its parts and their validation. ``server.studies.answers`` holds the
+answers of the experimenter's study routes; ``server.studies.configs`` caches the configs of
+stored studies."""
 
 from __future__ import annotations
 
@@ -15,8 +17,8 @@ from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_valid
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
 from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters, Shaping
-from server.api import Answer, Strict
-from server.enums import SnippetKind, SnippetMode, Strategy, StudyKind, StudyState
+from server.api import Strict
+from server.enums import SnippetMode, Strategy, StudyKind
 from server.limits import (
     MAX_CELL_GOALS,
     MAX_EPISODE_STEPS,
@@ -505,61 +507,3 @@ def cached_config(
 def condition_name(condition: ConditionConfig) -> str:
     """A condition's name: the one given, else its observer's."""
     return condition.name or condition.observer
-
-
-# ------------------------------------------------------------------ answers
-class Created(Answer):
-    slug: str
-    kind: StudyKind
-    status: StudyState
-    completion_code: str
-
-
-class StudySummary(Answer):
-    slug: str
-    kind: StudyKind
-    title: str | None
-    status: StudyState
-    pilot: bool
-    participants: int
-    declined: int = 0
-    created_at: str
-
-
-class StudyStatus(Answer):
-    slug: str
-    status: StudyState
-
-
-class RecentAnswer(Answer):
-    at: str
-    participant: str
-    kind: SnippetKind
-    correct: bool | None
-    prefix_steps: int | None
-
-
-class StudyProgress(Answer):
-    """The dashboard's live view; ``runs`` and ``conditions`` only for studies that train runs."""
-
-    slug: str
-    kind: StudyKind
-    status: StudyState
-    pilot: bool
-    completion_code: str
-    participants: dict[str, int] = Field(description="Participants by status (active, completed, ...).")
-    joined: int
-    refusals: int = Field(description="Consent refusals.")
-    snippets: dict[str, int] = Field(description="Snippets by status.")
-    responses: int
-    answers_per_minute: float = Field(description="Over the last five minutes.")
-    recent_answers: list[RecentAnswer]
-    runs: list[dict[str, Any]] | None = None
-    conditions: list[dict[str, Any]] | None = None
-
-
-class StoredStudyConfig(Answer):
-    """The study's configuration as stored: the validated config with every default filled in."""
-
-    slug: str
-    kind: StudyKind

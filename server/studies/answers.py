@@ -1,0 +1,68 @@
+"""The answers of the experimenter's study routes: a created study, the list, pause and resume,
+the dashboard's live progress, the stored configuration."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import Field
+
+from server.api import Answer
+from server.enums import SnippetKind, StudyKind, StudyState
+
+
+class Created(Answer):
+    slug: str
+    kind: StudyKind
+    status: StudyState
+    completion_code: str
+
+
+class StudySummary(Answer):
+    slug: str
+    kind: StudyKind
+    title: str | None
+    status: StudyState
+    pilot: bool
+    participants: int
+    declined: int = 0
+    created_at: str
+
+
+class StudyStatus(Answer):
+    slug: str
+    status: StudyState
+
+
+class RecentAnswer(Answer):
+    at: str
+    participant: str
+    kind: SnippetKind
+    correct: bool | None
+    prefix_steps: int | None
+
+
+class StudyProgress(Answer):
+    """The dashboard's live view; ``runs`` and ``conditions`` only for studies that train runs."""
+
+    slug: str
+    kind: StudyKind
+    status: StudyState
+    pilot: bool
+    completion_code: str
+    participants: dict[str, int] = Field(description="Participants by status (active, completed, ...).")
+    joined: int
+    refusals: int = Field(description="Consent refusals.")
+    snippets: dict[str, int] = Field(description="Snippets by status.")
+    responses: int
+    answers_per_minute: float = Field(description="Over the last five minutes.")
+    recent_answers: list[RecentAnswer]
+    runs: list[dict[str, Any]] | None = None
+    conditions: list[dict[str, Any]] | None = None
+
+
+class StoredStudyConfig(Answer):
+    """The study's configuration as stored: the validated config with every default filled in."""
+
+    slug: str
+    kind: StudyKind
