@@ -153,8 +153,8 @@ _new_tuple = tuple.__new__
 
 def _frozen(cls: type[_T], **fields: Any) -> _T:
     """``cls(**fields)`` for a frozen dataclass without defaults or ``__post_init__``, filled in one
-    go: its generated ``__init__`` sets each field through ``object.__setattr__``, which costs
-    more than a whole scalar step. The tests build the same objects through ``__init__``."""
+    go, instead of its generated ``__init__`` (each field through ``object.__setattr__``): made
+    every step. The tests build the same objects through ``__init__``."""
     made = object.__new__(cls)
     made.__dict__.update(fields)
     return made

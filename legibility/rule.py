@@ -120,7 +120,7 @@ def first_argmax_one(q: FloatTable, row: int) -> int:
     c0, c1, c2, c3 = q[base], q[base + 1], q[base + 2], q[base + 3]
     low = 1 if c1 > c0 else 0
     high = 3 if c3 > c2 else 2
-    # maximum_one(c2, c3) > maximum_one(c0, c1), written out: a call costs more than the step
+    # maximum_one(c2, c3) > maximum_one(c0, c1), written out: no call in the learner's step
     return high if (c2 if c2 > c3 or c2 != c2 else c3) > (c0 if c0 > c1 or c0 != c0 else c1) else low
 
 

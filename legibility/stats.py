@@ -32,7 +32,7 @@ def mann_whitney(x: np.ndarray, y: np.ndarray) -> MannWhitneyResult:
     n1, n2 = len(x), len(y)
     if n1 == 0 or n2 == 0:
         return MannWhitneyResult(float("nan"), float("nan"), float("nan"))
-    # Imported here: importing scipy.stats costs more than a small simulation that never tests.
+    # Imported here: a small simulation that never tests does not import scipy.stats.
     from scipy.stats import mannwhitneyu
 
     res = mannwhitneyu(x, y, alternative="two-sided")

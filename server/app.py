@@ -52,7 +52,7 @@ WEB = Path(__file__).resolve().parent / "web"
 class Edge:
     """The body limit of every request and the security headers of every answer, in one
     plain ASGI layer: one pair of wrappers per request, not a pair per concern (and not
-    Starlette's BaseHTTPMiddleware, which costs more still).
+    Starlette's BaseHTTPMiddleware).
 
     A body over its route family's limit is refused with 413 before it is parsed: a
     declared Content-Length is checked first, and streamed bytes are counted."""

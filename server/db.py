@@ -125,7 +125,7 @@ def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> En
     def _on_begin(connection: Any) -> None:
         # A reader's deferred BEGIN reads a snapshot and never takes the write lock.
         options = connection.get_execution_options()
-        # on the driver's connection (SQLAlchemy's statement path costs more than the BEGIN),
+        # on the driver's connection (not SQLAlchemy's statement path: every unit of work begins),
         # its errors as SQLAlchemy's: "database is locked" is answered 503 busy
         try:
             Driver.of_connection(connection).run(_BEGIN if options.get(READ_ONLY) else _BEGIN_IMMEDIATE, {})
@@ -416,10 +416,10 @@ def _commit_together(units: list[_Unit], connection: Connection) -> list[Any]:
             driver = connection.connection.driver_connection
             assert driver is not None
             for unit in units:
-                # savepoints on the driver: SQLAlchemy's cost more than the unit's own statements
+                # savepoints on the driver, not SQLAlchemy's: one per unit of work
                 driver.execute("SAVEPOINT unit")
                 # A unit on the driver alone leaves its session untouched, and the next unit
-                # gets it too: making and closing a session cost as much as a unit's statements.
+                # gets it too: no session made and closed per unit.
                 if session is None:
                     session = _joining_session(connection)
                 try:

@@ -43,8 +43,8 @@ async def bearer_token(authorization: Annotated[str | None, Header()] = None) ->
 
 
 #: The ``authorization`` header as ``TokenDep`` documents it, for a route that reads it from
-#: its ``Request`` (the participant loop: resolving two dependencies costs FastAPI ~10 % of
-#: an answer there).
+#: its ``Request`` (the participant loop, where resolving dependencies is a visible share of
+#: an answer).
 AUTHORIZATION_HEADER: dict[str, Any] = {
     "parameters": [
         {

@@ -1,8 +1,8 @@
 """The participant loop's statements, on the database driver's own connection.
 
-SQLAlchemy Core spends ~25 us of Python on a statement before the driver sees it,
-the driver alone ~5 us, and an answer runs about twenty. So the loop's statements
-are written by hand, once: ``:name`` parameters (psycopg gets ``%(name)s``), row
+An answer runs about twenty statements, and SQLAlchemy Core's own work on each is
+several times the driver's (benchmarks/README.md, "Why the hot path is written as it
+is"). So the loop's statements are written by hand, once: ``:name`` parameters (psycopg gets ``%(name)s``), row
 locks only where PostgreSQL needs them (SQLite holds the database lock from
 ``BEGIN IMMEDIATE``). They run on the connection of the caller's session, inside its
 transaction. Values are bound as SQLAlchemy stores them, so the ORM, the export and
@@ -40,8 +40,8 @@ class Sql:
 
     ``locks`` is appended on PostgreSQL only (``FOR UPDATE`` and the like). A ``positional``
     statement takes its values as a sequence, in the order of its ``?`` marks (psycopg gets
-    ``%s``): what ``InsertRows`` writes for many rows, where building a dict per row and the
-    drivers' reading it by name cost a third of the insert. A ``returning_id`` INSERT is run
+    ``%s``): what ``InsertRows`` writes for many rows, without building a dict per row for the
+    driver to read by name. A ``returning_id`` INSERT is run
     by ``Driver.insert_id``.
     """
 
@@ -89,8 +89,8 @@ class Driver:
     def _text(self, sql: Sql) -> str:
         return sql.postgres if self.postgres else sql.sqlite
 
-    # Each call catches the driver's error itself (no context manager: entering and leaving one
-    # cost as much as a short statement; a try costs nothing until something raises).
+    # Each call catches the driver's error itself, in a plain try (no context manager: the
+    # loop runs these for every statement).
     def one(self, sql: Sql, params: Params) -> tuple[Any, ...] | None:
         try:
             row: tuple[Any, ...] | None = self.connection.execute(self._text(sql), params).fetchone()
@@ -121,8 +121,8 @@ class Driver:
 
     def insert_id(self, sql: Sql, params: Params) -> int:
         """The id of the row that ``sql``, a one-row INSERT made with ``returning_id``, inserts:
-        PostgreSQL's ``RETURNING id``, SQLite's ``lastrowid`` (a RETURNING clause costs SQLite
-        4 us more a statement)."""
+        PostgreSQL's ``RETURNING id``, SQLite's ``lastrowid`` (there a RETURNING clause is the
+        slower way to the same id)."""
         try:
             cursor = self.connection.execute(self._text(sql), params)
             found = cursor.fetchone()[0] if self.postgres else cursor.lastrowid
@@ -204,8 +204,8 @@ def placeholders(names: Iterable[str]) -> str:
 class InsertRows:
     """An INSERT of many rows, each a tuple of ``columns`` in that order (``fixed`` columns are
     set to the same SQL literal in every row), as multi-row ``VALUES`` statements of up to
-    ``batch`` rows: one statement of 20 rows costs SQLite two thirds of 20 executions of a
-    one-row statement (``executemany``). One statement text per row count up to ``batch``,
+    ``batch`` rows, fewer executions than ``executemany`` of a one-row statement. One
+    statement text per row count up to ``batch``,
     each made once: the drivers' statement caches keep them."""
 
     __slots__ = ("_row", "_statements", "batch", "head")

@@ -54,7 +54,7 @@ def security_headers(path: str) -> Headers:
 
 def body_limit(path: str) -> int:
     """The largest request body (bytes) the route family of ``path`` accepts."""
-    for prefix, limit in BODY_LIMITS:  # a loop: half the cost of next() over a generator
+    for prefix, limit in BODY_LIMITS:  # a plain loop (every request): not next() over a generator
         if path.startswith(prefix):
             return limit
     return DEFAULT_BODY_LIMIT

@@ -100,7 +100,7 @@ class JsonFormatter(logging.Formatter):
             line.update(record.args)
         if record.exc_info:
             line["exception"] = self.formatException(record.exc_info)
-        return orjson.dumps(line, default=str).decode()  # ~2 us a line less than json.dumps (benchmarks/request_log.py)
+        return orjson.dumps(line, default=str).decode()  # orjson: one line a request (benchmarks/request_log.py)
 
 
 def log_config(level: int, log_format: str) -> dict[str, Any]:

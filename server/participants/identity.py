@@ -226,7 +226,7 @@ def _joined(participant: Participant, token: str, *, resumed: bool) -> dict[str,
     }
 
 
-class Participation(NamedTuple):  # a tuple: a frozen dataclass's __init__ costs more, twice an answer
+class Participation(NamedTuple):  # a tuple, not a frozen dataclass: made twice an answer
     """An authenticated participant and what their requests need of their study (one statement)."""
 
     id: int

@@ -1,7 +1,7 @@
 """The learners this process stored last, so that the next answer to a run need not parse its state.
 
 Resolving a snippet reads the run's state text (``runs.state``) and would parse it into a
-``StepLearner`` (~35 us, a few per cent of an answer). A learner whose ``to_json()`` this
+``StepLearner`` (a visible share of an answer). A learner whose ``to_json()`` this
 process just wrote is that state already, so it is kept here and used again when the row's
 text is *exactly* the text it wrote. That comparison is what makes the cache safe:
 

@@ -171,7 +171,7 @@ def store_new_runs(
             _keep(session, run_id=run.id, state=state, learner=learner)
 
 
-class RunRef(NamedTuple):  # these are tuples: a frozen dataclass's __init__ costs more
+class RunRef(NamedTuple):  # these are tuples, not frozen dataclasses: made on every answer
     """What advancing a run needs of its row (read with a Core statement, not as an object)."""
 
     id: int
@@ -322,7 +322,7 @@ def _write_run(
 
 #: A feedback row, as a tuple in this order (``StepRows.feedback``). A model observer's row stops
 #: after ``source``: it names no snippet and no guesses, which its statement writes as literals
-#: (two values fewer to bind a row cost a third of inserting a fallback stretch's rows).
+#: (two values fewer to bind a row: a fallback stretch inserts many such rows).
 _FEEDBACK_COLUMNS = ("run_id", "seq", "episode", "step", "o_hat", "source", "snippet_id", "guesses")
 _MODEL_FEEDBACK_WIDTH = 6
 _INSERT_FEEDBACK = InsertRows("feedback", _FEEDBACK_COLUMNS, fixed={"withdrawn_guesses": "0"})
