@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import orjson
@@ -54,13 +56,7 @@ class JSONBytes(JSONResponse):
 )  # fmt: skip
 async def get_task(request: Request) -> JSONBytes:
     """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
-    token = bearer(request.headers.get("authorization"))
-    now = utcnow()  # the request's moment: a wait for the write lock is not the participant's
-
-    def work(session: Session) -> dict[str, Any]:
-        return next_task(session, participant=authenticate(session, token), now=now)
-
-    return JSONBytes(await database(request).run(work))
+    return await _as_participant(request, next_task)
 
 
 @router.post(
@@ -72,13 +68,20 @@ async def get_task(request: Request) -> JSONBytes:
 )
 async def post_response(body: ResponseRequest, request: Request) -> JSONBytes:
     """A guess for a task. Resending the same ``response_id`` is harmless."""
+    return await _as_participant(request, partial(submit_response, body=body), committed=answer_stored)
+
+
+async def _as_participant(
+    request: Request, serve: Callable[..., dict[str, Any]], *, committed: Callable[[Any], None] | None = None
+) -> JSONBytes:
+    """``serve(session, participant=..., now=...)`` for the request's token, as one unit of work."""
     token = bearer(request.headers.get("authorization"))
     now = utcnow()  # the request's moment: a wait for the write lock is not the participant's
 
     def work(session: Session) -> dict[str, Any]:
-        return submit_response(session, participant=authenticate(session, token), body=body, now=now)
+        return serve(session, participant=authenticate(session, token), now=now)
 
-    return JSONBytes(await database(request).run(work, committed=answer_stored))
+    return JSONBytes(await database(request).run(work, committed=committed))
 
 
 @router.get("/studies/{slug}", response_model=PublicStudy, responses=errors(404))
@@ -110,9 +113,7 @@ def join_study(
 @router.post("/participant/questionnaire", response_model=Stored, responses=errors(400, 401, 410))
 def post_questionnaire(body: QuestionnaireRequest, *, db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     with db.transaction() as session:
-        participant = session.get(Participant, authenticate(session, token).id)
-        assert participant is not None
-        return answer_questionnaire(session, participant=participant, body=body)
+        return answer_questionnaire(session, participant=_participant_row(session, token), body=body)
 
 
 @router.post("/participant/withdraw", response_model=Withdrawn, responses=errors(401, 410))
@@ -120,6 +121,11 @@ def post_withdraw(db: DatabaseDep, token: TokenDep) -> dict[str, Any]:
     """Withdraw: every answer is deleted, every token of the participation revoked (each later
     request with one is answered 410 withdrawn); learning that used the answers is flagged."""
     with db.transaction() as session:
-        participant = session.get(Participant, authenticate(session, token).id)
-        assert participant is not None
-        return withdraw(session, participant=participant, now=utcnow())
+        return withdraw(session, participant=_participant_row(session, token), now=utcnow())
+
+
+def _participant_row(session: Session, token: str | None) -> Participant:
+    """The authenticated participant's row, for the routes that change it through the ORM."""
+    participant = session.get(Participant, authenticate(session, token).id)
+    assert participant is not None
+    return participant
