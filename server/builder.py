@@ -33,7 +33,7 @@ from server.enums import ParticipantStatus, SnippetKind
 from server.errors import ApiError
 from server.limits import MAX_CELL_GOALS, MAX_GOALS, MAX_PATH_CELLS
 from server.models import Participant, Response, Snippet, Study
-from server.studies.schemas import (
+from server.studies.configs_schema import (
     CellList,
     JudgementStudyConfig,
     LearningStudyConfig,

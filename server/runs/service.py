@@ -30,12 +30,12 @@ from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 from legibility.planning import is_readable_end
-from server.driver import Driver, InsertRows, Sql, placeholders
-from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetStatus, StudyState
+from server.driver import Driver, InsertRows, Sql, placeholders, sql_literal
+from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetMode, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
 from server.runs.learners import LEARNERS, database_of
 from server.studies.configs import learning_config_of
-from server.studies.schemas import HumanFeedbackPolicy, LearningStudyConfig, condition_name
+from server.studies.configs_schema import HumanFeedbackPolicy, LearningStudyConfig, condition_name
 
 #: Steps of a simulated run computed at a time and stored in one transaction: short enough
 #: that participants waiting on the write lock meanwhile do not notice (a few milliseconds).
@@ -159,7 +159,7 @@ def store_new_runs(
             condition_id=condition,
             index=index,
             seed=config.seed,
-            status="learning" if learned else "waiting" if human else "running",
+            status=RunStatus.LEARNING if learned else RunStatus.WAITING if human else RunStatus.RUNNING,
             state=state,
         )
         session.add(run)
@@ -171,7 +171,7 @@ def store_new_runs(
             _keep(session, run_id=run.id, state=state, learner=learner)
 
 
-class RunRef(NamedTuple):  # these are tuples: a frozen dataclass's __init__ costs more
+class RunRef(NamedTuple):  # these are tuples, not frozen dataclasses: made on every answer
     """What advancing a run needs of its row (read with a Core statement, not as an object)."""
 
     id: int
@@ -278,10 +278,12 @@ _RUN_STEPS = (
 )
 _RUN_PROGRESS = Sql(f"UPDATE runs SET {_RUN_STEPS} WHERE id = :run_id")
 _RUN_WAITING = Sql(
-    f"UPDATE runs SET {_RUN_STEPS}, status = 'waiting', waiting_snippet_id = :waiting WHERE id = :run_id"
+    f"UPDATE runs SET {_RUN_STEPS}, status = {sql_literal(RunStatus.WAITING)}, waiting_snippet_id = :waiting"
+    " WHERE id = :run_id"
 )
 _RUN_DONE = Sql(f"""
-    UPDATE runs SET {_RUN_STEPS}, status = 'done', waiting_snippet_id = NULL, final_trajectory = :final_trajectory,
+    UPDATE runs SET {_RUN_STEPS}, status = {sql_literal(RunStatus.DONE)}, waiting_snippet_id = NULL,
+        final_trajectory = :final_trajectory,
         final_reached = :final_reached, final_legibility = :final_legibility
     WHERE id = :run_id""")  # fmt: skip
 
@@ -320,7 +322,7 @@ def _write_run(
 
 #: A feedback row, as a tuple in this order (``StepRows.feedback``). A model observer's row stops
 #: after ``source``: it names no snippet and no guesses, which its statement writes as literals
-#: (two values fewer to bind a row cost a third of inserting a fallback stretch's rows).
+#: (two values fewer to bind a row: a fallback stretch inserts many such rows).
 _FEEDBACK_COLUMNS = ("run_id", "seq", "episode", "step", "o_hat", "source", "snippet_id", "guesses")
 _MODEL_FEEDBACK_WIDTH = 6
 _INSERT_FEEDBACK = InsertRows("feedback", _FEEDBACK_COLUMNS, fixed={"withdrawn_guesses": "0"})
@@ -402,13 +404,15 @@ _SNIPPET_COLUMNS = (
 _INSERT_SNIPPET = Sql(f"""
     INSERT INTO snippets ({', '.join(_SNIPPET_COLUMNS)}, kind, mode, position, guesses, target_guesses, status,
         withdrawn_guesses)
-    VALUES ({placeholders(_SNIPPET_COLUMNS)}, 'learning', 'prefix', 0, 0, 0, 'open', 0)""", returning_id=True)  # fmt: skip
+    VALUES ({placeholders(_SNIPPET_COLUMNS)}, {sql_literal(SnippetKind.LEARNING, SnippetMode.PREFIX)}, 0, 0, 0,
+        {sql_literal(SnippetStatus.OPEN)}, 0)""", returning_id=True)  # fmt: skip
 
 #: An earlier snippet of the study with the same prefix that people resolved. A withdrawn
 #: participant's guesses train nothing new: such a prefix is judged afresh.
-_REUSABLE = Sql("""
+_REUSABLE = Sql(f"""
     SELECT id, o_hat, guesses FROM snippets
-    WHERE study_id = :study_id AND kind = 'learning' AND prefix_key = :key AND status = 'resolved'
+    WHERE study_id = :study_id AND kind = {sql_literal(SnippetKind.LEARNING)} AND prefix_key = :key
+        AND status = {sql_literal(SnippetStatus.RESOLVED)}
         AND withdrawn_guesses = 0
     ORDER BY id LIMIT 1""")  # fmt: skip
 _LOCK_WAITING_RUN = Sql(

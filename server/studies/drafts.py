@@ -24,7 +24,7 @@ from server.db import Database
 from server.enums import StudyState
 from server.errors import ApiError
 from server.models import Study
-from server.studies.schemas import (
+from server.studies.configs_schema import (
     JudgementStudyConfig,
     LearningStudyConfig,
     Slug,

@@ -16,9 +16,11 @@ from server.export.service import export_json, export_zip, payments_table, to_cs
 from server.limits import MAX_INT32
 from server.models import utcnow
 from server.participants.schemas import Withdrawn
-from server.participants.service import withdraw
+from server.participants.withdrawal import withdraw
 from server.runs.schemas import RunDetail
 from server.settings import Settings
+from server.studies.answers import Created, StoredStudyConfig, StudyProgress, StudyStatus, StudySummary
+from server.studies.configs_schema import StudyConfig
 from server.studies.drafts import (
     DuplicateRequest,
     PreviewLink,
@@ -27,14 +29,6 @@ from server.studies.drafts import (
     preview_url,
     replace_config,
     study_links,
-)
-from server.studies.schemas import (
-    Created,
-    StoredStudyConfig,
-    StudyConfig,
-    StudyProgress,
-    StudyStatus,
-    StudySummary,
 )
 from server.studies.service import (
     create_study_in_parts,

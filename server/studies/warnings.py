@@ -1,6 +1,6 @@
 """What a study will do that its config may not mean: the ``warnings`` of ``POST /studies`` (and of
 ``PUT /studies/{slug}/config``). A warning refuses nothing; the numbers are those the participant
-loop (``server.participants.service``) will give."""
+loop (``server.participants.tasks``) will give."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from server.enums import SnippetKind
 from server.models import Snippet, Study
-from server.studies.schemas import JudgementStudyConfig, LearningStudyConfig
+from server.studies.configs_schema import JudgementStudyConfig, LearningStudyConfig
 
 
 def design_warnings(
