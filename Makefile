@@ -95,7 +95,7 @@ reproduce: install
 	rm -rf results/figures
 	$(VENV)/bin/legibility simulate --env all --algorithm all --sessions 100 --episodes 120 \
 		--seed 0 --shaping paper cost --out results --figures results/figures
-	# the learned strategy against the per-step one, people reading as DESIGN's inference (1.5, 0.05)
+	# the learned strategy against the per-step one, people reading as the method's goal inference (1.5, 0.05)
 	$(VENV)/bin/legibility plan --env env1 --rationality 1.5 --lapse 0.05 --shaping cost \
 		--every-step-budgets 1000 10000 --figure results/figures/plan_env1.png --json > results/plan_env1.json
 

@@ -46,7 +46,7 @@ class StudyData:
     kind: str
     env: Environment
     sigma: float
-    """The study's Q-OBS-D sigma (its learning parameters; the DESIGN's 0.3 if it has none)."""
+    """The study's Q-OBS-D sigma (its learning parameters; the method's 0.3 if it has none)."""
     guesses: pd.DataFrame
     """GUESS_COLUMNS, plus ``features_<model>``: per goal, the model's utility u_g
     (:func:`legibility.observers.goal_utilities`). ``excluded``: the participant

@@ -1,7 +1,7 @@
 """Human legibility of fixed trajectories (judgement studies) beside the model's.
 
 For each trajectory, the share of people naming the target at each shown
-prefix length is a human P(g* | prefix); the DESIGN's lambda formula applied
+prefix length is a human P(g* | prefix); the method's lambda formula applied
 to that curve (P at t = 0 is the prior, the other points where people were
 asked) gives a human legibility, set beside the model's lambda over the same
 points and over the whole trajectory.

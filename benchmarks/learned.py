@@ -4,10 +4,10 @@ Budget: with at most 1,000 guesses a learned condition of 100 runs is
 non-inferior to Q-OBS-P (margin 0.02 on mean lambda over successful runs,
 lambda read by the population; the lower end of a 95 % bootstrap interval of
 the difference above -0.02) and at most 5 points below it in success rate:
-env1, env2 and a 9x9 grid with a wall, a population following DESIGN's
+env1, env2 and a 9x9 grid with a wall, a population following the method's
 inference with rationality 1.5 and lapse 0.05.
 
-Adapting: with nearest-goal readers, where DESIGN's inference and they
+Adapting: with nearest-goal readers, where the method's goal inference and they
 disagree, the learned condition is more legible to them than Q-OBS-P
 (Mann-Whitney over 30 runs per condition).
 

@@ -3,7 +3,7 @@
 Each bot is a Boltzmann-rational observer of a known model, so analyses have
 ground truth: it picks goal g with probability softmax(rationality * u_g), with
 the core's utilities (``legibility.observers.goal_utilities``): with
-``model="Q-OBS-P"`` u_g = d(s0, g) - d(q, g) (the DESIGN's goal inference,
+``model="Q-OBS-P"`` u_g = d(s0, g) - d(q, g) (the method's goal inference,
 rationality 1 being the model itself); with ``model="Q-OBS-D"``
 u_g = -sigma d(q, g). ``model="nearest"`` follows no model of the analysis:
 it names the goal nearest to the agent as the crow flies (walls ignored),

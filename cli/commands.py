@@ -1,4 +1,4 @@
-"""The server's commands: ``serve``, ``bots``, ``export``, ``backup``, ``restore`` (DESIGN section 6).
+"""The server's commands: ``serve``, ``bots``, ``export``, ``backup``, ``restore`` (the method, docs/method.md).
 
 Each command imports what it needs inside its function: `legibility --help` and the
 core commands start without loading uvicorn, SQLAlchemy or pandas.

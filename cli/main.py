@@ -1,4 +1,4 @@
-"""The ``legibility`` command line (DESIGN section 6).
+"""The ``legibility`` command line (the method, docs/method.md).
 
 The one place that imports legibility, server and analysis. Commands import their
 heavier modules inside the function so that `legibility --help` and `legibility score`

@@ -84,7 +84,7 @@ class Environment:
     # ------------------------------------------------------------------ building
     @classmethod
     def from_dict(cls, data: Any) -> Environment:
-        """Build from the JSON form of DESIGN section 4, validating every field."""
+        """Build from the JSON form of the method (docs/method.md), validating every field."""
         if not isinstance(data, dict):
             raise InvalidEnvironment("environment", "expected a JSON object")
         known = {"name", "rows", "cols", "start", "goals", "target", "walls", "prior"}
@@ -309,7 +309,7 @@ def _preset(name: str, target: Cell, alternatives: list[Cell]) -> Environment:
     return Environment(name=name, rows=9, cols=9, start=(8, 4), goals=(target, *alternatives), target=0)
 
 
-#: The five environments of the paper, reconstructed from its text (DESIGN section 4).
+#: The five environments of the paper, reconstructed from its text (the method, docs/method.md).
 PRESETS: dict[str, Environment] = {
     env.name: env
     for env in (

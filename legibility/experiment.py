@@ -37,7 +37,7 @@ class ExperimentConfig(LearningParameters):
     """One cell of the paper's protocol: an algorithm trained in an environment.
 
     Everything is reproducible from this config: session ``i`` is run ``i`` of
-    ``seed`` (DESIGN section 3, "Randomness"). The learning parameters are the
+    ``seed`` (the method (docs/method.md), "Randomness"). The learning parameters are the
     inherited fields, ``shaping`` among them (``"paper"``, the default, ``"cost"``,
     ``"potential"`` or ``"policy"``; see :class:`LearningParameters`), and
     ``observer_known_goals``, the goals the simulated observer knows.

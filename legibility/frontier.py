@@ -1,6 +1,6 @@
 """The legibility frontier: the most legible path of each length, exactly.
 
-Under DESIGN's goal inference (and Q-OBS-D's) P(g* | prefix) depends only on
+Under the method's goal inference (and Q-OBS-D's) P(g* | prefix) depends only on
 the prefix's last cell, so the legibility of s_0..s_T,
 
     lambda = sum_t P(g* | s_t) (T - t) / sum_t (T - t),

@@ -1,4 +1,4 @@
-"""The grid as a Gymnasium environment (DESIGN section 3's dynamics and rewards).
+"""The grid as a Gymnasium environment (the method's (docs/method.md) dynamics and rewards).
 
 The learners read the same transition table directly for speed; this class
 is the standard interface for anyone who wants to plug in another agent.

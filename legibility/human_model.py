@@ -1,14 +1,14 @@
 """Models of how people infer the goal, fitted to their guesses.
 
-A learned observer (DESIGN section 5, "learned" strategy) trains the learners
+A learned observer (the method (docs/method.md), "learned" strategy) trains the learners
 against a model of the participants' goal inference instead of asking them at
 every agent step. A model gives P(g | prefix) for every goal; the learners'
 O-hat is its P(g* | prefix). Both families here are Markov in the cell the
-prefix has reached (as DESIGN's inference is), so a fitted model is one table
+prefix has reached (as the method's goal inference is), so a fitted model is one table
 per environment and the compiled step loop trains against it unchanged.
 
 Families
-- ``boltzmann``: DESIGN's inference with a fitted rationality and lapse,
+- ``boltzmann``: the method's goal inference with a fitted rationality and lapse,
   P(g) = (1 - lapse) softmax_g(rationality (d(s0,g) - d(q,g)) + log P(g)) + lapse / G.
   Rationality 1 and lapse 0 is Q-OBS-P's observer itself.
 - ``logit``: a multinomial logit over goals on features of the prefix's cell
@@ -38,7 +38,7 @@ FAMILIES: tuple[Family, ...] = ("boltzmann", "logit")
 
 #: Per (cell q, goal g) features of the logit family.
 LOGIT_FEATURES: tuple[str, ...] = (
-    "progress",  # d(s0, g) - d(q, g): path-length progress towards g (DESIGN's utility)
+    "progress",  # d(s0, g) - d(q, g): path-length progress towards g (the method's utility)
     "proximity",  # -|q - g|: minus the straight-line distance from the agent to g
     "straight_progress",  # |s0 - g| - |q - g|: straight-line progress towards g
     "heading",  # cos of the angle between s0 -> q and s0 -> g (0 at the start)
@@ -108,7 +108,7 @@ def _design_utilities(env: Environment) -> tuple[np.ndarray, np.ndarray]:
 
 
 def boltzmann_table(env: Environment, rationality: float, lapse: float) -> np.ndarray:
-    """P(g | prefix at q) of DESIGN's inference with a rationality and a lapse, ``[n_cells, G]``."""
+    """P(g | prefix at q) of the method's goal inference with a rationality and a lapse, ``[n_cells, G]``."""
     progress, log_prior = _design_utilities(env)
     p = special.softmax(rationality * progress + log_prior[None, :], axis=1)
     result: np.ndarray = (1.0 - lapse) * p + lapse / env.n_goals

@@ -1,4 +1,4 @@
-"""Goal inference and legibility (the paper's eq. 3-8; DESIGN section 3).
+"""Goal inference and legibility (the paper's eq. 3-8; the method (docs/method.md)).
 
 With a fixed start s0 the goal posterior of a prefix that is now at q depends
 on q only (the prefix's own cost cancels), so it is one table per environment:

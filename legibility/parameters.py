@@ -1,4 +1,4 @@
-"""Learning parameters with the paper's defaults (DESIGN section 3)."""
+"""Learning parameters with the paper's defaults (the method, docs/method.md)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 
 
 class Shaping(StrEnum):
-    """The shaped rewards (DESIGN section 6, ``simulate --shaping``); see ``LearningParameters.shaping``."""
+    """The shaped rewards (the method (docs/method.md), ``simulate --shaping``); see ``LearningParameters.shaping``."""
 
     PAPER = "paper"
     COST = "cost"
@@ -54,7 +54,7 @@ class LearningParameters:
     shaping: Shaping = Shaping.PAPER
     """How O-hat shapes the reward r of entering s' (beta = beta1 * beta2):
 
-    * ``"paper"``: r + beta O-hat (DESIGN section 3). Every step near the target
+    * ``"paper"``: r + beta O-hat (the method, docs/method.md). Every step near the target
       is rewarding, so a learner can gain by circling there instead of arriving.
     * ``"cost"``: r - beta (1 - O-hat). No step is ever rewarding (no positive
       cycle); a step costs more the less it tells the observer.

@@ -63,7 +63,7 @@ class Population:
     """Simulated participants: how they read the agent's goal from a prefix."""
 
     kind: PopulationKind = "design"
-    """design: DESIGN's inference with a rationality and lapse; nearest: the goal
+    """design: the method's goal inference with a rationality and lapse; nearest: the goal
     nearest the agent in straight-line distance (ties at random); mixture: a share
     of nearest-goal people among design ones."""
     rationality: float = 1.0

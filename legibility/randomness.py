@@ -1,6 +1,6 @@
 """Counter-based random numbers: every draw is a pure function of (seed, run, episode, step).
 
-DESIGN section 3 asks that the batched fast path and the step-by-step learner
+the method (docs/method.md) asks that the batched fast path and the step-by-step learner
 consume identical random numbers, and that a learner restored from storage
 continue exactly. A counter-based generator gives both for free: the bits for
 a step are ``mix64(key(seed, run) + counter(episode, step) * GOLDEN)``, the

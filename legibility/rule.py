@@ -1,4 +1,4 @@
-"""The learning rule, one definition for every learner (DESIGN section 3).
+"""The learning rule, one definition for every learner (the method, docs/method.md).
 
 The numpy lockstep engine (``legibility.engines.lockstep``) evaluates the
 array forms below. A single learner (:class:`legibility.learner.StepLearner`)

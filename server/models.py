@@ -416,7 +416,7 @@ class ModelVersion(Base):
     None for versions stored before this column existed."""
     success_rate: Mapped[float | None]
     mean_legibility: Mapped[float | None]
-    """Mean lambda (DESIGN's inference) over the runs trained on it that reach the target."""
+    """Mean lambda (the method's goal inference) over the runs trained on it that reach the target."""
     mean_model_legibility: Mapped[float | None]
     """The same, read by this model (how legible to the people it describes)."""
     created_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -153,7 +153,7 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
     "model_versions": (
         Column("condition", "string", "The learned condition"),
         Column("version", "integer", "0: the fallback observer (no guesses yet); then one per refit"),
-        Column("family", "string", "boltzmann (DESIGN's inference with rationality and lapse), logit (a "
+        Column("family", "string", "boltzmann (the method's goal inference with rationality and lapse), logit (a "
                "multinomial logit on the prefix's cell) or fallback:<observer>"),
         Column("parameters", "json", "The fitted parameters by name"),
         Column("intervals", "json", "95 % intervals by name (boltzmann rationality and lapse: profile likelihood; logit: "
@@ -164,7 +164,7 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("withdrawn_guesses", "integer", "Of those, guesses of participants who later withdrew", "answers"),
         Column("success_rate", "number", "Share of the condition's runs, trained on it, that reach the target",
                "0-1"),
-        Column("mean_legibility", "number", "Mean lambda (DESIGN's inference) of those that reach it", "0-1"),
+        Column("mean_legibility", "number", "Mean lambda (the method's goal inference) of those that reach it", "0-1"),
         Column("mean_model_legibility", "number", "Mean lambda of those runs as read by this model", "0-1"),
         Column("guesses", "json", "The guesses it was fitted to, in order: [[cell index, goal index], ...] "
                "(cell index = row * cols + col; goal index as elsewhere)"),

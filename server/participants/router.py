@@ -1,4 +1,4 @@
-"""Participant routes (DESIGN section 7). Thin: each is one transaction around a service."""
+"""Participant routes (the method, docs/method.md). Thin: each is one transaction around a service."""
 
 from __future__ import annotations
 

@@ -319,7 +319,7 @@ class LearningStudyConfig(StudyBase):
     episodes: int = Field(120, ge=1, le=10_000)
     seed: int = Field(0, ge=0, le=MAX_INT32)
     parameters: LearningParameters = Field(
-        default_factory=LearningParameters, description="DESIGN section 3 defaults."
+        default_factory=LearningParameters, description="the method (docs/method.md) defaults."
     )
     human_feedback: HumanFeedbackPolicy = HumanFeedbackPolicy()
 

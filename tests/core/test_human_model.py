@@ -31,7 +31,7 @@ from legibility.planning import (
     within_budget,
 )
 
-#: Where DESIGN's inference and a nearest-goal reader disagree (the learned-observer issue).
+#: Where the method's goal inference and a nearest-goal reader disagree (the learned-observer issue).
 DISAGREE = Environment.from_dict(
     {"name": "disagree", "rows": 9, "cols": 9, "start": [8, 4], "goals": [[1, 6], [2, 8], [1, 0]]}
 )

@@ -41,7 +41,7 @@ def _profile_nll(env, guesses: Guesses, rationality: float) -> float:
 
 
 def _design_readers(seed: int, n: int = 300, env_name: str = "env2") -> tuple[Environment, Guesses]:
-    """n guesses of DESIGN readers (rationality 1.5, lapse 0.05) at random non-goal cells."""
+    """n guesses of goal-inference readers (rationality 1.5, lapse 0.05) at random non-goal cells."""
     env = get_preset(env_name)
     cells = [i for i in range(env.n_cells) if env.cell(i) not in env.goals and i != env.start_index]
     table = boltzmann_table(env, 1.5, 0.05)

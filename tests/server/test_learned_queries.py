@@ -28,7 +28,7 @@ STUDY = {
 
 
 def _design_reader(task: dict, rng: random.Random) -> int:
-    """DESIGN's inference, rationality 1.5, lapse 0.05 (env2 has no walls: Manhattan distances)."""
+    """the method's goal inference, rationality 1.5, lapse 0.05 (env2 has no walls: Manhattan distances)."""
     goals, cells = task["goals"], task["cells"]
     d = lambda a, b: abs(a[0] - b[0]) + abs(a[1] - b[1])  # noqa: E731
     if rng.random() < 0.05:

@@ -20,7 +20,7 @@ from server.studies.configs_schema import LearningStudyConfig
 from tests.factories import ADMIN, Participant, create
 
 ENV = get_preset("env1")
-#: The simulated people: DESIGN's inference with rationality 1.5 and lapse 0.05.
+#: The simulated people: the method's goal inference with rationality 1.5 and lapse 0.05.
 PEOPLE = boltzmann_table(ENV, 1.5, 0.05)
 
 

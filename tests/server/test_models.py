@@ -189,7 +189,7 @@ def test_analysis_and_bots_use_the_core_model_with_the_studys_sigma(app_client, 
     row = data.guesses.iloc[0]
     env, cells = data.env, task["task"]["cells"]
     d = env.goal_distances[env.index(tuple(cells[-1]))].astype(float)
-    np.testing.assert_array_equal(row["features_Q-OBS-D"], -0.5 * d)  # not the DESIGN's default 0.3
+    np.testing.assert_array_equal(row["features_Q-OBS-D"], -0.5 * d)  # not the method's default 0.3
     np.testing.assert_array_equal(row["features_Q-OBS-P"], goal_utilities(env, cells, "Q-OBS-P"))
     assert row["p_target_Q-OBS-D"] == pytest.approx(np.exp(-0.5 * d[0]) / np.exp(-0.5 * d).sum(), rel=1e-12)
     # the bots' belief is the same softmax of the same utilities, over the goals as displayed

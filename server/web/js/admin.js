@@ -420,7 +420,7 @@ function renderLearned(conditions) {
     const head = document.createElement("thead");
     const hr = document.createElement("tr");
     for (const h of ["Version", "Guesses", "Model", "Parameters (95 % interval)", "Held-out log-lik. / guess",
-      "Runs reaching target", "Mean λ (DESIGN)", "Mean λ (people's model)"]) {
+      "Runs reaching target", "Mean λ (goal inference)", "Mean λ (people's model)"]) {
       const th = document.createElement("th"); th.scope = "col"; th.textContent = h; hr.appendChild(th);
     }
     head.appendChild(hr);
@@ -460,7 +460,7 @@ function versionChart(c) {
   for (const g of [0, Math.round(c.guess_budget / 2), c.guess_budget]) el("text", { x: x(g), y: y(0) + 16, "text-anchor": "middle" }, axes, String(g));
   el("text", { x: (left + W - right) / 2, y: H - 8, "text-anchor": "middle", class: "axis-label" }, axes, "guesses the model was fitted to");
   el("text", { x: 14, y: (top + y(0)) / 2, transform: `rotate(-90 14 ${(top + y(0)) / 2})`, "text-anchor": "middle", class: "axis-label" }, axes, "mean λ");
-  for (const [key, cls, label] of [["mean_legibility", "", "DESIGN's inference"], ["mean_model_legibility", "dashed", "people's model"]]) {
+  for (const [key, cls, label] of [["mean_legibility", "", "the method's goal inference"], ["mean_model_legibility", "dashed", "people's model"]]) {
     const pts = c.model_versions.filter((v) => v[key] !== null);
     const g = el("g", { class: `series ${cls}`, "data-series": key }, svg);
     el("polyline", { points: pts.map((v) => `${x(v.n_guesses)},${y(v[key])}`).join(" "), stroke: c.colour, class: `curve-line ${cls}` }, g);

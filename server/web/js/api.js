@@ -1,4 +1,4 @@
-// The public HTTP API (DESIGN section 7), per-participant storage and a durable outbox for answers.
+// The public HTTP API (the method, docs/method.md), per-participant storage and a durable outbox for answers.
 
 export class ApiError extends Error {
   constructor(status, body) {
