@@ -6,11 +6,14 @@ let `legibility bots --not-pilot` answer, see their guesses on the dashboard and
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
 import shutil
 import subprocess
 import sys
+import zipfile
 
 import httpx
 import pytest
@@ -190,4 +193,15 @@ def test_a_researcher_draws_previews_launches_and_exports_a_study(server, browse
     assert all(p["pilot"] is False for p in exported["participants"])
     judged = [r for r in exported["responses"] if r["participant"] in ids]
     assert judged and {r["participant"] for r in exported["responses"]} == ids
+    # the dashboard's download: the same participants and answers
+    with page.expect_download() as download:
+        page.get_by_role("button", name="Download export (zip)").click()
+    assert download.value.suggested_filename == f"{SLUG}-export.zip"
+    with zipfile.ZipFile(download.value.path()) as archive:
+        participants = list(csv.DictReader(io.StringIO(archive.read("participants.csv").decode())))
+        responses = list(csv.DictReader(io.StringIO(archive.read("responses.csv").decode())))
+    assert {p["participant"] for p in participants} == ids and pilot_id not in {
+        p["participant"] for p in participants
+    }
+    assert len(responses) == len(exported["responses"])
     page.context.close()
