@@ -232,7 +232,7 @@ function renderLinks(p) {
   if (previewUrl && p.status === DRAFT) {
     const li = document.createElement("li");
     const a = document.createElement("a");
-    a.href = previewUrl; a.target = "_blank"; a.rel = "noopener"; a.textContent = "Open the preview (nothing is recorded)";
+    a.href = previewUrl; a.target = "_blank"; a.rel = "noopener"; a.textContent = "Open the preview (as a pilot: left out of the export)";
     li.appendChild(a);
     ul.appendChild(li);
   }

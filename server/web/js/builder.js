@@ -553,7 +553,7 @@ async function preview() {
     const answer = await api("POST", `/studies/${saved.slug}/preview`);
     const li = document.createElement("li");
     const a = document.createElement("a");
-    a.href = answer.url; a.target = "_blank"; a.rel = "noopener"; a.textContent = "Open the preview (nothing is recorded)";
+    a.href = answer.url; a.target = "_blank"; a.rel = "noopener"; a.textContent = "Open the preview (as a pilot: left out of the export)";
     li.appendChild(a);
     $("saved-links").prepend(li);
   } catch (error) { $("saved").textContent = `No preview: ${error.message}`; }
