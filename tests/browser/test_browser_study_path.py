@@ -143,6 +143,17 @@ def test_a_researcher_draws_previews_launches_and_exports_a_study(server, browse
 
     # preview: the participant page in a new tab, as a pilot
     first = preview_as_a_pilot(page, server, errors, shoot=True)
+    # the dashboard shows the draft its own buttons; Edit in the builder opens it again
+    page.get_by_role("link", name="Dashboard").click()
+    page.wait_for_selector("#studies:not([hidden])")
+    page.locator("#studies-body a", has_text=SLUG).click()
+    page.wait_for_selector("#study:not([hidden])")
+    wait_until(page, "!document.getElementById('launch').hidden")
+    assert page.locator("#preview").is_visible() and page.locator("#pause").is_hidden()
+    page.get_by_role("link", name="Edit in the builder").click()
+    page.wait_for_selector("#grid-section:not([hidden])")
+    wait_until(page, "document.getElementById('slug').value === 'first-study'")
+    wait_until(page, "!document.getElementById('launch').hidden")
     # after the pilot, a text changed and saved again: still a draft, the pilot gone with the old design
     page.get_by_label("Title").fill("Where is the robot going? (v2)")
     settled(page)
