@@ -42,7 +42,7 @@ def server(tmp_path_factory):
     srv = start_server(tmp_path_factory, "dashboard-kinds")
     create(srv, {"kind": "judgement", "slug": "judge-dash", "environment": "env1", "trajectories": TRAJECTORIES,
                  "prefix_fractions": [0.25, 0.5, 0.75], "participant_quota": 12, "tasks_per_participant": 2})  # fmt: skip
-    run_cli("bots", "--url", srv.base, "--study", "judge-dash", "--participants", "5", "--seed", "3", "--json")
+    run_cli("bots", "--url", srv.base, "--study", "judge-dash", "--participants", "5", "--seed", "3", "--json", "--not-pilot")
     conditions = [{"observer": "human", "runs": 1}, {"observer": "Q-OBS-P", "runs": 4}, {"observer": "Q-L", "runs": 4}]
     create(srv, study_config("learn-dash", srv.port, episodes=20, conditions=conditions))
     for _ in range(600):  # the simulated conditions train in the background: a curve to show

@@ -277,7 +277,10 @@ def test_the_demos_end_with_a_code_a_receipt_and_a_redirect(server, browser, err
 
 
 def test_every_other_screen_passes_axe(server, browser, errors):
-    """The screens the other tests do not reach: wait, withdrawn, error, and the landing page."""
+    """The screens the other tests do not reach: wait, withdrawn, error, and the landing page.
+    A request the waiting page had in flight when it withdrew is refused 410 withdrawn (the page
+    shows its withdrawn screen for it, as for another device's): chromium logs that refusal."""
+    errors.expected += ("status of 410",)
     create(server, study_config("screens", server.port, practice=[], conditions=[{"observer": "human", "runs": 1}],
                                 animation_step_ms=30))  # fmt: skip
     first = new_page(browser, errors)

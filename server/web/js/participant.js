@@ -168,6 +168,7 @@ function refusedForGood(error) {
 async function loop() {
   let waitMs = 1000;
   for (;;) {
+    if (store.get("withdrawn") === "1") return;  // withdrawn meanwhile (the button): ask nothing more
     try { await sendAnswers(); } catch (error) { refusedForGood(error); return; }
     let state;
     try {
