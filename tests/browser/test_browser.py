@@ -14,7 +14,6 @@ import pytest
 
 from tests.browser_support import (
     PHONE,
-    PageErrors,
     answer_task,
     create,
     needs_chromium,
@@ -38,11 +37,6 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture
-def errors():
-    collected = PageErrors()
-    yield collected
-    assert not collected.errors, f"the page reported errors: {collected.errors}"
 
 
 @pytest.fixture

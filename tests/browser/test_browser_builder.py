@@ -12,7 +12,7 @@ import shutil
 import httpx
 import pytest
 
-from tests.browser_support import SHOTS, PageErrors, needs_chromium, new_page, shot, start_server, wait_until
+from tests.browser_support import SHOTS, needs_chromium, new_page, shot, start_server, wait_until
 from tests.factories import ADMIN, ADMIN_TOKEN, ROOT, run_cli
 
 pytestmark = needs_chromium
@@ -29,11 +29,6 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture
-def errors():
-    collected = PageErrors()
-    yield collected
-    assert not collected.errors, f"the page reported errors: {collected.errors}"
 
 
 def sign_in(page, server) -> None:

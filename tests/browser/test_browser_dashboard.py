@@ -13,7 +13,6 @@ from legibility.colours import CONDITION_COLOURS
 from tests.browser_support import (
     DESKTOP,
     PHONE,
-    PageErrors,
     create,
     needs_chromium,
     new_page,
@@ -55,11 +54,6 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture
-def errors():
-    collected = PageErrors()
-    yield collected
-    assert not collected.errors, f"the page reported errors: {collected.errors}"
 
 
 def sign_in(page, server) -> None:

@@ -16,7 +16,6 @@ from sqlalchemy import create_engine, text
 
 from tests.browser_support import (
     SHOTS,
-    PageErrors,
     create,
     needs_chromium,
     new_page,
@@ -54,11 +53,6 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture
-def errors():
-    collected = PageErrors()
-    yield collected
-    assert not collected.errors, f"the page reported errors: {collected.errors}"
 
 
 def sign_in_and_open(page, server, slug: str) -> None:

@@ -10,7 +10,6 @@ import json
 import pytest
 
 from tests.browser_support import (
-    PageErrors,
     answer_task,
     create,
     join_and_start,
@@ -38,12 +37,8 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture
-def errors():
-    # the statuses these tests inject (and the real 410 of an expired lease) are logged by chromium
-    collected = PageErrors(also_expected=("the server responded with a status of",))
-    yield collected
-    assert not collected.errors, f"the page reported errors: {collected.errors}"
+#: The statuses these tests inject (and the real 410 of an expired lease), which chromium logs.
+ALSO_EXPECTED = ("the server responded with a status of",)
 
 
 class OneRefusal:

@@ -13,7 +13,6 @@ from server.studies.demo import ensure_demo_studies
 from tests.browser_support import (
     DESKTOP,
     PHONE,
-    PageErrors,
     answer_task,
     create,
     join_and_start,
@@ -43,11 +42,8 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture
-def errors():
-    collected = PageErrors(also_expected=("status of 404",))  # the page of a study that does not exist
-    yield collected
-    assert not collected.errors, f"the page reported errors: {collected.errors}"
+#: The page of a study that does not exist (a 404), which chromium logs.
+ALSO_EXPECTED = ("status of 404",)
 
 
 def answer_area_fits(page) -> dict:
@@ -70,8 +66,9 @@ def answer_area_fits(page) -> dict:
 def test_the_whole_answer_area_is_on_the_first_screen(server, browser, errors, viewport, mode):
     slug = f"fit-{mode}-{viewport}"
     if mode == "stop":
+        # 300 ms a step: slow enough to press Stop before the motion ends on a busy machine
         create(server, {"kind": "judgement", "slug": slug, "mode": "stop", "trajectories": [{"path": STOP_PATH}],
-                        "ask_confidence": True, "tasks_per_participant": 1, "animation_step_ms": 60})  # fmt: skip
+                        "ask_confidence": True, "tasks_per_participant": 1, "animation_step_ms": 300})  # fmt: skip
     else:
         create(server, study_config(slug, server.port, practice=[], animation_step_ms=40))
     page = new_page(browser, errors, **{**VIEWPORTS, **MORE_SCREENS}[viewport])

@@ -12,7 +12,6 @@ import httpx
 import pytest
 
 from tests.browser_support import (
-    PageErrors,
     answer_task,
     create,
     join_and_start,
@@ -46,11 +45,8 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture
-def errors():
-    collected = PageErrors(also_expected=("status of 409",))
-    yield collected
-    assert not collected.errors, f"the page reported errors: {collected.errors}"
+#: The refusals these tests provoke on purpose (chromium logs them as console errors).
+ALSO_EXPECTED = ("status of 409",)
 
 
 def judgement(slug: str, **overrides) -> dict:

@@ -18,7 +18,7 @@ import zipfile
 import httpx
 import pytest
 
-from tests.browser_support import SHOTS, PageErrors, needs_chromium, new_page, start_server, wait_until
+from tests.browser_support import SHOTS, needs_chromium, new_page, start_server, wait_until
 from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
 
 pytestmark = needs_chromium
@@ -39,11 +39,6 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture
-def errors():
-    collected = PageErrors()
-    yield collected
-    assert not collected.errors, f"the page reported errors: {collected.errors}"
 
 
 def admin_get(server, path: str, **params):
