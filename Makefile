@@ -6,14 +6,14 @@ PY := $(VENV)/bin/python
 PORT ?= 8000
 HOST ?= 127.0.0.1
 
-# Everything is installed by uv, pinned by the lock files in requirements/ (`make lock` writes
-# them): run.txt what serving needs, test.txt that plus the test, lint and docs tools.
+# Everything is installed by uv, pinned by the lock files requirements-*.txt (`make lock` writes
+# them): -run.txt what serving needs, -test.txt that plus the test, lint and docs tools.
 UV_VERSION := 0.13.15
 UV := $(VENV)/.uv/bin/uv
 # uv does not read pip's configuration: this gives it the same indexes and certificates as pip
 UV_ENV := env $(shell $(PYTHON) scripts/uv_env.py)
-LOCK_RUN := requirements/run.txt
-LOCK_TEST := requirements/test.txt
+LOCK_RUN := requirements-run.txt
+LOCK_TEST := requirements-test.txt
 PROJECT := pyproject.toml setup.py legibility/engines/_kernel.c
 
 .PHONY: install install-run run test lint lock upgrade-check docs docs-serve reproduce bench clean

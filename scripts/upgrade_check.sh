@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # `make upgrade-check`: the newest releases pyproject.toml allows, in a scratch venv, with lint
-# and the tests run there. Prints every package that moved against requirements/test.txt and
+# and the tests run there. Prints every package that moved against requirements-test.txt and
 # which check broke; exits non-zero when one did. The locks and .venv are not touched.
 # UV is the uv binary to use; the Makefile runs this with pip's index settings in the environment.
 set -uo pipefail
@@ -14,7 +14,7 @@ LOCK=$SCRATCH/newest.txt
 $UV pip compile --quiet --universal --fork-strategy fewest --python-version 3.11 --upgrade \
   pyproject.toml requirements/build.in --extra postgres --extra test --extra docs -o "$LOCK" || exit 2
 echo "== packages that moved (locked -> newest allowed)"
-python3 - requirements/test.txt "$LOCK" <<'PY'
+python3 - requirements-test.txt "$LOCK" <<'PY'
 import re, sys
 def pins(path):
     found = {}
