@@ -201,3 +201,16 @@ def join_and_start(page, url: str) -> None:
     page.goto(url)
     page.get_by_role("button", name="I agree").click()
     page.get_by_role("button", name="Start").click()
+
+
+# ---------------------------------------------------------------- the study builder page
+def click_cell(page, row: int, col: int) -> None:
+    """Click a cell of the builder's grid."""
+    page.locator(f'#grid rect.cell-hit[data-row="{row}"][data-col="{col}"]').click()
+
+
+def settled(page) -> None:
+    """Wait until the server has checked the builder's config as it is now (validation, scores, frontier)."""
+    page.wait_for_timeout(50)
+    before = page.evaluate("document.body.dataset.checked || '0'")
+    wait_until(page, f"(document.body.dataset.checked || '0') !== {before!r}", timeout=15)

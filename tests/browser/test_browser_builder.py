@@ -12,7 +12,16 @@ import shutil
 import httpx
 import pytest
 
-from tests.browser_support import SHOTS, needs_chromium, new_page, shot, start_server, wait_until
+from tests.browser_support import (
+    SHOTS,
+    click_cell,
+    needs_chromium,
+    new_page,
+    settled,
+    shot,
+    start_server,
+    wait_until,
+)
 from tests.factories import ADMIN, ADMIN_TOKEN, ROOT, run_cli
 
 pytestmark = needs_chromium
@@ -39,15 +48,6 @@ def sign_in(page, server) -> None:
     wait_until(page, "document.querySelectorAll('#grid .cell-hit').length > 0")
 
 
-def click_cell(page, row: int, col: int) -> None:
-    page.locator(f'#grid rect.cell-hit[data-row="{row}"][data-col="{col}"]').click()
-
-
-def settled(page) -> None:
-    """Wait until the server has checked the config as it is now (validation, scores, frontier)."""
-    page.wait_for_timeout(50)
-    before = page.evaluate("document.body.dataset.checked || '0'")
-    wait_until(page, f"(document.body.dataset.checked || '0') !== {before!r}", timeout=15)
 
 
 def config_of(page) -> dict:

@@ -18,7 +18,15 @@ import zipfile
 import httpx
 import pytest
 
-from tests.browser_support import SHOTS, needs_chromium, new_page, start_server, wait_until
+from tests.browser_support import (
+    SHOTS,
+    click_cell,
+    needs_chromium,
+    new_page,
+    settled,
+    start_server,
+    wait_until,
+)
 from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
 
 pytestmark = needs_chromium
@@ -47,14 +55,6 @@ def admin_get(server, path: str, **params):
     return answer.json()
 
 
-def click_cell(page, row: int, col: int) -> None:
-    page.locator(f'#grid rect.cell-hit[data-row="{row}"][data-col="{col}"]').click()
-
-
-def settled(page) -> None:
-    page.wait_for_timeout(50)
-    before = page.evaluate("document.body.dataset.checked || '0'")
-    wait_until(page, f"(document.body.dataset.checked || '0') !== {before!r}", timeout=15)
 
 
 def pilot_rows(server) -> dict:
