@@ -148,9 +148,10 @@ def _counted(driver: Driver, task: TaskRow, *, participant: Participation) -> Ta
     (its O-hat applied) it is never changed again; its tally as returned is the one this
     guess adds to. Known-answer rows are shared by everyone: never locked.
     """
-    if task.kind not in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT) or participant.status not in (
-        ParticipantStatus.ACTIVE,
-        ParticipantStatus.COMPLETED,
+    if (
+        task.kind not in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT)
+        or participant.status not in (ParticipantStatus.ACTIVE, ParticipantStatus.COMPLETED)
+        or not participant.counts
     ):
         return None
     if task.kind == SnippetKind.LEARNING and driver.postgres:  # SQLite: read under the write lock held since BEGIN

@@ -49,7 +49,8 @@ def hash_token(token: str) -> str:
 # The statements of authenticating and of a refusal (server.driver: by hand, on the driver connection).
 _BY_TOKEN = Sql("""
     SELECT p.id, p.study_id, p.status, p.goal_order, p.palette, p.receipt, p.practice_done, p.tasks_done,
-        p.attention_done, p.questionnaire_done, s.status, s.completion_code, s.slug, s.created_at, t.revoked_at
+        p.attention_done, p.questionnaire_done, s.status, s.completion_code, s.slug, s.created_at, t.revoked_at,
+        p.pilot AND NOT s.pilot
     FROM participant_tokens t JOIN participants p ON p.id = t.participant_id JOIN studies s ON s.id = p.study_id
     WHERE t.token_hash = :token_hash""")  # fmt: skip
 #: A consent refusal: one more in its study's count of the day (UTC), the row made by the first.
@@ -257,6 +258,10 @@ class Participation(NamedTuple):  # a tuple, not a frozen dataclass: made twice 
     """The study's creation time (with its id and slug: which study of which database)."""
     completion_code: str
     config: LearningStudyConfig | JudgementStudyConfig
+    counts: bool = True
+    """Whether their guesses count (fill snippets' tallies, train learners): everyone's but a
+    pilot's (a preview link's, a bot's) in a study that is not a pilot study itself, whose
+    answers are kept apart: stored, exported with ``include_pilot``, never learnt from."""
 
 
 def authenticate(session: Session, token: str | None) -> Participation:
@@ -267,7 +272,7 @@ def authenticate(session: Session, token: str | None) -> Participation:
     if row is None:
         raise ApiError(401, "unauthorized", "unknown participant token")
     (pid, study_id, status, goal_order, palette, receipt, practice, tasks, attention, questionnaire,
-     study_status, completion_code, slug, created_at, revoked_at) = row  # fmt: skip
+     study_status, completion_code, slug, created_at, revoked_at, kept_apart) = row  # fmt: skip
     if revoked_at is not None or status == ParticipantStatus.WITHDRAWN:
         raise refuse_withdrawn()  # every token of a withdrawn participation, for every route
     created_at, config = study_of(driver, study_id=study_id, slug=slug, created_at=created_at)
@@ -275,7 +280,7 @@ def authenticate(session: Session, token: str | None) -> Participation:
         id=pid, study_id=study_id, status=ParticipantStatus(status), goal_order=_stored_list(goal_order),
         palette=_stored_list(palette), receipt=receipt, practice_done=practice, tasks_done=tasks,
         attention_done=attention, questionnaire_done=bool(questionnaire), study_status=StudyState(study_status),
-        slug=slug, created_at=created_at, completion_code=completion_code, config=config,
+        slug=slug, created_at=created_at, completion_code=completion_code, config=config, counts=not kept_apart,
     )  # fmt: skip
 
 

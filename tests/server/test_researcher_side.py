@@ -327,3 +327,65 @@ def test_bots_are_pilots_unless_not_pilot(server, http, tmp_path):
     real = bots(server, slug, "--not-pilot", env=clean, cwd=tmp_path)
     assert real.returncode == 0, real.stderr
     assert [r["pilot"] for r in payments(http, slug)] == ["False", "False"]
+
+
+def _runs(http: httpx.Client, slug: str) -> list[tuple[int, int]]:
+    """Each human run's (steps_trained, episode), from the progress the dashboard shows."""
+    progress = http.get(f"{STUDIES}/{slug}", headers=ADMIN).json()
+    return [(r["steps_trained"], r["episode"]) for r in progress["runs"] if r["observer"] == "human"]
+
+
+def _answer_all(http: httpx.Client, token: str, *, limit: int = 6) -> int:
+    """Answer up to ``limit`` tasks (goal 0); how many were answered."""
+    headers = {"Authorization": f"Bearer {token}"}
+    answered = 0
+    for _ in range(limit):
+        state = http.get(TASK, headers=headers).json()
+        if state["status"] != "task":
+            break
+        answer = {"response_id": uuid.uuid4().hex, "task_id": state["task"]["id"], "goal": 0}
+        assert http.post("/api/v1/participant/responses", json=answer, headers=headers).status_code == 200
+        answered += 1
+    return answered
+
+
+@pytest.mark.parametrize("status", ["draft", "active"])
+def test_pilot_guesses_never_train_a_learner_of_a_study_that_is_not_a_pilot(http, status):
+    from tests.factories import learning_config
+
+    slug = f"l-{uuid.uuid4().hex[:8]}"
+    config = learning_config(slug, conditions=[{"observer": "human", "runs": 2}], human_feedback={"judged_episodes": "all"})
+    created = http.post(f"{STUDIES}?draft=true" if status == "draft" else STUDIES, json=config, headers=ADMIN)
+    assert created.status_code == 201, created.text
+    before = _runs(http, slug)
+
+    pilot = join(http, slug, **preview_ids(http, slug)).json()
+    assert _answer_all(http, pilot["token"]) == 2  # each run's waiting snippet once, then a wait
+    assert _runs(http, slug) == before  # the learners are as the real participants will find them
+    tables = http.get(f"{STUDIES}/{slug}/export", headers=ADMIN,
+                      params={"format": "json", "include_pilot": "true"}).json()  # fmt: skip
+    assert [(r["pilot"], r["counted"]) for r in tables["responses"]] == [(True, False)] * 2
+    assert tables["feedback"] == [] or all(f["source"] != "participant" for f in tables["feedback"])
+
+    if status == "draft":
+        assert http.post(f"{STUDIES}/{slug}/launch", headers=ADMIN).status_code == 200
+        assert _runs(http, slug) == before
+    real = join(http, slug, PROLIFIC_PID=f"real-{uuid.uuid4().hex[:6]}").json()
+    assert _answer_all(http, real["token"], limit=1) == 1
+    assert _runs(http, slug) != before  # a real participant's guess trains at once
+
+
+def test_in_a_pilot_study_the_pilots_guesses_train(http):
+    from tests.factories import learning_config
+
+    slug = f"l-{uuid.uuid4().hex[:8]}"
+    config = learning_config(slug, conditions=[{"observer": "human", "runs": 2}], pilot=True,
+                             human_feedback={"judged_episodes": "all"})  # fmt: skip
+    assert http.post(STUDIES, json=config, headers=ADMIN).status_code == 201
+    before = _runs(http, slug)
+    pilot = join(http, slug, PROLIFIC_PID="colleague-1").json()
+    assert _answer_all(http, pilot["token"], limit=1) == 1
+    assert _runs(http, slug) != before
+    tables = http.get(f"{STUDIES}/{slug}/export", headers=ADMIN,
+                      params={"format": "json", "include_pilot": "true"}).json()  # fmt: skip
+    assert [(r["pilot"], r["counted"]) for r in tables["responses"]] == [(True, True)]
