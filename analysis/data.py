@@ -16,7 +16,7 @@ import pandas as pd
 from sqlalchemy import select
 
 from legibility.environment import Environment
-from legibility.inference import softmax
+from legibility.inference import known_environment, softmax
 from legibility.observers import GOAL_MODELS, goal_utilities
 from legibility.parameters import LearningParameters
 from server.db import Database, require_database
@@ -32,6 +32,7 @@ GUESS_COLUMNS = (
     "participant", "snippet", "label", "run", "condition", "kind", "mode", "prefix_length", "trajectory_length",
     "chosen_goal", "target_goal", "correct", "confidence", "response_time_ms", "practice", "attention", "counted",
     "stop_step", "n_goals", "p_target_Q-OBS-P", "p_target_Q-OBS-D", "legibility_Q-OBS-L", "excluded", "prefix",
+    "shown_goals",
 )  # fmt: skip
 #: One row per learned trajectory (the final greedy rollout of a run).
 TRAJECTORY_COLUMNS = (
@@ -105,11 +106,15 @@ def _guesses(
         len(cells_of[sid]) - 1 if pd.isna(k) else int(k)
         for sid, k in zip(responses["snippet"], stop, strict=True)
     ]
-    keys = list(zip(responses["snippet"], shown_length, strict=True))
+    participants = tables["participants"].set_index("participant")
+    everything = tuple(range(env.n_goals))
+    seen_by = participants["shown_goals"].map(lambda text: tuple(json.loads(text))) if "shown_goals" in participants else {}
+    seen = [seen_by.get(p, everything) for p in responses["participant"]]
+    keys = list(zip(responses["snippet"], shown_length, seen, strict=True))
     utilities = _prefix_utilities(env, cells_of=cells_of, keys=keys, sigma=sigma)
     labels = responses["snippet"].map(snippets["label"])
     target = responses["target_goal"].to_numpy(dtype=int)
-    status = tables["participants"].set_index("participant")["status"]
+    status = participants["status"]
     frame = pd.DataFrame(
         {
             "participant": responses["participant"],
@@ -135,7 +140,8 @@ def _guesses(
             "stop_step": responses["stop_step"],
             "n_goals": env.n_goals,
             "excluded": responses["participant"].map(status).eq("excluded").to_numpy(),
-            "prefix": [json.dumps(cells_of[sid][: k + 1]) for sid, k in keys],
+            "prefix": [json.dumps(cells_of[sid][: k + 1]) for sid, k, _ in keys],
+            "shown_goals": [json.dumps(list(goals)) for goals in seen],
         }
     )
     for model in MODELS:
@@ -144,16 +150,26 @@ def _guesses(
     return frame[[*GUESS_COLUMNS, *(f"features_{m}" for m in MODELS)]]
 
 
+#: A guess's prefix: its snippet, the length shown, and the goals its participant was shown.
+Key = tuple[Any, int, tuple[int, ...]]
+
+
 def _prefix_utilities(
-    env: Environment, *, cells_of: dict[Any, list[list[int]]], keys: list[tuple[Any, int]], sigma: float
-) -> dict[str, dict[tuple[Any, int], np.ndarray]]:
-    """Each model's goal utilities of each (snippet, length shown) prefix. What a model says
-    depends only on the prefix shown: computed once per prefix."""
-    utilities: dict[str, dict[tuple[Any, int], np.ndarray]] = {m: {} for m in MODELS}
+    env: Environment, *, cells_of: dict[Any, list[list[int]]], keys: list[Key], sigma: float
+) -> dict[str, dict[Key, np.ndarray]]:
+    """Each model's goal utilities of each (snippet, length shown, goals shown) prefix, for an
+    observer who knows the goals shown (``known_environment``): -inf for a goal not shown.
+    What a model says depends only on these: computed once per key."""
+    utilities: dict[str, dict[Key, np.ndarray]] = {m: {} for m in MODELS}
     for key in set(keys):
-        shown = [(row, col) for row, col in cells_of[key[0]][: key[1] + 1]]
+        snippet, length, goals = key
+        shown = [(row, col) for row, col in cells_of[snippet][: length + 1]]
+        seen = known_environment(env, goals)
         for model in MODELS:
-            utilities[model][key] = goal_utilities(env, shown, model, sigma=sigma)
+            known = goal_utilities(seen, shown, model, sigma=sigma)
+            full = np.full(env.n_goals, -np.inf)
+            full[list(goals)] = known
+            utilities[model][key] = known if seen is env else full
     return utilities
 
 

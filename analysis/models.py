@@ -102,9 +102,17 @@ def _distinct(utilities: np.ndarray, chosen: np.ndarray) -> tuple[np.ndarray, np
     return rows[:, :-1], rows[:, -1].astype(int), counts.astype(float)
 
 
+def shown_goals(utilities: np.ndarray) -> np.ndarray:
+    """G per row: the goals the participant was shown. A goal they were not shown (a judgement
+    study's ``shown_goals``) has utility -inf: P = 0, and a lapse never names it."""
+    counts: np.ndarray = np.isfinite(utilities).sum(axis=-1)
+    return counts
+
+
 def choice_probabilities(utilities: np.ndarray, rationality: float = 1.0, lapse: float = 0.0) -> np.ndarray:
-    """(1 - lapse) softmax(rationality * u) + lapse / G, per row of utilities."""
-    mixed: np.ndarray = (1 - lapse) * softmax(utilities, rationality) + lapse / utilities.shape[-1]
+    """(1 - lapse) softmax(rationality * u) + lapse / G over the shown goals, per row of utilities."""
+    uniform = np.isfinite(utilities) * (lapse / shown_goals(utilities))[..., None]
+    mixed: np.ndarray = (1 - lapse) * softmax(utilities, rationality) + uniform
     return mixed
 
 
@@ -122,7 +130,7 @@ def log_likelihood(
     counts: np.ndarray | None = None,
 ) -> float:
     p = chosen_probability(utilities, chosen, rationality)
-    terms = np.log((1 - lapse) * p + lapse / utilities.shape[1])
+    terms = np.log((1 - lapse) * p + lapse / shown_goals(utilities))
     return float(terms.sum() if counts is None else np.dot(counts, terms))
 
 
@@ -131,7 +139,7 @@ def _best_lapse(
 ) -> tuple[float, float]:
     """The lapse that maximises the likelihood at this rationality, and that likelihood."""
     p = chosen_probability(utilities, chosen, rationality)
-    uniform = 1.0 / utilities.shape[1]
+    uniform = 1.0 / shown_goals(utilities)
 
     def ll(lapse: float) -> float:
         return float(np.dot(counts, np.log((1 - lapse) * p + lapse * uniform)))

@@ -25,7 +25,9 @@ def softmax(logits: np.ndarray, rationality: float = 1.0) -> np.ndarray:
     Subtracting the maximum changes nothing mathematically and keeps exp() finite;
     a logit of -inf gets probability 0.
     """
-    z = rationality * np.asarray(logits, dtype=float)
+    logits = np.asarray(logits, dtype=float)
+    # 0 * -inf is nan: at rationality 0 a logit of -inf (a goal not shown) still gets P = 0
+    z = rationality * logits if rationality != 0 else np.where(np.isneginf(logits), -np.inf, 0.0)
     z = z - z.max(axis=-1, keepdims=True)
     weights = np.exp(z)
     result: np.ndarray = weights / weights.sum(axis=-1, keepdims=True)

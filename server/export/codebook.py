@@ -110,6 +110,8 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("attention_done", "integer", "Attention checks answered", "items"),
         Column("attention_failed", "integer", "Attention checks answered wrongly", "items"),
         Column("questionnaire_done", "boolean", "The questionnaire was submitted"),
+        Column("shown_goals", "json", "The goals this participant was shown (indices into the environment's "
+               "goals, from 0): every goal, or their set of a judgement study's shown_goals"),
     ),
     "responses": (
         Column("response_id", "string", "Client-made id of the answer, unique per participant (resending it is harmless)"),

@@ -166,7 +166,7 @@ def _snippet_row(s: Snippet, records: _Records) -> list[Any]:
 def _participant_row(p: Participant) -> list[Any]:
     return [
         p.public_id, p.status, p.pilot, _iso(p.consented_at), _iso(p.completed_at), p.practice_done,
-        p.tasks_done, p.attention_done, p.attention_failed, p.questionnaire_done,
+        p.tasks_done, p.attention_done, p.attention_failed, p.questionnaire_done, json.dumps(sorted(p.goal_order)),
     ]  # fmt: skip
 
 

@@ -19,7 +19,6 @@ from sqlalchemy import and_, exists, func, or_, select
 from sqlalchemy.orm import Session
 
 from legibility.colours import GOAL_COLOURS
-from legibility.environment import Environment
 from server.db import advisory_lock
 from server.driver import Driver, Sql
 from server.enums import ParticipantStatus, StudyKind, StudyState
@@ -108,7 +107,8 @@ def join(
         _refuse_a_second_study_of_the_group(session, study, external=external)
     if _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds) >= config.participant_quota:
         raise ApiError(409, "study_full", "the study has all the participants it needs")
-    participant = _new_participant(session, study, env=config.env(), now=now, pilot=pilot)
+    participant = _new_participant(session, study, goals=_goals_shown(session, study, config=config), now=now,
+                                   pilot=pilot)  # fmt: skip
     if external:
         session.add(
             Identity(
@@ -143,14 +143,27 @@ def _refuse_a_second_study_of_the_group(session: Session, study: Study, *, exter
         raise ApiError(409, "already_participated", "you already took part in a related study")
 
 
+def _goals_shown(
+    session: Session, study: Study, *, config: LearningStudyConfig | JudgementStudyConfig
+) -> list[int]:
+    """The goals a new participant sees: every goal, or (a judgement study's ``shown_goals``)
+    the next set in turn, so that the sets get equally many participants. Under the study's
+    join lock: the count is not raced."""
+    sets = getattr(config, "shown_goals", None)
+    if not sets:
+        return list(range(config.env().n_goals))
+    joined = session.scalar(select(func.count()).select_from(Participant).where(Participant.study_id == study.id))
+    return list(sets[(joined or 0) % len(sets)])
+
+
 def _new_participant(
-    session: Session, study: Study, *, env: Environment, now: datetime, pilot: bool = False
+    session: Session, study: Study, *, goals: list[int], now: datetime, pilot: bool = False
 ) -> Participant:
-    """A participation with its own shuffled goal order and colours, and a payment receipt."""
-    order = list(range(env.n_goals))
+    """A participation with its own shuffled order of the goals it is shown, their colours,
+    and a payment receipt."""
+    order = list(goals)
     _rng.shuffle(order)
-    palette = PALETTE[: max(env.n_goals, 1)] if env.n_goals <= len(PALETTE) else PALETTE * env.n_goals
-    palette = palette[: env.n_goals]
+    palette = (PALETTE * len(order))[: len(order)]
     _rng.shuffle(palette)
     participant = Participant(
         public_id=secrets.token_hex(8), study_id=study.id, pilot=study.pilot or pilot, goal_order=order, palette=palette,

@@ -470,6 +470,14 @@ class JudgementStudyConfig(StudyBase):
         description="Prefix lengths as fractions of each trajectory (prefix mode).",
     )
 
+    shown_goals: list[Annotated[list[int], Field(min_length=2, max_length=MAX_GOALS)]] | None = Field(
+        None,
+        max_length=MAX_GOALS,
+        description="A between-subjects factor: each participant sees one of these sets of goals (indices "
+        "into the environment's goals, from 0), the sets given in turn as people join; each set holds the "
+        "target and every practice and attention-check answer. Absent: everyone sees every goal.",
+    )
+
     @field_validator("trajectories")
     @classmethod
     def _trajectories(cls, items: list[TrajectoryItem], info: ValidationInfo) -> list[TrajectoryItem]:
@@ -485,7 +493,33 @@ class JudgementStudyConfig(StudyBase):
     def _some_trajectories(self) -> JudgementStudyConfig:
         if not self.trajectories and self.from_study is None:
             raise ValueError("trajectories: give trajectories, or from_study, or both")
+        if self.shown_goals is not None:
+            _check_shown_goals(self)
         return self
+
+
+def _check_shown_goals(config: JudgementStudyConfig) -> None:
+    """Each set of shown goals names goals of the environment, once each, and every goal a task
+    can have as its right answer (the target, the practice and attention-check answers)."""
+    env = config.env()
+    needed = {env.target, *(i.goal for i in config.practice)}
+    if config.attention_checks:
+        needed |= {i.goal for i in config.attention_checks.items}
+    seen: set[tuple[int, ...]] = set()
+    for i, goals in enumerate(config.shown_goals or []):
+        bad = [g for g in goals if not 0 <= g < env.n_goals]
+        if bad:
+            raise ValueError(f"shown_goals[{i}]: no goal {bad[0]} in the environment (goals 0..{env.n_goals - 1})")
+        if len(set(goals)) != len(goals):
+            raise ValueError(f"shown_goals[{i}]: a goal is named twice")
+        missing = sorted(needed - set(goals))
+        if missing:
+            raise ValueError(
+                f"shown_goals[{i}]: must show goal {missing[0]} (the target, or a practice or attention-check answer)"
+            )
+        if tuple(sorted(goals)) in seen:
+            raise ValueError(f"shown_goals[{i}]: the same set as an earlier one")
+        seen.add(tuple(sorted(goals)))
 
 
 StudyConfig = Annotated[LearningStudyConfig | JudgementStudyConfig, Field(discriminator="kind")]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import subprocess
 import sys
 import uuid
@@ -389,3 +390,68 @@ def test_in_a_pilot_study_the_pilots_guesses_train(http):
     tables = http.get(f"{STUDIES}/{slug}/export", headers=ADMIN,
                       params={"format": "json", "include_pilot": "true"}).json()  # fmt: skip
     assert [(r["pilot"], r["counted"]) for r in tables["responses"]] == [(True, True)]
+
+
+# ------------------------------------------------------------------ shown_goals (issue 26, part 2)
+ENV2_PATHS = PATHS[:2]  # env2 is env1 with a third goal, (0, 4)
+
+
+def shown_goals_study(**overrides: Any) -> dict[str, Any]:
+    return judgement(environment="env2", trajectories=[{"label": f"t{i}", "path": p} for i, p in enumerate(ENV2_PATHS)],
+                     tasks_per_participant=2, **overrides)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("shown", "message"),
+    [
+        ([[0, 3]], "shown_goals[0]: no goal 3 in the environment"),
+        ([[0, 1], [1, 2]], "shown_goals[1]: must show goal 0"),
+        ([[0, 1], [1, 0]], "shown_goals[1]: the same set as an earlier one"),
+        ([[0, 0]], "shown_goals[0]: a goal is named twice"),
+    ],
+)
+def test_shown_goals_that_cannot_work_are_refused_with_the_set_named(http, shown, message):
+    refused = http.post(STUDIES, json=shown_goals_study(shown_goals=shown), headers=ADMIN)
+    assert refused.status_code == 422, refused.text
+    assert message in refused.text
+
+
+def test_each_participant_sees_one_set_of_goals_in_turn_and_the_export_says_which(server, http):
+    config = shown_goals_study(shown_goals=[[0, 1], [0, 2], [0, 1, 2]])
+    assert http.post(STUDIES, json=config, headers=ADMIN).status_code == 201
+    goals = [tuple(g) for g in PRESETS["env2"].goals]
+    seen_by: dict[str, set[int]] = {}
+    for n in range(6):
+        joined = join(http, config["slug"], PROLIFIC_PID=f"shown-{n}-{uuid.uuid4().hex[:4]}").json()
+        headers = {"Authorization": f"Bearer {joined['token']}"}
+        task = http.get(TASK, headers=headers).json()["task"]
+        shown = {goals.index(tuple(g["cell"])) for g in task["goals"]}
+        assert shown == [{0, 1}, {0, 2}, {0, 1, 2}][n % 3]  # the sets in turn
+        seen_by[joined["participant_id"]] = shown
+        # a goal index past the ones shown is refused, naming how many were shown
+        bad = http.post("/api/v1/participant/responses", headers=headers,
+                        json={"response_id": uuid.uuid4().hex, "task_id": task["id"], "goal": len(shown)})  # fmt: skip
+        assert bad.status_code == 422 and "goals shown" in bad.text
+        last = max(task["goals"], key=lambda g: goals.index(tuple(g["cell"])))  # goal 1 or 2: never the target
+        answer = {"response_id": uuid.uuid4().hex, "task_id": task["id"], "goal": last["index"]}
+        assert http.post("/api/v1/participant/responses", json=answer, headers=headers).status_code == 200
+    tables = http.get(f"{STUDIES}/{config['slug']}/export", headers=ADMIN, params={"format": "json"}).json()
+    assert {p["participant"]: set(json.loads(p["shown_goals"])) for p in tables["participants"]} == seen_by
+    for response in tables["responses"]:
+        assert response["goal"] == max(seen_by[response["participant"]])  # stored as the environment's goal
+
+    # the analysis reads each guess with an observer who knows the goals its participant saw
+    from analysis.data import load_study
+    from analysis.models import predicted
+    from legibility.inference import goal_probabilities, known_environment
+
+    data = load_study(server.url, config["slug"])
+    env = PRESETS["env2"]
+    p = predicted(data.guesses, "Q-OBS-P")
+    for row, guess in enumerate(data.guesses.itertuples(index=False)):
+        seen = sorted(seen_by[guess.participant])
+        assert json.loads(guess.shown_goals) == seen
+        prefix = [tuple(c) for c in json.loads(guess.prefix)]
+        expected = goal_probabilities(known_environment(env, seen), prefix)[-1]
+        assert p[row][seen] == pytest.approx(expected, abs=1e-12)
+        assert all(p[row][g] == 0 for g in range(env.n_goals) if g not in seen)
