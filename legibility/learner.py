@@ -57,10 +57,9 @@ from legibility.rule import (
     FloatTable,
     advise_policy,
     advise_policy_one,
+    boltzmann_policy,
+    boltzmann_policy_one,
     draw_action_one,
-    epsilon_greedy_policy,
-    epsilon_greedy_policy_one,
-    feedback_is_uniform,
     first_argmax,
     first_argmax_one,
     policy_label_one,
@@ -234,31 +233,28 @@ class AdviseTables:
     """``[sessions, width, 4]``: Delta(s, a), positive minus negative labels so far."""
     policy: np.ndarray
     """Whether each session is policy-shaped (the others act by Q alone)."""
-    epsilon: np.ndarray
+    temperature: np.ndarray
     consistency: np.ndarray
 
 
 def acting_greedy(q_rows: np.ndarray, delta_rows: np.ndarray, *, action: np.ndarray, advise: AdviseTables) -> np.ndarray:
     """The evaluation action of policy-shaped sessions: the first most probable action of
-    ``advise_policy(epsilon-greedy(Q), Delta, C)``, the policy they act by, where the feedback
-    is not uniform; the greedy ``action`` elsewhere (where it is the policy's mode)."""
-    chosen = advise.policy & ~feedback_is_uniform(delta_rows)
-    if not chosen.any():
+    ``advise_policy(boltzmann(Q), Delta, C)``, the policy they act by; the greedy ``action``
+    of the others."""
+    if not advise.policy.any():
         return action
-    rows = np.flatnonzero(chosen)
-    combined = advise_policy(epsilon_greedy_policy(q_rows[rows], advise.epsilon[rows]), delta_rows[rows],
+    rows = np.flatnonzero(advise.policy)
+    combined = advise_policy(boltzmann_policy(q_rows[rows], advise.temperature[rows]), delta_rows[rows],
                              advise.consistency[rows])  # fmt: skip
     action = action.copy()
     action[rows] = first_argmax(combined)
     return action
 
 
-def acting_greedy_one(q: FloatTable, delta: list[int], row: int, *, epsilon: float, consistency: float) -> int:
+def acting_greedy_one(q: FloatTable, delta: list[int], row: int, *, temperature: float, consistency: float) -> int:
     """:func:`acting_greedy` of one policy-shaped learner at cell ``row`` (``delta`` flat, as ``q``)."""
     d = delta[row * N_ACTIONS : row * N_ACTIONS + N_ACTIONS]
-    if d[0] == d[1] == d[2] == d[3]:
-        return first_argmax_one(q, row)
-    combined = advise_policy_one(epsilon_greedy_policy_one(q, row, epsilon), d, consistency)
+    combined = advise_policy_one(boltzmann_policy_one(q, row, temperature), d, consistency)
     return first_argmax_one(combined, 0)
 
 
@@ -302,11 +298,12 @@ class _Rule:
     """One learner's parameters as Python scalars (``LearningParameters`` is immutable)."""
 
     __slots__ = ("alpha", "beta", "consistency", "epsilon", "explore_at", "gamma", "max_steps", "policy",
-                 "potential", "r_goal", "r_revisit", "r_step", "shaping")  # fmt: skip
+                 "potential", "r_goal", "r_revisit", "r_step", "shaping", "temperature")  # fmt: skip
 
     def __init__(self, params: LearningParameters) -> None:
         self.policy = params.shaping == Shaping.POLICY
         self.epsilon, self.consistency = float(params.epsilon), float(params.consistency)
+        self.temperature = float(params.temperature)
         self.alpha, self.gamma, self.beta = float(params.alpha), float(params.gamma), float(params.beta)
         self.r_goal, self.r_step = float(params.reward_goal), float(params.reward_step)
         self.r_revisit, self.max_steps = float(params.reward_revisit), params.max_steps
@@ -472,11 +469,9 @@ class StepLearner:
         pos = self.trajectory[-1]
         bits = step_bits_one(self._key, self.episode, step=len(self.trajectory) - 1)
         delta = self._delta
-        if delta is not None and not (
-            delta[pos * 4] == delta[pos * 4 + 1] == delta[pos * 4 + 2] == delta[pos * 4 + 3]
-        ):  # policy shaping where labels tell the actions apart: Advise's product policy
+        if delta is not None:  # policy shaping: Advise's product of the Boltzmann and feedback policies
             rule = self._rule
-            combined = advise_policy_one(epsilon_greedy_policy_one(self._qv, pos, rule.epsilon),
+            combined = advise_policy_one(boltzmann_policy_one(self._qv, pos, rule.temperature),
                                          delta[pos * 4 : pos * 4 + 4], rule.consistency)  # fmt: skip
             action = draw_action_one(combined, (bits >> 11) * _TWO_TO_MINUS_53)
         else:
@@ -498,8 +493,9 @@ class StepLearner:
                                     indices=(*self.trajectory, nxt), env=self._env)  # fmt: skip
         return self._pending
 
-    def _o_hat(self, source: _Source, nxt: int) -> float:
-        """O-hat of the pending step into ``nxt`` from a scalar source."""
+    def _o_hat(self, source: _Source, nxt: int, *, label: bool = False) -> float:
+        """O-hat of the pending step into ``nxt`` from a scalar source (with ``label``, what the
+        label compares: ``Observer.label_feedback``)."""
         if source.table is not None:
             return source.table[nxt]
         k = len(self.trajectory)
@@ -508,12 +504,12 @@ class StepLearner:
         p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=belief[nxt])
         if belief is not self._model.p_target:
             self._known_sums = (belief, self.steps_trained + 1, p_sum, kp_sum)
-        return prefix_legibility_one(k, p_sum=p_sum, kp_sum=kp_sum)
+        return prefix_legibility_one(k + 1 if label else k, p_sum=p_sum, kp_sum=kp_sum)
 
     def prefix_feedback(self, observer: Observer) -> float:
-        """What a simulated observer says of the prefix s_0..s_K the learner is at (before the
-        pending step): policy shaping labels the step by comparing its O-hat with this. For the
-        start alone, the observer's ``start_feedback``."""
+        """What policy shaping's label compares the pending step with: the observer's
+        ``label_feedback`` of the prefix s_0..s_K the learner is at (before the step); for the
+        start alone, its ``start_feedback``."""
         model, trajectory = self._model, self.trajectory
         if len(trajectory) == 1:
             return float(observer.start_feedback(model.tables, np.array([trajectory[0]]))[0])
@@ -525,21 +521,28 @@ class StepLearner:
         assert belief is not None
         p_sum, kp_sum = self._belief_sums(belief)
         if source is not None:
-            return prefix_legibility_one(k, p_sum=p_sum, kp_sum=kp_sum)
+            return prefix_legibility_one(k + 1, p_sum=p_sum, kp_sum=kp_sum)
         prefixes = Prefixes(
             tables=model.tables, cell=np.array([trajectory[-1]]), steps=np.array([k]),
             p_sum=np.array([p_sum]), kp_sum=np.array([kp_sum]),
         )  # fmt: skip
-        return float(observer.feedback(prefixes)[0])
+        return float(observer.label_feedback(prefixes)[0])
 
-    def model_feedback(self, observer: Observer) -> float:
-        """What a simulated observer says of the pending snippet."""
+    def model_label(self, observer: Observer) -> int:
+        """A simulated observer's label of the pending step (``rule.policy_label``): whether its
+        ``label_feedback`` rises from the prefix before the step (``prefix_feedback``)."""
+        here = self.prefix_feedback(observer)
+        return policy_label_one(self.model_feedback(observer, label=True), here)
+
+    def model_feedback(self, observer: Observer, *, label: bool = False) -> float:
+        """What a simulated observer says of the pending snippet (with ``label``, what its label
+        compares: ``Observer.label_feedback``)."""
         if self.episode >= self.episodes:
             raise RuntimeError("the learner has finished all its episodes")
         nxt = self._next if self._next >= 0 else self._choose()
         source = self._source_of(observer)
         if source is not None:
-            return self._o_hat(source, nxt)
+            return self._o_hat(source, nxt, label=label)
         k = len(self.trajectory)
         belief = self._model.as_list(observer.belief_table(self._model.tables))
         p_sum, kp_sum = self._belief_sums(belief)
@@ -550,7 +553,7 @@ class StepLearner:
             tables=self._model.tables, cell=np.array([nxt]), steps=np.array([k]),
             p_sum=np.array([p_sum]), kp_sum=np.array([kp_sum]),
         )  # fmt: skip
-        return float(observer.feedback(prefixes)[0])
+        return float((observer.label_feedback if label else observer.feedback)(prefixes)[0])
 
     def _source_of(self, observer: Observer) -> _Source | None:
         """``_scalar_source``, kept for the last of the paper's observers asked."""
@@ -688,10 +691,13 @@ class StepLearner:
             else:
                 o_hat_here = self.state_feedback(observer) if self._rule.potential else 0.0
             if table is not None:
-                o_hat = table[nxt]
+                o_hat = after = table[nxt]
             else:
-                o_hat = self._o_hat(source, nxt) if source is not None else self.model_feedback(observer)
-            label = policy_label_one(o_hat, o_hat_here) if self._rule.policy else 0
+                o_hat = after = self._o_hat(source, nxt) if source is not None else self.model_feedback(observer)
+                if self._rule.policy:  # what the label compares (Observer.label_feedback)
+                    after = (self._o_hat(source, nxt, label=True) if source is not None
+                             else self.model_feedback(observer, label=True))  # fmt: skip
+            label = policy_label_one(after, o_hat_here) if self._rule.policy else 0
             _, terminated, truncated, episode = self._update(o_hat, o_hat_here, label=label)
             taken += 1
             if records is not None:
@@ -871,7 +877,8 @@ def _greedy_path(q: FloatTable, model: _EnvModel, *, policy: tuple[list[int], _R
         if policy is None:
             action = first_argmax_one(q, pos)
         else:
-            action = acting_greedy_one(q, policy[0], pos, epsilon=policy[1].epsilon, consistency=policy[1].consistency)
+            action = acting_greedy_one(q, policy[0], pos, temperature=policy[1].temperature,
+                                       consistency=policy[1].consistency)  # fmt: skip
         pos = transitions[pos * N_ACTIONS + action]
         if pos in seen:  # never the target: the path goes round this cycle to the last step
             path.extend(islice(cycle(path[seen[pos] :]), limit + 1 - len(path)))

@@ -140,6 +140,12 @@ class Observer:
         observer (its known goals' one; every goal's unless it knows fewer)."""
         return tables.p_target
 
+    def label_feedback(self, prefixes: Prefixes) -> np.ndarray:
+        """What policy shaping's label compares along a step (``rule.policy_label``): the
+        observer's value of the prefix ending in the cell the step entered. O-hat itself unless
+        the observer's O-hat gives that cell no weight (:class:`LegibilityObserver`)."""
+        return self.feedback(prefixes)
+
     def start_feedback(self, tables: CellTables, cells: np.ndarray) -> np.ndarray:
         """O-hat of the prefix s_0 alone (no step yet) at global cells ``cells``: what policy
         shaping compares an episode's first step with. A per-cell observer's table at s_0;
@@ -204,12 +210,20 @@ class LegibilityObserver(Observer):
     def feedback(self, prefixes: Prefixes) -> np.ndarray:
         return prefix_legibility(prefixes.steps, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
 
+    def label_feedback(self, prefixes: Prefixes) -> np.ndarray:
+        """The prefix's legibility one step on, (K + 1) S0 - S1 over (K + 1) (K + 2) / 2: the
+        lambda every continuation of s_0..s_K starts with (the next cell's weight is 0). O-hat of
+        s_0..s_K gives s_K weight 0, so O-hat's change along the step s_K -> s_{K+1} speaks of
+        the step before; this one's change along s_{K-1} -> s_K is that same change, credited
+        to the step it speaks of."""
+        return prefix_legibility(prefixes.steps + 1, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
+
     def belief_table(self, tables: CellTables) -> np.ndarray:
         return tables.p_target_known(self.known_goals)
 
     def start_feedback(self, tables: CellTables, cells: np.ndarray) -> np.ndarray:
-        """P(g* | s_0): the prefix legibility of one step, K S0 - S1 over K (K + 1) / 2 at K = 1,
-        is P_0 whatever the step, and a 0-step prefix continues it (so a first step is never labelled)."""
+        """P(g* | s_0): :meth:`label_feedback` of the start alone (K = 0: (1 S0 - 0) / 1 = P_0),
+        what the first step's label compares with."""
         result: np.ndarray = self.belief_table(tables)[cells]
         return result
 

@@ -66,13 +66,18 @@ class LearningParameters:
       of the cell (Q-L, Q-OBS-D, Q-OBS-P); Q-OBS-L's depends on the whole prefix.
     * ``"policy"``: policy shaping (Griffith et al. 2013, Advise): the reward stays
       the environment's r; each step is labelled +1 when O-hat rises along it, -1 when
-      it falls, and the action is drawn from the learner's epsilon-greedy policy times
-      the feedback policy of ``consistency`` (``legibility.rule.advise_policy``).
+      it falls, and the action is drawn from the learner's Boltzmann policy over Q (of
+      ``temperature``; ``epsilon`` is not used) times the feedback policy of ``consistency``
+      (``legibility.rule.advise_policy``).
     """
     consistency: float = 0.6
     """C of policy shaping (0.5 < C < 1): the probability that a label is right. The
     feedback policy is proportional to C^Delta(s,a) (1 - C)^(sum of the other actions' Delta).
     0.6 from the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
+    temperature: float = 0.05
+    """tau of policy shaping's own policy, Boltzmann's exp(Q(s, a) / tau) normalised over the
+    actions (Griffith et al.'s action selection; ``legibility.rule.boltzmann_policy``), > 0.
+    From the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
     observer_known_goals: tuple[int, ...] | None = None
     """The goals a simulated observer knows (indices into the environment's goals, the
     target among them): its P(g) is over those goals alone, the prior renormalised.
@@ -99,6 +104,7 @@ class LearningParameters:
             "max_steps": isinstance(self.max_steps, int) and self.max_steps >= 1,
             "shaping": self.shaping in SHAPINGS,
             "consistency": 0.5 < self.consistency < 1,
+            "temperature": self.temperature > 0,
             "observer_known_goals": self.observer_known_goals is None or len(self.observer_known_goals) >= 1,
         }
         for name, ok in checks.items():
@@ -127,5 +133,5 @@ class LearningParameters:
 
 
 #: Fields added after studies were first stored: ``to_dict`` leaves them out at their defaults.
-_LATER_FIELDS = ("consistency", "observer_known_goals")
+_LATER_FIELDS = ("consistency", "temperature", "observer_known_goals")
 _DEFAULTS = {f.name: f.default for f in fields(LearningParameters)}

@@ -13,6 +13,7 @@ cannot call Python: it repeats them expression for expression, and
 
 from __future__ import annotations
 
+import math
 from typing import Any, Protocol
 
 import numpy as np
@@ -228,22 +229,66 @@ def _integer_power_one(base: float, exponent: int) -> float:
     return result
 
 
-def epsilon_greedy_policy(q_rows: np.ndarray, epsilon: Any) -> np.ndarray:
-    """The learner's own policy per row of Q (``[n, 4]``): epsilon / 4 on every action, plus
-    1 - epsilon on the first maximal one (:func:`first_argmax`, the rule's tie-break)."""
-    greedy = first_argmax(q_rows)
-    eps = np.asarray(epsilon, dtype=np.float64).reshape(-1, 1) * np.ones((len(q_rows), 1))
-    policy = np.broadcast_to(eps * 0.25, (len(q_rows), N_ACTIONS)).copy()
-    rows = np.arange(len(q_rows))
-    policy[rows, greedy] = eps[:, 0] * 0.25 + (1.0 - eps[:, 0])
-    return policy
+#: exp of a non-positive z (:func:`exp_nonpositive`): z = k ln 2 + r, |r| <= ln 2 / 2 (Cody and
+#: Waite's two-part ln 2), e^r by its Taylor polynomial of degree 11 (relative error below 1e-14),
+#: times 2^k exactly (ldexp). Only + and * and exact operations: numpy, Python and C round each
+#: the same way, which a libm exp (numpy's own SIMD one, or glibc's) does not promise.
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_EXP_COEFFICIENTS = (1.0 / 39916800.0, 1.0 / 3628800.0, 1.0 / 362880.0, 1.0 / 40320.0, 1.0 / 5040.0,
+                     1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0)  # fmt: skip
+#: Below this e^z is taken as 0 (e^-700 is 1e-304: 2^k stays a normal number, so ldexp is exact).
+EXP_FLOOR = -700.0
 
 
-def epsilon_greedy_policy_one(q: FloatTable, row: int, epsilon: float) -> list[float]:
-    """:func:`epsilon_greedy_policy` of row ``row`` of a flat ``[rows * 4]`` table."""
-    policy = [epsilon * 0.25] * N_ACTIONS
-    policy[first_argmax_one(q, row)] = epsilon * 0.25 + (1.0 - epsilon)
-    return policy
+def exp_nonpositive(z: np.ndarray) -> np.ndarray:
+    """e^z for z <= 0, the same bits in every learner (0 below :data:`EXP_FLOOR`)."""
+    z = np.asarray(z, dtype=np.float64)
+    low = z < EXP_FLOOR
+    z = np.where(low, 0.0, z)
+    k = np.floor(z * _LOG2E + 0.5)
+    r = (z - k * _LN2_HI) - k * _LN2_LO
+    p = np.full(np.shape(z), _EXP_COEFFICIENTS[0])
+    for c in _EXP_COEFFICIENTS[1:]:
+        p = p * r + c
+    result: np.ndarray = np.where(low, 0.0, np.ldexp(p, k.astype(np.int32)))
+    return result
+
+
+def exp_nonpositive_one(z: float) -> float:
+    """:func:`exp_nonpositive` of one number."""
+    if z < EXP_FLOOR:
+        return 0.0
+    k = float(math.floor(z * _LOG2E + 0.5))
+    r = (z - k * _LN2_HI) - k * _LN2_LO
+    p = _EXP_COEFFICIENTS[0]
+    for c in _EXP_COEFFICIENTS[1:]:
+        p = p * r + c
+    return math.ldexp(p, int(k))
+
+
+def boltzmann_policy(q_rows: np.ndarray, temperature: Any) -> np.ndarray:
+    """The learner's own policy under policy shaping, per row of Q (``[n, 4]``): Boltzmann's
+    exp(Q(s, a) / tau) / sum_b exp(Q(s, b) / tau), tau = ``temperature`` (a number or one per
+    row), computed as exp((Q(s, a) - max_b Q(s, b)) / tau) so that no term overflows."""
+    q_rows = np.asarray(q_rows, dtype=np.float64)
+    tau = np.asarray(temperature, dtype=np.float64).reshape(-1, 1) * np.ones((len(q_rows), 1))
+    top = row_max(q_rows)[:, None]
+    w = exp_nonpositive((q_rows - top) / tau).T
+    total = ((w[0] + w[1]) + w[2]) + w[3]
+    result: np.ndarray = w.T / total[:, None]
+    return result
+
+
+def boltzmann_policy_one(q: FloatTable, row: int, temperature: float) -> list[float]:
+    """:func:`boltzmann_policy` of row ``row`` of a flat ``[rows * 4]`` table."""
+    base = row * N_ACTIONS
+    c0, c1, c2, c3 = q[base], q[base + 1], q[base + 2], q[base + 3]
+    top = maximum_one(maximum_one(c0, c1), maximum_one(c2, c3))
+    w = [exp_nonpositive_one((c - top) / temperature) for c in (c0, c1, c2, c3)]
+    total = ((w[0] + w[1]) + w[2]) + w[3]
+    return [x / total for x in w]
 
 
 def advise_policy(q_policy: np.ndarray, delta: np.ndarray, consistency: Any) -> np.ndarray:
@@ -305,12 +350,3 @@ def draw_action_one(policy: list[float], u: float) -> int:
         if u < cumulative:
             return a
     return max(a for a in range(N_ACTIONS) if policy[a] > 0.0)
-
-
-def feedback_is_uniform(delta: np.ndarray) -> np.ndarray:
-    """Whether each row's labels leave pi_F uniform (every Delta equal: no label at all, or as
-    many for every action): then the product is the learner's policy itself and the step draws
-    exactly as plain epsilon-greedy Q-learning does."""
-    d = np.asarray(delta).T
-    result: np.ndarray = (d[0] == d[1]) & (d[1] == d[2]) & (d[2] == d[3])
-    return result

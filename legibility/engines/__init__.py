@@ -71,7 +71,7 @@ def train_sessions(
     advise = None
     if delta is not None:
         advise = AdviseTables(delta=delta, policy=batch.shaping == SHAPINGS.index(Shaping.POLICY),
-                              epsilon=batch.param("epsilon"), consistency=batch.param("consistency"))  # fmt: skip
+                              temperature=batch.param("temperature"), consistency=batch.param("consistency"))  # fmt: skip
     greedy, reached = greedy_rollouts(
         batch.tables, q_out, env_index=batch.env_index, start=batch.start, target=batch.target,
         max_len=batch.n_cells, advise=advise,

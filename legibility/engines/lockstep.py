@@ -23,9 +23,8 @@ from legibility.parameters import SHAPINGS, Shaping
 from legibility.randomness import explore_and_action, explore_threshold, step_bits
 from legibility.rule import (
     advise_policy,
+    boltzmann_policy,
     draw_action,
-    epsilon_greedy_policy,
-    feedback_is_uniform,
     first_argmax,
     policy_label,
     q_update,
@@ -71,14 +70,14 @@ class _Sessions:
     """Offset of the session's P(g* | .) (its observer's ``belief_table``) in the stacked beliefs."""
     policy: np.ndarray
     """Whether the session is policy-shaped (Advise)."""
-    epsilon: np.ndarray
+    temperature: np.ndarray
     consistency: np.ndarray
     delta: np.ndarray
     """``[sessions, width, 4]`` Delta(s, a) of policy shaping (``[sessions, 0, 4]`` when no session is)."""
     o_start: np.ndarray
-    """O-hat of the start alone (``Observer.start_feedback``): what an episode's first step is compared with."""
+    """The start alone's ``Observer.start_feedback``: what an episode's first step's label compares with."""
     o_before: np.ndarray
-    """O-hat of the current prefix: what the next step's O-hat is compared with (policy shaping)."""
+    """``Observer.label_feedback`` of the current prefix: what the next step's label compares with."""
 
     def compact(self, keep: np.ndarray) -> None:
         for f in fields(self):
@@ -152,7 +151,7 @@ def _sessions(batch: Batch, order: np.ndarray, *, group_of: np.ndarray, beliefs:
         max_steps=batch.param("max_steps", np.int64)[order], q=batch.initial_q()[order], p_start=p_start,
         pos=start.copy(), step=np.zeros(n, dtype=np.int64), episode=np.zeros(n, dtype=np.int64),
         visited=visited, p_sum=p_start.copy(), kp_sum=np.zeros(n), belief=beliefs.base[order], policy=policy,
-        epsilon=batch.param("epsilon")[order], consistency=batch.param("consistency")[order],
+        temperature=batch.param("temperature")[order], consistency=batch.param("consistency")[order],
         delta=np.zeros((n, batch.width if policy.any() else 0, N_ACTIONS), dtype=np.int64),
         o_start=beliefs.start_feedback[order], o_before=beliefs.start_feedback[order].copy(),
     )  # fmt: skip
@@ -194,16 +193,13 @@ class _Shaper:
 
 
 def _advise_actions(st: _Sessions, action: np.ndarray, *, bits: np.ndarray, q_rows: np.ndarray) -> np.ndarray:
-    """Policy-shaped sessions whose labels tell the actions of their cell apart draw from
-    Advise's product policy (``rule.advise_policy``) with u = the top 53 bits 2^-53; the others
-    keep the epsilon-greedy ``action`` (the product is then their own policy)."""
-    policy_rows = np.flatnonzero(st.policy)
-    rows_delta = st.delta[policy_rows, st.pos[policy_rows]]
-    varied = ~feedback_is_uniform(rows_delta)
-    if not varied.any():
+    """Policy-shaped sessions draw from Advise's product of their Boltzmann policy and the
+    feedback policy (``rule.advise_policy``) with u = the top 53 bits 2^-53; the others keep
+    the epsilon-greedy ``action``."""
+    rows = np.flatnonzero(st.policy)
+    if not len(rows):
         return action
-    rows = policy_rows[varied]
-    combined = advise_policy(epsilon_greedy_policy(q_rows[rows], st.epsilon[rows]), rows_delta[varied],
+    combined = advise_policy(boltzmann_policy(q_rows[rows], st.temperature[rows]), st.delta[rows, st.pos[rows]],
                              st.consistency[rows])  # fmt: skip
     u = (bits[rows] >> np.uint64(11)).astype(np.float64) * 2.0**-53
     action = action.copy()
@@ -234,19 +230,22 @@ def _step(
     reward = step_reward(terminated, visited[there], r_goal=st.r_goal, r_step=st.r_step, r_revisit=st.r_revisit)
     k = st.step + 1
     st.p_sum, st.kp_sum = running_sums(st.p_sum, st.kp_sum, steps=k, p=beliefs[st.belief + nxt])
+    labelled = st.delta.shape[1] > 0  # some session is policy-shaped: its label needs label_feedback
+    o_label = np.empty(active) if labelled else o_hat
     for observer, sl in slices:
-        o_hat[sl] = observer.feedback(
-            Prefixes(tables=tables, cell=st.offset[sl] + nxt[sl], steps=k[sl],
-                     p_sum=st.p_sum[sl], kp_sum=st.kp_sum[sl])
-        )  # fmt: skip
+        prefixes = Prefixes(tables=tables, cell=st.offset[sl] + nxt[sl], steps=k[sl], p_sum=st.p_sum[sl],
+                            kp_sum=st.kp_sum[sl])  # fmt: skip
+        o_hat[sl] = observer.feedback(prefixes)
+        if labelled:
+            o_label[sl] = observer.label_feedback(prefixes)
     shaped = shaper.shaped(st, slices, reward=reward, o_hat=o_hat[:active], terminated=terminated)
     q_update(q, here, actions=action, next_rows=there, shaped=shaped, terminated=terminated,
              alpha=st.alpha, gamma=st.gamma)  # fmt: skip
-    if st.delta.shape[1]:  # policy shaping: the step's label, O-hat after against O-hat before
+    if labelled:  # policy shaping: the step's label, label_feedback after against before
         rows = np.flatnonzero(st.policy)
-        label = policy_label(o_hat[rows], st.o_before[rows])
+        label = policy_label(o_label[rows], st.o_before[rows])
         st.delta.reshape(-1, N_ACTIONS)[rows * st.delta.shape[1] + st.pos[rows], action[rows]] += label
-        st.o_before = o_hat[:active].copy()
+        st.o_before = o_label[:active].copy()
     visited[there] = True
     st.pos, st.step = nxt, k
     return nxt, terminated

@@ -25,9 +25,9 @@ def step_learner_run(spec: SessionSpec) -> tuple[StepLearner, list[list[int]]]:
         snippet = learner.propose()
         assert snippet is not None and snippet.episode == episode
         here = learner.state_feedback(spec.observer) if spec.params.shaping == "potential" else None
-        if spec.params.shaping == "policy":  # the label: whether O-hat rises from the prefix before the step
-            here = learner.prefix_feedback(spec.observer)
-        learner.feedback(learner.model_feedback(spec.observer), o_hat_here=here)
+        # policy shaping: the observer's label of the step (its label_feedback rising or falling)
+        label = learner.model_label(spec.observer) if spec.params.shaping == "policy" else None
+        learner.feedback(learner.model_feedback(spec.observer), o_hat_here=here, label=label)
         current.append(spec.env.index(snippet.cells[-1]))
         if learner.episode != episode:
             trajectories.append(current)
