@@ -34,7 +34,8 @@ from legibility.frontier import best_path, shortest_length  # noqa: E402
 #: The pilot grid: 7 x 7, start at the bottom left, the target at the top right, two alternatives
 #: (one of them in the way). Not a preset: C is set here, never on env1-env5.
 PILOT = Environment(name="pilot", rows=7, cols=7, start=(6, 1), goals=((0, 5), (2, 3), (0, 0)), target=0)
-PILOT_CONSISTENCIES = (0.6, 0.7, 0.8, 0.9)
+PILOT_CONSISTENCIES = (0.6, 0.8)
+PILOT_TEMPERATURES = (0.02, 0.05, 0.1, 0.2)
 OBSERVERS = ("Q-OBS-D", "Q-OBS-P", "Q-OBS-L")
 
 
@@ -74,20 +75,21 @@ def markdown(table: pd.DataFrame, columns: list[str]) -> str:
 def pilot(sessions: int, seed: int) -> None:
     print(f"pilot grid {PILOT.to_dict()}; best shortest-path lambda {best_shortest(PILOT):.3f}")
     rows = []
-    for c in PILOT_CONSISTENCIES:
-        t = form_table([PILOT], ["policy"], sessions=sessions, seed=seed, consistency=c)
-        t["consistency"] = c
-        rows.append(t)
-        print(f"C = {c}: {t['seconds'].iloc[0]:.0f} s", flush=True)
+    for tau in PILOT_TEMPERATURES:
+        for c in PILOT_CONSISTENCIES:
+            t = form_table([PILOT], ["policy"], sessions=sessions, seed=seed, consistency=c, temperature=tau)
+            t["temperature"], t["consistency"] = tau, c
+            rows.append(t)
+            print(f"tau = {tau}, C = {c}: {t['seconds'].iloc[0]:.0f} s", flush=True)
     table = pd.concat(rows, ignore_index=True)
-    print(markdown(table, ["consistency", "algorithm", "successes", "mean_legibility", "mean_length",
+    print(markdown(table, ["temperature", "consistency", "algorithm", "successes", "mean_legibility", "mean_length",
                            "shortest_share", "gap_to_best_shortest"]))  # fmt: skip
     observers = table[table["algorithm"].isin(OBSERVERS)]
-    score = observers.groupby("consistency").agg(success=("success_rate", "mean"),
-                                                 gap=("gap_to_best_shortest", "mean"))  # fmt: skip
+    score = observers.groupby(["temperature", "consistency"]).agg(
+        success=("success_rate", "mean"), gap=("gap_to_best_shortest", "mean"))  # fmt: skip
     print(score.to_string())
     best = score.sort_values(["success", "gap"], ascending=[False, True]).index[0]
-    print(f"chosen C = {best}")
+    print(f"chosen temperature, C = {best}")
 
 
 def protocol(envs: list[str], sessions: int, seed: int, shapings: list[str]) -> None:

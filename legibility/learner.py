@@ -498,13 +498,15 @@ class StepLearner:
         label compares: ``Observer.label_feedback``)."""
         if source.table is not None:
             return source.table[nxt]
-        k = len(self.trajectory)
         belief = self._model.p_target if source.belief is None else source.belief
+        if label:  # LegibilityObserver.label_feedback: its P(g* | prefix)
+            return belief[nxt]
+        k = len(self.trajectory)
         p_sum, kp_sum = self._belief_sums(belief)
         p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=belief[nxt])
         if belief is not self._model.p_target:
             self._known_sums = (belief, self.steps_trained + 1, p_sum, kp_sum)
-        return prefix_legibility_one(k + 1 if label else k, p_sum=p_sum, kp_sum=kp_sum)
+        return prefix_legibility_one(k, p_sum=p_sum, kp_sum=kp_sum)
 
     def prefix_feedback(self, observer: Observer) -> float:
         """What policy shaping's label compares the pending step with: the observer's
@@ -517,11 +519,10 @@ class StepLearner:
         k = len(trajectory) - 1
         if source is not None and source.table is not None:
             return source.table[trajectory[-1]]
-        belief = model.as_list(observer.belief_table(model.tables)) if source is None else source.belief
-        assert belief is not None
+        if source is not None and source.belief is not None:  # LegibilityObserver.label_feedback
+            return source.belief[trajectory[-1]]
+        belief = model.as_list(observer.belief_table(model.tables))
         p_sum, kp_sum = self._belief_sums(belief)
-        if source is not None:
-            return prefix_legibility_one(k + 1, p_sum=p_sum, kp_sum=kp_sum)
         prefixes = Prefixes(
             tables=model.tables, cell=np.array([trajectory[-1]]), steps=np.array([k]),
             p_sum=np.array([p_sum]), kp_sum=np.array([kp_sum]),

@@ -211,19 +211,21 @@ class LegibilityObserver(Observer):
         return prefix_legibility(prefixes.steps, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
 
     def label_feedback(self, prefixes: Prefixes) -> np.ndarray:
-        """The prefix's legibility one step on, (K + 1) S0 - S1 over (K + 1) (K + 2) / 2: the
-        lambda every continuation of s_0..s_K starts with (the next cell's weight is 0). O-hat of
-        s_0..s_K gives s_K weight 0, so O-hat's change along the step s_K -> s_{K+1} speaks of
-        the step before; this one's change along s_{K-1} -> s_K is that same change, credited
-        to the step it speaks of."""
-        return prefix_legibility(prefixes.steps + 1, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
+        """P(g* | prefix), the estimate its legibility is made of (over the goals it knows).
+
+        Not O-hat: the prefix legibility gives the cell just entered weight 0, so its change along
+        s_K -> s_{K+1} speaks of the step before; and credited to that step (the legibility one
+        step on, (K + 1) S0 - S1 over (K + 1) (K + 2) / 2) it rises whenever P stays above the
+        prefix's early-weighted mean, going back and forth near the target included: such a
+        cycle collected Delta in the tens of thousands (docs/policy-shaping.md)."""
+        result: np.ndarray = self.belief_table(prefixes.tables)[prefixes.cell]
+        return result
 
     def belief_table(self, tables: CellTables) -> np.ndarray:
         return tables.p_target_known(self.known_goals)
 
     def start_feedback(self, tables: CellTables, cells: np.ndarray) -> np.ndarray:
-        """P(g* | s_0): :meth:`label_feedback` of the start alone (K = 0: (1 S0 - 0) / 1 = P_0),
-        what the first step's label compares with."""
+        """P(g* | s_0): :meth:`label_feedback` of the start alone, what the first step's label compares with."""
         result: np.ndarray = self.belief_table(tables)[cells]
         return result
 
