@@ -13,7 +13,7 @@ agree bit for bit. Two engines train a batch:
 
 ``auto`` takes the compiled loop when it is built and every observer is one
 it knows (O-hat from a per-cell table, or the prefix's legibility of every
-goal) and no session is policy-shaped (Advise runs on the numpy engine only).
+goal), whatever the shaping (policy shaping's Advise included).
 """
 
 from __future__ import annotations
@@ -57,8 +57,6 @@ def train_sessions(
     if engine == "compiled" and layout is None:
         if not compiled_available():
             raise ValueError("engine: the compiled step loop is not built")
-        if batch.policy:
-            raise ValueError("engine: the compiled step loop does not run policy shaping; use numpy (or auto)")
         raise ValueError(
             "engine: an observer is neither a per-cell table nor the prefix legibility of every goal "
             "(a Q-OBS-L that knows some goals only runs on numpy)"

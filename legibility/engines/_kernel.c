@@ -4,7 +4,8 @@
  * each session of a batch to its last episode with the rule's very
  * expressions, in the same order - rule.step_reward, rule.shaped_reward,
  * rule.q_update, observers.running_sums and inference.prefix_legibility
- * (Q-OBS-L) - as the step-by-step learner (legibility.learner.StepLearner) and
+ * (Q-OBS-L), and under policy shaping rule.boltzmann_policy, advise_policy,
+ * draw_action and policy_label - as the step-by-step learner (legibility.learner.StepLearner) and
  * the numpy lockstep engine (legibility.engines.lockstep), so all three agree
  * bit for bit (tests/test_learner.py::test_batched_and_step_learners_agree_bit_for_bit).
  * Every draw is SplitMix64 of (key, episode, step), as legibility.randomness.step_bits;
@@ -20,6 +21,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 
@@ -34,7 +36,8 @@
     X(I_TRAJECTORY, "trajectory") X(I_TRAJECTORY_END, "trajectory_end") X(I_SHAPING, "shaping")
 #define FLOAT_COLUMNS(X)                                                                            \
     X(F_ALPHA, "alpha") X(F_GAMMA, "gamma") X(F_BETA, "beta") X(F_R_GOAL, "reward_goal")            \
-    X(F_R_STEP, "reward_step") X(F_R_REVISIT, "reward_revisit")
+    X(F_R_STEP, "reward_step") X(F_R_REVISIT, "reward_revisit") X(F_TEMPERATURE, "temperature")         \
+    X(F_CONSISTENCY, "consistency")
 #define UINT_COLUMNS(X) X(U_KEY, "key") X(U_EXPLORE_AT, "explore_at")
 #define AS_ENUM(name, text) name,
 #define AS_NAME(name, text) text,
@@ -48,7 +51,7 @@ static const char *const uint_names[] = {UINT_COLUMNS(AS_NAME)};
 /* Observer kinds (the "observer" column): O-hat read from a per-cell table, or the prefix's legibility. */
 enum { OBSERVER_CELL_TABLE = 0, OBSERVER_LEGIBILITY = 1 };
 /* Shaped rewards (the "shaping" column), in the order of legibility.parameters.SHAPINGS. */
-enum { SHAPING_PAPER = 0, SHAPING_COST = 1, SHAPING_POTENTIAL = 2 };
+enum { SHAPING_PAPER = 0, SHAPING_COST = 1, SHAPING_POTENTIAL = 2, SHAPING_POLICY = 3 };
 
 static inline uint64_t step_bits(uint64_t key, int64_t episode, int64_t step) {
     uint64_t z = key + ((((uint64_t)episode) << 32) | (uint64_t)step) * 0x9E3779B97F4A7C15ULL;
@@ -66,6 +69,65 @@ static inline int first_argmax(const double *row) {
     return max2(row[2], row[3]) > max2(row[0], row[1]) ? high : low;
 }
 
+/* ---- policy shaping (Advise): legibility.rule's boltzmann_policy_one, advise_policy_one,
+ * draw_action_one and policy_label_one, expression for expression. */
+
+/* np.maximum / rule.maximum_one: the first if larger (or NaN), else the second. */
+static inline double maximum_one(double a, double b) { return (a > b || a != a) ? a : b; }
+
+/* rule.exp_nonpositive_one: e^z for z <= 0 from + and * and exact operations only. */
+static const double EXP_COEFFICIENTS[12] = {1.0 / 39916800.0, 1.0 / 3628800.0, 1.0 / 362880.0, 1.0 / 40320.0,
+                                            1.0 / 5040.0,     1.0 / 720.0,     1.0 / 120.0,    1.0 / 24.0,
+                                            1.0 / 6.0,        0.5,             1.0,            1.0};
+static inline double exp_nonpositive(double z) {
+    if (z < -700.0) return 0.0;
+    const double k = floor(z * 1.4426950408889634 + 0.5);
+    const double r = (z - k * 6.93147180369123816490e-01) - k * 1.90821492927058770002e-10;
+    double p = EXP_COEFFICIENTS[0];
+    for (int i = 1; i < 12; i++) p = p * r + EXP_COEFFICIENTS[i];
+    return ldexp(p, (int)k);
+}
+
+static inline double integer_power(double base, int64_t exponent) {
+    double result = 1.0;
+    while (exponent > 0) {
+        if (exponent & 1) result = result * base;
+        base = base * base;
+        exponent >>= 1;
+    }
+    return result;
+}
+
+/* The action Advise draws at a cell: Boltzmann over its Q-row times the feedback policy of its
+ * Delta-row, the first action whose cumulative probability exceeds u. */
+static int advise_action(const double *q, const int64_t *delta, double temperature, double consistency, double u) {
+    const double top = maximum_one(maximum_one(q[0], q[1]), maximum_one(q[2], q[3]));
+    double own[N_ACTIONS], weights[N_ACTIONS];
+    for (int a = 0; a < N_ACTIONS; a++) own[a] = exp_nonpositive((q[a] - top) / temperature);
+    double total = ((own[0] + own[1]) + own[2]) + own[3];
+    for (int a = 0; a < N_ACTIONS; a++) own[a] = own[a] / total;
+    const double rho = (1.0 - consistency) / consistency;
+    int64_t most = delta[0];
+    for (int a = 1; a < N_ACTIONS; a++) most = delta[a] > most ? delta[a] : most;
+    for (int a = 0; a < N_ACTIONS; a++) weights[a] = own[a] * integer_power(rho, most - delta[a]);
+    total = ((weights[0] + weights[1]) + weights[2]) + weights[3];
+    if (total == 0.0) {
+        for (int a = 0; a < N_ACTIONS; a++) weights[a] = own[a];
+        total = ((weights[0] + weights[1]) + weights[2]) + weights[3];
+    }
+    double cumulative = 0.0;
+    int last = 0;
+    for (int a = 0; a < N_ACTIONS; a++) {
+        const double p = weights[a] / total;
+        cumulative = cumulative + p;
+        if (u < cumulative) return a;
+        if (p > 0.0) last = a;
+    }
+    return last;
+}
+
+#define LABEL_TIE 1e-12
+
 typedef struct {
     const int64_t *transitions; /* [cells, 4], local next cell */
     const double *p_target;     /* [cells] */
@@ -75,8 +137,8 @@ typedef struct {
 
 /* Train one session; returns its number of agent steps, or -1 when its trajectory slice is too short. */
 static int64_t train_session(const Tables *t, const int64_t *iv, const double *fv, const uint64_t *uv,
-                             double *q, int64_t *lengths, int64_t *trajectory, const int64_t *trajectory_end,
-                             int64_t *stamp) {
+                             double *q, int64_t *delta, int64_t *lengths, int64_t *trajectory,
+                             const int64_t *trajectory_end, int64_t *stamp) {
     const int64_t offset = iv[I_OFFSET], start = iv[I_START], target = iv[I_TARGET];
     const int64_t episodes = iv[I_EPISODES], max_steps = iv[I_MAX_STEPS];
     const int legibility_observer = iv[I_OBSERVER] == OBSERVER_LEGIBILITY;
@@ -87,6 +149,9 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
     const double alpha = fv[F_ALPHA], gamma = fv[F_GAMMA], beta = fv[F_BETA];
     const double r_goal = fv[F_R_GOAL], r_step = fv[F_R_STEP], r_revisit = fv[F_R_REVISIT];
     const uint64_t key = uv[U_KEY], explore_at = uv[U_EXPLORE_AT];
+    const double temperature = fv[F_TEMPERATURE], consistency = fv[F_CONSISTENCY];
+    /* Observer.label_feedback: a per-cell observer's table; Q-OBS-L's P(g* | prefix) */
+    const double *label_table = legibility_observer ? p_target : cell_table;
     int64_t total = 0;
 
     for (int64_t episode = 0; episode < episodes; episode++) {
@@ -102,7 +167,12 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
         for (;;) {
             const uint64_t bits = step_bits(key, episode, step);
             double *here = q + pos * N_ACTIONS;
-            const int action = (bits >> 11) < explore_at ? (int)(bits & 3) : first_argmax(here);
+            int action;
+            if (shaping == SHAPING_POLICY)
+                action = advise_action(here, delta + pos * N_ACTIONS, temperature, consistency,
+                                       (double)(bits >> 11) * 0x1p-53);
+            else
+                action = (bits >> 11) < explore_at ? (int)(bits & 3) : first_argmax(here);
             const int64_t nxt = transitions[pos * N_ACTIONS + action];
             const int terminated = nxt == target;
             /* legibility.rule.step_reward */
@@ -125,9 +195,13 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
                 shaped = reward + beta * o_hat;
             } else if (shaping == SHAPING_COST) {
                 shaped = reward - beta * (1.0 - o_hat);
-            } else { /* potential: Phi(s) = beta * table[s], Phi(target) = 0 */
+            } else if (shaping == SHAPING_POTENTIAL) { /* Phi(s) = beta * table[s], Phi(target) = 0 */
                 const double phi_next = terminated ? 0.0 : beta * o_hat;
                 shaped = reward + (gamma * phi_next - beta * cell_table[pos]);
+            } else { /* policy: the reward stays r; the label (rule.policy_label_one) goes to Delta */
+                shaped = reward + 0.0;
+                const double after = label_table[nxt], before = label_table[pos];
+                delta[pos * N_ACTIONS + action] += (after > before + LABEL_TIE) - (after < before - LABEL_TIE);
             }
             /* legibility.rule.q_update */
             const double *there = q + nxt * N_ACTIONS;
@@ -159,22 +233,23 @@ static int check_size(const Py_buffer *buffer, Py_ssize_t items, Py_ssize_t item
 }
 
 PyDoc_STRVAR(train_doc,
-             "train(ints, floats, uints, transitions, p_target, tables, q, lengths, trajectories, "
+             "train(ints, floats, uints, transitions, p_target, tables, q, delta, lengths, trajectories, "
              "width, max_episodes) -> agent steps\n\n"
              "Train every session of the batch in place (see legibility.engines.compiled.train_compiled).");
 
 static PyObject *train(PyObject *self, PyObject *args) {
-    Py_buffer ints, floats, uints, transitions, p_target, tables, q, lengths, trajectories;
+    Py_buffer ints, floats, uints, transitions, p_target, tables, q, delta, lengths, trajectories;
     Py_ssize_t width, max_episodes;
     (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*w*w*w*nn", &ints, &floats, &uints, &transitions, &p_target,
-                          &tables, &q, &lengths, &trajectories, &width, &max_episodes))
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*w*w*w*w*nn", &ints, &floats, &uints, &transitions, &p_target,
+                          &tables, &q, &delta, &lengths, &trajectories, &width, &max_episodes))
         return NULL;
     PyObject *result = NULL;
     int64_t *stamp = NULL;
     const Py_ssize_t n = ints.len / (Py_ssize_t)(N_INT * sizeof(int64_t));
     const Py_ssize_t n_cells = p_target.len / (Py_ssize_t)sizeof(double);
     const int record = trajectories.len > 0;
+    const int labelled = delta.len > 0; /* a Delta-table per session: some session is policy-shaped */
     /* Every early exit below sets an exception: returning NULL without one is a SystemError. */
     if (width < 1 || max_episodes < 0) {
         PyErr_Format(PyExc_ValueError, "width: %zd and max_episodes: %zd, expected width >= 1 and max_episodes >= 0",
@@ -195,6 +270,7 @@ static PyObject *train(PyObject *self, PyObject *args) {
         !check_size(&uints, n * N_UINT, sizeof(uint64_t), "uints") ||
         !check_size(&transitions, n_cells * N_ACTIONS, sizeof(int64_t), "transitions") ||
         !check_size(&q, n * width * N_ACTIONS, sizeof(double), "q") ||
+        (labelled && !check_size(&delta, n * width * N_ACTIONS, sizeof(int64_t), "delta")) ||
         !check_size(&lengths, n * max_episodes, sizeof(int64_t), "lengths"))
         goto done;
     const Py_ssize_t n_tables = tables.len / (n_cells * (Py_ssize_t)sizeof(double));
@@ -205,7 +281,7 @@ static PyObject *train(PyObject *self, PyObject *args) {
             row[I_TARGET] >= width || row[I_OFFSET] + row[I_START] >= n_cells ||
             row[I_OFFSET] + row[I_TARGET] >= n_cells || row[I_EPISODES] < 0 || row[I_EPISODES] > max_episodes ||
             row[I_MAX_STEPS] < 1 || row[I_TABLE] < 0 || row[I_TABLE] >= n_tables || row[I_SHAPING] < 0 ||
-            row[I_SHAPING] > SHAPING_POTENTIAL ||
+            row[I_SHAPING] > SHAPING_POLICY || (row[I_SHAPING] == SHAPING_POLICY && !labelled) ||
             (row[I_SHAPING] == SHAPING_POTENTIAL && row[I_OBSERVER] == OBSERVER_LEGIBILITY) ||
             (record && (row[I_TRAJECTORY] < 0 || row[I_TRAJECTORY] > row[I_TRAJECTORY_END] ||
                         row[I_TRAJECTORY_END] > trajectories.len / (Py_ssize_t)sizeof(int64_t)))) {
@@ -228,6 +304,7 @@ static PyObject *train(PyObject *self, PyObject *args) {
         for (Py_ssize_t c = 0; c < width; c++) stamp[c] = 0;
         steps = train_session(&t, row, (const double *)floats.buf + b * N_FLOAT,
                               (const uint64_t *)uints.buf + b * N_UINT, (double *)q.buf + b * width * N_ACTIONS,
+                              labelled ? (int64_t *)delta.buf + b * width * N_ACTIONS : NULL,
                               (int64_t *)lengths.buf + b * max_episodes,
                               record ? buffer + row[I_TRAJECTORY] : NULL,
                               record ? buffer + row[I_TRAJECTORY_END] : NULL, stamp);
@@ -248,6 +325,7 @@ done:
     PyBuffer_Release(&p_target);
     PyBuffer_Release(&tables);
     PyBuffer_Release(&q);
+    PyBuffer_Release(&delta);
     PyBuffer_Release(&lengths);
     PyBuffer_Release(&trajectories);
     return result;
@@ -294,7 +372,8 @@ PyMODINIT_FUNC PyInit__kernel(void) {
         PyModule_AddIntConstant(m, "OBSERVER_LEGIBILITY", OBSERVER_LEGIBILITY) < 0 ||
         PyModule_AddIntConstant(m, "SHAPING_PAPER", SHAPING_PAPER) < 0 ||
         PyModule_AddIntConstant(m, "SHAPING_COST", SHAPING_COST) < 0 ||
-        PyModule_AddIntConstant(m, "SHAPING_POTENTIAL", SHAPING_POTENTIAL) < 0) {
+        PyModule_AddIntConstant(m, "SHAPING_POTENTIAL", SHAPING_POTENTIAL) < 0 ||
+        PyModule_AddIntConstant(m, "SHAPING_POLICY", SHAPING_POLICY) < 0) {
         Py_DECREF(m);
         return NULL;
     }

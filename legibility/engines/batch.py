@@ -71,7 +71,7 @@ class Batch:
             known = getattr(s.observer, "known_goals", None)
             if known is not None:
                 check_known_goals(s.env, known)
-        #: whether any session is policy-shaped (Advise: the compiled loop does not run it)
+        #: whether any session is policy-shaped (Advise: the engines keep a Delta-table per session)
         self.policy = bool((self.shaping == SHAPINGS.index(Shaping.POLICY)).any())
 
     def param(self, name: str, dtype: type = np.float64) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 The C loop cannot call Python, so it does not call ``legibility.rule``: it
 repeats each expression of the rule (step reward, shaped target, Q-update,
-Q-OBS-L's running sums and formula) in the same order, and
+Q-OBS-L's running sums and formula, and policy shaping's Boltzmann policy,
+Advise's combination, its draw and the labels) in the same order, and
 ``tests/core/test_learner.py::test_batched_and_step_learners_agree_bit_for_bit``
 holds it to them bit for bit. The arrays are laid out and checked here; the
 C file checks their sizes again.
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from legibility.engines.batch import Batch, Trained
+from legibility.environment import N_ACTIONS
 from legibility.observers import LegibilityObserver
 from legibility.randomness import explore_threshold
 
@@ -46,8 +48,6 @@ def compiled_layout(batch: Batch) -> Layout | None:
     """Per session the observer kind and the row of its O-hat table, and the
     stacked tables; None when an observer is not one the compiled loop knows."""
     assert _kernel is not None
-    if batch.policy:  # policy shaping (Advise) runs on the numpy engine only
-        return None
     # Row 0 is Q-L's zeros, so that every session (Q-OBS-L too) names a valid row.
     tables: list[np.ndarray] = [batch.tables.zeros]
     kind = np.full(len(batch.specs), _kernel.OBSERVER_CELL_TABLE, dtype=np.int64)
@@ -109,8 +109,8 @@ class _Arguments:
 
 
 def _run(
-    batch: Batch, arguments: _Arguments, *, q: np.ndarray, lengths: np.ndarray, trajectory: np.ndarray,
-    progress: Callable[[int], None] | None,
+    batch: Batch, arguments: _Arguments, *, q: np.ndarray, delta: np.ndarray, lengths: np.ndarray,
+    trajectory: np.ndarray, progress: Callable[[int], None] | None,
 ) -> None:  # fmt: skip
     """Train every session in place, chunks of ``_CHUNK`` sessions on as many threads as there are cores."""
     assert _kernel is not None
@@ -119,8 +119,9 @@ def _run(
     chunks = [slice(lo, min(lo + _CHUNK, n)) for lo in range(0, n, _CHUNK)]
 
     def train_chunk(sl: slice) -> int:
-        steps: int = kernel.train(a.ints[sl], a.floats[sl], a.uints[sl], *a.shared, q[sl], lengths[sl],
-                                  trajectory, width, max_episodes)  # fmt: skip
+        steps: int = kernel.train(a.ints[sl], a.floats[sl], a.uints[sl], *a.shared, q[sl],
+                                  delta[sl] if len(delta) else delta, lengths[sl], trajectory, width,
+                                  max_episodes)  # fmt: skip
         return steps
 
     with ThreadPoolExecutor(max_workers=max(min(len(chunks), _threads()), 1)) as pool:
@@ -137,14 +138,16 @@ def train_compiled(
     arguments = _Arguments.of(batch, layout)
     n, max_episodes = len(batch.specs), batch.max_episodes()
     q = batch.initial_q()
+    # policy shaping's Delta(s, a) per session (none when no session is policy-shaped)
+    delta = np.zeros((n, batch.width, N_ACTIONS) if batch.policy else (0,), dtype=np.int64)
     lengths = np.zeros((n, max_episodes), dtype=np.int64)
     no_trajectory = np.zeros(0, dtype=np.int64)
     if not record:
-        _run(batch, arguments, q=q, lengths=lengths, trajectory=no_trajectory, progress=progress)
-        return q, lengths, None, None
+        _run(batch, arguments, q=q, delta=delta, lengths=lengths, trajectory=no_trajectory, progress=progress)
+        return q, lengths, None, delta if batch.policy else None
     # Recording: a first pass finds how long every trajectory is, a second one
     # (the same bits again) writes them into one buffer of exactly that size.
-    _run(batch, arguments, q=q.copy(), lengths=lengths, trajectory=no_trajectory, progress=None)
+    _run(batch, arguments, q=q.copy(), delta=delta.copy(), lengths=lengths, trajectory=no_trajectory, progress=None)
     points = lengths + 1  # each episode's points, its start included
     points[np.arange(max_episodes)[None, :] >= batch.episodes[:, None]] = 0
     sizes = points.sum(axis=1)
@@ -152,9 +155,9 @@ def train_compiled(
     first, last = _kernel.INT_COLUMNS.index("trajectory"), _kernel.INT_COLUMNS.index("trajectory_end")
     arguments.ints[:, first], arguments.ints[:, last] = ends - sizes, ends
     buffer = np.zeros(int(ends[-1]), dtype=np.int64)
-    _run(batch, arguments, q=q, lengths=lengths, trajectory=buffer, progress=progress)
+    _run(batch, arguments, q=q, delta=delta, lengths=lengths, trajectory=buffer, progress=progress)
     trajectories = []
     for b in range(n):
         split = np.cumsum(points[b, : batch.episodes[b]])[:-1]
         trajectories.append(np.split(buffer[arguments.ints[b, first] : arguments.ints[b, last]], split))
-    return q, lengths, trajectories, None
+    return q, lengths, trajectories, delta if batch.policy else None

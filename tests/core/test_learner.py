@@ -60,8 +60,9 @@ ALGORITHM_SHAPINGS = [
 @pytest.mark.parametrize(("algorithm", "shaping"), ALGORITHM_SHAPINGS)
 def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine):
     """The compiled loop (_kernel.c) cannot call Python: this holds it, and the numpy engine, to
-    legibility.rule (step_reward, shaped_reward, q_update, first_argmax), observers.running_sums
-    and inference.prefix_legibility, through the step learner that calls them on a batch of one."""
+    legibility.rule (step_reward, shaped_reward, q_update, first_argmax; under policy shaping
+    boltzmann_policy, advise_policy, draw_action, policy_label), observers.running_sums and
+    inference.prefix_legibility, through the step learner that calls them on a batch of one."""
     specs = [
         SessionSpec(PRESETS["env2"], make_observer(algorithm), seed=7, run=run, episodes=15,
                     params=LearningParameters(shaping=shaping))
@@ -72,10 +73,6 @@ def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine)
                     params=LearningParameters(max_steps=25, shaping=shaping))
         for run in range(3)
     ]  # fmt: skip
-    if engine == "compiled" and shaping == "policy":  # Advise runs on the numpy engine; auto picks it
-        with pytest.raises(ValueError, match="engine: the compiled step loop does not run policy shaping"):
-            train_sessions(specs, engine=engine)
-        engine = "auto"
     result = train_sessions(specs, record=True, engine=engine)
     assert result.trajectories is not None
     truncated = 0
@@ -90,6 +87,10 @@ def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine)
         rollout = learner.greedy()
         assert [spec.env.index(c) for c in rollout.cells] == result.greedy[i].tolist()
         assert rollout.reached == result.reached[i]
+        if shaping == "policy":  # Advise's Delta-tables too (the compiled loop keeps its own)
+            assert result.delta is not None
+            assert np.array_equal(np.array(learner.to_state()["delta"]).reshape(-1, 4), result.delta[i])
+            assert result.delta[i].any() == (algorithm != "Q-L")
         truncated += sum(len(t) - 1 == spec.params.max_steps for t in trajectories)
     assert truncated > 0, "the test should exercise truncation"
 
