@@ -34,8 +34,8 @@ from legibility.frontier import best_path, shortest_length  # noqa: E402
 #: The pilot grid: 7 x 7, start at the bottom left, the target at the top right, two alternatives
 #: (one of them in the way). Not a preset: C is set here, never on env1-env5.
 PILOT = Environment(name="pilot", rows=7, cols=7, start=(6, 1), goals=((0, 5), (2, 3), (0, 0)), target=0)
-PILOT_CONSISTENCIES = (0.6, 0.8)
-PILOT_TEMPERATURES = (0.02, 0.05, 0.1, 0.2)
+PILOT_CONSISTENCIES = (0.55, 0.6, 0.7, 0.8)
+PILOT_TEMPERATURES = (0.02, 0.05, 0.1)
 OBSERVERS = ("Q-OBS-D", "Q-OBS-P", "Q-OBS-L")
 
 

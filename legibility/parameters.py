@@ -70,7 +70,7 @@ class LearningParameters:
       ``temperature``; ``epsilon`` is not used) times the feedback policy of ``consistency``
       (``legibility.rule.advise_policy``).
     """
-    consistency: float = 0.6
+    consistency: float = 0.55
     """C of policy shaping (0.5 < C < 1): the probability that a label is right. The
     feedback policy is proportional to C^Delta(s,a) (1 - C)^(sum of the other actions' Delta).
     0.6 from the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
