@@ -190,7 +190,7 @@ def cmd_frontier(args: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------- simulate
-SWEEPABLE = ("alpha", "gamma", "epsilon", "beta1", "beta2", "sigma", "consistency")
+SWEEPABLE = ("alpha", "gamma", "epsilon", "beta1", "beta2", "sigma", "consistency", "temperature")
 
 
 def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Environment], list[str]]:
@@ -331,7 +331,8 @@ def cmd_robustness(args: argparse.Namespace) -> None:
     env = load_environment(args.env, args.env_file)
     algorithms = _algorithms(args.algorithm)
     shapings = list(dict.fromkeys(args.shaping))
-    extra: dict[str, Any] = {} if args.consistency is None else {"consistency": args.consistency}
+    extra: dict[str, Any] = {name: value for name in ("consistency", "temperature")
+                             if (value := getattr(args, name)) is not None}  # fmt: skip
     try:
         configs = [
             ExperimentConfig(env=env, algorithm=alg, sessions=args.sessions, episodes=args.episodes, seed=args.seed,
@@ -577,8 +578,9 @@ def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
         nargs="+",
         choices=_values(SHAPINGS),
         help="shaped reward: paper r + beta*O-hat (default), cost r - beta*(1 - O-hat), potential "
-        "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s), or policy (Advise: labels from O-hat "
-        "shape the action choice, --consistency C) (several values: one summary per form)",
+        "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s), or policy (Advise: the observer's labels "
+        "shape a Boltzmann action choice, --consistency C, --temperature tau) (several values: one summary "
+        "per form)",
     )
     p.add_argument("--known-goals", help="the simulated observers know these goals only (indices, e.g. 0,2; "
                    "the target among them)")  # fmt: skip
@@ -606,6 +608,7 @@ def _add_robustness(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--shaping", nargs="+", choices=_values(SHAPINGS), default=[Shaping.PAPER.value],
                    help="the learners' form (several: one strategy per algorithm and form)")  # fmt: skip
     p.add_argument("--consistency", type=float, help="C of policy shaping")
+    p.add_argument("--temperature", type=float, help="tau of policy shaping's Boltzmann policy")
     p.add_argument("--engine", choices=["auto", "compiled", "numpy"], default="auto")
     p.add_argument("--figure", help="draw it here, as PNG and SVG (the suffix is replaced)")
     p.add_argument("--json", action="store_true")
