@@ -4,22 +4,28 @@ observers' labels, Q-L unchanged, and every learner agreeing bit for bit."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 
 from legibility.engines import SessionSpec, compiled_available, train_sessions
+from legibility.engines.batch import Batch
+from legibility.engines.compiled import compiled_layout
 from legibility.environment import PRESETS, Environment
 from legibility.learner import StepLearner, cell_tables
 from legibility.observers import ALGORITHMS, Prefixes, make_observer, running_sums
 from legibility.parameters import LearningParameters
+from legibility.randomness import initial_q_table, step_bits_one, stream_key
 from legibility.rule import (
     advise_policy,
     advise_policy_one,
+    boltzmann_policy,
+    boltzmann_policy_one,
     draw_action,
     draw_action_one,
-    epsilon_greedy_policy,
-    epsilon_greedy_policy_one,
+    exp_nonpositive,
+    exp_nonpositive_one,
     policy_label,
     policy_label_one,
 )
@@ -31,15 +37,12 @@ POLICY = LearningParameters(shaping="policy")
 
 
 def test_the_advise_combination_by_hand():
-    """4 actions, Delta = [2, 0, -1, 0], C = 0.8, epsilon-greedy (0.1) with action 1 greedy.
+    """4 actions, Delta = [2, 0, -1, 0], C = 0.8, the learner's own policy [0.025, 0.925, 0.025, 0.025].
 
     pi_F ~ C^D (1 - C)^(S - D), S = 1: [0.8^2 / 0.2, 0.2, 0.2^2 / 0.8, 0.2] = [3.2, 0.2, 0.05, 0.2];
-    the learner's policy is [0.025, 0.925, 0.025, 0.025]; the product [0.08, 0.185, 0.00125, 0.005]
-    sums to 0.27125.
+    the product [0.08, 0.185, 0.00125, 0.005] sums to 0.27125 (Advise, Griffith et al. 2013).
     """
-    q = np.array([[0.0, 1.0, 0.5, 0.5]])
-    own = epsilon_greedy_policy(q, 0.1)
-    assert own.tolist() == [[0.025, 0.925, 0.025, 0.025]] == [epsilon_greedy_policy_one(q.reshape(-1), 0, 0.1)]
+    own = np.array([[0.025, 0.925, 0.025, 0.025]])
     expected = np.array([0.08, 0.185, 0.00125, 0.005]) / 0.27125
     combined = advise_policy(own, np.array([[2, 0, -1, 0]]), 0.8)
     assert combined[0] == pytest.approx(expected, abs=1e-12)
@@ -52,20 +55,46 @@ def test_the_advise_combination_by_hand():
     assert advise_policy(own, np.array([[3, 3, 3, 3]]), 0.8)[0] == pytest.approx(own[0])
 
 
+def test_the_boltzmann_policy_by_hand():
+    """tau = 0.5 and Q = [0, tau ln 2, tau ln 4, 0]: exp(Q / tau) = [1, 2, 4, 1], so [1, 2, 4, 1] / 8;
+    with Delta = [0, 0, -1, 1] and C = 0.75 (rho = 1/3), pi_F ~ [1/3, 1/3, 1/9, 1] and the product
+    [1/3, 2/3, 4/9, 1] / 8 normalised is [3, 6, 4, 9] / 22."""
+    tau = 0.5
+    q = np.array([[0.0, tau * math.log(2), tau * math.log(4), 0.0]])
+    own = boltzmann_policy(q, tau)
+    assert own[0] == pytest.approx([1 / 8, 2 / 8, 4 / 8, 1 / 8], rel=1e-13)
+    assert boltzmann_policy_one(q.reshape(-1).tolist(), 0, tau) == own[0].tolist()
+    combined = advise_policy(own, np.array([[0, 0, -1, 1]]), 0.75)
+    assert combined[0] == pytest.approx(np.array([3, 6, 4, 9]) / 22, rel=1e-13)
+    # a far lower value: its weight underflows to 0, never NaN
+    assert boltzmann_policy(np.array([[0.0, -1000.0, 0.0, 0.0]]), 0.01)[0].tolist() == [1 / 3, 0.0, 1 / 3, 1 / 3]
+
+
+def test_the_learners_exp_is_exp_and_the_same_bits_everywhere():
+    z = -np.concatenate([np.linspace(0, 30, 3001), np.geomspace(1e-300, 699.9, 2000), [700.0, 700.5, 1e300]])
+    values = exp_nonpositive(z)
+    assert values.tolist() == [exp_nonpositive_one(float(x)) for x in z]
+    inside = z >= -700.0
+    assert np.allclose(values[inside], np.exp(z[inside]), rtol=1e-14, atol=0.0)
+    assert (values[~inside] == 0.0).all() and exp_nonpositive(np.array([0.0]))[0] == 1.0
+
+
 def test_the_array_and_scalar_forms_agree_bit_for_bit():
+    """Boltzmann (ties, Q far apart, tiny temperatures), Advise (pi_F underflowing) and the draw."""
     rng = np.random.default_rng(4)
     q = rng.uniform(-1, 2, size=(500, 4))
     q[::7, 2] = q[::7, 0]  # ties
     delta = rng.integers(-40, 40, size=(500, 4))
     delta[::5] = rng.integers(-1500, 1500, size=(100, 4))  # pi_F underflowing for some actions
-    eps = rng.choice([0.0, 0.1, 0.5, 1.0], size=500)
+    q[::11, 3] = q[::11, 1] - 500.0  # far below: its weight underflows
+    tau = rng.choice([1e-3, 0.05, 0.3, 2.0], size=500)
     c = rng.choice([0.55, 0.8, 0.99], size=500)
-    own = epsilon_greedy_policy(q, eps)
+    own = boltzmann_policy(q, tau)
     combined = advise_policy(own, delta, c)
     u = rng.random(500)
     actions = draw_action(combined, u)
     for i in range(500):
-        own_one = epsilon_greedy_policy_one(q[i].tolist(), 0, float(eps[i]))
+        own_one = boltzmann_policy_one(q[i].tolist(), 0, float(tau[i]))
         assert own_one == own[i].tolist()
         one = advise_policy_one(own_one, delta[i].tolist(), float(c[i]))
         assert one == combined[i].tolist(), i
@@ -74,8 +103,8 @@ def test_the_array_and_scalar_forms_agree_bit_for_bit():
     assert np.isfinite(combined).all() and np.allclose(combined.sum(axis=1), 1.0)
 
 
-def o_hat(observer, env, cells):
-    """The observer's O-hat of the prefix ``cells`` (its start value for the start alone)."""
+def label_value(observer, env, cells):
+    """What the observer's label compares, of the prefix ``cells`` (its start value for the start alone)."""
     tables = cell_tables(env)
     index = [env.index(c) for c in cells]
     if len(index) == 1:
@@ -86,11 +115,11 @@ def o_hat(observer, env, cells):
         p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=belief[index[k]])
     prefixes = Prefixes(tables=tables, cell=np.array([index[-1]]), steps=np.array([len(index) - 1]),
                         p_sum=np.array([p_sum]), kp_sum=np.array([kp_sum]))  # fmt: skip
-    return float(observer.feedback(prefixes)[0])
+    return float(observer.label_feedback(prefixes)[0])
 
 
 def label(observer, env, before, step):
-    return policy_label_one(o_hat(observer, env, [*before, step]), o_hat(observer, env, before))
+    return policy_label_one(label_value(observer, env, [*before, step]), label_value(observer, env, before))
 
 
 @pytest.mark.parametrize("algorithm", ["Q-OBS-D", "Q-OBS-P"])
@@ -100,29 +129,44 @@ def test_a_cell_observer_labels_a_rise_a_fall_and_a_tie(algorithm):
     nearer to both by one (the same odds: a tie)."""
     env, observer = PRESETS["env1"], make_observer(algorithm)
     start = [(8, 4)]
-    assert o_hat(observer, env, start) == 0.5
+    assert label_value(observer, env, start) == 0.5
     assert label(observer, env, start, (8, 5)) == 1
     assert label(observer, env, start, (8, 3)) == -1
     assert label(observer, env, start, (7, 4)) == 0
     assert label(observer, env, [(8, 4), (8, 5)], (8, 4)) == -1  # back again: a fall
 
 
-def test_q_obs_l_labels_a_step_by_the_prefix_it_extends_and_q_l_never_labels():
-    """The prefix legibility gives the last point weight 0: a first step is always a tie (lambda of
-    one step is P(g* | s_0), whatever the step), and a second step rises after a first step that
-    raised P, falls after one that lowered it, whichever way the second step goes."""
+def test_q_obs_l_labels_by_its_estimate_of_the_target_and_q_l_never_labels():
+    """Q-OBS-L labels a step by the P(g* | prefix) its legibility is made of, not by its O-hat
+    (which gives the cell just entered weight 0): the first step is labelled, and a step back near
+    the target is a fall, although the prefix legibility rises along it."""
     env, observer = PRESETS["env1"], make_observer("Q-OBS-L")
     start = [(8, 4)]
-    for step in ((8, 5), (8, 3), (7, 4)):
-        assert label(observer, env, start, step) == 0
-    for second in ((8, 6), (7, 5), (8, 4)):
-        assert label(observer, env, [(8, 4), (8, 5)], second) == 1
-        assert label(observer, env, [(8, 4), (8, 3)], (second[0], 8 - second[1])) == -1
-    assert label(observer, env, [(8, 4), (7, 4)], (6, 4)) == 0
+    assert label_value(observer, env, start) == 0.5
+    assert label(observer, env, start, (8, 5)) == 1
+    assert label(observer, env, start, (8, 3)) == -1
+    assert label(observer, env, start, (7, 4)) == 0
+    path = [(8, 4), (8, 5), (8, 6), (8, 7)]
+    assert [label(observer, env, path[:k], path[k]) for k in range(1, 4)] == [1, 1, 1]
+    assert label(observer, env, path, (8, 6)) == -1
+    assert prefix_o_hat(observer, env, [*path, (8, 6)]) > prefix_o_hat(observer, env, path)
     q_l = make_observer("Q-L")
     for step in ((8, 5), (8, 3), (7, 4)):
         assert label(q_l, env, start, step) == 0
     assert policy_label(np.array([0.2, 0.1, 0.1]), np.array([0.1, 0.2, 0.1])).tolist() == [1, -1, 0]
+
+
+def prefix_o_hat(observer, env, cells):
+    """Q-OBS-L's O-hat (the prefix legibility) of a prefix of at least one step."""
+    tables = cell_tables(env)
+    index = [env.index(c) for c in cells]
+    belief = observer.belief_table(tables)
+    p_sum, kp_sum = belief[index[0]], 0.0
+    for k in range(1, len(index)):
+        p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=belief[index[k]])
+    return float(observer.feedback(Prefixes(tables=tables, cell=np.array([index[-1]]),
+                                            steps=np.array([len(index) - 1]), p_sum=np.array([p_sum]),
+                                            kp_sum=np.array([kp_sum])))[0])  # fmt: skip
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
@@ -150,37 +194,45 @@ ENGINES = ["numpy", pytest.param("compiled", marks=pytest.mark.skipif(not compil
 
 
 @pytest.mark.parametrize("engine", ENGINES)
-def test_policy_shaped_q_l_is_q_l_bit_for_bit(engine):
+def test_policy_shaped_q_l_never_labels_and_draws_from_its_boltzmann_policy(engine):
+    """Q-L's O-hat is 0 everywhere: Delta stays 0, so C changes nothing, and each step is drawn
+    from the Boltzmann policy over Q alone (not the paper's epsilon-greedy one)."""
     specs = [
-        SessionSpec(PRESETS[name], make_observer("Q-L"), seed=0, run=run, episodes=60, params=params)
-        for params in (LearningParameters(), POLICY)
+        SessionSpec(PRESETS[name], make_observer("Q-L"), seed=0, run=run, episodes=40, params=params)
+        for params in (POLICY, LearningParameters(shaping="policy", consistency=0.9), LearningParameters())
         for name in ("env1", "env4")
-        for run in range(4)
+        for run in range(3)
     ]
-    result = train_sessions(specs, record=True, engine="numpy")
-    reference = train_sessions(specs[:8], record=True, engine=engine)  # the paper's Q-L, on either engine
-    assert result.trajectories is not None and reference.trajectories is not None
-    for i in range(8):
-        assert np.array_equal(result.q[i + 8], reference.q[i])
-        assert all(np.array_equal(a, b) for a, b in zip(result.trajectories[i + 8], reference.trajectories[i],
-                                                         strict=True))  # fmt: skip
-        assert np.array_equal(result.greedy[i + 8], reference.greedy[i])
-        assert result.delta is not None and not result.delta[i + 8].any()
-    learner, _ = step_learner_run(specs[8])
-    assert np.array_equal(learner.q, reference.q[0])
+    result = train_sessions(specs, record=True, engine=engine)
+    assert result.trajectories is not None and result.delta is not None
+    for i in range(6):
+        assert np.array_equal(result.q[i], result.q[i + 6])
+        assert not result.delta[i].any() and not result.delta[i + 6].any()
+    assert any(not np.array_equal(result.q[i], result.q[i + 12]) for i in range(6))  # epsilon-greedy differs
+    env = specs[0].env
+    q0 = initial_q_table(0, 0, shape=(env.n_cells, 4), low=0.0, high=2.0)
+    u = (step_bits_one(int(stream_key(0, 0)), 0, step=0) >> 11) * 2.0**-53
+    first = draw_action_one(boltzmann_policy_one(q0.reshape(-1).tolist(), env.start_index, POLICY.temperature), u)
+    assert result.trajectories[0][0][1] == env.transitions[env.start_index, first]
 
 
-@pytest.mark.parametrize("known", [None, (0, 2)])
-def test_the_numpy_engine_and_the_step_learner_agree_under_policy_shaping(known):
-    """Every observer, some that know goals 0 and 2 only, one batch mixing the forms."""
+@pytest.mark.parametrize(("known", "engine"), [(None, "numpy"), ((0, 2), "auto"), (None, "compiled")])
+def test_the_engines_and_the_step_learner_agree_under_policy_shaping(known, engine):
+    """Every observer, some that know goals 0 and 2 only (Q-OBS-L's then runs on numpy), one batch
+    mixing the forms, consistencies and temperatures: Q-tables, trajectories, Delta and rollouts."""
+    if engine == "compiled" and not compiled_available():
+        pytest.skip("the compiled loop is not built")
+    settings = [("policy", 0.8, 0.05), ("policy", 0.6, 0.2), ("policy", 0.55, 0.01), ("paper", 0.8, 0.05),
+                ("cost", 0.8, 0.05)]  # fmt: skip
     specs = [
         SessionSpec(env, make_observer(alg, known_goals=known), seed=5, run=run, episodes=10,
-                    params=LearningParameters(shaping=shaping, consistency=c, max_steps=60, epsilon=0.2))
-        for env in (PRESETS["env2"], PRESETS["env4"])
+                    params=LearningParameters(shaping=shaping, consistency=c, temperature=tau, max_steps=60,
+                                              epsilon=0.2))
+        for env in (PRESETS["env2"], PRESETS["env4"], WALLED)
         for alg in ALGORITHMS
-        for run, (shaping, c) in enumerate([("policy", 0.8), ("policy", 0.6), ("paper", 0.8), ("cost", 0.8)])
+        for run, (shaping, c, tau) in enumerate(settings)
     ]  # fmt: skip
-    result = train_sessions(specs, record=True, engine="auto")
+    result = train_sessions(specs, record=True, engine=engine)
     assert result.trajectories is not None and result.delta is not None
     for i, spec in enumerate(specs):
         learner, trajectories = step_learner_run(spec)
@@ -208,12 +260,14 @@ def test_a_restored_policy_learner_continues_identically():
     assert learner.greedy() == whole.greedy()
 
 
-def test_the_compiled_loop_refuses_policy_shaping_by_name_and_auto_runs_it():
-    spec = SessionSpec(PRESETS["env1"], make_observer("Q-OBS-P"), seed=0, run=0, episodes=3, params=POLICY)
+def test_auto_takes_the_compiled_loop_for_policy_shaping():
+    spec = SessionSpec(PRESETS["env1"], make_observer("Q-OBS-L"), seed=0, run=0, episodes=30, params=POLICY)
     if compiled_available():
-        with pytest.raises(ValueError, match="compiled step loop does not run policy shaping"):
-            train_sessions([spec], engine="compiled")
-    assert np.array_equal(train_sessions([spec]).q[0], train_sessions([spec], engine="numpy").q[0])
+        assert compiled_layout(Batch([spec])) is not None
+    auto, numpy_engine = train_sessions([spec]), train_sessions([spec], engine="numpy")
+    assert np.array_equal(auto.q[0], numpy_engine.q[0])
+    assert auto.delta is not None and numpy_engine.delta is not None
+    assert np.array_equal(auto.delta[0], numpy_engine.delta[0]) and auto.delta[0].any()
 
 
 def test_feedback_under_policy_shaping_needs_a_label():
@@ -233,6 +287,12 @@ def test_the_consistency_must_be_between_a_half_and_one(bad):
         LearningParameters(shaping="policy", consistency=bad)
 
 
+@pytest.mark.parametrize("bad", [0.0, -0.1])
+def test_the_temperature_must_be_positive(bad):
+    with pytest.raises(ValueError, match="temperature: invalid value"):
+        LearningParameters(shaping="policy", temperature=bad)
+
+
 def test_simulate_runs_policy_shaping_and_names_the_form(cli, tmp_path):
     args = ["simulate", "--env", "env1", "--algorithm", "Q-L", "Q-OBS-P", "--sessions", "6", "--episodes", "30",
             "--json"]  # fmt: skip
@@ -241,12 +301,13 @@ def test_simulate_runs_policy_shaping_and_names_the_form(cli, tmp_path):
     assert [(r["shaping"], r["algorithm"], r["consistency"]) for r in results] == [
         (s, a, 0.7) for s in ("paper", "policy") for a in ("Q-L", "Q-OBS-P")
     ]
-    paper_q_l, policy_q_l = results[0], results[2]
-    for key in ("successes", "mean_legibility", "mean_length"):
-        assert paper_q_l[key] == policy_q_l[key]
+    by_engine = {
+        engine: json.loads(cli(*args, "--shaping", "policy", "--temperature", "0.1", "--engine", engine).stdout)
+        for engine in (["numpy", "compiled"] if compiled_available() else ["numpy"])
+    }
+    for found in by_engine.values():
+        assert [(r["shaping"], r["temperature"]) for r in found["results"]] == [("policy", 0.1)] * 2
+        assert found["results"] == by_engine["numpy"]["results"]
     assert (tmp_path / "fig" / "consistency-0.7_shaping-policy" / "legibility.png").exists() or any(
         "policy" in p.name for p in (tmp_path / "fig").iterdir()
     )
-    refused = cli(*args, "--shaping", "policy", "--engine", "compiled", check=False)
-    if compiled_available():
-        assert refused.returncode == 2 and "does not run policy shaping" in refused.stderr
