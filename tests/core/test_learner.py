@@ -355,27 +355,36 @@ def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_t
     uints = np.zeros((1, len(_kernel.UINT_COLUMNS)), dtype=np.uint64)
     shared = (np.ascontiguousarray(env.transitions), np.full(env.n_cells, 0.5), np.zeros((1, env.n_cells)))
     q, lengths = np.zeros((1, env.n_cells, 4)), np.zeros((1, 2), dtype=np.int64)
-    no_trajectory = np.zeros(0, dtype=np.int64)
-    assert _kernel.train(ints, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2) > 0
+    no_trajectory = no_delta = np.zeros(0, dtype=np.int64)
+    assert _kernel.train(ints, floats, uints, *shared, q, no_delta, lengths, no_trajectory, env.n_cells, 2) > 0
 
     with pytest.raises(ValueError, match="q: "):
-        _kernel.train(ints, floats, uints, *shared, q[:, :10], lengths, no_trajectory, env.n_cells, 2)
+        _kernel.train(ints, floats, uints, *shared, q[:, :10], no_delta, lengths, no_trajectory, env.n_cells, 2)
     bad = ints.copy()
     bad[0, column["table"]] = 5  # there is one table
     with pytest.raises(ValueError, match="session 0: inconsistent layout"):
-        _kernel.train(bad, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2)
-    for shaping, observer in ((3, _kernel.OBSERVER_CELL_TABLE), (-1, _kernel.OBSERVER_CELL_TABLE),
-                              (_kernel.SHAPING_POTENTIAL, _kernel.OBSERVER_LEGIBILITY)):  # fmt: skip
+        _kernel.train(bad, floats, uints, *shared, q, no_delta, lengths, no_trajectory, env.n_cells, 2)
+    # a policy-shaped session without a Delta-table (and 4, no shaping at all)
+    for shaping, observer in ((4, _kernel.OBSERVER_CELL_TABLE), (-1, _kernel.OBSERVER_CELL_TABLE),
+                              (_kernel.SHAPING_POTENTIAL, _kernel.OBSERVER_LEGIBILITY),
+                              (_kernel.SHAPING_POLICY, _kernel.OBSERVER_CELL_TABLE)):  # fmt: skip
         bad = ints.copy()
         bad[0, column["shaping"]], bad[0, column["observer"]] = shaping, observer
         with pytest.raises(ValueError, match="session 0: inconsistent layout"):
-            _kernel.train(bad, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2)
+            _kernel.train(bad, floats, uints, *shared, q, no_delta, lengths, no_trajectory, env.n_cells, 2)
+    policy = ints.copy()
+    policy[0, column["shaping"]] = _kernel.SHAPING_POLICY
+    with pytest.raises(ValueError, match="delta: "):  # a Delta-table of the wrong size
+        _kernel.train(policy, floats, uints, *shared, q, np.zeros(8, dtype=np.int64), lengths, no_trajectory,
+                      env.n_cells, 2)  # fmt: skip
+    delta = np.zeros((1, env.n_cells, 4), dtype=np.int64)
+    assert _kernel.train(policy, floats, uints, *shared, q, delta, lengths, no_trajectory, env.n_cells, 2) > 0
     # A trajectory slice of 3 points cannot hold two episodes: refused, nothing written past it.
     short = ints.copy()
     short[0, column["trajectory"]], short[0, column["trajectory_end"]] = 0, 3
     buffer = np.full(8, -1, dtype=np.int64)
     with pytest.raises(ValueError, match="trajectory slice too short"):
-        _kernel.train(short, floats, uints, *shared, q, lengths, buffer[:3], env.n_cells, 2)
+        _kernel.train(short, floats, uints, *shared, q, no_delta, lengths, buffer[:3], env.n_cells, 2)
     assert (buffer[3:] == -1).all()
 
 
@@ -411,8 +420,8 @@ def test_the_compiled_loop_names_every_inconsistent_table_with_a_value_error(cha
     with pytest.raises(ValueError, match=message):
         _kernel.train(
             ints, np.full((1, len(_kernel.FLOAT_COLUMNS)), 0.5), np.zeros((1, len(_kernel.UINT_COLUMNS)), np.uint64),
-            args["transitions"], args["p_target"], args["tables"], q, lengths, np.zeros(0, dtype=np.int64),
-            args["width"], args["max_episodes"],
+            args["transitions"], args["p_target"], args["tables"], q, np.zeros(0, dtype=np.int64), lengths,
+            np.zeros(0, dtype=np.int64), args["width"], args["max_episodes"],
         )  # fmt: skip
     assert (q == before).all() and (lengths == 0).all()
 
