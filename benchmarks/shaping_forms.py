@@ -1,18 +1,22 @@
 """The shaping forms side by side (paper, cost, policy), and the pilot that sets policy shaping's C.
 
-    python benchmarks/shaping_forms.py pilot [--sessions 20 --seed 5]
+    python benchmarks/shaping_forms.py pilot [--sessions 40 --seed 5]
     python benchmarks/shaping_forms.py protocol [--sessions 100 --seed 0] [--envs env1 ... env5]
     python benchmarks/shaping_forms.py protocol --sessions 40 --seed 11 --envs env4 env2
+    python benchmarks/shaping_forms.py engines [--sessions 100 --seed 0]
 
 ``pilot`` trains the four algorithms under policy shaping on the pilot grid below
-(not one of env1-env5: another size, start and goals) for each consistency C of
-``PILOT_CONSISTENCIES`` and prints, per C, the success rate and the mean gap to
-the frontier at the shortest length of the observer learners; the default of
-``LearningParameters.consistency`` is the C the pilot picks (the highest mean success,
-then the smallest gap). ``protocol`` prints, per environment, algorithm and form, the
+(not one of env1-env5: another size, start and goals) for each temperature tau of
+``PILOT_TEMPERATURES`` and consistency C of ``PILOT_CONSISTENCIES`` and prints, per
+(tau, C), the success rate and the mean gap to the frontier at the shortest length of
+the observer learners; the defaults of ``LearningParameters.temperature`` and
+``.consistency`` are the pair the pilot picks (the highest mean success, then the
+smallest gap). ``protocol`` prints, per environment, algorithm and form, the
 success count, mean lambda, mean length, the share at the shortest length, the mean
 gap to the frontier at each trajectory's own length and the mean distance to the
 frontier's most legible shortest path (``best_shortest - lambda``), as a Markdown table.
+``engines`` trains the policy form's protocol on the compiled loop and on the numpy engine,
+alternately, and prints each one's seconds, their ratio and whether the sessions are equal.
 """
 
 from __future__ import annotations
@@ -92,6 +96,22 @@ def pilot(sessions: int, seed: int) -> None:
     print(f"chosen temperature, C = {best}")
 
 
+def engines(sessions: int, seed: int, *, rounds: int = 2) -> None:
+    configs = paper_protocol(None, sessions=sessions, seed=seed, shaping="policy")
+    seconds: dict[str, list[float]] = {"compiled": [], "numpy": []}
+    frames: dict[str, pd.DataFrame] = {}
+    for _ in range(rounds):
+        for engine in seconds:
+            started = time.process_time()
+            frames[engine] = run_experiments(configs, engine=engine)  # type: ignore[arg-type]
+            seconds[engine].append(time.process_time() - started)
+    best = {engine: min(values) for engine, values in seconds.items()}
+    same = frames["compiled"].equals(frames["numpy"])
+    print(f"policy protocol ({sessions} sessions, seed {seed}), CPU seconds, best of {rounds}: "
+          f"compiled {best['compiled']:.2f}, numpy {best['numpy']:.2f}, "
+          f"numpy / compiled {best['numpy'] / best['compiled']:.1f}; sessions equal: {same}")  # fmt: skip
+
+
 def protocol(envs: list[str], sessions: int, seed: int, shapings: list[str]) -> None:
     table = form_table([get_preset(e) for e in envs], shapings, sessions=sessions, seed=seed)
     table = table.sort_values(["env", "algorithm", "shaping"], key=lambda s: s.map(
@@ -105,14 +125,16 @@ def protocol(envs: list[str], sessions: int, seed: int, shapings: list[str]) -> 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("mode", choices=["pilot", "protocol"])
+    parser.add_argument("mode", choices=["pilot", "protocol", "engines"])
     parser.add_argument("--sessions", type=int)
     parser.add_argument("--seed", type=int)
     parser.add_argument("--envs", nargs="+", default=["env1", "env2", "env3", "env4", "env5"])
     parser.add_argument("--shaping", nargs="+", default=["paper", "cost", "policy"])
     args = parser.parse_args()
     if args.mode == "pilot":
-        pilot(args.sessions or 20, 5 if args.seed is None else args.seed)
+        pilot(args.sessions or 40, 5 if args.seed is None else args.seed)
+    elif args.mode == "engines":
+        engines(args.sessions or 100, 0 if args.seed is None else args.seed)
     else:
         protocol(args.envs, args.sessions or 100, 0 if args.seed is None else args.seed, args.shaping)
 

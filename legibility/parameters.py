@@ -73,7 +73,7 @@ class LearningParameters:
     consistency: float = 0.55
     """C of policy shaping (0.5 < C < 1): the probability that a label is right. The
     feedback policy is proportional to C^Delta(s,a) (1 - C)^(sum of the other actions' Delta).
-    0.6 from the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
+    0.55 from the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
     temperature: float = 0.05
     """tau of policy shaping's own policy, Boltzmann's exp(Q(s, a) / tau) normalised over the
     actions (Griffith et al.'s action selection; ``legibility.rule.boltzmann_policy``), > 0.
