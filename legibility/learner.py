@@ -575,8 +575,9 @@ class StepLearner:
 
         Potential shaping also needs ``o_hat_here``, the observer's value of the
         cell the step leaves (``state_feedback``). Policy shaping needs the step's
-        label: ``label`` (+1, -1 or 0) or ``o_hat_here``, then O-hat of the prefix
-        before the step (``prefix_feedback``), and the label is whether O-hat rises.
+        label: ``label`` (+1, -1 or 0; a simulated observer's is ``model_label``), or
+        ``o_hat_here`` and the label is whether ``o_hat`` rises from it (right where
+        the observer's ``label_feedback`` is its O-hat: every observer but Q-OBS-L).
         """
         if self.episode >= self.episodes:
             raise RuntimeError("the learner has finished all its episodes")

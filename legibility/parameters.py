@@ -32,7 +32,8 @@ class LearningParameters:
     gamma: float = 0.9
     """Discount factor."""
     epsilon: float = 0.1
-    """Probability of a uniformly random action (out of all four) in training."""
+    """Probability of a uniformly random action (out of all four) in training (policy shaping draws
+    from its Boltzmann policy instead: ``temperature``)."""
     beta1: float = 0.1
     """First factor of the shaping weight; the paper sets it to -r_p."""
     beta2: float = 2.0
