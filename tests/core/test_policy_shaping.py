@@ -311,3 +311,13 @@ def test_simulate_runs_policy_shaping_and_names_the_form(cli, tmp_path):
     assert (tmp_path / "fig" / "consistency-0.7_shaping-policy" / "legibility.png").exists() or any(
         "policy" in p.name for p in (tmp_path / "fig").iterdir()
     )
+
+
+def test_robustness_and_simulate_take_the_temperature_and_refuse_a_bad_one(cli):
+    args = ["robustness", "--env", "env2", "--algorithm", "Q-L", "--sessions", "4", "--episodes", "30",
+            "--shaping", "policy", "--json", "--temperature"]  # fmt: skip
+    cold, hot = (json.loads(cli(*args, tau).stdout)["strategies"][0] for tau in ("0.05", "1.0"))
+    assert cold["trajectories"] == 3 and hot["trajectories"] == 0  # tau = 1 over Q-values ~0.1 apart: a random walk
+    for command in (args, ["simulate", "--env", "env1", "--shaping", "policy", "--sessions", "2", "--temperature"]):
+        refused = cli(*command, "0", check=False)
+        assert refused.returncode == 2 and "temperature: invalid value 0.0" in refused.stderr
