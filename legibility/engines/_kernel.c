@@ -98,9 +98,10 @@ static inline double integer_power(double base, int64_t exponent) {
     return result;
 }
 
-/* The action Advise draws at a cell: Boltzmann over its Q-row times the feedback policy of its
- * Delta-row, the first action whose cumulative probability exceeds u. */
-static int advise_action(const double *q, const int64_t *delta, double temperature, double consistency, double u) {
+/* Advise's policy at a cell: Boltzmann over its Q-row times the feedback policy of its Delta-row,
+ * normalised (rule.advise_policy_one(rule.boltzmann_policy_one(...), ...)), into out. */
+static void advise_probabilities(const double *q, const int64_t *delta, double temperature, double consistency,
+                                 double *out) {
     const double top = maximum_one(maximum_one(q[0], q[1]), maximum_one(q[2], q[3]));
     double own[N_ACTIONS], weights[N_ACTIONS];
     for (int a = 0; a < N_ACTIONS; a++) own[a] = exp_nonpositive((q[a] - top) / temperature);
@@ -115,13 +116,19 @@ static int advise_action(const double *q, const int64_t *delta, double temperatu
         for (int a = 0; a < N_ACTIONS; a++) weights[a] = own[a];
         total = ((weights[0] + weights[1]) + weights[2]) + weights[3];
     }
+    for (int a = 0; a < N_ACTIONS; a++) out[a] = weights[a] / total;
+}
+
+/* The action drawn (rule.draw_action_one): the first whose cumulative probability exceeds u. */
+static int advise_action(const double *q, const int64_t *delta, double temperature, double consistency, double u) {
+    double policy[N_ACTIONS];
+    advise_probabilities(q, delta, temperature, consistency, policy);
     double cumulative = 0.0;
     int last = 0;
     for (int a = 0; a < N_ACTIONS; a++) {
-        const double p = weights[a] / total;
-        cumulative = cumulative + p;
+        cumulative = cumulative + policy[a];
         if (u < cumulative) return a;
-        if (p > 0.0) last = a;
+        if (policy[a] > 0.0) last = a;
     }
     return last;
 }
@@ -331,8 +338,26 @@ done:
     return result;
 }
 
+PyDoc_STRVAR(advise_doc,
+             "advise(q0, q1, q2, q3, d0, d1, d2, d3, temperature, consistency) -> (p0, p1, p2, p3)\n\n"
+             "The policy a policy-shaped session draws from at a cell of Q-row q and Delta-row d "
+             "(what train uses; the tests hold it to legibility.rule bit for bit).");
+
+static PyObject *advise(PyObject *self, PyObject *args) {
+    double q[N_ACTIONS], temperature, consistency, out[N_ACTIONS];
+    long long d[N_ACTIONS];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "ddddLLLLdd", &q[0], &q[1], &q[2], &q[3], &d[0], &d[1], &d[2], &d[3],
+                          &temperature, &consistency))
+        return NULL;
+    const int64_t delta[N_ACTIONS] = {d[0], d[1], d[2], d[3]};
+    advise_probabilities(q, delta, temperature, consistency, out);
+    return Py_BuildValue("(dddd)", out[0], out[1], out[2], out[3]);
+}
+
 static PyMethodDef methods[] = {
     {"train", train, METH_VARARGS, train_doc},
+    {"advise", advise, METH_VARARGS, advise_doc},
     {NULL, NULL, 0, NULL},
 };
 

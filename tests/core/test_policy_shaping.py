@@ -103,6 +103,28 @@ def test_the_array_and_scalar_forms_agree_bit_for_bit():
     assert np.isfinite(combined).all() and np.allclose(combined.sum(axis=1), 1.0)
 
 
+@pytest.mark.skipif(not compiled_available(), reason="not built")
+def test_the_compiled_policy_is_the_rules_bit_for_bit():
+    """The C loop's Advise policy (its own exp, Boltzmann, feedback policy and normalisation) against
+    legibility.rule's, on rows where a 1-ulp drift would show: Q values close and far apart, ties,
+    tiny and large temperatures, Delta up to pi_F underflowing."""
+    from legibility.engines import _kernel
+
+    rng = np.random.default_rng(9)
+    q = rng.uniform(-1, 2, size=(3000, 4))
+    q[::7, 2] = q[::7, 0]
+    q[::11, 3] = q[::11, 1] - 50.0
+    q[::13] = np.round(q[::13], 1)
+    delta = rng.integers(-40, 40, size=(3000, 4))
+    delta[::5] = rng.integers(-1500, 1500, size=(600, 4))
+    tau = rng.choice([1e-3, 0.01, 0.05, 0.3, 2.0], size=3000)
+    c = rng.choice([0.55, 0.6, 0.8, 0.99], size=3000)
+    expected = advise_policy(boltzmann_policy(q, tau), delta, c)
+    for i in range(3000):
+        found = _kernel.advise(*q[i].tolist(), *delta[i].tolist(), float(tau[i]), float(c[i]))
+        assert list(found) == expected[i].tolist(), i
+
+
 def label_value(observer, env, cells):
     """What the observer's label compares, of the prefix ``cells`` (its start value for the start alone)."""
     tables = cell_tables(env)
