@@ -77,7 +77,7 @@ class LearningParameters:
     0.55 from the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
     temperature: float = 0.05
     """tau of policy shaping's own policy, Boltzmann's exp(Q(s, a) / tau) normalised over the
-    actions (Griffith et al.'s action selection; ``legibility.rule.boltzmann_policy``), > 0.
+    actions: the learner's own policy in Advise's product (``legibility.rule.boltzmann_policy``), > 0.
     From the pilot of ``benchmarks/shaping_forms.py`` on its own grid (not env1-env5)."""
     observer_known_goals: tuple[int, ...] | None = None
     """The goals a simulated observer knows (indices into the environment's goals, the
