@@ -140,6 +140,12 @@ class Observer:
         observer (its known goals' one; every goal's unless it knows fewer)."""
         return tables.p_target
 
+    def label_feedback(self, prefixes: Prefixes) -> np.ndarray:
+        """What policy shaping's label compares along a step (``rule.policy_label``): the
+        observer's value of the prefix ending in the cell the step entered. O-hat itself unless
+        the observer's O-hat gives that cell no weight (:class:`LegibilityObserver`)."""
+        return self.feedback(prefixes)
+
     def start_feedback(self, tables: CellTables, cells: np.ndarray) -> np.ndarray:
         """O-hat of the prefix s_0 alone (no step yet) at global cells ``cells``: what policy
         shaping compares an episode's first step with. A per-cell observer's table at s_0;
@@ -204,12 +210,22 @@ class LegibilityObserver(Observer):
     def feedback(self, prefixes: Prefixes) -> np.ndarray:
         return prefix_legibility(prefixes.steps, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
 
+    def label_feedback(self, prefixes: Prefixes) -> np.ndarray:
+        """P(g* | prefix), the estimate its legibility is made of (over the goals it knows).
+
+        Not O-hat: the prefix legibility gives the cell just entered weight 0, so its change along
+        s_K -> s_{K+1} speaks of the step before; and credited to that step (the legibility one
+        step on, (K + 1) S0 - S1 over (K + 1) (K + 2) / 2) it rises whenever P stays above the
+        prefix's early-weighted mean, going back and forth near the target included: such a
+        cycle collected Delta in the tens of thousands (docs/policy-shaping.md)."""
+        result: np.ndarray = self.belief_table(prefixes.tables)[prefixes.cell]
+        return result
+
     def belief_table(self, tables: CellTables) -> np.ndarray:
         return tables.p_target_known(self.known_goals)
 
     def start_feedback(self, tables: CellTables, cells: np.ndarray) -> np.ndarray:
-        """P(g* | s_0): the prefix legibility of one step, K S0 - S1 over K (K + 1) / 2 at K = 1,
-        is P_0 whatever the step, and a 0-step prefix continues it (so a first step is never labelled)."""
+        """P(g* | s_0): :meth:`label_feedback` of the start alone, what the first step's label compares with."""
         result: np.ndarray = self.belief_table(tables)[cells]
         return result
 

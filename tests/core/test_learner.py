@@ -25,9 +25,9 @@ def step_learner_run(spec: SessionSpec) -> tuple[StepLearner, list[list[int]]]:
         snippet = learner.propose()
         assert snippet is not None and snippet.episode == episode
         here = learner.state_feedback(spec.observer) if spec.params.shaping == "potential" else None
-        if spec.params.shaping == "policy":  # the label: whether O-hat rises from the prefix before the step
-            here = learner.prefix_feedback(spec.observer)
-        learner.feedback(learner.model_feedback(spec.observer), o_hat_here=here)
+        # policy shaping: the observer's label of the step (its label_feedback rising or falling)
+        label = learner.model_label(spec.observer) if spec.params.shaping == "policy" else None
+        learner.feedback(learner.model_feedback(spec.observer), o_hat_here=here, label=label)
         current.append(spec.env.index(snippet.cells[-1]))
         if learner.episode != episode:
             trajectories.append(current)
@@ -60,8 +60,9 @@ ALGORITHM_SHAPINGS = [
 @pytest.mark.parametrize(("algorithm", "shaping"), ALGORITHM_SHAPINGS)
 def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine):
     """The compiled loop (_kernel.c) cannot call Python: this holds it, and the numpy engine, to
-    legibility.rule (step_reward, shaped_reward, q_update, first_argmax), observers.running_sums
-    and inference.prefix_legibility, through the step learner that calls them on a batch of one."""
+    legibility.rule (step_reward, shaped_reward, q_update, first_argmax; under policy shaping
+    boltzmann_policy, advise_policy, draw_action, policy_label), observers.running_sums and
+    inference.prefix_legibility, through the step learner that calls them on a batch of one."""
     specs = [
         SessionSpec(PRESETS["env2"], make_observer(algorithm), seed=7, run=run, episodes=15,
                     params=LearningParameters(shaping=shaping))
@@ -72,10 +73,6 @@ def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine)
                     params=LearningParameters(max_steps=25, shaping=shaping))
         for run in range(3)
     ]  # fmt: skip
-    if engine == "compiled" and shaping == "policy":  # Advise runs on the numpy engine; auto picks it
-        with pytest.raises(ValueError, match="engine: the compiled step loop does not run policy shaping"):
-            train_sessions(specs, engine=engine)
-        engine = "auto"
     result = train_sessions(specs, record=True, engine=engine)
     assert result.trajectories is not None
     truncated = 0
@@ -90,6 +87,10 @@ def test_batched_and_step_learners_agree_bit_for_bit(algorithm, shaping, engine)
         rollout = learner.greedy()
         assert [spec.env.index(c) for c in rollout.cells] == result.greedy[i].tolist()
         assert rollout.reached == result.reached[i]
+        if shaping == "policy":  # Advise's Delta-tables too (the compiled loop keeps its own)
+            assert result.delta is not None
+            assert np.array_equal(np.array(learner.to_state()["delta"]).reshape(-1, 4), result.delta[i])
+            assert result.delta[i].any() == (algorithm != "Q-L")
         truncated += sum(len(t) - 1 == spec.params.max_steps for t in trajectories)
     assert truncated > 0, "the test should exercise truncation"
 
@@ -354,27 +355,36 @@ def test_the_compiled_loop_refuses_inconsistent_buffers_instead_of_overrunning_t
     uints = np.zeros((1, len(_kernel.UINT_COLUMNS)), dtype=np.uint64)
     shared = (np.ascontiguousarray(env.transitions), np.full(env.n_cells, 0.5), np.zeros((1, env.n_cells)))
     q, lengths = np.zeros((1, env.n_cells, 4)), np.zeros((1, 2), dtype=np.int64)
-    no_trajectory = np.zeros(0, dtype=np.int64)
-    assert _kernel.train(ints, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2) > 0
+    no_trajectory = no_delta = np.zeros(0, dtype=np.int64)
+    assert _kernel.train(ints, floats, uints, *shared, q, no_delta, lengths, no_trajectory, env.n_cells, 2) > 0
 
     with pytest.raises(ValueError, match="q: "):
-        _kernel.train(ints, floats, uints, *shared, q[:, :10], lengths, no_trajectory, env.n_cells, 2)
+        _kernel.train(ints, floats, uints, *shared, q[:, :10], no_delta, lengths, no_trajectory, env.n_cells, 2)
     bad = ints.copy()
     bad[0, column["table"]] = 5  # there is one table
     with pytest.raises(ValueError, match="session 0: inconsistent layout"):
-        _kernel.train(bad, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2)
-    for shaping, observer in ((3, _kernel.OBSERVER_CELL_TABLE), (-1, _kernel.OBSERVER_CELL_TABLE),
-                              (_kernel.SHAPING_POTENTIAL, _kernel.OBSERVER_LEGIBILITY)):  # fmt: skip
+        _kernel.train(bad, floats, uints, *shared, q, no_delta, lengths, no_trajectory, env.n_cells, 2)
+    # a policy-shaped session without a Delta-table (and 4, no shaping at all)
+    for shaping, observer in ((4, _kernel.OBSERVER_CELL_TABLE), (-1, _kernel.OBSERVER_CELL_TABLE),
+                              (_kernel.SHAPING_POTENTIAL, _kernel.OBSERVER_LEGIBILITY),
+                              (_kernel.SHAPING_POLICY, _kernel.OBSERVER_CELL_TABLE)):  # fmt: skip
         bad = ints.copy()
         bad[0, column["shaping"]], bad[0, column["observer"]] = shaping, observer
         with pytest.raises(ValueError, match="session 0: inconsistent layout"):
-            _kernel.train(bad, floats, uints, *shared, q, lengths, no_trajectory, env.n_cells, 2)
+            _kernel.train(bad, floats, uints, *shared, q, no_delta, lengths, no_trajectory, env.n_cells, 2)
+    policy = ints.copy()
+    policy[0, column["shaping"]] = _kernel.SHAPING_POLICY
+    with pytest.raises(ValueError, match="delta: "):  # a Delta-table of the wrong size
+        _kernel.train(policy, floats, uints, *shared, q, np.zeros(8, dtype=np.int64), lengths, no_trajectory,
+                      env.n_cells, 2)  # fmt: skip
+    delta = np.zeros((1, env.n_cells, 4), dtype=np.int64)
+    assert _kernel.train(policy, floats, uints, *shared, q, delta, lengths, no_trajectory, env.n_cells, 2) > 0
     # A trajectory slice of 3 points cannot hold two episodes: refused, nothing written past it.
     short = ints.copy()
     short[0, column["trajectory"]], short[0, column["trajectory_end"]] = 0, 3
     buffer = np.full(8, -1, dtype=np.int64)
     with pytest.raises(ValueError, match="trajectory slice too short"):
-        _kernel.train(short, floats, uints, *shared, q, lengths, buffer[:3], env.n_cells, 2)
+        _kernel.train(short, floats, uints, *shared, q, no_delta, lengths, buffer[:3], env.n_cells, 2)
     assert (buffer[3:] == -1).all()
 
 
@@ -410,8 +420,8 @@ def test_the_compiled_loop_names_every_inconsistent_table_with_a_value_error(cha
     with pytest.raises(ValueError, match=message):
         _kernel.train(
             ints, np.full((1, len(_kernel.FLOAT_COLUMNS)), 0.5), np.zeros((1, len(_kernel.UINT_COLUMNS)), np.uint64),
-            args["transitions"], args["p_target"], args["tables"], q, lengths, np.zeros(0, dtype=np.int64),
-            args["width"], args["max_episodes"],
+            args["transitions"], args["p_target"], args["tables"], q, np.zeros(0, dtype=np.int64), lengths,
+            np.zeros(0, dtype=np.int64), args["width"], args["max_episodes"],
         )  # fmt: skip
     assert (q == before).all() and (lengths == 0).all()
 
