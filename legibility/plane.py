@@ -105,6 +105,19 @@ class PlanePath:
             return segment_lengths(self.array)
         return np.diff(np.asarray(self.times, dtype=float))
 
+    def points_at(self, fractions: np.ndarray) -> np.ndarray:
+        """Where the agent is after each fraction f of the path's duration, (n, 2): at time f T
+        along its times (at constant speed: after f of its length), linear between points."""
+        fractions = np.asarray(fractions, dtype=float).reshape(-1)
+        if ((fractions < 0.0) | (fractions > 1.0) | ~np.isfinite(fractions)).any():
+            raise ValueError("fraction: expected numbers from 0 to 1")
+        clock = np.concatenate([[0.0], np.cumsum(self.durations)])
+        if clock[-1] <= 0.0:  # a path that goes nowhere is at the start all along
+            return np.repeat(self.array[:1], len(fractions), axis=0)
+        when = fractions * clock[-1]
+        points = self.array
+        return np.column_stack([np.interp(when, clock, points[:, 0]), np.interp(when, clock, points[:, 1])])
+
 
 def segment_lengths(points: np.ndarray) -> np.ndarray:
     """|q_{i+1} - q_i| of a polyline given as an (n, 2) array."""
@@ -411,9 +424,15 @@ class Plane:
         return self.probabilities_of_values(self.goal_values(points))
 
     def probabilities_of_values(self, values: np.ndarray) -> np.ndarray:
+        return softmax(self.goal_logits(values, rationality=self.rationality))
+
+    def goal_logits(self, values: np.ndarray, *, rationality: float) -> np.ndarray:
+        """log P(g) - a (V_g(Q) - V_g(S)) per point (rows) and goal (columns): the posterior's
+        logits at rationality a (the workspace's own, or one fitted to people's guesses)."""
         with np.errstate(divide="ignore"):  # a goal of prior 0 has logit -inf: probability 0
             log_prior = np.log(self.prior_weights)
-        return softmax(-self.rationality * (values - self.start_values[None, :]) + log_prior[None, :])
+        logits: np.ndarray = -rationality * (values - self.start_values[None, :]) + log_prior[None, :]
+        return logits
 
     def goal_probabilities(self, path: PlanePath) -> np.ndarray:
         """P(g | S -> q_i) at each point of the path (rows) and goal (columns)."""
