@@ -35,7 +35,7 @@ from scipy.sparse.csgraph import csgraph_from_dense, dijkstra
 from shapely.validation import explain_validity
 
 from legibility.colours import GOAL_COLOURS
-from legibility.environment import IllegalPath, InvalidEnvironment
+from legibility.environment import Environment, IllegalPath, InvalidEnvironment
 from legibility.inference import softmax
 
 Point = tuple[float, float]
@@ -200,6 +200,31 @@ class Plane:
             else tuple(_number(p, "prior") for p in _list(prior, "prior", "numbers")),
             rationality=_positive(data.get("rationality", 1.0), "rationality"),
         )
+
+    @classmethod
+    def from_grid(cls, env: Environment, *, rationality: float = 1.0) -> Plane:
+        """A grid's layout as a plane of the same size, one unit a cell: cell (row, col) becomes the
+        point at its centre (col + 1/2, rows - row - 1/2) (rows count down, y up), the walls the
+        unit squares they cover, merged where they share an edge (a path may slide along an
+        obstacle's edge, not between two walls), the goals, target and prior as they are.
+        Distances become Euclidean, so V_g and lambda are the plane's, not the grid's; walls that
+        meet at a corner only leave a diagonal way through that the grid's 4 moves do not."""
+
+        def centre(cell: tuple[int, int]) -> Point:
+            return (cell[1] + 0.5, env.rows - cell[0] - 0.5)
+
+        squares = [shapely.box(x - 0.5, y - 0.5, x + 0.5, y + 0.5) for x, y in map(centre, sorted(env.walls))]
+        merged = shapely.get_parts(shapely.unary_union(squares)) if squares else []
+        if any(len(part.interiors) for part in merged):
+            raise InvalidEnvironment("walls", "walls that enclose free cells are not a plane obstacle (no holes)")
+        obstacles = tuple(
+            tuple((float(x), float(y)) for x, y in part.simplify(0.0).exterior.coords[:-1]) for part in merged
+        )
+        return cls(
+            name=env.name, width=float(env.cols), height=float(env.rows), start=centre(env.start),
+            goals=tuple(centre(g) for g in env.goals), target=env.target, obstacles=obstacles, prior=env.prior,
+            rationality=rationality,
+        )  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         data: dict[str, Any] = {"kind": "plane", **self.drawing(), "rationality": self.rationality}

@@ -50,9 +50,13 @@ class Answers:
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         guesses = np.asarray(guesses)
         if guesses.shape != (len(points),):
-            raise ValueError(f"guesses: expected {len(points)} goal indices, one per point, got shape {guesses.shape}")
+            raise ValueError(
+                f"guesses: expected {len(points)} goal indices, one per point, got shape {guesses.shape}"
+            )
         if len(guesses) and (
-            not np.issubdtype(guesses.dtype, np.integer) or guesses.min() < 0 or guesses.max() >= plane.n_goals
+            not np.issubdtype(guesses.dtype, np.integer)
+            or guesses.min() < 0
+            or guesses.max() >= plane.n_goals
         ):
             raise ValueError(f"guesses: expected goal indices 0..{plane.n_goals - 1}")
         return cls(plane=plane, values=plane.goal_values(points), guesses=guesses.astype(np.int64))
@@ -108,7 +112,11 @@ def _maximise(answers: Answers, *, cap: float) -> tuple[float, float]:
         lambda a: -answers.log_likelihood(a), bounds=(0.0, cap), method="bounded",
         options={"xatol": RATIONALITY_TOLERANCE},
     )  # fmt: skip
-    candidates = [(float(result.x), float(-result.fun)), (0.0, answers.log_likelihood(0.0)), (cap, answers.log_likelihood(cap))]
+    candidates = [
+        (float(result.x), float(-result.fun)),
+        (0.0, answers.log_likelihood(0.0)),
+        (cap, answers.log_likelihood(cap)),
+    ]
     return max(candidates, key=lambda c: c[1])
 
 
@@ -124,11 +132,17 @@ def fit_rationality(
 
     def crossing(lo: float, hi: float) -> float:
         return float(
-            optimize.brentq(lambda a: answers.log_likelihood(a) - threshold, lo, hi, xtol=RATIONALITY_TOLERANCE)
+            optimize.brentq(
+                lambda a: answers.log_likelihood(a) - threshold, lo, hi, xtol=RATIONALITY_TOLERANCE
+            )
         )
 
     low = 0.0 if answers.log_likelihood(0.0) >= threshold else crossing(0.0, best_a)
-    high = math.inf if answers.log_likelihood(max_rationality) >= threshold else crossing(best_a, max_rationality)
+    high = (
+        math.inf
+        if answers.log_likelihood(max_rationality) >= threshold
+        else crossing(best_a, max_rationality)
+    )
     uniform = answers.uniform_log_likelihood()
     statistic = max(2.0 * (best - uniform), 0.0)
     nested = bool(np.allclose(answers.plane.prior_weights, 1.0 / answers.plane.n_goals, rtol=0, atol=1e-12))
@@ -145,7 +159,9 @@ def fit_rationality(
     )
 
 
-def draw_guesses(plane: Plane, points: np.ndarray, *, rationality: float, rng: np.random.Generator) -> np.ndarray:
+def draw_guesses(
+    plane: Plane, points: np.ndarray, *, rationality: float, rng: np.random.Generator
+) -> np.ndarray:
     """Guesses drawn from the observer at ``rationality`` at ``points`` (n, 2): a population
     that is the model, for power analyses and for checking that the fit recovers a."""
     points = np.asarray(points, dtype=float).reshape(-1, 2)
@@ -153,4 +169,5 @@ def draw_guesses(plane: Plane, points: np.ndarray, *, rationality: float, rng: n
     p = np.exp(answers.log_probabilities(rationality))
     cumulative = np.cumsum(p, axis=1)
     draws = rng.random(len(p))[:, None]
-    return np.minimum((draws > cumulative).sum(axis=1), plane.n_goals - 1)
+    guesses: np.ndarray = np.minimum((draws > cumulative).sum(axis=1), plane.n_goals - 1)
+    return guesses

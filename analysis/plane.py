@@ -1,0 +1,342 @@
+"""Plane judgement studies: people's answers against the plane observer (docs/plane.md).
+
+The answers are a tidy DataFrame, one row per answer, with ANSWER_COLUMNS: who answered
+(``participant``), which trajectory (``trajectory``, its label), how much of it was shown
+(``fraction_shown``, of its duration, 0 to 1), the goal named (``guess``) and the right one
+(``target``, goal indices of the workspace), the confidence (1-7, empty when not asked) and the
+response time. From them, with fixed columns each:
+
+- :func:`accuracy_by_fraction`: per trajectory and fraction-shown bin, the share right with its
+  Wilson interval and the mean confidence, beside the model's P(target) at the same points;
+- :func:`model_curve`: the model's P(target) along each trajectory (for the figure);
+- :func:`first_correct`: per participant and trajectory, when they first named the target;
+- :func:`fitted_rationality`: the observer rationality fitted to the answers
+  (``legibility.plane_fit``), with its interval and the likelihood against a uniform guesser;
+- :func:`plane_figure`, and :func:`plane_report`, which writes all of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+from matplotlib.patches import Polygon
+from scipy import stats
+
+from analysis.figures import GOAL_COLOUR, PATH_STYLES, WALL_COLOUR, save_figure
+from legibility.colours import condition_colour
+from legibility.inference import softmax
+from legibility.observers import ObserverName
+from legibility.plane import Plane, PlanePath
+from legibility.plane_fit import Answers, RationalityFit, fit_rationality
+
+#: The columns of people's answers (the plane judgement export).
+ANSWER_COLUMNS = (
+    "participant",
+    "trajectory",
+    "fraction_shown",
+    "guess",
+    "target",
+    "confidence",
+    "response_time_ms",
+)
+#: Columns of :func:`accuracy_by_fraction`.
+ACCURACY_COLUMNS = (
+    "trajectory", "bin_low", "bin_high", "n", "mean_fraction", "accuracy", "accuracy_low", "accuracy_high",
+    "n_confidence", "mean_confidence", "confidence_sem", "model_p_target",
+)  # fmt: skip
+#: Columns of :func:`model_curve`.
+CURVE_COLUMNS = ("trajectory", "rationality", "fraction", "p_target")
+#: Columns of :func:`first_correct`.
+FIRST_CORRECT_COLUMNS = (
+    "participant", "trajectory", "answers", "first_correct_fraction", "first_correct_time",
+    "first_correct_response_time_ms", "correct_after", "model_first_fraction",
+)  # fmt: skip
+#: Columns of :func:`fitted_rationality`.
+FIT_COLUMNS = (
+    "scope", "n", "rationality", "rationality_low", "rationality_high", "at_cap", "log_likelihood",
+    "uniform_log_likelihood", "lr_statistic", "p_value", "configured_rationality", "log_likelihood_configured",
+)  # fmt: skip
+#: Columns of :func:`model_predictions`.
+PREDICTION_COLUMNS = (
+    "trajectory", "length", "legibility", "p_target_25", "p_target_50", "p_target_75", "time_p90", "fraction_p90",
+    "model_first_fraction",
+)  # fmt: skip
+#: The model's P(target) a prediction names "sure" (:func:`model_predictions`' time_p90).
+SURE = 0.9
+#: Fraction-shown bins of equal width over [0, 1] (the last one closed).
+BINS = 10
+#: The level of the Wilson interval on the share right.
+LEVEL = 0.95
+#: Points of the model's curve along each trajectory (fractions 0, 1/(n-1), ..., 1): also the
+#: resolution of the model's first-correct fraction.
+CURVE_POINTS = 1001
+
+
+@dataclass(frozen=True)
+class PlaneStudy:
+    """A plane judgement study's workspace and its trajectories, by label."""
+
+    plane: Plane
+    paths: Mapping[str, PlanePath]
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> PlaneStudy:
+        """From a study config: ``environment`` a plane object, ``trajectories`` a list of
+        ``{"label", "path": [[x, y], ...]}`` (an unlabelled one is named by its index)."""
+        plane = Plane.from_dict(config.get("environment"))
+        paths: dict[str, PlanePath] = {}
+        for i, item in enumerate(config.get("trajectories", [])):
+            try:
+                paths[str(item.get("label") or i)] = plane.read_path(item.get("path"))
+            except ValueError as exc:
+                raise ValueError(f"trajectories[{i}].path: {exc}") from None
+        return cls(plane=plane, paths=paths)
+
+
+def _checked(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
+    """The answers with the point each was given at (x, y) and the model's P(target) there, or
+    a ValueError naming the column and the problem."""
+    missing = [c for c in ANSWER_COLUMNS if c not in answers.columns]
+    if missing:
+        raise ValueError(f"answers: missing column {missing[0]!r} (expected {', '.join(ANSWER_COLUMNS)})")
+    frame = answers.reset_index(drop=True).copy()
+    frame["trajectory"] = frame["trajectory"].astype(str)
+    unknown = sorted(set(frame["trajectory"]) - set(study.paths))
+    if unknown:
+        raise ValueError(
+            f"trajectory: {unknown[0]!r} is not a trajectory of the study ({', '.join(study.paths)})"
+        )
+    fraction = pd.to_numeric(frame["fraction_shown"], errors="coerce").to_numpy(dtype=float)
+    if not np.all((fraction >= 0) & (fraction <= 1)):
+        raise ValueError("fraction_shown: expected numbers from 0 to 1")
+    for column in ("guess", "target"):
+        values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=float)
+        if not np.all(np.isin(values, np.arange(study.plane.n_goals))):
+            raise ValueError(f"{column}: expected goal indices 0..{study.plane.n_goals - 1}")
+        frame[column] = values.astype(np.int64)
+    frame["fraction_shown"] = fraction
+    points = np.zeros((len(frame), 2))
+    for label, rows in frame.groupby("trajectory").groups.items():
+        points[rows] = study.paths[str(label)].points_at(fraction[rows])
+    frame["x"], frame["y"] = points[:, 0], points[:, 1]
+    p = study.plane.probabilities_at(points) if len(frame) else np.zeros((0, study.plane.n_goals))
+    frame["model_p_target"] = p[np.arange(len(frame)), frame["target"].to_numpy()]
+    frame["correct"] = frame["guess"] == frame["target"]
+    return frame
+
+
+def _wilson(k: int, n: int) -> tuple[float, float]:
+    ci = stats.binomtest(k, n).proportion_ci(confidence_level=LEVEL, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def accuracy_by_fraction(answers: pd.DataFrame, study: PlaneStudy, *, bins: int = BINS) -> pd.DataFrame:
+    """Per trajectory and fraction-shown bin (``bins`` of equal width; empty ones left out): the
+    share naming the target with its Wilson interval, the mean confidence (of the answers that
+    have one) with its standard error, and the model's mean P(target) at the same points."""
+    frame = _checked(answers, study)
+    frame["bin"] = np.minimum((frame["fraction_shown"] * bins).astype(int), bins - 1)
+    rows = []
+    for (label, b), part in frame.groupby(["trajectory", "bin"], sort=True):
+        k, n = int(part["correct"].sum()), len(part)
+        confidence = pd.to_numeric(part["confidence"], errors="coerce").dropna()
+        sem = float(confidence.std(ddof=1) / np.sqrt(len(confidence))) if len(confidence) > 1 else np.nan
+        rows.append(
+            (label, b / bins, (b + 1) / bins, n, float(part["fraction_shown"].mean()), k / n, *_wilson(k, n),
+             len(confidence), float(confidence.mean()) if len(confidence) else np.nan, sem,
+             float(part["model_p_target"].mean()))
+        )  # fmt: skip
+    return pd.DataFrame(rows, columns=list(ACCURACY_COLUMNS))
+
+
+def model_curve(
+    study: PlaneStudy, *, rationalities: tuple[float, ...] | None = None, points: int = CURVE_POINTS
+) -> pd.DataFrame:
+    """The model's P(target | S -> xi(f T)) at ``points`` fractions f of each trajectory, at each
+    rationality (default: the workspace's own)."""
+    plane = study.plane
+    frames = []
+    for a in rationalities or (plane.rationality,):
+        for label, path in study.paths.items():
+            f = np.linspace(0.0, 1.0, points)
+            logits = plane.goal_logits(plane.goal_values(path.points_at(f)), rationality=a)
+            p_target = softmax(logits)[:, plane.target]
+            frames.append(
+                pd.DataFrame(
+                    {"trajectory": label, "rationality": float(a), "fraction": f, "p_target": p_target}
+                )
+            )
+    return pd.concat(frames, ignore_index=True)[list(CURVE_COLUMNS)]
+
+
+def model_first_fractions(study: PlaneStudy, *, points: int = CURVE_POINTS) -> dict[str, float]:
+    """Per trajectory, the first fraction (on ``points`` equally spaced) at which the model's most
+    probable goal is the target alone: its counterpart of a person's first correct answer."""
+    plane, first = study.plane, {}
+    for label, path in study.paths.items():
+        p = plane.probabilities_at(path.points_at(np.linspace(0.0, 1.0, points)))
+        others = np.delete(p, plane.target, axis=1)
+        ahead = p[:, plane.target] > (others.max(axis=1) if others.size else -1.0)
+        first[label] = float(np.argmax(ahead) / (points - 1)) if ahead.any() else np.nan
+    return first
+
+
+def model_predictions(study: PlaneStudy) -> pd.DataFrame:
+    """What the model says of each trajectory: its length and lambda, P(target) after a quarter,
+    half and three quarters of it, the time (and fraction) at which P(target) first reaches SURE
+    (to 1/(CURVE_POINTS - 1) of the path), and :func:`model_first_fractions`."""
+    plane, first, rows = study.plane, model_first_fractions(study), []
+    f = np.linspace(0.0, 1.0, CURVE_POINTS)
+    for label, path in study.paths.items():
+        quarters = plane.probabilities_at(path.points_at(np.array([0.25, 0.5, 0.75])))[:, plane.target]
+        sure = plane.probabilities_at(path.points_at(f))[:, plane.target] >= SURE
+        fraction = float(f[np.argmax(sure)]) if sure.any() else np.nan
+        duration = float(path.durations.sum())
+        rows.append((label, path.length, plane.legibility(path), *map(float, quarters), fraction * duration,
+                     fraction, first[label]))  # fmt: skip
+    return pd.DataFrame(rows, columns=list(PREDICTION_COLUMNS))
+
+
+def first_correct(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
+    """Per participant and trajectory: the smallest fraction shown at which they named the target,
+    the time of the trajectory it stands for (fraction x duration: its length at constant speed),
+    that answer's response time, whether every answer after it was right too, and the model's first
+    fraction (:func:`model_first_fractions`). NaN where they never named it."""
+    frame = _checked(answers, study)
+    model = model_first_fractions(study)
+    rows = []
+    for (participant, label), part in frame.groupby(["participant", "trajectory"], sort=True):
+        part = part.sort_values("fraction_shown", kind="stable")
+        correct = part["correct"].to_numpy()
+        duration = float(study.paths[str(label)].durations.sum())
+        if correct.any():
+            i = int(np.argmax(correct))
+            fraction = float(part["fraction_shown"].iloc[i])
+            response = float(pd.to_numeric(part["response_time_ms"], errors="coerce").iloc[i])
+            rows.append((participant, label, len(part), fraction, fraction * duration, response,
+                         bool(correct[i:].all()), model[str(label)]))  # fmt: skip
+        else:
+            rows.append((participant, label, len(part), np.nan, np.nan, np.nan, False, model[str(label)]))
+    return pd.DataFrame(rows, columns=list(FIRST_CORRECT_COLUMNS))
+
+
+def _fit_row(scope: str, part: pd.DataFrame, plane: Plane) -> tuple[Any, ...]:
+    answers = Answers.at_points(plane, part[["x", "y"]].to_numpy(), part["guess"].to_numpy())
+    fit: RationalityFit = fit_rationality(answers)
+    return (scope, fit.n, fit.rationality, fit.low, fit.high, fit.at_cap, fit.log_likelihood,
+            fit.uniform_log_likelihood, fit.lr_statistic, fit.p_value, plane.rationality,
+            answers.log_likelihood(plane.rationality))  # fmt: skip
+
+
+def fitted_rationality(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
+    """The maximum-likelihood observer rationality with its 95 % profile interval, over all
+    answers (scope ``all``) and per trajectory, each with its log-likelihood against a uniform
+    guesser and at the workspace's own rationality."""
+    frame = _checked(answers, study)
+    if frame.empty:
+        raise ValueError("answers: no answers to fit a rationality to")
+    rows = [_fit_row("all", frame, study.plane)]
+    rows += [
+        _fit_row(str(label), part, study.plane) for label, part in frame.groupby("trajectory", sort=True)
+    ]
+    return pd.DataFrame(rows, columns=list(FIT_COLUMNS))
+
+
+def draw_plane(ax: Any, study: PlaneStudy) -> None:
+    """The workspace: obstacles in grey, the start 'S', the target (star), the other goals
+    (hollow squares), and the trajectories told apart by line style."""
+    plane = study.plane
+    for corners in plane.obstacles:
+        ax.add_patch(Polygon(corners, closed=True, color=WALL_COLOUR))
+    for label, style in zip(
+        study.paths, PATH_STYLES * (len(study.paths) // len(PATH_STYLES) + 1), strict=False
+    ):
+        points = study.paths[label].array
+        ax.plot(
+            points[:, 0],
+            points[:, 1],
+            linestyle=style,
+            linewidth=1.4,
+            color=GOAL_COLOUR,
+            label=str(label)[:30],
+        )
+    for i, (x, y) in enumerate(plane.goals):
+        if i == plane.target:
+            ax.plot([x], [y], marker="*", markersize=13, color=GOAL_COLOUR, linestyle="", zorder=3)
+        else:
+            ax.plot([x], [y], marker="s", markersize=8, markerfacecolor="white", markeredgecolor=GOAL_COLOUR,
+                    markeredgewidth=1.5, linestyle="", zorder=3)  # fmt: skip
+    ax.text(*plane.start, "S", ha="center", va="center", fontsize=10, weight="bold", zorder=4)
+    ax.set_xlim(0, plane.width)
+    ax.set_ylim(0, plane.height)
+    ax.set_aspect("equal")
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(0.0, -0.12), frameon=False)
+
+
+def plane_figure(accuracy: pd.DataFrame, curve: pd.DataFrame, study: PlaneStudy) -> Figure:
+    """The workspace with its trajectories, then per trajectory: people's share naming the target
+    by fraction shown (95 % Wilson interval) beside the model's P(target) at each rationality of
+    ``curve`` (:func:`model_curve`), and under it people's mean confidence (+- SEM)."""
+    labels = list(study.paths)
+    fig, axes = plt.subplots(2, len(labels) + 1, figsize=(2.9 * (len(labels) + 1), 5.4), squeeze=False)
+    draw_plane(axes[0, 0], study)
+    axes[1, 0].axis("off")
+    human, model = condition_colour(ObserverName.HUMAN), condition_colour(ObserverName.Q_OBS_P)
+    rationalities = list(dict.fromkeys(curve["rationality"]))
+    for column, label in enumerate(labels, start=1):
+        top, bottom = axes[0, column], axes[1, column]
+        for a, style in zip(rationalities, ("-", "--", ":", "-."), strict=False):
+            part = curve[(curve["trajectory"] == label) & (curve["rationality"] == a)]
+            top.plot(part["fraction"], part["p_target"], linestyle=style, color=model, linewidth=1.2,
+                     label=f"model P(target), a = {a:.3g}")  # fmt: skip
+        rows = accuracy[accuracy["trajectory"] == label]
+        x, y = rows["mean_fraction"].to_numpy(), rows["accuracy"].to_numpy()
+        err = np.vstack([y - rows["accuracy_low"].to_numpy(), rows["accuracy_high"].to_numpy() - y])
+        top.errorbar(x, y, yerr=err, marker="o", markersize=4, capsize=2, color=human, linewidth=1.2,
+                     label="people: share right (95 % Wilson)", zorder=3)  # fmt: skip
+        bottom.errorbar(x, rows["mean_confidence"], yerr=rows["confidence_sem"].fillna(0.0), marker="o",
+                        markerfacecolor="white", markersize=4, capsize=2, color=human, linewidth=1.2)  # fmt: skip
+        top.set_title(str(label)[:36], fontsize=8)
+        top.set_ylim(-0.03, 1.03)
+        bottom.set_ylim(0.8, 7.2)
+        for ax in (top, bottom):
+            ax.set_xlim(-0.02, 1.02)
+            ax.tick_params(labelsize=7)
+        bottom.set_xlabel("fraction of the trajectory shown", fontsize=8)
+    axes[0, 1].set_ylabel("P(target)  /  share right", fontsize=8)
+    axes[1, 1].set_ylabel("mean confidence (1-7, +- SEM)", fontsize=8)
+    handles, names = axes[0, 1].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower left", fontsize=7, frameon=False, bbox_to_anchor=(0.01, 0.02))
+    fig.subplots_adjust(left=0.05, right=0.99, top=0.93, bottom=0.1, hspace=0.35, wspace=0.3)
+    return fig
+
+
+def plane_report(answers: pd.DataFrame, study: PlaneStudy, out: Path) -> dict[str, Path]:
+    """Every table above as CSV in ``out`` and the figure (PNG and SVG), the model's curve at the
+    workspace's rationality and at the fitted one; returns the files by name. What `legibility
+    analyze` is to call for a plane judgement study once its export carries ANSWER_COLUMNS."""
+    out.mkdir(parents=True, exist_ok=True)
+    fit = fitted_rationality(answers, study)
+    fitted = float(fit["rationality"].iloc[0])
+    accuracy = accuracy_by_fraction(answers, study)
+    curve = model_curve(study, rationalities=(study.plane.rationality, fitted))
+    tables = {"plane_accuracy": accuracy, "plane_model_curve": curve,
+              "plane_first_correct": first_correct(answers, study), "plane_rationality": fit}  # fmt: skip
+    files = {}
+    for name, table in tables.items():
+        files[name] = out / f"{name}.csv"
+        table.to_csv(files[name], index=False)
+    fig = plane_figure(accuracy, curve, study)
+    try:
+        files["plane_figure"] = save_figure(fig, out / "plane_accuracy")[0]
+    finally:
+        plt.close(fig)
+    return files
