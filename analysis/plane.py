@@ -17,6 +17,7 @@ response time. From them, with fixed columns each:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -188,16 +189,34 @@ def model_first_fractions(study: PlaneStudy, *, points: int = CURVE_POINTS) -> d
     return first
 
 
+def _first_sure(plane: Plane, path: PlanePath) -> float:
+    """The first fraction at which P(target) reaches SURE: the first of CURVE_POINTS samples that
+    does, then bisected to 1e-9 against the one before (NaN if none does)."""
+    f = np.linspace(0.0, 1.0, CURVE_POINTS)
+    sure = plane.probabilities_at(path.points_at(f))[:, plane.target] >= SURE
+    if not sure.any():
+        return math.nan
+    i = int(np.argmax(sure))
+    if i == 0:
+        return 0.0
+    lo, hi = float(f[i - 1]), float(f[i])
+    while hi - lo > 1e-9:
+        mid = (lo + hi) / 2.0
+        if plane.probabilities_at(path.points_at(np.array([mid])))[0, plane.target] >= SURE:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
 def model_predictions(study: PlaneStudy) -> pd.DataFrame:
     """What the model says of each trajectory: its length and lambda, P(target) after a quarter,
     half and three quarters of it, the time (and fraction) at which P(target) first reaches SURE
-    (to 1/(CURVE_POINTS - 1) of the path), and :func:`model_first_fractions`."""
+    (:func:`_first_sure`), and :func:`model_first_fractions`."""
     plane, first, rows = study.plane, model_first_fractions(study), []
-    f = np.linspace(0.0, 1.0, CURVE_POINTS)
     for label, path in study.paths.items():
         quarters = plane.probabilities_at(path.points_at(np.array([0.25, 0.5, 0.75])))[:, plane.target]
-        sure = plane.probabilities_at(path.points_at(f))[:, plane.target] >= SURE
-        fraction = float(f[np.argmax(sure)]) if sure.any() else np.nan
+        fraction = _first_sure(plane, path)
         duration = float(path.durations.sum())
         rows.append((label, path.length, plane.legibility(path), *map(float, quarters), fraction * duration,
                      fraction, first[label]))  # fmt: skip
@@ -295,8 +314,9 @@ def plane_figure(accuracy: pd.DataFrame, curve: pd.DataFrame, study: PlaneStudy)
         top, bottom = axes[0, column], axes[1, column]
         for a, style in zip(rationalities, ("-", "--", ":", "-."), strict=False):
             part = curve[(curve["trajectory"] == label) & (curve["rationality"] == a)]
+            whose = "the workspace's" if a == study.plane.rationality else "fitted"
             top.plot(part["fraction"], part["p_target"], linestyle=style, color=model, linewidth=1.2,
-                     label=f"model P(target), a = {a:.3g}")  # fmt: skip
+                     label=f"model P(target), a = {a:.3g} ({whose})")  # fmt: skip
         rows = accuracy[accuracy["trajectory"] == label]
         x, y = rows["mean_fraction"].to_numpy(), rows["accuracy"].to_numpy()
         err = np.vstack([y - rows["accuracy_low"].to_numpy(), rows["accuracy_high"].to_numpy() - y])

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -78,15 +79,17 @@ def _dumps(data: Any) -> str:
     return re.sub(r"\[\s+(-?[\d.e+-]+),\s+(-?[\d.e+-]+)\s+\]", r"[\1, \2]", text) + "\n"
 
 
-def write_env5_templates() -> list[Path]:
-    """Write the env5 workspace and its study from the model (what ``python -m`` does)."""
+def write_env5_templates(folder: Path = TEMPLATES) -> list[Path]:
+    """Write the env5 workspace and its study from the model into ``folder`` (what
+    ``python -m server.studies.templates [FOLDER]`` does; the shipped ones by default)."""
     study = env5_plane_study()
-    TEMPLATES.mkdir(exist_ok=True)
-    ENV5_PLANE.write_text(_dumps(study["environment"]))
-    ENV5_PLANE_STUDY.write_text(_dumps(study))
-    return [ENV5_PLANE, ENV5_PLANE_STUDY]
+    folder.mkdir(parents=True, exist_ok=True)
+    written = [folder / ENV5_PLANE.name, folder / ENV5_PLANE_STUDY.name]
+    written[0].write_text(_dumps(study["environment"]))
+    written[1].write_text(_dumps(study))
+    return written
 
 
 if __name__ == "__main__":
-    for written in write_env5_templates():
-        print(written)
+    for path in write_env5_templates(Path(sys.argv[1]) if len(sys.argv) > 1 else TEMPLATES):
+        print(path)
