@@ -246,8 +246,8 @@ def first_correct(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(FIRST_CORRECT_COLUMNS))
 
 
-def _fit_row(scope: str, part: pd.DataFrame, plane: Plane) -> tuple[Any, ...]:
-    answers = Answers.at_points(plane, part[["x", "y"]].to_numpy(), part["guess"].to_numpy())
+def _fit_row(scope: str, part: pd.DataFrame, *, plane: Plane) -> tuple[Any, ...]:
+    answers = Answers.at_points(plane, part[["x", "y"]].to_numpy(), guesses=part["guess"].to_numpy())
     fit: RationalityFit = fit_rationality(answers)
     return (scope, fit.n, fit.rationality, fit.low, fit.high, fit.at_cap, fit.log_likelihood,
             fit.uniform_log_likelihood, fit.lr_statistic, fit.p_value, plane.rationality,
@@ -261,9 +261,10 @@ def fitted_rationality(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame
     frame = _checked(answers, study)
     if frame.empty:
         raise ValueError("answers: no answers to fit a rationality to")
-    rows = [_fit_row("all", frame, study.plane)]
+    rows = [_fit_row("all", frame, plane=study.plane)]
     rows += [
-        _fit_row(str(label), part, study.plane) for label, part in frame.groupby("trajectory", sort=True)
+        _fit_row(str(label), part, plane=study.plane)
+        for label, part in frame.groupby("trajectory", sort=True)
     ]
     return pd.DataFrame(rows, columns=list(FIT_COLUMNS))
 
@@ -300,7 +301,7 @@ def draw_plane(ax: Any, study: PlaneStudy) -> None:
     ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(0.0, -0.12), frameon=False)
 
 
-def plane_figure(accuracy: pd.DataFrame, curve: pd.DataFrame, study: PlaneStudy) -> Figure:
+def plane_figure(accuracy: pd.DataFrame, curve: pd.DataFrame, *, study: PlaneStudy) -> Figure:
     """The workspace with its trajectories, then per trajectory: people's share naming the target
     by fraction shown (95 % Wilson interval) beside the model's P(target) at each rationality of
     ``curve`` (:func:`model_curve`), and under it people's mean confidence (+- SEM)."""
@@ -339,7 +340,7 @@ def plane_figure(accuracy: pd.DataFrame, curve: pd.DataFrame, study: PlaneStudy)
     return fig
 
 
-def plane_report(answers: pd.DataFrame, study: PlaneStudy, out: Path) -> dict[str, Path]:
+def plane_report(answers: pd.DataFrame, study: PlaneStudy, *, out: Path) -> dict[str, Path]:
     """Every table above as CSV in ``out`` and the figure (PNG and SVG), the model's curve at the
     workspace's rationality and at the fitted one; returns the files by name. What `legibility
     analyze` is to call for a plane judgement study once its export carries ANSWER_COLUMNS."""
@@ -354,7 +355,7 @@ def plane_report(answers: pd.DataFrame, study: PlaneStudy, out: Path) -> dict[st
     for name, table in tables.items():
         files[name] = out / f"{name}.csv"
         table.to_csv(files[name], index=False)
-    fig = plane_figure(accuracy, curve, study)
+    fig = plane_figure(accuracy, curve, study=study)
     try:
         files["plane_figure"] = save_figure(fig, out / "plane_accuracy")[0]
     finally:

@@ -45,7 +45,7 @@ class Answers:
     guesses: np.ndarray
 
     @classmethod
-    def at_points(cls, plane: Plane, points: np.ndarray, guesses: np.ndarray) -> Answers:
+    def at_points(cls, plane: Plane, points: np.ndarray, *, guesses: np.ndarray) -> Answers:
         """Answers given at ``points`` (n, 2) naming ``guesses`` (n goal indices)."""
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         guesses = np.asarray(guesses)
@@ -165,7 +165,7 @@ def draw_guesses(
     """Guesses drawn from the observer at ``rationality`` at ``points`` (n, 2): a population
     that is the model, for power analyses and for checking that the fit recovers a."""
     points = np.asarray(points, dtype=float).reshape(-1, 2)
-    answers = Answers.at_points(plane, points, np.zeros(len(points), dtype=np.int64))
+    answers = Answers.at_points(plane, points, guesses=np.zeros(len(points), dtype=np.int64))
     p = np.exp(answers.log_probabilities(rationality))
     cumulative = np.cumsum(p, axis=1)
     draws = rng.random(len(p))[:, None]

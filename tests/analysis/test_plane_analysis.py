@@ -67,7 +67,7 @@ def test_the_fitted_rationality_recovers_the_population_and_beats_the_uniform_gu
     # the configured likelihood is the model's own at a = 1, at the points the fractions reach
     direct = answers[answers["trajectory"] == "direct"]
     points = study.paths["direct"].points_at(direct["fraction_shown"].to_numpy())
-    own = Answers.at_points(study.plane, points, direct["guess"].to_numpy()).log_likelihood(1.0)
+    own = Answers.at_points(study.plane, points, guesses=direct["guess"].to_numpy()).log_likelihood(1.0)
     assert fit.set_index("scope").loc["direct", "log_likelihood_configured"] == pytest.approx(own)
     assert fit["n"].iloc[1:].sum() == 600
 
@@ -155,7 +155,7 @@ def test_bad_answers_are_refused_by_column(study: PlaneStudy, change, message: s
 
 def test_the_figure_and_the_report(study: PlaneStudy, tmp_path):
     answers = model_answers(study, participants=40, rationality=1.0, seed=1)
-    files = plane_report(answers, study, tmp_path)
+    files = plane_report(answers, study, out=tmp_path)
     assert sorted(files) == [
         "plane_accuracy",
         "plane_figure",
@@ -168,7 +168,7 @@ def test_the_figure_and_the_report(study: PlaneStudy, tmp_path):
     assert list(fitted.columns) == list(FIT_COLUMNS)
     curve = pd.read_csv(files["plane_model_curve"])
     assert sorted(set(curve["rationality"])) == sorted({1.0, fitted["rationality"].iloc[0]})
-    fig = plane_figure(accuracy_by_fraction(answers, study), curve, study)
+    fig = plane_figure(accuracy_by_fraction(answers, study), curve, study=study)
     try:
         panel = fig.axes[1]  # the first trajectory's accuracy panel
         colours = {mcolors.to_hex(line.get_color()) for line in panel.get_lines()}

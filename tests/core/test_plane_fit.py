@@ -38,7 +38,7 @@ def test_log_likelihood_of_a_tiny_case_by_hand():
     v0, v1 = 3.5, math.hypot(4, 3.5)
     p0 = math.exp(-a * (v0 - v_start)) / (math.exp(-a * (v0 - v_start)) + math.exp(-a * (v1 - v_start)))
     # at the start itself every goal has its prior, 1/2
-    answers = Answers.at_points(plane, np.array([[3, 4.5], [3, 4.5], [5, 0.5]]), np.array([0, 1, 1]))
+    answers = Answers.at_points(plane, np.array([[3, 4.5], [3, 4.5], [5, 0.5]]), guesses=np.array([0, 1, 1]))
     expected = math.log(p0) + math.log(1 - p0) + math.log(0.5)
     assert answers.log_likelihood(a) == pytest.approx(expected, abs=1e-12)
     assert answers.uniform_log_likelihood() == pytest.approx(3 * math.log(0.5))
@@ -48,7 +48,7 @@ def test_log_likelihood_of_a_tiny_case_by_hand():
 
 def test_the_prior_enters_the_likelihood_unscaled_by_rationality():
     plane = worked(prior=[0.8, 0.2])
-    answers = Answers.at_points(plane, np.array([[5, 0.5], [5, 0.5]]), np.array([0, 1]))
+    answers = Answers.at_points(plane, np.array([[5, 0.5], [5, 0.5]]), guesses=np.array([0, 1]))
     for a in (0.0, 3.0):  # at the start the posterior is the prior whatever a is
         assert answers.log_likelihood(a) == pytest.approx(math.log(0.8) + math.log(0.2))
 
@@ -60,12 +60,12 @@ def test_the_mle_recovers_a_known_rationality_and_its_interval_covers_it(true_a:
     paths = [PlanePath(((5, 0.5), (3.5, 3), (3, 8))), PlanePath(((5, 0.5), (6.5, 3), (6.5, 6), (3, 8)))]
     points = np.vstack([paths[i % 2].points_at(rng.uniform(0.05, 0.9, 1)) for i in range(600)])
     guesses = draw_guesses(plane, points, rationality=true_a, rng=rng)
-    fit = fit_rationality(Answers.at_points(plane, points, guesses))
+    fit = fit_rationality(Answers.at_points(plane, points, guesses=guesses))
     assert fit.n == 600 and not fit.at_cap
     assert fit.low < true_a < fit.high
     assert fit.rationality == pytest.approx(true_a, rel=0.25)
     # the interval's ends are where the likelihood ratio reaches chi2_1(0.95)
-    answers = Answers.at_points(plane, points, guesses)
+    answers = Answers.at_points(plane, points, guesses=guesses)
     for end in (fit.low, fit.high):
         assert 2 * (fit.log_likelihood - answers.log_likelihood(end)) == pytest.approx(
             stats.chi2.ppf(0.95, 1), abs=1e-4
@@ -83,7 +83,7 @@ def test_the_interval_covers_the_true_rationality_about_95_percent_of_the_time()
     for _ in range(200):
         points = path.points_at(rng.uniform(0.0, 0.6, 60))
         fit = fit_rationality(
-            Answers.at_points(plane, points, draw_guesses(plane, points, rationality=1.0, rng=rng))
+            Answers.at_points(plane, points, guesses=draw_guesses(plane, points, rationality=1.0, rng=rng))
         )
         covered += fit.low <= 1.0 <= fit.high
     # 95 % of 200 is 190; the binomial's 99.9 % range is about 178 to 198
@@ -94,7 +94,7 @@ def test_random_guessers_fit_near_zero_and_do_not_beat_the_uniform_guesser():
     plane = worked()
     rng = np.random.default_rng(0)
     points = PlanePath(((5, 0.5), (3, 8))).points_at(rng.uniform(0, 0.8, 400))
-    fit = fit_rationality(Answers.at_points(plane, points, rng.integers(0, 2, 400)))
+    fit = fit_rationality(Answers.at_points(plane, points, guesses=rng.integers(0, 2, 400)))
     assert fit.low == 0.0 and fit.rationality < fit.high < 1.0
     assert fit.p_value > 0.001 and fit.lr_statistic < 12
 
@@ -102,27 +102,29 @@ def test_random_guessers_fit_near_zero_and_do_not_beat_the_uniform_guesser():
 def test_always_right_answers_leave_the_interval_open_above():
     plane = worked()
     points = PlanePath(((5, 0.5), (3, 8))).points_at(np.linspace(0.3, 0.9, 30))
-    fit = fit_rationality(Answers.at_points(plane, points, np.zeros(30, dtype=int)), max_rationality=20.0)
+    fit = fit_rationality(
+        Answers.at_points(plane, points, guesses=np.zeros(30, dtype=int)), max_rationality=20.0
+    )
     assert fit.at_cap and fit.rationality == 20.0 and math.isinf(fit.high) and fit.low > 0
 
 
 def test_the_prior_makes_the_uniform_guesser_not_nested():
     plane = worked(prior=[0.6, 0.4])
     points = PlanePath(((5, 0.5), (3, 8))).points_at(np.linspace(0.1, 0.9, 20))
-    fit = fit_rationality(Answers.at_points(plane, points, np.zeros(20, dtype=int)))
+    fit = fit_rationality(Answers.at_points(plane, points, guesses=np.zeros(20, dtype=int)))
     assert math.isnan(fit.p_value) and fit.lr_statistic > 0
 
 
 def test_bad_answers_are_refused_by_name():
     plane = worked()
     with pytest.raises(ValueError, match=r"guesses: expected goal indices 0\.\.1"):
-        Answers.at_points(plane, np.array([[5, 1]]), np.array([2]))
+        Answers.at_points(plane, np.array([[5, 1]]), guesses=np.array([2]))
     with pytest.raises(ValueError, match="guesses: expected 2 goal indices"):
-        Answers.at_points(plane, np.array([[5, 1], [5, 2]]), np.array([0]))
+        Answers.at_points(plane, np.array([[5, 1], [5, 2]]), guesses=np.array([0]))
     with pytest.raises(ValueError, match="answers: no answers"):
-        fit_rationality(Answers.at_points(plane, np.zeros((0, 2)), np.zeros(0, dtype=int)))
+        fit_rationality(Answers.at_points(plane, np.zeros((0, 2)), guesses=np.zeros(0, dtype=int)))
     with pytest.raises(ValueError, match="rationality"):
-        Answers.at_points(plane, np.array([[5, 1]]), np.array([0])).log_likelihood(-1.0)
+        Answers.at_points(plane, np.array([[5, 1]]), guesses=np.array([0])).log_likelihood(-1.0)
 
 
 def test_points_at_a_fraction_of_the_duration():
