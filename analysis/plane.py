@@ -100,6 +100,30 @@ class PlaneStudy:
                 raise ValueError(f"trajectories[{i}].path: {exc}") from None
         return cls(plane=plane, paths=paths)
 
+    def label(self, trajectory: Any) -> str:
+        """The label of a trajectory named by its label or by its index in the config (the
+        export's ``trajectory`` column); an unknown one is returned as it is, to be refused."""
+        text = str(trajectory)
+        if text in self.paths:
+            return text
+        labels = list(self.paths)
+        index = int(text) if text.isdigit() else -1
+        return labels[index] if 0 <= index < len(labels) else text
+
+
+def plane_answers(judgements: pd.DataFrame) -> pd.DataFrame:
+    """The answers to analyse from an export's ``judgements`` table: pilots' left out and the
+    answers that did not count (a ``pilot`` or ``counted`` column is used where there is one)."""
+    keep = pd.Series(True, index=judgements.index)
+    if "pilot" in judgements.columns:
+        keep &= ~judgements["pilot"].astype(bool)
+    if "counted" in judgements.columns:
+        keep &= judgements["counted"].astype(bool)
+    missing = [c for c in ANSWER_COLUMNS if c not in judgements.columns]
+    if missing:
+        raise ValueError(f"judgements: missing column {missing[0]!r} (expected {', '.join(ANSWER_COLUMNS)})")
+    return judgements.loc[keep, list(ANSWER_COLUMNS)].reset_index(drop=True)
+
 
 def _checked(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
     """The answers with the point each was given at (x, y) and the model's P(target) there, or
@@ -108,7 +132,7 @@ def _checked(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
     if missing:
         raise ValueError(f"answers: missing column {missing[0]!r} (expected {', '.join(ANSWER_COLUMNS)})")
     frame = answers.reset_index(drop=True).copy()
-    frame["trajectory"] = frame["trajectory"].astype(str)
+    frame["trajectory"] = [study.label(t) for t in frame["trajectory"]]
     unknown = sorted(set(frame["trajectory"]) - set(study.paths))
     if unknown:
         raise ValueError(

@@ -23,6 +23,7 @@ from analysis.plane import (
     first_correct,
     fitted_rationality,
     model_curve,
+    plane_answers,
     plane_figure,
     plane_report,
 )
@@ -177,3 +178,20 @@ def test_the_figure_and_the_report(study: PlaneStudy, tmp_path):
         assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == list(study.paths)
     finally:
         plt.close(fig)
+
+
+def test_the_exports_judgements_name_trajectories_by_index_and_pilots_are_left_out(study: PlaneStudy):
+    answers = model_answers(study, participants=30, rationality=1.0, seed=2)
+    exported = answers.assign(
+        trajectory=answers["trajectory"].map({label: i for i, label in enumerate(study.paths)}),
+        label=answers["trajectory"], pilot=False, counted=True, mode="stop", correct=answers["guess"] == 0,
+    )  # fmt: skip
+    extra = exported.iloc[:5].assign(pilot=True, guess=1)
+    uncounted = exported.iloc[5:8].assign(counted=False, guess=2)
+    tidy = plane_answers(pd.concat([exported, extra, uncounted], ignore_index=True))
+    assert list(tidy.columns) == list(ANSWER_COLUMNS) and len(tidy) == len(answers)
+    pd.testing.assert_frame_equal(accuracy_by_fraction(tidy, study), accuracy_by_fraction(answers, study))
+    with pytest.raises(ValueError, match="trajectory: '7' is not a trajectory"):
+        accuracy_by_fraction(tidy.assign(trajectory=7), study)
+    with pytest.raises(ValueError, match="judgements: missing column 'fraction_shown'"):
+        plane_answers(exported.drop(columns="fraction_shown"))
