@@ -154,7 +154,7 @@ def fit_rationality(
         log_likelihood=best,
         uniform_log_likelihood=uniform,
         lr_statistic=statistic,
-        p_value=0.5 * float(stats.chi2.sf(statistic, 1)) if nested else math.nan,
+        p_value=(0.5 * float(stats.chi2.sf(statistic, 1)) if statistic > 0 else 1.0) if nested else math.nan,
         at_cap=best_a >= max_rationality * (1.0 - 1e-9),
     )
 

@@ -160,3 +160,10 @@ def test_a_grid_as_a_plane():
                        walls=frozenset({(1, 1), (1, 2), (1, 3), (2, 1), (2, 3), (3, 1), (3, 2), (3, 3)}))  # fmt: skip
     with pytest.raises(InvalidEnvironment, match="walls"):
         Plane.from_grid(ring)
+
+
+def test_answers_the_uniform_guesser_explains_as_well_have_p_one():
+    plane = worked()
+    # at the start the model is its (uniform) prior whatever a is: LL(a) = LL_uniform everywhere
+    fit = fit_rationality(Answers.at_points(plane, np.array([[5, 0.5]] * 4), guesses=np.array([0, 1, 0, 1])))
+    assert fit.lr_statistic == 0.0 and fit.p_value == 1.0 and fit.low == 0.0 and math.isinf(fit.high)
