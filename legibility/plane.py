@@ -35,7 +35,7 @@ from scipy.sparse.csgraph import csgraph_from_dense, dijkstra
 from shapely.validation import explain_validity
 
 from legibility.colours import GOAL_COLOURS
-from legibility.environment import IllegalPath, InvalidEnvironment
+from legibility.environment import Environment, IllegalPath, InvalidEnvironment
 from legibility.inference import softmax
 
 Point = tuple[float, float]
@@ -104,6 +104,19 @@ class PlanePath:
         if self.times is None:
             return segment_lengths(self.array)
         return np.diff(np.asarray(self.times, dtype=float))
+
+    def points_at(self, fractions: np.ndarray) -> np.ndarray:
+        """Where the agent is after each fraction f of the path's duration, (n, 2): at time f T
+        along its times (at constant speed: after f of its length), linear between points."""
+        fractions = np.asarray(fractions, dtype=float).reshape(-1)
+        if ((fractions < 0.0) | (fractions > 1.0) | ~np.isfinite(fractions)).any():
+            raise ValueError("fraction: expected numbers from 0 to 1")
+        clock = np.concatenate([[0.0], np.cumsum(self.durations)])
+        if clock[-1] <= 0.0:  # a path that goes nowhere is at the start all along
+            return np.repeat(self.array[:1], len(fractions), axis=0)
+        when = fractions * clock[-1]
+        points = self.array
+        return np.column_stack([np.interp(when, clock, points[:, 0]), np.interp(when, clock, points[:, 1])])
 
 
 def segment_lengths(points: np.ndarray) -> np.ndarray:
@@ -187,6 +200,31 @@ class Plane:
             else tuple(_number(p, "prior") for p in _list(prior, "prior", "numbers")),
             rationality=_positive(data.get("rationality", 1.0), "rationality"),
         )
+
+    @classmethod
+    def from_grid(cls, env: Environment, *, rationality: float = 1.0) -> Plane:
+        """A grid's layout as a plane of the same size, one unit a cell: cell (row, col) becomes the
+        point at its centre (col + 1/2, rows - row - 1/2) (rows count down, y up), the walls the
+        unit squares they cover, merged where they share an edge (a path may slide along an
+        obstacle's edge, not between two walls), the goals, target and prior as they are.
+        Distances become Euclidean, so V_g and lambda are the plane's, not the grid's; walls that
+        meet at a corner only leave a diagonal way through that the grid's 4 moves do not."""
+
+        def centre(cell: tuple[int, int]) -> Point:
+            return (cell[1] + 0.5, env.rows - cell[0] - 0.5)
+
+        squares = [shapely.box(x - 0.5, y - 0.5, x + 0.5, y + 0.5) for x, y in map(centre, sorted(env.walls))]
+        merged = shapely.get_parts(shapely.unary_union(squares)) if squares else []
+        if any(len(part.interiors) for part in merged):
+            raise InvalidEnvironment("walls", "walls that enclose free cells are not a plane obstacle (no holes)")
+        obstacles = tuple(
+            tuple((float(x), float(y)) for x, y in part.simplify(0.0).exterior.coords[:-1]) for part in merged
+        )
+        return cls(
+            name=env.name, width=float(env.cols), height=float(env.rows), start=centre(env.start),
+            goals=tuple(centre(g) for g in env.goals), target=env.target, obstacles=obstacles, prior=env.prior,
+            rationality=rationality,
+        )  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         data: dict[str, Any] = {"kind": "plane", **self.drawing(), "rationality": self.rationality}
@@ -411,9 +449,15 @@ class Plane:
         return self.probabilities_of_values(self.goal_values(points))
 
     def probabilities_of_values(self, values: np.ndarray) -> np.ndarray:
+        return softmax(self.goal_logits(values, rationality=self.rationality))
+
+    def goal_logits(self, values: np.ndarray, *, rationality: float) -> np.ndarray:
+        """log P(g) - a (V_g(Q) - V_g(S)) per point (rows) and goal (columns): the posterior's
+        logits at rationality a (the workspace's own, or one fitted to people's guesses)."""
         with np.errstate(divide="ignore"):  # a goal of prior 0 has logit -inf: probability 0
             log_prior = np.log(self.prior_weights)
-        return softmax(-self.rationality * (values - self.start_values[None, :]) + log_prior[None, :])
+        logits: np.ndarray = -rationality * (values - self.start_values[None, :]) + log_prior[None, :]
+        return logits
 
     def goal_probabilities(self, path: PlanePath) -> np.ndarray:
         """P(g | S -> q_i) at each point of the path (rows) and goal (columns)."""
