@@ -321,8 +321,37 @@ def _write_results(out: Path, *, summary: Any, sessions: Any) -> None:
 
 
 # ------------------------------------------------------------ robustness
-def cmd_robustness(args: argparse.Namespace) -> None:
+def _trained_strategies(
+    args: argparse.Namespace, env: Environment, *, algorithms: list[str], shapings: list[Shaping], extra: dict[str, Any]
+) -> dict[str, list[Any]]:
+    """robustness: each strategy's learned trajectories that reach the target, by its name."""
     from legibility.experiment import ExperimentConfig
+
+    # every goal known, then each --train-known-goals set (the observer learners only: Q-L has no observer)
+    trainings = [None, *(parse_known_goals(text, [env], flag="--train-known-goals") for text in args.train_known_goals)]
+    strategies: dict[str, list[Any]] = {}
+    for known in trainings:
+        try:
+            configs = [
+                ExperimentConfig(env=env, algorithm=alg, sessions=args.sessions, episodes=args.episodes,
+                                 seed=args.seed, shaping=shaping, observer_known_goals=known, **extra)
+                for shaping in shapings
+                for alg in algorithms
+                if known is None or alg != "Q-L"
+            ]  # fmt: skip
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        sessions = _run_sessions(configs, engine=args.engine, show_progress=False)
+        for config in configs:
+            name = config.algorithm if len(shapings) == 1 else f"{config.algorithm} {config.shaping}"
+            name += "" if known is None else f" knows {','.join(map(str, known))}"
+            ok = sessions[(sessions["algorithm"] == config.algorithm) & (sessions["shaping"] == config.shaping)
+                          & sessions["reached"]]  # fmt: skip
+            strategies[name] = [[tuple(c) for c in path] for path in ok["trajectory"]]
+    return strategies
+
+
+def cmd_robustness(args: argparse.Namespace) -> None:
     from legibility.frontier import best_path, shortest_length
     from legibility.robustness import partial_observers, robustness
 
@@ -330,25 +359,10 @@ def cmd_robustness(args: argparse.Namespace) -> None:
         raise CliError("--sessions and --episodes must be at least 1")
     env = load_environment(args.env, args.env_file)
     algorithms = _algorithms(args.algorithm)
-    shapings = list(dict.fromkeys(args.shaping))
+    shapings = [Shaping(s) for s in dict.fromkeys(args.shaping)]
     extra: dict[str, Any] = {name: value for name in ("consistency", "temperature")
                              if (value := getattr(args, name)) is not None}  # fmt: skip
-    try:
-        configs = [
-            ExperimentConfig(env=env, algorithm=alg, sessions=args.sessions, episodes=args.episodes, seed=args.seed,
-                             shaping=shaping, **extra)
-            for shaping in shapings
-            for alg in algorithms
-        ]
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    sessions = _run_sessions(configs, engine=args.engine, show_progress=False)
-    strategies: dict[str, list[Any]] = {}
-    for config in configs:
-        name = config.algorithm if len(shapings) == 1 else f"{config.algorithm} {config.shaping}"
-        ok = sessions[(sessions["algorithm"] == config.algorithm) & (sessions["shaping"] == config.shaping)
-                      & sessions["reached"]]  # fmt: skip
-        strategies[name] = [[tuple(c) for c in path] for path in ok["trajectory"]]
+    strategies = _trained_strategies(args, env, algorithms=algorithms, shapings=shapings, extra=extra)
     frontier_path = best_path(env, shortest_length(env)).path
     assert frontier_path is not None  # a valid environment's target is reachable
     strategies["frontier"] = [list(frontier_path)]
@@ -374,10 +388,10 @@ def cmd_robustness(args: argparse.Namespace) -> None:
         return
     print(f"{env.name}: mean lambda to each observer (known goals), {args.sessions} sessions per strategy")
     header = "  ".join(f"{','.join(map(str, k)):>8}" for k in observers)
-    print(f"{'strategy':<20} {'n':>4}  {header}  {'mean':>6}  {'worst':>6}")
+    print(f"{'strategy':<26} {'n':>4}  {header}  {'mean':>6}  {'worst':>6}")
     for r in results:
         cells = "  ".join(f"{v:8.3f}" for v in r.by_observer)
-        print(f"{r.strategy:<20} {r.trajectories:>4}  {cells}  {r.mean:6.3f}  {r.worst:6.3f}")
+        print(f"{r.strategy:<26} {r.trajectories:>4}  {cells}  {r.mean:6.3f}  {r.worst:6.3f}")
 
 
 def _algorithms(names: Sequence[str]) -> list[str]:
@@ -609,6 +623,9 @@ def _add_robustness(sub: argparse._SubParsersAction[_Parser]) -> None:
                    help="the learners' form (several: one strategy per algorithm and form)")  # fmt: skip
     p.add_argument("--consistency", type=float, help="C of policy shaping")
     p.add_argument("--temperature", type=float, help="tau of policy shaping's Boltzmann policy")
+    p.add_argument("--train-known-goals", nargs="+", default=[], metavar="GOALS",
+                   help="also train each observer learner with an observer who knows only these goals (sets such "
+                   "as 0,1 0,2; the target among them): strategies named '<algorithm> knows 0,1'")  # fmt: skip
     p.add_argument("--engine", choices=["auto", "compiled", "numpy"], default="auto")
     p.add_argument("--figure", help="draw it here, as PNG and SVG (the suffix is replaced)")
     p.add_argument("--json", action="store_true")

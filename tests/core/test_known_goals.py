@@ -142,3 +142,18 @@ def test_robustness_on_env4(cli, tmp_path):
         assert s["strategy"] == r["algorithm"] and s["trajectories"] == r["successes"]
         assert s["by_observer"][-1] == pytest.approx(r["mean_legibility"], abs=1e-12)
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_robustness_of_learners_trained_by_observers_who_know_only_some_goals(cli):
+    report = json.loads(cli("robustness", "--env", "env4", "--algorithm", "Q-L", "Q-OBS-P", "--sessions", "6",
+                            "--episodes", "60", "--train-known-goals", "0,1", "--json").stdout)  # fmt: skip
+    names = [s["strategy"] for s in report["strategies"]]
+    assert names == ["Q-L", "Q-OBS-P", "Q-OBS-P knows 0,1", "frontier"]  # Q-L has no observer to restrict
+    trained = report["strategies"][2]
+    # the same sessions as simulate's with that observer; their lambda to the full-knowledge observer
+    results = json.loads(cli("simulate", "--env", "env4", "--algorithm", "Q-OBS-P", "--sessions", "6", "--episodes",
+                             "60", "--known-goals", "0,1", "--json").stdout)["results"][0]  # fmt: skip
+    assert trained["trajectories"] == results["successes"]
+    assert trained["by_observer"][-1] == pytest.approx(results["mean_legibility"], abs=1e-12)
+    refused = cli("robustness", "--env", "env4", "--train-known-goals", "1,2", "--json", check=False)
+    assert refused.returncode != 0 and "--train-known-goals" in refused.stderr
