@@ -37,6 +37,7 @@ from shapely.validation import explain_validity
 from legibility.colours import GOAL_COLOURS
 from legibility.environment import IllegalPath, InvalidEnvironment
 from legibility.inference import softmax
+from legibility.observers import ObserverName
 
 Point = tuple[float, float]
 
@@ -58,6 +59,10 @@ QUADRATURE_TOLERANCE = 1e-10
 #: the width to which each change is bisected before it is handed to the quadrature as a break.
 KINK_SAMPLES = 33
 KINK_WIDTH = 1e-7
+#: A goal's disc on a participant's page, as a share of the plane's shorter side: a stop-mode
+#: playback ends where the agent reaches the disc of the goal it ends on (the goal itself would
+#: name the answer outright, as a grid's last cell would).
+GOAL_RADIUS_SHARE = 0.03
 
 KNOWN_FIELDS = (
     "kind",
@@ -104,6 +109,36 @@ class PlanePath:
         if self.times is None:
             return segment_lengths(self.array)
         return np.diff(np.asarray(self.times, dtype=float))
+
+    @property
+    def duration(self) -> float:
+        """T: the length at constant speed, else the last time."""
+        return float(self.durations.sum())
+
+    def to_json(self) -> list[list[float]]:
+        """The JSON form ``Plane.read_path`` reads: [[x, y], ...], or [[x, y, t], ...] when timed."""
+        if self.times is None:
+            return [[x, y] for x, y in self.points]
+        return [[x, y, t] for (x, y), t in zip(self.points, self.times, strict=True)]
+
+    def cut(self, fraction: float) -> PlanePath:
+        """The prefix that ends at ``fraction`` (0..1) of the path's duration (of its length at
+        constant speed): its points up to there and the point reached, linear in between."""
+        durations = self.durations
+        total = float(durations.sum())
+        if fraction >= 1.0 or total <= 0.0:
+            return self
+        tau = float(max(fraction, 0.0) * total)
+        begins = np.concatenate([[0.0], np.cumsum(durations)])
+        j = min(int(np.searchsorted(begins, tau, side="right")) - 1, len(durations) - 1)
+        u = float((tau - begins[j]) / durations[j]) if durations[j] > 0 else 0.0
+        a, b = self.points[j], self.points[j + 1]
+        kept = self.points[: j + 1]
+        times = None if self.times is None else self.times[: j + 1]
+        if u > 0.0:  # else the prefix ends on a point of the path
+            kept += ((a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1])),)
+            times = None if times is None else times + (float(tau),)
+        return PlanePath(points=kept, times=times)
 
 
 def segment_lengths(points: np.ndarray) -> np.ndarray:
@@ -534,6 +569,56 @@ class Plane:
             node = int(predecessors[node])
         points.append(self.goals[self.target])
         return PlanePath(points=tuple(points))
+
+    # -------------------------------------------------------- what people are shown
+    @property
+    def goal_radius(self) -> float:
+        """The radius of a goal's disc on a participant's page."""
+        return GOAL_RADIUS_SHARE * min(self.width, self.height)
+
+    def shown(self) -> dict[str, Any]:
+        """What a participant's page draws: the plane without its target (the task lists the goals
+        in the participant's own order), and the goals' radius."""
+        drawing = self.drawing()
+        del drawing["target"], drawing["goals"]
+        return {**drawing, "goal_radius": self.goal_radius}
+
+    def path_json(self, path: PlanePath) -> list[list[float]]:
+        return path.to_json()
+
+    def duration(self, path: PlanePath) -> float:
+        return path.duration
+
+    def prefixes(self, path: PlanePath, fractions: Sequence[float]) -> list[tuple[float, PlanePath]]:
+        """The prefixes shown at these fractions of the path's duration, each with its fraction."""
+        return [(f, path.cut(f)) for f in sorted(set(fractions))]
+
+    def prefix(self, path: PlanePath, fraction: float) -> PlanePath:
+        return path.cut(fraction)
+
+    def played(self, path: PlanePath) -> PlanePath:
+        """What a stop-mode task plays of a whole path: all of it but its arrival on a goal, which
+        would name the answer (it stops ``goal_radius`` short of a goal it ends on)."""
+        end = path.points[-1]
+        if len(path.points) < 2 or not any(math.dist(end, g) <= START_TOLERANCE for g in self.goals):
+            return path
+        durations = path.durations
+        last = float(segment_lengths(path.array[-2:])[0])
+        keep = 1.0 - min(self.goal_radius / last, 1.0) if last > 0 else 0.0
+        tau = float(durations[:-1].sum() + keep * durations[-1])
+        return path.cut(tau / path.duration) if path.duration > 0 else path
+
+    def goal_utilities(self, path: PlanePath, model: str, *, sigma: float = 0.3) -> np.ndarray:
+        """Per goal, the utility u_g of an observer that has seen the path (softmax(u) is its
+        belief): Q-OBS-P -a (V_g(q) - V_g(S)) + log P(g), the goal inference; Q-OBS-D -sigma V_g(q)."""
+        values = self.goal_values(path.array[-1:])[0]
+        if model == ObserverName.Q_OBS_P:
+            with np.errstate(divide="ignore"):
+                result: np.ndarray = -self.rationality * (values - self.start_values) + np.log(self.prior_weights)
+            return result
+        if model == ObserverName.Q_OBS_D:
+            return np.asarray(-sigma * values, dtype=float)
+        raise ValueError(f"model: {model!r} on a plane; choose Q-OBS-P or Q-OBS-D")
 
 
 def _show(point: Point) -> str:

@@ -9,14 +9,23 @@ of legibility.inference) answer for grids, bit for bit.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
-from legibility.environment import Cell, Environment, InvalidEnvironment, read_json_file
+from legibility.environment import (
+    PRESETS,
+    Cell,
+    Environment,
+    InvalidEnvironment,
+    cached_environment,
+    read_json_file,
+)
 from legibility.inference import (
     goal_probabilities,
     known_environment,
@@ -24,6 +33,7 @@ from legibility.inference import (
     legibility_of_probabilities,
     path_indices,
 )
+from legibility.observers import goal_utilities as observer_utilities
 
 PathT = TypeVar("PathT")
 
@@ -63,6 +73,37 @@ class Workspace(Protocol[PathT]):
 
     def drawing(self) -> dict[str, Any]:
         """What a page draws: the workspace's shape, start, goals (the target among them), obstacles."""
+        ...
+
+    def shown(self) -> dict[str, Any]:
+        """What a participant's page draws: the drawing without the target and the goals (a task
+        lists the goals in the participant's own order and colours)."""
+        ...
+
+    def path_json(self, path: PathT) -> list[Any]:
+        """The JSON form ``read_path`` reads back."""
+        ...
+
+    def duration(self, path: PathT) -> float:
+        """How long the path takes: a grid path's steps, a plane path's length (or its last time)."""
+        ...
+
+    def prefixes(self, path: PathT, fractions: Sequence[float]) -> list[tuple[float, PathT]]:
+        """The distinct prefixes a judgement study shows at these fractions of the path, each
+        with the fraction of the path it shows."""
+        ...
+
+    def prefix(self, path: PathT, fraction: float) -> PathT:
+        """The part of the path shown at ``fraction`` (0..1) of it."""
+        ...
+
+    def played(self, path: PathT) -> PathT:
+        """What a stop-mode task plays of a whole path: all but its arrival on a goal."""
+        ...
+
+    def goal_utilities(self, path: PathT, model: str, *, sigma: float = 0.3) -> np.ndarray:
+        """Per goal, the utility of an observer (Q-OBS-P, Q-OBS-D) who has seen the path:
+        softmax(u) is its belief."""
         ...
 
     def to_dict(self) -> dict[str, Any]: ...
@@ -140,6 +181,33 @@ class GridWorkspace:
             "walls": [list(w) for w in sorted(env.walls)],
         }
 
+    def shown(self) -> dict[str, Any]:
+        env = self.env
+        return {"kind": "grid", "rows": env.rows, "cols": env.cols,
+                "walls": [list(w) for w in sorted(env.walls)], "start": list(env.start)}  # fmt: skip
+
+    def path_json(self, path: Sequence[Cell]) -> list[Any]:
+        return [list(c) for c in path]
+
+    def duration(self, path: Sequence[Cell]) -> float:
+        return float(len(path) - 1)
+
+    def prefixes(self, path: Sequence[Cell], fractions: Sequence[float]) -> list[tuple[float, list[Cell]]]:
+        """Each fraction's number of steps rounded (at least one step), each length once."""
+        steps = len(path) - 1
+        lengths = sorted({max(1, round(f * steps)) for f in fractions})
+        return [(k / steps if steps else 1.0, list(path[: k + 1])) for k in lengths]
+
+    def prefix(self, path: Sequence[Cell], fraction: float) -> list[Cell]:
+        return list(path[: round(fraction * (len(path) - 1)) + 1])
+
+    def played(self, path: Sequence[Cell]) -> list[Cell]:
+        """The path without its last cell when that is a goal (it would name the answer)."""
+        return list(path[:-1]) if len(path) > 1 and tuple(path[-1]) in self.env.goals else list(path)
+
+    def goal_utilities(self, path: Sequence[Cell], model: str, *, sigma: float = 0.3) -> np.ndarray:
+        return observer_utilities(self.env, path, model, sigma=sigma)
+
     def to_dict(self) -> dict[str, Any]:
         return self.env.to_dict()
 
@@ -169,6 +237,22 @@ def load_workspace(data: Any) -> Workspace[Any]:
             "kind", f"expected one of {', '.join(map(repr, KINDS))} (none for a grid), got {kind!r}"
         )
     return KINDS[kind](data)
+
+
+@lru_cache(maxsize=128)
+def _workspace_from_json(text: str) -> Workspace[Any]:
+    return load_workspace(json.loads(text))
+
+
+def cached_workspace(data: str | dict[str, Any]) -> Workspace[Any]:
+    """The workspace of a preset's name or of a JSON object seen before, without validating it
+    again (workspaces are immutable; a plane's visibility graph is built once). A grid is the
+    one ``cached_environment`` keeps, so grids share their tables with the code that reads them."""
+    if isinstance(data, str):
+        return GridWorkspace(PRESETS[data])
+    if data.get("kind", "grid") == "grid":
+        return GridWorkspace(cached_environment({k: v for k, v in data.items() if k != "kind"}))
+    return _workspace_from_json(json.dumps(data, sort_keys=True))
 
 
 def load_workspace_file(path: str | Path) -> Workspace[Any]:

@@ -185,6 +185,8 @@ class Snippet(Base):
     cells: Mapped[list[Any]]
     trajectory: Mapped[list[Any] | None]
     """Judgement snippets: the whole trajectory this is a prefix of."""
+    fraction: Mapped[float | None]
+    """Judgement snippets: the fraction of the trajectory shown (prefix mode; 1 in stop mode)."""
     prefix_key: Mapped[str] = mapped_column(String(64), index=True)
     query_cell: Mapped[int | None]
     """A learned query: the (local index of the) cell its prefix ends on, the cell it asks
@@ -338,6 +340,9 @@ class Response(Base):
     response_time_ms: Mapped[float | None]
     stop_step: Mapped[int | None]
     stop_time_ms: Mapped[float | None]
+    fraction_shown: Mapped[float | None]
+    """Judgement answers: the fraction of the trajectory seen (prefix mode: the snippet's; stop
+    mode: where the participant stopped it)."""
     client_shown_at: Mapped[str | None] = mapped_column(String(40))
     client_answered_at: Mapped[str | None] = mapped_column(String(40))
     focus_lost: Mapped[bool] = mapped_column(default=False)

@@ -11,7 +11,7 @@ from typing import Any, NamedTuple
 from sqlalchemy.orm import Session
 
 from server.driver import Driver, Sql, placeholders, sql_literal
-from server.enums import AssignmentStatus, ParticipantStatus, SnippetKind, SnippetStatus
+from server.enums import AssignmentStatus, ParticipantStatus, SnippetKind, SnippetMode, SnippetStatus
 from server.errors import ApiError
 from server.participants.identity import Participation, refuse_withdrawn
 from server.participants.schemas import ResponseRequest
@@ -24,14 +24,14 @@ _RESPONSE_BY_ID = Sql("""
     WHERE r.participant_id = :participant_id AND r.response_id = :response_id""")  # fmt: skip
 _ASSIGNMENT_BY_PUBLIC_ID = Sql("""
     SELECT a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, s.kind, s.target_goal, s.status,
-        s.guesses, s.guesses_needed, s.target_guesses, s.run_id
+        s.guesses, s.guesses_needed, s.target_guesses, s.run_id, s.mode, s.step, s.fraction
     FROM assignments a JOIN snippets s ON s.id = a.snippet_id WHERE a.public_id = :public_id""")  # fmt: skip
 _LOCK_GUESSES = Sql(
     "SELECT status, guesses, guesses_needed, target_guesses FROM snippets WHERE id = :snippet_id", locks="FOR UPDATE"
 )
 _RESPONSE_COLUMNS = (
     "response_id", "participant_id", "snippet_id", "assignment_id", "kind", "goal", "shown_index", "correct",
-    "counted", "confidence", "response_time_ms", "stop_step", "stop_time_ms", "client_shown_at",
+    "counted", "confidence", "response_time_ms", "stop_step", "stop_time_ms", "fraction_shown", "client_shown_at",
     "client_answered_at", "focus_lost", "created_at",
 )  # fmt: skip
 _INSERT_RESPONSE = Sql(
@@ -72,6 +72,10 @@ class TaskRow(NamedTuple):
     guesses_needed: int
     target_guesses: int
     run_id: int | None
+    mode: str
+    step: int | None
+    fraction: float | None
+    """A judgement snippet's fraction of its trajectory (stop mode: the part played)."""
 
 
 def submit_response(
@@ -113,7 +117,8 @@ def submit_response(
         "response_id": body.response_id, "participant_id": participant.id, "snippet_id": task.snippet_id,
         "assignment_id": task.id, "kind": task.kind, "goal": goal, "shown_index": body.goal, "correct": correct,
         "counted": counted is not None, "confidence": body.confidence, "response_time_ms": body.response_time_ms,
-        "stop_step": body.stop_step, "stop_time_ms": body.stop_time_ms, "client_shown_at": body.client_shown_at,
+        "stop_step": body.stop_step, "stop_time_ms": body.stop_time_ms,
+        "fraction_shown": _fraction_shown(task, body), "client_shown_at": body.client_shown_at,
         "client_answered_at": body.client_answered_at, "focus_lost": body.focus_lost, "created_at": driver.time(now),
     })  # fmt: skip
     driver.run(_ANSWERED, {"assignment_id": task.id})
@@ -133,10 +138,26 @@ def _task_row(driver: Driver, row: tuple[Any, ...] | None) -> TaskRow | None:
     if row is None:
         return None
     (assignment_id, owner, status, expires_at, snippet_id, kind, target_goal, snippet_status, guesses, needed,
-     target_guesses, run_id) = row  # fmt: skip
+     target_guesses, run_id, mode, step, fraction) = row  # fmt: skip
     return TaskRow(id=assignment_id, participant_id=owner, status=status, expires_at=driver.read_time(expires_at),
                    snippet_id=snippet_id, kind=kind, target_goal=target_goal, snippet_status=snippet_status,
-                   guesses=guesses, guesses_needed=needed, target_guesses=target_guesses, run_id=run_id)  # fmt: skip
+                   guesses=guesses, guesses_needed=needed, target_guesses=target_guesses, run_id=run_id,
+                   mode=mode, step=step, fraction=fraction)  # fmt: skip
+
+
+def _fraction_shown(task: TaskRow, body: ResponseRequest) -> float | None:
+    """The fraction of the trajectory the participant saw: a prefix's own; in stop mode the
+    page's ``fraction_shown`` of the part it played (that part's share of the trajectory is the
+    snippet's fraction), or else its ``stop_step`` of the trajectory's steps."""
+    if task.fraction is None:  # learning, practice and attention snippets
+        return None
+    if task.mode != SnippetMode.STOP:
+        return task.fraction
+    if body.fraction_shown is not None:
+        return body.fraction_shown * task.fraction
+    if body.stop_step is not None and task.step:
+        return min(body.stop_step / task.step, task.fraction)
+    return None
 
 
 def _counted(driver: Driver, task: TaskRow, *, participant: Participation) -> TaskRow | None:

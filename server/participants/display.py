@@ -1,16 +1,18 @@
-"""What a task shows the participant: the grid, the goals in their order and colours, the
+"""What a task shows the participant: the workspace (a grid or a plane), the goals in their order and colours, the
 snippet's cells, its kind and mode (an attention check looks like any other task), and the
 progress counts; and the last screen, with the completion code.
 """
 
 from __future__ import annotations
 
+import json
+from collections.abc import Hashable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from functools import lru_cache
 from typing import Any
 
-from legibility.environment import Environment
+from legibility.workspace import Workspace
 from server.driver import Driver, Sql, sql_literal
 from server.enums import ParticipantStatus, SnippetKind, SnippetMode, StudyKind
 from server.participants.identity import Participation
@@ -42,7 +44,7 @@ def task_payload(
     snippet: Shown, *, task_id: str, expires_at: datetime, participant: Participation, tasks: int
 ) -> dict[str, Any]:
     config = participant.config
-    env = config.env()
+    env = config.workspace()
     # An attention check looks like any other task: same kind, mode and lease.
     study_kind = StudyKind.LEARNING if isinstance(config, LearningStudyConfig) else StudyKind.JUDGEMENT
     kind = SnippetKind.PRACTICE if snippet.kind == SnippetKind.PRACTICE else study_kind
@@ -51,20 +53,22 @@ def task_payload(
         if snippet.kind in (SnippetKind.LEARNING, SnippetKind.JUDGEMENT)
         else getattr(config, "mode", SnippetMode.PREFIX)
     )
-    cells = [list(c) for c in snippet.cells]
-    if mode == SnippetMode.STOP and cells and tuple(cells[-1]) in env.goals:
-        cells = cells[:-1]  # the last cell would name the goal outright
+    # a stop-mode task plays all of its path but the arrival on a goal, which would name it
+    cells = _played(env, snippet.cells) if mode == SnippetMode.STOP else [list(c) for c in snippet.cells]
+    places = env.drawing()["goals"]
     goals = [
-        {"index": i, "cell": list(env.goals[goal]), "colour": participant.palette[i]}
+        {"index": i, "cell": places[goal], "colour": participant.palette[i]}
         for i, goal in enumerate(participant.goal_order)
     ]
+    shown = _shown(env)
     return {
         "status": "task",
         "task": {
             "id": task_id,
             "kind": kind,
             "mode": mode,
-            "grid": _grid(env),
+            **({"grid": shown} if shown["kind"] == "grid" else {}),  # the grid as before, for old pages
+            "workspace": shown,
             "goals": goals,
             "cells": cells,
             "ask_confidence": config.ask_confidence,
@@ -74,15 +78,27 @@ def task_payload(
     }
 
 
+def _played(env: Workspace[Any], cells: list[Any]) -> list[Any]:
+    played: list[Any] = json.loads(_played_json(env, json.dumps(cells)))  # type: ignore[arg-type]
+    return played
+
+
+@lru_cache(maxsize=4096)
+def _played_json(env: Hashable, cells: str) -> str:
+    # read (and checked) once per snippet and process: a plane's check is shapely's work
+    workspace: Workspace[Any] = env  # type: ignore[assignment]  # workspaces are frozen dataclasses
+    return json.dumps(workspace.path_json(workspace.played(workspace.read_path(json.loads(cells)))))
+
+
+def _shown(env: Workspace[Any]) -> dict[str, Any]:
+    return _shown_of(env)  # type: ignore[arg-type]  # workspaces are frozen dataclasses
+
+
 @lru_cache(maxsize=256)
-def _grid(env: Environment) -> dict[str, Any]:
-    """The grid a task shows (cached per environment: only ever serialised, never changed)."""
-    return {
-        "rows": env.rows,
-        "cols": env.cols,
-        "walls": [list(w) for w in sorted(env.walls)],
-        "start": list(env.start),
-    }
+def _shown_of(env: Hashable) -> dict[str, Any]:
+    """What a task's page draws (cached per workspace: only ever serialised, never changed)."""
+    workspace: Workspace[Any] = env  # type: ignore[assignment]
+    return workspace.shown()
 
 
 def _attention_total(config: StudyBase, tasks: int) -> int:

@@ -19,7 +19,7 @@ from sqlalchemy import and_, exists, func, or_, select
 from sqlalchemy.orm import Session
 
 from legibility.colours import GOAL_COLOURS
-from legibility.environment import Environment
+from legibility.workspace import Workspace
 from server.db import advisory_lock
 from server.driver import Driver, Sql
 from server.enums import ParticipantStatus, StudyKind, StudyState
@@ -107,7 +107,7 @@ def join(
         _refuse_a_second_study_of_the_group(session, study, external=external)
     if _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds) >= config.participant_quota:
         raise ApiError(409, "study_full", "the study has all the participants it needs")
-    participant = _new_participant(session, study, env=config.env(), now=now, pilot=pilot)
+    participant = _new_participant(session, study, env=config.workspace(), now=now, pilot=pilot)
     if external:
         session.add(
             Identity(
@@ -143,7 +143,7 @@ def _refuse_a_second_study_of_the_group(session: Session, study: Study, *, exter
 
 
 def _new_participant(
-    session: Session, study: Study, *, env: Environment, now: datetime, pilot: bool = False
+    session: Session, study: Study, *, env: Workspace[Any], now: datetime, pilot: bool = False
 ) -> Participant:
     """A participation with its own shuffled goal order and colours, and a payment receipt."""
     order = list(range(env.n_goals))

@@ -44,6 +44,9 @@ class ResponseRequest(Strict):
     response_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
     stop_step: int | None = Field(None, ge=0, le=MAX_EPISODE_STEPS)
     stop_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
+    fraction_shown: float | None = Field(
+        None, ge=0, le=1, description="Stop mode: the fraction of the trajectory's duration played when stopped."
+    )
     client_shown_at: str | None = Field(None, max_length=40)
     client_answered_at: str | None = Field(None, max_length=40)
     focus_lost: bool = False
@@ -69,6 +72,7 @@ class PublicStudy(Answer):
     mode: SnippetMode
     no_consent_url: str | None = None
     animation_step_ms: int = 250
+    animation_speed: float = Field(2.0, description="Planes: the agent's speed, in the plane's units per second.")
     external_id_required: bool = Field(
         False, description="Joins must carry a PROLIFIC_PID: the study takes part through its recruitment platform."
     )
@@ -104,9 +108,27 @@ class Grid(Answer):
     start: list[int]
 
 
+class Plane(Answer):
+    kind: Literal["plane"]
+    name: str
+    width: float
+    height: float
+    start: list[float]
+    obstacles: list[list[list[float]]] = Field(description="Polygons [[x, y], ...] (x to the right, y up).")
+    goal_radius: float = Field(description="The radius of a goal's disc, as the page draws it.")
+
+
+class GridShown(Grid):
+    kind: Literal["grid"]
+
+
+#: A place in the workspace: a cell [row, col] on a grid, a point [x, y] (or [x, y, t]) on a plane.
+Place = list[int] | list[float]
+
+
 class ShownGoal(Answer):
     index: int = Field(description="What to send back as ``goal``.")
-    cell: list[int]
+    cell: Place = Field(description="Where the goal is: [row, col] on a grid, [x, y] on a plane.")
     colour: str
 
 
@@ -114,9 +136,15 @@ class Task(Answer):
     id: str
     kind: SnippetKind = Field(description="``practice`` (answer shown after), else the study's kind.")
     mode: SnippetMode
-    grid: Grid
+    grid: Grid | None = Field(None, description="A grid task's grid (``workspace`` without its kind).")
+    workspace: Annotated[GridShown | Plane, Field(discriminator="kind")] = Field(
+        description="What the page draws: a grid, or a plane with its obstacles."
+    )
     goals: list[ShownGoal]
-    cells: list[list[int]]
+    cells: list[Place] = Field(
+        description="The path shown from the start: cells on a grid; points [x, y], or timed [x, y, t] "
+        "(seconds), on a plane, played at the study's animation_speed."
+    )
     ask_confidence: bool
     expires_at: str
 

@@ -15,6 +15,7 @@ from urllib.parse import urlsplit
 from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_validator, model_validator
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
+from legibility.workspace import Workspace, cached_workspace
 from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters, Shaping
 from server.api import Strict
@@ -39,6 +40,9 @@ ModelObserver = Literal[ObserverName.Q_L, ObserverName.Q_OBS_D, ObserverName.Q_O
 ShapingName = Annotated[Shaping, Field(strict=False)]
 StrategyName = Annotated[Strategy, Field(strict=False)]
 CellList = list[Annotated[list[int], Field(min_length=2, max_length=2)]]
+#: A path in the study's workspace: cells [row, col] on a grid, points [x, y] or timed points
+#: [x, y, t] on a plane (the workspace checks which).
+PathList = list[Annotated[list[int | float], Field(min_length=2, max_length=3)]]
 SLUG_PATTERN = r"^[a-z0-9][a-z0-9-]{0,62}$"
 Slug = Annotated[str, Field(pattern=SLUG_PATTERN)]
 PROLIFIC_HOSTS = ("prolific.com", "prolific.co", "prolific.ac")
@@ -111,7 +115,7 @@ class HumanFeedbackPolicy(Strict):
 class KnownAnswerItem(Strict):
     """A practice or attention-check snippet whose right answer is known."""
 
-    path: CellList = Field(min_length=2, max_length=MAX_PATH_CELLS)
+    path: PathList = Field(min_length=2, max_length=MAX_PATH_CELLS)
     goal: int = Field(
         ge=0, le=MAX_INT32, description="Index (in the environment's goals) of the right answer."
     )
@@ -181,7 +185,14 @@ class StudyBase(Strict):
         "NOCONSENT code); without it they are told they can close the page.",
     )
     animation_step_ms: int = Field(
-        250, ge=30, le=5000, description="Milliseconds per agent step in snippets."
+        250, ge=30, le=5000, description="Milliseconds per agent step in snippets (grids)."
+    )
+    animation_speed: float = Field(
+        2.0,
+        gt=0,
+        le=1_000,
+        description="Planes: the agent's speed in the plane's units per second (a timed path plays on "
+        "its own times, in seconds).",
     )
     ask_confidence: bool = False
     pilot: bool = False
@@ -207,28 +218,39 @@ class StudyBase(Strict):
         if isinstance(value, str):
             if value not in PRESETS:
                 raise ValueError(f"unknown preset {value!r}; presets are {', '.join(PRESETS)}")
-        else:
-            goals = value.get("goals")
-            if isinstance(goals, list) and len(goals) > MAX_GOALS:  # before any table is built
-                raise ValueError(
-                    f"goals: {len(goals)} goals; a study has at most {MAX_GOALS} goals "
-                    f"(the participant page has {MAX_GOALS} colours to tell them apart)"
-                )
+            return value
+        goals = value.get("goals")
+        if isinstance(goals, list) and len(goals) > MAX_GOALS:  # before any table is built
+            raise ValueError(
+                f"goals: {len(goals)} goals; a study has at most {MAX_GOALS} goals "
+                f"(the participant page has {MAX_GOALS} colours to tell them apart)"
+            )
+        if value.get("kind", "grid") != "grid":  # a plane: its own rules (legibility.plane)
             try:
-                env = Environment.from_dict(value)
+                cached_workspace(value)
             except InvalidEnvironment as exc:
                 raise ValueError(str(exc)) from None
-            if env.n_cells * env.n_goals > MAX_CELL_GOALS:
-                raise ValueError(
-                    f"goals: {env.n_cells} cells x {env.n_goals} goals = {env.n_cells * env.n_goals}; "
-                    f"at most {MAX_CELL_GOALS} (the size of the per-goal tables a study computes)"
-                )
+            return value
+        try:
+            env = Environment.from_dict({k: v for k, v in value.items() if k != "kind"})
+        except InvalidEnvironment as exc:
+            raise ValueError(str(exc)) from None
+        if env.n_cells * env.n_goals > MAX_CELL_GOALS:
+            raise ValueError(
+                f"goals: {env.n_cells} cells x {env.n_goals} goals = {env.n_cells * env.n_goals}; "
+                f"at most {MAX_CELL_GOALS} (the size of the per-goal tables a study computes)"
+            )
         return value
 
     def env(self) -> Environment:
+        """The study's grid (learning studies run on grids only)."""
         if isinstance(self.environment, str):
             return PRESETS[self.environment]
-        return cached_environment(self.environment)
+        return cached_environment({k: v for k, v in self.environment.items() if k != "kind"})
+
+    def workspace(self) -> Workspace[Any]:
+        """The study's workspace, grid or plane: what judgement tasks are shown in and scored by."""
+        return cached_workspace(self.environment)
 
     @property
     def external_id_required(self) -> bool:
@@ -254,7 +276,7 @@ class StudyBase(Strict):
     @field_validator("practice")
     @classmethod
     def _practice(cls, items: list[KnownAnswerItem], info: ValidationInfo) -> list[KnownAnswerItem]:
-        env = _env_of(info)
+        env = _workspace_of(info)
         if env is not None:
             _check_known_answers(env, "practice", items=items)
             for i, item in enumerate(items):
@@ -270,7 +292,7 @@ class StudyBase(Strict):
     @field_validator("attention_checks")
     @classmethod
     def _attention(cls, checks: AttentionChecks | None, info: ValidationInfo) -> AttentionChecks | None:
-        env = _env_of(info)
+        env = _workspace_of(info)
         if env is not None and checks is not None:
             _check_known_answers(env, "attention_checks.items", items=checks.items)
         return checks
@@ -286,22 +308,26 @@ def _is_prolific(url: str) -> bool:
     return any(host == h or host.endswith("." + h) for h in PROLIFIC_HOSTS)
 
 
-def _env_of(info: ValidationInfo) -> Environment | None:
-    """The environment validated before this field (None when it was invalid)."""
+def _workspace_of(info: ValidationInfo) -> Workspace[Any] | None:
+    """The workspace validated before this field (None when it was invalid)."""
     value = info.data.get("environment")
-    if value is None:
-        return None
-    return PRESETS[value] if isinstance(value, str) else cached_environment(value)
+    return None if value is None else cached_workspace(value)
 
 
-def _check_known_answers(env: Environment, name: str, *, items: list[KnownAnswerItem]) -> None:
+def _check_known_answers(env: Workspace[Any], name: str, *, items: list[KnownAnswerItem]) -> None:
     for i, item in enumerate(items):
         if item.goal >= env.n_goals:
             raise ValueError(f"{name}[{i}].goal: no goal {item.goal} in the environment")
-        try:
-            env.validate_path(item.path)
-        except ValueError as exc:
-            raise ValueError(f"{name}[{i}].{exc}") from None
+        check_path(env, item.path, field=f"{name}[{i}]")
+
+
+def check_path(env: Workspace[Any], path: Any, *, field: str) -> None:
+    """A path checked by its workspace's rules; the error names ``field`` and the bad point or segment."""
+    try:
+        env.read_path(path)
+    except ValueError as exc:
+        text = str(exc)  # "path[i]: ..." names its point; a plane's "segment i ..." its segment
+        raise ValueError(f"{field}.{text if text.startswith('path') else 'path: ' + text}") from None
 
 
 def _kind_is_required(schema: dict[str, Any]) -> None:
@@ -361,6 +387,15 @@ class LearningStudyConfig(StudyBase):
                         f"(episodes are 0 to {episodes - 1})"
                     )
         return policy
+
+    @field_validator("environment")
+    @classmethod
+    def _on_a_grid(cls, value: str | dict[str, Any]) -> str | dict[str, Any]:
+        if isinstance(value, dict) and value.get("kind", "grid") != "grid":
+            raise ValueError(
+                f"kind: learning studies run on grids; a {value.get('kind')!r} workspace is for judgement studies"
+            )
+        return value
 
     @model_validator(mode="after")
     def _unique_condition_names(self) -> LearningStudyConfig:
@@ -443,7 +478,12 @@ class LearningStudyConfig(StudyBase):
 
 class TrajectoryItem(Strict):
     label: str | None = Field(None, max_length=128)
-    path: CellList = Field(min_length=2, max_length=MAX_PATH_CELLS)
+    path: PathList = Field(
+        min_length=2,
+        max_length=MAX_PATH_CELLS,
+        description="From the start: cells [row, col] on a grid; points [x, y] (constant speed) or "
+        "[x, y, t] (its own times, t0 = 0 < t1 < ...) on a plane.",
+    )
 
 
 class FromLearningStudy(Strict):
@@ -473,12 +513,9 @@ class JudgementStudyConfig(StudyBase):
     @field_validator("trajectories")
     @classmethod
     def _trajectories(cls, items: list[TrajectoryItem], info: ValidationInfo) -> list[TrajectoryItem]:
-        env = _env_of(info)
+        env = _workspace_of(info)
         for i, item in enumerate(items if env is not None else []):
-            try:
-                env.validate_path(item.path)  # type: ignore[union-attr]
-            except ValueError as exc:
-                raise ValueError(f"trajectories[{i}].{exc}") from None
+            check_path(env, item.path, field=f"trajectories[{i}]")  # type: ignore[arg-type]
         return items
 
     @model_validator(mode="after")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import re
 import secrets
 from datetime import datetime, timedelta
@@ -13,6 +15,7 @@ from sqlalchemy.orm import Session
 from legibility.colours import condition_colours as legibility_condition_colours
 from legibility.frontier import standing
 from legibility.observers import ObserverName
+from legibility.workspace import GridWorkspace, Workspace
 from server.db import Database
 from server.enums import ParticipantStatus, RunStatus, SnippetKind, SnippetMode, StudyKind, StudyState
 from server.errors import ApiError, not_found
@@ -87,6 +90,7 @@ def public_view(session: Session, slug: str) -> dict[str, Any]:
         "mode": getattr(config, "mode", SnippetMode.PREFIX),
         "no_consent_url": config.no_consent_url,
         "animation_step_ms": config.animation_step_ms,
+        "animation_speed": config.animation_speed,
         "external_id_required": config.external_id_required,
     }
 
@@ -198,9 +202,11 @@ def _refuse_unservable(session: Session, config: LearningStudyConfig | Judgement
         raise ApiError(409, "slug_taken", f"slug: a study {config.slug!r} exists already")
 
 
-def _judgement_paths(session: Session, config: JudgementStudyConfig) -> list[tuple[str, list[list[int]]]]:
+def _judgement_paths(session: Session, config: JudgementStudyConfig) -> list[tuple[str, list[list[Any]]]]:
     """The labelled trajectories people judge: the config's, then a learning study's final ones."""
-    paths = [(t.label or f"trajectory {i}", t.path) for i, t in enumerate(config.trajectories)]
+    paths: list[tuple[str, list[list[Any]]]] = [
+        (t.label or f"trajectory {i}", list(t.path)) for i, t in enumerate(config.trajectories)
+    ]
     if config.from_study is not None:
         paths += _paths_from_learning_study(session, config)
     return paths
@@ -210,18 +216,27 @@ def _add_known_answer_snippets(
     session: Session, study: Study, *, config: LearningStudyConfig | JudgementStudyConfig, now: datetime
 ) -> None:
     """Practice and attention items: snippets whose answer is known, never resolved."""
-    env = config.env()
+    env = config.workspace()
     known = ((SnippetKind.PRACTICE, config.practice), (SnippetKind.ATTENTION, _attention_items(config)))
     for kind, items in known:
         for position, item in enumerate(items):
-            cells = [list(c) for c in item.path]
+            cells = env.path_json(env.read_path(item.path))
             session.add(
                 Snippet(
                     study_id=study.id, kind=kind, position=position, cells=cells,
-                    prefix_key=prefix_key(env, cells), target_goal=item.goal, guesses_needed=0,
+                    prefix_key=snippet_key(env, cells), target_goal=item.goal, guesses_needed=0,
                     created_at=now,
                 )
             )  # fmt: skip
+
+
+def snippet_key(env: Workspace[Any], cells: list[Any]) -> str:
+    """A snippet's ``prefix_key``: a grid's is the learners' (``prefix_key``, for reusing
+    guesses); another workspace's the SHA-256 of the workspace and the points."""
+    if isinstance(env, GridWorkspace):
+        return prefix_key(env.env, cells)
+    text = json.dumps([env.to_dict(), cells], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _add_judgement_snippets(
@@ -229,24 +244,26 @@ def _add_judgement_snippets(
     study: Study,
     *,
     config: JudgementStudyConfig,
-    paths: list[tuple[str, list[list[int]]]],
+    paths: list[tuple[str, list[list[Any]]]],
     now: datetime,
 ) -> None:
-    """Each trajectory's prefixes (its prefix fractions; the whole path in stop mode)."""
-    env = config.env()
-    for position, (label, path) in enumerate(paths):
-        lengths = (
-            [len(path) - 1]
-            if config.mode == SnippetMode.STOP
-            else sorted({max(1, round(f * (len(path) - 1))) for f in config.prefix_fractions})
-        )
-        for length in lengths:
-            cells = [list(c) for c in path[: length + 1]]
+    """Each trajectory's prefixes at the prefix fractions (the whole path in stop mode), each
+    with the fraction of the trajectory it shows (stop mode: the part its task plays)."""
+    env = config.workspace()
+    for position, (label, raw) in enumerate(paths):
+        path = env.read_path(raw)
+        if config.mode == SnippetMode.STOP:  # the whole path, of which its task plays all but the arrival
+            whole = env.duration(path)
+            shown = [(env.duration(env.played(path)) / whole if whole else 1.0, path)]
+        else:
+            shown = env.prefixes(path, config.prefix_fractions)
+        for fraction, prefix in shown:
+            cells = env.path_json(prefix)
             session.add(
                 Snippet(
                     study_id=study.id, kind=SnippetKind.JUDGEMENT, mode=config.mode, label=label,
-                    position=position, step=length, cells=cells, trajectory=[list(c) for c in path],
-                    prefix_key=prefix_key(env, cells),
+                    position=position, step=len(cells) - 1, fraction=fraction, cells=cells,
+                    trajectory=env.path_json(path), prefix_key=snippet_key(env, cells),
                     target_goal=env.target, guesses_needed=0, created_at=now,
                 )
             )  # fmt: skip
@@ -258,15 +275,15 @@ def _attention_items(config: StudyBase) -> list[Any]:
 
 def _paths_from_learning_study(
     session: Session, config: JudgementStudyConfig
-) -> list[tuple[str, list[list[int]]]]:
+) -> list[tuple[str, list[list[Any]]]]:
     source = config.from_study
     assert source is not None
     study = session.scalars(select(Study).where(Study.slug == source.study)).first()
     if study is None or study.kind not in (StudyKind.LEARNING, StudyKind.SIMULATION):
         raise ApiError(422, "invalid_request", f"from_study.study: no learning study {source.study!r}")
-    if study_config(study).env() != config.env():
+    if study_config(study).workspace() != config.workspace():
         raise ApiError(422, "invalid_request", "from_study.study: it uses another environment")
-    out: list[tuple[str, list[list[int]]]] = []
+    out: list[tuple[str, list[list[Any]]]] = []
     for condition in study.conditions:
         runs = session.scalars(
             select(Run)
