@@ -239,6 +239,13 @@ def load_workspace(data: Any) -> Workspace[Any]:
     return KINDS[kind](data)
 
 
+def target_probability_at(workspace: Workspace[Any], path: Any, fraction: float) -> float:
+    """P(g* | S -> xi(fraction T)): the model's belief in the target once the path has been seen
+    up to ``fraction`` of its duration (what a judgement's answer is set beside)."""
+    shown = workspace.prefix(path, fraction)
+    return float(workspace.goal_probabilities(shown)[-1, workspace.target])
+
+
 @lru_cache(maxsize=128)
 def _workspace_from_json(text: str) -> Workspace[Any]:
     return load_workspace(json.loads(text))

@@ -28,7 +28,8 @@ class Column:
 
 #: A goal index, as the codebook says it everywhere.
 _GOAL = "0-based index into the environment's goals (study.json), not the position on the screen"
-_CELLS = "JSON list of cells [row, col] (row 0 at the top, col 0 at the left) from the start"
+_CELLS = ("JSON list from the start of cells [row, col] (row 0 at the top, col 0 at the left) on a grid, "
+          "or of points [x, y] (x to the right, y up; timed: [x, y, t], t in seconds) on a plane")
 
 CODEBOOK: dict[str, tuple[Column, ...]] = {
     "conditions": (
@@ -80,6 +81,9 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("prefix_steps", "integer", "K: steps shown (cells - 1)", "steps"),
         Column("cells", "json", f"The cells shown: {_CELLS}"),
         Column("trajectory", "json", f"Judgement: the whole trajectory this is a prefix of: {_CELLS}"),
+        Column("fraction", "number", "Judgement: the fraction of the trajectory's duration shown (prefix mode: "
+               "this prefix's, a grid's rounded to whole steps; stop mode: the part played, all but the "
+               "arrival on a goal); empty for other kinds", "0-1"),
         Column("target_goal", "integer", f"The right answer: {_GOAL}"),
         Column("guesses", "integer", "Counted guesses (learning, judgement); practice and attention rows: "
                "every answer given", "answers"),
@@ -133,10 +137,32 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("response_time_ms", "number", "Time from the snippet shown to the answer (client clock)", "ms"),
         Column("stop_step", "integer", "Stop mode: the step at which the participant stopped the playback", "steps"),
         Column("stop_time_ms", "number", "Stop mode: time to the stop", "ms"),
+        Column("fraction_shown", "number", "Judgement: the fraction of the trajectory's duration seen (prefix "
+               "mode: the snippet's fraction; stop mode: where the participant stopped it)", "0-1"),
         Column("client_shown_at", "string", "Client timestamp when shown, as sent"),
         Column("client_answered_at", "string", "Client timestamp when answered, as sent"),
         Column("focus_lost", "boolean", "The page lost focus during the task"),
         Column("created_at", "datetime", "Server time the answer was stored"),
+    ),
+    "judgements": (
+        Column("participant", "string", "Public id of the participant"),
+        Column("pilot", "boolean", "The participant is a pilot"),
+        Column("trajectory", "integer", "The trajectory judged: its index in the study's trajectories (snippets' position)"),
+        Column("label", "string", "The trajectory's label"),
+        Column("mode", "string", "prefix (a prefix was shown) or stop (played until the participant stopped it)"),
+        Column("fraction_shown", "number", "The fraction of the trajectory's duration seen (prefix mode: the "
+               "prefix's; stop mode: where the participant stopped it)", "0-1"),
+        Column("guess", "integer", f"The goal chosen: {_GOAL}"),
+        Column("target", "integer", f"The goal the trajectory heads for: {_GOAL}"),
+        Column("correct", "boolean", "guess == target"),
+        Column("confidence", "integer", "Confidence if asked", f"{CONFIDENCE_MIN}-{CONFIDENCE_MAX} Likert"),
+        Column("response_time_ms", "number", "Time from the snippet shown (its motion ended or stopped) to the "
+               "answer (client clock)", "ms"),
+        Column("stop_time_ms", "number", "Stop mode: time from the motion's start to the stop", "ms"),
+        Column("model_target_probability", "number", "The model's P(target | the trajectory up to fraction_shown): "
+               "the method's goal inference (a plane's with its rationality), as "
+               "legibility.workspace.target_probability_at computes it", "0-1"),
+        Column("counted", "boolean", "The guess counted (the participant active or completed when answering)"),
     ),
     "feedback": (
         Column("run", "integer", "Run id"),

@@ -18,6 +18,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from legibility.workspace import target_probability_at
 from server.enums import ParticipantStatus, SnippetKind
 from server.export.codebook import CODEBOOK, PAYMENTS, codebook_table
 from server.models import (
@@ -35,6 +36,7 @@ from server.models import (
     Study,
 )
 from server.runs.service import withdrawn_updates
+from server.studies.configs_schema import study_config
 from server.studies.service import get_study
 
 #: The tables of an export and their columns, from the codebook (one definition).
@@ -107,6 +109,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
         "snippets": [_snippet_row(s, records) for s in records.snippets.values()],
         "participants": [_participant_row(p) for p in records.participants.values()],
         "responses": _response_rows(session, records),
+        "judgements": _judgement_rows(session, records),
         "feedback": _feedback_rows(session, records),
         "model_versions": _model_version_rows(session, records),
         "questionnaire": _questionnaire_rows(session, records),
@@ -157,7 +160,7 @@ def _snippet_row(s: Snippet, records: _Records) -> list[Any]:
     # A reused prefix is the same snippet; its feedback rows name every run that applied it.
     return [
         s.id, s.kind, s.mode, s.label, s.position, s.run_id, records.snippet_condition(s), s.episode,
-        len(s.cells) - 1, json.dumps(s.cells), json.dumps(s.trajectory) if s.trajectory else None,
+        len(s.cells) - 1, json.dumps(s.cells), json.dumps(s.trajectory) if s.trajectory else None, s.fraction,
         s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat, None, _iso(s.created_at),
         _iso(s.resolved_at), s.query_score, records.versions.get(s.chosen_by_version_id),
     ]  # fmt: skip
@@ -183,8 +186,34 @@ def _response_rows(session: Session, records: _Records) -> list[list[Any]]:
             [resp.response_id, p.public_id, p.pilot, s.id, resp.kind, s.mode, s.run_id,
              records.snippet_condition(s), s.episode, len(s.cells) - 1, resp.goal, resp.shown_index,
              s.target_goal, resp.correct, resp.counted, resp.confidence, resp.response_time_ms, resp.stop_step,
-             resp.stop_time_ms, resp.client_shown_at, resp.client_answered_at, resp.focus_lost,
+             resp.stop_time_ms, resp.fraction_shown, resp.client_shown_at, resp.client_answered_at, resp.focus_lost,
              _iso(resp.created_at)]
+        )  # fmt: skip
+    return rows
+
+
+def _judgement_rows(session: Session, records: _Records) -> list[list[Any]]:
+    """One row per answer to a judgement snippet, beside the model's P(target) where it was given."""
+    table = Response.__table__
+    answers = session.execute(
+        select(table).where(table.c.participant_id.in_(list(records.participants)),
+                            table.c.kind == SnippetKind.JUDGEMENT).order_by(table.c.id)
+    )  # fmt: skip
+    config = study_config(records.study)
+    workspace = config.workspace()
+    model: dict[tuple[int, float | None], float | None] = {}
+    rows: list[list[Any]] = []
+    for resp in answers:
+        s = records.snippets[resp.snippet_id]
+        p = records.participants[resp.participant_id]
+        key = (s.position, resp.fraction_shown)
+        if key not in model:  # the model's belief depends on the trajectory and the fraction only
+            model[key] = None if resp.fraction_shown is None or not s.trajectory else target_probability_at(
+                workspace, workspace.read_path(s.trajectory), resp.fraction_shown
+            )
+        rows.append(
+            [p.public_id, p.pilot, s.position, s.label, s.mode, resp.fraction_shown, resp.goal, s.target_goal,
+             resp.correct, resp.confidence, resp.response_time_ms, resp.stop_time_ms, model[key], resp.counted]
         )  # fmt: skip
     return rows
 
