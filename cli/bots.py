@@ -10,7 +10,9 @@ it names the goal nearest to the agent as the crow flies (walls ignored),
 ties split evenly - a heuristic population for testing the absolute fit.
 With probability ``lapse`` a bot picks uniformly instead. Response times are
 log-normal. In stop-when-you-know tasks it stops at the first point where its
-belief in one goal reaches ``stop_confidence``.
+belief in one goal reaches ``stop_confidence`` (on a plane, whose motion is continuous, at
+the first of ``STOP_SAMPLES`` evenly spaced fractions of the path). A plane task's utilities
+are the plane's (V_g, the shortest obstacle-avoiding length, for the grid's d).
 
 A bot keeps every answer until the server acknowledges it and resends it
 with the same ``response_id`` after any network error, so a server that is
@@ -38,9 +40,9 @@ from urllib.parse import parse_qs, urlsplit
 import httpx
 import numpy as np
 
-from legibility.environment import Environment
 from legibility.inference import softmax
-from legibility.observers import ObserverName, goal_utilities
+from legibility.observers import ObserverName
+from legibility.workspace import Workspace, cached_workspace
 from server.enums import SnippetMode
 
 #: The populations a bot can follow.
@@ -103,50 +105,67 @@ class BotResult:
     """The most "wait" answers in a row before a task."""
 
 
+def task_workspace(task: dict[str, Any]) -> Workspace[Any]:
+    """The workspace a task shows (a grid or a plane), its goals in the task's order."""
+    shown = task.get("workspace") or {"kind": "grid", **task["grid"]}
+    data = {k: v for k, v in shown.items() if k != "goal_radius"}
+    return cached_workspace({**data, "name": "task", "goals": [g["cell"] for g in task["goals"]]})
+
+
 def goal_beliefs(
-    task: dict[str, Any], *, model: str, rationality: float, upto: int | None = None, sigma: float = 0.3
+    task: dict[str, Any], *, model: str, rationality: float, upto: int | None = None, sigma: float = 0.3,
+    fraction: float | None = None,
 ) -> list[float]:
-    """The bot's belief over the displayed goals after the prefix (``upto`` points)."""
-    grid = task["grid"]
-    goals = [tuple(g["cell"]) for g in task["goals"]]
+    """The bot's belief over the displayed goals after the prefix: ``upto`` points of the task's
+    path, or (on a plane) the path up to ``fraction`` of its duration."""
     cells = task["cells"] if upto is None else task["cells"][:upto]
+    if model not in (*BOT_MODELS,):
+        raise ValueError(f"model: unknown {model!r}; use one of {', '.join(BOT_MODELS)}")
+    workspace = task_workspace(task)
+    path = workspace.read_path(cells)
+    if fraction is not None:
+        path = workspace.prefix(path, fraction)
     if model == "nearest":
-        here = np.array(cells[-1], dtype=float)
-        distance = np.array([np.hypot(*(np.array(g) - here)) for g in goals])
+        here = np.array(workspace.path_json(path)[-1][:2], dtype=float)
+        goals = [np.array(g["cell"], dtype=float) for g in task["goals"]]
+        distance = np.array([np.hypot(*(g - here)) for g in goals])
         nearest = np.isclose(distance, distance.min(), rtol=1e-12, atol=0)
         shares: list[float] = (nearest / nearest.sum()).tolist()
         return shares
-    if model not in (ObserverName.Q_OBS_P, ObserverName.Q_OBS_D):
-        raise ValueError(f"model: unknown {model!r}; use one of {', '.join(BOT_MODELS)}")
-    env = Environment(
-        name="task",
-        rows=grid["rows"],
-        cols=grid["cols"],
-        start=tuple(grid["start"]),
-        goals=tuple(goals),
-        walls=frozenset(tuple(w) for w in grid["walls"]),
-    )
-    probabilities: list[float] = softmax(goal_utilities(env, cells, model, sigma=sigma), rationality).tolist()
+    utilities = workspace.goal_utilities(path, model, sigma=sigma)
+    probabilities: list[float] = softmax(utilities, rationality).tolist()
     return probabilities
+
+
+#: Where a bot on a plane may stop a stop-mode playback: at every 1/STOP_SAMPLES of the path.
+STOP_SAMPLES = 50
+
+
+def _stop(task: dict[str, Any], config: BotConfig) -> dict[str, Any]:
+    """Where a stop-mode bot stops: the first point (a grid's cells; a plane's samples) at which a
+    goal reaches ``stop_confidence`` of its belief, else the end."""
+    def sure(**where: Any) -> bool:
+        belief = goal_beliefs(task, model=config.model, rationality=config.rationality, sigma=config.sigma, **where)
+        return max(belief) >= config.stop_confidence
+
+    if task_workspace(task).kind == "grid":
+        for k in range(2, len(task["cells"]) + 1):
+            if sure(upto=k):
+                return {"upto": k, "stop_step": k - 1}
+        return {"upto": len(task["cells"]), "stop_step": len(task["cells"]) - 1}
+    for i in range(1, STOP_SAMPLES + 1):
+        if sure(fraction=i / STOP_SAMPLES):
+            return {"fraction": i / STOP_SAMPLES, "fraction_shown": i / STOP_SAMPLES}
+    return {"fraction": 1.0, "fraction_shown": 1.0}
 
 
 def choose(task: dict[str, Any], config: BotConfig, *, rng: random.Random) -> dict[str, Any]:
     """The bot's answer to one task (goal position, confidence, paradata)."""
-    stop_step = None
-    upto = None
-    if task["mode"] == SnippetMode.STOP:
-        for k in range(2, len(task["cells"]) + 1):
-            belief = goal_beliefs(
-                task, model=config.model, rationality=config.rationality, upto=k, sigma=config.sigma
-            )
-            if max(belief) >= config.stop_confidence:
-                upto = k
-                break
-        upto = upto or len(task["cells"])
-        stop_step = upto - 1
+    stop = _stop(task, config) if task["mode"] == SnippetMode.STOP else {}
     belief = goal_beliefs(
-        task, model=config.model, rationality=config.rationality, upto=upto, sigma=config.sigma
-    )
+        task, model=config.model, rationality=config.rationality, upto=stop.get("upto"), sigma=config.sigma,
+        fraction=stop.get("fraction"),
+    )  # fmt: skip
     if rng.random() < config.lapse:
         goal = rng.randrange(len(belief))
     else:
@@ -155,8 +174,8 @@ def choose(task: dict[str, Any], config: BotConfig, *, rng: random.Random) -> di
     answer: dict[str, Any] = {"goal": goal, "response_time_ms": round(rt, 1), "focus_lost": False}
     if task.get("ask_confidence") and config.confidence:
         answer["confidence"] = max(1, min(7, 1 + round(6 * belief[goal])))
-    if stop_step is not None:
-        answer["stop_step"] = stop_step
+    if stop:
+        answer.update({k: v for k, v in stop.items() if k in ("stop_step", "fraction_shown")})
         answer["stop_time_ms"] = round(rt, 1)
     return answer
 

@@ -303,8 +303,11 @@ def cmd_restore(args: argparse.Namespace) -> None:
 
 
 def register_server_commands(sub: Any) -> None:
+    from cli.trajectories import register as register_trajectories
+
     _register_serve(sub)
     _register_study_commands(sub)
+    register_trajectories(sub)
     _register_backup_commands(sub)
 
 

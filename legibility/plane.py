@@ -62,7 +62,7 @@ KINK_WIDTH = 1e-7
 #: A goal's disc on a participant's page, as a share of the plane's shorter side: a stop-mode
 #: playback ends where the agent reaches the disc of the goal it ends on (the goal itself would
 #: name the answer outright, as a grid's last cell would).
-GOAL_RADIUS_SHARE = 0.03
+GOAL_RADIUS_SHARE = 0.045
 
 KNOWN_FIELDS = (
     "kind",

@@ -7,6 +7,8 @@ Behind the admin token, and none of them stores anything:
   what creation would still refuse or what looks unintended comes back as warnings.
 - ``POST /admin/builder/score``: a path's legibility and P(g* | prefix) at each point, the
   numbers of ``legibility score --json``.
+- ``POST /admin/builder/trajectories``: a judgement config with trajectories read from JSON or
+  CSV files, checked as ``validate`` checks a config.
 - ``POST /admin/builder/frontier``: the most legible path of each length, as ``legibility frontier --json``.
 - ``GET /admin/studies/{slug}/judgement``: a judgement study's guesses per trajectory and
   prefix, people's share naming the target beside the model's P(g* | prefix).
@@ -20,6 +22,7 @@ from collections.abc import Sequence
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body
+from fastapi.exceptions import RequestValidationError
 from pydantic import Field
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
@@ -27,6 +30,7 @@ from sqlalchemy.orm import Session
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment
 from legibility.frontier import frontier, shortest_length
 from legibility.inference import goal_probabilities, legibility, sampled_legibility
+from legibility.workspace import GridWorkspace, Workspace
 from server.api import Answer, Strict, errors
 from server.dependencies import AdminDep, DatabaseDep
 from server.enums import ParticipantStatus, SnippetKind
@@ -41,6 +45,7 @@ from server.studies.configs_schema import (
     study_config,
 )
 from server.studies.service import get_study, participant_counts
+from server.studies.trajectories import TrajectoryImportError, with_trajectories
 
 router = APIRouter(prefix="/api/v1/admin", tags=["builder"])
 
@@ -89,19 +94,21 @@ class FrontierAnswer(Answer):
 
 
 class JudgementPrefix(Answer):
-    prefix_length: int
+    prefix_length: int | float = Field(description="How long the prefix is: steps on a grid, its length (or last time) on a plane.")
+    fraction: float = Field(description="The fraction of the trajectory's duration it shows.")
     guesses: int
     target_guesses: int
     human_p_target: float | None = Field(description="People's share naming the target (None before any guess).")
-    model_p_target: float = Field(description="The model's P(g* | prefix) at the prefix's last cell.")
+    model_p_target: float = Field(description="The model's P(g* | prefix) at the prefix's last point.")
     mean_stop_step: float | None = None
+    mean_fraction_shown: float | None = Field(None, description="Stop mode: where people stopped, on average.")
 
 
 class JudgementTrajectory(Answer):
     position: int
     label: str | None
-    length: int
-    path: list[list[int]]
+    length: int | float = Field(description="Steps on a grid; the length (or last time) on a plane.")
+    path: list[list[int] | list[float]]
     model_legibility: float
     human_legibility: float | None
     model_legibility_same_points: float | None
@@ -118,6 +125,23 @@ class JudgementProgress(Answer):
     guesses_target: int = Field(description="Guesses each prefix gets when the quota is full.")
     excluded_guesses: int = Field(description="Guesses of participants the attention checks excluded (left out).")
     trajectories: list[JudgementTrajectory]
+
+
+class TrajectoryFile(Strict):
+    name: str = Field(min_length=1, max_length=200, description="The file's name: a .csv is read as CSV, else JSON.")
+    text: str = Field(max_length=4 * 1024 * 1024)
+
+
+class TrajectoryImport(Strict):
+    config: dict[str, Any] = Field(description="A judgement study's config (its trajectories are replaced).")
+    files: list[TrajectoryFile] = Field(min_length=1, max_length=500)
+    append: bool = Field(False, description="Add the files' trajectories after the config's own.")
+
+
+class ImportedTrajectories(Answer):
+    config: dict[str, Any] = Field(description="The config with the files' trajectories, valid.")
+    trajectories: int
+    warnings: list[Note]
 
 
 # ------------------------------------------------------------------ helpers
@@ -159,11 +183,11 @@ def _warnings(config: LearningStudyConfig | JudgementStudyConfig, *, taken: bool
         found = _PLACEHOLDER.search(getattr(config, name))
         if found:
             out.append({"field": name, "message": f"the template's {found.group(0)} is still to be filled in"})
-    env = config.env()
+    env = config.workspace()
     if isinstance(config, JudgementStudyConfig):
-        goal = list(env.goals[env.target])
+        goal = env.drawing()["goals"][env.target]
         for i, item in enumerate(config.trajectories):
-            if list(item.path[-1]) != goal:
+            if [float(v) for v in item.path[-1][:2]] != [float(v) for v in goal]:
                 out.append({"field": f"trajectories[{i}].path",
                             "message": f"ends at {list(item.path[-1])}, not at the target {goal}"})  # fmt: skip
         if config.from_study is not None:
@@ -184,6 +208,22 @@ def validate(config: Annotated[StudyConfig, Body()], *, db: DatabaseDep, _: Admi
     with db.read() as session:
         taken = bool(session.scalar(select(func.count()).select_from(Study).where(Study.slug == config.slug)))
     return {"ok": True, "warnings": _warnings(config, taken=taken)}
+
+
+@router.post("/builder/trajectories", response_model=ImportedTrajectories, responses=errors(400, 401))
+def import_trajectories(body: TrajectoryImport, *, db: DatabaseDep, _: AdminDep) -> dict[str, Any]:
+    """A judgement study's config with trajectories read from JSON or CSV files (x, y and
+    optionally t), checked as ``POST /admin/builder/validate`` checks a config: a refusal names
+    the file (``files[i]``: where in it), or the trajectory and its first bad point or segment."""
+    try:
+        config, checked = with_trajectories(body.config, [(f.name, f.text) for f in body.files], append=body.append)
+    except TrajectoryImportError as exc:
+        if exc.errors:  # the config's own fields, as the validation route names them
+            raise RequestValidationError([{**e, "loc": ("body", "config", *e["loc"])} for e in exc.errors]) from None
+        raise _refuse(exc.field, str(exc)) from None
+    with db.read() as session:
+        taken = bool(session.scalar(select(func.count()).select_from(Study).where(Study.slug == checked.slug)))
+    return {"config": config, "trajectories": len(checked.trajectories), "warnings": _warnings(checked, taken=taken)}
 
 
 @router.post("/builder/score", response_model=Score, responses=errors(400, 401))
@@ -226,8 +266,9 @@ def judgement_progress(slug: str, *, db: DatabaseDep, _: AdminDep) -> dict[str, 
         return judgement_panel(session, slug=slug)
 
 
-#: A judgement snippet's tally: guesses, those naming the target, the mean stop step (stop mode).
-Tally = tuple[int, int, float | None]
+#: A judgement snippet's tally: guesses, those naming the target, the mean stop step and the
+#: mean fraction shown (stop mode).
+Tally = tuple[int, int, float | None, float | None]
 
 
 def judgement_panel(session: Session, *, slug: str) -> dict[str, Any]:
@@ -237,7 +278,7 @@ def judgement_panel(session: Session, *, slug: str) -> dict[str, Any]:
     if not isinstance(config, JudgementStudyConfig):
         raise ApiError(409, "not_judgement", f"study {slug!r} is a {study.kind} study, not a judgement study")
     snippets = session.execute(
-        select(Snippet.id, Snippet.position, Snippet.label, Snippet.step, Snippet.trajectory)
+        select(Snippet.id, Snippet.position, Snippet.label, Snippet.cells, Snippet.trajectory, Snippet.fraction)
         .where(Snippet.study_id == study.id, Snippet.kind == SnippetKind.JUDGEMENT)
         .order_by(Snippet.position, Snippet.step)
     ).all()
@@ -248,7 +289,7 @@ def judgement_panel(session: Session, *, slug: str) -> dict[str, Any]:
     return {
         "slug": study.slug,
         "mode": config.mode,
-        "target": config.env().target,
+        "target": config.workspace().target,
         "participant_quota": config.participant_quota,
         "joined": counts["joined"],
         "completed": counts["by_status"].get(ParticipantStatus.COMPLETED, 0),
@@ -263,14 +304,15 @@ def _judgement_tallies(session: Session, *, study_id: int) -> dict[tuple[int, bo
     excluded = Participant.status == ParticipantStatus.EXCLUDED
     rows = session.execute(
         select(Response.snippet_id, excluded, func.count(), func.sum(case((Response.correct, 1), else_=0)),
-               func.avg(Response.stop_step))
+               func.avg(Response.stop_step), func.avg(Response.fraction_shown))
         .join(Participant, Participant.id == Response.participant_id)
         .where(Participant.study_id == study_id, Response.kind == SnippetKind.JUDGEMENT, Response.counted.is_(True))
         .group_by(Response.snippet_id, excluded)
     ).all()  # fmt: skip
     return {
-        (snippet_id, bool(is_excluded)): (int(n), int(hits or 0), None if stop is None else float(stop))
-        for snippet_id, is_excluded, n, hits, stop in rows
+        (snippet_id, bool(is_excluded)): (int(n), int(hits or 0), None if stop is None else float(stop),
+                                           None if shown is None else float(shown))
+        for snippet_id, is_excluded, n, hits, stop, shown in rows
     }
 
 
@@ -278,34 +320,41 @@ def _trajectory_rows(
     config: JudgementStudyConfig, *, snippets: Sequence[Any], tallies: dict[tuple[int, bool], Tally]
 ) -> list[dict[str, Any]]:
     """One row per trajectory, its prefixes' guesses beside the model's P(g* | prefix)."""
-    env = config.env()
+    env = config.workspace()
     trajectories: dict[int, dict[str, Any]] = {}
-    for snippet_id, position, label, step, trajectory in snippets:
-        path = [(r, c) for r, c in trajectory or []]
+    for snippet_id, position, label, cells, trajectory, fraction in snippets:
         item = trajectories.get(position)
         if item is None:
+            path = env.read_path(trajectory)
             item = trajectories[position] = {
-                "position": position, "label": label, "length": len(path) - 1, "path": [list(c) for c in path],
-                "model_legibility": legibility(env, path), "prefixes": [],
-                "_p": goal_probabilities(env, path)[:, env.target],
+                "position": position, "label": label, "length": _duration(env, path), "path": env.path_json(path),
+                "model_legibility": env.legibility(path), "prefixes": [],
+                "_p0": float(env.goal_probabilities(env.prefix(path, 0.0))[0, env.target]),
             }  # fmt: skip
-        n, hits, stop = tallies.get((snippet_id, False), (0, 0, None))
-        step = int(step or 0)
+        n, hits, stop, shown = tallies.get((snippet_id, False), (0, 0, None, None))
+        prefix = env.read_path(cells)
+        length = _duration(env, prefix)
         item["prefixes"].append({
-            "prefix_length": step, "guesses": n, "target_guesses": hits,
-            "human_p_target": hits / n if n else None, "model_p_target": float(item["_p"][step]),
-            **({"mean_stop_step": stop} if config.mode == "stop" else {}),
+            "prefix_length": length, "fraction": fraction if fraction is not None else length / item["length"],
+            "guesses": n, "target_guesses": hits, "human_p_target": hits / n if n else None,
+            "model_p_target": float(env.goal_probabilities(prefix)[-1, env.target]),
+            **({"mean_stop_step": stop, "mean_fraction_shown": shown} if config.mode == "stop" else {}),
         })  # fmt: skip
     prior = float(env.prior_weights[env.target])
     for item in trajectories.values():
-        p = item.pop("_p")
+        p0 = item.pop("_p0")  # the model's P at the start (the prior, as its table has it)
         asked = [x for x in item["prefixes"] if x["guesses"]]
         human = model = None
         if config.mode == "prefix" and asked:
             # over the points people were asked at, P at t = 0 being the prior
             t = [0] + [x["prefix_length"] for x in asked]
             human = sampled_legibility([prior] + [x["human_p_target"] for x in asked], t, length=item["length"])
-            model = sampled_legibility(p[t], t, length=item["length"])
+            model = sampled_legibility([p0] + [x["model_p_target"] for x in asked], t, length=item["length"])
         item["human_legibility"], item["model_legibility_same_points"] = human, model
     return list(trajectories.values())
 
+
+def _duration(env: Workspace[Any], path: Any) -> int | float:
+    """A path's duration as the panel shows it: a grid's steps are a whole number."""
+    duration = env.duration(path)
+    return int(duration) if isinstance(env, GridWorkspace) else duration

@@ -258,7 +258,7 @@ function renderJudgement(j) {
   for (const t of j.trajectories) {
     const tr = document.createElement("tr");
     const guesses = t.prefixes.reduce((sum, x) => sum + x.guesses, 0);
-    tr.append(cell(name(t)), cell(String(t.length)), cell(String(guesses)), cell(fmt(t.model_legibility)),
+    tr.append(cell(name(t)), cell(span(t.length)), cell(String(guesses)), cell(fmt(t.model_legibility)),
       cell(fmt(t.human_legibility)), cell(fmt(t.model_legibility_same_points)));
     tb.appendChild(tr);
   }
@@ -281,8 +281,11 @@ function renderJudgement(j) {
       text.className = "count";
       text.textContent = `${x.guesses} of ${j.guesses_target}`;
       counted.append(text, bar);
+      // a grid's stops are steps; a plane's (continuous motion) a share of the path
+      const stopped = x.mean_stop_step != null ? `step ${fmt(x.mean_stop_step, 1)}`
+        : x.mean_fraction_shown != null ? `${fmt(100 * x.mean_fraction_shown, 0)} % of it` : "–";
       const prefix = j.mode === "stop"
-        ? `${x.prefix_length} (whole; stopped at step ${fmt(x.mean_stop_step, 1)} on average)` : `${x.prefix_length} of ${t.length}`;
+        ? `${span(x.prefix_length)} (whole; stopped at ${stopped} on average)` : `${span(x.prefix_length)} of ${span(t.length)}`;
       tr.append(cell(name(t)), cell(prefix), counted,
         cell(x.guesses ? `${fmt(x.human_p_target, 2)} (${x.target_guesses} of ${x.guesses})` : "–"), cell(fmt(x.model_p_target, 2)));
       pb.appendChild(tr);
@@ -396,6 +399,8 @@ function renderCurves(conditions) {
 }
 
 const fmt = (v, digits = 3) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
+// how long a path is: a grid's steps as they are, a plane's length to two decimals
+const span = (v) => (Number.isInteger(v) ? String(v) : fmt(v, 2));
 
 /** A fitted parameter with its 95 % interval; an open end (the search bound) reads "unbounded". */
 function withInterval(value, interval) {
