@@ -117,6 +117,36 @@ async function listStudies() {
 
 $("template-learning").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.learning, null, 2); };
 $("template-judgement").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.judgement, null, 2); };
+function showConfigErrors(error) {
+  const items = (error.body && error.body.errors) || [{ field: "", message: error.message }];
+  for (const item of items) {
+    const li = document.createElement("li");
+    li.textContent = item.field && item.field !== "body" ? `${item.field}: ${item.message}` : item.message;
+    $("config-errors").appendChild(li);
+  }
+}
+
+// Researchers' own motion: the files go to the server, which reads them as `legibility
+// trajectories` does and checks the config with them; the checked config replaces the text.
+$("trajectory-files").onchange = async (event) => {
+  const errors = $("config-errors");
+  errors.replaceChildren();
+  $("config-ok").textContent = "";
+  const chosen = [...event.target.files];
+  if (!chosen.length) return;
+  let config;
+  try { config = JSON.parse($("config").value); } catch (error) {
+    const li = document.createElement("li"); li.textContent = `JSON: ${error.message}`; errors.appendChild(li); return;
+  }
+  const files = await Promise.all(chosen.map(async (file) => ({ name: file.name, text: await file.text() })));
+  try {
+    const imported = await api("POST", "/builder/trajectories", { config, files });
+    $("config").value = JSON.stringify(imported.config, null, 2);
+    $("config-ok").textContent = `Imported: the configuration has ${imported.trajectories} trajectories, all valid.`;
+  } catch (error) { showConfigErrors(error); }
+  event.target.value = "";
+};
+
 $("create-button").onclick = async () => {
   const errors = $("config-errors");
   errors.replaceChildren();
@@ -129,14 +159,7 @@ $("create-button").onclick = async () => {
     const created = await api("POST", "/studies", config);
     $("config-ok").textContent = `Created ${created.slug}. Participant link: ${location.origin}/s/${created.slug}`;
     listStudies();
-  } catch (error) {
-    const items = (error.body && error.body.errors) || [{ field: "", message: error.message }];
-    for (const item of items) {
-      const li = document.createElement("li");
-      li.textContent = item.field && item.field !== "body" ? `${item.field}: ${item.message}` : item.message;
-      errors.appendChild(li);
-    }
-  }
+  } catch (error) { showConfigErrors(error); }
 };
 
 // ---------------------------------------------------------------- one study

@@ -2,7 +2,7 @@
 // It uses only the public API; answers go through a durable outbox.
 import { ApiError, Outbox, ParticipantStore, newResponseId, request, sleep } from "./api.js";
 import { CONFIDENCE_MAX, CONFIDENCE_MIN, SnippetKind, SnippetMode } from "./constants.js";
-import { animate, drawGrid, showPrefix } from "./grid.js";
+import { workspaceOf } from "./workspace.js";
 
 const $ = (id) => document.getElementById(id);
 const slug = decodeURIComponent(location.pathname.split("/").filter(Boolean).pop());
@@ -14,6 +14,7 @@ const store = new ParticipantStore(slug, params.get("PROLIFIC_PID"));
 const outbox = new Outbox(store);
 let study = null;
 let stepMs = 250;
+let speed = 2;  // planes: the agent's speed, plane units per second
 let redirectTimer = null;
 
 function show(id) {
@@ -72,6 +73,7 @@ async function begin() {
   document.title = study.title;
   $("title").textContent = study.title;
   stepMs = study.animation_step_ms || stepMs;
+  speed = study.animation_speed || speed;
   if (store.get("declined") === "1") return declined();
   if (store.get("withdrawn") === "1") { show("withdrawn"); return; }
   if (store.token) { $("withdraw").hidden = false; return store.get("started") === "1" ? loop() : instructions(); }
@@ -236,12 +238,12 @@ function runTask(task) {
     $("confidence").hidden = true;
     const t = {
       task, resolve, stopMode: task.mode === SnippetMode.STOP, shownAt: new Date().toISOString(), focus: watchFocus(),
-      chosen: null, animationEnd: null, stopStep: null, stopTimeMs: null, started: performance.now(),
-      controller: null, answered: false,
+      chosen: null, animationEnd: null, stopStep: null, stopFraction: null, stopTimeMs: null, started: performance.now(),
+      controller: null, answered: false, workspace: workspaceOf(task),
     };
     t.choose = (goalIndex) => chooseGoal(t, goalIndex);
     t.submit = (confidence) => submitAnswer(t, confidence);
-    t.drawing = drawGrid($("grid"), task.grid, task.goals, { onGoal: t.choose });
+    t.drawing = t.workspace.draw($("grid"), t.workspace.shown, task.goals, { onGoal: t.choose });
     t.choiceBar = goalButtons(task.goals, t.choose);
     t.confidenceBar = confidenceButtons(t.submit);
     $("replay").onclick = () => { if (t.controller) t.controller.stop(); play(t); };
@@ -305,16 +307,16 @@ function setChoicesEnabled(t, enabled) {
   for (const button of t.choiceBar.querySelectorAll("button")) button.disabled = !enabled;
 }
 
-// Play the agent's steps (after a stop, a replay shows the steps up to the stop again).
+// Play the agent's motion (after a stop, a replay shows it up to the stop again).
 function play(t) {
   t.started = performance.now();
   setChoicesEnabled(t, t.stopMode ? t.stopStep !== null : false);
-  const cells = t.stopStep === null ? t.task.cells : t.task.cells.slice(0, t.stopStep + 1);
-  t.controller = animate(t.drawing, cells, stepMs);
-  t.controller.done.then((k) => {
+  const until = t.stopFraction === null ? 1 : t.stopFraction;
+  t.controller = t.workspace.animate(t.drawing, t.task.cells, { stepMs, speed, until });
+  t.controller.done.then(({ step, fraction }) => {
     if (t.animationEnd === null) t.animationEnd = performance.now();
     if (t.stopMode && t.stopStep === null) {
-      t.stopStep = k; t.stopTimeMs = performance.now() - t.started;
+      t.stopStep = step; t.stopFraction = fraction; t.stopTimeMs = performance.now() - t.started;
       $("stop").hidden = true; $("replay").hidden = false;
     }
     setChoicesEnabled(t, !t.answered);
@@ -366,7 +368,11 @@ function answerItem(t, confidence) {
     focus_lost: t.focus.lost,
   };
   if (confidence !== null) item.confidence = confidence;
-  if (t.stopMode) { item.stop_step = t.stopStep; item.stop_time_ms = Math.round(t.stopTimeMs); }
+  if (t.stopMode) {
+    item.stop_step = t.stopStep;
+    item.stop_time_ms = Math.round(t.stopTimeMs);
+    item.fraction_shown = Math.min(1, Math.max(0, t.stopFraction));
+  }
   return item;
 }
 
