@@ -218,8 +218,8 @@ def import_trajectories(body: TrajectoryImport, *, db: DatabaseDep, _: AdminDep)
     try:
         config, checked = with_trajectories(body.config, [(f.name, f.text) for f in body.files], append=body.append)
     except TrajectoryImportError as exc:
-        if exc.errors:  # the config's own fields, as the validation route names them
-            raise RequestValidationError([{**e, "loc": ("body", "config", *e["loc"])} for e in exc.errors]) from None
+        if exc.errors:  # the config's own fields, named as the validation route names them
+            raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors]) from None
         raise _refuse(exc.field, str(exc)) from None
     with db.read() as session:
         taken = bool(session.scalar(select(func.count()).select_from(Study).where(Study.slug == checked.slug)))

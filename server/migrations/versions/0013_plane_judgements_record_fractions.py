@@ -20,9 +20,9 @@ depends_on: str | Sequence[str] | None = None
 
 def upgrade() -> None:
     with op.batch_alter_table("snippets") as batch:
-        batch.add_column(sa.Column("fraction", sa.Float(), nullable=True))
+        batch.add_column(sa.Column("fraction", sa.Double(), nullable=True))
     with op.batch_alter_table("responses") as batch:
-        batch.add_column(sa.Column("fraction_shown", sa.Float(), nullable=True))
+        batch.add_column(sa.Column("fraction_shown", sa.Double(), nullable=True))
 
 
 def downgrade() -> None:
