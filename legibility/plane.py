@@ -137,7 +137,7 @@ class PlanePath:
         times = None if self.times is None else self.times[: j + 1]
         if u > 0.0:  # else the prefix ends on a point of the path
             kept += ((a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1])),)
-            times = None if times is None else times + (float(tau),)
+            times = None if times is None else (*times, float(tau))
         return PlanePath(points=kept, times=times)
 
 

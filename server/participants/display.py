@@ -55,7 +55,7 @@ def task_payload(
     )
     # a stop-mode task plays all of its path but the arrival on a goal, which would name it
     cells = _played(env, snippet.cells) if mode == SnippetMode.STOP else [list(c) for c in snippet.cells]
-    places = env.drawing()["goals"]
+    places = _shown_of(env)["goals"]  # type: ignore[arg-type]
     goals = [
         {"index": i, "cell": places[goal], "colour": participant.palette[i]}
         for i, goal in enumerate(participant.goal_order)
@@ -91,14 +91,15 @@ def _played_json(env: Hashable, cells: str) -> str:
 
 
 def _shown(env: Workspace[Any]) -> dict[str, Any]:
-    return _shown_of(env)  # type: ignore[arg-type]  # workspaces are frozen dataclasses
+    return _shown_of(env)["shown"]  # type: ignore[arg-type, no-any-return]  # workspaces are frozen dataclasses
 
 
 @lru_cache(maxsize=256)
 def _shown_of(env: Hashable) -> dict[str, Any]:
-    """What a task's page draws (cached per workspace: only ever serialised, never changed)."""
+    """What a task's page draws, and where the goals are (cached per workspace: only ever
+    serialised, never changed)."""
     workspace: Workspace[Any] = env  # type: ignore[assignment]
-    return workspace.shown()
+    return {"shown": workspace.shown(), "goals": workspace.drawing()["goals"]}
 
 
 def _attention_total(config: StudyBase, tasks: int) -> int:

@@ -15,9 +15,9 @@ from urllib.parse import urlsplit
 from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_validator, model_validator
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
-from legibility.workspace import Workspace, cached_workspace
 from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters, Shaping
+from legibility.workspace import Workspace, cached_workspace
 from server.api import Strict
 from server.enums import SnippetMode, Strategy, StudyKind
 from server.limits import (

@@ -5,12 +5,21 @@ keyboard alone, axe on each screen; and the dashboard's trajectory upload."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
 import pytest
 
-from tests.browser_support import create, needs_chromium, new_page, shot, start_server, stored_responses, wait_until
+from tests.browser_support import (
+    create,
+    needs_chromium,
+    new_page,
+    shot,
+    start_server,
+    stored_responses,
+    wait_until,
+)
 from tests.factories import ADMIN_TOKEN
 
 pytestmark = needs_chromium
@@ -69,7 +78,7 @@ def test_stop_when_you_know_on_a_plane_moves_smoothly_and_records_the_stop(serve
     speed = math.hypot(x1 - x0, y1 - y0) / ((t1 - t0) / 1000) / SCALE
     assert 0.75 < speed < 1.25, f"{speed:.3f} plane units per second, not 1"
     # between two frames the agent moves a little: smooth, not from waypoint to waypoint
-    steps = [math.hypot(b[1] - a[1], b[2] - a[2]) for a, b in zip(frames, frames[1:])]
+    steps = [math.hypot(b[1] - a[1], b[2] - a[2]) for a, b in itertools.pairwise(frames)]
     assert max(steps) < 0.2
     page.keyboard.press(" ")  # stop: the space bar
     page.wait_for_selector("#choices button:not([disabled])")
