@@ -125,6 +125,8 @@ def test_the_dashboard_imports_trajectories_from_files(server, browser, errors, 
     page.get_by_label("Admin token").fill(ADMIN_TOKEN)
     page.get_by_role("button", name="Sign in").click()
     page.wait_for_selector("#studies:not([hidden])")
+    page.get_by_role("button", name="Plane judgement template").click()
+    assert json.loads(page.locator("#config").input_value())["environment"]["kind"] == "plane"
     page.locator("#config").fill(json.dumps(config))
     page.get_by_label("Import trajectories").set_input_files([str(good)])
     wait_until(page, "document.getElementById('config-ok').textContent.includes('1 trajectories')")

@@ -27,6 +27,14 @@ const TEMPLATES = {
     trajectories: [{ label: "right early", path: [[8, 4], [8, 5], [8, 6], [8, 7], [7, 7], [6, 7], [5, 7], [4, 7], [3, 7], [2, 7]] }],
     tasks_per_participant: 5,
   },
+  // continuous motion: a plane with an obstacle; trajectories can be imported from files below
+  plane: {
+    kind: "judgement", slug: "my-plane-study", mode: "stop", ask_confidence: true, animation_speed: 2,
+    environment: { kind: "plane", name: "square", width: 10, height: 10, start: [5, 0.5], goals: [[3, 8], [7, 8]],
+      obstacles: [[[4, 3], [6, 3], [6, 5], [4, 5]]] },
+    trajectories: [{ label: "left", path: [[5, 0.5], [3.5, 3], [3, 8]] }],
+    tasks_per_participant: 5,
+  },
 };
 
 const api = (method, path, body) => request(method, `/api/v1/admin${path}`, { token, body });
@@ -117,6 +125,7 @@ async function listStudies() {
 
 $("template-learning").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.learning, null, 2); };
 $("template-judgement").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.judgement, null, 2); };
+$("template-plane").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.plane, null, 2); };
 function showConfigErrors(error) {
   const items = (error.body && error.body.errors) || [{ field: "", message: error.message }];
   for (const item of items) {
