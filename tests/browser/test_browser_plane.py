@@ -12,6 +12,7 @@ import math
 import pytest
 
 from tests.browser_support import (
+    PHONE,
     create,
     needs_chromium,
     new_page,
@@ -95,10 +96,10 @@ def test_stop_when_you_know_on_a_plane_moves_smoothly_and_records_the_stop(serve
     assert new[0].stop_time_ms / 1000 == pytest.approx(new[0].fraction_shown * 7.94, abs=0.6)
 
 
-def test_prefix_mode_on_a_plane_stops_at_the_fraction(server, browser, errors):
+def test_prefix_mode_on_a_plane_stops_at_the_fraction_on_a_phone(server, browser, errors):
     create(server, {"kind": "judgement", "slug": "plane-prefix", "environment": PLANE, "prefix_fractions": [0.5],
                     "trajectories": [{"path": PATH}], "animation_speed": 8.0, "ask_confidence": True})  # fmt: skip
-    page = new_page(browser, errors)
+    page = new_page(browser, errors, **PHONE)
     before = {r.response_id for r in stored_responses(server)}
     _start(page, f"{server.base}/s/plane-prefix?PROLIFIC_PID=plane-2")
     assert page.locator("#stop").is_hidden() and page.locator("#replay").is_visible()
@@ -107,7 +108,8 @@ def test_prefix_mode_on_a_plane_stops_at_the_fraction(server, browser, errors):
     transform = page.locator("#grid .agent").get_attribute("transform")
     x, y = (float(v) for v in transform.removeprefix("translate(").removesuffix(")").split())
     assert (x, y) == pytest.approx((3.39505 * SCALE, (10 - 4.04950) * SCALE), abs=1e-3)
-    shot(page, "plane-03-prefix")
+    assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth"), "no sideways scrolling"
+    shot(page, "plane-03-prefix-phone")
     page.locator("#grid .goal").first.click()  # a goal on the plane itself
     page.locator("#confidence-buttons button").nth(4).click()
     page.wait_for_selector("#done:not([hidden])")
