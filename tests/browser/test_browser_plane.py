@@ -141,4 +141,11 @@ def test_the_dashboard_imports_trajectories_from_files(server, browser, errors, 
     assert json.loads(page.locator("#config").input_value()) == imported  # a refused upload changes nothing
     page.get_by_role("button", name="Create").click()
     wait_until(page, "document.getElementById('config-ok').textContent.startsWith('Created')")
+    # the judgement panel of the plane study: its trajectory, 4 s long (its own times), played all but its arrival
+    page.locator("#studies-body a", has_text="plane-upload").click()
+    page.wait_for_selector("#study:not([hidden])")
+    wait_until(page, "document.querySelectorAll('#prefixes-body tr').length === 1")
+    assert page.locator("#trajectories-body td").nth(1).inner_text() == "4"
+    assert "(whole; stopped at – on average)" in page.locator("#prefixes-body").inner_text()
+    shot(page, "plane-05-dashboard-panel")
     page.context.close()

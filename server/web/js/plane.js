@@ -32,7 +32,7 @@ export function drawPlane(svg, { width, height, start, obstacles = [], goal_radi
   }
   const [sx, sy] = centre(start);
   el("circle", { cx: sx, cy: sy, r: 0.4, class: "start-cell start-disc" }, svg);
-  const r = (radius || Math.min(width, height) * 0.045) * scale;
+  const r = radius * scale;  // the server's goal_radius: a stop-mode playback ends on its edge
   const goalNodes = goals.map((goal, i) => {
     const [x, y] = centre(goal.cell);
     const group = el("g", { class: "goal", tabindex: onGoal ? 0 : -1, role: onGoal ? "button" : "img",
