@@ -151,7 +151,7 @@ def _goals_shown(
     join lock: the count is not raced."""
     sets = getattr(config, "shown_goals", None)
     if not sets:
-        return list(range(config.env().n_goals))
+        return list(range(config.workspace().n_goals))
     joined = session.scalar(select(func.count()).select_from(Participant).where(Participant.study_id == study.id))
     return list(sets[(joined or 0) % len(sets)])
 

@@ -27,6 +27,14 @@ const TEMPLATES = {
     trajectories: [{ label: "right early", path: [[8, 4], [8, 5], [8, 6], [8, 7], [7, 7], [6, 7], [5, 7], [4, 7], [3, 7], [2, 7]] }],
     tasks_per_participant: 5,
   },
+  // continuous motion: a plane with an obstacle; trajectories can be imported from files below
+  plane: {
+    kind: "judgement", slug: "my-plane-study", mode: "stop", ask_confidence: true, animation_speed: 2,
+    environment: { kind: "plane", name: "square", width: 10, height: 10, start: [5, 0.5], goals: [[3, 8], [7, 8]],
+      obstacles: [[[4, 3], [6, 3], [6, 5], [4, 5]]] },
+    trajectories: [{ label: "left", path: [[5, 0.5], [3.5, 3], [3, 8]] }],
+    tasks_per_participant: 5,
+  },
 };
 
 const api = (method, path, body) => request(method, `/api/v1/admin${path}`, { token, body });
@@ -117,6 +125,37 @@ async function listStudies() {
 
 $("template-learning").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.learning, null, 2); };
 $("template-judgement").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.judgement, null, 2); };
+$("template-plane").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.plane, null, 2); };
+function showConfigErrors(error) {
+  const items = (error.body && error.body.errors) || [{ field: "", message: error.message }];
+  for (const item of items) {
+    const li = document.createElement("li");
+    li.textContent = item.field && item.field !== "body" ? `${item.field}: ${item.message}` : item.message;
+    $("config-errors").appendChild(li);
+  }
+}
+
+// Researchers' own motion: the files go to the server, which reads them as `legibility
+// trajectories` does and checks the config with them; the checked config replaces the text.
+$("trajectory-files").onchange = async (event) => {
+  const errors = $("config-errors");
+  errors.replaceChildren();
+  $("config-ok").textContent = "";
+  const chosen = [...event.target.files];
+  if (!chosen.length) return;
+  let config;
+  try { config = JSON.parse($("config").value); } catch (error) {
+    const li = document.createElement("li"); li.textContent = `JSON: ${error.message}`; errors.appendChild(li); return;
+  }
+  const files = await Promise.all(chosen.map(async (file) => ({ name: file.name, text: await file.text() })));
+  try {
+    const imported = await api("POST", "/builder/trajectories", { config, files });
+    $("config").value = JSON.stringify(imported.config, null, 2);
+    $("config-ok").textContent = `Imported: the configuration has ${imported.trajectories} trajectories, all valid.`;
+  } catch (error) { showConfigErrors(error); }
+  event.target.value = "";
+};
+
 $("create-button").onclick = async () => {
   const errors = $("config-errors");
   errors.replaceChildren();
@@ -129,14 +168,7 @@ $("create-button").onclick = async () => {
     const created = await api("POST", "/studies", config);
     $("config-ok").textContent = `Created ${created.slug}. Participant link: ${location.origin}/s/${created.slug}`;
     listStudies();
-  } catch (error) {
-    const items = (error.body && error.body.errors) || [{ field: "", message: error.message }];
-    for (const item of items) {
-      const li = document.createElement("li");
-      li.textContent = item.field && item.field !== "body" ? `${item.field}: ${item.message}` : item.message;
-      errors.appendChild(li);
-    }
-  }
+  } catch (error) { showConfigErrors(error); }
 };
 
 // ---------------------------------------------------------------- one study
@@ -258,7 +290,7 @@ function renderJudgement(j) {
   for (const t of j.trajectories) {
     const tr = document.createElement("tr");
     const guesses = t.prefixes.reduce((sum, x) => sum + x.guesses, 0);
-    tr.append(cell(name(t)), cell(String(t.length)), cell(String(guesses)), cell(fmt(t.model_legibility)),
+    tr.append(cell(name(t)), cell(span(t.length)), cell(String(guesses)), cell(fmt(t.model_legibility)),
       cell(fmt(t.human_legibility)), cell(fmt(t.model_legibility_same_points)));
     tb.appendChild(tr);
   }
@@ -281,8 +313,11 @@ function renderJudgement(j) {
       text.className = "count";
       text.textContent = `${x.guesses} of ${j.guesses_target}`;
       counted.append(text, bar);
+      // a grid's stops are steps; a plane's (continuous motion) a share of the path
+      const stopped = x.mean_stop_step != null ? `step ${fmt(x.mean_stop_step, 1)}`
+        : x.mean_fraction_shown != null ? `${fmt(100 * x.mean_fraction_shown, 0)} % of it` : "–";
       const prefix = j.mode === "stop"
-        ? `${x.prefix_length} (whole; stopped at step ${fmt(x.mean_stop_step, 1)} on average)` : `${x.prefix_length} of ${t.length}`;
+        ? `${span(x.prefix_length)} (whole; stopped at ${stopped} on average)` : `${span(x.prefix_length)} of ${span(t.length)}`;
       tr.append(cell(name(t)), cell(prefix), counted,
         cell(x.guesses ? `${fmt(x.human_p_target, 2)} (${x.target_guesses} of ${x.guesses})` : "–"), cell(fmt(x.model_p_target, 2)));
       pb.appendChild(tr);
@@ -396,6 +431,8 @@ function renderCurves(conditions) {
 }
 
 const fmt = (v, digits = 3) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
+// how long a path is: a grid's steps as they are, a plane's length to two decimals
+const span = (v) => (Number.isInteger(v) ? String(v) : fmt(v, 2));
 
 /** A fitted parameter with its 95 % interval; an open end (the search bound) reads "unbounded". */
 function withInterval(value, interval) {
