@@ -1,0 +1,396 @@
+"""A lattice of a plane: where the grid's learners move on a continuous workspace (docs/plane.md).
+
+The plane's learners are the grid's (legibility.learner, legibility.engines): they need a finite
+set of cells and moves. A lattice lays square cells of side ``resolution`` over the plane,
+anchored so that the start is a cell centre, and joins each cell to its 8 neighbours: actions 0
+up, 1 down, 2 left, 3 right (the grid's), 4 up-left, 5 up-right, 6 down-left, 7 down-right. A
+move is blocked (the agent stays, as on a grid) when it leaves the rectangle, ends in a cell
+whose centre is inside an obstacle, or its segment crosses an obstacle's interior (decided by the
+plane's own ``blocked``). A goal is the cell whose centre is nearest to it.
+
+Every observer reads the agent by the plane's continuous model, never by the lattice: P(g | S -> Q)
+at a cell is the plane's at the cell's centre, Q-OBS-D's distance is V_g at the centre, and the
+legibility of a lattice path (Q-OBS-L's O-hat, the greedy rollouts' lambda, the frontier) is the
+plane's legibility of the polyline through the centres at constant speed. Since P depends on
+where the agent is only, that integral splits per segment (legibility.plane.combine_segments):
+with A, B the segment's integrals of P and u P (legibility.plane.Plane.segment_integrals, computed
+once per lattice edge) and d its length, a prefix of duration T that has gone through segments
+k = 1..K (segment k starting at tau_k) has
+
+    lambda = (T S0 - S1) / (T^2 / 2),   S0 = sum_k d_k A_k,   S1 = sum_k d_k (tau_k A_k + d_k B_k),
+
+two running sums, so every step's O-hat costs O(1) however long the prefix (``segment_sums``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from legibility.environment import Cell, InvalidEnvironment
+from legibility.plane import Plane, Point
+
+#: (d_row, d_col) of the 8 actions: the grid's four, then the diagonals.
+LATTICE_DELTAS: tuple[Cell, ...] = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1))
+LATTICE_ACTIONS = len(LATTICE_DELTAS)
+#: At most as many cells as the largest grid (100 x 100).
+MAX_LATTICE_CELLS = 10_000
+#: Cells along the longer side of the rectangle when no resolution is given.
+DEFAULT_CELLS_ACROSS = 16
+#: Slack in deciding that a centre on the rectangle's edge is inside it (coordinates are decimals).
+_EDGE = 1e-9
+
+
+def default_resolution(plane: Plane) -> float:
+    """The cell side when none is asked: the longer side over ``DEFAULT_CELLS_ACROSS``."""
+    return max(plane.width, plane.height) / DEFAULT_CELLS_ACROSS
+
+
+@dataclass(frozen=True)
+class Lattice:
+    """The 8-connected lattice of side ``resolution`` of a plane; cells are (row, col), row 0 at
+    the top, as on a grid, so the grid's learners and tables read it like an ``Environment``."""
+
+    plane: Plane
+    resolution: float
+
+    #: Moves per cell (the grid has 4): the learners size their Q-tables by it.
+    n_actions = LATTICE_ACTIONS
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.resolution, int | float) and math.isfinite(self.resolution) and self.resolution > 0):
+            raise InvalidEnvironment("resolution", f"expected a positive number, got {self.resolution!r}")
+        if self.rows * self.cols > MAX_LATTICE_CELLS:
+            raise InvalidEnvironment(
+                "resolution",
+                f"{self.resolution:g} gives {self.rows} x {self.cols} cells, more than {MAX_LATTICE_CELLS}: use a coarser one",
+            )
+        self._validate_goals()
+
+    # ------------------------------------------------------------------ layout
+    @cached_property
+    def _anchor(self) -> tuple[int, int]:
+        """(row, col) of the start's cell: how many whole steps fit above and left of it."""
+        sx, sy = self.plane.start
+        h = self.resolution
+        return int(math.floor((self.plane.height - sy) / h + _EDGE)), int(math.floor(sx / h + _EDGE))
+
+    @property
+    def rows(self) -> int:
+        return self._anchor[0] + int(math.floor(self.plane.start[1] / self.resolution + _EDGE)) + 1
+
+    @property
+    def cols(self) -> int:
+        return self._anchor[1] + int(math.floor((self.plane.width - self.plane.start[0]) / self.resolution + _EDGE)) + 1
+
+    @property
+    def name(self) -> str:
+        return self.plane.name
+
+    @property
+    def n_cells(self) -> int:
+        return self.rows * self.cols
+
+    @property
+    def n_goals(self) -> int:
+        return self.plane.n_goals
+
+    @property
+    def target(self) -> int:
+        return self.plane.target
+
+    @property
+    def rationality(self) -> float:
+        return self.plane.rationality
+
+    @property
+    def prior_weights(self) -> np.ndarray:
+        return self.plane.prior_weights
+
+    def index(self, cell: Cell) -> int:
+        return cell[0] * self.cols + cell[1]
+
+    def cell(self, index: int) -> Cell:
+        return (int(index) // self.cols, int(index) % self.cols)
+
+    def point(self, cell: Cell) -> Point:
+        """The centre of a cell, in the plane's coordinates."""
+        r0, c0 = self._anchor
+        sx, sy = self.plane.start
+        return (sx + (cell[1] - c0) * self.resolution, sy + (r0 - cell[0]) * self.resolution)
+
+    @cached_property
+    def centres(self) -> np.ndarray:
+        """``[n_cells, 2]``: every cell's centre (x, y)."""
+        rows, cols = np.divmod(np.arange(self.n_cells), self.cols)
+        r0, c0 = self._anchor
+        sx, sy = self.plane.start
+        return np.column_stack([sx + (cols - c0) * self.resolution, sy + (r0 - rows) * self.resolution])
+
+    def points(self, indices: Any) -> list[list[float]]:
+        """A path of cell indices as the plane's points [x, y] (what `legibility score` reads)."""
+        return self.centres[np.asarray(indices, dtype=np.int64)].tolist()
+
+    def trajectory(self, indices: Any) -> list[list[float]]:
+        """A learned trajectory in its workspace's JSON form: the plane's points."""
+        return self.points(indices)
+
+    def nearest_cell(self, point: Point) -> Cell:
+        r0, c0 = self._anchor
+        sx, sy = self.plane.start
+        # a point halfway between two centres goes to the one right of it or above it
+        col = c0 + int(math.floor((point[0] - sx) / self.resolution + 0.5))
+        row = r0 - int(math.floor((point[1] - sy) / self.resolution + 0.5))
+        return (min(max(row, 0), self.rows - 1), min(max(col, 0), self.cols - 1))
+
+    @cached_property
+    def start(self) -> Cell:
+        return self._anchor
+
+    @cached_property
+    def goals(self) -> tuple[Cell, ...]:
+        return tuple(self.nearest_cell(g) for g in self.plane.goals)
+
+    @property
+    def start_index(self) -> int:
+        return self.index(self.start)
+
+    @property
+    def target_index(self) -> int:
+        return self.index(self.goals[self.target])
+
+    @cached_property
+    def goal_indices(self) -> frozenset[int]:
+        return frozenset(self.index(g) for g in self.goals)
+
+    @cached_property
+    def free(self) -> np.ndarray:
+        """Whether each cell's centre is clear of every obstacle's interior."""
+        return np.array([self.plane._containing_obstacle((float(x), float(y))) is None for x, y in self.centres])
+
+    @cached_property
+    def walls(self) -> frozenset[Cell]:
+        """The blocked cells (centre inside an obstacle), as a grid's walls."""
+        return frozenset(self.cell(int(i)) for i in np.flatnonzero(~self.free))
+
+    # ------------------------------------------------------------------ moves
+    @cached_property
+    def transitions(self) -> np.ndarray:
+        """``transitions[s, a]``: the cell reached from ``s`` by action ``a`` (``s`` when blocked)."""
+        n = self.n_cells
+        rows, cols = np.divmod(np.arange(n), self.cols)
+        table = np.repeat(np.arange(n)[:, None], LATTICE_ACTIONS, axis=1)
+        for a, (dr, dc) in enumerate(LATTICE_DELTAS):
+            r, c = rows + dr, cols + dc
+            inside = (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
+            candidate = np.where(inside, r * self.cols + c, 0)
+            ok = inside & self.free & self.free[candidate]
+            sources = np.flatnonzero(ok)
+            crossed = self.plane.blocked(self.centres[sources], self.centres[candidate[sources]])
+            ok[sources[crossed >= 0]] = False
+            table[ok, a] = candidate[ok]
+        table.setflags(write=False)
+        return table
+
+    @cached_property
+    def durations(self) -> np.ndarray:
+        """``[n_cells, 8]``: the length of each move's segment (0 for a blocked move, which stays)."""
+        moved = self.transitions != np.arange(self.n_cells)[:, None]
+        step = np.where(np.arange(LATTICE_ACTIONS) < 4, 1.0, math.sqrt(2.0)) * self.resolution
+        result: np.ndarray = np.where(moved, step[None, :], 0.0)
+        result.setflags(write=False)
+        return result
+
+    def _bfs(self) -> np.ndarray:
+        dist = np.full(self.n_cells, -1, dtype=np.int64)
+        dist[self.start_index] = 0
+        queue = deque([self.start_index])
+        while queue:
+            s = queue.popleft()
+            for nxt in self.transitions[s]:
+                if dist[nxt] < 0:
+                    dist[nxt] = dist[s] + 1
+                    queue.append(int(nxt))
+        return dist
+
+    @cached_property
+    def reachable(self) -> np.ndarray:
+        """Whether each cell can be reached from the start by lattice moves."""
+        result: np.ndarray = self._bfs() >= 0
+        return result
+
+    def _validate_goals(self) -> None:
+        seen: dict[Cell, int] = {}
+        for i, cell in enumerate(self.goals):
+            where = f"goals[{i}] {list(self.plane.goals[i])}"
+            if cell == self.start:
+                raise InvalidEnvironment("resolution", f"{where} falls in the start's cell at {self.resolution:g}: use a finer one")
+            if cell in seen:
+                raise InvalidEnvironment(
+                    "resolution", f"{where} falls in the cell of goals[{seen[cell]}] at {self.resolution:g}: use a finer one"
+                )
+            if not self.free[self.index(cell)] or not self.reachable[self.index(cell)]:
+                raise InvalidEnvironment(
+                    "resolution", f"{where}: its cell is blocked or out of reach at {self.resolution:g}: use a finer one"
+                )
+            seen[cell] = i
+
+    # ------------------------------------------------------------------ values
+    @cached_property
+    def goal_distances(self) -> np.ndarray:
+        """``[n_cells, G]``: V_g at each cell's centre (the plane's); -1 where a cell is blocked or
+        out of reach (the grid's mark: those rows are NaN in the probability tables)."""
+        table = np.full((self.n_cells, self.n_goals), -1.0)
+        usable = np.flatnonzero(self.reachable)
+        values = self.plane.goal_values(self.centres[usable])
+        table[usable] = np.where(np.isfinite(values), values, -1.0)
+        table.setflags(write=False)
+        return table
+
+    @cached_property
+    def edge_integrals(self) -> np.ndarray:
+        """``[n_cells, 8, 2]``: (A, B) of each move's segment (``segments_integrals``), once per
+        lattice edge: the way back a -> b of b -> a has A' = A and B' = int_0^1 u P(q(1 - u)) du
+        = A - B. A blocked move (a point) has (P, P / 2), as ``Plane.segment_integrals`` gives."""
+        n = self.n_cells
+        table = np.zeros((n, LATTICE_ACTIONS, 2))
+        with np.errstate(invalid="ignore"):  # blocked cells: every V is inf, the row is NaN
+            p = self.plane.probabilities_of_values(np.where(self.goal_distances < 0, np.inf, self.goal_distances))
+        stay = np.nan_to_num(p[:, self.target])
+        table[:, :, 0], table[:, :, 1] = stay[:, None], stay[:, None] / 2.0
+        sources, actions = np.nonzero(self.reachable[:, None] & (self.transitions > np.arange(n)[:, None]))
+        ends = self.transitions[sources, actions]  # each edge once, from its lower end
+        integrals = segments_integrals(self.plane, self.centres[sources], self.centres[ends])
+        table[sources, actions] = integrals
+        reverse = np.array([1, 0, 3, 2, 7, 6, 5, 4])
+        table[ends, reverse[actions], 0] = integrals[:, 0]
+        table[ends, reverse[actions], 1] = integrals[:, 0] - integrals[:, 1]
+        table.setflags(write=False)
+        return table
+
+    def path_legibility(self, indices: Any) -> float:
+        """lambda of a lattice path (cell indices from the start): ``segment_sums`` over its moves."""
+        cells = np.asarray(indices, dtype=np.int64)
+        if len(cells) < 2:
+            return 1.0
+        actions = self.actions_of(cells)
+        time, s0, s1 = 0.0, 0.0, 0.0
+        for s, a in zip(cells[:-1], actions, strict=True):
+            time, s0, s1 = segment_sums(time, s0, s1, duration=float(self.durations[s, a]),
+                                        integrals=self.edge_integrals[s, a])  # fmt: skip
+        return segment_legibility(time, s0, s1)
+
+    def actions_of(self, cells: np.ndarray) -> list[int]:
+        """The action of each move of a path of cells (a stay: the first action that stays)."""
+        actions = []
+        for s, c in zip(cells[:-1], cells[1:], strict=True):
+            found = np.flatnonzero(self.transitions[s] == c)
+            if not len(found):
+                raise ValueError(f"path: {list(self.cell(s))} -> {list(self.cell(c))} is not a lattice move")
+            actions.append(int(found[0]))
+        return actions
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**self.plane.to_dict(), "resolution": self.resolution}
+
+    def describe(self) -> dict[str, Any]:
+        """What results say of the lattice: its resolution and size."""
+        return {"resolution": self.resolution, "rows": self.rows, "cols": self.cols}
+
+
+def segment_sums(time: Any, s0: Any, s1: Any, *, duration: Any, integrals: Any) -> tuple[Any, Any, Any]:
+    """The running sums of a prefix one segment on: (T, S0, S1) -> (T + d, S0 + d A, S1 + d (T A + d B)),
+    the segment starting at T. Mirrors ``legibility.plane.combine_segments`` term for term
+    (its share d ((T_end - tau) A - d B) summed is T_end S0 - S1); arrays or floats alike."""
+    a, b = integrals[..., 0], integrals[..., 1]
+    return time + duration, s0 + duration * a, s1 + duration * (time * a + duration * b)
+
+
+def segment_legibility(time: Any, s0: Any, s1: Any) -> Any:
+    """lambda of a prefix from its running sums: (T S0 - S1) / (T^2 / 2); 1 for a prefix that has
+    not moved (``combine_segments``' path that goes nowhere)."""
+    t = np.asarray(time, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value = np.where(t > 0.0, (t * s0 - s1) / (t * t / 2.0), 1.0)
+    return float(value) if value.ndim == 0 else value
+
+
+def lattice_of(plane: Plane, resolution: float | None = None) -> Lattice:
+    """The lattice of a plane at ``resolution`` (``default_resolution`` when None)."""
+    return Lattice(plane, default_resolution(plane) if resolution is None else float(resolution))
+
+
+# ------------------------------------------------------ every edge's integrals at once
+#: Gauss-Legendre rules of 20 and 10 nodes on [-1, 1]: a piece's integral is the 20-node one,
+#: its error bounded by the difference of the two (the 20-node rule is far better than that).
+_NODES_20, _WEIGHTS_20 = np.polynomial.legendre.leggauss(20)
+_NODES_10, _WEIGHTS_10 = np.polynomial.legendre.leggauss(10)
+#: Halvings at most before a piece is taken as it is (never reached on a lattice's short edges).
+_MAX_ROUNDS = 40
+
+
+def segment_kinks(plane: Plane, starts: np.ndarray, ends: np.ndarray) -> list[list[float]]:
+    """``Plane.kinks`` of every segment starts[k] -> ends[k] at once: the same samples (KINK_SAMPLES
+    along each) and the same bisection to KINK_WIDTH, each round one ``routes`` call for all."""
+    from legibility.plane import KINK_SAMPLES, KINK_WIDTH
+
+    m = len(starts)
+    u = np.linspace(0.0, 1.0, KINK_SAMPLES)
+    along = starts[:, None, :] + u[None, :, None] * (ends - starts)[:, None, :]
+    labels = plane.routes(along.reshape(-1, 2))[1].reshape(m, KINK_SAMPLES, -1)
+    edge, i = np.nonzero(np.any(labels[:, 1:] != labels[:, :-1], axis=2))
+    lo, hi, low_label = u[i].copy(), u[i + 1].copy(), labels[edge, i]
+    while len(edge) and (hi - lo).max() > KINK_WIDTH:
+        mid = (lo + hi) / 2.0
+        same = np.all(plane.routes(starts[edge] + mid[:, None] * (ends - starts)[edge])[1] == low_label, axis=1)
+        lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+    breaks: list[list[float]] = [[] for _ in range(m)]
+    for e, a, b in zip(edge.tolist(), lo.tolist(), hi.tolist(), strict=True):
+        breaks[e] += [a, b]
+    return breaks
+
+
+def segments_integrals(plane: Plane, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """``[m, 2]``: ``Plane.segment_integrals`` of every segment starts[k] -> ends[k] at once.
+
+    The plane's adaptive quadrature asks for P one point per call (half a millisecond each, some
+    80 points a segment: 17 s for the 400 edges of a 10 x 11 lattice); this one evaluates every
+    piece of every edge in one call per round: each segment is split at its kinks
+    (``segment_kinks``), each piece integrated by 20-node Gauss-Legendre and halved until it
+    agrees with the 10-node rule within QUADRATURE_TOLERANCE times its width (so each integral
+    is within QUADRATURE_TOLERANCE, as the plane's). tests/core/test_lattice.py holds lattice
+    paths' lambda to the plane's own quadrature within 1e-9.
+    """
+    from legibility.plane import QUADRATURE_TOLERANCE
+
+    m = len(starts)
+    result = np.zeros((m, 2))
+    cuts = [sorted({0.0, 1.0, *b}) for b in segment_kinks(plane, starts, ends)]
+    edge = np.concatenate([np.full(len(c) - 1, k) for k, c in enumerate(cuts)]).astype(np.int64)
+    lo = np.concatenate([c[:-1] for c in cuts])
+    hi = np.concatenate([c[1:] for c in cuts])
+    nodes = np.concatenate([_NODES_20, _NODES_10])
+    for round_ in range(_MAX_ROUNDS):
+        if not len(edge):
+            break
+        half = (hi - lo) / 2.0
+        u = (lo + hi)[:, None] / 2.0 + half[:, None] * nodes[None, :]
+        points = starts[edge][:, None, :] + u[..., None] * (ends - starts)[edge][:, None, :]
+        p = plane.probabilities_at(points.reshape(-1, 2))[:, plane.target].reshape(len(edge), len(nodes))
+        f = np.stack([p, u * p], axis=2)  # [pieces, nodes, (P, u P)]
+        fine = half[:, None] * np.einsum("n,pnk->pk", _WEIGHTS_20, f[:, :20])
+        coarse = half[:, None] * np.einsum("n,pnk->pk", _WEIGHTS_10, f[:, 20:])
+        done = np.abs(fine - coarse).max(axis=1) <= QUADRATURE_TOLERANCE * (hi - lo)
+        if round_ == _MAX_ROUNDS - 1:
+            done[:] = True
+        np.add.at(result, edge[done], fine[done])
+        mid = (lo + hi) / 2.0
+        keep = ~done
+        edge = np.concatenate([edge[keep], edge[keep]])
+        lo, hi = np.concatenate([lo[keep], mid[keep]]), np.concatenate([mid[keep], hi[keep]])
+    return result

@@ -1,0 +1,116 @@
+"""The lattice of a plane (legibility/lattice.py): its cells and moves, and the fast scorer held
+to the plane's own quadrature."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from legibility.environment import InvalidEnvironment
+from legibility.lattice import MAX_LATTICE_CELLS, Lattice, lattice_of, segment_legibility, segment_sums
+from legibility.plane import Plane, PlanePath
+
+WORKED = {"kind": "plane", "name": "worked", "width": 10, "height": 10, "start": [5, 0.5], "goals": [[3, 8], [7, 8]]}
+SQUARE = [[4, 3], [6, 3], [6, 5], [4, 5]]
+SMALL = [[1, 6], [2, 6], [2, 7], [1, 7]]
+
+
+def obstacles_plane(**changes: object) -> Plane:
+    return Plane.from_dict({**WORKED, "name": "obstacles", "obstacles": [SQUARE, SMALL], **changes})
+
+
+def random_walk(lattice: Lattice, rng: np.random.Generator, steps: int) -> list[int]:
+    """A lattice path that moves at every step (a random action among those that move)."""
+    cells = [lattice.start_index]
+    for _ in range(steps):
+        here = cells[-1]
+        moving = np.flatnonzero(lattice.transitions[here] != here)
+        cells.append(int(lattice.transitions[here, rng.choice(moving)]))
+    return cells
+
+
+def test_the_start_is_a_cell_centre_and_goals_are_their_nearest_cells():
+    lattice = lattice_of(obstacles_plane(), 1.0)
+    assert lattice.point(lattice.start) == (5.0, 0.5)
+    # centres at x = 0..10 (11 columns), y = 0.5..9.5 (10 rows); row 0 at the top
+    assert (lattice.rows, lattice.cols) == (10, 11)
+    assert [lattice.point(g) for g in lattice.goals] == [(3.0, 8.5), (7.0, 8.5)]  # y = 8: a tie goes up
+
+
+def test_cells_whose_centre_is_inside_an_obstacle_are_walls_and_moves_that_cross_one_stay():
+    lattice = lattice_of(obstacles_plane(), 1.0)
+    # the square [4, 6] x [3, 5] holds the centre (5, 3.5) and (5, 4.5) in its interior; centres on its
+    # edge (x = 4 or 6) are outside (a path may slide along an edge)
+    inside = {lattice.point(c) for c in lattice.walls}
+    assert inside == {(5.0, 3.5), (5.0, 4.5)}
+    below = lattice.nearest_cell((5.0, 2.5))
+    here = lattice.index(below)
+    assert lattice.transitions[here, 0] == here  # up: into the square's cell, blocked
+    # up-left from (5, 2.5) to (4, 3.5), on the square's edge, cuts its corner: blocked
+    assert lattice.transitions[here, 4] == here
+    # up-right from (3, 2.5) to the same (4, 3.5) only touches it there: allowed
+    left = lattice.index(lattice.nearest_cell((3.0, 2.5)))
+    assert lattice.point(lattice.cell(lattice.transitions[left, 5])) == (4.0, 3.5)
+    # from (4, 3.5) right-up would end in (5, 4.5), a wall; up to (4, 4.5) slides along the edge
+    edge = lattice.index(lattice.nearest_cell((4.0, 3.5)))
+    assert lattice.point(lattice.cell(lattice.transitions[edge, 0])) == (4.0, 4.5)
+    assert lattice.transitions[edge, 5] == edge
+    # a diagonal move is sqrt(2) steps long, a straight one 1, a blocked one 0
+    assert lattice.durations[left, 5] == math.sqrt(2.0)
+    assert lattice.durations[here, 2] == 1.0
+    assert lattice.durations[here, 0] == lattice.durations[here, 4] == 0.0
+
+
+def test_the_lattice_values_are_the_planes_at_the_centres():
+    plane = obstacles_plane()
+    lattice = lattice_of(plane, 0.5)
+    free = np.flatnonzero(lattice.reachable)
+    np.testing.assert_array_equal(lattice.goal_distances[free], plane.goal_values(lattice.centres[free]))
+    assert (lattice.goal_distances[~lattice.reachable] == -1).all()
+
+
+def test_the_fast_scorer_gives_the_planes_legibility_on_random_lattice_paths():
+    """What it mirrors: Plane.legibility (adaptive quadrature per segment, combine_segments) of the
+    polyline through the centres; the fast scorer adds per-edge integrals computed once."""
+    plane = obstacles_plane()
+    rng = np.random.default_rng(7)
+    for resolution in (1.0, 1.25):
+        lattice = lattice_of(plane, resolution)
+        for steps in (1, 2, 7, 25):
+            cells = random_walk(lattice, rng, steps)
+            expected = plane.legibility(PlanePath(points=tuple(map(tuple, lattice.points(cells)))))
+            assert abs(lattice.path_legibility(cells) - expected) <= 1e-9
+
+
+def test_running_sums_give_every_prefix_its_own_legibility():
+    plane = obstacles_plane()
+    lattice = lattice_of(plane, 1.0)
+    cells = random_walk(lattice, np.random.default_rng(3), 12)
+    actions = lattice.actions_of(np.array(cells))
+    time = s0 = s1 = 0.0
+    for k, (s, a) in enumerate(zip(cells[:-1], actions, strict=True), start=1):
+        time, s0, s1 = segment_sums(time, s0, s1, duration=lattice.durations[s, a], integrals=lattice.edge_integrals[s, a])
+        prefix = PlanePath(points=tuple(map(tuple, lattice.points(cells[: k + 1]))))
+        assert abs(segment_legibility(time, s0, s1) - plane.legibility(prefix)) <= 1e-9
+        assert time == pytest.approx(prefix.length)
+    assert segment_legibility(0.0, 0.0, 0.0) == 1.0  # a prefix that has not moved
+
+
+@pytest.mark.parametrize(
+    ("obstacles", "resolution", "rule"),
+    [
+        ([SQUARE], 0, "expected a positive number"),
+        ([SQUARE], -1.0, "expected a positive number"),
+        ([SQUARE], 0.05, f"more than {MAX_LATTICE_CELLS}"),
+        ([], 6.0, "goals[1] [7.0, 8.0] falls in the cell of goals[0]"),
+        ([SQUARE], 6.0, "goals[0] [3.0, 8.0]: its cell is blocked or out of reach"),  # up is through the square
+        ([], 20.0, "falls in the start's cell"),
+    ],
+)
+def test_a_resolution_that_makes_no_usable_lattice_is_refused_by_name(obstacles, resolution, rule):
+    with pytest.raises(InvalidEnvironment) as info:
+        Lattice(obstacles_plane(obstacles=obstacles), resolution)
+    assert info.value.field == "resolution"
+    assert rule in info.value.message
