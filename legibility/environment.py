@@ -192,6 +192,16 @@ class Environment:
 
     # --------------------------------------------------------------- geometry
     @property
+    def n_actions(self) -> int:
+        """Moves per cell (a plane's lattice, legibility.lattice, has 8): the learners size Q by it."""
+        return N_ACTIONS
+
+    @property
+    def rationality(self) -> float:
+        """The goal inference's rationality: 1 on a grid (the method's); a plane's own on its lattice."""
+        return 1.0
+
+    @property
     def n_cells(self) -> int:
         return self.rows * self.cols
 
@@ -264,9 +274,14 @@ class Environment:
         weights.setflags(write=False)
         return weights
 
+    def trajectory(self, indices: Any) -> list[list[int]]:
+        """A learned trajectory (cell indices) in its JSON form: cells [row, col]."""
+        result: list[list[int]] = np.column_stack(np.divmod(np.asarray(indices, dtype=np.int64), self.cols)).tolist()
+        return result
+
     def is_legal_step(self, a: Cell, b: Cell) -> bool:
         """Whether ``b`` can follow ``a``: an action leads there (staying only when blocked)."""
-        return any(self.move(a, action) == b for action in range(N_ACTIONS))
+        return any(self.move(a, action) == b for action in range(self.n_actions))
 
     def validate_path(self, path: Any) -> list[Cell]:
         """Check that ``path`` starts at the start and each step is a legal move."""

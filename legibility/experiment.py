@@ -102,7 +102,7 @@ def run_experiments(
     rows = []
     for i, (env_name, algorithm, session, seed) in enumerate(labels):
         env = specs[i].env
-        path = np.column_stack(np.divmod(result.greedy[i], env.cols)).tolist()  # [row, col] per point
+        path = env.trajectory(result.greedy[i])  # [row, col] per point, or a lattice's [x, y]
         value, reached = float(result.legibility[i]), bool(result.reached[i])
         rows.append(
             (env_name, algorithm, session, seed, value, reached, path, len(path) - 1,

@@ -11,6 +11,7 @@ Legibility of s_0..s_T weights P(g* | xi_{s0->s_t}) by f(t) = T - t.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -39,7 +40,10 @@ def goal_probability_table(env: Environment) -> np.ndarray:
     """
     d = env.goal_distances.astype(float)
     d0 = d[env.start_index]
-    logits = (d0[None, :] - d) + np.log(env.prior_weights)[None, :]
+    # times the rationality: 1 on a grid (x 1.0 changes no bit), a plane's own on its lattice;
+    # a goal of prior 0 (a plane allows it) has logit -inf
+    with np.errstate(divide="ignore"):
+        logits = env.rationality * (d0[None, :] - d) + np.log(env.prior_weights)[None, :]
     unreachable = (env.goal_distances < 0).any(axis=1)
     logits[unreachable] = 0.0
     table = softmax(logits)
@@ -129,3 +133,23 @@ def prefix_legibility(steps: np.ndarray, *, p_sum: np.ndarray, kp_sum: np.ndarra
     k = np.asarray(steps).astype(np.float64)
     result: np.ndarray = (k * p_sum - kp_sum) / (k * (k + 1.0) / 2.0)
     return result
+
+
+def segment_sums(time: Any, s0: Any, s1: Any, *, duration: Any, integrals: Any) -> tuple[Any, Any, Any]:
+    """The running sums of a polyline prefix one segment on, the continuous twin of
+    ``prefix_legibility``'s (a plane's lattice, legibility.lattice): (T, S0, S1) ->
+    (T + d, S0 + d A, S1 + d (T A + d B)) for a segment of duration d starting at T whose
+    ``integrals`` (last axis) are A = int_0^1 P du and B = int_0^1 u P du. Mirrors
+    ``legibility.plane.combine_segments`` term for term: its share d ((T_end - tau) A - d B),
+    summed, is T_end S0 - S1. Arrays or floats alike."""
+    a, b = integrals[..., 0], integrals[..., 1]
+    return time + duration, s0 + duration * a, s1 + duration * (time * a + duration * b)
+
+
+def segment_legibility(time: Any, s0: Any, s1: Any) -> Any:
+    """lambda of a polyline prefix of duration T from its running sums (``segment_sums``):
+    (T S0 - S1) / (T^2 / 2); 1 for a prefix that has not moved (as ``combine_segments``)."""
+    t = np.asarray(time, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value = np.where(t > 0.0, (t * s0 - s1) / (t * t / 2.0), 1.0)
+    return float(value) if value.ndim == 0 else value

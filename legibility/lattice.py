@@ -19,7 +19,8 @@ k = 1..K (segment k starting at tau_k) has
 
     lambda = (T S0 - S1) / (T^2 / 2),   S0 = sum_k d_k A_k,   S1 = sum_k d_k (tau_k A_k + d_k B_k),
 
-two running sums, so every step's O-hat costs O(1) however long the prefix (``segment_sums``).
+two running sums, so every step's O-hat costs O(1) however long the prefix
+(legibility.inference.segment_sums).
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from legibility.environment import Cell, InvalidEnvironment
+from legibility.environment import Cell, Environment, InvalidEnvironment
+from legibility.inference import segment_legibility, segment_sums
 from legibility.plane import Plane, Point
 
 #: (d_row, d_col) of the 8 actions: the grid's four, then the diagonals.
@@ -51,132 +53,121 @@ def default_resolution(plane: Plane) -> float:
     return max(plane.width, plane.height) / DEFAULT_CELLS_ACROSS
 
 
-@dataclass(frozen=True)
-class Lattice:
-    """The 8-connected lattice of side ``resolution`` of a plane; cells are (row, col), row 0 at
-    the top, as on a grid, so the grid's learners and tables read it like an ``Environment``."""
+def _layout(plane: Plane, resolution: float) -> tuple[int, int, Cell]:
+    """(rows, cols, the start's cell) of the lattice of side ``resolution`` anchored at the start."""
+    sx, sy = plane.start
+    r0 = int(math.floor((plane.height - sy) / resolution + _EDGE))
+    c0 = int(math.floor(sx / resolution + _EDGE))
+    rows = r0 + int(math.floor(sy / resolution + _EDGE)) + 1
+    cols = c0 + int(math.floor((plane.width - sx) / resolution + _EDGE)) + 1
+    return rows, cols, (r0, c0)
+
+
+def _centres(plane: Plane, resolution: float, *, cols: int, n_cells: int, start: Cell) -> np.ndarray:
+    rows_, cols_ = np.divmod(np.arange(n_cells), cols)
+    sx, sy = plane.start
+    return np.column_stack([sx + (cols_ - start[1]) * resolution, sy + (start[0] - rows_) * resolution])
+
+
+def _nearest(point: Point, *, resolution: float, rows: int, cols: int, start: Cell, origin: Point) -> Cell:
+    # a point halfway between two centres goes to the one right of it or above it
+    col = start[1] + int(math.floor((point[0] - origin[0]) / resolution + 0.5))
+    row = start[0] - int(math.floor((point[1] - origin[1]) / resolution + 0.5))
+    return (min(max(row, 0), rows - 1), min(max(col, 0), cols - 1))
+
+
+@dataclass(frozen=True, kw_only=True)
+class Lattice(Environment):
+    """The 8-connected lattice of side ``resolution`` of a plane: a grid ``Environment`` (cells
+    (row, col), row 0 at the top; its walls the cells whose centre is inside an obstacle) whose
+    moves, values and inference are the plane's, so the grid's learners and tables read it as
+    they read a grid. Build it with :func:`lattice_of`."""
 
     plane: Plane
     resolution: float
 
-    #: Moves per cell (the grid has 4): the learners size their Q-tables by it.
-    n_actions = LATTICE_ACTIONS
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.resolution, int | float) and math.isfinite(self.resolution) and self.resolution > 0):
-            raise InvalidEnvironment("resolution", f"expected a positive number, got {self.resolution!r}")
-        if self.rows * self.cols > MAX_LATTICE_CELLS:
+    @classmethod
+    def build(cls, plane: Plane, resolution: float) -> Lattice:
+        if not (isinstance(resolution, int | float) and math.isfinite(resolution) and resolution > 0):
+            raise InvalidEnvironment("resolution", f"expected a positive number, got {resolution!r}")
+        resolution = float(resolution)
+        rows, cols, start = _layout(plane, resolution)
+        if rows * cols > MAX_LATTICE_CELLS:
             raise InvalidEnvironment(
                 "resolution",
-                f"{self.resolution:g} gives {self.rows} x {self.cols} cells, more than {MAX_LATTICE_CELLS}: use a coarser one",
+                f"{resolution:g} gives {rows} x {cols} cells, more than {MAX_LATTICE_CELLS}: use a coarser one",
             )
-        self._validate_goals()
+        centres = _centres(plane, resolution, cols=cols, n_cells=rows * cols, start=start)
+        walls = frozenset(
+            (i // cols, i % cols) for i, (x, y) in enumerate(centres.tolist()) if plane._containing_obstacle((x, y)) is not None
+        )
+        goals = tuple(
+            _nearest(g, resolution=resolution, rows=rows, cols=cols, start=start, origin=plane.start) for g in plane.goals
+        )
+        return cls(name=plane.name, rows=rows, cols=cols, start=start, goals=goals, target=plane.target, walls=walls,
+                   prior=plane.prior, plane=plane, resolution=resolution)  # fmt: skip
+
+    def _validate(self) -> None:
+        seen: dict[Cell, int] = {}
+        for i, cell in enumerate(self.goals):
+            where = f"goals[{i}] {list(self.plane.goals[i])}"
+            if cell == self.start:
+                raise InvalidEnvironment("resolution", f"{where} falls in the start's cell at {self.resolution:g}: use a finer one")
+            if cell in seen:
+                raise InvalidEnvironment(
+                    "resolution", f"{where} falls in the cell of goals[{seen[cell]}] at {self.resolution:g}: use a finer one"
+                )
+            if cell in self.walls or not self.reachable[self.index(cell)]:
+                raise InvalidEnvironment(
+                    "resolution", f"{where}: its cell is blocked or out of reach at {self.resolution:g}: use a finer one"
+                )
+            seen[cell] = i
 
     # ------------------------------------------------------------------ layout
-    @cached_property
-    def _anchor(self) -> tuple[int, int]:
-        """(row, col) of the start's cell: how many whole steps fit above and left of it."""
-        sx, sy = self.plane.start
-        h = self.resolution
-        return int(math.floor((self.plane.height - sy) / h + _EDGE)), int(math.floor(sx / h + _EDGE))
-
     @property
-    def rows(self) -> int:
-        return self._anchor[0] + int(math.floor(self.plane.start[1] / self.resolution + _EDGE)) + 1
-
-    @property
-    def cols(self) -> int:
-        return self._anchor[1] + int(math.floor((self.plane.width - self.plane.start[0]) / self.resolution + _EDGE)) + 1
-
-    @property
-    def name(self) -> str:
-        return self.plane.name
-
-    @property
-    def n_cells(self) -> int:
-        return self.rows * self.cols
-
-    @property
-    def n_goals(self) -> int:
-        return self.plane.n_goals
-
-    @property
-    def target(self) -> int:
-        return self.plane.target
+    def n_actions(self) -> int:
+        return LATTICE_ACTIONS
 
     @property
     def rationality(self) -> float:
         return self.plane.rationality
 
-    @property
+    @cached_property
     def prior_weights(self) -> np.ndarray:
+        """The plane's P(g), as it is (a plane's prior sums to 1 already)."""
         return self.plane.prior_weights
-
-    def index(self, cell: Cell) -> int:
-        return cell[0] * self.cols + cell[1]
-
-    def cell(self, index: int) -> Cell:
-        return (int(index) // self.cols, int(index) % self.cols)
 
     def point(self, cell: Cell) -> Point:
         """The centre of a cell, in the plane's coordinates."""
-        r0, c0 = self._anchor
-        sx, sy = self.plane.start
-        return (sx + (cell[1] - c0) * self.resolution, sy + (r0 - cell[0]) * self.resolution)
+        x, y = self.centres[self.index(cell)]
+        return (float(x), float(y))
 
     @cached_property
     def centres(self) -> np.ndarray:
         """``[n_cells, 2]``: every cell's centre (x, y)."""
-        rows, cols = np.divmod(np.arange(self.n_cells), self.cols)
-        r0, c0 = self._anchor
-        sx, sy = self.plane.start
-        return np.column_stack([sx + (cols - c0) * self.resolution, sy + (r0 - rows) * self.resolution])
+        result = _centres(self.plane, self.resolution, cols=self.cols, n_cells=self.n_cells, start=self.start)
+        result.setflags(write=False)
+        return result
 
     def points(self, indices: Any) -> list[list[float]]:
         """A path of cell indices as the plane's points [x, y] (what `legibility score` reads)."""
-        return self.centres[np.asarray(indices, dtype=np.int64)].tolist()
+        result: list[list[float]] = self.centres[np.asarray(indices, dtype=np.int64)].tolist()
+        return result
 
-    def trajectory(self, indices: Any) -> list[list[float]]:
+    def trajectory(self, indices: Any) -> list[list[float]]:  # type: ignore[override]
         """A learned trajectory in its workspace's JSON form: the plane's points."""
         return self.points(indices)
 
     def nearest_cell(self, point: Point) -> Cell:
-        r0, c0 = self._anchor
-        sx, sy = self.plane.start
-        # a point halfway between two centres goes to the one right of it or above it
-        col = c0 + int(math.floor((point[0] - sx) / self.resolution + 0.5))
-        row = r0 - int(math.floor((point[1] - sy) / self.resolution + 0.5))
-        return (min(max(row, 0), self.rows - 1), min(max(col, 0), self.cols - 1))
-
-    @cached_property
-    def start(self) -> Cell:
-        return self._anchor
-
-    @cached_property
-    def goals(self) -> tuple[Cell, ...]:
-        return tuple(self.nearest_cell(g) for g in self.plane.goals)
-
-    @property
-    def start_index(self) -> int:
-        return self.index(self.start)
-
-    @property
-    def target_index(self) -> int:
-        return self.index(self.goals[self.target])
-
-    @cached_property
-    def goal_indices(self) -> frozenset[int]:
-        return frozenset(self.index(g) for g in self.goals)
+        return _nearest(point, resolution=self.resolution, rows=self.rows, cols=self.cols, start=self.start,
+                        origin=self.plane.start)  # fmt: skip
 
     @cached_property
     def free(self) -> np.ndarray:
         """Whether each cell's centre is clear of every obstacle's interior."""
-        return np.array([self.plane._containing_obstacle((float(x), float(y))) is None for x, y in self.centres])
-
-    @cached_property
-    def walls(self) -> frozenset[Cell]:
-        """The blocked cells (centre inside an obstacle), as a grid's walls."""
-        return frozenset(self.cell(int(i)) for i in np.flatnonzero(~self.free))
+        result = np.ones(self.n_cells, dtype=bool)
+        result[[self.index(w) for w in self.walls]] = False
+        return result
 
     # ------------------------------------------------------------------ moves
     @cached_property
@@ -206,7 +197,11 @@ class Lattice:
         result.setflags(write=False)
         return result
 
-    def _bfs(self) -> np.ndarray:
+    def move(self, cell: Cell, action: int) -> Cell:
+        return self.cell(int(self.transitions[self.index(cell), action]))
+
+    def _moves_from_start(self) -> np.ndarray:
+        """Moves from the start to each cell (-1: out of reach), by the lattice's 8 moves."""
         dist = np.full(self.n_cells, -1, dtype=np.int64)
         dist[self.start_index] = 0
         queue = deque([self.start_index])
@@ -221,24 +216,8 @@ class Lattice:
     @cached_property
     def reachable(self) -> np.ndarray:
         """Whether each cell can be reached from the start by lattice moves."""
-        result: np.ndarray = self._bfs() >= 0
+        result: np.ndarray = self._moves_from_start() >= 0
         return result
-
-    def _validate_goals(self) -> None:
-        seen: dict[Cell, int] = {}
-        for i, cell in enumerate(self.goals):
-            where = f"goals[{i}] {list(self.plane.goals[i])}"
-            if cell == self.start:
-                raise InvalidEnvironment("resolution", f"{where} falls in the start's cell at {self.resolution:g}: use a finer one")
-            if cell in seen:
-                raise InvalidEnvironment(
-                    "resolution", f"{where} falls in the cell of goals[{seen[cell]}] at {self.resolution:g}: use a finer one"
-                )
-            if not self.free[self.index(cell)] or not self.reachable[self.index(cell)]:
-                raise InvalidEnvironment(
-                    "resolution", f"{where}: its cell is blocked or out of reach at {self.resolution:g}: use a finer one"
-                )
-            seen[cell] = i
 
     # ------------------------------------------------------------------ values
     @cached_property
@@ -303,26 +282,9 @@ class Lattice:
         return {"resolution": self.resolution, "rows": self.rows, "cols": self.cols}
 
 
-def segment_sums(time: Any, s0: Any, s1: Any, *, duration: Any, integrals: Any) -> tuple[Any, Any, Any]:
-    """The running sums of a prefix one segment on: (T, S0, S1) -> (T + d, S0 + d A, S1 + d (T A + d B)),
-    the segment starting at T. Mirrors ``legibility.plane.combine_segments`` term for term
-    (its share d ((T_end - tau) A - d B) summed is T_end S0 - S1); arrays or floats alike."""
-    a, b = integrals[..., 0], integrals[..., 1]
-    return time + duration, s0 + duration * a, s1 + duration * (time * a + duration * b)
-
-
-def segment_legibility(time: Any, s0: Any, s1: Any) -> Any:
-    """lambda of a prefix from its running sums: (T S0 - S1) / (T^2 / 2); 1 for a prefix that has
-    not moved (``combine_segments``' path that goes nowhere)."""
-    t = np.asarray(time, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        value = np.where(t > 0.0, (t * s0 - s1) / (t * t / 2.0), 1.0)
-    return float(value) if value.ndim == 0 else value
-
-
 def lattice_of(plane: Plane, resolution: float | None = None) -> Lattice:
     """The lattice of a plane at ``resolution`` (``default_resolution`` when None)."""
-    return Lattice(plane, default_resolution(plane) if resolution is None else float(resolution))
+    return Lattice.build(plane, default_resolution(plane) if resolution is None else resolution)
 
 
 # ------------------------------------------------------ every edge's integrals at once

@@ -263,7 +263,14 @@ def acting_greedy_one(q: FloatTable, delta: list[int], row: int, *, epsilon: flo
 
 
 def rollout_legibility(tables: CellTables, env_index: int, *, cells: np.ndarray) -> float:
-    """lambda of a trajectory of local cell indices in environment ``env_index``."""
+    """lambda of a trajectory of local cell indices in environment ``env_index`` (on a plane's
+    lattice, the polyline's through the cells' centres)."""
+    env = tables.envs[env_index]
+    if env.n_actions != N_ACTIONS:
+        from legibility.lattice import Lattice  # here: a grid's learners do not load shapely
+
+        assert isinstance(env, Lattice)
+        return env.path_legibility(cells)
     return legibility_of_probabilities(tables.p_target[tables.offsets[env_index] + cells])
 
 
@@ -365,6 +372,10 @@ class StepLearner:
         (kept as it is when it is C-contiguous float64 of shape (cells, 4), else copied so)."""
         if episodes < 1:
             raise ValueError("episodes: must be at least 1")
+        if env.n_actions != N_ACTIONS:
+            raise ValueError(
+                "env: the step-by-step learner runs on grids; a plane's lattice trains in legibility.engines.train_sessions"
+            )
         self.env = env
         self.seed = int(seed)
         self.run = int(run)

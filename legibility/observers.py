@@ -27,6 +27,7 @@ from legibility.inference import (
     legibility_of_probabilities,
     path_indices,
     prefix_legibility,
+    segment_legibility,
     softmax,
     target_probability_table,
 )
@@ -55,6 +56,24 @@ class CellTables:
         self.zeros = np.zeros(self.n_cells)
         self._distance_feedback: dict[tuple[float, KnownGoals], np.ndarray] = {}
         self._p_target_known: dict[KnownGoals, np.ndarray] = {None: self.p_target}
+        self._segments: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def segments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per global cell and action, the move's duration and its segment's (A, B) (``[cells, 8]``,
+        ``[cells, 8, 2]``): what Q-OBS-L's running sums read on a plane's lattice
+        (legibility.lattice; computed on first use, the one costly table)."""
+        if self._segments is None:
+            from legibility.lattice import Lattice  # here: a grid's learners do not load shapely
+
+            durations, integrals = [], []
+            for env in self.envs:
+                if not isinstance(env, Lattice):
+                    raise ValueError(f"env: {env.name} is a grid; segments are a plane's lattice's")
+                durations.append(env.durations)
+                integrals.append(env.edge_integrals)
+            self._segments = (np.concatenate(durations), np.concatenate(integrals))
+        return self._segments
 
     def distance_feedback(self, sigma: float, known_goals: KnownGoals = None) -> np.ndarray:
         """exp(-sigma d(s', g*)) / sum_g exp(-sigma d(s', g)) per global cell (Q-OBS-D), the
@@ -102,6 +121,9 @@ class Prefixes:
     """sum_{k=0..K} P(g* | xi_{s0->s_k}), s' included."""
     kp_sum: np.ndarray
     """sum_{k=0..K} k P(g* | xi_{s0->s_k}), s' included."""
+    time: np.ndarray | None = None
+    """On a plane's lattice, the prefix's duration T, and ``p_sum``, ``kp_sum`` are then the
+    polyline's S0, S1 (``inference.segment_sums``); None on a grid."""
 
 
 class ObserverName(StrEnum):
@@ -202,6 +224,9 @@ class LegibilityObserver(Observer):
     name = ObserverName.Q_OBS_L
 
     def feedback(self, prefixes: Prefixes) -> np.ndarray:
+        if prefixes.time is not None:  # a plane's lattice: the polyline's lambda at constant speed
+            result: np.ndarray = segment_legibility(prefixes.time, prefixes.p_sum, prefixes.kp_sum)
+            return result
         return prefix_legibility(prefixes.steps, p_sum=prefixes.p_sum, kp_sum=prefixes.kp_sum)
 
     def belief_table(self, tables: CellTables) -> np.ndarray:

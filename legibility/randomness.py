@@ -72,14 +72,16 @@ def explore_threshold(epsilon: float | np.ndarray) -> np.ndarray:
     return np.ceil(np.asarray(epsilon, dtype=np.float64) * 2.0**53).astype(np.uint64)
 
 
-def explore_and_action(bits: np.ndarray, threshold: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Split a step's bits into (explore?, uniformly random action of the four).
+def explore_and_action(bits: np.ndarray, threshold: np.ndarray, *, actions: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Split a step's bits into (explore?, uniformly random action of the ``actions``).
 
     The top 53 bits m give a uniform double u = m 2^-53 in [0, 1); explore iff
     u < epsilon, i.e. m < ceil(epsilon 2^53) (``explore_threshold``), exactly.
-    The lowest two bits give the random action.
+    The lowest bits give the random action: two of them on a grid's 4, three on a lattice's 8.
     """
-    return (bits >> _S11) < threshold, (bits & np.uint64(3)).astype(np.int64)
+    if actions & (actions - 1):
+        raise ValueError(f"actions: {actions} is not a power of 2")
+    return (bits >> _S11) < threshold, (bits & np.uint64(actions - 1)).astype(np.int64)
 
 
 def explore_and_action_one(bits: int, threshold: int) -> tuple[bool, int]:

@@ -101,7 +101,11 @@ def row_max(values: np.ndarray) -> np.ndarray:
     """Maximum of each row of an ``[n, 4]`` array (exact, like ``max(axis=1)``).
 
     numpy's reductions along a short last axis are slow; four columns are not.
+    A lattice's 8 columns (legibility.lattice) take numpy's reduction.
     """
+    if values.shape[1] != N_ACTIONS:
+        result_n: np.ndarray = values.max(axis=1)
+        return result_n
     c = values.T
     result: np.ndarray = np.maximum(np.maximum(c[0], c[1]), np.maximum(c[2], c[3]))
     return result
@@ -111,9 +115,15 @@ def first_argmax(values: np.ndarray) -> np.ndarray:
     """Index of the first maximal entry of each row of an ``[n, 4]`` array (like ``argmax``).
 
     A knock-out between the pairs (0, 1) and (2, 3); strict comparisons keep
-    the lower index on ties.
+    the lower index on ties (a lattice's 8 columns: one comparison per column, as strict).
     """
     c = values.T
+    if len(c) != N_ACTIONS:
+        best, index = c[0], np.zeros(len(values), dtype=np.int64)
+        for a in range(1, len(c)):
+            better = c[a] > best
+            best, index = np.where(better, c[a], best), np.where(better, a, index)
+        return index
     low = np.where(c[1] > c[0], 1, 0)
     high = np.where(c[3] > c[2], 3, 2)
     return np.where(np.maximum(c[2], c[3]) > np.maximum(c[0], c[1]), high, low)
@@ -151,7 +161,7 @@ def q_update(
     next_max = row_max(np.take(q, next_rows, axis=0))
     target = np.where(terminated, shaped, shaped + gamma * next_max)
     flat_q = q.reshape(-1)  # a view: flat indexing is numpy's fastest gather / scatter
-    flat = rows * N_ACTIONS + actions
+    flat = rows * q.shape[1] + actions  # 4 actions a cell on a grid, 8 on a plane's lattice
     old = np.take(flat_q, flat)
     flat_q[flat] = old + alpha * (target - old)
 

@@ -59,6 +59,8 @@ def train_sessions(
             raise ValueError("engine: the compiled step loop is not built")
         if batch.policy:
             raise ValueError("engine: the compiled step loop does not run policy shaping; use numpy (or auto)")
+        if batch.lattice:
+            raise ValueError("engine: the compiled step loop runs grids (4 moves); a plane's lattice runs on numpy (or auto)")
         raise ValueError(
             "engine: an observer is neither a per-cell table nor the prefix legibility of every goal "
             "(a Q-OBS-L that knows some goals only runs on numpy)"
@@ -83,7 +85,7 @@ def train_sessions(
         ]
     )
     return BatchResult(
-        q=[q_out[b, : spec.env.n_cells].copy() for b, spec in enumerate(specs)],
+        q=[q_out[b, : spec.env.n_cells].copy() for b, spec in enumerate(specs)],  # [n_cells, n_actions]
         episode_lengths=[lengths_out[b, : spec.episodes].copy() for b, spec in enumerate(specs)],
         steps_trained=lengths_out.sum(axis=1),
         greedy=greedy,

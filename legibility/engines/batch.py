@@ -53,6 +53,10 @@ class Batch:
     def __init__(self, specs: Sequence[SessionSpec]) -> None:
         self.specs = list(specs)
         self.envs: list[Environment] = list(dict.fromkeys(spec.env for spec in specs))
+        #: moves per cell: 4 on grids, 8 on a plane's lattice (one kind per batch: one Q-table shape)
+        self.n_actions = self.envs[0].n_actions
+        if any(env.n_actions != self.n_actions for env in self.envs):
+            raise ValueError("env: a batch is of grids or of planes' lattices, not both (their moves differ)")
         self.tables = CellTables(self.envs)
         self.width = max(env.n_cells for env in self.envs)
         env_of = {env: e for e, env in enumerate(self.envs)}
@@ -71,14 +75,23 @@ class Batch:
             known = getattr(s.observer, "known_goals", None)
             if known is not None:
                 check_known_goals(s.env, known)
+                if self.lattice:
+                    raise ValueError("observer_known_goals: on a plane's lattice the observers know every goal")
         #: whether any session is policy-shaped (Advise: the compiled loop does not run it)
         self.policy = bool((self.shaping == SHAPINGS.index(Shaping.POLICY)).any())
+        if self.policy and self.lattice:
+            raise ValueError("shaping: 'policy' runs on grids only (Advise's policies are of 4 actions)")
+
+    @property
+    def lattice(self) -> bool:
+        """Whether the batch is of planes' lattices (legibility.lattice): Q-OBS-L then sums segments."""
+        return self.n_actions != N_ACTIONS
 
     def param(self, name: str, dtype: type = np.float64) -> np.ndarray:
         return np.array([getattr(s.params, name) for s in self.specs], dtype=dtype)
 
     def initial_q(self) -> np.ndarray:
-        q = np.zeros((len(self.specs), self.width, N_ACTIONS))
+        q = np.zeros((len(self.specs), self.width, self.n_actions))
         drawn: dict[tuple[int, int, int, float, float], int] = {}  # same draw -> copy the first row
         for b, s in enumerate(self.specs):
             p, n_cells = s.params, s.env.n_cells
@@ -86,7 +99,8 @@ class Batch:
             q[b, :n_cells] = (
                 q[same, :n_cells]
                 if same != b
-                else initial_q_table(s.seed, s.run, shape=(n_cells, N_ACTIONS), low=p.q_init_low, high=p.q_init_high)
+                else initial_q_table(s.seed, s.run, shape=(n_cells, self.n_actions), low=p.q_init_low,
+                                     high=p.q_init_high)
             )
         return q
 

@@ -46,7 +46,7 @@ def compiled_layout(batch: Batch) -> Layout | None:
     """Per session the observer kind and the row of its O-hat table, and the
     stacked tables; None when an observer is not one the compiled loop knows."""
     assert _kernel is not None
-    if batch.policy:  # policy shaping (Advise) runs on the numpy engine only
+    if batch.policy or batch.lattice:  # policy shaping (Advise) and 8 moves run on the numpy engine only
         return None
     # Row 0 is Q-L's zeros, so that every session (Q-OBS-L too) names a valid row.
     tables: list[np.ndarray] = [batch.tables.zeros]

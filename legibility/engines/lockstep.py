@@ -17,8 +17,9 @@ import numpy as np
 
 from legibility.engines.batch import Batch, Trained
 from legibility.environment import N_ACTIONS
+from legibility.inference import segment_sums
 from legibility.learner import state_value_table
-from legibility.observers import CellTables, Observer, Prefixes, running_sums
+from legibility.observers import CellTables, LegibilityObserver, Observer, Prefixes, running_sums
 from legibility.parameters import SHAPINGS, Shaping
 from legibility.randomness import explore_and_action, explore_threshold, step_bits
 from legibility.rule import (
@@ -67,6 +68,8 @@ class _Sessions:
     """``[sessions, width]``: cells visited in the current episode."""
     p_sum: np.ndarray
     kp_sum: np.ndarray
+    time: np.ndarray
+    """On a plane's lattice, the prefix's duration (``p_sum``, ``kp_sum`` are then its polyline's S0, S1)."""
     belief: np.ndarray
     """Offset of the session's P(g* | .) (its observer's ``belief_table``) in the stacked beliefs."""
     policy: np.ndarray
@@ -138,7 +141,8 @@ class _Beliefs:
 def _sessions(batch: Batch, order: np.ndarray, *, group_of: np.ndarray, beliefs: _Beliefs) -> _Sessions:
     """Every session at the start of its first episode, in ``order``."""
     n, start = len(order), batch.start[order]
-    p_start = beliefs.table[beliefs.base[order] + start]
+    # a polyline's sums start at 0 (the start alone lasts no time); a grid's at P(g* | s_0)
+    p_start = np.zeros(n) if batch.lattice else beliefs.table[beliefs.base[order] + start]
     policy = batch.shaping[order] == SHAPINGS.index(Shaping.POLICY)
     visited = np.zeros((n, batch.width), dtype=bool)
     visited[np.arange(n), start] = True
@@ -151,7 +155,8 @@ def _sessions(batch: Batch, order: np.ndarray, *, group_of: np.ndarray, beliefs:
         r_step=batch.param("reward_step")[order], r_revisit=batch.param("reward_revisit")[order],
         max_steps=batch.param("max_steps", np.int64)[order], q=batch.initial_q()[order], p_start=p_start,
         pos=start.copy(), step=np.zeros(n, dtype=np.int64), episode=np.zeros(n, dtype=np.int64),
-        visited=visited, p_sum=p_start.copy(), kp_sum=np.zeros(n), belief=beliefs.base[order], policy=policy,
+        visited=visited, p_sum=p_start.copy(), kp_sum=np.zeros(n), time=np.zeros(n), belief=beliefs.base[order],
+        policy=policy,
         epsilon=batch.param("epsilon")[order], consistency=batch.param("consistency")[order],
         delta=np.zeros((n, batch.width if policy.any() else 0, N_ACTIONS), dtype=np.int64),
         o_start=beliefs.start_feedback[order], o_before=beliefs.start_feedback[order].copy(),
@@ -213,16 +218,19 @@ def _advise_actions(st: _Sessions, action: np.ndarray, *, bits: np.ndarray, q_ro
 
 def _step(
     st: _Sessions, tables: CellTables, *, slices: list[tuple[Observer, slice]], shaper: _Shaper,
-    o_hat: np.ndarray, base: np.ndarray, beliefs: np.ndarray,
+    o_hat: np.ndarray, base: np.ndarray, beliefs: np.ndarray, segments: tuple[np.ndarray, np.ndarray] | None,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Advance every active session by one step of the rule; returns s' and whether it is the target.
 
-    ``base`` is each session's flat row offset into q (``[sessions * width, 4]``) and visited.
+    ``base`` is each session's flat row offset into q (``[sessions * width, actions]``) and visited.
+    ``segments`` (a plane's lattice whose Q-OBS-L needs them: ``CellTables.segments``) make the
+    running sums the polyline's.
     """
     active = len(st.sid)
-    q, visited = st.q.reshape(-1, N_ACTIONS), st.visited.reshape(-1)
+    actions = st.q.shape[2]
+    q, visited = st.q.reshape(-1, actions), st.visited.reshape(-1)
     bits = step_bits(st.key, st.episode, st.step)
-    explore, random_action = explore_and_action(bits, st.explore_at)
+    explore, random_action = explore_and_action(bits, st.explore_at, actions=actions)
     here = base + st.pos
     q_rows = np.take(q, here, axis=0)
     action = np.where(explore, random_action, first_argmax(q_rows))
@@ -233,11 +241,16 @@ def _step(
     terminated = nxt == st.target
     reward = step_reward(terminated, visited[there], r_goal=st.r_goal, r_step=st.r_step, r_revisit=st.r_revisit)
     k = st.step + 1
-    st.p_sum, st.kp_sum = running_sums(st.p_sum, st.kp_sum, steps=k, p=beliefs[st.belief + nxt])
+    if segments is not None:
+        edge = (st.offset + st.pos, action)
+        st.time, st.p_sum, st.kp_sum = segment_sums(st.time, st.p_sum, st.kp_sum, duration=segments[0][edge],
+                                                    integrals=segments[1][edge])  # fmt: skip
+    else:
+        st.p_sum, st.kp_sum = running_sums(st.p_sum, st.kp_sum, steps=k, p=beliefs[st.belief + nxt])
     for observer, sl in slices:
         o_hat[sl] = observer.feedback(
             Prefixes(tables=tables, cell=st.offset[sl] + nxt[sl], steps=k[sl],
-                     p_sum=st.p_sum[sl], kp_sum=st.kp_sum[sl])
+                     p_sum=st.p_sum[sl], kp_sum=st.kp_sum[sl], time=None if segments is None else st.time[sl])
         )  # fmt: skip
     shaped = shaper.shaped(st, slices, reward=reward, o_hat=o_hat[:active], terminated=terminated)
     q_update(q, here, actions=action, next_rows=there, shaped=shaped, terminated=terminated,
@@ -265,6 +278,7 @@ def _end_episodes(
     st.visited[ended, st.start[ended]] = True
     st.p_sum[ended] = st.p_start[ended]
     st.kp_sum[ended] = 0.0
+    st.time[ended] = 0.0
     st.o_before[ended] = st.o_start[ended]
     if trajectories is not None:
         for b in ended[st.episode[ended] < st.episodes[ended]]:
@@ -279,6 +293,9 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
     st = _sessions(batch, np.argsort(observers.group_of, kind="stable"), group_of=observers.group_of,
                    beliefs=beliefs)  # fmt: skip
     shaper = _Shaper(batch, observers, st=st)
+    # a lattice's Q-OBS-L reads the polyline's sums: its edges' integrals, only when it is there
+    needs_segments = batch.lattice and any(isinstance(o, LegibilityObserver) for o in observers.observers)
+    segments = batch.tables.segments if needs_segments else None
     q_out = np.zeros_like(st.q)  # outputs in the order of the specs
     delta_out = np.zeros_like(st.delta) if st.delta.shape[1] else None
     lengths_out = np.zeros((n, batch.max_episodes()), dtype=np.int64)
@@ -291,7 +308,7 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
         if len(base) != active:  # after a compaction
             base = np.arange(active) * batch.width
         nxt, terminated = _step(st, batch.tables, slices=slices, shaper=shaper, o_hat=o_hat, base=base,
-                                beliefs=beliefs.table)  # fmt: skip
+                                beliefs=beliefs.table, segments=segments)  # fmt: skip
         if trajectories is not None:
             for b in np.flatnonzero(st.episode < st.episodes):
                 trajectories[st.sid[b]][-1].append(int(nxt[b]))

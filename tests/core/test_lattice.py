@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from legibility.environment import InvalidEnvironment
-from legibility.lattice import MAX_LATTICE_CELLS, Lattice, lattice_of, segment_legibility, segment_sums
+from legibility.inference import segment_legibility, segment_sums
+from legibility.lattice import MAX_LATTICE_CELLS, Lattice, lattice_of
 from legibility.plane import Plane, PlanePath
 
 WORKED = {"kind": "plane", "name": "worked", "width": 10, "height": 10, "start": [5, 0.5], "goals": [[3, 8], [7, 8]]}
@@ -111,6 +112,6 @@ def test_running_sums_give_every_prefix_its_own_legibility():
 )
 def test_a_resolution_that_makes_no_usable_lattice_is_refused_by_name(obstacles, resolution, rule):
     with pytest.raises(InvalidEnvironment) as info:
-        Lattice(obstacles_plane(obstacles=obstacles), resolution)
+        Lattice.build(obstacles_plane(obstacles=obstacles), resolution)
     assert info.value.field == "resolution"
     assert rule in info.value.message
