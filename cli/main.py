@@ -24,6 +24,7 @@ from legibility.parameters import SHAPINGS, Shaping
 from server.errors import CliError
 
 if TYPE_CHECKING:
+    from legibility.inference import HasGoals
     from legibility.workspace import Workspace
 
 
@@ -66,6 +67,42 @@ def load_environment(name: str | None, file: str | None) -> Environment:
     return workspace.env
 
 
+def load_learning_environment(name: str | None, file: str | None, *, resolution: float | None) -> Environment:
+    """Where the learners move: a grid, or a plane's lattice at ``--resolution`` (legibility.lattice)."""
+    from legibility.workspace import GridWorkspace
+
+    workspace = load_workspace_arg(name, file)
+    if isinstance(workspace, GridWorkspace):
+        return workspace.env
+    from legibility.lattice import lattice_of
+    from legibility.plane import Plane
+
+    assert isinstance(workspace, Plane)
+    try:
+        return lattice_of(workspace, resolution)
+    except InvalidEnvironment as exc:
+        raise CliError(f"{file}: {exc}" if exc.field != "resolution" else f"--resolution: {exc.message}") from None
+
+
+def lattices_of(envs: Sequence[Environment]) -> dict[str, dict[str, Any]]:
+    """What a result says of each plane's lattice (by the plane's name): its resolution and size."""
+    from legibility.environment import N_ACTIONS
+
+    described = {}
+    for env in envs:
+        if env.n_actions != N_ACTIONS:
+            from legibility.lattice import Lattice
+
+            assert isinstance(env, Lattice)
+            described[env.name] = env.describe()
+    return described
+
+
+def _check_resolution(resolution: float | None, envs: Sequence[Environment]) -> None:
+    if resolution is not None and not lattices_of(envs):
+        raise CliError("--resolution: the side of a plane's lattice cells; every environment here is a grid")
+
+
 # ---------------------------------------------------------------- envs
 def cmd_envs(args: argparse.Namespace) -> None:
     if args.json:
@@ -79,7 +116,7 @@ def cmd_envs(args: argparse.Namespace) -> None:
         )
 
 
-def parse_known_goals(text: str | None, envs: Sequence[Environment], *, flag: str = "--known-goals") -> tuple[int, ...] | None:
+def parse_known_goals(text: str | None, envs: Sequence[HasGoals], *, flag: str = "--known-goals") -> tuple[int, ...] | None:
     """``--known-goals 0,2``: goal indices, the target of every environment among them."""
     from legibility.inference import check_known_goals
 
@@ -101,14 +138,10 @@ def parse_known_goals(text: str | None, envs: Sequence[Environment], *, flag: st
 
 # ---------------------------------------------------------------- score
 def cmd_score(args: argparse.Namespace) -> None:
-    from legibility.workspace import GridWorkspace
-
     workspace = load_workspace_arg(args.env, args.env_file)
     known = None
     if args.known_goals is not None:
-        if not isinstance(workspace, GridWorkspace):
-            raise CliError("--known-goals: on a plane the observer knows every goal (partial knowledge: grids only)")
-        known = parse_known_goals(args.known_goals, [workspace.env])
+        known = parse_known_goals(args.known_goals, [workspace])
     try:
         raw = json.loads(args.path)
     except json.JSONDecodeError as exc:
@@ -117,7 +150,10 @@ def cmd_score(args: argparse.Namespace) -> None:
         path = workspace.read_path(raw)
     except IllegalPath as exc:
         raise CliError(f"--path: {exc}") from None
-    result = workspace.score(path, known_goals=known)
+    try:
+        result = workspace.score(path, known_goals=known)
+    except ValueError as exc:  # e.g. known goals whose prior weights sum to 0
+        raise CliError(f"--known-goals: {exc}".replace("known_goals: ", "")) from None
     if args.json:
         print_json(result)
         return
@@ -176,7 +212,11 @@ def cmd_frontier(args: argparse.Namespace) -> None:
 
     if not 0 <= args.extra <= MAX_FRONTIER_EXTRA:
         raise CliError(f"--extra: must be between 0 and {MAX_FRONTIER_EXTRA} (lengths past the shortest)")
-    env = load_environment(args.env, args.env_file)
+    env = load_learning_environment(args.env, args.env_file, resolution=args.resolution)
+    _check_resolution(args.resolution, [env])
+    if lattices_of([env]):
+        _lattice_frontier(env, extra=args.extra, as_json=args.json)
+        return
     points = frontier(env, extra=args.extra)
     if args.json:
         print_json({"env": env.name, "frontier": [p.to_dict() for p in points]})
@@ -187,6 +227,23 @@ def cmd_frontier(args: argparse.Namespace) -> None:
         value = f"{p.legibility:.4f}" if p.legibility is not None else "   –  "
         path = " ".join(str(list(c)) for c in p.path) if p.path is not None else "no such path"
         print(f"{p.length:2d}  {value}      {path}")
+
+
+def _lattice_frontier(env: Environment, *, extra: int, as_json: bool) -> None:
+    """`frontier` on a plane: over its lattice's paths, by length (each mix of straight and diagonal moves)."""
+    from legibility.lattice import Lattice, lattice_frontier
+
+    assert isinstance(env, Lattice)
+    points = lattice_frontier(env, extra=extra)
+    if as_json:
+        print_json({"env": env.name, "lattice": env.describe(), "frontier": [p.to_dict(env) for p in points]})
+        return
+    print(f"{env.name}: the most legible lattice path of each length (resolution {env.resolution:g}, "
+          f"{env.rows} x {env.cols} cells; first reaching the target at its end)")  # fmt: skip
+    print(" length  moves (straight + diagonal)  legibility  path")
+    for p in points:
+        path = " ".join("[" + ", ".join(f"{v:g}" for v in q) + "]" for q in env.points(p.path))
+        print(f"{p.length:7.3f}  {p.straight:2d} + {p.diagonal:2d}                      {p.legibility:.4f}      {path}")
 
 
 # ------------------------------------------------------------- simulate
@@ -202,9 +259,10 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
             envs.extend(PRESETS.values())
         else:
             envs.append(load_environment(name, None))
-    envs.extend(load_environment(None, f) for f in args.env_file or [])
+    envs.extend(load_learning_environment(None, f, resolution=args.resolution) for f in args.env_file or [])
     if not envs:
         raise CliError("give --env NAME|all or --env-file FILE")
+    _check_resolution(args.resolution, envs)
     names = [e.name for e in envs]
     if len(set(names)) != len(names):
         raise CliError(f"--env: an environment name appears twice ({', '.join(names)})")
@@ -248,6 +306,10 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.sessions < 1 or args.episodes < 1:
         raise CliError("--sessions and --episodes must be at least 1")
     configs, envs, swept = _experiment_configs(args)
+    lattices = lattices_of(envs)
+    for flag, given in (("--db", args.db), ("--figures", args.figures)):
+        if lattices and given:
+            raise CliError(f"{flag}: grids only so far (a plane's lattice: --json or --out)")
     show_progress = not args.json and sys.stderr.isatty()  # bars on a terminal only
     sessions = _run_sessions(configs, engine=args.engine, show_progress=show_progress)
     # One summary (and one family of Mann-Whitney tests) per parameter setting.
@@ -260,7 +322,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         slugs = store_simulation(args.db, configs=configs, sessions=sessions, prefix=args.db_prefix)
         summary.attrs["studies"] = slugs
     if args.out:
-        _write_results(Path(args.out), summary=summary, sessions=sessions)
+        _write_results(Path(args.out), summary=summary, sessions=sessions, lattices=lattices)
     if args.figures:
         _write_figures(Path(args.figures), envs, sessions=sessions, summary=summary, swept=swept,
                        show_progress=show_progress)  # fmt: skip
@@ -268,10 +330,14 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         print_json(
             {
                 "results": summary.to_dict("records"),
+                **({"lattices": lattices} if lattices else {}),
                 **({"studies": summary.attrs["studies"]} if args.db else {}),
             }
         )
         return
+    for name, lattice in lattices.items():
+        print(f"{name}: a plane, learned on its lattice of resolution {lattice['resolution']:g} "
+              f"({lattice['rows']} x {lattice['cols']} cells, 8 moves); lengths are the paths' own")  # fmt: skip
     columns = ["env", "algorithm", *swept, *_PRINTED]
     print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
@@ -313,10 +379,11 @@ def _summarize_settings(sessions: Any, swept: list[str]) -> Any:
     return pd.concat(parts, ignore_index=True)
 
 
-def _write_results(out: Path, *, summary: Any, sessions: Any) -> None:
+def _write_results(out: Path, *, summary: Any, sessions: Any, lattices: dict[str, Any] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     summary.to_csv(out / "summary.csv", index=False)
-    (out / "summary.json").write_text(json.dumps(_json_safe({"results": summary.to_dict("records")}), indent=2))
+    extra = {"lattices": lattices} if lattices else {}
+    (out / "summary.json").write_text(json.dumps(_json_safe({"results": summary.to_dict("records"), **extra}), indent=2))
     sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(out / "sessions.csv", index=False)
 
 
@@ -542,7 +609,7 @@ def _add_environment_commands(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--path", required=True,
                    help="JSON list from the start: cells [row, col] on a grid, points [x, y] or timed [x, y, t] on a plane")  # fmt: skip
     p.add_argument("--known-goals", help="score for an observer who knows these goals only (indices, e.g. 0,2; "
-                   "the target among them; grids)")  # fmt: skip
+                   "the target among them)")  # fmt: skip
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_score)
 
@@ -556,15 +623,22 @@ def _add_environment_commands(sub: argparse._SubParsersAction[_Parser]) -> None:
 
     p = sub.add_parser("frontier", help="the most legible path of each length (exact)")
     _add_environment_choice(p)
-    p.add_argument("--extra", type=int, default=6, help="lengths from the shortest to the shortest + K")
+    p.add_argument("--extra", type=int, default=6, help="lengths from the shortest to the shortest + K (steps)")
+    _add_resolution(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_frontier)
+
+
+def _add_resolution(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--resolution", type=float,
+                   help="on a plane: the side of its lattice's cells (default: the longer side / 16)")  # fmt: skip
 
 
 def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
     p = sub.add_parser("simulate", help="the paper protocol with simulated observers")
     p.add_argument("--env", nargs="+", help="preset names, or all")
-    p.add_argument("--env-file", nargs="+", help="JSON environment files")
+    p.add_argument("--env-file", nargs="+", help="JSON environment files (grids, or planes: learned on a lattice)")
+    _add_resolution(p)
     p.add_argument("--algorithm", nargs="+", default=["all"], help=f"{', '.join(ALGORITHMS)} or all")
     p.add_argument("--sessions", type=int, default=100)
     p.add_argument("--episodes", type=int, default=120)

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from legibility.engines import Engine, SessionSpec, train_sessions
-from legibility.environment import Environment, get_preset
+from legibility.environment import N_ACTIONS, Environment, get_preset
 from legibility.frontier import frontier_legibility, shortest_length
 from legibility.inference import check_known_goals
 from legibility.observers import ALGORITHMS, ObserverName, make_observer
@@ -104,12 +104,30 @@ def run_experiments(
         env = specs[i].env
         path = env.trajectory(result.greedy[i])  # [row, col] per point, or a lattice's [x, y]
         value, reached = float(result.legibility[i]), bool(result.reached[i])
+        if env.n_actions == N_ACTIONS:
+            standing: tuple[float, ...] = (len(path) - 1,
+                                           *trajectory_standing(env, length=len(path) - 1, reached=reached, legibility=value))  # fmt: skip
+        else:
+            standing = _lattice_standing(env, result.greedy[i], reached=reached)
         rows.append(
-            (env_name, algorithm, session, seed, value, reached, path, len(path) - 1,
-             int(result.steps_trained[i]), int(result.episode_lengths[i][-1]), specs[i].params.shaping,
-             *trajectory_standing(env, length=len(path) - 1, reached=reached, legibility=value))
+            (env_name, algorithm, session, seed, value, reached, path, standing[0],
+             int(result.steps_trained[i]), int(result.episode_lengths[i][-1]), specs[i].params.shaping, *standing[1:])
         )  # fmt: skip
     return pd.DataFrame(rows, columns=list(SESSION_COLUMNS))
+
+
+def _lattice_standing(env: Environment, cells: np.ndarray, *, reached: bool) -> tuple[float, float, float, float]:
+    """On a plane's lattice, a trajectory's length is the polyline's (moves of h and sqrt(2) h), and
+    it stands against the best lattice path of its own mix of moves (legibility.lattice)."""
+    from legibility.lattice import Lattice, lattice_standing, move_counts
+
+    assert isinstance(env, Lattice)
+    straight, diagonal = move_counts(env, cells)
+    length = env.length_of(straight, diagonal)
+    if not reached:
+        nan = float("nan")
+        return length, nan, nan, nan
+    return (length, *lattice_standing(env, cells))
 
 
 def trajectory_standing(

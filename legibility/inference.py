@@ -11,7 +11,7 @@ Legibility of s_0..s_T weights P(g* | xi_{s0->s_t}) by f(t) = T - t.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -51,7 +51,18 @@ def goal_probability_table(env: Environment) -> np.ndarray:
     return table
 
 
-def check_known_goals(env: Environment, known_goals: Sequence[int] | None, *, name: str = "known_goals") -> None:
+class HasGoals(Protocol):
+    """What a set of known goals is checked against: a grid, or a plane (legibility.plane)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def n_goals(self) -> int: ...
+    @property
+    def target(self) -> int: ...
+
+
+def check_known_goals(env: HasGoals, known_goals: Sequence[int] | None, *, name: str = "known_goals") -> None:
     """Refuse a set of known goals that is not indices of ``env``'s goals with the target among them."""
     if known_goals is None:
         return

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import Any
 
 import numpy as np
@@ -44,6 +44,7 @@ LATTICE_ACTIONS = len(LATTICE_DELTAS)
 MAX_LATTICE_CELLS = 10_000
 #: Cells along the longer side of the rectangle when no resolution is given.
 DEFAULT_CELLS_ACROSS = 16
+_SQRT2 = math.sqrt(2.0)
 #: Slack in deciding that a centre on the rectangle's edge is inside it (coordinates are decimals).
 _EDGE = 1e-9
 
@@ -274,6 +275,10 @@ class Lattice(Environment):
             actions.append(int(found[0]))
         return actions
 
+    def length_of(self, straight: int, diagonal: int) -> float:
+        """The length of a lattice path of ``straight`` and ``diagonal`` moves: h (straight + sqrt(2) diagonal)."""
+        return self.resolution * (straight + _SQRT2 * diagonal)
+
     def to_dict(self) -> dict[str, Any]:
         return {**self.plane.to_dict(), "resolution": self.resolution}
 
@@ -356,3 +361,142 @@ def segments_integrals(plane: Plane, starts: np.ndarray, ends: np.ndarray) -> np
         edge = np.concatenate([edge[keep], edge[keep]])
         lo, hi = np.concatenate([lo[keep], mid[keep]]), np.concatenate([mid[keep], hi[keep]])
     return result
+
+
+# ------------------------------------------------------------------ the frontier
+@dataclass(frozen=True)
+class LatticeFrontierPoint:
+    """The most legible lattice path with ``straight`` straight and ``diagonal`` diagonal moves
+    (so of length h (straight + sqrt(2) diagonal)), first reaching the target at its end."""
+
+    straight: int
+    diagonal: int
+    length: float
+    legibility: float
+    path: tuple[int, ...]
+    """Cell indices from the start."""
+
+    def to_dict(self, lattice: Lattice) -> dict[str, Any]:
+        return {"length": self.length, "straight": self.straight, "diagonal": self.diagonal,
+                "steps": self.straight + self.diagonal, "legibility": self.legibility,
+                "path": lattice.points(self.path)}  # fmt: skip
+
+
+#: Actions by kind of move: the straight ones, then the diagonals (the walk back tries them in this order).
+_KINDS = ((0, range(4), 1.0), (1, range(4, 8), _SQRT2))
+
+
+def move_counts(lattice: Lattice, cells: Any) -> tuple[int, int]:
+    """(straight, diagonal) moves of a lattice path (a stay is neither)."""
+    cells = np.asarray(cells, dtype=np.int64)
+    actions = np.asarray(lattice.actions_of(cells), dtype=np.int64)
+    moved = cells[1:] != cells[:-1]
+    return int((moved & (actions < 4)).sum()), int((moved & (actions >= 4)).sum())
+
+
+def _edge_weight(lattice: Lattice, sources: Any, action: int, *, total: float, begin: float, duration: float) -> Any:
+    """A move's share of int P(g*) (T - t) dt: d ((T - tau) A - d B) (``combine_segments``' term)."""
+    integrals = lattice.edge_integrals[sources, action]
+    return duration * ((total - begin) * integrals[..., 0] - duration * integrals[..., 1])
+
+
+def _layers(lattice: Lattice, straight: int, diagonal: int) -> np.ndarray:
+    """``score[a, b, c]``: the best share of a prefix at cell c after a straight and b diagonal
+    moves, of a path of ``straight`` and ``diagonal`` in all (its T fixed); -inf where none."""
+    h, n, target = lattice.resolution, lattice.n_cells, lattice.target_index
+    total = lattice.length_of(straight, diagonal)
+    moved = lattice.transitions != np.arange(n)[:, None]
+    score = np.full((straight + 1, diagonal + 1, n), -np.inf)
+    score[0, 0, lattice.start_index] = 0.0
+    for steps in range(1, straight + diagonal + 1):
+        for a in range(max(0, steps - diagonal), min(straight, steps) + 1):
+            b, layer = steps - a, score[a, steps - a]
+            for kind, actions, unit in _KINDS:
+                pa, pb = (a - 1, b) if kind == 0 else (a, b - 1)
+                if pa < 0 or pb < 0:
+                    continue
+                before = score[pa, pb].copy()
+                before[target] = -np.inf  # the target ends a path: nothing continues from it
+                begin = h * (pa + _SQRT2 * pb)
+                for action in actions:
+                    sources = np.flatnonzero(moved[:, action] & np.isfinite(before))
+                    weight = _edge_weight(lattice, sources, action, total=total, begin=begin, duration=unit * h)
+                    np.maximum.at(layer, lattice.transitions[sources, action], before[sources] + weight)
+    return score
+
+
+@lru_cache(maxsize=4096)
+def best_lattice_path(lattice: Lattice, straight: int, diagonal: int) -> LatticeFrontierPoint | None:
+    """The highest-lambda lattice path of ``straight`` and ``diagonal`` moves that first reaches
+    the target at its end (None when there is none): exact, a dynamic programme over (cell,
+    straight moves, diagonal moves), since the share of each move depends on where it starts in
+    time only (a prefix's time is its counts of each kind). Among equally legible paths the walk
+    back takes straight moves first, then the action order, then the lowest cell."""
+    score = _layers(lattice, straight, diagonal)
+    h, target = lattice.resolution, lattice.target_index
+    if not np.isfinite(score[straight, diagonal, target]):
+        return None
+    total = lattice.length_of(straight, diagonal)
+    cells, (a, b) = [target], (straight, diagonal)
+    while (a, b) != (0, 0):
+        here, found = cells[-1], None
+        for kind, actions, unit in _KINDS:
+            pa, pb = (a - 1, b) if kind == 0 else (a, b - 1)
+            if found is not None or pa < 0 or pb < 0:
+                continue
+            begin = h * (pa + _SQRT2 * pb)
+            for action in actions:
+                sources = np.flatnonzero((lattice.transitions[:, action] == here) & (np.arange(lattice.n_cells) != here))
+                sources = sources[(sources != target) & np.isfinite(score[pa, pb, sources])]
+                weight = _edge_weight(lattice, sources, action, total=total, begin=begin, duration=unit * h)
+                hit = np.flatnonzero(score[pa, pb, sources] + weight == score[a, b, here])
+                if len(hit):
+                    found = (int(sources[hit[0]]), pa, pb)
+                    break
+        assert found is not None  # the max is one of its candidates, exactly
+        cells.append(found[0])
+        a, b = found[1], found[2]
+    path = tuple(reversed(cells))
+    return LatticeFrontierPoint(straight, diagonal, total, lattice.path_legibility(path), path)
+
+
+@lru_cache(maxsize=256)
+def shortest_lattice_path(lattice: Lattice) -> tuple[int, ...]:
+    """A shortest lattice path from the start to the target (moves of length h and sqrt(2) h)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    n = lattice.n_cells
+    moved = lattice.transitions != np.arange(n)[:, None]
+    rows = np.repeat(np.arange(n), lattice.n_actions).reshape(n, -1)[moved]
+    graph = csr_matrix((lattice.durations[moved], (rows, lattice.transitions[moved])), shape=(n, n))
+    _, predecessors = dijkstra(graph, indices=lattice.start_index, return_predecessors=True)
+    cells = [lattice.target_index]
+    while cells[-1] != lattice.start_index:
+        cells.append(int(predecessors[cells[-1]]))
+    return tuple(reversed(cells))
+
+
+def lattice_frontier(lattice: Lattice, *, extra: int = 6) -> list[LatticeFrontierPoint]:
+    """The most legible path of every mix of moves whose length is from the shortest to the
+    shortest + ``extra`` steps h, by length (the mixes no path has are left out)."""
+    if extra < 0:
+        raise ValueError("extra: must be at least 0")
+    shortest = move_counts(lattice, shortest_lattice_path(lattice))
+    low = shortest[0] + _SQRT2 * shortest[1]
+    high = low + extra + 1e-9
+    mixes = [(a, b) for b in range(int(high / _SQRT2) + 1) for a in range(int(high - _SQRT2 * b) + 1)
+             if a + _SQRT2 * b >= low - 1e-9]  # fmt: skip
+    mixes.sort(key=lambda m: (m[0] + _SQRT2 * m[1], m[1]))
+    return [point for a, b in mixes if (point := best_lattice_path(lattice, a, b)) is not None]
+
+
+def lattice_standing(lattice: Lattice, cells: Any) -> tuple[float, float, float]:
+    """Where a learned lattice trajectory that reaches the target stands: (the shortest lattice
+    length, the best lambda of a path of its own mix of moves, so of its length, and the gap)."""
+    straight, diagonal = move_counts(lattice, cells)
+    shortest = lattice.length_of(*move_counts(lattice, shortest_lattice_path(lattice)))
+    best = best_lattice_path(lattice, straight, diagonal)
+    value = lattice.path_legibility(cells)
+    frontier = float("nan") if best is None else best.legibility
+    return shortest, frontier, frontier - value

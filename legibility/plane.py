@@ -36,7 +36,7 @@ from shapely.validation import explain_validity
 
 from legibility.colours import GOAL_COLOURS
 from legibility.environment import IllegalPath, InvalidEnvironment
-from legibility.inference import softmax
+from legibility.inference import check_known_goals, softmax
 
 Point = tuple[float, float]
 
@@ -507,16 +507,39 @@ class Plane:
             a, b = points[i], points[i + 1]
             raise IllegalSegment(int(i) + 1, f"({_show(a)} -> {_show(b)}) crosses obstacle {crossed[i]}")
 
+    def known(self, known_goals: Sequence[int] | None) -> Plane:
+        """The plane as an observer who knows only ``known_goals`` sees it (as the grid's
+        ``inference.known_environment``): those goals alone, in their order, the target among
+        them, the prior restricted to them and renormalised. ``self`` when every goal is known."""
+        check_known_goals(self, known_goals)
+        if known_goals is None or len(set(known_goals)) == self.n_goals:
+            return self
+        known = sorted(set(int(g) for g in known_goals))
+        prior = None
+        if self.prior is not None:
+            total = math.fsum(self.prior[g] for g in known)
+            if total <= 0.0:
+                raise ValueError("known_goals: the known goals' prior weights sum to 0")
+            prior = tuple(self.prior[g] / total for g in known)
+        return Plane(name=self.name, width=self.width, height=self.height, start=self.start,
+                     goals=tuple(self.goals[g] for g in known), target=known.index(self.target),
+                     obstacles=self.obstacles, prior=prior, rationality=self.rationality)  # fmt: skip
+
     def score(self, path: PlanePath, *, known_goals: Sequence[int] | None = None) -> dict[str, Any]:
-        """What `legibility score --json` prints for a path on a plane (an observer who knows
-        every goal: partial knowledge is built for grids only so far)."""
-        if known_goals is not None and sorted(set(known_goals)) != list(range(len(self.goals))):
-            raise ValueError("known_goals: on a plane the observer knows every goal (partial knowledge: grids only)")
-        return {
-            "legibility": self.legibility(path),
-            "target_probability": self.goal_probabilities(path)[:, self.target].tolist(),
+        """What `legibility score --json` prints for a path on a plane, for an observer who knows
+        ``known_goals`` only (None: every goal; then also each goal's P, 0 for one it does not know)."""
+        seen = self.known(known_goals)
+        result = {
+            "legibility": seen.legibility(path),
+            "target_probability": seen.goal_probabilities(path)[:, seen.target].tolist(),
             "length": path.length,
         }
+        if known_goals is None:
+            return result
+        columns = sorted(set(int(g) for g in known_goals))
+        probabilities = np.zeros((len(path.points), self.n_goals))
+        probabilities[:, columns] = seen.goal_probabilities(path)
+        return {**result, "known_goals": columns, "goal_probabilities": probabilities.tolist()}
 
     def shortest_path(self) -> PlanePath:
         """A shortest path from the start to the target: straight to it when in sight, else through

@@ -98,7 +98,7 @@ def test_legible_among_obstacles_gives_a_clear_path_within_budget(cli, obstacle)
 
 
 def test_each_command_refuses_the_other_kind(cli, worked):
-    proc = cli("frontier", "--env-file", worked, check=False)
+    proc = cli("robustness", "--env-file", worked, check=False)
     assert proc.returncode == 2 and "kind: a plane" in proc.stderr
     proc = cli("legible", "--env", "env1", "--slack", "0.1", check=False)
     assert proc.returncode == 2  # legible takes a plane file only
