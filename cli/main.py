@@ -68,18 +68,15 @@ def load_environment(name: str | None, file: str | None) -> Environment:
 
 
 def load_learning_environment(name: str | None, file: str | None, *, resolution: float | None) -> Environment:
-    """Where the learners move: a grid, or a plane's lattice at ``--resolution`` (legibility.lattice)."""
-    from legibility.workspace import GridWorkspace
+    """Where the learners move: a grid, or a plane's lattice at ``--resolution`` (legibility.lattice).
+    A resolution given with grids only is refused by ``_check_resolution``, once for all of them."""
+    from legibility.workspace import GridWorkspace, learning_environment
 
     workspace = load_workspace_arg(name, file)
     if isinstance(workspace, GridWorkspace):
         return workspace.env
-    from legibility.lattice import lattice_of
-    from legibility.plane import Plane
-
-    assert isinstance(workspace, Plane)
     try:
-        return lattice_of(workspace, resolution)
+        return learning_environment(workspace, resolution=resolution)
     except InvalidEnvironment as exc:
         raise CliError(f"{file}: {exc}" if exc.field != "resolution" else f"--resolution: {exc.message}") from None
 

@@ -25,6 +25,7 @@ two running sums, so every step's O-hat costs O(1) however long the prefix
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -57,10 +58,10 @@ def default_resolution(plane: Plane) -> float:
 def _layout(plane: Plane, resolution: float) -> tuple[int, int, Cell]:
     """(rows, cols, the start's cell) of the lattice of side ``resolution`` anchored at the start."""
     sx, sy = plane.start
-    r0 = int(math.floor((plane.height - sy) / resolution + _EDGE))
-    c0 = int(math.floor(sx / resolution + _EDGE))
-    rows = r0 + int(math.floor(sy / resolution + _EDGE)) + 1
-    cols = c0 + int(math.floor((plane.width - sx) / resolution + _EDGE)) + 1
+    r0 = math.floor((plane.height - sy) / resolution + _EDGE)
+    c0 = math.floor(sx / resolution + _EDGE)
+    rows = r0 + math.floor(sy / resolution + _EDGE) + 1
+    cols = c0 + math.floor((plane.width - sx) / resolution + _EDGE) + 1
     return rows, cols, (r0, c0)
 
 
@@ -72,8 +73,8 @@ def _centres(plane: Plane, resolution: float, *, cols: int, n_cells: int, start:
 
 def _nearest(point: Point, *, resolution: float, rows: int, cols: int, start: Cell, origin: Point) -> Cell:
     # a point halfway between two centres goes to the one right of it or above it
-    col = start[1] + int(math.floor((point[0] - origin[0]) / resolution + 0.5))
-    row = start[0] - int(math.floor((point[1] - origin[1]) / resolution + 0.5))
+    col = start[1] + math.floor((point[0] - origin[0]) / resolution + 0.5)
+    row = start[0] - math.floor((point[1] - origin[1]) / resolution + 0.5)
     return (min(max(row, 0), rows - 1), min(max(col, 0), cols - 1))
 
 
@@ -263,12 +264,12 @@ class Lattice(Environment):
         for s, a in zip(cells[:-1], actions, strict=True):
             time, s0, s1 = segment_sums(time, s0, s1, duration=float(self.durations[s, a]),
                                         integrals=self.edge_integrals[s, a])  # fmt: skip
-        return segment_legibility(time, s0, s1)
+        return float(segment_legibility(time, s0, s1))
 
     def actions_of(self, cells: np.ndarray) -> list[int]:
         """The action of each move of a path of cells (a stay: the first action that stays)."""
         actions = []
-        for s, c in zip(cells[:-1], cells[1:], strict=True):
+        for s, c in itertools.pairwise(cells):
             found = np.flatnonzero(self.transitions[s] == c)
             if not len(found):
                 raise ValueError(f"path: {list(self.cell(s))} -> {list(self.cell(c))} is not a lattice move")

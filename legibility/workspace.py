@@ -173,3 +173,21 @@ def load_workspace(data: Any) -> Workspace[Any]:
 
 def load_workspace_file(path: str | Path) -> Workspace[Any]:
     return load_workspace(read_json_file(path))
+
+
+def learning_environment(workspace: Workspace[Any], *, resolution: float | None = None) -> Environment:
+    """Where the learners (legibility.engines.train_sessions) move in a workspace: a grid's own
+    cells, or a plane's lattice of cells of side ``resolution`` (legibility.lattice; its default
+    when None), which the observers read by the plane's continuous model. ``resolution`` on a
+    grid is refused: it has its cells. InvalidEnvironment names the field (``resolution`` for a
+    lattice that cannot be laid)."""
+    if isinstance(workspace, GridWorkspace):
+        if resolution is not None:
+            raise InvalidEnvironment("resolution", "a grid has its own cells; a resolution is for a plane's lattice")
+        return workspace.env
+    from legibility.lattice import lattice_of
+    from legibility.plane import Plane
+
+    if not isinstance(workspace, Plane):
+        raise InvalidEnvironment("kind", f"no learners on a {workspace.kind}")
+    return lattice_of(workspace, resolution)

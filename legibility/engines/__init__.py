@@ -34,6 +34,20 @@ __all__ = ["BatchResult", "Engine", "SessionSpec", "compiled_available", "train_
 Engine = Literal["auto", "compiled", "numpy"]
 
 
+def _refuse_compiled(batch: Batch) -> None:
+    """Why ``engine="compiled"`` cannot train this batch."""
+    if not compiled_available():
+        raise ValueError("engine: the compiled step loop is not built")
+    if batch.policy:
+        raise ValueError("engine: the compiled step loop does not run policy shaping; use numpy (or auto)")
+    if batch.lattice:
+        raise ValueError("engine: the compiled step loop runs grids (4 moves); a plane's lattice runs on numpy (or auto)")
+    raise ValueError(
+        "engine: an observer is neither a per-cell table nor the prefix legibility of every goal "
+        "(a Q-OBS-L that knows some goals only runs on numpy)"
+    )
+
+
 def train_sessions(
     specs: Sequence[SessionSpec],
     *,
@@ -55,16 +69,7 @@ def train_sessions(
     batch = Batch(specs)
     layout = compiled_layout(batch) if compiled_available() and engine != "numpy" else None
     if engine == "compiled" and layout is None:
-        if not compiled_available():
-            raise ValueError("engine: the compiled step loop is not built")
-        if batch.policy:
-            raise ValueError("engine: the compiled step loop does not run policy shaping; use numpy (or auto)")
-        if batch.lattice:
-            raise ValueError("engine: the compiled step loop runs grids (4 moves); a plane's lattice runs on numpy (or auto)")
-        raise ValueError(
-            "engine: an observer is neither a per-cell table nor the prefix legibility of every goal "
-            "(a Q-OBS-L that knows some goals only runs on numpy)"
-        )
+        _refuse_compiled(batch)
     if layout is not None:
         q_out, lengths_out, trajectories, delta = train_compiled(batch, layout, record=record, progress=progress)
     else:
