@@ -6,7 +6,13 @@
   to 1e-6 and P(g*) at every waypoint: what `legibility score` computes), against scoring a
   50-step path on a grid (the paper's env1: a table look-up per cell);
 * `legible` with 6 waypoints and 2 obstacles (slack 0.2, 4 restarts: its path has 7 segments),
-  against scoring a 7-step path on the grid.
+  against scoring a 7-step path on the grid;
+* the learners' fast scorer (legibility/lattice.py): lambda of a 50-move path of the plane's
+  lattice (resolution 0.5) from its edges' integrals, against the plane's adaptive quadrature
+  of the same polyline and a 50-step grid score, and what the edges' integrals cost once;
+* `simulate` on the plane's lattice (Q-OBS-L, whose O-hat is the prefix's lambda, and Q-OBS-P,
+  100 sessions x 120 episodes, the numpy engine) in sessions per second, against the same on
+  the paper's env1 (numpy and compiled engines).
 
 Every figure is the best of ``--repeat`` runs in one thread's CPU time (the machine is shared).
 """
@@ -20,8 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from legibility.environment import Environment
+from legibility.engines import SessionSpec, train_sessions
+from legibility.environment import Environment, get_preset
 from legibility.inference import goal_probabilities, legibility
+from legibility.lattice import Lattice, lattice_of
+from legibility.observers import make_observer
 from legibility.plane import Plane, PlanePath
 from legibility.plane_optimise import most_legible_path
 
@@ -68,6 +77,55 @@ def grid_path(steps: int) -> list[tuple[int, int]]:
     return path[: steps + 1]
 
 
+def lattice_walk(lattice: Lattice, moves: int) -> list[int]:
+    """A seeded random walk of ``moves`` moves on the lattice (each a move that goes somewhere)."""
+    rng = np.random.default_rng(0)
+    cells = [lattice.start_index]
+    for _ in range(moves):
+        moving = np.flatnonzero(lattice.transitions[cells[-1]] != cells[-1])
+        cells.append(int(lattice.transitions[cells[-1], rng.choice(moving)]))
+    return cells
+
+
+def sessions_per_second(env: Environment, algorithm: str, *, engine: str, sessions: int = 100) -> tuple[float, float]:
+    """Wall-clock sessions and agent steps per second of a simulate batch (the protocol's 120 episodes)."""
+    specs = [SessionSpec(env, make_observer(algorithm), 0, run, 120) for run in range(sessions)]
+    start = time.perf_counter()
+    result = train_sessions(specs, engine=engine)  # type: ignore[arg-type]
+    seconds = time.perf_counter() - start
+    return sessions / seconds, float(result.steps_trained.sum()) / seconds
+
+
+def lattice_benchmarks(*, repeat: int) -> None:
+    """The fast scorer against the quadrature and the grid; simulate on the lattice against a grid."""
+    start = time.thread_time()
+    lattice = lattice_of(PLANE, 0.5)
+    lattice.edge_integrals
+    build = time.thread_time() - start
+    cells, steps = lattice_walk(lattice, 50), grid_path(50)
+    polyline = PlanePath(points=tuple(map(tuple, lattice.points(cells))))
+    fast = best(lambda: lattice.path_legibility(cells), repeat=repeat * 20)
+    quadrature = best(lambda: PLANE.legibility(polyline), repeat=repeat)
+    grid = best(lambda: legibility(GRID, steps), repeat=repeat * 20)
+    gap = abs(lattice.path_legibility(cells) - PLANE.legibility(polyline))
+    print(f"lattice {lattice.rows} x {lattice.cols} (resolution 0.5): edges' integrals once {build:.2f} s")
+    print(
+        f"lambda, 50 moves : fast {fast * 1e3:8.3f} ms   quadrature {quadrature * 1e3:8.1f} ms   grid {grid * 1e3:7.3f} ms"
+        f"   quadrature / fast {quadrature / fast:8,.0f} x   fast / grid {fast / grid:5.1f} x   |difference| {gap:.1e}"
+    )
+    env1 = get_preset("env1")
+    for algorithm in ("Q-OBS-L", "Q-OBS-P"):
+        (on_plane, plane_steps), (grid_numpy, numpy_steps), (grid_compiled, _) = (
+            sessions_per_second(env, algorithm, engine=engine)
+            for env, engine in ((lattice, "numpy"), (env1, "numpy"), (env1, "compiled"))
+        )
+        print(
+            f"simulate {algorithm}: lattice {on_plane:6.1f} sessions/s ({plane_steps / 1e3:5.0f} k steps/s)   "
+            f"env1 numpy {grid_numpy:6.1f} ({numpy_steps / 1e3:5.0f} k steps/s)   env1 compiled {grid_compiled:7.1f}   "
+            f"env1 numpy / lattice {grid_numpy / on_plane:5.1f} x"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
@@ -100,6 +158,7 @@ def main() -> None:
     print(
         f"  legible: lambda {result.legibility:.4f} (shortest {result.shortest_legibility:.4f}), length {result.length:.4f} <= 1.2 x {result.shortest_length:.4f}"
     )
+    lattice_benchmarks(repeat=args.repeat)
 
 
 if __name__ == "__main__":

@@ -115,3 +115,36 @@ def test_a_resolution_that_makes_no_usable_lattice_is_refused_by_name(obstacles,
         Lattice.build(obstacles_plane(obstacles=obstacles), resolution)
     assert info.value.field == "resolution"
     assert rule in info.value.message
+
+
+def test_the_lattice_frontier_is_the_best_of_every_path_of_its_mix_of_moves():
+    """Against brute force: every lattice path of each mix (straight, diagonal) that first reaches
+    the target at its end, on a small plane with an obstacle."""
+    from legibility.lattice import lattice_frontier, move_counts
+
+    plane = Plane.from_dict({"kind": "plane", "name": "tiny", "width": 4, "height": 4, "start": [2, 0.5],
+                             "goals": [[1, 3], [3, 3]], "obstacles": [[[1.6, 1.4], [2.4, 1.4], [2.4, 1.8], [1.6, 1.8]]]})  # fmt: skip
+    lattice = lattice_of(plane, 1.0)
+    assert lattice.walls == {(2, 2)}
+
+    def best_by_enumeration(straight: int, diagonal: int) -> float:
+        best = -1.0
+        stack = [([lattice.start_index], straight, diagonal)]
+        while stack:
+            cells, a, b = stack.pop()
+            if cells[-1] == lattice.target_index:
+                if a == b == 0:
+                    best = max(best, lattice.path_legibility(cells))
+                continue
+            for action in range(8):
+                nxt = int(lattice.transitions[cells[-1], action])
+                if nxt != cells[-1] and (a if action < 4 else b) > 0:
+                    stack.append(([*cells, nxt], a - (action < 4), b - (action >= 4)))
+        return best
+
+    points = lattice_frontier(lattice, extra=2)
+    assert len(points) >= 4
+    for point in points:
+        assert move_counts(lattice, point.path) == (point.straight, point.diagonal)
+        assert point.path[-1] == lattice.target_index and lattice.target_index not in point.path[:-1]
+        assert point.legibility == best_by_enumeration(point.straight, point.diagonal)
