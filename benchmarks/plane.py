@@ -100,7 +100,7 @@ def lattice_benchmarks(*, repeat: int) -> None:
     """The fast scorer against the quadrature and the grid; simulate on the lattice against a grid."""
     start = time.thread_time()
     lattice = lattice_of(PLANE, 0.5)
-    lattice.edge_integrals
+    assert lattice.edge_integrals.shape == (lattice.n_cells, 8, 2)  # computed here, once
     build = time.thread_time() - start
     cells, steps = lattice_walk(lattice, 50), grid_path(50)
     polyline = PlanePath(points=tuple(map(tuple, lattice.points(cells))))
