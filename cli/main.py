@@ -481,7 +481,7 @@ def _check_plan_arguments(args: argparse.Namespace) -> None:
         "--nearest-share": 0 <= args.nearest_share <= 1,
         "--target": args.target is None or 0 <= args.target <= 1,
         "--tasks-per-participant": args.tasks_per_participant >= 1,
-        "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets),
+        "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets or []),
     }  # fmt: skip
     for flag, ok in checks.items():
         if not ok:
@@ -492,7 +492,12 @@ def cmd_plan(args: argparse.Namespace) -> None:
     from legibility.parameters import LearningParameters
     from legibility.planning import LearnedStrategy, Population, plan_study
 
-    env = load_environment(args.env, args.env_file)
+    env = load_learning_environment(args.env, args.env_file, resolution=args.resolution)
+    _check_resolution(args.resolution, [env])
+    lattices = lattices_of([env])
+    budgets = args.every_step_budgets
+    if budgets is None:  # the per-step strategy needs the step-by-step learner: grids only
+        budgets = [] if lattices else [1000, 10000]
     try:
         population = Population(
             kind=args.population, rationality=args.rationality, lapse=args.lapse, nearest_share=args.nearest_share
@@ -503,7 +508,7 @@ def cmd_plan(args: argparse.Namespace) -> None:
         )  # fmt: skip
         _check_plan_arguments(args)
         plan = plan_study(
-            env, population, strategy=strategy, every_step_budgets=args.every_step_budgets, runs=args.runs,
+            env, population, strategy=strategy, every_step_budgets=budgets, runs=args.runs,
             episodes=args.episodes, seed=args.seed, target_legibility=args.target,
             tasks_per_participant=args.tasks_per_participant, params=LearningParameters(shaping=args.shaping),
         )  # fmt: skip
@@ -519,8 +524,11 @@ def cmd_plan(args: argparse.Namespace) -> None:
         save_figure(fig, args.figure)
         plt.close(fig)
     if args.json:
-        print_json(_plan_json(plan))
+        print_json({**_plan_json(plan), **({"lattice": lattices[plan.env]} if lattices else {})})
         return
+    for name, lattice in lattices.items():
+        print(f"{name}: a plane, learned on its lattice of resolution {lattice['resolution']:g} "
+              f"({lattice['rows']} x {lattice['cols']} cells, 8 moves); the learned strategy only")  # fmt: skip
     print(f"{plan.env}: {plan.runs} runs x {plan.episodes} episodes; target mean λ {plan.target_legibility:.3f}")
     for curve in plan.strategies:
         reach = (
@@ -691,6 +699,7 @@ def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--rationality", type=float, default=1.0, help="rationality of design readers")
     p.add_argument("--lapse", type=float, default=0.0, help="lapse rate of design readers")
     p.add_argument("--nearest-share", type=float, default=0.5, help="share of nearest-goal readers in a mixture")
+    _add_resolution(p)
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--episodes", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
@@ -699,8 +708,8 @@ def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--guesses-per-query", type=int, default=4, help="people asked about each chosen prefix")
     p.add_argument("--max-snippet-cells", type=int, default=20)
     p.add_argument("--fallback", choices=_values(ALGORITHMS), default=ObserverName.Q_OBS_P.value, help="observer before any guess")
-    p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
-                   help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
+    p.add_argument("--every-step-budgets", type=int, nargs="+",
+                   help="guess budgets at which to evaluate the per-step strategy (default 1000 10000; grids only)")  # fmt: skip
     p.add_argument("--target", type=float, help="mean λ to reach (default: the best the learned strategy reaches on its budget, less 0.02)")
     p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=Shaping.PAPER.value,
                    help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip

@@ -274,6 +274,15 @@ class Environment:
         weights.setflags(write=False)
         return weights
 
+    def cell_points(self) -> np.ndarray:
+        """``[n_cells, 2]``: where each cell is, for straight-line features (a grid: (row, col);
+        a plane's lattice: its centres in the plane's coordinates)."""
+        return np.array([self.cell(i) for i in range(self.n_cells)], dtype=float)
+
+    def goal_points(self) -> np.ndarray:
+        """``[G, 2]``: where the goals are, in ``cell_points``' coordinates."""
+        return np.array(self.goals, dtype=float)
+
     def trajectory(self, indices: Any) -> list[list[int]]:
         """A learned trajectory (cell indices) in its JSON form: cells [row, col]."""
         result: list[list[int]] = np.column_stack(np.divmod(np.asarray(indices, dtype=np.int64), self.cols)).tolist()

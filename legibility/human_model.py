@@ -83,9 +83,8 @@ class Guesses:
 def goal_features(env: Environment) -> np.ndarray:
     """``features[q, g, k]`` for the logit family (:data:`LOGIT_FEATURES`); cached per environment
     (environments are immutable), so do not modify the array."""
-    cells = np.array([env.cell(i) for i in range(env.n_cells)], dtype=float)
-    goals = np.array(env.goals, dtype=float)
-    start = np.array(env.start, dtype=float)
+    cells, goals = env.cell_points(), env.goal_points()
+    start = cells[env.start_index]
     d = env.goal_distances.astype(float)
     progress = d[env.start_index][None, :] - d
     straight = np.linalg.norm(cells[:, None, :] - goals[None, :, :], axis=2)

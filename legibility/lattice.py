@@ -266,6 +266,24 @@ class Lattice(Environment):
                                         integrals=self.edge_integrals[s, a])  # fmt: skip
         return float(segment_legibility(time, s0, s1))
 
+    def sampled_legibility(self, p_target: np.ndarray, cells: Any) -> float:
+        """lambda of a lattice path for an observer known only at the cells' centres (``p_target``
+        per cell, e.g. a fitted model of people): the polyline's, its P linear along each move
+        between the centres' values (A = (p0 + p1) / 2, B = p0 / 6 + p1 / 3)."""
+        cells = np.asarray(cells, dtype=np.int64)
+        time, s0, s1 = 0.0, 0.0, 0.0
+        for s, c, a in zip(cells[:-1], cells[1:], self.actions_of(cells), strict=True):
+            p0, p1 = float(p_target[s]), float(p_target[c])
+            time, s0, s1 = segment_sums(time, s0, s1, duration=float(self.durations[s, a]),
+                                        integrals=np.array([(p0 + p1) / 2.0, p0 / 6.0 + p1 / 3.0]))  # fmt: skip
+        return float(segment_legibility(time, s0, s1))
+
+    def cell_points(self) -> np.ndarray:
+        return np.array(self.centres)
+
+    def goal_points(self) -> np.ndarray:
+        return np.array(self.plane.goals, dtype=float)
+
     def actions_of(self, cells: np.ndarray) -> list[int]:
         """The action of each move of a path of cells (a stay: the first action that stays)."""
         actions = []

@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 
 from legibility.engines import BatchResult, SessionSpec, train_sessions
-from legibility.environment import Environment
+from legibility.environment import N_ACTIONS, Environment
 from legibility.human_model import (
     FittedModel,
     Guesses,
@@ -86,16 +86,21 @@ class Population:
 
 def nearest_goal_table(env: Environment) -> np.ndarray:
     """P(g | prefix at q) of a reader who names the goal nearest the agent (straight line)."""
-    cells = np.array([env.cell(i) for i in range(env.n_cells)], dtype=float)
-    goals = np.array(env.goals, dtype=float)
+    cells, goals = env.cell_points(), env.goal_points()
     distance = np.linalg.norm(cells[:, None, :] - goals[None, :, :], axis=2)
     nearest = np.isclose(distance, distance.min(axis=1, keepdims=True))
     result: np.ndarray = nearest / nearest.sum(axis=1, keepdims=True)
     return result
 
 
-def path_legibility(table: np.ndarray, target: int, path: np.ndarray) -> float:
-    """lambda of a trajectory (local cell indices) read by a population with this table."""
+def path_legibility(table: np.ndarray, target: int, path: np.ndarray, *, env: Environment | None = None) -> float:
+    """lambda of a trajectory (local cell indices) read by a population with this table; on a
+    plane's lattice (``env``) the polyline's, P linear between the centres (``Lattice.sampled_legibility``)."""
+    if env is not None and env.n_actions != N_ACTIONS:
+        from legibility.lattice import Lattice
+
+        assert isinstance(env, Lattice)
+        return env.sampled_legibility(table[:, target], path)
     return legibility_of_probabilities(table[path, target])
 
 
@@ -381,7 +386,7 @@ def plan_learned(
     plan.guesses = guesses
     plan.final_legibility = np.array(
         [
-            path_legibility(truth, env.target, g) if r else np.nan
+            path_legibility(truth, env.target, g, env=env) if r else np.nan
             for g, r in zip(result.greedy, result.reached, strict=True)
         ]
     )
@@ -399,7 +404,7 @@ def _round_record(
     guesses: Guesses,
 ) -> RoundRecord:
     """One round of the plan: the model version and how its runs do as the population reads them."""
-    success, mean_lam = _summary(truth, env.target, result.greedy, result.reached)
+    success, mean_lam = _summary(truth, env, result.greedy, result.reached)
     return RoundRecord(
         len(guesses), fit.model.family if fit.model else strategy.fallback_observer,
         dict(fit.model.parameters) if fit.model else {}, success, mean_lam,
@@ -430,9 +435,9 @@ class CurvePoint:
 
 
 def _summary(
-    truth: np.ndarray, target: int, paths: Sequence[np.ndarray], reached: np.ndarray
+    truth: np.ndarray, env: Environment, paths: Sequence[np.ndarray], reached: np.ndarray
 ) -> tuple[float, float]:
-    lam = [path_legibility(truth, target, p) for p, r in zip(paths, reached, strict=True) if r]
+    lam = [path_legibility(truth, env.target, p, env=env) for p, r in zip(paths, reached, strict=True) if r]
     return float(np.mean(reached)), float(np.mean(lam)) if lam else float("nan")
 
 
@@ -479,7 +484,7 @@ def plan_every_step(
             rollout = learner.greedy()
             paths.append(np.array([env.index(c) for c in rollout.cells]))
             reached.append(rollout.reached)
-        success, lam = _summary(truth, env.target, paths, np.array(reached))
+        success, lam = _summary(truth, env, paths, np.array(reached))
         points.append(CurvePoint(spent, success, lam))
     return points
 
@@ -536,6 +541,11 @@ def plan_study(
     lambda would be met at 0 guesses by construction.)
     """
     params = params or LearningParameters()
+    if env.n_actions != N_ACTIONS and every_step_budgets:
+        raise ValueError(
+            "every_step_budgets: the per-step strategy runs on the step-by-step learner, which is grids'; "
+            "on a plane's lattice a plan has the learned strategy only"
+        )
     learned = plan_learned(env, population, strategy, runs=runs, episodes=episodes, seed=seed, params=params)
     learned_curve = [CurvePoint(r.guesses_spent, r.success_rate, r.mean_legibility) for r in learned.rounds]
     baseline = learned_curve[0]  # round 0: the fallback observer, no guesses yet

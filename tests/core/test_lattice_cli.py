@@ -151,3 +151,19 @@ def test_known_goals_on_a_plane_are_refused_by_name(cli, tmp_path, goals, messag
     env_file.write_text(json.dumps(THREE))
     proc = cli("score", "--env-file", str(env_file), "--path", "[[5, 1], [5, 2]]", "--known-goals", goals, check=False)
     assert proc.returncode == 2 and "--known-goals" in proc.stderr and message in proc.stderr
+
+
+def test_plan_runs_the_learned_strategy_on_a_plane(cli, small):
+    data = json.loads(
+        cli("plan", "--env-file", small, "--resolution", "1", "--runs", "6", "--episodes", "30", "--budget", "60",
+            "--round-guesses", "20", "--seed", "3", "--json").stdout
+    )  # fmt: skip
+    assert data["lattice"] == {"resolution": 1.0, "rows": 9, "cols": 9}
+    learned, every = data["strategies"]
+    assert learned["strategy"] == "learned" and every["strategy"] == "every-step"
+    guesses = [p["guesses"] for p in learned["curve"]]
+    assert guesses[0] == 0 and guesses[-1] == 60 and guesses == sorted(guesses)  # the whole budget, in rounds
+    assert all(0 <= p["success_rate"] <= 1 for p in learned["curve"])
+    assert [p["guesses"] for p in every["curve"]] == [0]  # the per-step strategy is grids' (no curve on a plane)
+    proc = cli("plan", "--env-file", small, "--resolution", "1", "--every-step-budgets", "100", check=False)
+    assert proc.returncode == 2 and "every_step_budgets" in proc.stderr and "learned strategy only" in proc.stderr
