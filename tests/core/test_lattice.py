@@ -148,3 +148,31 @@ def test_the_lattice_frontier_is_the_best_of_every_path_of_its_mix_of_moves():
         assert move_counts(lattice, point.path) == (point.straight, point.diagonal)
         assert point.path[-1] == lattice.target_index and lattice.target_index not in point.path[:-1]
         assert point.legibility == best_by_enumeration(point.straight, point.diagonal)
+
+
+def test_q_obs_l_on_a_lattice_tells_each_step_the_planes_legibility_of_its_prefix():
+    """What the learners' Q-OBS-L says at every step of training (the numpy engine's running
+    sums of segments) is the plane's quadrature of the prefix polyline, stays included."""
+    from legibility.engines import SessionSpec, train_sessions
+    from legibility.observers import LegibilityObserver, Prefixes
+    from legibility.parameters import LearningParameters
+
+    told: list[float] = []
+
+    class Recording(LegibilityObserver):
+        def feedback(self, prefixes: Prefixes) -> np.ndarray:
+            result = super().feedback(prefixes)
+            told.extend(result.tolist())
+            return result
+
+    plane = obstacles_plane()
+    lattice = lattice_of(plane, 1.0)
+    spec = SessionSpec(lattice, Recording(), 5, 0, 1, LearningParameters(max_steps=12, epsilon=0.5))
+    result = train_sessions([spec], record=True)
+    assert result.trajectories is not None
+    cells = result.trajectories[0][0]
+    assert len(told) == len(cells) - 1 == 12
+    assert len(set(cells.tolist())) < len(cells)  # it went back or stayed somewhere: a real prefix test
+    for k, o_hat in enumerate(told, start=1):
+        prefix = PlanePath(points=tuple(map(tuple, lattice.points(cells[: k + 1]))))
+        assert abs(o_hat - plane.legibility(prefix)) <= 1e-9
