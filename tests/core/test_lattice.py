@@ -176,3 +176,17 @@ def test_q_obs_l_on_a_lattice_tells_each_step_the_planes_legibility_of_its_prefi
     for k, o_hat in enumerate(told, start=1):
         prefix = PlanePath(points=tuple(map(tuple, lattice.points(cells[: k + 1]))))
         assert abs(o_hat - plane.legibility(prefix)) <= 1e-9
+
+
+def test_q_obs_p_on_a_lattice_is_the_planes_goal_inference_at_the_centres():
+    """With the plane's own rationality and a prior that rules a goal out: the learners' table is
+    the plane's P(g | S -> Q) at each reachable centre, to the bit."""
+    from legibility.inference import goal_probability_table
+
+    plane = obstacles_plane(rationality=2.5, goals=[[3, 8], [7, 8], [1, 9]], prior=[0.5, 0.5, 0.0])
+    lattice = lattice_of(plane, 1.0)
+    free = np.flatnonzero(lattice.reachable)
+    table = goal_probability_table(lattice)
+    np.testing.assert_array_equal(table[free], plane.probabilities_at(lattice.centres[free]))
+    assert (table[free, 2] == 0.0).all()
+    assert np.isnan(table[~lattice.reachable]).all()
