@@ -202,6 +202,8 @@ def cmd_legible(args: argparse.Namespace) -> None:
 # ------------------------------------------------------------- frontier
 #: Lengths past the shortest that `frontier` computes at most (its work grows with the square).
 MAX_FRONTIER_EXTRA = 200
+#: On a plane's lattice: steps h past the shortest (each mix of moves is its own programme).
+MAX_LATTICE_FRONTIER_EXTRA = 20
 
 
 def cmd_frontier(args: argparse.Namespace) -> None:
@@ -212,6 +214,8 @@ def cmd_frontier(args: argparse.Namespace) -> None:
     env = load_learning_environment(args.env, args.env_file, resolution=args.resolution)
     _check_resolution(args.resolution, [env])
     if lattices_of([env]):
+        if args.extra > MAX_LATTICE_FRONTIER_EXTRA:
+            raise CliError(f"--extra: on a plane's lattice at most {MAX_LATTICE_FRONTIER_EXTRA} (steps past the shortest)")
         _lattice_frontier(env, extra=args.extra, as_json=args.json)
         return
     points = frontier(env, extra=args.extra)

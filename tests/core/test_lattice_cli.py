@@ -103,6 +103,8 @@ def test_frontier_on_a_plane_gives_the_best_lattice_path_of_each_length(cli, sma
     assert max(p["legibility"] for p in points) > points[0]["legibility"]
     text = cli("frontier", "--env-file", small, "--resolution", "1", "--extra", "0").stdout
     assert "resolution 1, 9 x 9 cells" in text
+    proc = cli("frontier", "--env-file", small, "--extra", "21", check=False)
+    assert proc.returncode == 2 and "--extra: on a plane's lattice at most 20" in proc.stderr
 
 
 # --------------------------------------------------------- score --known-goals on a plane
