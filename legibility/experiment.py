@@ -85,7 +85,8 @@ def run_experiments(
     progress: Callable[[int], None] | None = None,
     engine: Engine = "auto",
 ) -> pd.DataFrame:
-    """Train all sessions of all configs in one batch; one row per session.
+    """Train all sessions of all configs in one batch (one per kind: grids, planes' lattices);
+    one row per session.
 
     ``engine`` picks the step loop of :func:`legibility.engines.train_sessions`
     (the results are the same bits either way).
@@ -98,22 +99,34 @@ def run_experiments(
         for session in range(config.sessions):
             specs.append(SessionSpec(env, observer, config.seed, session, config.episodes, params))
             labels.append((env.name, config.algorithm, session, config.seed))
-    result = train_sessions(specs, progress=progress, engine=engine)
     rows = []
-    for i, (env_name, algorithm, session, seed) in enumerate(labels):
+    for i, (greedy, value, reached, steps, last) in enumerate(_train_by_kind(specs, progress=progress, engine=engine)):
         env = specs[i].env
-        path = env.trajectory(result.greedy[i])  # [row, col] per point, or a lattice's [x, y]
-        value, reached = float(result.legibility[i]), bool(result.reached[i])
+        path = env.trajectory(greedy)  # [row, col] per point, or a lattice's [x, y]
         if env.n_actions == N_ACTIONS:
             standing: tuple[float, ...] = (len(path) - 1,
                                            *trajectory_standing(env, length=len(path) - 1, reached=reached, legibility=value))  # fmt: skip
         else:
-            standing = _lattice_standing(env, result.greedy[i], reached=reached)
-        rows.append(
-            (env_name, algorithm, session, seed, value, reached, path, standing[0],
-             int(result.steps_trained[i]), int(result.episode_lengths[i][-1]), specs[i].params.shaping, *standing[1:])
-        )  # fmt: skip
+            standing = _lattice_standing(env, greedy, reached=reached)
+        rows.append((*labels[i], value, reached, path, standing[0], steps, last, specs[i].params.shaping, *standing[1:]))
     return pd.DataFrame(rows, columns=list(SESSION_COLUMNS))
+
+
+def _train_by_kind(
+    specs: list[SessionSpec], *, progress: Callable[[int], None] | None, engine: Engine
+) -> list[tuple[np.ndarray, float, bool, int, int]]:
+    """Per spec, in order: (greedy rollout, its lambda, reached, steps trained, last episode's
+    length). Grids train in one batch and planes' lattices (8 moves a cell) in another."""
+    kinds: dict[int, list[int]] = {}
+    for i, spec in enumerate(specs):
+        kinds.setdefault(spec.env.n_actions, []).append(i)
+    out: dict[int, tuple[np.ndarray, float, bool, int, int]] = {}
+    for members in kinds.values():
+        result = train_sessions([specs[i] for i in members], progress=progress, engine=engine)
+        for j, i in enumerate(members):
+            out[i] = (result.greedy[j], float(result.legibility[j]), bool(result.reached[j]),
+                      int(result.steps_trained[j]), int(result.episode_lengths[j][-1]))  # fmt: skip
+    return [out[i] for i in range(len(specs))]
 
 
 def _lattice_standing(env: Environment, cells: np.ndarray, *, reached: bool) -> tuple[float, float, float, float]:

@@ -82,6 +82,14 @@ def test_simulate_refuses_what_a_plane_cannot_do_by_name(cli, small, extra, mess
     assert message in proc.stderr
 
 
+def test_a_grid_beside_a_plane_learns_what_it_learns_alone(cli, small):
+    args = ("--sessions", "3", "--episodes", "15", "--algorithm", "Q-OBS-L", "Q-OBS-P", "--json")
+    both = json.loads(cli("simulate", "--env", "env1", "--env-file", small, "--resolution", "1", *args).stdout)
+    alone = json.loads(cli("simulate", "--env", "env1", *args).stdout)
+    assert [r for r in both["results"] if r["env"] == "env1"] == alone["results"]
+    assert {r["env"] for r in both["results"]} == {"env1", "small"} and list(both["lattices"]) == ["small"]
+
+
 def test_resolution_is_refused_where_there_is_no_plane(cli):
     proc = cli("simulate", "--env", "env1", "--sessions", "1", "--episodes", "1", "--resolution", "1", check=False)
     assert proc.returncode == 2 and "--resolution" in proc.stderr and "grid" in proc.stderr
