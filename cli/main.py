@@ -24,6 +24,7 @@ from legibility.parameters import SHAPINGS, Shaping
 from server.errors import CliError
 
 if TYPE_CHECKING:
+    from legibility.inference import HasGoals
     from legibility.workspace import Workspace
 
 
@@ -66,6 +67,39 @@ def load_environment(name: str | None, file: str | None) -> Environment:
     return workspace.env
 
 
+def load_learning_environment(name: str | None, file: str | None, *, resolution: float | None) -> Environment:
+    """Where the learners move: a grid, or a plane's lattice at ``--resolution`` (legibility.lattice).
+    A resolution given with grids only is refused by ``_check_resolution``, once for all of them."""
+    from legibility.workspace import GridWorkspace, learning_environment
+
+    workspace = load_workspace_arg(name, file)
+    if isinstance(workspace, GridWorkspace):
+        return workspace.env
+    try:
+        return learning_environment(workspace, resolution=resolution)
+    except InvalidEnvironment as exc:
+        raise CliError(f"{file}: {exc}" if exc.field != "resolution" else f"--resolution: {exc.message}") from None
+
+
+def lattices_of(envs: Sequence[Environment]) -> dict[str, dict[str, Any]]:
+    """What a result says of each plane's lattice (by the plane's name): its resolution and size."""
+    from legibility.environment import N_ACTIONS
+
+    described = {}
+    for env in envs:
+        if env.n_actions != N_ACTIONS:
+            from legibility.lattice import Lattice
+
+            assert isinstance(env, Lattice)
+            described[env.name] = env.describe()
+    return described
+
+
+def _check_resolution(resolution: float | None, envs: Sequence[Environment]) -> None:
+    if resolution is not None and not lattices_of(envs):
+        raise CliError("--resolution: the side of a plane's lattice cells; every environment here is a grid")
+
+
 # ---------------------------------------------------------------- envs
 def cmd_envs(args: argparse.Namespace) -> None:
     if args.json:
@@ -79,7 +113,7 @@ def cmd_envs(args: argparse.Namespace) -> None:
         )
 
 
-def parse_known_goals(text: str | None, envs: Sequence[Environment], *, flag: str = "--known-goals") -> tuple[int, ...] | None:
+def parse_known_goals(text: str | None, envs: Sequence[HasGoals], *, flag: str = "--known-goals") -> tuple[int, ...] | None:
     """``--known-goals 0,2``: goal indices, the target of every environment among them."""
     from legibility.inference import check_known_goals
 
@@ -101,14 +135,10 @@ def parse_known_goals(text: str | None, envs: Sequence[Environment], *, flag: st
 
 # ---------------------------------------------------------------- score
 def cmd_score(args: argparse.Namespace) -> None:
-    from legibility.workspace import GridWorkspace
-
     workspace = load_workspace_arg(args.env, args.env_file)
     known = None
     if args.known_goals is not None:
-        if not isinstance(workspace, GridWorkspace):
-            raise CliError("--known-goals: on a plane the observer knows every goal (partial knowledge: grids only)")
-        known = parse_known_goals(args.known_goals, [workspace.env])
+        known = parse_known_goals(args.known_goals, [workspace])
     try:
         raw = json.loads(args.path)
     except json.JSONDecodeError as exc:
@@ -117,7 +147,10 @@ def cmd_score(args: argparse.Namespace) -> None:
         path = workspace.read_path(raw)
     except IllegalPath as exc:
         raise CliError(f"--path: {exc}") from None
-    result = workspace.score(path, known_goals=known)
+    try:
+        result = workspace.score(path, known_goals=known)
+    except ValueError as exc:  # e.g. known goals whose prior weights sum to 0
+        raise CliError(f"--known-goals: {exc}".replace("known_goals: ", "")) from None
     if args.json:
         print_json(result)
         return
@@ -169,6 +202,8 @@ def cmd_legible(args: argparse.Namespace) -> None:
 # ------------------------------------------------------------- frontier
 #: Lengths past the shortest that `frontier` computes at most (its work grows with the square).
 MAX_FRONTIER_EXTRA = 200
+#: On a plane's lattice: steps h past the shortest (each mix of moves is its own programme).
+MAX_LATTICE_FRONTIER_EXTRA = 20
 
 
 def cmd_frontier(args: argparse.Namespace) -> None:
@@ -176,7 +211,13 @@ def cmd_frontier(args: argparse.Namespace) -> None:
 
     if not 0 <= args.extra <= MAX_FRONTIER_EXTRA:
         raise CliError(f"--extra: must be between 0 and {MAX_FRONTIER_EXTRA} (lengths past the shortest)")
-    env = load_environment(args.env, args.env_file)
+    env = load_learning_environment(args.env, args.env_file, resolution=args.resolution)
+    _check_resolution(args.resolution, [env])
+    if lattices_of([env]):
+        if args.extra > MAX_LATTICE_FRONTIER_EXTRA:
+            raise CliError(f"--extra: on a plane's lattice at most {MAX_LATTICE_FRONTIER_EXTRA} (steps past the shortest)")
+        _lattice_frontier(env, extra=args.extra, as_json=args.json)
+        return
     points = frontier(env, extra=args.extra)
     if args.json:
         print_json({"env": env.name, "frontier": [p.to_dict() for p in points]})
@@ -187,6 +228,23 @@ def cmd_frontier(args: argparse.Namespace) -> None:
         value = f"{p.legibility:.4f}" if p.legibility is not None else "   –  "
         path = " ".join(str(list(c)) for c in p.path) if p.path is not None else "no such path"
         print(f"{p.length:2d}  {value}      {path}")
+
+
+def _lattice_frontier(env: Environment, *, extra: int, as_json: bool) -> None:
+    """`frontier` on a plane: over its lattice's paths, by length (each mix of straight and diagonal moves)."""
+    from legibility.lattice import Lattice, lattice_frontier
+
+    assert isinstance(env, Lattice)
+    points = lattice_frontier(env, extra=extra)
+    if as_json:
+        print_json({"env": env.name, "lattice": env.describe(), "frontier": [p.to_dict(env) for p in points]})
+        return
+    print(f"{env.name}: the most legible lattice path of each length (resolution {env.resolution:g}, "
+          f"{env.rows} x {env.cols} cells; first reaching the target at its end)")  # fmt: skip
+    print(" length  moves (straight + diagonal)  legibility  path")
+    for p in points:
+        path = " ".join("[" + ", ".join(f"{v:g}" for v in q) + "]" for q in env.points(p.path))
+        print(f"{p.length:7.3f}  {p.straight:2d} + {p.diagonal:2d}                      {p.legibility:.4f}      {path}")
 
 
 # ------------------------------------------------------------- simulate
@@ -202,9 +260,10 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
             envs.extend(PRESETS.values())
         else:
             envs.append(load_environment(name, None))
-    envs.extend(load_environment(None, f) for f in args.env_file or [])
+    envs.extend(load_learning_environment(None, f, resolution=args.resolution) for f in args.env_file or [])
     if not envs:
         raise CliError("give --env NAME|all or --env-file FILE")
+    _check_resolution(args.resolution, envs)
     names = [e.name for e in envs]
     if len(set(names)) != len(names):
         raise CliError(f"--env: an environment name appears twice ({', '.join(names)})")
@@ -248,6 +307,10 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.sessions < 1 or args.episodes < 1:
         raise CliError("--sessions and --episodes must be at least 1")
     configs, envs, swept = _experiment_configs(args)
+    lattices = lattices_of(envs)
+    for flag, given in (("--db", args.db), ("--figures", args.figures)):
+        if lattices and given:
+            raise CliError(f"{flag}: grids only so far (a plane's lattice: --json or --out)")
     show_progress = not args.json and sys.stderr.isatty()  # bars on a terminal only
     sessions = _run_sessions(configs, engine=args.engine, show_progress=show_progress)
     # One summary (and one family of Mann-Whitney tests) per parameter setting.
@@ -260,7 +323,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         slugs = store_simulation(args.db, configs=configs, sessions=sessions, prefix=args.db_prefix)
         summary.attrs["studies"] = slugs
     if args.out:
-        _write_results(Path(args.out), summary=summary, sessions=sessions)
+        _write_results(Path(args.out), summary=summary, sessions=sessions, lattices=lattices)
     if args.figures:
         _write_figures(Path(args.figures), envs, sessions=sessions, summary=summary, swept=swept,
                        show_progress=show_progress)  # fmt: skip
@@ -268,10 +331,14 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         print_json(
             {
                 "results": summary.to_dict("records"),
+                **({"lattices": lattices} if lattices else {}),
                 **({"studies": summary.attrs["studies"]} if args.db else {}),
             }
         )
         return
+    for name, lattice in lattices.items():
+        print(f"{name}: a plane, learned on its lattice of resolution {lattice['resolution']:g} "
+              f"({lattice['rows']} x {lattice['cols']} cells, 8 moves); lengths are the paths' own")  # fmt: skip
     columns = ["env", "algorithm", *swept, *_PRINTED]
     print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
@@ -313,10 +380,11 @@ def _summarize_settings(sessions: Any, swept: list[str]) -> Any:
     return pd.concat(parts, ignore_index=True)
 
 
-def _write_results(out: Path, *, summary: Any, sessions: Any) -> None:
+def _write_results(out: Path, *, summary: Any, sessions: Any, lattices: dict[str, Any] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     summary.to_csv(out / "summary.csv", index=False)
-    (out / "summary.json").write_text(json.dumps(_json_safe({"results": summary.to_dict("records")}), indent=2))
+    extra = {"lattices": lattices} if lattices else {}
+    (out / "summary.json").write_text(json.dumps(_json_safe({"results": summary.to_dict("records"), **extra}), indent=2))
     sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(out / "sessions.csv", index=False)
 
 
@@ -432,7 +500,7 @@ def _check_plan_arguments(args: argparse.Namespace) -> None:
         "--nearest-share": 0 <= args.nearest_share <= 1,
         "--target": args.target is None or 0 <= args.target <= 1,
         "--tasks-per-participant": args.tasks_per_participant >= 1,
-        "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets),
+        "--every-step-budgets": all(b >= 0 for b in args.every_step_budgets or []),
     }  # fmt: skip
     for flag, ok in checks.items():
         if not ok:
@@ -443,7 +511,12 @@ def cmd_plan(args: argparse.Namespace) -> None:
     from legibility.parameters import LearningParameters
     from legibility.planning import LearnedStrategy, Population, plan_study
 
-    env = load_environment(args.env, args.env_file)
+    env = load_learning_environment(args.env, args.env_file, resolution=args.resolution)
+    _check_resolution(args.resolution, [env])
+    lattices = lattices_of([env])
+    budgets = args.every_step_budgets
+    if budgets is None:  # the per-step strategy needs the step-by-step learner: grids only
+        budgets = [] if lattices else [1000, 10000]
     try:
         population = Population(
             kind=args.population, rationality=args.rationality, lapse=args.lapse, nearest_share=args.nearest_share
@@ -454,7 +527,7 @@ def cmd_plan(args: argparse.Namespace) -> None:
         )  # fmt: skip
         _check_plan_arguments(args)
         plan = plan_study(
-            env, population, strategy=strategy, every_step_budgets=args.every_step_budgets, runs=args.runs,
+            env, population, strategy=strategy, every_step_budgets=budgets, runs=args.runs,
             episodes=args.episodes, seed=args.seed, target_legibility=args.target,
             tasks_per_participant=args.tasks_per_participant, params=LearningParameters(shaping=args.shaping),
         )  # fmt: skip
@@ -470,8 +543,11 @@ def cmd_plan(args: argparse.Namespace) -> None:
         save_figure(fig, args.figure)
         plt.close(fig)
     if args.json:
-        print_json(_plan_json(plan))
+        print_json({**_plan_json(plan), **({"lattice": lattices[plan.env]} if lattices else {})})
         return
+    for name, lattice in lattices.items():
+        print(f"{name}: a plane, learned on its lattice of resolution {lattice['resolution']:g} "
+              f"({lattice['rows']} x {lattice['cols']} cells, 8 moves); the learned strategy only")  # fmt: skip
     print(f"{plan.env}: {plan.runs} runs x {plan.episodes} episodes; target mean λ {plan.target_legibility:.3f}")
     for curve in plan.strategies:
         reach = (
@@ -557,7 +633,7 @@ def _add_environment_commands(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--path", required=True,
                    help="JSON list from the start: cells [row, col] on a grid, points [x, y] or timed [x, y, t] on a plane")  # fmt: skip
     p.add_argument("--known-goals", help="score for an observer who knows these goals only (indices, e.g. 0,2; "
-                   "the target among them; grids)")  # fmt: skip
+                   "the target among them)")  # fmt: skip
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_score)
 
@@ -571,15 +647,22 @@ def _add_environment_commands(sub: argparse._SubParsersAction[_Parser]) -> None:
 
     p = sub.add_parser("frontier", help="the most legible path of each length (exact)")
     _add_environment_choice(p)
-    p.add_argument("--extra", type=int, default=6, help="lengths from the shortest to the shortest + K")
+    p.add_argument("--extra", type=int, default=6, help="lengths from the shortest to the shortest + K (steps)")
+    _add_resolution(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_frontier)
+
+
+def _add_resolution(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--resolution", type=float,
+                   help="on a plane: the side of its lattice's cells (default: the longer side / 16)")  # fmt: skip
 
 
 def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
     p = sub.add_parser("simulate", help="the paper protocol with simulated observers")
     p.add_argument("--env", nargs="+", help="preset names, or all")
-    p.add_argument("--env-file", nargs="+", help="JSON environment files")
+    p.add_argument("--env-file", nargs="+", help="JSON environment files (grids, or planes: learned on a lattice)")
+    _add_resolution(p)
     p.add_argument("--algorithm", nargs="+", default=["all"], help=f"{', '.join(ALGORITHMS)} or all")
     p.add_argument("--sessions", type=int, default=100)
     p.add_argument("--episodes", type=int, default=120)
@@ -640,6 +723,7 @@ def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--rationality", type=float, default=1.0, help="rationality of design readers")
     p.add_argument("--lapse", type=float, default=0.0, help="lapse rate of design readers")
     p.add_argument("--nearest-share", type=float, default=0.5, help="share of nearest-goal readers in a mixture")
+    _add_resolution(p)
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--episodes", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
@@ -648,8 +732,8 @@ def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--guesses-per-query", type=int, default=4, help="people asked about each chosen prefix")
     p.add_argument("--max-snippet-cells", type=int, default=20)
     p.add_argument("--fallback", choices=_values(ALGORITHMS), default=ObserverName.Q_OBS_P.value, help="observer before any guess")
-    p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
-                   help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
+    p.add_argument("--every-step-budgets", type=int, nargs="+",
+                   help="guess budgets at which to evaluate the per-step strategy (default 1000 10000; grids only)")  # fmt: skip
     p.add_argument("--target", type=float, help="mean λ to reach (default: the best the learned strategy reaches on its budget, less 0.02)")
     p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=Shaping.PAPER.value,
                    help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from legibility.engines import Engine, SessionSpec, train_sessions
-from legibility.environment import Environment, get_preset
+from legibility.environment import N_ACTIONS, Environment, get_preset
 from legibility.frontier import frontier_legibility, shortest_length
 from legibility.inference import check_known_goals
 from legibility.observers import ALGORITHMS, ObserverName, make_observer
@@ -85,7 +85,8 @@ def run_experiments(
     progress: Callable[[int], None] | None = None,
     engine: Engine = "auto",
 ) -> pd.DataFrame:
-    """Train all sessions of all configs in one batch; one row per session.
+    """Train all sessions of all configs in one batch (one per kind: grids, planes' lattices);
+    one row per session.
 
     ``engine`` picks the step loop of :func:`legibility.engines.train_sessions`
     (the results are the same bits either way).
@@ -98,18 +99,48 @@ def run_experiments(
         for session in range(config.sessions):
             specs.append(SessionSpec(env, observer, config.seed, session, config.episodes, params))
             labels.append((env.name, config.algorithm, session, config.seed))
-    result = train_sessions(specs, progress=progress, engine=engine)
     rows = []
-    for i, (env_name, algorithm, session, seed) in enumerate(labels):
+    for i, (greedy, value, reached, steps, last) in enumerate(_train_by_kind(specs, progress=progress, engine=engine)):
         env = specs[i].env
-        path = np.column_stack(np.divmod(result.greedy[i], env.cols)).tolist()  # [row, col] per point
-        value, reached = float(result.legibility[i]), bool(result.reached[i])
-        rows.append(
-            (env_name, algorithm, session, seed, value, reached, path, len(path) - 1,
-             int(result.steps_trained[i]), int(result.episode_lengths[i][-1]), specs[i].params.shaping,
-             *trajectory_standing(env, length=len(path) - 1, reached=reached, legibility=value))
-        )  # fmt: skip
+        path = env.trajectory(greedy)  # [row, col] per point, or a lattice's [x, y]
+        if env.n_actions == N_ACTIONS:
+            standing: tuple[float, ...] = (len(path) - 1,
+                                           *trajectory_standing(env, length=len(path) - 1, reached=reached, legibility=value))  # fmt: skip
+        else:
+            standing = _lattice_standing(env, greedy, reached=reached)
+        rows.append((*labels[i], value, reached, path, standing[0], steps, last, specs[i].params.shaping, *standing[1:]))
     return pd.DataFrame(rows, columns=list(SESSION_COLUMNS))
+
+
+def _train_by_kind(
+    specs: list[SessionSpec], *, progress: Callable[[int], None] | None, engine: Engine
+) -> list[tuple[np.ndarray, float, bool, int, int]]:
+    """Per spec, in order: (greedy rollout, its lambda, reached, steps trained, last episode's
+    length). Grids train in one batch and planes' lattices (8 moves a cell) in another."""
+    kinds: dict[int, list[int]] = {}
+    for i, spec in enumerate(specs):
+        kinds.setdefault(spec.env.n_actions, []).append(i)
+    out: dict[int, tuple[np.ndarray, float, bool, int, int]] = {}
+    for members in kinds.values():
+        result = train_sessions([specs[i] for i in members], progress=progress, engine=engine)
+        for j, i in enumerate(members):
+            out[i] = (result.greedy[j], float(result.legibility[j]), bool(result.reached[j]),
+                      int(result.steps_trained[j]), int(result.episode_lengths[j][-1]))  # fmt: skip
+    return [out[i] for i in range(len(specs))]
+
+
+def _lattice_standing(env: Environment, cells: np.ndarray, *, reached: bool) -> tuple[float, float, float, float]:
+    """On a plane's lattice, a trajectory's length is the polyline's (moves of h and sqrt(2) h), and
+    it stands against the best lattice path of its own mix of moves (legibility.lattice)."""
+    from legibility.lattice import Lattice, lattice_standing, move_counts
+
+    assert isinstance(env, Lattice)
+    straight, diagonal = move_counts(env, cells)
+    length = env.length_of(straight, diagonal)
+    if not reached:
+        nan = float("nan")
+        return length, nan, nan, nan
+    return (length, *lattice_standing(env, cells))
 
 
 def trajectory_standing(

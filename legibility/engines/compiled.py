@@ -48,6 +48,8 @@ def compiled_layout(batch: Batch) -> Layout | None:
     """Per session the observer kind and the row of its O-hat table, and the
     stacked tables; None when an observer is not one the compiled loop knows."""
     assert _kernel is not None
+    if batch.lattice:  # a plane's lattice (8 moves) runs on the numpy engine only
+        return None
     # Row 0 is Q-L's zeros, so that every session (Q-OBS-L too) names a valid row.
     tables: list[np.ndarray] = [batch.tables.zeros]
     kind = np.full(len(batch.specs), _kernel.OBSERVER_CELL_TABLE, dtype=np.int64)
