@@ -40,7 +40,8 @@ from server.studies.configs_schema import (
     StudyConfig,
     study_config,
 )
-from server.studies.service import get_study, participant_counts
+from server.studies.service import get_study
+from server.studies.warnings import design_warnings
 
 router = APIRouter(prefix="/api/v1/admin", tags=["builder"])
 
@@ -113,8 +114,9 @@ class JudgementProgress(Answer):
     mode: str
     target: int
     participant_quota: int
-    joined: int
-    completed: int
+    joined: int = Field(description="Participants who consented, pilot participants aside.")
+    completed: int = Field(description="Of those, how many completed.")
+    pilots: int = Field(description="Pilot participants (preview links, bots): left out of the panel, as of the export.")
     guesses_target: int = Field(description="Guesses each prefix gets when the quota is full.")
     excluded_guesses: int = Field(description="Guesses of participants the attention checks excluded (left out).")
     trajectories: list[JudgementTrajectory]
@@ -156,9 +158,11 @@ def _warnings(config: LearningStudyConfig | JudgementStudyConfig, *, taken: bool
     if taken:
         out.append({"field": "slug", "message": f"a study {config.slug!r} exists already (only its draft can be replaced)"})
     for name in _TEXTS:
-        found = _PLACEHOLDER.search(getattr(config, name))
+        found = list(dict.fromkeys(_PLACEHOLDER.findall(getattr(config, name))))
         if found:
-            out.append({"field": name, "message": f"the template's {found.group(0)} is still to be filled in"})
+            places = ", ".join(found)
+            verb = "is" if len(found) == 1 else "are"
+            out.append({"field": name, "message": f"the template's {places} {verb} still to be filled in"})
     env = config.env()
     if isinstance(config, JudgementStudyConfig):
         goal = list(env.goals[env.target])
@@ -170,6 +174,10 @@ def _warnings(config: LearningStudyConfig | JudgementStudyConfig, *, taken: bool
             out.append({"field": "from_study", "message": "its trajectories are read (and checked) when the study is saved"})
     if not config.completion_url:
         out.append({"field": "completion_url", "message": "none: participants are not sent back to a platform when done"})
+    # what creating it would warn about: fewer tasks than asked, checks never shown or never excluding
+    for line in design_warnings(None, study=None, config=config):
+        field, _, message = line.partition(": ")
+        out.append({"field": field, "message": message})
     return out
 
 
@@ -242,7 +250,7 @@ def judgement_panel(session: Session, *, slug: str) -> dict[str, Any]:
         .order_by(Snippet.position, Snippet.step)
     ).all()
     tallies = _judgement_tallies(session, study_id=study.id)
-    counts = participant_counts(session, [study.id])[study.id]
+    counts = _real_participants(session, study_id=study.id)
     trajectories = _trajectory_rows(config, snippets=snippets, tallies=tallies)
     tasks = min(config.tasks_per_participant, len(trajectories))
     return {
@@ -251,21 +259,40 @@ def judgement_panel(session: Session, *, slug: str) -> dict[str, Any]:
         "target": config.env().target,
         "participant_quota": config.participant_quota,
         "joined": counts["joined"],
-        "completed": counts["by_status"].get(ParticipantStatus.COMPLETED, 0),
+        "completed": counts["completed"],
+        "pilots": counts["pilots"],
         "guesses_target": math.ceil(config.participant_quota * tasks / len(snippets)) if snippets else 0,
         "excluded_guesses": sum(v[0] for (_, ex), v in tallies.items() if ex),
         "trajectories": trajectories,
     }
 
 
+def _real_participants(session: Session, *, study_id: int) -> dict[str, int]:
+    """Who joined and completed, pilots (preview links, bots) apart: as the export, the panel
+    leaves them out."""
+    rows = session.execute(
+        select(Participant.pilot, Participant.status, func.count())
+        .where(Participant.study_id == study_id)
+        .group_by(Participant.pilot, Participant.status)
+    ).all()
+    real = [(status, n) for pilot, status, n in rows if not pilot]
+    return {
+        "joined": sum(n for _, n in real),
+        "completed": sum(n for status, n in real if status == ParticipantStatus.COMPLETED),
+        "pilots": sum(n for pilot, _, n in rows if pilot),
+    }
+
+
 def _judgement_tallies(session: Session, *, study_id: int) -> dict[tuple[int, bool], Tally]:
-    """Each judgement snippet's counted guesses, apart for participants the checks excluded."""
+    """Each judgement snippet's counted guesses, apart for participants the checks excluded;
+    pilot participants' guesses are left out."""
     excluded = Participant.status == ParticipantStatus.EXCLUDED
     rows = session.execute(
         select(Response.snippet_id, excluded, func.count(), func.sum(case((Response.correct, 1), else_=0)),
                func.avg(Response.stop_step))
         .join(Participant, Participant.id == Response.participant_id)
-        .where(Participant.study_id == study_id, Response.kind == SnippetKind.JUDGEMENT, Response.counted.is_(True))
+        .where(Participant.study_id == study_id, Participant.pilot.is_(False), Response.kind == SnippetKind.JUDGEMENT,
+               Response.counted.is_(True))
         .group_by(Response.snippet_id, excluded)
     ).all()  # fmt: skip
     return {

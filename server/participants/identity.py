@@ -209,18 +209,22 @@ def _slots_held(
     """Participants who hold a quota slot: completed, or active and working (they answered
     something, or joined less than ``hold_seconds`` ago, and less than one task lease ago).
     Withdrawn and excluded participants, and joins that answered nothing in that time, free
-    theirs: invented ids that join and never answer do not fill a study for long."""
+    theirs: invented ids that join and never answer do not fill a study for long. Pilot
+    participants of preview links and bots hold none, so trying a study takes no real participant's
+    place (in a ``pilot`` study everyone is a pilot, and all hold one)."""
     cutoff = now - timedelta(seconds=min(hold_seconds, quota_lease_seconds(config)))
     answered = (Participant.tasks_done + Participant.practice_done + Participant.attention_done) > 0
     working = and_(
         Participant.status == ParticipantStatus.ACTIVE, or_(answered, Participant.consented_at > cutoff)
     )
+    real = [] if study.pilot else [Participant.pilot.is_(False)]
     return (
         session.scalar(
             select(func.count())
             .select_from(Participant)
             .where(
                 Participant.study_id == study.id,
+                *real,
                 or_(Participant.status == ParticipantStatus.COMPLETED, working),
             )
         )

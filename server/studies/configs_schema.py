@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 from urllib.parse import urlsplit
@@ -480,6 +480,12 @@ class JudgementStudyConfig(StudyBase):
             except ValueError as exc:
                 raise ValueError(f"trajectories[{i}].{exc}") from None
         return items
+
+    def prefix_lengths(self, path: Sequence[Any]) -> list[int]:
+        """The prefix lengths (steps) shown of a trajectory: its prefix fractions, or the whole path in stop mode."""
+        if self.mode == SnippetMode.STOP:
+            return [len(path) - 1]
+        return sorted({max(1, round(f * (len(path) - 1))) for f in self.prefix_fractions})
 
     @model_validator(mode="after")
     def _some_trajectories(self) -> JudgementStudyConfig:

@@ -235,12 +235,7 @@ def _add_judgement_snippets(
     """Each trajectory's prefixes (its prefix fractions; the whole path in stop mode)."""
     env = config.env()
     for position, (label, path) in enumerate(paths):
-        lengths = (
-            [len(path) - 1]
-            if config.mode == SnippetMode.STOP
-            else sorted({max(1, round(f * (len(path) - 1))) for f in config.prefix_fractions})
-        )
-        for length in lengths:
+        for length in config.prefix_lengths(path):
             cells = [list(c) for c in path[: length + 1]]
             session.add(
                 Snippet(

@@ -1,6 +1,6 @@
 """What a study will do that its config may not mean: the ``warnings`` of ``POST /studies`` (and of
-``PUT /studies/{slug}/config``). A warning refuses nothing; the numbers are those the participant
-loop (``server.participants.tasks``) will give."""
+``PUT /studies/{slug}/config``, and the builder's validation). A warning refuses nothing; the
+numbers are those the participant loop (``server.participants.tasks``) will give."""
 
 from __future__ import annotations
 
@@ -15,18 +15,25 @@ from server.studies.configs_schema import JudgementStudyConfig, LearningStudyCon
 def design_warnings(
     session: Session | None, *, study: Study | None, config: LearningStudyConfig | JudgementStudyConfig
 ) -> list[str]:
-    """The warnings of a study just stored (``session`` and ``study``: read its judgement snippets)."""
+    """The warnings of a study (``session`` and ``study``: read its stored judgement snippets;
+    without them, a judgement study's shape comes from its config's own trajectories)."""
     warnings: list[str] = []
     tasks = config.tasks_per_participant
-    if isinstance(config, JudgementStudyConfig) and session is not None and study is not None:
-        trajectories, lengths = judgement_shape(session, study_id=study.id)
-        if trajectories < tasks:
-            warnings.append(
-                f"tasks_per_participant: each participant will get {trajectories} tasks, not {tasks}: "
-                f"{trajectories} trajectories x 1 length each (a participant sees each trajectory once"
-                + (f", at one of its {lengths} lengths)" if lengths > 1 else ")")
-            )
-            tasks = trajectories
+    shape = None
+    if isinstance(config, JudgementStudyConfig):
+        if session is not None and study is not None:
+            shape = judgement_shape(session, study_id=study.id)
+        elif config.from_study is None:  # a from_study's trajectories are known once it is read
+            lengths = [len(config.prefix_lengths(item.path)) for item in config.trajectories]
+            shape = len(lengths), max(lengths, default=0)
+    if shape is not None and shape[0] < tasks:
+        trajectories, lengths = shape
+        warnings.append(
+            f"tasks_per_participant: each participant will get {trajectories} tasks, not {tasks}: "
+            f"{trajectories} trajectories x 1 length each (a participant sees each trajectory once"
+            + (f", at one of its {lengths} lengths)" if lengths > 1 else ")")
+        )
+        tasks = trajectories
     warnings += attention_warnings(config, tasks=tasks)
     return warnings
 
@@ -52,11 +59,18 @@ def attention_warnings(config: LearningStudyConfig | JudgementStudyConfig, *, ta
             field = "screen_out_url" if config.screen_out_url else "screen_out_code"
             return [f"{field}: the study has no attention_checks, so nobody is screened out"]
         return []
+    out = []
     shown = min(len(checks.items), max(tasks - 1, 0) // checks.every)
-    if shown >= len(checks.items):
-        return []
-    seen = "no attention check" if shown == 0 else f"{shown} of the {len(checks.items)} attention checks"
-    return [
-        f"attention_checks: each participant will see {seen}: one comes after every {checks.every} tasks, "
-        f"none after the last of their {tasks} tasks"
-    ]
+    if shown < len(checks.items):
+        seen = "no attention check" if shown == 0 else f"{shown} of the {len(checks.items)} attention checks"
+        out.append(
+            f"attention_checks: each participant will see {seen}: one comes after every {checks.every} tasks, "
+            f"none after the last of their {tasks} tasks"
+        )
+    if 0 < shown < checks.max_failures:
+        out.append(
+            f"attention_checks.max_failures: {checks.max_failures}, but each participant sees only {shown} "
+            f"attention check{'s' if shown > 1 else ''} (each check is shown once), so nobody is excluded or "
+            "screened out: lower max_failures or add checks"
+        )
+    return out

@@ -171,14 +171,14 @@ def test_experimenter_creates_a_study_watches_progress_and_downloads_the_export(
 
     bad = study_config("dash", server.port, conditions=[{"observer": "robot", "runs": 1}])
     page.locator("#config").fill(json.dumps(bad))
-    page.get_by_role("button", name="Create").click()
+    page.get_by_role("button", name="Create and start at once").click()
     page.wait_for_selector("#config-errors li")
     assert "conditions[0].observer" in page.locator("#config-errors").inner_text()
     shot(page, "11-admin-validation")
     good = study_config("dash", server.port, practice=[], questionnaire=[], tasks_per_participant=30,
                         conditions=[{"observer": "human", "runs": 2}, {"observer": "Q-OBS-P", "runs": 2}])  # fmt: skip
     page.locator("#config").fill(json.dumps(good))
-    page.get_by_role("button", name="Create").click()
+    page.get_by_role("button", name="Create and start at once").click()
     page.wait_for_selector("text=Created dash")
     page.get_by_role("link", name="dash", exact=False).first.click()
     page.wait_for_selector("#study:not([hidden])")

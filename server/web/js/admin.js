@@ -117,17 +117,26 @@ async function listStudies() {
 
 $("template-learning").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.learning, null, 2); };
 $("template-judgement").onclick = () => { $("config").value = JSON.stringify(TEMPLATES.judgement, null, 2); };
-$("create-button").onclick = async () => {
+$("create-button").onclick = () => createStudy({ draft: false });
+$("create-draft").onclick = () => createStudy({ draft: true });
+
+/** Create the pasted config: a draft opens its study page (Preview, Launch); the warnings stay in view. */
+async function createStudy({ draft }) {
   const errors = $("config-errors");
   errors.replaceChildren();
+  $("config-warnings").replaceChildren();
   $("config-ok").textContent = "";
   let config;
   try { config = JSON.parse($("config").value); } catch (error) {
     const li = document.createElement("li"); li.textContent = `JSON: ${error.message}`; errors.appendChild(li); return;
   }
   try {
-    const created = await api("POST", "/studies", config);
-    $("config-ok").textContent = `Created ${created.slug}. Participant link: ${location.origin}/s/${created.slug}`;
+    const created = await api("POST", draft ? "/studies?draft=true" : "/studies", config);
+    $("config-ok").textContent = draft ? `Created ${created.slug} as a draft: open it to preview and launch it.`
+      : `Created ${created.slug}; it is active. Participant link: ${location.origin}/s/${created.slug}`;
+    for (const warning of created.warnings || []) {
+      const li = document.createElement("li"); li.textContent = `Warning: ${warning}`; $("config-warnings").appendChild(li);
+    }
     listStudies();
   } catch (error) {
     const items = (error.body && error.body.errors) || [{ field: "", message: error.message }];
@@ -137,7 +146,7 @@ $("create-button").onclick = async () => {
       errors.appendChild(li);
     }
   }
-};
+}
 
 // ---------------------------------------------------------------- one study
 async function openStudy(slug) {
@@ -251,6 +260,8 @@ function renderJudgement(j) {
   $("quota-bar").value = Math.min(j.joined, j.participant_quota);
   $("quota-label").textContent = `Participants: ${j.joined} of ${j.participant_quota} joined, ${j.completed} completed`;
   $("guesses-target").textContent = String(j.guesses_target);
+  $("pilots-line").hidden = !j.pilots;
+  $("pilots").textContent = String(j.pilots ?? 0);
   $("excluded-guesses").textContent = String(j.excluded_guesses);
   const tb = $("trajectories-body");
   tb.replaceChildren();

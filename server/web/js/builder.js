@@ -333,7 +333,21 @@ function renderForm() {
   set("consent", config.consent_text); set("instructions", config.instructions_text);
   set("completion-url", config.completion_url); set("completion-code", config.completion_code);
   set("no-consent-url", config.no_consent_url);
+  renderChecks(set);
   for (const node of document.querySelectorAll(".judgement-only")) node.hidden = config.kind !== "judgement";
+}
+
+/** The attention checks' settings (only once there is a check) and the screen-out code and URL. */
+function renderChecks(set) {
+  const checks = config.attention_checks && typeof config.attention_checks === "object" ? config.attention_checks : null;
+  const count = checks && Array.isArray(checks.items) ? checks.items.length : 0;
+  for (const id of ["check-every", "check-max", "check-end"]) $(id).disabled = !checks;
+  set("check-every", checks ? checks.every ?? 5 : ""); set("check-max", checks ? checks.max_failures ?? 2 : "");
+  $("check-end").checked = !!(checks && checks.end_on_exclusion);
+  $("checks-note").textContent = checks
+    ? `${count} attention check${count === 1 ? "" : "s"}; each participant sees each one once.`
+    : "No attention check yet: add one under Paths to screen participants out.";
+  set("screen-out-code", config.screen_out_code); set("screen-out-url", config.screen_out_url);
 }
 
 function renderAll({ json = true } = {}) {
@@ -385,6 +399,24 @@ function apply(cell) {
   changed();
 }
 
+/** After a resize: walls off the grid go, a start off it moves to the bottom middle; the answer says so. */
+function fitToGrid(env) {
+  if (!drawable(env)) return "";
+  const inside = (c) => isCell(c) && c[0] < env.rows && c[1] < env.cols;
+  if (Array.isArray(env.walls)) env.walls = env.walls.filter(inside);
+  const notes = [`The grid is ${env.rows} x ${env.cols}.`];
+  if (isCell(env.start) && !inside(env.start)) {
+    const old = env.start;
+    env.start = [env.rows - 1, Math.floor(env.cols / 2)];
+    if (Array.isArray(env.walls)) env.walls = env.walls.filter((w) => !same(w, env.start));
+    for (const { item } of items()) if (Array.isArray(item.path) && item.path.length && same(item.path[0], old)) item.path = [env.start];
+    notes.push(`The start was off the grid: it is ${cellText(env.start)} now.`);
+  }
+  const off = (Array.isArray(env.goals) ? env.goals : []).map((g, i) => (inside(g) ? null : i + 1)).filter(Boolean);
+  if (off.length) notes.push(`Goal ${off.join(", ")} is off the grid: remove it or make the grid larger.`);
+  return notes.join(" ");
+}
+
 function removeGoal(env, i) {
   env.goals.splice(i, 1);
   if (Array.isArray(env.prior)) env.prior.splice(i, 1);
@@ -404,13 +436,25 @@ function extendPath(env, cell, say) {
   const path = item.path;
   const at = path.findIndex((c) => same(c, cell));
   const last = path[path.length - 1];
-  if (at === path.length - 1 && path.length > 1) { path.pop(); say(`Back to ${cellText(path[path.length - 1])}: ${path.length - 1} steps.`); return true; }
-  if (at >= 0) { path.splice(at + 1); say(`Cut at ${cellText(cell)}: ${path.length - 1} steps.`); return true; }
-  if (Math.abs(last[0] - cell[0]) + Math.abs(last[1] - cell[1]) !== 1) { say(`${cellText(cell)} is not next to ${cellText(last)}, the path's last cell.`); return false; }
-  if ((env.walls || []).some((w) => same(w, cell))) { say(`${cellText(cell)} is a wall.`); return false; }
-  path.push(cell);
-  say(`${path.length - 1} steps, at ${cellText(cell)}.`);
+  let text;
+  if (at === path.length - 1 && path.length > 1) { path.pop(); text = `Back to ${cellText(path[path.length - 1])}: ${path.length - 1} steps.`; } else if (at >= 0) { path.splice(at + 1); text = `Cut at ${cellText(cell)}: ${path.length - 1} steps.`; } else {
+    if (Math.abs(last[0] - cell[0]) + Math.abs(last[1] - cell[1]) !== 1) { say(`${cellText(cell)} is not next to ${cellText(last)}, the path's last cell.`); return false; }
+    if ((env.walls || []).some((w) => same(w, cell))) { say(`${cellText(cell)} is a wall.`); return false; }
+    path.push(cell);
+    text = `${path.length - 1} steps, at ${cellText(cell)}.`;
+  }
+  say(text + answerFromEnd(env, item));
   return true;
+}
+
+/** A practice round's or attention check's answer follows the goal its path ends at. */
+function answerFromEnd(env, item) {
+  if (!selected || selected.list === "trajectories" || !Array.isArray(env.goals)) return "";
+  const end = item.path[item.path.length - 1];
+  const goal = env.goals.findIndex((g) => isCell(g) && same(g, end));
+  if (goal < 0 || goal === item.goal) return "";
+  item.goal = goal;
+  return ` Its answer is now goal ${goal + 1}, where it ends.`;
 }
 
 function newItem(list) {
@@ -458,7 +502,9 @@ async function validate(snapshot, seq) {
   }
   if (seq !== refreshSeq) return;
   list($("config-errors"), problems.map(fieldMessage));
-  list($("config-warnings"), answer ? answer.warnings.map((w) => `Warning: ${fieldMessage(w)}`) : []);
+  // the draft being edited is the study that takes the slug: saving replaces it
+  const ours = (w) => w.field === "slug" && saved && saved.slug === snapshot.slug && saved.status === DRAFT;
+  list($("config-warnings"), answer ? answer.warnings.filter((w) => !ours(w)).map((w) => `Warning: ${fieldMessage(w)}`) : []);
   $("config-ok").textContent = answer ? "The server accepts this configuration." : "";
 }
 
@@ -507,7 +553,7 @@ async function save() {
   try {
     if (saved && saved.slug === config.slug && saved.status === DRAFT) {
       answer = await api("PUT", `/studies/${saved.slug}/config`, config);
-      answer = { slug: saved.slug, status: (answer && answer.status) || DRAFT };
+      answer = { slug: saved.slug, status: (answer && answer.status) || DRAFT, warnings: answer && answer.warnings };
     } else {
       answer = await api("POST", "/studies?draft=true", config);
     }
@@ -519,6 +565,7 @@ async function save() {
     return;
   }
   saved = { slug: answer.slug, status: answer.status };
+  if (Array.isArray(answer.warnings)) list($("config-warnings"), answer.warnings.map((w) => `Warning: ${w}`));
   history.replaceState(null, "", `/admin/builder?study=${encodeURIComponent(answer.slug)}`);
   await showSaved(answer.status === DRAFT ? `Saved ${answer.slug} as a draft.`
     : `Saved ${answer.slug}; this server has no drafts yet, so it is ${answer.status} already.`);
@@ -624,6 +671,7 @@ function wire() {
       const env = editableGrid();
       if (!env) return;
       env[name] = Number($(id).value);
+      $("cell-status").textContent = fitToGrid(env);
       changed();
     });
   }
@@ -658,6 +706,15 @@ function wire() {
     config.prefix_fractions = values;
   });
   $("mode").onchange = () => { config.mode = $("mode").value; changed(); };
+  const checkSetting = (name) => (value) => {
+    if (!config.attention_checks) return;
+    if (value === undefined) delete config.attention_checks[name]; else config.attention_checks[name] = value;
+  };
+  bindField("check-every", checkSetting("every"), { number: true });
+  bindField("check-max", checkSetting("max_failures"), { number: true });
+  $("check-end").onchange = () => { checkSetting("end_on_exclusion")($("check-end").checked); changed({ items: false }); };
+  bindField("screen-out-code", setOrDelete("screen_out_code"));
+  bindField("screen-out-url", setOrDelete("screen_out_url"));
   $("fill-texts").onclick = () => {
     Object.assign(config, texts(config.kind, $("word").value, config.mode, items().some((x) => x.list === "practice")));
     changed();

@@ -138,16 +138,18 @@ async function authed(call) {
   }
 }
 
+// The study's own texts name what moves ("a robot", "an agent"); the page's fixed texts say "it".
 function instructions() {
   $("instructions-text").textContent = study.instructions_text;
   const stopMode = study.mode === SnippetMode.STOP;
   $("how-to-answer").textContent = stopMode
-    ? "Each time, an agent starts at S and keeps moving. Press Stop (or the space bar) as soon as you think you know "
+    ? "Each time, it starts at S and keeps moving. Press Stop (or the space bar) as soon as you think you know "
       + "which goal it is heading to; then click that goal, or press its number key."
-    : "Each time, an agent starts at S and moves a few steps. Click the goal you think it is heading to, "
+    : "Each time, it starts at S and moves a few steps. Click the goal you think it is heading to, "
       + "or press its number key. Replay shows the steps again.";
   if (study.ask_confidence) $("how-to-answer").textContent += ` Then say how sure you are, from ${CONFIDENCE_MIN} (guessing) to ${CONFIDENCE_MAX} (certain).`;
-  $("practice-note").textContent = study.practice ? `You start with ${study.practice} practice round(s) that show the right answer.` : "";
+  const rounds = study.practice === 1 ? "1 practice round that shows" : `${study.practice} practice rounds that show`;
+  $("practice-note").textContent = study.practice ? `You start with ${rounds} the right answer.` : "";
   show("instructions");
   $("start").onclick = () => { store.set("started", "1"); loop(); };
 }
@@ -377,7 +379,7 @@ async function practiceFeedback(task, drawing) {
     onAck: (_item, ack) => {
       if (!ack) return;
       const right = task.goals.findIndex((g) => g.index === ack.answer) + 1;
-      $("feedback").textContent = ack.correct ? "Correct!" : `Not quite: the agent was heading to goal ${right}.`;
+      $("feedback").textContent = ack.correct ? "Correct!" : `Not quite: it was heading to goal ${right}.`;
       drawing.goalNodes[right - 1].classList.add("highlight");
     },
   };
