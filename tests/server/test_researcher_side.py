@@ -327,3 +327,59 @@ def test_bots_are_pilots_unless_not_pilot(server, http, tmp_path):
     real = bots(server, slug, "--not-pilot", env=clean, cwd=tmp_path)
     assert real.returncode == 0, real.stderr
     assert [r["pilot"] for r in payments(http, slug)] == ["False", "False"]
+
+
+def test_a_max_failures_no_participant_can_reach_is_a_warning_at_creation_and_in_the_builder(http):
+    # 3 tasks, a check after every 2: each participant sees the one check, so 2 failures never happen
+    config = judgement(attention_checks={"items": [CHECK], "every": 2, "max_failures": 2})
+    expected = ("attention_checks.max_failures: 2, but each participant sees only 1 attention check (each check is "
+                "shown once), so nobody is excluded or screened out: lower max_failures or add checks")  # fmt: skip
+    checked = http.post("/api/v1/admin/builder/validate", json=config, headers=ADMIN)
+    assert checked.status_code == 200, checked.text
+    assert {"field": "attention_checks.max_failures", "message": expected.split(": ", 1)[1]} in checked.json()["warnings"]
+    created = http.post(STUDIES, json=config, headers=ADMIN)
+    assert created.status_code == 201 and created.json()["warnings"] == [expected]
+    # and it is true: failing the one check leaves the participant in, to the end (3 tasks and the check)
+    token = join(http, config["slug"], PROLIFIC_PID="never-out").json()["token"]
+    assert take_part(http, token, right=False)["progress"]["done"] == 4
+    assert payments(http, config["slug"])[0]["outcome"] == "completed"
+    reachable = judgement(attention_checks={"items": [CHECK], "every": 2, "max_failures": 1})
+    assert http.post(STUDIES, json=reachable, headers=ADMIN).json()["warnings"] == []
+
+
+def test_the_builder_warns_of_fewer_tasks_before_anything_is_saved(http):
+    config = judgement(tasks_per_participant=6)
+    warnings = http.post("/api/v1/admin/builder/validate", json=config, headers=ADMIN).json()["warnings"]
+    created = http.post(STUDIES, json=config, headers=ADMIN).json()["warnings"]
+    # the same words as creation's, before the study exists
+    assert [f"{w['field']}: {w['message']}" for w in warnings if w["field"] == "tasks_per_participant"] == created
+
+
+def test_every_placeholder_left_in_a_text_is_named_in_one_warning(http):
+    config = judgement(consent_text="Run by [your name] ([contact e-mail]); write to [contact e-mail].")
+    warnings = http.post("/api/v1/admin/builder/validate", json=config, headers=ADMIN).json()["warnings"]
+    assert {"field": "consent_text",
+            "message": "the template's [your name], [contact e-mail] are still to be filled in"} in warnings  # fmt: skip
+
+
+def test_pilots_hold_no_quota_place_and_the_judgement_panel_leaves_them_out(http):
+    config = judgement(participant_quota=1)
+    assert http.post(STUDIES, json=config, headers=ADMIN).status_code == 201
+    slug = config["slug"]
+    for _ in range(2):  # two pilots try the study through preview links, to the end
+        pilot = join(http, slug, **preview_ids(http, slug))
+        assert pilot.status_code == 200, pilot.text
+        take_part(http, pilot.json()["token"])
+    # the one real place is still free
+    real = join(http, slug, PROLIFIC_PID="the-real-one")
+    assert real.status_code == 200, real.text
+    take_part(http, real.json()["token"])
+    assert join(http, slug, PROLIFIC_PID="one-too-many").json()["error"] == "study_full"
+    panel = http.get(f"{STUDIES}/{slug}/judgement", headers=ADMIN).json()
+    assert (panel["joined"], panel["completed"], panel["pilots"]) == (1, 1, 2)
+    assert sum(p["guesses"] for t in panel["trajectories"] for p in t["prefixes"]) == 3  # the real one's tasks
+    # a pilot study's participants are all pilots, and they do fill it
+    pilot_study = judgement(participant_quota=1, pilot=True)
+    assert http.post(STUDIES, json=pilot_study, headers=ADMIN).status_code == 201
+    take_part(http, join(http, pilot_study["slug"], PROLIFIC_PID="a").json()["token"])
+    assert join(http, pilot_study["slug"], PROLIFIC_PID="b").json()["error"] == "study_full"
