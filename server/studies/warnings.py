@@ -24,8 +24,8 @@ def design_warnings(
         if session is not None and study is not None:
             shape = judgement_shape(session, study_id=study.id)
         elif config.from_study is None:  # a from_study's trajectories are known once it is read
-            lengths = [len(config.prefix_lengths(item.path)) for item in config.trajectories]
-            shape = len(lengths), max(lengths, default=0)
+            counts = [len(config.prefix_lengths(item.path)) for item in config.trajectories]
+            shape = len(counts), max(counts, default=0)
     if shape is not None and shape[0] < tasks:
         trajectories, lengths = shape
         warnings.append(
