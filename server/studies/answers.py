@@ -39,6 +39,7 @@ class StudyStatus(Answer):
 class RecentAnswer(Answer):
     at: str
     participant: str
+    pilot: bool = Field(False, description="A pilot participant's (preview link, bot): left out of the export.")
     kind: SnippetKind
     correct: bool | None
     prefix_steps: int | None

@@ -372,7 +372,7 @@ def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
 
 def _recent_answers(session: Session, study: Study, *, limit: int = 10) -> list[dict[str, Any]]:
     rows = session.execute(
-        select(Response.created_at, Participant.public_id, Response.kind, Response.correct, Snippet.step)
+        select(Response.created_at, Participant.public_id, Participant.pilot, Response.kind, Response.correct, Snippet.step)
         .join(Participant, Participant.id == Response.participant_id)
         .join(Snippet, Snippet.id == Response.snippet_id)
         .where(Participant.study_id == study.id)
@@ -380,8 +380,8 @@ def _recent_answers(session: Session, study: Study, *, limit: int = 10) -> list[
         .limit(limit)
     ).all()
     return [
-        {"at": at.isoformat(), "participant": pid, "kind": kind, "correct": correct, "prefix_steps": step}
-        for at, pid, kind, correct, step in rows
+        {"at": at.isoformat(), "participant": pid, "pilot": pilot, "kind": kind, "correct": correct, "prefix_steps": step}
+        for at, pid, pilot, kind, correct, step in rows
     ]
 
 

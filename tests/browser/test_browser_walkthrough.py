@@ -82,6 +82,7 @@ def build_the_study(page, server) -> None:
     page.get_by_label("Columns").press("Tab")
     page.get_by_role("button", name="Clear the grid").click()
     draw(page, tool="adds or removes a goal", cells=[TARGET, [0, 0], [2, 0]])
+    assert "No path yet: add a trajectory, then click the cells from S" in page.locator("#items").inner_text()
     for items, button in ((TRAJECTORIES, "Add a trajectory"), ([PRACTICE], "Add a practice round"),
                           ([CHECK], "Add an attention check")):  # fmt: skip
         for path in items:
@@ -89,7 +90,14 @@ def build_the_study(page, server) -> None:
             for row, col in path:
                 click_cell(page, row, col)
     # the practice round ends at goal 3: its answer follows (it was the first goal that is not the target)
-    assert page.get_by_label("The right answer of practice round 1").input_value() == "2"
+    answer = page.get_by_label("The right answer of practice round 1")
+    assert answer.input_value() == "2"
+    practice = page.locator('#items .path-item[data-list="practice"] .legibility')
+    assert practice.inner_text() == "ends at goal 3, its answer"
+    answer.select_option("1")
+    wait_until(page, "document.querySelector('#items .path-item[data-list=\"practice\"] .legibility')"
+                     ".textContent === 'ends at goal 3, but its answer is goal 2'")  # fmt: skip
+    page.get_by_label("The right answer of practice round 1").select_option("2")
     page.get_by_label("Slug").fill(SLUG)
     page.get_by_role("button", name="Fill the texts from the template").click()
     settled(page)
@@ -176,6 +184,20 @@ def test_the_dashboard_creates_a_draft_to_preview_and_launch_and_shows_the_warni
     page.locator("#studies-body a", has_text="pasted").click()
     wait_until(page, "!document.getElementById('launch').hidden")
     assert page.locator("#preview").is_visible() and page.locator("#pause").is_hidden()
+    # a preview's answer: marked a pilot's in the recent answers, counted apart in the judgement panel
+    page.get_by_role("button", name="Preview").click()
+    with page.context.expect_page() as opened:
+        page.get_by_role("link", name="Open the preview").click()
+    pilot = opened.value
+    errors.watch(pilot)
+    pilot.get_by_role("button", name="I agree").click()
+    pilot.get_by_role("button", name="Start").click()
+    pilot.locator("#choices button:not([disabled])").first.click(timeout=30_000)
+    wait_until(page, "document.getElementById('recent-body').textContent.includes('(pilot)')", timeout=15)
+    wait_until(page, "document.getElementById('pilots').textContent === '1'", timeout=15)
+    assert page.locator("#pilots-line").is_visible()
+    assert page.locator("#quota-label").inner_text().startswith("Participants: 0 of")
+    pilot.close()
     page.get_by_role("button", name="Launch").click()
     wait_until(page, "!document.getElementById('pause').hidden")
     assert admin_get(server, "/studies/pasted").json()["status"] == "active"

@@ -307,7 +307,7 @@ function renderRecent(p) {
   rb.replaceChildren();
   for (const r of p.recent_answers) {
     const tr = document.createElement("tr");
-    tr.append(cell(new Date(r.at.endsWith("Z") || r.at.includes("+") ? r.at : `${r.at}Z`).toLocaleTimeString()), cell(r.participant), cell(r.kind), cell(r.prefix_steps ?? "–"), cell(r.correct ? "yes" : "no"));
+    tr.append(cell(new Date(r.at.endsWith("Z") || r.at.includes("+") ? r.at : `${r.at}Z`).toLocaleTimeString()), cell(r.pilot ? `${r.participant} (pilot)` : r.participant), cell(r.kind), cell(r.prefix_steps ?? "–"), cell(r.correct ? "yes" : "no"));
     rb.appendChild(tr);
   }
   labelCells(rb);

@@ -273,6 +273,7 @@ function renderItems() {
     number.className = "legibility";
     number.dataset.testid = "legibility";
     if (result && result.error) number.textContent = result.error;
+    else if (list !== "trajectories") number.textContent = knownAnswerNote(env, item);
     else if (result) {
       const best = frontierAt(result.length);
       const reaches = env && Array.isArray(env.goals) && isCell(env.goals[env.target ?? 0])
@@ -292,11 +293,27 @@ function renderItems() {
     row.appendChild(remove);
     box.appendChild(row);
   }
+  if (!box.children.length) {
+    const hint = document.createElement("p");
+    hint.className = "muted";
+    hint.textContent = "No path yet: add a trajectory, then click the cells from S, one neighbour at a time.";
+    box.appendChild(hint);
+  }
   const current = selectedItem();
   const result = current && scoreOf(current);
   $("probabilities").textContent = result && !result.error
     ? `P(target | prefix) along the selected path: ${result.target_probability.map((p) => fmt(p, 2)).join(", ")}` : "";
   $("add-trajectory").hidden = config.kind !== "judgement";
+}
+
+/** Where a practice round or attention check ends, against its answer (its λ towards the target means little). */
+function knownAnswerNote(env, item) {
+  const path = Array.isArray(item.path) ? item.path.filter(isCell) : [];
+  if (path.length < 2) return "click the cells from S to draw it";
+  const goals = env && Array.isArray(env.goals) ? env.goals : [];
+  const end = goals.findIndex((g) => isCell(g) && same(g, path[path.length - 1]));
+  if (end < 0) return `ends at ${cellText(path[path.length - 1])}, not at a goal`;
+  return end === item.goal ? `ends at goal ${end + 1}, its answer` : `ends at goal ${end + 1}, but its answer is goal ${item.goal + 1}`;
 }
 
 function renderFrontier() {
