@@ -55,6 +55,7 @@ class StudyProgress(Answer):
     completion_code: str
     participants: dict[str, int] = Field(description="Participants by status (active, completed, ...).")
     joined: int
+    pilots: int = Field(0, description="Of those joined, pilot participants (preview links, bots): left out of the export.")
     refusals: int = Field(description="Consent refusals.")
     snippets: dict[str, int] = Field(description="Snippets by status.")
     responses: int

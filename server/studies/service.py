@@ -292,16 +292,19 @@ def participant_counts(session: Session, study_ids: list[int]) -> dict[int, dict
 
     ``joined``: everyone who consented and got a token, whatever became of them (the sum of
     ``by_status``: active, completed, excluded, withdrawn). ``declined``: consent refusals,
-    which store nothing else and are not participants.
+    which store nothing else and are not participants. ``pilots``: of those joined, the pilot
+    participants (preview links, bots), whom the export leaves out.
     """
-    out: dict[int, dict[str, Any]] = {i: {"joined": 0, "declined": 0, "by_status": {}} for i in study_ids}
-    for study_id, status, n in session.execute(
-        select(Participant.study_id, Participant.status, func.count())
+    out: dict[int, dict[str, Any]] = {i: {"joined": 0, "declined": 0, "pilots": 0, "by_status": {}} for i in study_ids}
+    for study_id, status, pilot, n in session.execute(
+        select(Participant.study_id, Participant.status, Participant.pilot, func.count())
         .where(Participant.study_id.in_(study_ids))
-        .group_by(Participant.study_id, Participant.status)
+        .group_by(Participant.study_id, Participant.status, Participant.pilot)
     ).all():
-        out[study_id]["by_status"][status] = n
+        by_status = out[study_id]["by_status"]
+        by_status[status] = by_status.get(status, 0) + n
         out[study_id]["joined"] += n
+        out[study_id]["pilots"] += n if pilot else 0
     for study_id, n in session.execute(
         select(RefusalCount.study_id, func.sum(RefusalCount.refusals))
         .where(RefusalCount.study_id.in_(study_ids))
@@ -359,6 +362,7 @@ def progress(session: Session, *, slug: str, now: datetime) -> dict[str, Any]:
         "completion_code": study.completion_code,
         "participants": counts["by_status"],
         "joined": counts["joined"],
+        "pilots": counts["pilots"],
         "refusals": counts["declined"],
         "snippets": snippets,
         "responses": session.scalar(responses_q) or 0,

@@ -196,6 +196,7 @@ def test_the_dashboard_creates_a_draft_to_preview_and_launch_and_shows_the_warni
     wait_until(page, "document.getElementById('recent-body').textContent.includes('(pilot)')", timeout=15)
     wait_until(page, "document.getElementById('pilots').textContent === '1'", timeout=15)
     assert page.locator("#pilots-line").is_visible()
+    wait_until(page, "document.getElementById('participants').textContent.includes('of whom pilots')")
     assert page.locator("#quota-label").inner_text().startswith("Participants: 0 of")
     pilot.close()
     page.get_by_role("button", name="Launch").click()

@@ -190,7 +190,7 @@ async function renderProgress() {
   const dl = $("participants");
   dl.replaceChildren();
   const rows = [["Joined (consented)", p.joined], ...Object.entries(p.participants).map(([status, n]) => [`  ${status}`, n]),
-    ["Declined consent", p.refusals]];
+    ...(p.pilots ? [["  of whom pilots (left out of the export)", p.pilots]] : []), ["Declined consent", p.refusals]];
   for (const [label, n] of rows) {
     const dt = document.createElement("dt"); dt.textContent = label.trim();
     if (label.startsWith(" ")) dt.className = "sub";
