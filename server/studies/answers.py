@@ -39,6 +39,7 @@ class StudyStatus(Answer):
 class RecentAnswer(Answer):
     at: str
     participant: str
+    pilot: bool = Field(False, description="A pilot participant's (preview link, bot): left out of the export.")
     kind: SnippetKind
     correct: bool | None
     prefix_steps: int | None
@@ -54,6 +55,7 @@ class StudyProgress(Answer):
     completion_code: str
     participants: dict[str, int] = Field(description="Participants by status (active, completed, ...).")
     joined: int
+    pilots: int = Field(0, description="Of those joined, pilot participants (preview links, bots): left out of the export.")
     refusals: int = Field(description="Consent refusals.")
     snippets: dict[str, int] = Field(description="Snippets by status.")
     responses: int

@@ -156,20 +156,29 @@ $("trajectory-files").onchange = async (event) => {
   event.target.value = "";
 };
 
-$("create-button").onclick = async () => {
+$("create-button").onclick = () => createStudy({ draft: false });
+$("create-draft").onclick = () => createStudy({ draft: true });
+
+/** Create the pasted config: a draft opens its study page (Preview, Launch); the warnings stay in view. */
+async function createStudy({ draft }) {
   const errors = $("config-errors");
   errors.replaceChildren();
+  $("config-warnings").replaceChildren();
   $("config-ok").textContent = "";
   let config;
   try { config = JSON.parse($("config").value); } catch (error) {
     const li = document.createElement("li"); li.textContent = `JSON: ${error.message}`; errors.appendChild(li); return;
   }
   try {
-    const created = await api("POST", "/studies", config);
-    $("config-ok").textContent = `Created ${created.slug}. Participant link: ${location.origin}/s/${created.slug}`;
+    const created = await api("POST", draft ? "/studies?draft=true" : "/studies", config);
+    $("config-ok").textContent = draft ? `Created ${created.slug} as a draft: open it to preview and launch it.`
+      : `Created ${created.slug}; it is active. Participant link: ${location.origin}/s/${created.slug}`;
+    for (const warning of created.warnings || []) {
+      const li = document.createElement("li"); li.textContent = `Warning: ${warning}`; $("config-warnings").appendChild(li);
+    }
     listStudies();
   } catch (error) { showConfigErrors(error); }
-};
+}
 
 // ---------------------------------------------------------------- one study
 async function openStudy(slug) {
@@ -213,7 +222,7 @@ async function renderProgress() {
   const dl = $("participants");
   dl.replaceChildren();
   const rows = [["Joined (consented)", p.joined], ...Object.entries(p.participants).map(([status, n]) => [`  ${status}`, n]),
-    ["Declined consent", p.refusals]];
+    ...(p.pilots ? [["  of whom pilots (left out of the export)", p.pilots]] : []), ["Declined consent", p.refusals]];
   for (const [label, n] of rows) {
     const dt = document.createElement("dt"); dt.textContent = label.trim();
     if (label.startsWith(" ")) dt.className = "sub";
@@ -283,6 +292,8 @@ function renderJudgement(j) {
   $("quota-bar").value = Math.min(j.joined, j.participant_quota);
   $("quota-label").textContent = `Participants: ${j.joined} of ${j.participant_quota} joined, ${j.completed} completed`;
   $("guesses-target").textContent = String(j.guesses_target);
+  $("pilots-line").hidden = !j.pilots;
+  $("pilots").textContent = String(j.pilots ?? 0);
   $("excluded-guesses").textContent = String(j.excluded_guesses);
   const tb = $("trajectories-body");
   tb.replaceChildren();
@@ -331,7 +342,7 @@ function renderRecent(p) {
   rb.replaceChildren();
   for (const r of p.recent_answers) {
     const tr = document.createElement("tr");
-    tr.append(cell(new Date(r.at.endsWith("Z") || r.at.includes("+") ? r.at : `${r.at}Z`).toLocaleTimeString()), cell(r.participant), cell(r.kind), cell(r.prefix_steps ?? "–"), cell(r.correct ? "yes" : "no"));
+    tr.append(cell(new Date(r.at.endsWith("Z") || r.at.includes("+") ? r.at : `${r.at}Z`).toLocaleTimeString()), cell(r.pilot ? `${r.participant} (pilot)` : r.participant), cell(r.kind), cell(r.prefix_steps ?? "–"), cell(r.correct ? "yes" : "no"));
     rb.appendChild(tr);
   }
   labelCells(rb);
