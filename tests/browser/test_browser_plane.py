@@ -139,7 +139,7 @@ def test_the_dashboard_imports_trajectories_from_files(server, browser, errors, 
     wait_until(page, "document.getElementById('config-errors').textContent.length > 0")
     assert "trajectories[1].path: segment 1 ([5, 0.5] -> [5, 8]) crosses obstacle 0" in page.locator("#config-errors").inner_text()
     assert json.loads(page.locator("#config").input_value()) == imported  # a refused upload changes nothing
-    page.get_by_role("button", name="Create").click()
+    page.get_by_role("button", name="Create and start at once").click()
     wait_until(page, "document.getElementById('config-ok').textContent.startsWith('Created')")
     # the judgement panel of the plane study: its trajectory, 4 s long (its own times), played all but its arrival
     page.locator("#studies-body a", has_text="plane-upload").click()
