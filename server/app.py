@@ -131,9 +131,12 @@ def _field(loc: tuple[Any, ...]) -> str:
 
 async def _api_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ApiError)
-    return JSONResponse(
-        status_code=exc.status, content={"error": exc.error, "message": exc.message, **exc.extra}, headers=exc.headers
-    )
+    content = {"error": exc.error, "message": exc.message, **exc.extra}
+    if exc.status == 422 and "errors" not in content:  # every 422 lists its errors (docs/http-api.md)
+        named = _NAMED_FIELD.match(exc.message)
+        field, message = (named.group(1), exc.message[named.end() :]) if named else ("", exc.message)
+        content["errors"] = [{"field": field, "message": message}]
+    return JSONResponse(status_code=exc.status, content=content, headers=exc.headers)
 
 
 #: A check's message that starts with the place it is about: ``conditions[0].guess_budget: ...``.

@@ -432,6 +432,7 @@ def test_each_participant_sees_one_set_of_goals_in_turn_and_the_export_says_whic
         bad = http.post("/api/v1/participant/responses", headers=headers,
                         json={"response_id": uuid.uuid4().hex, "task_id": task["id"], "goal": len(shown)})  # fmt: skip
         assert bad.status_code == 422 and "goals shown" in bad.text
+        assert bad.json()["errors"] == [{"field": "goal", "message": f"{len(shown)} is not one of the {len(shown)} goals shown"}]
         last = max(task["goals"], key=lambda g: goals.index(tuple(g["cell"])))  # goal 1 or 2: never the target
         answer = {"response_id": uuid.uuid4().hex, "task_id": task["id"], "goal": last["index"]}
         assert http.post("/api/v1/participant/responses", json=answer, headers=headers).status_code == 200
