@@ -85,6 +85,24 @@ def load_study(url: str, slug: str) -> StudyData:
     )
 
 
+def load_plane_study(url: str, slug: str) -> tuple[dict[str, Any], pd.DataFrame] | None:
+    """A plane judgement study's config and its export's ``judgements`` table (pilots left
+    out); None for a study on a grid (``load_study`` reads those)."""
+    require_database(url)
+    db = Database(url)
+    try:
+        with db.read() as session:
+            study = session.scalars(select(Study).where(Study.slug == slug)).one()
+            config: dict[str, Any] = dict(study.config)
+            environment = config.get("environment")
+            if not (isinstance(environment, dict) and environment.get("kind") == "plane"):
+                return None
+            tables = export_tables(session, slug=slug, include_pilot=False)
+    finally:
+        db.dispose()
+    return config, tables["judgements"]
+
+
 def _paths(snippets: pd.DataFrame) -> dict[str, list[list[int]]]:
     out: dict[str, list[list[int]]] = {}
     for s in snippets[snippets["kind"] == "judgement"].itertuples(index=False):

@@ -23,7 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from tqdm import tqdm
 
-from analysis.data import StudyData, load_study
+from analysis.data import StudyData, load_plane_study, load_study
 from analysis.figures import Progress, legibility_bar_figure, save_figure
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
@@ -38,6 +38,7 @@ from analysis.models import (
     residuals,
 )
 from analysis.outcomes import learning_outcomes
+from analysis.plane import PlaneStudy, plane_answers, plane_report
 from legibility.colours import condition_colour, condition_colours
 from legibility.observers import ObserverName
 from server.db import Database, MissingDatabase, hide_password, require_database, shown_url
@@ -249,6 +250,28 @@ def _learning_section(data: StudyData, out: Path, *, steps: Progress) -> tuple[l
     return lines, {"outcomes": outcomes}
 
 
+def plane_section(
+    slug: str, config: dict[str, Any], judgements: pd.DataFrame, *, out: Path
+) -> tuple[list[str], dict[str, Any]]:
+    """A plane judgement study's section (analysis.plane): people's accuracy against the fraction
+    shown beside the model's P(target), the first correct choices and the fitted rationality."""
+    answers = plane_answers(judgements)
+    lines = [f"## {slug} (judgement on a plane)", "",
+             f"{len(answers)} answers from {answers['participant'].nunique()} participants.", ""]  # fmt: skip
+    if not len(answers):
+        return lines, {}
+    study = PlaneStudy.from_config(config)
+    files = plane_report(answers, study, out=out / f"{slug}-plane")
+    fit = pd.read_csv(files["plane_rationality"])
+    lines += ["### The observer's rationality fitted to people's answers", "",
+              "Maximum likelihood, 95 % profile-likelihood interval; log-likelihood against a uniform guesser "
+              "(analysis.plane.fitted_rationality).", "", markdown_table(fit), "",
+              "### Accuracy against the fraction of the path shown", "",
+              markdown_table(pd.read_csv(files["plane_accuracy"])), "",
+              f"![people against the model]({files['plane_figure'].relative_to(out)})", ""]  # fmt: skip
+    return lines, {"rationality": fit, "files": files}
+
+
 def analyze(
     url: str,
     out: str | Path,
@@ -266,6 +289,11 @@ def analyze(
     numbers = {}
     studies = tqdm(slugs or known, desc="studies", unit=" study", file=sys.stderr, disable=not progress)
     for slug in studies:
+        plane = load_plane_study(url, slug)
+        if plane is not None:
+            section, numbers[slug] = plane_section(slug, *plane, out=folder)
+            lines += section
+            continue
         with tqdm(desc=slug, unit=" figure", file=sys.stderr, disable=not progress, leave=False) as figures:
             figures.set_postfix_str("loading")
             section, numbers[slug] = analyze_study(

@@ -237,3 +237,29 @@ def csv_rows(text: str):
     import csv
 
     return csv.DictReader(io.StringIO(text))
+
+
+def test_analyze_reports_a_plane_study_with_the_rationality_fitted_to_the_answers(live, tmp_path):
+    """The env5 template as a researcher ships it, answered by 40 Boltzmann bots of rationality 2
+    (prefix mode, so every answer is at a known fraction), then `legibility analyze`."""
+    template = json.loads((ROOT / "server/studies/templates/env5_plane_judgement.json").read_text())
+    config = {**template, "slug": "env5-analysed", "mode": "prefix", "prefix_fractions": [0.2, 0.4, 0.6],
+              "tasks_per_participant": 3}  # fmt: skip
+    assert httpx.post(f"{live.base}/api/v1/admin/studies", json=config, headers=ADMIN, timeout=30).status_code == 201
+    done = subprocess.run(
+        [sys.executable, "-m", "cli.main", "bots", "--url", live.base, "--study", "env5-analysed", "--participants",
+         "40", "--rationality", "2", "--lapse", "0", "--not-pilot", "--seed", "5", "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    out = tmp_path / "report"
+    analysed = run_cli("analyze", "--db", live.url, "--study", "env5-analysed", "--out", str(out))
+    assert json.loads(analysed.stdout)["studies"] == ["env5-analysed"]
+    report = (out / "report.md").read_text()
+    assert "## env5-analysed (judgement on a plane)" in report and "120 answers from 40 participants" in report
+    fit = list(csv_rows((out / "env5-analysed-plane" / "plane_rationality.csv").read_text()))
+    pooled = fit[0]
+    # the bots' own rationality lies in the fitted interval, and the model beats a uniform guesser
+    assert float(pooled["rationality_low"]) <= 2.0 <= float(pooled["rationality_high"]), pooled
+    assert float(pooled["log_likelihood"]) > float(pooled["uniform_log_likelihood"])
+    assert (out / "env5-analysed-plane" / "plane_accuracy.png").read_bytes()[:4] == b"\x89PNG"
