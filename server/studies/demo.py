@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import json
+from typing import Any
+
 from sqlalchemy import select
 
 from server.db import Database
 from server.models import Study, utcnow
 from server.studies.configs_schema import JudgementStudyConfig, LearningStudyConfig
 from server.studies.service import create_study
+from server.studies.templates import ENV5_PLANE_STUDY
 
 DEMO_LEARNING = {
     "kind": "learning",
@@ -67,10 +71,19 @@ DEMO_JUDGEMENT = {
 }  # fmt: skip
 
 
+def demo_plane() -> dict[str, Any]:
+    """The env5 plane template (server.studies.templates): the paper's fifth environment in
+    continuous motion, its direct path, its detour and the metric's most legible path, in stop mode."""
+    template: dict[str, Any] = json.loads(ENV5_PLANE_STUDY.read_text())
+    return {**template, "slug": "demo-plane", "title": "Where is the agent going? (continuous motion demo)"}
+
+
 def ensure_demo_studies(db: Database) -> list[str]:
     """Create the demo studies that do not exist yet; returns every demo slug."""
     slugs = []
-    for raw, model in ((DEMO_LEARNING, LearningStudyConfig), (DEMO_JUDGEMENT, JudgementStudyConfig)):
+    demos = ((DEMO_LEARNING, LearningStudyConfig), (DEMO_JUDGEMENT, JudgementStudyConfig),
+             (demo_plane(), JudgementStudyConfig))  # fmt: skip
+    for raw, model in demos:
         config = model.model_validate(raw)
         with db.transaction() as session:
             if session.scalars(select(Study).where(Study.slug == config.slug)).first() is None:

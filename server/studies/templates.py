@@ -4,8 +4,8 @@ The paper's fifth environment on a plane (docs/plane.md, "env5 on a plane"): the
 detour as more legible than the direct path, though people arguably would not. The template
 asks people, in stop mode, about the direct path, the paper's detour to the right and the
 metric's most legible path within ENV5_SLACK. ``python -m server.studies.templates`` writes the
-two files again from the model (the workspace, and the judgement study over it); the study
-config is kept apart from the demo studies until the plane judgement schema takes it.
+two files again from the model (the workspace, and the judgement study over it); `serve --demo`
+creates the study as ``demo-plane`` (server.studies.demo).
 """
 
 from __future__ import annotations

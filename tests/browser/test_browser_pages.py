@@ -312,14 +312,14 @@ def test_the_landing_page_shows_the_demo_links_only_when_the_demos_exist(tmp_pat
         page.goto(f"{srv.base}/")
         wait_until(page, "document.body.dataset.demos === 'checked'")
         demo_links = page.locator("a[href^='/s/demo-']").all()
-        assert len(demo_links) == 2 and not any(link.is_visible() for link in demo_links)  # no demo here
+        assert len(demo_links) == 3 and not any(link.is_visible() for link in demo_links)  # no demo here
         assert "LEGIBILITY_ADMIN_TOKEN" in page.locator("main").inner_text()
         db = Database(srv.url)
         ensure_demo_studies(db)
         db.dispose()
         page.reload()
         wait_until(page, "document.body.dataset.demos === 'checked'")
-        for slug in ("demo-learning", "demo-judgement"):
+        for slug in ("demo-learning", "demo-judgement", "demo-plane"):
             assert page.locator(f"a[href^='/s/{slug}?']").is_visible(), slug
         page.context.close()
     finally:

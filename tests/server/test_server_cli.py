@@ -96,5 +96,5 @@ def test_serve_demo_twice_keeps_the_data_and_does_not_duplicate(tmp_path):
     url = f"sqlite:///{tmp_path / 'data' / 'legibility.sqlite'}"
     first = _serve_once(url, ROOT)
     second = _serve_once(url, ROOT)
-    assert [s["slug"] for s in first] == [s["slug"] for s in second] == ["demo-learning", "demo-judgement"]
+    assert [s["slug"] for s in first] == [s["slug"] for s in second] == ["demo-learning", "demo-judgement", "demo-plane"]
     assert [s["created_at"] for s in first] == [s["created_at"] for s in second]

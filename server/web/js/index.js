@@ -12,7 +12,7 @@ async function exists(slug) {
 
 async function showDemos() {
   let any = false;
-  for (const slug of ["demo-learning", "demo-judgement"]) {
+  for (const slug of ["demo-learning", "demo-judgement", "demo-plane"]) {
     if (await exists(slug)) {
       document.getElementById(slug).hidden = false;
       any = true;
