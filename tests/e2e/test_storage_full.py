@@ -44,10 +44,11 @@ def monotone_paths(count: int) -> list[list[list[int]]]:
     return paths[:count]
 
 
-#: 12 trajectories x 3 prefixes: 36 tasks for each participant, more than the test answers.
+#: 60 trajectories: 60 tasks for each participant (a person judges one prefix of each), more than
+#: the test answers however the load paces it.
 STUDY: dict[str, Any] = {
-    "kind": "judgement", "slug": "full", "environment": "env1", "tasks_per_participant": 36,
-    "prefix_fractions": [0.4, 0.6, 0.8], "trajectories": [{"path": path} for path in monotone_paths(12)],
+    "kind": "judgement", "slug": "full", "environment": "env1", "tasks_per_participant": 60,
+    "prefix_fractions": [0.4, 0.6, 0.8], "trajectories": [{"path": path} for path in monotone_paths(60)],
 }  # fmt: skip
 #: Learners whose snippets nobody answers: past each deadline the background worker answers
 #: for people and advances the run, so it writes all along (and fails too).

@@ -124,7 +124,7 @@ def test_serve_prints_the_operators_public_url_and_hands_its_flags_to_the_app(tm
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True,
     )  # fmt: skip
     try:
-        lines = [proc.stdout.readline() for _ in range(4)] if proc.stdout else []
+        lines = [proc.stdout.readline() for _ in range(5)] if proc.stdout else []
         assert any("https://study.example.org/s/demo-learning?" in line for line in lines), lines
         assert any(f"Database:    {db}" in line for line in lines), lines
         deadline = time.monotonic() + 60
