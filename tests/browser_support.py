@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -214,3 +215,10 @@ def settled(page) -> None:
     page.wait_for_timeout(50)
     before = page.evaluate("document.body.dataset.checked || '0'")
     wait_until(page, f"(document.body.dataset.checked || '0') !== {before!r}", timeout=15)
+
+
+def admin_get(server: Any, path: str, **params: Any) -> httpx.Response:
+    """GET an admin route of ``server`` (``/studies/...``) with the admin token; asserts 200."""
+    answer = httpx.get(f"{server.base}/api/v1/admin{path}", headers=ADMIN, params=params, timeout=30)
+    assert answer.status_code == 200, answer.text
+    return answer

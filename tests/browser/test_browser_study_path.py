@@ -15,11 +15,11 @@ import subprocess
 import sys
 import zipfile
 
-import httpx
 import pytest
 
 from tests.browser_support import (
     SHOTS,
+    admin_get,
     click_cell,
     needs_chromium,
     new_page,
@@ -27,7 +27,7 @@ from tests.browser_support import (
     start_server,
     wait_until,
 )
-from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
+from tests.factories import ADMIN_TOKEN, ROOT
 
 pytestmark = needs_chromium
 SLUG = "first-study"
@@ -49,16 +49,11 @@ def server(tmp_path_factory):
 
 
 
-def admin_get(server, path: str, **params):
-    answer = httpx.get(f"{server.base}/api/v1/admin{path}", headers=ADMIN, params=params, timeout=30)
-    assert answer.status_code == 200, answer.text
-    return answer.json()
-
 
 
 
 def pilot_rows(server) -> dict:
-    return admin_get(server, f"/studies/{SLUG}/export", format="json", include_pilot="true")
+    return admin_get(server, f"/studies/{SLUG}/export", format="json", include_pilot="true").json()
 
 
 def preview_as_a_pilot(page, server, errors, *, shoot: bool = False) -> str:
@@ -128,10 +123,10 @@ def test_a_researcher_draws_previews_launches_and_exports_a_study(server, browse
     # save: a draft
     page.get_by_role("button", name="Save as a draft").click()
     wait_until(page, "document.getElementById('saved').textContent.startsWith('Saved')")
-    study = admin_get(server, f"/studies/{SLUG}")
+    study = admin_get(server, f"/studies/{SLUG}").json()
     assert study["status"] == "draft", study
     assert study["links"]["participant"] == f"{server.base}/s/{SLUG}"
-    stored = admin_get(server, f"/studies/{SLUG}/config")
+    stored = admin_get(server, f"/studies/{SLUG}/config").json()
     assert stored["environment"]["goals"] == [[0, 4], [0, 0]] and stored["environment"]["target"] == 0
     assert stored["trajectories"][0]["path"] == [[4, 2], *TRAJECTORY]
     assert stored["attention_checks"]["items"][0] == {"path": [[4, 2], *CHECK], "goal": 1}
@@ -154,15 +149,15 @@ def test_a_researcher_draws_previews_launches_and_exports_a_study(server, browse
     settled(page)
     page.get_by_role("button", name="Save the draft").click()
     wait_until(page, "document.getElementById('saved').textContent.startsWith('Saved')")
-    assert admin_get(server, f"/studies/{SLUG}")["status"] == "draft"
-    assert admin_get(server, f"/studies/{SLUG}/config")["title"] == "Where is the robot going? (v2)"
+    assert admin_get(server, f"/studies/{SLUG}").json()["status"] == "draft"
+    assert admin_get(server, f"/studies/{SLUG}/config").json()["title"] == "Where is the robot going? (v2)"
     assert all(p["participant"] != first for p in pilot_rows(server)["participants"])
     pilot_id = preview_as_a_pilot(page, server, errors)
 
     # launch
     page.get_by_role("button", name="Launch").click()
     wait_until(page, "document.getElementById('saved').textContent.includes('active')")
-    assert admin_get(server, f"/studies/{SLUG}")["status"] == "active"
+    assert admin_get(server, f"/studies/{SLUG}").json()["status"] == "active"
     assert page.get_by_role("button", name="Launch").is_hidden()
 
     # the dashboard: Pause, not Launch
@@ -181,7 +176,7 @@ def test_a_researcher_draws_previews_launches_and_exports_a_study(server, browse
     )  # fmt: skip
     assert bots.returncode == 0, bots.stderr
     answered = json.loads(bots.stdout)
-    judgement = admin_get(server, f"/studies/{SLUG}/judgement")
+    judgement = admin_get(server, f"/studies/{SLUG}/judgement").json()
     guesses = sum(x["guesses"] for t in judgement["trajectories"] for x in t["prefixes"])
     assert guesses > 0, (answered, judgement)
     # the dashboard's judgement panel shows them (it refreshes every 3 s)
@@ -193,7 +188,7 @@ def test_a_researcher_draws_previews_launches_and_exports_a_study(server, browse
         )
 
     # the export: the bots' answers in, the pilot out
-    exported = admin_get(server, f"/studies/{SLUG}/export", format="json")
+    exported = admin_get(server, f"/studies/{SLUG}/export", format="json").json()
     ids = {p["participant"] for p in exported["participants"]}
     assert pilot_id not in ids and len(ids) == BOTS, exported["participants"]
     assert all(p["pilot"] is False for p in exported["participants"])

@@ -11,10 +11,10 @@ import csv
 import io
 import json
 
-import httpx
 import pytest
 
 from tests.browser_support import (
+    admin_get,
     click_cell,
     goal_cells,
     join_and_start,
@@ -25,7 +25,7 @@ from tests.browser_support import (
     start_server,
     wait_until,
 )
-from tests.factories import ADMIN, ADMIN_TOKEN
+from tests.factories import ADMIN_TOKEN
 
 pytestmark = needs_chromium
 SLUG = "screened"
@@ -46,11 +46,6 @@ def server(tmp_path_factory):
     yield srv
     srv.stop()
 
-
-def admin_get(server, path: str, **params):
-    answer = httpx.get(f"{server.base}/api/v1/admin{path}", headers=ADMIN, params=params, timeout=30)
-    assert answer.status_code == 200, answer.text
-    return answer
 
 
 def sign_in(page, server, path: str) -> None:

@@ -6,15 +6,7 @@ import json
 
 import pytest
 
-WORKED = {
-    "kind": "plane",
-    "name": "worked",
-    "width": 10,
-    "height": 10,
-    "start": [5, 0.5],
-    "goals": [[3, 8], [7, 8]],
-}
-SQUARE = [[4, 3], [6, 3], [6, 5], [4, 5]]
+from tests.core.test_plane import SQUARE, WORKED  # docs/plane.md's worked example
 
 
 @pytest.fixture

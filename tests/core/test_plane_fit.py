@@ -12,17 +12,7 @@ from scipy import stats
 from legibility.environment import PRESETS, Environment, InvalidEnvironment
 from legibility.plane import Plane, PlanePath
 from legibility.plane_fit import Answers, draw_guesses, fit_rationality
-
-#: docs/plane.md's worked example, with the square in front of the start.
-WORKED = {
-    "kind": "plane",
-    "name": "worked",
-    "width": 10,
-    "height": 10,
-    "start": [5, 0.5],
-    "goals": [[3, 8], [7, 8]],
-}
-SQUARE = [[4, 3], [6, 3], [6, 5], [4, 5]]
+from tests.core.test_plane import SQUARE, WORKED  # docs/plane.md's worked example
 
 
 def worked(**changes: object) -> Plane:

@@ -1,7 +1,7 @@
 // Drawing the grid, the goals and a trajectory in SVG, and animating a snippet.
 const SVG = "http://www.w3.org/2000/svg";
 
-function el(name, attrs = {}, parent = null) {
+export function el(name, attrs = {}, parent = null) {
   const node = document.createElementNS(SVG, name);
   for (const [key, value] of Object.entries(attrs)) node.setAttribute(key, String(value));
   if (parent) parent.appendChild(node);
@@ -19,6 +19,28 @@ export function inkOn(hex) {
 }
 
 /**
+ * The goals as numbered discs of radius `radius` at `centre(goal.cell)`, every goal alike (nothing
+ * tells which is the target); each a button calling `onGoal(index)` when given. Their nodes.
+ */
+export function drawGoals(svg, goals, { centre, radius, onGoal = null }) {
+  return goals.map((goal, i) => {
+    const [x, y] = centre(goal.cell);
+    const group = el("g", { class: "goal", tabindex: onGoal ? 0 : -1, role: onGoal ? "button" : "img",
+      "aria-label": `Goal ${i + 1}`, "data-goal": goal.index }, svg);
+    el("circle", { cx: x, cy: y, r: radius, fill: goal.colour, class: "goal-disc" }, group);
+    const number = el("text", { x, y: y + 0.15, class: "goal-number", "text-anchor": "middle", fill: inkOn(goal.colour) }, group);
+    number.textContent = String(i + 1);
+    if (onGoal) {
+      group.addEventListener("click", () => onGoal(goal.index));
+      group.addEventListener("keydown", (event) => {
+        if (event.key === "Enter" || event.key === " ") { event.preventDefault(); onGoal(goal.index); }
+      });
+    }
+    return group;
+  });
+}
+
+/**
  * Draw a grid into `svg`. `goals` are {index, cell, colour}; every goal is drawn
  * alike (a disc), so nothing tells which one is the target.
  * Returns {goalNodes, trail, agent, cellCentre}.
@@ -33,21 +55,7 @@ export function drawGrid(svg, { rows, cols, walls = [], start }, goals, { onGoal
   for (const [r, c] of walls) el("rect", { x: c, y: r, width: 1, height: 1, class: "wall" }, svg);
   const centre = ([r, c]) => [c + 0.5, r + 0.5];
   if (start) el("rect", { x: start[1], y: start[0], width: 1, height: 1, class: "start-cell" }, svg);
-  const goalNodes = goals.map((goal, i) => {
-    const [x, y] = centre(goal.cell);
-    const group = el("g", { class: "goal", tabindex: onGoal ? 0 : -1, role: onGoal ? "button" : "img",
-      "aria-label": `Goal ${i + 1}`, "data-goal": goal.index }, svg);
-    el("circle", { cx: x, cy: y, r: 0.38, fill: goal.colour, class: "goal-disc" }, group);
-    const number = el("text", { x, y: y + 0.15, class: "goal-number", "text-anchor": "middle", fill: inkOn(goal.colour) }, group);
-    number.textContent = String(i + 1);
-    if (onGoal) {
-      group.addEventListener("click", () => onGoal(goal.index));
-      group.addEventListener("keydown", (event) => {
-        if (event.key === "Enter" || event.key === " ") { event.preventDefault(); onGoal(goal.index); }
-      });
-    }
-    return group;
-  });
+  const goalNodes = drawGoals(svg, goals, { centre, radius: 0.38, onGoal });
   // The agent is a black diamond with a dark grey trail: goals are coloured discs, and
   // none of their colours is black or dark grey, so the agent never looks like a goal.
   const trail = el("polyline", { class: "trail", points: "" }, svg);

@@ -1,18 +1,10 @@
 // Drawing a plane (its obstacles, the goals, the start) in SVG, and moving the agent along a
 // polyline smoothly, at constant speed or on the path's own times, with requestAnimationFrame.
-import { inkOn } from "./grid.js";
+import { drawGoals, el } from "./grid.js";
 
-const SVG = "http://www.w3.org/2000/svg";
 // The plane is drawn at SCALE units per 1/9 of its shorter side, so the page's sizes (the
 // strokes, the agent, the numbers: app.css) are those of a 9 x 9 grid whatever the plane's units.
 const SIDE = 9;
-
-function el(name, attrs = {}, parent = null) {
-  const node = document.createElementNS(SVG, name);
-  for (const [key, value] of Object.entries(attrs)) node.setAttribute(key, String(value));
-  if (parent) parent.appendChild(node);
-  return node;
-}
 
 /**
  * Draw a plane into `svg` ({width, height, start, obstacles, goal_radius}; x to the right, y up).
@@ -33,21 +25,7 @@ export function drawPlane(svg, { width, height, start, obstacles = [], goal_radi
   const [sx, sy] = centre(start);
   el("circle", { cx: sx, cy: sy, r: 0.4, class: "start-cell start-disc" }, svg);
   const r = radius * scale;  // the server's goal_radius: a stop-mode playback ends on its edge
-  const goalNodes = goals.map((goal, i) => {
-    const [x, y] = centre(goal.cell);
-    const group = el("g", { class: "goal", tabindex: onGoal ? 0 : -1, role: onGoal ? "button" : "img",
-      "aria-label": `Goal ${i + 1}`, "data-goal": goal.index }, svg);
-    el("circle", { cx: x, cy: y, r, fill: goal.colour, class: "goal-disc" }, group);
-    const number = el("text", { x, y: y + 0.15, class: "goal-number", "text-anchor": "middle", fill: inkOn(goal.colour) }, group);
-    number.textContent = String(i + 1);
-    if (onGoal) {
-      group.addEventListener("click", () => onGoal(goal.index));
-      group.addEventListener("keydown", (event) => {
-        if (event.key === "Enter" || event.key === " ") { event.preventDefault(); onGoal(goal.index); }
-      });
-    }
-    return group;
-  });
+  const goalNodes = drawGoals(svg, goals, { centre, radius: r, onGoal });
   const trail = el("polyline", { class: "trail", points: "" }, svg);
   const agent = el("polygon", { class: "agent", points: "0,-0.3 0.3,0 0,0.3 -0.3,0", transform: `translate(${sx} ${sy})` }, svg);
   const label = el("text", { x: sx - 0.12, y: sy + 0.12, class: "start-label" }, svg);
