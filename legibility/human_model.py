@@ -421,3 +421,35 @@ def query_uncertainty(env: Environment, guesses: Guesses, ensemble: np.ndarray |
     model_variance = np.zeros(env.n_cells) if ensemble is None else ensemble.var(axis=0)
     result: np.ndarray = np.sqrt(model_variance + data_variance)
     return result
+
+
+@dataclass(frozen=True)
+class GuessConsistency:
+    """How often people name the goal the method's inference finds most likely (policy
+    shaping's C estimated from people, Griffith et al. 2013: the probability that a label
+    agrees with the model)."""
+
+    consistency: float | None
+    """Share of the counted guesses that name that goal (None: no guess counted)."""
+    guesses: int
+    """Guesses counted: those at a cell where one goal is the most likely (where the
+    inference ties, as at a symmetric start, no guess can agree or disagree with it)."""
+
+
+def guess_consistency(env: Environment, guesses: Guesses) -> GuessConsistency:
+    """The share of guesses naming the most likely goal of the method's goal inference
+    (rationality 1, lapse 0: Q-OBS-P's P(g | prefix), a function of the cell reached)."""
+    table = boltzmann_table(env, 1.0, 0.0)
+    rows = table[guesses.cell]
+    top = rows.max(axis=1, keepdims=True)
+    unique = (rows >= top - 1e-12).sum(axis=1) == 1
+    if not unique.any():
+        return GuessConsistency(None, 0)
+    agree = rows[unique].argmax(axis=1) == guesses.chosen[unique]
+    return GuessConsistency(float(agree.mean()), int(unique.sum()))
+
+
+def guess_label(chosen: int, target: int) -> int:
+    """Policy shaping's label of the snippet's step from one person's guess: +1 when the guess
+    names the target, -1 otherwise."""
+    return 1 if chosen == target else -1
