@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 from legibility.engines import Engine
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
 from legibility.observers import ALGORITHMS, ObserverName
-from legibility.parameters import SHAPINGS, Shaping
+from legibility.parameters import DEFAULT_SHAPING, SHAPINGS, Shaping
 from server.errors import CliError
 
 if TYPE_CHECKING:
@@ -217,6 +217,8 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
     grid = [dict(zip(swept, combo, strict=True)) for combo in itertools.product(*swept.values())]
     known = parse_known_goals(args.known_goals, envs)
     extra: dict[str, Any] = {} if known is None else {"observer_known_goals": known}
+    if args.shaping is None:  # the best measured form (make reproduce names the paper's)
+        extra["shaping"] = DEFAULT_SHAPING
     configs = []
     try:
         for params in grid:
@@ -576,9 +578,9 @@ def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
         "--shaping",
         nargs="+",
         choices=_values(SHAPINGS),
-        help="shaped reward: paper r + beta*O-hat (default), cost r - beta*(1 - O-hat), potential "
-        "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s), or policy (Advise: labels from O-hat "
-        "shape the action choice, --consistency C) (several values: one summary per form)",
+        help="shaped reward: paper r + beta*O-hat (the paper's), cost r - beta*(1 - O-hat) (the default: "
+        "the best measured), potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s), or policy "
+        "(Advise: labels from O-hat shape the action choice, --consistency C) (several values: one summary per form)",
     )
     p.add_argument("--known-goals", help="the simulated observers know these goals only (indices, e.g. 0,2; "
                    "the target among them)")  # fmt: skip
@@ -603,8 +605,8 @@ def _add_robustness(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--sessions", type=int, default=100)
     p.add_argument("--episodes", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--shaping", nargs="+", choices=_values(SHAPINGS), default=[Shaping.PAPER.value],
-                   help="the learners' form (several: one strategy per algorithm and form)")  # fmt: skip
+    p.add_argument("--shaping", nargs="+", choices=_values(SHAPINGS), default=[DEFAULT_SHAPING.value],
+                   help="the learners' form (default: the best measured; several: one strategy per algorithm and form)")  # fmt: skip
     p.add_argument("--consistency", type=float, help="C of policy shaping")
     p.add_argument("--engine", choices=["auto", "compiled", "numpy"], default="auto")
     p.add_argument("--figure", help="draw it here, as PNG and SVG (the suffix is replaced)")
@@ -631,8 +633,8 @@ def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--every-step-budgets", type=int, nargs="+", default=[1000, 10000],
                    help="guess budgets at which to evaluate the per-step strategy")  # fmt: skip
     p.add_argument("--target", type=float, help="mean λ to reach (default: the best the learned strategy reaches on its budget, less 0.02)")
-    p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=Shaping.PAPER.value,
-                   help="the shaped reward of the learners (potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
+    p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=DEFAULT_SHAPING.value,
+                   help="the shaped reward of the learners (default: the best measured form; potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
     p.add_argument("--tasks-per-participant", type=int, default=20)
     p.add_argument("--figure", help="draw the curves here, as PNG and SVG (the suffix is replaced)")
     p.add_argument("--json", action="store_true")

@@ -449,7 +449,14 @@ def guess_consistency(env: Environment, guesses: Guesses) -> GuessConsistency:
     return GuessConsistency(float(agree.mean()), int(unique.sum()))
 
 
-def guess_label(chosen: int, target: int) -> int:
-    """Policy shaping's label of the snippet's step from one person's guess: +1 when the guess
-    names the target, -1 otherwise."""
-    return 1 if chosen == target else -1
+def snippet_label(*, target_guesses: int, guesses: int) -> int:
+    """Policy shaping's labels of a snippet's step from people's guesses, positives minus
+    negatives (what the step adds to Delta(s, a)): each guess is +1 when it names the target,
+    -1 otherwise."""
+    return target_guesses - (guesses - target_guesses)
+
+
+def target_guesses_of(o_hat: float, guesses: int) -> int:
+    """How many of a snippet's ``guesses`` named the target, from its O-hat (their share,
+    k / n, which gives k back exactly)."""
+    return round(o_hat * guesses)

@@ -571,7 +571,8 @@ class StepLearner:
 
         Potential shaping also needs ``o_hat_here``, the observer's value of the
         cell the step leaves (``state_feedback``). Policy shaping needs the step's
-        label: ``label`` (+1, -1 or 0) or ``o_hat_here``, then O-hat of the prefix
+        label: ``label`` (+1, -1 or 0; several people's labels of one step, their
+        positives minus negatives) or ``o_hat_here``, then O-hat of the prefix
         before the step (``prefix_feedback``), and the label is whether O-hat rises.
         """
         if self.episode >= self.episodes:
@@ -584,8 +585,8 @@ class StepLearner:
                 if o_hat_here is None:
                     raise ValueError("label: policy shaping needs the step's label, or o_hat_here (prefix_feedback)")
                 label = policy_label_one(o_hat, float(o_hat_here))
-            elif label not in (-1, 0, 1):
-                raise ValueError(f"label: {label!r}, expected +1, -1 or 0")
+            elif isinstance(label, bool) or not isinstance(label, int):
+                raise ValueError(f"label: {label!r}, expected an integer (positives minus negatives)")
         reward, terminated, truncated, episode = self._update(
             o_hat, 0.0 if o_hat_here is None else float(o_hat_here), label=int(label or 0)
         )

@@ -19,6 +19,11 @@ class Shaping(StrEnum):
 #: In this order: the compiled loop's shaping codes are the indices here.
 SHAPINGS: tuple[Shaping, ...] = tuple(Shaping)
 
+#: The integration form of a new study condition and of ``simulate``/``plan`` when none is
+#: named: the best measured one (docs/method.md, benchmarks/README.md). The paper's form stays
+#: ``LearningParameters``' own default (the method as published) and ``make reproduce``'s.
+DEFAULT_SHAPING: Shaping = Shaping.COST
+
 
 @dataclass(frozen=True, kw_only=True)
 class LearningParameters:

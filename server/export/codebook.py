@@ -35,6 +35,15 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("condition", "string", "Condition name (unique in the study; defaults to its observer)"),
         Column("observer", "string", "Who gives O-hat: human, Q-L, Q-OBS-D, Q-OBS-P or Q-OBS-L"),
         Column("runs", "integer", "Learning runs in the condition", "runs"),
+        Column("shaping", "string", "How feedback enters the condition's learning: paper, cost, potential or "
+               "policy (docs/method.md); empty for a judgement study"),
+        Column("consistency", "number", "Policy shaping's C, the probability that a label is right "
+               "(empty for the other forms)", "0-1"),
+        Column("estimated_consistency", "number", "Human conditions: share of the counted guesses naming the "
+               "goal the method's inference finds most likely at the prefix's cell (C estimated from people; "
+               "empty without such a guess)", "0-1"),
+        Column("consistency_guesses", "integer", "Human conditions: the guesses estimated_consistency counts "
+               "(those at cells where one goal is the most likely)", "guesses"),
     ),
     "runs": (
         Column("run", "integer", "Run id (key; referenced by episodes, snippets, responses, feedback)"),

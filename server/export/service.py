@@ -34,7 +34,9 @@ from server.models import (
     Snippet,
     Study,
 )
+from server.runs.consistency import condition_form
 from server.runs.service import withdrawn_updates
+from server.studies.configs_schema import LearningStudyConfig, study_config
 from server.studies.service import get_study
 
 #: The tables of an export and their columns, from the codebook (one definition).
@@ -101,7 +103,7 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
     """Every table of the codebook, one row per record, in the codebook's column order."""
     records = _records(session, get_study(session, slug), include_pilot=include_pilot)
     rows: dict[str, list[list[Any]]] = {
-        "conditions": [[c.name, c.observer, c.runs] for c in records.conditions.values()],
+        "conditions": _condition_rows(session, records),
         "runs": _run_rows(session, records),
         "episodes": _episode_rows(session, records),
         "snippets": [_snippet_row(s, records) for s in records.snippets.values()],
@@ -119,6 +121,17 @@ def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -
     }
     _known_answer_counts(rows)
     return {name: _typed(name, pd.DataFrame(rows[name], columns=columns)) for name, columns in TABLES.items()}
+
+
+def _condition_rows(session: Session, records: _Records) -> list[list[Any]]:
+    """Each condition, with its integration form and policy shaping's C (set and estimated)."""
+    config = study_config(records.study)
+    rows = []
+    for c in records.conditions.values():
+        form = condition_form(session, c, config=config) if isinstance(config, LearningStudyConfig) else {}
+        rows.append([c.name, c.observer, c.runs, form.get("shaping"), form.get("consistency"),
+                     form.get("estimated_consistency"), form.get("consistency_guesses")])  # fmt: skip
+    return rows
 
 
 def _typed(table: str, frame: pd.DataFrame) -> pd.DataFrame:

@@ -20,6 +20,7 @@ refits it and retrains every run bit for bit.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -553,13 +554,19 @@ def _store_trained_runs(
 ) -> None:
     """Each run's Q-table, steps and greedy trajectory after training against the version."""
     env, config = condition.env, condition.config
-    for run, q, steps, greedy, reached, legibility in zip(
-        runs, trained.q, trained.steps_trained, trained.greedy, trained.reached, trained.legibility, strict=True
-    ):
+    deltas = trained.delta or [None] * len(runs)
+    for run, q, steps, greedy, reached, legibility, delta in zip(
+        runs, trained.q, trained.steps_trained, trained.greedy, trained.reached, trained.legibility, deltas,
+        strict=True,
+    ):  # fmt: skip
         learner = StepLearner(env, seed=config.seed, run=run.index, episodes=config.episodes,
                               params=condition.params, q=q.copy())  # fmt: skip
         learner.episode, learner.steps_trained = config.episodes, int(steps)
-        run.state = learner.to_json()
+        if delta is None:
+            run.state = learner.to_json()
+        else:  # policy shaping: the labels the run was trained with are part of its state
+            state = learner.to_state() | {"delta": [int(d) for d in np.asarray(delta).ravel()]}
+            run.state = json.dumps(state, separators=(",", ":"))
         run.status = RunStatus.LEARNING
         run.model_version_id = version_id
         run.episode, run.step, run.steps_trained = config.episodes, 0, int(steps)

@@ -25,11 +25,13 @@ from sqlalchemy import and_, func, select
 from sqlalchemy.orm import Session
 
 from legibility.environment import Environment
+from legibility.human_model import snippet_label, target_guesses_of
 from legibility.learner import GreedyRollout, StepLearner, StepRecord
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
-from legibility.parameters import LearningParameters
+from legibility.parameters import LearningParameters, Shaping
 from legibility.planning import is_readable_end
+from legibility.rule import policy_label_one
 from server.driver import Driver, InsertRows, Sql, placeholders, sql_literal
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetMode, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
@@ -186,6 +188,9 @@ class ObserverAnswer(NamedTuple):
     source: str
     snippet_id: int | None = None
     guesses: int = 0
+    label: int | None = None
+    """Policy shaping: the step's labels (a model's: whether O-hat rises along the step); None
+    for people, whose guesses label it (``snippet_label``)."""
 
 
 def advance(
@@ -444,7 +449,10 @@ def _apply(run_id: int, learner: StepLearner, *, answer: ObserverAnswer, rows: S
     snippet = learner.propose()
     assert snippet is not None
     seq = learner.steps_trained
-    outcome = learner.feedback(answer.o_hat)
+    label = answer.label
+    if learner.params.shaping == Shaping.POLICY and label is None:  # each guess labels the step
+        label = snippet_label(target_guesses=target_guesses_of(answer.o_hat, answer.guesses), guesses=answer.guesses)
+    outcome = learner.feedback(answer.o_hat, label=label)
     rows.step(run_id, seq=seq, episode=snippet.episode, step=snippet.steps, o_hat=answer.o_hat, source=answer.source,
               snippet_id=answer.snippet_id, guesses=answer.guesses)  # fmt: skip
     if outcome.terminated or outcome.truncated:
@@ -560,16 +568,19 @@ def advance_after(
     config = study[1] if study is not None and study[0] == run.study_id else learning_config_of(session, run.study_id)
     database = database_of(session)
     learner = LEARNERS.take(database, run.id, state=locked[2])
+    label: int | None = None
     if o_hat is not None:
         source, guesses = "participant", snippet.guesses
     else:
         fallback = model_observer(config.human_feedback.fallback_observer, sigma=config.parameters.sigma)
         o_hat, source, guesses = learner.model_feedback(fallback), f"model:{fallback.name}", 0
+        if learner.params.shaping == Shaping.POLICY:  # the fallback labels as a simulated observer does
+            label = policy_label_one(o_hat, learner.prefix_feedback(fallback))
     rows = StepRows()
     _apply(
         run.id,
         learner,
-        answer=ObserverAnswer(o_hat, source, snippet_id=snippet.id, guesses=guesses),
+        answer=ObserverAnswer(o_hat, source, snippet_id=snippet.id, guesses=guesses, label=label),
         rows=rows,
     )
     # advance() stores the rows and points waiting_snippet_id at the next snippet (or clears it)
@@ -662,9 +673,13 @@ def store_simulated_chunk(session: Session, chunk: SimulatedChunk, *, now: datet
     return True
 
 
-def replay_feedback(state: dict[str, Any], o_hats: list[float]) -> StepLearner:
+def replay_feedback(
+    state: dict[str, Any], o_hats: list[float], *, guesses: list[int] | None = None, fallback: Observer | None = None
+) -> StepLearner:
     """A fresh learner for the run that ``state`` describes, fed the stored O-hats in order.
 
+    Under policy shaping each step's label is replayed too: from the stored row's guesses
+    (people's) or, for a row of the model, from ``fallback`` as the run labelled it.
     Analysis and tests use it to check a run against its stored feedback.
     """
     learner = StepLearner(
@@ -674,6 +689,16 @@ def replay_feedback(state: dict[str, Any], o_hats: list[float]) -> StepLearner:
         episodes=state["episodes"],
         params=LearningParameters.from_dict(state["params"]),
     )
-    for o_hat in o_hats:
-        learner.feedback(o_hat)
+    if learner.params.shaping != Shaping.POLICY:
+        for o_hat in o_hats:
+            learner.feedback(o_hat)
+        return learner
+    if guesses is None or fallback is None:
+        raise ValueError("guesses, fallback: replaying policy shaping needs each row's guesses and the fallback")
+    for o_hat, n in zip(o_hats, guesses, strict=True):
+        learner.propose()
+        if n:
+            learner.feedback(o_hat, label=snippet_label(target_guesses=target_guesses_of(o_hat, n), guesses=n))
+        else:
+            learner.feedback(o_hat, o_hat_here=learner.prefix_feedback(fallback))
     return learner

@@ -16,7 +16,7 @@ from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_valid
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
 from legibility.observers import ObserverName
-from legibility.parameters import LearningParameters, Shaping
+from legibility.parameters import DEFAULT_SHAPING, LearningParameters, Shaping
 from server.api import Strict
 from server.enums import SnippetMode, Strategy, StudyKind
 from server.limits import (
@@ -52,7 +52,8 @@ class ConditionConfig(Strict):
         None,
         description="The shaped reward of this condition's learners: paper r + beta*O-hat, cost "
         "r - beta*(1 - O-hat), or potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) "
-        "(model observers whose O-hat is a function of the cell only). Defaults to parameters.shaping.",
+        "(model observers whose O-hat is a function of the cell only), or policy (Advise: labels, from "
+        "O-hat or people's guesses, shape the action choice). Defaults to parameters.shaping.",
     )
     strategy: StrategyName | None = Field(
         None, description="Human conditions: overrides human_feedback.strategy."
@@ -319,7 +320,9 @@ class LearningStudyConfig(StudyBase):
     episodes: int = Field(120, ge=1, le=10_000)
     seed: int = Field(0, ge=0, le=MAX_INT32)
     parameters: LearningParameters = Field(
-        default_factory=LearningParameters, description="the method (docs/method.md) defaults."
+        default_factory=lambda: LearningParameters(shaping=DEFAULT_SHAPING),
+        description="the method (docs/method.md) defaults; shaping defaults to the best measured form "
+        f"({DEFAULT_SHAPING.value}), stored with the study.",
     )
     human_feedback: HumanFeedbackPolicy = HumanFeedbackPolicy()
 
@@ -328,6 +331,9 @@ class LearningStudyConfig(StudyBase):
     def _parameters(cls, value: Any) -> Any:
         # a dataclass: strict mode would want an instance, JSON gives an object
         if isinstance(value, dict):
+            # a new study without a form gets the best measured one, written into its stored
+            # config (studies stored before it had "paper" written in by migration 0013)
+            value = {"shaping": DEFAULT_SHAPING.value, **value}
             types = {f.name: f.type for f in dataclasses.fields(LearningParameters)}
             numbers = {name for name, kind in types.items() if kind in ("float", "int", float, int)}
             for name, number in value.items():

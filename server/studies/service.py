@@ -37,6 +37,7 @@ from server.runs.service import (
     store_new_runs,
     withdrawn_updates,
 )
+from server.runs.consistency import condition_form
 from server.studies.configs_schema import (
     SLUG_PATTERN,
     JudgementStudyConfig,
@@ -477,6 +478,8 @@ def _condition_summary(
         "learning_curve": mean_curve([r["learning_curve"] for r in runs if r["condition"] == condition.name]),
         "runs": condition.runs,
         "fallback_share": (model / (human + model)) if condition.observer == ObserverName.HUMAN and human + model else None,
+        # the integration form, and policy shaping's C (set, and estimated from people's guesses)
+        **(condition_form(session, condition, config=config) if isinstance(config, LearningStudyConfig) else {}),
         **(learned_progress(session, condition=condition, config=config) if learned and isinstance(config, LearningStudyConfig) else {}),
     }
 

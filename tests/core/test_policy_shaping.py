@@ -221,10 +221,13 @@ def test_feedback_under_policy_shaping_needs_a_label():
     learner.propose()
     with pytest.raises(ValueError, match="label: policy shaping needs"):
         learner.feedback(0.5)
-    with pytest.raises(ValueError, match="label: 2"):
-        learner.feedback(0.5, label=2)
+    with pytest.raises(ValueError, match="label: 0.5"):
+        learner.feedback(0.5, label=0.5)  # type: ignore[arg-type]
     learner.feedback(0.5, label=-1)
     assert sum(learner.to_state()["delta"]) == -1
+    learner.propose()
+    learner.feedback(0.5, label=3)  # three people's labels of one step: positives minus negatives
+    assert sum(learner.to_state()["delta"]) == 2
 
 
 @pytest.mark.parametrize("bad", [0.5, 1.0, 0.2])

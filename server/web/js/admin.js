@@ -214,7 +214,11 @@ async function renderProgress() {
   cb.replaceChildren();
   for (const c of p.conditions || []) {
     const tr = document.createElement("tr");
-    tr.append(cell(`${c.condition} (${c.observer})`), cell(String(c.runs)), cell(c.fallback_share === null ? "–" : `${(100 * c.fallback_share).toFixed(0)} %`));
+    // the integration form, and policy shaping's C: set, and estimated from people's guesses
+    const set = c.consistency === null || c.consistency === undefined ? "–" : c.consistency.toFixed(2);
+    const est = c.estimated_consistency === null || c.estimated_consistency === undefined ? "–" : `${c.estimated_consistency.toFixed(2)} (${c.consistency_guesses} guesses)`;
+    tr.append(cell(`${c.condition} (${c.observer})`), cell(String(c.runs)), cell(c.fallback_share === null ? "–" : `${(100 * c.fallback_share).toFixed(0)} %`),
+      cell(c.shaping || "–"), cell(c.observer === "human" ? `${set} / ${est}` : set));
     cb.appendChild(tr);
   }
   labelCells(cb);
