@@ -28,8 +28,8 @@ def test_simulate_with_two_shaping_forms_gives_one_family_each(cli, tmp_path):
         alone = json.loads(cli("simulate", *args, "--shaping", shaping, "--json").stdout)["results"]
         assert alone == [r for r in both if r["shaping"] == shaping]
     default = json.loads(cli("simulate", *args, "--json").stdout)["results"]
-    assert default == [
-        {k: v for k, v in r.items() if k != "shaping"} for r in both if r["shaping"] == "paper"
+    assert default == [  # no --shaping: the best measured form, DEFAULT_SHAPING
+        {k: v for k, v in r.items() if k != "shaping"} for r in both if r["shaping"] == "cost"
     ]
     # the figures of each form, and the frontier figure of every environment
     for name in ("shaping-paper/legibility.png", "shaping-cost/trajectories_env5.png", "frontier_env1.png",
