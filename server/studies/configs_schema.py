@@ -410,6 +410,14 @@ class LearningStudyConfig(StudyBase):
         return self
 
     @model_validator(mode="after")
+    def _each_condition_names_its_form(self) -> LearningStudyConfig:
+        # the stored config (and its echo) says which form every condition learns with
+        for condition in self.conditions:
+            if condition.shaping is None:
+                condition.shaping = self.parameters.shaping
+        return self
+
+    @model_validator(mode="after")
     def _strategies_of_human_conditions(self) -> LearningStudyConfig:
         for i, condition in enumerate(self.conditions):
             if condition.observer != ObserverName.HUMAN and (condition.strategy or condition.guess_budget):

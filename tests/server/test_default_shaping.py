@@ -21,6 +21,7 @@ def test_a_new_condition_without_a_form_gets_the_default_and_the_study_keeps_it(
                                                                             "shaping": "paper"}]))  # fmt: skip
     config = app_client.get("/api/v1/admin/studies/study/config", headers=ADMIN).json()
     assert DEFAULT_SHAPING == "cost" and config["parameters"]["shaping"] == "cost"
+    assert [c["shaping"] for c in config["conditions"]] == ["cost", "paper"]  # the echo names each form
     progress = app_client.get("/api/v1/admin/studies/study", headers=ADMIN).json()
     assert {c["condition"]: c["shaping"] for c in progress["conditions"]} == {"Q-OBS-P": "cost", "P": "paper"}
 
