@@ -28,6 +28,7 @@ from server.models import (
     Snippet,
     Study,
 )
+from server.runs.consistency import condition_form
 from server.runs.learned import learned_progress
 from server.runs.service import (
     NewRun,
@@ -37,7 +38,6 @@ from server.runs.service import (
     store_new_runs,
     withdrawn_updates,
 )
-from server.runs.consistency import condition_form
 from server.studies.configs_schema import (
     SLUG_PATTERN,
     JudgementStudyConfig,

@@ -221,7 +221,7 @@ def test_feedback_under_policy_shaping_needs_a_label():
     learner.propose()
     with pytest.raises(ValueError, match="label: policy shaping needs"):
         learner.feedback(0.5)
-    with pytest.raises(ValueError, match="label: 0.5"):
+    with pytest.raises(ValueError, match=r"label: 0\.5"):
         learner.feedback(0.5, label=0.5)  # type: ignore[arg-type]
     learner.feedback(0.5, label=-1)
     assert sum(learner.to_state()["delta"]) == -1
