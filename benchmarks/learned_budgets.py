@@ -13,7 +13,7 @@ people name the nearest goal as the crow flies (they read differently from the m
 The estimated C (share of the guesses naming the goal the method's inference finds most
 likely, ``legibility.human_model.guess_consistency``) is printed beside each row.
 
-    nice -n 10 python benchmarks/learned_budgets.py [--shaping cost policy] [--budgets 1000 300 100 50]
+    nice -n 10 python benchmarks/learned_budgets.py [--shaping cost policy] [--budgets 50 100 300 1000]
 """
 
 from __future__ import annotations
@@ -49,36 +49,38 @@ def difference_interval(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return float(ci.low), float(ci.high)
 
 
-def measure(env: Environment, population: Population, *, shaping: str, budgets: list[int], runs: int) -> list[dict]:
-    params = LearningParameters(shaping=shaping)
-    truth = population.table(env)
-    base_result = train_condition(env, make_observer("Q-OBS-P"), runs=runs, episodes=120, seed=0, params=params)
-    base = legibilities(env, truth, base_result.greedy, base_result.reached)
-    b = base[np.isfinite(base)]
-    rows = []
-    for budget in budgets:
-        started = time.perf_counter()
-        plan = plan_learned(env, population, LearnedStrategy(guess_budget=budget), runs=runs, params=params)
-        seconds = time.perf_counter() - started
-        learned = plan.final_legibility
-        a = learned[np.isfinite(learned)]
-        low, high = difference_interval(a, b)
-        success = len(a) / runs
-        c = guess_consistency(env, plan.guesses)
-        rows.append({
-            "env": env.name, "shaping": shaping, "budget": budget, "guesses": len(plan.guesses),
-            "success": success, "base_success": len(b) / runs, "mean": float(np.mean(a)), "base_mean": float(np.mean(b)),
-            "low": low, "high": high, "passes": low > -MARGIN and success >= MIN_SUCCESS,
-            "c": c.consistency, "seconds": seconds,
-        })  # fmt: skip
-        print(rows[-1], flush=True)
-    return rows
+def baseline(env: Environment, truth: np.ndarray, *, shaping: str, runs: int) -> np.ndarray:
+    """lambda (read by the population) of Q-OBS-P's successful runs in the same form."""
+    result = train_condition(env, make_observer("Q-OBS-P"), runs=runs, episodes=120, seed=0,
+                             params=LearningParameters(shaping=shaping))  # fmt: skip
+    lam = legibilities(env, truth, result.greedy, result.reached)
+    return lam[np.isfinite(lam)]
+
+
+def measure(env: Environment, population: Population, *, shaping: str, budget: int, runs: int, base: np.ndarray) -> dict:
+    started = time.perf_counter()
+    plan = plan_learned(env, population, LearnedStrategy(guess_budget=budget), runs=runs,
+                        params=LearningParameters(shaping=shaping))  # fmt: skip
+    seconds = time.perf_counter() - started
+    learned = plan.final_legibility
+    a = learned[np.isfinite(learned)]
+    low, high = difference_interval(a, base)
+    success = len(a) / runs
+    row = {
+        "env": env.name, "shaping": shaping, "budget": budget, "guesses": len(plan.guesses),
+        "success": success, "base_success": len(base) / runs, "mean": float(np.mean(a)),
+        "base_mean": float(np.mean(base)), "low": low, "high": high,
+        "passes": low > -MARGIN and success >= MIN_SUCCESS,
+        "c": guess_consistency(env, plan.guesses).consistency, "seconds": seconds,
+    }  # fmt: skip
+    print(row, flush=True)
+    return row
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--shaping", nargs="+", default=["cost", "policy"])
-    parser.add_argument("--budgets", type=int, nargs="+", default=[1000, 300, 100, 50])
+    parser.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 300, 1000])
     parser.add_argument("--runs", type=int, default=100)
     args = parser.parse_args()
     settings = [
@@ -86,9 +88,15 @@ def main() -> None:
         (DISAGREE, Population(kind="nearest"), "nearest-goal"),
     ]
     rows = []
-    for env, population, _ in settings:
-        for shaping in args.shaping:
-            rows += measure(env, population, shaping=shaping, budgets=args.budgets, runs=args.runs)
+    bases: dict[tuple[str, str], np.ndarray] = {}
+    for budget in args.budgets:  # in the order given: the small budgets first finish first
+        for env, population, _ in settings:
+            for shaping in args.shaping:
+                key = (env.name, shaping)
+                if key not in bases:
+                    bases[key] = baseline(env, population.table(env), shaping=shaping, runs=args.runs)
+                rows.append(measure(env, population, shaping=shaping, budget=budget, runs=args.runs, base=bases[key]))
+    rows.sort(key=lambda r: (r["env"] != "env1", r["shaping"], -r["budget"]))
     names = {env.name: name for env, _, name in settings}
     print("| env | people | form | budget | success learned / Q-OBS-P | mean λ learned / Q-OBS-P "
           "| 95 % CI of the difference | passes | estimated C | s |")  # fmt: skip
