@@ -37,7 +37,7 @@ MARGIN = 0.02
 MIN_SUCCESS = 0.97
 
 
-def legibilities(env: Environment, truth: np.ndarray, greedy: list[np.ndarray], reached: np.ndarray) -> np.ndarray:
+def legibilities(env: Environment, truth: np.ndarray, *, greedy: list[np.ndarray], reached: np.ndarray) -> np.ndarray:
     return np.array(
         [path_legibility(truth, env.target, g) if r else np.nan for g, r in zip(greedy, reached, strict=True)]
     )
@@ -53,7 +53,7 @@ def baseline(env: Environment, truth: np.ndarray, *, shaping: str, runs: int) ->
     """lambda (read by the population) of Q-OBS-P's successful runs in the same form."""
     result = train_condition(env, make_observer("Q-OBS-P"), runs=runs, episodes=120, seed=0,
                              params=LearningParameters(shaping=shaping))  # fmt: skip
-    lam = legibilities(env, truth, result.greedy, result.reached)
+    lam = legibilities(env, truth, greedy=result.greedy, reached=result.reached)
     return lam[np.isfinite(lam)]
 
 
