@@ -8,7 +8,15 @@ import uuid
 import httpx
 import pytest
 
-from tests.browser_support import create, needs_chromium, new_page, shot, start_server, study_config, wait_until
+from tests.browser_support import (
+    create,
+    needs_chromium,
+    new_page,
+    shot,
+    start_server,
+    study_config,
+    wait_until,
+)
 from tests.factories import ADMIN, ADMIN_TOKEN
 
 pytestmark = needs_chromium

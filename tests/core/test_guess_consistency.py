@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from legibility.environment import get_preset
-from legibility.human_model import Guesses, boltzmann_table, guess_consistency, snippet_label, target_guesses_of
+from legibility.human_model import (
+    Guesses,
+    boltzmann_table,
+    guess_consistency,
+    snippet_label,
+    target_guesses_of,
+)
 
 ENV = get_preset("env1")
 
