@@ -420,3 +420,42 @@ def query_uncertainty(env: Environment, guesses: Guesses, ensemble: np.ndarray |
     model_variance = np.zeros(env.n_cells) if ensemble is None else ensemble.var(axis=0)
     result: np.ndarray = np.sqrt(model_variance + data_variance)
     return result
+
+
+@dataclass(frozen=True)
+class GuessConsistency:
+    """How often people name the goal the method's inference finds most likely (policy
+    shaping's C estimated from people, Griffith et al. 2013: the probability that a label
+    agrees with the model)."""
+
+    consistency: float | None
+    """Share of the counted guesses that name that goal (None: no guess counted)."""
+    guesses: int
+    """Guesses counted: those at a cell where one goal is the most likely (where the
+    inference ties, as at a symmetric start, no guess can agree or disagree with it)."""
+
+
+def guess_consistency(env: Environment, guesses: Guesses) -> GuessConsistency:
+    """The share of guesses naming the most likely goal of the method's goal inference
+    (rationality 1, lapse 0: Q-OBS-P's P(g | prefix), a function of the cell reached)."""
+    table = boltzmann_table(env, 1.0, 0.0)
+    rows = table[guesses.cell]
+    top = rows.max(axis=1, keepdims=True)
+    unique = (rows >= top - 1e-12).sum(axis=1) == 1
+    if not unique.any():
+        return GuessConsistency(None, 0)
+    agree = rows[unique].argmax(axis=1) == guesses.chosen[unique]
+    return GuessConsistency(float(agree.mean()), int(unique.sum()))
+
+
+def snippet_label(*, target_guesses: int, guesses: int) -> int:
+    """Policy shaping's labels of a snippet's step from people's guesses, positives minus
+    negatives (what the step adds to Delta(s, a)): each guess is +1 when it names the target,
+    -1 otherwise."""
+    return target_guesses - (guesses - target_guesses)
+
+
+def target_guesses_of(o_hat: float, guesses: int) -> int:
+    """How many of a snippet's ``guesses`` named the target, from its O-hat (their share,
+    k / n, which gives k back exactly)."""
+    return round(o_hat * guesses)

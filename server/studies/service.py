@@ -31,6 +31,7 @@ from server.models import (
     Snippet,
     Study,
 )
+from server.runs.consistency import condition_form
 from server.runs.learned import learned_progress
 from server.runs.service import (
     NewRun,
@@ -498,6 +499,8 @@ def _condition_summary(
         "learning_curve": mean_curve([r["learning_curve"] for r in runs if r["condition"] == condition.name]),
         "runs": condition.runs,
         "fallback_share": (model / (human + model)) if condition.observer == ObserverName.HUMAN and human + model else None,
+        # the integration form, and policy shaping's C (set, and estimated from people's guesses)
+        **(condition_form(session, condition, config=config) if isinstance(config, LearningStudyConfig) else {}),
         **(learned_progress(session, condition=condition, config=config) if learned and isinstance(config, LearningStudyConfig) else {}),
     }
 
