@@ -22,6 +22,7 @@ from sqlalchemy import select
 from legibility.environment import get_preset
 from legibility.human_model import boltzmann_table
 from legibility.observers import make_observer
+from legibility.parameters import LearningParameters
 from server.db import Database
 from server.models import Condition, Feedback, ModelVersion, Response, Run, Snippet
 from server.runs.learned import replay_condition
@@ -143,7 +144,7 @@ def test_people_label_the_steps_of_a_per_step_policy_condition_and_the_runs_repl
         assert as_model.to_state()["delta"] != state["delta"] or not any(guesses)
     assert people > 0
     forms = {c["condition"]: c for c in progress["conditions"]}
-    assert forms["human"]["shaping"] == "policy" and forms["human"]["consistency"] == 0.6
+    assert forms["human"]["shaping"] == "policy" and forms["human"]["consistency"] == LearningParameters().consistency
     assert forms["Q-OBS-P"]["shaping"] == "cost" and forms["Q-OBS-P"]["consistency"] is None
     share, counted = estimated_consistency(db, "human")
     db.dispose()
