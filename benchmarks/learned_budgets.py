@@ -48,7 +48,7 @@ def difference_interval(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """95 % percentile bootstrap of mean(a) - mean(b); NaN when a side has fewer than 2 runs."""
     if len(a) < 2 or len(b) < 2:
         return math.nan, math.nan
-    ci = stats.bootstrap((a, b), lambda x, y: np.mean(x) - np.mean(y), n_resamples=4000, confidence_level=0.95,
+    ci = stats.bootstrap((a, b), lambda x, y: np.mean(x) - np.mean(y), n_resamples=4000, confidence_level=0.95, method="percentile",
                          random_state=np.random.default_rng(0), vectorized=False).confidence_interval  # fmt: skip
     return float(ci.low), float(ci.high)
 
