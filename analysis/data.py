@@ -36,7 +36,7 @@ GUESS_COLUMNS = (
 )  # fmt: skip
 #: One row per learned trajectory (the final greedy rollout of a run).
 TRAJECTORY_COLUMNS = (
-    "condition", "observer", "run", "legibility", "reached", "trajectory", "steps_trained",
+    "condition", "observer", "shaping", "run", "legibility", "reached", "trajectory", "steps_trained",
     "human_feedback", "model_feedback", "human_share", "withdrawn_updates",
 )  # fmt: skip
 
@@ -208,10 +208,12 @@ def _trajectories(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
     feedback = tables["feedback"]
     human = feedback[feedback["source"] == "participant"].groupby("run").size()
     model = feedback[feedback["source"] != "participant"].groupby("run").size()
+    forms = tables["conditions"].set_index("condition")["shaping"] if "shaping" in tables["conditions"] else {}
     out = pd.DataFrame(
         {
             "condition": runs["condition"],
             "observer": runs["observer"],
+            "shaping": runs["condition"].map(forms) if len(forms) else None,  # the form each condition learnt with
             "run": runs["run"],
             "legibility": runs["final_legibility"].astype(float),
             "reached": runs["final_reached"].fillna(False).astype(bool),

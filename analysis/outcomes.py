@@ -16,7 +16,7 @@ from legibility.observers import ObserverName
 
 #: Columns of :func:`learning_outcomes`.
 OUTCOME_COLUMNS = (
-    "condition", "observer", "runs", "successes", "success_rate", "mean_legibility", "sem",
+    "condition", "observer", "shaping", "runs", "successes", "success_rate", "mean_legibility", "sem",
     "human_share", "fallback_share", "baseline", "u_statistic", "p_value", "p_holm", "rank_biserial",
     "mean_length", "shortest_share", "mean_frontier_gap",
 )  # fmt: skip
@@ -78,6 +78,8 @@ def learning_outcomes(
         {
             "condition": conditions,
             "observer": observer.reindex(conditions).to_numpy(),
+            "shaping": by_condition["shaping"].first().reindex(conditions).to_numpy()
+            if "shaping" in trajectories else None,
             "runs": summary.loc[conditions, "sessions"].to_numpy(),
             "successes": summary.loc[conditions, "successes"].to_numpy(),
             "success_rate": summary.loc[conditions, "success_rate"].to_numpy(),

@@ -74,7 +74,7 @@ MODEL_SUMMARY_COLUMNS = (
     "model", "n", "rank", "rationality (95 % CI)", "lapse", "delta_aic", "accuracy", "gof_p_bootstrap",
 )  # fmt: skip
 #: The columns of the learning outcomes table in report.md (``<slug>-outcomes.csv`` has all of them).
-OUTCOME_SUMMARY_COLUMNS = ("condition", "runs", "successes", "mean_legibility", "sem", "p_holm", "rank_biserial")
+OUTCOME_SUMMARY_COLUMNS = ("condition", "shaping", "runs", "successes", "mean_legibility", "sem", "p_holm", "rank_biserial")
 #: Significant digits of the numbers in report.md (the CSV files beside it keep full precision).
 DIGITS = 3
 #: A marker per observer beside its colour (legibility.colours), in the figures that compare them.
@@ -184,7 +184,8 @@ def analyze_study(
     excluded, excluded_people = excluded_count(data.guesses)
     numbers["excluded"] = excluded
     treatment = "included (--include-excluded)" if include_excluded else "left out"
-    lines.append(f"{len(data.guesses)} answers from {data.guesses['participant'].nunique()} participants; "
+    people = data.guesses["participant"].nunique()
+    lines.append(f"{len(data.guesses)} answers from {people} participant{'' if people == 1 else 's'}; "
                  f"{len(guesses)} about the goal analysed (practice and attention checks aside). "
                  f"{excluded} answers about the goal from {excluded_people} participants excluded by the "
                  f"attention checks are {treatment}.")  # fmt: skip
