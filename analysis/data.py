@@ -186,7 +186,7 @@ def _prefix_utilities(
         for model in MODELS:
             known = goal_utilities(seen, shown, model, sigma=sigma)
             full = np.full(env.n_goals, -np.inf)
-            full[list(goals)] = known
+            full[sorted(set(goals))] = known  # known_environment keeps the goals in index order
             utilities[model][key] = known if seen is env else full
     return utilities
 

@@ -452,10 +452,10 @@ def snippet_label(*, target_guesses: int, guesses: int) -> int:
     """Policy shaping's labels of a snippet's step from people's guesses, positives minus
     negatives (what the step adds to Delta(s, a)): each guess is +1 when it names the target,
     -1 otherwise."""
-    return target_guesses - (guesses - target_guesses)
+    return int(target_guesses) - (int(guesses) - int(target_guesses))  # Python ints (numpy's from an export)
 
 
 def target_guesses_of(o_hat: float, guesses: int) -> int:
     """How many of a snippet's ``guesses`` named the target, from its O-hat (their share,
     k / n, which gives k back exactly)."""
-    return round(o_hat * guesses)
+    return round(float(o_hat) * int(guesses))

@@ -107,8 +107,8 @@ def join(
         _refuse_a_second_study_of_the_group(session, study, external=external)
     if _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds) >= config.participant_quota:
         raise ApiError(409, "study_full", "the study has all the participants it needs")
-    participant = _new_participant(session, study, goals=_goals_shown(session, study, config=config), now=now,
-                                   pilot=pilot)  # fmt: skip
+    goals = _goals_shown(session, study, config=config, pilot=study.pilot or pilot)
+    participant = _new_participant(session, study, goals=goals, now=now, pilot=pilot)
     if external:
         session.add(
             Identity(
@@ -144,15 +144,20 @@ def _refuse_a_second_study_of_the_group(session: Session, study: Study, *, exter
 
 
 def _goals_shown(
-    session: Session, study: Study, *, config: LearningStudyConfig | JudgementStudyConfig
+    session: Session, study: Study, *, config: LearningStudyConfig | JudgementStudyConfig, pilot: bool
 ) -> list[int]:
     """The goals a new participant sees: every goal, or (a judgement study's ``shown_goals``)
-    the next set in turn, so that the sets get equally many participants. Under the study's
-    join lock: the count is not raced."""
+    the next set in turn among the participants like them (pilots apart from the others, the
+    withdrawn not counted), so that the sets get equally many. Under the study's join lock:
+    the count is not raced."""
     sets = getattr(config, "shown_goals", None)
     if not sets:
         return list(range(config.workspace().n_goals))
-    joined = session.scalar(select(func.count()).select_from(Participant).where(Participant.study_id == study.id))
+    joined = session.scalar(
+        select(func.count()).select_from(Participant)
+        .where(Participant.study_id == study.id, Participant.pilot.is_(pilot),
+               Participant.status != ParticipantStatus.WITHDRAWN)
+    )  # fmt: skip
     return list(sets[(joined or 0) % len(sets)])
 
 

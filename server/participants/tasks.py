@@ -129,7 +129,7 @@ def _new_task(
         else _next_judgement_snippet(driver, participant=participant, now=now)
     )
     more_later = False
-    if snippet is None and learning:
+    if snippet is None and learning and participant.counts:  # a pilot's guess funds no learned query
         offer = offer_query(session, study_id=participant.study_id, participant_id=participant.id, now=now)
         if offer.snippet is not None:
             snippet = Shown(offer.snippet.id, offer.snippet.kind, offer.snippet.mode, offer.snippet.cells)

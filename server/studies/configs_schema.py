@@ -17,7 +17,7 @@ from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_valid
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
 from legibility.observers import ObserverName
 from legibility.parameters import DEFAULT_SHAPING, LearningParameters, Shaping
-from legibility.workspace import Workspace, cached_workspace
+from legibility.workspace import GridWorkspace, Workspace, cached_workspace
 from server.api import Strict
 from server.enums import SnippetMode, Strategy, StudyKind
 from server.limits import (
@@ -358,7 +358,7 @@ class LearningStudyConfig(StudyBase):
         # a dataclass: strict mode would want an instance, JSON gives an object
         if isinstance(value, dict):
             # a new study without a form gets the best measured one, written into its stored
-            # config (studies stored before it had "paper" written in by migration 0013)
+            # config (studies stored before it had "paper" written in by migration 0014)
             value = {"shaping": DEFAULT_SHAPING.value, **value}
             types = {f.name: f.type for f in dataclasses.fields(LearningParameters)}
             numbers = {name for name, kind in types.items() if kind in ("float", "int", float, int)}
@@ -553,6 +553,8 @@ def _check_shown_goals(config: JudgementStudyConfig) -> None:
     """Each set of shown goals names goals of the environment, once each, and every goal a task
     can have as its right answer (the target, the practice and attention-check answers)."""
     env = config.workspace()
+    if not isinstance(env, GridWorkspace):  # the plane analysis reads every goal (analysis.plane)
+        raise ValueError("shown_goals: on a plane every participant sees every goal (grids only for now)")
     needed = {env.target, *(i.goal for i in config.practice)}
     if config.attention_checks:
         needed |= {i.goal for i in config.attention_checks.items}

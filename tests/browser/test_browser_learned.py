@@ -40,7 +40,7 @@ def server(tmp_path_factory):
     create(srv, STUDY)
     bots = subprocess.run(
         [sys.executable, "-m", "cli.main", "bots", "--url", srv.base, "--study", "learned-dash",
-         "--participants", "4", "--json", "--not-pilot"],
+         "--participants", "4", "--json", "--not-pilot", "--seed", "3"],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert bots.returncode == 0, bots.stderr
@@ -76,7 +76,8 @@ def test_the_dashboard_shows_the_budget_and_every_model_version(server, browser,
     assert last[1] == "24" and last[2] == last_version["family"]
     for name, value in last_version["parameters"].items():
         assert f"{name} {value:.3f}" in last[3]
-    assert last[6] == f"{last_version['mean_legibility']:.3f}"
+    mean = last_version["mean_legibility"]  # None when no run of the version reached the target
+    assert last[6] == ("–" if mean is None else f"{mean:.3f}")
     # λ against guesses: one point per version and series, in the condition's colour
     points = page.evaluate(
         """[...document.querySelectorAll('.learned-chart .series')].map((g) => ({

@@ -512,3 +512,35 @@ def test_pilots_hold_no_quota_place_and_the_judgement_panel_leaves_them_out(http
     assert http.post(STUDIES, json=pilot_study, headers=ADMIN).status_code == 201
     take_part(http, join(http, pilot_study["slug"], PROLIFIC_PID="a").json()["token"])
     assert join(http, pilot_study["slug"], PROLIFIC_PID="b").json()["error"] == "study_full"
+
+
+def test_pilots_take_their_turns_of_shown_goals_apart_from_the_real_participants(http):
+    config = shown_goals_study(shown_goals=[[0, 1], [0, 2]])
+    assert http.post(STUDIES, json=config, headers=ADMIN).status_code == 201
+    goals = [tuple(g) for g in PRESETS["env2"].goals]
+
+    def seen(joined: dict) -> set[int]:
+        task = http.get(TASK, headers={"Authorization": f"Bearer {joined['token']}"}).json()["task"]
+        return {goals.index(tuple(g["cell"])) for g in task["goals"]}
+
+    real = [join(http, config["slug"], PROLIFIC_PID=f"r{n}-{uuid.uuid4().hex[:4]}").json() for n in range(1)]
+    pilot = join(http, config["slug"], **preview_ids(http, config["slug"])).json()
+    real.append(join(http, config["slug"], PROLIFIC_PID=f"r1-{uuid.uuid4().hex[:4]}").json())
+    assert [seen(p) for p in real] == [{0, 1}, {0, 2}]  # the pilot between them shifts nothing
+    assert seen(pilot) == {0, 1}  # the pilots' own turn
+
+
+def test_a_pilot_funds_no_query_of_a_learned_condition(http):
+    slug = f"l-{uuid.uuid4().hex[:8]}"
+    config = {
+        "kind": "learning", "slug": slug, "environment": "env1", "episodes": 20, "seed": 3, "tasks_per_participant": 5,
+        "conditions": [{"observer": "human", "runs": 3, "strategy": "learned", "guess_budget": 6}],
+        "human_feedback": {"round_guesses": 3, "guesses_per_query": 3},
+    }  # fmt: skip
+    assert http.post(STUDIES, json=config, headers=ADMIN).status_code == 201
+    pilot = join(http, slug, **preview_ids(http, slug)).json()
+    for _ in range(3):
+        state = http.get(TASK, headers={"Authorization": f"Bearer {pilot['token']}"}).json()
+        assert state["status"] != "task", state  # no query is made (nor funded) for a pilot
+    snippets = http.get(f"{STUDIES}/{slug}/export", headers=ADMIN, params={"format": "json", "include_pilot": "true"}).json()["snippets"]
+    assert snippets == []
