@@ -59,23 +59,50 @@ class StudyData:
     """Judgement studies: the whole trajectory behind each label."""
 
 
-def load_study(url: str, slug: str) -> StudyData:
+@dataclass
+class StoredStudy:
+    """A study as the database holds it: its config (as stored, and validated) and its export."""
+
+    slug: str
+    kind: str
+    raw_config: dict[str, Any]
+    config: Any
+    """``server.studies.configs_schema.study_config``'s."""
+    tables: dict[str, pd.DataFrame]
+    """``export_tables`` without pilots."""
+
+    @property
+    def on_a_plane(self) -> bool:
+        environment = self.raw_config.get("environment")
+        return isinstance(environment, dict) and environment.get("kind") == "plane"
+
+
+def read_study(url: str, slug: str) -> StoredStudy:
+    """One read-only transaction: the study's config and its export tables (pilots left out)."""
     require_database(url)
     db = Database(url)
     try:
         with db.read() as session:
             study = session.scalars(select(Study).where(Study.slug == slug)).one()
-            config = study_config(study)
-            env = config.env()
-            sigma = getattr(config, "parameters", LearningParameters()).sigma
-            kind = study.kind
-            tables = export_tables(session, slug=slug, include_pilot=False)
+            return StoredStudy(slug=slug, kind=study.kind, raw_config=dict(study.config), config=study_config(study),
+                               tables=export_tables(session, slug=slug, include_pilot=False))  # fmt: skip
     finally:
         db.dispose()
+
+
+def load_study(url: str, slug: str) -> StudyData:
+    """A study on a grid, its guesses joined with every model observer's reading."""
+    return study_data(read_study(url, slug))
+
+
+def study_data(stored: StoredStudy) -> StudyData:
+    config, tables = stored.config, stored.tables
+    env = config.env()
+    sigma = getattr(config, "parameters", LearningParameters()).sigma
     paths = _paths(tables["snippets"])
     return StudyData(
-        slug=slug,
-        kind=kind,
+        slug=stored.slug,
+        kind=stored.kind,
         env=env,
         sigma=sigma,
         guesses=_guesses(env, tables, paths, sigma=sigma),
@@ -83,24 +110,6 @@ def load_study(url: str, slug: str) -> StudyData:
         episodes=tables["episodes"],
         paths=paths,
     )
-
-
-def load_plane_study(url: str, slug: str) -> tuple[dict[str, Any], pd.DataFrame] | None:
-    """A plane judgement study's config and its export's ``judgements`` table (pilots left
-    out); None for a study on a grid (``load_study`` reads those)."""
-    require_database(url)
-    db = Database(url)
-    try:
-        with db.read() as session:
-            study = session.scalars(select(Study).where(Study.slug == slug)).one()
-            config: dict[str, Any] = dict(study.config)
-            environment = config.get("environment")
-            if not (isinstance(environment, dict) and environment.get("kind") == "plane"):
-                return None
-            tables = export_tables(session, slug=slug, include_pilot=False)
-    finally:
-        db.dispose()
-    return config, tables["judgements"]
 
 
 def _paths(snippets: pd.DataFrame) -> dict[str, list[list[int]]]:

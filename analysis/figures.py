@@ -62,6 +62,7 @@ def significance_mark(p: float) -> str:
 def save_figure(fig: Figure, path: str | Path, *, dpi: int = 150) -> list[Path]:
     """Write ``fig`` as ``path`` with each suffix of FIGURE_FORMATS; returns the files."""
     base = Path(path).with_suffix("")
+    base.parent.mkdir(parents=True, exist_ok=True)
     written = []
     for fmt in FIGURE_FORMATS:
         written.append(base.with_suffix(f".{fmt}"))

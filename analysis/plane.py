@@ -364,22 +364,28 @@ def plane_figure(accuracy: pd.DataFrame, curve: pd.DataFrame, *, study: PlaneStu
     return fig
 
 
-def plane_report(answers: pd.DataFrame, study: PlaneStudy, *, out: Path) -> dict[str, Path]:
-    """Every table above as CSV in ``out`` and the figure (PNG and SVG), the model's curve at the
-    workspace's rationality and at the fitted one; returns the files by name. What `legibility
-    analyze` is to call for a plane judgement study once its export carries ANSWER_COLUMNS."""
-    out.mkdir(parents=True, exist_ok=True)
+def plane_tables(answers: pd.DataFrame, study: PlaneStudy) -> dict[str, pd.DataFrame]:
+    """Every table above by name, the model's curve at the workspace's rationality and at the
+    rationality fitted to these answers."""
     fit = fitted_rationality(answers, study)
     fitted = float(fit["rationality"].iloc[0])
-    accuracy = accuracy_by_fraction(answers, study)
-    curve = model_curve(study, rationalities=(study.plane.rationality, fitted))
-    tables = {"plane_accuracy": accuracy, "plane_model_curve": curve,
-              "plane_first_correct": first_correct(answers, study), "plane_rationality": fit}  # fmt: skip
+    return {"plane_accuracy": accuracy_by_fraction(answers, study),
+            "plane_model_curve": model_curve(study, rationalities=(study.plane.rationality, fitted)),
+            "plane_first_correct": first_correct(answers, study), "plane_rationality": fit}  # fmt: skip
+
+
+def plane_report(
+    answers: pd.DataFrame, study: PlaneStudy, *, out: Path, tables: dict[str, pd.DataFrame] | None = None
+) -> dict[str, Path]:
+    """``plane_tables`` (computed here unless given) as CSV in ``out`` and the figure (PNG and
+    SVG); returns the files by name. `legibility analyze` calls it for a plane judgement study."""
+    out.mkdir(parents=True, exist_ok=True)
+    tables = plane_tables(answers, study) if tables is None else tables
     files = {}
     for name, table in tables.items():
         files[name] = out / f"{name}.csv"
         table.to_csv(files[name], index=False)
-    fig = plane_figure(accuracy, curve, study=study)
+    fig = plane_figure(tables["plane_accuracy"], tables["plane_model_curve"], study=study)
     try:
         files["plane_figure"] = save_figure(fig, out / "plane_accuracy")[0]
     finally:

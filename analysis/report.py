@@ -23,7 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from tqdm import tqdm
 
-from analysis.data import StudyData, load_plane_study, load_study
+from analysis.data import StudyData, read_study, study_data
 from analysis.figures import Progress, legibility_bar_figure, save_figure
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
@@ -38,7 +38,7 @@ from analysis.models import (
     residuals,
 )
 from analysis.outcomes import learning_outcomes
-from analysis.plane import PlaneStudy, plane_answers, plane_report
+from analysis.plane import PlaneStudy, plane_answers, plane_report, plane_tables
 from legibility.colours import condition_colour, condition_colours
 from legibility.observers import ObserverName
 from server.db import Database, MissingDatabase, hide_password, require_database, shown_url
@@ -262,13 +262,14 @@ def plane_section(
     if not len(answers):
         return lines, {}
     study = PlaneStudy.from_config(config)
-    files = plane_report(answers, study, out=out / f"{slug}-plane")
-    fit = pd.read_csv(files["plane_rationality"])
+    tables = plane_tables(answers, study)
+    files = plane_report(answers, study, out=out / f"{slug}-plane", tables=tables)
+    fit = tables["plane_rationality"]
     lines += ["### The observer's rationality fitted to people's answers", "",
               "Maximum likelihood, 95 % profile-likelihood interval; log-likelihood against a uniform guesser "
               "(analysis.plane.fitted_rationality).", "", markdown_table(fit), "",
               "### Accuracy against the fraction of the path shown", "",
-              markdown_table(pd.read_csv(files["plane_accuracy"])), "",
+              markdown_table(tables["plane_accuracy"]), "",
               f"![people against the model]({files['plane_figure'].relative_to(out)})", ""]  # fmt: skip
     return lines, {"rationality": fit, "files": files}
 
@@ -290,15 +291,15 @@ def analyze(
     numbers = {}
     studies = tqdm(slugs or known, desc="studies", unit=" study", file=sys.stderr, disable=not progress)
     for slug in studies:
-        plane = load_plane_study(url, slug)
-        if plane is not None:
-            section, numbers[slug] = plane_section(slug, *plane, out=folder)
+        stored = read_study(url, slug)
+        if stored.on_a_plane:
+            section, numbers[slug] = plane_section(slug, stored.raw_config, stored.tables["judgements"], out=folder)
             lines += section
             continue
         with tqdm(desc=slug, unit=" figure", file=sys.stderr, disable=not progress, leave=False) as figures:
             figures.set_postfix_str("loading")
             section, numbers[slug] = analyze_study(
-                load_study(url, slug), folder, include_excluded=include_excluded, progress=figures
+                study_data(stored), folder, include_excluded=include_excluded, progress=figures
             )
         lines += section
     studies.close()

@@ -12,7 +12,7 @@ import itertools
 import json
 import math
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
@@ -390,6 +390,19 @@ def _write_results(out: Path, *, summary: Any, sessions: Any, lattices: dict[str
     sessions.assign(trajectory=sessions["trajectory"].map(json.dumps)).to_csv(out / "sessions.csv", index=False)
 
 
+def _write_figure(draw: Callable[[], Any], path: str) -> None:
+    """``draw()``'s figure saved as ``path`` (PNG and SVG) and closed."""
+    import matplotlib.pyplot as plt
+
+    from analysis.figures import save_figure
+
+    fig = draw()
+    try:
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)
+
+
 # ------------------------------------------------------------ robustness
 def _trained_strategies(
     args: argparse.Namespace, env: Environment, *, algorithms: list[str], shapings: list[Shaping], extra: dict[str, Any]
@@ -445,14 +458,9 @@ def cmd_robustness(args: argparse.Namespace) -> None:
         "strategies": [r.to_dict() for r in results],
     }
     if args.figure:
-        import matplotlib.pyplot as plt
+        from analysis.figures import robustness_figure
 
-        from analysis.figures import robustness_figure, save_figure
-
-        fig = robustness_figure(report)
-        Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
-        save_figure(fig, args.figure)
-        plt.close(fig)
+        _write_figure(lambda: robustness_figure(report), args.figure)
     if args.json:
         print_json(report)
         return
@@ -536,14 +544,9 @@ def cmd_plan(args: argparse.Namespace) -> None:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     if args.figure:
-        import matplotlib.pyplot as plt
+        from analysis.figures import plan_figure
 
-        from analysis.figures import plan_figure, save_figure
-
-        fig = plan_figure(plan)
-        Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
-        save_figure(fig, args.figure)
-        plt.close(fig)
+        _write_figure(lambda: plan_figure(plan), args.figure)
     if args.json:
         print_json({**_plan_json(plan), **({"lattice": lattices[plan.env]} if lattices else {})})
         return
