@@ -54,6 +54,9 @@ def env5_plane_study() -> dict[str, Any]:
         "kind": "judgement",
         "slug": "env5-plane",
         "title": "Where is the agent going?",
+        # the default instructions speak of a grid: this one moves on a plane, and the person stops it
+        "instructions_text": "An agent moves across a field towards one of the coloured goals. Press Stop (or the "
+        "space bar) as soon as you know where it is going, then click that goal.",
         "environment": plane.to_dict(),
         "mode": "stop",
         "trajectories": [
