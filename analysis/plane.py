@@ -35,7 +35,7 @@ from legibility.colours import condition_colour
 from legibility.inference import softmax
 from legibility.observers import ObserverName
 from legibility.plane import Plane, PlanePath
-from legibility.plane_fit import Answers, RationalityFit, fit_rationality
+from legibility.plane_fit import LEVEL, Answers, RationalityFit, fit_rationality
 
 #: The columns of people's answers (the plane judgement export).
 ANSWER_COLUMNS = (
@@ -270,24 +270,24 @@ def first_correct(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(FIRST_CORRECT_COLUMNS))
 
 
-def _fit_row(scope: str, part: pd.DataFrame, *, plane: Plane) -> tuple[Any, ...]:
+def _fit_row(scope: str, part: pd.DataFrame, *, plane: Plane, level: float) -> tuple[Any, ...]:
     answers = Answers.at_points(plane, part[["x", "y"]].to_numpy(), guesses=part["guess"].to_numpy())
-    fit: RationalityFit = fit_rationality(answers)
+    fit: RationalityFit = fit_rationality(answers, level=level)
     return (scope, fit.n, fit.rationality, fit.low, fit.high, fit.at_cap, fit.log_likelihood,
             fit.uniform_log_likelihood, fit.lr_statistic, fit.p_value, plane.rationality,
             answers.log_likelihood(plane.rationality))  # fmt: skip
 
 
-def fitted_rationality(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
-    """The maximum-likelihood observer rationality with its 95 % profile interval, over all
-    answers (scope ``all``) and per trajectory, each with its log-likelihood against a uniform
-    guesser and at the workspace's own rationality."""
+def fitted_rationality(answers: pd.DataFrame, study: PlaneStudy, *, level: float = LEVEL) -> pd.DataFrame:
+    """The maximum-likelihood observer rationality with its profile interval at ``level`` (95 %
+    by default), over all answers (scope ``all``) and per trajectory, each with its
+    log-likelihood against a uniform guesser and at the workspace's own rationality."""
     frame = _checked(answers, study)
     if frame.empty:
         raise ValueError("answers: no answers to fit a rationality to")
-    rows = [_fit_row("all", frame, plane=study.plane)]
+    rows = [_fit_row("all", frame, plane=study.plane, level=level)]
     rows += [
-        _fit_row(str(label), part, plane=study.plane)
+        _fit_row(str(label), part, plane=study.plane, level=level)
         for label, part in frame.groupby("trajectory", sort=True)
     ]
     return pd.DataFrame(rows, columns=list(FIT_COLUMNS))

@@ -16,6 +16,8 @@ import zipfile
 import httpx
 import pytest
 
+from analysis.data import read_study
+from analysis.plane import PlaneStudy, fitted_rationality, plane_answers
 from legibility.plane import Plane
 from tests.factories import ADMIN, ROOT, Participant, create, run_cli
 from tests.servers import Server, free_port
@@ -257,11 +259,18 @@ def test_analyze_reports_a_plane_study_with_the_rationality_fitted_to_the_answer
     assert json.loads(analysed.stdout)["studies"] == ["env5-analysed"]
     report = (out / "report.md").read_text()
     assert "## env5-analysed (judgement on a plane)" in report and "120 answers from 40 participants" in report
-    fit = list(csv_rows((out / "env5-analysed-plane" / "plane_rationality.csv").read_text()))
-    pooled = fit[0]
-    # the bots' own rationality lies in the fitted interval, and the model beats a uniform guesser
-    assert float(pooled["rationality_low"]) <= 2.0 <= float(pooled["rationality_high"]), pooled
+    pooled = next(csv_rows((out / "env5-analysed-plane" / "plane_rationality.csv").read_text()))
+    # the report's 95 % fit is the fit of the stored answers (read here on their own) ...
+    study = PlaneStudy.from_config(template)
+    answers = plane_answers(read_study(live.url, "env5-analysed").tables["judgements"])
+    own = fitted_rationality(answers, study).iloc[0]
+    assert [float(pooled[k]) for k in ("rationality", "rationality_low", "rationality_high")] == pytest.approx(
+        [own["rationality"], own["rationality_low"], own["rationality_high"]], rel=1e-6)
     assert float(pooled["log_likelihood"]) > float(pooled["uniform_log_likelihood"])
+    # ... and the bots' own rationality lies in its 99.99 % interval: the bots answer in an order
+    # the server decides, so the 95 % interval alone would miss 2 in one run out of twenty
+    sure = fitted_rationality(answers, study, level=0.9999).iloc[0]
+    assert sure["rationality_low"] <= 2.0 <= sure["rationality_high"], sure.to_dict()
     assert (out / "env5-analysed-plane" / "plane_accuracy.png").read_bytes()[:4] == b"\x89PNG"
 
 
