@@ -35,7 +35,7 @@ from legibility.colours import condition_colour
 from legibility.inference import softmax
 from legibility.observers import ObserverName
 from legibility.plane import Plane, PlanePath
-from legibility.plane_fit import LEVEL, Answers, RationalityFit, fit_rationality
+from legibility.plane_fit import Answers, RationalityFit, fit_rationality
 
 #: The columns of people's answers (the plane judgement export).
 ANSWER_COLUMNS = (
@@ -73,7 +73,7 @@ PREDICTION_COLUMNS = (
 SURE = 0.9
 #: Fraction-shown bins of equal width over [0, 1] (the last one closed).
 BINS = 10
-#: The level of the Wilson interval on the share right.
+#: The level of the Wilson interval on the share right and of the fitted rationality's interval.
 LEVEL = 0.95
 #: Points of the model's curve along each trajectory (fractions 0, 1/(n-1), ..., 1): also the
 #: resolution of the model's first-correct fraction.
