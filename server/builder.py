@@ -5,8 +5,8 @@ Behind the admin token, and none of them stores anything:
 - ``POST /admin/builder/validate``: a study config checked exactly as ``POST /admin/studies``
   checks it (the same pydantic model, so the same 422 body), without creating the study;
   what creation would still refuse or what looks unintended comes back as warnings.
-- ``POST /admin/builder/score``: a path's legibility and P(g* | prefix) at each point, the
-  numbers of ``legibility score --json``.
+- ``POST /admin/builder/score``: a path's legibility and P(g* | prefix) at each point, on a grid
+  or a plane, the numbers of ``legibility score --json``.
 - ``POST /admin/builder/trajectories``: a judgement config with trajectories read from JSON or
   CSV files, checked as ``validate`` checks a config.
 - ``POST /admin/builder/frontier``: the most legible path of each length, as ``legibility frontier --json``.
@@ -29,8 +29,9 @@ from sqlalchemy.orm import Session
 
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment
 from legibility.frontier import frontier, shortest_length
-from legibility.inference import goal_probabilities, legibility, sampled_legibility
-from legibility.workspace import GridWorkspace, Workspace
+from legibility.inference import sampled_legibility
+from legibility.plane import IllegalSegment
+from legibility.workspace import GridWorkspace, Workspace, cached_workspace
 from server.api import Answer, Strict, errors
 from server.dependencies import AdminDep, DatabaseDep
 from server.enums import ParticipantStatus, SnippetKind
@@ -38,9 +39,9 @@ from server.errors import ApiError
 from server.limits import MAX_CELL_GOALS, MAX_GOALS, MAX_PATH_CELLS
 from server.models import Participant, Response, Snippet, Study
 from server.studies.configs_schema import (
-    CellList,
     JudgementStudyConfig,
     LearningStudyConfig,
+    PathList,
     StudyConfig,
     study_config,
 )
@@ -69,8 +70,11 @@ class Validated(Answer):
 
 
 class ScoreRequest(Strict):
-    environment: str | dict[str, Any] = Field(description="A preset name (env1..env5) or an environment object.")
-    path: CellList = Field(min_length=1, max_length=MAX_PATH_CELLS, description="Cells [row, col] from the start.")
+    environment: str | dict[str, Any] = Field(description="A preset name (env1..env5), a grid or a plane object.")
+    path: PathList = Field(
+        min_length=1, max_length=MAX_PATH_CELLS,
+        description="From the start: cells [row, col] on a grid, points [x, y] (or [x, y, t]) on a plane.",
+    )  # fmt: skip
 
 
 class Score(Answer):
@@ -78,8 +82,8 @@ class Score(Answer):
     legibility: float | None
     target_probability: list[float | None]
     goal_probabilities: list[list[float | None]]
-    length: int
-    path: list[list[int]]
+    length: int | float = Field(description="Steps on a grid; the path's length on a plane.")
+    path: list[list[int] | list[float]]
 
 
 class FrontierRequest(Strict):
@@ -173,6 +177,18 @@ def environment_of(value: str | dict[str, Any]) -> Environment:
     return env
 
 
+def workspace_of(value: str | dict[str, Any]) -> Workspace[Any]:
+    """The workspace of a builder request, grid or plane, checked as a study config's is."""
+    if isinstance(value, str):
+        return GridWorkspace(environment_of(value))
+    if value.get("kind", "grid") == "grid":
+        return GridWorkspace(environment_of({k: v for k, v in value.items() if k != "kind"}))
+    try:
+        return cached_workspace(value)  # a plane's own rules and caps (legibility.plane)
+    except InvalidEnvironment as exc:
+        raise _refuse(f"environment.{exc.field}", exc.message) from None
+
+
 def _finite(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
@@ -236,21 +252,25 @@ def import_trajectories(body: TrajectoryImport, *, db: DatabaseDep, _: AdminDep)
 
 @router.post("/builder/score", response_model=Score, responses=errors(400, 401))
 def score(body: ScoreRequest, _: AdminDep) -> dict[str, Any]:
-    """A path's legibility and P(g* | prefix) at each point: ``legibility score --json``'s answer."""
-    env = environment_of(body.environment)
+    """A path's legibility and P(g* | prefix) at each point, on a grid or a plane: ``legibility
+    score --json``'s numbers, with every goal's probability and the path read back."""
+    env = workspace_of(body.environment)
     try:
-        path = env.validate_path(body.path)
+        path = env.read_path(body.path)
     except IllegalPath as exc:
         field, _sep, message = str(exc).partition(": ")
+        if isinstance(exc, IllegalSegment):  # "segment i crosses ...": segment i ends at path[i]
+            field, message = f"path[{exc.index}]", str(exc)
         raise _refuse(field, message) from None
-    probabilities = goal_probabilities(env, path)
+    scored = env.score(path)
+    probabilities = env.goal_probabilities(path)
     return {
         "env": env.name,
-        "legibility": _finite(legibility(env, path)),
+        "legibility": _finite(scored["legibility"]),
         "target_probability": [_finite(float(p)) for p in probabilities[:, env.target]],
         "goal_probabilities": [[_finite(float(p)) for p in row] for row in probabilities],
-        "length": len(path) - 1,
-        "path": [list(c) for c in path],
+        "length": scored["length"],
+        "path": env.path_json(path),
     }
 
 

@@ -9,6 +9,7 @@ from enum import StrEnum
 from pathlib import Path
 
 from legibility.observers import ObserverName
+from legibility.plane import GOAL_RADIUS_SHARE
 from server.enums import ParticipantStatus, SnippetKind, SnippetMode, Strategy, StudyKind, StudyState
 from server.limits import CONFIDENCE_MAX, CONFIDENCE_MIN
 
@@ -16,7 +17,10 @@ PATH = Path(__file__).parent / "web" / "js" / "constants.js"
 ENUMS: tuple[type[StrEnum], ...] = (
     StudyKind, StudyState, SnippetKind, SnippetMode, ParticipantStatus, Strategy, ObserverName
 )
-NUMBERS: dict[str, int] = {"CONFIDENCE_MIN": CONFIDENCE_MIN, "CONFIDENCE_MAX": CONFIDENCE_MAX}
+#: GOAL_RADIUS_SHARE: a plane goal's disc over the plane's shorter side (the builder draws what the server plays).
+NUMBERS: dict[str, float] = {
+    "CONFIDENCE_MIN": CONFIDENCE_MIN, "CONFIDENCE_MAX": CONFIDENCE_MAX, "GOAL_RADIUS_SHARE": GOAL_RADIUS_SHARE,
+}
 
 
 def javascript() -> str:

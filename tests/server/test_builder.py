@@ -135,3 +135,39 @@ def test_the_judgement_panel_counts_guesses_per_trajectory_and_prefix(app_client
     create(app_client, learning)
     assert app_client.get("/api/v1/admin/studies/learn/judgement", headers=ADMIN).status_code == 409
     assert app_client.get("/api/v1/admin/studies/nope/judgement", headers=ADMIN).status_code == 404
+
+
+PLANE = {"kind": "plane", "name": "square", "width": 10, "height": 10, "start": [5, 0.5], "goals": [[3, 8], [7, 8]],
+         "obstacles": [[[4, 3], [6, 3], [6, 5], [4, 5]]]}  # fmt: skip
+PLANE_PATH = [[5, 0.5], [3.5, 3], [3, 8]]
+
+
+def test_score_on_a_plane_gives_the_numbers_of_legibility_score(app_client, cli, tmp_path):
+    env_file = tmp_path / "square.json"
+    env_file.write_text(json.dumps(PLANE))
+    expected = json.loads(cli("score", "--env-file", str(env_file), "--path", json.dumps(PLANE_PATH), "--json").stdout)
+    answer = app_client.post("/api/v1/admin/builder/score", json={"environment": PLANE, "path": PLANE_PATH}, headers=ADMIN)
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    assert (body["legibility"], body["target_probability"], body["length"]) == (
+        expected["legibility"], expected["target_probability"], expected["length"])
+    assert body["path"] == PLANE_PATH and body["env"] == "square"
+    assert [row[0] for row in body["goal_probabilities"]] == body["target_probability"]
+    assert all(abs(sum(row) - 1) < 1e-12 for row in body["goal_probabilities"])
+
+
+@pytest.mark.parametrize(
+    ("body", "field", "says"),
+    [
+        ({"environment": PLANE, "path": [[5, 0.5], [5, 8]]}, "path[1]", "segment 1 ([5, 0.5] -> [5, 8]) crosses obstacle 0"),
+        ({"environment": PLANE, "path": [[4, 0.5], [3, 8]]}, "path[0]", "start"),
+        ({"environment": {**PLANE, "obstacles": [[[1, 1], [3, 3], [3, 1], [1, 3]]]}, "path": [[5, 0.5]]},
+         "environment.obstacles[0]", "not a simple polygon"),
+        ({"environment": {**PLANE, "width": -1}, "path": [[5, 0.5]]}, "environment.width", "positive"),
+    ],
+)
+def test_score_on_a_plane_refuses_a_bad_segment_or_plane_naming_the_field(app_client, body, field, says):
+    answer = app_client.post("/api/v1/admin/builder/score", json=body, headers=ADMIN)
+    assert answer.status_code == 422, answer.text
+    assert answer.json()["errors"][0]["field"] == field
+    assert says in answer.json()["errors"][0]["message"]

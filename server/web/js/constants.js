@@ -9,3 +9,4 @@ export const Strategy = Object.freeze({ EVERY_STEP: "every-step", LEARNED: "lear
 export const ObserverName = Object.freeze({ HUMAN: "human", Q_L: "Q-L", Q_OBS_D: "Q-OBS-D", Q_OBS_P: "Q-OBS-P", Q_OBS_L: "Q-OBS-L" });
 export const CONFIDENCE_MIN = 1;
 export const CONFIDENCE_MAX = 7;
+export const GOAL_RADIUS_SHARE = 0.045;
