@@ -4,6 +4,7 @@ module; screenshots of every screen and axe-core on every page."""
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from pathlib import Path
@@ -15,7 +16,7 @@ from sqlalchemy import select
 
 from server.db import Database
 from server.models import Response
-from tests.factories import ADMIN, ROOT
+from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
 from tests.servers import Server, free_port
 
 playwright = pytest.importorskip("playwright.sync_api")
@@ -222,3 +223,46 @@ def admin_get(server: Any, path: str, **params: Any) -> httpx.Response:
     answer = httpx.get(f"{server.base}/api/v1/admin{path}", headers=ADMIN, params=params, timeout=30)
     assert answer.status_code == 200, answer.text
     return answer
+
+
+def sign_in_to_builder(page, server: Any) -> None:
+    """Open the builder and sign in with the admin token; it shows its default grid."""
+    page.goto(f"{server.base}/admin/builder")
+    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
+    page.get_by_role("button", name="Sign in").click()
+    page.wait_for_selector("#grid-section:not([hidden])")
+    wait_until(page, "document.querySelectorAll('#grid .cell-hit').length > 0")
+
+
+def builder_config(page) -> dict:
+    """The builder's config as its JSON box shows it."""
+    return json.loads(page.locator("#config-json").input_value())
+
+
+def builder_messages(page, which: str = "config-errors") -> list[str]:
+    return page.locator(f"#{which} li").all_inner_texts()
+
+
+def refusal_messages(server: Any, config: dict) -> list[str]:
+    """What ``POST /admin/studies`` answers for an invalid config, one line a field (as the builder lists them)."""
+    answer = httpx.post(f"{server.base}/api/v1/admin/studies", json=config, headers=ADMIN, timeout=30)
+    assert answer.status_code == 422, answer.text
+    return [f"{e['field']}: {e['message']}" if e["field"] != "body" else e["message"] for e in answer.json()["errors"]]
+
+
+#: The page position of a plane's point [x, y] in the builder's drawing: the plane's rectangle
+#: spans its width and height (y up), mapped to the screen by the SVG's own transform.
+_PLANE_POINT = """([x, y, width, height]) => {
+  const svg = document.getElementById('grid');
+  const edge = svg.querySelector('rect.plane-edge');
+  const scale = Number(edge.getAttribute('width')) / width;
+  const at = new DOMPoint(x * scale, (height - y) * scale).matrixTransform(svg.getScreenCTM());
+  return [at.x, at.y];
+}"""
+
+
+def click_point(page, x: float, y: float) -> None:
+    """Click the point [x, y] of the builder's plane (a real mouse click at its place on the page)."""
+    env = builder_config(page)["environment"]
+    px, py = page.evaluate(_PLANE_POINT, [x, y, env["width"], env["height"]])
+    page.mouse.click(px, py)

@@ -14,15 +14,19 @@ import pytest
 
 from tests.browser_support import (
     SHOTS,
+    builder_config,
+    builder_messages,
     click_cell,
     needs_chromium,
     new_page,
+    refusal_messages,
     settled,
     shot,
+    sign_in_to_builder,
     start_server,
     wait_until,
 )
-from tests.factories import ADMIN, ADMIN_TOKEN, ROOT, run_cli
+from tests.factories import ADMIN, ROOT, run_cli
 
 pytestmark = needs_chromium
 DOCS_IMG = ROOT / "docs" / "img"
@@ -38,35 +42,9 @@ def server(tmp_path_factory):
     srv.stop()
 
 
-
-
-def sign_in(page, server) -> None:
-    page.goto(f"{server.base}/admin/builder")
-    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
-    page.get_by_role("button", name="Sign in").click()
-    page.wait_for_selector("#grid-section:not([hidden])")
-    wait_until(page, "document.querySelectorAll('#grid .cell-hit').length > 0")
-
-
-
-
-def config_of(page) -> dict:
-    return json.loads(page.locator("#config-json").input_value())
-
-
-def messages(page, which: str = "config-errors") -> list[str]:
-    return page.locator(f"#{which} li").all_inner_texts()
-
-
-def api_messages(server, config: dict) -> list[str]:
-    answer = httpx.post(f"{server.base}/api/v1/admin/studies", json=config, headers=ADMIN, timeout=30)
-    assert answer.status_code == 422, answer.text
-    return [f"{e['field']}: {e['message']}" if e["field"] != "body" else e["message"] for e in answer.json()["errors"]]
-
-
 def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, errors, tmp_path):
     page = new_page(browser, errors, viewport={"width": 1280, "height": 900})
-    sign_in(page, server)
+    sign_in_to_builder(page, server)
     page.get_by_label("Slug").fill("builder-study")
     page.get_by_label("Rows").fill("5")
     page.get_by_label("Rows").press("Tab")
@@ -87,7 +65,7 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
         click_cell(page, row, col)
     page.get_by_role("button", name="Fill the texts from the template").click()
     settled(page)
-    config = config_of(page)
+    config = builder_config(page)
     env = config["environment"]
     assert (env["rows"], env["cols"], env["start"], env["goals"], env["target"], env["walls"], env["prior"]) == (
         5, 5, [4, 2], [[0, 4], [0, 0]], 0, [[2, 2]], [1, 2])
@@ -102,20 +80,20 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
     frontier = json.loads(run_cli("frontier", "--env-file", str(env_file), "--extra", "6", "--json").stdout)
     assert f"frontier at 6 steps: {frontier['frontier'][0]['legibility']:.4f}" in shown
     assert page.locator("#frontier-body tr").count() == 7
-    assert messages(page) == [] and "accepts" in page.locator("#config-ok").inner_text()
-    assert any("[your name]" in w for w in messages(page, "config-warnings"))  # the template's places to fill
+    assert builder_messages(page) == [] and "accepts" in page.locator("#config-ok").inner_text()
+    assert any("[your name]" in w for w in builder_messages(page, "config-warnings"))  # the template's places to fill
     # a bad config: a wall on goal 2; the page says what the API says
     page.get_by_label("toggles a wall").check()
     click_cell(page, 0, 0)
     settled(page)
-    shown_errors = messages(page)
-    assert shown_errors == api_messages(server, config_of(page))
+    shown_errors = builder_messages(page)
+    assert shown_errors == refusal_messages(server, builder_config(page))
     assert shown_errors[0] == "environment: goals[1]: cell [0, 0] is a wall"
     click_cell(page, 0, 0)
     settled(page)
-    assert messages(page) == []
+    assert builder_messages(page) == []
     # the JSON drives the drawing too
-    edited = config_of(page)
+    edited = builder_config(page)
     edited["environment"]["walls"].append([3, 0])
     page.locator("#config-json").fill(json.dumps(edited, indent=2))
     wait_until(page, "document.querySelectorAll('#grid rect.wall').length === 2")
@@ -141,8 +119,8 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
 
 def test_the_builder_draws_a_preset_and_a_path_by_keyboard(server, browser, errors):
     page = new_page(browser, errors)
-    sign_in(page, server)
-    config = config_of(page)
+    sign_in_to_builder(page, server)
+    config = builder_config(page)
     config["environment"] = "env1"
     config["trajectories"] = []
     page.locator("#config-json").fill(json.dumps(config))
@@ -154,8 +132,8 @@ def test_the_builder_draws_a_preset_and_a_path_by_keyboard(server, browser, erro
     for key in ["ArrowDown"] * 7 + ["ArrowRight"] * 4 + ["Enter"]:
         page.keyboard.press(key)
     settled(page)
-    assert config_of(page)["trajectories"][0]["path"] == [[8, 4], [7, 4]]
-    assert config_of(page)["environment"] == "env1"  # drawing a path leaves the preset a preset
+    assert builder_config(page)["trajectories"][0]["path"] == [[8, 4], [7, 4]]
+    assert builder_config(page)["environment"] == "env1"  # drawing a path leaves the preset a preset
     expected = json.loads(run_cli("score", "--env", "env1", "--path", "[[8, 4], [7, 4]]", "--json").stdout)
     assert f"λ = {expected['legibility']:.4f}" in page.locator("#items .legibility").first.inner_text()
     page.context.close()

@@ -1,10 +1,14 @@
-// The study builder: draw the grid and the paths people watch, see their legibility and the
-// frontier while drawing, fill the texts, check the config with the server and save a draft.
+// The study builder: draw the workspace (a grid, or a plane with polygon obstacles) and the
+// paths people watch, see their legibility (and the grid's frontier) while drawing, fill the
+// texts, check the config with the server (each refusal beside the field it names) and save a draft.
 // The JSON config is the one state: the drawing and the form are views of it, and editing the
 // JSON redraws them. It uses only the admin API (server/builder.py and the study routes).
 import { ApiError, request } from "./api.js";
 import { StudyState } from "./constants.js";
 import { drawGrid, showPrefix } from "./grid.js";
+import {
+  DEFAULT_PLANE, applyOnPlane, clickedPoint, closeObstacle, drawPlaneView, isPoint, planeDrawable, pointText, renderObstacles,
+} from "./builder-plane.js";
 
 const $ = (id) => document.getElementById(id);
 const SVG = "http://www.w3.org/2000/svg";
@@ -26,6 +30,9 @@ let frontierKey = "";
 const scores = new Map(); // JSON of {environment, path} -> the score route's answer (or {error})
 let refreshTimer = null;
 let refreshSeq = 0;
+let problems = []; // the server's last refusal: {field, message} each, shown beside its field
+let planeDrawing = null; // plane.js's drawing of the plane on screen: clicks are read through it
+const draft = []; // the corners of the obstacle being drawn (it joins the plane once closed)
 
 const api = (method, path, body) => request(method, `/api/v1/admin${path}`, { token, body });
 const same = (a, b) => a[0] === b[0] && a[1] === b[1];
@@ -33,19 +40,20 @@ const cellText = (c) => `[${c[0]}, ${c[1]}]`;
 const fmt = (v, digits = 4) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
 
 // ------------------------------------------------------------------ templates
-function texts(kind, word, mode = "prefix", practice = false) {
+function texts(kind, word, mode = "prefix", practice = false, plane = false) {
+  const on = plane ? "in a field" : "on a grid";
   const instructions = mode === "stop"
-    ? `A ${word} moves on a grid towards one of the coloured, numbered goals. It keeps moving until you press `
+    ? `A ${word} moves ${on} towards one of the coloured, numbered goals. It keeps moving until you press `
       + `Stop (or the space bar): press it as soon as you know where the ${word} is going, then click that goal `
       + "(or press its number key)."
-    : `A ${word} moves on a grid towards one of the coloured, numbered goals. In each task you see the ${word} `
+    : `A ${word} moves ${on} towards one of the coloured, numbered goals. In each task you see the ${word} `
       + `start to move, and the clip stops before it arrives. Click the goal you think the ${word} is heading to `
       + "(or press its number key). There are no trick questions: give your best guess.";
   return {
     title: `Where is the ${word} going?`,
     consent_text:
       `This study is run by [your name] at [your institution] ([contact e-mail]). You will watch short clips of a ${word} `
-      + `moving on a grid and guess which of the marked goals it is heading to. It takes about [N] minutes.\n\n`
+      + `moving ${on} and guess which of the marked goals it is heading to. It takes about [N] minutes.\n\n`
       + "We store your answers, how long you took to give them and your platform ID (so that you can be paid); nothing "
       + "else about you. The answers are analysed and published only in anonymous form. Taking part is voluntary: you "
       + "can stop at any time by closing this page, and ask for your answers to be deleted at [contact e-mail].\n\n"
@@ -62,7 +70,7 @@ const DEFAULT_GRID = { name: "my-grid", rows: 7, cols: 7, start: [6, 3], goals: 
 function template(kind, keep = {}) {
   const common = {
     kind, slug: keep.slug || `my-${kind}-study`, environment: keep.environment || structuredClone(DEFAULT_GRID),
-    participant_quota: keep.participant_quota || 30, ...texts(kind, $("word").value),
+    participant_quota: keep.participant_quota || 30, ...texts(kind, $("word").value, "prefix", false, isPlane(keep.environment)),
     animation_step_ms: 250, ask_confidence: false, practice: keep.practice || [],
     ...(keep.attention_checks ? { attention_checks: keep.attention_checks } : {}),
   };
@@ -97,6 +105,10 @@ function editableGrid() {
 }
 
 const isCell = (c) => Array.isArray(c) && c.length === 2 && c.every(Number.isInteger);
+const isPlane = (env) => !!env && typeof env === "object" && env.kind === "plane";
+/** A place of the workspace: a cell on a grid, a point on a plane. */
+const isPlace = (env, p) => (isPlane(env) ? isPoint(p) : isCell(p));
+const placeText = (env, p) => (isPlane(env) ? pointText(p) : cellText(p));
 const drawable = (env) => env && Number.isInteger(env.rows) && Number.isInteger(env.cols)
   && env.rows >= 1 && env.cols >= 1 && env.rows <= 100 && env.cols <= 100;
 
@@ -136,6 +148,8 @@ function el(name, attrs, parent) {
 function drawAll() {
   const svg = $("grid");
   const env = grid();
+  planeDrawing = null;
+  if (isPlane(env)) { drawPlaneAll(svg, env); return; }
   if (!drawable(env)) {
     svg.replaceChildren();
     $("cell-status").textContent = typeof config?.environment === "string"
@@ -166,6 +180,23 @@ function drawAll() {
   drawCursor();
 }
 
+function drawPlaneAll(svg, env) {
+  if (!planeDrawable(env)) {
+    svg.replaceChildren();
+    $("cell-status").textContent = "The plane cannot be drawn: give it a positive width and height and a start [x, y].";
+    return;
+  }
+  const goals = (Array.isArray(env.goals) ? env.goals : []).map((cell, i) => ({ index: i, cell, colour: GOAL_COLOURS[i % GOAL_COLOURS.length] }))
+    .filter((g) => isPoint(g.cell));
+  const current = selectedItem();
+  const paths = items().filter(({ item }) => item !== current && Array.isArray(item.path)).map(({ item }) => item.path);
+  const result = current && scoreOf(current);
+  planeDrawing = drawPlaneView(svg, env, {
+    goals, paths, current: current && Array.isArray(current.path) ? current.path : null, draft,
+    probabilities: result && !result.error ? result.target_probability : null,
+  });
+}
+
 /** The keyboard's cursor: only while the grid has the keyboard's focus (a click must not
  * redraw the cell it is landing on, or the browser drops the click). */
 function drawCursor() {
@@ -187,13 +218,14 @@ function renderGoals() {
   if (!env || !Array.isArray(env.goals)) return;
   env.goals.forEach((cell, i) => {
     const tr = document.createElement("tr");
+    tr.dataset.field = `environment.goals[${i}]`;
     const name = document.createElement("td");
     const swatch = document.createElement("span");
     swatch.className = "swatch";
     swatch.style.setProperty("--goal-colour", GOAL_COLOURS[i % GOAL_COLOURS.length]);
     name.append(swatch, ` ${i + 1}`);
     const where = document.createElement("td");
-    where.textContent = isCell(cell) ? cellText(cell) : JSON.stringify(cell);
+    where.textContent = isPlace(env, cell) ? placeText(env, cell) : JSON.stringify(cell);
     const targetTd = document.createElement("td");
     const radio = document.createElement("input");
     radio.type = "radio"; radio.name = "target"; radio.checked = (env.target ?? 0) === i;
@@ -207,9 +239,11 @@ function renderGoals() {
     prior.value = Array.isArray(env.prior) && env.prior[i] !== undefined ? String(env.prior[i]) : "";
     prior.oninput = () => {
       const e = editableGrid();
-      const weights = env.goals.map((_, j) => (Array.isArray(e.prior) && e.prior[j] !== undefined ? e.prior[j] : 1));
-      weights[i] = prior.value === "" ? 1 : Number(prior.value);
-      if (weights.every((w) => w === 1) && prior.value === "") delete e.prior; else e.prior = weights;
+      // a grid's weights are relative (1 each by default); a plane's prior is P(g) itself (uniform by default)
+      const plain = isPlane(e) ? 1 / env.goals.length : 1;
+      const weights = env.goals.map((_, j) => (Array.isArray(e.prior) && e.prior[j] !== undefined ? e.prior[j] : plain));
+      weights[i] = prior.value === "" ? plain : Number(prior.value);
+      if (weights.every((w) => w === plain) && prior.value === "") delete e.prior; else e.prior = weights;
       changed({ items: false });
     };
     priorTd.appendChild(prior);
@@ -238,6 +272,7 @@ function renderItems() {
     const row = document.createElement("div");
     row.className = "path-item";
     row.dataset.list = list; row.dataset.index = index;
+    row.dataset.field = list === "attention" ? `attention_checks.items[${index}]` : `${list}[${index}]`;
     const id = `item-${list}-${index}`;
     const radio = document.createElement("input");
     radio.type = "radio"; radio.name = "item"; radio.id = id;
@@ -246,7 +281,7 @@ function renderItems() {
     const label = document.createElement("label");
     label.htmlFor = id;
     const steps = Array.isArray(item.path) ? item.path.length - 1 : 0;
-    label.textContent = `${LISTS[list]} ${index + 1}: ${steps} steps`;
+    label.textContent = `${LISTS[list]} ${index + 1}: ` + (isPlane(env) ? `${steps + 1} points` : `${steps} steps`);
     row.append(radio, label);
     if (list === "trajectories") {
       const name = document.createElement("input");
@@ -275,10 +310,10 @@ function renderItems() {
     if (result && result.error) number.textContent = result.error;
     else if (list !== "trajectories") number.textContent = knownAnswerNote(env, item);
     else if (result) {
-      const best = frontierAt(result.length);
-      const reaches = env && Array.isArray(env.goals) && isCell(env.goals[env.target ?? 0])
-        && same(result.path[result.path.length - 1], env.goals[env.target ?? 0]);
-      number.textContent = `λ = ${fmt(result.legibility)}` + (reaches ? `; frontier at ${result.length} steps: ${fmt(best)}` : "; does not end at the target");
+      const goal = env && Array.isArray(env.goals) ? env.goals[env.target ?? 0] : null;
+      const reaches = isPlace(env, goal) && same(result.path[result.path.length - 1], goal);
+      const more = isPlane(env) ? `; length ${fmt(result.length, 2)}` : `; frontier at ${result.length} steps: ${fmt(frontierAt(result.length))}`;
+      number.textContent = `λ = ${fmt(result.legibility)}` + (reaches ? more : "; does not end at the target");
     }
     row.appendChild(number);
     const remove = document.createElement("button");
@@ -296,7 +331,8 @@ function renderItems() {
   if (!box.children.length) {
     const hint = document.createElement("p");
     hint.className = "muted";
-    hint.textContent = "No path yet: add a trajectory, then click the cells from S, one neighbour at a time.";
+    hint.textContent = isPlane(env) ? "No path yet: add a trajectory, then click its points from S, the last on the target."
+      : "No path yet: add a trajectory, then click the cells from S, one neighbour at a time.";
     box.appendChild(hint);
   }
   const current = selectedItem();
@@ -308,11 +344,11 @@ function renderItems() {
 
 /** Where a practice round or attention check ends, against its answer (its λ towards the target means little). */
 function knownAnswerNote(env, item) {
-  const path = Array.isArray(item.path) ? item.path.filter(isCell) : [];
-  if (path.length < 2) return "click the cells from S to draw it";
+  const path = Array.isArray(item.path) ? item.path.filter((p) => isPlace(env, p)) : [];
+  if (path.length < 2) return isPlane(env) ? "click its points from S to draw it" : "click the cells from S to draw it";
   const goals = env && Array.isArray(env.goals) ? env.goals : [];
-  const end = goals.findIndex((g) => isCell(g) && same(g, path[path.length - 1]));
-  if (end < 0) return `ends at ${cellText(path[path.length - 1])}, not at a goal`;
+  const end = goals.findIndex((g) => isPlace(env, g) && same(g, path[path.length - 1]));
+  if (end < 0) return `ends at ${placeText(env, path[path.length - 1])}, not at a goal`;
   return end === item.goal ? `ends at goal ${end + 1}, its answer` : `ends at goal ${end + 1}, but its answer is goal ${item.goal + 1}`;
 }
 
@@ -342,7 +378,11 @@ function renderFrontier() {
 function renderForm() {
   const env = grid();
   const set = (id, value) => { const node = $(id); if (document.activeElement !== node) node.value = value ?? ""; };
-  set("rows", env ? env.rows : ""); set("cols", env ? env.cols : "");
+  const plane = isPlane(env);
+  set("workspace-kind", plane ? "plane" : "grid");
+  set("rows", env && !plane ? env.rows : ""); set("cols", env && !plane ? env.cols : "");
+  set("width", plane ? env.width : ""); set("height", plane ? env.height : ""); set("rationality", plane ? env.rationality : "");
+  set("speed", config.animation_speed);
   set("kind", config.kind); set("slug", config.slug); set("title", config.title);
   set("quota", config.participant_quota); set("tasks", config.tasks_per_participant);
   set("mode", config.mode || "prefix");
@@ -351,7 +391,14 @@ function renderForm() {
   set("completion-url", config.completion_url); set("completion-code", config.completion_code);
   set("no-consent-url", config.no_consent_url);
   renderChecks(set);
-  for (const node of document.querySelectorAll(".judgement-only")) node.hidden = config.kind !== "judgement";
+  for (const node of document.querySelectorAll(".judgement-only, .plane-only, .grid-only")) {
+    node.hidden = (node.classList.contains("judgement-only") && config.kind !== "judgement")
+      || (node.classList.contains("plane-only") && !plane) || (node.classList.contains("grid-only") && plane);
+  }
+  const tool = document.querySelector("input[name=tool]:checked");
+  if (tool && tool.closest("[hidden]")) $(plane ? "tool-obstacle" : "tool-wall").checked = true;
+  $("prior-note").textContent = plane ? "On a plane the prior is P(g) itself: the weights sum to 1; empty: uniform."
+    : "Prior weights are relative (P(g) is each weight over their sum); empty: uniform.";
 }
 
 /** The attention checks' settings (only once there is a check) and the screen-out code and URL. */
@@ -373,6 +420,13 @@ function renderAll({ json = true } = {}) {
   renderItems();
   renderFrontier();
   renderForm();
+  const env = grid();
+  if (isPlane(env)) {
+    renderObstacles($("obstacles"), env, draft, {
+      onDelete: (i) => { editableGrid().obstacles.splice(i, 1); $("cell-status").textContent = `Obstacle ${i + 1} deleted.`; changed(); },
+    });
+  }
+  showFieldErrors();
   if (json) $("config-json").value = JSON.stringify(config, null, 2);
 }
 
@@ -414,6 +468,24 @@ function apply(cell) {
     if (!extendPath(env, cell, say)) return;
   }
   changed();
+}
+
+/** A click on the plane: what it does is builder-plane.js's; the drawing and the checks follow. */
+function applyPlane(point) {
+  const tool = document.querySelector("input[name=tool]:checked").value;
+  const env = editableGrid();
+  let item = null;
+  const path = () => {
+    item = selectedItem() || newItem(config.kind === "judgement" ? "trajectories" : "practice");
+    if (!Array.isArray(item.path)) item.path = [];
+    return item.path;
+  };
+  const paths = items().map((x) => x.item.path);
+  const text = applyOnPlane(env, point, { tool, draft, path, paths, removeGoal: (i) => removeGoal(env, i) });
+  if (text === null) return;
+  $("cell-status").textContent = text + (item ? answerFromEnd(env, item) : "");
+  if (tool === "obstacle" && draft.length) renderAll({ json: false }); // a corner of an open obstacle: the config is as it was
+  else changed();
 }
 
 /** After a resize: walls off the grid go, a start off it moves to the bottom middle; the answer says so. */
@@ -468,7 +540,7 @@ function extendPath(env, cell, say) {
 function answerFromEnd(env, item) {
   if (!selected || selected.list === "trajectories" || !Array.isArray(env.goals)) return "";
   const end = item.path[item.path.length - 1];
-  const goal = env.goals.findIndex((g) => isCell(g) && same(g, end));
+  const goal = env.goals.findIndex((g) => isPlace(env, g) && same(g, end));
   if (goal < 0 || goal === item.goal) return "";
   item.goal = goal;
   return ` Its answer is now goal ${goal + 1}, where it ends.`;
@@ -476,7 +548,7 @@ function answerFromEnd(env, item) {
 
 function newItem(list) {
   const env = grid();
-  const start = env && isCell(env.start) ? env.start : [0, 0];
+  const start = env && isPlace(env, env.start) ? [...env.start] : [0, 0];
   const target = env ? env.target ?? 0 : 0;
   const other = env && Array.isArray(env.goals) ? env.goals.findIndex((_, i) => i !== target) : -1;
   const item = list === "trajectories" ? { label: `trajectory ${listOf(list).length + 1}`, path: [start] }
@@ -512,17 +584,59 @@ function fieldMessage(item) {
 
 async function validate(snapshot, seq) {
   let answer;
-  let problems = [];
+  let found = [];
   try { answer = await api("POST", "/builder/validate", snapshot); } catch (error) {
     if (error instanceof ApiError && error.status === 401) { signOut(); return; }
-    problems = (error.body && error.body.errors) || [{ field: "", message: error.message }];
+    found = (error.body && error.body.errors) || [{ field: "", message: error.message }];
   }
   if (seq !== refreshSeq) return;
-  list($("config-errors"), problems.map(fieldMessage));
+  showProblems(found);
   // the draft being edited is the study that takes the slug: saving replaces it
   const ours = (w) => w.field === "slug" && saved && saved.slug === snapshot.slug && saved.status === DRAFT;
   list($("config-warnings"), answer ? answer.warnings.filter((w) => !ours(w)).map((w) => `Warning: ${fieldMessage(w)}`) : []);
   $("config-ok").textContent = answer ? "The server accepts this configuration." : "";
+}
+
+/** The server's refusal: every message in the list under Validation, and each beside the field it names. */
+function showProblems(found) {
+  problems = found;
+  list($("config-errors"), found.map(fieldMessage));
+  showFieldErrors();
+}
+
+/** A refusal's field, made exact: a workspace's own check names its field in the message ("obstacles[0]: ..."). */
+function exactField({ field = "", message = "" }) {
+  const named = /^([A-Za-z_]+(?:\[\d+\])*(?:\.[A-Za-z_]+(?:\[\d+\])*)*): /.exec(message);
+  if (field === "environment" && named) return { field: `environment.${named[1]}`, message: message.slice(named[0].length) };
+  return { field, message };
+}
+
+/** The shown element that owns a field: the one whose data-field is the longest start of it. */
+function ownerOf(field) {
+  let best = null;
+  for (const node of document.querySelectorAll("#grid-section [data-field], #texts-section [data-field]")) {
+    const name = node.dataset.field;
+    const owns = field === name || field.startsWith(`${name}.`) || field.startsWith(`${name}[`);
+    if (owns && !node.closest("[hidden]") && (!best || name.length > best.dataset.field.length)) best = node;
+  }
+  return best;
+}
+
+function showFieldErrors() {
+  for (const node of document.querySelectorAll(".field-error")) node.remove();
+  for (const problem of problems) {
+    const { field, message } = exactField(problem);
+    const owner = field && ownerOf(field);
+    if (!owner) continue;
+    const rest = field.slice(owner.dataset.field.length).replace(/^\./, "");
+    const note = document.createElement(owner.tagName === "UL" ? "li" : "p");
+    note.className = "error field-error";
+    note.textContent = rest ? `${rest}: ${message}` : message;
+    if (owner.tagName === "UL") owner.appendChild(note);
+    else if (owner.tagName === "TR") owner.lastElementChild.appendChild(note);
+    else if (owner.matches("input, select, textarea")) owner.after(note);
+    else owner.appendChild(note);
+  }
 }
 
 function list(ul, lines) {
@@ -532,14 +646,16 @@ function list(ul, lines) {
 
 async function numbers(snapshot, seq) {
   const env = snapshot.environment;
-  const paths = items().map((x) => x.item.path).filter((p) => Array.isArray(p) && p.length);
+  const plane = isPlane(env);
+  const paths = items().map((x) => x.item.path).filter((p) => Array.isArray(p) && p.length > (plane ? 1 : 0));
   const longest = Math.max(0, ...paths.map((p) => p.length - 1));
   let extra = 6;
   if (frontierAnswer && JSON.stringify(frontierAnswer.request) === JSON.stringify(env)) {
     extra = Math.min(200, Math.max(6, longest - frontierAnswer.shortest));
   }
   const key = JSON.stringify({ environment: env, extra });
-  if (key !== frontierKey) {
+  if (plane) { frontierAnswer = null; frontierKey = ""; } // a plane has no frontier of lengths (`legibility legible` optimises one path)
+  else if (key !== frontierKey) {
     try {
       const answer = await api("POST", "/builder/frontier", { environment: env, extra });
       frontierAnswer = { ...answer, request: env };
@@ -576,8 +692,7 @@ async function save() {
     }
   } catch (error) {
     if (error instanceof ApiError && error.status === 401) { signOut(); return; }
-    const problems = (error.body && error.body.errors) || [{ field: "", message: error.message }];
-    list($("config-errors"), problems.map(fieldMessage));
+    showProblems((error.body && error.body.errors) || [{ field: "", message: error.message }]);
     $("saved").textContent = `Not saved: ${error.message}`;
     return;
   }
@@ -667,7 +782,11 @@ function wire() {
     start();
   };
   const svg = $("grid");
-  svg.addEventListener("click", (event) => { const cell = cellOf(event); if (cell) { cursor = cell; apply(cell); } });
+  svg.addEventListener("click", (event) => {
+    if (isPlane(grid())) { const point = clickedPoint(svg, planeDrawing, event); if (point) applyPlane(point); return; }
+    const cell = cellOf(event);
+    if (cell) { cursor = cell; apply(cell); }
+  });
   svg.addEventListener("keydown", (event) => {
     const env = grid();
     if (!drawable(env)) return;
@@ -695,16 +814,23 @@ function wire() {
   $("clear-grid").onclick = () => {
     const env = editableGrid();
     if (!env) return;
-    env.walls = []; env.goals = []; env.target = 0; delete env.prior;
-    env.start = [env.rows - 1, Math.floor(env.cols / 2)];
+    env.goals = []; env.target = 0; delete env.prior;
+    if (isPlane(env)) {
+      env.obstacles = []; draft.length = 0;
+      env.start = planeDrawable(env) ? [env.width / 2, 0] : [0, 0];
+    } else {
+      env.walls = [];
+      env.start = [env.rows - 1, Math.floor(env.cols / 2)];
+    }
     if (config.trajectories) config.trajectories = [];
     config.practice = [];
     delete config.attention_checks;
     selected = null;
-    $("cell-status").textContent = `Cleared: the start is ${cellText(env.start)}; add goals.`;
+    $("cell-status").textContent = `Cleared: the start is ${placeText(env, env.start)}; add goals.`;
     $("tool-goal").checked = true;
     changed();
   };
+  wirePlane();
   $("add-trajectory").onclick = () => { newItem("trajectories"); changed(); };
   $("add-practice").onclick = () => { newItem("practice"); changed(); };
   $("add-attention").onclick = () => { newItem("attention"); changed(); };
@@ -733,7 +859,8 @@ function wire() {
   bindField("screen-out-code", setOrDelete("screen_out_code"));
   bindField("screen-out-url", setOrDelete("screen_out_url"));
   $("fill-texts").onclick = () => {
-    Object.assign(config, texts(config.kind, $("word").value, config.mode, items().some((x) => x.list === "practice")));
+    Object.assign(config, texts(config.kind, $("word").value, config.mode, items().some((x) => x.list === "practice"),
+      isPlane(config.environment)));
     changed();
   };
   let typing = null;
@@ -756,6 +883,56 @@ function wire() {
   $("save").onclick = save;
   $("preview").onclick = preview;
   $("launch").onclick = launch;
+}
+
+/** The plane's own controls: the workspace's kind, its size and rationality, the obstacles, the speed, imports. */
+function wirePlane() {
+  $("workspace-kind").onchange = () => {
+    const plane = $("workspace-kind").value === "plane";
+    if (plane === isPlane(grid())) return;
+    // a grid's cells mean nothing on a plane (and the other way round): the paths start again
+    config.environment = structuredClone(plane ? DEFAULT_PLANE : DEFAULT_GRID);
+    if (config.trajectories) config.trajectories = [];
+    config.practice = [];
+    delete config.attention_checks;
+    draft.length = 0; selected = null;
+    $(plane ? "tool-obstacle" : "tool-wall").checked = true;
+    $("cell-status").textContent = plane ? "A plane: click the corners of an obstacle, or choose another tool." : "A grid.";
+    changed();
+  };
+  const planeNumber = (id, name) => $(id).addEventListener("input", () => {
+    const env = editableGrid();
+    if (!isPlane(env)) return;
+    if ($(id).value === "") delete env[name]; else env[name] = Number($(id).value);
+    changed();
+  });
+  planeNumber("width", "width"); planeNumber("height", "height"); planeNumber("rationality", "rationality");
+  bindField("speed", setOrDelete("animation_speed"), { number: true });
+  $("close-obstacle").onclick = () => { $("cell-status").textContent = closeObstacle(editableGrid(), draft); changed(); };
+  $("undo-corner").onclick = () => {
+    const corner = draft.pop();
+    $("cell-status").textContent = corner ? `Corner ${pointText(corner)} taken back: ${draft.length} left.` : "No obstacle is being drawn.";
+    renderAll({ json: false });
+  };
+  $("trajectory-files").onchange = importTrajectories;
+}
+
+/** Trajectories from JSON or CSV files, read and checked by the server as the dashboard's import does; they are added. */
+async function importTrajectories(event) {
+  const chosen = [...event.target.files];
+  if (!chosen.length) return;
+  const files = await Promise.all(chosen.map(async (file) => ({ name: file.name, text: await file.text() })));
+  event.target.value = "";
+  try {
+    const answer = await api("POST", "/builder/trajectories", { config, files, append: true });
+    config = answer.config;
+    selected = { list: "trajectories", index: config.trajectories.length - 1 };
+    $("cell-status").textContent = `Imported: ${answer.trajectories} trajectories in all.`;
+    changed();
+  } catch (error) {
+    if (error instanceof ApiError && error.status === 401) { signOut(); return; }
+    showProblems((error.body && error.body.errors) || [{ field: "", message: error.message }]);
+  }
 }
 
 async function start() {

@@ -9,11 +9,13 @@ const SIDE = 9;
 /**
  * Draw a plane into `svg` ({width, height, start, obstacles, goal_radius}; x to the right, y up).
  * `goals` are {index, cell: [x, y], colour}, all drawn alike. Returns the drawing
- * {goalNodes, trail, agent, centre}; `centre` maps a point of the plane to the page's.
+ * {goalNodes, trail, agent, centre, point}; `centre` maps a point of the plane to the page's,
+ * `point` a point of the page back to the plane's (the builder's clicks).
  */
 export function drawPlane(svg, { width, height, start, obstacles = [], goal_radius: radius }, goals, { onGoal = null } = {}) {
   const scale = SIDE / Math.min(width, height);
   const centre = ([x, y]) => [x * scale, (height - y) * scale];
+  const point = ([u, v]) => [u / scale, height - v / scale];
   svg.replaceChildren();
   svg.setAttribute("viewBox", `-0.05 -0.05 ${width * scale + 0.1} ${height * scale + 0.1}`);
   svg.setAttribute("preserveAspectRatio", "xMidYMid meet");
@@ -30,7 +32,7 @@ export function drawPlane(svg, { width, height, start, obstacles = [], goal_radi
   const agent = el("polygon", { class: "agent", points: "0,-0.3 0.3,0 0,0.3 -0.3,0", transform: `translate(${sx} ${sy})` }, svg);
   const label = el("text", { x: sx - 0.12, y: sy + 0.12, class: "start-label" }, svg);
   label.textContent = "S";
-  return { goalNodes, trail, agent, centre };
+  return { goalNodes, trail, agent, centre, point };
 }
 
 /** When the agent passes each point: a timed path's own times (s), else its length over `speed`. */
