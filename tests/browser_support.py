@@ -250,13 +250,15 @@ def refusal_messages(server: Any, config: dict) -> list[str]:
     return [f"{e['field']}: {e['message']}" if e["field"] != "body" else e["message"] for e in answer.json()["errors"]]
 
 
-#: The page position of a plane's point [x, y] in the builder's drawing: the plane's rectangle
-#: spans its width and height (y up), mapped to the screen by the SVG's own transform.
+#: The page position of a plane's point [x, y] in the builder's drawing, scrolled into view: the
+#: plane's rectangle spans its width and height (y up), mapped to the screen by the SVG's own transform.
 _PLANE_POINT = """([x, y, width, height]) => {
   const svg = document.getElementById('grid');
   const edge = svg.querySelector('rect.plane-edge');
   const scale = Number(edge.getAttribute('width')) / width;
-  const at = new DOMPoint(x * scale, (height - y) * scale).matrixTransform(svg.getScreenCTM());
+  const place = () => new DOMPoint(x * scale, (height - y) * scale).matrixTransform(svg.getScreenCTM());
+  let at = place();
+  if (at.y < 0 || at.y > innerHeight) { window.scrollBy(0, at.y - innerHeight / 2); at = place(); }
   return [at.x, at.y];
 }"""
 
