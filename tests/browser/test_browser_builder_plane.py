@@ -70,7 +70,7 @@ def test_a_researcher_builds_a_plane_judgement_study_by_clicks(server, browser, 
     page = new_page(browser, errors, viewport={"width": 1280, "height": 1000})
     open_plane(page, server)
     page.get_by_label("Slug").fill("plane-built")
-    page.get_by_role("button", name="Clear the workspace").click()
+    page.get_by_role("button", name="Clear the plane").click()
     page.get_by_label("Width").fill("12")
     page.get_by_label("Rationality").fill("1.5")
     draw(page, "moves the start", [START])

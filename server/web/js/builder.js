@@ -397,6 +397,7 @@ function renderForm() {
   }
   const tool = document.querySelector("input[name=tool]:checked");
   if (tool && tool.closest("[hidden]")) $(plane ? "tool-obstacle" : "tool-wall").checked = true;
+  $("clear-grid").textContent = plane ? "Clear the plane" : "Clear the grid";
   $("prior-note").textContent = plane ? "On a plane the prior is P(g) itself: the weights sum to 1; empty: uniform."
     : "Prior weights are relative (P(g) is each weight over their sum); empty: uniform.";
 }
