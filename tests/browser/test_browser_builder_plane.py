@@ -7,6 +7,7 @@ server's own refusal beside that obstacle; a trajectory file is imported as the 
 from __future__ import annotations
 
 import json
+import os
 
 import httpx
 import pytest
@@ -24,9 +25,12 @@ from tests.browser_support import (
     start_server,
     wait_until,
 )
-from tests.factories import ADMIN, run_cli
+from tests.factories import ADMIN, ROOT, run_cli
 
 pytestmark = needs_chromium
+DOCS_IMG = ROOT / "docs" / "img"
+#: `LEGIBILITY_DOCS_SCREENSHOTS=1 pytest ...` also writes the docs' picture (docs/img/builder-plane.png).
+DOCS_SHOTS = bool(os.environ.get("LEGIBILITY_DOCS_SCREENSHOTS"))
 #: The import test's bad file is refused on purpose (422).
 ALSO_EXPECTED = ("status of 422",)
 
@@ -108,6 +112,8 @@ def test_a_researcher_builds_a_plane_judgement_study_by_clicks(server, browser, 
     assert len(titles) == 4 and titles[-1].endswith(f"P(target) = {scored['target_probability'][-1]:.2f}")
     page.locator("#grid-section").scroll_into_view_if_needed()
     shot(page, "62-builder-plane")
+    if DOCS_SHOTS:
+        page.locator("#grid-section").screenshot(path=str(DOCS_IMG / "builder-plane.png"))
     page.get_by_role("button", name="Save as a draft").click()
     wait_until(page, "document.getElementById('saved').textContent.startsWith('Saved')")
     stored = httpx.get(f"{server.base}/api/v1/admin/studies/plane-built/config", headers=ADMIN, timeout=30).json()

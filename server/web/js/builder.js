@@ -391,8 +391,9 @@ function renderForm() {
   set("completion-url", config.completion_url); set("completion-code", config.completion_code);
   set("no-consent-url", config.no_consent_url);
   renderChecks(set);
-  for (const node of document.querySelectorAll(".judgement-only, .plane-only, .grid-only")) {
+  for (const node of document.querySelectorAll(".judgement-only, .plane-only, .grid-only, .prefix-only")) {
     node.hidden = (node.classList.contains("judgement-only") && config.kind !== "judgement")
+      || (node.classList.contains("prefix-only") && config.mode === "stop")
       || (node.classList.contains("plane-only") && !plane) || (node.classList.contains("grid-only") && plane);
   }
   const tool = document.querySelector("input[name=tool]:checked");
