@@ -2,7 +2,8 @@
 the start and two goals, draws a square obstacle corner by corner and two trajectories waypoint by
 waypoint, all by clicks; the stored study is what was drawn, each trajectory's λ is `legibility
 score`'s, and the preview's participant page plays the motion. A self-crossing obstacle shows the
-server's own refusal beside that obstacle; a trajectory file is imported as the dashboard does."""
+server's own refusal beside that obstacle; the keyboard places a goal; a trajectory file is
+imported as the dashboard does."""
 
 from __future__ import annotations
 
@@ -167,6 +168,14 @@ def test_a_self_crossing_obstacle_shows_the_servers_refusal_beside_it(server, br
     settled(page)
     assert builder_messages(page) == [] and page.locator(".field-error").count() == 0
     assert len(builder_config(page)["environment"]["obstacles"]) == 1
+    # the keyboard: the cursor starts at the start [5, 0.5]; Shift+arrow moves it ten steps (1)
+    page.get_by_label("adds or removes a goal").check()
+    page.locator("#grid").focus()
+    for key in ["Shift+ArrowUp"] * 3 + ["ArrowRight"] * 5 + ["Enter"]:
+        page.keyboard.press(key)
+    assert builder_config(page)["environment"]["goals"][2] == [5.5, 3.5]
+    page.keyboard.press("Enter")  # on a goal: removes it
+    assert len(builder_config(page)["environment"]["goals"]) == 2
     # a trajectory through the obstacle: the refusal is beside that trajectory
     page.get_by_role("button", name="Add a trajectory").click()
     draw(page, "draws the selected path", [[5, 8]])

@@ -22,9 +22,12 @@ export const goalRadius = (env) => GOAL_RADIUS_SHARE * Math.min(env.width, env.h
 const near = (env, a, b) => Math.hypot(a[0] - b[0], a[1] - b[1]) <= goalRadius(env);
 export const nearestGoal = (env, p) => (Array.isArray(env.goals) ? env.goals : []).findIndex((g) => isPoint(g) && near(env, g, p));
 
-/** A click lands on a round step, about a fiftieth of the shorter side (0.1 on a 10 x 10 plane), inside the rectangle. */
+/** The step a click lands on: a round number, about a fiftieth of the shorter side (0.1 on a 10 x 10 plane). */
+export const snapStep = (env) => 10 ** Math.floor(Math.log10(Math.min(env.width, env.height) / 50));
+
+/** A point on the plane's steps, inside the rectangle. */
 export function snap(env, [x, y]) {
-  const step = 10 ** Math.floor(Math.log10(Math.min(env.width, env.height) / 50));
+  const step = snapStep(env);
   const digits = Math.max(0, -Math.round(Math.log10(step)));
   const round = (v, max) => Number((Math.round(Math.min(Math.max(v, 0), max) / step) * step).toFixed(digits));
   return [round(x, env.width), round(y, env.height)];

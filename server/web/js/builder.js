@@ -8,6 +8,7 @@ import { StudyState } from "./constants.js";
 import { drawGrid, showPrefix } from "./grid.js";
 import {
   DEFAULT_PLANE, applyOnPlane, clickedPoint, closeObstacle, drawPlaneView, isPoint, planeDrawable, pointText, renderObstacles,
+  snap, snapStep,
 } from "./builder-plane.js";
 
 const $ = (id) => document.getElementById(id);
@@ -31,7 +32,8 @@ const scores = new Map(); // JSON of {environment, path} -> the score route's an
 let refreshTimer = null;
 let refreshSeq = 0;
 let problems = []; // the server's last refusal: {field, message} each, shown beside its field
-let planeDrawing = null; // plane.js's drawing of the plane on screen: clicks are read through it
+let planeDrawing = null;
+let planeCursor = null; // the keyboard's place on the plane [x, y] // plane.js's drawing of the plane on screen: clicks are read through it
 const draft = []; // the corners of the obstacle being drawn (it joins the plane once closed)
 
 const api = (method, path, body) => request(method, `/api/v1/admin${path}`, { token, body });
@@ -195,6 +197,21 @@ function drawPlaneAll(svg, env) {
     goals, paths, current: current && Array.isArray(current.path) ? current.path : null, draft,
     probabilities: result && !result.error ? result.target_probability : null,
   });
+  drawCursor();
+}
+
+/** The plane from the keyboard: arrows move the cursor a step (with Shift ten), Enter or Space clicks there. */
+function planeKey(event, env) {
+  if (!planeDrawable(env)) return;
+  const moves = { ArrowUp: [0, 1], ArrowDown: [0, -1], ArrowLeft: [-1, 0], ArrowRight: [1, 0] };
+  if (!planeCursor) planeCursor = [...env.start];
+  if (moves[event.key]) {
+    event.preventDefault();
+    const step = snapStep(env) * (event.shiftKey ? 10 : 1);
+    planeCursor = snap(env, [planeCursor[0] + moves[event.key][0] * step, planeCursor[1] + moves[event.key][1] * step]);
+    $("cell-status").textContent = `Cursor at ${pointText(planeCursor)}.`;
+    drawCursor();
+  } else if (event.key === "Enter" || event.key === " ") { event.preventDefault(); applyPlane(planeCursor); }
 }
 
 /** The keyboard's cursor: only while the grid has the keyboard's focus (a click must not
@@ -202,7 +219,11 @@ function drawPlaneAll(svg, env) {
 function drawCursor() {
   const svg = $("grid");
   for (const node of svg.querySelectorAll(".cell-cursor")) node.remove();
-  if (document.activeElement === svg && svg.matches(":focus-visible") && drawable(grid())) {
+  const focused = document.activeElement === svg && svg.matches(":focus-visible");
+  if (focused && planeDrawing && planeCursor) {
+    const [cx, cy] = planeDrawing.centre(planeCursor);
+    el("circle", { cx, cy, r: 0.3, class: "cell-cursor" }, svg);
+  } else if (focused && drawable(grid())) {
     el("rect", { x: cursor[1] + 0.06, y: cursor[0] + 0.06, width: 0.88, height: 0.88, class: "cell-cursor" }, svg);
   }
 }
@@ -791,6 +812,7 @@ function wire() {
   });
   svg.addEventListener("keydown", (event) => {
     const env = grid();
+    if (isPlane(env)) { planeKey(event, env); return; }
     if (!drawable(env)) return;
     const moves = { ArrowUp: [-1, 0], ArrowDown: [1, 0], ArrowLeft: [0, -1], ArrowRight: [0, 1] };
     if (moves[event.key]) {
@@ -897,7 +919,7 @@ function wirePlane() {
     if (config.trajectories) config.trajectories = [];
     config.practice = [];
     delete config.attention_checks;
-    draft.length = 0; selected = null;
+    draft.length = 0; selected = null; planeCursor = null;
     $(plane ? "tool-obstacle" : "tool-wall").checked = true;
     $("cell-status").textContent = plane ? "A plane: click the corners of an obstacle, or choose another tool." : "A grid.";
     changed();
