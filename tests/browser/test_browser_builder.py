@@ -89,6 +89,8 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
     shown_errors = builder_messages(page)
     assert shown_errors == refusal_messages(server, builder_config(page))
     assert shown_errors[0] == "environment: goals[1]: cell [0, 0] is a wall"
+    beside = page.locator('#goals-body tr[data-field="environment.goals[1]"] .field-error')
+    assert beside.inner_text() == "cell [0, 0] is a wall"  # and beside goal 2's row
     click_cell(page, 0, 0)
     settled(page)
     assert builder_messages(page) == []

@@ -111,6 +111,8 @@ def test_a_researcher_builds_a_plane_judgement_study_by_clicks(server, browser, 
         assert shown.startswith(f"λ = {scored['legibility']:.4f}; length {scored['length']:.2f}"), shown
     titles = page.locator("#grid .waypoint title").evaluate_all("nodes => nodes.map((n) => n.textContent)")
     assert len(titles) == 4 and titles[-1].endswith(f"P(target) = {scored['target_probability'][-1]:.2f}")
+    labels = page.locator("#grid text.waypoint-p").all_text_contents()
+    assert labels == [f"{p:.2f}" for p in scored["target_probability"]]
     page.locator("#grid-section").scroll_into_view_if_needed()
     shot(page, "62-builder-plane")
     if DOCS_SHOTS:

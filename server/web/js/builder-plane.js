@@ -69,7 +69,12 @@ export function drawPlaneView(svg, env, { goals, paths, current, draft, probabil
     const dot = el("circle", { cx, cy, r: 0.09, class: "waypoint", fill: "#333" }, svg);
     const title = el("title", {}, dot);
     const chance = probabilities && probabilities[i];
-    title.textContent = `point ${i} ${pointText(p)}` + (chance === null || chance === undefined ? "" : `: P(target) = ${chance.toFixed(2)}`);
+    const known = chance !== null && chance !== undefined;
+    title.textContent = `point ${i} ${pointText(p)}` + (known ? `: P(target) = ${chance.toFixed(2)}` : "");
+    if (known) { // the model's belief in the target once the agent is here, beside the point
+      const label = el("text", { x: cx + 0.14, y: cy - 0.14, class: "waypoint-p", "font-size": 0.34, fill: "#111" }, svg);
+      label.textContent = chance.toFixed(2);
+    }
   });
   if (draft.length) {
     const style = { fill: "none", stroke: "#b00020", "stroke-width": 0.08, "stroke-dasharray": "0.25 0.12" };
@@ -101,7 +106,7 @@ export function applyOnPlane(env, point, { tool, draft, path, removeGoal, paths 
   const goal = nearestGoal(env, point);
   if (tool === "start") {
     env.start = at;
-    for (const p of paths) if (Array.isArray(p) && p.length) p[0] = [...at];
+    for (const p of paths) if (Array.isArray(p) && isPoint(p[0])) p[0] = p[0].length === 3 ? [...at, p[0][2]] : [...at];
     return `The start is ${pointText(at)}.`;
   }
   if (tool === "goal") {
@@ -129,6 +134,7 @@ export function applyOnPlane(env, point, { tool, draft, path, removeGoal, paths 
 }
 
 function extendPlanePath(env, { point, at, goal, path }) {
+  if (path.some((p) => Array.isArray(p) && p.length === 3)) return "A timed path (points [x, y, t]) is edited in the JSON.";
   if (!path.length) path.push([...env.start]);
   const last = path[path.length - 1];
   if (path.length > 1 && near(env, last, point)) {

@@ -805,8 +805,19 @@ function wire() {
     start();
   };
   const svg = $("grid");
+  // A plane acts on the press and release on the SVG itself: the drawing under the pointer may be
+  // redrawn in between (the server's answer), which would drop a click on the old element.
+  let pressed = null;
+  svg.addEventListener("pointerdown", (event) => { pressed = event.button === 0 && isPlane(grid()) ? [event.clientX, event.clientY] : null; });
+  svg.addEventListener("pointerup", (event) => {
+    if (!pressed || !isPlane(grid())) return;
+    const still = Math.hypot(event.clientX - pressed[0], event.clientY - pressed[1]) <= 6; // a drag is not a click
+    pressed = null;
+    const point = still && clickedPoint(svg, planeDrawing, event);
+    if (point) applyPlane(point);
+  });
   svg.addEventListener("click", (event) => {
-    if (isPlane(grid())) { const point = clickedPoint(svg, planeDrawing, event); if (point) applyPlane(point); return; }
+    if (isPlane(grid())) return;
     const cell = cellOf(event);
     if (cell) { cursor = cell; apply(cell); }
   });
