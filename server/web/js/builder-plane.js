@@ -72,7 +72,8 @@ export function drawPlaneView(svg, env, { goals, paths, current, draft, probabil
     const known = chance !== null && chance !== undefined;
     title.textContent = `point ${i} ${pointText(p)}` + (known ? `: P(target) = ${chance.toFixed(2)}` : "");
     if (known) { // the model's belief in the target once the agent is here, beside the point
-      const label = el("text", { x: cx + 0.14, y: cy - 0.14, class: "waypoint-p", "font-size": 0.34, fill: "#111" }, svg);
+      const label = el("text", { x: cx + 0.14, y: cy - 0.14, class: "waypoint-p", "font-size": 0.34, fill: "#111",
+        stroke: "#fff", "stroke-width": 0.08, "paint-order": "stroke" }, svg);
       label.textContent = chance.toFixed(2);
     }
   });
