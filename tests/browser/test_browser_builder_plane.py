@@ -193,4 +193,12 @@ def test_a_self_crossing_obstacle_shows_the_servers_refusal_beside_it(server, br
     wait_until(page, "document.getElementById('cell-status').textContent.startsWith('Imported')")
     assert builder_config(page)["trajectories"] == [{"label": "trajectory 1", "path": [[5, 0.5], [2, 9]]},
                                                     {"label": "left", "path": [[5, 0.5], [3.5, 3], [2, 9]]}]
+    imported = builder_config(page)
+    bad = tmp_path / "through.json"
+    bad.write_text(json.dumps([[5, 0.5], [5, 8]]))
+    page.get_by_label("Import trajectories").set_input_files([str(bad)])
+    wait_until(page, "document.getElementById('import-errors').textContent.length > 0")
+    assert page.locator("#import-errors li").all_inner_texts() == [
+        "Not imported: trajectories[2].path: segment 1 ([5, 0.5] -> [5, 8]) crosses obstacle 0"]
+    assert builder_config(page) == imported  # a refused file changes nothing
     page.context.close()

@@ -32,8 +32,8 @@ const scores = new Map(); // JSON of {environment, path} -> the score route's an
 let refreshTimer = null;
 let refreshSeq = 0;
 let problems = []; // the server's last refusal: {field, message} each, shown beside its field
-let planeDrawing = null;
-let planeCursor = null; // the keyboard's place on the plane [x, y] // plane.js's drawing of the plane on screen: clicks are read through it
+let planeDrawing = null; // plane.js's drawing of the plane on screen: clicks are read through it
+let planeCursor = null; // the keyboard's place on the plane [x, y]
 const draft = []; // the corners of the obstacle being drawn (it joins the plane once closed)
 
 const api = (method, path, body) => request(method, `/api/v1/admin${path}`, { token, body });
@@ -958,6 +958,7 @@ async function importTrajectories(event) {
   if (!chosen.length) return;
   const files = await Promise.all(chosen.map(async (file) => ({ name: file.name, text: await file.text() })));
   event.target.value = "";
+  list($("import-errors"), []);
   try {
     const answer = await api("POST", "/builder/trajectories", { config, files, append: true });
     config = answer.config;
@@ -966,7 +967,9 @@ async function importTrajectories(event) {
     changed();
   } catch (error) {
     if (error instanceof ApiError && error.status === 401) { signOut(); return; }
-    showProblems((error.body && error.body.errors) || [{ field: "", message: error.message }]);
+    // beside the import (the config, unchanged, is still checked as it is: the list under Validation is its)
+    const found = (error.body && error.body.errors) || [{ field: "", message: error.message }];
+    list($("import-errors"), found.map((e) => `Not imported: ${fieldMessage(e)}`));
   }
 }
 
