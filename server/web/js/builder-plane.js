@@ -168,7 +168,8 @@ export function renderObstacles(box, env, draft, { onDelete }) {
   const hint = document.createElement("p");
   hint.className = "muted";
   hint.textContent = draft.length
-    ? `Being drawn: ${draft.length} corner${draft.length === 1 ? "" : "s"} (${draft.map(pointText).join(" ")}).`
+    ? `Being drawn: ${draft.length} corner${draft.length === 1 ? "" : "s"} (${draft.map(pointText).join(" ")}); `
+      + "it joins the plane (and the config) once closed."
     : obstacles.length ? "" : "No obstacle: choose \"adds a corner\" above and click the corners in turn.";
   if (hint.textContent) box.appendChild(hint);
 }
