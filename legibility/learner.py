@@ -27,13 +27,13 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
-from itertools import cycle, islice
+from itertools import cycle, islice, pairwise
 from typing import Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
-from legibility.environment import N_ACTIONS, Cell, Environment, cached_environment
-from legibility.inference import legibility_of_probabilities
+from legibility.environment import N_ACTIONS, Cell, Environment
+from legibility.inference import legibility_of_probabilities, segment_legibility, segment_sums
 from legibility.observers import (
     CellTables,
     DistanceObserver,
@@ -67,6 +67,7 @@ from legibility.rule import (
     shaped_reward_one,
     step_reward_one,
 )
+from legibility.workspace import cached_learning_environment
 
 STATE_VERSION = 1
 _TWO_TO_MINUS_53 = 2.0**-53
@@ -274,11 +275,16 @@ def rollout_legibility(tables: CellTables, env_index: int, *, cells: np.ndarray)
 class _EnvModel:
     """One environment's tables as Python lists, for a learner that steps on scalars."""
 
-    __slots__ = ("_lists", "cells", "env", "n_cells", "p_target", "start", "tables", "target", "transitions")
+    __slots__ = ("_lists", "_segments", "cells", "env", "lattice", "n_actions", "n_cells", "p_target", "start",
+                 "tables", "target", "transitions")  # fmt: skip
 
     def __init__(self, env: Environment) -> None:
         self.env = env
         self.tables = cell_tables(env)
+        self.n_actions = env.n_actions
+        #: a plane's lattice (8 moves): Q-OBS-L reads the polyline's sums (CellTables.segments)
+        self.lattice = self.n_actions != N_ACTIONS
+        self._segments: tuple[list[float], np.ndarray] | None = None
         self.transitions: list[int] = env.transitions.reshape(-1).tolist()
         self.p_target: list[float] = self.tables.p_target.tolist()
         self.cells: tuple[Cell, ...] = tuple(env.cell(c) for c in range(env.n_cells))
@@ -294,6 +300,15 @@ class _EnvModel:
             found = (table, np.asarray(table, dtype=np.float64).tolist())
             self._lists[id(table)] = found
         return found[1]
+
+    @property
+    def segments(self) -> tuple[list[float], np.ndarray]:
+        """A lattice's moves by flat (cell, action): their durations, and their segments' (A, B)
+        (``CellTables.segments``, the costly table: built on first use, by Q-OBS-L only)."""
+        if self._segments is None:
+            durations, integrals = self.tables.segments
+            self._segments = (durations.reshape(-1).tolist(), integrals.reshape(-1, 2))
+        return self._segments
 
 
 @lru_cache(maxsize=256)
@@ -366,13 +381,12 @@ class StepLearner:
         q: np.ndarray | None = None,
     ) -> None:
         """A learner at the start of its first episode; ``q`` replaces the initial Q-table
-        (kept as it is when it is C-contiguous float64 of shape (cells, 4), else copied so)."""
+        (kept as it is when it is C-contiguous float64 of shape (cells, actions), else copied so:
+        4 actions on a grid, 8 on a plane's lattice)."""
         if episodes < 1:
             raise ValueError("episodes: must be at least 1")
-        if env.n_actions != N_ACTIONS:
-            raise ValueError(
-                "env: the step-by-step learner runs on grids; a plane's lattice trains in legibility.engines.train_sessions"
-            )
+        if env.n_actions != N_ACTIONS and params is not None and params.shaping == Shaping.POLICY:
+            raise ValueError("shaping: 'policy' runs on grids only (Advise's policies are of 4 actions)")
         self.env = env
         self.seed = int(seed)
         self.run = int(run)
@@ -382,7 +396,7 @@ class StepLearner:
             q = initial_q_table(
                 self.seed,
                 self.run,
-                shape=(env.n_cells, N_ACTIONS),
+                shape=(env.n_cells, env.n_actions),
                 low=self.params.q_init_low,
                 high=self.params.q_init_high,
             )
@@ -393,6 +407,7 @@ class StepLearner:
         self._head: tuple[Any, ...] | None = None  # the state's JSON head, and what it was made of
         self._known_source: tuple[Observer, _Source | None] | None = None
         self._known_sums: tuple[list[float], int, float, float] | None = None
+        self._known_segments: tuple[int, float, float, float] | None = None
         self._delta: list[int] | None = [0] * (env.n_cells * N_ACTIONS) if self.params.shaping == Shaping.POLICY else None
         self._start_episode()
 
@@ -417,7 +432,7 @@ class StepLearner:
 
     @property
     def q(self) -> np.ndarray:
-        """The Q-table ``[cells, 4]``; the scalar steps read and write it through a flat memoryview."""
+        """The Q-table ``[cells, actions]``; the scalar steps read and write it through a flat memoryview."""
         return self._q
 
     @q.setter
@@ -425,8 +440,9 @@ class StepLearner:
         table = np.ascontiguousarray(q, dtype=np.float64)
         if not table.flags.writeable:  # e.g. np.frombuffer of bytes: the steps write into it
             table = table.copy()
-        if table.shape != (self._model.n_cells, N_ACTIONS):
-            raise ValueError(f"q: shape {table.shape}, expected ({self._model.n_cells}, {N_ACTIONS})")
+        shape = (self._model.n_cells, self._model.n_actions)
+        if table.shape != shape:
+            raise ValueError(f"q: shape {table.shape}, expected {shape}")
         self._q, self._qv = table, table.data.cast("B").cast("d")
 
     # ----------------------------------------------------------------- state
@@ -486,9 +502,10 @@ class StepLearner:
                                          delta[pos * 4 : pos * 4 + 4], rule.consistency)  # fmt: skip
             action = draw_action_one(combined, (bits >> 11) * _TWO_TO_MINUS_53)
         else:
-            explore, random_action = explore_and_action_one(bits, self._rule.explore_at)
-            action = random_action if explore else first_argmax_one(self._qv, pos)
-        self._action, self._next = action, self._model.transitions[pos * N_ACTIONS + action]
+            actions = self._model.n_actions
+            explore, random_action = explore_and_action_one(bits, self._rule.explore_at, actions)
+            action = random_action if explore else first_argmax_one(self._qv, pos, actions)
+        self._action, self._next = action, self._model.transitions[pos * self._model.n_actions + action]
         return self._next
 
     def propose(self) -> Snippet | None:
@@ -512,12 +529,43 @@ class StepLearner:
         belief = self._model.p_target if source.belief is None else source.belief
         if label:  # LegibilityObserver.label_feedback: its P(g* | prefix)
             return belief[nxt]
+        if self._model.lattice:
+            return self._segment_o_hat()
         k = len(self.trajectory)
         p_sum, kp_sum = self._belief_sums(belief)
         p_sum, kp_sum = running_sums(p_sum, kp_sum, steps=k, p=belief[nxt])
         if belief is not self._model.p_target:
             self._known_sums = (belief, self.steps_trained + 1, p_sum, kp_sum)
         return prefix_legibility_one(k, p_sum=p_sum, kp_sum=kp_sum)
+
+    def _segment_sums(self) -> tuple[float, float, float]:
+        """(T, S0, S1) of the current prefix's polyline on a lattice (``inference.segment_sums``):
+        remembered from the step just taken, else replayed over the prefix, the same additions in
+        the same order (a blocked move lasts no time and adds nothing)."""
+        trajectory = self.trajectory
+        if len(trajectory) == 1:
+            return 0.0, 0.0, 0.0
+        known = self._known_segments
+        if known is not None and known[0] == self.steps_trained:
+            return known[1], known[2], known[3]
+        model = self._model
+        durations, integrals = model.segments
+        time, s0, s1 = 0.0, 0.0, 0.0
+        for pos, nxt in pairwise(trajectory):
+            edge = pos * model.n_actions + model.transitions[pos * model.n_actions :][: model.n_actions].index(nxt)
+            time, s0, s1 = segment_sums(time, s0, s1, duration=durations[edge], integrals=integrals[edge])
+        return float(time), float(s0), float(s1)
+
+    def _segment_o_hat(self) -> float:
+        """Q-OBS-L's O-hat of the pending step on a lattice: the plane's lambda of the polyline
+        through the centres at constant speed (what the numpy engine's lattice sums give)."""
+        model = self._model
+        durations, integrals = model.segments
+        edge = self.trajectory[-1] * model.n_actions + self._action
+        time, s0, s1 = self._segment_sums()
+        time, s0, s1 = segment_sums(time, s0, s1, duration=durations[edge], integrals=integrals[edge])
+        self._known_segments = (self.steps_trained + 1, float(time), float(s0), float(s1))
+        return float(segment_legibility(time, s0, s1))
 
     def prefix_feedback(self, observer: Observer) -> float:
         """What policy shaping's label compares the pending step with: the observer's
@@ -621,7 +669,7 @@ class StepLearner:
         shaped = shaped_reward_one(rule.shaping, reward, o_hat=o_hat, beta=rule.beta, gamma=rule.gamma,
                                    o_hat_here=o_hat_here, terminated=terminated)  # fmt: skip
         q_update_one(self._qv, pos, action=self._action, next_row=nxt, shaped=shaped, terminated=terminated,
-                     alpha=rule.alpha, gamma=rule.gamma)  # fmt: skip
+                     alpha=rule.alpha, gamma=rule.gamma, actions=self._model.n_actions)  # fmt: skip
         if label and self._delta is not None:
             self._delta[pos * N_ACTIONS + self._action] += label
         self._p_sum, self._kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._model.p_target[nxt])
@@ -781,7 +829,7 @@ class StepLearner:
     def from_state(cls, state: dict[str, Any]) -> StepLearner:
         if state.get("version") != STATE_VERSION:
             raise ValueError(f"unsupported learner state version {state.get('version')!r}")
-        env = cached_environment(state["env"])
+        env = cached_learning_environment(state["env"])
         learner = cls(
             env,
             seed=state["seed"],
@@ -808,7 +856,7 @@ class StepLearner:
         pending = state.get("pending")
         if pending:
             self._action, self._next = int(pending[0]), int(pending[1])
-        self._known_sums = None
+        self._known_sums = self._known_segments = None
         if self._params.shaping == Shaping.POLICY:
             delta = state.get("delta")
             cells = model.n_cells * N_ACTIONS
@@ -884,16 +932,16 @@ def _replay_sums(cells: list[int], p_target: list[float]) -> tuple[float, float]
 def _greedy_path(q: FloatTable, model: _EnvModel, *, policy: tuple[list[int], _Rule] | None = None) -> list[int]:
     """Local cells of the greedy rollout from the start: to the target or ``n_cells`` steps
     (with ``policy``, Delta and the rule of a policy-shaped learner: :func:`acting_greedy_one`)."""
-    transitions, target, limit = model.transitions, model.target, model.n_cells
+    transitions, target, limit, actions = model.transitions, model.target, model.n_cells, model.n_actions
     pos = model.start
     path, seen = [pos], {pos: 0}
     while pos != target and len(path) <= limit:
         if policy is None:
-            action = first_argmax_one(q, pos)
+            action = first_argmax_one(q, pos, actions)
         else:
             action = acting_greedy_one(q, policy[0], pos, temperature=policy[1].temperature,
                                        consistency=policy[1].consistency)  # fmt: skip
-        pos = transitions[pos * N_ACTIONS + action]
+        pos = transitions[pos * actions + action]
         if pos in seen:  # never the target: the path goes round this cycle to the last step
             path.extend(islice(cycle(path[seen[pos] :]), limit + 1 - len(path)))
             break
@@ -909,9 +957,9 @@ def _encode_q(q: np.ndarray) -> str:
 
 
 def _decode_q(text: str, *, env: Environment) -> np.ndarray:
-    """A writable ``[cells, 4]`` float64 table from ``_encode_q``'s text."""
+    """A writable ``[cells, actions]`` float64 table from ``_encode_q``'s text."""
     q = np.frombuffer(bytearray(binascii.a2b_base64(text)), dtype="<f8")  # a bytearray: writable
-    return q.reshape(env.n_cells, N_ACTIONS)
+    return q.reshape(env.n_cells, env.n_actions)
 
 
 @lru_cache(maxsize=1024)

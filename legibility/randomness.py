@@ -84,6 +84,6 @@ def explore_and_action(bits: np.ndarray, threshold: np.ndarray, *, actions: int 
     return (bits >> _S11) < threshold, (bits & np.uint64(actions - 1)).astype(np.int64)
 
 
-def explore_and_action_one(bits: int, threshold: int) -> tuple[bool, int]:
+def explore_and_action_one(bits: int, threshold: int, actions: int = 4) -> tuple[bool, int]:
     """:func:`explore_and_action` of one step's bits (Python ints; ``threshold`` as an int)."""
-    return (bits >> 11) < threshold, bits & 3
+    return (bits >> 11) < threshold, bits & (actions - 1)

@@ -130,8 +130,16 @@ def first_argmax(values: np.ndarray) -> np.ndarray:
     return np.where(np.maximum(c[2], c[3]) > np.maximum(c[0], c[1]), high, low)
 
 
-def first_argmax_one(q: FloatTable, row: int) -> int:
-    """:func:`first_argmax` of row ``row`` of a flat ``[rows * 4]`` table (e.g. a memoryview of Q)."""
+def first_argmax_one(q: FloatTable, row: int, actions: int = N_ACTIONS) -> int:
+    """:func:`first_argmax` of row ``row`` of a flat ``[rows * actions]`` table (e.g. a memoryview
+    of Q; a lattice's 8 columns: one strict comparison per column, as the numpy form)."""
+    if actions != N_ACTIONS:
+        base = row * actions
+        best, index = q[base], 0
+        for a in range(1, actions):
+            if q[base + a] > best:
+                best, index = q[base + a], a
+        return index
     base = row * N_ACTIONS
     c0, c1, c2, c3 = q[base], q[base + 1], q[base + 2], q[base + 3]
     low = 1 if c1 > c0 else 0
@@ -177,8 +185,20 @@ def q_update_one(
     terminated: bool,
     alpha: float,
     gamma: float,
+    actions: int = N_ACTIONS,
 ) -> None:
-    """:func:`q_update` of one step, in place on a flat ``[rows * 4]`` table (a memoryview of Q)."""
+    """:func:`q_update` of one step, in place on a flat ``[rows * actions]`` table (a memoryview of Q)."""
+    if actions != N_ACTIONS:  # a lattice's 8 columns: numpy's max, NaN-propagating as it is
+        base = next_row * actions
+        next_max = q[base]
+        for a in range(1, actions):
+            value = q[base + a]
+            next_max = next_max if next_max > value or next_max != next_max else value
+        target = shaped if terminated else shaped + gamma * next_max
+        flat = row * actions + action
+        old = q[flat]
+        q[flat] = old + alpha * (target - old)
+        return
     base = next_row * N_ACTIONS
     c0, c1, c2, c3 = q[base], q[base + 1], q[base + 2], q[base + 3]
     # maximum_one(maximum_one(c0, c1), maximum_one(c2, c3)) (row_max), written out

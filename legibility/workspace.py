@@ -282,3 +282,19 @@ def learning_environment(workspace: Workspace[Any], *, resolution: float | None 
     if not isinstance(workspace, Plane):
         raise InvalidEnvironment("kind", f"no learners on a {workspace.kind}")
     return lattice_of(workspace, resolution)
+
+
+def cached_learning_environment(data: dict[str, Any]) -> Environment:
+    """The environment a learner's state names (``Environment.to_dict``, or a lattice's: its
+    plane's with its ``resolution``), one instance per data seen (``cached_environment``'s
+    rule: a server restoring learners step after step reuses one, and its tables)."""
+    if data.get("kind", "grid") == "grid":
+        return cached_environment({k: v for k, v in data.items() if k != "kind"})
+    return _lattice_from_json(json.dumps(data, sort_keys=True))
+
+
+@lru_cache(maxsize=64)
+def _lattice_from_json(text: str) -> Environment:
+    data = json.loads(text)
+    resolution = data.pop("resolution", None)
+    return learning_environment(cached_workspace(data), resolution=resolution)
