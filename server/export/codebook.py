@@ -29,7 +29,9 @@ class Column:
 #: A goal index, as the codebook says it everywhere.
 _GOAL = "0-based index into the environment's goals (study.json), not the position on the screen"
 _CELLS = ("JSON list from the start of cells [row, col] (row 0 at the top, col 0 at the left) on a grid, "
-          "or of points [x, y] (x to the right, y up; timed: [x, y, t], t in seconds) on a plane")
+          "or of points [x, y] (x to the right, y up; timed: [x, y, t], t in seconds) on a plane (a learning "
+          "study's learners move on the plane's lattice: their paths are its cells' centres, and study.json's "
+          "lattice gives its resolution, rows and cols)")
 
 CODEBOOK: dict[str, tuple[Column, ...]] = {
     "conditions": (

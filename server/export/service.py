@@ -18,6 +18,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from legibility.lattice import Lattice
 from legibility.workspace import target_probability_at
 from server.enums import ParticipantStatus, SnippetKind
 from server.export.codebook import CODEBOOK, PAYMENTS, codebook_table
@@ -64,6 +65,19 @@ class _Records:
     participants: dict[int, Participant]
     snippets: dict[int, Snippet]
     versions: dict[int | None, int]
+    lattice: Lattice | None
+    """A plane's learning study: the lattice its learners move on (their cells are exported as its points)."""
+
+    def path(self, cells: list[Any] | None) -> list[Any] | None:
+        """A learner's path as exported: its cells [row, col], or on a plane the lattice centres [x, y]."""
+        if cells is None or self.lattice is None:
+            return cells
+        return self.lattice.points([self.lattice.index((row, col)) for row, col in cells])
+
+    def snippet_cells(self, snippet: Snippet) -> list[Any]:
+        """A snippet's path as exported: a learning snippet's is a learner's (``path``)."""
+        cells: list[Any] = snippet.cells
+        return self.path(cells) if snippet.kind == SnippetKind.LEARNING else cells  # type: ignore[return-value]
 
     def run_condition(self, run_id: int | None) -> str | None:
         return self.conditions[self.runs[run_id].condition_id].name if run_id in self.runs else None
@@ -97,7 +111,26 @@ def _records(session: Session, study: Study, *, include_pilot: bool) -> _Records
         },
         snippets={s.id: s for s in snippets},
         versions={version_id: version for version_id, version in versions.all()},
+        lattice=study_lattice(study),
     )
+
+
+def study_lattice(study: Study) -> Lattice | None:
+    """The lattice a plane's learning study's learners move on (None for any other study)."""
+    config = study_config(study)
+    if not isinstance(config, LearningStudyConfig) or config.workspace().kind == "grid":
+        return None
+    env = config.env()
+    assert isinstance(env, Lattice)
+    return env
+
+
+def study_header(study: Study) -> dict[str, Any]:
+    """What an export says of its study (study.json): its slug, kind and config, and for a plane's
+    learning study its lattice (resolution, rows, cols), which its learners' paths are points of."""
+    lattice = study_lattice(study)
+    return {"slug": study.slug, "kind": study.kind, "config": study.config,
+            **({} if lattice is None else {"lattice": lattice.describe()})}  # fmt: skip
 
 
 def export_tables(session: Session, *, slug: str, include_pilot: bool = False) -> dict[str, pd.DataFrame]:
@@ -150,7 +183,7 @@ def _run_rows(session: Session, records: _Records) -> list[list[Any]]:
     return [
         [r.id, records.run_condition(r.id), records.conditions[r.condition_id].observer, r.index, r.seed,
          r.status, r.episode, r.step, r.steps_trained, r.final_legibility, r.final_reached,
-         json.dumps(r.final_trajectory), withdrawn.get(r.id, 0), records.versions.get(r.model_version_id)]
+         json.dumps(records.path(r.final_trajectory)), withdrawn.get(r.id, 0), records.versions.get(r.model_version_id)]
         for r in records.runs.values()
     ]  # fmt: skip
 
@@ -161,8 +194,9 @@ def _episode_rows(session: Session, records: _Records) -> list[list[Any]]:
         .order_by(Episode.run_id, Episode.episode)
     )  # fmt: skip
     return [
-        [e.run_id, records.run_condition(e.run_id), e.episode, e.length, e.terminated, json.dumps(e.trajectory),
-         e.greedy_reached, e.greedy_legibility, json.dumps(e.greedy_trajectory)]
+        [e.run_id, records.run_condition(e.run_id), e.episode, e.length, e.terminated,
+         json.dumps(records.path(e.trajectory)), e.greedy_reached, e.greedy_legibility,
+         json.dumps(records.path(e.greedy_trajectory))]
         for e in episodes
     ]  # fmt: skip
 
@@ -172,7 +206,7 @@ def _snippet_row(s: Snippet, records: _Records) -> list[Any]:
     # A reused prefix is the same snippet; its feedback rows name every run that applied it.
     return [
         s.id, s.kind, s.mode, s.label, s.position, s.run_id, records.snippet_condition(s), s.episode,
-        len(s.cells) - 1, json.dumps(s.cells), json.dumps(s.trajectory) if s.trajectory else None, s.fraction,
+        len(s.cells) - 1, json.dumps(records.snippet_cells(s)), json.dumps(s.trajectory) if s.trajectory else None, s.fraction,
         s.target_goal, s.guesses, s.target_guesses, s.status, s.o_hat, None, _iso(s.created_at),
         _iso(s.resolved_at), s.query_score, records.versions.get(s.chosen_by_version_id),
     ]  # fmt: skip
@@ -331,7 +365,7 @@ def export_zip(session: Session, *, slug: str, include_pilot: bool = False) -> b
     with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
         archive.writestr(
             "study.json",
-            json.dumps({"slug": study.slug, "kind": study.kind, "config": study.config}, indent=2),
+            json.dumps(study_header(study), indent=2),
         )
         for name, frame in export_tables(session, slug=slug, include_pilot=include_pilot).items():
             archive.writestr(f"{name}.csv", to_csv(frame))
@@ -343,7 +377,7 @@ def export_json(session: Session, *, slug: str, include_pilot: bool = False) -> 
     study: Study = get_study(session, slug)
     tables = export_tables(session, slug=slug, include_pilot=include_pilot)
     return {
-        "study": {"slug": study.slug, "kind": study.kind, "config": study.config},
+        "study": study_header(study),
         **{name: json.loads(frame.to_json(orient="records")) for name, frame in tables.items()},
         "codebook": json.loads(codebook_table().to_json(orient="records")),
     }

@@ -55,6 +55,8 @@ def task_payload(
     )
     # a stop-mode task plays all of its path but the arrival on a goal, which would name it
     cells = _played(env, snippet.cells) if mode == SnippetMode.STOP else [list(c) for c in snippet.cells]
+    if snippet.kind == SnippetKind.LEARNING and env.kind != "grid":  # lattice cells: shown as the plane's points
+        cells = _lattice_points(config.env(), json.dumps(cells))
     places = _shown_of(env)["goals"]  # type: ignore[arg-type]
     goals = [
         {"index": i, "cell": places[goal], "colour": participant.palette[i]}
@@ -76,6 +78,19 @@ def task_payload(
         },
         "progress": progress(participant, tasks=tasks),
     }
+
+
+def _lattice_points(lattice: Hashable, cells: str) -> list[list[float]]:
+    points: list[list[float]] = json.loads(_lattice_points_json(lattice, cells))
+    return points
+
+
+@lru_cache(maxsize=4096)
+def _lattice_points_json(lattice: Hashable, cells: str) -> str:
+    """A learning snippet's lattice cells [row, col] as the centres [x, y] the page moves the
+    agent along (``Lattice.points``), once per snippet and process."""
+    env: Any = lattice  # a legibility.lattice.Lattice (imported by the study's config, not here)
+    return json.dumps(env.points([env.index(tuple(c)) for c in json.loads(cells)]))
 
 
 def _played(env: Workspace[Any], cells: list[Any]) -> list[Any]:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from pydantic import Field
+
 from server.api import Answer
 from server.enums import RunStatus
 
@@ -18,7 +20,10 @@ class RunDetail(Answer):
     episode: int
     step: int
     environment: dict[str, Any]
-    greedy_trajectory: list[list[int]] | None
+    greedy_trajectory: list[list[int]] | list[list[float]] | None = Field(
+        description="Cells [row, col] on a grid; on a plane, the lattice cells' centres [x, y] (environment.lattice "
+        "says its resolution)."
+    )
     greedy_reached: bool | None
     greedy_legibility: float | None
-    current_trajectory: list[list[int]]
+    current_trajectory: list[list[int]] | list[list[float]]

@@ -17,7 +17,12 @@ from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_valid
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
 from legibility.observers import ObserverName
 from legibility.parameters import DEFAULT_SHAPING, LearningParameters, Shaping
-from legibility.workspace import GridWorkspace, Workspace, cached_workspace
+from legibility.workspace import (
+    GridWorkspace,
+    Workspace,
+    cached_learning_environment,
+    cached_workspace,
+)
 from server.api import Strict
 from server.enums import SnippetMode, Strategy, StudyKind
 from server.limits import (
@@ -244,9 +249,13 @@ class StudyBase(Strict):
         return value
 
     def env(self) -> Environment:
-        """The study's grid (learning studies run on grids only)."""
+        """Where the study's learners move: its grid, or its plane's lattice (legibility.lattice,
+        at the learning study's ``resolution``; its default when none is given)."""
         if isinstance(self.environment, str):
             return PRESETS[self.environment]
+        if self.environment.get("kind", "grid") != "grid":
+            resolution = getattr(self, "resolution", None)
+            return cached_learning_environment({**self.environment, "resolution": resolution})
         return cached_environment({k: v for k, v in self.environment.items() if k != "kind"})
 
     def workspace(self) -> Workspace[Any]:
@@ -351,6 +360,14 @@ class LearningStudyConfig(StudyBase):
         f"({DEFAULT_SHAPING.value}), stored with the study.",
     )
     human_feedback: HumanFeedbackPolicy = HumanFeedbackPolicy()
+    resolution: float | None = Field(
+        None,
+        gt=0,
+        le=1e6,
+        description="Planes: the side of the lattice cells the learners move on (8-connected; cells "
+        "whose centre is in an obstacle blocked). Default: the plane's longer side / 16.",
+        validate_default=True,
+    )
 
     @field_validator("parameters", mode="before")
     @classmethod
@@ -394,14 +411,27 @@ class LearningStudyConfig(StudyBase):
                     )
         return policy
 
-    @field_validator("environment")
+    @field_validator("resolution")
     @classmethod
-    def _on_a_grid(cls, value: str | dict[str, Any]) -> str | dict[str, Any]:
-        if isinstance(value, dict) and value.get("kind", "grid") != "grid":
+    def _lattice(cls, resolution: float | None, info: ValidationInfo) -> float | None:
+        """A plane's lattice must be laid (not too fine, each goal in a cell of its own, in reach)."""
+        value = info.data.get("environment")
+        if value is None:  # the environment was refused: its own error says why
+            return resolution
+        if isinstance(value, str) or value.get("kind", "grid") == "grid":
+            if resolution is not None:
+                raise ValueError("a grid has its own cells; a resolution is for a plane's lattice")
+            return resolution
+        try:  # cached: a simulated run's every chunk validates its study's config again
+            env = cached_learning_environment({**value, "resolution": resolution})
+        except InvalidEnvironment as exc:
+            raise ValueError(exc.message if exc.field == "resolution" else str(exc)) from None
+        if env.n_cells * env.n_goals > MAX_CELL_GOALS:
             raise ValueError(
-                f"kind: learning studies run on grids; a {value.get('kind')!r} workspace is for judgement studies"
+                f"{env.rows} x {env.cols} cells x {env.n_goals} goals = {env.n_cells * env.n_goals}; at most "
+                f"{MAX_CELL_GOALS} (the size of the per-goal tables a study computes): use a coarser one"
             )
-        return value
+        return resolution
 
     @model_validator(mode="after")
     def _unique_condition_names(self) -> LearningStudyConfig:
@@ -422,6 +452,19 @@ class LearningStudyConfig(StudyBase):
                 f"a study trains at most {MAX_RUN_EPISODES} episodes in all"
             )
         return None
+
+    @model_validator(mode="after")
+    def _policy_shaping_on_grids(self) -> LearningStudyConfig:
+        if self.workspace().kind == "grid":
+            return self
+        for i, condition in enumerate(self.conditions):
+            if self.condition_parameters(condition).shaping == Shaping.POLICY:
+                field = f"conditions[{i}].shaping" if condition.shaping else "parameters.shaping"
+                raise ValueError(
+                    f"{field}: 'policy' runs on grids only (Advise's feedback policy is over a grid's 4 "
+                    "actions); on a plane choose paper, cost or potential"
+                )
+        return self
 
     @model_validator(mode="after")
     def _potential_needs_a_state_observer(self) -> LearningStudyConfig:

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 
 from legibility.colours import condition_colours as legibility_condition_colours
 from legibility.frontier import standing
+from legibility.lattice import Lattice, lattice_standing, move_counts
 from legibility.observers import ObserverName
 from legibility.workspace import GridWorkspace, Workspace
 from server.db import Database
@@ -508,6 +509,10 @@ def _condition_summary(
 def _final_standing(env: Any, trajectory: list[list[int]] | None) -> dict[str, Any]:
     if not trajectory:
         return {"final_length": None, "final_frontier_gap": None}
+    if isinstance(env, Lattice):  # the polyline's length, against the best lattice path of its moves
+        cells = [env.index((row, col)) for row, col in trajectory]
+        gap = lattice_standing(env, cells)[2] if cells[-1] == env.target_index else None
+        return {"final_length": env.length_of(*move_counts(env, cells)), "final_frontier_gap": gap}
     stand = standing(env, [(row, col) for row, col in trajectory])
     return {"final_length": stand["length"], "final_frontier_gap": stand["frontier_gap"]}
 
@@ -544,6 +549,9 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
         }  # fmt: skip
     learner = StepLearner.from_json(run.state)
     rollout = learner.greedy()
+    env = learner.env
+    # on a plane's lattice: the plane as a page draws it, and the paths as the cells' centres
+    greedy = [env.index(c) for c in rollout.cells]
     return {
         "run": run.id,
         "condition": condition.name if condition else None,
@@ -551,9 +559,10 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
         "status": run.status,
         "episode": run.episode,
         "step": run.step,
-        "environment": learner.env.to_dict(),
-        "greedy_trajectory": [list(c) for c in rollout.cells],
+        "environment": {**env.plane.shown(), **env.plane.drawing(), "lattice": env.describe()}
+        if isinstance(env, Lattice) else env.to_dict(),
+        "greedy_trajectory": env.trajectory(greedy),
         "greedy_reached": rollout.reached,
         "greedy_legibility": rollout.legibility,
-        "current_trajectory": [list(learner.env.cell(c)) for c in learner.trajectory],
+        "current_trajectory": env.trajectory(learner.trajectory),
     }

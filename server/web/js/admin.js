@@ -2,6 +2,7 @@
 import { ApiError, request } from "./api.js";
 import { Strategy, StudyKind, StudyState } from "./constants.js";
 import { drawPath } from "./grid.js";
+import { drawPlanePath } from "./plane.js";
 
 const $ = (id) => document.getElementById(id);
 const SVG = "http://www.w3.org/2000/svg";
@@ -530,9 +531,12 @@ async function showRun(runId) {
   selectedRun = runId;
   const env = run.environment;
   const goals = env.goals.map((cell, i) => ({ index: i, cell, colour: i === env.target ? "#0072B2" : "#E69F00" }));
-  drawPath($("run-grid"), { rows: env.rows, cols: env.cols, walls: env.walls, start: env.start }, goals, run.greedy_trajectory);
+  // a plane's learners move on its lattice: the path is the cells' centres, drawn on the plane
+  if (env.kind === "plane") drawPlanePath($("run-grid"), env, goals, run.greedy_trajectory);
+  else drawPath($("run-grid"), { rows: env.rows, cols: env.cols, walls: env.walls, start: env.start }, goals, run.greedy_trajectory);
   const leg = run.greedy_legibility === null ? "does not reach the target" : `legibility ${run.greedy_legibility.toFixed(3)}`;
-  $("run-caption").textContent = `Run ${run.run} (${run.condition} #${run.index}), episode ${run.episode}: greedy trajectory, ${leg}. `
+  const lattice = env.lattice ? ` (on the plane's lattice of resolution ${env.lattice.resolution})` : "";
+  $("run-caption").textContent = `Run ${run.run} (${run.condition} #${run.index}), episode ${run.episode}: greedy trajectory${lattice}, ${leg}. `
     + `The target is goal ${env.target + 1} (blue), the others are orange.`;
   runFigure.hidden = false;
   document.querySelector(".run-detail")?.remove();
