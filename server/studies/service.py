@@ -275,6 +275,15 @@ def _attention_items(config: StudyBase) -> list[Any]:
     return config.attention_checks.items if config.attention_checks else []
 
 
+def _judged_path(env: Any, cells: list[list[int]]) -> list[list[Any]]:
+    """A learned trajectory as a judgement study shows it: its cells on a grid; on a plane, its
+    lattice cells' centres, a blocked move (which lasts no time) left out."""
+    if not isinstance(env, Lattice):
+        return cells
+    points = env.points([env.index((row, col)) for row, col in cells])
+    return [p for i, p in enumerate(points) if i == 0 or p != points[i - 1]]
+
+
 def _paths_from_learning_study(
     session: Session, config: JudgementStudyConfig
 ) -> list[tuple[str, list[list[Any]]]]:
@@ -286,6 +295,7 @@ def _paths_from_learning_study(
     if study_config(study).workspace() != config.workspace():
         raise ApiError(422, "invalid_request", "from_study.study: it uses another environment")
     out: list[tuple[str, list[list[Any]]]] = []
+    env = study_config(study).env()
     for condition in study.conditions:
         runs = session.scalars(
             select(Run)
@@ -297,7 +307,7 @@ def _paths_from_learning_study(
         ]
         for run in picked:
             assert run.final_trajectory is not None
-            out.append((f"{study.slug}/{condition.name}/run {run.index}", run.final_trajectory))
+            out.append((f"{study.slug}/{condition.name}/run {run.index}", _judged_path(env, run.final_trajectory)))
     if not out:
         raise ApiError(422, "invalid_request", f"from_study.study: {source.study!r} has no finished runs yet")
     return out
