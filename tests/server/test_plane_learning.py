@@ -1,0 +1,183 @@
+"""Learning studies on a plane, over HTTP against a live `legibility serve`: the config checked
+(the lattice's resolution, policy shaping refused; a 422 naming the field, nothing stored), a
+person's task showing a learning snippet as the lattice cells' centres on the plane, the answer
+training the run, simulated runs trained by the background worker, the export and the run view
+giving points and the lattice's resolution, the learned strategy's queries, and `legibility bots`
+training a human condition whose greedy rollouts reach the target."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from itertools import pairwise
+
+import httpx
+import pytest
+
+from legibility.lattice import lattice_of
+from legibility.plane import Plane
+from tests.factories import ADMIN, ROOT, Participant
+from tests.servers import Server, free_port
+
+SQUARE = {"kind": "plane", "name": "square", "width": 10, "height": 10, "start": [5, 0.5], "goals": [[3, 8], [7, 8]],
+          "obstacles": [[[4, 3], [6, 3], [6, 5], [4, 5]]]}  # fmt: skip
+
+
+def learning(slug: str, **overrides: object) -> dict:
+    config = {"kind": "learning", "slug": slug, "environment": SQUARE, "resolution": 1.0, "episodes": 3, "seed": 2,
+              "conditions": [{"observer": "human", "runs": 1}, {"observer": "Q-OBS-L", "runs": 1}],
+              "human_feedback": {"judged_episodes": [0]}, "tasks_per_participant": 5}  # fmt: skip
+    return {**config, **overrides}
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    server = Server(f"sqlite:///{tmp_path_factory.mktemp('plane-learning') / 'study.sqlite'}", free_port())
+    server.start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def client(live):
+    with httpx.Client(base_url=live.base, timeout=60) as c:
+        yield c
+
+
+def study(client, slug: str) -> dict:
+    response = client.get(f"/api/v1/admin/studies/{slug}", headers=ADMIN)
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def wait_for_runs(client, slug: str, *, timeout: float = 120) -> dict:
+    """The study once its simulated runs are done (the background worker trains them)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = study(client, slug)
+        if all(r["status"] == "done" for r in found["runs"] if r["observer"] != "human"):
+            return found
+        time.sleep(0.2)
+    raise AssertionError(f"the simulated runs did not finish: {found['runs']}")
+
+
+def is_lattice_path(points: list, *, start: list, h: float) -> bool:
+    """Whether ``points`` go from the start by the lattice's moves: stay, h or h sqrt(2)."""
+    steps = [math.dist(a, b) for a, b in pairwise(points)]
+    centres = all(abs((x - start[0]) / h - round((x - start[0]) / h)) < 1e-9
+                  and abs((y - start[1]) / h - round((y - start[1]) / h)) < 1e-9 for x, y in points)  # fmt: skip
+    moves = all(min(abs(s - m) for m in (0.0, h, h * math.sqrt(2))) < 1e-9 for s in steps)
+    return points[0] == start and centres and moves
+
+
+@pytest.mark.parametrize(("change", "field", "message"), [
+    ({"resolution": 0.05}, "resolution", "0.05 gives 201 x 201 cells, more than 10000: use a coarser one"),
+    ({"resolution": 5}, "resolution", "goals[1] [7.0, 8.0] falls in the cell of goals[0] at 5: use a finer one"),
+    ({"resolution": -1}, "resolution", "Input should be greater than 0"),
+    ({"environment": "env1"}, "resolution", "a grid has its own cells; a resolution is for a plane's lattice"),
+    ({"parameters": {"shaping": "policy"}}, "parameters.shaping",
+     "'policy' runs on grids only (Advise's feedback policy is over a grid's 4 actions); on a plane choose paper, "
+     "cost or potential"),
+    ({"conditions": [{"observer": "Q-OBS-L", "shaping": "potential"}]}, "conditions[0].shaping",
+     "'potential' needs an observer whose O-hat is a function of the cell; conditions[0] (Q-OBS-L)'s depends on "
+     "the whole prefix"),
+])  # fmt: skip
+def test_a_bad_plane_learning_config_is_refused_naming_its_field_and_nothing_is_stored(client, change, field, message):
+    response = client.post("/api/v1/admin/studies", json=learning("plane-refused", **change), headers=ADMIN)
+    assert response.status_code == 422, response.text
+    errors = response.json()["errors"]
+    assert {"field": field, "message": message} in [{"field": e["field"], "message": e["message"]} for e in errors]
+    assert client.get("/api/v1/admin/studies/plane-refused", headers=ADMIN).status_code == 404
+
+
+def test_a_person_sees_a_learning_snippet_as_lattice_points_and_the_answer_trains_the_run(client):
+    assert client.post("/api/v1/admin/studies", json=learning("plane-learn"), headers=ADMIN).status_code == 201
+    person = Participant(client, "plane-learn")
+    state = person.task()
+    task = state["task"]
+    assert task["kind"] == "learning" and task["workspace"]["kind"] == "plane" and "grid" not in task
+    assert sorted(g["cell"] for g in task["goals"]) == [[3.0, 8.0], [7.0, 8.0]]
+    shown = task["cells"]
+    assert len(shown) >= 2 and shown[-1] != shown[0] and is_lattice_path(shown, start=[5.0, 0.5], h=1.0)
+    before = study(client, "plane-learn")["runs"][0]
+    assert before["observer"] == "human" and before["status"] == "waiting" and before["human_feedback"] == 0
+    target = Participant.shown_index_of(state, [3.0, 8.0])
+    assert person.answer(state, goal=target).status_code == 200
+    after = study(client, "plane-learn")["runs"][0]
+    # the guess is the step's O-hat (1 of 1 named the target), and the run moved on to its next snippet
+    assert after["human_feedback"] == 1 and after["steps_trained"] > before["steps_trained"]
+    exported = client.get("/api/v1/admin/studies/plane-learn/export?format=json", headers=ADMIN).json()
+    snippet = next(s for s in exported["snippets"] if s["status"] == "resolved")
+    assert json.loads(snippet["cells"]) == shown and snippet["o_hat"] == 1.0
+    feedback = [f for f in exported["feedback"] if f["source"] == "participant"]
+    assert [(f["o_hat"], f["snippet"]) for f in feedback] == [(1.0, snippet["snippet"])]
+
+
+def test_simulated_runs_train_and_the_export_gives_points_and_the_resolution(client):
+    assert client.post("/api/v1/admin/studies", json=learning("plane-export", episodes=40), headers=ADMIN).status_code == 201
+    found = wait_for_runs(client, "plane-export")
+    simulated = next(r for r in found["runs"] if r["observer"] == "Q-OBS-L")
+    assert simulated["status"] == "done" and simulated["episode"] == 40
+    exported = client.get("/api/v1/admin/studies/plane-export/export?format=json", headers=ADMIN).json()
+    assert exported["study"]["lattice"] == {"resolution": 1.0, "rows": 10, "cols": 11}
+    run = next(r for r in exported["runs"] if r["observer"] == "Q-OBS-L")
+    final = json.loads(run["final_trajectory"])
+    assert is_lattice_path(final, start=[5.0, 0.5], h=1.0)
+    lattice = lattice_of(Plane.from_dict(SQUARE), 1.0)
+    if run["final_reached"]:  # lambda of the polyline through the centres, by the plane's own quadrature
+        assert final[-1] == lattice.point(lattice.goals[0]) and final[-1] == [3.0, 8.5]
+        plane = Plane.from_dict(SQUARE)
+        moving = [p for i, p in enumerate(final) if i == 0 or p != final[i - 1]]
+        assert run["final_legibility"] == pytest.approx(plane.legibility(plane.read_path(moving)), abs=1e-6)
+    episodes = [e for e in exported["episodes"] if e["run"] == run["run"]]
+    assert len(episodes) == 40
+    for e in episodes[:3]:
+        trajectory = json.loads(e["trajectory"])
+        assert len(trajectory) == e["length"] + 1 and is_lattice_path(trajectory, start=[5.0, 0.5], h=1.0)
+        assert is_lattice_path(json.loads(e["greedy_trajectory"]), start=[5.0, 0.5], h=1.0)
+    detail = client.get(f"/api/v1/admin/studies/plane-export/runs/{run['run']}", headers=ADMIN).json()
+    assert detail["environment"]["kind"] == "plane" and detail["environment"]["lattice"]["resolution"] == 1.0
+    assert detail["greedy_trajectory"] == final and detail["greedy_reached"] == run["final_reached"]
+    dashboard = study(client, "plane-export")["runs"]
+    length = next(r for r in dashboard if r["observer"] == "Q-OBS-L")["final_length"]
+    assert length == pytest.approx(sum(math.dist(a, b) for a, b in pairwise(final)))  # the polyline's length
+
+
+def test_the_learned_strategy_asks_people_about_lattice_prefixes(client):
+    config = learning("plane-learned", episodes=30, conditions=[{"observer": "human", "runs": 2}],
+                      human_feedback={"strategy": "learned", "guess_budget": 12, "guesses_per_query": 2})  # fmt: skip
+    assert client.post("/api/v1/admin/studies", json=config, headers=ADMIN).status_code == 201
+    person = Participant(client, "plane-learned")
+    deadline = time.monotonic() + 120
+    state = person.task()
+    while state["status"] == "wait" and time.monotonic() < deadline:
+        time.sleep(0.3)  # the first round trains the runs against the fallback, then asks
+        state = person.task()
+    assert state["status"] == "task", state
+    assert is_lattice_path(state["task"]["cells"], start=[5.0, 0.5], h=1.0)
+    assert person.answer(state, goal=0).status_code == 200
+    runs = study(client, "plane-learned")["runs"]
+    assert all(r["status"] == "learning" and r["episode"] == 30 for r in runs)
+
+
+def test_bots_train_a_plane_learning_study_whose_human_runs_reach_the_target(client, live):
+    config = learning("plane-bots", episodes=120, conditions=[{"observer": "human", "runs": 2}],
+                      human_feedback={}, tasks_per_participant=100, participant_quota=30)  # fmt: skip
+    assert client.post("/api/v1/admin/studies", json=config, headers=ADMIN).status_code == 201
+    done = subprocess.run(
+        [sys.executable, "-m", "cli.main", "bots", "--url", live.base, "--study", "plane-bots", "--participants", "30",
+         "--rationality", "4", "--lapse", "0", "--not-pilot", "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout)
+    assert summary["errors"] == 0 and summary["answered"] > 1000
+    runs = study(client, "plane-bots")["runs"]
+    assert [r["status"] for r in runs] == ["done", "done"]
+    assert all(r["human_feedback"] > 500 for r in runs)
+    # every run's greedy rollout reaches the target, legibly (the Q-OBS-P runs of this plane reach 0.76-0.79)
+    assert all(r["final_reached"] for r in runs)
+    assert sum(r["final_legibility"] for r in runs) / len(runs) > 0.7
