@@ -12,7 +12,15 @@ from itertools import pairwise
 import httpx
 import pytest
 
-from tests.browser_support import create, needs_chromium, new_page, shot, start_server, stored_responses, wait_until
+from tests.browser_support import (
+    create,
+    needs_chromium,
+    new_page,
+    shot,
+    start_server,
+    stored_responses,
+    wait_until,
+)
 from tests.factories import ADMIN, ADMIN_TOKEN
 
 pytestmark = needs_chromium

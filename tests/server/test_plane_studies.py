@@ -129,13 +129,6 @@ def test_bad_plane_studies_are_refused_naming_the_field(app_client, change, fiel
     assert app_client.get("/api/v1/admin/studies/plane-bad", headers=ADMIN).status_code == 404
 
 
-def test_learning_studies_stay_on_grids(app_client):
-    config = {"kind": "learning", "slug": "plane-learning", "environment": SQUARE, "conditions": [{"observer": "Q-L"}]}
-    response = app_client.post("/api/v1/admin/studies", json=config, headers=ADMIN)
-    assert response.status_code == 422
-    assert "learning studies run on grids" in response.json()["message"]
-
-
 def test_grid_tasks_keep_their_shape_and_record_the_fraction_of_their_steps(app_client):
     path = [[8, 4], [7, 4], [6, 4], [5, 4], [4, 4], [3, 4], [2, 4], [2, 5], [2, 6], [2, 7]]
     create(app_client, {"kind": "judgement", "slug": "grid-stop", "mode": "stop", "trajectories": [{"path": path}],
