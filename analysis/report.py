@@ -23,7 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from tqdm import tqdm
 
-from analysis.data import StudyData, read_study, study_data
+from analysis.data import StoredStudy, StudyData, read_study, study_data
 from analysis.figures import Progress, legibility_bar_figure, save_figure
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
@@ -274,6 +274,29 @@ def plane_section(
     return lines, {"rationality": fit, "files": files}
 
 
+def plane_learning_section(slug: str, stored: StoredStudy) -> tuple[list[str], dict[str, Any]]:
+    """A plane learning study's section: its lattice, and per condition the runs with a final
+    greedy rollout (``done``), those reaching the target and their mean lambda (the plane's, of the polyline through
+    the lattice cells' centres). The grid analyses (people against the model observers, learning
+    curves) are not yet on a plane's lattice."""
+    lattice = stored.config.env().describe()  # a plane's: a Lattice
+    runs = stored.tables["runs"]
+    # a finished run, or a learned one (it holds the result of its latest model version)
+    done = runs[runs["final_reached"].notna()]
+    outcomes = pd.DataFrame([
+        {"condition": condition, "runs": int((runs["condition"] == condition).sum()), "done": len(group),
+         "reaching": int(group["final_reached"].fillna(False).astype(bool).sum()),
+         "mean_legibility": group["final_legibility"].mean()}
+        for condition, group in done.groupby("condition", sort=False)
+    ], columns=["condition", "runs", "done", "reaching", "mean_legibility"])  # fmt: skip
+    lines = [f"## {slug} (learning on a plane)", "",
+             f"The learners move on the plane's lattice of resolution {lattice['resolution']:g} "
+             f"({lattice['rows']} x {lattice['cols']} cells); every observer reads them by the plane's model.", "",
+             "Final greedy rollouts of the runs that have one (mean lambda over those reaching the target):", "",
+             markdown_table(outcomes), ""]  # fmt: skip
+    return lines, {"lattice": lattice, "outcomes": outcomes}
+
+
 def analyze(
     url: str,
     out: str | Path,
@@ -292,6 +315,10 @@ def analyze(
     studies = tqdm(slugs or known, desc="studies", unit=" study", file=sys.stderr, disable=not progress)
     for slug in studies:
         stored = read_study(url, slug)
+        if stored.on_a_plane and stored.kind == "learning":
+            section, numbers[slug] = plane_learning_section(slug, stored)
+            lines += section
+            continue
         if stored.on_a_plane:
             section, numbers[slug] = plane_section(slug, stored.raw_config, stored.tables["judgements"], out=folder)
             lines += section

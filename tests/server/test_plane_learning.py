@@ -3,7 +3,8 @@
 person's task showing a learning snippet as the lattice cells' centres on the plane, the answer
 training the run, simulated runs trained by the background worker, the export and the run view
 giving points and the lattice's resolution, the learned strategy's queries, and `legibility bots`
-training a human condition whose greedy rollouts reach the target."""
+training a human condition whose greedy rollouts reach the target, which `legibility analyze`
+reports with the lattice's resolution."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import pytest
 
 from legibility.lattice import lattice_of
 from legibility.plane import Plane
-from tests.factories import ADMIN, ROOT, Participant
+from tests.factories import ADMIN, ROOT, Participant, run_cli
 from tests.servers import Server, free_port
 
 SQUARE = {"kind": "plane", "name": "square", "width": 10, "height": 10, "start": [5, 0.5], "goals": [[3, 8], [7, 8]],
@@ -163,7 +164,7 @@ def test_the_learned_strategy_asks_people_about_lattice_prefixes(client):
     assert all(r["status"] == "learning" and r["episode"] == 30 for r in runs)
 
 
-def test_bots_train_a_plane_learning_study_whose_human_runs_reach_the_target(client, live):
+def test_bots_train_a_plane_learning_study_whose_human_runs_reach_the_target(client, live, tmp_path):
     config = learning("plane-bots", episodes=120, conditions=[{"observer": "human", "runs": 2}],
                       human_feedback={}, tasks_per_participant=100, participant_quota=30)  # fmt: skip
     assert client.post("/api/v1/admin/studies", json=config, headers=ADMIN).status_code == 201
@@ -180,4 +181,12 @@ def test_bots_train_a_plane_learning_study_whose_human_runs_reach_the_target(cli
     assert all(r["human_feedback"] > 500 for r in runs)
     # every run's greedy rollout reaches the target, legibly (the Q-OBS-P runs of this plane reach 0.76-0.79)
     assert all(r["final_reached"] for r in runs)
-    assert sum(r["final_legibility"] for r in runs) / len(runs) > 0.7
+    mean = sum(r["final_legibility"] for r in runs) / len(runs)
+    assert mean > 0.7
+    # the report says the lattice and the runs' outcomes
+    analysed = run_cli("analyze", "--db", live.url, "--out", str(tmp_path), "--study", "plane-bots")
+    assert analysed.returncode == 0, analysed.stderr
+    report = (tmp_path / "report.md").read_text()
+    assert "## plane-bots (learning on a plane)" in report
+    assert "lattice of resolution 1 (10 x 11 cells)" in report
+    assert "| human | 2 | 2 | 2 | " in report
