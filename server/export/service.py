@@ -12,13 +12,12 @@ import io
 import json
 import zipfile
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from legibility.lattice import Lattice
 from legibility.workspace import target_probability_at
 from server.enums import ParticipantStatus, SnippetKind
 from server.export.codebook import CODEBOOK, PAYMENTS, codebook_table
@@ -40,6 +39,9 @@ from server.runs.consistency import condition_form
 from server.runs.service import withdrawn_updates
 from server.studies.configs_schema import LearningStudyConfig, study_config
 from server.studies.service import get_study
+
+if TYPE_CHECKING:  # a grid's export does not load shapely
+    from legibility.lattice import Lattice
 
 #: The tables of an export and their columns, from the codebook (one definition).
 TABLES: dict[str, list[str]] = {name: [c.name for c in columns] for name, columns in CODEBOOK.items()}
@@ -120,6 +122,8 @@ def study_lattice(study: Study) -> Lattice | None:
     config = study_config(study)
     if not isinstance(config, LearningStudyConfig) or config.workspace().kind == "grid":
         return None
+    from legibility.lattice import Lattice
+
     env = config.env()
     assert isinstance(env, Lattice)
     return env

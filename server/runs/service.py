@@ -24,7 +24,7 @@ from typing import Any, NamedTuple, Protocol
 from sqlalchemy import and_, func, select
 from sqlalchemy.orm import Session
 
-from legibility.environment import Environment
+from legibility.environment import N_ACTIONS, Environment
 from legibility.human_model import snippet_label, target_guesses_of
 from legibility.learner import GreedyRollout, StepLearner, StepRecord
 from legibility.learner import Snippet as LearnerSnippet
@@ -103,6 +103,8 @@ def build_learners(config: LearningStudyConfig) -> list[list[NewRun]]:
     are compared on common random numbers (same initial Q-tables).
     """
     env = config.env()
+    if env.n_actions != N_ACTIONS:  # a plane's lattice: its edges' integrals (seconds on a fine one),
+        env.edge_integrals  # type: ignore[attr-defined]  # noqa: B018  (read by every lambda: here, not in an answer)
     out = []
     for condition_config in config.conditions:
         params = config.condition_parameters(condition_config)

@@ -13,8 +13,8 @@ from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from legibility.colours import condition_colours as legibility_condition_colours
+from legibility.environment import N_ACTIONS
 from legibility.frontier import standing
-from legibility.lattice import Lattice, lattice_standing, move_counts
 from legibility.observers import ObserverName
 from legibility.workspace import GridWorkspace, Workspace
 from server.db import Database
@@ -278,7 +278,7 @@ def _attention_items(config: StudyBase) -> list[Any]:
 def _judged_path(env: Any, cells: list[list[int]]) -> list[list[Any]]:
     """A learned trajectory as a judgement study shows it: its cells on a grid; on a plane, its
     lattice cells' centres, a blocked move (which lasts no time) left out."""
-    if not isinstance(env, Lattice):
+    if env.n_actions == N_ACTIONS:
         return cells
     points = env.points([env.index((row, col)) for row, col in cells])
     return [p for i, p in enumerate(points) if i == 0 or p != points[i - 1]]
@@ -519,7 +519,9 @@ def _condition_summary(
 def _final_standing(env: Any, trajectory: list[list[int]] | None) -> dict[str, Any]:
     if not trajectory:
         return {"final_length": None, "final_frontier_gap": None}
-    if isinstance(env, Lattice):  # the polyline's length, against the best lattice path of its moves
+    if env.n_actions != N_ACTIONS:  # a plane's lattice: the polyline's length, against the best lattice path
+        from legibility.lattice import lattice_standing, move_counts
+
         cells = [env.index((row, col)) for row, col in trajectory]
         gap = lattice_standing(env, cells)[2] if cells[-1] == env.target_index else None
         return {"final_length": env.length_of(*move_counts(env, cells)), "final_frontier_gap": gap}
@@ -569,8 +571,8 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
         "status": run.status,
         "episode": run.episode,
         "step": run.step,
-        "environment": {**env.plane.shown(), **env.plane.drawing(), "lattice": env.describe()}
-        if isinstance(env, Lattice) else env.to_dict(),
+        "environment": {**env.plane.shown(), **env.plane.drawing(), "lattice": env.describe()}  # type: ignore[attr-defined]
+        if env.n_actions != N_ACTIONS else env.to_dict(),
         "greedy_trajectory": env.trajectory(greedy),
         "greedy_reached": rollout.reached,
         "greedy_legibility": rollout.legibility,
