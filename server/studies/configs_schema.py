@@ -423,14 +423,10 @@ class LearningStudyConfig(StudyBase):
                 raise ValueError("a grid has its own cells; a resolution is for a plane's lattice")
             return resolution
         try:  # cached: a simulated run's every chunk validates its study's config again
-            env = cached_learning_environment({**value, "resolution": resolution})
+            cached_learning_environment({**value, "resolution": resolution})
         except InvalidEnvironment as exc:
             raise ValueError(exc.message if exc.field == "resolution" else str(exc)) from None
-        if env.n_cells * env.n_goals > MAX_CELL_GOALS:
-            raise ValueError(
-                f"{env.rows} x {env.cols} cells x {env.n_goals} goals = {env.n_cells * env.n_goals}; at most "
-                f"{MAX_CELL_GOALS} (the size of the per-goal tables a study computes): use a coarser one"
-            )
+        # (at most MAX_LATTICE_CELLS cells x MAX_GOALS goals: within MAX_CELL_GOALS, as a grid's tables)
         return resolution
 
     @model_validator(mode="after")

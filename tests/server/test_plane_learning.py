@@ -190,3 +190,22 @@ def test_bots_train_a_plane_learning_study_whose_human_runs_reach_the_target(cli
     assert "## plane-bots (learning on a plane)" in report
     assert "lattice of resolution 1 (10 x 11 cells)" in report
     assert "| human | 2 | 2 | 2 | " in report
+
+
+def test_a_judgement_study_takes_a_plane_learning_studys_final_trajectories_as_points(client):
+    source = learning("plane-source", episodes=120, seed=3, conditions=[{"observer": "Q-OBS-P", "runs": 2}])
+    assert client.post("/api/v1/admin/studies", json=source, headers=ADMIN).status_code == 201
+    wait_for_runs(client, "plane-source")
+    exported = client.get("/api/v1/admin/studies/plane-source/export?format=json", headers=ADMIN).json()
+    finals = {r["index"]: (r["final_legibility"], json.loads(r["final_trajectory"])) for r in exported["runs"]}
+    assert all(legibility is not None for legibility, _ in finals.values())  # both reach the target
+    judged = {"kind": "judgement", "slug": "plane-judged", "environment": SQUARE, "mode": "stop",
+              "from_study": {"study": "plane-source", "best": 1, "worst": 0}}  # fmt: skip
+    created = client.post("/api/v1/admin/studies", json=judged, headers=ADMIN)
+    assert created.status_code == 201, created.text
+    snippets = client.get("/api/v1/admin/studies/plane-judged/export?format=json", headers=ADMIN).json()["snippets"]
+    [trajectory] = {s["trajectory"] for s in snippets if s["kind"] == "judgement"}
+    best = max(finals.values())[1]
+    # the most legible run's greedy rollout, as the lattice centres, each blocked move (no time) left out
+    assert json.loads(trajectory) == [p for i, p in enumerate(best) if i == 0 or p != best[i - 1]]
+    assert [s["label"] for s in snippets] == ["plane-source/Q-OBS-P/run " + str(max(finals, key=lambda i: finals[i][0]))]
