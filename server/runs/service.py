@@ -31,6 +31,7 @@ from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters, Shaping
 from legibility.planning import is_readable_end
+from legibility.workspace import cached_learning_environment
 from server.driver import Driver, InsertRows, Sql, placeholders, sql_literal
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetMode, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
@@ -684,7 +685,7 @@ def replay_feedback(
     Analysis and tests use it to check a run against its stored feedback.
     """
     learner = StepLearner(
-        Environment.from_dict(state["env"]),
+        cached_learning_environment(state["env"]),  # a grid, or a plane's lattice
         seed=state["seed"],
         run=state["run"],
         episodes=state["episodes"],

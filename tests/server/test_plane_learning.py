@@ -8,6 +8,7 @@ reports with the lattice's resolution."""
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 import subprocess
@@ -16,12 +17,18 @@ import time
 from itertools import pairwise
 
 import httpx
+import numpy as np
 import pytest
+from sqlalchemy import create_engine
 
+from legibility.engines import SessionSpec, train_sessions
 from legibility.lattice import lattice_of
+from legibility.observers import make_observer
+from legibility.parameters import LearningParameters
 from legibility.plane import Plane
+from server.runs.service import replay_feedback
 from tests.factories import ADMIN, ROOT, Participant, run_cli
-from tests.servers import Server, free_port
+from tests.servers import Server, free_port, sql
 
 SQUARE = {"kind": "plane", "name": "square", "width": 10, "height": 10, "start": [5, 0.5], "goals": [[3, 8], [7, 8]],
           "obstacles": [[[4, 3], [6, 3], [6, 5], [4, 5]]]}  # fmt: skip
@@ -38,7 +45,9 @@ def learning(slug: str, **overrides: object) -> dict:
 def live(tmp_path_factory):
     server = Server(f"sqlite:///{tmp_path_factory.mktemp('plane-learning') / 'study.sqlite'}", free_port())
     server.start()
+    server.engine = create_engine(server.url)  # the test's own reads beside it (tests.servers.sql)
     yield server
+    server.engine.dispose()
     server.stop()
 
 
@@ -117,7 +126,7 @@ def test_a_person_sees_a_learning_snippet_as_lattice_points_and_the_answer_train
     assert [(f["o_hat"], f["snippet"]) for f in feedback] == [(1.0, snippet["snippet"])]
 
 
-def test_simulated_runs_train_and_the_export_gives_points_and_the_resolution(client):
+def test_simulated_runs_train_and_the_export_gives_points_and_the_resolution(client, live):
     assert client.post("/api/v1/admin/studies", json=learning("plane-export", episodes=40), headers=ADMIN).status_code == 201
     found = wait_for_runs(client, "plane-export")
     simulated = next(r for r in found["runs"] if r["observer"] == "Q-OBS-L")
@@ -139,6 +148,15 @@ def test_simulated_runs_train_and_the_export_gives_points_and_the_resolution(cli
         trajectory = json.loads(e["trajectory"])
         assert len(trajectory) == e["length"] + 1 and is_lattice_path(trajectory, start=[5.0, 0.5], h=1.0)
         assert is_lattice_path(json.loads(e["greedy_trajectory"]), start=[5.0, 0.5], h=1.0)
+    # the stored run is the numpy engine's session on the lattice, and the replay of its stored feedback
+    state = json.loads(sql(live, "SELECT state FROM runs WHERE id = :id", id=run["run"])[0][0])
+    o_hats = [row[0] for row in sql(live, "SELECT o_hat FROM feedback WHERE run_id = :id ORDER BY seq", id=run["run"])]
+    stored_q = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8").reshape(-1, 8)
+    assert np.array_equal(replay_feedback(state, o_hats).q, stored_q)
+    params = LearningParameters.from_dict(state["params"])
+    batch = train_sessions([SessionSpec(lattice, make_observer("Q-OBS-L", sigma=params.sigma), seed=2, run=0,
+                                        episodes=40, params=params)], engine="numpy")  # fmt: skip
+    assert np.array_equal(batch.q[0], stored_q)
     detail = client.get(f"/api/v1/admin/studies/plane-export/runs/{run['run']}", headers=ADMIN).json()
     assert detail["environment"]["kind"] == "plane" and detail["environment"]["lattice"]["resolution"] == 1.0
     assert detail["greedy_trajectory"] == final and detail["greedy_reached"] == run["final_reached"]
