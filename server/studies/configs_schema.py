@@ -365,7 +365,8 @@ class LearningStudyConfig(StudyBase):
         gt=0,
         le=1e6,
         description="Planes: the side of the lattice cells the learners move on (8-connected; cells "
-        "whose centre is in an obstacle blocked). Default: the plane's longer side / 16.",
+        "whose centre is in an obstacle blocked). Default: the plane's longer side / 16, written into "
+        "the stored config.",
         validate_default=True,
     )
 
@@ -423,11 +424,12 @@ class LearningStudyConfig(StudyBase):
                 raise ValueError("a grid has its own cells; a resolution is for a plane's lattice")
             return resolution
         try:  # cached: a simulated run's every chunk validates its study's config again
-            cached_learning_environment({**value, "resolution": resolution})
+            lattice = cached_learning_environment({**value, "resolution": resolution})
         except InvalidEnvironment as exc:
             raise ValueError(exc.message if exc.field == "resolution" else str(exc)) from None
         # (at most MAX_LATTICE_CELLS cells x MAX_GOALS goals: within MAX_CELL_GOALS, as a grid's tables)
-        return resolution
+        # the stored config says the lattice it learns on, as it names its shaping
+        return float(lattice.resolution)  # type: ignore[attr-defined]  # a plane's: a Lattice
 
     @model_validator(mode="after")
     def _unique_condition_names(self) -> LearningStudyConfig:

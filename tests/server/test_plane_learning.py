@@ -227,3 +227,12 @@ def test_a_judgement_study_takes_a_plane_learning_studys_final_trajectories_as_p
     # the most legible run's greedy rollout, as the lattice centres, each blocked move (no time) left out
     assert json.loads(trajectory) == [p for i, p in enumerate(best) if i == 0 or p != best[i - 1]]
     assert [s["label"] for s in snippets] == ["plane-source/Q-OBS-P/run " + str(max(finals, key=lambda i: finals[i][0]))]
+
+
+def test_a_study_without_a_resolution_stores_the_default_one(client):
+    config = {k: v for k, v in learning("plane-default").items() if k != "resolution"}
+    assert client.post("/api/v1/admin/studies", json=config, headers=ADMIN).status_code == 201
+    stored = client.get("/api/v1/admin/studies/plane-default/config", headers=ADMIN).json()
+    assert stored["resolution"] == 10 / 16  # the longer side / 16 (legibility.lattice.default_resolution)
+    exported = client.get("/api/v1/admin/studies/plane-default/export?format=json", headers=ADMIN).json()
+    assert exported["study"]["lattice"] == {"resolution": 0.625, "rows": 16, "cols": 17}
