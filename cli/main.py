@@ -524,9 +524,7 @@ def cmd_plan(args: argparse.Namespace) -> None:
     env = load_learning_environment(args.env, args.env_file, resolution=args.resolution)
     _check_resolution(args.resolution, [env])
     lattices = lattices_of([env])
-    budgets = args.every_step_budgets
-    if budgets is None:  # the per-step strategy needs the step-by-step learner: grids only
-        budgets = [] if lattices else [1000, 10000]
+    budgets = [1000, 10000] if args.every_step_budgets is None else args.every_step_budgets
     try:
         population = Population(
             kind=args.population, rationality=args.rationality, lapse=args.lapse, nearest_share=args.nearest_share
@@ -738,7 +736,7 @@ def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--max-snippet-cells", type=int, default=20)
     p.add_argument("--fallback", choices=_values(ALGORITHMS), default=ObserverName.Q_OBS_P.value, help="observer before any guess")
     p.add_argument("--every-step-budgets", type=int, nargs="+",
-                   help="guess budgets at which to evaluate the per-step strategy (default 1000 10000; grids only)")  # fmt: skip
+                   help="guess budgets at which to evaluate the per-step strategy (default 1000 10000)")  # fmt: skip
     p.add_argument("--target", type=float, help="mean λ to reach (default: the best the learned strategy reaches on its budget, less 0.02)")
     p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=DEFAULT_SHAPING.value,
                    help="the shaped reward of the learners (default: the best measured form; potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip

@@ -541,11 +541,6 @@ def plan_study(
     lambda would be met at 0 guesses by construction.)
     """
     params = params or LearningParameters()
-    if env.n_actions != N_ACTIONS and every_step_budgets:
-        raise ValueError(
-            "every_step_budgets: the per-step strategy runs on the step-by-step learner, which is grids'; "
-            "on a plane's lattice a plan has the learned strategy only"
-        )
     learned = plan_learned(env, population, strategy, runs=runs, episodes=episodes, seed=seed, params=params)
     learned_curve = [CurvePoint(r.guesses_spent, r.success_rate, r.mean_legibility) for r in learned.rounds]
     baseline = learned_curve[0]  # round 0: the fallback observer, no guesses yet

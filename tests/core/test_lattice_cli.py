@@ -163,10 +163,10 @@ def test_known_goals_on_a_plane_are_refused_by_name(cli, tmp_path, goals, messag
     assert proc.returncode == 2 and "--known-goals" in proc.stderr and message in proc.stderr
 
 
-def test_plan_runs_the_learned_strategy_on_a_plane(cli, small):
+def test_plan_runs_both_strategies_on_a_plane(cli, small):
     data = json.loads(
         cli("plan", "--env-file", small, "--resolution", "1", "--runs", "6", "--episodes", "30", "--budget", "60",
-            "--round-guesses", "20", "--seed", "3", "--json").stdout
+            "--round-guesses", "20", "--seed", "3", "--every-step-budgets", "60", "600", "--json").stdout
     )  # fmt: skip
     assert data["lattice"] == {"resolution": 1.0, "rows": 9, "cols": 9}
     learned, every = data["strategies"]
@@ -174,6 +174,8 @@ def test_plan_runs_the_learned_strategy_on_a_plane(cli, small):
     guesses = [p["guesses"] for p in learned["curve"]]
     assert guesses[0] == 0 and guesses[-1] == 60 and guesses == sorted(guesses)  # the whole budget, in rounds
     assert all(0 <= p["success_rate"] <= 1 for p in learned["curve"])
-    assert [p["guesses"] for p in every["curve"]] == [0]  # the per-step strategy is grids' (no curve on a plane)
-    proc = cli("plan", "--env-file", small, "--resolution", "1", "--every-step-budgets", "100", check=False)
-    assert proc.returncode == 2 and "every_step_budgets" in proc.stderr and "learned strategy only" in proc.stderr
+    # the per-step strategy on the server's step-by-step learner, on the lattice: one point per budget,
+    # each run asking at most budget // runs guesses (fewer when its readable prefixes run out)
+    spent = [p["guesses"] for p in every["curve"]]
+    assert spent[0] == 0 and len(spent) == 3 and 0 < spent[1] <= 60 and spent[1] <= spent[2] <= 600
+    assert all(0 <= p["success_rate"] <= 1 for p in every["curve"])
