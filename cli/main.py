@@ -550,7 +550,7 @@ def cmd_plan(args: argparse.Namespace) -> None:
         return
     for name, lattice in lattices.items():
         print(f"{name}: a plane, learned on its lattice of resolution {lattice['resolution']:g} "
-              f"({lattice['rows']} x {lattice['cols']} cells, 8 moves); the learned strategy only")  # fmt: skip
+              f"({lattice['rows']} x {lattice['cols']} cells, 8 moves)")  # fmt: skip
     print(f"{plan.env}: {plan.runs} runs x {plan.episodes} episodes; target mean λ {plan.target_legibility:.3f}")
     for curve in plan.strategies:
         reach = (
