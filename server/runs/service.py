@@ -24,13 +24,14 @@ from typing import Any, NamedTuple, Protocol
 from sqlalchemy import and_, func, select
 from sqlalchemy.orm import Session
 
-from legibility.environment import Environment
+from legibility.environment import N_ACTIONS, Environment
 from legibility.human_model import snippet_label, target_guesses_of
 from legibility.learner import GreedyRollout, StepLearner, StepRecord
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters, Shaping
 from legibility.planning import is_readable_end
+from legibility.workspace import cached_learning_environment
 from server.driver import Driver, InsertRows, Sql, placeholders, sql_literal
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetMode, SnippetStatus, StudyState
 from server.models import Assignment, Condition, Feedback, ModelVersion, Run, Snippet, Study, utcnow
@@ -103,6 +104,8 @@ def build_learners(config: LearningStudyConfig) -> list[list[NewRun]]:
     are compared on common random numbers (same initial Q-tables).
     """
     env = config.env()
+    if env.n_actions != N_ACTIONS:  # a plane's lattice: its edges' integrals (seconds on a fine one),
+        env.edge_integrals  # type: ignore[attr-defined]  # noqa: B018  (read by every lambda: here, not in an answer)
     out = []
     for condition_config in config.conditions:
         params = config.condition_parameters(condition_config)
@@ -682,7 +685,7 @@ def replay_feedback(
     Analysis and tests use it to check a run against its stored feedback.
     """
     learner = StepLearner(
-        Environment.from_dict(state["env"]),
+        cached_learning_environment(state["env"]),  # a grid, or a plane's lattice
         seed=state["seed"],
         run=state["run"],
         episodes=state["episodes"],

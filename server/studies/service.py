@@ -13,6 +13,7 @@ from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from legibility.colours import condition_colours as legibility_condition_colours
+from legibility.environment import N_ACTIONS
 from legibility.frontier import standing
 from legibility.observers import ObserverName
 from legibility.workspace import GridWorkspace, Workspace
@@ -274,6 +275,15 @@ def _attention_items(config: StudyBase) -> list[Any]:
     return config.attention_checks.items if config.attention_checks else []
 
 
+def _judged_path(env: Any, cells: list[list[int]]) -> list[list[Any]]:
+    """A learned trajectory as a judgement study shows it: its cells on a grid; on a plane, its
+    lattice cells' centres, a blocked move (which lasts no time) left out."""
+    if env.n_actions == N_ACTIONS:
+        return cells
+    points = env.points([env.index((row, col)) for row, col in cells])
+    return [p for i, p in enumerate(points) if i == 0 or p != points[i - 1]]
+
+
 def _paths_from_learning_study(
     session: Session, config: JudgementStudyConfig
 ) -> list[tuple[str, list[list[Any]]]]:
@@ -285,6 +295,7 @@ def _paths_from_learning_study(
     if study_config(study).workspace() != config.workspace():
         raise ApiError(422, "invalid_request", "from_study.study: it uses another environment")
     out: list[tuple[str, list[list[Any]]]] = []
+    env = study_config(study).env()
     for condition in study.conditions:
         runs = session.scalars(
             select(Run)
@@ -296,7 +307,7 @@ def _paths_from_learning_study(
         ]
         for run in picked:
             assert run.final_trajectory is not None
-            out.append((f"{study.slug}/{condition.name}/run {run.index}", run.final_trajectory))
+            out.append((f"{study.slug}/{condition.name}/run {run.index}", _judged_path(env, run.final_trajectory)))
     if not out:
         raise ApiError(422, "invalid_request", f"from_study.study: {source.study!r} has no finished runs yet")
     return out
@@ -508,6 +519,12 @@ def _condition_summary(
 def _final_standing(env: Any, trajectory: list[list[int]] | None) -> dict[str, Any]:
     if not trajectory:
         return {"final_length": None, "final_frontier_gap": None}
+    if env.n_actions != N_ACTIONS:  # a plane's lattice: the polyline's length, against the best lattice path
+        from legibility.lattice import lattice_standing, move_counts
+
+        cells = [env.index((row, col)) for row, col in trajectory]
+        gap = lattice_standing(env, cells)[2] if cells[-1] == env.target_index else None
+        return {"final_length": env.length_of(*move_counts(env, cells)), "final_frontier_gap": gap}
     stand = standing(env, [(row, col) for row, col in trajectory])
     return {"final_length": stand["length"], "final_frontier_gap": stand["frontier_gap"]}
 
@@ -544,6 +561,9 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
         }  # fmt: skip
     learner = StepLearner.from_json(run.state)
     rollout = learner.greedy()
+    env = learner.env
+    # on a plane's lattice: the plane as a page draws it, and the paths as the cells' centres
+    greedy = [env.index(c) for c in rollout.cells]
     return {
         "run": run.id,
         "condition": condition.name if condition else None,
@@ -551,9 +571,10 @@ def run_detail(session: Session, *, slug: str, run_id: int) -> dict[str, Any]:
         "status": run.status,
         "episode": run.episode,
         "step": run.step,
-        "environment": learner.env.to_dict(),
-        "greedy_trajectory": [list(c) for c in rollout.cells],
+        "environment": {**env.plane.shown(), **env.plane.drawing(), "lattice": env.describe()}  # type: ignore[attr-defined]
+        if env.n_actions != N_ACTIONS else env.to_dict(),
+        "greedy_trajectory": env.trajectory(greedy),
         "greedy_reached": rollout.reached,
         "greedy_legibility": rollout.legibility,
-        "current_trajectory": [list(learner.env.cell(c)) for c in learner.trajectory],
+        "current_trajectory": env.trajectory(learner.trajectory),
     }
