@@ -158,7 +158,7 @@ class StudyBase(Strict):
         "I agree to take part in this study and that my anonymous answers are stored.", max_length=20_000
     )
     instructions_text: str = Field(
-        "An agent moves on a grid towards one of the marked goals. Watch it and click the goal "
+        "An agent moves towards one of the marked goals. Watch it and click the goal "
         "you think it is heading to.",
         max_length=20_000,
     )
