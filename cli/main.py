@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 from legibility.engines import Engine
 from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnvironment, get_preset
 from legibility.observers import ALGORITHMS, ObserverName
-from legibility.parameters import DEFAULT_SHAPING, SHAPINGS, Shaping
+from legibility.parameters import SHAPINGS, Shaping, default_shaping
 from server.errors import CliError
 
 if TYPE_CHECKING:
@@ -276,13 +276,13 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
     grid = [dict(zip(swept, combo, strict=True)) for combo in itertools.product(*swept.values())]
     known = parse_known_goals(args.known_goals, envs)
     extra: dict[str, Any] = {} if known is None else {"observer_known_goals": known}
-    if args.shaping is None:  # the best measured form (make reproduce names the paper's)
-        extra["shaping"] = DEFAULT_SHAPING
     configs = []
     try:
         for params in grid:
             for env in envs:
                 for alg in algorithms:
+                    # no --shaping: each algorithm its best measured form (make reproduce names the paper's)
+                    form: dict[str, Any] = {} if "shaping" in params else {"shaping": _default_form(alg, env)}
                     configs.append(
                         ExperimentConfig(
                             env=env,
@@ -293,11 +293,19 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
                             max_steps=args.max_steps,
                             **params,
                             **extra,
+                            **form,
                         )
                     )
     except ValueError as exc:
         raise CliError(str(exc)) from None
     return configs, envs, list(swept)
+
+
+def _default_form(algorithm: str, env: Environment) -> Shaping:
+    """The form of ``algorithm``'s learners when no --shaping is given (a plane's lattice has 8 moves)."""
+    from legibility.environment import N_ACTIONS
+
+    return default_shaping(algorithm, lattice=env.n_actions != N_ACTIONS)
 
 
 #: The columns `legibility simulate` prints (the swept parameters follow the algorithm).
@@ -319,6 +327,9 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     for name in swept:
         sessions[name] = [getattr(c, name) for c in configs for _ in range(c.sessions)]
     summary = _summarize_settings(sessions, swept)
+    if "shaping" not in swept:  # each algorithm's own default form: every row names it
+        forms = sessions.groupby(["env", "algorithm"], sort=False)["shaping"].first()
+        summary.insert(2, "shaping", [forms[key] for key in zip(summary["env"], summary["algorithm"], strict=True)])
     if args.db:
         from server.runs.simulated import store_simulation
 
@@ -341,7 +352,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     for name, lattice in lattices.items():
         print(f"{name}: a plane, learned on its lattice of resolution {lattice['resolution']:g} "
               f"({lattice['rows']} x {lattice['cols']} cells, 8 moves); lengths are the paths' own")  # fmt: skip
-    columns = ["env", "algorithm", *swept, *_PRINTED]
+    columns = ["env", "algorithm", "shaping", *(name for name in swept if name != "shaping"), *_PRINTED]
     print(summary[columns].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
 
@@ -405,20 +416,25 @@ def _write_figure(draw: Callable[[], Any], path: str) -> None:
 
 # ------------------------------------------------------------ robustness
 def _trained_strategies(
-    args: argparse.Namespace, env: Environment, *, algorithms: list[str], shapings: list[Shaping], extra: dict[str, Any]
-) -> dict[str, list[Any]]:
-    """robustness: each strategy's learned trajectories that reach the target, by its name."""
+    args: argparse.Namespace, env: Environment, *, algorithms: list[str], shapings: list[Shaping] | None,
+    extra: dict[str, Any],
+) -> tuple[dict[str, list[Any]], dict[str, Shaping]]:
+    """robustness: each strategy's learned trajectories that reach the target, and its form, by
+    its name (``shapings`` None: each algorithm its default form)."""
     from legibility.experiment import ExperimentConfig
 
     # every goal known, then each --train-known-goals set (the observer learners only: Q-L has no observer)
     trainings = [None, *(parse_known_goals(text, [env], flag="--train-known-goals") for text in args.train_known_goals)]
     strategies: dict[str, list[Any]] = {}
+    forms: dict[str, Shaping] = {}
+    given: list[Shaping | None] = list(shapings) if shapings else [None]
     for known in trainings:
         try:
             configs = [
                 ExperimentConfig(env=env, algorithm=alg, sessions=args.sessions, episodes=args.episodes,
-                                 seed=args.seed, shaping=shaping, observer_known_goals=known, **extra)
-                for shaping in shapings
+                                 seed=args.seed, shaping=shaping or _default_form(alg, env), observer_known_goals=known,
+                                 **extra)
+                for shaping in given
                 for alg in algorithms
                 if known is None or alg != "Q-L"
             ]  # fmt: skip
@@ -426,12 +442,13 @@ def _trained_strategies(
             raise CliError(str(exc)) from None
         sessions = _run_sessions(configs, engine=args.engine, show_progress=False)
         for config in configs:
-            name = config.algorithm if len(shapings) == 1 else f"{config.algorithm} {config.shaping}"
+            name = config.algorithm if len(given) == 1 else f"{config.algorithm} {config.shaping}"
             name += "" if known is None else f" knows {','.join(map(str, known))}"
             ok = sessions[(sessions["algorithm"] == config.algorithm) & (sessions["shaping"] == config.shaping)
                           & sessions["reached"]]  # fmt: skip
             strategies[name] = [[tuple(c) for c in path] for path in ok["trajectory"]]
-    return strategies
+            forms[name] = config.shaping
+    return strategies, forms
 
 
 def cmd_robustness(args: argparse.Namespace) -> None:
@@ -442,10 +459,10 @@ def cmd_robustness(args: argparse.Namespace) -> None:
         raise CliError("--sessions and --episodes must be at least 1")
     env = load_environment(args.env, args.env_file)
     algorithms = _algorithms(args.algorithm)
-    shapings = [Shaping(s) for s in dict.fromkeys(args.shaping)]
+    shapings = None if args.shaping is None else [Shaping(s) for s in dict.fromkeys(args.shaping)]
     extra: dict[str, Any] = {name: value for name in ("consistency", "temperature")
                              if (value := getattr(args, name)) is not None}  # fmt: skip
-    strategies = _trained_strategies(args, env, algorithms=algorithms, shapings=shapings, extra=extra)
+    strategies, forms = _trained_strategies(args, env, algorithms=algorithms, shapings=shapings, extra=extra)
     frontier_path = best_path(env, shortest_length(env)).path
     assert frontier_path is not None  # a valid environment's target is reachable
     strategies["frontier"] = [list(frontier_path)]
@@ -455,7 +472,8 @@ def cmd_robustness(args: argparse.Namespace) -> None:
         "env": env.name,
         "observers": [list(k) for k in observers],
         "sessions": args.sessions,
-        "strategies": [r.to_dict() for r in results],
+        # each learned strategy's form (the frontier's is none)
+        "strategies": [{**r.to_dict(), "shaping": forms.get(r.strategy)} for r in results],
     }
     if args.figure:
         from analysis.figures import robustness_figure
@@ -466,10 +484,11 @@ def cmd_robustness(args: argparse.Namespace) -> None:
         return
     print(f"{env.name}: mean lambda to each observer (known goals), {args.sessions} sessions per strategy")
     header = "  ".join(f"{','.join(map(str, k)):>8}" for k in observers)
-    print(f"{'strategy':<26} {'n':>4}  {header}  {'mean':>6}  {'worst':>6}")
+    print(f"{'strategy':<26} {'form':<9} {'n':>4}  {header}  {'mean':>6}  {'worst':>6}")
     for r in results:
         cells = "  ".join(f"{v:8.3f}" for v in r.by_observer)
-        print(f"{r.strategy:<26} {r.trajectories:>4}  {cells}  {r.mean:6.3f}  {r.worst:6.3f}")
+        form = forms.get(r.strategy) or "-"
+        print(f"{r.strategy:<26} {form:<9} {r.trajectories:>4}  {cells}  {r.mean:6.3f}  {r.worst:6.3f}")
 
 
 def _algorithms(names: Sequence[str]) -> list[str]:
@@ -548,12 +567,13 @@ def cmd_plan(args: argparse.Namespace) -> None:
 
         _write_figure(lambda: plan_figure(plan), args.figure)
     if args.json:
-        print_json({**_plan_json(plan), **({"lattice": lattices[plan.env]} if lattices else {})})
+        print_json({**_plan_json(plan), "shaping": args.shaping, **({"lattice": lattices[plan.env]} if lattices else {})})
         return
     for name, lattice in lattices.items():
         print(f"{name}: a plane, learned on its lattice of resolution {lattice['resolution']:g} "
               f"({lattice['rows']} x {lattice['cols']} cells, 8 moves); the learned strategy only")  # fmt: skip
-    print(f"{plan.env}: {plan.runs} runs x {plan.episodes} episodes; target mean λ {plan.target_legibility:.3f}")
+    print(f"{plan.env}: {plan.runs} runs x {plan.episodes} episodes, the {args.shaping} form; "
+          f"target mean λ {plan.target_legibility:.3f}")
     for curve in plan.strategies:
         reach = (
             f"target at {curve.guesses_to_target} guesses ({curve.participants_to_target} participants)"
@@ -679,10 +699,11 @@ def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
         "--shaping",
         nargs="+",
         choices=_values(SHAPINGS),
-        help="shaped reward: paper r + beta*O-hat (the paper's), cost r - beta*(1 - O-hat) (the default: "
-        "the best measured), potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s), or policy (Advise: "
-        "the observer's labels shape a Boltzmann action choice, --consistency C, --temperature tau) (several "
-        "values: one summary per form)",
+        help="shaped reward: paper r + beta*O-hat (the paper's), cost r - beta*(1 - O-hat), potential "
+        "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s), or policy (Advise: the observer's labels shape a "
+        "Boltzmann action choice, --consistency C, --temperature tau) (several values: one summary per form; "
+        "default: each algorithm its best measured form, policy for the observer learners (cost on a plane's "
+        "lattice), paper for Q-L)",
     )
     p.add_argument("--known-goals", help="the simulated observers know these goals only (indices, e.g. 0,2; "
                    "the target among them)")  # fmt: skip
@@ -707,8 +728,9 @@ def _add_robustness(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--sessions", type=int, default=100)
     p.add_argument("--episodes", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--shaping", nargs="+", choices=_values(SHAPINGS), default=[DEFAULT_SHAPING.value],
-                   help="the learners' form (default: the best measured; several: one strategy per algorithm and form)")  # fmt: skip
+    p.add_argument("--shaping", nargs="+", choices=_values(SHAPINGS),
+                   help="the learners' form (default: each algorithm its best measured, policy for the observer "
+                   "learners, paper for Q-L; several: one strategy per algorithm and form)")  # fmt: skip
     p.add_argument("--consistency", type=float, help="C of policy shaping")
     p.add_argument("--temperature", type=float, help="tau of policy shaping's Boltzmann policy")
     p.add_argument("--train-known-goals", nargs="+", default=[], metavar="GOALS",
@@ -740,8 +762,8 @@ def _add_plan(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--every-step-budgets", type=int, nargs="+",
                    help="guess budgets at which to evaluate the per-step strategy (default 1000 10000; grids only)")  # fmt: skip
     p.add_argument("--target", type=float, help="mean λ to reach (default: the best the learned strategy reaches on its budget, less 0.02)")
-    p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=DEFAULT_SHAPING.value,
-                   help="the shaped reward of the learners (default: the best measured form; potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
+    p.add_argument("--shaping", choices=_values((Shaping.PAPER, Shaping.COST)), default=default_shaping(ObserverName.HUMAN).value,
+                   help="the shaped reward of the learners (default: a human condition's best measured form; potential needs a per-cell O-hat, which people's per-step guesses are not)")  # fmt: skip
     p.add_argument("--tasks-per-participant", type=int, default=20)
     p.add_argument("--figure", help="draw the curves here, as PNG and SVG (the suffix is replaced)")
     p.add_argument("--json", action="store_true")

@@ -19,10 +19,33 @@ class Shaping(StrEnum):
 #: In this order: the compiled loop's shaping codes are the indices here.
 SHAPINGS: tuple[Shaping, ...] = tuple(Shaping)
 
-#: The integration form of a new study condition and of ``simulate``/``plan`` when none is
-#: named: the best measured one (docs/method.md, benchmarks/README.md). The paper's form stays
-#: ``LearningParameters``' own default (the method as published) and ``make reproduce``'s.
-DEFAULT_SHAPING: Shaping = Shaping.COST
+def default_shaping(observer: str, *, lattice: bool = False) -> Shaping:
+    """The integration form a learner of ``observer`` gets when none is named: the best measured
+    one for it (``benchmarks/README.md``; docs/method.md, "Default forms"). Every default in the
+    project comes from here: a new study condition's (stored with it), and ``simulate``'s,
+    ``robustness``'s and ``plan``'s. The paper's form stays ``LearningParameters``' own default
+    (the method as published) and ``make reproduce``'s.
+
+    * a simulated observer (Q-OBS-D, -P, -L): ``policy``. In the paper protocol (100 sessions x
+      120 episodes, env1-env5) it arrives in 99-100 of 100 sessions, at most 0.010 from the
+      frontier's most legible shortest path; the cost form leaves Q-OBS-P at 36 of 40 in env4 and up
+      to 0.027 from the frontier (``benchmarks/shaping_forms.py``, seeds 0 and 11). On a plane's
+      ``lattice`` (8 moves) the policy form does not run (Advise's policies here are of 4 actions):
+      ``cost``, the best reward form measured on the grids (98-100 of 100 there, the paper's 63-97).
+    * people (``human``): ``cost``. Learned from guesses, it is non-inferior to Q-OBS-P at every
+      budget down to 50 guesses in both settings measured; the policy form only from 100 guesses
+      on env1 (``benchmarks/learned_budgets.py``).
+    * Q-L, no observer: ``paper``, whose reward with O-hat = 0 is the environment's r: plain
+      epsilon-greedy Q-learning, the paper's baseline (the cost form would charge it beta more
+      per step; the policy form would make it Boltzmann)."""
+    from legibility.observers import ObserverName  # here: the observers import numpy, parameters nothing
+
+    name = ObserverName(observer)
+    if name == ObserverName.Q_L:
+        return Shaping.PAPER
+    if name == ObserverName.HUMAN or lattice:
+        return Shaping.COST
+    return Shaping.POLICY
 
 
 @dataclass(frozen=True, kw_only=True)

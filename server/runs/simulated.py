@@ -40,8 +40,9 @@ def store_simulation(
             slug = f"{prefix}-{env_name}".lower()[:63]
             first = env_configs[0]
             env = first.environment
-            # several shaping forms (simulate --shaping paper cost): one condition per algorithm and form
-            several = len({c.shaping for c in env_configs}) > 1
+            # an algorithm in several forms (simulate --shaping paper cost): one condition per algorithm
+            # and form; each algorithm in its own default form is one condition per algorithm
+            several = len({(c.algorithm, c.shaping) for c in env_configs}) > len({c.algorithm for c in env_configs})
             names = [_condition_name(c, several=several) for c in env_configs]
             study_config = LearningStudyConfig(
                 slug=slug,

@@ -16,7 +16,7 @@ from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_valid
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
 from legibility.observers import ObserverName
-from legibility.parameters import DEFAULT_SHAPING, LearningParameters, Shaping
+from legibility.parameters import LearningParameters, Shaping, default_shaping
 from legibility.workspace import GridWorkspace, Workspace, cached_workspace
 from server.api import Strict
 from server.enums import SnippetMode, Strategy, StudyKind
@@ -346,20 +346,33 @@ class LearningStudyConfig(StudyBase):
     episodes: int = Field(120, ge=1, le=10_000)
     seed: int = Field(0, ge=0, le=MAX_INT32)
     parameters: LearningParameters = Field(
-        default_factory=lambda: LearningParameters(shaping=DEFAULT_SHAPING),
-        description="the method (docs/method.md) defaults; shaping defaults to the best measured form "
-        f"({DEFAULT_SHAPING.value}), stored with the study.",
+        default_factory=LearningParameters,
+        description="the method (docs/method.md) defaults. shaping, when given, is the form of every "
+        "condition that names none; when not, each such condition gets its observer's best measured form "
+        "(policy for Q-OBS-D/P/L, cost for human, paper for Q-L), stored with it.",
     )
     human_feedback: HumanFeedbackPolicy = HumanFeedbackPolicy()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_forms(cls, data: Any) -> Any:
+        # Each condition that names no form, in a study that names none, gets its observer's
+        # (legibility.parameters.default_shaping), written into the stored config; a stored
+        # config read back names every condition's, so its forms never change.
+        if not isinstance(data, dict) or not isinstance(data.get("conditions"), list):
+            return data
+        parameters = data.get("parameters")
+        if not isinstance(parameters, dict | None) or (parameters and "shaping" in parameters):
+            return data  # given: LearningParameters itself, or a study-level form
+        environment = data.get("environment")
+        lattice = isinstance(environment, dict) and environment.get("kind", "grid") != "grid"
+        return {**data, "conditions": [_with_default_form(c, lattice=lattice) for c in data["conditions"]]}
 
     @field_validator("parameters", mode="before")
     @classmethod
     def _parameters(cls, value: Any) -> Any:
         # a dataclass: strict mode would want an instance, JSON gives an object
         if isinstance(value, dict):
-            # a new study without a form gets the best measured one, written into its stored
-            # config (studies stored before it had "paper" written in by migration 0014)
-            value = {"shaping": DEFAULT_SHAPING.value, **value}
             types = {f.name: f.type for f in dataclasses.fields(LearningParameters)}
             numbers = {name for name, kind in types.items() if kind in ("float", "int", float, int)}
             for name, number in value.items():
@@ -604,6 +617,22 @@ def cached_config(
             _configs.clear()
         config = _configs[key] = _config_adapter.validate_python(load())
     return config
+
+
+def _with_default_form(condition: Any, *, lattice: bool) -> Any:
+    """A condition (as given) with its observer's default form if it names none (an unknown
+    observer is left to the condition's own validation)."""
+    if isinstance(condition, ConditionConfig):
+        if condition.shaping is not None:
+            return condition
+        return condition.model_copy(update={"shaping": default_shaping(condition.observer, lattice=lattice)})
+    if not isinstance(condition, dict) or condition.get("shaping") is not None:
+        return condition
+    try:
+        shaping = default_shaping(str(condition.get("observer")), lattice=lattice)
+    except ValueError:
+        return condition
+    return {**condition, "shaping": shaping.value}
 
 
 def condition_name(condition: ConditionConfig) -> str:
