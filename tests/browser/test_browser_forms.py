@@ -67,7 +67,7 @@ def test_the_conditions_table_names_each_form_and_c(server, browser, errors):
     estimate = f"{human['estimated_consistency']:.2f} ({human['consistency_guesses']} guesses)"
     assert rows == {
         "human": ("policy", f"0.75 / {estimate}"),
-        "Q-OBS-P": ("cost", "–"),  # no form named: the default, the best measured
+        "Q-OBS-P": ("policy", "0.75"),  # no form named: a simulated observer's best measured, with the study's C
         "paper P": ("paper", "–"),
     }
     shot(page, "90-condition-forms")

@@ -126,6 +126,8 @@ def test_robustness_on_env4(cli, tmp_path):
     assert len(report["observers"]) == 2 ** (env.n_goals - 1)
     names = [s["strategy"] for s in report["strategies"]]
     assert names == ["Q-L", "Q-OBS-D", "Q-OBS-P", "Q-OBS-L", "frontier"]
+    # no --shaping: each algorithm its own default form, named with it (the frontier learns nothing)
+    assert [s["shaping"] for s in report["strategies"]] == ["paper", "policy", "policy", "policy", None]
     for s in report["strategies"]:
         assert len(s["by_observer"]) == 4
         assert s["worst"] <= s["mean"] + 1e-12

@@ -11,7 +11,7 @@ from sqlalchemy import select
 from legibility.environment import PRESETS
 from legibility.frontier import frontier_legibility, shortest_length
 from server.db import Database
-from server.models import Condition
+from server.models import Condition, Study
 
 
 def test_simulate_with_two_shaping_forms_gives_one_family_each(cli, tmp_path):
@@ -27,10 +27,23 @@ def test_simulate_with_two_shaping_forms_gives_one_family_each(cli, tmp_path):
     for shaping in ("paper", "cost"):
         alone = json.loads(cli("simulate", *args, "--shaping", shaping, "--json").stdout)["results"]
         assert alone == [r for r in both if r["shaping"] == shaping]
+    # no --shaping: each algorithm its own best measured form, named in every row: Q-L's is
+    # the paper's (plain Q-learning), the observer learner's policy shaping; the sessions are
+    # those of each form alone, one family of tests against Q-L as before
     default = json.loads(cli("simulate", *args, "--json").stdout)["results"]
-    assert default == [  # no --shaping: the best measured form, DEFAULT_SHAPING
-        {k: v for k, v in r.items() if k != "shaping"} for r in both if r["shaping"] == "cost"
+    assert [(r["env"], r["algorithm"], r["shaping"]) for r in default] == [
+        (e, a, s) for e in ("env1", "env5") for a, s in (("Q-L", "paper"), ("Q-OBS-P", "policy"))
     ]
+    policy = json.loads(cli("simulate", *args, "--shaping", "policy", "--json").stdout)["results"]
+    alone = {(r["env"], r["algorithm"], r["shaping"]): r for r in both + policy}
+    for r in default:
+        same = alone[(r["env"], r["algorithm"], r["shaping"])]
+        for key in ("sessions", "successes", "mean_legibility", "sem", "mean_length", "shortest_share"):
+            assert r[key] == same[key], (r["algorithm"], key)
+    text = cli("simulate", *args).stdout.splitlines()
+    assert text[0].split()[:3] == ["env", "algorithm", "shaping"]
+    assert [line.split()[:3] for line in text[1:]] == [[e, a, s] for e, a, s in
+                                                        ((r["env"], r["algorithm"], r["shaping"]) for r in default)]
     # the figures of each form, and the frontier figure of every environment
     for name in ("shaping-paper/legibility.png", "shaping-cost/trajectories_env5.png", "frontier_env1.png",
                  "frontier_env5.png"):  # fmt: skip
@@ -99,6 +112,15 @@ def test_simulate_db_keeps_each_form_as_its_own_condition(cli, tmp_path):
         names = session.scalars(select(Condition.name).order_by(Condition.id)).all()
     db.dispose()
     assert names == ["Q-OBS-P paper", "Q-OBS-P cost"]
+    # without --shaping each algorithm is one condition, in its own form, named so by the study
+    cli("simulate", "--env", "env1", "--algorithm", "Q-L", "Q-OBS-P", "--sessions", "2", "--episodes", "5",
+        "--db", url, "--db-prefix", "defaults", "--json")  # fmt: skip
+    db = Database(url)
+    with db.transaction() as session:
+        study = session.scalars(select(Study).where(Study.slug == "defaults-env1")).one()
+        conditions = [(c["name"], c["shaping"]) for c in study.config["conditions"]]
+    db.dispose()
+    assert conditions == [("Q-L", "paper"), ("Q-OBS-P", "policy")]
 
 
 def test_the_cost_form_reaches_the_target_by_near_frontier_paths_in_the_paper_protocol():

@@ -122,7 +122,8 @@ def export_conditions(server: Server, slug: str) -> pd.DataFrame:
 def test_people_label_the_steps_of_a_per_step_policy_condition_and_the_runs_replay(server, tmp_path):
     srv = server(PER_STEP)
     config = httpx.get(f"{srv.base}/api/v1/admin/studies/policy-steps/config", headers=ADMIN).json()
-    assert config["parameters"]["shaping"] == "cost"  # no form given: the best measured one, stored
+    # Q-OBS-P names no form: a simulated observer's best measured one, policy, stored
+    assert [c["shaping"] for c in config["conditions"]] == ["policy", "policy"]
     run_bots(srv.base, "policy-steps", tmp_path / "bots.json")
     progress = wait_done(srv, "policy-steps")
     db = Database(srv.url)
@@ -145,13 +146,13 @@ def test_people_label_the_steps_of_a_per_step_policy_condition_and_the_runs_repl
     assert people > 0
     forms = {c["condition"]: c for c in progress["conditions"]}
     assert forms["human"]["shaping"] == "policy" and forms["human"]["consistency"] == LearningParameters().consistency
-    assert forms["Q-OBS-P"]["shaping"] == "cost" and forms["Q-OBS-P"]["consistency"] is None
+    assert forms["Q-OBS-P"]["shaping"] == "policy" and forms["Q-OBS-P"]["consistency"] == LearningParameters().consistency
     share, counted = estimated_consistency(db, "human")
     db.dispose()
     assert forms["human"]["estimated_consistency"] == pytest.approx(share)
     assert forms["human"]["consistency_guesses"] == counted > 0
     table = export_conditions(srv, "policy-steps").set_index("condition")
-    assert table.loc["human", "shaping"] == "policy" and table.loc["Q-OBS-P", "shaping"] == "cost"
+    assert table.loc["human", "shaping"] == "policy" and table.loc["Q-OBS-P", "shaping"] == "policy"
     assert table.loc["human", "estimated_consistency"] == pytest.approx(share)
 
 
@@ -175,7 +176,7 @@ def test_a_learned_policy_condition_keeps_its_delta_with_its_state_and_replays_e
         assert state["delta"] == [int(d) for d in np.asarray(delta).ravel()] and any(state["delta"])
     forms = {c["condition"]: c for c in progress["conditions"]}
     assert forms["human"]["shaping"] == "policy" and forms["human"]["consistency"] == 0.7
-    assert forms["Q-OBS-P"]["shaping"] == "cost"
+    assert forms["Q-OBS-P"]["shaping"] == "cost" and forms["Q-OBS-P"]["consistency"] is None
     share, counted = estimated_consistency(db, "human")
     db.dispose()
     assert forms["human"]["estimated_consistency"] == pytest.approx(share) and counted > 0

@@ -11,7 +11,7 @@ from legibility.environment import PRESETS
 from legibility.frontier import standing
 from legibility.learner import StepLearner
 from legibility.observers import make_observer
-from legibility.parameters import DEFAULT_SHAPING, LearningParameters
+from legibility.parameters import LearningParameters
 from server.models import Condition, Run
 from server.runs.worker import run_once
 from tests.factories import ADMIN, create, learning_config
@@ -37,7 +37,7 @@ def test_each_condition_learns_with_its_own_shaping_bit_for_bit(app_client):
             )
         ]
     assert len(runs) == 7
-    shaping_of = {"Q-OBS-P": DEFAULT_SHAPING, "P cost": "cost", "D potential": "potential", "L cost": "cost"}
+    shaping_of = {"Q-OBS-P": "policy", "P cost": "cost", "D potential": "potential", "L cost": "cost"}
     for name, observer, index, learner in runs:
         assert learner.done and learner.params.shaping == shaping_of[name]
         params = LearningParameters(shaping=shaping_of[name])

@@ -17,7 +17,7 @@ from sqlalchemy import select
 from legibility.engines import SessionSpec, train_sessions
 from legibility.environment import PRESETS
 from legibility.observers import make_observer
-from legibility.parameters import DEFAULT_SHAPING, LearningParameters
+from legibility.parameters import LearningParameters
 from server.db import Database
 from server.migrate import upgrade
 from server.models import Feedback, Run, Study, utcnow
@@ -56,10 +56,11 @@ def _check_bit_exact(db: Database, *, seed: int, episodes: int, slug: str = "sim
             assert sorted(seqs) == list(range(run.steps_trained))
             state = json.loads(run.state)
             q = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8").reshape(-1, 4)
-            assert np.array_equal(replay_feedback(state, list(o_hats)).q, q)
-            # the study names no form: the default one (DEFAULT_SHAPING)
+            # the study names no form: Q-OBS-P's default one, policy, whose labels the observer gives
+            replayed = replay_feedback(state, list(o_hats), guesses=[0] * len(o_hats), fallback=make_observer("Q-OBS-P"))
+            assert np.array_equal(replayed.q, q)
             spec = SessionSpec(PRESETS["env1"], make_observer("Q-OBS-P"), seed=seed, run=run.index,
-                               episodes=episodes, params=LearningParameters(shaping=DEFAULT_SHAPING))  # fmt: skip
+                               episodes=episodes, params=LearningParameters(shaping="policy"))  # fmt: skip
             assert np.array_equal(train_sessions([spec]).q[0], q)
         return len(runs)
 
