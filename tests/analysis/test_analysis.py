@@ -238,8 +238,9 @@ def test_report_numbers_equal_the_functions(p_database, tmp_path):
     assert list(full.columns) == list(OUTCOME_COLUMNS)
     for row, csv_row, (_, expected) in zip(table, full.itertuples(index=False), outcomes.iterrows(), strict=True):
         assert row["condition"] == expected["condition"] and int(row["successes"]) == expected["successes"]
-        # the form each condition learnt with, as stored (a study naming none: the best measured, cost)
-        assert row["shaping"] == expected["shaping"] == csv_row.shaping == "cost"
+        # the form each condition learnt with, as stored (a study naming none: its observer's best measured)
+        form = {"human": "cost", "Q-OBS-P": "policy", "Q-L": "paper"}[expected["condition"]]
+        assert row["shaping"] == expected["shaping"] == csv_row.shaping == form
         if np.isfinite(expected["mean_legibility"]):
             assert float(row["mean_legibility"]) == pytest.approx(expected["mean_legibility"], rel=5e-3)
             assert csv_row.mean_legibility == pytest.approx(expected["mean_legibility"], rel=1e-12)

@@ -16,7 +16,7 @@ def test_the_dashboard_uses_the_same_rule(app_client):
     from tests.factories import ADMIN, create, learning_config
 
     conditions = [{"observer": "human", "runs": 1}, {"observer": "Q-OBS-P", "runs": 1, "name": "P cost",
-                  "shaping": "cost"}, {"observer": "Q-OBS-P", "runs": 1, "name": "P paper"}]  # fmt: skip
+                  "shaping": "cost"}, {"observer": "Q-OBS-P", "runs": 1, "name": "P paper", "shaping": "paper"}]  # fmt: skip
     create(app_client, learning_config(conditions=conditions))
     progress = app_client.get("/api/v1/admin/studies/study", headers=ADMIN).json()
     colours = {c["condition"]: c["colour"] for c in progress["conditions"]}

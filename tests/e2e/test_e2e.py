@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
+from legibility.observers import make_observer
 from server.db import Database
-from server.models import Feedback, Response, Run
+from server.models import Condition, Feedback, Response, Run
 from server.runs.service import replay_feedback
 from tests.factories import ADMIN, ROOT
 from tests.servers import Server, free_port
@@ -63,7 +64,10 @@ def check_database(url: str, acknowledged: list[str]) -> None:
                 select(Feedback.o_hat).where(Feedback.run_id == run.id).order_by(Feedback.seq)
             ).all()
             state = json.loads(run.state)
-            replayed = replay_feedback(state, list(o_hats))
+            # the Q-OBS-P run is policy-shaped (its default form): its observer labels its steps
+            observer = session.scalar(select(Condition.observer).where(Condition.id == run.condition_id))
+            replayed = replay_feedback(state, list(o_hats), guesses=[0] * len(o_hats),
+                                       fallback=make_observer("Q-OBS-P" if observer == "human" else observer))  # fmt: skip
             assert len(o_hats) == run.steps_trained == replayed.steps_trained
             assert np.array_equal(
                 replayed.q.ravel(), np.frombuffer(base64.b64decode(state["q"]), dtype="<f8")

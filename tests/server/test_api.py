@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from sqlalchemy import select, text
 
-from server.models import Assignment, Feedback, Identity, RefusalCount, Response, Run, Snippet
+from legibility.observers import make_observer
+from server.models import Assignment, Condition, Feedback, Identity, RefusalCount, Response, Run, Snippet
 from server.runs.service import replay_feedback
 from server.runs.worker import expire_deadlines, run_once
 from tests.factories import ADMIN, Participant, create, learning_config
@@ -221,7 +222,10 @@ def _replay_matches(client) -> int:
             ).all()
             assert [f.seq for f in rows] == list(range(run.steps_trained))
             state = json.loads(run.state)
-            replayed = replay_feedback(state, [f.o_hat for f in rows])
+            # a simulated run (policy-shaped by default) labels its steps by its own observer
+            observer = session.scalar(select(Condition.observer).where(Condition.id == run.condition_id))
+            replayed = replay_feedback(state, [f.o_hat for f in rows], guesses=[f.guesses for f in rows],
+                                       fallback=make_observer("Q-OBS-P" if observer == "human" else observer))  # fmt: skip
             stored = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8")
             assert np.array_equal(replayed.q.ravel(), stored)
     return len(runs)
