@@ -329,7 +329,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     summary = _summarize_settings(sessions, swept)
     if "shaping" not in swept:  # each algorithm's own default form: every row names it
         forms = sessions.groupby(["env", "algorithm"], sort=False)["shaping"].first()
-        summary.insert(2, "shaping", [forms[key] for key in zip(summary["env"], summary["algorithm"], strict=True)])
+        summary["shaping"] = [forms[key] for key in zip(summary["env"], summary["algorithm"], strict=True)]
+    summary.insert(2, "shaping", summary.pop("shaping"))  # next to the algorithm, swept or not
     if args.db:
         from server.runs.simulated import store_simulation
 

@@ -79,7 +79,7 @@ def test_simulate_json_contract_and_figures(cli, tmp_path):
         assert (r["p_value_vs_q_l"] is None) == (r["algorithm"] == "Q-L")
     for name in ("trajectories_env1.png", "trajectories_env5.png", "legibility.png"):
         assert (tmp_path / "fig" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (tmp_path / "out" / "summary.csv").read_text().startswith("env,algorithm,sessions")
+    assert (tmp_path / "out" / "summary.csv").read_text().startswith("env,algorithm,shaping,sessions")
     # The same seed again, on the portable engine: the same results to the last digit.
     again = json.loads(
         cli("simulate", "--env", "env1", "env5", "--sessions", "8", "--episodes", "40", "--seed", "3",
