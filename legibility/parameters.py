@@ -19,6 +19,7 @@ class Shaping(StrEnum):
 #: In this order: the compiled loop's shaping codes are the indices here.
 SHAPINGS: tuple[Shaping, ...] = tuple(Shaping)
 
+
 def default_shaping(observer: str, *, lattice: bool = False) -> Shaping:
     """The integration form a learner of ``observer`` gets when none is named: the best measured
     one for it (``benchmarks/README.md``; docs/method.md, "Default forms"). Every default in the
@@ -27,11 +28,11 @@ def default_shaping(observer: str, *, lattice: bool = False) -> Shaping:
     (the method as published) and ``make reproduce``'s.
 
     * a simulated observer (Q-OBS-D, -P, -L): ``policy``. In the paper protocol (100 sessions x
-      120 episodes, env1-env5) it arrives in 99-100 of 100 sessions, at most 0.010 from the
-      frontier's most legible shortest path; the cost form leaves Q-OBS-P at 36 of 40 in env4 and up
-      to 0.027 from the frontier (``benchmarks/shaping_forms.py``, seeds 0 and 11). On a plane's
-      ``lattice`` (8 moves) the policy form does not run (Advise's policies here are of 4 actions):
-      ``cost``, the best reward form measured on the grids (98-100 of 100 there, the paper's 63-97).
+      120 episodes, env1-env5) it arrives in 100 of 100 sessions at seed 0 (98-100 at seeds 1, 2),
+      at most 0.010 from the frontier's most legible shortest path; the cost form in 96-100, up to
+      0.027 from it, and Q-OBS-P in 36 of 40 in env4 at seed 11 (``benchmarks/shaping_forms.py``).
+      On a plane's ``lattice`` (8 moves) the policy form does not run (Advise's policies here are
+      of 4 actions): ``cost``, the best reward form on the grids (96-100 of 100, the paper's 63-97).
     * people (``human``): ``cost``. Learned from guesses, it is non-inferior to Q-OBS-P at every
       budget down to 50 guesses in both settings measured; the policy form only from 100 guesses
       on env1 (``benchmarks/learned_budgets.py``).

@@ -11,8 +11,8 @@ import numpy as np
 from fastapi.testclient import TestClient
 from sqlalchemy import select, text
 
-from legibility.environment import PRESETS
 from legibility.engines import SessionSpec, train_sessions
+from legibility.environment import PRESETS
 from legibility.learner import StepLearner
 from legibility.observers import make_observer
 from legibility.parameters import LearningParameters

@@ -1,6 +1,7 @@
 """stored learning configs name their shaping: a study stored without parameters.shaping
 was created when the paper's form was every condition's default, so it is written in as
-"paper" (a new study's default form is now legibility.parameters.DEFAULT_SHAPING)
+"paper" (a new study's default form was then cost for every condition; it is now each
+observer's, legibility.parameters.default_shaping)
 
 Revision ID: 0014
 Revises: 0013
