@@ -57,7 +57,8 @@ class ConditionConfig(Strict):
         description="The shaped reward of this condition's learners: paper r + beta*O-hat, cost "
         "r - beta*(1 - O-hat), or potential r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s) "
         "(model observers whose O-hat is a function of the cell only), or policy (Advise: labels, from "
-        "O-hat or people's guesses, shape the action choice). Defaults to parameters.shaping.",
+        "O-hat or people's guesses, shape the action choice). Defaults to parameters.shaping if given, else "
+        "to the observer's best measured form (policy for Q-OBS-D/P/L, cost for human, paper for Q-L).",
     )
     strategy: StrategyName | None = Field(
         None, description="Human conditions: overrides human_feedback.strategy."
