@@ -266,6 +266,16 @@ class Environment:
         table.setflags(write=False)
         return table
 
+    def with_goals(self, known: list[int]) -> Environment:
+        """The environment with the goals ``known`` alone (sorted indices, the target among them),
+        the prior restricted to them: what ``inference.known_environment`` gives an observer who
+        knows only those (a plane's lattice gives the lattice of the plane that observer sees)."""
+        return Environment(
+            name=self.name, rows=self.rows, cols=self.cols, start=self.start, goals=tuple(self.goals[g] for g in known),
+            target=known.index(self.target), walls=self.walls,
+            prior=None if self.prior is None else tuple(self.prior[g] for g in known),
+        )
+
     @cached_property
     def prior_weights(self) -> np.ndarray:
         """P(g), normalised; uniform unless the environment gives a prior."""

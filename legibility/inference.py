@@ -85,11 +85,7 @@ def known_environment(env: Environment, known_goals: Sequence[int] | None) -> En
     known = sorted(set(int(g) for g in known_goals))
     if len(known) == env.n_goals:
         return env
-    return Environment(
-        name=env.name, rows=env.rows, cols=env.cols, start=env.start, goals=tuple(env.goals[g] for g in known),
-        target=known.index(env.target), walls=env.walls,
-        prior=None if env.prior is None else tuple(env.prior[g] for g in known),
-    )
+    return env.with_goals(known)
 
 
 def target_probability_table(env: Environment, known_goals: Sequence[int] | None = None) -> np.ndarray:

@@ -25,6 +25,7 @@ two running sums, so every step's O-hat costs O(1) however long the prefix
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections import deque
@@ -124,6 +125,13 @@ class Lattice(Environment):
                     "resolution", f"{where}: its cell is blocked or out of reach at {self.resolution:g}: use a finer one"
                 )
             seen[cell] = i
+
+    def with_goals(self, known: list[int]) -> Lattice:
+        """The lattice of the plane an observer who knows only ``known`` sees (``Plane.known``):
+        the same cells and moves, those goals' cells, their P and V (the prior renormalised)."""
+        plane = self.plane.known(known)
+        return dataclasses.replace(self, goals=tuple(self.goals[g] for g in known), target=known.index(self.target),
+                                   prior=plane.prior, plane=plane)  # fmt: skip
 
     # ------------------------------------------------------------------ layout
     @property

@@ -57,6 +57,7 @@ class CellTables:
         self._distance_feedback: dict[tuple[float, KnownGoals], np.ndarray] = {}
         self._p_target_known: dict[KnownGoals, np.ndarray] = {None: self.p_target}
         self._segments: tuple[np.ndarray, np.ndarray] | None = None
+        self._known_integrals: dict[KnownGoals, np.ndarray] = {}
 
     @property
     def segments(self) -> tuple[np.ndarray, np.ndarray]:
@@ -74,6 +75,23 @@ class CellTables:
                 integrals.append(env.edge_integrals)
             self._segments = (np.concatenate(durations), np.concatenate(integrals))
         return self._segments
+
+    def segment_integrals(self, known_goals: KnownGoals) -> np.ndarray:
+        """The (A, B) of ``segments`` (``[cells, 8, 2]``) for an observer who knows ``known_goals``:
+        the integrals of its P along each move (the lattice of the plane it sees)."""
+        if known_goals is None:
+            return self.segments[1]
+        if known_goals not in self._known_integrals:
+            from legibility.lattice import Lattice
+
+            parts = []
+            for env in self.envs:
+                seen = known_environment(env, known_goals)
+                if not isinstance(seen, Lattice):
+                    raise ValueError(f"env: {env.name} is a grid; segments are a plane's lattice's")
+                parts.append(seen.edge_integrals)
+            self._known_integrals[known_goals] = np.concatenate(parts)
+        return self._known_integrals[known_goals]
 
     def distance_feedback(self, sigma: float, known_goals: KnownGoals = None) -> np.ndarray:
         """exp(-sigma d(s', g*)) / sum_g exp(-sigma d(s', g)) per global cell (Q-OBS-D), the

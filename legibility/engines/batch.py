@@ -75,8 +75,6 @@ class Batch:
             known = getattr(s.observer, "known_goals", None)
             if known is not None:
                 check_known_goals(s.env, known)
-                if self.lattice:
-                    raise ValueError("observer_known_goals: on a plane's lattice the observers know every goal")
         #: whether any session is policy-shaped (Advise: the engines keep a Delta-table per session)
         self.policy = bool((self.shaping == SHAPINGS.index(Shaping.POLICY)).any())
         if self.policy and self.lattice:

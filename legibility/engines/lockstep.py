@@ -19,7 +19,7 @@ from legibility.engines.batch import Batch, Trained
 from legibility.environment import N_ACTIONS
 from legibility.inference import segment_sums
 from legibility.learner import state_value_table
-from legibility.observers import CellTables, LegibilityObserver, Observer, Prefixes, running_sums
+from legibility.observers import CellTables, KnownGoals, LegibilityObserver, Observer, Prefixes, running_sums
 from legibility.parameters import SHAPINGS, Shaping
 from legibility.randomness import explore_and_action, explore_threshold, step_bits
 from legibility.rule import (
@@ -123,6 +123,8 @@ class _Beliefs:
         tables = batch.tables
         stacked: list[np.ndarray] = [tables.p_target]
         row_of: dict[int, int] = {id(tables.p_target): 0}
+        #: the goals each row's observer knows (a lattice's segments are stacked in the same rows)
+        self.known: list[KnownGoals] = [None]
         base = np.empty(len(batch.specs), dtype=np.int64)
         start_o = np.empty(len(batch.specs))
         for b, spec in enumerate(batch.specs):
@@ -130,11 +132,18 @@ class _Beliefs:
             row = row_of.setdefault(id(table), len(stacked))
             if row == len(stacked):
                 stacked.append(table)
+                self.known.append(getattr(spec.observer, "known_goals", None))
             base[b] = row * tables.n_cells + batch.offset[b]
             start_o[b] = spec.observer.start_feedback(tables, np.array([batch.offset[b] + batch.start[b]]))[0]
         self.table = stacked[0] if len(stacked) == 1 else np.concatenate(stacked)
         self.base = base
         self.start_feedback = start_o
+
+    def segments(self, tables: CellTables) -> tuple[np.ndarray, np.ndarray]:
+        """A lattice's move durations and, row by row of the beliefs, its observer's (A, B) per
+        move: a session's edge (s, a) is at ``belief + s`` as its P is."""
+        integrals = [tables.segment_integrals(known) for known in self.known]
+        return tables.segments[0], integrals[0] if len(integrals) == 1 else np.concatenate(integrals)
 
 
 def _sessions(batch: Batch, order: np.ndarray, *, group_of: np.ndarray, beliefs: _Beliefs) -> _Sessions:
@@ -236,10 +245,10 @@ def _step(
     terminated = nxt == st.target
     reward = step_reward(terminated, visited[there], r_goal=st.r_goal, r_step=st.r_step, r_revisit=st.r_revisit)
     k = st.step + 1
-    if segments is not None:
-        edge = (st.offset + st.pos, action)
-        st.time, st.p_sum, st.kp_sum = segment_sums(st.time, st.p_sum, st.kp_sum, duration=segments[0][edge],
-                                                    integrals=segments[1][edge])  # fmt: skip
+    if segments is not None:  # the integrals of each session's observer's P (its known goals')
+        st.time, st.p_sum, st.kp_sum = segment_sums(st.time, st.p_sum, st.kp_sum,
+                                                    duration=segments[0][st.offset + st.pos, action],
+                                                    integrals=segments[1][st.belief + st.pos, action])  # fmt: skip
     else:
         st.p_sum, st.kp_sum = running_sums(st.p_sum, st.kp_sum, steps=k, p=beliefs[st.belief + nxt])
     labelled = st.delta.shape[1] > 0  # some session is policy-shaped: its label needs label_feedback
@@ -293,7 +302,7 @@ def train_lockstep(batch: Batch, *, record: bool, progress: Callable[[int], None
     shaper = _Shaper(batch, observers, st=st)
     # a lattice's Q-OBS-L reads the polyline's sums: its edges' integrals, only when it is there
     needs_segments = batch.lattice and any(isinstance(o, LegibilityObserver) for o in observers.observers)
-    segments = batch.tables.segments if needs_segments else None
+    segments = beliefs.segments(batch.tables) if needs_segments else None
     q_out = np.zeros_like(st.q)  # outputs in the order of the specs
     delta_out = np.zeros_like(st.delta) if st.delta.shape[1] else None
     lengths_out = np.zeros((n, batch.max_episodes()), dtype=np.int64)

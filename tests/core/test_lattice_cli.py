@@ -69,7 +69,6 @@ def test_the_same_seed_learns_the_same_trajectories_on_a_plane(cli, small):
     [
         (("--resolution", "0"), "--resolution: expected a positive number"),
         (("--resolution", "0.01"), "--resolution: 0.01 gives"),
-        (("--known-goals", "0"), "observer_known_goals: on a plane's lattice the observers know every goal"),
         (("--engine", "compiled"), "a plane's lattice runs on numpy"),
         (("--shaping", "policy"), "shaping: 'policy' runs on grids only"),
         (("--figures", "figs"), "--figures: grids only so far"),
