@@ -10,6 +10,7 @@ import io
 import json
 import subprocess
 import sys
+import time
 import uuid
 import zipfile
 from collections.abc import Iterator
@@ -18,8 +19,11 @@ from urllib.parse import parse_qs, urlsplit
 
 import httpx
 import pytest
+from sqlalchemy import select
 
 from legibility.environment import PRESETS
+from server.db import Database
+from server.models import Snippet, Study
 from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
 from tests.servers import Server, free_port
 
@@ -530,7 +534,7 @@ def test_pilots_take_their_turns_of_shown_goals_apart_from_the_real_participants
     assert seen(pilot) == {0, 1}  # the pilots' own turn
 
 
-def test_a_pilot_funds_no_query_of_a_learned_condition(http):
+def test_a_pilot_funds_no_query_of_a_learned_condition(http, server):
     slug = f"l-{uuid.uuid4().hex[:8]}"
     config = {
         "kind": "learning", "slug": slug, "environment": "env1", "episodes": 20, "seed": 3, "tasks_per_participant": 5,
@@ -538,9 +542,26 @@ def test_a_pilot_funds_no_query_of_a_learned_condition(http):
         "human_feedback": {"round_guesses": 3, "guesses_per_query": 3},
     }  # fmt: skip
     assert http.post(STUDIES, json=config, headers=ADMIN).status_code == 201
+    # The worker's first round publishes its queries, for anyone, a fraction of a second after
+    # the study is created; a pilot who has answered those it may see is offered no query of
+    # its own, which real participants' guesses would fund (offer_query, one guess each).
+    export = {"format": "json", "include_pilot": "true"}
+    deadline = time.monotonic() + 60
+    while not http.get(f"{STUDIES}/{slug}/export", headers=ADMIN, params=export).json()["snippets"]:
+        assert time.monotonic() < deadline, "the worker published no query"
+        time.sleep(0.05)
     pilot = join(http, slug, **preview_ids(http, slug)).json()
-    for _ in range(3):
-        state = http.get(TASK, headers={"Authorization": f"Bearer {pilot['token']}"}).json()
-        assert state["status"] != "task", state  # no query is made (nor funded) for a pilot
-    snippets = http.get(f"{STUDIES}/{slug}/export", headers=ADMIN, params={"format": "json", "include_pilot": "true"}).json()["snippets"]
-    assert snippets == []
+    headers = {"Authorization": f"Bearer {pilot['token']}"}
+    for _ in range(20):
+        state = http.get(TASK, headers=headers).json()
+        if state["status"] != "task":
+            break
+        answer = {"response_id": uuid.uuid4().hex, "task_id": state["task"]["id"], "goal": state["task"]["goals"][0]["index"]}
+        assert http.post("/api/v1/participant/responses", json=answer, headers=headers).status_code == 200
+    assert state["status"] != "task", state
+    db = Database(server.url)
+    with db.read() as session:
+        study_id = session.scalar(select(Study.id).where(Study.slug == slug))
+        needed = session.scalars(select(Snippet.guesses_needed).where(Snippet.study_id == study_id)).all()
+    db.dispose()
+    assert all(n == 3 for n in needed), needed  # the rounds' queries (guesses_per_query) alone
