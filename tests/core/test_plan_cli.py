@@ -16,6 +16,7 @@ def test_plan_json_curves_and_figure(tmp_path):
     )  # fmt: skip
     plan = json.loads(proc.stdout)
     assert plan["env"] == "env1" and plan["runs"] == 6 and plan["population"]["kind"] == "nearest"
+    assert plan["shaping"] == "cost"  # no --shaping: a human condition's default form, named
     by_name = {s["strategy"]: s for s in plan["strategies"]}
     assert set(by_name) == {"learned", "every-step"}
     learned = [p["guesses"] for p in by_name["learned"]["curve"]]
@@ -35,7 +36,7 @@ def test_plan_json_curves_and_figure(tmp_path):
 def test_plan_text_output_names_the_target():
     proc = run_cli("plan", "--env", "env5", "--runs", "4", "--episodes", "30", "--budget", "40",
                    "--round-guesses", "40", "--every-step-budgets", "8", "--target", "0.99")  # fmt: skip
-    assert "target mean λ 0.990" in proc.stdout
+    assert "target mean λ 0.990" in proc.stdout and "the cost form" in proc.stdout
     assert proc.stdout.count("target not reached") == 2
 
 
