@@ -231,7 +231,7 @@ class AdviseTables:
     """Per session of a batch, what policy shaping acts by besides Q (Advise, ``LearningParameters.shaping``)."""
 
     delta: np.ndarray
-    """``[sessions, width, 4]``: Delta(s, a), positive minus negative labels so far."""
+    """``[sessions, width, actions]``: Delta(s, a), positive minus negative labels so far."""
     policy: np.ndarray
     """Whether each session is policy-shaped (the others act by Q alone)."""
     temperature: np.ndarray
@@ -252,11 +252,14 @@ def acting_greedy(q_rows: np.ndarray, delta_rows: np.ndarray, *, action: np.ndar
     return action
 
 
-def acting_greedy_one(q: FloatTable, delta: list[int], row: int, *, temperature: float, consistency: float) -> int:
-    """:func:`acting_greedy` of one policy-shaped learner at cell ``row`` (``delta`` flat, as ``q``)."""
-    d = delta[row * N_ACTIONS : row * N_ACTIONS + N_ACTIONS]
-    combined = advise_policy_one(boltzmann_policy_one(q, row, temperature), d, consistency)
-    return first_argmax_one(combined, 0)
+def acting_greedy_one(
+    q: FloatTable, delta: list[int], row: int, *, temperature: float, consistency: float, actions: int = N_ACTIONS
+) -> int:
+    """:func:`acting_greedy` of one policy-shaped learner at cell ``row`` (``delta`` flat, as ``q``,
+    ``actions`` a cell: 4 on a grid, 8 on a plane's lattice)."""
+    d = delta[row * actions : (row + 1) * actions]
+    combined = advise_policy_one(boltzmann_policy_one(q, row, temperature, actions), d, consistency)
+    return first_argmax_one(combined, 0, actions)
 
 
 def rollout_legibility(tables: CellTables, env_index: int, *, cells: np.ndarray) -> float:
@@ -385,8 +388,6 @@ class StepLearner:
         4 actions on a grid, 8 on a plane's lattice)."""
         if episodes < 1:
             raise ValueError("episodes: must be at least 1")
-        if env.n_actions != N_ACTIONS and params is not None and params.shaping == Shaping.POLICY:
-            raise ValueError("shaping: 'policy' runs on grids only (Advise's policies are of 4 actions)")
         self.env = env
         self.seed = int(seed)
         self.run = int(run)
@@ -408,7 +409,7 @@ class StepLearner:
         self._known_source: tuple[Observer, _Source | None] | None = None
         self._known_sums: tuple[list[float], int, float, float] | None = None
         self._known_segments: tuple[int, float, float, float] | None = None
-        self._delta: list[int] | None = [0] * (env.n_cells * N_ACTIONS) if self.params.shaping == Shaping.POLICY else None
+        self._delta: list[int] | None = [0] * (env.n_cells * env.n_actions) if self.params.shaping == Shaping.POLICY else None
         self._start_episode()
 
     # ------------------------------------------------------------ attributes
@@ -498,8 +499,9 @@ class StepLearner:
         delta = self._delta
         if delta is not None:  # policy shaping: Advise's product of the Boltzmann and feedback policies
             rule = self._rule
-            combined = advise_policy_one(boltzmann_policy_one(self._qv, pos, rule.temperature),
-                                         delta[pos * 4 : pos * 4 + 4], rule.consistency)  # fmt: skip
+            actions = self._model.n_actions
+            combined = advise_policy_one(boltzmann_policy_one(self._qv, pos, rule.temperature, actions),
+                                         delta[pos * actions : (pos + 1) * actions], rule.consistency)  # fmt: skip
             action = draw_action_one(combined, (bits >> 11) * _TWO_TO_MINUS_53)
         else:
             actions = self._model.n_actions
@@ -671,7 +673,7 @@ class StepLearner:
         q_update_one(self._qv, pos, action=self._action, next_row=nxt, shaped=shaped, terminated=terminated,
                      alpha=rule.alpha, gamma=rule.gamma, actions=self._model.n_actions)  # fmt: skip
         if label and self._delta is not None:
-            self._delta[pos * N_ACTIONS + self._action] += label
+            self._delta[pos * self._model.n_actions + self._action] += label
         self._p_sum, self._kp_sum = running_sums(self._p_sum, self._kp_sum, steps=k, p=self._model.p_target[nxt])
         trajectory.append(nxt)
         self._visited.add(nxt)
@@ -859,7 +861,7 @@ class StepLearner:
         self._known_sums = self._known_segments = None
         if self._params.shaping == Shaping.POLICY:
             delta = state.get("delta")
-            cells = model.n_cells * N_ACTIONS
+            cells = model.n_cells * model.n_actions
             self._delta = [0] * cells if delta is None else [int(d) for d in delta]
             if len(self._delta) != cells:
                 raise ValueError(f"delta: {len(self._delta)} entries, expected {cells}")
@@ -940,7 +942,7 @@ def _greedy_path(q: FloatTable, model: _EnvModel, *, policy: tuple[list[int], _R
             action = first_argmax_one(q, pos, actions)
         else:
             action = acting_greedy_one(q, policy[0], pos, temperature=policy[1].temperature,
-                                       consistency=policy[1].consistency)  # fmt: skip
+                                       consistency=policy[1].consistency, actions=actions)  # fmt: skip
         pos = transitions[pos * actions + action]
         if pos in seen:  # never the target: the path goes round this cycle to the last step
             path.extend(islice(cycle(path[seen[pos] :]), limit + 1 - len(path)))

@@ -298,26 +298,39 @@ def exp_nonpositive_one(z: float) -> float:
     return math.ldexp(p, int(k))
 
 
+def _row_sums(w: np.ndarray) -> np.ndarray:
+    """Sum of each column of ``w`` (``[actions, n]``, a policy transposed), left to right:
+    ((w0 + w1) + w2) + ... in every learner, whatever the number of actions."""
+    total: np.ndarray = w[0]
+    for a in range(1, len(w)):
+        total = total + w[a]
+    return total
+
+
 def boltzmann_policy(q_rows: np.ndarray, temperature: Any) -> np.ndarray:
-    """The learner's own policy under policy shaping, per row of Q (``[n, 4]``): Boltzmann's
-    exp(Q(s, a) / tau) / sum_b exp(Q(s, b) / tau), tau = ``temperature`` (a number or one per
-    row), computed as exp((Q(s, a) - max_b Q(s, b)) / tau) so that no term overflows."""
+    """The learner's own policy under policy shaping, per row of Q (``[n, actions]``: 4 on a grid,
+    8 on a plane's lattice): Boltzmann's exp(Q(s, a) / tau) / sum_b exp(Q(s, b) / tau), tau =
+    ``temperature`` (a number or one per row), computed as exp((Q(s, a) - max_b Q(s, b)) / tau)
+    so that no term overflows."""
     q_rows = np.asarray(q_rows, dtype=np.float64)
     tau = np.asarray(temperature, dtype=np.float64).reshape(-1, 1) * np.ones((len(q_rows), 1))
     top = row_max(q_rows)[:, None]
     w = exp_nonpositive((q_rows - top) / tau).T
-    total = ((w[0] + w[1]) + w[2]) + w[3]
-    result: np.ndarray = w.T / total[:, None]
+    result: np.ndarray = w.T / _row_sums(w)[:, None]
     return result
 
 
-def boltzmann_policy_one(q: FloatTable, row: int, temperature: float) -> list[float]:
-    """:func:`boltzmann_policy` of row ``row`` of a flat ``[rows * 4]`` table."""
-    base = row * N_ACTIONS
-    c0, c1, c2, c3 = q[base], q[base + 1], q[base + 2], q[base + 3]
-    top = maximum_one(maximum_one(c0, c1), maximum_one(c2, c3))
-    w = [exp_nonpositive_one((c - top) / temperature) for c in (c0, c1, c2, c3)]
-    total = ((w[0] + w[1]) + w[2]) + w[3]
+def boltzmann_policy_one(q: FloatTable, row: int, temperature: float, actions: int = N_ACTIONS) -> list[float]:
+    """:func:`boltzmann_policy` of row ``row`` of a flat ``[rows * actions]`` table."""
+    base = row * actions
+    c = [q[base + a] for a in range(actions)]
+    top = c[0]
+    for value in c[1:]:  # row_max: exact, so the order of the comparisons does not change it
+        top = maximum_one(top, value)
+    w = [exp_nonpositive_one((x - top) / temperature) for x in c]
+    total = w[0]
+    for x in w[1:]:
+        total = total + x
     return [x / total for x in w]
 
 
@@ -325,58 +338,58 @@ def advise_policy(q_policy: np.ndarray, delta: np.ndarray, consistency: Any) -> 
     """Advise's combination, per row: q_policy(a) pi_F(a) / sum_b q_policy(b) pi_F(b), with
     pi_F(a) ~ C^Delta(a) (1 - C)^(sum of the other actions' Delta), C = ``consistency``.
 
-    ``q_policy`` and ``delta`` are ``[n, 4]`` (the learner's policy and the label balances of
-    n states); ``consistency`` a number or one per row. A row whose product is 0 everywhere
-    (only when the learner's policy puts all its mass where pi_F underflows) is the learner's
-    policy alone.
+    ``q_policy`` and ``delta`` are ``[n, actions]`` (the learner's policy and the label balances
+    of n states, over any finite set of actions); ``consistency`` a number or one per row. A row
+    whose product is 0 everywhere (only when the learner's policy puts all its mass where pi_F
+    underflows) is the learner's policy alone.
     """
     q_policy = np.asarray(q_policy, dtype=np.float64)
     delta = np.asarray(delta, dtype=np.int64)
     c = np.asarray(consistency, dtype=np.float64).reshape(-1, 1) * np.ones((len(delta), 1))
     rho = (1.0 - c) / c
     weights = q_policy * _integer_power(rho, delta.max(axis=1, keepdims=True) - delta)
-    w = weights.T
-    total = ((w[0] + w[1]) + w[2]) + w[3]
-    empty = total == 0.0
+    empty = _row_sums(weights.T) == 0.0
     weights = np.where(empty[:, None], q_policy, weights)
-    w = weights.T
-    total = ((w[0] + w[1]) + w[2]) + w[3]
-    result: np.ndarray = weights / total[:, None]
+    result: np.ndarray = weights / _row_sums(weights.T)[:, None]
     return result
 
 
 def advise_policy_one(q_policy: list[float], delta: list[int], consistency: float) -> list[float]:
-    """:func:`advise_policy` of one state, on Python floats."""
+    """:func:`advise_policy` of one state (as many actions as ``delta``), on Python floats."""
     rho = (1.0 - consistency) / consistency
     top = max(delta)
-    weights = [q_policy[a] * _integer_power_one(rho, top - delta[a]) for a in range(N_ACTIONS)]
-    total = ((weights[0] + weights[1]) + weights[2]) + weights[3]
+    weights = [q_policy[a] * _integer_power_one(rho, top - delta[a]) for a in range(len(delta))]
+    total = weights[0]
+    for w in weights[1:]:
+        total = total + w
     if total == 0.0:
         weights = list(q_policy)
-        total = ((weights[0] + weights[1]) + weights[2]) + weights[3]
+        total = weights[0]
+        for w in weights[1:]:
+            total = total + w
     return [w / total for w in weights]
 
 
 def draw_action(policy: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """The action of each row of ``policy`` (``[n, 4]``, normalised) that the uniform ``u`` in
-    [0, 1) selects: the first whose cumulative probability exceeds u (the last action with a
+    """The action of each row of ``policy`` (``[n, actions]``, normalised) that the uniform ``u``
+    in [0, 1) selects: the first whose cumulative probability exceeds u (the last action with a
     positive probability if rounding leaves none)."""
     p = policy.T
-    c0 = p[0]
-    c1 = c0 + p[1]
-    c2 = c1 + p[2]
-    c3 = c2 + p[3]
-    index = (c0 <= u).astype(np.int64) + (c1 <= u) + (c2 <= u) + (c3 <= u)
-    last = N_ACTIONS - 1 - np.argmax(policy[:, ::-1] > 0.0, axis=1)
-    result: np.ndarray = np.where(index == N_ACTIONS, last, index)
+    cumulative = p[0]
+    index = (cumulative <= u).astype(np.int64)
+    for a in range(1, len(p)):  # the cumulative sums of draw_action_one, in its order
+        cumulative = cumulative + p[a]
+        index += cumulative <= u
+    last = len(p) - 1 - np.argmax(policy[:, ::-1] > 0.0, axis=1)
+    result: np.ndarray = np.where(index == len(p), last, index)
     return result
 
 
 def draw_action_one(policy: list[float], u: float) -> int:
     """:func:`draw_action` of one state."""
     cumulative = 0.0
-    for a in range(N_ACTIONS):
+    for a in range(len(policy)):
         cumulative = cumulative + policy[a]
         if u < cumulative:
             return a
-    return max(a for a in range(N_ACTIONS) if policy[a] > 0.0)
+    return max(a for a in range(len(policy)) if policy[a] > 0.0)

@@ -44,7 +44,7 @@ class BatchResult:
     trajectories: list[list[np.ndarray]] | None = None
     """Training trajectory of every episode (only with ``record=True``)."""
     delta: list[np.ndarray | None] | None = None
-    """Policy shaping's Delta(s, a) ``[n_cells, 4]`` per session (None for the other forms)."""
+    """Policy shaping's Delta(s, a) ``[n_cells, actions]`` per session (None for the other forms)."""
 
 
 class Batch:
@@ -77,8 +77,6 @@ class Batch:
                 check_known_goals(s.env, known)
         #: whether any session is policy-shaped (Advise: the engines keep a Delta-table per session)
         self.policy = bool((self.shaping == SHAPINGS.index(Shaping.POLICY)).any())
-        if self.policy and self.lattice:
-            raise ValueError("shaping: 'policy' runs on grids only (Advise's policies are of 4 actions)")
 
     @property
     def lattice(self) -> bool:
@@ -107,6 +105,6 @@ class Batch:
 
 
 Trained = tuple[np.ndarray, np.ndarray, list[list[np.ndarray]] | None, np.ndarray | None]
-"""Final Q-tables ``[n, width, 4]``, episode lengths ``[n, max episodes]``, the
-recorded trajectories and policy shaping's Delta ``[n, width, 4]`` (None when no
+"""Final Q-tables ``[n, width, actions]``, episode lengths ``[n, max episodes]``, the
+recorded trajectories and policy shaping's Delta ``[n, width, actions]`` (None when no
 session is policy-shaped), in the order of the specs."""

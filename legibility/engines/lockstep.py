@@ -16,7 +16,6 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from legibility.engines.batch import Batch, Trained
-from legibility.environment import N_ACTIONS
 from legibility.inference import segment_sums
 from legibility.learner import state_value_table
 from legibility.observers import CellTables, KnownGoals, LegibilityObserver, Observer, Prefixes, running_sums
@@ -76,7 +75,8 @@ class _Sessions:
     temperature: np.ndarray
     consistency: np.ndarray
     delta: np.ndarray
-    """``[sessions, width, 4]`` Delta(s, a) of policy shaping (``[sessions, 0, 4]`` when no session is)."""
+    """``[sessions, width, actions]`` Delta(s, a) of policy shaping (``[sessions, 0, actions]`` when no
+    session is; 4 actions on a grid, 8 on a plane's lattice)."""
     o_start: np.ndarray
     """The start alone's ``Observer.start_feedback``: what an episode's first step's label compares with."""
     o_before: np.ndarray
@@ -165,7 +165,7 @@ def _sessions(batch: Batch, order: np.ndarray, *, group_of: np.ndarray, beliefs:
         pos=start.copy(), step=np.zeros(n, dtype=np.int64), episode=np.zeros(n, dtype=np.int64),
         visited=visited, p_sum=p_start.copy(), kp_sum=np.zeros(n), time=np.zeros(n), belief=beliefs.base[order],
         policy=policy, temperature=batch.param("temperature")[order], consistency=batch.param("consistency")[order],
-        delta=np.zeros((n, batch.width if policy.any() else 0, N_ACTIONS), dtype=np.int64),
+        delta=np.zeros((n, batch.width if policy.any() else 0, batch.n_actions), dtype=np.int64),
         o_start=beliefs.start_feedback[order], o_before=beliefs.start_feedback[order].copy(),
     )  # fmt: skip
 
@@ -265,7 +265,7 @@ def _step(
     if labelled:  # policy shaping: the step's label, label_feedback after against before
         rows = np.flatnonzero(st.policy)
         label = policy_label(o_label[rows], st.o_before[rows])
-        st.delta.reshape(-1, N_ACTIONS)[rows * st.delta.shape[1] + st.pos[rows], action[rows]] += label
+        st.delta.reshape(-1, actions)[rows * st.delta.shape[1] + st.pos[rows], action[rows]] += label
         st.o_before = o_label[:active].copy()
     visited[there] = True
     st.pos, st.step = nxt, k

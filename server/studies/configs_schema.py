@@ -466,19 +466,6 @@ class LearningStudyConfig(StudyBase):
         return None
 
     @model_validator(mode="after")
-    def _policy_shaping_on_grids(self) -> LearningStudyConfig:
-        if self.workspace().kind == "grid":
-            return self
-        for i, condition in enumerate(self.conditions):
-            if self.condition_parameters(condition).shaping == Shaping.POLICY:
-                field = f"conditions[{i}].shaping" if condition.shaping else "parameters.shaping"
-                raise ValueError(
-                    f"{field}: 'policy' runs on grids only (Advise's feedback policy is over a grid's 4 "
-                    "actions); on a plane choose paper, cost or potential"
-                )
-        return self
-
-    @model_validator(mode="after")
     def _potential_needs_a_state_observer(self) -> LearningStudyConfig:
         for i, condition in enumerate(self.conditions):
             # a learned condition's O-hat is its model's, a function of the cell; people's

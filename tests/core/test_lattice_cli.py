@@ -70,7 +70,6 @@ def test_the_same_seed_learns_the_same_trajectories_on_a_plane(cli, small):
         (("--resolution", "0"), "--resolution: expected a positive number"),
         (("--resolution", "0.01"), "--resolution: 0.01 gives"),
         (("--engine", "compiled"), "a plane's lattice runs on numpy"),
-        (("--shaping", "policy"), "shaping: 'policy' runs on grids only"),
         (("--figures", "figs"), "--figures: grids only so far"),
     ],
 )
@@ -178,3 +177,35 @@ def test_plan_runs_both_strategies_on_a_plane(cli, small):
     spent = [p["guesses"] for p in every["curve"]]
     assert spent[0] == 0 and len(spent) == 3 and 0 < spent[1] <= 60 and spent[1] <= spent[2] <= 600
     assert all(0 <= p["success_rate"] <= 1 for p in every["curve"])
+
+
+def test_simulate_shapes_the_policy_on_a_plane_as_the_servers_learner_does(cli, small, tmp_path):
+    """`--shaping policy` on a plane: Advise over the lattice's 8 moves, each session's greedy
+    trajectory the one the server's step-by-step learner learns with the same seed and run."""
+    from legibility.lattice import lattice_of
+    from legibility.learner import StepLearner
+    from legibility.observers import make_observer
+    from legibility.parameters import LearningParameters, Shaping
+    from legibility.plane import Plane
+
+    out = tmp_path / "out"
+    data = json.loads(
+        cli("simulate", "--env-file", small, "--resolution", "1", "--sessions", "3", "--episodes", "40",
+            "--algorithm", "Q-OBS-L", "--shaping", "policy", "--seed", "4", "--json", "--out", str(out)).stdout
+    )  # fmt: skip
+    [result] = data["results"]
+    assert result["shaping"] == "policy" and result["sessions"] == 3 and result["successes"] >= 1
+    rows = list(csv.DictReader((out / "sessions.csv").open()))
+    env = lattice_of(Plane.from_dict(SMALL), 1.0)
+    model = make_observer("Q-OBS-L")
+    for row in rows:
+        assert row["shaping"] == "policy"
+        learner = StepLearner(env, seed=4, run=int(row["session"]), episodes=40,
+                              params=LearningParameters(shaping=Shaping.POLICY))  # fmt: skip
+        while not learner.done:
+            learner.advance_with_model(model, max_steps=500)
+        learned = env.points([env.index(cell) for cell in learner.greedy().cells])
+        assert json.loads(row["trajectory"]) == learned
+        assert int(row["steps_trained"]) == learner.steps_trained
+        if row["reached"] == "True":
+            assert float(row["frontier_legibility"]) >= float(row["legibility"]) - 1e-12

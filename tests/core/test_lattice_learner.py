@@ -25,7 +25,7 @@ def lattice():  # type: ignore[no-untyped-def]
 
 @pytest.mark.parametrize(("observer", "shaping"), [
     ("Q-L", "paper"), ("Q-OBS-D", "cost"), ("Q-OBS-P", "potential"), ("Q-OBS-P", "paper"), ("Q-OBS-L", "paper"),
-    ("Q-OBS-L", "cost"),
+    ("Q-OBS-L", "cost"), ("Q-OBS-L", "policy"), ("Q-OBS-D", "policy"), ("Q-OBS-P", "policy"),
 ])  # fmt: skip
 def test_a_run_on_a_lattice_is_the_numpy_engines_bit_for_bit_through_round_trips(observer, shaping):
     env = lattice()
@@ -70,6 +70,19 @@ def test_q_obs_l_on_a_lattice_is_the_planes_legibility_of_the_prefix_polyline():
         learner.feedback(o_hat)
 
 
-def test_policy_shaping_is_refused_on_a_lattice():
-    with pytest.raises(ValueError, match="shaping: 'policy' runs on grids only"):
-        StepLearner(lattice(), seed=0, run=0, episodes=2, params=LearningParameters(shaping=Shaping.POLICY))
+def test_a_policy_shaped_learner_on_a_lattice_keeps_8_label_balances_a_cell_as_the_numpy_engine():
+    env = lattice()
+    params = LearningParameters(shaping=Shaping.POLICY, max_steps=80)
+    model = make_observer("Q-OBS-L")
+    batch = train_sessions([SessionSpec(env, model, seed=3, run=0, episodes=30, params=params)], engine="numpy")
+    learner = StepLearner(env, seed=3, run=0, episodes=30, params=params)
+    while not learner.done:
+        learner.advance_with_model(model, max_steps=37)
+    state = json.loads(learner.to_json())
+    assert batch.delta is not None and batch.delta[0] is not None
+    assert batch.delta[0].shape == (env.n_cells, 8)
+    assert state["delta"] == batch.delta[0].reshape(-1).tolist()
+    assert any(state["delta"][a::8] != [0] * env.n_cells for a in range(4, 8))  # the diagonal moves are labelled
+    state["delta"] = state["delta"][: 4 * env.n_cells]  # a grid's 4 a cell: refused by name
+    with pytest.raises(ValueError, match=f"delta: {4 * env.n_cells} entries, expected {8 * env.n_cells}"):
+        StepLearner.from_state(state)

@@ -13,7 +13,7 @@ from legibility.engines import SessionSpec, compiled_available, train_sessions
 from legibility.engines.batch import Batch
 from legibility.engines.compiled import compiled_layout
 from legibility.environment import PRESETS, Environment
-from legibility.learner import StepLearner, cell_tables
+from legibility.learner import StepLearner, acting_greedy_one, cell_tables
 from legibility.observers import ALGORITHMS, Prefixes, make_observer, running_sums
 from legibility.parameters import LearningParameters
 from legibility.randomness import initial_q_table, step_bits_one, stream_key
@@ -68,6 +68,31 @@ def test_the_boltzmann_policy_by_hand():
     assert combined[0] == pytest.approx(np.array([3, 6, 4, 9]) / 22, rel=1e-13)
     # a far lower value: its weight underflows to 0, never NaN
     assert boltzmann_policy(np.array([[0.0, -1000.0, 0.0, 0.0]]), 0.01)[0].tolist() == [1 / 3, 0.0, 1 / 3, 1 / 3]
+
+
+def test_the_advise_combination_over_a_lattices_8_actions_by_hand():
+    """8 actions (a plane's lattice), tau = 0.5 and Q = tau ln [1, 2, 1, 1, 1, 1, 3, 1]: the learner's
+    own policy is [1, 2, 1, 1, 1, 1, 3, 1] / 11. Delta = [1, 0, 0, -1, 2, 0, 0, 0] and C = 0.75:
+    pi_F ~ C^D (1 - C)^(S - D), S = 2, is [3/64, 1/64, 1/64, 1/192, 9/64, 1/64, 1/64, 1/64], i.e.
+    [9, 3, 3, 1, 27, 3, 3, 3] / 52; the product [9, 6, 3, 1, 27, 3, 9, 3] sums to 61."""
+    tau = 0.5
+    q = np.array([[0.0, tau * math.log(2), 0.0, 0.0, 0.0, 0.0, tau * math.log(3), 0.0]])
+    own = boltzmann_policy(q, tau)
+    assert own[0] == pytest.approx(np.array([1, 2, 1, 1, 1, 1, 3, 1]) / 11, rel=1e-13)
+    assert boltzmann_policy_one(q.reshape(-1).tolist(), 0, tau, 8) == own[0].tolist()
+    delta = [1, 0, 0, -1, 2, 0, 0, 0]
+    combined = advise_policy(own, np.array([delta]), 0.75)
+    assert combined[0] == pytest.approx(np.array([9, 6, 3, 1, 27, 3, 9, 3]) / 61, rel=1e-13)
+    assert advise_policy_one(own[0].tolist(), delta, 0.75) == combined[0].tolist()
+    # cumulative [9, 15, 18, 19, 46, 49, 58, 61] / 61: u picks the first action whose sum exceeds it
+    u = np.array([0.0, 0.2, 0.3, 0.5, 0.75, 0.8, 0.9, 0.96, 1 - 2**-53])
+    drawn = draw_action(np.repeat(combined, len(u), axis=0), u)
+    assert drawn.tolist() == [0, 1, 3, 4, 4, 5, 6, 7, 7]
+    assert [draw_action_one(combined[0].tolist(), float(x)) for x in u] == drawn.tolist()
+    # the acting (greedy) action is the most probable, the 5th move; a second row, row 1 of a flat table
+    flat = np.concatenate([np.zeros(8), q[0]]).tolist()
+    assert boltzmann_policy_one(flat, 1, tau, 8) == own[0].tolist()
+    assert acting_greedy_one(flat, [0] * 8 + delta, 1, temperature=tau, consistency=0.75, actions=8) == 4
 
 
 def test_the_learners_exp_is_exp_and_the_same_bits_everywhere():
