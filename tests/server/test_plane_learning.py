@@ -1,5 +1,6 @@
 """Learning studies on a plane, over HTTP against a live `legibility serve`: the config checked
-(the lattice's resolution, policy shaping refused; a 422 naming the field, nothing stored), a
+(the lattice's resolution; a 422 naming the field, nothing stored), policy shaping over the
+lattice's 8 moves (a person's guess labelling the step shown, a simulated run the numpy engine's), a
 person's task showing a learning snippet as the lattice cells' centres on the plane, the answer
 training the run, simulated runs trained by the background worker, the export and the run view
 giving points and the lattice's resolution, the learned strategy's queries, and `legibility bots`
@@ -88,9 +89,6 @@ def is_lattice_path(points: list, *, start: list, h: float) -> bool:
     ({"resolution": 5}, "resolution", "goals[1] [7.0, 8.0] falls in the cell of goals[0] at 5: use a finer one"),
     ({"resolution": -1}, "resolution", "Input should be greater than 0"),
     ({"environment": "env1"}, "resolution", "a grid has its own cells; a resolution is for a plane's lattice"),
-    ({"parameters": {"shaping": "policy"}}, "parameters.shaping",
-     "'policy' runs on grids only (Advise's feedback policy is over a grid's 4 actions); on a plane choose paper, "
-     "cost or potential"),
     ({"conditions": [{"observer": "Q-OBS-L", "shaping": "potential"}]}, "conditions[0].shaping",
      "'potential' needs an observer whose O-hat is a function of the cell; conditions[0] (Q-OBS-L)'s depends on "
      "the whole prefix"),
@@ -163,6 +161,39 @@ def test_simulated_runs_train_and_the_export_gives_points_and_the_resolution(cli
     dashboard = study(client, "plane-export")["runs"]
     length = next(r for r in dashboard if r["observer"] == "Q-OBS-L")["final_length"]
     assert length == pytest.approx(sum(math.dist(a, b) for a, b in pairwise(final)))  # the polyline's length
+
+
+def test_a_policy_shaped_plane_study_labels_the_lattices_moves_as_the_numpy_engine(client, live):
+    config = learning("plane-policy", episodes=30, parameters={"shaping": "policy", "max_steps": 120})
+    created = client.post("/api/v1/admin/studies", json=config, headers=ADMIN)
+    assert created.status_code == 201, created.text
+    stored = client.get("/api/v1/admin/studies/plane-policy/config", headers=ADMIN).json()
+    assert stored["parameters"]["shaping"] == "policy"
+    lattice = lattice_of(Plane.from_dict(SQUARE), 1.0)
+    # a person's guess of the target labels the step shown (+1 to Delta of its cell and move)
+    person = Participant(client, "plane-policy")
+    state = person.task()
+    shown = state["task"]["cells"]
+    assert person.answer(state, goal=Participant.shown_index_of(state, [3.0, 8.0])).status_code == 200
+    runs = client.get("/api/v1/admin/studies/plane-policy/export?format=json", headers=ADMIN).json()["runs"]
+    human = next(r["run"] for r in runs if r["observer"] == "human")
+    delta = json.loads(sql(live, "SELECT state FROM runs WHERE id = :id", id=human)[0][0])["delta"]
+    assert len(delta) == lattice.n_cells * 8 and sorted(set(delta)) == [0, 1] and sum(delta) == 1
+    cell, move = divmod(delta.index(1), 8)
+    assert lattice.points([cell, lattice.transitions[cell, move]]) == shown[-2:]
+    # the simulated run, trained by the worker, is the numpy engine's session: Q and Delta
+    wait_for_runs(client, "plane-policy")
+    runs = client.get("/api/v1/admin/studies/plane-policy/export?format=json", headers=ADMIN).json()["runs"]
+    simulated = next(r["run"] for r in runs if r["observer"] == "Q-OBS-L")
+    run_state = json.loads(sql(live, "SELECT state FROM runs WHERE id = :id", id=simulated)[0][0])
+    params = LearningParameters.from_dict(run_state["params"])
+    assert params.shaping == "policy"
+    batch = train_sessions([SessionSpec(lattice, make_observer("Q-OBS-L", sigma=params.sigma), seed=2, run=0,
+                                        episodes=30, params=params)], engine="numpy")  # fmt: skip
+    stored_q = np.frombuffer(base64.b64decode(run_state["q"]), dtype="<f8").reshape(-1, 8)
+    assert np.array_equal(batch.q[0], stored_q)
+    assert batch.delta is not None and run_state["delta"] == batch.delta[0].reshape(-1).tolist()
+    assert any(run_state["delta"])
 
 
 def test_the_learned_strategy_asks_people_about_lattice_prefixes(client):
