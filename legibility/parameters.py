@@ -31,8 +31,11 @@ def default_shaping(observer: str, *, lattice: bool = False) -> Shaping:
       120 episodes, env1-env5) it arrives in 100 of 100 sessions at seed 0 (98-100 at seeds 1, 2),
       at most 0.010 from the frontier's most legible shortest path; the cost form in 96-100, up to
       0.027 from it, and Q-OBS-P in 36 of 40 in env4 at seed 11 (``benchmarks/shaping_forms.py``).
-      On a plane's ``lattice`` (8 moves) the policy form does not run (Advise's policies here are
-      of 4 actions): ``cost``, the best reward form on the grids (96-100 of 100, the paper's 63-97).
+      On a plane's ``lattice`` (8 moves) too: on three planes (the env5 template, a pilot plane
+      and docs/plane.md's square obstacle; 40 sessions x 120 episodes, seeds 0 and 1) it arrives
+      in 579 of 720 sessions with a mean lambda of 0.573-0.821, the cost form in 235 of 720
+      with 0.477-0.776 (``benchmarks/plane_shaping.py``). ``lattice`` is taken for the callers
+      that say where the learner moves; the measured form is the same.
     * people (``human``): ``cost``. Learned from guesses, it is non-inferior to Q-OBS-P at every
       budget down to 50 guesses in both settings measured; the policy form only from 100 guesses
       on env1 (``benchmarks/learned_budgets.py``).
@@ -44,7 +47,8 @@ def default_shaping(observer: str, *, lattice: bool = False) -> Shaping:
     name = ObserverName(observer)
     if name == ObserverName.Q_L:
         return Shaping.PAPER
-    if name == ObserverName.HUMAN or lattice:
+    del lattice  # measured on grids and on lattices alike: the same form on both
+    if name == ObserverName.HUMAN:
         return Shaping.COST
     return Shaping.POLICY
 

@@ -98,8 +98,8 @@ def test_simulate_on_a_plane_takes_known_goals(cli, tmp_path):
     assert runs["every"] == runs["full"]  # knowing every goal is the paper's observer
     results, trajectories = runs["partial"]
     assert [r["algorithm"] for r in results] == ["Q-OBS-P", "Q-OBS-L"]
-    # on a lattice the observer learners' default form is cost (policy shaping is the grids')
-    assert [r["shaping"] for r in results] == ["cost", "cost"]
+    # on a lattice the observer learners' default form is policy, as on a grid (benchmarks/plane_shaping.py)
+    assert [r["shaping"] for r in results] == ["policy", "policy"]
     assert trajectories != runs["full"][1]  # goal 2 unknown: other feedback, other learning
     refused = cli(*args, "--known-goals", "1,2", check=False)
     assert refused.returncode == 2 and "--known-goals: must include the target" in refused.stderr

@@ -265,5 +265,7 @@ def test_a_study_without_a_resolution_stores_the_default_one(client):
     assert client.post("/api/v1/admin/studies", json=config, headers=ADMIN).status_code == 201
     stored = client.get("/api/v1/admin/studies/plane-default/config", headers=ADMIN).json()
     assert stored["resolution"] == 10 / 16  # the longer side / 16 (legibility.lattice.default_resolution)
+    # each condition naming no form gets its observer's default, on a plane as on a grid
+    assert [(c["observer"], c["shaping"]) for c in stored["conditions"]] == [("human", "cost"), ("Q-OBS-L", "policy")]
     exported = client.get("/api/v1/admin/studies/plane-default/export?format=json", headers=ADMIN).json()
     assert exported["study"]["lattice"] == {"resolution": 0.625, "rows": 16, "cols": 17}
