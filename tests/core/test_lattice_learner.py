@@ -46,6 +46,22 @@ def test_a_run_on_a_lattice_is_the_numpy_engines_bit_for_bit_through_round_trips
         assert [env.index(c) for c in greedy.cells] == batch.greedy[run].tolist()
 
 
+def test_a_lattice_batch_of_several_forms_is_each_learners_own_bit_for_bit():
+    # simulate's default on a plane: Q-L paper beside policy-shaped observers, in one batch
+    env = lattice()
+    sessions = [("Q-L", Shaping.PAPER), ("Q-OBS-D", Shaping.POLICY), ("Q-OBS-L", Shaping.COST),
+                ("Q-OBS-P", Shaping.POLICY)]  # fmt: skip
+    specs = [SessionSpec(env, make_observer(name), seed=7, run=r, episodes=40,
+                         params=LearningParameters(shaping=form, max_steps=80)) for r, (name, form) in enumerate(sessions)]  # fmt: skip
+    batch = train_sessions(specs, engine="numpy")
+    for r, spec in enumerate(specs):
+        learner = StepLearner(env, seed=7, run=r, episodes=40, params=spec.params)
+        while not learner.done:
+            learner.advance_with_model(spec.observer, max_steps=200)
+        assert learner.q.tobytes() == batch.q[r].tobytes()
+        assert [env.index(c) for c in learner.greedy().cells] == batch.greedy[r].tolist()
+
+
 def test_a_restored_learner_names_its_lattice_and_gets_the_same_instance():
     env = lattice()
     learner = StepLearner(env, seed=1, run=0, episodes=3)
