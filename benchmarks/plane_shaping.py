@@ -1,5 +1,5 @@
 """Policy or cost shaping for the simulated observers on a plane's lattice (issues 25 and 26):
-which is the better default (``legibility.parameters.default_shaping(observer, lattice=True)``).
+which is the better default (``legibility.parameters.default_shaping(observer)``).
 
     nice -n 10 python benchmarks/plane_shaping.py [--sessions 40] [--episodes 120] [--seeds 0 1]
 

@@ -282,7 +282,7 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
             for env in envs:
                 for alg in algorithms:
                     # no --shaping: each algorithm its best measured form (make reproduce names the paper's)
-                    form: dict[str, Any] = {} if "shaping" in params else {"shaping": _default_form(alg, env)}
+                    form: dict[str, Any] = {} if "shaping" in params else {"shaping": default_shaping(alg)}
                     configs.append(
                         ExperimentConfig(
                             env=env,
@@ -299,13 +299,6 @@ def _experiment_configs(args: argparse.Namespace) -> tuple[list[Any], list[Envir
     except ValueError as exc:
         raise CliError(str(exc)) from None
     return configs, envs, list(swept)
-
-
-def _default_form(algorithm: str, env: Environment) -> Shaping:
-    """The form of ``algorithm``'s learners when no --shaping is given (a plane's lattice has 8 moves)."""
-    from legibility.environment import N_ACTIONS
-
-    return default_shaping(algorithm, lattice=env.n_actions != N_ACTIONS)
 
 
 #: The columns `legibility simulate` prints (the swept parameters follow the algorithm).
@@ -433,7 +426,7 @@ def _trained_strategies(
         try:
             configs = [
                 ExperimentConfig(env=env, algorithm=alg, sessions=args.sessions, episodes=args.episodes,
-                                 seed=args.seed, shaping=shaping or _default_form(alg, env), observer_known_goals=known,
+                                 seed=args.seed, shaping=shaping or default_shaping(alg), observer_known_goals=known,
                                  **extra)
                 for shaping in given
                 for alg in algorithms

@@ -20,7 +20,7 @@ class Shaping(StrEnum):
 SHAPINGS: tuple[Shaping, ...] = tuple(Shaping)
 
 
-def default_shaping(observer: str, *, lattice: bool = False) -> Shaping:
+def default_shaping(observer: str) -> Shaping:
     """The integration form a learner of ``observer`` gets when none is named: the best measured
     one for it (``benchmarks/README.md``; docs/method.md, "Default forms"). Every default in the
     project comes from here: a new study condition's (stored with it), and ``simulate``'s,
@@ -34,8 +34,7 @@ def default_shaping(observer: str, *, lattice: bool = False) -> Shaping:
       On a plane's ``lattice`` (8 moves) too: on three planes (the env5 template, a pilot plane
       and docs/plane.md's square obstacle; 40 sessions x 120 episodes, seeds 0 and 1) it arrives
       in 579 of 720 sessions with a mean lambda of 0.573-0.821, the cost form in 235 of 720
-      with 0.477-0.776 (``benchmarks/plane_shaping.py``). ``lattice`` is taken for the callers
-      that say where the learner moves; the measured form is the same.
+      with 0.477-0.776 (``benchmarks/plane_shaping.py``): one form for both kinds of workspace.
     * people (``human``): ``cost``. Learned from guesses, it is non-inferior to Q-OBS-P at every
       budget down to 50 guesses in both settings measured; the policy form only from 100 guesses
       on env1 (``benchmarks/learned_budgets.py``).
@@ -47,7 +46,6 @@ def default_shaping(observer: str, *, lattice: bool = False) -> Shaping:
     name = ObserverName(observer)
     if name == ObserverName.Q_L:
         return Shaping.PAPER
-    del lattice  # measured on grids and on lattices alike: the same form on both
     if name == ObserverName.HUMAN:
         return Shaping.COST
     return Shaping.POLICY

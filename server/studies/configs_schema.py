@@ -383,9 +383,7 @@ class LearningStudyConfig(StudyBase):
         parameters = data.get("parameters")
         if not isinstance(parameters, dict | None) or (parameters and "shaping" in parameters):
             return data  # given: LearningParameters itself, or a study-level form
-        environment = data.get("environment")
-        lattice = isinstance(environment, dict) and environment.get("kind", "grid") != "grid"
-        return {**data, "conditions": [_with_default_form(c, lattice=lattice) for c in data["conditions"]]}
+        return {**data, "conditions": [_with_default_form(c) for c in data["conditions"]]}
 
     @field_validator("parameters", mode="before")
     @classmethod
@@ -648,17 +646,17 @@ def cached_config(
     return config
 
 
-def _with_default_form(condition: Any, *, lattice: bool) -> Any:
+def _with_default_form(condition: Any) -> Any:
     """A condition (as given) with its observer's default form if it names none (an unknown
     observer is left to the condition's own validation)."""
     if isinstance(condition, ConditionConfig):
         if condition.shaping is not None:
             return condition
-        return condition.model_copy(update={"shaping": default_shaping(condition.observer, lattice=lattice)})
+        return condition.model_copy(update={"shaping": default_shaping(condition.observer)})
     if not isinstance(condition, dict) or condition.get("shaping") is not None:
         return condition
     try:
-        shaping = default_shaping(str(condition.get("observer")), lattice=lattice)
+        shaping = default_shaping(str(condition.get("observer")))
     except ValueError:
         return condition
     return {**condition, "shaping": shaping.value}
