@@ -268,3 +268,23 @@ def click_point(page, x: float, y: float) -> None:
     env = builder_config(page)["environment"]
     px, py = page.evaluate(_PLANE_POINT, [x, y, env["width"], env["height"]])
     page.mouse.click(px, py)
+
+
+#: The plane the browser tests show: a square obstacle between the start and two goals.
+SQUARE_PLANE = {"kind": "plane", "name": "square", "width": 10, "height": 10, "start": [5, 0.5],
+                "goals": [[3, 8], [7, 8]], "obstacles": [[[4, 3], [6, 3], [6, 5], [4, 5]]]}  # fmt: skip
+_FRAMES = """(n) => new Promise((resolve) => {
+  const seen = [];
+  const frame = (stamp) => {
+    const m = /translate\\(([-\\d.e]+) ([-\\d.e]+)\\)/.exec(document.querySelector('#grid .agent').getAttribute('transform'));
+    seen.push([stamp, Number(m[1]), Number(m[2])]);
+    if (seen.length < n) requestAnimationFrame(frame); else resolve(seen);
+  };
+  requestAnimationFrame(frame);
+})"""
+
+
+def agent_frames(page, n: int = 12) -> list[tuple[float, float, float]]:
+    """Where plane.js draws the agent on each of the next ``n`` animation frames: (the frame's
+    time in ms, x, y in page units)."""
+    return [tuple(frame) for frame in page.evaluate(_FRAMES, n)]

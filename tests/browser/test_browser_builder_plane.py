@@ -14,6 +14,7 @@ import httpx
 import pytest
 
 from tests.browser_support import (
+    agent_frames,
     builder_config,
     builder_messages,
     click_point,
@@ -40,16 +41,6 @@ ALSO_EXPECTED = ("status of 422",)
 START, GOALS, SQUARE = [6, 1], [[3, 8.5], [9, 8.5]], [[5, 4], [7, 4], [7, 6], [5, 6]]
 #: Round the square on its left, then up to the target; and straight up its right side.
 LEFT, RIGHT = [[4, 3], [4, 7], [9, 8.5]], [[7.5, 2], [8.5, 6.5], [9, 8.5]]
-#: Where the agent is on each of the next 12 animation frames (plane.js's transform).
-FRAMES = """() => new Promise((resolve) => {
-  const seen = [];
-  const frame = () => {
-    seen.push(document.querySelector('#grid .agent').getAttribute('transform'));
-    if (seen.length < 12) requestAnimationFrame(frame); else resolve(seen);
-  };
-  requestAnimationFrame(frame);
-})"""
-
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
@@ -137,8 +128,8 @@ def test_a_researcher_builds_a_plane_judgement_study_by_clicks(server, browser, 
     participant.get_by_role("button", name="Start").click()
     participant.wait_for_selector("#task:not([hidden])")
     assert participant.locator("#grid polygon.wall").count() == 1 and participant.locator("#grid .goal").count() == 2
-    frames = participant.evaluate(FRAMES)
-    assert len(set(frames)) >= 8, f"the agent should move on (nearly) every frame: {frames}"
+    frames = agent_frames(participant)
+    assert len({(x, y) for _, x, y in frames}) >= 8, f"the agent should move on (nearly) every frame: {frames}"
     shot(participant, "63-builder-plane-preview")
     page.context.close()
 

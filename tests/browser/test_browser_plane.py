@@ -13,6 +13,8 @@ import pytest
 
 from tests.browser_support import (
     PHONE,
+    SQUARE_PLANE,
+    agent_frames,
     create,
     needs_chromium,
     new_page,
@@ -27,8 +29,7 @@ pytestmark = needs_chromium
 #: The dashboard test's bad upload is refused on purpose (422).
 ALSO_EXPECTED = ("status of 422",)
 
-PLANE = {"kind": "plane", "name": "square", "width": 10, "height": 10, "start": [5, 0.5], "goals": [[3, 8], [7, 8]],
-         "obstacles": [[[4, 3], [6, 3], [6, 5], [4, 5]]]}  # fmt: skip
+PLANE = SQUARE_PLANE
 #: Left of the square, then up to the target; its first segment is 2.92 long.
 PATH = [[5, 0.5], [3.5, 3], [3, 8]]
 #: The page draws the plane at 9 page units per 10 plane units (9 per its shorter side).
@@ -49,17 +50,6 @@ def _start(page, url: str) -> None:
     page.wait_for_selector("#task:not([hidden])")
 
 
-#: Where the agent is on each of the next 12 animation frames, with the frame's time (ms).
-FRAMES = """() => new Promise((resolve) => {
-  const seen = [];
-  const frame = (stamp) => {
-    const m = /translate\\(([-\\d.e]+) ([-\\d.e]+)\\)/.exec(document.querySelector('#grid .agent').getAttribute('transform'));
-    seen.push([stamp, Number(m[1]), Number(m[2])]);
-    if (seen.length < 12) requestAnimationFrame(frame); else resolve(seen);
-  };
-  requestAnimationFrame(frame);
-})"""
-
 
 def test_stop_when_you_know_on_a_plane_moves_smoothly_and_records_the_stop(server, browser, errors):
     create(server, {"kind": "judgement", "slug": "plane-stop", "mode": "stop", "environment": PLANE,
@@ -71,7 +61,7 @@ def test_stop_when_you_know_on_a_plane_moves_smoothly_and_records_the_stop(serve
     assert page.locator("#grid polygon.wall").count() == 1
     colours = page.locator("#grid .goal-disc").evaluate_all("nodes => nodes.map(n => n.getAttribute('fill'))")
     assert len(set(colours)) == 2
-    frames = page.evaluate(FRAMES)
+    frames = agent_frames(page)
     places = {(round(x, 4), round(y, 4)) for _, x, y in frames}
     assert len(places) >= 8, f"the agent should move on (nearly) every frame: {frames}"
     # constant speed: page distance over time is the study's speed, at the page's scale

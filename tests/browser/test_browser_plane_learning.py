@@ -13,6 +13,8 @@ import httpx
 import pytest
 
 from tests.browser_support import (
+    SQUARE_PLANE,
+    agent_frames,
     create,
     needs_chromium,
     new_page,
@@ -25,21 +27,9 @@ from tests.factories import ADMIN, ADMIN_TOKEN
 
 pytestmark = needs_chromium
 
-PLANE = {"kind": "plane", "name": "square", "width": 10, "height": 10, "start": [5, 0.5], "goals": [[3, 8], [7, 8]],
-         "obstacles": [[[4, 3], [6, 3], [6, 5], [4, 5]]]}  # fmt: skip
+PLANE = SQUARE_PLANE
 #: The page draws the plane at 9 page units per 10 plane units (9 per its shorter side).
 SCALE = 0.9
-
-#: Where the agent is on each of the next 12 animation frames, with the frame's time (ms).
-FRAMES = """() => new Promise((resolve) => {
-  const seen = [];
-  const frame = (stamp) => {
-    const m = /translate\\(([-\\d.e]+) ([-\\d.e]+)\\)/.exec(document.querySelector('#grid .agent').getAttribute('transform'));
-    seen.push([stamp, Number(m[1]), Number(m[2])]);
-    if (seen.length < 12) requestAnimationFrame(frame); else resolve(seen);
-  };
-  requestAnimationFrame(frame);
-})"""
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +61,7 @@ def test_a_learning_snippet_on_a_plane_moves_smoothly_along_the_lattice_centres(
     page.get_by_role("button", name="Start").click()
     page.wait_for_selector("#task:not([hidden])")
     assert page.locator("#grid polygon.wall").count() == 1 and page.locator("#grid .goal-disc").count() == 2
-    frames = page.evaluate(FRAMES)
+    frames = agent_frames(page)
     places = [(x / SCALE, 10 - y / SCALE) for _, x, y in frames]  # back to the plane's coordinates
     assert len({(round(x, 4), round(y, 4)) for x, y in places}) >= 8, f"the agent should move on every frame: {frames}"
     steps = [math.dist(a, b) for a, b in pairwise(places)]
