@@ -135,11 +135,14 @@ def test_simulated_runs_train_and_the_export_gives_points_and_the_resolution(cli
     final = json.loads(run["final_trajectory"])
     assert is_lattice_path(final, start=[5.0, 0.5], h=1.0)
     lattice = lattice_of(Plane.from_dict(SQUARE), 1.0)
-    if run["final_reached"]:  # lambda of the polyline through the centres, by the plane's own quadrature
-        assert final[-1] == lattice.point(lattice.goals[0]) and final[-1] == [3.0, 8.5]
-        plane = Plane.from_dict(SQUARE)
-        moving = [p for i, p in enumerate(final) if i == 0 or p != final[i - 1]]
-        assert run["final_legibility"] == pytest.approx(plane.legibility(plane.read_path(moving)), abs=1e-6)
+    # the run (policy shaping, Q-OBS-L's default form) arrives; its lambda is the polyline's
+    # through the centres, by the plane's own quadrature
+    forms = {c["observer"]: c["shaping"] for c in exported["conditions"]}
+    assert forms["Q-OBS-L"] == "policy" and run["final_reached"], (forms, run)
+    assert final[-1] == list(lattice.point(lattice.goals[0])) == [3.0, 8.5]
+    plane = Plane.from_dict(SQUARE)
+    moving = [p for i, p in enumerate(final) if i == 0 or p != final[i - 1]]
+    assert run["final_legibility"] == pytest.approx(plane.legibility(plane.read_path(moving)), abs=1e-6)
     episodes = [e for e in exported["episodes"] if e["run"] == run["run"]]
     assert len(episodes) == 40
     for e in episodes[:3]:
@@ -148,10 +151,12 @@ def test_simulated_runs_train_and_the_export_gives_points_and_the_resolution(cli
         assert is_lattice_path(json.loads(e["greedy_trajectory"]), start=[5.0, 0.5], h=1.0)
     # the stored run is the numpy engine's session on the lattice, and the replay of its stored feedback
     state = json.loads(sql(live, "SELECT state FROM runs WHERE id = :id", id=run["run"])[0][0])
-    o_hats = [row[0] for row in sql(live, "SELECT o_hat FROM feedback WHERE run_id = :id ORDER BY seq", id=run["run"])]
+    rows = sql(live, "SELECT o_hat, guesses FROM feedback WHERE run_id = :id ORDER BY seq", id=run["run"])
     stored_q = np.frombuffer(base64.b64decode(state["q"]), dtype="<f8").reshape(-1, 8)
-    assert np.array_equal(replay_feedback(state, o_hats).q, stored_q)
     params = LearningParameters.from_dict(state["params"])
+    replayed = replay_feedback(state, [o for o, _ in rows], guesses=[n for _, n in rows],
+                               fallback=make_observer("Q-OBS-L", sigma=params.sigma))  # fmt: skip
+    assert np.array_equal(replayed.q, stored_q)
     batch = train_sessions([SessionSpec(lattice, make_observer("Q-OBS-L", sigma=params.sigma), seed=2, run=0,
                                         episodes=40, params=params)], engine="numpy")  # fmt: skip
     assert np.array_equal(batch.q[0], stored_q)
@@ -244,7 +249,8 @@ def test_bots_train_a_plane_learning_study_whose_human_runs_reach_the_target(cli
 
 
 def test_a_judgement_study_takes_a_plane_learning_studys_final_trajectories_as_points(client):
-    source = learning("plane-source", episodes=120, seed=3, conditions=[{"observer": "Q-OBS-P", "runs": 2}])
+    # the cost form: both of its runs arrive at this seed (the test is of from_study, not of a form)
+    source = learning("plane-source", episodes=120, seed=3, conditions=[{"observer": "Q-OBS-P", "runs": 2, "shaping": "cost"}])
     assert client.post("/api/v1/admin/studies", json=source, headers=ADMIN).status_code == 201
     wait_for_runs(client, "plane-source")
     exported = client.get("/api/v1/admin/studies/plane-source/export?format=json", headers=ADMIN).json()
