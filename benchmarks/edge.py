@@ -83,7 +83,7 @@ def apps(folder: str) -> tuple[dict[str, Any], dict[str, str], bytes]:
         ack = client.post(RESPONSES, content=body, headers=headers).json()
     answers = itertools.cycle([task, ack])  # every pair asks for a task, then answers it
 
-    async def canned(work: Any) -> Any:
+    async def canned(work: Any, *, committed: Any = None) -> Any:
         return next(answers)
 
     for app in built.values():

@@ -13,21 +13,27 @@ from sqlalchemy.orm import Session
 from server.driver import Driver, Sql, placeholders, sql_literal
 from server.enums import AssignmentStatus, ParticipantStatus, SnippetKind, SnippetMode, SnippetStatus
 from server.errors import ApiError
-from server.participants.identity import Participation, refuse_withdrawn
+from server.participants.identity import Participation, authenticate_with, hash_token, participation_query
 from server.participants.schemas import ResponseRequest
 from server.runs.service import SnippetTally, advance_after, resolution
 from server.studies.configs_schema import LearningStudyConfig
 
-_RESPONSE_BY_ID = Sql("""
-    SELECT r.participant_id, r.kind, r.correct, r.snippet_id, a.public_id
-    FROM responses r JOIN assignments a ON a.id = r.assignment_id
-    WHERE r.participant_id = :participant_id AND r.response_id = :response_id""")  # fmt: skip
-_ASSIGNMENT_BY_PUBLIC_ID = Sql("""
-    SELECT a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, s.kind, s.target_goal, s.status,
-        s.guesses, s.guesses_needed, s.target_guesses, s.run_id, s.mode, s.step, s.fraction
-    FROM assignments a JOIN snippets s ON s.id = a.snippet_id WHERE a.public_id = :public_id""")  # fmt: skip
+#: The participant (authenticated by their token), the task the answer is for with what counting
+#: it needs of its snippet, and the participant's response of that ``response_id`` if one is stored.
+_ANSWER_CONTEXT = participation_query(
+    """a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, sn.kind, sn.target_goal, sn.status,
+        sn.guesses, sn.guesses_needed, sn.target_guesses, sn.run_id, sn.mode, sn.step, sn.fraction,
+        r.assignment_id, r.kind, r.correct, r.snippet_id""",
+    """LEFT JOIN assignments a ON a.public_id = :public_id LEFT JOIN snippets sn ON sn.id = a.snippet_id
+        LEFT JOIN responses r ON r.participant_id = p.id AND r.response_id = :response_id""",
+)
+#: PostgreSQL: the token's participant row locked, before ``_ANSWER_CONTEXT`` reads (submit_response).
+_LOCK_PARTICIPANT = Sql("""
+    SELECT p.id FROM participant_tokens t JOIN participants p ON p.id = t.participant_id
+    WHERE t.token_hash = :token_hash""", locks="FOR UPDATE OF p")  # fmt: skip
 _LOCK_GUESSES = Sql(
-    "SELECT status, guesses, guesses_needed, target_guesses FROM snippets WHERE id = :snippet_id", locks="FOR UPDATE"
+    "SELECT status, guesses, guesses_needed, target_guesses FROM snippets WHERE id = :snippet_id",
+    locks="FOR UPDATE",
 )
 _RESPONSE_COLUMNS = (
     "response_id", "participant_id", "snippet_id", "assignment_id", "kind", "goal", "shown_index", "correct",
@@ -37,7 +43,9 @@ _RESPONSE_COLUMNS = (
 _INSERT_RESPONSE = Sql(
     f"INSERT INTO responses ({', '.join(_RESPONSE_COLUMNS)}) VALUES ({placeholders(_RESPONSE_COLUMNS)})"
 )
-_ANSWERED = Sql(f"UPDATE assignments SET status = {sql_literal(AssignmentStatus.ANSWERED)} WHERE id = :assignment_id")
+_ANSWERED = Sql(
+    f"UPDATE assignments SET status = {sql_literal(AssignmentStatus.ANSWERED)} WHERE id = :assignment_id"
+)
 _COUNT_GUESS = Sql(
     "UPDATE snippets SET guesses = guesses + 1, target_guesses = target_guesses + :hit WHERE id = :snippet_id"
 )
@@ -54,7 +62,6 @@ _COUNT_ATTENTION = Sql(f"""
                       THEN {sql_literal(ParticipantStatus.EXCLUDED)} ELSE status END
     WHERE id = :participant_id""")  # fmt: skip
 _TARGET = Sql("SELECT target_goal FROM snippets WHERE id = :snippet_id")
-_LOCK_PARTICIPANT = Sql("SELECT status FROM participants WHERE id = :participant_id", locks="FOR UPDATE")
 
 
 class TaskRow(NamedTuple):
@@ -79,27 +86,26 @@ class TaskRow(NamedTuple):
 
 
 def submit_response(
-    session: Session, *, participant: Participation, body: ResponseRequest, now: datetime
+    session: Session, *, token: str | None, body: ResponseRequest, now: datetime
 ) -> dict[str, Any]:
-    """Store a guess. Idempotent on ``response_id`` (unique per participant); a refused guess
-    writes nothing.
+    """Store a guess of the participant of ``token``. Idempotent on ``response_id`` (unique per
+    participant); a refused guess writes nothing. One statement authenticates and reads the task
+    and any response already stored under that id.
 
     On PostgreSQL the participant's row is locked first: their answers and their withdrawal
     take their turns (SQLite's write lock does so already), so a second device's answer to
     the same task, or the same answer sent twice at once, sees the first one stored, and an
-    answer never lands after the withdrawal that should have deleted it.
+    answer never lands after the withdrawal that should have deleted it (authenticating reads
+    after the lock: a withdrawal committed meanwhile is seen).
     """
     driver = Driver.of(session)
-    if driver.postgres:
-        locked = driver.one(_LOCK_PARTICIPANT, {"participant_id": participant.id})
-        assert locked is not None  # participations are never deleted
-        participant = participant._replace(status=ParticipantStatus(locked[0]))
-    if participant.status == ParticipantStatus.WITHDRAWN:  # withdrawn since it was authenticated
-        raise refuse_withdrawn()
-    existing = driver.one(_RESPONSE_BY_ID, {"participant_id": participant.id, "response_id": body.response_id})
-    if existing is not None:  # a response id is the participant's own: another's is no concern here
-        _, kind, correct, snippet_id, task_id = existing
-        if task_id != body.task_id:
+    if driver.postgres and token:
+        driver.one(_LOCK_PARTICIPANT, {"token_hash": hash_token(token)})  # an unknown token: 401 next
+    participant, row = authenticate_with(session, token, sql=_ANSWER_CONTEXT,
+                                         params={"public_id": body.task_id, "response_id": body.response_id})  # fmt: skip
+    stored_for, kind, correct, snippet_id = row[15:]
+    if stored_for is not None:  # a response id is the participant's own: another's is no concern here
+        if stored_for != row[0]:  # stored for another task (or for none of this id)
             raise ApiError(409, "response_id_taken", "you used this response_id for another answer already")
         stored = {
             "response_id": body.response_id,
@@ -108,8 +114,7 @@ def submit_response(
             "snippet_id": snippet_id,
         }
         return _ack(driver, stored, participant=participant, duplicate=True)
-    row = driver.one(_ASSIGNMENT_BY_PUBLIC_ID, {"public_id": body.task_id})
-    task = _check_assignment(_task_row(driver, row), participant=participant, body=body, now=now)
+    task = _check_assignment(_task_row(driver, row[:15]), participant=participant, body=body, now=now)
     goal = participant.goal_order[body.goal]
     correct = goal == task.target_goal
     counted = _counted(driver, task, participant=participant)
@@ -134,8 +139,8 @@ def submit_response(
     return _ack(driver, stored, participant=participant, duplicate=False)
 
 
-def _task_row(driver: Driver, row: tuple[Any, ...] | None) -> TaskRow | None:
-    if row is None:
+def _task_row(driver: Driver, row: tuple[Any, ...]) -> TaskRow | None:
+    if row[0] is None:  # no task of that id
         return None
     (assignment_id, owner, status, expires_at, snippet_id, kind, target_goal, snippet_status, guesses, needed,
      target_guesses, run_id, mode, step, fraction) = row  # fmt: skip
@@ -175,7 +180,9 @@ def _counted(driver: Driver, task: TaskRow, *, participant: Participation) -> Ta
         or not participant.counts
     ):
         return None
-    if task.kind == SnippetKind.LEARNING and driver.postgres:  # SQLite: read under the write lock held since BEGIN
+    if (
+        task.kind == SnippetKind.LEARNING and driver.postgres
+    ):  # SQLite: read under the write lock held since BEGIN
         locked = driver.one(_LOCK_GUESSES, {"snippet_id": task.snippet_id})
         assert locked is not None  # the assignment refers to it
         status, guesses, needed, target_guesses = locked

@@ -46,12 +46,26 @@ def hash_token(token: str) -> str:
 
 
 # The statements of authenticating and of a refusal (server.driver: by hand, on the driver connection).
-_BY_TOKEN = Sql("""
-    SELECT p.id, p.study_id, p.status, p.goal_order, p.palette, p.receipt, p.practice_done, p.tasks_done,
-        p.attention_done, p.questionnaire_done, s.status, s.completion_code, s.slug, s.created_at, t.revoked_at,
-        p.pilot AND NOT s.pilot
+_PARTICIPATION_COLUMNS = """
+    p.id, p.study_id, p.status, p.goal_order, p.palette, p.receipt, p.practice_done, p.tasks_done,
+    p.attention_done, p.questionnaire_done, s.status, s.completion_code, s.slug, s.created_at, t.revoked_at,
+    p.pilot AND NOT s.pilot"""
+#: How many of a ``participation_query``'s columns are the participation's (the rest are the caller's).
+PARTICIPATION_WIDTH = 16
+
+
+def participation_query(columns: str = "", joins: str = "", *, order: str = "") -> Sql:
+    """The statement that authenticates a token (``:token_hash``), its participation's columns
+    first; ``columns`` and ``joins`` (LEFT JOINs on ``p``, the participant) add what a route reads
+    next, so that a request authenticates and finds its rows in one statement."""
+    extra = f", {columns}" if columns else ""
+    return Sql(f"""
+    SELECT {_PARTICIPATION_COLUMNS}{extra}
     FROM participant_tokens t JOIN participants p ON p.id = t.participant_id JOIN studies s ON s.id = p.study_id
-    WHERE t.token_hash = :token_hash""")  # fmt: skip
+    {joins} WHERE t.token_hash = :token_hash {order}""")  # fmt: skip
+
+
+_BY_TOKEN = participation_query()
 #: A consent refusal: one more in its study's count of the day (UTC), the row made by the first.
 _COUNT_REFUSAL = Sql("""
     INSERT INTO refusal_counts (study_id, day, refusals) VALUES (:study_id, :day, 1)
@@ -105,7 +119,10 @@ def join(
         if identity is not None:
             return _resume(session, identity, request=request, token=token, now=now)
         _refuse_a_second_study_of_the_group(session, study, external=external)
-    if _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds) >= config.participant_quota:
+    if (
+        _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds)
+        >= config.participant_quota
+    ):
         raise ApiError(409, "study_full", "the study has all the participants it needs")
     goals = _goals_shown(session, study, config=config, pilot=study.pilot or pilot)
     participant = _new_participant(session, study, goals=goals, now=now, pilot=pilot)
@@ -287,23 +304,37 @@ class Participation(NamedTuple):  # a tuple, not a frozen dataclass: made twice 
 
 
 def authenticate(session: Session, token: str | None) -> Participation:
+    return authenticate_with(session, token, sql=_BY_TOKEN, params={})[0]
+
+
+#: Statuses by their stored value (a dict read, not an enum call: twice a request).
+_PARTICIPANT_STATUSES = {status.value: status for status in ParticipantStatus}
+_STUDY_STATES = {state.value: state for state in StudyState}
+
+
+def authenticate_with(
+    session: Session, token: str | None, *, sql: Sql, params: dict[str, Any]
+) -> tuple[Participation, tuple[Any, ...]]:
+    """The token's participation and the rest of the row of ``sql``, a ``participation_query``
+    (with ``params`` beside the token's hash): 401 for no or an unknown token, 410 once withdrawn."""
     if not token:
         raise ApiError(401, "unauthorized", "a participant token is required (Authorization: Bearer ...)")
     driver = Driver.of(session)
-    row = driver.one(_BY_TOKEN, {"token_hash": hash_token(token)})
+    row = driver.one(sql, {**params, "token_hash": hash_token(token)})
     if row is None:
         raise ApiError(401, "unauthorized", "unknown participant token")
     (pid, study_id, status, goal_order, palette, receipt, practice, tasks, attention, questionnaire,
-     study_status, completion_code, slug, created_at, revoked_at, kept_apart) = row  # fmt: skip
+     study_status, completion_code, slug, created_at, revoked_at, kept_apart) = row[:PARTICIPATION_WIDTH]  # fmt: skip
     if revoked_at is not None or status == ParticipantStatus.WITHDRAWN:
         raise refuse_withdrawn()  # every token of a withdrawn participation, for every route
     created_at, config = study_of(driver, study_id=study_id, slug=slug, created_at=created_at)
-    return Participation(
-        id=pid, study_id=study_id, status=ParticipantStatus(status), goal_order=_stored_list(goal_order),
+    participation = Participation(
+        id=pid, study_id=study_id, status=_PARTICIPANT_STATUSES[status], goal_order=_stored_list(goal_order),
         palette=_stored_list(palette), receipt=receipt, practice_done=practice, tasks_done=tasks,
-        attention_done=attention, questionnaire_done=bool(questionnaire), study_status=StudyState(study_status),
+        attention_done=attention, questionnaire_done=bool(questionnaire), study_status=_STUDY_STATES[study_status],
         slug=slug, created_at=created_at, completion_code=completion_code, config=config, counts=not kept_apart,
     )  # fmt: skip
+    return participation, row[PARTICIPATION_WIDTH:]
 
 
 def _stored_list(value: Any) -> tuple[Any, ...]:

@@ -71,4 +71,3 @@ class JoinRates:
 
 def _limit(text: str) -> Limit:
     return Limit(parse(text), text)
-

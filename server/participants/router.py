@@ -75,14 +75,11 @@ async def post_response(body: ResponseRequest, request: Request) -> JSONBytes:
 async def _as_participant(
     request: Request, serve: Callable[..., dict[str, Any]], *, committed: Callable[[Any], None] | None = None
 ) -> JSONBytes:
-    """``serve(session, participant=..., now=...)`` for the request's token, as one unit of work."""
+    """``serve(session, token=..., now=...)`` for the request's token, as one unit of work (``serve``
+    authenticates the token itself, in the statement that reads what it needs first)."""
     token = bearer(request.headers.get("authorization"))
     now = utcnow()  # the request's moment: a wait for the write lock is not the participant's
-
-    def work(session: Session) -> dict[str, Any]:
-        return serve(session, participant=authenticate(session, token), now=now)
-
-    return JSONBytes(await database(request).run(work, committed=committed))
+    return JSONBytes(await database(request).run(partial(serve, token=token, now=now), committed=committed))
 
 
 @router.get("/studies/{slug}", response_model=PublicStudy, responses=errors(404))

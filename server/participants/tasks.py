@@ -18,7 +18,12 @@ from server.limits import NOT_READY_RETRY_SECONDS as WAIT_SECONDS
 from server.limits import PAUSED_RETRY_SECONDS
 from server.models import Assignment, Participant, Snippet
 from server.participants.display import Shown, done_answer, progress, task_payload, tasks_total
-from server.participants.identity import Participation, quota_lease_seconds
+from server.participants.identity import (
+    Participation,
+    authenticate_with,
+    participation_query,
+    quota_lease_seconds,
+)
 from server.runs.learned import offer_query
 from server.studies.configs_schema import LearningStudyConfig
 
@@ -27,9 +32,12 @@ _JUDGEMENT = sql_literal(SnippetKind.JUDGEMENT)
 _ACTIVE = sql_literal(ParticipantStatus.ACTIVE)
 _LEASED = f"a.status = {sql_literal(AssignmentStatus.LEASED)} AND a.expires_at > :now"
 _ACTIVE_LEASES = f"(SELECT count(*) FROM assignments a WHERE a.snippet_id = s.id AND {_LEASED})"
-_CURRENT_LEASE = Sql(f"""
-    SELECT a.public_id, a.expires_at, s.kind, s.mode, s.cells FROM assignments a JOIN snippets s ON s.id = a.snippet_id
-    WHERE a.participant_id = :participant_id AND {_LEASED} ORDER BY a.id LIMIT 1""")  # fmt: skip
+#: The participant (authenticated by their token) and the task leased to them now, if any.
+_WITH_CURRENT_LEASE = participation_query(
+    "a.public_id, a.expires_at, sn.kind, sn.mode, sn.cells",
+    f"LEFT JOIN assignments a ON a.participant_id = p.id AND {_LEASED} LEFT JOIN snippets sn ON sn.id = a.snippet_id",
+    order="ORDER BY a.id LIMIT 1",
+)
 #: The oldest open learning snippet that still needs guesses beyond its running leases, which
 #: this participant was never given, nor (a learned query) another query of its condition
 #: about the same cell (a later model version may ask about a cell again, of others). The
@@ -71,21 +79,24 @@ _FINISH = Sql(f"""
     WHERE id = :participant_id AND status IN ({sql_literal(ParticipantStatus.ACTIVE, ParticipantStatus.EXCLUDED)})""")  # fmt: skip
 
 
-def next_task(session: Session, *, participant: Participation, now: datetime) -> dict[str, Any]:
-    """The participant's next thing to do: a task, a wait, the questionnaire, or done."""
+def next_task(session: Session, *, token: str | None, now: datetime) -> dict[str, Any]:
+    """The next thing to do for the participant of ``token``: a task, a wait, the questionnaire,
+    or done. Authenticating reads the task leased to them now, if any, in the same statement."""
+    driver = Driver.of(session)
+    participant, lease = authenticate_with(
+        session, token, sql=_WITH_CURRENT_LEASE, params={"now": driver.time(now)}
+    )
     config = participant.config
     if participant.status == ParticipantStatus.COMPLETED:
         return done_answer(participant)
-    driver = Driver.of(session)
     checks = config.attention_checks
     if participant.status == ParticipantStatus.EXCLUDED and checks and checks.end_on_exclusion:
         driver.run(_FINISH, {"now": driver.time(now), "participant_id": participant.id})
         return done_answer(participant)  # screened out at once: no more tasks, no questionnaire
     if participant.study_status == StudyState.PAUSED:  # a draft's are preview participants
         return {"status": "wait", "retry_after": PAUSED_RETRY_SECONDS, "reason": "the study is paused"}
-    current = driver.one(_CURRENT_LEASE, {"participant_id": participant.id, "now": driver.time(now)})
-    if current is not None:
-        task_id, expires_at, kind, mode, cells = current
+    task_id, expires_at, kind, mode, cells = lease
+    if task_id is not None:
         shown = Shown(0, kind, mode, driver.read_json(cells))
         return task_payload(shown, task_id=task_id, expires_at=driver.read_time(expires_at),
                              participant=participant, tasks=tasks_total(driver, participant))  # fmt: skip

@@ -23,7 +23,7 @@ from server.db import Database
 from server.errors import ApiError
 from server.models import Feedback, Run, utcnow
 from server.participants.answers import submit_response
-from server.participants.identity import authenticate, join
+from server.participants.identity import join
 from server.participants.schemas import JoinRequest, ResponseRequest
 from server.participants.tasks import next_task
 from server.runs import learners
@@ -75,13 +75,13 @@ def parses(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[str]]:
 async def _answer_async(db: Database, token: str, *, then_refuse: bool = False) -> Any:
     """One answer to the participant's task as the routes run it (``Database.run``); with
     ``then_refuse`` the unit raises after the answer resolved its snippet (it is rolled back)."""
-    task = await db.run(lambda s: next_task(s, participant=authenticate(s, token), now=utcnow()))
+    task = await db.run(lambda s: next_task(s, token=token, now=utcnow()))
     if task["status"] != "task":
         return task["status"]
     body = ResponseRequest(response_id=uuid.uuid4().hex, task_id=task["task"]["id"], goal=0)
 
     def submit(session: Session) -> Any:
-        result = submit_response(session, participant=authenticate(session, token), body=body, now=utcnow())
+        result = submit_response(session, token=token, body=body, now=utcnow())
         if then_refuse:
             raise ApiError(409, "refused", "refused after the answer was counted")
         return result

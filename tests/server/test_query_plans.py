@@ -8,11 +8,12 @@ import sqlite3
 from pathlib import Path
 
 from server.migrate import upgrade
-from server.participants import identity, tasks
+from server.participants import answers, identity, tasks
 
 
 def _plan(path: Path, statement: str) -> list[str]:
-    params = {"study_id": 1, "participant_id": 1, "now": "2026-01-01 00:00:00.000000", "token_hash": "x"}
+    params = {"study_id": 1, "participant_id": 1, "now": "2026-01-01 00:00:00.000000", "token_hash": "x",
+              "public_id": "t", "response_id": "r"}
     with sqlite3.connect(path) as connection:
         rows = connection.execute(f"EXPLAIN QUERY PLAN {statement}", params).fetchall()
     return [row[3] for row in rows]
@@ -24,6 +25,11 @@ def test_the_participant_loops_lookups_use_indexes_and_count_leases_from_one(tmp
     choose = _plan(path, tasks._NEXT_LEARNING_SNIPPET.sqlite)
     assert not [step for step in choose if step.startswith("SCAN")], choose
     assert any("COVERING INDEX ix_assignments_snippet_lease" in step for step in choose), choose
-    current = _plan(path, tasks._CURRENT_LEASE.sqlite)
+    current = _plan(path, tasks._WITH_CURRENT_LEASE.sqlite)
     assert any("ix_assignments_participant_status" in step for step in current), current
+    assert not [step for step in current if step.startswith("SCAN")], current
     assert not [step for step in _plan(path, identity._BY_TOKEN.sqlite) if step.startswith("SCAN")]
+    answer = _plan(path, answers._ANSWER_CONTEXT.sqlite)
+    assert not [step for step in answer if step.startswith("SCAN")], answer
+    assert any("(participant_id=? AND response_id=?)" in step for step in answer), answer
+    assert any("(public_id=?)" in step for step in answer), answer
