@@ -314,6 +314,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.join_rates = JoinRates(settings)
     install_error_handlers(app)
+    participant.add_loop_routes(app)  # first: matched before every router's routes
     app.include_router(participant.router)
     app.include_router(admin.router)
     app.include_router(builder.router)

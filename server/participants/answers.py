@@ -32,8 +32,7 @@ _LOCK_PARTICIPANT = Sql("""
     SELECT p.id FROM participant_tokens t JOIN participants p ON p.id = t.participant_id
     WHERE t.token_hash = :token_hash""", locks="FOR UPDATE OF p")  # fmt: skip
 _LOCK_GUESSES = Sql(
-    "SELECT status, guesses, guesses_needed, target_guesses FROM snippets WHERE id = :snippet_id",
-    locks="FOR UPDATE",
+    "SELECT status, guesses, guesses_needed, target_guesses FROM snippets WHERE id = :snippet_id", locks="FOR UPDATE"
 )
 _RESPONSE_COLUMNS = (
     "response_id", "participant_id", "snippet_id", "assignment_id", "kind", "goal", "shown_index", "correct",
@@ -43,9 +42,7 @@ _RESPONSE_COLUMNS = (
 _INSERT_RESPONSE = Sql(
     f"INSERT INTO responses ({', '.join(_RESPONSE_COLUMNS)}) VALUES ({placeholders(_RESPONSE_COLUMNS)})"
 )
-_ANSWERED = Sql(
-    f"UPDATE assignments SET status = {sql_literal(AssignmentStatus.ANSWERED)} WHERE id = :assignment_id"
-)
+_ANSWERED = Sql(f"UPDATE assignments SET status = {sql_literal(AssignmentStatus.ANSWERED)} WHERE id = :assignment_id")
 _COUNT_GUESS = Sql(
     "UPDATE snippets SET guesses = guesses + 1, target_guesses = target_guesses + :hit WHERE id = :snippet_id"
 )
@@ -180,9 +177,7 @@ def _counted(driver: Driver, task: TaskRow, *, participant: Participation) -> Ta
         or not participant.counts
     ):
         return None
-    if (
-        task.kind == SnippetKind.LEARNING and driver.postgres
-    ):  # SQLite: read under the write lock held since BEGIN
+    if task.kind == SnippetKind.LEARNING and driver.postgres:  # SQLite: read under the write lock held since BEGIN
         locked = driver.one(_LOCK_GUESSES, {"snippet_id": task.snippet_id})
         assert locked is not None  # the assignment refers to it
         status, guesses, needed, target_guesses = locked

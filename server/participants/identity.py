@@ -119,10 +119,7 @@ def join(
         if identity is not None:
             return _resume(session, identity, request=request, token=token, now=now)
         _refuse_a_second_study_of_the_group(session, study, external=external)
-    if (
-        _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds)
-        >= config.participant_quota
-    ):
+    if _slots_held(session, study, config=config, now=now, hold_seconds=hold_seconds) >= config.participant_quota:
         raise ApiError(409, "study_full", "the study has all the participants it needs")
     goals = _goals_shown(session, study, config=config, pilot=study.pilot or pilot)
     participant = _new_participant(session, study, goals=goals, now=now, pilot=pilot)

@@ -71,3 +71,4 @@ class JoinRates:
 
 def _limit(text: str) -> Limit:
     return Limit(parse(text), text)
+

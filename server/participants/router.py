@@ -7,7 +7,7 @@ from functools import partial
 from typing import Any
 
 import orjson
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
@@ -36,7 +36,8 @@ from server.settings import Settings
 from server.studies.drafts import is_preview
 from server.studies.service import public_view
 
-router = APIRouter(prefix="/api/v1", tags=["participant"])
+PREFIX = "/api/v1"
+router = APIRouter(prefix=PREFIX, tags=["participant"])
 
 
 class JSONBytes(JSONResponse):
@@ -47,29 +48,33 @@ class JSONBytes(JSONResponse):
         return orjson.dumps(content)
 
 
-# The two routes every participant calls over and over. They come first (routes are matched in
-# order), answer with orjson directly (their payloads are plain JSON already: no re-validation),
-# and read the database and the token from the request itself instead of through dependencies
-# (see AUTHORIZATION_HEADER).
-@router.get(
-    "/participant/task", response_class=JSONBytes, response_model=NextTask, responses=errors(401, 410),
-    openapi_extra=AUTHORIZATION_HEADER,
-)  # fmt: skip
+# The two routes every participant calls over and over (``add_loop_routes``). They answer with
+# orjson directly (their payloads are plain JSON already: no re-validation), and read the
+# database and the token from the request itself instead of through dependencies (see
+# AUTHORIZATION_HEADER).
 async def get_task(request: Request) -> JSONBytes:
     """The next thing to do: a task, a wait with a retry hint, the questionnaire, or done."""
     return await _as_participant(request, next_task)
 
 
-@router.post(
-    "/participant/responses",
-    response_class=JSONBytes,
-    response_model=Ack,
-    responses=errors(400, 401, 403, 404, 409, 410),
-    openapi_extra=AUTHORIZATION_HEADER,
-)
 async def post_response(body: ResponseRequest, request: Request) -> JSONBytes:
     """A guess for a task. Resending the same ``response_id`` is harmless."""
     return await _as_participant(request, partial(submit_response, body=body), committed=answer_stored)
+
+
+def add_loop_routes(app: FastAPI) -> None:
+    """``get_task`` and ``post_response`` on the app itself, to be added before any router is
+    included: routes are matched in order, and FastAPI matches an included router's routes
+    through a layer of its own, twice a request (benchmarks/README.md, session 10)."""
+    app.add_api_route(
+        f"{PREFIX}/participant/task", get_task, methods=["GET"], tags=["participant"], response_class=JSONBytes,
+        response_model=NextTask, responses=errors(401, 410), openapi_extra=AUTHORIZATION_HEADER,
+    )  # fmt: skip
+    app.add_api_route(
+        f"{PREFIX}/participant/responses", post_response, methods=["POST"], tags=["participant"],
+        response_class=JSONBytes, response_model=Ack, responses=errors(400, 401, 403, 404, 409, 410),
+        openapi_extra=AUTHORIZATION_HEADER,
+    )  # fmt: skip
 
 
 async def _as_participant(

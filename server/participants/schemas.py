@@ -45,10 +45,7 @@ class ResponseRequest(Strict):
     stop_step: int | None = Field(None, ge=0, le=MAX_EPISODE_STEPS)
     stop_time_ms: float | None = Field(None, ge=0, le=MAX_MILLISECONDS)
     fraction_shown: float | None = Field(
-        None,
-        ge=0,
-        le=1,
-        description="Stop mode: the fraction of the trajectory's duration played when stopped.",
+        None, ge=0, le=1, description="Stop mode: the fraction of the trajectory's duration played when stopped."
     )
     client_shown_at: str | None = Field(None, max_length=40)
     client_answered_at: str | None = Field(None, max_length=40)
@@ -75,12 +72,9 @@ class PublicStudy(Answer):
     mode: SnippetMode
     no_consent_url: str | None = None
     animation_step_ms: int = 250
-    animation_speed: float = Field(
-        2.0, description="Planes: the agent's speed, in the plane's units per second."
-    )
+    animation_speed: float = Field(2.0, description="Planes: the agent's speed, in the plane's units per second.")
     external_id_required: bool = Field(
-        False,
-        description="Joins must carry a PROLIFIC_PID: the study takes part through its recruitment platform.",
+        False, description="Joins must carry a PROLIFIC_PID: the study takes part through its recruitment platform."
     )
 
 
@@ -176,8 +170,7 @@ class QuestionnaireState(Answer):
 class DoneState(Answer):
     status: Literal["done"]
     outcome: Literal["completed", "screened_out"] = Field(
-        "completed",
-        description="screened_out: excluded by the attention checks (the screen-out code and URL).",
+        "completed", description="screened_out: excluded by the attention checks (the screen-out code and URL)."
     )
     completion_code: str
     receipt: str
