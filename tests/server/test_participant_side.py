@@ -260,6 +260,30 @@ def test_joins_are_not_blocked_while_a_big_study_is_created(server):
 
 
 # ------------------------------------------------------------------ 4 response ids per participant
+def test_a_response_id_used_once_is_refused_for_another_task_and_changes_nothing(server):
+    """The one statement that authenticates an answer also finds the response stored under its id:
+    resent for the same task it is a duplicate, for another task (or for none) 409, nothing written."""
+    with client(server) as http:
+        slug = new_study(http)
+        headers = bearer(http.post(join_path(slug), json={"consent": True}).json()["token"])
+        first = http.get(TASK, headers=headers).json()["task"]["id"]
+        stored = http.post(RESPONSES, headers=headers, json={"response_id": "used-once", "task_id": first, "goal": 0})
+        assert stored.status_code == 200 and stored.json()["duplicate"] is False, stored.text
+        second = http.get(TASK, headers=headers).json()
+        assert second["task"]["id"] != first and second["progress"]["done"] == 1
+        for task_id in (second["task"]["id"], "no-such-task"):
+            taken = http.post(RESPONSES, headers=headers, json={"response_id": "used-once", "task_id": task_id, "goal": 1})
+            assert taken.status_code == 409 and taken.json()["error"] == "response_id_taken", taken.text
+        again = http.post(RESPONSES, headers=headers, json={"response_id": "used-once", "task_id": first, "goal": 1})
+        assert again.status_code == 200 and again.json()["duplicate"] is True, again.text
+        assert http.get(TASK, headers=headers).json() == second  # the same lease, nothing counted
+        fresh = http.post(RESPONSES, headers=headers,
+                          json={"response_id": "used-twice", "task_id": second["task"]["id"], "goal": 1})  # fmt: skip
+        assert fresh.status_code == 200 and fresh.json()["duplicate"] is False, fresh.text
+        tables = export_tables(http, slug)
+        assert sorted(r["response_id"] for r in tables["responses"]) == ["used-once", "used-twice"]
+
+
 def test_a_response_id_is_unique_per_participant_only(server):
     with client(server) as http:
         slug = new_study(http)
