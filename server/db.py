@@ -314,6 +314,11 @@ class Database:
                 driver = self._loop_connection.connection.driver_connection
                 assert driver is not None
                 driver.execute("PRAGMA busy_timeout=0")
+                # Each unit's savepoint journals the pages it changes (~20, past SQLite's 64 KiB
+                # in memory): in a temp file, that was ~40 write calls an answer pair, more than
+                # the commits' own (benchmarks/README.md, session 10). In memory: a group's units
+                # are small, and this connection never runs an export's big sort.
+                driver.execute("PRAGMA temp_store=MEMORY")
         return self._loop_connection
 
     def _discard_the_loop_connection(self) -> None:
