@@ -71,7 +71,7 @@ class Edge:
             return
         path = scope["path"]
         limit = body_limit(path)
-        if not declared_fits(dict(scope.get("headers", [])).get(b"content-length"), limit):
+        if not declared_fits(_content_length(scope), limit):
             await _too_large(limit, scope, send)
             return
         extra = security_headers(path)
@@ -101,6 +101,15 @@ class Edge:
             if started:
                 raise
             await _too_large(limit, scope, send)
+
+
+def _content_length(scope: Scope) -> bytes | None:
+    """The declared Content-Length (the last, if sent twice), by a loop, not a dict of every header."""
+    declared = None
+    for name, value in scope.get("headers", ()):
+        if name == b"content-length":
+            declared = value
+    return declared
 
 
 class BodyTooLarge(StarletteHTTPException):

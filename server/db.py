@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar, cast
+from typing import Any, NamedTuple, TypeVar, cast
 
 try:
     import fcntl
@@ -366,8 +366,7 @@ def _dropped(connection: Connection) -> bool:
     return bool(readable)
 
 
-@dataclass(frozen=True)
-class _Unit:
+class _Unit(NamedTuple):  # a tuple, not a frozen dataclass: made for every request
     """A queued unit of work and the future its caller awaits."""
 
     work: Callable[[Session], Any]

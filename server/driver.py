@@ -105,7 +105,8 @@ class Driver:
             self._raise(exc, sql=sql, params=params)
         return rows
 
-    def run(self, sql: Sql, params: Params) -> None:
+    def run(self, sql: Sql, params: Params | Sequence[Any]) -> None:
+        """``sql`` with named ``params``, or (a ``positional`` statement) a sequence of values."""
         try:
             self.connection.execute(self._text(sql), params)
         except Exception as exc:

@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 
 from sqlalchemy.orm import Session
 
-from server.driver import Driver, Sql, placeholders, sql_literal
+from server.driver import Driver, Sql, sql_literal
 from server.enums import AssignmentStatus, ParticipantStatus, SnippetKind, SnippetMode, SnippetStatus
 from server.errors import ApiError
 from server.participants.identity import Participation, authenticate_with, hash_token, participation_query
@@ -39,8 +39,10 @@ _RESPONSE_COLUMNS = (
     "counted", "confidence", "response_time_ms", "stop_step", "stop_time_ms", "fraction_shown", "client_shown_at",
     "client_answered_at", "focus_lost", "created_at",
 )  # fmt: skip
+#: Positional: binding 18 values by name cost the driver twice the rest of the call.
 _INSERT_RESPONSE = Sql(
-    f"INSERT INTO responses ({', '.join(_RESPONSE_COLUMNS)}) VALUES ({placeholders(_RESPONSE_COLUMNS)})"
+    f"INSERT INTO responses ({', '.join(_RESPONSE_COLUMNS)}) VALUES ({', '.join('?' * len(_RESPONSE_COLUMNS))})",
+    positional=True,
 )
 _ANSWERED = Sql(f"UPDATE assignments SET status = {sql_literal(AssignmentStatus.ANSWERED)} WHERE id = :assignment_id")
 _COUNT_GUESS = Sql(
@@ -115,14 +117,11 @@ def submit_response(
     goal = participant.goal_order[body.goal]
     correct = goal == task.target_goal
     counted = _counted(driver, task, participant=participant)
-    driver.run(_INSERT_RESPONSE, {
-        "response_id": body.response_id, "participant_id": participant.id, "snippet_id": task.snippet_id,
-        "assignment_id": task.id, "kind": task.kind, "goal": goal, "shown_index": body.goal, "correct": correct,
-        "counted": counted is not None, "confidence": body.confidence, "response_time_ms": body.response_time_ms,
-        "stop_step": body.stop_step, "stop_time_ms": body.stop_time_ms,
-        "fraction_shown": _fraction_shown(task, body), "client_shown_at": body.client_shown_at,
-        "client_answered_at": body.client_answered_at, "focus_lost": body.focus_lost, "created_at": driver.time(now),
-    })  # fmt: skip
+    driver.run(_INSERT_RESPONSE, (  # in _RESPONSE_COLUMNS' order
+        body.response_id, participant.id, task.snippet_id, task.id, task.kind, goal, body.goal, correct,
+        counted is not None, body.confidence, body.response_time_ms, body.stop_step, body.stop_time_ms,
+        _fraction_shown(task, body), body.client_shown_at, body.client_answered_at, body.focus_lost, driver.time(now),
+    ))  # fmt: skip
     driver.run(_ANSWERED, {"assignment_id": task.id})
     _count_answer(driver, participant, kind=task.kind, correct=correct)
     if counted is not None:
