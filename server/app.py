@@ -71,7 +71,7 @@ class Edge:
             return
         path = scope["path"]
         limit = body_limit(path)
-        if not declared_fits(dict(scope.get("headers", [])).get(b"content-length"), limit):
+        if not declared_fits(_content_length(scope), limit):
             await _too_large(limit, scope, send)
             return
         extra = security_headers(path)
@@ -101,6 +101,15 @@ class Edge:
             if started:
                 raise
             await _too_large(limit, scope, send)
+
+
+def _content_length(scope: Scope) -> bytes | None:
+    """The declared Content-Length (the last, if sent twice), by a loop, not a dict of every header."""
+    declared = None
+    for name, value in scope.get("headers", ()):
+        if name == b"content-length":
+            declared = value
+    return declared
 
 
 class BodyTooLarge(StarletteHTTPException):
@@ -314,6 +323,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.join_rates = JoinRates(settings)
     install_error_handlers(app)
+    participant.add_loop_routes(app)  # first: matched before every router's routes
     app.include_router(participant.router)
     app.include_router(admin.router)
     app.include_router(builder.router)

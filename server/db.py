@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar, cast
+from typing import Any, NamedTuple, TypeVar, cast
 
 try:
     import fcntl
@@ -314,6 +314,11 @@ class Database:
                 driver = self._loop_connection.connection.driver_connection
                 assert driver is not None
                 driver.execute("PRAGMA busy_timeout=0")
+                # Each unit's savepoint journals the pages it changes (~20, past SQLite's 64 KiB
+                # in memory): in a temp file, that was ~40 write calls an answer pair, more than
+                # the commits' own (benchmarks/README.md, session 10). In memory: a group's units
+                # are small, and this connection never runs an export's big sort.
+                driver.execute("PRAGMA temp_store=MEMORY")
         return self._loop_connection
 
     def _discard_the_loop_connection(self) -> None:
@@ -361,8 +366,7 @@ def _dropped(connection: Connection) -> bool:
     return bool(readable)
 
 
-@dataclass(frozen=True)
-class _Unit:
+class _Unit(NamedTuple):  # a tuple, not a frozen dataclass: made for every request
     """A queued unit of work and the future its caller awaits."""
 
     work: Callable[[Session], Any]
