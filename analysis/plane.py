@@ -4,7 +4,9 @@ The answers are a tidy DataFrame, one row per answer, with ANSWER_COLUMNS: who a
 (``participant``), which trajectory (``trajectory``, its label), how much of it was shown
 (``fraction_shown``, of its duration, 0 to 1), the goal named (``guess``) and the right one
 (``target``, goal indices of the workspace), the confidence (1-7, empty when not asked) and the
-response time. From them, with fixed columns each:
+response time; and, in a study with ``shown_goals``, the goals the participant saw (``shown_goals``,
+from the export's participants table: :func:`plane_answers`). Each answer is read by the observer
+who knows the goals its participant saw (P renormalised over them). From them, with fixed columns each:
 
 - :func:`accuracy_by_fraction`: per trajectory and fraction-shown bin, the share right with its
   Wilson interval and the mean confidence, beside the model's P(target) at the same points;
@@ -12,11 +14,13 @@ response time. From them, with fixed columns each:
 - :func:`first_correct`: per participant and trajectory, when they first named the target;
 - :func:`fitted_rationality`: the observer rationality fitted to the answers
   (``legibility.plane_fit``), with its interval and the likelihood against a uniform guesser;
+- :func:`by_shown_goals`: per set of goals shown, the share right and the fitted rationality;
 - :func:`plane_figure`, and :func:`plane_report`, which writes all of them.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -63,6 +67,11 @@ FIRST_CORRECT_COLUMNS = (
 FIT_COLUMNS = (
     "scope", "n", "rationality", "rationality_low", "rationality_high", "at_cap", "log_likelihood",
     "uniform_log_likelihood", "lr_statistic", "p_value", "configured_rationality", "log_likelihood_configured",
+)  # fmt: skip
+#: Columns of :func:`by_shown_goals`.
+SHOWN_COLUMNS = (
+    "shown_goals", "participants", "n", "accuracy", "accuracy_low", "accuracy_high", "model_p_target",
+    "rationality", "rationality_low", "rationality_high", "log_likelihood", "uniform_log_likelihood",
 )  # fmt: skip
 #: Columns of :func:`model_predictions`.
 PREDICTION_COLUMNS = (
@@ -111,9 +120,10 @@ class PlaneStudy:
         return labels[index] if 0 <= index < len(labels) else text
 
 
-def plane_answers(judgements: pd.DataFrame) -> pd.DataFrame:
+def plane_answers(judgements: pd.DataFrame, participants: pd.DataFrame | None = None) -> pd.DataFrame:
     """The answers to analyse from an export's ``judgements`` table: pilots' left out and the
-    answers that did not count (a ``pilot`` or ``counted`` column is used where there is one)."""
+    answers that did not count (a ``pilot`` or ``counted`` column is used where there is one);
+    with the export's ``participants`` table, each answer's ``shown_goals`` (a tuple of goals)."""
     keep = pd.Series(True, index=judgements.index)
     if "pilot" in judgements.columns:
         keep &= ~judgements["pilot"].astype(bool)
@@ -122,7 +132,36 @@ def plane_answers(judgements: pd.DataFrame) -> pd.DataFrame:
     missing = [c for c in ANSWER_COLUMNS if c not in judgements.columns]
     if missing:
         raise ValueError(f"judgements: missing column {missing[0]!r} (expected {', '.join(ANSWER_COLUMNS)})")
-    return judgements.loc[keep, list(ANSWER_COLUMNS)].reset_index(drop=True)
+    answers = judgements.loc[keep, list(ANSWER_COLUMNS)].reset_index(drop=True)
+    if participants is not None and "shown_goals" in participants.columns:
+        seen = dict(zip(participants["participant"], participants["shown_goals"].map(_goal_set), strict=True))
+        answers["shown_goals"] = [seen[p] for p in answers["participant"]]
+    return answers
+
+
+def _goal_set(value: Any) -> tuple[int, ...]:
+    """A set of goals shown, as the export's JSON text ("[0, 2]") or a sequence, sorted."""
+    goals = json.loads(value) if isinstance(value, str) else value
+    return tuple(sorted(int(g) for g in goals))
+
+
+def _shown_mask(frame: pd.DataFrame, *, n_goals: int) -> np.ndarray:
+    """Per answer, the goals its participant saw (every goal without a ``shown_goals`` column), as
+    a boolean (n, G) mask, or a ValueError naming the column: each set holds the guess and target."""
+    mask = np.ones((len(frame), n_goals), dtype=bool)
+    if "shown_goals" not in frame.columns:
+        return mask
+    mask[:] = False
+    for i, goals in enumerate(frame["shown_goals"]):
+        if not goals or not all(0 <= g < n_goals for g in goals):
+            raise ValueError(f"shown_goals: expected goal indices 0..{n_goals - 1}, got {list(goals)}")
+        mask[i, list(goals)] = True
+    row = np.arange(len(frame))
+    for column in ("guess", "target"):
+        unseen = np.flatnonzero(~mask[row, frame[column].to_numpy()])
+        if len(unseen):
+            raise ValueError(f"shown_goals: answer {int(unseen[0])}'s {column} was not among the goals shown")
+    return mask
 
 
 def _checked(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
@@ -151,8 +190,12 @@ def _checked(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
     for label, rows in frame.groupby("trajectory").groups.items():
         points[rows] = study.paths[str(label)].points_at(fraction[rows])
     frame["x"], frame["y"] = points[:, 0], points[:, 1]
-    p = study.plane.probabilities_at(points) if len(frame) else np.zeros((0, study.plane.n_goals))
-    frame["model_p_target"] = p[np.arange(len(frame)), frame["target"].to_numpy()]
+    if "shown_goals" in frame.columns:
+        frame["shown_goals"] = frame["shown_goals"].map(_goal_set)
+    shown = _shown_mask(frame, n_goals=study.plane.n_goals)
+    # P(target) of the observer who knows the goals the participant saw
+    read = Answers.at_points(study.plane, points, guesses=frame["target"].to_numpy(), shown=shown)
+    frame["model_p_target"] = np.exp(read.log_likelihoods(study.plane.rationality))
     frame["correct"] = frame["guess"] == frame["target"]
     return frame
 
@@ -270,9 +313,17 @@ def first_correct(answers: pd.DataFrame, study: PlaneStudy) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(FIRST_CORRECT_COLUMNS))
 
 
+def _fit(part: pd.DataFrame, *, plane: Plane, level: float) -> tuple[Answers, RationalityFit]:
+    """The rationality fitted to ``part`` (rows of :func:`_checked`), each answer over its goals shown."""
+    shown = _shown_mask(part, n_goals=plane.n_goals) if "shown_goals" in part.columns else None
+    answers = Answers.at_points(
+        plane, part[["x", "y"]].to_numpy(), guesses=part["guess"].to_numpy(), shown=shown
+    )
+    return answers, fit_rationality(answers, level=level)
+
+
 def _fit_row(scope: str, part: pd.DataFrame, *, plane: Plane, level: float) -> tuple[Any, ...]:
-    answers = Answers.at_points(plane, part[["x", "y"]].to_numpy(), guesses=part["guess"].to_numpy())
-    fit: RationalityFit = fit_rationality(answers, level=level)
+    answers, fit = _fit(part, plane=plane, level=level)
     return (scope, fit.n, fit.rationality, fit.low, fit.high, fit.at_cap, fit.log_likelihood,
             fit.uniform_log_likelihood, fit.lr_statistic, fit.p_value, plane.rationality,
             answers.log_likelihood(plane.rationality))  # fmt: skip
@@ -291,6 +342,23 @@ def fitted_rationality(answers: pd.DataFrame, study: PlaneStudy, *, level: float
         for label, part in frame.groupby("trajectory", sort=True)
     ]
     return pd.DataFrame(rows, columns=list(FIT_COLUMNS))
+
+
+def by_shown_goals(answers: pd.DataFrame, study: PlaneStudy, *, level: float = LEVEL) -> pd.DataFrame:
+    """Per set of goals shown (a study's ``shown_goals``; one set, every goal, without the column):
+    the participants and answers, the share naming the target (Wilson interval), the model's mean
+    P(target) over the goals shown, and the rationality fitted to that set's answers alone."""
+    frame = _checked(answers, study)
+    if "shown_goals" not in frame.columns:
+        frame["shown_goals"] = [tuple(range(study.plane.n_goals))] * len(frame)
+    rows = []
+    for goals, part in frame.groupby("shown_goals", sort=True):
+        read, fit = _fit(part.reset_index(drop=True), plane=study.plane, level=level)
+        k, n = int(part["correct"].sum()), len(part)
+        rows.append((json.dumps(list(goals)), part["participant"].nunique(), n, k / n, *_wilson(k, n),
+                     float(part["model_p_target"].mean()), fit.rationality, fit.low, fit.high,
+                     fit.log_likelihood, read.uniform_log_likelihood()))  # fmt: skip
+    return pd.DataFrame(rows, columns=list(SHOWN_COLUMNS))
 
 
 def draw_plane(ax: Any, study: PlaneStudy) -> None:
@@ -366,12 +434,19 @@ def plane_figure(accuracy: pd.DataFrame, curve: pd.DataFrame, *, study: PlaneStu
 
 def plane_tables(answers: pd.DataFrame, study: PlaneStudy) -> dict[str, pd.DataFrame]:
     """Every table above by name, the model's curve at the workspace's rationality and at the
-    rationality fitted to these answers."""
+    rationality fitted to these answers, and (some participants saw only some goals) :func:`by_shown_goals`."""
     fit = fitted_rationality(answers, study)
     fitted = float(fit["rationality"].iloc[0])
     return {"plane_accuracy": accuracy_by_fraction(answers, study),
             "plane_model_curve": model_curve(study, rationalities=(study.plane.rationality, fitted)),
-            "plane_first_correct": first_correct(answers, study), "plane_rationality": fit}  # fmt: skip
+            "plane_first_correct": first_correct(answers, study), "plane_rationality": fit,
+            **({"plane_shown_goals": by_shown_goals(answers, study)} if _shows_some_goals(answers, study) else {})}  # fmt: skip
+
+
+def _shows_some_goals(answers: pd.DataFrame, study: PlaneStudy) -> bool:
+    """Some participant saw only some of the goals (a study's ``shown_goals``)."""
+    every = tuple(range(study.plane.n_goals))
+    return "shown_goals" in answers.columns and any(_goal_set(g) != every for g in answers["shown_goals"])
 
 
 def plane_report(

@@ -252,11 +252,12 @@ def _learning_section(data: StudyData, out: Path, *, steps: Progress) -> tuple[l
 
 
 def plane_section(
-    slug: str, config: dict[str, Any], judgements: pd.DataFrame, *, out: Path
+    slug: str, config: dict[str, Any], judgements: pd.DataFrame, *, out: Path, participants: pd.DataFrame | None = None
 ) -> tuple[list[str], dict[str, Any]]:
     """A plane judgement study's section (analysis.plane): people's accuracy against the fraction
-    shown beside the model's P(target), the first correct choices and the fitted rationality."""
-    answers = plane_answers(judgements)
+    shown beside the model's P(target), the first correct choices and the fitted rationality (each
+    answer over the goals its participant saw: ``participants``' shown_goals), and per set shown."""
+    answers = plane_answers(judgements, participants)
     lines = [f"## {slug} (judgement on a plane)", "",
              f"{len(answers)} answers from {answers['participant'].nunique()} participants.", ""]  # fmt: skip
     if not len(answers):
@@ -271,6 +272,10 @@ def plane_section(
               "### Accuracy against the fraction of the path shown", "",
               markdown_table(tables["plane_accuracy"]), "",
               f"![people against the model]({files['plane_figure'].relative_to(out)})", ""]  # fmt: skip
+    if "plane_shown_goals" in tables:
+        lines += ["### Per set of goals shown", "", "Each participant saw one set (shown_goals); the model and "
+                  "the fit read each answer over the goals its participant saw.", "",
+                  markdown_table(tables["plane_shown_goals"]), ""]  # fmt: skip
     return lines, {"rationality": fit, "files": files}
 
 
@@ -320,7 +325,8 @@ def analyze(
             lines += section
             continue
         if stored.on_a_plane:
-            section, numbers[slug] = plane_section(slug, stored.raw_config, stored.tables["judgements"], out=folder)
+            section, numbers[slug] = plane_section(slug, stored.raw_config, stored.tables["judgements"], out=folder,
+                                                   participants=stored.tables["participants"])  # fmt: skip
             lines += section
             continue
         with tqdm(desc=slug, unit=" figure", file=sys.stderr, disable=not progress, leave=False) as figures:

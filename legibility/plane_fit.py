@@ -7,10 +7,13 @@ log-likelihood of the answers is
 
     LL(a) = sum_i log P_a(guess_i | S -> Q_i),
 
-concave in a (the logits are linear in a). The estimate maximises LL over 0 <= a <= a_max
+concave in a (the logits are linear in a). A participant of a study with ``shown_goals`` saw some
+goals only: their answers are read by the observer who knows those goals (``Plane.known``), i.e.
+P_a renormalised over the goals shown (the logits of the others masked to -inf, ``Answers.shown``),
+and their uniform guesser names each shown goal with 1 / |shown|. The estimate maximises LL over 0 <= a <= a_max
 (scipy's bounded scalar search); the profile-likelihood interval at level 95 % is every a with
 2 (LL(a_hat) - LL(a)) <= chi2_1(0.95) = 3.841. A uniform guesser names each of the G goals
-with 1 / G: LL_uniform = -n log G, and the likelihood-ratio statistic 2 (LL(a_hat) - LL_uniform)
+with 1 / G: LL_uniform = -n log G (-sum_i log |shown_i| with shown goals), and the likelihood-ratio statistic 2 (LL(a_hat) - LL_uniform)
 says how much better the observer predicts people than chance.
 """
 
@@ -38,15 +41,20 @@ class Answers:
     """People's answers on one plane: the logits' ingredients, so LL(a) costs no geometry.
 
     ``values[i, g]`` is V_g(Q_i) - V_g(S) (how much closer answer i's point is to g than the start
-    was, negated), ``guesses[i]`` the goal named."""
+    was, negated), ``guesses[i]`` the goal named, ``shown[i, g]`` whether answer i's participant saw
+    goal g (None: everyone saw every goal)."""
 
     plane: Plane
     values: np.ndarray
     guesses: np.ndarray
+    shown: np.ndarray | None = None
 
     @classmethod
-    def at_points(cls, plane: Plane, points: np.ndarray, *, guesses: np.ndarray) -> Answers:
-        """Answers given at ``points`` (n, 2) naming ``guesses`` (n goal indices)."""
+    def at_points(
+        cls, plane: Plane, points: np.ndarray, *, guesses: np.ndarray, shown: np.ndarray | None = None
+    ) -> Answers:
+        """Answers given at ``points`` (n, 2) naming ``guesses`` (n goal indices), each by a
+        participant who saw the goals ``shown`` (n, G) marks (None: every goal)."""
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         guesses = np.asarray(guesses)
         if guesses.shape != (len(points),):
@@ -59,7 +67,10 @@ class Answers:
             or guesses.max() >= plane.n_goals
         ):
             raise ValueError(f"guesses: expected goal indices 0..{plane.n_goals - 1}")
-        return cls(plane=plane, values=plane.goal_values(points), guesses=guesses.astype(np.int64))
+        mask = None if shown is None else _shown_mask(shown, guesses=guesses, n_goals=plane.n_goals)
+        return cls(
+            plane=plane, values=plane.goal_values(points), guesses=guesses.astype(np.int64), shown=mask
+        )
 
     @property
     def n(self) -> int:
@@ -68,20 +79,43 @@ class Answers:
     def log_probabilities(self, rationality: float) -> np.ndarray:
         """log P_a(g | S -> Q_i), per answer (rows) and goal (columns)."""
         logits = self.plane.goal_logits(self.values, rationality=rationality)
+        if self.shown is not None:  # a goal not shown has P = 0; the rest renormalise (Plane.known)
+            logits = np.where(self.shown, logits, -np.inf)
         result: np.ndarray = special.log_softmax(logits, axis=1)
         return result
 
-    def log_likelihood(self, rationality: float) -> float:
-        """LL(a) = sum_i log P_a(guess_i | S -> Q_i)."""
+    def log_likelihoods(self, rationality: float) -> np.ndarray:
+        """log P_a(guess_i | S -> Q_i), per answer."""
         if rationality < 0 or not math.isfinite(rationality):
             raise ValueError(f"rationality: expected a finite number >= 0, got {rationality!r}")
         if not self.n:
-            return 0.0
-        return float(self.log_probabilities(rationality)[np.arange(self.n), self.guesses].sum())
+            return np.zeros(0)
+        terms: np.ndarray = self.log_probabilities(rationality)[np.arange(self.n), self.guesses]
+        return terms
+
+    def log_likelihood(self, rationality: float) -> float:
+        """LL(a) = sum_i log P_a(guess_i | S -> Q_i)."""
+        return float(self.log_likelihoods(rationality).sum())
 
     def uniform_log_likelihood(self) -> float:
-        """LL of a guesser who names each goal with 1 / G."""
-        return -self.n * math.log(self.plane.n_goals)
+        """LL of a guesser who names each goal shown with 1 / (the goals shown)."""
+        if self.shown is None:
+            return -self.n * math.log(self.plane.n_goals)
+        return -float(np.log(self.shown.sum(axis=1)).sum())
+
+
+def _shown_mask(shown: np.ndarray, *, guesses: np.ndarray, n_goals: int) -> np.ndarray:
+    """``shown`` as a boolean (n, G) mask, or a ValueError: each answer saw its guess, and two goals
+    at least (as a study's shown_goals)."""
+    mask = np.asarray(shown)
+    if mask.shape != (len(guesses), n_goals) or mask.dtype != np.bool_:
+        raise ValueError(
+            f"shown: expected a boolean array of shape ({len(guesses)}, {n_goals}), got {mask.shape}"
+        )
+    if len(guesses) and not mask[np.arange(len(guesses)), guesses].all():
+        i = int(np.flatnonzero(~mask[np.arange(len(guesses)), guesses])[0])
+        raise ValueError(f"shown[{i}]: the guess, goal {int(guesses[i])}, was not shown")
+    return mask
 
 
 @dataclass(frozen=True)
@@ -160,14 +194,22 @@ def fit_rationality(
 
 
 def draw_guesses(
-    plane: Plane, points: np.ndarray, *, rationality: float, rng: np.random.Generator
+    plane: Plane,
+    points: np.ndarray,
+    *,
+    rationality: float,
+    rng: np.random.Generator,
+    shown: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Guesses drawn from the observer at ``rationality`` at ``points`` (n, 2): a population
-    that is the model, for power analyses and for checking that the fit recovers a."""
+    """Guesses drawn from the observer at ``rationality`` at ``points`` (n, 2), each over the goals
+    ``shown`` marks (None: every goal): a population that is the model, for power analyses and for
+    checking that the fit recovers a."""
     points = np.asarray(points, dtype=float).reshape(-1, 2)
-    answers = Answers.at_points(plane, points, guesses=np.zeros(len(points), dtype=np.int64))
+    first = np.zeros(len(points), dtype=np.int64) if shown is None else np.argmax(shown, axis=1)
+    answers = Answers.at_points(plane, points, guesses=first, shown=shown)
     p = np.exp(answers.log_probabilities(rationality))
     cumulative = np.cumsum(p, axis=1)
+    cumulative /= cumulative[:, -1:]  # ends on 1 exactly: a draw never lands past the last goal shown
     draws = rng.random(len(p))[:, None]
     guesses: np.ndarray = np.minimum((draws > cumulative).sum(axis=1), plane.n_goals - 1)
     return guesses

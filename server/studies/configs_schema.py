@@ -18,7 +18,6 @@ from legibility.environment import PRESETS, Environment, InvalidEnvironment, cac
 from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters, Shaping, default_shaping
 from legibility.workspace import (
-    GridWorkspace,
     Workspace,
     cached_learning_environment,
     cached_workspace,
@@ -592,9 +591,7 @@ class JudgementStudyConfig(StudyBase):
 def _check_shown_goals(config: JudgementStudyConfig) -> None:
     """Each set of shown goals names goals of the environment, once each, and every goal a task
     can have as its right answer (the target, the practice and attention-check answers)."""
-    env = config.workspace()
-    if not isinstance(env, GridWorkspace):  # the plane analysis reads every goal (analysis.plane)
-        raise ValueError("shown_goals: on a plane every participant sees every goal (grids only for now)")
+    env = config.workspace()  # a grid or a plane: both analyses fit each answer to the goals it saw
     needed = {env.target, *(i.goal for i in config.practice)}
     if config.attention_checks:
         needed |= {i.goal for i in config.attention_checks.items}
