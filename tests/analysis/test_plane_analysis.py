@@ -4,6 +4,7 @@ env5 plane template with answers drawn from the model."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import matplotlib.colors as mcolors
@@ -18,14 +19,17 @@ from analysis.plane import (
     CURVE_COLUMNS,
     FIRST_CORRECT_COLUMNS,
     FIT_COLUMNS,
+    SHOWN_COLUMNS,
     PlaneStudy,
     accuracy_by_fraction,
+    by_shown_goals,
     first_correct,
     fitted_rationality,
     model_curve,
     plane_answers,
     plane_figure,
     plane_report,
+    plane_tables,
 )
 from legibility.colours import condition_colour
 from legibility.observers import ObserverName
@@ -195,3 +199,52 @@ def test_the_exports_judgements_name_trajectories_by_index_and_pilots_are_left_o
         accuracy_by_fraction(tidy.assign(trajectory=7), study)
     with pytest.raises(ValueError, match="judgements: missing column 'fraction_shown'"):
         plane_answers(exported.drop(columns="fraction_shown"))
+
+
+def shown_answers(study: PlaneStudy, *, participants: int, rationality: float, seed: int) -> pd.DataFrame:
+    """Prefix answers of a population that is the model, participant p shown goals {0, 1} (p even)
+    or {0, 2} (p odd), its guess drawn over those two."""
+    rng = np.random.default_rng(seed)
+    sets = [(0, 1), (0, 2)]
+    rows = []
+    for label, path in study.paths.items():
+        fractions = rng.uniform(0.0, 0.8, participants)
+        shown = np.zeros((participants, study.plane.n_goals), dtype=bool)
+        for p in range(participants):
+            shown[p, list(sets[p % 2])] = True
+        guesses = draw_guesses(study.plane, path.points_at(fractions), rationality=rationality, rng=rng, shown=shown)
+        rows += [(f"p{p:03d}", label, fractions[p], int(guesses[p]), 0, 4, 1000.0) for p in range(participants)]
+    answers = pd.DataFrame(rows, columns=list(ANSWER_COLUMNS))
+    participants_table = pd.DataFrame({"participant": [f"p{p:03d}" for p in range(participants)],
+                                       "shown_goals": [json.dumps(list(sets[p % 2])) for p in range(participants)]})  # fmt: skip
+    return plane_answers(answers.assign(pilot=False, counted=True), participants_table)
+
+
+def test_each_answer_is_read_over_the_goals_its_participant_saw_and_reported_per_set(study: PlaneStudy):
+    answers = shown_answers(study, participants=200, rationality=1.5, seed=5)
+    assert set(answers["shown_goals"]) == {(0, 1), (0, 2)}
+    # 99.99 % intervals: a seed of the test is one draw, which a 95 % interval misses 1 time in 20
+    fit = fitted_rationality(answers, study, level=0.9999).iloc[0]
+    assert fit["rationality_low"] < 1.5 < fit["rationality_high"]
+    assert fit["uniform_log_likelihood"] == pytest.approx(-600 * math.log(2))
+    # read over every goal instead, answers that never name the goal not shown look surer than
+    # they were: a larger rationality
+    every = fitted_rationality(answers.drop(columns="shown_goals"), study).iloc[0]
+    assert every["rationality"] > fit["rationality"] and every["uniform_log_likelihood"] == pytest.approx(-600 * math.log(3))
+    table = by_shown_goals(answers, study, level=0.9999)
+    assert list(table.columns) == list(SHOWN_COLUMNS)
+    assert list(table["shown_goals"]) == ["[0, 1]", "[0, 2]"] and list(table["n"]) == [300, 300]
+    assert list(table["participants"]) == [100, 100]
+    assert all(table["rationality_low"] < 1.5) and all(table["rationality_high"] > 1.5)
+    # the model's P(target) of an answer is over the goals shown: at the start, 1/2 (not 1/3)
+    start = answers.iloc[:1].assign(fraction_shown=0.0)
+    assert accuracy_by_fraction(start, study)["model_p_target"].iloc[0] == pytest.approx(0.5)
+    assert "plane_shown_goals" in plane_tables(answers, study)
+    assert "plane_shown_goals" not in plane_tables(answers.drop(columns="shown_goals"), study)
+
+
+def test_an_answer_naming_a_goal_its_participant_did_not_see_is_refused(study: PlaneStudy):
+    answers = shown_answers(study, participants=4, rationality=1.0, seed=1)
+    wrong = answers.assign(guess=[2 if s == (0, 1) else g for s, g in zip(answers["shown_goals"], answers["guess"], strict=True)])
+    with pytest.raises(ValueError, match=r"shown_goals: answer 0's guess was not among the goals shown"):
+        fitted_rationality(wrong, study)

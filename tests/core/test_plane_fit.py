@@ -36,6 +36,34 @@ def test_log_likelihood_of_a_tiny_case_by_hand():
     assert answers.log_likelihood(0.0) == pytest.approx(answers.uniform_log_likelihood())
 
 
+def test_an_answer_over_the_goals_shown_has_p_renormalised_over_them_by_hand():
+    # a third goal (5, 9.5); the first two answers' participant saw goals 0 and 2 only, the third every goal
+    plane = worked(goals=[[3, 8], [7, 8], [5, 9.5]])
+    a = 0.7
+    e0 = math.exp(-a * (3.5 - math.hypot(2, 7.5)))
+    e1 = math.exp(-a * (math.hypot(4, 3.5) - math.hypot(2, 7.5)))
+    e2 = math.exp(-a * (math.hypot(2, 5) - 9.0))
+    shown = np.array([[True, False, True], [True, False, True], [True, True, True]])
+    q = np.array([[3, 4.5]] * 3)
+    answers = Answers.at_points(plane, q, guesses=np.array([0, 2, 1]), shown=shown)
+    expected = math.log(e0 / (e0 + e2)) + math.log(e2 / (e0 + e2)) + math.log(e1 / (e0 + e1 + e2))
+    assert answers.log_likelihood(a) == pytest.approx(expected, abs=1e-12)
+    # the observer who knows goals 0 and 2 (Plane.known) says the same; an unseen goal has P = 0
+    p = np.exp(answers.log_probabilities(a))
+    known = Plane.from_dict({**WORKED, "goals": [[3, 8], [7, 8], [5, 9.5]], "rationality": a}).known([0, 2])
+    assert p[0, [0, 2]] == pytest.approx(known.probabilities_at(q[:1])[0], abs=1e-12) and p[0, 1] == 0.0
+    # the uniform guesser names one of the goals shown: 1/2, 1/2, 1/3
+    assert answers.uniform_log_likelihood() == pytest.approx(2 * math.log(0.5) + math.log(1 / 3))
+    assert answers.log_likelihood(0.0) == pytest.approx(answers.uniform_log_likelihood())
+    # an answer naming a goal its participant was not shown is refused, by its row
+    with pytest.raises(ValueError, match=r"shown\[1\]: the guess, goal 1, was not shown"):
+        Answers.at_points(plane, q, guesses=np.array([0, 1, 1]), shown=shown)
+    # guesses drawn over the goals shown name only those
+    drawn = draw_guesses(plane, np.repeat(q[:1], 200, axis=0), rationality=a, rng=np.random.default_rng(1),
+                         shown=np.repeat(shown[:1], 200, axis=0))  # fmt: skip
+    assert set(drawn.tolist()) == {0, 2}
+
+
 def test_the_prior_enters_the_likelihood_unscaled_by_rationality():
     plane = worked(prior=[0.8, 0.2])
     answers = Answers.at_points(plane, np.array([[5, 0.5], [5, 0.5]]), guesses=np.array([0, 1]))
