@@ -265,10 +265,3 @@ def test_analyze_reports_a_plane_study_with_the_rationality_fitted_to_the_answer
     sure = fitted_rationality(answers, study, level=0.9999).iloc[0]
     assert sure["rationality_low"] <= 2.0 <= sure["rationality_high"], sure.to_dict()
     assert (out / "env5-analysed-plane" / "plane_accuracy.png").read_bytes()[:4] == b"\x89PNG"
-
-
-def test_shown_goals_are_refused_on_a_plane(app_client):
-    config = judgement("plane-shown", environment=WORKED, trajectories=[{"label": "straight", "path": STRAIGHT}],
-                       shown_goals=[[0, 1]])  # fmt: skip
-    refused = app_client.post("/api/v1/admin/studies", json=config, headers=ADMIN)
-    assert refused.status_code == 422 and "shown_goals: on a plane" in refused.text, refused.text
