@@ -135,6 +135,9 @@ def plane_answers(judgements: pd.DataFrame, participants: pd.DataFrame | None = 
     answers = judgements.loc[keep, list(ANSWER_COLUMNS)].reset_index(drop=True)
     if participants is not None and "shown_goals" in participants.columns:
         seen = dict(zip(participants["participant"], participants["shown_goals"].map(_goal_set), strict=True))
+        unknown = sorted(set(answers["participant"]) - set(seen))
+        if unknown:
+            raise ValueError(f"participants: no row for participant {unknown[0]!r}, who answered")
         answers["shown_goals"] = [seen[p] for p in answers["participant"]]
     return answers
 

@@ -117,7 +117,9 @@ def goal_beliefs(
     fraction: float | None = None,
 ) -> list[float]:
     """The bot's belief over the displayed goals after the prefix: ``upto`` points of the task's
-    path, or (on a plane) the path up to ``fraction`` of its duration."""
+    path, or (on a plane) the path up to ``fraction`` of its duration. A task lists only the goals
+    its participant is shown (a study's ``shown_goals``), so the belief is renormalised over
+    those, as the observer who knows them only (``Plane.known``, ``known_environment``)."""
     cells = task["cells"] if upto is None else task["cells"][:upto]
     if model not in (*BOT_MODELS,):
         raise ValueError(f"model: unknown {model!r}; use one of {', '.join(BOT_MODELS)}")

@@ -248,3 +248,7 @@ def test_an_answer_naming_a_goal_its_participant_did_not_see_is_refused(study: P
     wrong = answers.assign(guess=[2 if s == (0, 1) else g for s, g in zip(answers["shown_goals"], answers["guess"], strict=True)])
     with pytest.raises(ValueError, match=r"shown_goals: answer 0's guess was not among the goals shown"):
         fitted_rationality(wrong, study)
+    # an answer by someone the participants table does not have: named, not guessed at
+    lone = pd.DataFrame({"participant": ["p000"], "shown_goals": ["[0, 1]"]})
+    with pytest.raises(ValueError, match=r"participants: no row for participant 'p001', who answered"):
+        plane_answers(answers.drop(columns="shown_goals").iloc[:2].assign(participant=["p000", "p001"]), lone)
