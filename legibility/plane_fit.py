@@ -7,14 +7,14 @@ log-likelihood of the answers is
 
     LL(a) = sum_i log P_a(guess_i | S -> Q_i),
 
-concave in a (the logits are linear in a). A participant of a study with ``shown_goals`` saw some
-goals only: their answers are read by the observer who knows those goals (``Plane.known``), i.e.
-P_a renormalised over the goals shown (the logits of the others masked to -inf, ``Answers.shown``),
-and their uniform guesser names each shown goal with 1 / |shown|. The estimate maximises LL over 0 <= a <= a_max
-(scipy's bounded scalar search); the profile-likelihood interval at level 95 % is every a with
-2 (LL(a_hat) - LL(a)) <= chi2_1(0.95) = 3.841. A uniform guesser names each of the G goals
-with 1 / G: LL_uniform = -n log G (-sum_i log |shown_i| with shown goals), and the likelihood-ratio statistic 2 (LL(a_hat) - LL_uniform)
-says how much better the observer predicts people than chance.
+concave in a (the logits are linear in a). A participant of a study with ``shown_goals`` saw
+some goals only: their answers are read by the observer who knows those goals (``Plane.known``),
+P_a renormalised over the goals shown (the others' logits masked to -inf, ``Answers.shown``).
+The estimate maximises LL over 0 <= a <= a_max (scipy's bounded scalar search); the
+profile-likelihood interval at level 95 % is every a with 2 (LL(a_hat) - LL(a)) <= chi2_1(0.95)
+= 3.841. A uniform guesser names each of the G goals with 1 / G (each of the goals shown, with
+shown goals): LL_uniform = -n log G (-sum_i log |shown_i|), and the likelihood-ratio statistic
+2 (LL(a_hat) - LL_uniform) says how much better the observer predicts people than chance.
 """
 
 from __future__ import annotations
