@@ -258,24 +258,29 @@ def plan_figure(plan: StudyPlan) -> Figure:
 def robustness_figure(report: dict[str, Any]) -> Figure:
     """``legibility robustness``: per strategy, the mean lambda of its learned trajectories to each
     observer who knows the target and some of the other goals (x: the known goals), with its
-    mean and worst case over those observers in the legend."""
+    mean and worst case over those observers in the legend; a plane's report says its lattice's
+    resolution in the title."""
     observers = [",".join(map(str, known)) for known in report["observers"]]
     fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(observers) + 3.0), 3.8))
     x = np.arange(len(observers))
     for strategy in report["strategies"]:
         name = strategy["strategy"]
         values = [np.nan if v is None else v for v in strategy["by_observer"]]
-        algorithm, _, shaping = name.partition(" ")
+        trained, _, partial = name.partition(" knows ")  # trained by an observer who knows some goals
+        algorithm, _, shaping = trained.partition(" ")
         frontier = name == "frontier"
         colour = "0.45" if frontier else condition_colour(algorithm)
         style = "--" if frontier else {"cost": ":", "potential": (0, (5, 1)), "policy": "-."}.get(shaping, "-")
         mean, worst = strategy["mean"], strategy["worst"]
         label = f"{name} (n = {strategy['trajectories']}): mean {_number(mean)}, worst {_number(worst)}"
-        ax.plot(x, values, marker="o", markersize=4, color=colour, linestyle=style, label=label)
+        marks = {"marker": "s", "markerfacecolor": "white"} if partial else {"marker": "o"}
+        ax.plot(x, values, markersize=4, color=colour, linestyle=style, label=label, **marks)
     ax.set_xticks(x, observers)
     ax.set_xlabel("goals the observer knows (the target among them)")
     ax.set_ylabel("mean λ to that observer")
-    ax.set_title(f"{report['env']}: legibility to observers who know only some goals", fontsize=10)
+    lattice = report.get("lattice")  # a plane: learned on its lattice, scored by its continuous model
+    where = "" if lattice is None else f" (a plane's lattice, resolution {lattice['resolution']:g})"
+    ax.set_title(f"{report['env']}{where}: legibility to observers who know only some goals", fontsize=10)
     ax.legend(fontsize=7, frameon=False, loc="best")
     fig.tight_layout()
     return fig

@@ -440,26 +440,53 @@ def _trained_strategies(
             name += "" if known is None else f" knows {','.join(map(str, known))}"
             ok = sessions[(sessions["algorithm"] == config.algorithm) & (sessions["shaping"] == config.shaping)
                           & sessions["reached"]]  # fmt: skip
-            strategies[name] = [[tuple(c) for c in path] for path in ok["trajectory"]]
+            strategies[name] = [_trajectory_cells(env, path) for path in ok["trajectory"]]
             forms[name] = config.shaping
     return strategies, forms
 
 
-def cmd_robustness(args: argparse.Namespace) -> None:
+def _trajectory_cells(env: Environment, path: Sequence[Sequence[float]]) -> list[tuple[int, int]]:
+    """A learned trajectory's cells: a grid's [row, col] as they are, a lattice's points [x, y]
+    (its cells' centres) back to their cells."""
+    if not lattices_of([env]):
+        return [(int(r), int(c)) for r, c in path]
+    from legibility.lattice import Lattice
+
+    assert isinstance(env, Lattice)
+    return [env.nearest_cell((float(x), float(y))) for x, y in path]
+
+
+def _frontier_path(env: Environment) -> list[tuple[int, int]]:
+    """robustness's reference: the most legible shortest path (on a lattice, of the shortest
+    lattice path's mix of straight and diagonal moves)."""
     from legibility.frontier import best_path, shortest_length
+
+    if not lattices_of([env]):
+        path = best_path(env, shortest_length(env)).path
+        assert path is not None  # a valid environment's target is reachable
+        return list(path)
+    from legibility.lattice import Lattice, best_lattice_path, move_counts, shortest_lattice_path
+
+    assert isinstance(env, Lattice)
+    best = best_lattice_path(env, *move_counts(env, shortest_lattice_path(env)))
+    assert best is not None  # the shortest path's own mix has a path: that one
+    return [env.cell(i) for i in best.path]
+
+
+def cmd_robustness(args: argparse.Namespace) -> None:
     from legibility.robustness import partial_observers, robustness
 
     if args.sessions < 1 or args.episodes < 1:
         raise CliError("--sessions and --episodes must be at least 1")
-    env = load_environment(args.env, args.env_file)
+    env = load_learning_environment(args.env, args.env_file, resolution=args.resolution)
+    _check_resolution(args.resolution, [env])
+    lattices = lattices_of([env])
     algorithms = _algorithms(args.algorithm)
     shapings = None if args.shaping is None else [Shaping(s) for s in dict.fromkeys(args.shaping)]
     extra: dict[str, Any] = {name: value for name in ("consistency", "temperature")
                              if (value := getattr(args, name)) is not None}  # fmt: skip
     strategies, forms = _trained_strategies(args, env, algorithms=algorithms, shapings=shapings, extra=extra)
-    frontier_path = best_path(env, shortest_length(env)).path
-    assert frontier_path is not None  # a valid environment's target is reachable
-    strategies["frontier"] = [list(frontier_path)]
+    strategies["frontier"] = [_frontier_path(env)]
     observers = partial_observers(env)
     results = robustness(env, strategies, observers)
     report = {
@@ -468,6 +495,7 @@ def cmd_robustness(args: argparse.Namespace) -> None:
         "sessions": args.sessions,
         # each learned strategy's form (the frontier's is none)
         "strategies": [{**r.to_dict(), "shaping": forms.get(r.strategy)} for r in results],
+        **({"lattice": lattices[env.name]} if lattices else {}),
     }
     if args.figure:
         from analysis.figures import robustness_figure
@@ -476,6 +504,9 @@ def cmd_robustness(args: argparse.Namespace) -> None:
     if args.json:
         print_json(report)
         return
+    for lattice in lattices.values():
+        print(f"{env.name}: a plane, learned and scored on its lattice of resolution {lattice['resolution']:g} "
+              f"({lattice['rows']} x {lattice['cols']} cells, 8 moves)")  # fmt: skip
     print(f"{env.name}: mean lambda to each observer (known goals), {args.sessions} sessions per strategy")
     header = "  ".join(f"{','.join(map(str, k)):>8}" for k in observers)
     print(f"{'strategy':<26} {'form':<9} {'n':>4}  {header}  {'mean':>6}  {'worst':>6}")
@@ -716,6 +747,7 @@ def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
 def _add_robustness(sub: argparse._SubParsersAction[_Parser]) -> None:
     p = sub.add_parser("robustness", help="lambda of learned trajectories to observers who know only some goals")
     _add_environment_choice(p)
+    _add_resolution(p)
     p.add_argument("--algorithm", nargs="+", default=["all"], help=f"{', '.join(ALGORITHMS)} or all")
     p.add_argument("--sessions", type=int, default=100)
     p.add_argument("--episodes", type=int, default=120)
