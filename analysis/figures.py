@@ -261,7 +261,8 @@ def robustness_figure(report: dict[str, Any]) -> Figure:
     mean and worst case over those observers in the legend; a plane's report says its lattice's
     resolution in the title."""
     observers = [",".join(map(str, known)) for known in report["observers"]]
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(observers) + 3.0), 3.8))
+    # the legend right of the axes: with several strategies it would hide their lines
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(observers) + 3.0) + 3.6, 3.8))
     x = np.arange(len(observers))
     for strategy in report["strategies"]:
         name = strategy["strategy"]
@@ -281,7 +282,7 @@ def robustness_figure(report: dict[str, Any]) -> Figure:
     lattice = report.get("lattice")  # a plane: learned on its lattice, scored by its continuous model
     where = "" if lattice is None else f" (a plane's lattice, resolution {lattice['resolution']:g})"
     ax.set_title(f"{report['env']}{where}: legibility to observers who know only some goals", fontsize=10)
-    ax.legend(fontsize=7, frameon=False, loc="best")
+    ax.legend(fontsize=7, frameon=False, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     return fig
 

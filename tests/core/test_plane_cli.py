@@ -89,9 +89,8 @@ def test_legible_among_obstacles_gives_a_clear_path_within_budget(cli, obstacle)
     cli("score", "--env-file", obstacle, "--path", json.dumps(data["path"]), "--json")
 
 
-def test_each_command_refuses_the_other_kind(cli, worked):
-    proc = cli("robustness", "--env-file", worked, check=False)
-    assert proc.returncode == 2 and "kind: a plane" in proc.stderr
+def test_legible_refuses_a_grid(cli, worked):
+    # every other command takes both kinds (robustness on a plane: tests/core/test_lattice_robustness.py)
     proc = cli("legible", "--env", "env1", "--slack", "0.1", check=False)
     assert proc.returncode == 2  # legible takes a plane file only
     proc = cli("legible", "--env-file", worked, "--slack", "-1", check=False)
