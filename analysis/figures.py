@@ -274,8 +274,9 @@ def robustness_figure(report: dict[str, Any]) -> Figure:
         style = "--" if frontier else {"cost": ":", "potential": (0, (5, 1)), "policy": "-."}.get(shaping, "-")
         mean, worst = strategy["mean"], strategy["worst"]
         label = f"{name} (n = {strategy['trajectories']}): mean {_number(mean)}, worst {_number(worst)}"
-        marks = {"marker": "s", "markerfacecolor": "white"} if partial else {"marker": "o"}
-        ax.plot(x, values, markersize=4, color=colour, linestyle=style, label=label, **marks)
+        # trained by a partial observer: open squares
+        ax.plot(x, values, marker="s" if partial else "o", markerfacecolor="white" if partial else colour,
+                markersize=4, color=colour, linestyle=style, label=label)  # fmt: skip
     ax.set_xticks(x, observers)
     ax.set_xlabel("goals the observer knows (the target among them)")
     ax.set_ylabel("mean λ to that observer")
