@@ -505,8 +505,8 @@ def cmd_robustness(args: argparse.Namespace) -> None:
         print_json(report)
         return
     for lattice in lattices.values():
-        print(f"{env.name}: a plane, learned and scored on its lattice of resolution {lattice['resolution']:g} "
-              f"({lattice['rows']} x {lattice['cols']} cells, 8 moves)")  # fmt: skip
+        print(f"{env.name}: a plane, learned on its lattice of resolution {lattice['resolution']:g} "
+              f"({lattice['rows']} x {lattice['cols']} cells, 8 moves); lambda by the plane's own model")  # fmt: skip
     print(f"{env.name}: mean lambda to each observer (known goals), {args.sessions} sessions per strategy")
     header = "  ".join(f"{','.join(map(str, k)):>8}" for k in observers)
     print(f"{'strategy':<26} {'form':<9} {'n':>4}  {header}  {'mean':>6}  {'worst':>6}")
