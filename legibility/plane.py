@@ -55,6 +55,9 @@ START_TOLERANCE = 1e-9
 #: Absolute error asked of the quadrature of each of a segment's two integrals; lambda's error is
 #: at most 4 times this (see _combine), far below the 1e-6 the spec asks.
 QUADRATURE_TOLERANCE = 1e-10
+#: A segment crosses an obstacle when it comes more than this inside its edges (``Plane.blocked``):
+#: far below any coordinate's meaning, far above the rounding of a point placed on an edge.
+INTERIOR_MARGIN = 1e-9
 #: Points sampled along a segment to find where the route to a goal changes (V_g's kinks), and
 #: the width to which each change is bisected before it is handed to the quadrature as a break.
 KINK_SAMPLES = 33
@@ -384,8 +387,18 @@ class Plane:
         return polygons
 
     @cached_property
+    def _interiors(self) -> np.ndarray:
+        """Each obstacle less a margin of INTERIOR_MARGIN inside its edges: what a segment must meet
+        to cross it. A point a segment reaches on an edge may land a rounding error inside the
+        polygon (a lattice move along an edge does); against the polygon itself every segment from
+        it would then cross, and the point would see no goal."""
+        interiors = shapely.buffer(self._polygons, -INTERIOR_MARGIN, join_style="mitre")
+        shapely.prepare(interiors)
+        return interiors
+
+    @cached_property
     def _tree(self) -> shapely.STRtree:
-        return shapely.STRtree(self._polygons)
+        return shapely.STRtree(self._interiors)
 
     @cached_property
     def corners(self) -> np.ndarray:
@@ -398,16 +411,15 @@ class Plane:
 
     def blocked(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         """For segments starts[k] -> ends[k]: the first obstacle whose interior the open segment
-        crosses, or -1. Touching a corner or sliding along an edge does not count: there the
-        segment meets the obstacle but their interiors do not (shapely's ``touches``)."""
+        crosses, or -1. Touching a corner or sliding along an edge does not count: the segment
+        must come INTERIOR_MARGIN inside the obstacle (``_interiors``)."""
         result = np.full(len(starts), -1, dtype=np.int64)
         if not self.obstacles or not len(starts):
             return result
         lines = shapely.linestrings(np.stack([starts, ends], axis=1))
-        hit_line, hit_obstacle = self._tree.query(lines, predicate="intersects")
-        crossing = ~shapely.touches(lines[hit_line], self._polygons[hit_obstacle])
+        hit_line, hit_obstacle = self._tree.query(lines, predicate="intersects")  # met the interior
         # a segment of length 0 is a point of free space: it crosses nothing
-        crossing &= np.any(starts[hit_line] != ends[hit_line], axis=1)
+        crossing = np.any(starts[hit_line] != ends[hit_line], axis=1)
         first = np.full(len(starts), len(self.obstacles), dtype=np.int64)
         np.minimum.at(first, hit_line[crossing], hit_obstacle[crossing])
         result[first < len(self.obstacles)] = first[first < len(self.obstacles)]

@@ -11,6 +11,7 @@ import pytest
 
 from legibility.environment import PRESETS, IllegalPath, InvalidEnvironment
 from legibility.inference import goal_probabilities, legibility
+from legibility.lattice import lattice_of
 from legibility.plane import MAX_CORNERS, MAX_GOALS, MAX_OBSTACLES, Plane, PlanePath
 from legibility.plane_optimise import initial_waypoints, most_legible_path, optimise_waypoints
 from legibility.workspace import GridWorkspace, load_workspace
@@ -124,6 +125,27 @@ def test_values_go_round_an_obstacle_by_its_corners():
     # sliding along an edge and touching a corner are allowed, crossing the interior is not
     a, b = np.array([[4.0, 2.0], [3.0, 3.0], [3.0, 5.0]]), np.array([[4.0, 8.0], [4.0, 4.0], [7.0, 5.0]])
     assert square.blocked(a, b).tolist() == [-1, -1, 0]
+
+
+def test_a_point_a_rounding_error_inside_an_edge_still_sees_the_goals():
+    """A lattice move along a slanted edge: its points land within rounding of the edge, some a
+    hair inside the polygon. They are points of the edge (in sight of the goals, finite values),
+    and a segment that really crosses is still refused. Before, every segment from such a point
+    crossed, its P was NaN, and the adaptive quadrature of the lattice's edges halved for ever
+    (minutes and gigabytes for a 425-cell lattice)."""
+    pentagon = [[5, 2], [8, 2], [8.5, 4], [7, 5.5], [5.5, 4.5]]
+    plane = load_workspace({**WORKED, "width": 12, "height": 8, "start": [1, 1], "goals": [[11, 7], [6, 7.5], [11, 1.5]],
+                            "obstacles": [pentagon]})  # fmt: skip
+    assert isinstance(plane, Plane)
+    start, end = np.array([8.0, 4.5]), np.array([8.5, 4.0])  # on the edge [8.5, 4] -> [7, 5.5]
+    points = start + np.linspace(0, 1, 41)[:, None] * (end - start)
+    values = plane.goal_values(points)
+    assert np.isfinite(values).all()
+    assert np.allclose(plane.probabilities_at(points).sum(axis=1), 1.0)
+    assert plane.blocked(points[:-1], points[1:]).tolist() == [-1] * 40
+    assert plane.blocked(np.array([[6.0, 1.0]]), np.array([[6.5, 6.0]])).tolist() == [0]  # through it
+    lattice = lattice_of(plane, 0.5)
+    assert np.isfinite(lattice.edge_integrals).all()
 
 
 def test_without_obstacles_values_are_distances_and_shortest_path_is_straight():
