@@ -392,7 +392,7 @@ class Plane:
         to cross it. A point a segment reaches on an edge may land a rounding error inside the
         polygon (a lattice move along an edge does); against the polygon itself every segment from
         it would then cross, and the point would see no goal."""
-        interiors = shapely.buffer(self._polygons, -INTERIOR_MARGIN, join_style="mitre")
+        interiors: np.ndarray = shapely.buffer(self._polygons, -INTERIOR_MARGIN, join_style="mitre")
         shapely.prepare(interiors)
         return interiors
 
