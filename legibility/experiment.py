@@ -106,8 +106,11 @@ def run_experiments(
         if env.n_actions == N_ACTIONS:
             standing: tuple[float, ...] = (len(path) - 1,
                                            *trajectory_standing(env, length=len(path) - 1, reached=reached, legibility=value))  # fmt: skip
-        else:
-            standing = _lattice_standing(env, greedy, reached=reached)
+        else:  # a plane's lattice (legibility.lattice, imported only where there is one: shapely)
+            from legibility.lattice import Lattice, lattice_trajectory_standing
+
+            assert isinstance(env, Lattice)
+            standing = lattice_trajectory_standing(env, greedy, reached=reached)
         rows.append((*labels[i], value, reached, path, standing[0], steps, last, specs[i].params.shaping, *standing[1:]))
     return pd.DataFrame(rows, columns=list(SESSION_COLUMNS))
 
@@ -127,20 +130,6 @@ def _train_by_kind(
             out[i] = (result.greedy[j], float(result.legibility[j]), bool(result.reached[j]),
                       int(result.steps_trained[j]), int(result.episode_lengths[j][-1]))  # fmt: skip
     return [out[i] for i in range(len(specs))]
-
-
-def _lattice_standing(env: Environment, cells: np.ndarray, *, reached: bool) -> tuple[float, float, float, float]:
-    """On a plane's lattice, a trajectory's length is the polyline's (moves of h and sqrt(2) h), and
-    it stands against the best lattice path of its own mix of moves (legibility.lattice)."""
-    from legibility.lattice import Lattice, lattice_standing, move_counts
-
-    assert isinstance(env, Lattice)
-    straight, diagonal = move_counts(env, cells)
-    length = env.length_of(straight, diagonal)
-    if not reached:
-        nan = float("nan")
-        return length, nan, nan, nan
-    return (length, *lattice_standing(env, cells))
 
 
 def trajectory_standing(

@@ -527,3 +527,14 @@ def lattice_standing(lattice: Lattice, cells: Any) -> tuple[float, float, float]
     value = lattice.path_legibility(cells)
     frontier = float("nan") if best is None else best.legibility
     return shortest, frontier, frontier - value
+
+
+def lattice_trajectory_standing(lattice: Lattice, cells: Any, *, reached: bool) -> tuple[float, float, float, float]:
+    """A learned lattice trajectory's (length, shortest lattice length, frontier lambda, gap): its
+    length is the polyline's (moves of h and sqrt(2) h), and it stands against the best lattice
+    path of its own mix of moves (``lattice_standing``); NaN but the length when it does not reach."""
+    length = lattice.length_of(*move_counts(lattice, cells))
+    if not reached:
+        nan = float("nan")
+        return length, nan, nan, nan
+    return (length, *lattice_standing(lattice, cells))

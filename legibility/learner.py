@@ -496,18 +496,16 @@ class StepLearner:
         """Draw the next transition (the rule's tie-break when greedy); the cell it leads to."""
         pos = self.trajectory[-1]
         bits = step_bits_one(self._key, self.episode, step=len(self.trajectory) - 1)
-        delta = self._delta
+        delta, actions = self._delta, self._model.n_actions
         if delta is not None:  # policy shaping: Advise's product of the Boltzmann and feedback policies
             rule = self._rule
-            actions = self._model.n_actions
             combined = advise_policy_one(boltzmann_policy_one(self._qv, pos, rule.temperature, actions),
                                          delta[pos * actions : (pos + 1) * actions], rule.consistency)  # fmt: skip
             action = draw_action_one(combined, (bits >> 11) * _TWO_TO_MINUS_53)
         else:
-            actions = self._model.n_actions
             explore, random_action = explore_and_action_one(bits, self._rule.explore_at, actions)
             action = random_action if explore else first_argmax_one(self._qv, pos, actions)
-        self._action, self._next = action, self._model.transitions[pos * self._model.n_actions + action]
+        self._action, self._next = action, self._model.transitions[pos * actions + action]
         return self._next
 
     def propose(self) -> Snippet | None:
@@ -554,7 +552,8 @@ class StepLearner:
         durations, integrals = model.segments
         time, s0, s1 = 0.0, 0.0, 0.0
         for pos, nxt in pairwise(trajectory):
-            edge = pos * model.n_actions + model.transitions[pos * model.n_actions :][: model.n_actions].index(nxt)
+            row = pos * model.n_actions
+            edge = row + model.transitions[row : row + model.n_actions].index(nxt)
             time, s0, s1 = segment_sums(time, s0, s1, duration=durations[edge], integrals=integrals[edge])
         return float(time), float(s0), float(s1)
 

@@ -520,11 +520,12 @@ def _final_standing(env: Any, trajectory: list[list[int]] | None) -> dict[str, A
     if not trajectory:
         return {"final_length": None, "final_frontier_gap": None}
     if env.n_actions != N_ACTIONS:  # a plane's lattice: the polyline's length, against the best lattice path
-        from legibility.lattice import lattice_standing, move_counts
+        from legibility.lattice import lattice_trajectory_standing
 
         cells = [env.index((row, col)) for row, col in trajectory]
-        gap = lattice_standing(env, cells)[2] if cells[-1] == env.target_index else None
-        return {"final_length": env.length_of(*move_counts(env, cells)), "final_frontier_gap": gap}
+        reached = cells[-1] == env.target_index
+        length, _, _, gap = lattice_trajectory_standing(env, cells, reached=reached)
+        return {"final_length": length, "final_frontier_gap": gap if reached else None}
     stand = standing(env, [(row, col) for row, col in trajectory])
     return {"final_length": stand["length"], "final_frontier_gap": stand["frontier_gap"]}
 
