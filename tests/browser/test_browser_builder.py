@@ -139,3 +139,27 @@ def test_the_builder_draws_a_preset_and_a_path_by_keyboard(server, browser, erro
     expected = json.loads(run_cli("score", "--env", "env1", "--path", "[[8, 4], [7, 4]]", "--json").stdout)
     assert f"λ = {expected['legibility']:.4f}" in page.locator("#items .legibility").first.inner_text()
     page.context.close()
+
+
+def test_a_click_on_the_grid_right_after_typing_a_size_is_not_lost(server, browser, errors):
+    # Typing a size and clicking the grid at once: the size applies as the field loses focus,
+    # which redraws the grid between the press and the release of that same click.
+    page = new_page(browser, errors, viewport={"width": 1280, "height": 900})
+    sign_in_to_builder(page, server)
+    page.get_by_label("Rows").fill("6")
+    page.get_by_label("Rows").press("Tab")
+    page.get_by_label("Columns").fill("6")
+    page.get_by_label("Columns").press("Tab")
+    page.get_by_role("button", name="Clear the grid").click()
+    page.get_by_label("toggles a wall").check()
+    page.get_by_label("Rows").fill("7")  # no Tab: the click below takes the focus away
+    click_cell(page, 1, 1)
+    settled(page)
+    env = builder_config(page)["environment"]
+    assert (env["rows"], env["cols"], env["walls"]) == (7, 6, [[1, 1]])
+    page.get_by_label("Columns").fill("8")
+    click_cell(page, 2, 3)
+    settled(page)
+    env = builder_config(page)["environment"]
+    assert (env["rows"], env["cols"], env["walls"]) == (7, 8, [[1, 1], [2, 3]])
+    page.context.close()

@@ -582,8 +582,7 @@ function newItem(list) {
   return item;
 }
 
-function cellOf(event) {
-  const t = event.target;
+function cellOf(t) {
   if (!t || !t.classList || !t.classList.contains("cell-hit")) return null;
   return [Number(t.dataset.row), Number(t.dataset.col)];
 }
@@ -805,21 +804,28 @@ function wire() {
     start();
   };
   const svg = $("grid");
-  // A plane acts on the press and release on the SVG itself: the drawing under the pointer may be
-  // redrawn in between (the server's answer), which would drop a click on the old element.
+  // The drawing acts on the press and release on the SVG itself: the drawing under the pointer may
+  // be redrawn in between (the server's answer, or a size typed just before, applied as its field
+  // loses the focus to this very press), which would drop a click on the old element. A grid's
+  // cell is the one pressed, as it was drawn then.
   let pressed = null;
-  svg.addEventListener("pointerdown", (event) => { pressed = event.button === 0 && isPlane(grid()) ? [event.clientX, event.clientY] : null; });
-  svg.addEventListener("pointerup", (event) => {
-    if (!pressed || !isPlane(grid())) return;
-    const still = Math.hypot(event.clientX - pressed[0], event.clientY - pressed[1]) <= 6; // a drag is not a click
-    pressed = null;
-    const point = still && clickedPoint(svg, planeDrawing, event);
-    if (point) applyPlane(point);
+  svg.addEventListener("pointerdown", (event) => {
+    pressed = event.button === 0 ? { x: event.clientX, y: event.clientY, cell: cellOf(event.target) } : null;
   });
-  svg.addEventListener("click", (event) => {
-    if (isPlane(grid())) return;
-    const cell = cellOf(event);
-    if (cell) { cursor = cell; apply(cell); }
+  svg.addEventListener("pointerup", (event) => {
+    if (!pressed) return;
+    const still = Math.hypot(event.clientX - pressed.x, event.clientY - pressed.y) <= 6; // a drag is not a click
+    const { cell } = pressed;
+    pressed = null;
+    if (!still) return;
+    const env = grid();
+    if (isPlane(env)) {
+      const point = clickedPoint(svg, planeDrawing, event);
+      if (point) applyPlane(point);
+    } else if (cell && drawable(env) && cell[0] < env.rows && cell[1] < env.cols) {
+      cursor = cell;
+      apply(cell);
+    }
   });
   svg.addEventListener("keydown", (event) => {
     const env = grid();
