@@ -96,6 +96,11 @@ def _number(value: Any, digits: int = DIGITS) -> str:
     return str(value)
 
 
+def counted(n: int, noun: str) -> str:
+    """``n`` and the noun, plural unless one: "1 participant", "3 participants"."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def markdown_table(frame: pd.DataFrame, *, digits: int = DIGITS) -> str:
     """A Markdown table; floats with ``digits`` significant digits."""
     lines = ["| " + " | ".join(map(str, frame.columns)) + " |", "|" + "---|" * len(frame.columns)]
@@ -185,9 +190,10 @@ def analyze_study(
     numbers["excluded"] = excluded
     treatment = "included (--include-excluded)" if include_excluded else "left out"
     people = data.guesses["participant"].nunique()
-    lines.append(f"{len(data.guesses)} answers from {people} participant{'' if people == 1 else 's'}; "
+    lines.append(f"{counted(len(data.guesses), 'answer')} from {counted(people, 'participant')}; "
                  f"{len(guesses)} about the goal analysed (practice and attention checks aside). "
-                 f"{excluded} answers about the goal from {excluded_people} participants excluded by the "
+                 f"{counted(excluded, 'answer')} about the goal from {counted(excluded_people, 'participant')} "
+                 "excluded by the "
                  f"attention checks are {treatment}.")  # fmt: skip
     lines.append("")
     if len(guesses):
@@ -259,7 +265,7 @@ def plane_section(
     answer over the goals its participant saw: ``participants``' shown_goals), and per set shown."""
     answers = plane_answers(judgements, participants)
     lines = [f"## {slug} (judgement on a plane)", "",
-             f"{len(answers)} answers from {answers['participant'].nunique()} participants.", ""]  # fmt: skip
+             f"{counted(len(answers), 'answer')} from {counted(answers['participant'].nunique(), 'participant')}.", ""]  # fmt: skip
     if not len(answers):
         return lines, {}
     study = PlaneStudy.from_config(config)

@@ -123,6 +123,13 @@ def test_participants_excluded_by_attention_checks_are_left_out(p_database, tmp_
         report = (out / "report.md").read_text()
         assert "72 answers about the goal from 3 participants excluded by the attention checks" in report
         assert int(_table(report, "### Human guesses against the model observers")[0]["n"]) == n
+    with sqlite3.connect(path) as con:  # one excluded: the report says so in the singular
+        con.execute(f"update participants set status = 'completed' where id in ({','.join('?' * 2)})", ids[1:])
+    proc = subprocess.run([sys.executable, "-m", "cli.main", "analyze", "--db", url, "--out", str(out),
+                           "--study", "judge"], cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "24 answers about the goal from 1 participant excluded by the attention checks" in (
+        out / "report.md").read_text()
 
 
 def test_analyze_refuses_a_missing_database_and_creates_nothing(tmp_path):
