@@ -2,17 +2,21 @@
 
 ``load_study(url, slug)`` reads the database the server writes (SQLite file or
 any SQLAlchemy URL) and returns a :class:`StudyData` of DataFrames with the
-fixed columns below.
+fixed columns below; ``read_export(path)`` reads the same study from its export
+(the dashboard's zip, or the folder ``legibility export`` writes).
 """
 
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+from pydantic import ValidationError
 from sqlalchemy import select
 
 from legibility.environment import Environment
@@ -20,9 +24,9 @@ from legibility.inference import known_environment, softmax
 from legibility.observers import GOAL_MODELS, goal_utilities
 from legibility.parameters import LearningParameters
 from server.db import Database, require_database
-from server.export.service import export_tables
+from server.export.service import TABLES, export_tables, from_csv
 from server.models import Study
-from server.studies.configs_schema import study_config
+from server.studies.configs_schema import parse_study_config, study_config
 
 #: Model observers whose goal distributions are joined to every guess.
 MODELS = GOAL_MODELS
@@ -88,6 +92,43 @@ def read_study(url: str, slug: str) -> StoredStudy:
                                tables=export_tables(session, slug=slug, include_pilot=False))  # fmt: skip
     finally:
         db.dispose()
+
+
+class ExportError(ValueError):
+    """An export that cannot be read, the message naming the file and what is wrong."""
+
+
+def read_export(path: Path) -> StoredStudy:
+    """A study from its export: a zip (the dashboard's, ``/export``) or a folder of CSV files
+    (``legibility export``), each with its ``study.json``. The tables are read as exported: a
+    download with ``include_pilot`` keeps its pilots (the ``pilot`` column says who they are)."""
+    files = _export_files(path)
+    missing = [name for name in ("study.json", *(f"{t}.csv" for t in TABLES)) if name not in files]
+    if missing:
+        raise ExportError(f"{path}: no {missing[0]} (a study's export has study.json and a CSV per table)")
+    try:
+        header = json.loads(files["study.json"])
+        tables = {name: from_csv(name, files[f"{name}.csv"]) for name in TABLES}
+        return StoredStudy(slug=header["slug"], kind=header["kind"], raw_config=dict(header["config"]),
+                           config=parse_study_config(header["config"]), tables=tables)
+    except (KeyError, TypeError, json.JSONDecodeError) as exc:
+        raise ExportError(f"{path}: study.json is not an export's header ({exc})") from None
+    except ValidationError as exc:
+        raise ExportError(f"{path}: study.json's config is not valid: {exc.errors()[0]['msg']}") from None
+    except ValueError as exc:
+        raise ExportError(f"{path}: {exc}") from None
+
+
+def _export_files(path: Path) -> dict[str, str]:
+    """The export's files by name: a zip's members, or a folder's files."""
+    if not path.exists():
+        raise ExportError(f"{path}: no such file or folder")
+    if path.is_dir():
+        return {f.name: f.read_text() for f in path.iterdir() if f.suffix in (".csv", ".json")}
+    if not zipfile.is_zipfile(path):
+        raise ExportError(f"{path}: neither a zip nor a folder of a study's export")
+    with zipfile.ZipFile(path) as archive:
+        return {name: archive.read(name).decode("utf-8") for name in archive.namelist()}
 
 
 def load_study(url: str, slug: str) -> StudyData:

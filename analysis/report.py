@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from tqdm import tqdm
 
-from analysis.data import StoredStudy, StudyData, read_study, study_data
+from analysis.data import StoredStudy, StudyData, read_export, read_study, study_data
 from analysis.figures import Progress, legibility_bar_figure, save_figure
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
@@ -319,13 +319,32 @@ def analyze(
     """Write ``report.md``, its tables as CSV and the figures for the given studies (default:
     all) into ``out``; ``progress``: bars on stderr over the studies and each study's figures."""
     known = study_slugs(url)  # refuses a missing database before anything is written
+    chosen = slugs or known
+    return write_report((read_study(url, slug) for slug in chosen), out, count=len(chosen),
+                        include_excluded=include_excluded, progress=progress)  # fmt: skip
+
+
+def analyze_exports(
+    exports: list[Path], out: str | Path, *, include_excluded: bool = False, progress: bool = False
+) -> dict[str, dict[str, Any]]:
+    """``analyze`` of studies read from their exports (``analysis.data.read_export``): the same
+    report as from the database that exported them. Every export is read before anything is written."""
+    stored = [read_export(path) for path in exports]
+    return write_report(stored, out, count=len(stored), include_excluded=include_excluded, progress=progress)
+
+
+def write_report(
+    studies: Iterable[StoredStudy], out: str | Path, *, count: int, include_excluded: bool = False,
+    progress: bool = False,
+) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """The report of ``studies`` (``count`` of them, for the progress bar) into ``out``."""
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     lines = ["# Legibility study report", ""]
     numbers = {}
-    studies = tqdm(slugs or known, desc="studies", unit=" study", file=sys.stderr, disable=not progress)
-    for slug in studies:
-        stored = read_study(url, slug)
+    bar = tqdm(studies, total=count, desc="studies", unit=" study", file=sys.stderr, disable=not progress)
+    for stored in bar:
+        slug = stored.slug
         if stored.on_a_plane and stored.kind == "learning":
             section, numbers[slug] = plane_learning_section(slug, stored)
             lines += section
@@ -341,7 +360,7 @@ def analyze(
                 study_data(stored), folder, include_excluded=include_excluded, progress=figures
             )
         lines += section
-    studies.close()
+    bar.close()
     (folder / "report.md").write_text("\n".join(lines) + "\n")
     return numbers
 

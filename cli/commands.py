@@ -225,7 +225,8 @@ def cmd_export(args: argparse.Namespace) -> None:
     from server.db import Database, MissingDatabase, hide_password, require_database, shown_url
     from server.errors import ApiError
     from server.export.codebook import codebook_table
-    from server.export.service import export_tables, payments_table, to_csv
+    from server.export.service import export_tables, payments_table, study_header, to_csv
+    from server.studies.service import get_study
 
     url = _database_url(args)
     try:
@@ -236,6 +237,7 @@ def cmd_export(args: argparse.Namespace) -> None:
     try:
         with db.transaction() as session:
             tables = export_tables(session, slug=args.study, include_pilot=args.include_pilot)
+            header = study_header(get_study(session, args.study))
             if args.payments:
                 tables["payments"] = payments_table(
                     session, slug=args.study, include_pilot=args.include_pilot
@@ -251,7 +253,8 @@ def cmd_export(args: argparse.Namespace) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tables["codebook"] = codebook_table(payments=args.payments)  # what every column means
-    written = []
+    (out / "study.json").write_text(json.dumps(header, indent=2))  # as the zip's: slug, kind, config
+    written = [str(out / "study.json")]
     for name, frame in tables.items():
         path = out / f"{name}.{args.format}"
         if args.format == "csv":
@@ -267,6 +270,9 @@ def cmd_export(args: argparse.Namespace) -> None:
 def cmd_analyze(args: argparse.Namespace) -> None:
     from analysis.report import MissingDatabase, analyze, study_slugs
 
+    if args.export:
+        _analyze_exports(args)
+        return
     url = _database_url(args)
     try:
         known = study_slugs(url)
@@ -280,6 +286,21 @@ def cmd_analyze(args: argparse.Namespace) -> None:
     # progress bars only on a terminal: stdout is the JSON below, and a piped stderr stays clean
     analyze(url, args.out, args.study or None, include_excluded=args.include_excluded, progress=sys.stderr.isatty())
     print(json.dumps({"report": str(Path(args.out) / "report.md"), "studies": args.study or known}, indent=2))
+
+
+def _analyze_exports(args: argparse.Namespace) -> None:
+    """``analyze --export``: the studies of exports (zips or folders) instead of a database."""
+    from analysis.data import ExportError
+    from analysis.report import analyze_exports
+
+    if args.db or args.study:
+        raise CliError(f"--export: reads its studies from the exports; leave out {'--db' if args.db else '--study'}")
+    try:
+        numbers = analyze_exports([Path(p) for p in args.export], args.out, include_excluded=args.include_excluded,
+                                  progress=sys.stderr.isatty())  # fmt: skip
+    except ExportError as exc:
+        raise CliError(f"--export: {exc}") from None
+    print(json.dumps({"report": str(Path(args.out) / "report.md"), "studies": list(numbers)}, indent=2))
 
 
 def cmd_backup(args: argparse.Namespace) -> None:
@@ -380,6 +401,11 @@ def _register_study_commands(sub: Any) -> None:
     p.add_argument("--db", help="SQLAlchemy URL")
     p.add_argument("--out", required=True)
     p.add_argument("--study", nargs="+", help="study slugs (default: all)")
+    p.add_argument(
+        "--export", nargs="+", metavar="PATH",
+        help="analyse studies from their exports (the dashboard's zip, or a folder `legibility export` wrote) "
+        "instead of a database",
+    )  # fmt: skip
     p.add_argument(
         "--include-excluded", action="store_true",
         help="also analyse the answers of participants the attention checks excluded",

@@ -363,6 +363,35 @@ def to_csv(frame: pd.DataFrame) -> str:
     return text
 
 
+def from_csv(table: str, text: str) -> pd.DataFrame:
+    """A table ``to_csv`` wrote, read back with the codebook's types: integers nullable, numbers
+    float, booleans True/False, every other column text (an empty cell None), each formula's
+    neutralising apostrophe taken off again. Raises ``ValueError`` naming a missing column."""
+    frame = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False)
+    missing = [c.name for c in CODEBOOK[table] if c.name not in frame.columns]
+    if missing:
+        raise ValueError(f"{table}.csv has no column {missing[0]!r}")
+    out = {}
+    for column in CODEBOOK[table]:
+        cells = frame[column.name]
+        if column.type == "integer":
+            out[column.name] = pd.array([None if v == "" else int(v) for v in cells], dtype="Int64")
+        elif column.type == "number":
+            out[column.name] = pd.to_numeric(cells.replace("", None), errors="raise").astype(float)
+        elif column.type == "boolean":
+            out[column.name] = cells.map({"True": True, "False": False, "": None}).astype(object)
+        else:
+            out[column.name] = cells.map(_text_cell).astype(object)
+    return pd.DataFrame(out, columns=TABLES[table])
+
+
+def _text_cell(value: str) -> str | None:
+    """A text cell as written before ``neutralise_formula`` (empty: None)."""
+    if value == "":
+        return None
+    return value[1:] if value.startswith("'") and value[1:].startswith(FORMULA_STARTS) else value
+
+
 def export_zip(session: Session, *, slug: str, include_pilot: bool = False) -> bytes:
     study = get_study(session, slug)
     buffer = io.BytesIO()

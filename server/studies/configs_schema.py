@@ -620,6 +620,11 @@ _config_adapter: TypeAdapter[LearningStudyConfig | JudgementStudyConfig] = TypeA
 _configs: dict[tuple[Any, ...], LearningStudyConfig | JudgementStudyConfig] = {}
 
 
+def parse_study_config(raw: Any) -> LearningStudyConfig | JudgementStudyConfig:
+    """A study config validated from its JSON form (raises pydantic's ``ValidationError``)."""
+    return _config_adapter.validate_python(raw)
+
+
 def study_config(study: Study) -> LearningStudyConfig | JudgementStudyConfig:
     """The validated config of a study (the config column is deferred: read on a miss only)."""
     return cached_config(study_id=study.id, slug=study.slug, created_at=study.created_at, load=lambda: study.config)
@@ -639,7 +644,7 @@ def cached_config(
     if config is None:
         if len(_configs) > 1024:
             _configs.clear()
-        config = _configs[key] = _config_adapter.validate_python(load())
+        config = _configs[key] = parse_study_config(load())
     return config
 
 

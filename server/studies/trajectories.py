@@ -11,7 +11,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from legibility.trajectory_files import TrajectoryFileError, read_trajectories
-from server.studies.configs_schema import JudgementStudyConfig, LearningStudyConfig, _config_adapter
+from server.studies.configs_schema import JudgementStudyConfig, LearningStudyConfig, parse_study_config
 
 
 class TrajectoryImportError(ValueError):
@@ -38,7 +38,7 @@ def with_trajectories(
             raise TrajectoryImportError(str(exc), field=f"files[{i}]") from None
     updated = {**config, "kind": config.get("kind", "judgement"), "trajectories": items}
     try:
-        checked: LearningStudyConfig | JudgementStudyConfig = _config_adapter.validate_python(updated)
+        checked: LearningStudyConfig | JudgementStudyConfig = parse_study_config(updated)
     except ValidationError as exc:
         raise TrajectoryImportError(str(exc), errors=exc.errors()) from None
     if not isinstance(checked, JudgementStudyConfig):

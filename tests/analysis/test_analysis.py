@@ -306,3 +306,65 @@ def test_the_notebook_without_a_database_says_so_and_creates_nothing(tmp_path, m
                        resources={"metadata": {"path": str(tmp_path)}}).execute()  # fmt: skip
     assert "MissingDatabase" in str(error.value) and "no database at" in str(error.value)
     assert not missing.parent.exists()
+
+
+def test_analyze_reads_a_study_from_its_export_as_from_the_database(p_database, tmp_path):
+    """A researcher downloads the dashboard's zips (or runs `legibility export`) and analyses them
+    elsewhere: the report and its tables are the database's, number for number."""
+    import shutil
+
+    import httpx
+
+    from tests.factories import ADMIN, run_cli
+    from tests.servers import Server, free_port
+
+    path = tmp_path / "copy.sqlite"
+    shutil.copy(p_database.removeprefix("sqlite:///"), path)
+    url = f"sqlite:///{path}"
+    server = Server(url, free_port())
+    server.start()
+    try:
+        for slug in ("judge", "learn"):  # the dashboard's download
+            answer = httpx.get(f"{server.base}/api/v1/admin/studies/{slug}/export", headers=ADMIN, timeout=60)
+            assert answer.status_code == 200 and answer.headers["content-type"] == "application/zip"
+            (tmp_path / f"{slug}.zip").write_bytes(answer.content)
+    finally:
+        server.stop()
+    run_cli("analyze", "--db", url, "--out", str(tmp_path / "from-db"))
+    proc = run_cli("analyze", "--export", str(tmp_path / "judge.zip"), str(tmp_path / "learn.zip"),
+                   "--out", str(tmp_path / "from-zips"))  # fmt: skip
+    assert json.loads(proc.stdout)["studies"] == ["judge", "learn"]
+    run_cli("export", "--db", url, "--study", "judge", "--out", str(tmp_path / "judge-folder"))
+    run_cli("analyze", "--db", url, "--study", "judge", "--out", str(tmp_path / "judge-db"))
+    run_cli("analyze", "--export", str(tmp_path / "judge-folder"), "--out", str(tmp_path / "judge-from-folder"))
+    for db_out, export_out in (("from-db", "from-zips"), ("judge-db", "judge-from-folder")):
+        expected = sorted(p.name for p in (tmp_path / db_out).iterdir() if p.suffix in (".md", ".csv"))
+        got = sorted(p.name for p in (tmp_path / export_out).iterdir() if p.suffix in (".md", ".csv"))
+        assert got == expected and "report.md" in got and len(got) >= 4
+        for name in got:
+            assert (tmp_path / export_out / name).read_text() == (tmp_path / db_out / name).read_text(), name
+    report = (tmp_path / "from-zips" / "report.md").read_text()
+    assert "## judge (judgement)" in report and "## learn (learning)" in report
+
+
+def test_analyze_refuses_what_is_not_an_export_and_writes_nothing(tmp_path):
+    import zipfile
+
+    from tests.factories import run_cli
+
+    not_export = tmp_path / "photos.zip"
+    with zipfile.ZipFile(not_export, "w") as archive:
+        archive.writestr("a.txt", "hello")
+    cases = [
+        ([str(tmp_path / "missing.zip")], "missing.zip: no such file or folder"),
+        ([str(not_export)], "photos.zip: no study.json (a study's export has study.json and a CSV per table)"),
+        ([str(tmp_path / "notes.txt")], "notes.txt: neither a zip nor a folder of a study's export"),
+    ]
+    (tmp_path / "notes.txt").write_text("not a zip")
+    for paths, message in cases:
+        proc = run_cli("analyze", "--export", *paths, "--out", str(tmp_path / "out"), check=False)
+        assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert not (tmp_path / "out").exists()
+    proc = run_cli("analyze", "--export", str(not_export), "--db", "sqlite:///x.sqlite", "--out", str(tmp_path / "o"),
+                   check=False)  # fmt: skip
+    assert proc.returncode == 2 and "--export: reads its studies from the exports; leave out --db" in proc.stderr
