@@ -265,3 +265,12 @@ def test_analyze_reports_a_plane_study_with_the_rationality_fitted_to_the_answer
     sure = fitted_rationality(answers, study, level=0.9999).iloc[0]
     assert sure["rationality_low"] <= 2.0 <= sure["rationality_high"], sure.to_dict()
     assert (out / "env5-analysed-plane" / "plane_accuracy.png").read_bytes()[:4] == b"\x89PNG"
+    # the dashboard's download gives the same report, number for number
+    download = httpx.get(f"{live.base}/api/v1/admin/studies/env5-analysed/export", headers=ADMIN, timeout=60)
+    (tmp_path / "env5.zip").write_bytes(download.content)
+    run_cli("analyze", "--export", str(tmp_path / "env5.zip"), "--out", str(tmp_path / "from-zip"))
+    tables = sorted(p.relative_to(out) for p in out.rglob("*") if p.suffix in (".md", ".csv"))
+    assert len(tables) > 3 and tables == sorted(
+        p.relative_to(tmp_path / "from-zip") for p in (tmp_path / "from-zip").rglob("*") if p.suffix in (".md", ".csv"))
+    for name in tables:
+        assert (tmp_path / "from-zip" / name).read_text() == (out / name).read_text(), name
