@@ -10,12 +10,14 @@ import sys
 import time
 import zipfile
 
+import httpx
 import pytest
 
 from tests.browser_support import (
     PHONE,
     answer_task,
     create,
+    goal_cells,
     needs_chromium,
     new_page,
     shot,
@@ -25,7 +27,7 @@ from tests.browser_support import (
     study_config,
     wait_until,
 )
-from tests.factories import ADMIN_TOKEN, ROOT
+from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
 
 pytestmark = needs_chromium
 
@@ -232,3 +234,50 @@ def test_stop_when_you_know_double_clicks_and_a_phone_screen(server, browser, er
     assert len(new) == 1
     assert new[0].stop_step == shown - 1 and new[0].stop_time_ms > 0
     context.close()
+
+
+def test_a_click_on_the_agent_standing_on_a_goal_answers_that_goal(server, page):
+    """A trajectory shown whole ends on a goal: the agent is drawn over that goal's disc, and a
+    click at the disc's centre (on the agent) is the goal's, as it looks."""
+    path = [[8, 4], [7, 4], [6, 4], [5, 4], [4, 4], [3, 4], [2, 4], [2, 5], [2, 6], [2, 7]]
+    config = {"kind": "judgement", "slug": "on-goal", "environment": "env1", "mode": "prefix",
+              "prefix_fractions": [1.0], "trajectories": [{"path": path}], "tasks_per_participant": 1}  # fmt: skip
+    create(server, config)
+    before = {r.response_id for r in stored_responses(server)}
+    page.goto(f"{server.base}/s/on-goal?PROLIFIC_PID=on-goal-1&STUDY_ID=s&SESSION_ID=x")
+    page.get_by_role("button", name="I agree").click()
+    page.get_by_role("button", name="Start").click()
+    page.wait_for_selector("#choices button:not([disabled])", timeout=30_000)
+    target = page.locator("#grid .goal").nth(next(i for i, c in enumerate(goal_cells(page)) if c == [2.0, 7.0]))
+    disc = target.locator("circle").bounding_box()
+    agent = page.locator("#grid .agent").bounding_box()
+    centre = (disc["x"] + disc["width"] / 2, disc["y"] + disc["height"] / 2)
+    assert agent["x"] < centre[0] < agent["x"] + agent["width"] and agent["y"] < centre[1] < agent["y"] + agent["height"]
+    page.mouse.click(*centre)
+    page.wait_for_selector("#done:not([hidden]), #questionnaire:not([hidden])", timeout=15_000)
+    answered = [r for r in stored_responses(server) if r.response_id not in before]
+    assert [(r.kind, r.goal, r.correct) for r in answered] == [("judgement", 0, True)]
+
+
+def test_a_draft_or_paused_study_says_so_before_consent(server, browser, errors):
+    base = {"kind": "judgement", "environment": "env1", "trajectories": [{"path": [[8, 4], [7, 4], [6, 4]]}],
+            "tasks_per_participant": 1}  # fmt: skip
+    answer = httpx.post(f"{server.base}/api/v1/admin/studies", params={"draft": "true"}, headers=ADMIN,
+                        json={**base, "slug": "not-yet"}, timeout=30)  # fmt: skip
+    assert answer.status_code == 201 and answer.json()["status"] == "draft"
+    create(server, {**base, "slug": "resting"})
+    assert httpx.post(f"{server.base}/api/v1/admin/studies/resting/pause", headers=ADMIN, timeout=30).status_code == 200
+    for slug, text in (("not-yet", "This study has not started yet."), ("resting", "This study is paused")):
+        page = new_page(browser, errors)
+        page.goto(f"{server.base}/s/{slug}?PROLIFIC_PID={slug}-1&STUDY_ID=s&SESSION_ID=x")
+        page.wait_for_selector("#not-open:not([hidden])")
+        assert page.locator("#not-open-text").inner_text().startswith(text)
+        assert page.locator("#consent").is_hidden() and page.get_by_role("button", name="I agree").is_hidden()
+        page.context.close()
+    # the draft's preview link opens it (as a pilot): consent, not the notice
+    preview = httpx.post(f"{server.base}/api/v1/admin/studies/not-yet/preview", headers=ADMIN, timeout=30).json()["url"]
+    page = new_page(browser, errors)
+    page.goto(preview if preview.startswith("http") else f"{server.base}{preview}")
+    page.wait_for_selector("#consent:not([hidden])")
+    assert page.locator("#not-open").is_hidden()
+    page.context.close()

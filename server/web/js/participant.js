@@ -79,6 +79,14 @@ async function begin() {
   if (store.token) { $("withdraw").hidden = false; return store.get("started") === "1" ? loop() : instructions(); }
   // Said before consent, not after: a join without the platform's id would be refused.
   if (study.external_id_required && !params.get("PROLIFIC_PID")) { show("missing-id"); return; }
+  // A study nobody can join now says so before consent too (only a preview link joins a draft).
+  if ((study.status === "draft" && !params.get("preview")) || study.status === "paused") {
+    $("not-open-text").textContent = study.status === "draft"
+      ? "This study has not started yet. Please try again later, or ask the researcher for the right link."
+      : "This study is paused for a moment. Please try again later.";
+    show("not-open");
+    return;
+  }
   $("consent-text").textContent = study.consent_text;
   show("consent");
   $("agree").onclick = () => join(true);
