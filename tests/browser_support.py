@@ -225,6 +225,14 @@ def admin_get(server: Any, path: str, **params: Any) -> httpx.Response:
     return answer
 
 
+def sign_in_to_dashboard(page, server: Any) -> None:
+    """Open the dashboard and sign in with the admin token; it lists the studies."""
+    page.goto(f"{server.base}/admin")
+    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
+    page.get_by_role("button", name="Sign in").click()
+    page.wait_for_selector("#studies:not([hidden])")
+
+
 def sign_in_to_builder(page, server: Any) -> None:
     """Open the builder and sign in with the admin token; it shows its default grid."""
     page.goto(f"{server.base}/admin/builder")

@@ -25,9 +25,12 @@ class StudySummary(Answer):
     title: str | None
     status: StudyState
     pilot: bool
-    participants: int
+    participants: int = Field(description="Everyone who joined, pilots included.")
+    pilots: int = Field(0, description="Of those joined, the pilot participants (preview links, bots).")
     declined: int = 0
-    screened_out: int = Field(0, description="Participants excluded by the attention checks.")
+    screened_out: int = Field(
+        0, description="Participants, pilots aside, excluded by the attention checks (as payments.csv counts them)."
+    )
     created_at: str
 
 

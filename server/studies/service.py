@@ -327,9 +327,12 @@ def participant_counts(session: Session, study_ids: list[int]) -> dict[int, dict
     ``joined``: everyone who consented and got a token, whatever became of them (the sum of
     ``by_status``: active, completed, excluded, withdrawn). ``declined``: consent refusals,
     which store nothing else and are not participants. ``pilots``: of those joined, the pilot
-    participants (preview links, bots), whom the export leaves out.
+    participants (preview links, bots), whom the export leaves out. ``screened_out``: the
+    participants, pilots aside, whom the attention checks excluded (payments.csv's screened_out).
     """
-    out: dict[int, dict[str, Any]] = {i: {"joined": 0, "declined": 0, "pilots": 0, "by_status": {}} for i in study_ids}
+    out: dict[int, dict[str, Any]] = {
+        i: {"joined": 0, "declined": 0, "pilots": 0, "screened_out": 0, "by_status": {}} for i in study_ids
+    }
     for study_id, status, pilot, n in session.execute(
         select(Participant.study_id, Participant.status, Participant.pilot, func.count())
         .where(Participant.study_id.in_(study_ids))
@@ -339,6 +342,7 @@ def participant_counts(session: Session, study_ids: list[int]) -> dict[int, dict
         by_status[status] = by_status.get(status, 0) + n
         out[study_id]["joined"] += n
         out[study_id]["pilots"] += n if pilot else 0
+        out[study_id]["screened_out"] += n if status == ParticipantStatus.EXCLUDED and not pilot else 0
     for study_id, n in session.execute(
         select(RefusalCount.study_id, func.sum(RefusalCount.refusals))
         .where(RefusalCount.study_id.in_(study_ids))
@@ -366,7 +370,8 @@ def list_studies(session: Session) -> list[dict[str, Any]]:
             "pilot": s.pilot,
             "participants": counts[s.id]["joined"],
             "declined": counts[s.id]["declined"],
-            "screened_out": counts[s.id]["by_status"].get(ParticipantStatus.EXCLUDED, 0),
+            "pilots": counts[s.id]["pilots"],
+            "screened_out": counts[s.id]["screened_out"],
             "created_at": s.created_at.isoformat(),
         }
         for s in studies

@@ -259,25 +259,12 @@ def test_a_click_on_the_agent_standing_on_a_goal_answers_that_goal(server, page)
     assert [(r.kind, r.goal, r.correct) for r in answered] == [("judgement", 0, True)]
 
 
-def test_a_draft_or_paused_study_says_so_before_consent(server, browser, errors):
-    base = {"kind": "judgement", "environment": "env1", "trajectories": [{"path": [[8, 4], [7, 4], [6, 4]]}],
-            "tasks_per_participant": 1}  # fmt: skip
-    answer = httpx.post(f"{server.base}/api/v1/admin/studies", params={"draft": "true"}, headers=ADMIN,
-                        json={**base, "slug": "not-yet"}, timeout=30)  # fmt: skip
-    assert answer.status_code == 201 and answer.json()["status"] == "draft"
-    create(server, {**base, "slug": "resting"})
+def test_a_paused_study_says_so_before_consent(server, page):
+    # (a draft's plain link: test_browser_researcher's preview test)
+    create(server, {"kind": "judgement", "environment": "env1", "slug": "resting", "tasks_per_participant": 1,
+                    "trajectories": [{"path": [[8, 4], [7, 4], [6, 4]]}]})  # fmt: skip
     assert httpx.post(f"{server.base}/api/v1/admin/studies/resting/pause", headers=ADMIN, timeout=30).status_code == 200
-    for slug, text in (("not-yet", "This study has not started yet."), ("resting", "This study is paused")):
-        page = new_page(browser, errors)
-        page.goto(f"{server.base}/s/{slug}?PROLIFIC_PID={slug}-1&STUDY_ID=s&SESSION_ID=x")
-        page.wait_for_selector("#not-open:not([hidden])")
-        assert page.locator("#not-open-text").inner_text().startswith(text)
-        assert page.locator("#consent").is_hidden() and page.get_by_role("button", name="I agree").is_hidden()
-        page.context.close()
-    # the draft's preview link opens it (as a pilot): consent, not the notice
-    preview = httpx.post(f"{server.base}/api/v1/admin/studies/not-yet/preview", headers=ADMIN, timeout=30).json()["url"]
-    page = new_page(browser, errors)
-    page.goto(preview if preview.startswith("http") else f"{server.base}{preview}")
-    page.wait_for_selector("#consent:not([hidden])")
-    assert page.locator("#not-open").is_hidden()
-    page.context.close()
+    page.goto(f"{server.base}/s/resting?PROLIFIC_PID=resting-1&STUDY_ID=s&SESSION_ID=x")
+    page.wait_for_selector("#not-open:not([hidden])")
+    assert page.locator("#not-open-text").inner_text().startswith("This study is paused")
+    assert page.locator("#consent").is_hidden()

@@ -17,11 +17,12 @@ from tests.browser_support import (
     needs_chromium,
     new_page,
     shot,
+    sign_in_to_dashboard,
     start_server,
     study_config,
     wait_until,
 )
-from tests.factories import ADMIN, ADMIN_TOKEN
+from tests.factories import ADMIN
 
 pytestmark = needs_chromium
 CONDITIONS = [
@@ -56,13 +57,6 @@ def server(tmp_path_factory):
 
 
 
-def sign_in(page, server) -> None:
-    page.goto(f"{server.base}/admin")
-    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
-    page.get_by_role("button", name="Sign in").click()
-    page.wait_for_selector("#studies:not([hidden])")
-
-
 def open_study(page, slug: str) -> None:
     page.locator("#studies-body a", has_text=slug).click()
     page.wait_for_selector("#study:not([hidden])")
@@ -72,7 +66,7 @@ def open_study(page, slug: str) -> None:
 @pytest.mark.parametrize("viewport", ["desktop", "phone"])
 def test_one_labelled_definition_of_each_participant_count(server, browser, errors, viewport):
     page = new_page(browser, errors, **({"viewport": DESKTOP} if viewport == "desktop" else PHONE))
-    sign_in(page, server)
+    sign_in_to_dashboard(page, server)
     headers = page.locator("#studies thead th").all_inner_texts()
     row = page.locator("#studies-body tr", has_text="many-runs").locator("td").all_inner_texts()
     joined = headers.index("Joined (consented)")
@@ -93,7 +87,7 @@ def test_one_labelled_definition_of_each_participant_count(server, browser, erro
 
 def test_the_learning_curves_have_axes_n_and_the_conditions_colours(server, browser, errors):
     page = new_page(browser, errors)
-    sign_in(page, server)
+    sign_in_to_dashboard(page, server)
     open_study(page, "many-runs")
     wait_until(page, "document.querySelectorAll('#curves .series').length === 3")
     texts = page.evaluate("[...document.querySelectorAll('#curves text')].map((t) => t.textContent)")
@@ -135,7 +129,7 @@ def test_the_learning_curves_have_axes_n_and_the_conditions_colours(server, brow
 @pytest.mark.parametrize("viewport", ["desktop", "phone"])
 def test_a_runs_trajectory_is_drawn_under_its_row(server, browser, errors, viewport):
     page = new_page(browser, errors, **({"viewport": DESKTOP} if viewport == "desktop" else PHONE))
-    sign_in(page, server)
+    sign_in_to_dashboard(page, server)
     open_study(page, "many-runs")
     last = page.locator("#runs-body tr").last
     last.scroll_into_view_if_needed()

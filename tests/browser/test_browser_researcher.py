@@ -18,6 +18,7 @@ from tests.browser_support import (
     needs_chromium,
     new_page,
     shot,
+    sign_in_to_dashboard,
     start_server,
     visible_section,
     wait_until,
@@ -82,9 +83,9 @@ def test_a_preview_link_opens_a_draft_that_refuses_its_plain_link(server, browse
     assert response.status_code == 201, response.text
     page = new_page(browser, errors)
     page.goto(f"{server.base}/s/draft-1?PROLIFIC_PID=early")
-    page.get_by_role("button", name="I agree").click()
-    page.wait_for_selector("#error:not([hidden])")
-    assert "has not started" in page.locator("#error-text").inner_text()
+    page.wait_for_selector("#not-open:not([hidden])")  # said before consent: nobody agrees in vain
+    assert "has not started" in page.locator("#not-open-text").inner_text()
+    assert page.locator("#consent").is_hidden()
     link = httpx.post(f"{server.base}/api/v1/admin/studies/draft-1/preview", headers=ADMIN).json()["url"]
     preview = new_page(browser, errors)
     join_and_start(preview, f"{server.base}/s/draft-1?{urlsplit(link).query}")
@@ -141,6 +142,18 @@ def test_a_screened_out_participant_sees_the_screen_out_code(server, browser, er
     other.wait_for_selector("#done:not([hidden])")
     assert other.locator("#completion-code").inner_text() == "FINISHED1"
     assert other.locator("#screened-out-note").is_hidden()
+    # the dashboard's list counts the screen-out, and the pilot who tried the check apart
+    preview = httpx.post(f"{server.base}/api/v1/admin/studies/screened/preview", headers=ADMIN, timeout=30).json()
+    pilot = new_page(browser, errors)
+    join_and_start(pilot, preview["url"] if preview["url"].startswith("http") else f"{server.base}{preview['url']}")
+    answer_task(pilot, confidence=None)
+    answer_task(pilot, confidence=None, right=True)  # the check's target is not its answer: failed
+    pilot.wait_for_selector("#done:not([hidden])")
+    assert pilot.locator("#completion-code").inner_text() == "SCREENOUT1"
+    sign_in_to_dashboard(page, server)
+    headers = page.locator("#studies thead th").all_inner_texts()
+    row = page.locator("#studies-body tr", has_text="screened").locator("td").all_inner_texts()
+    assert (row[headers.index("Joined (consented)")], row[headers.index("Screened out")]) == ("3 (1 pilot)", "1")
 
 
 def _goal_position(page, cell: list[int]) -> int:

@@ -236,7 +236,13 @@ def test_a_screened_out_participant_ends_with_the_screen_out_code(http):
     outcomes = {r["external_id"]: r["outcome"] for r in payments(http, slug)}
     assert outcomes == {"careful": "completed", "careless": "screened_out"}
     listed = next(s for s in http.get(STUDIES, headers=ADMIN).json() if s["slug"] == slug)
-    assert listed["screened_out"] == 1 and listed["participants"] == 2
+    assert (listed["screened_out"], listed["participants"], listed["pilots"]) == (1, 2, 0)
+    # a pilot screened out (the researcher trying the check) is counted as a pilot, not a screen-out
+    pilot = join(http, slug, **preview_ids(http, slug)).json()["token"]
+    assert take_part(http, pilot, right=False)["outcome"] == "screened_out"
+    listed = next(s for s in http.get(STUDIES, headers=ADMIN).json() if s["slug"] == slug)
+    assert (listed["screened_out"], listed["participants"], listed["pilots"]) == (1, 3, 1)
+    assert sum(r["outcome"] == "screened_out" for r in payments(http, slug)) == listed["screened_out"]
 
 
 def test_end_on_exclusion_ends_at_once(http):

@@ -103,8 +103,10 @@ async function listStudies() {
     link.href = `#${s.slug}`; link.textContent = s.title ? `${s.title} (${s.slug})` : s.slug;
     link.onclick = (e) => { e.preventDefault(); openStudy(s.slug); };
     name.appendChild(link);
-    tr.append(name, cell(s.kind), cell(s.pilot ? `${s.status} (pilot)` : s.status), cell(String(s.participants)),
-      cell(String(s.declined ?? 0)));
+    // pilots (previews, bots) are counted apart: the screened out are those payments.csv screens out
+    const joined = s.pilots && !s.pilot ? `${s.participants} (${s.pilots} pilot${s.pilots === 1 ? "" : "s"})` : String(s.participants);
+    tr.append(name, cell(s.kind), cell(s.pilot ? `${s.status} (pilot)` : s.status), cell(joined),
+      cell(String(s.screened_out ?? 0)), cell(String(s.declined ?? 0)));
     const actions = document.createElement("td");
     if (s.status === DRAFT) {
       const edit = document.createElement("a");
