@@ -70,6 +70,9 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
     assert (env["rows"], env["cols"], env["start"], env["goals"], env["target"], env["walls"], env["prior"]) == (
         5, 5, [4, 2], [[0, 4], [0, 0]], 0, [[2, 2]], [1, 2])
     assert config["trajectories"][0]["path"] == [[4, 2], *TRAJECTORY]
+    # goal 2 on the page is goals[1] in the JSON, and the page says that indices count from 0
+    assert page.locator("#goals-body tr").nth(1).locator("td").first.inner_text().strip().endswith("2")
+    assert "Goal 1 is goals[0] in the JSON" in page.locator("#goal-index-note").inner_text()
     # the number on the page is `legibility score`'s for the same path
     env_file = tmp_path / "grid.json"
     env_file.write_text(json.dumps(env))
