@@ -17,7 +17,6 @@ Behind the admin token, and none of them stores anything:
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Sequence
 from typing import Annotated, Any
 
@@ -53,9 +52,6 @@ router = APIRouter(prefix="/api/v1/admin", tags=["builder"])
 
 #: Lengths past the shortest that the frontier route computes at most (as ``legibility frontier``).
 MAX_FRONTIER_EXTRA = 200
-#: The template's places still to fill in (``[your name]``): a warning, not an error.
-_PLACEHOLDER = re.compile(r"\[[^\]\n]{1,80}\]")
-_TEXTS = ("title", "consent_text", "instructions_text")
 
 
 # ------------------------------------------------------------------ bodies and answers
@@ -197,12 +193,6 @@ def _warnings(config: LearningStudyConfig | JudgementStudyConfig, *, taken: bool
     out = []
     if taken:
         out.append({"field": "slug", "message": f"a study {config.slug!r} exists already (only its draft can be replaced)"})
-    for name in _TEXTS:
-        found = list(dict.fromkeys(_PLACEHOLDER.findall(getattr(config, name))))
-        if found:
-            places = ", ".join(found)
-            verb = "is" if len(found) == 1 else "are"
-            out.append({"field": name, "message": f"the template's {places} {verb} still to be filled in"})
     env = config.workspace()
     if isinstance(config, JudgementStudyConfig):
         goal = env.drawing()["goals"][env.target]
@@ -214,7 +204,8 @@ def _warnings(config: LearningStudyConfig | JudgementStudyConfig, *, taken: bool
             out.append({"field": "from_study", "message": "its trajectories are read (and checked) when the study is saved"})
     if not config.completion_url:
         out.append({"field": "completion_url", "message": "none: participants are not sent back to a platform when done"})
-    # what creating it would warn about: fewer tasks than asked, checks never shown or never excluding
+    # what creating it would warn about: fewer tasks than asked, checks never shown or never
+    # excluding, the template's places left in a text
     for line in design_warnings(None, study=None, config=config):
         field, _, message = line.partition(": ")
         out.append({"field": field, "message": message})

@@ -4,6 +4,7 @@ numbers are those the participant loop (``server.participants.tasks``) will give
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 from sqlalchemy import func, select
@@ -37,7 +38,24 @@ def design_warnings(
         )
         tasks = trajectories
     warnings += attention_warnings(config, tasks=tasks)
-    return warnings
+    return warnings + placeholder_warnings(config)
+
+
+#: The template's places still to fill in (``[your name]``): a warning, not an error.
+_PLACEHOLDER = re.compile(r"\[[^\]\n]{1,80}\]")
+_TEXTS = ("title", "consent_text", "instructions_text")
+
+
+def placeholder_warnings(config: LearningStudyConfig | JudgementStudyConfig) -> list[str]:
+    """A text that still holds the builder template's places to fill in (``[your name]``), each
+    named once: participants would read them as they are."""
+    out = []
+    for name in _TEXTS:
+        found = list(dict.fromkeys(_PLACEHOLDER.findall(getattr(config, name))))
+        if found:
+            verb = "is" if len(found) == 1 else "are"
+            out.append(f"{name}: the template's {', '.join(found)} {verb} still to be filled in")
+    return out
 
 
 def _prefixes_shown(config: JudgementStudyConfig, path: list[list[Any]]) -> int:

@@ -116,6 +116,8 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
     assert stored["status"] in ("draft", "active")
     assert page.locator("#launch").is_visible() == (stored["status"] == "draft")
     assert "/s/builder-study" in page.locator("#saved-links").inner_text()
+    # the template's places still to fill are still said once saved (creation's own warning)
+    assert any("[your name]" in w for w in builder_messages(page, "config-warnings"))
     got = httpx.get(f"{server.base}/api/v1/admin/studies/builder-study/config", headers=ADMIN, timeout=30).json()
     assert got["environment"]["walls"] == [[2, 2], [3, 0]] and got["trajectories"][0]["path"][0] == [4, 2]
     shot(page, "61-builder-saved")

@@ -499,6 +499,9 @@ def test_every_placeholder_left_in_a_text_is_named_in_one_warning(http):
     warnings = http.post("/api/v1/admin/builder/validate", json=config, headers=ADMIN).json()["warnings"]
     assert {"field": "consent_text",
             "message": "the template's [your name], [contact e-mail] are still to be filled in"} in warnings  # fmt: skip
+    # creating it says so too (a script's study as the builder's), and the builder after saving
+    created = http.post(STUDIES, json=config, headers=ADMIN).json()["warnings"]
+    assert created == ["consent_text: the template's [your name], [contact e-mail] are still to be filled in"]
 
 
 def test_pilots_hold_no_quota_place_and_the_judgement_panel_leaves_them_out(http):
