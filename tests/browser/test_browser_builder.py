@@ -168,3 +168,28 @@ def test_a_click_on_the_grid_right_after_typing_a_size_is_not_lost(server, brows
     env = builder_config(page)["environment"]
     assert (env["rows"], env["cols"], env["walls"]) == (7, 8, [[1, 1], [2, 3]])
     page.context.close()
+
+
+def test_the_template_fills_the_texts_and_keeps_what_the_researcher_wrote(server, browser, errors):
+    page = new_page(browser, errors, viewport={"width": 1280, "height": 900})
+    sign_in_to_builder(page, server)
+    page.get_by_label("Title").fill("Which way is it heading?")
+    page.get_by_role("button", name="Fill the texts from the template").click()
+    config = builder_config(page)
+    assert config["title"] == "Which way is it heading?"
+    assert "[your name]" in config["consent_text"] and "robot" in config["instructions_text"]
+    assert "kept what you wrote: the title" in page.locator("#texts-status").inner_text()
+    # the consent text edited; the mover renamed: the untouched instructions follow, the edits stay
+    edited = config["consent_text"].replace("[your name]", "Dr Ada Example")
+    page.get_by_label("Consent text").fill(edited)
+    page.get_by_label("The study calls the mover").select_option("agent")
+    page.get_by_role("button", name="Fill the texts from the template").click()
+    config = builder_config(page)
+    assert (config["title"], config["consent_text"]) == ("Which way is it heading?", edited)
+    assert "agent" in config["instructions_text"] and "robot" not in config["instructions_text"]
+    assert "the title, the consent text" in page.locator("#texts-status").inner_text()
+    # an emptied field takes the template's again
+    page.get_by_label("Title").fill("")
+    page.get_by_role("button", name="Fill the texts from the template").click()
+    assert builder_config(page)["title"] == "Where is the agent going?"
+    page.context.close()

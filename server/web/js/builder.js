@@ -42,7 +42,17 @@ const cellText = (c) => `[${c[0]}, ${c[1]}]`;
 const fmt = (v, digits = 4) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
 
 // ------------------------------------------------------------------ templates
+/** Every text a template wrote, per field: a field still holding one was not edited by hand. */
+const writtenByTemplate = {};
+
 function texts(kind, word, mode = "prefix", practice = false, plane = false) {
+  const fresh = templateTexts(kind, word, mode, practice, plane);
+  for (const [name, value] of Object.entries(fresh)) (writtenByTemplate[name] ||= new Set()).add(value);
+  return fresh;
+}
+
+/** The texts the template fills in, without keeping anything. */
+function templateTexts(kind, word, mode, practice, plane) {
   const on = plane ? "in a field" : "on a grid";
   const instructions = mode === "stop"
     ? `A ${word} moves ${on} towards one of the coloured, numbered goals. It keeps moving until you press `
@@ -66,6 +76,9 @@ function texts(kind, word, mode = "prefix", practice = false, plane = false) {
     no_consent_url: "https://app.prolific.com/submissions/complete?cc=NOCONSENT",
   };
 }
+
+const TEXT_NAMES = { title: "the title", consent_text: "the consent text", instructions_text: "the instructions",
+  completion_url: "the completion URL", no_consent_url: "the no-consent URL" };
 
 const DEFAULT_GRID = { name: "my-grid", rows: 7, cols: 7, start: [6, 3], goals: [[0, 5], [0, 1]], target: 0, walls: [[3, 2], [3, 3], [3, 4]] };
 
@@ -900,8 +913,18 @@ function wire() {
   bindField("screen-out-code", setOrDelete("screen_out_code"));
   bindField("screen-out-url", setOrDelete("screen_out_url"));
   $("fill-texts").onclick = () => {
-    Object.assign(config, texts(config.kind, $("word").value, config.mode, items().some((x) => x.list === "practice"),
-      isPlane(config.environment)));
+    // A text typed or edited by hand is kept: only an empty one or a template's own is replaced.
+    const fresh = texts(config.kind, $("word").value, config.mode, items().some((x) => x.list === "practice"),
+      isPlane(config.environment));
+    const kept = [];
+    for (const [name, value] of Object.entries(fresh)) {
+      const current = config[name];
+      if (!current || writtenByTemplate[name].has(current)) config[name] = value;
+      else if (current !== value) kept.push(TEXT_NAMES[name]);
+    }
+    $("texts-status").textContent = kept.length
+      ? `Filled from the template; kept what you wrote: ${kept.join(", ")} (empty a field to take the template's).`
+      : "Filled from the template.";
     changed();
   };
   let typing = null;
