@@ -84,9 +84,10 @@ class SpearmanResult:
 
 
 def spearman(x: np.ndarray, y: np.ndarray, *, boot: int = 2000, seed: int = 0) -> SpearmanResult:
-    """Spearman's rho (scipy) with a bootstrap 95 % interval."""
+    """Spearman's rho (scipy) with a bootstrap 95 % interval; NaN throughout with fewer than 3
+    pairs or where either side is constant (no ranking to correlate; scipy would warn)."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    if len(x) < 3:
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
         return SpearmanResult(float("nan"), float("nan"), (float("nan"), float("nan")), len(x))
     res = stats.spearmanr(x, y)
     rng = np.random.default_rng(seed)

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from analysis.data import StoredStudy, StudyData, read_export, read_study, study_data
 from analysis.figures import Progress, legibility_bar_figure, save_figure
-from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
+from analysis.judgement import SpearmanResult, human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
     BOOTSTRAP,
     FLAT_TOLERANCE,
@@ -94,6 +94,19 @@ def _number(value: Any, digits: int = DIGITS) -> str:
             return "unbounded above"
         return "–" if not np.isfinite(value) else f"{value:.{digits}g}"
     return str(value)
+
+
+def spearman_line(rho: SpearmanResult, legib: pd.DataFrame) -> str:
+    """The report's sentence on Spearman's rho between people's and the model's lambda, or why
+    there is none."""
+    if np.isnan(rho.rho):
+        constant = [side for side, column in (("people's", "human_legibility"), ("the model's", "model_legibility"))
+                    if legib[column].nunique() <= 1]  # fmt: skip
+        why = (f"{' and '.join(constant)} lambda is the same for every trajectory" if constant and rho.n >= 3
+               else f"it needs at least 3 trajectories, and there {'is' if rho.n == 1 else 'are'} {rho.n}")
+        return f"Spearman rho (human vs model lambda): undefined, because {why}."
+    return (f"Spearman rho (human vs model lambda) = {_number(rho.rho)}, p = {_number(rho.p_value)}, "
+            f"bootstrap 95 % CI [{_number(rho.ci[0])}, {_number(rho.ci[1])}], n = {rho.n}")
 
 
 def counted(n: int, noun: str) -> str:
@@ -222,8 +235,7 @@ def _judgement_section(data: StudyData, out: Path, *, steps: Progress) -> tuple[
         numbers["spearman"] = rho
         lines += ["### Human legibility of each trajectory", ""]
         _table(lines, legib, out=out, name=f"{data.slug}-trajectory-legibility")
-        lines += [f"Spearman rho (human vs model lambda) = {_number(rho.rho)}, p = {_number(rho.p_value)}, "
-                  f"bootstrap 95 % CI [{_number(rho.ci[0])}, {_number(rho.ci[1])}], n = {rho.n}", "",
+        lines += [spearman_line(rho, legib), "",
                   "Per trajectory: the share of people naming g* at each prefix asked, with its 95 % Wilson "
                   "interval, and each model observer's own P(g*) (rationality 1, no lapse).", ""]  # fmt: skip
         curves = human_curves(data)

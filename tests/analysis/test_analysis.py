@@ -368,3 +368,24 @@ def test_analyze_refuses_what_is_not_an_export_and_writes_nothing(tmp_path):
     proc = run_cli("analyze", "--export", str(not_export), "--db", "sqlite:///x.sqlite", "--out", str(tmp_path / "o"),
                    check=False)  # fmt: skip
     assert proc.returncode == 2 and "--export: reads its studies from the exports; leave out --db" in proc.stderr
+
+
+def test_spearman_of_a_constant_side_is_undefined_and_says_why_without_a_warning():
+    import warnings
+
+    from analysis.report import spearman_line
+
+    legib = pd.DataFrame({"human_legibility": [1.0, 1.0, 1.0, 1.0], "model_legibility": [0.2, 0.5, 0.4, 0.9]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # scipy's ConstantInputWarning would fail here
+        rho = spearman(legib["human_legibility"].to_numpy(), legib["model_legibility"].to_numpy())
+    assert np.isnan(rho.rho) and np.isnan(rho.p_value) and rho.n == 4
+    assert spearman_line(rho, legib) == (
+        "Spearman rho (human vs model lambda): undefined, because people's lambda is the same for every trajectory.")
+    two = spearman(np.array([0.1, 0.2]), np.array([0.3, 0.1]))
+    assert spearman_line(two, legib.head(2)) == (
+        "Spearman rho (human vs model lambda): undefined, because it needs at least 3 trajectories, and there are 2.")
+    varied = legib.assign(human_legibility=[0.1, 0.4, 0.3, 0.8])
+    rho = spearman(varied["human_legibility"].to_numpy(), varied["model_legibility"].to_numpy())
+    assert rho.rho == pytest.approx(stats.spearmanr(varied["human_legibility"], varied["model_legibility"]).statistic)
+    assert spearman_line(rho, varied).startswith("Spearman rho (human vs model lambda) = 1, p = ")
