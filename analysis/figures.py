@@ -330,8 +330,13 @@ def frontier_figure(env: Environment, sessions: pd.DataFrame) -> Figure:
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("legibility λ")
-    axes[0, -1].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+    # one key for every panel: an algorithm with points in one panel only is named too
+    keyed: dict[str, Any] = {}
+    for ax in axes[0]:
+        for handle, name in zip(*ax.get_legend_handles_labels(), strict=True):
+            keyed.setdefault(name, handle)
+    fig.legend(list(keyed.values()), list(keyed), fontsize=7, loc="lower center", ncol=len(keyed), frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     return fig
 
 

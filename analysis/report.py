@@ -84,6 +84,9 @@ MARKERS: dict[str, str] = {
 #: Where a count label may go around its point (offset points, tried in order): the first
 #: that overlaps no other label or point and stays inside the axes is taken, else none.
 LABEL_OFFSETS = ((5, -11), (5, 4), (-5, 4), (-5, -11), (8, -4), (-8, -4), (0, 7), (0, -15))
+#: How far apart (in prefix steps) the human-vs-model figure draws the models' points at one
+#: prefix: two models with the same P(g*) would otherwise hide one another.
+DODGE = 0.12
 #: Marker area (points^2) of the residual-plot point that stands for the most guesses.
 LARGEST_AREA = 220.0
 
@@ -379,12 +382,14 @@ def write_report(
 
 def _place_counts(ax: Axes, labels: list[tuple[float, float, str, str]]) -> list[Text]:
     """Count labels (x, y, text, colour) beside their points, each at the first of LABEL_OFFSETS
-    where it overlaps no placed label and no point and lies inside the axes; a label with
-    no such place is left out. Draws the figure once to know where things are."""
+    where it overlaps no placed label, no point and no drawn line and lies inside the axes; a
+    label with no such place is left out. Draws the figure once to know where things are."""
     fig = ax.figure
     fig.canvas.draw()
     renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
     inside = ax.get_window_extent(renderer)
+    lines = [line.get_transform().transform_path(line.get_path()) for line in ax.get_lines()
+             if line.get_visible() and np.size(line.get_xydata()) > 2]  # fmt: skip
     half = 3.5 * fig.dpi / 72  # a marker's half width in pixels
     taken = [Bbox.from_extents(px - half, py - half, px + half, py + half)
              for px, py in ax.transData.transform([(x, y) for x, y, _, _ in labels])]  # fmt: skip
@@ -396,7 +401,8 @@ def _place_counts(ax: Axes, labels: list[tuple[float, float, str, str]]) -> list
                                color=colour, ha=ha)  # fmt: skip
             box = text.get_window_extent(renderer)
             fits = inside.x0 <= box.x0 and box.x1 <= inside.x1 and inside.y0 <= box.y0 and box.y1 <= inside.y1
-            if fits and not any(box.overlaps(other) for other in taken):
+            if fits and not any(box.overlaps(other) for other in taken) and not any(
+                    path.intersects_bbox(box, filled=False) for path in lines):
                 taken.append(box)
                 placed.append(text)
                 break
@@ -470,7 +476,8 @@ def calibration_figure(cal: pd.DataFrame) -> Figure:
 def curves_figure(curves: pd.DataFrame) -> Figure:
     """Per trajectory: the share of people naming g* at each prefix length asked, with
     its interval (``human_low``, ``human_high``), and each model's P(g*) (the
-    ``p_target_<model>`` columns of :func:`analysis.judgement.human_curves`)."""
+    ``p_target_<model>`` columns of :func:`analysis.judgement.human_curves`), each model
+    moved sideways by DODGE steps from the next so that equal values stay visible."""
     models = [c.removeprefix("p_target_") for c in curves.columns if c.startswith("p_target_")]
     labels = list(dict.fromkeys(curves["label"]))
     cols = min(4, len(labels))
@@ -485,9 +492,10 @@ def curves_figure(curves: pd.DataFrame) -> Figure:
         err = np.vstack([y - part["human_low"].to_numpy(), part["human_high"].to_numpy() - y])
         ax.errorbar(x, y, yerr=err, marker=MARKERS[ObserverName.HUMAN], markersize=4, capsize=2, color=human,
                     linewidth=1.4, label="people: share naming g* (95 % Wilson CI)", zorder=3)  # fmt: skip
-        for model in models:
-            ax.plot(x, part[f"p_target_{model}"], marker=MARKERS.get(model, "s"), markersize=3.5, linestyle="--",
-                    linewidth=1.1, color=condition_colour(model), label=f"{model}: P(g*)")  # fmt: skip
+        for k, model in enumerate(models):
+            ax.plot(x + DODGE * (k - (len(models) - 1) / 2), part[f"p_target_{model}"], marker=MARKERS.get(model, "s"),
+                    markersize=3.5, linestyle="--", linewidth=1.1, color=condition_colour(model),
+                    label=f"{model}: P(g*)")  # fmt: skip
         ax.set_ylim(-0.03, 1.03)
         ax.set_title(str(label)[:40], fontsize=8)
         ax.set_xlabel("prefix steps", fontsize=8)

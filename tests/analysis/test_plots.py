@@ -72,3 +72,25 @@ def test_every_figure_is_written_as_png_and_svg(tmp_path):
     for p in written:
         head = p.read_bytes()[:200]
         assert head.startswith(b"\x89PNG") if p.suffix == ".png" else b"<svg" in p.read_bytes()[:2000]
+
+
+def test_the_frontier_key_names_every_algorithm_whatever_panel_its_points_are_in():
+    from analysis.figures import frontier_figure
+    from legibility.frontier import shortest_length
+
+    env = PRESETS["env1"]
+    shortest = shortest_length(env)
+    # Q-L learned under the paper's form only; the observer learners under both forms
+    sessions = pd.DataFrame([
+        {"algorithm": alg, "shaping": shaping, "reached": True, "trajectory_length": shortest, "legibility": 0.5}
+        for alg, shaping in (("Q-L", "paper"), ("Q-OBS-P", "paper"), ("Q-OBS-P", "policy"), ("Q-OBS-D", "policy"))
+    ])  # fmt: skip
+    fig = frontier_figure(env, sessions)
+    assert [ax.get_title() for ax in fig.axes] == ["env1, shaping paper", "env1, shaping policy"]
+    (key,) = fig.legends
+    names = [t.get_text() for t in key.get_texts()]
+    assert sorted(names) == ["Q-L", "Q-OBS-D", "Q-OBS-P", "frontier"]
+    colours = {t.get_text(): mcolors.to_hex(h.get_facecolor()[0]) for t, h in zip(key.get_texts(), key.legend_handles, strict=True)
+               if t.get_text() != "frontier"}  # fmt: skip
+    assert colours == {alg: condition_colour(alg).lower() for alg in ("Q-L", "Q-OBS-D", "Q-OBS-P")}
+    plt.close(fig)

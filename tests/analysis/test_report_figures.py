@@ -79,6 +79,9 @@ def test_human_vs_model_panels_show_every_observer_and_peoples_intervals():
         line = lines[f"{model}: P(g*)"]
         assert _hex(line.get_color()) == condition_colour(model).lower()
         assert list(line.get_ydata()) == list(curves.loc[curves["label"] == "a", f"p_target_{model}"])
+    # the models' points at a prefix sit side by side, each within a quarter step of it
+    xs = np.array([lines[f"{m}: P(g*)"].get_xdata() for m in OBSERVERS], dtype=float)
+    assert (np.abs(xs - [1, 3]) <= 0.25).all() and all(len(set(column)) == len(OBSERVERS) for column in xs.T)
     assert len({_hex(line.get_color()) for line in lines.values()}) == 4
     # people's 95 % intervals: an error bar per prefix whose ends contain the share
     bars = [c for c in ax.collections if isinstance(c, LineCollection) and _hex(c.get_color()[0]) == _hex(people.get_color())]
@@ -128,6 +131,9 @@ def test_calibration_shows_every_model_with_n_and_intervals_and_labels_that_do_n
     for i, box in enumerate(boxes):
         assert _inside(box, fig) and _inside(box, fig.axes[0])  # type: ignore[arg-type]
         assert not any(box.overlaps(other) for other in boxes[i + 1 :]), counts[i].get_text()
+    # and none lies on a drawn line (a model's, or the diagonal of perfect calibration)
+    paths = [line.get_transform().transform_path(line.get_path()) for line in ax.get_lines()]
+    assert len(paths) >= 4 and not any(p.intersects_bbox(box, filled=False) for p in paths for box in boxes)
     plt.close(fig)
 
 
