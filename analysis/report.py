@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +23,9 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from tqdm import tqdm
 
-from analysis.data import StoredStudy, StudyData, read_study, study_data
+from analysis.data import StoredStudy, StudyData, read_export, read_study, study_data
 from analysis.figures import Progress, legibility_bar_figure, save_figure
-from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
+from analysis.judgement import SpearmanResult, human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
     BOOTSTRAP,
     FLAT_TOLERANCE,
@@ -84,6 +84,9 @@ MARKERS: dict[str, str] = {
 #: Where a count label may go around its point (offset points, tried in order): the first
 #: that overlaps no other label or point and stays inside the axes is taken, else none.
 LABEL_OFFSETS = ((5, -11), (5, 4), (-5, 4), (-5, -11), (8, -4), (-8, -4), (0, 7), (0, -15))
+#: How far apart (in prefix steps) the human-vs-model figure draws the models' points at one
+#: prefix: two models with the same P(g*) would otherwise hide one another.
+DODGE = 0.12
 #: Marker area (points^2) of the residual-plot point that stands for the most guesses.
 LARGEST_AREA = 220.0
 
@@ -94,6 +97,24 @@ def _number(value: Any, digits: int = DIGITS) -> str:
             return "unbounded above"
         return "–" if not np.isfinite(value) else f"{value:.{digits}g}"
     return str(value)
+
+
+def spearman_line(rho: SpearmanResult, legib: pd.DataFrame) -> str:
+    """The report's sentence on Spearman's rho between people's and the model's lambda, or why
+    there is none."""
+    if np.isnan(rho.rho):
+        constant = [side for side, column in (("people's", "human_legibility"), ("the model's", "model_legibility"))
+                    if legib[column].nunique() <= 1]  # fmt: skip
+        why = (f"{' and '.join(constant)} lambda is the same for every trajectory" if constant and rho.n >= 3
+               else f"it needs at least 3 trajectories, and there {'is' if rho.n == 1 else 'are'} {rho.n}")
+        return f"Spearman rho (human vs model lambda): undefined, because {why}."
+    return (f"Spearman rho (human vs model lambda) = {_number(rho.rho)}, p = {_number(rho.p_value)}, "
+            f"bootstrap 95 % CI [{_number(rho.ci[0])}, {_number(rho.ci[1])}], n = {rho.n}")
+
+
+def counted(n: int, noun: str) -> str:
+    """``n`` and the noun, plural unless one: "1 participant", "3 participants"."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def markdown_table(frame: pd.DataFrame, *, digits: int = DIGITS) -> str:
@@ -185,9 +206,10 @@ def analyze_study(
     numbers["excluded"] = excluded
     treatment = "included (--include-excluded)" if include_excluded else "left out"
     people = data.guesses["participant"].nunique()
-    lines.append(f"{len(data.guesses)} answers from {people} participant{'' if people == 1 else 's'}; "
+    lines.append(f"{counted(len(data.guesses), 'answer')} from {counted(people, 'participant')}; "
                  f"{len(guesses)} about the goal analysed (practice and attention checks aside). "
-                 f"{excluded} answers about the goal from {excluded_people} participants excluded by the "
+                 f"{counted(excluded, 'answer')} about the goal from {counted(excluded_people, 'participant')} "
+                 "excluded by the "
                  f"attention checks are {treatment}.")  # fmt: skip
     lines.append("")
     if len(guesses):
@@ -216,8 +238,7 @@ def _judgement_section(data: StudyData, out: Path, *, steps: Progress) -> tuple[
         numbers["spearman"] = rho
         lines += ["### Human legibility of each trajectory", ""]
         _table(lines, legib, out=out, name=f"{data.slug}-trajectory-legibility")
-        lines += [f"Spearman rho (human vs model lambda) = {_number(rho.rho)}, p = {_number(rho.p_value)}, "
-                  f"bootstrap 95 % CI [{_number(rho.ci[0])}, {_number(rho.ci[1])}], n = {rho.n}", "",
+        lines += [spearman_line(rho, legib), "",
                   "Per trajectory: the share of people naming g* at each prefix asked, with its 95 % Wilson "
                   "interval, and each model observer's own P(g*) (rationality 1, no lapse).", ""]  # fmt: skip
         curves = human_curves(data)
@@ -259,7 +280,7 @@ def plane_section(
     answer over the goals its participant saw: ``participants``' shown_goals), and per set shown."""
     answers = plane_answers(judgements, participants)
     lines = [f"## {slug} (judgement on a plane)", "",
-             f"{len(answers)} answers from {answers['participant'].nunique()} participants.", ""]  # fmt: skip
+             f"{counted(len(answers), 'answer')} from {counted(answers['participant'].nunique(), 'participant')}.", ""]  # fmt: skip
     if not len(answers):
         return lines, {}
     study = PlaneStudy.from_config(config)
@@ -313,13 +334,32 @@ def analyze(
     """Write ``report.md``, its tables as CSV and the figures for the given studies (default:
     all) into ``out``; ``progress``: bars on stderr over the studies and each study's figures."""
     known = study_slugs(url)  # refuses a missing database before anything is written
+    chosen = slugs or known
+    return write_report((read_study(url, slug) for slug in chosen), out, count=len(chosen),
+                        include_excluded=include_excluded, progress=progress)  # fmt: skip
+
+
+def analyze_exports(
+    exports: list[Path], out: str | Path, *, include_excluded: bool = False, progress: bool = False
+) -> dict[str, dict[str, Any]]:
+    """``analyze`` of studies read from their exports (``analysis.data.read_export``): the same
+    report as from the database that exported them. Every export is read before anything is written."""
+    stored = [read_export(path) for path in exports]
+    return write_report(stored, out, count=len(stored), include_excluded=include_excluded, progress=progress)
+
+
+def write_report(
+    studies: Iterable[StoredStudy], out: str | Path, *, count: int, include_excluded: bool = False,
+    progress: bool = False,
+) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """The report of ``studies`` (``count`` of them, for the progress bar) into ``out``."""
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     lines = ["# Legibility study report", ""]
     numbers = {}
-    studies = tqdm(slugs or known, desc="studies", unit=" study", file=sys.stderr, disable=not progress)
-    for slug in studies:
-        stored = read_study(url, slug)
+    bar = tqdm(studies, total=count, desc="studies", unit=" study", file=sys.stderr, disable=not progress)
+    for stored in bar:
+        slug = stored.slug
         if stored.on_a_plane and stored.kind == "learning":
             section, numbers[slug] = plane_learning_section(slug, stored)
             lines += section
@@ -335,19 +375,21 @@ def analyze(
                 study_data(stored), folder, include_excluded=include_excluded, progress=figures
             )
         lines += section
-    studies.close()
+    bar.close()
     (folder / "report.md").write_text("\n".join(lines) + "\n")
     return numbers
 
 
 def _place_counts(ax: Axes, labels: list[tuple[float, float, str, str]]) -> list[Text]:
     """Count labels (x, y, text, colour) beside their points, each at the first of LABEL_OFFSETS
-    where it overlaps no placed label and no point and lies inside the axes; a label with
-    no such place is left out. Draws the figure once to know where things are."""
+    where it overlaps no placed label, no point and no drawn line and lies inside the axes; a
+    label with no such place is left out. Draws the figure once to know where things are."""
     fig = ax.figure
     fig.canvas.draw()
     renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
     inside = ax.get_window_extent(renderer)
+    lines = [line.get_transform().transform_path(line.get_path()) for line in ax.get_lines()
+             if line.get_visible() and np.size(line.get_xydata()) > 2]  # fmt: skip
     half = 3.5 * fig.dpi / 72  # a marker's half width in pixels
     taken = [Bbox.from_extents(px - half, py - half, px + half, py + half)
              for px, py in ax.transData.transform([(x, y) for x, y, _, _ in labels])]  # fmt: skip
@@ -359,7 +401,8 @@ def _place_counts(ax: Axes, labels: list[tuple[float, float, str, str]]) -> list
                                color=colour, ha=ha)  # fmt: skip
             box = text.get_window_extent(renderer)
             fits = inside.x0 <= box.x0 and box.x1 <= inside.x1 and inside.y0 <= box.y0 and box.y1 <= inside.y1
-            if fits and not any(box.overlaps(other) for other in taken):
+            if fits and not any(box.overlaps(other) for other in taken) and not any(
+                    path.intersects_bbox(box, filled=False) for path in lines):
                 taken.append(box)
                 placed.append(text)
                 break
@@ -433,7 +476,8 @@ def calibration_figure(cal: pd.DataFrame) -> Figure:
 def curves_figure(curves: pd.DataFrame) -> Figure:
     """Per trajectory: the share of people naming g* at each prefix length asked, with
     its interval (``human_low``, ``human_high``), and each model's P(g*) (the
-    ``p_target_<model>`` columns of :func:`analysis.judgement.human_curves`)."""
+    ``p_target_<model>`` columns of :func:`analysis.judgement.human_curves`), each model
+    moved sideways by DODGE steps from the next so that equal values stay visible."""
     models = [c.removeprefix("p_target_") for c in curves.columns if c.startswith("p_target_")]
     labels = list(dict.fromkeys(curves["label"]))
     cols = min(4, len(labels))
@@ -448,9 +492,10 @@ def curves_figure(curves: pd.DataFrame) -> Figure:
         err = np.vstack([y - part["human_low"].to_numpy(), part["human_high"].to_numpy() - y])
         ax.errorbar(x, y, yerr=err, marker=MARKERS[ObserverName.HUMAN], markersize=4, capsize=2, color=human,
                     linewidth=1.4, label="people: share naming g* (95 % Wilson CI)", zorder=3)  # fmt: skip
-        for model in models:
-            ax.plot(x, part[f"p_target_{model}"], marker=MARKERS.get(model, "s"), markersize=3.5, linestyle="--",
-                    linewidth=1.1, color=condition_colour(model), label=f"{model}: P(g*)")  # fmt: skip
+        for k, model in enumerate(models):
+            ax.plot(x + DODGE * (k - (len(models) - 1) / 2), part[f"p_target_{model}"], marker=MARKERS.get(model, "s"),
+                    markersize=3.5, linestyle="--", linewidth=1.1, color=condition_colour(model),
+                    label=f"{model}: P(g*)")  # fmt: skip
         ax.set_ylim(-0.03, 1.03)
         ax.set_title(str(label)[:40], fontsize=8)
         ax.set_xlabel("prefix steps", fontsize=8)

@@ -123,6 +123,13 @@ def test_participants_excluded_by_attention_checks_are_left_out(p_database, tmp_
         report = (out / "report.md").read_text()
         assert "72 answers about the goal from 3 participants excluded by the attention checks" in report
         assert int(_table(report, "### Human guesses against the model observers")[0]["n"]) == n
+    with sqlite3.connect(path) as con:  # one excluded: the report says so in the singular
+        con.execute(f"update participants set status = 'completed' where id in ({','.join('?' * 2)})", ids[1:])
+    proc = subprocess.run([sys.executable, "-m", "cli.main", "analyze", "--db", url, "--out", str(out),
+                           "--study", "judge"], cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "24 answers about the goal from 1 participant excluded by the attention checks" in (
+        out / "report.md").read_text()
 
 
 def test_analyze_refuses_a_missing_database_and_creates_nothing(tmp_path):
@@ -299,3 +306,86 @@ def test_the_notebook_without_a_database_says_so_and_creates_nothing(tmp_path, m
                        resources={"metadata": {"path": str(tmp_path)}}).execute()  # fmt: skip
     assert "MissingDatabase" in str(error.value) and "no database at" in str(error.value)
     assert not missing.parent.exists()
+
+
+def test_analyze_reads_a_study_from_its_export_as_from_the_database(p_database, tmp_path):
+    """A researcher downloads the dashboard's zips (or runs `legibility export`) and analyses them
+    elsewhere: the report and its tables are the database's, number for number."""
+    import shutil
+
+    import httpx
+
+    from tests.factories import ADMIN, run_cli
+    from tests.servers import Server, free_port
+
+    path = tmp_path / "copy.sqlite"
+    shutil.copy(p_database.removeprefix("sqlite:///"), path)
+    url = f"sqlite:///{path}"
+    server = Server(url, free_port())
+    server.start()
+    try:
+        for slug in ("judge", "learn"):  # the dashboard's download
+            answer = httpx.get(f"{server.base}/api/v1/admin/studies/{slug}/export", headers=ADMIN, timeout=60)
+            assert answer.status_code == 200 and answer.headers["content-type"] == "application/zip"
+            (tmp_path / f"{slug}.zip").write_bytes(answer.content)
+    finally:
+        server.stop()
+    run_cli("analyze", "--db", url, "--out", str(tmp_path / "from-db"))
+    proc = run_cli("analyze", "--export", str(tmp_path / "judge.zip"), str(tmp_path / "learn.zip"),
+                   "--out", str(tmp_path / "from-zips"))  # fmt: skip
+    assert json.loads(proc.stdout)["studies"] == ["judge", "learn"]
+    run_cli("export", "--db", url, "--study", "judge", "--out", str(tmp_path / "judge-folder"))
+    run_cli("analyze", "--db", url, "--study", "judge", "--out", str(tmp_path / "judge-db"))
+    run_cli("analyze", "--export", str(tmp_path / "judge-folder"), "--out", str(tmp_path / "judge-from-folder"))
+    for db_out, export_out in (("from-db", "from-zips"), ("judge-db", "judge-from-folder")):
+        expected = sorted(p.name for p in (tmp_path / db_out).iterdir() if p.suffix in (".md", ".csv"))
+        got = sorted(p.name for p in (tmp_path / export_out).iterdir() if p.suffix in (".md", ".csv"))
+        assert got == expected and "report.md" in got and len(got) >= 4
+        for name in got:
+            assert (tmp_path / export_out / name).read_text() == (tmp_path / db_out / name).read_text(), name
+    report = (tmp_path / "from-zips" / "report.md").read_text()
+    assert "## judge (judgement)" in report and "## learn (learning)" in report
+
+
+def test_analyze_refuses_what_is_not_an_export_and_writes_nothing(tmp_path):
+    import zipfile
+
+    from tests.factories import run_cli
+
+    not_export = tmp_path / "photos.zip"
+    with zipfile.ZipFile(not_export, "w") as archive:
+        archive.writestr("a.txt", "hello")
+    cases = [
+        ([str(tmp_path / "missing.zip")], "missing.zip: no such file or folder"),
+        ([str(not_export)], "photos.zip: no study.json (a study's export has study.json and a CSV per table)"),
+        ([str(tmp_path / "notes.txt")], "notes.txt: neither a zip nor a folder of a study's export"),
+    ]
+    (tmp_path / "notes.txt").write_text("not a zip")
+    for paths, message in cases:
+        proc = run_cli("analyze", "--export", *paths, "--out", str(tmp_path / "out"), check=False)
+        assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert not (tmp_path / "out").exists()
+    proc = run_cli("analyze", "--export", str(not_export), "--db", "sqlite:///x.sqlite", "--out", str(tmp_path / "o"),
+                   check=False)  # fmt: skip
+    assert proc.returncode == 2 and "--export: reads its studies from the exports; leave out --db" in proc.stderr
+
+
+def test_spearman_of_a_constant_side_is_undefined_and_says_why_without_a_warning():
+    import warnings
+
+    from analysis.report import spearman_line
+
+    legib = pd.DataFrame({"human_legibility": [1.0, 1.0, 1.0, 1.0], "model_legibility": [0.2, 0.5, 0.4, 0.9]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # scipy's ConstantInputWarning would fail here
+        rho = spearman(legib["human_legibility"].to_numpy(), legib["model_legibility"].to_numpy())
+    assert np.isnan(rho.rho) and np.isnan(rho.p_value) and rho.n == 4
+    assert spearman_line(rho, legib) == (
+        "Spearman rho (human vs model lambda): undefined, because people's lambda is the same for every trajectory.")
+    two = spearman(np.array([0.1, 0.2]), np.array([0.3, 0.1]))
+    assert spearman_line(two, legib.head(2)) == (
+        "Spearman rho (human vs model lambda): undefined, because it needs at least 3 trajectories, and there are 2.")
+    varied = legib.assign(human_legibility=[0.1, 0.4, 0.3, 0.8])
+    rho = spearman(varied["human_legibility"].to_numpy(), varied["model_legibility"].to_numpy())
+    assert rho.rho == pytest.approx(stats.spearmanr(varied["human_legibility"], varied["model_legibility"]).statistic)
+    assert spearman_line(rho, varied).startswith("Spearman rho (human vs model lambda) = 1, p = ")

@@ -70,6 +70,9 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
     assert (env["rows"], env["cols"], env["start"], env["goals"], env["target"], env["walls"], env["prior"]) == (
         5, 5, [4, 2], [[0, 4], [0, 0]], 0, [[2, 2]], [1, 2])
     assert config["trajectories"][0]["path"] == [[4, 2], *TRAJECTORY]
+    # goal 2 on the page is goals[1] in the JSON, and the page says that indices count from 0
+    assert page.locator("#goals-body tr").nth(1).locator("td").first.inner_text().strip().endswith("2")
+    assert "Goal 1 is goals[0] in the JSON" in page.locator("#goal-index-note").inner_text()
     # the number on the page is `legibility score`'s for the same path
     env_file = tmp_path / "grid.json"
     env_file.write_text(json.dumps(env))
@@ -113,6 +116,8 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
     assert stored["status"] in ("draft", "active")
     assert page.locator("#launch").is_visible() == (stored["status"] == "draft")
     assert "/s/builder-study" in page.locator("#saved-links").inner_text()
+    # the template's places still to fill are still said once saved (creation's own warning)
+    assert any("[your name]" in w for w in builder_messages(page, "config-warnings"))
     got = httpx.get(f"{server.base}/api/v1/admin/studies/builder-study/config", headers=ADMIN, timeout=30).json()
     assert got["environment"]["walls"] == [[2, 2], [3, 0]] and got["trajectories"][0]["path"][0] == [4, 2]
     shot(page, "61-builder-saved")
@@ -138,4 +143,53 @@ def test_the_builder_draws_a_preset_and_a_path_by_keyboard(server, browser, erro
     assert builder_config(page)["environment"] == "env1"  # drawing a path leaves the preset a preset
     expected = json.loads(run_cli("score", "--env", "env1", "--path", "[[8, 4], [7, 4]]", "--json").stdout)
     assert f"λ = {expected['legibility']:.4f}" in page.locator("#items .legibility").first.inner_text()
+    page.context.close()
+
+
+def test_a_click_on_the_grid_right_after_typing_a_size_is_not_lost(server, browser, errors):
+    # Typing a size and clicking the grid at once: the size applies as the field loses focus,
+    # which redraws the grid between the press and the release of that same click.
+    page = new_page(browser, errors, viewport={"width": 1280, "height": 900})
+    sign_in_to_builder(page, server)
+    page.get_by_label("Rows").fill("6")
+    page.get_by_label("Rows").press("Tab")
+    page.get_by_label("Columns").fill("6")
+    page.get_by_label("Columns").press("Tab")
+    page.get_by_role("button", name="Clear the grid").click()
+    page.get_by_label("toggles a wall").check()
+    page.get_by_label("Rows").fill("7")  # no Tab: the click below takes the focus away
+    click_cell(page, 1, 1)
+    settled(page)
+    env = builder_config(page)["environment"]
+    assert (env["rows"], env["cols"], env["walls"]) == (7, 6, [[1, 1]])
+    page.get_by_label("Columns").fill("8")
+    click_cell(page, 2, 3)
+    settled(page)
+    env = builder_config(page)["environment"]
+    assert (env["rows"], env["cols"], env["walls"]) == (7, 8, [[1, 1], [2, 3]])
+    page.context.close()
+
+
+def test_the_template_fills_the_texts_and_keeps_what_the_researcher_wrote(server, browser, errors):
+    page = new_page(browser, errors, viewport={"width": 1280, "height": 900})
+    sign_in_to_builder(page, server)
+    page.get_by_label("Title").fill("Which way is it heading?")
+    page.get_by_role("button", name="Fill the texts from the template").click()
+    config = builder_config(page)
+    assert config["title"] == "Which way is it heading?"
+    assert "[your name]" in config["consent_text"] and "robot" in config["instructions_text"]
+    assert "kept what you wrote: the title" in page.locator("#texts-status").inner_text()
+    # the consent text edited; the mover renamed: the untouched instructions follow, the edits stay
+    edited = config["consent_text"].replace("[your name]", "Dr Ada Example")
+    page.get_by_label("Consent text").fill(edited)
+    page.get_by_label("The study calls the mover").select_option("agent")
+    page.get_by_role("button", name="Fill the texts from the template").click()
+    config = builder_config(page)
+    assert (config["title"], config["consent_text"]) == ("Which way is it heading?", edited)
+    assert "agent" in config["instructions_text"] and "robot" not in config["instructions_text"]
+    assert "the title, the consent text" in page.locator("#texts-status").inner_text()
+    # an emptied field takes the template's again
+    page.get_by_label("Title").fill("")
+    page.get_by_role("button", name="Fill the texts from the template").click()
+    assert builder_config(page)["title"] == "Where is the agent going?"
     page.context.close()
