@@ -159,7 +159,10 @@ class Driver:
         last = _last_time
         if last[0] is moment:
             return last[1]
-        text = moment.astimezone(UTC).replace(tzinfo=None).isoformat(" ", "microseconds")
+        if moment.tzinfo is UTC:  # utcnow()'s: its text less the "+00:00" (one call, not three)
+            text = moment.isoformat(" ", "microseconds")[:-6]
+        else:
+            text = moment.astimezone(UTC).replace(tzinfo=None).isoformat(" ", "microseconds")
         _remember_time(moment, text)
         return text
 
