@@ -15,17 +15,22 @@ from server.enums import AssignmentStatus, ParticipantStatus, SnippetKind, Snipp
 from server.errors import ApiError
 from server.participants.identity import Participation, authenticate_with, hash_token, participation_query
 from server.participants.schemas import ResponseRequest
-from server.runs.service import SnippetTally, advance_after, resolution
+from server.runs.service import SnippetTally, WaitingRun, advance_after, resolution
 from server.studies.configs_schema import LearningStudyConfig
 
 #: The participant (authenticated by their token), the task the answer is for with what counting
-#: it needs of its snippet, and the participant's response of that ``response_id`` if one is stored.
+#: it needs of its snippet, the participant's response of that ``response_id`` if one is stored,
+#: and the run that waits for the snippet, with its state when this guess may be its last (what
+#: resolving it reads next: one statement fewer an answer; SQLite only, see submit_response).
 _ANSWER_CONTEXT = participation_query(
-    """a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, sn.kind, sn.target_goal, sn.status,
+    f"""a.id, a.participant_id, a.status, a.expires_at, a.snippet_id, sn.kind, sn.target_goal, sn.status,
         sn.guesses, sn.guesses_needed, sn.target_guesses, sn.run_id, sn.mode, sn.step, sn.fraction,
-        r.assignment_id, r.kind, r.correct, r.snippet_id""",
+        r.assignment_id, r.kind, r.correct, r.snippet_id, ru.study_id, ru.waiting_snippet_id,
+        CASE WHEN sn.kind = {sql_literal(SnippetKind.LEARNING)} AND sn.guesses + 1 >= sn.guesses_needed
+            THEN ru.state END""",
     """LEFT JOIN assignments a ON a.public_id = :public_id LEFT JOIN snippets sn ON sn.id = a.snippet_id
-        LEFT JOIN responses r ON r.participant_id = p.id AND r.response_id = :response_id""",
+        LEFT JOIN responses r ON r.participant_id = p.id AND r.response_id = :response_id
+        LEFT JOIN runs ru ON ru.id = sn.run_id""",
 )
 #: PostgreSQL: the token's participant row locked, before ``_ANSWER_CONTEXT`` reads (submit_response).
 _LOCK_PARTICIPANT = Sql("""
@@ -102,7 +107,7 @@ def submit_response(
         driver.one(_LOCK_PARTICIPANT, {"token_hash": hash_token(token)})  # an unknown token: 401 next
     participant, row = authenticate_with(session, token, sql=_ANSWER_CONTEXT,
                                          params={"public_id": body.task_id, "response_id": body.response_id})  # fmt: skip
-    stored_for, kind, correct, snippet_id = row[15:]
+    stored_for, kind, correct, snippet_id = row[15:19]
     if stored_for is not None:  # a response id is the participant's own: another's is no concern here
         if stored_for != row[0]:  # stored for another task (or for none of this id)
             raise ApiError(409, "response_id_taken", "you used this response_id for another answer already")
@@ -125,7 +130,10 @@ def submit_response(
     driver.run(_ANSWERED, {"assignment_id": task.id})
     _count_answer(driver, participant, kind=task.kind, correct=correct)
     if counted is not None:
-        _add_guess(session, counted, correct=correct, participant=participant, now=now)
+        # SQLite: the run's row as the first statement read it, under the write lock held since
+        # BEGIN (on PostgreSQL resolving locks it and reads it then)
+        run = None if driver.postgres else WaitingRun(*row[19:])
+        _add_guess(session, counted, correct=correct, participant=participant, now=now, run=run)
     stored = {
         "response_id": body.response_id,
         "kind": task.kind,
@@ -190,8 +198,9 @@ def _counted(driver: Driver, task: TaskRow, *, participant: Participation) -> Ta
 
 
 def _add_guess(
-    session: Session, task: TaskRow, *, correct: bool, participant: Participation, now: datetime
-) -> None:
+    session: Session, task: TaskRow, *, correct: bool, participant: Participation, now: datetime,
+    run: WaitingRun | None,
+) -> None:  # fmt: skip
     """One more guess on the snippet (atomic increments: safe however many workers answer it).
     A learning snippet's last one resolves it in the same statement (its tally was read
     locked, ``_counted``), and the run waiting for it advances."""
@@ -209,7 +218,7 @@ def _add_guess(
                          target_guesses=target_guesses)  # fmt: skip
     config = participant.config
     study = (participant.study_id, config) if isinstance(config, LearningStudyConfig) else None
-    advance_after(session, snippet=tally, o_hat=o_hat, now=now, study=study)
+    advance_after(session, snippet=tally, o_hat=o_hat, now=now, study=study, waiting=run)
 
 
 def _check_assignment(

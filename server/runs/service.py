@@ -553,17 +553,28 @@ def resolve_snippet(session: Session, *, snippet: Tally, now: datetime) -> None:
     advance_after(session, snippet=snippet, o_hat=o_hat, now=now)
 
 
+class WaitingRun(NamedTuple):
+    """What resolving a snippet reads of the run that waits for it (``_LOCK_WAITING_RUN``'s row)."""
+
+    study_id: int | None
+    waiting_snippet_id: int | None
+    state: str | None
+
+
 def advance_after(
     session: Session, *, snippet: Tally, o_hat: float | None, now: datetime,
-    study: tuple[int, LearningStudyConfig] | None = None,
+    study: tuple[int, LearningStudyConfig] | None = None, waiting: WaitingRun | None = None,
 ) -> None:  # fmt: skip
     """The run waiting for this snippet, just resolved with ``o_hat``, applies it and advances
     (nothing for a snippet no run waits for). ``study``: the id and config of a study the
-    caller read already, used if the run is that study's."""
+    caller read already, used if the run is that study's. ``waiting``: the run's row as the
+    caller read it in this transaction on SQLite (whose write lock it holds since BEGIN), its
+    state included; else the row is read here, locked."""
     if snippet.kind != SnippetKind.LEARNING or snippet.run_id is None:
         return
     driver = Driver.of(session)
-    locked = driver.one(_LOCK_WAITING_RUN, {"run_id": snippet.run_id})
+    locked = waiting if waiting is not None and waiting.state is not None else (
+        driver.one(_LOCK_WAITING_RUN, {"run_id": snippet.run_id}))  # fmt: skip
     if locked is None or locked[1] != snippet.id:
         return
     run = RunRef(id=snippet.run_id, study_id=locked[0])
