@@ -254,13 +254,16 @@ def _advance_human(
         if snippet is None:
             return None
         key = prefix_key_of_indices(env, snippet.indices)
-        earlier = (
-            driver.one(_REUSABLE, {"study_id": run.study_id, "key": key})
-            if policy.reuse_identical_prefixes
-            else None
-        )
+        values = _snippet_values(driver, run=run, snippet=snippet, env=env, key=key, policy=policy, now=now)
+        if not policy.reuse_identical_prefixes:
+            return driver.insert_id(_INSERT_SNIPPET, values)
+        if not driver.postgres:  # published in one statement, unless an earlier snippet is reusable
+            published = driver.insert_id_if(_INSERT_SNIPPET_UNLESS_REUSABLE, values)
+            if published is not None:
+                return published
+        earlier = driver.one(_REUSABLE, {"study_id": run.study_id, "prefix_key": key})
         if earlier is None:
-            return _publish(driver, run=run, snippet=snippet, env=env, key=key, policy=policy, now=now)
+            return driver.insert_id(_INSERT_SNIPPET, values)
         earlier_id, earlier_o_hat, earlier_guesses = earlier
         answer = ObserverAnswer(
             earlier_o_hat or 0.0, "participant", snippet_id=earlier_id, guesses=earlier_guesses
@@ -408,26 +411,32 @@ _SNIPPET_COLUMNS = (
     "study_id", "run_id", "episode", "step", "cells", "prefix_key", "target_goal", "guesses_needed",
     "created_at", "deadline_at",
 )  # fmt: skip
-_INSERT_SNIPPET = Sql(f"""
+_NEW_SNIPPET = f"""
     INSERT INTO snippets ({', '.join(_SNIPPET_COLUMNS)}, kind, mode, position, guesses, target_guesses, status,
-        withdrawn_guesses)
-    VALUES ({placeholders(_SNIPPET_COLUMNS)}, {sql_literal(SnippetKind.LEARNING, SnippetMode.PREFIX)}, 0, 0, 0,
-        {sql_literal(SnippetStatus.OPEN)}, 0)""", returning_id=True)  # fmt: skip
+        withdrawn_guesses)"""  # fmt: skip
+_NEW_SNIPPET_VALUES = f"""{placeholders(_SNIPPET_COLUMNS)}, {sql_literal(SnippetKind.LEARNING, SnippetMode.PREFIX)},
+    0, 0, 0, {sql_literal(SnippetStatus.OPEN)}, 0"""  # fmt: skip
+_INSERT_SNIPPET = Sql(f"{_NEW_SNIPPET} VALUES ({_NEW_SNIPPET_VALUES})", returning_id=True)
 
 #: An earlier snippet of the study with the same prefix that people resolved. A withdrawn
 #: participant's guesses train nothing new: such a prefix is judged afresh.
-_REUSABLE = Sql(f"""
-    SELECT id, o_hat, guesses FROM snippets
-    WHERE study_id = :study_id AND kind = {sql_literal(SnippetKind.LEARNING)} AND prefix_key = :key
-        AND status = {sql_literal(SnippetStatus.RESOLVED)}
-        AND withdrawn_guesses = 0
-    ORDER BY id LIMIT 1""")  # fmt: skip
+_REUSABLE_WHERE = f"""
+    study_id = :study_id AND kind = {sql_literal(SnippetKind.LEARNING)} AND prefix_key = :prefix_key
+        AND status = {sql_literal(SnippetStatus.RESOLVED)} AND withdrawn_guesses = 0"""  # fmt: skip
+_REUSABLE = Sql(f"SELECT id, o_hat, guesses FROM snippets WHERE {_REUSABLE_WHERE} ORDER BY id LIMIT 1")
+#: SQLite: the next snippet inserted unless ``_REUSABLE`` would find one (nothing inserted then),
+#: one statement where most resolutions ran two. (PostgreSQL would type the SELECT's parameters as
+#: text, which a JSON column does not take: there ``_REUSABLE`` runs first.)
+_INSERT_SNIPPET_UNLESS_REUSABLE = Sql(
+    f"{_NEW_SNIPPET} SELECT {_NEW_SNIPPET_VALUES} WHERE NOT EXISTS (SELECT 1 FROM snippets WHERE {_REUSABLE_WHERE})",
+    returning_id=True,
+)
 _LOCK_WAITING_RUN = Sql(
     "SELECT study_id, waiting_snippet_id, state FROM runs WHERE id = :run_id", locks="FOR UPDATE"
 )
 
 
-def _publish(
+def _snippet_values(
     driver: Driver,
     *,
     run: Run | RunRef,
@@ -436,14 +445,14 @@ def _publish(
     key: str,
     policy: HumanFeedbackPolicy,
     now: datetime,
-) -> int:
-    """Publish the snippet people judge next; its id."""
+) -> dict[str, Any]:
+    """The row of the snippet people judge next (``_INSERT_SNIPPET``'s values)."""
     deadline = now + timedelta(seconds=policy.deadline_seconds) if policy.deadline_seconds else None
-    return driver.insert_id(_INSERT_SNIPPET, {
+    return {
         "study_id": run.study_id, "run_id": run.id, "episode": snippet.episode, "step": snippet.steps,
         "cells": cells_json(env, snippet.indices), "prefix_key": key, "target_goal": env.target,
         "guesses_needed": policy.guesses_per_snippet, "created_at": driver.time(now), "deadline_at": driver.time(deadline),
-    })  # fmt: skip
+    }  # fmt: skip
 
 
 def _apply(run_id: int, learner: StepLearner, *, answer: ObserverAnswer, rows: StepRows) -> None:
