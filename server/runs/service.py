@@ -425,10 +425,12 @@ _REUSABLE_WHERE = f"""
         AND status = {sql_literal(SnippetStatus.RESOLVED)} AND withdrawn_guesses = 0"""  # fmt: skip
 _REUSABLE = Sql(f"SELECT id, o_hat, guesses FROM snippets WHERE {_REUSABLE_WHERE} ORDER BY id LIMIT 1")
 #: SQLite: the next snippet inserted unless ``_REUSABLE`` would find one (nothing inserted then),
-#: one statement where most resolutions ran two. (PostgreSQL would type the SELECT's parameters as
-#: text, which a JSON column does not take: there ``_REUSABLE`` runs first.)
+#: one statement where most resolutions ran two; by the prefix's index, as ``_REUSABLE`` finds it
+#: (left to itself SQLite reads every resolved snippet of the study there). PostgreSQL would type
+#: the SELECT's parameters as text, which a JSON column does not take: there ``_REUSABLE`` runs first.
 _INSERT_SNIPPET_UNLESS_REUSABLE = Sql(
-    f"{_NEW_SNIPPET} SELECT {_NEW_SNIPPET_VALUES} WHERE NOT EXISTS (SELECT 1 FROM snippets WHERE {_REUSABLE_WHERE})",
+    f"""{_NEW_SNIPPET} SELECT {_NEW_SNIPPET_VALUES}
+    WHERE NOT EXISTS (SELECT 1 FROM snippets INDEXED BY ix_snippets_prefix_key WHERE {_REUSABLE_WHERE})""",
     returning_id=True,
 )
 _LOCK_WAITING_RUN = Sql(

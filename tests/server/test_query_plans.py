@@ -9,11 +9,13 @@ from pathlib import Path
 
 from server.migrate import upgrade
 from server.participants import answers, identity, tasks
+from server.runs import service
 
 
 def _plan(path: Path, statement: str) -> list[str]:
     params = {"study_id": 1, "participant_id": 1, "now": "2026-01-01 00:00:00.000000", "token_hash": "x",
-              "public_id": "t", "response_id": "r"}
+              "public_id": "t", "response_id": "r", "prefix_key": "k", "run_id": 1, "episode": 0, "step": 1,
+              "cells": "[]", "target_goal": 0, "guesses_needed": 1, "created_at": "c", "deadline_at": None}
     with sqlite3.connect(path) as connection:
         rows = connection.execute(f"EXPLAIN QUERY PLAN {statement}", params).fetchall()
     return [row[3] for row in rows]
@@ -33,3 +35,8 @@ def test_the_participant_loops_lookups_use_indexes_and_count_leases_from_one(tmp
     assert not [step for step in answer if step.startswith("SCAN")], answer
     assert any("(participant_id=? AND response_id=?)" in step for step in answer), answer
     assert any("(public_id=?)" in step for step in answer), answer
+    # an earlier snippet of the prefix is looked for by the prefix, never among all the study's
+    for statement in (service._REUSABLE, service._INSERT_SNIPPET_UNLESS_REUSABLE):
+        reusable = _plan(path, statement.sqlite)
+        assert any("USING INDEX ix_snippets_prefix_key (prefix_key=?)" in step for step in reusable), reusable
+        assert not [step for step in reusable if "ix_snippets_open" in step or step.startswith("SCAN s")], reusable
