@@ -328,20 +328,24 @@ _NODES_10, _WEIGHTS_10 = np.polynomial.legendre.leggauss(10)
 _MAX_ROUNDS = 40
 
 
-def segment_kinks(plane: Plane, starts: np.ndarray, ends: np.ndarray) -> list[list[float]]:
+def segment_kinks(plane: Plane, starts: np.ndarray, ends: np.ndarray, *, sight: np.ndarray | None = None) -> list[list[float]]:
     """``Plane.kinks`` of every segment starts[k] -> ends[k] at once: the same samples (KINK_SAMPLES
-    along each) and the same bisection to KINK_WIDTH, each round one ``routes`` call for all."""
+    along each) and the same bisection to KINK_WIDTH, each round one ``routes`` call for all
+    (``sight``: ``plane.sight_along(starts, ends)``, computed here when None)."""
     from legibility.plane import KINK_SAMPLES, KINK_WIDTH
 
     m = len(starts)
+    sight = plane.sight_along(starts, ends) if sight is None else sight
     u = np.linspace(0.0, 1.0, KINK_SAMPLES)
     along = starts[:, None, :] + u[None, :, None] * (ends - starts)[:, None, :]
-    labels = plane.routes(along.reshape(-1, 2))[1].reshape(m, KINK_SAMPLES, -1)
+    labels = plane.routes(along.reshape(-1, 2), sight=np.repeat(sight, KINK_SAMPLES, axis=0))[1]
+    labels = labels.reshape(m, KINK_SAMPLES, -1)
     edge, i = np.nonzero(np.any(labels[:, 1:] != labels[:, :-1], axis=2))
     lo, hi, low_label = u[i].copy(), u[i + 1].copy(), labels[edge, i]
     while len(edge) and (hi - lo).max() > KINK_WIDTH:
         mid = (lo + hi) / 2.0
-        same = np.all(plane.routes(starts[edge] + mid[:, None] * (ends - starts)[edge])[1] == low_label, axis=1)
+        here = plane.routes(starts[edge] + mid[:, None] * (ends - starts)[edge], sight=sight[edge])[1]
+        same = np.all(here == low_label, axis=1)
         lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
     breaks: list[list[float]] = [[] for _ in range(m)]
     for e, a, b in zip(edge.tolist(), lo.tolist(), hi.tolist(), strict=True):
@@ -364,7 +368,8 @@ def segments_integrals(plane: Plane, starts: np.ndarray, ends: np.ndarray) -> np
 
     m = len(starts)
     result = np.zeros((m, 2))
-    cuts = [sorted({0.0, 1.0, *b}) for b in segment_kinks(plane, starts, ends)]
+    sight = plane.sight_along(starts, ends)  # per edge, not per point (the work is visibility)
+    cuts = [sorted({0.0, 1.0, *b}) for b in segment_kinks(plane, starts, ends, sight=sight)]
     edge = np.concatenate([np.full(len(c) - 1, k) for k, c in enumerate(cuts)]).astype(np.int64)
     lo = np.concatenate([c[:-1] for c in cuts])
     hi = np.concatenate([c[1:] for c in cuts])
@@ -375,7 +380,8 @@ def segments_integrals(plane: Plane, starts: np.ndarray, ends: np.ndarray) -> np
         half = (hi - lo) / 2.0
         u = (lo + hi)[:, None] / 2.0 + half[:, None] * nodes[None, :]
         points = starts[edge][:, None, :] + u[..., None] * (ends - starts)[edge][:, None, :]
-        p = plane.probabilities_at(points.reshape(-1, 2))[:, plane.target].reshape(len(edge), len(nodes))
+        values = plane.goal_values(points.reshape(-1, 2), sight=np.repeat(sight[edge], len(nodes), axis=0))
+        p = plane.probabilities_of_values(values)[:, plane.target].reshape(len(edge), len(nodes))
         f = np.stack([p, u * p], axis=2)  # [pieces, nodes, (P, u P)]
         fine = half[:, None] * np.einsum("n,pnk->pk", _WEIGHTS_20, f[:, :20])
         coarse = half[:, None] * np.einsum("n,pnk->pk", _WEIGHTS_10, f[:, 20:])

@@ -62,6 +62,10 @@ INTERIOR_MARGIN = 1e-9
 #: the width to which each change is bisected before it is handed to the quadrature as a break.
 KINK_SAMPLES = 33
 KINK_WIDTH = 1e-7
+#: ``Plane.sight_along``: how far (a share of the segment) its triangles stretch past each end, and
+#: below what share of the plane's size a triangle is flat or a corner too near its target to read.
+SIGHT_STRETCH = 1e-6
+SIGHT_NEAR = 1e-6
 #: A goal's disc on a participant's page, as a share of the plane's shorter side: a stop-mode
 #: playback ends where the agent reaches the disc of the goal it ends on (the goal itself would
 #: name the answer outright, as a grid's last cell would).
@@ -456,31 +460,104 @@ class Plane:
         table.setflags(write=False)
         return table
 
-    def routes(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def sight_along(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """``[m, N + G]`` int8, of each segment starts[m] -> ends[m] and each corner (then goal):
+        1 when it is in sight from every point of the segment, -1 when from none, 0 when that
+        depends on the point (``routes`` then asks point by point). A lattice's preparation asks
+        V at some 60 points of every edge; this asks per edge instead (docs/plane.md).
+
+        Every sight line from the segment to a target t lies in the triangle (a', b', t), the
+        segment stretched by SIGHT_STRETCH at each end: when the triangle meets no obstacle's
+        interior (``_interiors``), t is in sight from all of it. A connected piece of an interior
+        in the triangle that reaches both of its sides through t separates t from the whole
+        segment, so every sight line crosses it: t is in sight from none. A piece reaches a side
+        when seen from t it covers the stretch beyond a (or b); only its corners farther than
+        SIGHT_NEAR from t are read (nearer, where they fall is a rounding error's guess)."""
+        targets = np.vstack([self.corners, self._goal_array])
+        m, k = len(starts), len(targets)
+        result = np.ones((m, k), dtype=np.int8)
+        if not self.obstacles or not m:
+            return result
+        a, c = np.repeat(starts, k, axis=0), np.tile(targets, (m, 1))
+        span = np.repeat(ends - starts, k, axis=0)
+        lo, hi = a - SIGHT_STRETCH * span, a + (1.0 + SIGHT_STRETCH) * span
+        area = np.abs(_cross(span, c - a))
+        flat = area <= SIGHT_NEAR * np.linalg.norm(span, axis=1) * self._scale
+        result.reshape(-1)[flat] = 0
+        whole = np.flatnonzero(~flat)
+        triangles = shapely.polygons(np.stack([lo[whole], hi[whole], c[whole], lo[whole]], axis=1))
+        hit, obstacle = self._tree.query(triangles, predicate="intersects")
+        pair = whole[hit]
+        result.reshape(-1)[pair] = 0
+        parts, part_of = shapely.get_parts(shapely.intersection(triangles[hit], self._interiors[obstacle]),
+                                           return_index=True)  # fmt: skip
+        xy, vertex_of = shapely.get_coordinates(parts, return_index=True)
+        owner = pair[part_of[vertex_of]]
+        x = xy - c[owner]
+        far = np.linalg.norm(x, axis=1) > SIGHT_NEAR * self._scale
+        u = _cross(x, a[owner] - c[owner]) / np.where(far, _cross(span[owner], x), 1.0)
+        low = np.full(len(parts), np.inf)
+        high = np.full(len(parts), -np.inf)
+        np.minimum.at(low, vertex_of[far], u[far])
+        np.maximum.at(high, vertex_of[far], u[far])
+        covers = (low <= -SIGHT_STRETCH / 2.0) & (high >= 1.0 + SIGHT_STRETCH / 2.0)
+        result.reshape(-1)[pair[part_of[covers]]] = -1
+        return result
+
+    @cached_property
+    def _scale(self) -> float:
+        """The plane's size: what SIGHT_NEAR is a share of."""
+        return max(self.width, self.height)
+
+    def routes(self, points: np.ndarray, *, sight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """V_g at each point (M, G), and the route each takes: the index of the first corner on its
         way to g, or N (the number of corners) when g is in sight. Where the route changes along a
-        trajectory V_g may have a kink."""
+        trajectory V_g may have a kink. ``sight`` (``[M, N + G]``, as ``sight_along`` gives for
+        points on its segments) says which targets are known in sight (1) or hidden (-1): only
+        the others are tested."""
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         n = len(self.corners)
+        known = np.zeros((len(points), n + self.n_goals), dtype=np.int8) if sight is None else sight
         to_goal = np.linalg.norm(points[:, None, :] - self._goal_array[None, :, :], axis=2)
-        in_sight = self.visible(points, self._goal_array)
+        in_sight = known[:, n:] > 0
+        ask = np.nonzero(known[:, n:] == 0)
+        in_sight[ask] = self.blocked(points[ask[0]], self._goal_array[ask[1]]) < 0
         values = np.where(in_sight, to_goal, np.inf)
         labels = np.full(values.shape, n, dtype=np.int64)
         # a goal in sight is reached straight (no route through a corner is shorter): only the
         # points that miss one need their corners, which is most of the work
         hidden = np.flatnonzero(~in_sight.all(axis=1))
         if len(hidden) and n:
-            sight = self.visible(points[hidden], self.corners)
-            to_corner = np.linalg.norm(points[hidden, None, :] - self.corners[None, :, :], axis=2)
-            via = np.where(sight[:, :, None], to_corner[:, :, None] + self.corner_values[None, :, :], np.inf)
-            candidates = np.concatenate([via, values[hidden, None, :]], axis=1)
-            values[hidden] = candidates.min(axis=1)
-            labels[hidden] = candidates.argmin(axis=1)
+            values[hidden], labels[hidden] = self._corner_routes(points[hidden], values[hidden], known=known[hidden, :n])
         return values, labels
 
-    def goal_values(self, points: np.ndarray) -> np.ndarray:
-        """V_g(Q) for every point (rows) and goal (columns)."""
-        return self.routes(points)[0]
+    def _corner_routes(self, points: np.ndarray, direct: np.ndarray, *, known: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``routes`` of points that miss a goal: per goal the cheapest of |Q c| + D_g(c) over the
+        corners c in sight, or ``direct`` (|Q g|, inf when g is hidden; label N), the lowest label
+        among equals. Tested cheapest first: a corner's visibility is asked only while it is some
+        goal's cheapest candidate not yet known (``known``: 1 in sight, -1 hidden, 0 not known),
+        so a point tests a few corners, not all (the visibility tests are nearly all of a
+        lattice's preparation)."""
+        h, n = len(points), len(self.corners)
+        to_corner = np.linalg.norm(points[:, None, :] - self.corners[None, :, :], axis=2)
+        candidates = np.concatenate([to_corner[:, :, None] + self.corner_values[None, :, :], direct[:, None, :]], axis=1)
+        # the direct candidate is known: inf where its goal is hidden
+        known = np.concatenate([known, np.ones((h, 1), dtype=np.int8)], axis=1)
+        rows = np.arange(h)[:, None]
+        while True:
+            masked = np.where(known[:, :, None] < 0, np.inf, candidates)
+            best = masked.argmin(axis=1)  # [h, G]: the first of the cheapest
+            cost = np.take_along_axis(masked, best[:, None, :], axis=1)[:, 0, :]
+            pending = (known[rows, best] == 0) & np.isfinite(cost)
+            if not pending.any():
+                return cost, best
+            asked = np.unique(np.column_stack([np.broadcast_to(rows, best.shape)[pending], best[pending]]), axis=0)
+            sight = self.blocked(points[asked[:, 0]], self.corners[asked[:, 1]]) < 0
+            known[asked[:, 0], asked[:, 1]] = np.where(sight, 1, -1)
+
+    def goal_values(self, points: np.ndarray, *, sight: np.ndarray | None = None) -> np.ndarray:
+        """V_g(Q) for every point (rows) and goal (columns) (``sight``: as ``routes`` takes it)."""
+        return self.routes(points, sight=sight)[0]
 
     @cached_property
     def start_values(self) -> np.ndarray:
@@ -698,6 +775,12 @@ class Plane:
         if model == ObserverName.Q_OBS_D:
             return np.asarray(-sigma * values, dtype=float)
         raise ValueError(f"model: {model!r} on a plane; choose Q-OBS-P or Q-OBS-D")
+
+
+def _cross(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The z of p x q, row by row."""
+    result: np.ndarray = p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+    return result
 
 
 def _show(point: Point) -> str:
