@@ -543,17 +543,23 @@ class Plane:
         candidates = np.concatenate([to_corner[:, :, None] + self.corner_values[None, :, :], direct[:, None, :]], axis=1)
         # the direct candidate is known: inf where its goal is hidden
         known = np.concatenate([known, np.ones((h, 1), dtype=np.int8)], axis=1)
-        rows = np.arange(h)[:, None]
-        while True:
-            masked = np.where(known[:, :, None] < 0, np.inf, candidates)
-            best = masked.argmin(axis=1)  # [h, G]: the first of the cheapest
-            cost = np.take_along_axis(masked, best[:, None, :], axis=1)[:, 0, :]
-            pending = (known[rows, best] == 0) & np.isfinite(cost)
-            if not pending.any():
-                return cost, best
-            asked = np.unique(np.column_stack([np.broadcast_to(rows, best.shape)[pending], best[pending]]), axis=0)
-            sight = self.blocked(points[asked[:, 0]], self.corners[asked[:, 1]]) < 0
-            known[asked[:, 0], asked[:, 1]] = np.where(sight, 1, -1)
+        candidates[known < 0] = np.inf
+        cost = np.empty(direct.shape)
+        best = np.empty(direct.shape, dtype=np.int64)
+        active = np.arange(h)  # the points some goal of which is still pending; ``candidates`` holds their rows
+        while len(active):
+            choice = candidates.argmin(axis=1)  # [active, G]: the first of the cheapest
+            best[active] = choice
+            cost[active] = np.take_along_axis(candidates, choice[:, None, :], axis=1)[:, 0, :]
+            pending = (known[active[:, None], choice] == 0) & np.isfinite(cost[active])
+            row, goal = np.nonzero(pending)
+            asked = np.unique(np.column_stack([row, choice[row, goal]]), axis=0)
+            hidden = self.blocked(points[active[asked[:, 0]]], self.corners[asked[:, 1]]) >= 0
+            known[active[asked[:, 0]], asked[:, 1]] = np.where(hidden, -1, 1)
+            candidates[asked[hidden, 0], asked[hidden, 1]] = np.inf
+            still = pending.any(axis=1)
+            active, candidates = active[still], candidates[still]
+        return cost, best
 
     def goal_values(self, points: np.ndarray, *, sight: np.ndarray | None = None) -> np.ndarray:
         """V_g(Q) for every point (rows) and goal (columns) (``sight``: as ``routes`` takes it)."""
