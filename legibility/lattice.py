@@ -44,6 +44,12 @@ LATTICE_DELTAS: tuple[Cell, ...] = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), 
 LATTICE_ACTIONS = len(LATTICE_DELTAS)
 #: At most as many cells as the largest grid (100 x 100).
 MAX_LATTICE_CELLS = 10_000
+#: At most this much preparation work (``lattice_work``): the edges' integrals of P take some 4-6 us
+#: a unit on a shared 2-core VM, so the largest lattice allowed prepares in about 4 s
+#: (benchmarks/lattice_preparation.py, benchmarks/README.md).
+MAX_LATTICE_WORK = 800_000
+#: ``lattice_work``'s cost of a cell apart from visibility (its quadrature), in squared targets.
+_CELL_WORK = 4
 #: Cells along the longer side of the rectangle when no resolution is given.
 DEFAULT_CELLS_ACROSS = 16
 _SQRT2 = math.sqrt(2.0)
@@ -64,6 +70,31 @@ def _layout(plane: Plane, resolution: float) -> tuple[int, int, Cell]:
     rows = r0 + math.floor(sy / resolution + _EDGE) + 1
     cols = c0 + math.floor((plane.width - sx) / resolution + _EDGE) + 1
     return rows, cols, (r0, c0)
+
+
+def lattice_work(plane: Plane, cells: int) -> int:
+    """What preparing a lattice of ``cells`` costs, in units: cells x (corners + goals + 4)^2.
+    Nearly all of it is the edges' integrals of P (``Lattice.edge_integrals``): per edge, each
+    target (corner or goal) is tested for sight (``Plane.sight_along``), and each point of the
+    quadrature weighs every corner for every goal; measured, per cell it grows as the square of
+    the targets (benchmarks/lattice_preparation.py)."""
+    targets = len(plane.corners) + plane.n_goals
+    return cells * (targets + _CELL_WORK) ** 2
+
+
+def _too_much_work(plane: Plane, resolution: float, *, cells: int) -> str:
+    """Why a resolution is refused for its work, naming a coarser one (2 digits) that passes."""
+    coarser = resolution
+    while True:  # ends: a lattice of one cell is within the cap
+        coarser *= 1.02
+        unit = 10.0 ** (math.floor(math.log10(coarser)) - 1)
+        shown = float(f"{math.ceil(coarser / unit) * unit:.2g}")
+        if lattice_work(plane, math.prod(_layout(plane, shown)[:2])) <= MAX_LATTICE_WORK:
+            break
+    targets = len(plane.corners) + plane.n_goals
+    return (f"{resolution:g} gives {cells} cells; with {len(plane.corners)} corners and {plane.n_goals} goals that is "
+            f"{cells} x ({targets} + {_CELL_WORK})^2 = {lattice_work(plane, cells):,} units of preparation, more than "
+            f"{MAX_LATTICE_WORK:,} (some seconds): use a coarser one, e.g. {shown:g}")  # fmt: skip
 
 
 def _centres(plane: Plane, resolution: float, *, cols: int, n_cells: int, start: Cell) -> np.ndarray:
@@ -100,6 +131,8 @@ class Lattice(Environment):
                 "resolution",
                 f"{resolution:g} gives {rows} x {cols} cells, more than {MAX_LATTICE_CELLS}: use a coarser one",
             )
+        if lattice_work(plane, rows * cols) > MAX_LATTICE_WORK:
+            raise InvalidEnvironment("resolution", _too_much_work(plane, resolution, cells=rows * cols))
         centres = _centres(plane, resolution, cols=cols, n_cells=rows * cols, start=start)
         walls = frozenset(
             (i // cols, i % cols) for i, (x, y) in enumerate(centres.tolist()) if plane._containing_obstacle((x, y)) is not None
