@@ -259,6 +259,20 @@ class Environment:
                     queue.append(nxt)
         return dist
 
+    def moves_from_start(self) -> np.ndarray:
+        """Moves from the start to each cell (-1: out of reach), by the workspace's own moves
+        (``transitions``: a grid's 4, a plane's lattice's 8)."""
+        dist = np.full(self.n_cells, -1, dtype=np.int64)
+        dist[self.start_index] = 0
+        queue = deque([self.start_index])
+        while queue:
+            s = queue.popleft()
+            for nxt in self.transitions[s]:
+                if dist[nxt] < 0:
+                    dist[nxt] = dist[s] + 1
+                    queue.append(int(nxt))
+        return dist
+
     @cached_property
     def goal_distances(self) -> np.ndarray:
         """``goal_distances[s, g]``: shortest-path length d(s, g); -1 where unreachable."""

@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from collections import deque
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from typing import Any
@@ -243,23 +242,10 @@ class Lattice(Environment):
     def move(self, cell: Cell, action: int) -> Cell:
         return self.cell(int(self.transitions[self.index(cell), action]))
 
-    def _moves_from_start(self) -> np.ndarray:
-        """Moves from the start to each cell (-1: out of reach), by the lattice's 8 moves."""
-        dist = np.full(self.n_cells, -1, dtype=np.int64)
-        dist[self.start_index] = 0
-        queue = deque([self.start_index])
-        while queue:
-            s = queue.popleft()
-            for nxt in self.transitions[s]:
-                if dist[nxt] < 0:
-                    dist[nxt] = dist[s] + 1
-                    queue.append(int(nxt))
-        return dist
-
     @cached_property
     def reachable(self) -> np.ndarray:
         """Whether each cell can be reached from the start by lattice moves."""
-        result: np.ndarray = self._moves_from_start() >= 0
+        result: np.ndarray = self.moves_from_start() >= 0
         return result
 
     # ------------------------------------------------------------------ values

@@ -9,9 +9,10 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from server.enums import SnippetKind, SnippetMode
+from legibility.observers import ObserverName
+from server.enums import SnippetKind, SnippetMode, Strategy
 from server.models import Snippet, Study
-from server.studies.configs_schema import JudgementStudyConfig, LearningStudyConfig
+from server.studies.configs_schema import HumanFeedbackPolicy, JudgementStudyConfig, LearningStudyConfig
 
 
 def design_warnings(
@@ -36,8 +37,59 @@ def design_warnings(
             + (f", at one of its {lengths} lengths)" if lengths > 1 else ")")
         )
         tasks = trajectories
+    if isinstance(config, LearningStudyConfig):
+        warnings += quota_warnings(config)
     warnings += attention_warnings(config, tasks=tasks)
     return warnings
+
+
+def snippets_per_episode(config: LearningStudyConfig, policy: HumanFeedbackPolicy) -> tuple[int, int]:
+    """The snippets people judge in one judged episode of an every-step run: (if the episode takes
+    the shortest path, if it runs long). People see steps K = 1, 1 + every_steps, ... of the
+    episode short enough to show (K + 1 cells, at most ``max_snippet_cells``), up to its last step
+    that does not end on the target (``server.runs.service``): a shortest path of d moves has d - 1
+    of them, a long episode (a learner's early ones wander, up to ``max_steps``) all that fit."""
+    env = config.env()
+    shortest = int(env.moves_from_start()[env.target_index])
+    longest = min(policy.max_snippet_cells - 1, config.parameters.max_steps)
+    short = min(longest, shortest - 1)
+    return -(-short // policy.every_steps), -(-longest // policy.every_steps)
+
+
+def quota_warnings(config: LearningStudyConfig) -> list[str]:
+    """The guesses the human conditions need against what the quota gives (participant_quota x
+    tasks_per_participant), counted with the study's own workspace: a plane's lattice has longer
+    episodes than a small grid, so more snippets an episode. Identical prefixes reused
+    (``reuse_identical_prefixes``) need fewer."""
+    needed = [0, 0]  # if every episode is shortest, if episodes run long
+    parts = []
+    for condition in config.conditions:
+        if condition.observer != ObserverName.HUMAN:
+            continue
+        policy = config.condition_policy(condition)
+        if policy.strategy == Strategy.LEARNED:
+            needed = [n + (policy.guess_budget or 0) * condition.runs for n in needed]
+            parts.append(f"{_count(condition.runs, 'run')} x a guess budget of {policy.guess_budget}")
+            continue
+        episodes = config.episodes if policy.judged_episodes == "all" else len(policy.judged_episodes)
+        per_episode = snippets_per_episode(config, policy)
+        needed = [n + condition.runs * episodes * k * policy.guesses_per_snippet for n, k in zip(needed, per_episode, strict=True)]
+        parts.append(
+            f"{_count(condition.runs, 'run')} x {_count(episodes, 'judged episode')} x up to "
+            f"{_count(per_episode[1], 'snippet')} ({per_episode[0]} if it takes the shortest path) x "
+            f"{_count(policy.guesses_per_snippet, 'guess', 'guesses')}"
+        )
+    capacity = config.participant_quota * config.tasks_per_participant
+    if needed[1] <= capacity:
+        return []
+    enough = -(-needed[1] // config.tasks_per_participant)
+    return [
+        f"participant_quota: the human conditions may need {needed[1]:,} guesses ({'; '.join(parts)}; "
+        f"{needed[0]:,} if every episode takes the shortest path, fewer when identical prefixes are reused), "
+        f"more than the quota gives: {config.participant_quota} participants x {config.tasks_per_participant} "
+        f"tasks = {capacity:,}; a run waits when the quota is full: raise participant_quota to {enough} "
+        "or tasks_per_participant"
+    ]
 
 
 def _prefixes_shown(config: JudgementStudyConfig, path: list[list[Any]]) -> int:
@@ -58,6 +110,10 @@ def judgement_shape(session: Session, *, study_id: int) -> tuple[int, int]:
     )
     row = session.execute(select(func.count(), func.max(per_position.c.lengths)).select_from(per_position)).one()
     return int(row[0] or 0), int(row[1] or 0)
+
+
+def _count(n: int, word: str, plural: str | None = None) -> str:
+    return f"{n} {word if n == 1 else plural or word + 's'}"
 
 
 def attention_warnings(config: LearningStudyConfig | JudgementStudyConfig, *, tasks: int) -> list[str]:
