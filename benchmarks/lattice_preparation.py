@@ -7,7 +7,7 @@ Preparing a lattice is laying it out and computing every edge's integrals of P
 (``Lattice.edge_integrals``, nearly all of the time): what a learning study on a plane waits
 for once per process. Each case runs in a fresh process (the plane's caches are cold, as in a
 server after a restart), here and, with ``--before``, on that checkout's ``legibility``; each
-prints its wall time (best of ``--repeat``), its cells, corners and goals, ``lattice_work`` (the
+prints its CPU time (best of ``--repeat``; the machine is shared), its cells, corners and goals, ``lattice_work`` (the
 cap's units) and whether the two checkouts' edge integrals are the same to the last bit.
 """
 
@@ -43,7 +43,7 @@ def octagons(count: int, corners: int) -> dict[str, Any]:
 
 #: (plane, resolution): the tester's wall at 425 and 1,734 cells and near the cap, the pentagon
 #: at 1,089 cells and near the cap, 128 corners at the cap.
-CASES = [(WALL, 0.5), (WALL, 0.24), (WALL, 0.18), (PENTAGON, 0.3), (PENTAGON, 0.13), (octagons(16, 8), 1.4)]
+CASES = [(WALL, 0.5), (WALL, 0.24), (WALL, 0.18), (PENTAGON, 0.3), (PENTAGON, 0.13), (octagons(16, 8), 1.5)]
 
 #: What one process measures: it prints a JSON line, and saves the edge integrals for the comparison.
 _CHILD = """
@@ -55,10 +55,10 @@ resolution, repeat = float(sys.argv[2]), int(sys.argv[3])
 times = []
 for _ in range(repeat):
     fresh = Plane.from_dict(json.loads(sys.argv[1]))
-    start = time.perf_counter()
+    start = time.process_time()
     lattice = Lattice.build(fresh, resolution)
     lattice.edge_integrals
-    times.append(time.perf_counter() - start)
+    times.append(time.process_time() - start)
 np.save(sys.argv[4], lattice.edge_integrals)
 print(json.dumps({"seconds": min(times), "cells": lattice.n_cells}))
 """

@@ -146,16 +146,15 @@ class Lattice(Environment):
         seen: dict[Cell, int] = {}
         for i, cell in enumerate(self.goals):
             where = f"goals[{i}] {list(self.plane.goals[i])}"
+            at = f"at resolution {self.resolution:g}: use a finer one"
             if cell == self.start:
-                raise InvalidEnvironment("resolution", f"{where} falls in the start's cell at {self.resolution:g}: use a finer one")
+                raise InvalidEnvironment("resolution", f"{where} falls in the same lattice cell as the start {at}")
             if cell in seen:
                 raise InvalidEnvironment(
-                    "resolution", f"{where} falls in the cell of goals[{seen[cell]}] at {self.resolution:g}: use a finer one"
+                    "resolution", f"{where} falls in the same lattice cell as goals[{seen[cell]}] {at}"
                 )
             if cell in self.walls or not self.reachable[self.index(cell)]:
-                raise InvalidEnvironment(
-                    "resolution", f"{where}: its cell is blocked or out of reach at {self.resolution:g}: use a finer one"
-                )
+                raise InvalidEnvironment("resolution", f"{where}: its lattice cell is blocked or out of reach {at}")
             seen[cell] = i
 
     def with_goals(self, known: list[int]) -> Lattice:

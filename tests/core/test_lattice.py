@@ -105,9 +105,9 @@ def test_running_sums_give_every_prefix_its_own_legibility():
         ([SQUARE], 0, "expected a positive number"),
         ([SQUARE], -1.0, "expected a positive number"),
         ([SQUARE], 0.05, f"more than {MAX_LATTICE_CELLS}"),
-        ([], 6.0, "goals[1] [7.0, 8.0] falls in the cell of goals[0]"),
-        ([SQUARE], 6.0, "goals[0] [3.0, 8.0]: its cell is blocked or out of reach"),  # up is through the square
-        ([], 20.0, "falls in the start's cell"),
+        ([], 6.0, "goals[1] [7.0, 8.0] falls in the same lattice cell as goals[0] at resolution 6"),
+        ([SQUARE], 6.0, "goals[0] [3.0, 8.0]: its lattice cell is blocked or out of reach at resolution 6"),  # up is through the square
+        ([], 20.0, "falls in the same lattice cell as the start at resolution 20"),
     ],
 )
 def test_a_resolution_that_makes_no_usable_lattice_is_refused_by_name(obstacles, resolution, rule):

@@ -69,6 +69,9 @@ def test_the_same_seed_learns_the_same_trajectories_on_a_plane(cli, small):
     [
         (("--resolution", "0"), "--resolution: expected a positive number"),
         (("--resolution", "0.01"), "--resolution: 0.01 gives"),
+        # 8,366 cells (within 10,000), but 8,366 x (4 corners + 2 goals + 4)^2 to prepare
+        (("--resolution", "0.09"), "--resolution: 0.09 gives 8366 cells; with 4 corners and 2 goals that is 8366 x "
+         "(6 + 4)^2 = 836,600 units of preparation, more than 800,000 (some seconds): use a coarser one, e.g. 0.094"),
         (("--engine", "compiled"), "a plane's lattice runs on numpy"),
         (("--figures", "figs"), "--figures: grids only so far"),
     ],

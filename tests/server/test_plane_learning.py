@@ -86,7 +86,7 @@ def is_lattice_path(points: list, *, start: list, h: float) -> bool:
 
 @pytest.mark.parametrize(("change", "field", "message"), [
     ({"resolution": 0.05}, "resolution", "0.05 gives 201 x 201 cells, more than 10000: use a coarser one"),
-    ({"resolution": 5}, "resolution", "goals[1] [7.0, 8.0] falls in the cell of goals[0] at 5: use a finer one"),
+    ({"resolution": 5}, "resolution", "goals[1] [7.0, 8.0] falls in the same lattice cell as goals[0] at resolution 5: use a finer one"),
     ({"resolution": -1}, "resolution", "Input should be greater than 0"),
     ({"environment": "env1"}, "resolution", "a grid has its own cells; a resolution is for a plane's lattice"),
     ({"conditions": [{"observer": "Q-OBS-L", "shaping": "potential"}]}, "conditions[0].shaping",
@@ -277,3 +277,55 @@ def test_a_study_without_a_resolution_stores_the_default_one(client):
     assert [(c["observer"], c["shaping"]) for c in stored["conditions"]] == [("human", "cost"), ("Q-OBS-L", "policy")]
     exported = client.get("/api/v1/admin/studies/plane-default/export?format=json", headers=ADMIN).json()
     assert exported["study"]["lattice"] == {"resolution": 0.625, "rows": 16, "cols": 17}
+
+
+#: The independent tester's slow plane: 12 x 8, a wall across most of its width (9 corners), 3 goals.
+WALL = {"kind": "plane", "name": "wall", "width": 12, "height": 8, "start": [6, 0.5], "goals": [[2, 7], [6, 7], [10, 7]],
+        "obstacles": [[[1, 3], [4, 3], [6, 3.5], [8, 3], [11, 3], [11, 4], [8, 4.5], [4, 4.5], [1, 4]]]}  # fmt: skip
+
+
+def test_a_lattice_too_costly_to_prepare_is_refused_naming_a_resolution_that_passes(client):
+    # 9,801 cells x (9 corners + 3 goals + 4)^2: some 15 s of preparation (benchmarks/lattice_preparation.py)
+    config = learning("plane-costly", environment=WALL, resolution=0.1)
+    refused = client.post("/api/v1/admin/studies", json=config, headers=ADMIN)
+    assert refused.status_code == 422, refused.text
+    [error] = [e for e in refused.json()["errors"] if e["field"] == "resolution"]
+    assert error["message"] == (
+        "0.1 gives 9801 cells; with 9 corners and 3 goals that is 9801 x (12 + 4)^2 = 2,509,056 units of "
+        "preparation, more than 800,000 (some seconds): use a coarser one, e.g. 0.18")
+    assert client.get("/api/v1/admin/studies/plane-costly", headers=ADMIN).status_code == 404
+    # the builder says the same before anything is saved
+    checked = client.post("/api/v1/admin/builder/validate", json=config, headers=ADMIN)
+    assert any(e["field"] == "resolution" and "e.g. 0.18" in e["message"] for e in checked.json()["errors"]), checked.text
+    # the resolution it names passes, and one a little finer does not
+    assert client.post("/api/v1/admin/studies", json={**config, "resolution": 0.18}, headers=ADMIN).status_code == 201
+    finer = client.post("/api/v1/admin/studies", json={**config, "slug": "plane-finer", "resolution": 0.17}, headers=ADMIN)
+    assert finer.status_code == 422 and "e.g. 0.18" in finer.text
+
+
+def test_creation_warns_when_a_plane_human_run_needs_more_guesses_than_the_quota(client):
+    # every episode judged (the default): a lattice's episodes are long, so up to max_snippet_cells - 1
+    # = 19 snippets an episode; 2 runs x 60 episodes x 19 = 2,280 guesses, more than 100 x 20
+    config = learning("plane-quota", episodes=60, conditions=[{"observer": "human", "runs": 2}], human_feedback={},
+                      tasks_per_participant=20)  # fmt: skip
+    lattice = lattice_of(Plane.from_dict(SQUARE), 1.0)
+    shortest = int(lattice.moves_from_start()[lattice.target_index])  # moves from the start to the target
+    expected = (
+        f"participant_quota: the human conditions may need 2,280 guesses (2 runs x 60 judged episodes x up to "
+        f"19 snippets ({shortest - 1} if it takes the shortest path) x 1 guess; {2 * 60 * (shortest - 1):,} if every "
+        "episode takes the shortest path, fewer when identical prefixes are reused), more than the quota gives: "
+        "100 participants x 20 tasks = 2,000; a run waits when the quota is full: raise participant_quota to 114 "
+        "or tasks_per_participant"
+    )
+    created = client.post("/api/v1/admin/studies?draft=true", json=config, headers=ADMIN)
+    assert created.status_code == 201, created.text
+    assert created.json()["warnings"] == [expected]
+    # the builder's validation and a draft's new config say it too; a quota that suffices says nothing
+    checked = client.post("/api/v1/admin/builder/validate", json=config, headers=ADMIN).json()["warnings"]
+    assert {"field": "participant_quota", "message": expected.split(": ", 1)[1]} in checked
+    replaced = client.put("/api/v1/admin/studies/plane-quota/config", json={**config, "participant_quota": 114},
+                          headers=ADMIN)  # fmt: skip
+    assert replaced.status_code == 200 and replaced.json()["warnings"] == [], replaced.text
+    # judging every 4th step asks ceil(19 / 4) = 5 snippets an episode at most: 600 guesses, within the quota
+    sparse = {**config, "slug": "plane-quota-sparse", "human_feedback": {"every_steps": 4}}
+    assert client.post("/api/v1/admin/studies", json=sparse, headers=ADMIN).json()["warnings"] == []
