@@ -24,12 +24,16 @@ def softmax(logits: np.ndarray, rationality: float = 1.0) -> np.ndarray:
     the project (goal inference, the analysis' observer models, the bots).
 
     Subtracting the maximum changes nothing mathematically and keeps exp() finite;
-    a logit of -inf gets probability 0.
+    a logit of -inf gets probability 0. A row whose logits are all -inf (no choice has any
+    weight: a point of a plane from which no goal can be reached, e.g. inside an obstacle) has
+    no distribution: NaN throughout, as the grid's tables mark a wall's row, quietly.
     """
     logits = np.asarray(logits, dtype=float)
     # 0 * -inf is nan: at rationality 0 a logit of -inf (a goal not shown) still gets P = 0
     z = rationality * logits if rationality != 0 else np.where(np.isneginf(logits), -np.inf, 0.0)
-    z = z - z.max(axis=-1, keepdims=True)
+    top = z.max(axis=-1, keepdims=True)
+    # -inf - -inf would be NaN with a RuntimeWarning: a row of no weight is NaN by choice
+    z = np.where(np.isneginf(top), np.nan, z - np.where(np.isneginf(top), 0.0, top))
     weights = np.exp(z)
     result: np.ndarray = weights / weights.sum(axis=-1, keepdims=True)
     return result

@@ -538,7 +538,7 @@ class Plane:
         goal's cheapest candidate not yet known (``known``: 1 in sight, -1 hidden, 0 not known),
         so a point tests a few corners, not all (the visibility tests are nearly all of a
         lattice's preparation)."""
-        h, n = len(points), len(self.corners)
+        h = len(points)
         to_corner = np.linalg.norm(points[:, None, :] - self.corners[None, :, :], axis=2)
         candidates = np.concatenate([to_corner[:, :, None] + self.corner_values[None, :, :], direct[:, None, :]], axis=1)
         # the direct candidate is known: inf where its goal is hidden

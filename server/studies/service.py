@@ -284,6 +284,22 @@ def _judged_path(env: Any, cells: list[list[int]]) -> list[list[Any]]:
     return [p for i, p in enumerate(points) if i == 0 or p != points[i - 1]]
 
 
+def _environment_name(environment: str | dict[str, Any]) -> str:
+    if isinstance(environment, str):
+        return f"the preset {environment!r}"
+    return f"the {environment.get('kind', 'grid')} {environment.get('name', 'custom')!r}"
+
+
+def _other_environment(config: JudgementStudyConfig, *, source: StudyBase) -> str:
+    """Why a from_study's trajectories do not fit: the two environments, and what was assumed."""
+    mine = _environment_name(config.environment)
+    if "environment" not in config.model_fields_set:
+        mine += " (no environment was given: the default is 'env1')"
+    return (f"from_study.study: {config.from_study.study if config.from_study else ''!r} learned on "
+            f"{_environment_name(source.environment)}, this study is on {mine}: set environment to the "
+            "learning study's")  # fmt: skip
+
+
 def _paths_from_learning_study(
     session: Session, config: JudgementStudyConfig
 ) -> list[tuple[str, list[list[Any]]]]:
@@ -293,7 +309,7 @@ def _paths_from_learning_study(
     if study is None or study.kind not in (StudyKind.LEARNING, StudyKind.SIMULATION):
         raise ApiError(422, "invalid_request", f"from_study.study: no learning study {source.study!r}")
     if study_config(study).workspace() != config.workspace():
-        raise ApiError(422, "invalid_request", "from_study.study: it uses another environment")
+        raise ApiError(422, "invalid_request", _other_environment(config, source=study_config(study)))
     out: list[tuple[str, list[list[Any]]]] = []
     env = study_config(study).env()
     for condition in study.conditions:

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 
 import numpy as np
 import pytest
 
 from legibility.environment import PRESETS, IllegalPath, InvalidEnvironment
-from legibility.inference import goal_probabilities, legibility
+from legibility.inference import goal_probabilities, legibility, softmax
 from legibility.lattice import lattice_of
 from legibility.plane import MAX_CORNERS, MAX_GOALS, MAX_OBSTACLES, Plane, PlanePath
 from legibility.plane_optimise import initial_waypoints, most_legible_path, optimise_waypoints
@@ -254,3 +255,19 @@ def test_with_no_slack_the_shortest_path_is_returned():
     workspace = plane(obstacles=[SQUARE])
     result = most_legible_path(workspace, slack=0.0, waypoints=3, seed=0, restarts=1)
     assert result.length <= result.shortest_length and result.legibility >= result.shortest_legibility
+
+
+def test_a_point_from_which_no_goal_is_reached_has_no_posterior_and_no_warning():
+    # inside the square every sight line crosses its interior: V is inf for both goals, every
+    # logit -inf; softmax gives NaN (as a grid's wall) instead of -inf - -inf's RuntimeWarning
+    workspace = plane(obstacles=[SQUARE])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        p = workspace.probabilities_at(np.array([[5.0, 4.0], [5.0, 0.5], [3.0, 4.0]]))
+    assert np.isnan(p[0]).all()
+    assert np.isfinite(p[1:]).all() and np.allclose(p[1:].sum(axis=1), 1.0)
+    assert p[1] == pytest.approx([0.5, 0.5])  # the start: the prior, as before
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rows = softmax(np.array([[-np.inf, -np.inf], [0.0, -np.inf]]))
+    assert np.isnan(rows[0]).all() and rows[1].tolist() == [1.0, 0.0]

@@ -258,6 +258,12 @@ def test_a_judgement_study_takes_a_plane_learning_studys_final_trajectories_as_p
     assert all(legibility is not None for legibility, _ in finals.values())  # both reach the target
     judged = {"kind": "judgement", "slug": "plane-judged", "environment": SQUARE, "mode": "stop",
               "from_study": {"study": "plane-source", "best": 1, "worst": 0}}  # fmt: skip
+    # without its environment a judgement study is on env1, and the error says so and what to set
+    unset = client.post("/api/v1/admin/studies", json={k: v for k, v in judged.items() if k != "environment"}, headers=ADMIN)
+    assert unset.status_code == 422
+    assert unset.json()["message"] == (
+        "from_study.study: 'plane-source' learned on the plane 'square', this study is on the preset 'env1' (no "
+        "environment was given: the default is 'env1'): set environment to the learning study's")
     created = client.post("/api/v1/admin/studies", json=judged, headers=ADMIN)
     assert created.status_code == 201, created.text
     snippets = client.get("/api/v1/admin/studies/plane-judged/export?format=json", headers=ADMIN).json()["snippets"]
