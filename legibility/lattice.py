@@ -49,6 +49,9 @@ MAX_LATTICE_CELLS = 10_000
 MAX_LATTICE_WORK = 800_000
 #: ``lattice_work``'s cost of a cell apart from visibility (its quadrature), in squared targets.
 _CELL_WORK = 4
+#: A cell's centre is rounded to this many decimals (the start's own coordinates are decimals): what
+#: the pages, the export and `legibility score` read is what the lattice uses.
+CENTRE_DECIMALS = 12
 #: Cells along the longer side of the rectangle when no resolution is given.
 DEFAULT_CELLS_ACROSS = 16
 _SQRT2 = math.sqrt(2.0)
@@ -99,7 +102,9 @@ def _too_much_work(plane: Plane, resolution: float, *, cells: int) -> str:
 def _centres(plane: Plane, resolution: float, *, cols: int, n_cells: int, start: Cell) -> np.ndarray:
     rows_, cols_ = np.divmod(np.arange(n_cells), cols)
     sx, sy = plane.start
-    return np.column_stack([sx + (cols_ - start[1]) * resolution, sy + (start[0] - rows_) * resolution])
+    centres = np.column_stack([sx + (cols_ - start[1]) * resolution, sy + (start[0] - rows_) * resolution])
+    # the start plus a whole number of cells, rounded: 3.4, not 3.4000000000000004, in every use alike
+    return np.round(centres, CENTRE_DECIMALS)
 
 
 def _nearest(point: Point, *, resolution: float, rows: int, cols: int, start: Cell, origin: Point) -> Cell:

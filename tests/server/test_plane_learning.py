@@ -15,6 +15,7 @@ import math
 import subprocess
 import sys
 import time
+from decimal import Decimal
 from itertools import pairwise
 
 import httpx
@@ -335,3 +336,30 @@ def test_creation_warns_when_a_plane_human_run_needs_more_guesses_than_the_quota
     # judging every 4th step asks ceil(19 / 4) = 5 snippets an episode at most: 600 guesses, within the quota
     sparse = {**config, "slug": "plane-quota-sparse", "human_feedback": {"every_steps": 4}}
     assert client.post("/api/v1/admin/studies", json=sparse, headers=ADMIN).json()["warnings"] == []
+
+
+def on_the_lattice_exactly(points: list, *, start: list, h: str) -> bool:
+    """Whether each coordinate is the decimal start + k h itself (no 3.4000000000000004)."""
+    step = Decimal(h)
+    return all(v == float(Decimal(str(s)) + round((v - s) / float(step)) * step)
+               for point in points for v, s in zip(point, start, strict=True))  # fmt: skip
+
+
+def test_served_lattice_points_are_clean_decimals_that_score_the_same(client, tmp_path):
+    # at 0.7 the start 5 + (-2) x 0.7 would be 3.5999999999999996 unrounded
+    config = learning("plane-clean", resolution=0.7, episodes=40, seed=3)
+    assert client.post("/api/v1/admin/studies", json=config, headers=ADMIN).status_code == 201
+    shown = Participant(client, "plane-clean").task()["task"]["cells"]  # what the page is sent
+    assert len(shown) >= 2 and on_the_lattice_exactly(shown, start=[5, 0.5], h="0.7")
+    wait_for_runs(client, "plane-clean")
+    exported = client.get("/api/v1/admin/studies/plane-clean/export?format=json", headers=ADMIN).json()
+    trajectories = [json.loads(e["trajectory"]) for e in exported["episodes"]]
+    assert all(on_the_lattice_exactly(t, start=[5, 0.5], h="0.7") for t in trajectories)
+    run = next(r for r in exported["runs"] if r["observer"] == "Q-OBS-L")
+    final = json.loads(run["final_trajectory"])
+    assert run["final_reached"] and on_the_lattice_exactly(final, start=[5, 0.5], h="0.7")
+    # `legibility score` of the exported points gives the run's lambda
+    (tmp_path / "square.json").write_text(json.dumps(SQUARE))
+    moving = [p for i, p in enumerate(final) if i == 0 or p != final[i - 1]]
+    scored = run_cli("score", "--env-file", str(tmp_path / "square.json"), "--path", json.dumps(moving), "--json")
+    assert json.loads(scored.stdout)["legibility"] == pytest.approx(run["final_legibility"], abs=1e-9)
