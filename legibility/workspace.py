@@ -239,11 +239,25 @@ def load_workspace(data: Any) -> Workspace[Any]:
     return KINDS[kind](data)
 
 
-def target_probability_at(workspace: Workspace[Any], path: Any, fraction: float) -> float:
+def target_probability_at(
+    workspace: Workspace[Any], path: Any, fraction: float, *, shown_goals: Sequence[int] | None = None
+) -> float:
     """P(g* | S -> xi(fraction T)): the model's belief in the target once the path has been seen
-    up to ``fraction`` of its duration (what a judgement's answer is set beside)."""
+    up to ``fraction`` of its duration (what a judgement's answer is set beside), for a
+    participant shown ``shown_goals`` only (None: every goal; ``shown_target_probability``)."""
     shown = workspace.prefix(path, fraction)
-    return float(workspace.goal_probabilities(shown)[-1, workspace.target])
+    return shown_target_probability(workspace.goal_probabilities(shown)[-1], target=workspace.target,
+                                    shown_goals=shown_goals)  # fmt: skip
+
+
+def shown_target_probability(probabilities: np.ndarray, *, target: int, shown_goals: Sequence[int] | None) -> float:
+    """P(g*) for an observer shown only ``shown_goals`` (None: every goal): the posterior
+    ``probabilities`` (one per goal) renormalised over them. The same as masking the others'
+    logits to -inf (``legibility.plane_fit.Answers``, the analysis' fit) and as the prior
+    restricted to them and renormalised (``Plane.known``, ``inference.known_environment``)."""
+    if shown_goals is None:
+        return float(probabilities[target])
+    return float(probabilities[target] / probabilities[list(shown_goals)].sum())
 
 
 @lru_cache(maxsize=128)

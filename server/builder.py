@@ -21,6 +21,7 @@ import re
 from collections.abc import Sequence
 from typing import Annotated, Any
 
+import numpy as np
 from fastapi import APIRouter, Body
 from fastapi.exceptions import RequestValidationError
 from pydantic import Field
@@ -31,7 +32,7 @@ from legibility.environment import PRESETS, Environment, IllegalPath, InvalidEnv
 from legibility.frontier import frontier, shortest_length
 from legibility.inference import sampled_legibility
 from legibility.plane import IllegalSegment
-from legibility.workspace import GridWorkspace, Workspace, cached_workspace
+from legibility.workspace import GridWorkspace, Workspace, cached_workspace, shown_target_probability
 from server.api import Answer, Strict, errors
 from server.dependencies import AdminDep, DatabaseDep
 from server.enums import ParticipantStatus, SnippetKind
@@ -376,7 +377,7 @@ def _trajectory_rows(
             item = trajectories[position] = {
                 "position": position, "label": label, "length": _duration(env, path), "path": env.path_json(path),
                 "model_legibility": env.legibility(path), "prefixes": [],
-                "_p0": float(env.goal_probabilities(env.prefix(path, 0.0))[0, env.target]),
+                "_p0": _model_p_target(config, env.goal_probabilities(env.prefix(path, 0.0))[0]),
             }  # fmt: skip
         n, hits, stop, shown = tallies.get((snippet_id, False), (0, 0, None, None))
         prefix = env.read_path(cells)
@@ -384,10 +385,10 @@ def _trajectory_rows(
         item["prefixes"].append({
             "prefix_length": length, "fraction": fraction if fraction is not None else length / item["length"],
             "guesses": n, "target_guesses": hits, "human_p_target": hits / n if n else None,
-            "model_p_target": float(env.goal_probabilities(prefix)[-1, env.target]),
+            "model_p_target": _model_p_target(config, env.goal_probabilities(prefix)[-1]),
             **({"mean_stop_step": stop, "mean_fraction_shown": shown} if config.mode == "stop" else {}),
         })  # fmt: skip
-    prior = float(env.prior_weights[env.target])
+    prior = _model_p_target(config, np.asarray(env.prior_weights))  # over the goals people saw
     for item in trajectories.values():
         p0 = item.pop("_p0")  # the model's P at the start (the prior, as its table has it)
         asked = [x for x in item["prefixes"] if x["guesses"]]
@@ -399,6 +400,15 @@ def _trajectory_rows(
             model = sampled_legibility([p0] + [x["model_p_target"] for x in asked], t, length=item["length"])
         item["human_legibility"], item["model_legibility_same_points"] = human, model
     return list(trajectories.values())
+
+
+def _model_p_target(config: JudgementStudyConfig, probabilities: np.ndarray) -> float:
+    """The model's P(g*) at a prefix's end as the study's participants see the goals: every goal,
+    or with ``shown_goals`` the mean over the sets (given in turn, to equally many participants)
+    of P renormalised over each (``shown_target_probability``, the export's and the analysis')."""
+    target = config.workspace().target
+    sets: list[list[int] | None] = list(config.shown_goals) if config.shown_goals else [None]
+    return sum(shown_target_probability(probabilities, target=target, shown_goals=s) for s in sets) / len(sets)
 
 
 def _duration(env: Workspace[Any], path: Any) -> int | float:

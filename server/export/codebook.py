@@ -173,7 +173,8 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
                "answer (client clock)", "ms"),
         Column("stop_time_ms", "number", "Stop mode: time from the motion's start to the stop", "ms"),
         Column("model_target_probability", "number", "The model's P(target | the trajectory up to fraction_shown): "
-               "the method's goal inference (a plane's with its rationality), as "
+               "the method's goal inference (a plane's with its rationality) over the goals this participant was "
+               "shown (renormalised over them, as the analysis fits them), as "
                "legibility.workspace.target_probability_at computes it", "0-1"),
         Column("counted", "boolean", "The guess counted (the participant active or completed when answering)"),
     ),

@@ -251,15 +251,16 @@ def _judgement_rows(session: Session, records: _Records) -> list[list[Any]]:
     )  # fmt: skip
     config = study_config(records.study)
     workspace = config.workspace()
-    model: dict[tuple[int, float | None], float | None] = {}
+    model: dict[tuple[int, float | None, tuple[int, ...]], float | None] = {}
     rows: list[list[Any]] = []
     for resp in answers:
         s = records.snippets[resp.snippet_id]
         p = records.participants[resp.participant_id]
-        key = (s.position, resp.fraction_shown)
-        if key not in model:  # the model's belief depends on the trajectory and the fraction only
+        shown = tuple(sorted(p.goal_order))  # the goals this participant saw (shown_goals)
+        key = (s.position, resp.fraction_shown, shown)
+        if key not in model:  # the model's belief depends on the trajectory, the fraction and the goals seen
             model[key] = None if resp.fraction_shown is None or not s.trajectory else target_probability_at(
-                workspace, workspace.read_path(s.trajectory), resp.fraction_shown
+                workspace, workspace.read_path(s.trajectory), resp.fraction_shown, shown_goals=shown
             )
         rows.append(
             [p.public_id, p.pilot, s.position, s.label, s.mode, resp.fraction_shown, resp.goal, s.target_goal,

@@ -104,6 +104,25 @@ def test_each_participant_sees_their_set_of_goals_and_names_only_those(live, mod
     assert {p["participant"]: set(json.loads(p["shown_goals"])) for p in tables["participants"]} == seen_by
     # each answer is stored as the environment's goal the participant named
     assert {r["participant"]: r["guess"] for r in tables["judgements"]} == named
+    # the model's P(target) beside each answer is over the goals its participant saw: the plane
+    # those goals alone (Plane.known, the prior renormalised), as the analysis fits the answers
+    plane = Plane.from_dict(TEMPLATE["environment"])
+    paths = {s["position"]: plane.read_path(json.loads(s["trajectory"])) for s in tables["snippets"] if s["kind"] == "judgement"}
+    for row in tables["judgements"]:
+        seen = sorted(seen_by[row["participant"]])
+        prefix = paths[row["trajectory"]].cut(row["fraction_shown"])
+        expected = plane.known(seen).goal_probabilities(prefix)[-1, seen.index(0)]
+        every = plane.goal_probabilities(prefix)[-1, 0]
+        assert row["model_target_probability"] == pytest.approx(expected, abs=1e-9)  # exported to 10 decimals
+        assert abs(expected - every) > 1e-3  # it differs from the belief over all three goals
+    # the dashboard's panel: each prefix's model P is the mean over the two sets (given in turn)
+    panel = httpx.get(f"{live.base}{STUDIES}/{slug}/judgement", headers=ADMIN).json()
+    for trajectory in panel["trajectories"]:
+        path = paths[trajectory["position"]]
+        for x in trajectory["prefixes"]:
+            prefix = path.cut(x["fraction"]) if mode == "prefix" else path  # stop: its snippet is the whole path
+            means = [plane.known(sorted(g)).goal_probabilities(prefix)[-1, 0] for g in sets]
+            assert x["model_p_target"] == pytest.approx(sum(means) / 2, abs=1e-9)
 
 
 def test_a_bot_believes_in_the_goals_it_sees_renormalised(live):
