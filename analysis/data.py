@@ -112,6 +112,18 @@ def study_data(stored: StoredStudy) -> StudyData:
     )
 
 
+def learning_data(stored: StoredStudy) -> StudyData:
+    """A learning study's runs and episodes alone (``guesses`` empty): what its outcomes and
+    learning curves read, on a plane's lattice as on a grid (people's guesses against the model
+    observers are a grid's so far: ``study_data``)."""
+    config, tables = stored.config, stored.tables
+    return StudyData(
+        slug=stored.slug, kind=stored.kind, env=config.env(),
+        sigma=getattr(config, "parameters", LearningParameters()).sigma,
+        guesses=pd.DataFrame(), trajectories=_trajectories(tables), episodes=tables["episodes"], paths={},
+    )  # fmt: skip
+
+
 def _paths(snippets: pd.DataFrame) -> dict[str, list[list[int]]]:
     out: dict[str, list[list[int]]] = {}
     for s in snippets[snippets["kind"] == "judgement"].itertuples(index=False):

@@ -23,7 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from tqdm import tqdm
 
-from analysis.data import StoredStudy, StudyData, read_study, study_data
+from analysis.data import StoredStudy, StudyData, learning_data, read_study, study_data
 from analysis.figures import Progress, legibility_bar_figure, save_figure
 from analysis.judgement import human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
@@ -40,6 +40,7 @@ from analysis.models import (
 from analysis.outcomes import learning_outcomes
 from analysis.plane import PlaneStudy, plane_answers, plane_report, plane_tables
 from legibility.colours import condition_colour, condition_colours
+from legibility.environment import N_ACTIONS
 from legibility.observers import ObserverName
 from server.db import Database, MissingDatabase, hide_password, require_database, shown_url
 from server.models import Study
@@ -232,8 +233,11 @@ def _judgement_section(data: StudyData, out: Path, *, steps: Progress) -> tuple[
 
 
 def _learning_section(data: StudyData, out: Path, *, steps: Progress) -> tuple[list[str], dict[str, Any]]:
-    """The conditions' final trajectories against the baseline, and their learning curves."""
-    outcomes = learning_outcomes(data.trajectories, env=data.env)
+    """The conditions' final trajectories against the baseline, and their learning curves (a
+    grid's or a plane's lattice's: the lattice's trajectories are points, and its standing
+    against its own frontier is `legibility frontier`'s, not the grid's by steps)."""
+    grid = data.env.n_actions == N_ACTIONS
+    outcomes = learning_outcomes(data.trajectories, env=data.env if grid else None)
     lines = ["### Learning outcomes", "", "Final greedy trajectories; legibility over the runs that reach "
              f"the target; two-sided Mann-Whitney U against {outcomes['baseline'].iloc[0]}, Holm-adjusted "
              "(the figure's marks are from `p_holm`).", ""]  # fmt: skip
@@ -279,11 +283,14 @@ def plane_section(
     return lines, {"rationality": fit, "files": files}
 
 
-def plane_learning_section(slug: str, stored: StoredStudy) -> tuple[list[str], dict[str, Any]]:
-    """A plane learning study's section: its lattice, and per condition the runs with a final
-    greedy rollout (``done``), those reaching the target and their mean lambda (the plane's, of the polyline through
-    the lattice cells' centres). The grid analyses (people against the model observers, learning
-    curves) are not yet on a plane's lattice."""
+def plane_learning_section(
+    slug: str, stored: StoredStudy, *, out: Path, steps: Progress | None = None
+) -> tuple[list[str], dict[str, Any]]:
+    """A plane learning study's section: its lattice, per condition the runs with a final greedy
+    rollout (``done``), those reaching the target and their mean lambda (the plane's, of the
+    polyline through the lattice cells' centres), then the grid's learning outcomes (the
+    Mann-Whitney tests) and learning curves per condition (``_learning_section``, the same
+    function). People's guesses against the model observers are a grid's so far."""
     lattice = stored.config.env().describe()  # a plane's: a Lattice
     runs = stored.tables["runs"]
     # a finished run, or a learned one (it holds the result of its latest model version)
@@ -299,7 +306,13 @@ def plane_learning_section(slug: str, stored: StoredStudy) -> tuple[list[str], d
              f"({lattice['rows']} x {lattice['cols']} cells); every observer reads them by the plane's model.", "",
              "Final greedy rollouts of the runs that have one (mean lambda over those reaching the target):", "",
              markdown_table(outcomes), ""]  # fmt: skip
-    return lines, {"lattice": lattice, "outcomes": outcomes}
+    numbers: dict[str, Any] = {"lattice": lattice, "runs": outcomes}
+    data = learning_data(stored)
+    if len(data.trajectories):
+        section, found = _learning_section(data, out, steps=steps if steps is not None else tqdm(disable=True))
+        lines += section
+        numbers |= found
+    return lines, numbers
 
 
 def analyze(
@@ -321,7 +334,7 @@ def analyze(
     for slug in studies:
         stored = read_study(url, slug)
         if stored.on_a_plane and stored.kind == "learning":
-            section, numbers[slug] = plane_learning_section(slug, stored)
+            section, numbers[slug] = plane_learning_section(slug, stored, out=folder)
             lines += section
             continue
         if stored.on_a_plane:

@@ -8,7 +8,7 @@ Preparing a lattice is laying it out and computing every edge's integrals of P
 for once per process. Each case runs in a fresh process (the plane's caches are cold, as in a
 server after a restart), here and, with ``--before``, on that checkout's ``legibility``; each
 prints its CPU time (best of ``--repeat``; the machine is shared), its cells, corners and goals, ``lattice_work`` (the
-cap's units) and whether the two checkouts' edge integrals are the same to the last bit.
+cap's units) and the largest difference between the two checkouts' edge integrals.
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def main() -> None:
     from legibility.plane import Plane
 
     here = Path(__file__).resolve().parent.parent
-    print("| plane | resolution | cells | corners | goals | work | before (s) | now (s) | before / now | same integrals |")
+    print("| plane | resolution | cells | corners | goals | work | before (s) | now (s) | before / now | integrals differ by |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     with tempfile.TemporaryDirectory() as tmp:
         for plane, resolution in CASES:
@@ -98,7 +98,8 @@ def main() -> None:
                 earlier = measure(plane, resolution, root=args.before, repeat=args.repeat, out=Path(tmp) / "before.npy")
                 before = f"{earlier['seconds']:.2f}"
                 ratio = f"{earlier['seconds'] / now['seconds']:.1f}"
-                same = str(np.array_equal(np.load(Path(tmp) / "now.npy"), np.load(Path(tmp) / "before.npy")))
+                gap = np.abs(np.load(Path(tmp) / "now.npy") - np.load(Path(tmp) / "before.npy"))
+                same = f"{np.nanmax(gap):.1e}"
             shown = f"{now['seconds']:.2f}"
             print(f"| {plane['name']} | {resolution:g} | {cells:,} | {len(loaded.corners)} | {loaded.n_goals} | "
                   f"{lattice_work(loaded, cells):,} | {before} | {shown} | {ratio} | {same} |")  # fmt: skip

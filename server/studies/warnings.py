@@ -77,7 +77,7 @@ def quota_warnings(config: LearningStudyConfig) -> list[str]:
         parts.append(
             f"{_count(condition.runs, 'run')} x {_count(episodes, 'judged episode')} x up to "
             f"{_count(per_episode[1], 'snippet')} ({per_episode[0]} if it takes the shortest path) x "
-            f"{_count(policy.guesses_per_snippet, 'guess', 'guesses')}"
+            f"{_count(policy.guesses_per_snippet, 'guess', plural='guesses')}"
         )
     capacity = config.participant_quota * config.tasks_per_participant
     if needed[1] <= capacity:
@@ -112,7 +112,7 @@ def judgement_shape(session: Session, *, study_id: int) -> tuple[int, int]:
     return int(row[0] or 0), int(row[1] or 0)
 
 
-def _count(n: int, word: str, plural: str | None = None) -> str:
+def _count(n: int, word: str, *, plural: str | None = None) -> str:
     return f"{n} {word if n == 1 else plural or word + 's'}"
 
 

@@ -10,6 +10,7 @@ reports with the lattice's resolution."""
 from __future__ import annotations
 
 import base64
+import csv
 import json
 import math
 import subprocess
@@ -247,6 +248,18 @@ def test_bots_train_a_plane_learning_study_whose_human_runs_reach_the_target(cli
     assert "## plane-bots (learning on a plane)" in report
     assert "lattice of resolution 1 (10 x 11 cells)" in report
     assert f"| human | 3 | 3 | {len(reaching)} | " in report
+    # and what a grid's learning study gets: the outcomes table (the same analysis.outcomes) and
+    # the learning curves per condition, each episode's greedy rollouts
+    assert "### Learning outcomes" in report and "![learning curves](plane-bots-learning-curves.png)" in report
+    outcomes = list(csv.DictReader((tmp_path / "plane-bots-outcomes.csv").open()))
+    assert [(o["condition"], o["runs"], o["successes"]) for o in outcomes] == [("human", "3", str(len(reaching)))]
+    assert float(outcomes[0]["mean_legibility"]) == pytest.approx(sum(reaching) / len(reaching))
+    # the share of each run's updates that people gave (the rest the fallback observer), as the export has it
+    exported = client.get("/api/v1/admin/studies/plane-bots/export?format=json", headers=ADMIN).json()
+    shares = [np.mean([f["source"] == "participant" for f in exported["feedback"] if f["run"] == r["run"]])
+              for r in exported["runs"]]  # fmt: skip
+    assert float(outcomes[0]["human_share"]) == pytest.approx(np.mean(shares)) and min(shares) > 0.1
+    assert (tmp_path / "plane-bots-learning-curves.png").stat().st_size > 10_000
 
 
 def test_a_judgement_study_takes_a_plane_learning_studys_final_trajectories_as_points(client):
