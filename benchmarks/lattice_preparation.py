@@ -8,7 +8,8 @@ Preparing a lattice is laying it out and computing every edge's integrals of P
 for once per process. Each case runs in a fresh process (the plane's caches are cold, as in a
 server after a restart), here and, with ``--before``, on that checkout's ``legibility``; each
 prints its CPU time (best of ``--repeat``; the machine is shared), its cells, corners and goals, ``lattice_work`` (the
-cap's units) and the largest difference between the two checkouts' edge integrals.
+cap's units) and the largest difference between the two checkouts' edge integrals (over the moves
+both have: a lattice centre on an obstacle's edge is free now, a rounding error inside it was a wall).
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ for _ in range(repeat):
     lattice.edge_integrals
     times.append(time.process_time() - start)
 np.save(sys.argv[4], lattice.edge_integrals)
+np.save(sys.argv[4].removesuffix(".npy") + ".moves.npy", lattice.transitions)
 print(json.dumps({"seconds": min(times), "cells": lattice.n_cells}))
 """
 
@@ -99,7 +101,8 @@ def main() -> None:
                 before = f"{earlier['seconds']:.2f}"
                 ratio = f"{earlier['seconds'] / now['seconds']:.1f}"
                 gap = np.abs(np.load(Path(tmp) / "now.npy") - np.load(Path(tmp) / "before.npy"))
-                same = f"{np.nanmax(gap):.1e}"
+                moves = np.load(Path(tmp) / "now.moves.npy") == np.load(Path(tmp) / "before.moves.npy")
+                same = f"{np.nanmax(gap[moves]):.1e}" + ("" if moves.all() else f" ({(~moves).sum()} moves differ)")
             shown = f"{now['seconds']:.2f}"
             print(f"| {plane['name']} | {resolution:g} | {cells:,} | {len(loaded.corners)} | {loaded.n_goals} | "
                   f"{lattice_work(loaded, cells):,} | {before} | {shown} | {ratio} | {same} |")  # fmt: skip

@@ -5,8 +5,8 @@ set of cells and moves. A lattice lays square cells of side ``resolution`` over 
 anchored so that the start is a cell centre, and joins each cell to its 8 neighbours: actions 0
 up, 1 down, 2 left, 3 right (the grid's), 4 up-left, 5 up-right, 6 down-left, 7 down-right. A
 move is blocked (the agent stays, as on a grid) when it leaves the rectangle, ends in a cell
-whose centre is inside an obstacle, or its segment crosses an obstacle's interior (decided by the
-plane's own ``blocked``). A goal is the cell whose centre is nearest to it.
+whose centre is inside an obstacle (``Plane.in_obstacles``: by more than a rounding error), or
+its segment crosses an obstacle's interior (decided by the plane's own ``blocked``). A goal is the cell whose centre is nearest to it.
 
 Every observer reads the agent by the plane's continuous model, never by the lattice: P(g | S -> Q)
 at a cell is the plane's at the cell's centre, Q-OBS-D's distance is V_g at the centre, and the
@@ -138,9 +138,7 @@ class Lattice(Environment):
         if lattice_work(plane, rows * cols) > MAX_LATTICE_WORK:
             raise InvalidEnvironment("resolution", _too_much_work(plane, resolution, cells=rows * cols))
         centres = _centres(plane, resolution, cols=cols, n_cells=rows * cols, start=start)
-        walls = frozenset(
-            (i // cols, i % cols) for i, (x, y) in enumerate(centres.tolist()) if plane._containing_obstacle((x, y)) is not None
-        )
+        walls = frozenset((int(i) // cols, int(i) % cols) for i in np.flatnonzero(plane.in_obstacles(centres)))
         goals = tuple(
             _nearest(g, resolution=resolution, rows=rows, cols=cols, start=start, origin=plane.start) for g in plane.goals
         )

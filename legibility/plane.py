@@ -355,6 +355,16 @@ class Plane:
     def _inside(self, point: Point) -> bool:
         return 0.0 <= point[0] <= self.width and 0.0 <= point[1] <= self.height
 
+    def in_obstacles(self, points: np.ndarray) -> np.ndarray:
+        """Whether each point is inside an obstacle by more than INTERIOR_MARGIN (``_interiors``):
+        a point a rounding error inside an edge is on it, free space, as ``blocked`` has it (a
+        lattice centre the start plus whole cells from an edge lands either side of it)."""
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        result = np.zeros(len(points), dtype=bool)
+        for interior in self._interiors:
+            result |= shapely.contains_xy(interior, points[:, 0], points[:, 1])
+        return result
+
     def _containing_obstacle(self, point: Point) -> int | None:
         """The first obstacle whose interior holds the point (its boundary is free space)."""
         for i, polygon in enumerate(self._polygons):
