@@ -9,7 +9,8 @@ for once per process. Each case runs in a fresh process (the plane's caches are 
 server after a restart), here and, with ``--before``, on that checkout's ``legibility``; each
 prints its CPU time (best of ``--repeat``; the machine is shared), its cells, corners and goals, ``lattice_work`` (the
 cap's units) and the largest difference between the two checkouts' edge integrals (over the moves
-both have: a lattice centre on an obstacle's edge is free now, a rounding error inside it was a wall).
+both have, from cells in reach in both: a lattice centre on an obstacle's edge is free now, a rounding
+error inside it was a wall).
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ for _ in range(repeat):
     times.append(time.process_time() - start)
 np.save(sys.argv[4], lattice.edge_integrals)
 np.save(sys.argv[4].removesuffix(".npy") + ".moves.npy", lattice.transitions)
+np.save(sys.argv[4].removesuffix(".npy") + ".reached.npy", lattice.reachable)
 print(json.dumps({"seconds": min(times), "cells": lattice.n_cells}))
 """
 
@@ -102,7 +104,9 @@ def main() -> None:
                 ratio = f"{earlier['seconds'] / now['seconds']:.1f}"
                 gap = np.abs(np.load(Path(tmp) / "now.npy") - np.load(Path(tmp) / "before.npy"))
                 moves = np.load(Path(tmp) / "now.moves.npy") == np.load(Path(tmp) / "before.moves.npy")
-                same = f"{np.nanmax(gap[moves]):.1e}" + ("" if moves.all() else f" ({(~moves).sum()} moves differ)")
+                both = np.load(Path(tmp) / "now.reached.npy") & np.load(Path(tmp) / "before.reached.npy")
+                alike = moves.all(axis=1) & both  # cells with the same moves, in reach in both
+                same = f"{np.nanmax(gap[alike]):.1e}" + ("" if moves.all() else f" ({(~moves).sum()} moves differ)")
             shown = f"{now['seconds']:.2f}"
             print(f"| {plane['name']} | {resolution:g} | {cells:,} | {len(loaded.corners)} | {loaded.n_goals} | "
                   f"{lattice_work(loaded, cells):,} | {before} | {shown} | {ratio} | {same} |")  # fmt: skip
