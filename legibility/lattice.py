@@ -5,8 +5,8 @@ set of cells and moves. A lattice lays square cells of side ``resolution`` over 
 anchored so that the start is a cell centre, and joins each cell to its 8 neighbours: actions 0
 up, 1 down, 2 left, 3 right (the grid's), 4 up-left, 5 up-right, 6 down-left, 7 down-right. A
 move is blocked (the agent stays, as on a grid) when it leaves the rectangle, ends in a cell
-whose centre is inside an obstacle, or its segment crosses an obstacle's interior (decided by the
-plane's own ``blocked``). A goal is the cell whose centre is nearest to it.
+whose centre is inside an obstacle (``Plane.in_obstacles``: by more than a rounding error), or
+its segment crosses an obstacle's interior (decided by the plane's own ``blocked``). A goal is the cell whose centre is nearest to it.
 
 Every observer reads the agent by the plane's continuous model, never by the lattice: P(g | S -> Q)
 at a cell is the plane's at the cell's centre, Q-OBS-D's distance is V_g at the centre, and the
@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from collections import deque
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from typing import Any
@@ -44,6 +43,15 @@ LATTICE_DELTAS: tuple[Cell, ...] = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), 
 LATTICE_ACTIONS = len(LATTICE_DELTAS)
 #: At most as many cells as the largest grid (100 x 100).
 MAX_LATTICE_CELLS = 10_000
+#: At most this much preparation work (``lattice_work``): the edges' integrals of P take some 4-6 us
+#: a unit on a shared 2-core VM, so the largest lattice allowed prepares in about 4 s
+#: (benchmarks/lattice_preparation.py, benchmarks/README.md).
+MAX_LATTICE_WORK = 800_000
+#: ``lattice_work``'s cost of a cell apart from visibility (its quadrature), in squared targets.
+_CELL_WORK = 4
+#: A cell's centre is rounded to this many decimals (the start's own coordinates are decimals): what
+#: the pages, the export and `legibility score` read is what the lattice uses.
+CENTRE_DECIMALS = 12
 #: Cells along the longer side of the rectangle when no resolution is given.
 DEFAULT_CELLS_ACROSS = 16
 _SQRT2 = math.sqrt(2.0)
@@ -66,10 +74,37 @@ def _layout(plane: Plane, resolution: float) -> tuple[int, int, Cell]:
     return rows, cols, (r0, c0)
 
 
+def lattice_work(plane: Plane, cells: int) -> int:
+    """What preparing a lattice of ``cells`` costs, in units: cells x (corners + goals + 4)^2.
+    Nearly all of it is the edges' integrals of P (``Lattice.edge_integrals``): per edge, each
+    target (corner or goal) is tested for sight (``Plane.sight_along``), and each point of the
+    quadrature weighs every corner for every goal; measured, per cell it grows as the square of
+    the targets (benchmarks/lattice_preparation.py)."""
+    targets = len(plane.corners) + plane.n_goals
+    return cells * (targets + _CELL_WORK) ** 2
+
+
+def _too_much_work(plane: Plane, resolution: float, *, cells: int) -> str:
+    """Why a resolution is refused for its work, naming a coarser one (2 digits) that passes."""
+    coarser = resolution
+    while True:  # ends: a lattice of one cell is within the cap
+        coarser *= 1.02
+        unit = 10.0 ** (math.floor(math.log10(coarser)) - 1)
+        shown = float(f"{math.ceil(coarser / unit) * unit:.2g}")
+        if lattice_work(plane, math.prod(_layout(plane, shown)[:2])) <= MAX_LATTICE_WORK:
+            break
+    targets = len(plane.corners) + plane.n_goals
+    return (f"{resolution:g} gives {cells} cells; with {len(plane.corners)} corners and {plane.n_goals} goals that is "
+            f"{cells} x ({targets} + {_CELL_WORK})^2 = {lattice_work(plane, cells):,} units of preparation, more than "
+            f"{MAX_LATTICE_WORK:,} (some seconds): use a coarser one, e.g. {shown:g}")  # fmt: skip
+
+
 def _centres(plane: Plane, resolution: float, *, cols: int, n_cells: int, start: Cell) -> np.ndarray:
     rows_, cols_ = np.divmod(np.arange(n_cells), cols)
     sx, sy = plane.start
-    return np.column_stack([sx + (cols_ - start[1]) * resolution, sy + (start[0] - rows_) * resolution])
+    centres = np.column_stack([sx + (cols_ - start[1]) * resolution, sy + (start[0] - rows_) * resolution])
+    # the start plus a whole number of cells, rounded: 3.4, not 3.4000000000000004, in every use alike
+    return np.round(centres, CENTRE_DECIMALS)
 
 
 def _nearest(point: Point, *, resolution: float, rows: int, cols: int, start: Cell, origin: Point) -> Cell:
@@ -100,10 +135,10 @@ class Lattice(Environment):
                 "resolution",
                 f"{resolution:g} gives {rows} x {cols} cells, more than {MAX_LATTICE_CELLS}: use a coarser one",
             )
+        if lattice_work(plane, rows * cols) > MAX_LATTICE_WORK:
+            raise InvalidEnvironment("resolution", _too_much_work(plane, resolution, cells=rows * cols))
         centres = _centres(plane, resolution, cols=cols, n_cells=rows * cols, start=start)
-        walls = frozenset(
-            (i // cols, i % cols) for i, (x, y) in enumerate(centres.tolist()) if plane._containing_obstacle((x, y)) is not None
-        )
+        walls = frozenset((int(i) // cols, int(i) % cols) for i in np.flatnonzero(plane.in_obstacles(centres)))
         goals = tuple(
             _nearest(g, resolution=resolution, rows=rows, cols=cols, start=start, origin=plane.start) for g in plane.goals
         )
@@ -114,16 +149,15 @@ class Lattice(Environment):
         seen: dict[Cell, int] = {}
         for i, cell in enumerate(self.goals):
             where = f"goals[{i}] {list(self.plane.goals[i])}"
+            at = f"at resolution {self.resolution:g}: use a finer one"
             if cell == self.start:
-                raise InvalidEnvironment("resolution", f"{where} falls in the start's cell at {self.resolution:g}: use a finer one")
+                raise InvalidEnvironment("resolution", f"{where} falls in the same lattice cell as the start {at}")
             if cell in seen:
                 raise InvalidEnvironment(
-                    "resolution", f"{where} falls in the cell of goals[{seen[cell]}] at {self.resolution:g}: use a finer one"
+                    "resolution", f"{where} falls in the same lattice cell as goals[{seen[cell]}] {at}"
                 )
             if cell in self.walls or not self.reachable[self.index(cell)]:
-                raise InvalidEnvironment(
-                    "resolution", f"{where}: its cell is blocked or out of reach at {self.resolution:g}: use a finer one"
-                )
+                raise InvalidEnvironment("resolution", f"{where}: its lattice cell is blocked or out of reach {at}")
             seen[cell] = i
 
     def with_goals(self, known: list[int]) -> Lattice:
@@ -210,23 +244,10 @@ class Lattice(Environment):
     def move(self, cell: Cell, action: int) -> Cell:
         return self.cell(int(self.transitions[self.index(cell), action]))
 
-    def _moves_from_start(self) -> np.ndarray:
-        """Moves from the start to each cell (-1: out of reach), by the lattice's 8 moves."""
-        dist = np.full(self.n_cells, -1, dtype=np.int64)
-        dist[self.start_index] = 0
-        queue = deque([self.start_index])
-        while queue:
-            s = queue.popleft()
-            for nxt in self.transitions[s]:
-                if dist[nxt] < 0:
-                    dist[nxt] = dist[s] + 1
-                    queue.append(int(nxt))
-        return dist
-
     @cached_property
     def reachable(self) -> np.ndarray:
         """Whether each cell can be reached from the start by lattice moves."""
-        result: np.ndarray = self._moves_from_start() >= 0
+        result: np.ndarray = self.moves_from_start() >= 0
         return result
 
     # ------------------------------------------------------------------ values
@@ -328,20 +349,24 @@ _NODES_10, _WEIGHTS_10 = np.polynomial.legendre.leggauss(10)
 _MAX_ROUNDS = 40
 
 
-def segment_kinks(plane: Plane, starts: np.ndarray, ends: np.ndarray) -> list[list[float]]:
+def segment_kinks(plane: Plane, starts: np.ndarray, ends: np.ndarray, *, sight: np.ndarray | None = None) -> list[list[float]]:
     """``Plane.kinks`` of every segment starts[k] -> ends[k] at once: the same samples (KINK_SAMPLES
-    along each) and the same bisection to KINK_WIDTH, each round one ``routes`` call for all."""
+    along each) and the same bisection to KINK_WIDTH, each round one ``routes`` call for all
+    (``sight``: ``plane.sight_along(starts, ends)``, computed here when None)."""
     from legibility.plane import KINK_SAMPLES, KINK_WIDTH
 
     m = len(starts)
+    sight = plane.sight_along(starts, ends) if sight is None else sight
     u = np.linspace(0.0, 1.0, KINK_SAMPLES)
     along = starts[:, None, :] + u[None, :, None] * (ends - starts)[:, None, :]
-    labels = plane.routes(along.reshape(-1, 2))[1].reshape(m, KINK_SAMPLES, -1)
+    labels = plane.routes(along.reshape(-1, 2), sight=np.repeat(sight, KINK_SAMPLES, axis=0))[1]
+    labels = labels.reshape(m, KINK_SAMPLES, -1)
     edge, i = np.nonzero(np.any(labels[:, 1:] != labels[:, :-1], axis=2))
     lo, hi, low_label = u[i].copy(), u[i + 1].copy(), labels[edge, i]
     while len(edge) and (hi - lo).max() > KINK_WIDTH:
         mid = (lo + hi) / 2.0
-        same = np.all(plane.routes(starts[edge] + mid[:, None] * (ends - starts)[edge])[1] == low_label, axis=1)
+        here = plane.routes(starts[edge] + mid[:, None] * (ends - starts)[edge], sight=sight[edge])[1]
+        same = np.all(here == low_label, axis=1)
         lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
     breaks: list[list[float]] = [[] for _ in range(m)]
     for e, a, b in zip(edge.tolist(), lo.tolist(), hi.tolist(), strict=True):
@@ -364,7 +389,8 @@ def segments_integrals(plane: Plane, starts: np.ndarray, ends: np.ndarray) -> np
 
     m = len(starts)
     result = np.zeros((m, 2))
-    cuts = [sorted({0.0, 1.0, *b}) for b in segment_kinks(plane, starts, ends)]
+    sight = plane.sight_along(starts, ends)  # per edge, not per point (the work is visibility)
+    cuts = [sorted({0.0, 1.0, *b}) for b in segment_kinks(plane, starts, ends, sight=sight)]
     edge = np.concatenate([np.full(len(c) - 1, k) for k, c in enumerate(cuts)]).astype(np.int64)
     lo = np.concatenate([c[:-1] for c in cuts])
     hi = np.concatenate([c[1:] for c in cuts])
@@ -375,7 +401,8 @@ def segments_integrals(plane: Plane, starts: np.ndarray, ends: np.ndarray) -> np
         half = (hi - lo) / 2.0
         u = (lo + hi)[:, None] / 2.0 + half[:, None] * nodes[None, :]
         points = starts[edge][:, None, :] + u[..., None] * (ends - starts)[edge][:, None, :]
-        p = plane.probabilities_at(points.reshape(-1, 2))[:, plane.target].reshape(len(edge), len(nodes))
+        values = plane.goal_values(points.reshape(-1, 2), sight=np.repeat(sight[edge], len(nodes), axis=0))
+        p = plane.probabilities_of_values(values)[:, plane.target].reshape(len(edge), len(nodes))
         f = np.stack([p, u * p], axis=2)  # [pieces, nodes, (P, u P)]
         fine = half[:, None] * np.einsum("n,pnk->pk", _WEIGHTS_20, f[:, :20])
         coarse = half[:, None] * np.einsum("n,pnk->pk", _WEIGHTS_10, f[:, 20:])
