@@ -44,6 +44,7 @@ from legibility.environment import N_ACTIONS
 from legibility.observers import ObserverName
 from server.db import Database, MissingDatabase, hide_password, require_database, shown_url
 from server.models import Study
+from server.studies.warnings import counted
 
 __all__ = [
     "MissingDatabase", "Progress", "analyze", "analyze_study", "calibration_figure", "curves_figure",
@@ -111,11 +112,6 @@ def spearman_line(rho: SpearmanResult, legib: pd.DataFrame) -> str:
         return f"Spearman rho (human vs model lambda): undefined, because {why}."
     return (f"Spearman rho (human vs model lambda) = {_number(rho.rho)}, p = {_number(rho.p_value)}, "
             f"bootstrap 95 % CI [{_number(rho.ci[0])}, {_number(rho.ci[1])}], n = {rho.n}")
-
-
-def counted(n: int, noun: str) -> str:
-    """``n`` and the noun, plural unless one: "1 participant", "3 participants"."""
-    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def markdown_table(frame: pd.DataFrame, *, digits: int = DIGITS) -> str:

@@ -87,15 +87,15 @@ def quota_warnings(config: LearningStudyConfig) -> list[str]:
         policy = config.condition_policy(condition)
         if policy.strategy == Strategy.LEARNED:
             needed = [n + (policy.guess_budget or 0) * condition.runs for n in needed]
-            parts.append(f"{_count(condition.runs, 'run')} x a guess budget of {policy.guess_budget}")
+            parts.append(f"{counted(condition.runs, 'run')} x a guess budget of {policy.guess_budget}")
             continue
         episodes = config.episodes if policy.judged_episodes == "all" else len(policy.judged_episodes)
         per_episode = snippets_per_episode(config, policy)
         needed = [n + condition.runs * episodes * k * policy.guesses_per_snippet for n, k in zip(needed, per_episode, strict=True)]
         parts.append(
-            f"{_count(condition.runs, 'run')} x {_count(episodes, 'judged episode')} x up to "
-            f"{_count(per_episode[1], 'snippet')} ({per_episode[0]} if it takes the shortest path) x "
-            f"{_count(policy.guesses_per_snippet, 'guess', plural='guesses')}"
+            f"{counted(condition.runs, 'run')} x {counted(episodes, 'judged episode')} x up to "
+            f"{counted(per_episode[1], 'snippet')} ({per_episode[0]} if it takes the shortest path) x "
+            f"{counted(policy.guesses_per_snippet, 'guess', plural='guesses')}"
         )
     capacity = config.participant_quota * config.tasks_per_participant
     if needed[1] <= capacity:
@@ -130,7 +130,8 @@ def judgement_shape(session: Session, *, study_id: int) -> tuple[int, int]:
     return int(row[0] or 0), int(row[1] or 0)
 
 
-def _count(n: int, word: str, *, plural: str | None = None) -> str:
+def counted(n: int, word: str, *, plural: str | None = None) -> str:
+    """``n`` and the word, plural unless one: "1 run", "3 runs", "2 guesses" (``plural``)."""
     return f"{n} {word if n == 1 else plural or word + 's'}"
 
 
