@@ -186,10 +186,13 @@ def test_the_template_fills_the_texts_and_keeps_what_the_researcher_wrote(server
     page.get_by_role("button", name="Fill the texts from the template").click()
     config = builder_config(page)
     assert (config["title"], config["consent_text"]) == ("Which way is it heading?", edited)
-    assert "agent" in config["instructions_text"] and "robot" not in config["instructions_text"]
+    assert config["instructions_text"].startswith("An agent moves") and "robot" not in config["instructions_text"]
     assert "the title, the consent text" in page.locator("#texts-status").inner_text()
     # an emptied field takes the template's again
     page.get_by_label("Title").fill("")
     page.get_by_role("button", name="Fill the texts from the template").click()
+    page.get_by_label("Consent text").fill("")
+    page.get_by_role("button", name="Fill the texts from the template").click()
     assert builder_config(page)["title"] == "Where is the agent going?"
+    assert "short clips of an agent moving" in builder_config(page)["consent_text"]
     page.context.close()

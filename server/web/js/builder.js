@@ -54,17 +54,18 @@ function texts(kind, word, mode = "prefix", practice = false, plane = false) {
 /** The texts the template fills in, without keeping anything. */
 function templateTexts(kind, word, mode, practice, plane) {
   const on = plane ? "in a field" : "on a grid";
+  const [a, A] = /^[aeiou]/.test(word) ? ["an", "An"] : ["a", "A"]; // "a robot", "an agent"
   const instructions = mode === "stop"
-    ? `A ${word} moves ${on} towards one of the coloured, numbered goals. It keeps moving until you press `
+    ? `${A} ${word} moves ${on} towards one of the coloured, numbered goals. It keeps moving until you press `
       + `Stop (or the space bar): press it as soon as you know where the ${word} is going, then click that goal `
       + "(or press its number key)."
-    : `A ${word} moves ${on} towards one of the coloured, numbered goals. In each task you see the ${word} `
+    : `${A} ${word} moves ${on} towards one of the coloured, numbered goals. In each task you see the ${word} `
       + `start to move, and the clip stops before it arrives. Click the goal you think the ${word} is heading to `
       + "(or press its number key). There are no trick questions: give your best guess.";
   return {
     title: `Where is the ${word} going?`,
     consent_text:
-      `This study is run by [your name] at [your institution] ([contact e-mail]). You will watch short clips of a ${word} `
+      `This study is run by [your name] at [your institution] ([contact e-mail]). You will watch short clips of ${a} ${word} `
       + `moving ${on} and guess which of the marked goals it is heading to. It takes about [N] minutes.\n\n`
       + "We store your answers, how long you took to give them and your platform ID (so that you can be paid); nothing "
       + "else about you. The answers are analysed and published only in anonymous form. Taking part is voluntary: you "
