@@ -84,19 +84,28 @@ def lattice_work(plane: Plane, cells: int) -> int:
     return cells * (targets + _CELL_WORK) ** 2
 
 
-def _too_much_work(plane: Plane, resolution: float, *, cells: int) -> str:
-    """Why a resolution is refused for its work, naming a coarser one (2 digits) that passes."""
+def _within_caps(plane: Plane, resolution: float) -> bool:
+    cells = math.prod(_layout(plane, resolution)[:2])
+    return cells <= MAX_LATTICE_CELLS and lattice_work(plane, cells) <= MAX_LATTICE_WORK
+
+
+def _coarser_that_passes(plane: Plane, resolution: float) -> float:
+    """The first resolution (2 digits) coarser than ``resolution`` within both caps."""
     coarser = resolution
-    while True:  # ends: a lattice of one cell is within the cap
+    while True:  # ends: a lattice of one cell is within the caps
         coarser *= 1.02
         unit = 10.0 ** (math.floor(math.log10(coarser)) - 1)
         shown = float(f"{math.ceil(coarser / unit) * unit:.2g}")
-        if lattice_work(plane, math.prod(_layout(plane, shown)[:2])) <= MAX_LATTICE_WORK:
-            break
+        if _within_caps(plane, shown):
+            return shown
+
+
+def _too_much_work(plane: Plane, resolution: float, *, cells: int) -> str:
+    """Why a resolution is refused for its work, naming a coarser one that passes."""
     targets = len(plane.corners) + plane.n_goals
     return (f"{resolution:g} gives {cells} cells; with {len(plane.corners)} corners and {plane.n_goals} goals that is "
             f"{cells} x ({targets} + {_CELL_WORK})^2 = {lattice_work(plane, cells):,} units of preparation, more than "
-            f"{MAX_LATTICE_WORK:,} (some seconds): use a coarser one, e.g. {shown:g}")  # fmt: skip
+            f"{MAX_LATTICE_WORK:,} (some seconds): use a coarser one, e.g. {_coarser_that_passes(plane, resolution):g}")  # fmt: skip
 
 
 def _centres(plane: Plane, resolution: float, *, cols: int, n_cells: int, start: Cell) -> np.ndarray:
@@ -133,7 +142,8 @@ class Lattice(Environment):
         if rows * cols > MAX_LATTICE_CELLS:
             raise InvalidEnvironment(
                 "resolution",
-                f"{resolution:g} gives {rows} x {cols} cells, more than {MAX_LATTICE_CELLS}: use a coarser one",
+                f"{resolution:g} gives {rows} x {cols} cells, more than {MAX_LATTICE_CELLS}: use a coarser one, "
+                f"e.g. {_coarser_that_passes(plane, resolution):g}",
             )
         if lattice_work(plane, rows * cols) > MAX_LATTICE_WORK:
             raise InvalidEnvironment("resolution", _too_much_work(plane, resolution, cells=rows * cols))

@@ -117,6 +117,18 @@ def test_a_resolution_that_makes_no_usable_lattice_is_refused_by_name(obstacles,
     assert rule in info.value.message
 
 
+@pytest.mark.parametrize("resolution", [0.05, 0.1, 0.02])
+def test_a_too_fine_resolution_names_a_coarser_one_that_passes(resolution):
+    plane = obstacles_plane(obstacles=[SQUARE])
+    with pytest.raises(InvalidEnvironment) as info:
+        Lattice.build(plane, resolution)
+    suggested = float(info.value.message.rsplit("e.g. ", 1)[1])
+    assert suggested > resolution and Lattice.build(plane, suggested).n_cells <= MAX_LATTICE_CELLS
+    # and it is about the finest that passes: 10 % finer is refused
+    with pytest.raises(InvalidEnvironment):
+        Lattice.build(plane, suggested / 1.1)
+
+
 def test_the_lattice_frontier_is_the_best_of_every_path_of_its_mix_of_moves():
     """Against brute force: every lattice path of each mix (straight, diagonal) that first reaches
     the target at its end, on a small plane with an obstacle."""

@@ -87,7 +87,7 @@ def is_lattice_path(points: list, *, start: list, h: float) -> bool:
 
 
 @pytest.mark.parametrize(("change", "field", "message"), [
-    ({"resolution": 0.05}, "resolution", "0.05 gives 201 x 201 cells, more than 10000: use a coarser one"),
+    ({"resolution": 0.05}, "resolution", "0.05 gives 201 x 201 cells, more than 10000: use a coarser one, e.g. 0.12"),
     ({"resolution": 5}, "resolution", "goals[1] [7.0, 8.0] falls in the same lattice cell as goals[0] at resolution 5: use a finer one"),
     ({"resolution": -1}, "resolution", "Input should be greater than 0"),
     ({"environment": "env1"}, "resolution", "a grid has its own cells; a resolution is for a plane's lattice"),
