@@ -206,8 +206,7 @@ def analyze_study(
     lines.append(f"{counted(len(data.guesses), 'answer')} from {counted(people, 'participant')}; "
                  f"{len(guesses)} about the goal analysed (practice and attention checks aside). "
                  f"{counted(excluded, 'answer')} about the goal from {counted(excluded_people, 'participant')} "
-                 "excluded by the "
-                 f"attention checks are {treatment}.")  # fmt: skip
+                 f"excluded by the attention checks {'is' if excluded == 1 else 'are'} {treatment}.")  # fmt: skip
     lines.append("")
     if len(guesses):
         section, found = _model_section(data, out, include_excluded=include_excluded, steps=steps)

@@ -745,8 +745,9 @@ class Plane:
     # -------------------------------------------------------- what people are shown
     @property
     def goal_radius(self) -> float:
-        """The radius of a goal's disc on a participant's page."""
-        return GOAL_RADIUS_SHARE * min(self.width, self.height)
+        """The radius of a goal's disc on a participant's page (rounded as the lattice's centres:
+        0.2745 on the page, not 0.27449999999999997)."""
+        return round(GOAL_RADIUS_SHARE * min(self.width, self.height), 12)
 
     def shown(self) -> dict[str, Any]:
         """What a participant's page draws: the plane without its target (the task lists the goals

@@ -128,7 +128,7 @@ def test_participants_excluded_by_attention_checks_are_left_out(p_database, tmp_
     proc = subprocess.run([sys.executable, "-m", "cli.main", "analyze", "--db", url, "--out", str(out),
                            "--study", "judge"], cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    assert "24 answers about the goal from 1 participant excluded by the attention checks" in (
+    assert "24 answers about the goal from 1 participant excluded by the attention checks are left out" in (
         out / "report.md").read_text()
 
 

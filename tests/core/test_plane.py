@@ -271,3 +271,9 @@ def test_a_point_from_which_no_goal_is_reached_has_no_posterior_and_no_warning()
         warnings.simplefilter("error")
         rows = softmax(np.array([[-np.inf, -np.inf], [0.0, -np.inf]]))
     assert np.isnan(rows[0]).all() and rows[1].tolist() == [1.0, 0.0]
+
+
+def test_what_the_page_draws_carries_no_float_noise():
+    plane = Plane.from_dict({"kind": "plane", "name": "odd", "width": 7.3, "height": 6.1, "start": [1.0, 1.0],
+                             "goals": [[6.0, 5.0], [1.0, 5.0]], "target": 0})  # fmt: skip
+    assert plane.shown()["goal_radius"] == 0.2745  # 0.045 x 6.1 is 0.27449999999999997 in floats
