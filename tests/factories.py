@@ -142,3 +142,13 @@ class Participant:
     def shown_index_of(task: dict[str, Any], cell: list[int]) -> int:
         index: int = next(g["index"] for g in task["task"]["goals"] if g["cell"] == cell)
         return index
+
+
+def preview_ids(http: Any, slug: str) -> dict[str, str]:
+    """The URL parameters of a fresh preview link of ``slug`` (what the page sends when it joins),
+    asked of ``http`` (an httpx client on the server's base URL)."""
+    from urllib.parse import parse_qs, urlsplit
+
+    got = http.post(f"/api/v1/admin/studies/{slug}/preview", headers=ADMIN)
+    assert got.status_code == 200, got.text
+    return {k: v[0] for k, v in parse_qs(urlsplit(got.json()["url"]).query).items()}

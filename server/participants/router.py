@@ -103,13 +103,15 @@ def join_study(
     """Join (after consent). The same PROLIFIC_PID again resumes, never duplicates, but only
     for the same attempt: the first join's SESSION_ID, or a token of that participation
     in the Authorization header (409 attempt_mismatch otherwise). Joins and refusals are
-    rate-limited per client address and per study (429 rate_limited, with Retry-After)."""
-    rates: JoinRates = request.app.state.join_rates
-    client = request.client
-    rates.count(consent=body.consent, address=client.host if client else None, slug=slug)
+    rate-limited per client address and per study (429 rate_limited, with Retry-After), but for a
+    valid preview link's: the researcher's own pilots (previews, pilot bots) take no real place."""
     settings: Settings = request.app.state.settings
     # a preview link's participant is a pilot (403 invalid_preview for a token that is not valid)
     pilot = is_preview(settings.admin_token, slug=slug, token=body.preview)
+    if not pilot:
+        rates: JoinRates = request.app.state.join_rates
+        client = request.client
+        rates.count(consent=body.consent, address=client.host if client else None, slug=slug)
     with db.transaction() as session:
         return join(session, slug=slug, request=body, token=token, now=utcnow(),
                     hold_seconds=settings.join_hold_seconds, pilot=pilot)  # fmt: skip

@@ -18,7 +18,7 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.factories import ADMIN, learning_config
+from tests.factories import ADMIN, learning_config, preview_ids
 from tests.servers import Server, free_port
 
 TASK = "/api/v1/participant/task"
@@ -132,6 +132,13 @@ def test_joins_and_refusals_are_rate_limited_per_address_and_per_study(tmp_path)
             # another study from the same address: the same per-address limit
             other = new_study(http)
             assert http.post(join_path(other), json={"consent": True}).status_code == 429
+            # the researcher's own pilots (valid preview links, pilot bots) are not limited, a forged one is refused
+            for _ in range(4):
+                ids = preview_ids(http, slug)
+                assert http.post(join_path(slug), json={"consent": True, **ids}).status_code == 200
+            forged = {**ids, "preview": ids["preview"][:-4] + "0000"}
+            assert http.post(join_path(slug), json={"consent": True, **forged}).json()["error"] == "invalid_preview"
+            assert http.post(join_path(slug), json={"consent": True}).status_code == 429
         # the study's limit holds whatever the addresses
         codes = []
         for n in range(2, 6):

@@ -24,7 +24,7 @@ from sqlalchemy import select
 from legibility.environment import PRESETS
 from server.db import Database
 from server.models import Snippet, Study
-from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
+from tests.factories import ADMIN, ADMIN_TOKEN, ROOT, preview_ids
 from tests.servers import Server, free_port
 
 STUDIES = "/api/v1/admin/studies"
@@ -68,13 +68,6 @@ def judgement(slug: str | None = None, **overrides: Any) -> dict[str, Any]:
 
 def join(http: httpx.Client, slug: str, **body: Any) -> httpx.Response:
     return http.post(f"/api/v1/studies/{slug}/participants", json={"consent": True, **body})
-
-
-def preview_ids(http: httpx.Client, slug: str) -> dict[str, str]:
-    """The URL parameters of a fresh preview link (what the page sends when it joins)."""
-    got = http.post(f"{STUDIES}/{slug}/preview", headers=ADMIN)
-    assert got.status_code == 200, got.text
-    return {k: v[0] for k, v in parse_qs(urlsplit(got.json()["url"]).query).items()}
 
 
 def take_part(http: httpx.Client, token: str, *, right: bool = True) -> dict[str, Any]:
