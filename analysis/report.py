@@ -505,6 +505,8 @@ def curves_figure(curves: pd.DataFrame) -> Figure:
                     markersize=3.5, linestyle="--", linewidth=1.1, color=condition_colour(model),
                     label=f"{model}: P(g*)")  # fmt: skip
         ax.set_ylim(-0.03, 1.03)
+        ax.set_xticks(x)  # the prefixes asked: the models' sideways offsets are not data
+        ax.set_xlim(x.min() - 0.6, x.max() + 0.6)
         ax.set_title(str(label)[:40], fontsize=8)
         ax.set_xlabel("prefix steps", fontsize=8)
         ax.tick_params(labelsize=7)

@@ -82,6 +82,7 @@ def test_human_vs_model_panels_show_every_observer_and_peoples_intervals():
     # the models' points at a prefix sit side by side, each within a quarter step of it
     xs = np.array([lines[f"{m}: P(g*)"].get_xdata() for m in OBSERVERS], dtype=float)
     assert (np.abs(xs - [1, 3]) <= 0.25).all() and all(len(set(column)) == len(OBSERVERS) for column in xs.T)
+    assert list(ax.get_xticks()) == [1, 3]  # ticks at the prefixes asked, not at the offsets
     assert len({_hex(line.get_color()) for line in lines.values()}) == 4
     # people's 95 % intervals: an error bar per prefix whose ends contain the share
     bars = [c for c in ax.collections if isinstance(c, LineCollection) and _hex(c.get_color()[0]) == _hex(people.get_color())]
