@@ -205,6 +205,9 @@ def _field_errors(exc: RequestValidationError, request: Request | None = None) -
         if err.get("type") == "extra_forbidden" and body is not None:
             msg += _did_you_mean(body, tuple(err.get("loc", ())))
         field = _field(tuple(err.get("loc", ())))
+        if err.get("type") == "json_invalid":  # its place is a character of the text, not a field
+            at = err.get("loc", ("body", "?"))[-1]
+            field, msg = "body", f"not valid JSON at character {at}: {err.get('ctx', {}).get('error', msg)}"
         named = _NAMED_FIELD.match(msg)
         if named and (field == "body" or msg.startswith(field)):
             # the check named the exact place already (e.g. "practice[0].path[1]: ..."); a

@@ -171,3 +171,12 @@ def test_score_on_a_plane_refuses_a_bad_segment_or_plane_naming_the_field(app_cl
     assert answer.status_code == 422, answer.text
     assert answer.json()["errors"][0]["field"] == field
     assert says in answer.json()["errors"][0]["message"]
+
+
+@pytest.mark.parametrize("path", ["/api/v1/admin/builder/validate", "/api/v1/admin/studies"])
+def test_a_body_that_is_not_json_is_named_as_such(app_client, path):
+    answer = app_client.post(path, content=b'{"kind": judgement}', headers={**ADMIN, "Content-Type": "application/json"})
+    assert answer.status_code == 422
+    (error,) = answer.json()["errors"]
+    assert error["field"] == "body" and error["message"].startswith("not valid JSON at character 9: ")
+    assert answer.json()["message"] == error["message"]
