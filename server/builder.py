@@ -38,6 +38,7 @@ from server.enums import ParticipantStatus, SnippetKind
 from server.errors import ApiError
 from server.limits import MAX_CELL_GOALS, MAX_GOALS, MAX_PATH_CELLS
 from server.models import Participant, Response, Snippet, Study
+from server.participants.identity import goal_set_key
 from server.studies.configs_schema import (
     JudgementStudyConfig,
     LearningStudyConfig,
@@ -303,8 +304,9 @@ def judgement_panel(session: Session, *, slug: str) -> dict[str, Any]:
         .order_by(Snippet.position, Snippet.step)
     ).all()
     tallies = _judgement_tallies(session, study_id=study.id)
+    by_set = _answers_by_set(session, study_id=study.id) if config.shown_goals else {}
     counts = _real_participants(session, study_id=study.id)
-    trajectories = _trajectory_rows(config, snippets=snippets, tallies=tallies)
+    trajectories = _trajectory_rows(config, snippets=snippets, tallies=tallies, by_set=by_set)
     tasks = min(config.tasks_per_participant, len(trajectories))
     return {
         "slug": study.slug,
@@ -355,9 +357,26 @@ def _judgement_tallies(session: Session, *, study_id: int) -> dict[tuple[int, bo
     }
 
 
+def _answers_by_set(session: Session, *, study_id: int) -> dict[int, dict[str, int]]:
+    """Each judgement snippet's guesses of the panel (``_judgement_tallies``: counted, no pilot's,
+    no excluded participant's) by the set of goals their participant was shown (``goal_set``)."""
+    rows = session.execute(
+        select(Response.snippet_id, Participant.goal_set, func.count())
+        .join(Participant, Participant.id == Response.participant_id)
+        .where(Participant.study_id == study_id, Participant.pilot.is_(False), Response.kind == SnippetKind.JUDGEMENT,
+               Response.counted.is_(True), Participant.status != ParticipantStatus.EXCLUDED)
+        .group_by(Response.snippet_id, Participant.goal_set)
+    ).all()  # fmt: skip
+    by_set: dict[int, dict[str, int]] = {}
+    for snippet_id, goal_set, n in rows:
+        by_set.setdefault(snippet_id, {})[goal_set] = int(n)
+    return by_set
+
+
 def _trajectory_rows(
-    config: JudgementStudyConfig, *, snippets: Sequence[Any], tallies: dict[tuple[int, bool], Tally]
-) -> list[dict[str, Any]]:
+    config: JudgementStudyConfig, *, snippets: Sequence[Any], tallies: dict[tuple[int, bool], Tally],
+    by_set: dict[int, dict[str, int]],
+) -> list[dict[str, Any]]:  # fmt: skip
     """One row per trajectory, its prefixes' guesses beside the model's P(g* | prefix)."""
     env = config.workspace()
     trajectories: dict[int, dict[str, Any]] = {}
@@ -376,7 +395,7 @@ def _trajectory_rows(
         item["prefixes"].append({
             "prefix_length": length, "fraction": fraction if fraction is not None else length / item["length"],
             "guesses": n, "target_guesses": hits, "human_p_target": hits / n if n else None,
-            "model_p_target": _model_p_target(config, env.goal_probabilities(prefix)[-1]),
+            "model_p_target": _model_p_target(config, env.goal_probabilities(prefix)[-1], answers=by_set.get(snippet_id)),
             **({"mean_stop_step": stop, "mean_fraction_shown": shown} if config.mode == "stop" else {}),
         })  # fmt: skip
     prior = _model_p_target(config, np.asarray(env.prior_weights))  # over the goals people saw
@@ -393,13 +412,21 @@ def _trajectory_rows(
     return list(trajectories.values())
 
 
-def _model_p_target(config: JudgementStudyConfig, probabilities: np.ndarray) -> float:
+def _model_p_target(
+    config: JudgementStudyConfig, probabilities: np.ndarray, *, answers: dict[str, int] | None = None
+) -> float:
     """The model's P(g*) at a prefix's end as the study's participants see the goals: every goal,
-    or with ``shown_goals`` the mean over the sets (given in turn, to equally many participants)
-    of P renormalised over each (``shown_target_probability``, the export's and the analysis')."""
+    or with ``shown_goals`` P renormalised over each set (``shown_target_probability``, the
+    export's and the analysis') averaged as people's share is: weighted by the prefix's
+    ``answers`` from each set (by ``goal_set``), and with no answer yet the plain mean over the
+    sets (given in turn, to equally many participants)."""
     target = config.workspace().target
     sets: list[list[int] | None] = list(config.shown_goals) if config.shown_goals else [None]
-    return sum(shown_target_probability(probabilities, target=target, shown_goals=s) for s in sets) / len(sets)
+    weights = [float((answers or {}).get(goal_set_key(s), 0)) if s is not None else 1.0 for s in sets]
+    if not sum(weights):
+        weights = [1.0] * len(sets)
+    p = [shown_target_probability(probabilities, target=target, shown_goals=s) for s in sets]
+    return float(np.dot(p, weights) / sum(weights))
 
 
 def _duration(env: Workspace[Any], path: Any) -> int | float:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import secrets
+from collections.abc import Iterable
 from datetime import UTC, datetime, timedelta
 from functools import lru_cache
 from typing import Any, NamedTuple
@@ -175,6 +176,11 @@ def _goals_shown(
     return list(sets[(joined or 0) % len(sets)])
 
 
+def goal_set_key(goals: Iterable[int]) -> str:
+    """A participant's set of goals as stored (``Participant.goal_set``): sorted, as text ("0,2")."""
+    return ",".join(str(g) for g in sorted(goals))
+
+
 def _new_participant(
     session: Session, study: Study, *, goals: list[int], now: datetime, pilot: bool = False
 ) -> Participant:
@@ -185,8 +191,8 @@ def _new_participant(
     palette = (PALETTE * len(order))[: len(order)]
     _rng.shuffle(palette)
     participant = Participant(
-        public_id=secrets.token_hex(8), study_id=study.id, pilot=study.pilot or pilot, goal_order=order, palette=palette,
-        receipt=secrets.token_hex(5).upper(), consented_at=now,
+        public_id=secrets.token_hex(8), study_id=study.id, pilot=study.pilot or pilot, goal_order=order,
+        goal_set=goal_set_key(goals), palette=palette, receipt=secrets.token_hex(5).upper(), consented_at=now,
     )  # fmt: skip
     session.add(participant)
     session.flush()

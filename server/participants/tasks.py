@@ -63,12 +63,22 @@ _STILL_NEEDS_GUESSES = Sql(
     f"SELECT s.guesses + {_ACTIVE_LEASES} < s.guesses_needed FROM snippets s WHERE s.id = :snippet_id"
 )
 #: A trajectory this participant has not seen yet (at any length), least-answered first.
-_NEXT_JUDGEMENT_SNIPPET = Sql(f"""
-    SELECT s.id, s.kind, s.mode, s.cells FROM snippets s
-    WHERE s.study_id = :study_id AND s.kind = {_JUDGEMENT} AND s.position NOT IN (
+_UNSEEN_TRAJECTORY = f"""s.study_id = :study_id AND s.kind = {_JUDGEMENT} AND s.position NOT IN (
         SELECT q.position FROM snippets q JOIN assignments a ON a.snippet_id = q.id
-        WHERE a.participant_id = :participant_id AND q.kind = {_JUDGEMENT})
+        WHERE a.participant_id = :participant_id AND q.kind = {_JUDGEMENT})"""  # fmt: skip
+_NEXT_JUDGEMENT_SNIPPET = Sql(f"""
+    SELECT s.id, s.kind, s.mode, s.cells FROM snippets s WHERE {_UNSEEN_TRAJECTORY}
     ORDER BY s.guesses + {_ACTIVE_LEASES}, random() LIMIT 1""")  # fmt: skip
+#: With ``shown_goals``: least-answered among the participants shown this participant's set
+#: (``me``; pilots apart from the others, the withdrawn not counted, as ``_goals_shown`` gives
+#: the sets), so that every set sees every prefix alike and the set is not confounded with it.
+_ANSWERS_IN_SET = f"""(SELECT count(*) FROM assignments a JOIN participants o ON o.id = a.participant_id
+    WHERE a.snippet_id = s.id AND o.goal_set = me.goal_set AND o.pilot = me.pilot
+        AND o.status <> {sql_literal(ParticipantStatus.WITHDRAWN)}
+        AND (a.status = {sql_literal(AssignmentStatus.ANSWERED)} OR ({_LEASED})))"""  # fmt: skip
+_NEXT_JUDGEMENT_SNIPPET_IN_SET = Sql(f"""
+    SELECT s.id, s.kind, s.mode, s.cells FROM snippets s JOIN participants me ON me.id = :participant_id
+    WHERE {_UNSEEN_TRAJECTORY} ORDER BY {_ANSWERS_IN_SET}, random() LIMIT 1""")  # fmt: skip
 _A_RUN_WAITS = Sql("SELECT 1 FROM runs WHERE study_id = :study_id AND waiting_snippet_id IS NOT NULL LIMIT 1")
 _INSERT_ASSIGNMENT = Sql(f"""
     INSERT INTO assignments (public_id, snippet_id, participant_id, status, issued_at, expires_at)
@@ -225,8 +235,9 @@ def _still_needs_guesses(driver: Driver, snippet_id: int, *, now: Any) -> bool:
 
 
 def _next_judgement_snippet(driver: Driver, *, participant: Participation, now: datetime) -> Shown | None:
+    within_sets = getattr(participant.config, "shown_goals", None)
     row = driver.one(
-        _NEXT_JUDGEMENT_SNIPPET,
+        _NEXT_JUDGEMENT_SNIPPET_IN_SET if within_sets else _NEXT_JUDGEMENT_SNIPPET,
         {"study_id": participant.study_id, "participant_id": participant.id, "now": driver.time(now)},
     )
     return None if row is None else _shown(driver, row)
