@@ -13,6 +13,7 @@ import json
 import subprocess
 import sys
 import uuid
+from collections import Counter
 
 import httpx
 import numpy as np
@@ -115,14 +116,23 @@ def test_each_participant_sees_their_set_of_goals_and_names_only_those(live, mod
         every = plane.goal_probabilities(prefix)[-1, 0]
         assert row["model_target_probability"] == pytest.approx(expected, abs=1e-9)  # exported to 10 decimals
         assert abs(expected - every) > 1e-3  # it differs from the belief over all three goals
-    # the dashboard's panel: each prefix's model P is the mean over the two sets (given in turn)
+    # the dashboard's panel: each prefix's model P is the sets' P weighted by the answers from each
+    # (people's share beside the model of the goals they saw), the plain mean before any answer
+    def snippet_of(trajectory: int, fraction: float) -> tuple[int, float | None]:
+        return trajectory, round(fraction, 6) if mode == "prefix" else None  # stop: one snippet a trajectory
+
+    answers = Counter((snippet_of(r["trajectory"], r["fraction_shown"]), frozenset(seen_by[r["participant"]]))
+                      for r in tables["judgements"])  # fmt: skip
     panel = httpx.get(f"{live.base}{STUDIES}/{slug}/judgement", headers=ADMIN).json()
     for trajectory in panel["trajectories"]:
         path = paths[trajectory["position"]]
         for x in trajectory["prefixes"]:
             prefix = path.cut(x["fraction"]) if mode == "prefix" else path  # stop: its snippet is the whole path
-            means = [plane.known(sorted(g)).goal_probabilities(prefix)[-1, 0] for g in sets]
-            assert x["model_p_target"] == pytest.approx(sum(means) / 2, abs=1e-9)
+            each = [plane.known(sorted(g)).goal_probabilities(prefix)[-1, 0] for g in sets]
+            weights = [answers[(snippet_of(trajectory["position"], x["fraction"]), frozenset(g))] for g in sets]
+            weights = weights if sum(weights) else [1, 1]
+            expected = sum(p * w for p, w in zip(each, weights, strict=True)) / sum(weights)
+            assert x["model_p_target"] == pytest.approx(expected, abs=1e-9)
 
 
 def test_a_bot_believes_in_the_goals_it_sees_renormalised(live):
