@@ -17,6 +17,7 @@ Behind the admin token, and none of them stores anything:
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Sequence
 from typing import Annotated, Any
 
@@ -387,8 +388,9 @@ def _trajectory_rows(
             item = trajectories[position] = {
                 "position": position, "label": label, "length": _duration(env, path), "path": env.path_json(path),
                 "model_legibility": env.legibility(path), "prefixes": [],
-                "_p0": _model_p_target(config, env.goal_probabilities(env.prefix(path, 0.0))[0]),
+                "_p0": env.goal_probabilities(env.prefix(path, 0.0))[0], "_answers": Counter(),
             }  # fmt: skip
+        item["_answers"].update(by_set.get(snippet_id, {}))
         n, hits, stop, shown = tallies.get((snippet_id, False), (0, 0, None, None))
         prefix = env.read_path(cells)
         length = _duration(env, prefix)
@@ -398,9 +400,11 @@ def _trajectory_rows(
             "model_p_target": _model_p_target(config, env.goal_probabilities(prefix)[-1], answers=by_set.get(snippet_id)),
             **({"mean_stop_step": stop, "mean_fraction_shown": shown} if config.mode == "stop" else {}),
         })  # fmt: skip
-    prior = _model_p_target(config, np.asarray(env.prior_weights))  # over the goals people saw
+    prior_weights = np.asarray(env.prior_weights)
     for item in trajectories.values():
-        p0 = item.pop("_p0")  # the model's P at the start (the prior, as its table has it)
+        answers = item.pop("_answers")  # the trajectory's, by set: its curves' start as its answers' sets
+        prior = _model_p_target(config, prior_weights, answers=answers)  # over the goals people saw
+        p0 = _model_p_target(config, item.pop("_p0"), answers=answers)  # the model's at the start (its table's prior)
         asked = [x for x in item["prefixes"] if x["guesses"]]
         human = model = None
         if config.mode == "prefix" and asked:

@@ -15,6 +15,7 @@ from typing import Any
 import httpx
 import pytest
 
+from legibility.inference import sampled_legibility
 from legibility.workspace import cached_workspace, shown_target_probability
 from tests.factories import ADMIN, ROOT
 from tests.servers import Server, free_port
@@ -124,3 +125,15 @@ def test_the_panel_sets_peoples_share_beside_the_model_of_the_sets_they_saw(http
     for _ in range(3):  # sets [0, 1], [0, 1, 2], [0, 1]: two answers from the first, one from the second
         assert take_part(http, slug) == 1
     assert model_p() == pytest.approx((2 * p[0] + p[1]) / 3, abs=1e-12)
+    # the curves start (t = 0) as the model's P of those sets too, the prior renormalised over each
+    start = env.goal_probabilities(env.read_path(GRID_PATHS[0][:1]))[0]
+    p0 = (2 * shown_target_probability(start, target=0, shown_goals=sets[0])
+          + shown_target_probability(start, target=0, shown_goals=sets[1])) / 3  # fmt: skip
+    row = http.get(f"{STUDIES}/{slug}/judgement", headers=ADMIN).json()["trajectories"][0]
+    [prefix] = row["prefixes"]
+    assert row["model_legibility_same_points"] == pytest.approx(
+        sampled_legibility([p0, prefix["model_p_target"]], [0, 4], length=9), abs=1e-12
+    )
+    assert row["human_legibility"] == pytest.approx(
+        sampled_legibility([p0, prefix["human_p_target"]], [0, 4], length=9), abs=1e-12
+    )
