@@ -227,7 +227,7 @@ class Participant(Base):
     pilot: Mapped[bool] = mapped_column(default=False)
     goal_order: Mapped[list[Any]]
     """Displayed goal i is the environment's goal ``goal_order[i]``."""
-    goal_set: Mapped[str | None] = mapped_column(String(64))
+    goal_set: Mapped[str] = mapped_column(String(64))
     """The goals shown, sorted, as text ("0,2"; ``goal_set_key``): a judgement study with
     ``shown_goals`` balances each trajectory's prefixes among the participants of one set."""
     palette: Mapped[list[Any]]

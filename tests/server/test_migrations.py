@@ -85,3 +85,32 @@ def test_tokens_handed_out_before_0003_keep_working(database_url):
         # rebuilding the participants table (SQLite) deleted nothing that refers to it
         assert conn.execute(text("SELECT external_id FROM identities")).scalar_one() == "PID"
     engine.dispose()
+
+
+def test_participants_stored_before_0015_name_the_set_of_goals_they_were_shown(database_url):
+    """0015 fills each participant's goal_set from their (shuffled) goal order: the set the
+    choice of judgement snippets balances prefixes within."""
+    downgrade(database_url, "0014")
+    engine = make_engine(database_url)
+    with engine.begin() as conn:
+        conn.execute(text(
+            "INSERT INTO studies (id, slug, kind, config, status, pilot, completion_code, created_at) "
+            "VALUES (1, 'old', 'judgement', :config, 'active', false, 'C', CURRENT_TIMESTAMP)"),
+            {"config": '{"kind": "judgement", "slug": "old", "environment": "env2", "shown_goals": [[0, 1], [0, 1, 2]],'
+                       ' "trajectories": [{"path": [[8, 4], [7, 4]]}]}'})  # fmt: skip
+        for pid, order in ((1, "[1, 0]"), (2, "[2, 0, 1]")):
+            conn.execute(text(
+                "INSERT INTO participants (id, public_id, study_id, status, pilot, goal_order, palette, receipt, "
+                "consented_at, practice_done, tasks_done, attention_done, attention_failed, questionnaire_done) "
+                "VALUES (:id, :public, 1, 'active', false, :order, '[]', :receipt, CURRENT_TIMESTAMP, 0, 0, 0, 0, false)"),
+                {"id": pid, "public": f"p{pid}", "order": order, "receipt": f"R{pid}"})  # fmt: skip
+    engine.dispose()
+    upgrade(database_url)
+    engine = make_engine(database_url)
+    with engine.connect() as conn:
+        assert conn.execute(text("SELECT goal_set FROM participants ORDER BY id")).scalars().all() == ["0,1", "0,1,2"]
+    engine.dispose()
+    downgrade(database_url, "0014")
+    engine = make_engine(database_url)
+    assert "goal_set" not in {c["name"] for c in inspect(engine).get_columns("participants")}
+    engine.dispose()

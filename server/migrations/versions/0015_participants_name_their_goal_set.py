@@ -33,6 +33,8 @@ def upgrade() -> None:
         goals = json.loads(order) if isinstance(order, str) else order
         key = ",".join(str(g) for g in sorted(goals))  # as server.participants.identity.goal_set_key
         bind.execute(sa.update(_participants).where(_participants.c.id == participant_id).values(goal_set=key))
+    with op.batch_alter_table("participants") as batch:
+        batch.alter_column("goal_set", existing_type=sa.String(length=64), nullable=False)
 
 
 def downgrade() -> None:
