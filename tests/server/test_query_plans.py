@@ -40,3 +40,19 @@ def test_the_participant_loops_lookups_use_indexes_and_count_leases_from_one(tmp
         reusable = _plan(path, statement.sqlite)
         assert any("USING INDEX ix_snippets_prefix_key (prefix_key=?)" in step for step in reusable), reusable
         assert not [step for step in reusable if "ix_snippets_open" in step or step.startswith("SCAN s")], reusable
+
+
+def test_the_choice_within_a_set_of_goals_reads_each_snippets_assignments_by_index(tmp_path: Path):
+    """With shown_goals a judgement snippet's answers are counted among the participants of one set:
+    its assignments found by the snippet, each one's participant by primary key, nothing scanned."""
+    path = tmp_path / "study.sqlite"
+    upgrade(f"sqlite:///{path}")
+    within = _plan(path, tasks._NEXT_JUDGEMENT_SNIPPET_IN_SET.sqlite)
+    assert not [step for step in within if step.startswith("SCAN")], within
+    assert any(step.startswith("SEARCH a USING") and "(snippet_id=?" in step for step in within), within
+    assert "SEARCH o USING INTEGER PRIMARY KEY (rowid=?)" in within, within
+    assert "SEARCH me USING INTEGER PRIMARY KEY (rowid=?)" in within, within
+    # without shown_goals the choice counts the snippet's running leases from the index alone, as before
+    everyone = _plan(path, tasks._NEXT_JUDGEMENT_SNIPPET.sqlite)
+    assert any("COVERING INDEX ix_assignments_snippet_lease" in step for step in everyone), everyone
+    assert not [step for step in everyone if "participants" in step or step.startswith("SEARCH o")], everyone
