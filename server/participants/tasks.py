@@ -31,7 +31,14 @@ from server.studies.configs_schema import LearningStudyConfig
 _JUDGEMENT = sql_literal(SnippetKind.JUDGEMENT)
 _ACTIVE = sql_literal(ParticipantStatus.ACTIVE)
 _LEASED = f"a.status = {sql_literal(AssignmentStatus.LEASED)} AND a.expires_at > :now"
-_ACTIVE_LEASES = f"(SELECT count(*) FROM assignments a WHERE a.snippet_id = s.id AND {_LEASED})"
+
+
+def _active_leases(snippet: str) -> str:
+    """The running leases of the snippet ``snippet`` (an alias), counted from ix_assignments_snippet_lease."""
+    return f"(SELECT count(*) FROM assignments a WHERE a.snippet_id = {snippet}.id AND {_LEASED})"
+
+
+_ACTIVE_LEASES = _active_leases("s")
 #: The participant (authenticated by their token) and the task leased to them now, if any.
 _WITH_CURRENT_LEASE = participation_query(
     "a.public_id, a.expires_at, sn.kind, sn.mode, sn.cells",
@@ -62,23 +69,34 @@ _NEXT_LEARNING_SNIPPET_SKIPPING = Sql(
 _STILL_NEEDS_GUESSES = Sql(
     f"SELECT s.guesses + {_ACTIVE_LEASES} < s.guesses_needed FROM snippets s WHERE s.id = :snippet_id"
 )
-#: A trajectory this participant has not seen yet (at any length), least-answered first.
-_UNSEEN_TRAJECTORY = f"""s.study_id = :study_id AND s.kind = {_JUDGEMENT} AND s.position NOT IN (
+
+
+def _unseen_trajectory(snippet: str) -> str:
+    """The snippet ``snippet`` (an alias) is of a trajectory this participant has not seen yet (at any length)."""
+    return f"""{snippet}.study_id = :study_id AND {snippet}.kind = {_JUDGEMENT} AND {snippet}.position NOT IN (
         SELECT q.position FROM snippets q JOIN assignments a ON a.snippet_id = q.id
         WHERE a.participant_id = :participant_id AND q.kind = {_JUDGEMENT})"""  # fmt: skip
+
+
+#: A trajectory this participant has not seen yet (at any length), least-answered first.
 _NEXT_JUDGEMENT_SNIPPET = Sql(f"""
-    SELECT s.id, s.kind, s.mode, s.cells FROM snippets s WHERE {_UNSEEN_TRAJECTORY}
+    SELECT s.id, s.kind, s.mode, s.cells FROM snippets s WHERE {_unseen_trajectory("s")}
     ORDER BY s.guesses + {_ACTIVE_LEASES}, random() LIMIT 1""")  # fmt: skip
-#: With ``shown_goals``: least-answered among the participants shown this participant's set
+#: With ``shown_goals``: the trajectory as without (its least-answered prefix over everyone), and
+#: of its prefixes the least answered among the participants shown this participant's set
 #: (``me``; pilots apart from the others, the withdrawn not counted, as ``_goals_shown`` gives
 #: the sets), so that every set sees every prefix alike and the set is not confounded with it.
+#: Counting one trajectory's answers by set, not every unseen one's, keeps the cost to a few.
 _ANSWERS_IN_SET = f"""(SELECT count(*) FROM assignments a JOIN participants o ON o.id = a.participant_id
     WHERE a.snippet_id = s.id AND o.goal_set = me.goal_set AND o.pilot = me.pilot
         AND o.status <> {sql_literal(ParticipantStatus.WITHDRAWN)}
         AND (a.status = {sql_literal(AssignmentStatus.ANSWERED)} OR ({_LEASED})))"""  # fmt: skip
 _NEXT_JUDGEMENT_SNIPPET_IN_SET = Sql(f"""
     SELECT s.id, s.kind, s.mode, s.cells FROM snippets s JOIN participants me ON me.id = :participant_id
-    WHERE {_UNSEEN_TRAJECTORY} ORDER BY {_ANSWERS_IN_SET}, random() LIMIT 1""")  # fmt: skip
+    WHERE s.study_id = :study_id AND s.kind = {_JUDGEMENT} AND s.position = (
+        SELECT t.position FROM snippets t WHERE {_unseen_trajectory("t")}
+        ORDER BY t.guesses + {_active_leases("t")}, random() LIMIT 1)
+    ORDER BY {_ANSWERS_IN_SET}, random() LIMIT 1""")  # fmt: skip
 _A_RUN_WAITS = Sql("SELECT 1 FROM runs WHERE study_id = :study_id AND waiting_snippet_id IS NOT NULL LIMIT 1")
 _INSERT_ASSIGNMENT = Sql(f"""
     INSERT INTO assignments (public_id, snippet_id, participant_id, status, issued_at, expires_at)
