@@ -20,8 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from server.migrate import upgrade  # noqa: E402
-from server.participants import tasks  # noqa: E402
+from server.migrate import upgrade
+from server.participants import tasks
 
 NOW = "2026-01-01 00:00:00.000000"
 
