@@ -11,6 +11,7 @@ import uuid
 from collections import Counter
 from collections.abc import Iterator
 from typing import Any
+from urllib.parse import parse_qs, urlsplit
 
 import httpx
 import pytest
@@ -55,9 +56,15 @@ def plane_study(trajectories: int, **overrides: Any) -> dict[str, Any]:
             "tasks_per_participant": trajectories, **overrides}  # fmt: skip
 
 
-def take_part(http: httpx.Client, slug: str, *, answer: int = 0) -> int:
-    """One participant joins and answers every task (displayed goal ``answer``); their task count."""
-    joined = http.post(f"/api/v1/studies/{slug}/participants", json={"consent": True, "PROLIFIC_PID": uuid.uuid4().hex})
+def take_part(http: httpx.Client, slug: str, *, answer: int = 0, pilot: bool = False) -> int:
+    """One participant joins (``pilot``: through a preview link) and answers every task
+    (displayed goal ``answer``); their task count."""
+    body: dict[str, Any] = {"consent": True, "PROLIFIC_PID": uuid.uuid4().hex}
+    if pilot:
+        link = http.post(f"{STUDIES}/{slug}/preview", headers=ADMIN)
+        assert link.status_code == 200, link.text
+        body |= {k: v[0] for k, v in parse_qs(urlsplit(link.json()["url"]).query).items()}
+    joined = http.post(f"/api/v1/studies/{slug}/participants", json=body)
     assert joined.status_code == 200, joined.text
     headers = {"Authorization": f"Bearer {joined.json()['token']}"}
     done = 0
@@ -68,11 +75,14 @@ def take_part(http: httpx.Client, slug: str, *, answer: int = 0) -> int:
     return done
 
 
-def cells_of(http: httpx.Client, slug: str) -> Counter[tuple[str, int, float]]:
-    """How many participants answered each (set of goals shown, trajectory, prefix), from the export."""
-    tables = http.get(f"{STUDIES}/{slug}/export", headers=ADMIN, params={"format": "json"}).json()
-    shown = {p["participant"]: p["shown_goals"] for p in tables["participants"]}
-    return Counter((shown[r["participant"]], r["trajectory"], round(r["fraction_shown"], 6)) for r in tables["judgements"])
+def cells_of(http: httpx.Client, slug: str, *, pilots: bool | None = False) -> Counter[tuple[str, int, float]]:
+    """How many participants answered each (set of goals shown, trajectory, prefix), from the
+    export: of the real participants, of the ``pilots`` (True), or of everyone (None)."""
+    params = {"format": "json", "include_pilot": "true"}
+    tables = http.get(f"{STUDIES}/{slug}/export", headers=ADMIN, params=params).json()
+    shown = {p["participant"]: p["shown_goals"] for p in tables["participants"] if pilots in (None, p["pilot"])}
+    return Counter((shown[r["participant"]], r["trajectory"], round(r["fraction_shown"], 6))
+                   for r in tables["judgements"] if r["participant"] in shown)  # fmt: skip
 
 
 @pytest.mark.parametrize("trajectories", [1, 2, 3])
@@ -91,6 +101,20 @@ def test_every_set_sees_every_prefix_of_every_trajectory_alike(http, make, traje
             counts = [cells[(goals, trajectory, f)] for f in fractions]
             # 4 participants of the set over 2 prefixes: 2 each (+-1 at most)
             assert sum(counts) == 4 and max(counts) - min(counts) <= 1, (goals, trajectory, cells)
+
+
+def test_pilots_are_balanced_apart_from_the_real_participants(http):
+    """Pilots (preview links) get the sets in turn among themselves, and their prefixes are
+    balanced among the pilots of their set: the real participants' balance is theirs alone."""
+    config = grid_study(1, shown_goals=[[0, 1], [0, 1, 2]])
+    assert http.post(STUDIES, json=config, headers=ADMIN).status_code == 201
+    for _ in range(4):  # a pilot, then a real participant, in turn
+        assert take_part(http, config["slug"], pilot=True) == 1
+        assert take_part(http, config["slug"]) == 1
+    for pilots in (True, False):
+        cells = cells_of(http, config["slug"], pilots=pilots)
+        # each of the 2 sets' 2 people (of this kind) at each of the 2 prefixes once
+        assert sorted(cells.values()) == [1, 1, 1, 1], (pilots, cells)
 
 
 @pytest.mark.parametrize("make", [grid_study, plane_study], ids=["grid", "plane"])
