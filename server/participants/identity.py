@@ -164,7 +164,8 @@ def _goals_shown(
     """The goals a new participant sees: every goal, or (a judgement study's ``shown_goals``)
     the next set in turn among the participants like them (pilots apart from the others, the
     withdrawn not counted), so that the sets get equally many. Under the study's join lock:
-    the count is not raced."""
+    the count is not raced. Stored as the participant's ``goal_set``, the set each trajectory's
+    prefixes are balanced within (``server.participants.tasks``), counted the same way."""
     sets = getattr(config, "shown_goals", None)
     if not sets:
         return list(range(config.workspace().n_goals))
