@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import secrets
+from collections.abc import Iterable
 from datetime import UTC, datetime, timedelta
 from functools import lru_cache
 from typing import Any, NamedTuple
@@ -163,7 +164,8 @@ def _goals_shown(
     """The goals a new participant sees: every goal, or (a judgement study's ``shown_goals``)
     the next set in turn among the participants like them (pilots apart from the others, the
     withdrawn not counted), so that the sets get equally many. Under the study's join lock:
-    the count is not raced."""
+    the count is not raced. Stored as the participant's ``goal_set``, the set each trajectory's
+    prefixes are balanced within (``server.participants.tasks``), counted the same way."""
     sets = getattr(config, "shown_goals", None)
     if not sets:
         return list(range(config.workspace().n_goals))
@@ -173,6 +175,11 @@ def _goals_shown(
                Participant.status != ParticipantStatus.WITHDRAWN)
     )  # fmt: skip
     return list(sets[(joined or 0) % len(sets)])
+
+
+def goal_set_key(goals: Iterable[int]) -> str:
+    """A participant's set of goals as stored (``Participant.goal_set``): sorted, as text ("0,2")."""
+    return ",".join(str(g) for g in sorted(goals))
 
 
 def _new_participant(
@@ -185,8 +192,8 @@ def _new_participant(
     palette = (PALETTE * len(order))[: len(order)]
     _rng.shuffle(palette)
     participant = Participant(
-        public_id=secrets.token_hex(8), study_id=study.id, pilot=study.pilot or pilot, goal_order=order, palette=palette,
-        receipt=secrets.token_hex(5).upper(), consented_at=now,
+        public_id=secrets.token_hex(8), study_id=study.id, pilot=study.pilot or pilot, goal_order=order,
+        goal_set=goal_set_key(goals), palette=palette, receipt=secrets.token_hex(5).upper(), consented_at=now,
     )  # fmt: skip
     session.add(participant)
     session.flush()
