@@ -299,9 +299,7 @@ def plane_section(
     return lines, {"rationality": fit, "files": files}
 
 
-def plane_learning_section(
-    slug: str, stored: StoredStudy, *, out: Path, steps: Progress | None = None
-) -> tuple[list[str], dict[str, Any]]:
+def plane_learning_section(slug: str, stored: StoredStudy, *, out: Path) -> tuple[list[str], dict[str, Any]]:
     """A plane learning study's section: its lattice, per condition the runs with a final greedy
     rollout (``done``), those reaching the target and their mean lambda (the plane's, of the
     polyline through the lattice cells' centres), then the grid's learning outcomes (the
@@ -313,7 +311,7 @@ def plane_learning_section(
     done = runs[runs["final_reached"].notna()]
     outcomes = pd.DataFrame([
         {"condition": condition, "runs": int((runs["condition"] == condition).sum()), "done": len(group),
-         "reaching": int(group["final_reached"].fillna(False).astype(bool).sum()),
+         "reaching": int(group["final_reached"].astype(bool).sum()),
          "mean_legibility": group["final_legibility"].mean()}
         for condition, group in done.groupby("condition", sort=False)
     ], columns=["condition", "runs", "done", "reaching", "mean_legibility"])  # fmt: skip
@@ -325,7 +323,7 @@ def plane_learning_section(
     numbers: dict[str, Any] = {"lattice": lattice, "runs": outcomes}
     data = learning_data(stored)
     if len(data.trajectories):
-        section, found = _learning_section(data, out, steps=steps if steps is not None else tqdm(disable=True))
+        section, found = _learning_section(data, out, steps=tqdm(disable=True))
         lines += section
         numbers |= found
     return lines, numbers

@@ -725,8 +725,7 @@ def _add_simulate(sub: argparse._SubParsersAction[_Parser]) -> None:
         help="shaped reward: paper r + beta*O-hat (the paper's), cost r - beta*(1 - O-hat), potential "
         "r + gamma*Phi(s') - Phi(s) with Phi = beta*O-hat(s), or policy (Advise: the observer's labels shape a "
         "Boltzmann action choice, --consistency C, --temperature tau) (several values: one summary per form; "
-        "default: each algorithm its best measured form, policy for the observer learners (cost on a plane's "
-        "lattice), paper for Q-L)",
+        "default: each algorithm its best measured form, policy for the observer learners, paper for Q-L)",
     )
     p.add_argument("--known-goals", help="the simulated observers know these goals only (indices, e.g. 0,2; "
                    "the target among them)")  # fmt: skip

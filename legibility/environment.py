@@ -247,24 +247,11 @@ class Environment:
         return table
 
     def _bfs(self, source: Cell) -> np.ndarray:
-        dist = np.full(self.n_cells, -1, dtype=np.int64)
-        dist[self.index(source)] = 0
-        queue = deque([source])
-        while queue:
-            cell = queue.popleft()
-            for a in range(N_ACTIONS):
-                nxt = self.move(cell, a)
-                if dist[self.index(nxt)] < 0:
-                    dist[self.index(nxt)] = dist[self.index(cell)] + 1
-                    queue.append(nxt)
-        return dist
-
-    def moves_from_start(self) -> np.ndarray:
-        """Moves from the start to each cell (-1: out of reach), by the workspace's own moves
+        """Moves from ``source`` to each cell (-1: out of reach), by the workspace's own moves
         (``transitions``: a grid's 4, a plane's lattice's 8)."""
         dist = np.full(self.n_cells, -1, dtype=np.int64)
-        dist[self.start_index] = 0
-        queue = deque([self.start_index])
+        dist[self.index(source)] = 0
+        queue = deque([self.index(source)])
         while queue:
             s = queue.popleft()
             for nxt in self.transitions[s]:
@@ -272,6 +259,10 @@ class Environment:
                     dist[nxt] = dist[s] + 1
                     queue.append(int(nxt))
         return dist
+
+    def moves_from_start(self) -> np.ndarray:
+        """Moves from the start to each cell (-1: out of reach)."""
+        return self._bfs(self.start)
 
     @cached_property
     def goal_distances(self) -> np.ndarray:

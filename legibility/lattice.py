@@ -84,9 +84,18 @@ def lattice_work(plane: Plane, cells: int) -> int:
     return cells * (targets + _CELL_WORK) ** 2
 
 
-def _within_caps(plane: Plane, resolution: float) -> bool:
-    cells = math.prod(_layout(plane, resolution)[:2])
-    return cells <= MAX_LATTICE_CELLS and lattice_work(plane, cells) <= MAX_LATTICE_WORK
+def _too_big(plane: Plane, resolution: float) -> str | None:
+    """Why a lattice of ``resolution`` is over a cap (cells, or preparation work), or None."""
+    rows, cols, _ = _layout(plane, resolution)
+    cells = rows * cols
+    if cells > MAX_LATTICE_CELLS:
+        return f"{resolution:g} gives {rows} x {cols} cells, more than {MAX_LATTICE_CELLS}"
+    if lattice_work(plane, cells) > MAX_LATTICE_WORK:
+        targets = len(plane.corners) + plane.n_goals
+        return (f"{resolution:g} gives {cells} cells; with {len(plane.corners)} corners and {plane.n_goals} goals that "
+                f"is {cells} x ({targets} + {_CELL_WORK})^2 = {lattice_work(plane, cells):,} units of preparation, "
+                f"more than {MAX_LATTICE_WORK:,} (some seconds)")  # fmt: skip
+    return None
 
 
 def _coarser_that_passes(plane: Plane, resolution: float) -> float:
@@ -96,16 +105,8 @@ def _coarser_that_passes(plane: Plane, resolution: float) -> float:
         coarser *= 1.02
         unit = 10.0 ** (math.floor(math.log10(coarser)) - 1)
         shown = float(f"{math.ceil(coarser / unit) * unit:.2g}")
-        if _within_caps(plane, shown):
+        if _too_big(plane, shown) is None:
             return shown
-
-
-def _too_much_work(plane: Plane, resolution: float, *, cells: int) -> str:
-    """Why a resolution is refused for its work, naming a coarser one that passes."""
-    targets = len(plane.corners) + plane.n_goals
-    return (f"{resolution:g} gives {cells} cells; with {len(plane.corners)} corners and {plane.n_goals} goals that is "
-            f"{cells} x ({targets} + {_CELL_WORK})^2 = {lattice_work(plane, cells):,} units of preparation, more than "
-            f"{MAX_LATTICE_WORK:,} (some seconds): use a coarser one, e.g. {_coarser_that_passes(plane, resolution):g}")  # fmt: skip
 
 
 def _centres(plane: Plane, resolution: float, *, cols: int, n_cells: int, start: Cell) -> np.ndarray:
@@ -138,15 +139,12 @@ class Lattice(Environment):
         if not (isinstance(resolution, int | float) and math.isfinite(resolution) and resolution > 0):
             raise InvalidEnvironment("resolution", f"expected a positive number, got {resolution!r}")
         resolution = float(resolution)
-        rows, cols, start = _layout(plane, resolution)
-        if rows * cols > MAX_LATTICE_CELLS:
+        problem = _too_big(plane, resolution)
+        if problem is not None:
             raise InvalidEnvironment(
-                "resolution",
-                f"{resolution:g} gives {rows} x {cols} cells, more than {MAX_LATTICE_CELLS}: use a coarser one, "
-                f"e.g. {_coarser_that_passes(plane, resolution):g}",
+                "resolution", f"{problem}: use a coarser one, e.g. {_coarser_that_passes(plane, resolution):g}"
             )
-        if lattice_work(plane, rows * cols) > MAX_LATTICE_WORK:
-            raise InvalidEnvironment("resolution", _too_much_work(plane, resolution, cells=rows * cols))
+        rows, cols, start = _layout(plane, resolution)
         centres = _centres(plane, resolution, cols=cols, n_cells=rows * cols, start=start)
         walls = frozenset((int(i) // cols, int(i) % cols) for i in np.flatnonzero(plane.in_obstacles(centres)))
         goals = tuple(
@@ -207,6 +205,10 @@ class Lattice(Environment):
         """A path of cell indices as the plane's points [x, y] (what `legibility score` reads)."""
         result: list[list[float]] = self.centres[np.asarray(indices, dtype=np.int64)].tolist()
         return result
+
+    def points_of_cells(self, cells: Any) -> list[list[float]]:
+        """A path of cells [row, col] (as a run or a snippet stores it) as the plane's points."""
+        return self.points([self.index((int(row), int(col))) for row, col in cells])
 
     def trajectory(self, indices: Any) -> list[list[float]]:  # type: ignore[override]
         """A learned trajectory in its workspace's JSON form: the plane's points."""

@@ -397,14 +397,15 @@ def _trajectory_rows(
         item["prefixes"].append({
             "prefix_length": length, "fraction": fraction if fraction is not None else length / item["length"],
             "guesses": n, "target_guesses": hits, "human_p_target": hits / n if n else None,
-            "model_p_target": _model_p_target(config, env.goal_probabilities(prefix)[-1], answers=by_set.get(snippet_id)),
+            "model_p_target": _model_p_target(config, env.goal_probabilities(prefix)[-1], target=env.target,
+                                              answers=by_set.get(snippet_id)),
             **({"mean_stop_step": stop, "mean_fraction_shown": shown} if config.mode == "stop" else {}),
         })  # fmt: skip
     prior_weights = np.asarray(env.prior_weights)
     for item in trajectories.values():
         answers = item.pop("_answers")  # the trajectory's, by set: its curves' start as its answers' sets
-        prior = _model_p_target(config, prior_weights, answers=answers)  # over the goals people saw
-        p0 = _model_p_target(config, item.pop("_p0"), answers=answers)  # the model's at the start (its table's prior)
+        prior = _model_p_target(config, prior_weights, target=env.target, answers=answers)  # over the goals people saw
+        p0 = _model_p_target(config, item.pop("_p0"), target=env.target, answers=answers)  # the model's at the start (its table's prior)
         asked = [x for x in item["prefixes"] if x["guesses"]]
         human = model = None
         if config.mode == "prefix" and asked:
@@ -417,14 +418,13 @@ def _trajectory_rows(
 
 
 def _model_p_target(
-    config: JudgementStudyConfig, probabilities: np.ndarray, *, answers: dict[str, int] | None = None
+    config: JudgementStudyConfig, probabilities: np.ndarray, *, target: int, answers: dict[str, int] | None = None
 ) -> float:
     """The model's P(g*) at a prefix's end as the study's participants see the goals: every goal,
     or with ``shown_goals`` P renormalised over each set (``shown_target_probability``, the
     export's and the analysis') averaged as people's share is: weighted by the prefix's
     ``answers`` from each set (by ``goal_set``), and with no answer yet the plain mean over the
     sets (given in turn, to equally many participants)."""
-    target = config.workspace().target
     sets: list[list[int] | None] = list(config.shown_goals) if config.shown_goals else [None]
     weights = [float((answers or {}).get(goal_set_key(s), 0)) if s is not None else 1.0 for s in sets]
     if not sum(weights):

@@ -22,6 +22,10 @@ from tests.servers import Server, free_port
 playwright = pytest.importorskip("playwright.sync_api")
 CHROMIUM = "/usr/bin/chromium"
 SHOTS = ROOT / "test-output" / "screenshots"
+#: Where the docs' pictures live; `LEGIBILITY_DOCS_SCREENSHOTS=1 pytest ...` makes the browser
+#: tests write them there too (a plain test run leaves docs/img as it is).
+DOCS_IMG = ROOT / "docs" / "img"
+DOCS_SHOTS = bool(os.environ.get("LEGIBILITY_DOCS_SCREENSHOTS"))
 TARGET = [2, 7]
 DESKTOP = {"width": 1280, "height": 800}
 PHONE = {

@@ -74,7 +74,7 @@ class _Records:
         """A learner's path as exported: its cells [row, col], or on a plane the lattice centres [x, y]."""
         if cells is None or self.lattice is None:
             return cells
-        return self.lattice.points([self.lattice.index((row, col)) for row, col in cells])
+        return self.lattice.points_of_cells(cells)
 
     def snippet_cells(self, snippet: Snippet) -> list[Any]:
         """A snippet's path as exported: a learning snippet's is a learner's (``path``)."""

@@ -90,7 +90,7 @@ def _lattice_points_json(lattice: Hashable, cells: str) -> str:
     """A learning snippet's lattice cells [row, col] as the centres [x, y] the page moves the
     agent along (``Lattice.points``), once per snippet and process."""
     env: Any = lattice  # a legibility.lattice.Lattice (imported by the study's config, not here)
-    return json.dumps(env.points([env.index(tuple(c)) for c in json.loads(cells)]))
+    return json.dumps(env.points_of_cells(json.loads(cells)))
 
 
 def _played(env: Workspace[Any], cells: list[Any]) -> list[Any]:

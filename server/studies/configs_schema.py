@@ -117,6 +117,10 @@ class HumanFeedbackPolicy(Strict):
             return False
         return (steps - 1) % self.every_steps == 0
 
+    def judged_steps(self, steps: int) -> int:
+        """How many of steps K = 1 ... ``steps`` of a judged episode ``judges`` gives to people."""
+        return -(-steps // self.every_steps)
+
 
 class KnownAnswerItem(Strict):
     """A practice or attention-check snippet whose right answer is known."""

@@ -280,7 +280,7 @@ def _judged_path(env: Any, cells: list[list[int]]) -> list[list[Any]]:
     lattice cells' centres, a blocked move (which lasts no time) left out."""
     if env.n_actions == N_ACTIONS:
         return cells
-    points = env.points([env.index((row, col)) for row, col in cells])
+    points = env.points_of_cells(cells)
     return [p for i, p in enumerate(points) if i == 0 or p != points[i - 1]]
 
 

@@ -71,7 +71,7 @@ def snippets_per_episode(config: LearningStudyConfig, policy: HumanFeedbackPolic
     shortest = int(env.moves_from_start()[env.target_index])
     longest = min(policy.max_snippet_cells - 1, config.parameters.max_steps)
     short = min(longest, shortest - 1)
-    return -(-short // policy.every_steps), -(-longest // policy.every_steps)
+    return policy.judged_steps(short), policy.judged_steps(longest)
 
 
 def quota_warnings(config: LearningStudyConfig) -> list[str]:
@@ -79,31 +79,33 @@ def quota_warnings(config: LearningStudyConfig) -> list[str]:
     tasks_per_participant), counted with the study's own workspace: a plane's lattice has longer
     episodes than a small grid, so more snippets an episode. Identical prefixes reused
     (``reuse_identical_prefixes``) need fewer."""
-    needed = [0, 0]  # if every episode is shortest, if episodes run long
+    short_need = long_need = 0  # if every episode is shortest, if episodes run long
     parts = []
     for condition in config.conditions:
         if condition.observer != ObserverName.HUMAN:
             continue
         policy = config.condition_policy(condition)
         if policy.strategy == Strategy.LEARNED:
-            needed = [n + (policy.guess_budget or 0) * condition.runs for n in needed]
+            short_need += (policy.guess_budget or 0) * condition.runs
+            long_need += (policy.guess_budget or 0) * condition.runs
             parts.append(f"{counted(condition.runs, 'run')} x a guess budget of {policy.guess_budget}")
             continue
         episodes = config.episodes if policy.judged_episodes == "all" else len(policy.judged_episodes)
         per_episode = snippets_per_episode(config, policy)
-        needed = [n + condition.runs * episodes * k * policy.guesses_per_snippet for n, k in zip(needed, per_episode, strict=True)]
+        short_need += condition.runs * episodes * per_episode[0] * policy.guesses_per_snippet
+        long_need += condition.runs * episodes * per_episode[1] * policy.guesses_per_snippet
         parts.append(
             f"{counted(condition.runs, 'run')} x {counted(episodes, 'judged episode')} x up to "
             f"{counted(per_episode[1], 'snippet')} ({per_episode[0]} if it takes the shortest path) x "
             f"{counted(policy.guesses_per_snippet, 'guess', plural='guesses')}"
         )
     capacity = config.participant_quota * config.tasks_per_participant
-    if needed[1] <= capacity:
+    if long_need <= capacity:
         return []
-    enough = -(-needed[1] // config.tasks_per_participant)
+    enough = -(-long_need // config.tasks_per_participant)
     return [
-        f"participant_quota: the human conditions may need {needed[1]:,} guesses ({'; '.join(parts)}; "
-        f"{needed[0]:,} if every episode takes the shortest path, fewer when identical prefixes are reused), "
+        f"participant_quota: the human conditions may need {long_need:,} guesses ({'; '.join(parts)}; "
+        f"{short_need:,} if every episode takes the shortest path, fewer when identical prefixes are reused), "
         f"more than the quota gives: {config.participant_quota} participants x {config.tasks_per_participant} "
         f"tasks = {capacity:,}; a run waits when the quota is full: raise participant_quota to {enough} "
         "or tasks_per_participant"

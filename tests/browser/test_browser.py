@@ -18,6 +18,7 @@ from tests.browser_support import (
     answer_task,
     create,
     goal_cells,
+    join_and_start,
     needs_chromium,
     new_page,
     shot,
@@ -96,9 +97,7 @@ def test_answers_survive_a_dropped_network_and_a_reload(server, page):
         server, study_config("offline", server.port, practice=[], questionnaire=[], tasks_per_participant=3)
     )
     before = {r.response_id for r in stored_responses(server)}
-    page.goto(f"{server.base}/s/offline?PROLIFIC_PID=offline-1")
-    page.get_by_role("button", name="I agree").click()
-    page.get_by_role("button", name="Start").click()
+    join_and_start(page, f"{server.base}/s/offline?PROLIFIC_PID=offline-1")
     answer_task(page)
     page.wait_for_selector("#task:not([hidden])")
     page.wait_for_selector("#choices button:not([disabled])", timeout=30_000)
@@ -214,9 +213,7 @@ def test_stop_when_you_know_double_clicks_and_a_phone_screen(server, browser, er
     page = new_page(browser, errors, **PHONE)
     context = page.context
     before = {r.response_id for r in stored_responses(server)}
-    page.goto(f"{server.base}/s/stop-web?PROLIFIC_PID=phone-1")
-    page.get_by_role("button", name="I agree").click()
-    page.get_by_role("button", name="Start").click()
+    join_and_start(page, f"{server.base}/s/stop-web?PROLIFIC_PID=phone-1")
     page.wait_for_selector("#task:not([hidden])")
     assert page.locator("#stop").is_visible() and page.locator("#replay").is_hidden()
     time.sleep(0.8)  # let a few steps play, then stop with the space bar
@@ -244,9 +241,7 @@ def test_a_click_on_the_agent_standing_on_a_goal_answers_that_goal(server, page)
               "prefix_fractions": [1.0], "trajectories": [{"path": path}], "tasks_per_participant": 1}  # fmt: skip
     create(server, config)
     before = {r.response_id for r in stored_responses(server)}
-    page.goto(f"{server.base}/s/on-goal?PROLIFIC_PID=on-goal-1&STUDY_ID=s&SESSION_ID=x")
-    page.get_by_role("button", name="I agree").click()
-    page.get_by_role("button", name="Start").click()
+    join_and_start(page, f"{server.base}/s/on-goal?PROLIFIC_PID=on-goal-1&STUDY_ID=s&SESSION_ID=x")
     page.wait_for_selector("#choices button:not([disabled])", timeout=30_000)
     target = page.locator("#grid .goal").nth(next(i for i, c in enumerate(goal_cells(page)) if c == [2.0, 7.0]))
     disc = target.locator("circle").bounding_box()

@@ -6,13 +6,14 @@ drawing follow, and saves; axe-core finds nothing serious on the page."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 
 import httpx
 import pytest
 
 from tests.browser_support import (
+    DOCS_IMG,
+    DOCS_SHOTS,
     SHOTS,
     builder_config,
     builder_messages,
@@ -26,12 +27,9 @@ from tests.browser_support import (
     start_server,
     wait_until,
 )
-from tests.factories import ADMIN, ROOT, run_cli
+from tests.factories import ADMIN, run_cli
 
 pytestmark = needs_chromium
-DOCS_IMG = ROOT / "docs" / "img"
-#: `LEGIBILITY_DOCS_SCREENSHOTS=1 pytest ...` also writes the docs' pictures (docs/img/).
-DOCS_SHOTS = bool(os.environ.get("LEGIBILITY_DOCS_SCREENSHOTS"))
 TRAJECTORY = [[4, 3], [3, 3], [2, 3], [1, 3], [1, 4], [0, 4]]
 
 

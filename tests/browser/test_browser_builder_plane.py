@@ -8,16 +8,18 @@ imported as the dashboard does."""
 from __future__ import annotations
 
 import json
-import os
 
 import httpx
 import pytest
 
 from tests.browser_support import (
+    DOCS_IMG,
+    DOCS_SHOTS,
     agent_frames,
     builder_config,
     builder_messages,
     click_point,
+    join_and_start,
     needs_chromium,
     new_page,
     refusal_messages,
@@ -27,12 +29,9 @@ from tests.browser_support import (
     start_server,
     wait_until,
 )
-from tests.factories import ADMIN, ROOT, run_cli
+from tests.factories import ADMIN, run_cli
 
 pytestmark = needs_chromium
-DOCS_IMG = ROOT / "docs" / "img"
-#: `LEGIBILITY_DOCS_SCREENSHOTS=1 pytest ...` also writes the docs' picture (docs/img/builder-plane.png).
-DOCS_SHOTS = bool(os.environ.get("LEGIBILITY_DOCS_SCREENSHOTS"))
 #: The import test's bad file is refused on purpose (422).
 ALSO_EXPECTED = ("status of 422",)
 
@@ -123,9 +122,7 @@ def test_a_researcher_builds_a_plane_judgement_study_by_clicks(server, browser, 
     link.wait_for()
     participant = page.context.new_page()
     errors.watch(participant)
-    participant.goto(link.get_attribute("href"))
-    participant.get_by_role("button", name="I agree").click()
-    participant.get_by_role("button", name="Start").click()
+    join_and_start(participant, link.get_attribute("href"))
     participant.wait_for_selector("#task:not([hidden])")
     assert participant.locator("#grid polygon.wall").count() == 1 and participant.locator("#grid .goal").count() == 2
     frames = agent_frames(participant)

@@ -6,7 +6,6 @@ study is active and Resume only while it is paused."""
 
 from __future__ import annotations
 
-import os
 import shutil
 import time
 
@@ -15,6 +14,8 @@ import pytest
 from sqlalchemy import create_engine, text
 
 from tests.browser_support import (
+    DOCS_IMG,
+    DOCS_SHOTS,
     SHOTS,
     create,
     needs_chromium,
@@ -24,12 +25,9 @@ from tests.browser_support import (
     study_config,
     wait_until,
 )
-from tests.factories import ADMIN, ADMIN_TOKEN, ROOT, run_cli
+from tests.factories import ADMIN, ADMIN_TOKEN, run_cli
 
 pytestmark = needs_chromium
-DOCS_IMG = ROOT / "docs" / "img"
-#: `LEGIBILITY_DOCS_SCREENSHOTS=1 pytest ...` also writes the docs' pictures (docs/img/).
-DOCS_SHOTS = bool(os.environ.get("LEGIBILITY_DOCS_SCREENSHOTS"))
 TRAJECTORIES = [
     {"label": "right early", "path": [[8, 4], [8, 5], [8, 6], [8, 7], [7, 7], [6, 7], [5, 7], [4, 7], [3, 7], [2, 7]]},
     {"label": "up the middle", "path": [[8, 4], [7, 4], [6, 4], [5, 4], [4, 4], [3, 4], [2, 4], [2, 5], [2, 6], [2, 7]]},

@@ -167,9 +167,7 @@ def test_replay_and_the_studys_animation_speed(server, browser, errors):
     durations = {}
     page = new_page(browser, errors)
     for slug in ("slow", "quick"):
-        page.goto(f"{server.base}/s/{slug}?PROLIFIC_PID=speed")
-        page.get_by_role("button", name="I agree").click()
-        page.get_by_role("button", name="Start").click()
+        join_and_start(page, f"{server.base}/s/{slug}?PROLIFIC_PID=speed")
         page.wait_for_selector("#task:not([hidden])")
         started = time.monotonic()
         page.wait_for_selector("#choices button:not([disabled])", timeout=30_000)

@@ -16,6 +16,7 @@ from tests.browser_support import (
     SQUARE_PLANE,
     agent_frames,
     create,
+    join_and_start,
     needs_chromium,
     new_page,
     shot,
@@ -44,9 +45,7 @@ def server(tmp_path_factory):
 
 
 def _start(page, url: str) -> None:
-    page.goto(url)
-    page.get_by_role("button", name="I agree").click()
-    page.get_by_role("button", name="Start").click()
+    join_and_start(page, url)
     page.wait_for_selector("#task:not([hidden])")
 
 

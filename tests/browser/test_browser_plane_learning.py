@@ -16,6 +16,7 @@ from tests.browser_support import (
     SQUARE_PLANE,
     agent_frames,
     create,
+    join_and_start,
     needs_chromium,
     new_page,
     shot,
@@ -56,9 +57,7 @@ def test_a_learning_snippet_on_a_plane_moves_smoothly_along_the_lattice_centres(
                     "animation_speed": 1.0})  # fmt: skip
     page = new_page(browser, errors)
     before = {r.response_id for r in stored_responses(server)}
-    page.goto(f"{server.base}/s/plane-learning?PROLIFIC_PID=plane-learner")
-    page.get_by_role("button", name="I agree").click()
-    page.get_by_role("button", name="Start").click()
+    join_and_start(page, f"{server.base}/s/plane-learning?PROLIFIC_PID=plane-learner")
     page.wait_for_selector("#task:not([hidden])")
     assert page.locator("#grid polygon.wall").count() == 1 and page.locator("#grid .goal-disc").count() == 2
     frames = agent_frames(page)

@@ -8,7 +8,15 @@ import json
 
 import pytest
 
-from tests.browser_support import create, needs_chromium, new_page, shot, start_server, stored_responses
+from tests.browser_support import (
+    create,
+    join_and_start,
+    needs_chromium,
+    new_page,
+    shot,
+    start_server,
+    stored_responses,
+)
 from tests.factories import ROOT
 
 pytestmark = needs_chromium
@@ -40,9 +48,7 @@ def test_a_plane_task_draws_only_the_goals_its_participant_is_shown(server, brow
     for n, shown in enumerate([[0, 2], [0, 1]]):
         page = new_page(browser, errors)
         before = {r.response_id for r in stored_responses(server)}
-        page.goto(f"{server.base}/s/{slug}?PROLIFIC_PID=shown-{mode}-{n}")
-        page.get_by_role("button", name="I agree").click()
-        page.get_by_role("button", name="Start").click()
+        join_and_start(page, f"{server.base}/s/{slug}?PROLIFIC_PID=shown-{mode}-{n}")
         page.wait_for_selector("#task:not([hidden])")
         discs = page.locator("#grid .goal-disc").evaluate_all(
             "nodes => nodes.map(n => [Number(n.getAttribute('cx')), Number(n.getAttribute('cy'))])"

@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -18,6 +17,7 @@ import zipfile
 import pytest
 
 from tests.browser_support import (
+    DOCS_SHOTS,
     SHOTS,
     admin_get,
     click_cell,
@@ -36,8 +36,6 @@ BOTS = 4
 TRAJECTORY = [[3, 2], [2, 2], [1, 2], [1, 3], [0, 3], [0, 4]]
 #: An attention check heading for the other goal, at the top left.
 CHECK = [[3, 2], [2, 2], [2, 1], [1, 1], [1, 0], [0, 0]]
-#: `LEGIBILITY_DOCS_SCREENSHOTS=1 pytest ...` also writes docs/img/preview.png.
-DOCS_SHOTS = bool(os.environ.get("LEGIBILITY_DOCS_SCREENSHOTS"))
 
 
 @pytest.fixture(scope="module")

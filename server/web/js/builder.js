@@ -601,6 +601,11 @@ function cellOf(t) {
   return [Number(t.dataset.row), Number(t.dataset.col)];
 }
 
+/** What the server refused, field by field (its 422's errors), or the error's one message. */
+function refusalOf(error) {
+  return (error.body && error.body.errors) || [{ field: "", message: error.message }];
+}
+
 // ------------------------------------------------------------------ the server's numbers
 function scheduleRefresh() {
   clearTimeout(refreshTimer);
@@ -623,7 +628,7 @@ async function validate(snapshot, seq) {
   let found = [];
   try { answer = await api("POST", "/builder/validate", snapshot); } catch (error) {
     if (error instanceof ApiError && error.status === 401) { signOut(); return; }
-    found = (error.body && error.body.errors) || [{ field: "", message: error.message }];
+    found = refusalOf(error);
   }
   if (seq !== refreshSeq) return;
   showProblems(found);
@@ -728,7 +733,7 @@ async function save() {
     }
   } catch (error) {
     if (error instanceof ApiError && error.status === 401) { signOut(); return; }
-    showProblems((error.body && error.body.errors) || [{ field: "", message: error.message }]);
+    showProblems(refusalOf(error));
     $("saved").textContent = `Not saved: ${error.message}`;
     return;
   }
@@ -998,7 +1003,7 @@ async function importTrajectories(event) {
   } catch (error) {
     if (error instanceof ApiError && error.status === 401) { signOut(); return; }
     // beside the import (the config, unchanged, is still checked as it is: the list under Validation is its)
-    const found = (error.body && error.body.errors) || [{ field: "", message: error.message }];
+    const found = refusalOf(error);
     list($("import-errors"), found.map((e) => `Not imported: ${fieldMessage(e)}`));
   }
 }
