@@ -41,6 +41,7 @@ import sys
 import tempfile
 import time
 import uuid
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -326,6 +327,15 @@ def print_rows(title: str, rows: dict[str, dict[str, float]]) -> None:
     sys.stdout.flush()
 
 
+def print_rounds(title: str, rounds: list[dict[str, Stats]]) -> None:
+    """The rounds pooled (CPU and requests summed over them), and each round's CPU ratio."""
+    pooled = {server: _pooled(round_[server] for round_ in rounds) for server in ("project", "bare")}
+    print_rows(f"{title}, {len(rounds)} round(s) pooled", {server: summary(stats) for server, stats in pooled.items()})
+    if len(rounds) > 1:
+        each = [summary(r["project"])["cpu_ms_per_request"] / summary(r["bare"])["cpu_ms_per_request"] for r in rounds]
+        print(f"CPU per request, project / bare, each round: {', '.join(f'{ratio:.2f}' for ratio in each)}")
+
+
 def lost_answers(url: str, acknowledged: list[str]) -> int:
     from sqlalchemy import create_engine, text
 
@@ -337,7 +347,7 @@ def lost_answers(url: str, acknowledged: list[str]) -> int:
 
 
 # -------------------------------------------------------------------------- cases
-def run_project(url: str, workers: int, args: argparse.Namespace, *, profile: Path | None = None) -> dict[str, float]:
+def run_project(url: str, workers: int, args: argparse.Namespace, *, profile: Path | None = None) -> Stats:
     server = project_server(url, workers)
     server.start("/api/v1/health")
     spy = None
@@ -351,20 +361,21 @@ def run_project(url: str, workers: int, args: argparse.Namespace, *, profile: Pa
             spy.wait(timeout=120)
     finally:
         server.stop()
-    row = summary(stats)
-    row["lost"] = lost_answers(url, stats.acknowledged)
-    print(f"  project: {stats.answers} answers acknowledged, {row['lost']} lost, errors {stats.errors[:3]}")
-    return row
+    lost = lost_answers(url, stats.acknowledged)
+    print(f"  project: {stats.answers} answers acknowledged, {lost} lost, errors {stats.errors[:3]}")
+    if lost:
+        stats.errors.append(f"{lost} acknowledged answers lost")
+    return stats
 
 
-def run_bare(url: str, workers: int, args: argparse.Namespace) -> dict[str, float]:
+def run_bare(url: str, workers: int, args: argparse.Namespace) -> Stats:
     server = bare_server(url, workers)
     server.start("/docs")
     try:
         stats = asyncio.run(_drive(server, None, clients=args.clients, seconds=args.seconds, think=0.0))
     finally:
         server.stop()
-    return summary(stats)
+    return stats
 
 
 def _start_profile(server: Server, folder: Path, seconds: float) -> subprocess.Popen[bytes] | None:
@@ -383,15 +394,25 @@ def _start_profile(server: Server, folder: Path, seconds: float) -> subprocess.P
 
 
 def sqlite_case(workers: int, args: argparse.Namespace, folder: Path) -> None:
-    rows = {}
-    for attempt in ("project", "bare"):
-        db = folder / f"{attempt}-{workers}-{uuid.uuid4().hex[:8]}.sqlite"  # a case may be repeated
-        if attempt == "project":
-            profile = args.profile if (args.profile and workers == 1) else None
-            rows["project"] = run_project(f"sqlite:///{db}", workers, args, profile=profile)
-        else:
-            rows["bare"] = run_bare(str(db), workers, args)
-    print_rows(f"SQLite, {workers} worker(s), {args.clients} closed-loop clients", rows)
+    def attempt(server: str, round_: int) -> Stats:
+        db = folder / f"{server}-{workers}-{round_}.sqlite"
+        if server == "bare":
+            return run_bare(str(db), workers, args)
+        profile = args.profile if (args.profile and workers == 1 and round_ == 0) else None
+        return run_project(f"sqlite:///{db}", workers, args, profile=profile)
+
+    print_rounds(f"SQLite, {workers} worker(s), {args.clients} closed-loop clients", _alternated(attempt, args.rounds))
+
+
+def _alternated(attempt: Callable[[str, int], Stats], rounds: int) -> list[dict[str, Stats]]:
+    """``rounds`` rounds of the project and the bare app, each a fresh server and database,
+    the order alternating (project first, then bare first, ...): the VM's speed drifts by
+    tens of percent within minutes, and a drift then weighs on both servers alike."""
+    done = []
+    for round_ in range(rounds):
+        order = ("project", "bare") if round_ % 2 == 0 else ("bare", "project")
+        done.append({server: attempt(server, round_) for server in order})
+    return done
 
 
 def postgres_case(workers: int, args: argparse.Namespace) -> None:
@@ -402,19 +423,22 @@ def postgres_case(workers: int, args: argparse.Namespace) -> None:
 
     admin_url = args.postgres_url.replace("postgresql+psycopg://", "postgresql://")
     name = f"tput_{uuid.uuid4().hex[:8]}"
-    with psycopg.connect(admin_url, autocommit=True) as conn:
-        conn.execute(f"CREATE DATABASE {name}")
     base = args.postgres_url.rsplit("/", 1)[0]
-    try:
-        rows = {
-            "project": run_project(f"{base}/{name}", workers, args),
-            "bare": run_bare(f"{base}/{name}", workers, args),
-        }
-    finally:
+
+    def attempt(server: str, round_: int) -> Stats:
+        database = f"{name}_{round_}"
         with psycopg.connect(admin_url, autocommit=True) as conn:
-            conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
-    print_rows(f"PostgreSQL, {workers} worker(s), {args.clients} closed-loop clients", rows)
-    r = rows["project"]
+            conn.execute(f"CREATE DATABASE {database}")
+        try:
+            run = run_project if server == "project" else run_bare
+            return run(f"{base}/{database}", workers, args)
+        finally:
+            with psycopg.connect(admin_url, autocommit=True) as conn:
+                conn.execute(f"DROP DATABASE IF EXISTS {database} WITH (FORCE)")
+
+    rounds = _alternated(attempt, args.rounds)
+    print_rounds(f"PostgreSQL, {workers} worker(s), {args.clients} closed-loop clients", rounds)
+    r = summary(_pooled(round_["project"] for round_ in rounds))
     print(
         f"per core: {r['answers_per_cpu_s']:,.0f} answers per second of server CPU "
         f"(uvicorn processes; PostgreSQL's own backends not counted), {os.cpu_count()} cores here"
@@ -464,6 +488,13 @@ def background_case(args: argparse.Namespace, folder: Path) -> None:
           f"(each round: {', '.join(f'{r:.2f}' for r in ratios)})")  # fmt: skip
 
 
+def _pooled(each: Iterable[Stats]) -> Stats:
+    pooled = Stats()
+    for stats in each:
+        _pool(pooled, stats)
+    return pooled
+
+
 def _pool(into: Stats, stats: Stats) -> None:
     into.answers += stats.answers
     into.requests += stats.requests
@@ -499,6 +530,8 @@ def main() -> None:
     parser.add_argument("--bg-clients", type=int, default=10)
     parser.add_argument("--bg-think-ms", type=float, default=100.0)
     parser.add_argument("--bg-rounds", type=int, default=3, help="background case: alone/training rounds, pooled")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="sqliteN / postgresN: rounds of both servers, alternating which goes first, pooled")
     parser.add_argument("--profile", type=Path, help="py-spy profile of the one-worker SQLite project server")
     args = parser.parse_args()
     folder = Path(tempfile.mkdtemp(prefix="legibility-throughput-"))

@@ -67,9 +67,16 @@ def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, A
         tokens = [client.post("/api/v1/studies/units/participants", json={"consent": True}).json()["token"]
                   for _ in range(clients)]  # fmt: skip
         db = app.state.db
-        event.listen(db.engine, "connect", lambda connection, _: connection.set_trace_callback(trace))
-        db._discard_the_loop_connection()  # the next group connects anew, traced
-        db.engine.dispose()
+
+        def traced(connection: Any, _record: Any) -> None:
+            connection.set_trace_callback(trace)
+
+        def connect_anew() -> None:  # the next group connects anew (traced, or not)
+            db._discard_the_loop_connection()
+            db.engine.dispose()
+
+        event.listen(db.engine, "connect", traced)
+        connect_anew()
 
         async def participant(token: str, n: int) -> None:
             headers = {"Authorization": f"Bearer {token}", "content-type": "application/json"}
@@ -88,6 +95,9 @@ def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, A
         counting = collections.Counter()
         client.portal.call(drive, pairs)
         counted, counting = counting, None
+        event.remove(db.engine, "connect", traced)  # the CPU rounds run untraced
+        connect_anew()
+        client.portal.call(drive, 1)
         cpu = []
         for _ in range(rounds):
             start = time.process_time()
