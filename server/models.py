@@ -124,7 +124,8 @@ class Run(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
-    condition_id: Mapped[int] = mapped_column(ForeignKey("conditions.id", ondelete="CASCADE"), index=True)
+    # no index of its own: the unique (condition_id, index) starts with it
+    condition_id: Mapped[int] = mapped_column(ForeignKey("conditions.id", ondelete="CASCADE"))
     index: Mapped[int]
     """The run number within the study: its random stream (seed, run)."""
     seed: Mapped[int]
@@ -328,7 +329,8 @@ class Response(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     response_id: Mapped[str] = mapped_column(String(64))
     """Made by the client, unique per participant; resending it is harmless."""
-    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    # no index of its own: the unique (participant_id, response_id) starts with it
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"))
     snippet_id: Mapped[int] = mapped_column(ForeignKey("snippets.id", ondelete="CASCADE"), index=True)
     assignment_id: Mapped[int] = mapped_column(ForeignKey("assignments.id", ondelete="CASCADE"), unique=True)
     kind: Mapped[SnippetKind] = mapped_column(Named(SnippetKind, 16))
