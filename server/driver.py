@@ -132,14 +132,16 @@ class Driver:
         return int(found)
 
     def insert_id_if(self, sql: Sql, params: Params) -> int | None:
-        """``insert_id`` of an ``INSERT ... SELECT`` that inserts one row or none: None for none
-        (SQLite's ``lastrowid`` would still be the last row inserted before)."""
+        """SQLite: ``insert_id`` of an ``INSERT ... SELECT`` that inserts one row or none, None for
+        none (``lastrowid`` would still be the last row inserted before). PostgreSQL's callers look
+        the row up first instead (``server.runs.service``: its planner needs no such statement)."""
+        assert not self.postgres, "insert_id_if is SQLite's"
         try:
-            cursor = self.connection.execute(self._text(sql), params)
-            found = cursor.fetchone() if self.postgres else (cursor.lastrowid,) if cursor.rowcount == 1 else None
+            cursor = self.connection.execute(sql.sqlite, params)
+            found = cursor.lastrowid if cursor.rowcount == 1 else None
         except Exception as exc:
             self._raise(exc, sql=sql, params=params)
-        return None if found is None else int(found[0])
+        return None if found is None else int(found)
 
     def insert(self, insert: InsertRows, rows: Sequence[tuple[Any, ...]]) -> None:
         """``insert`` of these rows (tuples in its columns' order), ``insert.batch`` rows a statement."""
