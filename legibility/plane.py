@@ -711,19 +711,20 @@ class Plane:
 
     def score(self, path: PlanePath, *, known_goals: Sequence[int] | None = None) -> dict[str, Any]:
         """What `legibility score --json` prints for a path on a plane, for an observer who knows
-        ``known_goals`` only (None: every goal; then also each goal's P, 0 for one it does not know)."""
+        ``known_goals`` only (None: every goal): as a grid's, each goal's P at each point (0 for a
+        goal the observer does not know)."""
         seen = self.known(known_goals)
-        result = {
+        known_probabilities = seen.goal_probabilities(path)
+        columns = list(range(self.n_goals)) if known_goals is None else sorted(set(int(g) for g in known_goals))
+        probabilities = np.zeros((len(path.points), self.n_goals))
+        probabilities[:, columns] = known_probabilities
+        return {
+            **({} if known_goals is None else {"known_goals": columns}),
             "legibility": seen.legibility(path),
-            "target_probability": seen.goal_probabilities(path)[:, seen.target].tolist(),
+            "target_probability": known_probabilities[:, seen.target].tolist(),
+            "goal_probabilities": probabilities.tolist(),
             "length": path.length,
         }
-        if known_goals is None:
-            return result
-        columns = sorted(set(int(g) for g in known_goals))
-        probabilities = np.zeros((len(path.points), self.n_goals))
-        probabilities[:, columns] = seen.goal_probabilities(path)
-        return {**result, "known_goals": columns, "goal_probabilities": probabilities.tolist()}
 
     def shortest_path(self) -> PlanePath:
         """A shortest path from the start to the target: straight to it when in sight, else through

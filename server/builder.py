@@ -256,13 +256,12 @@ def score(body: ScoreRequest, _: AdminDep) -> dict[str, Any]:
         if isinstance(exc, IllegalSegment):  # "segment i crosses ...": segment i ends at path[i]
             field, message = f"path[{exc.index}]", str(exc)
         raise _refuse(field, message) from None
-    scored = env.score(path)
-    probabilities = env.goal_probabilities(path)
+    scored = env.score(path)  # every goal's P at each point, computed once
     return {
         "env": env.name,
         "legibility": _finite(scored["legibility"]),
-        "target_probability": [_finite(float(p)) for p in probabilities[:, env.target]],
-        "goal_probabilities": [[_finite(float(p)) for p in row] for row in probabilities],
+        "target_probability": [_finite(p) for p in scored["target_probability"]],
+        "goal_probabilities": [[_finite(p) for p in row] for row in scored["goal_probabilities"]],
         "length": scored["length"],
         "path": env.path_json(path),
     }

@@ -29,8 +29,11 @@ def test_score_on_a_plane_prints_legibility_target_probabilities_and_length(cli,
     data = json.loads(
         cli("score", "--env-file", worked, "--path", "[[5, 0.5], [4, 3], [3, 8]]", "--json").stdout
     )
-    assert set(data) == {"legibility", "target_probability", "length"}
+    assert set(data) == {"legibility", "target_probability", "goal_probabilities", "length"}
     assert len(data["target_probability"]) == 3 and data["target_probability"][0] == pytest.approx(0.5)
+    # every goal's P at each point, as on a grid: rows sum to 1, the target's column is target_probability
+    for row, target in zip(data["goal_probabilities"], data["target_probability"], strict=True):
+        assert sum(row) == pytest.approx(1.0) and row[0] == target
     assert data["length"] == pytest.approx((1 + 2.5**2) ** 0.5 + (1 + 25) ** 0.5)
     straight = json.loads(cli("score", "--env-file", worked, "--path", "[[5, 0.5], [3, 8]]", "--json").stdout)
     assert straight["legibility"] == pytest.approx(0.64059, abs=1e-5)
