@@ -136,33 +136,24 @@ def load_study(url: str, slug: str) -> StudyData:
     return study_data(read_study(url, slug))
 
 
-def study_data(stored: StoredStudy) -> StudyData:
+def study_data(stored: StoredStudy, *, guesses: bool = True) -> StudyData:
+    """A stored study's tables as the analysis reads them. ``guesses``: people's guesses joined
+    with every model observer's reading (a grid's so far); without them (a plane's learning
+    study), its runs and episodes alone, what its outcomes and learning curves read."""
     config, tables = stored.config, stored.tables
     env = config.env()
     sigma = getattr(config, "parameters", LearningParameters()).sigma
-    paths = _paths(tables["snippets"])
+    paths = _paths(tables["snippets"]) if guesses else {}
     return StudyData(
         slug=stored.slug,
         kind=stored.kind,
         env=env,
         sigma=sigma,
-        guesses=_guesses(env, tables, paths, sigma=sigma),
+        guesses=_guesses(env, tables, paths, sigma=sigma) if guesses else pd.DataFrame(),
         trajectories=_trajectories(tables),
         episodes=tables["episodes"],
         paths=paths,
     )
-
-
-def learning_data(stored: StoredStudy) -> StudyData:
-    """A learning study's runs and episodes alone (``guesses`` empty): what its outcomes and
-    learning curves read, on a plane's lattice as on a grid (people's guesses against the model
-    observers are a grid's so far: ``study_data``)."""
-    config, tables = stored.config, stored.tables
-    return StudyData(
-        slug=stored.slug, kind=stored.kind, env=config.env(),
-        sigma=getattr(config, "parameters", LearningParameters()).sigma,
-        guesses=pd.DataFrame(), trajectories=_trajectories(tables), episodes=tables["episodes"], paths={},
-    )  # fmt: skip
 
 
 def _paths(snippets: pd.DataFrame) -> dict[str, list[list[int]]]:

@@ -23,7 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError, ProgrammingError
 from tqdm import tqdm
 
-from analysis.data import StoredStudy, StudyData, learning_data, read_export, read_study, study_data
+from analysis.data import StoredStudy, StudyData, read_export, read_study, study_data
 from analysis.figures import Progress, legibility_bar_figure, save_figure
 from analysis.judgement import SpearmanResult, human_curves, spearman, stop_summary, trajectory_legibility
 from analysis.models import (
@@ -321,7 +321,7 @@ def plane_learning_section(slug: str, stored: StoredStudy, *, out: Path) -> tupl
              "Final greedy rollouts of the runs that have one (mean lambda over those reaching the target):", "",
              markdown_table(outcomes), ""]  # fmt: skip
     numbers: dict[str, Any] = {"lattice": lattice, "runs": outcomes}
-    data = learning_data(stored)
+    data = study_data(stored, guesses=False)
     if len(data.trajectories):
         section, found = _learning_section(data, out, steps=tqdm(disable=True))
         lines += section
