@@ -1,6 +1,6 @@
 """Closed-loop throughput of the participant loop, side by side with a bare FastAPI app.
 
-    python benchmarks/throughput.py [--clients 32] [--seconds 15]
+    python benchmarks/throughput.py [--clients 32] [--seconds 15] [--rounds 3]
         [--cases sqlite1 sqlite2 postgres4 background] [--postgres-url URL] [--profile DIR]
 
 Each case starts a server (a real `legibility serve`, and the bare app written
@@ -8,7 +8,11 @@ below, on the same database kind and worker count), lets ``--clients``
 closed-loop clients (aiohttp, one process, no think time) each do GET task +
 POST response as fast as answers come back, and prints for both servers
 answers/s, GET and submit p50/p99, the server's CPU per request (its
-processes, from /proc) and the project's ratios to the bare app.
+processes, from /proc) and the project's ratios to the bare app. A case runs
+``--rounds`` rounds of both, each server and database fresh, the project first
+in one round and the bare app first in the next; the table pools the rounds
+(CPU and requests summed) and each round's CPU ratio is printed after it: on
+these VMs one round's ratio moves by a third between identical rounds.
 
 * ``sqlite1``: SQLite file, one uvicorn worker; ``sqlite2``: two workers.
 * ``postgres4``: PostgreSQL (``--postgres-url``, a fresh database created in
