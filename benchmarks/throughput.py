@@ -11,8 +11,9 @@ answers/s, GET and submit p50/p99, the server's CPU per request (its
 processes, from /proc) and the project's ratios to the bare app. A case runs
 ``--rounds`` rounds of both, each server and database fresh, the project first
 in one round and the bare app first in the next; the table pools the rounds
-(CPU and requests summed) and each round's CPU ratio is printed after it: on
-these VMs one round's ratio moves by a third between identical rounds.
+(CPU and requests summed) and, over more than one, each round's CPU ratio is
+printed after it: on these VMs one round's ratio moves by a third between
+identical rounds.
 
 * ``sqlite1``: SQLite file, one uvicorn worker; ``sqlite2``: two workers.
 * ``postgres4``: PostgreSQL (``--postgres-url``, a fresh database created in
@@ -340,14 +341,18 @@ def print_rounds(title: str, rounds: list[dict[str, Stats]]) -> None:
         print(f"CPU per request, project / bare, each round: {', '.join(f'{ratio:.2f}' for ratio in each)}")
 
 
-def lost_answers(url: str, acknowledged: list[str]) -> int:
+def lost_answers(url: str, stats: Stats) -> int:
+    """How many of the answers acknowledged are not stored; a loss is also one of the run's errors."""
     from sqlalchemy import create_engine, text
 
     engine = create_engine(url)
     with engine.connect() as conn:
         stored = {row[0] for row in conn.execute(text("SELECT response_id FROM responses"))}
     engine.dispose()
-    return len(set(acknowledged) - stored)
+    lost = len(set(stats.acknowledged) - stored)
+    if lost:
+        stats.errors.append(f"{lost} acknowledged answers lost")
+    return lost
 
 
 # -------------------------------------------------------------------------- cases
@@ -365,10 +370,8 @@ def run_project(url: str, workers: int, args: argparse.Namespace, *, profile: Pa
             spy.wait(timeout=120)
     finally:
         server.stop()
-    lost = lost_answers(url, stats.acknowledged)
+    lost = lost_answers(url, stats)
     print(f"  project: {stats.answers} answers acknowledged, {lost} lost, errors {stats.errors[:3]}")
-    if lost:
-        stats.errors.append(f"{lost} acknowledged answers lost")
     return stats
 
 
@@ -399,7 +402,7 @@ def _start_profile(server: Server, folder: Path, seconds: float) -> subprocess.P
 
 def sqlite_case(workers: int, args: argparse.Namespace, folder: Path) -> None:
     def attempt(server: str, round_: int) -> Stats:
-        db = folder / f"{server}-{workers}-{round_}.sqlite"
+        db = folder / f"{server}-{workers}-{round_}-{uuid.uuid4().hex[:8]}.sqlite"  # a case may be repeated
         if server == "bare":
             return run_bare(str(db), workers, args)
         profile = args.profile if (args.profile and workers == 1 and round_ == 0) else None
@@ -473,13 +476,11 @@ def background_case(args: argparse.Namespace, folder: Path) -> None:
                 note = _training_progress(server.base, started) if training else ""
             finally:
                 server.stop()
-            lost = lost_answers(url, stats.acknowledged)
+            lost = lost_answers(url, stats)
             p99[training] = summary(stats)["submit_p99"]
             _pool(pooled[training], stats)
             print(f"  round {round_ + 1} {'with' if training else 'without'} training: {stats.answers} answers, "
                   f"{lost} lost, submit p99 {p99[training]:.1f} ms {note}")  # fmt: skip
-            if lost:
-                pooled[training].errors.append(f"{lost} acknowledged answers lost")
         ratios.append(p99[True] / p99[False])
     rows = {"alone": summary(pooled[False]), "training 6 x 3,000 episodes": summary(pooled[True])}
     print_rows(
@@ -523,6 +524,13 @@ def _training_progress(base: str, started: float) -> str:
     return f"(the simulated study had {done} of {len(progress['runs'])} runs done after 600 s)"
 
 
+def _at_least_one(text: str) -> int:
+    rounds = int(text)
+    if rounds < 1:
+        raise argparse.ArgumentTypeError(f"expected 1 or more, got {rounds}")
+    return rounds
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clients", type=int, default=32)
@@ -534,7 +542,7 @@ def main() -> None:
     parser.add_argument("--bg-clients", type=int, default=10)
     parser.add_argument("--bg-think-ms", type=float, default=100.0)
     parser.add_argument("--bg-rounds", type=int, default=3, help="background case: alone/training rounds, pooled")
-    parser.add_argument("--rounds", type=int, default=3,
+    parser.add_argument("--rounds", type=_at_least_one, default=3,
                         help="sqliteN / postgresN: rounds of both servers, alternating which goes first, pooled")
     parser.add_argument("--profile", type=Path, help="py-spy profile of the one-worker SQLite project server")
     args = parser.parse_args()

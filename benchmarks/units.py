@@ -8,7 +8,8 @@ concurrently, through the ASGI app as served (no sockets, no uvicorn: ``edge.py`
 on a migrated SQLite file with the real ``Database.run`` and its group commit. Printed: process
 CPU per answer pair in each round after a warm-up (the best is the figure; the database grows
 round by round), and the statements SQLite ran per pair, by kind (counted in a separate round
-through the connection's trace callback, whose own cost is left out of the CPU figures).
+through the connection's trace callback, whose own cost is left out of the CPU figures: the CPU
+rounds run on a connection without it, after one untraced pair apiece).
 
 ``--against DIR``: the same, alternated round for round with the checkout at ``DIR`` (another
 worktree, e.g. ``git worktree add /tmp/before <commit>``), each in its own process, its code

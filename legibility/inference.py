@@ -79,6 +79,18 @@ def check_known_goals(env: HasGoals, known_goals: Sequence[int] | None, *, name:
         raise ValueError(f"{name}: must include the target, goal {env.target} of {env.name}")
 
 
+def on_every_goal(
+    known_probabilities: np.ndarray, known_goals: Sequence[int] | None, *, n_goals: int
+) -> tuple[list[int], np.ndarray]:
+    """An observer's P over the goals it knows (columns in sorted order, ``known_goals``; None:
+    every goal) as one column per goal of the workspace, 0 for a goal it does not know; and the
+    known goals' columns."""
+    columns = list(range(n_goals)) if known_goals is None else sorted(set(int(g) for g in known_goals))
+    probabilities = np.zeros((len(known_probabilities), n_goals))
+    probabilities[:, columns] = known_probabilities
+    return columns, probabilities
+
+
 def known_environment(env: Environment, known_goals: Sequence[int] | None) -> Environment:
     """The environment as an observer who knows only ``known_goals`` sees it: those goals alone
     (in their order), the target among them, the prior restricted to them (``prior_weights``

@@ -36,7 +36,7 @@ from shapely.validation import explain_validity
 
 from legibility.colours import GOAL_COLOURS
 from legibility.environment import Environment, IllegalPath, InvalidEnvironment
-from legibility.inference import check_known_goals, softmax
+from legibility.inference import check_known_goals, on_every_goal, softmax
 from legibility.observers import ObserverName
 
 Point = tuple[float, float]
@@ -715,9 +715,7 @@ class Plane:
         goal the observer does not know)."""
         seen = self.known(known_goals)
         known_probabilities = seen.goal_probabilities(path)
-        columns = list(range(self.n_goals)) if known_goals is None else sorted(set(int(g) for g in known_goals))
-        probabilities = np.zeros((len(path.points), self.n_goals))
-        probabilities[:, columns] = known_probabilities
+        columns, probabilities = on_every_goal(known_probabilities, known_goals, n_goals=self.n_goals)
         return {
             **({} if known_goals is None else {"known_goals": columns}),
             "legibility": seen.legibility(path),

@@ -31,6 +31,7 @@ from legibility.inference import (
     known_environment,
     legibility,
     legibility_of_probabilities,
+    on_every_goal,
     path_indices,
 )
 from legibility.observers import goal_utilities as observer_utilities
@@ -154,10 +155,7 @@ class GridWorkspace:
         seen = known_environment(env, known_goals)
         known_probabilities = goal_probabilities(seen, path)
         target_probability = known_probabilities[:, seen.target]
-        # one column per goal of the environment: 0 for a goal the observer does not know
-        columns = list(range(env.n_goals)) if known_goals is None else sorted(set(known_goals))
-        probabilities = np.zeros((len(path), env.n_goals))
-        probabilities[:, columns] = known_probabilities
+        columns, probabilities = on_every_goal(known_probabilities, known_goals, n_goals=env.n_goals)
         return {
             "env": env.name,
             **({} if known_goals is None else {"known_goals": columns}),

@@ -133,9 +133,11 @@ class Driver:
 
     def insert_id_if(self, sql: Sql, params: Params) -> int | None:
         """SQLite: ``insert_id`` of an ``INSERT ... SELECT`` that inserts one row or none, None for
-        none (``lastrowid`` would still be the last row inserted before). PostgreSQL's callers look
-        the row up first instead (``server.runs.service``: its planner needs no such statement)."""
-        assert not self.postgres, "insert_id_if is SQLite's"
+        none (``lastrowid`` would still be the last row inserted before). On PostgreSQL the caller
+        looks the row up first instead (``server.runs.service``: PostgreSQL would type such a
+        SELECT's parameters as text, which a JSON column does not take)."""
+        if self.postgres:
+            raise RuntimeError("Driver.insert_id_if runs SQLite's statement only")
         try:
             cursor = self.connection.execute(sql.sqlite, params)
             found = cursor.lastrowid if cursor.rowcount == 1 else None

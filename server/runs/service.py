@@ -431,7 +431,7 @@ _REUSABLE = Sql(f"SELECT id, o_hat, guesses FROM snippets WHERE {_REUSABLE_WHERE
 _INSERT_SNIPPET_UNLESS_REUSABLE = Sql(
     f"""{_NEW_SNIPPET} SELECT {_NEW_SNIPPET_VALUES}
     WHERE NOT EXISTS (SELECT 1 FROM snippets INDEXED BY ix_snippets_prefix_key WHERE {_REUSABLE_WHERE})"""
-)  # Driver.insert_id_if: its id, or None
+)  # run by Driver.insert_id_if (its id, or None), on SQLite only: its PostgreSQL text is never run
 _LOCK_WAITING_RUN = Sql(
     "SELECT study_id, waiting_snippet_id, state FROM runs WHERE id = :run_id", locks="FOR UPDATE"
 )

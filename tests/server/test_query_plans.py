@@ -7,7 +7,11 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
+from sqlalchemy import select
+from sqlalchemy.dialects import sqlite
+
 from server.migrate import upgrade
+from server.models import Response, Run
 from server.participants import answers, identity, tasks
 from server.runs import service
 
@@ -56,3 +60,22 @@ def test_the_choice_within_a_set_of_goals_reads_each_snippets_assignments_by_ind
     everyone = _plan(path, tasks._NEXT_JUDGEMENT_SNIPPET.sqlite)
     assert any("COVERING INDEX ix_assignments_snippet_lease" in step for step in everyone), everyone
     assert not [step for step in everyone if "participants" in step or step.startswith("SEARCH o")], everyone
+
+
+def test_lookups_by_a_unique_constraints_first_column_use_that_constraint(tmp_path: Path):
+    """Migration 0016 dropped the one-column indexes of responses.participant_id and
+    runs.condition_id: the unique constraints that start with those columns find the rows of a
+    withdrawal and of a condition's runs, never a scan of the table."""
+    path = tmp_path / "study.sqlite"
+    upgrade(f"sqlite:///{path}")
+    with sqlite3.connect(path) as connection:
+        indexes = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
+    assert not {"ix_responses_participant_id", "ix_runs_condition_id"} & indexes, indexes
+    for statement in (
+        select(Response.id).where(Response.participant_id == 1).order_by(Response.snippet_id),  # a withdrawal's
+        select(Run.id).where(Run.condition_id == 1).order_by(Run.index),
+    ):
+        plan = _plan(path, str(statement.compile(dialect=sqlite.dialect(), compile_kwargs={"literal_binds": True})))
+        assert not [step for step in plan if step.startswith("SCAN")], plan
+        assert any("USING COVERING INDEX sqlite_autoindex" in step or "USING INDEX sqlite_autoindex" in step
+                   for step in plan), plan  # fmt: skip
