@@ -246,6 +246,14 @@ def sign_in_to_builder(page, server: Any) -> None:
     wait_until(page, "document.querySelectorAll('#grid .cell-hit').length > 0")
 
 
+def empty_grid(page, rows: int, cols: int) -> None:
+    """Size the builder's grid by typing (each field applied as it loses focus) and clear it."""
+    for name, value in (("Rows", rows), ("Columns", cols)):
+        page.get_by_label(name).fill(str(value))
+        page.get_by_label(name).press("Tab")
+    page.get_by_role("button", name="Clear the grid").click()
+
+
 def builder_config(page) -> dict:
     """The builder's config as its JSON box shows it."""
     return json.loads(page.locator("#config-json").input_value())

@@ -18,6 +18,7 @@ from tests.browser_support import (
     builder_config,
     builder_messages,
     click_cell,
+    empty_grid,
     needs_chromium,
     new_page,
     refusal_messages,
@@ -44,11 +45,7 @@ def test_a_researcher_draws_checks_and_saves_a_judgement_study(server, browser, 
     page = new_page(browser, errors, viewport={"width": 1280, "height": 900})
     sign_in_to_builder(page, server)
     page.get_by_label("Slug").fill("builder-study")
-    page.get_by_label("Rows").fill("5")
-    page.get_by_label("Rows").press("Tab")
-    page.get_by_label("Columns").fill("5")
-    page.get_by_label("Columns").press("Tab")
-    page.get_by_role("button", name="Clear the grid").click()
+    empty_grid(page, 5, 5)
     # goals: the target at the top right, the other at the top left; a wall in the middle
     click_cell(page, 0, 4)
     click_cell(page, 0, 0)
@@ -149,11 +146,7 @@ def test_a_click_on_the_grid_right_after_typing_a_size_is_not_lost(server, brows
     # which redraws the grid between the press and the release of that same click.
     page = new_page(browser, errors, viewport={"width": 1280, "height": 900})
     sign_in_to_builder(page, server)
-    page.get_by_label("Rows").fill("6")
-    page.get_by_label("Rows").press("Tab")
-    page.get_by_label("Columns").fill("6")
-    page.get_by_label("Columns").press("Tab")
-    page.get_by_role("button", name="Clear the grid").click()
+    empty_grid(page, 6, 6)
     page.get_by_label("toggles a wall").check()
     page.get_by_label("Rows").fill("7")  # no Tab: the click below takes the focus away
     click_cell(page, 1, 1)

@@ -21,6 +21,7 @@ from tests.browser_support import (
     SHOTS,
     admin_get,
     click_cell,
+    empty_grid,
     needs_chromium,
     new_page,
     settled,
@@ -98,10 +99,7 @@ def test_a_researcher_draws_previews_launches_and_exports_a_study(server, browse
 
     # draw: a 5x5 grid, the target at the top right, another goal at the top left
     page.get_by_label("Slug").fill(SLUG)
-    for name in ("Rows", "Columns"):
-        page.get_by_label(name).fill("5")
-        page.get_by_label(name).press("Tab")
-    page.get_by_role("button", name="Clear the grid").click()
+    empty_grid(page, 5, 5)
     click_cell(page, 0, 4)
     click_cell(page, 0, 0)
     page.get_by_label("makes a goal the target").check()

@@ -49,6 +49,16 @@ def test_sqlite_checkpoint_runs_outside_a_transaction(tmp_path):
     db.dispose()
 
 
+def _old_judgement_study(conn, fields: str) -> None:
+    """Study 1 ("old"), an active judgement study whose config has ``fields`` (JSON members) beside
+    its kind and slug, as a raw row: the models describe the schema at head, not at the revision a
+    test has downgraded to."""
+    conn.execute(text(
+        "INSERT INTO studies (id, slug, kind, config, status, pilot, completion_code, created_at) "
+        "VALUES (1, 'old', 'judgement', :config, 'active', false, 'C', CURRENT_TIMESTAMP)"),
+        {"config": f'{{"kind": "judgement", "slug": "old", {fields}}}'})  # fmt: skip
+
+
 def test_tokens_handed_out_before_0003_keep_working(database_url):
     """0003 moves each participant's token into participant_tokens (and back on downgrade)."""
     from fastapi.testclient import TestClient
@@ -60,10 +70,7 @@ def test_tokens_handed_out_before_0003_keep_working(database_url):
     downgrade(database_url, "0002")
     engine = make_engine(database_url)
     with engine.begin() as conn:
-        conn.execute(text(
-            "INSERT INTO studies (id, slug, kind, config, status, pilot, completion_code, created_at) "
-            "VALUES (1, 'old', 'judgement', :config, 'active', false, 'C', CURRENT_TIMESTAMP)"),
-            {"config": '{"kind": "judgement", "slug": "old", "trajectories": [{"path": [[8, 4], [7, 4]]}]}'})
+        _old_judgement_study(conn, '"trajectories": [{"path": [[8, 4], [7, 4]]}]')
         conn.execute(text(
             "INSERT INTO participants (id, public_id, study_id, token_hash, status, pilot, goal_order, palette, "
             "receipt, consented_at, practice_done, tasks_done, attention_done, attention_failed, "
@@ -93,11 +100,9 @@ def test_participants_stored_before_0015_name_the_set_of_goals_they_were_shown(d
     downgrade(database_url, "0014")
     engine = make_engine(database_url)
     with engine.begin() as conn:
-        conn.execute(text(
-            "INSERT INTO studies (id, slug, kind, config, status, pilot, completion_code, created_at) "
-            "VALUES (1, 'old', 'judgement', :config, 'active', false, 'C', CURRENT_TIMESTAMP)"),
-            {"config": '{"kind": "judgement", "slug": "old", "environment": "env2", "shown_goals": [[0, 1], [0, 1, 2]],'
-                       ' "trajectories": [{"path": [[8, 4], [7, 4]]}]}'})  # fmt: skip
+        _old_judgement_study(
+            conn, '"environment": "env2", "shown_goals": [[0, 1], [0, 1, 2]], "trajectories": [{"path": [[8, 4], [7, 4]]}]'
+        )
         for pid, order in ((1, "[1, 0]"), (2, "[2, 0, 1]")):
             conn.execute(text(
                 "INSERT INTO participants (id, public_id, study_id, status, pilot, goal_order, palette, receipt, "
