@@ -11,7 +11,18 @@ from datetime import UTC, date, datetime
 from enum import StrEnum
 from typing import Any, ClassVar, TypeVar
 
-from sqlalchemy import JSON, DateTime, Dialect, ForeignKey, Index, MetaData, String, Text, UniqueConstraint
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Dialect,
+    ForeignKey,
+    Index,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+    text,
+)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
@@ -88,6 +99,14 @@ class Base(DeclarativeBase):
     }
 
 
+def index_where_set(name: str, column: str) -> Index:
+    """An index of a foreign key's column on the rows where it is set (NULL rows are not in it):
+    a delete of the parent, or a lookup by it, finds the rows without reading the whole table,
+    and the rows that leave it NULL (most of those the participant loop writes) add nothing."""
+    where = text(f"{column} IS NOT NULL")
+    return Index(name, column, sqlite_where=where, postgresql_where=where)
+
+
 class Study(Base):
     __tablename__ = "studies"
 
@@ -145,7 +164,10 @@ class Run(Base):
     (its Q-updates are not stored one by one: the version and (seed, run) determine them all)."""
     updated_at: Mapped[datetime] = mapped_column(default=utcnow)
 
-    __table_args__ = (UniqueConstraint("condition_id", "index"),)
+    __table_args__ = (
+        UniqueConstraint("condition_id", "index"),
+        index_where_set("ix_runs_model_version_id", "model_version_id"),
+    )
 
 
 class Episode(Base):
@@ -213,7 +235,11 @@ class Snippet(Base):
     deadline_at: Mapped[datetime | None]
     resolved_at: Mapped[datetime | None]
 
-    __table_args__ = (Index("ix_snippets_open", "study_id", "kind", "status", "created_at"),)
+    __table_args__ = (
+        Index("ix_snippets_open", "study_id", "kind", "status", "created_at"),
+        index_where_set("ix_snippets_condition_id", "condition_id"),
+        index_where_set("ix_snippets_chosen_by_version_id", "chosen_by_version_id"),
+    )
 
 
 class Participant(Base):
@@ -377,7 +403,8 @@ class Feedback(Base):
     withdrawn_guesses: Mapped[int] = mapped_column(default=0)
     """Guesses behind this update whose participant later withdrew."""
 
-    __table_args__ = (UniqueConstraint("run_id", "seq"),)
+    # a withdrawal flags the rows of a snippet's guesses; a deleted snippet's are set NULL
+    __table_args__ = (UniqueConstraint("run_id", "seq"), index_where_set("ix_feedback_snippet_id", "snippet_id"))
 
 
 class QuestionnaireAnswer(Base):

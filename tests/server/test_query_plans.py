@@ -79,3 +79,31 @@ def test_lookups_by_a_unique_constraints_first_column_use_that_constraint(tmp_pa
         assert not [step for step in plan if step.startswith("SCAN")], plan
         assert any("USING COVERING INDEX sqlite_autoindex" in step or "USING INDEX sqlite_autoindex" in step
                    for step in plan), plan  # fmt: skip
+
+
+def test_every_foreign_key_is_found_by_an_index(tmp_path: Path):
+    """Deleting a parent row (a draft replaced, a condition or a model version gone) and a
+    withdrawal's flagging of the feedback its guesses gave find the child rows by index: without
+    one each reads the whole child table under the write lock (migration 0017; with 375,000
+    feedback rows a withdrawal of 50 answers took 1.1 s, replacing a draft of 200 snippets 12 s)."""
+    path = tmp_path / "study.sqlite"
+    upgrade(f"sqlite:///{path}")
+    with sqlite3.connect(path) as connection:
+        tables = [row[0] for row in connection.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'")]  # fmt: skip
+        unindexed = []
+        for table in tables:
+            first_columns = {
+                connection.execute(f"PRAGMA index_info({index[1]})").fetchone()[2]
+                for index in connection.execute(f"PRAGMA index_list({table})")
+            }
+            first_columns |= {c[1] for c in connection.execute(f"PRAGMA table_info({table})") if c[5] == 1}
+            unindexed += [f"{table}.{fk[3]}" for fk in connection.execute(f"PRAGMA foreign_key_list({table})")
+                          if fk[3] not in first_columns]  # fmt: skip
+    assert unindexed == []
+    flagging = _plan(path, "UPDATE feedback SET withdrawn_guesses = withdrawn_guesses + 1"
+                           " WHERE snippet_id = 1 AND source = 'participant'")  # fmt: skip
+    assert flagging == ["SEARCH feedback USING INDEX ix_feedback_snippet_id (snippet_id=?)"], flagging
+    for parent in ("snippets", "conditions", "model_versions"):
+        deleting = _plan(path, f"DELETE FROM {parent} WHERE id = 1")  # its foreign keys' actions are in the plan
+        assert not [step for step in deleting if step.startswith("SCAN")], (parent, deleting)
