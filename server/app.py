@@ -268,7 +268,7 @@ async def _database_trouble(_request: Request, exc: Exception, *, app: FastAPI) 
 
 
 #: What a database failure is raised as: SQLAlchemy's errors, and the drivers' own where the
-#: group commit runs a statement on the driver (a SAVEPOINT, ``server.db``).
+#: group commit runs a statement on the driver (PostgreSQL's SAVEPOINT, ``server.db``).
 DATABASE_ERRORS: tuple[type[Exception], ...] = (DBAPIError, PoolTimeout, sqlite3.Error) + (
     (psycopg.Error,) if psycopg is not None else ()
 )

@@ -232,9 +232,9 @@ class Database:
         caller is gone by then (a request cancelled meanwhile): what counts stored rows.
 
         The participant loop's path (the routes' ``await db.run(work)``). Units of work
-        queued in the same turn of the event loop commit together (group commit): each in
-        its own savepoint, so one that raises is undone alone and the others are stored;
-        every caller hears back only once the commit is done, so nothing is acknowledged
+        queued in the same turn of the event loop commit together (group commit): one refused
+        is undone alone and the others are stored (``_commit_group``); every caller hears
+        back only once the commit is done, so nothing is acknowledged
         before it is stored. A unit takes well under a millisecond of Python, so the group
         runs right here on the event loop, on the loop's own connection: handing it to a
         thread and back cost more than the work, most of it in threads contending for the
@@ -314,10 +314,10 @@ class Database:
                 driver = self._loop_connection.connection.driver_connection
                 assert driver is not None
                 driver.execute("PRAGMA busy_timeout=0")
-                # Each unit's savepoint journals the pages it changes (~20, past SQLite's 64 KiB
-                # in memory): in a temp file, that was ~40 write calls an answer pair, more than
-                # the commits' own (benchmarks/README.md, session 10). In memory: a group's units
-                # are small, and this connection never runs an export's big sort.
+                # A statement's journal (the pages a multi-row INSERT changes, kept to undo it)
+                # goes past SQLite's 64 KiB in memory to a temp file: ~40 write calls an answer
+                # pair when each unit had a savepoint (benchmarks/README.md, session 10). In
+                # memory: a group's units are small, and this connection runs no export's sort.
                 driver.execute("PRAGMA temp_store=MEMORY")
         return self._loop_connection
 
@@ -387,11 +387,15 @@ class _Regroup(Exception):
 def _commit_group(units: list[_Unit], connection: Connection) -> list[Any]:
     """Every unit's result, or ``_Failed`` with what it raised (a refused unit writes nothing).
 
-    The units commit together, each in its own savepoint: an ``ApiError`` (a refusal) rolls
-    back to its savepoint, and the others are stored. Any other error may have undone the
-    transaction (the ORM rolls back after a failed flush), so the group is rolled back and
-    every unit runs again alone. Raises when a transaction itself fails: then nothing of the
-    group is acknowledged.
+    The units commit together, and a refusal (an ``ApiError``) is undone alone, the others
+    stored. On PostgreSQL each unit runs in a savepoint, rolled back to on a refusal. On
+    SQLite a savepoint copies every page a unit changes into a journal, in case it is rolled
+    back (5 % of an answer's instructions, benchmarks/README.md, session 13), while the
+    participant loop refuses before it writes: there a unit runs without one, and a unit
+    refused after it changed a row (the connection's ``total_changes`` moved) is handled as
+    any other error is. Any other error may have undone the transaction (the ORM rolls back
+    after a failed flush), so the group is rolled back and every unit runs again alone.
+    Raises when a transaction itself fails: then nothing of the group is acknowledged.
 
     Fewer outcomes than units: the event loop's connection found SQLite's write lock held by
     another program (``WriteLockElsewhere``), and the units past them did not run.
@@ -419,9 +423,13 @@ def _commit_together(units: list[_Unit], connection: Connection) -> list[Any]:
         with connection.begin() as transaction:
             driver = connection.connection.driver_connection
             assert driver is not None
+            # savepoints on the driver, not SQLAlchemy's: one per unit of work (PostgreSQL)
+            savepoints = connection.dialect.name != "sqlite"
             for unit in units:
-                # savepoints on the driver, not SQLAlchemy's: one per unit of work
-                driver.execute("SAVEPOINT unit")
+                if savepoints:
+                    driver.execute("SAVEPOINT unit")
+                else:
+                    changes = driver.total_changes
                 # A unit on the driver alone leaves its session untouched, and the next unit
                 # gets it too: no session made and closed per unit.
                 if session is None:
@@ -439,7 +447,12 @@ def _commit_together(units: list[_Unit], connection: Connection) -> list[Any]:
                         session = None
                 if not transaction.is_active:
                     raise _Regroup
-                if isinstance(outcomes[-1], _Failed):
+                refused = isinstance(outcomes[-1], _Failed)
+                if not savepoints:
+                    if refused and driver.total_changes != changes:  # refused after it wrote
+                        raise _Regroup
+                    continue
+                if refused:
                     driver.execute("ROLLBACK TO unit")
                 driver.execute("RELEASE unit")
     finally:

@@ -7,7 +7,7 @@ text is *exactly* the text it wrote. That comparison is what makes the cache saf
 
 * another process (a second worker, the CLI) wrote the row since: the texts differ, the text
   is parsed;
-* the unit of work that stored the kept learner was rolled back (its savepoint, its group, a
+* the unit of work that stored the kept learner was rolled back (refused, its group, a
   failed commit): the row still holds the text before, which differs, and is parsed;
 * the text is the same: the learner is the state the text describes (``from_json`` of
   ``to_json`` restores a learner exactly), whatever happened in between.

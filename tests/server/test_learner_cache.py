@@ -94,8 +94,9 @@ def _answer(db: Database, token: str) -> Any:
 
 
 async def _refused_beside(db: Database, refused: str, other: str) -> list[Any]:
-    """Two answers queued in the same turns of the loop (one group, a savepoint each), the
-    first refused after it resolved its snippet."""
+    """Two answers queued in the same turns of the loop (one group), the first refused after it
+    resolved its snippet: undone alone (PostgreSQL: its savepoint; SQLite: the group runs again
+    one unit at a time, server.db)."""
     outcomes = await asyncio.gather(
         _answer_async(db, refused, then_refuse=True), _answer_async(db, other), return_exceptions=True
     )
@@ -123,7 +124,7 @@ def test_a_rolled_back_resolution_leaves_the_next_answer_training_from_the_store
             asyncio.run(_answer_async(db, token, then_refuse=True))
         with db.read() as session:
             assert {r.id: r.state for r in session.scalars(select(Run)).all()} == before  # nothing stored
-        # refused beside another answer: its savepoint alone is rolled back
+        # refused beside another answer: it alone is undone
         refused, stored = asyncio.run(_refused_beside(db, token, other))
         assert isinstance(refused, ApiError) and isinstance(stored, dict), (refused, stored)
         with db.read() as session:
@@ -134,8 +135,9 @@ def test_a_rolled_back_resolution_leaves_the_next_answer_training_from_the_store
         while _answer(db, token) != "done":
             answers += 1
         assert answers > 10
-        # the stored states of the refused answers' runs, parsed once each
-        assert 1 <= len(parses) <= 2 and set(parses) <= set(before.values()), len(parses)
+        # the stored states of the refused answers' runs, parsed once for each refusal (SQLite ran
+        # the refused unit of the group twice: in the group, and again alone)
+        assert 1 <= len(parses) <= 3 and set(parses) <= set(before.values()), len(parses)
         with db.read() as session:
             assert assert_runs_equal_their_replay(session) > 2 * answers
             assert all(r.status == "done" for r in session.scalars(select(Run)).all())

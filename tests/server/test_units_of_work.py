@@ -213,9 +213,11 @@ def _count_commits(db: Database) -> list[int]:
     return commits
 
 
-def _group_of_five(db: Database, *, failing: Exception) -> tuple[list[object], list[int], int]:
-    """Five units queued in one turn of the loop, the third raising ``failing`` after it wrote:
-    their outcomes, the commits counted when the callers heard back, and the rows stored."""
+def _group_of_five(
+    db: Database, *, failing: Exception, after_writing: bool = True
+) -> tuple[list[object], list[int], int]:
+    """Five units queued in one turn of the loop, the third raising ``failing`` (after it wrote,
+    or before): their outcomes, the commits counted when the callers heard back, and the rows stored."""
     with db.transaction() as session:
         session.add(
             Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC))
@@ -224,6 +226,8 @@ def _group_of_five(db: Database, *, failing: Exception) -> tuple[list[object], l
 
     def unit(fail: bool) -> Callable[[Session], int]:
         def work(session: Session) -> int:
+            if fail and not after_writing:
+                raise failing
             session.add(_refusal_row())
             session.flush()
             Driver.of(session).run(Sql("UPDATE studies SET pilot = :pilot"), {"pilot": fail})
@@ -248,15 +252,32 @@ def _group_of_five(db: Database, *, failing: Exception) -> tuple[list[object], l
 
 def test_units_queued_in_one_turn_of_the_loop_commit_together(database_url):
     """Group commit: five answers arriving together cost one COMMIT, each caller hears back only
-    after it, and one refused in the group (an ApiError) is undone alone."""
+    after it, and one refused in the group (an ApiError, before it wrote, as the participant
+    routes refuse) is undone alone."""
+    db = Database(database_url)
+    try:
+        outcomes, commits, stored = _group_of_five(
+            db, failing=ApiError(409, "already_answered", "no"), after_writing=False
+        )
+    finally:
+        db.dispose()
+    assert [type(o).__name__ for o in outcomes] == ["int", "int", "ApiError", "int", "int"]
+    assert outcomes[0] == 0  # the work ran before the commit...
+    assert commits == [1, 1]  # ...and the five were one COMMIT, done before anyone heard back
+    assert stored == 4
+
+
+def test_a_unit_refused_after_it_wrote_is_undone_alone(database_url):
+    """A refusal after the unit changed rows: nothing of it is stored, the other four are. On
+    PostgreSQL its savepoint is rolled back, in the group's one COMMIT; on SQLite, where units
+    run without savepoints, the changed rows say so and the group runs again one at a time."""
     db = Database(database_url)
     try:
         outcomes, commits, stored = _group_of_five(db, failing=ApiError(409, "already_answered", "no"))
     finally:
         db.dispose()
     assert [type(o).__name__ for o in outcomes] == ["int", "int", "ApiError", "int", "int"]
-    assert outcomes[0] == 0  # the work ran before the commit...
-    assert commits == [1, 1]  # ...and the five were one COMMIT, done before anyone heard back
+    assert commits == ([4, 4] if database_url.startswith("sqlite") else [1, 1])
     assert stored == 4
 
 
@@ -289,9 +310,9 @@ def test_a_unit_never_sees_another_units_orm_objects_in_a_group(database_url):
 
     def orm_then_refused(session: Session) -> int:
         sessions.append(session)
-        session.add(_refusal_row())
-        session.flush()
-        raise ApiError(409, "refused", "after an ORM write")
+        session.get(Study, 1)
+        session.add(_refusal_row())  # not flushed: refused before it wrote, as the participant routes refuse
+        raise ApiError(409, "refused", "after using the ORM")
 
     def orm(session: Session) -> int:
         sessions.append(session)
