@@ -29,6 +29,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,12 +41,22 @@ ROOT = Path(__file__).resolve().parents[1]
 _LITERALS = re.compile(r"\b\d+(\.\d+)?\b|'[^']*'")
 
 
-def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, Any]:
-    """The rounds' CPU per pair (µs) and the statements per pair by kind, of the code at ``root``."""
+@dataclass
+class Loop:
+    """The app as served, on a migrated SQLite file, with throughput.py's study and ``clients``
+    participants joined: ``drive(n)`` has each of them do ``n`` answer pairs, concurrently."""
+
+    app: Any
+    db: Any
+    drive: Callable[[int], None]
+
+
+@contextmanager
+def participants_loop(root: Path, *, clients: int) -> Iterator[Loop]:
+    """The loop of the code at ``root`` (its modules imported from there)."""
     sys.path[:0] = [str(root), str(root / "benchmarks")]
     from edge import RESPONSES, TASK, call  # the checkout's own: imported from root
     from fastapi.testclient import TestClient
-    from sqlalchemy import event
     from throughput import participant_study
 
     from server.app import create_app
@@ -54,12 +67,6 @@ def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, A
     upgrade(url)
     app = create_app(Settings(database_url=url, admin_token="units", background_worker=False,
                                   join_rate_per_address="1000000/minute"))
-    counting: collections.Counter[str] | None = None
-
-    def trace(statement: str) -> None:
-        if counting is not None:
-            counting[_LITERALS.sub("#", " ".join(statement.split()))[:90]] += 1
-
     ids = itertools.count()
     with TestClient(app) as client:
         admin = {"Authorization": "Bearer units"}
@@ -67,17 +74,6 @@ def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, A
         assert created.status_code == 201, created.text
         tokens = [client.post("/api/v1/studies/units/participants", json={"consent": True}).json()["token"]
                   for _ in range(clients)]  # fmt: skip
-        db = app.state.db
-
-        def traced(connection: Any, _record: Any) -> None:
-            connection.set_trace_callback(trace)
-
-        def connect_anew() -> None:  # the next group connects anew (traced, or not)
-            db._discard_the_loop_connection()
-            db.engine.dispose()
-
-        event.listen(db.engine, "connect", traced)
-        connect_anew()
 
         async def participant(token: str, n: int) -> None:
             headers = {"Authorization": f"Bearer {token}", "content-type": "application/json"}
@@ -89,20 +85,45 @@ def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, A
                 status, body = await call(app, "POST", RESPONSES, headers, json.dumps(answer).encode())
                 assert status == 200, body
 
-        async def drive(n: int) -> None:
+        async def pairs(n: int) -> None:
             await asyncio.gather(*(participant(token, n) for token in tokens))
 
-        client.portal.call(drive, pairs)  # warm-up: caches, the learners kept, the statement cache
+        yield Loop(app=app, db=app.state.db, drive=lambda n: client.portal.call(pairs, n))
+
+
+def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, Any]:
+    """The rounds' CPU per pair (µs) and the statements per pair by kind, of the code at ``root``."""
+    from sqlalchemy import event
+
+    counting: collections.Counter[str] | None = None
+
+    def trace(statement: str) -> None:
+        if counting is not None:
+            counting[_LITERALS.sub("#", " ".join(statement.split()))[:90]] += 1
+
+    with participants_loop(root, clients=clients) as loop:
+        db = loop.db
+
+        def traced(connection: Any, _record: Any) -> None:
+            connection.set_trace_callback(trace)
+
+        def connect_anew() -> None:  # the next group connects anew (traced, or not)
+            db._discard_the_loop_connection()
+            db.engine.dispose()
+
+        event.listen(db.engine, "connect", traced)
+        connect_anew()
+        loop.drive(pairs)  # warm-up: caches, the learners kept, the statement cache
         counting = collections.Counter()
-        client.portal.call(drive, pairs)
+        loop.drive(pairs)
         counted, counting = counting, None
         event.remove(db.engine, "connect", traced)  # the CPU rounds run untraced
         connect_anew()
-        client.portal.call(drive, 1)
+        loop.drive(1)
         cpu = []
         for _ in range(rounds):
             start = time.process_time()
-            client.portal.call(drive, pairs)
+            loop.drive(pairs)
             cpu.append((time.process_time() - start) / (pairs * clients) * 1e6)
     n = pairs * clients
     return {"cpu_us": cpu, "statements": {kind: count / n for kind, count in counted.most_common()}}
@@ -125,7 +146,12 @@ def main() -> None:
     parser.add_argument("--against", type=Path, help="another checkout, measured in alternation")
     parser.add_argument("--root", type=Path, default=ROOT, help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--pairs-only", type=int, help=argparse.SUPPRESS)  # instructions.py's runs
     args = parser.parse_args()
+    if args.pairs_only is not None:  # the set-up and this many pairs a participant, nothing else
+        with participants_loop(args.root, clients=args.clients) as loop:
+            loop.drive(args.pairs_only)
+        return
     if args.json:  # one process's measurement, for --against
         print(json.dumps(measure(args.root, clients=args.clients, pairs=args.pairs, rounds=args.rounds)))
         return
