@@ -56,7 +56,7 @@ def main() -> None:
     runs = [(name, pairs) for name in roots for pairs in (few, many)]
     with ThreadPoolExecutor(2) as pool:  # valgrind runs one thread at a time: one run a core
         counted = dict(zip(runs, pool.map(lambda run: instructions(roots[run[0]], pairs=run[1],
-                                                                  clients=args.clients), runs)))  # fmt: skip
+                                                                  clients=args.clients), runs), strict=True))  # fmt: skip
     per_pair = {}
     print(f"{args.clients} participants, runs of {few} and {many} answer pairs each")
     for name, root in roots.items():
