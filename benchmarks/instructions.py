@@ -1,68 +1,81 @@
 """Instructions per answer pair, counted by valgrind: a CPU measure these VMs do not blur.
 
-    python benchmarks/instructions.py [--against DIR] [--pairs 4 12] [--clients 32]
+    python benchmarks/instructions.py [--against DIR] [--pairs 10] [--clients 32]
 
 units.py's loop (throughput.py's study; each participant does GET task + POST response, all
 at once, through the ASGI app on a migrated SQLite file, with the real group commit) runs under
-``valgrind --tool=callgrind`` twice per checkout, with ``--pairs``' two counts of pairs a
-participant. The difference of the two runs' instructions, over the difference of their pairs,
-is what one pair costs: the start-up, the imports and the migrations are the same in both and
-drop out. Printed per checkout, and with ``--against DIR`` (another worktree, e.g.
-``git worktree add /tmp/before <commit>``, its code imported from there) their ratio.
+``valgrind --tool=callgrind``, which counts the instructions of the thread that runs the event
+loop during ``--pairs`` pairs a participant, after a warm-up of 8 (a callgrind client request,
+from a three-line C file compiled here, switches the counting on and off). Printed per
+checkout, and with ``--against DIR`` (another worktree, e.g. ``git worktree add /tmp/before
+<commit>``, its code imported from there) their ratio; the two run at once, one a core.
 
-What is counted: user-space instructions of the one process, the driving client's included
-(the same for both checkouts); the kernel's side of a system call is not. Two runs of the same
-code agree to ~0.2 %, where the CPU time of the same loop moves by 10-30 % between rounds here
-(units.py, throughput.py): a change of a few percent shows here first, and the served
-throughput.py decides. Needs valgrind (Debian's ``valgrind``); the runs take ~3 minutes, two at
-a time.
+What is counted: user-space instructions of that thread, the driving client's included (the
+same for both checkouts); the kernel's side of a system call is not. Two runs of the same code
+agree to ~0.2 % (hash seed fixed), where the CPU time of the same loop moves by 10-30 % between
+rounds here (units.py, throughput.py): a change of a few percent shows here first, and the served
+throughput.py decides. Needs valgrind and its header (Debian's ``valgrind``) and a C compiler.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import shutil
 import subprocess
 import sys
+import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-_REFS = re.compile(r"I\s+refs:\s+([\d,]+)")
+_COLLECTED = re.compile(r"Collected\s*:\s*(\d+)")
+_TOGGLE = """#include <valgrind/callgrind.h>
+void legibility_toggle_collect(void) { CALLGRIND_TOGGLE_COLLECT; }
+"""
 
 
-def instructions(root: Path, *, pairs: int, clients: int) -> int:
-    """The instructions of one run of the loop of the code at ``root``: set-up and ``pairs`` pairs."""
-    command = ["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable,
-               str(ROOT / "benchmarks" / "units.py"), "--root", str(root), "--clients", str(clients),
-               "--pairs-only", str(pairs)]  # fmt: skip
-    done = subprocess.run(command, cwd=root, capture_output=True, text=True)
-    found = _REFS.search(done.stderr)
+def collector(folder: Path) -> Path:
+    """The shared library whose one function switches callgrind's counting on or off."""
+    source, library = folder / "toggle.c", folder / "toggle.so"
+    source.write_text(_TOGGLE)
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    done = None if compiler is None else subprocess.run(
+        [compiler, "-shared", "-fPIC", "-O1", "-o", str(library), str(source)], capture_output=True, text=True)  # fmt: skip
+    if done is None or done.returncode != 0 or shutil.which("valgrind") is None:
+        sys.exit("instructions.py needs valgrind, its header valgrind/callgrind.h and a C compiler "
+                 "(Debian: apt-get install valgrind gcc)" + (f": {done.stderr.strip()}" if done else ""))  # fmt: skip
+    return library
+
+
+def instructions(root: Path, *, library: Path, pairs: int, clients: int) -> int:
+    """The instructions of ``pairs`` pairs a participant of the code at ``root``."""
+    command = ["valgrind", "--tool=callgrind", "--collect-atstart=no", "--callgrind-out-file=/dev/null",
+               sys.executable, str(ROOT / "benchmarks" / "units.py"), "--root", str(root), "--clients", str(clients),
+               "--pairs", str(pairs), "--collect", str(library)]  # fmt: skip
+    done = subprocess.run(command, cwd=root, capture_output=True, text=True, env={**os.environ, "PYTHONHASHSEED": "0"})
+    found = _COLLECTED.search(done.stderr)
     if done.returncode != 0 or found is None:
         raise RuntimeError(f"valgrind run failed ({done.returncode}): {done.stderr[-2000:]}")
-    return int(found.group(1).replace(",", ""))
+    return int(found.group(1))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--against", type=Path, help="another checkout, measured beside this one")
-    parser.add_argument("--pairs", type=int, nargs=2, default=[4, 12], help="the two runs' pairs a participant")
+    parser.add_argument("--pairs", type=int, default=10, help="answer pairs a participant, counted")
     parser.add_argument("--clients", type=int, default=32)
     args = parser.parse_args()
-    few, many = sorted(args.pairs)
-    if few == many:
-        parser.error("--pairs: two different counts")
     roots = {"this": ROOT} if args.against is None else {"this": ROOT, "against": args.against.resolve()}
-    runs = [(name, pairs) for name in roots for pairs in (few, many)]
-    with ThreadPoolExecutor(2) as pool:  # valgrind runs one thread at a time: one run a core
-        counted = dict(zip(runs, pool.map(lambda run: instructions(roots[run[0]], pairs=run[1],
-                                                                  clients=args.clients), runs), strict=True))  # fmt: skip
-    per_pair = {}
-    print(f"{args.clients} participants, runs of {few} and {many} answer pairs each")
+    with tempfile.TemporaryDirectory() as folder, ThreadPoolExecutor(2) as pool:
+        library = collector(Path(folder))
+        counts = pool.map(lambda root: instructions(root, library=library, pairs=args.pairs, clients=args.clients),
+                          roots.values())  # fmt: skip
+        per_pair = {name: count / (args.pairs * args.clients) for name, count in zip(roots, counts, strict=True)}
+    print(f"{args.clients} participants x {args.pairs} answer pairs, after a warm-up of 8")
     for name, root in roots.items():
-        per_pair[name] = (counted[(name, many)] - counted[(name, few)]) / ((many - few) * args.clients)
-        print(f"{name} ({root}): {per_pair[name]:,.0f} instructions per answer pair "
-              f"(runs: {counted[(name, few)]:,} and {counted[(name, many)]:,})")  # fmt: skip
+        print(f"{name} ({root}): {per_pair[name]:,.0f} instructions per answer pair")
     if args.against is not None:
         print(f"this / against, instructions per pair: {per_pair['this'] / per_pair['against']:.3f}")
 

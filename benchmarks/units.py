@@ -49,6 +49,8 @@ class Loop:
     app: Any
     db: Any
     drive: Callable[[int], None]
+    on_loop: Callable[[Callable[[], None]], None]
+    """Call a function on the thread that runs the app's event loop."""
 
 
 @contextmanager
@@ -88,7 +90,11 @@ def participants_loop(root: Path, *, clients: int) -> Iterator[Loop]:
         async def pairs(n: int) -> None:
             await asyncio.gather(*(participant(token, n) for token in tokens))
 
-        yield Loop(app=app, db=app.state.db, drive=lambda n: client.portal.call(pairs, n))
+        async def on_loop(function: Callable[[], None]) -> None:
+            function()
+
+        yield Loop(app=app, db=app.state.db, drive=lambda n: client.portal.call(pairs, n),
+                   on_loop=lambda function: client.portal.call(on_loop, function))  # fmt: skip
 
 
 def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, Any]:
@@ -146,11 +152,17 @@ def main() -> None:
     parser.add_argument("--against", type=Path, help="another checkout, measured in alternation")
     parser.add_argument("--root", type=Path, default=ROOT, help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--pairs-only", type=int, help=argparse.SUPPRESS)  # instructions.py's runs
+    parser.add_argument("--collect", type=Path, help=argparse.SUPPRESS)  # instructions.py's runs
     args = parser.parse_args()
-    if args.pairs_only is not None:  # the set-up and this many pairs a participant, nothing else
+    if args.collect is not None:  # instructions.py: callgrind counts --pairs pairs, after a warm-up
+        import ctypes
+
+        collector = ctypes.CDLL(str(args.collect))
         with participants_loop(args.root, clients=args.clients) as loop:
-            loop.drive(args.pairs_only)
+            loop.drive(8)
+            loop.on_loop(collector.legibility_toggle_collect)  # callgrind counts per thread: the loop's
+            loop.drive(args.pairs)
+            loop.on_loop(collector.legibility_toggle_collect)
         return
     if args.json:  # one process's measurement, for --against
         print(json.dumps(measure(args.root, clients=args.clients, pairs=args.pairs, rounds=args.rounds)))
