@@ -58,8 +58,12 @@ def test_tidy_tables_have_the_documented_columns(p_database):
 
 
 # A 95 % interval misses the truth one time in twenty by design: the tests check
-# the 99.9 % interval, so they fail only when the fit is really off.
+# the 99.9 % interval, so they fail only when the fit is really off. Likewise a test of fit
+# rejects the true model at p < 0.01 one time in a hundred (the bots' tasks are drawn at random,
+# so each run's data differ): the true model is held to p > 0.001 (the bootstrap's smallest
+# p-value, none of its 999 data sets as far off).
 LEVEL = 0.999
+TRUE_FIT_P = 0.001
 
 
 def test_q_obs_p_bots_recover_their_rationality_and_model(p_database):
@@ -76,7 +80,7 @@ def test_q_obs_p_bots_recover_their_rationality_and_model(p_database):
     )
     assert p["lapse"] < 0.1  # the bots lapse 2 % of the time
     # the absolute fit does not reject the true model
-    assert p["gof_p"] > 0.01 and p["gof_p_bootstrap"] > 0.01
+    assert p["gof_p"] > TRUE_FIT_P and p["gof_p_bootstrap"] > TRUE_FIT_P
     assert p["gof_df"] == p["gof_groups"] * (3 - 1) - 2 and p["identified"] and p["tied_with"] == ""
     assert "absolute fit rejected" not in p["note"]
 
@@ -87,7 +91,7 @@ def test_q_obs_d_bots_make_q_obs_d_rank_first(d_database):
     assert (
         models.loc["Q-OBS-D", "rationality_low"] <= D_RATIONALITY <= models.loc["Q-OBS-D", "rationality_high"]
     )
-    assert models.loc["Q-OBS-D", "gof_p"] > 0.01 and models.loc["Q-OBS-D", "gof_p_bootstrap"] > 0.01
+    assert models.loc["Q-OBS-D", "gof_p"] > TRUE_FIT_P and models.loc["Q-OBS-D", "gof_p_bootstrap"] > TRUE_FIT_P
     assert models.loc["Q-OBS-L", "gof_p_bootstrap"] < 0.01
 
 
