@@ -29,6 +29,8 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from units import checkouts  # this folder's: the script runs from benchmarks/
+
 ROOT = Path(__file__).resolve().parents[1]
 _COLLECTED = re.compile(r"Collected\s*:\s*(\d+)")
 _TOGGLE = """#include <valgrind/callgrind.h>
@@ -67,7 +69,7 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=10, help="answer pairs a participant, counted")
     parser.add_argument("--clients", type=int, default=32)
     args = parser.parse_args()
-    roots = {"this": ROOT} if args.against is None else {"this": ROOT, "against": args.against.resolve()}
+    roots = checkouts(args.against)
     with tempfile.TemporaryDirectory() as folder, ThreadPoolExecutor(2) as pool:
         library = collector(Path(folder))
         counts = pool.map(lambda root: instructions(root, library=library, pairs=args.pairs, clients=args.clients),

@@ -46,7 +46,6 @@ class Loop:
     """The app as served, on a migrated SQLite file, with throughput.py's study and ``clients``
     participants joined: ``drive(n)`` has each of them do ``n`` answer pairs, concurrently."""
 
-    app: Any
     db: Any
     drive: Callable[[int], None]
     on_loop: Callable[[Callable[[], None]], None]
@@ -93,7 +92,7 @@ def participants_loop(root: Path, *, clients: int) -> Iterator[Loop]:
         async def on_loop(function: Callable[[], None]) -> None:
             function()
 
-        yield Loop(app=app, db=app.state.db, drive=lambda n: client.portal.call(pairs, n),
+        yield Loop(db=app.state.db, drive=lambda n: client.portal.call(pairs, n),
                    on_loop=lambda function: client.portal.call(on_loop, function))  # fmt: skip
 
 
@@ -135,6 +134,11 @@ def measure(root: Path, *, clients: int, pairs: int, rounds: int) -> dict[str, A
     return {"cpu_us": cpu, "statements": {kind: count / n for kind, count in counted.most_common()}}
 
 
+def checkouts(against: Path | None) -> dict[str, Path]:
+    """This checkout, and the one ``--against`` names: what a side-by-side run measures."""
+    return {"this": ROOT} if against is None else {"this": ROOT, "against": against.resolve()}
+
+
 def _one(root: Path, args: argparse.Namespace) -> dict[str, Any]:
     """``measure`` in a fresh process of the checkout at ``root``."""
     command = [sys.executable, str(Path(__file__).resolve()), "--root", str(root), "--json", "--clients",
@@ -167,7 +171,7 @@ def main() -> None:
     if args.json:  # one process's measurement, for --against
         print(json.dumps(measure(args.root, clients=args.clients, pairs=args.pairs, rounds=args.rounds)))
         return
-    roots = {"this": ROOT} if args.against is None else {"this": ROOT, "against": args.against.resolve()}
+    roots = checkouts(args.against)
     results: dict[str, list[dict[str, Any]]] = {name: [] for name in roots}
     for _ in range(1 if args.against is None else 3):
         for name, root in roots.items():

@@ -428,8 +428,7 @@ def _commit_together(units: list[_Unit], connection: Connection) -> list[Any]:
             for unit in units:
                 if savepoints:
                     driver.execute("SAVEPOINT unit")
-                else:
-                    changes = driver.total_changes
+                changes = None if savepoints else driver.total_changes
                 # A unit on the driver alone leaves its session untouched, and the next unit
                 # gets it too: no session made and closed per unit.
                 if session is None:
@@ -447,14 +446,13 @@ def _commit_together(units: list[_Unit], connection: Connection) -> list[Any]:
                         session = None
                 if not transaction.is_active:
                     raise _Regroup
-                refused = isinstance(outcomes[-1], _Failed)
-                if not savepoints:
-                    if refused and driver.total_changes != changes:  # refused after it wrote
+                if isinstance(outcomes[-1], _Failed):
+                    if not savepoints and driver.total_changes != changes:  # SQLite: refused after it wrote
                         raise _Regroup
-                    continue
-                if refused:
-                    driver.execute("ROLLBACK TO unit")
-                driver.execute("RELEASE unit")
+                    if savepoints:
+                        driver.execute("ROLLBACK TO unit")
+                if savepoints:
+                    driver.execute("RELEASE unit")
     finally:
         if session is not None:
             session.close()
