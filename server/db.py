@@ -232,7 +232,8 @@ class Database:
         caller is gone by then (a request cancelled meanwhile): what counts stored rows.
 
         The participant loop's path (the routes' ``await db.run(work)``). Units of work
-        queued in the same turn of the event loop commit together (group commit): one refused
+        queued in the same turn of the event loop, or in the next few while more keep coming
+        (``GATHERING_TURNS``), commit together (group commit): one refused
         is undone alone and the others are stored (``_commit_group``); every caller hears
         back only once the commit is done, so nothing is acknowledged
         before it is stored. A unit takes well under a millisecond of Python, so the group
@@ -251,10 +252,19 @@ class Database:
         unit = _Unit(work, loop.create_future(), committed)
         self._queued.append(unit)
         if len(self._queued) == 1:
-            loop.call_soon(self._commit_queued, loop)
+            loop.call_soon(self._commit_queued, loop, 1, 0)
         return cast(T, await unit.outcome)
 
-    def _commit_queued(self, loop: asyncio.AbstractEventLoop) -> None:
+    #: Turns of the event loop a group goes on gathering units while each turn brings more.
+    #: Under a burst, requests read in the next turns join it, and the commit's fixed cost is
+    #: shared by about twice as many (benchmarks/README.md, session 14); a turn that brings none
+    #: commits at once, so a request alone waits no longer than before.
+    GATHERING_TURNS = 3
+
+    def _commit_queued(self, loop: asyncio.AbstractEventLoop, seen: int, turns: int) -> None:
+        if len(self._queued) > seen and turns < self.GATHERING_TURNS:  # still arriving
+            loop.call_soon(self._commit_queued, loop, len(self._queued), turns + 1)
+            return
         units, self._queued = self._queued, []
         try:
             if self._writer is not None and not self._writer.acquire(blocking=False):

@@ -185,11 +185,19 @@ def _new_task(
                          tasks=tasks_total(driver, participant))  # fmt: skip
 
 
+def new_task_id(now: datetime) -> str:
+    """A task's public id: the lease's time in microseconds (12 hex digits, in order) then 64
+    random bits. In time order, each new lease's id goes at the end of the ids' unique index,
+    not at a random page of it: about a page fewer written an answer (benchmarks/README.md, session 14).
+    Unguessable as before; a task id opens nothing without its participant's token."""
+    return f"{int(now.timestamp() * 1e6) % 16**12:012x}{secrets.token_urlsafe(8)}"
+
+
 def _lease(
     driver: Driver, snippet_id: int, *, participant: Participation, now: datetime
 ) -> tuple[str, datetime]:
     """A new assignment of the snippet to the participant: its public id and expiry."""
-    task_id = secrets.token_urlsafe(12)
+    task_id = new_task_id(now)
     expires_at = now + timedelta(seconds=quota_lease_seconds(participant.config))
     driver.run(_INSERT_ASSIGNMENT, {
         "public_id": task_id, "snippet_id": snippet_id, "participant_id": participant.id,

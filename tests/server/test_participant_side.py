@@ -312,3 +312,25 @@ def test_a_response_id_is_unique_per_participant_only(server):
             [one["participant_id"], two["participant_id"]]
         )
 
+
+
+def test_task_ids_are_issued_in_time_order_and_answer_only_for_their_participant(server):
+    """A task id starts with its lease's time, so that each new one goes at the end of the ids'
+    unique index (benchmarks/README.md, session 14); the rest is random, and the id opens nothing
+    without its participant's token."""
+    with client(server) as http:
+        slug = new_study(http, episodes=20, conditions=[{"observer": "human", "runs": 6}],
+                         human_feedback={"judged_episodes": "all"}, tasks_per_participant=10)  # fmt: skip
+        tokens = [http.post(join_path(slug), json={"consent": True}).json()["token"] for _ in range(3)]
+        issued = []
+        for round_ in range(4):
+            for token in tokens:
+                task = http.get(TASK, headers=bearer(token)).json()["task"]
+                issued.append(task["id"])
+                answer = {"response_id": f"answer-{round_}", "task_id": task["id"], "goal": 0}
+                assert http.post(RESPONSES, headers=bearer(token), json=answer).status_code == 200
+        assert issued == sorted(issued) and len(set(issued)) == len(issued)
+        assert len({task_id[12:] for task_id in issued}) == len(issued)  # the random part differs too
+        leased = http.get(TASK, headers=bearer(tokens[0])).json()["task"]["id"]
+        other = http.post(RESPONSES, headers=bearer(tokens[1]), json={"response_id": "not-mine-1", "task_id": leased, "goal": 0})
+        assert other.status_code == 403 and other.json()["error"] == "not_your_task", other.text

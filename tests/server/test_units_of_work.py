@@ -267,6 +267,43 @@ def test_units_queued_in_one_turn_of_the_loop_commit_together(database_url):
     assert stored == 4
 
 
+def test_a_group_gathers_units_while_each_turn_of_the_loop_brings_more(database_url):
+    """Under a burst the group goes on gathering the units of the requests read in the next
+    turns of the loop, for at most ``GATHERING_TURNS`` turns; a turn that brings none commits
+    it at once. Each unit returns the commits done before it ran: one group, one number."""
+    db = Database(database_url)
+    with db.transaction() as session:
+        session.add(Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC)))
+    commits = _count_commits(db)
+
+    def unit(session: Session) -> int:
+        session.add(_refusal_row())
+        session.flush()
+        return len(commits)
+
+    async def arriving(turn: int) -> int:  # queued ``turn`` turns after the first
+        for _ in range(turn):
+            await asyncio.sleep(0)
+        return await db.run(unit)
+
+    async def main(turns: list[int]) -> list[int]:
+        return await asyncio.gather(*(arriving(turn) for turn in turns))
+
+    try:
+        assert Database.GATHERING_TURNS == 3
+        # two at once, then one a turn: the first five (three turns more) are one group,
+        # then each later one is alone, as no unit came in the turn after it
+        burst = asyncio.run(main([0, 0, 1, 2, 3, 4, 5, 6]))
+        # two at once, an idle turn, one more: the idle turn committed the two
+        pause = asyncio.run(main([0, 0, 2]))
+        stored = _refusals(db)
+    finally:
+        db.dispose()
+    assert burst == [0, 0, 0, 0, 0, 1, 2, 3]
+    assert [n - 4 for n in pause] == [0, 0, 1]
+    assert stored == 11
+
+
 def test_a_unit_refused_after_it_wrote_is_undone_alone(database_url):
     """A refusal after the unit changed rows: nothing of it is stored, the other four are. On
     PostgreSQL its savepoint is rolled back, in the group's one COMMIT; on SQLite, where units
