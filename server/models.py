@@ -107,6 +107,11 @@ def index_where_set(name: str, column: str) -> Index:
     return Index(name, column, sqlite_where=where, postgresql_where=where)
 
 
+#: The open snippets that have a deadline: the background worker's look for the overdue ones
+#: (``server.runs.worker.expire_deadlines``) names it as it is, to be answered from its index.
+OPEN_WITH_A_DEADLINE = text(f"status = '{SnippetStatus.OPEN.value}' AND deadline_at IS NOT NULL")
+
+
 class Study(Base):
     __tablename__ = "studies"
 
@@ -239,6 +244,7 @@ class Snippet(Base):
         Index("ix_snippets_open", "study_id", "kind", "status", "created_at"),
         index_where_set("ix_snippets_condition_id", "condition_id"),
         index_where_set("ix_snippets_chosen_by_version_id", "chosen_by_version_id"),
+        Index("ix_snippets_deadline", "deadline_at", sqlite_where=OPEN_WITH_A_DEADLINE, postgresql_where=OPEN_WITH_A_DEADLINE),
     )
 
 

@@ -29,15 +29,16 @@ import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from datetime import datetime
 from functools import partial
 
-from sqlalchemy import select
+from sqlalchemy import Select, exists, select
 from sqlalchemy.orm import Session
 
 from server.db import Database, is_sqlite
 from server.enums import RunStatus, SnippetStatus, StudyState
 from server.metrics import database_error
-from server.models import Run, Snippet, Study, utcnow
+from server.models import OPEN_WITH_A_DEADLINE, Run, Snippet, Study, utcnow
 from server.runs.learned import run_learned_rounds
 from server.runs.service import (
     SIMULATED_STEPS_PER_TRANSACTION,
@@ -52,18 +53,25 @@ from server.storage import Episode, database_trouble
 log = logging.getLogger("legibility.worker")
 
 
+def overdue_snippets(*, now: datetime, limit: int) -> Select[tuple[int]]:
+    """The open snippets of active studies whose deadline passed, the oldest first: from
+    ``ix_snippets_deadline`` (its condition named as it is: not a bound status), never a scan."""
+    return (
+        select(Snippet.id)
+        .where(OPEN_WITH_A_DEADLINE, Snippet.deadline_at <= now,
+               # correlated, not an IN list: SQLite would search that by the study's index (every
+               # snippet of the study) rather than by the deadlines'
+               exists().where(Study.id == Snippet.study_id, Study.status == StudyState.ACTIVE))
+        .order_by(Snippet.deadline_at)
+        .limit(limit)
+    )  # fmt: skip
+
+
 def expire_deadlines(db: Database, *, limit: int = 100) -> int:
     """Resolve open snippets whose deadline passed (with their guesses, or the fallback)."""
     now = utcnow()
     with db.read() as session:
-        due = session.scalars(
-            select(Snippet.id)
-            .join(Study, Study.id == Snippet.study_id)
-            .where(Snippet.status == SnippetStatus.OPEN, Snippet.deadline_at.is_not(None), Snippet.deadline_at <= now,
-                   Study.status == StudyState.ACTIVE)
-            .order_by(Snippet.deadline_at)
-            .limit(limit)
-        ).all()  # fmt: skip
+        due = session.scalars(overdue_snippets(now=now, limit=limit)).all()
     done = 0
     for snippet_id in due:
         with db.transaction() as session:

@@ -5,6 +5,7 @@ the load (issue 13)."""
 from __future__ import annotations
 
 import sqlite3
+from datetime import UTC, datetime
 from pathlib import Path
 
 from sqlalchemy import select
@@ -14,6 +15,7 @@ from server.migrate import upgrade
 from server.models import Response, Run
 from server.participants import answers, identity, tasks
 from server.runs import service
+from server.runs.worker import overdue_snippets
 
 
 def _plan(path: Path, statement: str) -> list[str]:
@@ -107,3 +109,15 @@ def test_every_foreign_key_is_found_by_an_index(tmp_path: Path):
     for parent in ("snippets", "conditions", "model_versions"):
         deleting = _plan(path, f"DELETE FROM {parent} WHERE id = 1")  # its foreign keys' actions are in the plan
         assert not [step for step in deleting if step.startswith("SCAN")], (parent, deleting)
+
+
+def test_the_background_workers_look_for_overdue_snippets_reads_only_open_ones_with_a_deadline(tmp_path: Path):
+    """Twice a second the worker looks for the open snippets whose deadline passed: from the
+    partial index of the open snippets that have one (migration 0018), in deadline order. It
+    read every snippet of the database before (9,000 after a 15-second benchmark)."""
+    path = tmp_path / "study.sqlite"
+    upgrade(f"sqlite:///{path}")
+    statement = overdue_snippets(now=datetime(2026, 1, 1, tzinfo=UTC), limit=100)
+    plan = _plan(path, str(statement.compile(dialect=sqlite.dialect(), compile_kwargs={"literal_binds": True})))
+    assert plan[0].startswith("SEARCH snippets USING INDEX ix_snippets_deadline (deadline_at"), plan
+    assert not [step for step in plan if step.startswith("SCAN") or "TEMP B-TREE" in step], plan
