@@ -53,7 +53,7 @@ from server.storage import Episode, database_trouble
 log = logging.getLogger("legibility.worker")
 
 
-def overdue_snippets(*, now: datetime, limit: int) -> Select[tuple[int]]:
+def overdue_snippets(*, now: datetime, limit: int) -> Select[int]:
     """The open snippets of active studies whose deadline passed, the oldest first: from
     ``ix_snippets_deadline`` (its condition named as it is: not a bound status), never a scan."""
     return (
