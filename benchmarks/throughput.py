@@ -2,6 +2,7 @@
 
     python benchmarks/throughput.py [--clients 32] [--seconds 15] [--rounds 3]
         [--cases sqlite1 sqlite2 postgres4 background] [--postgres-url URL] [--profile DIR]
+        [--against DIR]
 
 Each case starts a server (a real `legibility serve`, and the bare app written
 below, on the same database kind and worker count), lets ``--clients``
@@ -26,6 +27,11 @@ identical rounds.
 The bare app: a JSON GET and a POST whose pydantic body is committed as a row
 (SQLite WAL with synchronous=NORMAL, or PostgreSQL) - the floor any such
 server pays for HTTP, validation and one commit.
+
+``--against DIR``: instead of the cases, this checkout's project server and the one of the
+checkout at DIR (e.g. ``git worktree add /tmp/before <commit>``, with its compiled kernel or
+``make install``), served at the same time on one shared core, ``--rounds`` rounds: the ratio of
+their CPU per request, for a change of a few percent that sequential rounds cannot resolve.
 
 ``--profile DIR`` records the project server of the first case with py-spy
 (all threads, native frames off) into DIR/profile.txt (top functions) and
@@ -143,6 +149,8 @@ class Server:
     env: dict[str, str]
     port: int
     proc: subprocess.Popen[bytes] | None = None
+    root: Path = ROOT
+    """The checkout whose code it runs (``python -m`` imports from the working folder)."""
 
     @property
     def base(self) -> str:
@@ -150,7 +158,7 @@ class Server:
 
     def start(self, health: str) -> None:
         self.proc = subprocess.Popen(
-            self.command, cwd=ROOT, env={**os.environ, **self.env},
+            self.command, cwd=self.root, env={**os.environ, **self.env},
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )  # fmt: skip
         for _ in range(600):
@@ -175,11 +183,14 @@ ONE_ADDRESS_LIMITS = {
 }  # fmt: skip
 
 
-def project_server(url: str, workers: int) -> Server:
+def project_server(url: str, workers: int, *, root: Path = ROOT, pinned: bool = False) -> Server:
+    """``pinned``: on the first core alone (``--against``: the two servers share it)."""
     port = free_port()
     command = [sys.executable, "-m", "cli.main", "serve", "--db", url, "--port", str(port),
                "--workers", str(workers)]  # fmt: skip
-    return Server(command, {"LEGIBILITY_ADMIN_TOKEN": TOKEN, **ONE_ADDRESS_LIMITS}, port)
+    if pinned:
+        command = ["taskset", "--cpu-list", "0", *command]  # taskset execs it: the same pid
+    return Server(command, {"LEGIBILITY_ADMIN_TOKEN": TOKEN, **ONE_ADDRESS_LIMITS}, port, root=root)
 
 
 def bare_server(url: str, workers: int) -> Server:
@@ -422,6 +433,48 @@ def _alternated(attempt: Callable[[str, int], Stats], rounds: int) -> list[dict[
     return done
 
 
+def against_case(args: argparse.Namespace, folder: Path) -> None:
+    """This checkout's server and ``--against``'s at the same time, each a fresh SQLite file and
+    one worker, both pinned to the first core (where they take turns) and every client of both to
+    the second: a drift of the VM's speed, which moves one sequential round by a third, weighs on
+    both alike. Each round prints the two CPU times per request and their ratio. Sharing a core
+    batches more requests per turn of each server than a core of its own does: the ratio is
+    for comparing two versions of the project, not the project with the bare app."""
+    os.sched_setaffinity(0, {1})
+    roots = {"this": ROOT, "against": args.against.resolve()}
+    pooled: dict[str, Stats] = {name: Stats() for name in roots}
+    for round_ in range(args.rounds):
+        servers = {}
+        try:
+            for name, root in roots.items():
+                servers[name] = project_server(f"sqlite:///{folder / f'{name}-{round_}.sqlite'}", 1, root=root, pinned=True)
+                servers[name].start("/api/v1/health")
+                create_study(servers[name].base, participant_study("tput", args.clients))
+            tokens = {name: join_participants(server.base, "tput", args.clients) for name, server in servers.items()}
+
+            measured = dict(zip(roots, asyncio.run(_drive_together(servers, tokens, args)), strict=True))
+        finally:
+            for server in servers.values():
+                server.stop()
+        cpu = {name: summary(stats)["cpu_ms_per_request"] for name, stats in measured.items()}
+        for name, stats in measured.items():
+            _pool(pooled[name], stats)
+        print(f"  round {round_ + 1}: this {cpu['this']:.3f} ms, against {cpu['against']:.3f} ms a request; "
+              f"this / against {cpu['this'] / cpu['against']:.3f}")  # fmt: skip
+    print_rows(f"Side by side on one core: this checkout and {roots['against']}, {args.rounds} round(s) pooled",
+               {name: summary(stats) for name, stats in pooled.items()})  # fmt: skip
+    this, against = (summary(pooled[name])["cpu_ms_per_request"] for name in roots)
+    print(f"this / against, CPU per request, pooled: {this / against:.3f}")
+
+
+async def _drive_together(servers: dict[str, Server], tokens: dict[str, list[str]], args: argparse.Namespace) -> list[Stats]:
+    """Each server's clients, over the same seconds."""
+    return await asyncio.gather(*(
+        _drive(server, tokens[name], clients=args.clients, seconds=args.seconds, think=0.0)
+        for name, server in servers.items()
+    ))  # fmt: skip
+
+
 def postgres_case(workers: int, args: argparse.Namespace) -> None:
     if not args.postgres_url:
         print("\n## PostgreSQL: skipped (no --postgres-url or LEGIBILITY_TEST_POSTGRES_URL)")
@@ -545,11 +598,15 @@ def main() -> None:
     parser.add_argument("--rounds", type=_at_least_one, default=3,
                         help="sqliteN / postgresN: rounds of both servers, alternating which goes first, pooled")
     parser.add_argument("--profile", type=Path, help="py-spy profile of the one-worker SQLite project server")
+    parser.add_argument("--against", type=Path, help="another checkout: both projects served at once (no cases)")
     args = parser.parse_args()
     folder = Path(tempfile.mkdtemp(prefix="legibility-throughput-"))
     print(f"{os.cpu_count()} cores, Python {sys.version.split()[0]}, {args.clients} clients, "
           f"{args.seconds:.0f} s measured after {WARM_UP_SECONDS:.0f} s warm-up")  # fmt: skip
     try:
+        if args.against is not None:
+            against_case(args, folder)
+            return
         for case in args.cases:
             if case.startswith("sqlite"):
                 sqlite_case(int(case.removeprefix("sqlite")), args, folder)
