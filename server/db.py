@@ -30,6 +30,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, NamedTuple, TypeVar, cast
 
@@ -252,7 +253,7 @@ class Database:
         unit = _Unit(work, loop.create_future(), committed)
         self._queued.append(unit)
         if len(self._queued) == 1:
-            loop.call_soon(self._commit_queued, loop, 1, 0)
+            loop.call_soon(partial(self._commit_queued, loop, seen=1, turns=0))
         return cast(T, await unit.outcome)
 
     #: Turns of the event loop a group goes on gathering units while each turn brings more.
@@ -261,9 +262,9 @@ class Database:
     #: commits at once, so a request alone waits no longer than before.
     GATHERING_TURNS = 3
 
-    def _commit_queued(self, loop: asyncio.AbstractEventLoop, seen: int, turns: int) -> None:
+    def _commit_queued(self, loop: asyncio.AbstractEventLoop, *, seen: int, turns: int) -> None:
         if len(self._queued) > seen and turns < self.GATHERING_TURNS:  # still arriving
-            loop.call_soon(self._commit_queued, loop, len(self._queued), turns + 1)
+            loop.call_soon(partial(self._commit_queued, loop, seen=len(self._queued), turns=turns + 1))
             return
         units, self._queued = self._queued, []
         try:
