@@ -27,6 +27,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
 from legibility.observers import ObserverName
+from server.driver import sql_literal
 from server.enums import (
     AssignmentStatus,
     ParticipantStatus,
@@ -109,7 +110,7 @@ def index_where_set(name: str, column: str) -> Index:
 
 #: The open snippets that have a deadline: the background worker's look for the overdue ones
 #: (``server.runs.worker.expire_deadlines``) names it as it is, to be answered from its index.
-OPEN_WITH_A_DEADLINE = text(f"status = '{SnippetStatus.OPEN.value}' AND deadline_at IS NOT NULL")
+OPEN_WITH_A_DEADLINE = text(f"status = {sql_literal(SnippetStatus.OPEN)} AND deadline_at IS NOT NULL")
 
 
 class Study(Base):

@@ -14,13 +14,16 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
+from server.driver import sql_literal
+from server.enums import SnippetStatus
+
 revision: str = "0018"
 down_revision: str | None = "0017"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-#: The stored value of SnippetStatus.OPEN (a migration keeps the value it was written with).
-WHERE = "status = 'open' AND deadline_at IS NOT NULL"
+#: As the model names it (``server.models.OPEN_WITH_A_DEADLINE``): a state by its enum.
+WHERE = f"status = {sql_literal(SnippetStatus.OPEN)} AND deadline_at IS NOT NULL"
 
 
 def upgrade() -> None:
