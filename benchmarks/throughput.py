@@ -456,11 +456,12 @@ def against_case(args: argparse.Namespace, folder: Path) -> None:
         finally:
             for server in servers.values():
                 server.stop()
+        lost = {name: lost_answers(f"sqlite:///{folder / f'{name}-{round_}.sqlite'}", stats) for name, stats in measured.items()}
         cpu = {name: summary(stats)["cpu_ms_per_request"] for name, stats in measured.items()}
         for name, stats in measured.items():
             _pool(pooled[name], stats)
         print(f"  round {round_ + 1}: this {cpu['this']:.3f} ms, against {cpu['against']:.3f} ms a request; "
-              f"this / against {cpu['this'] / cpu['against']:.3f}")  # fmt: skip
+              f"this / against {cpu['this'] / cpu['against']:.3f}; answers lost {lost['this']}, {lost['against']}")  # fmt: skip
     print_rows(f"Side by side on one core: this checkout and {roots['against']}, {args.rounds} round(s) pooled",
                {name: summary(stats) for name, stats in pooled.items()})  # fmt: skip
     this, against = (summary(pooled[name])["cpu_ms_per_request"] for name in roots)

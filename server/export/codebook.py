@@ -101,8 +101,9 @@ CODEBOOK: dict[str, tuple[Column, ...]] = {
         Column("target_guesses", "integer", "Of those, the ones naming the target", "answers"),
         Column("status", "string", "open, resolved (enough guesses), fallback (deadline passed: a model "
                "answered); practice and attention rows: known_answer (they never resolve)"),
-        Column("o_hat", "number", "O-hat given to the learner: share of guesses naming the target (or the "
-               "fallback model's value); empty until resolved and for other kinds", "0-1"),
+        Column("o_hat", "number", "O-hat given to the learner: share of guesses naming the target; empty "
+               "until resolved, for a fallback (the model's value is the feedback row's, source "
+               "model:<observer>) and for other kinds", "0-1"),
         Column("reused_from", "integer", "Always empty (kept so the columns stay the same): a reused prefix "
                "is the same snippet, and its feedback rows name every run that applied it"),
         Column("created_at", "datetime", "When the snippet was published"),

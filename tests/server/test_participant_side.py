@@ -330,7 +330,7 @@ def test_task_ids_are_issued_in_time_order_and_answer_only_for_their_participant
                 answer = {"response_id": f"answer-{round_}", "task_id": task["id"], "goal": 0}
                 assert http.post(RESPONSES, headers=bearer(token), json=answer).status_code == 200
         assert issued == sorted(issued) and len(set(issued)) == len(issued)
-        assert len({task_id[12:] for task_id in issued}) == len(issued)  # the random part differs too
+        assert len({task_id[13:] for task_id in issued}) == len(issued)  # the random part differs too
         leased = http.get(TASK, headers=bearer(tokens[0])).json()["task"]["id"]
         other = http.post(RESPONSES, headers=bearer(tokens[1]), json={"response_id": "not-mine-1", "task_id": leased, "goal": 0})
         assert other.status_code == 403 and other.json()["error"] == "not_your_task", other.text
