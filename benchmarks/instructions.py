@@ -29,7 +29,7 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from units import checkouts  # this folder's: the script runs from benchmarks/
+from units import COUNTING_WARM_UP_PAIRS, checkouts  # this folder's: the script runs from benchmarks/
 
 ROOT = Path(__file__).resolve().parents[1]
 _COLLECTED = re.compile(r"Collected\s*:\s*(\d+)")
@@ -75,7 +75,7 @@ def main() -> None:
         counts = pool.map(lambda root: instructions(root, library=library, pairs=args.pairs, clients=args.clients),
                           roots.values())  # fmt: skip
         per_pair = {name: count / (args.pairs * args.clients) for name, count in zip(roots, counts, strict=True)}
-    print(f"{args.clients} participants x {args.pairs} answer pairs, after a warm-up of 8")
+    print(f"{args.clients} participants x {args.pairs} answer pairs, after a warm-up of {COUNTING_WARM_UP_PAIRS}")
     for name, root in roots.items():
         print(f"{name} ({root}): {per_pair[name]:,.0f} instructions per answer pair")
     if args.against is not None:

@@ -440,14 +440,17 @@ def against_case(args: argparse.Namespace, folder: Path) -> None:
     both alike. Each round prints the two CPU times per request and their ratio. Sharing a core
     batches more requests per turn of each server than a core of its own does: the ratio is
     for comparing two versions of the project, not the project with the bare app."""
+    from units import checkouts  # this folder's (units.py imports this module in a function)
+
     os.sched_setaffinity(0, {1})
-    roots = {"this": ROOT, "against": args.against.resolve()}
+    roots = checkouts(args.against)
     pooled: dict[str, Stats] = {name: Stats() for name in roots}
     for round_ in range(args.rounds):
+        urls = {name: f"sqlite:///{folder / f'{name}-{round_}.sqlite'}" for name in roots}
         servers = {}
         try:
             for name, root in roots.items():
-                servers[name] = project_server(f"sqlite:///{folder / f'{name}-{round_}.sqlite'}", 1, root=root, pinned=True)
+                servers[name] = project_server(urls[name], 1, root=root, pinned=True)
                 servers[name].start("/api/v1/health")
                 create_study(servers[name].base, participant_study("tput", args.clients))
             tokens = {name: join_participants(server.base, "tput", args.clients) for name, server in servers.items()}
@@ -456,7 +459,7 @@ def against_case(args: argparse.Namespace, folder: Path) -> None:
         finally:
             for server in servers.values():
                 server.stop()
-        lost = {name: lost_answers(f"sqlite:///{folder / f'{name}-{round_}.sqlite'}", stats) for name, stats in measured.items()}
+        lost = {name: lost_answers(urls[name], stats) for name, stats in measured.items()}
         cpu = {name: summary(stats)["cpu_ms_per_request"] for name, stats in measured.items()}
         for name, stats in measured.items():
             _pool(pooled[name], stats)

@@ -37,6 +37,9 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: instructions.py's runs: answer pairs a participant before callgrind starts counting.
+COUNTING_WARM_UP_PAIRS = 8
+
 #: A statement's kind: its text with numbers and quoted literals left out.
 _LITERALS = re.compile(r"\b\d+(\.\d+)?\b|'[^']*'")
 
@@ -163,7 +166,7 @@ def main() -> None:
 
         collector = ctypes.CDLL(str(args.collect))
         with participants_loop(args.root, clients=args.clients) as loop:
-            loop.drive(8)
+            loop.drive(COUNTING_WARM_UP_PAIRS)
             loop.on_loop(collector.legibility_toggle_collect)  # callgrind counts per thread: the loop's
             loop.drive(args.pairs)
             loop.on_loop(collector.legibility_toggle_collect)

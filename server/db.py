@@ -457,13 +457,13 @@ def _commit_together(units: list[_Unit], connection: Connection) -> list[Any]:
                         session = None
                 if not transaction.is_active:
                     raise _Regroup
-                if isinstance(outcomes[-1], _Failed):
-                    if not savepoints and driver.total_changes != changes:  # SQLite: refused after it wrote
-                        raise _Regroup
-                    if savepoints:
-                        driver.execute("ROLLBACK TO unit")
+                refused = isinstance(outcomes[-1], _Failed)
                 if savepoints:
+                    if refused:
+                        driver.execute("ROLLBACK TO unit")
                     driver.execute("RELEASE unit")
+                elif refused and driver.total_changes != changes:  # SQLite: refused after it wrote
+                    raise _Regroup
     finally:
         if session is not None:
             session.close()

@@ -187,9 +187,9 @@ def _new_task(
 
 def new_task_id(now: datetime) -> str:
     """A task's public id: the lease's time in microseconds (13 hex digits: in order until
-    2112) then 64 random bits. In time order, each new lease's id goes at the end of the ids' unique index,
-    not at a random page of it: about a page fewer written an answer (benchmarks/README.md, session 14).
-    Unguessable as before; a task id opens nothing without its participant's token."""
+    2112) then 64 random bits. In time order, each new lease's id goes at the end of the ids'
+    unique index, not onto a random page of it (benchmarks/README.md, session 14). Unguessable
+    as before; a task id opens nothing without its participant's token."""
     return f"{int(now.timestamp() * 1e6):013x}{secrets.token_urlsafe(8)}"
 
 

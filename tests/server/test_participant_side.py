@@ -313,7 +313,6 @@ def test_a_response_id_is_unique_per_participant_only(server):
         )
 
 
-
 def test_task_ids_are_issued_in_time_order_and_answer_only_for_their_participant(server):
     """A task id starts with its lease's time, so that each new one goes at the end of the ids'
     unique index (benchmarks/README.md, session 14); the rest is random, and the id opens nothing

@@ -34,12 +34,15 @@ def sqlite_db(tmp_path: Path):
     url = f"sqlite:///{tmp_path / 'study.sqlite'}"
     upgrade(url)
     db = Database(url)
-    with db.transaction() as session:
-        session.add(
-            Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC))
-        )
+    _add_a_study(db)
     yield db
     db.dispose()
+
+
+def _add_a_study(db: Database) -> None:
+    """The study the refusal rows belong to (``_refusal_row``)."""
+    with db.transaction() as session:
+        session.add(Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC)))
 
 
 _days = itertools.count()
@@ -64,10 +67,7 @@ def _refusals(db: Database) -> int:
 def test_a_unit_of_work_runs_on_the_event_loop_while_the_write_lock_is_free(database_url):
     db = Database(database_url)
     try:
-        with db.transaction() as session:
-            session.add(
-                Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC))
-            )
+        _add_a_study(db)
 
         async def main() -> tuple[int, int, int]:
             first = await db.run(_add_refusal)
@@ -218,10 +218,7 @@ def _group_of_five(
 ) -> tuple[list[object], list[int], int]:
     """Five units queued in one turn of the loop, the third raising ``failing`` (after it wrote,
     or before): their outcomes, the commits counted when the callers heard back, and the rows stored."""
-    with db.transaction() as session:
-        session.add(
-            Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC))
-        )
+    _add_a_study(db)
     commits = _count_commits(db)
 
     def unit(fail: bool) -> Callable[[Session], int]:
@@ -272,8 +269,7 @@ def test_a_group_gathers_units_while_each_turn_of_the_loop_brings_more(database_
     turns of the loop, for at most ``GATHERING_TURNS`` turns; a turn that brings none commits
     it at once. Each unit returns the commits done before it ran: one group, one number."""
     db = Database(database_url)
-    with db.transaction() as session:
-        session.add(Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC)))
+    _add_a_study(db)
     commits = _count_commits(db)
 
     def unit(session: Session) -> int:
@@ -360,10 +356,7 @@ def test_a_unit_never_sees_another_units_orm_objects_in_a_group(database_url):
 
     works = [driver_only, driver_only, orm_then_refused, driver_only, orm, driver_only]
     try:
-        with db.transaction() as session:
-            session.add(
-                Study(slug="s", kind="learning", config={}, completion_code="C", created_at=datetime.now(UTC))
-            )
+        _add_a_study(db)
 
         async def main() -> list[object]:
             return await asyncio.gather(*(db.run(work) for work in works), return_exceptions=True)
