@@ -14,6 +14,8 @@ microseconds of one thread's time.
 * from_json + to_json of a run waiting for people (mid-episode, at most 20 cells), and of a
   simulated run stored 300 steps into its first episode;
 * greedy() of a trained learner (it reaches the target) and of a fresh one (it cycles);
+* ``--python-steps``: this learner's model steps in Python, not the compiled loop's ``stretch``
+  (which takes a per-cell observer's steps between two judged ones when the extension is built);
 * one answer: restore the waiting run, apply the person's O-hat, let the fallback observer
   answer up to the next snippet people judge, store the run; once mid-training, and on
   average over a run's first 100 answers (its early episodes are long, and every step past
@@ -35,14 +37,17 @@ sys.path.insert(0, str(ROOT / "tests" / "core"))
 
 import main_learner  # noqa: E402  (main's learner, the "before")
 
+import legibility.learner  # noqa: E402
 from legibility.environment import PRESETS  # noqa: E402
-from legibility.learner import StepLearner  # noqa: E402
+from legibility.learner import JudgedSteps, StepLearner  # noqa: E402
 from legibility.observers import Observer, make_observer  # noqa: E402
 from legibility.planning import is_readable_prefix  # noqa: E402
 
 ENV = PRESETS["env1"]
 EPISODES = 120
 MAX_SNIPPET_CELLS = 20
+#: What the server tells this learner's advance_with_model: ``judged`` as data.
+JUDGED = JudgedSteps(ENV, max_snippet_cells=MAX_SNIPPET_CELLS)
 
 
 def best(fn: Callable[[], Any], *, number: int, repeat: int) -> float:
@@ -95,7 +100,7 @@ def waiting_state(cls: type, *, trained_steps: int) -> str:
     learner = trained(cls, steps=trained_steps)
     fallback = make_observer("Q-OBS-P")
     if cls is StepLearner:
-        learner.advance_with_model(fallback, stop=judged)
+        learner.advance_with_model(fallback, stop_at=JUDGED)
     else:
         main_advance(learner, fallback)
     text: str = learner.to_json()
@@ -114,7 +119,7 @@ def one_answer_before(text: str) -> tuple[str, bool]:
 def one_answer_after(text: str) -> tuple[str, bool]:
     learner = StepLearner.from_json(text)
     learner.feedback(1.0)
-    learner.advance_with_model(make_observer("Q-OBS-P"), stop=judged)
+    learner.advance_with_model(make_observer("Q-OBS-P"), stop_at=JUDGED)
     return learner.to_json(), learner.done
 
 
@@ -173,7 +178,7 @@ def whole_run(answer: Callable[[str], tuple[str, bool]], *, limit: int | None) -
     """A run of the study from its first snippet, one answer at a time, to its end or ``limit``
     answers: how many, and the last state."""
     learner = StepLearner(ENV, seed=1, run=0, episodes=EPISODES)
-    learner.advance_with_model(make_observer("Q-OBS-P"), stop=judged)
+    learner.advance_with_model(make_observer("Q-OBS-P"), stop_at=JUDGED)
     text, answers, done = learner.to_json(), 0, False
     while not done and (limit is None or answers < limit):
         (text, done), answers = answer(text), answers + 1
@@ -197,7 +202,12 @@ def run_figures(*, limit: int | None) -> tuple[str, float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=7)
+    parser.add_argument("--python-steps", action="store_true", help="no compiled stretch: every step in Python")
     args = parser.parse_args()
+    compiled = not args.python_steps and legibility.learner._stretch_kernel() is not None
+    if args.python_steps:
+        legibility.learner._stretch_kernel = lambda: None  # type: ignore[assignment]
+    print(f"this learner's model steps: {'the compiled stretch' if compiled else 'Python'}")
     print(f"env1, {EPISODES} episodes, every step judged, max_snippet_cells {MAX_SNIPPET_CELLS}, fallback Q-OBS-P")
     print(f"{'measure':<78} {'main (us)':>10} {'this (us)':>10} {'speed-up':>9}")
     runs = [run_figures(limit=100), run_figures(limit=None)]

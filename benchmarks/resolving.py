@@ -40,9 +40,13 @@ sys.path.insert(0, str(ROOT))
 from learner_step import best  # noqa: E402  (one timer for the benchmarks of a step)
 
 from legibility.environment import PRESETS  # noqa: E402
-from legibility.learner import Snippet, StepLearner  # noqa: E402
+from legibility.learner import (  # noqa: E402
+    Snippet,
+    StepLearner,
+    is_readable_end,
+)
 from legibility.observers import make_observer  # noqa: E402
-from legibility.planning import is_readable_end, is_readable_prefix  # noqa: E402
+from legibility.planning import is_readable_prefix  # noqa: E402
 from server.db import Database  # noqa: E402
 from server.driver import Driver, Sql  # noqa: E402
 from server.migrate import upgrade  # noqa: E402

@@ -24,7 +24,7 @@ import binascii
 import json
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from functools import lru_cache
 from itertools import cycle, islice, pairwise
@@ -45,7 +45,7 @@ from legibility.observers import (
     prefix_legibility_one,
     running_sums,
 )
-from legibility.parameters import LearningParameters, Shaping
+from legibility.parameters import SHAPINGS, LearningParameters, Shaping
 from legibility.randomness import (
     explore_and_action_one,
     explore_threshold,
@@ -157,6 +157,57 @@ class PrefixTest(Protocol):
 
 
 _new_tuple = tuple.__new__
+
+
+def is_readable_end(env: Environment, *, cells: int, moved: bool, last: int, max_snippet_cells: int) -> bool:
+    """Whether people can be shown a prefix told by what it reads (``planning.is_readable_prefix``
+    of its cells): its number of ``cells`` (K + 1), whether any of them is not the start
+    (``moved``), and its ``last`` cell's index (what ``advance_with_model`` tells its ``stop_at``
+    test, cheaply)."""
+    return 2 <= cells <= max_snippet_cells and moved and last not in env.goal_indices
+
+
+def judges_step(episode: int, steps: int, *, episodes: Collection[int] | None, every_steps: int) -> bool:
+    """Whether people judge step K = ``steps`` of ``episode`` (the every-step strategy): in the
+    judged ``episodes`` (None: every one), K = 1, 1 + n, 1 + 2n, ... for ``every_steps`` = n."""
+    if episodes is not None and episode not in episodes:
+        return False
+    return (steps - 1) % every_steps == 0
+
+
+@dataclass(frozen=True)
+class JudgedSteps:
+    """A human run's :class:`PrefixTest`: the proposed step goes to people when
+    :func:`judges_step` gives it to them and its prefix is readable (:func:`is_readable_end`).
+    Data, not just a callable: ``advance_with_model`` runs a per-cell observer's steps between
+    two judged ones in the compiled loop, which reads these fields."""
+
+    env: Environment
+    max_snippet_cells: int
+    every_steps: int = 1
+    episodes: frozenset[int] | None = None
+    """The judged episodes; None: every one."""
+
+    def __post_init__(self) -> None:
+        if self.every_steps < 1:
+            raise ValueError(f"every_steps: {self.every_steps}, expected at least 1")
+        if self.max_snippet_cells < 2:
+            raise ValueError(f"max_snippet_cells: {self.max_snippet_cells}, expected at least 2")
+
+    def __call__(self, *, episode: int, steps: int, moved: bool, last: int) -> bool:
+        return is_readable_end(
+            self.env, cells=steps + 1, moved=moved, last=last, max_snippet_cells=self.max_snippet_cells
+        ) and judges_step(episode, steps, episodes=self.episodes, every_steps=self.every_steps)
+
+
+@lru_cache(maxsize=1)
+def _stretch_kernel() -> Any:
+    """The compiled loop's module when it has ``stretch`` (None without the extension, or from
+    a build before it). Looked up on first use: ``legibility.engines`` imports this module."""
+    from legibility.engines.compiled import compiled_kernel
+
+    kernel = compiled_kernel()
+    return kernel if hasattr(kernel, "stretch") else None
 
 
 def _frozen(cls: type[_T], **fields: Any) -> _T:
@@ -278,8 +329,8 @@ def rollout_legibility(tables: CellTables, env_index: int, *, cells: np.ndarray)
 class _EnvModel:
     """One environment's tables as Python lists, for a learner that steps on scalars."""
 
-    __slots__ = ("_lists", "_segments", "cells", "env", "lattice", "n_actions", "n_cells", "p_target", "start",
-                 "tables", "target", "transitions")  # fmt: skip
+    __slots__ = ("_lists", "_segments", "cells", "env", "goal_mask", "lattice", "moves", "n_actions", "n_cells",
+                 "p_target", "p_target_array", "start", "tables", "target", "transitions")  # fmt: skip
 
     def __init__(self, env: Environment) -> None:
         self.env = env
@@ -293,6 +344,10 @@ class _EnvModel:
         self.cells: tuple[Cell, ...] = tuple(env.cell(c) for c in range(env.n_cells))
         self.start, self.target, self.n_cells = env.start_index, env.target_index, env.n_cells
         self._lists: dict[int, tuple[np.ndarray, list[float]]] = {}
+        # what the compiled stretch reads: the moves, P(g* | cell) and which cells are goals
+        self.moves = np.ascontiguousarray(env.transitions.reshape(-1), dtype=np.int64)
+        self.p_target_array = np.ascontiguousarray(self.tables.p_target, dtype=np.float64)
+        self.goal_mask = bytes(int(c in env.goal_indices) for c in range(env.n_cells))
 
     def as_list(self, table: np.ndarray) -> list[float]:
         """A per-cell table as a list (remembered by identity: the tables live in ``CellTables``)."""
@@ -323,7 +378,7 @@ class _Rule:
     """One learner's parameters as Python scalars (``LearningParameters`` is immutable)."""
 
     __slots__ = ("alpha", "beta", "consistency", "epsilon", "explore_at", "gamma", "max_steps", "policy",
-                 "potential", "r_goal", "r_revisit", "r_step", "shaping", "temperature")  # fmt: skip
+                 "potential", "r_goal", "r_revisit", "r_step", "shaping", "shaping_code", "temperature")  # fmt: skip
 
     def __init__(self, params: LearningParameters) -> None:
         self.policy = params.shaping == Shaping.POLICY
@@ -333,6 +388,7 @@ class _Rule:
         self.r_goal, self.r_step = float(params.reward_goal), float(params.reward_step)
         self.r_revisit, self.max_steps = float(params.reward_revisit), params.max_steps
         self.shaping: str = params.shaping
+        self.shaping_code = SHAPINGS.index(params.shaping)  # the compiled loop's code of it
         self.potential = params.shaping == Shaping.POTENTIAL
         self.explore_at = int(explore_threshold(params.epsilon))
 
@@ -349,8 +405,12 @@ class _Source(NamedTuple):
     """O-hat per local cell s'; None for the prefix legibility (Q-OBS-L)."""
     belief: list[float] | None = None
     """The prefix legibility's P(g* | prefix) per local cell (its known goals'), or None."""
+    array: np.ndarray | None = None
+    """``table`` as a float64 array (what the compiled stretch reads)."""
 
 
+#: The shapings the compiled stretch takes (``StepLearner._advance_compiled``).
+_STRETCH_SHAPINGS = frozenset({Shaping.PAPER, Shaping.COST})
 #: The paper's observers: immutable, their tables fixed per environment, so a learner may keep
 #: the source it found for one of them (any other observer is asked again at every step).
 _FIXED_OBSERVERS = (NoObserver, DistanceObserver, ProbabilityObserver, LegibilityObserver)
@@ -367,7 +427,7 @@ def _scalar_source(observer: Observer, model: _EnvModel) -> _Source | None:
     table = observer.cell_table(model.tables)
     if table is None or np.shape(table) != (model.n_cells,):
         return None
-    return _Source(model.as_list(table))
+    return _Source(model.as_list(table), array=np.ascontiguousarray(table, dtype=np.float64))
 
 
 class StepLearner:
@@ -733,6 +793,12 @@ class StepLearner:
                 here = self._model.as_list(state_value_table(observer, self._model.tables))
             source = self._source_of(observer)
             table = None if source is None else source.table
+        array = source.array if source is not None and here is None and stop is None else None
+        kernel = _stretch_kernel() if array is not None and self._stretch_fits(stop_at) else None
+        if kernel is not None and array is not None:
+            judged = stop_at if isinstance(stop_at, JudgedSteps) else None
+            self._advance_compiled(kernel, array, stop_at=judged, max_steps=max_steps, records=records)
+            return
         taken, start = 0, self._model.start
         while self.episode < self.episodes and (max_steps is None or taken < max_steps):
             nxt = self._next if self._next >= 0 else self._choose()
@@ -769,6 +835,57 @@ class StepLearner:
                     end = EpisodeEnd(terminated, truncated, tuple(trajectory), self.greedy())
                 # tuple.__new__ is StepRecord(...) without its Python-level __new__
                 records.append(_new_tuple(StepRecord, (seq, episode, len(trajectory) - 1, o_hat, end)))
+
+    def _stretch_fits(self, stop_at: PrefixTest | None) -> bool:
+        """Whether the compiled stretch takes these steps: a grid's four moves, the paper's or
+        the cost shaping, and no stop test or a :class:`JudgedSteps` whose goals are this
+        environment's (all that ``is_readable_end`` reads of its environment)."""
+        return (
+            not self._model.lattice
+            and self._rule.shaping in _STRETCH_SHAPINGS
+            and (stop_at is None or (type(stop_at) is JudgedSteps and (
+                stop_at.env is self._env or stop_at.env.goal_indices == self._env.goal_indices)))
+        )  # fmt: skip
+
+    def _advance_compiled(
+        self, kernel: Any, table: np.ndarray, *, stop_at: JudgedSteps | None, max_steps: int | None,
+        records: list[StepRecord] | None,
+    ) -> None:  # fmt: skip
+        """``_advance`` of a per-cell observer (``table``: its O-hat), an episode's stretch a call of
+        the compiled loop (``kernel.stretch``: the same expressions in the same order, so the
+        same bits); the records, episode ends and greedy rollouts made here as there."""
+        model, rule, taken = self._model, self._rule, 0
+        every, cells = (0, 0) if stop_at is None else (stop_at.every_steps, stop_at.max_snippet_cells)
+        while self.episode < self.episodes and (max_steps is None or taken < max_steps):
+            trajectory, seq, episode, before = self.trajectory, self.steps_trained, self.episode, len(self.trajectory)
+            judged = stop_at is not None and (stop_at.episodes is None or episode in stop_at.episodes)
+            o_hats: list[float] = []
+            outcome, action, nxt, self._p_sum, self._kp_sum, moved = kernel.stretch(
+                self._q, model.moves, table, model.p_target_array, model.goal_mask, trajectory, o_hats, model.start,
+                model.target, episode, self._action, self._next, rule.max_steps,
+                -1 if max_steps is None else max_steps - taken, every, judged, cells, self._moved, self._key,
+                rule.explore_at, rule.shaping_code, rule.alpha, rule.gamma, rule.beta, rule.r_goal,
+                rule.r_step, rule.r_revisit, self._p_sum, self._kp_sum,
+            )  # fmt: skip
+            taken += len(o_hats)
+            self.steps_trained = seq + len(o_hats)
+            self._visited.update(trajectory[before:])
+            self._moved = bool(moved)
+            if records is not None:
+                records += [_new_tuple(StepRecord, (seq + i, episode, before + i, o_hat, None))
+                            for i, o_hat in enumerate(o_hats)]  # fmt: skip
+            if outcome == kernel.STRETCH_JUDGED:  # the proposed step stays pending, for people
+                self._action, self._next, self._pending = action, nxt, None
+                return
+            self._clear_pending()
+            if outcome == kernel.STRETCH_TAKEN:
+                continue
+            if records is not None:  # the episode ended on its last step
+                end = EpisodeEnd(outcome == kernel.STRETCH_TERMINATED, outcome == kernel.STRETCH_TRUNCATED,
+                                 tuple(trajectory), self.greedy())  # fmt: skip
+                records[-1] = records[-1]._replace(end=end)
+            self.episode += 1
+            self._start_episode()
 
     # ------------------------------------------------------------ evaluation
     def greedy(self) -> GreedyRollout:

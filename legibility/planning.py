@@ -35,7 +35,7 @@ from legibility.human_model import (
     select_model,
 )
 from legibility.inference import legibility_of_probabilities
-from legibility.learner import StepLearner, cell_tables
+from legibility.learner import StepLearner, cell_tables, is_readable_end
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters
 
@@ -130,13 +130,6 @@ def is_readable_prefix(env: Environment, prefix: Sequence[int], *, max_snippet_c
         env, cells=len(prefix), moved=any(c != start for c in prefix), last=prefix[-1],
         max_snippet_cells=max_snippet_cells,
     )  # fmt: skip
-
-
-def is_readable_end(env: Environment, *, cells: int, moved: bool, last: int, max_snippet_cells: int) -> bool:
-    """:func:`is_readable_prefix` of a prefix told by what it reads: its number of ``cells``
-    (K + 1), whether any of them is not the start (``moved``), and its ``last`` cell's index
-    (what ``StepLearner.advance_with_model`` tells its ``stop_at`` test, cheaply)."""
-    return 2 <= cells <= max_snippet_cells and moved and last not in env.goal_indices
 
 
 def readable_prefixes(

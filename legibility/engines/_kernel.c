@@ -12,6 +12,10 @@
  * the build turns off floating-point contraction (no fused multiply-add) so
  * that each product and sum is rounded as numpy rounds it.
  *
+ * stretch() is the same step for one StepLearner (legibility.learner._advance_compiled):
+ * the steps a per-cell observer answers between two that people judge, an
+ * episode's stretch a call, appended to the learner's own trajectory list.
+ *
  * Sessions are independent, so the loop runs one session at a time (its
  * Q-table stays in cache) and releases the GIL: Python runs chunks of a batch
  * on several threads. The arrays are laid out by the Python wrapper
@@ -60,20 +64,42 @@ static inline uint64_t step_bits(uint64_t key, int64_t episode, int64_t step) {
     return z ^ (z >> 31);
 }
 
-static inline double max2(double a, double b) { return b > a ? b : a; }
+/* np.maximum / rule.maximum_one: the first if larger (or NaN), else the second. */
+static inline double maximum_one(double a, double b) { return (a > b || a != a) ? a : b; }
 
-/* The first maximal action, as legibility.rule.first_argmax. */
+/* The first maximal action, as rule.first_argmax_one (its comparisons: a NaN decides as there). */
 static inline int first_argmax(const double *row) {
-    int low = row[1] > row[0] ? 1 : 0;
-    int high = row[3] > row[2] ? 3 : 2;
-    return max2(row[2], row[3]) > max2(row[0], row[1]) ? high : low;
+    const int low = row[1] > row[0] ? 1 : 0;
+    const int high = row[3] > row[2] ? 3 : 2;
+    return maximum_one(row[2], row[3]) > maximum_one(row[0], row[1]) ? high : low;
+}
+
+/* The epsilon-greedy draw of a step's bits: randomness.explore_and_action_one, else first_argmax. */
+static inline int epsilon_greedy(uint64_t bits, uint64_t explore_at, const double *here) {
+    return (bits >> 11) < explore_at ? (int)(bits & (N_ACTIONS - 1)) : first_argmax(here);
+}
+
+/* rule.step_reward_one */
+static inline double step_reward(int terminated, int revisit, double r_goal, double r_step, double r_revisit) {
+    return terminated ? r_goal : (revisit ? r_revisit : r_step);
+}
+
+/* rule.shaped_reward_one of the two forms that read O-hat alone: the paper's and the cost. */
+static inline double o_hat_shaped(int64_t shaping, double reward, double o_hat, double beta) {
+    return shaping == SHAPING_PAPER ? reward + beta * o_hat : reward - beta * (1.0 - o_hat);
+}
+
+/* rule.q_update_one of a grid's four actions, in place on the row ``here``. */
+static inline void q_update(double *here, int action, const double *there, double shaped, int terminated,
+                            double alpha, double gamma) {
+    const double next_max = maximum_one(maximum_one(there[0], there[1]), maximum_one(there[2], there[3]));
+    const double target_value = terminated ? shaped : shaped + gamma * next_max;
+    const double old = here[action];
+    here[action] = old + alpha * (target_value - old);
 }
 
 /* ---- policy shaping (Advise): legibility.rule's boltzmann_policy_one, advise_policy_one,
  * draw_action_one and policy_label_one, expression for expression. */
-
-/* np.maximum / rule.maximum_one: the first if larger (or NaN), else the second. */
-static inline double maximum_one(double a, double b) { return (a > b || a != a) ? a : b; }
 
 /* rule.exp_nonpositive_one: e^z for z <= 0 from + and * and exact operations only. */
 static const double EXP_COEFFICIENTS[12] = {1.0 / 39916800.0, 1.0 / 3628800.0, 1.0 / 362880.0, 1.0 / 40320.0,
@@ -179,11 +205,10 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
                 action = advise_action(here, delta + pos * N_ACTIONS, temperature, consistency,
                                        (double)(bits >> 11) * 0x1p-53);
             else
-                action = (bits >> 11) < explore_at ? (int)(bits & 3) : first_argmax(here);
+                action = epsilon_greedy(bits, explore_at, here);
             const int64_t nxt = transitions[pos * N_ACTIONS + action];
             const int terminated = nxt == target;
-            /* legibility.rule.step_reward */
-            const double reward = terminated ? r_goal : (stamp[nxt] == mark ? r_revisit : r_step);
+            const double reward = step_reward(terminated, stamp[nxt] == mark, r_goal, r_step, r_revisit);
             const int64_t k = step + 1;
             const double p = p_target[nxt];
             p_sum += p; /* legibility.observers.running_sums */
@@ -198,10 +223,8 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
             }
             /* legibility.rule.shaped_reward, expression for expression */
             double shaped;
-            if (shaping == SHAPING_PAPER) {
-                shaped = reward + beta * o_hat;
-            } else if (shaping == SHAPING_COST) {
-                shaped = reward - beta * (1.0 - o_hat);
+            if (shaping == SHAPING_PAPER || shaping == SHAPING_COST) {
+                shaped = o_hat_shaped(shaping, reward, o_hat, beta);
             } else if (shaping == SHAPING_POTENTIAL) { /* Phi(s) = beta * table[s], Phi(target) = 0 */
                 const double phi_next = terminated ? 0.0 : beta * o_hat;
                 shaped = reward + (gamma * phi_next - beta * cell_table[pos]);
@@ -210,12 +233,7 @@ static int64_t train_session(const Tables *t, const int64_t *iv, const double *f
                 const double after = label_table[nxt], before = label_table[pos];
                 delta[pos * N_ACTIONS + action] += (after > before + LABEL_TIE) - (after < before - LABEL_TIE);
             }
-            /* legibility.rule.q_update */
-            const double *there = q + nxt * N_ACTIONS;
-            const double next_max = max2(max2(there[0], there[1]), max2(there[2], there[3]));
-            const double target_value = terminated ? shaped : shaped + gamma * next_max;
-            const double old = here[action];
-            here[action] = old + alpha * (target_value - old);
+            q_update(here, action, q + nxt * N_ACTIONS, shaped, terminated, alpha, gamma);
             stamp[nxt] = mark;
             if (trajectory) {
                 if (trajectory == trajectory_end) return -1;
@@ -338,6 +356,153 @@ done:
     return result;
 }
 
+/* ---- one learner's stretch of model-answered steps (legibility.learner.StepLearner._advance) */
+
+/* How a stretch ends: the proposed step goes to people (it stays pending), the episode ended
+ * (entering the target, or max_steps), or the stretch took the steps it was allowed. */
+enum { STRETCH_JUDGED = 0, STRETCH_TERMINATED = 1, STRETCH_TRUNCATED = 2, STRETCH_TAKEN = 3 };
+
+PyDoc_STRVAR(stretch_doc,
+             "stretch(q, transitions, table, p_target, goals, trajectory, o_hats, start, target, episode, "
+             "action, next, max_steps, max_take, every_steps, judged_episode, max_snippet_cells, moved, key, "
+             "explore_at, shaping, alpha, gamma, beta, reward_goal, reward_step, reward_revisit, p_sum, kp_sum)"
+             " -> (outcome, action, next, p_sum, kp_sum, moved)\n\n"
+             "One episode's steps of a learner that a per-cell observer answers, under the paper's or the cost "
+             "shaping, in place: Q updated, each cell entered appended to trajectory and its O-hat to o_hats; "
+             "until the proposed step is one people judge (every_steps > 0: a readable prefix of a judged "
+             "step), the episode ends, or max_take steps (-1: no limit) are taken. The same expressions in "
+             "the same order as StepLearner's scalar steps (legibility.learner._advance, rule.step_reward_one, "
+             "shaped_reward_one, q_update_one, first_argmax_one, observers.running_sums, "
+             "learner.is_readable_end, learner.JudgedSteps), held to them bit for bit by "
+             "tests/core/test_fast_learner.py (finite values: a NaN's sign may differ). On an error the learner "
+             "may be left mid-stretch: its caller discards it.");
+
+static PyObject *stretch(PyObject *self, PyObject *args) {
+    Py_buffer q, transitions, table, p_target, goals;
+    PyObject *trajectory, *o_hats;
+    Py_ssize_t start, target, action, next;
+    long long episode, max_steps, max_take, every_steps, max_cells;
+    int judged_episode, moved, shaping;
+    unsigned long long key, explore_at;
+    double alpha, gamma, beta, r_goal, r_step, r_revisit, p_sum, kp_sum;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "w*y*y*y*y*O!O!nnLnnLLLpLpKKidddddddd", &q, &transitions, &table, &p_target,
+                          &goals, &PyList_Type, &trajectory, &PyList_Type, &o_hats, &start, &target, &episode,
+                          &action, &next, &max_steps, &max_take, &every_steps, &judged_episode, &max_cells,
+                          &moved, &key, &explore_at, &shaping, &alpha, &gamma, &beta, &r_goal, &r_step,
+                          &r_revisit, &p_sum, &kp_sum))
+        return NULL;
+    PyObject *result = NULL;
+    unsigned char *visited = NULL;
+    const Py_ssize_t n_cells = p_target.len / (Py_ssize_t)sizeof(double);
+    const Py_ssize_t length = PyList_GET_SIZE(trajectory);
+    if (n_cells == 0) {
+        PyErr_SetString(PyExc_ValueError, "p_target: no cells");
+        goto done;
+    }
+    if (!check_size(&p_target, n_cells, sizeof(double), "p_target") ||
+        !check_size(&q, n_cells * N_ACTIONS, sizeof(double), "q") ||
+        !check_size(&transitions, n_cells * N_ACTIONS, sizeof(int64_t), "transitions") ||
+        !check_size(&table, n_cells, sizeof(double), "table") || !check_size(&goals, n_cells, 1, "goals"))
+        goto done;
+    const char *wrong = NULL; /* the first argument out of its range, by name */
+    if (start < 0 || start >= n_cells) wrong = "start: not a cell";
+    else if (target < 0 || target >= n_cells) wrong = "target: not a cell";
+    else if (episode < 0) wrong = "episode: negative";
+    else if (max_steps < 1) wrong = "max_steps: below 1";
+    else if (every_steps < 0) wrong = "every_steps: negative";
+    else if (length < 1) wrong = "trajectory: empty";
+    else if (shaping != SHAPING_PAPER && shaping != SHAPING_COST) wrong = "shaping: neither the paper's nor cost";
+    else if (!((action == -1 && next == -1) || (action >= 0 && action < N_ACTIONS && next >= 0 && next < n_cells)))
+        wrong = "action, next: neither both -1 nor an action and a cell";
+    if (wrong) {
+        PyErr_Format(PyExc_ValueError, "stretch: %s", wrong);
+        goto done;
+    }
+    visited = calloc((size_t)n_cells, 1);
+    if (!visited) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    Py_ssize_t pos = 0;
+    for (Py_ssize_t i = 0; i < length; i++) { /* the episode's cells so far: the revisits' set */
+        pos = PyLong_AsSsize_t(PyList_GET_ITEM(trajectory, i));
+        if (pos == -1 && PyErr_Occurred()) goto done;
+        if (pos < 0 || pos >= n_cells) {
+            PyErr_Format(PyExc_ValueError, "trajectory: cell %zd of %zd cells", pos, n_cells);
+            goto done;
+        }
+        visited[pos] = 1;
+    }
+    double *qv = q.buf;
+    const int64_t *moves = transitions.buf;
+    const double *o_hat_of = table.buf, *p = p_target.buf;
+    const unsigned char *goal = goals.buf;
+    long long taken = 0, k = length; /* k: the cells of the trajectory, K + 1 */
+    int outcome;
+    for (;;) {
+        if (max_take >= 0 && taken >= max_take) {
+            outcome = STRETCH_TAKEN;
+            break;
+        }
+        double *here = qv + pos * N_ACTIONS;
+        if (next < 0) { /* StepLearner._choose */
+            const uint64_t bits = step_bits(key, episode, k - 1);
+            action = epsilon_greedy(bits, explore_at, here);
+            next = moves[pos * N_ACTIONS + action];
+            if (next < 0 || next >= n_cells) {
+                PyErr_Format(PyExc_ValueError, "transitions: cell %zd of %zd cells", next, n_cells);
+                goto done;
+            }
+        }
+        /* JudgedSteps: is_readable_end(cells=K + 1 + 1, moved, last=next) and judges(episode, K + 1) */
+        if (every_steps > 0 && judged_episode && k + 1 <= max_cells && (moved || next != start) && !goal[next] &&
+            (k - 1) % every_steps == 0) {
+            outcome = STRETCH_JUDGED;
+            break;
+        }
+        const double o_hat = o_hat_of[next];
+        const int terminated = next == target;
+        const double reward = step_reward(terminated, visited[next], r_goal, r_step, r_revisit);
+        q_update(here, (int)action, qv + next * N_ACTIONS, o_hat_shaped(shaping, reward, o_hat, beta), terminated,
+                 alpha, gamma);
+        p_sum = p_sum + p[next];
+        kp_sum = kp_sum + (double)k * p[next];
+        PyObject *cell = PyLong_FromSsize_t(next);
+        if (!cell || PyList_Append(trajectory, cell) < 0) {
+            Py_XDECREF(cell);
+            goto done;
+        }
+        Py_DECREF(cell);
+        PyObject *value = PyFloat_FromDouble(o_hat);
+        if (!value || PyList_Append(o_hats, value) < 0) {
+            Py_XDECREF(value);
+            goto done;
+        }
+        Py_DECREF(value);
+        visited[next] = 1;
+        moved = moved || next != start;
+        const int truncated = !terminated && k >= max_steps;
+        pos = next;
+        action = next = -1;
+        taken++;
+        k++;
+        if (terminated || truncated) {
+            outcome = terminated ? STRETCH_TERMINATED : STRETCH_TRUNCATED;
+            break;
+        }
+    }
+    result = Py_BuildValue("(innddi)", outcome, action, next, p_sum, kp_sum, moved);
+done:
+    free(visited);
+    PyBuffer_Release(&q);
+    PyBuffer_Release(&transitions);
+    PyBuffer_Release(&table);
+    PyBuffer_Release(&p_target);
+    PyBuffer_Release(&goals);
+    return result;
+}
+
 PyDoc_STRVAR(advise_doc,
              "advise(q0, q1, q2, q3, d0, d1, d2, d3, temperature, consistency) -> (p0, p1, p2, p3)\n\n"
              "The policy a policy-shaped session draws from at a cell of Q-row q and Delta-row d "
@@ -358,6 +523,7 @@ static PyObject *advise(PyObject *self, PyObject *args) {
 static PyMethodDef methods[] = {
     {"train", train, METH_VARARGS, train_doc},
     {"advise", advise, METH_VARARGS, advise_doc},
+    {"stretch", stretch, METH_VARARGS, stretch_doc},
     {NULL, NULL, 0, NULL},
 };
 
@@ -398,7 +564,11 @@ PyMODINIT_FUNC PyInit__kernel(void) {
         PyModule_AddIntConstant(m, "SHAPING_PAPER", SHAPING_PAPER) < 0 ||
         PyModule_AddIntConstant(m, "SHAPING_COST", SHAPING_COST) < 0 ||
         PyModule_AddIntConstant(m, "SHAPING_POTENTIAL", SHAPING_POTENTIAL) < 0 ||
-        PyModule_AddIntConstant(m, "SHAPING_POLICY", SHAPING_POLICY) < 0) {
+        PyModule_AddIntConstant(m, "SHAPING_POLICY", SHAPING_POLICY) < 0 ||
+        PyModule_AddIntConstant(m, "STRETCH_JUDGED", STRETCH_JUDGED) < 0 ||
+        PyModule_AddIntConstant(m, "STRETCH_TERMINATED", STRETCH_TERMINATED) < 0 ||
+        PyModule_AddIntConstant(m, "STRETCH_TRUNCATED", STRETCH_TRUNCATED) < 0 ||
+        PyModule_AddIntConstant(m, "STRETCH_TAKEN", STRETCH_TAKEN) < 0) {
         Py_DECREF(m);
         return NULL;
     }

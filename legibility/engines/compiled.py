@@ -44,6 +44,12 @@ def compiled_available() -> bool:
     return _kernel is not None
 
 
+def compiled_kernel() -> Any:
+    """The compiled loop's module, None when it was not built (``StepLearner`` steps a run's
+    stretch of model-answered steps with its ``stretch``)."""
+    return _kernel
+
+
 def compiled_layout(batch: Batch) -> Layout | None:
     """Per session the observer kind and the row of its O-hat table, and the
     stacked tables; None when an observer is not one the compiled loop knows."""

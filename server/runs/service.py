@@ -30,7 +30,6 @@ from legibility.learner import GreedyRollout, StepLearner, StepRecord
 from legibility.learner import Snippet as LearnerSnippet
 from legibility.observers import Observer, ObserverName, make_observer
 from legibility.parameters import LearningParameters, Shaping
-from legibility.planning import is_readable_end
 from legibility.workspace import cached_learning_environment
 from server.driver import Driver, InsertRows, Sql, placeholders, sql_literal
 from server.enums import AssignmentStatus, RunStatus, SnippetKind, SnippetMode, SnippetStatus, StudyState
@@ -233,16 +232,9 @@ def _advance_human(
     policy = config.human_feedback
     fallback = model_observer(policy.fallback_observer, sigma=config.parameters.sigma)
     env = learner.env
-
-    judges, limit = policy.judges, policy.max_snippet_cells
-
-    def judged(*, episode: int, steps: int, moved: bool, last: int) -> bool:
-        # people see only readable prefixes (short, moving, not ending on a goal, which would give
-        # the answer away); the fallback observer answers the others and the feedback row says so
-        return is_readable_end(env, cells=steps + 1, moved=moved, last=last, max_snippet_cells=limit) and judges(
-            episode, steps
-        )
-
+    # people see only readable prefixes (short, moving, not ending on a goal, which would give
+    # the answer away); the fallback observer answers the others and the feedback row says so
+    judged = policy.judged_steps_of(env)
     while True:
         rows.add(
             run.id,

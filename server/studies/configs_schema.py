@@ -15,6 +15,7 @@ from urllib.parse import urlsplit
 from pydantic import ConfigDict, Field, TypeAdapter, ValidationInfo, field_validator, model_validator
 
 from legibility.environment import PRESETS, Environment, InvalidEnvironment, cached_environment
+from legibility.learner import JudgedSteps, judges_step
 from legibility.observers import ObserverName
 from legibility.parameters import LearningParameters, Shaping, default_shaping
 from legibility.workspace import (
@@ -113,9 +114,16 @@ class HumanFeedbackPolicy(Strict):
 
     def judges(self, episode: int, steps: int) -> bool:
         """Whether step K = ``steps`` of ``episode`` goes to people (every-step strategy)."""
-        if self.judged_episodes != "all" and episode not in self.judged_episodes:
-            return False
-        return (steps - 1) % self.every_steps == 0
+        return judges_step(episode, steps, episodes=self.episodes_judged(), every_steps=self.every_steps)
+
+    def episodes_judged(self) -> frozenset[int] | None:
+        """The judged episodes (None: every one), as ``legibility.learner.judges_step`` reads them."""
+        return None if self.judged_episodes == "all" else frozenset(self.judged_episodes)
+
+    def judged_steps_of(self, env: Environment) -> JudgedSteps:
+        """The stop test of a run of ``env`` (its learner's own environment): the steps people judge."""
+        return JudgedSteps(env, max_snippet_cells=self.max_snippet_cells, every_steps=self.every_steps,
+                           episodes=self.episodes_judged())  # fmt: skip
 
     def judged_steps(self, steps: int) -> int:
         """How many of steps K = 1 ... ``steps`` of a judged episode ``judges`` gives to people."""

@@ -15,11 +15,21 @@ import main_learner
 import numpy as np
 import pytest
 
+import legibility.learner as learner_module
+from legibility.engines import compiled_available
 from legibility.environment import PRESETS, Environment, cached_environment
-from legibility.learner import EpisodeEnd, PrefixTest, Snippet, StepLearner, StepRecord
+from legibility.learner import (
+    EpisodeEnd,
+    JudgedSteps,
+    PrefixTest,
+    Snippet,
+    StepLearner,
+    StepRecord,
+    is_readable_end,
+)
 from legibility.observers import ALGORITHMS, Observer, Prefixes, ProbabilityObserver, make_observer
 from legibility.parameters import SHAPINGS, LearningParameters
-from legibility.planning import is_readable_end, is_readable_prefix
+from legibility.planning import is_readable_prefix
 from tests.factories import WALLED_GRID
 
 WALLED = Environment.from_dict(WALLED_GRID)
@@ -208,16 +218,27 @@ def fast_human_run(
         rows.append((seq, snippet.episode, snippet.steps, bits(person(snippet)), "person", end))
 
 
+@pytest.fixture(params=["compiled", "python"])
+def stretch(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Each test of a whole run twice: a per-cell observer's steps through the compiled stretch
+    (the kernel's ``stretch``, when built) and through the Python steps."""
+    if request.param == "python":
+        monkeypatch.setattr(learner_module, "_stretch_kernel", lambda: None)
+    elif not compiled_available():
+        pytest.fail("the compiled loop is not built (make install builds it; CI requires it)")
+    return str(request.param)
+
+
 @pytest.mark.parametrize("env_name", ["env1", "walled"])
 @pytest.mark.parametrize(("fallback", "shaping"), [("Q-OBS-P", "paper"), ("Q-OBS-D", "cost"), ("Q-OBS-L", "paper"),
                                                    ("Q-L", "cost")])  # fmt: skip
 @pytest.mark.parametrize(("every", "cells"), [(1, 20), (3, 6)])
-@pytest.mark.parametrize("form", ["snippet", "prefix"])
+@pytest.mark.parametrize("form", ["snippet", "prefix", "judged"])
 def test_advance_with_model_records_what_the_servers_participant_loop_records(env_name, fallback, shaping, every,
-                                                                              cells, form):  # fmt: skip
-    """``stop(snippet)`` and the cheap ``stop_at`` (what the server tells) judge the steps main's
-    learner judges with the snippet it built: is_readable_prefix of its cells, every episode but
-    every third one."""
+                                                                              cells, form, stretch):  # fmt: skip
+    """``stop(snippet)``, the cheap ``stop_at`` and ``JudgedSteps`` (what the server tells) judge
+    the steps main's learner judges with the snippet it built: is_readable_prefix of its cells,
+    every episode but every third one."""
     env, observer = ENVS[env_name], make_observer(fallback)
     params = params_for(env_name, shaping)
 
@@ -231,10 +252,12 @@ def test_advance_with_model_records_what_the_servers_participant_loop_records(en
             env, cells=steps + 1, moved=moved, last=last, max_snippet_cells=cells
         )
 
+    judged = JudgedSteps(env, max_snippet_cells=cells, every_steps=every,
+                         episodes=frozenset(e for e in range(12) if e % 3 != 1))  # fmt: skip
     oracle = main_learner.StepLearner(env, seed=8, run=1, episodes=12, params=params)
     fast = StepLearner(env, seed=8, run=1, episodes=12, params=params)
     expected = oracle_human_run(oracle, observer, stop)
-    rows, waits = fast_human_run(fast, observer, stop, stop_at if form == "prefix" else None)
+    rows, waits = fast_human_run(fast, observer, stop, {"snippet": None, "prefix": stop_at, "judged": judged}[form])
     assert waits > 10 and sum(r[4] == "model" for r in rows) > 20
     assert sum(r[5] is not None for r in rows) == 12
     assert rows == expected
@@ -275,7 +298,7 @@ def test_the_cheap_stop_test_is_told_what_the_snippet_of_the_step_says(env_name)
 
 
 @pytest.mark.parametrize(("algorithm", "shaping"), ALGORITHM_SHAPINGS)
-def test_advance_with_model_in_chunks_is_the_simulated_run_of_train_with_model(algorithm, shaping):
+def test_advance_with_model_in_chunks_is_the_simulated_run_of_train_with_model(algorithm, shaping, stretch):
     """server/runs/service.py train_with_model: up to max_steps model steps, stored, restored, again."""
     env, observer = WALLED, make_observer(algorithm)
     params = params_for("walled", shaping)
@@ -293,6 +316,66 @@ def test_advance_with_model_in_chunks_is_the_simulated_run_of_train_with_model(a
         fast, chunks = StepLearner.from_json(fast.to_json()), chunks + 1
     assert chunks > 3 and rows == expected
     assert fast.to_json() == oracle.to_json() and fast.advance_with_model(observer) == []
+
+
+def test_the_compiled_stretch_takes_the_steps_a_per_cell_observer_answers(monkeypatch):
+    """A human run's stretches go through the kernel's ``stretch`` for Q-OBS-P under the paper's
+    and the cost shaping, not for Q-OBS-L (a prefix's O-hat), the potential shaping (which reads
+    the cell left) or a stop test that is only a callable; and the kernel refuses a Q-table of
+    the wrong size with an error that names it (nothing stepped)."""
+    kernel = learner_module._stretch_kernel()
+    assert kernel is not None, "the compiled loop is not built (make install builds it; CI requires it)"
+    calls: list[int] = []
+
+    class Counting:
+        def __getattr__(self, name: str) -> Any:
+            return getattr(kernel, name)
+
+        def stretch(self, *args: Any) -> Any:
+            calls.append(len(args[5]))
+            return kernel.stretch(*args)
+
+    monkeypatch.setattr(learner_module, "_stretch_kernel", Counting)
+    env = PRESETS["env1"]
+    judged = JudgedSteps(env, max_snippet_cells=20, episodes=frozenset({2}))  # two episodes to the model first
+    for observer, shaping, expected in [("Q-OBS-P", "paper", True), ("Q-OBS-P", "cost", True),
+                                        ("Q-OBS-L", "paper", False), ("Q-OBS-P", "potential", False)]:  # fmt: skip
+        calls.clear()
+        learner = StepLearner(env, seed=3, run=0, episodes=3, params=LearningParameters(shaping=shaping))
+        records = learner.advance_with_model(make_observer(observer), stop_at=judged)
+        assert records and bool(calls) is expected, (observer, shaping)
+        calls.clear()  # restored from its state, the learner's environment is an equal one, not env
+        learner = StepLearner.from_json(learner.to_json())
+        assert learner.env is not env and learner.feedback(0.5, o_hat_here=0.5) is not None
+        learner.advance_with_model(make_observer(observer), stop_at=judged)
+        assert bool(calls) is expected, (observer, shaping, "restored")
+    calls.clear()
+    learner = StepLearner(env, seed=3, run=0, episodes=3)
+    learner.advance_with_model(make_observer("Q-OBS-P"), stop_at=lambda **_: False)
+    assert not calls and learner.done
+    learner = StepLearner(env, seed=3, run=0, episodes=3)
+    model = learner._model
+    table = learner_module._scalar_source(make_observer("Q-OBS-P"), model).array
+
+    def stretch(**change: Any) -> Any:  # the kernel's arguments, as _advance_compiled passes them
+        given = {"q": learner.q.copy(), "moves": model.moves, "table": table, "p": model.p_target_array,
+                 "goals": model.goal_mask, "trajectory": [model.start], "start": model.start, "action": -1, "next": -1,
+                 **change}  # fmt: skip
+        return kernel.stretch(given["q"], given["moves"], given["table"], given["p"], given["goals"],
+                              given["trajectory"], [], given["start"], model.target, 0, given["action"], given["next"],
+                              50, -1, 1, True, 20, False, 1, 0, 0, 0.5, 0.9, 1.0, 1.0, -0.1, -0.1, 0.0, 0.0)  # fmt: skip
+
+    assert stretch()[0] in (kernel.STRETCH_JUDGED, kernel.STRETCH_TERMINATED, kernel.STRETCH_TRUNCATED)
+    for change, message in [({"q": np.zeros(3)}, r"q: \d+ bytes, expected"), ({"p": np.zeros(0)}, "p_target: no cells"),
+                            ({"trajectory": []}, "stretch: trajectory: empty"), ({"start": -1}, "stretch: start: not a cell"),
+                            ({"trajectory": [10**6]}, "trajectory: cell 1000000 of"),
+                            ({"action": 4, "next": 0}, "stretch: action, next: neither")]:  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            stretch(**change)
+    assert learner.trajectory == [model.start] and learner.steps_trained == 0
+    for wrong in ({"every_steps": 0}, {"max_snippet_cells": 1}):
+        with pytest.raises(ValueError, match=f"{next(iter(wrong))}: "):
+            JudgedSteps(env, **{"max_snippet_cells": 20, **wrong})
 
 
 def test_advance_with_model_stops_before_a_step_and_leaves_it_pending():
