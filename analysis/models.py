@@ -452,13 +452,17 @@ def compare_models(
     return frame.sort_values(["rank", "aic"], kind="stable")[list(COMPARISON_COLUMNS)].reset_index(drop=True)
 
 
+#: A model's note says its absolute fit is rejected below this bootstrap p-value.
+FIT_REJECTED_BELOW = 0.05
+
+
 def _rank_by_aic(frame: pd.DataFrame, *, models: list[str], tied: dict[str, list[str]]) -> None:
     """Akaike weights and ranks (tied models rank as the best of their group); a model whose
     absolute fit is rejected says so in its note."""
-    rejected = frame["gof_p_bootstrap"] < 0.05
+    rejected = frame["gof_p_bootstrap"] < FIT_REJECTED_BELOW
     frame.loc[rejected, "note"] = [
-        "; ".join(filter(None, ["absolute fit rejected (bootstrap p < 0.05): the model does not describe "
-                                "these guesses", n])) for n in frame.loc[rejected, "note"]
+        "; ".join(filter(None, [f"absolute fit rejected (bootstrap p < {FIT_REJECTED_BELOW}): the model does not "
+                                "describe these guesses", n])) for n in frame.loc[rejected, "note"]
     ]  # fmt: skip
     frame["delta_aic"] = frame["aic"] - frame["aic"].min()
     weights = np.exp(-frame["delta_aic"] / 2)

@@ -8,14 +8,14 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
 import httpx
 import pytest
 
-from tests.factories import ADMIN_TOKEN, ROOT
+from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
 
 
 def free_port() -> int:
@@ -109,3 +109,26 @@ def sql(server: Server, query: str, **params: Any) -> list[Any]:
 
     with server.engine.connect() as conn:  # type: ignore[attr-defined]
         return list(conn.execute(text(query), params).all())
+
+
+def wait_for_runs(
+    server: Server, slug: str, *, humans: bool = True, until: Callable[[list[dict[str, Any]]], bool] | None = None,
+    stalled_after: float = 180.0, each_poll: Callable[[], None] = lambda: None,
+) -> dict[str, Any]:  # fmt: skip
+    """The study ``slug`` (its admin view) once its runs are done, or ``until(runs)`` holds;
+    ``humans=False``: its simulated runs only. It waits as long as they progress and fails on
+    ``stalled_after`` seconds without a stored step: simulated runs train at nice 19, and on
+    cores other work keeps busy (the other test worker, with no scheduler autogroup to shield
+    the server) the training process weighs 15 against their 1,024 each, so a pass of seconds
+    can take minutes (docs/storage.md). ``each_poll`` runs before each look."""
+    progress, last_progress = -1, time.monotonic()
+    while True:
+        each_poll()
+        study: dict[str, Any] = httpx.get(f"{server.base}/api/v1/admin/studies/{slug}", headers=ADMIN, timeout=30).json()
+        runs = [r for r in study["runs"] if humans or r["observer"] != "human"]
+        if until(runs) if until is not None else all(r["status"] == "done" for r in runs):
+            return study
+        if (steps := sum(r["steps_trained"] for r in runs)) > progress:
+            progress, last_progress = steps, time.monotonic()
+        assert time.monotonic() - last_progress < stalled_after, f"no step stored for {stalled_after:g} s: {runs}"
+        time.sleep(0.2)

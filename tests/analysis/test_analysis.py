@@ -18,7 +18,7 @@ from scipy import stats
 
 from analysis.data import GUESS_COLUMNS, TRAJECTORY_COLUMNS, load_study
 from analysis.judgement import spearman, trajectory_legibility
-from analysis.models import COMPARISON_COLUMNS, compare_models
+from analysis.models import COMPARISON_COLUMNS, FIT_REJECTED_BELOW, compare_models
 from analysis.outcomes import OUTCOME_COLUMNS, learning_outcomes
 from tests.analysis.terminal import run_on_terminal
 from tests.analysis_data import make_database
@@ -82,7 +82,8 @@ def test_q_obs_p_bots_recover_their_rationality_and_model(p_database):
     # the absolute fit does not reject the true model
     assert p["gof_p"] > TRUE_FIT_P and p["gof_p_bootstrap"] > TRUE_FIT_P
     assert p["gof_df"] == p["gof_groups"] * (3 - 1) - 2 and p["identified"] and p["tied_with"] == ""
-    assert "absolute fit rejected" not in p["note"]
+    # the note follows its level: at p < 0.05 it rejects the true model one time in twenty by design
+    assert ("absolute fit rejected" in p["note"]) == (p["gof_p_bootstrap"] < FIT_REJECTED_BELOW)
 
 
 def test_q_obs_d_bots_make_q_obs_d_rank_first(d_database):

@@ -4,8 +4,6 @@ sideways scrolling on a phone; every screen screenshotted and checked with axe-c
 
 from __future__ import annotations
 
-import time
-
 import httpx
 import pytest
 
@@ -23,6 +21,7 @@ from tests.browser_support import (
     wait_until,
 )
 from tests.factories import ADMIN
+from tests.servers import wait_for_runs
 
 pytestmark = needs_chromium
 CONDITIONS = [
@@ -43,14 +42,7 @@ def server(tmp_path_factory):
         {"consent": False},
     ):
         assert httpx.post(join, json=body, timeout=30).status_code == 200
-    # the simulated conditions train in the background: wait until they are done
-    for _ in range(600):
-        runs = httpx.get(f"{srv.base}/api/v1/admin/studies/many-runs", headers=ADMIN, timeout=30).json()[
-            "runs"
-        ]
-        if all(r["status"] == "done" for r in runs if r["observer"] != "human"):
-            break
-        time.sleep(0.1)
+    wait_for_runs(srv, "many-runs", humans=False)  # the simulated conditions train in the background
     yield srv
     srv.stop()
 

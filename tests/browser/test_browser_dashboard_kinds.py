@@ -7,7 +7,6 @@ study is active and Resume only while it is paused."""
 from __future__ import annotations
 
 import shutil
-import time
 
 import httpx
 import pytest
@@ -26,6 +25,7 @@ from tests.browser_support import (
     wait_until,
 )
 from tests.factories import ADMIN, ADMIN_TOKEN, run_cli
+from tests.servers import wait_for_runs
 
 pytestmark = needs_chromium
 TRAJECTORIES = [
@@ -42,11 +42,7 @@ def server(tmp_path_factory):
     run_cli("bots", "--url", srv.base, "--study", "judge-dash", "--participants", "5", "--seed", "3", "--json", "--not-pilot")
     conditions = [{"observer": "human", "runs": 1}, {"observer": "Q-OBS-P", "runs": 4}, {"observer": "Q-L", "runs": 4}]
     create(srv, study_config("learn-dash", srv.port, episodes=20, conditions=conditions))
-    for _ in range(600):  # the simulated conditions train in the background: a curve to show
-        runs = httpx.get(f"{srv.base}/api/v1/admin/studies/learn-dash", headers=ADMIN, timeout=30).json()["runs"]
-        if all(r["status"] == "done" for r in runs if r["observer"] != "human"):
-            break
-        time.sleep(0.1)
+    wait_for_runs(srv, "learn-dash", humans=False)  # the simulated conditions train in the background: a curve to show
     yield srv
     srv.stop()
 

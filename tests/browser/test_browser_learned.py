@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import httpx
 import pytest
@@ -22,6 +21,7 @@ from tests.browser_support import (
     wait_until,
 )
 from tests.factories import ADMIN, ADMIN_TOKEN, ROOT
+from tests.servers import wait_for_runs
 
 pytestmark = needs_chromium
 STUDY = {
@@ -44,11 +44,7 @@ def server(tmp_path_factory):
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert bots.returncode == 0, bots.stderr
-    for _ in range(300):
-        runs = httpx.get(f"{srv.base}/api/v1/admin/studies/learned-dash", headers=ADMIN, timeout=30).json()["runs"]
-        if all(r["status"] == "done" for r in runs):
-            break
-        time.sleep(0.1)
+    wait_for_runs(srv, "learned-dash")
     yield srv
     srv.stop()
 

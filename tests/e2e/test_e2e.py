@@ -20,7 +20,7 @@ from server.db import Database
 from server.models import Condition, Feedback, Response, Run
 from server.runs.service import replay_feedback
 from tests.factories import ADMIN, ROOT
-from tests.servers import Server, free_port
+from tests.servers import Server, free_port, wait_for_runs
 
 STUDY = {
     "kind": "learning",
@@ -41,16 +41,6 @@ def start_bots(base: str, record: Path, participants: int = 4) -> subprocess.Pop
          str(participants), "--record", str(record), "--patience", "60", "--json", "--not-pilot"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-
-
-def wait_done(server: Server, timeout: float = 240) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        progress = httpx.get(f"{server.base}/api/v1/admin/studies/e2e", headers=ADMIN, timeout=10).json()
-        if all(r["status"] == "done" for r in progress["runs"]):
-            return progress
-        time.sleep(0.2)
-    raise AssertionError("the study did not finish")
 
 
 def check_database(url: str, acknowledged: list[str]) -> None:
@@ -111,7 +101,7 @@ def test_bots_train_a_human_condition_to_completion(server, tmp_path, workers):
     assert bots.returncode == 0, err
     result = json.loads(record.read_text())
     assert result["statuses"] == {"done": 4} and result["errors"] == 0
-    wait_done(srv)
+    wait_for_runs(srv, "e2e")
     acknowledged = [rid for bot in result["bots"] for rid in bot["acknowledged"]]
     assert len(acknowledged) == result["answered"] > 0
     check_database(srv.url, acknowledged)
@@ -136,7 +126,7 @@ def test_sigkill_mid_study_loses_nothing_and_applies_nothing_twice(server, tmp_p
     srv.start()  # same database, same port: the bots retry and carry on
     _, err = bots.communicate(timeout=300)
     assert bots.returncode == 0, err
-    wait_done(srv)
+    wait_for_runs(srv, "e2e")
     result = json.loads(record.read_text())
     assert result["statuses"] == {"done": 4} and result["answered"] > at_kill
     check_database(srv.url, [rid for bot in result["bots"] for rid in bot["acknowledged"]])

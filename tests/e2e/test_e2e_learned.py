@@ -21,7 +21,7 @@ from server.models import ModelVersion, Response, Run, Snippet
 from server.runs.learned import replay_condition
 from server.studies.configs_schema import LearningStudyConfig
 from tests.factories import ADMIN, ROOT
-from tests.servers import Server, free_port
+from tests.servers import Server, free_port, wait_for_runs
 
 BUDGET = 60
 STUDY = {
@@ -88,16 +88,6 @@ def check(url: str, acknowledged: list[str], study: dict | None = None) -> None:
         assert np.array_equal(np.frombuffer(base64.b64decode(state["q"]), dtype="<f8"), q.ravel())
 
 
-def wait_done(server: Server, timeout: float = 120) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        progress = httpx.get(f"{server.base}/api/v1/admin/studies/learned-e2e", headers=ADMIN, timeout=10).json()
-        if all(r["status"] == "done" for r in progress["runs"]):
-            return
-        time.sleep(0.2)
-    raise AssertionError("the study did not finish")
-
-
 def test_bots_drive_a_learned_condition_to_its_budget_with_two_workers(server, tmp_path):
     srv = server(2)
     record = tmp_path / "bots.json"
@@ -112,7 +102,7 @@ def test_bots_drive_a_learned_condition_to_its_budget_with_two_workers(server, t
     streak = max(b["longest_wait_streak"] for b in result["bots"])
     print(f"longest wait between tasks: {longest:.2f} s, {streak} wait answers in a row")
     assert longest < 8 and streak <= 3
-    wait_done(srv)
+    wait_for_runs(srv, "learned-e2e")
     check(srv.url, [rid for bot in result["bots"] for rid in bot["acknowledged"]])
 
 
@@ -133,7 +123,7 @@ def test_sigkill_mid_learned_study_loses_nothing(server, tmp_path):
     srv.start()
     _, err = bots.communicate(timeout=300)
     assert bots.returncode == 0, err
-    wait_done(srv)
+    wait_for_runs(srv, "learned-e2e")
     result = json.loads(record.read_text())
     assert result["statuses"] == {"done": 6} and result["answered"] > at_kill
     check(srv.url, [rid for bot in result["bots"] for rid in bot["acknowledged"]])
@@ -153,5 +143,5 @@ def test_two_bots_finish_a_condition_that_asks_four_people_per_query(server, tmp
     assert result["statuses"] == {"done": 2} and result["errors"] == 0 and result["answered"] == budget
     streak = max(b["longest_wait_streak"] for b in result["bots"])
     assert streak <= 3, f"{streak} wait answers in a row"
-    wait_done(srv)
+    wait_for_runs(srv, "learned-e2e")
     check(srv.url, [rid for bot in result["bots"] for rid in bot["acknowledged"]], study=study)

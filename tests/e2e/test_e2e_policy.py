@@ -9,7 +9,6 @@ import io
 import json
 import subprocess
 import sys
-import time
 import zipfile
 from pathlib import Path
 
@@ -29,7 +28,7 @@ from server.runs.learned import replay_condition
 from server.runs.service import replay_feedback
 from server.studies.configs_schema import LearningStudyConfig
 from tests.factories import ADMIN, ROOT
-from tests.servers import Server, free_port
+from tests.servers import Server, free_port, wait_for_runs
 
 ENV = get_preset("env1")
 PER_STEP = {
@@ -79,16 +78,6 @@ def run_bots(base: str, slug: str, record: Path) -> dict:
     return result
 
 
-def wait_done(server: Server, slug: str, timeout: float = 120) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        progress: dict = httpx.get(f"{server.base}/api/v1/admin/studies/{slug}", headers=ADMIN, timeout=10).json()
-        if all(r["status"] == "done" for r in progress["runs"]):
-            return progress
-        time.sleep(0.2)
-    raise AssertionError("the study did not finish")
-
-
 def estimated_consistency(db: Database, condition: str) -> tuple[float, int]:
     """The share of the condition's counted guesses naming the most likely goal of the method's
     inference, where one goal is the most likely (computed here from the stored answers)."""
@@ -125,7 +114,7 @@ def test_people_label_the_steps_of_a_per_step_policy_condition_and_the_runs_repl
     # Q-OBS-P names no form: a simulated observer's best measured one, policy, stored
     assert [c["shaping"] for c in config["conditions"]] == ["policy", "policy"]
     run_bots(srv.base, "policy-steps", tmp_path / "bots.json")
-    progress = wait_done(srv, "policy-steps")
+    progress = wait_for_runs(srv, "policy-steps")
     db = Database(srv.url)
     fallback = make_observer("Q-OBS-P")
     with db.transaction() as session:
@@ -159,7 +148,7 @@ def test_people_label_the_steps_of_a_per_step_policy_condition_and_the_runs_repl
 def test_a_learned_policy_condition_keeps_its_delta_with_its_state_and_replays_exactly(server, tmp_path):
     srv = server(LEARNED)
     run_bots(srv.base, "policy-learned", tmp_path / "bots.json")
-    progress = wait_done(srv, "policy-learned")
+    progress = wait_for_runs(srv, "policy-learned")
     db = Database(srv.url)
     with db.transaction() as session:
         versions = session.scalars(select(ModelVersion).order_by(ModelVersion.version)).all()

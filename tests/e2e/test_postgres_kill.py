@@ -15,9 +15,9 @@ from sqlalchemy import func, select
 
 from server.db import Database
 from server.models import Response
-from tests.e2e.test_e2e import STUDY, check_database, start_bots, wait_done
+from tests.e2e.test_e2e import STUDY, check_database, start_bots
 from tests.factories import ADMIN, POSTGRES_URL, fresh_postgres_database
-from tests.servers import Server, free_port
+from tests.servers import Server, free_port, wait_for_runs
 
 
 @pytest.fixture
@@ -51,7 +51,7 @@ def test_sigkill_of_four_postgres_workers_mid_study_loses_nothing(postgres_url, 
         srv.start()  # same database, same port: the bots retry and carry on
         out, err = bots.communicate(timeout=300)
         assert bots.returncode == 0, out[-2000:] + err[-2000:]
-        wait_done(srv)
+        wait_for_runs(srv, "e2e")
         result = json.loads(record.read_text())
         assert result["answered"] > at_kill
         check_database(srv.url, [rid for bot in result["bots"] for rid in bot["acknowledged"]])

@@ -31,7 +31,7 @@ from legibility.parameters import LearningParameters
 from legibility.plane import Plane
 from server.runs.service import replay_feedback
 from tests.factories import ADMIN, ROOT, Participant, run_cli
-from tests.servers import Server, free_port, sql
+from tests.servers import Server, free_port, sql, wait_for_runs
 
 SQUARE = {"kind": "plane", "name": "square", "width": 10, "height": 10, "start": [5, 0.5], "goals": [[3, 8], [7, 8]],
           "obstacles": [[[4, 3], [6, 3], [6, 5], [4, 5]]]}  # fmt: skip
@@ -64,17 +64,6 @@ def study(client, slug: str) -> dict:
     response = client.get(f"/api/v1/admin/studies/{slug}", headers=ADMIN)
     assert response.status_code == 200, response.text
     return response.json()
-
-
-def wait_for_runs(client, slug: str, *, timeout: float = 120) -> dict:
-    """The study once its simulated runs are done (the background worker trains them)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        found = study(client, slug)
-        if all(r["status"] == "done" for r in found["runs"] if r["observer"] != "human"):
-            return found
-        time.sleep(0.2)
-    raise AssertionError(f"the simulated runs did not finish: {found['runs']}")
 
 
 def is_lattice_path(points: list, *, start: list, h: float) -> bool:
@@ -128,7 +117,7 @@ def test_a_person_sees_a_learning_snippet_as_lattice_points_and_the_answer_train
 
 def test_simulated_runs_train_and_the_export_gives_points_and_the_resolution(client, live):
     assert client.post("/api/v1/admin/studies", json=learning("plane-export", episodes=40), headers=ADMIN).status_code == 201
-    found = wait_for_runs(client, "plane-export")
+    found = wait_for_runs(live, "plane-export", humans=False)
     simulated = next(r for r in found["runs"] if r["observer"] == "Q-OBS-L")
     assert simulated["status"] == "done" and simulated["episode"] == 40
     exported = client.get("/api/v1/admin/studies/plane-export/export?format=json", headers=ADMIN).json()
@@ -189,7 +178,7 @@ def test_a_policy_shaped_plane_study_labels_the_lattices_moves_as_the_numpy_engi
     cell, move = divmod(delta.index(1), 8)
     assert lattice.points([cell, lattice.transitions[cell, move]]) == shown[-2:]
     # the simulated run, trained by the worker, is the numpy engine's session: Q and Delta
-    wait_for_runs(client, "plane-policy")
+    wait_for_runs(live, "plane-policy", humans=False)
     runs = client.get("/api/v1/admin/studies/plane-policy/export?format=json", headers=ADMIN).json()["runs"]
     simulated = next(r["run"] for r in runs if r["observer"] == "Q-OBS-L")
     run_state = json.loads(sql(live, "SELECT state FROM runs WHERE id = :id", id=simulated)[0][0])
@@ -262,11 +251,11 @@ def test_bots_train_a_plane_learning_study_whose_human_runs_reach_the_target(cli
     assert (tmp_path / "plane-bots-learning-curves.png").stat().st_size > 10_000
 
 
-def test_a_judgement_study_takes_a_plane_learning_studys_final_trajectories_as_points(client):
+def test_a_judgement_study_takes_a_plane_learning_studys_final_trajectories_as_points(client, live):
     # the cost form: both of its runs arrive at this seed (the test is of from_study, not of a form)
     source = learning("plane-source", episodes=120, seed=3, conditions=[{"observer": "Q-OBS-P", "runs": 2, "shaping": "cost"}])
     assert client.post("/api/v1/admin/studies", json=source, headers=ADMIN).status_code == 201
-    wait_for_runs(client, "plane-source")
+    wait_for_runs(live, "plane-source", humans=False)
     exported = client.get("/api/v1/admin/studies/plane-source/export?format=json", headers=ADMIN).json()
     finals = {r["index"]: (r["final_legibility"], json.loads(r["final_trajectory"])) for r in exported["runs"]}
     assert all(legibility is not None for legibility, _ in finals.values())  # both reach the target
@@ -358,13 +347,13 @@ def on_the_lattice_exactly(points: list, *, start: list, h: str) -> bool:
                for point in points for v, s in zip(point, start, strict=True))  # fmt: skip
 
 
-def test_served_lattice_points_are_clean_decimals_that_score_the_same(client, tmp_path):
+def test_served_lattice_points_are_clean_decimals_that_score_the_same(client, live, tmp_path):
     # at 0.7 the start 5 + (-2) x 0.7 would be 3.5999999999999996 unrounded
     config = learning("plane-clean", resolution=0.7, episodes=40, seed=3)
     assert client.post("/api/v1/admin/studies", json=config, headers=ADMIN).status_code == 201
     shown = Participant(client, "plane-clean").task()["task"]["cells"]  # what the page is sent
     assert len(shown) >= 2 and on_the_lattice_exactly(shown, start=[5, 0.5], h="0.7")
-    wait_for_runs(client, "plane-clean")
+    wait_for_runs(live, "plane-clean", humans=False)
     exported = client.get("/api/v1/admin/studies/plane-clean/export?format=json", headers=ADMIN).json()
     trajectories = [json.loads(e["trajectory"]) for e in exported["episodes"]]
     assert all(on_the_lattice_exactly(t, start=[5, 0.5], h="0.7") for t in trajectories)

@@ -53,7 +53,7 @@ def test_the_paths_are_the_direct_one_the_papers_detour_and_legibles(study: dict
     assert paths["direct"].tolist() == [list(p) for p in plane.shortest_path().points]
     assert paths["detour right"].tolist() == [list(p) for p in ENV5_DETOUR]
     legible = most_legible_path(plane, slack=ENV5_SLACK)
-    assert paths["most legible (slack 0.2)"] == pytest.approx(legible.path.array, abs=1e-9)
+    assert _legibility(plane, paths["most legible (slack 0.2)"].tolist()) == pytest.approx(legible.legibility, abs=LEGIBILITY_TOLERANCE)
     budget = (1 + ENV5_SLACK) * 7.0
     for path in paths.values():
         lengths = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -76,11 +76,22 @@ def test_the_templates_are_what_the_model_writes_again(tmp_path):
                    capture_output=True, timeout=300)  # fmt: skip
     assert json.loads((tmp_path / ENV5_PLANE.name).read_text()) == template(ENV5_PLANE)
     written, stored = json.loads((tmp_path / ENV5_PLANE_STUDY.name).read_text()), template(ENV5_PLANE_STUDY)
-    # the optimiser's last digits may differ on another machine's arithmetic, nothing else
+    plane = Plane.from_dict(stored["environment"])
     for new, old in zip(written.pop("trajectories"), stored.pop("trajectories"), strict=True):
         assert new["label"] == old["label"]
-        assert np.array(new["path"]) == pytest.approx(np.array(old["path"]), abs=1e-9)
+        assert _legibility(plane, new["path"]) == pytest.approx(_legibility(plane, old["path"]), abs=LEGIBILITY_TOLERANCE)
     assert written == stored
+
+
+#: The most legible path is not one path: env5's side goals mirror each other, so the optimum
+#: is flat, and another machine's rounding (numpy's SIMD sums) lands the optimiser on another
+#: point of it, up to 0.1 away (a clean CI machine did), as legible to 1e-6. What the template
+#: must hold is the legibility, and the length budget (checked with the other paths).
+LEGIBILITY_TOLERANCE = 1e-5
+
+
+def _legibility(plane: Plane, path: list) -> float:
+    return plane.legibility(plane.read_path(path))
 
 
 def _docs_rows() -> dict[str, list[str]]:

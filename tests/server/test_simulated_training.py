@@ -29,7 +29,7 @@ from server.runs.service import (
 )
 from server.runs.worker import run_once
 from tests.factories import ADMIN, Participant, create, learning_config
-from tests.servers import Server, free_port, postgres_server
+from tests.servers import Server, free_port, postgres_server, wait_for_runs
 
 
 def _simulated(slug: str = "sim", *, runs: int = 2, episodes: int = 4) -> dict:
@@ -144,14 +144,10 @@ def _bit_exact_runs_at(url: str, *, episodes: int) -> int:
 
 
 def _once_every_run_has_started(server: Server) -> list[dict]:
-    """The study "sim"'s runs once each has stored a chunk (at most 120 s)."""
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        runs = httpx.get(f"{server.base}/api/v1/admin/studies/sim", headers=ADMIN, timeout=30).json()["runs"]
-        if all(r["steps_trained"] > 0 for r in runs):
-            break
-        time.sleep(0.05)
-    return runs
+    """The study "sim"'s runs once each has stored a chunk (the first pass at nice 19 on busy
+    cores may take minutes: no first step for 300 s fails)."""
+    started = wait_for_runs(server, "sim", until=lambda runs: all(r["steps_trained"] > 0 for r in runs), stalled_after=300)
+    return list(started["runs"])
 
 
 def _log_of_a_graceful_sigterm(server: Server) -> str:
@@ -190,15 +186,14 @@ def test_the_server_trains_simulated_runs_in_a_low_priority_process_that_can_die
             p = Participant(client, "people")
             assert p.answer(p.task()).status_code == 200  # answered while the runs train
             trainers: list[int] = []
-            deadline = time.monotonic() + 240
-            while time.monotonic() < deadline:
+
+            def kill_the_first_trainer() -> None:
                 assert server.proc is not None
-                if not trainers and (trainers := _niced_children(server.proc.pid)):
-                    os.kill(trainers[0], signal.SIGKILL)  # a training process killed mid-way: another one carries on
-                runs = client.get("/api/v1/admin/studies/sim", headers=ADMIN).json()["runs"]
-                if all(r["status"] == "done" for r in runs):
-                    break
-                time.sleep(0.2)
+                if not trainers and (found := _niced_children(server.proc.pid)):
+                    trainers.extend(found)
+                    os.kill(found[0], signal.SIGKILL)  # a training process killed mid-way: another one carries on
+
+            wait_for_runs(server, "sim", each_poll=kill_the_first_trainer)
         assert trainers, "no low-priority training process was seen"
     finally:
         server.stop()
@@ -230,12 +225,7 @@ def test_a_server_stopped_while_it_stores_chunks_exits_cleanly_and_the_next_one_
     again = Server(url, free_port())
     again.start()
     try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline:
-            runs = httpx.get(f"{again.base}/api/v1/admin/studies/sim", headers=ADMIN, timeout=30).json()["runs"]
-            if all(r["status"] == "done" for r in runs):
-                break
-            time.sleep(0.2)
+        wait_for_runs(again, "sim")
     finally:
         again.stop()
     assert _bit_exact_runs_at(url, episodes=1500) == 3
