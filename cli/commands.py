@@ -10,6 +10,7 @@ import argparse
 import json
 import os
 import secrets
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -120,17 +121,36 @@ def _metrics_directory() -> tuple[Path, bool]:
     return folder, False
 
 
+class _Terminated(Exception):
+    """SIGTERM reached `legibility serve` (from a supervisor, ``docker stop``, ``kill``)."""
+
+
+def _terminated(_signum: int, _frame: object) -> None:
+    raise _Terminated
+
+
 def cmd_serve(args: argparse.Namespace) -> None:
     # before anything imports prometheus_client, which reads it once (server.metrics)
     metrics, own = _metrics_directory()
     os.environ[METRICS_DIR] = str(metrics)
+    # uvicorn shuts down on SIGTERM and then raises it again, whose default action ends the
+    # process before any ``finally`` runs: here it unwinds instead, and is raised once the
+    # metrics folder is removed, so that the process still ends by the signal (as a
+    # supervisor expects of a stop it asked for).
+    previous = signal.signal(signal.SIGTERM, _terminated)
+    terminated = False
     try:
         _serve(args)
+    except _Terminated:
+        terminated = True
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if own:
             import shutil
 
             shutil.rmtree(metrics, ignore_errors=True)
+    if terminated:
+        signal.raise_signal(signal.SIGTERM)
 
 
 def _serve(args: argparse.Namespace) -> None:

@@ -84,6 +84,12 @@ def advisory_lock(session: Session, key: str) -> None:
         session.execute(text("SELECT pg_advisory_xact_lock(hashtextextended(:key, 0))"), {"key": key})
 
 
+#: SQLite's automatic checkpoint: the COMMIT that takes the write-ahead log past this many pages
+#: copies the log into the database itself, holding the write lock. A safety net only: the
+#: background worker checkpoints twice a second, and a study's creation after each part.
+WAL_AUTOCHECKPOINT_PAGES = 20_000
+
+
 def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> Engine:
     """An engine for ``url``; for SQLite, creates the folder and sets the pragmas."""
     parsed = make_url(url)
@@ -119,7 +125,7 @@ def make_engine(url: str, *, lock_timeout_ms: int = 15_000, **kwargs: Any) -> En
         cursor.execute("PRAGMA foreign_keys=ON")
         # Checkpoints (with their fsync) happen in the background worker, not in a
         # request; the high automatic threshold is only a safety net.
-        cursor.execute("PRAGMA wal_autocheckpoint=20000")
+        cursor.execute(f"PRAGMA wal_autocheckpoint={WAL_AUTOCHECKPOINT_PAGES}")
         cursor.close()
 
     @event.listens_for(engine, "begin")

@@ -179,6 +179,10 @@ def create_study_in_parts(
                     with db.transaction() as session:
                         store_new_runs(session, study_id=study_id, config=config, condition=condition,
                                        runs=part, now=now)  # fmt: skip
+                    # each part copied out of SQLite's write-ahead log at once, without the write
+                    # lock: else the commit that takes the log past its automatic threshold copies
+                    # it all (~80 MB for a 100 x 100 grid's 200 runs) while every writer waits
+                    db.checkpoint()
                     part, size = [], 0
         with db.transaction() as session:
             session.execute(update(Study).where(Study.id == study_id).values(status=status))

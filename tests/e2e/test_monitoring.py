@@ -4,6 +4,7 @@ balancer, GET /metrics for Prometheus (summed over every worker process)."""
 from __future__ import annotations
 
 import re
+import signal
 import uuid
 from pathlib import Path
 
@@ -87,6 +88,23 @@ def test_metrics_of_two_workers_sum_and_count_every_stored_answer_once(tmp_path:
     # raw paths never become label values: a stray path is "unmatched"
     assert 'route="/api/v1/studies/{slug}/participants"' in scrapes[-1]
     assert "p0" not in scrapes[-1] and "/s/" not in scrapes[-1]
+
+
+def test_a_server_stopped_by_sigterm_removes_its_metrics_folder_and_ends_by_the_signal(tmp_path: Path):
+    """uvicorn raises the SIGTERM it shut down on again, whose default action used to end the
+    process before the folder of its metric files was removed: one left in /tmp a stop."""
+    temporary = tmp_path / "tmp"
+    temporary.mkdir()
+    server = Server(f"sqlite:///{tmp_path / 'study.sqlite'}", free_port(), env={"TMPDIR": str(temporary)})
+    server.start()
+    try:
+        assert httpx.get(f"{server.base}/api/v1/participant/task").status_code == 401  # a request's metrics
+        assert [folder.name[:19] for folder in temporary.iterdir()] == ["legibility-metrics-"]
+        assert any(next(temporary.iterdir()).glob("*.db"))
+    finally:
+        server.stop()
+    assert server.proc is not None and server.proc.returncode == -signal.SIGTERM
+    assert list(temporary.iterdir()) == []
 
 
 def test_ready_follows_the_databases_revision(tmp_path: Path):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import sqlite3
 import threading
 import time
 import uuid
@@ -17,7 +18,9 @@ from typing import Any
 
 import httpx
 import pytest
+from sqlalchemy import make_url
 
+from server.db import WAL_AUTOCHECKPOINT_PAGES
 from tests.factories import ADMIN, learning_config, preview_ids
 from tests.servers import Server, free_port
 
@@ -259,11 +262,19 @@ def test_joins_are_not_blocked_while_a_big_study_is_created(server):
             time.sleep(0.02)
         creating.join()
     assert outcome["created"] == 201
+    database = make_url(server.url).database
+    assert database is not None
+    with sqlite3.connect(database) as connection:
+        page_size = connection.execute("PRAGMA page_size").fetchone()[0]
+    wal = os.path.getsize(f"{database}-wal")
     print(f"created in {outcome['seconds']:.2f} s; {len(latencies)} joins meanwhile, the slowest "
-          f"{max(latencies):.3f} s")  # fmt: skip
-    # before: 2.1-3.5 s (the whole creation in one transaction); now 0.46-0.59 s on a shared 2-core
-    # machine, not yet the 0.3 s aimed at (see the report: what is left)
-    assert max(latencies) < 1.0
+          f"{max(latencies):.3f} s; the write-ahead log {wal / 1e6:.1f} MB")  # fmt: skip
+    # The study's ~93 MB of learner state went through the write-ahead log a part at a time: it
+    # never reached SQLite's automatic threshold, where one commit copies it all while every
+    # writer waits (before: the log at 84 MB and a join held up 0.53-0.78 s; the whole creation
+    # in one transaction: 2.1-3.5 s). Now 0.12-0.27 s, the rest the creation's CPU.
+    assert wal < WAL_AUTOCHECKPOINT_PAGES * page_size
+    assert max(latencies) < 0.5
 
 
 # ------------------------------------------------------------------ 4 response ids per participant
