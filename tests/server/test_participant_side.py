@@ -271,8 +271,8 @@ def test_joins_are_not_blocked_while_a_big_study_is_created(server):
           f"{max(latencies):.3f} s; the write-ahead log {wal / 1e6:.1f} MB")  # fmt: skip
     # The study's ~93 MB of learner state went through the write-ahead log a part at a time: it
     # never reached SQLite's automatic threshold, where one commit copies it all while every
-    # writer waits (before: the log at 84 MB and a join held up 0.53-0.78 s; the whole creation
-    # in one transaction: 2.1-3.5 s). Now 0.12-0.27 s, the rest the creation's CPU.
+    # writer waits (before: the log at 84 MB and a join held up 0.26-0.78 s; the whole creation
+    # in one transaction: 2.1-3.5 s). Now 0.09-0.35 s, most of it the creation's CPU.
     assert wal < WAL_AUTOCHECKPOINT_PAGES * page_size
     assert max(latencies) < 0.5
 
