@@ -771,10 +771,12 @@ class StepLearner:
         The paper's observers are read from their per-cell tables (or Q-OBS-L's running sums);
         any other observer is asked at every step, as those calls would ask it. A human run::
 
-            records = learner.advance_with_model(fallback, stop_at=lambda *, episode, steps, moved, last:
-                policy.judges(episode, steps)
-                and is_readable_end(env, cells=steps + 1, moved=moved, last=last, max_snippet_cells=n))
+            judged = JudgedSteps(env, max_snippet_cells=n, every_steps=k, episodes=None)
+            records = learner.advance_with_model(fallback, stop_at=judged)
             snippet = learner.propose()  # None once done, else the step people judge next
+
+        (a :class:`JudgedSteps`, not a lambda, lets a per-cell observer's steps run in the
+        compiled loop: ``_stretch_fits``)
 
         and a simulated chunk: ``learner.advance_with_model(model, max_steps=chunk)``.
         """

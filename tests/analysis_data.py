@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 
 from analysis.synthetic import varied_paths
 from tests.factories import ADMIN, ROOT
-from tests.servers import Server, free_port
+from tests.servers import Server, free_port, wait_for_runs
 
 
 def make_database(
@@ -44,12 +43,8 @@ def make_database(
                  "--seed", "7", "--not-pilot"],
                 cwd=ROOT, check=True, capture_output=True, timeout=600,
             )  # fmt: skip
-        # the simulated conditions finish in the background
-        for _ in range(600 if learning else 0):
-            runs = httpx.get(f"{server.base}/api/v1/admin/studies/learn", headers=ADMIN).json()["runs"]
-            if all(r["status"] == "done" for r in runs if r["observer"] != "human"):
-                break
-            time.sleep(0.1)
+        if learning:  # the simulated conditions finish in the background
+            wait_for_runs(server, "learn", humans=False)
     finally:
         server.stop()
     return url
